@@ -1,0 +1,299 @@
+"""Compiled stroke drivers: event-accurate switching and the sampled-controller mode.
+
+Private: :mod:`plant.simulate` is the public face.  Each driver runs one cylinder; the batch
+drivers run many in parallel threads (``prange``).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from .integrate import make_crossing_locator, make_erk_step
+from .model import NSTATE, X, V, derivs
+
+erk_step = make_erk_step(derivs)
+locate_crossing = make_crossing_locator(erk_step)
+
+# metrics row layout
+M_REACHED, M_VFINAL, M_REBOUND, M_TEND, M_TMOTION, M_TBRAKE, M_XBRAKE, M_STEPS, M_EVENTS, \
+    M_VMAX, M_VALVE, M_NREC = range(12)
+NMET = 12
+# tracking vector layout (shared by the drivers and the plant node's advance)
+TK_DSIGN, TK_UMAX, TK_REBOUND, TK_VMAX, TK_TMOTION, TK_NIMPACT, TK_IMPV, TK_IMPT, TK_IMPSTOP = range(9)
+NTRACK = 9
+RECW = NSTATE + 2  # recorded row: t, state..., Y
+
+_X01, _L = 10, 12
+
+
+@njit(cache=True)
+def region_of(x, surf):
+    r = 0
+    for i in range(surf.shape[0]):
+        if surf[i] <= x:
+            r += 1
+    return r
+
+
+@njit(cache=True)
+def new_track(dsign, y):
+    trk = np.zeros(NTRACK)
+    trk[TK_DSIGN] = dsign
+    trk[TK_UMAX] = dsign * y[X]
+    trk[TK_TMOTION] = 0.0 if y[V] != 0.0 else -1.0
+    trk[TK_IMPSTOP] = 0.0
+    return trk
+
+
+@njit(cache=True)
+def track(y, t, trk):
+    u = trk[TK_DSIGN] * y[X]
+    if u > trk[TK_UMAX]:
+        trk[TK_UMAX] = u
+    rb = trk[TK_UMAX] - u
+    if rb > trk[TK_REBOUND]:
+        trk[TK_REBOUND] = rb
+    av = abs(y[V])
+    if av > trk[TK_VMAX]:
+        trk[TK_VMAX] = av
+    if trk[TK_TMOTION] < 0.0 and y[V] != 0.0:
+        trk[TK_TMOTION] = t
+
+
+@njit(cache=True)
+def record(rec, nrec, t, y, Y):
+    if nrec < rec.shape[0]:
+        rec[nrec, 0] = t
+        for i in range(NSTATE):
+            rec[nrec, 1 + i] = y[i]
+        rec[nrec, NSTATE + 1] = Y
+        return nrec + 1
+    return nrec
+
+
+@njit(cache=True)
+def advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0):
+    """Integrate for ``duration`` seconds with valve Y held, in ceil(duration/h) equal substeps.
+
+    Impacts on either stop are located inside the substep: the impact velocity and time go to
+    ``trk``, the piston is left at rest against the stop, and the substep is completed from
+    there.  Returns the new record count.
+    """
+    if duration <= 0.0:
+        return nrec
+    n = int(math.ceil(duration / h - 1e-9))
+    if n < 1:
+        n = 1
+    hs = duration / n
+    x_lo = q[_X01]
+    x_hi = q[_L] - q[_X01]
+    K = np.empty((b.shape[0], NSTATE))
+    ytmp = np.empty(NSTATE)
+    yn = np.empty(NSTATE)
+    yc = np.empty(NSTATE)
+    for i in range(n):
+        erk_step(y, Y, q, hs, A, b, K, ytmp, yn)
+        stop = 0
+        if yn[X] > x_hi and yn[V] > 0.0:
+            stop = 1
+        elif yn[X] < x_lo and yn[V] < 0.0:
+            stop = -1
+        if stop != 0:
+            target = x_hi if stop == 1 else x_lo
+            s = locate_crossing(y, Y, q, hs, X, V, target, A, b, K, ytmp, yc)
+            trk[TK_NIMPACT] += 1.0
+            trk[TK_IMPV] = yc[V]
+            trk[TK_IMPT] = t0 + i * hs + s
+            trk[TK_IMPSTOP] = stop
+            yc[X] = target
+            yc[V] = 0.0
+            track(yc, t0 + i * hs + s, trk)
+            erk_step(yc, Y, q, hs - s, A, b, K, ytmp, yn)
+            if yn[X] > x_hi:
+                yn[X] = x_hi
+                yn[V] = 0.0
+            elif yn[X] < x_lo:
+                yn[X] = x_lo
+                yn[V] = 0.0
+        for j in range(NSTATE):
+            y[j] = yn[j]
+        t = t0 + (i + 1) * hs
+        track(y, t, trk)
+        nrec = record(rec, nrec, t, y, Y)
+    return nrec
+
+
+@njit(cache=True)
+def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, A, b, rec, met):
+    """One stroke with every switching crossing located inside the step.
+
+    ``surf`` are the ascending switching positions, ``ymap[r]`` the valve signal in region r
+    (r = number of surfaces at or below x).  The stroke ends on entering ``term_region``.
+    """
+    K = np.empty((b.shape[0], NSTATE))
+    ytmp = np.empty(NSTATE)
+    yn = np.empty(NSTATE)
+    yc = np.empty(NSTATE)
+    x_lo = q[_X01]
+    x_hi = q[_L] - q[_X01]
+    t = 0.0
+    region = region_of(y[X], surf)
+    trk = new_track(dsign, y)
+    t_brake = -1.0
+    x_brake = np.nan
+    if region == brake_region:
+        t_brake = 0.0
+        x_brake = y[X]
+    steps = 0
+    events = 0
+    reached = region == term_region
+    vfinal = 0.0 if reached else np.nan
+    Y = ymap[region]
+    nrec = record(rec, 0, t, y, Y)
+    while not reached and t < t_max:
+        Y = ymap[region]
+        erk_step(y, Y, q, h, A, b, K, ytmp, yn)
+        steps += 1
+        rn = region_of(yn[X], surf)
+        if rn != region:
+            if rn > region:
+                target = surf[region]
+                newr = region + 1
+            else:
+                target = surf[region - 1]
+                newr = region - 1
+            s = locate_crossing(y, Y, q, h, X, V, target, A, b, K, ytmp, yc)
+            yc[X] = target
+            for j in range(NSTATE):
+                y[j] = yc[j]
+            t += s
+            region = newr
+            events += 1
+            if region == brake_region and t_brake < 0.0:
+                t_brake = t
+                x_brake = target
+            if region == term_region:
+                reached = True
+                vfinal = abs(y[V])
+        elif yn[X] < x_lo and yn[V] < 0.0 or yn[X] > x_hi and yn[V] > 0.0:
+            target = x_lo if yn[X] < x_lo else x_hi
+            s = locate_crossing(y, Y, q, h, X, V, target, A, b, K, ytmp, yc)
+            yc[X] = target
+            yc[V] = 0.0
+            for j in range(NSTATE):
+                y[j] = yc[j]
+            t += s
+            events += 1
+        else:
+            for j in range(NSTATE):
+                y[j] = yn[j]
+            t += h
+        track(y, t, trk)
+        nrec = record(rec, nrec, t, y, Y)
+    if reached:
+        y[V] = 0.0  # the piston is stopped by the cap
+    met[M_REACHED] = 1.0 if reached else 0.0
+    met[M_VFINAL] = vfinal
+    met[M_REBOUND] = trk[TK_REBOUND]
+    met[M_TEND] = t
+    met[M_TMOTION] = trk[TK_TMOTION]
+    met[M_TBRAKE] = t_brake
+    met[M_XBRAKE] = x_brake
+    met[M_STEPS] = steps
+    met[M_EVENTS] = events
+    met[M_VMAX] = trk[TK_VMAX]
+    met[M_VALVE] = ymap[region]
+    met[M_NREC] = nrec
+
+
+@njit(cache=True)
+def stroke_sampled(y, q, surf, ymap, term_stop, brake_region, dsign, period, delay, quantum,
+                   valve0, h, t_max, A, b, rec, met):
+    """One stroke under a sampled controller.
+
+    At every scan instant t_k = k·period the controller samples x (rounded to ``quantum`` when
+    > 0), looks its region up and decides Y; the decision reaches the valve ``delay`` seconds
+    later.  Between decisions the plant integrates with :func:`advance`, exactly as the plant
+    node does.  The stroke ends at the impact on the stop ``term_stop`` (+1 upper, -1 lower).
+    """
+    nd = int(math.floor(delay / period + 1e-12))
+    rem = delay - nd * period
+    if rem < 1e-15:
+        rem = 0.0
+    ring = np.empty(nd + 1)
+    ring_r = np.empty(nd + 1, dtype=np.int64)
+    Ycur = valve0
+    trk = new_track(dsign, y)
+    t_brake = -1.0
+    x_brake = np.nan
+    nrec = record(rec, 0, 0.0, y, Ycur)
+    reached = False
+    vfinal = np.nan
+    t_end = 0.0
+    k = 0
+    while True:
+        t = k * period
+        if t >= t_max - 1e-12:
+            t_end = t
+            break
+        xs = y[X]
+        if quantum > 0.0:
+            xs = np.round(xs / quantum) * quantum
+        r = region_of(xs, surf)
+        slot = k % (nd + 1)
+        ring[slot] = ymap[r]
+        ring_r[slot] = r
+        n0 = trk[TK_NIMPACT]
+        if rem > 0.0:
+            nrec = advance(y, Ycur, q, rem, h, A, b, trk, rec, nrec, t)
+            if trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == term_stop:
+                reached = True
+                break
+        if k - nd >= 0:
+            s2 = (k - nd) % (nd + 1)
+            Ycur = ring[s2]
+            if ring_r[s2] == brake_region and t_brake < 0.0:
+                t_brake = t + rem
+                x_brake = y[X]
+        n0 = trk[TK_NIMPACT]
+        nrec = advance(y, Ycur, q, period - rem, h, A, b, trk, rec, nrec, t + rem)
+        if trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == term_stop:
+            reached = True
+            break
+        k += 1
+    if reached:
+        vfinal = abs(trk[TK_IMPV])
+        t_end = trk[TK_IMPT]
+    met[M_REACHED] = 1.0 if reached else 0.0
+    met[M_VFINAL] = vfinal
+    met[M_REBOUND] = trk[TK_REBOUND]
+    met[M_TEND] = t_end
+    met[M_TMOTION] = trk[TK_TMOTION]
+    met[M_TBRAKE] = t_brake
+    met[M_XBRAKE] = x_brake
+    met[M_STEPS] = k + 1
+    met[M_EVENTS] = trk[TK_NIMPACT]
+    met[M_VMAX] = trk[TK_VMAX]
+    met[M_VALVE] = Ycur
+    met[M_NREC] = nrec
+
+
+@njit(cache=True, parallel=True)
+def batch_event(Y0, Q, SURF, ymap, term_region, brake_region, dsign, h, t_max, A, b, MET):
+    n = Y0.shape[0]
+    for i in prange(n):
+        rec = np.empty((0, RECW))
+        stroke_event(Y0[i], Q[i], SURF[i], ymap, term_region, brake_region, dsign, h, t_max,
+                     A, b, rec, MET[i])
+
+
+@njit(cache=True, parallel=True)
+def batch_sampled(Y0, Q, SURF, ymap, term_stop, brake_region, dsign, period, delay, quantum,
+                  valve0, h, t_max, A, b, MET):
+    n = Y0.shape[0]
+    for i in prange(n):
+        rec = np.empty((0, RECW))
+        stroke_sampled(Y0[i], Q[i], SURF[i], ymap, term_stop, brake_region, dsign, period, delay,
+                       quantum, valve0[i], h, t_max, A, b, rec, MET[i])

@@ -1,0 +1,134 @@
+"""Explicit Runge–Kutta kernel with in-step location of crossings.
+
+Nothing here knows about pneumatics: the kernels are made for a compiled derivative function
+``fun(y, u, q, out)`` (state y, input u, parameter vector q), the method is data (a Butcher
+tableau), and the crossing locator works on any component whose time derivative is another
+component of the state.  (The kernels are built by factories rather than taking ``fun`` as an
+argument because numba cannot cache code that passes compiled functions as values.)
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+__all__ = ["Tableau", "TABLEAUS", "get_tableau", "make_erk_step", "make_crossing_locator"]
+
+
+@dataclass(frozen=True)
+class Tableau:
+    """A Butcher tableau of an explicit method (A strictly lower triangular)."""
+
+    name: str
+    A: np.ndarray
+    b: np.ndarray
+    c: np.ndarray
+    order: int
+
+
+def _t(rows):
+    return np.array(rows, dtype=np.float64)
+
+
+RK4 = Tableau("rk4", _t([[0, 0, 0, 0], [0.5, 0, 0, 0], [0, 0.5, 0, 0], [0, 0, 1, 0]]),
+              _t([1 / 6, 1 / 3, 1 / 3, 1 / 6]), _t([0, 0.5, 0.5, 1]), 4)
+RK38 = Tableau("rk38", _t([[0, 0, 0, 0], [1 / 3, 0, 0, 0], [-1 / 3, 1, 0, 0], [1, -1, 1, 0]]),
+               _t([1 / 8, 3 / 8, 3 / 8, 1 / 8]), _t([0, 1 / 3, 2 / 3, 1]), 4)
+HEUN = Tableau("heun", _t([[0, 0], [1, 0]]), _t([0.5, 0.5]), _t([0, 1]), 2)
+
+#: Registry of methods by name; the classical RK4 of the paper is the default.
+TABLEAUS = {t.name: t for t in (RK4, RK38, HEUN)}
+
+
+def get_tableau(name: str) -> Tableau:
+    try:
+        return TABLEAUS[name]
+    except KeyError:
+        raise ValueError(f"unknown integration method {name!r} (known: {', '.join(TABLEAUS)})") from None
+
+
+def make_erk_step(fun):
+    """Compile one explicit RK step for the derivative function ``fun``.
+
+    The result is ``erk_step(y, u, q, h, A, b, K, ytmp, out)``: one step of size h from y with
+    input u, tableau (A, b); ``K`` is a (stages, n) work array, ``ytmp`` an n work vector.
+    """
+
+    @njit(cache=True)
+    def erk_step(y, u, q, h, A, b, K, ytmp, out):
+        """One explicit RK step of size h from y with input u; result in ``out``.
+
+        ``K`` is a (stages, n) work array, ``ytmp`` an n work vector.
+        """
+        ns = b.shape[0]
+        n = y.shape[0]
+        for s in range(ns):
+            for i in range(n):
+                acc = y[i]
+                for j in range(s):
+                    a = A[s, j]
+                    if a != 0.0:
+                        acc += h * a * K[j, i]
+                ytmp[i] = acc
+            fun(ytmp, u, q, K[s])
+        for i in range(n):
+            acc = 0.0
+            for s in range(ns):
+                acc += b[s] * K[s, i]
+            out[i] = y[i] + h * acc
+
+    return erk_step
+
+
+def make_crossing_locator(erk_step):
+    """Compile ``locate_crossing(y0, u, q, h, ix, iv, target, A, b, K, ytmp, out)`` for a step
+    function made by :func:`make_erk_step`."""
+
+    @njit(cache=True)
+    def locate_crossing(y0, u, q, h, ix, iv, target, A, b, K, ytmp, out):
+        """Find the sub-step s in [0, h] at which component ``ix`` of a step from y0 equals target.
+
+        The caller knows that the full step crosses the target.  Newton's method on s (the
+        derivative of y[ix] with respect to s is y[iv]), safeguarded by bisection inside the
+        bracket.  On return ``out`` holds the state at the crossing and s is returned.
+        """
+        x0 = y0[ix]
+        sgn = 1.0
+        # g(s) = sgn * (x(s) - target) rises from <= 0 at s=0 to >= 0 at s=h
+        erk_step(y0, u, q, h, A, b, K, ytmp, out)
+        xh = out[ix]
+        if xh < x0:
+            sgn = -1.0
+        g0 = sgn * (x0 - target)
+        if g0 >= 0.0:
+            for i in range(y0.shape[0]):
+                out[i] = y0[i]
+            return 0.0
+        lo = 0.0
+        hi = h
+        denom = xh - x0
+        s = h * (target - x0) / denom if denom != 0.0 else 0.5 * h
+        if not (lo < s < hi):
+            s = 0.5 * h
+        tol = 1e-13 * (1.0 + abs(target))
+        for _ in range(60):
+            erk_step(y0, u, q, s, A, b, K, ytmp, out)
+            g = sgn * (out[ix] - target)
+            if abs(g) <= tol:
+                return s
+            if g < 0.0:
+                lo = s
+            else:
+                hi = s
+            d = sgn * out[iv]
+            s_new = s - g / d if d != 0.0 else -1.0
+            if not (lo < s_new < hi):
+                s_new = 0.5 * (lo + hi)
+            s = s_new
+            if hi - lo <= 1e-15 * h:
+                break
+        erk_step(y0, u, q, s, A, b, K, ytmp, out)
+        return s
+
+    return locate_crossing

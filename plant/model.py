@@ -1,0 +1,223 @@
+"""The pneumatic model of MODEL.md: flow function, reversible port flows, right-hand side.
+
+The physics lives once, in small compiled scalar functions (numba), so that the same code serves
+one stroke in the plant node and ten thousand strokes at once in the optimiser.  The public
+functions (:func:`flow_function`, :func:`port_flow`, :func:`rhs`) take and return numpy arrays.
+
+State layout (axis 0 of every state array):
+
+====  =========  ==============================================
+row   name       meaning
+====  =========  ==============================================
+0     p1         chamber 1 (cap side) pressure [Pa]
+1     T1         chamber 1 temperature [K]
+2     p2         chamber 2 (rod side) pressure [Pa]
+3     T2         chamber 2 temperature [K]
+4     x          piston position [m]
+5     v          piston velocity [m/s]
+6     m_sup_in   air taken from the supply so far [kg]
+7     m_sup_out  air pushed back into the supply so far [kg]
+8     m_vent     air vented to the atmosphere so far [kg]
+9     m_atm_in   air drawn in from the atmosphere so far [kg]
+====  =========  ==============================================
+
+Rows 6-9 are accumulators: they let the integrator account for the air exactly as it integrates
+the pressures, so that the mass balance can be checked.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from .params import CylinderParams
+
+__all__ = [
+    "STATE_NAMES",
+    "NSTATE",
+    "NPHYS",
+    "SIGMA_CRIT",
+    "PHI_CHOKED",
+    "flow_function",
+    "port_flow",
+    "rhs",
+    "chamber_masses",
+    "initial_state",
+    "net_force",
+]
+
+STATE_NAMES = ("p1", "T1", "p2", "T2", "x", "v", "m_sup_in", "m_sup_out", "m_vent", "m_atm_in")
+NSTATE = 10
+NPHYS = 6
+P1, T1, P2, T2, X, V, MSI, MSO, MVE, MAI = range(NSTATE)
+
+#: The paper's constants for k = 1.4: critical pressure ratio and the choked flow-function value.
+SIGMA_CRIT = 0.528
+PHI_CHOKED = 0.579
+
+# parameter-vector layout (CylinderParams field order)
+_K, _R, _TM, _TA, _PM, _PA, _F1, _F2, _A1, _A2, _X01, _X02, _L, _M, _P = range(15)
+
+
+@njit(cache=True, fastmath=False)
+def _phi(sigma, k):
+    """Flow function φ(σ) of MODEL.md (σ = p_down / p_up, 0 < σ <= 1)."""
+    if sigma < SIGMA_CRIT:
+        return PHI_CHOKED
+    if sigma >= 1.0:
+        return 0.0
+    # σ^(2/k) - σ^((k+1)/k) = a (a - σ) with a = σ^(1/k): one power instead of two
+    a = math.exp(math.log(sigma) / k)
+    d = a * (a - sigma)
+    if d <= 0.0:
+        return 0.0
+    return math.sqrt(2.0 / (k - 1.0) * d)
+
+
+@njit(cache=True)
+def _port(p, T, pr, Tr, f, k, R):
+    """Signed mass flow into a chamber (p, T) from a reservoir (pr, Tr) through area f.
+
+    Returns (G, T_cross): G > 0 flows into the chamber; T_cross is the temperature of the air
+    that crosses the port (the reservoir's when flowing in, the chamber's when flowing out).
+    """
+    if pr > p:
+        return f * pr * math.sqrt(k / (R * Tr)) * _phi(p / pr, k), Tr
+    return -f * p * math.sqrt(k / (R * T)) * _phi(pr / p, k), T
+
+
+@njit(cache=True)
+def derivs(y, Y, q, out):
+    """Right-hand side of the 10-row state for valve signal Y (0 or 1) and parameters q.
+
+    The piston rests against a stop (x at or beyond it, not moving away, force pushing into it);
+    it never moves behind its stops.
+    """
+    k = q[_K]
+    R = q[_R]
+    p1 = y[P1]
+    t1 = y[T1]
+    p2 = y[P2]
+    t2 = y[T2]
+    x = y[X]
+    v = y[V]
+    if Y > 0.5:  # energised: chamber 1 -> atmosphere, chamber 2 -> supply
+        g1, ts1 = _port(p1, t1, q[_PA], q[_TA], q[_F1], k, R)
+        g2, ts2 = _port(p2, t2, q[_PM], q[_TM], q[_F2], k, R)
+        sup, atm = g2, g1
+    else:  # spring position: chamber 1 -> supply, chamber 2 -> atmosphere
+        g1, ts1 = _port(p1, t1, q[_PM], q[_TM], q[_F1], k, R)
+        g2, ts2 = _port(p2, t2, q[_PA], q[_TA], q[_F2], k, R)
+        sup, atm = g1, g2
+    v1 = q[_A1] * (q[_X01] + x)
+    v2 = q[_A2] * (q[_L] + q[_X02] - x)
+    dv1 = q[_A1] * v
+    dv2 = -q[_A2] * v
+    dp1 = k * R / v1 * g1 * ts1 - k * p1 / v1 * dv1
+    dp2 = k * R / v2 * g2 * ts2 - k * p2 / v2 * dv2
+    out[P1] = dp1
+    out[P2] = dp2
+    out[T1] = t1 * (dp1 / p1 + dv1 / v1 - R * t1 * g1 / (p1 * v1))
+    out[T2] = t2 * (dp2 / p2 + dv2 / v2 - R * t2 * g2 / (p2 * v2))
+    a = (p1 * q[_A1] - p2 * q[_A2] - q[_P]) / q[_M]
+    x_lo = q[_X01]
+    x_hi = q[_L] - q[_X01]
+    if x <= x_lo and v >= 0.0 and a < 0.0:
+        a = 0.0
+    elif x >= x_hi and v <= 0.0 and a > 0.0:
+        a = 0.0
+    out[X] = v
+    out[V] = a
+    out[MSI] = sup if sup > 0.0 else 0.0
+    out[MSO] = -sup if sup < 0.0 else 0.0
+    out[MVE] = -atm if atm < 0.0 else 0.0
+    out[MAI] = atm if atm > 0.0 else 0.0
+
+
+@njit(cache=True)
+def _rhs_batch(y, Y, q, out):
+    n = y.shape[1]
+    yi = np.empty(NSTATE)
+    oi = np.empty(NSTATE)
+    for j in range(n):
+        for i in range(NSTATE):
+            yi[i] = y[i, j]
+        derivs(yi, Y[j], q[j], oi)
+        for i in range(NSTATE):
+            out[i, j] = oi[i]
+
+
+def _param_rows(params, n: int) -> np.ndarray:
+    if isinstance(params, CylinderParams):
+        return np.broadcast_to(params.to_vector(), (n, 15)).copy()
+    rows = np.asarray(params, dtype=np.float64)
+    if rows.ndim == 1:
+        rows = rows[None, :]
+    return np.ascontiguousarray(np.broadcast_to(rows, (n, 15)))
+
+
+def rhs(y, Y, params: CylinderParams | np.ndarray = CylinderParams()):
+    """Time derivative of the state for valve signal Y, over numpy arrays.
+
+    ``y`` has 6 or 10 rows on axis 0 (see the module docstring) and any number of columns (one
+    per cylinder); ``Y`` broadcasts against the columns; ``params`` is one
+    :class:`CylinderParams` or a (N, 15) array of parameter vectors.  Returns an array shaped
+    like ``y``.  With 6 rows only the physical derivatives are returned.
+    """
+    y = np.asarray(y, dtype=np.float64)
+    rows = y.shape[0]
+    if rows not in (NPHYS, NSTATE):
+        raise ValueError(f"state must have {NPHYS} or {NSTATE} rows on axis 0, got {rows}")
+    shape = y.shape[1:]
+    flat = y.reshape(rows, -1)
+    n = flat.shape[1]
+    full = np.zeros((NSTATE, n))
+    full[:rows] = flat
+    Yv = np.ascontiguousarray(np.broadcast_to(np.asarray(Y, dtype=np.float64).reshape(-1) if np.ndim(Y) else np.float64(Y), (n,)))
+    out = np.empty((NSTATE, n))
+    _rhs_batch(full, Yv, _param_rows(params, n), out)
+    return out[:rows].reshape((rows,) + shape)
+
+
+def flow_function(sigma, k: float = 1.4):
+    """φ(σ) of MODEL.md over an array of pressure ratios 0 < σ <= 1."""
+    sigma = np.asarray(sigma, dtype=np.float64)
+    if np.any(~(sigma > 0)) or np.any(sigma > 1):
+        raise ValueError("pressure ratio sigma must lie in (0, 1]")
+    return np.vectorize(lambda s: _phi(s, k), otypes=[float])(sigma)
+
+
+def port_flow(p, T, p_res, T_res, f, k: float = 1.4, R: float = 288.0):
+    """Signed mass flow [kg/s] into a chamber (p [Pa], T [K]) from a reservoir (p_res, T_res)
+    through effective area f [m²], with the temperature of the crossing air [K]."""
+    fun = np.vectorize(lambda a, b, c, d, e: _port(a, b, c, d, e, k, R), otypes=[float, float])
+    return fun(p, T, p_res, T_res, f)
+
+
+def chamber_masses(y, params: CylinderParams):
+    """Air masses [kg] in chambers 1 and 2 from the ideal gas law m = p V / (R T)."""
+    y = np.asarray(y, dtype=np.float64)
+    v1 = params.F1 * (params.x01 + y[X])
+    v2 = params.F2 * (params.L + params.x02 - y[X])
+    return y[P1] * v1 / (params.R * y[T1]), y[P2] * v2 / (params.R * y[T2])
+
+
+def net_force(y, params: CylinderParams):
+    """Net force on the piston [N] (positive extends)."""
+    y = np.asarray(y, dtype=np.float64)
+    return y[P1] * params.F1 - y[P2] * params.F2 - params.P
+
+
+def initial_state(params: CylinderParams, direction: str = "extend") -> np.ndarray:
+    """The rest state before a stroke (MODEL.md): at the start stop, the driving chamber at
+    atmosphere and the other at supply pressure, both at Ta.  Retract mirrors it at x_end."""
+    y = np.zeros(NSTATE)
+    y[T1] = y[T2] = params.Ta
+    if direction == "extend":
+        y[P1], y[P2], y[X] = params.pa, params.pm, params.x_start
+    elif direction == "retract":
+        y[P1], y[P2], y[X] = params.pm, params.pa, params.x_end
+    else:
+        raise ValueError(f"direction must be 'extend' or 'retract', got {direction!r}")
+    return y

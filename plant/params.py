@@ -1,0 +1,161 @@
+"""Cylinder parameters: a frozen dataclass in SI units with the paper's defaults.
+
+Every field is in SI (Pa, K, m, m², kg, N).  Millimetres and MPa appear only at the edges (CLI,
+reports); :func:`from_user_units` is the one place that converts them.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, fields
+from typing import Any, Mapping
+
+import numpy as np
+
+__all__ = [
+    "CylinderParams",
+    "ParameterError",
+    "PARAM_FIELDS",
+    "USER_UNITS",
+    "from_user_units",
+    "to_user_units",
+]
+
+
+class ParameterError(ValueError):
+    """A parameter is not physical; the message names the field and the reason."""
+
+
+@dataclass(frozen=True)
+class CylinderParams:
+    """A double-acting cylinder driven by a monostable 4/2 valve (paper defaults).
+
+    Chamber 1 is the piston (cap) side, chamber 2 the rod side; x grows as the piston extends.
+    The piston travels from ``x_start = x01`` to ``x_end = L - x01`` (MODEL.md).
+    """
+
+    k: float = 1.4            #: adiabatic index of air [-]
+    R: float = 288.0          #: gas constant [J/(kg K)]
+    Tm: float = 293.0         #: supply temperature [K]
+    Ta: float = 293.0         #: atmospheric temperature [K]
+    pm: float = 0.6e6         #: supply pressure, absolute [Pa]
+    pa: float = 0.1e6         #: atmospheric pressure [Pa]
+    f1: float = 14e-6         #: effective flow area of the line to chamber 1 [m²]
+    f2: float = 13e-6         #: effective flow area of the line to chamber 2 [m²]
+    F1: float = 0.00785       #: piston area [m²]
+    F2: float = 0.00659       #: rod-side annulus area [m²]
+    x01: float = 0.01         #: dead length of chamber 1 [m]
+    x02: float = 0.01         #: dead length of chamber 2 [m]
+    L: float = 0.4            #: stroke [m]
+    m: float = 350.0          #: moving mass reduced to the piston axis [kg]
+    P: float = 700.0          #: constant load opposing extension [N]
+
+    # -- derived geometry -------------------------------------------------------------------
+    @property
+    def x_start(self) -> float:
+        """Position of the piston at its start (retracted) stop [m]."""
+        return self.x01
+
+    @property
+    def x_end(self) -> float:
+        """Position at which the extend stroke ends (MODEL.md: L − x01) [m]."""
+        return self.L - self.x01
+
+    # -- validation -------------------------------------------------------------------------
+    def validate(self) -> "CylinderParams":
+        """Reject non-physical input before any work; return ``self`` for chaining."""
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+                raise ParameterError(f"{f.name} must be a number, got {value!r}")
+            if not math.isfinite(value):
+                raise ParameterError(f"{f.name} must be finite, got {value!r}")
+        positive = ("R", "Tm", "Ta", "pm", "pa", "f1", "f2", "F1", "F2", "L", "m")
+        for name in positive:
+            if getattr(self, name) <= 0:
+                raise ParameterError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if self.k <= 1.0:
+            raise ParameterError(f"k must be > 1 (adiabatic index), got {self.k!r}")
+        if self.x01 <= 0 or self.x02 <= 0:
+            bad = "x01" if self.x01 <= 0 else "x02"
+            raise ParameterError(f"{bad} must be > 0 (dead length; a zero volume is singular), got {getattr(self, bad)!r}")
+        if self.pm <= self.pa:
+            raise ParameterError(f"pm must be above pa (supply {self.pm} Pa <= atmosphere {self.pa} Pa)")
+        if self.F2 >= self.F1:
+            raise ParameterError(f"F2 must be smaller than F1 (annulus {self.F2} m² >= piston {self.F1} m²)")
+        if self.x_end <= self.x_start:
+            raise ParameterError(f"L must exceed 2*x01 so that the piston can travel (L={self.L} m, x01={self.x01} m)")
+        return self
+
+    def validate_coordinates(self, direction: str, x1: float, x2: float) -> None:
+        """Check a pair of braking coordinates (m) for one direction.
+
+        Extend: ``x_start <= x1 <= x2 <= x_end``.  Retract: the braking start x1 is met first as x
+        falls, so ``x_end >= x1 >= x2 >= x_start``.
+        """
+        for name, value in (("x1", x1), ("x2", x2)):
+            if not math.isfinite(value):
+                raise ParameterError(f"{direction} {name} must be finite, got {value!r}")
+            if not (self.x_start - 1e-12 <= value <= self.x_end + 1e-12):
+                raise ParameterError(
+                    f"{direction} {name}={value * 1e3:.3f} mm is outside the stroke "
+                    f"[{self.x_start * 1e3:.3f}, {self.x_end * 1e3:.3f}] mm"
+                )
+        if direction == "extend" and x1 > x2:
+            raise ParameterError(f"extend braking start x1={x1 * 1e3:.3f} mm is after braking end x2={x2 * 1e3:.3f} mm")
+        if direction == "retract" and x1 < x2:
+            raise ParameterError(f"retract braking start x1={x1 * 1e3:.3f} mm is below braking end x2={x2 * 1e3:.3f} mm")
+
+    # -- conversion -------------------------------------------------------------------------
+    def to_vector(self) -> np.ndarray:
+        """The fields as a float64 vector in declaration order (the kernels' layout)."""
+        return np.array([getattr(self, f.name) for f in fields(self)], dtype=np.float64)
+
+    def replace(self, **changes: Any) -> "CylinderParams":
+        unknown = set(changes) - set(PARAM_FIELDS)
+        if unknown:
+            raise ParameterError(f"unknown parameter(s): {', '.join(sorted(unknown))}")
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+PARAM_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(CylinderParams))
+
+#: Units people use at the edges: name -> (unit label, factor to SI).
+USER_UNITS: dict[str, tuple[str, float]] = {
+    "k": ("-", 1.0),
+    "R": ("J/(kg K)", 1.0),
+    "Tm": ("K", 1.0),
+    "Ta": ("K", 1.0),
+    "pm": ("MPa", 1e6),
+    "pa": ("MPa", 1e6),
+    "f1": ("mm²", 1e-6),
+    "f2": ("mm²", 1e-6),
+    "F1": ("mm²", 1e-6),
+    "F2": ("mm²", 1e-6),
+    "x01": ("mm", 1e-3),
+    "x02": ("mm", 1e-3),
+    "L": ("mm", 1e-3),
+    "m": ("kg", 1.0),
+    "P": ("N", 1.0),
+}
+
+
+def from_user_units(values: Mapping[str, Any], base: CylinderParams | None = None) -> CylinderParams:
+    """Build parameters from a mapping in user units (mm, MPa, mm²), e.g. a TOML table."""
+    base = base or CylinderParams()
+    changes = {}
+    for name, value in values.items():
+        if name not in USER_UNITS:
+            raise ParameterError(f"unknown parameter {name!r} (known: {', '.join(PARAM_FIELDS)})")
+        try:
+            changes[name] = float(value) * USER_UNITS[name][1]
+        except (TypeError, ValueError):
+            raise ParameterError(f"{name} must be a number, got {value!r}") from None
+    return base.replace(**changes).validate()
+
+
+def to_user_units(params: CylinderParams) -> dict[str, float]:
+    return {name: getattr(params, name) / USER_UNITS[name][1] for name in PARAM_FIELDS}

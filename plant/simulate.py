@@ -1,0 +1,505 @@
+"""The stroke simulator: event-accurate RK4 and the sampled-controller mode, batched.
+
+Usage::
+
+    from plant import CylinderParams, simulate_stroke
+    r = simulate_stroke(CylinderParams(), x1=0.355, x2=0.385)
+    r.final_velocity, r.rebound, r.stroke_time
+
+Coordinates and positions are in metres, times in seconds (SI inside, always).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+
+from . import _kernels as K
+from .integrate import get_tableau
+from .model import NSTATE, X, initial_state
+from .params import CylinderParams, ParameterError
+
+__all__ = [
+    "DIRECTIONS",
+    "SampledController",
+    "Trajectory",
+    "StrokeResult",
+    "StrokeBatch",
+    "CycleResult",
+    "simulate_stroke",
+    "simulate_strokes",
+    "simulate_cycle",
+    "NORMAL_DENSITY_CONDITIONS",
+]
+
+#: Control map of the paper's Fig. 1, per direction: valve signal Y in the phases
+#: (acceleration, braking, positioning).
+CONTROL_MAP = {"extend": (0, 1, 0), "retract": (1, 0, 1)}
+DIRECTIONS = tuple(CONTROL_MAP)
+
+#: Normal litres are counted at the ISO 8778 reference atmosphere (20 °C, 100 kPa).
+NORMAL_DENSITY_CONDITIONS = (293.15, 100e3)
+
+
+@dataclass(frozen=True)
+class SampledController:
+    """A controller that decides only at scan instants.
+
+    period: scan period [s]; delay: from the scan start until the valve sees the decision [s];
+    position_resolution: the controller sees x rounded to this [m] (0: exact), e.g. the
+    resolution of the position signal on the bus.
+    """
+
+    period: float
+    delay: float = 0.0
+    position_resolution: float = 0.0
+
+    def validate(self) -> "SampledController":
+        if not (math.isfinite(self.period) and self.period > 0):
+            raise ParameterError(f"scan period must be > 0 s, got {self.period!r}")
+        if not (math.isfinite(self.delay) and 0 <= self.delay <= 1000 * self.period):
+            raise ParameterError(f"delay must be in [0, 1000 periods], got {self.delay!r} s")
+        if not (math.isfinite(self.position_resolution) and self.position_resolution >= 0):
+            raise ParameterError(f"position_resolution must be >= 0 m, got {self.position_resolution!r}")
+        return self
+
+
+@dataclass
+class Trajectory:
+    """Recorded samples: time [s], state rows (see :mod:`plant.model`), valve signal."""
+
+    t: np.ndarray
+    y: np.ndarray  # (NSTATE, n)
+    Y: np.ndarray
+
+    def __getattr__(self, name):
+        from .model import STATE_NAMES
+        if name in STATE_NAMES:
+            return self.y[STATE_NAMES.index(name)]
+        raise AttributeError(name)
+
+    @staticmethod
+    def concatenate(parts: Sequence["Trajectory"], offsets: Sequence[float]) -> "Trajectory":
+        return Trajectory(
+            np.concatenate([p.t + o for p, o in zip(parts, offsets)]),
+            np.concatenate([p.y for p in parts], axis=1),
+            np.concatenate([p.Y for p in parts]),
+        )
+
+
+def _normal_litres(mass_kg, params: CylinderParams):
+    T, p = NORMAL_DENSITY_CONDITIONS
+    rho = p / (params.R * T)
+    return np.asarray(mass_kg) / rho * 1e3
+
+
+@dataclass
+class StrokeResult:
+    """Metrics of one stroke (MODEL.md, 'What is measured on a stroke'), SI units."""
+
+    direction: str
+    x1: float
+    x2: float
+    reached: bool
+    final_velocity: float       #: |v| at the end of the stroke [m/s] (nan if not reached)
+    rebound: float              #: largest reverse travel during the stroke [m]
+    stroke_time: float          #: from the stroke command to the end (or the time limit) [s]
+    motion_start_time: float    #: when the piston left its stop [s] (nan if it never did)
+    braking_start_time: float   #: first entry into the braking phase [s] (nan if never)
+    braking_start_position: float  #: piston position at that instant [m]
+    max_speed: float            #: largest |v| [m/s]
+    air_supply: float           #: mass taken from the supply [kg]
+    air_returned: float         #: mass pushed back into the supply [kg]
+    air_vented: float           #: mass vented to the atmosphere [kg]
+    air_drawn: float            #: mass drawn in from the atmosphere [kg]
+    final_state: np.ndarray
+    final_valve: int
+    steps: int
+    events: int
+    params: CylinderParams = field(repr=False, default_factory=CylinderParams)
+    trajectory: Trajectory | None = field(repr=False, default=None)
+
+    @property
+    def air_supply_nl(self) -> float:
+        """Supply air in normal litres (ISO 8778: 20 °C, 100 kPa)."""
+        return float(_normal_litres(self.air_supply, self.params))
+
+    @property
+    def air_vented_nl(self) -> float:
+        return float(_normal_litres(self.air_vented, self.params))
+
+    @property
+    def air_returned_nl(self) -> float:
+        return float(_normal_litres(self.air_returned, self.params))
+
+    def to_dict(self, units: str = "si") -> dict:
+        """Plain numbers for JSON; ``units='user'`` gives mm, m/s, s and normal litres."""
+        mm = 1e3 if units == "user" else 1.0
+        suffix = "_mm" if units == "user" else "_m"
+        d = {
+            "direction": self.direction,
+            "x1" + suffix: self.x1 * mm,
+            "x2" + suffix: self.x2 * mm,
+            "reached": bool(self.reached),
+            "final_velocity_m_s": _num(self.final_velocity),
+            "rebound" + suffix: _num(self.rebound * mm),
+            "stroke_time_s": _num(self.stroke_time),
+            "motion_start_time_s": _num(self.motion_start_time),
+            "braking_start_time_s": _num(self.braking_start_time),
+            "braking_start_position" + suffix: _num(self.braking_start_position * mm),
+            "max_speed_m_s": _num(self.max_speed),
+            "air_supply_kg": self.air_supply,
+            "air_returned_kg": self.air_returned,
+            "air_vented_kg": self.air_vented,
+            "air_drawn_kg": self.air_drawn,
+            "air_supply_nl": self.air_supply_nl,
+            "air_returned_nl": self.air_returned_nl,
+            "air_vented_nl": self.air_vented_nl,
+            "steps": self.steps,
+            "events": self.events,
+        }
+        return d
+
+
+def _num(v):
+    v = float(v)
+    return None if math.isnan(v) else v
+
+
+@dataclass
+class StrokeBatch:
+    """Metrics of N strokes as arrays (one entry per stroke)."""
+
+    direction: str
+    x1: np.ndarray
+    x2: np.ndarray
+    metrics: np.ndarray        # (N, NMET)
+    y0: np.ndarray             # (N, NSTATE)
+    y_end: np.ndarray          # (N, NSTATE)
+    params: list               # CylinderParams per stroke (shared objects)
+
+    def __len__(self) -> int:
+        return self.metrics.shape[0]
+
+    @property
+    def reached(self) -> np.ndarray:
+        return self.metrics[:, K.M_REACHED] > 0.5
+
+    @property
+    def final_velocity(self) -> np.ndarray:
+        return self.metrics[:, K.M_VFINAL]
+
+    @property
+    def rebound(self) -> np.ndarray:
+        return self.metrics[:, K.M_REBOUND]
+
+    @property
+    def stroke_time(self) -> np.ndarray:
+        return self.metrics[:, K.M_TEND]
+
+    @property
+    def braking_start_time(self) -> np.ndarray:
+        t = self.metrics[:, K.M_TBRAKE].copy()
+        t[t < 0] = np.nan
+        return t
+
+    @property
+    def braking_start_position(self) -> np.ndarray:
+        return self.metrics[:, K.M_XBRAKE]
+
+    @property
+    def air(self) -> np.ndarray:
+        """(N, 4): supply, returned, vented, drawn [kg]."""
+        return self.y_end[:, 6:10] - self.y0[:, 6:10]
+
+    def __getitem__(self, i: int) -> StrokeResult:
+        m = self.metrics[i]
+        air = self.air[i]
+        t_motion = m[K.M_TMOTION]
+        t_brake = m[K.M_TBRAKE]
+        return StrokeResult(
+            direction=self.direction,
+            x1=float(self.x1[i]),
+            x2=float(self.x2[i]),
+            reached=bool(m[K.M_REACHED] > 0.5),
+            final_velocity=float(m[K.M_VFINAL]),
+            rebound=float(m[K.M_REBOUND]),
+            stroke_time=float(m[K.M_TEND]),
+            motion_start_time=float(t_motion) if t_motion >= 0 else math.nan,
+            braking_start_time=float(t_brake) if t_brake >= 0 else math.nan,
+            braking_start_position=float(m[K.M_XBRAKE]),
+            max_speed=float(m[K.M_VMAX]),
+            air_supply=float(air[0]),
+            air_returned=float(air[1]),
+            air_vented=float(air[2]),
+            air_drawn=float(air[3]),
+            final_state=self.y_end[i].copy(),
+            final_valve=int(round(m[K.M_VALVE])),
+            steps=int(m[K.M_STEPS]),
+            events=int(m[K.M_EVENTS]),
+            params=self.params[i],
+        )
+
+
+@dataclass
+class CycleResult:
+    strokes: list
+    trajectory: Trajectory | None
+    stroke_offsets: list  # start time of each stroke within the cycle [s]
+
+
+def _switching(direction: str, params_rows: np.ndarray, x1: np.ndarray, x2: np.ndarray):
+    """Surfaces (ascending), control map per region, terminal and braking region."""
+    acc, brake, pos = CONTROL_MAP[direction]
+    x_lo = params_rows[:, 10]
+    x_hi = params_rows[:, 12] - params_rows[:, 10]
+    if direction == "extend":
+        surf = np.stack([x1, x2, x_hi], axis=1)
+        ymap = np.array([acc, brake, pos, pos], dtype=np.float64)
+        return surf, ymap, 3, 1, 1.0, 1.0
+    surf = np.stack([x_lo, x2, x1], axis=1)
+    ymap = np.array([pos, pos, brake, acc], dtype=np.float64)
+    return surf, ymap, 0, 2, -1.0, -1.0
+
+
+def _as_param_list(params, n_hint: int | None = None) -> list:
+    if isinstance(params, CylinderParams):
+        return [params]
+    params = list(params)
+    for p in params:
+        if not isinstance(p, CylinderParams):
+            raise TypeError(f"params must be CylinderParams, got {type(p).__name__}")
+    return params
+
+
+def simulate_strokes(
+    params: CylinderParams | Sequence[CylinderParams],
+    x1,
+    x2,
+    direction: str = "extend",
+    *,
+    h: float = 1e-4,
+    t_max: float = 5.0,
+    y0=None,
+    controller: SampledController | None = None,
+    valve0=None,
+    method: str = "rk4",
+    chunk: int = 512,
+    progress: Callable[[int], None] | None = None,
+) -> StrokeBatch:
+    """Simulate N strokes at once; params, x1, x2 (m) and y0 broadcast against each other.
+
+    Without ``controller`` every switching crossing is located inside the RK step (the
+    continuous control map).  With a :class:`SampledController`, decisions are taken only at scan
+    instants.  ``valve0`` is the valve signal before the first decision reaches the valve
+    (sampled mode; default: the positioning signal of the other direction).  ``progress`` is
+    called with the number of strokes finished after each chunk.
+    """
+    if direction not in CONTROL_MAP:
+        raise ParameterError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
+    if not (math.isfinite(h) and 0 < h <= 0.01):
+        raise ParameterError(f"step h must be in (0, 0.01] s, got {h!r}")
+    if not (math.isfinite(t_max) and t_max > 0):
+        raise ParameterError(f"t_max must be > 0 s, got {t_max!r}")
+    tab = get_tableau(method)
+    plist = _as_param_list(params)
+    for p in {id(p): p for p in plist}.values():
+        p.validate()
+    x1 = np.asarray(x1, dtype=np.float64)
+    x2 = np.asarray(x2, dtype=np.float64)
+    y0_arr = None if y0 is None else np.asarray(y0, dtype=np.float64)
+    n = int(np.broadcast_shapes(x1.reshape(-1).shape, x2.reshape(-1).shape, (len(plist),),
+                                (1,) if y0_arr is None or y0_arr.ndim == 1 else (y0_arr.shape[0],))[0])
+    if len(plist) == 1:
+        plist = plist * n
+    elif len(plist) != n:
+        raise ParameterError(f"{len(plist)} parameter sets for {n} strokes")
+    Q = np.array([p.to_vector() for p in plist]) if n < 64 or len({id(p) for p in plist}) > 1 \
+        else np.broadcast_to(plist[0].to_vector(), (n, 15)).copy()
+    x1 = np.broadcast_to(x1.reshape(-1), (n,)).copy()
+    x2 = np.broadcast_to(x2.reshape(-1), (n,)).copy()
+    _validate_coordinates(direction, Q, x1, x2)
+    if y0_arr is None:
+        uniq = {}
+        Y0 = np.empty((n, NSTATE))
+        for i, p in enumerate(plist):
+            if id(p) not in uniq:
+                uniq[id(p)] = initial_state(p, direction)
+            Y0[i] = uniq[id(p)]
+    else:
+        if y0_arr.shape[-1] != NSTATE:
+            raise ParameterError(f"y0 must have {NSTATE} entries per stroke, got shape {y0_arr.shape}")
+        Y0 = np.ascontiguousarray(np.broadcast_to(y0_arr, (n, NSTATE))).copy()
+        _validate_states(Y0, Q)
+    surf, ymap, term_region, brake_region, dsign, term_stop = _switching(direction, Q, x1, x2)
+    surf = np.ascontiguousarray(surf)
+    if controller is not None:
+        controller.validate()
+        if valve0 is None:
+            valve0 = CONTROL_MAP["retract" if direction == "extend" else "extend"][2]
+        V0 = np.broadcast_to(np.asarray(valve0, dtype=np.float64).reshape(-1), (n,)).copy()
+    MET = np.zeros((n, K.NMET))
+    Yw = Y0.copy()
+    for a in range(0, n, chunk):
+        b = min(n, a + chunk)
+        if controller is None:
+            K.batch_event(Yw[a:b], Q[a:b], surf[a:b], ymap, term_region, brake_region, dsign,
+                          h, t_max, tab.A, tab.b, MET[a:b])
+        else:
+            K.batch_sampled(Yw[a:b], Q[a:b], surf[a:b], ymap, term_stop, brake_region, dsign,
+                            controller.period, controller.delay, controller.position_resolution,
+                            V0[a:b], h, t_max, tab.A, tab.b, MET[a:b])
+        if progress is not None:
+            progress(b - a)
+    return StrokeBatch(direction, x1, x2, MET, Y0, Yw, plist)
+
+
+def _validate_coordinates(direction, Q, x1, x2):
+    x_lo = Q[:, 10]
+    x_hi = Q[:, 12] - Q[:, 10]
+    tol = 1e-12
+    bad = ~np.isfinite(x1) | ~np.isfinite(x2) | (x1 < x_lo - tol) | (x1 > x_hi + tol) \
+        | (x2 < x_lo - tol) | (x2 > x_hi + tol)
+    bad |= (x1 > x2) if direction == "extend" else (x1 < x2)
+    if np.any(bad):
+        i = int(np.argmax(bad))
+        p = CylinderParams(*Q[i])
+        p.validate_coordinates(direction, float(x1[i]), float(x2[i]))
+        raise ParameterError(f"{direction} coordinates of stroke {i} are invalid")  # pragma: no cover
+
+
+def _validate_states(Y0, Q):
+    x_lo = Q[:, 10]
+    x_hi = Q[:, 12] - Q[:, 10]
+    names = ("p1", "T1", "p2", "T2")
+    for j, name in enumerate(names):
+        col = Y0[:, j]
+        if np.any(~np.isfinite(col) | (col <= 0)):
+            raise ParameterError(f"initial {name} must be finite and > 0")
+    x = Y0[:, X]
+    if np.any(~np.isfinite(x) | (x < x_lo - 1e-12) | (x > x_hi + 1e-12)):
+        raise ParameterError("initial position x is outside the stroke")
+
+
+def simulate_stroke(
+    params: CylinderParams = CylinderParams(),
+    x1: float = 0.355,
+    x2: float = 0.385,
+    direction: str = "extend",
+    *,
+    h: float = 1e-4,
+    t_max: float = 5.0,
+    y0=None,
+    controller: SampledController | None = None,
+    valve0=None,
+    method: str = "rk4",
+    record: bool = True,
+) -> StrokeResult:
+    """Simulate one stroke; with ``record`` the result carries every step in ``trajectory``."""
+    if not record:
+        return simulate_strokes(params, x1, x2, direction, h=h, t_max=t_max, y0=y0,
+                                controller=controller, valve0=valve0, method=method)[0]
+    tab = get_tableau(method)
+    params.validate()
+    if direction not in CONTROL_MAP:
+        raise ParameterError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
+    if not (math.isfinite(h) and 0 < h <= 0.01):
+        raise ParameterError(f"step h must be in (0, 0.01] s, got {h!r}")
+    Q = params.to_vector()[None, :]
+    x1a = np.array([float(x1)])
+    x2a = np.array([float(x2)])
+    _validate_coordinates(direction, Q, x1a, x2a)
+    y_start = initial_state(params, direction) if y0 is None else np.asarray(y0, dtype=np.float64).copy()
+    if y0 is not None:
+        _validate_states(y_start[None, :], Q)
+    y = y_start.copy()
+    surf, ymap, term_region, brake_region, dsign, term_stop = _switching(direction, Q, x1a, x2a)
+    met = np.zeros(K.NMET)
+    if controller is None:
+        nrec = int(t_max / h) + 1000
+        rec = np.empty((nrec, K.RECW))
+        K.stroke_event(y, Q[0], np.ascontiguousarray(surf[0]), ymap, term_region, brake_region,
+                       dsign, h, t_max, tab.A, tab.b, rec, met)
+    else:
+        controller.validate()
+        if valve0 is None:
+            valve0 = CONTROL_MAP["retract" if direction == "extend" else "extend"][2]
+        sub = math.ceil(controller.period / h - 1e-9) * (2 if controller.delay > 0 else 1)
+        nrec = int((t_max / controller.period + 2) * sub) + 1000
+        rec = np.empty((nrec, K.RECW))
+        K.stroke_sampled(y, Q[0], np.ascontiguousarray(surf[0]), ymap, term_stop, brake_region,
+                         dsign, controller.period, controller.delay, controller.position_resolution,
+                         float(valve0), h, t_max, tab.A, tab.b, rec, met)
+    n = int(met[K.M_NREC])
+    traj = Trajectory(rec[:n, 0].copy(), rec[:n, 1:1 + NSTATE].T.copy(), rec[:n, NSTATE + 1].copy())
+    b = StrokeBatch(direction, x1a, x2a, met[None, :], y_start[None, :], y[None, :], [params])
+    r = b[0]
+    r.trajectory = traj
+    return r
+
+
+def _dwell(params: CylinderParams, y: np.ndarray, valve: float, duration: float, h: float, method: str,
+           record: bool):
+    """Hold the valve for ``duration`` seconds (piston at rest against its stop, or moving)."""
+    tab = get_tableau(method)
+    q = params.to_vector()
+    trk = K.new_track(1.0, y)
+    sub = math.ceil(duration / h - 1e-9)
+    rec = np.empty((sub + 1 if record else 0, K.RECW))
+    nrec = K.record(rec, 0, 0.0, y, valve) if record else 0
+    nrec = K.advance(y, float(valve), q, duration, h, tab.A, tab.b, trk, rec, nrec, 0.0)
+    if record:
+        return Trajectory(rec[:nrec, 0].copy(), rec[:nrec, 1:1 + NSTATE].T.copy(), rec[:nrec, NSTATE + 1].copy())
+    return None
+
+
+def simulate_cycle(
+    params: CylinderParams = CylinderParams(),
+    extend: tuple[float, float] = (0.355, 0.385),
+    retract: tuple[float, float] | None = None,
+    *,
+    cycles: int = 1,
+    dwell: float = 0.5,
+    h: float = 1e-4,
+    t_max: float = 5.0,
+    controller: SampledController | None = None,
+    method: str = "rk4",
+    record: bool = True,
+) -> CycleResult:
+    """Extend, dwell, retract, dwell, ``cycles`` times; each stroke starts from the state the
+    previous one ended in.  ``retract`` defaults to the mirror image of ``extend``."""
+    params.validate()
+    if not isinstance(cycles, int) or cycles < 1:
+        raise ParameterError(f"cycles must be a whole number >= 1, got {cycles!r}")
+    if not (math.isfinite(dwell) and dwell >= 0):
+        raise ParameterError(f"dwell must be >= 0 s, got {dwell!r}")
+    if retract is None:
+        retract = (params.x_start + params.x_end - extend[0], params.x_start + params.x_end - extend[1])
+    params.validate_coordinates("extend", *extend)
+    params.validate_coordinates("retract", *retract)
+    y = initial_state(params, "extend")
+    valve = 1.0
+    strokes, parts, offsets, stroke_offsets = [], [], [], []
+    t = 0.0
+    for _ in range(cycles):
+        for direction, (a, b) in (("extend", extend), ("retract", retract)):
+            r = simulate_stroke(params, a, b, direction, h=h, t_max=t_max, y0=y,
+                                controller=controller, valve0=valve, method=method, record=record)
+            strokes.append(r)
+            stroke_offsets.append(t)
+            if record:
+                parts.append(r.trajectory)
+                offsets.append(t)
+            t += r.stroke_time
+            y = r.final_state.copy()
+            valve = float(r.final_valve)
+            if dwell > 0:
+                d = _dwell(params, y, valve, dwell, h, method, record)
+                if record:
+                    parts.append(d)
+                    offsets.append(t)
+                t += dwell
+    traj = Trajectory.concatenate(parts, offsets) if record else None
+    return CycleResult(strokes, traj, stroke_offsets)
