@@ -28,7 +28,7 @@ RECW = NSTATE + 2  # recorded row: t, state..., Y
 _X01, _L = 10, 12
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def region_of(x, surf):
     r = 0
     for i in range(surf.shape[0]):
@@ -37,7 +37,7 @@ def region_of(x, surf):
     return r
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def new_track(dsign, y):
     trk = np.zeros(NTRACK)
     trk[TK_DSIGN] = dsign
@@ -47,7 +47,7 @@ def new_track(dsign, y):
     return trk
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def track(y, t, trk):
     u = trk[TK_DSIGN] * y[X]
     if u > trk[TK_UMAX]:
@@ -62,7 +62,7 @@ def track(y, t, trk):
         trk[TK_TMOTION] = t
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def record(rec, nrec, t, y, Y):
     if nrec < rec.shape[0]:
         rec[nrec, 0] = t
@@ -73,7 +73,7 @@ def record(rec, nrec, t, y, Y):
     return nrec
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0):
     """Integrate for ``duration`` seconds with valve Y held, in ceil(duration/h) equal substeps.
 
@@ -125,12 +125,15 @@ def advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0):
     return nrec
 
 
-@njit(cache=True)
-def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, A, b, rec, met):
+@njit(cache=True, error_model="numpy")
+def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, A, b, rec, met,
+                 t0, trk0):
     """One stroke with every switching crossing located inside the step.
 
     ``surf`` are the ascending switching positions, ``ymap[r]`` the valve signal in region r
     (r = number of surfaces at or below x).  The stroke ends on entering ``term_region``.
+    ``t0`` and ``trk0`` continue a stroke from a shared prefix (see :func:`prefix_states`);
+    ``trk0[TK_DSIGN] == 0`` means a fresh stroke.
     """
     K = np.empty((b.shape[0], NSTATE))
     ytmp = np.empty(NSTATE)
@@ -138,13 +141,16 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, A
     yc = np.empty(NSTATE)
     x_lo = q[_X01]
     x_hi = q[_L] - q[_X01]
-    t = 0.0
+    t = t0
     region = region_of(y[X], surf)
-    trk = new_track(dsign, y)
+    if trk0[TK_DSIGN] == 0.0:
+        trk = new_track(dsign, y)
+    else:
+        trk = trk0.copy()
     t_brake = -1.0
     x_brake = np.nan
-    if region == brake_region:
-        t_brake = 0.0
+    if region == brake_region and surf[region] > surf[region - 1]:
+        t_brake = t0
         x_brake = y[X]
     steps = 0
     events = 0
@@ -171,7 +177,7 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, A
             t += s
             region = newr
             events += 1
-            if region == brake_region and t_brake < 0.0:
+            if region == brake_region and t_brake < 0.0 and surf[region] > surf[region - 1]:
                 t_brake = t
                 x_brake = target
             if region == term_region:
@@ -208,7 +214,7 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, A
     met[M_NREC] = nrec
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def stroke_sampled(y, q, surf, ymap, term_stop, brake_region, dsign, period, delay, quantum,
                    valve0, h, t_max, A, b, rec, met):
     """One stroke under a sampled controller.
@@ -280,16 +286,64 @@ def stroke_sampled(y, q, surf, ymap, term_stop, brake_region, dsign, period, del
     met[M_NREC] = nrec
 
 
-@njit(cache=True, parallel=True)
-def batch_event(Y0, Q, SURF, ymap, term_region, brake_region, dsign, h, t_max, A, b, MET):
+@njit(cache=True, error_model="numpy")
+def prefix_states(y, q, Yacc, pos, dsign, h, t_max, A, b, OUT, TOUT, TRK, OK):
+    """Integrate the acceleration phase once and keep the state at each braking start.
+
+    ``pos`` are braking starts in the order the piston meets them.  The steps are the ones a
+    stroke of :func:`stroke_event` takes before its first switching crossing, and each kept
+    state is the one that stroke would land on, so a stroke continued from it gives the same
+    numbers as one run from the start.  OK[j] is False where the piston moved backwards
+    before reaching pos[j] (then the prefix is not shared).
+    """
+    K = np.empty((b.shape[0], NSTATE))
+    ytmp = np.empty(NSTATE)
+    yn = np.empty(NSTATE)
+    yc = np.empty(NSTATE)
+    trk = new_track(dsign, y)
+    t = 0.0
+    j = 0
+    m = pos.shape[0]
+    monotonic = True
+    while j < m and dsign * (y[X] - pos[j]) >= 0.0:
+        OUT[j] = y
+        TOUT[j] = t
+        TRK[j] = trk
+        OK[j] = True
+        j += 1
+    while j < m and t < t_max and monotonic:
+        erk_step(y, Yacc, q, h, A, b, K, ytmp, yn)
+        while j < m and dsign * (yn[X] - pos[j]) >= 0.0:
+            s = locate_crossing(y, Yacc, q, h, X, V, pos[j], A, b, K, ytmp, yc)
+            yc[X] = pos[j]
+            OUT[j] = yc
+            TOUT[j] = t + s
+            tj = trk.copy()
+            track(yc, t + s, tj)
+            TRK[j] = tj
+            OK[j] = True
+            j += 1
+        if dsign * yn[V] < 0.0:
+            monotonic = False
+        for i in range(NSTATE):
+            y[i] = yn[i]
+        t += h
+        track(y, t, trk)
+    while j < m:
+        OK[j] = False
+        j += 1
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def batch_event(Y0, Q, SURF, ymap, term_region, brake_region, dsign, h, t_max, A, b, MET, T0, TRK0):
     n = Y0.shape[0]
     for i in prange(n):
         rec = np.empty((0, RECW))
         stroke_event(Y0[i], Q[i], SURF[i], ymap, term_region, brake_region, dsign, h, t_max,
-                     A, b, rec, MET[i])
+                     A, b, rec, MET[i], T0[i], TRK0[i])
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, error_model="numpy")
 def batch_sampled(Y0, Q, SURF, ymap, term_stop, brake_region, dsign, period, delay, quantum,
                   valve0, h, t_max, A, b, MET):
     n = Y0.shape[0]

@@ -55,7 +55,7 @@ def make_erk_step(fun):
     input u, tableau (A, b); ``K`` is a (stages, n) work array, ``ytmp`` an n work vector.
     """
 
-    @njit(cache=True)
+    @njit(cache=True, error_model="numpy")
     def erk_step(y, u, q, h, A, b, K, ytmp, out):
         """One explicit RK step of size h from y with input u; result in ``out``.
 
@@ -85,7 +85,7 @@ def make_crossing_locator(erk_step):
     """Compile ``locate_crossing(y0, u, q, h, ix, iv, target, A, b, K, ytmp, out)`` for a step
     function made by :func:`make_erk_step`."""
 
-    @njit(cache=True)
+    @njit(cache=True, error_model="numpy")
     def locate_crossing(y0, u, q, h, ix, iv, target, A, b, K, ytmp, out):
         """Find the sub-step s in [0, h] at which component ``ix`` of a step from y0 equals target.
 

@@ -60,7 +60,7 @@ PHI_CHOKED = 0.579
 _K, _R, _TM, _TA, _PM, _PA, _F1, _F2, _A1, _A2, _X01, _X02, _L, _M, _P = range(15)
 
 
-@njit(cache=True, fastmath=False)
+@njit(cache=True, error_model="numpy")
 def _phi(sigma, k):
     """Flow function φ(σ) of MODEL.md (σ = p_down / p_up, 0 < σ <= 1)."""
     if sigma < SIGMA_CRIT:
@@ -75,7 +75,7 @@ def _phi(sigma, k):
     return math.sqrt(2.0 / (k - 1.0) * d)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _port(p, T, pr, Tr, f, k, R):
     """Signed mass flow into a chamber (p, T) from a reservoir (pr, Tr) through area f.
 
@@ -87,7 +87,7 @@ def _port(p, T, pr, Tr, f, k, R):
     return -f * p * math.sqrt(k / (R * T)) * _phi(pr / p, k), T
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def derivs(y, Y, q, out):
     """Right-hand side of the 10-row state for valve signal Y (0 or 1) and parameters q.
 
@@ -135,7 +135,7 @@ def derivs(y, Y, q, out):
     out[MAI] = atm if atm > 0.0 else 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _rhs_batch(y, Y, q, out):
     n = y.shape[1]
     yi = np.empty(NSTATE)

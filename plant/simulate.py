@@ -342,11 +342,15 @@ def simulate_strokes(
         V0 = np.broadcast_to(np.asarray(valve0, dtype=np.float64).reshape(-1), (n,)).copy()
     MET = np.zeros((n, K.NMET))
     Yw = Y0.copy()
+    T0 = np.zeros(n)
+    TRK0 = np.zeros((n, K.NTRACK))
+    if controller is None and y0_arr is None and len({id(p) for p in plist}) == 1 and n >= 16:
+        _share_prefix(plist[0], direction, x1, ymap, dsign, h, t_max, tab, Yw, T0, TRK0)
     for a in range(0, n, chunk):
         b = min(n, a + chunk)
         if controller is None:
             K.batch_event(Yw[a:b], Q[a:b], surf[a:b], ymap, term_region, brake_region, dsign,
-                          h, t_max, tab.A, tab.b, MET[a:b])
+                          h, t_max, tab.A, tab.b, MET[a:b], T0[a:b], TRK0[a:b])
         else:
             K.batch_sampled(Yw[a:b], Q[a:b], surf[a:b], ymap, term_stop, brake_region, dsign,
                             controller.period, controller.delay, controller.position_resolution,
@@ -354,6 +358,27 @@ def simulate_strokes(
         if progress is not None:
             progress(b - a)
     return StrokeBatch(direction, x1, x2, MET, Y0, Yw, plist)
+
+
+def _share_prefix(params, direction, x1, ymap, dsign, h, t_max, tab, Yw, T0, TRK0):
+    """Strokes of one cylinder are identical until their braking start: integrate that
+    acceleration phase once and start each stroke at its own x1 (same numbers, less work)."""
+    uniq, inverse = np.unique(x1, return_inverse=True)
+    order = uniq if dsign > 0 else uniq[::-1]
+    m = order.shape[0]
+    OUT = np.zeros((m, NSTATE))
+    TOUT = np.zeros(m)
+    TRK = np.zeros((m, K.NTRACK))
+    OK = np.zeros(m, dtype=np.bool_)
+    yacc = float(ymap[0] if dsign > 0 else ymap[3])
+    K.prefix_states(initial_state(params, direction), params.to_vector(), yacc, order, dsign, h,
+                    t_max, tab.A, tab.b, OUT, TOUT, TRK, OK)
+    if dsign < 0:
+        OUT, TOUT, TRK, OK = OUT[::-1], TOUT[::-1], TRK[::-1], OK[::-1]
+    use = OK[inverse]
+    Yw[use] = OUT[inverse[use]]
+    T0[use] = TOUT[inverse[use]]
+    TRK0[use] = TRK[inverse[use]]
 
 
 def _validate_coordinates(direction, Q, x1, x2):
@@ -421,7 +446,7 @@ def simulate_stroke(
         nrec = int(t_max / h) + 1000
         rec = np.empty((nrec, K.RECW))
         K.stroke_event(y, Q[0], np.ascontiguousarray(surf[0]), ymap, term_region, brake_region,
-                       dsign, h, t_max, tab.A, tab.b, rec, met)
+                       dsign, h, t_max, tab.A, tab.b, rec, met, 0.0, np.zeros(K.NTRACK))
     else:
         controller.validate()
         if valve0 is None:

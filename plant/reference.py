@@ -1,0 +1,104 @@
+"""An independent reference: scipy ``solve_ivp`` with events at the switching surfaces.
+
+Slow (one Python call per derivative evaluation) but adaptive and tight; the tests and the
+benchmark hold the fixed-step RK4 simulator against it.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+from .model import NSTATE, X, V, derivs, initial_state
+from .params import CylinderParams
+from .simulate import CONTROL_MAP, _switching
+
+__all__ = ["reference_stroke"]
+
+_ATOL = np.array([1e-3, 1e-8, 1e-3, 1e-8, 1e-12, 1e-12, 1e-14, 1e-14, 1e-14, 1e-14])
+
+
+def reference_stroke(params: CylinderParams, x1: float, x2: float, direction: str = "extend", *,
+                     rtol: float = 1e-9, t_max: float = 5.0, method: str = "DOP853") -> dict:
+    """One stroke integrated piecewise between switching events.
+
+    Returns final_velocity, rebound, stroke_time, braking_start_time, reached, nfev.
+    """
+    params.validate()
+    params.validate_coordinates(direction, x1, x2)
+    q = params.to_vector()
+    Q = q[None, :]
+    surf, ymap, term_region, brake_region, dsign, _ = _switching(direction, Q, np.array([x1]), np.array([x2]))
+    surf = surf[0]
+    x_lo, x_hi = params.x_start, params.x_end
+    y = initial_state(params, direction)
+    region = int(np.sum(surf <= y[X]))
+    out = np.empty(NSTATE)
+    t = 0.0
+    umax = dsign * y[X]
+    rebound = 0.0
+    t_brake = math.nan
+    nfev = 0
+    reached = False
+    v_final = math.nan
+    while t < t_max:
+        Y = float(ymap[region])
+
+        def fun(_t, yy, Y=Y):
+            derivs(yy, Y, q, out)
+            return out.copy()
+
+        events = []
+        kinds = []
+        if region < surf.shape[0]:
+            up = surf[region]
+            ev = (lambda _t, yy, s=up: yy[X] - s)
+            ev.terminal, ev.direction = True, 1.0
+            events.append(ev)
+            kinds.append(("surface", +1, up))
+        if region > 0:
+            dn = surf[region - 1]
+            ev = (lambda _t, yy, s=dn: yy[X] - s)
+            ev.terminal, ev.direction = True, -1.0
+            events.append(ev)
+            kinds.append(("surface", -1, dn))
+        for stop, d in ((x_lo, -1.0), (x_hi, 1.0)):
+            if any(k[0] == "surface" and k[2] == stop and k[1] == d for k in kinds):
+                continue
+            # offset by a hair: a piston resting on the stop keeps x - stop exactly 0, which
+            # solve_ivp would report as a crossing at every restart
+            ev = (lambda _t, yy, s=stop + d * 1e-12: yy[X] - s)
+            ev.terminal, ev.direction = True, d
+            events.append(ev)
+            kinds.append(("stop", int(d), stop))
+        sol = solve_ivp(fun, (t, t_max), y, method=method, rtol=rtol, atol=_ATOL, events=events,
+                        dense_output=True)
+        nfev += sol.nfev
+        # rebound over the dense output of this piece
+        ts = np.linspace(sol.t[0], sol.t[-1], max(2, int((sol.t[-1] - sol.t[0]) / 1e-4)))
+        xs = sol.sol(ts)[X] * dsign
+        run = np.maximum.accumulate(np.maximum(xs, umax))
+        rebound = max(rebound, float(np.max(run - xs)))
+        umax = float(run[-1])
+        hit = [(i, te[0]) for i, te in enumerate(sol.t_events) if len(te)]
+        if not hit:
+            t = sol.t[-1]
+            break
+        i, te = min(hit, key=lambda a: a[1])
+        y = sol.y_events[i][0].copy()
+        t = float(te)
+        kind, d, s = kinds[i]
+        y[X] = s
+        if kind == "stop":
+            y[V] = 0.0
+            continue
+        region += 1 if d > 0 else -1
+        if region == brake_region and math.isnan(t_brake):
+            t_brake = t
+        if region == term_region:
+            reached = True
+            v_final = abs(y[V])
+            break
+    return {"final_velocity": v_final, "rebound": rebound, "stroke_time": t,
+            "braking_start_time": t_brake, "reached": reached, "nfev": nfev}
