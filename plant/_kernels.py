@@ -154,6 +154,7 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, A
         x_brake = y[X]
     steps = 0
     events = 0
+    zero_run = 0
     reached = region == term_region
     vfinal = 0.0 if reached else np.nan
     Y = ymap[region]
@@ -163,7 +164,16 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, A
         erk_step(y, Y, q, h, A, b, K, ytmp, yn)
         steps += 1
         rn = region_of(yn[X], surf)
-        if rn != region:
+        if rn != region and zero_run >= 3:
+            # sliding on a surface (the piston at rest on it, each side pushing it across):
+            # take the step as it is instead of switching back and forth in zero time
+            for j in range(NSTATE):
+                y[j] = yn[j]
+            t += h
+            region = rn
+            zero_run = 0
+            events += 1
+        elif rn != region:
             if rn > region:
                 target = surf[region]
                 newr = region + 1
@@ -171,6 +181,7 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, A
                 target = surf[region - 1]
                 newr = region - 1
             s = locate_crossing(y, Y, q, h, X, V, target, A, b, K, ytmp, yc)
+            zero_run = zero_run + 1 if s == 0.0 else 0
             yc[X] = target
             for j in range(NSTATE):
                 y[j] = yc[j]

@@ -1,0 +1,142 @@
+"""The simulator: convergence, agreement with an adaptive reference, batching, modes."""
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from plant import (CylinderParams, ParameterError, SampledController, simulate_cycle, simulate_stroke,
+                   simulate_strokes)
+from plant.reference import reference_stroke
+
+# cases away from the cliff of MODEL.md
+CASES = [(0.355, 0.385, "extend"), (0.33, 0.37, "extend"), (0.30, 0.35, "extend"),
+         (0.045, 0.015, "retract")]
+
+
+def test_baseline_final_velocity_converges_as_the_step_shrinks(paper):
+    a = simulate_stroke(paper, 0.355, 0.385, h=1e-4, record=False)
+    b = simulate_stroke(paper, 0.355, 0.385, h=2.5e-5, record=False)
+    assert abs(a.final_velocity - b.final_velocity) / b.final_velocity < 0.005
+    # and it converges at the rate of a 4th-order method with located switching, not 1st
+    c = simulate_stroke(paper, 0.355, 0.385, h=1e-3, record=False)
+    assert abs(c.final_velocity - b.final_velocity) / b.final_velocity < 1e-3
+
+
+def test_switching_is_located_inside_the_step_not_quantised_to_it(paper):
+    # with the paper's 1 ms step a quantised switch would land up to 0.38 mm late
+    r = simulate_stroke(paper, 0.35512, 0.385, h=1e-3, record=False)
+    assert_allclose(r.braking_start_position, 0.35512, atol=1e-9)
+
+
+@pytest.mark.parametrize("x1,x2,direction", CASES)
+def test_rk4_agrees_with_solve_ivp_reference(paper, x1, x2, direction):
+    ref = reference_stroke(paper, x1, x2, direction, rtol=1e-9)
+    r = simulate_stroke(paper, x1, x2, direction, record=False)
+    assert ref["reached"] and r.reached
+    assert_allclose(r.final_velocity, ref["final_velocity"], rtol=0.01)
+    assert abs(r.rebound - ref["rebound"]) < 0.5e-3
+    assert_allclose(r.stroke_time, ref["stroke_time"], rtol=1e-3)
+
+
+def test_batched_path_gives_the_numbers_of_the_single_one(paper):
+    x1 = np.array([0.30, 0.33, 0.355, 0.36, 0.371, 0.372] * 3)
+    x2 = np.array([0.35, 0.37, 0.385, 0.39, 0.39, 0.39] * 3)
+    b = simulate_strokes(paper, x1, x2)
+    for i in range(6):
+        s = simulate_stroke(paper, x1[i], x2[i], record=False)
+        assert_allclose([b.final_velocity[i], b.rebound[i], b.stroke_time[i], b.braking_start_time[i]],
+                        [s.final_velocity, s.rebound, s.stroke_time, s.braking_start_time], rtol=1e-12)
+
+
+def test_batch_over_parameters(paper):
+    ps = [paper, paper.replace(m=150.0), paper.replace(pm=0.5e6)]
+    b = simulate_strokes(ps, 0.355, 0.385)
+    for i, p in enumerate(ps):
+        s = simulate_stroke(p, 0.355, 0.385, record=False)
+        assert_allclose(b.final_velocity[i], s.final_velocity, rtol=1e-12)
+    assert len(set(np.round(b.final_velocity, 6))) == 3
+
+
+def test_stroke_reports_every_metric(paper):
+    r = simulate_stroke(paper, 0.355, 0.385)
+    assert r.reached
+    assert 0 < r.braking_start_time < r.stroke_time
+    assert_allclose(r.braking_start_position, 0.355)
+    assert r.max_speed >= r.final_velocity
+    assert r.air_supply_nl > 0 and r.air_vented_nl > 0
+    d = r.to_dict("user")
+    assert d["x1_mm"] == pytest.approx(355.0) and d["reached"] is True
+
+
+def test_too_early_braking_never_arrives_and_says_so(paper):
+    r = simulate_stroke(paper, 0.2, 0.28, record=False, t_max=3.0)
+    assert not r.reached
+    assert np.isnan(r.final_velocity)
+    assert r.stroke_time == pytest.approx(3.0, abs=1e-3)
+
+
+def test_retract_stroke_mirrors_the_control_map(paper):
+    r = simulate_stroke(paper, 0.045, 0.015, "retract")
+    assert r.reached
+    tr = r.trajectory
+    # acceleration Y=1 above x1, braking Y=0 between, positioning Y=1 below x2
+    assert np.all(tr.Y[tr.x > 0.0451] == 1.0)
+    mid = (tr.x < 0.0449) & (tr.x > 0.0151) & (tr.t < r.braking_start_time + 0.05)
+    assert np.any(mid) and np.all(tr.Y[mid] == 0.0)
+    with pytest.raises(ParameterError, match="below braking end"):
+        simulate_stroke(paper, 0.015, 0.045, "retract")
+
+
+def test_cycle_strokes_start_where_the_previous_ended(paper):
+    c = simulate_cycle(paper, (0.355, 0.385), (0.045, 0.015), cycles=2, dwell=0.3)
+    assert len(c.strokes) == 4 and all(s.reached for s in c.strokes)
+    tr = c.trajectory
+    assert np.all(np.diff(tr.t) >= -1e-12)
+    # the retract stroke begins with the extend stroke's final pressures, not the textbook ones
+    ext, ret = c.strokes[0], c.strokes[1]
+    assert ret.trajectory is not None
+    y_ret0 = ret.trajectory.y[:, 0]
+    assert abs(y_ret0[0] - paper.pm) > 1.0 or abs(y_ret0[2] - paper.pa) > 1.0
+    assert_allclose(y_ret0[4], paper.x_end)
+
+
+def test_sampled_controller_switches_late_by_at_most_one_scan(paper):
+    T = 1e-3
+    r = simulate_stroke(paper, 0.355, 0.385, controller=SampledController(T), record=False)
+    vmax = 0.45
+    assert 0.355 <= r.braking_start_position <= 0.355 + vmax * T
+    ev = simulate_stroke(paper, 0.355, 0.385, record=False)
+    assert abs(r.final_velocity - ev.final_velocity) < 0.05
+
+
+def test_sampled_controller_converges_to_the_event_mode(paper):
+    ev = simulate_stroke(paper, 0.355, 0.385, record=False)
+    r = simulate_stroke(paper, 0.355, 0.385, controller=SampledController(1e-5), h=1e-5, record=False)
+    assert_allclose(r.final_velocity, ev.final_velocity, rtol=2e-3)
+
+
+def test_sampled_controller_delay_moves_the_switch_later(paper):
+    a = simulate_stroke(paper, 0.355, 0.385, controller=SampledController(1e-3), record=False)
+    b = simulate_stroke(paper, 0.355, 0.385, controller=SampledController(1e-3, delay=2.5e-3), record=False)
+    # decisions happen on the scan grid and reach the valve 2.5 ms later (the start command too)
+    k = (b.braking_start_time - 2.5e-3) / 1e-3
+    assert k == pytest.approx(round(k), abs=1e-9)
+    assert a.braking_start_time / 1e-3 == pytest.approx(round(a.braking_start_time / 1e-3), abs=1e-9)
+    assert b.braking_start_position - 0.355 > 0.3 * 2.5e-3
+    assert b.braking_start_position - 0.355 < 0.45 * 3.5e-3
+
+
+def test_sampled_controller_sees_only_the_quantised_position(paper):
+    q = 1e-5
+    a = simulate_stroke(paper, 0.355, 0.385, controller=SampledController(1e-3, position_resolution=q))
+    assert a.reached
+    with pytest.raises(ParameterError, match="scan period"):
+        simulate_stroke(paper, controller=SampledController(0.0))
+
+
+def test_batched_sampled_mode_matches_single(paper):
+    ctrl = SampledController(2e-3, 0.3e-3, 1e-5)
+    x1 = np.linspace(0.34, 0.37, 4)
+    b = simulate_strokes(paper, x1, 0.385, controller=ctrl)
+    for i in range(4):
+        s = simulate_stroke(paper, x1[i], 0.385, controller=ctrl, record=False)
+        assert_allclose(b.final_velocity[i], s.final_velocity, rtol=1e-12)

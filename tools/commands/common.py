@@ -1,0 +1,124 @@
+"""Options shared by subcommands: cylinder parameters in user units, integration settings."""
+from __future__ import annotations
+
+import json
+import math
+import sys
+from contextlib import contextmanager
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
+
+from plant import CylinderParams, ParameterError, from_user_units
+from plant.params import USER_UNITS
+
+__all__ = ["add_param_options", "params_from_args", "progress_bar", "print_json", "parse_range",
+           "load_toml"]
+
+
+def add_param_options(p) -> None:
+    g = p.add_argument_group("cylinder (user units; default: the paper's)")
+    g.add_argument("--config", metavar="FILE.toml",
+                   help="TOML file with a [params] table in user units (mm, MPa, kg, N)")
+    g.add_argument("--stroke", type=float, metavar="MM", help="stroke L [mm]")
+    g.add_argument("--mass", type=float, metavar="KG", help="moving mass m [kg]")
+    g.add_argument("--pressure", type=float, metavar="MPA", help="supply pressure pm, absolute [MPa]")
+    g.add_argument("--load", type=float, metavar="N", help="load P opposing extension [N]")
+    g.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="any parameter in user units: " + ", ".join(
+                       f"{k} [{u}]" for k, (u, _) in USER_UNITS.items()))
+    n = p.add_argument_group("integration")
+    n.add_argument("--step", type=float, default=1e-4, metavar="S", help="RK4 step [s] (default 1e-4)")
+    n.add_argument("--t-max", type=float, default=5.0, metavar="S", help="time limit per stroke [s]")
+    n.add_argument("--integrator", default="rk4", help="Runge-Kutta tableau (rk4, rk38, heun)")
+
+
+def load_toml(path: str) -> dict:
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except tomllib.TOMLDecodeError as e:
+        raise ParameterError(f"{path}: not valid TOML: {e}") from None
+
+
+def params_from_args(args) -> CylinderParams:
+    values = {}
+    if args.config:
+        doc = load_toml(args.config)
+        table = doc.get("params", {})
+        if not isinstance(table, dict):
+            raise ParameterError(f"{args.config}: [params] must be a table")
+        values.update(table)
+    for flag, name in (("stroke", "L"), ("mass", "m"), ("pressure", "pm"), ("load", "P")):
+        v = getattr(args, flag)
+        if v is not None:
+            values[name] = v
+    for item in args.param:
+        if "=" not in item:
+            raise ParameterError(f"--param expects NAME=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        values[k.strip()] = v.strip()
+    return from_user_units(values)
+
+
+def parse_range(text: str, name: str):
+    """'START:STOP:COUNT' in mm -> list of metres (COUNT points, both ends included)."""
+    parts = text.split(":")
+    try:
+        if len(parts) == 3:
+            a, b, n = float(parts[0]), float(parts[1]), int(parts[2])
+        else:
+            raise ValueError
+    except ValueError:
+        raise ParameterError(f"{name} must be START:STOP:COUNT in mm, got {text!r}") from None
+    if n < 1 or not (math.isfinite(a) and math.isfinite(b)):
+        raise ParameterError(f"{name}: COUNT must be >= 1 and the ends finite, got {text!r}")
+    import numpy as np
+    return np.linspace(a, b, n) * 1e-3
+
+
+@contextmanager
+def progress_bar(total: int, desc: str, enabled: bool = True):
+    """A tqdm bar on stderr; yields an ``update(n)`` callable."""
+    if not enabled:
+        yield lambda n: None
+        return
+    from tqdm import tqdm
+    bar = tqdm(total=total, desc=desc, unit="stroke", file=sys.stderr, mininterval=0.5,
+               delay=1.0, leave=False)
+    try:
+        yield bar.update
+    finally:
+        bar.close()
+
+
+def print_json(obj) -> None:
+    """Strict JSON on stdout: nan and inf become null."""
+    json.dump(_clean(obj), sys.stdout, indent=2, allow_nan=False, default=_default)
+    sys.stdout.write("\n")
+
+
+def _clean(o):
+    import numpy as np
+    if isinstance(o, dict):
+        return {k: _clean(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_clean(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return _clean(o.tolist())
+    if isinstance(o, (float, np.floating)):
+        return float(o) if math.isfinite(o) else None
+    if isinstance(o, np.generic):
+        return o.item()
+    return o
+
+
+def _default(o):
+    import numpy as np
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")

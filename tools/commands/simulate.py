@@ -1,0 +1,75 @@
+"""``pneumohil simulate``: one stroke or whole cycles, metrics, --json, --plot."""
+from __future__ import annotations
+
+from plant import SampledController, simulate_cycle, simulate_stroke
+
+from .common import add_param_options, params_from_args, print_json
+
+__all__ = ["add_subparser"]
+
+
+def add_subparser(sub) -> None:
+    p = sub.add_parser("simulate", help="simulate a stroke or a cycle and report its metrics",
+                       description="Simulate one stroke (or extend/dwell/retract cycles) with the "
+                                   "paper's RK4 model; coordinates in mm.")
+    p.add_argument("--direction", choices=("extend", "retract", "cycle"), default="extend")
+    p.add_argument("--x1", type=float, default=355.0, metavar="MM", help="braking start [mm] (default 355)")
+    p.add_argument("--x2", type=float, default=385.0, metavar="MM", help="braking end [mm] (default 385)")
+    p.add_argument("--retract-x1", type=float, metavar="MM", help="retract braking start [mm] (default: mirror)")
+    p.add_argument("--retract-x2", type=float, metavar="MM", help="retract braking end [mm] (default: mirror)")
+    p.add_argument("--cycles", type=int, default=1, help="cycles with --direction cycle")
+    p.add_argument("--dwell", type=float, default=0.5, metavar="S", help="dwell at each end [s]")
+    p.add_argument("--scan-period", type=float, metavar="MS",
+                   help="decide only at scan instants of this period [ms] (sampled controller)")
+    p.add_argument("--delay", type=float, default=0.0, metavar="MS", help="scan start to valve [ms]")
+    p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    p.add_argument("--plot", metavar="FILE.png", help="draw pressures, temperatures, position, velocity")
+    add_param_options(p)
+    p.set_defaults(func=_do_simulate)
+
+
+def _do_simulate(args) -> int:
+    params = params_from_args(args)
+    ctrl = None
+    if args.scan_period is not None:
+        ctrl = SampledController(args.scan_period * 1e-3, args.delay * 1e-3).validate()
+    x1, x2 = args.x1 * 1e-3, args.x2 * 1e-3
+    record = bool(args.plot)
+    if args.direction == "cycle":
+        rx = None
+        if args.retract_x1 is not None or args.retract_x2 is not None:
+            if args.retract_x1 is None or args.retract_x2 is None:
+                raise ValueError("give both --retract-x1 and --retract-x2")
+            rx = (args.retract_x1 * 1e-3, args.retract_x2 * 1e-3)
+        res = simulate_cycle(params, (x1, x2), rx, cycles=args.cycles, dwell=args.dwell, h=args.step,
+                             t_max=args.t_max, controller=ctrl, method=args.integrator, record=record)
+        strokes, traj = res.strokes, res.trajectory
+    else:
+        r = simulate_stroke(params, x1, x2, args.direction, h=args.step, t_max=args.t_max,
+                            controller=ctrl, method=args.integrator, record=record)
+        strokes, traj = [r], r.trajectory
+    if args.plot:
+        from tools.plotting import plot_trajectory
+        plot_trajectory(traj, args.plot)
+    if args.json:
+        print_json({"strokes": [s.to_dict("user") for s in strokes]})
+    else:
+        _print_table(strokes)
+        if args.plot:
+            print(f"plot written to {args.plot}")
+    return 0
+
+
+def _fmt(v, spec):
+    return "-" if v is None or v != v else format(v, spec)
+
+
+def _print_table(strokes) -> None:
+    hdr = (f"{'stroke':<8} {'x1 mm':>8} {'x2 mm':>8} {'reached':>7} {'v_end m/s':>9} {'rebound mm':>10} "
+           f"{'time s':>7} {'brake s':>7} {'air NL':>7} {'vent NL':>7}")
+    print(hdr)
+    print("-" * len(hdr))
+    for s in strokes:
+        print(f"{s.direction:<8} {s.x1 * 1e3:8.2f} {s.x2 * 1e3:8.2f} {'yes' if s.reached else 'NO':>7} "
+              f"{_fmt(s.final_velocity, '9.4f')} {s.rebound * 1e3:10.2f} {s.stroke_time:7.3f} "
+              f"{_fmt(s.braking_start_time, '7.3f')} {s.air_supply_nl:7.2f} {s.air_vented_nl:7.2f}")
