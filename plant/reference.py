@@ -20,11 +20,17 @@ _ATOL = np.array([1e-3, 1e-8, 1e-3, 1e-8, 1e-12, 1e-12, 1e-14, 1e-14, 1e-14, 1e-
 
 
 def reference_stroke(params: CylinderParams, x1: float, x2: float, direction: str = "extend", *,
-                     rtol: float = 1e-9, t_max: float = 5.0, method: str = "DOP853") -> dict:
+                     rtol: float = 1e-9, t_max: float = 5.0, method: str = "DOP853",
+                     rhs_api: str = "compiled") -> dict:
     """One stroke integrated piecewise between switching events.
 
+    ``rhs_api='compiled'`` calls the compiled scalar right-hand side; ``'numpy'`` goes through
+    the public array function :func:`plant.model.rhs`, as a plain scipy user would.
     Returns final_velocity, rebound, stroke_time, braking_start_time, reached, nfev.
     """
+    if rhs_api not in ("compiled", "numpy"):
+        raise ValueError(f"rhs_api must be 'compiled' or 'numpy', got {rhs_api!r}")
+    from .model import rhs as rhs_numpy
     params.validate()
     params.validate_coordinates(direction, x1, x2)
     q = params.to_vector()
@@ -45,9 +51,13 @@ def reference_stroke(params: CylinderParams, x1: float, x2: float, direction: st
     while t < t_max:
         Y = float(ymap[region])
 
-        def fun(_t, yy, Y=Y):
-            derivs(yy, Y, q, out)
-            return out.copy()
+        if rhs_api == "compiled":
+            def fun(_t, yy, Y=Y):
+                derivs(yy, Y, q, out)
+                return out.copy()
+        else:
+            def fun(_t, yy, Y=Y):
+                return rhs_numpy(yy, Y, params)
 
         events = []
         kinds = []
