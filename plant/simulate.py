@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -264,7 +264,7 @@ def _switching(direction: str, params_rows: np.ndarray, x1: np.ndarray, x2: np.n
     return surf, ymap, 0, 2, -1.0, -1.0
 
 
-def _as_param_list(params, n_hint: int | None = None) -> list:
+def _as_param_list(params) -> list:
     if isinstance(params, CylinderParams):
         return [params]
     params = list(params)
@@ -443,7 +443,7 @@ def simulate_stroke(
     surf, ymap, term_region, brake_region, dsign, term_stop = _switching(direction, Q, x1a, x2a)
     met = np.zeros(K.NMET)
     if controller is None:
-        nrec = int(t_max / h) + 1000
+        nrec = 2 * int(t_max / h) + 1000  # a row per step and per located crossing
         rec = np.empty((nrec, K.RECW))
         K.stroke_event(y, Q[0], np.ascontiguousarray(surf[0]), ymap, term_region, brake_region,
                        dsign, h, t_max, tab.A, tab.b, rec, met, 0.0, np.zeros(K.NTRACK))

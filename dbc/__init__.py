@@ -1,0 +1,38 @@
+"""The CAN contract: ``pneumohil.dbc`` and its thin Python face.
+
+Load the database once (:func:`database`), encode and decode by message name, strictly
+(:func:`encode`, :func:`decode`), compute the worst-case bus load (:func:`bus_load`), and open a
+python-can bus from interface/channel options (:func:`open_bus`).
+"""
+from .contract import (
+    DBC_PATH,
+    DecodeError,
+    EncodeError,
+    database,
+    decode,
+    decode_message,
+    encode,
+    make_message,
+    message,
+)
+from .busload import bus_load, frame_bits_worst_case
+from .bus import DEFAULT_GROUP, DEFAULT_PORT, BusConfig, open_bus, private_bus_config
+
+__all__ = [
+    "DBC_PATH",
+    "DecodeError",
+    "EncodeError",
+    "database",
+    "decode",
+    "decode_message",
+    "encode",
+    "make_message",
+    "message",
+    "bus_load",
+    "frame_bits_worst_case",
+    "DEFAULT_GROUP",
+    "DEFAULT_PORT",
+    "BusConfig",
+    "open_bus",
+    "private_bus_config",
+]

@@ -1,0 +1,63 @@
+"""Open a python-can bus from interface/channel options, with a host-local default.
+
+The embedded default is python-can's ``udp_multicast`` interface on an interface-local IPv6
+group (ff11::/16) with ``hop_limit=0``, so that no frame ever leaves the host.  python-can's own
+default groups are site-scoped and are never used.  ``--interface socketcan --channel vcan0``
+passes straight through to :class:`can.Bus` and is the real thing on Linux.
+"""
+from __future__ import annotations
+
+import ipaddress
+import os
+from dataclasses import dataclass, field
+
+import can
+
+__all__ = ["DEFAULT_GROUP", "DEFAULT_PORT", "BusConfig", "open_bus", "private_bus_config"]
+
+DEFAULT_GROUP = "ff11::7068:696c"   # interface-local scope ("phil")
+DEFAULT_PORT = 47368
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """Options passed through to ``can.Bus``; None means the embedded default."""
+
+    interface: str | None = None
+    channel: str | None = None
+    bitrate: int | None = None
+    port: int | None = None
+    extra: dict = field(default_factory=dict)
+
+    def kwargs(self) -> dict:
+        iface = self.interface or "udp_multicast"
+        kw = dict(self.extra)
+        kw["interface"] = iface
+        if iface == "udp_multicast":
+            group = self.channel or DEFAULT_GROUP
+            addr = ipaddress.ip_address(group)
+            if not (addr.version == 6 and addr.is_multicast and (int(addr) >> 112) & 0xF == 1):
+                raise ValueError(f"udp_multicast channel {group!r} must be an interface-local IPv6 "
+                                 "multicast group (ff11::/16) so that frames never leave the host")
+            kw.update(channel=group, port=self.port or DEFAULT_PORT, hop_limit=0, fd=False)
+        else:
+            if self.channel is None:
+                raise ValueError(f"interface {iface!r} needs a channel (e.g. --channel vcan0)")
+            kw["channel"] = self.channel
+            if self.bitrate is not None:
+                kw["bitrate"] = self.bitrate
+        return kw
+
+
+def open_bus(config: BusConfig | None = None, **overrides) -> can.BusABC:
+    """A python-can bus for ``config`` (the caller shuts it down; it is a context manager)."""
+    config = config or BusConfig()
+    if overrides:
+        config = BusConfig(**{**config.__dict__, **overrides})
+    return can.Bus(**config.kwargs())
+
+
+def private_bus_config(seed: int | None = None) -> BusConfig:
+    """A private host-local bus for one test run: its own group and port (from the PID)."""
+    n = (os.getpid() if seed is None else seed) & 0xFFFF
+    return BusConfig(channel=f"ff11::7068:{n:x}", port=20000 + (n % 20000))

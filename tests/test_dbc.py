@@ -1,0 +1,129 @@
+"""The CAN contract: DBC round trips, resolutions, strictness, bus load, bus options."""
+import socket
+
+import can
+import pytest
+from hypothesis import given, settings, strategies as st
+
+import dbc
+from dbc import BusConfig, DecodeError, EncodeError, bus_load, frame_bits_worst_case
+
+
+def _values(msg, pick):
+    out = {}
+    for s in msg.signals:
+        lo, hi = s.minimum, s.maximum
+        v = pick(lo, hi)
+        out[s.name] = round(v / s.scale) * s.scale + s.offset if s.scale != 1 else int(round(v))
+    return out
+
+
+@pytest.mark.parametrize("name", [m.name for m in dbc.database().messages])
+@pytest.mark.parametrize("where", ["min", "max", "mid"])
+def test_every_message_round_trips(name, where):
+    msg = dbc.message(name)
+    pick = {"min": lambda a, b: a, "max": lambda a, b: b, "mid": lambda a, b: (a + b) / 2}[where]
+    values = _values(msg, pick)
+    data = dbc.encode(name, values)
+    assert len(data) == msg.length
+    back = dbc.decode(name, data)
+    for k, v in values.items():
+        assert back[k] == pytest.approx(v, abs=msg.get_signal_by_name(k).scale / 2)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.sampled_from([m.name for m in dbc.database().messages]), st.data())
+def test_random_in_range_values_round_trip(name, data):
+    msg = dbc.message(name)
+    values = {}
+    for s in msg.signals:
+        raw_lo = round((s.minimum - s.offset) / s.scale)
+        raw_hi = round((s.maximum - s.offset) / s.scale)
+        raw = data.draw(st.integers(raw_lo, raw_hi))
+        values[s.name] = raw * s.scale + s.offset if s.scale != 1 else raw
+    back = dbc.decode(name, dbc.encode(name, values))
+    for s in msg.signals:
+        assert back[s.name] == pytest.approx(values[s.name], abs=s.scale / 2)
+
+
+def test_position_has_0_01_mm_resolution_and_room_for_2_m():
+    pos = dbc.message("PlantKinematics").get_signal_by_name("Position")
+    assert pos.unit == "mm" and pos.scale <= 0.01 and pos.maximum >= 2000.0
+    back = dbc.decode("PlantKinematics", dbc.encode("PlantKinematics", {
+        "Position": 1999.99, "Velocity": 0.0, "EndRetracted": 0, "EndExtended": 0, "Seq": 0}))
+    assert back["Position"] == pytest.approx(1999.99, abs=0.005)
+
+
+def test_every_message_has_units_ranges_and_a_cycle_time_attribute():
+    for m in dbc.database().messages:
+        assert "GenMsgCycleTime" in m.dbc.attributes, m.name
+        for s in m.signals:
+            assert s.minimum is not None and s.maximum is not None, (m.name, s.name)
+
+
+def test_encoding_is_strict():
+    with pytest.raises(EncodeError, match="Position"):
+        dbc.encode("PlantKinematics", {"Position": -1.0, "Velocity": 0, "EndRetracted": 0,
+                                       "EndExtended": 0, "Seq": 0})
+    with pytest.raises(EncodeError, match="ValveCommand"):
+        dbc.encode("ValveCommand", {"ValveY": 2, "Direction": 1, "Phase": 1, "CtrlState": 1,
+                                    "Lockstep": 0, "ScanCounter": 1})
+
+
+def test_decoding_refuses_wrong_length_and_unknown_ids():
+    with pytest.raises(DecodeError, match="DLC was 2 but it should be 3"):
+        dbc.decode("ValveCommand", b"\x00\x00")
+    with pytest.raises(DecodeError, match="unknown frame id 0x7FF"):
+        dbc.decode_message(can.Message(arbitration_id=0x7FF, data=b"", is_extended_id=False))
+
+
+def test_frame_bits_worst_case_known_values():
+    assert frame_bits_worst_case(8) == 135
+    assert frame_bits_worst_case(0) == 55
+    assert frame_bits_worst_case(8, extended=True) == 160
+    with pytest.raises(ValueError, match="DLC was 9"):
+        frame_bits_worst_case(9)
+
+
+def test_bus_load_at_500_kbit_stays_under_half():
+    load = bus_load(500_000)
+    assert 0.40 < load["total"] < 0.50     # 47.1 % with worst-case stuffing at a 1 ms scan
+    # and a 0.5 ms scan would not fit classic CAN at 500 kbit/s
+    assert bus_load(500_000, {"ValveCommand": 0.5, "PlantKinematics": 0.5})["total"] > 0.5
+
+
+def test_default_bus_is_host_local():
+    kw = BusConfig().kwargs()
+    assert kw["interface"] == "udp_multicast" and kw["hop_limit"] == 0
+    assert kw["channel"].startswith("ff11:")
+    with pytest.raises(ValueError, match="interface-local"):
+        BusConfig(channel="ff15::1").kwargs()
+    with pytest.raises(ValueError, match="interface-local"):
+        BusConfig(channel="239.1.2.3").kwargs()
+
+
+def test_socketcan_options_pass_straight_through():
+    kw = BusConfig(interface="socketcan", channel="vcan0", bitrate=500000).kwargs()
+    assert kw == {"interface": "socketcan", "channel": "vcan0", "bitrate": 500000}
+
+
+def test_frames_cross_the_embedded_bus():
+    cfg = dbc.private_bus_config()
+    with dbc.open_bus(cfg) as a, dbc.open_bus(cfg) as b:
+        a.send(dbc.make_message("ValveCommand", {"ValveY": 1, "Direction": 1, "Phase": 2, "CtrlState": 1,
+                                                 "Lockstep": 0, "ScanCounter": 42}))
+        frame = b.recv(2.0)
+    assert frame is not None
+    name, values = dbc.decode_message(frame)
+    assert name == "ValveCommand" and values["ScanCounter"] == 42 and values["ValveY"] == 1
+
+
+@pytest.mark.skipif(not hasattr(socket, "AF_CAN"), reason="no SocketCAN (AF_CAN) on this kernel")
+def test_socketcan_vcan0_round_trip():  # pragma: no cover - needs a Linux host with vcan0
+    try:
+        a = dbc.open_bus(BusConfig(interface="socketcan", channel="vcan0"))
+    except (OSError, can.CanError) as e:
+        pytest.skip(f"vcan0 not available: {e}")
+    with a, dbc.open_bus(BusConfig(interface="socketcan", channel="vcan0")) as b:
+        a.send(dbc.make_message("PlantTemperatures", {"T1": 293.0, "T2": 293.0, "Seq": 1}))
+        assert dbc.decode_message(b.recv(2.0))[0] == "PlantTemperatures"
