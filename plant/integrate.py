@@ -49,7 +49,8 @@ def get_tableau(name: str) -> Tableau:
 
 
 def make_erk_step(fun):
-    """Compile one explicit RK step for the derivative function ``fun``.
+    """Compile one explicit RK step for the derivative function ``fun(y, u, q, out, off)``
+    (which writes dy/dt into ``out[off:off + n]``).
 
     The result is ``erk_step(y, u, q, h, A, b, K, ytmp, out)``: one step of size h from y with
     input u, tableau (A, b); ``K`` is a (stages, n) work array, ``ytmp`` an n work vector.
@@ -63,19 +64,18 @@ def make_erk_step(fun):
         """
         ns = b.shape[0]
         n = y.shape[0]
+        Kf = K.reshape(ns * n)  # flat view, made once per step
         for s in range(ns):
             for i in range(n):
                 acc = y[i]
                 for j in range(s):
-                    a = A[s, j]
-                    if a != 0.0:
-                        acc += h * a * K[j, i]
+                    acc += h * A[s, j] * Kf[j * n + i]
                 ytmp[i] = acc
-            fun(ytmp, u, q, K[s])
+            fun(ytmp, u, q, Kf, s * n)
         for i in range(n):
             acc = 0.0
             for s in range(ns):
-                acc += b[s] * K[s, i]
+                acc += b[s] * Kf[s * n + i]
             out[i] = y[i] + h * acc
 
     return erk_step

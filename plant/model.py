@@ -56,8 +56,10 @@ P1, T1, P2, T2, X, V, MSI, MSO, MVE, MAI = range(NSTATE)
 SIGMA_CRIT = 0.528
 PHI_CHOKED = 0.579
 
-# parameter-vector layout (CylinderParams field order)
-_K, _R, _TM, _TA, _PM, _PA, _F1, _F2, _A1, _A2, _X01, _X02, _L, _M, _P = range(15)
+# parameter-vector layout (CylinderParams field order, then derived constants)
+_K, _R, _TM, _TA, _PM, _PA, _F1, _F2, _A1, _A2, _X01, _X02, _L, _M, _P, \
+    _CSUP, _CATM, _SQKR, _KR = range(19)
+NQ = 19
 
 
 @njit(cache=True, error_model="numpy")
@@ -76,20 +78,22 @@ def _phi(sigma, k):
 
 
 @njit(cache=True, error_model="numpy")
-def _port(p, T, pr, Tr, f, k, R):
+def _port(p, T, pr, Tr, cr, f, k, sqkr):
     """Signed mass flow into a chamber (p, T) from a reservoir (pr, Tr) through area f.
 
-    Returns (G, T_cross): G > 0 flows into the chamber; T_cross is the temperature of the air
-    that crosses the port (the reservoir's when flowing in, the chamber's when flowing out).
+    ``cr`` is sqrt(k / (R Tr)) and ``sqkr`` sqrt(k / R), precomputed.  Returns (G, T_cross):
+    G > 0 flows into the chamber; T_cross is the temperature of the air that crosses the port
+    (the reservoir's when flowing in, the chamber's when flowing out).
     """
     if pr > p:
-        return f * pr * math.sqrt(k / (R * Tr)) * _phi(p / pr, k), Tr
-    return -f * p * math.sqrt(k / (R * T)) * _phi(pr / p, k), T
+        return f * pr * cr * _phi(p / pr, k), Tr
+    return -f * p * sqkr / math.sqrt(T) * _phi(pr / p, k), T
 
 
 @njit(cache=True, error_model="numpy")
-def derivs(y, Y, q, out):
-    """Right-hand side of the 10-row state for valve signal Y (0 or 1) and parameters q.
+def derivs(y, Y, q, out, off):
+    """Right-hand side of the 10-row state for valve signal Y (0 or 1) and parameters q,
+    written to ``out[off:off + 10]`` (an offset rather than a view: no array object per call).
 
     The piston rests against a stop (x at or beyond it, not moving away, force pushing into it);
     it never moves behind its stops.
@@ -102,24 +106,26 @@ def derivs(y, Y, q, out):
     t2 = y[T2]
     x = y[X]
     v = y[V]
+    sqkr = q[_SQKR]
     if Y > 0.5:  # energised: chamber 1 -> atmosphere, chamber 2 -> supply
-        g1, ts1 = _port(p1, t1, q[_PA], q[_TA], q[_F1], k, R)
-        g2, ts2 = _port(p2, t2, q[_PM], q[_TM], q[_F2], k, R)
+        g1, ts1 = _port(p1, t1, q[_PA], q[_TA], q[_CATM], q[_F1], k, sqkr)
+        g2, ts2 = _port(p2, t2, q[_PM], q[_TM], q[_CSUP], q[_F2], k, sqkr)
         sup, atm = g2, g1
     else:  # spring position: chamber 1 -> supply, chamber 2 -> atmosphere
-        g1, ts1 = _port(p1, t1, q[_PM], q[_TM], q[_F1], k, R)
-        g2, ts2 = _port(p2, t2, q[_PA], q[_TA], q[_F2], k, R)
+        g1, ts1 = _port(p1, t1, q[_PM], q[_TM], q[_CSUP], q[_F1], k, sqkr)
+        g2, ts2 = _port(p2, t2, q[_PA], q[_TA], q[_CATM], q[_F2], k, sqkr)
         sup, atm = g1, g2
     v1 = q[_A1] * (q[_X01] + x)
     v2 = q[_A2] * (q[_L] + q[_X02] - x)
     dv1 = q[_A1] * v
     dv2 = -q[_A2] * v
-    dp1 = k * R / v1 * g1 * ts1 - k * p1 / v1 * dv1
-    dp2 = k * R / v2 * g2 * ts2 - k * p2 / v2 * dv2
-    out[P1] = dp1
-    out[P2] = dp2
-    out[T1] = t1 * (dp1 / p1 + dv1 / v1 - R * t1 * g1 / (p1 * v1))
-    out[T2] = t2 * (dp2 / p2 + dv2 / v2 - R * t2 * g2 / (p2 * v2))
+    kr = q[_KR]
+    dp1 = (kr * g1 * ts1 - k * p1 * dv1) / v1
+    dp2 = (kr * g2 * ts2 - k * p2 * dv2) / v2
+    out[off + P1] = dp1
+    out[off + P2] = dp2
+    out[off + T1] = t1 * (dp1 / p1 + dv1 / v1 - R * t1 * g1 / (p1 * v1))
+    out[off + T2] = t2 * (dp2 / p2 + dv2 / v2 - R * t2 * g2 / (p2 * v2))
     a = (p1 * q[_A1] - p2 * q[_A2] - q[_P]) / q[_M]
     x_lo = q[_X01]
     x_hi = q[_L] - q[_X01]
@@ -127,12 +133,12 @@ def derivs(y, Y, q, out):
         a = 0.0
     elif x >= x_hi and v <= 0.0 and a > 0.0:
         a = 0.0
-    out[X] = v
-    out[V] = a
-    out[MSI] = sup if sup > 0.0 else 0.0
-    out[MSO] = -sup if sup < 0.0 else 0.0
-    out[MVE] = -atm if atm < 0.0 else 0.0
-    out[MAI] = atm if atm > 0.0 else 0.0
+    out[off + X] = v
+    out[off + V] = a
+    out[off + MSI] = sup if sup > 0.0 else 0.0
+    out[off + MSO] = -sup if sup < 0.0 else 0.0
+    out[off + MVE] = -atm if atm < 0.0 else 0.0
+    out[off + MAI] = atm if atm > 0.0 else 0.0
 
 
 @njit(cache=True, error_model="numpy")
@@ -143,18 +149,20 @@ def _rhs_batch(y, Y, q, out):
     for j in range(n):
         for i in range(NSTATE):
             yi[i] = y[i, j]
-        derivs(yi, Y[j], q[j], oi)
+        derivs(yi, Y[j], q[j], oi, 0)
         for i in range(NSTATE):
             out[i, j] = oi[i]
 
 
 def _param_rows(params, n: int) -> np.ndarray:
     if isinstance(params, CylinderParams):
-        return np.broadcast_to(params.to_vector(), (n, 15)).copy()
+        return np.broadcast_to(params.to_vector(), (n, NQ)).copy()
     rows = np.asarray(params, dtype=np.float64)
     if rows.ndim == 1:
         rows = rows[None, :]
-    return np.ascontiguousarray(np.broadcast_to(rows, (n, 15)))
+    if rows.shape[-1] != NQ:
+        raise ValueError(f"parameter rows must have {NQ} entries (CylinderParams.to_vector()), got {rows.shape[-1]}")
+    return np.ascontiguousarray(np.broadcast_to(rows, (n, NQ)))
 
 
 def rhs(y, Y, params: CylinderParams | np.ndarray = CylinderParams()):
@@ -162,7 +170,7 @@ def rhs(y, Y, params: CylinderParams | np.ndarray = CylinderParams()):
 
     ``y`` has 6 or 10 rows on axis 0 (see the module docstring) and any number of columns (one
     per cylinder); ``Y`` broadcasts against the columns; ``params`` is one
-    :class:`CylinderParams` or a (N, 15) array of parameter vectors.  Returns an array shaped
+    :class:`CylinderParams` or a (N, NQ) array of :meth:`CylinderParams.to_vector` rows.  Returns an array shaped
     like ``y``.  With 6 rows only the physical derivatives are returned.
     """
     y = np.asarray(y, dtype=np.float64)
@@ -191,7 +199,8 @@ def flow_function(sigma, k: float = 1.4):
 def port_flow(p, T, p_res, T_res, f, k: float = 1.4, R: float = 288.0):
     """Signed mass flow [kg/s] into a chamber (p [Pa], T [K]) from a reservoir (p_res, T_res)
     through effective area f [m²], with the temperature of the crossing air [K]."""
-    fun = np.vectorize(lambda a, b, c, d, e: _port(a, b, c, d, e, k, R), otypes=[float, float])
+    fun = np.vectorize(lambda a, b, c, d, e: _port(a, b, c, d, math.sqrt(k / (R * d)), e, k, math.sqrt(k / R)),
+                       otypes=[float, float])
     return fun(p, T, p_res, T_res, f)
 
 

@@ -108,8 +108,13 @@ class CylinderParams:
 
     # -- conversion -------------------------------------------------------------------------
     def to_vector(self) -> np.ndarray:
-        """The fields as a float64 vector in declaration order (the kernels' layout)."""
-        return np.array([getattr(self, f.name) for f in fields(self)], dtype=np.float64)
+        """The kernels' parameter vector: the fields in declaration order, then derived
+        constants (sqrt(k/(R Tm)), sqrt(k/(R Ta)), sqrt(k/R), k R), so that the right-hand
+        side does not recompute them at every evaluation."""
+        base = [float(getattr(self, f.name)) for f in fields(self)]
+        k, R = self.k, self.R
+        derived = [math.sqrt(k / (R * self.Tm)), math.sqrt(k / (R * self.Ta)), math.sqrt(k / R), k * R]
+        return np.array(base + derived, dtype=np.float64)
 
     def replace(self, **changes: Any) -> "CylinderParams":
         unknown = set(changes) - set(PARAM_FIELDS)

@@ -53,7 +53,7 @@ def reference_stroke(params: CylinderParams, x1: float, x2: float, direction: st
 
         if rhs_api == "compiled":
             def fun(_t, yy, Y=Y):
-                derivs(yy, Y, q, out)
+                derivs(yy, Y, q, out, 0)
                 return out.copy()
         else:
             def fun(_t, yy, Y=Y):

@@ -18,7 +18,7 @@ import numpy as np
 
 from . import _kernels as K
 from .integrate import get_tableau
-from .model import NSTATE, X, initial_state
+from .model import NQ, NSTATE, X, initial_state
 from .params import CylinderParams, ParameterError
 
 __all__ = [
@@ -317,7 +317,7 @@ def simulate_strokes(
     elif len(plist) != n:
         raise ParameterError(f"{len(plist)} parameter sets for {n} strokes")
     Q = np.array([p.to_vector() for p in plist]) if n < 64 or len({id(p) for p in plist}) > 1 \
-        else np.broadcast_to(plist[0].to_vector(), (n, 15)).copy()
+        else np.broadcast_to(plist[0].to_vector(), (n, NQ)).copy()
     x1 = np.broadcast_to(x1.reshape(-1), (n,)).copy()
     x2 = np.broadcast_to(x2.reshape(-1), (n,)).copy()
     _validate_coordinates(direction, Q, x1, x2)
@@ -390,7 +390,7 @@ def _validate_coordinates(direction, Q, x1, x2):
     bad |= (x1 > x2) if direction == "extend" else (x1 < x2)
     if np.any(bad):
         i = int(np.argmax(bad))
-        p = CylinderParams(*Q[i])
+        p = CylinderParams(*Q[i, :15])
         p.validate_coordinates(direction, float(x1[i]), float(x2[i]))
         raise ParameterError(f"{direction} coordinates of stroke {i} are invalid")  # pragma: no cover
 
