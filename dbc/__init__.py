@@ -16,7 +16,9 @@ from .contract import (
     message,
 )
 from .busload import bus_load, frame_bits_worst_case
-from .bus import DEFAULT_GROUP, DEFAULT_PORT, BusConfig, open_bus, private_bus_config
+from .bus import (DEFAULT_GROUP, DEFAULT_PORT, BusConfig, add_bus_options, bus_config_from_args, open_bus,
+                  private_bus_config)
+from .network import Network, NetworkError, Received
 
 __all__ = [
     "DBC_PATH",
@@ -35,4 +37,9 @@ __all__ = [
     "BusConfig",
     "open_bus",
     "private_bus_config",
+    "add_bus_options",
+    "bus_config_from_args",
+    "Network",
+    "NetworkError",
+    "Received",
 ]

@@ -13,7 +13,8 @@ from dataclasses import dataclass, field
 
 import can
 
-__all__ = ["DEFAULT_GROUP", "DEFAULT_PORT", "BusConfig", "open_bus", "private_bus_config"]
+__all__ = ["DEFAULT_GROUP", "DEFAULT_PORT", "BusConfig", "open_bus", "private_bus_config", "add_bus_options",
+           "bus_config_from_args"]
 
 DEFAULT_GROUP = "ff11::7068:696c"   # interface-local scope ("phil")
 DEFAULT_PORT = 47368
@@ -61,3 +62,35 @@ def private_bus_config(seed: int | None = None) -> BusConfig:
     """A private host-local bus for one test run: its own group and port (from the PID)."""
     n = (os.getpid() if seed is None else seed) & 0xFFFF
     return BusConfig(channel=f"ff11::7068:{n:x}", port=20000 + (n % 20000))
+
+
+def add_bus_options(parser) -> None:
+    """--interface/--channel/--bitrate/--port/--bus-config, passed through to ``can.Bus``."""
+    g = parser.add_argument_group("CAN bus (default: host-local udp_multicast on ff11::/16)")
+    g.add_argument("--interface", help="python-can interface, e.g. socketcan (default udp_multicast)")
+    g.add_argument("--channel", help="e.g. vcan0; for udp_multicast an ff11:: group")
+    g.add_argument("--bitrate", type=int, help="bit/s, for interfaces that take one")
+    g.add_argument("--port", type=int, help="udp_multicast port")
+    g.add_argument("--bus-config", metavar="FILE.toml", help="TOML with a [bus] table of the same keys")
+
+
+def bus_config_from_args(args) -> BusConfig:
+    values = {}
+    if getattr(args, "bus_config", None):
+        try:
+            import tomllib
+        except ModuleNotFoundError:  # pragma: no cover
+            import tomli as tomllib
+        with open(args.bus_config, "rb") as f:
+            table = tomllib.load(f).get("bus", {})
+        unknown = set(table) - {"interface", "channel", "bitrate", "port"}
+        if unknown:
+            raise ValueError(f"{args.bus_config}: unknown [bus] keys: {', '.join(sorted(unknown))}")
+        values.update(table)
+    for k in ("interface", "channel", "bitrate", "port"):
+        v = getattr(args, k, None)
+        if v is not None:
+            values[k] = v
+    cfg = BusConfig(**values)
+    cfg.kwargs()  # validate before anything starts
+    return cfg

@@ -1,0 +1,180 @@
+"""The one class that touches python-can: a bus, a receive thread and the decoded inputs.
+
+Nodes get a :class:`Network` injected and never import ``can`` themselves, so a test can drive
+a node with scripted frames (:meth:`Network.inject`) and no bus at all.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+from typing import Callable
+
+import can
+
+from .contract import DecodeError, database, decode_message, encode, message
+
+__all__ = ["Network", "Received", "NetworkError"]
+
+log = logging.getLogger(__name__)
+
+
+class NetworkError(RuntimeError):
+    """The receive thread died; :meth:`Network.check` re-raises its exception."""
+
+
+@dataclass(frozen=True)
+class Received:
+    name: str
+    values: dict
+    timestamp: float      #: arrival, time.monotonic() [s]
+
+
+class Network:
+    """Owns a python-can bus: sends by message name, decodes what arrives.
+
+    * ``latest(name)`` gives the newest :class:`Received` of a message (or None);
+    * ``subscribe(name, fn)`` calls ``fn(received)`` from the receive thread;
+    * malformed frames of our ids and frames of unknown ids are counted, never raised.
+    """
+
+    def __init__(self, bus: "can.BusABC | None", *, own_names: tuple = ()):
+        self.bus = bus
+        self._own = set(own_names)      # messages this node sends: ignore their echoes
+        self._latest: dict[str, Received] = {}
+        self._subs: dict[str, list[Callable[[Received], None]]] = {}
+        self._cond = threading.Condition()
+        self.counts = Counter()         # received per name, plus 'malformed', 'unknown'
+        self.sent = Counter()
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._error: BaseException | None = None
+        self._threaded = True
+        self._ids = {m.frame_id for m in database().messages}
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def start(self, thread: bool = True) -> "Network":
+        """Receive on a background thread, or (``thread=False``) only inside :meth:`poll` and
+        :meth:`wait_for`, in the caller's thread: no hand-over between threads, which is what a
+        lockstep node wants."""
+        self._threaded = thread
+        if thread and self.bus is not None and self._thread is None:
+            self._thread = threading.Thread(target=self._rx_loop, name="can-rx", daemon=True)
+            self._thread.start()
+        return self
+
+    def poll(self, timeout: float) -> bool:
+        """Receive and process at most one frame, waiting up to ``timeout`` seconds (poll mode)."""
+        if self.bus is None:
+            return False
+        frame = self.bus.recv(max(0.0, timeout))
+        if frame is None:
+            return False
+        self.inject(frame)
+        return True
+
+    def shutdown(self) -> None:
+        """Stop the receive thread and shut the bus down; safe to call twice."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        if self.bus is not None:
+            try:
+                self.bus.shutdown()
+            except Exception:  # pragma: no cover - already shut down
+                pass
+            self.bus = None
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.shutdown()
+
+    def check(self) -> None:
+        if self._error is not None:
+            raise NetworkError(f"receive thread failed: {self._error!r}") from self._error
+
+    # -- receiving -------------------------------------------------------------------------------
+    def _rx_loop(self) -> None:
+        try:
+            while not self._stop.is_set():
+                frame = self.bus.recv(0.05)
+                if frame is not None:
+                    self.inject(frame)
+        except BaseException as e:  # keep it for check(); never die silently
+            if not self._stop.is_set():
+                self._error = e
+                log.exception("receive thread failed")
+
+    def inject(self, frame: "can.Message", now: float | None = None) -> Received | None:
+        """Process one frame as if it had arrived (the receive thread calls this)."""
+        now = time.monotonic() if now is None else now
+        try:
+            name, values = decode_message(frame)
+        except DecodeError:
+            key = "malformed" if frame.arbitration_id in self._ids and not frame.is_error_frame else "unknown"
+            with self._cond:
+                self.counts[key] += 1
+            return None
+        if name in self._own:
+            return None
+        r = Received(name, values, now)
+        with self._cond:
+            self._latest[name] = r
+            self.counts[name] += 1
+            self._cond.notify_all()
+        for fn in self._subs.get(name, ()):
+            fn(r)
+        return r
+
+    def latest(self, name: str) -> Received | None:
+        with self._cond:
+            return self._latest.get(name)
+
+    def subscribe(self, name: str, fn: Callable[[Received], None]) -> None:
+        message(name)  # unknown names fail here, not silently later
+        self._subs.setdefault(name, []).append(fn)
+
+    def wait_for(self, name: str, predicate: Callable[[Received], bool] = lambda r: True,
+                 timeout: float = 1.0) -> Received | None:
+        """Block until the newest ``name`` satisfies ``predicate``; None on timeout."""
+        deadline = time.monotonic() + timeout
+        if not self._threaded:
+            while True:
+                r = self._latest.get(name)
+                if r is not None and predicate(r):
+                    return r
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self.poll(left)
+        with self._cond:
+            while True:
+                r = self._latest.get(name)
+                if r is not None and predicate(r):
+                    return r
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cond.wait(left)
+
+    @property
+    def malformed(self) -> int:
+        return self.counts["malformed"]
+
+    @property
+    def unknown(self) -> int:
+        return self.counts["unknown"]
+
+    # -- sending ---------------------------------------------------------------------------------
+    def send(self, name: str, signals: dict) -> None:
+        msg = message(name)
+        frame = can.Message(arbitration_id=msg.frame_id, data=encode(name, signals),
+                            is_extended_id=msg.is_extended_frame)
+        if self.bus is not None:
+            self.bus.send(frame)
+        self.sent[name] += 1

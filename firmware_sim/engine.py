@@ -1,0 +1,308 @@
+"""The scan engine: a PLC runtime around the control program.
+
+Each scan: wait for the scan start (the clock), snapshot the inputs into the input image, run
+the program, write the output image (the valve frame goes out every scan), housekeeping.  The
+public :meth:`ScanEngine.scan` owns the policy (timing, watchdog, input timeout, state machine);
+the program supplies only the logic, the I/O object only the transport.
+"""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+from .program import ControlProgram, Direction, InputImage, OutputImage, Phase
+from .states import Event, FaultCode, State, TransitionError, transition
+
+__all__ = ["ScanStats", "ScanEngine", "RealtimeClock", "LockstepClock", "CLOCKS",
+           "reduce_timer_slack", "EngineConfig"]
+
+log = logging.getLogger(__name__)
+
+
+def reduce_timer_slack(ns: int = 1000) -> bool:
+    """Ask Linux for a small timer slack (PR_SET_TIMERSLACK), so sleeps end close to their
+    deadline; returns False where that is not possible."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        return libc.prctl(29, ctypes.c_ulong(ns), 0, 0, 0) == 0  # PR_SET_TIMERSLACK = 29
+    except (OSError, AttributeError):  # pragma: no cover - not Linux
+        return False
+
+
+@dataclass
+class _MinAvgMax:
+    n: int = 0
+    total: float = 0.0
+    min: float = math.inf
+    max: float = 0.0
+    last: float = 0.0
+
+    def add(self, v: float) -> None:
+        self.n += 1
+        self.total += v
+        self.last = v
+        if v < self.min:
+            self.min = v
+        if v > self.max:
+            self.max = v
+
+    @property
+    def avg(self) -> float:
+        return self.total / self.n if self.n else 0.0
+
+    def as_dict(self, scale: float = 1e3) -> dict:
+        return {"min": (self.min if self.n else 0.0) * scale, "avg": self.avg * scale,
+                "max": self.max * scale, "last": self.last * scale}
+
+
+@dataclass
+class ScanStats:
+    """Per-scan statistics as a PLC runtime keeps them (seconds inside, ms in as_dict)."""
+
+    scans: int = 0
+    scan_time: _MinAvgMax = field(default_factory=_MinAvgMax)   #: scan start to end of output
+    cycle_time: _MinAvgMax = field(default_factory=_MinAvgMax)  #: start to start
+    lateness: _MinAvgMax = field(default_factory=_MinAvgMax)    #: actual start - deadline
+    overruns: int = 0        #: scans that ran past the next deadline (skipped and counted)
+    skipped: int = 0         #: deadlines skipped because of overruns
+    lockstep_resends: int = 0
+    lockstep_waits: int = 0
+    window_max_lateness: float = 0.0
+
+    def as_dict(self) -> dict:
+        return {"scans": self.scans, "scan_time_ms": self.scan_time.as_dict(),
+                "cycle_time_ms": self.cycle_time.as_dict(), "lateness_ms": self.lateness.as_dict(),
+                "overruns": self.overruns, "skipped_deadlines": self.skipped,
+                "lockstep_resends": self.lockstep_resends}
+
+
+class RealtimeClock:
+    """Absolute deadlines t0 + k·T (no drift); sleep, then an optional short spin."""
+
+    name = "realtime"
+
+    def __init__(self, period: float, spin: float = 0.0):
+        self.period = period
+        self.spin = spin
+        self.t0 = None
+        self.k = 0
+
+    def start(self, now: float) -> None:
+        self.t0 = now
+        self.k = 0
+
+    def deadline(self) -> float:
+        return self.t0 + self.k * self.period
+
+    def wait(self, engine: "ScanEngine") -> float:
+        """Block until the next deadline; return the lateness [s]."""
+        dl = self.deadline()
+        left = dl - time.monotonic() - self.spin
+        if left > 0:
+            time.sleep(left)
+        while time.monotonic() < dl:
+            pass
+        return time.monotonic() - dl
+
+    def advance(self, engine: "ScanEngine", end: float) -> None:
+        """After a scan ending at ``end``: next deadline; skip (and count) any that were missed."""
+        self.k += 1
+        dl = self.deadline()
+        if end > dl:
+            engine.stats.overruns += 1
+            missed = int((end - dl) // self.period) + 1
+            engine.stats.skipped += missed
+            self.k += missed
+
+
+class LockstepClock:
+    """The scan starts when the plant's frames for this instant have arrived (DESIGN.md).
+
+    If they do not arrive within ``resend_after`` the last valve frame is sent again (the plant
+    answers a repeated counter without stepping); after ``give_up`` the input timeout trips.
+    """
+
+    name = "lockstep"
+
+    def __init__(self, period: float, resend_after: float = 0.02, give_up: float = 2.0):
+        self.period = period
+        self.resend_after = resend_after
+        self.give_up = give_up
+        self.k = 0
+
+    def start(self, now: float) -> None:
+        self.k = 0
+
+    def wait(self, engine: "ScanEngine") -> float:
+        io = engine.io
+        t_start = time.monotonic()
+        while not io.wait_inputs(self.k, self.resend_after):
+            engine.stats.lockstep_waits += 1
+            if time.monotonic() - t_start > self.give_up:
+                engine.input_lost()
+                return 0.0
+            if self.k > 0:
+                io.resend()
+                engine.stats.lockstep_resends += 1
+        return 0.0
+
+    def advance(self, engine: "ScanEngine", end: float) -> None:
+        self.k += 1
+
+
+CLOCKS = {"realtime": RealtimeClock, "lockstep": LockstepClock}
+
+
+@dataclass(frozen=True)
+class EngineConfig:
+    period: float = 1e-3                 #: scan period [s], 0.1 ms .. 100 ms
+    clock: str = "realtime"
+    watchdog_time: float | None = None   #: [s]; default: the period
+    watchdog_sensitivity: int = 3        #: consecutive scans over the watchdog time to trip
+    input_timeout: float = 0.02          #: no kinematics frame for this long in RUN trips [s]
+    spin: float = 2e-4                   #: busy-wait this long before each deadline [s]
+    status_period: float = 0.1           #: ControllerStatus every [s]
+    extra_program_time: float = 0.0      #: fault injection: make the program slower [s]
+
+    def validate(self) -> "EngineConfig":
+        if not (1e-4 - 1e-12 <= self.period <= 0.1):
+            raise ValueError(f"scan period must be within 0.1..100 ms, got {self.period * 1e3:g} ms")
+        if self.clock not in CLOCKS:
+            raise ValueError(f"clock must be one of {', '.join(CLOCKS)}, got {self.clock!r}")
+        if self.watchdog_sensitivity < 1:
+            raise ValueError(f"watchdog sensitivity must be >= 1, got {self.watchdog_sensitivity}")
+        if self.watchdog_time is not None and self.watchdog_time <= 0:
+            raise ValueError(f"watchdog time must be > 0 s, got {self.watchdog_time}")
+        if not self.input_timeout > 0:
+            raise ValueError(f"input timeout must be > 0 s, got {self.input_timeout}")
+        if not 0 <= self.spin <= self.period:
+            raise ValueError(f"spin must be within 0..period, got {self.spin}")
+        if self.extra_program_time < 0:
+            raise ValueError("extra program time must be >= 0 s")
+        return self
+
+
+class ScanEngine:
+    """Cyclic scan around a :class:`ControlProgram` and an I/O object.
+
+    The I/O object provides ``read_inputs() -> InputImage``, ``write_outputs(out, state, k)``,
+    ``housekeeping(engine)`` (status frame, commands), and for lockstep ``wait_inputs(k, timeout)``
+    and ``resend()``.
+    """
+
+    def __init__(self, program: ControlProgram, io, config: EngineConfig = EngineConfig()):
+        self.config = config.validate()
+        self.program = program
+        self.io = io
+        self.clock = CLOCKS[config.clock](config.period) if config.clock == "lockstep" \
+            else RealtimeClock(config.period, config.spin)
+        self.state = State.STOP
+        self.fault = FaultCode.NONE
+        self.stats = ScanStats()
+        self.counter = 0
+        self._over = 0
+        self._last_start = None
+        self._started = False
+        self._run_since = None
+        self.image = InputImage()
+        self.output = OutputImage()
+        self.rejected_events = 0
+
+    # -- state machine ---------------------------------------------------------------------------
+    def event(self, ev: Event, fault: FaultCode = FaultCode.NONE) -> bool:
+        try:
+            new = transition(self.state, ev)
+        except TransitionError as e:
+            self.rejected_events += 1
+            log.info("%s", e)
+            return False
+        if ev == Event.FAULT and self.state != State.FAULT:
+            self.fault = fault
+            log.warning("FAULT: %s", fault.meaning)
+            self.program.stop()
+        if ev == Event.RESET:
+            self.fault = FaultCode.NONE
+        if new == State.RUN and self.state != State.RUN:
+            self._run_since = time.monotonic()
+        if new == State.STOP:
+            self.program.stop()
+        self.state = new
+        return True
+
+    def start_stroke(self, direction: Direction, cycles: int = 0) -> bool:
+        if not self.event(Event.START):
+            return False
+        self.program.command(direction, cycles)
+        return True
+
+    def input_lost(self) -> None:
+        if self.state == State.RUN:
+            self.event(Event.FAULT, FaultCode.INPUT_TIMEOUT)
+
+    # -- the scan --------------------------------------------------------------------------------
+    def scan(self) -> None:
+        cfg = self.config
+        if not self._started:
+            self.clock.start(time.monotonic())
+            self._started = True
+        lateness = self.clock.wait(self)
+        t0 = time.monotonic()
+        if self._last_start is not None:
+            self.stats.cycle_time.add(t0 - self._last_start)
+        self._last_start = t0
+        self.stats.lateness.add(lateness)
+        self.stats.window_max_lateness = max(self.stats.window_max_lateness, lateness)
+        # 1. input image
+        img = self.io.read_inputs()
+        self.image = img
+        if self.state == State.RUN:
+            age = img.kinematics_age
+            if not img.valid and self._run_since is not None:
+                age = t0 - self._run_since
+            if age > cfg.input_timeout and cfg.clock == "realtime":
+                self.event(Event.FAULT, FaultCode.INPUT_TIMEOUT)
+        # 2. program
+        if self.state == State.RUN:
+            out = self.program.run(img)
+            if cfg.extra_program_time > 0:
+                end = time.monotonic() + cfg.extra_program_time
+                while time.monotonic() < end:
+                    pass
+        else:
+            out = OutputImage(0, Direction.NONE, Phase.IDLE)  # de-energised: the spring position
+        self.output = out
+        # 3. output image: the valve frame goes out every scan
+        self.io.write_outputs(out, self.state, self.counter)
+        t_end = time.monotonic()
+        dt = t_end - t0
+        self.stats.scan_time.add(dt)
+        # watchdog: consecutive scans over the watchdog time
+        wd = cfg.watchdog_time if cfg.watchdog_time is not None else cfg.period
+        if dt > wd:
+            self._over += 1
+            if self._over >= cfg.watchdog_sensitivity and self.state != State.FAULT:
+                self.event(Event.FAULT, FaultCode.WATCHDOG)
+                self.io.write_outputs(OutputImage(0, Direction.NONE, Phase.IDLE), self.state, self.counter)
+        else:
+            self._over = 0
+        # 4. housekeeping
+        self.io.housekeeping(self)
+        self.stats.scans += 1
+        self.counter += 1
+        self.clock.advance(self, time.monotonic())
+
+    def run(self, max_scans: int | None = None, duration: float | None = None, stop=None) -> None:
+        """Scan until ``max_scans``, ``duration`` seconds or ``stop`` (an Event) is set."""
+        t_end = None if duration is None else time.monotonic() + duration
+        while True:
+            if max_scans is not None and self.stats.scans >= max_scans:
+                return
+            if t_end is not None and time.monotonic() >= t_end:
+                return
+            if stop is not None and stop.is_set():
+                return
+            self.scan()

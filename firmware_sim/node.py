@@ -1,0 +1,233 @@
+"""The controller CAN node: the scan engine wired to the bus through a :class:`dbc.Network`.
+
+Run it with ``pneumohil firmware`` or ``python -m firmware_sim``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+from collections import deque
+
+from dbc import Network, add_bus_options, bus_config_from_args, open_bus
+
+from .engine import EngineConfig, ScanEngine, reduce_timer_slack
+from .program import ControlProgram, Coordinates, Direction, InputImage, OutputImage
+from .states import Event, FaultCode, State
+
+__all__ = ["ControllerIO", "ControllerNode", "add_arguments", "run_from_args", "main"]
+
+log = logging.getLogger(__name__)
+
+CMD_EXTEND, CMD_RETRACT, CMD_CYCLES, CMD_STOP, CMD_RESET, CMD_MASS = 1, 2, 3, 4, 5, 6
+
+
+def _clamp(v: float, hi: float) -> float:
+    return min(max(v, 0.0), hi)
+
+
+class ControllerIO:
+    """Process image <-> frames.  Knows the DBC names; never touches python-can itself."""
+
+    def __init__(self, network: Network, lockstep: bool, status_period: float = 0.1):
+        self.net = network
+        self.lockstep = lockstep
+        self.status_period = status_period
+        self.commands: deque = deque(maxlen=64)
+        self._last_cmd_seq = None
+        self._last_valve = None
+        self._sent_at = 0.0
+        self._next_status = 0.0
+        self.payload_mass = None
+        network.subscribe("ControllerCommand", self.commands.append)
+
+    def read_inputs(self) -> InputImage:
+        r = self.net.latest("PlantKinematics")
+        if r is None:
+            return InputImage()
+        v = r.values
+        return InputImage(position=v["Position"] * 1e-3, velocity=v["Velocity"],
+                          end_retracted=bool(v["EndRetracted"]), end_extended=bool(v["EndExtended"]),
+                          kinematics_age=time.monotonic() - r.timestamp, seq=int(v["Seq"]), valid=True)
+
+    def wait_inputs(self, k: int, timeout: float) -> bool:
+        want = k & 0xFF
+        since = self._sent_at if k > 0 else 0.0
+        r = self.net.wait_for("PlantKinematics",
+                              lambda r: r.values["Seq"] == want and r.timestamp >= since, timeout)
+        return r is not None
+
+    def write_outputs(self, out: OutputImage, state: State, counter: int) -> None:
+        sig = {"ValveY": int(out.valve), "Direction": int(out.direction), "Phase": int(out.phase),
+               "CtrlState": int(state), "Lockstep": int(self.lockstep), "ScanCounter": counter & 0xFFFF}
+        self._last_valve = sig
+        self._sent_at = time.monotonic()
+        self.net.send("ValveCommand", sig)
+
+    def resend(self) -> None:
+        if self._last_valve is not None:
+            self._sent_at = time.monotonic()
+            self.net.send("ValveCommand", self._last_valve)
+
+    def housekeeping(self, engine: ScanEngine) -> None:
+        while self.commands:
+            self._command(engine, self.commands.popleft())
+        now = time.monotonic()
+        if now >= self._next_status:
+            self._next_status = now + self.status_period
+            self.send_status(engine)
+
+    def send_status(self, engine: ScanEngine) -> None:
+        st = engine.stats
+        self.net.send("ControllerStatus", {
+            "State": int(engine.state), "FaultCode": int(engine.fault),
+            "LastScanTime": round(_clamp(st.scan_time.last * 1e3, 65.535), 3),
+            "MaxScanTime": round(_clamp(st.scan_time.max * 1e3, 65.535), 3),
+            "MaxLateness": round(_clamp(st.window_max_lateness * 1e3, 4.095), 3),
+            "OverrunCount": min(st.overruns, 63), "ActiveTableId": 0})
+        st.window_max_lateness = 0.0
+
+    def _command(self, engine: ScanEngine, r) -> None:
+        v = r.values
+        if self._last_cmd_seq == v["CommandSeq"]:
+            return  # a repeated frame of the same command
+        self._last_cmd_seq = v["CommandSeq"]
+        cmd = int(v["Command"])
+        if cmd == CMD_EXTEND:
+            engine.start_stroke(Direction.EXTEND)
+        elif cmd == CMD_RETRACT:
+            engine.start_stroke(Direction.RETRACT)
+        elif cmd == CMD_CYCLES:
+            engine.start_stroke(Direction.EXTEND, max(1, int(v["Cycles"])))
+        elif cmd == CMD_STOP:
+            engine.event(Event.STOP)
+        elif cmd == CMD_RESET:
+            engine.event(Event.RESET)
+        elif cmd == CMD_MASS:
+            self.payload_mass = float(v["PayloadMass"])
+        else:
+            engine.rejected_events += 1
+
+
+class ControllerNode:
+    """Network + program + engine; a context manager that always shuts the bus down."""
+
+    def __init__(self, network: Network, coordinates: Coordinates, config: EngineConfig,
+                 dwell_scans: int = 0):
+        self.network = network
+        self.io = ControllerIO(network, config.clock == "lockstep", config.status_period)
+        self.program = ControlProgram(coordinates.validate(), dwell_scans=dwell_scans)
+        self.engine = ScanEngine(self.program, self.io, config)
+
+    def __enter__(self):
+        # lockstep waits for its inputs in the scan thread itself; realtime snapshots the
+        # newest frames that a receive thread keeps
+        self.network.start(thread=not self.io.lockstep)
+        return self
+
+    def __exit__(self, *exc):
+        try:
+            if self.network.bus is not None:
+                self.io.write_outputs(OutputImage(), State.STOP if self.engine.state != State.FAULT
+                                      else State.FAULT, self.engine.counter)
+        except Exception:  # pragma: no cover - bus already gone
+            pass
+        self.network.shutdown()
+
+    def report(self) -> dict:
+        return {"state": self.engine.state.name, "fault": self.engine.fault.name,
+                "fault_meaning": self.engine.fault.meaning, "strokes_done": self.program.strokes_done,
+                "stats": self.engine.stats.as_dict(),
+                "network": {"received": dict(self.network.counts), "sent": dict(self.network.sent)}}
+
+
+def _pair(text: str, name: str):
+    try:
+        a, b = (float(v) * 1e-3 for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"{name} must be X1,X2 in mm, got {text!r}") from None
+    return a, b
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--period", type=float, default=1.0, metavar="MS", help="scan period [ms] (0.1..100)")
+    p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
+    p.add_argument("--extend", default="355,385", metavar="X1,X2", help="extend braking start,end [mm]")
+    p.add_argument("--retract", default="45,15", metavar="X1,X2", help="retract braking start,end [mm]")
+    p.add_argument("--watchdog-time", type=float, metavar="MS", help="default: the period")
+    p.add_argument("--watchdog-sensitivity", type=int, default=3, metavar="N")
+    p.add_argument("--input-timeout", type=float, default=20.0, metavar="MS")
+    p.add_argument("--spin", type=float, default=200.0, metavar="US", help="busy-wait before a deadline")
+    p.add_argument("--dwell", type=float, default=500.0, metavar="MS", help="dwell between strokes of a cycle")
+    p.add_argument("--start", metavar="extend|retract|cycles:N", help="go to RUN at once with this job")
+    p.add_argument("--max-scans", type=int, help="stop after this many scans")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after this long")
+    p.add_argument("--stats", metavar="FILE.json", help="write the final report here at exit")
+    p.add_argument("--extra-program-time", type=float, default=0.0, metavar="MS",
+                   help="fault injection: make the program this much slower")
+    add_bus_options(p)
+
+
+def run_from_args(args) -> int:
+    e1, e2 = _pair(args.extend, "--extend")
+    r1, r2 = _pair(args.retract, "--retract")
+    coords = Coordinates(e1, e2, r1, r2).validate()
+    cfg = EngineConfig(period=args.period * 1e-3, clock=args.clock,
+                       watchdog_time=None if args.watchdog_time is None else args.watchdog_time * 1e-3,
+                       watchdog_sensitivity=args.watchdog_sensitivity, input_timeout=args.input_timeout * 1e-3,
+                       spin=min(args.spin * 1e-6, args.period * 1e-3),
+                       extra_program_time=args.extra_program_time * 1e-3).validate()
+    job = None
+    if args.start:
+        if args.start in ("extend", "retract"):
+            job = (Direction.EXTEND if args.start == "extend" else Direction.RETRACT, 0)
+        elif args.start.startswith("cycles:") and args.start[7:].isdigit() and int(args.start[7:]) > 0:
+            job = (Direction.EXTEND, int(args.start[7:]))
+        else:
+            raise ValueError(f"--start must be extend, retract or cycles:N, got {args.start!r}")
+    bus_cfg = bus_config_from_args(args)
+    reduce_timer_slack()
+    stop = threading.Event()
+    _install_signal_handlers(stop)
+    net = Network(open_bus(bus_cfg), own_names=("ValveCommand", "ControllerStatus"))
+    node = ControllerNode(net, coords, cfg, dwell_scans=int(round(args.dwell / args.period)))
+    with node:
+        if job:
+            node.engine.start_stroke(*job)
+        try:
+            node.engine.run(max_scans=args.max_scans, duration=args.duration, stop=stop)
+        finally:
+            net.check()
+            rep = node.report()
+            if args.stats:
+                with open(args.stats, "w") as f:
+                    json.dump(rep, f, indent=2)
+    return 0
+
+
+def _install_signal_handlers(stop: threading.Event) -> None:
+    def handler(signum, frame):
+        stop.set()
+    for s in (signal.SIGTERM, signal.SIGINT):
+        try:
+            signal.signal(s, handler)
+        except ValueError:  # pragma: no cover - not the main thread
+            pass
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m firmware_sim", description="the PLC-style controller node")
+    p.add_argument("-v", "--verbose", action="store_true")
+    add_arguments(p)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(asctime)s firmware %(levelname)s: %(message)s")
+    try:
+        return run_from_args(args)
+    except (ValueError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2

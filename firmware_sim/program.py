@@ -1,0 +1,142 @@
+"""The control program: the control map of the paper's Fig. 1, and stroke sequencing.
+
+Pure logic on the process image: it never sees a clock or a bus.  Positions are in metres.
+The phase is a function of the *current* position (MODEL.md): a piston that rebounds below the
+braking start is in acceleration again.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+__all__ = ["Direction", "Phase", "Coordinates", "InputImage", "OutputImage", "ControlProgram",
+           "CONTROL_MAP", "phase_of"]
+
+
+class Direction(IntEnum):
+    NONE = 0
+    EXTEND = 1
+    RETRACT = 2
+
+
+class Phase(IntEnum):
+    IDLE = 0
+    ACCELERATION = 1
+    BRAKING = 2
+    POSITIONING = 3
+
+
+#: Fig. 1: valve signal Y per direction and phase.
+CONTROL_MAP = {
+    Direction.EXTEND: {Phase.ACCELERATION: 0, Phase.BRAKING: 1, Phase.POSITIONING: 0},
+    Direction.RETRACT: {Phase.ACCELERATION: 1, Phase.BRAKING: 0, Phase.POSITIONING: 1},
+}
+
+
+@dataclass(frozen=True)
+class Coordinates:
+    """Braking start x1 and end x2 of each direction [m] (retract: x1 >= x2, met as x falls)."""
+
+    extend_x1: float
+    extend_x2: float
+    retract_x1: float
+    retract_x2: float
+
+    def validate(self) -> "Coordinates":
+        vals = (self.extend_x1, self.extend_x2, self.retract_x1, self.retract_x2)
+        if any(v != v or v < 0 or v > 2.0 for v in vals):
+            raise ValueError(f"coordinates must be finite and within 0..2 m, got {vals}")
+        if self.extend_x1 > self.extend_x2:
+            raise ValueError(f"extend braking start {self.extend_x1 * 1e3:.3f} mm is after its end "
+                             f"{self.extend_x2 * 1e3:.3f} mm")
+        if self.retract_x1 < self.retract_x2:
+            raise ValueError(f"retract braking start {self.retract_x1 * 1e3:.3f} mm is below its end "
+                             f"{self.retract_x2 * 1e3:.3f} mm")
+        return self
+
+
+def phase_of(direction: Direction, x: float, c: Coordinates) -> Phase:
+    """The phase at position x [m]: a function of the current position only."""
+    if direction == Direction.EXTEND:
+        if x < c.extend_x1:
+            return Phase.ACCELERATION
+        return Phase.BRAKING if x < c.extend_x2 else Phase.POSITIONING
+    if direction == Direction.RETRACT:
+        if x >= c.retract_x1:
+            return Phase.ACCELERATION
+        return Phase.BRAKING if x >= c.retract_x2 else Phase.POSITIONING
+    return Phase.IDLE
+
+
+@dataclass
+class InputImage:
+    """Snapshot of the inputs at the start of a scan."""
+
+    position: float = 0.0          #: [m]
+    velocity: float = 0.0          #: [m/s]
+    end_retracted: bool = False
+    end_extended: bool = False
+    kinematics_age: float = float("inf")  #: since the newest kinematics frame arrived [s]
+    seq: int = -1
+    valid: bool = False            #: a kinematics frame has ever arrived
+
+
+@dataclass
+class OutputImage:
+    valve: int = 0
+    direction: Direction = Direction.NONE
+    phase: Phase = Phase.IDLE
+
+
+@dataclass
+class ControlProgram:
+    """Holds the coordinates and the sequence (direction, cycles left, dwell)."""
+
+    coordinates: Coordinates
+    dwell_scans: int = 0
+    direction: Direction = Direction.NONE
+    cycles_left: int = 0            #: whole extend+retract cycles still to run (0: single stroke)
+    strokes_done: int = 0
+    _dwell_left: int = field(default=0, repr=False)
+    _arrived: bool = field(default=False, repr=False)
+    _hold_valve: int = field(default=0, repr=False)
+
+    def command(self, direction: Direction, cycles: int = 0) -> None:
+        """Start one stroke in ``direction`` (cycles = 0) or ``cycles`` extend/retract cycles."""
+        self.direction = Direction(direction)
+        self.cycles_left = max(0, int(cycles))
+        self._dwell_left = 0
+        self._arrived = False
+
+    def stop(self) -> None:
+        self.direction = Direction.NONE
+        self.cycles_left = 0
+        self._dwell_left = 0
+
+    @property
+    def busy(self) -> bool:
+        """A stroke is under way (the piston may be moving)."""
+        return self.direction != Direction.NONE and not self._arrived
+
+    def run(self, image: InputImage) -> OutputImage:
+        d = self.direction
+        if d == Direction.NONE:
+            return OutputImage(self._hold_valve, Direction.NONE, Phase.IDLE)
+        at_end = image.end_extended if d == Direction.EXTEND else image.end_retracted
+        if at_end and not self._arrived:
+            self._arrived = True
+            self.strokes_done += 1
+            if self.cycles_left > 0:
+                if d == Direction.RETRACT:
+                    self.cycles_left -= 1
+                if self.cycles_left > 0:
+                    self._dwell_left = max(1, self.dwell_scans)
+        if self._dwell_left > 0:
+            self._dwell_left -= 1
+            if self._dwell_left == 0:
+                d = self.direction = Direction.RETRACT if d == Direction.EXTEND else Direction.EXTEND
+                self._arrived = False
+        phase = phase_of(d, image.position, self.coordinates)
+        y = CONTROL_MAP[d][phase]
+        self._hold_valve = y
+        return OutputImage(y, d, phase)

@@ -1,0 +1,281 @@
+"""The plant CAN node: the RK4 model of a cylinder behind the frames of ``pneumohil.dbc``.
+
+Receives the valve command, integrates the model at its own step (<= 0.1 ms) and publishes the
+sensor frames at their DBC rates.  ``realtime``: the model runs in step with the wall clock and
+a valve command takes effect the moment it arrives.  ``lockstep``: every valve command advances
+the model by exactly one scan period and is answered with the frames of that instant; a repeated
+command (same counter) is answered again without stepping, so a lost frame costs a resend, not a
+step.  Run it with ``pneumohil plant`` or ``python -m plant``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import queue
+import signal
+import sys
+import threading
+import time
+
+import numpy as np
+
+from dbc import Network, add_bus_options, bus_config_from_args, database, open_bus
+
+from . import _kernels as K
+from .integrate import get_tableau
+from .model import NSTATE, P1, P2, T1, T2, V, X, initial_state
+from .params import CylinderParams
+
+__all__ = ["PlantModel", "PlantNode", "add_arguments", "run_from_args", "main"]
+
+log = logging.getLogger(__name__)
+
+
+class PlantModel:
+    """One cylinder, advanced in time with the same kernel as the simulator's sampled mode."""
+
+    def __init__(self, params: CylinderParams, h: float = 1e-4, method: str = "rk4",
+                 direction: str = "extend"):
+        params.validate()
+        if not 0 < h <= 1e-4 + 1e-15:
+            raise ValueError(f"plant step must be in (0, 0.1] ms, got {h * 1e3:g} ms")
+        self.params = params
+        self.q = params.to_vector()
+        self.h = h
+        self.tab = get_tableau(method)
+        self.y = initial_state(params, direction)
+        self.t = 0.0
+        self.valve = 1.0 if direction == "extend" else 0.0
+        self.trk = K.new_track(1.0, self.y)
+        self._rec = np.empty((0, K.RECW))
+
+    def advance(self, duration: float) -> None:
+        if duration <= 0:
+            return
+        K.advance(self.y, float(self.valve), self.q, duration, self.h, self.tab.A, self.tab.b,
+                  self.trk, self._rec, 0, self.t)
+        self.t += duration
+
+    @property
+    def impacts(self) -> int:
+        return int(self.trk[K.TK_NIMPACT])
+
+    @property
+    def impact_velocity(self) -> float:
+        return abs(float(self.trk[K.TK_IMPV]))
+
+    @property
+    def impact_stop(self) -> int:
+        s = int(self.trk[K.TK_IMPSTOP])
+        return {0: 0, -1: 1, 1: 2}[s]
+
+    def end_switches(self) -> tuple[bool, bool]:
+        x = self.y[X]
+        return x <= self.params.x_start + 1e-5, x >= self.params.x_end - 1e-5
+
+
+class PlantNode:
+    """The model on the bus.  Context manager; ``run()`` returns on ``stop`` or the duration."""
+
+    def __init__(self, network: Network, model: PlantModel, clock: str = "realtime",
+                 period: float = 1e-3):
+        if clock not in ("realtime", "lockstep"):
+            raise ValueError(f"clock must be realtime or lockstep, got {clock!r}")
+        self.net = network
+        self.model = model
+        self.clock = clock
+        self.period = period
+        self.cycles = {m.name: (m.cycle_time or 0) * 1e-3 for m in database().messages}
+        self.commands: queue.Queue = queue.Queue()
+        self.last_counter = None
+        self.stats = {"steps": 0, "duplicates": 0, "resyncs": 0, "clock_mismatch": 0, "commands": 0}
+        self._seq = 0
+        self._next_pub = {}
+        self._impacts_sent = 0
+        network.subscribe("ValveCommand", self._on_valve)
+
+    def _on_valve(self, r) -> None:
+        if self.clock == "lockstep":
+            self.step_lockstep(r)     # poll mode: we are in the node's own thread
+        else:
+            self.commands.put(r)
+
+    def __enter__(self):
+        self.net.start(thread=self.clock != "lockstep")
+        return self
+
+    def __exit__(self, *exc):
+        self.net.shutdown()
+
+    # -- frames ----------------------------------------------------------------------------------
+    def publish(self, names) -> None:
+        m, y = self.model, self.model.y
+        for name in names:
+            if name == "PlantKinematics":
+                lo, hi = m.end_switches()
+                self.net.send(name, {"Position": round(min(max(y[X] * 1e3, 0.0), 167772.15), 2),
+                                     "Velocity": round(min(max(y[V], -3.2768), 3.2767), 4),
+                                     "EndRetracted": int(lo), "EndExtended": int(hi), "Seq": self._seq & 0xFF})
+            elif name == "PlantPressures":
+                self.net.send(name, {"P1": round(min(y[P1] * 1e-6, 6.5535), 4),
+                                     "P2": round(min(y[P2] * 1e-6, 6.5535), 4),
+                                     "Psupply": round(min(m.params.pm * 1e-6, 6.5535), 4), "Seq": self._seq & 0xFF})
+            elif name == "PlantTemperatures":
+                self.net.send(name, {"T1": round(min(y[T1], 655.35), 2), "T2": round(min(y[T2], 655.35), 2),
+                                     "Seq": self._seq & 0xFF})
+            elif name == "PlantStatus":
+                self._impacts_sent = m.impacts
+                self.net.send(name, {"SimTime": round(min(m.t, 429496.7295), 4),
+                                     "ImpactVelocity": round(min(m.impact_velocity, 6.5535), 4),
+                                     "ImpactStop": m.impact_stop, "ImpactCount": m.impacts % 64,
+                                     "MalformedCount": min(self.net.malformed + self.net.unknown, 255)})
+
+    def _due(self, t: float) -> list:
+        """Frames due at simulated time t (their DBC cycle), plus an impact report."""
+        out = []
+        for name in ("PlantKinematics", "PlantPressures", "PlantTemperatures", "PlantStatus"):
+            cyc = self.cycles[name]
+            nxt = self._next_pub.get(name, 0.0)
+            if t + 1e-12 >= nxt:
+                out.append(name)
+                self._next_pub[name] = nxt + cyc if nxt + cyc > t else t + cyc
+        if self.model.impacts != self._impacts_sent and "PlantStatus" not in out:
+            out.append("PlantStatus")
+        return out
+
+    # -- realtime --------------------------------------------------------------------------------
+    def run_realtime(self, stop: threading.Event, duration: float | None) -> None:
+        wall0 = time.monotonic()
+        tick = self.cycles["PlantKinematics"] or 1e-3
+        while not stop.is_set():
+            now = time.monotonic()
+            if duration is not None and now - wall0 >= duration:
+                return
+            t_next = self.model.t + tick
+            try:
+                cmd = self.commands.get(timeout=max(0.0, wall0 + t_next - now))
+            except queue.Empty:
+                cmd = None
+            now = time.monotonic()
+            self.model.advance((now - wall0) - self.model.t)
+            if cmd is not None:
+                self._apply(cmd)
+            names = self._due(self.model.t)
+            if names:
+                self.publish(names)
+                if "PlantKinematics" in names:
+                    self._seq += 1
+
+    def _apply(self, cmd) -> None:
+        self.stats["commands"] += 1
+        v = cmd.values
+        if bool(v["Lockstep"]) != (self.clock == "lockstep"):
+            self.stats["clock_mismatch"] += 1
+        self.model.valve = float(v["ValveY"])
+
+    # -- lockstep --------------------------------------------------------------------------------
+    def run_lockstep(self, stop: threading.Event, duration: float | None, idle_repeat: float = 0.02) -> None:
+        wall0 = time.monotonic()
+        self.publish(["PlantKinematics", "PlantPressures", "PlantTemperatures", "PlantStatus"])
+        last_offer = time.monotonic()
+        while not stop.is_set():
+            now = time.monotonic()
+            if duration is not None and now - wall0 >= duration:
+                return
+            if not self.net.poll(idle_repeat) and self.last_counter is None \
+                    and time.monotonic() - last_offer >= idle_repeat:
+                self.publish(["PlantKinematics"])   # nobody scanning yet: keep offering instant 0
+                last_offer = time.monotonic()
+
+    def step_lockstep(self, cmd) -> None:
+        c = int(cmd.values["ScanCounter"])
+        if self.last_counter is not None and c == self.last_counter:
+            self.stats["duplicates"] += 1
+            self.publish(["PlantKinematics"])   # answer again, do not step twice
+            return
+        if self.last_counter is not None and c != (self.last_counter + 1) & 0xFFFF:
+            self.stats["resyncs"] += 1
+        self.last_counter = c
+        self._apply(cmd)
+        self.model.advance(self.period)
+        self.stats["steps"] += 1
+        self._seq = (c + 1) & 0xFFFF
+        names = self._due(self.model.t)
+        if "PlantKinematics" not in names:
+            names.insert(0, "PlantKinematics")
+        self.publish(names)
+
+    def run(self, stop: threading.Event | None = None, duration: float | None = None) -> None:
+        stop = stop or threading.Event()
+        if self.clock == "lockstep":
+            self.run_lockstep(stop, duration)
+        else:
+            self.run_realtime(stop, duration)
+        self.net.check()
+
+    def report(self) -> dict:
+        m = self.model
+        return {"t": m.t, "x": float(m.y[X]), "v": float(m.y[V]), "impacts": m.impacts,
+                "impact_velocity": m.impact_velocity, "stats": dict(self.stats),
+                "network": {"received": dict(self.net.counts), "sent": dict(self.net.sent)}}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
+    p.add_argument("--period", type=float, default=1.0, metavar="MS", help="lockstep: one scan period [ms]")
+    p.add_argument("--plant-step", type=float, default=0.1, metavar="MS", help="integration step [ms] (<= 0.1)")
+    p.add_argument("--direction", choices=("extend", "retract"), default="extend",
+                   help="start at the stop this stroke leaves from")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="cylinder parameter in user units (mm, MPa, kg, N), e.g. m=200")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after this long")
+    p.add_argument("--stats", metavar="FILE.json", help="write the final report here at exit")
+    add_bus_options(p)
+
+
+def run_from_args(args, params: CylinderParams | None = None) -> int:
+    from .params import from_user_units
+    if params is None:
+        values = {}
+        for item in args.param:
+            if "=" not in item:
+                raise ValueError(f"--param expects NAME=VALUE, got {item!r}")
+            k, v = item.split("=", 1)
+            values[k.strip()] = v.strip()
+        params = from_user_units(values)
+    if not 0 < args.period <= 100:
+        raise ValueError(f"--period must be within (0, 100] ms, got {args.period}")
+    model = PlantModel(params, h=args.plant_step * 1e-3, direction=args.direction)
+    bus_cfg = bus_config_from_args(args)
+    stop = threading.Event()
+    for s in (signal.SIGTERM, signal.SIGINT):
+        try:
+            signal.signal(s, lambda *a: stop.set())
+        except ValueError:  # pragma: no cover
+            pass
+    net = Network(open_bus(bus_cfg), own_names=("PlantKinematics", "PlantPressures",
+                                                 "PlantTemperatures", "PlantStatus"))
+    node = PlantNode(net, model, args.clock, args.period * 1e-3)
+    with node:
+        try:
+            node.run(stop, args.duration)
+        finally:
+            if args.stats:
+                with open(args.stats, "w") as f:
+                    json.dump(node.report(), f, indent=2)
+    return 0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m plant", description="the plant node (RK4 cylinder model)")
+    p.add_argument("-v", "--verbose", action="store_true")
+    add_arguments(p)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(asctime)s plant %(levelname)s: %(message)s")
+    try:
+        return run_from_args(args)
+    except (ValueError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
