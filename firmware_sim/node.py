@@ -43,6 +43,7 @@ class ControllerIO:
         self._sent_at = 0.0
         self._next_status = 0.0
         self.payload_mass = None
+        self._last_status_state = None
         network.subscribe("ControllerCommand", self.commands.append)
 
     def read_inputs(self) -> InputImage:
@@ -77,11 +78,13 @@ class ControllerIO:
         while self.commands:
             self._command(engine, self.commands.popleft())
         now = time.monotonic()
-        if now >= self._next_status:
+        changed = (engine.state, engine.fault) != self._last_status_state
+        if now >= self._next_status or changed:  # cyclic, and at once on a state change
             self._next_status = now + self.status_period
             self.send_status(engine)
 
     def send_status(self, engine: ScanEngine) -> None:
+        self._last_status_state = (engine.state, engine.fault)
         st = engine.stats
         self.net.send("ControllerStatus", {
             "State": int(engine.state), "FaultCode": int(engine.fault),
@@ -131,7 +134,8 @@ class ControllerNode:
 
     def __exit__(self, *exc):
         try:
-            if self.network.bus is not None:
+            # realtime: leave the valve de-energised; lockstep: a new frame would step the plant
+            if self.network.bus is not None and not self.io.lockstep:
                 self.io.write_outputs(OutputImage(), State.STOP if self.engine.state != State.FAULT
                                       else State.FAULT, self.engine.counter)
         except Exception:  # pragma: no cover - bus already gone

@@ -56,7 +56,12 @@ class Coordinates:
 
 
 def phase_of(direction: Direction, x: float, c: Coordinates) -> Phase:
-    """The phase at position x [m]: a function of the current position only."""
+    """The phase at position x [m]: a function of the current position only.
+
+    A coordinate belongs to the region above it (x == x1 brakes on the way out; on the way
+    back x == retract x2 still brakes), the same convention as the simulator's regions, so
+    that a lockstep bench run and the sampled simulation decide identically.
+    """
     if direction == Direction.EXTEND:
         if x < c.extend_x1:
             return Phase.ACCELERATION

@@ -49,13 +49,17 @@ class PlantModel:
         self.valve = 1.0 if direction == "extend" else 0.0
         self.trk = K.new_track(1.0, self.y)
         self._rec = np.empty((0, K.RECW))
+        self.impact_log: list[tuple[float, int, float]] = []  #: (time [s], stop 1/2, |v| [m/s])
 
     def advance(self, duration: float) -> None:
         if duration <= 0:
             return
+        n0 = self.impacts
         K.advance(self.y, float(self.valve), self.q, duration, self.h, self.tab.A, self.tab.b,
                   self.trk, self._rec, 0, self.t)
         self.t += duration
+        if self.impacts != n0:
+            self.impact_log.append((float(self.trk[K.TK_IMPT]), self.impact_stop, self.impact_velocity))
 
     @property
     def impacts(self) -> int:
@@ -89,7 +93,8 @@ class PlantNode:
         self.cycles = {m.name: (m.cycle_time or 0) * 1e-3 for m in database().messages}
         self.commands: queue.Queue = queue.Queue()
         self.last_counter = None
-        self.stats = {"steps": 0, "duplicates": 0, "resyncs": 0, "clock_mismatch": 0, "commands": 0}
+        self.stats = {"steps": 0, "duplicates": 0, "stale": 0, "resyncs": 0, "clock_mismatch": 0,
+                      "commands": 0}
         self._seq = 0
         self._next_pub = {}
         self._impacts_sent = 0
@@ -190,12 +195,17 @@ class PlantNode:
 
     def step_lockstep(self, cmd) -> None:
         c = int(cmd.values["ScanCounter"])
-        if self.last_counter is not None and c == self.last_counter:
-            self.stats["duplicates"] += 1
-            self.publish(["PlantKinematics"])   # answer again, do not step twice
-            return
-        if self.last_counter is not None and c != (self.last_counter + 1) & 0xFFFF:
-            self.stats["resyncs"] += 1
+        if self.last_counter is not None:
+            behind = (self.last_counter - c) & 0xFFFF
+            if behind == 0:
+                self.stats["duplicates"] += 1
+                self.publish(["PlantKinematics"])   # answer again, do not step twice
+                return
+            if behind < 0x8000:
+                self.stats["stale"] += 1            # an old frame arriving late: ignore it
+                return
+            if c != (self.last_counter + 1) & 0xFFFF:
+                self.stats["resyncs"] += 1          # frames skipped ahead (a restarted controller)
         self.last_counter = c
         self._apply(cmd)
         self.model.advance(self.period)
@@ -217,7 +227,10 @@ class PlantNode:
     def report(self) -> dict:
         m = self.model
         return {"t": m.t, "x": float(m.y[X]), "v": float(m.y[V]), "impacts": m.impacts,
-                "impact_velocity": m.impact_velocity, "stats": dict(self.stats),
+                "impact_velocity": m.impact_velocity,
+                "impact_log": [{"t": t, "stop": ("retracted", "extended")[s - 1], "velocity": v}
+                               for t, s, v in m.impact_log],
+                "stats": dict(self.stats),
                 "network": {"received": dict(self.net.counts), "sent": dict(self.net.sent)}}
 
 

@@ -12,6 +12,7 @@ __all__ = ["main", "COMMANDS"]
 COMMANDS = {
     "simulate": "tools.commands.simulate",
     "optimize": "tools.commands.optimize",
+    "nodes": "tools.commands.nodes",      # plant, firmware
 }
 
 

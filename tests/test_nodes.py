@@ -1,0 +1,144 @@
+"""Scan-cycle timing and the nodes on a real bus: real processes, one private bus per test.
+
+The bounds hold on a loaded 2-core machine and still fail on a broken engine: a relative-sleep
+scan loop drifts by the sleep overshoot every scan (tens of ms over these runs), a missing
+watchdog or input timeout never faults, a slow loop reacts late by whole periods.
+"""
+import json
+import time
+
+import pytest
+
+from conftest import bus_args
+from firmware_sim import FaultCode, State
+from plant import CylinderParams, SampledController, simulate_stroke
+from tools.processes import NodeProcess, node_command
+
+KIN = {"Velocity": 0.0, "EndRetracted": 0, "EndExtended": 0, "Seq": 0}
+
+
+def firmware(cfg, *args):
+    return NodeProcess(node_command("firmware_sim", *bus_args(cfg), *args), "firmware")
+
+
+def plant(cfg, *args):
+    return NodeProcess(node_command("plant", *bus_args(cfg), *args), "plant")
+
+
+def valve_frames(rec):
+    return rec.of("ValveCommand")
+
+
+def test_n_scans_take_n_periods_without_drift(bus_cfg, recorder, tmp_path):
+    T, n = 5e-3, 400
+    stats = tmp_path / "fw.json"
+    with firmware(bus_cfg, "--period", "5", "--max-scans", str(n), "--stats", stats) as fw:
+        assert fw.wait(30) == 0, fw.stderr
+    time.sleep(0.1)
+    skipped = json.loads(stats.read_text())["stats"]["skipped_deadlines"]
+    fr = [r for r in valve_frames(recorder) if r.values["ScanCounter"] < n]
+    assert len(fr) >= 0.9 * n, "frames lost on a quiet host bus"
+    # offsets of arrival against the ideal grid; the least delayed frames of each end of the
+    # run see the grid best (the receiving thread may be late on a loaded machine)
+    off = [r.timestamp - r.values["ScanCounter"] * T for r in fr]
+    start = min(off[:40])
+    end = min(off[-40:]) - skipped * T   # skipped deadlines (overrun policy) move the grid on
+    assert abs(end - start) < 3 * T, f"drift {(end - start) * 1e3:.2f} ms over {n} scans"
+
+
+def test_slow_program_overruns_then_trips_the_watchdog_and_the_wire_shows_it(bus_cfg, recorder, tmp_path):
+    stats = tmp_path / "fw.json"
+    with firmware(bus_cfg, "--period", "2", "--extra-program-time", "3", "--watchdog-sensitivity", "4",
+                  "--input-timeout", "10000", "--start", "extend", "--max-scans", "40", "--stats", stats) as fw:
+        assert fw.wait(30) == 0, fw.stderr
+    time.sleep(0.1)
+    rep = json.loads(stats.read_text())
+    assert rep["state"] == "FAULT" and rep["fault"] == "WATCHDOG"
+    assert rep["stats"]["overruns"] >= 4
+    fr = valve_frames(recorder)
+    first = next(r for r in fr if r.values["CtrlState"] == State.FAULT)
+    # tripped on the 4th consecutive overrun (scan 3), not before, not much later
+    assert 3 <= first.values["ScanCounter"] <= 4
+    assert all(r.values["ValveY"] == 0 for r in fr if r.values["CtrlState"] == State.FAULT)
+    assert all(r.values["CtrlState"] == State.RUN for r in fr if r.values["ScanCounter"] < 3)
+    st = recorder.wait("ControllerStatus", lambda r: r.values["State"] == State.FAULT, 2.0)
+    assert st is not None and st.values["FaultCode"] == FaultCode.WATCHDOG
+
+
+def test_silenced_plant_trips_the_input_timeout_within_timeout_plus_a_scan(bus_cfg, recorder):
+    T, timeout = 2e-3, 20e-3
+    with firmware(bus_cfg, "--period", "2", "--input-timeout", "20", "--start", "extend", "--duration", "3"):
+        end = time.monotonic() + 0.6
+        last = None
+        while time.monotonic() < end:
+            recorder.send("PlantKinematics", {**KIN, "Position": 200.0})
+            last = time.monotonic()
+            time.sleep(0.002)
+        first = recorder.wait("ValveCommand", lambda r: r.values["CtrlState"] == State.FAULT, 2.0)
+        assert first is not None
+        before = [r for r in valve_frames(recorder) if r.timestamp < last]
+        assert before and all(r.values["CtrlState"] == State.RUN for r in before[-50:])
+        dt = first.timestamp - last
+        assert timeout - T <= dt <= timeout + T + 15e-3, f"input timeout after {dt * 1e3:.1f} ms"
+        assert first.values["ValveY"] == 0
+        st = recorder.wait("ControllerStatus", lambda r: r.values["FaultCode"] == FaultCode.INPUT_TIMEOUT, 2.0)
+        assert st is not None
+
+
+def test_valve_reacts_to_a_sensor_change_within_one_scan_plus_transport(bus_cfg, recorder):
+    T = 5e-3
+    with firmware(bus_cfg, "--period", "5", "--input-timeout", "1000", "--start", "extend", "--duration", "4"):
+        for _ in range(60):
+            recorder.send("PlantKinematics", {**KIN, "Position": 300.0})
+            time.sleep(0.005)
+        assert recorder.wait("ValveCommand", lambda r: r.values["ValveY"] == 0 and r.values["CtrlState"] == 1, 2)
+        delays = []
+        for trial in range(5):
+            t0 = time.monotonic()
+            recorder.send("PlantKinematics", {**KIN, "Position": 360.0})
+            r = recorder.wait("ValveCommand", lambda r: r.timestamp > t0 and r.values["ValveY"] == 1, 2.0)
+            assert r is not None
+            delays.append(r.timestamp - t0)
+            recorder.send("PlantKinematics", {**KIN, "Position": 300.0})
+            time.sleep(0.03)
+        delays.sort()
+        assert delays[2] <= T + 10e-3, f"median reaction {delays[2] * 1e3:.1f} ms"
+        assert delays[-1] <= T + 25e-3
+
+
+def test_lockstep_extend_stroke_over_the_bus_equals_the_sampled_simulation(bus_cfg, tmp_path):
+    ps, fs = tmp_path / "plant.json", tmp_path / "fw.json"
+    with plant(bus_cfg, "--clock", "lockstep", "--period", "1", "--duration", "60", "--stats", ps) as pl:
+        with firmware(bus_cfg, "--clock", "lockstep", "--period", "1", "--start", "extend",
+                      "--max-scans", "1700", "--stats", fs) as fw:
+            assert fw.wait(60) == 0, fw.stderr
+        pl.stop()
+    prep, frep = json.loads(ps.read_text()), json.loads(fs.read_text())
+    ref = simulate_stroke(CylinderParams(), 0.355, 0.385,
+                          controller=SampledController(1e-3, position_resolution=1e-5), record=False)
+    assert frep["strokes_done"] == 1 and frep["state"] == "RUN"
+    first = next(i for i in prep["impact_log"] if i["stop"] == "extended")
+    # same instants, same decisions from the same 0.01 mm position: the same stroke
+    assert first["velocity"] == pytest.approx(ref.final_velocity, abs=1e-9)
+    assert first["t"] == pytest.approx(ref.stroke_time, abs=1e-9)
+    assert prep["stats"]["steps"] == 1700
+
+
+def test_lockstep_does_not_stall_or_step_twice_on_lost_and_repeated_frames(bus_cfg, recorder, tmp_path):
+    """The test injects duplicates of the valve frame; the plant must answer without stepping."""
+    ps, fs = tmp_path / "plant.json", tmp_path / "fw.json"
+    with plant(bus_cfg, "--clock", "lockstep", "--period", "1", "--duration", "60", "--stats", ps) as pl:
+        with firmware(bus_cfg, "--clock", "lockstep", "--period", "1", "--start", "extend",
+                      "--max-scans", "400", "--stats", fs) as fw:
+            sent = 0
+            while fw.alive() and sent < 30:
+                vc = recorder.of("ValveCommand")
+                if vc:
+                    recorder.send("ValveCommand", vc[-1].values)   # a repeated frame
+                    sent += 1
+                time.sleep(0.005)
+            assert fw.wait(60) == 0, fw.stderr
+        pl.stop()
+    prep = json.loads(ps.read_text())
+    assert prep["stats"]["steps"] == 400          # never stepped twice
+    assert prep["stats"]["duplicates"] >= 1       # and counted what it recovered from
