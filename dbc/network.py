@@ -121,6 +121,8 @@ class Network:
                 self.counts[key] += 1
             return None
         if name in self._own:
+            with self._cond:
+                self.counts["own"] += 1   # our own frames coming back (some buses echo)
             return None
         r = Received(name, values, now)
         with self._cond:

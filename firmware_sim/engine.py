@@ -12,15 +12,39 @@ import ctypes.util
 import logging
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 from .program import ControlProgram, Direction, InputImage, OutputImage, Phase
 from .states import Event, FaultCode, State, TransitionError, transition
 
 __all__ = ["ScanStats", "ScanEngine", "RealtimeClock", "LockstepClock", "CLOCKS",
-           "reduce_timer_slack", "EngineConfig"]
+           "reduce_timer_slack", "prepare_process_for_scanning", "EngineConfig"]
 
 log = logging.getLogger(__name__)
+
+
+def prepare_process_for_scanning(rt_priority: int = 0) -> dict:
+    """What a soft-PLC runtime does to its process before it scans: small timer slack, a short
+    GIL switch interval (so the scan thread is not kept waiting behind the receive thread), the
+    garbage collector frozen and made rare, optionally a real-time scheduling priority.
+    Returns what was applied."""
+    import gc
+    import os
+    import sys
+    done = {"timer_slack": reduce_timer_slack()}
+    sys.setswitchinterval(2e-4)
+    gc.collect()
+    gc.freeze()
+    gc.set_threshold(100_000, 50, 100)
+    done["gc"] = "frozen"
+    if rt_priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
+            done["sched"] = f"SCHED_FIFO {rt_priority}"
+        except (OSError, AttributeError) as e:
+            done["sched"] = f"not applied: {e}"
+    return done
 
 
 def reduce_timer_slack(ns: int = 1000) -> bool:
@@ -72,10 +96,19 @@ class ScanStats:
     lockstep_resends: int = 0
     lockstep_waits: int = 0
     window_max_lateness: float = 0.0
+    lateness_samples: deque = field(default_factory=lambda: deque(maxlen=200_000), repr=False)
+
+    def percentiles(self, ps=(50, 99, 99.9)) -> dict:
+        """Scan-start lateness percentiles over the last 200 000 scans [ms]."""
+        if not self.lateness_samples:
+            return {}
+        xs = sorted(self.lateness_samples)
+        return {f"p{p:g}": xs[min(len(xs) - 1, int(round(p / 100 * (len(xs) - 1))))] * 1e3 for p in ps}
 
     def as_dict(self) -> dict:
         return {"scans": self.scans, "scan_time_ms": self.scan_time.as_dict(),
                 "cycle_time_ms": self.cycle_time.as_dict(), "lateness_ms": self.lateness.as_dict(),
+                "lateness_percentiles_ms": self.percentiles(),
                 "overruns": self.overruns, "skipped_deadlines": self.skipped,
                 "lockstep_resends": self.lockstep_resends}
 
@@ -255,6 +288,7 @@ class ScanEngine:
             self.stats.cycle_time.add(t0 - self._last_start)
         self._last_start = t0
         self.stats.lateness.add(lateness)
+        self.stats.lateness_samples.append(lateness)
         self.stats.window_max_lateness = max(self.stats.window_max_lateness, lateness)
         # 1. input image
         img = self.io.read_inputs()

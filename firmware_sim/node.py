@@ -15,7 +15,7 @@ from collections import deque
 
 from dbc import Network, add_bus_options, bus_config_from_args, open_bus
 
-from .engine import EngineConfig, ScanEngine, reduce_timer_slack
+from .engine import EngineConfig, ScanEngine, prepare_process_for_scanning
 from .program import ControlProgram, Coordinates, Direction, InputImage, OutputImage
 from .states import Event, FaultCode, State
 
@@ -171,6 +171,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-scans", type=int, help="stop after this many scans")
     p.add_argument("--duration", type=float, metavar="S", help="stop after this long")
     p.add_argument("--stats", metavar="FILE.json", help="write the final report here at exit")
+    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                   help="run the scan with SCHED_FIFO priority N (1..99; needs the right to)")
     p.add_argument("--extra-program-time", type=float, default=0.0, metavar="MS",
                    help="fault injection: make the program this much slower")
     add_bus_options(p)
@@ -194,7 +196,8 @@ def run_from_args(args) -> int:
         else:
             raise ValueError(f"--start must be extend, retract or cycles:N, got {args.start!r}")
     bus_cfg = bus_config_from_args(args)
-    reduce_timer_slack()
+    prepared = prepare_process_for_scanning(args.rt_priority)
+    log.info("process prepared: %s", prepared)
     stop = threading.Event()
     _install_signal_handlers(stop)
     net = Network(open_bus(bus_cfg), own_names=("ValveCommand", "ControllerStatus"))

@@ -142,3 +142,55 @@ def test_lockstep_does_not_stall_or_step_twice_on_lost_and_repeated_frames(bus_c
     prep = json.loads(ps.read_text())
     assert prep["stats"]["steps"] == 400          # never stepped twice
     assert prep["stats"]["duplicates"] >= 1       # and counted what it recovered from
+
+
+def test_running_nodes_count_malformed_and_unknown_frames_and_keep_going(bus_cfg, recorder, tmp_path):
+    import random
+    import can
+    import dbc
+    rng = random.Random(7)
+    ps, fs = tmp_path / "plant.json", tmp_path / "fw.json"
+    ids = [m.frame_id for m in dbc.database().messages]
+    with plant(bus_cfg, "--duration", "20", "--stats", ps) as pl, \
+            firmware(bus_cfg, "--period", "2", "--duration", "20", "--stats", fs) as fw:
+        assert recorder.wait("PlantKinematics", timeout=10) and recorder.wait("ValveCommand", timeout=10)
+        bus = recorder.net.bus
+        sent_bad = 0
+        for i in range(120):
+            if i % 3 == 0:
+                f = can.Message(arbitration_id=rng.choice([0x123, 0x7DF, 0x555]), data=bytes(rng.randrange(9)),
+                                is_extended_id=False)
+            else:   # one of ours with a wrong length
+                mid = rng.choice(ids)
+                n = dbc.message(mid).length
+                f = can.Message(arbitration_id=mid, data=bytes((n + 1 + rng.randrange(3)) % 9 or 1),
+                                is_extended_id=False)
+                if len(f.data) == n:
+                    continue
+            bus.send(f)
+            sent_bad += 1
+            time.sleep(0.003)
+        time.sleep(0.2)
+        assert pl.alive() and fw.alive()
+        pl.stop()
+        fw.stop()
+    for path in (ps, fs):
+        rx = json.loads(path.read_text())["network"]["received"]
+        assert rx.get("malformed", 0) + rx.get("unknown", 0) == sent_bad, (path.name, rx)
+
+
+def test_short_realtime_run_arrives_like_the_sampled_simulation(bus_cfg, tmp_path):
+    ps = tmp_path / "plant.json"
+    with plant(bus_cfg, "--duration", "30", "--stats", ps) as pl:
+        time.sleep(0.5)  # the plant publishes before the controller starts its stroke
+        with firmware(bus_cfg, "--period", "1", "--start", "extend", "--duration", "2.2") as fw:
+            assert fw.wait(30) == 0, fw.stderr
+        pl.stop()
+    rep = json.loads(ps.read_text())
+    ext = [i for i in rep["impact_log"] if i["stop"] == "extended"]
+    assert ext, rep
+    ref = simulate_stroke(CylinderParams(), 0.355, 0.385, controller=SampledController(1e-3, 0.2e-3, 1e-5),
+                          record=False)
+    # wall-clock jitter moves the switch by fractions of a millimetre; far from the cliff the
+    # impact velocity follows within a few percent
+    assert ext[0]["velocity"] == pytest.approx(ref.final_velocity, abs=0.06)
