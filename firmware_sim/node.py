@@ -44,6 +44,8 @@ class ControllerIO:
         self._next_status = 0.0
         self.payload_mass = None
         self._last_status_state = None
+        self._seq = None
+        self._seq_at = 0.0
         network.subscribe("ControllerCommand", self.commands.append)
 
     def read_inputs(self) -> InputImage:
@@ -51,9 +53,16 @@ class ControllerIO:
         if r is None:
             return InputImage()
         v = r.values
+        seq = int(v["Seq"])
+        if seq != self._seq:       # the sensor's alive counter moved: the input is fresh
+            self._seq = seq
+            self._seq_at = r.timestamp
+        # realtime: age since the alive counter last moved, so a frozen counter (a stuck sender
+        # repeating its last frame) times out like a silent one
+        age = time.monotonic() - (self._seq_at if not self.lockstep else r.timestamp)
         return InputImage(position=v["Position"] * 1e-3, velocity=v["Velocity"],
                           end_retracted=bool(v["EndRetracted"]), end_extended=bool(v["EndExtended"]),
-                          kinematics_age=time.monotonic() - r.timestamp, seq=int(v["Seq"]), valid=True)
+                          kinematics_age=age, seq=seq, valid=True)
 
     def wait_inputs(self, k: int, timeout: float) -> bool:
         want = k & 0xFF

@@ -14,7 +14,13 @@ from firmware_sim import FaultCode, State
 from plant import CylinderParams, SampledController, simulate_stroke
 from tools.processes import NodeProcess, node_command
 
-KIN = {"Velocity": 0.0, "EndRetracted": 0, "EndExtended": 0, "Seq": 0}
+KIN = {"Velocity": 0.0, "EndRetracted": 0, "EndExtended": 0}
+_seq = iter(range(10 ** 9))
+
+
+def kin(position_mm):
+    """A kinematics frame whose alive counter moves, as a live plant's does."""
+    return {**KIN, "Position": position_mm, "Seq": next(_seq) & 0xFF}
 
 
 def firmware(cfg, *args):
@@ -71,7 +77,7 @@ def test_silenced_plant_trips_the_input_timeout_within_timeout_plus_a_scan(bus_c
         end = time.monotonic() + 0.6
         last = None
         while time.monotonic() < end:
-            recorder.send("PlantKinematics", {**KIN, "Position": 200.0})
+            recorder.send("PlantKinematics", kin(200.0))
             last = time.monotonic()
             time.sleep(0.002)
         first = recorder.wait("ValveCommand", lambda r: r.values["CtrlState"] == State.FAULT, 2.0)
@@ -89,17 +95,17 @@ def test_valve_reacts_to_a_sensor_change_within_one_scan_plus_transport(bus_cfg,
     T = 5e-3
     with firmware(bus_cfg, "--period", "5", "--input-timeout", "1000", "--start", "extend", "--duration", "4"):
         for _ in range(60):
-            recorder.send("PlantKinematics", {**KIN, "Position": 300.0})
+            recorder.send("PlantKinematics", kin(300.0))
             time.sleep(0.005)
         assert recorder.wait("ValveCommand", lambda r: r.values["ValveY"] == 0 and r.values["CtrlState"] == 1, 2)
         delays = []
         for trial in range(5):
             t0 = time.monotonic()
-            recorder.send("PlantKinematics", {**KIN, "Position": 360.0})
+            recorder.send("PlantKinematics", kin(360.0))
             r = recorder.wait("ValveCommand", lambda r: r.timestamp > t0 and r.values["ValveY"] == 1, 2.0)
             assert r is not None
             delays.append(r.timestamp - t0)
-            recorder.send("PlantKinematics", {**KIN, "Position": 300.0})
+            recorder.send("PlantKinematics", kin(300.0))
             time.sleep(0.03)
         delays.sort()
         assert delays[2] <= T + 10e-3, f"median reaction {delays[2] * 1e3:.1f} ms"
@@ -194,3 +200,19 @@ def test_short_realtime_run_arrives_like_the_sampled_simulation(bus_cfg, tmp_pat
     # wall-clock jitter moves the switch by fractions of a millimetre; far from the cliff the
     # impact velocity follows within a few percent
     assert ext[0]["velocity"] == pytest.approx(ref.final_velocity, abs=0.06)
+
+
+def test_a_frozen_alive_counter_trips_the_input_timeout_like_silence(bus_cfg, recorder):
+    with firmware(bus_cfg, "--period", "2", "--input-timeout", "20", "--start", "extend", "--duration", "3"):
+        for _ in range(100):
+            recorder.send("PlantKinematics", kin(200.0))
+            time.sleep(0.002)
+        stuck = kin(200.0)
+        t_freeze = time.monotonic()
+        end = t_freeze + 0.3
+        while time.monotonic() < end:           # the same frame again and again
+            recorder.send("PlantKinematics", stuck)
+            time.sleep(0.002)
+        first = recorder.wait("ValveCommand", lambda r: r.values["CtrlState"] == State.FAULT, 2.0)
+        assert first is not None
+        assert first.timestamp - t_freeze <= 20e-3 + 2e-3 + 15e-3

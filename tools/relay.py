@@ -1,0 +1,160 @@
+"""A fault-injecting relay between the controller's bus and the plant's bus.
+
+With faults in a scenario the bench puts the two nodes on two private host-local buses and
+forwards every frame between them through this relay, which drops, delays, corrupts or freezes
+them as the scenario says.  Bounded: it stops with the bench, and its queue never grows past
+``max_pending`` frames.
+"""
+from __future__ import annotations
+
+import heapq
+import itertools
+import random
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+
+import can
+
+import dbc
+
+__all__ = ["Faults", "Relay"]
+
+
+@dataclass(frozen=True)
+class Faults:
+    drop: float = 0.0               #: fraction of frames dropped, each direction [0..1)
+    delay: float = 0.0              #: extra latency of every frame [s]
+    corrupt: float = 0.0            #: fraction of frames with one byte flipped [0..1)
+    freeze_counter_at: float | None = None   #: from then on the alive counters stay frozen [s]
+    kill_plant_at: float | None = None       #: SIGKILL the plant then [s]
+    kill_controller_at: float | None = None  #: SIGKILL the controller then [s]
+    seed: int = 1
+
+    def validate(self) -> "Faults":
+        for name in ("drop", "corrupt"):
+            v = getattr(self, name)
+            if not 0.0 <= v < 1.0:
+                raise ValueError(f"faults.{name} must be a fraction in [0, 1), got {v!r}")
+        if not 0.0 <= self.delay <= 1.0:
+            raise ValueError(f"faults.delay must be within 0..1000 ms, got {self.delay * 1e3:g} ms")
+        for name in ("freeze_counter_at", "kill_plant_at", "kill_controller_at"):
+            v = getattr(self, name)
+            if v is not None and not v >= 0:
+                raise ValueError(f"faults.{name} must be >= 0 s, got {v!r}")
+        return self
+
+    @property
+    def any_on_the_wire(self) -> bool:
+        return bool(self.drop or self.delay or self.corrupt or self.freeze_counter_at is not None)
+
+    def describe(self) -> list[str]:
+        out = []
+        if self.drop:
+            out.append(f"drop {self.drop:.0%} of frames")
+        if self.delay:
+            out.append(f"delay frames by {self.delay * 1e3:g} ms")
+        if self.corrupt:
+            out.append(f"corrupt {self.corrupt:.0%} of frames")
+        if self.freeze_counter_at is not None:
+            out.append(f"freeze the alive counters (ScanCounter, Seq) from {self.freeze_counter_at:g} s")
+        if self.kill_plant_at is not None:
+            out.append(f"kill the plant at {self.kill_plant_at:g} s")
+        if self.kill_controller_at is not None:
+            out.append(f"kill the controller at {self.kill_controller_at:g} s")
+        return out
+
+
+class Relay:
+    def __init__(self, ctrl_cfg: dbc.BusConfig, plant_cfg: dbc.BusConfig, faults: Faults,
+                 max_pending: int = 10_000):
+        self.faults = faults
+        self.a = dbc.open_bus(ctrl_cfg)
+        self.b = dbc.open_bus(plant_cfg)
+        self.rng = random.Random(faults.seed)
+        self.counts = Counter()
+        self.max_pending = max_pending
+        self._heap = []
+        self._tie = itertools.count()
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._t0 = time.monotonic()
+        self._frozen = {}
+        # the alive counters: the valve ScanCounter (bytes 1-2) and the kinematics Seq (byte 6)
+        self._counters = {dbc.message("ValveCommand").frame_id: slice(1, 3),
+                          dbc.message("PlantKinematics").frame_id: slice(6, 7)}
+        self._threads = [threading.Thread(target=self._pump, args=(self.a, self.b, "to_plant"), daemon=True),
+                         threading.Thread(target=self._pump, args=(self.b, self.a, "to_controller"), daemon=True),
+                         threading.Thread(target=self._release, daemon=True)]
+
+    def start(self) -> "Relay":
+        self._t0 = time.monotonic()
+        for t in self._threads:
+            t.start()
+        return self
+
+    def _mangle(self, frame: can.Message, direction: str) -> can.Message | None:
+        f = self.faults
+        now = time.monotonic() - self._t0
+        if f.drop and self.rng.random() < f.drop:
+            self.counts[f"dropped_{direction}"] += 1
+            return None
+        data = bytearray(frame.data)
+        where = self._counters.get(frame.arbitration_id)
+        if f.freeze_counter_at is not None and where is not None and now >= f.freeze_counter_at \
+                and len(data) >= where.stop:
+            frozen = self._frozen.setdefault(frame.arbitration_id, bytes(data[where]))
+            data[where] = frozen
+            self.counts["frozen"] += 1
+        if f.corrupt and data and self.rng.random() < f.corrupt:
+            data[self.rng.randrange(len(data))] ^= 1 << self.rng.randrange(8)
+            self.counts[f"corrupted_{direction}"] += 1
+        return can.Message(arbitration_id=frame.arbitration_id, data=bytes(data),
+                           is_extended_id=frame.is_extended_id)
+
+    def _pump(self, src, dst, direction: str) -> None:
+        while not self._stop.is_set():
+            frame = src.recv(0.05)
+            if frame is None:
+                continue
+            out = self._mangle(frame, direction)
+            if out is None:
+                continue
+            self.counts[f"forwarded_{direction}"] += 1
+            if self.faults.delay:
+                with self._lock:
+                    if len(self._heap) >= self.max_pending:
+                        self.counts["overflow"] += 1
+                        continue
+                    heapq.heappush(self._heap, (time.monotonic() + self.faults.delay, next(self._tie), dst, out))
+            else:
+                dst.send(out)
+
+    def _release(self) -> None:
+        while not self._stop.is_set():
+            now = time.monotonic()
+            due = []
+            with self._lock:
+                while self._heap and self._heap[0][0] <= now:
+                    due.append(heapq.heappop(self._heap))
+            for _, _, dst, frame in due:
+                dst.send(frame)
+            time.sleep(0.0002 if self.faults.delay else 0.05)
+
+    def stop(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            if t.is_alive():
+                t.join(2.0)
+        for bus in (self.a, self.b):
+            try:
+                bus.shutdown()
+            except Exception:  # pragma: no cover
+                pass
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()
