@@ -306,8 +306,12 @@ class ScanEngine:
                 end = time.monotonic() + cfg.extra_program_time
                 while time.monotonic() < end:
                     pass
+        elif self.state == State.STOP:
+            # outputs in STOP hold their last value (the cylinder stays where the last stroke
+            # left it); only FAULT forces the spring position
+            out = OutputImage(self.program.hold_valve, Direction.NONE, Phase.IDLE)
         else:
-            out = OutputImage(0, Direction.NONE, Phase.IDLE)  # de-energised: the spring position
+            out = OutputImage(0, Direction.NONE, Phase.IDLE)  # FAULT: de-energised, the spring position
         self.output = out
         # 3. output image: the valve frame goes out every scan
         self.io.write_outputs(out, self.state, self.counter)

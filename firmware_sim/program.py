@@ -104,7 +104,9 @@ class ControlProgram:
     strokes_done: int = 0
     _dwell_left: int = field(default=0, repr=False)
     _arrived: bool = field(default=False, repr=False)
-    _hold_valve: int = field(default=0, repr=False)
+    #: the valve output held while no stroke runs; 1 at power-up: the cylinder rests retracted,
+    #: held by the energised valve (MODEL.md's initial state p1 = pa, p2 = pm)
+    hold_valve: int = 1
 
     def command(self, direction: Direction, cycles: int = 0) -> None:
         """Start one stroke in ``direction`` (cycles = 0) or ``cycles`` extend/retract cycles."""
@@ -126,7 +128,7 @@ class ControlProgram:
     def run(self, image: InputImage) -> OutputImage:
         d = self.direction
         if d == Direction.NONE:
-            return OutputImage(self._hold_valve, Direction.NONE, Phase.IDLE)
+            return OutputImage(self.hold_valve, Direction.NONE, Phase.IDLE)
         at_end = image.end_extended if d == Direction.EXTEND else image.end_retracted
         if at_end and not self._arrived:
             self._arrived = True
@@ -143,5 +145,5 @@ class ControlProgram:
                 self._arrived = False
         phase = phase_of(d, image.position, self.coordinates)
         y = CONTROL_MAP[d][phase]
-        self._hold_valve = y
+        self.hold_valve = y
         return OutputImage(y, d, phase)

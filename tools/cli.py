@@ -12,6 +12,7 @@ __all__ = ["main", "COMMANDS"]
 COMMANDS = {
     "simulate": "tools.commands.simulate",
     "optimize": "tools.commands.optimize",
+    "bench": "tools.commands.bench",
     "nodes": "tools.commands.nodes",      # plant, firmware
 }
 

@@ -87,3 +87,58 @@ def plot_critical(res, path: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_bench(frames, scenario, path: str) -> None:
+    """Position, velocity, both pressures and the valve signal of a bench run, from its frames."""
+    import dbc
+    plt = _plt()
+    kin, pr, vv, counters = [], [], [], []
+    for f in frames:
+        try:
+            name, v = dbc.decode_message(f)
+        except dbc.DecodeError:
+            continue
+        if name == "PlantKinematics":
+            kin.append((f.timestamp, v["Position"], v["Velocity"]))
+        elif name == "PlantPressures":
+            pr.append((f.timestamp, v["P1"], v["P2"]))
+        elif name == "ValveCommand":
+            vv.append((f.timestamp, v["ValveY"]))
+            counters.append(v["ScanCounter"])
+    t0 = frames[0].timestamp if frames else 0.0
+    xlabel = "time since the first frame [s]"
+    if scenario.clock == "lockstep" and len(vv) > 1:
+        # lockstep runs faster than real time: put every frame on the simulated time axis
+        wall = np.array([a for a, _ in vv])
+        sim = np.array(counters, dtype=float) * scenario.period
+        sim = sim[0] + np.concatenate([[0.0], np.cumsum(np.mod(np.diff(sim / scenario.period), 65536))]) * scenario.period
+        conv = lambda t: np.interp(t, wall, sim) - sim[0]  # noqa: E731
+        xlabel = "simulated time [s]"
+    else:
+        conv = lambda t: np.asarray(t) - t0  # noqa: E731
+    fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    if vv:
+        t = conv(np.array([a for a, _ in vv]))
+        Y = np.array([b for _, b in vv], dtype=float)
+        for ax in axes:
+            _shade_valve(ax, t, Y)
+    if kin:
+        k = np.array(kin)
+        axes[0].plot(conv(k[:, 0]), k[:, 1], "r")
+        axes[1].plot(conv(k[:, 0]), k[:, 2], "b")
+    if pr:
+        p = np.array(pr)
+        axes[2].plot(conv(p[:, 0]), p[:, 1], "r", label="p1")
+        axes[2].plot(conv(p[:, 0]), p[:, 2], "b", label="p2")
+        axes[2].legend(loc="best")
+    axes[0].set_ylabel("position [mm]")
+    axes[1].set_ylabel("velocity [m/s]")
+    axes[2].set_ylabel("pressure [MPa]")
+    axes[2].set_xlabel(xlabel + " (grey: valve energised)")
+    axes[0].set_title(f"bench: {scenario.clock}, scan {scenario.period * 1e3:g} ms")
+    for a in axes:
+        a.grid(True, alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,152 @@
+"""pneumohil bench: lockstep and realtime runs against the simulator, recording, faults."""
+import json
+import os
+import subprocess
+import sys
+from dataclasses import replace
+
+import can
+import pytest
+
+import dbc
+from plant import CylinderParams, SampledController, simulate_cycle
+from tools.bench import BenchError, Scenario, load_scenario, run_bench
+from tools.cli import main
+from tools.relay import Faults
+
+
+@pytest.fixture
+def scenario(bus_cfg):
+    return Scenario(bus=bus_cfg, timeout=60.0)
+
+
+def _alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie is gone for our purposes only once reaped; Popen.wait reaped it
+    return True
+
+
+def _all_gone(rep):
+    return not any(_alive(p["pid"]) for p in rep["processes"].values())
+
+
+def test_lockstep_bench_of_two_cycles_matches_the_simulator(scenario, tmp_path):
+    sc = replace(scenario, cycles=2, dwell=0.2)
+    res = run_bench(sc, log_path=str(tmp_path / "run.blf"))
+    rep = res.report
+    assert rep["outcome"] == "completed", rep["explanation"]
+    assert len(rep["strokes"]) == 4 and all(s["reached"] for s in rep["strokes"])
+    sim = simulate_cycle(CylinderParams(), sc.extend, sc.retract, cycles=2, dwell=0.2,
+                         controller=SampledController(1e-3, position_resolution=1e-5), record=False)
+    first = rep["strokes"][0]
+    assert first["impact_velocity_m_s"] == pytest.approx(sim.strokes[0].final_velocity, abs=2e-4)
+    assert first["stroke_time_s"] == pytest.approx(sim.strokes[0].stroke_time, abs=2e-3)
+    assert first["rebound_mm"] == pytest.approx(sim.strokes[0].rebound * 1e3, abs=0.5)
+    assert 0 <= first["switching_error_mm"] <= 0.45   # at most one scan at ~0.4 m/s
+    for s, ref in zip(rep["strokes"][1:], sim.strokes[1:]):
+        # later strokes start from slightly different dwell states (scan-quantised dwell)
+        assert s["impact_velocity_m_s"] == pytest.approx(ref.final_velocity, abs=0.05)
+    assert 0.40 < rep["wire"]["bus_load"] < 0.50
+    assert rep["wire"]["valve_frames_missing"] == 0 and rep["wire"]["malformed"] == 0
+    assert _all_gone(rep)
+
+
+def test_short_realtime_bench(scenario):
+    sc = replace(scenario, clock="realtime", cycles=1, dwell=0.2)
+    rep = run_bench(sc).report
+    assert rep["outcome"] == "completed", rep["explanation"]
+    ext = rep["strokes"][0]
+    ref = simulate_cycle(CylinderParams(), sc.extend, sc.retract, cycles=1, dwell=0.2,
+                         controller=SampledController(1e-3, 0.2e-3, 1e-5), record=False).strokes[0]
+    assert ext["impact_velocity_m_s"] == pytest.approx(ref.final_velocity, abs=0.06)
+    assert ext["reaction_latency_ms"] < 1.0 + 10.0
+    assert rep["scan"]["valve_interval_ms"]["p50"] == pytest.approx(1.0, abs=0.1)
+    assert _all_gone(rep)
+
+
+def test_recorded_log_is_read_by_python_can_and_cantools(scenario, tmp_path):
+    log = tmp_path / "run.log"
+    rep = run_bench(replace(scenario, cycles=1, dwell=0.1), log_path=str(log)).report
+    assert rep["outcome"] == "completed"
+    names = {m.name for m in dbc.database().messages}
+    seen = set()
+    for msg in can.LogReader(str(log)):
+        try:
+            seen.add(dbc.decode_message(msg)[0])
+        except dbc.DecodeError:
+            pass
+    assert seen == names
+    out = subprocess.run([sys.executable, "-m", "cantools", "decode", dbc.DBC_PATH], stdin=open(log),
+                         capture_output=True, text=True, timeout=120).stdout
+    for n in names:
+        assert f"{n}(" in out, n
+
+
+@pytest.mark.parametrize("faults,expect", [
+    (Faults(kill_plant_at=0.3), "INPUT_TIMEOUT"),
+    (Faults(kill_controller_at=0.3), "controller process ended"),
+    (Faults(freeze_counter_at=0.3), "INPUT_TIMEOUT"),
+    (Faults(drop=0.05, seed=3), "completed"),
+    (Faults(delay=0.002), "completed"),
+    (Faults(corrupt=0.02, seed=5), None),
+])
+def test_fault_scenarios_end_in_an_explained_report(scenario, faults, expect):
+    sc = replace(scenario, clock="realtime", faults=faults, timeout=20.0, input_timeout=0.05)
+    rep = run_bench(sc).report
+    assert rep["explanation"]
+    if expect == "completed":
+        assert rep["outcome"] == "completed", rep["explanation"]
+    elif expect == "INPUT_TIMEOUT":
+        assert rep["outcome"] == "controller FAULT"
+        assert rep["scan"]["fault_seen"] == "INPUT_TIMEOUT"
+        assert "input timeout" in rep["explanation"]
+    elif expect:
+        assert rep["outcome"] == expect
+    else:
+        assert rep["outcome"] in ("completed", "controller FAULT")
+        assert rep["relay"].get("corrupted_to_controller", 0) + rep["relay"].get("corrupted_to_plant", 0) > 0
+    if faults.drop:
+        assert rep["relay"]["dropped_to_plant"] + rep["relay"]["dropped_to_controller"] > 0
+    assert _all_gone(rep)
+
+
+def test_lockstep_survives_a_lossy_wire_and_counts_the_recovery(scenario):
+    sc = replace(scenario, faults=Faults(drop=0.02, seed=11), timeout=60.0)
+    rep = run_bench(sc).report
+    assert rep["outcome"] == "completed", rep["explanation"]
+    assert rep["wire"]["valve_frames_repeated"] > 0          # resends after lost frames
+    assert _all_gone(rep)
+
+
+def test_bad_scenarios_are_refused_before_anything_starts(tmp_path, bus_cfg):
+    with pytest.raises(ValueError, match="cycles"):
+        run_bench(Scenario(bus=bus_cfg, cycles=0))
+    p = tmp_path / "s.toml"
+    p.write_text("[faults]\ndrop = 1.5\n")
+    with pytest.raises(ValueError, match="faults.drop"):
+        load_scenario(str(p)).validate()
+    p.write_text("[bench]\nscan_period = 1\n")
+    with pytest.raises(ValueError, match="unknown \\[bench\\] key"):
+        load_scenario(str(p))
+
+
+def test_scenario_file_round_trip(tmp_path):
+    p = tmp_path / "s.toml"
+    p.write_text('[bench]\nclock = "realtime"\nscan_period_ms = 2\ncycles = 3\nextend = [360, 384]\n'
+                 '[params]\nm = 200\n[faults]\ndelay_ms = 1.5\nkill_plant_at_s = 2\n')
+    sc = load_scenario(str(p))
+    assert sc.clock == "realtime" and sc.period == pytest.approx(2e-3) and sc.cycles == 3
+    assert sc.extend == pytest.approx((0.360, 0.384)) and sc.params == {"m": 200}
+    assert sc.faults.delay == pytest.approx(1.5e-3) and sc.faults.kill_plant_at == 2.0
+
+
+def test_cli_bench_prints_the_report_and_writes_json_and_plot(bus_cfg, tmp_path, capsys):
+    png = tmp_path / "b.png"
+    rc = main(["bench", "--channel", bus_cfg.channel, "--port", str(bus_cfg.port), "--json", "--plot", str(png),
+               "--dwell", "100"])
+    rep = json.loads(capsys.readouterr().out)
+    assert rc == 0 and rep["outcome"] == "completed"
+    assert png.stat().st_size > 10_000

@@ -1,0 +1,134 @@
+"""``pneumohil bench``: start plant + controller on the bus, run cycles, record, report, plot."""
+from __future__ import annotations
+
+import sys
+from dataclasses import replace
+
+import dbc
+
+from .common import print_json
+
+__all__ = ["add_subparser"]
+
+
+def add_subparser(sub) -> None:
+    p = sub.add_parser("bench", help="plant + controller on the bus: cycles, recording, report",
+                       description="Start the plant and the controller as separate processes on the bus, "
+                                   "run extend/retract cycles, record every frame and report what happened "
+                                   "at the end caps (computed from the recorded frames).")
+    p.add_argument("--scenario", metavar="FILE.toml", help="scenario: [bench], [params], [bus], [faults]")
+    p.add_argument("--cycles", type=int, help="extend/retract cycles (default 1)")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), help="default lockstep")
+    p.add_argument("--scan-period", type=float, metavar="MS", help="controller scan period (default 1 ms)")
+    p.add_argument("--extend", metavar="X1,X2", help="extend braking start,end [mm] (default 355,385)")
+    p.add_argument("--retract", metavar="X1,X2", help="retract braking start,end [mm] (default 45,15)")
+    p.add_argument("--dwell", type=float, metavar="MS", help="dwell at each end [ms] (default 300)")
+    p.add_argument("--timeout", type=float, metavar="S", help="limit of the whole run [s] (default 120)")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="cylinder parameter in user units (mm, MPa, kg, N)")
+    p.add_argument("--log", metavar="FILE", help="record every frame (.blf, .asc, or .log = candump format)")
+    p.add_argument("--json", action="store_true", help="the report as JSON")
+    p.add_argument("--plot", metavar="FILE.png", help="position, velocity, pressures and valve against time")
+    dbc.add_bus_options(p)
+    p.set_defaults(func=_do_bench)
+
+
+def _pair(text, name):
+    try:
+        a, b = (float(v) * 1e-3 for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"{name} must be X1,X2 in mm, got {text!r}") from None
+    return a, b
+
+
+def scenario_from_args(args):
+    from tools.bench import Scenario, load_scenario
+    sc = load_scenario(args.scenario) if args.scenario else Scenario()
+    ch = {}
+    if args.cycles is not None:
+        ch["cycles"] = args.cycles
+    if args.clock:
+        ch["clock"] = args.clock
+    if args.scan_period is not None:
+        ch["period"] = args.scan_period * 1e-3
+    if args.extend:
+        ch["extend"] = _pair(args.extend, "--extend")
+    if args.retract:
+        ch["retract"] = _pair(args.retract, "--retract")
+    if args.dwell is not None:
+        ch["dwell"] = args.dwell * 1e-3
+    if args.timeout is not None:
+        ch["timeout"] = args.timeout
+    if args.param:
+        params = dict(sc.params)
+        for item in args.param:
+            if "=" not in item:
+                raise ValueError(f"--param expects NAME=VALUE, got {item!r}")
+            k, v = item.split("=", 1)
+            params[k.strip()] = float(v)
+        ch["params"] = params
+    if any(getattr(args, k) is not None for k in ("interface", "channel", "bitrate", "port", "bus_config")):
+        ch["bus"] = dbc.bus_config_from_args(args)
+        if args.bitrate:
+            ch["bitrate"] = args.bitrate
+    return replace(sc, **ch).validate()
+
+
+def _do_bench(args) -> int:
+    from tools.bench import run_bench
+    sc = scenario_from_args(args)
+
+    def progress(done, want):
+        if sys.stderr.isatty():
+            print(f"\rstrokes {done}/{want}", end="", file=sys.stderr, flush=True)
+
+    res = run_bench(sc, log_path=args.log, progress=progress)
+    if sys.stderr.isatty():
+        print("\r", end="", file=sys.stderr)
+    rep = res.report
+    if args.plot:
+        from tools.plotting import plot_bench
+        plot_bench(res.frames, sc, args.plot)
+    if args.json:
+        print_json(rep)
+    else:
+        print_report(rep)
+        if args.log:
+            print(f"frames recorded to {args.log}")
+        if args.plot:
+            print(f"plot written to {args.plot}")
+    return 0 if rep["outcome"] == "completed" else 1
+
+
+def _f(v, spec, none="-"):
+    return none if v is None else format(v, spec)
+
+
+def print_report(rep: dict) -> None:
+    print(f"bench: {rep['clock']} clock, scan {rep['scan_period_ms']:g} ms, {rep['cycles']} cycle(s): "
+          f"{rep['outcome']} - {rep['explanation']}")
+    hdr = (f"{'stroke':<8} {'x1 mm':>7} {'reached':>7} {'impact m/s':>10} {'rebound mm':>10} {'time s':>7} "
+           f"{'brake s':>7} {'brake @ mm':>10} {'sw.err mm':>9} {'react ms':>8}")
+    print(hdr)
+    print("-" * len(hdr))
+    for s in rep["strokes"]:
+        print(f"{s['direction']:<8} {s['x1_mm']:7.2f} {'yes' if s['reached'] else 'NO':>7} "
+              f"{_f(s.get('impact_velocity_m_s'), '10.4f')} {s['rebound_mm']:10.2f} {_f(s.get('stroke_time_s'), '7.3f')} "
+              f"{_f(s.get('braking_start_time_s'), '7.3f')} {_f(s.get('braking_start_position_mm'), '10.2f')} "
+              f"{_f(s.get('switching_error_mm'), '9.3f')} {_f(s.get('reaction_latency_ms'), '8.2f')}")
+    sc = rep["scan"]
+    if sc:
+        vi = sc.get("valve_interval_ms", {})
+        print(f"scan: max scan time {_f(sc.get('max_scan_time_ms'), '.3f')} ms, max lateness "
+              f"{_f(sc.get('max_lateness_ms'), '.3f')} ms, overruns {sc.get('overruns', '-')}, "
+              f"valve frame interval p50/p99/max {_f(vi.get('p50'), '.3f')}/{_f(vi.get('p99'), '.3f')}/"
+              f"{_f(vi.get('max'), '.3f')} ms, final state {sc.get('final_state', '-')} ({sc.get('fault', '-')})")
+    w = rep["wire"]
+    print(f"wire: {w['frames']} frames in {w['duration_s']:.2f} s, bus load {w['bus_load']:.1%} at "
+          f"{w['bitrate'] // 1000} kbit/s (worst-case stuffing); valve frames missing {w['valve_frames_missing']}, "
+          f"repeated {w['valve_frames_repeated']}, late {w['valve_frames_late']}; malformed {w['malformed']}, "
+          f"unknown {w['unknown']}")
+    for e in rep.get("events", []):
+        print(f"event: {e}")
+    if rep.get("relay"):
+        print("relay: " + ", ".join(f"{k} {v}" for k, v in sorted(rep["relay"].items())))
