@@ -150,3 +150,43 @@ def test_cli_bench_prints_the_report_and_writes_json_and_plot(bus_cfg, tmp_path,
     rep = json.loads(capsys.readouterr().out)
     assert rc == 0 and rep["outcome"] == "completed"
     assert png.stat().st_size > 10_000
+
+
+def _children(pid):
+    out = []
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+                if int(fields[1]) == pid:
+                    out.append(int(d))
+            except OSError:
+                pass
+    return out
+
+
+def test_ctrl_c_leaves_no_node_behind(bus_cfg):
+    import signal
+    import time
+    p = subprocess.Popen([sys.executable, "-m", "tools", "bench", "--channel", bus_cfg.channel, "--port",
+                          str(bus_cfg.port), "--cycles", "50", "--clock", "realtime"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        kids = []
+        end = time.monotonic() + 20
+        while time.monotonic() < end and len(kids) < 2:
+            kids = _children(p.pid)
+            time.sleep(0.1)
+        assert len(kids) == 2, "the bench did not start its two nodes"
+        time.sleep(1.0)
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=30)
+        assert p.returncode == 130 and "interrupted" in err
+        time.sleep(0.2)
+        assert not [k for k in kids if os.path.exists(f"/proc/{k}") and
+                    open(f"/proc/{k}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"]
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
