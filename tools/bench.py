@@ -8,19 +8,20 @@ nodes sit on two buses joined by a fault-injecting :class:`tools.relay.Relay`.
 """
 from __future__ import annotations
 
+import json
 import logging
-import math
 import os
+import tempfile
 import threading
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 
 import can
 
 import dbc
 from plant import ParameterError, from_user_units
 from tools.processes import NodeProcess, node_command
-from tools.relay import Faults, Relay
+from tools.relay import Faults
 
 __all__ = ["Scenario", "BenchError", "BenchResult", "run_bench", "analyse", "load_scenario"]
 
@@ -156,6 +157,10 @@ class BenchResult:
     frames: list = field(repr=False, default_factory=list)
 
 
+def _cfg_dict(cfg: dbc.BusConfig) -> dict:
+    return {k: getattr(cfg, k) for k in ("interface", "channel", "bitrate", "port") if getattr(cfg, k) is not None}
+
+
 def _bus_args(cfg: dbc.BusConfig) -> list[str]:
     out = []
     for k in ("interface", "channel", "bitrate", "port"):
@@ -201,7 +206,11 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
         writer = can.Logger(log_path) if log_path else None
         notifier = can.Notifier(bus, [tap] + ([writer] if writer else []), timeout=0.05)
         if wire_faults:
-            relay = Relay(ctrl_cfg, plant_cfg, sc.faults).start()
+            relay_stats = tempfile.NamedTemporaryFile(prefix="pneumohil-relay-", suffix=".json", delete=False).name
+            relay = NodeProcess(node_command(
+                "tools.relay", "--controller-bus", json.dumps(_cfg_dict(ctrl_cfg)),
+                "--plant-bus", json.dumps(_cfg_dict(plant_cfg)), "--faults", json.dumps(asdict(sc.faults)),
+                "--stats", relay_stats, "--duration", str(sc.timeout + 10)), "relay").start()
         plant.start()
         fw.start()
         _wait_alive(tap, plant, fw, timeout=30.0)
@@ -262,9 +271,20 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
     rep["events"] = events + [f"fault on the wire: {d}" for d in sc.faults.describe()
                               if not d.startswith("kill")]
     if relay:
-        rep["relay"] = dict(relay.counts)
+        try:
+            with open(relay_stats) as f:
+                rep["relay"] = json.load(f)
+        except (OSError, ValueError):
+            rep["relay"] = {}
+        finally:
+            try:
+                os.unlink(relay_stats)
+            except OSError:
+                pass
     rep["processes"] = {"plant": {"pid": plant.pid, "returncode": plant.proc.returncode, "alive": plant.alive()},
                         "controller": {"pid": fw.pid, "returncode": fw.proc.returncode, "alive": fw.alive()}}
+    if relay:
+        rep["processes"]["relay"] = {"pid": relay.pid, "returncode": relay.proc.returncode, "alive": relay.alive()}
     for name, proc in (("plant", plant), ("controller", fw)):
         err = proc.stderr.strip().splitlines()
         if err and proc.proc.returncode not in (0, -9, -15):

@@ -158,3 +158,40 @@ class Relay:
 
     def __exit__(self, *exc):
         self.stop()
+
+
+def main(argv=None) -> int:
+    """``python -m tools.relay``: run a relay as its own process (its own interpreter lock, so
+    that forwarding never waits behind the bench's recorder)."""
+    import argparse
+    import json
+    import signal
+    from dataclasses import asdict
+    ap = argparse.ArgumentParser(prog="python -m tools.relay")
+    ap.add_argument("--controller-bus", required=True, help="JSON of the controller side's BusConfig")
+    ap.add_argument("--plant-bus", required=True, help="JSON of the plant side's BusConfig")
+    ap.add_argument("--faults", required=True, help="JSON of the Faults")
+    ap.add_argument("--stats", help="write the counts here at exit")
+    ap.add_argument("--duration", type=float, default=3600.0)
+    args = ap.parse_args(argv)
+    a = dbc.BusConfig(**json.loads(args.controller_bus))
+    b = dbc.BusConfig(**json.loads(args.plant_bus))
+    faults = Faults(**json.loads(args.faults)).validate()
+    import sys
+    sys.setswitchinterval(2e-4)
+    stop = threading.Event()
+    for s in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(s, lambda *x: stop.set())
+    relay = Relay(a, b, faults).start()
+    try:
+        stop.wait(args.duration)
+    finally:
+        relay.stop()
+        if args.stats:
+            with open(args.stats, "w") as f:
+                json.dump(dict(relay.counts), f)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
