@@ -194,7 +194,7 @@ CLOCKS = {"realtime": RealtimeClock, "lockstep": LockstepClock}
 class EngineConfig:
     period: float = 1e-3                 #: scan period [s], 0.1 ms .. 100 ms
     clock: str = "realtime"
-    watchdog_time: float | None = None   #: [s]; default: the period
+    watchdog_time: float | None = None   #: [s]; default: the period (realtime), 100 ms (lockstep)
     watchdog_sensitivity: int = 3        #: consecutive scans over the watchdog time to trip
     input_timeout: float = 0.02          #: no kinematics frame for this long in RUN trips [s]
     spin: float = 2e-4                   #: busy-wait this long before each deadline [s]
@@ -319,7 +319,11 @@ class ScanEngine:
         dt = t_end - t0
         self.stats.scan_time.add(dt)
         # watchdog: consecutive scans over the watchdog time
-        wd = cfg.watchdog_time if cfg.watchdog_time is not None else cfg.period
+        wd = cfg.watchdog_time
+        if wd is None:
+            # realtime: the scan must fit its period; lockstep runs as fast as it can and only a
+            # program that hangs (100 ms of wall time) is a watchdog matter
+            wd = cfg.period if cfg.clock == "realtime" else 0.1
         if dt > wd:
             self._over += 1
             if self._over >= cfg.watchdog_sensitivity and self.state != State.FAULT:
