@@ -46,6 +46,8 @@ class ControllerIO:
         self._last_status_state = None
         self._seq = None
         self._seq_at = 0.0
+        self.table_id = 0
+        self.on_housekeeping = None
         network.subscribe("ControllerCommand", self.commands.append)
 
     def read_inputs(self) -> InputImage:
@@ -86,6 +88,8 @@ class ControllerIO:
     def housekeeping(self, engine: ScanEngine) -> None:
         while self.commands:
             self._command(engine, self.commands.popleft())
+        if self.on_housekeeping is not None:
+            self.on_housekeeping(engine)
         now = time.monotonic()
         changed = (engine.state, engine.fault) != self._last_status_state
         if now >= self._next_status or changed:  # cyclic, and at once on a state change
@@ -100,7 +104,7 @@ class ControllerIO:
             "LastScanTime": round(_clamp(st.scan_time.last * 1e3, 65.535), 3),
             "MaxScanTime": round(_clamp(st.scan_time.max * 1e3, 65.535), 3),
             "MaxLateness": round(_clamp(st.window_max_lateness * 1e3, 4.095), 3),
-            "OverrunCount": min(st.overruns, 63), "ActiveTableId": 0})
+            "OverrunCount": min(st.overruns, 63), "ActiveTableId": self.table_id & 0x3F})
         st.window_max_lateness = 0.0
 
     def _command(self, engine: ScanEngine, r) -> None:
@@ -120,20 +124,65 @@ class ControllerIO:
         elif cmd == CMD_RESET:
             engine.event(Event.RESET)
         elif cmd == CMD_MASS:
-            self.payload_mass = float(v["PayloadMass"])
+            self.payload_mass = float(v["PayloadMass"])   # applied between strokes (see node)
         else:
             engine.rejected_events += 1
 
 
 class ControllerNode:
-    """Network + program + engine; a context manager that always shuts the bus down."""
+    """Network + program + engine (+ the flashed table); a context manager that always shuts
+    the bus down."""
 
     def __init__(self, network: Network, coordinates: Coordinates, config: EngineConfig,
-                 dwell_scans: int = 0):
+                 dwell_scans: int = 0, flash_dir: str | None = None, cylinder=None):
         self.network = network
         self.io = ControllerIO(network, config.clock == "lockstep", config.status_period)
         self.program = ControlProgram(coordinates.validate(), dwell_scans=dwell_scans)
         self.engine = ScanEngine(self.program, self.io, config)
+        self.fallback = coordinates
+        self.cylinder = cylinder          # (stroke [m], mass [kg], pressure [Pa]) for the table
+        self.banks = None
+        self.table_note = "no table: coordinates from the options"
+        if flash_dir:
+            from .flash import FlashBanks
+            self.banks = FlashBanks(flash_dir)
+            self.apply_table()
+            self.io.on_housekeeping = self._between_strokes
+
+    def apply_table(self, mass: float | None = None) -> bool:
+        """Coordinates for the configured cylinder from the active table, by interpolation."""
+        from .table import TableError
+        t = self.banks.table if self.banks else None
+        if t is None:
+            self.table_note = "no valid table in flash: " + "; ".join(
+                f"bank {b}: {e}" for b, e in sorted(self.banks.boot_errors.items()))
+            log.warning("%s", self.table_note)
+            return False
+        if self.cylinder is None:
+            raise ValueError("a flashed table needs the cylinder: --stroke, --mass and --pressure")
+        L, m, p = self.cylinder
+        if mass is not None:
+            m = mass
+        try:
+            e1, e2, r1, r2 = t.lookup(L, m, p)
+            self.program.coordinates = Coordinates(e1, e2, r1, r2).validate()
+        except (TableError, ValueError) as e:
+            self.table_note = f"table {t.sequence} has no entry for this cylinder ({e}); coordinates unchanged"
+            log.warning("%s", self.table_note)
+            return False
+        self.cylinder = (L, m, p)
+        self.io.table_id = t.sequence
+        self.table_note = (f"table {t.sequence}: extend {e1 * 1e3:.3f}/{e2 * 1e3:.3f} mm, "
+                           f"retract {r1 * 1e3:.3f}/{r2 * 1e3:.3f} mm for L={L * 1e3:g} mm, m={m:g} kg, "
+                           f"pm={p * 1e-6:g} MPa")
+        log.info("%s", self.table_note)
+        return True
+
+    def _between_strokes(self, engine: ScanEngine) -> None:
+        m = self.io.payload_mass
+        if m is not None and not self.program.busy:
+            self.io.payload_mass = None
+            self.apply_table(mass=m)
 
     def __enter__(self):
         # lockstep waits for its inputs in the scan thread itself; realtime snapshots the
@@ -152,7 +201,10 @@ class ControllerNode:
         self.network.shutdown()
 
     def report(self) -> dict:
+        c = self.program.coordinates
         return {"state": self.engine.state.name, "fault": self.engine.fault.name,
+                "coordinates_mm": [c.extend_x1 * 1e3, c.extend_x2 * 1e3, c.retract_x1 * 1e3, c.retract_x2 * 1e3],
+                "table": self.table_note, "table_sequence": self.io.table_id,
                 "fault_meaning": self.engine.fault.meaning, "strokes_done": self.program.strokes_done,
                 "stats": self.engine.stats.as_dict(),
                 "network": {"received": dict(self.network.counts), "sent": dict(self.network.sent)}}
@@ -180,6 +232,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-scans", type=int, help="stop after this many scans")
     p.add_argument("--duration", type=float, metavar="S", help="stop after this long")
     p.add_argument("--stats", metavar="FILE.json", help="write the final report here at exit")
+    p.add_argument("--flash", metavar="DIR", help="emulated flash (two banks); coordinates from its table")
+    p.add_argument("--stroke", type=float, metavar="MM", help="the cylinder, for the table lookup")
+    p.add_argument("--mass", type=float, metavar="KG")
+    p.add_argument("--pressure", type=float, metavar="MPA")
     p.add_argument("--rt-priority", type=int, default=0, metavar="N",
                    help="run the scan with SCHED_FIFO priority N (1..99; needs the right to)")
     p.add_argument("--extra-program-time", type=float, default=0.0, metavar="MS",
@@ -210,7 +266,14 @@ def run_from_args(args) -> int:
     stop = threading.Event()
     _install_signal_handlers(stop)
     net = Network(open_bus(bus_cfg), own_names=("ValveCommand", "ControllerStatus"))
-    node = ControllerNode(net, coords, cfg, dwell_scans=int(round(args.dwell / args.period)))
+    cyl = None
+    if args.flash:
+        if None in (args.stroke, args.mass, args.pressure):
+            net.shutdown()
+            raise ValueError("--flash needs --stroke, --mass and --pressure (the cylinder to look up)")
+        cyl = (args.stroke * 1e-3, args.mass, args.pressure * 1e6)
+    node = ControllerNode(net, coords, cfg, dwell_scans=int(round(args.dwell / args.period)),
+                          flash_dir=args.flash, cylinder=cyl)
     with node:
         if job:
             node.engine.start_stroke(*job)

@@ -162,10 +162,19 @@ class PlantNode:
                 cmd = self.commands.get(timeout=max(0.0, wall0 + t_next - now))
             except queue.Empty:
                 cmd = None
+            if cmd is not None:
+                # the valve moves when the command arrived, even if this loop is late to it
+                self.model.advance((cmd.timestamp - wall0) - self.model.t)
+                self._apply(cmd)
+                while True:   # commands that queued up meanwhile, each at its own instant
+                    try:
+                        nxt = self.commands.get_nowait()
+                    except queue.Empty:
+                        break
+                    self.model.advance((nxt.timestamp - wall0) - self.model.t)
+                    self._apply(nxt)
             now = time.monotonic()
             self.model.advance((now - wall0) - self.model.t)
-            if cmd is not None:
-                self._apply(cmd)
             names = self._due(self.model.t)
             if names:
                 self.publish(names)

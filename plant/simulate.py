@@ -344,8 +344,16 @@ def simulate_strokes(
     Yw = Y0.copy()
     T0 = np.zeros(n)
     TRK0 = np.zeros((n, K.NTRACK))
-    if controller is None and y0_arr is None and len({id(p) for p in plist}) == 1 and n >= 16:
-        _share_prefix(plist[0], direction, x1, ymap, dsign, h, t_max, tab, Yw, T0, TRK0)
+    if controller is None and y0_arr is None and n >= 16:
+        groups: dict[int, list[int]] = {}
+        for i, p in enumerate(plist):
+            groups.setdefault(id(p), []).append(i)
+        for idx in groups.values():
+            if len(idx) >= 4:
+                sel = np.asarray(idx)
+                yw, t0, trk0 = Yw[sel], T0[sel], TRK0[sel]
+                _share_prefix(plist[idx[0]], direction, x1[sel], ymap, dsign, h, t_max, tab, yw, t0, trk0)
+                Yw[sel], T0[sel], TRK0[sel] = yw, t0, trk0
     for a in range(0, n, chunk):
         b = min(n, a + chunk)
         if controller is None:
@@ -361,8 +369,9 @@ def simulate_strokes(
 
 
 def _share_prefix(params, direction, x1, ymap, dsign, h, t_max, tab, Yw, T0, TRK0):
-    """Strokes of one cylinder are identical until their braking start: integrate that
-    acceleration phase once and start each stroke at its own x1 (same numbers, less work)."""
+    """Strokes of one cylinder (one parameter object) are identical until their braking start:
+    integrate that acceleration phase once and start each stroke at its own x1 (same numbers,
+    less work)."""
     uniq, inverse = np.unique(x1, return_inverse=True)
     order = uniq if dsign > 0 else uniq[::-1]
     m = order.shape[0]

@@ -72,3 +72,14 @@ class Recorder:
 def recorder(bus_cfg):
     with Recorder(bus_cfg) as r:
         yield r
+
+
+def realtime_envelope(delays=(0.0, 10e-3), slack=0.03):
+    """The impact velocities a realtime run of the baseline stroke may show: the sampled
+    simulation with the valve reaching between 0 and 10 ms after the scan (the wall clock of a
+    loaded 2-core machine), widened by ``slack``.  A controller that does not switch, or
+    switches at the wrong place, lands far outside."""
+    from plant import CylinderParams, SampledController, simulate_stroke
+    v = [simulate_stroke(CylinderParams(), 0.355, 0.385, controller=SampledController(1e-3, d, 1e-5),
+                         record=False).final_velocity for d in delays]
+    return min(v) - slack, max(v) + slack

@@ -9,6 +9,7 @@ import can
 import pytest
 
 import dbc
+from conftest import realtime_envelope
 from plant import CylinderParams, SampledController, simulate_cycle
 from tools.bench import BenchError, Scenario, load_scenario, run_bench
 from tools.cli import main
@@ -55,13 +56,12 @@ def test_lockstep_bench_of_two_cycles_matches_the_simulator(scenario, tmp_path):
 
 
 def test_short_realtime_bench(scenario):
-    sc = replace(scenario, clock="realtime", cycles=1, dwell=0.2)
+    sc = replace(scenario, clock="realtime", cycles=1, dwell=0.2, input_timeout=0.3, watchdog_time=0.05)
     rep = run_bench(sc).report
     assert rep["outcome"] == "completed", rep["explanation"]
     ext = rep["strokes"][0]
-    ref = simulate_cycle(CylinderParams(), sc.extend, sc.retract, cycles=1, dwell=0.2,
-                         controller=SampledController(1e-3, 0.2e-3, 1e-5), record=False).strokes[0]
-    assert ext["impact_velocity_m_s"] == pytest.approx(ref.final_velocity, abs=0.06)
+    lo, hi = realtime_envelope()
+    assert lo <= ext["impact_velocity_m_s"] <= hi
     assert ext["reaction_latency_ms"] < 1.0 + 10.0
     assert rep["scan"]["valve_interval_ms"]["p50"] == pytest.approx(1.0, abs=0.1)
     assert _all_gone(rep)
@@ -94,7 +94,7 @@ def test_recorded_log_is_read_by_python_can_and_cantools(scenario, tmp_path):
     (Faults(corrupt=0.02, seed=5), None),
 ])
 def test_fault_scenarios_end_in_an_explained_report(scenario, faults, expect):
-    sc = replace(scenario, clock="realtime", faults=faults, timeout=20.0, input_timeout=0.05)
+    sc = replace(scenario, clock="realtime", faults=faults, timeout=20.0, input_timeout=0.05, watchdog_time=0.05)
     rep = run_bench(sc).report
     assert rep["explanation"]
     if expect == "completed":

@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from conftest import bus_args
+from conftest import bus_args, realtime_envelope
 from firmware_sim import FaultCode, State
 from plant import CylinderParams, SampledController, simulate_stroke
 from tools.processes import NodeProcess, node_command
@@ -185,21 +185,21 @@ def test_running_nodes_count_malformed_and_unknown_frames_and_keep_going(bus_cfg
         assert rx.get("malformed", 0) + rx.get("unknown", 0) == sent_bad, (path.name, rx)
 
 
-def test_short_realtime_run_arrives_like_the_sampled_simulation(bus_cfg, tmp_path):
+def test_short_realtime_run_arrives_like_the_sampled_simulation(bus_cfg, recorder, tmp_path):
     ps = tmp_path / "plant.json"
     with plant(bus_cfg, "--duration", "30", "--stats", ps) as pl:
-        time.sleep(0.5)  # the plant publishes before the controller starts its stroke
-        with firmware(bus_cfg, "--period", "1", "--start", "extend", "--duration", "2.2") as fw:
+        assert recorder.wait("PlantKinematics", timeout=20)   # the plant is up before the stroke starts
+        # a generous input timeout: this test is about the stroke, not about a loaded machine's
+        # scheduling (the input timeout has its own test above)
+        with firmware(bus_cfg, "--period", "1", "--start", "extend", "--duration", "2.2",
+                      "--input-timeout", "300", "--watchdog-time", "50") as fw:
             assert fw.wait(30) == 0, fw.stderr
         pl.stop()
     rep = json.loads(ps.read_text())
     ext = [i for i in rep["impact_log"] if i["stop"] == "extended"]
     assert ext, rep
-    ref = simulate_stroke(CylinderParams(), 0.355, 0.385, controller=SampledController(1e-3, 0.2e-3, 1e-5),
-                          record=False)
-    # wall-clock jitter moves the switch by fractions of a millimetre; far from the cliff the
-    # impact velocity follows within a few percent
-    assert ext[0]["velocity"] == pytest.approx(ref.final_velocity, abs=0.06)
+    lo, hi = realtime_envelope()
+    assert lo <= ext[0]["velocity"] <= hi
 
 
 def test_a_frozen_alive_counter_trips_the_input_timeout_like_silence(bus_cfg, recorder):

@@ -43,7 +43,8 @@ class Scenario:
     dwell: float = 0.3                               #: [s]
     timeout: float = 120.0                           #: wall-clock limit of the whole run [s]
     bitrate: int = 500_000
-    input_timeout: float = 0.02                      #: [s]
+    input_timeout: float = 0.05                      #: [s]
+    watchdog_time: float | None = None               #: [s]; None: the controller's default
     bus: dbc.BusConfig = field(default_factory=dbc.BusConfig)
     faults: Faults = field(default_factory=Faults)
 
@@ -80,12 +81,13 @@ def load_scenario(path: str, base: Scenario | None = None) -> Scenario:
     s = base or Scenario()
     b = doc.get("bench", {})
     keys = {"clock", "scan_period_ms", "cycles", "dwell_ms", "timeout_s", "extend", "retract", "bitrate",
-            "input_timeout_ms"}
+            "input_timeout_ms", "watchdog_time_ms"}
     if set(b) - keys:
         raise ParameterError(f"{path}: unknown [bench] key(s) {', '.join(sorted(set(b) - keys))}")
     ch = {}
     for k, (name, scale) in {"scan_period_ms": ("period", 1e-3), "dwell_ms": ("dwell", 1e-3),
-                             "timeout_s": ("timeout", 1.0), "input_timeout_ms": ("input_timeout", 1e-3)}.items():
+                             "timeout_s": ("timeout", 1.0), "input_timeout_ms": ("input_timeout", 1e-3),
+                             "watchdog_time_ms": ("watchdog_time", 1e-3)}.items():
         if k in b:
             ch[name] = float(b[k]) * scale
     for k in ("clock", "cycles", "bitrate"):
@@ -195,6 +197,7 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
         "--extend", f"{sc.extend[0] * 1e3:g},{sc.extend[1] * 1e3:g}",
         "--retract", f"{sc.retract[0] * 1e3:g},{sc.retract[1] * 1e3:g}",
         "--dwell", f"{sc.dwell * 1e3:g}", "--input-timeout", f"{sc.input_timeout * 1e3:g}",
+        *(["--watchdog-time", f"{sc.watchdog_time * 1e3:g}"] if sc.watchdog_time else []),
         "--duration", str(sc.timeout + 10)), "controller")
     tap = _Tap()
     events = []
