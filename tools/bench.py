@@ -45,6 +45,7 @@ class Scenario:
     bitrate: int = 500_000
     input_timeout: float = 0.05                      #: [s]
     watchdog_time: float | None = None               #: [s]; None: the controller's default
+    flash_dir: str | None = None                     #: controller's emulated flash: coordinates from its table
     bus: dbc.BusConfig = field(default_factory=dbc.BusConfig)
     faults: Faults = field(default_factory=Faults)
 
@@ -159,6 +160,14 @@ class BenchResult:
     frames: list = field(repr=False, default_factory=list)
 
 
+def _flash_args(sc: Scenario) -> list[str]:
+    if not sc.flash_dir:
+        return []
+    p = from_user_units(sc.params)
+    return ["--flash", sc.flash_dir, "--stroke", f"{p.L * 1e3:g}", "--mass", f"{p.m:g}",
+            "--pressure", f"{p.pm * 1e-6:g}"]
+
+
 def _cfg_dict(cfg: dbc.BusConfig) -> dict:
     return {k: getattr(cfg, k) for k in ("interface", "channel", "bitrate", "port") if getattr(cfg, k) is not None}
 
@@ -198,6 +207,7 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
         "--retract", f"{sc.retract[0] * 1e3:g},{sc.retract[1] * 1e3:g}",
         "--dwell", f"{sc.dwell * 1e3:g}", "--input-timeout", f"{sc.input_timeout * 1e3:g}",
         *(["--watchdog-time", f"{sc.watchdog_time * 1e3:g}"] if sc.watchdog_time else []),
+        *_flash_args(sc),
         "--duration", str(sc.timeout + 10)), "controller")
     tap = _Tap()
     events = []

@@ -12,6 +12,7 @@ __all__ = ["main", "COMMANDS"]
 COMMANDS = {
     "simulate": "tools.commands.simulate",
     "optimize": "tools.commands.optimize",
+    "table": "tools.commands.table",
     "bench": "tools.commands.bench",
     "nodes": "tools.commands.nodes",      # plant, firmware
 }

@@ -142,3 +142,39 @@ def plot_bench(frames, scenario, path: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_table(res, directory: str) -> list:
+    """Figs. 11-13 of the paper: x1/L over (L, m), and against L per pressure and per mass."""
+    import os
+    plt = _plt()
+    os.makedirs(directory, exist_ok=True)
+    t = res.table
+    ratio = t.entries[..., 0] / t.stroke[:, None, None]
+    k = len(t.pressure) // 2
+    paths = []
+    fig = plt.figure(figsize=(8, 6))
+    ax = fig.add_subplot(111, projection="3d")
+    Lg, Mg = np.meshgrid(t.stroke * 1e3, t.mass, indexing="ij")
+    ax.plot_surface(Lg, Mg, ratio[:, :, k], cmap="viridis")
+    ax.set_xlabel("stroke L [mm]")
+    ax.set_ylabel("mass m [kg]")
+    ax.set_zlabel("x1 / L")
+    ax.set_title(f"braking start ratio at pm = {t.pressure[k] * 1e-6:g} MPa (Fig. 11)")
+    paths.append(os.path.join(directory, "fig11_ratio_surface.png"))
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+    for fig_no, (axis_vals, label, pick) in ((12, (t.pressure * 1e-6, "pm = {:g} MPa", lambda i: ratio[:, -1, i])),
+                                             (13, (t.mass, "m = {:g} kg", lambda i: ratio[:, i, k]))):
+        fig, ax = plt.subplots(figsize=(8, 5))
+        for i, v in enumerate(axis_vals):
+            ax.plot(t.stroke * 1e3, 100 * pick(i), "o-", label=label.format(v))
+        ax.set_xlabel("stroke L [mm]")
+        ax.set_ylabel("x1 / L [%]")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="best")
+        ax.set_title(f"braking start ratio (Fig. {fig_no})")
+        paths.append(os.path.join(directory, f"fig{fig_no}_ratio.png"))
+        fig.savefig(paths[-1], dpi=110)
+        plt.close(fig)
+    return paths

@@ -26,6 +26,7 @@ def add_subparser(sub) -> None:
     p.add_argument("--timeout", type=float, metavar="S", help="limit of the whole run [s] (default 120)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="cylinder parameter in user units (mm, MPa, kg, N)")
+    p.add_argument("--flash", metavar="DIR", help="controller's emulated flash: coordinates from its table")
     p.add_argument("--log", metavar="FILE", help="record every frame (.blf, .asc, or .log = candump format)")
     p.add_argument("--json", action="store_true", help="the report as JSON")
     p.add_argument("--plot", metavar="FILE.png", help="position, velocity, pressures and valve against time")
@@ -59,6 +60,8 @@ def scenario_from_args(args):
         ch["dwell"] = args.dwell * 1e-3
     if args.timeout is not None:
         ch["timeout"] = args.timeout
+    if args.flash:
+        ch["flash_dir"] = args.flash
     if args.param:
         params = dict(sc.params)
         for item in args.param:
