@@ -190,3 +190,27 @@ def test_ctrl_c_leaves_no_node_behind(bus_cfg):
         if p.poll() is None:
             p.kill()
             p.wait()
+
+
+def test_a_node_that_cannot_start_gives_a_clear_error_and_no_orphan(bus_cfg, monkeypatch):
+    import tools.bench as bench
+    real = bench.node_command
+
+    def broken(module, *args):
+        if module == "plant":   # a plant that dies at start-up: a bad parameter
+            return real(module, *args, "--param", "m=-1")
+        return real(module, *args)
+    monkeypatch.setattr(bench, "node_command", broken)
+    started = []
+    orig_start = bench.NodeProcess.start
+
+    def spy(self):
+        r = orig_start(self)
+        started.append(self.pid)
+        return r
+    monkeypatch.setattr(bench.NodeProcess, "start", spy)
+    with pytest.raises(BenchError, match="plant node exited with status 2 before it came up: error: m must be > 0"):
+        run_bench(Scenario(bus=bus_cfg, timeout=30))
+    assert started and not any(os.path.exists(f"/proc/{p}") and
+                               open(f"/proc/{p}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"
+                               for p in started)
