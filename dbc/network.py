@@ -53,6 +53,8 @@ class Network:
         self._error: BaseException | None = None
         self._threaded = True
         self._ids = {m.frame_id for m in database().messages}
+        self._raw: dict[int, Callable] = {}     # non-DBC ids (diagnostics) handed over as frames
+        self._raw_ignore: set[int] = set()
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self, thread: bool = True) -> "Network":
@@ -113,6 +115,16 @@ class Network:
     def inject(self, frame: "can.Message", now: float | None = None) -> Received | None:
         """Process one frame as if it had arrived (the receive thread calls this)."""
         now = time.monotonic() if now is None else now
+        fid = frame.arbitration_id
+        if fid in self._raw and not frame.is_extended_id:
+            with self._cond:
+                self.counts["raw"] += 1
+            self._raw[fid](frame)
+            return None
+        if fid in self._raw_ignore and not frame.is_extended_id:
+            with self._cond:
+                self.counts["own"] += 1
+            return None
         try:
             name, values = decode_message(frame)
         except DecodeError:
@@ -172,7 +184,20 @@ class Network:
     def unknown(self) -> int:
         return self.counts["unknown"]
 
+    def subscribe_raw(self, frame_id: int, fn: Callable[["can.Message"], None]) -> None:
+        """Hand frames of a non-DBC id (e.g. the UDS request id) to ``fn`` undecoded."""
+        self._raw[frame_id] = fn
+
+    def ignore_raw(self, frame_id: int) -> None:
+        """Frames of this id are ours (e.g. the UDS response id): count, do not decode."""
+        self._raw_ignore.add(frame_id)
+
     # -- sending ---------------------------------------------------------------------------------
+    def send_raw(self, frame_id: int, data: bytes) -> None:
+        if self.bus is not None:
+            self.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+        self.sent["raw"] += 1
+
     def send(self, name: str, signals: dict) -> None:
         msg = message(name)
         frame = can.Message(arbitration_id=msg.frame_id, data=encode(name, signals),

@@ -143,11 +143,28 @@ class ControllerNode:
         self.cylinder = cylinder          # (stroke [m], mass [kg], pressure [Pa]) for the table
         self.banks = None
         self.table_note = "no table: coordinates from the options"
+        self.uds = None
         if flash_dir:
             from .flash import FlashBanks
+            from .uds import IsoTpLink, UdsServer
             self.banks = FlashBanks(flash_dir)
             self.apply_table()
+            self.uds = UdsServer(self.banks, busy=self._moving, on_activate=lambda t: self.apply_table(),
+                                 on_reset=self._ecu_reset)
+            self._link = IsoTpLink(network, self.uds)
             self.io.on_housekeeping = self._between_strokes
+
+    def _moving(self) -> bool:
+        return self.program.busy or abs(self.engine.image.velocity) > 1e-4
+
+    def _ecu_reset(self) -> None:
+        """ECUReset: boot again from flash (the newest valid bank) and start in STOP."""
+        self.banks.boot()
+        self.apply_table()
+        if self.engine.state == State.FAULT:
+            self.engine.event(Event.RESET)
+        else:
+            self.engine.event(Event.STOP)
 
     def apply_table(self, mass: float | None = None) -> bool:
         """Coordinates for the configured cylinder from the active table, by interpolation."""
@@ -179,6 +196,7 @@ class ControllerNode:
         return True
 
     def _between_strokes(self, engine: ScanEngine) -> None:
+        self._link.process()
         m = self.io.payload_mass
         if m is not None and not self.program.busy:
             self.io.payload_mass = None

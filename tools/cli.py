@@ -13,6 +13,7 @@ COMMANDS = {
     "simulate": "tools.commands.simulate",
     "optimize": "tools.commands.optimize",
     "table": "tools.commands.table",
+    "flash": "tools.commands.flash",
     "bench": "tools.commands.bench",
     "nodes": "tools.commands.nodes",      # plant, firmware
 }

@@ -1,0 +1,295 @@
+"""The controller's UDS server (ISO 14229) for flashing the table, and its ISO-TP link.
+
+Services: DiagnosticSessionControl (0x10), ECUReset (0x11), SecurityAccess (0x27),
+RoutineControl (0x31, routine 0xFF01: check the downloaded image and activate it),
+RequestDownload (0x34), TransferData (0x36), RequestTransferExit (0x37), TesterPresent (0x3E).
+Refusals are negative responses with the standard codes (:class:`Nrc`); the old table stays
+active whatever a download does.  :class:`UdsServer` is pure protocol logic on byte strings;
+:class:`IsoTpLink` carries it over ISO-TP (can-isotp) on the node's :class:`dbc.Network`.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import struct
+import time
+from collections import deque
+from enum import IntEnum
+
+from .table import FLASH_ADDRESS, TableError
+
+__all__ = ["Nrc", "UdsError", "UdsServer", "IsoTpLink", "REQUEST_ID", "RESPONSE_ID", "CHECK_ROUTINE",
+           "key_from_seed", "DEFAULT_SECRET"]
+
+log = logging.getLogger(__name__)
+
+REQUEST_ID = 0x7E0
+RESPONSE_ID = 0x7E8
+CHECK_ROUTINE = 0xFF01
+DEFAULT_SECRET = 0x5EC1_7AB1
+MAX_BLOCK = 1024           # data bytes per TransferData
+
+
+def key_from_seed(seed: bytes, secret: int = DEFAULT_SECRET) -> bytes:
+    """The seed-and-key algorithm both sides share (a keyed 32-bit mix; replace for production)."""
+    s = int.from_bytes(seed, "big")
+    k = (s ^ secret) & 0xFFFFFFFF
+    k = ((k << 7) | (k >> 25)) & 0xFFFFFFFF
+    k = (k * 0x9E3779B1 + 0x7F4A7C15) & 0xFFFFFFFF
+    return k.to_bytes(4, "big")
+
+
+class Nrc(IntEnum):
+    GENERAL_REJECT = 0x10
+    SERVICE_NOT_SUPPORTED = 0x11
+    SUBFUNCTION_NOT_SUPPORTED = 0x12
+    INCORRECT_MESSAGE_LENGTH = 0x13
+    CONDITIONS_NOT_CORRECT = 0x22
+    REQUEST_SEQUENCE_ERROR = 0x24
+    REQUEST_OUT_OF_RANGE = 0x31
+    SECURITY_ACCESS_DENIED = 0x33
+    INVALID_KEY = 0x35
+    EXCEEDED_NUMBER_OF_ATTEMPTS = 0x36
+    REQUIRED_TIME_DELAY_NOT_EXPIRED = 0x37
+    UPLOAD_DOWNLOAD_NOT_ACCEPTED = 0x70
+    TRANSFER_DATA_SUSPENDED = 0x71
+    GENERAL_PROGRAMMING_FAILURE = 0x72
+    WRONG_BLOCK_SEQUENCE_COUNTER = 0x73
+    SERVICE_NOT_SUPPORTED_IN_ACTIVE_SESSION = 0x7F
+
+
+class UdsError(Exception):
+    """A negative response: carries the service id and the NRC (and prints its meaning)."""
+
+    def __init__(self, sid: int, nrc: Nrc, detail: str = ""):
+        self.sid, self.nrc, self.detail = sid, Nrc(nrc), detail
+        super().__init__(f"service 0x{sid:02X}: NRC 0x{int(nrc):02X} {Nrc(nrc).name.lower()}"
+                         + (f" ({detail})" if detail else ""))
+
+
+class UdsServer:
+    """Sessions, security access and the download state machine over :class:`FlashBanks`.
+
+    ``busy()`` tells whether the piston may be moving (no flashing then); ``on_activate(table)``
+    is called when a new table becomes active; ``on_reset()`` on ECUReset.
+    """
+
+    def __init__(self, banks, busy=lambda: False, on_activate=None, on_reset=None,
+                 secret: int = DEFAULT_SECRET, max_attempts: int = 3, lockout: float = 1.0):
+        self.banks = banks
+        self.busy = busy
+        self.on_activate = on_activate
+        self.on_reset = on_reset
+        self.secret = secret
+        self.max_attempts = max_attempts
+        self.lockout = lockout
+        self.session = 1
+        self.unlocked = False
+        self._seed = None
+        self._attempts = 0
+        self._locked_until = 0.0
+        self._dl = None           # (size, next block counter)
+        self._verified = None     # a table downloaded and verified, waiting for activation
+        self.last_error = ""
+
+    def handle(self, req: bytes) -> bytes:
+        if not req:
+            return bytes([0x7F, 0x00, Nrc.INCORRECT_MESSAGE_LENGTH])
+        sid = req[0]
+        fn = self._SERVICES.get(sid)
+        if fn is None:
+            return bytes([0x7F, sid, Nrc.SERVICE_NOT_SUPPORTED])
+        try:
+            return fn(self, req)
+        except UdsError as e:
+            self.last_error = str(e)
+            log.info("UDS %s", e)
+            return bytes([0x7F, sid, e.nrc])
+
+    # -- services --------------------------------------------------------------------------
+    def _session(self, req):
+        if len(req) != 2:
+            raise UdsError(0x10, Nrc.INCORRECT_MESSAGE_LENGTH)
+        sub = req[1] & 0x7F
+        if sub not in (1, 2, 3):
+            raise UdsError(0x10, Nrc.SUBFUNCTION_NOT_SUPPORTED)
+        if sub == 2 and self.busy():
+            raise UdsError(0x10, Nrc.CONDITIONS_NOT_CORRECT, "the piston may be moving")
+        if sub != self.session:
+            self.unlocked = False
+            self._abort_download()
+        self.session = sub
+        return bytes([0x50, sub]) + struct.pack(">HH", 50, 500)   # P2 50 ms, P2* 5 s (10 ms units)
+
+    def _reset(self, req):
+        if len(req) != 2 or req[1] & 0x7F not in (1, 3):
+            raise UdsError(0x11, Nrc.SUBFUNCTION_NOT_SUPPORTED)
+        self._abort_download()
+        self.session, self.unlocked = 1, False
+        if self.on_reset:
+            self.on_reset()
+        return bytes([0x51, req[1] & 0x7F])
+
+    def _security(self, req):
+        if len(req) < 2:
+            raise UdsError(0x27, Nrc.INCORRECT_MESSAGE_LENGTH)
+        if self.session == 1:
+            raise UdsError(0x27, Nrc.SERVICE_NOT_SUPPORTED_IN_ACTIVE_SESSION)
+        sub = req[1] & 0x7F
+        now = time.monotonic()
+        if sub == 1:
+            if now < self._locked_until:
+                raise UdsError(0x27, Nrc.REQUIRED_TIME_DELAY_NOT_EXPIRED)
+            if self.unlocked:
+                return bytes([0x67, 1, 0, 0, 0, 0])
+            self._seed = os.urandom(4)
+            return bytes([0x67, 1]) + self._seed
+        if sub == 2:
+            if self._seed is None:
+                raise UdsError(0x27, Nrc.REQUEST_SEQUENCE_ERROR)
+            if now < self._locked_until:
+                raise UdsError(0x27, Nrc.REQUIRED_TIME_DELAY_NOT_EXPIRED)
+            if req[2:] != key_from_seed(self._seed, self.secret):
+                self._attempts += 1
+                self._seed = None
+                if self._attempts >= self.max_attempts:
+                    self._attempts = 0
+                    self._locked_until = now + self.lockout
+                    raise UdsError(0x27, Nrc.EXCEEDED_NUMBER_OF_ATTEMPTS)
+                raise UdsError(0x27, Nrc.INVALID_KEY)
+            self._attempts = 0
+            self._seed = None
+            self.unlocked = True
+            return bytes([0x67, 2])
+        raise UdsError(0x27, Nrc.SUBFUNCTION_NOT_SUPPORTED)
+
+    def _need_programming(self, sid):
+        if self.session != 2:
+            raise UdsError(sid, Nrc.SERVICE_NOT_SUPPORTED_IN_ACTIVE_SESSION)
+        if not self.unlocked:
+            raise UdsError(sid, Nrc.SECURITY_ACCESS_DENIED)
+        if self.busy():
+            raise UdsError(sid, Nrc.CONDITIONS_NOT_CORRECT, "the piston may be moving")
+
+    def _request_download(self, req):
+        self._need_programming(0x34)
+        if len(req) < 3:
+            raise UdsError(0x34, Nrc.INCORRECT_MESSAGE_LENGTH)
+        alfid = req[2]
+        na, nl = alfid & 0x0F, alfid >> 4
+        if not (1 <= na <= 4 and 1 <= nl <= 4) or len(req) != 3 + na + nl:
+            raise UdsError(0x34, Nrc.INCORRECT_MESSAGE_LENGTH)
+        if req[1] != 0x00:
+            raise UdsError(0x34, Nrc.REQUEST_OUT_OF_RANGE, "compression/encryption not supported")
+        addr = int.from_bytes(req[3:3 + na], "big")
+        size = int.from_bytes(req[3 + na:], "big")
+        if addr != FLASH_ADDRESS:
+            raise UdsError(0x34, Nrc.REQUEST_OUT_OF_RANGE, f"address 0x{addr:08X} is not the table's")
+        if not 32 <= size <= self.banks.bank_size:
+            raise UdsError(0x34, Nrc.REQUEST_OUT_OF_RANGE, f"size {size}")
+        self.banks.begin(size)
+        self._dl = [size, 1]
+        self._verified = None
+        return bytes([0x74, 0x20]) + struct.pack(">H", MAX_BLOCK + 2)
+
+    def _transfer(self, req):
+        self._need_programming(0x36)
+        if self._dl is None:
+            raise UdsError(0x36, Nrc.REQUEST_SEQUENCE_ERROR)
+        if len(req) < 3 or len(req) > MAX_BLOCK + 2:
+            raise UdsError(0x36, Nrc.INCORRECT_MESSAGE_LENGTH)
+        if req[1] != self._dl[1]:
+            if req[1] == (self._dl[1] - 1) & 0xFF:      # a repeated block: already written
+                return bytes([0x76, req[1]])
+            raise UdsError(0x36, Nrc.WRONG_BLOCK_SEQUENCE_COUNTER)
+        if self.banks.written + len(req) - 2 > self._dl[0]:
+            self._abort_download()
+            raise UdsError(0x36, Nrc.TRANSFER_DATA_SUSPENDED, "more data than announced")
+        self.banks.write(req[2:])
+        self._dl[1] = (self._dl[1] + 1) & 0xFF
+        return bytes([0x76, req[1]])
+
+    def _exit(self, req):
+        self._need_programming(0x37)
+        if self._dl is None:
+            raise UdsError(0x37, Nrc.REQUEST_SEQUENCE_ERROR)
+        self._dl = None
+        try:
+            self._verified = self.banks.finish()
+        except TableError as e:
+            raise UdsError(0x37, Nrc.GENERAL_PROGRAMMING_FAILURE, f"image refused: {e}") from None
+        return bytes([0x77])
+
+    def _routine(self, req):
+        if len(req) < 4:
+            raise UdsError(0x31, Nrc.INCORRECT_MESSAGE_LENGTH)
+        sub, rid = req[1] & 0x7F, int.from_bytes(req[2:4], "big")
+        if rid != CHECK_ROUTINE:
+            raise UdsError(0x31, Nrc.REQUEST_OUT_OF_RANGE, f"routine 0x{rid:04X}")
+        if sub != 1:
+            raise UdsError(0x31, Nrc.SUBFUNCTION_NOT_SUPPORTED)
+        self._need_programming(0x31)
+        if self._verified is None:
+            raise UdsError(0x31, Nrc.REQUEST_SEQUENCE_ERROR, "nothing downloaded")
+        expect = self._verified
+        t = self.banks.activate()
+        self._verified = None
+        ok = t.sequence == expect.sequence
+        if ok and self.on_activate:
+            self.on_activate(t)
+        return bytes([0x71, 1]) + CHECK_ROUTINE.to_bytes(2, "big") + bytes([0x00 if ok else 0x01])
+
+    def _tester_present(self, req):
+        if len(req) != 2 or req[1] & 0x7F:
+            raise UdsError(0x3E, Nrc.SUBFUNCTION_NOT_SUPPORTED)
+        return b"" if req[1] & 0x80 else bytes([0x7E, 0x00])
+
+    def _abort_download(self):
+        if self._dl is not None:
+            self.banks.abort()
+            self._dl = None
+
+    _SERVICES = {0x10: _session, 0x11: _reset, 0x27: _security, 0x31: _routine, 0x34: _request_download,
+                 0x36: _transfer, 0x37: _exit, 0x3E: _tester_present}
+
+
+class IsoTpLink:
+    """ISO-TP (can-isotp, non-threaded logic) between the node's Network and a UDS server.
+
+    Call :meth:`process` often (every scan); it moves frames both ways and answers requests.
+    """
+
+    def __init__(self, network, server: UdsServer, rxid: int = REQUEST_ID, txid: int = RESPONSE_ID):
+        import isotp
+        self._isotp = isotp
+        self.net = network
+        self.server = server
+        self._rx: deque = deque(maxlen=4096)
+        network.subscribe_raw(rxid, self._rx.append)
+        network.ignore_raw(txid)
+        addr = isotp.Address(isotp.AddressingMode.Normal_11bits, txid=txid, rxid=rxid)
+        self.stack = isotp.TransportLayerLogic(self._rxfn, self._txfn, addr,
+                                               params={"stmin": 0, "blocksize": 0, "tx_padding": 0x00,
+                                                       "max_frame_size": 8192})
+        self._txid = txid
+
+    def _rxfn(self, timeout):
+        if not self._rx:
+            return None
+        f = self._rx.popleft()
+        return self._isotp.CanMessage(arbitration_id=f.arbitration_id, data=bytes(f.data), dlc=len(f.data),
+                                      extended_id=f.is_extended_id)
+
+    def _txfn(self, msg):
+        self.net.send_raw(msg.arbitration_id, bytes(msg.data))
+
+    def process(self) -> None:
+        self.stack.process()
+        while self.stack.available():
+            req = self.stack.recv()
+            if req is None:
+                break
+            resp = self.server.handle(bytes(req))
+            if resp:
+                self.stack.send(resp)
+            self.stack.process()
