@@ -250,7 +250,17 @@ def test_end_to_end_generate_install_bench_between_grid_points(tmp_path, bus_cfg
     spec = GridSpec(stroke=(0.3, 0.5), mass=(150.0, 350.0), pressure=(0.6e6,), scan_period=1e-3, latency=0.0)
     res = generate_table(spec)
     flash = tmp_path / "flash"
-    FlashBanks(str(flash)).install(pack(res.table))
+    write_outputs(res, str(tmp_path / "gen"))
+    # flash it over UDS into a running controller (empty flash), as a user would
+    from tools.flash import flash_image
+    from tools.processes import NodeProcess, node_command
+    with NodeProcess(node_command("firmware_sim", "--channel", bus_cfg.channel, "--port", str(bus_cfg.port),
+                                  "--flash", str(flash), "--stroke", "400", "--mass", "250", "--pressure", "0.6",
+                                  "--duration", "30"), "firmware"):
+        with dbc.Network(dbc.open_bus(bus_cfg)) as net:
+            assert net.wait_for("ControllerStatus", timeout=20)
+        flash_image(read_image(str(tmp_path / "gen.hex")), bus_cfg)
+    assert FlashBanks(str(flash)).table.sequence == 1
     sc = Scenario(params={"L": 400, "m": 250}, bus=bus_cfg, flash_dir=str(flash), cycles=1, dwell=0.2, timeout=60)
     rep = run_bench(sc).report
     assert rep["outcome"] == "completed", rep["explanation"]
@@ -258,5 +268,8 @@ def test_end_to_end_generate_install_bench_between_grid_points(tmp_path, bus_cfg
     bound = float(np.nanmax(res.v_worst[..., 0])) + 0.02   # target plus the margin's worst case
     assert ext["impact_velocity_m_s"] <= bound
     assert ext["rebound_mm"] < 0.5
-    assert ext["x1_mm"] == pytest.approx(355.0)   # the report states the scenario's; the controller used the table
-    assert abs(ext["braking_start_position_mm"] - 355.0) > 5
+    x1_table = res.table.lookup(0.4, 250.0, 0.6e6)[0]
+    # the controller braked where the table says (one scan of travel late at most), not at the
+    # scenario's default 355 mm
+    assert 0 <= ext["braking_start_position_mm"] - x1_table * 1e3 <= 0.45
+    assert ext["x1_mm"] == pytest.approx(x1_table * 1e3) and 0 <= ext["switching_error_mm"] <= 0.45

@@ -160,6 +160,22 @@ class BenchResult:
     frames: list = field(repr=False, default_factory=list)
 
 
+def _as_flashed(sc: Scenario) -> Scenario:
+    """With a flashed table the controller brakes where the table says: report against that."""
+    if not sc.flash_dir:
+        return sc
+    from firmware_sim.flash import FlashBanks
+    t = FlashBanks(sc.flash_dir).table
+    if t is None:
+        return sc
+    p = from_user_units(sc.params)
+    try:
+        e1, e2, r1, r2 = t.lookup(p.L, p.m, p.pm)
+    except ValueError:
+        return sc
+    return replace(sc, extend=(e1, e2), retract=(r1, r2))
+
+
 def _flash_args(sc: Scenario) -> list[str]:
     if not sc.flash_dir:
         return []
@@ -279,7 +295,7 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
             bus.shutdown()
     with tap.lock:
         frames = list(tap.frames)
-    rep = analyse(frames, sc)
+    rep = analyse(frames, _as_flashed(sc))
     rep["outcome"] = outcome
     rep["events"] = events + [f"fault on the wire: {d}" for d in sc.faults.describe()
                               if not d.startswith("kill")]
