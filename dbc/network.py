@@ -157,24 +157,18 @@ class Network:
                  timeout: float = 1.0) -> Received | None:
         """Block until the newest ``name`` satisfies ``predicate``; None on timeout."""
         deadline = time.monotonic() + timeout
-        if not self._threaded:
-            while True:
+        while True:
+            with self._cond:
                 r = self._latest.get(name)
                 if r is not None and predicate(r):
                     return r
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return None
-                self.poll(left)
-        with self._cond:
-            while True:
-                r = self._latest.get(name)
-                if r is not None and predicate(r):
-                    return r
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return None
-                self._cond.wait(left)
+                if self._threaded:
+                    self._cond.wait(left)
+                    continue
+            self.poll(left)   # poll mode: receive in this thread
 
     @property
     def malformed(self) -> int:

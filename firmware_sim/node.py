@@ -7,17 +7,16 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
-import sys
 import threading
 import time
 from collections import deque
 
 from dbc import Network, add_bus_options, bus_config_from_args, open_bus
+from dbc.nodecli import node_main, stop_on_signals
 
 from .engine import EngineConfig, ScanEngine, prepare_process_for_scanning
 from .program import ControlProgram, Coordinates, Direction, InputImage, OutputImage
-from .states import Event, FaultCode, State
+from .states import Event, State
 
 __all__ = ["ControllerIO", "ControllerNode", "add_arguments", "run_from_args", "main"]
 
@@ -282,7 +281,7 @@ def run_from_args(args) -> int:
     prepared = prepare_process_for_scanning(args.rt_priority)
     log.info("process prepared: %s", prepared)
     stop = threading.Event()
-    _install_signal_handlers(stop)
+    stop_on_signals(stop)
     net = Network(open_bus(bus_cfg), own_names=("ValveCommand", "ControllerStatus"))
     cyl = None
     if args.flash:
@@ -306,25 +305,6 @@ def run_from_args(args) -> int:
     return 0
 
 
-def _install_signal_handlers(stop: threading.Event) -> None:
-    def handler(signum, frame):
-        stop.set()
-    for s in (signal.SIGTERM, signal.SIGINT):
-        try:
-            signal.signal(s, handler)
-        except ValueError:  # pragma: no cover - not the main thread
-            pass
-
-
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m firmware_sim", description="the PLC-style controller node")
-    p.add_argument("-v", "--verbose", action="store_true")
-    add_arguments(p)
-    args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format="%(asctime)s firmware %(levelname)s: %(message)s")
-    try:
-        return run_from_args(args)
-    except (ValueError, OSError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    return node_main(argv, "python -m firmware_sim", "the PLC-style controller node", "firmware",
+                     add_arguments, run_from_args)

@@ -27,7 +27,6 @@ refuses anything malformed with a :class:`TableError` that names the fault.
 from __future__ import annotations
 
 import json
-import math
 import struct
 import zlib
 from dataclasses import dataclass, field

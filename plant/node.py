@@ -13,18 +13,17 @@ import argparse
 import json
 import logging
 import queue
-import signal
-import sys
 import threading
 import time
 
 import numpy as np
 
 from dbc import Network, add_bus_options, bus_config_from_args, database, open_bus
+from dbc.nodecli import node_main, stop_on_signals
 
 from . import _kernels as K
 from .integrate import get_tableau
-from .model import NSTATE, P1, P2, T1, T2, V, X, initial_state
+from .model import P1, P2, T1, T2, V, X, initial_state
 from .params import CylinderParams
 
 __all__ = ["PlantModel", "PlantNode", "add_arguments", "run_from_args", "main"]
@@ -271,11 +270,7 @@ def run_from_args(args, params: CylinderParams | None = None) -> int:
     model = PlantModel(params, h=args.plant_step * 1e-3, direction=args.direction)
     bus_cfg = bus_config_from_args(args)
     stop = threading.Event()
-    for s in (signal.SIGTERM, signal.SIGINT):
-        try:
-            signal.signal(s, lambda *a: stop.set())
-        except ValueError:  # pragma: no cover
-            pass
+    stop_on_signals(stop)
     net = Network(open_bus(bus_cfg), own_names=("PlantKinematics", "PlantPressures",
                                                  "PlantTemperatures", "PlantStatus"))
     node = PlantNode(net, model, args.clock, args.period * 1e-3)
@@ -290,14 +285,5 @@ def run_from_args(args, params: CylinderParams | None = None) -> int:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m plant", description="the plant node (RK4 cylinder model)")
-    p.add_argument("-v", "--verbose", action="store_true")
-    add_arguments(p)
-    args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format="%(asctime)s plant %(levelname)s: %(message)s")
-    try:
-        return run_from_args(args)
-    except (ValueError, OSError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    return node_main(argv, "python -m plant", "the plant node (RK4 cylinder model)", "plant",
+                     add_arguments, run_from_args)

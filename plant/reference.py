@@ -12,7 +12,7 @@ from scipy.integrate import solve_ivp
 
 from .model import NSTATE, X, V, derivs, initial_state
 from .params import CylinderParams
-from .simulate import CONTROL_MAP, _switching
+from .simulate import _switching
 
 __all__ = ["reference_stroke"]
 

@@ -4,7 +4,7 @@ import time
 import pytest
 
 from firmware_sim import (CONTROL_MAP, ControlProgram, Coordinates, Direction, EngineConfig, Event, FaultCode,
-                          InputImage, OutputImage, Phase, ScanEngine, State, TransitionError, phase_of, transition)
+                          InputImage, Phase, ScanEngine, State, TransitionError, phase_of, transition)
 
 C = Coordinates(0.355, 0.385, 0.045, 0.015)
 

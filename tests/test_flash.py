@@ -1,7 +1,6 @@
 """Flashing the table over UDS on ISO-TP: the server's refusals, downloads over the bus, kills."""
 import json
 import random
-import struct
 import threading
 import time
 
@@ -11,7 +10,7 @@ import pytest
 import dbc
 from conftest import bus_args
 from firmware_sim.flash import FlashBanks
-from firmware_sim.table import FLASH_ADDRESS, CoordinateTable, pack, unpack
+from firmware_sim.table import FLASH_ADDRESS, CoordinateTable, pack
 from firmware_sim.uds import DEFAULT_SECRET, Nrc, UdsServer, key_from_seed
 from tools.flash import FlashFailed, flash_image
 from tools.processes import NodeProcess, node_command

@@ -1,6 +1,5 @@
 """Random frames on every controller and plant id: nothing crashes and every frame is counted."""
 import can
-import pytest
 from hypothesis import given, settings, strategies as st
 
 import dbc

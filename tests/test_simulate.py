@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from plant import (CylinderParams, ParameterError, SampledController, simulate_cycle, simulate_stroke,
+from plant import (ParameterError, SampledController, simulate_cycle, simulate_stroke,
                    simulate_strokes)
 from plant.reference import reference_stroke
 
@@ -92,11 +92,14 @@ def test_cycle_strokes_start_where_the_previous_ended(paper):
     tr = c.trajectory
     assert np.all(np.diff(tr.t) >= -1e-12)
     # the retract stroke begins with the extend stroke's final pressures, not the textbook ones
-    ext, ret = c.strokes[0], c.strokes[1]
-    assert ret.trajectory is not None
+    ret = c.strokes[1]
     y_ret0 = ret.trajectory.y[:, 0]
     assert abs(y_ret0[0] - paper.pm) > 1.0 or abs(y_ret0[2] - paper.pa) > 1.0
     assert_allclose(y_ret0[4], paper.x_end)
+    # and it is exactly the state the dwell after the extend stroke ended in
+    n_ext = c.strokes[0].trajectory.t.size
+    dwell_end = tr.y[:, n_ext + int(round(0.3 / 1e-4))]
+    assert_allclose(y_ret0[:6], dwell_end[:6], rtol=1e-12)
 
 
 def test_sampled_controller_switches_late_by_at_most_one_scan(paper):

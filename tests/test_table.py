@@ -8,7 +8,6 @@ import subprocess
 import sys
 import time
 import zlib
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -17,7 +16,7 @@ from firmware_sim import Coordinates, EngineConfig
 from firmware_sim.flash import FlashBanks
 from firmware_sim.node import ControllerNode
 from firmware_sim.table import FLASH_ADDRESS, CoordinateTable, TableError, pack, unpack
-from tools.table import GridSpec, fit_relation, generate_table, read_image, write_outputs
+from tools.table import GridSpec, generate_table, read_image, write_outputs
 
 import dbc
 

@@ -166,7 +166,6 @@ def main(argv=None) -> int:
     import argparse
     import json
     import signal
-    from dataclasses import asdict
     ap = argparse.ArgumentParser(prog="python -m tools.relay")
     ap.add_argument("--controller-bus", required=True, help="JSON of the controller side's BusConfig")
     ap.add_argument("--plant-bus", required=True, help="JSON of the plant side's BusConfig")

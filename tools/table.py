@@ -11,15 +11,13 @@ grid points.
 from __future__ import annotations
 
 import csv
-import io
 import json
-import math
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from firmware_sim.table import FIG1_MAP, FLASH_ADDRESS, CoordinateTable, pack, unpack
+from firmware_sim.table import FIG1_MAP, FLASH_ADDRESS, CoordinateTable, pack
 from plant import CylinderParams, ParameterError, simulate_strokes
 
 __all__ = ["GridSpec", "TableResult", "generate_table", "fit_relation", "write_outputs", "read_image",
