@@ -67,6 +67,19 @@ def test_short_realtime_bench(scenario):
     assert _all_gone(rep)
 
 
+def test_asc_recording_is_read_back(scenario, tmp_path):
+    log = tmp_path / "run.asc"
+    rep = run_bench(replace(scenario, cycles=1, dwell=0.1), log_path=str(log)).report
+    assert rep["outcome"] == "completed"
+    seen = set()
+    for msg in can.LogReader(str(log)):
+        try:
+            seen.add(dbc.decode_message(msg)[0])
+        except dbc.DecodeError:
+            pass
+    assert {"ValveCommand", "PlantKinematics", "PlantStatus", "ControllerStatus"} <= seen
+
+
 def test_recorded_log_is_read_by_python_can_and_cantools(scenario, tmp_path):
     log = tmp_path / "run.log"
     rep = run_bench(replace(scenario, cycles=1, dwell=0.1), log_path=str(log)).report

@@ -1,2 +1,2 @@
 """One module per ``pneumohil`` subcommand, each with ``add_subparser(subparsers)``."""
-__all__ = ["common", "simulate", "optimize"]
+__all__ = ["common", "simulate", "optimize", "table", "flash", "bench", "nodes"]
