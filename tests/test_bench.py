@@ -67,17 +67,22 @@ def test_short_realtime_bench(scenario):
     assert _all_gone(rep)
 
 
-def test_asc_recording_is_read_back(scenario, tmp_path):
-    log = tmp_path / "run.asc"
-    rep = run_bench(replace(scenario, cycles=1, dwell=0.1), log_path=str(log)).report
-    assert rep["outcome"] == "completed"
+def _names_in_log(path):
+    """The DBC messages python-can's reader finds in a recording."""
     seen = set()
-    for msg in can.LogReader(str(log)):
+    for msg in can.LogReader(str(path)):
         try:
             seen.add(dbc.decode_message(msg)[0])
         except dbc.DecodeError:
             pass
-    assert {"ValveCommand", "PlantKinematics", "PlantStatus", "ControllerStatus"} <= seen
+    return seen
+
+
+def test_asc_recording_is_read_back(scenario, tmp_path):
+    log = tmp_path / "run.asc"
+    rep = run_bench(replace(scenario, cycles=1, dwell=0.1), log_path=str(log)).report
+    assert rep["outcome"] == "completed"
+    assert {"ValveCommand", "PlantKinematics", "PlantStatus", "ControllerStatus"} <= _names_in_log(log)
 
 
 def test_recorded_log_is_read_by_python_can_and_cantools(scenario, tmp_path):
@@ -85,13 +90,7 @@ def test_recorded_log_is_read_by_python_can_and_cantools(scenario, tmp_path):
     rep = run_bench(replace(scenario, cycles=1, dwell=0.1), log_path=str(log)).report
     assert rep["outcome"] == "completed"
     names = {m.name for m in dbc.database().messages}
-    seen = set()
-    for msg in can.LogReader(str(log)):
-        try:
-            seen.add(dbc.decode_message(msg)[0])
-        except dbc.DecodeError:
-            pass
-    assert seen == names
+    assert _names_in_log(log) == names
     out = subprocess.run([sys.executable, "-m", "cantools", "decode", dbc.DBC_PATH], stdin=open(log),
                          capture_output=True, text=True, timeout=120).stdout
     for n in names:

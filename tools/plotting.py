@@ -13,6 +13,15 @@ def _plt():
     return plt
 
 
+def _finish(plt, fig, axes, path: str) -> None:
+    """Grid on every axis, tight layout, save, close."""
+    for a in axes:
+        a.grid(True, alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def _shade_valve(ax, t, Y):
     """Shade the intervals in which the valve solenoid is energised (Y = 1)."""
     on = Y > 0.5
@@ -48,11 +57,7 @@ def plot_trajectory(traj, path: str, title: str = "") -> None:
     ax2.plot(t, traj.v, "b", label="v")
     ax2.set_ylabel("velocity [m/s]")
     ax.set_xlabel("time [s]")
-    for a in axes:
-        a.grid(True, alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _finish(plt, fig, axes, path)
 
 
 def plot_surface(grid, path: str) -> None:
@@ -137,11 +142,7 @@ def plot_bench(frames, scenario, path: str) -> None:
     axes[2].set_ylabel("pressure [MPa]")
     axes[2].set_xlabel(xlabel + " (grey: valve energised)")
     axes[0].set_title(f"bench: {scenario.clock}, scan {scenario.period * 1e3:g} ms")
-    for a in axes:
-        a.grid(True, alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _finish(plt, fig, axes, path)
 
 
 def plot_table(res, directory: str) -> list:
