@@ -235,11 +235,32 @@ def _pair(text: str, name: str):
     return a, b
 
 
+def _coords_file(path: str):
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # pragma: no cover
+        import tomli as tomllib
+    try:
+        with open(path, "rb") as f:
+            doc = tomllib.load(f)
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"{path}: not valid TOML: {e}") from None
+    out = []
+    for key in ("extend", "retract"):
+        v = doc.get(key)
+        if not (isinstance(v, list) and len(v) == 2 and all(isinstance(a, (int, float)) for a in v)):
+            raise ValueError(f"{path}: {key} must be [x1, x2] in mm")
+        out.append((float(v[0]) * 1e-3, float(v[1]) * 1e-3))
+    return out
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--period", type=float, default=1.0, metavar="MS", help="scan period [ms] (0.1..100)")
     p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
     p.add_argument("--extend", default="355,385", metavar="X1,X2", help="extend braking start,end [mm]")
     p.add_argument("--retract", default="45,15", metavar="X1,X2", help="retract braking start,end [mm]")
+    p.add_argument("--coords", metavar="FILE.toml",
+                   help="coordinates from a file: extend = [x1, x2], retract = [x1, x2] in mm")
     p.add_argument("--watchdog-time", type=float, metavar="MS", help="default: the period")
     p.add_argument("--watchdog-sensitivity", type=int, default=3, metavar="N")
     p.add_argument("--input-timeout", type=float, default=20.0, metavar="MS")
@@ -263,6 +284,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run_from_args(args) -> int:
     e1, e2 = _pair(args.extend, "--extend")
     r1, r2 = _pair(args.retract, "--retract")
+    if args.coords:
+        (e1, e2), (r1, r2) = _coords_file(args.coords)
     coords = Coordinates(e1, e2, r1, r2).validate()
     cfg = EngineConfig(period=args.period * 1e-3, clock=args.clock,
                        watchdog_time=None if args.watchdog_time is None else args.watchdog_time * 1e-3,

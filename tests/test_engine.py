@@ -181,3 +181,14 @@ def test_lockstep_recovers_from_a_lost_reply_by_resending():
     eng.run(max_scans=4)
     assert io.resends == 2 and eng.stats.lockstep_resends == 2
     assert eng.state == State.RUN and [c for _, _, c in io.out] == [0, 1, 2, 3]
+
+
+def test_coordinates_from_a_file(tmp_path):
+    from firmware_sim.node import _coords_file
+    f = tmp_path / "c.toml"
+    f.write_text("extend = [360, 384]\nretract = [40, 16]\n")
+    (e, r) = _coords_file(str(f))
+    assert e == pytest.approx((0.360, 0.384)) and r == pytest.approx((0.040, 0.016))
+    f.write_text("extend = [360]\n")
+    with pytest.raises(ValueError, match="extend must be"):
+        _coords_file(str(f))
