@@ -78,3 +78,32 @@ def test_console_script_entry_point_runs():
                        text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["strokes"][0]["reached"]
+
+
+def test_table_generate_show_verify_install(capsys, tmp_path):
+    stem = str(tmp_path / "t")
+    rc, out, _ = run(capsys, "table", "generate", "--stroke", "300,400", "--mass", "150,300", "--pressure", "0.6",
+                     "--out", stem, "--no-progress", "--plot-dir", str(tmp_path / "figs"))
+    assert rc == 0 and "fit error" in out and "wrote" in out
+    assert len(list((tmp_path / "figs").glob("fig1*.png"))) == 3
+    rc, out, _ = run(capsys, "table", "verify", stem + ".hex")
+    assert rc == 0 and out.startswith("ok:")
+    rc, out, _ = run(capsys, "table", "show", stem + ".bin", "--json")
+    assert rc == 0 and len(json.loads(out)["entries"]) == 4
+    rc, out, _ = run(capsys, "table", "install", stem + ".bin", "--flash", str(tmp_path / "flash"))
+    assert rc == 0 and "installed table sequence 1" in out
+    broken = tmp_path / "bad.bin"
+    data = bytearray(open(stem + ".bin", "rb").read())
+    data[45] ^= 0x10
+    broken.write_bytes(bytes(data))
+    rc, _, err = run(capsys, "table", "verify", str(broken))
+    assert rc == 2 and "CRC mismatch" in err
+
+
+def test_flash_without_a_controller_says_so(capsys, tmp_path, bus_cfg):
+    stem = str(tmp_path / "t")
+    run(capsys, "table", "generate", "--stroke", "400", "--mass", "200", "--pressure", "0.6", "--out", stem,
+        "--no-progress")
+    rc, _, err = run(capsys, "flash", stem + ".bin", "--channel", bus_cfg.channel, "--port", str(bus_cfg.port),
+                     "--no-progress")
+    assert rc == 2 and "programming session: no answer from the controller" in err
