@@ -231,7 +231,7 @@ class ScanEngine:
         self.config = config.validate()
         self.program = program
         self.io = io
-        self.clock = CLOCKS[config.clock](config.period) if config.clock == "lockstep" \
+        self.clock = LockstepClock(config.period) if config.clock == "lockstep" \
             else RealtimeClock(config.period, config.spin)
         self.state = State.STOP
         self.fault = FaultCode.NONE

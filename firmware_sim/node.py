@@ -18,7 +18,7 @@ from .engine import EngineConfig, ScanEngine, prepare_process_for_scanning
 from .program import ControlProgram, Coordinates, Direction, InputImage, OutputImage
 from .states import Event, State
 
-__all__ = ["ControllerIO", "ControllerNode", "add_arguments", "run_from_args", "main"]
+__all__ = ["ControllerIO", "ControllerNode", "add_arguments", "run_from_args", "main", "parse_pair_mm"]
 
 log = logging.getLogger(__name__)
 
@@ -227,7 +227,8 @@ class ControllerNode:
                 "network": {"received": dict(self.network.counts), "sent": dict(self.network.sent)}}
 
 
-def _pair(text: str, name: str):
+def parse_pair_mm(text: str, name: str) -> tuple[float, float]:
+    """'X1,X2' in mm -> (x1, x2) in m."""
     try:
         a, b = (float(v) * 1e-3 for v in text.split(","))
     except ValueError:
@@ -282,8 +283,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_from_args(args) -> int:
-    e1, e2 = _pair(args.extend, "--extend")
-    r1, r2 = _pair(args.retract, "--retract")
+    e1, e2 = parse_pair_mm(args.extend, "--extend")
+    r1, r2 = parse_pair_mm(args.retract, "--retract")
     if args.coords:
         (e1, e2), (r1, r2) = _coords_file(args.coords)
     coords = Coordinates(e1, e2, r1, r2).validate()

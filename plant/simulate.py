@@ -297,12 +297,7 @@ def simulate_strokes(
     (sampled mode; default: the positioning signal of the other direction).  ``progress`` is
     called with the number of strokes finished after each chunk.
     """
-    if direction not in CONTROL_MAP:
-        raise ParameterError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
-    if not (math.isfinite(h) and 0 < h <= 0.01):
-        raise ParameterError(f"step h must be in (0, 0.01] s, got {h!r}")
-    if not (math.isfinite(t_max) and t_max > 0):
-        raise ParameterError(f"t_max must be > 0 s, got {t_max!r}")
+    _validate_run(direction, h, t_max)
     tab = get_tableau(method)
     plist = _as_param_list(params)
     for p in {id(p): p for p in plist}.values():
@@ -338,7 +333,7 @@ def simulate_strokes(
     if controller is not None:
         controller.validate()
         if valve0 is None:
-            valve0 = CONTROL_MAP["retract" if direction == "extend" else "extend"][2]
+            valve0 = _default_valve0(direction)
         V0 = np.broadcast_to(np.asarray(valve0, dtype=np.float64).reshape(-1), (n,)).copy()
     MET = np.zeros((n, K.NMET))
     Yw = Y0.copy()
@@ -366,6 +361,20 @@ def simulate_strokes(
         if progress is not None:
             progress(b - a)
     return StrokeBatch(direction, x1, x2, MET, Y0, Yw, plist)
+
+
+def _validate_run(direction: str, h: float, t_max: float) -> None:
+    if direction not in CONTROL_MAP:
+        raise ParameterError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
+    if not (math.isfinite(h) and 0 < h <= 0.01):
+        raise ParameterError(f"step h must be in (0, 0.01] s, got {h!r}")
+    if not (math.isfinite(t_max) and t_max > 0):
+        raise ParameterError(f"t_max must be > 0 s, got {t_max!r}")
+
+
+def _default_valve0(direction: str) -> float:
+    """The valve before a stroke: the positioning signal of the other direction."""
+    return CONTROL_MAP["retract" if direction == "extend" else "extend"][2]
 
 
 def _share_prefix(params, direction, x1, ymap, dsign, h, t_max, tab, Yw, T0, TRK0):
@@ -435,12 +444,9 @@ def simulate_stroke(
     if not record:
         return simulate_strokes(params, x1, x2, direction, h=h, t_max=t_max, y0=y0,
                                 controller=controller, valve0=valve0, method=method)[0]
+    _validate_run(direction, h, t_max)
     tab = get_tableau(method)
     params.validate()
-    if direction not in CONTROL_MAP:
-        raise ParameterError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
-    if not (math.isfinite(h) and 0 < h <= 0.01):
-        raise ParameterError(f"step h must be in (0, 0.01] s, got {h!r}")
     Q = params.to_vector()[None, :]
     x1a = np.array([float(x1)])
     x2a = np.array([float(x2)])
@@ -459,7 +465,7 @@ def simulate_stroke(
     else:
         controller.validate()
         if valve0 is None:
-            valve0 = CONTROL_MAP["retract" if direction == "extend" else "extend"][2]
+            valve0 = _default_valve0(direction)
         sub = math.ceil(controller.period / h - 1e-9) * (2 if controller.delay > 0 else 1)
         nrec = int((t_max / controller.period + 2) * sub) + 1000
         rec = np.empty((nrec, K.RECW))

@@ -34,15 +34,8 @@ def add_subparser(sub) -> None:
     p.set_defaults(func=_do_bench)
 
 
-def _pair(text, name):
-    try:
-        a, b = (float(v) * 1e-3 for v in text.split(","))
-    except ValueError:
-        raise ValueError(f"{name} must be X1,X2 in mm, got {text!r}") from None
-    return a, b
-
-
 def scenario_from_args(args):
+    from firmware_sim.node import parse_pair_mm
     from tools.bench import Scenario, load_scenario
     sc = load_scenario(args.scenario) if args.scenario else Scenario()
     ch = {}
@@ -53,9 +46,9 @@ def scenario_from_args(args):
     if args.scan_period is not None:
         ch["period"] = args.scan_period * 1e-3
     if args.extend:
-        ch["extend"] = _pair(args.extend, "--extend")
+        ch["extend"] = parse_pair_mm(args.extend, "--extend")
     if args.retract:
-        ch["retract"] = _pair(args.retract, "--retract")
+        ch["retract"] = parse_pair_mm(args.retract, "--retract")
     if args.dwell is not None:
         ch["dwell"] = args.dwell * 1e-3
     if args.timeout is not None:
