@@ -7,6 +7,8 @@ import os
 import cantools
 import can
 
+from .codec import fast_codec
+
 __all__ = ["DBC_PATH", "EncodeError", "DecodeError", "database", "message", "encode", "decode",
            "decode_message", "make_message"]
 
@@ -37,23 +39,40 @@ def message(name_or_id):
         raise KeyError(f"no message {name_or_id!r} in {os.path.basename(DBC_PATH)}") from None
 
 
+@functools.lru_cache(maxsize=None)
+def _codec(name_or_id):
+    """(message, its fast codec or None), looked up once per name or id."""
+    msg = message(name_or_id)
+    return msg, fast_codec(msg)
+
+
 def encode(name: str, signals: dict) -> bytes:
     """Encode by message name; out-of-range or missing signals raise :class:`EncodeError`."""
-    msg = message(name)
     try:
+        msg, fast = _codec(name)
+    except TypeError:  # an unhashable name
+        raise KeyError(f"no message {name!r}") from None
+    try:
+        if fast is not None:
+            return fast.encode(signals)
         return bytes(msg.encode(signals, scaling=True, strict=True))
-    except (cantools.database.EncodeError, KeyError, ValueError) as e:
+    except (cantools.database.EncodeError, KeyError, ValueError, TypeError, AttributeError) as e:
         raise EncodeError(f"{name}: {e}") from None
 
 
 def decode(name_or_id, data: bytes, *, choices: bool = False) -> dict:
     """Decode a payload; a wrong length or a value outside its range raises :class:`DecodeError`."""
     try:
-        msg = message(name_or_id)
+        msg, fast = _codec(name_or_id)
     except KeyError as e:
         raise DecodeError(str(e)) from None
     if len(data) != msg.length:
         raise DecodeError(f"{msg.name}: DLC was {len(data)} but it should be {msg.length}")
+    if fast is not None and not choices:
+        try:
+            return fast.decode(data)
+        except ValueError as e:
+            raise DecodeError(f"{msg.name}: {e}") from None
     try:
         values = msg.decode(bytes(data), decode_choices=choices, scaling=True)
     except Exception as e:  # cantools raises several types here
@@ -77,7 +96,7 @@ def decode_message(frame: can.Message) -> tuple[str, dict]:
     if frame.is_error_frame or frame.is_remote_frame:
         raise DecodeError("error or remote frame")
     try:
-        msg = message(frame.arbitration_id)
+        msg, _ = _codec(frame.arbitration_id)
     except KeyError:
         raise DecodeError(f"unknown frame id 0x{frame.arbitration_id:X}") from None
     if frame.is_extended_id != msg.is_extended_frame:

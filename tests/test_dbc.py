@@ -6,6 +6,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import dbc
+import dbc.codec
 from dbc import BusConfig, DecodeError, EncodeError, bus_load, frame_bits_worst_case
 
 
@@ -127,3 +128,63 @@ def test_socketcan_vcan0_round_trip():  # pragma: no cover - needs a Linux host 
     with a, dbc.open_bus(BusConfig(interface="socketcan", channel="vcan0")) as b:
         a.send(dbc.make_message("PlantTemperatures", {"T1": 293.0, "T2": 293.0, "Seq": 1}))
         assert dbc.decode_message(b.recv(2.0))[0] == "PlantTemperatures"
+
+
+# -- the compiled codec must be cantools, only faster ------------------------------------------
+_FAST = [m.name for m in dbc.database().messages if dbc.codec.fast_codec(m) is not None]
+
+
+def test_every_project_message_has_a_fast_codec():
+    assert sorted(_FAST) == sorted(m.name for m in dbc.database().messages)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(_FAST), st.data())
+def test_fast_codec_encodes_exactly_as_cantools(name, data):
+    msg = dbc.message(name)
+    fast = dbc.codec.fast_codec(msg)
+    values = {}
+    for s in msg.signals:
+        # anything from a little below the minimum to a little above the maximum, floats too
+        span = (s.maximum - s.minimum) or 1.0
+        values[s.name] = data.draw(st.one_of(
+            st.floats(s.minimum - 0.01 * span, s.maximum + 0.01 * span, allow_nan=False),
+            st.integers(int(s.minimum) - 2, int(s.maximum) + 2)))
+    try:
+        want = bytes(msg.encode(values, scaling=True, strict=True))
+    except Exception:
+        want = None
+    try:
+        got = fast.encode(values)
+    except (KeyError, ValueError):
+        got = None
+    assert got == want, values
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(_FAST), st.data())
+def test_fast_codec_decodes_exactly_as_cantools(name, data):
+    msg = dbc.message(name)
+    fast = dbc.codec.fast_codec(msg)
+    payload = data.draw(st.binary(min_size=msg.length, max_size=msg.length))
+    want = msg.decode(payload, decode_choices=False, scaling=True)
+    in_range = all(s.minimum - 1e-9 <= want[s.name] <= s.maximum + 1e-9 for s in msg.signals)
+    if in_range:
+        got = fast.decode(payload)
+        assert got == want and all(type(got[k]) is type(want[k]) for k in want)
+    else:
+        with pytest.raises(ValueError):
+            fast.decode(payload)
+
+
+def test_fast_codec_names_the_signal_and_keeps_choice_names():
+    fast = dbc.codec.fast_codec(dbc.message("ValveCommand"))
+    good = {"ValveY": 1, "Direction": 1, "Phase": 2, "CtrlState": 1, "Lockstep": 0, "ScanCounter": 7}
+    with pytest.raises(KeyError, match="ScanCounter"):
+        fast.encode({k: v for k, v in good.items() if k != "ScanCounter"})
+    with pytest.raises(KeyError, match="Typo"):
+        fast.encode({**good, "Typo": 1})
+    with pytest.raises(ValueError, match="ScanCounter"):
+        fast.encode({**good, "ScanCounter": 70000})
+    named = {**good, "Direction": "Extend", "Phase": "Braking", "CtrlState": "RUN"}
+    assert fast.encode(named) == fast.encode(good)
