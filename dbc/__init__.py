@@ -17,7 +17,7 @@ from .contract import (
 )
 from .busload import bus_load, frame_bits_worst_case
 from .bus import (DEFAULT_GROUP, DEFAULT_PORT, BusConfig, add_bus_options, bus_config_from_args, open_bus,
-                  private_bus_config)
+                  poll_spin_from_args, private_bus_config)
 from .network import Network, NetworkError, Received
 
 __all__ = [
@@ -39,6 +39,7 @@ __all__ = [
     "private_bus_config",
     "add_bus_options",
     "bus_config_from_args",
+    "poll_spin_from_args",
     "Network",
     "NetworkError",
     "Received",

@@ -55,6 +55,7 @@ class Network:
         self._ids = {m.frame_id for m in database().messages}
         self._raw: dict[int, Callable] = {}     # non-DBC ids (diagnostics) handed over as frames
         self._raw_ignore: set[int] = set()
+        self.poll_spin = 0.0            #: poll mode: busy-read this long before blocking [s]
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self, thread: bool = True) -> "Network":
@@ -68,14 +69,40 @@ class Network:
         return self
 
     def poll(self, timeout: float) -> bool:
-        """Receive and process at most one frame, waiting up to ``timeout`` seconds (poll mode)."""
+        """Receive and process at most one frame, waiting up to ``timeout`` seconds (poll mode).
+
+        With :attr:`poll_spin` > 0 the first part of the wait reads the bus without blocking
+        (busy polling) before it blocks for the rest: a blocked process wakes tens of
+        microseconds after its frame arrives (milliseconds on a busy VM), a polling one at once.
+        """
         if self.bus is None:
             return False
-        frame = self.bus.recv(max(0.0, timeout))
+        recv = self.bus.recv
+        frame = None
+        if self.poll_spin > 0.0 and timeout > 0.0:
+            t = time.monotonic()
+            end = t + min(self.poll_spin, timeout)
+            while True:
+                frame = recv(0.0)
+                if frame is not None:
+                    break
+                now = time.monotonic()
+                if now >= end:
+                    timeout -= now - t
+                    break
         if frame is None:
-            return False
+            frame = recv(max(0.0, timeout))
+            if frame is None:
+                return False
         self.inject(frame)
         return True
+
+    def drain(self, max_frames: int = 64) -> int:
+        """Process what has already arrived, without waiting (poll mode); returns how many."""
+        n = 0
+        while n < max_frames and self.poll(0.0):
+            n += 1
+        return n
 
     def shutdown(self) -> None:
         """Stop the receive thread and shut the bus down; safe to call twice."""

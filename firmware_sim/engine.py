@@ -114,13 +114,20 @@ class ScanStats:
 
 
 class RealtimeClock:
-    """Absolute deadlines t0 + k·T (no drift); sleep, then an optional short spin."""
+    """Absolute deadlines t0 + k·T (no drift); sleep, then an optional short spin.
+
+    ``busy=True`` never sleeps: until ``spin`` before the deadline the wait reads the bus
+    (``io.idle()``, one frame at a time, in this thread), then it spins.  A soft PLC on a
+    dedicated core works this way; it costs that core, and it removes the wake-up latency of a
+    sleep, which on a virtual machine is milliseconds now and then (``benchmarks/bench_scan.py``).
+    """
 
     name = "realtime"
 
-    def __init__(self, period: float, spin: float = 0.0):
+    def __init__(self, period: float, spin: float = 0.0, busy: bool = False):
         self.period = period
         self.spin = spin
+        self.busy = busy
         self.t0 = None
         self.k = 0
 
@@ -134,9 +141,15 @@ class RealtimeClock:
     def wait(self, engine: "ScanEngine") -> float:
         """Block until the next deadline; return the lateness [s]."""
         dl = self.deadline()
-        left = dl - time.monotonic() - self.spin
-        if left > 0:
-            time.sleep(left)
+        if self.busy:
+            idle = engine.io.idle
+            quiet = dl - self.spin
+            while time.monotonic() < quiet:
+                idle()
+        else:
+            left = dl - time.monotonic() - self.spin
+            if left > 0:
+                time.sleep(left)
         while time.monotonic() < dl:
             pass
         return time.monotonic() - dl
@@ -198,6 +211,7 @@ class EngineConfig:
     watchdog_sensitivity: int = 3        #: consecutive scans over the watchdog time to trip
     input_timeout: float = 0.02          #: no kinematics frame for this long in RUN trips [s]
     spin: float = 2e-4                   #: busy-wait this long before each deadline [s]
+    busy_wait: bool = False              #: realtime: never sleep; read the bus while waiting
     status_period: float = 0.1           #: ControllerStatus every [s]
     extra_program_time: float = 0.0      #: fault injection: make the program slower [s]
 
@@ -214,6 +228,8 @@ class EngineConfig:
             raise ValueError(f"input timeout must be > 0 s, got {self.input_timeout}")
         if not 0 <= self.spin <= self.period:
             raise ValueError(f"spin must be within 0..period, got {self.spin}")
+        if self.busy_wait and self.clock != "realtime":
+            raise ValueError("busy wait is a realtime-clock option (lockstep waits on its inputs)")
         if self.extra_program_time < 0:
             raise ValueError("extra program time must be >= 0 s")
         return self
@@ -223,8 +239,8 @@ class ScanEngine:
     """Cyclic scan around a :class:`ControlProgram` and an I/O object.
 
     The I/O object provides ``read_inputs() -> InputImage``, ``write_outputs(out, state, k)``,
-    ``housekeeping(engine)`` (status frame, commands), and for lockstep ``wait_inputs(k, timeout)``
-    and ``resend()``.
+    ``housekeeping(engine)`` (status frame, commands), for lockstep ``wait_inputs(k, timeout)``
+    and ``resend()``, and for a busy-waiting realtime clock ``idle()`` (read what arrived).
     """
 
     def __init__(self, program: ControlProgram, io, config: EngineConfig = EngineConfig()):
@@ -232,7 +248,7 @@ class ScanEngine:
         self.program = program
         self.io = io
         self.clock = LockstepClock(config.period) if config.clock == "lockstep" \
-            else RealtimeClock(config.period, config.spin)
+            else RealtimeClock(config.period, config.spin, config.busy_wait)
         self.state = State.STOP
         self.fault = FaultCode.NONE
         self.stats = ScanStats()

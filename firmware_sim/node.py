@@ -11,8 +11,8 @@ import threading
 import time
 from collections import deque
 
-from dbc import Network, add_bus_options, bus_config_from_args, open_bus
-from dbc.nodecli import node_main, stop_on_signals
+from dbc import Network, add_bus_options, bus_config_from_args, open_bus, poll_spin_from_args
+from dbc.nodecli import add_cpu_option, node_main, pin_to_cpus, stop_on_signals
 
 from .engine import EngineConfig, ScanEngine, prepare_process_for_scanning
 from .program import ControlProgram, Coordinates, Direction, InputImage, OutputImage
@@ -32,9 +32,11 @@ def _clamp(v: float, hi: float) -> float:
 class ControllerIO:
     """Process image <-> frames.  Knows the DBC names; never touches python-can itself."""
 
-    def __init__(self, network: Network, lockstep: bool, status_period: float = 0.1):
+    def __init__(self, network: Network, lockstep: bool, status_period: float = 0.1,
+                 polling: bool = False):
         self.net = network
         self.lockstep = lockstep
+        self.polling = polling      # realtime without a receive thread: read in idle(), read_inputs()
         self.status_period = status_period
         self.commands: deque = deque(maxlen=64)
         self._last_cmd_seq = None
@@ -49,7 +51,13 @@ class ControllerIO:
         self.on_housekeeping = None
         network.subscribe("ControllerCommand", self.commands.append)
 
+    def idle(self) -> None:
+        """Busy wait between scans: process at most one frame that has arrived."""
+        self.net.poll(0.0)
+
     def read_inputs(self) -> InputImage:
+        if self.polling:
+            self.net.drain()     # the input scan: everything that arrived up to the scan start
         r = self.net.latest("PlantKinematics")
         if r is None:
             return InputImage()
@@ -135,7 +143,8 @@ class ControllerNode:
     def __init__(self, network: Network, coordinates: Coordinates, config: EngineConfig,
                  dwell_scans: int = 0, flash_dir: str | None = None, cylinder=None):
         self.network = network
-        self.io = ControllerIO(network, config.clock == "lockstep", config.status_period)
+        self.io = ControllerIO(network, config.clock == "lockstep", config.status_period,
+                               polling=config.busy_wait)
         self.program = ControlProgram(coordinates.validate(), dwell_scans=dwell_scans)
         self.engine = ScanEngine(self.program, self.io, config)
         self.fallback = coordinates
@@ -202,9 +211,9 @@ class ControllerNode:
             self.apply_table(mass=m)
 
     def __enter__(self):
-        # lockstep waits for its inputs in the scan thread itself; realtime snapshots the
-        # newest frames that a receive thread keeps
-        self.network.start(thread=not self.io.lockstep)
+        # lockstep (and a busy-waiting realtime scan) reads the bus in the scan thread itself;
+        # otherwise realtime snapshots the newest frames that a receive thread keeps
+        self.network.start(thread=not (self.io.lockstep or self.io.polling))
         return self
 
     def __exit__(self, *exc):
@@ -266,6 +275,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--watchdog-sensitivity", type=int, default=3, metavar="N")
     p.add_argument("--input-timeout", type=float, default=20.0, metavar="MS")
     p.add_argument("--spin", type=float, default=200.0, metavar="US", help="busy-wait before a deadline")
+    p.add_argument("--busy-wait", action="store_true",
+                   help="realtime: never sleep; read the bus in the scan thread between scans and "
+                        "spin (one core busy; no sleep wake-up latency, no receive thread)")
     p.add_argument("--dwell", type=float, default=500.0, metavar="MS", help="dwell between strokes of a cycle")
     p.add_argument("--start", metavar="extend|retract|cycles:N", help="go to RUN at once with this job")
     p.add_argument("--max-scans", type=int, help="stop after this many scans")
@@ -279,6 +291,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="run the scan with SCHED_FIFO priority N (1..99; needs the right to)")
     p.add_argument("--extra-program-time", type=float, default=0.0, metavar="MS",
                    help="fault injection: make the program this much slower")
+    add_cpu_option(p)
     add_bus_options(p)
 
 
@@ -291,7 +304,7 @@ def run_from_args(args) -> int:
     cfg = EngineConfig(period=args.period * 1e-3, clock=args.clock,
                        watchdog_time=None if args.watchdog_time is None else args.watchdog_time * 1e-3,
                        watchdog_sensitivity=args.watchdog_sensitivity, input_timeout=args.input_timeout * 1e-3,
-                       spin=min(args.spin * 1e-6, args.period * 1e-3),
+                       spin=min(args.spin * 1e-6, args.period * 1e-3), busy_wait=args.busy_wait,
                        extra_program_time=args.extra_program_time * 1e-3).validate()
     job = None
     if args.start:
@@ -302,11 +315,14 @@ def run_from_args(args) -> int:
         else:
             raise ValueError(f"--start must be extend, retract or cycles:N, got {args.start!r}")
     bus_cfg = bus_config_from_args(args)
+    poll_spin = poll_spin_from_args(args)
+    pin_to_cpus(args.cpu)
     prepared = prepare_process_for_scanning(args.rt_priority)
     log.info("process prepared: %s", prepared)
     stop = threading.Event()
     stop_on_signals(stop)
     net = Network(open_bus(bus_cfg), own_names=("ValveCommand", "ControllerStatus"))
+    net.poll_spin = poll_spin
     cyl = None
     if args.flash:
         if None in (args.stroke, args.mass, args.pressure):

@@ -18,8 +18,8 @@ import time
 
 import numpy as np
 
-from dbc import Network, add_bus_options, bus_config_from_args, database, open_bus
-from dbc.nodecli import node_main, stop_on_signals
+from dbc import Network, add_bus_options, bus_config_from_args, database, open_bus, poll_spin_from_args
+from dbc.nodecli import add_cpu_option, node_main, pin_to_cpus, stop_on_signals
 
 from . import _kernels as K
 from .integrate import get_tableau
@@ -252,6 +252,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="cylinder parameter in user units (mm, MPa, kg, N), e.g. m=200")
     p.add_argument("--duration", type=float, metavar="S", help="stop after this long")
     p.add_argument("--stats", metavar="FILE.json", help="write the final report here at exit")
+    add_cpu_option(p)
     add_bus_options(p)
 
 
@@ -269,10 +270,13 @@ def run_from_args(args, params: CylinderParams | None = None) -> int:
         raise ValueError(f"--period must be within (0, 100] ms, got {args.period}")
     model = PlantModel(params, h=args.plant_step * 1e-3, direction=args.direction)
     bus_cfg = bus_config_from_args(args)
+    poll_spin = poll_spin_from_args(args)
+    pin_to_cpus(args.cpu)
     stop = threading.Event()
     stop_on_signals(stop)
     net = Network(open_bus(bus_cfg), own_names=("PlantKinematics", "PlantPressures",
                                                  "PlantTemperatures", "PlantStatus"))
+    net.poll_spin = poll_spin
     node = PlantNode(net, model, args.clock, args.period * 1e-3)
     with node:
         try:

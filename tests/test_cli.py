@@ -51,6 +51,10 @@ def test_simulate_reads_a_toml_config(capsys, tmp_path):
     (["simulate", "--param", "bore=3"], "unknown parameter 'bore'"),
     (["simulate", "--scan-period", "0"], "scan period"),
     (["optimize", "--method", "grid", "--x1-range", "1:2"], "START:STOP:COUNT"),
+    (["firmware", "--cpu", "4096", "--max-scans", "1"], "CPU(s) 4096 not available"),
+    (["firmware", "--cpu", "1-x", "--max-scans", "1"], "--cpu must be a CPU list"),
+    (["plant", "--poll-spin", "-5", "--duration", "0.1"], "--poll-spin must be within"),
+    (["firmware", "--busy-wait", "--clock", "lockstep", "--max-scans", "1"], "busy wait is a realtime"),
 ])
 def test_errors_print_error_and_exit_non_zero(capsys, argv, needle):
     rc, _, err = run(capsys, *argv)

@@ -18,6 +18,7 @@ class ScriptedIO:
         self.resends = 0
         self.drop = lockstep_drop
         self.waits = 0
+        self.idles = 0
 
     def read_inputs(self):
         return self.image
@@ -38,6 +39,9 @@ class ScriptedIO:
 
     def resend(self):
         self.resends += 1
+
+    def idle(self):
+        self.idles += 1
 
 
 @pytest.mark.parametrize("x,phase", [(0.2, Phase.ACCELERATION), (0.355, Phase.BRAKING), (0.37, Phase.BRAKING),
@@ -157,10 +161,11 @@ def test_input_timeout_faults_in_run_only():
     assert eng.state == State.FAULT and eng.fault == FaultCode.INPUT_TIMEOUT
 
 
-def test_absolute_deadlines_do_not_drift_in_process():
+@pytest.mark.parametrize("busy", [False, True], ids=["sleep", "busy-wait"])
+def test_absolute_deadlines_do_not_drift_in_process(busy):
     io = ScriptedIO()
     T = 2e-3
-    eng = ScanEngine(ControlProgram(C), io, EngineConfig(period=T))
+    eng = ScanEngine(ControlProgram(C), io, EngineConfig(period=T, busy_wait=busy, spin=1e-4))
     t0 = time.monotonic()
     eng.run(max_scans=200)
     elapsed = time.monotonic() - t0
@@ -169,6 +174,8 @@ def test_absolute_deadlines_do_not_drift_in_process():
     k_last = 199 + eng.stats.skipped
     assert k_last * T - 1e-4 <= elapsed <= k_last * T + 5 * T
     assert eng.stats.skipped <= 20
+    # a busy wait reads the bus between scans (many times a period), a sleeping one never
+    assert (io.idles > 200 * 5) if busy else io.idles == 0
 
 
 def test_lockstep_recovers_from_a_lost_reply_by_resending():

@@ -35,10 +35,16 @@ def valve_frames(rec):
     return rec.of("ValveCommand")
 
 
-def test_n_scans_take_n_periods_without_drift(bus_cfg, recorder, tmp_path):
+# the default wait (sleep, then a short spin, a receive thread) and --busy-wait (no sleep, the
+# bus read between scans in the scan thread) must both keep time and react
+WAITS = pytest.mark.parametrize("wait", [(), ("--busy-wait",)], ids=["sleep", "busy-wait"])
+
+
+@WAITS
+def test_n_scans_take_n_periods_without_drift(bus_cfg, recorder, tmp_path, wait):
     T, n = 5e-3, 400
     stats = tmp_path / "fw.json"
-    with firmware(bus_cfg, "--period", "5", "--max-scans", str(n), "--stats", stats) as fw:
+    with firmware(bus_cfg, "--period", "5", "--max-scans", str(n), "--stats", stats, *wait) as fw:
         assert fw.wait(30) == 0, fw.stderr
     time.sleep(0.1)
     skipped = json.loads(stats.read_text())["stats"]["skipped_deadlines"]
@@ -71,9 +77,10 @@ def test_slow_program_overruns_then_trips_the_watchdog_and_the_wire_shows_it(bus
     assert st is not None and st.values["FaultCode"] == FaultCode.WATCHDOG
 
 
-def test_silenced_plant_trips_the_input_timeout_within_timeout_plus_a_scan(bus_cfg, recorder):
+@WAITS
+def test_silenced_plant_trips_the_input_timeout_within_timeout_plus_a_scan(bus_cfg, recorder, wait):
     T, timeout = 2e-3, 20e-3
-    with firmware(bus_cfg, "--period", "2", "--input-timeout", "20", "--start", "extend", "--duration", "3"):
+    with firmware(bus_cfg, "--period", "2", "--input-timeout", "20", "--start", "extend", "--duration", "3", *wait):
         end = time.monotonic() + 0.6
         last = None
         while time.monotonic() < end:
@@ -93,9 +100,11 @@ def test_silenced_plant_trips_the_input_timeout_within_timeout_plus_a_scan(bus_c
         assert st is not None
 
 
-def test_valve_reacts_to_a_sensor_change_within_one_scan_plus_transport(bus_cfg, recorder):
+@WAITS
+def test_valve_reacts_to_a_sensor_change_within_one_scan_plus_transport(bus_cfg, recorder, wait):
     T = 5e-3
-    with firmware(bus_cfg, "--period", "5", "--input-timeout", "1000", "--start", "extend", "--duration", "4"):
+    with firmware(bus_cfg, "--period", "5", "--input-timeout", "1000", "--start", "extend", "--duration", "4",
+                  *wait):
         for _ in range(60):
             recorder.send("PlantKinematics", kin(300.0))
             time.sleep(0.005)
@@ -114,11 +123,13 @@ def test_valve_reacts_to_a_sensor_change_within_one_scan_plus_transport(bus_cfg,
         assert delays[-1] <= T + 25e-3
 
 
-def test_lockstep_extend_stroke_over_the_bus_equals_the_sampled_simulation(bus_cfg, tmp_path):
+@pytest.mark.parametrize("spin", ["0", "1000"], ids=["blocking-recv", "poll-spin"])
+def test_lockstep_extend_stroke_over_the_bus_equals_the_sampled_simulation(bus_cfg, tmp_path, spin):
     ps, fs = tmp_path / "plant.json", tmp_path / "fw.json"
-    with plant(bus_cfg, "--clock", "lockstep", "--period", "1", "--duration", "60", "--stats", ps) as pl:
+    with plant(bus_cfg, "--clock", "lockstep", "--period", "1", "--duration", "60", "--stats", ps,
+               "--poll-spin", spin) as pl:
         with firmware(bus_cfg, "--clock", "lockstep", "--period", "1", "--start", "extend",
-                      "--max-scans", "1700", "--stats", fs) as fw:
+                      "--max-scans", "1700", "--stats", fs, "--poll-spin", spin) as fw:
             assert fw.wait(60) == 0, fw.stderr
         pl.stop()
     prep, frep = json.loads(ps.read_text()), json.loads(fs.read_text())
