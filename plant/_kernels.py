@@ -24,6 +24,9 @@ NMET = 12
 TK_DSIGN, TK_UMAX, TK_REBOUND, TK_VMAX, TK_TMOTION, TK_NIMPACT, TK_IMPV, TK_IMPT, TK_IMPSTOP = range(9)
 NTRACK = 9
 RECW = NSTATE + 2  # recorded row: t, state..., Y
+# resume vector layout: where a stroke continues from a shared prefix or branch
+RS_ON, RS_REGION, RS_STEPS, RS_EVENTS, RS_ZERO, RS_TBRAKE, RS_XBRAKE = range(7)
+NRESUME = 7
 
 _X01, _L = 10, 12
 
@@ -89,7 +92,7 @@ def advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0):
     hs = duration / n
     x_lo = q[_X01]
     x_hi = q[_L] - q[_X01]
-    K = np.empty((b.shape[0], NSTATE))
+    K = np.empty(b.shape[0] * NSTATE)   # stage derivatives, flat (stage s at s * NSTATE)
     ytmp = np.empty(NSTATE)
     yn = np.empty(NSTATE)
     yc = np.empty(NSTATE)
@@ -127,34 +130,51 @@ def advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0):
 
 @njit(cache=True, error_model="numpy")
 def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, A, b, rec, met,
-                 t0, trk0):
+                 t0, trk0, rs0, watch, WY, WT, WTRK, WRS):
     """One stroke with every switching crossing located inside the step.
 
     ``surf`` are the ascending switching positions, ``ymap[r]`` the valve signal in region r
     (r = number of surfaces at or below x).  The stroke ends on entering ``term_region``.
-    ``t0`` and ``trk0`` continue a stroke from a shared prefix (see :func:`prefix_states`);
-    ``trk0[TK_DSIGN] == 0`` means a fresh stroke.
+
+    Resuming (shared work, see :mod:`plant.simulate`): ``t0``, ``trk0`` and ``rs0`` continue a
+    stroke from a state that another run computed (``rs0[RS_ON] == 0``: a fresh stroke).
+
+    Branching: while the piston brakes, the first time it reaches ``watch[j]`` (braking ends in
+    the order the piston meets them) the state that a stroke braking only up to ``watch[j]``
+    would have after its own crossing is written to ``WY[j], WT[j], WTRK[j], WRS[j]``
+    (``WRS[j, RS_ON] = 1``); up to there that stroke and this one take the same steps.
     """
-    K = np.empty((b.shape[0], NSTATE))
+    K = np.empty(b.shape[0] * NSTATE)   # stage derivatives, flat (stage s at s * NSTATE)
     ytmp = np.empty(NSTATE)
     yn = np.empty(NSTATE)
     yc = np.empty(NSTATE)
     x_lo = q[_X01]
     x_hi = q[_L] - q[_X01]
     t = t0
-    region = region_of(y[X], surf)
     if trk0[TK_DSIGN] == 0.0:
         trk = new_track(dsign, y)
     else:
         trk = trk0.copy()
-    t_brake = -1.0
-    x_brake = np.nan
-    if region == brake_region and surf[region] > surf[region - 1]:
-        t_brake = t0
-        x_brake = y[X]
-    steps = 0
-    events = 0
-    zero_run = 0
+    if rs0[RS_ON] != 0.0:
+        region = int(rs0[RS_REGION])
+        steps = int(rs0[RS_STEPS])
+        events = int(rs0[RS_EVENTS])
+        zero_run = int(rs0[RS_ZERO])
+        t_brake = rs0[RS_TBRAKE]
+        x_brake = rs0[RS_XBRAKE]
+    else:
+        region = region_of(y[X], surf)
+        steps = 0
+        events = 0
+        zero_run = 0
+        t_brake = -1.0
+        x_brake = np.nan
+        if region == brake_region and surf[region] > surf[region - 1]:
+            t_brake = t0
+            x_brake = y[X]
+    nw = watch.shape[0]
+    jw = 0
+    branch_to = brake_region + 1 if dsign > 0 else brake_region - 1
     reached = region == term_region
     vfinal = 0.0 if reached else np.nan
     Y = ymap[region]
@@ -163,6 +183,37 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, A
         Y = ymap[region]
         erk_step(y, Y, q, h, A, b, K, ytmp, yn)
         steps += 1
+        while jw < nw and region == brake_region and (
+                yn[X] >= watch[jw] if dsign > 0 else yn[X] < watch[jw]):
+            # the stroke braking only up to watch[jw] leaves this one here: its own step
+            w = watch[jw]
+            if zero_run >= 3:
+                cs = surf.copy()
+                cs[1] = w
+                for j in range(NSTATE):
+                    WY[jw, j] = yn[j]
+                tw = t + h
+                WRS[jw, RS_REGION] = region_of(yn[X], cs)
+                WRS[jw, RS_ZERO] = 0.0
+            else:
+                sw = locate_crossing(y, Y, q, h, X, V, w, A, b, K, ytmp, yc)
+                yc[X] = w
+                for j in range(NSTATE):
+                    WY[jw, j] = yc[j]
+                tw = t + sw
+                WRS[jw, RS_REGION] = branch_to
+                WRS[jw, RS_ZERO] = zero_run + 1.0 if sw == 0.0 else 0.0
+            tj = trk.copy()
+            track(WY[jw], tw, tj)
+            for j in range(NTRACK):
+                WTRK[jw, j] = tj[j]
+            WT[jw] = tw
+            WRS[jw, RS_ON] = 1.0
+            WRS[jw, RS_STEPS] = steps
+            WRS[jw, RS_EVENTS] = events + 1.0
+            WRS[jw, RS_TBRAKE] = t_brake
+            WRS[jw, RS_XBRAKE] = x_brake
+            jw += 1
         rn = region_of(yn[X], surf)
         if rn != region and zero_run >= 3:
             # sliding on a surface (the piston at rest on it, each side pushing it across):
@@ -223,6 +274,13 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, A
     met[M_VMAX] = trk[TK_VMAX]
     met[M_VALVE] = ymap[region]
     met[M_NREC] = nrec
+
+
+@njit(cache=True, error_model="numpy")
+def no_watch():
+    """Arguments of :func:`stroke_event` for a stroke that feeds no branches."""
+    return (np.zeros(0), np.zeros((0, NSTATE)), np.zeros(0), np.zeros((0, NTRACK)),
+            np.zeros((0, NRESUME)))
 
 
 @njit(cache=True, error_model="numpy")
@@ -298,16 +356,17 @@ def stroke_sampled(y, q, surf, ymap, term_stop, brake_region, dsign, period, del
 
 
 @njit(cache=True, error_model="numpy")
-def prefix_states(y, q, Yacc, pos, dsign, h, t_max, A, b, OUT, TOUT, TRK, OK):
+def prefix_states(y, q, Yacc, pos, dsign, brake_region, h, t_max, A, b, OUT, TOUT, TRK, RS, OK):
     """Integrate the acceleration phase once and keep the state at each braking start.
 
     ``pos`` are braking starts in the order the piston meets them.  The steps are the ones a
     stroke of :func:`stroke_event` takes before its first switching crossing, and each kept
-    state is the one that stroke would land on, so a stroke continued from it gives the same
-    numbers as one run from the start.  OK[j] is False where the piston moved backwards
-    before reaching pos[j] (then the prefix is not shared).
+    state is the one that stroke would land on, so a stroke continued from it (with RS[j] as
+    its resume vector; the caller sets the braking start time where the braking region is not
+    empty) gives the same numbers as one run from the start.  OK[j] is False where the piston
+    moved backwards before reaching pos[j] (then the prefix is not shared).
     """
-    K = np.empty((b.shape[0], NSTATE))
+    K = np.empty(b.shape[0] * NSTATE)   # stage derivatives, flat (stage s at s * NSTATE)
     ytmp = np.empty(NSTATE)
     yn = np.empty(NSTATE)
     yc = np.empty(NSTATE)
@@ -316,15 +375,19 @@ def prefix_states(y, q, Yacc, pos, dsign, h, t_max, A, b, OUT, TOUT, TRK, OK):
     j = 0
     m = pos.shape[0]
     monotonic = True
+    steps = 0
     while j < m and dsign * (y[X] - pos[j]) >= 0.0:
         OUT[j] = y
         TOUT[j] = t
         TRK[j] = trk
+        RS[j, RS_ON] = 0.0        # starts beyond its braking start: a fresh stroke from here
         OK[j] = True
         j += 1
     while j < m and t < t_max and monotonic:
         erk_step(y, Yacc, q, h, A, b, K, ytmp, yn)
-        while j < m and dsign * (yn[X] - pos[j]) >= 0.0:
+        steps += 1
+        # crossing braking start pos[j]: x >= pos (extend) or x < pos (retract), as region_of
+        while j < m and (yn[X] >= pos[j] if dsign > 0 else yn[X] < pos[j]):
             s = locate_crossing(y, Yacc, q, h, X, V, pos[j], A, b, K, ytmp, yc)
             yc[X] = pos[j]
             OUT[j] = yc
@@ -332,6 +395,13 @@ def prefix_states(y, q, Yacc, pos, dsign, h, t_max, A, b, OUT, TOUT, TRK, OK):
             tj = trk.copy()
             track(yc, t + s, tj)
             TRK[j] = tj
+            RS[j, RS_ON] = 1.0
+            RS[j, RS_REGION] = brake_region
+            RS[j, RS_STEPS] = steps
+            RS[j, RS_EVENTS] = 1.0
+            RS[j, RS_ZERO] = 1.0 if s == 0.0 else 0.0
+            RS[j, RS_TBRAKE] = -1.0
+            RS[j, RS_XBRAKE] = np.nan
             OK[j] = True
             j += 1
         if dsign * yn[V] < 0.0:
@@ -346,12 +416,26 @@ def prefix_states(y, q, Yacc, pos, dsign, h, t_max, A, b, OUT, TOUT, TRK, OK):
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def batch_event(Y0, Q, SURF, ymap, term_region, brake_region, dsign, h, t_max, A, b, MET, T0, TRK0):
+def batch_event(Y0, Q, SURF, ymap, term_region, brake_region, dsign, h, t_max, A, b, MET, T0, TRK0, RS0):
     n = Y0.shape[0]
     for i in prange(n):
         rec = np.empty((0, RECW))
+        w, wy, wt, wtrk, wrs = no_watch()
         stroke_event(Y0[i], Q[i], SURF[i], ymap, term_region, brake_region, dsign, h, t_max,
-                     A, b, rec, MET[i], T0[i], TRK0[i])
+                     A, b, rec, MET[i], T0[i], TRK0[i], RS0[i], w, wy, wt, wtrk, wrs)
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def batch_branches(Y0, Q, SURF, ymap, term_region, brake_region, dsign, h, t_max, A, b, MET, T0, TRK0,
+                   RS0, NW, WATCH, WY, WT, WTRK, WRS):
+    """Parent strokes (braking to the end) that hand out the states of their branches."""
+    n = Y0.shape[0]
+    for i in prange(n):
+        rec = np.empty((0, RECW))
+        m = NW[i]
+        stroke_event(Y0[i], Q[i], SURF[i], ymap, term_region, brake_region, dsign, h, t_max,
+                     A, b, rec, MET[i], T0[i], TRK0[i], RS0[i], WATCH[i, :m], WY[i, :m], WT[i, :m],
+                     WTRK[i, :m], WRS[i, :m])
 
 
 @njit(cache=True, parallel=True, error_model="numpy")

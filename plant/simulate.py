@@ -339,27 +339,37 @@ def simulate_strokes(
     Yw = Y0.copy()
     T0 = np.zeros(n)
     TRK0 = np.zeros((n, K.NTRACK))
+    RS0 = np.zeros((n, K.NRESUME))
+    todo = np.ones(n, dtype=bool)       # strokes that still need a run of their own
     if controller is None and y0_arr is None and n >= 16:
         groups: dict[int, list[int]] = {}
         for i, p in enumerate(plist):
             groups.setdefault(id(p), []).append(i)
-        for idx in groups.values():
-            if len(idx) >= 4:
-                sel = np.asarray(idx)
-                yw, t0, trk0 = Yw[sel], T0[sel], TRK0[sel]
-                _share_prefix(plist[idx[0]], direction, x1[sel], ymap, dsign, h, t_max, tab, yw, t0, trk0)
-                Yw[sel], T0[sel], TRK0[sel] = yw, t0, trk0
-    for a in range(0, n, chunk):
-        b = min(n, a + chunk)
+        shared = [np.asarray(idx) for idx in groups.values() if len(idx) >= 4]
+        for sel in shared:
+            _share_prefix(plist[sel[0]], direction, x1, x2, sel, ymap, dsign, brake_region, h, t_max, tab,
+                          Yw, T0, TRK0, RS0)
+        done = _share_branches(direction, shared, Q, x1, x2, ymap, term_region, brake_region, dsign, h,
+                               t_max, tab, MET, Yw, T0, TRK0, RS0, todo)
+        if progress is not None and done:
+            progress(done)
+    run = np.flatnonzero(todo)
+    for a in range(0, run.size, chunk):
+        sl = run[a:a + chunk]
+        contiguous = sl.size == 0 or sl[-1] - sl[0] == sl.size - 1
+        part = slice(int(sl[0]), int(sl[-1]) + 1) if contiguous else sl
+        yw, met = Yw[part], MET[part]
         if controller is None:
-            K.batch_event(Yw[a:b], Q[a:b], surf[a:b], ymap, term_region, brake_region, dsign,
-                          h, t_max, tab.A, tab.b, MET[a:b], T0[a:b], TRK0[a:b])
+            K.batch_event(yw, Q[part], surf[part], ymap, term_region, brake_region, dsign,
+                          h, t_max, tab.A, tab.b, met, T0[part], TRK0[part], RS0[part])
         else:
-            K.batch_sampled(Yw[a:b], Q[a:b], surf[a:b], ymap, term_stop, brake_region, dsign,
+            K.batch_sampled(yw, Q[part], surf[part], ymap, term_stop, brake_region, dsign,
                             controller.period, controller.delay, controller.position_resolution,
-                            V0[a:b], h, t_max, tab.A, tab.b, MET[a:b])
+                            V0[part], h, t_max, tab.A, tab.b, met)
+        if not contiguous:   # fancy indexing ran on copies
+            Yw[part], MET[part] = yw, met
         if progress is not None:
-            progress(b - a)
+            progress(sl.size)
     return StrokeBatch(direction, x1, x2, MET, Y0, Yw, plist)
 
 
@@ -377,26 +387,95 @@ def _default_valve0(direction: str) -> float:
     return CONTROL_MAP["retract" if direction == "extend" else "extend"][2]
 
 
-def _share_prefix(params, direction, x1, ymap, dsign, h, t_max, tab, Yw, T0, TRK0):
+def _brake_nonempty(direction, x1, x2):
+    return x2 > x1 if direction == "extend" else x2 < x1
+
+
+def _share_prefix(params, direction, x1, x2, sel, ymap, dsign, brake_region, h, t_max, tab, Yw, T0, TRK0, RS0):
     """Strokes of one cylinder (one parameter object) are identical until their braking start:
-    integrate that acceleration phase once and start each stroke at its own x1 (same numbers,
-    less work)."""
-    uniq, inverse = np.unique(x1, return_inverse=True)
+    integrate that acceleration phase once and start each stroke ``sel`` at its own x1 (the same
+    numbers, steps and events included; less work)."""
+    uniq, inverse = np.unique(x1[sel], return_inverse=True)
     order = uniq if dsign > 0 else uniq[::-1]
     m = order.shape[0]
     OUT = np.zeros((m, NSTATE))
     TOUT = np.zeros(m)
     TRK = np.zeros((m, K.NTRACK))
+    RS = np.zeros((m, K.NRESUME))
     OK = np.zeros(m, dtype=np.bool_)
     yacc = float(ymap[0] if dsign > 0 else ymap[3])
-    K.prefix_states(initial_state(params, direction), params.to_vector(), yacc, order, dsign, h,
-                    t_max, tab.A, tab.b, OUT, TOUT, TRK, OK)
+    K.prefix_states(initial_state(params, direction), params.to_vector(), yacc, order, dsign, brake_region,
+                    h, t_max, tab.A, tab.b, OUT, TOUT, TRK, RS, OK)
     if dsign < 0:
-        OUT, TOUT, TRK, OK = OUT[::-1], TOUT[::-1], TRK[::-1], OK[::-1]
+        OUT, TOUT, TRK, RS, OK = OUT[::-1], TOUT[::-1], TRK[::-1], RS[::-1], OK[::-1]
     use = OK[inverse]
-    Yw[use] = OUT[inverse[use]]
-    T0[use] = TOUT[inverse[use]]
-    TRK0[use] = TRK[inverse[use]]
+    idx, src = sel[use], inverse[use]
+    Yw[idx] = OUT[src]
+    T0[idx] = TOUT[src]
+    TRK0[idx] = TRK[src]
+    RS0[idx] = RS[src]
+    # the braking start time, where this stroke has a braking region at all
+    brake = (RS0[idx, K.RS_ON] == 1.0) & _brake_nonempty(direction, x1[idx], x2[idx])
+    RS0[idx[brake], K.RS_TBRAKE] = T0[idx[brake]]
+    RS0[idx[brake], K.RS_XBRAKE] = x1[idx[brake]]
+
+
+def _share_branches(direction, groups, Q, x1, x2, ymap, term_region, brake_region, dsign, h, t_max, tab,
+                    MET, Yw, T0, TRK0, RS0, todo) -> int:
+    """Strokes of one cylinder with the same braking start are identical until the first time
+    the piston reaches their braking end.  Run one parent per such family, braking to the end
+    of the stroke, that hands each member its state there; members whose braking end the
+    parent never reaches (the piston turns back and oscillates, say) are the parent, so they
+    take its results without a run.  Returns how many strokes were finished that way."""
+    fams = []
+    for sel in groups:
+        q = Q[sel[0]]
+        x_lo, x_hi = q[10], q[12] - q[10]
+        a, b = x1[sel], x2[sel]
+        inside = ((b > a) & (b < x_hi)) if direction == "extend" else ((b < a) & (b > x_lo))
+        if not np.any(inside):
+            continue
+        for u in np.unique(a[inside]):
+            members = sel[inside & (a == u)]
+            if members.size < 2:
+                continue
+            end = sel[(a == u) & (b == (x_hi if direction == "extend" else x_lo))]
+            ws = np.unique(x2[members])
+            if direction != "extend":
+                ws = ws[::-1]
+            surf = [u, x_hi, x_hi] if direction == "extend" else [x_lo, x_lo, u]
+            fams.append((members, end, ws, surf))
+    if not fams:
+        return 0
+    P = len(fams)
+    mw = max(f[2].size for f in fams)
+    tmpl = np.array([f[0][0] for f in fams])
+    Yp = Yw[tmpl].copy()
+    METp = np.zeros((P, K.NMET))
+    NW = np.array([f[2].size for f in fams], dtype=np.int64)
+    WATCH = np.zeros((P, mw))
+    for i, f in enumerate(fams):
+        WATCH[i, :f[2].size] = f[2]
+    WY = np.zeros((P, mw, NSTATE))
+    WT = np.zeros((P, mw))
+    WTRK = np.zeros((P, mw, K.NTRACK))
+    WRS = np.zeros((P, mw, K.NRESUME))
+    K.batch_branches(Yp, Q[tmpl], np.array([f[3] for f in fams], dtype=np.float64), ymap, term_region,
+                     brake_region, dsign, h, t_max, tab.A, tab.b, METp, T0[tmpl].copy(), TRK0[tmpl].copy(),
+                     RS0[tmpl].copy(), NW, WATCH, WY, WT, WTRK, WRS)
+    done = 0
+    for i, (members, end, ws, _) in enumerate(fams):
+        j = np.searchsorted(ws, x2[members]) if direction == "extend" \
+            else ws.size - 1 - np.searchsorted(ws[::-1], x2[members])
+        hit = WRS[i, j, K.RS_ON] == 1.0
+        go = members[hit]
+        Yw[go], T0[go], TRK0[go], RS0[go] = WY[i, j[hit]], WT[i, j[hit]], WTRK[i, j[hit]], WRS[i, j[hit]]
+        same = np.concatenate([members[~hit], end])
+        MET[same] = METp[i]
+        Yw[same] = Yp[i]
+        todo[same] = False
+        done += same.size
+    return done
 
 
 def _validate_coordinates(direction, Q, x1, x2):
@@ -461,7 +540,8 @@ def simulate_stroke(
         nrec = 2 * int(t_max / h) + 1000  # a row per step and per located crossing
         rec = np.empty((nrec, K.RECW))
         K.stroke_event(y, Q[0], np.ascontiguousarray(surf[0]), ymap, term_region, brake_region,
-                       dsign, h, t_max, tab.A, tab.b, rec, met, 0.0, np.zeros(K.NTRACK))
+                       dsign, h, t_max, tab.A, tab.b, rec, met, 0.0, np.zeros(K.NTRACK),
+                       np.zeros(K.NRESUME), *K.no_watch())
     else:
         controller.validate()
         if valve0 is None:

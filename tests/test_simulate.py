@@ -47,6 +47,33 @@ def test_batched_path_gives_the_numbers_of_the_single_one(paper):
                         [s.final_velocity, s.rebound, s.stroke_time, s.braking_start_time], rtol=1e-12)
 
 
+def _grid(lo, hi, n, direction):
+    xs = np.linspace(lo, hi, n)
+    X1, X2 = np.meshgrid(xs, xs, indexing="ij")
+    keep = X1 <= X2 if direction == "extend" else X1 >= X2
+    return X1[keep], X2[keep]
+
+
+@pytest.mark.parametrize("direction", ["extend", "retract"])
+def test_shared_prefixes_and_branches_change_no_number(paper, direction):
+    """A grid shares the acceleration phase per cylinder and, per braking start, the braking
+    until each braking end (and the whole run where the piston never gets there).  Every
+    metric, step and event counts included, must equal that of strokes run one by one."""
+    if direction == "extend":
+        x1, x2 = _grid(0.25, 0.39, 12, direction)
+        x2 = np.concatenate([x2, [paper.x_end] * 3])        # braking to the end: the parent itself
+        x1 = np.concatenate([x1, [0.30, 0.36, 0.372]])
+    else:
+        x1, x2 = _grid(0.012, 0.15, 12, direction)
+        x2 = np.concatenate([x2, [paper.x_start] * 2])
+        x1 = np.concatenate([x1, [0.05, 0.03]])
+    shared = simulate_strokes(paper, x1, x2, direction, t_max=2.5)
+    alone = simulate_strokes([paper.replace() for _ in x1], x1, x2, direction, t_max=2.5)
+    assert shared.reached.any() and (~shared.reached).any()    # both kinds are in the grid
+    np.testing.assert_array_equal(shared.metrics, alone.metrics)
+    np.testing.assert_array_equal(shared.y_end, alone.y_end)
+
+
 def test_batch_over_parameters(paper):
     ps = [paper, paper.replace(m=150.0), paper.replace(pm=0.5e6)]
     b = simulate_strokes(ps, 0.355, 0.385)
