@@ -6,6 +6,8 @@ Prints, side by side in one run:
 * scan-start lateness p50 / p99 / max and overruns at a 1 ms scan, the controller alone and with
   the plant running, for the default wait (sleep, short spin), --busy-wait, and --busy-wait with
   the two nodes on their own CPUs (goal: p99 <= 50 us with the plant, no overrun in 60 s);
+* stalls of a bare clock-reading loop in its own process: the overruns the machine itself
+  imposes on any 1 ms scan;
 * the lockstep speed at a 1 ms scan: simulated seconds per wall second, with blocking receives
   and with the default --poll-spin (goal: >= 10x), and the raw python-can udp_multicast round
   trip between two processes both ways, which bounds it.
@@ -15,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -71,6 +74,32 @@ def lockstep_run(scans: int, seed: int, poll_spin_us: float) -> tuple[float, dic
     # the scanning itself, without process start-up: scans x mean cycle time
     cyc = rep["stats"]["cycle_time_ms"]["avg"] * 1e-3
     return (1e-3 / cyc if cyc else 0.0), {"wall_with_startup_s": wall, **rep["stats"]}
+
+
+_BARE_LOOP = """
+import json, os, sys, time
+secs = float(sys.argv[1])
+if len(sys.argv) > 2:
+    os.sched_setaffinity(0, {int(sys.argv[2])})
+now = time.perf_counter
+end = now() + secs
+last = now()
+gaps = []
+while last < end:
+    t = now()
+    if t - last > 5e-4:
+        gaps.append(t - last)
+    last = t
+print(json.dumps(gaps))
+"""
+
+
+def bare_loop_stalls(seconds: float, cpu: int | None) -> list:
+    """Gaps > 0.5 ms seen by a process doing nothing but read the clock: what the machine
+    (scheduler, hypervisor) takes from a running process, whatever that process does."""
+    argv = [sys.executable, "-c", _BARE_LOOP, str(seconds)] + ([str(cpu)] if cpu is not None else [])
+    out = subprocess.run(argv, capture_output=True, text=True, timeout=seconds + 30, check=True)
+    return json.loads(out.stdout)
 
 
 def round_trip(n: int, seed: int, spin: bool) -> tuple[float, float]:
@@ -136,6 +165,12 @@ def main() -> None:
             print(f"    {label}: p50 {pc['p50'] * 1e3:6.1f} us  p99 {pc['p99'] * 1e3:6.1f} us  "
                   f"max {st['lateness_ms']['max'] * 1e3:8.1f} us  overruns {st['overruns']:3d}  "
                   f"scans {st['scans']}")
+    cpu = sorted(os.sched_getaffinity(0))[-1]
+    gaps = bare_loop_stalls(secs, cpu)
+    over = [g for g in gaps if g > 1e-3]
+    print(f"  the machine itself: a bare clock-reading loop on CPU {cpu}, no I/O, {secs:g} s: "
+          f"{len(over)} stalls > 1 ms (max {max(gaps, default=0.0) * 1e3:.1f} ms), i.e. overruns "
+          f"no scan engine on this machine can avoid")
     n = 2000 if args.quick else 10000
     print(f"lockstep at a 1 ms scan, {n} scans (goal >= 10 x real time)")
     for us in (0, 1000):

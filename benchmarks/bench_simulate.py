@@ -3,10 +3,12 @@
 Run:  python benchmarks/bench_simulate.py [--quick]
 
 Prints, measured side by side in this run:
-* the error of each solver against a tight solve_ivp (rtol 1e-11) on the same strokes, so that
-  the comparison is made at the same accuracy;
-* strokes per second of the batched simulator (with and without the shared acceleration
-  prefix) and of the solve_ivp loop, and their ratio (goal: >= 100);
+* the error of each solver setting against a tight solve_ivp (rtol 1e-11) on the same strokes:
+  RK4 at four steps, solve_ivp (DOP853, events) at three tolerances;
+* strokes per second of each (the batched simulator with and without shared work; solve_ivp
+  calling the compiled right-hand side and through the public numpy ``rhs()``), and the ratio
+  at the same accuracy: each solve_ivp tolerance against the largest RK4 step that is at least
+  as accurate (goal: >= 100);
 * the wall time of a 100 x 100 (x1, x2) surface at L = 400 mm (goal: < 10 s).
 """
 from __future__ import annotations
@@ -48,42 +50,51 @@ def main() -> None:
 
     # -- accuracy on the same strokes ------------------------------------------------------------
     sub = range(n_ivp)
-    tight = [reference_stroke(p, x1[i], x2[i], rtol=1e-11)["final_velocity"] for i in sub]
-    rk = simulate_strokes(p, x1[:n_ivp], x2[:n_ivp]).final_velocity
-    err_rk = np.max(np.abs(rk - tight) / np.array(tight))
-    ivp_rates = {}
-    for rtol in (1e-6, 1e-7, 1e-8):
-        t0 = time.perf_counter()
-        v = [reference_stroke(p, x1[i], x2[i], rtol=rtol)["final_velocity"] for i in sub]
-        dt = time.perf_counter() - t0
-        ivp_rates[rtol] = (n_ivp / dt, np.max(np.abs(np.array(v) - tight) / np.array(tight)))
+    tight = np.array([reference_stroke(p, x1[i], x2[i], rtol=1e-11)["final_velocity"] for i in sub])
 
-    # -- throughput --------------------------------------------------------------------------------
-    b, t_shared = timed(simulate_strokes, p, x1, x2)
+    def rel_err(v):
+        return float(np.max(np.abs(np.asarray(v) - tight) / tight))
+
+    rk = {}
+    for h in (1e-4, 2.5e-4, 5e-4, 1e-3):
+        err = rel_err(simulate_strokes(p, x1[:n_ivp], x2[:n_ivp], h=h).final_velocity)
+        simulate_strokes(p, x1[:32], x2[:32], h=h)
+        _, dt = timed(simulate_strokes, p, x1, x2, h=h)
+        rk[h] = (n_batch / dt, err)
     distinct = [p.replace() for _ in range(n_batch)]  # distinct objects: no shared prefix
     _, t_plain = timed(simulate_strokes, distinct, x1, x2)
-    rate_shared = n_batch / t_shared
-    rate_plain = n_batch / t_plain
+    ivp = {}
+    for rtol in (1e-5, 1e-6, 1e-7):
+        t0 = time.perf_counter()
+        v = [reference_stroke(p, x1[i], x2[i], rtol=rtol)["final_velocity"] for i in sub]
+        rate = n_ivp / (time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        for i in sub:
+            reference_stroke(p, x1[i], x2[i], rtol=rtol, rhs_api="numpy")
+        ivp[rtol] = (rate, n_ivp / (time.perf_counter() - t0), rel_err(v))
 
-    print("simulator throughput (RK4, h = 1e-4 s, in-step switching)")
-    print(f"  max relative error of final velocity vs solve_ivp rtol=1e-11: RK4 {err_rk:.1e}")
-    for rtol, (rate, err) in ivp_rates.items():
-        print(f"  solve_ivp DOP853 rtol={rtol:.0e}: {rate:8.1f} strokes/s, max rel. error {err:.1e}")
-    print(f"  batched RK4, {n_batch} strokes, shared prefix: {rate_shared:8.1f} strokes/s")
-    print(f"  batched RK4, {n_batch} strokes, no sharing   : {rate_plain:8.1f} strokes/s")
-    # same accuracy: the loosest solve_ivp setting that is at least as accurate as RK4
-    ok = [r for r in ivp_rates if ivp_rates[r][1] <= err_rk]
-    fair = max(ok) if ok else min(ivp_rates)
-    ivp_rate = ivp_rates[fair][0]
-    t0 = time.perf_counter()
-    for i in sub:
-        reference_stroke(p, x1[i], x2[i], rtol=fair, rhs_api="numpy")
-    ivp_np = n_ivp / (time.perf_counter() - t0)
-    print(f"  solve_ivp DOP853 rtol={fair:.0e} through the numpy rhs() API: {ivp_np:8.1f} strokes/s")
-    print(f"  ratio vs solve_ivp rtol={fair:.0e}, compiled rhs: shared {rate_shared / ivp_rate:6.1f}x, "
-          f"no sharing {rate_plain / ivp_rate:6.1f}x   (goal >= 100x)")
-    print(f"  ratio vs solve_ivp rtol={fair:.0e}, numpy rhs  : shared {rate_shared / ivp_np:6.1f}x, "
-          f"no sharing {rate_plain / ivp_np:6.1f}x")
+    print(f"simulator throughput: {n_batch} strokes of one cylinder, braking in 330..370 / 375..390 mm;")
+    print(f"max relative error of the final velocity against solve_ivp rtol=1e-11 on {n_ivp} of them")
+    for h, (rate, err) in rk.items():
+        print(f"  batched RK4 h={h:.1e} s (in-step switching, shared prefix): {rate:8.1f} strokes/s, "
+              f"error {err:.1e}")
+    print(f"  batched RK4 h=1.0e-04 s, every stroke its own cylinder (no sharing): {n_batch / t_plain:8.1f} strokes/s")
+    for rtol, (rate, rate_np, err) in ivp.items():
+        print(f"  solve_ivp DOP853 rtol={rtol:.0e} with events: {rate:6.1f} strokes/s (compiled rhs), "
+              f"{rate_np:6.1f} strokes/s (numpy rhs() API), error {err:.1e}")
+    print("ratio at the same accuracy (the largest RK4 step at least as accurate as solve_ivp; goal >= 100x):")
+    for rtol, (rate, rate_np, err) in ivp.items():
+        ok = [h for h, (_, e) in rk.items() if e <= err]
+        if not ok:
+            print(f"  solve_ivp rtol={rtol:.0e} (error {err:.1e}): no RK4 step above is that accurate")
+            continue
+        h = max(ok)
+        r = rk[h][0]
+        print(f"  solve_ivp rtol={rtol:.0e} (error {err:.1e}) vs RK4 h={h:.1e} (error {rk[h][1]:.1e}): "
+              f"{r / rate:6.1f}x against the compiled rhs, {r / rate_np:6.1f}x against the numpy API")
+    r4 = rk[1e-4][0]
+    print(f"  at the default step h=1e-4 against rtol=1e-6: {r4 / ivp[1e-6][0]:6.1f}x (compiled rhs), "
+          f"{r4 / ivp[1e-6][1]:6.1f}x (numpy API)")
 
     # -- the surface -------------------------------------------------------------------------------
     n = 30 if args.quick else 100

@@ -72,15 +72,19 @@ def add_bus_options(parser) -> None:
     g.add_argument("--bitrate", type=int, help="bit/s, for interfaces that take one")
     g.add_argument("--port", type=int, help="udp_multicast port")
     g.add_argument("--bus-config", metavar="FILE.toml", help="TOML with a [bus] table of the same keys")
-    g.add_argument("--poll-spin", type=float, default=1000.0, metavar="US",
+    g.add_argument("--poll-spin", type=float, metavar="US",
                    help="where a node waits for a frame in its own thread (lockstep): read the bus "
                         "without blocking for this long before blocking (default 1000; 0 = block "
                         "at once; costs CPU, saves the wake-up latency)")
 
 
+DEFAULT_POLL_SPIN_US = 1000.0
+
+
 def poll_spin_from_args(args) -> float:
-    """--poll-spin in seconds, checked (0..100 ms)."""
-    us = getattr(args, "poll_spin", 0.0) or 0.0
+    """--poll-spin in seconds (default 1 ms), checked (0..100 ms)."""
+    us = getattr(args, "poll_spin", None)
+    us = DEFAULT_POLL_SPIN_US if us is None else us
     if not 0.0 <= us <= 100_000.0:
         raise ValueError(f"--poll-spin must be within 0..100000 us, got {us:g}")
     return us * 1e-6

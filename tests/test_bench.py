@@ -55,8 +55,10 @@ def test_lockstep_bench_of_two_cycles_matches_the_simulator(scenario, tmp_path):
     assert _all_gone(rep)
 
 
-def test_short_realtime_bench(scenario):
-    sc = replace(scenario, clock="realtime", cycles=1, dwell=0.2, input_timeout=0.3, watchdog_time=0.05)
+@pytest.mark.parametrize("busy", [False, True], ids=["sleep", "busy-wait"])
+def test_short_realtime_bench(scenario, busy):
+    sc = replace(scenario, clock="realtime", cycles=1, dwell=0.2, input_timeout=0.3, watchdog_time=0.05,
+                 busy_wait=busy)
     rep = run_bench(sc).report
     assert rep["outcome"] == "completed", rep["explanation"]
     ext = rep["strokes"][0]
@@ -143,13 +145,20 @@ def test_bad_scenarios_are_refused_before_anything_starts(tmp_path, bus_cfg):
     p.write_text("[bench]\nscan_period = 1\n")
     with pytest.raises(ValueError, match="unknown \\[bench\\] key"):
         load_scenario(str(p))
+    with pytest.raises(ValueError, match="busy_wait is for the realtime clock"):
+        run_bench(Scenario(bus=bus_cfg, busy_wait=True))
+    p.write_text("[bench]\nbusy_wait = 1\n")
+    with pytest.raises(ValueError, match="busy_wait must be true or false"):
+        load_scenario(str(p))
 
 
 def test_scenario_file_round_trip(tmp_path):
     p = tmp_path / "s.toml"
     p.write_text('[bench]\nclock = "realtime"\nscan_period_ms = 2\ncycles = 3\nextend = [360, 384]\n'
+                 'busy_wait = true\npoll_spin_us = 250\n'
                  '[params]\nm = 200\n[faults]\ndelay_ms = 1.5\nkill_plant_at_s = 2\n')
     sc = load_scenario(str(p))
+    assert sc.busy_wait is True and sc.poll_spin == pytest.approx(250e-6)
     assert sc.clock == "realtime" and sc.period == pytest.approx(2e-3) and sc.cycles == 3
     assert sc.extend == pytest.approx((0.360, 0.384)) and sc.params == {"m": 200}
     assert sc.faults.delay == pytest.approx(1.5e-3) and sc.faults.kill_plant_at == 2.0

@@ -46,6 +46,8 @@ class Scenario:
     input_timeout: float = 0.05                      #: [s]
     watchdog_time: float | None = None               #: [s]; None: the controller's default
     flash_dir: str | None = None                     #: controller's emulated flash: coordinates from its table
+    busy_wait: bool = False                          #: realtime: the controller never sleeps (own CPU)
+    poll_spin: float = 1e-3                          #: lockstep: busy-read the bus this long before blocking [s]
     bus: dbc.BusConfig = field(default_factory=dbc.BusConfig)
     faults: Faults = field(default_factory=Faults)
 
@@ -63,6 +65,10 @@ class Scenario:
             raise ParameterError(f"timeout must be > 0 s, got {self.timeout!r}")
         if self.bitrate <= 0:
             raise ParameterError(f"bitrate must be > 0, got {self.bitrate!r}")
+        if self.busy_wait and self.clock != "realtime":
+            raise ParameterError("busy_wait is for the realtime clock (lockstep waits on its inputs)")
+        if not 0.0 <= self.poll_spin <= 0.1:
+            raise ParameterError(f"poll spin must be within 0..100000 us, got {self.poll_spin * 1e6:g} us")
         p.validate_coordinates("extend", *self.extend)
         p.validate_coordinates("retract", *self.retract)
         self.faults.validate()
@@ -73,7 +79,8 @@ class Scenario:
 def load_scenario(path: str, base: Scenario | None = None) -> Scenario:
     """A scenario TOML: [bench] (clock, scan_period_ms, cycles, dwell_ms, timeout_s, extend,
     retract (mm), bitrate, input_timeout_ms), [params] (user units), [bus], [faults]
-    (drop, delay_ms, corrupt, freeze_counter_at_s, kill_plant_at_s, kill_controller_at_s, seed)."""
+    (drop, delay_ms, corrupt, freeze_counter_at_s, kill_plant_at_s, kill_controller_at_s, seed);
+    [bench] also takes busy_wait (true/false) and poll_spin_us."""
     from tools.commands.common import load_toml
     doc = load_toml(path)
     unknown = set(doc) - {"bench", "params", "bus", "faults"}
@@ -82,18 +89,22 @@ def load_scenario(path: str, base: Scenario | None = None) -> Scenario:
     s = base or Scenario()
     b = doc.get("bench", {})
     keys = {"clock", "scan_period_ms", "cycles", "dwell_ms", "timeout_s", "extend", "retract", "bitrate",
-            "input_timeout_ms", "watchdog_time_ms"}
+            "input_timeout_ms", "watchdog_time_ms", "busy_wait", "poll_spin_us"}
     if set(b) - keys:
         raise ParameterError(f"{path}: unknown [bench] key(s) {', '.join(sorted(set(b) - keys))}")
     ch = {}
     for k, (name, scale) in {"scan_period_ms": ("period", 1e-3), "dwell_ms": ("dwell", 1e-3),
                              "timeout_s": ("timeout", 1.0), "input_timeout_ms": ("input_timeout", 1e-3),
-                             "watchdog_time_ms": ("watchdog_time", 1e-3)}.items():
+                             "watchdog_time_ms": ("watchdog_time", 1e-3), "poll_spin_us": ("poll_spin", 1e-6)}.items():
         if k in b:
             ch[name] = float(b[k]) * scale
     for k in ("clock", "cycles", "bitrate"):
         if k in b:
             ch[k] = b[k]
+    if "busy_wait" in b:
+        if not isinstance(b["busy_wait"], bool):
+            raise ParameterError(f"{path}: [bench] busy_wait must be true or false")
+        ch["busy_wait"] = b["busy_wait"]
     for k in ("extend", "retract"):
         if k in b:
             v = b[k]
@@ -207,6 +218,17 @@ def _plant_bus(cfg: dbc.BusConfig) -> dbc.BusConfig:
     return dbc.BusConfig(channel=str(group), port=kw["port"] + 1 if kw["port"] < 65535 else kw["port"] - 1)
 
 
+def _busy_wait_args(sc: Scenario) -> tuple[list, list]:
+    """A busy-waiting controller gets a CPU of its own (the last one) and the plant another
+    (the first), where there are two; otherwise they share what there is."""
+    if not sc.busy_wait:
+        return [], []
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        return [], ["--busy-wait"]
+    return ["--cpu", str(cpus[0])], ["--busy-wait", "--cpu", str(cpus[-1])]
+
+
 def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> BenchResult:
     """Run the scenario; always stops every process it started."""
     sc.validate()
@@ -215,10 +237,12 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
     wire_faults = sc.faults.any_on_the_wire
     plant_cfg = _plant_bus(ctrl_cfg) if wire_faults else ctrl_cfg
     per_ms = f"{sc.period * 1e3:g}"
+    spin = ["--poll-spin", f"{sc.poll_spin * 1e6:g}"]
+    plant_cpu, fw_extra = _busy_wait_args(sc)
     plant = NodeProcess(node_command("plant", *_bus_args(plant_cfg), "--clock", sc.clock, "--period", per_ms,
-                                     "--duration", str(sc.timeout + 10), *params_args), "plant")
+                                     "--duration", str(sc.timeout + 10), *spin, *plant_cpu, *params_args), "plant")
     fw = NodeProcess(node_command(
-        "firmware_sim", *_bus_args(ctrl_cfg), "--clock", sc.clock, "--period", per_ms,
+        "firmware_sim", *_bus_args(ctrl_cfg), "--clock", sc.clock, "--period", per_ms, *spin, *fw_extra,
         "--extend", f"{sc.extend[0] * 1e3:g},{sc.extend[1] * 1e3:g}",
         "--retract", f"{sc.retract[0] * 1e3:g},{sc.retract[1] * 1e3:g}",
         "--dwell", f"{sc.dwell * 1e3:g}", "--input-timeout", f"{sc.input_timeout * 1e3:g}",

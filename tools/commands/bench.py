@@ -27,6 +27,8 @@ def add_subparser(sub) -> None:
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="cylinder parameter in user units (mm, MPa, kg, N)")
     p.add_argument("--flash", metavar="DIR", help="controller's emulated flash: coordinates from its table")
+    p.add_argument("--busy-wait", action="store_true",
+                   help="realtime: the controller never sleeps and gets a CPU of its own (see README)")
     p.add_argument("--log", metavar="FILE", help="record every frame (.blf, .asc, or .log = candump format)")
     p.add_argument("--json", action="store_true", help="the report as JSON")
     p.add_argument("--plot", metavar="FILE.png", help="position, velocity, pressures and valve against time")
@@ -55,6 +57,10 @@ def scenario_from_args(args):
         ch["timeout"] = args.timeout
     if args.flash:
         ch["flash_dir"] = args.flash
+    if args.busy_wait:
+        ch["busy_wait"] = True
+    if args.poll_spin is not None:
+        ch["poll_spin"] = dbc.poll_spin_from_args(args)
     if args.param:
         params = dict(sc.params)
         for item in args.param:
