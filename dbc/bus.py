@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import ipaddress
 import os
+import socket
 from dataclasses import dataclass, field
 
 import can
@@ -50,12 +51,43 @@ class BusConfig:
         return kw
 
 
+RECEIVE_BUFFER = 4 << 20
+
+
 def open_bus(config: BusConfig | None = None, **overrides) -> can.BusABC:
-    """A python-can bus for ``config`` (the caller shuts it down; it is a context manager)."""
+    """A python-can bus for ``config`` (the caller shuts it down; it is a context manager),
+    with its socket's receive buffer enlarged (see :func:`enlarge_receive_buffer`)."""
     config = config or BusConfig()
     if overrides:
         config = BusConfig(**{**config.__dict__, **overrides})
-    return can.Bus(**config.kwargs())
+    bus = can.Bus(**config.kwargs())
+    enlarge_receive_buffer(bus)
+    return bus
+
+
+def enlarge_receive_buffer(bus: can.BusABC, size: int = RECEIVE_BUFFER) -> int | None:
+    """Ask for a receive buffer of ``size`` bytes on the bus's socket (the kernel caps it at
+    net.core.rmem_max).  The default (~200 kB) holds a few hundred udp_multicast frames, i.e.
+    some 10 ms of a lockstep run: a recorder that is busy for longer loses frames.  Returns
+    the size the kernel granted, or None for a bus without a socket (python-can's
+    ``fileno()``)."""
+    try:
+        fd = bus.fileno()
+    except (NotImplementedError, AttributeError, OSError):
+        return None
+    if not isinstance(fd, int) or fd < 0:
+        return None
+    try:
+        s = socket.fromfd(fd, socket.AF_INET, socket.SOCK_DGRAM)   # a dup; the options are shared
+    except OSError:
+        return None
+    try:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
+        return s.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+    except OSError:
+        return None
+    finally:
+        s.close()
 
 
 def private_bus_config(seed: int | None = None) -> BusConfig:
@@ -64,7 +96,7 @@ def private_bus_config(seed: int | None = None) -> BusConfig:
     return BusConfig(channel=f"ff11::7068:{n:x}", port=20000 + (n % 20000))
 
 
-def add_bus_options(parser) -> None:
+def add_bus_options(parser, poll_spin_default: str = "1000") -> None:
     """--interface/--channel/--bitrate/--port/--bus-config, passed through to ``can.Bus``."""
     g = parser.add_argument_group("CAN bus (default: host-local udp_multicast on ff11::/16)")
     g.add_argument("--interface", help="python-can interface, e.g. socketcan (default udp_multicast)")
@@ -74,8 +106,8 @@ def add_bus_options(parser) -> None:
     g.add_argument("--bus-config", metavar="FILE.toml", help="TOML with a [bus] table of the same keys")
     g.add_argument("--poll-spin", type=float, metavar="US",
                    help="where a node waits for a frame in its own thread (lockstep): read the bus "
-                        "without blocking for this long before blocking (default 1000; 0 = block "
-                        "at once; costs CPU, saves the wake-up latency)")
+                        f"without blocking for this long before blocking (default {poll_spin_default}; "
+                        "0 = block at once; costs CPU, saves the wake-up latency)")
 
 
 DEFAULT_POLL_SPIN_US = 1000.0

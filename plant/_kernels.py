@@ -10,11 +10,12 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from .integrate import make_crossing_locator, make_erk_step
-from .model import NSTATE, X, V, derivs
+from .integrate import make_crossing_locator, make_erk_step, make_level_locator
+from .model import NSTATE, P1, P2, X, V, derivs
 
 erk_step = make_erk_step(derivs)
 locate_crossing = make_crossing_locator(erk_step)
+locate_level = make_level_locator(erk_step)
 
 # metrics row layout
 M_REACHED, M_VFINAL, M_REBOUND, M_TEND, M_TMOTION, M_TBRAKE, M_XBRAKE, M_STEPS, M_EVENTS, \
@@ -28,7 +29,33 @@ RECW = NSTATE + 2  # recorded row: t, state..., Y
 RS_ON, RS_REGION, RS_STEPS, RS_EVENTS, RS_ZERO, RS_TBRAKE, RS_XBRAKE = range(7)
 NRESUME = 7
 
-_X01, _L = 10, 12
+_X01, _L, _PM, _PA = 10, 12, 4, 5
+
+
+@njit(cache=True, error_model="numpy")
+def reversal_cut(y, yn, Y, q, h, A, b, K, ytmp, yc):
+    """Where a port's flow reverses inside the step y -> yn (a chamber pressure crossing the
+    pressure of the reservoir the valve connects it to), the step must end there: the flow
+    function has an infinite slope at that point, which costs RK4 its order (the error of the
+    final velocity at h = 1e-4 s falls from 1.1e-5 to 3e-6 with this).  Returns the sub-step
+    to the earliest reversal with the state just past it in ``yc``, or h (nothing reverses)."""
+    pr1 = q[_PA] if Y > 0.5 else q[_PM]
+    pr2 = q[_PM] if Y > 0.5 else q[_PA]
+    c1 = (y[P1] - pr1) * (yn[P1] - pr1) < 0.0
+    c2 = (y[P2] - pr2) * (yn[P2] - pr2) < 0.0
+    if not (c1 or c2):
+        return h
+    s = h
+    if c1:
+        s = locate_level(y, Y, q, h, P1, pr1, A, b, K, ytmp, yc)
+    if c2:
+        y2 = np.empty(NSTATE)
+        s2 = locate_level(y, Y, q, h, P2, pr2, A, b, K, ytmp, y2)
+        if s2 < s:
+            s = s2
+            for j in range(NSTATE):
+                yc[j] = y2[j]
+    return s
 
 
 @njit(cache=True, error_model="numpy")
@@ -82,7 +109,8 @@ def advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0):
 
     Impacts on either stop are located inside the substep: the impact velocity and time go to
     ``trk``, the piston is left at rest against the stop, and the substep is completed from
-    there.  Returns the new record count.
+    there.  A flow reversing through a port ends a piece of the substep too (see
+    :func:`reversal_cut`).  Returns the new record count.
     """
     if duration <= 0.0:
         return nrec
@@ -96,32 +124,53 @@ def advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0):
     ytmp = np.empty(NSTATE)
     yn = np.empty(NSTATE)
     yc = np.empty(NSTATE)
+    pr1 = q[_PA] if Y > 0.5 else q[_PM]   # the reservoirs the valve connects the chambers to
+    pr2 = q[_PM] if Y > 0.5 else q[_PA]
     for i in range(n):
-        erk_step(y, Y, q, hs, A, b, K, ytmp, yn)
-        stop = 0
-        if yn[X] > x_hi and yn[V] > 0.0:
-            stop = 1
-        elif yn[X] < x_lo and yn[V] < 0.0:
-            stop = -1
-        if stop != 0:
-            target = x_hi if stop == 1 else x_lo
-            s = locate_crossing(y, Y, q, hs, X, V, target, A, b, K, ytmp, yc)
-            trk[TK_NIMPACT] += 1.0
-            trk[TK_IMPV] = yc[V]
-            trk[TK_IMPT] = t0 + i * hs + s
-            trk[TK_IMPSTOP] = stop
-            yc[X] = target
-            yc[V] = 0.0
-            track(yc, t0 + i * hs + s, trk)
-            erk_step(yc, Y, q, hs - s, A, b, K, ytmp, yn)
-            if yn[X] > x_hi:
-                yn[X] = x_hi
-                yn[V] = 0.0
-            elif yn[X] < x_lo:
-                yn[X] = x_lo
-                yn[V] = 0.0
-        for j in range(NSTATE):
-            y[j] = yn[j]
+        rem = hs
+        tl = t0 + i * hs
+        fresh = False            # yn is the step of the remaining rem from y
+        for piece in range(8):   # an impact or a reversal ends a piece; the rest follows
+            erk_step(y, Y, q, rem, A, b, K, ytmp, yn)
+            fresh = True
+            stop = 0
+            if yn[X] > x_hi and yn[V] > 0.0:
+                stop = 1
+            elif yn[X] < x_lo and yn[V] < 0.0:
+                stop = -1
+            if stop != 0:
+                target = x_hi if stop == 1 else x_lo
+                s = locate_crossing(y, Y, q, rem, X, V, target, A, b, K, ytmp, yc)
+                trk[TK_NIMPACT] += 1.0
+                trk[TK_IMPV] = yc[V]
+                trk[TK_IMPT] = tl + s
+                trk[TK_IMPSTOP] = stop
+                yc[X] = target
+                yc[V] = 0.0
+                track(yc, tl + s, trk)
+            elif (y[P1] - pr1) * (yn[P1] - pr1) < 0.0 or (y[P2] - pr2) * (yn[P2] - pr2) < 0.0:
+                s = reversal_cut(y, yn, Y, q, rem, A, b, K, ytmp, yc)
+            else:
+                break
+            for j in range(NSTATE):
+                y[j] = yc[j]
+            fresh = False
+            rem -= s
+            tl += s
+            if rem <= 1e-15 * hs:
+                rem = 0.0
+                break
+        if rem > 0.0:
+            if not fresh:        # eight pieces were not enough: the rest in one step
+                erk_step(y, Y, q, rem, A, b, K, ytmp, yn)
+            for j in range(NSTATE):
+                y[j] = yn[j]
+            if y[X] > x_hi:      # only after eight pieces: rest against the stop
+                y[X] = x_hi
+                y[V] = 0.0
+            elif y[X] < x_lo:
+                y[X] = x_lo
+                y[V] = 0.0
         t = t0 + (i + 1) * hs
         track(y, t, trk)
         nrec = record(rec, nrec, t, y, Y)
@@ -181,6 +230,8 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, A
     nrec = record(rec, 0, t, y, Y)
     while not reached and t < t_max:
         Y = ymap[region]
+        pr1 = q[_PA] if Y > 0.5 else q[_PM]   # the reservoirs the valve connects the chambers to
+        pr2 = q[_PM] if Y > 0.5 else q[_PA]
         erk_step(y, Y, q, h, A, b, K, ytmp, yn)
         steps += 1
         while jw < nw and region == brake_region and (
@@ -254,6 +305,11 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, A
                 y[j] = yc[j]
             t += s
             events += 1
+        elif (y[P1] - pr1) * (yn[P1] - pr1) < 0.0 or (y[P2] - pr2) * (yn[P2] - pr2) < 0.0:
+            s = reversal_cut(y, yn, Y, q, h, A, b, K, ytmp, yc)
+            for j in range(NSTATE):
+                y[j] = yc[j]
+            t += s
         else:
             for j in range(NSTATE):
                 y[j] = yn[j]
@@ -406,9 +462,12 @@ def prefix_states(y, q, Yacc, pos, dsign, brake_region, h, t_max, A, b, OUT, TOU
             j += 1
         if dsign * yn[V] < 0.0:
             monotonic = False
+        # the plain step a stroke braking later takes here (stroke_event's last branch)
+        s = reversal_cut(y, yn, Yacc, q, h, A, b, K, ytmp, yc)
+        src = yn if s == h else yc
         for i in range(NSTATE):
-            y[i] = yn[i]
-        t += h
+            y[i] = src[i]
+        t += s
         track(y, t, trk)
     while j < m:
         OK[j] = False

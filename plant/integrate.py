@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-__all__ = ["Tableau", "TABLEAUS", "get_tableau", "make_erk_step", "make_crossing_locator"]
+__all__ = ["Tableau", "TABLEAUS", "get_tableau", "make_erk_step", "make_crossing_locator", "make_level_locator"]
 
 
 @dataclass(frozen=True)
@@ -152,3 +152,48 @@ def make_crossing_locator(erk_step):
         return s
 
     return locate_crossing
+
+
+def make_level_locator(erk_step):
+    """Compile ``locate_level(y0, u, q, h, ix, level, A, b, K, ytmp, out)`` for a step function
+    made by :func:`make_erk_step`: where no state component is the derivative of component ix
+    (a pressure, say), so Newton's method is not at hand."""
+
+    @njit(cache=True, error_model="numpy")
+    def locate_level(y0, u, q, h, ix, level, A, b, K, ytmp, out):
+        """The sub-step s in (0, h] at which component ``ix`` of a step from y0 has crossed
+        ``level`` (the caller knows the full step crosses it), to 1e-14 h, by false position
+        with the Illinois modification.  ``out`` holds the state at s, just past the level, so
+        that the next step starts on the new side.  Returns s."""
+        g0 = y0[ix] - level
+        sg = 1.0 if g0 < 0.0 else -1.0
+        lo = 0.0
+        hi = h
+        glo = sg * g0
+        erk_step(y0, u, q, h, A, b, K, ytmp, out)
+        ghi = sg * (out[ix] - level)
+        side = 0
+        for _ in range(100):
+            if hi - lo <= 1e-14 * h:
+                break
+            s = lo - glo * (hi - lo) / (ghi - glo) if ghi != glo else 0.5 * (lo + hi)
+            if not (lo < s < hi):
+                s = 0.5 * (lo + hi)
+            erk_step(y0, u, q, s, A, b, K, ytmp, out)
+            g = sg * (out[ix] - level)
+            if g >= 0.0:
+                hi = s
+                ghi = g
+                if side == 1:
+                    glo *= 0.5
+                side = 1
+            else:
+                lo = s
+                glo = g
+                if side == -1:
+                    ghi *= 0.5
+                side = -1
+        erk_step(y0, u, q, hi, A, b, K, ytmp, out)
+        return hi
+
+    return locate_level

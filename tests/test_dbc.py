@@ -188,3 +188,17 @@ def test_fast_codec_names_the_signal_and_keeps_choice_names():
         fast.encode({**good, "ScanCounter": 70000})
     named = {**good, "Direction": "Extend", "Phase": "Braking", "CtrlState": "RUN"}
     assert fast.encode(named) == fast.encode(good)
+
+
+def test_buses_get_a_receive_buffer_for_bursts(bus_cfg):
+    """A recorder busy for 10 ms in a lockstep run must not lose frames to a 200 kB buffer."""
+    try:
+        rmem_max = int(open("/proc/sys/net/core/rmem_max").read())
+    except OSError:
+        pytest.skip("no /proc/sys/net/core/rmem_max")
+    bus = dbc.open_bus(bus_cfg)
+    try:
+        granted = dbc.bus.enlarge_receive_buffer(bus)
+        assert granted is not None and granted >= min(dbc.bus.RECEIVE_BUFFER, rmem_max)
+    finally:
+        bus.shutdown()

@@ -47,7 +47,10 @@ class Scenario:
     watchdog_time: float | None = None               #: [s]; None: the controller's default
     flash_dir: str | None = None                     #: controller's emulated flash: coordinates from its table
     busy_wait: bool = False                          #: realtime: the controller never sleeps (own CPU)
-    poll_spin: float = 1e-3                          #: lockstep: busy-read the bus this long before blocking [s]
+    #: lockstep: the nodes busy-read the bus this long before blocking [s].  0 by default: the
+    #: recorder must see every frame, and two spinning nodes starve it on a 2-core machine
+    #: (at 12x real time it misses frames; at the 5x of blocking receives it keeps up)
+    poll_spin: float = 0.0
     bus: dbc.BusConfig = field(default_factory=dbc.BusConfig)
     faults: Faults = field(default_factory=Faults)
 

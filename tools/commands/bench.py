@@ -32,7 +32,8 @@ def add_subparser(sub) -> None:
     p.add_argument("--log", metavar="FILE", help="record every frame (.blf, .asc, or .log = candump format)")
     p.add_argument("--json", action="store_true", help="the report as JSON")
     p.add_argument("--plot", metavar="FILE.png", help="position, velocity, pressures and valve against time")
-    dbc.add_bus_options(p)
+    dbc.add_bus_options(p, poll_spin_default="0 here: the bench's recorder must see every frame, and "
+                                             "two spinning nodes starve it on a small machine")
     p.set_defaults(func=_do_bench)
 
 
