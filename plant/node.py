@@ -49,6 +49,10 @@ class PlantModel:
         self.trk = K.new_track(1.0, self.y)
         self._rec = np.empty((0, K.RECW))
         self.impact_log: list[tuple[float, int, float]] = []  #: (time [s], stop 1/2, |v| [m/s])
+        # compile (or load from numba's cache) the kernel now, before the node announces itself
+        # on the bus: a first compile takes seconds, longer than a lockstep peer waits
+        K.advance(self.y.copy(), self.valve, self.q, 0.0, self.h, self.tab.A, self.tab.b, self.trk.copy(),
+                  self._rec, 0, 0.0)
 
     def advance(self, duration: float) -> None:
         if duration <= 0:
