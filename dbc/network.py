@@ -43,6 +43,7 @@ class Network:
     def __init__(self, bus: "can.BusABC | None", *, own_names: tuple = ()):
         self.bus = bus
         self._own = set(own_names)      # messages this node sends: ignore their echoes
+        self._own_ids = {message(n).frame_id: message(n).length for n in own_names}
         self._latest: dict[str, Received] = {}
         self._subs: dict[str, list[Callable[[Received], None]]] = {}
         self._cond = threading.Condition()
@@ -148,7 +149,10 @@ class Network:
                 self.counts["raw"] += 1
             self._raw[fid](frame)
             return None
-        if fid in self._raw_ignore and not frame.is_extended_id:
+        if not frame.is_extended_id and (fid in self._raw_ignore or (
+                self._own_ids.get(fid) == len(frame.data) and not frame.is_error_frame)):
+            # our own frames coming back (the host bus echoes them): not decoded.  A frame of
+            # one of our ids with a wrong length is someone else's, and counted as malformed.
             with self._cond:
                 self.counts["own"] += 1
             return None

@@ -80,24 +80,35 @@ def test_slow_program_overruns_then_trips_the_watchdog_and_the_wire_shows_it(bus
 @WAITS
 def test_silenced_plant_trips_the_input_timeout_within_timeout_plus_a_scan(bus_cfg, recorder, wait):
     T, timeout = 2e-3, 20e-3
-    with firmware(bus_cfg, "--period", "2", "--input-timeout", "20", "--start", "extend", "--duration", "3", *wait):
-        end = time.monotonic() + 0.6
-        last = None
-        while time.monotonic() < end:
-            recorder.send("PlantKinematics", kin(200.0))
-            last = time.monotonic()
-            time.sleep(0.002)
-        first = recorder.wait("ValveCommand", lambda r: r.values["CtrlState"] == State.FAULT, 2.0)
-        assert first is not None
-        before = [r for r in valve_frames(recorder) if r.timestamp < last]
-        assert before and all(r.values["CtrlState"] == State.RUN for r in before[-50:])
-        dt = first.timestamp - last
-        # slack for scheduler stalls of a loaded 2-core VM (up to ~80 ms seen in a full run); a
-        # controller without the timeout never faults, one that checks once a second is far later
-        assert timeout - T <= dt <= timeout + T + 100e-3, f"input timeout after {dt * 1e3:.1f} ms"
-        assert first.values["ValveY"] == 0
-        st = recorder.wait("ControllerStatus", lambda r: r.values["FaultCode"] == FaultCode.INPUT_TIMEOUT, 2.0)
-        assert st is not None
+    for attempt in range(3):
+        with firmware(bus_cfg, "--period", "2", "--input-timeout", "20", "--start", "extend", "--duration", "3",
+                      *wait):
+            end = time.monotonic() + 0.6
+            sends = []
+            while time.monotonic() < end:
+                recorder.send("PlantKinematics", kin(200.0))
+                sends.append(time.monotonic())
+                time.sleep(0.002)
+            last = sends[-1]
+            first = recorder.wait("ValveCommand", lambda r: r.values["CtrlState"] == State.FAULT
+                                  and r.timestamp > sends[0], 2.0)
+            assert first is not None
+            # a feeder that itself stalled for the timeout (a sleep on a loaded VM can overshoot
+            # by tens of ms) rightly trips the controller early: that trial proves nothing
+            stalled = max(b - a for a, b in zip(sends, sends[1:])) > timeout - T
+            if stalled and attempt < 2:
+                continue
+            assert not stalled, "the feeder stalled in every attempt"
+            before = [r for r in valve_frames(recorder) if sends[0] + 0.1 < r.timestamp < last]
+            assert before and all(r.values["CtrlState"] == State.RUN for r in before[-50:])
+            dt = first.timestamp - last
+            # slack for scheduler stalls of a loaded 2-core VM (up to ~80 ms seen in a full run); a
+            # controller without the timeout never faults, one that checks once a second is far later
+            assert timeout - T <= dt <= timeout + T + 100e-3, f"input timeout after {dt * 1e3:.1f} ms"
+            assert first.values["ValveY"] == 0
+            st = recorder.wait("ControllerStatus", lambda r: r.values["FaultCode"] == FaultCode.INPUT_TIMEOUT, 2.0)
+            assert st is not None
+            break
 
 
 @WAITS
