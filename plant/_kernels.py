@@ -104,6 +104,23 @@ def record(rec, nrec, t, y, Y):
 
 
 @njit(cache=True, error_model="numpy")
+def write_metrics(met, reached, vfinal, t_end, t_brake, x_brake, steps, events, valve, nrec, trk):
+    """The metrics row of a finished stroke (layout M_*)."""
+    met[M_REACHED] = 1.0 if reached else 0.0
+    met[M_VFINAL] = vfinal
+    met[M_REBOUND] = trk[TK_REBOUND]
+    met[M_TEND] = t_end
+    met[M_TMOTION] = trk[TK_TMOTION]
+    met[M_TBRAKE] = t_brake
+    met[M_XBRAKE] = x_brake
+    met[M_STEPS] = steps
+    met[M_EVENTS] = events
+    met[M_VMAX] = trk[TK_VMAX]
+    met[M_VALVE] = valve
+    met[M_NREC] = nrec
+
+
+@njit(cache=True, error_model="numpy")
 def advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0):
     """Integrate for ``duration`` seconds with valve Y held, in ceil(duration/h) equal substeps.
 
@@ -318,18 +335,7 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, A
         nrec = record(rec, nrec, t, y, Y)
     if reached:
         y[V] = 0.0  # the piston is stopped by the cap
-    met[M_REACHED] = 1.0 if reached else 0.0
-    met[M_VFINAL] = vfinal
-    met[M_REBOUND] = trk[TK_REBOUND]
-    met[M_TEND] = t
-    met[M_TMOTION] = trk[TK_TMOTION]
-    met[M_TBRAKE] = t_brake
-    met[M_XBRAKE] = x_brake
-    met[M_STEPS] = steps
-    met[M_EVENTS] = events
-    met[M_VMAX] = trk[TK_VMAX]
-    met[M_VALVE] = ymap[region]
-    met[M_NREC] = nrec
+    write_metrics(met, reached, vfinal, t, t_brake, x_brake, steps, events, ymap[region], nrec, trk)
 
 
 @njit(cache=True, error_model="numpy")
@@ -397,18 +403,7 @@ def stroke_sampled(y, q, surf, ymap, term_stop, brake_region, dsign, period, del
     if reached:
         vfinal = abs(trk[TK_IMPV])
         t_end = trk[TK_IMPT]
-    met[M_REACHED] = 1.0 if reached else 0.0
-    met[M_VFINAL] = vfinal
-    met[M_REBOUND] = trk[TK_REBOUND]
-    met[M_TEND] = t_end
-    met[M_TMOTION] = trk[TK_TMOTION]
-    met[M_TBRAKE] = t_brake
-    met[M_XBRAKE] = x_brake
-    met[M_STEPS] = k + 1
-    met[M_EVENTS] = trk[TK_NIMPACT]
-    met[M_VMAX] = trk[TK_VMAX]
-    met[M_VALVE] = Ycur
-    met[M_NREC] = nrec
+    write_metrics(met, reached, vfinal, t_end, t_brake, x_brake, k + 1, trk[TK_NIMPACT], Ycur, nrec, trk)
 
 
 @njit(cache=True, error_model="numpy")
