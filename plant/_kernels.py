@@ -32,6 +32,23 @@ NRESUME = 7
 _X01, _L, _PM, _PA = 10, 12, 4, 5
 
 
+#: Steps near a flow reversal: within REFINE_ZONE times a step's pressure change of the
+#: reservoir pressure, the step is cut into REFINE_SUB pieces.  The flow function goes like
+#: sqrt(1 - sigma) there, and no fixed step integrates that at fourth order; the graded steps
+#: bring the final velocity's error at h = 1 ms from 2e-4 to 5e-6 (tests/test_simulate.py).
+REFINE_ZONE = 4.0
+REFINE_SUB = 8
+
+
+@njit(cache=True, error_model="numpy")
+def near_reversal(y, yn, pr1, pr2):
+    """True where the step y -> yn passes close to (or across) a flow reversal."""
+    d1 = abs(yn[P1] - y[P1]) * REFINE_ZONE
+    d2 = abs(yn[P2] - y[P2]) * REFINE_ZONE
+    return (abs(y[P1] - pr1) < d1 or abs(yn[P1] - pr1) < d1
+            or abs(y[P2] - pr2) < d2 or abs(yn[P2] - pr2) < d2)
+
+
 @njit(cache=True, error_model="numpy")
 def reversal_cut(y, yn, Y, q, h, A, b, K, ytmp, yc):
     """Where a port's flow reverses inside the step y -> yn (a chamber pressure crossing the
@@ -147,9 +164,14 @@ def advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0):
         rem = hs
         tl = t0 + i * hs
         fresh = False            # yn is the step of the remaining rem from y
-        for piece in range(8):   # an impact or a reversal ends a piece; the rest follows
+        for piece in range(64):  # an impact, a reversal or a refined step ends a piece
             erk_step(y, Y, q, rem, A, b, K, ytmp, yn)
             fresh = True
+            step = rem
+            if near_reversal(y, yn, pr1, pr2) and rem > hs / REFINE_SUB * 1.000001:
+                step = hs / REFINE_SUB
+                erk_step(y, Y, q, step, A, b, K, ytmp, yn)
+                fresh = False
             stop = 0
             if yn[X] > x_hi and yn[V] > 0.0:
                 stop = 1
@@ -157,7 +179,7 @@ def advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0):
                 stop = -1
             if stop != 0:
                 target = x_hi if stop == 1 else x_lo
-                s = locate_crossing(y, Y, q, rem, X, V, target, A, b, K, ytmp, yc)
+                s = locate_crossing(y, Y, q, step, X, V, target, A, b, K, ytmp, yc)
                 trk[TK_NIMPACT] += 1.0
                 trk[TK_IMPV] = yc[V]
                 trk[TK_IMPT] = tl + s
@@ -166,9 +188,13 @@ def advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0):
                 yc[V] = 0.0
                 track(yc, tl + s, trk)
             elif (y[P1] - pr1) * (yn[P1] - pr1) < 0.0 or (y[P2] - pr2) * (yn[P2] - pr2) < 0.0:
-                s = reversal_cut(y, yn, Y, q, rem, A, b, K, ytmp, yc)
-            else:
+                s = reversal_cut(y, yn, Y, q, step, A, b, K, ytmp, yc)
+            elif step == rem:
                 break
+            else:                # a refined piece, taken as it is
+                s = step
+                for j in range(NSTATE):
+                    yc[j] = yn[j]
             for j in range(NSTATE):
                 y[j] = yc[j]
             fresh = False
@@ -178,11 +204,11 @@ def advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0):
                 rem = 0.0
                 break
         if rem > 0.0:
-            if not fresh:        # eight pieces were not enough: the rest in one step
+            if not fresh:        # 64 pieces were not enough: the rest in one step
                 erk_step(y, Y, q, rem, A, b, K, ytmp, yn)
             for j in range(NSTATE):
                 y[j] = yn[j]
-            if y[X] > x_hi:      # only after eight pieces: rest against the stop
+            if y[X] > x_hi:      # only after 64 pieces: rest against the stop
                 y[X] = x_hi
                 y[V] = 0.0
             elif y[X] < x_lo:
@@ -250,6 +276,10 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, A
         pr1 = q[_PA] if Y > 0.5 else q[_PM]   # the reservoirs the valve connects the chambers to
         pr2 = q[_PM] if Y > 0.5 else q[_PA]
         erk_step(y, Y, q, h, A, b, K, ytmp, yn)
+        hs = h
+        if near_reversal(y, yn, pr1, pr2):
+            hs = h / REFINE_SUB
+            erk_step(y, Y, q, hs, A, b, K, ytmp, yn)
         steps += 1
         while jw < nw and region == brake_region and (
                 yn[X] >= watch[jw] if dsign > 0 else yn[X] < watch[jw]):
@@ -260,11 +290,11 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, A
                 cs[1] = w
                 for j in range(NSTATE):
                     WY[jw, j] = yn[j]
-                tw = t + h
+                tw = t + hs
                 WRS[jw, RS_REGION] = region_of(yn[X], cs)
                 WRS[jw, RS_ZERO] = 0.0
             else:
-                sw = locate_crossing(y, Y, q, h, X, V, w, A, b, K, ytmp, yc)
+                sw = locate_crossing(y, Y, q, hs, X, V, w, A, b, K, ytmp, yc)
                 yc[X] = w
                 for j in range(NSTATE):
                     WY[jw, j] = yc[j]
@@ -288,7 +318,7 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, A
             # take the step as it is instead of switching back and forth in zero time
             for j in range(NSTATE):
                 y[j] = yn[j]
-            t += h
+            t += hs
             region = rn
             zero_run = 0
             events += 1
@@ -299,7 +329,7 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, A
             else:
                 target = surf[region - 1]
                 newr = region - 1
-            s = locate_crossing(y, Y, q, h, X, V, target, A, b, K, ytmp, yc)
+            s = locate_crossing(y, Y, q, hs, X, V, target, A, b, K, ytmp, yc)
             zero_run = zero_run + 1 if s == 0.0 else 0
             yc[X] = target
             for j in range(NSTATE):
@@ -315,7 +345,7 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, A
                 vfinal = abs(y[V])
         elif yn[X] < x_lo and yn[V] < 0.0 or yn[X] > x_hi and yn[V] > 0.0:
             target = x_lo if yn[X] < x_lo else x_hi
-            s = locate_crossing(y, Y, q, h, X, V, target, A, b, K, ytmp, yc)
+            s = locate_crossing(y, Y, q, hs, X, V, target, A, b, K, ytmp, yc)
             yc[X] = target
             yc[V] = 0.0
             for j in range(NSTATE):
@@ -323,14 +353,14 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, A
             t += s
             events += 1
         elif (y[P1] - pr1) * (yn[P1] - pr1) < 0.0 or (y[P2] - pr2) * (yn[P2] - pr2) < 0.0:
-            s = reversal_cut(y, yn, Y, q, h, A, b, K, ytmp, yc)
+            s = reversal_cut(y, yn, Y, q, hs, A, b, K, ytmp, yc)
             for j in range(NSTATE):
                 y[j] = yc[j]
             t += s
         else:
             for j in range(NSTATE):
                 y[j] = yn[j]
-            t += h
+            t += hs
         track(y, t, trk)
         nrec = record(rec, nrec, t, y, Y)
     if reached:
@@ -434,12 +464,18 @@ def prefix_states(y, q, Yacc, pos, dsign, brake_region, h, t_max, A, b, OUT, TOU
         RS[j, RS_ON] = 0.0        # starts beyond its braking start: a fresh stroke from here
         OK[j] = True
         j += 1
+    pr1 = q[_PA] if Yacc > 0.5 else q[_PM]
+    pr2 = q[_PM] if Yacc > 0.5 else q[_PA]
     while j < m and t < t_max and monotonic:
         erk_step(y, Yacc, q, h, A, b, K, ytmp, yn)
+        hs = h
+        if near_reversal(y, yn, pr1, pr2):   # as stroke_event does
+            hs = h / REFINE_SUB
+            erk_step(y, Yacc, q, hs, A, b, K, ytmp, yn)
         steps += 1
         # crossing braking start pos[j]: x >= pos (extend) or x < pos (retract), as region_of
         while j < m and (yn[X] >= pos[j] if dsign > 0 else yn[X] < pos[j]):
-            s = locate_crossing(y, Yacc, q, h, X, V, pos[j], A, b, K, ytmp, yc)
+            s = locate_crossing(y, Yacc, q, hs, X, V, pos[j], A, b, K, ytmp, yc)
             yc[X] = pos[j]
             OUT[j] = yc
             TOUT[j] = t + s
@@ -458,8 +494,8 @@ def prefix_states(y, q, Yacc, pos, dsign, brake_region, h, t_max, A, b, OUT, TOU
         if dsign * yn[V] < 0.0:
             monotonic = False
         # the plain step a stroke braking later takes here (stroke_event's last branch)
-        s = reversal_cut(y, yn, Yacc, q, h, A, b, K, ytmp, yc)
-        src = yn if s == h else yc
+        s = reversal_cut(y, yn, Yacc, q, hs, A, b, K, ytmp, yc)
+        src = yn if s == hs else yc
         for i in range(NSTATE):
             y[i] = src[i]
         t += s
