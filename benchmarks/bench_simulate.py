@@ -4,7 +4,8 @@ Run:  python benchmarks/bench_simulate.py [--quick]
 
 Prints, measured side by side in this run:
 * the error of each solver setting against a tight solve_ivp (rtol 1e-11) on the same strokes:
-  RK4 at six steps (five a decade), solve_ivp (DOP853, events) at three tolerances;
+  RK4 at nine steps from 0.1 to 4 ms (five a decade), solve_ivp (DOP853, events) at three
+  tolerances;
 * strokes per second of each (the batched simulator with and without shared work; solve_ivp
   calling the compiled right-hand side and through the public numpy ``rhs()``), and the ratio
   at the same accuracy: each solve_ivp tolerance against the largest RK4 step that is at least
@@ -56,7 +57,7 @@ def main() -> None:
         return float(np.max(np.abs(np.asarray(v) - tight) / tight))
 
     rk = {}
-    for h in (1e-4, 1.6e-4, 2.5e-4, 4e-4, 6.3e-4, 1e-3):   # five steps a decade
+    for h in (1e-4, 1.6e-4, 2.5e-4, 4e-4, 6.3e-4, 1e-3, 1.6e-3, 2.5e-3, 4e-3):   # five a decade
         err = rel_err(simulate_strokes(p, x1[:n_ivp], x2[:n_ivp], h=h).final_velocity)
         simulate_strokes(p, x1[:32], x2[:32], h=h)
         _, dt = timed(simulate_strokes, p, x1, x2, h=h)

@@ -21,6 +21,17 @@ def test_baseline_final_velocity_converges_as_the_step_shrinks(paper):
     assert abs(c.final_velocity - b.final_velocity) / b.final_velocity < 1e-3
 
 
+@pytest.mark.parametrize("x1,x2,direction", CASES)
+def test_the_papers_1_ms_step_is_accurate_to_1e_5_with_located_switching_and_graded_reversals(
+        paper, x1, x2, direction):
+    """Switching located in the step, a step ending on each flow reversal and graded steps
+    around it keep RK4 at its order; with a fixed step across the sqrt(1 - sigma) of a reversing
+    port the 1 ms error was ~1e-4, and ~1e-3 with switching quantised to the step."""
+    ref = reference_stroke(paper, x1, x2, direction, rtol=1e-11)
+    r = simulate_stroke(paper, x1, x2, direction, h=1e-3, record=False)
+    assert abs(r.final_velocity / ref["final_velocity"] - 1) < 2e-5
+
+
 def test_switching_is_located_inside_the_step_not_quantised_to_it(paper):
     # with the paper's 1 ms step a quantised switch would land up to 0.38 mm late
     r = simulate_stroke(paper, 0.35512, 0.385, h=1e-3, record=False)
