@@ -40,13 +40,32 @@ REFINE_ZONE = 4.0
 REFINE_SUB = 8
 
 
+#: A chamber within this fraction of its reservoir's pressure at both ends of a step is in
+#: equilibrium with it: the explicit step then flips about the reservoir pressure by millipascals
+#: (the flow function's infinite slope at sigma = 1), and locating or grading those flips would
+#: cost ten times the work of the stroke for no change in any result.
+EQUILIBRIUM = 1e-5
+
+
+@njit(cache=True, error_model="numpy")
+def _settled(a, b, pr):
+    return abs(a - pr) < EQUILIBRIUM * pr and abs(b - pr) < EQUILIBRIUM * pr
+
+
+@njit(cache=True, error_model="numpy")
+def reverses(y, yn, pr1, pr2):
+    """True where a chamber pressure crosses its reservoir's in the step y -> yn."""
+    return (((y[P1] - pr1) * (yn[P1] - pr1) < 0.0 and not _settled(y[P1], yn[P1], pr1))
+            or ((y[P2] - pr2) * (yn[P2] - pr2) < 0.0 and not _settled(y[P2], yn[P2], pr2)))
+
+
 @njit(cache=True, error_model="numpy")
 def near_reversal(y, yn, pr1, pr2):
     """True where the step y -> yn passes close to (or across) a flow reversal."""
     d1 = abs(yn[P1] - y[P1]) * REFINE_ZONE
     d2 = abs(yn[P2] - y[P2]) * REFINE_ZONE
-    return (abs(y[P1] - pr1) < d1 or abs(yn[P1] - pr1) < d1
-            or abs(y[P2] - pr2) < d2 or abs(yn[P2] - pr2) < d2)
+    return (((abs(y[P1] - pr1) < d1 or abs(yn[P1] - pr1) < d1) and not _settled(y[P1], yn[P1], pr1))
+            or ((abs(y[P2] - pr2) < d2 or abs(yn[P2] - pr2) < d2) and not _settled(y[P2], yn[P2], pr2)))
 
 
 @njit(cache=True, error_model="numpy")
@@ -58,9 +77,11 @@ def reversal_cut(y, yn, Y, q, h, A, b, K, ytmp, yc):
     to the earliest reversal with the state just past it in ``yc``, or h (nothing reverses)."""
     pr1 = q[_PA] if Y > 0.5 else q[_PM]
     pr2 = q[_PM] if Y > 0.5 else q[_PA]
-    c1 = (y[P1] - pr1) * (yn[P1] - pr1) < 0.0
-    c2 = (y[P2] - pr2) * (yn[P2] - pr2) < 0.0
+    c1 = (y[P1] - pr1) * (yn[P1] - pr1) < 0.0 and not _settled(y[P1], yn[P1], pr1)
+    c2 = (y[P2] - pr2) * (yn[P2] - pr2) < 0.0 and not _settled(y[P2], yn[P2], pr2)
     if not (c1 or c2):
+        for j in range(NSTATE):
+            yc[j] = yn[j]
         return h
     s = h
     if c1:
@@ -187,7 +208,7 @@ def advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0):
                 yc[X] = target
                 yc[V] = 0.0
                 track(yc, tl + s, trk)
-            elif (y[P1] - pr1) * (yn[P1] - pr1) < 0.0 or (y[P2] - pr2) * (yn[P2] - pr2) < 0.0:
+            elif reverses(y, yn, pr1, pr2):
                 s = reversal_cut(y, yn, Y, q, step, A, b, K, ytmp, yc)
             elif step == rem:
                 break
@@ -352,7 +373,7 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, A
                 y[j] = yc[j]
             t += s
             events += 1
-        elif (y[P1] - pr1) * (yn[P1] - pr1) < 0.0 or (y[P2] - pr2) * (yn[P2] - pr2) < 0.0:
+        elif reverses(y, yn, pr1, pr2):
             s = reversal_cut(y, yn, Y, q, hs, A, b, K, ytmp, yc)
             for j in range(NSTATE):
                 y[j] = yc[j]
