@@ -187,11 +187,15 @@ def _children(pid):
     return out
 
 
-def test_ctrl_c_leaves_no_node_behind(bus_cfg):
+def test_ctrl_c_leaves_no_node_behind(bus_cfg, tmp_path):
     import signal
     import time
+    # generous timeouts: a scheduler stall of the loaded VM must not end the run (in FAULT)
+    # before the interrupt arrives; this test is about the interrupt
+    sc = tmp_path / "long.toml"
+    sc.write_text("[bench]\ninput_timeout_ms = 3000\nwatchdog_time_ms = 1000\n")
     p = subprocess.Popen([sys.executable, "-m", "tools", "bench", "--channel", bus_cfg.channel, "--port",
-                          str(bus_cfg.port), "--cycles", "50", "--clock", "realtime"],
+                          str(bus_cfg.port), "--cycles", "50", "--clock", "realtime", "--scenario", str(sc)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         kids = []
@@ -203,7 +207,7 @@ def test_ctrl_c_leaves_no_node_behind(bus_cfg):
         time.sleep(1.0)
         p.send_signal(signal.SIGINT)
         _, err = p.communicate(timeout=30)
-        assert p.returncode == 130 and "interrupted" in err
+        assert p.returncode == 130 and "interrupted" in err, err[-2000:]
         time.sleep(0.2)
         assert not [k for k in kids if os.path.exists(f"/proc/{k}") and
                     open(f"/proc/{k}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"]
