@@ -181,3 +181,12 @@ def test_batched_sampled_mode_matches_single(paper):
     for i in range(4):
         s = simulate_stroke(paper, x1[i], 0.385, controller=ctrl, record=False)
         assert_allclose(b.final_velocity[i], s.final_velocity, rtol=1e-12)
+
+
+@pytest.mark.parametrize("method,rtol", [("rk38", 1e-6), ("heun", 1e-4)])
+def test_other_tableaus_run_the_general_stage_loop_and_agree(paper, method, rtol):
+    """RK4 takes a straight path through the stages; the 3/8 rule (a full A) and Heun's method
+    go through the general loop over the Butcher tableau."""
+    ref = simulate_stroke(paper, 0.355, 0.385, record=False)
+    r = simulate_stroke(paper, 0.355, 0.385, method=method, record=False)
+    assert r.reached and abs(r.final_velocity / ref.final_velocity - 1) < rtol
