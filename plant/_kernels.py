@@ -26,8 +26,8 @@ TK_DSIGN, TK_UMAX, TK_REBOUND, TK_VMAX, TK_TMOTION, TK_NIMPACT, TK_IMPV, TK_IMPT
 NTRACK = 9
 RECW = NSTATE + 2  # recorded row: t, state..., Y
 # resume vector layout: where a stroke continues from a shared prefix or branch
-RS_ON, RS_REGION, RS_STEPS, RS_EVENTS, RS_ZERO, RS_TBRAKE, RS_XBRAKE = range(7)
-NRESUME = 7
+RS_ON, RS_REGION, RS_STEPS, RS_EVENTS, RS_ZERO, RS_TBRAKE, RS_XBRAKE, RS_ZONE = range(8)
+NRESUME = 8
 
 _X01, _L, _PM, _PA = 10, 12, 4, 5
 
@@ -275,7 +275,9 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, A
         zero_run = int(rs0[RS_ZERO])
         t_brake = rs0[RS_TBRAKE]
         x_brake = rs0[RS_XBRAKE]
+        zone = int(rs0[RS_ZONE])
     else:
+        zone = 0
         region = region_of(y[X], surf)
         steps = 0
         events = 0
@@ -296,11 +298,17 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, A
         Y = ymap[region]
         pr1 = q[_PA] if Y > 0.5 else q[_PM]   # the reservoirs the valve connects the chambers to
         pr2 = q[_PM] if Y > 0.5 else q[_PA]
-        erk_step(y, Y, q, h, A, b, K, ytmp, yn)
-        hs = h
-        if near_reversal(y, yn, pr1, pr2):
+        if zone > 0:             # inside a graded stretch: the small step, no trial
             hs = h / REFINE_SUB
             erk_step(y, Y, q, hs, A, b, K, ytmp, yn)
+            zone -= 1
+        else:
+            erk_step(y, Y, q, h, A, b, K, ytmp, yn)
+            hs = h
+            if near_reversal(y, yn, pr1, pr2):
+                hs = h / REFINE_SUB
+                erk_step(y, Y, q, hs, A, b, K, ytmp, yn)
+                zone = REFINE_SUB - 1
         steps += 1
         while jw < nw and region == brake_region and (
                 yn[X] >= watch[jw] if dsign > 0 else yn[X] < watch[jw]):
@@ -332,6 +340,7 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, A
             WRS[jw, RS_EVENTS] = events + 1.0
             WRS[jw, RS_TBRAKE] = t_brake
             WRS[jw, RS_XBRAKE] = x_brake
+            WRS[jw, RS_ZONE] = zone
             jw += 1
         rn = region_of(yn[X], surf)
         if rn != region and zero_run >= 3:
@@ -487,12 +496,19 @@ def prefix_states(y, q, Yacc, pos, dsign, brake_region, h, t_max, A, b, OUT, TOU
         j += 1
     pr1 = q[_PA] if Yacc > 0.5 else q[_PM]
     pr2 = q[_PM] if Yacc > 0.5 else q[_PA]
+    zone = 0
     while j < m and t < t_max and monotonic:
-        erk_step(y, Yacc, q, h, A, b, K, ytmp, yn)
-        hs = h
-        if near_reversal(y, yn, pr1, pr2):   # as stroke_event does
+        if zone > 0:                          # as stroke_event does
             hs = h / REFINE_SUB
             erk_step(y, Yacc, q, hs, A, b, K, ytmp, yn)
+            zone -= 1
+        else:
+            erk_step(y, Yacc, q, h, A, b, K, ytmp, yn)
+            hs = h
+            if near_reversal(y, yn, pr1, pr2):
+                hs = h / REFINE_SUB
+                erk_step(y, Yacc, q, hs, A, b, K, ytmp, yn)
+                zone = REFINE_SUB - 1
         steps += 1
         # crossing braking start pos[j]: x >= pos (extend) or x < pos (retract), as region_of
         while j < m and (yn[X] >= pos[j] if dsign > 0 else yn[X] < pos[j]):
@@ -510,6 +526,7 @@ def prefix_states(y, q, Yacc, pos, dsign, brake_region, h, t_max, A, b, OUT, TOU
             RS[j, RS_ZERO] = 1.0 if s == 0.0 else 0.0
             RS[j, RS_TBRAKE] = -1.0
             RS[j, RS_XBRAKE] = np.nan
+            RS[j, RS_ZONE] = zone
             OK[j] = True
             j += 1
         if dsign * yn[V] < 0.0:
