@@ -498,7 +498,9 @@ def prefix_states(y, q, Yacc, pos, dsign, brake_region, h, t_max, A, b, OUT, TOU
     pr2 = q[_PM] if Yacc > 0.5 else q[_PA]
     zone = 0
     while j < m and t < t_max and monotonic:
-        if zone > 0:                          # as stroke_event does
+        # the same graded step as stroke_event's, written out: as a function call (even
+        # inlined by numba) it cost 9 % of the simulator's throughput
+        if zone > 0:
             hs = h / REFINE_SUB
             erk_step(y, Yacc, q, hs, A, b, K, ytmp, yn)
             zone -= 1

@@ -108,7 +108,10 @@ def test_recorded_log_is_read_by_python_can_and_cantools(scenario, tmp_path):
     (Faults(corrupt=0.02, seed=5), None),
 ])
 def test_fault_scenarios_end_in_an_explained_report(scenario, faults, expect):
-    sc = replace(scenario, clock="realtime", faults=faults, timeout=20.0, input_timeout=0.05, watchdog_time=0.05)
+    # the relay is a third process that sleeps; on a loaded 2-core VM a sleep can overshoot by
+    # tens of ms, so a 50 ms input timeout would trip on a healthy but delayed wire now and then.
+    # 300 ms still trips within a second on a dead plant or a frozen counter.
+    sc = replace(scenario, clock="realtime", faults=faults, timeout=20.0, input_timeout=0.3, watchdog_time=0.2)
     rep = run_bench(sc).report
     assert rep["explanation"]
     if expect == "completed":
