@@ -69,14 +69,12 @@ def near_reversal(y, yn, pr1, pr2):
 
 
 @njit(cache=True, error_model="numpy")
-def reversal_cut(y, yn, Y, q, h, A, b, K, ytmp, yc):
-    """Where a port's flow reverses inside the step y -> yn (a chamber pressure crossing the
-    pressure of the reservoir the valve connects it to), the step must end there: the flow
-    function has an infinite slope at that point, which costs RK4 its order (the error of the
-    final velocity at h = 1e-4 s falls from 1.1e-5 to 3e-6 with this).  Returns the sub-step
-    to the earliest reversal with the state just past it in ``yc``, or h (nothing reverses)."""
-    pr1 = q[_PA] if Y > 0.5 else q[_PM]
-    pr2 = q[_PM] if Y > 0.5 else q[_PA]
+def reversal_cut(y, yn, Y, q, h, A, b, K, ytmp, yc, pr1, pr2):
+    """Where a port's flow reverses inside the step y -> yn (a chamber pressure crossing pr1 or
+    pr2, the pressure of the reservoir the valve connects it to), the step must end there: the
+    flow function has an infinite slope at that point, which costs RK4 its order (with the
+    graded steps of :data:`REFINE_ZONE` around it).  Returns the sub-step to the earliest
+    reversal with the state just past it in ``yc``, or h (nothing reverses; yc = yn)."""
     c1 = (y[P1] - pr1) * (yn[P1] - pr1) < 0.0 and not _settled(y[P1], yn[P1], pr1)
     c2 = (y[P2] - pr2) * (yn[P2] - pr2) < 0.0 and not _settled(y[P2], yn[P2], pr2)
     if not (c1 or c2):
@@ -209,7 +207,7 @@ def advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0):
                 yc[V] = 0.0
                 track(yc, tl + s, trk)
             elif reverses(y, yn, pr1, pr2):
-                s = reversal_cut(y, yn, Y, q, step, A, b, K, ytmp, yc)
+                s = reversal_cut(y, yn, Y, q, step, A, b, K, ytmp, yc, pr1, pr2)
             elif step == rem:
                 break
             else:                # a refined piece, taken as it is
@@ -383,7 +381,7 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, A
             t += s
             events += 1
         elif reverses(y, yn, pr1, pr2):
-            s = reversal_cut(y, yn, Y, q, hs, A, b, K, ytmp, yc)
+            s = reversal_cut(y, yn, Y, q, hs, A, b, K, ytmp, yc, pr1, pr2)
             for j in range(NSTATE):
                 y[j] = yc[j]
             t += s
@@ -533,9 +531,12 @@ def prefix_states(y, q, Yacc, pos, dsign, brake_region, h, t_max, A, b, OUT, TOU
             j += 1
         if dsign * yn[V] < 0.0:
             monotonic = False
-        # the plain step a stroke braking later takes here (stroke_event's last branch)
-        s = reversal_cut(y, yn, Yacc, q, hs, A, b, K, ytmp, yc)
-        src = yn if s == hs else yc
+        # the plain step a stroke braking later takes here (stroke_event's last branches)
+        s = hs
+        src = yn
+        if reverses(y, yn, pr1, pr2):
+            s = reversal_cut(y, yn, Yacc, q, hs, A, b, K, ytmp, yc, pr1, pr2)
+            src = yc
         for i in range(NSTATE):
             y[i] = src[i]
         t += s

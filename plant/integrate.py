@@ -60,31 +60,11 @@ def make_erk_step(fun):
     def erk_step(y, u, q, h, A, b, K, ytmp, out):
         """One explicit RK step of size h from y with input u; result in ``out``.
 
-        ``K`` is a flat work array of stages * n, ``ytmp`` an n work vector.  Four-stage tableaus in
-        which each stage uses only the one before (the classical RK4) take a straight path
-        without the general double loop over A; the arithmetic is the same.
+        ``K`` is a flat work array of stages * n, ``ytmp`` an n work vector.
         """
         ns = b.shape[0]
         n = y.shape[0]
         Kf = K  # flat: stage s at [s * n, (s + 1) * n) (a reshape here costs a quarter of a step)
-        if ns == 4 and A[2, 0] == 0.0 and A[3, 0] == 0.0 and A[3, 1] == 0.0:
-            fun(y, u, q, Kf, 0)
-            a = h * A[1, 0]
-            for i in range(n):
-                ytmp[i] = y[i] + a * Kf[i]
-            fun(ytmp, u, q, Kf, n)
-            a = h * A[2, 1]
-            for i in range(n):
-                ytmp[i] = y[i] + a * Kf[n + i]
-            fun(ytmp, u, q, Kf, 2 * n)
-            a = h * A[3, 2]
-            for i in range(n):
-                ytmp[i] = y[i] + a * Kf[2 * n + i]
-            fun(ytmp, u, q, Kf, 3 * n)
-            b0, b1, b2, b3 = b[0], b[1], b[2], b[3]
-            for i in range(n):
-                out[i] = y[i] + h * (b0 * Kf[i] + b1 * Kf[n + i] + b2 * Kf[2 * n + i] + b3 * Kf[3 * n + i])
-            return
         for s in range(ns):
             for i in range(n):
                 acc = y[i]

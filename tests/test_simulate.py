@@ -184,9 +184,9 @@ def test_batched_sampled_mode_matches_single(paper):
 
 
 @pytest.mark.parametrize("method,rtol", [("rk38", 1e-6), ("heun", 1e-4)])
-def test_other_tableaus_run_the_general_stage_loop_and_agree(paper, method, rtol):
-    """RK4 takes a straight path through the stages; the 3/8 rule (a full A) and Heun's method
-    go through the general loop over the Butcher tableau."""
+def test_other_tableaus_agree_with_rk4(paper, method, rtol):
+    """The stage loop runs any Butcher tableau: the 3/8 rule (a full A) and Heun's method
+    (two stages) land where RK4 does."""
     ref = simulate_stroke(paper, 0.355, 0.385, record=False)
     r = simulate_stroke(paper, 0.355, 0.385, method=method, record=False)
     assert r.reached and abs(r.final_velocity / ref.final_velocity - 1) < rtol
