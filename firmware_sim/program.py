@@ -1,8 +1,14 @@
 """The control program: the control map of the paper's Fig. 1, and stroke sequencing.
 
 Pure logic on the process image: it never sees a clock or a bus.  Positions are in metres.
-The phase is a function of the *current* position (MODEL.md): a piston that rebounds below the
-braking start is in acceleration again.
+While a stroke is under way the phase is a function of the *current* position (MODEL.md): a
+piston that rebounds below the braking start is in acceleration again.  Arrival (the stroke's
+end switch seen) ends the stroke: from then on the positioning signal is held until the next
+stroke begins (after the dwell in a cycle, or the next command).
+
+``plant.simulate``'s sampled mode runs the same program scan by scan
+(``plant._kernels.cycle_sampled``), so that a lockstep bench run equals the simulation bit for bit;
+``tests/test_bench.py`` holds the two together.
 """
 from __future__ import annotations
 
@@ -143,7 +149,10 @@ class ControlProgram:
             if self._dwell_left == 0:
                 d = self.direction = Direction.RETRACT if d == Direction.EXTEND else Direction.EXTEND
                 self._arrived = False
-        phase = phase_of(d, image.position, self.coordinates)
+        # arrival ends the stroke (MODEL.md): the positioning signal is held until the next
+        # stroke begins, whatever the position; a piston pushed back off the cap is pressed
+        # back against it instead of being braked, driven back and accelerated again
+        phase = Phase.POSITIONING if self._arrived else phase_of(d, image.position, self.coordinates)
         y = CONTROL_MAP[d][phase]
         self.hold_valve = y
         return OutputImage(y, d, phase)

@@ -19,11 +19,12 @@ locate_level = make_level_locator(erk_step)
 
 # metrics row layout
 M_REACHED, M_VFINAL, M_REBOUND, M_TEND, M_TMOTION, M_TBRAKE, M_XBRAKE, M_STEPS, M_EVENTS, \
-    M_VMAX, M_VALVE, M_NREC = range(12)
-NMET = 12
+    M_VMAX, M_VALVE, M_NREC, M_NIMPACT, M_IMPMAX, M_BACK, M_TWINDOW = range(16)
+NMET = 16
 # tracking vector layout (shared by the drivers and the plant node's advance)
-TK_DSIGN, TK_UMAX, TK_REBOUND, TK_VMAX, TK_TMOTION, TK_NIMPACT, TK_IMPV, TK_IMPT, TK_IMPSTOP = range(9)
-NTRACK = 9
+TK_DSIGN, TK_UMAX, TK_REBOUND, TK_VMAX, TK_TMOTION, TK_NIMPACT, TK_IMPV, TK_IMPT, TK_IMPSTOP, \
+    TK_IMPMAX = range(10)
+NTRACK = 10
 RECW = NSTATE + 2  # recorded row: t, state..., Y
 # resume vector layout: where a stroke continues from a shared prefix or branch
 RS_ON, RS_REGION, RS_STEPS, RS_EVENTS, RS_ZERO, RS_TBRAKE, RS_XBRAKE, RS_ZONE = range(8)
@@ -129,6 +130,17 @@ def track(y, t, trk):
 
 
 @njit(cache=True, error_model="numpy")
+def note_impact(trk, v, t, stop):
+    """An impact on a stop (+1 upper, -1 lower) at velocity v [m/s] and time t [s]."""
+    trk[TK_NIMPACT] += 1.0
+    trk[TK_IMPV] = v
+    trk[TK_IMPT] = t
+    trk[TK_IMPSTOP] = stop
+    if abs(v) > trk[TK_IMPMAX]:
+        trk[TK_IMPMAX] = abs(v)
+
+
+@njit(cache=True, error_model="numpy")
 def record(rec, nrec, t, y, Y):
     if nrec < rec.shape[0]:
         rec[nrec, 0] = t
@@ -140,8 +152,12 @@ def record(rec, nrec, t, y, Y):
 
 
 @njit(cache=True, error_model="numpy")
-def write_metrics(met, reached, vfinal, t_end, t_brake, x_brake, steps, events, valve, nrec, trk):
-    """The metrics row of a finished stroke (layout M_*)."""
+def write_metrics(met, reached, vfinal, t_end, t_brake, x_brake, steps, events, valve, nrec, trk,
+                  nimpact, impmax, back, t_window):
+    """The metrics row of a finished stroke (layout M_*).  ``trk`` holds what was tracked up to
+    the arrival; ``nimpact``, ``impmax`` [m/s] count every impact on either stop until the end of
+    the stroke's window ``t_window`` (the next stroke's start), ``back`` [m] is the largest travel
+    back from the cap after the arrival."""
     met[M_REACHED] = 1.0 if reached else 0.0
     met[M_VFINAL] = vfinal
     met[M_REBOUND] = trk[TK_REBOUND]
@@ -154,6 +170,10 @@ def write_metrics(met, reached, vfinal, t_end, t_brake, x_brake, steps, events, 
     met[M_VMAX] = trk[TK_VMAX]
     met[M_VALVE] = valve
     met[M_NREC] = nrec
+    met[M_NIMPACT] = nimpact
+    met[M_IMPMAX] = impmax
+    met[M_BACK] = back
+    met[M_TWINDOW] = t_window
 
 
 @njit(cache=True, error_model="numpy")
@@ -199,10 +219,7 @@ def advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0):
             if stop != 0:
                 target = x_hi if stop == 1 else x_lo
                 s = locate_crossing(y, Y, q, step, X, V, target, A, b, K, ytmp, yc)
-                trk[TK_NIMPACT] += 1.0
-                trk[TK_IMPV] = yc[V]
-                trk[TK_IMPT] = tl + s
-                trk[TK_IMPSTOP] = stop
+                note_impact(trk, yc[V], tl + s, stop)
                 yc[X] = target
                 yc[V] = 0.0
                 track(yc, tl + s, trk)
@@ -240,12 +257,15 @@ def advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0):
 
 
 @njit(cache=True, error_model="numpy")
-def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, A, b, rec, met,
+def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, hold, A, b, rec, met,
                  t0, trk0, rs0, watch, WY, WT, WTRK, WRS):
     """One stroke with every switching crossing located inside the step.
 
     ``surf`` are the ascending switching positions, ``ymap[r]`` the valve signal in region r
-    (r = number of surfaces at or below x).  The stroke ends on entering ``term_region``.
+    (r = number of surfaces at or below x).  The stroke arrives on entering ``term_region``;
+    arrival ends the stroke (MODEL.md): for ``hold`` seconds after it the positioning signal
+    ``ymap[term_region]`` is held, whatever the position, and every impact on either stop until
+    then is counted (the piston pushed back off the cap by the braking chamber comes back).
 
     Resuming (shared work, see :mod:`plant.simulate`): ``t0``, ``trk0`` and ``rs0`` continue a
     stroke from a state that another run computed (``rs0[RS_ON] == 0``: a fresh stroke).
@@ -371,9 +391,11 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, A
             if region == term_region:
                 reached = True
                 vfinal = abs(y[V])
+                note_impact(trk, y[V], t, dsign)
         elif yn[X] < x_lo and yn[V] < 0.0 or yn[X] > x_hi and yn[V] > 0.0:
             target = x_lo if yn[X] < x_lo else x_hi
             s = locate_crossing(y, Y, q, hs, X, V, target, A, b, K, ytmp, yc)
+            note_impact(trk, yc[V], t + s, -1.0 if target == x_lo else 1.0)
             yc[X] = target
             yc[V] = 0.0
             for j in range(NSTATE):
@@ -391,9 +413,23 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, A
             t += hs
         track(y, t, trk)
         nrec = record(rec, nrec, t, y, Y)
+    nimpact = trk[TK_NIMPACT]
+    impmax = trk[TK_IMPMAX]
+    back = 0.0
+    t_window = t
     if reached:
         y[V] = 0.0  # the piston is stopped by the cap
-    write_metrics(met, reached, vfinal, t, t_brake, x_brake, steps, events, ymap[region], nrec, trk)
+        if hold > 0.0:
+            post = new_track(dsign, y)
+            post[TK_NIMPACT] = nimpact
+            post[TK_IMPMAX] = impmax
+            nrec = advance(y, ymap[term_region], q, hold, h, A, b, post, rec, nrec, t)
+            nimpact = post[TK_NIMPACT]
+            impmax = post[TK_IMPMAX]
+            back = post[TK_REBOUND]
+            t_window = t + hold
+    write_metrics(met, reached, vfinal, t, t_brake, x_brake, steps, events, ymap[region], nrec, trk,
+                  nimpact, impmax, back, t_window)
 
 
 @njit(cache=True, error_model="numpy")
@@ -403,65 +439,173 @@ def no_watch():
             np.zeros((0, NRESUME)))
 
 
-@njit(cache=True, error_model="numpy")
-def stroke_sampled(y, q, surf, ymap, term_stop, brake_region, dsign, period, delay, quantum,
-                   valve0, h, t_max, A, b, rec, met):
-    """One stroke under a sampled controller.
+#: The plant's end switches close within this distance of a stop [m] (plant.node reports them
+#: from the same rule; the sampled controller below reads them as the controller node does).
+END_SWITCH_BAND = 1e-5
 
-    At every scan instant t_k = k·period the controller samples x (rounded to ``quantum`` when
-    > 0), looks its region up and decides Y; the decision reaches the valve ``delay`` seconds
-    later.  Between decisions the plant integrates with :func:`advance`, exactly as the plant
-    node does.  The stroke ends at the impact on the stop ``term_stop`` (+1 upper, -1 lower).
+
+@njit(cache=True, error_model="numpy")
+def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, hold, period, delay,
+                  quantum, valve0, h, t_max, A, b, rec, MET, Y0S, YENDS):
+    """Strokes under a sampled controller that runs the control program scan by scan, as the
+    controller node does (``firmware_sim.program.ControlProgram``), on one continuous scan grid.
+
+    Direction d (0 extend, 1 retract; the first is ``first``, then alternating) has ascending
+    switching positions ``SURF[d]``, the valve signal ``YMAP[d, r]`` of region r, its terminal
+    region ``TERM[d]`` and braking region ``BRAKE[d]``.  At every scan instant t_k = k·period the
+    controller samples x (rounded to ``quantum`` when > 0) and the end switches (within
+    :data:`END_SWITCH_BAND` of a stop).  While a stroke is under way the valve follows the
+    region of the sampled position; once the stroke's end switch is seen the stroke has arrived
+    and the positioning signal is held (MODEL.md).  From that scan the next stroke begins
+    ``max(1, dwell_scans) - 1`` scans later (the program's dwell); the last stroke is followed
+    for ``hold`` seconds after its arrival (0: it ends at the arrival).  A decision reaches the
+    valve ``delay`` seconds after its scan; between decisions the plant integrates with
+    :func:`advance`, exactly as the plant node does.
+
+    Per stroke ``MET[s]`` gets the metrics row (times relative to the stroke's first scan;
+    arrival = the impact on the stroke's own stop), ``Y0S[s]``/``YENDS[s]`` the states at the
+    start and end of its window.  Returns the number of strokes begun.
     """
+    x_lo = q[_X01]
+    x_hi = q[_L] - q[_X01]
     nd = int(math.floor(delay / period + 1e-12))
     rem = delay - nd * period
     if rem < 1e-15:
         rem = 0.0
     ring = np.empty(nd + 1)
     ring_r = np.empty(nd + 1, dtype=np.int64)
+    ring_s = np.empty(nd + 1, dtype=np.int64)
     Ycur = valve0
+    nrec = record(rec, 0, 0.0, y, Ycur)
+    s = 0
+    d = first
+    dsign = 1.0 if d == 0 else -1.0
     trk = new_track(dsign, y)
+    for j in range(NSTATE):
+        Y0S[0, j] = y[j]
+    t_start = 0.0
+    k_start = 0
     t_brake = -1.0
     x_brake = np.nan
-    nrec = record(rec, 0, 0.0, y, Ycur)
-    reached = False
+    arrived = False           # the controller has seen the end switch of this stroke
+    reached = False           # the plant reported the impact on this stroke's own stop
     vfinal = np.nan
-    t_end = 0.0
+    t_arr = 0.0
+    reb = 0.0
+    vmax = 0.0
+    dwell_left = 0
     k = 0
     while True:
         t = k * period
-        if t >= t_max - 1e-12:
-            t_end = t
-            break
+        # -- the controller's scan at t: input image, program, output --------------------------
         xs = y[X]
         if quantum > 0.0:
             xs = np.round(xs / quantum) * quantum
-        r = region_of(xs, surf)
-        slot = k % (nd + 1)
-        ring[slot] = ymap[r]
-        ring_r[slot] = r
-        n0 = trk[TK_NIMPACT]
-        if rem > 0.0:
-            nrec = advance(y, Ycur, q, rem, h, A, b, trk, rec, nrec, t)
-            if trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == term_stop:
+        at_end = y[X] >= x_hi - END_SWITCH_BAND if d == 0 else y[X] <= x_lo + END_SWITCH_BAND
+        if at_end and not arrived:
+            arrived = True
+            if not reached:   # the switch closed before the piston touched the cap
                 reached = True
-                break
-        if k - nd >= 0:
-            s2 = (k - nd) % (nd + 1)
-            Ycur = ring[s2]
-            if ring_r[s2] == brake_region and t_brake < 0.0:
-                t_brake = t + rem
-                x_brake = y[X]
-        n0 = trk[TK_NIMPACT]
-        nrec = advance(y, Ycur, q, period - rem, h, A, b, trk, rec, nrec, t + rem)
-        if trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == term_stop:
-            reached = True
+                trk[TK_IMPV] = y[V]
+                trk[TK_IMPT] = t
+                vfinal, t_arr, reb, vmax = _sampled_arrival(trk, y, dsign, x_hi if d == 0 else x_lo)
+            if s + 1 < nstrokes:
+                dwell_left = dwell_scans if dwell_scans > 1 else 1
+        if dwell_left > 0:
+            dwell_left -= 1
+            if dwell_left == 0:   # the dwell is over: this scan begins the next stroke
+                _sampled_close(MET[s], YENDS[s], y, trk, reached, vfinal, t_arr, t_start, t_brake,
+                               x_brake, k - k_start, Ycur, reb, vmax, t)
+                s += 1
+                d = 1 - d
+                dsign = 1.0 if d == 0 else -1.0
+                trk = new_track(dsign, y)
+                if trk[TK_TMOTION] == 0.0:
+                    trk[TK_TMOTION] = t
+                for j in range(NSTATE):
+                    Y0S[s, j] = y[j]
+                t_start = t
+                k_start = k
+                t_brake = -1.0
+                x_brake = np.nan
+                arrived = False
+                reached = False
+                vfinal = np.nan
+        last = s + 1 >= nstrokes
+        if last and reached and t >= t_arr + hold - 1e-12:
+            break                 # the last stroke is followed for ``hold`` after its arrival
+        if t - t_start >= t_max - 1e-12:
             break
+        r = TERM[d] if arrived else region_of(xs, SURF[d])
+        slot = k % (nd + 1)
+        ring[slot] = YMAP[d, r]
+        ring_r[slot] = r
+        ring_s[slot] = s
+        # -- the plant over [t, t + period] ----------------------------------------------------
+        done = False
+        if rem > 0.0:
+            n0 = trk[TK_NIMPACT]
+            nrec = advance(y, Ycur, q, rem, h, A, b, trk, rec, nrec, t)
+            if not reached and trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == dsign:
+                reached = True
+                vfinal, t_arr, reb, vmax = _sampled_arrival(trk, y, dsign, x_hi if d == 0 else x_lo)
+                done = last and hold <= 0.0
+        if not done:
+            if k - nd >= 0:
+                s2 = (k - nd) % (nd + 1)
+                Ycur = ring[s2]
+                if ring_s[s2] == s and ring_r[s2] == BRAKE[d] and t_brake < 0.0:
+                    t_brake = t + rem - t_start
+                    x_brake = y[X]
+            n0 = trk[TK_NIMPACT]
+            nrec = advance(y, Ycur, q, period - rem, h, A, b, trk, rec, nrec, t + rem)
+            if not reached and trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == dsign:
+                reached = True
+                vfinal, t_arr, reb, vmax = _sampled_arrival(trk, y, dsign, x_hi if d == 0 else x_lo)
+                done = last and hold <= 0.0
         k += 1
-    if reached:
-        vfinal = abs(trk[TK_IMPV])
-        t_end = trk[TK_IMPT]
-    write_metrics(met, reached, vfinal, t_end, t_brake, x_brake, k + 1, trk[TK_NIMPACT], Ycur, nrec, trk)
+        if done:
+            break             # the last stroke ends at its arrival
+    _sampled_close(MET[s], YENDS[s], y, trk, reached, vfinal, t_arr, t_start, t_brake, x_brake,
+                   k - k_start, Ycur, reb, vmax, k * period if not (reached and hold <= 0.0) else t_arr)
+    MET[s, M_NREC] = nrec
+    return s + 1
+
+
+@njit(cache=True, error_model="numpy")
+def _sampled_arrival(trk, y, dsign, cap):
+    """At the impact on the stroke's own stop: (velocity, time, rebound and top speed of the
+    stroke up to here); from here ``trk`` measures the travel back from the cap."""
+    out = (abs(trk[TK_IMPV]), trk[TK_IMPT], trk[TK_REBOUND], trk[TK_VMAX])
+    trk[TK_UMAX] = dsign * cap
+    trk[TK_REBOUND] = max(0.0, trk[TK_UMAX] - dsign * y[X])
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def _sampled_close(met, yend, y, trk, reached, vfinal, t_arr, t_start, t_brake, x_brake, scans, valve,
+                   reb, vmax, t_window):
+    """The metrics row of a stroke of :func:`cycle_sampled` at the end of its window."""
+    for j in range(NSTATE):
+        yend[j] = y[j]
+    if not reached:
+        reb = trk[TK_REBOUND]
+        vmax = trk[TK_VMAX]
+    met[M_REACHED] = 1.0 if reached else 0.0
+    met[M_VFINAL] = vfinal
+    met[M_REBOUND] = reb
+    met[M_TEND] = (t_arr if reached else t_window) - t_start
+    met[M_TMOTION] = trk[TK_TMOTION] - t_start if trk[TK_TMOTION] >= 0.0 else -1.0
+    met[M_TBRAKE] = t_brake
+    met[M_XBRAKE] = x_brake
+    met[M_STEPS] = scans
+    met[M_EVENTS] = trk[TK_NIMPACT]
+    met[M_VMAX] = vmax
+    met[M_VALVE] = valve
+    met[M_NIMPACT] = trk[TK_NIMPACT]
+    met[M_IMPMAX] = max(trk[TK_IMPMAX], vfinal) if reached else trk[TK_IMPMAX]
+    met[M_BACK] = trk[TK_REBOUND] if reached else 0.0
+    met[M_TWINDOW] = t_window - t_start
 
 
 @njit(cache=True, error_model="numpy")
@@ -547,33 +691,35 @@ def prefix_states(y, q, Yacc, pos, dsign, brake_region, h, t_max, A, b, OUT, TOU
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def batch_event(Y0, Q, SURF, ymap, term_region, brake_region, dsign, h, t_max, A, b, MET, T0, TRK0, RS0):
+def batch_event(Y0, Q, SURF, ymap, term_region, brake_region, dsign, h, t_max, hold, A, b, MET, T0, TRK0, RS0):
     n = Y0.shape[0]
     for i in prange(n):
         rec = np.empty((0, RECW))
         w, wy, wt, wtrk, wrs = no_watch()
-        stroke_event(Y0[i], Q[i], SURF[i], ymap, term_region, brake_region, dsign, h, t_max,
+        stroke_event(Y0[i], Q[i], SURF[i], ymap, term_region, brake_region, dsign, h, t_max, hold,
                      A, b, rec, MET[i], T0[i], TRK0[i], RS0[i], w, wy, wt, wtrk, wrs)
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def batch_branches(Y0, Q, SURF, ymap, term_region, brake_region, dsign, h, t_max, A, b, MET, T0, TRK0,
-                   RS0, NW, WATCH, WY, WT, WTRK, WRS):
+def batch_branches(Y0, Q, SURF, ymap, term_region, brake_region, dsign, h, t_max, hold, A, b, MET, T0,
+                   TRK0, RS0, NW, WATCH, WY, WT, WTRK, WRS):
     """Parent strokes (braking to the end) that hand out the states of their branches."""
     n = Y0.shape[0]
     for i in prange(n):
         rec = np.empty((0, RECW))
         m = NW[i]
-        stroke_event(Y0[i], Q[i], SURF[i], ymap, term_region, brake_region, dsign, h, t_max,
+        stroke_event(Y0[i], Q[i], SURF[i], ymap, term_region, brake_region, dsign, h, t_max, hold,
                      A, b, rec, MET[i], T0[i], TRK0[i], RS0[i], WATCH[i, :m], WY[i, :m], WT[i, :m],
                      WTRK[i, :m], WRS[i, :m])
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def batch_sampled(Y0, Q, SURF, ymap, term_stop, brake_region, dsign, period, delay, quantum,
-                  valve0, h, t_max, A, b, MET):
+def batch_sampled(Y0, Q, SURF, YMAP, TERM, BRAKE, first, hold, period, delay, quantum, valve0, h, t_max,
+                  A, b, MET, YEND):
+    """Single strokes of :func:`cycle_sampled`, one per row."""
     n = Y0.shape[0]
     for i in prange(n):
         rec = np.empty((0, RECW))
-        stroke_sampled(Y0[i], Q[i], SURF[i], ymap, term_stop, brake_region, dsign, period, delay,
-                       quantum, valve0[i], h, t_max, A, b, rec, MET[i])
+        y0s = np.empty((1, NSTATE))
+        cycle_sampled(Y0[i], Q[i], SURF[i], YMAP, TERM, BRAKE, first, 1, 0, hold, period, delay, quantum,
+                      valve0[i], h, t_max, A, b, rec, MET[i:i + 1], y0s, YEND[i:i + 1])

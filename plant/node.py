@@ -79,7 +79,7 @@ class PlantModel:
 
     def end_switches(self) -> tuple[bool, bool]:
         x = self.y[X]
-        return x <= self.params.x_start + 1e-5, x >= self.params.x_end - 1e-5
+        return x <= self.params.x_start + K.END_SWITCH_BAND, x >= self.params.x_end - K.END_SWITCH_BAND
 
 
 class PlantNode:

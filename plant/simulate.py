@@ -118,6 +118,10 @@ class StrokeResult:
     final_valve: int
     steps: int
     events: int
+    impacts: int = 0            #: impacts on either stop until the end of the stroke's window
+    max_impact: float = math.nan  #: the largest of them [m/s] (nan: none)
+    travel_back: float = 0.0    #: largest travel back from the cap after the arrival [m]
+    window: float = math.nan    #: from the stroke's start to the end of its window [s]
     params: CylinderParams = field(repr=False, default_factory=CylinderParams)
     trajectory: Trajectory | None = field(repr=False, default=None)
 
@@ -157,6 +161,10 @@ class StrokeResult:
             "air_supply_nl": self.air_supply_nl,
             "air_returned_nl": self.air_returned_nl,
             "air_vented_nl": self.air_vented_nl,
+            "impacts": self.impacts,
+            "max_impact_m_s": _num(self.max_impact),
+            "travel_back" + suffix: self.travel_back * mm,
+            "window_s": _num(self.window),
             "steps": self.steps,
             "events": self.events,
         }
@@ -200,6 +208,23 @@ class StrokeBatch:
         return self.metrics[:, K.M_TEND]
 
     @property
+    def impacts(self) -> np.ndarray:
+        """Impacts on either stop until the end of each stroke's window."""
+        return self.metrics[:, K.M_NIMPACT].astype(np.int64)
+
+    @property
+    def max_impact(self) -> np.ndarray:
+        """The largest impact velocity on either stop until the end of each window [m/s]."""
+        v = self.metrics[:, K.M_IMPMAX].copy()
+        v[(self.metrics[:, K.M_NIMPACT] < 0.5) & ~self.reached] = np.nan
+        return v
+
+    @property
+    def travel_back(self) -> np.ndarray:
+        """Largest travel back from the cap after the arrival [m]."""
+        return self.metrics[:, K.M_BACK]
+
+    @property
     def braking_start_time(self) -> np.ndarray:
         t = self.metrics[:, K.M_TBRAKE].copy()
         t[t < 0] = np.nan
@@ -239,6 +264,10 @@ class StrokeBatch:
             final_valve=int(round(m[K.M_VALVE])),
             steps=int(m[K.M_STEPS]),
             events=int(m[K.M_EVENTS]),
+            impacts=int(m[K.M_NIMPACT]),
+            max_impact=float(m[K.M_IMPMAX]) if m[K.M_NIMPACT] > 0.5 or m[K.M_REACHED] > 0.5 else math.nan,
+            travel_back=float(m[K.M_BACK]),
+            window=float(m[K.M_TWINDOW]),
             params=self.params[i],
         )
 
@@ -264,6 +293,25 @@ def _switching(direction: str, params_rows: np.ndarray, x1: np.ndarray, x2: np.n
     return surf, ymap, 0, 2, -1.0, -1.0
 
 
+def _sampled_maps():
+    """Valve signal per region, terminal and braking region, for both directions (extend, retract),
+    as :func:`plant._kernels.cycle_sampled` takes them."""
+    ae, be, pe = CONTROL_MAP["extend"]
+    ar, br, pr = CONTROL_MAP["retract"]
+    ymap = np.array([[ae, be, pe, pe], [pr, pr, br, ar]], dtype=np.float64)
+    return ymap, np.array([3, 0], dtype=np.int64), np.array([1, 2], dtype=np.int64)
+
+
+def _surfaces2(Q, d: int, x1, x2, surf2=None):
+    """(n, 2, 3) switching positions of both directions, direction d filled from x1, x2."""
+    surf, *_ = _switching(DIRECTIONS[d], Q, np.asarray(x1, dtype=np.float64).reshape(-1),
+                          np.asarray(x2, dtype=np.float64).reshape(-1))
+    if surf2 is None:
+        surf2 = np.zeros((Q.shape[0], 2, 3))
+    surf2[:, d] = surf
+    return surf2
+
+
 def _as_param_list(params) -> list:
     if isinstance(params, CylinderParams):
         return [params]
@@ -286,6 +334,7 @@ def simulate_strokes(
     controller: SampledController | None = None,
     valve0=None,
     method: str = "rk4",
+    hold: float = 0.0,
     chunk: int = 512,
     progress: Callable[[int], None] | None = None,
 ) -> StrokeBatch:
@@ -294,10 +343,12 @@ def simulate_strokes(
     Without ``controller`` every switching crossing is located inside the RK step (the
     continuous control map).  With a :class:`SampledController`, decisions are taken only at scan
     instants.  ``valve0`` is the valve signal before the first decision reaches the valve
-    (sampled mode; default: the positioning signal of the other direction).  ``progress`` is
+    (sampled mode; default: the positioning signal of the other direction).  Arrival ends a
+    stroke: for ``hold`` seconds after it the positioning signal is held and every impact on
+    either stop is counted (``impacts``, ``max_impact``, ``travel_back``).  ``progress`` is
     called with the number of strokes finished after each chunk.
     """
-    _validate_run(direction, h, t_max)
+    _validate_run(direction, h, t_max, hold)
     tab = get_tableau(method)
     plist = _as_param_list(params)
     for p in {id(p): p for p in plist}.values():
@@ -341,16 +392,17 @@ def simulate_strokes(
     TRK0 = np.zeros((n, K.NTRACK))
     RS0 = np.zeros((n, K.NRESUME))
     todo = np.ones(n, dtype=bool)       # strokes that still need a run of their own
-    if controller is None and y0_arr is None and n >= 16:
-        groups: dict[int, list[int]] = {}
+    if controller is None and n >= 16:
+        # strokes of one cylinder (one parameter object) from one starting state share work
+        groups: dict[tuple, list[int]] = {}
         for i, p in enumerate(plist):
-            groups.setdefault(id(p), []).append(i)
+            groups.setdefault((id(p), Y0[i].tobytes()), []).append(i)
         shared = [np.asarray(idx) for idx in groups.values() if len(idx) >= 4]
         for sel in shared:
-            _share_prefix(plist[sel[0]], direction, x1, x2, sel, ymap, dsign, brake_region, h, t_max, tab,
-                          Yw, T0, TRK0, RS0)
+            _share_prefix(plist[sel[0]], Y0[sel[0]], direction, x1, x2, sel, ymap, dsign, brake_region, h,
+                          t_max, tab, Yw, T0, TRK0, RS0)
         done = _share_branches(direction, shared, Q, x1, x2, ymap, term_region, brake_region, dsign, h,
-                               t_max, tab, MET, Yw, T0, TRK0, RS0, todo)
+                               t_max, hold, tab, MET, Yw, T0, TRK0, RS0, todo)
         if progress is not None and done:
             progress(done)
     run = np.flatnonzero(todo)
@@ -361,11 +413,15 @@ def simulate_strokes(
         yw, met = Yw[part], MET[part]
         if controller is None:
             K.batch_event(yw, Q[part], surf[part], ymap, term_region, brake_region, dsign,
-                          h, t_max, tab.A, tab.b, met, T0[part], TRK0[part], RS0[part])
+                          h, t_max, hold, tab.A, tab.b, met, T0[part], TRK0[part], RS0[part])
         else:
-            K.batch_sampled(yw, Q[part], surf[part], ymap, term_stop, brake_region, dsign,
+            d = DIRECTIONS.index(direction)
+            surf2 = np.zeros((yw.shape[0], 2, 3))
+            surf2[:, d] = surf[part]
+            ym2, term2, brake2 = _sampled_maps()
+            K.batch_sampled(yw, Q[part], surf2, ym2, term2, brake2, d, hold,
                             controller.period, controller.delay, controller.position_resolution,
-                            V0[part], h, t_max, tab.A, tab.b, met)
+                            V0[part], h, t_max, tab.A, tab.b, met, yw)
         if not contiguous:   # fancy indexing ran on copies
             Yw[part], MET[part] = yw, met
         if progress is not None:
@@ -373,13 +429,15 @@ def simulate_strokes(
     return StrokeBatch(direction, x1, x2, MET, Y0, Yw, plist)
 
 
-def _validate_run(direction: str, h: float, t_max: float) -> None:
+def _validate_run(direction: str, h: float, t_max: float, hold: float = 0.0) -> None:
     if direction not in CONTROL_MAP:
         raise ParameterError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
     if not (math.isfinite(h) and 0 < h <= 0.01):
         raise ParameterError(f"step h must be in (0, 0.01] s, got {h!r}")
     if not (math.isfinite(t_max) and t_max > 0):
         raise ParameterError(f"t_max must be > 0 s, got {t_max!r}")
+    if not (isinstance(hold, (int, float)) and math.isfinite(hold) and 0 <= hold <= 600):
+        raise ParameterError(f"hold after the arrival must be within 0..600 s, got {hold!r}")
 
 
 def _default_valve0(direction: str) -> float:
@@ -391,8 +449,9 @@ def _brake_nonempty(direction, x1, x2):
     return x2 > x1 if direction == "extend" else x2 < x1
 
 
-def _share_prefix(params, direction, x1, x2, sel, ymap, dsign, brake_region, h, t_max, tab, Yw, T0, TRK0, RS0):
-    """Strokes of one cylinder (one parameter object) are identical until their braking start:
+def _share_prefix(params, y0, direction, x1, x2, sel, ymap, dsign, brake_region, h, t_max, tab, Yw, T0, TRK0,
+                  RS0):
+    """Strokes of one cylinder (one parameter object, one starting state ``y0``) are identical until their braking start:
     integrate that acceleration phase once and start each stroke ``sel`` at its own x1 (the same
     numbers, steps and events included; less work)."""
     uniq, inverse = np.unique(x1[sel], return_inverse=True)
@@ -404,7 +463,7 @@ def _share_prefix(params, direction, x1, x2, sel, ymap, dsign, brake_region, h, 
     RS = np.zeros((m, K.NRESUME))
     OK = np.zeros(m, dtype=np.bool_)
     yacc = float(ymap[0] if dsign > 0 else ymap[3])
-    K.prefix_states(initial_state(params, direction), params.to_vector(), yacc, order, dsign, brake_region,
+    K.prefix_states(y0.copy(), params.to_vector(), yacc, order, dsign, brake_region,
                     h, t_max, tab.A, tab.b, OUT, TOUT, TRK, RS, OK)
     if dsign < 0:
         OUT, TOUT, TRK, RS, OK = OUT[::-1], TOUT[::-1], TRK[::-1], RS[::-1], OK[::-1]
@@ -420,7 +479,7 @@ def _share_prefix(params, direction, x1, x2, sel, ymap, dsign, brake_region, h, 
     RS0[idx[brake], K.RS_XBRAKE] = x1[idx[brake]]
 
 
-def _share_branches(direction, groups, Q, x1, x2, ymap, term_region, brake_region, dsign, h, t_max, tab,
+def _share_branches(direction, groups, Q, x1, x2, ymap, term_region, brake_region, dsign, h, t_max, hold, tab,
                     MET, Yw, T0, TRK0, RS0, todo) -> int:
     """Strokes of one cylinder with the same braking start are identical until the first time
     the piston reaches their braking end.  Run one parent per such family, braking to the end
@@ -461,7 +520,7 @@ def _share_branches(direction, groups, Q, x1, x2, ymap, term_region, brake_regio
     WTRK = np.zeros((P, mw, K.NTRACK))
     WRS = np.zeros((P, mw, K.NRESUME))
     K.batch_branches(Yp, Q[tmpl], np.array([f[3] for f in fams], dtype=np.float64), ymap, term_region,
-                     brake_region, dsign, h, t_max, tab.A, tab.b, METp, T0[tmpl].copy(), TRK0[tmpl].copy(),
+                     brake_region, dsign, h, t_max, hold, tab.A, tab.b, METp, T0[tmpl].copy(), TRK0[tmpl].copy(),
                      RS0[tmpl].copy(), NW, WATCH, WY, WT, WTRK, WRS)
     done = 0
     for i, (members, end, ws, _) in enumerate(fams):
@@ -517,13 +576,17 @@ def simulate_stroke(
     controller: SampledController | None = None,
     valve0=None,
     method: str = "rk4",
+    hold: float = 0.0,
     record: bool = True,
 ) -> StrokeResult:
-    """Simulate one stroke; with ``record`` the result carries every step in ``trajectory``."""
+    """Simulate one stroke; with ``record`` the result carries every step in ``trajectory``.
+
+    Arrival ends the stroke; for ``hold`` seconds after it the positioning signal is held and
+    every impact on either stop is counted (``impacts``, ``max_impact``, ``travel_back``)."""
     if not record:
         return simulate_strokes(params, x1, x2, direction, h=h, t_max=t_max, y0=y0,
-                                controller=controller, valve0=valve0, method=method)[0]
-    _validate_run(direction, h, t_max)
+                                controller=controller, valve0=valve0, method=method, hold=hold)[0]
+    _validate_run(direction, h, t_max, hold)
     tab = get_tableau(method)
     params.validate()
     Q = params.to_vector()[None, :]
@@ -534,45 +597,67 @@ def simulate_stroke(
     if y0 is not None:
         _validate_states(y_start[None, :], Q)
     y = y_start.copy()
-    surf, ymap, term_region, brake_region, dsign, term_stop = _switching(direction, Q, x1a, x2a)
-    met = np.zeros(K.NMET)
     if controller is None:
-        nrec = 2 * int(t_max / h) + 1000  # a row per step and per located crossing
+        surf, ymap, term_region, brake_region, dsign, _ = _switching(direction, Q, x1a, x2a)
+        met = np.zeros(K.NMET)
+        nrec = 2 * int(t_max / h) + int(hold / h) + 1000  # a row per step and per located crossing
         rec = np.empty((nrec, K.RECW))
         K.stroke_event(y, Q[0], np.ascontiguousarray(surf[0]), ymap, term_region, brake_region,
-                       dsign, h, t_max, tab.A, tab.b, rec, met, 0.0, np.zeros(K.NTRACK),
+                       dsign, h, t_max, hold, tab.A, tab.b, rec, met, 0.0, np.zeros(K.NTRACK),
                        np.zeros(K.NRESUME), *K.no_watch())
-    else:
-        controller.validate()
-        if valve0 is None:
-            valve0 = _default_valve0(direction)
-        sub = math.ceil(controller.period / h - 1e-9) * (2 if controller.delay > 0 else 1)
-        nrec = int((t_max / controller.period + 2) * sub) + 1000
-        rec = np.empty((nrec, K.RECW))
-        K.stroke_sampled(y, Q[0], np.ascontiguousarray(surf[0]), ymap, term_stop, brake_region,
-                         dsign, controller.period, controller.delay, controller.position_resolution,
-                         float(valve0), h, t_max, tab.A, tab.b, rec, met)
-    n = int(met[K.M_NREC])
-    traj = Trajectory(rec[:n, 0].copy(), rec[:n, 1:1 + NSTATE].T.copy(), rec[:n, NSTATE + 1].copy())
-    b = StrokeBatch(direction, x1a, x2a, met[None, :], y_start[None, :], y[None, :], [params])
-    r = b[0]
-    r.trajectory = traj
-    return r
+        n = int(met[K.M_NREC])
+        traj = Trajectory(rec[:n, 0].copy(), rec[:n, 1:1 + NSTATE].T.copy(), rec[:n, NSTATE + 1].copy())
+        r = StrokeBatch(direction, x1a, x2a, met[None, :], y_start[None, :], y[None, :], [params])[0]
+        r.trajectory = traj
+        return r
+    if valve0 is None:
+        valve0 = _default_valve0(direction)
+    c = _run_sampled(params, y, [(direction, x1, x2)], 0, controller, float(valve0), h, t_max, hold,
+                     method, True)
+    return c.strokes[0]
 
 
-def _dwell(params: CylinderParams, y: np.ndarray, valve: float, duration: float, h: float, method: str,
-           record: bool):
-    """Hold the valve for ``duration`` seconds (piston at rest against its stop, or moving)."""
+def _run_sampled(params, y, strokes, dwell_scans, controller, valve0, h, t_max, hold, method, record):
+    """Strokes (direction, x1, x2) in turn under a sampled controller on one scan grid: the
+    controller program of the controller node, run by :func:`plant._kernels.cycle_sampled`."""
+    controller.validate()
     tab = get_tableau(method)
-    q = params.to_vector()
-    trk = K.new_track(1.0, y)
-    sub = math.ceil(duration / h - 1e-9)
-    rec = np.empty((sub + 1 if record else 0, K.RECW))
-    nrec = K.record(rec, 0, 0.0, y, valve) if record else 0
-    nrec = K.advance(y, float(valve), q, duration, h, tab.A, tab.b, trk, rec, nrec, 0.0)
+    Q = params.to_vector()[None, :]
+    surf2 = None
+    for direction, a, b in strokes[:2]:
+        surf2 = _surfaces2(Q, DIRECTIONS.index(direction), a, b, surf2)
+    ymap, term, brake = _sampled_maps()
+    ns = len(strokes)
+    met = np.zeros((ns, K.NMET))
+    y0s = np.zeros((ns, NSTATE))
+    yends = np.zeros((ns, NSTATE))
     if record:
-        return Trajectory(rec[:nrec, 0].copy(), rec[:nrec, 1:1 + NSTATE].T.copy(), rec[:nrec, NSTATE + 1].copy())
-    return None
+        per = math.ceil(controller.period / h - 1e-9) * (2 if controller.delay > 0 else 1)
+        span = ns * t_max + hold + (ns - 1) * dwell_scans * controller.period
+        rec = np.empty((int((span / controller.period + 2) * per) + 1000, K.RECW))
+    else:
+        rec = np.empty((0, K.RECW))
+    first = DIRECTIONS.index(strokes[0][0])
+    done = K.cycle_sampled(y, Q[0], surf2[0], ymap, term, brake, first, ns, int(dwell_scans), hold,
+                           controller.period, controller.delay, controller.position_resolution, valve0, h,
+                           t_max, tab.A, tab.b, rec, met, y0s, yends)
+    nrec = int(met[done - 1, K.M_NREC])
+    traj = None
+    if record:
+        traj = Trajectory(rec[:nrec, 0].copy(), rec[:nrec, 1:1 + NSTATE].T.copy(), rec[:nrec, NSTATE + 1].copy())
+    out, offsets, t = [], [], 0.0
+    for i in range(done):
+        direction, a, b = strokes[i]
+        r = StrokeBatch(direction, np.array([float(a)]), np.array([float(b)]), met[i:i + 1], y0s[i:i + 1],
+                        yends[i:i + 1], [params])[0]
+        if traj is not None:
+            lo, hi = t, t + r.window
+            sel = (traj.t >= lo - 1e-12) & (traj.t <= hi + 1e-12)
+            r.trajectory = Trajectory(traj.t[sel] - lo, traj.y[:, sel], traj.Y[sel])
+        out.append(r)
+        offsets.append(t)
+        t += r.window
+    return CycleResult(out, traj, offsets)
 
 
 def simulate_cycle(
@@ -582,44 +667,51 @@ def simulate_cycle(
     *,
     cycles: int = 1,
     dwell: float = 0.5,
+    settle: float = 0.5,
     h: float = 1e-4,
     t_max: float = 5.0,
     controller: SampledController | None = None,
     method: str = "rk4",
     record: bool = True,
 ) -> CycleResult:
-    """Extend, dwell, retract, dwell, ``cycles`` times; each stroke starts from the state the
-    previous one ended in.  ``retract`` defaults to the mirror image of ``extend``."""
+    """Extend, dwell, retract, dwell, ... ``cycles`` times; each stroke starts from the state the
+    previous one ended in.  ``retract`` defaults to the mirror image of ``extend``.
+
+    Arrival ends a stroke: through the dwell after it (``settle`` seconds after the last one)
+    the positioning signal is held, and every impact on either stop until the next stroke
+    begins belongs to the stroke.  With a :class:`SampledController` the whole cycle runs on one
+    scan grid with the controller node's program (the dwell counted in scans, as the controller
+    counts it), so that a lockstep bench run equals it bit for bit."""
     params.validate()
-    if not isinstance(cycles, int) or cycles < 1:
-        raise ParameterError(f"cycles must be a whole number >= 1, got {cycles!r}")
-    if not (math.isfinite(dwell) and dwell >= 0):
-        raise ParameterError(f"dwell must be >= 0 s, got {dwell!r}")
+    if isinstance(cycles, bool) or not isinstance(cycles, int) or not 1 <= cycles <= 10_000:
+        raise ParameterError(f"cycles must be a whole number in 1..10000, got {cycles!r}")
+    for name, v in (("dwell", dwell), ("settle", settle)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and 0 <= v <= 600):
+            raise ParameterError(f"{name} must be within 0..600 s, got {v!r}")
     if retract is None:
         retract = (params.x_start + params.x_end - extend[0], params.x_start + params.x_end - extend[1])
     params.validate_coordinates("extend", *extend)
     params.validate_coordinates("retract", *retract)
+    _validate_run("extend", h, t_max, settle)
     y = initial_state(params, "extend")
-    valve = 1.0
-    strokes, parts, offsets, stroke_offsets = [], [], [], []
+    plan = [("extend", *extend), ("retract", *retract)] * cycles
+    if controller is not None:
+        controller.validate()
+        scans = int(round(dwell / controller.period))
+        return _run_sampled(params, y, plan, scans, controller, 1.0, h, t_max, settle, method, record)
+    strokes, parts, offsets = [], [], []
     t = 0.0
-    for _ in range(cycles):
-        for direction, (a, b) in (("extend", extend), ("retract", retract)):
-            r = simulate_stroke(params, a, b, direction, h=h, t_max=t_max, y0=y,
-                                controller=controller, valve0=valve, method=method, record=record)
-            strokes.append(r)
-            stroke_offsets.append(t)
-            if record:
-                parts.append(r.trajectory)
-                offsets.append(t)
-            t += r.stroke_time
-            y = r.final_state.copy()
-            valve = float(r.final_valve)
-            if dwell > 0:
-                d = _dwell(params, y, valve, dwell, h, method, record)
-                if record:
-                    parts.append(d)
-                    offsets.append(t)
-                t += dwell
+    for i, (direction, a, b) in enumerate(plan):
+        hold = dwell if i + 1 < len(plan) else settle
+        r = simulate_stroke(params, a, b, direction, h=h, t_max=t_max, y0=y, method=method, hold=hold,
+                            record=record)
+        strokes.append(r)
+        offsets.append(t)
+        if record:
+            parts.append(r.trajectory)
+        if not r.reached:
+            break
+        t += r.window
+        y = r.final_state.copy()
     traj = Trajectory.concatenate(parts, offsets) if record else None
-    return CycleResult(strokes, traj, stroke_offsets)
+    return CycleResult(strokes, traj, offsets)

@@ -134,10 +134,13 @@ def test_cycle_strokes_start_where_the_previous_ended(paper):
     y_ret0 = ret.trajectory.y[:, 0]
     assert abs(y_ret0[0] - paper.pm) > 1.0 or abs(y_ret0[2] - paper.pa) > 1.0
     assert_allclose(y_ret0[4], paper.x_end)
-    # and it is exactly the state the dwell after the extend stroke ended in
-    n_ext = c.strokes[0].trajectory.t.size
-    dwell_end = tr.y[:, n_ext + int(round(0.3 / 1e-4))]
-    assert_allclose(y_ret0[:6], dwell_end[:6], rtol=1e-12)
+    # and it is exactly the state the dwell after the extend stroke ended in: the extend
+    # stroke's window runs from its start through the dwell that follows its arrival
+    ext = c.strokes[0]
+    assert ext.window == pytest.approx(ext.stroke_time + 0.3, abs=1e-12)
+    assert ext.trajectory.t[-1] == pytest.approx(ext.window, abs=1e-12)
+    assert_allclose(y_ret0[:6], ext.trajectory.y[:6, -1], rtol=1e-12)
+    assert c.stroke_offsets[1] == pytest.approx(ext.window, abs=1e-12)
 
 
 def test_sampled_controller_switches_late_by_at_most_one_scan(paper):
