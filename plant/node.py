@@ -223,10 +223,11 @@ class PlantNode:
         self.model.advance(self.period)
         self.stats["steps"] += 1
         self._seq = (c + 1) & 0xFFFF
-        names = self._due(self.model.t)
-        if "PlantKinematics" not in names:
-            names.insert(0, "PlantKinematics")
-        self.publish(names)
+        names = [n for n in self._due(self.model.t) if n != "PlantKinematics"]
+        # the kinematics frame last: it is what the controller waits for, so every other frame
+        # of this instant (an impact report above all) is on the bus before the next scan's
+        # valve frame, and a recorder sees them in the order of the simulated time
+        self.publish(names + ["PlantKinematics"])
 
     def run(self, stop: threading.Event | None = None, duration: float | None = None) -> None:
         stop = stop or threading.Event()

@@ -53,6 +53,12 @@ class Scenario:
     poll_spin: float = 0.0
     bus: dbc.BusConfig = field(default_factory=dbc.BusConfig)
     faults: Faults = field(default_factory=Faults)
+    #: a stroke whose largest impact on either cap (until the next stroke begins) exceeds this
+    #: fails the run [m/s]
+    max_impact: float = 0.15
+    #: after the last arrival the run goes on this long (simulated time in lockstep), so that the
+    #: last stroke's impacts after its arrival are in the report too [s]
+    settle: float = 0.5
 
     def validate(self) -> "Scenario":
         p = from_user_units(self.params)
@@ -70,6 +76,11 @@ class Scenario:
             raise ParameterError(f"bitrate must be > 0, got {self.bitrate!r}")
         if self.busy_wait and self.clock != "realtime":
             raise ParameterError("busy_wait is for the realtime clock (lockstep waits on its inputs)")
+        if isinstance(self.max_impact, bool) or not (isinstance(self.max_impact, (int, float))
+                                                       and 0 < self.max_impact <= 10):
+            raise ParameterError(f"max impact must be within (0, 10] m/s, got {self.max_impact!r}")
+        if isinstance(self.settle, bool) or not (isinstance(self.settle, (int, float)) and 0 <= self.settle <= 60):
+            raise ParameterError(f"settle must be within 0..60 s, got {self.settle!r}")
         if not 0.0 <= self.poll_spin <= 0.1:
             raise ParameterError(f"poll spin must be within 0..100000 us, got {self.poll_spin * 1e6:g} us")
         p.validate_coordinates("extend", *self.extend)
@@ -92,13 +103,14 @@ def load_scenario(path: str, base: Scenario | None = None) -> Scenario:
     s = base or Scenario()
     b = doc.get("bench", {})
     keys = {"clock", "scan_period_ms", "cycles", "dwell_ms", "timeout_s", "extend", "retract", "bitrate",
-            "input_timeout_ms", "watchdog_time_ms", "busy_wait", "poll_spin_us"}
+            "input_timeout_ms", "watchdog_time_ms", "busy_wait", "poll_spin_us", "max_impact_m_s", "settle_s"}
     if set(b) - keys:
         raise ParameterError(f"{path}: unknown [bench] key(s) {', '.join(sorted(set(b) - keys))}")
     ch = {}
     for k, (name, scale) in {"scan_period_ms": ("period", 1e-3), "dwell_ms": ("dwell", 1e-3),
                              "timeout_s": ("timeout", 1.0), "input_timeout_ms": ("input_timeout", 1e-3),
-                             "watchdog_time_ms": ("watchdog_time", 1e-3), "poll_spin_us": ("poll_spin", 1e-6)}.items():
+                             "watchdog_time_ms": ("watchdog_time", 1e-3), "poll_spin_us": ("poll_spin", 1e-6),
+                             "max_impact_m_s": ("max_impact", 1.0), "settle_s": ("settle", 1.0)}.items():
         if k in b:
             ch[name] = float(b[k]) * scale
     for k in ("clock", "cycles", "bitrate"):
@@ -295,6 +307,7 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
                 break
             if tap.strokes_done >= want:
                 outcome = "completed"
+                _settle(tap, sc, fw, plant)
                 break
             if not fw.alive():
                 outcome = "controller process ended"
@@ -323,6 +336,8 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
     with tap.lock:
         frames = list(tap.frames)
     rep = analyse(frames, _as_flashed(sc))
+    if outcome == "completed" and not all(r["ok"] for r in rep["strokes"]):
+        outcome = "impact limit exceeded"
     rep["outcome"] = outcome
     rep["events"] = events + [f"fault on the wire: {d}" for d in sc.faults.describe()
                               if not d.startswith("kill")]
@@ -347,6 +362,21 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
             rep["processes"][name]["stderr_tail"] = err[-5:]
     rep["explanation"] = _explain(rep, sc)
     return BenchResult(sc, rep, log_path, frames)
+
+
+def _settle(tap: "_Tap", sc: Scenario, fw: NodeProcess, plant: NodeProcess) -> None:
+    """Let the run go on for ``sc.settle`` after the last arrival (simulated time in lockstep:
+    the scan counter), so that the impacts after it are recorded; bounded in wall time."""
+    if sc.settle <= 0:
+        return
+    start = tap.latest.get("ValveCommand")
+    end_wall = time.monotonic() + (sc.settle if sc.clock == "realtime" else sc.settle + 5.0)
+    while time.monotonic() < end_wall and fw.alive() and plant.alive():
+        if sc.clock == "lockstep" and start is not None:
+            now = tap.latest["ValveCommand"][1]["ScanCounter"]
+            if ((now - start[1]["ScanCounter"]) & 0xFFFF) * sc.period >= sc.settle:
+                return
+        time.sleep(0.005)
 
 
 def _send(bus, name, signals):
@@ -385,6 +415,108 @@ def _decode_all(frames):
     return out, malformed, unknown
 
 
+def unwrap_counter(values, bits: int = 16) -> list[int]:
+    """A wrapping counter (``bits`` wide) as a count that keeps rising: each step is taken modulo
+    2**bits (a step back of less than half the range counts as a repeat/stale frame, 0)."""
+    out, total, prev = [], 0, None
+    half = 1 << (bits - 1)
+    mod = 1 << bits
+    for v in values:
+        if prev is not None:
+            d = (v - prev) % mod
+            total += d if d < half else 0
+        out.append(total)
+        prev = v
+    return out
+
+
+def _stroke_windows(valves):
+    """Strokes from the valve frames: a stroke begins with the first frame of a new direction
+    and its window runs to the next stroke's first frame.  -> [(direction, first index)]"""
+    out, cur = [], 0
+    for i, (t, v) in enumerate(valves):
+        d = v["Direction"]
+        if d and d != cur:
+            out.append((d, i))
+        if d:
+            cur = d
+    return out
+
+
+def _stroke_report(ext, x1, x2, cap, valves, i0, i1, kin, pstat, status_before, tv, lock, max_impact):
+    """One stroke's row, from the frames of its window (valve frames i0..i1-1)."""
+    wall0 = valves[i0][0]
+    wall1 = valves[i1][0] if i1 < len(valves) else float("inf")
+    ks = [(t, v) for t, v in kin if wall0 <= t < wall1]
+    own = (lambda v: v["EndExtended"]) if ext else (lambda v: v["EndRetracted"])
+    sgn = 1.0 if ext else -1.0
+    # before the arrival: the largest reverse travel; after it: the travel back from the cap
+    reb, run, arrive, back = 0.0, None, None, 0.0
+    for t, v in ks:
+        x = v["Position"] * 1e-3
+        if arrive is None:
+            u = sgn * x
+            run = u if run is None else max(run, u)
+            reb = max(reb, run - u)
+            if own(v):
+                arrive = (t, v)
+        else:
+            back = max(back, sgn * (cap - x))
+    # impacts on either stop, from the plant's status frames (count deltas modulo 64)
+    prev = status_before
+    impacts, vmax, first = 0, None, None
+    for t, v in pstat:
+        if not wall0 <= t < wall1:
+            continue
+        n = v["ImpactCount"]
+        d = 0 if prev is None else (n - prev) % 64
+        prev = n
+        if d == 0:
+            continue
+        impacts += d
+        vi = v["ImpactVelocity"]
+        vmax = vi if vmax is None else max(vmax, vi)
+        if first is None and v["ImpactStop"] == (2 if ext else 1):
+            first = vi
+    if first is None and arrive is not None:     # the switch closed before the piston touched
+        first = abs(arrive[1]["Velocity"])
+    if first is not None:
+        vmax = first if vmax is None else max(vmax, first)
+    row = {"direction": "extend" if ext else "retract", "x1_mm": x1 * 1e3, "x2_mm": x2 * 1e3,
+           "reached": arrive is not None, "impact_velocity_m_s": first, "max_impact_m_s": vmax,
+           "impacts": impacts, "rebound_mm": reb * 1e3,
+           "travel_back_mm": back * 1e3 if arrive is not None else None,
+           "stroke_time_s": None, "braking_start_time_s": None, "braking_start_position_mm": None,
+           "switching_error_mm": None, "reaction_latency_ms": None}
+    if arrive is not None:
+        if lock:
+            j = next((k for k in range(i0, len(valves)) if valves[k][0] >= arrive[0]), len(valves) - 1)
+            row["stroke_time_s"] = tv(j) - tv(i0)
+        else:
+            row["stroke_time_s"] = arrive[0] - wall0
+    brake = next((k for k in range(i0, i1) if valves[k][1]["Phase"] == 2), None)
+    if brake is not None:
+        row["braking_start_time_s"] = tv(brake) - tv(i0)
+        seen = [(t, v) for t, v in ks if t <= valves[brake][0]]
+        if seen:
+            xb = seen[-1][1]["Position"] * 1e-3
+            row["braking_start_position_mm"] = xb * 1e3
+            row["switching_error_mm"] = (xb - x1) * 1e3 * sgn
+            first_past = next((t for t, v in ks if sgn * (v["Position"] * 1e-3 - x1) >= 0), None)
+            if first_past is not None:
+                row["reaction_latency_ms"] = (valves[brake][0] - first_past) * 1e3
+    why = None
+    if arrive is None:
+        why = "did not arrive at its end cap"
+    elif vmax is not None and vmax > max_impact:
+        why = (f"hit the cap at {vmax:.3f} m/s, above the limit of {max_impact:g} m/s"
+               + (f" (it turned back {reb * 1e3:.1f} mm before it arrived)" if reb > 1e-3 else "")
+               + (f" ({impacts} impacts)" if impacts > 1 else ""))
+    row["ok"] = why is None
+    row["failure"] = why
+    return row
+
+
 def analyse(frames: list, sc: Scenario) -> dict:
     """Everything the report says, from the recorded frames alone."""
     dec, malformed, unknown = _decode_all(frames)
@@ -396,86 +528,23 @@ def analyse(frames: list, sc: Scenario) -> dict:
     pstat = [(t, v) for t, n, v in dec if n == "PlantStatus"]
     t_first = frames[0].timestamp if frames else 0.0
     # a time base: the scan grid in lockstep (what the plant simulated), wall time in realtime
+    scan_no = unwrap_counter([v["ScanCounter"] for _, v in valves])
     if lock and valves:
         def tv(i):
-            return valves[i][1]["ScanCounter"] * T
+            return scan_no[i] * T
     else:
         def tv(i):
             return valves[i][0] - t_first
-    strokes = []
-    cur = None
-    ki = 0
-    last_pos = None
-    for i, (t, v) in enumerate(valves):
-        while ki < len(kin) and kin[ki][0] <= t:
-            last_pos = kin[ki]
-            ki += 1
-        d = v["Direction"]
-        if d and (cur is None or cur["dir"] != d):
-            if cur is not None:
-                strokes.append(cur)
-            cur = {"dir": d, "i0": i, "t0": tv(i), "wall0": t, "brake": None, "end": None}
-        if cur is None:
-            continue
-        if cur["brake"] is None and v["Phase"] == 2:
-            cur["brake"] = (i, tv(i), t, last_pos)
-    if cur is not None:
-        strokes.append(cur)
+    cap = from_user_units(sc.params)
+    windows = _stroke_windows(valves)
     out = []
-    for s in strokes:
-        ext = s["dir"] == 1
+    for n, (d, i0) in enumerate(windows):
+        i1 = windows[n + 1][1] if n + 1 < len(windows) else len(valves)
+        ext = d == 1
         x1, x2 = sc.extend if ext else sc.retract
-        t_next = None
-        idx = strokes.index(s)
-        if idx + 1 < len(strokes):
-            t_next = strokes[idx + 1]["wall0"]
-        ks = [(t, v) for t, v in kin if t >= s["wall0"] and (t_next is None or t < t_next)]
-        xs = [v["Position"] * 1e-3 for _, v in ks]
-        # rebound: the largest reverse travel while the stroke was under way
-        reb, run = 0.0, None
-        arrive_wall = None
-        for (t, v), x in zip(ks, xs):
-            u = x if ext else -x
-            run = u if run is None else max(run, u)
-            reb = max(reb, run - u)
-            if arrive_wall is None and (v["EndExtended"] if ext else v["EndRetracted"]):
-                arrive_wall = t
-                break
-        imp = None
-        prev_count = None
-        for t, v in pstat:
-            if t < s["wall0"]:
-                prev_count = v["ImpactCount"]
-                continue
-            if t_next is not None and t >= t_next:
-                break
-            if v["ImpactCount"] != prev_count and v["ImpactStop"] == (2 if ext else 1):
-                imp = (t, v)
-                break
-            prev_count = v["ImpactCount"]
-        row = {"direction": "extend" if ext else "retract", "x1_mm": x1 * 1e3, "x2_mm": x2 * 1e3,
-               "reached": arrive_wall is not None,
-               "impact_velocity_m_s": imp[1]["ImpactVelocity"] if imp else None,
-               "rebound_mm": reb * 1e3}
-        if arrive_wall is not None:
-            if lock:
-                j = next((k for k in range(s["i0"], len(valves)) if valves[k][0] >= arrive_wall), len(valves) - 1)
-                row["stroke_time_s"] = tv(j) - s["t0"]
-            else:
-                row["stroke_time_s"] = arrive_wall - s["wall0"]
-        if s["brake"] is not None:
-            i, tb, wall_b, kpos = s["brake"]
-            row["braking_start_time_s"] = tb - s["t0"]
-            if kpos is not None:
-                xb = kpos[1]["Position"] * 1e-3
-                row["braking_start_position_mm"] = xb * 1e3
-                row["switching_error_mm"] = (xb - x1) * 1e3 * (1 if ext else -1)
-                # reaction: from the first kinematics frame past x1 to the valve frame that switched
-                first_past = next((t for t, v in ks if (v["Position"] * 1e-3 >= x1 if ext else v["Position"] * 1e-3 <= x1)),
-                                  None)
-                if first_past is not None:
-                    row["reaction_latency_ms"] = (wall_b - first_past) * 1e3
-        out.append(row)
+        before = [v["ImpactCount"] for t, v in pstat if t < valves[i0][0]]
+        out.append(_stroke_report(ext, x1, x2, cap.x_end if ext else cap.x_start, valves, i0, i1, kin, pstat,
+                                  before[-1] if before else None, tv, lock, sc.max_impact))
     # scan statistics, from the controller's status frames and the valve frames' arrival
     scan = {}
     if status:
@@ -497,7 +566,7 @@ def analyse(frames: list, sc: Scenario) -> dict:
     bits = sum(dbc.frame_bits_worst_case(len(f.data), f.is_extended_id) for f in frames if len(f.data) <= 8)
     if lock and len(valves) > 1:
         # lockstep runs faster than real time: the load a real bus would carry is per simulated second
-        dur = ((valves[-1][1]["ScanCounter"] - valves[0][1]["ScanCounter"]) & 0xFFFF) * T
+        dur = (scan_no[-1] - scan_no[0]) * T
     counters = [v["ScanCounter"] for _, v in valves]
     missing = sum(max(0, ((b - a) & 0xFFFF) - 1) for a, b in zip(counters, counters[1:]) if (b - a) & 0xFFFF < 0x8000)
     repeated = sum(1 for a, b in zip(counters, counters[1:]) if a == b)
@@ -525,7 +594,13 @@ def _explain(rep: dict, sc: Scenario) -> str:
     o = rep["outcome"]
     scan = rep.get("scan", {})
     if o == "completed":
-        return f"{len(rep['strokes'])} strokes completed"
+        return (f"{len(rep['strokes'])} strokes arrived, every impact at most "
+                f"{max(r['max_impact_m_s'] or 0.0 for r in rep['strokes']):.3f} m/s "
+                f"(limit {sc.max_impact:g} m/s)")
+    if o == "impact limit exceeded":
+        bad = [f"stroke {i + 1} ({r['direction']}) {r['failure']}" for i, r in enumerate(rep["strokes"])
+               if not r["ok"]]
+        return "; ".join(bad)
     if o == "controller FAULT":
         from firmware_sim.states import FaultCode
         name = scan.get("fault_seen", scan.get("fault", "?"))

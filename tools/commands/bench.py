@@ -29,6 +29,9 @@ def add_subparser(sub) -> None:
     p.add_argument("--flash", metavar="DIR", help="controller's emulated flash: coordinates from its table")
     p.add_argument("--busy-wait", action="store_true",
                    help="realtime: the controller never sleeps and gets a CPU of its own (see README)")
+    p.add_argument("--max-impact", type=float, metavar="M/S",
+                   help="a stroke whose largest impact on either cap exceeds this fails the run "
+                        "(default 0.15 m/s; exit status 3)")
     p.add_argument("--log", metavar="FILE", help="record every frame (.blf, .asc, or .log = candump format)")
     p.add_argument("--json", action="store_true", help="the report as JSON")
     p.add_argument("--plot", metavar="FILE.png", help="position, velocity, pressures and valve against time")
@@ -56,6 +59,8 @@ def scenario_from_args(args):
         ch["dwell"] = args.dwell * 1e-3
     if args.timeout is not None:
         ch["timeout"] = args.timeout
+    if args.max_impact is not None:
+        ch["max_impact"] = args.max_impact
     if args.flash:
         ch["flash_dir"] = args.flash
     if args.busy_wait:
@@ -100,7 +105,13 @@ def _do_bench(args) -> int:
             print(f"frames recorded to {args.log}")
         if args.plot:
             print(f"plot written to {args.plot}")
-    return 0 if rep["outcome"] == "completed" else 1
+    return EXIT_STATUS.get(rep["outcome"], 1)
+
+
+#: the bench's exit statuses: 0 every stroke arrived within the impact limit; 3 the run went
+#: through but a stroke hit a cap harder than --max-impact (or never arrived); 1 the run did not
+#: go through (a FAULT, a node that ended, the timeout); 2 bad input, nothing run
+EXIT_STATUS = {"completed": 0, "impact limit exceeded": 3}
 
 
 def _f(v, spec, none="-"):
@@ -110,15 +121,18 @@ def _f(v, spec, none="-"):
 def print_report(rep: dict) -> None:
     print(f"bench: {rep['clock']} clock, scan {rep['scan_period_ms']:g} ms, {rep['cycles']} cycle(s): "
           f"{rep['outcome']} - {rep['explanation']}")
-    hdr = (f"{'stroke':<8} {'x1 mm':>7} {'reached':>7} {'impact m/s':>10} {'rebound mm':>10} {'time s':>7} "
-           f"{'brake s':>7} {'brake @ mm':>10} {'sw.err mm':>9} {'react ms':>8}")
+    hdr = (f"{'stroke':<8} {'x1 mm':>7} {'reached':>7} {'arrive m/s':>10} {'max m/s':>8} {'impacts':>7} "
+           f"{'back mm':>7} {'rebound mm':>10} {'time s':>7} {'brake s':>7} {'brake @ mm':>10} {'sw.err mm':>9} "
+           f"{'react ms':>8}  result")
     print(hdr)
     print("-" * len(hdr))
     for s in rep["strokes"]:
         print(f"{s['direction']:<8} {s['x1_mm']:7.2f} {'yes' if s['reached'] else 'NO':>7} "
-              f"{_f(s.get('impact_velocity_m_s'), '10.4f')} {s['rebound_mm']:10.2f} {_f(s.get('stroke_time_s'), '7.3f')} "
-              f"{_f(s.get('braking_start_time_s'), '7.3f')} {_f(s.get('braking_start_position_mm'), '10.2f')} "
-              f"{_f(s.get('switching_error_mm'), '9.3f')} {_f(s.get('reaction_latency_ms'), '8.2f')}")
+              f"{_f(s['impact_velocity_m_s'], '10.4f')} {_f(s['max_impact_m_s'], '8.4f')} {s['impacts']:7d} "
+              f"{_f(s['travel_back_mm'], '7.2f')} {s['rebound_mm']:10.2f} {_f(s['stroke_time_s'], '7.3f')} "
+              f"{_f(s['braking_start_time_s'], '7.3f')} {_f(s['braking_start_position_mm'], '10.2f')} "
+              f"{_f(s['switching_error_mm'], '9.3f')} {_f(s['reaction_latency_ms'], '8.2f')}  "
+              f"{'ok' if s['ok'] else 'FAILED: ' + s['failure']}")
     sc = rep["scan"]
     if sc:
         vi = sc.get("valve_interval_ms", {})
