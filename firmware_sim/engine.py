@@ -260,6 +260,11 @@ class ScanEngine:
         self.image = InputImage()
         self.output = OutputImage()
         self.rejected_events = 0
+        #: why no stroke may start (the controller stays in STOP, its valve held, and reports it
+        #: in ControllerStatus.FaultCode): e.g. no valid table, or a cylinder outside its axes.
+        #: Not a FAULT: for the monostable 4/2 valve FAULT's spring position would itself drive
+        #: the piston unbraked into the far cap.
+        self.inhibit = FaultCode.NONE
 
     # -- state machine ---------------------------------------------------------------------------
     def event(self, ev: Event, fault: FaultCode = FaultCode.NONE) -> bool:
@@ -282,7 +287,16 @@ class ScanEngine:
         self.state = new
         return True
 
+    @property
+    def reported_fault(self) -> FaultCode:
+        """What ControllerStatus.FaultCode says: the fault in FAULT, else a start inhibit."""
+        return self.fault if self.state == State.FAULT else self.inhibit
+
     def start_stroke(self, direction: Direction, cycles: int = 0) -> bool:
+        if self.inhibit != FaultCode.NONE:
+            self.rejected_events += 1
+            log.warning("stroke refused: %s", self.inhibit.meaning)
+            return False
         if not self.event(Event.START):
             return False
         self.program.command(direction, cycles)

@@ -98,16 +98,16 @@ class ControllerIO:
         if self.on_housekeeping is not None:
             self.on_housekeeping(engine)
         now = time.monotonic()
-        changed = (engine.state, engine.fault) != self._last_status_state
+        changed = (engine.state, engine.reported_fault) != self._last_status_state
         if now >= self._next_status or changed:  # cyclic, and at once on a state change
             self._next_status = now + self.status_period
             self.send_status(engine)
 
     def send_status(self, engine: ScanEngine) -> None:
-        self._last_status_state = (engine.state, engine.fault)
+        self._last_status_state = (engine.state, engine.reported_fault)
         st = engine.stats
         self.net.send("ControllerStatus", {
-            "State": int(engine.state), "FaultCode": int(engine.fault),
+            "State": int(engine.state), "FaultCode": int(engine.reported_fault),
             "LastScanTime": round(_clamp(st.scan_time.last * 1e3, 65.535), 3),
             "MaxScanTime": round(_clamp(st.scan_time.max * 1e3, 65.535), 3),
             "MaxLateness": round(_clamp(st.window_max_lateness * 1e3, 4.095), 3),
@@ -176,12 +176,15 @@ class ControllerNode:
 
     def apply_table(self, mass: float | None = None) -> bool:
         """Coordinates for the configured cylinder from the active table, by interpolation."""
+        from .states import FaultCode
         from .table import TableError
         t = self.banks.table if self.banks else None
         if t is None:
-            self.table_note = "no valid table in flash: " + "; ".join(
-                f"bank {b}: {e}" for b, e in sorted(self.banks.boot_errors.items()))
-            log.warning("%s", self.table_note)
+            # never the coordinates of the options instead: a controller with a flash runs its table
+            self.engine.inhibit = FaultCode.TABLE_INVALID
+            self.table_note = "no valid table in flash: " + ("; ".join(
+                f"bank {b}: {e}" for b, e in sorted(self.banks.boot_errors.items())) or "both banks empty")
+            log.warning("%s; no stroke will start", self.table_note)
             return False
         if self.cylinder is None:
             raise ValueError("a flashed table needs the cylinder: --stroke, --mass and --pressure")
@@ -192,9 +195,11 @@ class ControllerNode:
             e1, e2, r1, r2 = t.lookup(L, m, p)
             self.program.coordinates = Coordinates(e1, e2, r1, r2).validate()
         except (TableError, ValueError) as e:
-            self.table_note = f"table {t.sequence} has no entry for this cylinder ({e}); coordinates unchanged"
+            self.engine.inhibit = FaultCode.OUT_OF_TABLE
+            self.table_note = f"table {t.sequence} has no entry for this cylinder ({e}); no stroke will start"
             log.warning("%s", self.table_note)
             return False
+        self.engine.inhibit = FaultCode.NONE
         self.cylinder = (L, m, p)
         self.io.table_id = t.sequence
         self.table_note = (f"table {t.sequence}: extend {e1 * 1e3:.3f}/{e2 * 1e3:.3f} mm, "
@@ -229,6 +234,7 @@ class ControllerNode:
     def report(self) -> dict:
         c = self.program.coordinates
         return {"state": self.engine.state.name, "fault": self.engine.fault.name,
+                "inhibit": self.engine.inhibit.name,
                 "coordinates_mm": [c.extend_x1 * 1e3, c.extend_x2 * 1e3, c.retract_x1 * 1e3, c.retract_x2 * 1e3],
                 "table": self.table_note, "table_sequence": self.io.table_id,
                 "fault_meaning": self.engine.fault.meaning, "strokes_done": self.program.strokes_done,

@@ -19,6 +19,7 @@ class FaultCode(IntEnum):
     BAD_INPUT = 3
     TABLE_INVALID = 4
     COMMANDED = 5
+    OUT_OF_TABLE = 6
 
     @property
     def meaning(self) -> str:
@@ -32,6 +33,7 @@ _MEANING = {
     FaultCode.BAD_INPUT: "bad input: implausible sensor values",
     FaultCode.TABLE_INVALID: "no valid switching-coordinate table",
     FaultCode.COMMANDED: "fault commanded",
+    FaultCode.OUT_OF_TABLE: "the cylinder (stroke, mass, supply pressure) is outside the flashed table's axes",
 }
 
 

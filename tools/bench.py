@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import tempfile
 import threading
@@ -37,8 +38,10 @@ class Scenario:
     params: dict = field(default_factory=dict)      #: cylinder parameters in user units
     period: float = 1e-3                             #: scan period [s]
     clock: str = "lockstep"
-    extend: tuple = (0.355, 0.385)                   #: [m]
-    retract: tuple = (0.045, 0.015)                  #: [m]
+    #: braking start, end [m]; None: the table generator's rule for this cylinder, scan period
+    #: and dwell (:func:`tools.table.coordinates_for`), so a run shows what the project computes
+    extend: tuple | None = None
+    retract: tuple | None = None
     cycles: int = 1
     dwell: float = 0.3                               #: [s]
     timeout: float = 120.0                           #: wall-clock limit of the whole run [s]
@@ -83,11 +86,32 @@ class Scenario:
             raise ParameterError(f"settle must be within 0..60 s, got {self.settle!r}")
         if not 0.0 <= self.poll_spin <= 0.1:
             raise ParameterError(f"poll spin must be within 0..100000 us, got {self.poll_spin * 1e6:g} us")
-        p.validate_coordinates("extend", *self.extend)
-        p.validate_coordinates("retract", *self.retract)
+        if not self.flash_dir:   # with a flashed table the controller's coordinates are the table's
+            if self.extend is not None:
+                p.validate_coordinates("extend", *self.extend)
+            if self.retract is not None:
+                p.validate_coordinates("retract", *self.retract)
         self.faults.validate()
         self.bus.kwargs()
         return self
+
+
+def resolve_coordinates(sc: Scenario) -> tuple[Scenario, str]:
+    """The scenario with its coordinates filled in, and a sentence saying where they come from."""
+    if sc.flash_dir:
+        return sc, "from the controller's flashed table"
+    if sc.extend is not None and sc.retract is not None:
+        return sc, "as given"
+    from tools.table import coordinates_for
+    p = from_user_units(sc.params)
+    latency = 0.0 if sc.clock == "lockstep" else 0.2e-3
+    e, r, info = coordinates_for(p, scan_period=sc.period, latency=latency, dwell=sc.dwell)
+    um = lambda c: tuple(round(v * 1e3, 3) * 1e-3 for v in c)  # noqa: E731  (what the controller is told)
+    sc = replace(sc, extend=sc.extend or um(e), retract=sc.retract or um(r))
+    note = (f"computed for this cylinder by the table generator's rule (cycles with a {sc.dwell * 1e3:g} ms "
+            f"dwell, {sc.period * 1e3:g} ms scan): it promises at most "
+            f"{max(info['max_impact_m_s']):.3f} m/s at either cap")
+    return sc, note
 
 
 def load_scenario(path: str, base: Scenario | None = None) -> Scenario:
@@ -192,13 +216,11 @@ def _as_flashed(sc: Scenario) -> Scenario:
         return sc
     from firmware_sim.flash import FlashBanks
     t = FlashBanks(sc.flash_dir).table
-    if t is None:
-        return sc
     p = from_user_units(sc.params)
     try:
         e1, e2, r1, r2 = t.lookup(p.L, p.m, p.pm)
-    except ValueError:
-        return sc
+    except (AttributeError, ValueError):   # no table, or outside its axes: the controller refuses
+        return replace(sc, extend=(math.nan, math.nan), retract=(math.nan, math.nan))
     return replace(sc, extend=(e1, e2), retract=(r1, r2))
 
 
@@ -208,6 +230,13 @@ def _flash_args(sc: Scenario) -> list[str]:
     p = from_user_units(sc.params)
     return ["--flash", sc.flash_dir, "--stroke", f"{p.L * 1e3:g}", "--mass", f"{p.m:g}",
             "--pressure", f"{p.pm * 1e-6:g}"]
+
+
+def _coordinate_args(sc: Scenario) -> list[str]:
+    if sc.flash_dir:
+        return []
+    return ["--extend", f"{sc.extend[0] * 1e3:.6f},{sc.extend[1] * 1e3:.6f}",
+            "--retract", f"{sc.retract[0] * 1e3:.6f},{sc.retract[1] * 1e3:.6f}"]
 
 
 def _cfg_dict(cfg: dbc.BusConfig) -> dict:
@@ -247,6 +276,7 @@ def _busy_wait_args(sc: Scenario) -> tuple[list, list]:
 def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> BenchResult:
     """Run the scenario; always stops every process it started."""
     sc.validate()
+    sc, coords_note = resolve_coordinates(sc)
     params_args = [f"--param={k}={v}" for k, v in sc.params.items()]
     ctrl_cfg = sc.bus
     wire_faults = sc.faults.any_on_the_wire
@@ -258,8 +288,7 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
                                      "--duration", str(sc.timeout + 10), *spin, *plant_cpu, *params_args), "plant")
     fw = NodeProcess(node_command(
         "firmware_sim", *_bus_args(ctrl_cfg), "--clock", sc.clock, "--period", per_ms, *spin, *fw_extra,
-        "--extend", f"{sc.extend[0] * 1e3:g},{sc.extend[1] * 1e3:g}",
-        "--retract", f"{sc.retract[0] * 1e3:g},{sc.retract[1] * 1e3:g}",
+        *_coordinate_args(sc),
         "--dwell", f"{sc.dwell * 1e3:g}", "--input-timeout", f"{sc.input_timeout * 1e3:g}",
         *(["--watchdog-time", f"{sc.watchdog_time * 1e3:g}"] if sc.watchdog_time else []),
         *_flash_args(sc),
@@ -305,6 +334,9 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
             if st and st[1]["State"] == 2:
                 outcome = "controller FAULT"
                 break
+            if st and st[1]["State"] == 0 and st[1]["FaultCode"] and t_run > 0.2 and tap.strokes_done == 0:
+                outcome = "controller refused"
+                break
             if tap.strokes_done >= want:
                 outcome = "completed"
                 _settle(tap, sc, fw, plant)
@@ -339,6 +371,7 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
     if outcome == "completed" and not all(r["ok"] for r in rep["strokes"]):
         outcome = "impact limit exceeded"
     rep["outcome"] = outcome
+    rep["coordinates"] = coords_note
     rep["events"] = events + [f"fault on the wire: {d}" for d in sc.faults.describe()
                               if not d.startswith("kill")]
     if relay:
@@ -606,6 +639,11 @@ def _explain(rep: dict, sc: Scenario) -> str:
         name = scan.get("fault_seen", scan.get("fault", "?"))
         meaning = FaultCode[name].meaning if name in FaultCode.__members__ else name
         return f"the controller went to FAULT ({name}: {meaning}); the valve was de-energised"
+    if o == "controller refused":
+        from firmware_sim.states import FaultCode
+        name = scan.get("fault", "?")
+        meaning = FaultCode[name].meaning if name in FaultCode.__members__ else name
+        return f"the controller refused to start the cycles ({name}: {meaning})"
     if o == "controller process ended":
         return "the controller process ended before the cycles were done" + (
             " (killed by the scenario)" if sc.faults.kill_controller_at is not None else "")

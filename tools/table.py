@@ -1,30 +1,66 @@
-"""The switching-coordinate table: generation over a grid of cylinders, the generalised
-relation, and the files people and flash tools read (Intel HEX, raw binary, CSV, JSON).
+"""The switching-coordinate table: generation over a grid of cylinders, the proof that the
+controller's lookup is safe between the grid's nodes, the generalised relation, and the files
+people and flash tools read (Intel HEX, raw binary, CSV, JSON).
 
-For every grid point and both directions the braking start is the one that gives the requested
-final velocity with braking to the end of the stroke, moved back by the distance the piston
-covers in one scan period plus the transport latency, so that a real controller that switches
-late still arrives at no more than the target, and never closer to the cliff of MODEL.md than
-``cliff_clearance``.  The whole grid runs batched: every bisection round is one batch over all
-grid points.
+**What an entry is.**  For every grid point and both directions the braking start (braking to
+the end of the stroke) is found from the braking distance u (from the end the stroke runs to):
+
+* u_crit, the cliff of MODEL.md: the largest braking distance with which the piston still
+  arrives without turning back (it stops short, turns back and hits hard beyond it);
+* u_target, the braking distance that gives the target final velocity (just below u_crit);
+* the entry u = min(u_target + delta, u_crit - clearance), delta the travel of one scan period
+  plus the transport latency at the braking speed: the margin moves the braking start earlier
+  so that a controller switching late by up to delta lands near the target, but never closer
+  to the cliff than ``cliff_clearance``.  At the paper's cylinder the target lies only
+  0.03-0.14 mm above the cliff and delta is 0.4-0.7 mm, so the clearance decides: **switching
+  one scan plus the latency late arrives at up to about 0.12 m/s, not at the target**.  The
+  table states both figures per entry (on time and at the latest switching) and the largest
+  impact of either, including the impacts after the arrival; closing that window is the
+  timestamped valve output's job, not the table's.
+
+**Cycles.**  An entry holds for the cycle the table is generated for (``GridSpec.dwell``: the
+dwell between strokes, or None for strokes from rest): the braking distance must be safe from
+every state a stroke of that cycle starts in (the first extend from rest, the later ones from the
+state the retract and the dwell leave; the retract after each of those), so u_crit is the
+smallest and u_target the largest over those states.
+
+**Between the nodes.**  The controller interpolates the braking distances trilinearly (see
+``firmware_sim.table.CoordinateTable.lookup``).  The cliff is not linear in stroke, mass and
+pressure, and no simple transform makes it so (interpolating u, u/L, log u, sqrt u or u/sqrt(m)
+all miss the cliff by up to 0.2-0.7 mm on a 50 mm x 50 kg grid), so safety between the nodes is
+shown by simulation and enforced by construction: :func:`prove_table` looks up the controller's
+own coordinates at every cell's centre and at ``proof_points`` random points per cell and
+simulates each of them, from each starting state of the cycle, with the braking start moved a
+further ``cliff_clearance`` towards the cliff (it must still arrive without turning back), on
+time and at the latest switching.  Where a point fails, the cliff there is located and the
+cell's eight nodes are lowered by the deficit (biasing the cell towards its safe side: a
+smaller braking distance is always on the safe side of the cliff), and the proof runs again;
+no image is written unless every point is safe.  ``pneumohil table verify --simulate`` repeats
+the proof on any image.
+
+The whole grid runs batched: every bisection round is one batch over all grid points.
 """
 from __future__ import annotations
 
 import csv
 import json
+import math
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from firmware_sim.table import FIG1_MAP, FLASH_ADDRESS, CoordinateTable, pack
+from firmware_sim.table import FIG1_MAP, FLASH_ADDRESS, CoordinateTable, TableError, pack
 from plant import CylinderParams, ParameterError, simulate_strokes
+from plant.model import initial_state
 
-__all__ = ["GridSpec", "TableResult", "generate_table", "fit_relation", "write_outputs", "read_image",
-           "GENERATOR"]
+__all__ = ["GridSpec", "TableResult", "generate_table", "prove_table", "ProofResult", "fit_relation",
+           "write_outputs", "read_image", "coordinates_for", "GENERATOR"]
 
-GENERATOR = "pneumohil table 1"
+GENERATOR = "pneumohil table 2"
 NO_REBOUND = 1e-6
+#: a cell whose proof fails is lowered by its deficit plus this [m]
+CORRECTION_EXTRA = 5e-6
 
 
 @dataclass(frozen=True)
@@ -38,6 +74,13 @@ class GridSpec:
     latency: float = 0.2e-3          #: from the scan start to the valve [s]
     cliff_clearance: float = 0.05e-3  #: never closer to the critical braking start than this [m]
     resolution: float = 1e-5         #: of the critical braking start [m]
+    #: the operating cycle: the dwell between strokes [s], or None for strokes from rest
+    dwell: float | None = 0.3
+    #: impacts are counted for this long after an arrival (at least), where no next stroke
+    #: begins sooner [s]
+    settle: float = 0.5
+    proof_points: int = 10           #: random proof points per cell (besides its centre)
+    seed: int = 1                    #: of the proof points
 
     def validate(self) -> "GridSpec":
         for name in ("stroke", "mass", "pressure"):
@@ -47,11 +90,19 @@ class GridSpec:
             if np.any(np.diff(a) <= 0):
                 raise ParameterError(f"{name} grid must be strictly increasing")
         for name in ("target_velocity", "scan_period", "resolution"):
-            if not getattr(self, name) > 0:
-                raise ParameterError(f"{name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("latency", "cliff_clearance"):
-            if not getattr(self, name) >= 0:
-                raise ParameterError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ParameterError(f"{name} must be finite and > 0, got {v!r}")
+        for name in ("latency", "cliff_clearance", "settle"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ParameterError(f"{name} must be finite and >= 0, got {v!r}")
+        if self.dwell is not None and not (isinstance(self.dwell, (int, float)) and math.isfinite(self.dwell)
+                                           and 0 <= self.dwell <= 60):
+            raise ParameterError(f"dwell must be within 0..60 s (or None: from rest), got {self.dwell!r}")
+        if isinstance(self.proof_points, bool) or not (isinstance(self.proof_points, int)
+                                                       and 0 <= self.proof_points <= 1000):
+            raise ParameterError(f"proof_points must be a whole number in 0..1000, got {self.proof_points!r}")
         for p in self.cylinders():
             p.validate()
         return self
@@ -64,6 +115,11 @@ class GridSpec:
     def shape(self):
         return (len(self.stroke), len(self.mass), len(self.pressure))
 
+    @property
+    def cycle(self) -> dict:
+        """What the image records of the operating cycle."""
+        return {"from_rest": self.dwell is None, "dwell_s": self.dwell}
+
 
 @dataclass
 class TableResult:
@@ -73,123 +129,425 @@ class TableResult:
     x_target: np.ndarray       # (nL, nm, np, 2) [m]: braking start for the target velocity
     v_on_time: np.ndarray      # (nL, nm, np, 2) [m/s]: final velocity switching at the table value
     v_worst: np.ndarray        # (nL, nm, np, 2) [m/s]: switching one scan + latency late
+    impact_max: np.ndarray = None  # (nL, nm, np, 2) [m/s]: largest impact, on time or late, after arrival too
+    proof: "ProofResult | None" = None
+    corrections: int = 0       #: proof rounds that lowered cells
     fit: dict = field(default_factory=dict)
     strokes: int = 0
     seconds: float = 0.0
+    proof_seconds: float = 0.0
 
 
-def _batched_critical(params: list, direction: str, spec: GridSpec, progress, counter):
-    """Critical braking start and target braking start for every cylinder, in batched rounds."""
-    ext = direction == "extend"
+class _Dir:
+    """Braking distance u <-> braking start x1 for one direction of many cylinders."""
+
+    def __init__(self, params: list, direction: str):
+        self.ext = direction == "extend"
+        self.direction = direction
+        self.far = np.array([p.x_end if self.ext else p.x_start for p in params])
+        self.travel = np.array([p.x_end - p.x_start for p in params])
+        self.sgn = -1.0 if self.ext else 1.0   # x1 = far + sgn * u
+        self.lo = np.array([p.x_start for p in params])
+        self.hi = np.array([p.x_end for p in params])
+
+    def x1(self, u):
+        return np.clip(self.far + self.sgn * u, self.lo, self.hi)
+
+    def u(self, x1):
+        return (np.asarray(x1) - self.far) * self.sgn
+
+
+def _run(params, d: _Dir, U, y0, hold, counter, progress, x2=None):
+    """Strokes of braking distances U (n, k) for n cylinders (start states y0 (n, NSTATE) or None:
+    from rest), braking to the end (or to ``x2`` (n,)).  -> dict of (n, k) arrays."""
+    U = np.asarray(U, dtype=float)
+    n, k = U.shape
+    P = [p for p in params for _ in range(k)]
+    X1 = np.clip(d.far[:, None] + d.sgn * U, d.lo[:, None], d.hi[:, None]).reshape(-1)
+    X2 = np.repeat(d.far if x2 is None else np.asarray(x2, dtype=float), k)
+    Y0 = None if y0 is None else np.repeat(np.asarray(y0, dtype=float), k, axis=0)
+    b = simulate_strokes(P, X1, X2, d.direction, t_max=5.0, y0=Y0, hold=hold)
+    counter[0] += len(b)
+    if progress:
+        progress(len(b))
+    ok = (b.reached & (b.rebound < NO_REBOUND)).reshape(n, k)
+    v = np.where(b.reached, b.final_velocity, np.nan).reshape(n, k)
+    imp = np.where(b.reached, b.max_impact, np.inf).reshape(n, k)
+    vmax = b.metrics[:, 9].reshape(n, k)
+    return {"ok": ok, "v": v, "impact": imp, "vmax": vmax, "y_end": b.y_end.reshape(n, k, -1)}
+
+
+def _bisect(pred, lo, hi, resolution, k=15):
+    """Largest u in [lo, hi] with pred(u) True, for each row (pred(lo) True, pred(hi) False),
+    to ``resolution``; pred takes (n, k) and returns (n, k) booleans, monotone (True below)."""
+    lo, hi = lo.copy(), hi.copy()
+    while np.any(hi - lo > resolution):
+        f = np.linspace(0, 1, k + 2)[1:-1]
+        Uk = lo[:, None] + (hi - lo)[:, None] * f[None, :]
+        okk = pred(Uk)
+        bad = np.where(~okk, np.arange(k)[None, :], k).min(axis=1)
+        n = len(lo)
+        new_lo = np.where(bad > 0, Uk[np.arange(n), np.maximum(bad - 1, 0)], lo)
+        new_hi = np.where(bad < k, Uk[np.arange(n), np.minimum(bad, k - 1)], hi)
+        lo, hi = new_lo, new_hi
+    return lo
+
+
+def _critical(params, d: _Dir, spec: GridSpec, y0, counter, progress):
+    """(u_crit, u_target, vmax at u_target) per cylinder, from start states y0 (or rest)."""
     n = len(params)
-    far = np.array([p.x_end if ext else p.x_start for p in params])
-    travel = np.array([p.x_end - p.x_start for p in params])
-    x2 = far.copy()
-    sgn = -1.0 if ext else 1.0   # x1 = far + sgn * u, u = braking distance
-
-    def run(U):
-        """U (n, k) braking distances -> (ok, v, vmax) arrays (n, k)."""
-        k = U.shape[1]
-        P = [p for p in params for _ in range(k)]
-        X1 = (far[:, None] + sgn * U).reshape(-1)
-        lo = np.array([p.x_start for p in P])
-        hi = np.array([p.x_end for p in P])
-        X1 = np.clip(X1, lo, hi)
-        b = simulate_strokes(P, X1, np.repeat(x2, k), direction, t_max=5.0)
-        counter[0] += len(b)
-        if progress:
-            progress(len(b))
-        ok = (b.reached & (b.rebound < NO_REBOUND)).reshape(n, k)
-        v = np.where(b.reached, b.final_velocity, np.nan).reshape(n, k)
-        vmax = b.metrics[:, 9].reshape(n, k)
-        return ok, v, vmax
-
+    run = lambda U: _run(params, d, U, y0, 0.0, counter, progress)  # noqa: E731
     # 1. a coarse scan of the braking distance from 0 (no braking) over the last part of the stroke
     S = 24
     frac = np.linspace(0.0, 0.2, S)   # the cliff lies in the last 15 % for the paper's ranges
-    U = travel[:, None] * frac[None, :]
-    ok, v, _ = run(U)
+    U = d.travel[:, None] * frac[None, :]
+    ok = run(U)["ok"]
     if np.any(ok.all(axis=1)):         # not found there: look over the rest of the stroke
         frac = np.linspace(0.0, 0.6, 3 * S)
-        U = travel[:, None] * frac[None, :]
-        ok, v, _ = run(U)
+        U = d.travel[:, None] * frac[None, :]
+        ok = run(U)["ok"]
     if not np.all(ok[:, 0]):
         i = int(np.argmin(ok[:, 0]))
         raise ParameterError(f"cylinder {_describe(params[i])} does not arrive even without braking")
+    S = U.shape[1]
     first_bad = np.where(~ok, np.arange(S)[None, :], S).min(axis=1)
     if np.any(first_bad == S):
         i = int(np.argmax(first_bad == S))
         raise ParameterError(f"cylinder {_describe(params[i])}: no cliff within the last 60 % of the stroke")
     lo = U[np.arange(n), first_bad - 1]   # ok
     hi = U[np.arange(n), first_bad]       # not ok
-    k = 15
     # 2. bisect the cliff: largest braking distance that still arrives without reversing
-    while np.any(hi - lo > spec.resolution):
-        f = np.linspace(0, 1, k + 2)[1:-1]
-        Uk = lo[:, None] + (hi - lo)[:, None] * f[None, :]
-        okk, _, _ = run(Uk)
-        bad = np.where(~okk, np.arange(k)[None, :], k).min(axis=1)
-        new_lo = np.where(bad > 0, Uk[np.arange(n), np.maximum(bad - 1, 0)], lo)
-        new_hi = np.where(bad < k, Uk[np.arange(n), np.minimum(bad, k - 1)], hi)
-        lo, hi = new_lo, new_hi
-    u_crit = lo
-    # 3. the braking distance for the target velocity: v falls as u grows towards the cliff
+    u_crit = _bisect(lambda Uk: run(Uk)["ok"], lo, hi, spec.resolution)
+    # 3. the braking distance for the target velocity: v falls as u grows towards the cliff;
     # the target lies just above the cliff: bracket it within 5 % of the travel, widen if not
-    _, vc, _ = run(np.stack([u_crit, np.maximum(u_crit - 0.05 * travel, 0.0)], axis=1))
+    r = run(np.stack([u_crit, np.maximum(u_crit - 0.05 * d.travel, 0.0)], axis=1))
+    vc = r["v"]
     reach_target = vc[:, 0] < spec.target_velocity
     wide = ~(vc[:, 1] >= spec.target_velocity)
-    tlo = np.where(wide, 0.0, np.maximum(u_crit - 0.05 * travel, 0.0))
-    thi = u_crit.copy()
-    fine = spec.resolution
-    while np.any((thi - tlo > fine) & reach_target):
-        f = np.linspace(0, 1, k + 2)[1:-1]
-        Uk = tlo[:, None] + (thi - tlo)[:, None] * f[None, :]
-        okk, vk, _ = run(Uk)
-        slow = ~(okk & (vk >= spec.target_velocity))
-        first = np.where(slow, np.arange(k)[None, :], k).min(axis=1)
-        new_lo = np.where(first > 0, Uk[np.arange(n), np.maximum(first - 1, 0)], tlo)
-        new_hi = np.where(first < k, Uk[np.arange(n), np.minimum(first, k - 1)], thi)
-        tlo = np.where(reach_target, new_lo, tlo)
-        thi = np.where(reach_target, new_hi, thi)
-    u_target = np.where(reach_target, tlo, u_crit)
-    _, vt, vmax = run(u_target[:, None])
-    # 4. the margin: move the braking start back by what one scan and the latency cost
-    delta = vmax[:, 0] * (spec.scan_period + spec.latency)
-    u_table = np.minimum(u_target + delta, u_crit - spec.cliff_clearance)
-    u_table = np.maximum(u_table, 0.0)
-    both = np.stack([u_table, np.maximum(u_table - delta, 0.0)], axis=1)
-    okb, vb, _ = run(both)
-    x = lambda u: far + sgn * u  # noqa: E731
-    return {"x_critical": x(u_crit), "x_target": x(u_target), "x1": x(u_table), "x2": x2,
-            "v_on_time": np.where(okb[:, 0], vb[:, 0], np.nan), "v_worst": np.where(okb[:, 1], vb[:, 1], np.nan)}
+    tlo = np.where(wide, 0.0, np.maximum(u_crit - 0.05 * d.travel, 0.0))
+
+    def fast_enough(Uk):   # still at or above the target (so not yet too slow): True below
+        rr = run(Uk)
+        return rr["ok"] & (rr["v"] >= spec.target_velocity)
+    sel = np.flatnonzero(reach_target)
+    u_target = u_crit.copy()
+    if sel.size:
+        sub = [params[i] for i in sel]
+        ds = _Dir(sub, d.direction)
+        ys = None if y0 is None else np.asarray(y0)[sel]
+
+        def fe(Uk):
+            rr = _run(sub, ds, Uk, ys, 0.0, counter, progress)
+            return rr["ok"] & (rr["v"] >= spec.target_velocity)
+        u_target[sel] = _bisect(fe, tlo[sel], u_crit[sel], spec.resolution)
+    vmax = run(u_target[:, None])["vmax"][:, 0]
+    return u_crit, u_target, vmax
 
 
 def _describe(p: CylinderParams) -> str:
     return f"L={p.L * 1e3:g} mm, m={p.m:g} kg, pm={p.pm * 1e-6:g} MPa"
 
 
+def _states_after(params, d: _Dir, u, y0, dwell, counter, progress):
+    """The state a stroke of braking distance u from y0 (None: rest) and the dwell after it
+    leave: where the next stroke of the cycle starts."""
+    return _run(params, d, u[:, None], y0, dwell, counter, progress)["y_end"][:, 0]
+
+
+def _entries(params, d: _Dir, spec: GridSpec, states, counter, progress):
+    """Table braking distances for one direction, safe from every start state in ``states``
+    (each (n, NSTATE) or None for rest); velocities on time and late, largest impact."""
+    parts = [_critical(params, d, spec, y0, counter, progress) for y0 in states]
+    u_crit = np.min([p[0] for p in parts], axis=0)
+    u_target = np.max([p[1] for p in parts], axis=0)
+    delta = np.max([p[2] for p in parts], axis=0) * (spec.scan_period + spec.latency)
+    u_table = np.maximum(np.minimum(u_target + delta, u_crit - spec.cliff_clearance), 0.0)
+    hold = max(spec.dwell or 0.0, spec.settle)
+    v_on = np.zeros(len(params))
+    v_late = np.zeros(len(params))
+    imp = np.zeros(len(params))
+    for y0 in states:
+        r = _run(params, d, np.stack([u_table, np.maximum(u_table - delta, 0.0)], axis=1), y0, hold, counter,
+                 progress)
+        v_on = np.fmax(v_on, np.where(r["ok"][:, 0], r["v"][:, 0], np.nan))
+        v_late = np.fmax(v_late, np.where(r["ok"][:, 1], r["v"][:, 1], np.nan))
+        imp = np.maximum(imp, r["impact"].max(axis=1))
+    return {"u_crit": u_crit, "u_target": u_target, "u": u_table, "delta": delta,
+            "v_on_time": v_on, "v_worst": v_late, "impact": imp}
+
+
+def _cycle_entries(params, spec: GridSpec, counter, progress):
+    """Both directions' entries for the spec's operating cycle."""
+    ext, ret = _Dir(params, "extend"), _Dir(params, "retract")
+    if spec.dwell is None:
+        return (_entries(params, ext, spec, [None], counter, progress),
+                _entries(params, ret, spec, [None], counter, progress))
+    rest = np.array([initial_state(p, "extend") for p in params])
+    # round 0: the first extend from rest, and the retract after it
+    e0 = _entries(params, ext, spec, [rest], counter, progress)
+    r1 = _states_after(params, ext, e0["u"], rest, spec.dwell, counter, progress)
+    q0 = _entries(params, ret, spec, [r1], counter, progress)
+    s_e = _states_after(params, ret, q0["u"], r1, spec.dwell, counter, progress)
+    # round 1: extends from rest and from the cycle's state, retracts after each
+    e1 = _entries(params, ext, spec, [rest, s_e], counter, progress)
+    r1 = _states_after(params, ext, e1["u"], rest, spec.dwell, counter, progress)
+    r2 = _states_after(params, ext, e1["u"], s_e, spec.dwell, counter, progress)
+    q1 = _entries(params, ret, spec, [r1, r2], counter, progress)
+    return e1, q1
+
+
+def _metadata(spec: GridSpec, base: CylinderParams) -> dict:
+    return {"generator": GENERATOR,
+            "params": {k: v for k, v in base.to_dict().items() if k not in ("L", "m", "pm", "P")} | {"P": spec.load},
+            "target_velocity": spec.target_velocity, "scan_period": spec.scan_period, "latency": spec.latency,
+            "cliff_clearance": spec.cliff_clearance, "cycle": spec.cycle, "settle": spec.settle,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+
+
 def generate_table(spec: GridSpec, base: CylinderParams = CylinderParams(), sequence: int = 1,
-                   progress=None) -> TableResult:
+                   progress=None, prove: bool = True) -> TableResult:
+    """Entries for every grid point, then (``prove``) the proof between the nodes, lowering the
+    cells where it fails; raises :class:`TableError` if a cell cannot be made safe."""
     spec.validate()
     t0 = time.perf_counter()
     params = spec.cylinders(base)
     counter = [0]
-    res = {d: _batched_critical(params, d, spec, progress, counter) for d in ("extend", "retract")}
+    e, r = _cycle_entries(params, spec, counter, progress)
     shape = spec.shape
-    entries = np.stack([res["extend"]["x1"], res["extend"]["x2"], res["retract"]["x1"], res["retract"]["x2"]],
-                       axis=1).reshape(shape + (4,))
-    both = lambda key: np.stack([res["extend"][key], res["retract"][key]], axis=1).reshape(shape + (2,))  # noqa
-    meta = {"generator": GENERATOR,
-            "params": {k: v for k, v in base.to_dict().items() if k not in ("L", "m", "pm", "P")} | {"P": spec.load},
-            "target_velocity": spec.target_velocity, "scan_period": spec.scan_period, "latency": spec.latency,
-            "cliff_clearance": spec.cliff_clearance, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    ext, ret = _Dir(params, "extend"), _Dir(params, "retract")
+    entries = np.stack([ext.x1(e["u"]), ext.far, ret.x1(r["u"]), ret.far], axis=1).reshape(shape + (4,))
+    both = lambda key: np.stack([e[key], r[key]], axis=1).reshape(shape + (2,))  # noqa: E731
+    meta = _metadata(spec, base)
+    xc = np.stack([ext.x1(e["u_crit"]), ret.x1(r["u_crit"])], axis=1).reshape(shape + (2,))
+    xt = np.stack([ext.x1(e["u_target"]), ret.x1(r["u_target"])], axis=1).reshape(shape + (2,))
+    v_on, v_w, imp = both("v_on_time"), both("v_worst"), both("impact")
+    meta["entries"] = _entry_meta(v_on, v_w, imp)
     table = CoordinateTable(np.array(spec.stroke, float), np.array(spec.mass, float), np.array(spec.pressure, float),
                             entries, FIG1_MAP, sequence, meta).validate()
-    out = TableResult(table, spec, both("x_critical"), both("x_target"), both("v_on_time"), both("v_worst"),
-                      strokes=counter[0])
+    out = TableResult(table, spec, xc, xt, v_on, v_w, imp, strokes=counter[0])
+    t1 = time.perf_counter()
+    if prove:
+        for rounds in range(4):
+            proof = prove_table(table, base=base, points_per_cell=spec.proof_points, seed=spec.seed,
+                                progress=progress, counter=counter)
+            if proof.safe:
+                break
+            if rounds == 3:
+                raise TableError(f"the table is not safe between its nodes after 3 corrections: {proof.summary()}")
+            _lower_cells(table, proof)
+            out.corrections += 1
+        out.proof = proof
+        # the figures of the entries as they stand after the corrections
+        out.v_on_time, out.v_worst = proof.node_figures["v_on_time"], proof.node_figures["v_late"]
+        out.impact_max = proof.node_figures["impact"]
+        table.metadata["entries"] = _entry_meta(out.v_on_time, out.v_worst, out.impact_max)
+        table.metadata["proof"] = proof.metadata()
+        table.metadata["promise"] = proof.promise()
+        out.proof_seconds = time.perf_counter() - t1
+    out.strokes = counter[0]
     out.fit = fit_relation(table)
     out.seconds = time.perf_counter() - t0
     return out
+
+
+def _entry_meta(v_on, v_late, imp) -> dict:
+    """Per-entry velocities for the image's metadata (C order over the grid, extend then retract)."""
+    def q(a):
+        return [None if not np.isfinite(v) else round(float(v), 4) for v in np.asarray(a).reshape(-1)]
+    return {"v_on_time_m_s": q(v_on), "v_late_m_s": q(v_late), "max_impact_m_s": q(imp)}
+
+
+def _lower_cells(table: CoordinateTable, proof: "ProofResult") -> None:
+    """Lower the braking distance at the nodes of every cell where the proof failed, by that
+    cell's largest deficit (a smaller braking distance is on the safe side of the cliff)."""
+    x01 = table.x01
+    x_end = np.asarray(table.stroke)[:, None, None] - x01
+    low = np.zeros(table.entries.shape[:3] + (2,))
+    for f in proof.failures:
+        cell = [ax[0] for ax in f["cell"]], [ax[1] for ax in f["cell"]]
+        for i in {cell[0][0], cell[1][0]}:
+            for j in {cell[0][1], cell[1][1]}:
+                for k in {cell[0][2], cell[1][2]}:
+                    di = f["direction_index"]
+                    low[i, j, k, di] = max(low[i, j, k, di], f["deficit_m"] + CORRECTION_EXTRA)
+    e = table.entries
+    e[..., 0] = np.minimum(e[..., 0] + low[..., 0], x_end)            # extend: later = closer to the end
+    e[..., 2] = np.maximum(e[..., 2] - low[..., 1], x01)              # retract: closer to x01
+    table.validate()
+
+
+@dataclass
+class ProofResult:
+    """What :func:`prove_table` found at its points (SI)."""
+
+    points: int
+    checks: int
+    worst_clearance: float          #: smallest distance of a lookup from its cliff found [m] (lower bound)
+    failures: list                  #: points where the lookup plus the clearance crossed the cliff
+    v_on_time_max: float
+    v_late_max: float
+    impact_max: float
+    seed: int
+    points_per_cell: int
+    #: at the nodes: final velocity on time, at the latest switching, largest impact (after the
+    #: arrival too), each the worst over the cycle's start states; (nL, nm, np, 2) [m/s]
+    node_figures: dict = field(default_factory=dict)
+    strokes: int = 0
+    seconds: float = 0.0
+
+    @property
+    def safe(self) -> bool:
+        return not self.failures
+
+    def summary(self) -> str:
+        if self.safe:
+            return (f"{self.points} points x {self.checks // max(self.points, 1)} checks safe; clearance to the cliff "
+                    f"at least {self.worst_clearance * 1e3:.3f} mm; final velocity on time <= "
+                    f"{self.v_on_time_max:.4f} m/s, at the latest switching <= {self.v_late_max:.4f} m/s, every "
+                    f"impact <= {self.impact_max:.4f} m/s")
+        f = max(self.failures, key=lambda f: f["deficit_m"])
+        return (f"{len(self.failures)} of {self.points} points unsafe; worst at L={f['L'] * 1e3:.2f} mm, "
+                f"m={f['m']:.2f} kg, pm={f['p'] * 1e-6:.4f} MPa ({f['direction']}, start {f['state']}): the lookup "
+                f"brakes {f['deficit_m'] * 1e3:.3f} mm too close to the cliff")
+
+    def metadata(self) -> dict:
+        return {"points": self.points, "checks": self.checks, "seed": self.seed,
+                "points_per_cell": self.points_per_cell, "safe": self.safe,
+                "worst_clearance_mm": round(self.worst_clearance * 1e3, 4)}
+
+    def promise(self) -> dict:
+        """The table's promise: the largest figures over its nodes and the proof's points."""
+        return {"v_on_time_max_m_s": round(self.v_on_time_max, 4), "v_late_max_m_s": round(self.v_late_max, 4),
+                "max_impact_m_s": round(self.impact_max, 4)}
+
+
+def _proof_points(table: CoordinateTable, per_cell: int, seed: int):
+    """The nodes (C order), then cell centres plus ``per_cell`` random points in every cell:
+    (q (N, 3), the cell of each point as index pairs per axis)."""
+    rng = np.random.default_rng(seed)
+    axes = [np.asarray(table.stroke), np.asarray(table.mass), np.asarray(table.pressure)]
+    spans = [[(i, i + 1) for i in range(len(a) - 1)] or [(0, 0)] for a in axes]
+    pts = [np.array([(L, m, p) for L in axes[0] for m in axes[1] for p in axes[2]])]
+    cells = [((i, i), (j, j), (k, k)) for i in range(len(axes[0])) for j in range(len(axes[1]))
+             for k in range(len(axes[2]))]
+    for ci in spans[0]:
+        for cj in spans[1]:
+            for ck in spans[2]:
+                lo = np.array([axes[0][ci[0]], axes[1][cj[0]], axes[2][ck[0]]])
+                hi = np.array([axes[0][ci[1]], axes[1][cj[1]], axes[2][ck[1]]])
+                f = np.vstack([np.full(3, 0.5), rng.random((per_cell, 3))])
+                pts.append(lo + (hi - lo) * f)
+                cells += [(ci, cj, ck)] * f.shape[0]
+    return np.vstack(pts), cells
+
+
+def prove_table(table: CoordinateTable, *, base: CylinderParams | None = None, points_per_cell: int = 10,
+                seed: int = 1, clearance: float | None = None, progress=None, counter=None) -> ProofResult:
+    """Simulate the controller's own lookup between the table's nodes (see the module docstring).
+
+    The cylinder, the cycle, the scan period, the latency and the clearance come from the image's
+    metadata (``base``/``clearance`` override them).  A point fails where its braking start moved
+    a further ``clearance`` towards the cliff turns back; the failures carry the deficit."""
+    t0 = time.perf_counter()
+    meta = table.metadata
+    if base is None:
+        base = CylinderParams().replace(**{k: float(v) for k, v in meta.get("params", {}).items()
+                                           if k in CylinderParams.__dataclass_fields__})
+    clearance = float(meta.get("cliff_clearance", 0.05e-3)) if clearance is None else clearance
+    period = float(meta.get("scan_period", 1e-3)) + float(meta.get("latency", 0.2e-3))
+    cyc = meta.get("cycle", {"from_rest": True, "dwell_s": None})
+    dwell = None if cyc.get("from_rest", True) else float(cyc.get("dwell_s") or 0.0)
+    hold = max(dwell or 0.0, float(meta.get("settle", 0.5)))
+    counter = counter if counter is not None else [0]
+    n0 = counter[0]
+    q, cells = _proof_points(table, points_per_cell, seed)
+    params = [base.replace(L=float(L), m=float(m), pm=float(p)) for L, m, p in q]
+    coords = np.array([table.lookup(L, m, p) for L, m, p in q])
+    dirs = {"extend": _Dir(params, "extend"), "retract": _Dir(params, "retract")}
+    u = {"extend": dirs["extend"].u(coords[:, 0]), "retract": dirs["retract"].u(coords[:, 2])}
+    x2 = {"extend": coords[:, 1], "retract": coords[:, 3]}
+
+    def go(direction, U, y0, hold_):
+        return _run(params, dirs[direction], U, y0, hold_, counter, progress, x2=x2[direction])
+
+    # the start states of the cycle, with the looked-up coordinates themselves
+    if dwell is None:
+        states = {"extend": [("rest", None)], "retract": [("rest", None)]}
+    else:
+        rest = np.array([initial_state(p, "extend") for p in params])
+        r1 = go("extend", u["extend"][:, None], rest, dwell)["y_end"][:, 0]
+        s_e = go("retract", u["retract"][:, None], r1, dwell)["y_end"][:, 0]
+        r2 = go("extend", u["extend"][:, None], s_e, dwell)["y_end"][:, 0]
+        states = {"extend": [("rest", rest), ("in the cycle", s_e)],
+                  "retract": [("after the first extend", r1), ("in the cycle", r2)]}
+    failures, checks = [], 0
+    v_on_max = v_late_max = imp_max = 0.0
+    worst = math.inf
+    nn = int(np.prod(table.entries.shape[:3]))
+    fig = {k: np.zeros((nn, 2)) for k in ("v_on_time", "v_late", "impact")}
+    for di, direction in enumerate(("extend", "retract")):
+        uu = u[direction]
+        for name, y0 in states[direction]:
+            on = go(direction, uu[:, None], y0, hold)
+            delta = on["vmax"][:, 0] * period
+            r = go(direction, np.stack([uu + clearance, np.maximum(uu - delta, 0.0)], axis=1), y0, hold)
+            checks += 3 * len(params)
+            safe = r["ok"][:, 0] & on["ok"][:, 0]
+            v_on_max = max(v_on_max, float(np.nanmax(np.where(on["ok"][:, 0], on["v"][:, 0], np.nan), initial=0.0)))
+            v_late_max = max(v_late_max, float(np.nanmax(np.where(r["ok"][:, 1], r["v"][:, 1], np.nan), initial=0.0)))
+            imp_max = max(imp_max, float(np.max(np.where(safe, np.maximum(on["impact"][:, 0], r["impact"][:, 1]),
+                                                         0.0), initial=0.0)))
+            fig["v_on_time"][:, di] = np.fmax(fig["v_on_time"][:, di], np.where(on["ok"][:nn, 0], on["v"][:nn, 0],
+                                                                                np.nan))
+            fig["v_late"][:, di] = np.fmax(fig["v_late"][:, di], np.where(r["ok"][:nn, 1], r["v"][:nn, 1], np.nan))
+            fig["impact"][:, di] = np.maximum(fig["impact"][:, di],
+                                              np.maximum(on["impact"][:nn, 0], r["impact"][:nn, 1]))
+            bad = np.flatnonzero(~safe)
+            # how far each point is from its cliff: a lower bound where safe (the clearance);
+            # at the unsafe ones, the cliff itself (the deficit that the cell must be lowered by)
+            if bad.size:
+                sub = [params[i] for i in bad]
+                ds = _Dir(sub, direction)
+                ys = None if y0 is None else y0[bad]
+
+                def ok_(Uk, sub=sub, ds=ds, ys=ys, bad=bad):
+                    return _run(sub, ds, Uk, ys, 0.0, counter, progress, x2=x2[direction][bad])["ok"]
+                u_hi = uu[bad] + clearance
+                u_crit = _bisect(ok_, np.zeros(bad.size), u_hi, 1e-6)
+                for i, uc in zip(bad, u_crit):
+                    failures.append({"L": float(q[i, 0]), "m": float(q[i, 1]), "p": float(q[i, 2]),
+                                     "direction": direction, "direction_index": di, "state": name,
+                                     "cell": cells[i], "deficit_m": float(uu[i] + clearance - uc),
+                                     "clearance_m": float(uc - uu[i])})
+                    worst = min(worst, float(uc - uu[i]))
+            if np.any(safe):
+                worst = min(worst, clearance)
+    res = ProofResult(points=len(params), checks=checks, worst_clearance=worst if math.isfinite(worst) else clearance,
+                      failures=failures, v_on_time_max=v_on_max, v_late_max=v_late_max, impact_max=imp_max, seed=seed,
+                      points_per_cell=points_per_cell,
+                      node_figures={k: v.reshape(table.entries.shape[:3] + (2,)) for k, v in fig.items()})
+    res.strokes = counter[0] - n0
+    res.seconds = time.perf_counter() - t0
+    return res
+
+
+def coordinates_for(params: CylinderParams, *, scan_period: float = 1e-3, latency: float = 0.0,
+                    dwell: float | None = 0.3, target_velocity: float = 0.03,
+                    cliff_clearance: float = 0.05e-3) -> tuple[tuple, tuple, dict]:
+    """The table generator's rule for one cylinder: ((extend x1, x2), (retract x1, x2)) [m] and
+    the figures of the entry (velocities on time, at the latest switching, largest impact)."""
+    spec = GridSpec((params.L,), (params.m,), (params.pm,), load=params.P, target_velocity=target_velocity,
+                    scan_period=scan_period, latency=latency, cliff_clearance=cliff_clearance, dwell=dwell)
+    spec.validate()
+    base = params
+    cyl = [base]
+    e, r = _cycle_entries(cyl, spec, [0], None)
+    ext, ret = _Dir(cyl, "extend"), _Dir(cyl, "retract")
+    info = {"v_on_time_m_s": [float(e["v_on_time"][0]), float(r["v_on_time"][0])],
+            "v_late_m_s": [float(e["v_worst"][0]), float(r["v_worst"][0])],
+            "max_impact_m_s": [float(e["impact"][0]), float(r["impact"][0])],
+            "critical_mm": [float(ext.x1(e["u_crit"])[0] * 1e3), float(ret.x1(r["u_crit"])[0] * 1e3)]}
+    return ((float(ext.x1(e["u"])[0]), float(ext.far[0])), (float(ret.x1(r["u"])[0]), float(ret.far[0])), info)
 
 
 FEATURES = ("1", "L", "m", "p", "L*m", "L^2", "m^2")
@@ -216,16 +574,31 @@ def fit_relation(table: CoordinateTable) -> dict:
             "points": int(len(y))}
 
 
+ENTRY_FIGURES = (("v_on_time_m_s", "on time"), ("v_late_m_s", "at the latest switching"),
+                 ("max_impact_m_s", "largest impact"))
+
+
 def table_rows(table: CoordinateTable) -> list[dict]:
+    """One row per grid point, in user units, with the entry's figures where the image has them
+    (final velocity on time and at the latest switching, largest impact; extend and retract)."""
+    figs = table.metadata.get("entries") if isinstance(table.metadata.get("entries"), dict) else {}
     rows = []
+    n = 0
     for i, L in enumerate(table.stroke):
         for j, m in enumerate(table.mass):
             for k, p in enumerate(table.pressure):
                 e = table.entries[i, j, k]
-                rows.append({"stroke_mm": L * 1e3, "mass_kg": m, "pressure_mpa": p * 1e-6,
-                             "extend_x1_mm": e[0] * 1e3, "extend_x2_mm": e[1] * 1e3,
-                             "retract_x1_mm": e[2] * 1e3, "retract_x2_mm": e[3] * 1e3,
-                             "extend_x1_over_L": e[0] / L})
+                row = {"stroke_mm": round(L * 1e3, 3), "mass_kg": round(m, 3), "pressure_mpa": round(p * 1e-6, 6),
+                       "extend_x1_mm": round(e[0] * 1e3, 3), "extend_x2_mm": round(e[1] * 1e3, 3),
+                       "retract_x1_mm": round(e[2] * 1e3, 3), "retract_x2_mm": round(e[3] * 1e3, 3),
+                       "extend_x1_over_L": round(e[0] / L, 6)}
+                for key, _ in ENTRY_FIGURES:
+                    vals = figs.get(key)
+                    ok = isinstance(vals, list) and len(vals) >= 2 * (n + 1)
+                    row["extend_" + key] = vals[2 * n] if ok else None
+                    row["retract_" + key] = vals[2 * n + 1] if ok else None
+                rows.append(row)
+                n += 1
     return rows
 
 
@@ -247,11 +620,13 @@ def write_outputs(result: TableResult, stem: str) -> dict:
         w.writerows(rows)
     doc = {"sequence": result.table.sequence, "flash_address": f"0x{FLASH_ADDRESS:08X}",
            "image_bytes": len(image), "metadata": result.table.metadata, "fit": result.fit,
-           "entries": rows,
-           "v_on_time_m_s": result.v_on_time.tolist(), "v_worst_m_s": result.v_worst.tolist(),
-           "x_critical_mm": (result.x_critical * 1e3).tolist()}
+           "entries": rows, "x_critical_mm": np.round(result.x_critical * 1e3, 3).tolist(),
+           "proof": None if result.proof is None else {"summary": result.proof.summary(),
+                                                       **result.proof.metadata()},
+           "seconds": round(result.seconds, 2), "proof_seconds": round(result.proof_seconds, 2)}
+    text = json.dumps(doc, indent=1, allow_nan=False, default=lambda o: None)   # fails before any file
     with open(paths["json"], "w") as f:
-        json.dump(doc, f, indent=1, allow_nan=False, default=lambda o: None)
+        f.write(text)
     return paths
 
 

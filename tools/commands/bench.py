@@ -20,8 +20,10 @@ def add_subparser(sub) -> None:
     p.add_argument("--cycles", type=int, help="extend/retract cycles (default 1)")
     p.add_argument("--clock", choices=("lockstep", "realtime"), help="default lockstep")
     p.add_argument("--scan-period", type=float, metavar="MS", help="controller scan period (default 1 ms)")
-    p.add_argument("--extend", metavar="X1,X2", help="extend braking start,end [mm] (default 355,385)")
-    p.add_argument("--retract", metavar="X1,X2", help="retract braking start,end [mm] (default 45,15)")
+    p.add_argument("--extend", metavar="X1,X2",
+                   help="extend braking start,end [mm] (default: computed for the cylinder by the table "
+                        "generator's rule; 355,385 is the paper's baseline)")
+    p.add_argument("--retract", metavar="X1,X2", help="retract braking start,end [mm] (default: computed)")
     p.add_argument("--dwell", type=float, metavar="MS", help="dwell at each end [ms] (default 300)")
     p.add_argument("--timeout", type=float, metavar="S", help="limit of the whole run [s] (default 120)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
@@ -121,6 +123,8 @@ def _f(v, spec, none="-"):
 def print_report(rep: dict) -> None:
     print(f"bench: {rep['clock']} clock, scan {rep['scan_period_ms']:g} ms, {rep['cycles']} cycle(s): "
           f"{rep['outcome']} - {rep['explanation']}")
+    if rep.get("coordinates"):
+        print(f"coordinates: {rep['coordinates']}")
     hdr = (f"{'stroke':<8} {'x1 mm':>7} {'reached':>7} {'arrive m/s':>10} {'max m/s':>8} {'impacts':>7} "
            f"{'back mm':>7} {'rebound mm':>10} {'time s':>7} {'brake s':>7} {'brake @ mm':>10} {'sw.err mm':>9} "
            f"{'react ms':>8}  result")

@@ -37,6 +37,15 @@ def add_subparser(sub) -> None:
     g.add_argument("--target-velocity", type=float, default=0.03, metavar="M/S")
     g.add_argument("--scan-period", type=float, default=1.0, metavar="MS", help="of the controller")
     g.add_argument("--latency", type=float, default=0.2, metavar="MS", help="scan start to valve")
+    cyc = g.add_mutually_exclusive_group()
+    cyc.add_argument("--dwell", type=float, default=300.0, metavar="MS",
+                     help="the operating cycle the table is made for: dwell between strokes [ms] "
+                          "(default 300, the bench's)")
+    cyc.add_argument("--from-rest", action="store_true", help="strokes from rest instead of a cycle")
+    g.add_argument("--clearance", type=float, default=0.05, metavar="MM",
+                   help="every lookup stays at least this far on the safe side of its cliff (default 0.05)")
+    g.add_argument("--proof-points", type=int, default=10, metavar="N",
+                   help="random points per cell the proof simulates, besides the centre (default 10)")
     g.add_argument("--sequence", type=int, default=1, help="sequence number (the newer bank wins)")
     g.add_argument("--out", default="table", metavar="STEM", help="writes STEM.bin/.hex/.csv/.json")
     g.add_argument("--plot-dir", metavar="DIR", help="figures like the paper's Figs. 11-13")
@@ -46,6 +55,15 @@ def add_subparser(sub) -> None:
         q = s.add_parser(name, help=helptext)
         q.add_argument("file")
         q.add_argument("--json", action="store_true")
+        if name == "verify":
+            q.add_argument("--simulate", action="store_true",
+                           help="also prove by simulation that the controller's lookup is safe between the "
+                                "nodes (exit status 3 where it is not)")
+            q.add_argument("--proof-points", type=int, default=10, metavar="N",
+                           help="random points per cell (default 10)")
+            q.add_argument("--seed", type=int, default=None, help="of the random points (default: the image's)")
+            q.add_argument("--clearance", type=float, metavar="MM", help="default: the image's")
+            q.add_argument("--no-progress", action="store_true")
         q.set_defaults(func=_do_show if name == "show" else _do_verify)
     i = s.add_parser("install", help="write an image into a controller's emulated flash offline")
     i.add_argument("file")
@@ -58,17 +76,25 @@ def _do_generate(args) -> int:
     spec = GridSpec(_axis(args.stroke, "--stroke", 1e-3), _axis(args.mass, "--mass", 1.0),
                     _axis(args.pressure, "--pressure", 1e6), load=args.load,
                     target_velocity=args.target_velocity, scan_period=args.scan_period * 1e-3,
-                    latency=args.latency * 1e-3).validate()
+                    latency=args.latency * 1e-3, cliff_clearance=args.clearance * 1e-3,
+                    dwell=None if args.from_rest else args.dwell * 1e-3,
+                    proof_points=args.proof_points).validate()
     n = int(np.prod(spec.shape))
     with progress_bar(None, f"table ({n} cylinders)", not args.no_progress) as up:
         res = generate_table(spec, sequence=args.sequence, progress=up)
     paths = write_outputs(res, args.out)
     fit = res.fit
-    print(f"table: {n} grid points, {res.strokes} strokes in {res.seconds:.1f} s, sequence {args.sequence}")
+    cycle = "strokes from rest" if spec.dwell is None else f"cycles with a {spec.dwell * 1e3:g} ms dwell"
+    print(f"table: {n} grid points for {cycle}, {res.strokes} strokes in {res.seconds:.1f} s "
+          f"(the proof {res.proof_seconds:.1f} s of it), sequence {args.sequence}")
     print(f"  extend x1/L from {np.min(res.table.entries[..., 0] / res.table.stroke[:, None, None]):.4f} "
           f"to {np.max(res.table.entries[..., 0] / res.table.stroke[:, None, None]):.4f}")
-    print(f"  final velocity switching on time: max {np.nanmax(res.v_on_time):.4f} m/s; one scan + latency late: "
-          f"max {np.nanmax(res.v_worst):.4f} m/s (target {spec.target_velocity} m/s)")
+    print(f"  proof between the nodes: {res.proof.summary()}"
+          + (f" (after lowering the failing cells {res.corrections} time(s))" if res.corrections else ""))
+    pr = res.table.metadata["promise"]
+    print(f"  the table's promise: final velocity on time <= {pr['v_on_time_max_m_s']:.4f} m/s, switching one scan "
+          f"+ latency late <= {pr['v_late_max_m_s']:.4f} m/s, every impact <= {pr['max_impact_m_s']:.4f} m/s "
+          f"(target {spec.target_velocity} m/s: the clearance to the cliff, not the target, sets the late figure)")
     print(f"  generalised relation {fit['target']} = " + " + ".join(
         f"{c:+.4g}*{t}" for c, t in zip(fit["coefficients"], fit["terms"])) + f"  ({fit['units']})")
     print(f"  fit error: rms {fit['rms_error']:.2e}, max {fit['max_error']:.2e} over {fit['points']} points")
@@ -94,19 +120,51 @@ def _do_show(args) -> int:
         print_json({"sequence": t.sequence, "control_map": list(t.control_map), "metadata": t.metadata,
                     "entries": table_rows(t)})
         return 0
+    md = t.metadata
     print(f"table sequence {t.sequence}: {len(t.stroke)} strokes x {len(t.mass)} masses x {len(t.pressure)} "
-          f"pressures; control map {t.control_map}; generator {t.metadata.get('generator', '?')}")
-    print(f"{'L mm':>7} {'m kg':>7} {'pm MPa':>7} {'ext x1':>9} {'ext x2':>9} {'ret x1':>9} {'ret x2':>9}")
+          f"pressures; control map {t.control_map}; generator {md.get('generator', '?')}")
+    cyc = md.get("cycle") if isinstance(md.get("cycle"), dict) else None
+    if cyc is not None:
+        print("  made for " + ("strokes from rest" if cyc.get("from_rest") else
+                               f"cycles with a {float(cyc.get('dwell_s') or 0) * 1e3:g} ms dwell"))
+    if isinstance(md.get("promise"), dict):
+        pr = md["promise"]
+        print(f"  promise: on time <= {pr.get('v_on_time_max_m_s')} m/s, at the latest switching <= "
+              f"{pr.get('v_late_max_m_s')} m/s, every impact <= {pr.get('max_impact_m_s')} m/s")
+    if isinstance(md.get("proof"), dict):
+        print(f"  proof: {md['proof'].get('points')} points, safe: {md['proof'].get('safe')}, clearance >= "
+              f"{md['proof'].get('worst_clearance_mm')} mm")
+
+    def v(x):
+        return "-" if x is None else f"{x:.4f}"
+    print(f"{'L mm':>7} {'m kg':>7} {'pm MPa':>7} {'ext x1':>9} {'ext x2':>9} {'ret x1':>9} {'ret x2':>9} "
+          f"{'ext on':>7} {'ext late':>8} {'ret on':>7} {'ret late':>8}  [m/s]")
     for r in table_rows(t):
         print(f"{r['stroke_mm']:7.1f} {r['mass_kg']:7.1f} {r['pressure_mpa']:7.3f} {r['extend_x1_mm']:9.3f} "
-              f"{r['extend_x2_mm']:9.3f} {r['retract_x1_mm']:9.3f} {r['retract_x2_mm']:9.3f}")
+              f"{r['extend_x2_mm']:9.3f} {r['retract_x1_mm']:9.3f} {r['retract_x2_mm']:9.3f} "
+              f"{v(r['extend_v_on_time_m_s']):>7} {v(r['extend_v_late_m_s']):>8} {v(r['retract_v_on_time_m_s']):>7} "
+              f"{v(r['retract_v_late_m_s']):>8}")
     return 0
 
 
 def _do_verify(args) -> int:
     t = _load(args.file)   # raises with the fault named
-    print(f"ok: {args.file}: table sequence {t.sequence}, {t.entries.size // 4} grid points, CRC valid")
-    return 0
+    if not args.simulate:
+        print(f"ok: {args.file}: table sequence {t.sequence}, {t.entries.size // 4} grid points, CRC valid")
+        return 0
+    from tools.table import prove_table
+    seed = args.seed if args.seed is not None else int((t.metadata.get("proof") or {}).get("seed", 1))
+    with progress_bar(None, "proof", not args.no_progress) as up:
+        proof = prove_table(t, points_per_cell=args.proof_points, seed=seed, progress=up,
+                            clearance=None if args.clearance is None else args.clearance * 1e-3)
+    if args.json:
+        print_json({"file": args.file, "sequence": t.sequence, "safe": proof.safe, "summary": proof.summary(),
+                    **proof.metadata(), "promise": proof.promise(),
+                    "failures": [{k: v for k, v in f.items() if k != "cell"} for f in proof.failures[:50]]})
+    else:
+        print(f"{'ok' if proof.safe else 'UNSAFE'}: {args.file}: table sequence {t.sequence}: {proof.summary()} "
+              f"({proof.strokes} strokes in {proof.seconds:.1f} s)")
+    return 0 if proof.safe else 3
 
 
 def _do_install(args) -> int:
