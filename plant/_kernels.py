@@ -129,9 +129,18 @@ def track(y, t, trk):
         trk[TK_TMOTION] = t
 
 
+#: A piston that touches a stop slower than this [m/s] (the resolution of the velocity on the
+#: wire) re-establishes contact rather than impacting: right after an impact the integrator can
+#: let it leave and touch again at a few um/s within the same step, which must not hide the
+#: impact itself.
+IMPACT_MIN = 1e-4
+
+
 @njit(cache=True, error_model="numpy")
 def note_impact(trk, v, t, stop):
     """An impact on a stop (+1 upper, -1 lower) at velocity v [m/s] and time t [s]."""
+    if abs(v) < IMPACT_MIN:
+        return
     trk[TK_NIMPACT] += 1.0
     trk[TK_IMPV] = v
     trk[TK_IMPT] = t
@@ -257,7 +266,7 @@ def advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0):
 
 
 @njit(cache=True, error_model="numpy")
-def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, hold, A, b, rec, met,
+def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, hold, latch, A, b, rec, met,
                  t0, trk0, rs0, watch, WY, WT, WTRK, WRS):
     """One stroke with every switching crossing located inside the step.
 
@@ -266,6 +275,8 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
     arrival ends the stroke (MODEL.md): for ``hold`` seconds after it the positioning signal
     ``ymap[term_region]`` is held, whatever the position, and every impact on either stop until
     then is counted (the piston pushed back off the cap by the braking chamber comes back).
+    A sampled controller sees the arrival only at its next scan: for the first ``latch`` seconds
+    of the hold the valve stays as it was when the piston arrived.
 
     Resuming (shared work, see :mod:`plant.simulate`): ``t0``, ``trk0`` and ``rs0`` continue a
     stroke from a state that another run computed (``rs0[RS_ON] == 0``: a fresh stroke).
@@ -311,6 +322,7 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
     reached = region == term_region
     vfinal = 0.0 if reached else np.nan
     Y = ymap[region]
+    ylast = Y                # the valve of the last stretch of time (before an arrival)
     nrec = record(rec, 0, t, y, Y)
     while not reached and t < t_max:
         Y = ymap[region]
@@ -379,6 +391,8 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
                 newr = region - 1
             s = locate_crossing(y, Y, q, hs, X, V, target, A, b, K, ytmp, yc)
             zero_run = zero_run + 1 if s == 0.0 else 0
+            if s > 0.0:
+                ylast = Y
             yc[X] = target
             for j in range(NSTATE):
                 y[j] = yc[j]
@@ -407,10 +421,12 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
             for j in range(NSTATE):
                 y[j] = yc[j]
             t += s
+            ylast = Y
         else:
             for j in range(NSTATE):
                 y[j] = yn[j]
             t += hs
+            ylast = Y
         track(y, t, trk)
         nrec = record(rec, nrec, t, y, Y)
     nimpact = trk[TK_NIMPACT]
@@ -423,7 +439,10 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
             post = new_track(dsign, y)
             post[TK_NIMPACT] = nimpact
             post[TK_IMPMAX] = impmax
-            nrec = advance(y, ymap[term_region], q, hold, h, A, b, post, rec, nrec, t)
+            late = latch if latch < hold else hold
+            if late > 0.0:
+                nrec = advance(y, ylast, q, late, h, A, b, post, rec, nrec, t)
+            nrec = advance(y, ymap[term_region], q, hold - late, h, A, b, post, rec, nrec, t + late)
             nimpact = post[TK_NIMPACT]
             impmax = post[TK_IMPMAX]
             back = post[TK_REBOUND]
@@ -489,6 +508,7 @@ def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, h
     x_brake = np.nan
     arrived = False           # the controller has seen the end switch of this stroke
     reached = False           # the plant reported the impact on this stroke's own stop
+    touched = False           # ... and it was an impact (not only the end switch seen)
     vfinal = np.nan
     t_arr = 0.0
     reb = 0.0
@@ -506,6 +526,7 @@ def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, h
             arrived = True
             if not reached:   # the switch closed before the piston touched the cap
                 reached = True
+                touched = False
                 trk[TK_IMPV] = y[V]
                 trk[TK_IMPT] = t
                 vfinal, t_arr, reb, vmax = _sampled_arrival(trk, y, dsign, x_hi if d == 0 else x_lo)
@@ -530,6 +551,7 @@ def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, h
                 x_brake = np.nan
                 arrived = False
                 reached = False
+                touched = False
                 vfinal = np.nan
         last = s + 1 >= nstrokes
         if last and reached and t >= t_arr + hold - 1e-12:
@@ -546,9 +568,12 @@ def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, h
         if rem > 0.0:
             n0 = trk[TK_NIMPACT]
             nrec = advance(y, Ycur, q, rem, h, A, b, trk, rec, nrec, t)
-            if not reached and trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == dsign:
-                reached = True
-                vfinal, t_arr, reb, vmax = _sampled_arrival(trk, y, dsign, x_hi if d == 0 else x_lo)
+            if not touched and trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == dsign:
+                if reached:     # the switch was seen first: the arrival is this impact
+                    vfinal, t_arr = abs(trk[TK_IMPV]), trk[TK_IMPT]
+                else:
+                    vfinal, t_arr, reb, vmax = _sampled_arrival(trk, y, dsign, x_hi if d == 0 else x_lo)
+                reached = touched = True
                 done = last and hold <= 0.0
         if not done:
             if k - nd >= 0:
@@ -559,9 +584,12 @@ def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, h
                     x_brake = y[X]
             n0 = trk[TK_NIMPACT]
             nrec = advance(y, Ycur, q, period - rem, h, A, b, trk, rec, nrec, t + rem)
-            if not reached and trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == dsign:
-                reached = True
-                vfinal, t_arr, reb, vmax = _sampled_arrival(trk, y, dsign, x_hi if d == 0 else x_lo)
+            if not touched and trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == dsign:
+                if reached:     # the switch was seen first: the arrival is this impact
+                    vfinal, t_arr = abs(trk[TK_IMPV]), trk[TK_IMPT]
+                else:
+                    vfinal, t_arr, reb, vmax = _sampled_arrival(trk, y, dsign, x_hi if d == 0 else x_lo)
+                reached = touched = True
                 done = last and hold <= 0.0
         k += 1
         if done:
@@ -691,24 +719,25 @@ def prefix_states(y, q, Yacc, pos, dsign, brake_region, h, t_max, A, b, OUT, TOU
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def batch_event(Y0, Q, SURF, ymap, term_region, brake_region, dsign, h, t_max, hold, A, b, MET, T0, TRK0, RS0):
+def batch_event(Y0, Q, SURF, ymap, term_region, brake_region, dsign, h, t_max, hold, latch, A, b, MET, T0, TRK0,
+                RS0):
     n = Y0.shape[0]
     for i in prange(n):
         rec = np.empty((0, RECW))
         w, wy, wt, wtrk, wrs = no_watch()
-        stroke_event(Y0[i], Q[i], SURF[i], ymap, term_region, brake_region, dsign, h, t_max, hold,
+        stroke_event(Y0[i], Q[i], SURF[i], ymap, term_region, brake_region, dsign, h, t_max, hold, latch,
                      A, b, rec, MET[i], T0[i], TRK0[i], RS0[i], w, wy, wt, wtrk, wrs)
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def batch_branches(Y0, Q, SURF, ymap, term_region, brake_region, dsign, h, t_max, hold, A, b, MET, T0,
+def batch_branches(Y0, Q, SURF, ymap, term_region, brake_region, dsign, h, t_max, hold, latch, A, b, MET, T0,
                    TRK0, RS0, NW, WATCH, WY, WT, WTRK, WRS):
     """Parent strokes (braking to the end) that hand out the states of their branches."""
     n = Y0.shape[0]
     for i in prange(n):
         rec = np.empty((0, RECW))
         m = NW[i]
-        stroke_event(Y0[i], Q[i], SURF[i], ymap, term_region, brake_region, dsign, h, t_max, hold,
+        stroke_event(Y0[i], Q[i], SURF[i], ymap, term_region, brake_region, dsign, h, t_max, hold, latch,
                      A, b, rec, MET[i], T0[i], TRK0[i], RS0[i], WATCH[i, :m], WY[i, :m], WT[i, :m],
                      WTRK[i, :m], WRS[i, :m])
 

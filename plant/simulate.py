@@ -335,6 +335,7 @@ def simulate_strokes(
     valve0=None,
     method: str = "rk4",
     hold: float = 0.0,
+    latch: float = 0.0,
     chunk: int = 512,
     progress: Callable[[int], None] | None = None,
 ) -> StrokeBatch:
@@ -345,10 +346,12 @@ def simulate_strokes(
     instants.  ``valve0`` is the valve signal before the first decision reaches the valve
     (sampled mode; default: the positioning signal of the other direction).  Arrival ends a
     stroke: for ``hold`` seconds after it the positioning signal is held and every impact on
-    either stop is counted (``impacts``, ``max_impact``, ``travel_back``).  ``progress`` is
+    either stop is counted (``impacts``, ``max_impact``, ``travel_back``); event mode: for the first
+    ``latch`` seconds of it the valve stays as it was (a sampled controller sees the arrival only
+    at its next scan: ``latch`` = its period plus its latency is the latest).  ``progress`` is
     called with the number of strokes finished after each chunk.
     """
-    _validate_run(direction, h, t_max, hold)
+    _validate_run(direction, h, t_max, hold, latch)
     tab = get_tableau(method)
     plist = _as_param_list(params)
     for p in {id(p): p for p in plist}.values():
@@ -402,7 +405,7 @@ def simulate_strokes(
             _share_prefix(plist[sel[0]], Y0[sel[0]], direction, x1, x2, sel, ymap, dsign, brake_region, h,
                           t_max, tab, Yw, T0, TRK0, RS0)
         done = _share_branches(direction, shared, Q, x1, x2, ymap, term_region, brake_region, dsign, h,
-                               t_max, hold, tab, MET, Yw, T0, TRK0, RS0, todo)
+                               t_max, hold, latch, tab, MET, Yw, T0, TRK0, RS0, todo)
         if progress is not None and done:
             progress(done)
     run = np.flatnonzero(todo)
@@ -413,7 +416,7 @@ def simulate_strokes(
         yw, met = Yw[part], MET[part]
         if controller is None:
             K.batch_event(yw, Q[part], surf[part], ymap, term_region, brake_region, dsign,
-                          h, t_max, hold, tab.A, tab.b, met, T0[part], TRK0[part], RS0[part])
+                          h, t_max, hold, latch, tab.A, tab.b, met, T0[part], TRK0[part], RS0[part])
         else:
             d = DIRECTIONS.index(direction)
             surf2 = np.zeros((yw.shape[0], 2, 3))
@@ -429,7 +432,7 @@ def simulate_strokes(
     return StrokeBatch(direction, x1, x2, MET, Y0, Yw, plist)
 
 
-def _validate_run(direction: str, h: float, t_max: float, hold: float = 0.0) -> None:
+def _validate_run(direction: str, h: float, t_max: float, hold: float = 0.0, latch: float = 0.0) -> None:
     if direction not in CONTROL_MAP:
         raise ParameterError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
     if not (math.isfinite(h) and 0 < h <= 0.01):
@@ -438,6 +441,8 @@ def _validate_run(direction: str, h: float, t_max: float, hold: float = 0.0) -> 
         raise ParameterError(f"t_max must be > 0 s, got {t_max!r}")
     if not (isinstance(hold, (int, float)) and math.isfinite(hold) and 0 <= hold <= 600):
         raise ParameterError(f"hold after the arrival must be within 0..600 s, got {hold!r}")
+    if not (isinstance(latch, (int, float)) and math.isfinite(latch) and 0 <= latch <= 10):
+        raise ParameterError(f"latch delay must be within 0..10 s, got {latch!r}")
 
 
 def _default_valve0(direction: str) -> float:
@@ -479,8 +484,8 @@ def _share_prefix(params, y0, direction, x1, x2, sel, ymap, dsign, brake_region,
     RS0[idx[brake], K.RS_XBRAKE] = x1[idx[brake]]
 
 
-def _share_branches(direction, groups, Q, x1, x2, ymap, term_region, brake_region, dsign, h, t_max, hold, tab,
-                    MET, Yw, T0, TRK0, RS0, todo) -> int:
+def _share_branches(direction, groups, Q, x1, x2, ymap, term_region, brake_region, dsign, h, t_max, hold, latch,
+                    tab, MET, Yw, T0, TRK0, RS0, todo) -> int:
     """Strokes of one cylinder with the same braking start are identical until the first time
     the piston reaches their braking end.  Run one parent per such family, braking to the end
     of the stroke, that hands each member its state there; members whose braking end the
@@ -520,7 +525,7 @@ def _share_branches(direction, groups, Q, x1, x2, ymap, term_region, brake_regio
     WTRK = np.zeros((P, mw, K.NTRACK))
     WRS = np.zeros((P, mw, K.NRESUME))
     K.batch_branches(Yp, Q[tmpl], np.array([f[3] for f in fams], dtype=np.float64), ymap, term_region,
-                     brake_region, dsign, h, t_max, hold, tab.A, tab.b, METp, T0[tmpl].copy(), TRK0[tmpl].copy(),
+                     brake_region, dsign, h, t_max, hold, latch, tab.A, tab.b, METp, T0[tmpl].copy(), TRK0[tmpl].copy(),
                      RS0[tmpl].copy(), NW, WATCH, WY, WT, WTRK, WRS)
     done = 0
     for i, (members, end, ws, _) in enumerate(fams):
@@ -603,7 +608,7 @@ def simulate_stroke(
         nrec = 2 * int(t_max / h) + int(hold / h) + 1000  # a row per step and per located crossing
         rec = np.empty((nrec, K.RECW))
         K.stroke_event(y, Q[0], np.ascontiguousarray(surf[0]), ymap, term_region, brake_region,
-                       dsign, h, t_max, hold, tab.A, tab.b, rec, met, 0.0, np.zeros(K.NTRACK),
+                       dsign, h, t_max, hold, 0.0, tab.A, tab.b, rec, met, 0.0, np.zeros(K.NTRACK),
                        np.zeros(K.NRESUME), *K.no_watch())
         n = int(met[K.M_NREC])
         traj = Trajectory(rec[:n, 0].copy(), rec[:n, 1:1 + NSTATE].T.copy(), rec[:n, NSTATE + 1].copy())

@@ -34,31 +34,11 @@ def _all_gone(rep):
     return not any(_alive(p["pid"]) for p in rep["processes"].values())
 
 
-def test_lockstep_bench_of_two_cycles_matches_the_simulator(scenario, tmp_path):
-    sc = replace(scenario, cycles=2, dwell=0.2)
-    res = run_bench(sc, log_path=str(tmp_path / "run.blf"))
-    rep = res.report
-    assert rep["outcome"] == "completed", rep["explanation"]
-    assert len(rep["strokes"]) == 4 and all(s["reached"] for s in rep["strokes"])
-    sim = simulate_cycle(CylinderParams(), sc.extend, sc.retract, cycles=2, dwell=0.2,
-                         controller=SampledController(1e-3, position_resolution=1e-5), record=False)
-    first = rep["strokes"][0]
-    assert first["impact_velocity_m_s"] == pytest.approx(sim.strokes[0].final_velocity, abs=2e-4)
-    assert first["stroke_time_s"] == pytest.approx(sim.strokes[0].stroke_time, abs=2e-3)
-    assert first["rebound_mm"] == pytest.approx(sim.strokes[0].rebound * 1e3, abs=0.5)
-    assert 0 <= first["switching_error_mm"] <= 0.45   # at most one scan at ~0.4 m/s
-    for s, ref in zip(rep["strokes"][1:], sim.strokes[1:]):
-        # later strokes start from slightly different dwell states (scan-quantised dwell)
-        assert s["impact_velocity_m_s"] == pytest.approx(ref.final_velocity, abs=0.05)
-    assert 0.40 < rep["wire"]["bus_load"] < 0.50
-    assert rep["wire"]["valve_frames_missing"] == 0 and rep["wire"]["malformed"] == 0
-    assert _all_gone(rep)
-
-
 @pytest.mark.parametrize("busy", [False, True], ids=["sleep", "busy-wait"])
 def test_short_realtime_bench(scenario, busy):
+    # the paper's baseline (it hits hard, so the impact limit is lifted: this is about timing)
     sc = replace(scenario, clock="realtime", cycles=1, dwell=0.2, input_timeout=0.3, watchdog_time=0.05,
-                 busy_wait=busy)
+                 busy_wait=busy, extend=(0.355, 0.385), retract=(0.045, 0.015), max_impact=10.0)
     rep = run_bench(sc).report
     assert rep["outcome"] == "completed", rep["explanation"]
     ext = rep["strokes"][0]

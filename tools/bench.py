@@ -394,7 +394,7 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
         if err and proc.proc.returncode not in (0, -9, -15):
             rep["processes"][name]["stderr_tail"] = err[-5:]
     rep["explanation"] = _explain(rep, sc)
-    return BenchResult(sc, rep, log_path, frames)
+    return BenchResult(sc, rep, log_path, frames)   # the scenario as run: its coordinates filled in
 
 
 def _settle(tap: "_Tap", sc: Scenario, fw: NodeProcess, plant: NodeProcess) -> None:

@@ -157,7 +157,7 @@ class _Dir:
         return (np.asarray(x1) - self.far) * self.sgn
 
 
-def _run(params, d: _Dir, U, y0, hold, counter, progress, x2=None):
+def _run(params, d: _Dir, U, y0, hold, counter, progress, x2=None, latch=0.0):
     """Strokes of braking distances U (n, k) for n cylinders (start states y0 (n, NSTATE) or None:
     from rest), braking to the end (or to ``x2`` (n,)).  -> dict of (n, k) arrays."""
     U = np.asarray(U, dtype=float)
@@ -166,7 +166,7 @@ def _run(params, d: _Dir, U, y0, hold, counter, progress, x2=None):
     X1 = np.clip(d.far[:, None] + d.sgn * U, d.lo[:, None], d.hi[:, None]).reshape(-1)
     X2 = np.repeat(d.far if x2 is None else np.asarray(x2, dtype=float), k)
     Y0 = None if y0 is None else np.repeat(np.asarray(y0, dtype=float), k, axis=0)
-    b = simulate_strokes(P, X1, X2, d.direction, t_max=5.0, y0=Y0, hold=hold)
+    b = simulate_strokes(P, X1, X2, d.direction, t_max=5.0, y0=Y0, hold=hold, latch=min(latch, hold))
     counter[0] += len(b)
     if progress:
         progress(len(b))
@@ -248,10 +248,10 @@ def _describe(p: CylinderParams) -> str:
     return f"L={p.L * 1e3:g} mm, m={p.m:g} kg, pm={p.pm * 1e-6:g} MPa"
 
 
-def _states_after(params, d: _Dir, u, y0, dwell, counter, progress):
+def _states_after(params, d: _Dir, u, y0, dwell, latch, counter, progress):
     """The state a stroke of braking distance u from y0 (None: rest) and the dwell after it
     leave: where the next stroke of the cycle starts."""
-    return _run(params, d, u[:, None], y0, dwell, counter, progress)["y_end"][:, 0]
+    return _run(params, d, u[:, None], y0, dwell, counter, progress, latch=latch)["y_end"][:, 0]
 
 
 def _entries(params, d: _Dir, spec: GridSpec, states, counter, progress):
@@ -268,7 +268,7 @@ def _entries(params, d: _Dir, spec: GridSpec, states, counter, progress):
     imp = np.zeros(len(params))
     for y0 in states:
         r = _run(params, d, np.stack([u_table, np.maximum(u_table - delta, 0.0)], axis=1), y0, hold, counter,
-                 progress)
+                 progress, latch=spec.scan_period + spec.latency)
         v_on = np.fmax(v_on, np.where(r["ok"][:, 0], r["v"][:, 0], np.nan))
         v_late = np.fmax(v_late, np.where(r["ok"][:, 1], r["v"][:, 1], np.nan))
         imp = np.maximum(imp, r["impact"].max(axis=1))
@@ -285,13 +285,14 @@ def _cycle_entries(params, spec: GridSpec, counter, progress):
     rest = np.array([initial_state(p, "extend") for p in params])
     # round 0: the first extend from rest, and the retract after it
     e0 = _entries(params, ext, spec, [rest], counter, progress)
-    r1 = _states_after(params, ext, e0["u"], rest, spec.dwell, counter, progress)
+    lat = spec.scan_period + spec.latency
+    r1 = _states_after(params, ext, e0["u"], rest, spec.dwell, lat, counter, progress)
     q0 = _entries(params, ret, spec, [r1], counter, progress)
-    s_e = _states_after(params, ret, q0["u"], r1, spec.dwell, counter, progress)
+    s_e = _states_after(params, ret, q0["u"], r1, spec.dwell, lat, counter, progress)
     # round 1: extends from rest and from the cycle's state, retracts after each
     e1 = _entries(params, ext, spec, [rest, s_e], counter, progress)
-    r1 = _states_after(params, ext, e1["u"], rest, spec.dwell, counter, progress)
-    r2 = _states_after(params, ext, e1["u"], s_e, spec.dwell, counter, progress)
+    r1 = _states_after(params, ext, e1["u"], rest, spec.dwell, lat, counter, progress)
+    r2 = _states_after(params, ext, e1["u"], s_e, spec.dwell, lat, counter, progress)
     q1 = _entries(params, ret, spec, [r1, r2], counter, progress)
     return e1, q1
 
@@ -468,7 +469,7 @@ def prove_table(table: CoordinateTable, *, base: CylinderParams | None = None, p
     x2 = {"extend": coords[:, 1], "retract": coords[:, 3]}
 
     def go(direction, U, y0, hold_):
-        return _run(params, dirs[direction], U, y0, hold_, counter, progress, x2=x2[direction])
+        return _run(params, dirs[direction], U, y0, hold_, counter, progress, x2=x2[direction], latch=period)
 
     # the start states of the cycle, with the looked-up coordinates themselves
     if dwell is None:
