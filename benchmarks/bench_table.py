@@ -53,8 +53,8 @@ def main() -> None:
           f"({res.strokes} strokes, {res.strokes / dt:.0f} strokes/s)")
     print(f"  proof: {res.proof.summary()}; cells lowered in {res.corrections} round(s)")
     print(f"  promise: {res.table.metadata['promise']}")
-    print(f"  one cylinder at a time (critical_braking, {len(sample)} sampled): {per:.2f} s per cylinder, "
-          f"~{per * n:.0f} s for the grid; batched is {per * n / dt:.1f}x faster")
+    print(f"  for comparison, the old work only (from rest, no proof) one cylinder at a time "
+          f"(critical_braking, {len(sample)} sampled): {per:.2f} s per cylinder, ~{per * n:.0f} s for the grid")
     print(f"  fit of extend x1/L: rms {res.fit['rms_error']:.2e}, max {res.fit['max_error']:.2e}")
 
 

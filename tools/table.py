@@ -491,7 +491,10 @@ def prove_table(table: CoordinateTable, *, base: CylinderParams | None = None, p
         for name, y0 in states[direction]:
             on = go(direction, uu[:, None], y0, hold)
             delta = on["vmax"][:, 0] * period
-            r = go(direction, np.stack([uu + clearance, np.maximum(uu - delta, 0.0)], axis=1), y0, hold)
+            late = go(direction, np.maximum(uu - delta, 0.0)[:, None], y0, hold)
+            near = go(direction, (uu + clearance)[:, None], y0, 0.0)   # only: does it still arrive?
+            r = {"ok": np.hstack([near["ok"], late["ok"]]), "v": np.hstack([near["v"], late["v"]]),
+                 "impact": np.hstack([near["impact"], late["impact"]])}
             checks += 3 * len(params)
             safe = r["ok"][:, 0] & on["ok"][:, 0]
             v_on_max = max(v_on_max, float(np.nanmax(np.where(on["ok"][:, 0], on["v"][:, 0], np.nan), initial=0.0)))

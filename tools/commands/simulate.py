@@ -41,12 +41,15 @@ def _do_simulate(args) -> int:
             if args.retract_x1 is None or args.retract_x2 is None:
                 raise ValueError("give both --retract-x1 and --retract-x2")
             rx = (args.retract_x1 * 1e-3, args.retract_x2 * 1e-3)
-        res = simulate_cycle(params, (x1, x2), rx, cycles=args.cycles, dwell=args.dwell, h=args.step,
+        res = simulate_cycle(params, (x1, x2), rx, cycles=args.cycles, dwell=args.dwell, settle=args.dwell,
+                             h=args.step,
                              t_max=args.t_max, controller=ctrl, method=args.integrator, record=record)
         strokes, traj = res.strokes, res.trajectory
     else:
+        # arrival ends the stroke; the dwell after it is watched for impacts (the piston pushed
+        # back off the cap comes back)
         r = simulate_stroke(params, x1, x2, args.direction, h=args.step, t_max=args.t_max,
-                            controller=ctrl, method=args.integrator, record=record)
+                            controller=ctrl, method=args.integrator, record=record, hold=args.dwell)
         strokes, traj = [r], r.trajectory
     if args.plot:
         from tools.plotting import plot_trajectory
@@ -65,11 +68,13 @@ def _fmt(v, spec):
 
 
 def _print_table(strokes) -> None:
-    hdr = (f"{'stroke':<8} {'x1 mm':>8} {'x2 mm':>8} {'reached':>7} {'v_end m/s':>9} {'rebound mm':>10} "
-           f"{'time s':>7} {'brake s':>7} {'air NL':>7} {'vent NL':>7}")
+    hdr = (f"{'stroke':<8} {'x1 mm':>8} {'x2 mm':>8} {'reached':>7} {'v_end m/s':>9} {'max m/s':>8} "
+           f"{'impacts':>7} {'back mm':>7} {'rebound mm':>10} {'time s':>7} {'brake s':>7} {'air NL':>7} "
+           f"{'vent NL':>7}")
     print(hdr)
     print("-" * len(hdr))
     for s in strokes:
         print(f"{s.direction:<8} {s.x1 * 1e3:8.2f} {s.x2 * 1e3:8.2f} {'yes' if s.reached else 'NO':>7} "
-              f"{_fmt(s.final_velocity, '9.4f')} {s.rebound * 1e3:10.2f} {s.stroke_time:7.3f} "
+              f"{_fmt(s.final_velocity, '9.4f')} {_fmt(s.max_impact, '8.4f')} {s.impacts:7d} "
+              f"{s.travel_back * 1e3:7.2f} {s.rebound * 1e3:10.2f} {s.stroke_time:7.3f} "
               f"{_fmt(s.braking_start_time, '7.3f')} {s.air_supply_nl:7.2f} {s.air_vented_nl:7.2f}")
