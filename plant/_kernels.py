@@ -11,7 +11,7 @@ import numpy as np
 from numba import njit, prange
 
 from .integrate import make_crossing_locator, make_erk_step, make_level_locator
-from .model import NSTATE, P1, P2, X, V, derivs
+from .model import _FRIC, NSTATE, P1, P2, X, V, derivs
 
 erk_step = make_erk_step(derivs)
 locate_crossing = make_crossing_locator(erk_step)
@@ -232,6 +232,9 @@ def advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0):
                 yc[X] = target
                 yc[V] = 0.0
                 track(yc, tl + s, trk)
+            elif q[_FRIC] > 0.0 and y[V] * yn[V] < 0.0:
+                s = locate_level(y, Y, q, step, V, 0.0, A, b, K, ytmp, yc)
+                yc[V] = 0.0      # the piston stops: stiction holds it or it slips back
             elif reverses(y, yn, pr1, pr2):
                 s = reversal_cut(y, yn, Y, q, step, A, b, K, ytmp, yc, pr1, pr2)
             elif step == rem:
@@ -416,6 +419,17 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
                 y[j] = yc[j]
             t += s
             events += 1
+        elif q[_FRIC] > 0.0 and y[V] * yn[V] < 0.0:
+            # the velocity passes zero: the piston stops there, and stiction holds it (the
+            # right-hand side keeps it at rest while the force stays below breakaway) or it
+            # slips back at once
+            s = locate_level(y, Y, q, hs, V, 0.0, A, b, K, ytmp, yc)
+            yc[V] = 0.0
+            for j in range(NSTATE):
+                y[j] = yc[j]
+            t += s
+            events += 1
+            ylast = Y
         elif reverses(y, yn, pr1, pr2):
             s = reversal_cut(y, yn, Y, q, hs, A, b, K, ytmp, yc, pr1, pr2)
             for j in range(NSTATE):

@@ -56,10 +56,16 @@ P1, T1, P2, T2, X, V, MSI, MSO, MVE, MAI = range(NSTATE)
 SIGMA_CRIT = 0.528
 PHI_CHOKED = 0.579
 
-# parameter-vector layout (CylinderParams field order, then derived constants)
+# parameter-vector layout (CylinderParams.to_vector: the paper's fields, derived constants, the
+# effects of real hardware, derived ones of those)
 _K, _R, _TM, _TA, _PM, _PA, _F1, _F2, _A1, _A2, _X01, _X02, _L, _M, _P, \
-    _CSUP, _CATM, _SQKR, _KR = range(19)
-NQ = 19
+    _CSUP, _CATM, _SQKR, _KR, \
+    _C1, _C2, _B1, _B2, _SM1, _SM2, _FR0, _FRC, _FRS, _VS, _CV, _ALPHA, _TW, _PIBORE, _FRIC = range(34)
+NQ = 34
+
+#: ISO 6358 reference conditions (ANR)
+_RHO0 = 1.185
+_T0 = 293.15
 
 
 @njit(cache=True, error_model="numpy")
@@ -91,6 +97,41 @@ def _port(p, T, pr, Tr, cr, f, k, sqkr):
 
 
 @njit(cache=True, error_model="numpy")
+def _port_iso(p, T, pr, Tr, C, bcr, mexp):
+    """ISO 6358 signed mass flow into a chamber (p, T) from a reservoir (pr, Tr) through a line
+    of sonic conductance C [m³/(s·Pa)], critical pressure ratio bcr and subsonic index mexp:
+    G = C·ρ0·p_up·sqrt(T0/T_up)·ψ, ψ = 1 choked (σ <= b), else (1 - ((σ - b)/(1 - b))²)^m."""
+    if pr > p:
+        up, Tu, sigma, sgn = pr, Tr, p / pr, 1.0
+    else:
+        up, Tu, sigma, sgn = p, T, pr / p, -1.0
+    if sigma >= 1.0:
+        return 0.0, Tr if sgn > 0 else T
+    if sigma <= bcr:
+        psi = 1.0
+    else:
+        r = (sigma - bcr) / (1.0 - bcr)
+        w = 1.0 - r * r
+        psi = math.sqrt(w) if mexp == 0.5 else w ** mexp
+    return sgn * C * _RHO0 * up * math.sqrt(_T0 / Tu) * psi, (Tr if sgn > 0 else T)
+
+
+@njit(cache=True, error_model="numpy")
+def friction_force(v, p1, p2, fpn, q):
+    """Seal friction [N] opposing the motion (v != 0), or at rest the part of the pneumatic force
+    ``fpn`` that stiction holds (|fpn| up to the breakaway level)."""
+    fcoul = q[_FR0] + q[_FRC] * (p1 + p2)
+    fstat = q[_FRS] * fcoul
+    if v == 0.0:
+        if abs(fpn) <= fstat:
+            return fpn
+        return fstat if fpn > 0.0 else -fstat
+    u = v / q[_VS]
+    f = fcoul + (fstat - fcoul) * math.exp(-u * u)
+    return (f if v > 0.0 else -f) + q[_CV] * v
+
+
+@njit(cache=True, error_model="numpy")
 def derivs(y, Y, q, out, off):
     """Right-hand side of the 10-row state for valve signal Y (0 or 1) and parameters q,
     written to ``out[off:off + 10]`` (an offset rather than a view: no array object per call).
@@ -108,12 +149,20 @@ def derivs(y, Y, q, out, off):
     v = y[V]
     sqkr = q[_SQKR]
     if Y > 0.5:  # energised: chamber 1 -> atmosphere, chamber 2 -> supply
-        g1, ts1 = _port(p1, t1, q[_PA], q[_TA], q[_CATM], q[_F1], k, sqkr)
-        g2, ts2 = _port(p2, t2, q[_PM], q[_TM], q[_CSUP], q[_F2], k, sqkr)
-        sup, atm = g2, g1
+        pr1, tr1, cr1, pr2, tr2, cr2 = q[_PA], q[_TA], q[_CATM], q[_PM], q[_TM], q[_CSUP]
     else:  # spring position: chamber 1 -> supply, chamber 2 -> atmosphere
-        g1, ts1 = _port(p1, t1, q[_PM], q[_TM], q[_CSUP], q[_F1], k, sqkr)
-        g2, ts2 = _port(p2, t2, q[_PA], q[_TA], q[_CATM], q[_F2], k, sqkr)
+        pr1, tr1, cr1, pr2, tr2, cr2 = q[_PM], q[_TM], q[_CSUP], q[_PA], q[_TA], q[_CATM]
+    if q[_C1] > 0.0:
+        g1, ts1 = _port_iso(p1, t1, pr1, tr1, q[_C1], q[_B1], q[_SM1])
+    else:
+        g1, ts1 = _port(p1, t1, pr1, tr1, cr1, q[_F1], k, sqkr)
+    if q[_C2] > 0.0:
+        g2, ts2 = _port_iso(p2, t2, pr2, tr2, q[_C2], q[_B2], q[_SM2])
+    else:
+        g2, ts2 = _port(p2, t2, pr2, tr2, cr2, q[_F2], k, sqkr)
+    if Y > 0.5:
+        sup, atm = g2, g1
+    else:
         sup, atm = g1, g2
     v1 = q[_A1] * (q[_X01] + x)
     v2 = q[_A2] * (q[_L] + q[_X02] - x)
@@ -122,11 +171,20 @@ def derivs(y, Y, q, out, off):
     kr = q[_KR]
     dp1 = (kr * g1 * ts1 - k * p1 * dv1) / v1
     dp2 = (kr * g2 * ts2 - k * p2 * dv2) / v2
+    if q[_ALPHA] > 0.0:
+        # wall heat exchange: cap/piston faces and the barrel of each chamber
+        h1 = q[_ALPHA] * (2.0 * q[_A1] + q[_PIBORE] * (q[_X01] + x)) * (q[_TW] - t1)
+        h2 = q[_ALPHA] * (2.0 * q[_A2] + q[_PIBORE] * (q[_L] + q[_X02] - x)) * (q[_TW] - t2)
+        dp1 += (k - 1.0) * h1 / v1
+        dp2 += (k - 1.0) * h2 / v2
     out[off + P1] = dp1
     out[off + P2] = dp2
     out[off + T1] = t1 * (dp1 / p1 + dv1 / v1 - R * t1 * g1 / (p1 * v1))
     out[off + T2] = t2 * (dp2 / p2 + dv2 / v2 - R * t2 * g2 / (p2 * v2))
     a = (p1 * q[_A1] - p2 * q[_A2] - q[_P]) / q[_M]
+    if q[_FRIC] > 0.0:
+        fpn = p1 * q[_A1] - p2 * q[_A2] - q[_P]
+        a = (fpn - friction_force(v, p1, p2, fpn, q)) / q[_M]
     x_lo = q[_X01]
     x_hi = q[_L] - q[_X01]
     if x <= x_lo and v >= 0.0 and a < 0.0:

@@ -17,6 +17,9 @@ __all__ = [
     "ParameterError",
     "PARAM_FIELDS",
     "USER_UNITS",
+    "PAPER_FIELDS",
+    "HARDWARE_FIELDS",
+    "iso6358_area",
     "from_user_units",
     "to_user_units",
 ]
@@ -49,6 +52,27 @@ class CylinderParams:
     L: float = 0.4            #: stroke [m]
     m: float = 350.0          #: moving mass reduced to the piston axis [kg]
     P: float = 700.0          #: constant load opposing extension [N]
+    # -- a plant like real hardware (every effect off by default: the paper's ideal model) --
+    #: ISO 6358 sonic conductance of the line to chamber 1 / 2 [m³/(s·Pa)]; 0: the paper's
+    #: Saint-Venant orifice of area f1 / f2 instead.  1 dm³/(s·bar) = 1e-8 m³/(s·Pa) is about
+    #: 5.0 mm² of effective area (see :func:`iso6358_area`).
+    C1: float = 0.0
+    C2: float = 0.0
+    b1: float = 0.528         #: ISO 6358 critical pressure ratio of line 1 [-]
+    b2: float = 0.528         #: ... of line 2 [-]
+    m1: float = 0.5           #: ISO 6358 subsonic index of line 1 [-]
+    m2: float = 0.5           #: ... of line 2 [-]
+    #: seal friction: Coulomb level F_C = F0 + fc·(p1 + p2) [N], [N/Pa]; breakaway (stiction)
+    #: level Fs_ratio·F_C at rest, falling to F_C with the Stribeck velocity vs [m/s]; viscous
+    #: cv [N·s/m].  All 0: no friction.
+    F0: float = 0.0
+    fc: float = 0.0
+    Fs_ratio: float = 1.0
+    vs: float = 0.01
+    cv: float = 0.0
+    #: wall heat transfer: coefficient [W/(m²·K)] (0: adiabatic, the paper) and wall temperature [K]
+    alpha: float = 0.0
+    Tw: float = 293.0
 
     # -- derived geometry -------------------------------------------------------------------
     @property
@@ -85,7 +109,27 @@ class CylinderParams:
             raise ParameterError(f"F2 must be smaller than F1 (annulus {self.F2} m² >= piston {self.F1} m²)")
         if self.x_end <= self.x_start:
             raise ParameterError(f"L must exceed 2*x01 so that the piston can travel (L={self.L} m, x01={self.x01} m)")
+        for name in ("C1", "C2", "F0", "fc", "cv", "alpha"):
+            if getattr(self, name) < 0:
+                raise ParameterError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        for name in ("b1", "b2"):
+            if not 0 <= getattr(self, name) < 1:
+                raise ParameterError(f"{name} (critical pressure ratio) must be within [0, 1), got {getattr(self, name)!r}")
+        for name in ("m1", "m2"):
+            if not 0 < getattr(self, name) <= 1:
+                raise ParameterError(f"{name} (subsonic index) must be within (0, 1], got {getattr(self, name)!r}")
+        if self.Fs_ratio < 1:
+            raise ParameterError(f"Fs_ratio (breakaway / Coulomb friction) must be >= 1, got {self.Fs_ratio!r}")
+        if self.vs <= 0:
+            raise ParameterError(f"vs (Stribeck velocity) must be > 0, got {self.vs!r}")
+        if self.Tw <= 0:
+            raise ParameterError(f"Tw must be > 0 K, got {self.Tw!r}")
         return self
+
+    @property
+    def friction(self) -> bool:
+        """Seal friction is on."""
+        return self.F0 > 0 or self.fc > 0 or self.cv > 0
 
     def validate_coordinates(self, direction: str, x1: float, x2: float) -> None:
         """Check a pair of braking coordinates (m) for one direction.
@@ -111,10 +155,12 @@ class CylinderParams:
         """The kernels' parameter vector: the fields in declaration order, then derived
         constants (sqrt(k/(R Tm)), sqrt(k/(R Ta)), sqrt(k/R), k R), so that the right-hand
         side does not recompute them at every evaluation."""
-        base = [float(getattr(self, f.name)) for f in fields(self)]
+        base = [float(getattr(self, name)) for name in PAPER_FIELDS]
         k, R = self.k, self.R
         derived = [math.sqrt(k / (R * self.Tm)), math.sqrt(k / (R * self.Ta)), math.sqrt(k / R), k * R]
-        return np.array(base + derived, dtype=np.float64)
+        extra = [float(getattr(self, name)) for name in HARDWARE_FIELDS]
+        bore = math.sqrt(4.0 * self.F1 / math.pi)
+        return np.array(base + derived + extra + [math.pi * bore, 1.0 if self.friction else 0.0], dtype=np.float64)
 
     def replace(self, **changes: Any) -> "CylinderParams":
         unknown = set(changes) - set(PARAM_FIELDS)
@@ -127,6 +173,21 @@ class CylinderParams:
 
 
 PARAM_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(CylinderParams))
+#: the paper's parameters (the first 15 entries of the kernels' vector)
+PAPER_FIELDS: tuple[str, ...] = PARAM_FIELDS[:15]
+#: the effects of real hardware (after the derived constants in the vector)
+HARDWARE_FIELDS: tuple[str, ...] = PARAM_FIELDS[15:]
+
+#: ISO 6358 reference conditions (ANR): density [kg/m³] and temperature [K].
+ISO6358_RHO0 = 1.185
+ISO6358_T0 = 293.15
+
+
+def iso6358_area(C: float, k: float = 1.4, R: float = 288.0) -> float:
+    """The paper's effective orifice area [m²] with the same choked mass flow as an ISO 6358
+    sonic conductance C [m³/(s·Pa)]: f = C·ρ0·sqrt(R·T0/k)/φ*, φ* = 0.579 (about 5.0 mm² per
+    dm³/(s·bar)).  Below the choked range the two laws differ (b, m vs 0.528)."""
+    return C * ISO6358_RHO0 * math.sqrt(R * ISO6358_T0 / k) / 0.579
 
 #: Units people use at the edges: name -> (unit label, factor to SI).
 USER_UNITS: dict[str, tuple[str, float]] = {
@@ -145,6 +206,19 @@ USER_UNITS: dict[str, tuple[str, float]] = {
     "L": ("mm", 1e-3),
     "m": ("kg", 1.0),
     "P": ("N", 1.0),
+    "C1": ("dm³/(s·bar)", 1e-8),
+    "C2": ("dm³/(s·bar)", 1e-8),
+    "b1": ("-", 1.0),
+    "b2": ("-", 1.0),
+    "m1": ("-", 1.0),
+    "m2": ("-", 1.0),
+    "F0": ("N", 1.0),
+    "fc": ("N/MPa", 1e-6),
+    "Fs_ratio": ("-", 1.0),
+    "vs": ("m/s", 1.0),
+    "cv": ("N·s/m", 1.0),
+    "alpha": ("W/(m²·K)", 1.0),
+    "Tw": ("K", 1.0),
 }
 
 

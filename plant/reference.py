@@ -17,6 +17,7 @@ from .simulate import _switching
 __all__ = ["reference_stroke"]
 
 _ATOL = np.array([1e-3, 1e-8, 1e-3, 1e-8, 1e-12, 1e-12, 1e-14, 1e-14, 1e-14, 1e-14])
+# (friction: the stick event below; the breakaway needs none, the friction force is continuous there)
 
 
 def reference_stroke(params: CylinderParams, x1: float, x2: float, direction: str = "extend", *,
@@ -82,6 +83,12 @@ def reference_stroke(params: CylinderParams, x1: float, x2: float, direction: st
             ev.terminal, ev.direction = True, d
             events.append(ev)
             kinds.append(("stop", int(d), stop))
+        if params.friction and y[V] != 0.0:
+            # the velocity passing zero: the piston stops, and stiction may hold it
+            ev = (lambda _t, yy: yy[V])
+            ev.terminal, ev.direction = True, -math.copysign(1.0, y[V])
+            events.append(ev)
+            kinds.append(("stick", 0, 0.0))
         sol = solve_ivp(fun, (t, t_max), y, method=method, rtol=rtol, atol=_ATOL, events=events,
                         dense_output=True)
         nfev += sol.nfev
@@ -99,6 +106,9 @@ def reference_stroke(params: CylinderParams, x1: float, x2: float, direction: st
         y = sol.y_events[i][0].copy()
         t = float(te)
         kind, d, s = kinds[i]
+        if kind == "stick":
+            y[V] = 0.0
+            continue
         y[X] = s
         if kind == "stop":
             y[V] = 0.0

@@ -400,7 +400,8 @@ def simulate_strokes(
         groups: dict[tuple, list[int]] = {}
         for i, p in enumerate(plist):
             groups.setdefault((id(p), Y0[i].tobytes()), []).append(i)
-        shared = [np.asarray(idx) for idx in groups.values() if len(idx) >= 4]
+        # (not with friction: its stick events are not in the shared prefix's bookkeeping)
+        shared = [np.asarray(idx) for idx in groups.values() if len(idx) >= 4 and not plist[idx[0]].friction]
         for sel in shared:
             _share_prefix(plist[sel[0]], Y0[sel[0]], direction, x1, x2, sel, ymap, dsign, brake_region, h,
                           t_max, tab, Yw, T0, TRK0, RS0)
@@ -551,7 +552,7 @@ def _validate_coordinates(direction, Q, x1, x2):
     bad |= (x1 > x2) if direction == "extend" else (x1 < x2)
     if np.any(bad):
         i = int(np.argmax(bad))
-        p = CylinderParams(*Q[i, :15])
+        p = CylinderParams(*Q[i, :15])   # the paper's fields lead the vector
         p.validate_coordinates(direction, float(x1[i]), float(x2[i]))
         raise ParameterError(f"{direction} coordinates of stroke {i} are invalid")  # pragma: no cover
 

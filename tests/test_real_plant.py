@@ -1,0 +1,128 @@
+"""A plant like real hardware: ISO 6358 flow, seal friction with stiction, wall heat transfer.
+
+Each effect against the solve_ivp reference with the same equations, the air mass balance with
+every effect on, and a physical test of each; with every effect off the paper's figures are
+unchanged to the bit.
+"""
+import math
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from plant import CylinderParams, ParameterError, SampledController, chamber_masses, from_user_units, simulate_stroke
+from plant.model import _port, _port_iso
+from plant.params import iso6358_area
+from plant.reference import reference_stroke
+
+PAPER = CylinderParams()
+#: the paper's lines as ISO 6358 conductances with the same choked flow
+C1, C2 = 14e-6 / iso6358_area(1.0), 13e-6 / iso6358_area(1.0)
+FRICTION = dict(F0=150.0, fc=200e-6, Fs_ratio=1.4, vs=0.01, cv=300.0)   # ~10 % of the force
+EFFECTS = {
+    "iso6358": dict(C1=C1, C2=C2, b1=0.3, b2=0.3, m1=0.5, m2=0.5),
+    "friction": FRICTION,
+    "heat": dict(alpha=30.0, Tw=300.0),
+}
+EVERYTHING = {k: v for d in EFFECTS.values() for k, v in d.items()}
+
+
+def test_with_every_effect_off_the_baseline_is_the_papers_to_the_bit():
+    r = simulate_stroke(PAPER, 0.355, 0.385, record=False)
+    assert r.final_velocity == 0.6331100769943359       # the README's figure, unchanged
+    assert r.stroke_time == 1.54632092874149
+
+
+def test_iso6358_conductance_converts_to_about_5_mm2_per_dm3_s_bar():
+    assert iso6358_area(1e-8) == pytest.approx(5.03e-6, rel=1e-3)
+    # choked: the same mass flow through the converted area as through C
+    g_sv, _ = _port(0.1e6, 293.0, 0.6e6, 293.0, math.sqrt(1.4 / (288 * 293.0)), iso6358_area(1e-8), 1.4,
+                    math.sqrt(1.4 / 288))
+    g_iso, _ = _port_iso(0.1e6, 293.0, 0.6e6, 293.0, 1e-8, 0.528, 0.5)
+    assert g_iso == pytest.approx(g_sv, rel=2e-3)
+    # a smaller critical ratio chokes later: less flow at the braking phase's ratios
+    g_b3, _ = _port_iso(0.45e6, 293.0, 0.6e6, 293.0, 1e-8, 0.3, 0.5)
+    g_b5, _ = _port_iso(0.45e6, 293.0, 0.6e6, 293.0, 1e-8, 0.528, 0.5)
+    assert g_b3 < 0.9 * g_b5
+
+
+@pytest.mark.parametrize("name", list(EFFECTS) + ["everything"])
+def test_each_effect_agrees_with_the_solve_ivp_reference(name):
+    p = PAPER.replace(**(EVERYTHING if name == "everything" else EFFECTS[name]))
+    r = simulate_stroke(p, 0.355, 0.385, h=5e-5, record=False)
+    ref = reference_stroke(p, 0.355, 0.385, rtol=1e-10)
+    assert r.reached and ref["reached"]
+    assert_allclose(r.final_velocity, ref["final_velocity"], rtol=2e-4)
+    assert_allclose(r.stroke_time, ref["stroke_time"], atol=2e-4)
+    assert_allclose(r.rebound, ref["rebound"], atol=2e-5)
+
+
+def test_each_effect_changes_the_stroke():
+    base = simulate_stroke(PAPER, 0.355, 0.385, record=False)
+    for name, eff in EFFECTS.items():
+        r = simulate_stroke(PAPER.replace(**eff), 0.355, 0.385, record=False)
+        assert abs(r.final_velocity - base.final_velocity) > 5e-3, name
+
+
+@pytest.mark.parametrize("ctrl", [None, SampledController(1e-3)], ids=["event", "sampled"])
+def test_the_air_mass_balance_closes_with_every_effect_on(ctrl):
+    p = PAPER.replace(**EVERYTHING)
+    r = simulate_stroke(p, 0.355, 0.385, controller=ctrl, hold=0.5)
+    y0, y1 = r.trajectory.y[:, 0], r.final_state
+    m0 = sum(chamber_masses(y0, p))
+    m1 = sum(chamber_masses(y1, p))
+    net = r.air_supply - r.air_returned - r.air_vented + r.air_drawn
+    assert_allclose(m1 - m0, net, rtol=1e-6, atol=1e-9)
+
+
+def test_below_breakaway_the_piston_does_not_creep():
+    """Mid-stroke at rest; the cylinder's largest force (≈ 3.35 kN) stays below a 4 kN breakaway."""
+    p = PAPER.replace(F0=3000.0, Fs_ratio=4000.0 / 3000.0)
+    y0 = np.array([0.3e6, 293.0, 0.3e6, 293.0, 0.2, 0.0, 0, 0, 0, 0])
+    for ctrl in (None, SampledController(1e-3)):
+        r = simulate_stroke(p, 0.355, 0.385, y0=y0, t_max=1.0, controller=ctrl)
+        assert not r.reached
+        assert np.all(r.trajectory.x == 0.2) and np.all(r.trajectory.v == 0.0)
+    # and just above it, it breaks away and moves
+    p2 = PAPER.replace(F0=2000.0, Fs_ratio=1.2)
+    r = simulate_stroke(p2, 0.355, 0.385, y0=y0, t_max=1.0, record=False)
+    assert r.max_speed > 0.01
+
+
+def test_a_piston_that_stops_against_friction_is_held_by_stiction():
+    """Braking hard with strong friction: the piston stops short of the end and stays."""
+    p = PAPER.replace(F0=800.0, fc=400e-6, Fs_ratio=1.5, cv=500.0)
+    r = simulate_stroke(p, 0.30, 0.385, t_max=3.0)
+    tr = r.trajectory
+    still = (tr.v == 0.0) & (tr.x > p.x_start + 1e-3) & (tr.x < p.x_end - 1e-3)
+    assert np.any(still), "the piston should stick somewhere mid-stroke"
+    i = np.argmax(still)
+    # stuck: no creep while the friction holds it
+    j = i + np.argmax(tr.v[i:] != 0.0) if np.any(tr.v[i:] != 0.0) else tr.t.size
+    assert j - i > 10 and np.ptp(tr.x[i:j]) == 0.0
+
+
+def test_wall_heat_transfer_relaxes_the_chambers_after_a_stop_and_adiabatic_is_its_limit():
+    hot = simulate_stroke(PAPER.replace(alpha=50.0, Tw=293.0), 0.37173, 0.39, hold=3.0)
+    adiabatic = simulate_stroke(PAPER, 0.37173, 0.39, hold=3.0)
+    tiny = simulate_stroke(PAPER.replace(alpha=1e-9), 0.37173, 0.39, record=False)
+    assert tiny.final_velocity == pytest.approx(adiabatic.final_velocity, rel=1e-8)
+    T_end_hot = hot.final_state[[1, 3]]
+    T_end_adi = adiabatic.final_state[[1, 3]]
+    # after 3 s at the cap (time constant ≈ 2 s for chamber 1) the walls took most of it back
+    assert np.all(np.abs(T_end_hot - 293.0) < 0.5 * np.abs(T_end_adi - 293.0) + 1e-3)
+
+
+@pytest.mark.parametrize("field,value,needle", [
+    ("C1", -1e-8, "C1 must be >= 0"), ("b1", 1.0, "critical pressure ratio"), ("m2", 0.0, "subsonic index"),
+    ("Fs_ratio", 0.5, "breakaway"), ("vs", 0.0, "Stribeck"), ("alpha", -1.0, "alpha must be >= 0"),
+    ("Tw", 0.0, "Tw must be > 0"), ("F0", float("nan"), "finite"),
+])
+def test_bad_hardware_parameters_are_refused_naming_the_field(field, value, needle):
+    with pytest.raises(ParameterError, match=needle):
+        PAPER.replace(**{field: value}).validate()
+
+
+def test_hardware_parameters_in_user_units():
+    p = from_user_units({"C1": 2.8, "b1": 0.3, "fc": 200.0, "F0": 150})
+    assert p.C1 == pytest.approx(2.8e-8) and p.fc == pytest.approx(200e-6) and p.friction
