@@ -34,9 +34,36 @@ def timed(fn, *a, **k):
     return r, time.perf_counter() - t
 
 
+#: every effect of a real plant on: ISO 6358 lines with b = 0.3, ~10 % seal friction, wall heat
+EFFECTS = dict(C1=2.8e-8, C2=2.6e-8, b1=0.3, b2=0.3, F0=150.0, fc=200e-6, Fs_ratio=1.4, cv=300.0,
+               alpha=30.0, Tw=300.0)
+
+
+def effects(p, x1, x2) -> None:
+    """Throughput with every effect on beside the paper model, side by side in one run (goal:
+    at most 1.5x slower).  The kernel's cost is the figure for distinct cylinders (nothing
+    shared); the one-cylinder figure shows what a user of one cylinder sees."""
+    pe = p.replace(**EFFECTS)
+    for q in (p, pe):
+        simulate_strokes([q.replace() for _ in range(32)], x1[:32], x2[:32])
+    rows = {}
+    for name, q in (("paper", p), ("every effect", pe)):
+        _, t_one = timed(simulate_strokes, q, x1, x2)
+        _, t_dist = timed(simulate_strokes, [q.replace() for _ in range(len(x1))], x1, x2)
+        rows[name] = (len(x1) / t_one, len(x1) / t_dist)
+    print(f"real-plant effects ({', '.join(f'{k}={v:g}' for k, v in EFFECTS.items())}), {len(x1)} strokes, h=1e-4 s:")
+    for name, (one, dist) in rows.items():
+        print(f"  {name:<12}: one cylinder {one:8.1f} strokes/s, distinct cylinders {dist:8.1f} strokes/s")
+    (p1, d1), (p2, d2) = rows["paper"], rows["every effect"]
+    print(f"  slowdown with every effect on: distinct cylinders {d1 / d2:.2f}x (goal <= 1.5x), "
+          f"one cylinder {p1 / p2:.2f}x (the strokes differ: with friction fewer of them share a braking phase)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="smaller sizes (a smoke run)")
+    ap.add_argument("--effects-only", action="store_true",
+                    help="only the throughput with every real-hardware effect on beside the paper model")
     args = ap.parse_args()
     p = CylinderParams()
     rng = np.random.default_rng(0)
@@ -44,6 +71,9 @@ def main() -> None:
     n_ivp = 5 if args.quick else 30
     x1 = rng.uniform(0.33, 0.37, n_batch)
     x2 = rng.uniform(0.375, 0.39, n_batch)
+    effects(p, x1, x2)
+    if args.effects_only:
+        return
 
     # warm the compiled kernels (numba) so that compile time is not counted
     simulate_strokes(p, x1[:32], x2[:32])

@@ -27,8 +27,8 @@ TK_DSIGN, TK_UMAX, TK_REBOUND, TK_VMAX, TK_TMOTION, TK_NIMPACT, TK_IMPV, TK_IMPT
 NTRACK = 10
 RECW = NSTATE + 2  # recorded row: t, state..., Y
 # resume vector layout: where a stroke continues from a shared prefix or branch
-RS_ON, RS_REGION, RS_STEPS, RS_EVENTS, RS_ZERO, RS_TBRAKE, RS_XBRAKE, RS_ZONE = range(8)
-NRESUME = 8
+RS_ON, RS_REGION, RS_STEPS, RS_EVENTS, RS_ZERO, RS_TBRAKE, RS_XBRAKE, RS_ZONE, RS_YLAST = range(9)
+NRESUME = 9
 
 _X01, _L, _PM, _PA = 10, 12, 4, 5
 
@@ -325,7 +325,9 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
     reached = region == term_region
     vfinal = 0.0 if reached else np.nan
     Y = ymap[region]
-    ylast = Y                # the valve of the last stretch of time (before an arrival)
+    # the valve of the last stretch of time, which a sampled controller keeps on for a scan
+    # after the arrival (``latch``)
+    ylast = rs0[RS_YLAST] if rs0[RS_ON] != 0.0 else Y
     nrec = record(rec, 0, t, y, Y)
     while not reached and t < t_max:
         Y = ymap[region]
@@ -374,6 +376,7 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
             WRS[jw, RS_TBRAKE] = t_brake
             WRS[jw, RS_XBRAKE] = x_brake
             WRS[jw, RS_ZONE] = zone
+            WRS[jw, RS_YLAST] = Y if tw > t else ylast
             jw += 1
         rn = region_of(yn[X], surf)
         if rn != region and zero_run >= 3:
@@ -713,6 +716,7 @@ def prefix_states(y, q, Yacc, pos, dsign, brake_region, h, t_max, A, b, OUT, TOU
             RS[j, RS_TBRAKE] = -1.0
             RS[j, RS_XBRAKE] = np.nan
             RS[j, RS_ZONE] = zone
+            RS[j, RS_YLAST] = Yacc
             OK[j] = True
             j += 1
         if dsign * yn[V] < 0.0:

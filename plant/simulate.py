@@ -400,8 +400,7 @@ def simulate_strokes(
         groups: dict[tuple, list[int]] = {}
         for i, p in enumerate(plist):
             groups.setdefault((id(p), Y0[i].tobytes()), []).append(i)
-        # (not with friction: its stick events are not in the shared prefix's bookkeeping)
-        shared = [np.asarray(idx) for idx in groups.values() if len(idx) >= 4 and not plist[idx[0]].friction]
+        shared = [np.asarray(idx) for idx in groups.values() if len(idx) >= 4]
         for sel in shared:
             _share_prefix(plist[sel[0]], Y0[sel[0]], direction, x1, x2, sel, ymap, dsign, brake_region, h,
                           t_max, tab, Yw, T0, TRK0, RS0)

@@ -65,11 +65,25 @@ def _grid(lo, hi, n, direction):
     return X1[keep], X2[keep]
 
 
+REAL = dict(C1=2.8e-8, C2=2.6e-8, b1=0.3, b2=0.3, F0=150.0, fc=200e-6, Fs_ratio=1.4, cv=300.0, alpha=30.0)
+
+
+@pytest.mark.parametrize("plant,hold,start", [("paper", 0.0, "rest"), ("paper", 0.3, "cycle"),
+                                              ("real", 0.3, "rest"), ("real", 0.0, "cycle")])
 @pytest.mark.parametrize("direction", ["extend", "retract"])
-def test_shared_prefixes_and_branches_change_no_number(paper, direction):
+def test_shared_prefixes_and_branches_change_no_number(paper, direction, plant, hold, start):
     """A grid shares the acceleration phase per cylinder and, per braking start, the braking
     until each braking end (and the whole run where the piston never gets there).  Every
-    metric, step and event counts included, must equal that of strokes run one by one."""
+    metric, step and event counts included, must equal that of strokes run one by one: for
+    the paper's plant and one with every real-hardware effect, with a hold after the arrival,
+    from rest and from a state a cycle leaves."""
+    if plant == "real":
+        paper = paper.replace(**REAL)
+    y0 = None
+    if start == "cycle":   # the state an earlier stroke and a dwell leave
+        prev = "retract" if direction == "extend" else "extend"
+        far = (0.028, 0.01) if prev == "retract" else (0.3717, 0.39)
+        y0 = simulate_stroke(paper, *far, prev, hold=0.2, record=False).final_state
     if direction == "extend":
         x1, x2 = _grid(0.25, 0.39, 12, direction)
         x2 = np.concatenate([x2, [paper.x_end] * 3])        # braking to the end: the parent itself
@@ -78,8 +92,9 @@ def test_shared_prefixes_and_branches_change_no_number(paper, direction):
         x1, x2 = _grid(0.012, 0.15, 12, direction)
         x2 = np.concatenate([x2, [paper.x_start] * 2])
         x1 = np.concatenate([x1, [0.05, 0.03]])
-    shared = simulate_strokes(paper, x1, x2, direction, t_max=2.5)
-    alone = simulate_strokes([paper.replace() for _ in x1], x1, x2, direction, t_max=2.5)
+    kw = dict(t_max=2.5, hold=hold, latch=1.2e-3, y0=y0)
+    shared = simulate_strokes(paper, x1, x2, direction, **kw)
+    alone = simulate_strokes([paper.replace() for _ in x1], x1, x2, direction, **kw)
     assert shared.reached.any() and (~shared.reached).any()    # both kinds are in the grid
     np.testing.assert_array_equal(shared.metrics, alone.metrics)
     np.testing.assert_array_equal(shared.y_end, alone.y_end)
