@@ -10,6 +10,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
+from . import valve as VALVE
 from .integrate import make_crossing_locator, make_erk_step, make_level_locator
 from .model import _FRIC, NSTATE, P1, P2, X, V, derivs
 
@@ -504,6 +505,8 @@ def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, h
     """
     x_lo = q[_X01]
     x_hi = q[_L] - q[_X01]
+    tv = VALVE.timed(q)
+    vs = VALVE.new_valve(valve0)
     nd = int(math.floor(delay / period + 1e-12))
     rem = delay - nd * period
     if rem < 1e-15:
@@ -584,7 +587,7 @@ def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, h
         done = False
         if rem > 0.0:
             n0 = trk[TK_NIMPACT]
-            nrec = advance(y, Ycur, q, rem, h, A, b, trk, rec, nrec, t)
+            nrec = _valve_advance(y, Ycur, vs, tv, q, rem, h, A, b, trk, rec, nrec, t)
             if not touched and trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == dsign:
                 if reached:     # the switch was seen first: the arrival is this impact
                     vfinal, t_arr = abs(trk[TK_IMPV]), trk[TK_IMPT]
@@ -600,7 +603,7 @@ def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, h
                     t_brake = t + rem - t_start
                     x_brake = y[X]
             n0 = trk[TK_NIMPACT]
-            nrec = advance(y, Ycur, q, period - rem, h, A, b, trk, rec, nrec, t + rem)
+            nrec = _valve_advance(y, Ycur, vs, tv, q, period - rem, h, A, b, trk, rec, nrec, t + rem)
             if not touched and trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == dsign:
                 if reached:     # the switch was seen first: the arrival is this impact
                     vfinal, t_arr = abs(trk[TK_IMPV]), trk[TK_IMPT]
@@ -615,6 +618,16 @@ def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, h
                    k - k_start, Ycur, reb, vmax, k * period if not (reached and hold <= 0.0) else t_arr)
     MET[s, M_NREC] = nrec
     return s + 1
+
+
+@njit(cache=True, error_model="numpy")
+def _valve_advance(y, Y, vs, timed_valve, q, duration, h, A, b, trk, rec, nrec, t0):
+    """The plant over ``duration`` with the valve commanded to Y at t0: at once (the paper's
+    valve) or through its dead times and spool travel."""
+    if not timed_valve:
+        return advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0)
+    VALVE.command(vs, t0, Y, q)
+    return advance_timed(y, vs, q, duration, h, A, b, trk, rec, nrec, t0)
 
 
 @njit(cache=True, error_model="numpy")
@@ -770,3 +783,152 @@ def batch_sampled(Y0, Q, SURF, YMAP, TERM, BRAKE, first, hold, period, delay, qu
         y0s = np.empty((1, NSTATE))
         cycle_sampled(Y0[i], Q[i], SURF[i], YMAP, TERM, BRAKE, first, 1, 0, hold, period, delay, quantum,
                       valve0[i], h, t_max, A, b, rec, MET[i:i + 1], y0s, YEND[i:i + 1])
+
+
+# -- a valve with dead times and a moving spool (plant.valve) ------------------------------------
+@njit(cache=True, error_model="numpy")
+def advance_timed(y, vs, q, duration, h, A, b, trk, rec, nrec, t0):
+    """:func:`advance` for a valve with dead times and a moving spool: the commands are in the
+    valve state ``vs`` already; the time is cut where the spool starts or stops moving, and
+    while it moves it is taken in pieces of at most h at the piece's middle position."""
+    t = t0
+    t_end = t0 + duration
+    while t < t_end - 1e-15:
+        u = VALVE.update(vs, t, q)
+        tb = VALVE.next_break(vs, t)
+        if VALVE.moving(vs, t):
+            piece = min(h, tb - t, t_end - t)
+            u = VALVE.position_at(vs, t + 0.5 * piece)
+        else:
+            piece = min(tb, t_end) - t
+        nrec = advance(y, u, q, piece, h, A, b, trk, rec, nrec, t)
+        t += piece
+    VALVE.update(vs, t_end, q)
+    return nrec
+
+
+@njit(cache=True, error_model="numpy")
+def stroke_timed(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, hold, latch, valve0, A, b,
+                 rec, met):
+    """One stroke of :func:`stroke_event` (the valve commanded at every located crossing) for a
+    valve with dead times and a moving spool: the valve follows the commands as
+    :func:`plant.valve.update` says; steps end where the spool starts or stops moving, and a
+    step while it moves takes its middle position.  Flow reversals are not located here (a
+    spool between positions connects a chamber to both reservoirs at once).  ``valve0`` is the
+    valve's position before the stroke."""
+    K = np.empty(b.shape[0] * NSTATE)
+    ytmp = np.empty(NSTATE)
+    yn = np.empty(NSTATE)
+    yc = np.empty(NSTATE)
+    x_lo = q[_X01]
+    x_hi = q[_L] - q[_X01]
+    vs = VALVE.new_valve(valve0)
+    t = 0.0
+    trk = new_track(dsign, y)
+    region = region_of(y[X], surf)
+    VALVE.command(vs, t, ymap[region], q)
+    steps = 0
+    events = 0
+    zero_run = 0
+    t_brake = -1.0
+    x_brake = np.nan
+    if region == brake_region and surf[region] > surf[region - 1]:
+        t_brake = 0.0
+        x_brake = y[X]
+    reached = region == term_region
+    vfinal = 0.0 if reached else np.nan
+    nrec = record(rec, 0, t, y, VALVE.update(vs, t, q))
+    while not reached and t < t_max:
+        u = VALVE.update(vs, t, q)
+        tb = VALVE.next_break(vs, t)
+        hs = h if tb - t > h else tb - t
+        if VALVE.moving(vs, t):
+            u = VALVE.position_at(vs, t + 0.5 * hs)
+        erk_step(y, u, q, hs, A, b, K, ytmp, yn)
+        steps += 1
+        rn = region_of(yn[X], surf)
+        if rn != region and zero_run >= 3:
+            for j in range(NSTATE):       # sliding on a surface: take the step as it is
+                y[j] = yn[j]
+            t += hs
+            region = rn
+            zero_run = 0
+            events += 1
+            VALVE.command(vs, t, ymap[region], q)
+        elif rn != region:
+            if rn > region:
+                target = surf[region]
+                newr = region + 1
+            else:
+                target = surf[region - 1]
+                newr = region - 1
+            s = locate_crossing(y, u, q, hs, X, V, target, A, b, K, ytmp, yc)
+            zero_run = zero_run + 1 if s == 0.0 else 0
+            yc[X] = target
+            for j in range(NSTATE):
+                y[j] = yc[j]
+            t += s
+            region = newr
+            events += 1
+            VALVE.command(vs, t, ymap[region], q)
+            if region == brake_region and t_brake < 0.0 and surf[region] > surf[region - 1]:
+                t_brake = t
+                x_brake = target
+            if region == term_region:
+                reached = True
+                vfinal = abs(y[V])
+                note_impact(trk, y[V], t, dsign)
+        elif yn[X] < x_lo and yn[V] < 0.0 or yn[X] > x_hi and yn[V] > 0.0:
+            target = x_lo if yn[X] < x_lo else x_hi
+            s = locate_crossing(y, u, q, hs, X, V, target, A, b, K, ytmp, yc)
+            note_impact(trk, yc[V], t + s, -1.0 if target == x_lo else 1.0)
+            yc[X] = target
+            yc[V] = 0.0
+            for j in range(NSTATE):
+                y[j] = yc[j]
+            t += s
+            events += 1
+        elif q[_FRIC] > 0.0 and y[V] * yn[V] < 0.0:
+            s = locate_level(y, u, q, hs, V, 0.0, A, b, K, ytmp, yc)
+            yc[V] = 0.0
+            for j in range(NSTATE):
+                y[j] = yc[j]
+            t += s
+            events += 1
+        else:
+            for j in range(NSTATE):
+                y[j] = yn[j]
+            t += hs
+        track(y, t, trk)
+        nrec = record(rec, nrec, t, y, u)
+    nimpact = trk[TK_NIMPACT]
+    impmax = trk[TK_IMPMAX]
+    back = 0.0
+    t_window = t
+    if reached:
+        y[V] = 0.0
+        if hold > 0.0:
+            post = new_track(dsign, y)
+            post[TK_NIMPACT] = nimpact
+            post[TK_IMPMAX] = impmax
+            # the controller that sees the arrival ``latch`` late commands positioning then
+            late = latch if latch < hold else hold
+            if late > 0.0:
+                nrec = advance_timed(y, vs, q, late, h, A, b, post, rec, nrec, t)
+            VALVE.command(vs, t + late, ymap[term_region], q)
+            nrec = advance_timed(y, vs, q, hold - late, h, A, b, post, rec, nrec, t + late)
+            nimpact = post[TK_NIMPACT]
+            impmax = post[TK_IMPMAX]
+            back = post[TK_REBOUND]
+            t_window = t + hold
+    write_metrics(met, reached, vfinal, t, t_brake, x_brake, steps, events, vs[VALVE.VS_CMD], nrec, trk,
+                  nimpact, impmax, back, t_window)
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def batch_timed(Y0, Q, SURF, ymap, term_region, brake_region, dsign, h, t_max, hold, latch, valve0, A, b, MET):
+    n = Y0.shape[0]
+    for i in prange(n):
+        rec = np.empty((0, RECW))
+        stroke_timed(Y0[i], Q[i], SURF[i], ymap, term_region, brake_region, dsign, h, t_max, hold, latch,
+                     valve0[i], A, b, rec, MET[i])

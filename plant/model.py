@@ -60,8 +60,9 @@ PHI_CHOKED = 0.579
 # effects of real hardware, derived ones of those)
 _K, _R, _TM, _TA, _PM, _PA, _F1, _F2, _A1, _A2, _X01, _X02, _L, _M, _P, \
     _CSUP, _CATM, _SQKR, _KR, \
-    _C1, _C2, _B1, _B2, _SM1, _SM2, _FR0, _FRC, _FRS, _VS, _CV, _ALPHA, _TW, _PIBORE, _FRIC = range(34)
-NQ = 34
+    _C1, _C2, _B1, _B2, _SM1, _SM2, _FR0, _FRC, _FRS, _VS, _CV, _ALPHA, _TW, \
+    _TON, _TOFF, _TOPEN, _VTYPE, _PIBORE, _FRIC = range(38)
+NQ = 38
 
 #: ISO 6358 reference conditions (ANR)
 _RHO0 = 1.185
@@ -117,6 +118,55 @@ def _port_iso(p, T, pr, Tr, C, bcr, mexp):
 
 
 @njit(cache=True, error_model="numpy")
+def _line(p, T, pr, Tr, cr, i, q):
+    """Signed flow through line i (1 or 2) into its chamber from a reservoir, by the line's law."""
+    if i == 1:
+        if q[_C1] > 0.0:
+            return _port_iso(p, T, pr, Tr, q[_C1], q[_B1], q[_SM1])
+        return _port(p, T, pr, Tr, cr, q[_F1], q[_K], q[_SQKR])
+    if q[_C2] > 0.0:
+        return _port_iso(p, T, pr, Tr, q[_C2], q[_B2], q[_SM2])
+    return _port(p, T, pr, Tr, cr, q[_F2], q[_K], q[_SQKR])
+
+
+@njit(cache=True, error_model="numpy")
+def _connections(u, vtype):
+    """The open fractions (chamber to supply, chamber 1 to exhaust, ...) at spool position u;
+    see :func:`plant.valve.connections` (written out here: the model may not import it)."""
+    if vtype < 2.0:
+        return 1.0 - u, u, u, 1.0 - u
+    if u <= 0.5:
+        w = 1.0 - 2.0 * u
+        if vtype == 2.0:
+            return w, 0.0, 0.0, w
+        return w, 1.0 - w, 0.0, 1.0
+    w = 2.0 * u - 1.0
+    if vtype == 2.0:
+        return 0.0, w, w, 0.0
+    return 0.0, 1.0, w, 1.0 - w
+
+
+@njit(cache=True, error_model="numpy")
+def _split(p, T, fs, fe, i, q):
+    """Flow into chamber i through the fraction fs of its line open to the supply and fe open to
+    the exhaust: (G, crossing temperature, from the supply, from the atmosphere)."""
+    gs = 0.0
+    ts = T
+    if fs > 0.0:
+        gs, ts = _line(p, T, q[_PM], q[_TM], q[_CSUP], i, q)
+        gs *= fs
+    ge = 0.0
+    te = T
+    if fe > 0.0:
+        ge, te = _line(p, T, q[_PA], q[_TA], q[_CATM], i, q)
+        ge *= fe
+    g = gs + ge
+    # the energy the two streams carry, as one stream at its mean crossing temperature
+    tc = (gs * ts + ge * te) / g if g != 0.0 else T
+    return g, tc, gs, ge
+
+
+@njit(cache=True, error_model="numpy")
 def friction_force(v, p1, p2, fpn, q):
     """Seal friction [N] opposing the motion (v != 0), or at rest the part of the pneumatic force
     ``fpn`` that stiction holds (|fpn| up to the breakaway level)."""
@@ -148,22 +198,24 @@ def derivs(y, Y, q, out, off):
     x = y[X]
     v = y[V]
     sqkr = q[_SQKR]
-    if Y > 0.5:  # energised: chamber 1 -> atmosphere, chamber 2 -> supply
-        pr1, tr1, cr1, pr2, tr2, cr2 = q[_PA], q[_TA], q[_CATM], q[_PM], q[_TM], q[_CSUP]
-    else:  # spring position: chamber 1 -> supply, chamber 2 -> atmosphere
-        pr1, tr1, cr1, pr2, tr2, cr2 = q[_PM], q[_TM], q[_CSUP], q[_PA], q[_TA], q[_CATM]
-    if q[_C1] > 0.0:
-        g1, ts1 = _port_iso(p1, t1, pr1, tr1, q[_C1], q[_B1], q[_SM1])
+    if q[_VTYPE] == 0.0 and (Y == 0.0 or Y == 1.0):
+        # the paper's 4/2 in one of its positions
+        if Y > 0.5:  # energised: chamber 1 -> atmosphere, chamber 2 -> supply
+            pr1, tr1, cr1, pr2, tr2, cr2 = q[_PA], q[_TA], q[_CATM], q[_PM], q[_TM], q[_CSUP]
+        else:  # spring position: chamber 1 -> supply, chamber 2 -> atmosphere
+            pr1, tr1, cr1, pr2, tr2, cr2 = q[_PM], q[_TM], q[_CSUP], q[_PA], q[_TA], q[_CATM]
+        g1, ts1 = _line(p1, t1, pr1, tr1, cr1, 1, q)
+        g2, ts2 = _line(p2, t2, pr2, tr2, cr2, 2, q)
+        if Y > 0.5:
+            sup, atm = g2, g1
+        else:
+            sup, atm = g1, g2
     else:
-        g1, ts1 = _port(p1, t1, pr1, tr1, cr1, q[_F1], k, sqkr)
-    if q[_C2] > 0.0:
-        g2, ts2 = _port_iso(p2, t2, pr2, tr2, q[_C2], q[_B2], q[_SM2])
-    else:
-        g2, ts2 = _port(p2, t2, pr2, tr2, cr2, q[_F2], k, sqkr)
-    if Y > 0.5:
-        sup, atm = g2, g1
-    else:
-        sup, atm = g1, g2
+        # any valve at any spool position: each line's area split between supply and exhaust
+        s1, e1, s2, e2 = _connections(Y, q[_VTYPE])
+        g1, ts1, sup1, atm1 = _split(p1, t1, s1, e1, 1, q)
+        g2, ts2, sup2, atm2 = _split(p2, t2, s2, e2, 2, q)
+        sup, atm = sup1 + sup2, atm1 + atm2
     v1 = q[_A1] * (q[_X01] + x)
     v2 = q[_A2] * (q[_L] + q[_X02] - x)
     dv1 = q[_A1] * v

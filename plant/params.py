@@ -73,6 +73,14 @@ class CylinderParams:
     #: wall heat transfer: coefficient [W/(m²·K)] (0: adiabatic, the paper) and wall temperature [K]
     alpha: float = 0.0
     Tw: float = 293.0
+    #: the valve (see :mod:`plant.valve`): dead time of an edge that energises a solenoid /
+    #: one that releases it [s], and the time the spool takes between two positions [s]
+    #: (all 0: it switches at once, the paper); the type code (0 4/2 monostable, 1 5/2
+    #: bistable, 2 5/3 closed centre, 3 5/3 exhaust centre)
+    tau_on: float = 0.0
+    tau_off: float = 0.0
+    t_open: float = 0.0
+    valve: int = 0
 
     # -- derived geometry -------------------------------------------------------------------
     @property
@@ -124,7 +132,18 @@ class CylinderParams:
             raise ParameterError(f"vs (Stribeck velocity) must be > 0, got {self.vs!r}")
         if self.Tw <= 0:
             raise ParameterError(f"Tw must be > 0 K, got {self.Tw!r}")
+        for name in ("tau_on", "tau_off", "t_open"):
+            if not 0 <= getattr(self, name) <= 1.0:
+                raise ParameterError(f"{name} must be within 0..1000 ms, got {getattr(self, name) * 1e3:g} ms")
+        if self.valve not in (0, 1, 2, 3):
+            raise ParameterError(f"valve must be one of 0 (4/2), 1 (5/2), 2 (5/3 closed centre), "
+                                 f"3 (5/3 exhaust centre), got {self.valve!r}")
         return self
+
+    @property
+    def valve_timed(self) -> bool:
+        """The valve has dead times or a spool that takes time to move."""
+        return self.tau_on > 0 or self.tau_off > 0 or self.t_open > 0
 
     @property
     def friction(self) -> bool:
@@ -219,7 +238,13 @@ USER_UNITS: dict[str, tuple[str, float]] = {
     "cv": ("N·s/m", 1.0),
     "alpha": ("W/(m²·K)", 1.0),
     "Tw": ("K", 1.0),
+    "tau_on": ("ms", 1e-3),
+    "tau_off": ("ms", 1e-3),
+    "t_open": ("ms", 1e-3),
+    "valve": ("4/2, 5/2, 5/3-closed, 5/3-exhaust", 1.0),
 }
+#: valve type names -> codes (CylinderParams.valve)
+VALVE_CODES = {"4/2": 0, "5/2": 1, "5/3-closed": 2, "5/3-exhaust": 3}
 
 
 def from_user_units(values: Mapping[str, Any], base: CylinderParams | None = None) -> CylinderParams:
@@ -229,6 +254,12 @@ def from_user_units(values: Mapping[str, Any], base: CylinderParams | None = Non
     for name, value in values.items():
         if name not in USER_UNITS:
             raise ParameterError(f"unknown parameter {name!r} (known: {', '.join(PARAM_FIELDS)})")
+        if name == "valve":
+            code = VALVE_CODES.get(str(value).strip().lower(), None)
+            if code is None:
+                raise ParameterError(f"valve must be one of {', '.join(VALVE_CODES)}, got {value!r}")
+            changes[name] = code
+            continue
         try:
             changes[name] = float(value) * USER_UNITS[name][1]
         except (TypeError, ValueError):

@@ -49,10 +49,26 @@ def reference_stroke(params: CylinderParams, x1: float, x2: float, direction: st
     nfev = 0
     reached = False
     v_final = math.nan
+    vs = None
+    if params.valve_timed:
+        # the valve's own schedule (plant.valve): the controller commands at each crossing, the
+        # spool follows after its dead time along its ramp, which the right-hand side takes at
+        # every instant exactly (the fixed-step kernels take each step's middle position)
+        from . import valve as VALVE
+        vs = VALVE.new_valve(1.0 if direction == "extend" else 0.0)   # the other direction's positioning
+        VALVE.command(vs, 0.0, float(ymap[region]), q)
     while t < t_max:
         Y = float(ymap[region])
+        t_seg = t_max
+        if vs is not None:
+            VALVE.update(vs, t, q)
+            t_seg = min(t_max, VALVE.next_break(vs, t))
 
-        if rhs_api == "compiled":
+        if vs is not None:
+            def fun(tt, yy, vs=vs):
+                derivs(yy, VALVE.position_at(vs, tt), q, out, 0)
+                return out.copy()
+        elif rhs_api == "compiled":
             def fun(_t, yy, Y=Y):
                 derivs(yy, Y, q, out, 0)
                 return out.copy()
@@ -89,7 +105,7 @@ def reference_stroke(params: CylinderParams, x1: float, x2: float, direction: st
             ev.terminal, ev.direction = True, -math.copysign(1.0, y[V])
             events.append(ev)
             kinds.append(("stick", 0, 0.0))
-        sol = solve_ivp(fun, (t, t_max), y, method=method, rtol=rtol, atol=_ATOL, events=events,
+        sol = solve_ivp(fun, (t, t_seg), y, method=method, rtol=rtol, atol=_ATOL, events=events,
                         dense_output=True)
         nfev += sol.nfev
         # rebound over the dense output of this piece
@@ -101,7 +117,10 @@ def reference_stroke(params: CylinderParams, x1: float, x2: float, direction: st
         hit = [(i, te[0]) for i, te in enumerate(sol.t_events) if len(te)]
         if not hit:
             t = sol.t[-1]
-            break
+            if t >= t_max or not sol.success:
+                break
+            y = sol.y[:, -1].copy()   # a break of the valve's schedule: go on from there
+            continue
         i, te = min(hit, key=lambda a: a[1])
         y = sol.y_events[i][0].copy()
         t = float(te)
@@ -114,6 +133,8 @@ def reference_stroke(params: CylinderParams, x1: float, x2: float, direction: st
             y[V] = 0.0
             continue
         region += 1 if d > 0 else -1
+        if vs is not None:
+            VALVE.command(vs, t, float(ymap[region]), q)
         if region == brake_region and math.isnan(t_brake):
             t_brake = t
         if region == term_region:

@@ -395,7 +395,8 @@ def simulate_strokes(
     TRK0 = np.zeros((n, K.NTRACK))
     RS0 = np.zeros((n, K.NRESUME))
     todo = np.ones(n, dtype=bool)       # strokes that still need a run of their own
-    if controller is None and n >= 16:
+    timed = any(p.valve_timed for p in {id(p): p for p in plist}.values())
+    if controller is None and n >= 16 and not timed:   # (a timed valve's state is not in the resume vectors)
         # strokes of one cylinder (one parameter object) from one starting state share work
         groups: dict[tuple, list[int]] = {}
         for i, p in enumerate(plist):
@@ -414,7 +415,12 @@ def simulate_strokes(
         contiguous = sl.size == 0 or sl[-1] - sl[0] == sl.size - 1
         part = slice(int(sl[0]), int(sl[-1]) + 1) if contiguous else sl
         yw, met = Yw[part], MET[part]
-        if controller is None:
+        if controller is None and timed:
+            v0 = np.full(yw.shape[0], _default_valve0(direction)) if valve0 is None else \
+                np.broadcast_to(np.asarray(valve0, dtype=np.float64).reshape(-1), (n,))[part].copy()
+            K.batch_timed(yw, Q[part], surf[part], ymap, term_region, brake_region, dsign, h, t_max, hold,
+                          latch, v0, tab.A, tab.b, met)
+        elif controller is None:
             K.batch_event(yw, Q[part], surf[part], ymap, term_region, brake_region, dsign,
                           h, t_max, hold, latch, tab.A, tab.b, met, T0[part], TRK0[part], RS0[part])
         else:
@@ -605,11 +611,16 @@ def simulate_stroke(
     if controller is None:
         surf, ymap, term_region, brake_region, dsign, _ = _switching(direction, Q, x1a, x2a)
         met = np.zeros(K.NMET)
-        nrec = 2 * int(t_max / h) + int(hold / h) + 1000  # a row per step and per located crossing
+        nrec = 2 * int(t_max / h) + 2 * int(hold / h) + 1000  # a row per step and per located crossing
         rec = np.empty((nrec, K.RECW))
-        K.stroke_event(y, Q[0], np.ascontiguousarray(surf[0]), ymap, term_region, brake_region,
-                       dsign, h, t_max, hold, 0.0, tab.A, tab.b, rec, met, 0.0, np.zeros(K.NTRACK),
-                       np.zeros(K.NRESUME), *K.no_watch())
+        if params.valve_timed:
+            K.stroke_timed(y, Q[0], np.ascontiguousarray(surf[0]), ymap, term_region, brake_region, dsign, h,
+                           t_max, hold, 0.0, float(_default_valve0(direction) if valve0 is None else valve0),
+                           tab.A, tab.b, rec, met)
+        else:
+            K.stroke_event(y, Q[0], np.ascontiguousarray(surf[0]), ymap, term_region, brake_region,
+                           dsign, h, t_max, hold, 0.0, tab.A, tab.b, rec, met, 0.0, np.zeros(K.NTRACK),
+                           np.zeros(K.NRESUME), *K.no_watch())
         n = int(met[K.M_NREC])
         traj = Trajectory(rec[:n, 0].copy(), rec[:n, 1:1 + NSTATE].T.copy(), rec[:n, NSTATE + 1].copy())
         r = StrokeBatch(direction, x1a, x2a, met[None, :], y_start[None, :], y[None, :], [params])[0]

@@ -126,3 +126,93 @@ def test_bad_hardware_parameters_are_refused_naming_the_field(field, value, need
 def test_hardware_parameters_in_user_units():
     p = from_user_units({"C1": 2.8, "b1": 0.3, "fc": 200.0, "F0": 150})
     assert p.C1 == pytest.approx(2.8e-8) and p.fc == pytest.approx(200e-6) and p.friction
+
+
+# -- the valve: dead times, a moving spool, four types ---------------------------------------------
+VALVES = {
+    "dead times": dict(tau_on=0.01, tau_off=0.008),
+    "spool travel": dict(t_open=0.01),
+    "5/3 closed centre": dict(valve=2, tau_on=0.005, t_open=0.008),
+    "5/3 exhaust centre": dict(valve=3, tau_on=0.003, t_open=0.006),
+}
+
+
+@pytest.mark.parametrize("name", list(VALVES))
+def test_valve_timing_agrees_with_the_solve_ivp_reference(name):
+    """The reference takes the spool's ramp at every instant exactly; the kernels take each
+    step's middle position."""
+    p = PAPER.replace(**VALVES[name])
+    r = simulate_stroke(p, 0.355, 0.385, h=5e-5, record=False)
+    ref = reference_stroke(p, 0.355, 0.385, rtol=1e-10)
+    assert_allclose(r.final_velocity, ref["final_velocity"], rtol=1e-5)
+    assert_allclose(r.stroke_time, ref["stroke_time"], atol=1e-6)
+    assert_allclose(r.rebound, ref["rebound"], atol=1e-6)
+
+
+def test_a_dead_time_moves_the_effective_switching_point_by_about_v_tau():
+    """The controller commands braking at x1; the spool moves tau later, v·tau further on."""
+    tau = 0.01
+    r = simulate_stroke(PAPER.replace(tau_on=tau, tau_off=tau), 0.355, 0.385)
+    tr = r.trajectory
+    moving = np.flatnonzero((tr.t > 0.05) & (tr.Y > 0.5))[0]          # the spool in the braking position
+    at_x1 = np.flatnonzero(tr.x >= 0.355)[0]
+    assert tr.t[moving] - tr.t[at_x1] == pytest.approx(tau, abs=2e-4)
+    assert tr.x[moving] - 0.355 == pytest.approx(tr.v[at_x1] * tau, rel=0.05)
+    # without the dead time the spool is there at once
+    r0 = simulate_stroke(PAPER, 0.355, 0.385)
+    first = np.flatnonzero((r0.trajectory.t > 0.05) & (r0.trajectory.Y > 0.5))[0]
+    assert r0.trajectory.x[first] == pytest.approx(0.355, abs=1e-12)
+
+
+def test_a_closed_centre_valve_holds_the_piston_where_it_is():
+    """Both solenoids off on a 5/3 closed centre mid-stroke: the chambers are shut, the piston
+    comes to rest on its air springs (no further travel than the air allows) and stays."""
+    from plant import _kernels as K
+    from plant.integrate import get_tableau
+    p = PAPER.replace(valve=2)
+    r = simulate_stroke(p, 0.39, 0.39, t_max=0.9, record=False)       # accelerating, mid-stroke at 0.9 s
+    assert not r.reached and 0.05 < r.final_state[4] < 0.35
+    y = r.final_state.copy()
+    x0 = y[4]
+    tab = get_tableau("rk4")
+    trk = K.new_track(1.0, y)
+    K.advance(y, 0.5, p.to_vector(), 3.0, 1e-4, tab.A, tab.b, trk, np.empty((0, K.RECW)), 0, 0.0)
+    m0, m1 = sum(chamber_masses(r.final_state, p)), sum(chamber_masses(y, p))
+    assert m1 == pytest.approx(m0, rel=1e-9)          # no air in or out: both ports closed
+    assert abs(y[4] - x0) < 0.1 and abs(y[5]) < 0.5   # held, oscillating on its air springs
+    assert p.x_start < y[4] < p.x_end
+
+
+def test_an_exhaust_centre_valve_vents_both_chambers():
+    from plant import _kernels as K
+    from plant.integrate import get_tableau
+    p = PAPER.replace(valve=3)
+    y = np.array([0.5e6, 293.0, 0.5e6, 293.0, 0.2, 0.0, 0, 0, 0, 0])
+    tab = get_tableau("rk4")
+    K.advance(y, 0.5, p.to_vector(), 2.0, 1e-4, tab.A, tab.b, K.new_track(1.0, y), np.empty((0, K.RECW)), 0, 0.0)
+    assert y[0] == pytest.approx(p.pa, rel=1e-3) and y[2] == pytest.approx(p.pa, rel=1e-3)
+
+
+def test_a_bistable_valve_is_the_same_flow_path_as_the_monostable():
+    a = simulate_stroke(PAPER, 0.355, 0.385, record=False)
+    b = simulate_stroke(PAPER.replace(valve=1), 0.355, 0.385, record=False)
+    assert a.final_velocity == b.final_velocity
+
+
+@pytest.mark.parametrize("ctrl", [None, SampledController(1e-3)], ids=["event", "sampled"])
+def test_the_mass_balance_closes_with_a_moving_spool(ctrl):
+    p = PAPER.replace(valve=3, tau_on=0.004, tau_off=0.002, t_open=0.01, **EVERYTHING)
+    r = simulate_stroke(p, 0.355, 0.385, controller=ctrl, hold=0.3)
+    m0 = sum(chamber_masses(r.trajectory.y[:, 0], p))
+    m1 = sum(chamber_masses(r.final_state, p))
+    net = r.air_supply - r.air_returned - r.air_vented + r.air_drawn
+    assert_allclose(m1 - m0, net, rtol=1e-6, atol=1e-9)
+
+
+def test_valve_types_by_name_in_user_units():
+    assert from_user_units({"valve": "5/3-closed", "tau_on": 10}).valve == 2
+    assert from_user_units({"tau_on": 10}).tau_on == pytest.approx(0.01)
+    with pytest.raises(ParameterError, match="valve must be one of"):
+        from_user_units({"valve": "3/2"})
+    with pytest.raises(ParameterError, match="tau_on must be within"):
+        PAPER.replace(tau_on=2.0).validate()
