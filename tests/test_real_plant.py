@@ -161,7 +161,7 @@ def test_a_dead_time_moves_the_effective_switching_point_by_about_v_tau():
     # without the dead time the spool is there at once
     r0 = simulate_stroke(PAPER, 0.355, 0.385)
     first = np.flatnonzero((r0.trajectory.t > 0.05) & (r0.trajectory.Y > 0.5))[0]
-    assert r0.trajectory.x[first] == pytest.approx(0.355, abs=1e-12)
+    assert r0.trajectory.x[first] == pytest.approx(0.355, abs=0.05e-3)   # the row after the crossing
 
 
 def test_a_closed_centre_valve_holds_the_piston_where_it_is():
