@@ -12,7 +12,7 @@ from numba import njit, prange
 
 from . import valve as VALVE
 from .integrate import make_crossing_locator, make_erk_step, make_level_locator
-from .model import _FRIC, NSTATE, P1, P2, X, V, derivs
+from .model import _FRIC, _XC1, _XC2, NSTATE, P1, P2, X, V, derivs
 
 erk_step = make_erk_step(derivs)
 locate_crossing = make_crossing_locator(erk_step)
@@ -94,6 +94,16 @@ def reversal_cut(y, yn, Y, q, h, A, b, K, ytmp, yc, pr1, pr2):
             for j in range(NSTATE):
                 yc[j] = y2[j]
     return s
+
+
+@njit(cache=True, error_model="numpy")
+def cushion_edge(y, yn, q):
+    """The cushion boundary (plant.params lc1, lc2) that the step y -> yn crosses, or nan: the
+    exhaust area changes there, so the step must end on it."""
+    for xc in (q[_XC1], q[_XC2]):
+        if (y[X] - xc) * (yn[X] - xc) < 0.0:
+            return xc
+    return np.nan
 
 
 @njit(cache=True, error_model="numpy")
@@ -233,6 +243,10 @@ def advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0):
                 yc[X] = target
                 yc[V] = 0.0
                 track(yc, tl + s, trk)
+            elif not math.isnan(cushion_edge(y, yn, q)):
+                xc = cushion_edge(y, yn, q)
+                s = locate_crossing(y, Y, q, step, X, V, xc, A, b, K, ytmp, yc)
+                yc[X] = xc
             elif q[_FRIC] > 0.0 and y[V] * yn[V] < 0.0:
                 s = locate_level(y, Y, q, step, V, 0.0, A, b, K, ytmp, yc)
                 yc[V] = 0.0      # the piston stops: stiction holds it or it slips back
@@ -423,6 +437,15 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
                 y[j] = yc[j]
             t += s
             events += 1
+        elif not math.isnan(cushion_edge(y, yn, q)):
+            xc = cushion_edge(y, yn, q)
+            s = locate_crossing(y, Y, q, hs, X, V, xc, A, b, K, ytmp, yc)
+            yc[X] = xc
+            for j in range(NSTATE):
+                y[j] = yc[j]
+            t += s
+            events += 1
+            ylast = Y
         elif q[_FRIC] > 0.0 and y[V] * yn[V] < 0.0:
             # the velocity passes zero: the piston stops there, and stiction holds it (the
             # right-hand side keeps it at rest while the force stays below breakaway) or it
@@ -884,6 +907,14 @@ def stroke_timed(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
             note_impact(trk, yc[V], t + s, -1.0 if target == x_lo else 1.0)
             yc[X] = target
             yc[V] = 0.0
+            for j in range(NSTATE):
+                y[j] = yc[j]
+            t += s
+            events += 1
+        elif not math.isnan(cushion_edge(y, yn, q)):
+            xc = cushion_edge(y, yn, q)
+            s = locate_crossing(y, u, q, hs, X, V, xc, A, b, K, ytmp, yc)
+            yc[X] = xc
             for j in range(NSTATE):
                 y[j] = yc[j]
             t += s

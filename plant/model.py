@@ -61,12 +61,15 @@ PHI_CHOKED = 0.579
 _K, _R, _TM, _TA, _PM, _PA, _F1, _F2, _A1, _A2, _X01, _X02, _L, _M, _P, \
     _CSUP, _CATM, _SQKR, _KR, \
     _C1, _C2, _B1, _B2, _SM1, _SM2, _FR0, _FRC, _FRS, _VS, _CV, _ALPHA, _TW, \
-    _TON, _TOFF, _TOPEN, _VTYPE, _PIBORE, _FRIC = range(38)
-NQ = 38
+    _TON, _TOFF, _TOPEN, _VTYPE, _LC1, _LC2, _FC1, _FC2, _PIBORE, _FRIC, _XC1, _XC2 = range(44)
+NQ = 44
 
 #: ISO 6358 reference conditions (ANR)
 _RHO0 = 1.185
 _T0 = 293.15
+#: effective area per unit of sonic conductance (plant.params.iso6358_area, for k = 1.4,
+#: R = 288): the cushion throttle scales an ISO 6358 line by the ratio of the areas
+_AREA_PER_C = _RHO0 * math.sqrt(288.0 * _T0 / 1.4) / 0.579
 
 
 @njit(cache=True, error_model="numpy")
@@ -118,15 +121,29 @@ def _port_iso(p, T, pr, Tr, C, bcr, mexp):
 
 
 @njit(cache=True, error_model="numpy")
-def _line(p, T, pr, Tr, cr, i, q):
-    """Signed flow through line i (1 or 2) into its chamber from a reservoir, by the line's law."""
+def _line(p, T, pr, Tr, cr, i, q, x=0.0):
+    """Signed flow through line i (1 or 2) into its chamber from a reservoir, by the line's law;
+    air leaving a chamber whose piston is in its cushion (``x`` past the cushion's start) passes
+    only the cushion throttle."""
     if i == 1:
         if q[_C1] > 0.0:
-            return _port_iso(p, T, pr, Tr, q[_C1], q[_B1], q[_SM1])
-        return _port(p, T, pr, Tr, cr, q[_F1], q[_K], q[_SQKR])
+            g, tc = _port_iso(p, T, pr, Tr, q[_C1], q[_B1], q[_SM1])
+        else:
+            g, tc = _port(p, T, pr, Tr, cr, q[_F1], q[_K], q[_SQKR])
+        if g < 0.0 and x < q[_XC1]:
+            full = q[_F1] if q[_C1] <= 0.0 else q[_C1] * _AREA_PER_C
+            if q[_FC1] < full:
+                g *= q[_FC1] / full
+        return g, tc
     if q[_C2] > 0.0:
-        return _port_iso(p, T, pr, Tr, q[_C2], q[_B2], q[_SM2])
-    return _port(p, T, pr, Tr, cr, q[_F2], q[_K], q[_SQKR])
+        g, tc = _port_iso(p, T, pr, Tr, q[_C2], q[_B2], q[_SM2])
+    else:
+        g, tc = _port(p, T, pr, Tr, cr, q[_F2], q[_K], q[_SQKR])
+    if g < 0.0 and x > q[_XC2]:
+        full = q[_F2] if q[_C2] <= 0.0 else q[_C2] * _AREA_PER_C
+        if q[_FC2] < full:
+            g *= q[_FC2] / full
+    return g, tc
 
 
 @njit(cache=True, error_model="numpy")
@@ -147,18 +164,18 @@ def _connections(u, vtype):
 
 
 @njit(cache=True, error_model="numpy")
-def _split(p, T, fs, fe, i, q):
+def _split(p, T, fs, fe, i, q, x):
     """Flow into chamber i through the fraction fs of its line open to the supply and fe open to
     the exhaust: (G, crossing temperature, from the supply, from the atmosphere)."""
     gs = 0.0
     ts = T
     if fs > 0.0:
-        gs, ts = _line(p, T, q[_PM], q[_TM], q[_CSUP], i, q)
+        gs, ts = _line(p, T, q[_PM], q[_TM], q[_CSUP], i, q, x)
         gs *= fs
     ge = 0.0
     te = T
     if fe > 0.0:
-        ge, te = _line(p, T, q[_PA], q[_TA], q[_CATM], i, q)
+        ge, te = _line(p, T, q[_PA], q[_TA], q[_CATM], i, q, x)
         ge *= fe
     g = gs + ge
     # the energy the two streams carry, as one stream at its mean crossing temperature
@@ -204,8 +221,8 @@ def derivs(y, Y, q, out, off):
             pr1, tr1, cr1, pr2, tr2, cr2 = q[_PA], q[_TA], q[_CATM], q[_PM], q[_TM], q[_CSUP]
         else:  # spring position: chamber 1 -> supply, chamber 2 -> atmosphere
             pr1, tr1, cr1, pr2, tr2, cr2 = q[_PM], q[_TM], q[_CSUP], q[_PA], q[_TA], q[_CATM]
-        g1, ts1 = _line(p1, t1, pr1, tr1, cr1, 1, q)
-        g2, ts2 = _line(p2, t2, pr2, tr2, cr2, 2, q)
+        g1, ts1 = _line(p1, t1, pr1, tr1, cr1, 1, q, x)
+        g2, ts2 = _line(p2, t2, pr2, tr2, cr2, 2, q, x)
         if Y > 0.5:
             sup, atm = g2, g1
         else:
@@ -213,8 +230,8 @@ def derivs(y, Y, q, out, off):
     else:
         # any valve at any spool position: each line's area split between supply and exhaust
         s1, e1, s2, e2 = _connections(Y, q[_VTYPE])
-        g1, ts1, sup1, atm1 = _split(p1, t1, s1, e1, 1, q)
-        g2, ts2, sup2, atm2 = _split(p2, t2, s2, e2, 2, q)
+        g1, ts1, sup1, atm1 = _split(p1, t1, s1, e1, 1, q, x)
+        g2, ts2, sup2, atm2 = _split(p2, t2, s2, e2, 2, q, x)
         sup, atm = sup1 + sup2, atm1 + atm2
     v1 = q[_A1] * (q[_X01] + x)
     v2 = q[_A2] * (q[_L] + q[_X02] - x)

@@ -81,6 +81,14 @@ class CylinderParams:
     tau_off: float = 0.0
     t_open: float = 0.0
     valve: int = 0
+    #: end-position cushions: over the last lc1 of the retract stroke (lc2 of the extend
+    #: stroke) the air leaving chamber 1 (chamber 2) passes only the cushion throttle of
+    #: effective area fc1 (fc2) [m], [m²]; air flowing in passes freely (the check valve).
+    #: lc = 0: no cushion (the paper)
+    lc1: float = 0.0
+    lc2: float = 0.0
+    fc1: float = 0.3e-6
+    fc2: float = 0.3e-6
 
     # -- derived geometry -------------------------------------------------------------------
     @property
@@ -135,6 +143,13 @@ class CylinderParams:
         for name in ("tau_on", "tau_off", "t_open"):
             if not 0 <= getattr(self, name) <= 1.0:
                 raise ParameterError(f"{name} must be within 0..1000 ms, got {getattr(self, name) * 1e3:g} ms")
+        for name in ("lc1", "lc2"):
+            if not 0 <= getattr(self, name) < self.x_end - self.x_start:
+                raise ParameterError(f"{name} (cushion length) must be within 0 and the stroke's travel, "
+                                     f"got {getattr(self, name) * 1e3:g} mm")
+        for name in ("fc1", "fc2"):
+            if not getattr(self, name) > 0:
+                raise ParameterError(f"{name} (cushion throttle area) must be > 0, got {getattr(self, name)!r}")
         if self.valve not in (0, 1, 2, 3):
             raise ParameterError(f"valve must be one of 0 (4/2), 1 (5/2), 2 (5/3 closed centre), "
                                  f"3 (5/3 exhaust centre), got {self.valve!r}")
@@ -179,7 +194,10 @@ class CylinderParams:
         derived = [math.sqrt(k / (R * self.Tm)), math.sqrt(k / (R * self.Ta)), math.sqrt(k / R), k * R]
         extra = [float(getattr(self, name)) for name in HARDWARE_FIELDS]
         bore = math.sqrt(4.0 * self.F1 / math.pi)
-        return np.array(base + derived + extra + [math.pi * bore, 1.0 if self.friction else 0.0], dtype=np.float64)
+        return np.array(base + derived + extra + [math.pi * bore, 1.0 if self.friction else 0.0,
+                                                  self.x_start + self.lc1 if self.lc1 > 0 else -1.0,
+                                                  self.x_end - self.lc2 if self.lc2 > 0 else 1e9],
+                        dtype=np.float64)
 
     def replace(self, **changes: Any) -> "CylinderParams":
         unknown = set(changes) - set(PARAM_FIELDS)
@@ -242,6 +260,10 @@ USER_UNITS: dict[str, tuple[str, float]] = {
     "tau_off": ("ms", 1e-3),
     "t_open": ("ms", 1e-3),
     "valve": ("4/2, 5/2, 5/3-closed, 5/3-exhaust", 1.0),
+    "lc1": ("mm", 1e-3),
+    "lc2": ("mm", 1e-3),
+    "fc1": ("mm²", 1e-6),
+    "fc2": ("mm²", 1e-6),
 }
 #: valve type names -> codes (CylinderParams.valve)
 VALVE_CODES = {"4/2": 0, "5/2": 1, "5/3-closed": 2, "5/3-exhaust": 3}

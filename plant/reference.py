@@ -10,7 +10,7 @@ import math
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from .model import NSTATE, X, V, derivs, initial_state
+from .model import _XC1, _XC2, NSTATE, X, V, derivs, initial_state
 from .params import CylinderParams
 from .simulate import _switching
 
@@ -90,6 +90,13 @@ def reference_stroke(params: CylinderParams, x1: float, x2: float, direction: st
             ev.terminal, ev.direction = True, -1.0
             events.append(ev)
             kinds.append(("surface", -1, dn))
+        for xc in (q[_XC1], q[_XC2]):          # a cushion's edge: the exhaust area changes there
+            if x_lo < xc < x_hi:
+                ev = (lambda _t, yy, s=xc: yy[X] - s)
+                ev.terminal, ev.direction = True, 0.0
+                if abs(y[X] - xc) > 1e-12:
+                    events.append(ev)
+                    kinds.append(("cushion", 0, xc))
         for stop, d in ((x_lo, -1.0), (x_hi, 1.0)):
             if any(k[0] == "surface" and k[2] == stop and k[1] == d for k in kinds):
                 continue
@@ -127,6 +134,9 @@ def reference_stroke(params: CylinderParams, x1: float, x2: float, direction: st
         kind, d, s = kinds[i]
         if kind == "stick":
             y[V] = 0.0
+            continue
+        if kind == "cushion":
+            y[X] = s
             continue
         y[X] = s
         if kind == "stop":

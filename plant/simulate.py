@@ -395,8 +395,10 @@ def simulate_strokes(
     TRK0 = np.zeros((n, K.NTRACK))
     RS0 = np.zeros((n, K.NRESUME))
     todo = np.ones(n, dtype=bool)       # strokes that still need a run of their own
-    timed = any(p.valve_timed for p in {id(p): p for p in plist}.values())
-    if controller is None and n >= 16 and not timed:   # (a timed valve's state is not in the resume vectors)
+    uniq = {id(p): p for p in plist}.values()
+    timed = any(p.valve_timed for p in uniq)
+    # (a timed valve's state and the cushions' edges are not in the shared phases' bookkeeping)
+    if controller is None and n >= 16 and not timed and not any(p.lc1 > 0 or p.lc2 > 0 for p in uniq):
         # strokes of one cylinder (one parameter object) from one starting state share work
         groups: dict[tuple, list[int]] = {}
         for i, p in enumerate(plist):

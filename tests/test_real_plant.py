@@ -216,3 +216,37 @@ def test_valve_types_by_name_in_user_units():
         from_user_units({"valve": "3/2"})
     with pytest.raises(ParameterError, match="tau_on must be within"):
         PAPER.replace(tau_on=2.0).validate()
+
+
+# -- end-position cushions ------------------------------------------------------------------------
+CUSHION = dict(lc2=0.03, fc2=6e-6, lc1=0.03, fc1=6e-6)
+
+
+def test_a_tuned_cushion_lowers_the_impact_of_an_unbraked_stroke():
+    bare = simulate_stroke(PAPER, 0.39, 0.39, hold=0.5, record=False)
+    cushioned = simulate_stroke(PAPER.replace(**CUSHION), 0.39, 0.39, hold=0.5, record=False)
+    assert bare.max_impact > 0.35
+    assert cushioned.reached and cushioned.max_impact < 0.1
+
+
+def test_a_too_tight_cushion_bounces_the_piston_back():
+    r = simulate_stroke(PAPER.replace(lc2=0.03, fc2=1e-6), 0.39, 0.39, record=False)
+    assert r.rebound > 0.01
+
+
+@pytest.mark.parametrize("kw", [CUSHION, dict(lc2=0.02, fc2=1e-6)], ids=["tuned", "tight"])
+def test_cushions_agree_with_the_solve_ivp_reference(kw):
+    """The throttled chamber spends long near the choking ratio, where MODEL.md's flow function
+    jumps by 0.04 % (0.528 / 0.579, not located): RK4 converges there at first order, to 1e-3."""
+    p = PAPER.replace(**kw)
+    r = simulate_stroke(p, 0.39, 0.39, h=5e-5, record=False)
+    ref = reference_stroke(p, 0.39, 0.39, rtol=1e-10)
+    assert_allclose(r.final_velocity, ref["final_velocity"], rtol=1e-3)
+    assert_allclose(r.rebound, ref["rebound"], atol=1e-5)
+
+
+def test_the_mass_balance_closes_through_a_cushion():
+    p = PAPER.replace(**CUSHION)
+    r = simulate_stroke(p, 0.39, 0.39, hold=0.3)
+    m0, m1 = sum(chamber_masses(r.trajectory.y[:, 0], p)), sum(chamber_masses(r.final_state, p))
+    assert_allclose(m1 - m0, r.air_supply - r.air_returned - r.air_vented + r.air_drawn, rtol=1e-6, atol=1e-9)
