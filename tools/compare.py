@@ -1,0 +1,84 @@
+"""The air bill: position-switched braking against end-position cushions, on the same cylinder
+and cycle.
+
+A conventional drive switches its valve only at the ends of the stroke and stops the piston in
+cushions that throttle the exhaust; position-switched braking (the paper) reverses the chamber
+pressures before the end instead.  Both run here under the same controller (scan period and
+latency), the same cycle and dwell: the braking coordinates come from the table generator's rule
+for the cylinder (:func:`tools.table.coordinates_for`), the conventional drive brakes nowhere
+(x1 = x2 = the end of each stroke) and gets cushions where the cylinder has none.  Supply air is
+counted per cycle in kg and in normal litres (ISO 8778: 20 °C, 100 kPa), over whole windows
+(each stroke and the dwell after it).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from plant import CylinderParams, SampledController, simulate_cycle
+from plant.simulate import NORMAL_DENSITY_CONDITIONS
+
+__all__ = ["Comparison", "compare", "DEFAULT_CUSHION"]
+
+#: cushions given to a cylinder that has none: length [m], throttle [m²] (plant.presets)
+DEFAULT_CUSHION = (0.03, 6e-6)
+
+
+@dataclass
+class Comparison:
+    params: CylinderParams
+    braking: dict          #: the position-switched drive's figures
+    cushioned: dict        #: the conventional drive's
+    air_saved: float       #: fraction of the conventional drive's supply air that braking saves
+    cycles: object = None  #: (braking CycleResult, cushioned CycleResult), for plots
+
+    def as_dict(self) -> dict:
+        return {"braking": self.braking, "cushioned": self.cushioned,
+                "air_saved_percent": round(100.0 * self.air_saved, 2)}
+
+
+def _figures(c, params: CylinderParams, cycles: int, coords) -> dict:
+    T, p = NORMAL_DENSITY_CONDITIONS
+    rho = p / (params.R * T)
+    air = sum(s.air_supply for s in c.strokes)
+    n = len(c.strokes)
+    ext = [s for s in c.strokes if s.direction == "extend"]
+    ret = [s for s in c.strokes if s.direction == "retract"]
+
+    def worst(ss):
+        v = [s.max_impact for s in ss if np.isfinite(s.max_impact)]
+        return round(float(max(v)), 4) if v else None
+    return {"coordinates_mm": {"extend": [round(v * 1e3, 3) for v in coords[0]],
+                               "retract": [round(v * 1e3, 3) for v in coords[1]]},
+            "all_arrived": all(s.reached for s in c.strokes) and n == 2 * cycles,
+            "supply_air_kg_per_cycle": air / cycles, "supply_air_nl_per_cycle": round(air / rho * 1e3 / cycles, 3),
+            "cycle_time_s": round(sum(s.window for s in c.strokes) / cycles, 4),
+            "stroke_time_s": {"extend": round(float(np.mean([s.stroke_time for s in ext])), 4),
+                              "retract": round(float(np.mean([s.stroke_time for s in ret])), 4)},
+            "max_impact_m_s": {"extend": worst(ext), "retract": worst(ret)},
+            "impacts": int(sum(s.impacts for s in c.strokes))}
+
+
+def compare(params: CylinderParams, *, cycles: int = 3, dwell: float = 0.3, scan_period: float = 1e-3,
+            latency: float = 0.2e-3, cushion: tuple | None = None, record: bool = False) -> Comparison:
+    """Both drives over ``cycles`` cycles; the first cycle starts from rest (the figures are
+    averages per cycle).  ``cushion`` (length [m], throttle [m²]) for the conventional drive;
+    default: the cylinder's own cushions, or :data:`DEFAULT_CUSHION` where it has none."""
+    from tools.table import coordinates_for
+    params.validate()
+    ctrl = SampledController(scan_period, latency, 1e-5).validate()
+    e, r, _ = coordinates_for(params, scan_period=scan_period, latency=latency, dwell=dwell)
+    a = simulate_cycle(params, e, r, cycles=cycles, dwell=dwell, settle=dwell, controller=ctrl, record=record)
+    if cushion is None:
+        cushion = (params.lc2, params.fc2) if params.lc2 > 0 else DEFAULT_CUSHION
+    lc, fc = cushion
+    pc = params.replace(lc1=lc, lc2=lc, fc1=fc, fc2=fc).validate()
+    ends = ((pc.x_end, pc.x_end), (pc.x_start, pc.x_start))
+    b = simulate_cycle(pc, *ends, cycles=cycles, dwell=dwell, settle=dwell, controller=ctrl, record=record)
+    fa, fb = _figures(a, params, cycles, (e, r)), _figures(b, pc, cycles, ends)
+    fb["cushion"] = {"length_mm": round(lc * 1e3, 3), "throttle_mm2": round(fc * 1e6, 4)}
+    saved = 1.0 - fa["supply_air_kg_per_cycle"] / fb["supply_air_kg_per_cycle"]
+    for f in (fa, fb):
+        f["supply_air_kg_per_cycle"] = round(f["supply_air_kg_per_cycle"], 8)
+    return Comparison(params, fa, fb, saved, (a, b))
