@@ -250,3 +250,33 @@ def test_the_mass_balance_closes_through_a_cushion():
     r = simulate_stroke(p, 0.39, 0.39, hold=0.3)
     m0, m1 = sum(chamber_masses(r.trajectory.y[:, 0], p)), sum(chamber_masses(r.final_state, p))
     assert_allclose(m1 - m0, r.air_supply - r.air_returned - r.air_vented + r.air_drawn, rtol=1e-6, atol=1e-9)
+
+
+# -- presets and the air bill --------------------------------------------------------------------
+def test_every_preset_validates_names_its_sources_and_changes_only_what_it_says():
+    from plant.presets import PRESETS, describe, preset
+    for name, entry in PRESETS.items():
+        p = preset(name)
+        for line in describe(name)[1:]:
+            assert "(" in line and ")" in line          # a source or "assumption" for each value
+        untouched = set(PAPER.to_dict()) - set(entry["params"])
+        assert all(getattr(p, k) == getattr(PAPER, k) for k in untouched)
+    assert preset("paper") == PAPER
+    with pytest.raises(ParameterError, match="unknown preset"):
+        preset("paper-rael")
+
+
+def test_the_air_bill_compares_both_drives_on_the_same_cycle(tmp_path, capsys):
+    from tools.cli import main
+    from tools.compare import compare
+    c = compare(PAPER, cycles=2)
+    assert c.braking["all_arrived"] and c.cushioned["all_arrived"]
+    assert c.cushioned["coordinates_mm"]["extend"] == [390.0, 390.0]            # never brakes
+    assert c.braking["max_impact_m_s"]["extend"] < 0.15
+    assert c.cushioned["supply_air_nl_per_cycle"] > 20 and c.braking["supply_air_nl_per_cycle"] > 20
+    assert c.air_saved == pytest.approx(1 - c.braking["supply_air_kg_per_cycle"]
+                                        / c.cushioned["supply_air_kg_per_cycle"], rel=1e-6)
+    png = tmp_path / "air.png"
+    assert main(["compare", "--cycles", "1", "--plot", str(png), "--json"]) == 0
+    out = capsys.readouterr().out
+    assert '"air_saved_percent"' in out and png.stat().st_size > 10_000

@@ -15,6 +15,7 @@ COMMANDS = {
     "table": "tools.commands.table",
     "flash": "tools.commands.flash",
     "bench": "tools.commands.bench",
+    "compare": "tools.commands.compare",
     "nodes": "tools.commands.nodes",      # plant, firmware
 }
 

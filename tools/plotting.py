@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["plot_trajectory", "plot_surface", "plot_critical"]
+__all__ = ["plot_trajectory", "plot_surface", "plot_critical", "plot_bench", "plot_table", "plot_compare"]
 
 
 def _plt():
@@ -179,3 +179,26 @@ def plot_table(res, directory: str) -> list:
         fig.savefig(paths[-1], dpi=110)
         plt.close(fig)
     return paths
+
+
+def plot_compare(comp, path: str) -> None:
+    """The air bill: both drives' position and cumulative supply air over the same cycles."""
+    plt = _plt()
+    fig, axes = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
+    T, p = 293.15, 100e3
+    rho = p / (comp.params.R * T)
+    for (c, name, colour) in ((comp.cycles[0], "position-switched braking", "tab:blue"),
+                              (comp.cycles[1], "cushions, switched at the ends", "tab:orange")):
+        tr = c.trajectory
+        axes[0].plot(tr.t, tr.x * 1e3, color=colour, label=name)
+        axes[1].plot(tr.t, (tr.m_sup_in - tr.m_sup_in[0]) / rho * 1e3, color=colour, label=name)
+    axes[0].set_ylabel("position x [mm]")
+    axes[0].legend(loc="best")
+    b, c = comp.braking, comp.cushioned
+    axes[0].set_title(f"air bill: {b['supply_air_nl_per_cycle']:.2f} NL vs {c['supply_air_nl_per_cycle']:.2f} NL per "
+                      f"cycle ({100 * comp.air_saved:+.1f} % saved by braking); cycle {b['cycle_time_s']:.3f} s vs "
+                      f"{c['cycle_time_s']:.3f} s", fontsize=9)
+    axes[1].set_ylabel("supply air [NL, ISO 8778]")
+    axes[1].set_xlabel("time [s]")
+    axes[1].legend(loc="best")
+    _finish(plt, fig, axes, path)

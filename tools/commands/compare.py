@@ -1,0 +1,75 @@
+"""``pneumohil compare``: the air bill, position-switched braking against end-position cushions."""
+from __future__ import annotations
+
+from .common import add_param_options, params_from_args, print_json
+
+__all__ = ["add_subparser"]
+
+
+def add_subparser(sub) -> None:
+    p = sub.add_parser("compare", help="the air bill: braking at computed coordinates against cushions",
+                       description="On the same cylinder, controller and cycle: position-switched braking "
+                                   "(coordinates by the table generator's rule) against the same cylinder with "
+                                   "end-position cushions and the valve switched only at the ends; supply air "
+                                   "per cycle (kg, NL), cycle and stroke times, impacts.")
+    p.add_argument("--cycles", type=int, default=3, help="cycles, the first from rest (default 3)")
+    p.add_argument("--dwell", type=float, default=300.0, metavar="MS", help="dwell at each end [ms] (default 300)")
+    p.add_argument("--scan-period", type=float, default=1.0, metavar="MS", help="controller scan [ms] (default 1)")
+    p.add_argument("--latency", type=float, default=0.2, metavar="MS", help="scan start to valve [ms] (default 0.2)")
+    p.add_argument("--cushion-length", type=float, metavar="MM",
+                   help="cushions of the conventional drive (default: the cylinder's, else 30 mm)")
+    p.add_argument("--cushion-throttle", type=float, metavar="MM2", help="their throttle area (default 6 mm²)")
+    p.add_argument("--preset", metavar="NAME", help="a named cylinder (plant.presets), before --param")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--plot", metavar="FILE.png", help="position and cumulative supply air of both drives")
+    add_param_options(p)
+    p.set_defaults(func=_do_compare)
+
+
+def _check(name, v, lo, hi):
+    if v is not None and not (lo <= v <= hi):
+        raise ValueError(f"{name} must be within {lo:g}..{hi:g}, got {v!r}")
+
+
+def _do_compare(args) -> int:
+    from tools.compare import DEFAULT_CUSHION, compare
+    _check("--cycles", args.cycles, 1, 50)
+    _check("--dwell", args.dwell, 0, 10_000)
+    _check("--scan-period", args.scan_period, 0.1, 100)
+    _check("--latency", args.latency, 0, 100)
+    _check("--cushion-length", args.cushion_length, 1, 200)
+    _check("--cushion-throttle", args.cushion_throttle, 0.01, 100)
+    params = params_from_args(args)
+    if args.preset:
+        from plant.presets import preset
+        params = preset(args.preset, base=params)
+    if args.plot:
+        open(args.plot, "ab").close()     # writable before the work
+    cushion = None
+    if args.cushion_length is not None or args.cushion_throttle is not None:
+        lc = (args.cushion_length or DEFAULT_CUSHION[0] * 1e3) * 1e-3
+        cushion = (lc, (args.cushion_throttle or DEFAULT_CUSHION[1] * 1e6) * 1e-6)
+    comp = compare(params, cycles=args.cycles, dwell=args.dwell * 1e-3, scan_period=args.scan_period * 1e-3,
+                   latency=args.latency * 1e-3, cushion=cushion, record=bool(args.plot))
+    if args.plot:
+        from tools.plotting import plot_compare
+        plot_compare(comp, args.plot)
+    if args.json:
+        print_json(comp.as_dict())
+        return 0
+    b, c = comp.braking, comp.cushioned
+    print(f"air bill over {args.cycles} cycle(s), {args.dwell:g} ms dwell, {args.scan_period:g} ms scan "
+          f"+ {args.latency:g} ms latency:")
+    print(f"{'':34} {'NL/cycle':>9} {'cycle s':>8} {'extend s':>9} {'retract s':>9} {'max impact m/s':>15}")
+    for name, f in (("position-switched braking", b),
+                    (f"cushions {c['cushion']['length_mm']:g} mm / {c['cushion']['throttle_mm2']:g} mm², "
+                     f"end-switched", c)):
+        mi = f["max_impact_m_s"]
+        print(f"{name:34} {f['supply_air_nl_per_cycle']:9.3f} {f['cycle_time_s']:8.3f} "
+              f"{f['stroke_time_s']['extend']:9.3f} {f['stroke_time_s']['retract']:9.3f} "
+              f"{max(v for v in mi.values() if v is not None):15.4f}")
+    print(f"air saved by braking: {100 * comp.air_saved:+.2f} % of the cushioned drive's supply air"
+          + ("" if b["all_arrived"] and c["all_arrived"] else "  (a stroke did not arrive: see --json)"))
+    if args.plot:
+        print(f"plot written to {args.plot}")
+    return 0
