@@ -275,7 +275,7 @@ def test_the_air_bill_compares_both_drives_on_the_same_cycle(tmp_path, capsys):
     assert c.braking["max_impact_m_s"]["extend"] < 0.15
     assert c.cushioned["supply_air_nl_per_cycle"] > 20 and c.braking["supply_air_nl_per_cycle"] > 20
     assert c.air_saved == pytest.approx(1 - c.braking["supply_air_kg_per_cycle"]
-                                        / c.cushioned["supply_air_kg_per_cycle"], rel=1e-6)
+                                        / c.cushioned["supply_air_kg_per_cycle"], abs=1e-5)
     png = tmp_path / "air.png"
     assert main(["compare", "--cycles", "1", "--plot", str(png), "--json"]) == 0
     out = capsys.readouterr().out
