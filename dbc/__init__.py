@@ -4,6 +4,8 @@ Load the database once (:func:`database`), encode and decode by message name, st
 (:func:`encode`, :func:`decode`), compute the worst-case bus load (:func:`bus_load`), and open a
 python-can bus from interface/channel options (:func:`open_bus`).
 """
+from .errors import (BenchError, BusError, FlashError, NetworkError, ParameterError, PneumohilError, TableError,
+                     exit_status)
 from .contract import (
     DBC_PATH,
     DecodeError,
@@ -18,9 +20,16 @@ from .contract import (
 from .busload import bus_load, frame_bits_worst_case
 from .bus import (DEFAULT_GROUP, DEFAULT_PORT, BusConfig, add_bus_options, bus_config_from_args, open_bus,
                   poll_spin_from_args, private_bus_config)
-from .network import Network, NetworkError, Received
+from .network import Network, Received
 
 __all__ = [
+    "PneumohilError",
+    "ParameterError",
+    "TableError",
+    "BusError",
+    "BenchError",
+    "FlashError",
+    "exit_status",
     "DBC_PATH",
     "DecodeError",
     "EncodeError",

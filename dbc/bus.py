@@ -4,6 +4,13 @@ The embedded default is python-can's ``udp_multicast`` interface on an interface
 group (ff11::/16) with ``hop_limit=0``, so that no frame ever leaves the host.  python-can's own
 default groups are site-scoped and are never used.  ``--interface socketcan --channel vcan0``
 passes straight through to :class:`can.Bus` and is the real thing on Linux.
+
+:func:`recv_frame` is the one receive path: every reader of a bus (the nodes' :class:`Network`,
+the bench's recorder, the fault relay) gets a frame through it, and a datagram that python-can
+cannot unpack (an id out of range, a DLC that disagrees with the data, not msgpack at all) or
+that unpacks into nonsense (a float id, an FD frame on this classic-CAN contract) comes back as a
+*malformed frame* with its reason, to be counted and dropped, instead of an exception that ends
+the receiving thread.
 """
 from __future__ import annotations
 
@@ -14,8 +21,12 @@ from dataclasses import dataclass, field
 
 import can
 
+from .errors import BusError, ParameterError
+from .options import arg_number, arg_whole, check_input, number, whole
+
 __all__ = ["DEFAULT_GROUP", "DEFAULT_PORT", "BusConfig", "open_bus", "private_bus_config", "add_bus_options",
-           "bus_config_from_args", "poll_spin_from_args"]
+           "bus_config_from_args", "poll_spin_from_args", "recv_frame", "frame_fault", "BITRATE_RANGE",
+           "validate_bus_table"]
 
 DEFAULT_GROUP = "ff11::7068:696c"   # interface-local scope ("phil")
 DEFAULT_PORT = 47368
@@ -37,14 +48,19 @@ class BusConfig:
         kw["interface"] = iface
         if iface == "udp_multicast":
             group = self.channel or DEFAULT_GROUP
-            addr = ipaddress.ip_address(group)
-            if not (addr.version == 6 and addr.is_multicast and (int(addr) >> 112) & 0xF == 1):
-                raise ValueError(f"udp_multicast channel {group!r} must be an interface-local IPv6 "
-                                 "multicast group (ff11::/16) so that frames never leave the host")
-            kw.update(channel=group, port=self.port or DEFAULT_PORT, hop_limit=0, fd=False)
+            try:
+                addr = ipaddress.ip_address(group)
+            except ValueError:
+                addr = None
+            if addr is None or not (addr.version == 6 and addr.is_multicast and (int(addr) >> 112) & 0xF == 1):
+                raise ParameterError(f"udp_multicast channel {group!r} must be an interface-local IPv6 "
+                                     "multicast group (ff11::/16) so that frames never leave the host")
+            # fd=True only so that python-can hands an FD frame over instead of dropping it
+            # silently: recv_frame counts it as malformed (this contract is classic CAN)
+            kw.update(channel=group, port=self.port or DEFAULT_PORT, hop_limit=0, fd=True)
         else:
             if self.channel is None:
-                raise ValueError(f"interface {iface!r} needs a channel (e.g. --channel vcan0)")
+                raise ParameterError(f"interface {iface!r} needs a channel (e.g. --channel vcan0)")
             kw["channel"] = self.channel
             if self.bitrate is not None:
                 kw["bitrate"] = self.bitrate
@@ -60,9 +76,74 @@ def open_bus(config: BusConfig | None = None, **overrides) -> can.BusABC:
     config = config or BusConfig()
     if overrides:
         config = BusConfig(**{**config.__dict__, **overrides})
-    bus = can.Bus(**config.kwargs())
+    kw = config.kwargs()
+    try:
+        bus = can.Bus(**kw)
+    except (can.CanError, ImportError, OSError, ValueError, TypeError) as e:
+        raise BusError(f"cannot open the CAN bus (interface {kw['interface']}, channel {kw.get('channel')}): "
+                       f"{str(e).strip() or type(e).__name__}") from e
     enlarge_receive_buffer(bus)
     return bus
+
+
+_BOOL_FIELDS = ("is_extended_id", "is_remote_frame", "is_error_frame", "is_fd", "bitrate_switch",
+                "error_state_indicator")
+
+
+def frame_fault(frame) -> str | None:
+    """Why a received :class:`can.Message` is not a classic CAN frame (None if it is one).
+
+    python-can checks the ranges of a datagram's fields but assumes their types; a datagram may
+    carry any msgpack value in any field.  A frame here has an int id in range for its format,
+    bool flags, an int DLC equal to the data length (0..8), no FD, and a channel that is None, an
+    int or a short string (a log writer prints it)."""
+    fid = frame.arbitration_id
+    if type(fid) is not int:
+        return f"arbitration id of type {type(fid).__name__}"
+    for name in _BOOL_FIELDS:
+        if type(getattr(frame, name, False)) is not bool:
+            return f"{name} of type {type(getattr(frame, name)).__name__}"
+    if frame.is_fd:
+        return "CAN FD frame on a classic CAN bus"
+    if not 0 <= fid < (1 << 29 if frame.is_extended_id else 1 << 11):
+        return f"arbitration id 0x{fid:X} out of range for its format"
+    dlc = frame.dlc
+    if type(dlc) is not int or not 0 <= dlc <= 8:
+        return f"DLC {dlc!r} is not 0..8"
+    if not isinstance(frame.data, (bytes, bytearray)):
+        return f"data of type {type(frame.data).__name__}"
+    if not frame.is_remote_frame and dlc != len(frame.data):
+        return f"DLC {dlc} but {len(frame.data)} data bytes"
+    ch = frame.channel
+    if ch is not None and not (type(ch) is int or (type(ch) is str and len(ch) <= 64 and ch.isprintable()
+                                                   and not any(c.isspace() for c in ch))):
+        return "channel is not a name"
+    return None
+
+
+def recv_frame(bus: can.BusABC, timeout: float | None, check: bool = True):
+    """Receive one frame: ``(frame, None)``, ``(None, reason)`` for a malformed datagram (already
+    consumed: the caller counts it and reads on), or ``(None, None)`` on timeout.
+
+    python-can's ``recv`` raises :class:`can.CanOperationError` for a datagram it cannot unpack;
+    that is a fact about the datagram, not about the socket, and must never end a receive loop.
+    An error whose cause is the socket itself (an :class:`OSError`: the bus went away) is raised
+    as :class:`~dbc.errors.BusError`.  ``check=False`` leaves :func:`frame_fault` to the caller
+    (:meth:`dbc.Network.inject` applies it to every frame, received or scripted)."""
+    try:
+        frame = bus.recv(timeout)
+    except can.CanOperationError as e:
+        cause = e.__cause__
+        if isinstance(cause, OSError):
+            raise BusError(f"receiving failed: {e}: {cause}") from e
+        why = f"{type(cause).__name__}: {cause}" if cause is not None else str(e)
+        return None, "undecodable datagram (" + why[:96] + ")"
+    if frame is None:
+        return None, None
+    why = frame_fault(frame) if check else None
+    if why is not None:
+        return None, why
+    return frame, None
 
 
 def enlarge_receive_buffer(bus: can.BusABC, size: int = RECEIVE_BUFFER) -> int | None:
@@ -101,25 +182,48 @@ def add_bus_options(parser, poll_spin_default: str = "1000") -> None:
     g = parser.add_argument_group("CAN bus (default: host-local udp_multicast on ff11::/16)")
     g.add_argument("--interface", help="python-can interface, e.g. socketcan (default udp_multicast)")
     g.add_argument("--channel", help="e.g. vcan0; for udp_multicast an ff11:: group")
-    g.add_argument("--bitrate", type=int, help="bit/s, for interfaces that take one")
-    g.add_argument("--port", type=int, help="udp_multicast port")
+    g.add_argument("--bitrate", type=arg_whole(*BITRATE_RANGE),
+                   help=f"bit/s ({BITRATE_RANGE[0]}..{BITRATE_RANGE[1]}), for interfaces that take one")
+    g.add_argument("--port", type=arg_whole(1, 65535), help="udp_multicast port")
     g.add_argument("--bus-config", metavar="FILE.toml", help="TOML with a [bus] table of the same keys")
-    g.add_argument("--poll-spin", type=float, metavar="US",
+    g.add_argument("--poll-spin", type=arg_number(0.0, 100_000.0, "us"), metavar="US",
                    help="where a node waits for a frame in its own thread (lockstep): read the bus "
                         f"without blocking for this long before blocking (default {poll_spin_default}; "
                         "0 = block at once; costs CPU, saves the wake-up latency)")
 
 
 DEFAULT_POLL_SPIN_US = 1000.0
+#: classic CAN: 10 kbit/s .. 1 Mbit/s
+BITRATE_RANGE = (10_000, 1_000_000)
 
 
 def poll_spin_from_args(args) -> float:
     """--poll-spin in seconds (default 1 ms), checked (0..100 ms)."""
     us = getattr(args, "poll_spin", None)
     us = DEFAULT_POLL_SPIN_US if us is None else us
-    if not 0.0 <= us <= 100_000.0:
-        raise ValueError(f"--poll-spin must be within 0..100000 us, got {us:g}")
+    if not 0.0 <= us <= 100_000.0:   # also NaN
+        raise ParameterError(f"--poll-spin must be within 0..100000 us, got {us:g}")
     return us * 1e-6
+
+
+def validate_bus_table(table, where: str) -> dict:
+    """A ``[bus]`` table from a file: the known keys with the right types, else ParameterError."""
+    if not isinstance(table, dict):
+        raise ParameterError(f"{where}: [bus] must be a table, got {table!r}")
+    unknown = set(table) - {"interface", "channel", "bitrate", "port"}
+    if unknown:
+        raise ParameterError(f"{where}: unknown [bus] key(s) {', '.join(sorted(map(str, unknown)))}")
+    out = {}
+    for k in ("interface", "channel"):
+        if k in table:
+            if not isinstance(table[k], str) or not table[k]:
+                raise ParameterError(f"{where}: [bus] {k} must be a name, got {table[k]!r}")
+            out[k] = table[k]
+    if "bitrate" in table:
+        out["bitrate"] = whole(f"{where}: [bus] bitrate", table["bitrate"], *BITRATE_RANGE)
+    if "port" in table:
+        out["port"] = whole(f"{where}: [bus] port", table["port"], 1, 65535)
+    return out
 
 
 def bus_config_from_args(args) -> BusConfig:
@@ -129,12 +233,13 @@ def bus_config_from_args(args) -> BusConfig:
             import tomllib
         except ModuleNotFoundError:  # pragma: no cover
             import tomli as tomllib
-        with open(args.bus_config, "rb") as f:
-            table = tomllib.load(f).get("bus", {})
-        unknown = set(table) - {"interface", "channel", "bitrate", "port"}
-        if unknown:
-            raise ValueError(f"{args.bus_config}: unknown [bus] keys: {', '.join(sorted(unknown))}")
-        values.update(table)
+        check_input(args.bus_config, "--bus-config")
+        try:
+            with open(args.bus_config, "rb") as f:
+                doc = tomllib.load(f)
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+            raise ParameterError(f"--bus-config {args.bus_config}: not valid TOML: {e}") from None
+        values.update(validate_bus_table(doc.get("bus", {}), args.bus_config))
     for k in ("interface", "channel", "bitrate", "port"):
         v = getattr(args, k, None)
         if v is not None:

@@ -8,19 +8,12 @@ import cantools
 import can
 
 from .codec import fast_codec
+from .errors import DecodeError, EncodeError
 
 __all__ = ["DBC_PATH", "EncodeError", "DecodeError", "database", "message", "encode", "decode",
            "decode_message", "make_message"]
 
 DBC_PATH = os.path.join(os.path.dirname(__file__), "pneumohil.dbc")
-
-
-class EncodeError(ValueError):
-    """A value does not fit its signal (out of range, missing); the message names it."""
-
-
-class DecodeError(ValueError):
-    """A frame is not a valid instance of its message (unknown id, wrong length)."""
 
 
 @functools.lru_cache(maxsize=None)

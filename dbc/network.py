@@ -14,15 +14,13 @@ from typing import Callable
 
 import can
 
+from .bus import frame_fault, recv_frame
 from .contract import DecodeError, database, decode_message, encode, message
+from .errors import NetworkError
 
 __all__ = ["Network", "Received", "NetworkError"]
 
 log = logging.getLogger(__name__)
-
-
-class NetworkError(RuntimeError):
-    """The receive thread died; :meth:`Network.check` re-raises its exception."""
 
 
 @dataclass(frozen=True)
@@ -32,13 +30,26 @@ class Received:
     timestamp: float      #: arrival, time.monotonic() [s]
 
 
+def _decode_reason(msg: str) -> str:
+    """A short kind of a DecodeError ("ValveCommand: wrong DLC"), so that reasons stay few."""
+    name, _, rest = msg.partition(":")
+    for needle, kind in (("DLC", "wrong DLC"), ("outside", "value out of range"), ("id format", "wrong id format")):
+        if needle in rest:
+            return f"{name}: {kind}"
+    return msg[:80]
+
+
 class Network:
     """Owns a python-can bus: sends by message name, decodes what arrives.
 
     * ``latest(name)`` gives the newest :class:`Received` of a message (or None);
     * ``subscribe(name, fn)`` calls ``fn(received)`` from the receive thread;
-    * malformed frames of our ids and frames of unknown ids are counted, never raised.
+    * malformed frames of our ids and frames of unknown ids are counted, never raised; so is a
+      datagram that is no frame at all (:func:`dbc.bus.recv_frame`), as ``malformed``, with its
+      reason in :attr:`malformed_reasons`.
     """
+
+    MAX_REASONS = 32
 
     def __init__(self, bus: "can.BusABC | None", *, own_names: tuple = ()):
         self.bus = bus
@@ -48,6 +59,7 @@ class Network:
         self._subs: dict[str, list[Callable[[Received], None]]] = {}
         self._cond = threading.Condition()
         self.counts = Counter()         # received per name, plus 'malformed', 'unknown'
+        self.malformed_reasons = Counter()   #: why frames were malformed (at most MAX_REASONS kinds)
         self.sent = Counter()
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -78,24 +90,27 @@ class Network:
         """
         if self.bus is None:
             return False
-        recv = self.bus.recv
-        frame = None
+        bus = self.bus
+        frame = why = None
         if self.poll_spin > 0.0 and timeout > 0.0:
             t = time.monotonic()
             end = t + min(self.poll_spin, timeout)
             while True:
-                frame = recv(0.0)
-                if frame is not None:
+                frame, why = recv_frame(bus, 0.0, check=False)
+                if frame is not None or why is not None:
                     break
                 now = time.monotonic()
                 if now >= end:
                     timeout -= now - t
                     break
-        if frame is None:
-            frame = recv(max(0.0, timeout))
-            if frame is None:
+        if frame is None and why is None:
+            frame, why = recv_frame(bus, max(0.0, timeout), check=False)
+            if frame is None and why is None:
                 return False
-        self.inject(frame)
+        if why is not None:
+            self._malformed(why)
+        else:
+            self.inject(frame)
         return True
 
     def drain(self, max_frames: int = 64) -> int:
@@ -131,10 +146,13 @@ class Network:
     # -- receiving -------------------------------------------------------------------------------
     def _rx_loop(self) -> None:
         try:
+            bus = self.bus
             while not self._stop.is_set():
-                frame = self.bus.recv(0.05)
+                frame, why = recv_frame(bus, 0.05, check=False)
                 if frame is not None:
                     self.inject(frame)
+                elif why is not None:
+                    self._malformed(why)
         except BaseException as e:  # keep it for check(); never die silently
             if not self._stop.is_set():
                 self._error = e
@@ -143,6 +161,10 @@ class Network:
     def inject(self, frame: "can.Message", now: float | None = None) -> Received | None:
         """Process one frame as if it had arrived (the receive thread calls this)."""
         now = time.monotonic() if now is None else now
+        why = frame_fault(frame)
+        if why is not None:
+            self._malformed(why)
+            return None
         fid = frame.arbitration_id
         if fid in self._raw and not frame.is_extended_id:
             with self._cond:
@@ -158,10 +180,12 @@ class Network:
             return None
         try:
             name, values = decode_message(frame)
-        except DecodeError:
-            key = "malformed" if frame.arbitration_id in self._ids and not frame.is_error_frame else "unknown"
-            with self._cond:
-                self.counts[key] += 1
+        except DecodeError as e:
+            if frame.arbitration_id in self._ids and not frame.is_error_frame:
+                self._malformed(_decode_reason(str(e)))
+            else:
+                with self._cond:
+                    self.counts["unknown"] += 1
             return None
         if name in self._own:
             with self._cond:
@@ -175,6 +199,12 @@ class Network:
         for fn in self._subs.get(name, ()):
             fn(r)
         return r
+
+    def _malformed(self, why: str) -> None:
+        with self._cond:
+            self.counts["malformed"] += 1
+            r = self.malformed_reasons
+            r[why if why in r or len(r) < self.MAX_REASONS else "other"] += 1
 
     def latest(self, name: str) -> Received | None:
         with self._cond:

@@ -8,6 +8,8 @@ import signal
 import sys
 import threading
 
+from .errors import EXIT_INTERRUPTED, exit_status
+
 __all__ = ["stop_on_signals", "node_main", "add_cpu_option", "pin_to_cpus", "parse_cpu_list"]
 
 
@@ -68,6 +70,11 @@ def node_main(argv, prog: str, description: str, tag: str, add_arguments, run_fr
                         format=f"%(asctime)s {tag} %(levelname)s: %(message)s")
     try:
         return run_from_args(args)
-    except (ValueError, OSError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    except Exception as e:
+        status = exit_status(e)
+        if status is None:
+            raise
+        print(f"error: {str(e).strip() or type(e).__name__}", file=sys.stderr)
+        return status
+    except KeyboardInterrupt:
+        return EXIT_INTERRUPTED

@@ -10,16 +10,14 @@ from __future__ import annotations
 import logging
 import os
 
+from dbc.errors import FlashError
+
 from .table import CoordinateTable, TableError, unpack
 
 __all__ = ["FlashBanks", "FlashError", "BANKS"]
 
 log = logging.getLogger(__name__)
 BANKS = ("a", "b")
-
-
-class FlashError(RuntimeError):
-    """A flash operation out of order (no download open, image too large, ...)."""
 
 
 class FlashBanks:

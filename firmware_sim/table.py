@@ -33,6 +33,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dbc.errors import TableError
+
 __all__ = ["MAGIC", "FORMAT_VERSION", "HEADER", "TableError", "CoordinateTable", "pack", "unpack",
            "FLASH_ADDRESS", "FIG1_MAP"]
 
@@ -46,10 +48,6 @@ FLASH_ADDRESS = 0x0800_8000
 FIG1_MAP = (0, 1, 0, 1, 0, 1)
 MAX_POINTS = 100_000
 MAX_IMAGE = 16 * 1024 * 1024
-
-
-class TableError(ValueError):
-    """A table image is malformed; the message names the fault."""
 
 
 @dataclass

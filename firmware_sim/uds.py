@@ -16,6 +16,8 @@ import time
 from collections import deque
 from enum import IntEnum
 
+from dbc.errors import PneumohilError
+
 from .table import FLASH_ADDRESS, TableError
 
 __all__ = ["Nrc", "UdsError", "UdsServer", "IsoTpLink", "REQUEST_ID", "RESPONSE_ID", "CHECK_ROUTINE",
@@ -58,7 +60,7 @@ class Nrc(IntEnum):
     SERVICE_NOT_SUPPORTED_IN_ACTIVE_SESSION = 0x7F
 
 
-class UdsError(Exception):
+class UdsError(PneumohilError):
     """A negative response: carries the service id and the NRC (and prints its meaning)."""
 
     def __init__(self, sid: int, nrc: Nrc, detail: str = ""):

@@ -12,6 +12,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from dbc.errors import ParameterError
+
 __all__ = [
     "CylinderParams",
     "ParameterError",
@@ -23,10 +25,6 @@ __all__ = [
     "from_user_units",
     "to_user_units",
 ]
-
-
-class ParameterError(ValueError):
-    """A parameter is not physical; the message names the field and the reason."""
 
 
 @dataclass(frozen=True)

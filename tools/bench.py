@@ -20,6 +20,7 @@ from dataclasses import asdict, dataclass, field, replace
 import can
 
 import dbc
+from dbc.errors import BenchError
 from plant import ParameterError, from_user_units
 from tools.processes import NodeProcess, node_command
 from tools.relay import Faults
@@ -27,10 +28,6 @@ from tools.relay import Faults
 __all__ = ["Scenario", "BenchError", "BenchResult", "run_bench", "analyse", "load_scenario"]
 
 log = logging.getLogger(__name__)
-
-
-class BenchError(RuntimeError):
-    """The bench could not run (a node did not come up, bad scenario); the message says which."""
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,9 @@ import importlib
 import logging
 import sys
 
-__all__ = ["main", "COMMANDS"]
+from dbc.errors import EXIT_INTERRUPTED, PneumohilError, exit_status
+
+__all__ = ["main", "COMMANDS", "describe_error"]
 
 #: subcommand name -> module under tools.commands (imported lazily, so --help stays fast)
 COMMANDS = {
@@ -18,10 +20,6 @@ COMMANDS = {
     "compare": "tools.commands.compare",
     "nodes": "tools.commands.nodes",      # plant, firmware
 }
-
-
-class CliError(Exception):
-    """An error to print as ``error: ...`` with exit status 2."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -44,14 +42,30 @@ def main(argv=None) -> int:
                         format="%(levelname)s %(name)s: %(message)s")
     try:
         return int(args.func(args) or 0)
+    except Exception as e:
+        status = exit_status(e)
+        if status is None or args.debug:
+            raise
+        print(f"error: {describe_error(e)}", file=sys.stderr)
+        return status
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
-        return 130
-    except (CliError, ValueError, OSError) as e:
-        if args.debug:
-            raise
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return EXIT_INTERRUPTED
+
+
+def describe_error(e: BaseException) -> str:
+    """The one line after ``error:``: the message, with what kind of failure it was where the
+    message alone does not say."""
+    msg = str(e).strip() or type(e).__name__
+    if isinstance(e, MemoryError):
+        return f"not enough memory: {msg}"
+    try:
+        import can
+        if isinstance(e, can.CanError) and not isinstance(e, PneumohilError):
+            return f"CAN bus: {msg}"
+    except ImportError:  # pragma: no cover
+        pass
+    return msg
 
 
 if __name__ == "__main__":  # pragma: no cover

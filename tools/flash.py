@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 
 import dbc
+from dbc.errors import FlashError
 from firmware_sim.table import FLASH_ADDRESS, unpack
 from firmware_sim.uds import CHECK_ROUTINE, DEFAULT_SECRET, REQUEST_ID, RESPONSE_ID, key_from_seed
 
@@ -17,7 +18,10 @@ __all__ = ["FlashFailed", "flash_image"]
 log = logging.getLogger(__name__)
 
 
-class FlashFailed(RuntimeError):
+class FlashFailed(FlashError):
+    """A download the controller refused (``nrc``: its negative response code) or did not answer
+    (``nrc`` None); ``step`` names the UDS step."""
+
     def __init__(self, step: str, nrc: int | None, message: str):
         self.step, self.nrc = step, nrc
         super().__init__(f"{step}: {message}")
