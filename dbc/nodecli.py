@@ -1,16 +1,46 @@
-"""What both node commands share: stop on SIGTERM/SIGINT, logging, ``error: ...`` and exit 2."""
+"""What the node commands share: stop on SIGTERM/SIGINT, die with the bench, logging, ``error: ...``
+and the exit statuses of :mod:`dbc.errors`."""
 from __future__ import annotations
 
 import argparse
+import ctypes
 import logging
 import os
 import signal
 import sys
 import threading
 
-from .errors import EXIT_INTERRUPTED, exit_status
+from .errors import EXIT_FAILED, EXIT_INTERRUPTED, exit_status
 
-__all__ = ["stop_on_signals", "node_main", "add_cpu_option", "pin_to_cpus", "parse_cpu_list"]
+__all__ = ["stop_on_signals", "node_main", "add_cpu_option", "pin_to_cpus", "parse_cpu_list", "die_with_parent",
+           "PARENT_ENV"]
+
+#: set by :class:`tools.processes.NodeProcess` to the PID of the process that started the node
+PARENT_ENV = "PNEUMOHIL_PARENT_PID"
+_PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent() -> bool:
+    """A node started by the bench dies with it, even when the bench is SIGKILLed (no cleanup
+    code runs then): Linux's PR_SET_PDEATHSIG sends this process SIGKILL when its parent ends.
+    Set here, in the child, rather than in a ``preexec_fn`` (not safe in a parent with threads);
+    the parent may already have died while this interpreter started, so the parent PID the bench
+    put in the environment is checked afterwards.  Returns whether it was armed."""
+    want = os.environ.pop(PARENT_ENV, None)
+    if not want:
+        return False
+    try:
+        want_pid = int(want)
+    except ValueError:
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        armed = libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) == 0
+    except (OSError, AttributeError):  # pragma: no cover - not Linux
+        armed = False
+    if os.getppid() != want_pid:        # the parent is already gone: we were orphaned
+        os._exit(EXIT_FAILED)
+    return armed
 
 
 def add_cpu_option(p: argparse.ArgumentParser) -> None:
@@ -62,6 +92,7 @@ def stop_on_signals(stop: threading.Event) -> None:
 
 
 def node_main(argv, prog: str, description: str, tag: str, add_arguments, run_from_args) -> int:
+    die_with_parent()
     p = argparse.ArgumentParser(prog=prog, description=description)
     p.add_argument("-v", "--verbose", action="store_true")
     add_arguments(p)

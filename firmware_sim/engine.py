@@ -15,6 +15,8 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 
+from dbc.errors import ParameterError
+
 from .program import ControlProgram, Direction, InputImage, OutputImage, Phase
 from .states import Event, FaultCode, State, TransitionError, transition
 
@@ -203,6 +205,10 @@ class LockstepClock:
 CLOCKS = {"realtime": RealtimeClock, "lockstep": LockstepClock}
 
 
+def _num(v) -> bool:
+    return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+
+
 @dataclass(frozen=True)
 class EngineConfig:
     period: float = 1e-3                 #: scan period [s], 0.1 ms .. 100 ms
@@ -216,22 +222,26 @@ class EngineConfig:
     extra_program_time: float = 0.0      #: fault injection: make the program slower [s]
 
     def validate(self) -> "EngineConfig":
-        if not (1e-4 - 1e-12 <= self.period <= 0.1):
-            raise ValueError(f"scan period must be within 0.1..100 ms, got {self.period * 1e3:g} ms")
+        """Every field finite and in range (a NaN watchdog time would switch the watchdog off)."""
+        if not _num(self.period) or not (1e-4 - 1e-12 <= self.period <= 0.1):
+            raise ParameterError(f"scan period must be within 0.1..100 ms, got {self.period!r} s")
         if self.clock not in CLOCKS:
-            raise ValueError(f"clock must be one of {', '.join(CLOCKS)}, got {self.clock!r}")
-        if self.watchdog_sensitivity < 1:
-            raise ValueError(f"watchdog sensitivity must be >= 1, got {self.watchdog_sensitivity}")
-        if self.watchdog_time is not None and self.watchdog_time <= 0:
-            raise ValueError(f"watchdog time must be > 0 s, got {self.watchdog_time}")
-        if not self.input_timeout > 0:
-            raise ValueError(f"input timeout must be > 0 s, got {self.input_timeout}")
-        if not 0 <= self.spin <= self.period:
-            raise ValueError(f"spin must be within 0..period, got {self.spin}")
+            raise ParameterError(f"clock must be one of {', '.join(CLOCKS)}, got {self.clock!r}")
+        if isinstance(self.watchdog_sensitivity, bool) or not isinstance(self.watchdog_sensitivity, int) \
+                or not 1 <= self.watchdog_sensitivity <= 1000:
+            raise ParameterError(f"watchdog sensitivity must be a whole number 1..1000, got {self.watchdog_sensitivity!r}")
+        if self.watchdog_time is not None and not (_num(self.watchdog_time) and 0 < self.watchdog_time <= 10.0):
+            raise ParameterError(f"watchdog time must be within (0, 10] s, got {self.watchdog_time!r}")
+        if not (_num(self.input_timeout) and 0 < self.input_timeout <= 600.0):
+            raise ParameterError(f"input timeout must be within (0, 600] s, got {self.input_timeout!r}")
+        if not (_num(self.spin) and 0 <= self.spin <= self.period):
+            raise ParameterError(f"spin must be within 0..period, got {self.spin!r}")
+        if not (_num(self.status_period) and 1e-3 <= self.status_period <= 10.0):
+            raise ParameterError(f"status period must be within 1 ms..10 s, got {self.status_period!r}")
         if self.busy_wait and self.clock != "realtime":
-            raise ValueError("busy wait is a realtime-clock option (lockstep waits on its inputs)")
-        if self.extra_program_time < 0:
-            raise ValueError("extra program time must be >= 0 s")
+            raise ParameterError("busy wait is a realtime-clock option (lockstep waits on its inputs)")
+        if not (_num(self.extra_program_time) and 0 <= self.extra_program_time <= 1.0):
+            raise ParameterError(f"extra program time must be within 0..1 s, got {self.extra_program_time!r}")
         return self
 
 

@@ -1,9 +1,16 @@
 """Emulated flash with two banks, so that an interrupted download never leaves a broken table.
 
 Each bank is a file.  A download goes to the inactive bank (erased first), is verified as a
-whole (:func:`firmware_sim.table.unpack`: magic, version, lengths, CRC, contents) and only then
-counts; at boot the valid bank with the newest sequence number wins.  A bank that was being
-written when the power went (or the process was killed) fails its CRC and is ignored.
+whole (:func:`firmware_sim.table.unpack`: magic, version, lengths, CRC, contents, plausibility,
+and the controller's own ``accept`` check: does the table fit this cylinder?) and only then
+counts; a bank that fails that verification is erased at once, so that it can never stand in
+the way of the valid one.  At boot the valid (and accepted) bank with the newest sequence number
+wins; a bank that was being written when the power went (or the process was killed) fails its
+CRC and is ignored, and so is a bank that cannot be read at all.  Boot never raises.
+
+Every I/O error of the flash (a read-only directory, a full disk) is a :class:`FlashError`
+naming the bank and the file, for the UDS server to answer with a negative response; none
+escapes as an ``OSError``.
 """
 from __future__ import annotations
 
@@ -20,11 +27,23 @@ log = logging.getLogger(__name__)
 BANKS = ("a", "b")
 
 
+def _why(e: OSError) -> str:
+    return e.strerror or str(e)
+
+
 class FlashBanks:
-    def __init__(self, directory: str, bank_size: int = 1 << 20):
+    """Two banks in ``directory``.  ``accept(table)`` (optional) raises :class:`TableError` for a
+    valid image that this controller must not use (a table for another cylinder); it is asked
+    at the end of a download and at boot."""
+
+    def __init__(self, directory: str, bank_size: int = 1 << 20, accept=None):
         self.dir = directory
         self.bank_size = bank_size
-        os.makedirs(directory, exist_ok=True)
+        self.accept = accept
+        try:
+            os.makedirs(directory, exist_ok=True)
+        except OSError as e:
+            raise FlashError(f"flash directory {directory} cannot be created: {_why(e)}") from None
         self.active: str | None = None
         self.table: CoordinateTable | None = None
         self.boot_errors: dict[str, str] = {}
@@ -37,16 +56,22 @@ class FlashBanks:
         return os.path.join(self.dir, f"bank_{bank}.img")
 
     def _read(self, bank: str) -> CoordinateTable:
+        """The bank's table; any reason it has none is a :class:`TableError`."""
         try:
             with open(self.path(bank), "rb") as f:
                 data = f.read(self.bank_size + 1)
         except FileNotFoundError:
             raise TableError("empty (erased)") from None
+        except OSError as e:
+            raise TableError(f"cannot be read ({_why(e)})") from None
         if not data:
             raise TableError("empty (erased)")
         if len(data) > self.bank_size:
             raise TableError(f"larger than the bank ({self.bank_size} bytes)")
-        return unpack(data)
+        t = unpack(data)
+        if self.accept is not None:
+            self.accept(t)
+        return t
 
     def boot(self) -> CoordinateTable | None:
         """Choose the valid bank with the newest sequence number (None if neither is valid)."""
@@ -57,6 +82,9 @@ class FlashBanks:
                 t = self._read(bank)
             except TableError as e:
                 self.boot_errors[bank] = str(e)
+                continue
+            except Exception as e:  # pragma: no cover - unpack and accept raise only TableError
+                self.boot_errors[bank] = f"refused ({type(e).__name__}: {e})"
                 continue
             if best is None or t.sequence > best[1].sequence:
                 best = (bank, t)
@@ -69,13 +97,20 @@ class FlashBanks:
     def inactive(self) -> str:
         return "b" if self.active == "a" else "a"
 
+    @property
+    def downloading(self) -> bool:
+        return self._writing is not None
+
     # -- download ------------------------------------------------------------------------------
     def begin(self, size: int) -> None:
         if not 0 < size <= self.bank_size:
             raise FlashError(f"image of {size} bytes does not fit a bank of {self.bank_size} bytes")
         self.abort()
         bank = self.inactive
-        self._writing = open(self.path(bank), "wb")  # erase: the bank is empty from here on
+        try:
+            self._writing = open(self.path(bank), "wb")  # erase: the bank is empty from here on
+        except OSError as e:
+            raise FlashError(f"bank {bank} ({self.path(bank)}) cannot be erased for writing: {_why(e)}") from None
         self._expected = size
         self._written = 0
 
@@ -84,8 +119,13 @@ class FlashBanks:
             raise FlashError("no download in progress")
         if self._written + len(data) > self._expected:
             raise FlashError(f"more data than announced ({self._written + len(data)} > {self._expected} bytes)")
-        self._writing.write(data)
-        self._writing.flush()
+        try:
+            self._writing.write(data)
+            self._writing.flush()
+        except OSError as e:
+            bank = self.inactive
+            self.abort()
+            raise FlashError(f"bank {bank} ({self.path(bank)}) cannot be written: {_why(e)}") from None
         self._written += len(data)
 
     @property
@@ -98,20 +138,25 @@ class FlashBanks:
         if self._writing is None:
             raise FlashError("no download in progress")
         f, self._writing = self._writing, None
-        os.fsync(f.fileno())
-        f.close()
         bank = self.inactive
+        try:
+            os.fsync(f.fileno())
+            f.close()
+        except OSError as e:
+            self._erase_quietly(bank)
+            raise FlashError(f"bank {bank} ({self.path(bank)}) cannot be written: {_why(e)}") from None
         if self._written != self._expected:
-            self._erase(bank)
+            self._erase_quietly(bank)
             raise TableError(f"download incomplete: {self._written} of {self._expected} bytes")
         try:
             t = self._read(bank)
-        except TableError:
-            self._erase(bank)
-            raise
-        if self.table is not None and t.sequence <= self.table.sequence:
-            self._erase(bank)
-            raise TableError(f"sequence {t.sequence} is not newer than the active table's {self.table.sequence}")
+            if self.table is not None and t.sequence <= self.table.sequence:
+                raise TableError(f"sequence {t.sequence} is not newer than the active table's {self.table.sequence}")
+        except Exception as e:
+            self._erase_quietly(bank)    # a refused image never stays where boot would look
+            if isinstance(e, TableError):
+                raise
+            raise TableError(f"refused ({type(e).__name__}: {e})") from None
         return t
 
     def activate(self) -> CoordinateTable:
@@ -131,9 +176,23 @@ class FlashBanks:
     def abort(self) -> None:
         if self._writing is not None:
             f, self._writing = self._writing, None
-            f.close()
-            self._erase(self.inactive)
+            try:
+                f.close()
+            except OSError:
+                pass
+            self._erase_quietly(self.inactive)
 
     def _erase(self, bank: str) -> None:
-        with open(self.path(bank), "wb"):
-            pass
+        try:
+            with open(self.path(bank), "wb"):
+                pass
+        except OSError as e:
+            raise FlashError(f"bank {bank} ({self.path(bank)}) cannot be erased: {_why(e)}") from None
+
+    def _erase_quietly(self, bank: str) -> None:
+        """Erase what a refused or broken download left; if even that fails, the bank's bad
+        content still fails verification at every boot, so log it and go on."""
+        try:
+            self._erase(bank)
+        except FlashError as e:
+            log.warning("%s", e)

@@ -1,6 +1,11 @@
 """The controller CAN node: the scan engine wired to the bus through a :class:`dbc.Network`.
 
 Run it with ``pneumohil firmware`` or ``python -m firmware_sim``.
+
+A stroke command (extend, retract, cycles) that arrives while a table download is open is
+refused and counted (``commands_refused`` in the report): the table under the stroke must not
+change half-way, and the download cannot finish while the piston moves.  STOP, fault reset and a
+payload mass (applied between strokes) are always taken.
 """
 from __future__ import annotations
 
@@ -9,10 +14,12 @@ import json
 import logging
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 
 from dbc import Network, add_bus_options, bus_config_from_args, open_bus, poll_spin_from_args
+from dbc.errors import ParameterError
 from dbc.nodecli import add_cpu_option, node_main, pin_to_cpus, stop_on_signals
+from dbc.options import arg_number, arg_whole, check_input, check_output
 
 from .engine import EngineConfig, ScanEngine, prepare_process_for_scanning
 from .program import ControlProgram, Coordinates, Direction, InputImage, OutputImage
@@ -49,6 +56,9 @@ class ControllerIO:
         self._seq_at = 0.0
         self.table_id = 0
         self.on_housekeeping = None
+        #: why a stroke command must be refused now (None: it may start), e.g. a download open
+        self.refuse_strokes = lambda: None
+        self.refused = Counter()    #: refused commands, by reason
         network.subscribe("ControllerCommand", self.commands.append)
 
     def idle(self) -> None:
@@ -120,6 +130,13 @@ class ControllerIO:
             return  # a repeated frame of the same command
         self._last_cmd_seq = v["CommandSeq"]
         cmd = int(v["Command"])
+        if cmd in (CMD_EXTEND, CMD_RETRACT, CMD_CYCLES):
+            why = self.refuse_strokes()
+            if why:
+                self.refused[why] += 1
+                engine.rejected_events += 1
+                log.warning("stroke command %d refused: %s", cmd, why)
+                return
         if cmd == CMD_EXTEND:
             engine.start_stroke(Direction.EXTEND)
         elif cmd == CMD_RETRACT:
@@ -141,7 +158,8 @@ class ControllerNode:
     the bus down."""
 
     def __init__(self, network: Network, coordinates: Coordinates, config: EngineConfig,
-                 dwell_scans: int = 0, flash_dir: str | None = None, cylinder=None):
+                 dwell_scans: int = 0, flash_dir: str | None = None, cylinder=None,
+                 secret: bytes | None = None, dead_length: float = 0.01):
         self.network = network
         self.io = ControllerIO(network, config.clock == "lockstep", config.status_period,
                                polling=config.busy_wait)
@@ -149,18 +167,44 @@ class ControllerNode:
         self.engine = ScanEngine(self.program, self.io, config)
         self.fallback = coordinates
         self.cylinder = cylinder          # (stroke [m], mass [kg], pressure [Pa]) for the table
+        self.dead_length = dead_length    # x01 of this cylinder [m]: the stroke runs x01 .. L - x01
         self.banks = None
         self.table_note = "no table: coordinates from the options"
         self.uds = None
+        self._link = None
         if flash_dir:
             from .flash import FlashBanks
+            from .security import DEFAULT_SECRET
             from .uds import IsoTpLink, UdsServer
-            self.banks = FlashBanks(flash_dir)
+            if cylinder is None:
+                raise ParameterError("a flashed table needs the cylinder: --stroke, --mass and --pressure")
+            self.banks = FlashBanks(flash_dir, accept=self.fits)
             self.apply_table()
             self.uds = UdsServer(self.banks, busy=self._moving, on_activate=lambda t: self.apply_table(),
-                                 on_reset=self._ecu_reset)
+                                 on_reset=self._ecu_reset, secret=DEFAULT_SECRET if secret is None else secret)
             self._link = IsoTpLink(network, self.uds)
             self.io.on_housekeeping = self._between_strokes
+            self.io.refuse_strokes = lambda: "a table download is open" if self.uds.download_open else None
+
+    def fits(self, table) -> None:
+        """Refuse (TableError) a valid table that this controller must not use: one without an
+        entry for its cylinder, made for another dead length, or whose coordinates for this
+        cylinder leave its real stroke [x01, L - x01]."""
+        from .table import TableError
+        L, m, p = self.cylinder
+        x01 = self.dead_length
+        if abs(table.x01 - x01) > 1e-6:
+            raise TableError(f"made for a dead length x01 = {table.x01 * 1e3:g} mm, this cylinder has "
+                             f"{x01 * 1e3:g} mm")
+        e1, e2, r1, r2 = table.lookup(L, m, p)
+        for name, v in (("extend x1", e1), ("extend x2", e2), ("retract x1", r1), ("retract x2", r2)):
+            if not x01 - 1e-9 <= v <= L - x01 + 1e-9:
+                raise TableError(f"{name} = {v * 1e3:.3f} mm for this cylinder is outside its stroke "
+                                 f"[{x01 * 1e3:.3f}, {(L - x01) * 1e3:.3f}] mm")
+        try:
+            Coordinates(e1, e2, r1, r2).validate()
+        except ValueError as e:
+            raise TableError(f"coordinates for this cylinder: {e}") from None
 
     def _moving(self) -> bool:
         return self.program.busy or abs(self.engine.image.velocity) > 1e-4
@@ -186,8 +230,6 @@ class ControllerNode:
                 f"bank {b}: {e}" for b, e in sorted(self.banks.boot_errors.items())) or "both banks empty")
             log.warning("%s; no stroke will start", self.table_note)
             return False
-        if self.cylinder is None:
-            raise ValueError("a flashed table needs the cylinder: --stroke, --mass and --pressure")
         L, m, p = self.cylinder
         if mass is not None:
             m = mass
@@ -239,16 +281,23 @@ class ControllerNode:
                 "table": self.table_note, "table_sequence": self.io.table_id,
                 "fault_meaning": self.engine.fault.meaning, "strokes_done": self.program.strokes_done,
                 "stats": self.engine.stats.as_dict(),
-                "network": {"received": dict(self.network.counts), "sent": dict(self.network.sent)}}
+                "commands_refused": dict(self.io.refused), "rejected_events": self.engine.rejected_events,
+                "uds": None if self.uds is None else {"refusals": self.uds.refusals, "last_error": self.uds.last_error,
+                                                      "transport_errors": self._link.errors},
+                "network": {"received": dict(self.network.counts), "sent": dict(self.network.sent),
+                            "malformed_reasons": dict(self.network.malformed_reasons)}}
 
 
 def parse_pair_mm(text: str, name: str) -> tuple[float, float]:
-    """'X1,X2' in mm -> (x1, x2) in m."""
+    """'X1,X2' in mm -> (x1, x2) in m; both finite, within 0..2000 mm."""
     try:
-        a, b = (float(v) * 1e-3 for v in text.split(","))
+        a, b = (float(v) for v in text.split(","))
     except ValueError:
-        raise ValueError(f"{name} must be X1,X2 in mm, got {text!r}") from None
-    return a, b
+        raise ParameterError(f"{name} must be X1,X2 in mm, got {text!r}") from None
+    for v in (a, b):
+        if not (v == v and 0.0 <= v <= 2000.0):
+            raise ParameterError(f"{name} must be two finite coordinates within 0..2000 mm, got {text!r}")
+    return a * 1e-3, b * 1e-3
 
 
 def _coords_file(path: str):
@@ -256,46 +305,64 @@ def _coords_file(path: str):
         import tomllib
     except ModuleNotFoundError:  # pragma: no cover
         import tomli as tomllib
+    check_input(path, "--coords")
     try:
         with open(path, "rb") as f:
             doc = tomllib.load(f)
-    except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"{path}: not valid TOML: {e}") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise ParameterError(f"{path}: not valid TOML: {e}") from None
+    from dbc.options import number
     out = []
     for key in ("extend", "retract"):
         v = doc.get(key)
-        if not (isinstance(v, list) and len(v) == 2 and all(isinstance(a, (int, float)) for a in v)):
-            raise ValueError(f"{path}: {key} must be [x1, x2] in mm")
-        out.append((float(v[0]) * 1e-3, float(v[1]) * 1e-3))
+        if not (isinstance(v, list) and len(v) == 2):
+            raise ParameterError(f"{path}: {key} must be [x1, x2] in mm")
+        out.append(tuple(number(f"{path}: {key}", a, 0.0, 2000.0, "mm") * 1e-3 for a in v))
     return out
 
 
+#: what the controller accepts as its cylinder (the table image's plausible axes, in user units)
+STROKE_MM, MASS_KG, PRESSURE_MPA = (10.0, 2000.0), (0.1, 10_000.0), (0.15, 1.6)
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--period", type=float, default=1.0, metavar="MS", help="scan period [ms] (0.1..100)")
+    p.add_argument("--period", type=arg_number(0.1, 100.0, "ms"), default=1.0, metavar="MS",
+                   help="scan period [ms] (0.1..100)")
     p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
     p.add_argument("--extend", default="355,385", metavar="X1,X2", help="extend braking start,end [mm]")
     p.add_argument("--retract", default="45,15", metavar="X1,X2", help="retract braking start,end [mm]")
     p.add_argument("--coords", metavar="FILE.toml",
                    help="coordinates from a file: extend = [x1, x2], retract = [x1, x2] in mm")
-    p.add_argument("--watchdog-time", type=float, metavar="MS", help="default: the period")
-    p.add_argument("--watchdog-sensitivity", type=int, default=3, metavar="N")
-    p.add_argument("--input-timeout", type=float, default=20.0, metavar="MS")
-    p.add_argument("--spin", type=float, default=200.0, metavar="US", help="busy-wait before a deadline")
+    p.add_argument("--watchdog-time", type=arg_number(0.0, 10_000.0, "ms", lo_open=True), metavar="MS",
+                   help="default: the period")
+    p.add_argument("--watchdog-sensitivity", type=arg_whole(1, 1000), default=3, metavar="N")
+    p.add_argument("--input-timeout", type=arg_number(0.0, 600_000.0, "ms", lo_open=True), default=20.0,
+                   metavar="MS")
+    p.add_argument("--spin", type=arg_number(0.0, 100_000.0, "us"), default=200.0, metavar="US",
+                   help="busy-wait before a deadline")
     p.add_argument("--busy-wait", action="store_true",
                    help="realtime: never sleep; read the bus in the scan thread between scans and "
                         "spin (one core busy; no sleep wake-up latency, no receive thread)")
-    p.add_argument("--dwell", type=float, default=500.0, metavar="MS", help="dwell between strokes of a cycle")
+    p.add_argument("--dwell", type=arg_number(0.0, 60_000.0, "ms"), default=500.0, metavar="MS",
+                   help="dwell between strokes of a cycle")
     p.add_argument("--start", metavar="extend|retract|cycles:N", help="go to RUN at once with this job")
-    p.add_argument("--max-scans", type=int, help="stop after this many scans")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after this long")
+    p.add_argument("--max-scans", type=arg_whole(0, 10 ** 9), help="stop after this many scans")
+    p.add_argument("--duration", type=arg_number(0.0, 1e6, "s", lo_open=True), metavar="S",
+                   help="stop after this long")
     p.add_argument("--stats", metavar="FILE.json", help="write the final report here at exit")
     p.add_argument("--flash", metavar="DIR", help="emulated flash (two banks); coordinates from its table")
-    p.add_argument("--stroke", type=float, metavar="MM", help="the cylinder, for the table lookup")
-    p.add_argument("--mass", type=float, metavar="KG")
-    p.add_argument("--pressure", type=float, metavar="MPA")
-    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
+    p.add_argument("--stroke", type=arg_number(*STROKE_MM, "mm"), metavar="MM", help="the cylinder, for the table lookup")
+    p.add_argument("--mass", type=arg_number(*MASS_KG, "kg"), metavar="KG")
+    p.add_argument("--pressure", type=arg_number(*PRESSURE_MPA, "MPa"), metavar="MPA", help="supply, absolute")
+    p.add_argument("--x01", type=arg_number(0.1, 1000.0, "mm"), default=10.0, metavar="MM",
+                   help="the cylinder's dead length: its stroke runs x01 .. L - x01 (default 10, the paper's); "
+                        "a table made for another is refused")
+    p.add_argument("--secret-file", metavar="FILE",
+                   help="the security-access secret, 16..64 bytes as hex (else $PNEUMOHIL_SECRET, else the public "
+                        "development secret); never on the command line")
+    p.add_argument("--rt-priority", type=arg_whole(0, 99), default=0, metavar="N",
                    help="run the scan with SCHED_FIFO priority N (1..99; needs the right to)")
-    p.add_argument("--extra-program-time", type=float, default=0.0, metavar="MS",
+    p.add_argument("--extra-program-time", type=arg_number(0.0, 1000.0, "ms"), default=0.0, metavar="MS",
                    help="fault injection: make the program this much slower")
     add_cpu_option(p)
     add_bus_options(p)
@@ -316,10 +383,23 @@ def run_from_args(args) -> int:
     if args.start:
         if args.start in ("extend", "retract"):
             job = (Direction.EXTEND if args.start == "extend" else Direction.RETRACT, 0)
-        elif args.start.startswith("cycles:") and args.start[7:].isdigit() and int(args.start[7:]) > 0:
+        elif args.start.startswith("cycles:") and args.start[7:].isdigit() and 0 < int(args.start[7:]) <= 1000:
             job = (Direction.EXTEND, int(args.start[7:]))
         else:
-            raise ValueError(f"--start must be extend, retract or cycles:N, got {args.start!r}")
+            raise ParameterError(f"--start must be extend, retract or cycles:N (N 1..1000), got {args.start!r}")
+    if args.stats:
+        check_output(args.stats, "--stats")
+    cyl = None
+    if args.flash:
+        if None in (args.stroke, args.mass, args.pressure):
+            raise ParameterError("--flash needs --stroke, --mass and --pressure (the cylinder to look up)")
+        if not 2 * args.x01 < args.stroke:
+            raise ParameterError(f"--x01 {args.x01:g} mm leaves no stroke of --stroke {args.stroke:g} mm")
+        cyl = (args.stroke * 1e-3, args.mass, args.pressure * 1e6)
+    from .security import load_secret
+    secret, source = load_secret(args.secret_file)
+    if args.flash and args.secret_file is None and not __import__("os").environ.get("PNEUMOHIL_SECRET"):
+        log.warning("security access uses %s", source)
     bus_cfg = bus_config_from_args(args)
     poll_spin = poll_spin_from_args(args)
     pin_to_cpus(args.cpu)
@@ -329,25 +409,23 @@ def run_from_args(args) -> int:
     stop_on_signals(stop)
     net = Network(open_bus(bus_cfg), own_names=("ValveCommand", "ControllerStatus"))
     net.poll_spin = poll_spin
-    cyl = None
-    if args.flash:
-        if None in (args.stroke, args.mass, args.pressure):
-            net.shutdown()
-            raise ValueError("--flash needs --stroke, --mass and --pressure (the cylinder to look up)")
-        cyl = (args.stroke * 1e-3, args.mass, args.pressure * 1e6)
-    node = ControllerNode(net, coords, cfg, dwell_scans=int(round(args.dwell / args.period)),
-                          flash_dir=args.flash, cylinder=cyl)
+    try:
+        node = ControllerNode(net, coords, cfg, dwell_scans=int(round(args.dwell / args.period)),
+                              flash_dir=args.flash, cylinder=cyl, secret=secret, dead_length=args.x01 * 1e-3)
+    except BaseException:
+        net.shutdown()
+        raise
     with node:
         if job:
             node.engine.start_stroke(*job)
         try:
             node.engine.run(max_scans=args.max_scans, duration=args.duration, stop=stop)
         finally:
-            net.check()
             rep = node.report()
             if args.stats:
                 with open(args.stats, "w") as f:
                     json.dump(rep, f, indent=2)
+            net.check()
     return 0
 
 

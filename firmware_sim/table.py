@@ -22,7 +22,24 @@ Layout (little-endian; all coordinates as integers in micrometres)::
     ...     4+n   metadata: u32 length, then UTF-8 JSON (generator, model parameters, margins)
 
 :func:`pack` and :func:`unpack` are the one pair that reads and writes it; :func:`unpack`
-refuses anything malformed with a :class:`TableError` that names the fault.
+refuses anything malformed with a :class:`TableError` that names the fault, and raises nothing
+else whatever the bytes (a CRC is no proof of sense: anyone can compute one).
+
+What an image must be, beyond its layout (:meth:`CoordinateTable.validate`, for ``pack`` and
+``unpack`` alike):
+
+* axes of a cylinder that exists (:data:`PLAUSIBLE`): strokes 10 mm .. 2 m, moving masses
+  0.1 .. 10 000 kg, supply pressures 0.15 .. 1.6 MPa absolute;
+* every coordinate within its own stroke, [x01, L - x01], extend x1 <= x2, retract x1 >= x2;
+* the control map exactly Fig. 1's ``0 1 0 1 0 1``: the controller's program drives the
+  paper's monostable 4/2 valve with that map and takes no other, so an image that says anything
+  else is refused rather than shown and ignored;
+* a sequence number below 0xFFFFFFFF (the largest is reserved, so that a newer table can
+  always follow);
+* metadata: a JSON object (no NaN or infinity, at most :data:`MAX_JSON_DEPTH` deep, no
+  repeated keys) whose known keys (:data:`META_KEYS`, :data:`PARAM_KEYS`) have the right type and
+  a plausible value (``params.x01`` from 0.1 mm to below half the shortest stroke); keys this
+  controller does not know are allowed, so that a newer generator can add some.
 """
 from __future__ import annotations
 
@@ -48,6 +65,21 @@ FLASH_ADDRESS = 0x0800_8000
 FIG1_MAP = (0, 1, 0, 1, 0, 1)
 MAX_POINTS = 100_000
 MAX_IMAGE = 16 * 1024 * 1024
+#: the largest sequence number an image may carry (0xFFFFFFFF is reserved: a newer one must fit)
+MAX_SEQUENCE = 0xFFFF_FFFE
+MAX_JSON_DEPTH = 32
+#: axis name -> (unit label, factor SI -> label, low, high [SI])
+PLAUSIBLE = {"stroke": ("mm", 1e3, 0.01, 2.0), "mass": ("kg", 1.0, 0.1, 10_000.0),
+             "pressure": ("MPa", 1e-6, 0.15e6, 1.6e6)}
+#: metadata keys this controller knows: key -> (type, low, high) for numbers [SI], or a type
+META_KEYS = {"generator": str, "created": str, "params": dict,
+             "target_velocity": (float, 0.0, 10.0), "scan_period": (float, 1e-5, 1.0),
+             "latency": (float, 0.0, 1.0), "cliff_clearance": (float, 0.0, 0.1)}
+#: metadata ``params`` (the model's cylinder, SI): key -> (low, high); x01/x02 also below L/2
+PARAM_KEYS = {"k": (1.0, 1.7), "R": (100.0, 1000.0), "Tm": (150.0, 500.0), "Ta": (150.0, 500.0),
+              "pa": (0.05e6, 0.15e6), "pm": (0.15e6, 1.6e6), "f1": (1e-9, 1e-2), "f2": (1e-9, 1e-2),
+              "F1": (1e-6, 1.0), "F2": (1e-6, 1.0), "x01": (1e-4, 1.0), "x02": (1e-4, 1.0),
+              "L": (0.01, 2.0), "m": (0.1, 10_000.0), "P": (-1e6, 1e6)}
 
 
 @dataclass
@@ -64,18 +96,32 @@ class CoordinateTable:
 
     @property
     def x01(self) -> float:
-        return float(self.metadata.get("params", {}).get("x01", 0.01))
+        """The dead length of chamber 1 the coordinates were made for [m] (metadata
+        ``params.x01``; the paper's 10 mm where the image does not say)."""
+        params = self.metadata.get("params") if isinstance(self.metadata, dict) else None
+        v = params.get("x01", 0.01) if isinstance(params, dict) else 0.01
+        return float(v) if _is_number(v) else 0.01
 
     def validate(self) -> "CoordinateTable":
         axes = {"stroke": self.stroke, "mass": self.mass, "pressure": self.pressure}
         for name, a in axes.items():
-            a = np.asarray(a, dtype=float)
+            try:
+                a = np.asarray(a, dtype=float)
+            except (TypeError, ValueError):
+                raise TableError(f"{name} axis must be a list of numbers") from None
             if a.ndim != 1 or a.size == 0:
                 raise TableError(f"{name} axis must be a non-empty list")
             if not np.all(np.isfinite(a)) or np.any(a <= 0):
                 raise TableError(f"{name} axis must hold finite positive values")
             if np.any(np.diff(a) <= 0):
                 raise TableError(f"{name} axis must be strictly increasing")
+            unit, f, lo, hi = PLAUSIBLE[name]
+            bad = (a < lo * (1 - 1e-9)) | (a > hi * (1 + 1e-9))
+            if np.any(bad):
+                v = float(a[np.argmax(bad)])
+                raise TableError(f"{name} axis value {v * f:g} {unit} is outside the plausible "
+                                 f"{lo * f:g}..{hi * f:g} {unit}")
+        self._validate_metadata()
         shape = (len(self.stroke), len(self.mass), len(self.pressure), 4)
         e = np.asarray(self.entries, dtype=float)
         if e.shape != shape:
@@ -101,11 +147,53 @@ class CoordinateTable:
         if np.any(e[..., 2] < e[..., 3]):
             i = tuple(int(v) for v in np.argwhere(e[..., 2] < e[..., 3])[0])
             raise TableError(f"retract x1 below x2 at grid point {i}")
-        if len(self.control_map) != 6 or any(v not in (0, 1) for v in self.control_map):
-            raise TableError(f"control map must be six values 0 or 1, got {self.control_map!r}")
-        if not 0 <= int(self.sequence) <= 0xFFFFFFFF:
-            raise TableError(f"sequence number {self.sequence} does not fit 32 bits")
+        cmap = tuple(self.control_map)
+        if cmap != FIG1_MAP:
+            shown = " ".join(str(v) for v in cmap)
+            raise TableError(f"control map {shown} is not this valve's: the controller drives the paper's "
+                             "monostable 4/2 valve with Fig. 1's map 0 1 0 1 0 1 (acceleration, braking, "
+                             "positioning; extend then retract) and takes no other")
+        seq = self.sequence
+        if isinstance(seq, bool) or not isinstance(seq, (int, np.integer)) or not 0 <= int(seq) <= MAX_SEQUENCE:
+            raise TableError(f"sequence number {seq!r} must be a whole number 0..{MAX_SEQUENCE} "
+                             "(0xFFFFFFFF is reserved, so that a newer table can always follow)")
         return self
+
+    def _validate_metadata(self) -> None:
+        """Types of the known keys, plausibility of their values, plain JSON everywhere."""
+        meta = self.metadata
+        if not isinstance(meta, dict):
+            raise TableError(f"metadata must be a JSON object, got {type(meta).__name__}")
+        _plain_json(meta, "metadata", 0)
+        for key, rule in META_KEYS.items():
+            if key not in meta:
+                continue
+            v = meta[key]
+            if isinstance(rule, tuple):
+                _, lo, hi = rule
+                if not _is_number(v) or not lo <= v <= hi:
+                    raise TableError(f"metadata {key} must be a number within {lo:g}..{hi:g}, got {v!r}")
+            elif not isinstance(v, rule):
+                raise TableError(f"metadata {key} must be a JSON {_JSON_NAME[rule]}, got {_json_type(v)}")
+        params = meta.get("params", {})
+        L_min = float(np.min(self.stroke))
+        for key, (lo, hi) in PARAM_KEYS.items():
+            if key not in params:
+                continue
+            v = params[key]
+            if not _is_number(v):
+                raise TableError(f"metadata params.{key} must be a number, got {_json_type(v)} {v!r}")
+            if key in ("x01", "x02"):
+                hi = min(hi, L_min / 2)
+            if not lo <= v <= hi or (key in ("x01", "x02") and v >= L_min / 2):
+                raise TableError(f"metadata params.{key} = {v!r} is outside the plausible {lo:g}..{hi:g} "
+                                 + ("(below half the shortest stroke)" if key in ("x01", "x02") else "(SI)"))
+        if "F1" in params and "F2" in params and not params["F2"] < params["F1"]:
+            raise TableError(f"metadata params.F2 = {params['F2']!r} must be smaller than F1 = {params['F1']!r}")
+        pa = params.get("pa")
+        if pa is not None and not float(np.min(self.pressure)) > pa:
+            raise TableError(f"pressure axis starts at {float(np.min(self.pressure)) * 1e-6:g} MPa, not above "
+                             f"the atmosphere params.pa = {pa * 1e-6:g} MPa")
 
     def lookup(self, stroke: float, mass: float, pressure: float) -> tuple[float, float, float, float]:
         """Coordinates [m] for a cylinder between grid points.
@@ -143,6 +231,88 @@ class CoordinateTable:
         return float(end - out[0]), float(end - out[1]), float(x01 + out[2]), float(x01 + out[3])
 
 
+_JSON_NAME = {str: "string", dict: "object", list: "array"}
+
+
+def _is_number(v) -> bool:
+    return not isinstance(v, bool) and isinstance(v, (int, float)) and np.isfinite(v)
+
+
+def _json_type(v) -> str:
+    return {bool: "boolean", str: "string", dict: "object", list: "array", type(None): "null"}.get(
+        type(v), "number" if isinstance(v, (int, float)) else type(v).__name__)
+
+
+def _plain_json(v, where: str, depth: int) -> None:
+    """Plain JSON values only (what json.loads can give, without NaN or infinity), not too deep."""
+    if depth > MAX_JSON_DEPTH:
+        raise TableError(f"metadata is nested deeper than {MAX_JSON_DEPTH} levels (at {where[:60]})")
+    if isinstance(v, dict):
+        for k, x in v.items():
+            if not isinstance(k, str):
+                raise TableError(f"{where}: key {k!r} is not a string")
+            _plain_json(x, f"{where}.{k}", depth + 1)
+    elif isinstance(v, list):
+        for i, x in enumerate(v):
+            _plain_json(x, f"{where}[{i}]", depth + 1)
+    elif isinstance(v, float):
+        if not np.isfinite(v):
+            raise TableError(f"{where} is {v!r}: JSON has no NaN or infinity")
+    elif not (v is None or isinstance(v, (str, bool, int))):
+        raise TableError(f"{where} is a {type(v).__name__}, not a JSON value")
+
+
+def _json_object_pairs(pairs):
+    d = {}
+    for k, v in pairs:
+        if k in d:
+            raise TableError(f"metadata repeats the key {k!r}")
+        d[k] = v
+    return d
+
+
+def _refuse_constant(name):
+    raise TableError(f"metadata holds {name}: JSON has no NaN or infinity")
+
+
+def _load_metadata(raw: bytes) -> dict:
+    """The metadata JSON, strictly: UTF-8, an object, no NaN/Infinity, no repeated keys, not too
+    deep (checked before parsing, so that no recursion limit is ever met)."""
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise TableError(f"metadata is not UTF-8: {e}") from None
+    depth = deepest = 0
+    in_str = esc = False
+    for ch in text:              # nesting depth outside strings
+        if in_str:
+            if esc:
+                esc = False
+            elif ch == "\\":
+                esc = True
+            elif ch == '"':
+                in_str = False
+        elif ch == '"':
+            in_str = True
+        elif ch in "[{":
+            depth += 1
+            if depth > deepest:
+                deepest = depth
+                if deepest > MAX_JSON_DEPTH:
+                    raise TableError(f"metadata is nested deeper than {MAX_JSON_DEPTH} levels")
+        elif ch in "]}":
+            depth -= 1
+    try:
+        meta = json.loads(text, parse_constant=_refuse_constant, object_pairs_hook=_json_object_pairs)
+    except TableError:
+        raise
+    except (ValueError, RecursionError) as e:
+        raise TableError(f"metadata is not JSON: {e}") from None
+    if not isinstance(meta, dict):
+        raise TableError(f"metadata must be a JSON object, got {_json_type(meta)}")
+    return meta
+
+
 def _um(values_m) -> np.ndarray:
     return np.round(np.asarray(values_m, dtype=float) * 1e6).astype(np.int64)
 
@@ -156,7 +326,10 @@ def pack(table: CoordinateTable) -> bytes:
     for a in axes + [ent]:
         if np.any(a < 0) or np.any(a > 0xFFFFFFFF):
             raise TableError("a value does not fit an unsigned 32-bit field")
-    meta = json.dumps(table.metadata, sort_keys=True, separators=(",", ":")).encode()
+    try:
+        meta = json.dumps(table.metadata, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
+    except (TypeError, ValueError) as e:
+        raise TableError(f"metadata is not plain JSON: {e}") from None
     body = b"".join(a.astype("<u4").tobytes() for a in axes) + ent.astype("<u4").tobytes() \
         + bytes(table.control_map) + struct.pack("<I", len(meta)) + meta
     total = HEADER.size + len(body)
@@ -167,7 +340,17 @@ def pack(table: CoordinateTable) -> bytes:
 
 
 def unpack(image: bytes) -> CoordinateTable:
-    """Parse and check an image; anything malformed raises :class:`TableError` naming it."""
+    """Parse and check an image; anything malformed raises :class:`TableError` naming it, and
+    nothing else does (an error the checks below did not foresee is still a refusal)."""
+    try:
+        return _unpack(image)
+    except TableError:
+        raise
+    except Exception as e:   # the checks are meant to leave none; never let one brick a boot
+        raise TableError(f"malformed image ({type(e).__name__}: {e})") from None
+
+
+def _unpack(image: bytes) -> CoordinateTable:
     image = bytes(image)
     if len(image) < HEADER.size:
         raise TableError(f"image is {len(image)} bytes, shorter than its {HEADER.size}-byte header")
@@ -212,11 +395,6 @@ def unpack(image: bytes) -> CoordinateTable:
     off += 4
     if off + mlen != len(image):
         raise TableError(f"metadata length {mlen} does not match the image's remaining {len(image) - off} bytes")
-    try:
-        meta = json.loads(image[off:off + mlen].decode("utf-8"))
-    except (UnicodeDecodeError, ValueError) as e:
-        raise TableError(f"metadata is not JSON: {e}") from None
-    if not isinstance(meta, dict):
-        raise TableError("metadata must be a JSON object")
+    meta = _load_metadata(image[off:off + mlen])
     t = CoordinateTable(stroke, mass, pressure, entries, cmap, seq, meta)
     return t.validate()

@@ -6,9 +6,24 @@ RequestDownload (0x34), TransferData (0x36), RequestTransferExit (0x37), TesterP
 Refusals are negative responses with the standard codes (:class:`Nrc`); the old table stays
 active whatever a download does.  :class:`UdsServer` is pure protocol logic on byte strings;
 :class:`IsoTpLink` carries it over ISO-TP (can-isotp) on the node's :class:`dbc.Network`.
+
+Conditions, in the order they are checked (the NRC of the first that fails is the answer):
+
+* RequestDownload, TransferData, RequestTransferExit, RoutineControl 0xFF01 and ECUReset need
+  the programming session (else 0x7F) and security access (else 0x33), and a piston that is not
+  moving (else 0x22); ECUReset also no download open (0x22): it boots again from the newest valid
+  bank, which is a programming act, not something a stroke may be interrupted for.
+* TransferData's block counter starts at 1 and counts up (wrapping 0xFF -> 0x00); the block
+  before is answered again without writing (a tester's retry) only if one was written and the
+  data are the same; anything else is 0x73.
+* The flash's own I/O errors (a read-only directory, a full disk) are answered, never raised:
+  0x70 uploadDownloadNotAccepted on RequestDownload, 0x72 generalProgrammingFailure after it.
+  An error nobody foresaw is 0x10 generalReject and is logged with its traceback; the server
+  keeps serving.
 """
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 import struct
@@ -16,8 +31,9 @@ import time
 from collections import deque
 from enum import IntEnum
 
-from dbc.errors import PneumohilError
+from dbc.errors import FlashError, PneumohilError
 
+from .security import DEFAULT_SECRET, KEY_BYTES, SEED_BYTES, key_from_seed, keys_match
 from .table import FLASH_ADDRESS, TableError
 
 __all__ = ["Nrc", "UdsError", "UdsServer", "IsoTpLink", "REQUEST_ID", "RESPONSE_ID", "CHECK_ROUTINE",
@@ -28,17 +44,7 @@ log = logging.getLogger(__name__)
 REQUEST_ID = 0x7E0
 RESPONSE_ID = 0x7E8
 CHECK_ROUTINE = 0xFF01
-DEFAULT_SECRET = 0x5EC1_7AB1
 MAX_BLOCK = 1024           # data bytes per TransferData
-
-
-def key_from_seed(seed: bytes, secret: int = DEFAULT_SECRET) -> bytes:
-    """The seed-and-key algorithm both sides share (a keyed 32-bit mix; replace for production)."""
-    s = int.from_bytes(seed, "big")
-    k = (s ^ secret) & 0xFFFFFFFF
-    k = ((k << 7) | (k >> 25)) & 0xFFFFFFFF
-    k = (k * 0x9E3779B1 + 0x7F4A7C15) & 0xFFFFFFFF
-    return k.to_bytes(4, "big")
 
 
 class Nrc(IntEnum):
@@ -69,20 +75,33 @@ class UdsError(PneumohilError):
                          + (f" ({detail})" if detail else ""))
 
 
+class _Download:
+    """An open download: announced size, the next block counter, the last block written."""
+
+    def __init__(self, size: int):
+        self.size = size
+        self.next = 1
+        self.blocks = 0
+        self.last_digest = None
+
+
 class UdsServer:
     """Sessions, security access and the download state machine over :class:`FlashBanks`.
 
     ``busy()`` tells whether the piston may be moving (no flashing then); ``on_activate(table)``
-    is called when a new table becomes active; ``on_reset()`` on ECUReset.
+    is called when a new table becomes active; ``on_reset()`` on ECUReset.  ``secret`` is the
+    device's security secret (bytes, :mod:`firmware_sim.security`).
     """
 
     def __init__(self, banks, busy=lambda: False, on_activate=None, on_reset=None,
-                 secret: int = DEFAULT_SECRET, max_attempts: int = 3, lockout: float = 1.0):
+                 secret: bytes = DEFAULT_SECRET, max_attempts: int = 3, lockout: float = 1.0):
+        if not isinstance(secret, (bytes, bytearray)) or len(secret) < 16:
+            raise ValueError("the security secret must be at least 16 bytes")
         self.banks = banks
         self.busy = busy
         self.on_activate = on_activate
         self.on_reset = on_reset
-        self.secret = secret
+        self.secret = bytes(secret)
         self.max_attempts = max_attempts
         self.lockout = lockout
         self.session = 1
@@ -90,9 +109,15 @@ class UdsServer:
         self._seed = None
         self._attempts = 0
         self._locked_until = 0.0
-        self._dl = None           # (size, next block counter)
+        self._dl: _Download | None = None
         self._verified = None     # a table downloaded and verified, waiting for activation
         self.last_error = ""
+        self.refusals = 0
+
+    @property
+    def download_open(self) -> bool:
+        """A RequestDownload was accepted and its RequestTransferExit has not come yet."""
+        return self._dl is not None
 
     def handle(self, req: bytes) -> bytes:
         if not req:
@@ -105,8 +130,15 @@ class UdsServer:
             return fn(self, req)
         except UdsError as e:
             self.last_error = str(e)
+            self.refusals += 1
             log.info("UDS %s", e)
             return bytes([0x7F, sid, e.nrc])
+        except Exception as e:   # never let a request end the controller
+            self.last_error = f"service 0x{sid:02X}: NRC 0x10 general_reject ({type(e).__name__}: {e})"
+            self.refusals += 1
+            log.exception("UDS service 0x%02X failed unexpectedly", sid)
+            self._abort_download()
+            return bytes([0x7F, sid, Nrc.GENERAL_REJECT])
 
     # -- services --------------------------------------------------------------------------
     def _session(self, req):
@@ -124,10 +156,14 @@ class UdsServer:
         return bytes([0x50, sub]) + struct.pack(">HH", 50, 500)   # P2 50 ms, P2* 5 s (10 ms units)
 
     def _reset(self, req):
-        if len(req) != 2 or req[1] & 0x7F not in (1, 3):
+        if len(req) != 2:
+            raise UdsError(0x11, Nrc.INCORRECT_MESSAGE_LENGTH)
+        if req[1] & 0x7F not in (1, 3):
             raise UdsError(0x11, Nrc.SUBFUNCTION_NOT_SUPPORTED)
-        self._abort_download()
-        self.session, self.unlocked = 1, False
+        self._need_programming(0x11)
+        if self._dl is not None:
+            raise UdsError(0x11, Nrc.CONDITIONS_NOT_CORRECT, "a download is open")
+        self.session, self.unlocked, self._verified = 1, False, None
         if self.on_reset:
             self.on_reset()
         return bytes([0x51, req[1] & 0x7F])
@@ -143,24 +179,24 @@ class UdsServer:
             if now < self._locked_until:
                 raise UdsError(0x27, Nrc.REQUIRED_TIME_DELAY_NOT_EXPIRED)
             if self.unlocked:
-                return bytes([0x67, 1, 0, 0, 0, 0])
-            self._seed = os.urandom(4)
+                return bytes([0x67, 1]) + bytes(SEED_BYTES)
+            self._seed = os.urandom(SEED_BYTES)
             return bytes([0x67, 1]) + self._seed
         if sub == 2:
             if self._seed is None:
                 raise UdsError(0x27, Nrc.REQUEST_SEQUENCE_ERROR)
             if now < self._locked_until:
                 raise UdsError(0x27, Nrc.REQUIRED_TIME_DELAY_NOT_EXPIRED)
-            if req[2:] != key_from_seed(self._seed, self.secret):
+            key = req[2:]
+            seed, self._seed = self._seed, None     # one key per seed, right or wrong
+            if len(key) != KEY_BYTES or not keys_match(seed, key, self.secret):
                 self._attempts += 1
-                self._seed = None
                 if self._attempts >= self.max_attempts:
                     self._attempts = 0
                     self._locked_until = now + self.lockout
                     raise UdsError(0x27, Nrc.EXCEEDED_NUMBER_OF_ATTEMPTS)
                 raise UdsError(0x27, Nrc.INVALID_KEY)
             self._attempts = 0
-            self._seed = None
             self.unlocked = True
             return bytes([0x67, 2])
         raise UdsError(0x27, Nrc.SUBFUNCTION_NOT_SUPPORTED)
@@ -189,27 +225,43 @@ class UdsServer:
             raise UdsError(0x34, Nrc.REQUEST_OUT_OF_RANGE, f"address 0x{addr:08X} is not the table's")
         if not 32 <= size <= self.banks.bank_size:
             raise UdsError(0x34, Nrc.REQUEST_OUT_OF_RANGE, f"size {size}")
-        self.banks.begin(size)
-        self._dl = [size, 1]
         self._verified = None
+        try:
+            self.banks.begin(size)
+        except FlashError as e:
+            self._dl = None
+            raise UdsError(0x34, Nrc.UPLOAD_DOWNLOAD_NOT_ACCEPTED, str(e)) from None
+        self._dl = _Download(size)
         return bytes([0x74, 0x20]) + struct.pack(">H", MAX_BLOCK + 2)
 
     def _transfer(self, req):
         self._need_programming(0x36)
-        if self._dl is None:
+        dl = self._dl
+        if dl is None:
             raise UdsError(0x36, Nrc.REQUEST_SEQUENCE_ERROR)
         if len(req) < 3 or len(req) > MAX_BLOCK + 2:
             raise UdsError(0x36, Nrc.INCORRECT_MESSAGE_LENGTH)
-        if req[1] != self._dl[1]:
-            if req[1] == (self._dl[1] - 1) & 0xFF:      # a repeated block: already written
-                return bytes([0x76, req[1]])
-            raise UdsError(0x36, Nrc.WRONG_BLOCK_SEQUENCE_COUNTER)
-        if self.banks.written + len(req) - 2 > self._dl[0]:
+        counter, data = req[1], req[2:]
+        if counter != dl.next:
+            if dl.blocks and counter == (dl.next - 1) & 0xFF:      # the block before, again
+                if hashlib.sha256(data).digest() == dl.last_digest:
+                    return bytes([0x76, counter])                   # already written
+                raise UdsError(0x36, Nrc.WRONG_BLOCK_SEQUENCE_COUNTER,
+                               f"block {counter} repeated with other data")
+            raise UdsError(0x36, Nrc.WRONG_BLOCK_SEQUENCE_COUNTER,
+                           f"block {counter}, expected {dl.next}" + ("" if dl.blocks else " (counting starts at 1)"))
+        if self.banks.written + len(data) > dl.size:
             self._abort_download()
             raise UdsError(0x36, Nrc.TRANSFER_DATA_SUSPENDED, "more data than announced")
-        self.banks.write(req[2:])
-        self._dl[1] = (self._dl[1] + 1) & 0xFF
-        return bytes([0x76, req[1]])
+        try:
+            self.banks.write(data)
+        except FlashError as e:
+            self._abort_download()
+            raise UdsError(0x36, Nrc.GENERAL_PROGRAMMING_FAILURE, str(e)) from None
+        dl.next = (dl.next + 1) & 0xFF
+        dl.blocks += 1
+        dl.last_digest = hashlib.sha256(data).digest()
+        return bytes([0x76, counter])
 
     def _exit(self, req):
         self._need_programming(0x37)
@@ -220,6 +272,8 @@ class UdsServer:
             self._verified = self.banks.finish()
         except TableError as e:
             raise UdsError(0x37, Nrc.GENERAL_PROGRAMMING_FAILURE, f"image refused: {e}") from None
+        except FlashError as e:
+            raise UdsError(0x37, Nrc.GENERAL_PROGRAMMING_FAILURE, str(e)) from None
         return bytes([0x77])
 
     def _routine(self, req):
@@ -234,7 +288,10 @@ class UdsServer:
         if self._verified is None:
             raise UdsError(0x31, Nrc.REQUEST_SEQUENCE_ERROR, "nothing downloaded")
         expect = self._verified
-        t = self.banks.activate()
+        try:
+            t = self.banks.activate()
+        except FlashError as e:
+            raise UdsError(0x31, Nrc.GENERAL_PROGRAMMING_FAILURE, str(e)) from None
         self._verified = None
         ok = t.sequence == expect.sequence
         if ok and self.on_activate:
@@ -248,8 +305,8 @@ class UdsServer:
 
     def _abort_download(self):
         if self._dl is not None:
-            self.banks.abort()
             self._dl = None
+            self.banks.abort()
 
     _SERVICES = {0x10: _session, 0x11: _reset, 0x27: _security, 0x31: _routine, 0x34: _request_download,
                  0x36: _transfer, 0x37: _exit, 0x3E: _tester_present}
@@ -274,6 +331,7 @@ class IsoTpLink:
                                                params={"stmin": 0, "blocksize": 0, "tx_padding": 0x00,
                                                        "max_frame_size": 8192})
         self._txid = txid
+        self.errors = 0
 
     def _rxfn(self, timeout):
         if not self._rx:
@@ -286,12 +344,18 @@ class IsoTpLink:
         self.net.send_raw(msg.arbitration_id, bytes(msg.data))
 
     def process(self) -> None:
-        self.stack.process()
-        while self.stack.available():
-            req = self.stack.recv()
-            if req is None:
-                break
-            resp = self.server.handle(bytes(req))
-            if resp:
-                self.stack.send(resp)
+        """Move frames and answer requests; a transport error (a garbled ISO-TP frame sequence,
+        a full transmit queue) is counted in :attr:`errors` and never ends the scan."""
+        try:
             self.stack.process()
+            while self.stack.available():
+                req = self.stack.recv()
+                if req is None:
+                    break
+                resp = self.server.handle(bytes(req))
+                if resp:
+                    self.stack.send(resp)
+                self.stack.process()
+        except Exception as e:
+            self.errors += 1
+            log.warning("ISO-TP link: %s: %s", type(e).__name__, e)

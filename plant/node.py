@@ -6,6 +6,15 @@ a valve command takes effect the moment it arrives.  ``lockstep``: every valve c
 the model by exactly one scan period and is answered with the frames of that instant; a repeated
 command (same counter) is answered again without stepping, so a lost frame costs a resend, not a
 step.  Run it with ``pneumohil plant`` or ``python -m plant``.
+
+CAN has no sender authentication, so the valve command's ScanCounter is what tells the
+controller's frames from anyone else's: a frame whose counter does not continue the sequence
+(another sender, an old frame arriving late, a controller that restarted) is *out of sequence*
+and is not acted upon.  The plant follows a new sequence only when its sender shows that it
+means it: in lockstep by sending the same counter again (a lockstep controller resends until it
+is answered), in realtime by continuing from it with the next frame.  A single spoofed frame
+with its counter 200 ahead is therefore counted and ignored, and the controller's next frame is
+answered as if it had not been there.
 """
 from __future__ import annotations
 
@@ -19,7 +28,9 @@ import time
 import numpy as np
 
 from dbc import Network, add_bus_options, bus_config_from_args, database, open_bus, poll_spin_from_args
+from dbc.errors import ParameterError
 from dbc.nodecli import add_cpu_option, node_main, pin_to_cpus, stop_on_signals
+from dbc.options import arg_number, check_output
 
 from . import _kernels as K
 from .integrate import get_tableau
@@ -96,8 +107,11 @@ class PlantNode:
         self.cycles = {m.name: (m.cycle_time or 0) * 1e-3 for m in database().messages}
         self.commands: queue.Queue = queue.Queue()
         self.last_counter = None
+        self._candidate = None          #: an out-of-sequence counter, followed if its sender confirms it
         self.stats = {"steps": 0, "duplicates": 0, "stale": 0, "resyncs": 0, "clock_mismatch": 0,
-                      "commands": 0}
+                      "commands": 0, "out_of_sequence": 0}
+        #: realtime: how far ahead a counter may be and still continue the sequence (lost frames)
+        self.realtime_window = 64
         self._seq = 0
         self._next_pub = {}
         self._impacts_sent = 0
@@ -106,8 +120,28 @@ class PlantNode:
     def _on_valve(self, r) -> None:
         if self.clock == "lockstep":
             self.step_lockstep(r)     # poll mode: we are in the node's own thread
-        else:
+        elif self._follows_realtime(int(r.values["ScanCounter"])):
             self.commands.put(r)
+
+    def _out_of_sequence(self, c: int) -> None:
+        self._candidate = c
+        self.stats["out_of_sequence"] += 1
+        if (self.last_counter - c) & 0xFFFF < 0x8000:
+            self.stats["stale"] += 1            # behind: an old frame arriving late (or a restart)
+
+    def _follows_realtime(self, c: int) -> bool:
+        """Realtime: does a frame with counter ``c`` continue the controller's sequence?"""
+        last, w = self.last_counter, self.realtime_window
+        if last is None or (c - last) & 0xFFFF <= w:
+            self.last_counter, self._candidate = c, None
+            return True
+        cand = self._candidate
+        if cand is not None and (c - cand) & 0xFFFF <= w:
+            self.stats["resyncs"] += 1          # the new sequence goes on: its sender means it
+            self.last_counter, self._candidate = c, None
+            return True
+        self._out_of_sequence(c)
+        return False
 
     def __enter__(self):
         self.net.start(thread=self.clock != "lockstep")
@@ -208,16 +242,18 @@ class PlantNode:
     def step_lockstep(self, cmd) -> None:
         c = int(cmd.values["ScanCounter"])
         if self.last_counter is not None:
-            behind = (self.last_counter - c) & 0xFFFF
-            if behind == 0:
+            ahead = (c - self.last_counter) & 0xFFFF
+            if ahead == 0:
                 self.stats["duplicates"] += 1
+                self._candidate = None
                 self.publish(["PlantKinematics"])   # answer again, do not step twice
                 return
-            if behind < 0x8000:
-                self.stats["stale"] += 1            # an old frame arriving late: ignore it
-                return
-            if c != (self.last_counter + 1) & 0xFFFF:
-                self.stats["resyncs"] += 1          # frames skipped ahead (a restarted controller)
+            if ahead != 1:
+                if self._candidate != c:
+                    self._out_of_sequence(c)        # not answered: a waiting sender will repeat it
+                    return
+                self.stats["resyncs"] += 1          # repeated: a controller that restarted or skipped
+        self._candidate = None
         self.last_counter = c
         self._apply(cmd)
         self.model.advance(self.period)
@@ -244,18 +280,22 @@ class PlantNode:
                 "impact_log": [{"t": t, "stop": ("retracted", "extended")[s - 1], "velocity": v}
                                for t, s, v in m.impact_log],
                 "stats": dict(self.stats),
-                "network": {"received": dict(self.net.counts), "sent": dict(self.net.sent)}}
+                "network": {"received": dict(self.net.counts), "sent": dict(self.net.sent),
+                            "malformed_reasons": dict(self.net.malformed_reasons)}}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
-    p.add_argument("--period", type=float, default=1.0, metavar="MS", help="lockstep: one scan period [ms]")
-    p.add_argument("--plant-step", type=float, default=0.1, metavar="MS", help="integration step [ms] (<= 0.1)")
+    p.add_argument("--period", type=arg_number(0.1, 100.0, "ms"), default=1.0, metavar="MS",
+                   help="lockstep: one scan period [ms] (0.1..100)")
+    p.add_argument("--plant-step", type=arg_number(0.001, 0.1, "ms"), default=0.1, metavar="MS",
+                   help="integration step [ms] (0.001..0.1)")
     p.add_argument("--direction", choices=("extend", "retract"), default="extend",
                    help="start at the stop this stroke leaves from")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="cylinder parameter in user units (mm, MPa, kg, N), e.g. m=200")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after this long")
+    p.add_argument("--duration", type=arg_number(0.0, 1e6, "s", lo_open=True), metavar="S",
+                   help="stop after this long")
     p.add_argument("--stats", metavar="FILE.json", help="write the final report here at exit")
     add_cpu_option(p)
     add_bus_options(p)
@@ -267,12 +307,12 @@ def run_from_args(args, params: CylinderParams | None = None) -> int:
         values = {}
         for item in args.param:
             if "=" not in item:
-                raise ValueError(f"--param expects NAME=VALUE, got {item!r}")
+                raise ParameterError(f"--param expects NAME=VALUE, got {item!r}")
             k, v = item.split("=", 1)
             values[k.strip()] = v.strip()
         params = from_user_units(values)
-    if not 0 < args.period <= 100:
-        raise ValueError(f"--period must be within (0, 100] ms, got {args.period}")
+    if args.stats:
+        check_output(args.stats, "--stats")
     model = PlantModel(params, h=args.plant_step * 1e-3, direction=args.direction)
     bus_cfg = bus_config_from_args(args)
     poll_spin = poll_spin_from_args(args)

@@ -280,6 +280,8 @@ def from_user_units(values: Mapping[str, Any], base: CylinderParams | None = Non
                 raise ParameterError(f"valve must be one of {', '.join(VALVE_CODES)}, got {value!r}")
             changes[name] = code
             continue
+        if isinstance(value, bool) or not isinstance(value, (int, float, str, np.integer, np.floating)):
+            raise ParameterError(f"{name} must be a number, got {value!r}")   # TOML's true is not 1 kg
         try:
             changes[name] = float(value) * USER_UNITS[name][1]
         except (TypeError, ValueError):

@@ -159,7 +159,7 @@ def test_refusals_over_the_bus_carry_their_codes(bus_cfg, tmp_path):
     with controller(bus_cfg, flash, "--duration", "30"):
         assert wait_status(bus_cfg) is not None
         with pytest.raises(FlashFailed) as e:
-            flash_image(pack(grid_table(2)), bus_cfg, secret=DEFAULT_SECRET ^ 1)
+            flash_image(pack(grid_table(2)), bus_cfg, secret=bytes(16))
         assert e.value.nrc == Nrc.INVALID_KEY and e.value.step == "security access"
         img = bytearray(pack(grid_table(3)))
         img[50] ^= 4

@@ -3,6 +3,7 @@
 udsoncan is the client and can-isotp the transport: programming session, security access
 (seed and key), RequestDownload, TransferData, RequestTransferExit, RoutineControl 0xFF01
 (check and activate), ECUReset.  A negative response raises :class:`FlashFailed` with its NRC.
+The key is the HMAC of the seed with the device's secret (:mod:`firmware_sim.security`).
 """
 from __future__ import annotations
 
@@ -27,7 +28,7 @@ class FlashFailed(FlashError):
         super().__init__(f"{step}: {message}")
 
 
-def flash_image(image: bytes, bus_cfg: dbc.BusConfig | None = None, *, secret: int = DEFAULT_SECRET,
+def flash_image(image: bytes, bus_cfg: dbc.BusConfig | None = None, *, secret: bytes = DEFAULT_SECRET,
                 timeout: float = 2.0, progress=None, reset: bool = True, check: bool = True) -> dict:
     """Download ``image``; returns what was done.  Refuses a malformed image before any traffic."""
     import isotp

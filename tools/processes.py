@@ -2,6 +2,9 @@
 
 ``NodeProcess`` is a context manager: on exit (success, error or Ctrl-C) it sends SIGTERM to
 the child it started, waits, and SIGKILLs it if it does not go; only that PID, never by name.
+A parent that is itself SIGKILLed runs no cleanup at all, so the child is told the parent's PID
+(``PNEUMOHIL_PARENT_PID``) and asks Linux to kill it when that parent dies
+(:func:`dbc.nodecli.die_with_parent`, PR_SET_PDEATHSIG).
 """
 from __future__ import annotations
 
@@ -10,6 +13,8 @@ import os
 import signal
 import subprocess
 import sys
+
+from dbc.nodecli import PARENT_ENV
 
 __all__ = ["NodeProcess", "node_command"]
 
@@ -35,7 +40,9 @@ class NodeProcess:
 
     def start(self) -> "NodeProcess":
         out = subprocess.PIPE if self.capture else None
-        self.proc = subprocess.Popen(self.argv, stdout=out, stderr=out, text=True, env=self.env)
+        env = dict(os.environ if self.env is None else self.env)
+        env[PARENT_ENV] = str(os.getpid())
+        self.proc = subprocess.Popen(self.argv, stdout=out, stderr=out, text=True, env=env)
         log.info("started %s (pid %d)", self.name, self.proc.pid)
         return self
 

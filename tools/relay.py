@@ -4,11 +4,18 @@ With faults in a scenario the bench puts the two nodes on two private host-local
 forwards every frame between them through this relay, which drops, delays, corrupts or freezes
 them as the scenario says.  Bounded: it stops with the bench, and its queue never grows past
 ``max_pending`` frames.
+
+It forwards every frame exactly once and never what it sent itself: on the host bus a socket
+hears its own datagrams (multicast loopback), so each frame the relay sends carries the relay's
+own channel name (python-can's udp_multicast carries ``Message.channel`` in the datagram) and a
+frame coming back with that name is counted as an echo, not forwarded again.  A malformed
+datagram is counted and dropped (:func:`dbc.bus.recv_frame`).
 """
 from __future__ import annotations
 
 import heapq
 import itertools
+import os
 import random
 import threading
 import time
@@ -18,6 +25,8 @@ from dataclasses import dataclass
 import can
 
 import dbc
+from dbc.bus import recv_frame
+from dbc.options import number, whole
 
 __all__ = ["Faults", "Relay"]
 
@@ -34,15 +43,13 @@ class Faults:
 
     def validate(self) -> "Faults":
         for name in ("drop", "corrupt"):
-            v = getattr(self, name)
-            if not 0.0 <= v < 1.0:
-                raise ValueError(f"faults.{name} must be a fraction in [0, 1), got {v!r}")
-        if not 0.0 <= self.delay <= 1.0:
-            raise ValueError(f"faults.delay must be within 0..1000 ms, got {self.delay * 1e3:g} ms")
+            number(f"faults.{name} (a fraction)", getattr(self, name), 0.0, 1.0, hi_open=True)
+        number("faults.delay", self.delay, 0.0, 1.0, "s")
         for name in ("freeze_counter_at", "kill_plant_at", "kill_controller_at"):
             v = getattr(self, name)
-            if v is not None and not v >= 0:
-                raise ValueError(f"faults.{name} must be >= 0 s, got {v!r}")
+            if v is not None:
+                number(f"faults.{name}", v, 0.0, 3600.0, "s")
+        whole("faults.seed", self.seed, 0, 2 ** 63 - 1)
         return self
 
     @property
@@ -66,6 +73,9 @@ class Faults:
         return out
 
 
+_relay_ids = itertools.count(1)
+
+
 class Relay:
     def __init__(self, ctrl_cfg: dbc.BusConfig, plant_cfg: dbc.BusConfig, faults: Faults,
                  max_pending: int = 10_000):
@@ -75,12 +85,15 @@ class Relay:
         self.rng = random.Random(faults.seed)
         self.counts = Counter()
         self.max_pending = max_pending
+        self.error: BaseException | None = None
         self._heap = []
         self._tie = itertools.count()
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._t0 = time.monotonic()
         self._frozen = {}
+        #: the channel name on every frame this relay sends: what comes back with it is our echo
+        self.tag = f"pneumohil-relay-{os.getpid()}-{next(_relay_ids)}"
         # the alive counters: the valve ScanCounter (bytes 1-2) and the kinematics Seq (byte 6)
         self._counters = {dbc.message("ValveCommand").frame_id: slice(1, 3),
                           dbc.message("PlantKinematics").frame_id: slice(6, 7)}
@@ -111,12 +124,24 @@ class Relay:
             data[self.rng.randrange(len(data))] ^= 1 << self.rng.randrange(8)
             self.counts[f"corrupted_{direction}"] += 1
         return can.Message(arbitration_id=frame.arbitration_id, data=bytes(data),
-                           is_extended_id=frame.is_extended_id)
+                           is_extended_id=frame.is_extended_id, is_remote_frame=frame.is_remote_frame,
+                           is_error_frame=frame.is_error_frame, dlc=frame.dlc, channel=self.tag)
 
     def _pump(self, src, dst, direction: str) -> None:
         while not self._stop.is_set():
-            frame = src.recv(0.05)
+            try:
+                frame, why = recv_frame(src, 0.05)
+            except Exception as e:   # the bus went away: keep the reason, stop this direction
+                self.counts[f"receive_failed_{direction}"] += 1
+                self.error = e
+                return
+            if why is not None:
+                self.counts[f"malformed_{direction}"] += 1
+                continue
             if frame is None:
+                continue
+            if frame.channel == self.tag:
+                self.counts[f"echo_ignored_{direction}"] += 1   # what we sent, heard back
                 continue
             out = self._mangle(frame, direction)
             if out is None:
@@ -129,7 +154,13 @@ class Relay:
                         continue
                     heapq.heappush(self._heap, (time.monotonic() + self.faults.delay, next(self._tie), dst, out))
             else:
-                dst.send(out)
+                self._send(dst, out)
+
+    def _send(self, dst, frame) -> None:
+        try:
+            dst.send(frame)
+        except can.CanError:
+            self.counts["send_failed"] += 1
 
     def _release(self) -> None:
         while not self._stop.is_set():
@@ -139,7 +170,7 @@ class Relay:
                 while self._heap and self._heap[0][0] <= now:
                     due.append(heapq.heappop(self._heap))
             for _, _, dst, frame in due:
-                dst.send(frame)
+                self._send(dst, frame)
             time.sleep(0.0002 if self.faults.delay else 0.05)
 
     def stop(self) -> None:
@@ -166,12 +197,15 @@ def main(argv=None) -> int:
     import argparse
     import json
     import signal
+    from dbc.nodecli import die_with_parent
+    from dbc.options import arg_number
+    die_with_parent()
     ap = argparse.ArgumentParser(prog="python -m tools.relay")
     ap.add_argument("--controller-bus", required=True, help="JSON of the controller side's BusConfig")
     ap.add_argument("--plant-bus", required=True, help="JSON of the plant side's BusConfig")
     ap.add_argument("--faults", required=True, help="JSON of the Faults")
     ap.add_argument("--stats", help="write the counts here at exit")
-    ap.add_argument("--duration", type=float, default=3600.0)
+    ap.add_argument("--duration", type=arg_number(0.0, 86_400.0, "s", lo_open=True), default=3600.0)
     args = ap.parse_args(argv)
     a = dbc.BusConfig(**json.loads(args.controller_bus))
     b = dbc.BusConfig(**json.loads(args.plant_bus))

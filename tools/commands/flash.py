@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dbc
+from dbc.options import arg_number, check_input
 
 __all__ = ["add_subparser"]
 
@@ -9,9 +10,14 @@ __all__ = ["add_subparser"]
 def add_subparser(sub) -> None:
     p = sub.add_parser("flash", help="download a table image into a running controller (UDS on ISO-TP)",
                        description="Download a table image (.bin or .hex) into a running controller over "
-                                   "UDS (ISO 14229) on ISO-TP (ISO 15765).")
+                                   "UDS (ISO 14229) on ISO-TP (ISO 15765).  The security key is the HMAC of "
+                                   "the controller's seed with the device secret: from --secret-file, else "
+                                   "$PNEUMOHIL_SECRET (hex), else the public development secret.")
     p.add_argument("file")
-    p.add_argument("--secret", type=lambda v: int(v, 0), default=None, help="security access secret")
+    p.add_argument("--secret-file", metavar="FILE",
+                   help="the device's security secret, 16..64 bytes as hex (never on the command line)")
+    p.add_argument("--timeout", type=arg_number(0.05, 60.0, "s"), default=2.0, metavar="S",
+                   help="wait this long for each answer (default 2)")
     p.add_argument("--no-reset", action="store_true", help="do not reset the controller afterwards")
     p.add_argument("--no-progress", action="store_true")
     dbc.add_bus_options(p)
@@ -19,17 +25,16 @@ def add_subparser(sub) -> None:
 
 
 def _do_flash(args) -> int:
-    from firmware_sim.uds import DEFAULT_SECRET
-    from tools.flash import FlashFailed, flash_image
+    from firmware_sim.security import load_secret
+    from tools.flash import flash_image
     from tools.table import read_image
     from .common import progress_bar
+    check_input(args.file, "flash")
+    secret, _ = load_secret(args.secret_file)
+    bus_cfg = dbc.bus_config_from_args(args)
     image = read_image(args.file)
     with progress_bar(len(image), "flash", not args.no_progress) as up:
-        try:
-            done = flash_image(image, dbc.bus_config_from_args(args),
-                               secret=DEFAULT_SECRET if args.secret is None else args.secret,
-                               progress=up, reset=not args.no_reset)
-        except FlashFailed as e:
-            raise ValueError(str(e)) from None
+        done = flash_image(image, bus_cfg, secret=secret, progress=up, reset=not args.no_reset,
+                           timeout=args.timeout)
     print(f"flashed {done['bytes']} bytes in {done['blocks']} blocks; check routine status {done.get('check_status')}")
     return 0
