@@ -18,8 +18,8 @@ from .contract import (
     message,
 )
 from .busload import bus_load, frame_bits_worst_case
-from .bus import (DEFAULT_GROUP, DEFAULT_PORT, BusConfig, add_bus_options, bus_config_from_args, open_bus,
-                  poll_spin_from_args, private_bus_config)
+from .bus import (BITRATE_RANGE, DEFAULT_GROUP, DEFAULT_PORT, BusConfig, add_bus_options, bus_config_from_args,
+                  frame_fault, open_bus, poll_spin_from_args, private_bus_config, recv_frame, validate_bus_table)
 from .network import Network, Received
 
 __all__ = [
@@ -44,6 +44,10 @@ __all__ = [
     "DEFAULT_GROUP",
     "DEFAULT_PORT",
     "BusConfig",
+    "BITRATE_RANGE",
+    "recv_frame",
+    "frame_fault",
+    "validate_bus_table",
     "open_bus",
     "private_bus_config",
     "add_bus_options",

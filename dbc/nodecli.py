@@ -91,9 +91,14 @@ def stop_on_signals(stop: threading.Event) -> None:
             pass
 
 
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        self.exit(2, f"error: {message}\n(see {self.prog} --help)\n")
+
+
 def node_main(argv, prog: str, description: str, tag: str, add_arguments, run_from_args) -> int:
     die_with_parent()
-    p = argparse.ArgumentParser(prog=prog, description=description)
+    p = _Parser(prog=prog, description=description)
     p.add_argument("-v", "--verbose", action="store_true")
     add_arguments(p)
     args = p.parse_args(argv)

@@ -49,11 +49,11 @@ def test_simulate_reads_a_toml_config(capsys, tmp_path):
     (["simulate", "--x1", "395"], "outside the stroke"),
     (["simulate", "--pressure", "0.05"], "pm must be above pa"),
     (["simulate", "--param", "bore=3"], "unknown parameter 'bore'"),
-    (["simulate", "--scan-period", "0"], "scan period"),
+    (["simulate", "--scan-period", "0"], "--scan-period"),
     (["optimize", "--method", "grid", "--x1-range", "1:2"], "START:STOP:COUNT"),
     (["firmware", "--cpu", "4096", "--max-scans", "1"], "CPU(s) 4096 not available"),
     (["firmware", "--cpu", "1-x", "--max-scans", "1"], "--cpu must be a CPU list"),
-    (["plant", "--poll-spin", "-5", "--duration", "0.1"], "--poll-spin must be within"),
+    (["plant", "--poll-spin", "-5", "--duration", "0.1"], "argument --poll-spin: must be within"),
     (["firmware", "--busy-wait", "--clock", "lockstep", "--max-scans", "1"], "busy wait is a realtime"),
 ])
 def test_errors_print_error_and_exit_non_zero(capsys, argv, needle):
@@ -110,4 +110,4 @@ def test_flash_without_a_controller_says_so(capsys, tmp_path, bus_cfg):
         "--no-progress")
     rc, _, err = run(capsys, "flash", stem + ".bin", "--channel", bus_cfg.channel, "--port", str(bus_cfg.port),
                      "--no-progress")
-    assert rc == 2 and "programming session: no answer from the controller" in err
+    assert rc == 3 and "programming session: no answer from the controller" in err

@@ -12,15 +12,19 @@ import json
 import logging
 import math
 import os
+import shutil
 import tempfile
 import threading
 import time
+from collections import Counter
 from dataclasses import asdict, dataclass, field, replace
 
 import can
 
 import dbc
+from dbc.bus import recv_frame
 from dbc.errors import BenchError
+from dbc.options import number, whole
 from plant import ParameterError, from_user_units
 from tools.processes import NodeProcess, node_command
 from tools.relay import Faults
@@ -61,33 +65,39 @@ class Scenario:
     settle: float = 0.5
 
     def validate(self) -> "Scenario":
+        """Every field of the right type, finite and in range, before anything starts."""
+        if not isinstance(self.params, dict):
+            raise ParameterError(f"params must be a table of cylinder parameters, got {self.params!r}")
         p = from_user_units(self.params)
-        if not 1e-4 - 1e-12 <= self.period <= 0.1:
-            raise ParameterError(f"scan period must be within 0.1..100 ms, got {self.period * 1e3:g} ms")
+        number("scan period", self.period, 1e-4 - 1e-12, 0.1, "s")
         if self.clock not in ("lockstep", "realtime"):
             raise ParameterError(f"clock must be lockstep or realtime, got {self.clock!r}")
-        if not isinstance(self.cycles, int) or not 1 <= self.cycles <= 1000:
-            raise ParameterError(f"cycles must be a whole number in 1..1000, got {self.cycles!r}")
-        if not 0 <= self.dwell <= 60:
-            raise ParameterError(f"dwell must be within 0..60 s, got {self.dwell!r}")
-        if not self.timeout > 0:
-            raise ParameterError(f"timeout must be > 0 s, got {self.timeout!r}")
-        if self.bitrate <= 0:
-            raise ParameterError(f"bitrate must be > 0, got {self.bitrate!r}")
+        whole("cycles", self.cycles, 1, 1000)
+        number("dwell", self.dwell, 0.0, 60.0, "s")
+        number("timeout", self.timeout, 0.0, 3600.0, "s", lo_open=True)
+        whole("bitrate", self.bitrate, *dbc.BITRATE_RANGE)
+        number("input timeout", self.input_timeout, 0.0, 600.0, "s", lo_open=True)
+        if self.watchdog_time is not None:
+            number("watchdog time", self.watchdog_time, 0.0, 10.0, "s", lo_open=True)
+        if not isinstance(self.busy_wait, bool):
+            raise ParameterError(f"busy_wait must be true or false, got {self.busy_wait!r}")
         if self.busy_wait and self.clock != "realtime":
             raise ParameterError("busy_wait is for the realtime clock (lockstep waits on its inputs)")
-        if isinstance(self.max_impact, bool) or not (isinstance(self.max_impact, (int, float))
-                                                       and 0 < self.max_impact <= 10):
-            raise ParameterError(f"max impact must be within (0, 10] m/s, got {self.max_impact!r}")
-        if isinstance(self.settle, bool) or not (isinstance(self.settle, (int, float)) and 0 <= self.settle <= 60):
-            raise ParameterError(f"settle must be within 0..60 s, got {self.settle!r}")
-        if not 0.0 <= self.poll_spin <= 0.1:
-            raise ParameterError(f"poll spin must be within 0..100000 us, got {self.poll_spin * 1e6:g} us")
-        if not self.flash_dir:   # with a flashed table the controller's coordinates are the table's
-            if self.extend is not None:
-                p.validate_coordinates("extend", *self.extend)
-            if self.retract is not None:
-                p.validate_coordinates("retract", *self.retract)
+        number("max impact", self.max_impact, 0.0, 10.0, "m/s", lo_open=True)
+        number("settle", self.settle, 0.0, 60.0, "s")
+        number("poll spin", self.poll_spin, 0.0, 0.1, "s")
+        if self.flash_dir is not None and not isinstance(self.flash_dir, str):
+            raise ParameterError(f"flash_dir must be a directory name, got {self.flash_dir!r}")
+        for name in ("extend", "retract"):
+            v = getattr(self, name)
+            if v is None:               # computed for the cylinder (resolve_coordinates)
+                continue
+            if not (isinstance(v, (tuple, list)) and len(v) == 2):
+                raise ParameterError(f"{name} must be (x1, x2), got {v!r}")
+            for a in v:
+                number(f"{name} coordinate", a, 0.0, 2.0, "m")
+            if not self.flash_dir:   # with a flashed table the controller's coordinates are the table's
+                p.validate_coordinates(name, *v)
         self.faults.validate()
         self.bus.kwargs()
         return self
@@ -121,6 +131,9 @@ def load_scenario(path: str, base: Scenario | None = None) -> Scenario:
     unknown = set(doc) - {"bench", "params", "bus", "faults"}
     if unknown:
         raise ParameterError(f"{path}: unknown table(s) {', '.join(sorted(unknown))}")
+    for t in ("bench", "params", "bus", "faults"):
+        if t in doc and not isinstance(doc[t], dict):
+            raise ParameterError(f"{path}: [{t}] must be a table, got {doc[t]!r}")
     s = base or Scenario()
     b = doc.get("bench", {})
     keys = {"clock", "scan_period_ms", "cycles", "dwell_ms", "timeout_s", "extend", "retract", "bitrate",
@@ -133,10 +146,12 @@ def load_scenario(path: str, base: Scenario | None = None) -> Scenario:
                              "watchdog_time_ms": ("watchdog_time", 1e-3), "poll_spin_us": ("poll_spin", 1e-6),
                              "max_impact_m_s": ("max_impact", 1.0), "settle_s": ("settle", 1.0)}.items():
         if k in b:
-            ch[name] = float(b[k]) * scale
-    for k in ("clock", "cycles", "bitrate"):
+            ch[name] = number(f"{path}: [bench] {k}", b[k]) * scale
+    if "clock" in b:
+        ch["clock"] = b["clock"]
+    for k in ("cycles", "bitrate"):
         if k in b:
-            ch[k] = b[k]
+            ch[k] = whole(f"{path}: [bench] {k}", b[k])
     if "busy_wait" in b:
         if not isinstance(b["busy_wait"], bool):
             raise ParameterError(f"{path}: [bench] busy_wait must be true or false")
@@ -146,14 +161,11 @@ def load_scenario(path: str, base: Scenario | None = None) -> Scenario:
             v = b[k]
             if not (isinstance(v, list) and len(v) == 2):
                 raise ParameterError(f"{path}: [bench] {k} must be [x1, x2] in mm")
-            ch[k] = (float(v[0]) * 1e-3, float(v[1]) * 1e-3)
+            ch[k] = tuple(number(f"{path}: [bench] {k}", a, 0.0, 2000.0, "mm") * 1e-3 for a in v)
     if "params" in doc:
         ch["params"] = dict(doc["params"])
     if "bus" in doc:
-        extra = set(doc["bus"]) - {"interface", "channel", "bitrate", "port"}
-        if extra:
-            raise ParameterError(f"{path}: unknown [bus] key(s) {', '.join(sorted(extra))}")
-        ch["bus"] = dbc.BusConfig(**doc["bus"])
+        ch["bus"] = dbc.BusConfig(**dbc.validate_bus_table(doc["bus"], path))
     if "faults" in doc:
         f = doc["faults"]
         fk = {"drop": ("drop", 1.0), "corrupt": ("corrupt", 1.0), "delay_ms": ("delay", 1e-3),
@@ -161,7 +173,8 @@ def load_scenario(path: str, base: Scenario | None = None) -> Scenario:
               "kill_controller_at_s": ("kill_controller_at", 1.0), "seed": ("seed", None)}
         if set(f) - set(fk):
             raise ParameterError(f"{path}: unknown [faults] key(s) {', '.join(sorted(set(f) - set(fk)))}")
-        ch["faults"] = Faults(**{fk[k][0]: (int(v) if fk[k][1] is None else float(v) * fk[k][1])
+        ch["faults"] = Faults(**{fk[k][0]: (whole(f"{path}: [faults] {k}", v) if fk[k][1] is None
+                                            else number(f"{path}: [faults] {k}", v) * fk[k][1])
                                  for k, v in f.items()})
     return replace(s, **ch)
 
@@ -226,7 +239,7 @@ def _flash_args(sc: Scenario) -> list[str]:
         return []
     p = from_user_units(sc.params)
     return ["--flash", sc.flash_dir, "--stroke", f"{p.L * 1e3:g}", "--mass", f"{p.m:g}",
-            "--pressure", f"{p.pm * 1e-6:g}"]
+            "--pressure", f"{p.pm * 1e-6:g}", "--x01", f"{p.x01 * 1e3:g}"]
 
 
 def _coordinate_args(sc: Scenario) -> list[str]:
@@ -270,9 +283,71 @@ def _busy_wait_args(sc: Scenario) -> tuple[list, list]:
     return ["--cpu", str(cpus[0])], ["--busy-wait", "--cpu", str(cpus[-1])]
 
 
+class _Recorder:
+    """The bench's ears: reads its bus in a thread of its own through :func:`dbc.recv_frame` and
+    hands each frame to the listeners (the live tap, the log writer).  A malformed datagram is
+    counted by its reason and dropped, never the end of the recording; anything else that stops
+    the thread is kept in :attr:`error` for the bench loop to see at once."""
+
+    MAX_REASONS = 32
+
+    def __init__(self, bus, listeners):
+        self.bus = bus
+        self.listeners = listeners
+        self.malformed: Counter = Counter()
+        self.error: BaseException | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="bench-recorder", daemon=True)
+
+    def start(self) -> "_Recorder":
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                frame, why = recv_frame(self.bus, 0.05)
+                if why is not None:
+                    m = self.malformed
+                    m[why if why in m or len(m) < self.MAX_REASONS else "other"] += 1
+                    continue
+                if frame is None:
+                    continue
+                frame.channel = None     # one bus, one channel (a log writer prints the name)
+                for listener in self.listeners:
+                    listener.on_message_received(frame)
+        except BaseException as e:
+            if not self._stop.is_set():
+                self.error = e
+                log.exception("the recorder failed")
+
+    def stop(self) -> None:
+        """Stop the thread, then every listener (the log writer flushes and closes); safe twice."""
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(2.0)
+        for listener in self.listeners:
+            try:
+                listener.stop()
+            except Exception:  # pragma: no cover - a writer that cannot close
+                log.exception("stopping %r", listener)
+        self.listeners = []
+
+
+def _read_json(path: str) -> dict:
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except (OSError, ValueError):
+        return {}
+
+
 def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> BenchResult:
-    """Run the scenario; always stops every process it started."""
+    """Run the scenario; always stops every process it started (and a bench that is itself
+    killed takes them with it: :func:`dbc.nodecli.die_with_parent`)."""
     sc.validate()
+    if log_path:
+        check_log_path(log_path)
     sc, coords_note = resolve_coordinates(sc)
     params_args = [f"--param={k}={v}" for k, v in sc.params.items()]
     ctrl_cfg = sc.bus
@@ -281,41 +356,45 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
     per_ms = f"{sc.period * 1e3:g}"
     spin = ["--poll-spin", f"{sc.poll_spin * 1e6:g}"]
     plant_cpu, fw_extra = _busy_wait_args(sc)
+    work = tempfile.mkdtemp(prefix="pneumohil-bench-")
+    stats = {n: os.path.join(work, f"{n}.json") for n in ("plant", "controller", "relay")}
     plant = NodeProcess(node_command("plant", *_bus_args(plant_cfg), "--clock", sc.clock, "--period", per_ms,
-                                     "--duration", str(sc.timeout + 10), *spin, *plant_cpu, *params_args), "plant")
+                                     "--duration", str(sc.timeout + 10), "--stats", stats["plant"], *spin,
+                                     *plant_cpu, *params_args), "plant")
     fw = NodeProcess(node_command(
         "firmware_sim", *_bus_args(ctrl_cfg), "--clock", sc.clock, "--period", per_ms, *spin, *fw_extra,
         *_coordinate_args(sc),
         "--dwell", f"{sc.dwell * 1e3:g}", "--input-timeout", f"{sc.input_timeout * 1e3:g}",
         *(["--watchdog-time", f"{sc.watchdog_time * 1e3:g}"] if sc.watchdog_time else []),
-        *_flash_args(sc),
+        *_flash_args(sc), "--stats", stats["controller"],
         "--duration", str(sc.timeout + 10)), "controller")
     tap = _Tap()
+    own: list[tuple[int, bytes]] = []   # the frames the bench sent: anything else is someone else's
     events = []
     outcome = "incomplete"
     t0 = time.monotonic()
-    bus = notifier = relay = None
+    bus = recorder = relay = None
     try:
         bus = dbc.open_bus(ctrl_cfg)
         writer = can.Logger(log_path) if log_path else None
-        notifier = can.Notifier(bus, [tap] + ([writer] if writer else []), timeout=0.05)
+        recorder = _Recorder(bus, [tap] + ([writer] if writer else [])).start()
         if wire_faults:
-            relay_stats = tempfile.NamedTemporaryFile(prefix="pneumohil-relay-", suffix=".json", delete=False).name
             relay = NodeProcess(node_command(
                 "tools.relay", "--controller-bus", json.dumps(_cfg_dict(ctrl_cfg)),
                 "--plant-bus", json.dumps(_cfg_dict(plant_cfg)), "--faults", json.dumps(asdict(sc.faults)),
-                "--stats", relay_stats, "--duration", str(sc.timeout + 10)), "relay").start()
+                "--stats", stats["relay"], "--duration", str(sc.timeout + 10)), "relay").start()
         plant.start()
         fw.start()
-        _wait_alive(tap, plant, fw, timeout=30.0)
+        _wait_alive(tap, plant, fw, timeout=30.0, recorder=recorder)
         t_cmd = time.monotonic()
         seq = 1
         for _ in range(3):  # the command may be lost on a lossy wire; the controller de-duplicates
-            _send(bus, "ControllerCommand", {"Command": 3, "CommandSeq": seq, "Cycles": sc.cycles,
-                                             "PayloadMass": 0.0})
+            own.append(_send(bus, "ControllerCommand", {"Command": 3, "CommandSeq": seq, "Cycles": sc.cycles,
+                                                        "PayloadMass": 0.0}))
             time.sleep(0.01)
         killed = set()
         want = 2 * sc.cycles
+        seen_run = False
         while True:
             now = time.monotonic()
             t_run = now - t_cmd
@@ -327,6 +406,10 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
                     proc.proc.kill()
                     killed.add(who)
                     events.append(f"{who} killed by the scenario at {t_run:.3f} s")
+            if recorder.error is not None:
+                outcome = "recorder failed"
+                events.append(f"the recorder failed: {type(recorder.error).__name__}: {recorder.error}")
+                break
             st = tap.latest.get("ControllerStatus")
             if st and st[1]["State"] == 2:
                 outcome = "controller FAULT"
@@ -338,6 +421,11 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
                 outcome = "completed"
                 _settle(tap, sc, fw, plant)
                 break
+            if st and st[1]["State"] == 1:
+                seen_run = True
+            elif st and st[1]["State"] == 0 and seen_run:
+                outcome = "controller stopped"
+                break
             if not fw.alive():
                 outcome = "controller process ended"
                 break
@@ -348,18 +436,19 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
                 outcome = "timeout"
                 break
             time.sleep(0.01)
-        if outcome == "controller FAULT" or not plant.alive():
+        if outcome in ("controller FAULT", "controller stopped") or not plant.alive():
             time.sleep(0.15)   # let the status and last frames of the fault arrive
         if fw.alive():
-            _send(bus, "ControllerCommand", {"Command": 4, "CommandSeq": 2, "Cycles": 0, "PayloadMass": 0.0})
+            own.append(_send(bus, "ControllerCommand", {"Command": 4, "CommandSeq": 2, "Cycles": 0,
+                                                        "PayloadMass": 0.0}))
             time.sleep(0.05)
     finally:
         fw.stop()
         plant.stop()
         if relay:
             relay.stop()
-        if notifier:
-            notifier.stop()   # also stops (flushes and closes) the log writer
+        if recorder:
+            recorder.stop()   # also stops (flushes and closes) the log writer
         if bus:
             bus.shutdown()
     with tap.lock:
@@ -369,19 +458,18 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
         outcome = "impact limit exceeded"
     rep["outcome"] = outcome
     rep["coordinates"] = coords_note
+    rep["wire"]["malformed_datagrams"] = sum(recorder.malformed.values())
+    rep["wire"]["malformed_reasons"] = dict(recorder.malformed)
     rep["events"] = events + [f"fault on the wire: {d}" for d in sc.faults.describe()
                               if not d.startswith("kill")]
+    nodes = {n: _read_json(stats[n]) for n in ("plant", "controller")}
     if relay:
-        try:
-            with open(relay_stats) as f:
-                rep["relay"] = json.load(f)
-        except (OSError, ValueError):
-            rep["relay"] = {}
-        finally:
-            try:
-                os.unlink(relay_stats)
-            except OSError:
-                pass
+        rep["relay"] = _read_json(stats["relay"])
+    shutil.rmtree(work, ignore_errors=True)
+    rep["nodes"] = {n: {k: v for k, v in r.items() if k in ("stats", "network", "commands_refused", "uds",
+                                                            "state", "fault", "table")}
+                    for n, r in nodes.items() if r}
+    rep["foreign_frames"] = foreign_frames(frames, own, sc, nodes.get("plant"))
     rep["processes"] = {"plant": {"pid": plant.pid, "returncode": plant.proc.returncode, "alive": plant.alive()},
                         "controller": {"pid": fw.pid, "returncode": fw.proc.returncode, "alive": fw.alive()}}
     if relay:
@@ -409,15 +497,40 @@ def _settle(tap: "_Tap", sc: Scenario, fw: NodeProcess, plant: NodeProcess) -> N
         time.sleep(0.005)
 
 
-def _send(bus, name, signals):
-    bus.send(dbc.make_message(name, signals))
+#: the log formats a recording may take: suffix -> the module that must import for it
+LOG_SUFFIXES = {"asc": None, "blf": None, "log": None, "csv": None, "db": None, "trc": None, "txt": None,
+                "mf4": "asammdf"}
 
 
-def _wait_alive(tap: _Tap, plant: NodeProcess, fw: NodeProcess, timeout: float) -> None:
+def check_log_path(path: str) -> str:
+    """Refuse, before the run, a recording python-can could not write (a format it does not know
+    or lacks the package for, a missing or read-only directory): the run would be lost."""
+    from dbc.options import check_output
+    ext = os.path.splitext(path)[1].lower().lstrip(".")
+    if ext not in LOG_SUFFIXES:
+        raise ParameterError(f"--log {path}: python-can writes no .{ext or '(none)'} log "
+                             f"(use {', '.join('.' + s for s in LOG_SUFFIXES if LOG_SUFFIXES[s] is None)})")
+    need = LOG_SUFFIXES[ext]
+    if need:
+        import importlib.util
+        if importlib.util.find_spec(need) is None:
+            raise ParameterError(f"--log {path}: a .{ext} log needs the {need} package, which is not installed")
+    return check_output(path, "--log")
+
+
+def _send(bus, name, signals) -> tuple[int, bytes]:
+    msg = dbc.make_message(name, signals)
+    bus.send(msg)
+    return msg.arbitration_id, bytes(msg.data)
+
+
+def _wait_alive(tap: _Tap, plant: NodeProcess, fw: NodeProcess, timeout: float, recorder=None) -> None:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         if "PlantKinematics" in tap.latest and "ControllerStatus" in tap.latest:
             return
+        if recorder is not None and recorder.error is not None:
+            raise BenchError(f"the recorder failed: {type(recorder.error).__name__}: {recorder.error}")
         for proc, name in ((plant, "plant"), (fw, "controller")):
             if not proc.alive():
                 proc.stop()
@@ -612,6 +725,105 @@ def analyse(frames: list, sc: Scenario) -> dict:
             "scan": scan, "wire": wire}
 
 
+COMMAND_NAMES = {1: "EXTEND", 2: "RETRACT", 3: "CYCLES", 4: "STOP", 5: "RESET", 6: "MASS"}
+STATE_NAMES = ("STOP", "RUN", "FAULT")
+MAX_FOREIGN = 20
+
+
+def foreign_frames(frames: list, own: list, sc: Scenario, plant_report: dict | None = None) -> dict:
+    """Frames that someone other than the bench, the controller and the plant put on the bus,
+    as far as the recording shows them (CAN has no sender authentication):
+
+    * a ControllerCommand the bench did not send (it knows what it sent), with what the
+      controller's state did within half a second;
+    * a ValveCommand or PlantKinematics out of sequence: a counter (ScanCounter, Seq) that jumps
+      away from the sequence while the next frame goes on from where the sequence was (a real
+      jump - a restarted controller - is followed by frames that continue from it, and is
+      listed as a jump);
+    * two consecutive frames with the same counter and different content.
+
+    Returns {"count": n, "by_kind": {...}, "frames": [the first MAX_FOREIGN], "effect": text}."""
+    t_first = frames[0].timestamp if frames else 0.0
+    left = Counter(own)
+    items: list[dict] = []
+    kinds: Counter = Counter()
+
+    def note(kind, t, message, what, effect=None):
+        kinds[kind] += 1
+        if len(items) < MAX_FOREIGN:
+            items.append({"kind": kind, "t_s": round(t - t_first, 4), "message": message, "what": what,
+                          **({"effect": effect} if effect else {})})
+
+    cmd_id = dbc.message("ControllerCommand").frame_id
+    status = []
+    series = {"ValveCommand": [], "PlantKinematics": []}
+    for f in frames:
+        if f.is_extended_id:
+            continue
+        try:
+            name, v = dbc.decode_message(f)
+        except dbc.DecodeError:
+            continue
+        if name == "ControllerStatus":
+            status.append((f.timestamp, v["State"]))
+        elif name in series:
+            series[name].append((f.timestamp, v, bytes(f.data)))
+    for f in frames:
+        if f.arbitration_id != cmd_id or f.is_extended_id:
+            continue
+        key = (f.arbitration_id, bytes(f.data))
+        if left[key] > 0:
+            left[key] -= 1
+            continue
+        try:
+            v = dbc.decode("ControllerCommand", f.data)
+        except dbc.DecodeError:
+            continue   # counted as malformed in the wire section
+        before = [s for t, s in status if t <= f.timestamp]
+        after = [s for t, s in status if f.timestamp < t <= f.timestamp + 0.5]
+        was = before[-1] if before else None
+        changed = next((s for s in after if s != was), None)
+        effect = (f"the controller went from {STATE_NAMES[was]} to {STATE_NAMES[changed]}"
+                  if changed is not None and was is not None else "no change of the controller's state seen")
+        note("command not sent by the bench", f.timestamp, "ControllerCommand",
+             f"{COMMAND_NAMES.get(int(v['Command']), v['Command'])} (CommandSeq {int(v['CommandSeq'])})", effect)
+    lock = sc.clock == "lockstep"
+    for name, field, mod in (("ValveCommand", "ScanCounter", 1 << 16), ("PlantKinematics", "Seq", 256)):
+        seq = series[name]
+        # a recorder under load may miss a frame or two: a small gap is not a jump
+        window = 8 if lock else (64 if mod > 256 else 16)
+        cur = data_cur = None
+        for i, (t, v, data) in enumerate(seq):
+            c = int(v[field])
+            if cur is None:
+                cur, data_cur = c, data
+                continue
+            d = (c - cur) % mod
+            if d == 0:
+                if data != data_cur:
+                    note("same counter, other content", t, name, f"{field} {c} again with other signals")
+                continue
+            if d <= window:
+                cur, data_cur = c, data
+                continue
+            nxt = seq[i + 1] if i + 1 < len(seq) else None
+            off = d if d < mod // 2 else d - mod
+            if nxt is not None and (int(nxt[1][field]) - cur) % mod <= window \
+                    and (int(nxt[1][field]) - c) % mod > window:
+                note("out of sequence", t, name, f"{field} {c}, {abs(off)} {'ahead of' if off > 0 else 'behind'} "
+                                                 f"the sequence at {cur}")
+            else:
+                note("counter jump", t, name, f"{field} jumped from {cur} to {c} and went on from there")
+                cur, data_cur = c, data
+    effect = None
+    if plant_report and plant_report.get("stats"):
+        ps = plant_report["stats"]
+        effect = (f"the plant ignored {ps.get('out_of_sequence', 0)} out-of-sequence valve frame(s) "
+                  f"and followed {ps.get('resyncs', 0)} new sequence(s)")
+    return {"count": sum(kinds.values()), "by_kind": dict(kinds), "frames": items,
+            **({"plant": effect} if effect else {})}
+
+
 def _fault_name(code: int) -> str:
     from firmware_sim.states import FaultCode
     try:
@@ -621,6 +833,15 @@ def _fault_name(code: int) -> str:
 
 
 def _explain(rep: dict, sc: Scenario) -> str:
+    text = _explain_outcome(rep, sc)
+    ff = rep.get("foreign_frames") or {}
+    if ff.get("count"):
+        kinds = ", ".join(f"{n} {k}" for k, n in sorted(ff["by_kind"].items()))
+        text += f"; foreign frames on the bus: {kinds}"
+    return text
+
+
+def _explain_outcome(rep: dict, sc: Scenario) -> str:
     o = rep["outcome"]
     scan = rep.get("scan", {})
     if o == "completed":
@@ -631,6 +852,15 @@ def _explain(rep: dict, sc: Scenario) -> str:
         bad = [f"stroke {i + 1} ({r['direction']}) {r['failure']}" for i, r in enumerate(rep["strokes"])
                if not r["ok"]]
         return "; ".join(bad)
+    if o == "controller stopped":
+        stops = [f for f in (rep.get("foreign_frames") or {}).get("frames", [])
+                 if f["message"] == "ControllerCommand" and f["what"].startswith("STOP")]
+        if stops:
+            return (f"the controller went to STOP before the cycles were done, after a ControllerCommand "
+                    f"{stops[0]['what']} that the bench did not send (at {stops[0]['t_s']:.3f} s)")
+        return "the controller went to STOP before the cycles were done"
+    if o == "recorder failed":
+        return "the bench's recorder failed: " + next((e for e in rep.get("events", []) if "recorder" in e), "")
     if o == "controller FAULT":
         from firmware_sim.states import FaultCode
         name = scan.get("fault_seen", scan.get("fault", "?"))

@@ -6,7 +6,7 @@ import importlib
 import logging
 import sys
 
-from dbc.errors import EXIT_INTERRUPTED, PneumohilError, exit_status
+from dbc.errors import EXIT_INPUT, EXIT_INTERRUPTED, PneumohilError, exit_status
 
 __all__ = ["main", "COMMANDS", "describe_error"]
 
@@ -22,8 +22,15 @@ COMMANDS = {
 }
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse, with its refusals printed like every other: ``error: ...`` first, exit status 2."""
+
+    def error(self, message):
+        self.exit(EXIT_INPUT, f"error: {message}\n(see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="pneumohil",
         description="Position-switched braking of pneumatic cylinders: simulate, optimise, bench.")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
@@ -37,7 +44,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:      # --help (0) or a refused option (2): a status, not an exception
+        return int(e.code or 0) if not isinstance(e.code, str) else EXIT_INPUT
     logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2),
                         format="%(levelname)s %(name)s: %(message)s")
     try:

@@ -628,10 +628,21 @@ def write_outputs(result: TableResult, stem: str) -> dict:
            "proof": None if result.proof is None else {"summary": result.proof.summary(),
                                                        **result.proof.metadata()},
            "seconds": round(result.seconds, 2), "proof_seconds": round(result.proof_seconds, 2)}
-    text = json.dumps(doc, indent=1, allow_nan=False, default=lambda o: None)   # fails before any file
+    # serialised whole before the file is opened; a value JSON cannot hold (NaN) is null
+    text = json.dumps(_json_safe(doc), indent=1, allow_nan=False, default=lambda o: None)
     with open(paths["json"], "w") as f:
         f.write(text)
     return paths
+
+
+def _json_safe(o):
+    if isinstance(o, dict):
+        return {k: _json_safe(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_json_safe(v) for v in o]
+    if isinstance(o, float) and not np.isfinite(o):
+        return None
+    return o
 
 
 def read_image(path: str) -> bytes:
@@ -643,9 +654,11 @@ def read_image(path: str) -> bytes:
             try:
                 bf.add_ihex(f.read())
             except Exception as e:
-                raise ValueError(f"{path}: not a valid Intel HEX file: {e}") from None
+                raise TableError(f"{path}: not a valid Intel HEX file: {e}") from None
+        if bf.minimum_address is None:
+            raise TableError(f"{path}: the Intel HEX file holds no data")
         if bf.minimum_address != FLASH_ADDRESS:
-            raise ValueError(f"{path}: image starts at 0x{bf.minimum_address:08X}, expected 0x{FLASH_ADDRESS:08X}")
+            raise TableError(f"{path}: image starts at 0x{bf.minimum_address:08X}, expected 0x{FLASH_ADDRESS:08X}")
         return bytes(bf.as_binary())
     with open(path, "rb") as f:
         return f.read()

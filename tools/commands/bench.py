@@ -6,7 +6,10 @@ from dataclasses import replace
 
 import dbc
 
-from .common import print_json
+from dbc.errors import ParameterError
+from dbc.options import arg_number, arg_whole, check_input, check_output
+
+from .common import PLOT_SUFFIXES, print_json
 
 __all__ = ["add_subparser"]
 
@@ -17,21 +20,24 @@ def add_subparser(sub) -> None:
                                    "run extend/retract cycles, record every frame and report what happened "
                                    "at the end caps (computed from the recorded frames).")
     p.add_argument("--scenario", metavar="FILE.toml", help="scenario: [bench], [params], [bus], [faults]")
-    p.add_argument("--cycles", type=int, help="extend/retract cycles (default 1)")
+    p.add_argument("--cycles", type=arg_whole(1, 1000), help="extend/retract cycles, 1..1000 (default 1)")
     p.add_argument("--clock", choices=("lockstep", "realtime"), help="default lockstep")
-    p.add_argument("--scan-period", type=float, metavar="MS", help="controller scan period (default 1 ms)")
+    p.add_argument("--scan-period", type=arg_number(0.1, 100.0, "ms"), metavar="MS",
+                   help="controller scan period, 0.1..100 (default 1 ms)")
     p.add_argument("--extend", metavar="X1,X2",
                    help="extend braking start,end [mm] (default: computed for the cylinder by the table "
                         "generator's rule; 355,385 is the paper's baseline)")
     p.add_argument("--retract", metavar="X1,X2", help="retract braking start,end [mm] (default: computed)")
-    p.add_argument("--dwell", type=float, metavar="MS", help="dwell at each end [ms] (default 300)")
-    p.add_argument("--timeout", type=float, metavar="S", help="limit of the whole run [s] (default 120)")
+    p.add_argument("--dwell", type=arg_number(0.0, 60_000.0, "ms"), metavar="MS",
+                   help="dwell at each end [ms] (default 300)")
+    p.add_argument("--timeout", type=arg_number(0.0, 3600.0, "s", lo_open=True), metavar="S",
+                   help="limit of the whole run [s] (default 120)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="cylinder parameter in user units (mm, MPa, kg, N)")
     p.add_argument("--flash", metavar="DIR", help="controller's emulated flash: coordinates from its table")
     p.add_argument("--busy-wait", action="store_true",
                    help="realtime: the controller never sleeps and gets a CPU of its own (see README)")
-    p.add_argument("--max-impact", type=float, metavar="M/S",
+    p.add_argument("--max-impact", type=arg_number(0.0, 10.0, "m/s", lo_open=True), metavar="M/S",
                    help="a stroke whose largest impact on either cap exceeds this fails the run "
                         "(default 0.15 m/s; exit status 3)")
     p.add_argument("--log", metavar="FILE", help="record every frame (.blf, .asc, or .log = candump format)")
@@ -45,6 +51,8 @@ def add_subparser(sub) -> None:
 def scenario_from_args(args):
     from firmware_sim.node import parse_pair_mm
     from tools.bench import Scenario, load_scenario
+    if args.scenario:
+        check_input(args.scenario, "--scenario")
     sc = load_scenario(args.scenario) if args.scenario else Scenario()
     ch = {}
     if args.cycles is not None:
@@ -73,20 +81,27 @@ def scenario_from_args(args):
         params = dict(sc.params)
         for item in args.param:
             if "=" not in item:
-                raise ValueError(f"--param expects NAME=VALUE, got {item!r}")
+                raise ParameterError(f"--param expects NAME=VALUE, got {item!r}")
             k, v = item.split("=", 1)
-            params[k.strip()] = float(v)
+            params[k.strip()] = v.strip()    # converted and checked, naming the field, below
         ch["params"] = params
     if any(getattr(args, k) is not None for k in ("interface", "channel", "bitrate", "port", "bus_config")):
         ch["bus"] = dbc.bus_config_from_args(args)
-        if args.bitrate:
-            ch["bitrate"] = args.bitrate
-    return replace(sc, **ch).validate()
+        if ch["bus"].bitrate is not None:
+            ch["bitrate"] = ch["bus"].bitrate
+    sc = replace(sc, **ch).validate()
+    if sc.params:     # checked above (each value named); the scenario carries numbers, as TOML would
+        sc = replace(sc, params={k: float(v) for k, v in sc.params.items()})
+    return sc
 
 
 def _do_bench(args) -> int:
-    from tools.bench import run_bench
+    from tools.bench import check_log_path, run_bench
     sc = scenario_from_args(args)
+    if args.log:
+        check_log_path(args.log)
+    if args.plot:
+        check_output(args.plot, "--plot", PLOT_SUFFIXES)
 
     def progress(done, want):
         if sys.stderr.isatty():

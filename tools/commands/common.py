@@ -11,11 +11,22 @@ try:
 except ModuleNotFoundError:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
+from dbc.options import arg_number, check_input
 from plant import CylinderParams, ParameterError, from_user_units
 from plant.params import USER_UNITS
 
 __all__ = ["add_param_options", "params_from_args", "progress_bar", "print_json", "parse_range",
-           "load_toml"]
+           "load_toml", "check_work", "announce", "PLOT_SUFFIXES", "MAX_STEPS", "MAX_RECORDED_STEPS",
+           "MAX_RANGE_POINTS"]
+
+#: what matplotlib writes (without importing it to ask)
+PLOT_SUFFIXES = frozenset({"png", "pdf", "svg", "svgz", "jpg", "jpeg", "eps", "ps", "tif", "tiff", "webp"})
+#: the most integration steps one command may take (about 0.3 us each: seconds, not minutes)...
+MAX_STEPS = 20_000_000
+#: ... and the most it may record for a plot (each recorded step keeps a row of the state)
+MAX_RECORDED_STEPS = 2_000_000
+#: the most points of one START:STOP:COUNT range
+MAX_RANGE_POINTS = 2000
 
 
 def add_param_options(p) -> None:
@@ -30,17 +41,36 @@ def add_param_options(p) -> None:
                    help="any parameter in user units: " + ", ".join(
                        f"{k} [{u}]" for k, (u, _) in USER_UNITS.items()))
     n = p.add_argument_group("integration")
-    n.add_argument("--step", type=float, default=1e-4, metavar="S", help="RK4 step [s] (default 1e-4)")
-    n.add_argument("--t-max", type=float, default=5.0, metavar="S", help="time limit per stroke [s]")
+    n.add_argument("--step", type=arg_number(1e-6, 1e-2, "s"), default=1e-4, metavar="S",
+                   help="RK4 step [s], 1e-6..1e-2 (default 1e-4)")
+    n.add_argument("--t-max", type=arg_number(0.0, 60.0, "s", lo_open=True), default=5.0, metavar="S",
+                   help="time limit per stroke [s], up to 60 (default 5)")
     n.add_argument("--integrator", default="rk4", help="Runge-Kutta tableau (rk4, rk38, heun)")
 
 
 def load_toml(path: str) -> dict:
+    check_input(path, "file")
     try:
         with open(path, "rb") as f:
             return tomllib.load(f)
-    except tomllib.TOMLDecodeError as e:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise ParameterError(f"{path}: not valid TOML: {e}") from None
+
+
+def check_work(steps: float, what: str, record: bool = False) -> int:
+    """Refuse, before it starts, a run of more than MAX_STEPS integration steps (MAX_RECORDED_STEPS
+    when every step is kept for a plot); return the count."""
+    limit = MAX_RECORDED_STEPS if record else MAX_STEPS
+    if not steps <= limit:
+        raise ParameterError(f"{what} would take up to {steps:.3g} integration steps, more than the "
+                             f"{limit:.3g} allowed{' with --plot' if record else ''}: use a larger --step, "
+                             "a shorter --t-max or fewer strokes")
+    return int(steps)
+
+
+def announce(text: str) -> None:
+    """Say on stderr how much work is about to start (stdout stays the result)."""
+    print(text, file=sys.stderr, flush=True)
 
 
 def params_from_args(args) -> CylinderParams:
@@ -73,8 +103,11 @@ def parse_range(text: str, name: str):
             raise ValueError
     except ValueError:
         raise ParameterError(f"{name} must be START:STOP:COUNT in mm, got {text!r}") from None
-    if n < 1 or not (math.isfinite(a) and math.isfinite(b)):
-        raise ParameterError(f"{name}: COUNT must be >= 1 and the ends finite, got {text!r}")
+    if not 1 <= n <= MAX_RANGE_POINTS or not (math.isfinite(a) and math.isfinite(b)):
+        raise ParameterError(f"{name}: COUNT must be within 1..{MAX_RANGE_POINTS} and the ends finite, "
+                             f"got {text!r}")
+    if not (0.0 <= a <= 2000.0 and 0.0 <= b <= 2000.0):
+        raise ParameterError(f"{name}: the ends must be coordinates within 0..2000 mm, got {text!r}")
     import numpy as np
     return np.linspace(a, b, n) * 1e-3
 

@@ -6,7 +6,19 @@ import numpy as np
 
 from tools.optimize import METHODS, critical_braking, grid_surface, nelder_mead
 
-from .common import add_param_options, params_from_args, parse_range, print_json, progress_bar
+from dbc.errors import ParameterError
+from dbc.options import arg_number, check_output
+
+from .common import (PLOT_SUFFIXES, add_param_options, announce, params_from_args, parse_range, print_json,
+                     progress_bar)
+
+#: the most stroke-steps (strokes x t_max / step, an upper bound: strokes end at arrival) one
+#: optimisation may take; the default 100 x 100 grid is 2e8 (about 5 s here)
+MAX_BATCH_STEPS = 2e9
+#: the most evaluations Nelder-Mead makes (its maxiter is 200, two evaluations an iteration at most)
+NM_EVALUATIONS = 400
+#: the critical search: a 64-point scan and two 16-way sections to 10 um and 1 um (~200)
+CRITICAL_STROKES = 300
 
 __all__ = ["add_subparser"]
 
@@ -16,7 +28,7 @@ def add_subparser(sub) -> None:
                        description="Find braking coordinates (mm) for a cylinder.")
     p.add_argument("--method", dest="opt_method", choices=tuple(METHODS), default="critical")
     p.add_argument("--direction", choices=("extend", "retract"), default="extend")
-    p.add_argument("--target-velocity", type=float, default=0.03, metavar="M/S",
+    p.add_argument("--target-velocity", type=arg_number(0.0, 10.0, "m/s", lo_open=True), default=0.03, metavar="M/S",
                    help="critical: requested final velocity (default 0.03)")
     p.add_argument("--x0", default="355,385", metavar="X1,X2", help="nelder-mead: start [mm]")
     p.add_argument("--x1-range", default=None, metavar="A:B:N", help="grid: braking starts [mm]")
@@ -28,15 +40,31 @@ def add_subparser(sub) -> None:
     p.set_defaults(func=_do_optimize)
 
 
+def _budget(strokes: int, t_max: float, step: float, what: str) -> None:
+    steps = strokes * t_max / step
+    if steps > MAX_BATCH_STEPS:
+        raise ParameterError(f"{what}: {strokes} strokes of up to {t_max:g} s at a {step:g} s step is up to "
+                             f"{steps:.3g} integration steps, more than {MAX_BATCH_STEPS:.3g}: use fewer points, "
+                             "a larger --step or a shorter --t-max")
+    announce(f"{what}: {strokes} strokes (at most {steps:.3g} integration steps)")
+
+
 def _do_optimize(args) -> int:
+    if args.plot:
+        check_output(args.plot, "--plot", PLOT_SUFFIXES)
     params = params_from_args(args)
     show = not args.no_progress
     if args.opt_method == "nelder-mead":
         try:
             x0 = tuple(float(v) * 1e-3 for v in args.x0.split(","))
-            assert len(x0) == 2
+            assert len(x0) == 2 and all(np.isfinite(x0))
         except (ValueError, AssertionError):
-            raise ValueError(f"--x0 must be X1,X2 in mm, got {args.x0!r}") from None
+            raise ParameterError(f"--x0 must be X1,X2 in mm (finite), got {args.x0!r}") from None
+        for name, v in zip(("x1", "x2"), x0):
+            if not params.x_start <= v <= params.x_end:
+                raise ParameterError(f"--x0 {name} = {v * 1e3:g} mm is outside the stroke "
+                                     f"[{params.x_start * 1e3:g}, {params.x_end * 1e3:g}] mm")
+        _budget(NM_EVALUATIONS, args.t_max, args.step, "nelder-mead")
         with progress_bar(None, "nelder-mead", show) as up:
             r = nelder_mead(params, args.direction, x0, h=args.step, t_max=args.t_max, progress=up)
         out = {"method": "nelder-mead", "x1_mm": r.x1 * 1e3, "x2_mm": r.x2 * 1e3,
@@ -49,6 +77,7 @@ def _do_optimize(args) -> int:
         x2 = parse_range(args.x2_range or default, "--x2-range")
         n = int(np.sum(np.less_equal.outer(x1, x2) if args.direction == "extend"
                        else np.greater_equal.outer(x1, x2)))
+        _budget(n, min(args.t_max, 4.0), args.step, "grid")
         with progress_bar(n, "grid", show) as up:
             g = grid_surface(params, x1, x2, args.direction, h=args.step, t_max=min(args.t_max, 4.0),
                              progress=up)
@@ -64,6 +93,7 @@ def _do_optimize(args) -> int:
             from tools.plotting import plot_surface
             plot_surface(g, args.plot)
     else:
+        _budget(CRITICAL_STROKES, args.t_max, args.step, "critical")
         with progress_bar(None, "critical", show) as up:
             r = critical_braking(params, args.direction, target_velocity=args.target_velocity,
                                  h=args.step, t_max=args.t_max, progress=up)

@@ -3,7 +3,10 @@ from __future__ import annotations
 
 from plant import SampledController, simulate_cycle, simulate_stroke
 
-from .common import add_param_options, params_from_args, print_json
+from dbc.errors import ParameterError
+from dbc.options import arg_number, arg_whole, check_output
+
+from .common import PLOT_SUFFIXES, add_param_options, announce, check_work, params_from_args, print_json
 
 __all__ = ["add_subparser"]
 
@@ -13,15 +16,18 @@ def add_subparser(sub) -> None:
                        description="Simulate one stroke (or extend/dwell/retract cycles) with the "
                                    "paper's RK4 model; coordinates in mm.")
     p.add_argument("--direction", choices=("extend", "retract", "cycle"), default="extend")
-    p.add_argument("--x1", type=float, default=355.0, metavar="MM", help="braking start [mm] (default 355)")
-    p.add_argument("--x2", type=float, default=385.0, metavar="MM", help="braking end [mm] (default 385)")
-    p.add_argument("--retract-x1", type=float, metavar="MM", help="retract braking start [mm] (default: mirror)")
-    p.add_argument("--retract-x2", type=float, metavar="MM", help="retract braking end [mm] (default: mirror)")
-    p.add_argument("--cycles", type=int, default=1, help="cycles with --direction cycle")
-    p.add_argument("--dwell", type=float, default=0.5, metavar="S", help="dwell at each end [s]")
-    p.add_argument("--scan-period", type=float, metavar="MS",
-                   help="decide only at scan instants of this period [ms] (sampled controller)")
-    p.add_argument("--delay", type=float, default=0.0, metavar="MS", help="scan start to valve [ms]")
+    mm = arg_number(0.0, 2000.0, "mm")
+    p.add_argument("--x1", type=mm, default=355.0, metavar="MM", help="braking start [mm] (default 355)")
+    p.add_argument("--x2", type=mm, default=385.0, metavar="MM", help="braking end [mm] (default 385)")
+    p.add_argument("--retract-x1", type=mm, metavar="MM", help="retract braking start [mm] (default: mirror)")
+    p.add_argument("--retract-x2", type=mm, metavar="MM", help="retract braking end [mm] (default: mirror)")
+    p.add_argument("--cycles", type=arg_whole(1, 1000), default=1, help="cycles with --direction cycle (1..1000)")
+    p.add_argument("--dwell", type=arg_number(0.0, 60.0, "s"), default=0.5, metavar="S",
+                   help="dwell at each end [s] (0..60)")
+    p.add_argument("--scan-period", type=arg_number(0.1, 100.0, "ms"), metavar="MS",
+                   help="decide only at scan instants of this period [ms], 0.1..100 (sampled controller)")
+    p.add_argument("--delay", type=arg_number(0.0, 100.0, "ms"), default=0.0, metavar="MS",
+                   help="scan start to valve [ms], 0..100")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     p.add_argument("--plot", metavar="FILE.png", help="draw pressures, temperatures, position, velocity")
     add_param_options(p)
@@ -29,7 +35,17 @@ def add_subparser(sub) -> None:
 
 
 def _do_simulate(args) -> int:
+    if args.plot:
+        check_output(args.plot, "--plot", PLOT_SUFFIXES)
     params = params_from_args(args)
+    strokes = 2 * args.cycles if args.direction == "cycle" else 1
+    dwell = 2 * args.cycles * args.dwell if args.direction == "cycle" else 0.0
+    steps = check_work((strokes * args.t_max + dwell) / args.step, f"simulate ({strokes} stroke(s))",
+                       record=bool(args.plot))
+    if args.cycles != 1 and args.direction != "cycle":
+        raise ParameterError("--cycles needs --direction cycle")
+    if steps > 1_000_000:
+        announce(f"simulate: {strokes} stroke(s), up to {steps:.3g} integration steps")
     ctrl = None
     if args.scan_period is not None:
         ctrl = SampledController(args.scan_period * 1e-3, args.delay * 1e-3).validate()

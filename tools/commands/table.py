@@ -1,26 +1,54 @@
 """``pneumohil table``: generate / show / verify / install the switching-coordinate table."""
 from __future__ import annotations
 
+import math
+import os
+
 import numpy as np
 
-from .common import print_json, progress_bar
+from dbc.errors import ParameterError
+from dbc.options import arg_number, arg_whole, check_input, check_output
+from firmware_sim.table import MAX_SEQUENCE, PLAUSIBLE
 
-__all__ = ["add_subparser"]
+from .common import announce, print_json, progress_bar
+
+__all__ = ["add_subparser", "MAX_AXIS_POINTS", "MAX_GRID_POINTS"]
+
+#: bounded work: each grid point is a cylinder optimised in both directions (~0.2 s each here)
+MAX_AXIS_POINTS = 100
+MAX_GRID_POINTS = 2000
+MAX_PROOF_POINTS = 1000
 
 
 def _axis(text: str, name: str, scale: float):
-    """'A:B:STEP' or 'A,B,C' or 'A' in user units -> tuple in SI."""
+    """'A:B:STEP' or 'A,B,C' or 'A' in user units -> tuple in SI; finite, increasing, at most
+    MAX_AXIS_POINTS values (counted before any array is made), each a plausible cylinder
+    (firmware_sim.table.PLAUSIBLE: what an image may hold)."""
     try:
         if ":" in text:
             a, b, st = (float(v) for v in text.split(":"))
-            if st <= 0:
+            if not all(math.isfinite(v) for v in (a, b, st)) or st <= 0 or b < a:
                 raise ValueError
-            vals = np.arange(a, b + st / 2, st)
+            count = math.floor((b - a) / st + 0.5) + 1
+            if count > MAX_AXIS_POINTS:
+                raise ParameterError(f"{name} {text!r} has {count} values, more than {MAX_AXIS_POINTS}")
+            vals = a + st * np.arange(count)
         else:
             vals = np.array([float(v) for v in text.split(",")])
+            if len(vals) > MAX_AXIS_POINTS:
+                raise ParameterError(f"{name} has {len(vals)} values, more than {MAX_AXIS_POINTS}")
     except ValueError:
-        raise ValueError(f"{name} must be START:STOP:STEP or a comma list, got {text!r}") from None
-    return tuple(float(v) for v in np.round(vals * scale, 9))
+        raise ParameterError(f"{name} must be START:STOP:STEP (finite, STEP > 0, STOP >= START) or a comma "
+                             f"list, got {text!r}") from None
+    if not np.all(np.isfinite(vals)):
+        raise ParameterError(f"{name} values must be finite, got {text!r}")
+    if np.any(np.diff(vals) <= 0):
+        raise ParameterError(f"{name} values must be strictly increasing, got {text!r}")
+    unit, f, lo, hi = PLAUSIBLE[{"--stroke": "stroke", "--mass": "mass", "--pressure": "pressure"}[name]]
+    si = vals * scale
+    if np.any(si < lo * (1 - 1e-9)) or np.any(si > hi * (1 + 1e-9)):
+        raise ParameterError(f"{name} values must be within {lo * f:g}..{hi * f:g} {unit}, got {text!r}")
+    return tuple(float(v) for v in np.round(si, 9))
 
 
 def add_subparser(sub) -> None:
@@ -33,20 +61,25 @@ def add_subparser(sub) -> None:
     g.add_argument("--stroke", default="200:500:50", metavar="MM", help="grid of strokes (default 200:500:50)")
     g.add_argument("--mass", default="100:350:50", metavar="KG", help="grid of masses (default 100:350:50)")
     g.add_argument("--pressure", default="0.4:0.7:0.1", metavar="MPA", help="grid of supply pressures")
-    g.add_argument("--load", type=float, default=700.0, metavar="N")
-    g.add_argument("--target-velocity", type=float, default=0.03, metavar="M/S")
-    g.add_argument("--scan-period", type=float, default=1.0, metavar="MS", help="of the controller")
-    g.add_argument("--latency", type=float, default=0.2, metavar="MS", help="scan start to valve")
+    g.add_argument("--load", type=arg_number(-1e6, 1e6, "N"), default=700.0, metavar="N")
+    g.add_argument("--target-velocity", type=arg_number(0.0, 10.0, "m/s", lo_open=True), default=0.03,
+                   metavar="M/S")
+    g.add_argument("--scan-period", type=arg_number(0.1, 100.0, "ms"), default=1.0, metavar="MS",
+                   help="of the controller")
+    g.add_argument("--latency", type=arg_number(0.0, 100.0, "ms"), default=0.2, metavar="MS",
+                   help="scan start to valve")
     cyc = g.add_mutually_exclusive_group()
-    cyc.add_argument("--dwell", type=float, default=300.0, metavar="MS",
+    cyc.add_argument("--dwell", type=arg_number(0.0, 60_000.0, "ms"), default=300.0, metavar="MS",
                      help="the operating cycle the table is made for: dwell between strokes [ms] "
                           "(default 300, the bench's)")
     cyc.add_argument("--from-rest", action="store_true", help="strokes from rest instead of a cycle")
-    g.add_argument("--clearance", type=float, default=0.05, metavar="MM",
+    g.add_argument("--clearance", type=arg_number(0.0, 10.0, "mm"), default=0.05, metavar="MM",
                    help="every lookup stays at least this far on the safe side of its cliff (default 0.05)")
-    g.add_argument("--proof-points", type=int, default=10, metavar="N",
-                   help="random points per cell the proof simulates, besides the centre (default 10)")
-    g.add_argument("--sequence", type=int, default=1, help="sequence number (the newer bank wins)")
+    g.add_argument("--proof-points", type=arg_whole(0, MAX_PROOF_POINTS), default=10, metavar="N",
+                   help=f"random points per cell the proof simulates, besides the centre (default 10, "
+                        f"at most {MAX_PROOF_POINTS})")
+    g.add_argument("--sequence", type=arg_whole(0, MAX_SEQUENCE), default=1,
+                   help=f"sequence number (the newer bank wins), 0..{MAX_SEQUENCE}")
     g.add_argument("--out", default="table", metavar="STEM", help="writes STEM.bin/.hex/.csv/.json")
     g.add_argument("--plot-dir", metavar="DIR", help="figures like the paper's Figs. 11-13")
     g.add_argument("--no-progress", action="store_true")
@@ -59,10 +92,11 @@ def add_subparser(sub) -> None:
             q.add_argument("--simulate", action="store_true",
                            help="also prove by simulation that the controller's lookup is safe between the "
                                 "nodes (exit status 3 where it is not)")
-            q.add_argument("--proof-points", type=int, default=10, metavar="N",
+            q.add_argument("--proof-points", type=arg_whole(0, MAX_PROOF_POINTS), default=10, metavar="N",
                            help="random points per cell (default 10)")
-            q.add_argument("--seed", type=int, default=None, help="of the random points (default: the image's)")
-            q.add_argument("--clearance", type=float, metavar="MM", help="default: the image's")
+            q.add_argument("--seed", type=arg_whole(0, 2 ** 63 - 1), default=None,
+                           help="of the random points (default: the image's)")
+            q.add_argument("--clearance", type=arg_number(0.0, 10.0, "mm"), metavar="MM", help="default: the image's")
             q.add_argument("--no-progress", action="store_true")
         q.set_defaults(func=_do_show if name == "show" else _do_verify)
     i = s.add_parser("install", help="write an image into a controller's emulated flash offline")
@@ -71,15 +105,33 @@ def add_subparser(sub) -> None:
     i.set_defaults(func=_do_install)
 
 
+def _check_outputs(args) -> None:
+    """Everything the run will write, checked before it starts (the work takes minutes)."""
+    for ext in ("bin", "hex", "csv", "json"):
+        check_output(f"{args.out}.{ext}", "--out")
+    if args.plot_dir:
+        d = args.plot_dir
+        if os.path.exists(d) and not os.path.isdir(d):
+            raise ParameterError(f"--plot-dir {d}: not a directory")
+        check_output(os.path.join(d if os.path.isdir(d) else os.path.dirname(os.path.abspath(d)), "probe.png"),
+                     "--plot-dir")
+
+
 def _do_generate(args) -> int:
     from tools.table import GridSpec, generate_table, write_outputs
+    _check_outputs(args)
     spec = GridSpec(_axis(args.stroke, "--stroke", 1e-3), _axis(args.mass, "--mass", 1.0),
                     _axis(args.pressure, "--pressure", 1e6), load=args.load,
                     target_velocity=args.target_velocity, scan_period=args.scan_period * 1e-3,
                     latency=args.latency * 1e-3, cliff_clearance=args.clearance * 1e-3,
                     dwell=None if args.from_rest else args.dwell * 1e-3,
-                    proof_points=args.proof_points).validate()
+                    proof_points=args.proof_points)
     n = int(np.prod(spec.shape))
+    if n > MAX_GRID_POINTS:
+        raise ParameterError(f"the grid has {n} points (cylinders), more than {MAX_GRID_POINTS}: "
+                             "use coarser axes or several tables")
+    spec.validate()
+    announce(f"table: {n} grid points (cylinders), each optimised in both directions")
     with progress_bar(None, f"table ({n} cylinders)", not args.no_progress) as up:
         res = generate_table(spec, sequence=args.sequence, progress=up)
     paths = write_outputs(res, args.out)
@@ -110,6 +162,7 @@ def _do_generate(args) -> int:
 def _load(path):
     from firmware_sim.table import unpack
     from tools.table import read_image
+    check_input(path, "table")
     return unpack(read_image(path))
 
 
@@ -170,8 +223,10 @@ def _do_verify(args) -> int:
 def _do_install(args) -> int:
     from firmware_sim.flash import FlashBanks
     from tools.table import read_image
+    check_input(args.file, "table install")
+    image = read_image(args.file)
     banks = FlashBanks(args.flash)
     old = banks.table.sequence if banks.table else None
-    t = banks.install(read_image(args.file))
+    t = banks.install(image)
     print(f"installed table sequence {t.sequence} into bank {banks.active} of {args.flash} (was {old})")
     return 0
