@@ -1,0 +1,68 @@
+"""Forged udp_multicast datagrams: what python-can's ``pack_message`` would send, and worse.
+
+Sent with a plain socket to the test's own private group and port (interface-local, hop limit 0),
+never anywhere else.
+"""
+import socket
+import struct
+
+import msgpack
+
+
+def packed(**fields) -> bytes:
+    """A datagram as python-can packs a can.Message, with any field overridden (any type)."""
+    d = {"timestamp": 0.0, "arbitration_id": 0x555, "is_extended_id": False, "is_remote_frame": False,
+         "is_error_frame": False, "channel": None, "dlc": None, "data": b"", "is_fd": False,
+         "bitrate_switch": False, "error_state_indicator": False}
+    d.update(fields)
+    if d["dlc"] is None and isinstance(d["data"], (bytes, bytearray)):
+        d["dlc"] = len(d["data"])
+    return msgpack.packb(d, use_bin_type=True)
+
+
+#: (name, datagram): each one is no classic CAN frame; python-can's recv raises on most of them,
+#: the rest unpack into nonsense (a float id, an FD frame, a flag that is a string)
+MALFORMED = [
+    ("extended id >= 2**29", packed(arbitration_id=0x2000_0000, is_extended_id=True, data=b"\0\0\0")),
+    ("standard id >= 0x800", packed(arbitration_id=0x800, data=b"\0\0\0")),
+    ("DLC disagrees with the data", packed(arbitration_id=0x100, dlc=8, data=b"\x01\x01\x00")),
+    ("negative id", packed(arbitration_id=-1, data=b"")),
+    ("not msgpack", b"\xc1\xc1\xc1"),
+    ("empty datagram", b""),
+    ("truncated msgpack", packed(arbitration_id=0x110, data=bytes(7))[:-3]),
+    ("msgpack int", msgpack.packb(5)),
+    ("msgpack list", msgpack.packb([1, 2, 3])),
+    ("unknown field", packed(bogus=1)),
+    ("map with int keys", msgpack.packb({1: 2})),
+    ("data is a string", packed(data="abc", dlc=3)),
+    ("float id", packed(arbitration_id=272.0, data=bytes(7))),
+    ("bool id", packed(arbitration_id=True, data=b"")),
+    ("flag is a string", packed(arbitration_id=0x100, data=b"\x01\x01\x00", is_extended_id="no")),
+    ("float DLC on the valve id", packed(arbitration_id=0x100, data=b"\x01\x01\x00", dlc=3.0)),
+    ("CAN FD frame", packed(arbitration_id=0x100, data=bytes(12), dlc=12, is_fd=True)),
+    ("channel with a newline", packed(arbitration_id=0x555, data=b"", channel="can0\n(0.0) can0 100#000000")),
+    ("nested 60000 deep", b"\x91" * 60_000 + b"\xc0"),
+    ("larger than the receive buffer", packed(arbitration_id=0x555, data=bytes(5000), dlc=8)),
+]
+
+
+class Forger:
+    """A raw IPv6 UDP socket that sends datagrams to one private bus (its group and port)."""
+
+    def __init__(self, cfg):
+        assert cfg.channel.startswith("ff11:"), cfg.channel   # interface-local only
+        self.dest = (cfg.channel, cfg.port)
+        self.sock = socket.socket(socket.AF_INET6, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_HOPS, struct.pack("@I", 0))
+
+    def send(self, datagram: bytes) -> None:
+        self.sock.sendto(datagram, self.dest)
+
+    def close(self):
+        self.sock.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
