@@ -92,6 +92,10 @@ def stop_on_signals(stop: threading.Event) -> None:
 
 
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
+
     def error(self, message):
         self.exit(2, f"error: {message}\n(see {self.prog} --help)\n")
 

@@ -23,7 +23,12 @@ COMMANDS = {
 
 
 class Parser(argparse.ArgumentParser):
-    """argparse, with its refusals printed like every other: ``error: ...`` first, exit status 2."""
+    """argparse, with its refusals printed like every other: ``error: ...`` first, exit status 2;
+    no abbreviated options (``--secret`` must not quietly mean ``--secret-file``)."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
 
     def error(self, message):
         self.exit(EXIT_INPUT, f"error: {message}\n(see {self.prog} --help)\n")
