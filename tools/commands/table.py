@@ -223,8 +223,10 @@ def _do_verify(args) -> int:
 def _do_install(args) -> int:
     from firmware_sim.flash import FlashBanks
     from tools.table import read_image
+    from firmware_sim.table import unpack
     check_input(args.file, "table install")
     image = read_image(args.file)
+    unpack(image)          # refused before the flash is touched
     banks = FlashBanks(args.flash)
     old = banks.table.sequence if banks.table else None
     t = banks.install(image)
