@@ -66,3 +66,65 @@ class Forger:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def junk_pool(n: int = 2000, seed: int = 1):
+    """Datagrams of no use to anyone: half well-formed junk frames (unknown ids, our ids with a
+    wrong DLC, extended ids, error and remote frames), half malformed datagrams.  Never a frame
+    of one of our messages with its right length (that would be a spoofed frame, not junk)."""
+    import random
+    rng = random.Random(seed)
+    ours = {0x080: 6, 0x100: 3, 0x110: 7, 0x111: 7, 0x112: 5, 0x113: 8, 0x120: 8}
+    out = []
+    for i in range(n):
+        if i % 2:
+            out.append(MALFORMED[rng.randrange(len(MALFORMED) - 2)][1])   # not the two largest
+            continue
+        kind = rng.randrange(5)
+        if kind == 0:
+            fid = rng.choice([x for x in range(0x7FF) if x not in ours and x not in (0x7E0, 0x7E8)][:400])
+            out.append(packed(arbitration_id=fid, data=bytes(rng.randrange(256) for _ in range(rng.randrange(9)))))
+        elif kind == 1:
+            fid = rng.choice(sorted(ours))
+            n_bad = rng.choice([k for k in range(9) if k != ours[fid]])
+            out.append(packed(arbitration_id=fid, data=bytes(rng.randrange(256) for _ in range(n_bad))))
+        elif kind == 2:
+            out.append(packed(arbitration_id=rng.choice(sorted(ours)), is_extended_id=True,
+                              data=bytes(ours[0x100])))
+        elif kind == 3:
+            out.append(packed(arbitration_id=0x100, is_error_frame=True, data=b""))
+        else:
+            out.append(packed(arbitration_id=0x110, is_remote_frame=True, dlc=7, data=b""))
+    return out
+
+
+def flood(channel: str, port: int, rate: float, seconds: float, max_datagrams: int) -> int:
+    """Send the junk pool at ``rate`` datagrams/s (in 1 ms bursts) for at most ``seconds`` and at
+    most ``max_datagrams``; returns how many were sent.  Stops by itself."""
+    import time
+    from dbc import BusConfig
+    pool = junk_pool()
+    per_ms = max(1, int(round(rate / 1000)))
+    sent = 0
+    t0 = time.monotonic()
+    with Forger(BusConfig(channel=channel, port=port)) as f:
+        k = 0
+        while sent < max_datagrams and time.monotonic() - t0 < seconds:
+            for _ in range(per_ms):
+                f.send(pool[sent % len(pool)])
+                sent += 1
+            k += 1
+            delay = t0 + k * 1e-3 - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+    return sent
+
+
+if __name__ == "__main__":   # python forge.py CHANNEL PORT RATE SECONDS MAX: a bounded flood
+    import json
+    import sys
+    sys.path.insert(0, __import__("os").path.dirname(__import__("os").path.dirname(__import__("os").path.abspath(__file__))))
+    from dbc.nodecli import die_with_parent
+    die_with_parent()
+    ch, port, rate, secs, cap = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), float(sys.argv[4]), int(sys.argv[5])
+    print(json.dumps({"sent": flood(ch, port, rate, secs, cap)}), flush=True)
