@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import can
 
 from .errors import BusError, ParameterError
-from .options import arg_number, arg_whole, check_input, number, whole
+from .options import arg_number, arg_whole, check_input, whole
 
 __all__ = ["DEFAULT_GROUP", "DEFAULT_PORT", "BusConfig", "open_bus", "private_bus_config", "add_bus_options",
            "bus_config_from_args", "poll_spin_from_args", "recv_frame", "frame_fault", "BITRATE_RANGE",

@@ -1,6 +1,5 @@
 """The bench against someone else on its bus: spoofed commands, a jumping counter, malformed
 datagrams, a flood; and a bench that is itself SIGKILLed."""
-import json
 import os
 import signal
 import subprocess

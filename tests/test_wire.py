@@ -2,7 +2,6 @@
 
 Every datagram goes to the test's own interface-local group and port (see forge.py)."""
 import json
-import threading
 import time
 from collections import Counter
 

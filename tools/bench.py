@@ -16,17 +16,16 @@ import shutil
 import tempfile
 import threading
 import time
-from collections import Counter
 from dataclasses import asdict, dataclass, field, replace
 
 import can
 
 import dbc
-from dbc.bus import recv_frame
 from dbc.errors import BenchError
 from dbc.options import number, whole
 from plant import ParameterError, from_user_units
 from tools.processes import NodeProcess, node_command
+from tools.recording import Recorder, check_log_path, foreign_frames, read_json
 from tools.relay import Faults
 
 __all__ = ["Scenario", "BenchError", "BenchResult", "run_bench", "analyse", "load_scenario"]
@@ -283,65 +282,6 @@ def _busy_wait_args(sc: Scenario) -> tuple[list, list]:
     return ["--cpu", str(cpus[0])], ["--busy-wait", "--cpu", str(cpus[-1])]
 
 
-class _Recorder:
-    """The bench's ears: reads its bus in a thread of its own through :func:`dbc.recv_frame` and
-    hands each frame to the listeners (the live tap, the log writer).  A malformed datagram is
-    counted by its reason and dropped, never the end of the recording; anything else that stops
-    the thread is kept in :attr:`error` for the bench loop to see at once."""
-
-    MAX_REASONS = 32
-
-    def __init__(self, bus, listeners):
-        self.bus = bus
-        self.listeners = listeners
-        self.malformed: Counter = Counter()
-        self.error: BaseException | None = None
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="bench-recorder", daemon=True)
-
-    def start(self) -> "_Recorder":
-        self._thread.start()
-        return self
-
-    def _run(self) -> None:
-        try:
-            while not self._stop.is_set():
-                frame, why = recv_frame(self.bus, 0.05)
-                if why is not None:
-                    m = self.malformed
-                    m[why if why in m or len(m) < self.MAX_REASONS else "other"] += 1
-                    continue
-                if frame is None:
-                    continue
-                frame.channel = None     # one bus, one channel (a log writer prints the name)
-                for listener in self.listeners:
-                    listener.on_message_received(frame)
-        except BaseException as e:
-            if not self._stop.is_set():
-                self.error = e
-                log.exception("the recorder failed")
-
-    def stop(self) -> None:
-        """Stop the thread, then every listener (the log writer flushes and closes); safe twice."""
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(2.0)
-        for listener in self.listeners:
-            try:
-                listener.stop()
-            except Exception:  # pragma: no cover - a writer that cannot close
-                log.exception("stopping %r", listener)
-        self.listeners = []
-
-
-def _read_json(path: str) -> dict:
-    try:
-        with open(path) as f:
-            return json.load(f)
-    except (OSError, ValueError):
-        return {}
-
-
 def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> BenchResult:
     """Run the scenario; always stops every process it started (and a bench that is itself
     killed takes them with it: :func:`dbc.nodecli.die_with_parent`)."""
@@ -377,7 +317,7 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
     try:
         bus = dbc.open_bus(ctrl_cfg)
         writer = can.Logger(log_path) if log_path else None
-        recorder = _Recorder(bus, [tap] + ([writer] if writer else [])).start()
+        recorder = Recorder(bus, [tap] + ([writer] if writer else [])).start()
         if wire_faults:
             relay = NodeProcess(node_command(
                 "tools.relay", "--controller-bus", json.dumps(_cfg_dict(ctrl_cfg)),
@@ -462,14 +402,14 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
     rep["wire"]["malformed_reasons"] = dict(recorder.malformed)
     rep["events"] = events + [f"fault on the wire: {d}" for d in sc.faults.describe()
                               if not d.startswith("kill")]
-    nodes = {n: _read_json(stats[n]) for n in ("plant", "controller")}
+    nodes = {n: read_json(stats[n]) for n in ("plant", "controller")}
     if relay:
-        rep["relay"] = _read_json(stats["relay"])
+        rep["relay"] = read_json(stats["relay"])
     shutil.rmtree(work, ignore_errors=True)
     rep["nodes"] = {n: {k: v for k, v in r.items() if k in ("stats", "network", "commands_refused", "uds",
                                                             "state", "fault", "table")}
                     for n, r in nodes.items() if r}
-    rep["foreign_frames"] = foreign_frames(frames, own, sc, nodes.get("plant"))
+    rep["foreign_frames"] = foreign_frames(frames, own, sc.clock, nodes.get("plant"))
     rep["processes"] = {"plant": {"pid": plant.pid, "returncode": plant.proc.returncode, "alive": plant.alive()},
                         "controller": {"pid": fw.pid, "returncode": fw.proc.returncode, "alive": fw.alive()}}
     if relay:
@@ -495,27 +435,6 @@ def _settle(tap: "_Tap", sc: Scenario, fw: NodeProcess, plant: NodeProcess) -> N
             if ((now - start[1]["ScanCounter"]) & 0xFFFF) * sc.period >= sc.settle:
                 return
         time.sleep(0.005)
-
-
-#: the log formats a recording may take: suffix -> the module that must import for it
-LOG_SUFFIXES = {"asc": None, "blf": None, "log": None, "csv": None, "db": None, "trc": None, "txt": None,
-                "mf4": "asammdf"}
-
-
-def check_log_path(path: str) -> str:
-    """Refuse, before the run, a recording python-can could not write (a format it does not know
-    or lacks the package for, a missing or read-only directory): the run would be lost."""
-    from dbc.options import check_output
-    ext = os.path.splitext(path)[1].lower().lstrip(".")
-    if ext not in LOG_SUFFIXES:
-        raise ParameterError(f"--log {path}: python-can writes no .{ext or '(none)'} log "
-                             f"(use {', '.join('.' + s for s in LOG_SUFFIXES if LOG_SUFFIXES[s] is None)})")
-    need = LOG_SUFFIXES[ext]
-    if need:
-        import importlib.util
-        if importlib.util.find_spec(need) is None:
-            raise ParameterError(f"--log {path}: a .{ext} log needs the {need} package, which is not installed")
-    return check_output(path, "--log")
 
 
 def _send(bus, name, signals) -> tuple[int, bytes]:
@@ -723,105 +642,6 @@ def analyse(frames: list, sc: Scenario) -> dict:
             "plant_reported_malformed": pstat[-1][1]["MalformedCount"] if pstat else None}
     return {"clock": sc.clock, "scan_period_ms": T * 1e3, "cycles": sc.cycles, "strokes": out,
             "scan": scan, "wire": wire}
-
-
-COMMAND_NAMES = {1: "EXTEND", 2: "RETRACT", 3: "CYCLES", 4: "STOP", 5: "RESET", 6: "MASS"}
-STATE_NAMES = ("STOP", "RUN", "FAULT")
-MAX_FOREIGN = 20
-
-
-def foreign_frames(frames: list, own: list, sc: Scenario, plant_report: dict | None = None) -> dict:
-    """Frames that someone other than the bench, the controller and the plant put on the bus,
-    as far as the recording shows them (CAN has no sender authentication):
-
-    * a ControllerCommand the bench did not send (it knows what it sent), with what the
-      controller's state did within half a second;
-    * a ValveCommand or PlantKinematics out of sequence: a counter (ScanCounter, Seq) that jumps
-      away from the sequence while the next frame goes on from where the sequence was (a real
-      jump - a restarted controller - is followed by frames that continue from it, and is
-      listed as a jump);
-    * two consecutive frames with the same counter and different content.
-
-    Returns {"count": n, "by_kind": {...}, "frames": [the first MAX_FOREIGN], "effect": text}."""
-    t_first = frames[0].timestamp if frames else 0.0
-    left = Counter(own)
-    items: list[dict] = []
-    kinds: Counter = Counter()
-
-    def note(kind, t, message, what, effect=None):
-        kinds[kind] += 1
-        if len(items) < MAX_FOREIGN:
-            items.append({"kind": kind, "t_s": round(t - t_first, 4), "message": message, "what": what,
-                          **({"effect": effect} if effect else {})})
-
-    cmd_id = dbc.message("ControllerCommand").frame_id
-    status = []
-    series = {"ValveCommand": [], "PlantKinematics": []}
-    for f in frames:
-        if f.is_extended_id:
-            continue
-        try:
-            name, v = dbc.decode_message(f)
-        except dbc.DecodeError:
-            continue
-        if name == "ControllerStatus":
-            status.append((f.timestamp, v["State"]))
-        elif name in series:
-            series[name].append((f.timestamp, v, bytes(f.data)))
-    for f in frames:
-        if f.arbitration_id != cmd_id or f.is_extended_id:
-            continue
-        key = (f.arbitration_id, bytes(f.data))
-        if left[key] > 0:
-            left[key] -= 1
-            continue
-        try:
-            v = dbc.decode("ControllerCommand", f.data)
-        except dbc.DecodeError:
-            continue   # counted as malformed in the wire section
-        before = [s for t, s in status if t <= f.timestamp]
-        after = [s for t, s in status if f.timestamp < t <= f.timestamp + 0.5]
-        was = before[-1] if before else None
-        changed = next((s for s in after if s != was), None)
-        effect = (f"the controller went from {STATE_NAMES[was]} to {STATE_NAMES[changed]}"
-                  if changed is not None and was is not None else "no change of the controller's state seen")
-        note("command not sent by the bench", f.timestamp, "ControllerCommand",
-             f"{COMMAND_NAMES.get(int(v['Command']), v['Command'])} (CommandSeq {int(v['CommandSeq'])})", effect)
-    lock = sc.clock == "lockstep"
-    for name, field, mod in (("ValveCommand", "ScanCounter", 1 << 16), ("PlantKinematics", "Seq", 256)):
-        seq = series[name]
-        # a recorder under load may miss a frame or two: a small gap is not a jump
-        window = 8 if lock else (64 if mod > 256 else 16)
-        cur = data_cur = None
-        for i, (t, v, data) in enumerate(seq):
-            c = int(v[field])
-            if cur is None:
-                cur, data_cur = c, data
-                continue
-            d = (c - cur) % mod
-            if d == 0:
-                if data != data_cur:
-                    note("same counter, other content", t, name, f"{field} {c} again with other signals")
-                continue
-            if d <= window:
-                cur, data_cur = c, data
-                continue
-            nxt = seq[i + 1] if i + 1 < len(seq) else None
-            off = d if d < mod // 2 else d - mod
-            if nxt is not None and (int(nxt[1][field]) - cur) % mod <= window \
-                    and (int(nxt[1][field]) - c) % mod > window:
-                note("out of sequence", t, name, f"{field} {c}, {abs(off)} {'ahead of' if off > 0 else 'behind'} "
-                                                 f"the sequence at {cur}")
-            else:
-                note("counter jump", t, name, f"{field} jumped from {cur} to {c} and went on from there")
-                cur, data_cur = c, data
-    effect = None
-    if plant_report and plant_report.get("stats"):
-        ps = plant_report["stats"]
-        effect = (f"the plant ignored {ps.get('out_of_sequence', 0)} out-of-sequence valve frame(s) "
-                  f"and followed {ps.get('resyncs', 0)} new sequence(s)")
-    return {"count": sum(kinds.values()), "by_kind": dict(kinds), "frames": items,
-            **({"plant": effect} if effect else {})}
 
 
 def _fault_name(code: int) -> str:
