@@ -155,3 +155,88 @@ def test_the_relay_counts_and_drops_malformed_datagrams_and_keeps_forwarding(bus
     assert relay.counts["malformed_to_plant"] == len(MALFORMED)
     assert relay.counts["forwarded_to_plant"] == 1
     assert listener.counts["unknown"] == 1 and listener.counts["malformed"] == 0
+
+
+# -- the plant's rule for a valve-command sequence (no bus: scripted frames) -----------------------
+def _plant(clock):
+    from plant import CylinderParams
+    from plant.node import PlantModel, PlantNode
+    net = dbc.Network(None, own_names=("PlantKinematics", "PlantPressures", "PlantTemperatures", "PlantStatus"))
+    return net, PlantNode(net, PlantModel(CylinderParams()), clock, 1e-3)
+
+
+def _valve(net, counter, y=1):
+    net.inject(can.Message(arbitration_id=0x100, is_extended_id=False, data=dbc.encode(
+        "ValveCommand", {"ValveY": y, "Direction": 1, "Phase": 1, "CtrlState": 1, "Lockstep": 1,
+                         "ScanCounter": counter & 0xFFFF})))
+
+
+def test_lockstep_plant_ignores_a_jump_and_answers_the_controller_next_frame():
+    net, node = _plant("lockstep")
+    for c in range(0, 50):
+        _valve(net, c)
+    _valve(net, 49 + 200, y=0)                 # a spoofed frame 200 ahead
+    _valve(net, 50)                            # the controller goes on
+    assert node.stats["steps"] == 51 and node.stats["out_of_sequence"] == 1 and node.stats["resyncs"] == 0
+    assert node.last_counter == 50 and node.model.valve == 1.0
+
+
+def test_lockstep_plant_follows_a_restarted_controller_that_repeats_its_counter():
+    net, node = _plant("lockstep")
+    for c in range(100, 120):
+        _valve(net, c)
+    _valve(net, 0)                             # a restarted controller: not answered yet ...
+    assert node.stats["steps"] == 20
+    _valve(net, 0)                             # ... it resends the same counter: followed
+    _valve(net, 1)
+    assert node.stats["steps"] == 22 and node.stats["resyncs"] == 1 and node.last_counter == 1
+
+
+def test_lockstep_plant_wraps_its_counter():
+    net, node = _plant("lockstep")
+    for c in range(0xFFF0, 0x10010):
+        _valve(net, c)
+    assert node.stats["steps"] == 0x20 and node.stats["out_of_sequence"] == 0
+
+
+def test_realtime_plant_drops_a_jumping_frame_and_follows_a_sequence_that_goes_on():
+    net, node = _plant("realtime")
+    for c in range(10):
+        _valve(net, c)
+    _valve(net, 12)                            # two lost frames: still the sequence
+    _valve(net, 5000, y=0)                     # someone else
+    _valve(net, 13)
+    applied = [int(node.commands.get().values["ScanCounter"]) for _ in range(node.commands.qsize())]
+    assert applied == list(range(10)) + [12, 13] and node.stats["out_of_sequence"] == 1
+    _valve(net, 7000)                          # a controller that restarted elsewhere ...
+    _valve(net, 7001)                          # ... and goes on from there: followed
+    assert [int(node.commands.get().values["ScanCounter"]) for _ in range(node.commands.qsize())] == [7001]
+    assert node.stats["resyncs"] == 1
+
+
+def test_random_iso_tp_frames_on_the_request_id_never_stop_the_controller(tmp_path):
+    import random
+    import numpy as np
+    from firmware_sim import Coordinates, EngineConfig
+    from firmware_sim.node import ControllerNode
+    from firmware_sim.table import CoordinateTable, pack
+    from firmware_sim.flash import FlashBanks
+    L = np.array([0.3, 0.5])
+    t = CoordinateTable(L, np.array([100.0, 350.0]), np.array([0.4e6, 0.7e6]), np.zeros((2, 2, 2, 4)),
+                        metadata={"params": {"x01": 0.01}})
+    t.entries[..., 0], t.entries[..., 1] = 0.9 * L[:, None, None], L[:, None, None] - 0.01
+    t.entries[..., 2], t.entries[..., 3] = 0.1 * L[:, None, None], 0.01
+    FlashBanks(str(tmp_path)).install(pack(t))
+    net = dbc.Network(None)
+    node = ControllerNode(net, Coordinates(0.355, 0.385, 0.045, 0.015), EngineConfig(period=1e-4, spin=0),
+                          flash_dir=str(tmp_path), cylinder=(0.4, 250.0, 0.6e6))
+    rng = random.Random(3)
+    for i in range(3000):
+        data = bytes(rng.randrange(256) for _ in range(rng.randrange(9)))
+        if rng.random() < 0.3:       # plausible PCI bytes: single, first, consecutive, flow control
+            data = bytes([rng.choice([0x02, 0x10, 0x21, 0x30, 0x07])]) + data[1:]
+        net.inject(can.Message(arbitration_id=0x7E0, is_extended_id=False, data=data))
+        if i % 10 == 0:
+            node.engine.scan()
+    node.engine.run(max_scans=node.engine.stats.scans + 5)
+    assert node.io.table_id == 1 and node.engine.stats.scans > 300
