@@ -74,7 +74,16 @@ PLAUSIBLE = {"stroke": ("mm", 1e3, 0.01, 2.0), "mass": ("kg", 1.0, 0.1, 10_000.0
 #: metadata keys this controller knows: key -> (type, low, high) for numbers [SI], or a type
 META_KEYS = {"generator": str, "created": str, "params": dict,
              "target_velocity": (float, 0.0, 10.0), "scan_period": (float, 1e-5, 1.0),
-             "latency": (float, 0.0, 1.0), "cliff_clearance": (float, 0.0, 0.1)}
+             "latency": (float, 0.0, 1.0), "cliff_clearance": (float, 0.0, 0.1), "settle": (float, 0.0, 60.0),
+             "cycle": dict, "entries": dict, "proof": dict, "promise": dict}
+#: inside those objects: key -> bool, "whole" (an int >= 0), "list" (of numbers or null), or
+#: (low, high) for a number that may also be null
+META_NESTED = {"cycle": {"from_rest": bool, "dwell_s": (0.0, 60.0)},
+               "proof": {"seed": "whole", "points": "whole", "checks": "whole", "points_per_cell": "whole",
+                         "safe": bool, "worst_clearance_mm": (-1e6, 1e6)},
+               "promise": {"v_on_time_max_m_s": (0.0, 100.0), "v_late_max_m_s": (0.0, 100.0),
+                           "max_impact_m_s": (0.0, 100.0)},
+               "entries": {"v_on_time_m_s": "list", "v_late_m_s": "list", "max_impact_m_s": "list"}}
 #: metadata ``params`` (the model's cylinder, SI): key -> (low, high); x01/x02 also below L/2
 PARAM_KEYS = {"k": (1.0, 1.7), "R": (100.0, 1000.0), "Tm": (150.0, 500.0), "Ta": (150.0, 500.0),
               "pa": (0.05e6, 0.15e6), "pm": (0.15e6, 1.6e6), "f1": (1e-9, 1e-2), "f2": (1e-9, 1e-2),
@@ -175,6 +184,9 @@ class CoordinateTable:
                     raise TableError(f"metadata {key} must be a number within {lo:g}..{hi:g}, got {v!r}")
             elif not isinstance(v, rule):
                 raise TableError(f"metadata {key} must be a JSON {_JSON_NAME[rule]}, got {_json_type(v)}")
+            for sub_key, sub_rule in META_NESTED.get(key, {}).items():
+                if sub_key in v:
+                    _check_nested(f"metadata {key}.{sub_key}", v[sub_key], sub_rule)
         params = meta.get("params", {})
         L_min = float(np.min(self.stroke))
         for key, (lo, hi) in PARAM_KEYS.items():
@@ -241,6 +253,20 @@ def _is_number(v) -> bool:
 def _json_type(v) -> str:
     return {bool: "boolean", str: "string", dict: "object", list: "array", type(None): "null"}.get(
         type(v), "number" if isinstance(v, (int, float)) else type(v).__name__)
+
+
+def _check_nested(where: str, v, rule) -> None:
+    if rule is bool:
+        ok, want = isinstance(v, bool), "true or false"
+    elif rule == "whole":
+        ok, want = not isinstance(v, bool) and isinstance(v, int) and v >= 0, "a whole number >= 0"
+    elif rule == "list":
+        ok, want = isinstance(v, list) and all(x is None or _is_number(x) for x in v), "a list of numbers or null"
+    else:
+        lo, hi = rule
+        ok, want = v is None or (_is_number(v) and lo <= v <= hi), f"null or a number within {lo:g}..{hi:g}"
+    if not ok:
+        raise TableError(f"{where} must be {want}, got {v!r}")
 
 
 def _plain_json(v, where: str, depth: int) -> None:

@@ -90,6 +90,13 @@ BAD_IMAGES = [
     ("the atmosphere above the supply axis", forged({"params": {"x01": 0.01, "pa": 0.15e6}},
                                                     pressure=[0.15e6, 0.7e6]), "not above the atmosphere"),
     ("k is true", forged({"params": {"x01": 0.01, "k": True}}), "params.k must be a number"),
+    ("cycle is a list", forged({"params": {"x01": 0.01}, "cycle": [0.3]}), "cycle must be a JSON object"),
+    ("cycle.dwell_s is a string", forged({"params": {"x01": 0.01}, "cycle": {"dwell_s": "300 ms"}}),
+     "cycle.dwell_s must be null or a number"),
+    ("proof.seed is a string", forged({"params": {"x01": 0.01}, "proof": {"seed": "x"}}),
+     "proof.seed must be a whole number"),
+    ("entries hold a string", forged({"params": {"x01": 0.01}, "entries": {"v_on_time_m_s": ["fast"]}}),
+     "entries.v_on_time_m_s must be a list of numbers or null"),
 ]
 
 
@@ -178,10 +185,13 @@ def test_an_unreadable_bank_is_skipped_at_boot(tmp_path):
 
 
 def test_metadata_keys_of_a_newer_generator_are_accepted():
-    t = good_table(seq=3, cycle={"dwell_s": 0.3, "cycles": 2}, dwell_s=0.3, v_on_time=[[0.01, None], [0.02, 0.03]],
-                   v_late=0.04, clearance={"x1_mm": 0.05}, proof={"checked": True, "points": [1, 2, 3]})
+    t = good_table(seq=3, cycle={"from_rest": False, "dwell_s": 0.3, "cycles": 2}, dwell_s=0.3,
+                   v_on_time=[[0.01, None], [0.02, 0.03]], v_late=0.04, clearance={"x1_mm": 0.05},
+                   proof={"seed": 7, "points": 30, "safe": True, "cells": [1, 2, 3]},
+                   future={"anything": [1, "two", None, {"three": 3.0}]})
     u = unpack(pack(t))
-    assert u.metadata["proof"]["points"] == [1, 2, 3] and u.metadata["v_on_time"][0][1] is None
+    assert u.metadata["proof"]["cells"] == [1, 2, 3] and u.metadata["v_on_time"][0][1] is None
+    assert u.metadata["future"]["anything"][3] == {"three": 3.0}
 
 
 def test_pack_refuses_metadata_that_json_cannot_hold():

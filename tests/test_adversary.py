@@ -214,7 +214,7 @@ def test_fault_relay_scenarios_report_sane_numbers(scenario):
                  watchdog_time=0.2)
     rep = run_bench(sc).report
     assert rep["outcome"] == "completed", rep["explanation"]
-    assert len(rep["strokes"]) == 2 and rep["explanation"].startswith("2 strokes completed")
+    assert len(rep["strokes"]) == 2 and rep["explanation"].startswith("2 strokes arrived")
     assert rep["wire"]["valve_frames_missing"] <= 5
     assert all(s["rebound_mm"] < 100 for s in rep["strokes"])
     kin = rep["nodes"]["plant"]["network"]["sent"]["PlantKinematics"]

@@ -11,7 +11,7 @@ import dbc
 from conftest import bus_args
 from firmware_sim.flash import FlashBanks
 from firmware_sim.table import FLASH_ADDRESS, CoordinateTable, pack
-from firmware_sim.uds import DEFAULT_SECRET, Nrc, UdsServer, key_from_seed
+from firmware_sim.uds import Nrc, UdsServer, key_from_seed
 from tools.flash import FlashFailed, flash_image
 from tools.processes import NodeProcess, node_command
 
