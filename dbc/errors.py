@@ -9,9 +9,11 @@ Every class has an ``exit_status``: what the command line exits with when it end
 (README, "Exit status")::
 
     0    success
-    1    pneumohil bench: the run ended, but not with every cycle completed (see the report)
+    1    pneumohil bench: the run did not go through (FAULT, refused, stopped, a node or the
+         recorder ended or never came up, the timeout; see the report)
     2    input refused before any work: a parameter, option, file, scenario or table image
-    3    the work failed: a node, the bus, the flash, a UDS request, the bench
+    3    the work failed: a bench stroke above the impact limit, an unsafe table, the bus, the
+         flash, a UDS request
     130  interrupted (SIGINT / Ctrl-C)
 """
 from __future__ import annotations
@@ -68,6 +70,7 @@ class NetworkError(PneumohilError, RuntimeError):
 class BenchError(PneumohilError, RuntimeError):
     """The bench could not run (a node did not come up, the recorder failed); the message says which."""
 
+    exit_status = 1   # the run did not go through, like a run that ends in FAULT
 
 class FlashError(PneumohilError, RuntimeError):
     """A flash operation failed: the emulated flash (out of order, an I/O error) or a download

@@ -4,8 +4,7 @@ Each bank is a file.  A download goes to the inactive bank (erased first), is ve
 whole (:func:`firmware_sim.table.unpack`: magic, version, lengths, CRC, contents, plausibility,
 and the controller's own ``accept`` check: does the table fit this cylinder?) and only then
 counts; a bank that fails that verification is erased at once, so that it can never stand in
-the way of the valid one.  At boot the valid (and accepted) bank with the newest sequence number
-wins; a bank that was being written when the power went (or the process was killed) fails its
+the way of the valid one.  At boot the valid bank with the newest sequence number wins; a bank that was being written when the power went (or the process was killed) fails its
 CRC and is ignored, and so is a bank that cannot be read at all.  Boot never raises.
 
 Every I/O error of the flash (a read-only directory, a full disk) is a :class:`FlashError`
@@ -34,7 +33,9 @@ def _why(e: OSError) -> str:
 class FlashBanks:
     """Two banks in ``directory``.  ``accept(table)`` (optional) raises :class:`TableError` for a
     valid image that this controller must not use (a table for another cylinder); it is asked
-    at the end of a download and at boot."""
+    at the end of a download, so that such a table never replaces one that fits.  Boot does not
+    ask it: the newest valid table is the active one, and the controller names why it will not
+    use it (an offline install for another cylinder) rather than falling back to an older one."""
 
     def __init__(self, directory: str, bank_size: int = 1 << 20, accept=None):
         self.dir = directory
@@ -55,7 +56,7 @@ class FlashBanks:
     def path(self, bank: str) -> str:
         return os.path.join(self.dir, f"bank_{bank}.img")
 
-    def _read(self, bank: str) -> CoordinateTable:
+    def _read(self, bank: str, accept: bool = False) -> CoordinateTable:
         """The bank's table; any reason it has none is a :class:`TableError`."""
         try:
             with open(self.path(bank), "rb") as f:
@@ -69,7 +70,7 @@ class FlashBanks:
         if len(data) > self.bank_size:
             raise TableError(f"larger than the bank ({self.bank_size} bytes)")
         t = unpack(data)
-        if self.accept is not None:
+        if accept and self.accept is not None:
             self.accept(t)
         return t
 
@@ -149,7 +150,7 @@ class FlashBanks:
             self._erase_quietly(bank)
             raise TableError(f"download incomplete: {self._written} of {self._expected} bytes")
         try:
-            t = self._read(bank)
+            t = self._read(bank, accept=True)
             if self.table is not None and t.sequence <= self.table.sequence:
                 raise TableError(f"sequence {t.sequence} is not newer than the active table's {self.table.sequence}")
         except Exception as e:

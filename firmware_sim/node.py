@@ -186,12 +186,14 @@ class ControllerNode:
             self.io.on_housekeeping = self._between_strokes
             self.io.refuse_strokes = lambda: "a table download is open" if self.uds.download_open else None
 
-    def fits(self, table) -> None:
-        """Refuse (TableError) a valid table that this controller must not use: one without an
-        entry for its cylinder, made for another dead length, or whose coordinates for this
-        cylinder leave its real stroke [x01, L - x01]."""
+    def fits(self, table, cylinder=None) -> tuple[float, float, float, float]:
+        """The coordinates for this controller's cylinder, or TableError for a valid table that
+        it must not use: one without an entry for its cylinder, made for another dead length, or
+        whose coordinates for this cylinder leave its real stroke [x01, L - x01].  Asked when a
+        download ends (a table that does not fit is refused, the old one stays) and whenever a
+        table is applied (one installed offline: no stroke starts, OUT_OF_TABLE says why)."""
         from .table import TableError
-        L, m, p = self.cylinder
+        L, m, p = cylinder or self.cylinder
         x01 = self.dead_length
         if abs(table.x01 - x01) > 1e-6:
             raise TableError(f"made for a dead length x01 = {table.x01 * 1e3:g} mm, this cylinder has "
@@ -205,6 +207,7 @@ class ControllerNode:
             Coordinates(e1, e2, r1, r2).validate()
         except ValueError as e:
             raise TableError(f"coordinates for this cylinder: {e}") from None
+        return e1, e2, r1, r2
 
     def _moving(self) -> bool:
         return self.program.busy or abs(self.engine.image.velocity) > 1e-4
@@ -234,7 +237,7 @@ class ControllerNode:
         if mass is not None:
             m = mass
         try:
-            e1, e2, r1, r2 = t.lookup(L, m, p)
+            e1, e2, r1, r2 = self.fits(t, (L, m, p))
             self.program.coordinates = Coordinates(e1, e2, r1, r2).validate()
         except (TableError, ValueError) as e:
             self.engine.inhibit = FaultCode.OUT_OF_TABLE

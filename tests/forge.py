@@ -98,9 +98,10 @@ def junk_pool(n: int = 2000, seed: int = 1):
     return out
 
 
-def flood(channel: str, port: int, rate: float, seconds: float, max_datagrams: int) -> int:
-    """Send the junk pool at ``rate`` datagrams/s (in 1 ms bursts) for at most ``seconds`` and at
-    most ``max_datagrams``; returns how many were sent.  Stops by itself."""
+def flood(channel: str, port: int, rate: float, seconds: float, max_datagrams: int, stop=None) -> tuple[int, float]:
+    """Send the junk pool at ``rate`` datagrams/s (in 1 ms bursts, catching up when late) for at
+    most ``seconds`` and at most ``max_datagrams`` (or until ``stop`` is set); returns (sent,
+    seconds).  Stops by itself."""
     import time
     from dbc import BusConfig
     pool = junk_pool()
@@ -109,7 +110,7 @@ def flood(channel: str, port: int, rate: float, seconds: float, max_datagrams: i
     t0 = time.monotonic()
     with Forger(BusConfig(channel=channel, port=port)) as f:
         k = 0
-        while sent < max_datagrams and time.monotonic() - t0 < seconds:
+        while sent < max_datagrams and time.monotonic() - t0 < seconds and not (stop and stop.is_set()):
             for _ in range(per_ms):
                 f.send(pool[sent % len(pool)])
                 sent += 1
@@ -117,7 +118,7 @@ def flood(channel: str, port: int, rate: float, seconds: float, max_datagrams: i
             delay = t0 + k * 1e-3 - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-    return sent
+    return sent, time.monotonic() - t0
 
 
 if __name__ == "__main__":   # python forge.py CHANNEL PORT RATE SECONDS MAX: a bounded flood
@@ -126,5 +127,10 @@ if __name__ == "__main__":   # python forge.py CHANNEL PORT RATE SECONDS MAX: a 
     sys.path.insert(0, __import__("os").path.dirname(__import__("os").path.dirname(__import__("os").path.abspath(__file__))))
     from dbc.nodecli import die_with_parent
     die_with_parent()
+    import signal
+    import threading
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
     ch, port, rate, secs, cap = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), float(sys.argv[4]), int(sys.argv[5])
-    print(json.dumps({"sent": flood(ch, port, rate, secs, cap)}), flush=True)
+    n, t = flood(ch, port, rate, secs, cap, stop)
+    print(json.dumps({"sent": n, "seconds": t}), flush=True)

@@ -229,11 +229,15 @@ def test_the_controller_refuses_a_valid_table_that_does_not_fit_its_cylinder(tmp
     assert _download(node.uds, pack(good_table(seq=4))) == b"\x77"
 
 
-def test_a_table_that_does_not_fit_is_not_booted_the_older_one_is(tmp_path):
+def test_a_table_for_another_cylinder_installed_offline_starts_no_stroke_and_says_why(tmp_path):
+    from firmware_sim import FaultCode, State
     banks = FlashBanks(str(tmp_path))
     banks.install(pack(good_table(seq=1)))
     t = good_table(seq=2)
     t.metadata["params"]["x01"] = 0.0001
+    t.entries[..., 1] += 0.0099        # braking ends beyond this cylinder's real stroke end
     banks.install(pack(t))             # offline, without the controller's check
     node = _node(tmp_path)
-    assert node.banks.table.sequence == 1 and "dead length" in node.banks.boot_errors["b"]
+    assert node.banks.table.sequence == 2 and node.engine.inhibit == FaultCode.OUT_OF_TABLE
+    assert "made for a dead length x01 = 0.1 mm" in node.table_note
+    assert not node.engine.start_stroke(1) and node.engine.state == State.STOP

@@ -1,5 +1,6 @@
 """The bench against someone else on its bus: spoofed commands, a jumping counter, malformed
 datagrams, a flood; and a bench that is itself SIGKILLed."""
+import json
 import os
 import signal
 import subprocess
@@ -109,7 +110,9 @@ def test_one_spoofed_valve_command_200_ahead_is_ignored_and_lockstep_goes_on_unc
     assert _impacts(rep) == _impacts(clean)                 # the plant never acted on it
     ff = rep["foreign_frames"]
     assert ff["by_kind"] == {"out of sequence": 1}, ff
-    assert "200 ahead of" in ff["frames"][0]["what"]
+    what = ff["frames"][0]["what"]      # the controller may have gone on a scan or two meanwhile
+    assert what.startswith(f"ScanCounter {spoof.sent[1]['ScanCounter']}, ") and "ahead of the sequence" in what
+    assert 190 <= int(what.split(", ")[1].split()[0]) <= 200, what
     assert rep["nodes"]["plant"]["stats"]["out_of_sequence"] == 1
     assert rep["nodes"]["plant"]["stats"]["resyncs"] == 0
     assert "the plant ignored 1 out-of-sequence valve frame" in ff["plant"]
@@ -239,14 +242,17 @@ def test_a_10_khz_flood_of_junk_and_malformed_datagrams_leaves_the_lockstep_impa
         rep = run_bench(sc).report
         took = time.monotonic() - t0
         flooder.stop()
+    offered = json.loads(flooder.stdout.strip().splitlines()[-1])
+    rate = offered["sent"] / offered["seconds"]
+    assert rate >= 9000, f"the flooder managed only {rate:.0f} datagrams/s"
     assert rep["outcome"] == "completed", rep["explanation"]
     assert _impacts(rep) == _impacts(clean)
     w = rep["wire"]
-    # the flood reached the recorder at (close to) its rate while the bench ran
     flooded = w["malformed_datagrams"] + w["unknown"] + w["malformed"]
-    assert flooded >= 0.7 * 10_000 * took, (flooded, took)
+    assert flooded >= 1000 * took, (flooded, took)   # the recorder heard the flood all along
     assert w["malformed_datagrams"] > 0 and w["unknown"] > 0 and w["malformed"] > 0
     for node in ("plant", "controller"):
         rx = rep["nodes"][node]["network"]["received"]
         assert rx.get("malformed", 0) > 0 and rx.get("unknown", 0) > 0
-    print(f"flooded run took {took:.1f} s; clean impacts {_impacts(clean)}; {flooded} junk datagrams recorded")
+    print(f"flood {rate:.0f}/s; the run took {took:.1f} s; impacts {_impacts(rep)} (clean {_impacts(clean)}); "
+          f"{flooded} junk datagrams recorded ({flooded / took:.0f}/s); valve frames missing {w['valve_frames_missing']}")

@@ -103,7 +103,8 @@ def test_fault_scenarios_end_in_an_explained_report(scenario, faults, expect):
     elif expect:
         assert rep["outcome"] == expect
     else:
-        assert rep["outcome"] in ("completed", "controller FAULT")
+        # a flipped bit in a valve or position frame may make a stroke hit harder: a report too
+        assert rep["outcome"] in ("completed", "controller FAULT", "impact limit exceeded")
         assert rep["relay"].get("corrupted_to_controller", 0) + rep["relay"].get("corrupted_to_plant", 0) > 0
     if faults.drop:
         assert rep["relay"]["dropped_to_plant"] + rep["relay"]["dropped_to_controller"] > 0

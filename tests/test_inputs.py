@@ -181,7 +181,7 @@ def test_a_bad_scenario_is_refused_naming_the_field(capsys, tmp_path, bus_cfg, t
 
 
 @pytest.mark.parametrize("exc,status,needle", [
-    (dbc.BenchError("the plant node exited"), EXIT_FAILED, "the plant node exited"),
+    (dbc.BenchError("the plant node exited"), 1, "the plant node exited"),
     (dbc.FlashError("bank b cannot be written"), EXIT_FAILED, "bank b cannot be written"),
     (dbc.NetworkError("receive thread failed"), EXIT_FAILED, "receive thread failed"),
     (dbc.BusError("cannot open the CAN bus"), EXIT_FAILED, "cannot open the CAN bus"),

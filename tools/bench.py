@@ -266,7 +266,7 @@ def _plant_bus(cfg: dbc.BusConfig) -> dbc.BusConfig:
     import ipaddress
     kw = cfg.kwargs()
     if kw["interface"] != "udp_multicast":
-        raise BenchError("faults on the wire need the embedded bus (the relay joins two udp_multicast groups)")
+        raise ParameterError("faults on the wire need the embedded bus (the relay joins two udp_multicast groups)")
     group = ipaddress.IPv6Address(int(ipaddress.IPv6Address(kw["channel"])) ^ 0x8000)
     return dbc.BusConfig(channel=str(group), port=kw["port"] + 1 if kw["port"] < 65535 else kw["port"] - 1)
 

@@ -163,7 +163,14 @@ def print_report(rep: dict) -> None:
     print(f"wire: {w['frames']} frames in {w['duration_s']:.2f} s, bus load {w['bus_load']:.1%} at "
           f"{w['bitrate'] // 1000} kbit/s (worst-case stuffing); valve frames missing {w['valve_frames_missing']}, "
           f"repeated {w['valve_frames_repeated']}, late {w['valve_frames_late']}; malformed {w['malformed']}, "
-          f"unknown {w['unknown']}")
+          f"unknown {w['unknown']}, malformed datagrams {w.get('malformed_datagrams', 0)}")
+    ff = rep.get("foreign_frames") or {}
+    if ff.get("count"):
+        print(f"foreign frames: {ff['count']} (" + ", ".join(f"{n} {k}" for k, n in sorted(ff["by_kind"].items()))
+              + ")" + (f"; {ff['plant']}" if ff.get("plant") else ""))
+        for f in ff["frames"]:
+            print(f"  at {f['t_s']:.3f} s: {f['message']} {f['what']} [{f['kind']}]"
+                  + (f": {f['effect']}" if f.get("effect") else ""))
     for e in rep.get("events", []):
         print(f"event: {e}")
     if rep.get("relay"):
