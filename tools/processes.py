@@ -4,7 +4,9 @@
 the child it started, waits, and SIGKILLs it if it does not go; only that PID, never by name.
 A parent that is itself SIGKILLed runs no cleanup at all, so the child is told the parent's PID
 (``PNEUMOHIL_PARENT_PID``) and asks Linux to kill it when that parent dies
-(:func:`dbc.nodecli.die_with_parent`, PR_SET_PDEATHSIG).
+(:func:`dbc.nodecli.die_with_parent`, PR_SET_PDEATHSIG).  Linux sends that signal when the
+*thread* that started the child ends, so start a node from a thread that outlives it (the
+bench starts and stops its nodes in the thread that runs it).
 """
 from __future__ import annotations
 
