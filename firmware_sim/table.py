@@ -38,8 +38,9 @@ What an image must be, beyond its layout (:meth:`CoordinateTable.validate`, for 
   always follow);
 * metadata: a JSON object (no NaN or infinity, at most :data:`MAX_JSON_DEPTH` deep, no
   repeated keys) whose known keys (:data:`META_KEYS`, :data:`PARAM_KEYS`) have the right type and
-  a plausible value (``params.x01`` from 0.1 mm to below half the shortest stroke); keys this
-  controller does not know are allowed, so that a newer generator can add some.
+  a plausible value (``params.x01`` from 0.1 mm to below half the shortest stroke; every
+  ``params`` value a number; ``params.valve``, where given, 0: the monostable 4/2 the map is
+  for); keys this controller does not know are allowed, so that a newer generator can add some.
 """
 from __future__ import annotations
 
@@ -188,6 +189,13 @@ class CoordinateTable:
                 if sub_key in v:
                     _check_nested(f"metadata {key}.{sub_key}", v[sub_key], sub_rule)
         params = meta.get("params", {})
+        for key, v in params.items():    # the model's cylinder: numbers, every one of them
+            if not _is_number(v):
+                raise TableError(f"metadata params.{key} must be a number, got {_json_type(v)} {v!r}")
+        if params.get("valve", 0) != 0:
+            raise TableError(f"metadata params.valve = {params['valve']!r}: the table was made for another valve "
+                             "type; this controller drives the paper's monostable 4/2 valve (type 0) with Fig. 1's "
+                             "map")
         L_min = float(np.min(self.stroke))
         for key, (lo, hi) in PARAM_KEYS.items():
             if key not in params:
