@@ -204,6 +204,13 @@ class LockstepClock:
 
 CLOCKS = {"realtime": RealtimeClock, "lockstep": LockstepClock}
 
+#: the output image in FAULT, by EngineConfig.fault_output
+FAULT_OUTPUTS = {
+    "deenergise": OutputImage(0, Direction.NONE, Phase.IDLE, deenergised=True),
+    "retract": OutputImage(1, Direction.NONE, Phase.IDLE),
+    "extend": OutputImage(0, Direction.NONE, Phase.IDLE),
+}
+
 
 def _num(v) -> bool:
     return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
@@ -220,9 +227,16 @@ class EngineConfig:
     busy_wait: bool = False              #: realtime: never sleep; read the bus while waiting
     status_period: float = 0.1           #: ControllerStatus every [s]
     extra_program_time: float = 0.0      #: fault injection: make the program slower [s]
+    #: the outputs in FAULT: "deenergise" (every solenoid off: the valve's own safe state; for
+    #: the paper's monostable 4/2 that is its spring position, which EXTENDS the cylinder
+    #: unbraked; a 5/3 closed centre stops the piston where it is, a 5/2 holds), or drive to
+    #: the "retract" or "extend" position
+    fault_output: str = "deenergise"
 
     def validate(self) -> "EngineConfig":
         """Every field finite and in range (a NaN watchdog time would switch the watchdog off)."""
+        if self.fault_output not in FAULT_OUTPUTS:
+            raise ParameterError(f"fault output must be one of {', '.join(FAULT_OUTPUTS)}, got {self.fault_output!r}")
         if not _num(self.period) or not (1e-4 - 1e-12 <= self.period <= 0.1):
             raise ParameterError(f"scan period must be within 0.1..100 ms, got {self.period!r} s")
         if self.clock not in CLOCKS:
@@ -351,7 +365,7 @@ class ScanEngine:
             # left it); only FAULT forces the spring position
             out = OutputImage(self.program.hold_valve, Direction.NONE, Phase.IDLE)
         else:
-            out = OutputImage(0, Direction.NONE, Phase.IDLE)  # FAULT: de-energised, the spring position
+            out = FAULT_OUTPUTS[cfg.fault_output]
         self.output = out
         # 3. output image: the valve frame goes out every scan
         self.io.write_outputs(out, self.state, self.counter)
@@ -368,7 +382,7 @@ class ScanEngine:
             self._over += 1
             if self._over >= cfg.watchdog_sensitivity and self.state != State.FAULT:
                 self.event(Event.FAULT, FaultCode.WATCHDOG)
-                self.io.write_outputs(OutputImage(0, Direction.NONE, Phase.IDLE), self.state, self.counter)
+                self.io.write_outputs(FAULT_OUTPUTS[cfg.fault_output], self.state, self.counter)
         else:
             self._over = 0
         # 4. housekeeping

@@ -36,6 +36,20 @@ def _clamp(v: float, hi: float) -> float:
     return min(max(v, 0.0), hi)
 
 
+#: valve types the controller drives (as plant.valve numbers them): name -> code
+VALVE_TYPES = {"4/2": 0, "5/2": 1, "5/3-closed": 2, "5/3-exhaust": 3}
+
+
+def solenoids(out: OutputImage, valve_type: int) -> tuple[int, int]:
+    """(ValveY, ValveY2) for the wanted position: a monostable 4/2 has one solenoid (energised =
+    retract); 5/2 and 5/3 valves one per position, held on while the position is wanted."""
+    if out.deenergised:
+        return 0, 0
+    if valve_type == 0:
+        return int(out.valve), 0
+    return (1, 0) if out.valve else (0, 1)
+
+
 class ControllerIO:
     """Process image <-> frames.  Knows the DBC names; never touches python-can itself."""
 
@@ -44,6 +58,7 @@ class ControllerIO:
         self.net = network
         self.lockstep = lockstep
         self.polling = polling      # realtime without a receive thread: read in idle(), read_inputs()
+        self.valve_type = 0         # VALVE_TYPES: which solenoids the wanted position needs
         self.status_period = status_period
         self.commands: deque = deque(maxlen=64)
         self._last_cmd_seq = None
@@ -91,8 +106,10 @@ class ControllerIO:
         return r is not None
 
     def write_outputs(self, out: OutputImage, state: State, counter: int) -> None:
-        sig = {"ValveY": int(out.valve), "Direction": int(out.direction), "Phase": int(out.phase),
-               "CtrlState": int(state), "Lockstep": int(self.lockstep), "ScanCounter": counter & 0xFFFF}
+        y_retract, y_extend = solenoids(out, self.valve_type)
+        sig = {"ValveY": y_retract, "Direction": int(out.direction), "Phase": int(out.phase),
+               "CtrlState": int(state), "Lockstep": int(self.lockstep), "ScanCounter": counter & 0xFFFF,
+               "ValveY2": y_extend}
         self._last_valve = sig
         self._sent_at = time.monotonic()
         self.net.send("ValveCommand", sig)
@@ -270,7 +287,7 @@ class ControllerNode:
         try:
             # realtime: leave the valve de-energised; lockstep: a new frame would step the plant
             if self.network.bus is not None and not self.io.lockstep:
-                self.io.write_outputs(OutputImage(), State.STOP if self.engine.state != State.FAULT
+                self.io.write_outputs(OutputImage(deenergised=True), State.STOP if self.engine.state != State.FAULT
                                       else State.FAULT, self.engine.counter)
         except Exception:  # pragma: no cover - bus already gone
             pass
@@ -363,6 +380,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--secret-file", metavar="FILE",
                    help="the security-access secret, 16..64 bytes as hex (else $PNEUMOHIL_SECRET, else the public "
                         "development secret); never on the command line")
+    p.add_argument("--valve", choices=tuple(VALVE_TYPES), default="4/2",
+                   help="the valve the outputs drive (default the paper's monostable 4/2)")
+    p.add_argument("--fault-output", choices=("deenergise", "retract", "extend"), default="deenergise",
+                   help="outputs in FAULT: every solenoid off (the valve's own safe state; a 4/2 then "
+                        "EXTENDS unbraked), or drive to a position (default deenergise)")
     p.add_argument("--rt-priority", type=arg_whole(0, 99), default=0, metavar="N",
                    help="run the scan with SCHED_FIFO priority N (1..99; needs the right to)")
     p.add_argument("--extra-program-time", type=arg_number(0.0, 1000.0, "ms"), default=0.0, metavar="MS",
@@ -381,7 +403,8 @@ def run_from_args(args) -> int:
                        watchdog_time=None if args.watchdog_time is None else args.watchdog_time * 1e-3,
                        watchdog_sensitivity=args.watchdog_sensitivity, input_timeout=args.input_timeout * 1e-3,
                        spin=min(args.spin * 1e-6, args.period * 1e-3), busy_wait=args.busy_wait,
-                       extra_program_time=args.extra_program_time * 1e-3).validate()
+                       extra_program_time=args.extra_program_time * 1e-3,
+                       fault_output=args.fault_output).validate()
     job = None
     if args.start:
         if args.start in ("extend", "retract"):
@@ -415,6 +438,7 @@ def run_from_args(args) -> int:
     try:
         node = ControllerNode(net, coords, cfg, dwell_scans=int(round(args.dwell / args.period)),
                               flash_dir=args.flash, cylinder=cyl, secret=secret, dead_length=args.x01 * 1e-3)
+        node.io.valve_type = VALVE_TYPES[args.valve]
     except BaseException:
         net.shutdown()
         raise

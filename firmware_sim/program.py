@@ -94,9 +94,12 @@ class InputImage:
 
 @dataclass
 class OutputImage:
-    valve: int = 0
+    valve: int = 0                 #: the valve position wanted: 0 extend (chamber 1 to supply), 1 retract
     direction: Direction = Direction.NONE
     phase: Phase = Phase.IDLE
+    #: every solenoid off: the valve's own rest state (a 4/2 its spring position = extend, a
+    #: 5/2 holds, a 5/3 centres), whatever ``valve`` says
+    deenergised: bool = False
 
 
 @dataclass

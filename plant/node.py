@@ -33,6 +33,7 @@ from dbc.nodecli import add_cpu_option, node_main, pin_to_cpus, stop_on_signals
 from dbc.options import arg_number, check_output
 
 from . import _kernels as K
+from . import valve as VALVE
 from .integrate import get_tableau
 from .model import P1, P2, T1, T2, V, X, initial_state
 from .params import CylinderParams
@@ -56,7 +57,9 @@ class PlantModel:
         self.tab = get_tableau(method)
         self.y = initial_state(params, direction)
         self.t = 0.0
-        self.valve = 1.0 if direction == "extend" else 0.0
+        self.valve = 1.0 if direction == "extend" else 0.0   #: the commanded spool position
+        self.vs = VALVE.new_valve(self.valve)                 #: the valve's schedule (plant.valve)
+        self.timed = params.valve_timed
         self.trk = K.new_track(1.0, self.y)
         self._rec = np.empty((0, K.RECW))
         self.impact_log: list[tuple[float, int, float]] = []  #: (time [s], stop 1/2, |v| [m/s])
@@ -69,11 +72,27 @@ class PlantModel:
         if duration <= 0:
             return
         n0 = self.impacts
-        K.advance(self.y, float(self.valve), self.q, duration, self.h, self.tab.A, self.tab.b,
-                  self.trk, self._rec, 0, self.t)
+        if self.timed:
+            K.advance_timed(self.y, self.vs, self.q, duration, self.h, self.tab.A, self.tab.b,
+                            self.trk, self._rec, 0, self.t)
+        else:
+            K.advance(self.y, float(self.valve), self.q, duration, self.h, self.tab.A, self.tab.b,
+                      self.trk, self._rec, 0, self.t)
         self.t += duration
         if self.impacts != n0:
             self.impact_log.append((float(self.trk[K.TK_IMPT]), self.impact_stop, self.impact_velocity))
+
+    def command(self, y_retract: int, y_extend: int = 0) -> None:
+        """The controller's solenoid outputs, now: the valve moves as its type and timing say."""
+        self.valve = float(VALVE.target_of_solenoids(bool(y_retract), bool(y_extend), self.valve,
+                                                     float(self.params.valve)))
+        if self.timed:
+            VALVE.command(self.vs, self.t, self.valve, self.q)
+
+    @property
+    def spool(self) -> float:
+        """Where the spool is now (the commanded position where the valve switches at once)."""
+        return float(self.vs[VALVE.VS_U]) if self.timed else self.valve
 
     @property
     def impacts(self) -> int:
@@ -223,7 +242,7 @@ class PlantNode:
         v = cmd.values
         if bool(v["Lockstep"]) != (self.clock == "lockstep"):
             self.stats["clock_mismatch"] += 1
-        self.model.valve = float(v["ValveY"])
+        self.model.command(int(v["ValveY"]), int(v.get("ValveY2", 0)))
 
     # -- lockstep --------------------------------------------------------------------------------
     def run_lockstep(self, stop: threading.Event, duration: float | None, idle_repeat: float = 0.02) -> None:

@@ -280,3 +280,55 @@ def test_the_air_bill_compares_both_drives_on_the_same_cycle(tmp_path, capsys):
     assert main(["compare", "--cycles", "1", "--plot", str(png), "--json"]) == 0
     out = capsys.readouterr().out
     assert '"air_saved_percent"' in out and png.stat().st_size > 10_000
+
+
+# -- the valve on the wire: solenoids, fault outputs, the plant node ------------------------------
+def test_the_controller_drives_each_valve_type_by_its_solenoids():
+    from firmware_sim.engine import FAULT_OUTPUTS
+    from firmware_sim.node import VALVE_TYPES, solenoids
+    from firmware_sim.program import OutputImage
+    assert solenoids(OutputImage(1), VALVE_TYPES["4/2"]) == (1, 0)
+    assert solenoids(OutputImage(0), VALVE_TYPES["4/2"]) == (0, 0)
+    for name in ("5/2", "5/3-closed", "5/3-exhaust"):
+        assert solenoids(OutputImage(1), VALVE_TYPES[name]) == (1, 0)
+        assert solenoids(OutputImage(0), VALVE_TYPES[name]) == (0, 1)
+        assert solenoids(FAULT_OUTPUTS["deenergise"], VALVE_TYPES[name]) == (0, 0)
+    assert solenoids(FAULT_OUTPUTS["retract"], VALVE_TYPES["4/2"]) == (1, 0)
+
+
+@pytest.mark.parametrize("vtype,off,expect", [(0, None, 0.0), (1, None, "hold"), (2, None, 0.5), (3, None, 0.5)])
+def test_the_plant_node_moves_each_valve_type_as_its_solenoids_say(vtype, off, expect):
+    from plant.node import PlantModel
+    m = PlantModel(PAPER.replace(valve=vtype))
+    m.command(1, 0)
+    assert m.valve == 1.0
+    m.command(0, 0)                               # both off
+    assert m.valve == (1.0 if expect == "hold" else expect)
+    if vtype:
+        m.command(0, 1)
+        assert m.valve == 0.0
+
+
+def test_the_plant_node_follows_the_valves_dead_time():
+    from plant.node import PlantModel
+    m = PlantModel(PAPER.replace(tau_on=0.01, tau_off=0.01))
+    m.command(0)                                  # release towards the extend position at t = 0
+    m.advance(0.005)
+    assert m.spool == 1.0                         # still waiting out the dead time
+    m.advance(0.006)
+    assert m.spool == 0.0
+
+
+def test_a_lockstep_bench_with_a_closed_centre_valve_equals_the_sampled_simulation(bus_cfg):
+    from tools.bench import Scenario, run_bench
+    from plant import simulate_cycle
+    params = {"valve": "5/3-closed", "tau_on": 8, "tau_off": 12, "t_open": 4}
+    res = run_bench(Scenario(bus=bus_cfg, cycles=1, params=params, timeout=90.0, max_impact=1.0))
+    rep = res.report
+    assert rep["outcome"] == "completed", rep["explanation"]
+    p = from_user_units(params)
+    sim = simulate_cycle(p, res.scenario.extend, res.scenario.retract, cycles=1, dwell=res.scenario.dwell,
+                         settle=0.5, controller=SampledController(1e-3, position_resolution=1e-5), record=False)
+    for s, r in zip(rep["strokes"], sim.strokes):
+        assert int(round(s["impact_velocity_m_s"] * 1e4)) == int(round(r.final_velocity * 1e4))
+        assert s["impacts"] == r.impacts

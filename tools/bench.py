@@ -241,6 +241,13 @@ def _flash_args(sc: Scenario) -> list[str]:
             "--pressure", f"{p.pm * 1e-6:g}", "--x01", f"{p.x01 * 1e3:g}"]
 
 
+def _valve_name(sc: Scenario) -> str:
+    """The valve of the bench's cylinder, for the controller's outputs."""
+    from plant.params import VALVE_CODES
+    code = from_user_units(sc.params).valve
+    return next(k for k, v in VALVE_CODES.items() if v == code)
+
+
 def _coordinate_args(sc: Scenario) -> list[str]:
     if sc.flash_dir:
         return []
@@ -307,7 +314,7 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
         "--dwell", f"{sc.dwell * 1e3:g}", "--input-timeout", f"{sc.input_timeout * 1e3:g}",
         *(["--watchdog-time", f"{sc.watchdog_time * 1e3:g}"] if sc.watchdog_time else []),
         *_flash_args(sc), "--stats", stats["controller"],
-        "--duration", str(sc.timeout + 10)), "controller")
+        "--valve", _valve_name(sc), "--duration", str(sc.timeout + 10)), "controller")
     tap = _Tap()
     own: list[tuple[int, bytes]] = []   # the frames the bench sent: anything else is someone else's
     events = []
