@@ -84,7 +84,8 @@ META_NESTED = {"cycle": {"from_rest": bool, "dwell_s": (0.0, 60.0)},
                          "safe": bool, "worst_clearance_mm": (-1e6, 1e6)},
                "promise": {"v_on_time_max_m_s": (0.0, 100.0), "v_late_max_m_s": (0.0, 100.0),
                            "max_impact_m_s": (0.0, 100.0)},
-               "entries": {"v_on_time_m_s": "list", "v_late_m_s": "list", "max_impact_m_s": "list"}}
+               "entries": {"v_on_time_m_s": "list", "v_late_m_s": "list", "max_impact_m_s": "list",
+                           "air_supply_nl": "list"}}
 #: metadata ``params`` (the model's cylinder, SI): key -> (low, high); x01/x02 also below L/2
 PARAM_KEYS = {"k": (1.0, 1.7), "R": (100.0, 1000.0), "Tm": (150.0, 500.0), "Ta": (150.0, 500.0),
               "pa": (0.05e6, 0.15e6), "pm": (0.15e6, 1.6e6), "f1": (1e-9, 1e-2), "f2": (1e-9, 1e-2),

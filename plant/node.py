@@ -35,7 +35,7 @@ from dbc.options import arg_number, check_output
 from . import _kernels as K
 from . import valve as VALVE
 from .integrate import get_tableau
-from .model import P1, P2, T1, T2, V, X, initial_state
+from .model import MSI, MVE, P1, P2, T1, T2, V, X, initial_state
 from .params import CylinderParams
 
 __all__ = ["PlantModel", "PlantNode", "add_arguments", "run_from_args", "main"]
@@ -191,11 +191,15 @@ class PlantNode:
                                      "ImpactVelocity": round(min(m.impact_velocity, 6.5535), 4),
                                      "ImpactStop": m.impact_stop, "ImpactCount": m.impacts % 64,
                                      "MalformedCount": min(self.net.malformed + self.net.unknown, 255)})
+            elif name == "PlantAir":
+                # since the plant started; the wire wraps at 429 kg, which the bench unwraps
+                self.net.send(name, {"SupplyAir": round(y[MSI] % 429.4967296, 7),
+                                     "VentedAir": round(y[MVE] % 429.4967296, 7)})
 
     def _due(self, t: float) -> list:
         """Frames due at simulated time t (their DBC cycle), plus an impact report."""
         out = []
-        for name in ("PlantKinematics", "PlantPressures", "PlantTemperatures", "PlantStatus"):
+        for name in ("PlantKinematics", "PlantPressures", "PlantTemperatures", "PlantStatus", "PlantAir"):
             cyc = self.cycles[name]
             nxt = self._next_pub.get(name, 0.0)
             if t + 1e-12 >= nxt:
@@ -247,7 +251,7 @@ class PlantNode:
     # -- lockstep --------------------------------------------------------------------------------
     def run_lockstep(self, stop: threading.Event, duration: float | None, idle_repeat: float = 0.02) -> None:
         wall0 = time.monotonic()
-        self.publish(["PlantKinematics", "PlantPressures", "PlantTemperatures", "PlantStatus"])
+        self.publish(["PlantKinematics", "PlantPressures", "PlantTemperatures", "PlantStatus", "PlantAir"])
         last_offer = time.monotonic()
         while not stop.is_set():
             now = time.monotonic()
@@ -339,7 +343,7 @@ def run_from_args(args, params: CylinderParams | None = None) -> int:
     stop = threading.Event()
     stop_on_signals(stop)
     net = Network(open_bus(bus_cfg), own_names=("PlantKinematics", "PlantPressures",
-                                                 "PlantTemperatures", "PlantStatus"))
+                                                 "PlantTemperatures", "PlantStatus", "PlantAir"))
     net.poll_spin = poll_spin
     node = PlantNode(net, model, args.clock, args.period * 1e-3)
     with node:

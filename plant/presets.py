@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from .params import CylinderParams, ParameterError, from_user_units
 
-__all__ = ["PRESETS", "preset", "preset_names", "describe"]
+__all__ = ["PRESETS", "preset", "preset_names", "describe", "user_values"]
 
 #: the valve of the realistic presets: a 1/4" solenoid valve with about the paper's line area
 _VALVE = {
@@ -85,6 +85,13 @@ def preset(name: str, base: CylinderParams | None = None) -> CylinderParams:
     except KeyError:
         raise ParameterError(f"unknown preset {name!r} (known: {', '.join(PRESETS)})") from None
     return from_user_units({k: v for k, (v, _) in entry["params"].items()}, base=base)
+
+
+def user_values(name: str) -> dict:
+    """The preset's values in user units, as ``--param`` and a [params] table take them."""
+    if name not in PRESETS:
+        raise ParameterError(f"unknown preset {name!r} (known: {', '.join(PRESETS)})")
+    return {k: v for k, (v, _) in PRESETS[name]["params"].items()}
 
 
 def describe(name: str) -> list[str]:

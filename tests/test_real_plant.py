@@ -332,3 +332,6 @@ def test_a_lockstep_bench_with_a_closed_centre_valve_equals_the_sampled_simulati
     for s, r in zip(rep["strokes"], sim.strokes):
         assert int(round(s["impact_velocity_m_s"] * 1e4)) == int(round(r.final_velocity * 1e4))
         assert s["impacts"] == r.impacts
+        # the air bill from the plant's PlantAir frames: the window less up to 10 ms at each end
+        assert s["air_supply_nl"] == pytest.approx(r.air_supply_nl, rel=0.03)
+    assert rep["air"]["supply_air_nl_per_cycle"] == pytest.approx(sum(r.air_supply_nl for r in sim.strokes), rel=0.03)

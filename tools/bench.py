@@ -586,6 +586,21 @@ def _stroke_report(ext, x1, x2, cap, valves, i0, i1, kin, pstat, status_before, 
     return row
 
 
+#: the PlantAir signals wrap at 2**32 steps of 1e-7 kg
+_AIR_WRAP = 429.4967296
+
+
+def _air_of_window(air, wall0, wall1, params) -> dict:
+    """Supply air over a stroke's window, from the plant's PlantAir frames in it (first to last:
+    up to one frame cycle, 10 ms, of flow is left out at each end)."""
+    inside = [v for t, v in air if wall0 <= t < wall1]
+    if len(inside) < 2:
+        return {"air_supply_kg": None, "air_supply_nl": None}
+    kg = (inside[-1]["SupplyAir"] - inside[0]["SupplyAir"]) % _AIR_WRAP
+    rho = 100e3 / (params.R * 293.15)            # ISO 8778 normal conditions
+    return {"air_supply_kg": round(kg, 7), "air_supply_nl": round(kg / rho * 1e3, 3)}
+
+
 def analyse(frames: list, sc: Scenario) -> dict:
     """Everything the report says, from the recorded frames alone."""
     dec, malformed, unknown = _decode_all(frames)
@@ -595,6 +610,7 @@ def analyse(frames: list, sc: Scenario) -> dict:
     kin = [(t, v) for t, n, v in dec if n == "PlantKinematics"]
     status = [(t, v) for t, n, v in dec if n == "ControllerStatus"]
     pstat = [(t, v) for t, n, v in dec if n == "PlantStatus"]
+    air = [(t, v) for t, n, v in dec if n == "PlantAir"]
     t_first = frames[0].timestamp if frames else 0.0
     # a time base: the scan grid in lockstep (what the plant simulated), wall time in realtime
     scan_no = unwrap_counter([v["ScanCounter"] for _, v in valves])
@@ -614,6 +630,7 @@ def analyse(frames: list, sc: Scenario) -> dict:
         before = [v["ImpactCount"] for t, v in pstat if t < valves[i0][0]]
         out.append(_stroke_report(ext, x1, x2, cap.x_end if ext else cap.x_start, valves, i0, i1, kin, pstat,
                                   before[-1] if before else None, tv, lock, sc.max_impact))
+        out[-1].update(_air_of_window(air, valves[i0][0], valves[i1][0] if i1 < len(valves) else math.inf, cap))
     # scan statistics, from the controller's status frames and the valve frames' arrival
     scan = {}
     if status:
@@ -647,8 +664,12 @@ def analyse(frames: list, sc: Scenario) -> dict:
             "valve_frames_missing": missing, "valve_frames_repeated": repeated, "valve_frames_late": late,
             "malformed": malformed, "unknown": unknown,
             "plant_reported_malformed": pstat[-1][1]["MalformedCount"] if pstat else None}
+    nl = [r["air_supply_nl"] for r in out]
+    air_bill = {"supply_air_nl": round(sum(nl), 3) if nl and None not in nl else None,
+                "supply_air_nl_per_cycle": round(sum(nl) / sc.cycles, 3) if len(nl) == 2 * sc.cycles
+                and None not in nl else None}
     return {"clock": sc.clock, "scan_period_ms": T * 1e3, "cycles": sc.cycles, "strokes": out,
-            "scan": scan, "wire": wire}
+            "air": air_bill, "scan": scan, "wire": wire}
 
 
 def _fault_name(code: int) -> str:

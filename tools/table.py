@@ -174,7 +174,8 @@ def _run(params, d: _Dir, U, y0, hold, counter, progress, x2=None, latch=0.0):
     v = np.where(b.reached, b.final_velocity, np.nan).reshape(n, k)
     imp = np.where(b.reached, b.max_impact, np.inf).reshape(n, k)
     vmax = b.metrics[:, 9].reshape(n, k)
-    return {"ok": ok, "v": v, "impact": imp, "vmax": vmax, "y_end": b.y_end.reshape(n, k, -1)}
+    return {"ok": ok, "v": v, "impact": imp, "vmax": vmax, "y_end": b.y_end.reshape(n, k, -1),
+            "air": b.air[:, 0].reshape(n, k)}
 
 
 def _bisect(pred, lo, hi, resolution, k=15):
@@ -342,6 +343,8 @@ def generate_table(spec: GridSpec, base: CylinderParams = CylinderParams(), sequ
         out.v_on_time, out.v_worst = proof.node_figures["v_on_time"], proof.node_figures["v_late"]
         out.impact_max = proof.node_figures["impact"]
         table.metadata["entries"] = _entry_meta(out.v_on_time, out.v_worst, out.impact_max)
+        table.metadata["entries"]["air_supply_nl"] = [round(float(v), 3) for v in
+                                                      proof.node_figures["air"].reshape(-1)]
         table.metadata["proof"] = proof.metadata()
         table.metadata["promise"] = proof.promise()
         out.proof_seconds = time.perf_counter() - t1
@@ -485,7 +488,8 @@ def prove_table(table: CoordinateTable, *, base: CylinderParams | None = None, p
     v_on_max = v_late_max = imp_max = 0.0
     worst = math.inf
     nn = int(np.prod(table.entries.shape[:3]))
-    fig = {k: np.zeros((nn, 2)) for k in ("v_on_time", "v_late", "impact")}
+    fig = {k: np.zeros((nn, 2)) for k in ("v_on_time", "v_late", "impact", "air")}
+    rho = 100e3 / (base.R * 293.15)           # ISO 8778 normal conditions
     for di, direction in enumerate(("extend", "retract")):
         uu = u[direction]
         for name, y0 in states[direction]:
@@ -506,6 +510,8 @@ def prove_table(table: CoordinateTable, *, base: CylinderParams | None = None, p
             fig["v_late"][:, di] = np.fmax(fig["v_late"][:, di], np.where(r["ok"][:nn, 1], r["v"][:nn, 1], np.nan))
             fig["impact"][:, di] = np.maximum(fig["impact"][:, di],
                                               np.maximum(on["impact"][:nn, 0], r["impact"][:nn, 1]))
+            # the air bill: supply air of the stroke on time and its window [NL], the larger start
+            fig["air"][:, di] = np.maximum(fig["air"][:, di], on["air"][:nn, 0] / rho * 1e3)
             bad = np.flatnonzero(~safe)
             # how far each point is from its cliff: a lower bound where safe (the clearance);
             # at the unsafe ones, the cliff itself (the deficit that the cell must be lowered by)
@@ -579,7 +585,7 @@ def fit_relation(table: CoordinateTable) -> dict:
 
 
 ENTRY_FIGURES = (("v_on_time_m_s", "on time"), ("v_late_m_s", "at the latest switching"),
-                 ("max_impact_m_s", "largest impact"))
+                 ("max_impact_m_s", "largest impact"), ("air_supply_nl", "supply air of the stroke and its dwell"))
 
 
 def table_rows(table: CoordinateTable) -> list[dict]:

@@ -32,6 +32,7 @@ def add_subparser(sub) -> None:
                    help="dwell at each end [ms] (default 300)")
     p.add_argument("--timeout", type=arg_number(0.0, 3600.0, "s", lo_open=True), metavar="S",
                    help="limit of the whole run [s] (default 120)")
+    p.add_argument("--preset", metavar="NAME", help="a named cylinder (plant.presets); --param on top of it")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="cylinder parameter in user units (mm, MPa, kg, N)")
     p.add_argument("--flash", metavar="DIR", help="controller's emulated flash: coordinates from its table")
@@ -77,8 +78,11 @@ def scenario_from_args(args):
         ch["busy_wait"] = True
     if args.poll_spin is not None:
         ch["poll_spin"] = dbc.poll_spin_from_args(args)
+    if args.preset:
+        from plant.presets import user_values
+        ch["params"] = {**user_values(args.preset), **sc.params}
     if args.param:
-        params = dict(sc.params)
+        params = dict(ch.get("params", sc.params))
         for item in args.param:
             if "=" not in item:
                 raise ParameterError(f"--param expects NAME=VALUE, got {item!r}")
@@ -152,6 +156,13 @@ def print_report(rep: dict) -> None:
               f"{_f(s['braking_start_time_s'], '7.3f')} {_f(s['braking_start_position_mm'], '10.2f')} "
               f"{_f(s['switching_error_mm'], '9.3f')} {_f(s['reaction_latency_ms'], '8.2f')}  "
               f"{'ok' if s['ok'] else 'FAILED: ' + s['failure']}")
+    air = rep.get("air") or {}
+    if air.get("supply_air_nl") is not None:
+        per = air.get("supply_air_nl_per_cycle")
+        print(f"air: {air['supply_air_nl']:.2f} NL from the supply (ISO 8778)"
+              + (f", {per:.2f} NL per cycle" if per is not None else "")
+              + "; per stroke: " + ", ".join(f"{s['air_supply_nl']:.2f}" for s in rep["strokes"]
+                                             if s.get("air_supply_nl") is not None))
     sc = rep["scan"]
     if sc:
         vi = sc.get("valve_interval_ms", {})

@@ -31,6 +31,8 @@ MAX_RANGE_POINTS = 2000
 
 def add_param_options(p) -> None:
     g = p.add_argument_group("cylinder (user units; default: the paper's)")
+    g.add_argument("--preset", metavar="NAME",
+                   help="a named cylinder to start from (plant.presets: " + ", ".join(_preset_names()) + ")")
     g.add_argument("--config", metavar="FILE.toml",
                    help="TOML file with a [params] table in user units (mm, MPa, kg, N)")
     g.add_argument("--stroke", type=float, metavar="MM", help="stroke L [mm]")
@@ -90,7 +92,16 @@ def params_from_args(args) -> CylinderParams:
             raise ParameterError(f"--param expects NAME=VALUE, got {item!r}")
         k, v = item.split("=", 1)
         values[k.strip()] = v.strip()
-    return from_user_units(values)
+    base = None
+    if getattr(args, "preset", None):
+        from plant.presets import preset
+        base = preset(args.preset)
+    return from_user_units(values, base=base)
+
+
+def _preset_names() -> list:
+    from plant.presets import preset_names
+    return preset_names()
 
 
 def parse_range(text: str, name: str):

@@ -19,7 +19,6 @@ def add_subparser(sub) -> None:
     p.add_argument("--cushion-length", type=float, metavar="MM",
                    help="cushions of the conventional drive (default: the cylinder's, else 30 mm)")
     p.add_argument("--cushion-throttle", type=float, metavar="MM2", help="their throttle area (default 6 mm²)")
-    p.add_argument("--preset", metavar="NAME", help="a named cylinder (plant.presets), before --param")
     p.add_argument("--json", action="store_true")
     p.add_argument("--plot", metavar="FILE.png", help="position and cumulative supply air of both drives")
     add_param_options(p)
@@ -40,9 +39,6 @@ def _do_compare(args) -> int:
     _check("--cushion-length", args.cushion_length, 1, 200)
     _check("--cushion-throttle", args.cushion_throttle, 0.01, 100)
     params = params_from_args(args)
-    if args.preset:
-        from plant.presets import preset
-        params = preset(args.preset, base=params)
     if args.plot:
         open(args.plot, "ab").close()     # writable before the work
     cushion = None
