@@ -176,10 +176,11 @@ class ControllerNode:
 
     def __init__(self, network: Network, coordinates: Coordinates, config: EngineConfig,
                  dwell_scans: int = 0, flash_dir: str | None = None, cylinder=None,
-                 secret: bytes | None = None, dead_length: float = 0.01):
+                 secret: bytes | None = None, dead_length: float = 0.01, valve_type: int = 0):
         self.network = network
         self.io = ControllerIO(network, config.clock == "lockstep", config.status_period,
                                polling=config.busy_wait)
+        self.io.valve_type = valve_type
         self.program = ControlProgram(coordinates.validate(), dwell_scans=dwell_scans)
         self.engine = ScanEngine(self.program, self.io, config)
         self.fallback = coordinates
@@ -249,6 +250,14 @@ class ControllerNode:
             self.table_note = "no valid table in flash: " + ("; ".join(
                 f"bank {b}: {e}" for b, e in sorted(self.banks.boot_errors.items())) or "both banks empty")
             log.warning("%s; no stroke will start", self.table_note)
+            return False
+        made_for = int(t.metadata.get("params", {}).get("valve", 0))
+        if made_for != self.io.valve_type:
+            names = {v: k for k, v in VALVE_TYPES.items()}
+            self.engine.inhibit = FaultCode.TABLE_INVALID
+            self.table_note = (f"table {t.sequence} was made for a {names.get(made_for, made_for)} valve, this "
+                               f"controller drives a {names[self.io.valve_type]}; no stroke will start")
+            log.warning("%s", self.table_note)
             return False
         L, m, p = self.cylinder
         if mass is not None:
@@ -437,8 +446,8 @@ def run_from_args(args) -> int:
     net.poll_spin = poll_spin
     try:
         node = ControllerNode(net, coords, cfg, dwell_scans=int(round(args.dwell / args.period)),
-                              flash_dir=args.flash, cylinder=cyl, secret=secret, dead_length=args.x01 * 1e-3)
-        node.io.valve_type = VALVE_TYPES[args.valve]
+                              flash_dir=args.flash, cylinder=cyl, secret=secret, dead_length=args.x01 * 1e-3,
+                              valve_type=VALVE_TYPES[args.valve])
     except BaseException:
         net.shutdown()
         raise

@@ -31,16 +31,17 @@ What an image must be, beyond its layout (:meth:`CoordinateTable.validate`, for 
 * axes of a cylinder that exists (:data:`PLAUSIBLE`): strokes 10 mm .. 2 m, moving masses
   0.1 .. 10 000 kg, supply pressures 0.15 .. 1.6 MPa absolute;
 * every coordinate within its own stroke, [x01, L - x01], extend x1 <= x2, retract x1 >= x2;
-* the control map exactly Fig. 1's ``0 1 0 1 0 1``: the controller's program drives the
-  paper's monostable 4/2 valve with that map and takes no other, so an image that says anything
-  else is refused rather than shown and ignored;
+* the control map exactly Fig. 1's ``0 1 0 1 0 1`` (the valve position per phase; the controller
+  turns positions into the solenoids of its valve): the controller's program takes no other, so
+  an image that says anything else is refused rather than shown and ignored;
 * a sequence number below 0xFFFFFFFF (the largest is reserved, so that a newer table can
   always follow);
 * metadata: a JSON object (no NaN or infinity, at most :data:`MAX_JSON_DEPTH` deep, no
   repeated keys) whose known keys (:data:`META_KEYS`, :data:`PARAM_KEYS`) have the right type and
   a plausible value (``params.x01`` from 0.1 mm to below half the shortest stroke; every
-  ``params`` value a number; ``params.valve``, where given, 0: the monostable 4/2 the map is
-  for); keys this controller does not know are allowed, so that a newer generator can add some.
+  ``params`` value a number; ``params.valve``, where given, a valve type 0..3, which the
+  controller checks against its own); keys this controller does not know are allowed, so that a
+  newer generator can add some.
 """
 from __future__ import annotations
 
@@ -193,10 +194,9 @@ class CoordinateTable:
         for key, v in params.items():    # the model's cylinder: numbers, every one of them
             if not _is_number(v):
                 raise TableError(f"metadata params.{key} must be a number, got {_json_type(v)} {v!r}")
-        if params.get("valve", 0) != 0:
-            raise TableError(f"metadata params.valve = {params['valve']!r}: the table was made for another valve "
-                             "type; this controller drives the paper's monostable 4/2 valve (type 0) with Fig. 1's "
-                             "map")
+        if params.get("valve", 0) not in (0, 1, 2, 3):
+            raise TableError(f"metadata params.valve = {params['valve']!r} is no valve type (0 4/2, 1 5/2, "
+                             "2 5/3 closed centre, 3 5/3 exhaust centre)")
         L_min = float(np.min(self.stroke))
         for key, (lo, hi) in PARAM_KEYS.items():
             if key not in params:

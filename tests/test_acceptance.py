@@ -92,7 +92,7 @@ BAD_IMAGES = [
     ("k is true", forged({"params": {"x01": 0.01, "k": True}}), "params.k must be a number"),
     ("a model parameter is a string", forged({"params": {"x01": 0.01, "b1": "0.528"}}),
      "params.b1 must be a number"),
-    ("made for a 5/2 valve", forged({"params": {"x01": 0.01, "valve": 1}}), "params.valve = 1"),
+    ("no valve type", forged({"params": {"x01": 0.01, "valve": 7}}), "params.valve = 7 is no valve type"),
     ("cycle is a list", forged({"params": {"x01": 0.01}, "cycle": [0.3]}), "cycle must be a JSON object"),
     ("cycle.dwell_s is a string", forged({"params": {"x01": 0.01}, "cycle": {"dwell_s": "300 ms"}}),
      "cycle.dwell_s must be null or a number"),

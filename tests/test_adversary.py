@@ -46,7 +46,9 @@ class Spoofer(threading.Thread):
 
 
 def _impacts(rep):
-    return [s["impact_velocity_m_s"] for s in rep["strokes"]]
+    """The impacts of the strokes the bench commanded (junk commands in a flood may start one
+    more after them, which the report lists as not commanded)."""
+    return [s["impact_velocity_m_s"] for s in rep["strokes"] if s["commanded"]]
 
 
 def _running_for(seconds):

@@ -499,15 +499,19 @@ def unwrap_counter(values, bits: int = 16) -> list[int]:
     return out
 
 
+#: a new direction opens a stroke only when this many valve frames in a row say it (a stroke
+#: lasts hundreds of scans; a foreign frame that slipped through the sequence check does not)
+DIRECTION_PERSISTS = 3
+
+
 def _stroke_windows(valves):
     """Strokes from the valve frames: a stroke begins with the first frame of a new direction
     and its window runs to the next stroke's first frame.  -> [(direction, first index)]"""
     out, cur = [], 0
     for i, (t, v) in enumerate(valves):
         d = v["Direction"]
-        if d and d != cur:
+        if d and d != cur and all(w["Direction"] == d for _, w in valves[i:i + DIRECTION_PERSISTS]):
             out.append((d, i))
-        if d:
             cur = d
     return out
 
@@ -586,6 +590,14 @@ def _stroke_report(ext, x1, x2, cap, valves, i0, i1, kin, pstat, status_before, 
     return row
 
 
+def _sequenced(dec, name, field, mod, clock):
+    """[(t, values)] of the frames of ``name`` that are in their counter's sequence."""
+    from tools.recording import in_sequence, sequence_window
+    seq = [(t, v, tuple(sorted(v.items()))) for t, n, v in dec if n == name]
+    return [(seq[i][0], seq[i][1]) for i, verdict in in_sequence(seq, field, mod, sequence_window(clock, mod))
+            if verdict in (None, "counter jump")]
+
+
 #: the PlantAir signals wrap at 2**32 steps of 1e-7 kg
 _AIR_WRAP = 429.4967296
 
@@ -606,8 +618,10 @@ def analyse(frames: list, sc: Scenario) -> dict:
     dec, malformed, unknown = _decode_all(frames)
     T = sc.period
     lock = sc.clock == "lockstep"
-    valves = [(t, v) for t, n, v in dec if n == "ValveCommand"]
-    kin = [(t, v) for t, n, v in dec if n == "PlantKinematics"]
+    # the controller's and the plant's own sequences: a foreign frame (listed by
+    # tools.recording.foreign_frames) must not open a stroke or move the piston in the report
+    valves = _sequenced(dec, "ValveCommand", "ScanCounter", 1 << 16, sc.clock)
+    kin = _sequenced(dec, "PlantKinematics", "Seq", 256, sc.clock)
     status = [(t, v) for t, n, v in dec if n == "ControllerStatus"]
     pstat = [(t, v) for t, n, v in dec if n == "PlantStatus"]
     air = [(t, v) for t, n, v in dec if n == "PlantAir"]
@@ -631,6 +645,11 @@ def analyse(frames: list, sc: Scenario) -> dict:
         out.append(_stroke_report(ext, x1, x2, cap.x_end if ext else cap.x_start, valves, i0, i1, kin, pstat,
                                   before[-1] if before else None, tv, lock, sc.max_impact))
         out[-1].update(_air_of_window(air, valves[i0][0], valves[i1][0] if i1 < len(valves) else math.inf, cap))
+        out[-1]["commanded"] = n < 2 * sc.cycles
+        if not out[-1]["commanded"] and not out[-1]["reached"]:
+            # a stroke the bench did not command (someone else's command: see foreign_frames),
+            # cut short when the run ended: reported, not judged; one that hit hard still fails
+            out[-1]["ok"], out[-1]["failure"] = True, None
     # scan statistics, from the controller's status frames and the valve frames' arrival
     scan = {}
     if status:

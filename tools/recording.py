@@ -19,7 +19,8 @@ import dbc
 from dbc.bus import recv_frame
 from dbc.errors import ParameterError
 
-__all__ = ["Recorder", "check_log_path", "foreign_frames", "LOG_SUFFIXES", "read_json"]
+__all__ = ["Recorder", "check_log_path", "foreign_frames", "in_sequence", "sequence_window", "LOG_SUFFIXES",
+           "read_json"]
 
 log = logging.getLogger(__name__)
 
@@ -109,6 +110,47 @@ STATE_NAMES = ("STOP", "RUN", "FAULT")
 MAX_FOREIGN = 20
 
 
+#: frames looked at after a jump to tell a restarted sender from a foreign frame
+LOOKAHEAD = 4
+
+
+def sequence_window(clock: str, mod: int) -> int:
+    """How far a counter may step before it is a jump: a recorder under load may miss a frame."""
+    return 8 if clock == "lockstep" else (64 if mod > 256 else 16)
+
+
+def in_sequence(seq: list, field: str, mod: int, window: int):
+    """Walk a counter's frames ``seq`` [(t, values, data)]: yield (index, verdict) with verdict
+    None (in sequence), "out of sequence" (it jumps away while the next frame goes on from where
+    the sequence was), "counter jump" (a jump the next frames follow: a restarted sender), or
+    "same counter, other content"."""
+    cur = data_cur = None
+    for i, (t, v, data) in enumerate(seq):
+        c = int(v[field])
+        if cur is None:
+            cur, data_cur = c, data
+            yield i, None
+            continue
+        d = (c - cur) % mod
+        if d == 0:
+            yield i, (None if data == data_cur else "same counter, other content")
+            continue
+        if d <= window:
+            cur, data_cur = c, data
+            yield i, None
+            continue
+        # a jump that the frames after it follow is a restarted sender; one that they do not
+        # follow (they go on from where the sequence was, or are other foreign frames) is not
+        ahead = [int(f[1][field]) for f in seq[i + 1:i + 1 + LOOKAHEAD]]
+        new = sum(1 for n in ahead if (n - c) % mod <= window)
+        old = sum(1 for n in ahead if (n - cur) % mod <= window + LOOKAHEAD)
+        if ahead and new <= old:
+            yield i, "out of sequence"
+        else:
+            cur, data_cur = c, data
+            yield i, "counter jump"
+
+
 def foreign_frames(frames: list, own: list, clock: str, plant_report: dict | None = None) -> dict:
     """Frames that someone other than the bench, the controller and the plant put on the bus,
     as far as the recording shows them (CAN has no sender authentication):
@@ -166,34 +208,23 @@ def foreign_frames(frames: list, own: list, clock: str, plant_report: dict | Non
                   if changed is not None and was is not None else "no change of the controller's state seen")
         note("command not sent by the bench", f.timestamp, "ControllerCommand",
              f"{COMMAND_NAMES.get(int(v['Command']), v['Command'])} (CommandSeq {int(v['CommandSeq'])})", effect)
-    lock = clock == "lockstep"
     for name, field, mod in (("ValveCommand", "ScanCounter", 1 << 16), ("PlantKinematics", "Seq", 256)):
         seq = series[name]
-        # a recorder under load may miss a frame or two: a small gap is not a jump
-        window = 8 if lock else (64 if mod > 256 else 16)
-        cur = data_cur = None
-        for i, (t, v, data) in enumerate(seq):
+        cur = None
+        for i, verdict in in_sequence(seq, field, mod, sequence_window(clock, mod)):
+            t, v, _ = seq[i]
             c = int(v[field])
-            if cur is None:
-                cur, data_cur = c, data
-                continue
-            d = (c - cur) % mod
-            if d == 0:
-                if data != data_cur:
-                    note("same counter, other content", t, name, f"{field} {c} again with other signals")
-                continue
-            if d <= window:
-                cur, data_cur = c, data
-                continue
-            nxt = seq[i + 1] if i + 1 < len(seq) else None
-            off = d if d < mod // 2 else d - mod
-            if nxt is not None and (int(nxt[1][field]) - cur) % mod <= window \
-                    and (int(nxt[1][field]) - c) % mod > window:
-                note("out of sequence", t, name, f"{field} {c}, {abs(off)} {'ahead of' if off > 0 else 'behind'} "
-                                                 f"the sequence at {cur}")
-            else:
-                note("counter jump", t, name, f"{field} jumped from {cur} to {c} and went on from there")
-                cur, data_cur = c, data
+            if verdict == "same counter, other content":
+                note(verdict, t, name, f"{field} {c} again with other signals")
+            elif verdict == "out of sequence":
+                off = (c - cur) % mod
+                off = off if off < mod // 2 else off - mod
+                note(verdict, t, name, f"{field} {c}, {abs(off)} {'ahead of' if off > 0 else 'behind'} "
+                                       f"the sequence at {cur}")
+            elif verdict == "counter jump":
+                note(verdict, t, name, f"{field} jumped from {cur} to {c} and went on from there")
+            if verdict in (None, "counter jump"):
+                cur = c
     effect = None
     if plant_report and plant_report.get("stats"):
         ps = plant_report["stats"]

@@ -62,6 +62,11 @@ def add_subparser(sub) -> None:
     g.add_argument("--mass", default="100:350:50", metavar="KG", help="grid of masses (default 100:350:50)")
     g.add_argument("--pressure", default="0.4:0.7:0.1", metavar="MPA", help="grid of supply pressures")
     g.add_argument("--load", type=arg_number(-1e6, 1e6, "N"), default=700.0, metavar="N")
+    g.add_argument("--preset", metavar="NAME",
+                   help="the cylinder the grid varies (plant.presets; its stroke, mass, pressure and load are "
+                        "the grid's): valve, friction, ... change the coordinates")
+    g.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="a parameter of that cylinder in user units (on top of --preset)")
     g.add_argument("--target-velocity", type=arg_number(0.0, 10.0, "m/s", lo_open=True), default=0.03,
                    metavar="M/S")
     g.add_argument("--scan-period", type=arg_number(0.1, 100.0, "ms"), default=1.0, metavar="MS",
@@ -117,6 +122,22 @@ def _check_outputs(args) -> None:
                      "--plot-dir")
 
 
+def _base_cylinder(args):
+    """The cylinder whose stroke, mass, pressure and load the grid varies (the paper's by default)."""
+    from plant import ParameterError as PE, from_user_units
+    values = {}
+    for item in args.param:
+        if "=" not in item:
+            raise PE(f"--param expects NAME=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        values[k.strip()] = v.strip()
+    base = None
+    if args.preset:
+        from plant.presets import preset
+        base = preset(args.preset)
+    return from_user_units(values, base=base)
+
+
 def _do_generate(args) -> int:
     from tools.table import GridSpec, generate_table, write_outputs
     _check_outputs(args)
@@ -132,8 +153,9 @@ def _do_generate(args) -> int:
                              "use coarser axes or several tables")
     spec.validate()
     announce(f"table: {n} grid points (cylinders), each optimised in both directions")
+    base = _base_cylinder(args)
     with progress_bar(None, f"table ({n} cylinders)", not args.no_progress) as up:
-        res = generate_table(spec, sequence=args.sequence, progress=up)
+        res = generate_table(spec, base=base, sequence=args.sequence, progress=up)
     paths = write_outputs(res, args.out)
     fit = res.fit
     cycle = "strokes from rest" if spec.dwell is None else f"cycles with a {spec.dwell * 1e3:g} ms dwell"
