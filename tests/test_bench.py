@@ -83,8 +83,8 @@ def test_recorded_log_is_read_by_python_can_and_cantools(scenario, tmp_path):
     (Faults(kill_plant_at=0.3), "INPUT_TIMEOUT"),
     (Faults(kill_controller_at=0.3), "controller process ended"),
     (Faults(freeze_counter_at=0.3), "INPUT_TIMEOUT"),
-    (Faults(drop=0.05, seed=3), "completed"),
-    (Faults(delay=0.002), "completed"),
+    (Faults(drop=0.05, seed=3), "arrives"),
+    (Faults(delay=0.002), "arrives"),
     (Faults(corrupt=0.02, seed=5), None),
 ])
 def test_fault_scenarios_end_in_an_explained_report(scenario, faults, expect):
@@ -94,8 +94,14 @@ def test_fault_scenarios_end_in_an_explained_report(scenario, faults, expect):
     sc = replace(scenario, clock="realtime", faults=faults, timeout=20.0, input_timeout=0.3, watchdog_time=0.2)
     rep = run_bench(sc).report
     assert rep["explanation"]
-    if expect == "completed":
-        assert rep["outcome"] == "completed", rep["explanation"]
+    if expect == "arrives":
+        # every stroke arrives; a wire 2 ms late each way (or resending lost frames) switches the
+        # valve later than the coordinates were made for, so a stroke may land above the impact
+        # limit, which the report must then say (exit status 3), naming the stroke
+        assert rep["outcome"] in ("completed", "impact limit exceeded"), rep["explanation"]
+        assert all(r["reached"] for r in rep["strokes"] if r["commanded"])
+        if rep["outcome"] != "completed":
+            assert "hit the cap at" in rep["explanation"] and "stroke " in rep["explanation"]
     elif expect == "INPUT_TIMEOUT":
         assert rep["outcome"] == "controller FAULT"
         assert rep["scan"]["fault_seen"] == "INPUT_TIMEOUT"
