@@ -176,7 +176,7 @@ class ControllerNode:
 
     def __init__(self, network: Network, coordinates: Coordinates, config: EngineConfig,
                  dwell_scans: int = 0, flash_dir: str | None = None, cylinder=None,
-                 secret: bytes | None = None, dead_length: float = 0.01):
+                 secret: bytes | None = None, dead_length: float = 0.01, valve_type: int = 0):
         self.network = network
         self.io = ControllerIO(network, config.clock == "lockstep", config.status_period,
                                polling=config.busy_wait)
@@ -185,6 +185,7 @@ class ControllerNode:
         self.fallback = coordinates
         self.cylinder = cylinder          # (stroke [m], mass [kg], pressure [Pa]) for the table
         self.dead_length = dead_length    # x01 of this cylinder [m]: the stroke runs x01 .. L - x01
+        self.io.valve_type = valve_type   # before the table is looked at: a table is for one valve
         self.banks = None
         self.table_note = "no table: coordinates from the options"
         self.uds = None
@@ -205,13 +206,17 @@ class ControllerNode:
 
     def fits(self, table, cylinder=None) -> tuple[float, float, float, float]:
         """The coordinates for this controller's cylinder, or TableError for a valid table that
-        it must not use: one without an entry for its cylinder, made for another dead length, or
+        it must not use: one without an entry for its cylinder, made for another dead length or valve, or
         whose coordinates for this cylinder leave its real stroke [x01, L - x01].  Asked when a
         download ends (a table that does not fit is refused, the old one stays) and whenever a
         table is applied (one installed offline: no stroke starts, OUT_OF_TABLE says why)."""
         from .table import TableError
         L, m, p = cylinder or self.cylinder
         x01 = self.dead_length
+        if table.valve != self.io.valve_type:
+            from .table import VALVE_NAMES
+            raise TableError(f"made for a {VALVE_NAMES.get(table.valve, table.valve)} valve, this controller "
+                             f"drives a {VALVE_NAMES.get(self.io.valve_type, self.io.valve_type)}")
         if abs(table.x01 - x01) > 1e-6:
             raise TableError(f"made for a dead length x01 = {table.x01 * 1e3:g} mm, this cylinder has "
                              f"{x01 * 1e3:g} mm")
@@ -437,8 +442,8 @@ def run_from_args(args) -> int:
     net.poll_spin = poll_spin
     try:
         node = ControllerNode(net, coords, cfg, dwell_scans=int(round(args.dwell / args.period)),
-                              flash_dir=args.flash, cylinder=cyl, secret=secret, dead_length=args.x01 * 1e-3)
-        node.io.valve_type = VALVE_TYPES[args.valve]
+                              flash_dir=args.flash, cylinder=cyl, secret=secret, dead_length=args.x01 * 1e-3,
+                              valve_type=VALVE_TYPES[args.valve])
     except BaseException:
         net.shutdown()
         raise

@@ -31,16 +31,17 @@ What an image must be, beyond its layout (:meth:`CoordinateTable.validate`, for 
 * axes of a cylinder that exists (:data:`PLAUSIBLE`): strokes 10 mm .. 2 m, moving masses
   0.1 .. 10 000 kg, supply pressures 0.15 .. 1.6 MPa absolute;
 * every coordinate within its own stroke, [x01, L - x01], extend x1 <= x2, retract x1 >= x2;
-* the control map exactly Fig. 1's ``0 1 0 1 0 1``: the controller's program drives the
-  paper's monostable 4/2 valve with that map and takes no other, so an image that says anything
-  else is refused rather than shown and ignored;
+* the control map exactly Fig. 1's ``0 1 0 1 0 1``: the controller's program wants the valve
+  positions of that map (its ``--valve`` only decides which solenoids give a position) and takes
+  no other, so an image that says anything else is refused rather than shown and ignored;
 * a sequence number below 0xFFFFFFFF (the largest is reserved, so that a newer table can
   always follow);
 * metadata: a JSON object (no NaN or infinity, at most :data:`MAX_JSON_DEPTH` deep, no
   repeated keys) whose known keys (:data:`META_KEYS`, :data:`PARAM_KEYS`) have the right type and
   a plausible value (``params.x01`` from 0.1 mm to below half the shortest stroke; every
-  ``params`` value a number; ``params.valve``, where given, 0: the monostable 4/2 the map is
-  for); keys this controller does not know are allowed, so that a newer generator can add some.
+  ``params`` value a number; ``params.valve``, where given, a valve type 0..3, and the
+  controller takes only a table made for the valve it drives); keys this controller does not
+  know are allowed, so that a newer generator can add some.
 """
 from __future__ import annotations
 
@@ -69,6 +70,8 @@ MAX_IMAGE = 16 * 1024 * 1024
 #: the largest sequence number an image may carry (0xFFFFFFFF is reserved: a newer one must fit)
 MAX_SEQUENCE = 0xFFFF_FFFE
 MAX_JSON_DEPTH = 32
+#: valve types as plant.valve numbers them (the controller's positions follow Fig. 1's map on each)
+VALVE_NAMES = {0: "4/2", 1: "5/2", 2: "5/3-closed", 3: "5/3-exhaust"}
 #: axis name -> (unit label, factor SI -> label, low, high [SI])
 PLAUSIBLE = {"stroke": ("mm", 1e3, 0.01, 2.0), "mass": ("kg", 1.0, 0.1, 10_000.0),
              "pressure": ("MPa", 1e-6, 0.15e6, 1.6e6)}
@@ -104,6 +107,14 @@ class CoordinateTable:
     control_map: tuple = FIG1_MAP
     sequence: int = 1
     metadata: dict = field(default_factory=dict)
+
+    @property
+    def valve(self) -> int:
+        """The valve type the coordinates were made for (metadata ``params.valve``; 0, the
+        paper's monostable 4/2, where the image does not say)."""
+        params = self.metadata.get("params") if isinstance(self.metadata, dict) else None
+        v = params.get("valve", 0) if isinstance(params, dict) else 0
+        return v if type(v) is int else 0
 
     @property
     def x01(self) -> float:
@@ -161,9 +172,9 @@ class CoordinateTable:
         cmap = tuple(self.control_map)
         if cmap != FIG1_MAP:
             shown = " ".join(str(v) for v in cmap)
-            raise TableError(f"control map {shown} is not this valve's: the controller drives the paper's "
-                             "monostable 4/2 valve with Fig. 1's map 0 1 0 1 0 1 (acceleration, braking, "
-                             "positioning; extend then retract) and takes no other")
+            raise TableError(f"control map {shown} is not this valve's: the controller's program wants the "
+                             "valve positions of Fig. 1's map 0 1 0 1 0 1 (acceleration, braking, positioning; "
+                             "extend then retract) on every valve it drives, and takes no other")
         seq = self.sequence
         if isinstance(seq, bool) or not isinstance(seq, (int, np.integer)) or not 0 <= int(seq) <= MAX_SEQUENCE:
             raise TableError(f"sequence number {seq!r} must be a whole number 0..{MAX_SEQUENCE} "
@@ -193,10 +204,10 @@ class CoordinateTable:
         for key, v in params.items():    # the model's cylinder: numbers, every one of them
             if not _is_number(v):
                 raise TableError(f"metadata params.{key} must be a number, got {_json_type(v)} {v!r}")
-        if params.get("valve", 0) != 0:
-            raise TableError(f"metadata params.valve = {params['valve']!r}: the table was made for another valve "
-                             "type; this controller drives the paper's monostable 4/2 valve (type 0) with Fig. 1's "
-                             "map")
+        valve = params.get("valve", 0)
+        if isinstance(valve, bool) or not isinstance(valve, int) or valve not in VALVE_NAMES:
+            raise TableError(f"metadata params.valve = {valve!r} is no valve type "
+                             f"({', '.join(f'{k} {v}' for k, v in VALVE_NAMES.items())})")
         L_min = float(np.min(self.stroke))
         for key, (lo, hi) in PARAM_KEYS.items():
             if key not in params:

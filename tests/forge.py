@@ -73,8 +73,9 @@ def junk_pool(n: int = 2000, seed: int = 1):
     wrong DLC, extended ids, error and remote frames), half malformed datagrams.  Never a frame
     of one of our messages with its right length (that would be a spoofed frame, not junk)."""
     import random
+    import dbc
     rng = random.Random(seed)
-    ours = {0x080: 6, 0x100: 3, 0x110: 7, 0x111: 7, 0x112: 5, 0x113: 8, 0x120: 8}
+    ours = {m.frame_id: m.length for m in dbc.database().messages}   # the contract's own lengths
     out = []
     for i in range(n):
         if i % 2:

@@ -92,7 +92,7 @@ BAD_IMAGES = [
     ("k is true", forged({"params": {"x01": 0.01, "k": True}}), "params.k must be a number"),
     ("a model parameter is a string", forged({"params": {"x01": 0.01, "b1": "0.528"}}),
      "params.b1 must be a number"),
-    ("made for a 5/2 valve", forged({"params": {"x01": 0.01, "valve": 1}}), "params.valve = 1"),
+    ("no such valve type", forged({"params": {"x01": 0.01, "valve": 7}}), "params.valve = 7 is no valve type"),
     ("cycle is a list", forged({"params": {"x01": 0.01}, "cycle": [0.3]}), "cycle must be a JSON object"),
     ("cycle.dwell_s is a string", forged({"params": {"x01": 0.01}, "cycle": {"dwell_s": "300 ms"}}),
      "cycle.dwell_s must be null or a number"),
@@ -230,6 +230,20 @@ def test_the_controller_refuses_a_valid_table_that_does_not_fit_its_cylinder(tmp
     assert r[2] == Nrc.GENERAL_PROGRAMMING_FAILURE and "dead length x01 = 0.1 mm" in node.uds.last_error
     assert node.banks.table is None and os.path.getsize(node.banks.path("a")) == 0
     assert _download(node.uds, pack(good_table(seq=4))) == b"\x77"
+
+
+def test_a_table_for_another_valve_is_refused_by_the_controller_and_taken_by_one_that_drives_it(tmp_path):
+    t = good_table(seq=2)
+    t.metadata["params"]["valve"] = 1                  # made for a 5/2 valve
+    node = _node(tmp_path)                             # drives the default 4/2
+    _unlock(node.uds)
+    r = _download(node.uds, pack(t))
+    assert r[2] == Nrc.GENERAL_PROGRAMMING_FAILURE and "made for a 5/2 valve" in node.uds.last_error
+    other = ControllerNode(dbc.Network(None), Coordinates(0.355, 0.385, 0.045, 0.015),
+                           EngineConfig(period=1e-4, spin=0), flash_dir=str(tmp_path / "b"),
+                           cylinder=(0.4, 250.0, 0.6e6), valve_type=1)
+    _unlock(other.uds)
+    assert _download(other.uds, pack(t)) == b"\x77"
 
 
 def test_a_table_for_another_cylinder_installed_offline_starts_no_stroke_and_says_why(tmp_path):
