@@ -256,3 +256,20 @@ def test_a_10_khz_flood_of_junk_and_malformed_datagrams_leaves_the_lockstep_impa
         assert rx.get("malformed", 0) > 0 and rx.get("unknown", 0) > 0
     print(f"flood {rate:.0f}/s; the run took {took:.1f} s; impacts {_impacts(rep)} (clean {_impacts(clean)}); "
           f"{flooded} junk datagrams recorded ({flooded / took:.0f}/s); valve frames missing {w['valve_frames_missing']}")
+
+
+def test_a_bench_that_fails_to_start_leaves_no_work_directory(bus_cfg, monkeypatch):
+    import tempfile
+    import tools.bench as bench
+    made = []
+    real_mkdtemp, real_cmd = tempfile.mkdtemp, bench.node_command
+
+    def mkdtemp(*a, **k):
+        made.append(real_mkdtemp(*a, **k))
+        return made[-1]
+    monkeypatch.setattr(bench.tempfile, "mkdtemp", mkdtemp)
+    monkeypatch.setattr(bench, "node_command", lambda module, *args: real_cmd(module, *args, "--param", "m=-1")
+                        if module == "plant" else real_cmd(module, *args))
+    with pytest.raises(dbc.BenchError, match="plant node exited"):
+        run_bench(Scenario(bus=bus_cfg, timeout=30))
+    assert made and not os.path.exists(made[0])

@@ -321,6 +321,7 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
     outcome = "incomplete"
     t0 = time.monotonic()
     bus = recorder = relay = None
+    ran = False
     try:
         bus = dbc.open_bus(ctrl_cfg)
         writer = can.Logger(log_path) if log_path else None
@@ -389,6 +390,7 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
             own.append(_send(bus, "ControllerCommand", {"Command": 4, "CommandSeq": 2, "Cycles": 0,
                                                         "PayloadMass": 0.0}))
             time.sleep(0.05)
+        ran = True
     finally:
         fw.stop()
         plant.stop()
@@ -398,6 +400,8 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
             recorder.stop()   # also stops (flushes and closes) the log writer
         if bus:
             bus.shutdown()
+        if not ran:           # an error or Ctrl-C: the nodes' statistics are of no use now
+            shutil.rmtree(work, ignore_errors=True)
     with tap.lock:
         frames = list(tap.frames)
     rep = analyse(frames, _as_flashed(sc))
