@@ -180,12 +180,12 @@ class ControllerNode:
         self.network = network
         self.io = ControllerIO(network, config.clock == "lockstep", config.status_period,
                                polling=config.busy_wait)
-        self.io.valve_type = valve_type
         self.program = ControlProgram(coordinates.validate(), dwell_scans=dwell_scans)
         self.engine = ScanEngine(self.program, self.io, config)
         self.fallback = coordinates
         self.cylinder = cylinder          # (stroke [m], mass [kg], pressure [Pa]) for the table
         self.dead_length = dead_length    # x01 of this cylinder [m]: the stroke runs x01 .. L - x01
+        self.io.valve_type = valve_type   # before the table is looked at: a table is for one valve
         self.banks = None
         self.table_note = "no table: coordinates from the options"
         self.uds = None
@@ -206,13 +206,17 @@ class ControllerNode:
 
     def fits(self, table, cylinder=None) -> tuple[float, float, float, float]:
         """The coordinates for this controller's cylinder, or TableError for a valid table that
-        it must not use: one without an entry for its cylinder, made for another dead length, or
+        it must not use: one without an entry for its cylinder, made for another dead length or valve, or
         whose coordinates for this cylinder leave its real stroke [x01, L - x01].  Asked when a
         download ends (a table that does not fit is refused, the old one stays) and whenever a
         table is applied (one installed offline: no stroke starts, OUT_OF_TABLE says why)."""
         from .table import TableError
         L, m, p = cylinder or self.cylinder
         x01 = self.dead_length
+        if table.valve != self.io.valve_type:
+            from .table import VALVE_NAMES
+            raise TableError(f"made for a {VALVE_NAMES.get(table.valve, table.valve)} valve, this controller "
+                             f"drives a {VALVE_NAMES.get(self.io.valve_type, self.io.valve_type)}")
         if abs(table.x01 - x01) > 1e-6:
             raise TableError(f"made for a dead length x01 = {table.x01 * 1e3:g} mm, this cylinder has "
                              f"{x01 * 1e3:g} mm")
@@ -250,14 +254,6 @@ class ControllerNode:
             self.table_note = "no valid table in flash: " + ("; ".join(
                 f"bank {b}: {e}" for b, e in sorted(self.banks.boot_errors.items())) or "both banks empty")
             log.warning("%s; no stroke will start", self.table_note)
-            return False
-        made_for = int(t.metadata.get("params", {}).get("valve", 0))
-        if made_for != self.io.valve_type:
-            names = {v: k for k, v in VALVE_TYPES.items()}
-            self.engine.inhibit = FaultCode.TABLE_INVALID
-            self.table_note = (f"table {t.sequence} was made for a {names.get(made_for, made_for)} valve, this "
-                               f"controller drives a {names[self.io.valve_type]}; no stroke will start")
-            log.warning("%s", self.table_note)
             return False
         L, m, p = self.cylinder
         if mass is not None:
