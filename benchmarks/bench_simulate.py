@@ -34,9 +34,11 @@ def timed(fn, *a, **k):
     return r, time.perf_counter() - t
 
 
-#: every effect of a real plant on: ISO 6358 lines with b = 0.3, ~10 % seal friction, wall heat
+#: every effect of a real plant on: ISO 6358 lines with b = 0.3, ~10 % seal friction, wall heat,
+#: a valve with dead times and spool travel, cushions at both ends
 EFFECTS = dict(C1=2.8e-8, C2=2.6e-8, b1=0.3, b2=0.3, F0=150.0, fc=200e-6, Fs_ratio=1.4, cv=300.0,
-               alpha=30.0, Tw=300.0)
+               alpha=30.0, Tw=300.0, tau_on=0.012, tau_off=0.018, t_open=0.004, lc1=0.03, lc2=0.03,
+               fc1=6e-6, fc2=6e-6)
 
 
 def effects(p, x1, x2) -> None:
@@ -56,7 +58,7 @@ def effects(p, x1, x2) -> None:
         print(f"  {name:<12}: one cylinder {one:8.1f} strokes/s, distinct cylinders {dist:8.1f} strokes/s")
     (p1, d1), (p2, d2) = rows["paper"], rows["every effect"]
     print(f"  slowdown with every effect on: distinct cylinders {d1 / d2:.2f}x (goal <= 1.5x), "
-          f"one cylinder {p1 / p2:.2f}x (the strokes differ: with friction fewer of them share a braking phase)")
+          f"one cylinder {p1 / p2:.2f}x (a timed valve and cushions turn the shared phases off)")
 
 
 def main() -> None:

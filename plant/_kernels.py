@@ -861,12 +861,16 @@ def stroke_timed(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
     reached = region == term_region
     vfinal = 0.0 if reached else np.nan
     nrec = record(rec, 0, t, y, VALVE.update(vs, t, q))
+    tb = -1.0                 # the valve's next break, and its state until then (cached)
+    u_rest = 0.0
+    mov = False
     while not reached and t < t_max:
-        u = VALVE.update(vs, t, q)
-        tb = VALVE.next_break(vs, t)
+        if t >= tb - 1e-15:
+            u_rest = VALVE.update(vs, t, q)
+            tb = VALVE.next_break(vs, t)
+            mov = VALVE.moving(vs, t)
         hs = h if tb - t > h else tb - t
-        if VALVE.moving(vs, t):
-            u = VALVE.position_at(vs, t + 0.5 * hs)
+        u = VALVE.position_at(vs, t + 0.5 * hs) if mov else u_rest
         erk_step(y, u, q, hs, A, b, K, ytmp, yn)
         steps += 1
         rn = region_of(yn[X], surf)
@@ -878,6 +882,7 @@ def stroke_timed(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
             zero_run = 0
             events += 1
             VALVE.command(vs, t, ymap[region], q)
+            tb = -1.0
         elif rn != region:
             if rn > region:
                 target = surf[region]
@@ -894,6 +899,7 @@ def stroke_timed(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
             region = newr
             events += 1
             VALVE.command(vs, t, ymap[region], q)
+            tb = -1.0
             if region == brake_region and t_brake < 0.0 and surf[region] > surf[region - 1]:
                 t_brake = t
                 x_brake = target
