@@ -11,10 +11,12 @@ import numpy as np
 from numba import njit, prange
 
 from . import valve as VALVE
-from .integrate import make_crossing_locator, make_erk_step, make_level_locator
-from .model import _FRIC, _XC1, _XC2, NSTATE, P1, P2, X, V, derivs
+from .integrate import make_crossing_locator, make_level_locator, make_switched_erk_step
+from .model import _FRIC, _XC1, _XC2, NSTATE, P1, P2, X, V, derivs, derivs_paper, paper_applies
 
-erk_step = make_erk_step(derivs)
+#: the paper's model takes a step of its own right-hand side (a small leaf function), anything
+#: else the full one: the choice is made once per step
+erk_step = make_switched_erk_step(derivs_paper, derivs, paper_applies)
 locate_crossing = make_crossing_locator(erk_step)
 locate_level = make_level_locator(erk_step)
 

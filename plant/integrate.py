@@ -13,7 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-__all__ = ["Tableau", "TABLEAUS", "get_tableau", "make_erk_step", "make_crossing_locator", "make_level_locator"]
+__all__ = ["Tableau", "TABLEAUS", "get_tableau", "make_erk_step", "make_switched_erk_step", "make_crossing_locator",
+           "make_level_locator"]
 
 
 @dataclass(frozen=True)
@@ -79,6 +80,36 @@ def make_erk_step(fun):
             out[i] = y[i] + h * acc
 
     return erk_step
+
+
+def make_switched_erk_step(fun_fast, fun_full, fast_applies):
+    """:func:`make_erk_step` for two derivative functions: ``fun_fast`` (a simpler right-hand
+    side, for where ``fast_applies(u, q)``) and ``fun_full``; the choice is made once per step.
+    (One factory instance each: numba's cache knows a closure by its name, not by what it
+    closes over, so one factory must not build two kernels of the same signature.)"""
+
+    @njit(cache=True, error_model="numpy")
+    def erk_step_switched(y, u, q, h, A, b, K, ytmp, out):
+        ns = b.shape[0]
+        n = y.shape[0]
+        fast = fast_applies(u, q)
+        for s in range(ns):
+            for i in range(n):
+                acc = y[i]
+                for j in range(s):
+                    acc += h * A[s, j] * K[j * n + i]
+                ytmp[i] = acc
+            if fast:
+                fun_fast(ytmp, u, q, K, s * n)
+            else:
+                fun_full(ytmp, u, q, K, s * n)
+        for i in range(n):
+            acc = 0.0
+            for s in range(ns):
+                acc += b[s] * K[s * n + i]
+            out[i] = y[i] + h * acc
+
+    return erk_step_switched
 
 
 def make_crossing_locator(erk_step):

@@ -61,8 +61,8 @@ PHI_CHOKED = 0.579
 _K, _R, _TM, _TA, _PM, _PA, _F1, _F2, _A1, _A2, _X01, _X02, _L, _M, _P, \
     _CSUP, _CATM, _SQKR, _KR, \
     _C1, _C2, _B1, _B2, _SM1, _SM2, _FR0, _FRC, _FRS, _VS, _CV, _ALPHA, _TW, \
-    _TON, _TOFF, _TOPEN, _VTYPE, _LC1, _LC2, _FC1, _FC2, _PIBORE, _FRIC, _XC1, _XC2 = range(44)
-NQ = 44
+    _TON, _TOFF, _TOPEN, _VTYPE, _LC1, _LC2, _FC1, _FC2, _PIBORE, _FRIC, _XC1, _XC2, _PLAIN = range(45)
+NQ = 45
 
 #: ISO 6358 reference conditions (ANR)
 _RHO0 = 1.185
@@ -183,7 +183,35 @@ def _split(p, T, fs, fe, i, q, x):
     return g, tc, gs, ge
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="never")
+def _flows(p1, t1, p2, t2, x, Y, q):
+    """Both lines' flows for anything but the paper's orifices and valve position:
+    (G1, T*1, G2, T*2, from the supply, from the atmosphere)."""
+    if q[_VTYPE] == 0.0 and (Y == 0.0 or Y == 1.0):
+        # the 4/2 in one of its positions, through ISO 6358 lines or cushions
+        if Y > 0.5:  # energised: chamber 1 -> atmosphere, chamber 2 -> supply
+            g1, ts1 = _line(p1, t1, q[_PA], q[_TA], q[_CATM], 1, q, x)
+            g2, ts2 = _line(p2, t2, q[_PM], q[_TM], q[_CSUP], 2, q, x)
+            return g1, ts1, g2, ts2, g2, g1
+        g1, ts1 = _line(p1, t1, q[_PM], q[_TM], q[_CSUP], 1, q, x)
+        g2, ts2 = _line(p2, t2, q[_PA], q[_TA], q[_CATM], 2, q, x)
+        return g1, ts1, g2, ts2, g1, g2
+    # any valve at any spool position: each line's area split between supply and exhaust
+    s1, e1, s2, e2 = _connections(Y, q[_VTYPE])
+    g1, ts1, sup1, atm1 = _split(p1, t1, s1, e1, 1, q, x)
+    g2, ts2, sup2, atm2 = _split(p2, t2, s2, e2, 2, q, x)
+    return g1, ts1, g2, ts2, sup1 + sup2, atm1 + atm2
+
+
+@njit(cache=True, error_model="numpy", inline="never")
+def _wall_heat(t1, t2, x, q):
+    """Heat flowing from the walls into chambers 1 and 2 [W]: faces and barrel of each."""
+    h1 = q[_ALPHA] * (2.0 * q[_A1] + q[_PIBORE] * (q[_X01] + x)) * (q[_TW] - t1)
+    h2 = q[_ALPHA] * (2.0 * q[_A2] + q[_PIBORE] * (q[_L] + q[_X02] - x)) * (q[_TW] - t2)
+    return h1, h2
+
+
+@njit(cache=True, error_model="numpy", inline="never")
 def friction_force(v, p1, p2, fpn, q):
     """Seal friction [N] opposing the motion (v != 0), or at rest the part of the pneumatic force
     ``fpn`` that stiction holds (|fpn| up to the breakaway level)."""
@@ -215,24 +243,21 @@ def derivs(y, Y, q, out, off):
     x = y[X]
     v = y[V]
     sqkr = q[_SQKR]
-    if q[_VTYPE] == 0.0 and (Y == 0.0 or Y == 1.0):
-        # the paper's 4/2 in one of its positions
+    if q[_PLAIN] > 0.0 and (Y == 0.0 or Y == 1.0):
+        # the paper's lines and 4/2 valve in one of its positions (the fast path: nothing but
+        # the two orifices of MODEL.md, evaluated as they always were)
         if Y > 0.5:  # energised: chamber 1 -> atmosphere, chamber 2 -> supply
-            pr1, tr1, cr1, pr2, tr2, cr2 = q[_PA], q[_TA], q[_CATM], q[_PM], q[_TM], q[_CSUP]
-        else:  # spring position: chamber 1 -> supply, chamber 2 -> atmosphere
-            pr1, tr1, cr1, pr2, tr2, cr2 = q[_PM], q[_TM], q[_CSUP], q[_PA], q[_TA], q[_CATM]
-        g1, ts1 = _line(p1, t1, pr1, tr1, cr1, 1, q, x)
-        g2, ts2 = _line(p2, t2, pr2, tr2, cr2, 2, q, x)
-        if Y > 0.5:
+            g1, ts1 = _port(p1, t1, q[_PA], q[_TA], q[_CATM], q[_F1], k, sqkr)
+            g2, ts2 = _port(p2, t2, q[_PM], q[_TM], q[_CSUP], q[_F2], k, sqkr)
             sup, atm = g2, g1
-        else:
+        else:  # spring position: chamber 1 -> supply, chamber 2 -> atmosphere
+            g1, ts1 = _port(p1, t1, q[_PM], q[_TM], q[_CSUP], q[_F1], k, sqkr)
+            g2, ts2 = _port(p2, t2, q[_PA], q[_TA], q[_CATM], q[_F2], k, sqkr)
             sup, atm = g1, g2
     else:
-        # any valve at any spool position: each line's area split between supply and exhaust
-        s1, e1, s2, e2 = _connections(Y, q[_VTYPE])
-        g1, ts1, sup1, atm1 = _split(p1, t1, s1, e1, 1, q, x)
-        g2, ts2, sup2, atm2 = _split(p2, t2, s2, e2, 2, q, x)
-        sup, atm = sup1 + sup2, atm1 + atm2
+        # ISO 6358 lines, cushions, any valve at any spool position (kept out of line, so that
+        # the paper's path above stays as small as it was)
+        g1, ts1, g2, ts2, sup, atm = _flows(p1, t1, p2, t2, x, Y, q)
     v1 = q[_A1] * (q[_X01] + x)
     v2 = q[_A2] * (q[_L] + q[_X02] - x)
     dv1 = q[_A1] * v
@@ -241,9 +266,7 @@ def derivs(y, Y, q, out, off):
     dp1 = (kr * g1 * ts1 - k * p1 * dv1) / v1
     dp2 = (kr * g2 * ts2 - k * p2 * dv2) / v2
     if q[_ALPHA] > 0.0:
-        # wall heat exchange: cap/piston faces and the barrel of each chamber
-        h1 = q[_ALPHA] * (2.0 * q[_A1] + q[_PIBORE] * (q[_X01] + x)) * (q[_TW] - t1)
-        h2 = q[_ALPHA] * (2.0 * q[_A2] + q[_PIBORE] * (q[_L] + q[_X02] - x)) * (q[_TW] - t2)
+        h1, h2 = _wall_heat(t1, t2, x, q)
         dp1 += (k - 1.0) * h1 / v1
         dp2 += (k - 1.0) * h2 / v2
     out[off + P1] = dp1
@@ -254,6 +277,62 @@ def derivs(y, Y, q, out, off):
     if q[_FRIC] > 0.0:
         fpn = p1 * q[_A1] - p2 * q[_A2] - q[_P]
         a = (fpn - friction_force(v, p1, p2, fpn, q)) / q[_M]
+    x_lo = q[_X01]
+    x_hi = q[_L] - q[_X01]
+    if x <= x_lo and v >= 0.0 and a < 0.0:
+        a = 0.0
+    elif x >= x_hi and v <= 0.0 and a > 0.0:
+        a = 0.0
+    out[off + X] = v
+    out[off + V] = a
+    out[off + MSI] = sup if sup > 0.0 else 0.0
+    out[off + MSO] = -sup if sup < 0.0 else 0.0
+    out[off + MVE] = -atm if atm < 0.0 else 0.0
+    out[off + MAI] = atm if atm > 0.0 else 0.0
+
+
+@njit(cache=True, error_model="numpy")
+def paper_applies(Y, q) -> bool:
+    """The paper's model is the whole model here: its lines, its valve in one of its two
+    positions, no friction, no heat, no cushions (:func:`derivs_paper` may stand in for
+    :func:`derivs`)."""
+    return q[_PLAIN] > 0.0 and (Y == 0.0 or Y == 1.0)
+
+
+@njit(cache=True, error_model="numpy")
+def derivs_paper(y, Y, q, out, off):
+    """:func:`derivs` for the paper's model alone (where :func:`paper_applies`), written out as
+    it always was: a small leaf function, so that the integrator's stage loop keeps its speed
+    (the untaken branches of the full right-hand side cost it a third)."""
+    k = q[_K]
+    R = q[_R]
+    p1 = y[P1]
+    t1 = y[T1]
+    p2 = y[P2]
+    t2 = y[T2]
+    x = y[X]
+    v = y[V]
+    sqkr = q[_SQKR]
+    if Y > 0.5:  # energised: chamber 1 -> atmosphere, chamber 2 -> supply
+        g1, ts1 = _port(p1, t1, q[_PA], q[_TA], q[_CATM], q[_F1], k, sqkr)
+        g2, ts2 = _port(p2, t2, q[_PM], q[_TM], q[_CSUP], q[_F2], k, sqkr)
+        sup, atm = g2, g1
+    else:  # spring position: chamber 1 -> supply, chamber 2 -> atmosphere
+        g1, ts1 = _port(p1, t1, q[_PM], q[_TM], q[_CSUP], q[_F1], k, sqkr)
+        g2, ts2 = _port(p2, t2, q[_PA], q[_TA], q[_CATM], q[_F2], k, sqkr)
+        sup, atm = g1, g2
+    v1 = q[_A1] * (q[_X01] + x)
+    v2 = q[_A2] * (q[_L] + q[_X02] - x)
+    dv1 = q[_A1] * v
+    dv2 = -q[_A2] * v
+    kr = q[_KR]
+    dp1 = (kr * g1 * ts1 - k * p1 * dv1) / v1
+    dp2 = (kr * g2 * ts2 - k * p2 * dv2) / v2
+    out[off + P1] = dp1
+    out[off + P2] = dp2
+    out[off + T1] = t1 * (dp1 / p1 + dv1 / v1 - R * t1 * g1 / (p1 * v1))
+    out[off + T2] = t2 * (dp2 / p2 + dv2 / v2 - R * t2 * g2 / (p2 * v2))
+    a = (p1 * q[_A1] - p2 * q[_A2] - q[_P]) / q[_M]
     x_lo = q[_X01]
     x_hi = q[_L] - q[_X01]
     if x <= x_lo and v >= 0.0 and a < 0.0:

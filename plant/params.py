@@ -194,7 +194,11 @@ class CylinderParams:
         bore = math.sqrt(4.0 * self.F1 / math.pi)
         return np.array(base + derived + extra + [math.pi * bore, 1.0 if self.friction else 0.0,
                                                   self.x_start + self.lc1 if self.lc1 > 0 else -1.0,
-                                                  self.x_end - self.lc2 if self.lc2 > 0 else 1e9],
+                                                  self.x_end - self.lc2 if self.lc2 > 0 else 1e9,
+                                                  # the paper's model: derivs' fast path
+                                                  1.0 if (self.C1 == 0 and self.C2 == 0 and self.lc1 == 0
+                                                          and self.lc2 == 0 and self.valve in (0, 1)
+                                                          and self.alpha == 0 and not self.friction) else 0.0],
                         dtype=np.float64)
 
     def replace(self, **changes: Any) -> "CylinderParams":

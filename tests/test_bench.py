@@ -10,7 +10,7 @@ import pytest
 
 import dbc
 from conftest import realtime_envelope
-from plant import CylinderParams, SampledController, simulate_cycle
+
 from tools.bench import BenchError, Scenario, load_scenario, run_bench
 from tools.cli import main
 from tools.relay import Faults

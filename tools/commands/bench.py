@@ -6,7 +6,6 @@ from dataclasses import replace
 
 import dbc
 
-from dbc.errors import ParameterError
 from dbc.options import arg_number, arg_whole, check_input, check_output
 
 from .common import PLOT_SUFFIXES, print_json
@@ -82,13 +81,9 @@ def scenario_from_args(args):
         from plant.presets import user_values
         ch["params"] = {**user_values(args.preset), **sc.params}
     if args.param:
-        params = dict(ch.get("params", sc.params))
-        for item in args.param:
-            if "=" not in item:
-                raise ParameterError(f"--param expects NAME=VALUE, got {item!r}")
-            k, v = item.split("=", 1)
-            params[k.strip()] = v.strip()    # converted and checked, naming the field, below
-        ch["params"] = params
+        from .common import param_items
+        # converted and checked, naming the field, when the scenario is validated
+        ch["params"] = {**ch.get("params", sc.params), **param_items(args.param)}
     if any(getattr(args, k) is not None for k in ("interface", "channel", "bitrate", "port", "bus_config")):
         ch["bus"] = dbc.bus_config_from_args(args)
         if ch["bus"].bitrate is not None:

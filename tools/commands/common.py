@@ -15,7 +15,7 @@ from dbc.options import arg_number, check_input
 from plant import CylinderParams, ParameterError, from_user_units
 from plant.params import USER_UNITS
 
-__all__ = ["add_param_options", "params_from_args", "progress_bar", "print_json", "parse_range",
+__all__ = ["add_param_options", "params_from_args", "param_items", "preset_base", "progress_bar", "print_json", "parse_range",
            "load_toml", "check_work", "announce", "PLOT_SUFFIXES", "MAX_STEPS", "MAX_RECORDED_STEPS",
            "MAX_RANGE_POINTS"]
 
@@ -87,16 +87,28 @@ def params_from_args(args) -> CylinderParams:
         v = getattr(args, flag)
         if v is not None:
             values[name] = v
-    for item in args.param:
+    values.update(param_items(args.param))
+    return from_user_units(values, base=preset_base(getattr(args, "preset", None)))
+
+
+def param_items(items) -> dict:
+    """``--param NAME=VALUE`` options -> {name: value text} (converted, and checked naming the
+    field, by :func:`plant.from_user_units`)."""
+    values = {}
+    for item in items:
         if "=" not in item:
             raise ParameterError(f"--param expects NAME=VALUE, got {item!r}")
         k, v = item.split("=", 1)
         values[k.strip()] = v.strip()
-    base = None
-    if getattr(args, "preset", None):
-        from plant.presets import preset
-        base = preset(args.preset)
-    return from_user_units(values, base=base)
+    return values
+
+
+def preset_base(name):
+    """The cylinder of ``--preset NAME`` (None: the paper's)."""
+    if not name:
+        return None
+    from plant.presets import preset
+    return preset(name)
 
 
 def _preset_names() -> list:

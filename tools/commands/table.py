@@ -124,18 +124,9 @@ def _check_outputs(args) -> None:
 
 def _base_cylinder(args):
     """The cylinder whose stroke, mass, pressure and load the grid varies (the paper's by default)."""
-    from plant import ParameterError as PE, from_user_units
-    values = {}
-    for item in args.param:
-        if "=" not in item:
-            raise PE(f"--param expects NAME=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
-        values[k.strip()] = v.strip()
-    base = None
-    if args.preset:
-        from plant.presets import preset
-        base = preset(args.preset)
-    return from_user_units(values, base=base)
+    from plant import from_user_units
+    from .common import param_items, preset_base
+    return from_user_units(param_items(args.param), base=preset_base(args.preset))
 
 
 def _do_generate(args) -> int:
