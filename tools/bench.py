@@ -402,6 +402,10 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
             bus.shutdown()
         if not ran:           # an error or Ctrl-C: the nodes' statistics are of no use now
             shutil.rmtree(work, ignore_errors=True)
+    # the nodes' statistics, read before anything else can fail: the directory never stays behind
+    nodes = {n: read_json(stats[n]) for n in ("plant", "controller")}
+    relay_stats = read_json(stats["relay"]) if relay else None
+    shutil.rmtree(work, ignore_errors=True)
     with tap.lock:
         frames = list(tap.frames)
     rep = analyse(frames, _as_flashed(sc))
@@ -413,10 +417,8 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
     rep["wire"]["malformed_reasons"] = dict(recorder.malformed)
     rep["events"] = events + [f"fault on the wire: {d}" for d in sc.faults.describe()
                               if not d.startswith("kill")]
-    nodes = {n: read_json(stats[n]) for n in ("plant", "controller")}
     if relay:
-        rep["relay"] = read_json(stats["relay"])
-    shutil.rmtree(work, ignore_errors=True)
+        rep["relay"] = relay_stats
     rep["nodes"] = {n: {k: v for k, v in r.items() if k in ("stats", "network", "commands_refused", "uds",
                                                             "state", "fault", "table")}
                     for n, r in nodes.items() if r}
