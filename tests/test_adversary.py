@@ -2,6 +2,7 @@
 datagrams, a flood; and a bench that is itself SIGKILLed."""
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -39,6 +40,7 @@ class Spoofer(threading.Thread):
                     name, signals = self.frame(net)
                     net.send(name, signals)
                     self.sent = (name, signals)
+                    self.sent_at = time.monotonic()
                     return
                 time.sleep(0.0005)
         finally:
@@ -69,14 +71,14 @@ def test_a_spoofed_stop_ends_the_run_at_once_and_the_report_names_it(scenario):
     spoof = Spoofer(sc.bus, _running_for(0.3),
                     lambda net: ("ControllerCommand", {"Command": 4, "CommandSeq": 9, "Cycles": 0, "PayloadMass": 0.0}))
     spoof.start()
-    t0 = time.monotonic()
     rep = run_bench(sc).report
-    took = time.monotonic() - t0
+    took = time.monotonic() - spoof.sent_at       # from the spoofed frame to the report
     spoof.join(5)
     assert spoof.sent is not None
     assert rep["outcome"] == "controller stopped", rep["explanation"]
     assert "STOP (CommandSeq 9) that the bench did not send" in rep["explanation"]
-    assert took < 20, f"the bench noticed only after {took:.1f} s"
+    # the run ends within seconds (stopping the nodes included), not at the 60 s timeout
+    assert took < 10, f"the bench noticed only after {took:.1f} s"
     ff = rep["foreign_frames"]
     stop = [f for f in ff["frames"] if f["kind"] == "command not sent by the bench"]
     assert len(stop) == 1 and stop[0]["what"] == "STOP (CommandSeq 9)"
@@ -179,13 +181,17 @@ def test_a_sigkilled_bench_leaves_no_process_behind(bus_cfg, tmp_path, faults, n
     p = subprocess.Popen([sys.executable, "-m", "tools", "bench", "--channel", bus_cfg.channel, "--port",
                           str(bus_cfg.port), "--cycles", "50", "--clock", "realtime", "--scenario", str(sc)],
                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    kids = []
+    kids, work = [], set()
     try:
         end = time.monotonic() + 30
         while time.monotonic() < end and len(kids) < nodes:
             kids = _children(p.pid)
             time.sleep(0.1)
         assert len(kids) == nodes, f"the bench started {kids}"
+        for k in kids:                       # a killed bench cannot remove its work directory: we will
+            args = open(f"/proc/{k}/cmdline", "rb").read().split(b"\0")
+            if b"--stats" in args:
+                work.add(os.path.dirname(args[args.index(b"--stats") + 1].decode()))
         time.sleep(1.5)                      # the nodes are up and running the cycles
         assert all(_state(k) not in (None, "Z") for k in kids)
         p.send_signal(signal.SIGKILL)        # no cleanup code of the bench runs now
@@ -202,6 +208,9 @@ def test_a_sigkilled_bench_leaves_no_process_behind(bus_cfg, tmp_path, faults, n
         for k in kids:                       # never leave one behind, even when the test fails
             if _state(k) not in (None, "Z"):
                 os.kill(k, signal.SIGKILL)
+        for d in work:
+            if os.path.basename(d).startswith("pneumohil-bench-"):
+                shutil.rmtree(d, ignore_errors=True)
 
 
 def test_a_node_whose_parent_died_before_it_started_exits_at_once(tmp_path):
