@@ -220,6 +220,21 @@ class ControllerNode:
         if abs(table.x01 - x01) > 1e-6:
             raise TableError(f"made for a dead length x01 = {table.x01 * 1e3:g} mm, this cylinder has "
                              f"{x01 * 1e3:g} mm")
+        # the margin and the proof hold for the scan (and the cycle) the table was made for: a
+        # slower scan switches later than its late window, another dwell starts the strokes
+        # from other states
+        md = table.metadata
+        period = self.engine.config.period
+        made_scan = md.get("scan_period")
+        if isinstance(made_scan, (int, float)) and period > made_scan * (1 + 1e-6):
+            raise TableError(f"made for a {made_scan * 1e3:g} ms scan, this controller scans every "
+                             f"{period * 1e3:g} ms")
+        cyc = md.get("cycle")
+        if isinstance(cyc, dict) and not cyc.get("from_rest", True) and isinstance(cyc.get("dwell_s"), (int, float)):
+            dwell = self.program.dwell_scans * period
+            if abs(dwell - cyc["dwell_s"]) > max(period, 1e-3):
+                raise TableError(f"made for cycles with a {cyc['dwell_s'] * 1e3:g} ms dwell, this controller "
+                                 f"dwells {dwell * 1e3:g} ms")
         e1, e2, r1, r2 = table.lookup(L, m, p)
         for name, v in (("extend x1", e1), ("extend x2", e2), ("retract x1", r1), ("retract x2", r2)):
             if not x01 - 1e-9 <= v <= L - x01 + 1e-9:

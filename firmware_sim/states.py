@@ -33,7 +33,9 @@ _MEANING = {
     FaultCode.BAD_INPUT: "bad input: implausible sensor values",
     FaultCode.TABLE_INVALID: "no valid switching-coordinate table",
     FaultCode.COMMANDED: "fault commanded",
-    FaultCode.OUT_OF_TABLE: "the cylinder (stroke, mass, supply pressure) is outside the flashed table's axes",
+    FaultCode.OUT_OF_TABLE: ("the flashed table does not fit this controller: the cylinder (stroke, mass, supply "
+                             "pressure) is outside its axes, or it was made for another dead length, valve, scan "
+                             "period or cycle (the controller's stats say which)"),
 }
 
 

@@ -12,7 +12,8 @@ from numba import njit, prange
 
 from . import valve as VALVE
 from .integrate import make_crossing_locator, make_level_locator, make_switched_erk_step
-from .model import _FRIC, _XC1, _XC2, NSTATE, P1, P2, X, V, derivs, derivs_paper, paper_applies
+from .model import _A1, _A2, _FR0, _FRC, _FRIC, _FRS, _P, _XC1, _XC2, NSTATE, P1, P2, X, V, derivs, \
+    derivs_paper, paper_applies
 
 #: the paper's model takes a step of its own right-hand side (a small leaf function), anything
 #: else the full one: the choice is made once per step
@@ -106,6 +107,52 @@ def cushion_edge(y, yn, q):
         if (y[X] - xc) * (yn[X] - xc) < 0.0:
             return xc
     return np.nan
+
+
+#: a stiction margin below this [N] is the breakaway itself (located already): the next step
+#: slips from there instead of locating it again in ever smaller pieces
+BREAKAWAY_TOL = 1e-6
+
+
+@njit(cache=True, error_model="numpy")
+def _stiction_margin(y, q):
+    """Breakaway level minus the pneumatic force on a piston at rest: > 0 while stiction holds."""
+    fpn = y[P1] * q[_A1] - y[P2] * q[_A2] - q[_P]
+    return q[_FRS] * (q[_FR0] + q[_FRC] * (y[P1] + y[P2])) - abs(fpn)
+
+
+@njit(cache=True, error_model="numpy")
+def breaks_away(y, yn, q):
+    """A piston held by stiction (v = 0 exactly, off its stops) starts to slip in the step."""
+    return q[_FRIC] > 0.0 and y[V] == 0.0 and yn[V] != 0.0 and _stiction_margin(y, q) > BREAKAWAY_TOL
+
+
+@njit(cache=True, error_model="numpy")
+def locate_breakaway(y0, u, q, h, A, b, K, ytmp, out):
+    """The sub-step at which the pneumatic force reaches the breakaway level (while the piston
+    is held, a step from y0 of any length up to there is exact: it does not move), by false
+    position on the stiction margin; ``out`` holds the state there.  Returns s."""
+    lo, hi = 0.0, h
+    glo = _stiction_margin(y0, q)
+    erk_step(y0, u, q, h, A, b, K, ytmp, out)
+    ghi = _stiction_margin(out, q)
+    if ghi > 0.0:           # the margin says it holds to the end: it is the stage values that slip
+        return h
+    for _ in range(60):
+        if hi - lo <= 1e-13 * h:
+            break
+        s = lo + glo * (hi - lo) / (glo - ghi) if glo != ghi else 0.5 * (lo + hi)
+        if not (lo < s < hi):
+            s = 0.5 * (lo + hi)
+        erk_step(y0, u, q, s, A, b, K, ytmp, out)
+        g = _stiction_margin(out, q)
+        if g > 0.0:
+            lo, glo = s, g
+        else:
+            hi, ghi = s, g
+    erk_step(y0, u, q, lo, A, b, K, ytmp, out)
+    out[V] = 0.0            # still held there: the slip starts from rest
+    return lo
 
 
 @njit(cache=True, error_model="numpy")
@@ -249,6 +296,12 @@ def advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0):
                 xc = cushion_edge(y, yn, q)
                 s = locate_crossing(y, Y, q, step, X, V, xc, A, b, K, ytmp, yc)
                 yc[X] = xc
+            elif breaks_away(y, yn, q) and step > 1e-9 * hs:
+                s = locate_breakaway(y, Y, q, step, A, b, K, ytmp, yc)
+                if s <= 0.0:
+                    s = step
+                    for j in range(NSTATE):
+                        yc[j] = yn[j]
             elif q[_FRIC] > 0.0 and y[V] * yn[V] < 0.0:
                 s = locate_level(y, Y, q, step, V, 0.0, A, b, K, ytmp, yc)
                 yc[V] = 0.0      # the piston stops: stiction holds it or it slips back
@@ -448,6 +501,14 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
             t += s
             events += 1
             ylast = Y
+        elif breaks_away(y, yn, q) and locate_breakaway(y, Y, q, hs, A, b, K, ytmp, yc) > 0.0:
+            # held by stiction, the piston breaks away inside the step: the step ends there
+            s = locate_breakaway(y, Y, q, hs, A, b, K, ytmp, yc)
+            for j in range(NSTATE):
+                y[j] = yc[j]
+            t += s
+            events += 1
+            ylast = Y
         elif q[_FRIC] > 0.0 and y[V] * yn[V] < 0.0:
             # the velocity passes zero: the piston stops there, and stiction holds it (the
             # right-hand side keeps it at rest while the force stays below breakaway) or it
@@ -553,7 +614,8 @@ def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, h
     x_brake = np.nan
     arrived = False           # the controller has seen the end switch of this stroke
     reached = False           # the plant reported the impact on this stroke's own stop
-    touched = False           # ... and it was an impact (not only the end switch seen)
+    hit = False               # ... and it was an impact (not only the end switch seen)
+    touched = False           # the stroke's own cap was hit since the last scan
     vfinal = np.nan
     t_arr = 0.0
     reb = 0.0
@@ -566,12 +628,16 @@ def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, h
         xs = y[X]
         if quantum > 0.0:
             xs = np.round(xs / quantum) * quantum
-        at_end = y[X] >= x_hi - END_SWITCH_BAND if d == 0 else y[X] <= x_lo + END_SWITCH_BAND
+        # the end switch as the plant reports it: closed within the band, or touched since the
+        # last scan (the plant holds a touch for the next frame: a piston that hits the cap and
+        # leaves it again within one scan is not missed)
+        at_end = (y[X] >= x_hi - END_SWITCH_BAND if d == 0 else y[X] <= x_lo + END_SWITCH_BAND) or touched
+        touched = False
         if at_end and not arrived:
             arrived = True
             if not reached:   # the switch closed before the piston touched the cap
                 reached = True
-                touched = False
+                hit = False
                 trk[TK_IMPV] = y[V]
                 trk[TK_IMPT] = t
                 vfinal, t_arr, reb, vmax = _sampled_arrival(trk, y, dsign, x_hi if d == 0 else x_lo)
@@ -596,7 +662,7 @@ def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, h
                 x_brake = np.nan
                 arrived = False
                 reached = False
-                touched = False
+                hit = False
                 vfinal = np.nan
         last = s + 1 >= nstrokes
         if last and reached and t >= t_arr + hold - 1e-12:
@@ -613,12 +679,14 @@ def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, h
         if rem > 0.0:
             n0 = trk[TK_NIMPACT]
             nrec = _valve_advance(y, Ycur, vs, tv, q, rem, h, A, b, trk, rec, nrec, t)
-            if not touched and trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == dsign:
+            if trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == dsign:
+                touched = True
+            if not hit and trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == dsign:
                 if reached:     # the switch was seen first: the arrival is this impact
                     vfinal, t_arr = abs(trk[TK_IMPV]), trk[TK_IMPT]
                 else:
                     vfinal, t_arr, reb, vmax = _sampled_arrival(trk, y, dsign, x_hi if d == 0 else x_lo)
-                reached = touched = True
+                reached = hit = True
                 done = last and hold <= 0.0
         if not done:
             if k - nd >= 0:
@@ -629,12 +697,14 @@ def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, h
                     x_brake = y[X]
             n0 = trk[TK_NIMPACT]
             nrec = _valve_advance(y, Ycur, vs, tv, q, period - rem, h, A, b, trk, rec, nrec, t + rem)
-            if not touched and trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == dsign:
+            if trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == dsign:
+                touched = True
+            if not hit and trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == dsign:
                 if reached:     # the switch was seen first: the arrival is this impact
                     vfinal, t_arr = abs(trk[TK_IMPV]), trk[TK_IMPT]
                 else:
                     vfinal, t_arr, reb, vmax = _sampled_arrival(trk, y, dsign, x_hi if d == 0 else x_lo)
-                reached = touched = True
+                reached = hit = True
                 done = last and hold <= 0.0
         k += 1
         if done:
@@ -923,6 +993,12 @@ def stroke_timed(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
             xc = cushion_edge(y, yn, q)
             s = locate_crossing(y, u, q, hs, X, V, xc, A, b, K, ytmp, yc)
             yc[X] = xc
+            for j in range(NSTATE):
+                y[j] = yc[j]
+            t += s
+            events += 1
+        elif breaks_away(y, yn, q) and locate_breakaway(y, u, q, hs, A, b, K, ytmp, yc) > 0.0:
+            s = locate_breakaway(y, u, q, hs, A, b, K, ytmp, yc)
             for j in range(NSTATE):
                 y[j] = yc[j]
             t += s

@@ -43,6 +43,11 @@ __all__ = ["PlantModel", "PlantNode", "add_arguments", "run_from_args", "main"]
 log = logging.getLogger(__name__)
 
 
+#: a touch of a cap keeps its end switch closed in at least the next kinematics frame and for
+#: this long [s]: a controller scanning more slowly than the frames still sees it
+END_SWITCH_HOLD = 0.01
+
+
 class PlantModel:
     """One cylinder, advanced in time with the same kernel as the simulator's sampled mode."""
 
@@ -63,6 +68,7 @@ class PlantModel:
         self.trk = K.new_track(1.0, self.y)
         self._rec = np.empty((0, K.RECW))
         self.impact_log: list[tuple[float, int, float]] = []  #: (time [s], stop 1/2, |v| [m/s])
+        self._touched: dict[int, float] = {}                  #: stop 1/2 -> time of its last touch
         # compile (or load from numba's cache) the kernel now, before the node announces itself
         # on the bus: a first compile takes seconds, longer than a lockstep peer waits
         K.advance(self.y.copy(), self.valve, self.q, 0.0, self.h, self.tab.A, self.tab.b, self.trk.copy(),
@@ -81,6 +87,7 @@ class PlantModel:
         self.t += duration
         if self.impacts != n0:
             self.impact_log.append((float(self.trk[K.TK_IMPT]), self.impact_stop, self.impact_velocity))
+            self._touched[self.impact_stop] = float(self.trk[K.TK_IMPT])
 
     def command(self, y_retract: int, y_extend: int = 0) -> None:
         """The controller's solenoid outputs, now: the valve moves as its type and timing say."""
@@ -108,8 +115,17 @@ class PlantModel:
         return {0: 0, -1: 1, 1: 2}[s]
 
     def end_switches(self) -> tuple[bool, bool]:
+        """(retracted, extended): closed within the band of its stop, or touched since the last
+        kinematics frame and less than END_SWITCH_HOLD ago (a pulse-stretched input: a piston
+        that hits a cap and leaves it within one scan is still seen, as the simulator's sampled
+        controller sees it)."""
         x = self.y[X]
-        return x <= self.params.x_start + K.END_SWITCH_BAND, x >= self.params.x_end - K.END_SWITCH_BAND
+        return (x <= self.params.x_start + K.END_SWITCH_BAND or 1 in self._touched,
+                x >= self.params.x_end - K.END_SWITCH_BAND or 2 in self._touched)
+
+    def switches_reported(self) -> None:
+        """A kinematics frame went out: touches older than END_SWITCH_HOLD are forgotten."""
+        self._touched = {k: t for k, t in self._touched.items() if self.t - t < END_SWITCH_HOLD}
 
 
 class PlantNode:
@@ -178,6 +194,7 @@ class PlantNode:
                 self.net.send(name, {"Position": round(min(max(y[X] * 1e3, 0.0), 167772.15), 2),
                                      "Velocity": round(min(max(y[V], -3.2768), 3.2767), 4),
                                      "EndRetracted": int(lo), "EndExtended": int(hi), "Seq": self._seq & 0xFF})
+                m.switches_reported()
             elif name == "PlantPressures":
                 self.net.send(name, {"P1": round(min(y[P1] * 1e-6, 6.5535), 4),
                                      "P2": round(min(y[P2] * 1e-6, 6.5535), 4),

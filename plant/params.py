@@ -112,6 +112,10 @@ class CylinderParams:
         for name in positive:
             if getattr(self, name) <= 0:
                 raise ParameterError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        # a cylinder that exists (what the table format takes, too): below 0.1 kg the model's
+        # piston is a numerical artefact (impacts of thousands of m/s)
+        if not 0.1 <= self.m <= 100_000.0:
+            raise ParameterError(f"m must be within 0.1..100000 kg, got {self.m!r}")
         if self.k <= 1.0:
             raise ParameterError(f"k must be > 1 (adiabatic index), got {self.k!r}")
         if self.x01 <= 0 or self.x02 <= 0:

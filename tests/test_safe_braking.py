@@ -203,10 +203,19 @@ def test_table_verify_simulate_refuses_the_unsafe_image_and_accepts_the_generato
     assert main(["table", "verify", "--simulate", "--proof-points", "4", "--no-progress", str(bad)]) == 3
     assert "UNSAFE" in capsys.readouterr().out
     good = tmp_path / "good.bin"
-    good.write_bytes(pack(tables[0.0][0].table))
+    good.write_bytes(pack(tables[0.3][0].table))
     assert main(["table", "verify", "--simulate", "--proof-points", "4", "--no-progress", "--json", str(good)]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["safe"] and out["promise"]["max_impact_m_s"] > 0
+    assert out["safe"] and out["soft"] and 0 < out["promise"]["max_impact_m_s"] <= 0.15
+    # safe from the cliff is not enough: a table that never brakes is refused for its impacts
+    t = tables[0.3][0].table
+    e = t.entries.copy()
+    e[..., 0] = e[..., 1]          # extend: braking start = the end
+    e[..., 2] = e[..., 3]
+    late = tmp_path / "late.bin"
+    late.write_bytes(pack(CoordinateTable(t.stroke, t.mass, t.pressure, e, t.control_map, 2, dict(t.metadata))))
+    assert main(["table", "verify", "--simulate", "--proof-points", "2", "--no-progress", str(late)]) == 3
+    assert "TOO HARD" in capsys.readouterr().out
 
 
 def test_an_entry_pushed_past_the_cliff_is_found_at_its_node(tables):
@@ -218,3 +227,54 @@ def test_an_entry_pushed_past_the_cliff_is_found_at_its_node(tables):
     proof = prove_table(bad, points_per_cell=2)
     assert not proof.safe
     assert any(f["L"] == 0.35 and f["m"] == 250.0 and f["direction"] == "extend" for f in proof.failures)
+
+
+@pytest.mark.parametrize("period", [5e-3, 10e-3])
+def test_a_slow_scan_sees_an_arrival_that_bounces_off_within_the_scan(period):
+    """At 5-10 ms the piston can touch the cap and leave it again between two scans; the plant
+    holds the touch in its end switch, so the controller latches the arrival instead of braking
+    again (it then hit at 0.69-0.74 m/s)."""
+    r = simulate_stroke(CylinderParams(), 0.371671, 0.39, controller=SampledController(period, position_resolution=1e-5),
+                        hold=0.5, record=False)
+    assert r.reached and r.max_impact < 0.2 and r.travel_back < 5e-3
+
+
+def test_the_plant_holds_a_touch_of_a_cap_in_its_end_switch():
+    from plant.node import END_SWITCH_HOLD, PlantModel
+    m = PlantModel(CylinderParams())
+    m.y[4], m.y[5] = 0.39 - 2e-6, 0.05          # about to touch the extended cap
+    m.command(0)
+    m.advance(1e-3)
+    assert m.impacts >= 1
+    m.y[4] = 0.389                              # pushed off it again
+    assert m.end_switches() == (False, True)    # the touch is still reported
+    m.switches_reported()
+    m.advance(END_SWITCH_HOLD)
+    m.y[4] = 0.389
+    m.switches_reported()
+    assert m.end_switches() == (False, False)
+
+
+def test_forged_impact_reports_cannot_hide_a_hard_arrival(bus_cfg):
+    """PlantStatus carries no counter of its own: the report cross-checks every impact with the
+    speed the position frames show on the way to the cap."""
+    import can
+    import dbc
+    from tools.bench import analyse
+    res = run_bench(Scenario(bus=bus_cfg, cycles=1, timeout=60.0, extend=(0.355, 0.385), retract=(0.045, 0.015)))
+    assert res.report["outcome"] == "impact limit exceeded"
+    forged = []
+    for f in res.frames:
+        try:
+            name, v = dbc.decode_message(f)
+        except dbc.DecodeError:
+            forged.append(f)
+            continue
+        if name == "PlantStatus":
+            v = dict(v, ImpactVelocity=0.01)
+            f = can.Message(timestamp=f.timestamp, arbitration_id=f.arbitration_id, is_extended_id=False,
+                            data=dbc.encode("PlantStatus", v))
+        forged.append(f)
+    rep = analyse(forged, res.scenario)
+    ext = rep["strokes"][0]
+    assert ext["max_impact_m_s"] > 0.5 and not ext["ok"]

@@ -87,6 +87,9 @@ class Scenario:
         number("poll spin", self.poll_spin, 0.0, 0.1, "s")
         if self.flash_dir is not None and not isinstance(self.flash_dir, str):
             raise ParameterError(f"flash_dir must be a directory name, got {self.flash_dir!r}")
+        if self.flash_dir and not os.path.isdir(self.flash_dir):
+            raise ParameterError(f"flash directory {self.flash_dir!r} does not exist (install a table into it "
+                                 "first: pneumohil table install IMAGE --flash DIR)")
         for name in ("extend", "retract"):
             v = getattr(self, name)
             if v is None:               # computed for the cylinder (resolve_coordinates)
@@ -108,15 +111,22 @@ def resolve_coordinates(sc: Scenario) -> tuple[Scenario, str]:
         return sc, "from the controller's flashed table"
     if sc.extend is not None and sc.retract is not None:
         return sc, "as given"
+    given = "extend" if sc.extend is not None else "retract" if sc.retract is not None else None
     from tools.table import coordinates_for
     p = from_user_units(sc.params)
     latency = 0.0 if sc.clock == "lockstep" else 0.2e-3
     e, r, info = coordinates_for(p, scan_period=sc.period, latency=latency, dwell=sc.dwell)
     um = lambda c: tuple(round(v * 1e3, 3) * 1e-3 for v in c)  # noqa: E731  (what the controller is told)
     sc = replace(sc, extend=sc.extend or um(e), retract=sc.retract or um(r))
-    note = (f"computed for this cylinder by the table generator's rule (cycles with a {sc.dwell * 1e3:g} ms "
-            f"dwell, {sc.period * 1e3:g} ms scan): it promises at most "
-            f"{max(info['max_impact_m_s']):.3f} m/s at either cap")
+    if given:
+        other = "retract" if given == "extend" else "extend"
+        k = 1 if other == "retract" else 0
+        note = (f"{given} as given; {other} computed for this cylinder by the table generator's rule (it "
+                f"promises at most {info['max_impact_m_s'][k]:.3f} m/s for that stroke)")
+    else:
+        note = (f"computed for this cylinder by the table generator's rule (cycles with a {sc.dwell * 1e3:g} ms "
+                f"dwell, {sc.period * 1e3:g} ms scan): it promises at most "
+                f"{max(info['max_impact_m_s']):.3f} m/s at either cap")
     return sc, note
 
 
@@ -505,6 +515,10 @@ def unwrap_counter(values, bits: int = 16) -> list[int]:
     return out
 
 
+#: how much slower than its last position frame's speed a piston may hit a cap [m/s]: the
+#: braking of one scan (at most ~0.01 m/s in 1 ms here)
+APPROACH_SLACK = 0.02
+
 #: a new direction opens a stroke only when this many valve frames in a row say it (a stroke
 #: lasts hundreds of scans; a foreign frame that slipped through the sequence check does not)
 DIRECTION_PERSISTS = 3
@@ -530,9 +544,19 @@ def _stroke_report(ext, x1, x2, cap, valves, i0, i1, kin, pstat, status_before, 
     own = (lambda v: v["EndExtended"]) if ext else (lambda v: v["EndRetracted"])
     sgn = 1.0 if ext else -1.0
     # before the arrival: the largest reverse travel; after it: the travel back from the cap
+    # and, from the same frames, the speed with which the piston came to either cap each time:
+    # the last position frame before a switch closes (a cross-check of the plant's impact
+    # reports, which carry no counter of their own and can be forged or lost)
     reb, run, arrive, back = 0.0, None, None, 0.0
+    approach = []
+    prev_v = None
+    prev_at = None
     for t, v in ks:
         x = v["Position"] * 1e-3
+        at = bool(v["EndExtended"] or v["EndRetracted"])
+        if at and prev_at is False and prev_v is not None:
+            approach.append(abs(prev_v["Velocity"]))
+        prev_v, prev_at = v, at
         if arrive is None:
             u = sgn * x
             run = u if run is None else max(run, u)
@@ -559,8 +583,14 @@ def _stroke_report(ext, x1, x2, cap, valves, i0, i1, kin, pstat, status_before, 
             first = vi
     if first is None and arrive is not None:     # the switch closed before the piston touched
         first = abs(arrive[1]["Velocity"])
+    if first is not None and approach:
+        # an impact report slower than the approach the position frames show by more than the
+        # last scan's braking could explain is not believed (a forged or stale PlantStatus)
+        first = max(first, approach[0] - APPROACH_SLACK)
     if first is not None:
         vmax = first if vmax is None else max(vmax, first)
+    if approach:
+        vmax = max(vmax or 0.0, max(approach) - APPROACH_SLACK)
     row = {"direction": "extend" if ext else "retract", "x1_mm": x1 * 1e3, "x2_mm": x2 * 1e3,
            "reached": arrive is not None, "impact_velocity_m_s": first, "max_impact_m_s": vmax,
            "impacts": impacts, "rebound_mm": reb * 1e3,

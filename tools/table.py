@@ -43,6 +43,7 @@ The whole grid runs batched: every bisection round is one batch over all grid po
 from __future__ import annotations
 
 import csv
+import functools
 import json
 import math
 import time
@@ -330,7 +331,8 @@ def generate_table(spec: GridSpec, base: CylinderParams = CylinderParams(), sequ
     t1 = time.perf_counter()
     if prove:
         for rounds in range(4):
-            proof = prove_table(table, base=base, points_per_cell=spec.proof_points, seed=spec.seed,
+            # the proof's cylinder is the grid's: its load too (the grid varies L, m and pm)
+            proof = prove_table(table, base=base.replace(P=spec.load), points_per_cell=spec.proof_points, seed=spec.seed,
                                 progress=progress, counter=counter)
             if proof.safe:
                 break
@@ -541,6 +543,7 @@ def prove_table(table: CoordinateTable, *, base: CylinderParams | None = None, p
     return res
 
 
+@functools.lru_cache(maxsize=64)   # a bench run asks again for the same cylinder: ~2 s each time
 def coordinates_for(params: CylinderParams, *, scan_period: float = 1e-3, latency: float = 0.0,
                     dwell: float | None = 0.3, target_velocity: float = 0.03,
                     cliff_clearance: float = 0.05e-3) -> tuple[tuple, tuple, dict]:

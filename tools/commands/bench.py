@@ -90,7 +90,7 @@ def scenario_from_args(args):
             ch["bitrate"] = ch["bus"].bitrate
     sc = replace(sc, **ch).validate()
     if sc.params:     # checked above (each value named); the scenario carries numbers, as TOML would
-        sc = replace(sc, params={k: float(v) for k, v in sc.params.items()})
+        sc = replace(sc, params={k: (v if k == "valve" else float(v)) for k, v in sc.params.items()})
     return sc
 
 

@@ -61,7 +61,8 @@ def add_subparser(sub) -> None:
     g.add_argument("--stroke", default="200:500:50", metavar="MM", help="grid of strokes (default 200:500:50)")
     g.add_argument("--mass", default="100:350:50", metavar="KG", help="grid of masses (default 100:350:50)")
     g.add_argument("--pressure", default="0.4:0.7:0.1", metavar="MPA", help="grid of supply pressures")
-    g.add_argument("--load", type=arg_number(-1e6, 1e6, "N"), default=700.0, metavar="N")
+    g.add_argument("--load", type=arg_number(-1e6, 1e6, "N"), metavar="N",
+                   help="load opposing extension [N] (default: the cylinder's, 700 N for the paper's)")
     g.add_argument("--preset", metavar="NAME",
                    help="the cylinder the grid varies (plant.presets; its stroke, mass, pressure and load are "
                         "the grid's): valve, friction, ... change the coordinates")
@@ -102,6 +103,9 @@ def add_subparser(sub) -> None:
             q.add_argument("--seed", type=arg_whole(0, 2 ** 63 - 1), default=None,
                            help="of the random points (default: the image's)")
             q.add_argument("--clearance", type=arg_number(0.0, 10.0, "mm"), metavar="MM", help="default: the image's")
+            q.add_argument("--max-impact", type=arg_number(0.0, 10.0, "m/s", lo_open=True), default=0.15,
+                           metavar="M/S", help="a table whose lookups hit harder than this anywhere fails "
+                                               "(default 0.15 m/s, the bench's limit)")
             q.add_argument("--no-progress", action="store_true")
         q.set_defaults(func=_do_show if name == "show" else _do_verify)
     i = s.add_parser("install", help="write an image into a controller's emulated flash offline")
@@ -132,8 +136,9 @@ def _base_cylinder(args):
 def _do_generate(args) -> int:
     from tools.table import GridSpec, generate_table, write_outputs
     _check_outputs(args)
+    base = _base_cylinder(args)
     spec = GridSpec(_axis(args.stroke, "--stroke", 1e-3), _axis(args.mass, "--mass", 1.0),
-                    _axis(args.pressure, "--pressure", 1e6), load=args.load,
+                    _axis(args.pressure, "--pressure", 1e6), load=base.P if args.load is None else args.load,
                     target_velocity=args.target_velocity, scan_period=args.scan_period * 1e-3,
                     latency=args.latency * 1e-3, cliff_clearance=args.clearance * 1e-3,
                     dwell=None if args.from_rest else args.dwell * 1e-3,
@@ -144,7 +149,6 @@ def _do_generate(args) -> int:
                              "use coarser axes or several tables")
     spec.validate()
     announce(f"table: {n} grid points (cylinders), each optimised in both directions")
-    base = _base_cylinder(args)
     with progress_bar(None, f"table ({n} cylinders)", not args.no_progress) as up:
         res = generate_table(spec, base=base, sequence=args.sequence, progress=up)
     paths = write_outputs(res, args.out)
@@ -157,6 +161,10 @@ def _do_generate(args) -> int:
     print(f"  proof between the nodes: {res.proof.summary()}"
           + (f" (after lowering the failing cells {res.corrections} time(s))" if res.corrections else ""))
     pr = res.table.metadata["promise"]
+    if pr["max_impact_m_s"] > 0.15:
+        print(f"  WARNING: the table promises impacts up to {pr['max_impact_m_s']:.3f} m/s, above the bench's "
+              "default limit of 0.15 m/s: the open-loop coordinates cannot brake this cylinder softly "
+              "(a slower scan, a slow valve?)")
     print(f"  the table's promise: final velocity on time <= {pr['v_on_time_max_m_s']:.4f} m/s, switching one scan "
           f"+ latency late <= {pr['v_late_max_m_s']:.4f} m/s, every impact <= {pr['max_impact_m_s']:.4f} m/s "
           f"(target {spec.target_velocity} m/s: the clearance to the cliff, not the target, sets the late figure)")
@@ -223,14 +231,21 @@ def _do_verify(args) -> int:
     with progress_bar(None, "proof", not args.no_progress) as up:
         proof = prove_table(t, points_per_cell=args.proof_points, seed=seed, progress=up,
                             clearance=None if args.clearance is None else args.clearance * 1e-3)
+    # safe from the cliff is not enough: a table that brakes too late (or not at all) is safe from
+    # it and hits hard everywhere
+    soft = proof.impact_max <= args.max_impact
     if args.json:
-        print_json({"file": args.file, "sequence": t.sequence, "safe": proof.safe, "summary": proof.summary(),
+        print_json({"file": args.file, "sequence": t.sequence, "safe": proof.safe, "soft": soft,
+                    "max_impact_limit_m_s": args.max_impact, "summary": proof.summary(),
                     **proof.metadata(), "promise": proof.promise(),
                     "failures": [{k: v for k, v in f.items() if k != "cell"} for f in proof.failures[:50]]})
     else:
-        print(f"{'ok' if proof.safe else 'UNSAFE'}: {args.file}: table sequence {t.sequence}: {proof.summary()} "
-              f"({proof.strokes} strokes in {proof.seconds:.1f} s)")
-    return 0 if proof.safe else 3
+        verdict = "ok" if proof.safe and soft else "UNSAFE" if not proof.safe else "TOO HARD"
+        print(f"{verdict}: {args.file}: table sequence {t.sequence}: {proof.summary()} "
+              f"({proof.strokes} strokes in {proof.seconds:.1f} s)"
+              + ("" if soft else f"; the largest impact {proof.impact_max:.4f} m/s is above the limit of "
+                                 f"{args.max_impact:g} m/s"))
+    return 0 if proof.safe and soft else 3
 
 
 def _do_install(args) -> int:
