@@ -58,7 +58,7 @@ def effects(p, x1, x2) -> None:
         print(f"  {name:<12}: one cylinder {one:8.1f} strokes/s, distinct cylinders {dist:8.1f} strokes/s")
     (p1, d1), (p2, d2) = rows["paper"], rows["every effect"]
     print(f"  slowdown with every effect on: distinct cylinders {d1 / d2:.2f}x (goal <= 1.5x), "
-          f"one cylinder {p1 / p2:.2f}x (a timed valve and cushions turn the shared phases off)")
+          f"one cylinder {p1 / p2:.2f}x (a timed valve, cushions and friction turn the shared phases off)")
 
 
 def main() -> None:

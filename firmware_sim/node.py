@@ -383,7 +383,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--busy-wait", action="store_true",
                    help="realtime: never sleep; read the bus in the scan thread between scans and "
                         "spin (one core busy; no sleep wake-up latency, no receive thread)")
-    p.add_argument("--dwell", type=arg_number(0.0, 60_000.0, "ms"), default=500.0, metavar="MS",
+    p.add_argument("--dwell", type=arg_number(0.0, 60_000.0, "ms"), default=300.0, metavar="MS",
                    help="dwell between strokes of a cycle")
     p.add_argument("--start", metavar="extend|retract|cycles:N", help="go to RUN at once with this job")
     p.add_argument("--max-scans", type=arg_whole(0, 10 ** 9), help="stop after this many scans")

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-__all__ = ["Tableau", "TABLEAUS", "get_tableau", "make_erk_step", "make_switched_erk_step", "make_crossing_locator",
+__all__ = ["Tableau", "TABLEAUS", "get_tableau", "make_switched_erk_step", "make_crossing_locator",
            "make_level_locator"]
 
 
@@ -49,42 +49,13 @@ def get_tableau(name: str) -> Tableau:
         raise ValueError(f"unknown integration method {name!r} (known: {', '.join(TABLEAUS)})") from None
 
 
-def make_erk_step(fun):
-    """Compile one explicit RK step for the derivative function ``fun(y, u, q, out, off)``
-    (which writes dy/dt into ``out[off:off + n]``).
+def make_switched_erk_step(fun_fast, fun_full, fast_applies):
+    """Compile one explicit RK step for two derivative functions ``fun(y, u, q, out, off)``
+    (each writes dy/dt into ``out[off:off + n]``): ``fun_fast`` (a simpler right-hand side, for
+    where ``fast_applies(u, q)``) and ``fun_full``; the choice is made once per step.
 
     The result is ``erk_step(y, u, q, h, A, b, K, ytmp, out)``: one step of size h from y with
     input u, tableau (A, b); ``K`` is a flat work array of stages * n, ``ytmp`` an n work vector.
-    """
-
-    @njit(cache=True, error_model="numpy")
-    def erk_step(y, u, q, h, A, b, K, ytmp, out):
-        """One explicit RK step of size h from y with input u; result in ``out``.
-
-        ``K`` is a flat work array of stages * n, ``ytmp`` an n work vector.
-        """
-        ns = b.shape[0]
-        n = y.shape[0]
-        Kf = K  # flat: stage s at [s * n, (s + 1) * n) (a reshape here costs a quarter of a step)
-        for s in range(ns):
-            for i in range(n):
-                acc = y[i]
-                for j in range(s):
-                    acc += h * A[s, j] * Kf[j * n + i]
-                ytmp[i] = acc
-            fun(ytmp, u, q, Kf, s * n)
-        for i in range(n):
-            acc = 0.0
-            for s in range(ns):
-                acc += b[s] * Kf[s * n + i]
-            out[i] = y[i] + h * acc
-
-    return erk_step
-
-
-def make_switched_erk_step(fun_fast, fun_full, fast_applies):
-    """:func:`make_erk_step` for two derivative functions: ``fun_fast`` (a simpler right-hand
-    side, for where ``fast_applies(u, q)``) and ``fun_full``; the choice is made once per step.
     (One factory instance each: numba's cache knows a closure by its name, not by what it
     closes over, so one factory must not build two kernels of the same signature.)"""
 
@@ -114,7 +85,7 @@ def make_switched_erk_step(fun_fast, fun_full, fast_applies):
 
 def make_crossing_locator(erk_step):
     """Compile ``locate_crossing(y0, u, q, h, ix, iv, target, A, b, K, ytmp, out)`` for a step
-    function made by :func:`make_erk_step`."""
+    function made by :func:`make_switched_erk_step`."""
 
     @njit(cache=True, error_model="numpy")
     def locate_crossing(y0, u, q, h, ix, iv, target, A, b, K, ytmp, out):
@@ -167,7 +138,7 @@ def make_crossing_locator(erk_step):
 
 def make_level_locator(erk_step):
     """Compile ``locate_level(y0, u, q, h, ix, level, A, b, K, ytmp, out)`` for a step function
-    made by :func:`make_erk_step`: where no state component is the derivative of component ix
+    made by :func:`make_switched_erk_step`: where no state component is the derivative of component ix
     (a pressure, say), so Newton's method is not at hand."""
 
     @njit(cache=True, error_model="numpy")

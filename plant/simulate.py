@@ -398,7 +398,9 @@ def simulate_strokes(
     uniq = {id(p): p for p in plist}.values()
     timed = any(p.valve_timed for p in uniq)
     # (a timed valve's state and the cushions' edges are not in the shared phases' bookkeeping)
-    if controller is None and n >= 16 and not timed and not any(p.lc1 > 0 or p.lc2 > 0 for p in uniq):
+    # (nor friction's breakaway events: the shared prefix does not locate them)
+    if controller is None and n >= 16 and not timed and not any(p.lc1 > 0 or p.lc2 > 0 or p.friction
+                                                                for p in uniq):
         # strokes of one cylinder (one parameter object) from one starting state share work
         groups: dict[tuple, list[int]] = {}
         for i, p in enumerate(plist):

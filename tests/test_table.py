@@ -260,7 +260,8 @@ def test_end_to_end_generate_install_bench_between_grid_points(tmp_path, bus_cfg
             assert net.wait_for("ControllerStatus", timeout=20)
         flash_image(read_image(str(tmp_path / "gen.hex")), bus_cfg)
     assert FlashBanks(str(flash)).table.sequence == 1
-    sc = Scenario(params={"L": 400, "m": 250}, bus=bus_cfg, flash_dir=str(flash), cycles=1, dwell=0.2, timeout=60)
+    # the dwell the table was made for (300 ms): the controller takes a table only for its own cycle
+    sc = Scenario(params={"L": 400, "m": 250}, bus=bus_cfg, flash_dir=str(flash), cycles=1, dwell=0.3, timeout=60)
     rep = run_bench(sc).report
     assert rep["outcome"] == "completed", rep["explanation"]
     ext = rep["strokes"][0]
