@@ -43,6 +43,11 @@ __all__ = ["PlantModel", "PlantNode", "add_arguments", "run_from_args", "main"]
 log = logging.getLogger(__name__)
 
 
+#: lockstep: an out-of-sequence counter is followed (a restarted controller) once it came this
+#: many times in a row: a waiting controller resends every 20 ms, while a frame replayed twice
+#: (a recorder's stale copy, a spoofer) must not make the plant step again
+RESYNC_REPEATS = 3
+
 #: a touch of a cap keeps its end switch closed in at least the next kinematics frame and for
 #: this long [s]: a controller scanning more slowly than the frames still sees it
 END_SWITCH_HOLD = 0.01
@@ -143,6 +148,7 @@ class PlantNode:
         self.commands: queue.Queue = queue.Queue()
         self.last_counter = None
         self._candidate = None          #: an out-of-sequence counter, followed if its sender confirms it
+        self._candidate_n = 0           #: how often it came in a row
         self.stats = {"steps": 0, "duplicates": 0, "stale": 0, "resyncs": 0, "clock_mismatch": 0,
                       "commands": 0, "out_of_sequence": 0}
         #: realtime: how far ahead a counter may be and still continue the sequence (lost frames)
@@ -291,6 +297,11 @@ class PlantNode:
             if ahead != 1:
                 if self._candidate != c:
                     self._out_of_sequence(c)        # not answered: a waiting sender will repeat it
+                    self._candidate_n = 1
+                    return
+                self._candidate_n += 1
+                if self._candidate_n < RESYNC_REPEATS:
+                    self.stats["out_of_sequence"] += 1
                     return
                 self.stats["resyncs"] += 1          # repeated: a controller that restarted or skipped
         self._candidate = None

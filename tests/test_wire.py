@@ -187,7 +187,9 @@ def test_lockstep_plant_follows_a_restarted_controller_that_repeats_its_counter(
         _valve(net, c)
     _valve(net, 0)                             # a restarted controller: not answered yet ...
     assert node.stats["steps"] == 20
-    _valve(net, 0)                             # ... it resends the same counter: followed
+    _valve(net, 0)                             # ... it resends the same counter: once is a replay,
+    assert node.stats["steps"] == 20
+    _valve(net, 0)                             # ... a controller waiting for its answer goes on: followed
     _valve(net, 1)
     assert node.stats["steps"] == 22 and node.stats["resyncs"] == 1 and node.last_counter == 1
 
