@@ -84,7 +84,10 @@ def arg_number(lo=None, hi=None, unit: str = "", *, lo_open=False, hi_open=False
             raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
         v, why = _number(value, lo, hi, unit, lo_open, hi_open)
         if why:
-            raise argparse.ArgumentTypeError(why.replace(repr(value), repr(text)))
+            # name what was typed, not its float: only the value after the last "got " (the
+            # bounds in the message must stay as they are: '0.05' holds a '0' too)
+            head, got, _ = why.rpartition("got ")
+            raise argparse.ArgumentTypeError(head + got + repr(text) if got else why)
         return v
     parse.__name__ = "number"
     return parse

@@ -240,3 +240,11 @@ def test_a_bug_still_shows_its_traceback(monkeypatch):
 def test_the_node_processes_refuse_bad_options_with_error_and_status_2(module, args, needle):
     r = subprocess.run([sys.executable, "-m", module, *args], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and needle in r.stderr, r.stderr
+
+
+def test_a_refused_option_names_what_was_typed_and_keeps_its_bounds(capsys):
+    """The message replaces only the value after 'got ' (it once turned '0.05' into "'0'5")."""
+    from tools.cli import main
+    assert main(["flash", "x.bin", "--timeout", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "must be within 0.05..60 s, got '0'" in err
