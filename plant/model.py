@@ -232,8 +232,11 @@ def derivs(y, Y, q, out, off):
     written to ``out[off:off + 10]`` (an offset rather than a view: no array object per call).
 
     The piston rests against a stop (x at or beyond it, not moving away, force pushing into it);
-    it never moves behind its stops.
+    it never moves behind its stops.  The paper's model alone is :func:`derivs_paper`.
     """
+    if paper_applies(Y, q):
+        derivs_paper(y, Y, q, out, off)
+        return
     k = q[_K]
     R = q[_R]
     p1 = y[P1]
@@ -242,22 +245,8 @@ def derivs(y, Y, q, out, off):
     t2 = y[T2]
     x = y[X]
     v = y[V]
-    sqkr = q[_SQKR]
-    if q[_PLAIN] > 0.0 and (Y == 0.0 or Y == 1.0):
-        # the paper's lines and 4/2 valve in one of its positions (the fast path: nothing but
-        # the two orifices of MODEL.md, evaluated as they always were)
-        if Y > 0.5:  # energised: chamber 1 -> atmosphere, chamber 2 -> supply
-            g1, ts1 = _port(p1, t1, q[_PA], q[_TA], q[_CATM], q[_F1], k, sqkr)
-            g2, ts2 = _port(p2, t2, q[_PM], q[_TM], q[_CSUP], q[_F2], k, sqkr)
-            sup, atm = g2, g1
-        else:  # spring position: chamber 1 -> supply, chamber 2 -> atmosphere
-            g1, ts1 = _port(p1, t1, q[_PM], q[_TM], q[_CSUP], q[_F1], k, sqkr)
-            g2, ts2 = _port(p2, t2, q[_PA], q[_TA], q[_CATM], q[_F2], k, sqkr)
-            sup, atm = g1, g2
-    else:
-        # ISO 6358 lines, cushions, any valve at any spool position (kept out of line, so that
-        # the paper's path above stays as small as it was)
-        g1, ts1, g2, ts2, sup, atm = _flows(p1, t1, p2, t2, x, Y, q)
+    # ISO 6358 lines, cushions, any valve at any spool position (the paper's model: derivs_paper)
+    g1, ts1, g2, ts2, sup, atm = _flows(p1, t1, p2, t2, x, Y, q)
     v1 = q[_A1] * (q[_X01] + x)
     v2 = q[_A2] * (q[_L] + q[_X02] - x)
     dv1 = q[_A1] * v
