@@ -12,8 +12,11 @@ stroke begins (after the dwell in a cycle, or the next command).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from enum import IntEnum
+
+from .compensation import Compensation, predict_crossing
 
 __all__ = ["Direction", "Phase", "Coordinates", "InputImage", "OutputImage", "ControlProgram",
            "CONTROL_MAP", "phase_of"]
@@ -100,6 +103,9 @@ class OutputImage:
     #: every solenoid off: the valve's own rest state (a 4/2 its spring position = extend, a
     #: 5/2 holds, a 5/3 centres), whatever ``valve`` says
     deenergised: bool = False
+    #: when ``valve`` takes effect after the scan [s] (a timestamped edge; 0: at once); until
+    #: then the previous output holds
+    edge: float = 0.0
 
 
 @dataclass
@@ -116,15 +122,26 @@ class ControlProgram:
     #: the valve output held while no stroke runs; 1 at power-up: the cylinder rests retracted,
     #: held by the energised valve (MODEL.md's initial state p1 = pa, p2 = pm)
     hold_valve: int = 1
+    #: dead-time compensation (None: switch at the scan that sees the coordinate crossed)
+    compensation: Compensation | None = None
+    period: float = 1e-3            #: the scan period [s], for the acceleration estimate and the edges
+    #: learning from stroke to stroke (firmware_sim.learning.Learner), or None
+    learner: object = None
+    _v_prev: float = field(default=math.nan, repr=False)
+    _seq_prev: int = field(default=-1, repr=False)
+    _accel: float = field(default=0.0, repr=False)
 
     def command(self, direction: Direction, cycles: int = 0) -> None:
         """Start one stroke in ``direction`` (cycles = 0) or ``cycles`` extend/retract cycles."""
+        self._close_stroke()
         self.direction = Direction(direction)
         self.cycles_left = max(0, int(cycles))
         self._dwell_left = 0
         self._arrived = False
+        self._begin_stroke()
 
     def stop(self) -> None:
+        self._close_stroke()
         self.direction = Direction.NONE
         self.cycles_left = 0
         self._dwell_left = 0
@@ -134,11 +151,62 @@ class ControlProgram:
         """A stroke is under way (the piston may be moving)."""
         return self.direction != Direction.NONE and not self._arrived
 
+    # -- learning hooks ----------------------------------------------------------------------
+    def _begin_stroke(self) -> None:
+        if self.learner is not None and self.direction != Direction.NONE:
+            self.learner.begin(self.direction)
+
+    def _close_stroke(self) -> None:
+        if self.learner is not None:
+            self.learner.close()
+
+    def coordinates_of(self, d: Direction) -> tuple[float, float]:
+        """(x1, x2) of direction d now: the table's, or what the learner made of them."""
+        c = self.coordinates
+        x1, x2 = (c.extend_x1, c.extend_x2) if d == Direction.EXTEND else (c.retract_x1, c.retract_x2)
+        if self.learner is not None:
+            return self.learner.coordinates(d, x1, x2)
+        return x1, x2
+
+    def _estimate(self, image: InputImage) -> float:
+        """The acceleration from the velocity of two consecutive kinematics frames [m/s²]."""
+        if image.valid and image.seq != self._seq_prev:
+            if self._v_prev == self._v_prev:
+                self._accel = (image.velocity - self._v_prev) / self.period
+            self._v_prev = image.velocity
+            self._seq_prev = image.seq
+        return self._accel
+
+    def _compensated(self, d: Direction, image: InputImage, x1: float, x2: float) -> tuple[Phase, float]:
+        """The phase at the end of the coming scan's effect window and the instant of its edge:
+        each coordinate's crossing predicted and the edge placed its lead time earlier."""
+        comp = self.compensation
+        a = self._accel
+        ds = 1.0 if d == Direction.EXTEND else -1.0
+        y_acc = CONTROL_MAP[d][Phase.ACCELERATION]
+        y_brk = CONTROL_MAP[d][Phase.BRAKING]
+        lead_b = comp.lead(float(y_acc), float(y_brk))
+        lead_p = comp.lead(float(y_brk), float(y_acc))
+        t1 = predict_crossing(image.position, image.velocity, a, x1, ds, lead_b + self.period)
+        t2 = predict_crossing(image.position, image.velocity, a, x2, ds, lead_p + self.period)
+        e1 = t1 - lead_b
+        e2 = t2 - lead_p
+        if 0.0 < e1 < self.period and e2 < self.period and self.hold_valve == y_acc:
+            return Phase.BRAKING, e1     # both edges in this scan: braking first, ended next scan
+        if e2 < self.period:
+            return Phase.POSITIONING, max(0.0, e2)
+        if e1 < self.period:
+            return Phase.BRAKING, max(0.0, e1)
+        return Phase.ACCELERATION, 0.0
+
     def run(self, image: InputImage) -> OutputImage:
         d = self.direction
+        self._estimate(image)
         if d == Direction.NONE:
             return OutputImage(self.hold_valve, Direction.NONE, Phase.IDLE)
         at_end = image.end_extended if d == Direction.EXTEND else image.end_retracted
+        if self.learner is not None:
+            self.learner.sample(d, image, at_end)
         if at_end and not self._arrived:
             self._arrived = True
             self.strokes_done += 1
@@ -150,12 +218,30 @@ class ControlProgram:
         if self._dwell_left > 0:
             self._dwell_left -= 1
             if self._dwell_left == 0:
+                self._close_stroke()
                 d = self.direction = Direction.RETRACT if d == Direction.EXTEND else Direction.EXTEND
                 self._arrived = False
+                self._begin_stroke()
         # arrival ends the stroke (MODEL.md): the positioning signal is held until the next
         # stroke begins, whatever the position; a piston pushed back off the cap is pressed
         # back against it instead of being braked, driven back and accelerated again
-        phase = Phase.POSITIONING if self._arrived else phase_of(d, image.position, self.coordinates)
+        edge = 0.0
+        if self._arrived:
+            phase = Phase.POSITIONING
+        else:
+            x1, x2 = self.coordinates_of(d)
+            if self.compensation is None:
+                phase = phase_of(d, image.position, _as_coordinates(d, x1, x2, self.coordinates))
+            else:
+                phase, edge = self._compensated(d, image, x1, x2)
         y = CONTROL_MAP[d][phase]
+        if y == self.hold_valve:
+            edge = 0.0
         self.hold_valve = y
-        return OutputImage(y, d, phase)
+        return OutputImage(y, d, phase, edge=edge)
+
+
+def _as_coordinates(d: Direction, x1: float, x2: float, c: Coordinates) -> Coordinates:
+    if d == Direction.EXTEND:
+        return c if (x1, x2) == (c.extend_x1, c.extend_x2) else Coordinates(x1, x2, c.retract_x1, c.retract_x2)
+    return c if (x1, x2) == (c.retract_x1, c.retract_x2) else Coordinates(c.extend_x1, c.extend_x2, x1, x2)

@@ -94,6 +94,17 @@ class PlantModel:
             self.impact_log.append((float(self.trk[K.TK_IMPT]), self.impact_stop, self.impact_velocity))
             self._touched[self.impact_stop] = float(self.trk[K.TK_IMPT])
 
+    def step(self, duration: float, y_retract: int, y_extend: int = 0, edge: float = 0.0) -> None:
+        """One scan period of lockstep: the solenoids of the valve frame take effect ``edge``
+        seconds into it (a timestamped edge; 0: at once), then the model runs to its end."""
+        if 0.0 < edge < duration:
+            self.advance(edge)
+            self.command(y_retract, y_extend)
+            self.advance(duration - edge)
+        else:
+            self.command(y_retract, y_extend)
+            self.advance(duration)
+
     def command(self, y_retract: int, y_extend: int = 0) -> None:
         """The controller's solenoid outputs, now: the valve moves as its type and timing say."""
         self.valve = float(VALVE.target_of_solenoids(bool(y_retract), bool(y_extend), self.valve,
@@ -150,7 +161,8 @@ class PlantNode:
         self._candidate = None          #: an out-of-sequence counter, followed if its sender confirms it
         self._candidate_n = 0           #: how often it came in a row
         self.stats = {"steps": 0, "duplicates": 0, "stale": 0, "resyncs": 0, "clock_mismatch": 0,
-                      "commands": 0, "out_of_sequence": 0}
+                      "commands": 0, "out_of_sequence": 0, "edges": 0, "edges_beyond_period": 0}
+        self._pending: list = []        #: realtime: (instant [s], frame) of edges still to come
         #: realtime: how far ahead a counter may be and still continue the sequence (lost frames)
         self.realtime_window = 64
         self._seq = 0
@@ -241,22 +253,24 @@ class PlantNode:
             if duration is not None and now - wall0 >= duration:
                 return
             t_next = self.model.t + tick
+            if self._pending:
+                t_next = min(t_next, self._pending[0][0])
             try:
                 cmd = self.commands.get(timeout=max(0.0, wall0 + t_next - now))
             except queue.Empty:
                 cmd = None
             if cmd is not None:
-                # the valve moves when the command arrived, even if this loop is late to it
-                self.model.advance((cmd.timestamp - wall0) - self.model.t)
-                self._apply(cmd)
+                # the valve moves when the command arrived (or at its edge after that), even if
+                # this loop is late to it
+                self._receive_realtime(cmd, wall0)
                 while True:   # commands that queued up meanwhile, each at its own instant
                     try:
                         nxt = self.commands.get_nowait()
                     except queue.Empty:
                         break
-                    self.model.advance((nxt.timestamp - wall0) - self.model.t)
-                    self._apply(nxt)
+                    self._receive_realtime(nxt, wall0)
             now = time.monotonic()
+            self._run_pending(now - wall0)
             self.model.advance((now - wall0) - self.model.t)
             names = self._due(self.model.t)
             if names:
@@ -264,12 +278,37 @@ class PlantNode:
                 if "PlantKinematics" in names:
                     self._seq += 1
 
-    def _apply(self, cmd) -> None:
+    def _count(self, cmd) -> None:
         self.stats["commands"] += 1
-        v = cmd.values
-        if bool(v["Lockstep"]) != (self.clock == "lockstep"):
+        if bool(cmd.values["Lockstep"]) != (self.clock == "lockstep"):
             self.stats["clock_mismatch"] += 1
+
+    def _apply(self, cmd) -> None:
+        self._count(cmd)
+        v = cmd.values
         self.model.command(int(v["ValveY"]), int(v.get("ValveY2", 0)))
+
+    def _receive_realtime(self, cmd, wall0: float) -> None:
+        """A valve frame in realtime: at once, or at its timestamped edge after it arrived."""
+        edge = int(cmd.values.get("EdgeOffset", 0)) * 1e-6
+        at = (cmd.timestamp - wall0) + edge
+        if edge > 0:
+            self.stats["edges"] += 1
+            # a later frame supersedes an edge still pending (the controller decided again)
+            self._pending = [(t, c) for t, c in self._pending if t < at]
+            self._pending.append((at, cmd))
+            return
+        self._pending = [(t, c) for t, c in self._pending if t < at]
+        self._run_pending(at)
+        self.model.advance(at - self.model.t)
+        self._apply(cmd)
+
+    def _run_pending(self, until: float) -> None:
+        """Apply every pending edge due by ``until``, each at its instant."""
+        while self._pending and self._pending[0][0] <= until:
+            at, cmd = self._pending.pop(0)
+            self.model.advance(at - self.model.t)
+            self._apply(cmd)
 
     # -- lockstep --------------------------------------------------------------------------------
     def run_lockstep(self, stop: threading.Event, duration: float | None, idle_repeat: float = 0.02) -> None:
@@ -306,8 +345,14 @@ class PlantNode:
                 self.stats["resyncs"] += 1          # repeated: a controller that restarted or skipped
         self._candidate = None
         self.last_counter = c
-        self._apply(cmd)
-        self.model.advance(self.period)
+        self._count(cmd)
+        v = cmd.values
+        edge = int(v.get("EdgeOffset", 0)) * 1e-6
+        if edge >= self.period:
+            self.stats["edges_beyond_period"] += 1
+        elif edge > 0:
+            self.stats["edges"] += 1
+        self.model.step(self.period, int(v["ValveY"]), int(v.get("ValveY2", 0)), edge)
         self.stats["steps"] += 1
         self._seq = (c + 1) & 0xFFFF
         names = [n for n in self._due(self.model.t) if n != "PlantKinematics"]

@@ -1,0 +1,369 @@
+"""Learning the braking start from stroke to stroke, and keeping what was learned in flash.
+
+After every stroke the controller measures what it can measure on real hardware: the arrival
+velocity (the sensor's velocity in the last kinematics sample before the end switch closed),
+whether the piston turned back before it arrived (it braked too early: on the wrong side of the
+cliff, where it stops short, is accelerated again and hits hard), and how far it travelled back
+from the cap after arriving.  It then moves the braking start x1 of that direction for the next
+stroke:
+
+* the first stroke on an untaught cylinder brakes ``start_offset`` later than the table says:
+  on the late (safe) side of the cliff for every plant within the bounds that offset was
+  chosen for (``benchmarks/bench_learning.py`` shows the matrix it holds on);
+* while the arrival is faster than ``accept``, x1 moves earlier by a damped secant step on
+  v(x1) (the slope measured from the last two strokes, bounded), never more than ``max_step``,
+  approaching the cliff from the late side only;
+* a turn-back marks a floor: x1 steps back later by ``back_step`` and never again comes within
+  ``floor_margin`` of the floor;
+* an arrival at or below ``accept`` holds x1 (converged) until a stroke arrives faster again.
+
+The braking end x2 is placed ``gap`` before the cap while learning: braking to the cap itself
+leaves the piston at the cliff edge with ~0.07 m/s on the paper's cylinder, while a short
+positioning zone gives a valley of arrival velocities well below 0.05 m/s beside the cliff.
+
+Corrections are kept per direction and per payload mass (the mass a command set, 0.1 kg
+resolution), in a record of their own in the controller's flash directory: two slots written
+alternately, each with a sequence number and a CRC, so that a power cut (a SIGKILL) while one is
+written leaves the other; a record whose CRC holds but whose contents are absurd is refused.
+"""
+from __future__ import annotations
+
+import math
+import os
+import struct
+import zlib
+from dataclasses import asdict, dataclass, field, replace
+
+from dbc.errors import FlashError, ParameterError
+
+from .program import Direction, InputImage
+
+__all__ = ["LearnConfig", "DirectionState", "Learner", "LearnedStore", "RecordError", "MODES",
+           "encode_record", "decode_record"]
+
+#: learning state of a direction, as ControllerLearning reports it
+OFF, CONSERVATIVE, APPROACHING, CONVERGED = 0, 1, 2, 3
+MODES = {OFF: "off", CONSERVATIVE: "conservative", APPROACHING: "approaching", CONVERGED: "converged"}
+
+
+class RecordError(ValueError):
+    """A learned record that must not be used (bad CRC, bad layout, absurd contents)."""
+
+
+def _finite_in(name, v, lo, hi):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and lo <= v <= hi):
+        raise ParameterError(f"learning {name} must be within {lo:g}..{hi:g}, got {v!r}")
+
+
+@dataclass(frozen=True)
+class LearnConfig:
+    """The learning law's constants (SI: m, m/s)."""
+
+    target: float = 0.03          #: arrival velocity aimed at [m/s]
+    accept: float = 0.04          #: arrivals at or below this hold x1 [m/s]
+    start_offset: float = 4e-3    #: the first stroke brakes this much later than the table [m]
+    gap: float | None = 0.5e-3    #: x2 this far before the cap while learning (None: the table's x2) [m]
+    slope: float = 50.0           #: the first guess of dv/dx1 [m/s per m] (0.05 m/s per mm)
+    slope_min: float = 20.0       #: the measured slope is held within these [m/s per m]
+    slope_max: float = 400.0
+    damping: float = 0.7          #: the fraction of the secant step taken
+    max_step: float = 2e-3        #: never more than this per stroke [m]
+    back_step: float = 1e-3       #: after a turn-back, this much later [m]
+    floor_margin: float = 0.5e-3  #: never again this close to a turn-back [m]
+    turn_back: float = 5e-3       #: a velocity against the stroke beyond this is a turn-back [m/s]
+
+    def validate(self) -> "LearnConfig":
+        _finite_in("target", self.target, 1e-4, 1.0)
+        _finite_in("accept", self.accept, self.target, 1.0)
+        _finite_in("start offset", self.start_offset, -0.05, 0.05)
+        if self.gap is not None:
+            _finite_in("gap", self.gap, 0.0, 0.05)
+        _finite_in("slope_min", self.slope_min, 1.0, 1e4)
+        _finite_in("slope_max", self.slope_max, self.slope_min, 1e4)
+        _finite_in("slope", self.slope, self.slope_min, self.slope_max)
+        _finite_in("damping", self.damping, 0.05, 1.0)
+        _finite_in("max step", self.max_step, 1e-6, 0.05)
+        _finite_in("back step", self.back_step, 1e-6, 0.05)
+        _finite_in("floor margin", self.floor_margin, 0.0, 0.05)
+        _finite_in("turn-back velocity", self.turn_back, 1e-4, 1.0)
+        return self
+
+
+@dataclass
+class DirectionState:
+    """What was learned for one direction (and payload mass)."""
+
+    correction: float             #: x1 shift from the table's, along the motion [m] (+ = later)
+    mode: int = CONSERVATIVE
+    strokes: int = 0
+    slope: float = 50.0           #: dv/dx1 [m/s per m]
+    floor: float = -math.inf      #: the largest correction that turned back [m]
+    last_v: float = math.nan      #: the last measured arrival velocity [m/s]
+    prev_c: float = math.nan      #: the correction and velocity of the stroke before [m], [m/s]
+    prev_v: float = math.nan
+    turned_back: int = 0          #: strokes that turned back
+
+
+@dataclass
+class _Stroke:
+    direction: Direction
+    v_last: float = math.nan      #: along the motion, in the last sample before arrival
+    moving: bool = False
+    turned_back: bool = False
+    arrived: bool = False
+    v_arrival: float = math.nan
+    x_arrival: float = math.nan
+    back: float = 0.0             #: largest travel back from the arrival position [m]
+    samples: int = 0
+
+
+class Learner:
+    """The learning law of the module docstring, for a controller's two directions.
+
+    ``x_lo``/``x_hi``: the stroke's ends (x01, L - x01) [m]; ``on_update(learner)`` is called
+    after every update (the node writes the record to flash there)."""
+
+    def __init__(self, config: LearnConfig = LearnConfig(), x_lo: float = 0.01, x_hi: float = 0.39,
+                 states: dict | None = None, on_update=None):
+        self.config = config.validate()
+        if not (math.isfinite(x_lo) and math.isfinite(x_hi) and x_lo < x_hi):
+            raise ParameterError(f"learning needs the stroke's ends, got {x_lo!r}..{x_hi!r} m")
+        self.x_lo, self.x_hi = float(x_lo), float(x_hi)
+        self.states: dict[tuple[float, int], DirectionState] = dict(states or {})
+        self.mass_key = 0.0           #: the payload mass the corrections are kept for [kg] (0: none commanded)
+        self.on_update = on_update
+        self._stroke: _Stroke | None = None
+        self.history: list[dict] = []  #: every update: direction, correction used, measurement, next
+
+    # -- state --------------------------------------------------------------------------------
+    def state(self, d: Direction) -> DirectionState:
+        key = (round(self.mass_key, 1), int(d))
+        st = self.states.get(key)
+        if st is None:
+            st = self.states[key] = DirectionState(self.config.start_offset, slope=self.config.slope)
+        return st
+
+    def reset(self) -> None:
+        self.states.clear()
+        self._stroke = None
+
+    def coordinates(self, d: Direction, x1: float, x2: float) -> tuple[float, float]:
+        ds = 1.0 if d == Direction.EXTEND else -1.0
+        cap = self.x_hi if ds > 0 else self.x_lo
+        if self.config.gap is not None:
+            x2 = cap - ds * self.config.gap
+        x1 = x1 + ds * self.state(d).correction
+        # x1 within the stroke and not past x2
+        if ds > 0:
+            x1 = min(max(x1, self.x_lo), x2)
+        else:
+            x1 = max(min(x1, self.x_hi), x2)
+        return x1, x2
+
+    # -- measuring ----------------------------------------------------------------------------
+    def begin(self, d: Direction) -> None:
+        self._stroke = _Stroke(Direction(d))
+
+    def sample(self, d: Direction, image: InputImage, at_end: bool) -> None:
+        s = self._stroke
+        if s is None or s.direction != d or not image.valid:
+            return
+        ds = 1.0 if d == Direction.EXTEND else -1.0
+        w = ds * image.velocity
+        s.samples += 1
+        if not s.arrived:
+            if at_end:
+                s.arrived = True
+                s.v_arrival = s.v_last if s.v_last == s.v_last else max(w, 0.0)
+                s.x_arrival = image.position
+                return
+            if w > 10 * self.config.turn_back:
+                s.moving = True
+            elif s.moving and w < -self.config.turn_back:
+                s.turned_back = True
+            s.v_last = w
+        else:
+            s.back = max(s.back, ds * (s.x_arrival - image.position))
+
+    def close(self) -> dict | None:
+        """The stroke's window ended (the next stroke begins, or a stop): learn from it."""
+        s, self._stroke = self._stroke, None
+        if s is None or not (s.arrived or s.turned_back) or s.samples < 3:
+            return None
+        cfg = self.config
+        st = self.state(s.direction)
+        c = st.correction
+        st.strokes = min(st.strokes + 1, 65535)
+        entry = {"direction": s.direction.name.lower(), "correction_mm": c * 1e3,
+                 "arrival_m_s": s.v_arrival, "turned_back": s.turned_back, "travel_back_mm": s.back * 1e3}
+        if s.turned_back:
+            st.turned_back += 1
+            st.floor = max(st.floor, c)
+            st.correction = c + cfg.back_step
+            st.mode = APPROACHING
+            st.prev_c = st.prev_v = math.nan
+        else:
+            v = float(s.v_arrival)
+            st.last_v = v
+            if v <= cfg.accept:
+                st.mode = CONVERGED
+            else:
+                if st.prev_v == st.prev_v and abs(st.prev_c - c) > 1e-6:
+                    k = (st.prev_v - v) / (st.prev_c - c)
+                    if k > 0:
+                        st.slope = min(max(k, cfg.slope_min), cfg.slope_max)
+                step = min(cfg.damping * (v - cfg.target) / st.slope, cfg.max_step)
+                new = c - step
+                if st.floor > -math.inf:
+                    new = max(new, st.floor + cfg.floor_margin)
+                st.prev_c, st.prev_v = c, v
+                st.correction = new
+                st.mode = APPROACHING
+        entry["next_correction_mm"] = st.correction * 1e3
+        entry["mode"] = MODES[st.mode]
+        self.history.append(entry)
+        if self.on_update is not None:
+            self.on_update(self)
+        return entry
+
+    def report(self) -> dict:
+        out = {}
+        for (m, d), st in sorted(self.states.items()):
+            key = f"{Direction(d).name.lower()}" + (f"@{m:g}kg" if m else "")
+            out[key] = {"correction_mm": st.correction * 1e3, "mode": MODES[st.mode], "strokes": st.strokes,
+                        "slope_m_s_per_mm": st.slope * 1e-3, "last_arrival_m_s": None if st.last_v != st.last_v else st.last_v,
+                        "turn_backs": st.turned_back,
+                        "floor_mm": None if st.floor == -math.inf else st.floor * 1e3}
+        return out
+
+
+# -- the record in flash ----------------------------------------------------------------------
+MAGIC = b"PHLR"
+VERSION = 1
+_HEAD = struct.Struct("<4sHIH")                 # magic, version, sequence, entries
+_ENTRY = struct.Struct("<dBBHHdddddd")          # mass, direction, mode, strokes, turn-backs, c, slope, floor, last_v, prev_c, prev_v
+_CRC = struct.Struct("<I")
+MAX_ENTRIES = 256
+LIMIT = 0.05                                    #: |correction| and |floor| beyond this are absurd [m]
+
+
+def encode_record(states: dict, sequence: int) -> bytes:
+    body = [_HEAD.pack(MAGIC, VERSION, sequence & 0xFFFFFFFF, len(states))]
+    for (m, d), st in sorted(states.items()):
+        body.append(_ENTRY.pack(float(m), int(d), int(st.mode), int(st.strokes), min(int(st.turned_back), 65535),
+                                st.correction, st.slope, st.floor, st.last_v, st.prev_c, st.prev_v))
+    data = b"".join(body)
+    return data + _CRC.pack(zlib.crc32(data))
+
+
+def decode_record(data: bytes) -> tuple[int, dict]:
+    """(sequence, states) of a record; RecordError names what is wrong."""
+    if len(data) < _HEAD.size + _CRC.size:
+        raise RecordError(f"record of {len(data)} bytes is truncated")
+    (crc,) = _CRC.unpack_from(data, len(data) - _CRC.size)
+    if zlib.crc32(data[:-_CRC.size]) != crc:
+        raise RecordError("record CRC does not match (written when the power went?)")
+    magic, version, seq, n = _HEAD.unpack_from(data, 0)
+    if magic != MAGIC:
+        raise RecordError(f"not a learned record (magic {magic!r})")
+    if version != VERSION:
+        raise RecordError(f"learned record version {version}, this controller reads {VERSION}")
+    if n > MAX_ENTRIES or len(data) != _HEAD.size + n * _ENTRY.size + _CRC.size:
+        raise RecordError(f"record holds {n} entries in {len(data)} bytes")
+    states = {}
+    for i in range(n):
+        m, d, mode, strokes, tb, c, slope, floor, last_v, prev_c, prev_v = _ENTRY.unpack_from(data, _HEAD.size + i * _ENTRY.size)
+        what = f"entry {i}"
+        if not (math.isfinite(m) and 0 <= m <= 10_000):
+            raise RecordError(f"{what}: payload mass {m!r} kg")
+        if d not in (Direction.EXTEND, Direction.RETRACT) or mode not in MODES:
+            raise RecordError(f"{what}: direction {d} / mode {mode}")
+        if not (math.isfinite(c) and abs(c) <= LIMIT):
+            raise RecordError(f"{what}: correction {c * 1e3 if math.isfinite(c) else c!r} mm is absurd (limit ±{LIMIT * 1e3:g} mm)")
+        if not (math.isfinite(slope) and 1.0 <= slope <= 1e4):
+            raise RecordError(f"{what}: slope {slope!r} m/s per m is absurd")
+        if not (floor == -math.inf or (math.isfinite(floor) and abs(floor) <= LIMIT)):
+            raise RecordError(f"{what}: floor {floor!r} m is absurd")
+        for name, v in (("last velocity", last_v), ("previous velocity", prev_v)):
+            if v == v and not (0 <= v <= 10.0):
+                raise RecordError(f"{what}: {name} {v!r} m/s is absurd")
+        if prev_c == prev_c and not abs(prev_c) <= LIMIT:
+            raise RecordError(f"{what}: previous correction {prev_c!r} m is absurd")
+        key = (round(m, 1), int(d))
+        if key in states:
+            raise RecordError(f"{what}: a second entry for {key}")
+        states[key] = DirectionState(c, mode, strokes, slope, floor, last_v, prev_c, prev_v, tb)
+    return seq, states
+
+
+class LearnedStore:
+    """The learned record in the flash directory: two slots, the newer valid one counts; a write
+    goes to the other slot (written, flushed, fsynced), so that a kill during it leaves the last
+    record intact.  I/O errors are :class:`FlashError`."""
+
+    SLOTS = ("a", "b")
+
+    def __init__(self, directory: str):
+        self.dir = directory
+        try:
+            os.makedirs(directory, exist_ok=True)
+        except OSError as e:
+            raise FlashError(f"flash directory {directory} cannot be created: {e.strerror or e}") from None
+        self.sequence = 0
+        self.slot: str | None = None
+        self.errors: dict[str, str] = {}
+
+    def path(self, slot: str) -> str:
+        return os.path.join(self.dir, f"learned_{slot}.rec")
+
+    def load(self) -> dict:
+        """The newest valid record's states ({} if none); why a slot was refused is in ``errors``."""
+        best = None
+        self.errors = {}
+        for slot in self.SLOTS:
+            try:
+                with open(self.path(slot), "rb") as f:
+                    data = f.read(_HEAD.size + MAX_ENTRIES * _ENTRY.size + _CRC.size + 1)
+            except FileNotFoundError:
+                continue
+            except OSError as e:
+                self.errors[slot] = e.strerror or str(e)
+                continue
+            try:
+                seq, states = decode_record(data)
+            except RecordError as e:
+                self.errors[slot] = str(e)
+                continue
+            if best is None or (seq - best[0]) & 0xFFFFFFFF < 0x80000000:
+                best = (seq, slot, states)
+        if best is None:
+            self.sequence, self.slot = 0, None
+            return {}
+        self.sequence, self.slot, states = best
+        return states
+
+    def save(self, states: dict) -> None:
+        slot = "b" if self.slot == "a" else "a"
+        data = encode_record(states, self.sequence + 1)
+        try:
+            fd = os.open(self.path(slot), os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+            try:
+                os.write(fd, data)
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        except OSError as e:
+            raise FlashError(f"learned record slot {slot} ({self.path(slot)}) cannot be written: "
+                             f"{e.strerror or e}") from None
+        self.sequence += 1
+        self.slot = slot
+
+    def erase(self) -> None:
+        for slot in self.SLOTS:
+            try:
+                os.remove(self.path(slot))
+            except FileNotFoundError:
+                pass
+            except OSError as e:
+                raise FlashError(f"learned record slot {slot} cannot be erased: {e.strerror or e}") from None
+        self.sequence, self.slot = 0, None
