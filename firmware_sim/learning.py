@@ -11,8 +11,10 @@ stroke:
   on the late (safe) side of the cliff for every plant within the bounds that offset was
   chosen for (``benchmarks/bench_learning.py`` shows the matrix it holds on);
 * while the arrival is faster than ``accept``, x1 moves earlier by a damped secant step on
-  v(x1) (the slope measured from the last two strokes, bounded), never more than ``max_step``,
-  approaching the cliff from the late side only;
+  v²(x1), which is close to linear beside the cliff (the slope measured from the last two
+  strokes, bounded), never more than ``max_step``, approaching the cliff from the late side only;
+* a step earlier that did not make the arrival softer went past the valley's bottom (or the
+  measurement changed): x1 goes halfway back, and never again as early;
 * a turn-back marks a floor: x1 steps back later by ``back_step`` and never again comes within
   ``floor_margin`` of the floor;
 * an arrival at or below ``accept`` holds x1 (converged) until a stroke arrives faster again.
@@ -32,7 +34,7 @@ import math
 import os
 import struct
 import zlib
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass
 
 from dbc.errors import FlashError, ParameterError
 
@@ -59,15 +61,17 @@ def _finite_in(name, v, lo, hi):
 class LearnConfig:
     """The learning law's constants (SI: m, m/s)."""
 
-    target: float = 0.03          #: arrival velocity aimed at [m/s]
+    target: float = 0.025         #: arrival velocity aimed at [m/s]
     accept: float = 0.04          #: arrivals at or below this hold x1 [m/s]
-    start_offset: float = 4e-3    #: the first stroke brakes this much later than the table [m]
+    start_offset: float = 5.5e-3   #: the first stroke brakes this much later than the table [m]
     gap: float | None = 0.5e-3    #: x2 this far before the cap while learning (None: the table's x2) [m]
-    slope: float = 50.0           #: the first guess of dv/dx1 [m/s per m] (0.05 m/s per mm)
-    slope_min: float = 20.0       #: the measured slope is held within these [m/s per m]
-    slope_max: float = 400.0
+    #: v² grows about linearly with a later braking start beside the cliff: the first guess of
+    #: d(v²)/dx1 [m²/s² per m] (the paper's cylinder: about 8) and the bounds of the measured one
+    slope: float = 10.0
+    slope_min: float = 3.0
+    slope_max: float = 60.0
     damping: float = 0.7          #: the fraction of the secant step taken
-    max_step: float = 2e-3        #: never more than this per stroke [m]
+    max_step: float = 5e-3        #: never more than this per stroke [m]
     back_step: float = 1e-3       #: after a turn-back, this much later [m]
     floor_margin: float = 0.5e-3  #: never again this close to a turn-back [m]
     turn_back: float = 5e-3       #: a velocity against the stroke beyond this is a turn-back [m/s]
@@ -78,7 +82,7 @@ class LearnConfig:
         _finite_in("start offset", self.start_offset, -0.05, 0.05)
         if self.gap is not None:
             _finite_in("gap", self.gap, 0.0, 0.05)
-        _finite_in("slope_min", self.slope_min, 1.0, 1e4)
+        _finite_in("slope_min", self.slope_min, 0.1, 1e4)
         _finite_in("slope_max", self.slope_max, self.slope_min, 1e4)
         _finite_in("slope", self.slope, self.slope_min, self.slope_max)
         _finite_in("damping", self.damping, 0.05, 1.0)
@@ -96,8 +100,8 @@ class DirectionState:
     correction: float             #: x1 shift from the table's, along the motion [m] (+ = later)
     mode: int = CONSERVATIVE
     strokes: int = 0
-    slope: float = 50.0           #: dv/dx1 [m/s per m]
-    floor: float = -math.inf      #: the largest correction that turned back [m]
+    slope: float = 10.0           #: d(v²)/dx1 [m²/s² per m]
+    floor: float = -math.inf      #: the earliest correction still allowed [m] (after turn-backs)
     last_v: float = math.nan      #: the last measured arrival velocity [m/s]
     prev_c: float = math.nan      #: the correction and velocity of the stroke before [m], [m/s]
     prev_v: float = math.nan
@@ -193,30 +197,40 @@ class Learner:
         cfg = self.config
         st = self.state(s.direction)
         c = st.correction
+        first = st.strokes == 0       # from power-up: another start state than the later strokes
         st.strokes = min(st.strokes + 1, 65535)
         entry = {"direction": s.direction.name.lower(), "correction_mm": c * 1e3,
                  "arrival_m_s": s.v_arrival, "turned_back": s.turned_back, "travel_back_mm": s.back * 1e3}
         if s.turned_back:
             st.turned_back += 1
-            st.floor = max(st.floor, c)
-            st.correction = c + cfg.back_step
+            st.floor = max(st.floor, c + cfg.floor_margin)
+            st.correction = max(c + cfg.back_step, st.floor)
             st.mode = APPROACHING
             st.prev_c = st.prev_v = math.nan
         else:
             v = float(s.v_arrival)
             st.last_v = v
+            stepped_earlier = st.prev_v == st.prev_v and st.prev_c - c > 1e-6
             if v <= cfg.accept:
                 st.mode = CONVERGED
+            elif stepped_earlier and v >= st.prev_v:
+                # braking earlier did not make it softer: the valley's bottom lies between the
+                # two starts (or it was passed, and the cliff is near): halfway back, and never
+                # again as early as this one
+                st.floor = max(st.floor, c + 0.25 * (st.prev_c - c))
+                st.correction = max(0.5 * (c + st.prev_c), st.floor)
+                st.prev_c = st.prev_v = math.nan
+                st.mode = APPROACHING
             else:
-                if st.prev_v == st.prev_v and abs(st.prev_c - c) > 1e-6:
-                    k = (st.prev_v - v) / (st.prev_c - c)
-                    if k > 0:
-                        st.slope = min(max(k, cfg.slope_min), cfg.slope_max)
-                step = min(cfg.damping * (v - cfg.target) / st.slope, cfg.max_step)
-                new = c - step
-                if st.floor > -math.inf:
-                    new = max(new, st.floor + cfg.floor_margin)
-                st.prev_c, st.prev_v = c, v
+                if stepped_earlier:
+                    k = (st.prev_v ** 2 - v ** 2) / (st.prev_c - c)
+                    st.slope = min(max(k, cfg.slope_min), cfg.slope_max)
+                step = min(cfg.damping * (v * v - cfg.target ** 2) / st.slope, cfg.max_step)
+                new = max(c - step, st.floor)
+                if first:
+                    st.prev_c = st.prev_v = math.nan
+                else:
+                    st.prev_c, st.prev_v = c, v
                 st.correction = new
                 st.mode = APPROACHING
         entry["next_correction_mm"] = st.correction * 1e3
@@ -231,7 +245,7 @@ class Learner:
         for (m, d), st in sorted(self.states.items()):
             key = f"{Direction(d).name.lower()}" + (f"@{m:g}kg" if m else "")
             out[key] = {"correction_mm": st.correction * 1e3, "mode": MODES[st.mode], "strokes": st.strokes,
-                        "slope_m_s_per_mm": st.slope * 1e-3, "last_arrival_m_s": None if st.last_v != st.last_v else st.last_v,
+                        "slope_m2_s2_per_mm": st.slope * 1e-3, "last_arrival_m_s": None if st.last_v != st.last_v else st.last_v,
                         "turn_backs": st.turned_back,
                         "floor_mm": None if st.floor == -math.inf else st.floor * 1e3}
         return out

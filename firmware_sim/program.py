@@ -108,6 +108,13 @@ class OutputImage:
     edge: float = 0.0
 
 
+#: rescue thresholds: a velocity against the stroke beyond this is a turn-back [m/s]; slower
+#: than STALL_VELOCITY for STALL_TIME while braking is a stall
+RESCUE_VELOCITY = 5e-3
+STALL_VELOCITY = 1e-3
+STALL_TIME = 0.05
+
+
 @dataclass
 class ControlProgram:
     """Holds the coordinates and the sequence (direction, cycles left, dwell)."""
@@ -127,6 +134,13 @@ class ControlProgram:
     period: float = 1e-3            #: the scan period [s], for the acceleration estimate and the edges
     #: learning from stroke to stroke (firmware_sim.learning.Learner), or None
     learner: object = None
+    #: a stroke that turns back before it arrives (it braked too early) or stalls while braking
+    #: is driven on to its cap (positioning) instead of being accelerated again from below the
+    #: braking start into a hard impact; on with compensation or learning
+    rescue: bool = False
+    _rescued: bool = field(default=False, repr=False)
+    _moving: bool = field(default=False, repr=False)
+    _still: int = field(default=0, repr=False)
     _v_prev: float = field(default=math.nan, repr=False)
     _seq_prev: int = field(default=-1, repr=False)
     _accel: float = field(default=0.0, repr=False)
@@ -153,6 +167,8 @@ class ControlProgram:
 
     # -- learning hooks ----------------------------------------------------------------------
     def _begin_stroke(self) -> None:
+        self._rescued = self._moving = False
+        self._still = 0
         if self.learner is not None and self.direction != Direction.NONE:
             self.learner.begin(self.direction)
 
@@ -199,6 +215,23 @@ class ControlProgram:
             return Phase.BRAKING, max(0.0, e1)
         return Phase.ACCELERATION, 0.0
 
+    def _watch(self, d: Direction, image: InputImage) -> None:
+        """Rescue: a turn-back (against the stroke by more than RESCUE_VELOCITY after it was
+        moving) or a stall in braking (still for STALL_TIME) drives the piston on to its cap."""
+        w = (1.0 if d == Direction.EXTEND else -1.0) * image.velocity
+        if w > 10 * RESCUE_VELOCITY:
+            self._moving = True
+        if not self._moving:
+            return
+        if w < -RESCUE_VELOCITY:
+            self._rescued = True
+        elif abs(w) < STALL_VELOCITY and self.hold_valve == CONTROL_MAP[d][Phase.BRAKING]:
+            self._still += 1
+            if self._still * self.period >= STALL_TIME:
+                self._rescued = True
+        else:
+            self._still = 0
+
     def run(self, image: InputImage) -> OutputImage:
         d = self.direction
         self._estimate(image)
@@ -226,7 +259,9 @@ class ControlProgram:
         # stroke begins, whatever the position; a piston pushed back off the cap is pressed
         # back against it instead of being braked, driven back and accelerated again
         edge = 0.0
-        if self._arrived:
+        if self.rescue and not self._arrived and not self._rescued:
+            self._watch(d, image)
+        if self._arrived or self._rescued:
             phase = Phase.POSITIONING
         else:
             x1, x2 = self.coordinates_of(d)

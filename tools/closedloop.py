@@ -80,7 +80,8 @@ class ClosedLoop:
         if self.learn is not None:
             self.learner = Learner(self.learn, self.plant.x_start, self.plant.x_end, states=self.learned)
         self.program = ControlProgram(self.coordinates, dwell_scans=int(round(self.dwell / self.period)),
-                                      compensation=self.compensation, period=self.period, learner=self.learner)
+                                      compensation=self.compensation, period=self.period, learner=self.learner,
+                                      rescue=self.compensation is not None or self.learner is not None)
         self.k = 0
 
     def _image(self) -> InputImage:
