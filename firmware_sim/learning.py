@@ -30,9 +30,12 @@ written leaves the other; a record whose CRC holds but whose contents are absurd
 """
 from __future__ import annotations
 
+import copy
+import logging
 import math
 import os
 import struct
+import threading
 import zlib
 from dataclasses import dataclass
 
@@ -326,6 +329,12 @@ class LearnedStore:
         self.sequence = 0
         self.slot: str | None = None
         self.errors: dict[str, str] = {}
+        self.write_errors = 0
+        self.last_error = ""
+        self._cond = threading.Condition()
+        self._queued = None
+        self._busy = False
+        self._writer = None
 
     def path(self, slot: str) -> str:
         return os.path.join(self.dir, f"learned_{slot}.rec")
@@ -372,7 +381,43 @@ class LearnedStore:
         self.sequence += 1
         self.slot = slot
 
+    def save_later(self, states: dict) -> None:
+        """Save a copy of ``states`` in a writer thread (a flash write, fsync included, takes
+        milliseconds: never in the scan).  The newest copy wins; :meth:`flush` waits for it."""
+        with self._cond:
+            self._queued = copy.deepcopy(states)
+            if self._writer is None or not self._writer.is_alive():
+                self._writer = threading.Thread(target=self._write_loop, name="learned-record", daemon=True)
+                self._writer.start()
+            self._cond.notify()
+
+    def _write_loop(self) -> None:
+        while True:
+            with self._cond:
+                while self._queued is None:
+                    if not self._cond.wait(timeout=1.0):
+                        self._writer = None
+                        return
+                states, self._queued = self._queued, None
+                self._busy = True
+            try:
+                self.save(states)
+            except FlashError as e:
+                self.write_errors += 1
+                self.last_error = str(e)
+                logging.getLogger(__name__).error("%s", e)
+            finally:
+                with self._cond:
+                    self._busy = False
+                    self._cond.notify_all()
+
+    def flush(self, timeout: float = 5.0) -> bool:
+        """Wait until every queued save is written; False if that took longer than ``timeout``."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self._queued is None and not self._busy, timeout)
+
     def erase(self) -> None:
+        self.flush()
         for slot in self.SLOTS:
             try:
                 os.remove(self.path(slot))

@@ -21,7 +21,9 @@ from dbc.errors import ParameterError
 from dbc.nodecli import add_cpu_option, node_main, pin_to_cpus, stop_on_signals
 from dbc.options import arg_number, arg_whole, check_input, check_output
 
+from .compensation import Compensation
 from .engine import EngineConfig, ScanEngine, prepare_process_for_scanning
+from .learning import CONSERVATIVE, OFF, LearnConfig, LearnedStore, Learner, encode_record
 from .program import ControlProgram, Coordinates, Direction, InputImage, OutputImage
 from .states import Event, State
 
@@ -59,6 +61,9 @@ class ControllerIO:
         self.lockstep = lockstep
         self.polling = polling      # realtime without a receive thread: read in idle(), read_inputs()
         self.valve_type = 0         # VALVE_TYPES: which solenoids the wanted position needs
+        self.period = 1e-3          # the scan period: an edge lies within it
+        self.learner = None         # firmware_sim.learning.Learner, reported in ControllerLearning
+        self.compensating = False
         self.status_period = status_period
         self.commands: deque = deque(maxlen=64)
         self._last_cmd_seq = None
@@ -107,9 +112,12 @@ class ControllerIO:
 
     def write_outputs(self, out: OutputImage, state: State, counter: int) -> None:
         y_retract, y_extend = solenoids(out, self.valve_type)
+        edge_us = 0
+        if out.edge > 0.0:   # whole microseconds within the period (the plant's frame of reference)
+            edge_us = max(0, min(int(round(out.edge * 1e6)), int(round(self.period * 1e6)) - 1, 65535))
         sig = {"ValveY": y_retract, "Direction": int(out.direction), "Phase": int(out.phase),
                "CtrlState": int(state), "Lockstep": int(self.lockstep), "ScanCounter": counter & 0xFFFF,
-               "ValveY2": y_extend}
+               "ValveY2": y_extend, "EdgeOffset": edge_us}
         self._last_valve = sig
         self._sent_at = time.monotonic()
         self.net.send("ValveCommand", sig)
@@ -140,6 +148,28 @@ class ControllerIO:
             "MaxLateness": round(_clamp(st.window_max_lateness * 1e3, 4.095), 3),
             "OverrunCount": min(st.overruns, 63), "ActiveTableId": self.table_id & 0x3F})
         st.window_max_lateness = 0.0
+        if self.learner is not None or self.compensating:
+            self.send_learning()
+
+    def send_learning(self) -> None:
+        sig = {"ExtendCorrection": 0.0, "RetractCorrection": 0.0, "LastArrival": 0.0, "ExtendLearn": OFF,
+               "RetractLearn": OFF, "Compensation": int(self.compensating), "LearnedStrokes": 0}
+        lr = self.learner
+        if lr is not None:
+            n = 0
+            for d, c_key, m_key in ((Direction.EXTEND, "ExtendCorrection", "ExtendLearn"),
+                                    (Direction.RETRACT, "RetractCorrection", "RetractLearn")):
+                stt = lr.states.get((round(lr.mass_key, 1), int(d)))
+                if stt is None:
+                    sig[c_key], sig[m_key] = round(lr.config.start_offset * 1e3, 2), CONSERVATIVE
+                    continue
+                sig[c_key] = round(min(max(stt.correction * 1e3, -327.68), 327.67), 2)
+                sig[m_key] = stt.mode
+                n += stt.strokes
+            last = lr.history[-1]["arrival_m_s"] if lr.history else 0.0
+            sig["LastArrival"] = round(min(max(last if last == last else 0.0, 0.0), 6.5535), 4)
+            sig["LearnedStrokes"] = min(n, 255)
+        self.net.send("ControllerLearning", sig)
 
     def _command(self, engine: ScanEngine, r) -> None:
         v = r.values
@@ -176,11 +206,36 @@ class ControllerNode:
 
     def __init__(self, network: Network, coordinates: Coordinates, config: EngineConfig,
                  dwell_scans: int = 0, flash_dir: str | None = None, cylinder=None,
-                 secret: bytes | None = None, dead_length: float = 0.01, valve_type: int = 0):
+                 secret: bytes | None = None, dead_length: float = 0.01, valve_type: int = 0,
+                 compensation: Compensation | None = None, learn: LearnConfig | None = None,
+                 learned_dir: str | None = None, stroke_ends: tuple[float, float] | None = None):
         self.network = network
         self.io = ControllerIO(network, config.clock == "lockstep", config.status_period,
                                polling=config.busy_wait)
-        self.program = ControlProgram(coordinates.validate(), dwell_scans=dwell_scans)
+        self.io.period = config.period
+        self.learned_store = None
+        learner = None
+        if learn is not None:
+            if stroke_ends is None:
+                if cylinder is None:
+                    raise ParameterError("learning needs the cylinder's stroke: --stroke (and --x01)")
+                stroke_ends = (dead_length, cylinder[0] - dead_length)
+            states = {}
+            if learned_dir:
+                self.learned_store = LearnedStore(learned_dir)
+                states = self.learned_store.load()
+                for slot, why in self.learned_store.errors.items():
+                    log.warning("learned record slot %s refused: %s", slot, why)
+            learner = Learner(learn, *stroke_ends, states=states, on_update=self._learned)
+            if cylinder is not None:
+                learner.mass_key = 0.0
+        if compensation is not None:
+            compensation = compensation.validate()
+        self.io.learner = learner
+        self.io.compensating = compensation is not None
+        self.program = ControlProgram(coordinates.validate(), dwell_scans=dwell_scans, compensation=compensation,
+                                      period=config.period, learner=learner,
+                                      rescue=compensation is not None or learner is not None)
         self.engine = ScanEngine(self.program, self.io, config)
         self.fallback = coordinates
         self.cylinder = cylinder          # (stroke [m], mass [kg], pressure [Pa]) for the table
@@ -200,6 +255,8 @@ class ControllerNode:
             self.apply_table()
             self.uds = UdsServer(self.banks, busy=self._moving, on_activate=lambda t: self.apply_table(),
                                  on_reset=self._ecu_reset, secret=DEFAULT_SECRET if secret is None else secret)
+            if self.program.learner is not None:
+                self.uds.learned = _LearnedAccess(self)
             self._link = IsoTpLink(network, self.uds)
             self.io.on_housekeeping = self._between_strokes
             self.io.refuse_strokes = lambda: "a table download is open" if self.uds.download_open else None
@@ -246,6 +303,12 @@ class ControllerNode:
             raise TableError(f"coordinates for this cylinder: {e}") from None
         return e1, e2, r1, r2
 
+    def _learned(self, learner) -> None:
+        """After every learning update: the record to flash (power-cut safe), the frame out."""
+        if self.learned_store is not None:
+            self.learned_store.save_later(learner.states)   # in a writer thread, never in the scan
+        self.io.send_learning()
+
     def _moving(self) -> bool:
         return self.program.busy or abs(self.engine.image.velocity) > 1e-4
 
@@ -273,6 +336,8 @@ class ControllerNode:
         L, m, p = self.cylinder
         if mass is not None:
             m = mass
+            if self.program.learner is not None:
+                self.program.learner.mass_key = float(mass)   # corrections are kept per payload mass
         try:
             e1, e2, r1, r2 = self.fits(t, (L, m, p))
             self.program.coordinates = Coordinates(e1, e2, r1, r2).validate()
@@ -304,6 +369,10 @@ class ControllerNode:
         return self
 
     def __exit__(self, *exc):
+        if self.program.learner is not None:
+            self.program.stop()               # learn from the stroke under way, if it arrived
+        if self.learned_store is not None and not self.learned_store.flush(5.0):
+            log.error("the learned record was still being written at exit")
         try:
             # realtime: leave the valve de-energised; lockstep: a new frame would step the plant
             if self.network.bus is not None and not self.io.lockstep:
@@ -322,10 +391,40 @@ class ControllerNode:
                 "fault_meaning": self.engine.fault.meaning, "strokes_done": self.program.strokes_done,
                 "stats": self.engine.stats.as_dict(),
                 "commands_refused": dict(self.io.refused), "rejected_events": self.engine.rejected_events,
+                "compensation": None if self.program.compensation is None else {
+                    "latency_ms": self.program.compensation.latency * 1e3,
+                    "tau_on_ms": self.program.compensation.tau_on * 1e3,
+                    "tau_off_ms": self.program.compensation.tau_off * 1e3},
+                "learning": None if self.program.learner is None else {
+                    "directions": self.program.learner.report(), "history": self.program.learner.history,
+                    "record": None if self.learned_store is None else {
+                        "directory": self.learned_store.dir, "sequence": self.learned_store.sequence,
+                        "refused_slots": self.learned_store.errors, "write_errors": self.learned_store.write_errors,
+                        "last_error": self.learned_store.last_error}},
                 "uds": None if self.uds is None else {"refusals": self.uds.refusals, "last_error": self.uds.last_error,
                                                       "transport_errors": self._link.errors},
                 "network": {"received": dict(self.network.counts), "sent": dict(self.network.sent),
                             "malformed_reasons": dict(self.network.malformed_reasons)}}
+
+
+class _LearnedAccess:
+    """The learned record as the UDS server reads and resets it."""
+
+    def __init__(self, node: "ControllerNode"):
+        self.node = node
+
+    def read(self) -> bytes:
+        lr = self.node.program.learner
+        seq = self.node.learned_store.sequence if self.node.learned_store else 0
+        return encode_record(lr.states, seq)
+
+    def reset(self) -> None:
+        lr = self.node.program.learner
+        lr.reset()
+        if self.node.learned_store is not None:
+            self.node.learned_store.erase()
+        log.warning("learned braking corrections reset over UDS")
+        self.node.io.send_learning()
 
 
 def parse_pair_mm(text: str, name: str) -> tuple[float, float]:
@@ -409,6 +508,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="run the scan with SCHED_FIFO priority N (1..99; needs the right to)")
     p.add_argument("--extra-program-time", type=arg_number(0.0, 1000.0, "ms"), default=0.0, metavar="MS",
                    help="fault injection: make the program this much slower")
+    g = p.add_argument_group("dead-time compensation and learning")
+    g.add_argument("--compensate", action="store_true",
+                   help="predict each coordinate's crossing and place the valve edge early by the valve's dead "
+                        "time and the latency (a timestamped edge within the scan)")
+    g.add_argument("--latency", type=arg_number(0.0, 200.0, "ms"), default=0.0, metavar="MS",
+                   help="compensation: from the scan to the plant applying the frame (0 in lockstep)")
+    g.add_argument("--tau-on", type=arg_number(0.0, 200.0, "ms"), default=0.0, metavar="MS",
+                   help="compensation: the valve's dead time when a solenoid is energised (data sheet)")
+    g.add_argument("--tau-off", type=arg_number(0.0, 200.0, "ms"), default=0.0, metavar="MS",
+                   help="compensation: ... when it is de-energised")
+    g.add_argument("--learn", action="store_true",
+                   help="learn the braking start from stroke to stroke (kept per direction and payload mass in the "
+                        "flash directory's learned record; needs --stroke)")
+    g.add_argument("--learned-dir", metavar="DIR",
+                   help="where the learned record is kept (default: the --flash directory; neither: not kept)")
+    g.add_argument("--learn-start", type=arg_number(-50.0, 50.0, "mm"), default=LearnConfig.start_offset * 1e3,
+                   metavar="MM", help="the first stroke of an untaught cylinder brakes this much later than "
+                                      f"the table (default {LearnConfig.start_offset * 1e3:g})")
+    g.add_argument("--learn-target", type=arg_number(0.1, 1000.0, "mm/s"), default=LearnConfig.target * 1e3,
+                   metavar="MM/S", help=f"arrival velocity aimed at (default {LearnConfig.target * 1e3:g})")
     add_cpu_option(p)
     add_bus_options(p)
 
@@ -435,6 +554,24 @@ def run_from_args(args) -> int:
             raise ParameterError(f"--start must be extend, retract or cycles:N (N 1..1000), got {args.start!r}")
     if args.stats:
         check_output(args.stats, "--stats")
+    compensation = learn = None
+    if args.compensate:
+        compensation = Compensation(latency=args.latency * 1e-3, tau_on=args.tau_on * 1e-3,
+                                    tau_off=args.tau_off * 1e-3, valve_type=VALVE_TYPES[args.valve]).validate()
+    elif args.latency or args.tau_on or args.tau_off:
+        raise ParameterError("--latency, --tau-on and --tau-off are for --compensate")
+    stroke_ends = None
+    if args.learn:
+        if args.stroke is None:
+            raise ParameterError("--learn needs --stroke (the learner places x2 before the cap)")
+        if not 2 * args.x01 < args.stroke:
+            raise ParameterError(f"--x01 {args.x01:g} mm leaves no stroke of --stroke {args.stroke:g} mm")
+        target = args.learn_target * 1e-3
+        learn = LearnConfig(start_offset=args.learn_start * 1e-3, target=target,
+                            accept=max(LearnConfig.accept, target + 0.01)).validate()
+        stroke_ends = (args.x01 * 1e-3, (args.stroke - args.x01) * 1e-3)
+    elif args.learned_dir:
+        raise ParameterError("--learned-dir is for --learn")
     cyl = None
     if args.flash:
         if None in (args.stroke, args.mass, args.pressure):
@@ -453,12 +590,14 @@ def run_from_args(args) -> int:
     log.info("process prepared: %s", prepared)
     stop = threading.Event()
     stop_on_signals(stop)
-    net = Network(open_bus(bus_cfg), own_names=("ValveCommand", "ControllerStatus"))
+    net = Network(open_bus(bus_cfg), own_names=("ValveCommand", "ControllerStatus", "ControllerLearning"))
     net.poll_spin = poll_spin
     try:
         node = ControllerNode(net, coords, cfg, dwell_scans=int(round(args.dwell / args.period)),
                               flash_dir=args.flash, cylinder=cyl, secret=secret, dead_length=args.x01 * 1e-3,
-                              valve_type=VALVE_TYPES[args.valve])
+                              valve_type=VALVE_TYPES[args.valve], compensation=compensation, learn=learn,
+                              learned_dir=args.learned_dir or args.flash if args.learn else None,
+                              stroke_ends=stroke_ends)
     except BaseException:
         net.shutdown()
         raise

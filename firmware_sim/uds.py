@@ -2,7 +2,9 @@
 
 Services: DiagnosticSessionControl (0x10), ECUReset (0x11), SecurityAccess (0x27),
 RoutineControl (0x31, routine 0xFF01: check the downloaded image and activate it),
-RequestDownload (0x34), TransferData (0x36), RequestTransferExit (0x37), TesterPresent (0x3E).
+RequestDownload (0x34), TransferData (0x36), RequestTransferExit (0x37), TesterPresent (0x3E),
+and for the learned braking corrections ReadDataByIdentifier (0x22) / WriteDataByIdentifier
+(0x2E, 0x00 = reset; a non-default session, security access, the piston at rest) on DID 0xF1A0.
 Refusals are negative responses with the standard codes (:class:`Nrc`); the old table stays
 active whatever a download does.  :class:`UdsServer` is pure protocol logic on byte strings;
 :class:`IsoTpLink` carries it over ISO-TP (can-isotp) on the node's :class:`dbc.Network`.
@@ -44,6 +46,8 @@ log = logging.getLogger(__name__)
 REQUEST_ID = 0x7E0
 RESPONSE_ID = 0x7E8
 CHECK_ROUTINE = 0xFF01
+#: ReadDataByIdentifier / WriteDataByIdentifier: the learned braking corrections (firmware_sim.learning)
+LEARNED_DID = 0xF1A0
 MAX_BLOCK = 1024           # data bytes per TransferData
 
 
@@ -113,6 +117,8 @@ class UdsServer:
         self._verified = None     # a table downloaded and verified, waiting for activation
         self.last_error = ""
         self.refusals = 0
+        #: the learned record: ``read() -> bytes`` and ``reset()`` (None: no learning)
+        self.learned = None
 
     @property
     def download_open(self) -> bool:
@@ -298,6 +304,38 @@ class UdsServer:
             self.on_activate(t)
         return bytes([0x71, 1]) + CHECK_ROUTINE.to_bytes(2, "big") + bytes([0x00 if ok else 0x01])
 
+    def _read_did(self, req):
+        """ReadDataByIdentifier: LEARNED_DID gives the learned record as it is in flash."""
+        if len(req) != 3:
+            raise UdsError(0x22, Nrc.INCORRECT_MESSAGE_LENGTH)
+        did = int.from_bytes(req[1:3], "big")
+        if did != LEARNED_DID or self.learned is None:
+            raise UdsError(0x22, Nrc.REQUEST_OUT_OF_RANGE, f"data identifier 0x{did:04X}")
+        return bytes([0x62]) + req[1:3] + self.learned.read()
+
+    def _write_did(self, req):
+        """WriteDataByIdentifier LEARNED_DID with the one byte 0x00: forget what was learned
+        (both directions, every payload mass).  Extended or programming session, unlocked, piston
+        at rest."""
+        if len(req) < 3:
+            raise UdsError(0x2E, Nrc.INCORRECT_MESSAGE_LENGTH)
+        did = int.from_bytes(req[1:3], "big")
+        if did != LEARNED_DID or self.learned is None:
+            raise UdsError(0x2E, Nrc.REQUEST_OUT_OF_RANGE, f"data identifier 0x{did:04X}")
+        if req[3:] != b"\x00":
+            raise UdsError(0x2E, Nrc.REQUEST_OUT_OF_RANGE, "only 0x00 (reset) can be written to the learned record")
+        if self.session == 1:
+            raise UdsError(0x2E, Nrc.SERVICE_NOT_SUPPORTED_IN_ACTIVE_SESSION, "default session")
+        if not self.unlocked:
+            raise UdsError(0x2E, Nrc.SECURITY_ACCESS_DENIED)
+        if self.busy():
+            raise UdsError(0x2E, Nrc.CONDITIONS_NOT_CORRECT, "the piston may be moving")
+        try:
+            self.learned.reset()
+        except FlashError as e:
+            raise UdsError(0x2E, Nrc.GENERAL_PROGRAMMING_FAILURE, str(e)) from None
+        return bytes([0x6E]) + req[1:3]
+
     def _tester_present(self, req):
         if len(req) != 2 or req[1] & 0x7F:
             raise UdsError(0x3E, Nrc.SUBFUNCTION_NOT_SUPPORTED)
@@ -308,7 +346,8 @@ class UdsServer:
             self._dl = None
             self.banks.abort()
 
-    _SERVICES = {0x10: _session, 0x11: _reset, 0x27: _security, 0x31: _routine, 0x34: _request_download,
+    _SERVICES = {0x10: _session, 0x11: _reset, 0x22: _read_did, 0x27: _security, 0x2E: _write_did,
+                 0x31: _routine, 0x34: _request_download,
                  0x36: _transfer, 0x37: _exit, 0x3E: _tester_present}
 
 

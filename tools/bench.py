@@ -62,6 +62,13 @@ class Scenario:
     #: after the last arrival the run goes on this long (simulated time in lockstep), so that the
     #: last stroke's impacts after its arrival are in the report too [s]
     settle: float = 0.5
+    #: the controller places its valve edges early by the valve's dead times (the cylinder's
+    #: tau_on / tau_off, as a data sheet gives them) and the latency
+    compensate: bool = False
+    #: the controller learns the braking start from stroke to stroke (compensating as well); the
+    #: record is kept in ``learned_dir`` (default: the flash directory)
+    learn: bool = False
+    learned_dir: str | None = None
 
     def validate(self) -> "Scenario":
         """Every field of the right type, finite and in range, before anything starts."""
@@ -85,6 +92,13 @@ class Scenario:
         number("max impact", self.max_impact, 0.0, 10.0, "m/s", lo_open=True)
         number("settle", self.settle, 0.0, 60.0, "s")
         number("poll spin", self.poll_spin, 0.0, 0.1, "s")
+        for name in ("compensate", "learn"):
+            if not isinstance(getattr(self, name), bool):
+                raise ParameterError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        if self.learned_dir is not None and not (isinstance(self.learned_dir, str) and self.learned_dir):
+            raise ParameterError(f"learned_dir must be a directory name, got {self.learned_dir!r}")
+        if self.learned_dir and not self.learn:
+            raise ParameterError("learned_dir is for learn = true")
         if self.flash_dir is not None and not isinstance(self.flash_dir, str):
             raise ParameterError(f"flash_dir must be a directory name, got {self.flash_dir!r}")
         if self.flash_dir and not os.path.isdir(self.flash_dir):
@@ -251,6 +265,23 @@ def _flash_args(sc: Scenario) -> list[str]:
             "--pressure", f"{p.pm * 1e-6:g}", "--x01", f"{p.x01 * 1e3:g}"]
 
 
+def _learning_args(sc: Scenario) -> list[str]:
+    """The controller's compensation and learning options: the valve's dead times as its data
+    sheet gives them (the cylinder's), the latency of the bench's bus (none in lockstep)."""
+    if not (sc.compensate or sc.learn):
+        return []
+    p = from_user_units(sc.params)
+    latency = 0.0 if sc.clock == "lockstep" else 0.2
+    out = ["--compensate", "--latency", f"{latency:g}", "--tau-on", f"{p.tau_on * 1e3:g}",
+           "--tau-off", f"{p.tau_off * 1e3:g}"]
+    if sc.learn:
+        out += ["--learn", "--stroke", f"{p.L * 1e3:g}", "--x01", f"{p.x01 * 1e3:g}"]
+        d = sc.learned_dir or sc.flash_dir
+        if d:
+            out += ["--learned-dir", d]
+    return out
+
+
 def _valve_name(sc: Scenario) -> str:
     """The valve of the bench's cylinder, for the controller's outputs."""
     from plant.params import VALVE_CODES
@@ -323,7 +354,7 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
         *_coordinate_args(sc),
         "--dwell", f"{sc.dwell * 1e3:g}", "--input-timeout", f"{sc.input_timeout * 1e3:g}",
         *(["--watchdog-time", f"{sc.watchdog_time * 1e3:g}"] if sc.watchdog_time else []),
-        *_flash_args(sc), "--stats", stats["controller"],
+        *_flash_args(sc), *_learning_args(sc), "--stats", stats["controller"],
         "--valve", _valve_name(sc), "--duration", str(sc.timeout + 10)), "controller")
     tap = _Tap()
     own: list[tuple[int, bytes]] = []   # the frames the bench sent: anything else is someone else's
@@ -433,6 +464,9 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
                                                             "state", "fault", "table")}
                     for n, r in nodes.items() if r}
     rep["foreign_frames"] = foreign_frames(frames, own, sc.clock, nodes.get("plant"))
+    ctl = nodes.get("controller") or {}
+    rep["compensation"] = ctl.get("compensation")
+    rep["learning"] = ctl.get("learning")
     rep["processes"] = {"plant": {"pid": plant.pid, "returncode": plant.proc.returncode, "alive": plant.alive()},
                         "controller": {"pid": fw.pid, "returncode": fw.proc.returncode, "alive": fw.alive()}}
     if relay:

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["plot_trajectory", "plot_surface", "plot_critical", "plot_bench", "plot_table", "plot_compare"]
+__all__ = ["plot_trajectory", "plot_surface", "plot_critical", "plot_bench", "plot_table", "plot_compare", "plot_learning"]
 
 
 def _plt():
@@ -202,3 +202,35 @@ def plot_compare(comp, path: str) -> None:
     axes[1].set_xlabel("time [s]")
     axes[1].legend(loc="best")
     _finish(plt, fig, axes, path)
+
+
+def plot_learning(rep: dict, path: str, goal: float = 0.05) -> None:
+    """Commissioning: per stroke the arrival velocity (the plant's largest impact and what the
+    controller measured) and the learned braking-start correction, per direction."""
+    plt = _plt()
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)
+    hist = rep["learning"]["history"]
+    strokes = rep.get("strokes", [])
+    for d, colour in (("extend", "tab:blue"), ("retract", "tab:orange")):
+        idx = [i + 1 for i, h in enumerate(hist) if h["direction"] == d]
+        meas = [h["arrival_m_s"] for h in hist if h["direction"] == d]
+        corr = [h["correction_mm"] for h in hist if h["direction"] == d]
+        tb = [i + 1 for i, h in enumerate(hist) if h["direction"] == d and h["turned_back"]]
+        a1.plot(idx, meas, "o--", color=colour, label=f"{d}: measured by the controller")
+        imp = [s["max_impact_m_s"] for s in strokes if s["direction"] == d]
+        if len(imp) == len(idx):
+            a1.plot(idx, imp, "s-", color=colour, alpha=0.5, label=f"{d}: largest impact (plant)")
+        if tb:
+            a1.plot(tb, [meas[idx.index(i)] for i in tb], "x", color="red", ms=10, label=f"{d}: turned back")
+        a2.plot(idx, corr, "o-", color=colour, label=d)
+    a1.axhline(goal, color="green", ls=":", label=f"goal {goal:g} m/s")
+    a1.set_ylabel("arrival velocity [m/s]")
+    a1.set_title("learning the braking start, stroke by stroke")
+    a2.set_ylabel("braking start correction [mm] (+ later)")
+    a2.set_xlabel("stroke")
+    for ax in (a1, a2):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

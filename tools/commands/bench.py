@@ -42,7 +42,16 @@ def add_subparser(sub) -> None:
                         "(default 0.15 m/s; exit status 3)")
     p.add_argument("--log", metavar="FILE", help="record every frame (.blf, .asc, or .log = candump format)")
     p.add_argument("--json", action="store_true", help="the report as JSON")
-    p.add_argument("--plot", metavar="FILE.png", help="position, velocity, pressures and valve against time")
+    p.add_argument("--plot", metavar="FILE.png", help="position, velocity, pressures and valve against time "
+                                                     "(with --learn: the convergence, stroke by stroke)")
+    p.add_argument("--compensate", action="store_true",
+                   help="the controller predicts each crossing and places its valve edges early by the valve's "
+                        "dead times (the cylinder's tau_on/tau_off) and the latency")
+    p.add_argument("--learn", action="store_true",
+                   help="commissioning: the controller learns the braking start from stroke to stroke "
+                        "(compensating too); prints each stroke's impact and stores the learned record")
+    p.add_argument("--learned-dir", metavar="DIR",
+                   help="where --learn keeps the learned record (default: --flash DIR, else ./pneumohil-learned)")
     dbc.add_bus_options(p, poll_spin_default="0 here: the bench's recorder must see every frame, and "
                                              "two spinning nodes starve it on a small machine")
     p.set_defaults(func=_do_bench)
@@ -75,6 +84,17 @@ def scenario_from_args(args):
         ch["flash_dir"] = args.flash
     if args.busy_wait:
         ch["busy_wait"] = True
+    if args.compensate:
+        ch["compensate"] = True
+    if args.learn:
+        ch["learn"] = True
+        d = args.learned_dir or args.flash or sc.learned_dir or sc.flash_dir or "pneumohil-learned"
+        import os
+        os.makedirs(d, exist_ok=True)
+        ch["learned_dir"] = d
+    elif args.learned_dir:
+        from dbc.errors import ParameterError
+        raise ParameterError("--learned-dir is for --learn")
     if args.poll_spin is not None:
         ch["poll_spin"] = dbc.poll_spin_from_args(args)
     if args.preset:
@@ -111,8 +131,12 @@ def _do_bench(args) -> int:
         print("\r", end="", file=sys.stderr)
     rep = res.report
     if args.plot:
-        from tools.plotting import plot_bench
-        plot_bench(res.frames, sc, args.plot)
+        if rep.get("learning"):
+            from tools.plotting import plot_learning
+            plot_learning(rep, args.plot)
+        else:
+            from tools.plotting import plot_bench
+            plot_bench(res.frames, sc, args.plot)
     if args.json:
         print_json(rep)
     else:
@@ -177,6 +201,22 @@ def print_report(rep: dict) -> None:
         for f in ff["frames"]:
             print(f"  at {f['t_s']:.3f} s: {f['message']} {f['what']} [{f['kind']}]"
                   + (f": {f['effect']}" if f.get("effect") else ""))
+    comp = rep.get("compensation")
+    if comp:
+        print(f"compensation: edges {comp['latency_ms']:g} ms latency + dead time (on {comp['tau_on_ms']:g} ms, "
+              f"off {comp['tau_off_ms']:g} ms) early")
+    lr = rep.get("learning")
+    if lr:
+        print("learning, stroke by stroke (what the controller measured; the impacts above are the plant's):")
+        for i, h in enumerate(lr["history"], 1):
+            print(f"  {i:3d} {h['direction']:<8} x1 {h['correction_mm']:+7.3f} mm: arrival {h['arrival_m_s']:.4f} m/s"
+                  + (" TURNED BACK" if h["turned_back"] else "") + f" -> next {h['next_correction_mm']:+7.3f} mm "
+                  f"({h['mode']})")
+        for k, d in lr["directions"].items():
+            print(f"  learned {k}: {d['correction_mm']:+.3f} mm ({d['mode']}, {d['strokes']} strokes, "
+                  f"{d['turn_backs']} turn-backs)")
+        rec = lr.get("record")
+        print(f"  stored in {rec['directory']} (record {rec['sequence']})" if rec else "  not stored (no directory)")
     for e in rep.get("events", []):
         print(f"event: {e}")
     if rep.get("relay"):

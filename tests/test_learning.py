@@ -1,0 +1,388 @@
+"""Timestamped valve edges, dead-time compensation, learning from stroke to stroke, and the
+learned record in flash: each off the nominal point (between scan phases, on plants that differ
+from the table's, killed mid-write, CRC-valid nonsense)."""
+import dataclasses as dc
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import dbc
+from firmware_sim.compensation import NO_CROSSING, Compensation, energises, predict_crossing
+from firmware_sim.learning import (APPROACHING, LearnConfig, LearnedStore, Learner, RecordError, decode_record,
+                                   encode_record)
+from firmware_sim.program import ControlProgram, Coordinates, Direction, InputImage, Phase
+from plant.node import PlantModel, PlantNode
+from plant.params import CylinderParams
+from plant.simulate import simulate_stroke
+from tools.closedloop import ClosedLoop, compensation_for, edge_on_wire
+
+PAPER = CylinderParams()
+
+
+@pytest.fixture(scope="module")
+def table_coords():
+    from tools.table import coordinates_for
+    (e1, e2), (r1, r2), _ = coordinates_for(PAPER)
+    return Coordinates(e1, e2, r1, r2)
+
+
+# -- the predictor ---------------------------------------------------------------------------
+def test_the_crossing_prediction_is_exact_for_constant_velocity_and_acceleration():
+    assert predict_crossing(0.10, 0.5, 0.0, 0.101, 1.0, 1.0) == pytest.approx(2e-3, rel=1e-12)
+    # x + v t + a t²/2 = target: 0.1 + 0.5 t + 5 t² = 0.101 -> t = 1.9298...e-3
+    t = predict_crossing(0.10, 0.5, 10.0, 0.101, 1.0, 1.0)
+    assert 0.10 + 0.5 * t + 5.0 * t * t == pytest.approx(0.101, abs=1e-15)
+    # retract: mirror image
+    assert predict_crossing(0.30, -0.5, 0.0, 0.299, -1.0, 1.0) == pytest.approx(2e-3, rel=1e-12)
+    assert predict_crossing(0.30, 0.5, 0.0, 0.301, -1.0, 1.0) == 0.0      # already past
+
+
+def test_the_prediction_never_runs_through_a_stop_or_away_from_the_target():
+    # decelerating to a stop 1.25 mm ahead: a target 2 mm ahead is never reached
+    assert predict_crossing(0.1, 0.5, -100.0, 0.102, 1.0, 10.0) == NO_CROSSING
+    assert predict_crossing(0.1, -0.5, 0.0, 0.102, 1.0, 10.0) == NO_CROSSING   # moving away
+    assert predict_crossing(0.1, 0.5, 0.0, 0.2, 1.0, 0.1) == NO_CROSSING       # beyond the horizon
+    assert predict_crossing(0.1, 0.0, 0.0, 0.1, 1.0, 0.1) == 0.0               # at it
+    assert math.isfinite(predict_crossing(0.1, -0.1, 50.0, 0.101, 1.0, 1.0))   # turned forward by the drive
+
+
+def test_energising_follows_the_plant_valves_rule():
+    assert energises(0.0, 1.0, 0) and not energises(1.0, 0.0, 0)
+    assert energises(0.5, 1.0, 2) and not energises(1.0, 0.5, 2)
+    c = Compensation(latency=2e-4, tau_on=0.012, tau_off=0.018).validate()
+    assert c.lead(0.0, 1.0) == pytest.approx(0.0122) and c.lead(1.0, 0.0) == pytest.approx(0.0182)
+    for bad in (dict(latency=-1e-3), dict(tau_on=math.nan), dict(tau_off=1.0), dict(tau_on="5")):
+        with pytest.raises(dbc.ParameterError):
+            Compensation(**bad).validate()
+
+
+def test_the_compensating_program_places_the_edge_at_the_predicted_crossing():
+    c = Coordinates(0.3, 0.35, 0.1, 0.05)
+    prog = ControlProgram(c, compensation=Compensation(), period=1e-3)
+    prog.command(Direction.EXTEND)
+    img = lambda x, v, k: InputImage(position=x, velocity=v, seq=k, valid=True)  # noqa: E731
+    prog.run(img(0.2994, 0.1, 0))
+    prog.run(img(0.2995, 0.1, 1))
+    o = prog.run(img(0.2996, 0.1, 2))        # 0.4 mm before x1 at 0.1 m/s: 4 ms, not in this scan
+    assert o.phase == Phase.ACCELERATION and o.edge == 0.0
+    o = prog.run(img(0.299966, 0.1, 3))       # 0.034 mm: crossed 0.34 ms into the coming scan
+    assert o.phase == Phase.BRAKING and o.edge == pytest.approx(0.34e-3, abs=1e-9)
+    o = prog.run(img(0.300066, 0.1, 4))
+    assert o.phase == Phase.BRAKING and o.edge == 0.0   # no change: no edge
+    # a valve with a 10 ms dead time and 0.2 ms latency is told 10.2 ms (10.2 mm) early
+    prog = ControlProgram(c, compensation=Compensation(latency=2e-4, tau_on=0.01), period=1e-3)
+    prog.command(Direction.EXTEND)
+    o = prog.run(img(0.2885, 1.0, 0))        # crossing in 11.5 ms: sent next scan
+    assert o.phase == Phase.ACCELERATION
+    o = prog.run(img(0.2893, 1.0, 1))
+    assert o.phase == Phase.BRAKING and o.edge == pytest.approx(0.5e-3, abs=1e-9)
+
+
+# -- the edge in the plant -----------------------------------------------------------------------
+@pytest.mark.parametrize("params", [PAPER, dc.replace(PAPER, tau_on=0.01, tau_off=0.012, t_open=0.003)],
+                         ids=["paper-valve", "timed-valve"])
+def test_an_edge_lands_at_its_instant_in_the_plant_model(params):
+    """One lockstep period with the edge 0.37 ms in equals the period cut there by hand, and
+    differs from the edge at once."""
+    def fresh():
+        m = PlantModel(params, direction="extend")
+        m.command(0)
+        m.advance(0.3)      # under way
+        return m
+    a, b, c = fresh(), fresh(), fresh()
+    a.step(1e-3, 1, 0, 0.37e-3)
+    b.advance(0.37e-3)
+    b.command(1)
+    b.advance(1e-3 - 0.37e-3)
+    c.step(1e-3, 1, 0, 0.0)
+    assert np.array_equal(a.y, b.y)
+    assert not np.array_equal(a.y, c.y)
+
+
+class _Net:
+    """Just enough of dbc.Network for a PlantNode in one thread."""
+
+    malformed = unknown = 0
+
+    def __init__(self):
+        self.sent = []
+
+    def subscribe(self, name, fn):
+        pass
+
+    def send(self, name, sig):
+        self.sent.append((name, dict(sig)))
+
+
+class _Frame:
+    def __init__(self, **v):
+        self.values = v
+        self.timestamp = time.monotonic()
+
+
+def _valve(c, y, edge_us):
+    return _Frame(ValveY=y, ValveY2=0, Direction=1, Phase=2, CtrlState=1, Lockstep=1, ScanCounter=c,
+                  EdgeOffset=edge_us)
+
+
+def test_the_lockstep_plant_applies_the_frames_edge_at_its_microsecond():
+    runs = {}
+    for edge_us in (0, 370, 999):
+        m = PlantModel(PAPER, direction="extend")
+        node = PlantNode(_Net(), m, "lockstep", 1e-3)
+        for k in range(300):
+            node.step_lockstep(_valve(k, 0, 0))
+        node.step_lockstep(_valve(300, 1, edge_us))
+        runs[edge_us] = m.y.copy()
+        assert node.stats["edges"] == (1 if edge_us else 0)
+    ref = PlantModel(PAPER, direction="extend")
+    for k in range(300):
+        ref.step(1e-3, 0)
+    ref.step(1e-3, 1, 0, 370e-6)
+    assert np.array_equal(runs[370], ref.y)
+    assert len({r.tobytes() for r in runs.values()}) == 3
+    assert edge_on_wire(0.3704e-3, 1e-3) == pytest.approx(370e-6) and edge_on_wire(5e-3, 1e-3) == pytest.approx(999e-6)
+
+
+def test_the_edge_signal_is_in_the_dbc_and_the_frame_grew():
+    m = dbc.message("ValveCommand")
+    assert m.length == 6 and m.get_signal_by_name("EdgeOffset").unit == "us"
+    assert dbc.database().version == "pneumohil 2"
+    assert dbc.message("ControllerLearning").frame_id == 0x121
+
+
+# -- compensation: the scan window closes -------------------------------------------------------------
+def _first_extend(loop):
+    return loop.run_cycles(1)[0]
+
+
+def test_with_compensation_the_arrival_no_longer_depends_on_where_the_crossing_falls_in_the_scan(table_coords):
+    """x1 moved in 12 steps over one scan of travel (~0.7 mm): every phase of the crossing within
+    the scan.  With compensation each arrival is within 0.01 m/s of the stroke switched exactly at
+    x1 (the event-accurate simulation); switching at the scan is not."""
+    x2 = PAPER.x_end - 0.5e-3
+    worst = {"comp": 0.0, "scan": 0.0}
+    for dx in np.linspace(0.0, 0.7e-3, 12):
+        x1 = table_coords.extend_x1 + 2e-3 + dx
+        c = dc.replace(table_coords, extend_x1=x1, extend_x2=x2)
+        on_time = simulate_stroke(PAPER, x1, x2, "extend", hold=0.3).final_velocity
+        for mode in worst:
+            loop = ClosedLoop(PAPER, c, compensation=Compensation() if mode == "comp" else None)
+            r = _first_extend(loop)
+            worst[mode] = max(worst[mode], abs(r.arrival_m_s - on_time))
+    assert worst["comp"] <= 0.01, worst
+    assert worst["scan"] > 20 * worst["comp"] and worst["scan"] > 0.005, worst
+
+
+def test_compensation_cancels_a_known_valve_dead_time(table_coords):
+    """A 10 ms valve (12 ms off): compensated, it arrives as the same valve without dead times
+    switched at x1; uncompensated it brakes ~6 mm late."""
+    x2 = PAPER.x_end - 0.5e-3
+    slow = dc.replace(PAPER, tau_on=0.010, tau_off=0.012, t_open=0.002)
+    ideal = dc.replace(slow, tau_on=0.0, tau_off=0.0)
+    for dx in (0.0, 0.35e-3):
+        x1 = table_coords.extend_x1 + 2e-3 + dx
+        c = dc.replace(table_coords, extend_x1=x1, extend_x2=x2)
+        ref = simulate_stroke(ideal, x1, x2, "extend", hold=0.3).final_velocity
+        comp = _first_extend(ClosedLoop(slow, c, compensation=compensation_for(slow))).arrival_m_s
+        late = _first_extend(ClosedLoop(slow, c)).arrival_m_s
+        assert abs(comp - ref) <= 0.015, (comp, ref)
+        assert late > ref + 0.05
+
+
+# -- learning ------------------------------------------------------------------------------------
+def test_learning_converges_on_a_plant_20_percent_heavier_than_the_tables(table_coords):
+    heavy = dc.replace(PAPER, m=PAPER.m * 1.2)
+    loop = ClosedLoop(heavy, table_coords, compensation=compensation_for(heavy), learn=LearnConfig())
+    rs = loop.run_cycles(8)
+    v = [r.max_impact_m_s for r in rs]
+    assert all(r.reached for r in rs)
+    assert not any(r.turned_back for r in rs[1:]), [(r.direction, r.turned_back) for r in rs]
+    assert max(v) < 0.3, v
+    assert max(v[10:]) <= 0.05, v
+    # open loop, the same table brakes too late on every stroke
+    ol = ClosedLoop(heavy, table_coords).run_cycles(3)
+    assert min(r.max_impact_m_s for r in ol) > 0.1
+
+
+def test_a_lighter_plant_with_more_friction_is_rescued_not_accelerated_into_the_cap(table_coords):
+    """Mass -20 % and 20 % friction put the cliff past the conservative start: the first stroke
+    turns back.  The rescue drives it on to the cap instead of letting it fall back below x1 and
+    hit at ~0.65 m/s; the learner steps later and converges."""
+    p = dc.replace(PAPER, m=PAPER.m * 0.8, F0=0.2 * PAPER.pm * PAPER.F1)
+    rs = ClosedLoop(p, table_coords, compensation=compensation_for(p), learn=LearnConfig()).run_cycles(6)
+    assert any(r.turned_back for r in rs)
+    assert max(r.max_impact_m_s for r in rs) < 0.15
+    assert max(r.max_impact_m_s for r in rs[6:]) <= 0.05
+
+
+def test_the_learner_steps_back_after_a_turn_back_and_never_returns_there():
+    lr = Learner(LearnConfig(), 0.01, 0.39)
+    d = Direction.EXTEND
+
+    def stroke(v, back=False):
+        lr.begin(d)
+        for k in range(5):
+            lr.sample(d, InputImage(position=0.2 + k * 1e-3, velocity=0.5, seq=k, valid=True), False)
+        if back:
+            lr.sample(d, InputImage(position=0.37, velocity=-0.05, seq=6, valid=True), False)
+        lr.sample(d, InputImage(position=0.3899, velocity=v, seq=7, valid=True), False)
+        lr.sample(d, InputImage(position=0.39, velocity=0.0, seq=8, valid=True), True)
+        return lr.close()
+
+    c0 = lr.state(d).correction
+    stroke(0.2)
+    c1 = lr.state(d).correction
+    assert c1 < c0                                  # too fast: earlier
+    e = stroke(0.1, back=True)
+    assert e["turned_back"] and lr.state(d).correction == pytest.approx(c1 + 1e-3)
+    for _ in range(10):
+        stroke(0.3)                                 # however fast: never within 0.5 mm of the turn-back
+        assert lr.state(d).correction >= c1 + 0.5e-3 - 1e-12
+    assert lr.state(d).mode == APPROACHING
+
+
+def test_learning_options_are_checked_before_anything_starts():
+    for bad in (dict(target=0.0), dict(accept=0.01, target=0.03), dict(start_offset=math.inf), dict(gap=-1e-3),
+                dict(slope=1e6), dict(damping=2.0), dict(max_step=0.0)):
+        with pytest.raises(dbc.ParameterError):
+            LearnConfig(**bad).validate()
+    with pytest.raises(dbc.ParameterError):
+        Learner(LearnConfig(), 0.39, 0.01)
+
+
+# -- the learned record ---------------------------------------------------------------------------------
+def _states():
+    lr = Learner(LearnConfig(), 0.01, 0.39)
+    lr.state(Direction.EXTEND).correction = 1.5e-3
+    lr.mass_key = 420.0
+    lr.state(Direction.RETRACT).correction = -2.5e-3
+    return lr.states
+
+
+def test_the_record_round_trips_and_refuses_crc_valid_nonsense(tmp_path):
+    st = _states()
+    seq, back = decode_record(encode_record(st, 7))
+    assert seq == 7 and back.keys() == st.keys()
+    assert back[(420.0, 2)].correction == -2.5e-3
+    bad = dict(st)
+    bad[(0.0, 1)] = dc.replace(st[(0.0, 1)], correction=1.0)            # a metre: absurd
+    with pytest.raises(RecordError, match="absurd"):
+        decode_record(encode_record(bad, 8))
+    bad[(0.0, 1)] = dc.replace(st[(0.0, 1)], slope=math.nan)
+    with pytest.raises(RecordError, match="slope"):
+        decode_record(encode_record(bad, 8))
+    raw = bytearray(encode_record(st, 9))
+    raw[12] ^= 0xFF
+    with pytest.raises(RecordError, match="CRC"):
+        decode_record(bytes(raw))
+    with pytest.raises(RecordError, match="truncated"):
+        decode_record(b"PHLR")
+    # the store: a good record, then a CRC-valid absurd one in the other slot: the good one stays
+    store = LearnedStore(str(tmp_path))
+    store.save(st)
+    with open(store.path("b"), "wb") as f:
+        f.write(encode_record(bad, 99))
+    got = LearnedStore(str(tmp_path)).load()
+    assert got[(0.0, 1)].correction == 1.5e-3
+
+
+_WRITER = r"""
+import sys, math
+sys.path.insert(0, sys.argv[2])
+from firmware_sim.learning import LearnedStore, DirectionState
+store = LearnedStore(sys.argv[1]); store.load()
+i = 0
+print("ready", flush=True)
+while True:
+    i += 1
+    st = {(float(m), d): DirectionState(((i + m) % 4000) * 1e-6, strokes=i % 60000) for m in range(60) for d in (1, 2)}
+    store.save(st)
+"""
+
+
+def test_the_learned_record_survives_a_sigkill_mid_write(tmp_path):
+    d = str(tmp_path / "flash")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    rng = np.random.default_rng(11)
+    last = 0
+    for _ in range(6):
+        p = subprocess.Popen([sys.executable, "-c", _WRITER, d, root], stdout=subprocess.PIPE, text=True)
+        try:
+            assert p.stdout.readline().strip() == "ready"
+            time.sleep(float(rng.uniform(0.05, 0.3)))
+        finally:
+            p.send_signal(signal.SIGKILL)
+            p.wait(10)
+        store = LearnedStore(d)
+        states = store.load()
+        assert len(states) == 120, store.errors        # a whole record, never a torn one
+        assert store.sequence >= last
+        last = store.sequence
+    assert last > 6
+
+
+def test_the_learned_record_over_uds_reads_and_resets_only_when_allowed(tmp_path):
+    from test_uds import nrc, server, unlock
+    from firmware_sim.uds import LEARNED_DID, Nrc
+    s, banks, busy, _ = server(tmp_path)
+    states = _states()
+
+    class Access:
+        def read(self):
+            return encode_record(states, 3)
+
+        def reset(self):
+            states.clear()
+    s.learned = Access()
+    r = s.handle(b"\x22" + LEARNED_DID.to_bytes(2, "big"))
+    assert r[:3] == b"\x62\xF1\xA0" and decode_record(r[3:])[1].keys() == _states().keys()
+    assert nrc(s.handle(b"\x22\x12\x34")) == Nrc.REQUEST_OUT_OF_RANGE
+    assert nrc(s.handle(b"\x22\xF1")) == Nrc.INCORRECT_MESSAGE_LENGTH
+    wr = b"\x2E\xF1\xA0\x00"
+    assert nrc(s.handle(wr)) == Nrc.SERVICE_NOT_SUPPORTED_IN_ACTIVE_SESSION
+    unlock(s)
+    assert nrc(s.handle(b"\x2E\xF1\xA0\x05")) == Nrc.REQUEST_OUT_OF_RANGE
+    busy.moving = True
+    assert nrc(s.handle(wr)) == Nrc.CONDITIONS_NOT_CORRECT
+    assert states
+    busy.moving = False
+    assert s.handle(wr) == b"\x6E\xF1\xA0"
+    assert not states
+
+
+# -- over the bus -------------------------------------------------------------------------------------
+def test_a_lockstep_bench_run_with_learning_equals_the_in_process_loop(bus_cfg, tmp_path):
+    """Controller and plant as processes on the bus, learning and compensating, against the same
+    program and model in one process: the same corrections, the same impacts."""
+    from tools.bench import Scenario, run_bench
+    res = run_bench(Scenario(bus=bus_cfg, cycles=3, learn=True, learned_dir=str(tmp_path), timeout=90.0))
+    rep = res.report
+    assert rep["outcome"] in ("completed", "impact limit exceeded"), rep["explanation"]
+    sc = res.scenario
+    c = Coordinates(sc.extend[0], sc.extend[1], sc.retract[0], sc.retract[1])
+    loop = ClosedLoop(PAPER, c, compensation=Compensation(), learn=LearnConfig())
+    rs = loop.run_cycles(3)
+    hist = rep["learning"]["history"]
+    assert [h["direction"] for h in hist] == [r.direction for r in rs]
+    for h, r, s in zip(hist, rs, rep["strokes"]):
+        assert h["correction_mm"] == pytest.approx(r.correction_mm, abs=1e-6)
+        assert s["max_impact_m_s"] == pytest.approx(r.max_impact_m_s, abs=2e-4)
+    # the record is in the directory, and the status frame said what was learned
+    assert LearnedStore(str(tmp_path)).load()
+    names = {dbc.decode_message(f)[0] for f in res.frames[-2000:] if f.arbitration_id == 0x121}
+    assert names == {"ControllerLearning"}
+
+
+def test_controller_learning_options_are_refused_before_anything_starts(capsys):
+    from firmware_sim.node import main
+    assert main(["--learn"]) == 2
+    assert "--stroke" in capsys.readouterr().err
+    assert main(["--tau-on", "5"]) == 2
+    assert "--compensate" in capsys.readouterr().err
