@@ -66,7 +66,7 @@ class LearnConfig:
 
     target: float = 0.025         #: arrival velocity aimed at [m/s]
     accept: float = 0.04          #: arrivals at or below this hold x1 [m/s]
-    start_offset: float = 5.5e-3   #: the first stroke brakes this much later than the table [m]
+    start_offset: float = 5.0e-3   #: the first stroke brakes this much later than the table [m]
     gap: float | None = 0.5e-3    #: x2 this far before the cap while learning (None: the table's x2) [m]
     #: v² grows about linearly with a later braking start beside the cliff: the first guess of
     #: d(v²)/dx1 [m²/s² per m] (the paper's cylinder: about 8) and the bounds of the measured one
