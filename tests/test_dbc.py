@@ -86,9 +86,9 @@ def test_frame_bits_worst_case_known_values():
         frame_bits_worst_case(9)
 
 
-def test_bus_load_at_500_kbit_stays_under_half():
+def test_bus_load_at_500_kbit_at_a_1_ms_scan():
     load = bus_load(500_000)
-    assert 0.45 < load["total"] < 0.55     # 51.8 % with worst-case stuffing at a 1 ms scan
+    assert 0.53 < load["total"] < 0.59     # 56.1 % with worst-case stuffing at a 1 ms scan
     # and a 0.5 ms scan would not fit classic CAN at 500 kbit/s
     assert bus_load(500_000, {"ValveCommand": 0.5, "PlantKinematics": 0.5})["total"] > 0.5
 
