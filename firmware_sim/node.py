@@ -148,8 +148,7 @@ class ControllerIO:
             "MaxLateness": round(_clamp(st.window_max_lateness * 1e3, 4.095), 3),
             "OverrunCount": min(st.overruns, 63), "ActiveTableId": self.table_id & 0x3F})
         st.window_max_lateness = 0.0
-        if self.learner is not None or self.compensating:
-            self.send_learning()
+        self.send_learning()        # with the status: what is learned (Off and 0 without learning)
 
     def send_learning(self) -> None:
         sig = {"ExtendCorrection": 0.0, "RetractCorrection": 0.0, "LastArrival": 0.0, "ExtendLearn": OFF,

@@ -562,6 +562,103 @@ def no_watch():
             np.zeros((0, NRESUME)))
 
 
+# -- the compensating controller (firmware_sim.compensation, operation for operation) -----------
+#: comp vector of cycle_sampled: on, latency [s], tau_on [s], tau_off [s], valve type
+NCOMP = 5
+_NO_CROSSING = np.inf
+#: the rescue of firmware_sim.program (on with compensation)
+RESCUE_VELOCITY = 5e-3
+STALL_VELOCITY = 1e-3
+STALL_TIME = 0.05
+
+
+@njit(cache=True, error_model="numpy")
+def predict_crossing(x, v, a, target, dsign, horizon):
+    """``firmware_sim.compensation.predict_crossing``, the same expression."""
+    gap = dsign * (target - x)
+    if gap <= 0.0:
+        return 0.0
+    w = dsign * v
+    al = dsign * a
+    disc = w * w + 2.0 * al * gap
+    if disc < 0.0:
+        return _NO_CROSSING
+    den = w + math.sqrt(disc)
+    if den <= 0.0:
+        return _NO_CROSSING
+    tau = 2.0 * gap / den
+    if tau > horizon:
+        return _NO_CROSSING
+    return tau
+
+
+@njit(cache=True, error_model="numpy")
+def _lead(comp, cur, target):
+    vt = comp[4]
+    if vt >= 2.0:
+        en = abs(target - 0.5) > abs(cur - 0.5)
+    else:
+        en = target > cur
+    return comp[1] + (comp[2] if en else comp[3])
+
+
+@njit(cache=True, error_model="numpy")
+def _compensated(comp, d, SURF, YMAP, BRAKE, TERM, xs, vq, a, period, yout):
+    """The region the compensating program decides for the coming scan, and its edge [s]
+    (``firmware_sim.program.ControlProgram._compensated``)."""
+    acc_r = 0 if d == 0 else 3
+    if d == 0:
+        x1 = SURF[d, 0]
+        ds = 1.0
+    else:
+        x1 = SURF[d, 2]
+        ds = -1.0
+    x2 = SURF[d, 1]
+    y_acc = YMAP[d, acc_r]
+    y_brk = YMAP[d, BRAKE[d]]
+    lead_b = _lead(comp, y_acc, y_brk)
+    lead_p = _lead(comp, y_brk, y_acc)
+    t1 = predict_crossing(xs, vq, a, x1, ds, lead_b + period)
+    t2 = predict_crossing(xs, vq, a, x2, ds, lead_p + period)
+    e1 = t1 - lead_b
+    e2 = t2 - lead_p
+    if 0.0 < e1 < period and e2 < period and yout == y_acc:
+        return BRAKE[d], e1
+    if e2 < period:
+        return TERM[d], max(0.0, e2)
+    if e1 < period:
+        return BRAKE[d], max(0.0, e1)
+    return acc_r, 0.0
+
+
+@njit(cache=True, error_model="numpy")
+def _wire_position(x):
+    """x as the controller reads it from PlantKinematics: 0.01 mm, decoded as raw * scale."""
+    mm = min(max(x * 1e3, 0.0), 167772.15)
+    return (np.rint(mm / 0.01) * 0.01) * 1e-3
+
+
+@njit(cache=True, error_model="numpy")
+def _wire_velocity(v):
+    return np.rint(min(max(v, -3.2768), 3.2767) / 0.0001) * 0.0001
+
+
+@njit(cache=True, error_model="numpy")
+def _wire_edge(e, period):
+    """The edge as the ValveCommand frame carries it: whole microseconds within the period."""
+    if e <= 0.0:
+        return 0.0
+    us = np.rint(e * 1e6)
+    top = np.rint(period * 1e6) - 1.0
+    if us > top:
+        us = top
+    if us > 65535.0:
+        us = 65535.0
+    if us < 0.0:
+        us = 0.0
+    return us * 1e-6
+
+
 #: The plant's end switches close within this distance of a stop [m] (plant.node reports them
 #: from the same rule; the sampled controller below reads them as the controller node does).
 END_SWITCH_BAND = 1e-5
@@ -569,7 +666,7 @@ END_SWITCH_BAND = 1e-5
 
 @njit(cache=True, error_model="numpy")
 def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, hold, period, delay,
-                  quantum, valve0, h, t_max, A, b, rec, MET, Y0S, YENDS):
+                  quantum, valve0, h, t_max, A, b, rec, MET, Y0S, YENDS, comp):
     """Strokes under a sampled controller that runs the control program scan by scan, as the
     controller node does (``firmware_sim.program.ControlProgram``), on one continuous scan grid.
 
@@ -584,6 +681,12 @@ def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, h
     for ``hold`` seconds after its arrival (0: it ends at the arrival).  A decision reaches the
     valve ``delay`` seconds after its scan; between decisions the plant integrates with
     :func:`advance`, exactly as the plant node does.
+
+    With ``comp[0]`` on, the controller compensates as ``firmware_sim.program`` does with a
+    ``Compensation(latency=comp[1], tau_on=comp[2], tau_off=comp[3], valve_type=comp[4])``: it
+    reads x and v at the wire's resolution, predicts each coordinate's crossing and sends a
+    timestamped edge (whole microseconds) that the plant applies ``delay`` + edge after the
+    scan; a turn-back or a stall in braking is rescued (driven on to the cap).
 
     Per stroke ``MET[s]`` gets the metrics row (times relative to the stroke's first scan;
     arrival = the impact on the stroke's own stop), ``Y0S[s]``/``YENDS[s]`` the states at the
@@ -600,6 +703,21 @@ def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, h
     ring = np.empty(nd + 1)
     ring_r = np.empty(nd + 1, dtype=np.int64)
     ring_s = np.empty(nd + 1, dtype=np.int64)
+    ring_e = np.zeros(nd + 1)
+    compensating = comp[0] > 0.0
+    v_prev = np.nan
+    accel = 0.0
+    yout = valve0             # the controller's last output (its hold_valve)
+    rescued = False
+    moving = False
+    still = 0
+    spill = False             # an edge of the scan before that falls into this period
+    spill_rel = 0.0
+    spill_Y = 0.0
+    spill_brk = False
+    bp_rel = np.zeros(3)
+    bp_Y = np.zeros(3)
+    bp_brk = np.zeros(3, dtype=np.bool_)
     Ycur = valve0
     nrec = record(rec, 0, 0.0, y, Ycur)
     s = 0
@@ -626,7 +744,14 @@ def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, h
         t = k * period
         # -- the controller's scan at t: input image, program, output --------------------------
         xs = y[X]
-        if quantum > 0.0:
+        vq = y[V]
+        if compensating:
+            xs = _wire_position(xs)
+            vq = _wire_velocity(vq)
+            if v_prev == v_prev:
+                accel = (vq - v_prev) / period
+            v_prev = vq
+        elif quantum > 0.0:
             xs = np.round(xs / quantum) * quantum
         # the end switch as the plant reports it: closed within the band, or touched since the
         # last scan (the plant holds a touch for the next frame: a piston that hits the cap and
@@ -664,48 +789,90 @@ def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, h
                 reached = False
                 hit = False
                 vfinal = np.nan
+                rescued = False
+                moving = False
+                still = 0
         last = s + 1 >= nstrokes
         if last and reached and t >= t_arr + hold - 1e-12:
             break                 # the last stroke is followed for ``hold`` after its arrival
         if t - t_start >= t_max - 1e-12:
             break
-        r = TERM[d] if arrived else region_of(xs, SURF[d])
+        edge = 0.0
+        if compensating and not arrived and not rescued:
+            w = dsign * vq
+            if w > 10.0 * RESCUE_VELOCITY:
+                moving = True
+            if moving:
+                if w < -RESCUE_VELOCITY:
+                    rescued = True
+                elif abs(w) < STALL_VELOCITY and yout == YMAP[d, BRAKE[d]]:
+                    still += 1
+                    if still * period >= STALL_TIME:
+                        rescued = True
+                else:
+                    still = 0
+        if arrived or rescued:
+            r = TERM[d]
+        elif compensating:
+            r, edge = _compensated(comp, d, SURF, YMAP, BRAKE, TERM, xs, vq, accel, period, yout)
+        else:
+            r = region_of(xs, SURF[d])
+        if YMAP[d, r] == yout:
+            edge = 0.0
+        yout = YMAP[d, r]
         slot = k % (nd + 1)
         ring[slot] = YMAP[d, r]
         ring_r[slot] = r
         ring_s[slot] = s
+        ring_e[slot] = _wire_edge(edge, period)
         # -- the plant over [t, t + period] ----------------------------------------------------
+        # the valve changes at the breakpoints: an edge of the scan before that spilled into
+        # this period, and the decision of scan k - nd at delay + its edge
+        nb = 0
+        if spill:
+            bp_rel[nb] = spill_rel
+            bp_Y[nb] = spill_Y
+            bp_brk[nb] = spill_brk
+            nb += 1
+            spill = False
+        if k - nd >= 0:
+            s2 = (k - nd) % (nd + 1)
+            rel = rem + ring_e[s2]
+            brk = ring_s[s2] == s and ring_r[s2] == BRAKE[d]
+            if rel < period:
+                bp_rel[nb] = rel
+                bp_Y[nb] = ring[s2]
+                bp_brk[nb] = brk
+                nb += 1
+            else:
+                spill = True
+                spill_rel = rel - period
+                spill_Y = ring[s2]
+                spill_brk = brk
         done = False
-        if rem > 0.0:
-            n0 = trk[TK_NIMPACT]
-            nrec = _valve_advance(y, Ycur, vs, tv, q, rem, h, A, b, trk, rec, nrec, t)
-            if trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == dsign:
-                touched = True
-            if not hit and trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == dsign:
-                if reached:     # the switch was seen first: the arrival is this impact
-                    vfinal, t_arr = abs(trk[TK_IMPV]), trk[TK_IMPT]
-                else:
-                    vfinal, t_arr, reb, vmax = _sampled_arrival(trk, y, dsign, x_hi if d == 0 else x_lo)
-                reached = hit = True
-                done = last and hold <= 0.0
-        if not done:
-            if k - nd >= 0:
-                s2 = (k - nd) % (nd + 1)
-                Ycur = ring[s2]
-                if ring_s[s2] == s and ring_r[s2] == BRAKE[d] and t_brake < 0.0:
-                    t_brake = t + rem - t_start
+        pos = 0.0
+        for i in range(nb + 1):
+            end = bp_rel[i] if i < nb else period
+            if end - pos > 0.0:
+                n0 = trk[TK_NIMPACT]
+                nrec = _valve_advance(y, Ycur, vs, tv, q, end - pos, h, A, b, trk, rec, nrec, t + pos)
+                if trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == dsign:
+                    touched = True
+                if not hit and trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == dsign:
+                    if reached:     # the switch was seen first: the arrival is this impact
+                        vfinal, t_arr = abs(trk[TK_IMPV]), trk[TK_IMPT]
+                    else:
+                        vfinal, t_arr, reb, vmax = _sampled_arrival(trk, y, dsign, x_hi if d == 0 else x_lo)
+                    reached = hit = True
+                    done = last and hold <= 0.0
+                    if done:
+                        break
+            if i < nb:
+                Ycur = bp_Y[i]
+                if bp_brk[i] and t_brake < 0.0:
+                    t_brake = t + bp_rel[i] - t_start
                     x_brake = y[X]
-            n0 = trk[TK_NIMPACT]
-            nrec = _valve_advance(y, Ycur, vs, tv, q, period - rem, h, A, b, trk, rec, nrec, t + rem)
-            if trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == dsign:
-                touched = True
-            if not hit and trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == dsign:
-                if reached:     # the switch was seen first: the arrival is this impact
-                    vfinal, t_arr = abs(trk[TK_IMPV]), trk[TK_IMPT]
-                else:
-                    vfinal, t_arr, reb, vmax = _sampled_arrival(trk, y, dsign, x_hi if d == 0 else x_lo)
-                reached = hit = True
-                done = last and hold <= 0.0
+            pos = end
         k += 1
         if done:
             break             # the last stroke ends at its arrival
@@ -870,14 +1037,14 @@ def batch_branches(Y0, Q, SURF, ymap, term_region, brake_region, dsign, h, t_max
 
 @njit(cache=True, parallel=True, error_model="numpy")
 def batch_sampled(Y0, Q, SURF, YMAP, TERM, BRAKE, first, hold, period, delay, quantum, valve0, h, t_max,
-                  A, b, MET, YEND):
+                  A, b, MET, YEND, comp):
     """Single strokes of :func:`cycle_sampled`, one per row."""
     n = Y0.shape[0]
     for i in prange(n):
         rec = np.empty((0, RECW))
         y0s = np.empty((1, NSTATE))
         cycle_sampled(Y0[i], Q[i], SURF[i], YMAP, TERM, BRAKE, first, 1, 0, hold, period, delay, quantum,
-                      valve0[i], h, t_max, A, b, rec, MET[i:i + 1], y0s, YEND[i:i + 1])
+                      valve0[i], h, t_max, A, b, rec, MET[i:i + 1], y0s, YEND[i:i + 1], comp)
 
 
 # -- a valve with dead times and a moving spool (plant.valve) ------------------------------------

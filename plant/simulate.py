@@ -55,6 +55,22 @@ class SampledController:
     period: float
     delay: float = 0.0
     position_resolution: float = 0.0
+    #: dead-time compensation as the controller node's --compensate does it: it reads x and v at
+    #: the wire's resolution (position_resolution is then the DBC's), predicts each crossing and
+    #: places a timestamped edge early by ``latency`` (default: ``delay``) and the valve's dead
+    #: time as its data sheet gives it (``tau_on``/``tau_off``, default: the cylinder's)
+    compensate: bool = False
+    latency: float | None = None
+    tau_on: float | None = None
+    tau_off: float | None = None
+
+    def comp_vector(self, params) -> np.ndarray:
+        """The kernel's ``comp`` argument for a cylinder."""
+        if not self.compensate:
+            return np.zeros(K.NCOMP)
+        return np.array([1.0, self.delay if self.latency is None else self.latency,
+                         params.tau_on if self.tau_on is None else self.tau_on,
+                         params.tau_off if self.tau_off is None else self.tau_off, float(params.valve)])
 
     def validate(self) -> "SampledController":
         if not (math.isfinite(self.period) and self.period > 0):
@@ -63,6 +79,13 @@ class SampledController:
             raise ParameterError(f"delay must be in [0, 1000 periods], got {self.delay!r} s")
         if not (math.isfinite(self.position_resolution) and self.position_resolution >= 0):
             raise ParameterError(f"position_resolution must be >= 0 m, got {self.position_resolution!r}")
+        if not isinstance(self.compensate, bool):
+            raise ParameterError(f"compensate must be true or false, got {self.compensate!r}")
+        for name in ("latency", "tau_on", "tau_off"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, (int, float)) and not isinstance(v, bool)
+                                      and math.isfinite(v) and 0 <= v <= 0.2):
+                raise ParameterError(f"{name} must be within 0..200 ms, got {v!r} s")
         return self
 
 
@@ -354,6 +377,10 @@ def simulate_strokes(
     _validate_run(direction, h, t_max, hold, latch)
     tab = get_tableau(method)
     plist = _as_param_list(params)
+    if controller is not None and controller.compensate and (controller.tau_on is None or controller.tau_off is None) \
+            and len({(p.tau_on, p.tau_off, p.valve) for p in plist}) > 1:
+        raise ParameterError("a compensating controller over cylinders with different valves: give its tau_on and "
+                             "tau_off (what it is told), or simulate them apart")
     for p in {id(p): p for p in plist}.values():
         p.validate()
     x1 = np.asarray(x1, dtype=np.float64)
@@ -434,7 +461,7 @@ def simulate_strokes(
             ym2, term2, brake2 = _sampled_maps()
             K.batch_sampled(yw, Q[part], surf2, ym2, term2, brake2, d, hold,
                             controller.period, controller.delay, controller.position_resolution,
-                            V0[part], h, t_max, tab.A, tab.b, met, yw)
+                            V0[part], h, t_max, tab.A, tab.b, met, yw, controller.comp_vector(plist[0]))
         if not contiguous:   # fancy indexing ran on copies
             Yw[part], MET[part] = yw, met
         if progress is not None:
@@ -660,7 +687,7 @@ def _run_sampled(params, y, strokes, dwell_scans, controller, valve0, h, t_max, 
     first = DIRECTIONS.index(strokes[0][0])
     done = K.cycle_sampled(y, Q[0], surf2[0], ymap, term, brake, first, ns, int(dwell_scans), hold,
                            controller.period, controller.delay, controller.position_resolution, valve0, h,
-                           t_max, tab.A, tab.b, rec, met, y0s, yends)
+                           t_max, tab.A, tab.b, rec, met, y0s, yends, controller.comp_vector(params))
     nrec = int(met[done - 1, K.M_NREC])
     traj = None
     if record:

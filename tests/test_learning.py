@@ -386,3 +386,65 @@ def test_controller_learning_options_are_refused_before_anything_starts(capsys):
     assert "--stroke" in capsys.readouterr().err
     assert main(["--tau-on", "5"]) == 2
     assert "--compensate" in capsys.readouterr().err
+
+
+# -- the sampled simulation models the compensating controller ----------------------------------------
+def test_the_kernels_predictor_is_the_controllers_bit_for_bit():
+    from plant._kernels import predict_crossing as kernel_predict
+    rng = np.random.default_rng(5)
+    for _ in range(3000):
+        x, target = rng.uniform(0.0, 0.4, 2)
+        v, a = rng.normal(0, 1.0), rng.normal(0, 50.0)
+        ds, hor = float(rng.choice([-1.0, 1.0])), float(rng.uniform(0, 0.05))
+        assert kernel_predict(x, v, a, target, ds, hor) == predict_crossing(x, v, a, target, ds, hor)
+
+
+@pytest.mark.parametrize("params", [PAPER, dc.replace(PAPER, tau_on=0.01, tau_off=0.012, t_open=0.002)],
+                         ids=["paper-valve", "10-ms-valve"])
+def test_the_sampled_simulation_with_compensation_equals_the_controllers_program_bit_for_bit(params):
+    """Two cycles with a dwell, x1 at three phases of the scan: the kernel's compensating
+    controller and the controller's own program against the plant's model, impact for impact:
+    bit for bit on the paper's valve; with a timed valve to 1e-9 (the plant counts its dead-time
+    instants from its accumulated time, the simulation from k * period)."""
+    from plant.simulate import SampledController, simulate_cycle
+    ctrl = SampledController(1e-3, compensate=True)
+    for dx in (0.0, 0.2e-3, 0.45e-3):
+        e, r = (0.3737 + dx, 0.3895), (0.025, 0.0105)
+        cyc = simulate_cycle(params, e, r, cycles=2, dwell=0.3, settle=0.5, controller=ctrl, record=False)
+        cl = ClosedLoop(params, Coordinates(*e, *r), compensation=compensation_for(params)).run_cycles(2)
+        exact = not params.valve_timed
+        sim, own = [s.max_impact for s in cyc.strokes], [c.max_impact_m_s for c in cl]
+        assert sim == own if exact else sim == pytest.approx(own, rel=1e-9, abs=1e-12)
+        assert [s.impacts for s in cyc.strokes] == [c.impacts for c in cl]
+
+
+def test_in_the_sampled_simulation_the_edge_lands_between_the_scans_at_the_braking_start():
+    """Compensated, the valve switches where the piston crosses x1 (a few micrometres), at an
+    instant between two scans; switched at the scan it brakes up to one scan of travel late."""
+    from plant.simulate import SampledController
+    errs = {True: [], False: []}
+    for dx in np.linspace(0, 0.6e-3, 7):
+        x1 = 0.3737 + dx
+        for comp in (True, False):
+            r = simulate_stroke(PAPER, x1, 0.3895, "extend", controller=SampledController(1e-3, 1e-5, compensate=comp),
+                                hold=0.3, record=False)
+            errs[comp].append(r.braking_start_position - x1)
+            if comp:
+                frac = (r.braking_start_time / 1e-3) % 1.0
+                assert r.braking_start_time > 0 and 1e-4 < frac < 1 - 1e-4 or abs(r.braking_start_position - x1) < 1e-5
+    assert max(abs(e) for e in errs[True]) < 20e-6, errs[True]
+    assert max(errs[False]) > 0.3e-3 and min(errs[False]) >= 0
+
+
+def test_a_lockstep_bench_run_with_compensation_equals_the_sampled_simulation(bus_cfg):
+    from plant.simulate import SampledController, simulate_cycle
+    from tools.bench import Scenario, run_bench
+    e, r = (0.3739, 0.3895), (0.0252, 0.0105)
+    res = run_bench(Scenario(bus=bus_cfg, cycles=2, compensate=True, extend=e, retract=r, timeout=90.0))
+    rep = res.report
+    assert rep["outcome"] in ("completed", "impact limit exceeded"), rep["explanation"]
+    cyc = simulate_cycle(PAPER, e, r, cycles=2, dwell=0.3, settle=0.5,
+                         controller=SampledController(1e-3, compensate=True), record=False)
+    got = [s["max_impact_m_s"] for s in rep["strokes"]]
+    assert got == pytest.approx([round(s.max_impact, 4) for s in cyc.strokes], abs=1.5e-4)
+    assert [s["impacts"] for s in rep["strokes"]] == [s.impacts for s in cyc.strokes]
