@@ -68,11 +68,11 @@ def test_encoding_is_strict():
                                        "EndExtended": 0, "Seq": 0})
     with pytest.raises(EncodeError, match="ValveCommand"):
         dbc.encode("ValveCommand", {"ValveY": 2, "Direction": 1, "Phase": 1, "CtrlState": 1,
-                                    "Lockstep": 0, "ScanCounter": 1, "ValveY2": 0})
+                                    "Lockstep": 0, "ScanCounter": 1, "ValveY2": 0, "EdgeOffset": 0})
 
 
 def test_decoding_refuses_wrong_length_and_unknown_ids():
-    with pytest.raises(DecodeError, match="DLC was 2 but it should be 4"):
+    with pytest.raises(DecodeError, match="DLC was 2 but it should be 6"):
         dbc.decode("ValveCommand", b"\x00\x00")
     with pytest.raises(DecodeError, match="unknown frame id 0x7FF"):
         dbc.decode_message(can.Message(arbitration_id=0x7FF, data=b"", is_extended_id=False))
@@ -112,7 +112,7 @@ def test_frames_cross_the_embedded_bus():
     cfg = dbc.private_bus_config()
     with dbc.open_bus(cfg) as a, dbc.open_bus(cfg) as b:
         a.send(dbc.make_message("ValveCommand", {"ValveY": 1, "Direction": 1, "Phase": 2, "CtrlState": 1,
-                                                 "Lockstep": 0, "ScanCounter": 42, "ValveY2": 0}))
+                                                 "Lockstep": 0, "ScanCounter": 42, "ValveY2": 0, "EdgeOffset": 0}))
         frame = b.recv(2.0)
     assert frame is not None
     name, values = dbc.decode_message(frame)
@@ -179,7 +179,7 @@ def test_fast_codec_decodes_exactly_as_cantools(name, data):
 
 def test_fast_codec_names_the_signal_and_keeps_choice_names():
     fast = dbc.codec.fast_codec(dbc.message("ValveCommand"))
-    good = {"ValveY": 1, "Direction": 1, "Phase": 2, "CtrlState": 1, "Lockstep": 0, "ScanCounter": 7, "ValveY2": 0}
+    good = {"ValveY": 1, "Direction": 1, "Phase": 2, "CtrlState": 1, "Lockstep": 0, "ScanCounter": 7, "ValveY2": 0, "EdgeOffset": 0}
     with pytest.raises(KeyError, match="ScanCounter"):
         fast.encode({k: v for k, v in good.items() if k != "ScanCounter"})
     with pytest.raises(KeyError, match="Typo"):
