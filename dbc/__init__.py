@@ -18,6 +18,7 @@ from .contract import (
     message,
 )
 from .busload import bus_load, frame_bits_worst_case
+from . import face
 from .bus import (BITRATE_RANGE, DEFAULT_GROUP, DEFAULT_PORT, BusConfig, add_bus_options, bus_config_from_args,
                   frame_fault, open_bus, poll_spin_from_args, private_bus_config, recv_frame, validate_bus_table)
 from .network import Network, Received

@@ -16,6 +16,7 @@ from collections import deque
 from dataclasses import dataclass, field
 
 from dbc.errors import ParameterError
+from dbc.face import cycle_time
 
 from .program import ControlProgram, Direction, InputImage, OutputImage, Phase
 from .states import Event, FaultCode, State, TransitionError, transition
@@ -225,7 +226,7 @@ class EngineConfig:
     input_timeout: float = 0.02          #: no kinematics frame for this long in RUN trips [s]
     spin: float = 2e-4                   #: busy-wait this long before each deadline [s]
     busy_wait: bool = False              #: realtime: never sleep; read the bus while waiting
-    status_period: float = 0.1           #: ControllerStatus every [s]
+    status_period: float = cycle_time("ControllerStatus")   #: ControllerStatus every [s] (the DBC's cycle)
     extra_program_time: float = 0.0      #: fault injection: make the program slower [s]
     #: the outputs in FAULT: "deenergise" (every solenoid off: the valve's own safe state; for
     #: the paper's monostable 4/2 that is its spring position, which EXTENDS the cylinder

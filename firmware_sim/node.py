@@ -17,6 +17,7 @@ import time
 from collections import Counter, deque
 
 from dbc import Network, add_bus_options, bus_config_from_args, open_bus, poll_spin_from_args
+from dbc.face import Command, edge_microseconds, saturate, wrap
 from dbc.errors import ParameterError
 from dbc.nodecli import add_cpu_option, node_main, pin_to_cpus, stop_on_signals
 from dbc.options import arg_number, arg_whole, check_input, check_output
@@ -31,11 +32,6 @@ __all__ = ["ControllerIO", "ControllerNode", "add_arguments", "run_from_args", "
 
 log = logging.getLogger(__name__)
 
-CMD_EXTEND, CMD_RETRACT, CMD_CYCLES, CMD_STOP, CMD_RESET, CMD_MASS = 1, 2, 3, 4, 5, 6
-
-
-def _clamp(v: float, hi: float) -> float:
-    return min(max(v, 0.0), hi)
 
 
 #: valve types the controller drives (as plant.valve numbers them): name -> code
@@ -64,6 +60,7 @@ class ControllerIO:
         self.period = 1e-3          # the scan period: an edge lies within it
         self.learner = None         # firmware_sim.learning.Learner, reported in ControllerLearning
         self.compensating = False
+        self.saturated: list = []   # the status signals that hit their limit in the last frame
         self.status_period = status_period
         self.commands: deque = deque(maxlen=64)
         self._last_cmd_seq = None
@@ -104,7 +101,7 @@ class ControllerIO:
                           kinematics_age=age, seq=seq, valid=True)
 
     def wait_inputs(self, k: int, timeout: float) -> bool:
-        want = k & 0xFF
+        want = wrap("PlantKinematics", "Seq", k)
         since = self._sent_at if k > 0 else 0.0
         r = self.net.wait_for("PlantKinematics",
                               lambda r: r.values["Seq"] == want and r.timestamp >= since, timeout)
@@ -112,11 +109,10 @@ class ControllerIO:
 
     def write_outputs(self, out: OutputImage, state: State, counter: int) -> None:
         y_retract, y_extend = solenoids(out, self.valve_type)
-        edge_us = 0
-        if out.edge > 0.0:   # whole microseconds within the period (the plant's frame of reference)
-            edge_us = max(0, min(int(round(out.edge * 1e6)), int(round(self.period * 1e6)) - 1, 65535))
+        edge_us = edge_microseconds(out.edge, self.period)
         sig = {"ValveY": y_retract, "Direction": int(out.direction), "Phase": int(out.phase),
-               "CtrlState": int(state), "Lockstep": int(self.lockstep), "ScanCounter": counter & 0xFFFF,
+               "CtrlState": int(state), "Lockstep": int(self.lockstep),
+               "ScanCounter": wrap("ValveCommand", "ScanCounter", counter),
                "ValveY2": y_extend, "EdgeOffset": edge_us}
         self._last_valve = sig
         self._sent_at = time.monotonic()
@@ -141,12 +137,12 @@ class ControllerIO:
     def send_status(self, engine: ScanEngine) -> None:
         self._last_status_state = (engine.state, engine.reported_fault)
         st = engine.stats
-        self.net.send("ControllerStatus", {
+        sig, self.saturated = saturate("ControllerStatus", {
             "State": int(engine.state), "FaultCode": int(engine.reported_fault),
-            "LastScanTime": round(_clamp(st.scan_time.last * 1e3, 65.535), 3),
-            "MaxScanTime": round(_clamp(st.scan_time.max * 1e3, 65.535), 3),
-            "MaxLateness": round(_clamp(st.window_max_lateness * 1e3, 4.095), 3),
-            "OverrunCount": min(st.overruns, 63), "ActiveTableId": self.table_id & 0x3F})
+            "LastScanTime": round(st.scan_time.last * 1e3, 3), "MaxScanTime": round(st.scan_time.max * 1e3, 3),
+            "MaxLateness": round(st.window_max_lateness * 1e3, 3), "OverrunCount": st.overruns,
+            "ActiveTableId": wrap("ControllerStatus", "ActiveTableId", self.table_id)})
+        self.net.send("ControllerStatus", sig)
         st.window_max_lateness = 0.0
         self.send_learning()        # with the status: what is learned (Off and 0 without learning)
 
@@ -162,13 +158,13 @@ class ControllerIO:
                 if stt is None:
                     sig[c_key], sig[m_key] = round(lr.config.start_offset * 1e3, 2), CONSERVATIVE
                     continue
-                sig[c_key] = round(min(max(stt.correction * 1e3, -327.68), 327.67), 2)
+                sig[c_key] = round(stt.correction * 1e3, 2)
                 sig[m_key] = stt.mode
                 n += stt.strokes
             last = lr.history[-1]["arrival_m_s"] if lr.history else 0.0
-            sig["LastArrival"] = round(min(max(last if last == last else 0.0, 0.0), 6.5535), 4)
-            sig["LearnedStrokes"] = min(n, 255)
-        self.net.send("ControllerLearning", sig)
+            sig["LastArrival"] = round(last if last == last else 0.0, 4)
+            sig["LearnedStrokes"] = n
+        self.net.send("ControllerLearning", saturate("ControllerLearning", sig)[0])
 
     def _command(self, engine: ScanEngine, r) -> None:
         v = r.values
@@ -176,24 +172,24 @@ class ControllerIO:
             return  # a repeated frame of the same command
         self._last_cmd_seq = v["CommandSeq"]
         cmd = int(v["Command"])
-        if cmd in (CMD_EXTEND, CMD_RETRACT, CMD_CYCLES):
+        if cmd in (Command.EXTEND, Command.RETRACT, Command.RUN_CYCLES):
             why = self.refuse_strokes()
             if why:
                 self.refused[why] += 1
                 engine.rejected_events += 1
                 log.warning("stroke command %d refused: %s", cmd, why)
                 return
-        if cmd == CMD_EXTEND:
+        if cmd == Command.EXTEND:
             engine.start_stroke(Direction.EXTEND)
-        elif cmd == CMD_RETRACT:
+        elif cmd == Command.RETRACT:
             engine.start_stroke(Direction.RETRACT)
-        elif cmd == CMD_CYCLES:
+        elif cmd == Command.RUN_CYCLES:
             engine.start_stroke(Direction.EXTEND, max(1, int(v["Cycles"])))
-        elif cmd == CMD_STOP:
+        elif cmd == Command.STOP:
             engine.event(Event.STOP)
-        elif cmd == CMD_RESET:
+        elif cmd == Command.RESET_FAULT:
             engine.event(Event.RESET)
-        elif cmd == CMD_MASS:
+        elif cmd == Command.SET_PAYLOAD_MASS:
             self.payload_mass = float(v["PayloadMass"])   # applied between strokes (see node)
         else:
             engine.rejected_events += 1

@@ -10,6 +10,8 @@ import math
 import numpy as np
 from numba import njit, prange
 
+from dbc import face as _face
+
 from . import valve as VALVE
 from .integrate import make_crossing_locator, make_level_locator, make_switched_erk_step
 from .model import _A1, _A2, _FR0, _FRC, _FRIC, _FRS, _P, _XC1, _XC2, NSTATE, P1, P2, X, V, derivs, \
@@ -631,16 +633,25 @@ def _compensated(comp, d, SURF, YMAP, BRAKE, TERM, xs, vq, a, period, yout):
     return acc_r, 0.0
 
 
+#: the kinematics frame's resolution and range, from the DBC (frozen into the compiled kernels:
+#: numba's cache does not see a changed DBC; clear plant/__pycache__ after changing it)
+_POS_LO, _POS_HI = _face.signal_range("PlantKinematics", "Position")
+_POS_Q = _face.scale("PlantKinematics", "Position")
+_VEL_LO, _VEL_HI = _face.signal_range("PlantKinematics", "Velocity")
+_VEL_Q = _face.scale("PlantKinematics", "Velocity")
+_EDGE_MAX = float(_face.signal_range("ValveCommand", "EdgeOffset")[1])
+
+
 @njit(cache=True, error_model="numpy")
 def _wire_position(x):
-    """x as the controller reads it from PlantKinematics: 0.01 mm, decoded as raw * scale."""
-    mm = min(max(x * 1e3, 0.0), 167772.15)
-    return (np.rint(mm / 0.01) * 0.01) * 1e-3
+    """x as the controller reads it from PlantKinematics (mm on the wire), decoded as raw * scale."""
+    mm = min(max(x * 1e3, _POS_LO), _POS_HI)
+    return (np.rint(mm / _POS_Q) * _POS_Q) * 1e-3
 
 
 @njit(cache=True, error_model="numpy")
 def _wire_velocity(v):
-    return np.rint(min(max(v, -3.2768), 3.2767) / 0.0001) * 0.0001
+    return np.rint(min(max(v, _VEL_LO), _VEL_HI) / _VEL_Q) * _VEL_Q
 
 
 @njit(cache=True, error_model="numpy")
@@ -652,8 +663,8 @@ def _wire_edge(e, period):
     top = np.rint(period * 1e6) - 1.0
     if us > top:
         us = top
-    if us > 65535.0:
-        us = 65535.0
+    if us > _EDGE_MAX:
+        us = _EDGE_MAX
     if us < 0.0:
         us = 0.0
     return us * 1e-6

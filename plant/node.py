@@ -28,6 +28,7 @@ import time
 import numpy as np
 
 from dbc import Network, add_bus_options, bus_config_from_args, database, open_bus, poll_spin_from_args
+from dbc.face import ImpactStop, modulus, saturate, span, wrap
 from dbc.errors import ParameterError
 from dbc.nodecli import add_cpu_option, node_main, pin_to_cpus, stop_on_signals
 from dbc.options import arg_number, check_output
@@ -51,6 +52,9 @@ RESYNC_REPEATS = 3
 #: a touch of a cap keeps its end switch closed in at least the next kinematics frame and for
 #: this long [s]: a controller scanning more slowly than the frames still sees it
 END_SWITCH_HOLD = 0.01
+
+#: the valve frame's ScanCounter wraps at this (the DBC's 16 bits)
+_SCAN_MOD = modulus("ValveCommand", "ScanCounter")
 
 
 class PlantModel:
@@ -128,7 +132,7 @@ class PlantModel:
     @property
     def impact_stop(self) -> int:
         s = int(self.trk[K.TK_IMPSTOP])
-        return {0: 0, -1: 1, 1: 2}[s]
+        return {0: ImpactStop.NONE, -1: ImpactStop.RETRACTED, 1: ImpactStop.EXTENDED}[s]
 
     def end_switches(self) -> tuple[bool, bool]:
         """(retracted, extended): closed within the band of its stop, or touched since the last
@@ -163,6 +167,8 @@ class PlantNode:
         self.stats = {"steps": 0, "duplicates": 0, "stale": 0, "resyncs": 0, "clock_mismatch": 0,
                       "commands": 0, "out_of_sequence": 0, "edges": 0, "edges_beyond_period": 0}
         self._pending: list = []        #: realtime: (instant [s], frame) of edges still to come
+        #: frames whose value hit its signal's limit (sent saturated), by message.signal
+        self.saturated: dict[str, int] = {}
         #: realtime: how far ahead a counter may be and still continue the sequence (lost frames)
         self.realtime_window = 64
         self._seq = 0
@@ -179,17 +185,17 @@ class PlantNode:
     def _out_of_sequence(self, c: int) -> None:
         self._candidate = c
         self.stats["out_of_sequence"] += 1
-        if (self.last_counter - c) & 0xFFFF < 0x8000:
+        if (self.last_counter - c) % _SCAN_MOD < _SCAN_MOD // 2:
             self.stats["stale"] += 1            # behind: an old frame arriving late (or a restart)
 
     def _follows_realtime(self, c: int) -> bool:
         """Realtime: does a frame with counter ``c`` continue the controller's sequence?"""
         last, w = self.last_counter, self.realtime_window
-        if last is None or (c - last) & 0xFFFF <= w:
+        if last is None or (c - last) % _SCAN_MOD <= w:
             self.last_counter, self._candidate = c, None
             return True
         cand = self._candidate
-        if cand is not None and (c - cand) & 0xFFFF <= w:
+        if cand is not None and (c - cand) % _SCAN_MOD <= w:
             self.stats["resyncs"] += 1          # the new sequence goes on: its sender means it
             self.last_counter, self._candidate = c, None
             return True
@@ -206,30 +212,33 @@ class PlantNode:
     # -- frames ----------------------------------------------------------------------------------
     def publish(self, names) -> None:
         m, y = self.model, self.model.y
+        seq = wrap("PlantKinematics", "Seq", self._seq)
         for name in names:
             if name == "PlantKinematics":
                 lo, hi = m.end_switches()
-                self.net.send(name, {"Position": round(min(max(y[X] * 1e3, 0.0), 167772.15), 2),
-                                     "Velocity": round(min(max(y[V], -3.2768), 3.2767), 4),
-                                     "EndRetracted": int(lo), "EndExtended": int(hi), "Seq": self._seq & 0xFF})
+                sig = {"Position": round(y[X] * 1e3, 2), "Velocity": round(y[V], 4),
+                       "EndRetracted": int(lo), "EndExtended": int(hi), "Seq": seq}
                 m.switches_reported()
             elif name == "PlantPressures":
-                self.net.send(name, {"P1": round(min(y[P1] * 1e-6, 6.5535), 4),
-                                     "P2": round(min(y[P2] * 1e-6, 6.5535), 4),
-                                     "Psupply": round(min(m.params.pm * 1e-6, 6.5535), 4), "Seq": self._seq & 0xFF})
+                sig = {"P1": round(y[P1] * 1e-6, 4), "P2": round(y[P2] * 1e-6, 4),
+                       "Psupply": round(m.params.pm * 1e-6, 4), "Seq": seq}
             elif name == "PlantTemperatures":
-                self.net.send(name, {"T1": round(min(y[T1], 655.35), 2), "T2": round(min(y[T2], 655.35), 2),
-                                     "Seq": self._seq & 0xFF})
+                sig = {"T1": round(y[T1], 2), "T2": round(y[T2], 2), "Seq": seq}
             elif name == "PlantStatus":
                 self._impacts_sent = m.impacts
-                self.net.send(name, {"SimTime": round(min(m.t, 429496.7295), 4),
-                                     "ImpactVelocity": round(min(m.impact_velocity, 6.5535), 4),
-                                     "ImpactStop": m.impact_stop, "ImpactCount": m.impacts % 64,
-                                     "MalformedCount": min(self.net.malformed + self.net.unknown, 255)})
+                sig = {"SimTime": round(m.t, 4), "ImpactVelocity": round(m.impact_velocity, 4),
+                       "ImpactStop": int(m.impact_stop), "ImpactCount": wrap("PlantStatus", "ImpactCount", m.impacts),
+                       "MalformedCount": self.net.malformed + self.net.unknown}
             elif name == "PlantAir":
-                # since the plant started; the wire wraps at 429 kg, which the bench unwraps
-                self.net.send(name, {"SupplyAir": round(y[MSI] % 429.4967296, 7),
-                                     "VentedAir": round(y[MVE] % 429.4967296, 7)})
+                # since the plant started; the wire wraps, and the bench unwraps
+                sig = {"SupplyAir": round(y[MSI] % span("PlantAir", "SupplyAir"), 7),
+                       "VentedAir": round(y[MVE] % span("PlantAir", "VentedAir"), 7)}
+            else:
+                continue
+            sig, hit = saturate(name, sig)
+            for h in hit:
+                self.saturated[f"{name}.{h}"] = self.saturated.get(f"{name}.{h}", 0) + 1
+            self.net.send(name, sig)
 
     def _due(self, t: float) -> list:
         """Frames due at simulated time t (their DBC cycle), plus an impact report."""
@@ -327,7 +336,7 @@ class PlantNode:
     def step_lockstep(self, cmd) -> None:
         c = int(cmd.values["ScanCounter"])
         if self.last_counter is not None:
-            ahead = (c - self.last_counter) & 0xFFFF
+            ahead = (c - self.last_counter) % _SCAN_MOD
             if ahead == 0:
                 self.stats["duplicates"] += 1
                 self._candidate = None
@@ -354,7 +363,7 @@ class PlantNode:
             self.stats["edges"] += 1
         self.model.step(self.period, int(v["ValveY"]), int(v.get("ValveY2", 0)), edge)
         self.stats["steps"] += 1
-        self._seq = (c + 1) & 0xFFFF
+        self._seq = (c + 1) % _SCAN_MOD
         names = [n for n in self._due(self.model.t) if n != "PlantKinematics"]
         # the kinematics frame last: it is what the controller waits for, so every other frame
         # of this instant (an impact report above all) is on the bus before the next scan's
@@ -375,7 +384,7 @@ class PlantNode:
                 "impact_velocity": m.impact_velocity,
                 "impact_log": [{"t": t, "stop": ("retracted", "extended")[s - 1], "velocity": v}
                                for t, s, v in m.impact_log],
-                "stats": dict(self.stats),
+                "stats": dict(self.stats), "saturated_on_the_wire": dict(self.saturated),
                 "network": {"received": dict(self.net.counts), "sent": dict(self.net.sent),
                             "malformed_reasons": dict(self.net.malformed_reasons)}}
 

@@ -21,6 +21,7 @@ from dataclasses import asdict, dataclass, field, replace
 import can
 
 import dbc
+from dbc.face import Command, ControllerState, ValvePhase, modulus, span
 from dbc.errors import BenchError
 from dbc.options import number, whole
 from plant import ParameterError, from_user_units
@@ -69,6 +70,9 @@ class Scenario:
     #: record is kept in ``learned_dir`` (default: the flash directory)
     learn: bool = False
     learned_dir: str | None = None
+    #: run even when the contract's worst-case bus load at this scan and bitrate exceeds 100 %
+    #: (a lockstep run on a virtual bus does not care; a real bus would lose frames)
+    force_bus_load: bool = False
 
     def validate(self) -> "Scenario":
         """Every field of the right type, finite and in range, before anything starts."""
@@ -92,7 +96,7 @@ class Scenario:
         number("max impact", self.max_impact, 0.0, 10.0, "m/s", lo_open=True)
         number("settle", self.settle, 0.0, 60.0, "s")
         number("poll spin", self.poll_spin, 0.0, 0.1, "s")
-        for name in ("compensate", "learn"):
+        for name in ("compensate", "learn", "force_bus_load"):
             if not isinstance(getattr(self, name), bool):
                 raise ParameterError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if self.learned_dir is not None and not (isinstance(self.learned_dir, str) and self.learned_dir):
@@ -116,7 +120,20 @@ class Scenario:
                 p.validate_coordinates(name, *v)
         self.faults.validate()
         self.bus.kwargs()
+        load = self.bus_load()
+        if load > 1.0 and not self.force_bus_load:
+            raise ParameterError(f"a {self.period * 1e3:g} ms scan at {self.bitrate // 1000:g} kbit/s needs "
+                                 f"{load:.0%} of the bus (worst-case stuffing): it does not fit; a slower scan or a "
+                                 "faster bitrate, or force_bus_load (--force-bus-load) to run it anyway")
         return self
+
+    def bus_load(self) -> float:
+        """The contract's worst-case bus load at this scan period and bitrate (a fraction)."""
+        per = self.period * 1e3
+        over = {"ValveCommand": per}
+        if self.clock == "lockstep":
+            over["PlantKinematics"] = per     # answered every scan
+        return dbc.bus_load(self.bitrate, over)["total"]
 
 
 def resolve_coordinates(sc: Scenario) -> tuple[Scenario, str]:
@@ -378,7 +395,7 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
         t_cmd = time.monotonic()
         seq = 1
         for _ in range(3):  # the command may be lost on a lossy wire; the controller de-duplicates
-            own.append(_send(bus, "ControllerCommand", {"Command": 3, "CommandSeq": seq, "Cycles": sc.cycles,
+            own.append(_send(bus, "ControllerCommand", {"Command": int(Command.RUN_CYCLES), "CommandSeq": seq, "Cycles": sc.cycles,
                                                         "PayloadMass": 0.0}))
             time.sleep(0.01)
         killed = set()
@@ -400,19 +417,19 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
                 events.append(f"the recorder failed: {type(recorder.error).__name__}: {recorder.error}")
                 break
             st = tap.latest.get("ControllerStatus")
-            if st and st[1]["State"] == 2:
+            if st and st[1]["State"] == ControllerState.FAULT:
                 outcome = "controller FAULT"
                 break
-            if st and st[1]["State"] == 0 and st[1]["FaultCode"] and t_run > 0.2 and tap.strokes_done == 0:
+            if st and st[1]["State"] == ControllerState.STOP and st[1]["FaultCode"] and t_run > 0.2 and tap.strokes_done == 0:
                 outcome = "controller refused"
                 break
             if tap.strokes_done >= want:
                 outcome = "completed"
                 _settle(tap, sc, fw, plant)
                 break
-            if st and st[1]["State"] == 1:
+            if st and st[1]["State"] == ControllerState.RUN:
                 seen_run = True
-            elif st and st[1]["State"] == 0 and seen_run:
+            elif st and st[1]["State"] == ControllerState.STOP and seen_run:
                 outcome = "controller stopped"
                 break
             if not fw.alive():
@@ -428,7 +445,7 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
         if outcome in ("controller FAULT", "controller stopped") or not plant.alive():
             time.sleep(0.15)   # let the status and last frames of the fault arrive
         if fw.alive():
-            own.append(_send(bus, "ControllerCommand", {"Command": 4, "CommandSeq": 2, "Cycles": 0,
+            own.append(_send(bus, "ControllerCommand", {"Command": int(Command.STOP), "CommandSeq": 2, "Cycles": 0,
                                                         "PayloadMass": 0.0}))
             time.sleep(0.05)
         ran = True
@@ -465,6 +482,7 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
                     for n, r in nodes.items() if r}
     rep["foreign_frames"] = foreign_frames(frames, own, sc.clock, nodes.get("plant"))
     ctl = nodes.get("controller") or {}
+    _unsaturate_scan(rep["scan"], ctl.get("stats"))
     rep["compensation"] = ctl.get("compensation")
     rep["learning"] = ctl.get("learning")
     rep["processes"] = {"plant": {"pid": plant.pid, "returncode": plant.proc.returncode, "alive": plant.alive()},
@@ -489,7 +507,7 @@ def _settle(tap: "_Tap", sc: Scenario, fw: NodeProcess, plant: NodeProcess) -> N
     while time.monotonic() < end_wall and fw.alive() and plant.alive():
         if sc.clock == "lockstep" and start is not None:
             now = tap.latest["ValveCommand"][1]["ScanCounter"]
-            if ((now - start[1]["ScanCounter"]) & 0xFFFF) * sc.period >= sc.settle:
+            if ((now - start[1]["ScanCounter"]) % modulus("ValveCommand", "ScanCounter")) * sc.period >= sc.settle:
                 return
         time.sleep(0.005)
 
@@ -599,14 +617,14 @@ def _stroke_report(ext, x1, x2, cap, valves, i0, i1, kin, pstat, status_before, 
                 arrive = (t, v)
         else:
             back = max(back, sgn * (cap - x))
-    # impacts on either stop, from the plant's status frames (count deltas modulo 64)
+    # impacts on either stop, from the plant's status frames (count deltas modulo the counter)
     prev = status_before
     impacts, vmax, first = 0, None, None
     for t, v in pstat:
         if not wall0 <= t < wall1:
             continue
         n = v["ImpactCount"]
-        d = 0 if prev is None else (n - prev) % 64
+        d = 0 if prev is None else (n - prev) % modulus("PlantStatus", "ImpactCount")
         prev = n
         if d == 0:
             continue
@@ -637,7 +655,7 @@ def _stroke_report(ext, x1, x2, cap, valves, i0, i1, kin, pstat, status_before, 
             row["stroke_time_s"] = tv(j) - tv(i0)
         else:
             row["stroke_time_s"] = arrive[0] - wall0
-    brake = next((k for k in range(i0, i1) if valves[k][1]["Phase"] == 2), None)
+    brake = next((k for k in range(i0, i1) if valves[k][1]["Phase"] == ValvePhase.BRAKING), None)
     if brake is not None:
         row["braking_start_time_s"] = tv(brake) - tv(i0)
         seen = [(t, v) for t, v in ks if t <= valves[brake][0]]
@@ -668,8 +686,8 @@ def _sequenced(dec, name, field, mod, clock):
             if verdict in (None, "counter jump")]
 
 
-#: the PlantAir signals wrap at 2**32 steps of 1e-7 kg
-_AIR_WRAP = 429.4967296
+#: the PlantAir signals wrap (at 2**32 steps of 1e-7 kg)
+_AIR_WRAP = span("PlantAir", "SupplyAir")
 
 
 def _air_of_window(air, wall0, wall1, params) -> dict:
@@ -691,7 +709,7 @@ def analyse(frames: list, sc: Scenario) -> dict:
     # the controller's and the plant's own sequences: a foreign frame (listed by
     # tools.recording.foreign_frames) must not open a stroke or move the piston in the report
     valves = _sequenced(dec, "ValveCommand", "ScanCounter", 1 << 16, sc.clock)
-    kin = _sequenced(dec, "PlantKinematics", "Seq", 256, sc.clock)
+    kin = _sequenced(dec, "PlantKinematics", "Seq", modulus("PlantKinematics", "Seq"), sc.clock)
     status = [(t, v) for t, n, v in dec if n == "ControllerStatus"]
     pstat = [(t, v) for t, n, v in dec if n == "PlantStatus"]
     air = [(t, v) for t, n, v in dec if n == "PlantAir"]
@@ -727,9 +745,9 @@ def analyse(frames: list, sc: Scenario) -> dict:
         scan["max_lateness_ms"] = max(v["MaxLateness"] for _, v in status)
         scan["overruns"] = status[-1][1]["OverrunCount"]
         last = status[-1][1]
-        scan["final_state"] = ("STOP", "RUN", "FAULT")[last["State"]]
+        scan["final_state"] = ControllerState(last["State"]).name
         scan["fault"] = _fault_name(last["FaultCode"])
-        faults = [v for _, v in status if v["State"] == 2]
+        faults = [v for _, v in status if v["State"] == ControllerState.FAULT]
         if faults:
             scan["fault_seen"] = _fault_name(faults[0]["FaultCode"])
     if len(valves) > 1:
@@ -743,7 +761,8 @@ def analyse(frames: list, sc: Scenario) -> dict:
         # lockstep runs faster than real time: the load a real bus would carry is per simulated second
         dur = (scan_no[-1] - scan_no[0]) * T
     counters = [v["ScanCounter"] for _, v in valves]
-    missing = sum(max(0, ((b - a) & 0xFFFF) - 1) for a, b in zip(counters, counters[1:]) if (b - a) & 0xFFFF < 0x8000)
+    mod = modulus("ValveCommand", "ScanCounter")
+    missing = sum(max(0, ((b - a) % mod) - 1) for a, b in zip(counters, counters[1:]) if (b - a) % mod < mod // 2)
     repeated = sum(1 for a, b in zip(counters, counters[1:]) if a == b)
     late = 0
     if not lock and len(valves) > 1:
@@ -759,6 +778,28 @@ def analyse(frames: list, sc: Scenario) -> dict:
                 and None not in nl else None}
     return {"clock": sc.clock, "scan_period_ms": T * 1e3, "cycles": sc.cycles, "strokes": out,
             "air": air_bill, "scan": scan, "wire": wire}
+
+
+#: scan figures of the report and the ControllerStatus signal each one is read from
+_SCAN_SIGNALS = (("max_scan_time_ms", "MaxScanTime"), ("max_lateness_ms", "MaxLateness"), ("overruns", "OverrunCount"))
+
+
+def _unsaturate_scan(scan: dict, stats: dict | None) -> None:
+    """The wire's status counters saturate (OverrunCount at 63, MaxLateness at 4.095 ms): where
+    the controller's own statistics exist their full figures replace the frames'; where not, a
+    figure that hit its limit is None and named in ``saturated``, never shown as a value."""
+    hit = [key for key, sig in _SCAN_SIGNALS
+           if scan.get(key) is not None and scan[key] >= dbc.face.signal_range("ControllerStatus", sig)[1]]
+    if stats:
+        scan["max_scan_time_ms"] = stats["scan_time_ms"]["max"]
+        scan["max_lateness_ms"] = stats["lateness_ms"]["max"]
+        scan["overruns"] = stats["overruns"]
+        scan["source"] = "the controller's own statistics"
+    else:
+        for key in hit:
+            scan[key] = None
+        scan["source"] = "the status frames"
+    scan["saturated_on_the_wire"] = hit
 
 
 def _fault_name(code: int) -> str:

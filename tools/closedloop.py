@@ -16,6 +16,7 @@ import math
 from dataclasses import dataclass, field
 
 from dbc import decode, encode
+from dbc.face import edge_microseconds, saturate, wrap
 from dbc.errors import ParameterError
 from firmware_sim.compensation import Compensation
 from firmware_sim.learning import LearnConfig, Learner
@@ -30,9 +31,7 @@ __all__ = ["StrokeRecord", "ClosedLoop", "edge_on_wire"]
 
 def edge_on_wire(edge: float, period: float) -> float:
     """The edge as the plant receives it: whole microseconds, within the scan period [s]."""
-    us = int(round(edge * 1e6))
-    us = max(0, min(us, int(round(period * 1e6)) - 1, 65535))
-    return us * 1e-6
+    return edge_microseconds(edge, period) * 1e-6
 
 
 @dataclass
@@ -87,9 +86,10 @@ class ClosedLoop:
     def _image(self) -> InputImage:
         m, y = self.model, self.model.y
         lo, hi = m.end_switches()
-        raw = encode("PlantKinematics", {"Position": round(min(max(y[_X] * 1e3, 0.0), 167772.15), 2),
-                                         "Velocity": round(min(max(y[_V], -3.2768), 3.2767), 4),
-                                         "EndRetracted": int(lo), "EndExtended": int(hi), "Seq": self.k & 0xFF})
+        sig, _ = saturate("PlantKinematics", {"Position": round(y[_X] * 1e3, 2), "Velocity": round(y[_V], 4),
+                                              "EndRetracted": int(lo), "EndExtended": int(hi),
+                                              "Seq": wrap("PlantKinematics", "Seq", self.k)})
+        raw = encode("PlantKinematics", sig)
         m.switches_reported()
         v = decode("PlantKinematics", raw)
         return InputImage(position=v["Position"] * 1e-3, velocity=v["Velocity"], end_retracted=bool(v["EndRetracted"]),

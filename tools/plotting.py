@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from dbc.face import modulus
+
 __all__ = ["plot_trajectory", "plot_surface", "plot_critical", "plot_bench", "plot_table", "plot_compare", "plot_learning"]
 
 
@@ -117,7 +119,8 @@ def plot_bench(frames, scenario, path: str) -> None:
         # lockstep runs faster than real time: put every frame on the simulated time axis
         wall = np.array([a for a, _ in vv])
         sim = np.array(counters, dtype=float) * scenario.period
-        sim = sim[0] + np.concatenate([[0.0], np.cumsum(np.mod(np.diff(sim / scenario.period), 65536))]) * scenario.period
+        wrap = modulus("ValveCommand", "ScanCounter")
+        sim = sim[0] + np.concatenate([[0.0], np.cumsum(np.mod(np.diff(sim / scenario.period), wrap))]) * scenario.period
         conv = lambda t: np.interp(t, wall, sim) - sim[0]  # noqa: E731
         xlabel = "simulated time [s]"
     else:

@@ -208,7 +208,8 @@ def foreign_frames(frames: list, own: list, clock: str, plant_report: dict | Non
                   if changed is not None and was is not None else "no change of the controller's state seen")
         note("command not sent by the bench", f.timestamp, "ControllerCommand",
              f"{COMMAND_NAMES.get(int(v['Command']), v['Command'])} (CommandSeq {int(v['CommandSeq'])})", effect)
-    for name, field, mod in (("ValveCommand", "ScanCounter", 1 << 16), ("PlantKinematics", "Seq", 256)):
+    for name, field in (("ValveCommand", "ScanCounter"), ("PlantKinematics", "Seq")):
+        mod = dbc.face.modulus(name, field)
         seq = series[name]
         cur = None
         for i, verdict in in_sequence(seq, field, mod, sequence_window(clock, mod)):

@@ -95,8 +95,8 @@ class Relay:
         #: the channel name on every frame this relay sends: what comes back with it is our echo
         self.tag = f"pneumohil-relay-{os.getpid()}-{next(_relay_ids)}"
         # the alive counters: the valve ScanCounter (bytes 1-2) and the kinematics Seq (byte 6)
-        self._counters = {dbc.message("ValveCommand").frame_id: slice(1, 3),
-                          dbc.message("PlantKinematics").frame_id: slice(6, 7)}
+        self._counters = {dbc.face.frame_id("ValveCommand"): dbc.face.byte_slice("ValveCommand", "ScanCounter"),
+                          dbc.face.frame_id("PlantKinematics"): dbc.face.byte_slice("PlantKinematics", "Seq")}
         self._threads = [threading.Thread(target=self._pump, args=(self.a, self.b, "to_plant"), daemon=True),
                          threading.Thread(target=self._pump, args=(self.b, self.a, "to_controller"), daemon=True),
                          threading.Thread(target=self._release, daemon=True)]

@@ -50,6 +50,8 @@ def add_subparser(sub) -> None:
     p.add_argument("--learn", action="store_true",
                    help="commissioning: the controller learns the braking start from stroke to stroke "
                         "(compensating too); prints each stroke's impact and stores the learned record")
+    p.add_argument("--force-bus-load", action="store_true",
+                   help="run even if the worst-case bus load at this scan and bitrate is over 100 %%")
     p.add_argument("--learned-dir", metavar="DIR",
                    help="where --learn keeps the learned record (default: --flash DIR, else ./pneumohil-learned)")
     dbc.add_bus_options(p, poll_spin_default="0 here: the bench's recorder must see every frame, and "
@@ -84,6 +86,8 @@ def scenario_from_args(args):
         ch["flash_dir"] = args.flash
     if args.busy_wait:
         ch["busy_wait"] = True
+    if args.force_bus_load:
+        ch["force_bus_load"] = True
     if args.compensate:
         ch["compensate"] = True
     if args.learn:
@@ -186,9 +190,12 @@ def print_report(rep: dict) -> None:
     if sc:
         vi = sc.get("valve_interval_ms", {})
         print(f"scan: max scan time {_f(sc.get('max_scan_time_ms'), '.3f')} ms, max lateness "
-              f"{_f(sc.get('max_lateness_ms'), '.3f')} ms, overruns {sc.get('overruns', '-')}, "
+              f"{_f(sc.get('max_lateness_ms'), '.3f', 'saturated')} ms, overruns {_f(sc.get('overruns'), 'd', 'saturated')}, "
               f"valve frame interval p50/p99/max {_f(vi.get('p50'), '.3f')}/{_f(vi.get('p99'), '.3f')}/"
               f"{_f(vi.get('max'), '.3f')} ms, final state {sc.get('final_state', '-')} ({sc.get('fault', '-')})")
+        if sc.get("saturated_on_the_wire"):
+            print(f"      ({', '.join(sc['saturated_on_the_wire'])} hit the limit of its ControllerStatus signal; "
+                  f"shown from {sc.get('source')})")
     w = rep["wire"]
     print(f"wire: {w['frames']} frames in {w['duration_s']:.2f} s, bus load {w['bus_load']:.1%} at "
           f"{w['bitrate'] // 1000} kbit/s (worst-case stuffing); valve frames missing {w['valve_frames_missing']}, "
