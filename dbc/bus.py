@@ -15,21 +15,28 @@ the receiving thread.
 from __future__ import annotations
 
 import ipaddress
+import logging
 import os
 import socket
 from dataclasses import dataclass, field
 
 import can
+from can.util import cast_from_string
 
 from .errors import BusError, ParameterError
 from .options import arg_number, arg_whole, check_input, whole
 
-__all__ = ["DEFAULT_GROUP", "DEFAULT_PORT", "BusConfig", "open_bus", "private_bus_config", "add_bus_options",
+__all__ = ["DEFAULT_GROUP", "DEFAULT_PORT", "BusConfig", "open_bus", "private_bus_config", "add_bus_options", "python_can_config",
            "bus_config_from_args", "poll_spin_from_args", "recv_frame", "frame_fault", "BITRATE_RANGE",
            "validate_bus_table"]
 
 DEFAULT_GROUP = "ff11::7068:696c"   # interface-local scope ("phil")
 DEFAULT_PORT = 47368
+
+log = logging.getLogger(__name__)
+
+#: the BusConfig fields; every other key of a [bus] table or --bus-kwargs goes to can.Bus as it is
+BUS_FIELDS = ("interface", "channel", "bitrate", "port")
 
 
 @dataclass(frozen=True)
@@ -40,7 +47,16 @@ class BusConfig:
     channel: str | None = None
     bitrate: int | None = None
     port: int | None = None
-    extra: dict = field(default_factory=dict)
+    extra: dict = field(default_factory=dict)   #: any further can.Bus keyword (--bus-kwargs, [bus])
+    source: str = "the embedded default"        #: where the configuration came from, for the log
+
+    def describe(self) -> str:
+        """The bus as it will be opened, in one line (for the log and the report)."""
+        kw = self.kwargs()
+        parts = [f"{k}={kw[k]}" for k in ("interface", "channel", "port", "bitrate") if k in kw]
+        parts += [f"{k}={v}" for k, v in sorted(kw.items()) if k not in ("interface", "channel", "port", "bitrate",
+                                                                        "hop_limit", "fd")]
+        return ", ".join(parts) + f" ({self.source})"
 
     def kwargs(self) -> dict:
         iface = self.interface or "udp_multicast"
@@ -83,6 +99,7 @@ def open_bus(config: BusConfig | None = None, **overrides) -> can.BusABC:
         raise BusError(f"cannot open the CAN bus (interface {kw['interface']}, channel {kw.get('channel')}): "
                        f"{str(e).strip() or type(e).__name__}") from e
     enlarge_receive_buffer(bus)
+    log.info("bus opened: %s", config.describe())
     return bus
 
 
@@ -177,15 +194,42 @@ def private_bus_config(seed: int | None = None) -> BusConfig:
     return BusConfig(channel=f"ff11::7068:{n:x}", port=20000 + (n % 20000))
 
 
+def _bus_kwarg(text: str):
+    """KEY=VALUE of --bus-kwargs, the value cast as python-can's own CLI casts it."""
+    key, sep, val = text.partition("=")
+    key = key.strip().replace("-", "_")
+    if not sep or not key.isidentifier():
+        raise ValueError(f"expected KEY=VALUE, got {text!r}")
+    return key, cast_from_string(val)
+
+
 def add_bus_options(parser, poll_spin_default: str = "1000") -> None:
-    """--interface/--channel/--bitrate/--port/--bus-config, passed through to ``can.Bus``."""
-    g = parser.add_argument_group("CAN bus (default: host-local udp_multicast on ff11::/16)")
-    g.add_argument("--interface", help="python-can interface, e.g. socketcan (default udp_multicast)")
-    g.add_argument("--channel", help="e.g. vcan0; for udp_multicast an ff11:: group")
-    g.add_argument("--bitrate", type=arg_whole(*BITRATE_RANGE),
+    """python-can's bus options (-i/--interface, -c/--channel, -b/--bitrate, --bus-kwargs), plus
+    --port for udp_multicast, --bus-config and --poll-spin; passed through to ``can.Bus``."""
+    import argparse
+
+    class _Kwargs(argparse.Action):
+        def __call__(self, parser, namespace, values, option_string=None):
+            out = dict(getattr(namespace, self.dest, None) or {})
+            for v in values:
+                try:
+                    k, val = _bus_kwarg(v)
+                except ValueError as e:
+                    raise argparse.ArgumentError(self, str(e)) from None
+                out[k] = val
+            setattr(namespace, self.dest, out)
+
+    g = parser.add_argument_group("CAN bus (python-can's options; default: python-can's own configuration if it "
+                                  "has one, else host-local udp_multicast on ff11::/16)")
+    g.add_argument("-i", "--interface", help="python-can interface, e.g. socketcan")
+    g.add_argument("-c", "--channel", help="e.g. vcan0; for udp_multicast an ff11:: group")
+    g.add_argument("-b", "--bitrate", type=arg_whole(*BITRATE_RANGE),
                    help=f"bit/s ({BITRATE_RANGE[0]}..{BITRATE_RANGE[1]}), for interfaces that take one")
     g.add_argument("--port", type=arg_whole(1, 65535), help="udp_multicast port")
-    g.add_argument("--bus-config", metavar="FILE.toml", help="TOML with a [bus] table of the same keys")
+    g.add_argument("--bus-kwargs", nargs="+", action=_Kwargs, metavar="KEY=VALUE",
+                   help="any further can.Bus keyword, as python-can's tools take it (e.g. receive_own_messages=True)")
+    g.add_argument("--bus-config", metavar="FILE.toml",
+                   help="TOML with a [bus] table: interface, channel, bitrate, port and any can.Bus keyword")
     g.add_argument("--poll-spin", type=arg_number(0.0, 100_000.0, "us"), metavar="US",
                    help="where a node waits for a frame in its own thread (lockstep): read the bus "
                         f"without blocking for this long before blocking (default {poll_spin_default}; "
@@ -207,13 +251,11 @@ def poll_spin_from_args(args) -> float:
 
 
 def validate_bus_table(table, where: str) -> dict:
-    """A ``[bus]`` table from a file: the known keys with the right types, else ParameterError."""
+    """A ``[bus]`` table from a file: BusConfig's keys checked, every other key a can.Bus keyword
+    whose value is a string, a number or a boolean (``extra``); else ParameterError."""
     if not isinstance(table, dict):
         raise ParameterError(f"{where}: [bus] must be a table, got {table!r}")
-    unknown = set(table) - {"interface", "channel", "bitrate", "port"}
-    if unknown:
-        raise ParameterError(f"{where}: unknown [bus] key(s) {', '.join(sorted(map(str, unknown)))}")
-    out = {}
+    out, extra = {}, {}
     for k in ("interface", "channel"):
         if k in table:
             if not isinstance(table[k], str) or not table[k]:
@@ -223,11 +265,47 @@ def validate_bus_table(table, where: str) -> dict:
         out["bitrate"] = whole(f"{where}: [bus] bitrate", table["bitrate"], *BITRATE_RANGE)
     if "port" in table:
         out["port"] = whole(f"{where}: [bus] port", table["port"], 1, 65535)
+    for k, v in table.items():
+        if k in BUS_FIELDS:
+            continue
+        if not (isinstance(k, str) and k.isidentifier()):
+            raise ParameterError(f"{where}: [bus] key {k!r} is not a can.Bus keyword")
+        if k in ("hop_limit", "fd"):
+            raise ParameterError(f"{where}: [bus] {k} is fixed by the embedded bus (frames never leave the host)")
+        if not isinstance(v, (str, int, float, bool)):
+            raise ParameterError(f"{where}: [bus] {k} must be a string, a number or a boolean, got {v!r}")
+        extra[k] = v
+    if extra:
+        out["extra"] = extra
+    return out
+
+
+def python_can_config() -> dict:
+    """python-can's own configuration (CAN_INTERFACE / CAN_CHANNEL / CAN_BITRATE / CAN_CONFIG
+    and its config files), only what it says itself: {} when it names no interface."""
+    from can.util import load_environment_config, load_file_config
+    cfg = {**load_file_config(), **load_environment_config()}
+    if not cfg.get("interface"):
+        return {}
+    out, extra = {}, {}
+    for k, v in cfg.items():
+        if k in ("interface", "channel"):
+            out[k] = str(v)
+        elif k == "bitrate":
+            out[k] = int(v)
+        elif k == "port":
+            out[k] = int(v)
+        else:
+            extra[k] = cast_from_string(v) if isinstance(v, str) else v
+    if extra:
+        out["extra"] = extra
     return out
 
 
 def bus_config_from_args(args) -> BusConfig:
-    values = {}
+    """The bus from the options, the --bus-config file, python-can's own configuration when
+    neither names anything, else the embedded default; checked before anything starts."""
+    values, sources = {}, []
     if getattr(args, "bus_config", None):
         try:
             import tomllib
@@ -239,11 +317,30 @@ def bus_config_from_args(args) -> BusConfig:
                 doc = tomllib.load(f)
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
             raise ParameterError(f"--bus-config {args.bus_config}: not valid TOML: {e}") from None
+        unknown = set(doc) - {"bus"}
+        if unknown:
+            raise ParameterError(f"--bus-config {args.bus_config}: unknown table(s) {', '.join(sorted(unknown))} "
+                                 "(only [bus])")
         values.update(validate_bus_table(doc.get("bus", {}), args.bus_config))
-    for k in ("interface", "channel", "bitrate", "port"):
+        sources.append(args.bus_config)
+    for k in BUS_FIELDS:
         v = getattr(args, k, None)
         if v is not None:
             values[k] = v
-    cfg = BusConfig(**values)
+            if "options" not in sources:
+                sources.append("options")
+    kw = getattr(args, "bus_kwargs", None)
+    if kw:
+        values["extra"] = {**values.get("extra", {}), **kw}
+        if "options" not in sources:
+            sources.append("options")
+    if not values:
+        try:
+            values = python_can_config()
+        except (ValueError, OSError) as e:
+            raise ParameterError(f"python-can's configuration cannot be read: {e}") from None
+        if values:
+            sources.append("python-can's configuration")
+    cfg = BusConfig(**values, source=" + ".join(sources) or "the embedded default")
     cfg.kwargs()  # validate before anything starts
     return cfg

@@ -100,14 +100,26 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"error: {message}\n(see {self.prog} --help)\n")
 
 
+def _version(prog: str) -> str:
+    try:
+        from importlib.metadata import version
+        v = version("pneumohil")
+    except Exception:  # pragma: no cover
+        v = "unknown"
+    from .contract import database
+    return f"{prog} (pneumohil {v}, CAN contract {database().version})"
+
+
 def node_main(argv, prog: str, description: str, tag: str, add_arguments, run_from_args) -> int:
     die_with_parent()
     p = _Parser(prog=prog, description=description)
     p.add_argument("-v", "--verbose", action="store_true")
+    p.add_argument("--version", action="version", version=_version(prog))
     add_arguments(p)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format=f"%(asctime)s {tag} %(levelname)s: %(message)s")
+    logging.getLogger("dbc.bus").setLevel(logging.INFO)   # every node says which bus it opened
     try:
         return run_from_args(args)
     except Exception as e:

@@ -21,13 +21,20 @@ from .errors import ParameterError
 __all__ = ["number", "whole", "arg_number", "arg_whole", "check_output", "check_input", "fmt_range"]
 
 
+def _fmt(v) -> str:
+    """A bound as a user reads it: 1000000, not 1e+06; 0.1, not 0.10000000000000001."""
+    if isinstance(v, int) or (isinstance(v, float) and v.is_integer() and abs(v) < 1e15):
+        return str(int(v))
+    return f"{v:g}"
+
+
 def fmt_range(lo, hi, unit: str = "") -> str:
     u = f" {unit}" if unit else ""
     if lo is None:
-        return f"<= {hi:g}{u}"
+        return f"<= {_fmt(hi)}{u}"
     if hi is None:
-        return f">= {lo:g}{u}"
-    return f"within {lo:g}..{hi:g}{u}"
+        return f">= {_fmt(lo)}{u}"
+    return f"within {_fmt(lo)}..{_fmt(hi)}{u}"
 
 
 def _number(value, lo, hi, unit, lo_open, hi_open) -> tuple[float | None, str | None]:

@@ -18,7 +18,7 @@ from collections import Counter, deque
 
 from dbc import Network, add_bus_options, bus_config_from_args, open_bus, poll_spin_from_args
 from dbc.face import Command, edge_microseconds, saturate, wrap
-from dbc.errors import ParameterError
+from dbc.errors import EXIT_INCOMPLETE, ParameterError
 from dbc.nodecli import add_cpu_option, node_main, pin_to_cpus, stop_on_signals
 from dbc.options import arg_number, arg_whole, check_input, check_output
 
@@ -446,6 +446,9 @@ def _coords_file(path: str):
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise ParameterError(f"{path}: not valid TOML: {e}") from None
     from dbc.options import number
+    unknown = set(doc) - {"extend", "retract"}
+    if unknown:
+        raise ParameterError(f"{path}: unknown key(s) {', '.join(sorted(map(str, unknown)))} (extend, retract)")
     out = []
     for key in ("extend", "retract"):
         v = doc.get(key)
@@ -607,6 +610,9 @@ def run_from_args(args) -> int:
                 with open(args.stats, "w") as f:
                     json.dump(rep, f, indent=2)
             net.check()
+    if node.engine.state == State.FAULT:
+        print(f"error: the controller ended in FAULT ({node.engine.fault.meaning})", file=__import__("sys").stderr)
+        return EXIT_INCOMPLETE      # the run did not go through, like a bench run that ends in FAULT
     return 0
 
 

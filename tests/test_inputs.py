@@ -59,7 +59,7 @@ CASES = [
     (["table", "install", "{bad}", "--flash", "{tmp}/flash"], "CRC mismatch", EXIT_INPUT),
     (["table", "install", "{good}", "--flash", "{good}"], "cannot be created", EXIT_FAILED),
     # bench: options and what they point to
-    (["bench", "--bitrate", "0"], "argument --bitrate", EXIT_INPUT),
+    (["bench", "--bitrate", "0"], "--bitrate", EXIT_INPUT),
     (["bench", "--cycles", "0"], "argument --cycles", EXIT_INPUT),
     (["bench", "--cycles", "true"], "argument --cycles", EXIT_INPUT),
     (["bench", "--scan-period", "1e9"], "argument --scan-period", EXIT_INPUT),

@@ -205,7 +205,7 @@ def load_scenario(path: str, base: Scenario | None = None) -> Scenario:
     if "params" in doc:
         ch["params"] = dict(doc["params"])
     if "bus" in doc:
-        ch["bus"] = dbc.BusConfig(**dbc.validate_bus_table(doc["bus"], path))
+        ch["bus"] = dbc.BusConfig(**dbc.validate_bus_table(doc["bus"], path), source=path)
     if "faults" in doc:
         f = doc["faults"]
         fk = {"drop": ("drop", 1.0), "corrupt": ("corrupt", 1.0), "delay_ms": ("delay", 1e-3),
@@ -314,15 +314,28 @@ def _coordinate_args(sc: Scenario) -> list[str]:
 
 
 def _cfg_dict(cfg: dbc.BusConfig) -> dict:
-    return {k: getattr(cfg, k) for k in ("interface", "channel", "bitrate", "port") if getattr(cfg, k) is not None}
+    out = {k: getattr(cfg, k) for k in dbc.bus.BUS_FIELDS if getattr(cfg, k) is not None}
+    if cfg.extra:
+        out["extra"] = dict(cfg.extra)
+    return out
 
 
 def _bus_args(cfg: dbc.BusConfig) -> list[str]:
+    """The options that open the same bus in a node process (python-can's spelling)."""
     out = []
-    for k in ("interface", "channel", "bitrate", "port"):
+    for k in dbc.bus.BUS_FIELDS:
         v = getattr(cfg, k)
         if v is not None:
             out += [f"--{k}", str(v)]
+    if cfg.extra:
+        out += ["--bus-kwargs", *(f"{k}={v}" for k, v in sorted(cfg.extra.items()))]
+    if not out:
+        # the bench resolved the bus (python-can's configuration, or the embedded default): the
+        # nodes must open that one, not look again
+        kw = cfg.kwargs()
+        out = ["--interface", kw["interface"], "--channel", str(kw["channel"])]
+        if "port" in kw:
+            out += ["--port", str(kw["port"])]
     return out
 
 
@@ -382,7 +395,11 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
     ran = False
     try:
         bus = dbc.open_bus(ctrl_cfg)
-        writer = can.Logger(log_path) if log_path else None
+        writer = None
+        if log_path:
+            # a candump .log names its channel: the bus's own (python-can writes "vcan0" on any bus)
+            extra = {"channel": str(ctrl_cfg.kwargs()["channel"])} if log_path.lower().endswith(".log") else {}
+            writer = can.Logger(log_path, **extra)
         recorder = Recorder(bus, [tap] + ([writer] if writer else [])).start()
         if wire_faults:
             relay = NodeProcess(node_command(
@@ -471,6 +488,7 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
         outcome = "impact limit exceeded"
     rep["outcome"] = outcome
     rep["coordinates"] = coords_note
+    rep["wire"]["bus"] = ctrl_cfg.describe()
     rep["wire"]["malformed_datagrams"] = sum(recorder.malformed.values())
     rep["wire"]["malformed_reasons"] = dict(recorder.malformed)
     rep["events"] = events + [f"fault on the wire: {d}" for d in sc.faults.describe()

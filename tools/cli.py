@@ -34,16 +34,47 @@ class Parser(argparse.ArgumentParser):
         self.exit(EXIT_INPUT, f"error: {message}\n(see {self.prog} --help)\n")
 
 
+def version() -> str:
+    """pneumohil's version and the CAN contract's (the DBC's VERSION)."""
+    try:
+        from importlib.metadata import version as _v
+        v = _v("pneumohil")
+    except Exception:  # pragma: no cover - not installed
+        v = "unknown"
+    try:
+        from dbc import database
+        return f"pneumohil {v} (CAN contract {database().version})"
+    except Exception:  # pragma: no cover
+        return f"pneumohil {v}"
+
+
+def _common_options(p: argparse.ArgumentParser, top: bool) -> None:
+    """-v/--debug before or after the subcommand (after: not defaulted, so before still counts)."""
+    d = {} if top else {"default": argparse.SUPPRESS}
+    p.add_argument("--debug", action="store_true", help="show tracebacks", **({} if top else d))
+    p.add_argument("-v", "--verbose", action="count", help="more log output", **({"default": 0} if top else d))
+
+
+def _subparsers(p: argparse.ArgumentParser):
+    for a in p._actions:
+        if isinstance(a, argparse._SubParsersAction):
+            for child in a.choices.values():
+                yield child
+                yield from _subparsers(child)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = Parser(
         prog="pneumohil",
         description="Position-switched braking of pneumatic cylinders: simulate, optimise, bench.")
-    parser.add_argument("--debug", action="store_true", help="show tracebacks")
-    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    parser.add_argument("--version", action="version", version=version())
+    _common_options(parser, top=True)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name, mod in COMMANDS.items():
         importlib.import_module(mod).add_subparser(sub)
+    for child in _subparsers(parser):
+        _common_options(child, top=False)
     return parser
 
 

@@ -197,6 +197,8 @@ def print_report(rep: dict) -> None:
             print(f"      ({', '.join(sc['saturated_on_the_wire'])} hit the limit of its ControllerStatus signal; "
                   f"shown from {sc.get('source')})")
     w = rep["wire"]
+    if w.get("bus"):
+        print(f"bus: {w['bus']}")
     print(f"wire: {w['frames']} frames in {w['duration_s']:.2f} s, bus load {w['bus_load']:.1%} at "
           f"{w['bitrate'] // 1000} kbit/s (worst-case stuffing); valve frames missing {w['valve_frames_missing']}, "
           f"repeated {w['valve_frames_repeated']}, late {w['valve_frames_late']}; malformed {w['malformed']}, "

@@ -79,6 +79,10 @@ def params_from_args(args) -> CylinderParams:
     values = {}
     if args.config:
         doc = load_toml(args.config)
+        unknown = set(doc) - {"params"}
+        if unknown:
+            raise ParameterError(f"{args.config}: unknown table(s) or key(s) {', '.join(sorted(map(str, unknown)))} "
+                                 "(a cylinder file has one table, [params], in user units)")
         table = doc.get("params", {})
         if not isinstance(table, dict):
             raise ParameterError(f"{args.config}: [params] must be a table")

@@ -1,0 +1,123 @@
+"""One vocabulary across the command line: python-can's bus options, --version, options after
+the subcommand, files whose unknown keys are refused by name, exit statuses that say what
+happened."""
+import argparse
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+import dbc
+from dbc.bus import BusConfig, add_bus_options, bus_config_from_args, python_can_config
+from tools.cli import main
+
+
+def _bus(argv, env=None, monkeypatch=None):
+    p = argparse.ArgumentParser()
+    add_bus_options(p)
+    return bus_config_from_args(p.parse_args(argv))
+
+
+def test_python_cans_short_options_and_bus_kwargs_reach_can_bus():
+    cfg = _bus(["-i", "socketcan", "-c", "vcan0", "-b", "250000", "--bus-kwargs", "receive_own_messages=True",
+                "fd=False"])
+    kw = cfg.kwargs()
+    assert kw["interface"] == "socketcan" and kw["channel"] == "vcan0" and kw["bitrate"] == 250000
+    assert kw["receive_own_messages"] is True and kw["fd"] is False
+    assert "options" in cfg.describe()
+    with pytest.raises(SystemExit):
+        _bus(["--bus-kwargs", "not a pair"])
+
+
+def test_a_bus_table_takes_any_can_bus_keyword_and_refuses_what_it_cannot_be(tmp_path):
+    f = tmp_path / "bus.toml"
+    f.write_text('[bus]\ninterface = "socketcan"\nchannel = "vcan1"\napp_name = "bench"\nreceive_own_messages = true\n')
+    kw = _bus(["--bus-config", str(f)]).kwargs()
+    assert kw["app_name"] == "bench" and kw["receive_own_messages"] is True and kw["channel"] == "vcan1"
+    for body, needle in (('[bus]\nhop_limit = 5\n', "hop_limit"), ('[bus]\nfilters = [1, 2]\n', "filters"),
+                         ('[bus]\nchannel = 5\n', "channel"), ('[buss]\nchannel = "x"\n', "buss")):
+        f.write_text(body)
+        with pytest.raises(dbc.ParameterError, match=needle):
+            _bus(["--bus-config", str(f)])
+
+
+def test_the_embedded_bus_stays_host_local_whatever_kwargs_say():
+    kw = _bus(["--bus-kwargs", "hop_limit=5"]).kwargs()
+    assert kw["hop_limit"] == 0 and kw["channel"].startswith("ff11:")
+    with pytest.raises(dbc.ParameterError, match="ff11"):
+        _bus(["-c", "ff15::1"]).kwargs()
+
+
+def test_python_cans_own_configuration_is_used_when_nothing_is_given(monkeypatch, tmp_path):
+    monkeypatch.setenv("HOME", str(tmp_path))          # no ~/.canrc of the user's
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("CAN_INTERFACE", raising=False)
+    monkeypatch.delenv("CAN_CHANNEL", raising=False)
+    monkeypatch.delenv("CAN_CONFIG", raising=False)
+    assert python_can_config() == {}
+    assert _bus([]).source == "the embedded default"
+    monkeypatch.setenv("CAN_INTERFACE", "udp_multicast")
+    monkeypatch.setenv("CAN_CHANNEL", "ff11::7068:beef")
+    monkeypatch.setenv("CAN_CONFIG", json.dumps({"port": 43210}))
+    cfg = _bus([])
+    assert cfg.kwargs()["channel"] == "ff11::7068:beef" and cfg.kwargs()["port"] == 43210
+    assert "python-can" in cfg.source
+    # options win over python-can's configuration
+    assert _bus(["-c", "ff11::7068:1"]).kwargs()["channel"] == "ff11::7068:1"
+    monkeypatch.setenv("CAN_CHANNEL", "ff15::1")        # python-can's site-scoped default: refused
+    with pytest.raises(dbc.ParameterError, match="ff11"):
+        _bus([])
+
+
+def test_version_names_the_package_and_the_contract(capsys):
+    assert main(["--version"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("pneumohil ") and dbc.database().version in out
+    r = subprocess.run([sys.executable, "-m", "firmware_sim", "--version"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and dbc.database().version in r.stdout
+
+
+@pytest.mark.parametrize("argv", [["-v", "simulate", "--t-max", "0.01"], ["simulate", "-v", "--t-max", "0.01"],
+                                  ["simulate", "--t-max", "0.01", "--debug"]])
+def test_common_options_go_before_or_after_the_subcommand(argv, capsys):
+    assert main(argv) == 0
+
+
+@pytest.mark.parametrize("body,needle", [("[param]\nm = 200\n", "param"), ("[params]\nm = 200\n[extra]\n", "extra")])
+def test_a_cylinder_file_with_an_unknown_table_is_refused_by_name(tmp_path, capsys, body, needle):
+    f = tmp_path / "c.toml"
+    f.write_text(body)
+    assert main(["simulate", "--config", str(f)]) == 2
+    assert needle in capsys.readouterr().err
+
+
+def test_a_coordinates_file_with_an_unknown_key_is_refused_by_name(tmp_path, capsys):
+    from firmware_sim.node import main as fw
+    f = tmp_path / "c.toml"
+    f.write_text("extend = [355, 385]\nretract = [45, 15]\nextnd = [1, 2]\n")
+    assert fw(["--coords", str(f), "--max-scans", "1"]) == 2
+    assert "extnd" in capsys.readouterr().err
+
+
+def test_a_bus_load_over_100_percent_is_refused_unless_forced(capsys):
+    assert main(["bench", "--scan-period", "0.3", "-b", "125000", "-c", "ff11::7068:77", "--port", "45999"]) == 2
+    assert "of the bus" in capsys.readouterr().err
+    from tools.bench import Scenario
+    assert Scenario(period=0.3e-3, bitrate=125_000, force_bus_load=True).validate().bus_load() > 5
+
+
+def test_errors_speak_the_users_units(capsys):
+    assert main(["bench", "--bitrate", "5"]) == 2
+    err = capsys.readouterr().err
+    assert "10000..1000000" in err and "e+06" not in err
+
+
+def test_the_controller_exits_non_zero_when_it_ends_in_fault(bus_cfg):
+    """No plant on the bus: the input timeout trips; the node says so and exits 1."""
+    args = ["--channel", bus_cfg.channel, "--port", str(bus_cfg.port), "--start", "extend", "--duration", "0.5"]
+    r = subprocess.run([sys.executable, "-m", "firmware_sim", *args], capture_output=True, text=True, timeout=60,
+                       cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    assert r.returncode == 1, r.stderr
+    assert "FAULT" in r.stderr and "bus opened" in r.stderr
