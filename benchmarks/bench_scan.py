@@ -38,7 +38,7 @@ def lateness_run(seconds: float, with_plant: bool, seed: int, fw_extra=(), plant
     cfg = dbc.private_bus_config(seed)
     with tempfile.TemporaryDirectory() as d:
         fs = os.path.join(d, "fw.json")
-        fw_args = ["--period", "1", "--duration", str(seconds), "--stats", fs, "--input-timeout", "200",
+        fw_args = ["--scan-period", "1", "--duration", str(seconds), "--stats", fs, "--input-timeout", "200",
                    *fw_extra]
         if with_plant:
             fw_args += ["--start", "cycles:1000", "--dwell", "300"]
@@ -61,11 +61,11 @@ def lockstep_run(scans: int, seed: int, poll_spin_us: float) -> tuple[float, dic
     spin = ["--poll-spin", str(poll_spin_us)]
     with tempfile.TemporaryDirectory() as d:
         fs = os.path.join(d, "fw.json")
-        with NodeProcess(node_command("plant", *bus_args(cfg), *spin, "--clock", "lockstep", "--period", "1",
+        with NodeProcess(node_command("plant", *bus_args(cfg), *spin, "--clock", "lockstep", "--scan-period", "1",
                                       "--duration", "600"), "plant"):
             time.sleep(1.0)
             t = time.perf_counter()
-            with NodeProcess(node_command("firmware_sim", *bus_args(cfg), *spin, "--clock", "lockstep", "--period", "1",
+            with NodeProcess(node_command("firmware_sim", *bus_args(cfg), *spin, "--clock", "lockstep", "--scan-period", "1",
                                           "--start", "cycles:100", "--dwell", "200", "--max-scans", str(scans),
                                           "--stats", fs), "firmware") as fw:
                 fw.wait(600)

@@ -463,7 +463,7 @@ STROKE_MM, MASS_KG, PRESSURE_MPA = (10.0, 2000.0), (0.1, 10_000.0), (0.15, 1.6)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--period", type=arg_number(0.1, 100.0, "ms"), default=1.0, metavar="MS",
+    p.add_argument("--scan-period", dest="period", type=arg_number(0.1, 100.0, "ms"), default=1.0, metavar="MS",
                    help="scan period [ms] (0.1..100)")
     p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
     p.add_argument("--extend", default="355,385", metavar="X1,X2", help="extend braking start,end [mm]")

@@ -391,7 +391,7 @@ class PlantNode:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
-    p.add_argument("--period", type=arg_number(0.1, 100.0, "ms"), default=1.0, metavar="MS",
+    p.add_argument("--scan-period", dest="period", type=arg_number(0.1, 100.0, "ms"), default=1.0, metavar="MS",
                    help="lockstep: one scan period [ms] (0.1..100)")
     p.add_argument("--plant-step", type=arg_number(0.001, 0.1, "ms"), default=0.1, metavar="MS",
                    help="integration step [ms] (0.001..0.1)")

@@ -50,7 +50,7 @@ def test_simulate_reads_a_toml_config(capsys, tmp_path):
     (["simulate", "--pressure", "0.05"], "pm must be above pa"),
     (["simulate", "--param", "bore=3"], "unknown parameter 'bore'"),
     (["simulate", "--scan-period", "0"], "--scan-period"),
-    (["optimize", "--method", "grid", "--x1-range", "1:2"], "START:STOP:COUNT"),
+    (["optimize", "--method", "grid", "--x1-range", "1:2"], "START:STOP:STEP"),
     (["firmware", "--cpu", "4096", "--max-scans", "1"], "CPU(s) 4096 not available"),
     (["firmware", "--cpu", "1-x", "--max-scans", "1"], "--cpu must be a CPU list"),
     (["plant", "--poll-spin", "-5", "--duration", "0.1"], "argument --poll-spin: must be within"),
@@ -71,8 +71,8 @@ def test_optimize_critical_json(capsys):
 
 def test_optimize_grid_with_plot(capsys, tmp_path):
     png = tmp_path / "surface.png"
-    rc, out, _ = run(capsys, "optimize", "--method", "grid", "--x1-range", "300:385:6",
-                     "--x2-range", "340:390:5", "--plot", str(png), "--no-progress")
+    rc, out, _ = run(capsys, "optimize", "--method", "grid", "--x1-range", "300:385:17",
+                     "--x2-range", "340:390:12.5", "--plot", str(png), "--no-progress")
     assert rc == 0 and "zone" in out
     assert png.stat().st_size > 10_000
 

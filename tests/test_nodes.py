@@ -44,7 +44,7 @@ WAITS = pytest.mark.parametrize("wait", [(), ("--busy-wait",)], ids=["sleep", "b
 def test_n_scans_take_n_periods_without_drift(bus_cfg, recorder, tmp_path, wait):
     T, n = 5e-3, 400
     stats = tmp_path / "fw.json"
-    with firmware(bus_cfg, "--period", "5", "--max-scans", str(n), "--stats", stats, *wait) as fw:
+    with firmware(bus_cfg, "--scan-period", "5", "--max-scans", str(n), "--stats", stats, *wait) as fw:
         assert fw.wait(30) == 0, fw.stderr
     time.sleep(0.1)
     skipped = json.loads(stats.read_text())["stats"]["skipped_deadlines"]
@@ -60,9 +60,9 @@ def test_n_scans_take_n_periods_without_drift(bus_cfg, recorder, tmp_path, wait)
 
 def test_slow_program_overruns_then_trips_the_watchdog_and_the_wire_shows_it(bus_cfg, recorder, tmp_path):
     stats = tmp_path / "fw.json"
-    with firmware(bus_cfg, "--period", "2", "--extra-program-time", "3", "--watchdog-sensitivity", "4",
+    with firmware(bus_cfg, "--scan-period", "2", "--extra-program-time", "3", "--watchdog-sensitivity", "4",
                   "--input-timeout", "10000", "--start", "extend", "--max-scans", "40", "--stats", stats) as fw:
-        assert fw.wait(30) == 0, fw.stderr
+        assert fw.wait(30) == 1, fw.stderr          # it ended in FAULT: the run did not go through
     time.sleep(0.1)
     rep = json.loads(stats.read_text())
     assert rep["state"] == "FAULT" and rep["fault"] == "WATCHDOG"
@@ -81,7 +81,7 @@ def test_slow_program_overruns_then_trips_the_watchdog_and_the_wire_shows_it(bus
 def test_silenced_plant_trips_the_input_timeout_within_timeout_plus_a_scan(bus_cfg, recorder, wait):
     T, timeout = 2e-3, 20e-3
     for attempt in range(3):
-        with firmware(bus_cfg, "--period", "2", "--input-timeout", "20", "--start", "extend", "--duration", "3",
+        with firmware(bus_cfg, "--scan-period", "2", "--input-timeout", "20", "--start", "extend", "--duration", "3",
                       *wait):
             end = time.monotonic() + 0.6
             sends = []
@@ -114,7 +114,7 @@ def test_silenced_plant_trips_the_input_timeout_within_timeout_plus_a_scan(bus_c
 @WAITS
 def test_valve_reacts_to_a_sensor_change_within_one_scan_plus_transport(bus_cfg, recorder, wait):
     T = 5e-3
-    with firmware(bus_cfg, "--period", "5", "--input-timeout", "1000", "--start", "extend", "--duration", "4",
+    with firmware(bus_cfg, "--scan-period", "5", "--input-timeout", "1000", "--start", "extend", "--duration", "4",
                   *wait):
         for _ in range(60):
             recorder.send("PlantKinematics", kin(300.0))
@@ -137,9 +137,9 @@ def test_valve_reacts_to_a_sensor_change_within_one_scan_plus_transport(bus_cfg,
 @pytest.mark.parametrize("spin", ["0", "1000"], ids=["blocking-recv", "poll-spin"])
 def test_lockstep_extend_stroke_over_the_bus_equals_the_sampled_simulation(bus_cfg, tmp_path, spin):
     ps, fs = tmp_path / "plant.json", tmp_path / "fw.json"
-    with plant(bus_cfg, "--clock", "lockstep", "--period", "1", "--duration", "60", "--stats", ps,
+    with plant(bus_cfg, "--clock", "lockstep", "--scan-period", "1", "--duration", "60", "--stats", ps,
                "--poll-spin", spin) as pl:
-        with firmware(bus_cfg, "--clock", "lockstep", "--period", "1", "--start", "extend",
+        with firmware(bus_cfg, "--clock", "lockstep", "--scan-period", "1", "--start", "extend",
                       "--max-scans", "1700", "--stats", fs, "--poll-spin", spin) as fw:
             assert fw.wait(60) == 0, fw.stderr
         pl.stop()
@@ -157,8 +157,8 @@ def test_lockstep_extend_stroke_over_the_bus_equals_the_sampled_simulation(bus_c
 def test_lockstep_does_not_stall_or_step_twice_on_lost_and_repeated_frames(bus_cfg, recorder, tmp_path):
     """The test injects duplicates of the valve frame; the plant must answer without stepping."""
     ps, fs = tmp_path / "plant.json", tmp_path / "fw.json"
-    with plant(bus_cfg, "--clock", "lockstep", "--period", "1", "--duration", "60", "--stats", ps) as pl:
-        with firmware(bus_cfg, "--clock", "lockstep", "--period", "1", "--start", "extend",
+    with plant(bus_cfg, "--clock", "lockstep", "--scan-period", "1", "--duration", "60", "--stats", ps) as pl:
+        with firmware(bus_cfg, "--clock", "lockstep", "--scan-period", "1", "--start", "extend",
                       "--max-scans", "400", "--stats", fs) as fw:
             sent = 0
             while fw.alive() and sent < 30:
@@ -182,7 +182,7 @@ def test_running_nodes_count_malformed_and_unknown_frames_and_keep_going(bus_cfg
     ps, fs = tmp_path / "plant.json", tmp_path / "fw.json"
     ids = [m.frame_id for m in dbc.database().messages]
     with plant(bus_cfg, "--duration", "20", "--stats", ps) as pl, \
-            firmware(bus_cfg, "--period", "2", "--duration", "20", "--stats", fs) as fw:
+            firmware(bus_cfg, "--scan-period", "2", "--duration", "20", "--stats", fs) as fw:
         assert recorder.wait("PlantKinematics", timeout=10) and recorder.wait("ValveCommand", timeout=10)
         bus = recorder.net.bus
         sent_bad = 0
@@ -215,7 +215,7 @@ def test_short_realtime_run_arrives_like_the_sampled_simulation(bus_cfg, recorde
         assert recorder.wait("PlantKinematics", timeout=20)   # the plant is up before the stroke starts
         # a generous input timeout: this test is about the stroke, not about a loaded machine's
         # scheduling (the input timeout has its own test above)
-        with firmware(bus_cfg, "--period", "1", "--start", "extend", "--duration", "2.2",
+        with firmware(bus_cfg, "--scan-period", "1", "--start", "extend", "--duration", "2.2",
                       "--input-timeout", "300", "--watchdog-time", "50") as fw:
             assert fw.wait(30) == 0, fw.stderr
         pl.stop()
@@ -227,7 +227,7 @@ def test_short_realtime_run_arrives_like_the_sampled_simulation(bus_cfg, recorde
 
 
 def test_a_frozen_alive_counter_trips_the_input_timeout_like_silence(bus_cfg, recorder):
-    with firmware(bus_cfg, "--period", "2", "--input-timeout", "20", "--start", "extend", "--duration", "3"):
+    with firmware(bus_cfg, "--scan-period", "2", "--input-timeout", "20", "--start", "extend", "--duration", "3"):
         for _ in range(100):
             recorder.send("PlantKinematics", kin(200.0))
             time.sleep(0.002)

@@ -376,11 +376,11 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
     plant_cpu, fw_extra = _busy_wait_args(sc)
     work = tempfile.mkdtemp(prefix="pneumohil-bench-")
     stats = {n: os.path.join(work, f"{n}.json") for n in ("plant", "controller", "relay")}
-    plant = NodeProcess(node_command("plant", *_bus_args(plant_cfg), "--clock", sc.clock, "--period", per_ms,
+    plant = NodeProcess(node_command("plant", *_bus_args(plant_cfg), "--clock", sc.clock, "--scan-period", per_ms,
                                      "--duration", str(sc.timeout + 10), "--stats", stats["plant"], *spin,
                                      *plant_cpu, *params_args), "plant")
     fw = NodeProcess(node_command(
-        "firmware_sim", *_bus_args(ctrl_cfg), "--clock", sc.clock, "--period", per_ms, *spin, *fw_extra,
+        "firmware_sim", *_bus_args(ctrl_cfg), "--clock", sc.clock, "--scan-period", per_ms, *spin, *fw_extra,
         *_coordinate_args(sc),
         "--dwell", f"{sc.dwell * 1e3:g}", "--input-timeout", f"{sc.input_timeout * 1e3:g}",
         *(["--watchdog-time", f"{sc.watchdog_time * 1e3:g}"] if sc.watchdog_time else []),

@@ -35,10 +35,12 @@ def add_param_options(p) -> None:
                    help="a named cylinder to start from (plant.presets: " + ", ".join(_preset_names()) + ")")
     g.add_argument("--config", metavar="FILE.toml",
                    help="TOML file with a [params] table in user units (mm, MPa, kg, N)")
-    g.add_argument("--stroke", type=float, metavar="MM", help="stroke L [mm]")
-    g.add_argument("--mass", type=float, metavar="KG", help="moving mass m [kg]")
-    g.add_argument("--pressure", type=float, metavar="MPA", help="supply pressure pm, absolute [MPa]")
-    g.add_argument("--load", type=float, metavar="N", help="load P opposing extension [N]")
+    g.add_argument("--stroke", type=arg_number(0.0, 10_000.0, "mm", lo_open=True), metavar="MM", help="stroke L [mm]")
+    g.add_argument("--mass", type=arg_number(0.0, 100_000.0, "kg", lo_open=True), metavar="KG",
+                   help="moving mass m [kg]")
+    g.add_argument("--pressure", type=arg_number(0.0, 10.0, "MPa", lo_open=True), metavar="MPA",
+                   help="supply pressure pm, absolute [MPa]")
+    g.add_argument("--load", type=arg_number(-1e7, 1e7, "N"), metavar="N", help="load P opposing extension [N]")
     g.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="any parameter in user units: " + ", ".join(
                        f"{k} [{u}]" for k, (u, _) in USER_UNITS.items()))
@@ -120,23 +122,38 @@ def _preset_names() -> list:
     return preset_names()
 
 
-def parse_range(text: str, name: str):
-    """'START:STOP:COUNT' in mm -> list of metres (COUNT points, both ends included)."""
-    parts = text.split(":")
-    try:
-        if len(parts) == 3:
-            a, b, n = float(parts[0]), float(parts[1]), int(parts[2])
-        else:
-            raise ValueError
-    except ValueError:
-        raise ParameterError(f"{name} must be START:STOP:COUNT in mm, got {text!r}") from None
-    if not 1 <= n <= MAX_RANGE_POINTS or not (math.isfinite(a) and math.isfinite(b)):
-        raise ParameterError(f"{name}: COUNT must be within 1..{MAX_RANGE_POINTS} and the ends finite, "
-                             f"got {text!r}")
-    if not (0.0 <= a <= 2000.0 and 0.0 <= b <= 2000.0):
-        raise ParameterError(f"{name}: the ends must be coordinates within 0..2000 mm, got {text!r}")
+def parse_range(text: str, name: str, unit: str = "mm", scale: float = 1e-3, lo: float = 0.0, hi: float = 2000.0,
+                max_points: int | None = None):
+    """The one range syntax of the command line: 'START:STOP:STEP' (STOP included when the steps
+    reach it, never passed) or a comma list 'A,B,C', in user units -> numpy array in SI; finite,
+    increasing, within [lo, hi] (user units), at most ``max_points`` values (counted before any
+    array is made)."""
     import numpy as np
-    return np.linspace(a, b, n) * 1e-3
+    max_points = MAX_RANGE_POINTS if max_points is None else max_points
+    form = f"{name} must be START:STOP:STEP in {unit} (STEP > 0, STOP >= START) or a comma list"
+    try:
+        if ":" in text:
+            a, b, st = (float(v) for v in text.split(":"))
+            if not all(math.isfinite(v) for v in (a, b, st)) or st <= 0 or b < a:
+                raise ValueError
+            count = math.floor((b - a) / st * (1 + 1e-12) + 1e-9) + 1
+            parts = None
+        else:
+            parts = text.split(",")
+            count = len(parts)
+    except ValueError:
+        raise ParameterError(f"{form}, got {text!r}") from None
+    if count > max_points:
+        raise ParameterError(f"{name} {text!r} has {count} values, more than {max_points}")
+    try:
+        vals = a + st * np.arange(count) if parts is None else np.array([float(v) for v in parts])
+    except ValueError:
+        raise ParameterError(f"{form}, got {text!r}") from None
+    if not np.all(np.isfinite(vals)) or np.any(np.diff(vals) <= 0):
+        raise ParameterError(f"{name} values must be finite and strictly increasing, got {text!r}")
+    if np.any(vals < lo - 1e-9) or np.any(vals > hi + 1e-9):
+        raise ParameterError(f"{name} values must be within {lo:g}..{hi:g} {unit}, got {text!r}")
+    return vals * scale
 
 
 @contextmanager

@@ -31,8 +31,9 @@ def add_subparser(sub) -> None:
     p.add_argument("--target-velocity", type=arg_number(0.0, 10.0, "m/s", lo_open=True), default=0.03, metavar="M/S",
                    help="critical: requested final velocity (default 0.03)")
     p.add_argument("--x0", default="355,385", metavar="X1,X2", help="nelder-mead: start [mm]")
-    p.add_argument("--x1-range", default=None, metavar="A:B:N", help="grid: braking starts [mm]")
-    p.add_argument("--x2-range", default=None, metavar="A:B:N", help="grid: braking ends [mm]")
+    p.add_argument("--x1-range", default=None, metavar="START:STOP:STEP",
+                   help="grid: braking starts [mm] (or a comma list; default 100 values over the far half)")
+    p.add_argument("--x2-range", default=None, metavar="START:STOP:STEP", help="grid: braking ends [mm]")
     p.add_argument("--json", action="store_true")
     p.add_argument("--plot", metavar="FILE.png", help="grid: the surface; critical: the curve")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -72,7 +73,7 @@ def _do_optimize(args) -> int:
                "stroke_time_s": r.stroke_time, "evaluations": r.nfev, "converged": r.converged}
     elif args.opt_method == "grid":
         lo, hi = params.x_start * 1e3, params.x_end * 1e3
-        default = f"{lo + 0.5 * (hi - lo):.3f}:{hi:.3f}:100"
+        default = f"{lo + 0.5 * (hi - lo):.6f}:{hi:.6f}:{0.5 * (hi - lo) / 99:.6f}"
         x1 = parse_range(args.x1_range or default, "--x1-range")
         x2 = parse_range(args.x2_range or default, "--x2-range")
         n = int(np.sum(np.less_equal.outer(x1, x2) if args.direction == "extend"

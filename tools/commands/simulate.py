@@ -22,12 +22,15 @@ def add_subparser(sub) -> None:
     p.add_argument("--retract-x1", type=mm, metavar="MM", help="retract braking start [mm] (default: mirror)")
     p.add_argument("--retract-x2", type=mm, metavar="MM", help="retract braking end [mm] (default: mirror)")
     p.add_argument("--cycles", type=arg_whole(1, 1000), default=1, help="cycles with --direction cycle (1..1000)")
-    p.add_argument("--dwell", type=arg_number(0.0, 60.0, "s"), default=0.5, metavar="S",
-                   help="dwell at each end [s] (0..60)")
+    p.add_argument("--dwell", type=arg_number(0.0, 60_000.0, "ms"), default=500.0, metavar="MS",
+                   help="dwell at each end [ms] (0..60000; default 500), as bench, firmware and table take it")
     p.add_argument("--scan-period", type=arg_number(0.1, 100.0, "ms"), metavar="MS",
                    help="decide only at scan instants of this period [ms], 0.1..100 (sampled controller)")
-    p.add_argument("--delay", type=arg_number(0.0, 100.0, "ms"), default=0.0, metavar="MS",
-                   help="scan start to valve [ms], 0..100")
+    p.add_argument("--latency", type=arg_number(0.0, 100.0, "ms"), default=0.0, metavar="MS",
+                   help="scan start to valve [ms], 0..100 (with --scan-period)")
+    p.add_argument("--compensate", action="store_true",
+                   help="with --scan-period: the controller compensates the latency and the valve's dead times "
+                        "(timestamped edges), as the controller node's --compensate does")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     p.add_argument("--plot", metavar="FILE.png", help="draw pressures, temperatures, position, velocity")
     add_param_options(p)
@@ -39,7 +42,8 @@ def _do_simulate(args) -> int:
         check_output(args.plot, "--plot", PLOT_SUFFIXES)
     params = params_from_args(args)
     strokes = 2 * args.cycles if args.direction == "cycle" else 1
-    dwell = 2 * args.cycles * args.dwell if args.direction == "cycle" else 0.0
+    dwell_s = args.dwell * 1e-3
+    dwell = 2 * args.cycles * dwell_s if args.direction == "cycle" else 0.0
     steps = check_work((strokes * args.t_max + dwell) / args.step, f"simulate ({strokes} stroke(s))",
                        record=bool(args.plot))
     if args.cycles != 1 and args.direction != "cycle":
@@ -47,8 +51,10 @@ def _do_simulate(args) -> int:
     if steps > 1_000_000:
         announce(f"simulate: {strokes} stroke(s), up to {steps:.3g} integration steps")
     ctrl = None
+    if (args.compensate or args.latency) and args.scan_period is None:
+        raise ParameterError("--latency and --compensate are for a sampled controller: give --scan-period")
     if args.scan_period is not None:
-        ctrl = SampledController(args.scan_period * 1e-3, args.delay * 1e-3).validate()
+        ctrl = SampledController(args.scan_period * 1e-3, args.latency * 1e-3, compensate=args.compensate).validate()
     x1, x2 = args.x1 * 1e-3, args.x2 * 1e-3
     record = bool(args.plot)
     if args.direction == "cycle":
@@ -57,7 +63,7 @@ def _do_simulate(args) -> int:
             if args.retract_x1 is None or args.retract_x2 is None:
                 raise ValueError("give both --retract-x1 and --retract-x2")
             rx = (args.retract_x1 * 1e-3, args.retract_x2 * 1e-3)
-        res = simulate_cycle(params, (x1, x2), rx, cycles=args.cycles, dwell=args.dwell, settle=args.dwell,
+        res = simulate_cycle(params, (x1, x2), rx, cycles=args.cycles, dwell=dwell_s, settle=dwell_s,
                              h=args.step,
                              t_max=args.t_max, controller=ctrl, method=args.integrator, record=record)
         strokes, traj = res.strokes, res.trajectory
@@ -65,7 +71,7 @@ def _do_simulate(args) -> int:
         # arrival ends the stroke; the dwell after it is watched for impacts (the piston pushed
         # back off the cap comes back)
         r = simulate_stroke(params, x1, x2, args.direction, h=args.step, t_max=args.t_max,
-                            controller=ctrl, method=args.integrator, record=record, hold=args.dwell)
+                            controller=ctrl, method=args.integrator, record=record, hold=dwell_s)
         strokes, traj = [r], r.trajectory
     if args.plot:
         from tools.plotting import plot_trajectory
