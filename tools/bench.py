@@ -785,8 +785,10 @@ def analyse(frames: list, sc: Scenario) -> dict:
     late = 0
     if not lock and len(valves) > 1:
         late = sum(1 for i in range(len(valves) - 1) if valves[i + 1][0] - valves[i][0] > 1.5 * T)
-    wire = {"frames": len(frames), "duration_s": dur, "bitrate": sc.bitrate,
-            "bus_load": (bits / dur / sc.bitrate) if dur > 0 else 0.0,
+    # lockstep runs on simulated time (the scan counters), realtime on the wall clock: one key each
+    wire = {"frames": len(frames), "duration_simulated_s": dur if lock else None,
+            "duration_wall_s": None if lock else dur, "bitrate_bit_s": sc.bitrate,
+            "bus_load_percent": 100.0 * (bits / dur / sc.bitrate) if dur > 0 else 0.0,
             "valve_frames_missing": missing, "valve_frames_repeated": repeated, "valve_frames_late": late,
             "malformed": malformed, "unknown": unknown,
             "plant_reported_malformed": pstat[-1][1]["MalformedCount"] if pstat else None}

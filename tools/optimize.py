@@ -126,10 +126,10 @@ class GridResult:
         for k, (lo, hi) in enumerate(bands, 1):
             m = self.reached & (self.final_velocity >= lo) & (self.final_velocity < hi)
             if not np.any(m):
-                rows.append({"zone": k, "v_min": lo, "v_max": hi, "points": 0})
+                rows.append({"zone": k, "v_min_m_s": lo, "v_max_m_s": hi, "points": 0})
                 continue
             rows.append({
-                "zone": k, "v_min": lo, "v_max": hi, "points": int(m.sum()),
+                "zone": k, "v_min_m_s": lo, "v_max_m_s": hi, "points": int(m.sum()),
                 "x1_pct": (float(X1[m].min() / L * 100), float(X1[m].max() / L * 100)),
                 "x2_pct": (float(X2[m].min() / L * 100), float(X2[m].max() / L * 100)),
             })

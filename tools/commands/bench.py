@@ -142,7 +142,7 @@ def _do_bench(args) -> int:
             from tools.plotting import plot_bench
             plot_bench(res.frames, sc, args.plot)
     if args.json:
-        print_json(rep)
+        print_json(rep, "bench")
     else:
         print_report(rep)
         if args.log:
@@ -199,8 +199,10 @@ def print_report(rep: dict) -> None:
     w = rep["wire"]
     if w.get("bus"):
         print(f"bus: {w['bus']}")
-    print(f"wire: {w['frames']} frames in {w['duration_s']:.2f} s, bus load {w['bus_load']:.1%} at "
-          f"{w['bitrate'] // 1000} kbit/s (worst-case stuffing); valve frames missing {w['valve_frames_missing']}, "
+    dur = w["duration_simulated_s"] if w["duration_simulated_s"] is not None else w["duration_wall_s"]
+    base = "simulated" if w["duration_simulated_s"] is not None else "wall-clock"
+    print(f"wire: {w['frames']} frames in {dur:.2f} s ({base}), bus load {w['bus_load_percent']:.1f} % at "
+          f"{w['bitrate_bit_s'] // 1000} kbit/s (worst-case stuffing); valve frames missing {w['valve_frames_missing']}, "
           f"repeated {w['valve_frames_repeated']}, late {w['valve_frames_late']}; malformed {w['malformed']}, "
           f"unknown {w['unknown']}, malformed datagrams {w.get('malformed_datagrams', 0)}")
     ff = rep.get("foreign_frames") or {}

@@ -171,22 +171,56 @@ def progress_bar(total: int, desc: str, enabled: bool = True):
         bar.close()
 
 
-def print_json(obj) -> None:
-    """Strict JSON on stdout: nan and inf become null."""
-    json.dump(_clean(obj), sys.stdout, indent=2, allow_nan=False, default=_default)
+#: the version of every --json document's layout (README "JSON output"); a document says
+#: which one it follows in its first key, ``schema`` = "pneumohil.<command>/<version>"
+SCHEMA_VERSION = 1
+
+#: decimals a value keeps by the unit its key ends with (its resolution); others keep 9
+#: significant digits, so that float noise (45.00000000000004) never reaches the output
+RESOLUTION = {"_mm": 4, "_m_s": 5, "_ms": 4, "_us": 1, "_s": 6, "_kg": 7, "_nl": 4, "_mpa": 5, "_percent": 2,
+              "_m": 7, "_n": 3, "_k": 3}
+
+
+def schema(kind: str) -> str:
+    return f"pneumohil.{kind}/{SCHEMA_VERSION}"
+
+
+def print_json(obj, kind: str) -> None:
+    """Strict JSON on stdout: the schema first, nan and inf as null, every value rounded to the
+    resolution of its key's unit."""
+    doc = {"schema": schema(kind), **_clean(obj)}
+    json.dump(doc, sys.stdout, indent=2, allow_nan=False, default=_default)
     sys.stdout.write("\n")
 
 
-def _clean(o):
+def _decimals(key) -> int | None:
+    k = str(key).lower()
+    for suffix in sorted(RESOLUTION, key=len, reverse=True):
+        if k.endswith(suffix):
+            return RESOLUTION[suffix]
+    return None
+
+
+def _round(v: float, dec: int | None) -> float:
+    if dec is not None:
+        return round(v, dec) + 0.0
+    return float(f"{v:.9g}")
+
+
+def _clean(o, dec: int | None = None):
     import numpy as np
     if isinstance(o, dict):
-        return {k: _clean(v) for k, v in o.items()}
+        out = {}
+        for k, v in o.items():
+            d = _decimals(k)
+            out[k] = _clean(v, d if d is not None else dec)
+        return out
     if isinstance(o, (list, tuple)):
-        return [_clean(v) for v in o]
+        return [_clean(v, dec) for v in o]
     if isinstance(o, np.ndarray):
-        return _clean(o.tolist())
+        return _clean(o.tolist(), dec)
     if isinstance(o, (float, np.floating)):
-        return float(o) if math.isfinite(o) else None
+        return _round(float(o), dec) if math.isfinite(o) else None
     if isinstance(o, np.generic):
         return o.item()
     return o

@@ -51,7 +51,7 @@ def _do_compare(args) -> int:
         from tools.plotting import plot_compare
         plot_compare(comp, args.plot)
     if args.json:
-        print_json(comp.as_dict())
+        print_json(comp.as_dict(), "compare")
         return 0
     b, c = comp.braking, comp.cushioned
     print(f"air bill over {args.cycles} cycle(s), {args.dwell:g} ms dwell, {args.scan_period:g} ms scan "

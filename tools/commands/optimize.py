@@ -107,7 +107,7 @@ def _do_optimize(args) -> int:
             from tools.plotting import plot_critical
             plot_critical(r, args.plot)
     if args.json:
-        print_json(out)
+        print_json(out, "optimize")
     else:
         _print(out)
         if args.plot:
@@ -121,11 +121,11 @@ def _print(out: dict) -> None:
             print("zones (paper Table 1): velocity band -> x1/L %, x2/L %")
             for z in v:
                 if z["points"]:
-                    print(f"  zone {z['zone']}: {z['v_min']:.2f}-{z['v_max']:.2f} m/s  "
+                    print(f"  zone {z['zone']}: {z['v_min_m_s']:.2f}-{z['v_max_m_s']:.2f} m/s  "
                           f"x1 {z['x1_pct'][0]:.1f}-{z['x1_pct'][1]:.1f} %  "
                           f"x2 {z['x2_pct'][0]:.1f}-{z['x2_pct'][1]:.1f} %  ({z['points']} points)")
                 else:
-                    print(f"  zone {z['zone']}: {z['v_min']:.2f}-{z['v_max']:.2f} m/s  (no points)")
+                    print(f"  zone {z['zone']}: {z['v_min_m_s']:.2f}-{z['v_max_m_s']:.2f} m/s  (no points)")
         elif isinstance(v, dict):
             print(f"{k}: " + ", ".join(f"{a}={b:.4g}" if isinstance(b, float) else f"{a}={b}" for a, b in v.items()))
         elif isinstance(v, float):

@@ -77,7 +77,7 @@ def _do_simulate(args) -> int:
         from tools.plotting import plot_trajectory
         plot_trajectory(traj, args.plot)
     if args.json:
-        print_json({"strokes": [s.to_dict("user") for s in strokes]})
+        print_json({"strokes": [s.to_dict("user") for s in strokes]}, "simulate")
     else:
         _print_table(strokes)
         if args.plot:

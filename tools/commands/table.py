@@ -191,8 +191,9 @@ def _do_show(args) -> int:
     from tools.table import table_rows
     t = _load(args.file)
     if args.json:
-        print_json({"sequence": t.sequence, "control_map": list(t.control_map), "metadata": t.metadata,
-                    "entries": table_rows(t)})
+        # the image's metadata as the image holds it: in SI (m, kg, Pa, s, m/s), hence the key
+        print_json({"sequence": t.sequence, "control_map": list(t.control_map), "metadata_si": t.metadata,
+                    "entries": table_rows(t)}, "table.show")
         return 0
     md = t.metadata
     print(f"table sequence {t.sequence}: {len(t.stroke)} strokes x {len(t.mass)} masses x {len(t.pressure)} "
@@ -224,7 +225,11 @@ def _do_show(args) -> int:
 def _do_verify(args) -> int:
     t = _load(args.file)   # raises with the fault named
     if not args.simulate:
-        print(f"ok: {args.file}: table sequence {t.sequence}, {t.entries.size // 4} grid points, CRC valid")
+        if args.json:
+            print_json({"file": args.file, "sequence": t.sequence, "grid_points": t.entries.size // 4, "crc_valid": True,
+                        "simulated": False, "safe": None, "soft": None}, "table.verify")
+        else:
+            print(f"ok: {args.file}: table sequence {t.sequence}, {t.entries.size // 4} grid points, CRC valid")
         return 0
     from tools.table import prove_table
     seed = args.seed if args.seed is not None else int((t.metadata.get("proof") or {}).get("seed", 1))
@@ -238,7 +243,8 @@ def _do_verify(args) -> int:
         print_json({"file": args.file, "sequence": t.sequence, "safe": proof.safe, "soft": soft,
                     "max_impact_limit_m_s": args.max_impact, "summary": proof.summary(),
                     **proof.metadata(), "promise": proof.promise(),
-                    "failures": [{k: v for k, v in f.items() if k != "cell"} for f in proof.failures[:50]]})
+                    "failures": [{k: v for k, v in f.items() if k != "cell"} for f in proof.failures[:50]]},
+                   "table.verify")
     else:
         verdict = "ok" if proof.safe and soft else "UNSAFE" if not proof.safe else "TOO HARD"
         print(f"{verdict}: {args.file}: table sequence {t.sequence}: {proof.summary()} "
