@@ -80,9 +80,10 @@ class LearnConfig:
     turn_back: float = 5e-3       #: a velocity against the stroke beyond this is a turn-back [m/s]
 
     def validate(self) -> "LearnConfig":
-        _finite_in("target", self.target, 1e-4, 1.0)
-        _finite_in("accept", self.accept, self.target, 1.0)
-        _finite_in("start offset", self.start_offset, -0.05, 0.05)
+        _finite_in("target", self.target, 1e-4, 0.9)
+        _finite_in("accept (the velocity learning holds at)", self.accept, self.target, 1.0)
+        # the first stroke of an untaught cylinder brakes late, never early
+        _finite_in("start offset", self.start_offset, 0.0, LIMIT)
         if self.gap is not None:
             _finite_in("gap", self.gap, 0.0, 0.05)
         _finite_in("slope_min", self.slope_min, 0.1, 1e4)
@@ -109,45 +110,84 @@ class DirectionState:
     prev_c: float = math.nan      #: the correction and velocity of the stroke before [m], [m/s]
     prev_v: float = math.nan
     turned_back: int = 0          #: strokes that turned back
+    streak: int = 0               #: turn-backs in a row
 
 
 @dataclass
 class _Stroke:
     direction: Direction
-    v_last: float = math.nan      #: along the motion, in the last sample before arrival
+    key: tuple                    #: the state it is learned into (mass, direction, from rest)
     moving: bool = False
     turned_back: bool = False
+    rescued: str = ""             #: the program drove it on to the cap: "turn-back" or "stall"
     arrived: bool = False
     v_arrival: float = math.nan
     x_arrival: float = math.nan
     back: float = 0.0             #: largest travel back from the arrival position [m]
     samples: int = 0
+    x_last: float = math.nan      #: the last sample before arrival: position, velocity along the motion
+    w_last: float = math.nan
+    w_prev: float = math.nan
+    seq_last: int = -1
+    seq_prev: int = -1
+
+
+#: a secant of v² over less than this [m²/s²] is measurement noise, not a slope
+SECANT_NOISE = 2e-3
+#: corrections and floors a record may hold [m]: beyond, it is refused (CRC-valid nonsense)
+LIMIT = 0.02
+#: at most this many (mass, direction, start) entries; the one learned from least goes first
+MAX_ENTRIES = 256
 
 
 class Learner:
     """The learning law of the module docstring, for a controller's two directions.
 
-    ``x_lo``/``x_hi``: the stroke's ends (x01, L - x01) [m]; ``on_update(learner)`` is called
-    after every update (the node writes the record to flash there)."""
+    ``x_lo``/``x_hi``: the stroke's ends (x01, L - x01) [m]; ``seq_interval``: the time between
+    two kinematics frames [s] (the acceleration estimate of the arrival); ``on_update(learner)``
+    is called after every update (the node writes the record to flash there).  Strokes begun by a
+    command (from rest) and strokes begun after the dwell of a cycle start from other states and
+    are learned apart."""
 
     def __init__(self, config: LearnConfig = LearnConfig(), x_lo: float = 0.01, x_hi: float = 0.39,
-                 states: dict | None = None, on_update=None):
+                 states: dict | None = None, on_update=None, seq_interval: float = 1e-3, mass: float = 0.0):
         self.config = config.validate()
         if not (math.isfinite(x_lo) and math.isfinite(x_hi) and x_lo < x_hi):
             raise ParameterError(f"learning needs the stroke's ends, got {x_lo!r}..{x_hi!r} m")
         self.x_lo, self.x_hi = float(x_lo), float(x_hi)
-        self.states: dict[tuple[float, int], DirectionState] = dict(states or {})
-        self.mass_key = 0.0           #: the payload mass the corrections are kept for [kg] (0: none commanded)
+        self.states: dict[tuple, DirectionState] = {}
+        for k, st in (states or {}).items():
+            # a new session: no secant across a power cycle (the last stroke is long gone)
+            st.prev_c = st.prev_v = math.nan
+            self.states[k] = st
+        self.mass_key = float(mass)   #: the payload mass the corrections are kept for [kg]
+        self.seq_interval = float(seq_interval)
         self.on_update = on_update
         self._stroke: _Stroke | None = None
+        self._from_rest = True
         self.history: list[dict] = []  #: every update: direction, correction used, measurement, next
+        self.evicted = 0
 
     # -- state --------------------------------------------------------------------------------
-    def state(self, d: Direction) -> DirectionState:
-        key = (round(self.mass_key, 1), int(d))
+    def key(self, d: Direction, from_rest: bool | None = None) -> tuple:
+        fr = self._from_rest if from_rest is None else from_rest
+        return (round(self.mass_key, 1), int(d), int(bool(fr)))
+
+    def state(self, d: Direction, from_rest: bool | None = None, key: tuple | None = None) -> DirectionState:
+        key = key or self.key(d, from_rest)
         st = self.states.get(key)
         if st is None:
-            st = self.states[key] = DirectionState(self.config.start_offset, slope=self.config.slope)
+            if len(self.states) >= MAX_ENTRIES:       # the record holds MAX_ENTRIES: the least learned goes
+                victim = min(self.states, key=lambda k: self.states[k].strokes)
+                del self.states[victim]
+                self.evicted += 1
+            # a start learned for the other start state (from rest / in a cycle) of this direction
+            # and mass is a better first guess than the conservative offset, one back step later
+            other = self.states.get(key[:2] + (1 - key[2],))
+            c0 = self.config.start_offset
+            if other is not None and other.strokes > 0 and other.turned_back == 0:
+                c0 = min(c0, other.correction + self.config.back_step)
+            st = self.states[key] = DirectionState(c0, slope=other.slope if other is not None else self.config.slope)
         return st
 
     def reset(self) -> None:
@@ -168,8 +208,15 @@ class Learner:
         return x1, x2
 
     # -- measuring ----------------------------------------------------------------------------
-    def begin(self, d: Direction) -> None:
-        self._stroke = _Stroke(Direction(d))
+    def begin(self, d: Direction, from_rest: bool = False) -> None:
+        """A stroke begins: by a command (``from_rest``) or after the dwell of a cycle."""
+        self._from_rest = bool(from_rest)
+        self._stroke = _Stroke(Direction(d), self.key(d))
+
+    def rescued(self, d: Direction, why: str) -> None:
+        """The program drove the stroke on to its cap: it braked too early."""
+        if self._stroke is not None and self._stroke.direction == d:
+            self._stroke.rescued = why
 
     def sample(self, d: Direction, image: InputImage, at_end: bool) -> None:
         s = self._stroke
@@ -181,36 +228,58 @@ class Learner:
         if not s.arrived:
             if at_end:
                 s.arrived = True
-                s.v_arrival = s.v_last if s.v_last == s.v_last else max(w, 0.0)
+                s.v_arrival = self._at_cap(s, ds) if s.moving else 0.0
                 s.x_arrival = image.position
                 return
             if w > 10 * self.config.turn_back:
                 s.moving = True
             elif s.moving and w < -self.config.turn_back:
                 s.turned_back = True
-            s.v_last = w
+            if image.seq != s.seq_last:
+                s.w_prev, s.seq_prev = s.w_last, s.seq_last
+                s.x_last, s.w_last, s.seq_last = image.position, w, image.seq
         else:
             s.back = max(s.back, ds * (s.x_arrival - image.position))
+
+    def _at_cap(self, s: _Stroke, ds: float) -> float:
+        """The arrival velocity: the last sample before the end switch closed, carried on to the
+        cap with the acceleration of the last two samples (v² = w² + 2·a·gap): at a slow scan the
+        last sample is milliseconds before the contact."""
+        w = s.w_last
+        if w != w:
+            return math.nan
+        gap = ds * ((self.x_hi if ds > 0 else self.x_lo) - s.x_last)
+        if s.w_prev == s.w_prev and s.seq_prev >= 0 and gap > 0:
+            n = (s.seq_last - s.seq_prev) % 256 or 1
+            a = (w - s.w_prev) / (n * self.seq_interval)
+            return math.sqrt(max(0.0, w * w + 2.0 * a * gap))
+        return max(w, 0.0)
 
     def close(self) -> dict | None:
         """The stroke's window ended (the next stroke begins, or a stop): learn from it."""
         s, self._stroke = self._stroke, None
-        if s is None or not (s.arrived or s.turned_back) or s.samples < 3:
-            return None
+        if s is None or not s.moving or not (s.arrived or s.turned_back or s.rescued) or s.samples < 3:
+            return None               # it never moved (already at its cap), or nothing to learn from
         cfg = self.config
-        st = self.state(s.direction)
+        st = self.state(s.direction, key=s.key)
         c = st.correction
-        first = st.strokes == 0       # from power-up: another start state than the later strokes
+        first = st.strokes == 0
         st.strokes = min(st.strokes + 1, 65535)
-        entry = {"direction": s.direction.name.lower(), "correction_mm": c * 1e3,
-                 "arrival_m_s": s.v_arrival, "turned_back": s.turned_back, "travel_back_mm": s.back * 1e3}
-        if s.turned_back:
+        early = s.turned_back or bool(s.rescued)
+        entry = {"direction": s.direction.name.lower(), "from_rest": bool(s.key[2]), "mass_kg": s.key[0],
+                 "correction_mm": c * 1e3, "arrival_m_s": s.v_arrival, "turned_back": early,
+                 "rescued": s.rescued or None, "travel_back_mm": s.back * 1e3}
+        if early:
             st.turned_back += 1
             st.floor = max(st.floor, c + cfg.floor_margin)
-            st.correction = max(c + cfg.back_step, st.floor)
+            # every turn-back in a row steps twice as far back: a record that was wrong by
+            # centimetres is left in a few strokes, not in one per millimetre
+            st.streak = min(st.streak + 1, 4)
+            st.correction = min(max(c + cfg.back_step * 2 ** (st.streak - 1), st.floor), LIMIT)
             st.mode = APPROACHING
             st.prev_c = st.prev_v = math.nan
         else:
+            st.streak = 0
             v = float(s.v_arrival)
             st.last_v = v
             stepped_earlier = st.prev_v == st.prev_v and st.prev_c - c > 1e-6
@@ -225,11 +294,13 @@ class Learner:
                 st.prev_c = st.prev_v = math.nan
                 st.mode = APPROACHING
             else:
-                if stepped_earlier:
+                if stepped_earlier and abs(st.prev_v ** 2 - v ** 2) >= SECANT_NOISE:
                     k = (st.prev_v ** 2 - v ** 2) / (st.prev_c - c)
                     st.slope = min(max(k, cfg.slope_min), cfg.slope_max)
                 step = min(cfg.damping * (v * v - cfg.target ** 2) / st.slope, cfg.max_step)
-                new = max(c - step, st.floor)
+                if st.prev_c == st.prev_c:   # never more than half as far again as the last step
+                    step = min(step, max(1.5 * abs(st.prev_c - c), 1e-3))
+                new = max(c - step, st.floor, -LIMIT)
                 if first:
                     st.prev_c = st.prev_v = math.nan
                 else:
@@ -245,12 +316,12 @@ class Learner:
 
     def report(self) -> dict:
         out = {}
-        for (m, d), st in sorted(self.states.items()):
-            key = f"{Direction(d).name.lower()}" + (f"@{m:g}kg" if m else "")
+        for (m, d, fr), st in sorted(self.states.items()):
+            key = f"{Direction(d).name.lower()}" + (" from rest" if fr else "") + (f" @{m:g} kg" if m else "")
             out[key] = {"correction_mm": st.correction * 1e3, "mode": MODES[st.mode], "strokes": st.strokes,
-                        "slope_m2_s2_per_mm": st.slope * 1e-3, "last_arrival_m_s": None if st.last_v != st.last_v else st.last_v,
-                        "turn_backs": st.turned_back,
-                        "floor_mm": None if st.floor == -math.inf else st.floor * 1e3}
+                        "slope_m2_s2_per_mm": st.slope * 1e-3,
+                        "last_arrival_m_s": None if st.last_v != st.last_v else st.last_v,
+                        "turn_backs": st.turned_back, "floor_mm": None if st.floor == -math.inf else st.floor * 1e3}
         return out
 
 
@@ -258,23 +329,27 @@ class Learner:
 MAGIC = b"PHLR"
 VERSION = 1
 _HEAD = struct.Struct("<4sHIH")                 # magic, version, sequence, entries
-_ENTRY = struct.Struct("<dBBHHdddddd")          # mass, direction, mode, strokes, turn-backs, c, slope, floor, last_v, prev_c, prev_v
+#: mass, direction, from rest, mode, strokes, turn-backs, c, slope, floor, last_v, prev_c, prev_v
+_ENTRY = struct.Struct("<dBBBHHdddddd")
 _CRC = struct.Struct("<I")
-MAX_ENTRIES = 256
-LIMIT = 0.05                                    #: |correction| and |floor| beyond this are absurd [m]
 
 
 def encode_record(states: dict, sequence: int) -> bytes:
+    if len(states) > MAX_ENTRIES:
+        raise RecordError(f"{len(states)} entries, a record holds at most {MAX_ENTRIES}")
     body = [_HEAD.pack(MAGIC, VERSION, sequence & 0xFFFFFFFF, len(states))]
-    for (m, d), st in sorted(states.items()):
-        body.append(_ENTRY.pack(float(m), int(d), int(st.mode), int(st.strokes), min(int(st.turned_back), 65535),
-                                st.correction, st.slope, st.floor, st.last_v, st.prev_c, st.prev_v))
+    for (m, d, fr), st in sorted(states.items()):
+        body.append(_ENTRY.pack(float(m), int(d), int(fr), int(st.mode), int(st.strokes),
+                                min(int(st.turned_back), 65535), st.correction, st.slope, st.floor, st.last_v,
+                                st.prev_c, st.prev_v))
     data = b"".join(body)
     return data + _CRC.pack(zlib.crc32(data))
 
 
-def decode_record(data: bytes) -> tuple[int, dict]:
-    """(sequence, states) of a record; RecordError names what is wrong."""
+def decode_record(data: bytes, config: LearnConfig | None = None) -> tuple[int, dict]:
+    """(sequence, states) of a record; RecordError names what is wrong.  Besides the layout and
+    the CRC every value must be one the learner could have written (``config``'s slope bounds,
+    corrections and floors within ±LIMIT, a floor never above its correction)."""
     if len(data) < _HEAD.size + _CRC.size:
         raise RecordError(f"record of {len(data)} bytes is truncated")
     (crc,) = _CRC.unpack_from(data, len(data) - _CRC.size)
@@ -287,26 +362,31 @@ def decode_record(data: bytes) -> tuple[int, dict]:
         raise RecordError(f"learned record version {version}, this controller reads {VERSION}")
     if n > MAX_ENTRIES or len(data) != _HEAD.size + n * _ENTRY.size + _CRC.size:
         raise RecordError(f"record holds {n} entries in {len(data)} bytes")
+    cfg = config or LearnConfig()
     states = {}
     for i in range(n):
-        m, d, mode, strokes, tb, c, slope, floor, last_v, prev_c, prev_v = _ENTRY.unpack_from(data, _HEAD.size + i * _ENTRY.size)
+        m, d, fr, mode, strokes, tb, c, slope, floor, last_v, prev_c, prev_v = \
+            _ENTRY.unpack_from(data, _HEAD.size + i * _ENTRY.size)
         what = f"entry {i}"
         if not (math.isfinite(m) and 0 <= m <= 10_000):
             raise RecordError(f"{what}: payload mass {m!r} kg")
-        if d not in (Direction.EXTEND, Direction.RETRACT) or mode not in MODES:
-            raise RecordError(f"{what}: direction {d} / mode {mode}")
-        if not (math.isfinite(c) and abs(c) <= LIMIT):
-            raise RecordError(f"{what}: correction {c * 1e3 if math.isfinite(c) else c!r} mm is absurd (limit ±{LIMIT * 1e3:g} mm)")
-        if not (math.isfinite(slope) and 1.0 <= slope <= 1e4):
-            raise RecordError(f"{what}: slope {slope!r} m/s per m is absurd")
-        if not (floor == -math.inf or (math.isfinite(floor) and abs(floor) <= LIMIT)):
-            raise RecordError(f"{what}: floor {floor!r} m is absurd")
+        if d not in (Direction.EXTEND, Direction.RETRACT) or mode not in MODES or fr not in (0, 1):
+            raise RecordError(f"{what}: direction {d} / start {fr} / mode {mode}")
+        if not (math.isfinite(c) and abs(c) <= LIMIT + 1e-12):
+            raise RecordError(f"{what}: correction {c * 1e3 if math.isfinite(c) else c!r} mm is absurd "
+                              f"(limit ±{LIMIT * 1e3:g} mm)")
+        if not (math.isfinite(slope) and cfg.slope_min <= slope <= cfg.slope_max):
+            raise RecordError(f"{what}: slope {slope!r} m²/s² per m is outside the learner's "
+                              f"{cfg.slope_min:g}..{cfg.slope_max:g}")
+        if not (floor == -math.inf or (math.isfinite(floor) and abs(floor) <= LIMIT + 1e-12 and floor <= c + 1e-12)):
+            raise RecordError(f"{what}: floor {floor!r} m is absurd (beyond ±{LIMIT * 1e3:g} mm or above "
+                              f"its correction)")
         for name, v in (("last velocity", last_v), ("previous velocity", prev_v)):
             if v == v and not (0 <= v <= 10.0):
                 raise RecordError(f"{what}: {name} {v!r} m/s is absurd")
-        if prev_c == prev_c and not abs(prev_c) <= LIMIT:
+        if prev_c == prev_c and not abs(prev_c) <= LIMIT + 1e-12:
             raise RecordError(f"{what}: previous correction {prev_c!r} m is absurd")
-        key = (round(m, 1), int(d))
+        key = (round(m, 1), int(d), int(fr))
         if key in states:
             raise RecordError(f"{what}: a second entry for {key}")
         states[key] = DirectionState(c, mode, strokes, slope, floor, last_v, prev_c, prev_v, tb)
@@ -339,7 +419,7 @@ class LearnedStore:
     def path(self, slot: str) -> str:
         return os.path.join(self.dir, f"learned_{slot}.rec")
 
-    def load(self) -> dict:
+    def load(self, config: LearnConfig | None = None) -> dict:
         """The newest valid record's states ({} if none); why a slot was refused is in ``errors``."""
         best = None
         self.errors = {}
@@ -353,7 +433,7 @@ class LearnedStore:
                 self.errors[slot] = e.strerror or str(e)
                 continue
             try:
-                seq, states = decode_record(data)
+                seq, states = decode_record(data, config)
             except RecordError as e:
                 self.errors[slot] = str(e)
                 continue

@@ -10,6 +10,7 @@ payload mass (applied between strokes) are always taken.
 from __future__ import annotations
 
 import argparse
+import os
 import json
 import logging
 import threading
@@ -17,7 +18,7 @@ import time
 from collections import Counter, deque
 
 from dbc import Network, add_bus_options, bus_config_from_args, open_bus, poll_spin_from_args
-from dbc.face import Command, edge_microseconds, saturate, wrap
+from dbc.face import Command, cycle_time, edge_microseconds, saturate, wrap
 from dbc.errors import EXIT_INCOMPLETE, ParameterError
 from dbc.nodecli import add_cpu_option, node_main, pin_to_cpus, stop_on_signals
 from dbc.options import arg_number, arg_whole, check_input, check_output
@@ -154,7 +155,8 @@ class ControllerIO:
             n = 0
             for d, c_key, m_key in ((Direction.EXTEND, "ExtendCorrection", "ExtendLearn"),
                                     (Direction.RETRACT, "RetractCorrection", "RetractLearn")):
-                stt = lr.states.get((round(lr.mass_key, 1), int(d)))
+                # the strokes of a cycle (those from rest are learned apart; the report has both)
+                stt = lr.states.get(lr.key(d, from_rest=False)) or lr.states.get(lr.key(d, from_rest=True))
                 if stt is None:
                     sig[c_key], sig[m_key] = round(lr.config.start_offset * 1e3, 2), CONSERVATIVE
                     continue
@@ -217,20 +219,26 @@ class ControllerNode:
                 stroke_ends = (dead_length, cylinder[0] - dead_length)
             states = {}
             if learned_dir:
+                if os.path.exists(learned_dir) and not os.path.isdir(learned_dir):
+                    raise ParameterError(f"--learned-dir {learned_dir} is a file, not a directory")
                 self.learned_store = LearnedStore(learned_dir)
-                states = self.learned_store.load()
+                states = self.learned_store.load(learn)
                 for slot, why in self.learned_store.errors.items():
                     log.warning("learned record slot %s refused: %s", slot, why)
-            learner = Learner(learn, *stroke_ends, states=states, on_update=self._learned)
-            if cylinder is not None:
-                learner.mass_key = 0.0
+            # realtime: the plant sends kinematics at their DBC cycle, lockstep one per scan
+            seq_interval = config.period if config.clock == "lockstep" else (cycle_time("PlantKinematics") or config.period)
+            learner = Learner(learn, *stroke_ends, states=states, on_update=self._learned, seq_interval=seq_interval,
+                              mass=cylinder[1] if cylinder is not None else 0.0)
         if compensation is not None:
             compensation = compensation.validate()
         self.io.learner = learner
         self.io.compensating = compensation is not None
         self.program = ControlProgram(coordinates.validate(), dwell_scans=dwell_scans, compensation=compensation,
                                       period=config.period, learner=learner,
-                                      rescue=compensation is not None or learner is not None)
+                                      rescue=compensation is not None or learner is not None,
+                                      seq_interval=None if config.clock == "lockstep" else cycle_time("PlantKinematics"))
+        if flash_dir is None and learner is not None:
+            self.io.on_housekeeping = self._payload_only   # a payload mass selects what is learned for it
         self.engine = ScanEngine(self.program, self.io, config)
         self.fallback = coordinates
         self.cylinder = cylinder          # (stroke [m], mass [kg], pressure [Pa]) for the table
@@ -298,6 +306,13 @@ class ControllerNode:
             raise TableError(f"coordinates for this cylinder: {e}") from None
         return e1, e2, r1, r2
 
+    def _payload_only(self, engine) -> None:
+        """Without a flashed table a payload mass only selects the learned corrections."""
+        m = self.io.payload_mass
+        if m is not None and not self.program.busy and self.program._dwell_left == 0:
+            self.io.payload_mass = None
+            self.program.learner.mass_key = float(m)
+
     def _learned(self, learner) -> None:
         """After every learning update: the record to flash (power-cut safe), the frame out."""
         if self.learned_store is not None:
@@ -353,7 +368,8 @@ class ControllerNode:
     def _between_strokes(self, engine: ScanEngine) -> None:
         self._link.process()
         m = self.io.payload_mass
-        if m is not None and not self.program.busy:
+        # between strokes, and not in a cycle's dwell (the stroke before is learned from when it ends)
+        if m is not None and not self.program.busy and self.program._dwell_left == 0:
             self.io.payload_mass = None
             self.apply_table(mass=m)
 
@@ -521,10 +537,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "flash directory's learned record; needs --stroke)")
     g.add_argument("--learned-dir", metavar="DIR",
                    help="where the learned record is kept (default: the --flash directory; neither: not kept)")
-    g.add_argument("--learn-start", type=arg_number(-50.0, 50.0, "mm"), default=LearnConfig.start_offset * 1e3,
+    g.add_argument("--learn-start", type=arg_number(0.0, 20.0, "mm"), default=LearnConfig.start_offset * 1e3,
                    metavar="MM", help="the first stroke of an untaught cylinder brakes this much later than "
                                       f"the table (default {LearnConfig.start_offset * 1e3:g})")
-    g.add_argument("--learn-target", type=arg_number(0.1, 1000.0, "mm/s"), default=LearnConfig.target * 1e3,
+    g.add_argument("--learn-target", type=arg_number(0.1, 900.0, "mm/s"), default=LearnConfig.target * 1e3,
                    metavar="MM/S", help=f"arrival velocity aimed at (default {LearnConfig.target * 1e3:g})")
     add_cpu_option(p)
     add_bus_options(p)
@@ -566,7 +582,7 @@ def run_from_args(args) -> int:
             raise ParameterError(f"--x01 {args.x01:g} mm leaves no stroke of --stroke {args.stroke:g} mm")
         target = args.learn_target * 1e-3
         learn = LearnConfig(start_offset=args.learn_start * 1e-3, target=target,
-                            accept=max(LearnConfig.accept, target + 0.01)).validate()
+                            accept=min(max(LearnConfig.accept, target + 0.01), 1.0)).validate()
         stroke_ends = (args.x01 * 1e-3, (args.stroke - args.x01) * 1e-3)
     elif args.learned_dir:
         raise ParameterError("--learned-dir is for --learn")

@@ -132,6 +132,8 @@ class ControlProgram:
     #: dead-time compensation (None: switch at the scan that sees the coordinate crossed)
     compensation: Compensation | None = None
     period: float = 1e-3            #: the scan period [s], for the acceleration estimate and the edges
+    #: the time between two kinematics frames [s]; None: one per scan (lockstep; the simulator)
+    seq_interval: float | None = None
     #: learning from stroke to stroke (firmware_sim.learning.Learner), or None
     learner: object = None
     #: a stroke that turns back before it arrives (it braked too early) or stalls while braking
@@ -152,7 +154,7 @@ class ControlProgram:
         self.cycles_left = max(0, int(cycles))
         self._dwell_left = 0
         self._arrived = False
-        self._begin_stroke()
+        self._begin_stroke(from_rest=True)
 
     def stop(self) -> None:
         self._close_stroke()
@@ -166,11 +168,12 @@ class ControlProgram:
         return self.direction != Direction.NONE and not self._arrived
 
     # -- learning hooks ----------------------------------------------------------------------
-    def _begin_stroke(self) -> None:
+    def _begin_stroke(self, from_rest: bool = False) -> None:
+        """A stroke begins: by a command (from rest) or when a cycle's dwell is over."""
         self._rescued = self._moving = False
         self._still = 0
         if self.learner is not None and self.direction != Direction.NONE:
-            self.learner.begin(self.direction)
+            self.learner.begin(self.direction, from_rest)
 
     def _close_stroke(self) -> None:
         if self.learner is not None:
@@ -185,10 +188,15 @@ class ControlProgram:
         return x1, x2
 
     def _estimate(self, image: InputImage) -> float:
-        """The acceleration from the velocity of two consecutive kinematics frames [m/s²]."""
+        """The acceleration from the velocity of the last two kinematics frames [m/s²], over the
+        time between them (their alive counters apart, times the frame interval)."""
         if image.valid and image.seq != self._seq_prev:
             if self._v_prev == self._v_prev:
-                self._accel = (image.velocity - self._v_prev) / self.period
+                if self.seq_interval is None:
+                    self._accel = (image.velocity - self._v_prev) / self.period
+                else:
+                    n = (image.seq - self._seq_prev) % 256 or 1
+                    self._accel = (image.velocity - self._v_prev) / (n * self.seq_interval)
             self._v_prev = image.velocity
             self._seq_prev = image.seq
         return self._accel
@@ -224,13 +232,18 @@ class ControlProgram:
         if not self._moving:
             return
         if w < -RESCUE_VELOCITY:
-            self._rescued = True
+            self._rescue(d, "turn-back")
         elif abs(w) < STALL_VELOCITY and self.hold_valve == CONTROL_MAP[d][Phase.BRAKING]:
             self._still += 1
             if self._still * self.period >= STALL_TIME:
-                self._rescued = True
+                self._rescue(d, "stall")
         else:
             self._still = 0
+
+    def _rescue(self, d: Direction, why: str) -> None:
+        self._rescued = True
+        if self.learner is not None:
+            self.learner.rescued(d, why)
 
     def run(self, image: InputImage) -> OutputImage:
         d = self.direction
@@ -254,7 +267,7 @@ class ControlProgram:
                 self._close_stroke()
                 d = self.direction = Direction.RETRACT if d == Direction.EXTEND else Direction.EXTEND
                 self._arrived = False
-                self._begin_stroke()
+                self._begin_stroke(from_rest=False)
         # arrival ends the stroke (MODEL.md): the positioning signal is held until the next
         # stroke begins, whatever the position; a piston pushed back off the cap is pressed
         # back against it instead of being braked, driven back and accelerated again

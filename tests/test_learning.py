@@ -270,12 +270,12 @@ def test_the_record_round_trips_and_refuses_crc_valid_nonsense(tmp_path):
     st = _states()
     seq, back = decode_record(encode_record(st, 7))
     assert seq == 7 and back.keys() == st.keys()
-    assert back[(420.0, 2)].correction == -2.5e-3
+    assert back[(420.0, 2, 1)].correction == -2.5e-3
     bad = dict(st)
-    bad[(0.0, 1)] = dc.replace(st[(0.0, 1)], correction=1.0)            # a metre: absurd
+    bad[(0.0, 1, 1)] = dc.replace(st[(0.0, 1, 1)], correction=1.0)            # a metre: absurd
     with pytest.raises(RecordError, match="absurd"):
         decode_record(encode_record(bad, 8))
-    bad[(0.0, 1)] = dc.replace(st[(0.0, 1)], slope=math.nan)
+    bad[(0.0, 1, 1)] = dc.replace(st[(0.0, 1, 1)], slope=math.nan)
     with pytest.raises(RecordError, match="slope"):
         decode_record(encode_record(bad, 8))
     raw = bytearray(encode_record(st, 9))
@@ -290,7 +290,7 @@ def test_the_record_round_trips_and_refuses_crc_valid_nonsense(tmp_path):
     with open(store.path("b"), "wb") as f:
         f.write(encode_record(bad, 99))
     got = LearnedStore(str(tmp_path)).load()
-    assert got[(0.0, 1)].correction == 1.5e-3
+    assert got[(0.0, 1, 1)].correction == 1.5e-3
 
 
 _WRITER = r"""
@@ -302,7 +302,7 @@ i = 0
 print("ready", flush=True)
 while True:
     i += 1
-    st = {(float(m), d): DirectionState(((i + m) % 4000) * 1e-6, strokes=i % 60000) for m in range(60) for d in (1, 2)}
+    st = {(float(m), d, 0): DirectionState(((i + m) % 4000) * 1e-6, strokes=i % 60000) for m in range(60) for d in (1, 2)}
     store.save(st)
 """
 

@@ -77,7 +77,8 @@ class ClosedLoop:
         self.valve_type = int(self.plant.valve)
         self.learner = None
         if self.learn is not None:
-            self.learner = Learner(self.learn, self.plant.x_start, self.plant.x_end, states=self.learned)
+            self.learner = Learner(self.learn, self.plant.x_start, self.plant.x_end, states=self.learned,
+                                   seq_interval=self.period)
         self.program = ControlProgram(self.coordinates, dwell_scans=int(round(self.dwell / self.period)),
                                       compensation=self.compensation, period=self.period, learner=self.learner,
                                       rescue=self.compensation is not None or self.learner is not None)
