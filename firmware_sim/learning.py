@@ -258,8 +258,18 @@ class Learner:
     def close(self) -> dict | None:
         """The stroke's window ended (the next stroke begins, or a stop): learn from it."""
         s, self._stroke = self._stroke, None
-        if s is None or not s.moving or not (s.arrived or s.turned_back or s.rescued) or s.samples < 3:
-            return None               # it never moved (already at its cap), or nothing to learn from
+        if s is None or s.samples == 0:
+            return None
+        if not s.moving or not (s.arrived or s.turned_back or s.rescued) or s.samples < 3:
+            # it never moved (already at its cap), or nothing to learn from: in the history (one
+            # entry per stroke), not learned from
+            st = self.states.get(s.key)
+            c = st.correction if st is not None else self.config.start_offset
+            entry = {"direction": s.direction.name.lower(), "from_rest": bool(s.key[2]), "mass_kg": s.key[0],
+                     "correction_mm": c * 1e3, "arrival_m_s": None, "turned_back": False, "rescued": None,
+                     "travel_back_mm": None, "next_correction_mm": c * 1e3, "mode": "not learned (did not move)"}
+            self.history.append(entry)
+            return entry
         cfg = self.config
         st = self.state(s.direction, key=s.key)
         c = st.correction

@@ -295,6 +295,12 @@ class ControllerNode:
             if abs(dwell - cyc["dwell_s"]) > max(period, 1e-3):
                 raise TableError(f"made for cycles with a {cyc['dwell_s'] * 1e3:g} ms dwell, this controller "
                                  f"dwells {dwell * 1e3:g} ms")
+        made_for = md.get("params") if isinstance(md.get("params"), dict) else {}
+        taus = [made_for.get(k) for k in ("tau_on", "tau_off")]
+        if self.program.compensation is not None and any(isinstance(t, (int, float)) and t > 0 for t in taus):
+            raise TableError("made for a valve with dead times (its coordinates are where to command it); a "
+                             "compensating controller needs a table made for on-time switching (tau_on = tau_off = 0): "
+                             "it places the edges early itself")
         e1, e2, r1, r2 = table.lookup(L, m, p)
         for name, v in (("extend x1", e1), ("extend x2", e2), ("retract x1", r1), ("retract x2", r2)):
             if not x01 - 1e-9 <= v <= L - x01 + 1e-9:

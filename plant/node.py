@@ -300,6 +300,9 @@ class PlantNode:
     def _receive_realtime(self, cmd, wall0: float) -> None:
         """A valve frame in realtime: at once, or at its timestamped edge after it arrived."""
         edge = int(cmd.values.get("EdgeOffset", 0)) * 1e-6
+        if edge >= self.period:
+            self.stats["edges_beyond_period"] += 1   # as in lockstep: an edge lies within its scan
+            edge = 0.0
         at = (cmd.timestamp - wall0) + edge
         if edge > 0:
             self.stats["edges"] += 1
@@ -392,7 +395,7 @@ class PlantNode:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
     p.add_argument("--scan-period", dest="period", type=arg_number(0.1, 100.0, "ms"), default=1.0, metavar="MS",
-                   help="lockstep: one scan period [ms] (0.1..100)")
+                   help="the controller's scan period [ms] (0.1..100): lockstep advances one per valve frame; a timestamped edge lies within it")
     p.add_argument("--plant-step", type=arg_number(0.001, 0.1, "ms"), default=0.1, metavar="MS",
                    help="integration step [ms] (0.001..0.1)")
     p.add_argument("--direction", choices=("extend", "retract"), default="extend",

@@ -448,3 +448,151 @@ def test_a_lockstep_bench_run_with_compensation_equals_the_sampled_simulation(bu
     got = [s["max_impact_m_s"] for s in rep["strokes"]]
     assert got == pytest.approx([round(s.max_impact, 4) for s in cyc.strokes], abs=1.5e-4)
     assert [s["impacts"] for s in rep["strokes"]] == [s.impacts for s in cyc.strokes]
+
+
+# -- after the review: off the nominal commissioning -------------------------------------------------------
+def test_the_realtime_plant_applies_an_edge_at_its_instant_after_the_frame_arrived():
+    """Realtime: a frame arriving at t with EdgeOffset e switches the valve at t + e (not at t,
+    not at the next frame); an edge of a period or more is applied at once and counted."""
+    m = PlantModel(PAPER, direction="extend")
+    node = PlantNode(_Net(), m, "realtime", 1e-3)
+    wall0 = 1000.0
+    m.command(0)
+    m.advance(0.3)
+    f = _valve(1, 1, 400)
+    f.timestamp = wall0 + 0.3002
+    node._receive_realtime(f, wall0)
+    assert node._pending and m.valve == 0.0         # not yet
+    node._run_pending(0.3005)
+    assert m.valve == 0.0                           # not due yet
+    node._run_pending(0.3007)
+    assert m.t == pytest.approx(0.3006) and m.valve == 1.0
+    ref = PlantModel(PAPER, direction="extend")
+    ref.command(0)
+    ref.advance(0.3)
+    ref.advance(m.t - 0.3)
+    ref.command(1)
+    assert np.allclose(m.y, ref.y, rtol=1e-12, atol=0)   # wall-clock timestamps: equal to float noise
+    g = _valve(2, 0, 1500)                          # 1.5 ms: beyond the 1 ms period
+    g.timestamp = wall0 + 0.301
+    node._receive_realtime(g, wall0)
+    assert node.stats["edges_beyond_period"] == 1 and not node._pending and m.valve == 0.0   # at once
+
+
+def test_commissioning_split_over_runs_does_not_stick_above_the_goal(table_coords):
+    """3, 2 and 8 cycles in three runs, each starting from the record the last one left (a
+    power cycle between them: the first extend of each run from rest)."""
+    states = None
+    for n in (3, 2, 8):
+        loop = ClosedLoop(PAPER, table_coords, compensation=Compensation(), learn=LearnConfig(),
+                          learned=None if states is None else dc.replace and {k: dc.replace(v) for k, v in states.items()})
+        rs = loop.run_cycles(n)
+        states = loop.learner.states
+    v = [r.max_impact_m_s for r in rs]
+    assert max(v[4:]) <= 0.05, v             # not stuck above the goal (a floor set from rest did that)
+    assert max(v) < 0.3
+
+
+def test_a_payload_mass_set_during_a_stroke_files_the_stroke_under_its_own_mass():
+    lr = Learner(LearnConfig(), 0.01, 0.39, mass=350.0)
+    d = Direction.EXTEND
+    lr.begin(d, from_rest=True)
+    for k in range(5):
+        lr.sample(d, InputImage(position=0.2 + k * 1e-3, velocity=0.5, seq=k, valid=True), False)
+    lr.mass_key = 420.0                    # commanded meanwhile
+    lr.sample(d, InputImage(position=0.39, velocity=0.0, seq=9, valid=True), True)
+    lr.close()
+    assert (350.0, 1, 1) in lr.states and lr.states[(350.0, 1, 1)].strokes == 1
+    assert (420.0, 1, 1) not in lr.states
+
+
+def test_a_stroke_that_never_moves_is_not_learned_from():
+    lr = Learner(LearnConfig(), 0.01, 0.39)
+    d = Direction.RETRACT
+    lr.begin(d, from_rest=True)
+    for k in range(5):
+        lr.sample(d, InputImage(position=0.01, velocity=0.0, end_retracted=True, seq=k, valid=True), k > 0)
+    e = lr.close()
+    assert e["mode"].startswith("not learned") and not lr.states.get((0.0, 2, 1), None) or \
+        lr.states[(0.0, 2, 1)].strokes == 0
+
+
+def test_records_that_the_learner_could_not_have_written_are_refused(tmp_path):
+    from firmware_sim.learning import DirectionState, MAX_ENTRIES
+    good = {(0.0, 1, 0): DirectionState(-1e-3)}
+    for bad, needle in (({(0.0, 1, 0): DirectionState(-0.03)}, "absurd"),           # -30 mm
+                        ({(0.0, 1, 0): DirectionState(1e-3, floor=0.01)}, "floor"),  # floor above it
+                        ({(0.0, 1, 0): DirectionState(1e-3, slope=1.0)}, "slope")):  # below the learner's
+        store = LearnedStore(str(tmp_path / needle))
+        store.save(good)
+        with open(store.path("b"), "wb") as f:
+            f.write(encode_record(bad, 5))
+        fresh = LearnedStore(str(tmp_path / needle))
+        assert fresh.load() == decode_record(encode_record(good, 1))[1] or fresh.load().keys() == good.keys()
+        assert needle in fresh.errors["b"]
+    with pytest.raises(RecordError, match="at most"):
+        encode_record({(float(m), 1, 0): DirectionState(0.0) for m in range(MAX_ENTRIES + 1)}, 1)
+    lr = Learner(LearnConfig(), 0.01, 0.39)
+    for m in range(MAX_ENTRIES + 10):               # the least learned is evicted, never an unwritable record
+        lr.mass_key = float(m)
+        lr.state(Direction.EXTEND)
+    assert len(lr.states) == MAX_ENTRIES and lr.evicted == 10
+    encode_record(lr.states, 1)
+
+
+def test_a_record_wrong_by_two_centimetres_is_left_in_a_few_strokes(table_coords):
+    """The most a record may hold (20 mm too early): every stroke turns back and is rescued (at
+    ~0.5 m/s: driven on from 20 mm before the cap), each turn-back in a row steps back twice as
+    far, and the goal is met again within 12 cycles."""
+    from firmware_sim.learning import DirectionState
+    wrong = {(0.0, 1, 1): DirectionState(-0.02), (0.0, 1, 0): DirectionState(-0.02),
+             (0.0, 2, 0): DirectionState(-0.02)}
+    rs = ClosedLoop(PAPER, table_coords, compensation=Compensation(), learn=LearnConfig(),
+                    learned=wrong).run_cycles(12)
+    v = [r.max_impact_m_s for r in rs]
+    assert max(v[-6:]) <= 0.05, v
+    assert sum(r.turned_back for r in rs) <= 12
+
+
+def test_a_compensating_bench_computes_coordinates_for_on_time_switching():
+    from plant.presets import user_values
+    from tools.bench import Scenario, resolve_coordinates
+    from tools.table import coordinates_for
+    from plant.params import from_user_units
+    params = user_values("paper-valve")
+    sc, _ = resolve_coordinates(Scenario(params=params, compensate=True))
+    on_time = dc.replace(from_user_units(params), tau_on=0.0, tau_off=0.0)
+    (e1, e2), (r1, r2), _ = coordinates_for(on_time)
+    assert sc.extend[0] == pytest.approx(e1, abs=1e-6) and sc.retract[0] == pytest.approx(r1, abs=1e-6)
+    sc2, _ = resolve_coordinates(Scenario(params=params))
+    assert abs(sc2.extend[0] - sc.extend[0]) > 1e-3          # the real valve's rule has the dead time in it
+
+
+def test_a_compensating_controller_refuses_a_table_made_for_a_valve_with_dead_times(tmp_path):
+    from firmware_sim import EngineConfig
+    from firmware_sim.node import ControllerNode
+    from firmware_sim.table import TableError
+    from test_uds import table
+    t = table(1)
+    t.metadata["params"]["tau_on"] = 0.012
+    node = ControllerNode.__new__(ControllerNode)
+    node.io = type("IO", (), {"valve_type": 0})()
+    node.dead_length = 0.01
+    node.cylinder = (0.4, 350.0, 0.6e6)
+    node.engine = type("E", (), {"config": EngineConfig()})()
+    node.program = ControlProgram(Coordinates(0.3, 0.35, 0.1, 0.05), compensation=Compensation())
+    with pytest.raises(TableError, match="dead times"):
+        node.fits(t)
+    node.program = ControlProgram(Coordinates(0.3, 0.35, 0.1, 0.05))
+    node.fits(t)
+
+
+def test_at_a_10_ms_scan_the_bench_reports_the_plants_impacts(bus_cfg):
+    from plant.simulate import SampledController, simulate_cycle
+    from tools.bench import Scenario, run_bench
+    e, r = (0.3737, 0.3895), (0.025, 0.0105)
+    rep = run_bench(Scenario(bus=bus_cfg, cycles=2, period=10e-3, extend=e, retract=r, timeout=90.0,
+                             max_impact=1.0)).report
+    cyc = simulate_cycle(PAPER, e, r, cycles=2, dwell=0.3, settle=0.5,
+                         controller=SampledController(10e-3, position_resolution=1e-5), record=False)
+    assert [s["max_impact_m_s"] for s in rep["strokes"]] == pytest.approx([s.max_impact for s in cyc.strokes], abs=2e-4)

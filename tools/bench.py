@@ -146,6 +146,11 @@ def resolve_coordinates(sc: Scenario) -> tuple[Scenario, str]:
     from tools.table import coordinates_for
     p = from_user_units(sc.params)
     latency = 0.0 if sc.clock == "lockstep" else 0.2e-3
+    if sc.compensate or sc.learn:
+        # the controller places its edges early by the valve's dead times itself: it needs the
+        # coordinates where the spool should move, i.e. those of the same valve switching at once
+        # (the generator's rule for the real valve has the dead times in them already)
+        p = replace(p, tau_on=0.0, tau_off=0.0)
     e, r, info = coordinates_for(p, scan_period=sc.period, latency=latency, dwell=sc.dwell)
     um = lambda c: tuple(round(v * 1e3, 3) * 1e-3 for v in c)  # noqa: E731  (what the controller is told)
     sc = replace(sc, extend=sc.extend or um(e), retract=sc.retract or um(r))
@@ -501,6 +506,7 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
     rep["foreign_frames"] = foreign_frames(frames, own, sc.clock, nodes.get("plant"))
     ctl = nodes.get("controller") or {}
     _unsaturate_scan(rep["scan"], ctl.get("stats"))
+    _learned_x1(rep["strokes"], ctl.get("learning"))
     rep["compensation"] = ctl.get("compensation")
     rep["learning"] = ctl.get("learning")
     rep["processes"] = {"plant": {"pid": plant.pid, "returncode": plant.proc.returncode, "alive": plant.alive()},
@@ -585,8 +591,9 @@ def unwrap_counter(values, bits: int = 16) -> list[int]:
     return out
 
 
-#: how much slower than its last position frame's speed a piston may hit a cap [m/s]: the
-#: braking of one scan (at most ~0.01 m/s in 1 ms here)
+#: how much slower than its last position frame's speed a piston may hit a cap, per millisecond
+#: between two position frames [m/s]: the braking of one frame interval (at most ~0.01 m/s in
+#: 1 ms here; a 10 ms scan in lockstep allows 0.2 m/s, a weaker cross-check)
 APPROACH_SLACK = 0.02
 
 #: a new direction opens a stroke only when this many valve frames in a row say it (a stroke
@@ -606,7 +613,8 @@ def _stroke_windows(valves):
     return out
 
 
-def _stroke_report(ext, x1, x2, cap, valves, i0, i1, kin, pstat, status_before, tv, lock, max_impact):
+def _stroke_report(ext, x1, x2, cap, valves, i0, i1, kin, pstat, status_before, tv, lock, max_impact,
+                   frame_interval=1e-3):
     """One stroke's row, from the frames of its window (valve frames i0..i1-1)."""
     wall0 = valves[i0][0]
     wall1 = valves[i1][0] if i1 < len(valves) else float("inf")
@@ -619,6 +627,7 @@ def _stroke_report(ext, x1, x2, cap, valves, i0, i1, kin, pstat, status_before, 
     # reports, which carry no counter of their own and can be forged or lost)
     reb, run, arrive, back = 0.0, None, None, 0.0
     approach = []
+    slack = APPROACH_SLACK * max(1.0, frame_interval / 1e-3)
     prev_v = None
     prev_at = None
     for t, v in ks:
@@ -656,11 +665,11 @@ def _stroke_report(ext, x1, x2, cap, valves, i0, i1, kin, pstat, status_before, 
     if first is not None and approach:
         # an impact report slower than the approach the position frames show by more than the
         # last scan's braking could explain is not believed (a forged or stale PlantStatus)
-        first = max(first, approach[0] - APPROACH_SLACK)
+        first = max(first, approach[0] - slack)
     if first is not None:
         vmax = first if vmax is None else max(vmax, first)
     if approach:
-        vmax = max(vmax or 0.0, max(approach) - APPROACH_SLACK)
+        vmax = max(vmax or 0.0, max(approach) - slack)
     row = {"direction": "extend" if ext else "retract", "x1_mm": x1 * 1e3, "x2_mm": x2 * 1e3,
            "reached": arrive is not None, "impact_velocity_m_s": first, "max_impact_m_s": vmax,
            "impacts": impacts, "rebound_mm": reb * 1e3,
@@ -675,10 +684,12 @@ def _stroke_report(ext, x1, x2, cap, valves, i0, i1, kin, pstat, status_before, 
             row["stroke_time_s"] = arrive[0] - wall0
     brake = next((k for k in range(i0, i1) if valves[k][1]["Phase"] == ValvePhase.BRAKING), None)
     if brake is not None:
-        row["braking_start_time_s"] = tv(brake) - tv(i0)
+        # a timestamped edge switches the valve EdgeOffset after its frame
+        edge = valves[brake][1].get("EdgeOffset", 0) * 1e-6
+        row["braking_start_time_s"] = tv(brake) - tv(i0) + edge
         seen = [(t, v) for t, v in ks if t <= valves[brake][0]]
         if seen:
-            xb = seen[-1][1]["Position"] * 1e-3
+            xb = seen[-1][1]["Position"] * 1e-3 + seen[-1][1]["Velocity"] * edge
             row["braking_start_position_mm"] = xb * 1e3
             row["switching_error_mm"] = (xb - x1) * 1e3 * sgn
             first_past = next((t for t, v in ks if sgn * (v["Position"] * 1e-3 - x1) >= 0), None)
@@ -749,7 +760,8 @@ def analyse(frames: list, sc: Scenario) -> dict:
         x1, x2 = sc.extend if ext else sc.retract
         before = [v["ImpactCount"] for t, v in pstat if t < valves[i0][0]]
         out.append(_stroke_report(ext, x1, x2, cap.x_end if ext else cap.x_start, valves, i0, i1, kin, pstat,
-                                  before[-1] if before else None, tv, lock, sc.max_impact))
+                                  before[-1] if before else None, tv, lock, sc.max_impact,
+                                  frame_interval=sc.period if lock else (dbc.face.cycle_time("PlantKinematics") or 1e-3)))
         out[-1].update(_air_of_window(air, valves[i0][0], valves[i1][0] if i1 < len(valves) else math.inf, cap))
         out[-1]["commanded"] = n < 2 * sc.cycles
         if not out[-1]["commanded"] and not out[-1]["reached"]:
@@ -798,6 +810,26 @@ def analyse(frames: list, sc: Scenario) -> dict:
                 and None not in nl else None}
     return {"clock": sc.clock, "scan_period_ms": T * 1e3, "cycles": sc.cycles, "strokes": out,
             "air": air_bill, "scan": scan, "wire": wire}
+
+
+def _learned_x1(strokes: list, learning: dict | None) -> None:
+    """With learning the controller brakes at the table's x1 plus what it learned: each stroke
+    shows the x1 it used (``x1_table_mm`` the table's) and its switching error against that."""
+    for s in strokes:
+        s.setdefault("x1_table_mm", s["x1_mm"])
+    if not learning:
+        return
+    hist = {"extend": [h for h in learning["history"]], "retract": []}
+    hist = {d: [h for h in learning["history"] if h["direction"] == d] for d in ("extend", "retract")}
+    for s in strokes:
+        queue = hist[s["direction"]]
+        if not queue or not s.get("commanded", True):
+            continue
+        h = queue.pop(0)
+        sgn = 1.0 if s["direction"] == "extend" else -1.0
+        s["x1_mm"] = s["x1_table_mm"] + sgn * h["correction_mm"]
+        if s["braking_start_position_mm"] is not None:
+            s["switching_error_mm"] = (s["braking_start_position_mm"] - s["x1_mm"]) * sgn
 
 
 #: scan figures of the report and the ControllerStatus signal each one is read from

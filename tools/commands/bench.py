@@ -5,6 +5,7 @@ import sys
 from dataclasses import replace
 
 import dbc
+from dbc.errors import ParameterError
 
 from dbc.options import arg_number, arg_whole, check_input, check_output
 
@@ -92,10 +93,11 @@ def scenario_from_args(args):
         ch["compensate"] = True
     if args.learn:
         ch["learn"] = True
-        d = args.learned_dir or args.flash or sc.learned_dir or sc.flash_dir or "pneumohil-learned"
-        import os
-        os.makedirs(d, exist_ok=True)
-        ch["learned_dir"] = d
+        ch["learned_dir"] = args.learned_dir or args.flash or sc.learned_dir or sc.flash_dir or "pneumohil-learned"
+        if args.max_impact is None and sc.max_impact == type(sc)().max_impact:
+            # commissioning: the first strokes of an untaught cylinder arrive at up to ~0.3 m/s by
+            # design (the conservative start); the run fails only above that
+            ch["max_impact"] = 0.3
     elif args.learned_dir:
         from dbc.errors import ParameterError
         raise ParameterError("--learned-dir is for --learn")
@@ -113,6 +115,14 @@ def scenario_from_args(args):
         if ch["bus"].bitrate is not None:
             ch["bitrate"] = ch["bus"].bitrate
     sc = replace(sc, **ch).validate()
+    if sc.learn and sc.learned_dir:
+        import os
+        if os.path.exists(sc.learned_dir) and not os.path.isdir(sc.learned_dir):
+            raise ParameterError(f"--learned-dir {sc.learned_dir} is a file, not a directory")
+        try:
+            os.makedirs(sc.learned_dir, exist_ok=True)     # checked and made only once the rest is valid
+        except OSError as e:
+            raise ParameterError(f"--learned-dir {sc.learned_dir}: {e.strerror or e}") from None
     if sc.params:     # checked above (each value named); the scenario carries numbers, as TOML would
         sc = replace(sc, params={k: (v if k == "valve" else float(v)) for k, v in sc.params.items()})
     return sc
