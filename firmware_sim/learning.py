@@ -1,15 +1,19 @@
 """Learning the braking start from stroke to stroke, and keeping what was learned in flash.
 
-After every stroke the controller measures what it can measure on real hardware: the arrival
-velocity (the sensor's velocity in the last kinematics sample before the end switch closed),
-whether the piston turned back before it arrived (it braked too early: on the wrong side of the
-cliff, where it stops short, is accelerated again and hits hard), and how far it travelled back
-from the cap after arriving.  It then moves the braking start x1 of that direction for the next
-stroke:
+After every stroke the controller measures what it can measure on real hardware with a
+position sensor that also reports velocity (``PlantKinematics``): the arrival velocity (the
+velocity of the last sample before the end switch closed, carried on to the cap with the
+acceleration of the last two samples), whether the piston turned back or stalled before it
+arrived (it braked too early: on the wrong side of the cliff, where it stops short; the program's
+rescue drives it on to the cap instead of letting it be accelerated again into a hard impact),
+and how far it travelled back from the cap after arriving (reported, not used by the law).  It
+does not read the plant's impact reports (``PlantStatus``): hardware has no such sensor.  It then
+moves the braking start x1 of that direction for the next stroke:
 
 * the first stroke on an untaught cylinder brakes ``start_offset`` later than the table says:
-  on the late (safe) side of the cliff for every plant within the bounds that offset was
-  chosen for (``benchmarks/bench_learning.py`` shows the matrix it holds on);
+  on the late (safe) side of the cliff for every plant of ``benchmarks/bench_learning.py``'s
+  matrix (one factor at a time and three corners); not for every combination inside it (mass
+  -10 % with 20 % friction turns back on its first stroke, rescued at under 0.1 m/s);
 * while the arrival is faster than ``accept``, x1 moves earlier by a damped secant step on
   v²(x1), which is close to linear beside the cliff (the slope measured from the last two
   strokes, bounded), never more than ``max_step``, approaching the cliff from the late side only;

@@ -305,7 +305,9 @@ class UdsServer:
         return bytes([0x71, 1]) + CHECK_ROUTINE.to_bytes(2, "big") + bytes([0x00 if ok else 0x01])
 
     def _read_did(self, req):
-        """ReadDataByIdentifier: LEARNED_DID gives the learned record as it is in flash."""
+        """ReadDataByIdentifier: LEARNED_DID gives the learned record in its flash layout
+        (firmware_sim.learning.encode_record), as the controller holds it now (the copy in flash
+        may be one write behind)."""
         if len(req) != 3:
             raise UdsError(0x22, Nrc.INCORRECT_MESSAGE_LENGTH)
         did = int.from_bytes(req[1:3], "big")

@@ -596,3 +596,24 @@ def test_at_a_10_ms_scan_the_bench_reports_the_plants_impacts(bus_cfg):
     cyc = simulate_cycle(PAPER, e, r, cycles=2, dwell=0.3, settle=0.5,
                          controller=SampledController(10e-3, position_resolution=1e-5), record=False)
     assert [s["max_impact_m_s"] for s in rep["strokes"]] == pytest.approx([s.max_impact for s in cyc.strokes], abs=2e-4)
+
+
+def test_a_controller_killed_while_learning_leaves_a_record_it_boots_from(bus_cfg, tmp_path):
+    """The controller process itself, learning over the bus, SIGKILLed at a random instant: the
+    record in its directory is whole (the newest complete write), and a controller boots from it."""
+    from tools.bench import Scenario, run_bench
+    from tools.relay import Faults
+    rng = np.random.default_rng()
+    d = str(tmp_path / "learned")
+    os.makedirs(d)
+    at = float(rng.uniform(1.5, 4.0))
+    res = run_bench(Scenario(bus=bus_cfg, cycles=8, learn=True, learned_dir=d, timeout=60.0,
+                             faults=Faults(kill_controller_at=at)))
+    assert any("controller killed" in e for e in res.report["events"]), res.report["events"]
+    store = LearnedStore(d)
+    states = store.load()
+    assert store.sequence >= 1 and states, store.errors
+    assert all("CRC" in why for why in store.errors.values()), store.errors   # at most a torn newer slot
+    # a controller boots from it: the first stroke of the next run uses what was learned
+    lr = Learner(LearnConfig(), 0.01, 0.39, states=states)
+    assert any(st.strokes > 0 for st in lr.states.values())
