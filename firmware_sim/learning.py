@@ -43,9 +43,14 @@ import threading
 import zlib
 from dataclasses import dataclass
 
+from dbc.face import modulus as _modulus
 from dbc.errors import FlashError, ParameterError
 
 from .program import Direction, InputImage
+
+
+#: the kinematics frame's alive counter wraps at this (the DBC's)
+_SEQ_MOD = _modulus("PlantKinematics", "Seq")
 
 __all__ = ["LearnConfig", "DirectionState", "Learner", "LearnedStore", "RecordError", "MODES",
            "encode_record", "decode_record"]
@@ -254,7 +259,7 @@ class Learner:
             return math.nan
         gap = ds * ((self.x_hi if ds > 0 else self.x_lo) - s.x_last)
         if s.w_prev == s.w_prev and s.seq_prev >= 0 and gap > 0:
-            n = (s.seq_last - s.seq_prev) % 256 or 1
+            n = (s.seq_last - s.seq_prev) % _SEQ_MOD or 1
             a = (w - s.w_prev) / (n * self.seq_interval)
             return math.sqrt(max(0.0, w * w + 2.0 * a * gap))
         return max(w, 0.0)

@@ -16,7 +16,13 @@ import math
 from dataclasses import dataclass, field
 from enum import IntEnum
 
+from dbc.face import modulus as _modulus
+
 from .compensation import Compensation, predict_crossing
+
+
+#: the kinematics frame's alive counter wraps at this (the DBC's)
+_SEQ_MOD = _modulus("PlantKinematics", "Seq")
 
 __all__ = ["Direction", "Phase", "Coordinates", "InputImage", "OutputImage", "ControlProgram",
            "CONTROL_MAP", "phase_of"]
@@ -195,7 +201,7 @@ class ControlProgram:
                 if self.seq_interval is None:
                     self._accel = (image.velocity - self._v_prev) / self.period
                 else:
-                    n = (image.seq - self._seq_prev) % 256 or 1
+                    n = (image.seq - self._seq_prev) % _SEQ_MOD or 1
                     self._accel = (image.velocity - self._v_prev) / (n * self.seq_interval)
             self._v_prev = image.velocity
             self._seq_prev = image.seq
