@@ -34,63 +34,102 @@ def _shade_valve(ax, t, Y):
         ax.axvspan(t[a], t[min(b, len(t) - 1)], color="0.85", zorder=0, lw=0)
 
 
-def plot_trajectory(traj, path: str, title: str = "") -> None:
+def plot_trajectory(traj, path: str, title: str = "", x1: float | None = None, x2: float | None = None,
+                    held: str = "") -> None:
+    """Pressures, temperatures, position and velocity (one axis each, labelled by chamber), the
+    valve shaded, the braking coordinates x1/x2 [m] marked on the position; ``held`` names the
+    values held fixed (the cylinder) for the title."""
     plt = _plt()
-    fig, axes = plt.subplots(3, 1, figsize=(8, 9), sharex=True)
+    fig, axes = plt.subplots(4, 1, figsize=(8, 10.5), sharex=True)
     t = traj.t
+    for ax in axes:
+        _shade_valve(ax, t, traj.Y)
     ax = axes[0]
-    _shade_valve(ax, t, traj.Y)
-    ax.plot(t, traj.p1 / 1e6, "r", label="p1 (piston side)")
-    ax.plot(t, traj.p2 / 1e6, "b", label="p2 (rod side)")
+    ax.plot(t, traj.p1 / 1e6, "tab:red", label="p1, chamber 1 (piston side)")
+    ax.plot(t, traj.p2 / 1e6, "tab:blue", label="p2, chamber 2 (rod side)")
     ax.set_ylabel("pressure [MPa]")
-    ax.legend(loc="best")
-    ax.set_title(title or "transient (grey: valve energised, Y = 1)")
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title((title or "transient") + (f"\n{held}" if held else "") + "  (grey: valve energised, Y = 1)",
+                 fontsize=10)
     ax = axes[1]
-    _shade_valve(ax, t, traj.Y)
-    ax.plot(t, traj.T1, "r", label="T1")
-    ax.plot(t, traj.T2, "b", label="T2")
+    ax.plot(t, traj.T1, "tab:red", label="T1, chamber 1")
+    ax.plot(t, traj.T2, "tab:blue", label="T2, chamber 2")
     ax.set_ylabel("temperature [K]")
-    ax.legend(loc="best")
+    ax.legend(loc="best", fontsize=8)
     ax = axes[2]
-    _shade_valve(ax, t, traj.Y)
-    ax.plot(t, traj.x * 1e3, "r", label="x")
+    ax.plot(t, traj.x * 1e3, "k", label="position x")
+    for val, name, style in ((x1, "x1 braking start", "--"), (x2, "x2 braking end", ":")):
+        if val is not None:
+            ax.axhline(val * 1e3, color="tab:green", ls=style, lw=1, label=f"{name} {val * 1e3:.2f} mm")
     ax.set_ylabel("position [mm]")
-    ax2 = ax.twinx()
-    ax2.plot(t, traj.v, "b", label="v")
-    ax2.set_ylabel("velocity [m/s]")
+    ax.legend(loc="best", fontsize=8)
+    ax = axes[3]
+    ax.plot(t, traj.v, "tab:purple", label="velocity v")
+    ax.axhline(0.0, color="0.5", lw=0.5)
+    ax.set_ylabel("velocity [m/s]")
+    ax.legend(loc="best", fontsize=8)
     ax.set_xlabel("time [s]")
     _finish(plt, fig, axes, path)
 
 
-def plot_surface(grid, path: str) -> None:
+def plot_surface(grid, path: str, held: str = "") -> None:
+    """Fig. 6: the final velocity over (x1, x2) as a map with a colourbar, the best point marked,
+    the points that reverse before the end hatched out."""
     plt = _plt()
-    fig = plt.figure(figsize=(9, 7))
-    ax = fig.add_subplot(111, projection="3d")
-    X1, X2 = np.meshgrid(grid.x1 * 1e3, grid.x2 * 1e3, indexing="ij")
-    V = np.ma.masked_invalid(grid.final_velocity)
-    ax.plot_surface(X1, X2, V, cmap="viridis", linewidth=0, antialiased=True)
+    fig, ax = plt.subplots(figsize=(8.5, 6.5))
+    V = np.ma.masked_invalid(np.asarray(grid.final_velocity, dtype=float))
+    X1, X2 = np.meshgrid(np.asarray(grid.x1) * 1e3, np.asarray(grid.x2) * 1e3, indexing="ij")
+    im = ax.pcolormesh(X1, X2, V, shading="nearest", cmap="viridis")   # each cell centred on its point
+    cb = fig.colorbar(im, ax=ax)
+    cb.set_label("final (impact) velocity [m/s]")
+    try:
+        b1, b2, bv = grid.best()
+        ax.plot([b1 * 1e3], [b2 * 1e3], "r*", ms=14, label=f"best: x1 {b1 * 1e3:.1f} mm, x2 {b2 * 1e3:.1f} mm, "
+                                                          f"{bv:.3f} m/s")
+        ax.legend(loc="upper left", fontsize=8)
+    except (ValueError, AttributeError):
+        pass
     ax.set_xlabel("braking start x1 [mm]")
     ax.set_ylabel("braking end x2 [mm]")
-    ax.set_zlabel("final velocity [m/s]")
-    ax.set_title("final velocity over the braking coordinates")
+    ax.set_title("final velocity over the braking coordinates (paper Fig. 6)" + (f"\n{held}" if held else ""),
+                 fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-def plot_critical(res, path: str) -> None:
+def plot_critical(res, path: str, held: str = "") -> None:
+    """Fig. 7: the final velocity against the braking start, no line drawn across the cliff, the
+    target velocity and the chosen and critical starts marked, and a zoom on the cliff."""
     plt = _plt()
     xs, v, ok = res.curve
-    fig, ax = plt.subplots(figsize=(8, 5))
     order = np.argsort(xs)
-    ax.plot(xs[order] * 1e3, v[order], "o-", ms=3, label="final velocity (braking to the end)")
-    ax.plot(xs[~ok] * 1e3, v[~ok], "x", color="r", label="reverses before the end")
-    ax.axvline(res.x_critical * 1e3, color="r", ls="--", lw=1, label=f"critical {res.x_critical * 1e3:.2f} mm")
-    ax.axvline(res.x1 * 1e3, color="g", ls=":", lw=1, label=f"chosen {res.x1 * 1e3:.2f} mm")
-    ax.set_xlabel("braking start x1 [mm]")
-    ax.set_ylabel("final velocity [m/s]")
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="best")
+    xs, v, ok = xs[order] * 1e3, v[order], ok[order]
+    fig, (ax, az) = plt.subplots(1, 2, figsize=(12, 5), gridspec_kw={"width_ratios": [3, 2]})
+    for a in (ax, az):
+        # a line only within runs of points that arrive: never across the cliff
+        runs = np.split(np.arange(len(xs)), np.flatnonzero(np.diff(ok.astype(int))) + 1)
+        for i, r in enumerate(runs):
+            if ok[r[0]]:
+                a.plot(xs[r], v[r], "o-", color="tab:blue", ms=3,
+                       label="final velocity, braking to the end" if i == 0 or not ok[runs[0][0]] and i == 1 else None)
+        a.plot(xs[~ok], v[~ok], "x", color="tab:red", label="turns back before the end")
+        a.axvline(res.x_critical * 1e3, color="tab:red", ls="--", lw=1, label=f"cliff {res.x_critical * 1e3:.2f} mm")
+        a.axvline(res.x1 * 1e3, color="tab:green", ls=":", lw=1.5, label=f"chosen {res.x1 * 1e3:.2f} mm "
+                                                                        f"({res.final_velocity:.3f} m/s)")
+        a.axhline(res.target_velocity, color="0.4", ls="-.", lw=1, label=f"target {res.target_velocity:g} m/s")
+        a.set_xlabel("braking start x1 [mm]")
+        a.set_ylabel("final velocity [m/s]")
+        a.grid(True, alpha=0.3)
+    lo, hi = res.x_critical * 1e3 - 3.0, res.x_critical * 1e3 + 6.0
+    az.set_xlim(lo, hi)
+    near = (xs >= lo) & (xs <= hi)
+    if near.any():
+        az.set_ylim(0, max(0.1, float(np.nanmax(v[near])) * 1.1))
+    az.set_title("zoom on the cliff", fontsize=10)
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title(f"critical braking start, {res.direction} (paper Fig. 7)" + (f"\n{held}" if held else ""),
+                 fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -133,13 +172,20 @@ def plot_bench(frames, scenario, path: str) -> None:
             _shade_valve(ax, t, Y)
     if kin:
         k = np.array(kin)
-        axes[0].plot(conv(k[:, 0]), k[:, 1], "r")
-        axes[1].plot(conv(k[:, 0]), k[:, 2], "b")
+        axes[0].plot(conv(k[:, 0]), k[:, 1], "k", label="position x (PlantKinematics)")
+        axes[1].plot(conv(k[:, 0]), k[:, 2], "tab:purple", label="velocity v")
+    for coords, name in ((scenario.extend, "extend"), (scenario.retract, "retract")):
+        if coords is None or any(c != c for c in coords):
+            continue
+        axes[0].axhline(coords[0] * 1e3, color="tab:green", ls="--", lw=1, label=f"{name} x1 {coords[0] * 1e3:.2f} mm")
+        axes[0].axhline(coords[1] * 1e3, color="tab:green", ls=":", lw=1, label=f"{name} x2 {coords[1] * 1e3:.2f} mm")
     if pr:
         p = np.array(pr)
-        axes[2].plot(conv(p[:, 0]), p[:, 1], "r", label="p1")
-        axes[2].plot(conv(p[:, 0]), p[:, 2], "b", label="p2")
-        axes[2].legend(loc="best")
+        axes[2].plot(conv(p[:, 0]), p[:, 1], "tab:red", label="p1, chamber 1 (piston side)")
+        axes[2].plot(conv(p[:, 0]), p[:, 2], "tab:blue", label="p2, chamber 2 (rod side)")
+    for ax in axes:
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(loc="best", fontsize=7)
     axes[0].set_ylabel("position [mm]")
     axes[1].set_ylabel("velocity [m/s]")
     axes[2].set_ylabel("pressure [MPa]")

@@ -60,6 +60,11 @@ def add_subparser(sub) -> None:
     p.set_defaults(func=_do_bench)
 
 
+def _scenario_tables(path: str) -> set:
+    from .common import load_toml
+    return set(load_toml(path))
+
+
 def scenario_from_args(args):
     from firmware_sim.node import parse_pair_mm
     from tools.bench import Scenario, load_scenario
@@ -110,10 +115,15 @@ def scenario_from_args(args):
         from .common import param_items
         # converted and checked, naming the field, when the scenario is validated
         ch["params"] = {**ch.get("params", sc.params), **param_items(args.param)}
-    if any(getattr(args, k) is not None for k in ("interface", "channel", "bitrate", "port", "bus_config")):
-        ch["bus"] = dbc.bus_config_from_args(args)
-        if ch["bus"].bitrate is not None:
-            ch["bitrate"] = ch["bus"].bitrate
+    explicit = any(getattr(args, k, None) for k in ("interface", "channel", "bitrate", "port", "bus_config",
+                                                    "bus_kwargs"))
+    if explicit or not (args.scenario and "bus" in _scenario_tables(args.scenario)):
+        # the options, else the scenario's [bus], else python-can's own configuration, else the
+        # embedded default
+        cfg = dbc.bus_config_from_args(args)
+        ch["bus"] = cfg
+        if cfg.bitrate is not None:
+            ch["bitrate"] = cfg.bitrate
     sc = replace(sc, **ch).validate()
     if sc.learn and sc.learned_dir:
         import os

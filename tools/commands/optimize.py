@@ -92,7 +92,7 @@ def _do_optimize(args) -> int:
             out["final_velocity_m_s"] = g.final_velocity
         if args.plot:
             from tools.plotting import plot_surface
-            plot_surface(g, args.plot)
+            plot_surface(g, args.plot, held=f"L = {params.L * 1e3:g} mm, m = {params.m:g} kg, pm = {params.pm * 1e-6:g} MPa, P = {params.P:g} N")
     else:
         _budget(CRITICAL_STROKES, args.t_max, args.step, "critical")
         with progress_bar(None, "critical", show) as up:
@@ -105,7 +105,7 @@ def _do_optimize(args) -> int:
                "stroke_time_s": r.stroke_time, "x1_over_L": r.x1 / params.L, "strokes": r.strokes}
         if args.plot:
             from tools.plotting import plot_critical
-            plot_critical(r, args.plot)
+            plot_critical(r, args.plot, held=f"L = {params.L * 1e3:g} mm, m = {params.m:g} kg, pm = {params.pm * 1e-6:g} MPa, P = {params.P:g} N")
     if args.json:
         print_json(out, "optimize")
     else:

@@ -75,7 +75,11 @@ def _do_simulate(args) -> int:
         strokes, traj = [r], r.trajectory
     if args.plot:
         from tools.plotting import plot_trajectory
-        plot_trajectory(traj, args.plot)
+        held = (f"L = {params.L * 1e3:g} mm, m = {params.m:g} kg, pm = {params.pm * 1e-6:g} MPa, "
+                f"P = {params.P:g} N" + (f", scan {args.scan_period:g} ms" if args.scan_period else ""))
+        plot_trajectory(traj, args.plot, title=f"{args.direction}: x1 {x1 * 1e3:.2f} mm, x2 {x2 * 1e3:.2f} mm",
+                        x1=x1 if args.direction != "cycle" else None, x2=x2 if args.direction != "cycle" else None,
+                        held=held)
     if args.json:
         print_json({"strokes": [s.to_dict("user") for s in strokes]}, "simulate")
     else:

@@ -1,0 +1,152 @@
+"""Every ``pneumohil`` command in the README runs as written.
+
+Each indented code block is a session in a fresh directory holding ``examples/``; its commands
+run in order with the installed console script.  The bus is private to the test run without
+touching a command: python-can's own configuration (``CAN_INTERFACE``/``CAN_CHANNEL``/
+``CAN_CONFIG``), which the commands take when they are given no bus.  A command ending in ``&``
+runs in the background until ``kill %1`` (or the block's end); one that runs until interrupted
+(a node) is interrupted after a few seconds and must stop cleanly.  The exit status a line's
+comment promises (``exit status 3``) is the one expected, else 0."""
+import os
+import re
+import shlex
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+README = os.path.join(ROOT, "README.md")
+PNEUMOHIL = os.path.join(os.path.dirname(sys.executable), "pneumohil")
+#: commands that run until they are stopped: run this long, then SIGINT
+RUNS_UNTIL_STOPPED = ("pneumohil plant", "pneumohil firmware")
+
+
+def _try_af_can():
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+        return True
+    except (OSError, AttributeError):
+        return False
+
+
+HAS_AF_CAN = _try_af_can()
+
+
+def _blocks():
+    """[(first line number, [(line number, command, comment)])] of the README's code blocks."""
+    lines = open(README, encoding="utf-8").read().splitlines()
+    blocks, cur, start = [], [], None
+    i = 0
+    while i < len(lines):
+        ln = lines[i]
+        if ln.startswith("    ") and ln.strip():
+            text = ln.strip()
+            n = i + 1
+            while text.endswith("\\") and i + 1 < len(lines):
+                i += 1
+                text = text[:-1] + " " + lines[i].strip()
+            if start is None:
+                start = n
+            cur.append((n, text))
+        elif not ln.strip() and cur:
+            pass                       # a blank line inside a block
+        else:
+            if cur:
+                blocks.append((start, cur))
+            cur, start = [], None
+        i += 1
+    if cur:
+        blocks.append((start, cur))
+    out = []
+    for start, cmds in blocks:
+        runnable = []
+        for n, text in cmds:
+            cmd, _, comment = text.partition("  #")
+            cmd = cmd.strip()
+            if cmd.startswith(".venv/bin/"):
+                cmd = cmd[len(".venv/bin/"):]
+            if cmd.startswith("pneumohil ") or cmd == "pneumohil" or cmd == "kill %1":
+                runnable.append((n, cmd, comment))
+        if runnable:
+            out.append((start, runnable))
+    return out
+
+
+BLOCKS = _blocks()
+
+
+def test_the_readme_has_the_commands_this_test_runs():
+    n = sum(len(c) for _, c in BLOCKS)
+    assert n >= 25, n
+    assert not any("&&" in c for _, cs in BLOCKS for _, c, _ in cs)
+
+
+def _env(bus_cfg):
+    env = dict(os.environ)
+    env.update(CAN_INTERFACE="udp_multicast", CAN_CHANNEL=bus_cfg.channel,
+               CAN_CONFIG='{"port": %d}' % bus_cfg.port, MPLBACKEND="Agg")
+    return env
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("start,cmds", BLOCKS, ids=[f"README line {s}" for s, _ in BLOCKS])
+def test_every_readme_command_runs_as_written(start, cmds, tmp_path, bus_cfg):
+    shutil.copytree(os.path.join(ROOT, "examples"), tmp_path / "examples")
+    env = _env(bus_cfg)
+    background = []
+    try:
+        for n, cmd, comment in cmds:
+            if cmd == "kill %1":
+                p = background.pop(0)
+                p.send_signal(signal.SIGINT)
+                assert p.wait(20) in (0, 130), f"line {n}: the background command did not stop cleanly"
+                continue
+            bg = cmd.endswith("&")
+            argv = shlex.split(cmd.rstrip("&").strip())
+            argv[0] = PNEUMOHIL
+            if bg:
+                background.append(subprocess.Popen(argv, cwd=tmp_path, env=env, stdout=subprocess.DEVNULL,
+                                                   stderr=subprocess.PIPE, text=True))
+                import time
+                time.sleep(3.0)          # the controller is up (it prints nothing until then)
+                assert background[-1].poll() is None, background[-1].stderr.read()
+                continue
+            m = re.search(r"exit status (\d+)", comment)
+            want = int(m.group(1)) if m else 0
+            if "--interface socketcan" in cmd and not HAS_AF_CAN:
+                want = 3                   # the bus cannot be opened here: a clear error, status 3
+            if cmd.startswith(RUNS_UNTIL_STOPPED) and "--flash" not in cmd:
+                p = subprocess.Popen(argv, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                     text=True)
+                try:
+                    p.wait(4.0)
+                    rc = p.returncode          # ended by itself (e.g. a job that went to FAULT)
+                except subprocess.TimeoutExpired:
+                    p.send_signal(signal.SIGINT)
+                    rc = 0 if p.wait(20) in (0, 130) else p.returncode
+                err = p.stderr.read()
+                # alone, without its peer, a controller's job ends in FAULT (input timeout): 1
+                assert rc in (0, 1), f"line {n}: {cmd}: status {rc}\n{err[-2000:]}"
+                assert "Traceback" not in err, err
+                continue
+            r = subprocess.run(argv, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+            timing = "--clock realtime" in cmd and r.returncode in (1, 3) and \
+                re.search(r"WATCHDOG|overruns [1-9]|late [1-9]", r.stdout)
+            # a realtime run on a loaded 2-core machine may miss its deadlines: it must still run
+            # and say so (FAULT by the watchdog, late valve frames); lockstep runs may not
+            assert r.returncode == want or timing, f"README line {n}: {cmd}: status {r.returncode}, want {want}\n" \
+                                                   f"{r.stdout[-1500:]}\n{r.stderr[-1500:]}"
+            if "bench" in argv[:2]:
+                assert bus_cfg.channel in r.stdout or bus_cfg.channel in r.stderr or "--json" in cmd, \
+                    f"line {n}: the run was not on the test's private bus"
+            assert "Traceback" not in r.stderr, r.stderr
+            if want == 3 and "socketcan" in cmd:
+                assert "cannot open the CAN bus" in r.stderr
+    finally:
+        for p in background:
+            p.kill()
+            p.wait(10)
