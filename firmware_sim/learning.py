@@ -44,7 +44,7 @@ import zlib
 from dataclasses import dataclass
 
 from dbc.face import modulus as _modulus
-from dbc.errors import FlashError, ParameterError
+from dbc.errors import FlashError, ParameterError, PneumohilError
 
 from .program import Direction, InputImage
 
@@ -60,7 +60,7 @@ OFF, CONSERVATIVE, APPROACHING, CONVERGED = 0, 1, 2, 3
 MODES = {OFF: "off", CONSERVATIVE: "conservative", APPROACHING: "approaching", CONVERGED: "converged"}
 
 
-class RecordError(ValueError):
+class RecordError(PneumohilError, ValueError):
     """A learned record that must not be used (bad CRC, bad layout, absurd contents)."""
 
 

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 from enum import IntEnum
 
+from dbc.errors import PneumohilError
+
 __all__ = ["State", "FaultCode", "Event", "TRANSITIONS", "transition", "TransitionError"]
 
 
@@ -46,7 +48,7 @@ class Event(IntEnum):
     RESET = 3
 
 
-class TransitionError(ValueError):
+class TransitionError(PneumohilError, ValueError):
     """An event that the current state does not accept."""
 
 

@@ -26,7 +26,7 @@ def scenario(bus_cfg):
 class Spoofer(threading.Thread):
     """Listens on the bench's bus and, once ``ready(net)`` holds, sends ``frame(net)`` once."""
 
-    def __init__(self, cfg, ready, frame, timeout=40.0):
+    def __init__(self, cfg, ready, frame, timeout=150.0):
         super().__init__(daemon=True)
         self.cfg, self.ready, self.frame, self.timeout = cfg, ready, frame, timeout
         self.sent = None
@@ -72,6 +72,7 @@ def test_a_spoofed_stop_ends_the_run_at_once_and_the_report_names_it(scenario):
                     lambda net: ("ControllerCommand", {"Command": 4, "CommandSeq": 9, "Cycles": 0, "PayloadMass": 0.0}))
     spoof.start()
     rep = run_bench(sc).report
+    assert spoof.sent is not None, "the spoofer never saw the controller in RUN (nodes slow to come up?)"
     took = time.monotonic() - spoof.sent_at       # from the spoofed frame to the report
     spoof.join(5)
     assert spoof.sent is not None

@@ -152,3 +152,18 @@ def test_the_face_derives_what_it_says_from_the_database():
         face.enum("ValveCommand", "ScanCounter")
     with pytest.raises(KeyError, match="no signal"):
         face.signal_range("ValveCommand", "Nope")
+
+
+def test_every_exception_class_of_the_package_has_the_one_root():
+    """One error tree: every exception class defined in the package derives from PneumohilError."""
+    from dbc.errors import PneumohilError
+    found = []
+    for rel, text in _sources():
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, ast.ClassDef) and (node.name.endswith("Error") or node.name.endswith("Exception")):
+                mod = rel[:-3].replace("/", ".")
+                import importlib
+                cls = getattr(importlib.import_module(mod), node.name)
+                if not issubclass(cls, PneumohilError):
+                    found.append(f"{rel}: {node.name}")
+    assert not found, found

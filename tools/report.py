@@ -1,0 +1,368 @@
+"""The bench's report: pure functions of the recorded frames (and the scenario they were
+recorded for), nothing that starts, stops or waits.  :func:`analyse` makes the report of a run;
+``tools.bench`` records the frames and adds what only the processes know (their own statistics,
+which replace the wire's saturated counters, and what the controller learned)."""
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import dbc
+from plant import from_user_units
+from dbc.face import ControllerState, ValvePhase, modulus, span
+
+if TYPE_CHECKING:  # pragma: no cover
+    from tools.bench import Scenario
+
+__all__ = ["analyse", "unwrap_counter", "APPROACH_SLACK", "DIRECTION_PERSISTS"]
+
+
+def _decode_all(frames):
+    out, malformed, unknown = [], 0, 0
+    ids = {m.frame_id for m in dbc.database().messages}
+    for f in frames:
+        try:
+            name, v = dbc.decode_message(f)
+        except dbc.DecodeError:
+            if f.arbitration_id in ids:
+                malformed += 1
+            else:
+                unknown += 1
+            continue
+        out.append((f.timestamp, name, v))
+    return out, malformed, unknown
+
+
+def unwrap_counter(values, bits: int = 16) -> list[int]:
+    """A wrapping counter (``bits`` wide) as a count that keeps rising: each step is taken modulo
+    2**bits (a step back of less than half the range counts as a repeat/stale frame, 0)."""
+    out, total, prev = [], 0, None
+    half = 1 << (bits - 1)
+    mod = 1 << bits
+    for v in values:
+        if prev is not None:
+            d = (v - prev) % mod
+            total += d if d < half else 0
+        out.append(total)
+        prev = v
+    return out
+
+
+#: how much slower than its last position frame's speed a piston may hit a cap, per millisecond
+#: between two position frames [m/s]: the braking of one frame interval (at most ~0.01 m/s in
+#: 1 ms here; a 10 ms scan in lockstep allows 0.2 m/s, a weaker cross-check)
+APPROACH_SLACK = 0.02
+
+#: a new direction opens a stroke only when this many valve frames in a row say it (a stroke
+#: lasts hundreds of scans; a foreign frame that slipped through the sequence check does not)
+DIRECTION_PERSISTS = 3
+
+
+def _stroke_windows(valves):
+    """Strokes from the valve frames: a stroke begins with the first frame of a new direction
+    and its window runs to the next stroke's first frame.  -> [(direction, first index)]"""
+    out, cur = [], 0
+    for i, (t, v) in enumerate(valves):
+        d = v["Direction"]
+        if d and d != cur and all(w["Direction"] == d for _, w in valves[i:i + DIRECTION_PERSISTS]):
+            out.append((d, i))
+            cur = d
+    return out
+
+
+def _stroke_report(ext, x1, x2, cap, valves, i0, i1, kin, pstat, status_before, tv, lock, max_impact,
+                   frame_interval=1e-3):
+    """One stroke's row, from the frames of its window (valve frames i0..i1-1)."""
+    wall0 = valves[i0][0]
+    wall1 = valves[i1][0] if i1 < len(valves) else float("inf")
+    ks = [(t, v) for t, v in kin if wall0 <= t < wall1]
+    own = (lambda v: v["EndExtended"]) if ext else (lambda v: v["EndRetracted"])
+    sgn = 1.0 if ext else -1.0
+    # before the arrival: the largest reverse travel; after it: the travel back from the cap
+    # and, from the same frames, the speed with which the piston came to either cap each time:
+    # the last position frame before a switch closes (a cross-check of the plant's impact
+    # reports, which carry no counter of their own and can be forged or lost)
+    reb, run, arrive, back = 0.0, None, None, 0.0
+    approach = []
+    slack = APPROACH_SLACK * max(1.0, frame_interval / 1e-3)
+    prev_v = None
+    prev_at = None
+    for t, v in ks:
+        x = v["Position"] * 1e-3
+        at = bool(v["EndExtended"] or v["EndRetracted"])
+        if at and prev_at is False and prev_v is not None:
+            approach.append(abs(prev_v["Velocity"]))
+        prev_v, prev_at = v, at
+        if arrive is None:
+            u = sgn * x
+            run = u if run is None else max(run, u)
+            reb = max(reb, run - u)
+            if own(v):
+                arrive = (t, v)
+        else:
+            back = max(back, sgn * (cap - x))
+    # impacts on either stop, from the plant's status frames (count deltas modulo the counter)
+    prev = status_before
+    impacts, vmax, first = 0, None, None
+    for t, v in pstat:
+        if not wall0 <= t < wall1:
+            continue
+        n = v["ImpactCount"]
+        d = 0 if prev is None else (n - prev) % modulus("PlantStatus", "ImpactCount")
+        prev = n
+        if d == 0:
+            continue
+        impacts += d
+        vi = v["ImpactVelocity"]
+        vmax = vi if vmax is None else max(vmax, vi)
+        if first is None and v["ImpactStop"] == (2 if ext else 1):
+            first = vi
+    if first is None and arrive is not None:     # the switch closed before the piston touched
+        first = abs(arrive[1]["Velocity"])
+    if first is not None and approach:
+        # an impact report slower than the approach the position frames show by more than the
+        # last scan's braking could explain is not believed (a forged or stale PlantStatus)
+        first = max(first, approach[0] - slack)
+    if first is not None:
+        vmax = first if vmax is None else max(vmax, first)
+    if approach:
+        vmax = max(vmax or 0.0, max(approach) - slack)
+    row = {"direction": "extend" if ext else "retract", "x1_mm": x1 * 1e3, "x2_mm": x2 * 1e3,
+           "reached": arrive is not None, "impact_velocity_m_s": first, "max_impact_m_s": vmax,
+           "impacts": impacts, "rebound_mm": reb * 1e3,
+           "travel_back_mm": back * 1e3 if arrive is not None else None,
+           "stroke_time_s": None, "braking_start_time_s": None, "braking_start_position_mm": None,
+           "switching_error_mm": None, "reaction_latency_ms": None}
+    if arrive is not None:
+        if lock:
+            j = next((k for k in range(i0, len(valves)) if valves[k][0] >= arrive[0]), len(valves) - 1)
+            row["stroke_time_s"] = tv(j) - tv(i0)
+        else:
+            row["stroke_time_s"] = arrive[0] - wall0
+    brake = next((k for k in range(i0, i1) if valves[k][1]["Phase"] == ValvePhase.BRAKING), None)
+    if brake is not None:
+        # a timestamped edge switches the valve EdgeOffset after its frame
+        edge = valves[brake][1].get("EdgeOffset", 0) * 1e-6
+        row["braking_start_time_s"] = tv(brake) - tv(i0) + edge
+        seen = [(t, v) for t, v in ks if t <= valves[brake][0]]
+        if seen:
+            xb = seen[-1][1]["Position"] * 1e-3 + seen[-1][1]["Velocity"] * edge
+            row["braking_start_position_mm"] = xb * 1e3
+            row["switching_error_mm"] = (xb - x1) * 1e3 * sgn
+            first_past = next((t for t, v in ks if sgn * (v["Position"] * 1e-3 - x1) >= 0), None)
+            if first_past is not None:
+                row["reaction_latency_ms"] = (valves[brake][0] - first_past) * 1e3
+    why = None
+    if arrive is None:
+        why = "did not arrive at its end cap"
+    elif vmax is not None and vmax > max_impact:
+        why = (f"hit the cap at {vmax:.3f} m/s, above the limit of {max_impact:g} m/s"
+               + (f" (it turned back {reb * 1e3:.1f} mm before it arrived)" if reb > 1e-3 else "")
+               + (f" ({impacts} impacts)" if impacts > 1 else ""))
+    row["ok"] = why is None
+    row["failure"] = why
+    return row
+
+
+def _sequenced(dec, name, field, mod, clock):
+    """[(t, values)] of the frames of ``name`` that are in their counter's sequence."""
+    from tools.recording import in_sequence, sequence_window
+    seq = [(t, v, tuple(sorted(v.items()))) for t, n, v in dec if n == name]
+    return [(seq[i][0], seq[i][1]) for i, verdict in in_sequence(seq, field, mod, sequence_window(clock, mod))
+            if verdict in (None, "counter jump")]
+
+
+#: the PlantAir signals wrap (at 2**32 steps of 1e-7 kg)
+_AIR_WRAP = span("PlantAir", "SupplyAir")
+
+
+def _air_of_window(air, wall0, wall1, params) -> dict:
+    """Supply air over a stroke's window, from the plant's PlantAir frames in it (first to last:
+    up to one frame cycle, 10 ms, of flow is left out at each end)."""
+    inside = [v for t, v in air if wall0 <= t < wall1]
+    if len(inside) < 2:
+        return {"air_supply_kg": None, "air_supply_nl": None}
+    kg = (inside[-1]["SupplyAir"] - inside[0]["SupplyAir"]) % _AIR_WRAP
+    rho = 100e3 / (params.R * 293.15)            # ISO 8778 normal conditions
+    return {"air_supply_kg": round(kg, 7), "air_supply_nl": round(kg / rho * 1e3, 3)}
+
+
+def analyse(frames: list, sc: Scenario) -> dict:
+    """Everything the report says, from the recorded frames alone."""
+    dec, malformed, unknown = _decode_all(frames)
+    T = sc.period
+    lock = sc.clock == "lockstep"
+    # the controller's and the plant's own sequences: a foreign frame (listed by
+    # tools.recording.foreign_frames) must not open a stroke or move the piston in the report
+    valves = _sequenced(dec, "ValveCommand", "ScanCounter", 1 << 16, sc.clock)
+    kin = _sequenced(dec, "PlantKinematics", "Seq", modulus("PlantKinematics", "Seq"), sc.clock)
+    status = [(t, v) for t, n, v in dec if n == "ControllerStatus"]
+    pstat = [(t, v) for t, n, v in dec if n == "PlantStatus"]
+    air = [(t, v) for t, n, v in dec if n == "PlantAir"]
+    t_first = frames[0].timestamp if frames else 0.0
+    # a time base: the scan grid in lockstep (what the plant simulated), wall time in realtime
+    scan_no = unwrap_counter([v["ScanCounter"] for _, v in valves])
+    if lock and valves:
+        def tv(i):
+            return scan_no[i] * T
+    else:
+        def tv(i):
+            return valves[i][0] - t_first
+    cap = from_user_units(sc.params)
+    windows = _stroke_windows(valves)
+    out = []
+    for n, (d, i0) in enumerate(windows):
+        i1 = windows[n + 1][1] if n + 1 < len(windows) else len(valves)
+        ext = d == 1
+        x1, x2 = sc.extend if ext else sc.retract
+        before = [v["ImpactCount"] for t, v in pstat if t < valves[i0][0]]
+        out.append(_stroke_report(ext, x1, x2, cap.x_end if ext else cap.x_start, valves, i0, i1, kin, pstat,
+                                  before[-1] if before else None, tv, lock, sc.max_impact,
+                                  frame_interval=sc.period if lock else (dbc.face.cycle_time("PlantKinematics") or 1e-3)))
+        out[-1].update(_air_of_window(air, valves[i0][0], valves[i1][0] if i1 < len(valves) else math.inf, cap))
+        out[-1]["commanded"] = n < 2 * sc.cycles
+        if not out[-1]["commanded"] and not out[-1]["reached"]:
+            # a stroke the bench did not command (someone else's command: see foreign_frames),
+            # cut short when the run ended: reported, not judged; one that hit hard still fails
+            out[-1]["ok"], out[-1]["failure"] = True, None
+    # scan statistics, from the controller's status frames and the valve frames' arrival
+    scan = {}
+    if status:
+        scan["max_scan_time_ms"] = max(v["MaxScanTime"] for _, v in status)
+        scan["max_lateness_ms"] = max(v["MaxLateness"] for _, v in status)
+        scan["overruns"] = status[-1][1]["OverrunCount"]
+        last = status[-1][1]
+        scan["final_state"] = ControllerState(last["State"]).name
+        scan["fault"] = _fault_name(last["FaultCode"])
+        faults = [v for _, v in status if v["State"] == ControllerState.FAULT]
+        if faults:
+            scan["fault_seen"] = _fault_name(faults[0]["FaultCode"])
+    if len(valves) > 1:
+        gaps = sorted(valves[i + 1][0] - valves[i][0] for i in range(len(valves) - 1))
+        scan["valve_interval_ms"] = {"p50": gaps[len(gaps) // 2] * 1e3, "p99": gaps[int(len(gaps) * 0.99)] * 1e3,
+                                     "max": gaps[-1] * 1e3}
+    # the wire
+    dur = (frames[-1].timestamp - frames[0].timestamp) if len(frames) > 1 else 0.0
+    bits = sum(dbc.frame_bits_worst_case(len(f.data), f.is_extended_id) for f in frames if len(f.data) <= 8)
+    if lock and len(valves) > 1:
+        # lockstep runs faster than real time: the load a real bus would carry is per simulated second
+        dur = (scan_no[-1] - scan_no[0]) * T
+    counters = [v["ScanCounter"] for _, v in valves]
+    mod = modulus("ValveCommand", "ScanCounter")
+    missing = sum(max(0, ((b - a) % mod) - 1) for a, b in zip(counters, counters[1:]) if (b - a) % mod < mod // 2)
+    repeated = sum(1 for a, b in zip(counters, counters[1:]) if a == b)
+    late = 0
+    if not lock and len(valves) > 1:
+        late = sum(1 for i in range(len(valves) - 1) if valves[i + 1][0] - valves[i][0] > 1.5 * T)
+    # lockstep runs on simulated time (the scan counters), realtime on the wall clock: one key each
+    wire = {"frames": len(frames), "duration_simulated_s": dur if lock else None,
+            "duration_wall_s": None if lock else dur, "bitrate_bit_s": sc.bitrate,
+            "bus_load_percent": 100.0 * (bits / dur / sc.bitrate) if dur > 0 else 0.0,
+            "valve_frames_missing": missing, "valve_frames_repeated": repeated, "valve_frames_late": late,
+            "malformed": malformed, "unknown": unknown,
+            "plant_reported_malformed": pstat[-1][1]["MalformedCount"] if pstat else None}
+    nl = [r["air_supply_nl"] for r in out]
+    air_bill = {"supply_air_nl": round(sum(nl), 3) if nl and None not in nl else None,
+                "supply_air_nl_per_cycle": round(sum(nl) / sc.cycles, 3) if len(nl) == 2 * sc.cycles
+                and None not in nl else None}
+    return {"clock": sc.clock, "scan_period_ms": T * 1e3, "cycles": sc.cycles, "strokes": out,
+            "air": air_bill, "scan": scan, "wire": wire}
+
+
+def _learned_x1(strokes: list, learning: dict | None) -> None:
+    """With learning the controller brakes at the table's x1 plus what it learned: each stroke
+    shows the x1 it used (``x1_table_mm`` the table's) and its switching error against that."""
+    for s in strokes:
+        s.setdefault("x1_table_mm", s["x1_mm"])
+    if not learning:
+        return
+    hist = {"extend": [h for h in learning["history"]], "retract": []}
+    hist = {d: [h for h in learning["history"] if h["direction"] == d] for d in ("extend", "retract")}
+    for s in strokes:
+        queue = hist[s["direction"]]
+        if not queue or not s.get("commanded", True):
+            continue
+        h = queue.pop(0)
+        sgn = 1.0 if s["direction"] == "extend" else -1.0
+        s["x1_mm"] = s["x1_table_mm"] + sgn * h["correction_mm"]
+        if s["braking_start_position_mm"] is not None:
+            s["switching_error_mm"] = (s["braking_start_position_mm"] - s["x1_mm"]) * sgn
+
+
+#: scan figures of the report and the ControllerStatus signal each one is read from
+_SCAN_SIGNALS = (("max_scan_time_ms", "MaxScanTime"), ("max_lateness_ms", "MaxLateness"), ("overruns", "OverrunCount"))
+
+
+def _unsaturate_scan(scan: dict, stats: dict | None) -> None:
+    """The wire's status counters saturate (OverrunCount at 63, MaxLateness at 4.095 ms): where
+    the controller's own statistics exist their full figures replace the frames'; where not, a
+    figure that hit its limit is None and named in ``saturated``, never shown as a value."""
+    hit = [key for key, sig in _SCAN_SIGNALS
+           if scan.get(key) is not None and scan[key] >= dbc.face.signal_range("ControllerStatus", sig)[1]]
+    if stats:
+        scan["max_scan_time_ms"] = stats["scan_time_ms"]["max"]
+        scan["max_lateness_ms"] = stats["lateness_ms"]["max"]
+        scan["overruns"] = stats["overruns"]
+        scan["source"] = "the controller's own statistics"
+    else:
+        for key in hit:
+            scan[key] = None
+        scan["source"] = "the status frames"
+    scan["saturated_on_the_wire"] = hit
+
+
+def _fault_name(code: int) -> str:
+    from firmware_sim.states import FaultCode
+    try:
+        return FaultCode(code).name
+    except ValueError:
+        return f"code {code}"
+
+
+def _explain(rep: dict, sc: Scenario) -> str:
+    text = _explain_outcome(rep, sc)
+    ff = rep.get("foreign_frames") or {}
+    if ff.get("count"):
+        kinds = ", ".join(f"{n} {k}" for k, n in sorted(ff["by_kind"].items()))
+        text += f"; foreign frames on the bus: {kinds}"
+    return text
+
+
+def _explain_outcome(rep: dict, sc: Scenario) -> str:
+    o = rep["outcome"]
+    scan = rep.get("scan", {})
+    if o == "completed":
+        return (f"{len(rep['strokes'])} strokes arrived, every impact at most "
+                f"{max(r['max_impact_m_s'] or 0.0 for r in rep['strokes']):.3f} m/s "
+                f"(limit {sc.max_impact:g} m/s)")
+    if o == "impact limit exceeded":
+        bad = [f"stroke {i + 1} ({r['direction']}) {r['failure']}" for i, r in enumerate(rep["strokes"])
+               if not r["ok"]]
+        return "; ".join(bad)
+    if o == "controller stopped":
+        stops = [f for f in (rep.get("foreign_frames") or {}).get("frames", [])
+                 if f["message"] == "ControllerCommand" and f["what"].startswith("STOP")]
+        if stops:
+            return (f"the controller went to STOP before the cycles were done, after a ControllerCommand "
+                    f"{stops[0]['what']} that the bench did not send (at {stops[0]['t_s']:.3f} s)")
+        return "the controller went to STOP before the cycles were done"
+    if o == "recorder failed":
+        return "the bench's recorder failed: " + next((e for e in rep.get("events", []) if "recorder" in e), "")
+    if o == "controller FAULT":
+        from firmware_sim.states import FaultCode
+        name = scan.get("fault_seen", scan.get("fault", "?"))
+        meaning = FaultCode[name].meaning if name in FaultCode.__members__ else name
+        return f"the controller went to FAULT ({name}: {meaning}); the valve was de-energised"
+    if o == "controller refused":
+        from firmware_sim.states import FaultCode
+        name = scan.get("fault", "?")
+        meaning = FaultCode[name].meaning if name in FaultCode.__members__ else name
+        return f"the controller refused to start the cycles ({name}: {meaning})"
+    if o == "controller process ended":
+        return "the controller process ended before the cycles were done" + (
+            " (killed by the scenario)" if sc.faults.kill_controller_at is not None else "")
+    if o == "plant process ended":
+        return "the plant process ended before the cycles were done"
+    if o == "timeout":
+        return f"the cycles did not complete within {sc.timeout:g} s"
+    return o
