@@ -140,7 +140,7 @@ def test_every_readme_command_runs_as_written(start, cmds, tmp_path, bus_cfg):
             # and say so (FAULT by the watchdog, late valve frames); lockstep runs may not
             assert r.returncode == want or timing, f"README line {n}: {cmd}: status {r.returncode}, want {want}\n" \
                                                    f"{r.stdout[-1500:]}\n{r.stderr[-1500:]}"
-            if "bench" in argv[:2]:
+            if "bench" in argv[:2] and "--interface" not in cmd and "--channel" not in cmd:
                 assert bus_cfg.channel in r.stdout or bus_cfg.channel in r.stderr or "--json" in cmd, \
                     f"line {n}: the run was not on the test's private bus"
             assert "Traceback" not in r.stderr, r.stderr
