@@ -17,9 +17,12 @@ from typing import Callable, Sequence
 import numpy as np
 
 from . import _kernels as K
-from .integrate import get_tableau
+from .integrate import TABLEAUS, get_tableau
 from .model import NQ, NSTATE, X, initial_state
 from .params import CylinderParams, ParameterError
+
+#: adaptive methods (plant._adaptive; the module is compiled only when one is asked for)
+ADAPTIVE_METHODS = ("dopri5",)
 
 __all__ = [
     "DIRECTIONS",
@@ -338,6 +341,7 @@ def simulate_strokes(
     latch: float = 0.0,
     chunk: int = 512,
     progress: Callable[[int], None] | None = None,
+    rtol: float = 1e-6,
 ) -> StrokeBatch:
     """Simulate N strokes at once; params, x1, x2 (m) and y0 broadcast against each other.
 
@@ -350,8 +354,16 @@ def simulate_strokes(
     ``latch`` seconds of it the valve stays as it was (a sampled controller sees the arrival only
     at its next scan: ``latch`` = its period plus its latency is the latest).  ``progress`` is
     called with the number of strokes finished after each chunk.
+
+    ``method`` is a fixed-step tableau (``"rk4"``, the default, with step ``h``) or an adaptive
+    embedded pair (``"dopri5"``: error-controlled steps to the relative tolerance ``rtol``,
+    ``h`` unused; event mode only, see :mod:`plant._adaptive`).
     """
     _validate_run(direction, h, t_max, hold, latch)
+    if method in ADAPTIVE_METHODS:
+        return _simulate_adaptive(params, x1, x2, direction, t_max=t_max, y0=y0, controller=controller,
+                                  valve0=valve0, method=method, hold=hold, latch=latch, chunk=chunk,
+                                  progress=progress, rtol=rtol)
     tab = get_tableau(method)
     plist = _as_param_list(params)
     for p in {id(p): p for p in plist}.values():
@@ -439,6 +451,66 @@ def simulate_strokes(
             Yw[part], MET[part] = yw, met
         if progress is not None:
             progress(sl.size)
+    return StrokeBatch(direction, x1, x2, MET, Y0, Yw, plist)
+
+
+def _prepare(params, x1, x2, direction, y0):
+    """Parameters, coordinates and start states of a batch, broadcast and checked:
+    (plist, Q, x1, x2, Y0) with n rows each."""
+    plist = _as_param_list(params)
+    for p in {id(p): p for p in plist}.values():
+        p.validate()
+    x1 = np.asarray(x1, dtype=np.float64)
+    x2 = np.asarray(x2, dtype=np.float64)
+    y0_arr = None if y0 is None else np.asarray(y0, dtype=np.float64)
+    n = int(np.broadcast_shapes(x1.reshape(-1).shape, x2.reshape(-1).shape, (len(plist),),
+                                (1,) if y0_arr is None or y0_arr.ndim == 1 else (y0_arr.shape[0],))[0])
+    if len(plist) == 1:
+        plist = plist * n
+    elif len(plist) != n:
+        raise ParameterError(f"{len(plist)} parameter sets for {n} strokes")
+    vec = {}
+    Q = np.array([vec.setdefault(id(p), p.to_vector()) for p in plist]).reshape(n, NQ)
+    x1 = np.broadcast_to(x1.reshape(-1), (n,)).copy()
+    x2 = np.broadcast_to(x2.reshape(-1), (n,)).copy()
+    _validate_coordinates(direction, Q, x1, x2)
+    if y0_arr is None:
+        uniq = {}
+        Y0 = np.array([uniq.setdefault(id(p), initial_state(p, direction)) for p in plist]).reshape(n, NSTATE)
+    else:
+        if y0_arr.shape[-1] != NSTATE:
+            raise ParameterError(f"y0 must have {NSTATE} entries per stroke, got shape {y0_arr.shape}")
+        Y0 = np.ascontiguousarray(np.broadcast_to(y0_arr, (n, NSTATE))).copy()
+        _validate_states(Y0, Q)
+    return plist, Q, x1, x2, Y0
+
+
+def _simulate_adaptive(params, x1, x2, direction, *, t_max, y0, controller, valve0, method, hold, latch, chunk,
+                       progress, rtol) -> StrokeBatch:
+    """:func:`simulate_strokes` with an adaptive method (plant._adaptive): every stroke its own
+    run (no shared phases), one kernel for every valve."""
+    from . import _adaptive as AD
+    if controller is not None:
+        raise ParameterError(f"method {method!r} runs the event mode only (no sampled controller): use a "
+                             f"fixed-step method ({', '.join(TABLEAUS)}) with a controller")
+    if isinstance(rtol, bool) or not isinstance(rtol, (int, float)) or not (1e-12 <= rtol <= 1e-2):
+        raise ParameterError(f"rtol must be within 1e-12..1e-2, got {rtol!r}")
+    tab, E = AD.METHODS[method]
+    plist, Q, x1, x2, Y0 = _prepare(params, x1, x2, direction, y0)
+    n = Q.shape[0]
+    surf, ymap, term_region, brake_region, dsign, _ = _switching(direction, Q, x1, x2)
+    surf = np.ascontiguousarray(surf)
+    v0 = np.full(n, float(_default_valve0(direction))) if valve0 is None else \
+        np.broadcast_to(np.asarray(valve0, dtype=np.float64).reshape(-1), (n,)).copy()
+    timed = np.array([p.valve_timed for p in plist], dtype=np.bool_).reshape(n)
+    MET = np.zeros((n, K.NMET))
+    Yw = Y0.copy()
+    for a in range(0, n, chunk):
+        part = slice(a, min(n, a + chunk))
+        AD.batch_adaptive(Yw[part], Q[part], surf[part], ymap, term_region, brake_region, dsign, float(rtol),
+                          t_max, hold, latch, v0[part], timed[part], tab.A, tab.b, E, MET[part])
+        if progress is not None:
+            progress(part.stop - part.start)
     return StrokeBatch(direction, x1, x2, MET, Y0, Yw, plist)
 
 

@@ -1,0 +1,450 @@
+"""The adaptive stroke kernel: an embedded Runge–Kutta pair with error-controlled steps.
+
+Private: :mod:`plant.simulate` is the public face (``simulate_strokes(..., method="dopri5")``).
+
+The fixed-step RK4 of :mod:`plant._kernels` takes ~10 000 steps a stroke at h = 0.1 ms whatever
+the stroke does; most of a stroke is a smooth acceleration that a 5th-order method crosses in a
+few dozen steps.  Here the step size follows the local error estimate of the Dormand–Prince
+5(4) pair, and every event is located inside the step exactly as the fixed-step kernel does it
+(the same locators of :mod:`plant.integrate`, driven by this kernel's step): the switching
+crossings (the valve is commanded there), the impacts on either stop, the cushions' edges, the
+breakaway of a piston held by stiction, the stop of a moving piston (friction) and the
+reversal of a port's flow.  Arrival ends the stroke and the hold after it is integrated the
+same way, so the impacts after the arrival are counted too (MODEL.md).
+
+The valve (:mod:`plant.valve`, dead times and a moving spool) is one code path for every
+valve: a step never spans a break of the valve's schedule, and while the spool moves each
+*stage* takes the spool's position at its own instant (the ramp is linear in time), which the
+fixed-step kernels approximate by the piece's middle position.  The paper's valve is the one
+with no dead time and no travel.
+
+Error control: a step is accepted where, in every physical state component i (see
+:func:`error_norm` for the ones left out and why), ``|err_i| <= rtol * (max(|y_i|, |y_new_i|)
++ SCALE_i)``; the next step is
+``0.9 * err^(-1/5)`` times the last, between 0.2x and 5x, at most :data:`H_MAX`.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from . import valve as VALVE
+from ._kernels import (BREAKAWAY_TOL, TK_IMPMAX, TK_NIMPACT, TK_REBOUND, _settled, _stiction_margin,
+                       cushion_edge, new_track, note_impact, record, region_of, track, write_metrics)
+from ._kernels import RECW
+from .integrate import Tableau, make_crossing_locator, make_level_locator
+from .model import _FRIC, _L, _PA, _PM, _X01, NPHYS, NSTATE, P1, P2, T1, T2, X, V, derivs
+
+__all__ = ["DOPRI5", "METHODS", "H_MAX", "H_FIRST", "batch_adaptive", "stroke_adaptive"]
+
+_t = lambda rows: np.array(rows, dtype=np.float64)  # noqa: E731
+
+#: Dormand & Prince (1980) 5(4): A, the 5th-order weights b (the solution taken), and
+#: E = b - b_hat (the 4th-order weights' difference: the error estimate).  7 stages.
+DOPRI5 = Tableau("dopri5", _t([[0, 0, 0, 0, 0, 0, 0],
+                               [1 / 5, 0, 0, 0, 0, 0, 0],
+                               [3 / 40, 9 / 40, 0, 0, 0, 0, 0],
+                               [44 / 45, -56 / 15, 32 / 9, 0, 0, 0, 0],
+                               [19372 / 6561, -25360 / 2187, 64448 / 6561, -212 / 729, 0, 0, 0],
+                               [9017 / 3168, -355 / 33, 46732 / 5247, 49 / 176, -5103 / 18656, 0, 0],
+                               [35 / 384, 0, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84, 0]]),
+                 _t([35 / 384, 0, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84, 0]),
+                 _t([0, 1 / 5, 3 / 10, 4 / 5, 8 / 9, 1, 1]), 5)
+DOPRI5_E = _t([71 / 57600, 0, -71 / 16695, 71 / 1920, -17253 / 339200, 22 / 525, -1 / 40])
+
+#: adaptive methods by name: (tableau, error weights)
+METHODS = {"dopri5": (DOPRI5, DOPRI5_E)}
+
+#: the largest step [s]: no stroke event is shorter-lived than this needs to resolve (the
+#: valve's schedule, the surfaces and the stops are located, not stepped over)
+H_MAX = 1e-2
+#: a stroke (or its hold) gives up after this many steps and stops where it is (not reached):
+#: a bound on the work of a pathological plant, never met by a sane one (~10^2..10^4 steps)
+MAX_STEPS = 1_000_000
+#: the first trial step of a stroke [s] (the controller finds its own within a few steps)
+H_FIRST = 1e-5
+#: per-component scale added to |y| in the error test (Pa, K, Pa, K, m, m/s, kg x4): where a
+#: component passes zero (v, x near a stop) its absolute tolerance is rtol times this
+SCALE = np.array([1e3, 1.0, 1e3, 1.0, 1e-3, 1e-3, 1e-6, 1e-6, 1e-6, 1e-6])
+
+
+@njit(cache=True, error_model="numpy")
+def ramp_step(y, u, q, h, A, b, K, ytmp, out):
+    """One explicit RK step of size h from y with the valve position ``u[0] + u[1] * tau`` at
+    each stage's instant tau (u[1] = 0: a valve at rest).  Same contract as the fixed kernels'
+    ``erk_step`` (K holds every stage's derivative afterwards), so the locators of
+    :mod:`plant.integrate` run on it."""
+    ns = b.shape[0]
+    n = y.shape[0]
+    for s in range(ns):
+        c = 0.0
+        for i in range(n):
+            acc = y[i]
+            for j in range(s):
+                acc += h * A[s, j] * K[j * n + i]
+            ytmp[i] = acc
+        for j in range(s):
+            c += A[s, j]
+        derivs(ytmp, u[0] + u[1] * c * h, q, K, s * n)
+    for i in range(n):
+        acc = 0.0
+        for s in range(ns):
+            acc += b[s] * K[s * n + i]
+        out[i] = y[i] + h * acc
+
+
+locate_crossing = make_crossing_locator(ramp_step)
+locate_level = make_level_locator(ramp_step)
+
+
+@njit(cache=True, error_model="numpy")
+def error_norm(y, yn, K, E, h, rtol, scale, u, q):
+    """The largest component of the embedded error estimate over its tolerance (<= 1: accept).
+
+    Left out: the air accumulators (nothing depends on them; they follow the step); the
+    pressure and temperature of a chamber in equilibrium with its reservoir at both ends of the
+    step (:func:`plant._kernels._settled`: the flow function's infinite slope at sigma = 1 flips
+    the flow by millipascals there, which no step size resolves and nothing depends on; the
+    fixed kernel leaves those flips alone too); x and v of a piston held by stiction at the
+    step's start (where it breaks away inside the step, :func:`physical_event` cuts the step at
+    the breakaway, up to which the piston does not move)."""
+    n = y.shape[0]
+    worst = 0.0
+    skip1 = skip2 = False
+    if u[1] == 0.0 and (u[0] == 0.0 or u[0] == 1.0):
+        pr1 = q[_PA] if u[0] > 0.5 else q[_PM]
+        pr2 = q[_PM] if u[0] > 0.5 else q[_PA]
+        skip1 = _settled(y[P1], yn[P1], pr1)
+        skip2 = _settled(y[P2], yn[P2], pr2)
+    held = q[_FRIC] > 0.0 and y[V] == 0.0 and _stiction_margin(y, q) > 0.0
+    for i in range(NPHYS):
+        if (skip1 and (i == P1 or i == T1)) or (skip2 and (i == P2 or i == T2)) or (held and (i == X or i == V)):
+            continue
+        e = 0.0
+        for s in range(E.shape[0]):
+            e += E[s] * K[s * n + i]
+        e = abs(h * e) / (rtol * (max(abs(y[i]), abs(yn[i])) + scale[i]))
+        if e > worst:
+            worst = e
+    return worst
+
+
+@njit(cache=True, error_model="numpy")
+def _breakaway(y0, u, q, h, A, b, K, ytmp, out):
+    """The sub-step at which a piston held by stiction breaks away (false position on the
+    stiction margin, as :func:`plant._kernels.locate_breakaway`), state in ``out``."""
+    lo, hi = 0.0, h
+    glo = _stiction_margin(y0, q)
+    ramp_step(y0, u, q, h, A, b, K, ytmp, out)
+    ghi = _stiction_margin(out, q)
+    if ghi > 0.0:
+        return h
+    for _ in range(60):
+        if hi - lo <= 1e-13 * h:
+            break
+        s = lo + glo * (hi - lo) / (glo - ghi) if glo != ghi else 0.5 * (lo + hi)
+        if not (lo < s < hi):
+            s = 0.5 * (lo + hi)
+        ramp_step(y0, u, q, s, A, b, K, ytmp, out)
+        g = _stiction_margin(out, q)
+        if g > 0.0:
+            lo, glo = s, g
+        else:
+            hi, ghi = s, g
+    ramp_step(y0, u, q, lo, A, b, K, ytmp, out)
+    out[V] = 0.0
+    return lo
+
+
+@njit(cache=True, error_model="numpy")
+def _crossed(a, b, pr):
+    return (a - pr) * (b - pr) < 0.0 and not _settled(a, b, pr)
+
+
+@njit(cache=True, error_model="numpy")
+def physical_event(y, yn, u, q, hs, A, b, K, ytmp, yc, trk, t, stall):
+    """Whatever ends the accepted step y -> yn of size hs early, besides a switching surface:
+    an impact on a stop (noted in ``trk``, the piston left at rest on it), a cushion's edge,
+    the breakaway of a held piston, the stop of a moving one (friction), a port's flow reversal
+    (the valve at rest in one of its end positions).  ``stall``: events in a row that took no
+    time.  Writes the new state to y and returns (time advanced, 1 if it was an event)."""
+    x_lo = q[_X01]
+    x_hi = q[_L] - q[_X01]
+    n = NSTATE
+    if stall >= 3:
+        # three events in a row at zero time (a piston on a stop that the step pushes into it,
+        # say): the step as it is, the piston kept within its stops
+        s = hs
+        for j in range(n):
+            yc[j] = yn[j]
+        if yc[X] > x_hi or yc[X] < x_lo:
+            yc[X] = x_hi if yc[X] > x_hi else x_lo
+            yc[V] = 0.0
+        ev = 0
+    elif q[_FRIC] > 0.0 and y[V] == 0.0 and yn[V] != 0.0 and _stiction_margin(y, q) > BREAKAWAY_TOL:
+        s = _breakaway(y, u, q, hs, A, b, K, ytmp, yc)
+        if s <= 0.0:
+            s = hs
+            for j in range(n):
+                yc[j] = yn[j]
+        ev = 1
+    elif yn[X] > x_hi and yn[V] > 0.0 or yn[X] < x_lo and yn[V] < 0.0:
+        target = x_lo if yn[X] < x_lo else x_hi
+        s = locate_crossing(y, u, q, hs, X, V, target, A, b, K, ytmp, yc)
+        note_impact(trk, yc[V], t + s, -1.0 if target == x_lo else 1.0)
+        yc[X] = target
+        yc[V] = 0.0
+        ev = 1
+    elif not math.isnan(cushion_edge(y, yn, q)):
+        xc = cushion_edge(y, yn, q)
+        s = locate_crossing(y, u, q, hs, X, V, xc, A, b, K, ytmp, yc)
+        yc[X] = xc
+        ev = 1
+    elif q[_FRIC] > 0.0 and y[V] * yn[V] < 0.0:
+        s = locate_level(y, u, q, hs, V, 0.0, A, b, K, ytmp, yc)
+        yc[V] = 0.0
+        ev = 1
+    else:
+        s = hs
+        for j in range(n):
+            yc[j] = yn[j]
+        ev = 0
+        if u[1] == 0.0 and (u[0] == 0.0 or u[0] == 1.0):
+            pr1 = q[_PA] if u[0] > 0.5 else q[_PM]
+            pr2 = q[_PM] if u[0] > 0.5 else q[_PA]
+            c1 = _crossed(y[P1], yn[P1], pr1)
+            c2 = _crossed(y[P2], yn[P2], pr2)
+            if c1:
+                s = locate_level(y, u, q, hs, P1, pr1, A, b, K, ytmp, yc)
+            if c2:
+                y2 = np.empty(n)
+                s2 = locate_level(y, u, q, hs, P2, pr2, A, b, K, ytmp, y2)
+                if not c1 or s2 < s:
+                    s = s2
+                    for j in range(n):
+                        yc[j] = y2[j]
+    for j in range(n):
+        y[j] = yc[j]
+    return s, ev
+
+
+@njit(cache=True, error_model="numpy")
+def friction_stop(y, vs, t, q, h, A, b, K, ytmp, yc, u):
+    """A moving piston that friction brings to rest within the next trial step h, where
+    stiction then holds it: the friction force jumps from opposing the motion to holding the
+    piston, so no step across that instant passes the error test (the stages on the far side
+    feel the opposite friction) and the controller would creep towards it in ever smaller
+    steps.  The stop is taken at s = -v/a (the deceleration a at y), the state stepped there and
+    left at rest, as the fixed kernel's located stop leaves it.  Returns s, or -1 (no such
+    stop: the step goes on as usual; a piston that slips back crosses v = 0 with a kink only,
+    which the error control takes)."""
+    if q[_FRIC] <= 0.0 or y[V] == 0.0 or _stiction_margin(y, q) <= 0.0:
+        return -1.0
+    VALVE.update(vs, t, q)
+    valve_input(vs, t, u)
+    derivs(y, u[0], q, K, 0)
+    a = K[V]
+    if a * y[V] >= 0.0 or -y[V] / a >= h:
+        return -1.0
+    s = -y[V] / a
+    ramp_step(y, u, q, s, A, b, K, ytmp, yc)
+    yc[V] = 0.0
+    for j in range(NSTATE):
+        y[j] = yc[j]
+    return s
+
+
+@njit(cache=True, error_model="numpy")
+def valve_input(vs, t, u):
+    """The valve over the next step from t: u = (position at t, rate [1/s]); returns the time
+    up to which that holds (the schedule's next break)."""
+    u[0] = VALVE.position_at(vs, t)
+    u[1] = 0.0
+    if VALVE.moving(vs, t):
+        u[1] = (vs[VALVE.VS_TO] - vs[VALVE.VS_FROM]) / (vs[VALVE.VS_T1] - vs[VALVE.VS_T0])
+    return VALVE.next_break(vs, t)
+
+
+@njit(cache=True, error_model="numpy")
+def controlled_step(y, t, h, vs, q, rtol, A, b, E, K, ytmp, yn, u, scale, limit):
+    """Trial steps from y at t until one passes the error test; the step never crosses the
+    valve's next break nor ``limit``.  Returns (the accepted step, the next trial step,
+    rejections); yn holds the step's end, u the valve input it took."""
+    VALVE.update(vs, t, q)
+    tb = valve_input(vs, t, u)
+    rej = 0
+    while True:
+        hs = h
+        if tb - t < hs:
+            hs = tb - t
+        if limit - t < hs:
+            hs = limit - t
+        if hs < 1e-14:
+            hs = 1e-14
+        ramp_step(y, u, q, hs, A, b, K, ytmp, yn)
+        err = error_norm(y, yn, K, E, hs, rtol, scale, u, q)
+        if err != err:                 # a nan (a stage outside the model's domain): shrink
+            err = 1e10
+        if err <= 1.0 or hs <= 1e-12:
+            fac = 5.0 if err < 1.6e-4 else 0.9 * err ** -0.2
+            if fac > 5.0:
+                fac = 5.0
+            hn = hs * fac if hs >= h * 0.999 else max(h, hs * fac)   # cut by a break: keep h
+            return hs, min(hn, H_MAX), rej
+        rej += 1
+        fac = 0.9 * err ** -0.2
+        h = hs * (fac if fac > 0.2 else 0.2)
+
+
+@njit(cache=True, error_model="numpy")
+def hold_adaptive(y, vs, q, t0, duration, h, rtol, A, b, E, trk, scale, rec, nrec):
+    """The piston over ``duration`` after t0 with the valve as ``vs`` schedules it: impacts,
+    cushions, stiction and reversals located as in the stroke.  Returns the next trial step."""
+    K = np.empty(b.shape[0] * NSTATE)
+    ytmp = np.empty(NSTATE)
+    yn = np.empty(NSTATE)
+    yc = np.empty(NSTATE)
+    u = np.zeros(2)
+    t = t0
+    t_end = t0 + duration
+    budget = 0
+    stall = 0
+    while t < t_end - 1e-15 and budget < MAX_STEPS:
+        budget += 1
+        s = friction_stop(y, vs, t, q, min(h, t_end - t), A, b, K, ytmp, yc, u)
+        if s >= 0.0:
+            t += s
+            track(y, t, trk)
+            continue
+        hs, h, _ = controlled_step(y, t, h, vs, q, rtol, A, b, E, K, ytmp, yn, u, scale, t_end)
+        s, ev = physical_event(y, yn, u, q, hs, A, b, K, ytmp, yc, trk, t, stall)
+        stall = stall + 1 if ev == 1 and s == 0.0 else 0
+        t += s
+        track(y, t, trk)
+        nrec = record(rec, nrec, t, y, u[0])
+    VALVE.update(vs, t_end, q)
+    return h, nrec
+
+
+@njit(cache=True, error_model="numpy")
+def stroke_adaptive(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_max, hold, latch, valve0, timed,
+                    A, b, E, met, rec):
+    """One stroke of :func:`plant._kernels.stroke_event` (``timed``: of ``stroke_timed``, the
+    valve ``valve0`` before it) with error-controlled steps; same metrics row (M_STEPS: the
+    accepted steps)."""
+    K = np.empty(b.shape[0] * NSTATE)
+    ytmp = np.empty(NSTATE)
+    yn = np.empty(NSTATE)
+    yc = np.empty(NSTATE)
+    u = np.zeros(2)
+    scale = SCALE
+    t = 0.0
+    trk = new_track(dsign, y)
+    region = region_of(y[X], surf)
+    vs = VALVE.new_valve(valve0 if timed else ymap[region])
+    VALVE.command(vs, t, ymap[region], q)
+    steps = 0
+    events = 0
+    zero_run = 0
+    t_brake = -1.0
+    x_brake = np.nan
+    if region == brake_region and surf[region] > surf[region - 1]:
+        t_brake = 0.0
+        x_brake = y[X]
+    reached = region == term_region
+    vfinal = 0.0 if reached else np.nan
+    ylast = ymap[region]
+    h = H_FIRST
+    nrec = record(rec, 0, t, y, VALVE.position_at(vs, t))
+    budget = 0
+    stall = 0
+    while not reached and t < t_max and budget < MAX_STEPS:
+        budget += 1
+        s = friction_stop(y, vs, t, q, h, A, b, K, ytmp, yc, u)
+        if s >= 0.0:
+            t += s
+            events += 1
+            track(y, t, trk)
+            continue
+        hs, h, _ = controlled_step(y, t, h, vs, q, rtol, A, b, E, K, ytmp, yn, u, scale, t_max)
+        steps += 1
+        rn = region_of(yn[X], surf)
+        if rn != region and zero_run >= 3:
+            for j in range(NSTATE):       # sliding on a surface: the step as it is
+                y[j] = yn[j]
+            t += hs
+            region = rn
+            zero_run = 0
+            events += 1
+            VALVE.command(vs, t, ymap[region], q)
+        elif rn != region:
+            if rn > region:
+                target = surf[region]
+                newr = region + 1
+            else:
+                target = surf[region - 1]
+                newr = region - 1
+            s = locate_crossing(y, u, q, hs, X, V, target, A, b, K, ytmp, yc)
+            zero_run = zero_run + 1 if s == 0.0 else 0
+            if s > 0.0:
+                ylast = VALVE.position_at(vs, t + s)
+            yc[X] = target
+            for j in range(NSTATE):
+                y[j] = yc[j]
+            t += s
+            region = newr
+            events += 1
+            VALVE.command(vs, t, ymap[region], q)
+            if region == brake_region and t_brake < 0.0 and surf[region] > surf[region - 1]:
+                t_brake = t
+                x_brake = target
+            if region == term_region:
+                reached = True
+                vfinal = abs(y[V])
+                note_impact(trk, y[V], t, dsign)
+        else:
+            s, ev = physical_event(y, yn, u, q, hs, A, b, K, ytmp, yc, trk, t, stall)
+            stall = stall + 1 if ev == 1 and s == 0.0 else 0
+            events += ev
+            t += s
+            ylast = VALVE.position_at(vs, t)
+        track(y, t, trk)
+        nrec = record(rec, nrec, t, y, u[0])
+    nimpact = trk[TK_NIMPACT]
+    impmax = trk[TK_IMPMAX]
+    back = 0.0
+    t_window = t
+    if reached:
+        y[V] = 0.0
+        if hold > 0.0:
+            post = new_track(dsign, y)
+            post[TK_NIMPACT] = nimpact
+            post[TK_IMPMAX] = impmax
+            late = latch if latch < hold else hold
+            if not timed:
+                # the paper's valve: the sampled controller that sees the arrival ``latch`` late
+                # leaves the valve as it was until then (stroke_event's ``ylast``)
+                vs = VALVE.new_valve(ylast)
+            if late > 0.0:
+                h, nrec = hold_adaptive(y, vs, q, t, late, h, rtol, A, b, E, post, scale, rec, nrec)
+            VALVE.command(vs, t + late, ymap[term_region], q)
+            h, nrec = hold_adaptive(y, vs, q, t + late, hold - late, h, rtol, A, b, E, post, scale, rec, nrec)
+            nimpact = post[TK_NIMPACT]
+            impmax = post[TK_IMPMAX]
+            back = post[TK_REBOUND]
+            t_window = t + hold
+    write_metrics(met, reached, vfinal, t, t_brake, x_brake, steps, events,
+                  vs[VALVE.VS_CMD] if timed else ymap[region], nrec, trk, nimpact, impmax, back, t_window)
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def batch_adaptive(Y0, Q, SURF, ymap, term_region, brake_region, dsign, rtol, t_max, hold, latch, valve0, TIMED,
+                   A, b, E, MET):
+    n = Y0.shape[0]
+    for i in prange(n):
+        rec = np.empty((0, RECW))
+        stroke_adaptive(Y0[i], Q[i], SURF[i], ymap, term_region, brake_region, dsign, rtol, t_max, hold, latch,
+                        valve0[i], TIMED[i], A, b, E, MET[i], rec)
+
