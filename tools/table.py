@@ -42,6 +42,7 @@ The whole grid runs batched: every bisection round is one batch over all grid po
 """
 from __future__ import annotations
 
+import contextlib
 import csv
 import functools
 import json
@@ -54,6 +55,8 @@ import numpy as np
 from firmware_sim.table import FIG1_MAP, FLASH_ADDRESS, CoordinateTable, TableError, pack
 from plant import CylinderParams, ParameterError, simulate_strokes
 from plant.model import initial_state
+from plant.simulate import StrokeBatch
+from tools.robust import UncertaintySet
 
 __all__ = ["GridSpec", "TableResult", "generate_table", "prove_table", "ProofResult", "fit_relation",
            "write_outputs", "read_image", "coordinates_for", "GENERATOR"]
@@ -82,6 +85,12 @@ class GridSpec:
     settle: float = 0.5
     proof_points: int = 10           #: random proof points per cell (besides its centre)
     seed: int = 1                    #: of the proof points
+    #: a robust table: every entry holds for every plant of this set (tools.robust); None: the
+    #: nominal cylinder only
+    uncertainty: UncertaintySet | None = None
+    #: the stroke kernel: "rk4" (fixed step h = 0.1 ms, the default) or "dopri5" (adaptive, to ``rtol``)
+    method: str = "rk4"
+    rtol: float = 1e-8
 
     def validate(self) -> "GridSpec":
         for name in ("stroke", "mass", "pressure"):
@@ -104,6 +113,12 @@ class GridSpec:
         if isinstance(self.proof_points, bool) or not (isinstance(self.proof_points, int)
                                                        and 0 <= self.proof_points <= 1000):
             raise ParameterError(f"proof_points must be a whole number in 0..1000, got {self.proof_points!r}")
+        if self.method not in ("rk4", "dopri5"):
+            raise ParameterError(f"method must be rk4 or dopri5, got {self.method!r}")
+        if isinstance(self.rtol, bool) or not (isinstance(self.rtol, (int, float)) and 1e-12 <= self.rtol <= 1e-3):
+            raise ParameterError(f"rtol must be within 1e-12..1e-3, got {self.rtol!r}")
+        if self.uncertainty is not None:
+            self.uncertainty.validate()
         for p in self.cylinders():
             p.validate()
         return self
@@ -167,7 +182,7 @@ def _run(params, d: _Dir, U, y0, hold, counter, progress, x2=None, latch=0.0):
     X1 = np.clip(d.far[:, None] + d.sgn * U, d.lo[:, None], d.hi[:, None]).reshape(-1)
     X2 = np.repeat(d.far if x2 is None else np.asarray(x2, dtype=float), k)
     Y0 = None if y0 is None else np.repeat(np.asarray(y0, dtype=float), k, axis=0)
-    b = simulate_strokes(P, X1, X2, d.direction, t_max=5.0, y0=Y0, hold=hold, latch=min(latch, hold))
+    b = _strokes(P, X1, X2, d.direction, Y0, hold, min(latch, hold), k)
     counter[0] += len(b)
     if progress:
         progress(len(b))
@@ -177,6 +192,48 @@ def _run(params, d: _Dir, U, y0, hold, counter, progress, x2=None, latch=0.0):
     vmax = b.metrics[:, 9].reshape(n, k)
     return {"ok": ok, "v": v, "impact": imp, "vmax": vmax, "y_end": b.y_end.reshape(n, k, -1),
             "air": b.air[:, 0].reshape(n, k)}
+
+
+class _Context:
+    """How the strokes of the table being made run: the engine (None: one call here, today's
+    path) and the kernel (tools.distribute)."""
+    engine = None
+    method = "rk4"
+    rtol = 1e-8
+    active = False
+
+
+_CTX = _Context()
+
+
+@contextlib.contextmanager
+def _running(engine, method, rtol):
+    saved = (_CTX.engine, _CTX.method, _CTX.rtol, _CTX.active)
+    _CTX.engine, _CTX.method, _CTX.rtol, _CTX.active = engine, method, rtol, True
+    try:
+        yield
+    finally:
+        _CTX.engine, _CTX.method, _CTX.rtol, _CTX.active = saved
+
+
+def _strokes(P, X1, X2, direction, Y0, hold, latch, k):
+    """One round's strokes (k per cylinder, cylinder after cylinder) where the context says."""
+    if _CTX.engine is None:
+        return simulate_strokes(P, X1, X2, direction, t_max=5.0, y0=Y0, hold=hold, latch=latch, method=_CTX.method,
+                                rtol=_CTX.rtol)
+    from tools.distribute import gather_batch, split_tasks
+    tasks = [(P[a * k:b * k], X1[a * k:b * k], X2[a * k:b * k], direction,
+              None if Y0 is None else Y0[a * k:b * k], hold, latch, _CTX.method, _CTX.rtol)
+             for a, b in split_tasks(k, len(P) // k, _CTX.method)]
+    met, y0, y_end = gather_batch(_CTX.engine.map(tasks))
+    return StrokeBatch(direction, X1, X2, met, y0, y_end, P)
+
+
+def _over_plants(a, nv, reduce):
+    """Reduce (nv * n,) plant-major values over the nv plants of each cylinder and repeat the
+    result for every plant again (nv = 1: the values themselves)."""
+    a = np.asarray(a)
+    return np.tile(reduce(a.reshape(nv, -1), axis=0), nv)
 
 
 def _bisect(pred, lo, hi, resolution, k=15):
@@ -256,13 +313,15 @@ def _states_after(params, d: _Dir, u, y0, dwell, latch, counter, progress):
     return _run(params, d, u[:, None], y0, dwell, counter, progress, latch=latch)["y_end"][:, 0]
 
 
-def _entries(params, d: _Dir, spec: GridSpec, states, counter, progress):
+def _entries(params, d: _Dir, spec: GridSpec, states, counter, progress, nv=1):
     """Table braking distances for one direction, safe from every start state in ``states``
-    (each (n, NSTATE) or None for rest); velocities on time and late, largest impact."""
+    (each (n, NSTATE) or None for rest) and, for a robust table, for every one of the ``nv``
+    plants of each cylinder (``params`` plant-major); velocities on time and late, largest
+    impact (the worst over the plants)."""
     parts = [_critical(params, d, spec, y0, counter, progress) for y0 in states]
-    u_crit = np.min([p[0] for p in parts], axis=0)
-    u_target = np.max([p[1] for p in parts], axis=0)
-    delta = np.max([p[2] for p in parts], axis=0) * (spec.scan_period + spec.latency)
+    u_crit = _over_plants(np.min([p[0] for p in parts], axis=0), nv, np.min)
+    u_target = _over_plants(np.max([p[1] for p in parts], axis=0), nv, np.max)
+    delta = _over_plants(np.max([p[2] for p in parts], axis=0), nv, np.max) * (spec.scan_period + spec.latency)
     u_table = np.maximum(np.minimum(u_target + delta, u_crit - spec.cliff_clearance), 0.0)
     hold = max(spec.dwell or 0.0, spec.settle)
     v_on = np.zeros(len(params))
@@ -274,28 +333,31 @@ def _entries(params, d: _Dir, spec: GridSpec, states, counter, progress):
         v_on = np.fmax(v_on, np.where(r["ok"][:, 0], r["v"][:, 0], np.nan))
         v_late = np.fmax(v_late, np.where(r["ok"][:, 1], r["v"][:, 1], np.nan))
         imp = np.maximum(imp, r["impact"].max(axis=1))
+    v_on, v_late = _over_plants(v_on, nv, np.fmax.reduce), _over_plants(v_late, nv, np.fmax.reduce)
+    imp = _over_plants(imp, nv, np.max)
     return {"u_crit": u_crit, "u_target": u_target, "u": u_table, "delta": delta,
             "v_on_time": v_on, "v_worst": v_late, "impact": imp}
 
 
-def _cycle_entries(params, spec: GridSpec, counter, progress):
-    """Both directions' entries for the spec's operating cycle."""
+def _cycle_entries(params, spec: GridSpec, counter, progress, nv=1):
+    """Both directions' entries for the spec's operating cycle (``nv`` plants per cylinder,
+    plant-major: one entry for all of them)."""
     ext, ret = _Dir(params, "extend"), _Dir(params, "retract")
     if spec.dwell is None:
-        return (_entries(params, ext, spec, [None], counter, progress),
-                _entries(params, ret, spec, [None], counter, progress))
+        return (_entries(params, ext, spec, [None], counter, progress, nv),
+                _entries(params, ret, spec, [None], counter, progress, nv))
     rest = np.array([initial_state(p, "extend") for p in params])
     # round 0: the first extend from rest, and the retract after it
-    e0 = _entries(params, ext, spec, [rest], counter, progress)
+    e0 = _entries(params, ext, spec, [rest], counter, progress, nv)
     lat = spec.scan_period + spec.latency
     r1 = _states_after(params, ext, e0["u"], rest, spec.dwell, lat, counter, progress)
-    q0 = _entries(params, ret, spec, [r1], counter, progress)
+    q0 = _entries(params, ret, spec, [r1], counter, progress, nv)
     s_e = _states_after(params, ret, q0["u"], r1, spec.dwell, lat, counter, progress)
     # round 1: extends from rest and from the cycle's state, retracts after each
-    e1 = _entries(params, ext, spec, [rest, s_e], counter, progress)
+    e1 = _entries(params, ext, spec, [rest, s_e], counter, progress, nv)
     r1 = _states_after(params, ext, e1["u"], rest, spec.dwell, lat, counter, progress)
     r2 = _states_after(params, ext, e1["u"], s_e, spec.dwell, lat, counter, progress)
-    q1 = _entries(params, ret, spec, [r1, r2], counter, progress)
+    q1 = _entries(params, ret, spec, [r1, r2], counter, progress, nv)
     return e1, q1
 
 
@@ -304,18 +366,46 @@ def _metadata(spec: GridSpec, base: CylinderParams) -> dict:
             "params": {k: v for k, v in base.to_dict().items() if k not in ("L", "m", "pm", "P")} | {"P": spec.load},
             "target_velocity": spec.target_velocity, "scan_period": spec.scan_period, "latency": spec.latency,
             "cliff_clearance": spec.cliff_clearance, "cycle": spec.cycle, "settle": spec.settle,
-            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())} | _robust_meta(spec)
+
+
+def _robust_meta(spec: GridSpec) -> dict:
+    """What a robust table or one made with another kernel records besides (nothing for the
+    default: its image stays as it was)."""
+    out = {}
+    if spec.uncertainty is not None:
+        out["uncertainty"] = spec.uncertainty.to_dict()
+    if spec.method != "rk4":
+        out["kernel"] = {"method": spec.method, "rtol": spec.rtol}
+    return out
 
 
 def generate_table(spec: GridSpec, base: CylinderParams = CylinderParams(), sequence: int = 1,
-                   progress=None, prove: bool = True) -> TableResult:
+                   progress=None, prove: bool = True, engine=None) -> TableResult:
     """Entries for every grid point, then (``prove``) the proof between the nodes, lowering the
-    cells where it fails; raises :class:`TableError` if a cell cannot be made safe."""
+    cells where it fails; raises :class:`TableError` if a cell cannot be made safe.
+
+    ``engine`` (tools.distribute) runs the strokes: None runs them here, in one batch a round
+    (a robust table: in the tasks that a cluster would run, so that the image is the same)."""
     spec.validate()
+    if spec.uncertainty is not None:
+        spec.uncertainty.validate(base)
+        if engine is None:
+            from tools.distribute import InlineEngine
+            engine = InlineEngine()
+    with _running(engine, spec.method, spec.rtol):
+        return _generate(spec, base, sequence, progress, prove)
+
+
+def _generate(spec, base, sequence, progress, prove) -> TableResult:
     t0 = time.perf_counter()
     params = spec.cylinders(base)
     counter = [0]
-    e, r = _cycle_entries(params, spec, counter, progress)
+    n = len(params)
+    unc = spec.uncertainty
+    plants = unc.plants(params) if unc is not None else params
+    e, r = _cycle_entries(plants, spec, counter, progress, 1 if unc is None else unc.count())
+    e, r = ({k: v[:n] for k, v in x.items()} for x in (e, r))
     shape = spec.shape
     ext, ret = _Dir(params, "extend"), _Dir(params, "retract")
     entries = np.stack([ext.x1(e["u"]), ext.far, ret.x1(r["u"]), ret.far], axis=1).reshape(shape + (4,))
@@ -448,12 +538,30 @@ def _proof_points(table: CoordinateTable, per_cell: int, seed: int):
 
 
 def prove_table(table: CoordinateTable, *, base: CylinderParams | None = None, points_per_cell: int = 10,
-                seed: int = 1, clearance: float | None = None, progress=None, counter=None) -> ProofResult:
+                seed: int = 1, clearance: float | None = None, progress=None, counter=None,
+                engine=None) -> ProofResult:
     """Simulate the controller's own lookup between the table's nodes (see the module docstring).
 
-    The cylinder, the cycle, the scan period, the latency and the clearance come from the image's
-    metadata (``base``/``clearance`` override them).  A point fails where its braking start moved
-    a further ``clearance`` towards the cliff turns back; the failures carry the deficit."""
+    The cylinder, the cycle, the scan period, the latency, the clearance, the uncertainty set
+    (a robust table: every point is simulated for every plant of the set) and the kernel come
+    from the image's metadata (``base``/``clearance`` override them).  A point fails where its
+    braking start moved a further ``clearance`` towards the cliff turns back; the failures carry
+    the deficit."""
+    if _CTX.active:
+        return _prove(table, base, points_per_cell, seed, clearance, progress, counter)
+    meta = table.metadata
+    kern = meta.get("kernel") if isinstance(meta.get("kernel"), dict) else {}
+    method, rtol = str(kern.get("method", "rk4")), float(kern.get("rtol", 1e-8))
+    if method not in ("rk4", "dopri5"):
+        raise TableError(f"the image's kernel {method!r} is not one of rk4, dopri5")
+    if engine is None and isinstance(meta.get("uncertainty"), dict):
+        from tools.distribute import InlineEngine
+        engine = InlineEngine()
+    with _running(engine, method, rtol):
+        return _prove(table, base, points_per_cell, seed, clearance, progress, counter)
+
+
+def _prove(table, base, points_per_cell, seed, clearance, progress, counter) -> ProofResult:
     t0 = time.perf_counter()
     meta = table.metadata
     if base is None:
@@ -469,6 +577,12 @@ def prove_table(table: CoordinateTable, *, base: CylinderParams | None = None, p
     q, cells = _proof_points(table, points_per_cell, seed)
     params = [base.replace(L=float(L), m=float(m), pm=float(p)) for L, m, p in q]
     coords = np.array([table.lookup(L, m, p) for L, m, p in q])
+    nv = 1
+    if isinstance(meta.get("uncertainty"), dict):     # a robust table: every plant at every point
+        unc = UncertaintySet.from_dict(meta["uncertainty"], where="the image's uncertainty set").validate(base)
+        nv = unc.count()
+        params = unc.plants(params)
+        q, coords, cells = np.tile(q, (nv, 1)), np.tile(coords, (nv, 1)), cells * nv
     dirs = {"extend": _Dir(params, "extend"), "retract": _Dir(params, "retract")}
     u = {"extend": dirs["extend"].u(coords[:, 0]), "retract": dirs["retract"].u(coords[:, 2])}
     x2 = {"extend": coords[:, 1], "retract": coords[:, 3]}
@@ -491,6 +605,9 @@ def prove_table(table: CoordinateTable, *, base: CylinderParams | None = None, p
     worst = math.inf
     nn = int(np.prod(table.entries.shape[:3]))
     fig = {k: np.zeros((nn, 2)) for k in ("v_on_time", "v_late", "impact", "air")}
+
+    def nodes(a):   # at the nodes, the worst over the plants of the set
+        return np.fmax.reduce(np.asarray(a).reshape(nv, -1)[:, :nn], axis=0)
     rho = 100e3 / (base.R * 293.15)           # ISO 8778 normal conditions
     for di, direction in enumerate(("extend", "retract")):
         uu = u[direction]
@@ -507,13 +624,13 @@ def prove_table(table: CoordinateTable, *, base: CylinderParams | None = None, p
             v_late_max = max(v_late_max, float(np.nanmax(np.where(r["ok"][:, 1], r["v"][:, 1], np.nan), initial=0.0)))
             imp_max = max(imp_max, float(np.max(np.where(safe, np.maximum(on["impact"][:, 0], r["impact"][:, 1]),
                                                          0.0), initial=0.0)))
-            fig["v_on_time"][:, di] = np.fmax(fig["v_on_time"][:, di], np.where(on["ok"][:nn, 0], on["v"][:nn, 0],
-                                                                                np.nan))
-            fig["v_late"][:, di] = np.fmax(fig["v_late"][:, di], np.where(r["ok"][:nn, 1], r["v"][:nn, 1], np.nan))
+            fig["v_on_time"][:, di] = np.fmax(fig["v_on_time"][:, di], nodes(np.where(on["ok"][:, 0], on["v"][:, 0],
+                                                                                      np.nan)))
+            fig["v_late"][:, di] = np.fmax(fig["v_late"][:, di], nodes(np.where(r["ok"][:, 1], r["v"][:, 1], np.nan)))
             fig["impact"][:, di] = np.maximum(fig["impact"][:, di],
-                                              np.maximum(on["impact"][:nn, 0], r["impact"][:nn, 1]))
+                                              nodes(np.maximum(on["impact"][:, 0], r["impact"][:, 1])))
             # the air bill: supply air of the stroke on time and its window [NL], the larger start
-            fig["air"][:, di] = np.maximum(fig["air"][:, di], on["air"][:nn, 0] / rho * 1e3)
+            fig["air"][:, di] = np.maximum(fig["air"][:, di], nodes(on["air"][:, 0] / rho * 1e3))
             bad = np.flatnonzero(~safe)
             # how far each point is from its cliff: a lower bound where safe (the clearance);
             # at the unsafe ones, the cliff itself (the deficit that the cell must be lowered by)
@@ -529,6 +646,7 @@ def prove_table(table: CoordinateTable, *, base: CylinderParams | None = None, p
                 for i, uc in zip(bad, u_crit):
                     failures.append({"L": float(q[i, 0]), "m": float(q[i, 1]), "p": float(q[i, 2]),
                                      "direction": direction, "direction_index": di, "state": name,
+                                     "plant": int(i // (len(params) // nv)),
                                      "cell": cells[i], "deficit_m": float(uu[i] + clearance - uc),
                                      "clearance_m": float(uc - uu[i])})
                     worst = min(worst, float(uc - uu[i]))

@@ -1,0 +1,213 @@
+"""Where a table's strokes run: here, or on a ``dask.distributed`` cluster.
+
+A table is a sequence of rounds (every bisection round, every proof step is one batch over the
+whole grid, see :mod:`tools.table`); each round's strokes are cut into *tasks* here, and the
+tasks of a round run wherever the engine puts them:
+
+* :class:`InlineEngine`: in this process, one task after the other, each on numba's threads;
+* :class:`DaskEngine`: on a dask.distributed cluster: an existing one (``tcp://HOST:PORT``,
+  started with ``dask scheduler`` and ``dask worker`` on any hosts) or a ``LocalCluster`` of
+  worker processes on this host (``local``), bound to 127.0.0.1 and stopped by the code that
+  started it.  Dask is imported only here and only when such an engine is made.
+
+**The same bytes wherever the work runs.**  The cut depends on the batch alone (whole
+cylinders, at least :data:`TASK_STROKES` strokes a task), never on the number of workers or on
+timing, and every task is the same :func:`plant.simulate_strokes` call wherever it runs; a
+stroke's numbers do not depend on the thread that runs it.  So an image made in-process and on
+any cluster is the same byte for byte (its metadata's creation time aside), and a task lost
+with its worker is simply run again (dask reschedules the tasks of a lost worker).
+
+Workers run numba single-threaded (the cluster's parallelism is its worker processes) and
+compile or load the kernels once each (numba's on-disk cache; the first task on a worker pays
+for the load).
+"""
+from __future__ import annotations
+
+import logging
+import math
+import re
+import time
+
+import numpy as np
+
+from dbc.errors import ParameterError, PneumohilError
+
+__all__ = ["InlineEngine", "DaskEngine", "make_engine", "split_tasks", "run_task", "TASK_STROKES",
+           "SchedulerError"]
+
+log = logging.getLogger(__name__)
+
+#: strokes a task holds at least, per method: >= ~0.5 s of one core's work here (a stroke with
+#: its hold after the arrival: ~5-10 ms with RK4 at h = 0.1 ms, ~0.5-1 ms with dopri5)
+TASK_STROKES = {"rk4": 96, "dopri5": 768}
+_ADDRESS = re.compile(r"^tcp://(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.-]+):([0-9]{1,5})$")
+
+
+class SchedulerError(PneumohilError, ConnectionError):
+    """The cluster cannot be reached or set up."""
+
+    exit_status = 2
+
+
+def split_tasks(k: int, n: int, method: str) -> list:
+    """Cut n cylinders of k strokes each into contiguous tasks of whole cylinders with at least
+    TASK_STROKES strokes each (the last one takes the rest): [(first, stop) cylinder ranges]."""
+    per = max(1, math.ceil(TASK_STROKES.get(method, 96) / max(k, 1)))
+    cuts = list(range(0, n, per))
+    if len(cuts) > 1 and n - cuts[-1] < per:
+        cuts.pop()           # no short last task: its strokes go to the one before
+    return [(a, b) for a, b in zip(cuts, cuts[1:] + [n])]
+
+
+_THREADS_SET = False
+
+
+def run_task(args):
+    """One task: a :func:`plant.simulate_strokes` call; returns (metrics, y0, y_end)."""
+    global _THREADS_SET
+    from plant import simulate_strokes
+    params, x1, x2, direction, y0, hold, latch, method, rtol, single = args
+    if single and not _THREADS_SET:
+        import numba
+        numba.set_num_threads(1)
+        _THREADS_SET = True
+    b = simulate_strokes(params, x1, x2, direction, t_max=5.0, y0=y0, hold=hold, latch=latch, method=method,
+                         rtol=rtol)
+    return b.metrics, b.y0, b.y_end
+
+
+class InlineEngine:
+    """The tasks in this process, in order."""
+
+    name = "in-process"
+    workers = 0
+
+    def __init__(self, progress=None):
+        self.progress = progress
+        self.tasks = 0
+        self.task_seconds = []
+
+    def map(self, tasks: list) -> list:
+        out = []
+        for t in tasks:
+            t0 = time.perf_counter()
+            out.append(run_task(t + (False,)))
+            self.task_seconds.append(time.perf_counter() - t0)
+            self.tasks += 1
+            if self.progress:
+                self.progress(1)
+        return out
+
+    def close(self):
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class DaskEngine:
+    """The tasks on a dask.distributed cluster: ``address`` ``"local"`` starts a LocalCluster of
+    ``workers`` processes here (127.0.0.1 only, no dashboard), anything else must be
+    ``tcp://HOST:PORT`` of a running scheduler.  A context manager: leaving it closes the client
+    and stops a cluster it started (on errors and Ctrl-C too); ``close()`` is safe twice."""
+
+    def __init__(self, address: str, workers: int = 2, progress=None, connect_timeout: float = 10.0):
+        check_address(address)
+        if isinstance(workers, bool) or not isinstance(workers, int) or not 1 <= workers <= 64:
+            raise ParameterError(f"--workers must be a whole number in 1..64, got {workers!r}")
+        try:
+            import distributed
+        except ImportError:
+            raise SchedulerError("a scheduler needs dask.distributed: pip install 'pneumohil[dask]'") from None
+        self.progress = progress
+        self.tasks = 0
+        self.task_seconds = []
+        self.cluster = None
+        self.client = None
+        self.name = address
+        try:
+            if address == "local":
+                self.cluster = distributed.LocalCluster(host="127.0.0.1", dashboard_address=None, n_workers=workers,
+                                                        threads_per_worker=1, processes=True,
+                                                        silence_logs=logging.ERROR, scheduler_port=0)
+                self.client = distributed.Client(self.cluster, timeout=f"{connect_timeout}s")
+            else:
+                self.client = distributed.Client(address, timeout=f"{connect_timeout}s")
+        except BaseException as e:
+            self.close()
+            if isinstance(e, (KeyboardInterrupt, SystemExit)):
+                raise
+            raise SchedulerError(f"--scheduler {address}: cannot reach the scheduler: {e}") from None
+        self.workers = len(self.client.scheduler_info(n_workers=-1)["workers"]) \
+            if _takes_n_workers(self.client) else len(self.client.scheduler_info()["workers"])
+        if self.workers == 0:
+            self.close()
+            raise SchedulerError(f"--scheduler {address}: the scheduler has no workers")
+
+    def map(self, tasks: list) -> list:
+        from distributed import as_completed
+        futs = self.client.map(run_task, [t + (True,) for t in tasks], pure=False)
+        index = {f.key: i for i, f in enumerate(futs)}
+        out = [None] * len(tasks)
+        t0 = time.perf_counter()
+        try:
+            for f, res in as_completed(futs, with_results=True):
+                out[index[f.key]] = res
+                self.tasks += 1
+                if self.progress:
+                    self.progress(1)
+        except BaseException:
+            self.client.cancel(futs)
+            raise
+        self.task_seconds.append((time.perf_counter() - t0) / max(len(tasks), 1))
+        return out
+
+    def pids(self) -> dict:
+        """{worker address: process id} (what a test kills)."""
+        import os
+        return self.client.run(os.getpid)
+
+    def close(self):
+        for obj in (self.client, self.cluster):
+            if obj is not None:
+                try:
+                    obj.close()
+                except Exception as e:   # closing must not hide the error that ended the run
+                    log.debug("closing %s: %s", obj, e)
+        self.client = self.cluster = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _takes_n_workers(client) -> bool:
+    import inspect
+    return "n_workers" in inspect.signature(client.scheduler_info).parameters
+
+
+def check_address(address: str) -> None:
+    """``local`` or ``tcp://HOST:PORT`` (PORT 1..65535); anything else is refused, naming it."""
+    if address == "local":
+        return
+    m = _ADDRESS.match(address or "")
+    if not m or not 1 <= int(m.group(2)) <= 65535:
+        raise ParameterError(f"--scheduler must be 'local' or tcp://HOST:PORT (a dask scheduler), got {address!r}")
+
+
+def make_engine(scheduler: str | None, workers: int = 2, progress=None):
+    """The engine a ``--scheduler`` option asks for (None: in-process)."""
+    if scheduler is None:
+        return InlineEngine(progress)
+    return DaskEngine(scheduler, workers, progress)
+
+
+def gather_batch(results: list):
+    """Concatenate task results in task order: (metrics, y0, y_end)."""
+    return (np.concatenate([r[0] for r in results]), np.concatenate([r[1] for r in results]),
+            np.concatenate([r[2] for r in results]))
