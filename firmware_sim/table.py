@@ -79,7 +79,8 @@ PLAUSIBLE = {"stroke": ("mm", 1e3, 0.01, 2.0), "mass": ("kg", 1.0, 0.1, 10_000.0
 META_KEYS = {"generator": str, "created": str, "params": dict,
              "target_velocity": (float, 0.0, 10.0), "scan_period": (float, 1e-5, 1.0),
              "latency": (float, 0.0, 1.0), "cliff_clearance": (float, 0.0, 0.1), "settle": (float, 0.0, 60.0),
-             "cycle": dict, "entries": dict, "proof": dict, "promise": dict}
+             "cycle": dict, "entries": dict, "proof": dict, "promise": dict,
+             "uncertainty": dict, "kernel": dict}
 #: inside those objects: key -> bool, "whole" (an int >= 0), "list" (of numbers or null), or
 #: (low, high) for a number that may also be null
 META_NESTED = {"cycle": {"from_rest": bool, "dwell_s": (0.0, 60.0)},

@@ -136,13 +136,13 @@ def parse_range(text: str, name: str):
 
 
 @contextmanager
-def progress_bar(total: int, desc: str, enabled: bool = True):
-    """A tqdm bar on stderr; yields an ``update(n)`` callable."""
+def progress_bar(total: int, desc: str, enabled: bool = True, unit: str = "stroke"):
+    """A tqdm bar on stderr counting ``unit``s; yields an ``update(n)`` callable."""
     if not enabled:
         yield lambda n: None
         return
     from tqdm import tqdm
-    bar = tqdm(total=total, desc=desc, unit="stroke", file=sys.stderr, mininterval=0.5,
+    bar = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, mininterval=0.5,
                delay=1.0, leave=False)
     try:
         yield bar.update

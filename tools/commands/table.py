@@ -84,6 +84,18 @@ def add_subparser(sub) -> None:
     g.add_argument("--proof-points", type=arg_whole(0, MAX_PROOF_POINTS), default=10, metavar="N",
                    help=f"random points per cell the proof simulates, besides the centre (default 10, "
                         f"at most {MAX_PROOF_POINTS})")
+    g.add_argument("--uncertainty", metavar="FILE",
+                   help="a robust table: bounds on mass, supply pressure, valve dead times, friction and b (TOML, "
+                        "see tools/robust.py); every entry holds for every plant of the set")
+    g.add_argument("--kernel", choices=("rk4", "dopri5"), default="rk4",
+                   help="stroke kernel: rk4 (fixed step, default) or dopri5 (adaptive, error-controlled)")
+    g.add_argument("--rtol", type=arg_number(1e-12, 1e-3, ""), default=1e-8, metavar="TOL",
+                   help="relative tolerance of --kernel dopri5 (default 1e-8)")
+    g.add_argument("--scheduler", metavar="ADDR",
+                   help="run the strokes on a dask.distributed cluster: tcp://HOST:PORT of a running scheduler, or "
+                        "'local' for a LocalCluster of worker processes here (default: in this process)")
+    g.add_argument("--workers", type=arg_whole(1, 64), default=2, metavar="N",
+                   help="worker processes of --scheduler local (default 2)")
     g.add_argument("--sequence", type=arg_whole(0, MAX_SEQUENCE), default=1,
                    help=f"sequence number (the newer bank wins), 0..{MAX_SEQUENCE}")
     g.add_argument("--out", default="table", metavar="STEM", help="writes STEM.bin/.hex/.csv/.json")
@@ -137,20 +149,38 @@ def _do_generate(args) -> int:
     from tools.table import GridSpec, generate_table, write_outputs
     _check_outputs(args)
     base = _base_cylinder(args)
+    unc = None
+    if args.uncertainty:
+        from tools.robust import load_uncertainty
+        check_input(args.uncertainty, "--uncertainty")
+        unc = load_uncertainty(args.uncertainty, base)
+    if args.scheduler is not None:
+        from tools.distribute import check_address
+        check_address(args.scheduler)
     spec = GridSpec(_axis(args.stroke, "--stroke", 1e-3), _axis(args.mass, "--mass", 1.0),
                     _axis(args.pressure, "--pressure", 1e6), load=base.P if args.load is None else args.load,
                     target_velocity=args.target_velocity, scan_period=args.scan_period * 1e-3,
                     latency=args.latency * 1e-3, cliff_clearance=args.clearance * 1e-3,
                     dwell=None if args.from_rest else args.dwell * 1e-3,
-                    proof_points=args.proof_points)
+                    proof_points=args.proof_points, uncertainty=unc, method=args.kernel, rtol=args.rtol)
     n = int(np.prod(spec.shape))
     if n > MAX_GRID_POINTS:
         raise ParameterError(f"the grid has {n} points (cylinders), more than {MAX_GRID_POINTS}: "
                              "use coarser axes or several tables")
     spec.validate()
-    announce(f"table: {n} grid points (cylinders), each optimised in both directions")
-    with progress_bar(None, f"table ({n} cylinders)", not args.no_progress) as up:
-        res = generate_table(spec, base=base, sequence=args.sequence, progress=up)
+    plants = "" if unc is None else f" x {unc.count()} plants of the uncertainty set"
+    announce(f"table: {n} grid points (cylinders){plants}, each optimised in both directions")
+    if args.scheduler is None:
+        with progress_bar(None, f"table ({n} cylinders)", not args.no_progress) as up:
+            res = generate_table(spec, base=base, sequence=args.sequence, progress=up)
+    else:
+        from tools.distribute import DaskEngine
+        with progress_bar(None, f"table ({n} cylinders) on {args.scheduler}", not args.no_progress,
+                          unit="task") as up:
+            # connected (or the cluster started) before any work; stopped however the run ends
+            with DaskEngine(args.scheduler, args.workers, progress=up) as eng:
+                announce(f"table: {eng.workers} worker(s) at {args.scheduler}")
+                res = generate_table(spec, base=base, sequence=args.sequence, engine=eng)
     paths = write_outputs(res, args.out)
     fit = res.fit
     cycle = "strokes from rest" if spec.dwell is None else f"cycles with a {spec.dwell * 1e3:g} ms dwell"
@@ -205,6 +235,13 @@ def _do_show(args) -> int:
         pr = md["promise"]
         print(f"  promise: on time <= {pr.get('v_on_time_max_m_s')} m/s, at the latest switching <= "
               f"{pr.get('v_late_max_m_s')} m/s, every impact <= {pr.get('max_impact_m_s')} m/s")
+    if isinstance(md.get("uncertainty"), dict):
+        u = md["uncertainty"]
+        dims = ", ".join(f"{k} {v[0]:g}..{v[1]:g}" for k, v in u.items() if isinstance(v, list) and len(v) == 2)
+        print(f"  robust over an uncertainty set of {u.get('plants')} plants (corners, centre, {u.get('samples')} "
+              f"samples, seed {u.get('seed')}): {dims}")
+    if isinstance(md.get("kernel"), dict):
+        print(f"  stroke kernel {md['kernel'].get('method')} (rtol {md['kernel'].get('rtol')})")
     if isinstance(md.get("proof"), dict):
         print(f"  proof: {md['proof'].get('points')} points, safe: {md['proof'].get('safe')}, clearance >= "
               f"{md['proof'].get('worst_clearance_mm')} mm")

@@ -1,0 +1,80 @@
+"""The adaptive kernel (plant._adaptive, method="dopri5"): against solve_ivp with every effect on,
+and the same events as the fixed-step kernel."""
+import numpy as np
+import pytest
+
+from plant import CylinderParams, ParameterError, SampledController, simulate_strokes
+from plant.reference import reference_stroke
+
+#: every effect of a real plant on (benchmarks/bench_simulate.py's EFFECTS): ISO 6358 lines with
+#: b = 0.3, seal friction with stiction, wall heat, a valve with dead times and spool travel, cushions
+EFFECTS = dict(C1=2.8e-8, C2=2.6e-8, b1=0.3, b2=0.3, F0=150.0, fc=200e-6, Fs_ratio=1.4, cv=300.0,
+               alpha=30.0, Tw=300.0, tau_on=0.012, tau_off=0.018, t_open=0.004, lc1=0.03, lc2=0.03,
+               fc1=6e-6, fc2=6e-6)
+REAL = CylinderParams().replace(**EFFECTS)
+#: (direction, x1, x2) [m] of strokes of REAL that arrive: braking late and early, to the end and not
+STROKES = [("extend", 0.34, 0.39), ("extend", 0.365, 0.385), ("retract", 0.06, 0.01), ("retract", 0.035, 0.015)]
+
+
+@pytest.mark.parametrize("direction,x1,x2", STROKES)
+def test_adaptive_kernel_agrees_with_solve_ivp_with_every_effect_on(direction, x1, x2):
+    """Stated tolerance at rtol 1e-8: final velocity to 1e-5 relative, stroke time and braking
+    start to 1 us (solve_ivp DOP853 at rtol 1e-9 with events as the reference)."""
+    ref = reference_stroke(REAL, x1, x2, direction, rtol=1e-9)
+    b = simulate_strokes(REAL, [x1], [x2], direction, method="dopri5", rtol=1e-8)
+    assert ref["reached"] and b.reached[0]
+    np.testing.assert_allclose(b.final_velocity[0], ref["final_velocity"], rtol=1e-5)
+    assert abs(b.stroke_time[0] - ref["stroke_time"]) < 1e-6
+    assert abs(b.braking_start_time[0] - ref["braking_start_time"]) < 1e-6
+
+
+def test_adaptive_kernel_is_more_accurate_than_fixed_rk4_where_the_spool_moves():
+    """The fixed kernel takes a moving spool's middle position per 0.1 ms piece, the adaptive
+    one the exact ramp at every stage: against solve_ivp the adaptive error is the smaller."""
+    d, x1, x2 = STROKES[0]
+    ref = reference_stroke(REAL, x1, x2, d, rtol=1e-9)["final_velocity"]
+    fixed = simulate_strokes(REAL, [x1], [x2], d).final_velocity[0]
+    ad = simulate_strokes(REAL, [x1], [x2], d, method="dopri5", rtol=1e-8).final_velocity[0]
+    assert abs(ad - ref) < 0.1 * abs(fixed - ref)
+
+
+@pytest.mark.parametrize("params", [CylinderParams(), REAL], ids=["paper", "every effect"])
+def test_adaptive_kernel_locates_every_event_as_the_fixed_kernel(params):
+    """Switchings, impacts (in the hold after the arrival too), cushion edges, stiction: the same
+    events, the braking start exactly on x1, the arrival exactly at the cap, in far fewer steps."""
+    x1 = np.array([0.33, 0.35, 0.36, 0.37])
+    x2 = np.array([0.39, 0.385, 0.39, 0.38])
+    kw = dict(hold=0.5, latch=1.2e-3)
+    f = simulate_strokes([params.replace() for _ in x1], x1, x2, **kw)
+    a = simulate_strokes([params.replace() for _ in x1], x1, x2, method="dopri5", rtol=1e-9, **kw)
+    np.testing.assert_array_equal(a.reached, f.reached)
+    np.testing.assert_array_equal(a.metrics[:, 8], f.metrics[:, 8])          # events in the stroke
+    np.testing.assert_array_equal(a.impacts, f.impacts)                       # impacts until the window's end
+    np.testing.assert_array_equal(a.braking_start_position, f.braking_start_position)
+    np.testing.assert_allclose(a.y_end[:, 4], f.y_end[:, 4], atol=2e-5)     # where the hold leaves it [m]
+    assert np.all(a.metrics[:, 7] * 10 < f.metrics[:, 7])                    # steps
+    tol = 2e-3 if params.valve_timed else 2e-4      # the fixed kernel's own error (spool midpoints)
+    np.testing.assert_allclose(a.final_velocity[a.reached], f.final_velocity[f.reached], rtol=tol)
+
+
+def test_adaptive_kernel_between_tolerances_converges():
+    """Tighter rtol, closer to the tight reference (and more steps): it is error control, not a fixed step."""
+    p = CylinderParams()
+    ref = reference_stroke(p, 0.355, 0.385, rtol=1e-11)["final_velocity"]
+    errs, steps = [], []
+    for rtol in (1e-5, 1e-7, 1e-9):
+        b = simulate_strokes(p, [0.355], [0.385], method="dopri5", rtol=rtol)
+        errs.append(abs(b.final_velocity[0] - ref))
+        steps.append(b.metrics[0, 7])
+    assert errs[2] < errs[0] and errs[2] < 1e-7 * 10 and steps[0] < steps[1] < steps[2]
+
+
+def test_adaptive_method_refuses_what_it_does_not_do():
+    with pytest.raises(ParameterError, match="rtol"):
+        simulate_strokes(CylinderParams(), [0.35], [0.385], method="dopri5", rtol=0.5)
+    with pytest.raises(ParameterError, match="rtol"):
+        simulate_strokes(CylinderParams(), [0.35], [0.385], method="dopri5", rtol=float("nan"))
+    with pytest.raises(ParameterError, match="event mode"):
+        simulate_strokes(CylinderParams(), [0.35], [0.385], method="dopri5", controller=SampledController(1e-3))
+    with pytest.raises(ParameterError, match="outside the stroke"):
+        simulate_strokes(CylinderParams(), [0.5], [0.385], method="dopri5")

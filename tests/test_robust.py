@@ -1,0 +1,160 @@
+"""Robust tables over an uncertainty set (tools.robust) and where their strokes run (tools.distribute)."""
+import os
+import signal
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from firmware_sim.table import pack, unpack
+from plant import CylinderParams, ParameterError, simulate_strokes
+from tools.distribute import DaskEngine, InlineEngine, SchedulerError, check_address, split_tasks
+from tools.robust import UncertaintySet, load_uncertainty
+from tools.table import GridSpec, generate_table, prove_table
+
+#: a small robust table: 2 x 2 x 1 grid, mass +-5 % and an energising dead time of 0..4 ms
+#: (4 corners + centre + 1 sample = 6 plants), the adaptive kernel
+UNC = UncertaintySet(mass=(0.95, 1.05), tau_on=(0.0, 0.004), samples=1)
+SPEC = GridSpec((0.3, 0.4), (200.0, 300.0), (0.6e6,), proof_points=1, uncertainty=UNC, method="dopri5")
+
+
+def image(result) -> bytes:
+    """The image with its creation time fixed (the one field that differs run to run)."""
+    t = result.table
+    t.metadata["created"] = "-"
+    return pack(t)
+
+
+@pytest.fixture(scope="module")
+def inline():
+    return generate_table(SPEC)
+
+
+def write(tmp_path, text, name="u.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return str(p)
+
+
+def test_uncertainty_set_plants_are_corners_centre_and_samples():
+    pts = UNC.points()
+    assert len(pts) == UNC.count() == 6
+    corners = {(p["mass"], p["tau_on"]) for p in pts[:4]}
+    assert corners == {(0.95, 0.0), (0.95, 0.004), (1.05, 0.0), (1.05, 0.004)}
+    assert pts[4] == {"mass": 1.0, "tau_on": 0.002}
+    assert 0.95 < pts[5]["mass"] < 1.05 and 0.0 < pts[5]["tau_on"] < 0.004
+    p = UncertaintySet.apply(CylinderParams(m=200.0), pts[1])
+    assert p.m == pytest.approx(0.95 * 200.0) and p.tau_on == 0.004 and p.valve_timed
+
+
+def test_uncertainty_file_round_trip_and_refusals(tmp_path):
+    good = write(tmp_path, "mass = [0.9, 1.1]\npressure = [0.95, 1.05]\ntau_on_ms = [0, 8]\ntau_off_ms = [0, 12]\n")
+    u = load_uncertainty(good)
+    assert u.tau_off == (0.0, 0.012) and u.count() == 16 + 1 + 3
+    assert UncertaintySet.from_dict(u.to_dict()) == u
+    cases = [("mass = [0.9, 1.1]\nmas = [1, 2]\n", "unknown key.*mas"),
+             ("mass = [1.1, 0.9]\n", "lower bound 1.1 is above the upper bound 0.9"),
+             ("mass = [-0.5, 1.1]\n", "mass .* must lie within"),
+             ("pressure = ['a', 1.0]\n", "pressure bounds must be numbers"),
+             ("tau_on_ms = [0, 5000]\n", "tau_on_ms .* must lie within"),
+             ("mass = 1.0\n", "mass must be \\[lower, upper\\]"),
+             ("mass = [1.0, 1.0]\n", "nothing is uncertain"),
+             ("mass = [0.9, 1.1]\nsamples = -1\n", "samples"),
+             ("mass = [0.9, 1.1\n", "not valid TOML")]
+    for text, msg in cases:
+        with pytest.raises(ParameterError, match=msg):
+            load_uncertainty(write(tmp_path, text))
+    with pytest.raises(ParameterError, match="has none"):     # the paper's cylinder has no friction
+        load_uncertainty(write(tmp_path, "friction = [0.8, 1.2]\n"), CylinderParams())
+    with pytest.raises(ParameterError, match="ISO 6358"):
+        load_uncertainty(write(tmp_path, "b = [0.2, 0.4]\n"), CylinderParams())
+
+
+def test_scheduler_address_refused_before_work():
+    for bad in ("http://127.0.0.1:8786", "127.0.0.1:8786", "tcp://host", "tcp://h:99999", "", "tcp://h:1; rm"):
+        with pytest.raises(ParameterError, match="--scheduler must be"):
+            check_address(bad)
+    check_address("tcp://127.0.0.1:8786")
+    check_address("local")
+    with pytest.raises(SchedulerError, match="cannot reach the scheduler"):
+        DaskEngine("tcp://127.0.0.1:9", connect_timeout=2.0)    # nothing listens on the discard port
+
+
+def test_cli_refuses_bad_uncertainty_and_scheduler_before_any_work(tmp_path):
+    u = write(tmp_path, "mass = [0.9, 1.1]\nwhat = 3\n")
+    base = [sys.executable, "-m", "tools.cli", "table", "generate", "--stroke", "300", "--mass", "200",
+            "--pressure", "0.6", "--out", str(tmp_path / "t"), "--no-progress"]
+    r = subprocess.run(base + ["--uncertainty", u], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "unknown key(s) what" in r.stderr
+    r = subprocess.run(base + ["--scheduler", "udp://127.0.0.1:1"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--scheduler must be 'local' or tcp://HOST:PORT" in r.stderr
+    r = subprocess.run(base + ["--scheduler", "tcp://127.0.0.1:9"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "cannot reach the scheduler" in r.stderr
+    assert not (tmp_path / "t.bin").exists()
+
+
+def test_tasks_are_whole_cylinders_independent_of_the_workers():
+    assert split_tasks(15, 100, "rk4") == [(a, min(a + 7, 100)) for a in range(0, 98, 7)][:-1] + [(91, 100)]
+    for k, n in ((1, 1), (15, 3), (2, 1000)):
+        t = split_tasks(k, n, "dopri5")
+        assert t[0][0] == 0 and t[-1][1] == n and all(a < b for a, b in t)
+        assert all((b - a) * k >= 768 for a, b in t) or len(t) == 1
+
+
+def test_robust_table_records_its_set_and_holds_for_every_plant(inline):
+    md = unpack(pack(inline.table)).metadata
+    assert md["uncertainty"] == {"mass": [0.95, 1.05], "tau_on_ms": [0.0, 4.0], "samples": 1, "seed": 1, "plants": 6}
+    assert md["kernel"] == {"method": "dopri5", "rtol": 1e-8}
+    assert inline.proof.safe and inline.proof.points == 6 * 6   # (4 nodes + centre + 1 point) x 6 plants
+    # independently of the generator: at every node, each corner plant braking at the entry moved
+    # most of the clearance (0.04 of 0.05 mm: the kernels' cliffs differ by micrometres) towards
+    # the cliff still arrives without turning back (the fixed-step kernel here)
+    t = inline.table
+    for i, L in enumerate(t.stroke):
+        for j, m in enumerate(t.mass):
+            e = t.entries[i, j, 0]
+            nominal = CylinderParams(L=L, m=m, pm=0.6e6)
+            for pt in UNC.points()[:4]:
+                p = UncertaintySet.apply(nominal, pt)
+                b = simulate_strokes(p, [e[0] - 0.04e-3], [e[1]], "extend")
+                assert b.reached[0] and b.rebound[0] < 1e-6, (L, m, pt)
+
+
+def test_nominal_table_is_not_robust_where_the_robust_one_is(inline):
+    """The set matters: the nominal table's extend entries brake earlier (a longer braking
+    distance) than the robust ones, and some plant of the set braking at a nominal entry moved
+    the clearance towards the cliff turns back; at the robust entries none does (above)."""
+    nominal = generate_table(GridSpec(SPEC.stroke, SPEC.mass, SPEC.pressure, proof_points=1, method="dopri5"))
+    ne, re_ = nominal.table.entries, inline.table.entries
+    assert np.all(ne[..., 0] <= re_[..., 0]) and np.any(ne[..., 0] < re_[..., 0] - 1e-4)   # extend x1 [m]
+    turned = 0
+    for i, L in enumerate(nominal.table.stroke):
+        for j, m in enumerate(nominal.table.mass):
+            e = ne[i, j, 0]
+            for pt in UNC.points()[:4]:
+                p = UncertaintySet.apply(CylinderParams(L=L, m=m, pm=0.6e6), pt)
+                b = simulate_strokes(p, [e[0] - 0.05e-3], [e[1]], "extend")
+                turned += int(not b.reached[0] or b.rebound[0] >= 1e-6)
+    assert turned > 0
+
+
+@pytest.mark.slow
+def test_robust_table_same_bytes_in_process_and_on_a_local_cluster_with_a_worker_killed(inline):
+    reference = image(inline)
+    killed = []
+    with DaskEngine("local", 2) as eng:
+        assert eng.workers == 2
+
+        def progress(n):      # after a few tasks, SIGKILL one worker process (ours: the cluster's)
+            if eng.tasks == 4 and not killed:
+                pid = sorted(eng.pids().values())[0]
+                os.kill(pid, signal.SIGKILL)
+                killed.append(pid)
+        eng.progress = progress
+        res = generate_table(SPEC, engine=eng)
+        assert killed and eng.tasks > 4
+    assert image(res) == reference
+    # the proof again, on the in-process tasks: the image's set and kernel are what it runs
+    proof = prove_table(unpack(reference), points_per_cell=1, engine=InlineEngine())
+    assert proof.safe and proof.points == 6 * 6
