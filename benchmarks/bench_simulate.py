@@ -10,7 +10,13 @@ Prints, measured side by side in this run:
   calling the compiled right-hand side and through the public numpy ``rhs()``), and the ratio
   at the same accuracy: each solve_ivp tolerance against the largest RK4 step that is at least
   as accurate (goal: >= 100);
-* the wall time of a 100 x 100 (x1, x2) surface at L = 400 mm (goal: < 10 s).
+* the wall time of a 100 x 100 (x1, x2) surface at L = 400 mm (goal: < 10 s);
+* strokes of **distinct** cylinders (every stroke its own mass and supply pressure: nothing is
+  shared, as in a table, a robust table or a product-line sweep): the fixed-step RK4 and the
+  adaptive dopri5 kernel against a loop of solve_ivp (LSODA, events) at matched accuracy (the
+  cheapest kernel setting at least as accurate as each solve_ivp tolerance; goal >= 100x), with
+  the machine floor (one RK4 step on one thread) measured before and after.
+  ``--distinct-only`` runs only this part.
 """
 from __future__ import annotations
 
@@ -22,6 +28,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+sys.path.insert(0, os.path.dirname(__file__))
 
 from plant import CylinderParams, simulate_strokes  # noqa: E402
 from plant.reference import reference_stroke  # noqa: E402
@@ -61,9 +68,80 @@ def effects(p, x1, x2) -> None:
           f"one cylinder {p1 / p2:.2f}x (a timed valve, cushions and friction turn the shared phases off)")
 
 
+def distinct_cylinders(quick: bool) -> None:
+    """Distinct-cylinder throughput of the fixed and adaptive kernels against solve_ivp (LSODA)."""
+    from _floor import rk4_step_us
+    floor0 = rk4_step_us()
+    rng = np.random.default_rng(1)
+    n = 400 if quick else 2000
+    n_ivp = 6 if quick else 20
+    cyl = [CylinderParams(m=float(m), pm=float(pm)) for m, pm in zip(rng.uniform(150, 350, n), rng.uniform(0.5e6, 0.7e6, n))]
+    x1 = rng.uniform(0.33, 0.37, n)      # the one-cylinder figures' coordinates: clear of the cliff,
+    x2 = rng.uniform(0.375, 0.39, n)     # where a stroke's outcome does not flip between solvers
+    sub = range(n_ivp)
+    tight = np.array([reference_stroke(cyl[i], x1[i], x2[i], rtol=1e-11)["final_velocity"] for i in sub])
+    ok = np.isfinite(tight)
+
+    def err(v):
+        return float(np.max(np.abs(np.asarray(v)[:n_ivp][ok] - tight[ok]) / tight[ok]))
+
+    rows = {}
+    for name, kw in [(f"RK4 h={h:.1e}", dict(h=h)) for h in (1e-4, 2.5e-4, 6.3e-4)] + \
+                    [(f"dopri5 rtol={r:.0e}", dict(method="dopri5", rtol=r)) for r in (1e-6, 1e-7, 1e-8, 1e-9, 1e-10)]:
+        simulate_strokes(cyl[:8], x1[:8], x2[:8], **kw)                 # compiled (or loaded) first
+        b, dt = timed(simulate_strokes, cyl, x1, x2, **kw)
+        rows[name] = (n / dt, err(b.final_velocity), float(np.mean(b.metrics[:, 7])))
+    def loop(rtol, method, api):
+        """The user's loop: one solve_ivp stroke after the other; (strokes/s, final velocities,
+        strokes on which solve_ivp raised: its event location needs a sign change that LSODA's
+        interpolant does not always give)."""
+        t0 = time.perf_counter()
+        v, failed = [], 0
+        for i in sub:
+            try:
+                v.append(reference_stroke(cyl[i], x1[i], x2[i], rtol=rtol, method=method,
+                                          rhs_api=api)["final_velocity"])
+            except ValueError:
+                v.append(np.nan)
+                failed += 1
+        return n_ivp / (time.perf_counter() - t0), np.array(v), failed
+
+    ivp = {}
+    for method in ("LSODA", "DOP853"):
+        for rtol in (1e-5, 1e-6, 1e-7):
+            rate, v, failed = loop(rtol, method, "compiled")
+            rate_np, _, _ = loop(rtol, method, "numpy")
+            good = ok & np.isfinite(v)
+            e = float(np.max(np.abs(v[good] - tight[good]) / tight[good])) if good.any() else np.nan
+            ivp[(method, rtol)] = (rate, rate_np, e, failed)
+    floor1 = rk4_step_us()
+    print(f"distinct cylinders: {n} strokes, each its own mass (150..350 kg) and supply (0.5..0.7 MPa), "
+          f"braking in 330..370 / 375..390 mm; error: max relative error of the final velocity against "
+          f"solve_ivp rtol=1e-11 on {int(ok.sum())} of them; machine floor {floor0:.3f} us per RK4 step on one "
+          f"thread before, {floor1:.3f} after")
+    for name, (rate, e, steps) in rows.items():
+        print(f"  {name:<18}: {rate:9.1f} strokes/s, error {e:.1e}, {steps:7.0f} steps a stroke")
+    for (method, rtol), (rate, rate_np, e, failed) in ivp.items():
+        print(f"  solve_ivp {method} rtol={rtol:.0e} with events: {rate:6.1f} strokes/s (compiled rhs), "
+              f"{rate_np:6.1f} strokes/s (numpy rhs() API), error {e:.1e}"
+              + (f"; raised on {failed} of {n_ivp} strokes" if failed else ""))
+    print("ratio at matched accuracy (the fastest kernel setting at least as accurate; goal >= 100x):")
+    for (method, rtol), (rate, rate_np, e, _) in ivp.items():
+        for kind in ("RK4", "dopri5"):
+            cand = [(r, nm, ee) for nm, (r, ee, _) in rows.items() if nm.startswith(kind) and ee <= e]
+            if not cand:
+                print(f"  solve_ivp {method} rtol={rtol:.0e} (error {e:.1e}): no {kind} setting above is that accurate")
+                continue
+            r, nm, ee = max(cand)
+            print(f"  solve_ivp {method} rtol={rtol:.0e} (error {e:.1e}) vs {nm} (error {ee:.1e}): {r / rate:7.1f}x against "
+                  f"the compiled rhs, {r / rate_np:7.1f}x against the numpy API")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="smaller sizes (a smoke run)")
+    ap.add_argument("--distinct-only", action="store_true",
+                    help="only distinct-cylinder throughput: fixed and adaptive kernels against solve_ivp (LSODA)")
     ap.add_argument("--effects-only", action="store_true",
                     help="only the throughput with every real-hardware effect on beside the paper model")
     args = ap.parse_args()
@@ -73,6 +151,9 @@ def main() -> None:
     n_ivp = 5 if args.quick else 30
     x1 = rng.uniform(0.33, 0.37, n_batch)
     x2 = rng.uniform(0.375, 0.39, n_batch)
+    if args.distinct_only:
+        distinct_cylinders(args.quick)
+        return
     effects(p, x1, x2)
     if args.effects_only:
         return
@@ -139,6 +220,7 @@ def main() -> None:
         dv = np.nanmax(np.abs(g.final_velocity - ref))
         print(f"surface {n}x{n} (x1, x2 in 200..390 mm, {int(g.feasible.sum())} feasible strokes), "
               f"h={h:.1e} s: {dt:6.2f} s wall (goal < 10 s); max |dv| vs h=1e-4: {dv:.1e} m/s")
+    distinct_cylinders(args.quick)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """Wall time of the default switching-coordinate table grid, and the proof's share of it.
 
 Run:  python benchmarks/bench_table.py [--quick] [--from-rest]
+      python benchmarks/bench_table.py --robust [--grid default|small] [--kernel dopri5|rk4]
 
 The default grid of ``pneumohil table generate``: stroke 200..500 mm step 50, mass 100..350 kg
 step 50, supply 0.4..0.7 MPa step 0.1 (168 cylinders, both directions), for the default cycle
@@ -8,6 +9,14 @@ step 50, supply 0.4..0.7 MPa step 0.1 (168 cylinders, both directions), for the 
 nodes (every node, cell centre and 10 random points per cell), against the same grid searched
 one cylinder at a time with tools.optimize.critical_braking (from rest, no proof; measured on
 a sample and scaled), side by side.
+
+``--robust``: the grid with a 16-corner uncertainty set (mass +-5 %, supply +-3 %, valve dead
+times 0..4 ms energising and 0..6 ms releasing: 16 corners and the centre, 17 plants a grid
+point), made side by side in one run in-process and on a ``LocalCluster`` of 1 and of 2 worker
+processes (127.0.0.1 only), with the seconds a task took, whether the images are the same
+bytes, and the machine floor (one RK4 step on one thread) before and after each figure.  Goal
+for the default grid: under 5 minutes on this 2-core machine.  ``--grid small`` (3 x 2 x 2)
+for a run that fits in a few minutes.
 """
 from __future__ import annotations
 
@@ -19,16 +28,65 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+sys.path.insert(0, os.path.dirname(__file__))
 
 from tools.optimize import critical_braking  # noqa: E402
 from tools.table import GridSpec, generate_table  # noqa: E402
+
+
+#: the 16-corner set of --robust (tools.robust)
+ROBUST_SET = dict(mass=(0.95, 1.05), pressure=(0.97, 1.03), tau_on=(0.0, 0.004), tau_off=(0.0, 0.006), samples=0)
+
+
+def robust(grid: str, kernel: str) -> None:
+    from _floor import rk4_step_us
+    from firmware_sim.table import pack
+    from tools.distribute import DaskEngine, InlineEngine
+    from tools.robust import UncertaintySet
+    unc = UncertaintySet(**ROBUST_SET)
+    axes = (tuple(np.arange(200, 501, 50) * 1e-3), tuple(np.arange(100, 351, 50) * 1.0),
+            tuple(np.round(np.arange(0.4, 0.71, 0.1), 2) * 1e6)) if grid == "default" else \
+        ((0.2, 0.35, 0.5), (100.0, 350.0), (0.4e6, 0.7e6))
+    spec = GridSpec(*axes, uncertainty=unc, method=kernel)
+    generate_table(GridSpec((0.3,), (200.0,), (0.6e6,), method=kernel, proof_points=0))   # compiled first
+    n = int(np.prod(spec.shape))
+    print(f"robust table: grid {spec.shape} = {n} cylinders x {unc.count()} plants (16 corners + centre of "
+          f"{ROBUST_SET}), kernel {kernel}, cycles with a 300 ms dwell, proof {spec.proof_points} points a cell")
+    images = {}
+    for name, make in (("in-process (numba threads)", lambda: InlineEngine()),
+                       ("LocalCluster, 1 worker", lambda: DaskEngine("local", 1)),
+                       ("LocalCluster, 2 workers", lambda: DaskEngine("local", 2))):
+        f0 = rk4_step_us()
+        t = time.perf_counter()
+        with make() as eng:
+            t_up = time.perf_counter() - t
+            res = generate_table(spec, engine=eng)
+            tasks = eng.tasks
+            per_task = float(np.median(eng.task_seconds)) if eng.task_seconds else float("nan")
+        dt = time.perf_counter() - t
+        f1 = rk4_step_us()
+        res.table.metadata["created"] = "-"
+        images[name] = pack(res.table)
+        print(f"  {name:<27}: {dt:7.1f} s ({t_up:.1f} s to start), {res.strokes} strokes, {tasks} tasks, "
+              f"median {per_task:.2f} s a task{' (wall per task of a round)' if 'Cluster' in name else ''}; "
+              f"floor {f0:.3f} / {f1:.3f} us per RK4 step before / after")
+    first = next(iter(images.values()))
+    print(f"  images the same bytes (creation time aside): {all(v == first for v in images.values())}")
+    print(f"  promise: {res.table.metadata['promise']}; proof: {res.proof.summary()}")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="a 2 x 2 x 2 grid")
     ap.add_argument("--from-rest", action="store_true", help="strokes from rest instead of the default cycle")
+    ap.add_argument("--robust", action="store_true", help="the grid with a 16-corner uncertainty set, in-process "
+                                                          "and on LocalCluster with 1 and 2 workers")
+    ap.add_argument("--grid", choices=("default", "small"), default="default", help="of --robust")
+    ap.add_argument("--kernel", choices=("dopri5", "rk4"), default="dopri5", help="of --robust")
     args = ap.parse_args()
+    if args.robust:
+        robust(args.grid, args.kernel)
+        return
     dwell = None if args.from_rest else 0.3
     if args.quick:
         spec = GridSpec((0.2, 0.5), (100.0, 350.0), (0.4e6, 0.7e6), dwell=dwell)

@@ -95,11 +95,12 @@ def test_cli_refuses_bad_uncertainty_and_scheduler_before_any_work(tmp_path):
 
 
 def test_tasks_are_whole_cylinders_independent_of_the_workers():
-    assert split_tasks(15, 100, "rk4") == [(a, min(a + 7, 100)) for a in range(0, 98, 7)][:-1] + [(91, 100)]
+    assert split_tasks(15, 100, "rk4") == [(0, 35), (35, 100)]    # 35 x 15 >= 512 strokes, no short last one
+    assert split_tasks(15, 60, "rk4") == [(0, 60)]                          # no short last task
     for k, n in ((1, 1), (15, 3), (2, 1000)):
         t = split_tasks(k, n, "dopri5")
         assert t[0][0] == 0 and t[-1][1] == n and all(a < b for a, b in t)
-        assert all((b - a) * k >= 768 for a, b in t) or len(t) == 1
+        assert all((b - a) * k >= 1024 for a, b in t) or len(t) == 1
 
 
 def test_robust_table_records_its_set_and_holds_for_every_plant(inline):

@@ -37,9 +37,10 @@ __all__ = ["InlineEngine", "DaskEngine", "make_engine", "split_tasks", "run_task
 
 log = logging.getLogger(__name__)
 
-#: strokes a task holds at least, per method: >= ~0.5 s of one core's work here (a stroke with
-#: its hold after the arrival: ~5-10 ms with RK4 at h = 0.1 ms, ~0.5-1 ms with dopri5)
-TASK_STROKES = {"rk4": 96, "dopri5": 768}
+#: strokes a task holds at least, per method: >= ~0.5 s of one core's work here in a table's
+#: rounds (RK4 at h = 0.1 ms shares the acceleration phase of one cylinder's strokes: ~1-2 ms a
+#: stroke; dopri5 ~0.5-1 ms; benchmarks/bench_table.py prints the seconds a task took)
+TASK_STROKES = {"rk4": 512, "dopri5": 1024}
 _ADDRESS = re.compile(r"^tcp://(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.-]+):([0-9]{1,5})$")
 
 
@@ -52,7 +53,7 @@ class SchedulerError(PneumohilError, ConnectionError):
 def split_tasks(k: int, n: int, method: str) -> list:
     """Cut n cylinders of k strokes each into contiguous tasks of whole cylinders with at least
     TASK_STROKES strokes each (the last one takes the rest): [(first, stop) cylinder ranges]."""
-    per = max(1, math.ceil(TASK_STROKES.get(method, 96) / max(k, 1)))
+    per = max(1, math.ceil(TASK_STROKES.get(method, 512) / max(k, 1)))
     cuts = list(range(0, n, per))
     if len(cuts) > 1 and n - cuts[-1] < per:
         cuts.pop()           # no short last task: its strokes go to the one before
