@@ -68,7 +68,7 @@ def robust(grid: str, kernel: str) -> None:
         res.table.metadata["created"] = "-"
         images[name] = pack(res.table)
         print(f"  {name:<27}: {dt:7.1f} s ({t_up:.1f} s to start), {res.strokes} strokes, {tasks} tasks, "
-              f"median {per_task:.2f} s a task{' (wall per task of a round)' if 'Cluster' in name else ''}; "
+              f"a task's work: median {per_task:.2f} s{' (on numba threads)' if 'in-process' in name else ' (one thread)'}; "
               f"floor {f0:.3f} / {f1:.3f} us per RK4 step before / after")
     first = next(iter(images.values()))
     print(f"  images the same bytes (creation time aside): {all(v == first for v in images.values())}")

@@ -95,8 +95,9 @@ def test_cli_refuses_bad_uncertainty_and_scheduler_before_any_work(tmp_path):
 
 
 def test_tasks_are_whole_cylinders_independent_of_the_workers():
-    assert split_tasks(15, 100, "rk4") == [(0, 35), (35, 100)]    # 35 x 15 >= 512 strokes, no short last one
-    assert split_tasks(15, 60, "rk4") == [(0, 60)]                          # no short last task
+    assert split_tasks(15, 100, "rk4") == [(0, 50), (50, 100)]    # 1500 strokes: 2 tasks of >= 512, even
+    assert split_tasks(15, 60, "rk4") == [(0, 60)]                 # 900 strokes: one task
+    assert split_tasks(15, 204, "dopri5") == [(0, 102), (102, 204)]
     for k, n in ((1, 1), (15, 3), (2, 1000)):
         t = split_tasks(k, n, "dopri5")
         assert t[0][0] == 0 and t[-1][1] == n and all(a < b for a, b in t)
@@ -159,3 +160,22 @@ def test_robust_table_same_bytes_in_process_and_on_a_local_cluster_with_a_worker
     # the proof again, on the in-process tasks: the image's set and kernel are what it runs
     proof = prove_table(unpack(reference), points_per_cell=1, engine=InlineEngine())
     assert proof.safe and proof.points == 6 * 6
+
+
+def test_no_dask_imported_without_a_scheduler():
+    code = ("import sys; import tools.table, tools.distribute, tools.robust, tools.cli; "
+            "from tools.table import GridSpec; from tools.distribute import InlineEngine; InlineEngine(); "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('dask', 'distributed')))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == "[]", r.stdout + r.stderr
+
+
+def test_table_show_prints_the_uncertainty_set(inline, tmp_path):
+    from tools.table import write_outputs
+    paths = write_outputs(inline, str(tmp_path / "robust"))
+    r = subprocess.run([sys.executable, "-m", "tools.cli", "table", "show", paths["bin"]], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "robust over an uncertainty set of 6 plants (corners, centre, 1 samples, seed 1): mass 0.95..1.05, " \
+           "tau_on_ms 0..4" in r.stdout
+    assert "stroke kernel dopri5 (rtol 1e-08)" in r.stdout

@@ -11,7 +11,7 @@ tasks of a round run wherever the engine puts them:
   started it.  Dask is imported only here and only when such an engine is made.
 
 **The same bytes wherever the work runs.**  The cut depends on the batch alone (whole
-cylinders, at least :data:`TASK_STROKES` strokes a task), never on the number of workers or on
+cylinders, at least :data:`TASK_STROKES` strokes a task, as even as they allow), never on the number of workers or on
 timing, and every task is the same :func:`plant.simulate_strokes` call wherever it runs; a
 stroke's numbers do not depend on the thread that runs it.  So an image made in-process and on
 any cluster is the same byte for byte (its metadata's creation time aside), and a task lost
@@ -51,20 +51,20 @@ class SchedulerError(PneumohilError, ConnectionError):
 
 
 def split_tasks(k: int, n: int, method: str) -> list:
-    """Cut n cylinders of k strokes each into contiguous tasks of whole cylinders with at least
-    TASK_STROKES strokes each (the last one takes the rest): [(first, stop) cylinder ranges]."""
-    per = max(1, math.ceil(TASK_STROKES.get(method, 512) / max(k, 1)))
-    cuts = list(range(0, n, per))
-    if len(cuts) > 1 and n - cuts[-1] < per:
-        cuts.pop()           # no short last task: its strokes go to the one before
-    return [(a, b) for a, b in zip(cuts, cuts[1:] + [n])]
+    """Cut n cylinders of k strokes each into contiguous tasks of whole cylinders, as many as
+    hold at least TASK_STROKES strokes each and as even as whole cylinders allow (the tasks of a
+    round finish together): [(first, stop) cylinder ranges]."""
+    m = max(1, min(n, (n * max(k, 1)) // TASK_STROKES.get(method, 512)))
+    edges = [(i * n) // m for i in range(m + 1)]
+    return [(a, b) for a, b in zip(edges, edges[1:])]
 
 
 _THREADS_SET = False
 
 
 def run_task(args):
-    """One task: a :func:`plant.simulate_strokes` call; returns (metrics, y0, y_end)."""
+    """One task: a :func:`plant.simulate_strokes` call; returns (metrics, y0, y_end, seconds of
+    work)."""
     global _THREADS_SET
     from plant import simulate_strokes
     params, x1, x2, direction, y0, hold, latch, method, rtol, single = args
@@ -72,9 +72,10 @@ def run_task(args):
         import numba
         numba.set_num_threads(1)
         _THREADS_SET = True
+    t0 = time.perf_counter()
     b = simulate_strokes(params, x1, x2, direction, t_max=5.0, y0=y0, hold=hold, latch=latch, method=method,
                          rtol=rtol)
-    return b.metrics, b.y0, b.y_end
+    return b.metrics, b.y0, b.y_end, time.perf_counter() - t0
 
 
 class InlineEngine:
@@ -91,9 +92,8 @@ class InlineEngine:
     def map(self, tasks: list) -> list:
         out = []
         for t in tasks:
-            t0 = time.perf_counter()
             out.append(run_task(t + (False,)))
-            self.task_seconds.append(time.perf_counter() - t0)
+            self.task_seconds.append(out[-1][3])
             self.tasks += 1
             if self.progress:
                 self.progress(1)
@@ -153,17 +153,16 @@ class DaskEngine:
         futs = self.client.map(run_task, [t + (True,) for t in tasks], pure=False)
         index = {f.key: i for i, f in enumerate(futs)}
         out = [None] * len(tasks)
-        t0 = time.perf_counter()
         try:
             for f, res in as_completed(futs, with_results=True):
                 out[index[f.key]] = res
+                self.task_seconds.append(res[3])
                 self.tasks += 1
                 if self.progress:
                     self.progress(1)
         except BaseException:
             self.client.cancel(futs)
             raise
-        self.task_seconds.append((time.perf_counter() - t0) / max(len(tasks), 1))
         return out
 
     def pids(self) -> dict:
