@@ -179,3 +179,15 @@ def test_table_show_prints_the_uncertainty_set(inline, tmp_path):
     assert "robust over an uncertainty set of 6 plants (corners, centre, 1 samples, seed 1): mass 0.95..1.05, " \
            "tau_on_ms 0..4" in r.stdout
     assert "stroke kernel dopri5 (rtol 1e-08)" in r.stdout
+
+
+@pytest.mark.slow
+def test_cli_generates_on_a_local_cluster_and_counts_tasks(tmp_path):
+    out = tmp_path / "t"
+    r = subprocess.run([sys.executable, "-m", "tools.cli", "table", "generate", "--stroke", "300", "--mass", "200",
+                        "--pressure", "0.6", "--kernel", "dopri5", "--proof-points", "0", "--scheduler", "local",
+                        "--workers", "1", "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "1 worker(s) at local" in r.stderr
+    t = unpack(open(str(out) + ".bin", "rb").read())
+    assert t.metadata["kernel"]["method"] == "dopri5" and "uncertainty" not in t.metadata

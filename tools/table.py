@@ -38,7 +38,15 @@ smaller braking distance is always on the safe side of the cliff), and the proof
 no image is written unless every point is safe.  ``pneumohil table verify --simulate`` repeats
 the proof on any image.
 
-The whole grid runs batched: every bisection round is one batch over all grid points.
+**Robust tables.**  With ``GridSpec.uncertainty`` (:class:`tools.robust.UncertaintySet`) every
+grid point stands for all the plants of the set (its corners, centre and samples), simulated side
+by side in the same batches (plant-major): an entry takes the smallest cliff, the largest target
+and the largest late travel over all of them and all the cycle's start states, its figures are
+the worst over them, and the proof simulates every point for every plant.  The image records the
+set, and :func:`prove_table` reads it back from there.
+
+The whole grid runs batched: every bisection round is one batch over all grid points; with an
+engine (:mod:`tools.distribute`) each round is cut into tasks that run here or on a cluster.
 """
 from __future__ import annotations
 
