@@ -365,35 +365,8 @@ def simulate_strokes(
                                   valve0=valve0, method=method, hold=hold, latch=latch, chunk=chunk,
                                   progress=progress, rtol=rtol)
     tab = get_tableau(method)
-    plist = _as_param_list(params)
-    for p in {id(p): p for p in plist}.values():
-        p.validate()
-    x1 = np.asarray(x1, dtype=np.float64)
-    x2 = np.asarray(x2, dtype=np.float64)
-    y0_arr = None if y0 is None else np.asarray(y0, dtype=np.float64)
-    n = int(np.broadcast_shapes(x1.reshape(-1).shape, x2.reshape(-1).shape, (len(plist),),
-                                (1,) if y0_arr is None or y0_arr.ndim == 1 else (y0_arr.shape[0],))[0])
-    if len(plist) == 1:
-        plist = plist * n
-    elif len(plist) != n:
-        raise ParameterError(f"{len(plist)} parameter sets for {n} strokes")
-    Q = np.array([p.to_vector() for p in plist]) if n < 64 or len({id(p) for p in plist}) > 1 \
-        else np.broadcast_to(plist[0].to_vector(), (n, NQ)).copy()
-    x1 = np.broadcast_to(x1.reshape(-1), (n,)).copy()
-    x2 = np.broadcast_to(x2.reshape(-1), (n,)).copy()
-    _validate_coordinates(direction, Q, x1, x2)
-    if y0_arr is None:
-        uniq = {}
-        Y0 = np.empty((n, NSTATE))
-        for i, p in enumerate(plist):
-            if id(p) not in uniq:
-                uniq[id(p)] = initial_state(p, direction)
-            Y0[i] = uniq[id(p)]
-    else:
-        if y0_arr.shape[-1] != NSTATE:
-            raise ParameterError(f"y0 must have {NSTATE} entries per stroke, got shape {y0_arr.shape}")
-        Y0 = np.ascontiguousarray(np.broadcast_to(y0_arr, (n, NSTATE))).copy()
-        _validate_states(Y0, Q)
+    plist, Q, x1, x2, Y0 = _prepare(params, x1, x2, direction, y0)
+    n = Q.shape[0]
     surf, ymap, term_region, brake_region, dsign, term_stop = _switching(direction, Q, x1, x2)
     surf = np.ascontiguousarray(surf)
     if controller is not None:
