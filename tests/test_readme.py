@@ -6,7 +6,8 @@ touching a command: python-can's own configuration (``CAN_INTERFACE``/``CAN_CHAN
 ``CAN_CONFIG``), which the commands take when they are given no bus.  A command ending in ``&``
 runs in the background until ``kill %1`` (or the block's end); one that runs until interrupted
 (a node) is interrupted after a few seconds and must stop cleanly.  The exit status a line's
-comment promises (``exit status 3``) is the one expected, else 0."""
+comment promises (``exit status 3``) is the one expected, else 0.  A command with a placeholder
+the reader fills in (``HOST``) is not run."""
 import os
 import re
 import shlex
@@ -69,7 +70,7 @@ def _blocks():
             cmd = cmd.strip()
             if cmd.startswith(".venv/bin/"):
                 cmd = cmd[len(".venv/bin/"):]
-            if cmd.startswith("pneumohil ") or cmd == "pneumohil" or cmd == "kill %1":
+            if (cmd.startswith("pneumohil ") or cmd == "pneumohil" or cmd == "kill %1") and "HOST" not in cmd:
                 runnable.append((n, cmd, comment))
         if runnable:
             out.append((start, runnable))

@@ -24,7 +24,6 @@ for the load).
 from __future__ import annotations
 
 import logging
-import math
 import re
 import time
 
