@@ -13,7 +13,10 @@ moves the braking start x1 of that direction for the next stroke:
 * the first stroke on an untaught cylinder brakes ``start_offset`` later than the table says:
   on the late (safe) side of the cliff for every plant of ``benchmarks/bench_learning.py``'s
   matrix (one factor at a time and three corners); not for every combination inside it (mass
-  -10 % with 20 % friction turns back on its first stroke, rescued at under 0.1 m/s);
+  -10 % with 20 % friction turns back on its first stroke, rescued at under 0.1 m/s).  With a
+  robust table (made over an uncertainty set, ``table generate --uncertainty``) the controller
+  starts at the table's own braking start instead: late of the cliff for every plant of the set,
+  by the table's proof (``tests/test_learning.py`` tries masses inside the set it never saw);
 * while the arrival is faster than ``accept``, x1 moves earlier by a damped secant step on
   v²(x1), which is close to linear beside the cliff (the slope measured from the last two
   strokes, bounded), never more than ``max_step``, approaching the cliff from the late side only;

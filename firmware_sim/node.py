@@ -205,7 +205,8 @@ class ControllerNode:
                  dwell_scans: int = 0, flash_dir: str | None = None, cylinder=None,
                  secret: bytes | None = None, dead_length: float = 0.01, valve_type: int = 0,
                  compensation: Compensation | None = None, learn: LearnConfig | None = None,
-                 learned_dir: str | None = None, stroke_ends: tuple[float, float] | None = None):
+                 learned_dir: str | None = None, stroke_ends: tuple[float, float] | None = None,
+                 learn_start_auto: bool = False):
         self.network = network
         self.io = ControllerIO(network, config.clock == "lockstep", config.status_period,
                                polling=config.busy_wait)
@@ -232,6 +233,10 @@ class ControllerNode:
         if compensation is not None:
             compensation = compensation.validate()
         self.io.learner = learner
+        #: the learner's first stroke starts at the table's braking start when the table is robust
+        #: (made over an uncertainty set: late of the cliff for every plant of the set, by its
+        #: proof), else the conservative offset later
+        self.learn_start_auto = learn_start_auto
         self.io.compensating = compensation is not None
         self.program = ControlProgram(coordinates.validate(), dwell_scans=dwell_scans, compensation=compensation,
                                       period=config.period, learner=learner,
@@ -364,6 +369,15 @@ class ControllerNode:
             return False
         self.engine.inhibit = FaultCode.NONE
         self.cylinder = (L, m, p)
+        lr = self.program.learner
+        if lr is not None and self.learn_start_auto:
+            import dataclasses
+            robust = isinstance(t.metadata.get("uncertainty"), dict)
+            start = 0.0 if robust else LearnConfig.start_offset
+            if lr.config.start_offset != start:
+                lr.config = dataclasses.replace(lr.config, start_offset=start)
+                log.info("learning starts %s", "at the robust table's braking start (late of the cliff for "
+                         "every plant of its uncertainty set)" if robust else f"{start * 1e3:g} mm later than the table")
         self.io.table_id = t.sequence
         self.table_note = (f"table {t.sequence}: extend {e1 * 1e3:.3f}/{e2 * 1e3:.3f} mm, "
                            f"retract {r1 * 1e3:.3f}/{r2 * 1e3:.3f} mm for L={L * 1e3:g} mm, m={m:g} kg, "
@@ -543,9 +557,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "flash directory's learned record; needs --stroke)")
     g.add_argument("--learned-dir", metavar="DIR",
                    help="where the learned record is kept (default: the --flash directory; neither: not kept)")
-    g.add_argument("--learn-start", type=arg_number(0.0, 20.0, "mm"), default=LearnConfig.start_offset * 1e3,
+    g.add_argument("--learn-start", type=arg_number(0.0, 20.0, "mm"), default=None,
                    metavar="MM", help="the first stroke of an untaught cylinder brakes this much later than "
-                                      f"the table (default {LearnConfig.start_offset * 1e3:g})")
+                                      f"the table (default {LearnConfig.start_offset * 1e3:g}; 0 with a robust "
+                                      "table: its braking start is late of the cliff for every plant of its set)")
     g.add_argument("--learn-target", type=arg_number(0.1, 900.0, "mm/s"), default=LearnConfig.target * 1e3,
                    metavar="MM/S", help=f"arrival velocity aimed at (default {LearnConfig.target * 1e3:g})")
     add_cpu_option(p)
@@ -587,7 +602,8 @@ def run_from_args(args) -> int:
         if not 2 * args.x01 < args.stroke:
             raise ParameterError(f"--x01 {args.x01:g} mm leaves no stroke of --stroke {args.stroke:g} mm")
         target = args.learn_target * 1e-3
-        learn = LearnConfig(start_offset=args.learn_start * 1e-3, target=target,
+        start = LearnConfig.start_offset if args.learn_start is None else args.learn_start * 1e-3
+        learn = LearnConfig(start_offset=start, target=target,
                             accept=min(max(LearnConfig.accept, target + 0.01), 1.0)).validate()
         stroke_ends = (args.x01 * 1e-3, (args.stroke - args.x01) * 1e-3)
     elif args.learned_dir:
@@ -617,7 +633,7 @@ def run_from_args(args) -> int:
                               flash_dir=args.flash, cylinder=cyl, secret=secret, dead_length=args.x01 * 1e-3,
                               valve_type=VALVE_TYPES[args.valve], compensation=compensation, learn=learn,
                               learned_dir=args.learned_dir or args.flash if args.learn else None,
-                              stroke_ends=stroke_ends)
+                              stroke_ends=stroke_ends, learn_start_auto=args.learn and args.learn_start is None)
     except BaseException:
         net.shutdown()
         raise

@@ -617,3 +617,43 @@ def test_a_controller_killed_while_learning_leaves_a_record_it_boots_from(bus_cf
     # a controller boots from it: the first stroke of the next run uses what was learned
     lr = Learner(LearnConfig(), 0.01, 0.39, states=states)
     assert any(st.strokes > 0 for st in lr.states.values())
+
+
+@pytest.fixture(scope="module")
+def robust_mass_table():
+    """A robust table for the paper's cylinder over mass -20 % .. +20 % (one grid point)."""
+    from tools.robust import UncertaintySet
+    from tools.table import GridSpec, generate_table
+    unc = UncertaintySet(mass=(0.8, 1.2), samples=2, seed=1)
+    spec = GridSpec((0.4,), (350.0,), (0.6e6,), load=PAPER.P, scan_period=1e-3, latency=0.0, dwell=0.3,
+                    proof_points=1, uncertainty=unc)
+    return generate_table(spec, PAPER).table
+
+
+def test_learning_from_a_robust_table_starts_late_of_the_cliff_for_every_plant_of_its_set(robust_mass_table):
+    """The first stroke of an untaught cylinder at the robust table's braking start: on no plant
+    of the set (its corners, and masses drawn inside it that the table never saw) does it turn
+    back, and learning goes on from there."""
+    e1, e2, r1, r2 = robust_mass_table.lookup(0.4, 350.0, 0.6e6)
+    c = Coordinates(e1, e2, r1, r2)
+    rng = np.random.default_rng(11)
+    for f in [0.8, 1.2, *rng.uniform(0.8, 1.2, 4)]:
+        p = dc.replace(PAPER, m=PAPER.m * float(f))
+        rs = ClosedLoop(p, c, compensation=Compensation(), learn=LearnConfig(start_offset=0.0)).run_cycles(2)
+        assert not any(r.turned_back for r in rs[:2]), (f, [r.max_impact_m_s for r in rs])
+        assert all(r.reached for r in rs)
+
+
+def test_a_learning_controller_starts_at_a_robust_tables_braking_start(robust_mass_table, tmp_path):
+    from firmware_sim import EngineConfig
+    from firmware_sim.flash import FlashBanks
+    from firmware_sim.node import ControllerNode
+    from firmware_sim.table import pack
+    robust = str(tmp_path / "robust")
+    FlashBanks(robust).install(pack(robust_mass_table))
+    for flash, want in ((robust, 0.0), (None, LearnConfig.start_offset)):
+        net = dbc.Network(None)
+        node = ControllerNode(net, Coordinates(0.37, 0.39, 0.03, 0.01), EngineConfig(clock="lockstep"),
+                              dwell_scans=300, flash_dir=flash, cylinder=(0.4, 350.0, 0.6e6), learn=LearnConfig(),
+                              learned_dir=str(tmp_path / "rec"), learn_start_auto=True)
+        assert node.program.learner.config.start_offset == want, (flash, node.table_note)
