@@ -1,4 +1,5 @@
 """The model against hand-computed values and its invariants."""
+import dataclasses as dc
 import math
 
 import numpy as np
@@ -132,3 +133,37 @@ def test_user_units_convert_to_si():
     assert_allclose([p.L, p.pm, p.m, p.F1], [0.25, 0.5e6, 120.0, 0.00785])
     with pytest.raises(ParameterError, match="unknown parameter 'bore'"):
         from_user_units({"bore": 100})
+
+
+def _order_conditions(t):
+    """The order conditions a tableau meets, up to order 5 (Butcher's rooted trees)."""
+    A, b, c = t.A, t.b, t.c
+    e = np.ones(len(b))
+    conds = {1: [b @ e - 1]}
+    conds[2] = [b @ c - 1 / 2]
+    conds[3] = [b @ c ** 2 - 1 / 3, b @ A @ c - 1 / 6]
+    conds[4] = [b @ c ** 3 - 1 / 4, b @ (c * (A @ c)) - 1 / 8, b @ A @ c ** 2 - 1 / 12, b @ A @ A @ c - 1 / 24]
+    conds[5] = [b @ c ** 4 - 1 / 5, b @ (c ** 2 * (A @ c)) - 1 / 10, b @ (c * (A @ c ** 2)) - 1 / 15,
+                b @ (c * (A @ A @ c)) - 1 / 30, b @ ((A @ c) ** 2) - 1 / 20, b @ A @ c ** 3 - 1 / 20,
+                b @ A @ (c * (A @ c)) - 1 / 40, b @ A @ A @ c ** 2 - 1 / 60, b @ A @ A @ A @ c - 1 / 120]
+    return conds
+
+
+def test_every_butcher_tableau_is_explicit_consistent_and_of_its_stated_order():
+    """A strictly lower triangular, c the row sums of A, and the order conditions up to the
+    stated order hold (and the next order's do not all hold: the order is not understated)."""
+    from plant._adaptive import DOPRI5, DOPRI5_E
+    from plant.integrate import TABLEAUS
+    for t in list(TABLEAUS.values()) + [DOPRI5]:
+        assert np.allclose(np.triu(t.A), 0.0), t.name
+        assert np.allclose(t.A.sum(axis=1), t.c, atol=1e-15), t.name
+        conds = _order_conditions(t)
+        for q in range(1, t.order + 1):
+            assert np.allclose(conds[q], 0.0, atol=1e-13), (t.name, q)
+        if t.order < 5:
+            assert not np.allclose(conds[t.order + 1], 0.0, atol=1e-13), t.name
+    # the embedded 4th-order weights of Dormand-Prince (b - E) are of order 4, not 5
+    emb = dc.replace(DOPRI5, b=DOPRI5.b - DOPRI5_E, order=4)
+    c4 = _order_conditions(emb)
+    assert all(np.allclose(c4[q], 0.0, atol=1e-13) for q in range(1, 5))
+    assert not np.allclose(c4[5], 0.0, atol=1e-13)
