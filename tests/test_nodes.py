@@ -239,4 +239,7 @@ def test_a_frozen_alive_counter_trips_the_input_timeout_like_silence(bus_cfg, re
             time.sleep(0.002)
         first = recorder.wait("ValveCommand", lambda r: r.values["CtrlState"] == State.FAULT, 2.0)
         assert first is not None
+        # not before the input timeout has run since the counter froze (the frames kept coming:
+        # only the frozen counter can have tripped it), and not much after it
+        assert first.timestamp - t_freeze >= 20e-3 - 2e-3
         assert first.timestamp - t_freeze <= 20e-3 + 2e-3 + 100e-3

@@ -185,9 +185,24 @@ def test_sampled_controller_delay_moves_the_switch_later(paper):
 
 
 def test_sampled_controller_sees_only_the_quantised_position(paper):
+    """Coordinates that differ by less than the resolution and do not straddle one of its steps
+    are the same coordinates to a controller that sees x rounded: identical strokes; exact
+    position, they differ; a coarse resolution moves the braking start by up to half a step."""
     q = 1e-5
-    a = simulate_stroke(paper, 0.355, 0.385, controller=SampledController(1e-3, position_resolution=q))
-    assert a.reached
+    ctrl = SampledController(1e-3, position_resolution=q)
+    a = simulate_stroke(paper, 0.3550012, 0.385, controller=ctrl, record=False)
+    b = simulate_stroke(paper, 0.3550038, 0.385, controller=ctrl, record=False)
+    assert a.reached and a.final_velocity == b.final_velocity and a.braking_start_time == b.braking_start_time
+    # 2 mm steps: 354.1 and 355.9 mm lie in one step (both brake when x reads 356 mm), while a
+    # controller that sees x exactly brakes some scans apart for them
+    coarse = SampledController(1e-3, position_resolution=2e-3)
+    exact = SampledController(1e-3)
+    c1 = simulate_stroke(paper, 0.3541, 0.385, controller=coarse, record=False)
+    c2 = simulate_stroke(paper, 0.3559, 0.385, controller=coarse, record=False)
+    assert c1.braking_start_time == c2.braking_start_time and c1.final_velocity == c2.final_velocity
+    e1 = simulate_stroke(paper, 0.3541, 0.385, controller=exact, record=False)
+    e2 = simulate_stroke(paper, 0.3559, 0.385, controller=exact, record=False)
+    assert e2.braking_start_time - e1.braking_start_time >= 3e-3       # 1.8 mm at ~0.4 m/s: 4 scans
     with pytest.raises(ParameterError, match="scan period"):
         simulate_stroke(paper, controller=SampledController(0.0))
 

@@ -180,10 +180,11 @@ def test_downloads_killed_at_random_points_boot_old_or_new_never_a_mix(tmp_path)
     flash = tmp_path / "flash"
     banks = FlashBanks(str(flash))
     banks.install(pack(small_table(seq=1)))
+    old = FlashBanks(str(flash)).table
     rng = random.Random(99)
     seq = 1
     for trial in range(10):
-        new = small_table(seq=seq + 1, scale=trial)
+        new = small_table(seq=seq + 1, scale=trial + 2)      # never the entries of an earlier table
         img_path = tmp_path / f"new{trial}.bin"
         img_path.write_bytes(pack(new))
         p = subprocess.Popen([sys.executable, str(script), str(flash), str(img_path)], stdout=subprocess.PIPE, text=True)
@@ -193,10 +194,12 @@ def test_downloads_killed_at_random_points_boot_old_or_new_never_a_mix(tmp_path)
         boot = FlashBanks(str(flash))
         assert boot.table is not None, boot.boot_errors
         assert boot.table.sequence in (seq, seq + 1)
-        expect = new if boot.table.sequence == seq + 1 else None
-        if expect is not None:
-            np.testing.assert_allclose(boot.table.entries, new.entries, atol=1e-6)
+        # whichever booted is whole: the new image's entries, or exactly the old table's
+        expect = new if boot.table.sequence == seq + 1 else old
+        np.testing.assert_allclose(boot.table.entries, expect.entries, atol=1e-6)
+        assert not np.allclose(new.entries, old.entries)
         seq = boot.table.sequence
+        old = boot.table
 
 
 def test_lookup_on_and_between_grid_points():
