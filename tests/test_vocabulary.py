@@ -121,3 +121,21 @@ def test_the_controller_exits_non_zero_when_it_ends_in_fault(bus_cfg):
                        cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     assert r.returncode == 1, r.stderr
     assert "FAULT" in r.stderr and "bus opened" in r.stderr
+
+
+def test_a_lockstep_recording_on_simulated_time_on_request(bus_cfg, tmp_path):
+    """--log-time simulated: every frame at its instant of simulated time (one scan per valve
+    frame), whatever the wall clock did; and a .log names the bus's real channel."""
+    import can
+    import numpy as np
+    from tools.bench import Scenario, run_bench
+    log = tmp_path / "run.log"
+    res = run_bench(Scenario(bus=bus_cfg, cycles=1, log_time="simulated"), log_path=str(log))
+    frames = list(can.LogReader(str(log)))
+    valve = [f for f in frames if f.arbitration_id == dbc.face.frame_id("ValveCommand")]
+    t = np.array([f.timestamp for f in valve])
+    assert len(valve) > 1000 and np.allclose(np.diff(t), 1e-3, atol=1e-9)
+    assert frames[-1].timestamp == pytest.approx(res.report["wire"]["duration_simulated_s"], abs=0.05)
+    assert {f.channel for f in frames} == {bus_cfg.channel}
+    with pytest.raises(dbc.ParameterError, match="lockstep"):
+        Scenario(clock="realtime", log_time="simulated").validate()

@@ -72,6 +72,9 @@ class Scenario:
     #: record is kept in ``learned_dir`` (default: the flash directory)
     learn: bool = False
     learned_dir: str | None = None
+    #: the timestamps of a recording (--log): "wall" (when the bench received each frame) or, in
+    #: lockstep, "simulated" (each frame at its instant of simulated time, from the scan counters)
+    log_time: str = "wall"
     #: run even when the contract's worst-case bus load at this scan and bitrate exceeds 100 %
     #: (a lockstep run on a virtual bus does not care; a real bus would lose frames)
     force_bus_load: bool = False
@@ -98,6 +101,10 @@ class Scenario:
         number("max impact", self.max_impact, 0.0, 10.0, "m/s", lo_open=True)
         number("settle", self.settle, 0.0, 60.0, "s")
         number("poll spin", self.poll_spin, 0.0, 0.1, "s")
+        if self.log_time not in ("wall", "simulated"):
+            raise ParameterError(f"log_time must be wall or simulated, got {self.log_time!r}")
+        if self.log_time == "simulated" and self.clock != "lockstep":
+            raise ParameterError("simulated-time recordings are for the lockstep clock (realtime is wall time)")
         for name in ("compensate", "learn", "force_bus_load"):
             if not isinstance(getattr(self, name), bool):
                 raise ParameterError(f"{name} must be true or false, got {getattr(self, name)!r}")
@@ -403,10 +410,11 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
     try:
         bus = dbc.open_bus(ctrl_cfg)
         writer = None
-        if log_path:
-            # a candump .log names its channel: the bus's own (python-can writes "vcan0" on any bus)
-            extra = {"channel": str(ctrl_cfg.kwargs()["channel"])} if log_path.lower().endswith(".log") else {}
-            writer = can.Logger(log_path, **extra)
+        # a candump .log names its channel: the bus's own (python-can writes "vcan0" on any bus)
+        log_extra = {"channel": str(ctrl_cfg.kwargs()["channel"])} if log_path and log_path.lower().endswith(".log") \
+            else {}
+        if log_path and sc.log_time == "wall":
+            writer = can.Logger(log_path, **log_extra)
         recorder = Recorder(bus, [tap] + ([writer] if writer else [])).start()
         if wire_faults:
             relay = NodeProcess(node_command(
@@ -490,6 +498,8 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
     shutil.rmtree(work, ignore_errors=True)
     with tap.lock:
         frames = list(tap.frames)
+    if log_path and sc.log_time == "simulated":
+        _write_simulated(log_path, frames, sc.period, log_extra)
     rep = analyse(frames, _as_flashed(sc))
     if outcome == "completed" and not all(r["ok"] for r in rep["strokes"]):
         outcome = "impact limit exceeded"
@@ -521,6 +531,16 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
             rep["processes"][name]["stderr_tail"] = err[-5:]
     rep["explanation"] = _explain(rep, sc)
     return BenchResult(sc, rep, log_path, frames)   # the scenario as run: its coordinates filled in
+
+
+def _write_simulated(path: str, frames: list, period: float, extra: dict) -> None:
+    """The recording with every frame at its simulated time (lockstep), written after the run."""
+    from tools.report import simulated_times
+    with can.Logger(path, **extra) as w:
+        for f, t in zip(frames, simulated_times(frames, period)):
+            w.on_message_received(can.Message(timestamp=float(t), arbitration_id=f.arbitration_id,
+                                              is_extended_id=f.is_extended_id, data=f.data, dlc=f.dlc,
+                                              channel=f.channel, is_error_frame=f.is_error_frame))
 
 
 def _settle(tap: "_Tap", sc: Scenario, fw: NodeProcess, plant: NodeProcess) -> None:

@@ -14,7 +14,7 @@ from dbc.face import ControllerState, ValvePhase, modulus, span
 if TYPE_CHECKING:  # pragma: no cover
     from tools.bench import Scenario
 
-__all__ = ["analyse", "unwrap_counter", "APPROACH_SLACK", "DIRECTION_PERSISTS"]
+__all__ = ["analyse", "unwrap_counter", "simulated_times", "APPROACH_SLACK", "DIRECTION_PERSISTS"]
 
 
 def _decode_all(frames):
@@ -31,6 +31,26 @@ def _decode_all(frames):
             continue
         out.append((f.timestamp, name, v))
     return out, malformed, unknown
+
+
+def simulated_times(frames, period: float) -> list[float]:
+    """Lockstep: every frame's simulated time [s], from the valve frames' scan counters (each
+    scan is one period; the counter unwrapped), interpolated between them by the wall clock."""
+    import numpy as np
+    fid = dbc.face.frame_id("ValveCommand")
+    walls, counters = [], []
+    for f in frames:
+        if f.arbitration_id == fid and not f.is_error_frame:
+            try:
+                _, v = dbc.decode_message(f)
+            except dbc.DecodeError:
+                continue
+            walls.append(f.timestamp)
+            counters.append(v["ScanCounter"])
+    if len(walls) < 2:
+        return [f.timestamp - (frames[0].timestamp if frames else 0.0) for f in frames]
+    sim = np.array(unwrap_counter(counters), dtype=float) * period
+    return list(np.interp([f.timestamp for f in frames], np.array(walls), sim))
 
 
 def unwrap_counter(values, bits: int = 16) -> list[int]:

@@ -42,6 +42,8 @@ def add_subparser(sub) -> None:
                    help="a stroke whose largest impact on either cap exceeds this fails the run "
                         "(default 0.15 m/s; exit status 3)")
     p.add_argument("--log", metavar="FILE", help="record every frame (.blf, .asc, or .log = candump format)")
+    p.add_argument("--log-time", choices=("wall", "simulated"), default=None,
+                   help="the recording's timestamps: wall clock (default) or, in lockstep, simulated time")
     p.add_argument("--json", action="store_true", help="the report as JSON")
     p.add_argument("--plot", metavar="FILE.png", help="position, velocity, pressures and valve against time "
                                                      "(with --learn: the convergence, stroke by stroke)")
@@ -92,6 +94,8 @@ def scenario_from_args(args):
         ch["flash_dir"] = args.flash
     if args.busy_wait:
         ch["busy_wait"] = True
+    if args.log_time:
+        ch["log_time"] = args.log_time
     if args.force_bus_load:
         ch["force_bus_load"] = True
     if args.compensate:
