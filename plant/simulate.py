@@ -407,16 +407,17 @@ def simulate_strokes(
     TRK0 = np.zeros((n, K.NTRACK))
     RS0 = np.zeros((n, K.NRESUME))
     todo = np.ones(n, dtype=bool)       # strokes that still need a run of their own
-    uniq = {id(p): p for p in plist}.values()
+    uniq = {p: p for p in plist}.values()     # by value: equal parameter sets are one cylinder
     timed = any(p.valve_timed for p in uniq)
     # (a timed valve's state and the cushions' edges are not in the shared phases' bookkeeping)
     # (nor friction's breakaway events: the shared prefix does not locate them)
     if controller is None and n >= 16 and not timed and not any(p.lc1 > 0 or p.lc2 > 0 or p.friction
                                                                 for p in uniq):
-        # strokes of one cylinder (one parameter object) from one starting state share work
+        # strokes of one cylinder (equal parameters, whichever objects hold them) from one starting
+        # state share work
         groups: dict[tuple, list[int]] = {}
         for i, p in enumerate(plist):
-            groups.setdefault((id(p), Y0[i].tobytes()), []).append(i)
+            groups.setdefault((p, Y0[i].tobytes()), []).append(i)
         shared = [np.asarray(idx) for idx in groups.values() if len(idx) >= 4]
         for sel in shared:
             _share_prefix(plist[sel[0]], Y0[sel[0]], direction, x1, x2, sel, ymap, dsign, brake_region, h,
@@ -458,7 +459,7 @@ def _prepare(params, x1, x2, direction, y0):
     """Parameters, coordinates and start states of a batch, broadcast and checked:
     (plist, Q, x1, x2, Y0) with n rows each."""
     plist = _as_param_list(params)
-    for p in {id(p): p for p in plist}.values():
+    for p in {p: p for p in plist}.values():
         p.validate()
     x1 = np.asarray(x1, dtype=np.float64)
     x2 = np.asarray(x2, dtype=np.float64)
@@ -470,13 +471,13 @@ def _prepare(params, x1, x2, direction, y0):
     elif len(plist) != n:
         raise ParameterError(f"{len(plist)} parameter sets for {n} strokes")
     vec = {}
-    Q = np.array([vec.setdefault(id(p), p.to_vector()) for p in plist]).reshape(n, NQ)
+    Q = np.array([vec.setdefault(p, p.to_vector()) for p in plist]).reshape(n, NQ)
     x1 = np.broadcast_to(x1.reshape(-1), (n,)).copy()
     x2 = np.broadcast_to(x2.reshape(-1), (n,)).copy()
     _validate_coordinates(direction, Q, x1, x2)
     if y0_arr is None:
         uniq = {}
-        Y0 = np.array([uniq.setdefault(id(p), initial_state(p, direction)) for p in plist]).reshape(n, NSTATE)
+        Y0 = np.array([uniq.setdefault(p, initial_state(p, direction)) for p in plist]).reshape(n, NSTATE)
     else:
         if y0_arr.shape[-1] != NSTATE:
             raise ParameterError(f"y0 must have {NSTATE} entries per stroke, got shape {y0_arr.shape}")

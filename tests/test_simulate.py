@@ -223,3 +223,13 @@ def test_other_tableaus_agree_with_rk4(paper, method, rtol):
     ref = simulate_stroke(paper, 0.355, 0.385, record=False)
     r = simulate_stroke(paper, 0.355, 0.385, method=method, record=False)
     assert r.reached and abs(r.final_velocity / ref.final_velocity - 1) < rtol
+
+
+def test_work_is_shared_by_parameter_value_not_by_object():
+    """Strokes of equal parameter sets held by distinct objects are strokes of one cylinder: the
+    same shared phases, the same results as one object's."""
+    x1 = np.linspace(0.36, 0.38, 64)
+    same = [CylinderParams() for _ in range(64)]
+    a = simulate_strokes(same, x1, 0.39, "extend")
+    b = simulate_strokes(CylinderParams(), x1, 0.39, "extend")
+    assert np.array_equal(a.final_velocity, b.final_velocity) and np.array_equal(a.stroke_time, b.stroke_time)
