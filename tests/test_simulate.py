@@ -228,6 +228,7 @@ def test_other_tableaus_agree_with_rk4(paper, method, rtol):
 def test_work_is_shared_by_parameter_value_not_by_object():
     """Strokes of equal parameter sets held by distinct objects are strokes of one cylinder: the
     same shared phases, the same results as one object's."""
+    from plant.params import CylinderParams
     x1 = np.linspace(0.36, 0.38, 64)
     same = [CylinderParams() for _ in range(64)]
     a = simulate_strokes(same, x1, 0.39, "extend")
