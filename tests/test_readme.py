@@ -151,3 +151,12 @@ def test_every_readme_command_runs_as_written(start, cmds, tmp_path, bus_cfg):
         for p in background:
             p.kill()
             p.wait(10)
+
+
+def test_the_readmes_python_snippets_run():
+    """Every ```python block of the README runs as written."""
+    text = open(README, encoding="utf-8").read()
+    blocks = re.findall(r"```python\n(.*?)```", text, re.S)
+    assert blocks
+    for code in blocks:
+        exec(compile(code, "README", "exec"), {})
