@@ -60,6 +60,11 @@ class BusConfig:
 
     def kwargs(self) -> dict:
         iface = self.interface or "udp_multicast"
+        fixed = sorted(set(self.extra) & set(BUS_FIELDS + ("hop_limit", "fd")))
+        if fixed:
+            raise ParameterError(f"bus keyword(s) {', '.join(fixed)} cannot be given as extra keywords: interface, "
+                                 "channel, bitrate and port have their own options, and the embedded bus's hop_limit "
+                                 "and fd are fixed (frames never leave the host)")
         kw = dict(self.extra)
         kw["interface"] = iface
         if iface == "udp_multicast":

@@ -55,6 +55,8 @@ def _run(capsys, *argv):
     (["simulate", "--direction", "cycle", "--dwell", "300", "--scan-period", "1", "--compensate", "--json"],
      "simulate"),
     (["optimize", "--json", "--no-progress"], "optimize"),
+    (["optimize", "--method", "grid", "--x1-range", "340:380:20", "--x2-range", "380,385,390", "--json",
+      "--no-progress"], "optimize"),
     (["compare", "--json"], "compare"),
 ])
 def test_the_simulation_commands_json_follows_the_schema(capsys, argv, kind):

@@ -38,7 +38,7 @@ def test_grid_zones_resemble_table_1(paper):
     z = {row["zone"]: row for row in g.zones()}
     # the lowest final velocities need braking to start late
     assert z[4]["points"] > 0 and z[1]["points"] > 0
-    assert z[4]["x1_pct"][1] > z[1]["x1_pct"][1] - 1e-9
+    assert z[4]["x1_over_L_percent"][1] > z[1]["x1_over_L_percent"][1] - 1e-9
     b1, b2, bv = g.best()
     assert bv < 0.2
 

@@ -22,10 +22,10 @@ def _bus(argv, env=None, monkeypatch=None):
 
 def test_python_cans_short_options_and_bus_kwargs_reach_can_bus():
     cfg = _bus(["-i", "socketcan", "-c", "vcan0", "-b", "250000", "--bus-kwargs", "receive_own_messages=True",
-                "fd=False"])
+                "app_name=bench"])
     kw = cfg.kwargs()
     assert kw["interface"] == "socketcan" and kw["channel"] == "vcan0" and kw["bitrate"] == 250000
-    assert kw["receive_own_messages"] is True and kw["fd"] is False
+    assert kw["receive_own_messages"] is True and kw["app_name"] == "bench"
     assert "options" in cfg.describe()
     with pytest.raises(SystemExit):
         _bus(["--bus-kwargs", "not a pair"])
@@ -44,7 +44,12 @@ def test_a_bus_table_takes_any_can_bus_keyword_and_refuses_what_it_cannot_be(tmp
 
 
 def test_the_embedded_bus_stays_host_local_whatever_kwargs_say():
-    kw = _bus(["--bus-kwargs", "hop_limit=5"]).kwargs()
+    """Keywords that would change which bus is opened, or let frames leave the host, are refused
+    by name, not silently overridden."""
+    for bad in ("hop_limit=5", "channel=ff15::1", "interface=socketcan", "port=5000", "fd=False"):
+        with pytest.raises(dbc.ParameterError, match=bad.split("=")[0]):
+            _bus(["--bus-kwargs", bad]).kwargs()
+    kw = _bus([]).kwargs()
     assert kw["hop_limit"] == 0 and kw["channel"].startswith("ff11:")
     with pytest.raises(dbc.ParameterError, match="ff11"):
         _bus(["-c", "ff15::1"]).kwargs()

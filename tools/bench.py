@@ -131,7 +131,7 @@ class Scenario:
         self.bus.kwargs()
         load = self.bus_load()
         if load > 1.0 and not self.force_bus_load:
-            raise ParameterError(f"a {self.period * 1e3:g} ms scan at {self.bitrate // 1000:g} kbit/s needs "
+            raise ParameterError(f"a {self.period * 1e3:g} ms scan at {(self.bus.bitrate or self.bitrate) // 1000:g} kbit/s needs "
                                  f"{load:.0%} of the bus (worst-case stuffing): it does not fit; a slower scan or a "
                                  "faster bitrate, or force_bus_load (--force-bus-load) to run it anyway")
         return self
@@ -140,9 +140,10 @@ class Scenario:
         """The contract's worst-case bus load at this scan period and bitrate (a fraction)."""
         per = self.period * 1e3
         over = {"ValveCommand": per}
+        bitrate = self.bus.bitrate or self.bitrate
         if self.clock == "lockstep":
             over["PlantKinematics"] = per     # answered every scan
-        return dbc.bus_load(self.bitrate, over)["total"]
+        return dbc.bus_load(bitrate, over)["total"]
 
 
 def resolve_coordinates(sc: Scenario) -> tuple[Scenario, str]:
@@ -217,9 +218,15 @@ def load_scenario(path: str, base: Scenario | None = None) -> Scenario:
                 raise ParameterError(f"{path}: [bench] {k} must be [x1, x2] in mm")
             ch[k] = tuple(number(f"{path}: [bench] {k}", a, 0.0, 2000.0, "mm") * 1e-3 for a in v)
     if "params" in doc:
+        from tools.commands.common import _numbers_from_file
+        if not isinstance(doc["params"], dict):
+            raise ParameterError(f"{path}: [params] must be a table")
+        _numbers_from_file(doc["params"], f"{path}: [params]")
         ch["params"] = dict(doc["params"])
     if "bus" in doc:
         ch["bus"] = dbc.BusConfig(**dbc.validate_bus_table(doc["bus"], path), source=path)
+        if ch["bus"].bitrate is not None:
+            ch["bitrate"] = ch["bus"].bitrate        # one bitrate: the bus's (the report and the load use it)
     if "faults" in doc:
         f = doc["faults"]
         fk = {"drop": ("drop", 1.0), "corrupt": ("corrupt", 1.0), "delay_ms": ("delay", 1e-3),

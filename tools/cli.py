@@ -86,6 +86,7 @@ def main(argv=None) -> int:
         return int(e.code or 0) if not isinstance(e.code, str) else EXIT_INPUT
     logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2),
                         format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger("dbc.bus").setLevel(logging.INFO)   # every command says which bus it opened
     try:
         return int(args.func(args) or 0)
     except Exception as e:

@@ -126,12 +126,13 @@ class GridResult:
         for k, (lo, hi) in enumerate(bands, 1):
             m = self.reached & (self.final_velocity >= lo) & (self.final_velocity < hi)
             if not np.any(m):
-                rows.append({"zone": k, "v_min_m_s": lo, "v_max_m_s": hi, "points": 0})
+                rows.append({"zone": k, "v_min_m_s": lo, "v_max_m_s": hi, "points": 0,
+                             "x1_over_L_percent": None, "x2_over_L_percent": None})
                 continue
             rows.append({
                 "zone": k, "v_min_m_s": lo, "v_max_m_s": hi, "points": int(m.sum()),
-                "x1_pct": (float(X1[m].min() / L * 100), float(X1[m].max() / L * 100)),
-                "x2_pct": (float(X2[m].min() / L * 100), float(X2[m].max() / L * 100)),
+                "x1_over_L_percent": (float(X1[m].min() / L * 100), float(X1[m].max() / L * 100)),
+                "x2_over_L_percent": (float(X2[m].min() / L * 100), float(X2[m].max() / L * 100)),
             })
         return rows
 

@@ -214,7 +214,7 @@ def analyse(frames: list, sc: Scenario) -> dict:
     lock = sc.clock == "lockstep"
     # the controller's and the plant's own sequences: a foreign frame (listed by
     # tools.recording.foreign_frames) must not open a stroke or move the piston in the report
-    valves = _sequenced(dec, "ValveCommand", "ScanCounter", 1 << 16, sc.clock)
+    valves = _sequenced(dec, "ValveCommand", "ScanCounter", modulus("ValveCommand", "ScanCounter"), sc.clock)
     kin = _sequenced(dec, "PlantKinematics", "Seq", modulus("PlantKinematics", "Seq"), sc.clock)
     status = [(t, v) for t, n, v in dec if n == "ControllerStatus"]
     pstat = [(t, v) for t, n, v in dec if n == "PlantStatus"]

@@ -88,6 +88,7 @@ def params_from_args(args) -> CylinderParams:
         table = doc.get("params", {})
         if not isinstance(table, dict):
             raise ParameterError(f"{args.config}: [params] must be a table")
+        _numbers_from_file(table, f"{args.config}: [params]")
         values.update(table)
     for flag, name in (("stroke", "L"), ("mass", "m"), ("pressure", "pm"), ("load", "P")):
         v = getattr(args, flag)
@@ -95,6 +96,16 @@ def params_from_args(args) -> CylinderParams:
             values[name] = v
     values.update(param_items(args.param))
     return from_user_units(values, base=preset_base(getattr(args, "preset", None)))
+
+
+def _numbers_from_file(table: dict, where: str) -> None:
+    """In a file a number is a number: "200" (a string) is refused, as true is (only --param
+    takes text, which it converts)."""
+    for k, v in table.items():
+        if k == "valve":
+            continue
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ParameterError(f"{where} {k} must be a number, got {v!r}")
 
 
 def param_items(items) -> dict:

@@ -122,8 +122,8 @@ def _print(out: dict) -> None:
             for z in v:
                 if z["points"]:
                     print(f"  zone {z['zone']}: {z['v_min_m_s']:.2f}-{z['v_max_m_s']:.2f} m/s  "
-                          f"x1 {z['x1_pct'][0]:.1f}-{z['x1_pct'][1]:.1f} %  "
-                          f"x2 {z['x2_pct'][0]:.1f}-{z['x2_pct'][1]:.1f} %  ({z['points']} points)")
+                          f"x1 {z['x1_over_L_percent'][0]:.1f}-{z['x1_over_L_percent'][1]:.1f} %  "
+                          f"x2 {z['x2_over_L_percent'][0]:.1f}-{z['x2_over_L_percent'][1]:.1f} %  ({z['points']} points)")
                 else:
                     print(f"  zone {z['zone']}: {z['v_min_m_s']:.2f}-{z['v_max_m_s']:.2f} m/s  (no points)")
         elif isinstance(v, dict):

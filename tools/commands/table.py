@@ -29,7 +29,7 @@ def _axis(text: str, name: str, scale: float):
             a, b, st = (float(v) for v in text.split(":"))
             if not all(math.isfinite(v) for v in (a, b, st)) or st <= 0 or b < a:
                 raise ValueError
-            count = math.floor((b - a) / st + 0.5) + 1
+            count = math.floor((b - a) / st * (1 + 1e-12) + 1e-9) + 1    # STOP never passed (parse_range's rule)
             if count > MAX_AXIS_POINTS:
                 raise ParameterError(f"{name} {text!r} has {count} values, more than {MAX_AXIS_POINTS}")
             vals = a + st * np.arange(count)
