@@ -113,10 +113,18 @@ def test_a_bus_load_over_100_percent_is_refused_unless_forced(capsys):
     assert Scenario(period=0.3e-3, bitrate=125_000, force_bus_load=True).validate().bus_load() > 5
 
 
-def test_errors_speak_the_users_units(capsys):
-    assert main(["bench", "--bitrate", "5"]) == 2
+@pytest.mark.parametrize("argv,needle", [
+    (["bench", "--bitrate", "5"], "10000..1000000"),
+    (["compare", "--dwell", "-1"], "within 0..60000 ms, got '-1'"),
+    (["compare", "--scan-period", "0.01"], "within 0.1..100 ms"),
+    (["compare", "--cycles", "0"], "--cycles"),
+    (["simulate", "--stroke", "-1"], "mm (exclusive), got '-1'"),
+    (["table", "generate", "--stroke", "1:5:1"], "10..2000 mm"),
+])
+def test_errors_speak_the_users_units(capsys, argv, needle):
+    assert main(argv) == 2
     err = capsys.readouterr().err
-    assert "10000..1000000" in err and "e+06" not in err
+    assert needle in err and "e+06" not in err, err
 
 
 def test_the_controller_exits_non_zero_when_it_ends_in_fault(bus_cfg):

@@ -1,7 +1,9 @@
 """``pneumohil compare``: the air bill, position-switched braking against end-position cushions."""
 from __future__ import annotations
 
-from .common import add_param_options, params_from_args, print_json
+from dbc.options import arg_number, arg_whole, check_output
+
+from .common import PLOT_SUFFIXES, add_param_options, params_from_args, print_json
 
 __all__ = ["add_subparser"]
 
@@ -12,35 +14,28 @@ def add_subparser(sub) -> None:
                                    "(coordinates by the table generator's rule) against the same cylinder with "
                                    "end-position cushions and the valve switched only at the ends; supply air "
                                    "per cycle (kg, NL), cycle and stroke times, impacts.")
-    p.add_argument("--cycles", type=int, default=3, help="cycles, the first from rest (default 3)")
-    p.add_argument("--dwell", type=float, default=300.0, metavar="MS", help="dwell at each end [ms] (default 300)")
-    p.add_argument("--scan-period", type=float, default=1.0, metavar="MS", help="controller scan [ms] (default 1)")
-    p.add_argument("--latency", type=float, default=0.2, metavar="MS", help="scan start to valve [ms] (default 0.2)")
-    p.add_argument("--cushion-length", type=float, metavar="MM",
+    p.add_argument("--cycles", type=arg_whole(1, 50), default=3, help="cycles, the first from rest (1..50, default 3)")
+    p.add_argument("--dwell", type=arg_number(0.0, 60_000.0, "ms"), default=300.0, metavar="MS",
+                   help="dwell at each end [ms] (default 300)")
+    p.add_argument("--scan-period", type=arg_number(0.1, 100.0, "ms"), default=1.0, metavar="MS",
+                   help="controller scan [ms] (default 1)")
+    p.add_argument("--latency", type=arg_number(0.0, 100.0, "ms"), default=0.2, metavar="MS",
+                   help="scan start to valve [ms] (default 0.2)")
+    p.add_argument("--cushion-length", type=arg_number(1.0, 200.0, "mm"), metavar="MM",
                    help="cushions of the conventional drive (default: the cylinder's, else 30 mm)")
-    p.add_argument("--cushion-throttle", type=float, metavar="MM2", help="their throttle area (default 6 mm²)")
+    p.add_argument("--cushion-throttle", type=arg_number(0.01, 100.0, "mm²"), metavar="MM2",
+                   help="their throttle area (default 6 mm²)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--plot", metavar="FILE.png", help="position and cumulative supply air of both drives")
     add_param_options(p)
     p.set_defaults(func=_do_compare)
 
 
-def _check(name, v, lo, hi):
-    if v is not None and not (lo <= v <= hi):
-        raise ValueError(f"{name} must be within {lo:g}..{hi:g}, got {v!r}")
-
-
 def _do_compare(args) -> int:
     from tools.compare import DEFAULT_CUSHION, compare
-    _check("--cycles", args.cycles, 1, 50)
-    _check("--dwell", args.dwell, 0, 10_000)
-    _check("--scan-period", args.scan_period, 0.1, 100)
-    _check("--latency", args.latency, 0, 100)
-    _check("--cushion-length", args.cushion_length, 1, 200)
-    _check("--cushion-throttle", args.cushion_throttle, 0.01, 100)
     params = params_from_args(args)
     if args.plot:
-        open(args.plot, "ab").close()     # writable before the work
+        check_output(args.plot, "--plot", PLOT_SUFFIXES)     # writable before the work, nothing left behind
     cushion = None
     if args.cushion_length is not None or args.cushion_throttle is not None:
         lc = (args.cushion_length or DEFAULT_CUSHION[0] * 1e3) * 1e-3
