@@ -100,14 +100,19 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"error: {message}\n(see {self.prog} --help)\n")
 
 
-def _version(prog: str) -> str:
+def package_version() -> str:
+    """pneumohil's version and the CAN contract's (the DBC's VERSION), as ``--version`` says it."""
     try:
         from importlib.metadata import version
         v = version("pneumohil")
-    except Exception:  # pragma: no cover
+    except Exception:  # pragma: no cover - not installed
         v = "unknown"
     from .contract import database
-    return f"{prog} (pneumohil {v}, CAN contract {database().version})"
+    return f"pneumohil {v} (CAN contract {database().version})"
+
+
+def _version(prog: str) -> str:
+    return f"{prog}: {package_version()}"
 
 
 def node_main(argv, prog: str, description: str, tag: str, add_arguments, run_from_args) -> int:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import json
 import logging
 import threading
@@ -617,7 +618,7 @@ def run_from_args(args) -> int:
         cyl = (args.stroke * 1e-3, args.mass, args.pressure * 1e6)
     from .security import load_secret
     secret, source = load_secret(args.secret_file)
-    if args.flash and args.secret_file is None and not __import__("os").environ.get("PNEUMOHIL_SECRET"):
+    if args.flash and args.secret_file is None and not os.environ.get("PNEUMOHIL_SECRET"):
         log.warning("security access uses %s", source)
     bus_cfg = bus_config_from_args(args)
     poll_spin = poll_spin_from_args(args)
@@ -649,7 +650,7 @@ def run_from_args(args) -> int:
                     json.dump(rep, f, indent=2)
             net.check()
     if node.engine.state == State.FAULT:
-        print(f"error: the controller ended in FAULT ({node.engine.fault.meaning})", file=__import__("sys").stderr)
+        print(f"error: the controller ended in FAULT ({node.engine.fault.meaning})", file=sys.stderr)
         return EXIT_INCOMPLETE      # the run did not go through, like a bench run that ends in FAULT
     return 0
 

@@ -36,16 +36,8 @@ class Parser(argparse.ArgumentParser):
 
 def version() -> str:
     """pneumohil's version and the CAN contract's (the DBC's VERSION)."""
-    try:
-        from importlib.metadata import version as _v
-        v = _v("pneumohil")
-    except Exception:  # pragma: no cover - not installed
-        v = "unknown"
-    try:
-        from dbc import database
-        return f"pneumohil {v} (CAN contract {database().version})"
-    except Exception:  # pragma: no cover
-        return f"pneumohil {v}"
+    from dbc.nodecli import package_version
+    return package_version()
 
 
 def _common_options(p: argparse.ArgumentParser, top: bool) -> None:

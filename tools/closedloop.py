@@ -20,7 +20,7 @@ from dbc.face import edge_microseconds, saturate, wrap
 from dbc.errors import ParameterError
 from firmware_sim.compensation import Compensation
 from firmware_sim.learning import LearnConfig, Learner
-from firmware_sim.node import VALVE_TYPES, solenoids
+from firmware_sim.node import solenoids
 from firmware_sim.program import ControlProgram, Coordinates, Direction, InputImage
 from plant.model import V as _V, X as _X
 from plant.node import PlantModel
@@ -166,5 +166,3 @@ def compensation_for(params: CylinderParams, latency: float = 0.0) -> Compensati
     return Compensation(latency=latency, tau_on=params.tau_on, tau_off=params.tau_off,
                         valve_type=int(params.valve)).validate()
 
-
-VALVES = VALVE_TYPES

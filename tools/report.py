@@ -296,7 +296,6 @@ def _learned_x1(strokes: list, learning: dict | None) -> None:
         s.setdefault("x1_table_mm", s["x1_mm"])
     if not learning:
         return
-    hist = {"extend": [h for h in learning["history"]], "retract": []}
     hist = {d: [h for h in learning["history"] if h["direction"] == d] for d in ("extend", "retract")}
     for s in strokes:
         queue = hist[s["direction"]]
