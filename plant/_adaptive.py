@@ -31,7 +31,7 @@ import numpy as np
 from numba import njit, prange
 
 from . import valve as VALVE
-from ._kernels import (BREAKAWAY_TOL, TK_IMPMAX, TK_NIMPACT, TK_REBOUND, _settled, _stiction_margin,
+from ._kernels import (BREAKAWAY_TOL, EQUILIBRIUM, TK_IMPMAX, TK_NIMPACT, TK_REBOUND, _settled, _stiction_margin,
                        cushion_edge, new_track, note_impact, record, region_of, track, write_metrics)
 from ._kernels import RECW
 from .integrate import Tableau, make_crossing_locator, make_level_locator
@@ -63,6 +63,17 @@ H_MAX = 1e-2
 #: a stroke (or its hold) gives up after this many steps and stops where it is (not reached):
 #: a bound on the work of a pathological plant, never met by a sane one (~10^2..10^4 steps)
 MAX_STEPS = 1_000_000
+#: In the hold after the arrival the pressure of a chamber within this fraction of its
+#: reservoir's at both ends of a step is left out of the error test (its temperature stays in;
+#: see :func:`error_norm`).  A piston resting on its stop there leaves a cold exhaust chamber a
+#: few pascals above the atmosphere, its outflow balancing the wall heat across the flow
+#: function's infinite slope at sigma = 1: a stiff balance that held an explicit step at ~0.1 ms
+#: for the whole hold (10x the work of the stroke itself; now ~4x less).  0.1 % is 100 Pa at the
+#: atmosphere and 600 Pa at a 0.6 MPa supply, a few newtons on a piston that kilonewtons hold on
+#: its stop: the impacts, the rebound and where the hold leaves the piston are the same, and the
+#: next stroke from the state it leaves arrives within 1e-5 of its velocity
+#: (tests/test_adaptive.py).  The stroke keeps EQUILIBRIUM (its results are unchanged).
+HOLD_EQUILIBRIUM = 1e-3
 #: the first trial step of a stroke [s] (the controller finds its own within a few steps)
 H_FIRST = 1e-5
 #: per-component scale added to |y| in the error test (Pa, K, Pa, K, m, m/s, kg x4): where a
@@ -100,27 +111,32 @@ locate_level = make_level_locator(ramp_step)
 
 
 @njit(cache=True, error_model="numpy")
-def error_norm(y, yn, K, E, h, rtol, scale, u, q):
+def error_norm(y, yn, K, E, h, rtol, scale, u, q, band):
     """The largest component of the embedded error estimate over its tolerance (<= 1: accept).
 
     Left out: the air accumulators (nothing depends on them; they follow the step); the
     pressure and temperature of a chamber in equilibrium with its reservoir at both ends of the
     step (:func:`plant._kernels._settled`: the flow function's infinite slope at sigma = 1 flips
     the flow by millipascals there, which no step size resolves and nothing depends on; the
-    fixed kernel leaves those flips alone too); x and v of a piston held by stiction at the
+    fixed kernel leaves those flips alone too); the pressure alone of a chamber within ``band``
+    of its reservoir's (the stroke passes :data:`plant._kernels.EQUILIBRIUM`, which adds
+    nothing, the hold :data:`HOLD_EQUILIBRIUM`); x and v of a piston held by stiction at the
     step's start (where it breaks away inside the step, :func:`physical_event` cuts the step at
     the breakaway, up to which the piston does not move)."""
     n = y.shape[0]
     worst = 0.0
-    skip1 = skip2 = False
+    skip1 = skip2 = wide1 = wide2 = False
     if u[1] == 0.0 and (u[0] == 0.0 or u[0] == 1.0):
         pr1 = q[_PA] if u[0] > 0.5 else q[_PM]
         pr2 = q[_PM] if u[0] > 0.5 else q[_PA]
         skip1 = _settled(y[P1], yn[P1], pr1)
         skip2 = _settled(y[P2], yn[P2], pr2)
+        wide1 = abs(y[P1] - pr1) < band * pr1 and abs(yn[P1] - pr1) < band * pr1
+        wide2 = abs(y[P2] - pr2) < band * pr2 and abs(yn[P2] - pr2) < band * pr2
     held = q[_FRIC] > 0.0 and y[V] == 0.0 and _stiction_margin(y, q) > 0.0
     for i in range(NPHYS):
-        if (skip1 and (i == P1 or i == T1)) or (skip2 and (i == P2 or i == T2)) or (held and (i == X or i == V)):
+        if (skip1 and (i == P1 or i == T1)) or (skip2 and (i == P2 or i == T2)) or (held and (i == X or i == V)) \
+                or (wide1 and i == P1) or (wide2 and i == P2):
             continue
         e = 0.0
         for s in range(E.shape[0]):
@@ -268,7 +284,7 @@ def valve_input(vs, t, u):
 
 
 @njit(cache=True, error_model="numpy")
-def controlled_step(y, t, h, vs, q, rtol, A, b, E, K, ytmp, yn, u, scale, limit):
+def controlled_step(y, t, h, vs, q, rtol, A, b, E, K, ytmp, yn, u, scale, limit, band):
     """Trial steps from y at t until one passes the error test; the step never crosses the
     valve's next break nor ``limit``.  Returns (the accepted step, the next trial step,
     rejections); yn holds the step's end, u the valve input it took."""
@@ -284,7 +300,7 @@ def controlled_step(y, t, h, vs, q, rtol, A, b, E, K, ytmp, yn, u, scale, limit)
         if hs < 1e-14:
             hs = 1e-14
         ramp_step(y, u, q, hs, A, b, K, ytmp, yn)
-        err = error_norm(y, yn, K, E, hs, rtol, scale, u, q)
+        err = error_norm(y, yn, K, E, hs, rtol, scale, u, q, band)
         if err != err:                 # a nan (a stage outside the model's domain): shrink
             err = 1e10
         if err <= 1.0 or hs <= 1e-12:
@@ -299,9 +315,10 @@ def controlled_step(y, t, h, vs, q, rtol, A, b, E, K, ytmp, yn, u, scale, limit)
 
 
 @njit(cache=True, error_model="numpy")
-def hold_adaptive(y, vs, q, t0, duration, h, rtol, A, b, E, trk, scale, rec, nrec):
+def hold_adaptive(y, vs, q, t0, duration, h, rtol, A, b, E, trk, scale, rec, nrec, band):
     """The piston over ``duration`` after t0 with the valve as ``vs`` schedules it: impacts,
-    cushions, stiction and reversals located as in the stroke.  Returns the next trial step."""
+    cushions, stiction and reversals located as in the stroke; a chamber within ``band`` of its
+    reservoir is left out of the error test (:data:`HOLD_EQUILIBRIUM`).  Returns the next trial step."""
     K = np.empty(b.shape[0] * NSTATE)
     ytmp = np.empty(NSTATE)
     yn = np.empty(NSTATE)
@@ -318,7 +335,7 @@ def hold_adaptive(y, vs, q, t0, duration, h, rtol, A, b, E, trk, scale, rec, nre
             t += s
             track(y, t, trk)
             continue
-        hs, h, _ = controlled_step(y, t, h, vs, q, rtol, A, b, E, K, ytmp, yn, u, scale, t_end)
+        hs, h, _ = controlled_step(y, t, h, vs, q, rtol, A, b, E, K, ytmp, yn, u, scale, t_end, band)
         s, ev = physical_event(y, yn, u, q, hs, A, b, K, ytmp, yc, trk, t, stall)
         stall = stall + 1 if ev == 1 and s == 0.0 else 0
         t += s
@@ -330,10 +347,10 @@ def hold_adaptive(y, vs, q, t0, duration, h, rtol, A, b, E, trk, scale, rec, nre
 
 @njit(cache=True, error_model="numpy")
 def stroke_adaptive(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_max, hold, latch, valve0, timed,
-                    A, b, E, met, rec):
+                    A, b, E, met, rec, hold_band):
     """One stroke of :func:`plant._kernels.stroke_event` (``timed``: of ``stroke_timed``, the
     valve ``valve0`` before it) with error-controlled steps; same metrics row (M_STEPS: the
-    accepted steps)."""
+    accepted steps); ``hold_band``: the hold's :data:`HOLD_EQUILIBRIUM`."""
     K = np.empty(b.shape[0] * NSTATE)
     ytmp = np.empty(NSTATE)
     yn = np.empty(NSTATE)
@@ -368,7 +385,7 @@ def stroke_adaptive(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_
             events += 1
             track(y, t, trk)
             continue
-        hs, h, _ = controlled_step(y, t, h, vs, q, rtol, A, b, E, K, ytmp, yn, u, scale, t_max)
+        hs, h, _ = controlled_step(y, t, h, vs, q, rtol, A, b, E, K, ytmp, yn, u, scale, t_max, EQUILIBRIUM)
         steps += 1
         rn = region_of(yn[X], surf)
         if rn != region and zero_run >= 3:
@@ -428,9 +445,9 @@ def stroke_adaptive(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_
                 # leaves the valve as it was until then (stroke_event's ``ylast``)
                 vs = VALVE.new_valve(ylast)
             if late > 0.0:
-                h, nrec = hold_adaptive(y, vs, q, t, late, h, rtol, A, b, E, post, scale, rec, nrec)
+                h, nrec = hold_adaptive(y, vs, q, t, late, h, rtol, A, b, E, post, scale, rec, nrec, hold_band)
             VALVE.command(vs, t + late, ymap[term_region], q)
-            h, nrec = hold_adaptive(y, vs, q, t + late, hold - late, h, rtol, A, b, E, post, scale, rec, nrec)
+            h, nrec = hold_adaptive(y, vs, q, t + late, hold - late, h, rtol, A, b, E, post, scale, rec, nrec, hold_band)
             nimpact = post[TK_NIMPACT]
             impmax = post[TK_IMPMAX]
             back = post[TK_REBOUND]
@@ -441,10 +458,10 @@ def stroke_adaptive(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_
 
 @njit(cache=True, parallel=True, error_model="numpy")
 def batch_adaptive(Y0, Q, SURF, ymap, term_region, brake_region, dsign, rtol, t_max, hold, latch, valve0, TIMED,
-                   A, b, E, MET):
+                   A, b, E, MET, hold_band):
     n = Y0.shape[0]
     for i in prange(n):
         rec = np.empty((0, RECW))
         stroke_adaptive(Y0[i], Q[i], SURF[i], ymap, term_region, brake_region, dsign, rtol, t_max, hold, latch,
-                        valve0[i], TIMED[i], A, b, E, MET[i], rec)
+                        valve0[i], TIMED[i], A, b, E, MET[i], rec, hold_band)
 

@@ -78,3 +78,38 @@ def test_adaptive_method_refuses_what_it_does_not_do():
         simulate_strokes(CylinderParams(), [0.35], [0.385], method="dopri5", controller=SampledController(1e-3))
     with pytest.raises(ParameterError, match="outside the stroke"):
         simulate_strokes(CylinderParams(), [0.5], [0.385], method="dopri5")
+
+
+@pytest.mark.parametrize("params", [CylinderParams().replace(tau_on=0.004, tau_off=0.006), REAL],
+                         ids=["dead-time valve", "every effect"])
+def test_the_holds_wider_equilibrium_band_changes_nothing_that_is_reported(params):
+    """In the hold the pressure of a chamber within HOLD_EQUILIBRIUM (0.1 %) of its reservoir is
+    left out of the error test (the stiff balance there held the step at ~0.1 ms).  Against the
+    stroke's tight band: the stroke bit for bit, the same impacts after the arrival, the rebound,
+    the state the hold leaves and the air drawn, and the next stroke from that state arriving
+    within the kernel's stated 1e-5 of its velocity; hard hits that bounce included."""
+    from plant import _adaptive as AD
+    from plant import _kernels as K
+    from plant.simulate import _simulate_adaptive
+    x1 = np.array([0.30, 0.33, 0.35, 0.36, 0.37])      # hard (bouncing) to soft
+    x2 = np.full(x1.shape, params.x_end)
+    kw = dict(t_max=5.0, y0=None, controller=None, valve0=None, method="dopri5", hold=0.5, latch=1.2e-3,
+              chunk=512, progress=None, rtol=1e-8)
+    plist = [params.replace() for _ in x1]
+    wide = _simulate_adaptive(plist, x1, x2, "extend", **kw)
+    tight = _simulate_adaptive(plist, x1, x2, "extend", hold_band=K.EQUILIBRIUM, **kw)
+    assert AD.HOLD_EQUILIBRIUM > 10 * K.EQUILIBRIUM
+    for m in (K.M_REACHED, K.M_VFINAL, K.M_TEND, K.M_TBRAKE, K.M_STEPS, K.M_EVENTS):   # the stroke itself
+        np.testing.assert_array_equal(wide.metrics[:, m], tight.metrics[:, m])
+    assert np.any(tight.impacts > 1)                      # some do bounce
+    np.testing.assert_array_equal(wide.impacts, tight.impacts)
+    np.testing.assert_allclose(wide.max_impact, tight.max_impact, rtol=1e-6)
+    np.testing.assert_allclose(wide.travel_back, tight.travel_back, atol=1e-7)
+    np.testing.assert_allclose(wide.y_end[:, 4], tight.y_end[:, 4], atol=1e-9)           # x [m]
+    np.testing.assert_allclose(wide.y_end[:, [0, 2]], tight.y_end[:, [0, 2]], rtol=1e-4)  # p1, p2
+    np.testing.assert_allclose(wide.y_end[:, [1, 3]], tight.y_end[:, [1, 3]], rtol=3e-3)  # T1, T2
+    np.testing.assert_allclose(wide.air[:, 0], tight.air[:, 0], rtol=1e-4)                # supply air
+    nxt = [simulate_strokes(plist, np.full(x1.shape, 0.06), np.full(x1.shape, params.x_start), "retract",
+                            y0=b.y_end, method="dopri5", rtol=1e-8) for b in (wide, tight)]
+    assert np.all(nxt[1].reached)
+    np.testing.assert_allclose(nxt[0].final_velocity, nxt[1].final_velocity, rtol=1e-5)
