@@ -8,7 +8,8 @@ Methods (the registry :data:`METHODS`):
 * ``critical`` – braking to the end of the stroke (x2 at the end, paper Fig. 7): the critical
   braking start below which the piston no longer arrives without reversing, located by
   bracketing and batched bisection to 0.01 mm, and the braking start that gives a requested
-  final velocity with no rebound.
+  final velocity with no rebound: the table generator's search (:mod:`tools.cliff`) for one
+  cylinder.
 
 Everything is in SI; all strokes of a search run batched through :func:`simulate_strokes`.
 """
@@ -36,8 +37,6 @@ __all__ = [
 
 #: Final-velocity bands of the paper's Table 1 [m/s], zone 1 (worst) to zone 4 (best).
 PAPER_ZONES = ((0.5, 0.9), (0.35, 0.5), (0.2, 0.35), (0.01, 0.2))
-#: Below this reverse travel [m] a stroke counts as having no rebound.
-NO_REBOUND = 1e-6
 
 
 def _coords(params: CylinderParams, direction: str, x1, x2=None):
@@ -183,80 +182,40 @@ class CriticalResult:
         return abs(self.x1 - self.x_critical)
 
 
-def _ksection(pred, lo: float, hi: float, resolution: float, k: int):
-    """Shrink [lo, hi] with pred(lo) False, pred(hi) True, by k interior points per round."""
-    n = 0
-    while abs(hi - lo) > resolution:
-        xs = np.linspace(lo, hi, k + 2)[1:-1]
-        ok = pred(xs)
-        n += xs.size
-        idx = np.argmax(ok) if np.any(ok) else xs.size
-        new_hi = xs[idx] if idx < xs.size else hi
-        new_lo = xs[idx - 1] if idx > 0 else lo
-        lo, hi = new_lo, new_hi
-    return lo, hi, n
-
-
 def critical_braking(params: CylinderParams, direction: str = "extend", *,
                      target_velocity: float = 0.03, resolution: float = 1e-5,
                      h: float = 1e-4, t_max: float = 5.0, scan_points: int = 64, k: int = 16,
                      progress: Callable[[int], None] | None = None) -> CriticalResult:
-    """One-dimensional search with braking to the end of the stroke (paper Fig. 7)."""
+    """One-dimensional search with braking to the end of the stroke (paper Fig. 7), from rest:
+    the table generator's cliff search (:func:`tools.cliff.search`) for one cylinder, its scan
+    over the whole stroke (``scan_points``), k-section by ``k`` points a round, the cliff to
+    ``resolution`` and the target to a tenth of it.  ``curve``: every stroke the search ran."""
     params.validate()
+    if direction not in ("extend", "retract"):
+        raise ParameterError(f"direction must be extend or retract, got {direction!r}")
     if not (math.isfinite(target_velocity) and target_velocity > 0):
         raise ParameterError(f"target velocity must be > 0 m/s, got {target_velocity!r}")
     if not (math.isfinite(resolution) and resolution > 0):
         raise ParameterError(f"resolution must be > 0 m, got {resolution!r}")
-    ext = direction == "extend"
-    x2 = params.x_end if ext else params.x_start
-    # u measures the braking start from the far end backwards: u = 0 -> no braking at all
-    far = params.x_end if ext else params.x_start
-    travel = params.x_end - params.x_start
-    count = [0]
+    for name, v, lo in (("scan_points", scan_points, 3), ("k", k, 1)):
+        if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= 10_000:
+            raise ParameterError(f"{name} must be a whole number in {lo}..10000, got {v!r}")
+    from tools import cliff
 
-    def run(u):
-        x1 = far - u if ext else far + u
-        b = simulate_strokes(params, x1, x2, direction, h=h, t_max=t_max)
-        count[0] += len(b)
-        if progress:
-            progress(len(b))
-        return b
+    def simulate(P, X1, X2, direction_, Y0, hold, latch, k_):
+        return simulate_strokes(P, X1, X2, direction_, h=h, t_max=t_max, y0=Y0, hold=hold, latch=latch)
 
-    def ok_of(b):
-        return b.reached & (b.rebound < NO_REBOUND)
-
-    # coarse scan from the far end: the cliff lies where 'arrives without reversing' ends
-    us = np.linspace(0.0, travel, scan_points)
-    b = run(us)
-    ok = ok_of(b)
-    if not ok[0]:
-        raise ParameterError("the stroke does not arrive even without braking: check pressure, load and mass")
-    bad = np.nonzero(~ok)[0]
-    if bad.size == 0:
-        raise ParameterError("every braking start arrives without reversing: no cliff within the stroke")
-    first_bad = int(bad[0])
-    u_ok, u_bad = float(us[first_bad - 1]), float(us[first_bad])
-    # bisection on u: pred(u) = NOT ok (rising in u)
-    lo, hi, _ = _ksection(lambda u: ~ok_of(run(u)), u_ok, u_bad, resolution, k)
-    u_crit = lo  # largest u (earliest braking) still ok, within the resolution
-    x_crit = far - u_crit if ext else far + u_crit
-    # the braking start for the target velocity: v falls as u grows towards the cliff
-    def too_slow(u):
-        bb = run(u)
-        return ~(bb.reached & (bb.final_velocity >= target_velocity) & (bb.rebound < NO_REBOUND)) | (u > u_crit)
-
-    v_at_crit = float(run(np.array([u_crit])).final_velocity[0])
-    if v_at_crit >= target_velocity:
-        u_t = u_crit
-    else:
-        lo2, hi2, _ = _ksection(too_slow, 0.0, u_crit, resolution / 10, k)
-        u_t = lo2
-    x1 = far - u_t if ext else far + u_t
-    fin = run(np.array([u_t]))
-    curve = (far - us if ext else far + us, b.final_velocity.copy(), ok.copy())
-    return CriticalResult(direction, float(x_crit), float(x1), float(x2), float(target_velocity),
-                          float(fin.final_velocity[0]), float(fin.rebound[0]), float(fin.stroke_time[0]),
-                          float(resolution), count[0], curve)
+    st = cliff.Strokes(simulate, progress)
+    d = cliff.Braking([params], direction)
+    c = cliff.search(d, st, target_velocity=target_velocity, resolution=resolution, target_resolution=resolution / 10,
+                     scan_fraction=1.0, scan_points=scan_points, k=k, trace=True)
+    fin = simulate_strokes(params, d.x1(c.u_target), d.far, direction, h=h, t_max=t_max)
+    u, ok, v = c.samples[0]
+    u, first = np.unique(u, return_index=True)      # each braking start once, in order
+    return CriticalResult(direction, float(d.x1(c.u_crit)[0]), float(d.x1(c.u_target)[0]), float(d.far[0]),
+                          float(target_velocity), float(fin.final_velocity[0]), float(fin.rebound[0]),
+                          float(fin.stroke_time[0]), float(resolution), st.count + 1,
+                          (d.x1(u), v[first], ok[first]))
 
 
 #: name -> callable; the CLI looks methods up here.

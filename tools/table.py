@@ -64,13 +64,14 @@ from firmware_sim.table import FIG1_MAP, FLASH_ADDRESS, CoordinateTable, TableEr
 from plant import CylinderParams, ParameterError, simulate_strokes
 from plant.model import initial_state
 from plant.simulate import StrokeBatch
+from tools import cliff
+from tools.cliff import Braking, Strokes
 from tools.robust import UncertaintySet
 
 __all__ = ["GridSpec", "TableResult", "generate_table", "prove_table", "ProofResult", "fit_relation",
            "write_outputs", "read_image", "coordinates_for", "GENERATOR"]
 
 GENERATOR = "pneumohil table 2"
-NO_REBOUND = 1e-6
 #: a cell whose proof fails is lowered by its deficit plus this [m]
 CORRECTION_EXTRA = 5e-6
 
@@ -162,46 +163,6 @@ class TableResult:
     proof_seconds: float = 0.0
 
 
-class _Dir:
-    """Braking distance u <-> braking start x1 for one direction of many cylinders."""
-
-    def __init__(self, params: list, direction: str):
-        self.ext = direction == "extend"
-        self.direction = direction
-        self.far = np.array([p.x_end if self.ext else p.x_start for p in params])
-        self.travel = np.array([p.x_end - p.x_start for p in params])
-        self.sgn = -1.0 if self.ext else 1.0   # x1 = far + sgn * u
-        self.lo = np.array([p.x_start for p in params])
-        self.hi = np.array([p.x_end for p in params])
-
-    def x1(self, u):
-        return np.clip(self.far + self.sgn * u, self.lo, self.hi)
-
-    def u(self, x1):
-        return (np.asarray(x1) - self.far) * self.sgn
-
-
-def _run(params, d: _Dir, U, y0, hold, counter, progress, x2=None, latch=0.0):
-    """Strokes of braking distances U (n, k) for n cylinders (start states y0 (n, NSTATE) or None:
-    from rest), braking to the end (or to ``x2`` (n,)).  -> dict of (n, k) arrays."""
-    U = np.asarray(U, dtype=float)
-    n, k = U.shape
-    P = [p for p in params for _ in range(k)]
-    X1 = np.clip(d.far[:, None] + d.sgn * U, d.lo[:, None], d.hi[:, None]).reshape(-1)
-    X2 = np.repeat(d.far if x2 is None else np.asarray(x2, dtype=float), k)
-    Y0 = None if y0 is None else np.repeat(np.asarray(y0, dtype=float), k, axis=0)
-    b = _strokes(P, X1, X2, d.direction, Y0, hold, min(latch, hold), k)
-    counter[0] += len(b)
-    if progress:
-        progress(len(b))
-    ok = (b.reached & (b.rebound < NO_REBOUND)).reshape(n, k)
-    v = np.where(b.reached, b.final_velocity, np.nan).reshape(n, k)
-    imp = np.where(b.reached, b.max_impact, np.inf).reshape(n, k)
-    vmax = b.metrics[:, 9].reshape(n, k)
-    return {"ok": ok, "v": v, "impact": imp, "vmax": vmax, "y_end": b.y_end.reshape(n, k, -1),
-            "air": b.air[:, 0].reshape(n, k)}
-
-
 class _Context:
     """How the strokes of the table being made run: the engine (None: one call here, today's
     path) and the kernel (tools.distribute)."""
@@ -244,100 +205,41 @@ def _over_plants(a, nv, reduce):
     return np.tile(reduce(a.reshape(nv, -1), axis=0), nv)
 
 
-def _bisect(pred, lo, hi, resolution, k=15):
-    """Largest u in [lo, hi] with pred(u) True, for each row (pred(lo) True, pred(hi) False),
-    to ``resolution``; pred takes (n, k) and returns (n, k) booleans, monotone (True below)."""
-    lo, hi = lo.copy(), hi.copy()
-    while np.any(hi - lo > resolution):
-        f = np.linspace(0, 1, k + 2)[1:-1]
-        Uk = lo[:, None] + (hi - lo)[:, None] * f[None, :]
-        okk = pred(Uk)
-        bad = np.where(~okk, np.arange(k)[None, :], k).min(axis=1)
-        n = len(lo)
-        new_lo = np.where(bad > 0, Uk[np.arange(n), np.maximum(bad - 1, 0)], lo)
-        new_hi = np.where(bad < k, Uk[np.arange(n), np.minimum(bad, k - 1)], hi)
-        lo, hi = new_lo, new_hi
-    return lo
-
-
-def _critical(params, d: _Dir, spec: GridSpec, y0, counter, progress):
-    """(u_crit, u_target, vmax at u_target) per cylinder, from start states y0 (or rest)."""
-    n = len(params)
-    run = lambda U: _run(params, d, U, y0, 0.0, counter, progress)  # noqa: E731
-    # 1. a coarse scan of the braking distance from 0 (no braking) over the last part of the stroke
-    S = 24
-    frac = np.linspace(0.0, 0.2, S)   # the cliff lies in the last 15 % for the paper's ranges
-    U = d.travel[:, None] * frac[None, :]
-    ok = run(U)["ok"]
-    if np.any(ok.all(axis=1)):         # not found there: look over the rest of the stroke
-        frac = np.linspace(0.0, 0.6, 3 * S)
-        U = d.travel[:, None] * frac[None, :]
-        ok = run(U)["ok"]
-    if not np.all(ok[:, 0]):
-        i = int(np.argmin(ok[:, 0]))
-        raise ParameterError(f"cylinder {_describe(params[i])} does not arrive even without braking")
-    S = U.shape[1]
-    first_bad = np.where(~ok, np.arange(S)[None, :], S).min(axis=1)
-    if np.any(first_bad == S):
-        i = int(np.argmax(first_bad == S))
-        raise ParameterError(f"cylinder {_describe(params[i])}: no cliff within the last 60 % of the stroke")
-    lo = U[np.arange(n), first_bad - 1]   # ok
-    hi = U[np.arange(n), first_bad]       # not ok
-    # 2. bisect the cliff: largest braking distance that still arrives without reversing
-    u_crit = _bisect(lambda Uk: run(Uk)["ok"], lo, hi, spec.resolution)
-    # 3. the braking distance for the target velocity: v falls as u grows towards the cliff;
-    # the target lies just above the cliff: bracket it within 5 % of the travel, widen if not
-    r = run(np.stack([u_crit, np.maximum(u_crit - 0.05 * d.travel, 0.0)], axis=1))
-    vc = r["v"]
-    reach_target = vc[:, 0] < spec.target_velocity
-    wide = ~(vc[:, 1] >= spec.target_velocity)
-    tlo = np.where(wide, 0.0, np.maximum(u_crit - 0.05 * d.travel, 0.0))
-
-    def fast_enough(Uk):   # still at or above the target (so not yet too slow): True below
-        rr = run(Uk)
-        return rr["ok"] & (rr["v"] >= spec.target_velocity)
-    sel = np.flatnonzero(reach_target)
-    u_target = u_crit.copy()
-    if sel.size:
-        sub = [params[i] for i in sel]
-        ds = _Dir(sub, d.direction)
-        ys = None if y0 is None else np.asarray(y0)[sel]
-
-        def fe(Uk):
-            rr = _run(sub, ds, Uk, ys, 0.0, counter, progress)
-            return rr["ok"] & (rr["v"] >= spec.target_velocity)
-        u_target[sel] = _bisect(fe, tlo[sel], u_crit[sel], spec.resolution)
-    vmax = run(u_target[:, None])["vmax"][:, 0]
-    return u_crit, u_target, vmax
-
-
-def _describe(p: CylinderParams) -> str:
-    return f"L={p.L * 1e3:g} mm, m={p.m:g} kg, pm={p.pm * 1e-6:g} MPa"
-
-
-def _states_after(params, d: _Dir, u, y0, dwell, latch, counter, progress):
+def _states_after(st: Strokes, d: Braking, u, y0, dwell, latch):
     """The state a stroke of braking distance u from y0 (None: rest) and the dwell after it
     leave: where the next stroke of the cycle starts."""
-    return _run(params, d, u[:, None], y0, dwell, counter, progress, latch=latch)["y_end"][:, 0]
+    return st.run(d, u[:, None], y0, dwell, latch=latch)["y_end"][:, 0]
 
 
-def _entries(params, d: _Dir, spec: GridSpec, states, counter, progress, nv=1):
+def _cliffs(st: Strokes, d: Braking, spec: GridSpec, y0, nv: int, memo: dict):
+    """:func:`tools.cliff.search` for every row of d from y0, the nv plants of each cylinder as
+    one group (plant-major rows); the same search (direction and start states) is made once."""
+    key = (d.direction, None if y0 is None else np.asarray(y0, dtype=float).tobytes())
+    if key not in memo:
+        groups = np.arange(len(d)) % (len(d) // nv) if nv > 1 else None
+        memo[key] = cliff.search(d, st, target_velocity=spec.target_velocity, resolution=spec.resolution, y0=y0,
+                                 groups=groups)
+    return memo[key]
+
+
+def _entries(st: Strokes, d: Braking, spec: GridSpec, states, nv=1, memo=None):
     """Table braking distances for one direction, safe from every start state in ``states``
     (each (n, NSTATE) or None for rest) and, for a robust table, for every one of the ``nv``
-    plants of each cylinder (``params`` plant-major); velocities on time and late, largest
+    plants of each cylinder (d's rows plant-major); velocities on time and late, largest
     impact (the worst over the plants)."""
-    parts = [_critical(params, d, spec, y0, counter, progress) for y0 in states]
-    u_crit = _over_plants(np.min([p[0] for p in parts], axis=0), nv, np.min)
-    u_target = _over_plants(np.max([p[1] for p in parts], axis=0), nv, np.max)
-    delta = _over_plants(np.max([p[2] for p in parts], axis=0), nv, np.max) * (spec.scan_period + spec.latency)
+    memo = {} if memo is None else memo
+    parts = [_cliffs(st, d, spec, y0, nv, memo) for y0 in states]
+    u_crit = _over_plants(np.min([c.u_crit for c in parts], axis=0), nv, np.min)
+    u_target = _over_plants(np.max([c.u_target for c in parts], axis=0), nv, np.max)
+    delta = _over_plants(np.max([c.vmax for c in parts], axis=0), nv, np.max) * (spec.scan_period + spec.latency)
     u_table = np.maximum(np.minimum(u_target + delta, u_crit - spec.cliff_clearance), 0.0)
     hold = max(spec.dwell or 0.0, spec.settle)
-    v_on = np.zeros(len(params))
-    v_late = np.zeros(len(params))
-    imp = np.zeros(len(params))
+    v_on = np.zeros(len(d))
+    v_late = np.zeros(len(d))
+    imp = np.zeros(len(d))
     for y0 in states:
-        r = _run(params, d, np.stack([u_table, np.maximum(u_table - delta, 0.0)], axis=1), y0, hold, counter,
-                 progress, latch=spec.scan_period + spec.latency)
+        r = st.run(d, np.stack([u_table, np.maximum(u_table - delta, 0.0)], axis=1), y0, hold,
+                   latch=spec.scan_period + spec.latency)
         v_on = np.fmax(v_on, np.where(r["ok"][:, 0], r["v"][:, 0], np.nan))
         v_late = np.fmax(v_late, np.where(r["ok"][:, 1], r["v"][:, 1], np.nan))
         imp = np.maximum(imp, r["impact"].max(axis=1))
@@ -347,25 +249,25 @@ def _entries(params, d: _Dir, spec: GridSpec, states, counter, progress, nv=1):
             "v_on_time": v_on, "v_worst": v_late, "impact": imp}
 
 
-def _cycle_entries(params, spec: GridSpec, counter, progress, nv=1):
+def _cycle_entries(st: Strokes, params, spec: GridSpec, nv=1):
     """Both directions' entries for the spec's operating cycle (``nv`` plants per cylinder,
     plant-major: one entry for all of them)."""
-    ext, ret = _Dir(params, "extend"), _Dir(params, "retract")
+    ext, ret = Braking(params, "extend"), Braking(params, "retract")
+    memo = {}
     if spec.dwell is None:
-        return (_entries(params, ext, spec, [None], counter, progress, nv),
-                _entries(params, ret, spec, [None], counter, progress, nv))
+        return _entries(st, ext, spec, [None], nv, memo), _entries(st, ret, spec, [None], nv, memo)
     rest = np.array([initial_state(p, "extend") for p in params])
     # round 0: the first extend from rest, and the retract after it
-    e0 = _entries(params, ext, spec, [rest], counter, progress, nv)
+    e0 = _entries(st, ext, spec, [rest], nv, memo)
     lat = spec.scan_period + spec.latency
-    r1 = _states_after(params, ext, e0["u"], rest, spec.dwell, lat, counter, progress)
-    q0 = _entries(params, ret, spec, [r1], counter, progress, nv)
-    s_e = _states_after(params, ret, q0["u"], r1, spec.dwell, lat, counter, progress)
-    # round 1: extends from rest and from the cycle's state, retracts after each
-    e1 = _entries(params, ext, spec, [rest, s_e], counter, progress, nv)
-    r1 = _states_after(params, ext, e1["u"], rest, spec.dwell, lat, counter, progress)
-    r2 = _states_after(params, ext, e1["u"], s_e, spec.dwell, lat, counter, progress)
-    q1 = _entries(params, ret, spec, [r1, r2], counter, progress, nv)
+    r1 = _states_after(st, ext, e0["u"], rest, spec.dwell, lat)
+    q0 = _entries(st, ret, spec, [r1], nv, memo)
+    s_e = _states_after(st, ret, q0["u"], r1, spec.dwell, lat)
+    # round 1: extends from rest (the search of round 0) and from the cycle's state, retracts after each
+    e1 = _entries(st, ext, spec, [rest, s_e], nv, memo)
+    r1 = _states_after(st, ext, e1["u"], rest, spec.dwell, lat)
+    r2 = _states_after(st, ext, e1["u"], s_e, spec.dwell, lat)
+    q1 = _entries(st, ret, spec, [r1, r2], nv, memo)
     return e1, q1
 
 
@@ -408,14 +310,15 @@ def generate_table(spec: GridSpec, base: CylinderParams = CylinderParams(), sequ
 def _generate(spec, base, sequence, progress, prove) -> TableResult:
     t0 = time.perf_counter()
     params = spec.cylinders(base)
-    counter = [0]
+    st = Strokes(_strokes, progress)
+    counter = st.counter
     n = len(params)
     unc = spec.uncertainty
     plants = unc.plants(params) if unc is not None else params
-    e, r = _cycle_entries(plants, spec, counter, progress, 1 if unc is None else unc.count())
+    e, r = _cycle_entries(st, plants, spec, 1 if unc is None else unc.count())
     e, r = ({k: v[:n] for k, v in x.items()} for x in (e, r))
     shape = spec.shape
-    ext, ret = _Dir(params, "extend"), _Dir(params, "retract")
+    ext, ret = Braking(params, "extend"), Braking(params, "retract")
     entries = np.stack([ext.x1(e["u"]), ext.far, ret.x1(r["u"]), ret.far], axis=1).reshape(shape + (4,))
     both = lambda key: np.stack([e[key], r[key]], axis=1).reshape(shape + (2,))  # noqa: E731
     meta = _metadata(spec, base)
@@ -580,8 +483,8 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter) -> 
     cyc = meta.get("cycle", {"from_rest": True, "dwell_s": None})
     dwell = None if cyc.get("from_rest", True) else float(cyc.get("dwell_s") or 0.0)
     hold = max(dwell or 0.0, float(meta.get("settle", 0.5)))
-    counter = counter if counter is not None else [0]
-    n0 = counter[0]
+    st = Strokes(_strokes, progress, counter)
+    n0 = st.count
     q, cells = _proof_points(table, points_per_cell, seed)
     params = [base.replace(L=float(L), m=float(m), pm=float(p)) for L, m, p in q]
     coords = np.array([table.lookup(L, m, p) for L, m, p in q])
@@ -591,12 +494,12 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter) -> 
         nv = unc.count()
         params = unc.plants(params)
         q, coords, cells = np.tile(q, (nv, 1)), np.tile(coords, (nv, 1)), cells * nv
-    dirs = {"extend": _Dir(params, "extend"), "retract": _Dir(params, "retract")}
+    dirs = {"extend": Braking(params, "extend"), "retract": Braking(params, "retract")}
     u = {"extend": dirs["extend"].u(coords[:, 0]), "retract": dirs["retract"].u(coords[:, 2])}
     x2 = {"extend": coords[:, 1], "retract": coords[:, 3]}
 
     def go(direction, U, y0, hold_):
-        return _run(params, dirs[direction], U, y0, hold_, counter, progress, x2=x2[direction], latch=period)
+        return st.run(dirs[direction], U, y0, hold_, x2=x2[direction], latch=period)
 
     # the start states of the cycle, with the looked-up coordinates themselves
     if dwell is None:
@@ -643,14 +546,14 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter) -> 
             # how far each point is from its cliff: a lower bound where safe (the clearance);
             # at the unsafe ones, the cliff itself (the deficit that the cell must be lowered by)
             if bad.size:
-                sub = [params[i] for i in bad]
-                ds = _Dir(sub, direction)
+                ds = dirs[direction].take(bad)
                 ys = None if y0 is None else y0[bad]
 
-                def ok_(Uk, sub=sub, ds=ds, ys=ys, bad=bad):
-                    return _run(sub, ds, Uk, ys, 0.0, counter, progress, x2=x2[direction][bad])["ok"]
+                def ok_(Uk, rows, ds=ds, ys=ys, bad=bad):
+                    return st.run(ds.take(rows), Uk, None if ys is None else ys[rows], 0.0,
+                                  x2=x2[direction][bad[rows]])["ok"]
                 u_hi = uu[bad] + clearance
-                u_crit = _bisect(ok_, np.zeros(bad.size), u_hi, 1e-6)
+                u_crit, _ = cliff.bisect(ok_, np.zeros(bad.size), u_hi, 1e-6)
                 for i, uc in zip(bad, u_crit):
                     failures.append({"L": float(q[i, 0]), "m": float(q[i, 1]), "p": float(q[i, 2]),
                                      "direction": direction, "direction_index": di, "state": name,
@@ -664,7 +567,7 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter) -> 
                       failures=failures, v_on_time_max=v_on_max, v_late_max=v_late_max, impact_max=imp_max, seed=seed,
                       points_per_cell=points_per_cell,
                       node_figures={k: v.reshape(table.entries.shape[:3] + (2,)) for k, v in fig.items()})
-    res.strokes = counter[0] - n0
+    res.strokes = st.count - n0
     res.seconds = time.perf_counter() - t0
     return res
 
@@ -680,8 +583,8 @@ def coordinates_for(params: CylinderParams, *, scan_period: float = 1e-3, latenc
     spec.validate()
     base = params
     cyl = [base]
-    e, r = _cycle_entries(cyl, spec, [0], None)
-    ext, ret = _Dir(cyl, "extend"), _Dir(cyl, "retract")
+    e, r = _cycle_entries(Strokes(_strokes), cyl, spec)
+    ext, ret = Braking(cyl, "extend"), Braking(cyl, "retract")
     info = {"v_on_time_m_s": [float(e["v_on_time"][0]), float(r["v_on_time"][0])],
             "v_late_m_s": [float(e["v_worst"][0]), float(r["v_worst"][0])],
             "max_impact_m_s": [float(e["impact"][0]), float(r["impact"][0])],

@@ -1,0 +1,235 @@
+"""The cliff search: one batched search for the critical braking start, for one cylinder or many.
+
+Braking to the end of the stroke, the braking distance u (measured from the end the stroke runs
+to: u = 0 is no braking at all) has a *cliff* (MODEL.md): the largest u with which the piston
+still arrives without turning back.  Beyond it the piston stops short, turns back and hits
+hard.  :func:`search` finds, for every row of a batch (cylinders, start states, plants of an
+uncertainty set):
+
+* ``u_crit``: the cliff, to ``resolution`` (the largest u found that still arrives);
+* ``u_target``: the largest u that still arrives at or above the target final velocity (the
+  velocity falls as u grows towards the cliff; where even the cliff arrives faster than the
+  target, u_target is the cliff);
+* ``vmax``: the largest velocity of the stroke braking at u_target.
+
+It is one search for every caller: the table generator (:mod:`tools.table`, the whole grid in
+one batch a round, every plant of a robust table's set side by side) and ``pneumohil optimize
+--method critical`` (:func:`tools.optimize.critical_braking`, a batch of one).
+
+**How.**  A coarse scan of u over the last ``scan_fraction`` of the travel (widened to 60 % where
+the cliff is not there), then k-section (``k`` points a round, every round one batch over all
+the rows still open) of the bracket around the first stroke that fails; the target likewise,
+bracketed within 5 % of the travel below the cliff (widened to the whole range where the target
+lies further).  Rows that have reached the resolution stop; so do the rows of a *group* (the
+plants of one cylinder: ``groups``) that can no longer decide the group's result (a row whose
+bracket lies wholly above the group's smallest cliff bracket is not its cliff; one wholly below
+its largest target bracket is not its target): the group's smallest cliff and largest target
+are the same numbers as with every row refined, for a fraction of the strokes.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from plant import CylinderParams, ParameterError
+
+__all__ = ["NO_REBOUND", "Braking", "Strokes", "Cliff", "search", "bisect"]
+
+#: Below this reverse travel before the arrival [m] a stroke counts as arriving without turning back.
+NO_REBOUND = 1e-6
+#: the cliff lies in the last 15 % of the travel for the paper's ranges: the first scan's share
+SCAN_FRACTION = 0.2
+SCAN_POINTS = 24
+#: where the first scan finds no cliff: the share of the travel scanned next
+WIDE_FRACTION = 0.6
+#: points a k-section round
+K = 15
+
+
+class Braking:
+    """Braking distance u <-> braking start x1 for one direction of many cylinders."""
+
+    def __init__(self, params: list, direction: str):
+        self.params = list(params)
+        self.direction = direction
+        self.ext = direction == "extend"
+        self.far = np.array([p.x_end if self.ext else p.x_start for p in params], dtype=float)
+        self.travel = np.array([p.x_end - p.x_start for p in params], dtype=float)
+        self.sgn = -1.0 if self.ext else 1.0   # x1 = far + sgn * u
+        self.lo = np.array([p.x_start for p in params], dtype=float)
+        self.hi = np.array([p.x_end for p in params], dtype=float)
+
+    def __len__(self) -> int:
+        return len(self.params)
+
+    def x1(self, u):
+        return np.clip(self.far + self.sgn * np.asarray(u), self.lo, self.hi)
+
+    def u(self, x1):
+        return (np.asarray(x1) - self.far) * self.sgn
+
+    def take(self, rows) -> "Braking":
+        """The rows ``rows`` (indices) as a batch of their own."""
+        return Braking([self.params[i] for i in np.asarray(rows, dtype=int)], self.direction)
+
+
+class Strokes:
+    """Runs the strokes of a search and counts them.
+
+    ``simulate(P, X1, X2, direction, Y0, hold, latch, k)`` simulates k strokes of each of the
+    cylinders (P, X1, X2, Y0 flattened cylinder after cylinder; Y0 None: from rest) and returns a
+    :class:`plant.simulate.StrokeBatch`; ``progress(n)`` is told of every batch."""
+
+    def __init__(self, simulate: Callable, progress: Callable[[int], None] | None = None, counter=None):
+        self.simulate = simulate
+        self.progress = progress
+        self.counter = counter if counter is not None else [0]
+
+    @property
+    def count(self) -> int:
+        return self.counter[0]
+
+    def run(self, d: Braking, U, y0=None, hold: float = 0.0, x2=None, latch: float = 0.0) -> dict:
+        """Strokes of braking distances U (n, k) for the n rows of d (start states y0 (n, NSTATE)
+        or None: from rest), braking to the end (or to ``x2`` (n,)).  -> dict of (n, k) arrays:
+        ok (arrives without turning back), v (final velocity, nan where it does not arrive),
+        impact (largest impact, inf where it does not arrive), vmax, y_end, air."""
+        U = np.asarray(U, dtype=float)
+        n, k = U.shape
+        P = [p for p in d.params for _ in range(k)]
+        X1 = np.clip(d.far[:, None] + d.sgn * U, d.lo[:, None], d.hi[:, None]).reshape(-1)
+        X2 = np.repeat(d.far if x2 is None else np.asarray(x2, dtype=float), k)
+        Y0 = None if y0 is None else np.repeat(np.asarray(y0, dtype=float), k, axis=0)
+        b = self.simulate(P, X1, X2, d.direction, Y0, hold, min(latch, hold), k)
+        self.counter[0] += len(b)
+        if self.progress:
+            self.progress(len(b))
+        ok = (b.reached & (b.rebound < NO_REBOUND)).reshape(n, k)
+        v = np.where(b.reached, b.final_velocity, np.nan).reshape(n, k)
+        imp = np.where(b.reached, b.max_impact, np.inf).reshape(n, k)
+        vmax = b.metrics[:, 9].reshape(n, k)
+        return {"ok": ok, "v": v, "impact": imp, "vmax": vmax, "y_end": b.y_end.reshape(n, k, -1),
+                "air": b.air[:, 0].reshape(n, k)}
+
+
+def _group_reduce(values, groups, ngroups, ufunc, fill):
+    out = np.full(ngroups, fill)
+    ufunc.at(out, groups, values)
+    return out[groups]
+
+
+def bisect(pred, lo, hi, resolution: float, k: int = K, groups=None, keep: str | None = None):
+    """Largest u in [lo, hi] with pred True, for each row (pred(lo) True, pred(hi) False, pred
+    monotone: True below a threshold), to ``resolution``: -> (lo, hi), the final brackets.
+
+    ``pred(U, rows)`` takes the (len(rows), k) distances of the rows ``rows`` and returns their
+    booleans.  A row stops once its bracket is within ``resolution``.  With ``groups`` (a group
+    number per row) and ``keep`` ("min": only each group's smallest threshold is wanted, "max":
+    its largest), a row also stops once it cannot be that one."""
+    lo = np.array(lo, dtype=float, copy=True)
+    hi = np.array(hi, dtype=float, copy=True)
+    f = np.linspace(0, 1, k + 2)[1:-1]
+    ng = int(groups.max()) + 1 if groups is not None and len(groups) else 0
+    while True:
+        live = hi - lo > resolution
+        if groups is not None and keep == "min":
+            live &= lo < _group_reduce(hi, groups, ng, np.minimum, np.inf)
+        elif groups is not None and keep == "max":
+            live &= hi > _group_reduce(lo, groups, ng, np.maximum, -np.inf)
+        rows = np.flatnonzero(live)
+        if rows.size == 0:
+            return lo, hi
+        Uk = lo[rows, None] + (hi - lo)[rows, None] * f[None, :]
+        okk = np.asarray(pred(Uk, rows), dtype=bool)
+        bad = np.where(~okk, np.arange(k)[None, :], k).min(axis=1)
+        r = np.arange(rows.size)
+        lo[rows] = np.where(bad > 0, Uk[r, np.maximum(bad - 1, 0)], lo[rows])
+        hi[rows] = np.where(bad < k, Uk[r, np.minimum(bad, k - 1)], hi[rows])
+
+
+@dataclass
+class Cliff:
+    """What :func:`search` found, per row (SI: braking distances [m], velocities [m/s])."""
+
+    u_crit: np.ndarray
+    u_target: np.ndarray
+    vmax: np.ndarray
+    #: every stroke the search ran, per row, when asked (``trace``): (u, ok, v) arrays
+    samples: list | None = None
+
+
+def _describe(p: CylinderParams) -> str:
+    return f"L={p.L * 1e3:g} mm, m={p.m:g} kg, pm={p.pm * 1e-6:g} MPa"
+
+
+def search(d: Braking, strokes: Strokes, *, target_velocity: float, resolution: float = 1e-5,
+           y0=None, target_resolution: float | None = None, scan_fraction: float = SCAN_FRACTION,
+           scan_points: int = SCAN_POINTS, k: int = K, groups=None, trace: bool = False) -> Cliff:
+    """The cliff, the target's braking distance and the top speed there, for every row of d
+    (start states y0 (n, NSTATE) or None: from rest).  ``groups``: a group number per row (the
+    plants of one cylinder): only each group's smallest cliff and largest target are then exact
+    (the module docstring).  ``trace``: keep every stroke's (u, ok, v) per row (one cylinder's
+    curve, as ``optimize --plot`` draws it)."""
+    n = len(d)
+    target_resolution = resolution if target_resolution is None else target_resolution
+    ys = None if y0 is None else np.asarray(y0, dtype=float)
+    log = [[] for _ in range(n)] if trace else None
+
+    def run(rows, U, hold=0.0):
+        rows = np.asarray(rows, dtype=int)
+        full = rows.size == n and np.array_equal(rows, np.arange(n))
+        r = strokes.run(d if full else d.take(rows), U, ys if ys is None or full else ys[rows], hold)
+        if log is not None:
+            for j, i in enumerate(rows):
+                log[i].append((np.asarray(U[j]), r["ok"][j], r["v"][j]))
+        return r
+
+    everyone = np.arange(n)
+    # 1. a coarse scan of u from 0 (no braking) over the last part of the stroke
+    frac = np.linspace(0.0, scan_fraction, scan_points)
+    U = d.travel[:, None] * frac[None, :]
+    ok = run(everyone, U)["ok"]
+    if np.any(ok.all(axis=1)) and scan_fraction < WIDE_FRACTION:   # not there: look further
+        frac = np.linspace(0.0, WIDE_FRACTION, 3 * scan_points)
+        U = d.travel[:, None] * frac[None, :]
+        ok = run(everyone, U)["ok"]
+    if not np.all(ok[:, 0]):
+        i = int(np.argmin(ok[:, 0]))
+        raise ParameterError(f"cylinder {_describe(d.params[i])} does not arrive even without braking: "
+                             "check pressure, load and mass")
+    S = U.shape[1]
+    first_bad = np.where(~ok, np.arange(S)[None, :], S).min(axis=1)
+    if np.any(first_bad == S):
+        i = int(np.argmax(first_bad == S))
+        raise ParameterError(f"cylinder {_describe(d.params[i])}: every braking start within the last "
+                             f"{max(scan_fraction, WIDE_FRACTION) * 100:g} % of the stroke arrives without "
+                             "turning back: no cliff there")
+    lo = U[everyone, first_bad - 1]   # ok
+    hi = U[everyone, first_bad]       # not ok
+    # 2. the cliff: the largest braking distance that still arrives without turning back
+    u_crit, u_bad = bisect(lambda Uk, rows: run(rows, Uk)["ok"], lo, hi, resolution, k, groups, "min")
+    # 3. the target: v falls as u grows towards the cliff; it lies just below the cliff: bracket
+    # it within 5 % of the travel, widen to the whole range where it lies further.  A row whose
+    # cliff was left coarse (not its group's smallest) is bracketed by its first failing u.
+    exact = u_bad - u_crit <= resolution
+    top = np.where(exact, u_crit, u_bad)
+    probe = np.stack([u_crit, np.maximum(u_crit - 0.05 * d.travel, 0.0)], axis=1)
+    vc = run(everyone, probe)["v"]
+    bisect_rows = ~exact | (vc[:, 0] < target_velocity)     # the target lies below the (known) cliff
+    wide = ~(vc[:, 1] >= target_velocity)
+    tlo = np.where(wide, 0.0, probe[:, 1])
+    u_target = u_crit.copy()
+    sel = np.flatnonzero(bisect_rows)
+    if sel.size:
+        def fast_enough(Uk, rows):   # still arrives at or above the target: True below
+            rr = run(sel[rows], Uk)
+            return rr["ok"] & (rr["v"] >= target_velocity)
+        g = None if groups is None else np.asarray(groups)[sel]
+        u_target[sel], _ = bisect(fast_enough, tlo[sel], top[sel], target_resolution, k, g, "max")
+    vmax = run(everyone, u_target[:, None])["vmax"][:, 0]
+    samples = None
+    if log is not None:
+        samples = [tuple(np.concatenate(c) for c in zip(*[(u, o, v) for u, o, v in rows])) for rows in log]
+    return Cliff(u_crit, u_target, vmax, samples)
