@@ -31,11 +31,11 @@ import numpy as np
 from numba import njit, prange
 
 from . import valve as VALVE
-from ._kernels import (BREAKAWAY_TOL, EQUILIBRIUM, TK_IMPMAX, TK_NIMPACT, TK_REBOUND, _settled, _stiction_margin,
+from ._kernels import (BREAKAWAY_TOL, EQUILIBRIUM, TK_DSIGN, TK_IMPMAX, TK_NIMPACT, TK_REBOUND, _settled, _stiction_margin,
                        cushion_edge, new_track, note_impact, record, region_of, track, write_metrics)
 from ._kernels import RECW
 from .integrate import Tableau, make_crossing_locator, make_level_locator
-from .model import _FRIC, _L, _PA, _PM, _X01, NPHYS, NSTATE, P1, P2, T1, T2, X, V, derivs
+from .model import _A1, _A2, _FRIC, _L, _P, _PA, _PM, _X01, NPHYS, NSTATE, P1, P2, T1, T2, X, V, derivs
 
 __all__ = ["DOPRI5", "METHODS", "H_MAX", "H_FIRST", "batch_adaptive", "stroke_adaptive"]
 
@@ -74,6 +74,15 @@ MAX_STEPS = 1_000_000
 #: next stroke from the state it leaves arrives within 1e-5 of its velocity
 #: (tests/test_adaptive.py).  The stroke keeps EQUILIBRIUM (its results are unchanged).
 HOLD_EQUILIBRIUM = 1e-3
+#: ``impacts_only``: the hold ends once the piston rests on the stop it arrived at, the valve at
+#: rest in an end position with nothing queued, each chamber within this fraction of its
+#: reservoir's pressure, and the force pressing the piston on its stop still positive were each
+#: pressure this fraction further from its reservoir the wrong way (:func:`pinned`).  A chamber
+#: that close to its reservoir is held there by the line's conductance (which grows without
+#: bound as the pressure ratio goes to 1; the deviations seen in a hold are below 0.1 %), so
+#: nothing moves for the rest of the hold: every impact, the rebound and the travel back are
+#: what the full hold gives (tests/test_adaptive.py), its end state and air are not computed.
+PINNED_BAND = 0.02
 #: the first trial step of a stroke [s] (the controller finds its own within a few steps)
 H_FIRST = 1e-5
 #: per-component scale added to |y| in the error test (Pa, K, Pa, K, m, m/s, kg x4): where a
@@ -315,10 +324,37 @@ def controlled_step(y, t, h, vs, q, rtol, A, b, E, K, ytmp, yn, u, scale, limit,
 
 
 @njit(cache=True, error_model="numpy")
-def hold_adaptive(y, vs, q, t0, duration, h, rtol, A, b, E, trk, scale, rec, nrec, band):
+def pinned(y, vs, t, q, dsign):
+    """The piston rests on the stop of direction ``dsign`` and stays there for good
+    (:data:`PINNED_BAND`)."""
+    if y[V] != 0.0:
+        return False
+    if (dsign > 0.0 and y[X] < q[_L] - q[_X01]) or (dsign < 0.0 and y[X] > q[_X01]):
+        return False
+    if VALVE.moving(vs, t) or VALVE.next_break(vs, t) < math.inf or vs[VALVE.VS_N] > 0.0:
+        return False
+    u0 = VALVE.position_at(vs, t)
+    if not (u0 == 0.0 or u0 == 1.0):
+        return False
+    pr1 = q[_PA] if u0 > 0.5 else q[_PM]
+    pr2 = q[_PM] if u0 > 0.5 else q[_PA]
+    B = PINNED_BAND
+    if abs(y[P1] - pr1) > B * pr1 or abs(y[P2] - pr2) > B * pr2:
+        return False
+    if dsign > 0.0:
+        f = pr1 * (1.0 - B) * q[_A1] - pr2 * (1.0 + B) * q[_A2] - q[_P]
+    else:
+        f = q[_P] + pr2 * (1.0 - B) * q[_A2] - pr1 * (1.0 + B) * q[_A1]
+    return f > 0.0
+
+
+@njit(cache=True, error_model="numpy")
+def hold_adaptive(y, vs, q, t0, duration, h, rtol, A, b, E, trk, scale, rec, nrec, band, until_pinned):
     """The piston over ``duration`` after t0 with the valve as ``vs`` schedules it: impacts,
     cushions, stiction and reversals located as in the stroke; a chamber within ``band`` of its
-    reservoir is left out of the error test (:data:`HOLD_EQUILIBRIUM`).  Returns the next trial step."""
+    reservoir is left out of the error test (:data:`HOLD_EQUILIBRIUM`); ``until_pinned``: it
+    ends where the piston is :func:`pinned`.  Returns (the next trial step, records, ended
+    pinned)."""
     K = np.empty(b.shape[0] * NSTATE)
     ytmp = np.empty(NSTATE)
     yn = np.empty(NSTATE)
@@ -329,6 +365,9 @@ def hold_adaptive(y, vs, q, t0, duration, h, rtol, A, b, E, trk, scale, rec, nre
     budget = 0
     stall = 0
     while t < t_end - 1e-15 and budget < MAX_STEPS:
+        if until_pinned and pinned(y, vs, t, q, trk[TK_DSIGN]):
+            VALVE.update(vs, t_end, q)
+            return h, nrec, True
         budget += 1
         s = friction_stop(y, vs, t, q, min(h, t_end - t), A, b, K, ytmp, yc, u)
         if s >= 0.0:
@@ -342,15 +381,19 @@ def hold_adaptive(y, vs, q, t0, duration, h, rtol, A, b, E, trk, scale, rec, nre
         track(y, t, trk)
         nrec = record(rec, nrec, t, y, u[0])
     VALVE.update(vs, t_end, q)
-    return h, nrec
+    return h, nrec, False
 
 
 @njit(cache=True, error_model="numpy")
 def stroke_adaptive(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_max, hold, latch, valve0, timed,
-                    A, b, E, met, rec, hold_band):
+                    A, b, E, met, rec, hold_band, turn_back, impacts_only):
     """One stroke of :func:`plant._kernels.stroke_event` (``timed``: of ``stroke_timed``, the
     valve ``valve0`` before it) with error-controlled steps; same metrics row (M_STEPS: the
-    accepted steps); ``hold_band``: the hold's :data:`HOLD_EQUILIBRIUM`."""
+    accepted steps); ``hold_band``: the hold's :data:`HOLD_EQUILIBRIUM`; ``turn_back`` > 0: a
+    stroke that has travelled back that far [m] before arriving stops there, not arrived (the
+    metrics up to that instant); ``impacts_only``: the hold ends once the piston is
+    :func:`pinned` on its stop (its impacts are all there are; y is then left nan: no end state,
+    no air)."""
     K = np.empty(b.shape[0] * NSTATE)
     ytmp = np.empty(NSTATE)
     yn = np.empty(NSTATE)
@@ -378,6 +421,8 @@ def stroke_adaptive(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_
     budget = 0
     stall = 0
     while not reached and t < t_max and budget < MAX_STEPS:
+        if turn_back > 0.0 and trk[TK_REBOUND] >= turn_back:
+            break
         budget += 1
         s = friction_stop(y, vs, t, q, h, A, b, K, ytmp, yc, u)
         if s >= 0.0:
@@ -445,9 +490,14 @@ def stroke_adaptive(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_
                 # leaves the valve as it was until then (stroke_event's ``ylast``)
                 vs = VALVE.new_valve(ylast)
             if late > 0.0:
-                h, nrec = hold_adaptive(y, vs, q, t, late, h, rtol, A, b, E, post, scale, rec, nrec, hold_band)
+                h, nrec, _ = hold_adaptive(y, vs, q, t, late, h, rtol, A, b, E, post, scale, rec, nrec, hold_band,
+                                           False)
             VALVE.command(vs, t + late, ymap[term_region], q)
-            h, nrec = hold_adaptive(y, vs, q, t + late, hold - late, h, rtol, A, b, E, post, scale, rec, nrec, hold_band)
+            h, nrec, cut = hold_adaptive(y, vs, q, t + late, hold - late, h, rtol, A, b, E, post, scale, rec, nrec,
+                                         hold_band, impacts_only)
+            if cut:
+                for j in range(NSTATE):
+                    y[j] = np.nan
             nimpact = post[TK_NIMPACT]
             impmax = post[TK_IMPMAX]
             back = post[TK_REBOUND]
@@ -458,10 +508,11 @@ def stroke_adaptive(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_
 
 @njit(cache=True, parallel=True, error_model="numpy")
 def batch_adaptive(Y0, Q, SURF, ymap, term_region, brake_region, dsign, rtol, t_max, hold, latch, valve0, TIMED,
-                   A, b, E, MET, hold_band):
+                   A, b, E, MET, hold_band, turn_back, impacts_only):
     n = Y0.shape[0]
     for i in prange(n):
         rec = np.empty((0, RECW))
         stroke_adaptive(Y0[i], Q[i], SURF[i], ymap, term_region, brake_region, dsign, rtol, t_max, hold, latch,
-                        valve0[i], TIMED[i], A, b, E, MET[i], rec, hold_band)
+                        valve0[i], TIMED[i], A, b, E, MET[i], rec, hold_band, turn_back,
+                        impacts_only)
 

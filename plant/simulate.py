@@ -365,6 +365,8 @@ def simulate_strokes(
     chunk: int = 512,
     progress: Callable[[int], None] | None = None,
     rtol: float = 1e-6,
+    turn_back: float = 0.0,
+    impacts_only: bool = False,
 ) -> StrokeBatch:
     """Simulate N strokes at once; params, x1, x2 (m) and y0 broadcast against each other.
 
@@ -381,12 +383,29 @@ def simulate_strokes(
     ``method`` is a fixed-step tableau (``"rk4"``, the default, with step ``h``) or an adaptive
     embedded pair (``"dopri5"``: error-controlled steps to the relative tolerance ``rtol``,
     ``h`` unused; event mode only, see :mod:`plant._adaptive`).
+
+    ``turn_back`` [m] > 0 (adaptive methods): a stroke that has travelled back that far before
+    arriving stops there, not arrived, its metrics those of that instant: the question "does it
+    arrive without turning back further than ``turn_back``?" answered for a fraction of the work
+    (such a stroke would otherwise run on to ``t_max``); every other stroke is unchanged.
+    ``impacts_only`` (adaptive methods): of the hold only its impacts are wanted: it ends once
+    the piston rests pinned on its stop (``plant._adaptive.PINNED_BAND``), every impact, rebound
+    and travel back as the full hold gives them; ``y_end`` and ``air`` of such a stroke are nan.
     """
     _validate_run(direction, h, t_max, hold, latch)
+    if isinstance(turn_back, bool) or not isinstance(turn_back, (int, float)) or not (0.0 <= turn_back <= 1.0):
+        raise ParameterError(f"turn_back must be a distance within 0..1 m, got {turn_back!r}")
+    if not isinstance(impacts_only, (bool, np.bool_)):
+        raise ParameterError(f"impacts_only must be True or False, got {impacts_only!r}")
     if method in ADAPTIVE_METHODS:
         return _simulate_adaptive(params, x1, x2, direction, t_max=t_max, y0=y0, controller=controller,
                                   valve0=valve0, method=method, hold=hold, latch=latch, chunk=chunk,
-                                  progress=progress, rtol=rtol)
+                                  progress=progress, rtol=rtol, turn_back=float(turn_back),
+                                  impacts_only=bool(impacts_only))
+    for name, v in (("turn_back", turn_back), ("impacts_only", impacts_only)):
+        if v:
+            raise ParameterError(f"{name} is a feature of the adaptive methods ({', '.join(ADAPTIVE_METHODS)}), "
+                                 f"not of {method!r}")
     tab = get_tableau(method)
     plist, Q, x1, x2, Y0 = _prepare(params, x1, x2, direction, y0)
     n = Q.shape[0]
@@ -487,7 +506,7 @@ def _prepare(params, x1, x2, direction, y0):
 
 
 def _simulate_adaptive(params, x1, x2, direction, *, t_max, y0, controller, valve0, method, hold, latch, chunk,
-                       progress, rtol, hold_band=None) -> StrokeBatch:
+                       progress, rtol, hold_band=None, turn_back=0.0, impacts_only=False) -> StrokeBatch:
     """:func:`simulate_strokes` with an adaptive method (plant._adaptive): every stroke its own
     run (no shared phases), one kernel for every valve.  ``hold_band``: the equilibrium band of
     the hold after the arrival (default ``plant._adaptive.HOLD_EQUILIBRIUM``; a test compares it
@@ -512,7 +531,7 @@ def _simulate_adaptive(params, x1, x2, direction, *, t_max, y0, controller, valv
         part = slice(a, min(n, a + chunk))
         AD.batch_adaptive(Yw[part], Q[part], surf[part], ymap, term_region, brake_region, dsign, float(rtol),
                           t_max, hold, latch, v0[part], timed[part], tab.A, tab.b, E, MET[part],
-                          AD.HOLD_EQUILIBRIUM if hold_band is None else float(hold_band))
+                          AD.HOLD_EQUILIBRIUM if hold_band is None else float(hold_band), turn_back, impacts_only)
         if progress is not None:
             progress(part.stop - part.start)
     return StrokeBatch(direction, x1, x2, MET, Y0, Yw, plist)

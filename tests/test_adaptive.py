@@ -113,3 +113,74 @@ def test_the_holds_wider_equilibrium_band_changes_nothing_that_is_reported(param
                             y0=b.y_end, method="dopri5", rtol=1e-8) for b in (wide, tight)]
     assert np.all(nxt[1].reached)
     np.testing.assert_allclose(nxt[0].final_velocity, nxt[1].final_velocity, rtol=1e-5)
+
+
+def test_turn_back_stops_only_the_strokes_that_turned_back():
+    """Braking starts swept across the cliff, with dead-time valves and a hold: with turn_back the
+    strokes that turn back stop there (not arrived, sooner); every other stroke is the same
+    numbers, bit for bit, and "arrives without turning back" the same answer for every stroke."""
+    ps = [CylinderParams().replace(m=m, tau_on=0.003, tau_off=0.005) for m in (30.0, 45.0)]
+    P = [p for p in ps for _ in range(40)]
+    x1 = np.concatenate([np.linspace(p.x01 + 0.6 * (p.x_end - p.x01), p.x_end, 40) for p in ps])
+    x2 = np.array([p.x_end for p in P])
+    kw = dict(method="dopri5", rtol=1e-8, hold=0.2, latch=1.2e-3)
+    full = simulate_strokes(P, x1, x2, "extend", **kw)
+    cut = simulate_strokes(P, x1, x2, "extend", turn_back=1e-6, **kw)
+    ok_full = full.reached & (full.rebound < 1e-6)
+    ok_cut = cut.reached & (cut.rebound < 1e-6)
+    assert np.array_equal(ok_full, ok_cut) and ok_full.any() and (~ok_full).any()
+    assert np.array_equal(full.metrics[ok_full], cut.metrics[ok_full], equal_nan=True)
+    assert np.array_equal(full.y_end[ok_full], cut.y_end[ok_full])
+    turned = ~ok_full
+    assert not cut.reached[turned].any() and np.all(cut.rebound[turned] >= 1e-6)
+    assert np.all(cut.stroke_time[turned] < 5.0)
+    assert np.all(cut.stroke_time[turned & ~full.reached] < full.stroke_time[turned & ~full.reached])
+
+
+@pytest.mark.parametrize("bad", [-1e-3, 2.0, float("nan"), True, "1e-6"])
+def test_turn_back_refuses_what_is_not_a_distance(bad):
+    p = CylinderParams()
+    with pytest.raises(ParameterError, match="turn_back"):
+        simulate_strokes(p, 0.15, p.x_end, method="dopri5", turn_back=bad)
+
+
+def test_turn_back_is_refused_by_the_fixed_step_kernel_by_name():
+    p = CylinderParams()
+    with pytest.raises(ParameterError, match="turn_back is a feature of the adaptive methods"):
+        simulate_strokes(p, 0.15, p.x_end, turn_back=1e-6)
+
+
+@pytest.mark.parametrize("params,direction", [(CylinderParams().replace(tau_on=0.004, tau_off=0.006, m=60.0), "extend"),
+                                              (CylinderParams().replace(tau_on=0.004, tau_off=0.006, P=-300.0),
+                                               "retract"),
+                                              (REAL, "extend"), (REAL, "retract")],
+                         ids=["dead-time valve", "dead-time valve retract, a load", "every effect",
+                              "every effect retract"])
+def test_a_hold_for_its_impacts_only_ends_pinned_with_the_same_metrics(params, direction):
+    """impacts_only: the hold ends once the piston is pinned on its stop.  Braking starts from no
+    braking to just short of the cliff, hard hits that bounce included, and strokes that turn
+    back: every metric (impacts, largest impact, rebound, travel back, the window) is the full
+    hold's bit for bit; the end state and the air are nan where it ended early (what it saves is
+    benchmarks/bench_table.py's)."""
+    lo, hi = (params.x_start, params.x_end) if direction == "extend" else (params.x_end, params.x_start)
+    x1 = lo + (hi - lo) * np.linspace(0.7, 1.0, 30)
+    x2 = np.full(x1.shape, hi)
+    plist = [params.replace() for _ in x1]
+    kw = dict(method="dopri5", rtol=1e-8, hold=0.5, latch=1.2e-3)
+    full = simulate_strokes(plist, x1, x2, direction, **kw)
+    cut = simulate_strokes(plist, x1, x2, direction, impacts_only=True, **kw)
+    assert full.reached.sum() >= 8 and np.any(full.impacts > 1)
+    np.testing.assert_array_equal(full.metrics, cut.metrics)
+    ended = np.isnan(cut.y_end[:, 4])
+    assert ended[full.reached].sum() >= 0.8 * full.reached.sum()          # most holds end pinned
+    assert not ended[~full.reached].any()                                  # no hold: nothing to cut
+    np.testing.assert_array_equal(cut.y_end[~ended], full.y_end[~ended])
+    assert np.all(np.isnan(cut.air[ended]))
+
+
+def test_impacts_only_is_refused_where_it_is_not_a_flag_or_not_the_kernels():
+    p = CylinderParams()
+    with pytest.raises(ParameterError, match="impacts_only must be True or False"):
+        simulate_strokes(p, 0.15, p.x_end, method="dopri5", impacts_only="yes")
+    with pytest.raises(ParameterError, match="impacts_only is a feature of the adaptive methods"):
+        simulate_strokes(p, 0.15, p.x_end, impacts_only=True)

@@ -78,9 +78,13 @@ class Braking:
 class Strokes:
     """Runs the strokes of a search and counts them.
 
-    ``simulate(P, X1, X2, direction, Y0, hold, latch, k)`` simulates k strokes of each of the
-    cylinders (P, X1, X2, Y0 flattened cylinder after cylinder; Y0 None: from rest) and returns a
-    :class:`plant.simulate.StrokeBatch`; ``progress(n)`` is told of every batch."""
+    ``simulate(P, X1, X2, direction, Y0, hold, latch, k, turn_back=, impacts_only=)`` simulates k
+    strokes of each of the cylinders (P, X1, X2, Y0 flattened cylinder after cylinder; Y0 None:
+    from rest) and returns a :class:`plant.simulate.StrokeBatch`; ``turn_back`` > 0 [m] and
+    ``impacts_only`` allow it to stop a stroke that has travelled back that far before arriving
+    and to end a hold once the piston is pinned on its stop (``plant.simulate_strokes``' options
+    of those names: savings where the kernel has them, the same answers either way);
+    ``progress(n)`` is told of every batch."""
 
     def __init__(self, simulate: Callable, progress: Callable[[int], None] | None = None, counter=None):
         self.simulate = simulate
@@ -91,18 +95,25 @@ class Strokes:
     def count(self) -> int:
         return self.counter[0]
 
-    def run(self, d: Braking, U, y0=None, hold: float = 0.0, x2=None, latch: float = 0.0) -> dict:
+    def run(self, d: Braking, U, y0=None, hold: float = 0.0, x2=None, latch: float = 0.0,
+            arrival_only: bool = False, impacts_only: bool = False) -> dict:
         """Strokes of braking distances U (n, k) for the n rows of d (start states y0 (n, NSTATE)
         or None: from rest), braking to the end (or to ``x2`` (n,)).  -> dict of (n, k) arrays:
         ok (arrives without turning back), v (final velocity, nan where it does not arrive),
-        impact (largest impact, inf where it does not arrive), vmax, y_end, air."""
+        impact (largest impact, inf where it does not arrive), vmax, y_end, air.
+
+        ``arrival_only``: only ``ok`` is asked of the strokes that are not ok (a stroke that has
+        turned back by :data:`NO_REBOUND` may stop there: its v, impact and y_end are then those
+        of a stroke that did not arrive); ``ok`` and everything of the ok strokes are unchanged.
+        ``impacts_only``: of the hold only its impacts are asked (y_end and air may be nan)."""
         U = np.asarray(U, dtype=float)
         n, k = U.shape
         P = [p for p in d.params for _ in range(k)]
         X1 = np.clip(d.far[:, None] + d.sgn * U, d.lo[:, None], d.hi[:, None]).reshape(-1)
         X2 = np.repeat(d.far if x2 is None else np.asarray(x2, dtype=float), k)
         Y0 = None if y0 is None else np.repeat(np.asarray(y0, dtype=float), k, axis=0)
-        b = self.simulate(P, X1, X2, d.direction, Y0, hold, min(latch, hold), k)
+        b = self.simulate(P, X1, X2, d.direction, Y0, hold, min(latch, hold), k,
+                          turn_back=NO_REBOUND if arrival_only else 0.0, impacts_only=impacts_only)
         self.counter[0] += len(b)
         if self.progress:
             self.progress(len(b))
@@ -180,7 +191,8 @@ def search(d: Braking, strokes: Strokes, *, target_velocity: float, resolution: 
     def run(rows, U, hold=0.0):
         rows = np.asarray(rows, dtype=int)
         full = rows.size == n and np.array_equal(rows, np.arange(n))
-        r = strokes.run(d if full else d.take(rows), U, ys if ys is None or full else ys[rows], hold)
+        r = strokes.run(d if full else d.take(rows), U, ys if ys is None or full else ys[rows], hold,
+                        arrival_only=not trace)
         if log is not None:
             for j, i in enumerate(rows):
                 log[i].append((np.asarray(U[j]), r["ok"][j], r["v"][j]))

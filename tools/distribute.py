@@ -66,14 +66,14 @@ def run_task(args):
     work)."""
     global _THREADS_SET
     from plant import simulate_strokes
-    params, x1, x2, direction, y0, hold, latch, method, rtol, single = args
+    params, x1, x2, direction, y0, hold, latch, method, rtol, turn_back, impacts_only, single = args
     if single and not _THREADS_SET:
         import numba
         numba.set_num_threads(1)
         _THREADS_SET = True
     t0 = time.perf_counter()
     b = simulate_strokes(params, x1, x2, direction, t_max=5.0, y0=y0, hold=hold, latch=latch, method=method,
-                         rtol=rtol)
+                         rtol=rtol, turn_back=turn_back, impacts_only=impacts_only)
     return b.metrics, b.y0, b.y_end, time.perf_counter() - t0
 
 

@@ -202,7 +202,7 @@ def critical_braking(params: CylinderParams, direction: str = "extend", *,
             raise ParameterError(f"{name} must be a whole number in {lo}..10000, got {v!r}")
     from tools import cliff
 
-    def simulate(P, X1, X2, direction_, Y0, hold, latch, k_):
+    def simulate(P, X1, X2, direction_, Y0, hold, latch, k_, **_):   # rk4: every stroke in full
         return simulate_strokes(P, X1, X2, direction_, h=h, t_max=t_max, y0=Y0, hold=hold, latch=latch)
 
     st = cliff.Strokes(simulate, progress)

@@ -63,7 +63,7 @@ import numpy as np
 from firmware_sim.table import FIG1_MAP, FLASH_ADDRESS, CoordinateTable, TableError, pack
 from plant import CylinderParams, ParameterError, simulate_strokes
 from plant.model import initial_state
-from plant.simulate import StrokeBatch
+from plant.simulate import ADAPTIVE_METHODS, StrokeBatch
 from tools import cliff
 from tools.cliff import Braking, Strokes
 from tools.robust import UncertaintySet
@@ -170,29 +170,64 @@ class _Context:
     method = "rk4"
     rtol = 1e-8
     active = False
+    #: strokes already run while this table is made, by value (None: no memo)
+    memo = None
+    #: strokes answered from the memo
+    hits = 0
 
 
 _CTX = _Context()
 
+#: batches of at most this many strokes per row go through the memo: the strokes of a cycle's
+#: states, of the entries on time and late, and of the proof, which a correction round and the
+#: cycle's second round ask again (the k-section's strokes are never asked twice)
+MEMO_K = 2
+
 
 @contextlib.contextmanager
-def _running(engine, method, rtol):
-    saved = (_CTX.engine, _CTX.method, _CTX.rtol, _CTX.active)
-    _CTX.engine, _CTX.method, _CTX.rtol, _CTX.active = engine, method, rtol, True
+def _running(engine, method, rtol, memo=None):
+    saved = (_CTX.engine, _CTX.method, _CTX.rtol, _CTX.active, _CTX.memo, _CTX.hits)
+    _CTX.engine, _CTX.method, _CTX.rtol, _CTX.active, _CTX.memo, _CTX.hits = engine, method, rtol, True, memo, 0
     try:
         yield
     finally:
-        _CTX.engine, _CTX.method, _CTX.rtol, _CTX.active = saved
+        _CTX.engine, _CTX.method, _CTX.rtol, _CTX.active, _CTX.memo, _CTX.hits = saved
 
 
-def _strokes(P, X1, X2, direction, Y0, hold, latch, k):
-    """One round's strokes (k per cylinder, cylinder after cylinder) where the context says."""
+def _strokes(P, X1, X2, direction, Y0, hold, latch, k, turn_back=0.0, impacts_only=False):
+    """One round's strokes (k per cylinder, cylinder after cylinder) where the context says
+    (``turn_back``, ``impacts_only``: the adaptive kernel's savings; the fixed-step one runs
+    every stroke in full).  A stroke asked again (the same cylinder, start state, coordinates
+    and options: every stroke is its own computation, whatever batch it is in) is answered
+    from the memo."""
+    if _CTX.method not in ADAPTIVE_METHODS:
+        turn_back, impacts_only = 0.0, False
+    memo = _CTX.memo
+    if memo is None or k > MEMO_K:
+        return _run_strokes(P, X1, X2, direction, Y0, hold, latch, k, turn_back, impacts_only)
+    opts = (direction, float(hold), float(latch), float(turn_back), bool(impacts_only))
+    keys = [(P[i], float(X1[i]), float(X2[i]), None if Y0 is None else Y0[i].tobytes()) + opts
+            for i in range(len(P))]
+    todo = [i for i, key in enumerate(keys) if key not in memo]
+    _CTX.hits += len(P) - len(todo)
+    if todo:
+        t = np.asarray(todo)
+        b = _run_strokes([P[i] for i in todo], X1[t], X2[t], direction, None if Y0 is None else Y0[t], hold, latch,
+                         1, turn_back, impacts_only)
+        for j, i in enumerate(todo):
+            memo[keys[i]] = (b.metrics[j], b.y0[j], b.y_end[j])
+    rows = [memo[key] for key in keys]
+    met, y0, y_end = (np.array([r[c] for r in rows]) for c in range(3))
+    return StrokeBatch(direction, np.asarray(X1, dtype=float), np.asarray(X2, dtype=float), met, y0, y_end, list(P))
+
+
+def _run_strokes(P, X1, X2, direction, Y0, hold, latch, k, turn_back, impacts_only):
     if _CTX.engine is None:
         return simulate_strokes(P, X1, X2, direction, t_max=5.0, y0=Y0, hold=hold, latch=latch, method=_CTX.method,
-                                rtol=_CTX.rtol)
+                                rtol=_CTX.rtol, turn_back=turn_back, impacts_only=impacts_only)
     from tools.distribute import gather_batch, split_tasks
     tasks = [(P[a * k:b * k], X1[a * k:b * k], X2[a * k:b * k], direction,
-              None if Y0 is None else Y0[a * k:b * k], hold, latch, _CTX.method, _CTX.rtol)
+              None if Y0 is None else Y0[a * k:b * k], hold, latch, _CTX.method, _CTX.rtol, turn_back, impacts_only)
              for a, b in split_tasks(k, len(P) // k, _CTX.method)]
     met, y0, y_end = gather_batch(_CTX.engine.map(tasks))
     return StrokeBatch(direction, X1, X2, met, y0, y_end, P)
@@ -239,7 +274,7 @@ def _entries(st: Strokes, d: Braking, spec: GridSpec, states, nv=1, memo=None):
     imp = np.zeros(len(d))
     for y0 in states:
         r = st.run(d, np.stack([u_table, np.maximum(u_table - delta, 0.0)], axis=1), y0, hold,
-                   latch=spec.scan_period + spec.latency)
+                   latch=spec.scan_period + spec.latency, impacts_only=True)
         v_on = np.fmax(v_on, np.where(r["ok"][:, 0], r["v"][:, 0], np.nan))
         v_late = np.fmax(v_late, np.where(r["ok"][:, 1], r["v"][:, 1], np.nan))
         imp = np.maximum(imp, r["impact"].max(axis=1))
@@ -303,7 +338,7 @@ def generate_table(spec: GridSpec, base: CylinderParams = CylinderParams(), sequ
         if engine is None:
             from tools.distribute import InlineEngine
             engine = InlineEngine()
-    with _running(engine, spec.method, spec.rtol):
+    with _running(engine, spec.method, spec.rtol, memo={}):
         return _generate(spec, base, sequence, progress, prove)
 
 
@@ -328,7 +363,7 @@ def _generate(spec, base, sequence, progress, prove) -> TableResult:
     meta["entries"] = _entry_meta(v_on, v_w, imp)
     table = CoordinateTable(np.array(spec.stroke, float), np.array(spec.mass, float), np.array(spec.pressure, float),
                             entries, FIG1_MAP, sequence, meta).validate()
-    out = TableResult(table, spec, xc, xt, v_on, v_w, imp, strokes=counter[0])
+    out = TableResult(table, spec, xc, xt, v_on, v_w, imp, strokes=counter[0] - _CTX.hits)
     t1 = time.perf_counter()
     if prove:
         for rounds in range(4):
@@ -351,7 +386,7 @@ def _generate(spec, base, sequence, progress, prove) -> TableResult:
         table.metadata["proof"] = proof.metadata()
         table.metadata["promise"] = proof.promise()
         out.proof_seconds = time.perf_counter() - t1
-    out.strokes = counter[0]
+    out.strokes = counter[0] - _CTX.hits      # strokes simulated (the memo's answers aside)
     out.fit = fit_relation(table)
     out.seconds = time.perf_counter() - t0
     return out
@@ -484,7 +519,7 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter) -> 
     dwell = None if cyc.get("from_rest", True) else float(cyc.get("dwell_s") or 0.0)
     hold = max(dwell or 0.0, float(meta.get("settle", 0.5)))
     st = Strokes(_strokes, progress, counter)
-    n0 = st.count
+    n0, h0 = st.count, _CTX.hits
     q, cells = _proof_points(table, points_per_cell, seed)
     params = [base.replace(L=float(L), m=float(m), pm=float(p)) for L, m, p in q]
     coords = np.array([table.lookup(L, m, p) for L, m, p in q])
@@ -498,8 +533,25 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter) -> 
     u = {"extend": dirs["extend"].u(coords[:, 0]), "retract": dirs["retract"].u(coords[:, 2])}
     x2 = {"extend": coords[:, 1], "retract": coords[:, 3]}
 
-    def go(direction, U, y0, hold_):
-        return st.run(dirs[direction], U, y0, hold_, x2=x2[direction], latch=period)
+    def go(direction, U, y0, hold_, arrival_only=False, impacts_only=False):
+        return st.run(dirs[direction], U, y0, hold_, x2=x2[direction], latch=period, arrival_only=arrival_only,
+                      impacts_only=impacts_only)
+
+    nn = int(np.prod(table.entries.shape[:3]))
+    at_node = np.arange(len(params)) % (len(params) // nv) < nn
+
+    def on_time(direction, U, y0):
+        """The strokes on time: the nodes' in full (their air is the table's air bill), the
+        other points' for their impacts only."""
+        out = {}
+        for rows, imp_only in ((np.flatnonzero(at_node), False), (np.flatnonzero(~at_node), True)):
+            if rows.size == 0:
+                continue
+            r = st.run(dirs[direction].take(rows), U[rows], None if y0 is None else y0[rows], hold,
+                       x2=x2[direction][rows], latch=period, impacts_only=imp_only)
+            for key, v in r.items():
+                out.setdefault(key, np.empty((len(params),) + v.shape[1:], dtype=v.dtype))[rows] = v
+        return out
 
     # the start states of the cycle, with the looked-up coordinates themselves
     if dwell is None:
@@ -514,7 +566,6 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter) -> 
     failures, checks = [], 0
     v_on_max = v_late_max = imp_max = 0.0
     worst = math.inf
-    nn = int(np.prod(table.entries.shape[:3]))
     fig = {k: np.zeros((nn, 2)) for k in ("v_on_time", "v_late", "impact", "air")}
 
     def nodes(a):   # at the nodes, the worst over the plants of the set
@@ -523,10 +574,10 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter) -> 
     for di, direction in enumerate(("extend", "retract")):
         uu = u[direction]
         for name, y0 in states[direction]:
-            on = go(direction, uu[:, None], y0, hold)
+            on = on_time(direction, uu[:, None], y0)
             delta = on["vmax"][:, 0] * period
-            late = go(direction, np.maximum(uu - delta, 0.0)[:, None], y0, hold)
-            near = go(direction, (uu + clearance)[:, None], y0, 0.0)   # only: does it still arrive?
+            late = go(direction, np.maximum(uu - delta, 0.0)[:, None], y0, hold, impacts_only=True)
+            near = go(direction, (uu + clearance)[:, None], y0, 0.0, True)   # only: does it still arrive?
             r = {"ok": np.hstack([near["ok"], late["ok"]]), "v": np.hstack([near["v"], late["v"]]),
                  "impact": np.hstack([near["impact"], late["impact"]])}
             checks += 3 * len(params)
@@ -551,7 +602,7 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter) -> 
 
                 def ok_(Uk, rows, ds=ds, ys=ys, bad=bad):
                     return st.run(ds.take(rows), Uk, None if ys is None else ys[rows], 0.0,
-                                  x2=x2[direction][bad[rows]])["ok"]
+                                  x2=x2[direction][bad[rows]], arrival_only=True)["ok"]
                 u_hi = uu[bad] + clearance
                 u_crit, _ = cliff.bisect(ok_, np.zeros(bad.size), u_hi, 1e-6)
                 for i, uc in zip(bad, u_crit):
@@ -567,7 +618,7 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter) -> 
                       failures=failures, v_on_time_max=v_on_max, v_late_max=v_late_max, impact_max=imp_max, seed=seed,
                       points_per_cell=points_per_cell,
                       node_figures={k: v.reshape(table.entries.shape[:3] + (2,)) for k, v in fig.items()})
-    res.strokes = st.count - n0
+    res.strokes = (st.count - n0) - (_CTX.hits - h0)
     res.seconds = time.perf_counter() - t0
     return res
 
