@@ -396,8 +396,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
     p.add_argument("--scan-period", dest="period", type=arg_number(0.1, 100.0, "ms"), default=1.0, metavar="MS",
                    help="the controller's scan period [ms] (0.1..100): lockstep advances one per valve frame; a timestamped edge lies within it")
-    p.add_argument("--plant-step", type=arg_number(0.001, 0.1, "ms"), default=0.1, metavar="MS",
-                   help="integration step [ms] (0.001..0.1)")
+    p.add_argument("--step", "--plant-step", dest="plant_step", type=arg_number(0.001, 0.1, "ms"), default=0.1,
+                   metavar="MS", help="integration step [ms] (0.001..0.1; no more than a scan period), as simulate and "
+                                      "optimize take it (--plant-step: the same option by its old name)")
     p.add_argument("--direction", choices=("extend", "retract"), default="extend",
                    help="start at the stop this stroke leaves from")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",

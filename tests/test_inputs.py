@@ -15,13 +15,14 @@ from tools.cli import main
 # broken CRC; {empty_hex} an empty Intel HEX file; {junk_hex} binary junk named .hex
 CASES = [
     # simulate: bounded steps, finite numbers, outputs checked first
-    (["simulate", "--step", "1e-9"], "argument --step", EXIT_INPUT),
+    (["simulate", "--step", "1e-4"], "argument --step", EXIT_INPUT),
+    (["simulate", "--step", "11"], "argument --step", EXIT_INPUT),
     (["simulate", "--step", "nan"], "argument --step", EXIT_INPUT),
     (["simulate", "--t-max", "inf"], "argument --t-max", EXIT_INPUT),
     (["simulate", "--scan-period", "1e9"], "argument --scan-period", EXIT_INPUT),
     (["simulate", "--direction", "cycle", "--cycles", "1000000"], "argument --cycles", EXIT_INPUT),
-    (["simulate", "--direction", "cycle", "--cycles", "1000", "--step", "1e-6"], "integration steps", EXIT_INPUT),
-    (["simulate", "--step", "1e-6", "--plot", "{tmp}/run.png"], "with --plot", EXIT_INPUT),
+    (["simulate", "--direction", "cycle", "--cycles", "1000", "--step", "0.001"], "integration steps", EXIT_INPUT),
+    (["simulate", "--step", "0.001", "--plot", "{tmp}/run.png"], "with --plot", EXIT_INPUT),
     (["simulate", "--cycles", "3"], "--cycles needs --direction cycle", EXIT_INPUT),
     (["simulate", "--x1", "nan"], "argument --x1", EXIT_INPUT),
     (["simulate", "--mass", "nan"], "argument --mass", EXIT_INPUT),
@@ -93,7 +94,8 @@ CASES = [
     (["firmware", "--secret-file", "{tmp}/missing.key", "--max-scans", "1"], "--secret-file", EXIT_INPUT),
     (["plant", "--duration", "nan"], "argument --duration", EXIT_INPUT),
     (["plant", "--scan-period", "1e9"], "argument --scan-period", EXIT_INPUT),
-    (["plant", "--plant-step", "0"], "argument --plant-step", EXIT_INPUT),
+    (["plant", "--plant-step", "0"], "argument --step/--plant-step", EXIT_INPUT),
+    (["plant", "--step", "0.2"], "argument --step/--plant-step", EXIT_INPUT),
     (["plant", "--param", "m=true", "--duration", "1"], "m must be a number", EXIT_INPUT),
     # flash
     (["flash", "{tmp}/missing.bin"], "no such file", EXIT_INPUT),

@@ -17,7 +17,8 @@ COUNTS = ("events", "impacts", "steps", "strokes", "frames", "scans", "points", 
           "malformed", "unknown", "resends", "overruns", "skipped", "duplicates", "stale", "resyncs", "mismatch",
           "commands", "edges", "refusals", "errors", "received", "sent", "own", "failures", "zone", "turn_backs",
           "control_map", "rows", "cells", "iterations", "entries", "index", "cell", "seq", "nodes",
-          "proof_points", "grid_points", "sample", "corners", "tasks", "workers", "valve")
+          "proof_points", "grid_points", "sample", "corners", "tasks", "workers", "valve", "plants", "corrections",
+          "bank", "bytes", "blocks", "checks")
 
 
 def _numbers(o, path="", unit=False):
@@ -65,13 +66,32 @@ def test_the_simulation_commands_json_follows_the_schema(capsys, argv, kind):
     check_document(doc, kind)
 
 
+_GENERATED = {}
+
+
 @pytest.fixture(scope="module")
 def tiny_table(tmp_path_factory):
+    """A one-point table made by ``table generate --json`` (its document kept for a test)."""
+    import contextlib
+    import io
     d = tmp_path_factory.mktemp("tiny")
     stem = str(d / "t")
-    assert main(["table", "generate", "--stroke", "400", "--mass", "350", "--pressure", "0.6", "--proof-points", "1",
-                 "--out", stem, "--no-progress"]) == 0
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert main(["table", "generate", "--stroke", "400", "--mass", "350", "--pressure", "0.6", "--proof-points",
+                     "1", "--out", stem, "--no-progress", "--json"]) == 0
+    _GENERATED["doc"] = json.loads(out.getvalue())
     return stem + ".bin"
+
+
+def test_table_generate_and_install_json_follow_the_schema(capsys, tiny_table, tmp_path):
+    doc = _GENERATED["doc"]
+    check_document(doc, "table.generate")
+    assert doc["grid_points"] == 1 and doc["proof"]["safe"] is True and doc["files"]["bin"] == tiny_table
+    assert doc["strokes"] > 0 and doc["promise"]["max_impact_m_s"] > 0
+    rc, doc = _run(capsys, "table", "install", tiny_table, "--flash", str(tmp_path / "flash"), "--json")
+    assert rc == 0 and doc["previous_sequence"] is None and doc["sequence"] == 1
+    check_document(doc, "table.install")
 
 
 def test_table_show_and_verify_json_follow_the_schema(capsys, tiny_table):
@@ -80,8 +100,30 @@ def test_table_show_and_verify_json_follow_the_schema(capsys, tiny_table):
     assert rc == 0
     check_document(doc, "table.show")
     rc, doc = _run(capsys, "table", "verify", tiny_table, "--json")   # was text without --simulate
-    assert rc == 0 and doc["crc_valid"] is True and doc["safe"] is None
+    assert rc == 0 and doc["crc_valid"] is True and doc["safe"] is None and doc["simulated"] is False
     check_document(doc, "table.verify")
+    rc, sim = _run(capsys, "table", "verify", tiny_table, "--json", "--simulate", "--proof-points", "1",
+                   "--no-progress", "--max-impact", "10")
+    assert rc == 0 and sim["simulated"] is True and sim["safe"] is True and sim["strokes"] > 0
+    check_document(sim, "table.verify")
+    assert list(sim) == list(doc)                      # the same keys, simulated or not
+
+
+def test_flash_json_follows_the_schema(capsys, bus_cfg, tmp_path):
+    from test_flash import controller, grid_table, wait_status
+    from firmware_sim.flash import FlashBanks
+    from firmware_sim.table import pack
+    flash = str(tmp_path / "flash")
+    FlashBanks(flash).install(pack(grid_table(1)))
+    img = tmp_path / "t2.bin"
+    img.write_bytes(pack(grid_table(2)))
+    with controller(bus_cfg, flash, "--duration", "30") as fw:
+        assert wait_status(bus_cfg) is not None
+        rc, doc = _run(capsys, "flash", str(img), "--json", "--no-progress", "-c", bus_cfg.channel,
+                       "--port", str(bus_cfg.port))
+        fw.stop()
+    assert rc == 0 and doc["check_status"] == "00" and doc["bytes"] == img.stat().st_size
+    check_document(doc, "flash")
 
 
 def test_the_bench_json_follows_the_schema_with_stable_stroke_keys(capsys, bus_cfg):

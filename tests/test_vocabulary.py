@@ -127,6 +127,51 @@ def test_errors_speak_the_users_units(capsys, argv, needle):
     assert needle in err and "e+06" not in err, err
 
 
+@pytest.mark.parametrize("argv,needle", [
+    (["optimize", "--x1-range", "300:380:10"], "--x1-range is an option of --method grid, not of --method critical"),
+    (["optimize", "--method", "nelder-mead", "--x2-range", "300:380:10"], "--x2-range is an option of --method grid"),
+    (["optimize", "--method", "grid", "--x0", "355,385"], "--x0 is an option of --method nelder-mead"),
+    (["optimize", "--method", "grid", "--target-velocity", "0.05"], "--target-velocity is an option of --method critical"),
+    (["optimize", "--method", "nelder-mead", "--plot", "x.png"], "--plot is an option of --method grid or critical"),
+    (["optimize", "--integrator", "rk38"], "unrecognized arguments: --integrator"),
+    (["compare", "--step", "0.1"], "unrecognized arguments: --step"),
+    (["compare", "--t-max", "2"], "unrecognized arguments: --t-max"),
+    (["simulate", "--retract-x1", "20", "--retract-x2", "15"], "--retract-x1 and --retract-x2 are for --direction cycle"),
+    (["simulate", "--direction", "cycle", "--retract-x1", "20"], "give both --retract-x1 and --retract-x2"),
+])
+def test_an_option_that_would_not_apply_is_refused_by_name(capsys, argv, needle):
+    """An option the command (or the method chosen) would ignore is refused, naming it, before
+    any work starts: a user who gives it means something by it."""
+    assert main(argv + ["--no-progress"] if argv[0] == "optimize" else argv) == 2
+    assert needle in capsys.readouterr().err
+
+
+def test_the_integration_step_is_one_option_in_ms_for_the_commands_and_the_plant_node(capsys):
+    """simulate --step and the plant node's --step (--plant-step its old name) are one option in
+    ms: the same stroke at 0.05 ms is the one simulate_stroke gives at h = 5e-5 s."""
+    from plant import CylinderParams, simulate_stroke
+    from plant.node import add_arguments
+    assert main(["simulate", "--step", "0.05", "--dwell", "0", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    ref = simulate_stroke(CylinderParams(), 0.355, 0.385, h=5e-5, record=False)
+    assert abs(doc["strokes"][0]["final_velocity_m_s"] - ref.final_velocity) <= 5e-6
+    assert doc["strokes"][0]["steps"] == ref.steps            # 0.05 ms, not 0.05 s nor the default
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    assert p.parse_args(["--step", "0.05"]).plant_step == p.parse_args(["--plant-step", "0.05"]).plant_step == 0.05
+
+
+def test_optimize_json_has_the_same_keys_whatever_the_method(capsys):
+    keys = {}
+    for argv in (["--method", "critical"], ["--method", "nelder-mead", "--t-max", "2"],
+                 ["--method", "grid", "--x1-range", "360:380:10", "--x2-range", "385,390"]):
+        assert main(["optimize", "--json", "--no-progress"] + argv) == 0
+        doc = json.loads(capsys.readouterr().out)
+        keys[argv[1]] = list(doc)
+        assert doc["x1_mm"] is not None and doc["final_velocity_m_s"] is not None and doc["strokes"] > 0
+    assert keys["critical"] == keys["nelder-mead"] == keys["grid"], keys
+
+
 def test_the_controller_exits_non_zero_when_it_ends_in_fault(bus_cfg):
     """No plant on the bus: the input timeout trips; the node says so and exits 1."""
     args = ["--channel", bus_cfg.channel, "--port", str(bus_cfg.port), "--start", "extend", "--duration", "0.5"]

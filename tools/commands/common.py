@@ -29,7 +29,9 @@ MAX_RECORDED_STEPS = 2_000_000
 MAX_RANGE_POINTS = 2000
 
 
-def add_param_options(p) -> None:
+def add_param_options(p, integration: tuple = ("step", "t_max", "integrator")) -> None:
+    """The cylinder's options, and those of ``integration`` that the command uses (an option a
+    command would ignore is not offered: argparse refuses it by name)."""
     g = p.add_argument_group("cylinder (user units; default: the paper's)")
     g.add_argument("--preset", metavar="NAME",
                    help="a named cylinder to start from (plant.presets: " + ", ".join(_preset_names()) + ")")
@@ -44,12 +46,17 @@ def add_param_options(p) -> None:
     g.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="any parameter in user units: " + ", ".join(
                        f"{k} [{u}]" for k, (u, _) in USER_UNITS.items()))
+    if not integration:
+        return
     n = p.add_argument_group("integration")
-    n.add_argument("--step", type=arg_number(1e-6, 1e-2, "s"), default=1e-4, metavar="S",
-                   help="RK4 step [s], 1e-6..1e-2 (default 1e-4)")
-    n.add_argument("--t-max", type=arg_number(0.0, 60.0, "s", lo_open=True), default=5.0, metavar="S",
-                   help="time limit per stroke [s], up to 60 (default 5)")
-    n.add_argument("--integrator", default="rk4", help="Runge-Kutta tableau (rk4, rk38, heun)")
+    if "step" in integration:
+        n.add_argument("--step", type=arg_number(0.001, 10.0, "ms"), default=0.1, metavar="MS",
+                       help="integration step [ms], 0.001..10 (default 0.1), as the plant node takes it")
+    if "t_max" in integration:
+        n.add_argument("--t-max", type=arg_number(0.0, 60.0, "s", lo_open=True), default=5.0, metavar="S",
+                       help="time limit per stroke [s], up to 60 (default 5)")
+    if "integrator" in integration:
+        n.add_argument("--integrator", default="rk4", help="Runge-Kutta tableau (rk4, rk38, heun)")
 
 
 def load_toml(path: str) -> dict:

@@ -27,7 +27,7 @@ def add_subparser(sub) -> None:
                    help="their throttle area (default 6 mm²)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--plot", metavar="FILE.png", help="position and cumulative supply air of both drives")
-    add_param_options(p)
+    add_param_options(p, integration=())      # the coordinates and both drives: the table's own kernel
     p.set_defaults(func=_do_compare)
 
 

@@ -20,6 +20,7 @@ def add_subparser(sub) -> None:
                    help="wait this long for each answer (default 2)")
     p.add_argument("--no-reset", action="store_true", help="do not reset the controller afterwards")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--json", action="store_true", help="what was done as JSON")
     dbc.add_bus_options(p)
     p.set_defaults(func=_do_flash)
 
@@ -36,5 +37,11 @@ def _do_flash(args) -> int:
     with progress_bar(len(image), "flash", not args.no_progress) as up:
         done = flash_image(image, bus_cfg, secret=secret, progress=up, reset=not args.no_reset,
                            timeout=args.timeout)
-    print(f"flashed {done['bytes']} bytes in {done['blocks']} blocks; check routine status {done.get('check_status')}")
+    if args.json:
+        from .common import print_json
+        print_json({"file": args.file, "bus": bus_cfg.describe(), "bytes": done["bytes"], "blocks": done["blocks"],
+                    "check_status": done.get("check_status"), "reset": not args.no_reset}, "flash")
+    else:
+        print(f"flashed {done['bytes']} bytes in {done['blocks']} blocks; check routine status "
+              f"{done.get('check_status')}")
     return 0

@@ -28,49 +28,66 @@ def add_subparser(sub) -> None:
                        description="Find braking coordinates (mm) for a cylinder.")
     p.add_argument("--method", dest="opt_method", choices=tuple(METHODS), default="critical")
     p.add_argument("--direction", choices=("extend", "retract"), default="extend")
-    p.add_argument("--target-velocity", type=arg_number(0.0, 10.0, "m/s", lo_open=True), default=0.03, metavar="M/S",
+    p.add_argument("--target-velocity", type=arg_number(0.0, 10.0, "m/s", lo_open=True), default=None, metavar="M/S",
                    help="critical: requested final velocity (default 0.03)")
-    p.add_argument("--x0", default="355,385", metavar="X1,X2", help="nelder-mead: start [mm]")
+    p.add_argument("--x0", default=None, metavar="X1,X2", help="nelder-mead: start [mm] (default 355,385)")
     p.add_argument("--x1-range", default=None, metavar="START:STOP:STEP",
                    help="grid: braking starts [mm] (or a comma list; default 100 values over the far half)")
     p.add_argument("--x2-range", default=None, metavar="START:STOP:STEP", help="grid: braking ends [mm]")
     p.add_argument("--json", action="store_true")
     p.add_argument("--plot", metavar="FILE.png", help="grid: the surface; critical: the curve")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    add_param_options(p)
+    add_param_options(p, integration=("step", "t_max"))     # RK4 at --step
     p.set_defaults(func=_do_optimize)
 
 
 def _budget(strokes: int, t_max: float, step: float, what: str) -> None:
     steps = strokes * t_max / step
     if steps > MAX_BATCH_STEPS:
-        raise ParameterError(f"{what}: {strokes} strokes of up to {t_max:g} s at a {step:g} s step is up to "
+        raise ParameterError(f"{what}: {strokes} strokes of up to {t_max:g} s at a {step * 1e3:g} ms step is up to "
                              f"{steps:.3g} integration steps, more than {MAX_BATCH_STEPS:.3g}: use fewer points, "
                              "a larger --step or a shorter --t-max")
     announce(f"{what}: {strokes} strokes (at most {steps:.3g} integration steps)")
 
 
+#: the options that belong to one method only (any other method refuses them by name)
+_METHOD_OPTIONS = {"x0": ("--x0", "nelder-mead"), "x1_range": ("--x1-range", "grid"),
+                   "x2_range": ("--x2-range", "grid"), "target_velocity": ("--target-velocity", "critical"),
+                   "plot": ("--plot", "grid or critical")}
+
+#: every key of optimize's JSON, whatever the method (null where the method has no such value)
+KEYS = ("method", "direction", "x1_mm", "x2_mm", "final_velocity_m_s", "rebound_mm", "stroke_time_s",
+        "x1_over_l", "x_critical_mm", "margin_mm", "target_velocity_m_s", "strokes", "converged", "points",
+        "reached", "zones", "surface")
+
+
 def _do_optimize(args) -> int:
+    for attr, (flag, methods) in _METHOD_OPTIONS.items():
+        if getattr(args, attr) is not None and args.opt_method not in methods.split(" or "):
+            raise ParameterError(f"{flag} is an option of --method {methods}, not of --method {args.opt_method}")
     if args.plot:
         check_output(args.plot, "--plot", PLOT_SUFFIXES)
     params = params_from_args(args)
     show = not args.no_progress
+    out = dict.fromkeys(KEYS)
+    out.update(method=args.opt_method, direction=args.direction)
     if args.opt_method == "nelder-mead":
+        text = args.x0 or "355,385"
         try:
-            x0 = tuple(float(v) * 1e-3 for v in args.x0.split(","))
+            x0 = tuple(float(v) * 1e-3 for v in text.split(","))
             assert len(x0) == 2 and all(np.isfinite(x0))
         except (ValueError, AssertionError):
-            raise ParameterError(f"--x0 must be X1,X2 in mm (finite), got {args.x0!r}") from None
+            raise ParameterError(f"--x0 must be X1,X2 in mm (finite), got {text!r}") from None
         for name, v in zip(("x1", "x2"), x0):
             if not params.x_start <= v <= params.x_end:
                 raise ParameterError(f"--x0 {name} = {v * 1e3:g} mm is outside the stroke "
                                      f"[{params.x_start * 1e3:g}, {params.x_end * 1e3:g}] mm")
-        _budget(NM_EVALUATIONS, args.t_max, args.step, "nelder-mead")
+        _budget(NM_EVALUATIONS, args.t_max, args.step * 1e-3, "nelder-mead")
         with progress_bar(None, "nelder-mead", show) as up:
-            r = nelder_mead(params, args.direction, x0, h=args.step, t_max=args.t_max, progress=up)
-        out = {"method": "nelder-mead", "x1_mm": r.x1 * 1e3, "x2_mm": r.x2 * 1e3,
-               "final_velocity_m_s": r.final_velocity, "rebound_mm": r.rebound * 1e3,
-               "stroke_time_s": r.stroke_time, "evaluations": r.nfev, "converged": r.converged}
+            r = nelder_mead(params, args.direction, x0, h=args.step * 1e-3, t_max=args.t_max, progress=up)
+        out.update(x1_mm=r.x1 * 1e3, x2_mm=r.x2 * 1e3, final_velocity_m_s=r.final_velocity,
+                   rebound_mm=r.rebound * 1e3, stroke_time_s=r.stroke_time, x1_over_l=r.x1 / params.L,
+                   strokes=r.nfev, converged=r.converged)
     elif args.opt_method == "grid":
         lo, hi = params.x_start * 1e3, params.x_end * 1e3
         default = f"{lo + 0.5 * (hi - lo):.6f}:{hi:.6f}:{0.5 * (hi - lo) / 99:.6f}"
@@ -78,31 +95,29 @@ def _do_optimize(args) -> int:
         x2 = parse_range(args.x2_range or default, "--x2-range")
         n = int(np.sum(np.less_equal.outer(x1, x2) if args.direction == "extend"
                        else np.greater_equal.outer(x1, x2)))
-        _budget(n, min(args.t_max, 4.0), args.step, "grid")
+        _budget(n, min(args.t_max, 4.0), args.step * 1e-3, "grid")
         with progress_bar(n, "grid", show) as up:
-            g = grid_surface(params, x1, x2, args.direction, h=args.step, t_max=min(args.t_max, 4.0),
+            g = grid_surface(params, x1, x2, args.direction, h=args.step * 1e-3, t_max=min(args.t_max, 4.0),
                              progress=up)
         b1, b2, bv = g.best()
-        out = {"method": "grid", "points": int(g.feasible.sum()), "reached": int(g.reached.sum()),
-               "best": {"x1_mm": b1 * 1e3, "x2_mm": b2 * 1e3, "final_velocity_m_s": bv},
-               "zones": g.zones()}
-        if args.json:
-            out["x1_mm"] = (g.x1 * 1e3).tolist()
-            out["x2_mm"] = (g.x2 * 1e3).tolist()
-            out["final_velocity_m_s"] = g.final_velocity
+        out.update(x1_mm=b1 * 1e3, x2_mm=b2 * 1e3, final_velocity_m_s=bv, x1_over_l=b1 / params.L, strokes=n,
+                   points=int(g.feasible.sum()), reached=int(g.reached.sum()), zones=g.zones())
+        if args.json:       # the surface itself (text output: the best point and the zones)
+            out["surface"] = {"x1_mm": (g.x1 * 1e3).tolist(), "x2_mm": (g.x2 * 1e3).tolist(),
+                              "final_velocity_m_s": g.final_velocity}
         if args.plot:
             from tools.plotting import plot_surface
             plot_surface(g, args.plot, held=f"L = {params.L * 1e3:g} mm, m = {params.m:g} kg, pm = {params.pm * 1e-6:g} MPa, P = {params.P:g} N")
     else:
-        _budget(CRITICAL_STROKES, args.t_max, args.step, "critical")
+        _budget(CRITICAL_STROKES, args.t_max, args.step * 1e-3, "critical")
         with progress_bar(None, "critical", show) as up:
-            r = critical_braking(params, args.direction, target_velocity=args.target_velocity,
-                                 h=args.step, t_max=args.t_max, progress=up)
-        out = {"method": "critical", "direction": r.direction,
-               "x_critical_mm": r.x_critical * 1e3, "x1_mm": r.x1 * 1e3, "x2_mm": r.x2 * 1e3,
-               "margin_mm": r.margin * 1e3, "target_velocity_m_s": r.target_velocity,
-               "final_velocity_m_s": r.final_velocity, "rebound_mm": r.rebound * 1e3,
-               "stroke_time_s": r.stroke_time, "x1_over_L": r.x1 / params.L, "strokes": r.strokes}
+            r = critical_braking(params, args.direction,
+                                 target_velocity=0.03 if args.target_velocity is None else args.target_velocity,
+                                 h=args.step * 1e-3, t_max=args.t_max, progress=up)
+        out.update(x_critical_mm=r.x_critical * 1e3, x1_mm=r.x1 * 1e3, x2_mm=r.x2 * 1e3, margin_mm=r.margin * 1e3,
+                   target_velocity_m_s=r.target_velocity, final_velocity_m_s=r.final_velocity,
+                   rebound_mm=r.rebound * 1e3, stroke_time_s=r.stroke_time, x1_over_l=r.x1 / params.L,
+                   strokes=r.strokes)
         if args.plot:
             from tools.plotting import plot_critical
             plot_critical(r, args.plot, held=f"L = {params.L * 1e3:g} mm, m = {params.m:g} kg, pm = {params.pm * 1e-6:g} MPa, P = {params.P:g} N")
@@ -117,6 +132,8 @@ def _do_optimize(args) -> int:
 
 def _print(out: dict) -> None:
     for k, v in out.items():
+        if v is None:
+            continue
         if k == "zones":
             print("zones (paper Table 1): velocity band -> x1/L %, x2/L %")
             for z in v:

@@ -44,7 +44,8 @@ def _do_simulate(args) -> int:
     strokes = 2 * args.cycles if args.direction == "cycle" else 1
     dwell_s = args.dwell * 1e-3
     dwell = 2 * args.cycles * dwell_s if args.direction == "cycle" else 0.0
-    steps = check_work((strokes * args.t_max + dwell) / args.step, f"simulate ({strokes} stroke(s))",
+    h = args.step * 1e-3
+    steps = check_work((strokes * args.t_max + dwell) / h, f"simulate ({strokes} stroke(s))",
                        record=bool(args.plot))
     if args.cycles != 1 and args.direction != "cycle":
         raise ParameterError("--cycles needs --direction cycle")
@@ -57,20 +58,24 @@ def _do_simulate(args) -> int:
         ctrl = SampledController(args.scan_period * 1e-3, args.latency * 1e-3, compensate=args.compensate).validate()
     x1, x2 = args.x1 * 1e-3, args.x2 * 1e-3
     record = bool(args.plot)
+    retract_given = args.retract_x1 is not None or args.retract_x2 is not None
+    if retract_given and args.direction != "cycle":
+        raise ParameterError("--retract-x1 and --retract-x2 are for --direction cycle (a single stroke brakes at "
+                             "--x1 and --x2)")
     if args.direction == "cycle":
         rx = None
-        if args.retract_x1 is not None or args.retract_x2 is not None:
+        if retract_given:
             if args.retract_x1 is None or args.retract_x2 is None:
-                raise ValueError("give both --retract-x1 and --retract-x2")
+                raise ParameterError("give both --retract-x1 and --retract-x2")
             rx = (args.retract_x1 * 1e-3, args.retract_x2 * 1e-3)
         res = simulate_cycle(params, (x1, x2), rx, cycles=args.cycles, dwell=dwell_s, settle=dwell_s,
-                             h=args.step,
+                             h=h,
                              t_max=args.t_max, controller=ctrl, method=args.integrator, record=record)
         strokes, traj = res.strokes, res.trajectory
     else:
         # arrival ends the stroke; the dwell after it is watched for impacts (the piston pushed
         # back off the cap comes back)
-        r = simulate_stroke(params, x1, x2, args.direction, h=args.step, t_max=args.t_max,
+        r = simulate_stroke(params, x1, x2, args.direction, h=h, t_max=args.t_max,
                             controller=ctrl, method=args.integrator, record=record, hold=dwell_s)
         strokes, traj = [r], r.trajectory
     if args.plot:

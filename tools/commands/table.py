@@ -100,6 +100,7 @@ def add_subparser(sub) -> None:
                    help=f"sequence number (the newer bank wins), 0..{MAX_SEQUENCE}")
     g.add_argument("--out", default="table", metavar="STEM", help="writes STEM.bin/.hex/.csv/.json")
     g.add_argument("--plot-dir", metavar="DIR", help="figures like the paper's Figs. 11-13")
+    g.add_argument("--json", action="store_true", help="what was made as JSON (the files are written as without it)")
     g.add_argument("--no-progress", action="store_true")
     g.set_defaults(func=_do_generate)
     for name, helptext in (("show", "print a table image (.bin or .hex)"), ("verify", "check an image")):
@@ -123,6 +124,7 @@ def add_subparser(sub) -> None:
     i = s.add_parser("install", help="write an image into a controller's emulated flash offline")
     i.add_argument("file")
     i.add_argument("--flash", required=True, metavar="DIR")
+    i.add_argument("--json", action="store_true")
     i.set_defaults(func=_do_install)
 
 
@@ -182,7 +184,26 @@ def _do_generate(args) -> int:
                 announce(f"table: {eng.workers} worker(s) at {args.scheduler}")
                 res = generate_table(spec, base=base, sequence=args.sequence, engine=eng)
     paths = write_outputs(res, args.out)
+    plots = []
+    if args.plot_dir:
+        from tools.plotting import plot_table
+        plots = list(plot_table(res, args.plot_dir))
     fit = res.fit
+    pr = res.table.metadata["promise"]
+    if args.json:
+        print_json({"grid_points": n, "plants": 1 if unc is None else unc.count(),
+                    "cycle": {"from_rest": spec.dwell is None, "dwell_ms": None if spec.dwell is None
+                              else spec.dwell * 1e3},
+                    "sequence": args.sequence, "kernel": args.kernel, "strokes": res.strokes,
+                    "duration_wall_s": res.seconds, "proof_wall_s": res.proof_seconds, "corrections": res.corrections,
+                    "proof": {"safe": res.proof.safe, "summary": res.proof.summary(), **res.proof.metadata()},
+                    "promise": pr, "soft": pr["max_impact_m_s"] <= 0.15,
+                    "fit": {"target": fit["target"], "units": fit["units"], "terms": list(fit["terms"]),
+                            "coefficients_over_l": [float(c) for c in fit["coefficients"]],
+                            "rms_error_over_l": fit["rms_error"], "max_error_over_l": fit["max_error"],
+                            "points": fit["points"]},
+                    "files": dict(paths), "plots": plots}, "table.generate")
+        return 0
     cycle = "strokes from rest" if spec.dwell is None else f"cycles with a {spec.dwell * 1e3:g} ms dwell"
     print(f"table: {n} grid points for {cycle}, {res.strokes} strokes in {res.seconds:.1f} s "
           f"(the proof {res.proof_seconds:.1f} s of it), sequence {args.sequence}")
@@ -190,7 +211,6 @@ def _do_generate(args) -> int:
           f"to {np.max(res.table.entries[..., 0] / res.table.stroke[:, None, None]):.4f}")
     print(f"  proof between the nodes: {res.proof.summary()}"
           + (f" (after lowering the failing cells {res.corrections} time(s))" if res.corrections else ""))
-    pr = res.table.metadata["promise"]
     if pr["max_impact_m_s"] > 0.15:
         print(f"  WARNING: the table promises impacts up to {pr['max_impact_m_s']:.3f} m/s, above the bench's "
               "default limit of 0.15 m/s: the open-loop coordinates cannot brake this cylinder softly "
@@ -203,10 +223,8 @@ def _do_generate(args) -> int:
     print(f"  fit error: rms {fit['rms_error']:.2e}, max {fit['max_error']:.2e} over {fit['points']} points")
     for k, v in paths.items():
         print(f"  wrote {v}")
-    if args.plot_dir:
-        from tools.plotting import plot_table
-        for path in plot_table(res, args.plot_dir):
-            print(f"  plot {path}")
+    for path in plots:
+        print(f"  plot {path}")
     return 0
 
 
@@ -259,12 +277,19 @@ def _do_show(args) -> int:
     return 0
 
 
+#: every key of ``table verify --json``, with or without --simulate (null where it was not simulated)
+VERIFY_KEYS = ("file", "sequence", "grid_points", "crc_valid", "simulated", "safe", "soft", "max_impact_limit_m_s",
+               "summary", "points", "checks", "seed", "points_per_cell", "worst_clearance_mm", "promise", "strokes",
+               "duration_wall_s", "failures")
+
+
 def _do_verify(args) -> int:
     t = _load(args.file)   # raises with the fault named
+    doc = dict.fromkeys(VERIFY_KEYS)
+    doc.update(file=args.file, sequence=t.sequence, grid_points=t.entries.size // 4, crc_valid=True, simulated=False)
     if not args.simulate:
         if args.json:
-            print_json({"file": args.file, "sequence": t.sequence, "grid_points": t.entries.size // 4, "crc_valid": True,
-                        "simulated": False, "safe": None, "soft": None}, "table.verify")
+            print_json(doc, "table.verify")
         else:
             print(f"ok: {args.file}: table sequence {t.sequence}, {t.entries.size // 4} grid points, CRC valid")
         return 0
@@ -277,11 +302,11 @@ def _do_verify(args) -> int:
     # it and hits hard everywhere
     soft = proof.impact_max <= args.max_impact
     if args.json:
-        print_json({"file": args.file, "sequence": t.sequence, "safe": proof.safe, "soft": soft,
-                    "max_impact_limit_m_s": args.max_impact, "summary": proof.summary(),
-                    **proof.metadata(), "promise": proof.promise(),
-                    "failures": [{k: v for k, v in f.items() if k != "cell"} for f in proof.failures[:50]]},
-                   "table.verify")
+        doc.update(simulated=True, safe=proof.safe, soft=soft, max_impact_limit_m_s=args.max_impact,
+                   summary=proof.summary(), **{k: v for k, v in proof.metadata().items() if k != "safe"},
+                   promise=proof.promise(), strokes=proof.strokes, duration_wall_s=proof.seconds,
+                   failures=[{k: v for k, v in f.items() if k != "cell"} for f in proof.failures[:50]])
+        print_json(doc, "table.verify")
     else:
         verdict = "ok" if proof.safe and soft else "UNSAFE" if not proof.safe else "TOO HARD"
         print(f"{verdict}: {args.file}: table sequence {t.sequence}: {proof.summary()} "
@@ -301,5 +326,9 @@ def _do_install(args) -> int:
     banks = FlashBanks(args.flash)
     old = banks.table.sequence if banks.table else None
     t = banks.install(image)
-    print(f"installed table sequence {t.sequence} into bank {banks.active} of {args.flash} (was {old})")
+    if args.json:
+        print_json({"file": args.file, "flash_dir": args.flash, "sequence": t.sequence, "bank": banks.active,
+                    "previous_sequence": old}, "table.install")
+    else:
+        print(f"installed table sequence {t.sequence} into bank {banks.active} of {args.flash} (was {old})")
     return 0
