@@ -367,30 +367,42 @@ class ScanEngine:
             out = OutputImage(self.program.hold_valve, Direction.NONE, Phase.IDLE)
         else:
             out = FAULT_OUTPUTS[cfg.fault_output]
-        self.output = out
-        # 3. output image: the valve frame goes out every scan
-        self.io.write_outputs(out, self.state, self.counter)
-        t_end = time.monotonic()
-        dt = t_end - t0
-        self.stats.scan_time.add(dt)
-        # watchdog: consecutive scans over the watchdog time
+        # watchdog: consecutive scans over the watchdog time.  A scan already over it before its
+        # outputs trips here and sends the fault outputs as its one valve frame; one that goes
+        # over while writing them trips after, and its fault outputs are the next scan's frame
+        # (one valve frame a scan, whatever happens: a second one would carry the same counter)
         wd = cfg.watchdog_time
         if wd is None:
             # realtime: the scan must fit its period; lockstep runs as fast as it can and only a
             # program that hangs (100 ms of wall time) is a watchdog matter
             wd = cfg.period if cfg.clock == "realtime" else 0.1
-        if dt > wd:
-            self._over += 1
-            if self._over >= cfg.watchdog_sensitivity and self.state != State.FAULT:
-                self.event(Event.FAULT, FaultCode.WATCHDOG)
-                self.io.write_outputs(FAULT_OUTPUTS[cfg.fault_output], self.state, self.counter)
-        else:
-            self._over = 0
+        over_before = time.monotonic() - t0 > wd
+        if over_before and self._watchdog_over():
+            out = FAULT_OUTPUTS[cfg.fault_output]
+        self.output = out
+        # 3. output image: the valve frame goes out every scan, once
+        self.io.write_outputs(out, self.state, self.counter)
+        t_end = time.monotonic()
+        dt = t_end - t0
+        self.stats.scan_time.add(dt)
+        if not over_before:
+            if dt > wd:
+                self._watchdog_over()
+            else:
+                self._over = 0
         # 4. housekeeping
         self.io.housekeeping(self)
         self.stats.scans += 1
         self.counter += 1
         self.clock.advance(self, time.monotonic())
+
+    def _watchdog_over(self) -> bool:
+        """One more consecutive scan over the watchdog time; True where it trips the watchdog now."""
+        self._over += 1
+        if self._over >= self.config.watchdog_sensitivity and self.state != State.FAULT:
+            self.event(Event.FAULT, FaultCode.WATCHDOG)
+            return True
+        return False
 
     def run(self, max_scans: int | None = None, duration: float | None = None, stop=None) -> None:
         """Scan until ``max_scans``, ``duration`` seconds or ``stop`` (an Event) is set."""

@@ -136,6 +136,42 @@ def test_watchdog_trips_after_sensitivity_consecutive_overruns():
     assert eng.event(Event.RESET) and eng.state == State.STOP
 
 
+class SlowWriteIO(ScriptedIO):
+    """Writing the outputs takes ``write_time`` seconds (a bus that blocks)."""
+
+    write_time = 0.0
+
+    def write_outputs(self, out, state, counter):
+        super().write_outputs(out, state, counter)
+        end = time.monotonic() + self.write_time
+        while time.monotonic() < end:
+            pass
+
+
+@pytest.mark.parametrize("where", ["program", "output"])
+def test_a_watchdog_trip_sends_one_valve_frame_a_scan(where):
+    """Whether the scans go over the watchdog time in the program (the trip is known before the
+    outputs: the tripping scan's one frame carries the fault outputs) or while writing the outputs
+    (known after: the next scan's frame does), every scan sends exactly one valve frame, with
+    its own counter, and the fault outputs follow at once."""
+    io = SlowWriteIO(x=0.2)
+    cfg = dict(period=1e-3, spin=0, watchdog_sensitivity=3, watchdog_time=1e-3)
+    if where == "program":
+        cfg["extra_program_time"] = 1.5e-3
+    else:
+        io.write_time = 1.5e-3
+    eng = ScanEngine(ControlProgram(C), io, EngineConfig(**cfg))
+    eng.start_stroke(Direction.EXTEND)
+    eng.run(max_scans=6)
+    counters = [c for _, _, c in io.out]
+    assert counters == list(range(6))                            # one frame a scan, never a second
+    assert eng.state == State.FAULT and eng.fault == FaultCode.WATCHDOG
+    states = [s for _, s, _ in io.out]
+    trip = 2 if where == "program" else 3                        # the frame that first carries FAULT
+    assert states[:trip] == [State.RUN] * trip and all(s == State.FAULT for s in states[trip:])
+    assert all(o.valve == 0 for o, _, _ in io.out[trip:])
+
+
 def test_one_slow_scan_does_not_trip_the_watchdog():
     io = ScriptedIO(x=0.2)
     base = dict(period=5e-3, spin=0, watchdog_time=1e-3, watchdog_sensitivity=2)
