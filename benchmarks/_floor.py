@@ -12,6 +12,7 @@ def rk4_step_us() -> float:
     import numba
 
     from plant import CylinderParams, simulate_strokes
+    from plant.layout import M_STEPS
     ps = [CylinderParams(m=200.0 + 10 * i) for i in range(8)]
     x1 = np.full(8, 0.35)
     x2 = np.full(8, 0.39)
@@ -24,4 +25,4 @@ def rk4_step_us() -> float:
         dt = time.perf_counter() - t
     finally:
         numba.set_num_threads(n0)
-    return dt / float(np.sum(b.metrics[:, 7])) * 1e6
+    return dt / float(np.sum(b.metrics[:, M_STEPS])) * 1e6

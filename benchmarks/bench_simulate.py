@@ -31,6 +31,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 sys.path.insert(0, os.path.dirname(__file__))
 
 from plant import CylinderParams, simulate_strokes  # noqa: E402
+from plant.layout import M_STEPS  # noqa: E402
 from plant.reference import reference_stroke  # noqa: E402
 from tools.optimize import grid_surface  # noqa: E402
 
@@ -90,7 +91,7 @@ def distinct_cylinders(quick: bool) -> None:
                     [(f"dopri5 rtol={r:.0e}", dict(method="dopri5", rtol=r)) for r in (1e-6, 1e-7, 1e-8, 1e-9, 1e-10)]:
         simulate_strokes(cyl[:8], x1[:8], x2[:8], **kw)                 # compiled (or loaded) first
         b, dt = timed(simulate_strokes, cyl, x1, x2, **kw)
-        rows[name] = (n / dt, err(b.final_velocity), float(np.mean(b.metrics[:, 7])))
+        rows[name] = (n / dt, err(b.final_velocity), float(np.mean(b.metrics[:, M_STEPS])))
     def loop(rtol, method, api):
         """The user's loop: one solve_ivp stroke after the other; (strokes/s, final velocities,
         strokes on which solve_ivp raised: its event location needs a sign change that LSODA's

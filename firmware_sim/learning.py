@@ -46,6 +46,7 @@ import threading
 import zlib
 from dataclasses import dataclass
 
+from dbc import face as _face
 from dbc.face import modulus as _modulus
 from dbc.errors import FlashError, ParameterError, PneumohilError
 
@@ -59,7 +60,8 @@ __all__ = ["LearnConfig", "DirectionState", "Learner", "LearnedStore", "RecordEr
            "encode_record", "decode_record"]
 
 #: learning state of a direction, as ControllerLearning reports it
-OFF, CONSERVATIVE, APPROACHING, CONVERGED = 0, 1, 2, 3
+OFF, CONSERVATIVE, APPROACHING, CONVERGED = (_face.LearnState.OFF, _face.LearnState.CONSERVATIVE,
+                                           _face.LearnState.APPROACHING, _face.LearnState.CONVERGED)
 MODES = {OFF: "off", CONSERVATIVE: "conservative", APPROACHING: "approaching", CONVERGED: "converged"}
 
 

@@ -31,11 +31,12 @@ import numpy as np
 from numba import njit, prange
 
 from . import valve as VALVE
-from ._kernels import (BREAKAWAY_TOL, EQUILIBRIUM, TK_DSIGN, TK_IMPMAX, TK_NIMPACT, TK_REBOUND, _settled, _stiction_margin,
-                       cushion_edge, new_track, note_impact, record, region_of, track, write_metrics)
-from ._kernels import RECW
+from ._kernels import (BREAKAWAY_TOL, EQUILIBRIUM, _settled, _stiction_margin, cushion_edge, new_track, note_impact,
+                       record, region_of, track, write_metrics)
 from .integrate import Tableau, make_crossing_locator, make_level_locator
-from .model import _A1, _A2, _FRIC, _L, _P, _PA, _PM, _X01, NPHYS, NSTATE, P1, P2, T1, T2, X, V, derivs
+from .layout import (_A1, _A2, _FRIC, _L, _P, _PA, _PM, _X01, NPHYS, NSTATE, P1, P2, RECW, T1, T2, TK_DSIGN,
+                     TK_IMPMAX, TK_NIMPACT, TK_REBOUND, X, V)
+from .model import derivs
 
 __all__ = ["DOPRI5", "METHODS", "H_MAX", "H_FIRST", "batch_adaptive", "stroke_adaptive"]
 

@@ -14,8 +14,8 @@ from dbc import face as _face
 
 from . import valve as VALVE
 from .integrate import make_crossing_locator, make_level_locator, make_switched_erk_step
-from .model import _A1, _A2, _FR0, _FRC, _FRIC, _FRS, _P, _XC1, _XC2, NSTATE, P1, P2, X, V, derivs, \
-    derivs_paper, paper_applies
+from .layout import _A1, _A2, _FR0, _FRC, _FRIC, _FRS, _P, _XC1, _XC2, NSTATE, P1, P2, X, V
+from .model import derivs, derivs_paper, paper_applies
 
 #: the paper's model takes a step of its own right-hand side (a small leaf function), anything
 #: else the full one: the choice is made once per step
@@ -23,20 +23,12 @@ erk_step = make_switched_erk_step(derivs_paper, derivs, paper_applies)
 locate_crossing = make_crossing_locator(erk_step)
 locate_level = make_level_locator(erk_step)
 
-# metrics row layout
-M_REACHED, M_VFINAL, M_REBOUND, M_TEND, M_TMOTION, M_TBRAKE, M_XBRAKE, M_STEPS, M_EVENTS, \
-    M_VMAX, M_VALVE, M_NREC, M_NIMPACT, M_IMPMAX, M_BACK, M_TWINDOW = range(16)
-NMET = 16
-# tracking vector layout (shared by the drivers and the plant node's advance)
-TK_DSIGN, TK_UMAX, TK_REBOUND, TK_VMAX, TK_TMOTION, TK_NIMPACT, TK_IMPV, TK_IMPT, TK_IMPSTOP, \
-    TK_IMPMAX = range(10)
-NTRACK = 10
-RECW = NSTATE + 2  # recorded row: t, state..., Y
-# resume vector layout: where a stroke continues from a shared prefix or branch
-RS_ON, RS_REGION, RS_STEPS, RS_EVENTS, RS_ZERO, RS_TBRAKE, RS_XBRAKE, RS_ZONE, RS_YLAST = range(9)
-NRESUME = 9
-
-_X01, _L, _PM, _PA = 10, 12, 4, 5
+# the metrics, tracking and resume layouts (plant.layout), named here too for the drivers' callers
+from .layout import (_L, _PA, _PM, _X01, M_BACK, M_EVENTS, M_IMPMAX, M_NIMPACT, M_NREC, M_REACHED,  # noqa: F401
+                     M_REBOUND, M_STEPS, M_TBRAKE, M_TEND, M_TMOTION, M_TWINDOW, M_VALVE, M_VFINAL, M_VMAX,
+                     M_XBRAKE, NMET, NRESUME, NTRACK, RECW, RS_EVENTS, RS_ON, RS_REGION, RS_STEPS, RS_TBRAKE,
+                     RS_XBRAKE, RS_YLAST, RS_ZERO, RS_ZONE, TK_DSIGN, TK_IMPMAX, TK_IMPSTOP, TK_IMPT, TK_IMPV,
+                     TK_NIMPACT, TK_REBOUND, TK_TMOTION, TK_UMAX, TK_VMAX)
 
 
 #: Steps near a flow reversal: within REFINE_ZONE times a step's pressure change of the

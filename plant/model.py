@@ -47,22 +47,17 @@ __all__ = [
     "net_force",
 ]
 
-STATE_NAMES = ("p1", "T1", "p2", "T2", "x", "v", "m_sup_in", "m_sup_out", "m_vent", "m_atm_in")
-NSTATE = 10
-NPHYS = 6
-P1, T1, P2, T2, X, V, MSI, MSO, MVE, MAI = range(NSTATE)
+from .layout import MAI, MSI, MSO, MVE, NPHYS, NSTATE, P1, P2, STATE_NAMES, T1, T2, V, X  # noqa: F401
 
 #: The paper's constants for k = 1.4: critical pressure ratio and the choked flow-function value.
 SIGMA_CRIT = 0.528
 PHI_CHOKED = 0.579
 
-# parameter-vector layout (CylinderParams.to_vector: the paper's fields, derived constants, the
-# effects of real hardware, derived ones of those)
-_K, _R, _TM, _TA, _PM, _PA, _F1, _F2, _A1, _A2, _X01, _X02, _L, _M, _P, \
-    _CSUP, _CATM, _SQKR, _KR, \
-    _C1, _C2, _B1, _B2, _SM1, _SM2, _FR0, _FRC, _FRS, _VS, _CV, _ALPHA, _TW, \
-    _TON, _TOFF, _TOPEN, _VTYPE, _LC1, _LC2, _FC1, _FC2, _PIBORE, _FRIC, _XC1, _XC2, _PLAIN = range(45)
-NQ = 45
+# the parameter-vector layout (CylinderParams.to_vector): plant.layout
+from .layout import (_A1, _A2, _ALPHA, _B1, _B2, _C1, _C2, _CATM, _CSUP, _CV, _F1, _F2, _FC1, _FC2,  # noqa: F401
+                     _FR0, _FRC, _FRIC, _FRS, _K, _KR, _L, _LC1, _LC2, _M, _P, _PA, _PIBORE, _PLAIN, _PM, _R,
+                     _SM1, _SM2, _SQKR, _TA, _TM, _TOFF, _TON, _TOPEN, _TW, _VS, _VTYPE, _X01, _X02, _XC1, _XC2,
+                     NQ)
 
 #: ISO 6358 reference conditions (ANR)
 _RHO0 = 1.185

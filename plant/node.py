@@ -36,7 +36,8 @@ from dbc.options import arg_number, check_output
 from . import _kernels as K
 from . import valve as VALVE
 from .integrate import get_tableau
-from .model import MSI, MVE, P1, P2, T1, T2, V, X, initial_state
+from .layout import MSI, MVE, P1, P2, T1, T2, V, X
+from .model import initial_state
 from .params import CylinderParams
 
 __all__ = ["PlantModel", "PlantNode", "add_arguments", "run_from_args", "main"]

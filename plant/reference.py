@@ -10,7 +10,8 @@ import math
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from .model import _XC1, _XC2, NSTATE, X, V, derivs, initial_state
+from .layout import _XC1, _XC2, NSTATE, X, V
+from .model import derivs, initial_state
 from .params import CylinderParams
 from .simulate import _switching
 

@@ -18,7 +18,8 @@ import numpy as np
 
 from . import _kernels as K
 from .integrate import TABLEAUS, get_tableau
-from .model import NQ, NSTATE, X, initial_state
+from .layout import AIR, NQ, NSTATE, X
+from .model import initial_state
 from .params import CylinderParams, ParameterError
 
 #: adaptive methods (plant._adaptive; the module is compiled only when one is asked for)
@@ -263,7 +264,7 @@ class StrokeBatch:
     @property
     def air(self) -> np.ndarray:
         """(N, 4): supply, returned, vented, drawn [kg]."""
-        return self.y_end[:, 6:10] - self.y0[:, 6:10]
+        return self.y_end[:, AIR] - self.y0[:, AIR]
 
     def __getitem__(self, i: int) -> StrokeResult:
         m = self.metrics[i]

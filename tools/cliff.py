@@ -34,6 +34,7 @@ from typing import Callable
 import numpy as np
 
 from plant import CylinderParams, ParameterError
+from plant.layout import M_VMAX
 
 __all__ = ["NO_REBOUND", "Braking", "Strokes", "Cliff", "search", "bisect"]
 
@@ -120,7 +121,7 @@ class Strokes:
         ok = (b.reached & (b.rebound < NO_REBOUND)).reshape(n, k)
         v = np.where(b.reached, b.final_velocity, np.nan).reshape(n, k)
         imp = np.where(b.reached, b.max_impact, np.inf).reshape(n, k)
-        vmax = b.metrics[:, 9].reshape(n, k)
+        vmax = b.metrics[:, M_VMAX].reshape(n, k)
         return {"ok": ok, "v": v, "impact": imp, "vmax": vmax, "y_end": b.y_end.reshape(n, k, -1),
                 "air": b.air[:, 0].reshape(n, k)}
 

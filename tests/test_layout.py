@@ -1,0 +1,97 @@
+"""The kernels' positional layouts (state, parameter vector, metrics, tracking, resume, valve
+state, recorded row) are defined once, in plant.layout, as named indices: no other module
+numbers them, and no code indexes a metrics row or a state by a bare number."""
+import ast
+import os
+
+import numpy as np
+
+from plant import CylinderParams, simulate_strokes
+from plant import layout as L
+from plant.model import initial_state
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PACKAGES = ("plant", "firmware_sim", "tools", "dbc", "benchmarks")
+
+
+def _sources():
+    for pkg in PACKAGES:
+        for dirpath, _, files in os.walk(os.path.join(ROOT, pkg)):
+            for f in files:
+                if f.endswith(".py"):
+                    path = os.path.join(dirpath, f)
+                    yield os.path.relpath(path, ROOT), open(path, encoding="utf-8").read()
+
+
+def _layout_definitions(text):
+    """Index layouts a module defines: ``A, B, C = range(n)`` and ``_A, _B = 10, 12`` (names in
+    capitals bound to whole numbers)."""
+    found = []
+    for node in ast.walk(ast.parse(text)):
+        if isinstance(node, ast.Assign) and len(node.targets) == 1 and isinstance(node.targets[0], ast.Tuple):
+            names = node.targets[0].elts
+            if not all(isinstance(n, ast.Name) and n.id.lstrip("_").isupper() for n in names):
+                continue
+            v = node.value
+            if isinstance(v, ast.Call) and isinstance(v.func, ast.Name) and v.func.id == "range":
+                found.append(node.lineno)
+            elif isinstance(v, ast.Tuple) and all(isinstance(e, ast.Constant) and isinstance(e.value, int)
+                                                  for e in v.elts):
+                found.append(node.lineno)
+    return found
+
+
+def _bare_indices(text):
+    """``x.metrics[:, 7]``, ``b.y_end[:, 4]``, ``met[9]``: a layout's row by its number."""
+    found = []
+    for node in ast.walk(ast.parse(text)):
+        if not isinstance(node, ast.Subscript):
+            continue
+        base = node.value
+        name = base.attr if isinstance(base, ast.Attribute) else base.id if isinstance(base, ast.Name) else ""
+        if name not in ("metrics", "y_end", "y0", "met", "MET", "trk", "TRK"):
+            continue
+        idx = node.slice.elts[-1] if isinstance(node.slice, ast.Tuple) else node.slice
+        if isinstance(idx, ast.Constant) and isinstance(idx.value, int):
+            found.append(node.lineno)
+    return found
+
+
+def test_no_module_but_the_layout_numbers_a_layout():
+    """(In the plant package, whose kernels the layouts are; the wire's numbers are dbc's, held by
+    tests/test_contract.py.)"""
+    found = [f"{rel}:{ln}" for rel, text in _sources() if rel.startswith("plant" + os.sep)
+             and rel != os.path.join("plant", "layout.py") for ln in _layout_definitions(text)]
+    assert not found, "define these in plant/layout.py:\n" + "\n".join(found)
+
+
+def test_no_code_indexes_a_layout_by_a_bare_number():
+    found = [f"{rel}:{ln}" for rel, text in _sources() for ln in _bare_indices(text)]
+    assert not found, "use plant.layout's names:\n" + "\n".join(found)
+
+
+def test_the_detectors_find_what_they_are_for():
+    assert _layout_definitions("A, B, C = range(3)\n_X01, _L = 10, 12\n") == [1, 2]
+    assert not _layout_definitions("a, b = range(2)\nlo, hi = 0, 1\nX, Y = f()\n")
+    assert _bare_indices("v = b.metrics[:, 9]\nw = met[3]\nz = b.y_end[:, 4]\n") == [1, 2, 3]
+    assert not _bare_indices("v = b.metrics[:, M_VMAX]\nw = rows[3]\n")
+
+
+def test_every_layout_is_whole_and_the_vectors_have_its_lengths():
+    """Each layout's names number 0..n-1 without a gap; the vectors the package makes have those
+    lengths."""
+    groups = {"M_": L.NMET, "TK_": L.NTRACK, "RS_": L.NRESUME}
+    for prefix, n in groups.items():
+        vals = sorted(v for k, v in vars(L).items() if k.startswith(prefix) and isinstance(v, int))
+        assert vals == list(range(n)), prefix
+    q = sorted(v for k, v in vars(L).items() if k.startswith("_") and k[1:].isupper() and isinstance(v, int))
+    assert q == list(range(L.NQ))
+    state = [L.P1, L.T1, L.P2, L.T2, L.X, L.V, L.MSI, L.MSO, L.MVE, L.MAI]
+    assert state == list(range(L.NSTATE)) and len(L.STATE_NAMES) == L.NSTATE and L.AIR == slice(6, 10)
+    p = CylinderParams()
+    assert p.to_vector().shape == (L.NQ,) and initial_state(p, "extend").shape == (L.NSTATE,)
+    assert p.to_vector()[L._L] == p.L and p.to_vector()[L._PM] == p.pm and p.to_vector()[L._M] == p.m
+    b = simulate_strokes(p, 0.355, 0.385)
+    assert b.metrics.shape == (1, L.NMET) and b.y_end.shape == (1, L.NSTATE)
+    assert b.metrics[0, L.M_VFINAL] == b.final_velocity[0] and np.isfinite(b.metrics[0, L.M_VMAX])
+    assert L.RECW == L.NSTATE + 2 and L.NVALVE == L.VS_PEND + 2 * L.MAXPEND
