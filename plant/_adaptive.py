@@ -34,9 +34,10 @@ from . import valve as VALVE
 from ._kernels import (BREAKAWAY_TOL, EQUILIBRIUM, _settled, _stiction_margin, cushion_edge, new_track, note_impact,
                        record, region_of, track, write_metrics)
 from .integrate import Tableau, make_crossing_locator, make_level_locator
-from .layout import (_A1, _A2, _FRIC, _L, _P, _PA, _PM, _X01, NPHYS, NSTATE, P1, P2, RECW, T1, T2, TK_DSIGN,
-                     TK_IMPMAX, TK_NIMPACT, TK_REBOUND, X, V)
-from .model import derivs
+from .layout import (_A1, _A2, _ALPHA, _FRIC, _K, _KR, _L, _P, _PA, _PM, _R, _TA, _TM, _X01, _X02, MAI, MSI,
+                     MSO, MVE, NPHYS, NSTATE, P1, P2, RECW, T1, T2, TK_DSIGN, TK_IMPMAX, TK_NIMPACT, TK_REBOUND,
+                     X, V)
+from .model import _wall_heat, derivs
 
 __all__ = ["DOPRI5", "METHODS", "H_MAX", "H_FIRST", "batch_adaptive", "stroke_adaptive"]
 
@@ -118,6 +119,99 @@ def ramp_step(y, u, q, h, A, b, K, ytmp, out):
 
 locate_crossing = make_crossing_locator(ramp_step)
 locate_level = make_level_locator(ramp_step)
+
+
+# -- the hold: a chamber held at its reservoir's pressure ----------------------------------------
+#: In the hold a piston resting on its stop, pressed there, with the valve at rest in an end
+#: position, leaves each chamber a fixed volume on one line.  Once a chamber's pressure is within
+#: plant._kernels.EQUILIBRIUM of its reservoir's it is *held* there: its pressure is the
+#: reservoir's and the line passes exactly the flow that keeps it so (the line's conductance
+#: grows without bound as the pressure ratio goes to 1: the limit of the model), its
+#: temperature follows the wall's heat alone.  The explicit step otherwise flips the pressure
+#: about the reservoir's in a stiff balance that held the step at ~0.1 ms for the whole hold
+#: while the other chamber still filled.  A chamber is held step by step, while the piston is
+#: pressed on its stop at the step's start; the held pressure moves by at most 1e-5 of the
+#: reservoir's when it is taken (tests/test_adaptive.py: impacts, the state the hold leaves and
+#: the next stroke against holds without it).
+
+
+@njit(cache=True, error_model="numpy")
+def _held_chamber(y, u0, q, out, off, i):
+    """Overwrite chamber i's (1 or 2) rows of the derivative at ``out[off:]`` with the held
+    chamber's (module comment): no pressure change, the line's flow -(k-1) H / (k R T*) that
+    the wall's heat H calls for, the temperature it gives, and that flow in the air bill."""
+    k = q[_K]
+    h1, h2 = _wall_heat(y[T1], y[T2], y[X], q)
+    H = h1 if i == 1 else h2
+    T = y[T1] if i == 1 else y[T2]
+    p = y[P1] if i == 1 else y[P2]
+    vol = q[_A1] * (q[_X01] + y[X]) if i == 1 else q[_A2] * (q[_L] + q[_X02] - y[X])
+    to_atm = (u0 > 0.5) == (i == 1)          # chamber 1 vents with the valve energised
+    ts = T if H > 0.0 else (q[_TA] if to_atm else q[_TM])      # outflow at T, inflow at the reservoir's
+    g = -(k - 1.0) * H / (q[_KR] * ts) if q[_ALPHA] > 0.0 else 0.0
+    out[off + (P1 if i == 1 else P2)] = 0.0
+    out[off + (T1 if i == 1 else T2)] = -q[_R] * T * T * g / (p * vol)
+    # the air bill: this chamber's line alone feeds its accumulators in an end position
+    if to_atm:
+        out[off + MVE] = -g if g < 0.0 else 0.0
+        out[off + MAI] = g if g > 0.0 else 0.0
+    else:
+        out[off + MSI] = g if g > 0.0 else 0.0
+        out[off + MSO] = -g if g < 0.0 else 0.0
+
+
+@njit(cache=True, error_model="numpy")
+def ramp_step_held(y, u, q, h, A, b, K, ytmp, out, held):
+    """:func:`ramp_step` with the chambers in ``held`` (bit 1: chamber 1, bit 2: chamber 2)
+    held at their reservoirs (the valve at rest: u[1] = 0)."""
+    ns = b.shape[0]
+    n = y.shape[0]
+    for s in range(ns):
+        for i in range(n):
+            acc = y[i]
+            for j in range(s):
+                acc += h * A[s, j] * K[j * n + i]
+            ytmp[i] = acc
+        derivs(ytmp, u[0], q, K, s * n)
+        if held & 1:
+            _held_chamber(ytmp, u[0], q, K, s * n, 1)
+        if held & 2:
+            _held_chamber(ytmp, u[0], q, K, s * n, 2)
+    for i in range(n):
+        acc = 0.0
+        for s in range(ns):
+            acc += b[s] * K[s * n + i]
+        out[i] = y[i] + h * acc
+
+
+@njit(cache=True, error_model="numpy")
+def hold_chambers(y, vs, t, q, dsign):
+    """Which chambers to hold for the next step (bits 1, 2; module comment): the piston at rest
+    on the stop of direction ``dsign``, pressed there, the valve at rest in an end position with
+    nothing queued, the chamber within EQUILIBRIUM of its reservoir (its pressure is set to the
+    reservoir's).  0: none."""
+    if y[V] != 0.0:
+        return 0
+    if (dsign > 0.0 and y[X] < q[_L] - q[_X01]) or (dsign < 0.0 and y[X] > q[_X01]):
+        return 0
+    if VALVE.moving(vs, t) or vs[VALVE.VS_N] > 0.0:
+        return 0
+    u0 = VALVE.position_at(vs, t)
+    if not (u0 == 0.0 or u0 == 1.0):
+        return 0
+    f = y[P1] * q[_A1] - y[P2] * q[_A2] - q[_P]
+    if dsign * f <= 0.0:
+        return 0
+    pr1 = q[_PA] if u0 > 0.5 else q[_PM]
+    pr2 = q[_PM] if u0 > 0.5 else q[_PA]
+    held = 0
+    if abs(y[P1] - pr1) <= EQUILIBRIUM * pr1:
+        y[P1] = pr1
+        held |= 1
+    if abs(y[P2] - pr2) <= EQUILIBRIUM * pr2:
+        y[P2] = pr2
+        held |= 2
+    return held
 
 
 @njit(cache=True, error_model="numpy")
@@ -294,10 +388,11 @@ def valve_input(vs, t, u):
 
 
 @njit(cache=True, error_model="numpy")
-def controlled_step(y, t, h, vs, q, rtol, A, b, E, K, ytmp, yn, u, scale, limit, band):
+def controlled_step(y, t, h, vs, q, rtol, A, b, E, K, ytmp, yn, u, scale, limit, band, held=0):
     """Trial steps from y at t until one passes the error test; the step never crosses the
-    valve's next break nor ``limit``.  Returns (the accepted step, the next trial step,
-    rejections); yn holds the step's end, u the valve input it took."""
+    valve's next break nor ``limit``; ``held``: chambers held at their reservoirs
+    (:func:`hold_chambers`).  Returns (the accepted step, the next trial step, rejections); yn
+    holds the step's end, u the valve input it took."""
     VALVE.update(vs, t, q)
     tb = valve_input(vs, t, u)
     rej = 0
@@ -309,7 +404,10 @@ def controlled_step(y, t, h, vs, q, rtol, A, b, E, K, ytmp, yn, u, scale, limit,
             hs = limit - t
         if hs < 1e-14:
             hs = 1e-14
-        ramp_step(y, u, q, hs, A, b, K, ytmp, yn)
+        if held:
+            ramp_step_held(y, u, q, hs, A, b, K, ytmp, yn, held)
+        else:
+            ramp_step(y, u, q, hs, A, b, K, ytmp, yn)
         err = error_norm(y, yn, K, E, hs, rtol, scale, u, q, band)
         if err != err:                 # a nan (a stage outside the model's domain): shrink
             err = 1e10
@@ -350,12 +448,13 @@ def pinned(y, vs, t, q, dsign):
 
 
 @njit(cache=True, error_model="numpy")
-def hold_adaptive(y, vs, q, t0, duration, h, rtol, A, b, E, trk, scale, rec, nrec, band, until_pinned):
+def hold_adaptive(y, vs, q, t0, duration, h, rtol, A, b, E, trk, scale, rec, nrec, band, until_pinned, hold_held):
     """The piston over ``duration`` after t0 with the valve as ``vs`` schedules it: impacts,
     cushions, stiction and reversals located as in the stroke; a chamber within ``band`` of its
     reservoir is left out of the error test (:data:`HOLD_EQUILIBRIUM`); ``until_pinned``: it
-    ends where the piston is :func:`pinned`.  Returns (the next trial step, records, ended
-    pinned)."""
+    ends where the piston is :func:`pinned`; ``hold_held``: a chamber at its reservoir is held
+    there while the piston is pressed on its stop (:func:`hold_chambers`).  Returns (the next
+    trial step, records, ended pinned)."""
     K = np.empty(b.shape[0] * NSTATE)
     ytmp = np.empty(NSTATE)
     yn = np.empty(NSTATE)
@@ -375,8 +474,14 @@ def hold_adaptive(y, vs, q, t0, duration, h, rtol, A, b, E, trk, scale, rec, nre
             t += s
             track(y, t, trk)
             continue
-        hs, h, _ = controlled_step(y, t, h, vs, q, rtol, A, b, E, K, ytmp, yn, u, scale, t_end, band)
-        s, ev = physical_event(y, yn, u, q, hs, A, b, K, ytmp, yc, trk, t, stall)
+        held = hold_chambers(y, vs, t, q, trk[TK_DSIGN]) if hold_held else 0
+        hs, h, _ = controlled_step(y, t, h, vs, q, rtol, A, b, E, K, ytmp, yn, u, scale, t_end, band, held)
+        if held and yn[V] == 0.0:
+            s, ev = hs, 0              # at rest on its stop, pressed there: the step as it is
+            for j in range(NSTATE):
+                y[j] = yn[j]
+        else:
+            s, ev = physical_event(y, yn, u, q, hs, A, b, K, ytmp, yc, trk, t, stall)
         stall = stall + 1 if ev == 1 and s == 0.0 else 0
         t += s
         track(y, t, trk)
@@ -387,14 +492,15 @@ def hold_adaptive(y, vs, q, t0, duration, h, rtol, A, b, E, trk, scale, rec, nre
 
 @njit(cache=True, error_model="numpy")
 def stroke_adaptive(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_max, hold, latch, valve0, timed,
-                    A, b, E, met, rec, hold_band, turn_back, impacts_only):
+                    A, b, E, met, rec, hold_band, turn_back, impacts_only, hold_held):
     """One stroke of :func:`plant._kernels.stroke_event` (``timed``: of ``stroke_timed``, the
     valve ``valve0`` before it) with error-controlled steps; same metrics row (M_STEPS: the
     accepted steps); ``hold_band``: the hold's :data:`HOLD_EQUILIBRIUM`; ``turn_back`` > 0: a
     stroke that has travelled back that far [m] before arriving stops there, not arrived (the
     metrics up to that instant); ``impacts_only``: the hold ends once the piston is
     :func:`pinned` on its stop (its impacts are all there are; y is then left nan: no end state,
-    no air)."""
+    no air); ``hold_held``: the hold holds a chamber at its reservoir while the piston is
+    pressed on its stop (:func:`hold_chambers`)."""
     K = np.empty(b.shape[0] * NSTATE)
     ytmp = np.empty(NSTATE)
     yn = np.empty(NSTATE)
@@ -492,10 +598,10 @@ def stroke_adaptive(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_
                 vs = VALVE.new_valve(ylast)
             if late > 0.0:
                 h, nrec, _ = hold_adaptive(y, vs, q, t, late, h, rtol, A, b, E, post, scale, rec, nrec, hold_band,
-                                           False)
+                                           False, hold_held)
             VALVE.command(vs, t + late, ymap[term_region], q)
             h, nrec, cut = hold_adaptive(y, vs, q, t + late, hold - late, h, rtol, A, b, E, post, scale, rec, nrec,
-                                         hold_band, impacts_only)
+                                         hold_band, impacts_only, hold_held)
             if cut:
                 for j in range(NSTATE):
                     y[j] = np.nan
@@ -509,11 +615,11 @@ def stroke_adaptive(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_
 
 @njit(cache=True, parallel=True, error_model="numpy")
 def batch_adaptive(Y0, Q, SURF, ymap, term_region, brake_region, dsign, rtol, t_max, hold, latch, valve0, TIMED,
-                   A, b, E, MET, hold_band, turn_back, impacts_only):
+                   A, b, E, MET, hold_band, turn_back, impacts_only, hold_held):
     n = Y0.shape[0]
     for i in prange(n):
         rec = np.empty((0, RECW))
         stroke_adaptive(Y0[i], Q[i], SURF[i], ymap, term_region, brake_region, dsign, rtol, t_max, hold, latch,
                         valve0[i], TIMED[i], A, b, E, MET[i], rec, hold_band, turn_back,
-                        impacts_only)
+                        impacts_only, hold_held)
 

@@ -507,11 +507,13 @@ def _prepare(params, x1, x2, direction, y0):
 
 
 def _simulate_adaptive(params, x1, x2, direction, *, t_max, y0, controller, valve0, method, hold, latch, chunk,
-                       progress, rtol, hold_band=None, turn_back=0.0, impacts_only=False) -> StrokeBatch:
+                       progress, rtol, hold_band=None, turn_back=0.0, impacts_only=False,
+                       hold_held=True) -> StrokeBatch:
     """:func:`simulate_strokes` with an adaptive method (plant._adaptive): every stroke its own
     run (no shared phases), one kernel for every valve.  ``hold_band``: the equilibrium band of
     the hold after the arrival (default ``plant._adaptive.HOLD_EQUILIBRIUM``; a test compares it
-    with the stroke's tight one)."""
+    with the stroke's tight one); ``hold_held`` False: no chamber held at its reservoir in the
+    hold (plant._adaptive.hold_chambers; a test compares the two)."""
     from . import _adaptive as AD
     if controller is not None:
         raise ParameterError(f"method {method!r} runs the event mode only (no sampled controller): use a "
@@ -532,7 +534,8 @@ def _simulate_adaptive(params, x1, x2, direction, *, t_max, y0, controller, valv
         part = slice(a, min(n, a + chunk))
         AD.batch_adaptive(Yw[part], Q[part], surf[part], ymap, term_region, brake_region, dsign, float(rtol),
                           t_max, hold, latch, v0[part], timed[part], tab.A, tab.b, E, MET[part],
-                          AD.HOLD_EQUILIBRIUM if hold_band is None else float(hold_band), turn_back, impacts_only)
+                          AD.HOLD_EQUILIBRIUM if hold_band is None else float(hold_band), turn_back, impacts_only,
+                          bool(hold_held))
         if progress is not None:
             progress(part.stop - part.start)
     return StrokeBatch(direction, x1, x2, MET, Y0, Yw, plist)

@@ -184,3 +184,42 @@ def test_impacts_only_is_refused_where_it_is_not_a_flag_or_not_the_kernels():
         simulate_strokes(p, 0.15, p.x_end, method="dopri5", impacts_only="yes")
     with pytest.raises(ParameterError, match="impacts_only is a feature of the adaptive methods"):
         simulate_strokes(p, 0.15, p.x_end, impacts_only=True)
+
+
+@pytest.mark.parametrize("params", [CylinderParams(), CylinderParams().replace(tau_on=0.004, tau_off=0.006),
+                                    CylinderParams().replace(alpha=30.0, Tw=300.0)],
+                         ids=["paper", "dead-time valve", "wall heat"])
+def test_a_chamber_held_at_its_reservoir_in_the_hold_changes_nothing_but_the_flips(params):
+    """In the hold a chamber within EQUILIBRIUM of its reservoir, the piston pressed on its stop,
+    is held at the reservoir's pressure (plant._adaptive.hold_chambers) instead of being stepped
+    through the stiff balance there.  Against the hold without it: the stroke bit for bit, the
+    same impacts after the arrival, the same rebound and travel back; the state the hold leaves
+    within 1e-5 in pressure, the supply air within 1e-4; the next stroke from it within 5e-5 m/s.
+    What differs is the explicit step's flips about the reservoir: air drawn in from the
+    atmosphere into a chamber that only vents, warming it (never more than without the hold)."""
+    from plant import _kernels as K
+    from plant.simulate import _simulate_adaptive
+    x1 = np.array([0.30, 0.33, 0.35, 0.36, 0.37])      # hard (bouncing) to soft
+    x2 = np.full(x1.shape, params.x_end)
+    kw = dict(t_max=5.0, y0=None, controller=None, valve0=None, method="dopri5", hold=0.5, latch=1.2e-3,
+              chunk=512, progress=None, rtol=1e-8)
+    plist = [params.replace() for _ in x1]
+    held = _simulate_adaptive(plist, x1, x2, "extend", **kw)
+    free = _simulate_adaptive(plist, x1, x2, "extend", hold_held=False, **kw)
+    assert held.reached.all()
+    for m in (K.M_REACHED, K.M_VFINAL, K.M_TEND, K.M_TBRAKE, K.M_STEPS, K.M_EVENTS):
+        np.testing.assert_array_equal(held.metrics[:, m], free.metrics[:, m])
+    np.testing.assert_array_equal(held.impacts, free.impacts)
+    np.testing.assert_allclose(held.max_impact, free.max_impact, rtol=1e-6)
+    np.testing.assert_allclose(held.travel_back, free.travel_back, atol=1e-7)
+    np.testing.assert_allclose(held.y_end[:, 4], free.y_end[:, 4], atol=1e-9)
+    np.testing.assert_allclose(held.y_end[:, [0, 2]], free.y_end[:, [0, 2]], rtol=1e-5)
+    np.testing.assert_allclose(held.air[:, 0], free.air[:, 0], rtol=1e-4)             # supply air
+    assert np.all(held.air[:, 3] <= free.air[:, 3] + 1e-12)                             # drawn from outside
+    assert np.all(np.abs(held.y_end[:, 3] - free.y_end[:, 3]) < 1.5)                     # T2 [K]
+    rx1 = np.full(x1.shape, params.x01 + 0.08)
+    nxt = dict(kw, hold=0.0)
+    a = _simulate_adaptive(plist, rx1, np.full(x1.shape, params.x_start), "retract", **dict(nxt, y0=held.y_end))
+    b = _simulate_adaptive(plist, rx1, np.full(x1.shape, params.x_start), "retract", **dict(nxt, y0=free.y_end))
+    assert a.reached.all() and b.reached.all()
+    np.testing.assert_allclose(a.final_velocity, b.final_velocity, atol=5e-5)

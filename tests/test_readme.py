@@ -147,10 +147,48 @@ def test_every_readme_command_runs_as_written(start, cmds, tmp_path, bus_cfg):
             assert "Traceback" not in r.stderr, r.stderr
             if want == 3 and "socketcan" in cmd:
                 assert "cannot open the CAN bus" in r.stderr
+            if r.returncode == 0:
+                _check_outputs(n, cmd, argv, r.stdout, tmp_path)
     finally:
         for p in background:
             p.kill()
             p.wait(10)
+
+
+def _option(argv, name):
+    for i, a in enumerate(argv):
+        if a == name and i + 1 < len(argv):
+            return argv[i + 1]
+        if a.startswith(name + "="):
+            return a.split("=", 1)[1]
+    return None
+
+
+def _check_outputs(n, cmd, argv, stdout, cwd):
+    """What a command that succeeded says it writes is there and is what it says: a plot a PNG
+    (or the format its name says) of some size, a recording not empty, a table's four files, a
+    --json document strict JSON with its schema."""
+    import json
+    where = f"README line {n}: {cmd}"
+    plot = _option(argv, "--plot")
+    if plot:
+        data = (cwd / plot).read_bytes()
+        assert len(data) > 5000, f"{where}: {plot} is {len(data)} bytes"
+        if plot.endswith(".png"):
+            assert data[:8] == b"\x89PNG\r\n\x1a\n", f"{where}: {plot} is not a PNG"
+    log = _option(argv, "--log")
+    if log:
+        assert (cwd / log).stat().st_size > 100, f"{where}: the recording {log} is (nearly) empty"
+    if argv[1:3] == ["table", "generate"]:
+        stem = _option(argv, "--out") or "table"
+        for ext in ("bin", "hex", "csv", "json"):
+            assert (cwd / f"{stem}.{ext}").stat().st_size > 0, f"{where}: {stem}.{ext} missing or empty"
+    plot_dir = _option(argv, "--plot-dir")
+    if plot_dir:
+        assert any(f.suffix == ".png" for f in (cwd / plot_dir).iterdir()), f"{where}: no figure in {plot_dir}"
+    if "--json" in argv:
+        doc = json.loads(stdout)
+        assert str(doc.get("schema", "")).startswith("pneumohil."), f"{where}: no schema"
 
 
 def test_the_readmes_python_snippets_run():
