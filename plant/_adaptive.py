@@ -98,23 +98,7 @@ def ramp_step(y, u, q, h, A, b, K, ytmp, out):
     each stage's instant tau (u[1] = 0: a valve at rest).  Same contract as the fixed kernels'
     ``erk_step`` (K holds every stage's derivative afterwards), so the locators of
     :mod:`plant.integrate` run on it."""
-    ns = b.shape[0]
-    n = y.shape[0]
-    for s in range(ns):
-        c = 0.0
-        for i in range(n):
-            acc = y[i]
-            for j in range(s):
-                acc += h * A[s, j] * K[j * n + i]
-            ytmp[i] = acc
-        for j in range(s):
-            c += A[s, j]
-        derivs(ytmp, u[0] + u[1] * c * h, q, K, s * n)
-    for i in range(n):
-        acc = 0.0
-        for s in range(ns):
-            acc += b[s] * K[s * n + i]
-        out[i] = y[i] + h * acc
+    ramp_step_held(y, u, q, h, A, b, K, ytmp, out, 0)
 
 
 locate_crossing = make_crossing_locator(ramp_step)
@@ -162,17 +146,20 @@ def _held_chamber(y, u0, q, out, off, i):
 
 @njit(cache=True, error_model="numpy")
 def ramp_step_held(y, u, q, h, A, b, K, ytmp, out, held):
-    """:func:`ramp_step` with the chambers in ``held`` (bit 1: chamber 1, bit 2: chamber 2)
-    held at their reservoirs (the valve at rest: u[1] = 0)."""
+    """:func:`ramp_step` with the chambers in ``held`` (bit 1: chamber 1, bit 2: chamber 2; 0:
+    none) held at their reservoirs (:func:`hold_chambers`: only with the valve at rest)."""
     ns = b.shape[0]
     n = y.shape[0]
     for s in range(ns):
+        c = 0.0
         for i in range(n):
             acc = y[i]
             for j in range(s):
                 acc += h * A[s, j] * K[j * n + i]
             ytmp[i] = acc
-        derivs(ytmp, u[0], q, K, s * n)
+        for j in range(s):
+            c += A[s, j]
+        derivs(ytmp, u[0] + u[1] * c * h, q, K, s * n)
         if held & 1:
             _held_chamber(ytmp, u[0], q, K, s * n, 1)
         if held & 2:

@@ -80,6 +80,15 @@ def test_adaptive_method_refuses_what_it_does_not_do():
         simulate_strokes(CylinderParams(), [0.5], [0.385], method="dopri5")
 
 
+def _hard_to_soft(params):
+    """Five strokes of ``params`` braking from hard (bouncing) to soft, to the end, with a 0.5 s
+    hold: (cylinders, x1, x2, the keywords of plant.simulate._simulate_adaptive)."""
+    x1 = np.array([0.30, 0.33, 0.35, 0.36, 0.37])
+    kw = dict(t_max=5.0, y0=None, controller=None, valve0=None, method="dopri5", hold=0.5, latch=1.2e-3,
+              chunk=512, progress=None, rtol=1e-8)
+    return [params.replace() for _ in x1], x1, np.full(x1.shape, params.x_end), kw
+
+
 @pytest.mark.parametrize("params", [CylinderParams().replace(tau_on=0.004, tau_off=0.006), REAL],
                          ids=["dead-time valve", "every effect"])
 def test_the_holds_wider_equilibrium_band_changes_nothing_that_is_reported(params):
@@ -91,11 +100,7 @@ def test_the_holds_wider_equilibrium_band_changes_nothing_that_is_reported(param
     from plant import _adaptive as AD
     from plant import _kernels as K
     from plant.simulate import _simulate_adaptive
-    x1 = np.array([0.30, 0.33, 0.35, 0.36, 0.37])      # hard (bouncing) to soft
-    x2 = np.full(x1.shape, params.x_end)
-    kw = dict(t_max=5.0, y0=None, controller=None, valve0=None, method="dopri5", hold=0.5, latch=1.2e-3,
-              chunk=512, progress=None, rtol=1e-8)
-    plist = [params.replace() for _ in x1]
+    plist, x1, x2, kw = _hard_to_soft(params)
     wide = _simulate_adaptive(plist, x1, x2, "extend", **kw)
     tight = _simulate_adaptive(plist, x1, x2, "extend", hold_band=K.EQUILIBRIUM, **kw)
     assert AD.HOLD_EQUILIBRIUM > 10 * K.EQUILIBRIUM
@@ -199,11 +204,7 @@ def test_a_chamber_held_at_its_reservoir_in_the_hold_changes_nothing_but_the_fli
     atmosphere into a chamber that only vents, warming it (never more than without the hold)."""
     from plant import _kernels as K
     from plant.simulate import _simulate_adaptive
-    x1 = np.array([0.30, 0.33, 0.35, 0.36, 0.37])      # hard (bouncing) to soft
-    x2 = np.full(x1.shape, params.x_end)
-    kw = dict(t_max=5.0, y0=None, controller=None, valve0=None, method="dopri5", hold=0.5, latch=1.2e-3,
-              chunk=512, progress=None, rtol=1e-8)
-    plist = [params.replace() for _ in x1]
+    plist, x1, x2, kw = _hard_to_soft(params)
     held = _simulate_adaptive(plist, x1, x2, "extend", **kw)
     free = _simulate_adaptive(plist, x1, x2, "extend", hold_held=False, **kw)
     assert held.reached.all()

@@ -46,8 +46,9 @@ def _wire_literals():
     return floats, ints, masks
 
 
-def _sources():
-    for pkg in PACKAGES:
+def _sources(packages=PACKAGES):
+    """(path relative to the checkout, text) of every Python file of ``packages``."""
+    for pkg in packages:
         for dirpath, _, files in os.walk(os.path.join(ROOT, pkg)):
             for f in files:
                 if f.endswith(".py"):

@@ -10,17 +10,13 @@ from plant import CylinderParams, simulate_strokes
 from plant import layout as L
 from plant.model import initial_state
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+from test_contract import _sources as _package_sources
+
 PACKAGES = ("plant", "firmware_sim", "tools", "dbc", "benchmarks")
 
 
 def _sources():
-    for pkg in PACKAGES:
-        for dirpath, _, files in os.walk(os.path.join(ROOT, pkg)):
-            for f in files:
-                if f.endswith(".py"):
-                    path = os.path.join(dirpath, f)
-                    yield os.path.relpath(path, ROOT), open(path, encoding="utf-8").read()
+    return _package_sources(PACKAGES)
 
 
 def _layout_definitions(text):
