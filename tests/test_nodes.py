@@ -228,6 +228,9 @@ def test_short_realtime_run_arrives_like_the_sampled_simulation(bus_cfg, recorde
 
 def test_a_frozen_alive_counter_trips_the_input_timeout_like_silence(bus_cfg, recorder):
     with firmware(bus_cfg, "--scan-period", "2", "--input-timeout", "20", "--start", "extend", "--duration", "3"):
+        # the controller is scanning (its node up: on a slow machine that takes longer than the
+        # fresh frames below, which it would then never see) before the fresh frames
+        assert recorder.wait("ValveCommand", timeout=20.0) is not None
         for _ in range(100):
             recorder.send("PlantKinematics", kin(200.0))
             time.sleep(0.002)
