@@ -35,6 +35,26 @@ def valve_frames(rec):
     return rec.of("ValveCommand")
 
 
+def feed(rec, seconds, position_mm=200.0, up_timeout=60.0):
+    """Send kinematics frames every 2 ms from before the controller's first scan (a node on a slow
+    machine takes seconds to come up: a feeder started with it may be over before it scans) until
+    it has scanned for `seconds`; returns the send times of those `seconds`."""
+    sends, end = [], None
+    give_up = time.monotonic() + up_timeout
+    while end is None or time.monotonic() < end:
+        rec.send("PlantKinematics", kin(position_mm))
+        now = time.monotonic()
+        if end is None:
+            if rec.of("ValveCommand"):
+                end = now + seconds
+            elif now > give_up:
+                raise AssertionError(f"the controller sent no ValveCommand within {up_timeout:g} s")
+        else:
+            sends.append(now)
+        time.sleep(0.002)
+    return sends
+
+
 # the default wait (sleep, then a short spin, a receive thread) and --busy-wait (no sleep, the
 # bus read between scans in the scan thread) must both keep time and react
 WAITS = pytest.mark.parametrize("wait", [(), ("--busy-wait",)], ids=["sleep", "busy-wait"])
@@ -83,12 +103,7 @@ def test_silenced_plant_trips_the_input_timeout_within_timeout_plus_a_scan(bus_c
     for attempt in range(3):
         with firmware(bus_cfg, "--scan-period", "2", "--input-timeout", "20", "--start", "extend", "--duration", "3",
                       *wait):
-            end = time.monotonic() + 0.6
-            sends = []
-            while time.monotonic() < end:
-                recorder.send("PlantKinematics", kin(200.0))
-                sends.append(time.monotonic())
-                time.sleep(0.002)
+            sends = feed(recorder, 0.6)
             last = sends[-1]
             first = recorder.wait("ValveCommand", lambda r: r.values["CtrlState"] == State.FAULT
                                   and r.timestamp > sends[0], 2.0)
@@ -116,9 +131,7 @@ def test_valve_reacts_to_a_sensor_change_within_one_scan_plus_transport(bus_cfg,
     T = 5e-3
     with firmware(bus_cfg, "--scan-period", "5", "--input-timeout", "1000", "--start", "extend", "--duration", "4",
                   *wait):
-        for _ in range(60):
-            recorder.send("PlantKinematics", kin(300.0))
-            time.sleep(0.005)
+        feed(recorder, 0.3, 300.0)
         assert recorder.wait("ValveCommand", lambda r: r.values["ValveY"] == 0 and r.values["CtrlState"] == 1, 2)
         delays = []
         for trial in range(5):
@@ -227,22 +240,24 @@ def test_short_realtime_run_arrives_like_the_sampled_simulation(bus_cfg, recorde
 
 
 def test_a_frozen_alive_counter_trips_the_input_timeout_like_silence(bus_cfg, recorder):
-    with firmware(bus_cfg, "--scan-period", "2", "--input-timeout", "20", "--start", "extend", "--duration", "3"):
-        # the controller is scanning (its node up: on a slow machine that takes longer than the
-        # fresh frames below, which it would then never see) before the fresh frames
-        assert recorder.wait("ValveCommand", timeout=20.0) is not None
-        for _ in range(100):
-            recorder.send("PlantKinematics", kin(200.0))
-            time.sleep(0.002)
-        stuck = kin(200.0)
-        t_freeze = time.monotonic()
-        end = t_freeze + 0.3
-        while time.monotonic() < end:           # the same frame again and again
-            recorder.send("PlantKinematics", stuck)
-            time.sleep(0.002)
-        first = recorder.wait("ValveCommand", lambda r: r.values["CtrlState"] == State.FAULT, 2.0)
-        assert first is not None
-        # not before the input timeout has run since the counter froze (the frames kept coming:
-        # only the frozen counter can have tripped it), and not much after it
-        assert first.timestamp - t_freeze >= 20e-3 - 2e-3
-        assert first.timestamp - t_freeze <= 20e-3 + 2e-3 + 100e-3
+    T, timeout = 2e-3, 20e-3
+    for attempt in range(3):
+        with firmware(bus_cfg, "--scan-period", "2", "--input-timeout", "20", "--start", "extend", "--duration", "3"):
+            sends = feed(recorder, 0.2)             # fresh frames while the controller scans
+            stuck = kin(200.0)
+            t_freeze = time.monotonic()
+            end = t_freeze + 0.3
+            while time.monotonic() < end:           # the same frame again and again
+                recorder.send("PlantKinematics", stuck)
+                time.sleep(0.002)
+            first = recorder.wait("ValveCommand", lambda r: r.values["CtrlState"] == State.FAULT, 2.0)
+            assert first is not None
+            # a feeder stalled for the timeout before the freeze rightly tripped it early
+            sends.append(t_freeze)
+            if max(b - a for a, b in zip(sends, sends[1:])) > timeout - T and attempt < 2:
+                continue
+            # not before the input timeout has run since the counter froze (the frames kept coming:
+            # only the frozen counter can have tripped it), and not much after it
+            assert first.timestamp - t_freeze >= timeout - T
+            assert first.timestamp - t_freeze <= timeout + T + 100e-3
+            break
