@@ -1,17 +1,28 @@
 """The plant: the pneumatic cylinder model of MODEL.md, its integrator and the plant CAN node."""
-from .params import CylinderParams, ParameterError, from_user_units, to_user_units
-from .model import flow_function, port_flow, rhs, chamber_masses, initial_state, net_force, STATE_NAMES
-from .simulate import (
-    SampledController,
-    StrokeResult,
-    StrokeBatch,
-    CycleResult,
-    Trajectory,
-    simulate_stroke,
-    simulate_strokes,
-    simulate_cycle,
-    CONTROL_MAP,
-)
+from .params import CylinderParams, ParameterError, from_user_units, to_user_units  # noqa: F401 (the API)
+
+#: the model and the simulator load numba and compile or load their kernels: imported on first
+#: use (PEP 562), so that a command line that only parses options, or a node's ``--help``, starts fast
+_LAZY = {
+    **dict.fromkeys(("flow_function", "port_flow", "rhs", "chamber_masses", "initial_state", "net_force",
+                     "STATE_NAMES"), "model"),
+    **dict.fromkeys(("SampledController", "StrokeResult", "StrokeBatch", "CycleResult", "Trajectory",
+                     "simulate_stroke", "simulate_strokes", "simulate_cycle", "CONTROL_MAP"), "simulate"),
+}
+
+
+def __getattr__(name):
+    mod = _LAZY.get(name)
+    if mod is None:
+        raise AttributeError(f"module 'plant' has no attribute {name!r}")
+    import importlib
+    value = getattr(importlib.import_module(f".{mod}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))
 
 __all__ = [
     "CylinderParams",

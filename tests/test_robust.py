@@ -189,5 +189,7 @@ def test_cli_generates_on_a_local_cluster_and_counts_tasks(tmp_path):
                         "--workers", "1", "--out", str(out)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert "1 worker(s) at local" in r.stderr
+    # dask's own INFO log (scheduler, nanny, a closing comm's traceback) only with -v
+    assert "INFO distributed" not in r.stderr and "Traceback" not in r.stderr, r.stderr
     t = unpack(open(str(out) + ".bin", "rb").read())
     assert t.metadata["kernel"]["method"] == "dopri5" and "uncertainty" not in t.metadata

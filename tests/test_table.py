@@ -276,3 +276,21 @@ def test_end_to_end_generate_install_bench_between_grid_points(tmp_path, bus_cfg
     # scenario's default 355 mm
     assert 0 <= ext["braking_start_position_mm"] - x1_table * 1e3 <= 0.45
     assert ext["x1_mm"] == pytest.approx(x1_table * 1e3) and 0 <= ext["switching_error_mm"] <= 0.45
+
+
+def test_coordinates_for_remembers_by_value_and_hands_out_copies(monkeypatch):
+    from dataclasses import replace as dc_replace
+
+    from plant import CylinderParams
+    from tools import table as T
+    p = CylinderParams()
+    T._coordinates_for.cache_clear()
+    e, r, info = T.coordinates_for(p, scan_period=1e-3)
+    runs = []
+    monkeypatch.setattr(T, "_strokes", lambda *a, **k: runs.append(1) or (_ for _ in ()).throw(AssertionError))
+    info["v_on_time_m_s"][0] = -1.0               # the caller's copy: not the remembered one
+    e2, r2, info2 = T.coordinates_for(dc_replace(p), scan_period=0.001)   # equal by value, another object
+    assert (e2, r2) == (e, r) and info2["v_on_time_m_s"][0] > 0 and not runs
+    monkeypatch.undo()
+    e3, _, _ = T.coordinates_for(dc_replace(p, m=250.0), scan_period=1e-3)   # another cylinder: searched
+    assert e3 != e

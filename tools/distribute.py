@@ -122,6 +122,10 @@ class DaskEngine:
             import distributed
         except ImportError:
             raise SchedulerError("a scheduler needs dask.distributed: pip install 'pneumohil[dask]'") from None
+        if not logging.getLogger().isEnabledFor(logging.INFO):
+            # dask.distributed sets its logger to INFO on import and logs the scheduler's and
+            # nannies' life there (a closing comm's traceback too): shown with -v, not otherwise
+            logging.getLogger("distributed").setLevel(logging.WARNING)
         self.progress = progress
         self.tasks = 0
         self.task_seconds = []

@@ -623,12 +623,22 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter) -> 
     return res
 
 
-@functools.lru_cache(maxsize=64)   # a bench run asks again for the same cylinder: ~2 s each time
 def coordinates_for(params: CylinderParams, *, scan_period: float = 1e-3, latency: float = 0.0,
                     dwell: float | None = 0.3, target_velocity: float = 0.03,
                     cliff_clearance: float = 0.05e-3) -> tuple[tuple, tuple, dict]:
     """The table generator's rule for one cylinder: ((extend x1, x2), (retract x1, x2)) [m] and
-    the figures of the entry (velocities on time, at the latest switching, largest impact)."""
+    the figures of the entry (velocities on time, at the latest switching, largest impact).
+
+    Remembered by value for the life of the process (the 64 latest): a program that runs the
+    bench again and again on one cylinder (a sweep over scan periods, faults or buses; the
+    tests) searches its cliff once per set of arguments, not once per run."""
+    e, r, info = _coordinates_for(params, float(scan_period), float(latency), None if dwell is None else float(dwell),
+                                  float(target_velocity), float(cliff_clearance))
+    return e, r, {k: list(v) for k, v in info}
+
+
+@functools.lru_cache(maxsize=64)
+def _coordinates_for(params, scan_period, latency, dwell, target_velocity, cliff_clearance):
     spec = GridSpec((params.L,), (params.m,), (params.pm,), load=params.P, target_velocity=target_velocity,
                     scan_period=scan_period, latency=latency, cliff_clearance=cliff_clearance, dwell=dwell)
     spec.validate()
@@ -640,7 +650,8 @@ def coordinates_for(params: CylinderParams, *, scan_period: float = 1e-3, latenc
             "v_late_m_s": [float(e["v_worst"][0]), float(r["v_worst"][0])],
             "max_impact_m_s": [float(e["impact"][0]), float(r["impact"][0])],
             "critical_mm": [float(ext.x1(e["u_crit"])[0] * 1e3), float(ret.x1(r["u_crit"])[0] * 1e3)]}
-    return ((float(ext.x1(e["u"])[0]), float(ext.far[0])), (float(ret.x1(r["u"])[0]), float(ret.far[0])), info)
+    return ((float(ext.x1(e["u"])[0]), float(ext.far[0])), (float(ret.x1(r["u"])[0]), float(ret.far[0])),
+            tuple((k, tuple(v)) for k, v in info.items()))
 
 
 FEATURES = ("1", "L", "m", "p", "L*m", "L^2", "m^2")

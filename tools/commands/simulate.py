@@ -1,7 +1,7 @@
 """``pneumohil simulate``: one stroke or whole cycles, metrics, --json, --plot."""
 from __future__ import annotations
 
-from plant import SampledController, simulate_cycle, simulate_stroke
+import plant
 
 from dbc.errors import ParameterError
 from dbc.options import arg_number, arg_whole, check_output
@@ -55,7 +55,7 @@ def _do_simulate(args) -> int:
     if (args.compensate or args.latency) and args.scan_period is None:
         raise ParameterError("--latency and --compensate are for a sampled controller: give --scan-period")
     if args.scan_period is not None:
-        ctrl = SampledController(args.scan_period * 1e-3, args.latency * 1e-3, compensate=args.compensate).validate()
+        ctrl = plant.SampledController(args.scan_period * 1e-3, args.latency * 1e-3, compensate=args.compensate).validate()
     x1, x2 = args.x1 * 1e-3, args.x2 * 1e-3
     record = bool(args.plot)
     retract_given = args.retract_x1 is not None or args.retract_x2 is not None
@@ -68,14 +68,14 @@ def _do_simulate(args) -> int:
             if args.retract_x1 is None or args.retract_x2 is None:
                 raise ParameterError("give both --retract-x1 and --retract-x2")
             rx = (args.retract_x1 * 1e-3, args.retract_x2 * 1e-3)
-        res = simulate_cycle(params, (x1, x2), rx, cycles=args.cycles, dwell=dwell_s, settle=dwell_s,
+        res = plant.simulate_cycle(params, (x1, x2), rx, cycles=args.cycles, dwell=dwell_s, settle=dwell_s,
                              h=h,
                              t_max=args.t_max, controller=ctrl, method=args.integrator, record=record)
         strokes, traj = res.strokes, res.trajectory
     else:
         # arrival ends the stroke; the dwell after it is watched for impacts (the piston pushed
         # back off the cap comes back)
-        r = simulate_stroke(params, x1, x2, args.direction, h=h, t_max=args.t_max,
+        r = plant.simulate_stroke(params, x1, x2, args.direction, h=h, t_max=args.t_max,
                             controller=ctrl, method=args.integrator, record=record, hold=dwell_s)
         strokes, traj = [r], r.trajectory
     if args.plot:
