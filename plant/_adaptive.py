@@ -172,19 +172,30 @@ def ramp_step_held(y, u, q, h, A, b, K, ytmp, out, held):
 
 
 @njit(cache=True, error_model="numpy")
+def rest_on_stop(y, vs, t, q, dsign):
+    """The valve's position (0 or 1) when the piston rests on the stop of direction ``dsign`` and
+    the valve rests in an end position with nothing queued (what :func:`hold_chambers` and
+    :func:`pinned` ask first); -1 otherwise."""
+    if y[V] != 0.0:
+        return -1.0
+    if (dsign > 0.0 and y[X] < q[_L] - q[_X01]) or (dsign < 0.0 and y[X] > q[_X01]):
+        return -1.0
+    if VALVE.moving(vs, t) or vs[VALVE.VS_N] > 0.0:
+        return -1.0
+    u0 = VALVE.position_at(vs, t)
+    if not (u0 == 0.0 or u0 == 1.0):
+        return -1.0
+    return u0
+
+
+@njit(cache=True, error_model="numpy")
 def hold_chambers(y, vs, t, q, dsign):
     """Which chambers to hold for the next step (bits 1, 2; module comment): the piston at rest
     on the stop of direction ``dsign``, pressed there, the valve at rest in an end position with
     nothing queued, the chamber within EQUILIBRIUM of its reservoir (its pressure is set to the
     reservoir's).  0: none."""
-    if y[V] != 0.0:
-        return 0
-    if (dsign > 0.0 and y[X] < q[_L] - q[_X01]) or (dsign < 0.0 and y[X] > q[_X01]):
-        return 0
-    if VALVE.moving(vs, t) or vs[VALVE.VS_N] > 0.0:
-        return 0
-    u0 = VALVE.position_at(vs, t)
-    if not (u0 == 0.0 or u0 == 1.0):
+    u0 = rest_on_stop(y, vs, t, q, dsign)
+    if u0 < 0.0:
         return 0
     f = y[P1] * q[_A1] - y[P2] * q[_A2] - q[_P]
     if dsign * f <= 0.0:
@@ -413,14 +424,8 @@ def controlled_step(y, t, h, vs, q, rtol, A, b, E, K, ytmp, yn, u, scale, limit,
 def pinned(y, vs, t, q, dsign):
     """The piston rests on the stop of direction ``dsign`` and stays there for good
     (:data:`PINNED_BAND`)."""
-    if y[V] != 0.0:
-        return False
-    if (dsign > 0.0 and y[X] < q[_L] - q[_X01]) or (dsign < 0.0 and y[X] > q[_X01]):
-        return False
-    if VALVE.moving(vs, t) or VALVE.next_break(vs, t) < math.inf or vs[VALVE.VS_N] > 0.0:
-        return False
-    u0 = VALVE.position_at(vs, t)
-    if not (u0 == 0.0 or u0 == 1.0):
+    u0 = rest_on_stop(y, vs, t, q, dsign)
+    if u0 < 0.0 or VALVE.next_break(vs, t) < math.inf:
         return False
     pr1 = q[_PA] if u0 > 0.5 else q[_PM]
     pr2 = q[_PM] if u0 > 0.5 else q[_PA]

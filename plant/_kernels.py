@@ -333,6 +333,146 @@ def advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0):
 
 
 @njit(cache=True, error_model="numpy")
+def _resume(y, surf, brake_region, dsign, t0, trk0, rs0):
+    """A stroke's bookkeeping where it starts: fresh (``rs0[RS_ON] == 0``), or where another run
+    left it (shared work).  Returns (tracking, region, steps, events, zero_run, t_brake, x_brake,
+    zone): the region of x among the surfaces, the steps and events taken, the consecutive
+    zero-time crossings, when and where braking began (-1, nan: not yet), the graded small
+    steps still to take."""
+    if trk0[TK_DSIGN] == 0.0:
+        trk = new_track(dsign, y)
+    else:
+        trk = trk0.copy()
+    if rs0[RS_ON] != 0.0:
+        return (trk, int(rs0[RS_REGION]), int(rs0[RS_STEPS]), int(rs0[RS_EVENTS]), int(rs0[RS_ZERO]),
+                rs0[RS_TBRAKE], rs0[RS_XBRAKE], int(rs0[RS_ZONE]))
+    region = region_of(y[X], surf)
+    t_brake = -1.0
+    x_brake = np.nan
+    if region == brake_region and surf[region] > surf[region - 1]:
+        t_brake = t0
+        x_brake = y[X]
+    return trk, region, 0, 0, 0, t_brake, x_brake, 0
+
+
+@njit(cache=True, error_model="numpy")
+def _branch_out(jw, w, y, yn, Y, q, hs, t, surf, region, branch_to, zero_run, trk, steps, events, t_brake,
+                x_brake, zone, ylast, A, b, K, ytmp, yc, WY, WT, WTRK, WRS):
+    """The state of the stroke that brakes only up to ``w`` (its braking end), written to row
+    ``jw`` of ``WY, WT, WTRK, WRS``: this stroke's state after its own crossing of ``w`` inside
+    the step from ``y`` to ``yn``; up to there both take the same steps."""
+    if zero_run >= 3:
+        # sliding on the surface: that stroke takes the step as it is, like this one
+        cs = surf.copy()
+        cs[1] = w
+        for j in range(NSTATE):
+            WY[jw, j] = yn[j]
+        tw = t + hs
+        WRS[jw, RS_REGION] = region_of(yn[X], cs)
+        WRS[jw, RS_ZERO] = 0.0
+    else:
+        sw = locate_crossing(y, Y, q, hs, X, V, w, A, b, K, ytmp, yc)
+        yc[X] = w
+        for j in range(NSTATE):
+            WY[jw, j] = yc[j]
+        tw = t + sw
+        WRS[jw, RS_REGION] = branch_to
+        WRS[jw, RS_ZERO] = zero_run + 1.0 if sw == 0.0 else 0.0
+    tj = trk.copy()
+    track(WY[jw], tw, tj)
+    for j in range(NTRACK):
+        WTRK[jw, j] = tj[j]
+    WT[jw] = tw
+    WRS[jw, RS_ON] = 1.0
+    WRS[jw, RS_STEPS] = steps
+    WRS[jw, RS_EVENTS] = events + 1.0
+    WRS[jw, RS_TBRAKE] = t_brake
+    WRS[jw, RS_XBRAKE] = x_brake
+    WRS[jw, RS_ZONE] = zone
+    WRS[jw, RS_YLAST] = Y if tw > t else ylast
+
+
+@njit(cache=True, error_model="numpy")
+def _land(y, yc):
+    """The step ends at the located state ``yc``."""
+    for j in range(NSTATE):
+        y[j] = yc[j]
+
+
+@njit(cache=True, error_model="numpy")
+def _cross_surface(y, Y, q, hs, surf, region, rn, A, b, K, ytmp, yc):
+    """The step from ``y`` leaves ``region`` towards ``rn``: it ends on the surface between them
+    (the valve switches there).  Returns (time taken, the new region)."""
+    if rn > region:
+        target = surf[region]
+        newr = region + 1
+    else:
+        target = surf[region - 1]
+        newr = region - 1
+    s = locate_crossing(y, Y, q, hs, X, V, target, A, b, K, ytmp, yc)
+    yc[X] = target
+    _land(y, yc)
+    return s, newr
+
+
+@njit(cache=True, error_model="numpy")
+def _hit_stop(y, yn, Y, q, hs, t, x_lo, x_hi, trk, A, b, K, ytmp, yc):
+    """The step from ``y`` to ``yn`` runs into a stop: it ends there, the impact counted in
+    ``trk``, the piston at rest against the stop.  Returns the time taken."""
+    target = x_lo if yn[X] < x_lo else x_hi
+    s = locate_crossing(y, Y, q, hs, X, V, target, A, b, K, ytmp, yc)
+    note_impact(trk, yc[V], t + s, -1.0 if target == x_lo else 1.0)
+    yc[X] = target
+    yc[V] = 0.0
+    _land(y, yc)
+    return s
+
+
+@njit(cache=True, error_model="numpy")
+def _at_position(y, Y, q, hs, xc, A, b, K, ytmp, yc):
+    """The step from ``y`` ends where the piston reaches ``xc`` (a cushion's edge).  Returns the
+    time taken."""
+    s = locate_crossing(y, Y, q, hs, X, V, xc, A, b, K, ytmp, yc)
+    yc[X] = xc
+    _land(y, yc)
+    return s
+
+
+@njit(cache=True, error_model="numpy")
+def _at_rest(y, Y, q, hs, A, b, K, ytmp, yc):
+    """The velocity passes zero inside the step from ``y``: the step ends there with the piston
+    at rest (stiction holds it, the right-hand side keeping it at rest while the force stays below
+    breakaway, or it slips back at once).  Returns the time taken."""
+    s = locate_level(y, Y, q, hs, V, 0.0, A, b, K, ytmp, yc)
+    yc[V] = 0.0
+    _land(y, yc)
+    return s
+
+
+@njit(cache=True, error_model="numpy")
+def _kept(box, value):
+    """``value``, also kept in ``box[0]``: a value located inside a condition, used in its branch."""
+    box[0] = value
+    return value
+
+
+@njit(cache=True, error_model="numpy")
+def _hold_after(y, ylast, Yhold, q, hold, latch, h, A, b, rec, nrec, t, dsign, nimpact, impmax):
+    """After the arrival: for ``hold`` seconds the positioning signal ``Yhold`` (for the first
+    ``latch`` of them the valve ``ylast`` the piston arrived with, a sampled controller seeing the
+    arrival only at its next scan), every impact on either stop counted.  Returns (impacts, largest
+    impact [m/s], largest travel back from the cap [m], the window's end, the record count)."""
+    post = new_track(dsign, y)
+    post[TK_NIMPACT] = nimpact
+    post[TK_IMPMAX] = impmax
+    late = latch if latch < hold else hold
+    if late > 0.0:
+        nrec = advance(y, ylast, q, late, h, A, b, post, rec, nrec, t)
+    nrec = advance(y, Yhold, q, hold - late, h, A, b, post, rec, nrec, t + late)
+    return post[TK_NIMPACT], post[TK_IMPMAX], post[TK_REBOUND], t + hold, nrec
+
+
+@njit(cache=True, error_model="numpy")
 def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, hold, latch, A, b, rec, met,
                  t0, trk0, rs0, watch, WY, WT, WTRK, WRS):
     """One stroke with every switching crossing located inside the step.
@@ -352,37 +492,21 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
     the order the piston meets them) the state that a stroke braking only up to ``watch[j]``
     would have after its own crossing is written to ``WY[j], WT[j], WTRK[j], WRS[j]``
     (``WRS[j, RS_ON] = 1``); up to there that stroke and this one take the same steps.
+
+    Each step: a trial step (graded into small ones near a flow reversal), the branches it hands
+    out, then the first event inside it, which ends the step there: a switching surface, a stop,
+    a cushion's edge, a breakaway, the velocity passing zero, a flow reversing through a port.
     """
     K = np.empty(b.shape[0] * NSTATE)   # stage derivatives, flat (stage s at s * NSTATE)
     ytmp = np.empty(NSTATE)
     yn = np.empty(NSTATE)
     yc = np.empty(NSTATE)
+    box = np.empty(1)
     x_lo = q[_X01]
     x_hi = q[_L] - q[_X01]
     t = t0
-    if trk0[TK_DSIGN] == 0.0:
-        trk = new_track(dsign, y)
-    else:
-        trk = trk0.copy()
-    if rs0[RS_ON] != 0.0:
-        region = int(rs0[RS_REGION])
-        steps = int(rs0[RS_STEPS])
-        events = int(rs0[RS_EVENTS])
-        zero_run = int(rs0[RS_ZERO])
-        t_brake = rs0[RS_TBRAKE]
-        x_brake = rs0[RS_XBRAKE]
-        zone = int(rs0[RS_ZONE])
-    else:
-        zone = 0
-        region = region_of(y[X], surf)
-        steps = 0
-        events = 0
-        zero_run = 0
-        t_brake = -1.0
-        x_brake = np.nan
-        if region == brake_region and surf[region] > surf[region - 1]:
-            t_brake = t0
-            x_brake = y[X]
+    trk, region, steps, events, zero_run, t_brake, x_brake, zone = _resume(y, surf, brake_region, dsign, t0,
+                                                                           trk0, rs0)
     nw = watch.shape[0]
     jw = 0
     branch_to = brake_region + 1 if dsign > 0 else brake_region - 1
@@ -397,7 +521,9 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
         Y = ymap[region]
         pr1 = q[_PA] if Y > 0.5 else q[_PM]   # the reservoirs the valve connects the chambers to
         pr2 = q[_PM] if Y > 0.5 else q[_PA]
-        if zone > 0:             # inside a graded stretch: the small step, no trial
+        # 1. the trial step: inside a graded stretch the small step, else the full one (graded
+        # from here if it would pass close to a flow reversal)
+        if zone > 0:
             hs = h / REFINE_SUB
             erk_step(y, Y, q, hs, A, b, K, ytmp, yn)
             zone -= 1
@@ -409,120 +535,61 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
                 erk_step(y, Y, q, hs, A, b, K, ytmp, yn)
                 zone = REFINE_SUB - 1
         steps += 1
+        # 2. the strokes braking only up to a braking end inside this step leave this one here
         while jw < nw and region == brake_region and (
                 yn[X] >= watch[jw] if dsign > 0 else yn[X] < watch[jw]):
-            # the stroke braking only up to watch[jw] leaves this one here: its own step
-            w = watch[jw]
-            if zero_run >= 3:
-                cs = surf.copy()
-                cs[1] = w
-                for j in range(NSTATE):
-                    WY[jw, j] = yn[j]
-                tw = t + hs
-                WRS[jw, RS_REGION] = region_of(yn[X], cs)
-                WRS[jw, RS_ZERO] = 0.0
-            else:
-                sw = locate_crossing(y, Y, q, hs, X, V, w, A, b, K, ytmp, yc)
-                yc[X] = w
-                for j in range(NSTATE):
-                    WY[jw, j] = yc[j]
-                tw = t + sw
-                WRS[jw, RS_REGION] = branch_to
-                WRS[jw, RS_ZERO] = zero_run + 1.0 if sw == 0.0 else 0.0
-            tj = trk.copy()
-            track(WY[jw], tw, tj)
-            for j in range(NTRACK):
-                WTRK[jw, j] = tj[j]
-            WT[jw] = tw
-            WRS[jw, RS_ON] = 1.0
-            WRS[jw, RS_STEPS] = steps
-            WRS[jw, RS_EVENTS] = events + 1.0
-            WRS[jw, RS_TBRAKE] = t_brake
-            WRS[jw, RS_XBRAKE] = x_brake
-            WRS[jw, RS_ZONE] = zone
-            WRS[jw, RS_YLAST] = Y if tw > t else ylast
+            _branch_out(jw, watch[jw], y, yn, Y, q, hs, t, surf, region, branch_to, zero_run, trk, steps, events,
+                        t_brake, x_brake, zone, ylast, A, b, K, ytmp, yc, WY, WT, WTRK, WRS)
             jw += 1
+        # 3. the first event inside the step ends it
         rn = region_of(yn[X], surf)
         if rn != region and zero_run >= 3:
             # sliding on a surface (the piston at rest on it, each side pushing it across):
             # take the step as it is instead of switching back and forth in zero time
-            for j in range(NSTATE):
-                y[j] = yn[j]
+            _land(y, yn)
             t += hs
             region = rn
             zero_run = 0
             events += 1
         elif rn != region:
-            if rn > region:
-                target = surf[region]
-                newr = region + 1
-            else:
-                target = surf[region - 1]
-                newr = region - 1
-            s = locate_crossing(y, Y, q, hs, X, V, target, A, b, K, ytmp, yc)
+            s, region = _cross_surface(y, Y, q, hs, surf, region, rn, A, b, K, ytmp, yc)
             zero_run = zero_run + 1 if s == 0.0 else 0
             if s > 0.0:
                 ylast = Y
-            yc[X] = target
-            for j in range(NSTATE):
-                y[j] = yc[j]
             t += s
-            region = newr
             events += 1
             if region == brake_region and t_brake < 0.0 and surf[region] > surf[region - 1]:
                 t_brake = t
-                x_brake = target
+                x_brake = y[X]
             if region == term_region:
                 reached = True
                 vfinal = abs(y[V])
                 note_impact(trk, y[V], t, dsign)
         elif yn[X] < x_lo and yn[V] < 0.0 or yn[X] > x_hi and yn[V] > 0.0:
-            target = x_lo if yn[X] < x_lo else x_hi
-            s = locate_crossing(y, Y, q, hs, X, V, target, A, b, K, ytmp, yc)
-            note_impact(trk, yc[V], t + s, -1.0 if target == x_lo else 1.0)
-            yc[X] = target
-            yc[V] = 0.0
-            for j in range(NSTATE):
-                y[j] = yc[j]
-            t += s
+            t += _hit_stop(y, yn, Y, q, hs, t, x_lo, x_hi, trk, A, b, K, ytmp, yc)
             events += 1
         elif not math.isnan(cushion_edge(y, yn, q)):
-            xc = cushion_edge(y, yn, q)
-            s = locate_crossing(y, Y, q, hs, X, V, xc, A, b, K, ytmp, yc)
-            yc[X] = xc
-            for j in range(NSTATE):
-                y[j] = yc[j]
-            t += s
+            t += _at_position(y, Y, q, hs, cushion_edge(y, yn, q), A, b, K, ytmp, yc)
             events += 1
             ylast = Y
-        elif breaks_away(y, yn, q) and locate_breakaway(y, Y, q, hs, A, b, K, ytmp, yc) > 0.0:
+        elif breaks_away(y, yn, q) and _kept(box, locate_breakaway(y, Y, q, hs, A, b, K, ytmp, yc)) > 0.0:
             # held by stiction, the piston breaks away inside the step: the step ends there
-            s = locate_breakaway(y, Y, q, hs, A, b, K, ytmp, yc)
-            for j in range(NSTATE):
-                y[j] = yc[j]
-            t += s
+            _land(y, yc)
+            t += box[0]
             events += 1
             ylast = Y
         elif q[_FRIC] > 0.0 and y[V] * yn[V] < 0.0:
-            # the velocity passes zero: the piston stops there, and stiction holds it (the
-            # right-hand side keeps it at rest while the force stays below breakaway) or it
-            # slips back at once
-            s = locate_level(y, Y, q, hs, V, 0.0, A, b, K, ytmp, yc)
-            yc[V] = 0.0
-            for j in range(NSTATE):
-                y[j] = yc[j]
-            t += s
+            t += _at_rest(y, Y, q, hs, A, b, K, ytmp, yc)
             events += 1
             ylast = Y
         elif reverses(y, yn, pr1, pr2):
+            # a flow reversing through a port: the step ends at the reversal
             s = reversal_cut(y, yn, Y, q, hs, A, b, K, ytmp, yc, pr1, pr2)
-            for j in range(NSTATE):
-                y[j] = yc[j]
+            _land(y, yc)
             t += s
             ylast = Y
         else:
-            for j in range(NSTATE):
-                y[j] = yn[j]
+            _land(y, yn)
             t += hs
             ylast = Y
         track(y, t, trk)
@@ -534,17 +601,8 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
     if reached:
         y[V] = 0.0  # the piston is stopped by the cap
         if hold > 0.0:
-            post = new_track(dsign, y)
-            post[TK_NIMPACT] = nimpact
-            post[TK_IMPMAX] = impmax
-            late = latch if latch < hold else hold
-            if late > 0.0:
-                nrec = advance(y, ylast, q, late, h, A, b, post, rec, nrec, t)
-            nrec = advance(y, ymap[term_region], q, hold - late, h, A, b, post, rec, nrec, t + late)
-            nimpact = post[TK_NIMPACT]
-            impmax = post[TK_IMPMAX]
-            back = post[TK_REBOUND]
-            t_window = t + hold
+            nimpact, impmax, back, t_window, nrec = _hold_after(y, ylast, ymap[term_region], q, hold, latch, h, A,
+                                                                b, rec, nrec, t, dsign, nimpact, impmax)
     write_metrics(met, reached, vfinal, t, t_brake, x_brake, steps, events, ymap[region], nrec, trk,
                   nimpact, impmax, back, t_window)
 

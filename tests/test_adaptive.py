@@ -80,13 +80,16 @@ def test_adaptive_method_refuses_what_it_does_not_do():
         simulate_strokes(CylinderParams(), [0.5], [0.385], method="dopri5")
 
 
-def _hard_to_soft(params):
+def _hard_to_soft(params, direction="extend", latch=1.2e-3):
     """Five strokes of ``params`` braking from hard (bouncing) to soft, to the end, with a 0.5 s
     hold: (cylinders, x1, x2, the keywords of plant.simulate._simulate_adaptive)."""
     x1 = np.array([0.30, 0.33, 0.35, 0.36, 0.37])
-    kw = dict(t_max=5.0, y0=None, controller=None, valve0=None, method="dopri5", hold=0.5, latch=1.2e-3,
+    end = params.x_end
+    if direction == "retract":                # the same distances before the other cap
+        x1, end = params.x_start + params.x_end - x1, params.x_start
+    kw = dict(t_max=5.0, y0=None, controller=None, valve0=None, method="dopri5", hold=0.5, latch=latch,
               chunk=512, progress=None, rtol=1e-8)
-    return [params.replace() for _ in x1], x1, np.full(x1.shape, params.x_end), kw
+    return [params.replace() for _ in x1], x1, np.full(x1.shape, end), kw
 
 
 @pytest.mark.parametrize("params", [CylinderParams().replace(tau_on=0.004, tau_off=0.006), REAL],
@@ -191,10 +194,20 @@ def test_impacts_only_is_refused_where_it_is_not_a_flag_or_not_the_kernels():
         simulate_strokes(p, 0.15, p.x_end, impacts_only=True)
 
 
-@pytest.mark.parametrize("params", [CylinderParams(), CylinderParams().replace(tau_on=0.004, tau_off=0.006),
-                                    CylinderParams().replace(alpha=30.0, Tw=300.0)],
-                         ids=["paper", "dead-time valve", "wall heat"])
-def test_a_chamber_held_at_its_reservoir_in_the_hold_changes_nothing_but_the_flips(params):
+DEAD = CylinderParams().replace(tau_on=0.004, tau_off=0.006)
+
+
+@pytest.mark.parametrize("params,direction,latch", [
+    (CylinderParams(), "extend", 1.2e-3), (DEAD, "extend", 1.2e-3), (CylinderParams().replace(alpha=30.0, Tw=300.0),
+                                                                     "extend", 1.2e-3),
+    (DEAD, "retract", 1.2e-3), (DEAD.replace(valve=1), "extend", 1.2e-3), (DEAD.replace(valve=1), "retract", 1.2e-3),
+    (DEAD.replace(valve=2, t_open=0.008), "extend", 1.2e-3), (DEAD.replace(valve=3, t_open=0.006), "retract", 1.2e-3),
+    # a latch longer than the dead time: the positioning edge is queued in the valve while the
+    # piston already rests on its stop (nothing may be held until the valve is at rest)
+    (DEAD, "extend", 8e-3), (DEAD, "retract", 8e-3)],
+    ids=["paper", "dead-time valve", "wall heat", "retract", "5/2", "5/2 retract", "5/3 closed centre",
+         "5/3 exhaust centre retract", "latch past the dead time", "latch past the dead time retract"])
+def test_a_chamber_held_at_its_reservoir_in_the_hold_changes_nothing_but_the_flips(params, direction, latch):
     """In the hold a chamber within EQUILIBRIUM of its reservoir, the piston pressed on its stop,
     is held at the reservoir's pressure (plant._adaptive.hold_chambers) instead of being stepped
     through the stiff balance there.  Against the hold without it: the stroke bit for bit, the
@@ -204,9 +217,9 @@ def test_a_chamber_held_at_its_reservoir_in_the_hold_changes_nothing_but_the_fli
     atmosphere into a chamber that only vents, warming it (never more than without the hold)."""
     from plant import _kernels as K
     from plant.simulate import _simulate_adaptive
-    plist, x1, x2, kw = _hard_to_soft(params)
-    held = _simulate_adaptive(plist, x1, x2, "extend", **kw)
-    free = _simulate_adaptive(plist, x1, x2, "extend", hold_held=False, **kw)
+    plist, x1, x2, kw = _hard_to_soft(params, direction, latch)
+    held = _simulate_adaptive(plist, x1, x2, direction, **kw)
+    free = _simulate_adaptive(plist, x1, x2, direction, hold_held=False, **kw)
     assert held.reached.all()
     for m in (K.M_REACHED, K.M_VFINAL, K.M_TEND, K.M_TBRAKE, K.M_STEPS, K.M_EVENTS):
         np.testing.assert_array_equal(held.metrics[:, m], free.metrics[:, m])
@@ -218,9 +231,11 @@ def test_a_chamber_held_at_its_reservoir_in_the_hold_changes_nothing_but_the_fli
     np.testing.assert_allclose(held.air[:, 0], free.air[:, 0], rtol=1e-4)             # supply air
     assert np.all(held.air[:, 3] <= free.air[:, 3] + 1e-12)                             # drawn from outside
     assert np.all(np.abs(held.y_end[:, 3] - free.y_end[:, 3]) < 1.5)                     # T2 [K]
-    rx1 = np.full(x1.shape, params.x01 + 0.08)
+    back = "retract" if direction == "extend" else "extend"        # the next stroke, from the held state
+    rx1 = np.full(x1.shape, params.x01 + 0.08 if back == "retract" else params.x_end - 0.07)
+    rx2 = np.full(x1.shape, params.x_start if back == "retract" else params.x_end)
     nxt = dict(kw, hold=0.0)
-    a = _simulate_adaptive(plist, rx1, np.full(x1.shape, params.x_start), "retract", **dict(nxt, y0=held.y_end))
-    b = _simulate_adaptive(plist, rx1, np.full(x1.shape, params.x_start), "retract", **dict(nxt, y0=free.y_end))
+    a = _simulate_adaptive(plist, rx1, rx2, back, **dict(nxt, y0=held.y_end))
+    b = _simulate_adaptive(plist, rx1, rx2, back, **dict(nxt, y0=free.y_end))
     assert a.reached.all() and b.reached.all()
     np.testing.assert_allclose(a.final_velocity, b.final_velocity, atol=5e-5)
