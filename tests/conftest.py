@@ -1,6 +1,52 @@
+import contextlib
+import fcntl
+import tempfile
+
 import pytest
 
 from plant import CylinderParams
+
+
+# -- the machine shared between the test workers ---------------------------------------------
+# Under pytest-xdist the tests run in worker processes side by side.  A test marked `timing`
+# (its bounds are on wall-clock time: scan periods, timeouts, reaction, a flood's rate) runs
+# alone: it takes a readers-writer lock exclusively, every other test shares it, and a turnstile
+# lets no new test start while a timing test waits for the running ones to end.  The whole
+# protocol of a test is inside (the setup of the module fixtures it is first to use too).
+def _lock_paths():
+    import os
+    run = os.environ.get("PYTEST_XDIST_TESTRUNUID")
+    if not run:
+        return None                    # one process: nothing runs beside a test
+    base = os.path.join(tempfile.gettempdir(), f"pneumohil-tests-{run}")
+    return base + ".gate", base + ".lock"
+
+
+@contextlib.contextmanager
+def machine_share(exclusive):
+    paths = _lock_paths()
+    if paths is None:
+        yield
+        return
+    with open(paths[0], "a") as gate, open(paths[1], "a") as lock:
+        fcntl.flock(gate, fcntl.LOCK_EX)
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH)
+        finally:
+            if not exclusive:
+                fcntl.flock(gate, fcntl.LOCK_UN)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+            if exclusive:
+                fcntl.flock(gate, fcntl.LOCK_UN)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    with machine_share(item.get_closest_marker("timing") is not None):
+        yield
 
 
 @pytest.fixture(scope="session")

@@ -66,6 +66,7 @@ def _running_for(seconds):
     return ready
 
 
+@pytest.mark.timing
 def test_a_spoofed_stop_ends_the_run_at_once_and_the_report_names_it(scenario):
     sc = replace(scenario, cycles=5)
     spoof = Spoofer(sc.bus, _running_for(0.3),
@@ -92,6 +93,7 @@ def test_the_bench_own_commands_are_not_foreign(scenario):
     assert rep["foreign_frames"]["count"] == 0, rep["foreign_frames"]
 
 
+@pytest.mark.timing
 def test_one_spoofed_valve_command_200_ahead_is_ignored_and_lockstep_goes_on_unchanged(scenario):
     sc = replace(scenario, cycles=1, dwell=0.2)
     clean = run_bench(sc).report
@@ -115,14 +117,17 @@ def test_one_spoofed_valve_command_200_ahead_is_ignored_and_lockstep_goes_on_unc
     assert _impacts(rep) == _impacts(clean)                 # the plant never acted on it
     ff = rep["foreign_frames"]
     assert ff["by_kind"] == {"out of sequence": 1}, ff
-    what = ff["frames"][0]["what"]      # the controller may have gone on a scan or two meanwhile
+    what = ff["frames"][0]["what"]
     assert what.startswith(f"ScanCounter {spoof.sent[1]['ScanCounter']}, ") and "ahead of the sequence" in what
-    assert 190 <= int(what.split(", ")[1].split()[0]) <= 200, what
+    # 200 ahead of the frame the spoofer saw; the controller went on meanwhile (17 scans seen on
+    # a loaded machine): far ahead still, never more than 200
+    assert 100 <= int(what.split(", ")[1].split()[0]) <= 200, what
     assert rep["nodes"]["plant"]["stats"]["out_of_sequence"] == 1
     assert rep["nodes"]["plant"]["stats"]["resyncs"] == 0
     assert "the plant ignored 1 out-of-sequence valve frame" in ff["plant"]
 
 
+@pytest.mark.timing
 def test_malformed_datagrams_during_a_realtime_run_are_counted_everywhere_and_change_nothing(scenario):
     sc = replace(scenario, clock="realtime", dwell=0.2, input_timeout=0.3, watchdog_time=0.05)
     rounds = 3
@@ -177,6 +182,7 @@ def _children(pid):
     return out
 
 
+@pytest.mark.timing
 @pytest.mark.parametrize("faults,nodes", [("", 2), ("[faults]\ndelay_ms = 1\n", 3)], ids=["two-nodes", "with-relay"])
 def test_a_sigkilled_bench_leaves_no_process_behind(bus_cfg, tmp_path, faults, nodes):
     sc = tmp_path / "long.toml"
@@ -225,6 +231,7 @@ def test_a_node_whose_parent_died_before_it_started_exits_at_once(tmp_path):
     assert r.returncode == 3
 
 
+@pytest.mark.timing
 def test_fault_relay_scenarios_report_sane_numbers(scenario):
     from tools.relay import Faults
     sc = replace(scenario, clock="realtime", faults=Faults(drop=0.05, seed=3), timeout=20.0, input_timeout=0.3,
@@ -242,6 +249,7 @@ def test_fault_relay_scenarios_report_sane_numbers(scenario):
     assert rep["wire"]["frames"] < 3 * (kin + rep["nodes"]["controller"]["network"]["sent"]["ValveCommand"])
 
 
+@pytest.mark.timing
 @pytest.mark.slow
 def test_a_10_khz_flood_of_junk_and_malformed_datagrams_leaves_the_lockstep_impacts_unchanged(scenario, tmp_path):
     sc = replace(scenario, cycles=1, dwell=0.2, timeout=120.0)

@@ -34,6 +34,7 @@ def _all_gone(rep):
     return not any(_alive(p["pid"]) for p in rep["processes"].values())
 
 
+@pytest.mark.timing
 @pytest.mark.parametrize("busy", [False, True], ids=["sleep", "busy-wait"])
 def test_short_realtime_bench(scenario, busy):
     # the paper's baseline (it hits hard, so the impact limit is lifted: this is about timing)
@@ -87,6 +88,7 @@ def test_recorded_log_is_read_by_python_can_and_cantools(scenario, tmp_path):
     (Faults(delay=0.002), "arrives"),
     (Faults(corrupt=0.02, seed=5), None),
 ])
+@pytest.mark.timing
 def test_fault_scenarios_end_in_an_explained_report(scenario, faults, expect):
     # the relay is a third process that sleeps; on a loaded 2-core VM a sleep can overshoot by
     # tens of ms, so a 50 ms input timeout would trip on a healthy but delayed wire now and then.
@@ -177,6 +179,7 @@ def _children(pid):
     return out
 
 
+@pytest.mark.timing
 def test_ctrl_c_leaves_no_node_behind(bus_cfg, tmp_path):
     import signal
     import time

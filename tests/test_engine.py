@@ -6,6 +6,9 @@ import pytest
 from firmware_sim import (CONTROL_MAP, ControlProgram, Coordinates, Direction, EngineConfig, Event, FaultCode,
                           InputImage, Phase, ScanEngine, State, TransitionError, phase_of, transition)
 
+#: wall-clock bounds (scan periods, timeouts, reaction): these tests run with no other beside them
+pytestmark = pytest.mark.timing
+
 C = Coordinates(0.355, 0.385, 0.045, 0.015)
 
 

@@ -451,6 +451,7 @@ def test_a_lockstep_bench_run_with_compensation_equals_the_sampled_simulation(bu
 
 
 # -- after the review: off the nominal commissioning -------------------------------------------------------
+@pytest.mark.timing
 def test_the_realtime_plant_applies_an_edge_at_its_instant_after_the_frame_arrived():
     """Realtime: a frame arriving at t with EdgeOffset e switches the valve at t + e (not at t,
     not at the next frame); an edge of a period or more is applied at once and counted."""
@@ -598,6 +599,7 @@ def test_at_a_10_ms_scan_the_bench_reports_the_plants_impacts(bus_cfg):
     assert [s["max_impact_m_s"] for s in rep["strokes"]] == pytest.approx([s.max_impact for s in cyc.strokes], abs=2e-4)
 
 
+@pytest.mark.timing
 def test_a_controller_killed_while_learning_leaves_a_record_it_boots_from(bus_cfg, tmp_path):
     """The controller process itself, learning over the bus, SIGKILLed at a random instant: the
     record in its directory is whole (the newest complete write), and a controller boots from it."""

@@ -14,6 +14,9 @@ from firmware_sim import FaultCode, State
 from plant import CylinderParams, SampledController, simulate_stroke
 from tools.processes import NodeProcess, node_command
 
+#: wall-clock bounds (scan periods, timeouts, reaction): these tests run with no other beside them
+pytestmark = pytest.mark.timing
+
 KIN = {"Velocity": 0.0, "EndRetracted": 0, "EndExtended": 0}
 _seq = iter(range(10 ** 9))
 

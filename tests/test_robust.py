@@ -162,6 +162,16 @@ def test_robust_table_same_bytes_in_process_and_on_a_local_cluster_with_a_worker
     assert proof.safe and proof.points == 6 * 6
 
 
+def test_the_stroke_memo_changes_no_byte_of_the_image(inline, monkeypatch):
+    """The memo answers a stroke asked again by value (a proof correction round, a cycle state
+    met twice); made without it, the image is the same bytes and more strokes were simulated."""
+    import tools.table as T
+    monkeypatch.setattr(T, "MEMO_K", 0)          # no batch goes through the memo
+    plain = generate_table(SPEC)
+    assert image(plain) == image(inline)
+    assert plain.strokes > inline.strokes
+
+
 def test_no_dask_imported_without_a_scheduler():
     code = ("import sys; import tools.table, tools.distribute, tools.robust, tools.cli; "
             "from tools.table import GridSpec; from tools.distribute import InlineEngine; InlineEngine(); "

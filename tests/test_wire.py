@@ -69,6 +69,7 @@ NODES = {
 }
 
 
+@pytest.mark.timing
 @pytest.mark.parametrize("node", list(NODES))
 def test_each_node_keeps_running_and_counts_every_malformed_datagram(bus_cfg, recorder, tmp_path, node):
     module, *args = NODES[node]
@@ -132,6 +133,7 @@ def test_the_relay_forwards_each_frame_exactly_once_counted_by_independent_logge
     assert relay.counts["echo_ignored_to_plant"] == n and relay.counts["echo_ignored_to_controller"] == n
 
 
+@pytest.mark.timing
 def test_the_relay_counts_and_drops_malformed_datagrams_and_keeps_forwarding(bus_cfg):
     a_cfg = bus_cfg
     b_cfg = dbc.BusConfig(channel=a_cfg.channel[:-1] + ("0" if a_cfg.channel[-1] != "0" else "1"),
@@ -201,6 +203,7 @@ def test_lockstep_plant_wraps_its_counter():
     assert node.stats["steps"] == 0x20 and node.stats["out_of_sequence"] == 0
 
 
+@pytest.mark.timing
 def test_realtime_plant_drops_a_jumping_frame_and_follows_a_sequence_that_goes_on():
     net, node = _plant("realtime")
     for c in range(10):
