@@ -1,6 +1,4 @@
-import contextlib
 import fcntl
-import tempfile
 
 import pytest
 
@@ -12,41 +10,74 @@ from plant import CylinderParams
 # (its bounds are on wall-clock time: scan periods, timeouts, reaction, a flood's rate) runs
 # alone: it takes a readers-writer lock exclusively, every other test shares it, and a turnstile
 # lets no new test start while a timing test waits for the running ones to end.  The whole
-# protocol of a test is inside (the setup of the module fixtures it is first to use too).
-def _lock_paths():
+# protocol of a test is inside (the setup of the module fixtures it is first to use too).  The
+# timing tests all go to one worker (an xdist group) and keep the machine from one to the next.
+def _lock_paths(config):
     import os
-    run = os.environ.get("PYTEST_XDIST_TESTRUNUID")
-    if not run:
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
         return None                    # one process: nothing runs beside a test
-    base = os.path.join(tempfile.gettempdir(), f"pneumohil-tests-{run}")
-    return base + ".gate", base + ".lock"
+    # the run's own base directory (a worker's is inside it), which pytest itself rotates away
+    base = config._tmp_path_factory.getbasetemp().parent
+    return os.path.join(base, "machine.gate"), os.path.join(base, "machine.lock")
 
 
-@contextlib.contextmanager
-def machine_share(exclusive):
-    paths = _lock_paths()
-    if paths is None:
-        yield
-        return
-    with open(paths[0], "a") as gate, open(paths[1], "a") as lock:
-        fcntl.flock(gate, fcntl.LOCK_EX)
+class _MachineShare:
+    """This worker's hold on the machine: none, shared or exclusive (the turnstile kept too)."""
+
+    def __init__(self):
+        self.files = None
+        self.exclusive = False
+
+    def take(self, config, exclusive):
+        paths = _lock_paths(config)
+        if paths is None or self.files is not None:
+            return
+        gate, lock = open(paths[0], "a"), open(paths[1], "a")
+        self.files, self.exclusive = (gate, lock), exclusive
+        fcntl.flock(gate, fcntl.LOCK_EX)     # no test starts on another worker while we wait
         try:
             fcntl.flock(lock, fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH)
-        finally:
-            if not exclusive:
-                fcntl.flock(gate, fcntl.LOCK_UN)
-        try:
-            yield
-        finally:
-            fcntl.flock(lock, fcntl.LOCK_UN)
-            if exclusive:
-                fcntl.flock(gate, fcntl.LOCK_UN)
+        except BaseException:
+            self.release()
+            raise
+        if not exclusive:
+            fcntl.flock(gate, fcntl.LOCK_UN)
+
+    def release(self):
+        if self.files is None:
+            return
+        for f in reversed(self.files):       # closing a file drops its lock
+            f.close()
+        self.files = None
+
+
+_SHARE = _MachineShare()
+
+
+def _timing(item):
+    return item is not None and item.get_closest_marker("timing") is not None
+
+
+def pytest_collection_modifyitems(config, items):
+    # every timing test on one worker (--dist loadgroup), one after another: the machine is
+    # taken once for all of them, not once each
+    for item in items:
+        if _timing(item):
+            item.add_marker(pytest.mark.xdist_group("timing"))
 
 
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_protocol(item, nextitem):
-    with machine_share(item.get_closest_marker("timing") is not None):
+    timing = _timing(item)
+    if _SHARE.files is not None and _SHARE.exclusive != timing:
+        _SHARE.release()
+    _SHARE.take(item.config, timing)
+    try:
         yield
+    finally:
+        # a timing test followed by another keeps the machine; everything else lets go
+        if not (timing and _timing(nextitem)):
+            _SHARE.release()
 
 
 @pytest.fixture(scope="session")
@@ -93,6 +124,11 @@ class Recorder:
     def of(self, name):
         with self.lock:
             return [r for r in self.frames if r.name == name]
+
+    def clear(self):
+        """Forget every frame kept so far (a test's next trial on the same bus)."""
+        with self.lock:
+            self.frames.clear()
 
     def wait(self, name, pred=lambda r: True, timeout=5.0):
         end = time.monotonic() + timeout

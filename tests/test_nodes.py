@@ -5,6 +5,7 @@ scan loop drifts by the sleep overshoot every scan (tens of ms over these runs),
 watchdog or input timeout never faults, a slow loop reacts late by whole periods.
 """
 import json
+import math
 import time
 
 import pytest
@@ -38,17 +39,18 @@ def valve_frames(rec):
     return rec.of("ValveCommand")
 
 
-def feed(rec, seconds, position_mm=200.0, up_timeout=60.0):
+def feed(rec, seconds, position_mm=200.0, up_timeout=60.0, since=-math.inf):
     """Send kinematics frames every 2 ms from before the controller's first scan (a node on a slow
     machine takes seconds to come up: a feeder started with it may be over before it scans) until
-    it has scanned for `seconds`; returns the send times of those `seconds`."""
+    it has scanned (a valve frame after ``since``) for `seconds`; returns the send times of those
+    `seconds` (at least two)."""
     sends, end = [], None
     give_up = time.monotonic() + up_timeout
-    while end is None or time.monotonic() < end:
+    while end is None or time.monotonic() < end or len(sends) < 2:
         rec.send("PlantKinematics", kin(position_mm))
         now = time.monotonic()
         if end is None:
-            if rec.of("ValveCommand"):
+            if any(r.timestamp >= since for r in rec.of("ValveCommand")):
                 end = now + seconds
             elif now > give_up:
                 raise AssertionError(f"the controller sent no ValveCommand within {up_timeout:g} s")
@@ -117,9 +119,11 @@ def test_slow_program_overruns_then_trips_the_watchdog_and_the_wire_shows_it(bus
 def test_silenced_plant_trips_the_input_timeout_within_timeout_plus_a_scan(bus_cfg, recorder, wait):
     T, timeout = 2e-3, 20e-3
     for attempt in range(3):
+        recorder.clear()                       # each trial judged on its own controller's frames
+        t_trial = time.monotonic()
         with firmware(bus_cfg, "--scan-period", "2", "--input-timeout", "20", "--start", "extend", "--duration", "3",
                       *wait):
-            sends = feed(recorder, 0.6)
+            sends = feed(recorder, 0.6, since=t_trial)
             last = sends[-1]
             first = recorder.wait("ValveCommand", lambda r: r.values["CtrlState"] == State.FAULT
                                   and r.timestamp > sends[0], 2.0)
@@ -259,15 +263,18 @@ def test_short_realtime_run_arrives_like_the_sampled_simulation(bus_cfg, recorde
 def test_a_frozen_alive_counter_trips_the_input_timeout_like_silence(bus_cfg, recorder):
     T, timeout = 2e-3, 20e-3
     for attempt in range(3):
+        recorder.clear()                            # each trial judged on its own controller's frames
+        t_trial = time.monotonic()
         with firmware(bus_cfg, "--scan-period", "2", "--input-timeout", "20", "--start", "extend", "--duration", "3"):
-            sends = feed(recorder, 0.2)             # fresh frames while the controller scans
+            sends = feed(recorder, 0.2, since=t_trial)   # fresh frames while the controller scans
             stuck = kin(200.0)
             t_freeze = time.monotonic()
             end = t_freeze + 0.3
             while time.monotonic() < end:           # the same frame again and again
                 recorder.send("PlantKinematics", stuck)
                 time.sleep(0.002)
-            first = recorder.wait("ValveCommand", lambda r: r.values["CtrlState"] == State.FAULT, 2.0)
+            first = recorder.wait("ValveCommand", lambda r: r.values["CtrlState"] == State.FAULT
+                                  and r.timestamp > t_trial, 2.0)
             assert first is not None
             # a feeder stalled for the timeout before the freeze, or a node slow to receive after
             # its job went to RUN, rightly tripped it early (see the silenced-plant test)

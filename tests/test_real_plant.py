@@ -273,9 +273,9 @@ def test_the_air_bill_compares_both_drives_on_the_same_cycle(tmp_path, capsys):
     assert c.braking["all_arrived"] and c.cushioned["all_arrived"]
     assert c.cushioned["coordinates_mm"]["extend"] == [390.0, 390.0]            # never brakes
     assert c.braking["max_impact_m_s"]["extend"] < 0.15
-    assert c.cushioned["supply_air_nl_per_cycle"] > 20 and c.braking["supply_air_nl_per_cycle"] > 20
-    assert c.air_saved == pytest.approx(1 - c.braking["supply_air_kg_per_cycle"]
-                                        / c.cushioned["supply_air_kg_per_cycle"], abs=1e-5)
+    assert c.cushioned["air_supply_nl_per_cycle"] > 20 and c.braking["air_supply_nl_per_cycle"] > 20
+    assert c.air_saved == pytest.approx(1 - c.braking["air_supply_kg_per_cycle"]
+                                        / c.cushioned["air_supply_kg_per_cycle"], abs=1e-5)
     png = tmp_path / "air.png"
     assert main(["compare", "--cycles", "1", "--plot", str(png), "--json"]) == 0
     out = capsys.readouterr().out
@@ -334,4 +334,4 @@ def test_a_lockstep_bench_with_a_closed_centre_valve_equals_the_sampled_simulati
         assert s["impacts"] == r.impacts
         # the air bill from the plant's PlantAir frames: the window less up to 10 ms at each end
         assert s["air_supply_nl"] == pytest.approx(r.air_supply_nl, rel=0.03)
-    assert rep["air"]["supply_air_nl_per_cycle"] == pytest.approx(sum(r.air_supply_nl for r in sim.strokes), rel=0.03)
+    assert rep["air"]["air_supply_nl_per_cycle"] == pytest.approx(sum(r.air_supply_nl for r in sim.strokes), rel=0.03)

@@ -281,7 +281,7 @@ def test_end_to_end_generate_install_bench_between_grid_points(tmp_path, bus_cfg
 def test_coordinates_for_remembers_by_value_and_hands_out_copies(monkeypatch):
     from dataclasses import replace as dc_replace
 
-    from plant import CylinderParams
+    from plant import CylinderParams, ParameterError
     from tools import table as T
     p = CylinderParams()
     T._coordinates_for.cache_clear()
@@ -294,3 +294,6 @@ def test_coordinates_for_remembers_by_value_and_hands_out_copies(monkeypatch):
     monkeypatch.undo()
     e3, _, _ = T.coordinates_for(dc_replace(p, m=250.0), scan_period=1e-3)   # another cylinder: searched
     assert e3 != e
+    for bad in ({"scan_period": "abc"}, {"scan_period": True}, {"dwell": True}, {"latency": float("nan")}):
+        with pytest.raises(ParameterError, match=next(iter(bad))):       # refused by name, never remembered
+            T.coordinates_for(p, **bad)

@@ -52,7 +52,7 @@ def _figures(c, params: CylinderParams, cycles: int, coords) -> dict:
     return {"coordinates_mm": {"extend": [round(v * 1e3, 3) for v in coords[0]],
                                "retract": [round(v * 1e3, 3) for v in coords[1]]},
             "all_arrived": all(s.reached for s in c.strokes) and n == 2 * cycles,
-            "supply_air_kg_per_cycle": air / cycles, "supply_air_nl_per_cycle": round(air / rho * 1e3 / cycles, 3),
+            "air_supply_kg_per_cycle": air / cycles, "air_supply_nl_per_cycle": round(air / rho * 1e3 / cycles, 3),
             "cycle_time_s": round(sum(s.window for s in c.strokes) / cycles, 4),
             "stroke_time_s": {"extend": round(float(np.mean([s.stroke_time for s in ext])), 4),
                               "retract": round(float(np.mean([s.stroke_time for s in ret])), 4)},
@@ -78,7 +78,7 @@ def compare(params: CylinderParams, *, cycles: int = 3, dwell: float = 0.3, scan
     b = simulate_cycle(pc, *ends, cycles=cycles, dwell=dwell, settle=dwell, controller=ctrl, record=record)
     fa, fb = _figures(a, params, cycles, (e, r)), _figures(b, pc, cycles, ends)
     fb["cushion"] = {"length_mm": round(lc * 1e3, 3), "throttle_mm2": round(fc * 1e6, 4)}
-    saved = 1.0 - fa["supply_air_kg_per_cycle"] / fb["supply_air_kg_per_cycle"]
+    saved = 1.0 - fa["air_supply_kg_per_cycle"] / fb["air_supply_kg_per_cycle"]
     for f in (fa, fb):
-        f["supply_air_kg_per_cycle"] = round(f["supply_air_kg_per_cycle"], 8)
+        f["air_supply_kg_per_cycle"] = round(f["air_supply_kg_per_cycle"], 8)
     return Comparison(params, fa, fb, saved, (a, b))

@@ -122,10 +122,13 @@ class DaskEngine:
             import distributed
         except ImportError:
             raise SchedulerError("a scheduler needs dask.distributed: pip install 'pneumohil[dask]'") from None
-        if not logging.getLogger().isEnabledFor(logging.INFO):
-            # dask.distributed sets its logger to INFO on import and logs the scheduler's and
-            # nannies' life there (a closing comm's traceback too): shown with -v, not otherwise
-            logging.getLogger("distributed").setLevel(logging.WARNING)
+        # dask.distributed sets its logger to INFO on import and logs the scheduler's and nannies'
+        # life there (a closing comm's traceback too): shown with -v (the root logger at INFO),
+        # not otherwise, and only while this engine runs (close() puts the level back)
+        dlog = logging.getLogger("distributed")
+        self._dask_level = dlog.level
+        if not logging.getLogger().isEnabledFor(logging.INFO) and dlog.level == logging.INFO:
+            dlog.setLevel(logging.WARNING)     # dask's own INFO; a level the user chose is kept
         self.progress = progress
         self.tasks = 0
         self.task_seconds = []
@@ -181,6 +184,9 @@ class DaskEngine:
                 except Exception as e:   # closing must not hide the error that ended the run
                     log.debug("closing %s: %s", obj, e)
         self.client = self.cluster = None
+        level, self._dask_level = getattr(self, "_dask_level", None), None
+        if level is not None:
+            logging.getLogger("distributed").setLevel(level)
 
     def __enter__(self):
         return self

@@ -244,7 +244,7 @@ def plot_compare(comp, path: str) -> None:
     axes[0].set_ylabel("position x [mm]")
     axes[0].legend(loc="best")
     b, c = comp.braking, comp.cushioned
-    axes[0].set_title(f"air bill: {b['supply_air_nl_per_cycle']:.2f} NL vs {c['supply_air_nl_per_cycle']:.2f} NL per "
+    axes[0].set_title(f"air bill: {b['air_supply_nl_per_cycle']:.2f} NL vs {c['air_supply_nl_per_cycle']:.2f} NL per "
                       f"cycle ({100 * comp.air_saved:+.1f} % saved by braking); cycle {b['cycle_time_s']:.3f} s vs "
                       f"{c['cycle_time_s']:.3f} s", fontsize=9)
     axes[1].set_ylabel("supply air [NL, ISO 8778]")

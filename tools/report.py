@@ -282,8 +282,8 @@ def analyse(frames: list, sc: Scenario) -> dict:
             "malformed": malformed, "unknown": unknown,
             "plant_reported_malformed": pstat[-1][1]["MalformedCount"] if pstat else None}
     nl = [r["air_supply_nl"] for r in out]
-    air_bill = {"supply_air_nl": round(sum(nl), 3) if nl and None not in nl else None,
-                "supply_air_nl_per_cycle": round(sum(nl) / sc.cycles, 3) if len(nl) == 2 * sc.cycles
+    air_bill = {"air_supply_nl": round(sum(nl), 3) if nl and None not in nl else None,
+                "air_supply_nl_per_cycle": round(sum(nl) / sc.cycles, 3) if len(nl) == 2 * sc.cycles
                 and None not in nl else None}
     return {"clock": sc.clock, "scan_period_ms": T * 1e3, "cycles": sc.cycles, "strokes": out,
             "air": air_bill, "scan": scan, "wire": wire}

@@ -110,14 +110,15 @@ class GridSpec:
                 raise ParameterError(f"{name} grid must be strictly increasing")
         for name in ("target_velocity", "scan_period", "resolution"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ParameterError(f"{name} must be finite and > 0, got {v!r}")
         for name in ("latency", "cliff_clearance", "settle"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ParameterError(f"{name} must be finite and >= 0, got {v!r}")
-        if self.dwell is not None and not (isinstance(self.dwell, (int, float)) and math.isfinite(self.dwell)
-                                           and 0 <= self.dwell <= 60):
+        if self.dwell is not None and (isinstance(self.dwell, bool) or not (isinstance(self.dwell, (int, float))
+                                                                            and math.isfinite(self.dwell)
+                                                                            and 0 <= self.dwell <= 60)):
             raise ParameterError(f"dwell must be within 0..60 s (or None: from rest), got {self.dwell!r}")
         if isinstance(self.proof_points, bool) or not (isinstance(self.proof_points, int)
                                                        and 0 <= self.proof_points <= 1000):
@@ -632,6 +633,9 @@ def coordinates_for(params: CylinderParams, *, scan_period: float = 1e-3, latenc
     Remembered by value for the life of the process (the 64 latest): a program that runs the
     bench again and again on one cylinder (a sweep over scan periods, faults or buses; the
     tests) searches its cliff once per set of arguments, not once per run."""
+    spec = GridSpec((params.L,), (params.m,), (params.pm,), load=params.P, target_velocity=target_velocity,
+                    scan_period=scan_period, latency=latency, cliff_clearance=cliff_clearance, dwell=dwell)
+    spec.validate()                       # a bad argument is refused by name, never remembered
     e, r, info = _coordinates_for(params, float(scan_period), float(latency), None if dwell is None else float(dwell),
                                   float(target_velocity), float(cliff_clearance))
     return e, r, {k: list(v) for k, v in info}

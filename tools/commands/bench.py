@@ -204,9 +204,9 @@ def print_report(rep: dict) -> None:
               f"{_f(s['switching_error_mm'], '9.3f')} {_f(s['reaction_latency_ms'], '8.2f')}  "
               f"{'ok' if s['ok'] else 'FAILED: ' + s['failure']}")
     air = rep.get("air") or {}
-    if air.get("supply_air_nl") is not None:
-        per = air.get("supply_air_nl_per_cycle")
-        print(f"air: {air['supply_air_nl']:.2f} NL from the supply (ISO 8778)"
+    if air.get("air_supply_nl") is not None:
+        per = air.get("air_supply_nl_per_cycle")
+        print(f"air: {air['air_supply_nl']:.2f} NL from the supply (ISO 8778)"
               + (f", {per:.2f} NL per cycle" if per is not None else "")
               + "; per stroke: " + ", ".join(f"{s['air_supply_nl']:.2f}" for s in rep["strokes"]
                                              if s.get("air_supply_nl") is not None))

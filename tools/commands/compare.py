@@ -56,7 +56,7 @@ def _do_compare(args) -> int:
                     (f"cushions {c['cushion']['length_mm']:g} mm / {c['cushion']['throttle_mm2']:g} mm², "
                      f"end-switched", c)):
         mi = f["max_impact_m_s"]
-        print(f"{name:34} {f['supply_air_nl_per_cycle']:9.3f} {f['cycle_time_s']:8.3f} "
+        print(f"{name:34} {f['air_supply_nl_per_cycle']:9.3f} {f['cycle_time_s']:8.3f} "
               f"{f['stroke_time_s']['extend']:9.3f} {f['stroke_time_s']['retract']:9.3f} "
               f"{max(v for v in mi.values() if v is not None):15.4f}")
     print(f"air saved by braking: {100 * comp.air_saved:+.2f} % of the cushioned drive's supply air"
