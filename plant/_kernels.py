@@ -1143,6 +1143,7 @@ def stroke_timed(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
     ytmp = np.empty(NSTATE)
     yn = np.empty(NSTATE)
     yc = np.empty(NSTATE)
+    box = np.empty(1)
     x_lo = q[_X01]
     x_hi = q[_L] - q[_X01]
     vs = VALVE.new_valve(valve0)
@@ -1184,59 +1185,31 @@ def stroke_timed(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
             VALVE.command(vs, t, ymap[region], q)
             tb = -1.0
         elif rn != region:
-            if rn > region:
-                target = surf[region]
-                newr = region + 1
-            else:
-                target = surf[region - 1]
-                newr = region - 1
-            s = locate_crossing(y, u, q, hs, X, V, target, A, b, K, ytmp, yc)
+            s, region = _cross_surface(y, u, q, hs, surf, region, rn, A, b, K, ytmp, yc)
             zero_run = zero_run + 1 if s == 0.0 else 0
-            yc[X] = target
-            for j in range(NSTATE):
-                y[j] = yc[j]
             t += s
-            region = newr
             events += 1
             VALVE.command(vs, t, ymap[region], q)
             tb = -1.0
             if region == brake_region and t_brake < 0.0 and surf[region] > surf[region - 1]:
                 t_brake = t
-                x_brake = target
+                x_brake = y[X]
             if region == term_region:
                 reached = True
                 vfinal = abs(y[V])
                 note_impact(trk, y[V], t, dsign)
         elif yn[X] < x_lo and yn[V] < 0.0 or yn[X] > x_hi and yn[V] > 0.0:
-            target = x_lo if yn[X] < x_lo else x_hi
-            s = locate_crossing(y, u, q, hs, X, V, target, A, b, K, ytmp, yc)
-            note_impact(trk, yc[V], t + s, -1.0 if target == x_lo else 1.0)
-            yc[X] = target
-            yc[V] = 0.0
-            for j in range(NSTATE):
-                y[j] = yc[j]
-            t += s
+            t += _hit_stop(y, yn, u, q, hs, t, x_lo, x_hi, trk, A, b, K, ytmp, yc)
             events += 1
         elif not math.isnan(cushion_edge(y, yn, q)):
-            xc = cushion_edge(y, yn, q)
-            s = locate_crossing(y, u, q, hs, X, V, xc, A, b, K, ytmp, yc)
-            yc[X] = xc
-            for j in range(NSTATE):
-                y[j] = yc[j]
-            t += s
+            t += _at_position(y, u, q, hs, cushion_edge(y, yn, q), A, b, K, ytmp, yc)
             events += 1
-        elif breaks_away(y, yn, q) and locate_breakaway(y, u, q, hs, A, b, K, ytmp, yc) > 0.0:
-            s = locate_breakaway(y, u, q, hs, A, b, K, ytmp, yc)
-            for j in range(NSTATE):
-                y[j] = yc[j]
-            t += s
+        elif breaks_away(y, yn, q) and _kept(box, locate_breakaway(y, u, q, hs, A, b, K, ytmp, yc)) > 0.0:
+            _land(y, yc)
+            t += box[0]
             events += 1
         elif q[_FRIC] > 0.0 and y[V] * yn[V] < 0.0:
-            s = locate_level(y, u, q, hs, V, 0.0, A, b, K, ytmp, yc)
-            yc[V] = 0.0
-            for j in range(NSTATE):
-                y[j] = yc[j]
-            t += s
+            t += _at_rest(y, u, q, hs, A, b, K, ytmp, yc)
             events += 1
         else:
             for j in range(NSTATE):

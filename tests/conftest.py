@@ -54,6 +54,31 @@ class _MachineShare:
 _SHARE = _MachineShare()
 
 
+#: the kernels compiled before the first test, in two processes at once (the compiler is
+#: single-threaded): on a fresh clone that is minutes of work, which would otherwise fall inside
+#: the tests (and inside a timing test's hold on the machine, the other worker idle)
+WARM_PARTS = (("adaptive",), ("event", "sampled", "timed", "node"))
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_sessionstart(session):
+    import os
+    import subprocess
+    import sys
+    if hasattr(session.config, "workerinput") or os.environ.get("PNEUMOHIL_NO_WARM"):
+        return                           # a worker (the controller warmed up), or asked not to
+    procs = [subprocess.Popen([sys.executable, "-m", "plant.warm", *parts], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE, text=True) for parts in WARM_PARTS]
+    for p in procs:
+        try:
+            _, err = p.communicate(timeout=900)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            _, err = p.communicate()
+        if p.returncode != 0:            # the tests compile what they need themselves
+            sys.stderr.write(f"warning: plant.warm {' '.join(p.args[3:])} failed:\n{err[-2000:]}\n")
+
+
 def _timing(item):
     return item is not None and item.get_closest_marker("timing") is not None
 
