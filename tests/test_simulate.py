@@ -234,3 +234,15 @@ def test_work_is_shared_by_parameter_value_not_by_object():
     a = simulate_strokes(same, x1, 0.39, "extend")
     b = simulate_strokes(CylinderParams(), x1, 0.39, "extend")
     assert np.array_equal(a.final_velocity, b.final_velocity) and np.array_equal(a.stroke_time, b.stroke_time)
+
+
+def test_warm_runs_the_named_parts_and_refuses_an_unknown_one(capsys):
+    from plant.warm import PARTS, main, warm
+    took = warm(["node"])
+    assert list(took) == ["node"] and took["node"] >= 0.0
+    with pytest.raises(ParameterError, match="unknown part.*'nope'.*known: event"):
+        warm(["node", "nope"])
+    assert main(["nope"]) == 2 and "error: unknown part" in capsys.readouterr().err
+    assert main(["--help"]) == 0
+    out = capsys.readouterr().out
+    assert all(f"``{p}``" in out for p in PARTS)
