@@ -635,19 +635,15 @@ def coordinates_for(params: CylinderParams, *, scan_period: float = 1e-3, latenc
     tests) searches its cliff once per set of arguments, not once per run."""
     spec = GridSpec((params.L,), (params.m,), (params.pm,), load=params.P, target_velocity=target_velocity,
                     scan_period=scan_period, latency=latency, cliff_clearance=cliff_clearance, dwell=dwell)
-    spec.validate()                       # a bad argument is refused by name, never remembered
-    e, r, info = _coordinates_for(params, float(scan_period), float(latency), None if dwell is None else float(dwell),
-                                  float(target_velocity), float(cliff_clearance))
+    e, r, info = _coordinates_for(params, spec.validate())   # refused by name, never remembered
     return e, r, {k: list(v) for k, v in info}
 
 
 @functools.lru_cache(maxsize=64)
-def _coordinates_for(params, scan_period, latency, dwell, target_velocity, cliff_clearance):
-    spec = GridSpec((params.L,), (params.m,), (params.pm,), load=params.P, target_velocity=target_velocity,
-                    scan_period=scan_period, latency=latency, cliff_clearance=cliff_clearance, dwell=dwell)
-    spec.validate()
-    base = params
-    cyl = [base]
+def _coordinates_for(params, spec):
+    """:func:`coordinates_for` of a validated one-cylinder spec (both frozen: the memo's key);
+    the figures as pairs of tuples, which no caller can change."""
+    cyl = [params]
     e, r = _cycle_entries(Strokes(_strokes), cyl, spec)
     ext, ret = Braking(cyl, "extend"), Braking(cyl, "retract")
     info = {"v_on_time_m_s": [float(e["v_on_time"][0]), float(r["v_on_time"][0])],
