@@ -34,9 +34,10 @@ from . import valve as VALVE
 from ._kernels import (BREAKAWAY_TOL, EQUILIBRIUM, _settled, _stiction_margin, cushion_edge, new_track, note_impact,
                        record, region_of, track, write_metrics)
 from .integrate import Tableau, make_crossing_locator, make_level_locator
-from .layout import (_A1, _A2, _ALPHA, _FRIC, _K, _KR, _L, _P, _PA, _PM, _R, _TA, _TM, _X01, _X02, MAI, MSI,
-                     MSO, MVE, NPHYS, NSTATE, P1, P2, RECW, T1, T2, TK_DSIGN, TK_IMPMAX, TK_NIMPACT, TK_REBOUND,
-                     X, V)
+from .layout import (_A1, _A2, _ALPHA, _FRIC, _K, _KR, _L, _P, _PA, _PM, _R, _TA, _TM, _X01, _X02, AL_BUDGET,
+                     AL_EVENTS, AL_H, AL_NREC, AL_REACHED, AL_REGION, AL_STALL, AL_STEPS, AL_T, AL_TBRAKE,
+                     AL_VFINAL, AL_XBRAKE, AL_YLAST, AL_ZERO, MAI, MSI, MSO, MVE, NALOOP, NPHYS, NSTATE, NTRACK, P1,
+                     P2, RECW, T1, T2, TK_DSIGN, TK_IMPMAX, TK_NIMPACT, TK_REBOUND, X, V)
 from .model import _wall_heat, derivs
 
 __all__ = ["DOPRI5", "METHODS", "H_MAX", "H_FIRST", "batch_adaptive", "stroke_adaptive"]
@@ -482,97 +483,194 @@ def hold_adaptive(y, vs, q, t0, duration, h, rtol, A, b, E, trk, scale, rec, nre
     return h, nrec, False
 
 
+# -- a stroke: its start, its steps, the hold after its arrival ----------------------------------
+# Strokes of one cylinder from one start state (the k-section's strokes of a row, a proof
+# point's strokes on time, late and near the cliff) are the same computation up to the step
+# where their switching surfaces first tell them apart.  A group of such strokes runs as one:
+# its *leader* steps on, and each *follower* takes a copy of the leader's state at the step
+# where its own surfaces would first give that step another outcome, and goes on from there
+# alone.  Every stroke then does exactly the operations its run alone would do, in the same
+# order: the results are the same bits, grouped or not (tests/test_adaptive.py).
+
+
 @njit(cache=True, error_model="numpy")
-def stroke_adaptive(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_max, hold, latch, valve0, timed,
-                    A, b, E, met, rec, hold_band, turn_back, impacts_only, hold_held):
-    """One stroke of :func:`plant._kernels.stroke_event` (``timed``: of ``stroke_timed``, the
-    valve ``valve0`` before it) with error-controlled steps; same metrics row (M_STEPS: the
-    accepted steps); ``hold_band``: the hold's :data:`HOLD_EQUILIBRIUM`; ``turn_back`` > 0: a
-    stroke that has travelled back that far [m] before arriving stops there, not arrived (the
-    metrics up to that instant); ``impacts_only``: the hold ends once the piston is
-    :func:`pinned` on its stop (its impacts are all there are; y is then left nan: no end state,
-    no air); ``hold_held``: the hold holds a chamber at its reservoir while the piston is
-    pressed on its stop (:func:`hold_chambers`)."""
+def _begin(y, q, surf, ymap, term_region, brake_region, dsign, valve0, timed, ls, rec):
+    """A stroke from y at t = 0: its loop state in ``ls`` (layout AL_*); returns (valve, tracking)."""
+    trk = new_track(dsign, y)
+    region = region_of(y[X], surf)
+    vs = VALVE.new_valve(valve0 if timed else ymap[region])
+    VALVE.command(vs, 0.0, ymap[region], q)
+    for j in range(NALOOP):
+        ls[j] = 0.0
+    ls[AL_H] = H_FIRST
+    ls[AL_TBRAKE] = -1.0
+    ls[AL_XBRAKE] = np.nan
+    if region == brake_region and surf[region] > surf[region - 1]:
+        ls[AL_TBRAKE] = 0.0
+        ls[AL_XBRAKE] = y[X]
+    reached = region == term_region
+    ls[AL_REACHED] = 1.0 if reached else 0.0
+    ls[AL_VFINAL] = 0.0 if reached else np.nan
+    ls[AL_YLAST] = ymap[region]
+    ls[AL_REGION] = region
+    ls[AL_NREC] = record(rec, 0, 0.0, y, VALVE.position_at(vs, 0.0))
+    return vs, trk
+
+
+@njit(cache=True, error_model="numpy")
+def _same(a, b):
+    """Two vectors equal in every entry (nan equal to nan)."""
+    for j in range(a.shape[0]):
+        if a[j] != b[j] and not (a[j] != a[j] and b[j] != b[j]):
+            return False
+    return True
+
+
+@njit(cache=True, error_model="numpy")
+def _apply(y, yn, u, hs, q, surf, ymap, term_region, brake_region, dsign, A, b, K, ytmp, yc, vs, trk, ls, rec):
+    """The accepted step y -> yn (size hs, valve input u) taken by the stroke of loop state ``ls``
+    with switching surfaces ``surf``: a crossing of a surface located in the step and the valve
+    commanded there (arrival in the terminal region ends the stroke), or else the physical
+    events of the step; then tracked and recorded.  yn and u are only read."""
+    t = ls[AL_T]
+    region = int(ls[AL_REGION])
+    zero_run = int(ls[AL_ZERO])
+    stall = int(ls[AL_STALL])
+    rn = region_of(yn[X], surf)
+    if rn != region and zero_run >= 3:
+        for j in range(NSTATE):       # sliding on a surface: the step as it is
+            y[j] = yn[j]
+        t += hs
+        region = rn
+        zero_run = 0
+        ls[AL_EVENTS] += 1.0
+        VALVE.command(vs, t, ymap[region], q)
+    elif rn != region:
+        if rn > region:
+            target = surf[region]
+            newr = region + 1
+        else:
+            target = surf[region - 1]
+            newr = region - 1
+        s = locate_crossing(y, u, q, hs, X, V, target, A, b, K, ytmp, yc)
+        zero_run = zero_run + 1 if s == 0.0 else 0
+        if s > 0.0:
+            ls[AL_YLAST] = VALVE.position_at(vs, t + s)
+        yc[X] = target
+        for j in range(NSTATE):
+            y[j] = yc[j]
+        t += s
+        region = newr
+        ls[AL_EVENTS] += 1.0
+        VALVE.command(vs, t, ymap[region], q)
+        if region == brake_region and ls[AL_TBRAKE] < 0.0 and surf[region] > surf[region - 1]:
+            ls[AL_TBRAKE] = t
+            ls[AL_XBRAKE] = target
+        if region == term_region:
+            ls[AL_REACHED] = 1.0
+            ls[AL_VFINAL] = abs(y[V])
+            note_impact(trk, y[V], t, dsign)
+    else:
+        s, ev = physical_event(y, yn, u, q, hs, A, b, K, ytmp, yc, trk, t, stall)
+        stall = stall + 1 if ev == 1 and s == 0.0 else 0
+        ls[AL_EVENTS] += ev
+        t += s
+        ls[AL_YLAST] = VALVE.position_at(vs, t)
+    ls[AL_T] = t
+    ls[AL_REGION] = region
+    ls[AL_ZERO] = zero_run
+    ls[AL_STALL] = stall
+    track(y, t, trk)
+    ls[AL_NREC] = record(rec, int(ls[AL_NREC]), t, y, u[0])
+
+
+@njit(cache=True, error_model="numpy")
+def _advance(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_max, A, b, E, ls, vs, trk, rec, turn_back,
+             fsurf, pend, fy, fls, fvs, ftrk):
+    """The stroke's steps from loop state ``ls`` until it arrives, gives up (``t_max``, the step
+    budget) or turns back ``turn_back`` > 0.  Followers (rows of fsurf: their surfaces; those
+    with ``pend`` True still follow): at the first step whose outcome a follower's surfaces
+    change, its state after that step (its own outcome) is written to its rows of fy, fls, fvs,
+    ftrk and ``pend`` cleared; one still following at the end gets the end state."""
     K = np.empty(b.shape[0] * NSTATE)
     ytmp = np.empty(NSTATE)
     yn = np.empty(NSTATE)
     yc = np.empty(NSTATE)
     u = np.zeros(2)
+    Kf = np.empty(b.shape[0] * NSTATE)
+    ytf = np.empty(NSTATE)
+    ycf = np.empty(NSTATE)
+    norec = np.empty((0, RECW))
     scale = SCALE
-    t = 0.0
-    trk = new_track(dsign, y)
-    region = region_of(y[X], surf)
-    vs = VALVE.new_valve(valve0 if timed else ymap[region])
-    VALVE.command(vs, t, ymap[region], q)
-    steps = 0
-    events = 0
-    zero_run = 0
-    t_brake = -1.0
-    x_brake = np.nan
-    if region == brake_region and surf[region] > surf[region - 1]:
-        t_brake = 0.0
-        x_brake = y[X]
-    reached = region == term_region
-    vfinal = 0.0 if reached else np.nan
-    ylast = ymap[region]
-    h = H_FIRST
-    nrec = record(rec, 0, t, y, VALVE.position_at(vs, t))
-    budget = 0
-    stall = 0
-    while not reached and t < t_max and budget < MAX_STEPS:
+    npend = 0
+    for j in range(pend.shape[0]):
+        if pend[j]:
+            npend += 1
+    while ls[AL_REACHED] == 0.0 and ls[AL_T] < t_max and ls[AL_BUDGET] < MAX_STEPS:
         if turn_back > 0.0 and trk[TK_REBOUND] >= turn_back:
             break
-        budget += 1
-        s = friction_stop(y, vs, t, q, h, A, b, K, ytmp, yc, u)
+        ls[AL_BUDGET] += 1.0
+        t = ls[AL_T]
+        s = friction_stop(y, vs, t, q, ls[AL_H], A, b, K, ytmp, yc, u)
         if s >= 0.0:
             t += s
-            events += 1
+            ls[AL_T] = t
+            ls[AL_EVENTS] += 1.0
             track(y, t, trk)
             continue
-        hs, h, _ = controlled_step(y, t, h, vs, q, rtol, A, b, E, K, ytmp, yn, u, scale, t_max, EQUILIBRIUM)
-        steps += 1
-        rn = region_of(yn[X], surf)
-        if rn != region and zero_run >= 3:
-            for j in range(NSTATE):       # sliding on a surface: the step as it is
-                y[j] = yn[j]
-            t += hs
-            region = rn
-            zero_run = 0
-            events += 1
-            VALVE.command(vs, t, ymap[region], q)
-        elif rn != region:
-            if rn > region:
-                target = surf[region]
-                newr = region + 1
-            else:
-                target = surf[region - 1]
-                newr = region - 1
-            s = locate_crossing(y, u, q, hs, X, V, target, A, b, K, ytmp, yc)
-            zero_run = zero_run + 1 if s == 0.0 else 0
-            if s > 0.0:
-                ylast = VALVE.position_at(vs, t + s)
-            yc[X] = target
-            for j in range(NSTATE):
-                y[j] = yc[j]
-            t += s
-            region = newr
-            events += 1
-            VALVE.command(vs, t, ymap[region], q)
-            if region == brake_region and t_brake < 0.0 and surf[region] > surf[region - 1]:
-                t_brake = t
-                x_brake = target
-            if region == term_region:
-                reached = True
-                vfinal = abs(y[V])
-                note_impact(trk, y[V], t, dsign)
-        else:
-            s, ev = physical_event(y, yn, u, q, hs, A, b, K, ytmp, yc, trk, t, stall)
-            stall = stall + 1 if ev == 1 and s == 0.0 else 0
-            events += ev
-            t += s
-            ylast = VALVE.position_at(vs, t)
-        track(y, t, trk)
-        nrec = record(rec, nrec, t, y, u[0])
+        hs, h, _ = controlled_step(y, t, ls[AL_H], vs, q, rtol, A, b, E, K, ytmp, yn, u, scale, t_max, EQUILIBRIUM)
+        ls[AL_H] = h
+        ls[AL_STEPS] += 1.0
+        if npend > 0:
+            region = int(ls[AL_REGION])
+            rn = region_of(yn[X], surf)
+            for j in range(pend.shape[0]):
+                if not pend[j]:
+                    continue
+                fs = fsurf[j]
+                rf = region_of(yn[X], fs)
+                same = rf == rn
+                if same and rn != region and ls[AL_ZERO] < 3.0:
+                    i = region if rn > region else region - 1      # the surface crossed
+                    nr = region + 1 if rn > region else region - 1
+                    same = fs[i] == surf[i] and (nr != brake_region or
+                                                 (fs[nr] > fs[nr - 1]) == (surf[nr] > surf[nr - 1]))
+                if not same:
+                    for k in range(NSTATE):
+                        fy[j, k] = y[k]
+                    for k in range(NALOOP):
+                        fls[j, k] = ls[k]
+                    for k in range(fvs.shape[1]):
+                        fvs[j, k] = vs[k]
+                    for k in range(NTRACK):
+                        ftrk[j, k] = trk[k]
+                    _apply(fy[j], yn, u, hs, q, fs, ymap, term_region, brake_region, dsign, A, b, Kf, ytf, ycf,
+                           fvs[j], ftrk[j], fls[j], norec)
+                    pend[j] = False
+                    npend -= 1
+        _apply(y, yn, u, hs, q, surf, ymap, term_region, brake_region, dsign, A, b, K, ytmp, yc, vs, trk, ls, rec)
+    for j in range(pend.shape[0]):
+        if pend[j]:
+            for k in range(NSTATE):
+                fy[j, k] = y[k]
+            for k in range(NALOOP):
+                fls[j, k] = ls[k]
+            for k in range(fvs.shape[1]):
+                fvs[j, k] = vs[k]
+            for k in range(NTRACK):
+                ftrk[j, k] = trk[k]
+            pend[j] = False
+
+
+@njit(cache=True, error_model="numpy")
+def _finish(y, q, ymap, term_region, dsign, rtol, hold, latch, timed, A, b, E, met, rec, hold_band, impacts_only,
+            hold_held, ls, vs, trk):
+    """The hold after an arrival and the stroke's metrics row."""
+    scale = SCALE
+    t = ls[AL_T]
+    h = ls[AL_H]
+    reached = ls[AL_REACHED] != 0.0
+    nrec = int(ls[AL_NREC])
     nimpact = trk[TK_NIMPACT]
     impmax = trk[TK_IMPMAX]
     back = 0.0
@@ -587,7 +685,7 @@ def stroke_adaptive(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_
             if not timed:
                 # the paper's valve: the sampled controller that sees the arrival ``latch`` late
                 # leaves the valve as it was until then (stroke_event's ``ylast``)
-                vs = VALVE.new_valve(ylast)
+                vs = VALVE.new_valve(ls[AL_YLAST])
             if late > 0.0:
                 h, nrec, _ = hold_adaptive(y, vs, q, t, late, h, rtol, A, b, E, post, scale, rec, nrec, hold_band,
                                            False, hold_held)
@@ -601,17 +699,80 @@ def stroke_adaptive(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_
             impmax = post[TK_IMPMAX]
             back = post[TK_REBOUND]
             t_window = t + hold
-    write_metrics(met, reached, vfinal, t, t_brake, x_brake, steps, events,
-                  vs[VALVE.VS_CMD] if timed else ymap[region], nrec, trk, nimpact, impmax, back, t_window)
+    region = int(ls[AL_REGION])
+    write_metrics(met, reached, ls[AL_VFINAL], t, ls[AL_TBRAKE], ls[AL_XBRAKE], int(ls[AL_STEPS]),
+                  int(ls[AL_EVENTS]), vs[VALVE.VS_CMD] if timed else ymap[region], nrec, trk, nimpact, impmax,
+                  back, t_window)
+
+
+@njit(cache=True, error_model="numpy")
+def stroke_adaptive(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_max, hold, latch, valve0, timed,
+                    A, b, E, met, rec, hold_band, turn_back, impacts_only, hold_held):
+    """One stroke of :func:`plant._kernels.stroke_event` (``timed``: of ``stroke_timed``, the
+    valve ``valve0`` before it) with error-controlled steps; same metrics row (M_STEPS: the
+    accepted steps); ``hold_band``: the hold's :data:`HOLD_EQUILIBRIUM`; ``turn_back`` > 0: a
+    stroke that has travelled back that far [m] before arriving stops there, not arrived (the
+    metrics up to that instant); ``impacts_only``: the hold ends once the piston is
+    :func:`pinned` on its stop (its impacts are all there are; y is then left nan: no end state,
+    no air); ``hold_held``: the hold holds a chamber at its reservoir while the piston is
+    pressed on its stop (:func:`hold_chambers`)."""
+    ls = np.empty(NALOOP)
+    vs, trk = _begin(y, q, surf, ymap, term_region, brake_region, dsign, valve0, timed, ls, rec)
+    none = np.zeros(0, dtype=np.bool_)
+    _advance(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_max, A, b, E, ls, vs, trk, rec, turn_back,
+             np.empty((0, surf.shape[0])), none, np.empty((0, NSTATE)), np.empty((0, NALOOP)),
+             np.empty((0, vs.shape[0])), np.empty((0, NTRACK)))
+    _finish(y, q, ymap, term_region, dsign, rtol, hold, latch, timed, A, b, E, met, rec, hold_band, impacts_only,
+            hold_held, ls, vs, trk)
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
 def batch_adaptive(Y0, Q, SURF, ymap, term_region, brake_region, dsign, rtol, t_max, hold, latch, valve0, TIMED,
-                   A, b, E, MET, hold_band, turn_back, impacts_only, hold_held):
-    n = Y0.shape[0]
-    for i in prange(n):
-        rec = np.empty((0, RECW))
-        stroke_adaptive(Y0[i], Q[i], SURF[i], ymap, term_region, brake_region, dsign, rtol, t_max, hold, latch,
-                        valve0[i], TIMED[i], A, b, E, MET[i], rec, hold_band, turn_back,
-                        impacts_only, hold_held)
-
+                   A, b, E, MET, hold_band, turn_back, impacts_only, hold_held, GSTART, GIDX):
+    """Strokes in groups (the strokes ``GIDX[GSTART[g]:GSTART[g + 1]]``, leader first: one
+    cylinder, start state and valve; the module comment above): each group one after the other
+    on one thread, the groups in parallel.  Y0 rows become the end states."""
+    rec = np.empty((0, RECW))
+    for g in prange(GSTART.shape[0] - 1):
+        a = GSTART[g]
+        m = GSTART[g + 1] - a - 1
+        i = GIDX[a]
+        y = Y0[i]
+        ls = np.empty(NALOOP)
+        vs, trk = _begin(y, Q[i], SURF[i], ymap, term_region, brake_region, dsign, valve0[i], TIMED[i], ls, rec)
+        fsurf = np.empty((m, SURF.shape[1]))
+        pend = np.zeros(m, dtype=np.bool_)
+        fy = np.empty((m, NSTATE))
+        fls = np.empty((m, NALOOP))
+        fvs = np.empty((m, vs.shape[0]))
+        ftrk = np.empty((m, NTRACK))
+        for j in range(m):
+            f = GIDX[a + 1 + j]
+            for k in range(SURF.shape[1]):
+                fsurf[j, k] = SURF[f, k]
+            for k in range(NSTATE):
+                fy[j, k] = Y0[f, k]
+            vf, tf = _begin(fy[j], Q[f], SURF[f], ymap, term_region, brake_region, dsign, valve0[f], TIMED[f],
+                            fls[j], rec)
+            fvs[j] = vf
+            ftrk[j] = tf
+            # a follower that starts otherwise (its surfaces put it in another region) runs alone
+            pend[j] = _same(fls[j], ls) and _same(vf, vs) and _same(tf, trk) and _same(fy[j], y)
+        _advance(y, Q[i], SURF[i], ymap, term_region, brake_region, dsign, rtol, t_max, A, b, E, ls, vs, trk, rec,
+                 turn_back, fsurf, pend, fy, fls, fvs, ftrk)
+        _finish(y, Q[i], ymap, term_region, dsign, rtol, hold, latch, TIMED[i], A, b, E, MET[i], rec, hold_band,
+                impacts_only, hold_held, ls, vs, trk)
+        none = np.zeros(0, dtype=np.bool_)
+        for j in range(m):
+            f = GIDX[a + 1 + j]
+            yf = Y0[f]
+            for k in range(NSTATE):
+                yf[k] = fy[j, k]
+            lsf = fls[j].copy()
+            vsf = fvs[j].copy()
+            tkf = ftrk[j].copy()
+            _advance(yf, Q[f], SURF[f], ymap, term_region, brake_region, dsign, rtol, t_max, A, b, E, lsf, vsf, tkf,
+                     rec, turn_back, np.empty((0, SURF.shape[1])), none, np.empty((0, NSTATE)),
+                     np.empty((0, NALOOP)), np.empty((0, vsf.shape[0])), np.empty((0, NTRACK)))
+            _finish(yf, Q[f], ymap, term_region, dsign, rtol, hold, latch, TIMED[f], A, b, E, MET[f], rec, hold_band,
+                    impacts_only, hold_held, lsf, vsf, tkf)

@@ -10,6 +10,8 @@ which numba takes as compile-time constants) and the vector lengths.
 * the **tracking** vector of a running stroke (:data:`NTRACK`: top speed, rebound, impacts);
 * the **resume** vector (:data:`NRESUME`): where a stroke continues from a shared prefix or a
   branch (plant.simulate's shared work);
+* the **loop state** of an adaptive stroke between two steps (:data:`NALOOP`: plant._adaptive's
+  strokes that share their common start, a follower taking the leader's state where they part);
 * the **valve state** (:data:`NVALVE`, :mod:`plant.valve`): the spool's ramp and the queue of
   commanded edges;
 * a **recorded** row (:data:`RECW`): t, the state, the valve signal.
@@ -20,7 +22,7 @@ cache keys a compiled function on its own source file: after changing a layout h
 """
 from __future__ import annotations
 
-__all__ = ["STATE_NAMES", "NSTATE", "NPHYS", "AIR", "NQ", "NMET", "NTRACK", "NRESUME", "NVALVE", "RECW", "MAXPEND"]
+__all__ = ["STATE_NAMES", "NSTATE", "NPHYS", "AIR", "NQ", "NMET", "NTRACK", "NRESUME", "NALOOP", "NVALVE", "RECW", "MAXPEND"]
 
 # -- the state y ---------------------------------------------------------------------------------
 STATE_NAMES = ("p1", "T1", "p2", "T2", "x", "v", "m_sup_in", "m_sup_out", "m_vent", "m_atm_in")
@@ -51,6 +53,11 @@ NTRACK = 10
 # -- the resume vector: where a stroke continues from a shared prefix or branch ------------------
 RS_ON, RS_REGION, RS_STEPS, RS_EVENTS, RS_ZERO, RS_TBRAKE, RS_XBRAKE, RS_ZONE, RS_YLAST = range(9)
 NRESUME = 9
+
+# -- the loop state of an adaptive stroke between two steps (plant._adaptive) --------------------
+AL_T, AL_H, AL_STEPS, AL_EVENTS, AL_ZERO, AL_YLAST, AL_TBRAKE, AL_XBRAKE, AL_REGION, AL_REACHED, AL_VFINAL, \
+    AL_NREC, AL_BUDGET, AL_STALL = range(14)
+NALOOP = 14
 
 # -- the valve state: the ramp under way, then the queue of (instant, target) edges --------------
 VS_U, VS_FROM, VS_TO, VS_T0, VS_T1, VS_CMD, VS_N = range(7)

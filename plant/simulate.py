@@ -508,12 +508,14 @@ def _prepare(params, x1, x2, direction, y0):
 
 def _simulate_adaptive(params, x1, x2, direction, *, t_max, y0, controller, valve0, method, hold, latch, chunk,
                        progress, rtol, hold_band=None, turn_back=0.0, impacts_only=False,
-                       hold_held=True) -> StrokeBatch:
-    """:func:`simulate_strokes` with an adaptive method (plant._adaptive): every stroke its own
-    run (no shared phases), one kernel for every valve.  ``hold_band``: the equilibrium band of
-    the hold after the arrival (default ``plant._adaptive.HOLD_EQUILIBRIUM``; a test compares it
-    with the stroke's tight one); ``hold_held`` False: no chamber held at its reservoir in the
-    hold (plant._adaptive.hold_chambers; a test compares the two)."""
+                       hold_held=True, share=True) -> StrokeBatch:
+    """:func:`simulate_strokes` with an adaptive method (plant._adaptive), one kernel for every
+    valve.  Strokes of one cylinder (by value) from one start state share their steps up to
+    where their switching surfaces part (``share``; the same bits either way: the kernel's
+    comment).  ``hold_band``: the equilibrium band of the hold after the arrival (default
+    ``plant._adaptive.HOLD_EQUILIBRIUM``; a test compares it with the stroke's tight one);
+    ``hold_held`` False: no chamber held at its reservoir in the hold
+    (plant._adaptive.hold_chambers; a test compares the two)."""
     from . import _adaptive as AD
     if controller is not None:
         raise ParameterError(f"method {method!r} runs the event mode only (no sampled controller): use a "
@@ -528,17 +530,40 @@ def _simulate_adaptive(params, x1, x2, direction, *, t_max, y0, controller, valv
     v0 = np.full(n, float(_default_valve0(direction))) if valve0 is None else \
         np.broadcast_to(np.asarray(valve0, dtype=np.float64).reshape(-1), (n,)).copy()
     timed = np.array([p.valve_timed for p in plist], dtype=np.bool_).reshape(n)
+    gstart, gidx = _stroke_groups(plist, Y0, v0, x1, dsign, share)
     MET = np.zeros((n, K.NMET))
     Yw = Y0.copy()
-    for a in range(0, n, chunk):
-        part = slice(a, min(n, a + chunk))
-        AD.batch_adaptive(Yw[part], Q[part], surf[part], ymap, term_region, brake_region, dsign, float(rtol),
-                          t_max, hold, latch, v0[part], timed[part], tab.A, tab.b, E, MET[part],
-                          AD.HOLD_EQUILIBRIUM if hold_band is None else float(hold_band), turn_back, impacts_only,
-                          bool(hold_held))
+    g0 = 0
+    while g0 < gstart.size - 1:
+        g1 = int(np.searchsorted(gstart, gstart[g0] + chunk, side="left"))
+        g1 = min(max(g1, g0 + 1), gstart.size - 1)
+        AD.batch_adaptive(Yw, Q, surf, ymap, term_region, brake_region, dsign, float(rtol), t_max, hold, latch, v0,
+                          timed, tab.A, tab.b, E, MET, AD.HOLD_EQUILIBRIUM if hold_band is None else float(hold_band),
+                          turn_back, impacts_only, bool(hold_held), gstart[g0:g1 + 1], gidx)
         if progress is not None:
-            progress(part.stop - part.start)
+            progress(int(gstart[g1] - gstart[g0]))
+        g0 = g1
     return StrokeBatch(direction, x1, x2, MET, Y0, Yw, plist)
+
+
+def _stroke_groups(plist, Y0, v0, x1, dsign, share):
+    """The adaptive kernel's groups: (GSTART, GIDX), the strokes of one cylinder (by value), start
+    state and first valve position together, the one that switches last (furthest along its
+    direction) first: it leads, and the others part from it one by one.  Groups in order of
+    their first stroke; ``share`` False: every stroke alone."""
+    n = len(plist)
+    if not share or n < 2:
+        return np.arange(n + 1, dtype=np.int64), np.arange(n, dtype=np.int64)
+    groups: dict = {}
+    for i, p in enumerate(plist):
+        groups.setdefault((p, Y0[i].tobytes(), float(v0[i])), []).append(i)
+    gidx, gstart = [], [0]
+    for idx in groups.values():
+        lead = max(idx, key=lambda i: (dsign * x1[i], -i))
+        gidx.append(lead)
+        gidx.extend(i for i in idx if i != lead)
+        gstart.append(len(gidx))
+    return np.asarray(gstart, dtype=np.int64), np.asarray(gidx, dtype=np.int64)
 
 
 def _validate_run(direction: str, h: float, t_max: float, hold: float = 0.0, latch: float = 0.0) -> None:

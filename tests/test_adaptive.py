@@ -239,3 +239,55 @@ def test_a_chamber_held_at_its_reservoir_in_the_hold_changes_nothing_but_the_fli
     b = _simulate_adaptive(plist, rx1, rx2, back, **dict(nxt, y0=free.y_end))
     assert a.reached.all() and b.reached.all()
     np.testing.assert_allclose(a.final_velocity, b.final_velocity, atol=5e-5)
+
+
+@pytest.mark.parametrize("params", [CylinderParams(), CylinderParams().replace(tau_on=0.004, tau_off=0.006),
+                                    CylinderParams().replace(valve=3, tau_on=0.003, t_open=0.006, F0=150.0,
+                                                             fc=200e-6, Fs_ratio=1.4, cv=300.0),
+                                    REAL], ids=["paper", "dead times", "5/3 with friction", "every effect"])
+@pytest.mark.parametrize("opts", [dict(), dict(hold=0.4, latch=1.2e-3), dict(hold=0.4, latch=1.2e-3, impacts_only=True),
+                                  dict(turn_back=1e-6), dict(hold=0.3, turn_back=1e-6, impacts_only=True)],
+                         ids=["stroke", "hold", "impacts only", "turn back", "all"])
+def test_strokes_sharing_their_start_are_the_same_bits_as_alone(params, opts):
+    """Strokes of one cylinder from one start state run as a group (the leader steps on, the
+    others take its state where their surfaces part): every metric and end state is the same
+    bits as each stroke run alone, braking from behind the start to past the end, across the
+    cliff, to x2 short of the end, from rest and from a state a stroke and its hold left, with
+    two cylinders and duplicates interleaved."""
+    from plant.simulate import _simulate_adaptive, _stroke_groups
+    rng = np.random.default_rng(3)
+    other = params.replace(m=params.m * 1.07)
+    lo, hi = params.x01 + 1e-3, params.x_end - 1e-3
+    x1 = np.concatenate([rng.uniform(lo, hi, 6), rng.uniform(lo + 0.85 * (hi - lo), hi, 12), [hi, hi]])
+    x2 = np.where(rng.random(x1.size) < 0.6, params.x_end, np.minimum(x1 + rng.uniform(0, 0.03, x1.size), params.x_end))
+    P = [params if i % 3 else other for i in range(x1.size)]
+    kw = dict(t_max=5.0, controller=None, valve0=None, method="dopri5", chunk=7, progress=None, rtol=1e-8)
+    kw.update({"hold": 0.0, "latch": 0.0} | opts)
+    for direction, y0 in (("extend", None), ("retract", None), ("retract", "cycle")):
+        a, b = (x1, x2) if direction == "extend" else (params.L - x1, params.L - x2)
+        if y0 == "cycle":
+            first = simulate_strokes(params, hi - 0.02, params.x_end, "extend", method="dopri5", hold=0.3)
+            y0 = np.repeat(first.y_end, x1.size, axis=0)
+            assert np.all(np.isfinite(y0))
+        alone = _simulate_adaptive(P, a, b, direction, y0=y0, share=False, **kw)
+        grouped = _simulate_adaptive(P, a, b, direction, y0=y0, share=True, **kw)
+        assert np.array_equal(alone.metrics, grouped.metrics, equal_nan=True)
+        assert np.array_equal(alone.y_end, grouped.y_end, equal_nan=True)
+        gstart, gidx = _stroke_groups(P, alone.y0, np.zeros(x1.size), a, 1.0 if direction == "extend" else -1.0, True)
+        assert len(gstart) == 3 and sorted(gidx) == list(range(x1.size))      # two cylinders: two groups
+    assert alone.reached.any() and (~(alone.reached & (alone.rebound < 1e-6))).any()   # both sides of the cliff
+
+
+def test_stroke_groups_lead_with_the_latest_switching():
+    """The group's leader is the stroke that switches last in its direction (the others part
+    from it one by one); groups by value: equal parameter sets in distinct objects are one."""
+    from plant.simulate import _stroke_groups
+    p = CylinderParams()
+    P = [p, p.replace(m=p.m), p.replace(m=60.0), p]
+    y0 = np.zeros((4, 10))
+    gs, gi = _stroke_groups(P, y0, np.zeros(4), np.array([0.30, 0.36, 0.33, 0.35]), 1.0, True)
+    assert gs.tolist() == [0, 3, 4] and gi.tolist() == [1, 0, 3, 2]
+    gs, gi = _stroke_groups(P, y0, np.zeros(4), np.array([0.30, 0.36, 0.33, 0.35]), -1.0, True)
+    assert gi.tolist()[:3] == [0, 1, 3]
+    gs, gi = _stroke_groups(P, y0, np.zeros(4), np.zeros(4), 1.0, False)
+    assert gs.tolist() == [0, 1, 2, 3, 4]

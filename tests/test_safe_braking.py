@@ -11,7 +11,7 @@ import pytest
 from firmware_sim.flash import FlashBanks
 from firmware_sim.program import ControlProgram, Coordinates, Direction, InputImage, Phase
 from firmware_sim.table import CoordinateTable, pack
-from plant import CylinderParams, SampledController, from_user_units, simulate_cycle, simulate_stroke
+from plant import CylinderParams, SampledController, from_user_units, simulate_cycle, simulate_stroke, simulate_strokes
 from tools.bench import Scenario, run_bench
 from tools.cli import main
 from tools.optimize import critical_braking
@@ -195,6 +195,44 @@ def test_the_proof_finds_an_interpolation_that_crosses_the_cliff_and_the_generat
     res = generate_table(GridSpec((0.45,), (300.0,), (0.4e6, 0.5e6), dwell=None, proof_points=4))
     assert res.corrections >= 1 and res.proof.safe
     assert prove_table(res.table, points_per_cell=4, seed=7).safe     # and at points it never saw
+
+
+def test_the_proofs_deficit_is_each_cells_largest_as_an_independent_search_finds_it():
+    """The proof locates the cliff at its failing points only as far as the cell's correction
+    needs: the largest deficit of each cell exactly, the others as bounds from above that stay
+    below it.  Against a plain bisection of every failing point's own cliff (simulate_strokes
+    from rest, arrival without turning back): the cell's largest deficit agrees to the
+    resolution."""
+    from tools.table import DEFICIT_RESOLUTION
+    t = _unsafe_image()
+    proof = prove_table(t, points_per_cell=6, seed=3)
+    assert len(proof.failures) >= 3 and any(not f["exact"] for f in proof.failures)
+    clearance = float(t.metadata["cliff_clearance"])
+    tol = DEFICIT_RESOLUTION + 0.5e-6
+    own, cell_max = [], {}
+    for f in proof.failures:
+        p = CylinderParams(L=f["L"], m=f["m"], pm=f["p"], P=t.metadata["params"]["P"])
+        e = t.lookup(f["L"], f["m"], f["p"])
+        x1, x2 = (e[0], e[1]) if f["direction"] == "extend" else (e[2], e[3])
+        near = x1 - clearance if f["direction"] == "extend" else x1 + clearance
+        lo, hi = near, x2                # braking there fails; not braking at all arrives
+        while abs(hi - lo) > 0.2e-6:
+            x = 0.5 * (lo + hi)
+            b = simulate_strokes(p, x, x2, f["direction"])
+            ok = bool(b.reached[0] and b.rebound[0] < 1e-6)
+            lo, hi = (x, hi) if not ok else (lo, x)
+        own.append(abs(hi - near))       # how much later it must brake: the deficit
+        key = (str(f["cell"]), f["direction"], f["state"])
+        cell_max[key] = max(cell_max.get(key, 0.0), own[-1])
+    for f, d in zip(proof.failures, own):
+        top = cell_max[(str(f["cell"]), f["direction"], f["state"])]
+        if f["exact"]:
+            assert f["deficit_m"] == pytest.approx(d, abs=tol)
+        else:                            # a bound: at least its own deficit, at most its cell's
+            assert d - tol <= f["deficit_m"] <= top + tol
+    for key, top in cell_max.items():
+        got = max(f["deficit_m"] for f in proof.failures if (str(f["cell"]), f["direction"], f["state"]) == key)
+        assert got == pytest.approx(top, abs=tol), key
 
 
 def test_table_verify_simulate_refuses_the_unsafe_image_and_accepts_the_generators(tables, tmp_path, capsys):

@@ -598,21 +598,15 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter) -> 
             # how far each point is from its cliff: a lower bound where safe (the clearance);
             # at the unsafe ones, the cliff itself (the deficit that the cell must be lowered by)
             if bad.size:
-                ds = dirs[direction].take(bad)
-                ys = None if y0 is None else y0[bad]
-
-                def ok_(Uk, rows, ds=ds, ys=ys, bad=bad):
-                    return st.run(ds.take(rows), Uk, None if ys is None else ys[rows], 0.0,
-                                  x2=x2[direction][bad[rows]], arrival_only=True)["ok"]
-                u_hi = uu[bad] + clearance
-                u_crit, _ = cliff.bisect(ok_, np.zeros(bad.size), u_hi, 1e-6)
-                for i, uc in zip(bad, u_crit):
+                w_crit, exact = _deficits(st, dirs[direction].take(bad), uu[bad], None if y0 is None else y0[bad],
+                                          x2[direction][bad], clearance, [cells[i] for i in bad])
+                for i, wc, ex in zip(bad, w_crit, exact):
                     failures.append({"L": float(q[i, 0]), "m": float(q[i, 1]), "p": float(q[i, 2]),
                                      "direction": direction, "direction_index": di, "state": name,
                                      "plant": int(i // (len(params) // nv)),
-                                     "cell": cells[i], "deficit_m": float(uu[i] + clearance - uc),
-                                     "clearance_m": float(uc - uu[i])})
-                    worst = min(worst, float(uc - uu[i]))
+                                     "cell": cells[i], "deficit_m": float(clearance - wc), "clearance_m": float(wc),
+                                     "exact": bool(ex)})
+                    worst = min(worst, float(wc))
             if np.any(safe):
                 worst = min(worst, clearance)
     res = ProofResult(points=len(params), checks=checks, worst_clearance=worst if math.isfinite(worst) else clearance,
@@ -622,6 +616,41 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter) -> 
     res.strokes = (st.count - n0) - (_CTX.hits - h0)
     res.seconds = time.perf_counter() - t0
     return res
+
+
+#: the deficit search's first round: distances below the looked-up braking start plus the
+#: clearance, from this [m] growing geometrically to the whole braking distance
+DEFICIT_FIRST = 5e-6
+DEFICIT_RESOLUTION = 1e-6
+
+
+def _deficits(st: Strokes, d: Braking, u, y0, x2, clearance: float, cells: list):
+    """Where the cliff lies at proof points that failed: w (n,), the cliff's braking distance
+    less the looked-up one (the point's clearance: the cell must come down by clearance - w),
+    and which of them are exact.  Only each cell's largest deficit is wanted (it lowers the
+    cell's nodes): a point whose cliff is known to lie above its cell's smallest stops there
+    (its w a lower bound: ``exact`` False), the cell's own to DEFICIT_RESOLUTION.  A first round
+    at geometric steps below the clearance (deficits are micrometres to millimetres), then
+    k-section."""
+    n = len(d)
+
+    def ok_(W, rows):   # does it still arrive braking w further than the lookup?
+        return st.run(d.take(rows), np.maximum(u[rows, None] + W, 0.0), None if y0 is None else y0[rows], 0.0,
+                      x2=x2[rows], arrival_only=True)["ok"]
+    k = cliff.K
+    span = np.log(np.maximum(u + clearance, 2 * DEFICIT_FIRST) / DEFICIT_FIRST) / (k - 1)   # down to u = 0
+    W = np.maximum(clearance - DEFICIT_FIRST * np.exp(span[:, None] * np.arange(k - 1, -1, -1)[None, :]),
+                   -u[:, None])                                            # ascending
+    W[:, 0] = -u
+    ok = ok_(W, np.arange(n))
+    bad = np.where(~ok, np.arange(k)[None, :], k).min(axis=1)
+    r = np.arange(n)
+    lo = np.where(bad > 0, W[r, np.maximum(bad - 1, 0)], -u)
+    hi = np.where(bad < k, W[r, np.minimum(bad, k - 1)], clearance)
+    ids = {c: j for j, c in enumerate(dict.fromkeys(map(str, cells)))}
+    groups = np.array([ids[str(c)] for c in cells])
+    lo, hi = cliff.bisect(ok_, lo, hi, DEFICIT_RESOLUTION, k, groups, "min")
+    return lo, hi - lo <= DEFICIT_RESOLUTION
 
 
 def coordinates_for(params: CylinderParams, *, scan_period: float = 1e-3, latency: float = 0.0,
