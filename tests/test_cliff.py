@@ -116,3 +116,49 @@ def test_the_search_refuses_what_has_no_cliff_by_name():
     with pytest.raises(ParameterError, match="direction"):
         critical_braking(CylinderParams(), "sideways")
 
+
+
+def test_rounds_k_keeps_the_rounds_of_k_for_fewer_points():
+    """The fewest points a round that close every bracket in as many rounds as K: never more
+    rounds, never more points, and the brackets closed to the resolution."""
+    rng = np.random.default_rng(5)
+    for _ in range(30):
+        res = 10 ** rng.uniform(-7, -4)
+        lo = rng.uniform(0, 0.01, 20)
+        hi = lo + rng.uniform(0.1, 1.0, 20) * 10 ** rng.uniform(-4, -1)
+        thr = lo + (hi - lo) * rng.uniform(0.01, 0.99, 20)
+        rounds = {}
+        for k in (cliff.K, None):
+            pred, seen = _counting(thr)
+            calls = []
+            a, b = cliff.bisect(lambda U, rows: (calls.append(U.shape[1]), pred(U, rows))[1], lo, hi, res, k=k)
+            assert np.all(b - a <= res) and np.all(a < thr) and np.all(thr <= b)
+            rounds[k] = (len(calls), calls[0], seen.sum())
+        assert rounds[None][0] <= rounds[cliff.K][0] and rounds[None][1] <= cliff.K
+        assert rounds[None][2] <= rounds[cliff.K][2]
+    assert cliff.rounds_k([0.0], [4.2e-3], 1e-5) == 7            # 8^3 >= 420 (16^3 is 10x more than needed)
+    assert cliff.rounds_k([0.0], [5e-6], 1e-5) == 1              # closed already
+
+
+@pytest.mark.parametrize("target", [0.03, 0.3], ids=["just below the cliff", "far below it"])
+@pytest.mark.parametrize("method,k", [("rk4", cliff.K), ("dopri5", None)])
+def test_the_target_is_where_independent_strokes_put_it(target, method, k):
+    """The target's braking distance (a first round at geometric steps below the cliff, then
+    k-section): braking there still arrives at or above the target velocity, braking twice the
+    resolution further does not (unless that is past the cliff), for a target just below the
+    cliff and one far below it, with both kernels."""
+    p = CylinderParams().replace(m=60.0)
+    d = cliff.Braking([p], "extend")
+
+    def sim(P, X1, X2, direction, Y0, hold, latch, k_, **kw):
+        return simulate_strokes(P, X1, X2, direction, y0=Y0, hold=hold, latch=latch, method=method, rtol=1e-8,
+                                **({} if method == "rk4" else kw))
+    c = cliff.search(d, cliff.Strokes(sim), target_velocity=target, resolution=1e-5, k=k)
+    assert c.u_target[0] < c.u_crit[0] - 2e-5 or target == 0.03
+
+    def v(u):
+        b = simulate_strokes(p, d.x1(u)[0], p.x_end, "extend", method=method, rtol=1e-8)
+        return b.final_velocity[0] if b.reached[0] and b.rebound[0] < cliff.NO_REBOUND else -1.0
+    assert v(c.u_target[0]) >= target
+    if c.u_target[0] + 2e-5 < c.u_crit[0]:
+        assert v(c.u_target[0] + 2e-5) < target

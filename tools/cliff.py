@@ -18,9 +18,11 @@ one batch a round, every plant of a robust table's set side by side) and ``pneum
 
 **How.**  A coarse scan of u over the last ``scan_fraction`` of the travel (widened to 60 % where
 the cliff is not there), then k-section (``k`` points a round, every round one batch over all
-the rows still open) of the bracket around the first stroke that fails; the target likewise,
-bracketed within 5 % of the travel below the cliff (widened to the whole range where the target
-lies further).  Rows that have reached the resolution stop; so do the rows of a *group* (the
+the rows still open) of the bracket around the first stroke that fails; the target, which lies
+a little below the cliff (tenths of a millimetre to millimetres), by a first round at geometric
+steps below the cliff (from the target's resolution to no braking at all), then k-section of
+the bracket around its first stroke that is too slow.  Rows that have reached the resolution
+stop; so do the rows of a *group* (the
 plants of one cylinder: ``groups``) that can no longer decide the group's result (a row whose
 bracket lies wholly above the group's smallest cliff bracket is not its cliff; one wholly below
 its largest target bracket is not its target): the group's smallest cliff and largest target
@@ -28,6 +30,7 @@ are the same numbers as with every row refined, for a fraction of the strokes.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Callable
 
@@ -36,7 +39,7 @@ import numpy as np
 from plant import CylinderParams, ParameterError
 from plant.layout import M_VMAX
 
-__all__ = ["NO_REBOUND", "Braking", "Strokes", "Cliff", "search", "bisect"]
+__all__ = ["NO_REBOUND", "Braking", "Strokes", "Cliff", "search", "bisect", "rounds_k", "below", "first_false"]
 
 #: Below this reverse travel before the arrival [m] a stroke counts as arriving without turning back.
 NO_REBOUND = 1e-6
@@ -132,16 +135,30 @@ def _group_reduce(values, groups, ngroups, ufunc, fill):
     return out[groups]
 
 
-def bisect(pred, lo, hi, resolution: float, k: int = K, groups=None, keep: str | None = None):
+def rounds_k(lo, hi, resolution: float, k: int = K) -> int:
+    """The fewest points a round that close every bracket to ``resolution`` in as many rounds
+    as ``k`` points would: the work of a k-section round grows with its points, the number of
+    rounds (each a batch: a barrier on a cluster) with the log of its reduction."""
+    ratio = float(np.max(np.asarray(hi, dtype=float) - np.asarray(lo, dtype=float), initial=0.0)) / resolution
+    if not ratio > 1.0:
+        return 1
+    n = math.ceil(math.log(ratio) / math.log(k + 1) - 1e-12)
+    return int(min(k, max(1, math.ceil(ratio ** (1.0 / n) - 1e-9) - 1)))
+
+
+def bisect(pred, lo, hi, resolution: float, k: int | None = K, groups=None, keep: str | None = None):
     """Largest u in [lo, hi] with pred True, for each row (pred(lo) True, pred(hi) False, pred
     monotone: True below a threshold), to ``resolution``: -> (lo, hi), the final brackets.
 
     ``pred(U, rows)`` takes the (len(rows), k) distances of the rows ``rows`` and returns their
-    booleans.  A row stops once its bracket is within ``resolution``.  With ``groups`` (a group
-    number per row) and ``keep`` ("min": only each group's smallest threshold is wanted, "max":
-    its largest), a row also stops once it cannot be that one."""
+    booleans (``k`` None: :func:`rounds_k` of the brackets, K's rounds with fewer points).  A
+    row stops once its bracket is within ``resolution``.  With ``groups`` (a group number per
+    row) and ``keep`` ("min": only each group's smallest threshold is wanted, "max": its
+    largest), a row also stops once it cannot be that one."""
     lo = np.array(lo, dtype=float, copy=True)
     hi = np.array(hi, dtype=float, copy=True)
+    if k is None:
+        k = rounds_k(lo, hi, resolution)
     f = np.linspace(0, 1, k + 2)[1:-1]
     ng = int(groups.max()) + 1 if groups is not None and len(groups) else 0
     while True:
@@ -161,6 +178,27 @@ def bisect(pred, lo, hi, resolution: float, k: int = K, groups=None, keep: str |
         hi[rows] = np.where(bad < k, Uk[r, np.minimum(bad, k - 1)], hi[rows])
 
 
+def below(top, first: float, k: int = K):
+    """k braking distances ascending from 0 to ``top`` (n,), the rest at geometric steps below
+    top from ``first`` on (the first round of a search for a threshold that lies a little below
+    top, by an amount not known to a decade): (n, k)."""
+    top = np.asarray(top, dtype=float)
+    span = np.log(np.maximum(top, 2 * first) / first) / (k - 2)
+    U = np.maximum(top[:, None] - first * np.exp(span[:, None] * np.arange(k - 2, -1, -1)[None, :]), 0.0)
+    U[:, 0] = 0.0
+    return np.concatenate([U[:, :k - 1], top[:, None]], axis=1)
+
+
+def first_false(ok, U, lo_default, hi_default):
+    """The bracket around the first False of each row of ok (n, k) at U (n, k), from below:
+    (the last True before it, or lo_default; that first False, or hi_default)."""
+    k = U.shape[1]
+    bad = np.where(~ok, np.arange(k)[None, :], k).min(axis=1)
+    r = np.arange(U.shape[0])
+    return (np.where(bad > 0, U[r, np.maximum(bad - 1, 0)], lo_default),
+            np.where(bad < k, U[r, np.minimum(bad, k - 1)], hi_default))
+
+
 @dataclass
 class Cliff:
     """What :func:`search` found, per row (SI: braking distances [m], velocities [m/s])."""
@@ -178,12 +216,14 @@ def _describe(p: CylinderParams) -> str:
 
 def search(d: Braking, strokes: Strokes, *, target_velocity: float, resolution: float = 1e-5,
            y0=None, target_resolution: float | None = None, scan_fraction: float = SCAN_FRACTION,
-           scan_points: int = SCAN_POINTS, k: int = K, groups=None, trace: bool = False) -> Cliff:
+           scan_points: int = SCAN_POINTS, k: int | None = K, groups=None, trace: bool = False) -> Cliff:
     """The cliff, the target's braking distance and the top speed there, for every row of d
     (start states y0 (n, NSTATE) or None: from rest).  ``groups``: a group number per row (the
     plants of one cylinder): only each group's smallest cliff and largest target are then exact
     (the module docstring).  ``trace``: keep every stroke's (u, ok, v) per row (one cylinder's
-    curve, as ``optimize --plot`` draws it)."""
+    curve, as ``optimize --plot`` draws it).  ``k``: points a k-section round (None: as few as
+    close the brackets in K's rounds, :func:`rounds_k`: a kernel that shares the strokes' common
+    start pays for every point's own end, not for the round)."""
     n = len(d)
     target_resolution = resolution if target_resolution is None else target_resolution
     ys = None if y0 is None else np.asarray(y0, dtype=float)
@@ -223,24 +263,24 @@ def search(d: Braking, strokes: Strokes, *, target_velocity: float, resolution: 
     hi = U[everyone, first_bad]       # not ok
     # 2. the cliff: the largest braking distance that still arrives without turning back
     u_crit, u_bad = bisect(lambda Uk, rows: run(rows, Uk)["ok"], lo, hi, resolution, k, groups, "min")
-    # 3. the target: v falls as u grows towards the cliff; it lies just below the cliff: bracket
-    # it within 5 % of the travel, widen to the whole range where it lies further.  A row whose
-    # cliff was left coarse (not its group's smallest) is bracketed by its first failing u.
+    # 3. the target: v falls as u grows towards the cliff and the target lies a little below
+    # it (tenths of a millimetre to millimetres): a first round at geometric steps below the
+    # cliff, then k-section.  A row whose cliff was left coarse (not its group's smallest) is
+    # bracketed by its first failing u.
     exact = u_bad - u_crit <= resolution
     top = np.where(exact, u_crit, u_bad)
-    probe = np.stack([u_crit, np.maximum(u_crit - 0.05 * d.travel, 0.0)], axis=1)
-    vc = run(everyone, probe)["v"]
-    bisect_rows = ~exact | (vc[:, 0] < target_velocity)     # the target lies below the (known) cliff
-    wide = ~(vc[:, 1] >= target_velocity)
-    tlo = np.where(wide, 0.0, probe[:, 1])
+    probe = below(top, target_resolution)
+    rr = run(everyone, probe)
+    fast = rr["ok"] & (rr["v"] >= target_velocity)          # still arrives at or above the target
     u_target = u_crit.copy()
-    sel = np.flatnonzero(bisect_rows)
+    sel = np.flatnonzero(~fast[:, -1])                     # the target lies below the (known) cliff
     if sel.size:
-        def fast_enough(Uk, rows):   # still arrives at or above the target: True below
-            rr = run(sel[rows], Uk)
-            return rr["ok"] & (rr["v"] >= target_velocity)
+        def fast_enough(Uk, rows):   # True below the target's braking distance
+            r2 = run(sel[rows], Uk)
+            return r2["ok"] & (r2["v"] >= target_velocity)
+        tlo, thi = first_false(fast[sel], probe[sel], 0.0, top[sel])
         g = None if groups is None else np.asarray(groups)[sel]
-        u_target[sel], _ = bisect(fast_enough, tlo[sel], top[sel], target_resolution, k, g, "max")
+        u_target[sel], _ = bisect(fast_enough, tlo, thi, target_resolution, k, g, "max")
     vmax = run(everyone, u_target[:, None])["vmax"][:, 0]
     samples = None
     if log is not None:

@@ -222,6 +222,13 @@ def _strokes(P, X1, X2, direction, Y0, hold, latch, k, turn_back=0.0, impacts_on
     return StrokeBatch(direction, np.asarray(X1, dtype=float), np.asarray(X2, dtype=float), met, y0, y_end, list(P))
 
 
+def _k_section():
+    """Points a k-section round: as few as keep K's rounds where the kernel shares the strokes'
+    common start (the adaptive one: a round costs one start and every point's own end), K for
+    the fixed-step kernel (which shares the start only in batches of 16 strokes or more)."""
+    return None if _CTX.method in ADAPTIVE_METHODS else cliff.K
+
+
 def _run_strokes(P, X1, X2, direction, Y0, hold, latch, k, turn_back, impacts_only):
     if _CTX.engine is None:
         return simulate_strokes(P, X1, X2, direction, t_max=5.0, y0=Y0, hold=hold, latch=latch, method=_CTX.method,
@@ -254,7 +261,7 @@ def _cliffs(st: Strokes, d: Braking, spec: GridSpec, y0, nv: int, memo: dict):
     if key not in memo:
         groups = np.arange(len(d)) % (len(d) // nv) if nv > 1 else None
         memo[key] = cliff.search(d, st, target_velocity=spec.target_velocity, resolution=spec.resolution, y0=y0,
-                                 groups=groups)
+                                 groups=groups, k=_k_section())
     return memo[key]
 
 
@@ -637,19 +644,11 @@ def _deficits(st: Strokes, d: Braking, u, y0, x2, clearance: float, cells: list)
     def ok_(W, rows):   # does it still arrive braking w further than the lookup?
         return st.run(d.take(rows), np.maximum(u[rows, None] + W, 0.0), None if y0 is None else y0[rows], 0.0,
                       x2=x2[rows], arrival_only=True)["ok"]
-    k = cliff.K
-    span = np.log(np.maximum(u + clearance, 2 * DEFICIT_FIRST) / DEFICIT_FIRST) / (k - 1)   # down to u = 0
-    W = np.maximum(clearance - DEFICIT_FIRST * np.exp(span[:, None] * np.arange(k - 1, -1, -1)[None, :]),
-                   -u[:, None])                                            # ascending
-    W[:, 0] = -u
-    ok = ok_(W, np.arange(n))
-    bad = np.where(~ok, np.arange(k)[None, :], k).min(axis=1)
-    r = np.arange(n)
-    lo = np.where(bad > 0, W[r, np.maximum(bad - 1, 0)], -u)
-    hi = np.where(bad < k, W[r, np.minimum(bad, k - 1)], clearance)
+    W = cliff.below(u + clearance, DEFICIT_FIRST) - u[:, None]     # ascending, from u = 0 to the clearance
+    lo, hi = cliff.first_false(ok_(W, np.arange(n)), W, -u, clearance)
     ids = {c: j for j, c in enumerate(dict.fromkeys(map(str, cells)))}
     groups = np.array([ids[str(c)] for c in cells])
-    lo, hi = cliff.bisect(ok_, lo, hi, DEFICIT_RESOLUTION, k, groups, "min")
+    lo, hi = cliff.bisect(ok_, lo, hi, DEFICIT_RESOLUTION, _k_section(), groups, "min")
     return lo, hi - lo <= DEFICIT_RESOLUTION
 
 
