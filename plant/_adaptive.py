@@ -585,13 +585,27 @@ def _apply(y, yn, u, hs, q, surf, ymap, term_region, brake_region, dsign, A, b, 
 
 
 @njit(cache=True, error_model="numpy")
+def _copy_state(j, y, ls, vs, trk, fy, fls, fvs, ftrk):
+    """The stroke's state (y, loop state, valve, tracking) into row j of the followers' arrays."""
+    for k in range(NSTATE):
+        fy[j, k] = y[k]
+    for k in range(NALOOP):
+        fls[j, k] = ls[k]
+    for k in range(fvs.shape[1]):
+        fvs[j, k] = vs[k]
+    for k in range(NTRACK):
+        ftrk[j, k] = trk[k]
+
+
+@njit(cache=True, error_model="numpy")
 def _advance(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_max, A, b, E, ls, vs, trk, rec, turn_back,
-             fsurf, pend, fy, fls, fvs, ftrk):
+             fsurf, ftb, pend, fy, fls, fvs, ftrk):
     """The stroke's steps from loop state ``ls`` until it arrives, gives up (``t_max``, the step
     budget) or turns back ``turn_back`` > 0.  Followers (rows of fsurf: their surfaces; those
     with ``pend`` True still follow): at the first step whose outcome a follower's surfaces
     change, its state after that step (its own outcome) is written to its rows of fy, fls, fvs,
-    ftrk and ``pend`` cleared; one still following at the end gets the end state."""
+    ftrk and ``pend`` cleared; so at the step a follower's own ``ftb`` > 0 (its turn_back) stops
+    it; one still following at the end gets the end state."""
     K = np.empty(b.shape[0] * NSTATE)
     ytmp = np.empty(NSTATE)
     yn = np.empty(NSTATE)
@@ -607,6 +621,12 @@ def _advance(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_max, A,
         if pend[j]:
             npend += 1
     while ls[AL_REACHED] == 0.0 and ls[AL_T] < t_max and ls[AL_BUDGET] < MAX_STEPS:
+        if npend > 0:
+            for j in range(pend.shape[0]):
+                if pend[j] and ftb[j] > 0.0 and trk[TK_REBOUND] >= ftb[j]:
+                    _copy_state(j, y, ls, vs, trk, fy, fls, fvs, ftrk)     # it stops here
+                    pend[j] = False
+                    npend -= 1
         if turn_back > 0.0 and trk[TK_REBOUND] >= turn_back:
             break
         ls[AL_BUDGET] += 1.0
@@ -636,14 +656,7 @@ def _advance(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_max, A,
                     same = fs[i] == surf[i] and (nr != brake_region or
                                                  (fs[nr] > fs[nr - 1]) == (surf[nr] > surf[nr - 1]))
                 if not same:
-                    for k in range(NSTATE):
-                        fy[j, k] = y[k]
-                    for k in range(NALOOP):
-                        fls[j, k] = ls[k]
-                    for k in range(fvs.shape[1]):
-                        fvs[j, k] = vs[k]
-                    for k in range(NTRACK):
-                        ftrk[j, k] = trk[k]
+                    _copy_state(j, y, ls, vs, trk, fy, fls, fvs, ftrk)
                     _apply(fy[j], yn, u, hs, q, fs, ymap, term_region, brake_region, dsign, A, b, Kf, ytf, ycf,
                            fvs[j], ftrk[j], fls[j], norec)
                     pend[j] = False
@@ -651,14 +664,7 @@ def _advance(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_max, A,
         _apply(y, yn, u, hs, q, surf, ymap, term_region, brake_region, dsign, A, b, K, ytmp, yc, vs, trk, ls, rec)
     for j in range(pend.shape[0]):
         if pend[j]:
-            for k in range(NSTATE):
-                fy[j, k] = y[k]
-            for k in range(NALOOP):
-                fls[j, k] = ls[k]
-            for k in range(fvs.shape[1]):
-                fvs[j, k] = vs[k]
-            for k in range(NTRACK):
-                ftrk[j, k] = trk[k]
+            _copy_state(j, y, ls, vs, trk, fy, fls, fvs, ftrk)
             pend[j] = False
 
 
@@ -720,18 +726,19 @@ def stroke_adaptive(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_
     vs, trk = _begin(y, q, surf, ymap, term_region, brake_region, dsign, valve0, timed, ls, rec)
     none = np.zeros(0, dtype=np.bool_)
     _advance(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_max, A, b, E, ls, vs, trk, rec, turn_back,
-             np.empty((0, surf.shape[0])), none, np.empty((0, NSTATE)), np.empty((0, NALOOP)),
+             np.empty((0, surf.shape[0])), np.empty(0), none, np.empty((0, NSTATE)), np.empty((0, NALOOP)),
              np.empty((0, vs.shape[0])), np.empty((0, NTRACK)))
     _finish(y, q, ymap, term_region, dsign, rtol, hold, latch, timed, A, b, E, met, rec, hold_band, impacts_only,
             hold_held, ls, vs, trk)
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def batch_adaptive(Y0, Q, SURF, ymap, term_region, brake_region, dsign, rtol, t_max, hold, latch, valve0, TIMED,
-                   A, b, E, MET, hold_band, turn_back, impacts_only, hold_held, GSTART, GIDX):
+def batch_adaptive(Y0, Q, SURF, ymap, term_region, brake_region, dsign, rtol, t_max, HOLD, LATCH, valve0, TIMED,
+                   A, b, E, MET, hold_band, TURNB, IMPO, hold_held, GSTART, GIDX):
     """Strokes in groups (the strokes ``GIDX[GSTART[g]:GSTART[g + 1]]``, leader first: one
     cylinder, start state and valve; the module comment above): each group one after the other
-    on one thread, the groups in parallel.  Y0 rows become the end states."""
+    on one thread, the groups in parallel.  HOLD, LATCH, TURNB (turn_back), IMPO (impacts_only):
+    each stroke's own.  Y0 rows become the end states."""
     rec = np.empty((0, RECW))
     for g in prange(GSTART.shape[0] - 1):
         a = GSTART[g]
@@ -741,6 +748,7 @@ def batch_adaptive(Y0, Q, SURF, ymap, term_region, brake_region, dsign, rtol, t_
         ls = np.empty(NALOOP)
         vs, trk = _begin(y, Q[i], SURF[i], ymap, term_region, brake_region, dsign, valve0[i], TIMED[i], ls, rec)
         fsurf = np.empty((m, SURF.shape[1]))
+        ftb = np.empty(m)
         pend = np.zeros(m, dtype=np.bool_)
         fy = np.empty((m, NSTATE))
         fls = np.empty((m, NALOOP))
@@ -750,6 +758,7 @@ def batch_adaptive(Y0, Q, SURF, ymap, term_region, brake_region, dsign, rtol, t_
             f = GIDX[a + 1 + j]
             for k in range(SURF.shape[1]):
                 fsurf[j, k] = SURF[f, k]
+            ftb[j] = TURNB[f]
             for k in range(NSTATE):
                 fy[j, k] = Y0[f, k]
             vf, tf = _begin(fy[j], Q[f], SURF[f], ymap, term_region, brake_region, dsign, valve0[f], TIMED[f],
@@ -759,9 +768,9 @@ def batch_adaptive(Y0, Q, SURF, ymap, term_region, brake_region, dsign, rtol, t_
             # a follower that starts otherwise (its surfaces put it in another region) runs alone
             pend[j] = _same(fls[j], ls) and _same(vf, vs) and _same(tf, trk) and _same(fy[j], y)
         _advance(y, Q[i], SURF[i], ymap, term_region, brake_region, dsign, rtol, t_max, A, b, E, ls, vs, trk, rec,
-                 turn_back, fsurf, pend, fy, fls, fvs, ftrk)
-        _finish(y, Q[i], ymap, term_region, dsign, rtol, hold, latch, TIMED[i], A, b, E, MET[i], rec, hold_band,
-                impacts_only, hold_held, ls, vs, trk)
+                 TURNB[i], fsurf, ftb, pend, fy, fls, fvs, ftrk)
+        _finish(y, Q[i], ymap, term_region, dsign, rtol, HOLD[i], LATCH[i], TIMED[i], A, b, E, MET[i], rec, hold_band,
+                IMPO[i], hold_held, ls, vs, trk)
         none = np.zeros(0, dtype=np.bool_)
         for j in range(m):
             f = GIDX[a + 1 + j]
@@ -772,7 +781,7 @@ def batch_adaptive(Y0, Q, SURF, ymap, term_region, brake_region, dsign, rtol, t_
             vsf = fvs[j].copy()
             tkf = ftrk[j].copy()
             _advance(yf, Q[f], SURF[f], ymap, term_region, brake_region, dsign, rtol, t_max, A, b, E, lsf, vsf, tkf,
-                     rec, turn_back, np.empty((0, SURF.shape[1])), none, np.empty((0, NSTATE)),
+                     rec, TURNB[f], np.empty((0, SURF.shape[1])), np.empty(0), none, np.empty((0, NSTATE)),
                      np.empty((0, NALOOP)), np.empty((0, vsf.shape[0])), np.empty((0, NTRACK)))
-            _finish(yf, Q[f], ymap, term_region, dsign, rtol, hold, latch, TIMED[f], A, b, E, MET[f], rec, hold_band,
-                    impacts_only, hold_held, lsf, vsf, tkf)
+            _finish(yf, Q[f], ymap, term_region, dsign, rtol, HOLD[f], LATCH[f], TIMED[f], A, b, E, MET[f], rec,
+                    hold_band, IMPO[f], hold_held, lsf, vsf, tkf)

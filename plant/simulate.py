@@ -392,17 +392,22 @@ def simulate_strokes(
     ``impacts_only`` (adaptive methods): of the hold only its impacts are wanted: it ends once
     the piston rests pinned on its stop (``plant._adaptive.PINNED_BAND``), every impact, rebound
     and travel back as the full hold gives them; ``y_end`` and ``air`` of such a stroke are nan.
+    With an adaptive method ``hold``, ``latch``, ``turn_back`` and ``impacts_only`` may each be
+    one value a stroke (the strokes of one cylinder from one start state then share their steps
+    whatever they ask of the hold: a proof point's strokes on time, late and near the cliff).
     """
-    _validate_run(direction, h, t_max, hold, latch)
-    if isinstance(turn_back, bool) or not isinstance(turn_back, (int, float)) or not (0.0 <= turn_back <= 1.0):
-        raise ParameterError(f"turn_back must be a distance within 0..1 m, got {turn_back!r}")
-    if not isinstance(impacts_only, (bool, np.bool_)):
-        raise ParameterError(f"impacts_only must be True or False, got {impacts_only!r}")
+    per_stroke = any(np.ndim(v) > 0 for v in (hold, latch, turn_back, impacts_only))
+    if per_stroke:
+        hold, latch, turn_back, impacts_only = _stroke_options(direction, h, t_max, hold, latch, turn_back,
+                                                               impacts_only, method)
+    else:
+        _validate_run(direction, h, t_max, hold, latch)
+        _check_turn_back(turn_back)
+        _check_impacts_only(impacts_only)
     if method in ADAPTIVE_METHODS:
         return _simulate_adaptive(params, x1, x2, direction, t_max=t_max, y0=y0, controller=controller,
                                   valve0=valve0, method=method, hold=hold, latch=latch, chunk=chunk,
-                                  progress=progress, rtol=rtol, turn_back=float(turn_back),
-                                  impacts_only=bool(impacts_only))
+                                  progress=progress, rtol=rtol, turn_back=turn_back, impacts_only=impacts_only)
     for name, v in (("turn_back", turn_back), ("impacts_only", impacts_only)):
         if v:
             raise ParameterError(f"{name} is a feature of the adaptive methods ({', '.join(ADAPTIVE_METHODS)}), "
@@ -530,6 +535,13 @@ def _simulate_adaptive(params, x1, x2, direction, *, t_max, y0, controller, valv
     v0 = np.full(n, float(_default_valve0(direction))) if valve0 is None else \
         np.broadcast_to(np.asarray(valve0, dtype=np.float64).reshape(-1), (n,)).copy()
     timed = np.array([p.valve_timed for p in plist], dtype=np.bool_).reshape(n)
+    try:
+        HOLD, LATCH, TURNB = (np.ascontiguousarray(np.broadcast_to(np.asarray(v, dtype=np.float64).reshape(-1), (n,)))
+                              for v in (hold, latch, turn_back))
+        IMPO = np.ascontiguousarray(np.broadcast_to(np.asarray(impacts_only, dtype=np.bool_).reshape(-1), (n,)))
+    except ValueError:
+        raise ParameterError(f"hold, latch, turn_back and impacts_only take one value or one for each of the {n} "
+                             "strokes") from None
     gstart, gidx = _stroke_groups(plist, Y0, v0, x1, dsign, share)
     MET = np.zeros((n, K.NMET))
     Yw = Y0.copy()
@@ -537,9 +549,9 @@ def _simulate_adaptive(params, x1, x2, direction, *, t_max, y0, controller, valv
     while g0 < gstart.size - 1:
         g1 = int(np.searchsorted(gstart, gstart[g0] + chunk, side="left"))
         g1 = min(max(g1, g0 + 1), gstart.size - 1)
-        AD.batch_adaptive(Yw, Q, surf, ymap, term_region, brake_region, dsign, float(rtol), t_max, hold, latch, v0,
+        AD.batch_adaptive(Yw, Q, surf, ymap, term_region, brake_region, dsign, float(rtol), t_max, HOLD, LATCH, v0,
                           timed, tab.A, tab.b, E, MET, AD.HOLD_EQUILIBRIUM if hold_band is None else float(hold_band),
-                          turn_back, impacts_only, bool(hold_held), gstart[g0:g1 + 1], gidx)
+                          TURNB, IMPO, bool(hold_held), gstart[g0:g1 + 1], gidx)
         if progress is not None:
             progress(int(gstart[g1] - gstart[g0]))
         g0 = g1
@@ -564,6 +576,46 @@ def _stroke_groups(plist, Y0, v0, x1, dsign, share):
         gidx.extend(i for i in idx if i != lead)
         gstart.append(len(gidx))
     return np.asarray(gstart, dtype=np.int64), np.asarray(gidx, dtype=np.int64)
+
+
+def _check_turn_back(v) -> None:
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float)) or not (0.0 <= v <= 1.0):
+        raise ParameterError(f"turn_back must be a distance within 0..1 m, got {v!r}")
+
+
+def _check_impacts_only(v) -> None:
+    if not isinstance(v, (bool, np.bool_)):
+        raise ParameterError(f"impacts_only must be True or False, got {v!r}")
+
+
+def _stroke_options(direction, h, t_max, hold, latch, turn_back, impacts_only, method):
+    """hold, latch, turn_back and impacts_only given per stroke (any of them a sequence): each
+    value checked as a single one would be; arrays for the adaptive methods, the one value for a
+    fixed-step method (which takes one for the whole batch: a sequence of several is refused)."""
+    arrays = []
+    for name, v, kind in (("hold", hold, float), ("latch", latch, float), ("turn_back", turn_back, float),
+                          ("impacts_only", impacts_only, bool)):
+        a = np.asarray(v)
+        if a.ndim > 1 or (kind is float and a.dtype.kind not in "iuf") or (kind is bool and a.dtype.kind != "b"):
+            raise ParameterError(f"{name} per stroke must be {'numbers' if kind is float else 'True or False'} "
+                                 f"(one value or one a stroke), got {v!r}")
+        arrays.append(a.astype(np.float64 if kind is float else np.bool_).reshape(-1))
+    hold_a, latch_a, tb_a, io_a = arrays
+    for hv in np.unique(hold_a):
+        _validate_run(direction, h, t_max, float(hv), 0.0)
+    for lv in np.unique(latch_a):
+        _validate_run(direction, h, t_max, 0.0, float(lv))
+    for tv in np.unique(tb_a):
+        _check_turn_back(float(tv))
+    if method not in ADAPTIVE_METHODS:
+        one = []
+        for name, a in zip(("hold", "latch", "turn_back", "impacts_only"), arrays):
+            if np.unique(a).size > 1:
+                raise ParameterError(f"{name} per stroke is a feature of the adaptive methods "
+                                     f"({', '.join(ADAPTIVE_METHODS)}), not of {method!r}: one value for the batch")
+            one.append(a.dtype.type(a[0]).item() if a.size else (0.0 if a.dtype.kind == "f" else False))
+        return tuple(one)
+    return hold_a, latch_a, tb_a, io_a
 
 
 def _validate_run(direction: str, h: float, t_max: float, hold: float = 0.0, latch: float = 0.0) -> None:

@@ -291,3 +291,49 @@ def test_stroke_groups_lead_with_the_latest_switching():
     assert gi.tolist()[:3] == [0, 1, 3]
     gs, gi = _stroke_groups(P, y0, np.zeros(4), np.zeros(4), 1.0, False)
     assert gs.tolist() == [0, 1, 2, 3, 4]
+
+
+@pytest.mark.parametrize("params", [CylinderParams().replace(tau_on=0.004, tau_off=0.006), REAL],
+                         ids=["dead times", "every effect"])
+def test_options_per_stroke_are_the_same_bits_as_batches_of_one_option(params):
+    """hold, latch, turn_back and impacts_only one a stroke (a proof point's state stroke, its
+    strokes on time and late and its stroke near the cliff in one batch, sharing their start):
+    each stroke the same bits as in a batch of its own options alone, strokes that share their
+    braking start (and so their whole stroke) among them."""
+    rng = np.random.default_rng(8)
+    lo, hi = params.x01 + 0.8 * (params.x_end - params.x01), params.x_end - 1e-3
+    opts = [dict(hold=0.3, latch=1.2e-3, turn_back=0.0, impacts_only=False),
+            dict(hold=0.5, latch=1.2e-3, turn_back=0.0, impacts_only=True),
+            dict(hold=0.5, latch=0.0, turn_back=0.0, impacts_only=False),
+            dict(hold=0.0, latch=0.0, turn_back=1e-6, impacts_only=False)]
+    x1 = np.repeat(rng.uniform(lo, hi, 6), len(opts))      # each braking start with every option
+    which = np.arange(24) % len(opts)
+    P = [params if i % 8 < 4 else params.replace(m=params.m * 1.1) for i in range(24)]
+    per = {key: np.array([opts[w][key] for w in which]) for key in opts[0]}
+    mixed = simulate_strokes(P, x1, params.x_end, "extend", method="dopri5", rtol=1e-8, **per)
+    for w, o in enumerate(opts):
+        rows = np.flatnonzero(which == w)
+        alone = simulate_strokes([P[i] for i in rows], x1[rows], params.x_end, "extend", method="dopri5", rtol=1e-8, **o)
+        assert np.array_equal(mixed.metrics[rows], alone.metrics, equal_nan=True), o
+        assert np.array_equal(mixed.y_end[rows], alone.y_end, equal_nan=True), o
+    turned = ~(mixed.reached | (mixed.rebound < 1e-6))
+    assert turned[which == 3].any() and mixed.reached[which == 0].any()   # both sides of the cliff
+
+
+@pytest.mark.parametrize("kw,match", [(dict(hold=[0.1, -1.0]), "hold after the arrival"),
+                                      (dict(hold=[0.1, 0.2, 0.3]), "one for each of the 2 strokes"),
+                                      (dict(turn_back=[0.0, 2.0]), "turn_back must be a distance"),
+                                      (dict(impacts_only=[1, 0]), "impacts_only per stroke must be True or False"),
+                                      (dict(latch=["a", "b"]), "latch per stroke must be numbers"),
+                                      (dict(hold=[[0.1], [0.2]]), "hold per stroke")])
+def test_options_per_stroke_refuse_what_one_option_refuses(kw, match):
+    with pytest.raises(ParameterError, match=match):
+        simulate_strokes(CylinderParams(), [0.36, 0.37], 0.39, "extend", method="dopri5", **kw)
+
+
+def test_the_fixed_step_kernel_takes_one_option_for_the_batch():
+    p = CylinderParams()
+    one = simulate_strokes(p, [0.36, 0.37], 0.39, "extend", hold=[0.2, 0.2])
+    assert np.array_equal(one.metrics, simulate_strokes(p, [0.36, 0.37], 0.39, "extend", hold=0.2).metrics)
+    with pytest.raises(ParameterError, match="hold per stroke is a feature of the adaptive methods"):
+        simulate_strokes(p, [0.36, 0.37], 0.39, "extend", hold=[0.2, 0.3])

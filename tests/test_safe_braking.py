@@ -197,6 +197,33 @@ def test_the_proof_finds_an_interpolation_that_crosses_the_cliff_and_the_generat
     assert prove_table(res.table, points_per_cell=4, seed=7).safe     # and at points it never saw
 
 
+def test_a_screening_proof_finds_the_same_failures_for_fewer_strokes_and_claims_no_figures():
+    """The generator's screening rounds run only the strokes near the cliff and those of the
+    cycle: on an unsafe image they find the failures the whole proof finds near the cliff
+    (the same points, deficits and states) for fewer strokes; on the mended image they pass,
+    say that they screened, and the whole proof after them (one memo, as in the generator)
+    answers their strokes from it."""
+    import tools.table as T
+    t = _unsafe_image()
+    full = prove_table(t, points_per_cell=4, seed=2)
+    scr = prove_table(t, points_per_cell=4, seed=2, screen=True)
+    key = lambda f: (f["L"], f["m"], f["p"], f["direction"], f["state"])    # noqa: E731
+    assert not full.safe and not scr.safe and scr.screen and not full.screen
+    assert sorted(map(key, scr.failures)) == sorted(map(key, full.failures))
+    assert {key(f): f["deficit_m"] for f in scr.failures} == {key(f): f["deficit_m"] for f in full.failures}
+    assert scr.strokes < full.strokes
+    res = generate_table(GridSpec((0.45,), (300.0,), (0.4e6, 0.5e6), dwell=0.3, proof_points=4))
+    assert res.proof.safe and not res.proof.screen and res.corrections >= 1
+    with T._running(None, "rk4", 1e-8, memo={}):
+        s1 = prove_table(res.table, points_per_cell=4, screen=True)
+        hits = T._CTX.hits
+        f1 = prove_table(res.table, points_per_cell=4)
+        assert s1.safe and "screened" in s1.summary() and f1.safe
+        assert T._CTX.hits - hits >= s1.strokes        # every screening stroke answered again from the memo
+    again = prove_table(res.table, points_per_cell=4)
+    assert again.safe and again.promise() == f1.promise() and "m/s" in again.summary()
+
+
 def test_the_proofs_deficit_is_each_cells_largest_as_an_independent_search_finds_it():
     """The proof locates the cliff at its failing points only as far as the cell's correction
     needs: the largest deficit of each cell exactly, the others as bounds from above that stay

@@ -99,8 +99,8 @@ class Strokes:
     def count(self) -> int:
         return self.counter[0]
 
-    def run(self, d: Braking, U, y0=None, hold: float = 0.0, x2=None, latch: float = 0.0,
-            arrival_only: bool = False, impacts_only: bool = False) -> dict:
+    def run(self, d: Braking, U, y0=None, hold=0.0, x2=None, latch=0.0,
+            arrival_only=False, impacts_only=False) -> dict:
         """Strokes of braking distances U (n, k) for the n rows of d (start states y0 (n, NSTATE)
         or None: from rest), braking to the end (or to ``x2`` (n,)).  -> dict of (n, k) arrays:
         ok (arrives without turning back), v (final velocity, nan where it does not arrive),
@@ -109,15 +109,25 @@ class Strokes:
         ``arrival_only``: only ``ok`` is asked of the strokes that are not ok (a stroke that has
         turned back by :data:`NO_REBOUND` may stop there: its v, impact and y_end are then those
         of a stroke that did not arrive); ``ok`` and everything of the ok strokes are unchanged.
-        ``impacts_only``: of the hold only its impacts are asked (y_end and air may be nan)."""
+        ``impacts_only``: of the hold only its impacts are asked (y_end and air may be nan).
+        ``hold``, ``latch``, ``arrival_only``, ``impacts_only``: one value, or one for each of the k
+        columns (a proof point's strokes on time, late and near the cliff side by side: a kernel
+        that shares their common start runs them as one)."""
         U = np.asarray(U, dtype=float)
         n, k = U.shape
         P = [p for p in d.params for _ in range(k)]
         X1 = np.clip(d.far[:, None] + d.sgn * U, d.lo[:, None], d.hi[:, None]).reshape(-1)
         X2 = np.repeat(d.far if x2 is None else np.asarray(x2, dtype=float), k)
         Y0 = None if y0 is None else np.repeat(np.asarray(y0, dtype=float), k, axis=0)
-        b = self.simulate(P, X1, X2, d.direction, Y0, hold, min(latch, hold), k,
-                          turn_back=NO_REBOUND if arrival_only else 0.0, impacts_only=impacts_only)
+        if any(np.ndim(v) > 0 for v in (hold, latch, arrival_only, impacts_only)):
+            def cols(v, dt):
+                return np.tile(np.broadcast_to(np.asarray(v, dtype=dt).reshape(-1), (k,)), n)
+            h, la = cols(hold, float), cols(latch, float)
+            tb, io = np.where(cols(arrival_only, bool), NO_REBOUND, 0.0), cols(impacts_only, bool)
+            b = self.simulate(P, X1, X2, d.direction, Y0, h, np.minimum(la, h), k, turn_back=tb, impacts_only=io)
+        else:
+            b = self.simulate(P, X1, X2, d.direction, Y0, hold, min(latch, hold), k,
+                              turn_back=NO_REBOUND if arrival_only else 0.0, impacts_only=impacts_only)
         self.counter[0] += len(b)
         if self.progress:
             self.progress(len(b))

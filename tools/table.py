@@ -35,7 +35,10 @@ further ``cliff_clearance`` towards the cliff (it must still arrive without turn
 time and at the latest switching.  Where a point fails, the cliff there is located and the
 cell's eight nodes are lowered by the deficit (biasing the cell towards its safe side: a
 smaller braking distance is always on the safe side of the cliff), and the proof runs again;
-no image is written unless every point is safe.  ``pneumohil table verify --simulate`` repeats
+no image is written unless every point is safe.  The rounds that look for cells to lower
+*screen* (``prove_table(screen=True)``: only the strokes near the cliff and those that lead
+from one start state of the cycle to the next); the whole proof runs once they pass, answering
+those strokes from the generator's memo.  ``pneumohil table verify --simulate`` repeats
 the proof on any image.
 
 **Robust tables.**  With ``GridSpec.uncertainty`` (:class:`tools.robust.UncertaintySet`) every
@@ -62,6 +65,7 @@ import numpy as np
 
 from firmware_sim.table import FIG1_MAP, FLASH_ADDRESS, CoordinateTable, TableError, pack
 from plant import CylinderParams, ParameterError, simulate_strokes
+from plant.layout import NMET, NSTATE
 from plant.model import initial_state
 from plant.simulate import ADAPTIVE_METHODS, StrokeBatch
 from tools import cliff
@@ -180,9 +184,10 @@ class _Context:
 _CTX = _Context()
 
 #: batches of at most this many strokes per row go through the memo: the strokes of a cycle's
-#: states, of the entries on time and late, and of the proof, which a correction round and the
-#: cycle's second round ask again (the k-section's strokes are never asked twice)
-MEMO_K = 2
+#: states, of the entries on time and late, and of the proof, which a correction round, the
+#: whole proof after the screening rounds and the cycle's second round ask again (the
+#: k-section's strokes, hardly ever asked twice, pass through it only in rounds this small)
+MEMO_K = 3
 
 
 @contextlib.contextmanager
@@ -198,28 +203,46 @@ def _running(engine, method, rtol, memo=None):
 def _strokes(P, X1, X2, direction, Y0, hold, latch, k, turn_back=0.0, impacts_only=False):
     """One round's strokes (k per cylinder, cylinder after cylinder) where the context says
     (``turn_back``, ``impacts_only``: the adaptive kernel's savings; the fixed-step one runs
-    every stroke in full).  A stroke asked again (the same cylinder, start state, coordinates
-    and options: every stroke is its own computation, whatever batch it is in) is answered
-    from the memo."""
+    every stroke in full; hold, latch, turn_back, impacts_only one value or one a stroke).  A
+    stroke asked again (the same cylinder, start state, coordinates and options: every stroke is
+    its own computation, whatever batch it is in) is answered from the memo."""
+    n = len(P)
     if _CTX.method not in ADAPTIVE_METHODS:
         turn_back, impacts_only = 0.0, False
     memo = _CTX.memo
     if memo is None or k > MEMO_K:
         return _run_strokes(P, X1, X2, direction, Y0, hold, latch, k, turn_back, impacts_only)
-    opts = (direction, float(hold), float(latch), float(turn_back), bool(impacts_only))
-    keys = [(P[i], float(X1[i]), float(X2[i]), None if Y0 is None else Y0[i].tobytes()) + opts
-            for i in range(len(P))]
+    H, La, Tb, Io = _per_stroke(n, hold, latch, turn_back, impacts_only)
+    keys = [(P[i], float(X1[i]), float(X2[i]), None if Y0 is None else Y0[i].tobytes(), direction, float(H[i]),
+             float(La[i]), float(Tb[i]), bool(Io[i])) for i in range(n)]
     todo = [i for i, key in enumerate(keys) if key not in memo]
-    _CTX.hits += len(P) - len(todo)
+    _CTX.hits += n - len(todo)
     if todo:
         t = np.asarray(todo)
-        b = _run_strokes([P[i] for i in todo], X1[t], X2[t], direction, None if Y0 is None else Y0[t], hold, latch,
-                         1, turn_back, impacts_only)
+        hh, ll, tt, ii = _one_or_many(H[t], La[t], Tb[t], Io[t])
+        b = _run_strokes([P[i] for i in todo], X1[t], X2[t], direction, None if Y0 is None else Y0[t], hh, ll, 1, tt,
+                         ii)
         for j, i in enumerate(todo):
             memo[keys[i]] = (b.metrics[j], b.y0[j], b.y_end[j])
     rows = [memo[key] for key in keys]
     met, y0, y_end = (np.array([r[c] for r in rows]) for c in range(3))
     return StrokeBatch(direction, np.asarray(X1, dtype=float), np.asarray(X2, dtype=float), met, y0, y_end, list(P))
+
+
+def _per_stroke(n, hold, latch, turn_back, impacts_only):
+    """The four options as n values each."""
+    return tuple(np.broadcast_to(np.asarray(v, dtype=dt).reshape(-1), (n,))
+                 for v, dt in ((hold, float), (latch, float), (turn_back, float), (impacts_only, bool)))
+
+
+def _one_or_many(hold, latch, turn_back, impacts_only):
+    """Per-stroke options as one value where they are all the same (every kernel takes that),
+    as arrays otherwise (the adaptive kernel's)."""
+    out = []
+    for a in (hold, latch, turn_back, impacts_only):
+        a = np.asarray(a)
+        out.append(a.dtype.type(a[0]).item() if a.size and np.all(a == a[0]) else a)
+    return out[0], out[1], out[2], out[3]
 
 
 def _k_section():
@@ -230,12 +253,29 @@ def _k_section():
 
 
 def _run_strokes(P, X1, X2, direction, Y0, hold, latch, k, turn_back, impacts_only):
+    per = any(np.ndim(v) > 0 for v in (hold, latch, turn_back, impacts_only))
+    if per and _CTX.method not in ADAPTIVE_METHODS:
+        # the fixed-step kernel takes one set of options a batch: a batch for each set
+        n = len(P)
+        opts = np.stack(_per_stroke(n, hold, latch, turn_back, impacts_only), axis=1).astype(float)
+        sets, which = np.unique(opts, axis=0, return_inverse=True)
+        met, y0, y_end = np.empty((n, NMET)), np.empty((n, NSTATE)), np.empty((n, NSTATE))
+        for j, (h, la, tb, io) in enumerate(sets):
+            rows = np.flatnonzero(which.reshape(-1) == j)
+            b = _run_strokes([P[i] for i in rows], X1[rows], X2[rows], direction, None if Y0 is None else Y0[rows],
+                             float(h), float(la), 1, float(tb), bool(io))
+            met[rows], y0[rows], y_end[rows] = b.metrics, b.y0, b.y_end
+        return StrokeBatch(direction, X1, X2, met, y0, y_end, P)
     if _CTX.engine is None:
         return simulate_strokes(P, X1, X2, direction, t_max=5.0, y0=Y0, hold=hold, latch=latch, method=_CTX.method,
                                 rtol=_CTX.rtol, turn_back=turn_back, impacts_only=impacts_only)
     from tools.distribute import gather_batch, split_tasks
+
+    def part(v, a, b):      # one value, or the task's slice of one a stroke
+        return v[a * k:b * k] if np.ndim(v) > 0 else v
     tasks = [(P[a * k:b * k], X1[a * k:b * k], X2[a * k:b * k], direction,
-              None if Y0 is None else Y0[a * k:b * k], hold, latch, _CTX.method, _CTX.rtol, turn_back, impacts_only)
+              None if Y0 is None else Y0[a * k:b * k], part(hold, a, b), part(latch, a, b), _CTX.method, _CTX.rtol,
+              part(turn_back, a, b), part(impacts_only, a, b))
              for a, b in split_tasks(k, len(P) // k, _CTX.method)]
     met, y0, y_end = gather_batch(_CTX.engine.map(tasks))
     return StrokeBatch(direction, X1, X2, met, y0, y_end, P)
@@ -374,12 +414,18 @@ def _generate(spec, base, sequence, progress, prove) -> TableResult:
     out = TableResult(table, spec, xc, xt, v_on, v_w, imp, strokes=counter[0] - _CTX.hits)
     t1 = time.perf_counter()
     if prove:
+        # rounds that only screen for cells to lower (the strokes near the cliff and those of the
+        # cycle), then the whole proof, which answers those from the memo; cells it finds
+        # unsafe are lowered and screened again
         for rounds in range(4):
             # the proof's cylinder is the grid's: its load too (the grid varies L, m and pm)
-            proof = prove_table(table, base=base.replace(P=spec.load), points_per_cell=spec.proof_points, seed=spec.seed,
-                                progress=progress, counter=counter)
+            kw = dict(base=base.replace(P=spec.load), points_per_cell=spec.proof_points, seed=spec.seed,
+                      progress=progress, counter=counter)
+            proof = prove_table(table, screen=True, **kw)
             if proof.safe:
-                break
+                proof = prove_table(table, **kw)
+                if proof.safe:
+                    break
             if rounds == 3:
                 raise TableError(f"the table is not safe between its nodes after 3 corrections: {proof.summary()}")
             _lower_cells(table, proof)
@@ -444,12 +490,17 @@ class ProofResult:
     node_figures: dict = field(default_factory=dict)
     strokes: int = 0
     seconds: float = 0.0
+    #: a screening proof (prove_table's ``screen``): clearance to the cliff only, no figures
+    screen: bool = False
 
     @property
     def safe(self) -> bool:
         return not self.failures
 
     def summary(self) -> str:
+        if self.safe and self.screen:
+            return (f"{self.points} points clear of the cliff by at least {self.worst_clearance * 1e3:.3f} mm "
+                    "(screened: no velocities, no impacts)")
         if self.safe:
             return (f"{self.points} points x {self.checks // max(self.points, 1)} checks safe; clearance to the cliff "
                     f"at least {self.worst_clearance * 1e3:.3f} mm; final velocity on time <= "
@@ -493,16 +544,21 @@ def _proof_points(table: CoordinateTable, per_cell: int, seed: int):
 
 def prove_table(table: CoordinateTable, *, base: CylinderParams | None = None, points_per_cell: int = 10,
                 seed: int = 1, clearance: float | None = None, progress=None, counter=None,
-                engine=None) -> ProofResult:
+                engine=None, screen: bool = False) -> ProofResult:
     """Simulate the controller's own lookup between the table's nodes (see the module docstring).
 
     The cylinder, the cycle, the scan period, the latency, the clearance, the uncertainty set
     (a robust table: every point is simulated for every plant of the set) and the kernel come
     from the image's metadata (``base``/``clearance`` override them).  A point fails where its
-    braking start moved a further ``clearance`` towards the cliff turns back; the failures carry
-    the deficit."""
+    braking start moved a further ``clearance`` towards the cliff turns back (or where the
+    lookup itself does); the failures carry the deficit.
+
+    ``screen``: only the strokes near the cliff and those that lead from one start state of the
+    cycle to the next (the generator's rounds that find the cells to lower; its last round is
+    the whole proof, whose strokes near the cliff it answers from its memo): no figures, and
+    ``safe`` says only that every point is clear of the cliff by the clearance."""
     if _CTX.active:
-        return _prove(table, base, points_per_cell, seed, clearance, progress, counter)
+        return _prove(table, base, points_per_cell, seed, clearance, progress, counter, screen)
     meta = table.metadata
     kern = meta.get("kernel") if isinstance(meta.get("kernel"), dict) else {}
     method, rtol = str(kern.get("method", "rk4")), float(kern.get("rtol", 1e-8))
@@ -512,10 +568,10 @@ def prove_table(table: CoordinateTable, *, base: CylinderParams | None = None, p
         from tools.distribute import InlineEngine
         engine = InlineEngine()
     with _running(engine, method, rtol):
-        return _prove(table, base, points_per_cell, seed, clearance, progress, counter)
+        return _prove(table, base, points_per_cell, seed, clearance, progress, counter, screen)
 
 
-def _prove(table, base, points_per_cell, seed, clearance, progress, counter) -> ProofResult:
+def _prove(table, base, points_per_cell, seed, clearance, progress, counter, screen=False) -> ProofResult:
     t0 = time.perf_counter()
     meta = table.metadata
     if base is None:
@@ -541,36 +597,43 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter) -> 
     u = {"extend": dirs["extend"].u(coords[:, 0]), "retract": dirs["retract"].u(coords[:, 2])}
     x2 = {"extend": coords[:, 1], "retract": coords[:, 3]}
 
-    def go(direction, U, y0, hold_, arrival_only=False, impacts_only=False):
-        return st.run(dirs[direction], U, y0, hold_, x2=x2[direction], latch=period, arrival_only=arrival_only,
-                      impacts_only=impacts_only)
-
     nn = int(np.prod(table.entries.shape[:3]))
     at_node = np.arange(len(params)) % (len(params) // nv) < nn
 
-    def on_time(direction, U, y0):
-        """The strokes on time: the nodes' in full (their air is the table's air bill), the
-        other points' for their impacts only."""
+    def strokes(direction, y0, lead):
+        """A start state's strokes, side by side (one cylinder from one state: the kernel shares
+        their start): near the cliff (does it still arrive?), and unless screening on time (the
+        nodes' in full: their air is the table's air bill; the other points' for their impacts),
+        and with ``lead`` the stroke and dwell that lead to the cycle's next start state."""
+        uu = u[direction]
+        cols = [(uu + clearance, 0.0, 0.0, True, False)]                       # near
+        if not screen:
+            cols.append((uu, hold, period, False, None))                        # on time
+        if lead:
+            cols.append((uu, dwell, period, False, False))                      # to the next state
         out = {}
-        for rows, imp_only in ((np.flatnonzero(at_node), False), (np.flatnonzero(~at_node), True)):
+        for rows, imp in ((np.flatnonzero(at_node), False), (np.flatnonzero(~at_node), True)):
             if rows.size == 0:
                 continue
-            r = st.run(dirs[direction].take(rows), U[rows], None if y0 is None else y0[rows], hold,
-                       x2=x2[direction][rows], latch=period, impacts_only=imp_only)
+            r = st.run(dirs[direction].take(rows), np.stack([c[0][rows] for c in cols], axis=1),
+                       None if y0 is None else y0[rows], hold=[c[1] for c in cols], x2=x2[direction][rows],
+                       latch=[c[2] for c in cols], arrival_only=[c[3] for c in cols],
+                       impacts_only=[imp if c[4] is None else c[4] for c in cols])
             for key, v in r.items():
                 out.setdefault(key, np.empty((len(params),) + v.shape[1:], dtype=v.dtype))[rows] = v
-        return out
+        near = {key: v[:, 0] for key, v in out.items()}
+        on = {key: v[:, 1] for key, v in out.items()} if not screen else None
+        nxt = out["y_end"][:, -1] if lead else None
+        return near, on, nxt
 
-    # the start states of the cycle, with the looked-up coordinates themselves
+    # the cycle's start states in order, each from the strokes of the one before it (with the
+    # looked-up coordinates themselves)
     if dwell is None:
-        states = {"extend": [("rest", None)], "retract": [("rest", None)]}
+        order = [("extend", "rest", False), ("retract", "rest", False)]
     else:
-        rest = np.array([initial_state(p, "extend") for p in params])
-        r1 = go("extend", u["extend"][:, None], rest, dwell)["y_end"][:, 0]
-        s_e = go("retract", u["retract"][:, None], r1, dwell)["y_end"][:, 0]
-        r2 = go("extend", u["extend"][:, None], s_e, dwell)["y_end"][:, 0]
-        states = {"extend": [("rest", rest), ("in the cycle", s_e)],
-                  "retract": [("after the first extend", r1), ("in the cycle", r2)]}
+        order = [("extend", "rest", True), ("retract", "after the first extend", True),
+                 ("extend", "in the cycle", True), ("retract", "in the cycle", False)]
+    y0 = None if dwell is None else np.array([initial_state(p, "extend") for p in params])
     failures, checks = [], 0
     v_on_max = v_late_max = imp_max = 0.0
     worst = math.inf
@@ -579,47 +642,51 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter) -> 
     def nodes(a):   # at the nodes, the worst over the plants of the set
         return np.fmax.reduce(np.asarray(a).reshape(nv, -1)[:, :nn], axis=0)
     rho = 100e3 / (base.R * 293.15)           # ISO 8778 normal conditions
-    for di, direction in enumerate(("extend", "retract")):
+    for direction, name, lead in order:
+        di = 0 if direction == "extend" else 1
+        start = y0
         uu = u[direction]
-        for name, y0 in states[direction]:
-            on = on_time(direction, uu[:, None], y0)
-            delta = on["vmax"][:, 0] * period
-            late = go(direction, np.maximum(uu - delta, 0.0)[:, None], y0, hold, impacts_only=True)
-            near = go(direction, (uu + clearance)[:, None], y0, 0.0, True)   # only: does it still arrive?
-            r = {"ok": np.hstack([near["ok"], late["ok"]]), "v": np.hstack([near["v"], late["v"]]),
-                 "impact": np.hstack([near["impact"], late["impact"]])}
-            checks += 3 * len(params)
-            safe = r["ok"][:, 0] & on["ok"][:, 0]
-            v_on_max = max(v_on_max, float(np.nanmax(np.where(on["ok"][:, 0], on["v"][:, 0], np.nan), initial=0.0)))
-            v_late_max = max(v_late_max, float(np.nanmax(np.where(r["ok"][:, 1], r["v"][:, 1], np.nan), initial=0.0)))
-            imp_max = max(imp_max, float(np.max(np.where(safe, np.maximum(on["impact"][:, 0], r["impact"][:, 1]),
-                                                         0.0), initial=0.0)))
-            fig["v_on_time"][:, di] = np.fmax(fig["v_on_time"][:, di], nodes(np.where(on["ok"][:, 0], on["v"][:, 0],
-                                                                                      np.nan)))
-            fig["v_late"][:, di] = np.fmax(fig["v_late"][:, di], nodes(np.where(r["ok"][:, 1], r["v"][:, 1], np.nan)))
-            fig["impact"][:, di] = np.maximum(fig["impact"][:, di],
-                                              nodes(np.maximum(on["impact"][:, 0], r["impact"][:, 1])))
+        near, on, nxt = strokes(direction, start, lead)
+        safe = near["ok"]
+        checks += len(params)
+        if on is not None:
+            delta = on["vmax"] * period
+            late = st.run(dirs[direction], np.maximum(uu - delta, 0.0)[:, None], start, hold, x2=x2[direction],
+                          latch=period, impacts_only=True)
+            late = {key: v[:, 0] for key, v in late.items()}
+            checks += 2 * len(params)
+            safe = safe & on["ok"]
+            v_on_max = max(v_on_max, float(np.nanmax(np.where(on["ok"], on["v"], np.nan), initial=0.0)))
+            v_late_max = max(v_late_max, float(np.nanmax(np.where(late["ok"], late["v"], np.nan), initial=0.0)))
+            imp_max = max(imp_max, float(np.max(np.where(safe, np.maximum(on["impact"], late["impact"]), 0.0),
+                                                initial=0.0)))
+            fig["v_on_time"][:, di] = np.fmax(fig["v_on_time"][:, di], nodes(np.where(on["ok"], on["v"], np.nan)))
+            fig["v_late"][:, di] = np.fmax(fig["v_late"][:, di], nodes(np.where(late["ok"], late["v"], np.nan)))
+            fig["impact"][:, di] = np.maximum(fig["impact"][:, di], nodes(np.maximum(on["impact"], late["impact"])))
             # the air bill: supply air of the stroke on time and its window [NL], the larger start
-            fig["air"][:, di] = np.maximum(fig["air"][:, di], nodes(on["air"][:, 0] / rho * 1e3))
-            bad = np.flatnonzero(~safe)
-            # how far each point is from its cliff: a lower bound where safe (the clearance);
-            # at the unsafe ones, the cliff itself (the deficit that the cell must be lowered by)
-            if bad.size:
-                w_crit, exact = _deficits(st, dirs[direction].take(bad), uu[bad], None if y0 is None else y0[bad],
-                                          x2[direction][bad], clearance, [cells[i] for i in bad])
-                for i, wc, ex in zip(bad, w_crit, exact):
-                    failures.append({"L": float(q[i, 0]), "m": float(q[i, 1]), "p": float(q[i, 2]),
-                                     "direction": direction, "direction_index": di, "state": name,
-                                     "plant": int(i // (len(params) // nv)),
-                                     "cell": cells[i], "deficit_m": float(clearance - wc), "clearance_m": float(wc),
-                                     "exact": bool(ex)})
-                    worst = min(worst, float(wc))
-            if np.any(safe):
-                worst = min(worst, clearance)
+            fig["air"][:, di] = np.maximum(fig["air"][:, di], nodes(on["air"] / rho * 1e3))
+        bad = np.flatnonzero(~safe)
+        # how far each point is from its cliff: a lower bound where safe (the clearance);
+        # at the unsafe ones, the cliff itself (the deficit that the cell must be lowered by)
+        if bad.size:
+            w_crit, exact = _deficits(st, dirs[direction].take(bad), uu[bad], None if start is None else start[bad],
+                                      x2[direction][bad], clearance, [cells[i] for i in bad])
+            for i, wc, ex in zip(bad, w_crit, exact):
+                failures.append({"L": float(q[i, 0]), "m": float(q[i, 1]), "p": float(q[i, 2]),
+                                 "direction": direction, "direction_index": di, "state": name,
+                                 "plant": int(i // (len(params) // nv)),
+                                 "cell": cells[i], "deficit_m": float(clearance - wc), "clearance_m": float(wc),
+                                 "exact": bool(ex)})
+                worst = min(worst, float(wc))
+        if np.any(safe):
+            worst = min(worst, clearance)
+        if lead:
+            y0 = nxt
     res = ProofResult(points=len(params), checks=checks, worst_clearance=worst if math.isfinite(worst) else clearance,
                       failures=failures, v_on_time_max=v_on_max, v_late_max=v_late_max, impact_max=imp_max, seed=seed,
                       points_per_cell=points_per_cell,
-                      node_figures={k: v.reshape(table.entries.shape[:3] + (2,)) for k, v in fig.items()})
+                      node_figures={k: v.reshape(table.entries.shape[:3] + (2,)) for k, v in fig.items()},
+                      screen=bool(screen))
     res.strokes = (st.count - n0) - (_CTX.hits - h0)
     res.seconds = time.perf_counter() - t0
     return res
