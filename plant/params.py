@@ -100,8 +100,32 @@ class CylinderParams:
         return self.L - self.x01
 
     # -- validation -------------------------------------------------------------------------
+    # -- the memos of a value that cannot change ---------------------------------------------
+    # A batch of a million strokes asks each of its cylinders for its hash, its validity and its
+    # vector again and again (the memo's keys, the kernels' groups): each is worked out once and
+    # kept on the instance (never pickled: a worker works it out again).
+    _MEMOS = ("_hash", "_valid", "_vector")
+
+    def __hash__(self) -> int:
+        h = self.__dict__.get("_hash")
+        if h is None:
+            h = hash(tuple(getattr(self, name) for name in PARAM_FIELDS))
+            object.__setattr__(self, "_hash", h)
+        return h
+
+    def __getstate__(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if k not in self._MEMOS}
+
     def validate(self) -> "CylinderParams":
-        """Reject non-physical input before any work; return ``self`` for chaining."""
+        """Reject non-physical input before any work; return ``self`` for chaining (the
+        checks run once: the fields cannot change)."""
+        if self.__dict__.get("_valid"):
+            return self
+        self._check()
+        object.__setattr__(self, "_valid", True)
+        return self
+
+    def _check(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)
             if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
@@ -155,7 +179,6 @@ class CylinderParams:
         if self.valve not in (0, 1, 2, 3):
             raise ParameterError(f"valve must be one of 0 (4/2), 1 (5/2), 2 (5/3 closed centre), "
                                  f"3 (5/3 exhaust centre), got {self.valve!r}")
-        return self
 
     @property
     def valve_timed(self) -> bool:
@@ -190,7 +213,14 @@ class CylinderParams:
     def to_vector(self) -> np.ndarray:
         """The kernels' parameter vector: the fields in declaration order, then derived
         constants (sqrt(k/(R Tm)), sqrt(k/(R Ta)), sqrt(k/R), k R), so that the right-hand
-        side does not recompute them at every evaluation."""
+        side does not recompute them at every evaluation (a copy of the instance's memo)."""
+        v = self.__dict__.get("_vector")
+        if v is None:
+            v = self._vector_of()
+            object.__setattr__(self, "_vector", v)
+        return v.copy()
+
+    def _vector_of(self) -> np.ndarray:
         base = [float(getattr(self, name)) for name in PAPER_FIELDS]
         k, R = self.k, self.R
         derived = [math.sqrt(k / (R * self.Tm)), math.sqrt(k / (R * self.Ta)), math.sqrt(k / R), k * R]

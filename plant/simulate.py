@@ -495,14 +495,16 @@ def _prepare(params, x1, x2, direction, y0):
         plist = plist * n
     elif len(plist) != n:
         raise ParameterError(f"{len(plist)} parameter sets for {n} strokes")
-    vec = {}
-    Q = np.array([vec.setdefault(p, p.to_vector()) for p in plist]).reshape(n, NQ)
+    vec = {p: None for p in plist}          # by value: each cylinder's vector made once
+    for p in vec:
+        vec[p] = p.to_vector()
+    Q = np.array([vec[p] for p in plist]).reshape(n, NQ)
     x1 = np.broadcast_to(x1.reshape(-1), (n,)).copy()
     x2 = np.broadcast_to(x2.reshape(-1), (n,)).copy()
     _validate_coordinates(direction, Q, x1, x2)
     if y0_arr is None:
-        uniq = {}
-        Y0 = np.array([uniq.setdefault(p, initial_state(p, direction)) for p in plist]).reshape(n, NSTATE)
+        uniq = {p: initial_state(p, direction) for p in vec}
+        Y0 = np.array([uniq[p] for p in plist]).reshape(n, NSTATE)
     else:
         if y0_arr.shape[-1] != NSTATE:
             raise ParameterError(f"y0 must have {NSTATE} entries per stroke, got shape {y0_arr.shape}")

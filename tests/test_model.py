@@ -167,3 +167,26 @@ def test_every_butcher_tableau_is_explicit_consistent_and_of_its_stated_order():
     c4 = _order_conditions(emb)
     assert all(np.allclose(c4[q], 0.0, atol=1e-13) for q in range(1, 5))
     assert not np.allclose(c4[5], 0.0, atol=1e-13)
+
+
+def test_cylinder_params_work_out_hash_validity_and_vector_once_and_never_pickle_them():
+    """A batch asks each cylinder for its hash, validity and vector again and again: each is
+    kept on the (frozen) instance, equal values hash equal, an invalid one is refused every
+    time, the vector handed out is a copy, and a pickle (a task for a worker) carries none of it."""
+    import pickle
+    from plant import ParameterError
+    p, q = CylinderParams(), CylinderParams()
+    assert p == q and hash(p) == hash(q) and hash(p.replace(m=p.m)) == hash(p)
+    assert hash(p.replace(m=300.0)) != hash(p)
+    assert p.validate() is p and p.validate() is p
+    v = p.to_vector()
+    v[:] = -1.0
+    assert p.to_vector()[0] == p.k
+    bad = CylinderParams(m=-1.0)
+    for _ in range(2):
+        with pytest.raises(ParameterError, match="m must be"):
+            bad.validate()
+    r = pickle.loads(pickle.dumps(p))
+    assert not {"_hash", "_valid", "_vector"} & set(r.__dict__)
+    assert r == p and hash(r) == hash(p)
+    assert np.array_equal(r.to_vector(), p.to_vector())

@@ -187,7 +187,7 @@ _CTX = _Context()
 #: states, of the entries on time and late, and of the proof, which a correction round, the
 #: whole proof after the screening rounds and the cycle's second round ask again (the
 #: k-section's strokes, hardly ever asked twice, pass through it only in rounds this small)
-MEMO_K = 3
+MEMO_K = 4
 
 
 @contextlib.contextmanager
@@ -600,31 +600,44 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter, scr
     nn = int(np.prod(table.entries.shape[:3]))
     at_node = np.arange(len(params)) % (len(params) // nv) < nn
 
-    def strokes(direction, y0, lead):
-        """A start state's strokes, side by side (one cylinder from one state: the kernel shares
-        their start): near the cliff (does it still arrive?), and unless screening on time (the
-        nodes' in full: their air is the table's air bill; the other points' for their impacts),
-        and with ``lead`` the stroke and dwell that lead to the cycle's next start state."""
-        uu = u[direction]
-        cols = [(uu + clearance, 0.0, 0.0, True, False)]                       # near
-        if not screen:
-            cols.append((uu, hold, period, False, None))                        # on time
-        if lead:
-            cols.append((uu, dwell, period, False, False))                      # to the next state
+    def side_by_side(direction, y0, cols):
+        """Strokes of one start state side by side (one cylinder from one state: the kernel
+        shares their start), a column each: (braking distances, hold, latch, arrival only,
+        impacts only: None for the nodes' in full (their air is the table's air bill), the other
+        points' for their impacts) -> {column name: results}."""
         out = {}
         for rows, imp in ((np.flatnonzero(at_node), False), (np.flatnonzero(~at_node), True)):
             if rows.size == 0:
                 continue
-            r = st.run(dirs[direction].take(rows), np.stack([c[0][rows] for c in cols], axis=1),
-                       None if y0 is None else y0[rows], hold=[c[1] for c in cols], x2=x2[direction][rows],
-                       latch=[c[2] for c in cols], arrival_only=[c[3] for c in cols],
-                       impacts_only=[imp if c[4] is None else c[4] for c in cols])
+            r = st.run(dirs[direction].take(rows), np.stack([c[1][rows] for c in cols], axis=1),
+                       None if y0 is None else y0[rows], hold=[c[2] for c in cols], x2=x2[direction][rows],
+                       latch=[c[3] for c in cols], arrival_only=[c[4] for c in cols],
+                       impacts_only=[imp if c[5] is None else c[5] for c in cols])
             for key, v in r.items():
                 out.setdefault(key, np.empty((len(params),) + v.shape[1:], dtype=v.dtype))[rows] = v
-        near = {key: v[:, 0] for key, v in out.items()}
-        on = {key: v[:, 1] for key, v in out.items()} if not screen else None
-        nxt = out["y_end"][:, -1] if lead else None
-        return near, on, nxt
+        return {c[0]: {key: v[:, j] for key, v in out.items()} for j, c in enumerate(cols)}
+
+    def strokes(direction, y0, lead):
+        """A start state's strokes: near the cliff (does it still arrive?), with ``lead`` the
+        stroke and dwell that lead to the cycle's next start state, and unless screening on time
+        and late.  The late window is the on-time stroke's top speed times the period; the stroke
+        to the next state is the same stroke up to its arrival (the same top speed, and after
+        the screening rounds a memo's answer), so where there is one the late strokes join the
+        others' batch."""
+        uu = u[direction]
+        cols = [("near", uu + clearance, 0.0, 0.0, True, False)]
+        if lead:
+            cols.append(("lead", uu, dwell, period, False, False))
+        if not screen:
+            cols.append(("on", uu, hold, period, False, None))
+            if lead:
+                vmax = side_by_side(direction, y0, cols[1:2])["lead"]["vmax"]
+                cols.append(("late", np.maximum(uu - vmax * period, 0.0), hold, period, False, True))
+        out = side_by_side(direction, y0, cols)
+        if not screen and not lead:
+            late = np.maximum(uu - out["on"]["vmax"] * period, 0.0)
+            out["late"] = side_by_side(direction, y0, [("late", late, hold, period, False, True)])["late"]
+        return out
 
     # the cycle's start states in order, each from the strokes of the one before it (with the
     # looked-up coordinates themselves)
@@ -646,14 +659,11 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter, scr
         di = 0 if direction == "extend" else 1
         start = y0
         uu = u[direction]
-        near, on, nxt = strokes(direction, start, lead)
+        got = strokes(direction, start, lead)
+        near, on, late = got["near"], got.get("on"), got.get("late")
         safe = near["ok"]
         checks += len(params)
         if on is not None:
-            delta = on["vmax"] * period
-            late = st.run(dirs[direction], np.maximum(uu - delta, 0.0)[:, None], start, hold, x2=x2[direction],
-                          latch=period, impacts_only=True)
-            late = {key: v[:, 0] for key, v in late.items()}
             checks += 2 * len(params)
             safe = safe & on["ok"]
             v_on_max = max(v_on_max, float(np.nanmax(np.where(on["ok"], on["v"], np.nan), initial=0.0)))
@@ -681,7 +691,7 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter, scr
         if np.any(safe):
             worst = min(worst, clearance)
         if lead:
-            y0 = nxt
+            y0 = got["lead"]["y_end"]
     res = ProofResult(points=len(params), checks=checks, worst_clearance=worst if math.isfinite(worst) else clearance,
                       failures=failures, v_on_time_max=v_on_max, v_late_max=v_late_max, impact_max=imp_max, seed=seed,
                       points_per_cell=points_per_cell,
