@@ -109,6 +109,21 @@ def test_table_show_and_verify_json_follow_the_schema(capsys, tiny_table):
     assert list(sim) == list(doc)                      # the same keys, simulated or not
 
 
+def test_table_verify_json_of_an_unsafe_image_follows_the_schema(capsys, tmp_path):
+    """The failing points of an unsafe image, in user units with their units in the keys."""
+    from firmware_sim.table import pack
+    from tools.table import GridSpec, generate_table
+    res = generate_table(GridSpec((0.45,), (300.0,), (0.4e6, 0.5e6), dwell=None, proof_points=4), prove=False)
+    bad = tmp_path / "bad.bin"
+    bad.write_bytes(pack(res.table))
+    capsys.readouterr()
+    rc, doc = _run(capsys, "table", "verify", str(bad), "--json", "--simulate", "--proof-points", "4", "--no-progress")
+    assert rc == 3 and doc["safe"] is False and doc["failures"]
+    f = doc["failures"][0]
+    assert f["stroke_mm"] == 450.0 and f["deficit_mm"] > 0 and isinstance(f["deficit_exact"], bool)
+    check_document(doc, "table.verify")
+
+
 def test_flash_json_follows_the_schema(capsys, bus_cfg, tmp_path):
     from test_flash import controller, grid_table, wait_status
     from firmware_sim.flash import FlashBanks

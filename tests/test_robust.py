@@ -9,7 +9,7 @@ import pytest
 
 from firmware_sim.table import pack, unpack
 from plant import CylinderParams, ParameterError, simulate_strokes
-from tools.distribute import DaskEngine, InlineEngine, SchedulerError, check_address, split_tasks
+from tools.distribute import TASK_STROKES, DaskEngine, InlineEngine, SchedulerError, check_address, split_tasks
 from tools.robust import UncertaintySet, load_uncertainty
 from tools.table import GridSpec, generate_table, prove_table
 
@@ -97,11 +97,11 @@ def test_cli_refuses_bad_uncertainty_and_scheduler_before_any_work(tmp_path):
 def test_tasks_are_whole_cylinders_independent_of_the_workers():
     assert split_tasks(15, 100, "rk4") == [(0, 50), (50, 100)]    # 1500 strokes: 2 tasks of >= 512, even
     assert split_tasks(15, 60, "rk4") == [(0, 60)]                 # 900 strokes: one task
-    assert split_tasks(15, 204, "dopri5") == [(0, 102), (102, 204)]
-    for k, n in ((1, 1), (15, 3), (2, 1000)):
+    assert split_tasks(15, 300, "dopri5") == [(0, 150), (150, 300)]    # 4500 strokes: 2 tasks of >= 2048
+    for k, n in ((1, 1), (15, 3), (2, 1000), (7, 5000)):
         t = split_tasks(k, n, "dopri5")
         assert t[0][0] == 0 and t[-1][1] == n and all(a < b for a, b in t)
-        assert all((b - a) * k >= 1024 for a, b in t) or len(t) == 1
+        assert all((b - a) * k >= TASK_STROKES["dopri5"] for a, b in t) or len(t) == 1
 
 
 def test_robust_table_records_its_set_and_holds_for_every_plant(inline):
@@ -142,17 +142,24 @@ def test_nominal_table_is_not_robust_where_the_robust_one_is(inline):
 
 
 @pytest.mark.slow
-def test_robust_table_same_bytes_in_process_and_on_a_local_cluster_with_a_worker_killed(inline):
+def test_robust_table_same_bytes_in_process_and_on_a_local_cluster_with_a_worker_killed(inline, monkeypatch):
+    """The small table on two worker processes, one of them killed while it runs a task (tasks
+    cut small here so that a round has several): dask runs its tasks again, the image is the
+    same bytes."""
+    import tools.distribute as D
     reference = image(inline)
     killed = []
+    monkeypatch.setattr(D, "TASK_STROKES", {"rk4": 32, "dopri5": 32})
     with DaskEngine("local", 2) as eng:
         assert eng.workers == 2
 
-        def progress(n):      # after a few tasks, SIGKILL one worker process (ours: the cluster's)
-            if eng.tasks == 4 and not killed:
-                pid = sorted(eng.pids().values())[0]
-                os.kill(pid, signal.SIGKILL)
-                killed.append(pid)
+        def progress(n):      # after a few tasks, SIGKILL a worker process (ours) with a task in flight
+            if eng.tasks >= 4 and not killed:
+                busy = [a for a, keys in eng.client.processing().items() if keys]
+                if busy:
+                    pid = eng.pids()[busy[0]]
+                    os.kill(pid, signal.SIGKILL)
+                    killed.append(pid)
         eng.progress = progress
         res = generate_table(SPEC, engine=eng)
         assert killed and eng.tasks > 4

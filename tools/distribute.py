@@ -26,6 +26,7 @@ from __future__ import annotations
 import logging
 import re
 import time
+import warnings
 
 import numpy as np
 
@@ -38,8 +39,10 @@ log = logging.getLogger(__name__)
 
 #: strokes a task holds at least, per method: >= ~0.5 s of one core's work here in a table's
 #: rounds (RK4 at h = 0.1 ms shares the acceleration phase of one cylinder's strokes: ~1-2 ms a
-#: stroke; dopri5 ~0.5-1 ms; benchmarks/bench_table.py prints the seconds a task took)
-TASK_STROKES = {"rk4": 512, "dopri5": 1024}
+#: stroke; dopri5, which shares the strokes' common start too, ~0.3 ms: 1024 strokes were a
+#: median 0.32 s of one thread in the default robust grid; benchmarks/bench_table.py prints the
+#: seconds a task took)
+TASK_STROKES = {"rk4": 512, "dopri5": 2048}
 _ADDRESS = re.compile(r"^tcp://(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.-]+):([0-9]{1,5})$")
 
 
@@ -156,7 +159,13 @@ class DaskEngine:
 
     def map(self, tasks: list) -> list:
         from distributed import as_completed
-        futs = self.client.map(run_task, [t + (True,) for t in tasks], pure=False)
+        with warnings.catch_warnings():
+            # a round's tasks carry their strokes' cylinders and states (~125 kB a task): the
+            # graph of a big round passes 10 MB, which dask warns of.  Scattering them instead
+            # would put them out of the scheduler's reach: a lost worker's data could not be sent
+            # again, and its tasks would fail instead of running again.
+            warnings.filterwarnings("ignore", message="Sending large graph", category=UserWarning)
+            futs = self.client.map(run_task, [t + (True,) for t in tasks], pure=False)
         index = {f.key: i for i, f in enumerate(futs)}
         out = [None] * len(tasks)
         try:

@@ -191,7 +191,7 @@ def progress_bar(total: int, desc: str, enabled: bool = True, unit: str = "strok
 
 #: the version of every --json document's layout (README "JSON output"); a document says
 #: which one it follows in its first key, ``schema`` = "pneumohil.<command>/<version>"
-SCHEMA_VERSION = 2   # 2: the air bill's supply_air_* keys are air_supply_* (one name, as per stroke)
+SCHEMA_VERSION = 3   # 3: table verify's failures in user units; 2: the air bill's air_supply_* keys
 
 #: decimals a value keeps by the unit its key ends with (its resolution); others keep 9
 #: significant digits, so that float noise (45.00000000000004) never reaches the output

@@ -283,6 +283,14 @@ VERIFY_KEYS = ("file", "sequence", "grid_points", "crc_valid", "simulated", "saf
                "duration_wall_s", "failures")
 
 
+def _failure_json(f: dict) -> dict:
+    """A failing proof point in user units (the largest 50 of them in ``table verify --json``)."""
+    return {"stroke_mm": round(f["L"] * 1e3, 3), "mass_kg": round(f["m"], 3), "pressure_mpa": round(f["p"] * 1e-6, 6),
+            "direction": f["direction"], "state": f["state"], "plant_index": f["plant"],
+            "deficit_mm": round(f["deficit_m"] * 1e3, 4), "clearance_mm": round(f["clearance_m"] * 1e3, 4),
+            "deficit_exact": f["exact"]}
+
+
 def _do_verify(args) -> int:
     t = _load(args.file)   # raises with the fault named
     doc = dict.fromkeys(VERIFY_KEYS)
@@ -305,7 +313,7 @@ def _do_verify(args) -> int:
         doc.update(simulated=True, safe=proof.safe, soft=soft, max_impact_limit_m_s=args.max_impact,
                    summary=proof.summary(), **{k: v for k, v in proof.metadata().items() if k != "safe"},
                    promise=proof.promise(), strokes=proof.strokes, duration_wall_s=proof.seconds,
-                   failures=[{k: v for k, v in f.items() if k != "cell"} for f in proof.failures[:50]])
+                   failures=[_failure_json(f) for f in proof.failures[:50]])
         print_json(doc, "table.verify")
     else:
         verdict = "ok" if proof.safe and soft else "UNSAFE" if not proof.safe else "TOO HARD"
