@@ -396,6 +396,9 @@ def simulate_strokes(
     one value a stroke (the strokes of one cylinder from one start state then share their steps
     whatever they ask of the hold: a proof point's strokes on time, late and near the cliff).
     """
+    # a numpy scalar or a 0-d array is its one value
+    hold, latch, turn_back, impacts_only = (v.item() if isinstance(v, (np.generic, np.ndarray)) and np.ndim(v) == 0
+                                            else v for v in (hold, latch, turn_back, impacts_only))
     per_stroke = any(np.ndim(v) > 0 for v in (hold, latch, turn_back, impacts_only))
     if per_stroke:
         hold, latch, turn_back, impacts_only = _stroke_options(direction, h, t_max, hold, latch, turn_back,
@@ -409,12 +412,15 @@ def simulate_strokes(
                                   valve0=valve0, method=method, hold=hold, latch=latch, chunk=chunk,
                                   progress=progress, rtol=rtol, turn_back=turn_back, impacts_only=impacts_only)
     for name, v in (("turn_back", turn_back), ("impacts_only", impacts_only)):
-        if v:
+        if np.any(v):
             raise ParameterError(f"{name} is a feature of the adaptive methods ({', '.join(ADAPTIVE_METHODS)}), "
                                  f"not of {method!r}")
     tab = get_tableau(method)
     plist, Q, x1, x2, Y0 = _prepare(params, x1, x2, direction, y0)
     n = Q.shape[0]
+    if per_stroke:     # one value for the batch (_stroke_options refused several), of the right length
+        hold, latch, turn_back, impacts_only = (a[0].item() for a in _options_for(n, hold, latch, turn_back,
+                                                                                  impacts_only))
     if controller is not None and controller.compensate and (controller.tau_on is None or controller.tau_off is None) \
             and len({(p.tau_on, p.tau_off, p.valve) for p in plist}) > 1:
         raise ParameterError("a compensating controller over cylinders with different valves: give its tau_on and "
@@ -537,13 +543,7 @@ def _simulate_adaptive(params, x1, x2, direction, *, t_max, y0, controller, valv
     v0 = np.full(n, float(_default_valve0(direction))) if valve0 is None else \
         np.broadcast_to(np.asarray(valve0, dtype=np.float64).reshape(-1), (n,)).copy()
     timed = np.array([p.valve_timed for p in plist], dtype=np.bool_).reshape(n)
-    try:
-        HOLD, LATCH, TURNB = (np.ascontiguousarray(np.broadcast_to(np.asarray(v, dtype=np.float64).reshape(-1), (n,)))
-                              for v in (hold, latch, turn_back))
-        IMPO = np.ascontiguousarray(np.broadcast_to(np.asarray(impacts_only, dtype=np.bool_).reshape(-1), (n,)))
-    except ValueError:
-        raise ParameterError(f"hold, latch, turn_back and impacts_only take one value or one for each of the {n} "
-                             "strokes") from None
+    HOLD, LATCH, TURNB, IMPO = _options_for(n, hold, latch, turn_back, impacts_only)
     gstart, gidx = _stroke_groups(plist, Y0, v0, x1, dsign, share)
     MET = np.zeros((n, K.NMET))
     Yw = Y0.copy()
@@ -610,14 +610,23 @@ def _stroke_options(direction, h, t_max, hold, latch, turn_back, impacts_only, m
     for tv in np.unique(tb_a):
         _check_turn_back(float(tv))
     if method not in ADAPTIVE_METHODS:
-        one = []
         for name, a in zip(("hold", "latch", "turn_back", "impacts_only"), arrays):
             if np.unique(a).size > 1:
                 raise ParameterError(f"{name} per stroke is a feature of the adaptive methods "
                                      f"({', '.join(ADAPTIVE_METHODS)}), not of {method!r}: one value for the batch")
-            one.append(a.dtype.type(a[0]).item() if a.size else (0.0 if a.dtype.kind == "f" else False))
-        return tuple(one)
     return hold_a, latch_a, tb_a, io_a
+
+
+def _options_for(n, hold, latch, turn_back, impacts_only):
+    """The four options broadcast to n strokes, each refused by name where it has another length."""
+    out = []
+    for name, v, dt in (("hold", hold, np.float64), ("latch", latch, np.float64), ("turn_back", turn_back, np.float64),
+                        ("impacts_only", impacts_only, np.bool_)):
+        a = np.asarray(v, dtype=dt).reshape(-1)
+        if a.size not in (1, n):
+            raise ParameterError(f"{name} takes one value or one for each of the {n} strokes, got {a.size}")
+        out.append(np.ascontiguousarray(np.broadcast_to(a, (n,))))
+    return out
 
 
 def _validate_run(direction: str, h: float, t_max: float, hold: float = 0.0, latch: float = 0.0) -> None:
@@ -627,9 +636,9 @@ def _validate_run(direction: str, h: float, t_max: float, hold: float = 0.0, lat
         raise ParameterError(f"step h must be in (0, 0.01] s, got {h!r}")
     if not (math.isfinite(t_max) and t_max > 0):
         raise ParameterError(f"t_max must be > 0 s, got {t_max!r}")
-    if not (isinstance(hold, (int, float)) and math.isfinite(hold) and 0 <= hold <= 600):
+    if isinstance(hold, bool) or not (isinstance(hold, (int, float)) and math.isfinite(hold) and 0 <= hold <= 600):
         raise ParameterError(f"hold after the arrival must be within 0..600 s, got {hold!r}")
-    if not (isinstance(latch, (int, float)) and math.isfinite(latch) and 0 <= latch <= 10):
+    if isinstance(latch, bool) or not (isinstance(latch, (int, float)) and math.isfinite(latch) and 0 <= latch <= 10):
         raise ParameterError(f"latch delay must be within 0..10 s, got {latch!r}")
 
 

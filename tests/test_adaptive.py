@@ -321,14 +321,28 @@ def test_options_per_stroke_are_the_same_bits_as_batches_of_one_option(params):
 
 
 @pytest.mark.parametrize("kw,match", [(dict(hold=[0.1, -1.0]), "hold after the arrival"),
-                                      (dict(hold=[0.1, 0.2, 0.3]), "one for each of the 2 strokes"),
+                                      (dict(hold=[0.1, 0.2, 0.3]), "one for each of the 2 strokes|feature of the "
+                                                                   "adaptive methods"),
                                       (dict(turn_back=[0.0, 2.0]), "turn_back must be a distance"),
                                       (dict(impacts_only=[1, 0]), "impacts_only per stroke must be True or False"),
                                       (dict(latch=["a", "b"]), "latch per stroke must be numbers"),
-                                      (dict(hold=[[0.1], [0.2]]), "hold per stroke")])
-def test_options_per_stroke_refuse_what_one_option_refuses(kw, match):
+                                      (dict(hold=[[0.1], [0.2]]), "hold per stroke"),
+                                      (dict(hold=[]), "hold takes one value or one for each of the 2 strokes, got 0"),
+                                      (dict(hold=True), "hold after the arrival"),
+                                      (dict(latch=True), "latch delay")])
+@pytest.mark.parametrize("method", ["dopri5", "rk4"])
+def test_options_per_stroke_refuse_what_one_option_refuses(kw, match, method):
     with pytest.raises(ParameterError, match=match):
-        simulate_strokes(CylinderParams(), [0.36, 0.37], 0.39, "extend", method="dopri5", **kw)
+        simulate_strokes(CylinderParams(), [0.36, 0.37], 0.39, "extend", method=method, **kw)
+
+
+@pytest.mark.parametrize("kw", [dict(hold=np.float32(0.1)), dict(hold=np.int64(0)), dict(hold=np.array(0.05)),
+                                dict(latch=np.float32(0.001)), dict(turn_back=np.float32(0.001)),
+                                dict(impacts_only=np.array(True)), dict(impacts_only=np.bool_(False))])
+def test_a_numpy_scalar_is_one_value(kw):
+    """A numpy scalar or a 0-d array is the one value it holds (was refused as not a number)."""
+    b = simulate_strokes(CylinderParams(), [0.375, 0.38], 0.39, "extend", method="dopri5", **kw)
+    assert b.reached.all()          # braking after the cliff (371.7 mm): both arrive
 
 
 def test_the_fixed_step_kernel_takes_one_option_for_the_batch():
@@ -337,3 +351,5 @@ def test_the_fixed_step_kernel_takes_one_option_for_the_batch():
     assert np.array_equal(one.metrics, simulate_strokes(p, [0.36, 0.37], 0.39, "extend", hold=0.2).metrics)
     with pytest.raises(ParameterError, match="hold per stroke is a feature of the adaptive methods"):
         simulate_strokes(p, [0.36, 0.37], 0.39, "extend", hold=[0.2, 0.3])
+    with pytest.raises(ParameterError, match="hold takes one value or one for each of the 2 strokes, got 3"):
+        simulate_strokes(p, [0.36, 0.37], 0.39, "extend", hold=[0.2, 0.2, 0.2])

@@ -138,6 +138,15 @@ def test_rounds_k_keeps_the_rounds_of_k_for_fewer_points():
         assert rounds[None][2] <= rounds[cliff.K][2]
     assert cliff.rounds_k([0.0], [4.2e-3], 1e-5) == 7            # 8^3 >= 420 (16^3 is 10x more than needed)
     assert cliff.rounds_k([0.0], [5e-6], 1e-5) == 1              # closed already
+    for bad in (dict(lo=[np.nan, 0.0], hi=[1.0, 4.2e-3], resolution=1e-5), dict(lo=[0.0], hi=[np.inf], resolution=1e-5),
+                dict(lo=[0.0], hi=[1.0], resolution=0.0), dict(lo=[0.0], hi=[1.0], resolution=1e-5, k=0)):
+        with pytest.raises(ValueError):
+            cliff.rounds_k(**bad)
+    with pytest.raises(ValueError, match="finite"):
+        cliff.bisect(lambda U, rows: U < 0.5, [np.nan], [1.0], 1e-3, k=None)
+    with pytest.raises(ValueError, match="first must be"):
+        cliff.below([1e-2], 0.0)
+    assert cliff.below(0.01, 1e-4).shape == (1, cliff.K)         # a single top is a row
 
 
 @pytest.mark.parametrize("target", [0.03, 0.3], ids=["just below the cliff", "far below it"])

@@ -4,6 +4,8 @@ Off the nominal point on purpose: between the table's nodes, in cycles with and 
 after the arrival, at the latest switching instant, and with coordinates past the cliff.
 """
 import json
+import math
+import re
 
 import numpy as np
 import pytest
@@ -212,6 +214,9 @@ def test_a_screening_proof_finds_the_same_failures_for_fewer_strokes_and_claims_
     assert sorted(map(key, scr.failures)) == sorted(map(key, full.failures))
     assert {key(f): f["deficit_m"] for f in scr.failures} == {key(f): f["deficit_m"] for f in full.failures}
     assert scr.strokes < full.strokes
+    assert math.isnan(scr.v_on_time_max) and math.isnan(scr.impact_max)      # nothing it did not measure
+    n_bad, n_points = (int(x) for x in re.match(r"(\d+) of (\d+) points unsafe", full.summary()).groups())
+    assert 0 < n_bad <= n_points == full.points and f"of {full.checks} checks" in full.summary()
     res = generate_table(GridSpec((0.45,), (300.0,), (0.4e6, 0.5e6), dwell=0.3, proof_points=4))
     assert res.proof.safe and not res.proof.screen and res.corrections >= 1
     with T._running(None, "rk4", 1e-8, memo={}):

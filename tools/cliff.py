@@ -149,7 +149,14 @@ def rounds_k(lo, hi, resolution: float, k: int = K) -> int:
     """The fewest points a round that close every bracket to ``resolution`` in as many rounds
     as ``k`` points would: the work of a k-section round grows with its points, the number of
     rounds (each a batch: a barrier on a cluster) with the log of its reduction."""
-    ratio = float(np.max(np.asarray(hi, dtype=float) - np.asarray(lo, dtype=float), initial=0.0)) / resolution
+    if not (isinstance(resolution, (int, float)) and math.isfinite(resolution) and resolution > 0):
+        raise ValueError(f"resolution must be finite and > 0, got {resolution!r}")
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+        raise ValueError(f"k must be a whole number >= 1, got {k!r}")
+    w = np.asarray(hi, dtype=float) - np.asarray(lo, dtype=float)
+    if not np.all(np.isfinite(w)):
+        raise ValueError("brackets must be finite")
+    ratio = float(np.max(w, initial=0.0)) / resolution
     if not ratio > 1.0:
         return 1
     n = math.ceil(math.log(ratio) / math.log(k + 1) - 1e-12)
@@ -167,6 +174,12 @@ def bisect(pred, lo, hi, resolution: float, k: int | None = K, groups=None, keep
     largest), a row also stops once it cannot be that one."""
     lo = np.array(lo, dtype=float, copy=True)
     hi = np.array(hi, dtype=float, copy=True)
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        raise ValueError("bisect: every bracket must be finite")
+    if not (isinstance(resolution, (int, float)) and math.isfinite(resolution) and resolution > 0):
+        raise ValueError(f"bisect: resolution must be finite and > 0, got {resolution!r}")
+    if k is not None and (isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1):
+        raise ValueError(f"bisect: k must be a whole number >= 1 or None, got {k!r}")
     if k is None:
         k = rounds_k(lo, hi, resolution)
     f = np.linspace(0, 1, k + 2)[1:-1]
@@ -192,7 +205,9 @@ def below(top, first: float, k: int = K):
     """k braking distances ascending from 0 to ``top`` (n,), the rest at geometric steps below
     top from ``first`` on (the first round of a search for a threshold that lies a little below
     top, by an amount not known to a decade): (n, k)."""
-    top = np.asarray(top, dtype=float)
+    top = np.asarray(top, dtype=float).reshape(-1)
+    if not (first > 0 and math.isfinite(first)) or k < 3:
+        raise ValueError(f"below: first must be finite and > 0 and k >= 3, got first={first!r}, k={k!r}")
     span = np.log(np.maximum(top, 2 * first) / first) / (k - 2)
     U = np.maximum(top[:, None] - first * np.exp(span[:, None] * np.arange(k - 2, -1, -1)[None, :]), 0.0)
     U[:, 0] = 0.0

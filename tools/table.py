@@ -507,9 +507,12 @@ class ProofResult:
                     f"{self.v_on_time_max:.4f} m/s, at the latest switching <= {self.v_late_max:.4f} m/s, every "
                     f"impact <= {self.impact_max:.4f} m/s")
         f = max(self.failures, key=lambda f: f["deficit_m"])
-        return (f"{len(self.failures)} of {self.points} points unsafe; worst at L={f['L'] * 1e3:.2f} mm, "
-                f"m={f['m']:.2f} kg, pm={f['p'] * 1e-6:.4f} MPa ({f['direction']}, start {f['state']}): the lookup "
-                f"brakes {f['deficit_m'] * 1e3:.3f} mm too close to the cliff")
+        bad = len({(f["L"], f["m"], f["p"], f["plant"]) for f in self.failures})
+        return (f"{bad} of {self.points} points unsafe ({len(self.failures)} of {self.checks} checks); worst at "
+                f"L={f['L'] * 1e3:.2f} mm, m={f['m']:.2f} kg, pm={f['p'] * 1e-6:.4f} MPa ({f['direction']}, start "
+                f"{f['state']}): the lookup must brake {f['deficit_m'] * 1e3:.3f} mm later to keep its clearance "
+                + (f"(it is {-f['clearance_m'] * 1e3:.3f} mm past the cliff)" if f["clearance_m"] < 0 else
+                   f"(it is {f['clearance_m'] * 1e3:.3f} mm from the cliff)"))
 
     def metadata(self) -> dict:
         return {"points": self.points, "checks": self.checks, "seed": self.seed,
@@ -697,6 +700,9 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter, scr
                       points_per_cell=points_per_cell,
                       node_figures={k: v.reshape(table.entries.shape[:3] + (2,)) for k, v in fig.items()},
                       screen=bool(screen))
+    if screen:      # nothing measured but the clearance: no figure claims a value
+        res.v_on_time_max = res.v_late_max = res.impact_max = math.nan
+        res.node_figures = {k: np.full_like(v, np.nan) for k, v in res.node_figures.items()}
     res.strokes = (st.count - n0) - (_CTX.hits - h0)
     res.seconds = time.perf_counter() - t0
     return res
