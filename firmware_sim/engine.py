@@ -217,11 +217,26 @@ def _num(v) -> bool:
     return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
 
 
+def default_watchdog_time(period: float, clock: str) -> float:
+    """The watchdog time when none is given [s].
+
+    Realtime: 10 scan periods, at least 10 ms.  A scan over its period is an overrun (counted,
+    reported, the deadline grid moved on); the watchdog is for a program that hangs or a host that
+    cannot keep up at all, as a PLC's maximum cycle time is (an S7-1500's default is 150 ms
+    whatever its cycle).  It was the period itself: a controller on a non-realtime host went to
+    FAULT, idle, whenever the scheduler took its core for three scans in a row (a README flash
+    example on a loaded 2-core machine).  Lockstep runs as fast as it can and only a program that
+    hangs (100 ms of wall time) is a watchdog matter."""
+    return max(10.0 * period, 10e-3) if clock == "realtime" else 0.1
+
+
 @dataclass(frozen=True)
 class EngineConfig:
     period: float = 1e-3                 #: scan period [s], 0.1 ms .. 100 ms
     clock: str = "realtime"
-    watchdog_time: float | None = None   #: [s]; default: the period (realtime), 100 ms (lockstep)
+    #: [s]; default :func:`default_watchdog_time`: 10 periods, at least 10 ms (realtime), 100 ms
+    #: (lockstep)
+    watchdog_time: float | None = None
     watchdog_sensitivity: int = 3        #: consecutive scans over the watchdog time to trip
     input_timeout: float = 0.02          #: no kinematics frame for this long in RUN trips [s]
     spin: float = 2e-4                   #: busy-wait this long before each deadline [s]
@@ -373,9 +388,7 @@ class ScanEngine:
         # (one valve frame a scan, whatever happens: a second one would carry the same counter)
         wd = cfg.watchdog_time
         if wd is None:
-            # realtime: the scan must fit its period; lockstep runs as fast as it can and only a
-            # program that hangs (100 ms of wall time) is a watchdog matter
-            wd = cfg.period if cfg.clock == "realtime" else 0.1
+            wd = default_watchdog_time(cfg.period, cfg.clock)
         over_before = time.monotonic() - t0 > wd
         if over_before and self._watchdog_over():
             out = FAULT_OUTPUTS[cfg.fault_output]

@@ -508,7 +508,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--coords", metavar="FILE.toml",
                    help="coordinates from a file: extend = [x1, x2], retract = [x1, x2] in mm")
     p.add_argument("--watchdog-time", type=arg_number(0.0, 10_000.0, "ms", lo_open=True), metavar="MS",
-                   help="default: the period")
+                   help="scan time that counts towards the watchdog (default: 10 scan periods, at least 10 "
+                        "ms, realtime; 100 ms lockstep)")
     p.add_argument("--watchdog-sensitivity", type=arg_whole(1, 1000), default=3, metavar="N")
     p.add_argument("--input-timeout", type=arg_number(0.0, 600_000.0, "ms", lo_open=True), default=20.0,
                    metavar="MS")

@@ -1,4 +1,5 @@
 import fcntl
+import re
 
 import pytest
 
@@ -103,6 +104,45 @@ def pytest_runtest_protocol(item, nextitem):
         # a timing test followed by another keeps the machine; everything else lets go
         if not (timing and _timing(nextitem)):
             _SHARE.release()
+
+
+class RunCache:
+    """What an expensive module fixture makes, made once per test run and shared by the xdist
+    workers: pickled in the run's base directory, one lock a key (the second worker waits for the
+    first to finish).  Without it a module's table was generated on both workers, and again on a
+    worker that left the module for another and came back (pytest tears module fixtures down
+    then): three times 28 s for one module's tables.  ``build(directory)`` gets a directory of the
+    key's own for the files it makes; what it returns must pickle."""
+
+    def __init__(self, root):
+        self.root = root
+
+    def get(self, key: str, build):
+        import os
+        import pickle
+        assert re.fullmatch(r"[A-Za-z0-9_.-]+", key), key
+        path = os.path.join(self.root, f"{key}.pickle")
+        with open(path + ".lock", "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)          # released when the file closes
+            if os.path.exists(path):
+                with open(path, "rb") as f:
+                    return pickle.load(f)
+            files = os.path.join(self.root, f"{key}.files")
+            os.makedirs(files, exist_ok=True)
+            value = build(files)
+            with open(path + ".part", "wb") as f:
+                pickle.dump(value, f)
+            os.replace(path + ".part", path)          # a half-written pickle is never read
+            return value
+
+
+@pytest.fixture(scope="session")
+def run_cache(tmp_path_factory):
+    import os
+    base = tmp_path_factory.getbasetemp()
+    root = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    os.makedirs(root / "run-cache", exist_ok=True)
+    return RunCache(str(root / "run-cache"))
 
 
 @pytest.fixture(scope="session")

@@ -125,7 +125,7 @@ def test_valve_goes_out_every_scan_and_follows_the_map():
 def test_watchdog_trips_after_sensitivity_consecutive_overruns():
     io = ScriptedIO(x=0.2)
     eng = ScanEngine(ControlProgram(C), io, EngineConfig(period=1e-3, spin=0, watchdog_sensitivity=3,
-                                                         extra_program_time=1.5e-3))
+                                                         watchdog_time=1e-3, extra_program_time=1.5e-3))
     eng.start_stroke(Direction.EXTEND)
     eng.run(max_scans=2)
     assert eng.state == State.RUN and eng.stats.overruns == 2
@@ -187,6 +187,24 @@ def test_one_slow_scan_does_not_trip_the_watchdog():
     eng.run(max_scans=8)
     assert eng.state == State.RUN and eng.fault == FaultCode.NONE
     assert eng.stats.scan_time.max >= 1.5e-3
+
+
+def test_the_default_watchdog_is_a_hang_not_an_overrun():
+    """Realtime, no watchdog time given: scans of three periods each (a host that took the core)
+    are overruns, counted, not a FAULT; scans over 10 periods (10 ms at least) trip it."""
+    from firmware_sim.engine import default_watchdog_time
+    assert default_watchdog_time(1e-3, "realtime") == pytest.approx(10e-3)
+    assert default_watchdog_time(0.1e-3, "realtime") == pytest.approx(10e-3)
+    assert default_watchdog_time(5e-3, "realtime") == pytest.approx(50e-3)
+    assert default_watchdog_time(1e-3, "lockstep") == pytest.approx(0.1)
+    io = ScriptedIO(x=0.2)
+    eng = ScanEngine(ControlProgram(C), io, EngineConfig(period=1e-3, spin=0, extra_program_time=3e-3))
+    eng.start_stroke(Direction.EXTEND)
+    eng.run(max_scans=6)
+    assert eng.state == State.RUN and eng.stats.overruns >= 5
+    eng.config = EngineConfig(period=1e-3, spin=0, extra_program_time=12e-3)
+    eng.run(max_scans=9)
+    assert eng.state == State.FAULT and eng.fault == FaultCode.WATCHDOG
 
 
 def test_input_timeout_faults_in_run_only():

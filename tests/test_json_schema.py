@@ -2,6 +2,7 @@
 number's key (or its parent's), null where a value is absent rather than a missing key, values
 rounded to their resolution (no float noise)."""
 import json
+import os
 import re
 
 import pytest
@@ -70,18 +71,21 @@ _GENERATED = {}
 
 
 @pytest.fixture(scope="module")
-def tiny_table(tmp_path_factory):
-    """A one-point table made by ``table generate --json`` (its document kept for a test)."""
+def tiny_table(run_cache):
+    """A one-point table made by ``table generate --json`` (its document kept for a test; the
+    files are only read)."""
     import contextlib
     import io
-    d = tmp_path_factory.mktemp("tiny")
-    stem = str(d / "t")
-    out = io.StringIO()
-    with contextlib.redirect_stdout(out):
-        assert main(["table", "generate", "--stroke", "400", "--mass", "350", "--pressure", "0.6", "--proof-points",
-                     "1", "--out", stem, "--no-progress", "--json"]) == 0
-    _GENERATED["doc"] = json.loads(out.getvalue())
-    return stem + ".bin"
+
+    def build(d):
+        stem = os.path.join(d, "t")
+        out = io.StringIO()
+        with contextlib.redirect_stdout(out):
+            assert main(["table", "generate", "--stroke", "400", "--mass", "350", "--pressure", "0.6",
+                         "--proof-points", "1", "--out", stem, "--no-progress", "--json"]) == 0
+        return stem + ".bin", json.loads(out.getvalue())
+    path, _GENERATED["doc"] = run_cache.get("json_schema-tiny_table", build)
+    return path
 
 
 def test_table_generate_and_install_json_follow_the_schema(capsys, tiny_table, tmp_path):

@@ -606,15 +606,22 @@ def test_a_controller_killed_while_learning_leaves_a_record_it_boots_from(bus_cf
     from tools.bench import Scenario, run_bench
     from tools.relay import Faults
     rng = np.random.default_rng()
-    d = str(tmp_path / "learned")
-    os.makedirs(d)
-    at = float(rng.uniform(1.5, 4.0))
-    res = run_bench(Scenario(bus=bus_cfg, cycles=8, learn=True, learned_dir=d, timeout=60.0,
-                             faults=Faults(kill_controller_at=at)))
-    assert any("controller killed" in e for e in res.report["events"]), res.report["events"]
-    store = LearnedStore(d)
-    states = store.load()
-    assert store.sequence >= 1 and states, store.errors
+    for attempt in range(3):
+        d = str(tmp_path / f"learned-{attempt}")
+        os.makedirs(d)
+        # the instant is wall time after the run's command; on a slow minute the first strokes
+        # take longer, and a kill before any stroke was learned leaves nothing to check: then
+        # the directory must be as clean as before, and the next try kills later
+        at = float(rng.uniform(1.5, 4.0)) * 2 ** attempt
+        res = run_bench(Scenario(bus=bus_cfg, cycles=8, learn=True, learned_dir=d, timeout=60.0,
+                                 faults=Faults(kill_controller_at=at)))
+        assert any("controller killed" in e for e in res.report["events"]), res.report["events"]
+        store = LearnedStore(d)
+        states = store.load()
+        if sum(s["reached"] for s in res.report["strokes"]) >= 2:
+            break
+        assert all("CRC" in why for why in store.errors.values()), store.errors
+    assert store.sequence >= 1 and states, (at, store.errors, res.report["strokes"])
     assert all("CRC" in why for why in store.errors.values()), store.errors   # at most a torn newer slot
     # a controller boots from it: the first stroke of the next run uses what was learned
     lr = Learner(LearnConfig(), 0.01, 0.39, states=states)
@@ -622,14 +629,14 @@ def test_a_controller_killed_while_learning_leaves_a_record_it_boots_from(bus_cf
 
 
 @pytest.fixture(scope="module")
-def robust_mass_table():
+def robust_mass_table(run_cache):
     """A robust table for the paper's cylinder over mass -20 % .. +20 % (one grid point)."""
     from tools.robust import UncertaintySet
     from tools.table import GridSpec, generate_table
     unc = UncertaintySet(mass=(0.8, 1.2), samples=2, seed=1)
     spec = GridSpec((0.4,), (350.0,), (0.6e6,), load=PAPER.P, scan_period=1e-3, latency=0.0, dwell=0.3,
                     proof_points=1, uncertainty=unc)
-    return generate_table(spec, PAPER).table
+    return run_cache.get("learning-robust_mass_table", lambda _: generate_table(spec, PAPER).table)
 
 
 def test_learning_from_a_robust_table_starts_late_of_the_cliff_for_every_plant_of_its_set(robust_mass_table):

@@ -99,6 +99,7 @@ def test_n_scans_take_n_periods_without_drift(bus_cfg, recorder, tmp_path, wait)
 def test_slow_program_overruns_then_trips_the_watchdog_and_the_wire_shows_it(bus_cfg, recorder, tmp_path):
     stats = tmp_path / "fw.json"
     with firmware(bus_cfg, "--scan-period", "2", "--extra-program-time", "3", "--watchdog-sensitivity", "4",
+                  "--watchdog-time", "2",
                   "--input-timeout", "10000", "--start", "extend", "--max-scans", "40", "--stats", stats) as fw:
         assert fw.wait(30) == 1, fw.stderr          # it ended in FAULT: the run did not go through
     time.sleep(0.1)

@@ -35,14 +35,16 @@ def test_one_dimensional_optimum_for_400_mm(paper):
 
 
 @pytest.fixture(scope="module")
-def relation():
-    out = {}
-    for L in (0.2, 0.5):
-        for m in (100.0, 350.0):
-            for pm in (0.4e6, 0.7e6):
-                r = critical_braking(CylinderParams(L=L, m=m, pm=pm), resolution=1e-4)
-                out[L, m, pm] = r.x1 / L
-    return out
+def relation(run_cache):
+    def build(_):
+        out = {}
+        for L in (0.2, 0.5):
+            for m in (100.0, 350.0):
+                for pm in (0.4e6, 0.7e6):
+                    r = critical_braking(CylinderParams(L=L, m=m, pm=pm), resolution=1e-4)
+                    out[L, m, pm] = r.x1 / L
+        return out
+    return run_cache.get("paper-relation", build)
 
 
 def test_braking_start_ratio_rises_with_stroke(relation):

@@ -1,7 +1,8 @@
 """Every ``pneumohil`` command in the README runs as written.
 
 Each indented code block is a session in a fresh directory holding ``examples/``; its commands
-run in order with the installed console script.  The bus is private to the test run without
+run in order with the installed console script (a block whose commands stand alone is one
+session a command).  The bus is private to the test run without
 touching a command: python-can's own configuration (``CAN_INTERFACE``/``CAN_CHANNEL``/
 ``CAN_CONFIG``), which the commands take when they are given no bus.  A command ending in ``&``
 runs in the background until ``kill %1`` (or the block's end); one that runs until interrupted
@@ -79,6 +80,33 @@ def _blocks():
 
 BLOCKS = _blocks()
 
+#: the options whose value is a file or directory a command writes
+OUTPUTS = ("--out", "--log", "--plot", "--plot-dir", "--stats")
+
+
+def _independent(cmds) -> bool:
+    """Whether a block's commands stand alone: nothing in the background and no command reads
+    what an earlier one wrote (a name given to an output option, or its stem: ``--out table``
+    writes table.hex)."""
+    written = []
+    for _, cmd, _ in cmds:
+        if cmd == "kill %1" or cmd.endswith("&"):
+            return False
+        argv = shlex.split(cmd)
+        outs = {i + 1 for i, a in enumerate(argv) if a in OUTPUTS}
+        for i, a in enumerate(argv):
+            if i not in outs and not a.startswith("-") and any(a == w or a.startswith((w + ".", w + "/"))
+                                                               for w in written):
+                return False
+        written += [argv[i] for i in sorted(outs) if i < len(argv)]
+    return True
+
+
+#: (first line, commands) of each session the test runs: an independent block's commands each a
+#: session of its own (they then spread over the test workers), every other block whole
+SESSIONS = [(c[0], [c]) for _, cmds in BLOCKS if _independent(cmds) for c in cmds] + \
+    [(start, cmds) for start, cmds in BLOCKS if not _independent(cmds)]
+
 
 def test_the_readme_has_the_commands_this_test_runs():
     n = sum(len(c) for _, c in BLOCKS)
@@ -94,7 +122,7 @@ def _env(bus_cfg):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("start,cmds", BLOCKS, ids=[f"README line {s}" for s, _ in BLOCKS])
+@pytest.mark.parametrize("start,cmds", SESSIONS, ids=[f"README line {s}" for s, _ in SESSIONS])
 def test_every_readme_command_runs_as_written(start, cmds, tmp_path, bus_cfg):
     shutil.copytree(os.path.join(ROOT, "examples"), tmp_path / "examples")
     env = _env(bus_cfg)

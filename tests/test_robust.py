@@ -27,8 +27,8 @@ def image(result) -> bytes:
 
 
 @pytest.fixture(scope="module")
-def inline():
-    return generate_table(SPEC)
+def inline(run_cache):
+    return run_cache.get("robust-inline", lambda _: generate_table(SPEC))
 
 
 def write(tmp_path, text, name="u.toml"):

@@ -24,11 +24,13 @@ LOCKSTEP = SampledController(1e-3, position_resolution=1e-5)   # what a lockstep
 
 
 @pytest.fixture(scope="module")
-def tables(tmp_path_factory):
-    """Small generated tables for cycles with no dwell and with 0.3 s, flashed."""
+def tables(run_cache, tmp_path_factory):
+    """Small generated tables for cycles with no dwell and with 0.3 s, flashed (generated once a
+    run; each module instance flashes its own directory: a controller writes to its flash)."""
+    made = run_cache.get("safe_braking-tables", lambda _: {dwell: generate_table(
+        GridSpec(**GRID, dwell=dwell, proof_points=6), sequence=1) for dwell in (0.0, 0.3)})
     out = {}
-    for dwell in (0.0, 0.3):
-        res = generate_table(GridSpec(**GRID, dwell=dwell, proof_points=6), sequence=1)
+    for dwell, res in made.items():
         flash = tmp_path_factory.mktemp(f"flash-{dwell:g}")
         FlashBanks(str(flash)).install(pack(res.table))
         out[dwell] = (res, str(flash))
