@@ -419,7 +419,7 @@ def simulate_strokes(
     plist, Q, x1, x2, Y0 = _prepare(params, x1, x2, direction, y0)
     n = Q.shape[0]
     if per_stroke:     # one value for the batch (_stroke_options refused several), of the right length
-        hold, latch, turn_back, impacts_only = (a[0].item() for a in _options_for(n, hold, latch, turn_back,
+        hold, latch, turn_back, impacts_only = (a[0].item() for a in options_per_stroke(n, hold, latch, turn_back,
                                                                                   impacts_only))
     if controller is not None and controller.compensate and (controller.tau_on is None or controller.tau_off is None) \
             and len({(p.tau_on, p.tau_off, p.valve) for p in plist}) > 1:
@@ -543,7 +543,7 @@ def _simulate_adaptive(params, x1, x2, direction, *, t_max, y0, controller, valv
     v0 = np.full(n, float(_default_valve0(direction))) if valve0 is None else \
         np.broadcast_to(np.asarray(valve0, dtype=np.float64).reshape(-1), (n,)).copy()
     timed = np.array([p.valve_timed for p in plist], dtype=np.bool_).reshape(n)
-    HOLD, LATCH, TURNB, IMPO = _options_for(n, hold, latch, turn_back, impacts_only)
+    HOLD, LATCH, TURNB, IMPO = options_per_stroke(n, hold, latch, turn_back, impacts_only)
     gstart, gidx = _stroke_groups(plist, Y0, v0, x1, dsign, share)
     MET = np.zeros((n, K.NMET))
     Yw = Y0.copy()
@@ -617,8 +617,9 @@ def _stroke_options(direction, h, t_max, hold, latch, turn_back, impacts_only, m
     return hold_a, latch_a, tb_a, io_a
 
 
-def _options_for(n, hold, latch, turn_back, impacts_only):
-    """The four options broadcast to n strokes, each refused by name where it has another length."""
+def options_per_stroke(n, hold, latch, turn_back, impacts_only):
+    """hold, latch, turn_back and impacts_only broadcast to n strokes (float, float, float, bool
+    arrays), each refused by name where it has another length than 1 or n."""
     out = []
     for name, v, dt in (("hold", hold, np.float64), ("latch", latch, np.float64), ("turn_back", turn_back, np.float64),
                         ("impacts_only", impacts_only, np.bool_)):

@@ -67,7 +67,7 @@ from firmware_sim.table import FIG1_MAP, FLASH_ADDRESS, CoordinateTable, TableEr
 from plant import CylinderParams, ParameterError, simulate_strokes
 from plant.layout import NMET, NSTATE
 from plant.model import initial_state
-from plant.simulate import ADAPTIVE_METHODS, StrokeBatch
+from plant.simulate import ADAPTIVE_METHODS, StrokeBatch, options_per_stroke
 from tools import cliff
 from tools.cliff import Braking, Strokes
 from tools.robust import UncertaintySet
@@ -212,7 +212,7 @@ def _strokes(P, X1, X2, direction, Y0, hold, latch, k, turn_back=0.0, impacts_on
     memo = _CTX.memo
     if memo is None or k > MEMO_K:
         return _run_strokes(P, X1, X2, direction, Y0, hold, latch, k, turn_back, impacts_only)
-    H, La, Tb, Io = _per_stroke(n, hold, latch, turn_back, impacts_only)
+    H, La, Tb, Io = options_per_stroke(n, hold, latch, turn_back, impacts_only)
     keys = [(P[i], float(X1[i]), float(X2[i]), None if Y0 is None else Y0[i].tobytes(), direction, float(H[i]),
              float(La[i]), float(Tb[i]), bool(Io[i])) for i in range(n)]
     todo = [i for i, key in enumerate(keys) if key not in memo]
@@ -227,12 +227,6 @@ def _strokes(P, X1, X2, direction, Y0, hold, latch, k, turn_back=0.0, impacts_on
     rows = [memo[key] for key in keys]
     met, y0, y_end = (np.array([r[c] for r in rows]) for c in range(3))
     return StrokeBatch(direction, np.asarray(X1, dtype=float), np.asarray(X2, dtype=float), met, y0, y_end, list(P))
-
-
-def _per_stroke(n, hold, latch, turn_back, impacts_only):
-    """The four options as n values each."""
-    return tuple(np.broadcast_to(np.asarray(v, dtype=dt).reshape(-1), (n,))
-                 for v, dt in ((hold, float), (latch, float), (turn_back, float), (impacts_only, bool)))
 
 
 def _one_or_many(hold, latch, turn_back, impacts_only):
@@ -257,7 +251,7 @@ def _run_strokes(P, X1, X2, direction, Y0, hold, latch, k, turn_back, impacts_on
     if per and _CTX.method not in ADAPTIVE_METHODS:
         # the fixed-step kernel takes one set of options a batch: a batch for each set
         n = len(P)
-        opts = np.stack(_per_stroke(n, hold, latch, turn_back, impacts_only), axis=1).astype(float)
+        opts = np.stack(options_per_stroke(n, hold, latch, turn_back, impacts_only), axis=1).astype(float)
         sets, which = np.unique(opts, axis=0, return_inverse=True)
         met, y0, y_end = np.empty((n, NMET)), np.empty((n, NSTATE)), np.empty((n, NSTATE))
         for j, (h, la, tb, io) in enumerate(sets):
@@ -570,7 +564,7 @@ def prove_table(table: CoordinateTable, *, base: CylinderParams | None = None, p
     if engine is None and isinstance(meta.get("uncertainty"), dict):
         from tools.distribute import InlineEngine
         engine = InlineEngine()
-    with _running(engine, method, rtol):
+    with _running(engine, method, rtol, memo={}):   # a stroke asked twice runs once
         return _prove(table, base, points_per_cell, seed, clearance, progress, counter, screen)
 
 
