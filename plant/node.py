@@ -212,7 +212,9 @@ class PlantNode:
 
     # -- frames ----------------------------------------------------------------------------------
     def publish(self, names) -> None:
-        m, y = self.model, self.model.y
+        # Python floats: round() of a numpy float64 goes through numpy and cost a fifth of the
+        # plant's time in a lockstep scan
+        m, y = self.model, self.model.y.tolist()
         seq = wrap("PlantKinematics", "Seq", self._seq)
         for name in names:
             if name == "PlantKinematics":
@@ -227,7 +229,7 @@ class PlantNode:
                 sig = {"T1": round(y[T1], 2), "T2": round(y[T2], 2), "Seq": seq}
             elif name == "PlantStatus":
                 self._impacts_sent = m.impacts
-                sig = {"SimTime": round(m.t, 4), "ImpactVelocity": round(m.impact_velocity, 4),
+                sig = {"SimTime": round(float(m.t), 4), "ImpactVelocity": round(float(m.impact_velocity), 4),
                        "ImpactStop": int(m.impact_stop), "ImpactCount": wrap("PlantStatus", "ImpactCount", m.impacts),
                        "MalformedCount": self.net.malformed + self.net.unknown}
             elif name == "PlantAir":

@@ -193,11 +193,13 @@ def test_a_lockstep_recording_on_simulated_time_on_request(bus_cfg, tmp_path):
     valve = [f for f in frames if f.arbitration_id == dbc.face.frame_id("ValveCommand")]
     t = np.array([f.timestamp for f in valve])
     scans = np.array([dbc.decode_message(f)[1]["ScanCounter"] for f in valve])
-    # each valve frame at its scan's instant, whatever the wall clock did: (the recorder may
+    # each valve frame at its scan's instant, whatever the wall clock did (a frame resent while
+    # the plant is not answering yet has its scan's counter and instant again; the recorder may
     # miss a frame on a loaded machine: the next one is then two periods on, not one)
-    assert len(valve) > 1000 and np.all(scans[1:] > scans[:-1])      # one cycle: no wrap
+    steps = np.diff(scans)
+    assert len(valve) > 1000 and np.all(steps >= 0)                  # one cycle: no wrap
     assert np.allclose(t - t[0], (scans - scans[0]) * 1e-3, rtol=0, atol=1e-9)
-    assert np.mean(np.diff(scans) == 1) > 0.98
+    assert np.sum(steps > 0) > 1000 and np.mean(steps[steps > 0] == 1) > 0.98
     assert frames[-1].timestamp == pytest.approx(res.report["wire"]["duration_simulated_s"], abs=0.05)
     assert {f.channel for f in frames} == {bus_cfg.channel}
     with pytest.raises(dbc.ParameterError, match="lockstep"):
