@@ -81,16 +81,16 @@ def test_scheduler_address_refused_before_work():
         DaskEngine("tcp://127.0.0.1:9", connect_timeout=2.0)    # nothing listens on the discard port
 
 
-def test_cli_refuses_bad_uncertainty_and_scheduler_before_any_work(tmp_path):
+def test_cli_refuses_bad_uncertainty_and_scheduler_before_any_work(tmp_path, capsys):
+    from tools.cli import main
     u = write(tmp_path, "mass = [0.9, 1.1]\nwhat = 3\n")
-    base = [sys.executable, "-m", "tools.cli", "table", "generate", "--stroke", "300", "--mass", "200",
-            "--pressure", "0.6", "--out", str(tmp_path / "t"), "--no-progress"]
-    r = subprocess.run(base + ["--uncertainty", u], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and "unknown key(s) what" in r.stderr
-    r = subprocess.run(base + ["--scheduler", "udp://127.0.0.1:1"], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and "--scheduler must be 'local' or tcp://HOST:PORT" in r.stderr
-    r = subprocess.run(base + ["--scheduler", "tcp://127.0.0.1:9"], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and "cannot reach the scheduler" in r.stderr
+    base = ["table", "generate", "--stroke", "300", "--mass", "200", "--pressure", "0.6", "--out",
+            str(tmp_path / "t"), "--no-progress"]
+    for extra, said in ((["--uncertainty", u], "unknown key(s) what"),
+                        (["--scheduler", "udp://127.0.0.1:1"], "--scheduler must be 'local' or tcp://HOST:PORT"),
+                        (["--scheduler", "tcp://127.0.0.1:9"], "cannot reach the scheduler")):
+        assert main(base + extra) == 2
+        assert said in capsys.readouterr().err
     assert not (tmp_path / "t.bin").exists()
 
 
