@@ -23,7 +23,6 @@ wrong), 0 otherwise (a FAULT under a flood the machine cannot carry is reported,
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -33,29 +32,16 @@ sys.path.insert(0, os.path.join(HERE, ".."))
 
 import dbc  # noqa: E402
 from tools.bench import Scenario, run_bench  # noqa: E402
-from tools.processes import NodeProcess  # noqa: E402
 
 from _floor import rk4_step_us  # noqa: E402
 
-FORGE = os.path.join(HERE, "..", "tests", "forge.py")
+sys.path.insert(0, os.path.join(HERE, "..", "tests"))
+from forge import run_flooded  # noqa: E402
 
 
 def impacts(rep):
     """The commanded strokes' impacts at the wire's resolution (0.1 mm/s)."""
     return [round(s["impact_velocity_m_s"], 4) for s in rep["strokes"] if s["commanded"]]
-
-
-def flooded_run(sc, rate: float) -> dict:
-    fl = NodeProcess([sys.executable, FORGE, sc.bus.channel, str(sc.bus.port), f"{rate:g}", "200", "4000000"],
-                     "flooder")
-    with fl:
-        time.sleep(1.0)                          # the flood is on before the nodes start
-        t0 = time.monotonic()
-        rep = run_bench(sc).report
-        took = time.monotonic() - t0
-        fl.stop()
-    offered = json.loads(fl.stdout.strip().splitlines()[-1])
-    return {"rep": rep, "took": took, "rate": offered["sent"] / offered["seconds"]}
 
 
 def main(argv=None) -> int:
@@ -67,7 +53,7 @@ def main(argv=None) -> int:
     if not rates or any(not 0 < r <= 20000 for r in rates):
         ap.error("--rates: each within (0, 20000] datagrams/s")
     floor0 = rk4_step_us()
-    sc = Scenario(bus=dbc.private_bus_config(os.getpid() & 0xFFFF), cycles=1, dwell=0.2, timeout=120.0,
+    sc = Scenario(bus=dbc.private_bus_config(), cycles=1, dwell=0.2, timeout=120.0,
                   params={"L": args.stroke})
     t0 = time.monotonic()
     clean = run_bench(sc).report
@@ -79,8 +65,7 @@ def main(argv=None) -> int:
           f"{'plant':>7} {'ctrl':>7}  (malformed + unknown counted, per s of the run)")
     bad = 0
     for rate in rates:
-        r = flooded_run(sc, rate)
-        rep, took = r["rep"], r["took"]
+        rep, took, sent = run_flooded(sc, rate)
         w = rep["wire"]
         junk = w["malformed_datagrams"] + w["unknown"] + w["malformed"]
         node = {n: sum(rep["nodes"][n]["network"]["received"].get(k, 0) for k in ("malformed", "unknown"))
@@ -88,7 +73,7 @@ def main(argv=None) -> int:
         same = impacts(rep) == impacts(clean)
         if rep["outcome"] == "completed" and not same:
             bad += 1
-        print(f"{rate:8.0f} {r['rate']:8.0f} {rep['outcome']:<18} {'yes' if same else 'no':>5} {took:7.1f} "
+        print(f"{rate:8.0f} {sent:8.0f} {rep['outcome']:<18} {'yes' if same else 'no':>5} {took:7.1f} "
               f"{junk / took:9.0f} {node['plant'] / took:7.0f} {node['controller'] / took:7.0f}")
     print(f"machine floor after: {rk4_step_us():.2f} us per RK4 step")
     return 1 if bad else 0

@@ -122,6 +122,29 @@ def flood(channel: str, port: int, rate: float, seconds: float, max_datagrams: i
     return sent, time.monotonic() - t0
 
 
+def run_flooded(sc, rate: float, seconds: float = 200.0, max_datagrams: int = 4_000_000):
+    """``run_bench(sc)`` with this module flooding the scenario's bus at ``rate`` datagrams/s in a
+    process of its own (on 1 s before the nodes start, stopped after the run, bounded by
+    ``seconds`` and ``max_datagrams``): (report, wall seconds of the run, the rate really sent)."""
+    import json
+    import os
+    import sys
+    import time
+    from tools.bench import run_bench
+    from tools.processes import NodeProcess
+    here = os.path.abspath(__file__)
+    flooder = NodeProcess([sys.executable, here, sc.bus.channel, str(sc.bus.port), f"{rate:g}", f"{seconds:g}",
+                           str(max_datagrams)], "flooder")
+    with flooder:
+        time.sleep(1.0)                      # the flood is on before the nodes start
+        t0 = time.monotonic()
+        rep = run_bench(sc).report
+        took = time.monotonic() - t0
+        flooder.stop()
+    offered = json.loads(flooder.stdout.strip().splitlines()[-1])
+    return rep, took, offered["sent"] / offered["seconds"]
+
+
 if __name__ == "__main__":   # python forge.py CHANNEL PORT RATE SECONDS MAX: a bounded flood
     import json
     import sys

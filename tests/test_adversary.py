@@ -1,6 +1,5 @@
 """The bench against someone else on its bus: spoofed commands, a jumping counter, malformed
 datagrams, a flood; and a bench that is itself SIGKILLed."""
-import json
 import os
 import shutil
 import signal
@@ -13,9 +12,8 @@ from dataclasses import replace
 import pytest
 
 import dbc
-from forge import MALFORMED, Forger
+from forge import MALFORMED, Forger, run_flooded
 from tools.bench import Scenario, run_bench
-from tools.processes import NodeProcess
 
 
 @pytest.fixture
@@ -273,17 +271,7 @@ def test_a_flood_of_junk_and_malformed_datagrams_leaves_the_lockstep_impacts_unc
     sc = replace(scenario, cycles=1, dwell=0.2, timeout=120.0, input_timeout=1.0, watchdog_time=1.0)
     clean = run_bench(sc).report
     assert clean["outcome"] == "completed", clean["explanation"]
-    forge_py = os.path.join(os.path.dirname(os.path.abspath(__file__)), "forge.py")
-    flooder = NodeProcess([sys.executable, forge_py, sc.bus.channel, str(sc.bus.port), str(FLOOD_RATE), "100",
-                           "1000000"], "flooder")
-    with flooder:
-        time.sleep(1.0)                      # the flood is on before the nodes start
-        t0 = time.monotonic()
-        rep = run_bench(sc).report
-        took = time.monotonic() - t0
-        flooder.stop()
-    offered = json.loads(flooder.stdout.strip().splitlines()[-1])
-    rate = offered["sent"] / offered["seconds"]
+    rep, took, rate = run_flooded(sc, FLOOD_RATE, seconds=100, max_datagrams=1_000_000)
     assert rate >= 0.9 * FLOOD_RATE, f"the flooder managed only {rate:.0f} datagrams/s"
     assert rep["outcome"] == "completed", rep["explanation"]
     assert _impacts(rep) == _impacts(clean)
