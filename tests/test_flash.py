@@ -174,6 +174,7 @@ def test_refusals_over_the_bus_carry_their_codes(bus_cfg, tmp_path):
         assert e.value.nrc == Nrc.CONDITIONS_NOT_CORRECT
 
 
+@pytest.mark.slow
 def test_downloads_killed_at_random_points_restart_with_a_valid_table(bus_cfg, tmp_path):
     flash = str(tmp_path / "flash")
     banks = FlashBanks(flash)

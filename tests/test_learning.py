@@ -358,6 +358,7 @@ def test_the_learned_record_over_uds_reads_and_resets_only_when_allowed(tmp_path
 
 
 # -- over the bus -------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_a_lockstep_bench_run_with_learning_equals_the_in_process_loop(bus_cfg, tmp_path):
     """Controller and plant as processes on the bus, learning and compensating, against the same
     program and model in one process: the same corrections, the same impacts."""

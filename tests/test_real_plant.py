@@ -47,6 +47,7 @@ def test_iso6358_conductance_converts_to_about_5_mm2_per_dm3_s_bar():
 
 
 @pytest.mark.parametrize("name", list(EFFECTS) + ["everything"])
+@pytest.mark.slow
 def test_each_effect_agrees_with_the_solve_ivp_reference(name):
     p = PAPER.replace(**(EVERYTHING if name == "everything" else EFFECTS[name]))
     r = simulate_stroke(p, 0.355, 0.385, h=5e-5, record=False)

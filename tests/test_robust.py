@@ -142,6 +142,7 @@ def test_nominal_table_is_not_robust_where_the_robust_one_is(inline):
 
 
 @pytest.mark.slow
+@pytest.mark.slow
 def test_robust_table_same_bytes_in_process_and_on_a_local_cluster_with_a_worker_killed(inline, monkeypatch):
     """The small table on two worker processes, one of them killed while it runs a task (tasks
     cut small here so that a round has several): dask runs its tasks again, the image is the

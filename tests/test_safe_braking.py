@@ -97,6 +97,7 @@ def test_a_stroke_that_never_brakes_reports_its_real_impact():
 # -- the bench in cycles equals the sampled simulation, and keeps the table's promise -------------
 @pytest.mark.parametrize("point,dwell", [((400.0, 275.0), 0.0), ((400.0, 275.0), 0.3), ((350.0, 250.0), 0.3)],
                          ids=["off-grid-no-dwell", "off-grid-dwell-0.3s", "node-dwell-0.3s"])
+@pytest.mark.slow
 def test_five_lockstep_cycles_equal_the_sampled_simulation(tables, bus_cfg, point, dwell):
     """Between the table's nodes with and without a dwell (the strokes of a cycle start from each
     other's arrival states), and at a node (~15 s each under load: the node with no dwell, the

@@ -247,6 +247,7 @@ def test_generation_fit_and_files(tmp_path):
     assert open(paths["csv"]).readline().startswith("stroke_mm,mass_kg")
 
 
+@pytest.mark.slow
 def test_end_to_end_generate_install_bench_between_grid_points(tmp_path, bus_cfg):
     from tools.bench import Scenario, run_bench
     spec = GridSpec(stroke=(0.3, 0.5), mass=(150.0, 350.0), pressure=(0.6e6,), scan_period=1e-3, latency=0.0)
