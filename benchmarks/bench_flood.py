@@ -31,6 +31,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, ".."))
 
 import dbc  # noqa: E402
+from dbc.options import arg_number  # noqa: E402
 from tools.bench import Scenario, run_bench  # noqa: E402
 
 from _floor import rk4_step_us  # noqa: E402
@@ -44,14 +45,23 @@ def impacts(rep):
     return [round(s["impact_velocity_m_s"], 4) for s in rep["strokes"] if s["commanded"]]
 
 
+def _rates(text: str) -> list[float]:
+    try:
+        rates = [float(r) for r in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected numbers separated by commas, got {text!r}") from None
+    if not all(100 <= r <= 20000 for r in rates):      # NaN is never in range
+        raise argparse.ArgumentTypeError(f"each rate must be within 100..20000 datagrams/s, got {text!r}")
+    return rates
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--rates", default="2000,5000,10000", help="datagrams/s, a comma list")
-    ap.add_argument("--stroke", type=float, default=200.0, help="the cylinder's stroke [mm]")
+    ap.add_argument("--rates", type=_rates, default="2000,5000,10000",
+                    help="datagrams/s, a comma list, each 100..20000")
+    ap.add_argument("--stroke", type=arg_number(10.0, 2000.0, "mm"), default=200.0, help="the cylinder's stroke [mm]")
     args = ap.parse_args(argv)
-    rates = [float(r) for r in args.rates.split(",")]
-    if not rates or any(not 0 < r <= 20000 for r in rates):
-        ap.error("--rates: each within (0, 20000] datagrams/s")
+    rates = args.rates
     floor0 = rk4_step_us()
     sc = Scenario(bus=dbc.private_bus_config(), cycles=1, dwell=0.2, timeout=120.0,
                   params={"L": args.stroke})

@@ -106,16 +106,15 @@ def flood(channel: str, port: int, rate: float, seconds: float, max_datagrams: i
     import time
     from dbc import BusConfig
     pool = junk_pool()
-    per_ms = max(1, int(round(rate / 1000)))
     sent = 0
     t0 = time.monotonic()
     with Forger(BusConfig(channel=channel, port=port)) as f:
         k = 0
         while sent < max_datagrams and time.monotonic() - t0 < seconds and not (stop and stop.is_set()):
-            for _ in range(per_ms):
+            k += 1
+            for _ in range(min(int(k * rate / 1000) - sent, max_datagrams - sent)):   # the rate, not whole kHz
                 f.send(pool[sent % len(pool)])
                 sent += 1
-            k += 1
             delay = t0 + k * 1e-3 - time.monotonic()
             if delay > 0:
                 time.sleep(delay)

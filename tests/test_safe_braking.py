@@ -354,3 +354,21 @@ def test_forged_impact_reports_cannot_hide_a_hard_arrival(bus_cfg):
     rep = analyse(forged, res.scenario)
     ext = rep["strokes"][0]
     assert ext["max_impact_m_s"] > 0.5 and not ext["ok"]
+
+
+def test_the_image_written_is_the_table_the_proof_passed():
+    """The braking starts are on the image's micrometre grid before the proof, each rounded
+    towards its end: the image read back is the same table, and its own proof passes.
+    (At 250 kg the retract entry sits on the clearance; the image rounded it to the nearest
+    micrometre after the proof, 0.4 um towards the cliff, and verify refused it.)"""
+    from firmware_sim.table import unpack
+    res = generate_table(GridSpec((0.4,), (250.0,), (0.6e6,), proof_points=1), sequence=1)
+    back = unpack(pack(res.table))
+    starts = [0, 2]                                   # the braking ends are the stroke's ends
+    assert np.array_equal(back.entries[..., starts], res.table.entries[..., starts])
+    np.testing.assert_allclose(back.entries, res.table.entries, rtol=0, atol=1e-12)
+    q = res.table.entries[..., starts] * 1e6
+    assert np.all(np.abs(q - np.round(q)) < 1e-6)
+    proof = prove_table(back, points_per_cell=1)
+    assert proof.safe, proof.summary()
+    assert proof.worst_clearance >= 0.05e-3 - 1e-12

@@ -10,7 +10,7 @@ import sys
 import pytest
 
 import dbc
-from dbc.bus import BusConfig, add_bus_options, bus_config_from_args, python_can_config
+from dbc.bus import add_bus_options, bus_config_from_args, python_can_config
 from tools.cli import main
 
 

@@ -396,7 +396,8 @@ def _generate(spec, base, sequence, progress, prove) -> TableResult:
     e, r = ({k: v[:n] for k, v in x.items()} for x in (e, r))
     shape = spec.shape
     ext, ret = Braking(params, "extend"), Braking(params, "retract")
-    entries = np.stack([ext.x1(e["u"]), ext.far, ret.x1(r["u"]), ret.far], axis=1).reshape(shape + (4,))
+    entries = _on_the_image_grid(np.stack([ext.x1(e["u"]), ext.far, ret.x1(r["u"]), ret.far],
+                                          axis=1).reshape(shape + (4,)))
     both = lambda key: np.stack([e[key], r[key]], axis=1).reshape(shape + (2,))  # noqa: E731
     meta = _metadata(spec, base)
     xc = np.stack([ext.x1(e["u_crit"]), ret.x1(r["u_crit"])], axis=1).reshape(shape + (2,))
@@ -463,7 +464,26 @@ def _lower_cells(table: CoordinateTable, proof: "ProofResult") -> None:
     e = table.entries
     e[..., 0] = np.minimum(e[..., 0] + low[..., 0], x_end)            # extend: later = closer to the end
     e[..., 2] = np.maximum(e[..., 2] - low[..., 1], x01)              # retract: closer to x01
+    _on_the_image_grid(e)
     table.validate()
+
+
+#: the image's resolution of a coordinate [m]: firmware_sim.table stores micrometres
+IMAGE_RESOLUTION = 1e-6
+
+
+def _on_the_image_grid(e: np.ndarray) -> np.ndarray:
+    """The braking starts (in place) on the image's micrometre grid, each rounded towards its end
+    (braking later: the safe side of the cliff): the table the proof passes is then the image
+    that is written and flashed.  (The image rounded to
+    the nearest micrometre after the proof: an entry clamped to the clearance went 0.4 um towards
+    the cliff, and ``table verify --simulate`` refused the generator's own image.)"""
+    q = e / IMAGE_RESOLUTION
+    # never past the braking end (kept as it is: the end of the stroke, which the searches'
+    # braking distances are measured from)
+    e[..., 0] = np.minimum(np.ceil(q[..., 0] - 1e-6), np.floor(q[..., 1] + 1e-6)) * IMAGE_RESOLUTION  # extend: later = larger x
+    e[..., 2] = np.maximum(np.floor(q[..., 2] + 1e-6), np.ceil(q[..., 3] - 1e-6)) * IMAGE_RESOLUTION  # retract: later = smaller x
+    return e
 
 
 @dataclass
