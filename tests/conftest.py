@@ -98,9 +98,6 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if _timing(item):
             item.add_marker(pytest.mark.xdist_group("timing"))
-    # the long tests first (a stable sort: the order is otherwise the files'): the workers then
-    # end on short ones together, not one of them on a 40 s README session while the other idles
-    items.sort(key=lambda it: it.get_closest_marker("slow") is None)
 
 
 @pytest.hookimpl(hookwrapper=True)

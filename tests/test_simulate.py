@@ -1,4 +1,6 @@
 """The simulator: convergence, agreement with an adaptive reference, batching, modes."""
+import os
+
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose
@@ -246,3 +248,35 @@ def test_warm_runs_the_named_parts_and_refuses_an_unknown_one(capsys):
     assert main(["--help"]) == 0
     out = capsys.readouterr().out
     assert all(f"``{p}``" in out for p in PARTS)
+
+
+def test_the_parallel_kernels_give_the_same_bits_on_two_threads():
+    """The tests run numba on one thread (conftest); in a process of its own a batch on two
+    threads gives the same bits as on one, for the fixed-step and the adaptive kernel (a race
+    between the strokes of a batch would show here)."""
+    import subprocess
+    import sys
+    import textwrap
+    code = textwrap.dedent("""
+        import hashlib
+        import numba
+        import numpy as np
+        from plant import CylinderParams, simulate_strokes
+        p = [CylinderParams(m=float(m)) for m in np.linspace(200.0, 300.0, 12)]
+        h = hashlib.sha256()
+        for method in ("rk4", "dopri5"):
+            b = simulate_strokes(p + p[:1], np.full(13, 0.37), np.full(13, 0.39), "extend", method=method)
+            h.update(np.ascontiguousarray(b.metrics).tobytes())
+            h.update(np.ascontiguousarray(b.y_end).tobytes())
+        print(numba.get_num_threads(), h.hexdigest())
+    """)
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    out = {}
+    for n in ("1", "2"):
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=root,
+                           env=dict(os.environ, NUMBA_NUM_THREADS=n))
+        assert r.returncode == 0, r.stderr[-2000:]
+        threads, digest = r.stdout.split()
+        assert threads == n
+        out[n] = digest
+    assert out["1"] == out["2"]
