@@ -24,7 +24,7 @@ import can
 from can.util import cast_from_string
 
 from .errors import BusError, ParameterError
-from .options import arg_number, arg_whole, check_input, whole
+from .options import arg_number, arg_whole, load_toml, nonempty, whole
 
 __all__ = ["DEFAULT_GROUP", "DEFAULT_PORT", "BusConfig", "open_bus", "private_bus_config", "add_bus_options", "python_can_config",
            "bus_config_from_args", "poll_spin_from_args", "recv_frame", "frame_fault", "BITRATE_RANGE",
@@ -65,6 +65,15 @@ class BusConfig:
             raise ParameterError(f"bus keyword(s) {', '.join(fixed)} cannot be given as extra keywords: interface, "
                                  "channel, bitrate and port have their own options, and the embedded bus's hop_limit "
                                  "and fd are fixed (frames never leave the host)")
+        for name in ("interface", "channel"):
+            v = getattr(self, name)
+            if v is not None and (not isinstance(v, str) or not v.strip()):
+                raise ParameterError(f"bus {name} must be a name, got {v!r} (leave it out for the default)")
+        known = bus_keywords(iface)
+        unknown = sorted(set(self.extra) - known) if known is not None else []
+        if unknown:
+            raise ParameterError(f"bus keyword(s) {', '.join(unknown)} unknown to python-can's {iface} interface "
+                                 f"(it takes {', '.join(sorted(known - set(BUS_FIELDS) - {'hop_limit', 'fd'}))})")
         kw = dict(self.extra)
         kw["interface"] = iface
         if iface == "udp_multicast":
@@ -86,6 +95,39 @@ class BusConfig:
             if self.bitrate is not None:
                 kw["bitrate"] = self.bitrate
         return kw
+
+
+#: keywords ``can.Bus`` itself takes for any interface (python-can's configuration and BusABC)
+GENERIC_BUS_KEYWORDS = frozenset({"interface", "channel", "bitrate", "data_bitrate", "timing", "fd", "can_filters",
+                                  "receive_own_messages", "state", "port"})
+
+
+def bus_keywords(interface: str) -> frozenset | None:
+    """The keywords python-can's ``interface`` takes (the named parameters of its bus class and
+    of the classes it builds on, and :data:`GENERIC_BUS_KEYWORDS`); None when the interface is a
+    plug-in or its class cannot be imported here (then ``can.Bus`` judges)."""
+    import importlib
+    import inspect
+    from can.interfaces import BACKENDS
+    if interface not in BACKENDS:
+        return None
+    module, cls_name = BACKENDS[interface]
+    try:
+        cls = getattr(importlib.import_module(module), cls_name)
+    except Exception:
+        return None
+    names = set(GENERIC_BUS_KEYWORDS)
+    for klass in inspect.getmro(cls):
+        init = klass.__dict__.get("__init__")
+        if init is None:
+            continue
+        try:
+            params = inspect.signature(init).parameters.values()
+        except (TypeError, ValueError):  # pragma: no cover - a C extension
+            return None
+        names.update(p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
+                     and p.name != "self")
+    return frozenset(names)
 
 
 RECEIVE_BUFFER = 4 << 20
@@ -312,16 +354,7 @@ def bus_config_from_args(args) -> BusConfig:
     neither names anything, else the embedded default; checked before anything starts."""
     values, sources = {}, []
     if getattr(args, "bus_config", None):
-        try:
-            import tomllib
-        except ModuleNotFoundError:  # pragma: no cover
-            import tomli as tomllib
-        check_input(args.bus_config, "--bus-config")
-        try:
-            with open(args.bus_config, "rb") as f:
-                doc = tomllib.load(f)
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-            raise ParameterError(f"--bus-config {args.bus_config}: not valid TOML: {e}") from None
+        doc = load_toml(args.bus_config, "--bus-config")
         unknown = set(doc) - {"bus"}
         if unknown:
             raise ParameterError(f"--bus-config {args.bus_config}: unknown table(s) {', '.join(sorted(unknown))} "

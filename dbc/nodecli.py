@@ -12,7 +12,7 @@ import threading
 
 from .errors import EXIT_FAILED, EXIT_INTERRUPTED, exit_status
 
-__all__ = ["stop_on_signals", "node_main", "add_cpu_option", "pin_to_cpus", "parse_cpu_list", "die_with_parent",
+__all__ = ["Parser", "stop_on_signals", "node_main", "add_cpu_option", "pin_to_cpus", "parse_cpu_list", "die_with_parent",
            "PARENT_ENV"]
 
 #: set by :class:`tools.processes.NodeProcess` to the PID of the process that started the node
@@ -91,13 +91,27 @@ def stop_on_signals(stop: threading.Event) -> None:
             pass
 
 
-class _Parser(argparse.ArgumentParser):
+class Parser(argparse.ArgumentParser):
+    """argparse for every command line of the project (``pneumohil`` and the nodes): refusals
+    printed as ``error: ...``, exit status 2; no abbreviated options; and an empty (or blank)
+    value is refused by name for every option and argument (``--channel ''``, ``--preset ''``,
+    ``--secret-file ''`` are mistakes, never "the default")."""
+
     def __init__(self, *args, **kwargs):
         kwargs.setdefault("allow_abbrev", False)
         super().__init__(*args, **kwargs)
 
+    def _get_value(self, action, arg_string):
+        if (isinstance(arg_string, str) and not arg_string.strip()
+                and action.nargs not in (argparse.PARSER, argparse.REMAINDER)):   # a subcommand's own
+            raise argparse.ArgumentError(action, "empty value (leave the option out for its default)")
+        return super()._get_value(action, arg_string)
+
     def error(self, message):
         self.exit(2, f"error: {message}\n(see {self.prog} --help)\n")
+
+
+_Parser = Parser
 
 
 def package_version() -> str:

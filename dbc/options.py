@@ -8,17 +8,37 @@ here (TOML's ``true`` is not 1 kg), and NaN or infinity is never in range.
 
 :func:`check_output` and :func:`check_input` look at a path before the work: an output's
 directory must exist and take a new file, an input must be a readable file.
+
+The file rules, one place for every file the project reads or writes (README, "Errors"):
+
+* every input (:func:`check_input`, :func:`read_input`, :func:`read_text`, :func:`load_toml`) is
+  a *regular* file (a FIFO, a device such as ``/dev/zero``, a socket or a directory is refused
+  by name, before anything is opened that could block) of a bounded size (:data:`MAX_INPUT_BYTES`
+  unless the reader says less), read with ``O_NONBLOCK`` and at most the limit + 1 bytes, so that
+  nothing blocks or fills memory; text that is not UTF-8 is refused naming the file;
+* a file the project writes as a record or a flash bank is opened with :func:`open_nofollow`:
+  never through a symbolic link (a link there is refused, its target untouched);
+* a directory the project will write into (:func:`check_directory`) exists or can be made, is
+  not a file, and takes a new file, checked before the run.
 """
 from __future__ import annotations
 
 import argparse
 import math
 import os
+import stat
 import tempfile
 
 from .errors import ParameterError
 
-__all__ = ["number", "whole", "arg_number", "arg_whole", "check_output", "check_input", "fmt_range"]
+__all__ = ["number", "whole", "arg_number", "arg_whole", "check_output", "check_input", "fmt_range", "read_input",
+           "read_text", "load_toml", "open_nofollow", "check_directory", "nonempty", "MAX_INPUT_BYTES",
+           "MAX_TEXT_BYTES"]
+
+#: the largest file any reader takes (a table image is at most 16 MiB, firmware_sim.table.MAX_IMAGE)
+MAX_INPUT_BYTES = 16 * 1024 * 1024
+#: the largest configuration text (a scenario, a bus configuration, an uncertainty set, coordinates)
+MAX_TEXT_BYTES = 1024 * 1024
 
 
 def _fmt(v) -> str:
@@ -146,15 +166,152 @@ def check_output(path: str, option: str, suffixes=None) -> str:
     return path
 
 
-def check_input(path: str, option: str) -> str:
-    """Refuse, before any work, an input file that is missing, a directory or unreadable."""
-    if not os.path.exists(path):
-        raise ParameterError(f"{option} {path}: no such file")
-    if os.path.isdir(path):
-        raise ParameterError(f"{option} {path}: is a directory")
+def nonempty(text, option: str):
+    """``text`` itself, or ParameterError if it is an empty (or blank) string: an empty value is
+    never taken as "the default" (``--channel ''`` is a mistake, not the default group)."""
+    if isinstance(text, str) and not text.strip():
+        raise ParameterError(f"{option}: empty value (leave the option out for the default)")
+    return text
+
+
+def _kind(mode: int) -> str:
+    for test, name in ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"), (stat.S_ISLNK, "a symbolic link")):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def _check_stat(st, path: str, option: str, limit: int) -> None:
+    if not stat.S_ISREG(st.st_mode):
+        kind = _kind(st.st_mode)
+        if kind == "a directory":
+            raise ParameterError(f"{option} {path}: cannot be read: is a directory")
+        raise ParameterError(f"{option} {path}: cannot be read: is {kind}, not a regular file")
+    if st.st_size > limit:
+        raise ParameterError(f"{option} {path}: is {st.st_size} bytes, more than the {limit} allowed")
+
+
+def _open_input(path: str, option: str, limit: int, follow: bool = True) -> int:
+    """A descriptor on ``path`` after the file rules (regular, bounded); never blocks on a FIFO."""
+    if not isinstance(path, str) or not path:
+        raise ParameterError(f"{option}: empty path")
     try:
-        with open(path, "rb"):
-            pass
+        st = os.stat(path, follow_symlinks=follow)
+    except FileNotFoundError:
+        raise ParameterError(f"{option} {path}: cannot be read: no such file") from None
     except OSError as e:
         raise ParameterError(f"{option} {path}: cannot be read ({e.strerror or e})") from None
+    _check_stat(st, path, option, limit)
+    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_NOCTTY", 0) | getattr(os, "O_CLOEXEC", 0)
+    if not follow:
+        flags |= getattr(os, "O_NOFOLLOW", 0)
+    try:
+        fd = os.open(path, flags)
+    except OSError as e:
+        raise ParameterError(f"{option} {path}: cannot be read ({e.strerror or e})") from None
+    try:
+        _check_stat(os.fstat(fd), path, option, limit)    # the file opened is the file checked
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
+
+
+def check_input(path: str, option: str, limit: int = MAX_INPUT_BYTES) -> str:
+    """Refuse, before any work, an input that is missing, empty-named, not a regular file (a
+    directory, a FIFO, a device), larger than ``limit`` bytes or unreadable."""
+    os.close(_open_input(path, option, limit))
+    return path
+
+
+def read_input(path: str, option: str, limit: int = MAX_INPUT_BYTES, *, follow: bool = True) -> bytes:
+    """The bytes of ``path`` under the file rules: a regular file of at most ``limit`` bytes
+    (read at most limit + 1, so a file that grows while read is refused too); ``follow=False``
+    refuses a symbolic link.  ParameterError naming ``option`` and the file otherwise."""
+    fd = _open_input(path, option, limit, follow)
+    try:
+        chunks, n = [], 0
+        while n <= limit:
+            try:
+                b = os.read(fd, min(1 << 20, limit + 1 - n))
+            except BlockingIOError:    # pragma: no cover - regular files never block
+                continue
+            except OSError as e:
+                raise ParameterError(f"{option} {path}: cannot be read ({e.strerror or e})") from None
+            if not b:
+                break
+            chunks.append(b)
+            n += len(b)
+    finally:
+        os.close(fd)
+    if n > limit:
+        raise ParameterError(f"{option} {path}: is more than the {limit} bytes allowed")
+    return b"".join(chunks)
+
+
+def read_text(path: str, option: str, limit: int = MAX_TEXT_BYTES, encoding: str = "utf-8", *,
+              what: str = "") -> str:
+    """:func:`read_input` decoded; text that is not ``encoding`` is refused naming the file
+    (and ``what`` it should have been: "not valid TOML: ...")."""
+    data = read_input(path, option, limit)
+    try:
+        return data.decode(encoding)
+    except UnicodeDecodeError as e:
+        raise ParameterError(f"{option} {path}: {what + ': ' if what else ''}not {encoding} text (byte {e.start}: "
+                             f"{data[e.start:e.start + 1]!r})") from None
+
+
+def load_toml(path: str, option: str, limit: int = MAX_TEXT_BYTES) -> dict:
+    """A TOML file under the file rules; not TOML is refused naming the file."""
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # pragma: no cover - Python 3.10
+        import tomli as tomllib
+    text = read_text(path, option, limit, what="not valid TOML")
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ParameterError(f"{option} {path}: not valid TOML: {e}") from None
+
+
+def open_nofollow(path: str, flags: int = os.O_WRONLY | os.O_CREAT | os.O_TRUNC, mode: int = 0o644) -> int:
+    """``os.open`` for a file the project writes as a record or a flash bank: never through a
+    symbolic link (OSError ELOOP, the link's target untouched) and never onto anything but a
+    regular file (a FIFO there would block the writer: OSError)."""
+    import errno
+    try:
+        fd = os.open(path, flags | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
+                     | getattr(os, "O_CLOEXEC", 0), mode)
+    except OSError as e:
+        if e.errno == errno.ELOOP or (e.errno == errno.ENXIO and os.path.islink(path)):
+            raise OSError(errno.ELOOP, "is a symbolic link (never written through)", path) from None
+        raise
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise OSError(errno.EINVAL, "not a regular file", path)
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
+
+
+def check_directory(path: str, option: str) -> str:
+    """Refuse, before the run, a directory the project will write records into that could not
+    take them: empty name, a file (or a path under one), not creatable, not writable.  Made if
+    missing; a probe file is written and removed at once."""
+    if not isinstance(path, str) or not path.strip():
+        raise ParameterError(f"{option}: empty path")
+    if os.path.lexists(path) and not os.path.isdir(path):
+        raise ParameterError(f"{option} {path}: is a file, not a directory")
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as e:
+        raise ParameterError(f"{option} {path}: cannot be created ({e.strerror or e})") from None
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".pneumohil-probe-", dir=path)
+    except OSError as e:
+        raise ParameterError(f"{option} {path}: does not take a new file ({e.strerror or e})") from None
+    os.close(fd)
+    os.unlink(probe)
     return path

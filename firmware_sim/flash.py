@@ -16,7 +16,8 @@ from __future__ import annotations
 import logging
 import os
 
-from dbc.errors import FlashError
+from dbc.errors import FlashError, ParameterError
+from dbc.options import open_nofollow, read_input
 
 from .table import CoordinateTable, TableError, unpack
 
@@ -28,6 +29,13 @@ BANKS = ("a", "b")
 
 def _why(e: OSError) -> str:
     return e.strerror or str(e)
+
+
+def _open_bank(path: str) -> int:
+    """The bank's file, emptied, for writing (blocking writes); a symbolic link is refused."""
+    fd = open_nofollow(path)
+    os.set_blocking(fd, True)
+    return fd
 
 
 class FlashBanks:
@@ -58,13 +66,12 @@ class FlashBanks:
 
     def _read(self, bank: str, accept: bool = False) -> CoordinateTable:
         """The bank's table; any reason it has none is a :class:`TableError`."""
-        try:
-            with open(self.path(bank), "rb") as f:
-                data = f.read(self.bank_size + 1)
-        except FileNotFoundError:
-            raise TableError("empty (erased)") from None
-        except OSError as e:
-            raise TableError(f"cannot be read ({_why(e)})") from None
+        if not os.path.lexists(self.path(bank)):
+            raise TableError("empty (erased)")
+        try:   # a regular file of at most a bank, never through a symbolic link
+            data = read_input(self.path(bank), f"bank {bank}", self.bank_size, follow=False)
+        except ParameterError as e:
+            raise TableError(str(e)) from None
         if not data:
             raise TableError("empty (erased)")
         if len(data) > self.bank_size:
@@ -109,7 +116,8 @@ class FlashBanks:
         self.abort()
         bank = self.inactive
         try:
-            self._writing = open(self.path(bank), "wb")  # erase: the bank is empty from here on
+            # erase: the bank is empty from here on; never through a symbolic link
+            self._writing = os.fdopen(_open_bank(self.path(bank)), "wb")
         except OSError as e:
             raise FlashError(f"bank {bank} ({self.path(bank)}) cannot be erased for writing: {_why(e)}") from None
         self._expected = size
@@ -185,8 +193,7 @@ class FlashBanks:
 
     def _erase(self, bank: str) -> None:
         try:
-            with open(self.path(bank), "wb"):
-                pass
+            os.close(_open_bank(self.path(bank)))
         except OSError as e:
             raise FlashError(f"bank {bank} ({self.path(bank)}) cannot be erased: {_why(e)}") from None
 

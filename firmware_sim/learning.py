@@ -49,6 +49,7 @@ from dataclasses import dataclass
 from dbc import face as _face
 from dbc.face import modulus as _modulus
 from dbc.errors import FlashError, ParameterError, PneumohilError
+from dbc.options import open_nofollow, read_input
 
 from .program import Direction, InputImage
 
@@ -448,13 +449,13 @@ class LearnedStore:
         best = None
         self.errors = {}
         for slot in self.SLOTS:
-            try:
-                with open(self.path(slot), "rb") as f:
-                    data = f.read(_HEAD.size + MAX_ENTRIES * _ENTRY.size + _CRC.size + 1)
-            except FileNotFoundError:
+            if not os.path.lexists(self.path(slot)):
                 continue
-            except OSError as e:
-                self.errors[slot] = e.strerror or str(e)
+            try:   # a regular file, never through a symbolic link, never more than a record holds
+                data = read_input(self.path(slot), f"learned record slot {slot}",
+                                  _HEAD.size + MAX_ENTRIES * _ENTRY.size + _CRC.size, follow=False)
+            except ParameterError as e:
+                self.errors[slot] = str(e)
                 continue
             try:
                 seq, states = decode_record(data, config)
@@ -473,7 +474,7 @@ class LearnedStore:
         slot = "b" if self.slot == "a" else "a"
         data = encode_record(states, self.sequence + 1)
         try:
-            fd = os.open(self.path(slot), os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+            fd = open_nofollow(self.path(slot))      # never through a symbolic link
             try:
                 os.write(fd, data)
                 os.fsync(fd)

@@ -22,12 +22,13 @@ from dbc import Network, add_bus_options, bus_config_from_args, open_bus, poll_s
 from dbc.face import Command, cycle_time, edge_microseconds, saturate, wrap
 from dbc.errors import EXIT_INCOMPLETE, ParameterError
 from dbc.nodecli import add_cpu_option, node_main, pin_to_cpus, stop_on_signals
-from dbc.options import arg_number, arg_whole, check_input, check_output
+from dbc.options import arg_number, arg_whole, check_directory, check_output
 
 from .compensation import Compensation
 from .engine import EngineConfig, ScanEngine, prepare_process_for_scanning
 from .learning import CONSERVATIVE, OFF, LearnConfig, LearnedStore, Learner, encode_record
 from .program import ControlProgram, Coordinates, Direction, InputImage, OutputImage
+from .security import DEFAULT_SECRET
 from .states import Event, State
 
 __all__ = ["ControllerIO", "ControllerNode", "add_arguments", "run_from_args", "main", "parse_pair_mm"]
@@ -204,7 +205,7 @@ class ControllerNode:
 
     def __init__(self, network: Network, coordinates: Coordinates, config: EngineConfig,
                  dwell_scans: int = 0, flash_dir: str | None = None, cylinder=None,
-                 secret: bytes | None = None, dead_length: float = 0.01, valve_type: int = 0,
+                 secret: bytes | None = DEFAULT_SECRET, dead_length: float = 0.01, valve_type: int = 0,
                  compensation: Compensation | None = None, learn: LearnConfig | None = None,
                  learned_dir: str | None = None, stroke_ends: tuple[float, float] | None = None,
                  learn_start_auto: bool = False):
@@ -221,8 +222,7 @@ class ControllerNode:
                 stroke_ends = (dead_length, cylinder[0] - dead_length)
             states = {}
             if learned_dir:
-                if os.path.exists(learned_dir) and not os.path.isdir(learned_dir):
-                    raise ParameterError(f"--learned-dir {learned_dir} is a file, not a directory")
+                check_directory(learned_dir, "--learned-dir")   # a file, unwritable, /proc/...: refused
                 self.learned_store = LearnedStore(learned_dir)
                 states = self.learned_store.load(learn)
                 for slot, why in self.learned_store.errors.items():
@@ -256,14 +256,13 @@ class ControllerNode:
         self._link = None
         if flash_dir:
             from .flash import FlashBanks
-            from .security import DEFAULT_SECRET
             from .uds import IsoTpLink, UdsServer
             if cylinder is None:
                 raise ParameterError("a flashed table needs the cylinder: --stroke, --mass and --pressure")
             self.banks = FlashBanks(flash_dir, accept=self.fits)
             self.apply_table()
             self.uds = UdsServer(self.banks, busy=self._moving, on_activate=lambda t: self.apply_table(),
-                                 on_reset=self._ecu_reset, secret=DEFAULT_SECRET if secret is None else secret)
+                                 on_reset=self._ecu_reset, secret=secret)
             if self.program.learner is not None:
                 self.uds.learned = _LearnedAccess(self)
             self._link = IsoTpLink(network, self.uds)
@@ -431,6 +430,8 @@ class ControllerNode:
                     "directions": self.program.learner.report(), "history": self.program.learner.history,
                     "record": None if self.learned_store is None else {
                         "directory": self.learned_store.dir, "sequence": self.learned_store.sequence,
+                        # stored: the newest record is on flash (every write went through)
+                        "stored": self.learned_store.slot is not None and not self.learned_store.write_errors,
                         "refused_slots": self.learned_store.errors, "write_errors": self.learned_store.write_errors,
                         "last_error": self.learned_store.last_error}},
                 "uds": None if self.uds is None else {"refusals": self.uds.refusals, "last_error": self.uds.last_error,
@@ -472,17 +473,8 @@ def parse_pair_mm(text: str, name: str) -> tuple[float, float]:
 
 
 def _coords_file(path: str):
-    try:
-        import tomllib
-    except ModuleNotFoundError:  # pragma: no cover
-        import tomli as tomllib
-    check_input(path, "--coords")
-    try:
-        with open(path, "rb") as f:
-            doc = tomllib.load(f)
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise ParameterError(f"{path}: not valid TOML: {e}") from None
-    from dbc.options import number
+    from dbc.options import load_toml, number
+    doc = load_toml(path, "--coords")
     unknown = set(doc) - {"extend", "retract"}
     if unknown:
         raise ParameterError(f"{path}: unknown key(s) {', '.join(sorted(map(str, unknown)))} (extend, retract)")
@@ -533,8 +525,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="the cylinder's dead length: its stroke runs x01 .. L - x01 (default 10, the paper's); "
                         "a table made for another is refused")
     p.add_argument("--secret-file", metavar="FILE",
-                   help="the security-access secret, 16..64 bytes as hex (else $PNEUMOHIL_SECRET, else the public "
-                        "development secret); never on the command line")
+                   help="the security-access secret, 16..64 bytes as hex (else $PNEUMOHIL_SECRET; without "
+                        "either, security access is refused and nothing can be flashed); never on the command line")
+    p.add_argument("--dev-secret", action="store_true",
+                   help="use the public development secret (anyone can compute its keys; warns on stderr)")
     p.add_argument("--valve", choices=tuple(VALVE_TYPES), default="4/2",
                    help="the valve the outputs drive (default the paper's monostable 4/2)")
     p.add_argument("--fault-output", choices=("deenergise", "retract", "extend"), default="deenergise",
@@ -618,9 +612,9 @@ def run_from_args(args) -> int:
             raise ParameterError(f"--x01 {args.x01:g} mm leaves no stroke of --stroke {args.stroke:g} mm")
         cyl = (args.stroke * 1e-3, args.mass, args.pressure * 1e6)
     from .security import load_secret
-    secret, source = load_secret(args.secret_file)
-    if args.flash and args.secret_file is None and not os.environ.get("PNEUMOHIL_SECRET"):
-        log.warning("security access uses %s", source)
+    secret, source = load_secret(args.secret_file, dev=args.dev_secret, required=False)
+    if args.flash and secret is None:
+        log.warning("%s: security access is refused, nothing can be flashed or written", source)
     bus_cfg = bus_config_from_args(args)
     poll_spin = poll_spin_from_args(args)
     pin_to_cpus(args.cpu)

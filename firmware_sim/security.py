@@ -14,7 +14,13 @@ on the command line (where every user of the machine can read it in the process 
 * ``--secret-file FILE`` (``pneumohil firmware``, ``pneumohil flash``): a file holding the hex;
 * else the environment variable ``PNEUMOHIL_SECRET`` (hex);
 * else the built-in :data:`DEFAULT_SECRET`, which is public (it is in this source) and only for
-  development: the controller logs a warning when it uses it.
+  development, and only when asked for by name (``--dev-secret``); every use warns on stderr.
+* Nothing of these: no secret.  ``pneumohil flash`` refuses to start; the controller runs, and
+  refuses security access (NRC 0x22), so that nothing is written into it.
+
+An empty ``--secret-file ''`` or ``$PNEUMOHIL_SECRET`` is refused by name, never "the default";
+a secret file is a regular file of at most :data:`SECRET_FILE_MAX` bytes, refused (not cut) when
+longer.
 """
 from __future__ import annotations
 
@@ -23,6 +29,7 @@ import hmac
 import logging
 import os
 import stat
+import sys
 
 from dbc.errors import ParameterError
 
@@ -35,6 +42,11 @@ SEED_BYTES = 16
 KEY_BYTES = 16
 SECRET_ENV = "PNEUMOHIL_SECRET"
 SECRET_MIN, SECRET_MAX = 16, 64
+#: the largest secret file: 64 bytes of hex with room for a 0x, spaces and newlines; a longer one
+#: is refused, never cut
+SECRET_FILE_MAX = 512
+#: where the public development secret is said to come from
+DEV_SOURCE = "the public development secret (--dev-secret: anyone can compute its keys)"
 #: public development secret: anyone can read it here; set your own for a real device
 DEFAULT_SECRET = hashlib.sha256(b"pneumohil public development secret").digest()
 
@@ -66,19 +78,31 @@ def parse_secret(text: str, where: str) -> bytes:
     return secret
 
 
-def load_secret(path: str | None = None, env=None) -> tuple[bytes, str]:
-    """(secret, where it came from): ``path``, else ``$PNEUMOHIL_SECRET``, else the public default."""
+def load_secret(path: str | None = None, env=None, dev: bool = False, *,
+                required: bool = True) -> tuple[bytes | None, str]:
+    """(secret, where it came from): ``path`` (``--secret-file``), else ``$PNEUMOHIL_SECRET``,
+    else, only when asked for by name (``dev``, ``--dev-secret``), the public development secret
+    with a warning on stderr.  None of them: ParameterError if ``required``, else (None, why)."""
+    from dbc.options import read_text
     env = os.environ if env is None else env
-    if path:
-        try:
-            with open(path, encoding="ascii") as f:
-                text = f.read(4096)
-            mode = os.stat(path).st_mode
-        except (OSError, UnicodeDecodeError) as e:
-            raise ParameterError(f"--secret-file {path}: cannot be read ({getattr(e, 'strerror', None) or e})") from None
+    if path is not None:
+        if not isinstance(path, str) or not path.strip():
+            raise ParameterError("--secret-file: empty path (leave it out for $PNEUMOHIL_SECRET)")
+        if dev:
+            raise ParameterError("--secret-file and --dev-secret: choose one")
+        text = read_text(path, "--secret-file", SECRET_FILE_MAX, encoding="ascii")
+        mode = os.stat(path).st_mode
         if mode & (stat.S_IRGRP | stat.S_IROTH):
             log.warning("--secret-file %s can be read by other users (chmod 600 it)", path)
         return parse_secret(text, f"--secret-file {path}"), f"file {path}"
-    if env.get(SECRET_ENV):
+    if SECRET_ENV in env and not dev:
+        if not env[SECRET_ENV].strip():
+            raise ParameterError(f"${SECRET_ENV} is set but empty (unset it, or set the secret's hex)")
         return parse_secret(env[SECRET_ENV], f"${SECRET_ENV}"), f"${SECRET_ENV}"
-    return DEFAULT_SECRET, "the built-in development secret (public: set --secret-file or $PNEUMOHIL_SECRET)"
+    if dev:
+        print(f"warning: security access uses {DEV_SOURCE}", file=sys.stderr, flush=True)
+        return DEFAULT_SECRET, DEV_SOURCE
+    why = f"no security secret: give --secret-file FILE, ${SECRET_ENV} (hex) or --dev-secret"
+    if required:
+        raise ParameterError(why)
+    return None, why

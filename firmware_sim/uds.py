@@ -94,18 +94,19 @@ class UdsServer:
 
     ``busy()`` tells whether the piston may be moving (no flashing then); ``on_activate(table)``
     is called when a new table becomes active; ``on_reset()`` on ECUReset.  ``secret`` is the
-    device's security secret (bytes, :mod:`firmware_sim.security`).
+    device's security secret (bytes, :mod:`firmware_sim.security`); None: the device has none,
+    and security access is refused (conditionsNotCorrect), so nothing can be written into it.
     """
 
     def __init__(self, banks, busy=lambda: False, on_activate=None, on_reset=None,
                  secret: bytes = DEFAULT_SECRET, max_attempts: int = 3, lockout: float = 1.0):
-        if not isinstance(secret, (bytes, bytearray)) or len(secret) < 16:
+        if secret is not None and (not isinstance(secret, (bytes, bytearray)) or len(secret) < 16):
             raise ValueError("the security secret must be at least 16 bytes")
         self.banks = banks
         self.busy = busy
         self.on_activate = on_activate
         self.on_reset = on_reset
-        self.secret = bytes(secret)
+        self.secret = None if secret is None else bytes(secret)
         self.max_attempts = max_attempts
         self.lockout = lockout
         self.session = 1
@@ -181,6 +182,9 @@ class UdsServer:
             raise UdsError(0x27, Nrc.SERVICE_NOT_SUPPORTED_IN_ACTIVE_SESSION)
         sub = req[1] & 0x7F
         now = time.monotonic()
+        if self.secret is None and sub in (1, 2):
+            raise UdsError(0x27, Nrc.CONDITIONS_NOT_CORRECT, "the controller has no security secret "
+                                                             "(--secret-file, $PNEUMOHIL_SECRET or --dev-secret)")
         if sub == 1:
             if now < self._locked_until:
                 raise UdsError(0x27, Nrc.REQUIRED_TIME_DELAY_NOT_EXPIRED)

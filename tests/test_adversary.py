@@ -301,3 +301,220 @@ def test_a_bench_that_fails_to_start_leaves_no_work_directory(bus_cfg, monkeypat
     with pytest.raises(dbc.BenchError, match="plant node exited"):
         run_bench(Scenario(bus=bus_cfg, timeout=30))
     assert made and not os.path.exists(made[0])
+
+
+# -- the files the project reads and writes, empty strings, the secret (issue 25) -------------
+def _limit_memory():
+    import resource
+    resource.setrlimit(resource.RLIMIT_AS, (6 << 30, 6 << 30))   # /dev/zero read whole ends here
+
+
+def _cli(*argv, timeout=60.0):
+    """``pneumohil ARGV`` in a process of its own, bounded: a command that hangs (a FIFO opened
+    for reading blocks until a writer comes) is killed by subprocess.run at ``timeout`` and the
+    test fails; nothing is left behind."""
+    env = {k: v for k, v in os.environ.items() if k != "PNEUMOHIL_SECRET"}
+    try:
+        p = subprocess.run([sys.executable, "-m", "tools", *argv], capture_output=True, text=True,
+                           timeout=timeout, env=env, stdin=subprocess.DEVNULL, preexec_fn=_limit_memory)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"pneumohil {' '.join(argv)} did not return within {timeout:g} s")
+    return p.returncode, p.stdout, p.stderr
+
+
+@pytest.fixture
+def fifo(tmp_path):
+    path = tmp_path / "fifo"
+    os.mkfifo(path)
+    return str(path)
+
+
+FIFO_INPUTS = [
+    ("firmware", "--coords", "{f}", "--max-scans", "1"),
+    ("firmware", "--bus-config", "{f}", "--max-scans", "1"),
+    ("firmware", "--secret-file", "{f}", "--max-scans", "1"),
+    ("flash", "{f}", "--dev-secret"),
+    ("flash", "{good}", "--secret-file", "{f}"),
+    ("table", "generate", "--uncertainty", "{f}", "--stroke", "400", "--mass", "200", "--pressure", "0.6",
+     "--out", "{tmp}/t"),
+    ("bench", "--scenario", "{f}"),
+    ("simulate", "--config", "{f}"),
+    ("table", "show", "{f}"),
+]
+
+
+@pytest.mark.parametrize("argv", FIFO_INPUTS, ids=lambda a: " ".join(a[:3]))
+def test_a_fifo_given_as_any_input_is_refused_by_name_at_once(argv, fifo, tmp_path, bus_cfg):
+    good = tmp_path / "good.bin"
+    good.write_bytes(b"\0" * 64)
+    args = [a.format(f=fifo, tmp=tmp_path, good=good) for a in argv]
+    if args[0] in ("firmware", "flash", "bench"):
+        args += ["--channel", bus_cfg.channel, "--port", str(bus_cfg.port)]
+    rc, _, err = _cli(*args, timeout=45.0)
+    assert rc == 2 and err.startswith("error: ") and "a FIFO, not a regular file" in err and fifo in err, err
+
+
+@pytest.mark.parametrize("argv", [("table", "show", "/dev/zero"), ("simulate", "--config", "/dev/urandom"),
+                                  ("table", "install", "/dev/zero", "--flash", "{tmp}/flash"),
+                                  ("bench", "--scenario", "/dev/zero")], ids=lambda a: " ".join(a[:3]))
+def test_a_device_given_as_an_input_is_refused_and_never_read(argv, tmp_path):
+    rc, _, err = _cli(*[a.format(tmp=tmp_path) for a in argv], timeout=45.0)
+    assert rc == 2 and "a character device, not a regular file" in err, err
+
+
+def test_an_input_over_its_size_limit_is_refused_without_reading_it(tmp_path):
+    from dbc.options import MAX_TEXT_BYTES, check_input, load_toml, read_input
+    big = tmp_path / "big.toml"
+    with open(big, "wb") as f:
+        f.truncate(MAX_TEXT_BYTES + 1)          # sparse: nothing is written, and nothing read
+    with pytest.raises(dbc.ParameterError, match=r"--scenario .*big.toml: is 1048577 bytes, more than the 1048576"):
+        load_toml(str(big), "--scenario")
+    with pytest.raises(dbc.ParameterError, match="more than the 10 allowed"):
+        read_input(str(big), "x", 10)
+    assert check_input(str(big), "table") == str(big)   # an image may be larger than a text (16 MiB)
+    with pytest.raises(dbc.ParameterError, match="empty path"):
+        check_input("", "table")
+
+
+def test_a_binary_uncertainty_set_is_refused_naming_the_file(tmp_path):
+    from tools.robust import load_uncertainty
+    f = tmp_path / "set.toml"
+    f.write_bytes(b"pressure = [\xff\xfe]\n")
+    with pytest.raises(dbc.ParameterError, match=r"--uncertainty .*set.toml: not valid TOML: not utf-8 text"):
+        load_uncertainty(str(f))
+
+
+def test_a_learned_record_slot_that_is_a_symlink_is_never_written_through(tmp_path):
+    from dbc.errors import FlashError
+    from firmware_sim.learning import LearnedStore
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious\n")
+    d = tmp_path / "learned"
+    store = LearnedStore(str(d))
+    os.symlink(victim, store.path("a"))
+    with pytest.raises(FlashError, match="symbolic link"):
+        store.save({})
+    assert victim.read_text() == "precious\n"
+    assert store.load() == {} and "learned record slot a" in store.errors["a"]   # nor read through
+
+
+def test_a_flash_bank_that_is_a_symlink_is_never_written_through(tmp_path):
+    from dbc.errors import FlashError
+    from firmware_sim.flash import FlashBanks
+    from firmware_sim.table import pack
+    from test_acceptance import good_table
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious\n")
+    banks = FlashBanks(str(tmp_path / "flash"))
+    os.symlink(victim, banks.path("a"))
+    with pytest.raises(FlashError, match="symbolic link"):
+        banks.install(pack(good_table(seq=1)))
+    assert victim.read_text() == "precious\n"
+    assert "symbolic link" in FlashBanks(str(tmp_path / "flash")).boot_errors["a"]
+
+
+@pytest.mark.parametrize("where", ["file", "under a file", "/proc", "unwritable"])
+def test_every_learned_dir_refusal_is_an_error_line_with_status_2(where, tmp_path, bus_cfg):
+    f = tmp_path / "plain"
+    f.write_text("x")
+    d = {"file": str(f), "under a file": str(f / "sub"), "/proc": "/proc/self/learned",
+         "unwritable": "/proc/self/fdinfo/learned"}[where]
+    from tools.cli import main
+    for argv in (["bench", "--learn", "--learned-dir", d, "--param", "L=200"],
+                 ["firmware", "--learn", "--stroke", "200", "--learned-dir", d, "--max-scans", "1"]):
+        with _captured() as err:
+            rc = main(argv + ["--channel", bus_cfg.channel, "--port", str(bus_cfg.port)])
+        assert rc == 2 and err.getvalue().startswith("error: --learned-dir"), (argv, err.getvalue())
+
+
+class _captured:
+    """stderr of an in-process command (argparse and main print there)."""
+
+    def __enter__(self):
+        import io
+        self.old, sys.stderr = sys.stderr, io.StringIO()
+        return sys.stderr
+
+    def __exit__(self, *exc):
+        sys.stderr = self.old
+
+
+def test_a_learning_report_says_stored_only_when_the_record_was_written():
+    from tools.commands.bench import _record_line
+    assert "stored in d (record 3)" in _record_line({"directory": "d", "sequence": 3, "stored": True, "write_errors": 0})
+    line = _record_line({"directory": "d", "sequence": 0, "stored": False, "write_errors": 2,
+                         "last_error": "Permission denied"})
+    assert line.strip().startswith("NOT stored in d: 2 write(s) failed") and "stored in d (" not in line
+    assert "nothing stored" in _record_line({"directory": "d", "sequence": 0, "stored": False, "write_errors": 0})
+
+
+EMPTY = [["simulate", "--preset", ""], ["compare", "--preset", ""], ["optimize", "--preset", ""],
+         ["table", "generate", "--preset", ""], ["bench", "--preset", ""], ["bench", "--channel", ""],
+         ["plant", "--cpu", ""], ["bench", "--learn", "--learned-dir", ""], ["firmware", "--secret-file", ""],
+         ["flash", "x.bin", "--secret-file", ""], ["flash", ""], ["firmware", "--channel", " "]]
+
+
+@pytest.mark.parametrize("argv", EMPTY, ids=" ".join)
+def test_an_empty_string_is_refused_by_name_never_taken_as_the_default(argv):
+    from tools.cli import main
+    with _captured() as err:
+        rc = main(argv)
+    assert rc == 2 and "empty value" in err.getvalue(), err.getvalue()
+    opt = next((a for a in argv if a.startswith("--")), None)
+    assert opt is None or opt in err.getvalue()
+
+
+def test_empty_names_are_refused_below_the_command_line_too():
+    from tools.commands.common import preset_base
+    with pytest.raises(dbc.ParameterError, match="--preset: empty"):
+        preset_base("")
+    with pytest.raises(dbc.ParameterError, match="bus channel must be a name"):
+        dbc.open_bus(dbc.BusConfig(channel=""))
+
+
+@pytest.mark.parametrize("table", ["speed = 1", "faults = 5"])
+def test_bus_keys_python_can_does_not_know_are_refused_not_passed_on(table, tmp_path):
+    cfg = tmp_path / "bus.toml"
+    cfg.write_text(f"[bus]\n{table}\n")
+    rc, _, err = _cli("firmware", "--bus-config", str(cfg), "--max-scans", "1", timeout=45.0)
+    key = table.split()[0]
+    assert rc == 2 and f"bus keyword(s) {key} unknown to python-can's udp_multicast interface" in err, err
+    sc = tmp_path / "sc.toml"
+    sc.write_text(f"[bus]\nchannel = 'ff11::7068:77'\n{table}\n")
+    from tools.bench import load_scenario
+    with pytest.raises(dbc.ParameterError, match=f"{key} unknown"):
+        load_scenario(str(sc)).validate()
+    assert dbc.BusConfig(extra={"receive_own_messages": True}).kwargs()["receive_own_messages"] is True
+
+
+def test_the_public_secret_only_by_name_and_every_use_warns(tmp_path, bus_cfg, capsys):
+    from firmware_sim.security import DEFAULT_SECRET, load_secret
+    with pytest.raises(dbc.ParameterError, match="no security secret: give --secret-file"):
+        load_secret(None, env={})
+    assert load_secret(None, env={}, dev=True)[0] == DEFAULT_SECRET
+    assert "warning: security access uses the public development secret" in capsys.readouterr().err
+    with pytest.raises(dbc.ParameterError, match="PNEUMOHIL_SECRET is set but empty"):
+        load_secret(None, env={"PNEUMOHIL_SECRET": ""})
+    img = tmp_path / "t.bin"
+    img.write_bytes(b"\0" * 64)
+    from tools.cli import main
+    with _captured() as err:
+        rc = main(["flash", str(img), "--channel", bus_cfg.channel, "--port", str(bus_cfg.port)])
+    assert rc == 2 and "no security secret" in err.getvalue(), err.getvalue()   # flash: no silent default
+
+
+def test_a_secret_file_over_its_limit_is_refused_not_cut(tmp_path):
+    from firmware_sim.security import load_secret
+    f = tmp_path / "key"
+    f.write_text(" " * 4064 + "ab" * 32)           # was cut at 4096 characters: a 16-byte secret
+    os.chmod(f, 0o600)
+    with pytest.raises(dbc.ParameterError, match=r"--secret-file .*: is 4128 bytes, more than the 512 allowed"):
+        load_secret(str(f), env={})
+
+
+def test_a_controller_without_a_secret_refuses_security_access(tmp_path):
+    from firmware_sim.flash import FlashBanks
+    from firmware_sim.uds import Nrc, UdsServer
+    s = UdsServer(FlashBanks(str(tmp_path)), secret=None)
+    assert s.handle(b"\x10\x02")[0] == 0x50
+    assert s.handle(b"\x27\x01") == bytes([0x7F, 0x27, Nrc.CONDITIONS_NOT_CORRECT])

@@ -109,5 +109,5 @@ def test_flash_without_a_controller_says_so(capsys, tmp_path, bus_cfg):
     run(capsys, "table", "generate", "--stroke", "400", "--mass", "200", "--pressure", "0.6", "--out", stem,
         "--no-progress")
     rc, _, err = run(capsys, "flash", stem + ".bin", "--channel", bus_cfg.channel, "--port", str(bus_cfg.port),
-                     "--no-progress")
+                     "--no-progress", "--dev-secret")
     assert rc == 3 and "programming session: no answer from the controller" in err

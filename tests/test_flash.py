@@ -125,7 +125,8 @@ def test_download_protocol_order_and_block_counter(tmp_path):
 # -- over the bus -------------------------------------------------------------------------------
 def controller(cfg, flash, *extra):
     return NodeProcess(node_command("firmware_sim", *bus_args(cfg), "--flash", flash, "--stroke", "400", "--mass",
-                                    "250", "--pressure", "0.6", "--scan-period", "1", *extra), "firmware")
+                                    "250", "--pressure", "0.6", "--scan-period", "1", "--dev-secret", *extra),
+                       "firmware")
 
 
 def wait_status(cfg, timeout=20.0):

@@ -139,7 +139,7 @@ def test_flash_json_follows_the_schema(capsys, bus_cfg, tmp_path):
     with controller(bus_cfg, flash, "--duration", "30") as fw:
         assert wait_status(bus_cfg) is not None
         rc, doc = _run(capsys, "flash", str(img), "--json", "--no-progress", "-c", bus_cfg.channel,
-                       "--port", str(bus_cfg.port))
+                       "--port", str(bus_cfg.port), "--dev-secret")
         fw.stop()
     assert rc == 0 and doc["check_status"] == "00" and doc["bytes"] == img.stat().st_size
     check_document(doc, "flash")

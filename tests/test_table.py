@@ -259,7 +259,7 @@ def test_end_to_end_generate_install_bench_between_grid_points(tmp_path, bus_cfg
     from tools.processes import NodeProcess, node_command
     with NodeProcess(node_command("firmware_sim", "--channel", bus_cfg.channel, "--port", str(bus_cfg.port),
                                   "--flash", str(flash), "--stroke", "400", "--mass", "250", "--pressure", "0.6",
-                                  "--duration", "30"), "firmware"):
+                                  "--duration", "30", "--dev-secret"), "firmware"):
         with dbc.Network(dbc.open_bus(bus_cfg)) as net:
             assert net.wait_for("ControllerStatus", timeout=20)
         flash_image(read_image(str(tmp_path / "gen.hex")), bus_cfg)

@@ -187,7 +187,8 @@ def test_a_read_only_flash_over_the_bus_gives_an_nrc_and_the_controller_runs_on(
     os.mkdir(flash / "bank_b.img")
     stats = tmp_path / "fw.json"
     with NodeProcess(node_command("firmware_sim", *bus_args(bus_cfg), "--flash", str(flash), "--stroke", "400",
-                                  "--mass", "250", "--pressure", "0.6", "--duration", "30", "--stats", str(stats)),
+                                  "--mass", "250", "--pressure", "0.6", "--duration", "30", "--stats", str(stats),
+                                  "--dev-secret"),
                      "firmware") as fw:
         with dbc.Network(dbc.open_bus(bus_cfg)) as net:
             assert net.wait_for("ControllerStatus", timeout=20)
@@ -285,7 +286,10 @@ def test_the_secret_comes_from_a_file_or_the_environment_never_a_default_silentl
     os.chmod(f, 0o600)
     assert load_secret(str(f), env={}) == (bytes.fromhex("00112233445566778899aabbccddeeff"), f"file {f}")
     assert load_secret(None, env={SECRET_ENV: "ab" * 20})[0] == b"\xab" * 20
-    secret, source = load_secret(None, env={})
+    with pytest.raises(dbc.ParameterError, match="no security secret"):
+        load_secret(None, env={})                        # the public one only when asked for by name
+    assert load_secret(None, env={}, required=False)[0] is None
+    secret, source = load_secret(None, env={}, dev=True)
     assert secret == DEFAULT_SECRET and "public" in source
     f.write_text("not hex")
     with pytest.raises(dbc.ParameterError, match="--secret-file .* hex"):

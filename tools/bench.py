@@ -182,7 +182,7 @@ def load_scenario(path: str, base: Scenario | None = None) -> Scenario:
     (drop, delay_ms, corrupt, freeze_counter_at_s, kill_plant_at_s, kill_controller_at_s, seed);
     [bench] also takes busy_wait (true/false) and poll_spin_us."""
     from tools.commands.common import load_toml
-    doc = load_toml(path)
+    doc = load_toml(path, "--scenario")
     unknown = set(doc) - {"bench", "params", "bus", "faults"}
     if unknown:
         raise ParameterError(f"{path}: unknown table(s) {', '.join(sorted(unknown))}")

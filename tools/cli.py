@@ -7,6 +7,7 @@ import logging
 import sys
 
 from dbc.errors import EXIT_INPUT, EXIT_INTERRUPTED, PneumohilError, exit_status
+from dbc.nodecli import Parser as NodeParser
 
 __all__ = ["main", "COMMANDS", "describe_error"]
 
@@ -22,13 +23,10 @@ COMMANDS = {
 }
 
 
-class Parser(argparse.ArgumentParser):
+class Parser(NodeParser):
     """argparse, with its refusals printed like every other: ``error: ...`` first, exit status 2;
-    no abbreviated options (``--secret`` must not quietly mean ``--secret-file``)."""
-
-    def __init__(self, *args, **kwargs):
-        kwargs.setdefault("allow_abbrev", False)
-        super().__init__(*args, **kwargs)
+    no abbreviated options (``--secret`` must not quietly mean ``--secret-file``); an empty
+    value refused by name (:class:`dbc.nodecli.Parser`)."""
 
     def error(self, message):
         self.exit(EXIT_INPUT, f"error: {message}\n(see {self.prog} --help)\n")

@@ -184,16 +184,7 @@ class UncertaintySet:
 
 def load_uncertainty(path: str, base: CylinderParams | None = None) -> UncertaintySet:
     """Read and check an uncertainty file (TOML); every fault names the key."""
-    try:
-        import tomllib
-    except ModuleNotFoundError:  # pragma: no cover - Python 3.10
-        import tomli as tomllib
-    try:
-        with open(path, "rb") as f:
-            doc = tomllib.load(f)
-    except OSError as e:
-        raise ParameterError(f"--uncertainty {path}: {e.strerror or e}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ParameterError(f"--uncertainty {path}: not valid TOML: {e}") from None
+    from dbc.options import load_toml
+    doc = load_toml(path, "--uncertainty")
     return UncertaintySet.from_dict(doc, where=f"--uncertainty {path}").validate(base)
 

@@ -7,7 +7,7 @@ from dataclasses import replace
 import dbc
 from dbc.errors import ParameterError
 
-from dbc.options import arg_number, arg_whole, check_input, check_output
+from dbc.options import arg_number, arg_whole, check_directory, check_input, check_output
 
 from .common import PLOT_SUFFIXES, print_json
 
@@ -64,7 +64,7 @@ def add_subparser(sub) -> None:
 
 def _scenario_tables(path: str) -> set:
     from .common import load_toml
-    return set(load_toml(path))
+    return set(load_toml(path, "--scenario"))
 
 
 def scenario_from_args(args):
@@ -108,12 +108,13 @@ def scenario_from_args(args):
             # design (the conservative start); the run fails only above that
             ch["max_impact"] = 0.3
     elif args.learned_dir:
-        from dbc.errors import ParameterError
         raise ParameterError("--learned-dir is for --learn")
     if args.poll_spin is not None:
         ch["poll_spin"] = dbc.poll_spin_from_args(args)
-    if args.preset:
+    if args.preset is not None:
+        from dbc.options import nonempty
         from plant.presets import user_values
+        nonempty(args.preset, "--preset")
         ch["params"] = {**user_values(args.preset), **sc.params}
     if args.param:
         from .common import param_items
@@ -130,13 +131,7 @@ def scenario_from_args(args):
             ch["bitrate"] = cfg.bitrate
     sc = replace(sc, **ch).validate()
     if sc.learn and sc.learned_dir:
-        import os
-        if os.path.exists(sc.learned_dir) and not os.path.isdir(sc.learned_dir):
-            raise ParameterError(f"--learned-dir {sc.learned_dir} is a file, not a directory")
-        try:
-            os.makedirs(sc.learned_dir, exist_ok=True)     # checked and made only once the rest is valid
-        except OSError as e:
-            raise ParameterError(f"--learned-dir {sc.learned_dir}: {e.strerror or e}") from None
+        check_directory(sc.learned_dir, "--learned-dir")   # checked and made only once the rest is valid
     if sc.params:     # checked above (each value named); the scenario carries numbers, as TOML would
         sc = replace(sc, params={k: (v if k == "valve" else float(v)) for k, v in sc.params.items()})
     return sc
@@ -184,6 +179,19 @@ EXIT_STATUS = {"completed": 0, "impact limit exceeded": 3}
 
 def _f(v, spec, none="-"):
     return none if v is None else format(v, spec)
+
+
+def _record_line(rec: dict | None) -> str:
+    """Where the learned record went: "stored" only when it is on flash (every write went through)."""
+    if not rec:
+        return "  not stored (no directory)"
+    if rec.get("write_errors"):
+        return (f"  NOT stored in {rec['directory']}: {rec['write_errors']} write(s) failed"
+                + (f" ({rec['last_error']})" if rec.get("last_error") else "")
+                + (f"; record {rec['sequence']} there is older" if rec.get("sequence") else ""))
+    if not rec.get("stored", rec.get("sequence")):
+        return f"  nothing stored in {rec['directory']} (no record written)"
+    return f"  stored in {rec['directory']} (record {rec['sequence']})"
 
 
 def print_report(rep: dict) -> None:
@@ -251,7 +259,7 @@ def print_report(rep: dict) -> None:
             print(f"  learned {k}: {d['correction_mm']:+.3f} mm ({d['mode']}, {d['strokes']} strokes, "
                   f"{d['turn_backs']} turn-backs)")
         rec = lr.get("record")
-        print(f"  stored in {rec['directory']} (record {rec['sequence']})" if rec else "  not stored (no directory)")
+        print(_record_line(rec))
     for e in rep.get("events", []):
         print(f"event: {e}")
     if rep.get("relay"):

@@ -6,12 +6,7 @@ import math
 import sys
 from contextlib import contextmanager
 
-try:
-    import tomllib
-except ModuleNotFoundError:  # pragma: no cover - Python 3.10
-    import tomli as tomllib
-
-from dbc.options import arg_number, check_input
+from dbc.options import arg_number
 from plant import CylinderParams, ParameterError, from_user_units
 from plant.params import USER_UNITS
 
@@ -59,13 +54,10 @@ def add_param_options(p, integration: tuple = ("step", "t_max", "integrator")) -
         n.add_argument("--integrator", default="rk4", help="Runge-Kutta tableau (rk4, rk38, heun)")
 
 
-def load_toml(path: str) -> dict:
-    check_input(path, "file")
-    try:
-        with open(path, "rb") as f:
-            return tomllib.load(f)
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise ParameterError(f"{path}: not valid TOML: {e}") from None
+def load_toml(path: str, option: str = "--config") -> dict:
+    """A TOML input under the project's file rules (:func:`dbc.options.load_toml`)."""
+    from dbc.options import load_toml as _load
+    return _load(path, option)
 
 
 def check_work(steps: float, what: str, record: bool = False) -> int:
@@ -128,9 +120,11 @@ def param_items(items) -> dict:
 
 
 def preset_base(name):
-    """The cylinder of ``--preset NAME`` (None: the paper's)."""
-    if not name:
+    """The cylinder of ``--preset NAME`` (None: the paper's; an empty name is refused)."""
+    if name is None:
         return None
+    from dbc.options import nonempty
+    nonempty(name, "--preset")
     from plant.presets import preset
     return preset(name)
 

@@ -12,10 +12,13 @@ def add_subparser(sub) -> None:
                        description="Download a table image (.bin or .hex) into a running controller over "
                                    "UDS (ISO 14229) on ISO-TP (ISO 15765).  The security key is the HMAC of "
                                    "the controller's seed with the device secret: from --secret-file, else "
-                                   "$PNEUMOHIL_SECRET (hex), else the public development secret.")
+                                   "$PNEUMOHIL_SECRET (hex), else (only with --dev-secret) the public development "
+                                   "secret; none of them is refused.")
     p.add_argument("file")
     p.add_argument("--secret-file", metavar="FILE",
                    help="the device's security secret, 16..64 bytes as hex (never on the command line)")
+    p.add_argument("--dev-secret", action="store_true",
+                   help="use the public development secret (anyone can compute its keys; warns on stderr)")
     p.add_argument("--timeout", type=arg_number(0.05, 60.0, "s"), default=2.0, metavar="S",
                    help="wait this long for each answer (default 2)")
     p.add_argument("--no-reset", action="store_true", help="do not reset the controller afterwards")
@@ -31,7 +34,7 @@ def _do_flash(args) -> int:
     from tools.table import read_image
     from .common import progress_bar
     check_input(args.file, "flash")
-    secret, _ = load_secret(args.secret_file)
+    secret, _ = load_secret(args.secret_file, dev=args.dev_secret)
     bus_cfg = dbc.bus_config_from_args(args)
     image = read_image(args.file)
     with progress_bar(len(image), "flash", not args.no_progress) as up:
