@@ -371,6 +371,12 @@ def encode_record(states: dict, sequence: int) -> bytes:
     return data + _CRC.pack(zlib.crc32(data))
 
 
+def record_length_ok(n: int) -> bool:
+    """Whether ``n`` bytes can be a learned record (a header, 0..MAX_ENTRIES entries, a CRC)."""
+    body = n - _HEAD.size - _CRC.size
+    return body >= 0 and body % _ENTRY.size == 0 and body // _ENTRY.size <= MAX_ENTRIES
+
+
 def decode_record(data: bytes, config: LearnConfig | None = None) -> tuple[int, dict]:
     """(sequence, states) of a record; RecordError names what is wrong.  Besides the layout and
     the CRC every value must be one the learner could have written (``config``'s slope bounds,

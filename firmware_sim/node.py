@@ -14,6 +14,7 @@ import os
 import sys
 import json
 import logging
+import math
 import threading
 import time
 from collections import Counter, deque
@@ -451,12 +452,32 @@ class _LearnedAccess:
         seq = self.node.learned_store.sequence if self.node.learned_store else 0
         return encode_record(lr.states, seq)
 
+    @property
+    def config(self):
+        """What a written record is validated against (the learner's slope bounds)."""
+        return self.node.program.learner.config
+
     def reset(self) -> None:
         lr = self.node.program.learner
         lr.reset()
         if self.node.learned_store is not None:
             self.node.learned_store.erase()
         log.warning("learned braking corrections reset over UDS")
+        self.node.io.send_learning()
+
+    def write(self, states: dict) -> None:
+        """A whole learned record written by a tester (already validated as a stored one):
+        stored first (FlashError: nothing changes), then the learner takes it."""
+        lr = self.node.program.learner
+        store = self.node.learned_store
+        if store is not None:
+            store.flush()
+            store.save(states)
+        lr.reset()
+        for k, st in states.items():
+            st.prev_c = st.prev_v = math.nan     # no secant across controllers
+            lr.states[k] = st
+        log.warning("learned braking corrections written over UDS (%d entries)", len(states))
         self.node.io.send_learning()
 
 

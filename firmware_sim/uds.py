@@ -4,7 +4,9 @@ Services: DiagnosticSessionControl (0x10), ECUReset (0x11), SecurityAccess (0x27
 RoutineControl (0x31, routine 0xFF01: check the downloaded image and activate it),
 RequestDownload (0x34), TransferData (0x36), RequestTransferExit (0x37), TesterPresent (0x3E),
 and for the learned braking corrections ReadDataByIdentifier (0x22) / WriteDataByIdentifier
-(0x2E, 0x00 = reset; a non-default session, security access, the piston at rest) on DID 0xF1A0.
+(0x2E: 0x00 = reset, or a whole learned record, validated as a stored one; a non-default session,
+security access, the piston at rest; checked in ISO 14229-1's order, see ``_write_did``) on DID
+0xF1A0.
 Refusals are negative responses with the standard codes (:class:`Nrc`); the old table stays
 active whatever a download does.  :class:`UdsServer` is pure protocol logic on byte strings;
 :class:`IsoTpLink` carries it over ISO-TP (can-isotp) on the node's :class:`dbc.Network`.
@@ -320,24 +322,44 @@ class UdsServer:
         return bytes([0x62]) + req[1:3] + self.learned.read()
 
     def _write_did(self, req):
-        """WriteDataByIdentifier LEARNED_DID with the one byte 0x00: forget what was learned
-        (both directions, every payload mass).  Extended or programming session, unlocked, piston
-        at rest."""
-        if len(req) < 3:
-            raise UdsError(0x2E, Nrc.INCORRECT_MESSAGE_LENGTH)
+        """WriteDataByIdentifier LEARNED_DID: the one byte 0x00 forgets what was learned (both
+        directions, every payload mass); a whole learned record (the layout ReadDataByIdentifier
+        gives, :func:`firmware_sim.learning.encode_record`) replaces it, validated as a stored
+        record is, so that commissioning can be copied from one controller to another.
+
+        The checks in ISO 14229-1's order (the NRC of the first that fails is the answer): the
+        service in the active session (extended or programming, else 0x7F); the minimum length,
+        SID + DID + one data byte (0x13); the DID supported (0x31); security access (0x33); the
+        total length, one byte or a record's length (0x13); the piston at rest (0x22); the data
+        in range, 0x00 or a valid record (0x31); the write itself (0x72)."""
+        if self.session == 1:
+            raise UdsError(0x2E, Nrc.SERVICE_NOT_SUPPORTED_IN_ACTIVE_SESSION, "default session")
+        if len(req) < 4:
+            raise UdsError(0x2E, Nrc.INCORRECT_MESSAGE_LENGTH, "no data record")
         did = int.from_bytes(req[1:3], "big")
         if did != LEARNED_DID or self.learned is None:
             raise UdsError(0x2E, Nrc.REQUEST_OUT_OF_RANGE, f"data identifier 0x{did:04X}")
-        if req[3:] != b"\x00":
-            raise UdsError(0x2E, Nrc.REQUEST_OUT_OF_RANGE, "only 0x00 (reset) can be written to the learned record")
-        if self.session == 1:
-            raise UdsError(0x2E, Nrc.SERVICE_NOT_SUPPORTED_IN_ACTIVE_SESSION, "default session")
         if not self.unlocked:
             raise UdsError(0x2E, Nrc.SECURITY_ACCESS_DENIED)
+        data = bytes(req[3:])
+        from .learning import RecordError, decode_record, record_length_ok
+        if len(data) != 1 and not record_length_ok(len(data)):
+            raise UdsError(0x2E, Nrc.INCORRECT_MESSAGE_LENGTH,
+                           f"{len(data)} bytes are neither the reset byte nor a learned record")
         if self.busy():
             raise UdsError(0x2E, Nrc.CONDITIONS_NOT_CORRECT, "the piston may be moving")
+        if len(data) == 1:
+            if data != b"\x00":
+                raise UdsError(0x2E, Nrc.REQUEST_OUT_OF_RANGE, "only 0x00 (reset) or a whole record can be written")
+            action, arg = self.learned.reset, ()
+        else:
+            try:
+                _, states = decode_record(data, getattr(self.learned, "config", None))
+            except RecordError as e:
+                raise UdsError(0x2E, Nrc.REQUEST_OUT_OF_RANGE, f"learned record refused: {e}") from None
+            action, arg = self.learned.write, (states,)
         try:
-            self.learned.reset()
+            action(*arg)
         except FlashError as e:
             raise UdsError(0x2E, Nrc.GENERAL_PROGRAMMING_FAILURE, str(e)) from None
         return bytes([0x6E]) + req[1:3]

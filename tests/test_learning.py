@@ -667,3 +667,78 @@ def test_a_learning_controller_starts_at_a_robust_tables_braking_start(robust_ma
                               dwell_scans=300, flash_dir=flash, cylinder=(0.4, 350.0, 0.6e6), learn=LearnConfig(),
                               learned_dir=str(tmp_path / "rec"), learn_start_auto=True)
         assert node.program.learner.config.start_offset == want, (flash, node.table_note)
+
+
+def test_write_data_by_identifier_checks_in_iso_14229_order():
+    """ISO 14229-1's order for 0x2E: session (0x7F), minimum length (0x13), DID (0x31), security
+    (0x33), total length (0x13), conditions (0x22), data range (0x31).  Before, the data were
+    judged first: 0x31 in the default session, 0x31 locked, 0x31 with no data."""
+    import tempfile
+    from test_uds import Busy, nrc, unlock
+    from firmware_sim.flash import FlashBanks
+    from firmware_sim.uds import Nrc, UdsServer
+    with tempfile.TemporaryDirectory() as d:
+        busy = Busy()
+        s = UdsServer(FlashBanks(d), busy=busy)
+
+        class Access:
+            def read(self):
+                return b""
+
+            def reset(self):
+                pass
+        s.learned = Access()
+        assert nrc(s.handle(b"\x2E\xF1\xA0\x01")) == Nrc.SERVICE_NOT_SUPPORTED_IN_ACTIVE_SESSION
+        assert s.handle(b"\x10\x03")[0] == 0x50                   # extended session, locked
+        assert nrc(s.handle(b"\x2E\xF1\xA0")) == Nrc.INCORRECT_MESSAGE_LENGTH
+        assert nrc(s.handle(b"\x2E\x12\x34\x00")) == Nrc.REQUEST_OUT_OF_RANGE
+        assert nrc(s.handle(b"\x2E\xF1\xA0\x01")) == Nrc.SECURITY_ACCESS_DENIED
+        unlock(s)
+        assert nrc(s.handle(b"\x2E\xF1\xA0\x00\x00")) == Nrc.INCORRECT_MESSAGE_LENGTH
+        busy.moving = True
+        assert nrc(s.handle(b"\x2E\xF1\xA0\x01")) == Nrc.CONDITIONS_NOT_CORRECT
+        busy.moving = False
+        assert nrc(s.handle(b"\x2E\xF1\xA0\x01")) == Nrc.REQUEST_OUT_OF_RANGE
+
+
+def test_a_whole_learned_record_copied_over_uds_is_validated_stored_and_used(tmp_path):
+    """Commissioning copied from one controller to another: the record read from the first,
+    written into the second, which stores it and learns on from it; a record that would not be
+    accepted from flash (a bad CRC, an absurd correction) is refused with 0x31 and changes nothing."""
+    from test_uds import nrc, server, unlock
+    from firmware_sim.learning import LearnedStore
+    from firmware_sim.uds import LEARNED_DID, Nrc
+    first = encode_record(_states(), 5)
+    s, _, _, _ = server(tmp_path)
+    store = LearnedStore(str(tmp_path / "learned"))
+    lr = Learner(LearnConfig(), 0.01, 0.39)
+
+    class Access:
+        config = lr.config
+
+        def read(self):
+            return encode_record(lr.states, store.sequence)
+
+        def reset(self):
+            lr.reset()
+
+        def write(self, states):
+            store.save(states)
+            lr.states.clear()
+            lr.states.update(states)
+    s.learned = Access()
+    unlock(s)
+    did = LEARNED_DID.to_bytes(2, "big")
+    bad = bytearray(first)
+    bad[-1] ^= 0xFF
+    assert nrc(s.handle(b"\x2E" + did + bytes(bad))) == Nrc.REQUEST_OUT_OF_RANGE
+    absurd = {k: v for k, v in _states().items()}
+    next(iter(absurd.values())).correction = 0.5               # 500 mm: no learner writes that
+    assert nrc(s.handle(b"\x2E" + did + encode_record(absurd, 1))) == Nrc.REQUEST_OUT_OF_RANGE
+    assert not lr.states and store.sequence == 0
+    assert s.handle(b"\x2E" + did + first) == b"\x6E" + did
+    assert {k: v.correction for k, v in lr.states.items()} == {k: v.correction for k, v in _states().items()}
+    assert {k: v.correction for k, v in LearnedStore(store.dir).load().items()} == \
+        {k: v.correction for k, v in _states().items()}
+    r = s.handle(b"\x22" + did)
+    assert decode_record(r[3:])[1].keys() == _states().keys()
