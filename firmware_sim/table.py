@@ -30,7 +30,11 @@ What an image must be, beyond its layout (:meth:`CoordinateTable.validate`, for 
 
 * axes of a cylinder that exists (:data:`PLAUSIBLE`): strokes 10 mm .. 2 m, moving masses
   0.1 .. 10 000 kg, supply pressures 0.15 .. 1.6 MPa absolute;
-* every coordinate within its own stroke, [x01, L - x01], extend x1 <= x2, retract x1 >= x2;
+* every coordinate within its own stroke, [x01, L - x01], extend x1 <= x2, retract x1 >= x2, and
+  each braking start at least 1 um past its stroke's start (else no acceleration: the piston
+  never gets going, the controller starts no stroke and ``table verify`` could not simulate one);
+* ``kernel.method`` one of rk4, dopri5 and ``kernel.rtol`` a number (the proof's stroke kernel,
+  which ``table verify`` runs again);
 * the control map exactly Fig. 1's ``0 1 0 1 0 1``: the controller's program wants the valve
   positions of that map (its ``--valve`` only decides which solenoids give a position) and takes
   no other, so an image that says anything else is refused rather than shown and ignored;
@@ -89,7 +93,9 @@ META_NESTED = {"cycle": {"from_rest": bool, "dwell_s": (0.0, 60.0)},
                "promise": {"v_on_time_max_m_s": (0.0, 100.0), "v_late_max_m_s": (0.0, 100.0),
                            "max_impact_m_s": (0.0, 100.0)},
                "entries": {"v_on_time_m_s": "list", "v_late_m_s": "list", "max_impact_m_s": "list",
-                           "air_supply_nl": "list"}}
+                           "air_supply_nl": "list"},
+               # the stroke kernel the proof used, for table verify to prove it again the same way
+               "kernel": {"method": frozenset({"rk4", "dopri5"}), "rtol": ("number", 1e-14, 1e-1)}}
 #: metadata ``params`` (the model's cylinder, SI): key -> (low, high); x01/x02 also below L/2
 PARAM_KEYS = {"k": (1.0, 1.7), "R": (100.0, 1000.0), "Tm": (150.0, 500.0), "Ta": (150.0, 500.0),
               "pa": (0.05e6, 0.15e6), "pm": (0.15e6, 1.6e6), "f1": (1e-9, 1e-2), "f2": (1e-9, 1e-2),
@@ -164,6 +170,16 @@ class CoordinateTable:
                 i = tuple(int(v) for v in np.argwhere(bad)[0])
                 raise TableError(f"{name} at grid point {i} = {e[i + (j,)] * 1e3:.3f} mm is outside the stroke "
                                  f"[{x01 * 1e3:.3f}, {(self.stroke[i[0]] - x01) * 1e3:.3f}] mm")
+        # a braking start at the stroke's own start leaves no acceleration: the piston would
+        # never get going (the controller starts no stroke, table verify cannot simulate one)
+        for j, start, name in ((0, np.broadcast_to(lo + 1e-9 + 1e-6, e[..., 0].shape), "extend x1"),
+                               (2, np.broadcast_to(hi - 1e-9 - 1e-6, e[..., 2].shape), "retract x1")):
+            bad = (e[..., j] <= start) if j == 0 else (e[..., j] >= start)
+            if np.any(bad):
+                i = tuple(int(v) for v in np.argwhere(bad)[0])
+                raise TableError(f"{name} at grid point {i} = {e[i + (j,)] * 1e3:.3f} mm is at the stroke's start "
+                                 f"({(x01 if j == 0 else self.stroke[i[0]] - x01) * 1e3:.3f} mm): no acceleration, "
+                                 "the piston would never get going")
         if np.any(e[..., 0] > e[..., 1]):
             i = tuple(int(v) for v in np.argwhere(e[..., 0] > e[..., 1])[0])
             raise TableError(f"extend x1 after x2 at grid point {i}")
@@ -283,6 +299,11 @@ def _check_nested(where: str, v, rule) -> None:
         ok, want = not isinstance(v, bool) and isinstance(v, int) and v >= 0, "a whole number >= 0"
     elif rule == "list":
         ok, want = isinstance(v, list) and all(x is None or _is_number(x) for x in v), "a list of numbers or null"
+    elif isinstance(rule, frozenset):
+        ok, want = isinstance(v, str) and v in rule, "one of " + ", ".join(sorted(rule))
+    elif rule[0] == "number":
+        _, lo, hi = rule
+        ok, want = _is_number(v) and lo <= v <= hi, f"a number within {lo:g}..{hi:g}"
     else:
         lo, hi = rule
         ok, want = v is None or (_is_number(v) and lo <= v <= hi), f"null or a number within {lo:g}..{hi:g}"

@@ -1,6 +1,7 @@
 """The bench against someone else on its bus: spoofed commands, a jumping counter, malformed
 datagrams, a flood; and a bench that is itself SIGKILLed."""
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -518,3 +519,51 @@ def test_a_controller_without_a_secret_refuses_security_access(tmp_path):
     s = UdsServer(FlashBanks(str(tmp_path)), secret=None)
     assert s.handle(b"\x10\x02")[0] == 0x50
     assert s.handle(b"\x27\x01") == bytes([0x7F, 0x27, Nrc.CONDITIONS_NOT_CORRECT])
+
+
+# -- one acceptance rule for the controller, table install and table verify (issue 25, item 7) --
+def _one_point_table(meta, entries=(0.27, 0.29, 0.03, 0.01)):
+    import numpy as np
+    from firmware_sim.table import CoordinateTable
+    t = CoordinateTable(np.array([0.3]), np.array([100.0]), np.array([0.6e6]), np.zeros((1, 1, 1, 4)),
+                        sequence=2, metadata=meta)
+    t.entries[0, 0, 0] = entries
+    return t
+
+
+@pytest.mark.parametrize("meta, entries, needle", [
+    ({"params": {"x01": 0.01}, "kernel": {"method": "dopri5", "rtol": "abc"}}, None,
+     "metadata kernel.rtol must be a number"),
+    ({"params": {"x01": 0.01}, "kernel": {"method": "euler", "rtol": 1e-8}}, None,
+     "metadata kernel.method must be one of dopri5, rk4"),
+    ({"params": {"x01": 0.01}}, (0.01, 0.01, 0.03, 0.01), "extend x1 at grid point (0, 0, 0) = 10.000 mm is at the "
+                                                          "stroke's start"),
+    ({"params": {"x01": 0.01}}, (0.27, 0.29, 0.29, 0.01), "retract x1 at grid point (0, 0, 0) = 290.000 mm is at the "
+                                                          "stroke's start"),
+])
+def test_an_image_the_controller_could_not_run_is_refused_by_install_verify_and_the_controller(
+        meta, entries, needle, tmp_path):
+    from firmware_sim.flash import FlashBanks
+    from firmware_sim.table import TableError, pack, unpack
+    t = _one_point_table({"params": {"x01": 0.01}})
+    good = pack(t)
+    bad_t = _one_point_table(meta, entries or (0.27, 0.29, 0.03, 0.01))
+    with pytest.raises(TableError, match=re.escape(needle)):
+        pack(bad_t)                                           # the generator cannot write it
+    # the same image built by hand, CRC and all: every reader refuses it through unpack
+    object.__setattr__(bad_t, "validate", lambda: bad_t)
+    raw = pack(bad_t)
+    with pytest.raises(TableError, match=re.escape(needle)):
+        unpack(raw)
+    img = tmp_path / "bad.bin"
+    img.write_bytes(raw)
+    from tools.cli import main
+    for argv in (["table", "install", str(img), "--flash", str(tmp_path / "flash")], ["table", "verify", str(img)]):
+        with _captured() as err:
+            assert main(argv) == 2, err.getvalue()
+        assert needle in err.getvalue(), err.getvalue()
+    banks = FlashBanks(str(tmp_path / "flash2"))
+    banks.install(good)
+    with pytest.raises(TableError, match=re.escape(needle)):
+        banks.install(raw)                                     # a download: refused, the old one stays
+    assert FlashBanks(str(tmp_path / "flash2")).table.sequence == 2
