@@ -534,7 +534,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dwell", type=arg_number(0.0, 60_000.0, "ms"), default=300.0, metavar="MS",
                    help="dwell between strokes of a cycle")
     p.add_argument("--start", metavar="extend|retract|cycles:N", help="go to RUN at once with this job")
-    p.add_argument("--max-scans", type=arg_whole(0, 10 ** 9), help="stop after this many scans")
+    p.add_argument("--max-scans", type=arg_whole(1, 10 ** 9), help="stop after this many scans (1..1e9)")
     p.add_argument("--duration", type=arg_number(0.0, 1e6, "s", lo_open=True), metavar="S",
                    help="stop after this long")
     p.add_argument("--stats", metavar="FILE.json", help="write the final report here at exit")
@@ -584,12 +584,33 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_bus_options(p)
 
 
+#: the cylinder a controller without --stroke is checked against: the paper's, 400 mm [mm]
+DEFAULT_STROKE_MM = 400.0
+
+
+def _check_against_the_cylinder(args, coords: Coordinates) -> None:
+    """Every position against the cylinder it will be used with, given (--stroke) or the
+    default (the paper's 400 mm): the dead length leaves a stroke, and each coordinate lies
+    within that stroke, [x01, L - x01] (before, only with --stroke, --learn or --flash)."""
+    L = DEFAULT_STROKE_MM if args.stroke is None else args.stroke
+    which = f"--stroke {L:g} mm" if args.stroke is not None else f"the default stroke {L:g} mm (give --stroke)"
+    if not 2 * args.x01 < L:
+        raise ParameterError(f"--x01 {args.x01:g} mm leaves no stroke of {which}")
+    lo, hi = args.x01 * 1e-3, (L - args.x01) * 1e-3
+    for name, v in (("--extend x1", coords.extend_x1), ("--extend x2", coords.extend_x2),
+                    ("--retract x1", coords.retract_x1), ("--retract x2", coords.retract_x2)):
+        if not lo - 1e-12 <= v <= hi + 1e-12:
+            raise ParameterError(f"{name} = {v * 1e3:g} mm is outside the stroke [{lo * 1e3:g}, {hi * 1e3:g}] mm "
+                                 f"of {which}")
+
+
 def run_from_args(args) -> int:
     e1, e2 = parse_pair_mm(args.extend, "--extend")
     r1, r2 = parse_pair_mm(args.retract, "--retract")
     if args.coords:
         (e1, e2), (r1, r2) = _coords_file(args.coords)
     coords = Coordinates(e1, e2, r1, r2).validate()
+    _check_against_the_cylinder(args, coords)
     cfg = EngineConfig(period=args.period * 1e-3, clock=args.clock,
                        watchdog_time=None if args.watchdog_time is None else args.watchdog_time * 1e-3,
                        watchdog_sensitivity=args.watchdog_sensitivity, input_timeout=args.input_timeout * 1e-3,

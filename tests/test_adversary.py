@@ -567,3 +567,18 @@ def test_an_image_the_controller_could_not_run_is_refused_by_install_verify_and_
     with pytest.raises(TableError, match=re.escape(needle)):
         banks.install(raw)                                     # a download: refused, the old one stays
     assert FlashBanks(str(tmp_path / "flash2")).table.sequence == 2
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--extend", "355,395"], "--extend x2 = 395 mm is outside the stroke [10, 390] mm of the default stroke 400 mm"),
+    (["--retract", "45,5"], "--retract x2 = 5 mm is outside the stroke"),
+    (["--x01", "500"], "--x01 500 mm leaves no stroke of the default stroke 400 mm"),
+    (["--stroke", "200", "--extend", "355,385"], "outside the stroke [10, 190] mm of --stroke 200 mm"),
+    (["--max-scans", "0"], "argument --max-scans"),
+])
+def test_firmware_checks_every_value_against_its_cylinder_given_or_default(argv, needle, bus_cfg):
+    from tools.cli import main
+    with _captured() as err:
+        rc = main(["firmware", *argv, "--max-scans", "1", "--channel", bus_cfg.channel, "--port", str(bus_cfg.port)]
+                  if "--max-scans" not in argv else ["firmware", *argv])
+    assert rc == 2 and needle in err.getvalue(), err.getvalue()

@@ -299,8 +299,14 @@ def _flash_args(sc: Scenario) -> list[str]:
     if not sc.flash_dir:
         return []
     p = from_user_units(sc.params)
-    return ["--flash", sc.flash_dir, "--stroke", f"{p.L * 1e3:g}", "--mass", f"{p.m:g}",
-            "--pressure", f"{p.pm * 1e-6:g}", "--x01", f"{p.x01 * 1e3:g}"]
+    return ["--flash", sc.flash_dir, "--mass", f"{p.m:g}", "--pressure", f"{p.pm * 1e-6:g}"]
+
+
+def _cylinder_args(sc: Scenario) -> list[str]:
+    """The stroke and dead length the controller checks every coordinate against (always: a
+    controller without them checks against the paper's 400 mm)."""
+    p = from_user_units(sc.params)
+    return ["--stroke", f"{p.L * 1e3:g}", "--x01", f"{p.x01 * 1e3:g}"]
 
 
 def _learning_args(sc: Scenario) -> list[str]:
@@ -313,7 +319,7 @@ def _learning_args(sc: Scenario) -> list[str]:
     out = ["--compensate", "--latency", f"{latency:g}", "--tau-on", f"{p.tau_on * 1e3:g}",
            "--tau-off", f"{p.tau_off * 1e3:g}"]
     if sc.learn:
-        out += ["--learn", "--stroke", f"{p.L * 1e3:g}", "--x01", f"{p.x01 * 1e3:g}"]
+        out += ["--learn"]
         d = sc.learned_dir or sc.flash_dir
         if d:
             out += ["--learned-dir", d]
@@ -405,7 +411,7 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
         *_coordinate_args(sc),
         "--dwell", f"{sc.dwell * 1e3:g}", "--input-timeout", f"{sc.input_timeout * 1e3:g}",
         *(["--watchdog-time", f"{sc.watchdog_time * 1e3:g}"] if sc.watchdog_time else []),
-        *_flash_args(sc), *_learning_args(sc), "--stats", stats["controller"],
+        *_cylinder_args(sc), *_flash_args(sc), *_learning_args(sc), "--stats", stats["controller"],
         "--valve", _valve_name(sc), "--duration", str(sc.timeout + 10)), "controller")
     tap = _Tap()
     own: list[tuple[int, bytes]] = []   # the frames the bench sent: anything else is someone else's
