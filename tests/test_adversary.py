@@ -422,7 +422,7 @@ def test_every_learned_dir_refusal_is_an_error_line_with_status_2(where, tmp_pat
          "unwritable": "/proc/self/fdinfo/learned"}[where]
     from tools.cli import main
     for argv in (["bench", "--learn", "--learned-dir", d, "--param", "L=200"],
-                 ["firmware", "--learn", "--stroke", "200", "--learned-dir", d, "--max-scans", "1"]):
+                 ["firmware", "--learn", "--stroke", "400", "--learned-dir", d, "--max-scans", "1"]):
         with _captured() as err:
             rc = main(argv + ["--channel", bus_cfg.channel, "--port", str(bus_cfg.port)])
         assert rc == 2 and err.getvalue().startswith("error: --learned-dir"), (argv, err.getvalue())
