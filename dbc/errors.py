@@ -18,7 +18,7 @@ Every class has an ``exit_status``: what the command line exits with when it end
 """
 from __future__ import annotations
 
-__all__ = ["PneumohilError", "ParameterError", "TableError", "EncodeError", "DecodeError", "BusError",
+__all__ = ["PneumohilError", "ParameterError", "TableError", "PromiseError", "EncodeError", "DecodeError", "BusError",
            "NetworkError", "BenchError", "FlashError", "exit_status", "EXIT_OK", "EXIT_INCOMPLETE",
            "EXIT_INPUT", "EXIT_FAILED", "EXIT_INTERRUPTED"]
 
@@ -45,6 +45,13 @@ class TableError(PneumohilError, ValueError):
     """A switching-coordinate table (or its image) is refused; the message names the fault."""
 
     exit_status = EXIT_INPUT
+
+
+class PromiseError(TableError):
+    """A table whose promise (its bound on every impact) is above the limit asked for: not made,
+    not installed, not used; the message names the cells."""
+
+    exit_status = EXIT_FAILED
 
 
 class EncodeError(PneumohilError, ValueError):

@@ -31,6 +31,7 @@ from .learning import CONSERVATIVE, OFF, LearnConfig, LearnedStore, Learner, enc
 from .program import ControlProgram, Coordinates, Direction, InputImage, OutputImage
 from .security import DEFAULT_SECRET
 from .states import Event, State
+from .table import DEFAULT_MAX_IMPACT, check_promise
 
 __all__ = ["ControllerIO", "ControllerNode", "add_arguments", "run_from_args", "main", "parse_pair_mm"]
 
@@ -209,8 +210,10 @@ class ControllerNode:
                  secret: bytes | None = DEFAULT_SECRET, dead_length: float = 0.01, valve_type: int = 0,
                  compensation: Compensation | None = None, learn: LearnConfig | None = None,
                  learned_dir: str | None = None, stroke_ends: tuple[float, float] | None = None,
-                 learn_start_auto: bool = False):
+                 learn_start_auto: bool = False, max_impact: float = DEFAULT_MAX_IMPACT):
         self.network = network
+        #: the largest promise of a table this controller takes [m/s] (firmware_sim.table.check_promise)
+        self.max_impact = max_impact
         self.io = ControllerIO(network, config.clock == "lockstep", config.status_period,
                                polling=config.busy_wait)
         self.io.period = config.period
@@ -307,6 +310,7 @@ class ControllerNode:
             raise TableError("made for a valve with dead times (its coordinates are where to command it); a "
                              "compensating controller needs a table made for on-time switching (tau_on = tau_off = 0): "
                              "it places the edges early itself")
+        check_promise(table, self.max_impact)
         e1, e2, r1, r2 = table.lookup(L, m, p)
         for name, v in (("extend x1", e1), ("extend x2", e2), ("retract x1", r1), ("retract x2", r2)):
             if not x01 - 1e-9 <= v <= L - x01 + 1e-9:
@@ -539,6 +543,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="stop after this long")
     p.add_argument("--stats", metavar="FILE.json", help="write the final report here at exit")
     p.add_argument("--flash", metavar="DIR", help="emulated flash (two banks); coordinates from its table")
+    p.add_argument("--max-impact", type=arg_number(0.0, 10.0, "m/s", lo_open=True), default=DEFAULT_MAX_IMPACT,
+                   metavar="M/S", help="refuse a table whose promise (its bound on every impact) is above this "
+                                       f"(default {DEFAULT_MAX_IMPACT:g} m/s)")
     p.add_argument("--stroke", type=arg_number(*STROKE_MM, "mm"), metavar="MM", help="the cylinder, for the table lookup")
     p.add_argument("--mass", type=arg_number(*MASS_KG, "kg"), metavar="KG")
     p.add_argument("--pressure", type=arg_number(*PRESSURE_MPA, "MPa"), metavar="MPA", help="supply, absolute")
@@ -671,7 +678,8 @@ def run_from_args(args) -> int:
                               flash_dir=args.flash, cylinder=cyl, secret=secret, dead_length=args.x01 * 1e-3,
                               valve_type=VALVE_TYPES[args.valve], compensation=compensation, learn=learn,
                               learned_dir=args.learned_dir or args.flash if args.learn else None,
-                              stroke_ends=stroke_ends, learn_start_auto=args.learn and args.learn_start is None)
+                              stroke_ends=stroke_ends, learn_start_auto=args.learn and args.learn_start is None,
+                              max_impact=args.max_impact)
     except BaseException:
         net.shutdown()
         raise

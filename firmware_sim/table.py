@@ -58,7 +58,7 @@ import numpy as np
 
 from dbc.errors import TableError
 
-__all__ = ["MAGIC", "FORMAT_VERSION", "HEADER", "TableError", "CoordinateTable", "pack", "unpack",
+__all__ = ["MAGIC", "FORMAT_VERSION", "HEADER", "TableError", "CoordinateTable", "pack", "unpack", "check_promise",
            "FLASH_ADDRESS", "FIG1_MAP"]
 
 MAGIC = b"PNHT"
@@ -83,7 +83,7 @@ PLAUSIBLE = {"stroke": ("mm", 1e3, 0.01, 2.0), "mass": ("kg", 1.0, 0.1, 10_000.0
 META_KEYS = {"generator": str, "created": str, "params": dict,
              "target_velocity": (float, 0.0, 10.0), "scan_period": (float, 1e-5, 1.0),
              "latency": (float, 0.0, 1.0), "cliff_clearance": (float, 0.0, 0.1), "settle": (float, 0.0, 60.0),
-             "cycle": dict, "entries": dict, "proof": dict, "promise": dict,
+             "cycle": dict, "entries": dict, "proof": dict, "promise": dict, "guarantee": dict,
              "uncertainty": dict, "kernel": dict}
 #: inside those objects: key -> bool, "whole" (an int >= 0), "list" (of numbers or null), or
 #: (low, high) for a number that may also be null
@@ -278,6 +278,28 @@ class CoordinateTable:
                         out += wt * dist[idx[0][a_], idx[1][b_], idx[2][c_]]
         end = stroke - x01
         return float(end - out[0]), float(end - out[1]), float(x01 + out[2]), float(x01 + out[3])
+
+
+#: the controller's own limit on a table's promise where it is not told another [m/s] (the bench's)
+DEFAULT_MAX_IMPACT = 0.15
+
+
+def check_promise(table: CoordinateTable, limit: float = DEFAULT_MAX_IMPACT) -> CoordinateTable:
+    """Refuse (:class:`dbc.errors.PromiseError`) a table whose promise, its bound on every impact
+    (metadata ``promise.max_impact_m_s``), is above ``limit`` [m/s], or whose own proof says it
+    is unsafe.  A table that states no promise (made by hand or by an older generator) promises
+    nothing and is taken as it is."""
+    from dbc.errors import PromiseError
+    md = table.metadata if isinstance(table.metadata, dict) else {}
+    proof = md.get("proof") if isinstance(md.get("proof"), dict) else {}
+    if proof.get("safe") is False:
+        raise PromiseError("the table's own proof says it is not safe between its nodes")
+    pr = md.get("promise") if isinstance(md.get("promise"), dict) else {}
+    v = pr.get("max_impact_m_s")
+    if _is_number(v) and v > limit * (1 + 1e-9):
+        raise PromiseError(f"the table promises impacts up to {v:g} m/s, above this controller's limit of "
+                           f"{limit:g} m/s (--max-impact names another)")
+    return table
 
 
 _JSON_NAME = {str: "string", dict: "object", list: "array"}

@@ -299,7 +299,9 @@ def _flash_args(sc: Scenario) -> list[str]:
     if not sc.flash_dir:
         return []
     p = from_user_units(sc.params)
-    return ["--flash", sc.flash_dir, "--mass", f"{p.m:g}", "--pressure", f"{p.pm * 1e-6:g}"]
+    # the bench's impact limit is the controller's for a table's promise too
+    return ["--flash", sc.flash_dir, "--mass", f"{p.m:g}", "--pressure", f"{p.pm * 1e-6:g}",
+            "--max-impact", f"{sc.max_impact:g}"]
 
 
 def _cylinder_args(sc: Scenario) -> list[str]:

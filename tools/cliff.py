@@ -241,14 +241,16 @@ def _describe(p: CylinderParams) -> str:
 
 def search(d: Braking, strokes: Strokes, *, target_velocity: float, resolution: float = 1e-5,
            y0=None, target_resolution: float | None = None, scan_fraction: float = SCAN_FRACTION,
-           scan_points: int = SCAN_POINTS, k: int | None = K, groups=None, trace: bool = False) -> Cliff:
+           scan_points: int = SCAN_POINTS, k: int | None = K, groups=None, trace: bool = False,
+           target: bool = True) -> Cliff:
     """The cliff, the target's braking distance and the top speed there, for every row of d
     (start states y0 (n, NSTATE) or None: from rest).  ``groups``: a group number per row (the
     plants of one cylinder): only each group's smallest cliff and largest target are then exact
     (the module docstring).  ``trace``: keep every stroke's (u, ok, v) per row (one cylinder's
     curve, as ``optimize --plot`` draws it).  ``k``: points a k-section round (None: as few as
     close the brackets in K's rounds, :func:`rounds_k`: a kernel that shares the strokes' common
-    start pays for every point's own end, not for the round)."""
+    start pays for every point's own end, not for the round).  ``target`` False: the cliff only
+    (u_target is then the cliff, vmax that stroke's)."""
     n = len(d)
     target_resolution = resolution if target_resolution is None else target_resolution
     ys = None if y0 is None else np.asarray(y0, dtype=float)
@@ -293,6 +295,8 @@ def search(d: Braking, strokes: Strokes, *, target_velocity: float, resolution: 
     # cliff, then k-section.  A row whose cliff was left coarse (not its group's smallest) is
     # bracketed by its first failing u.
     exact = u_bad - u_crit <= resolution
+    if not target:
+        return Cliff(u_crit, u_crit.copy(), run(everyone, u_crit[:, None])["vmax"][:, 0], None)
     top = np.where(exact, u_crit, u_bad)
     probe = below(top, target_resolution)
     rr = run(everyone, probe)

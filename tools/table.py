@@ -61,6 +61,8 @@ import math
 import time
 from dataclasses import dataclass, field
 
+import logging
+
 import numpy as np
 
 from firmware_sim.table import FIG1_MAP, FLASH_ADDRESS, CoordinateTable, TableError, pack
@@ -70,10 +72,13 @@ from plant.model import initial_state
 from plant.simulate import ADAPTIVE_METHODS, StrokeBatch, options_per_stroke
 from tools import cliff
 from tools.cliff import Braking, Strokes
+from tools.guarantee import DEPTHS, LATE_FACTOR, SAFETY, cell_bound, corners_and_midpoints, edge_midpoints, splits
 from tools.robust import UncertaintySet
 
-__all__ = ["GridSpec", "TableResult", "generate_table", "prove_table", "ProofResult", "fit_relation",
+__all__ = ["GridSpec", "TableResult", "generate_table", "prove_table", "falsify_table", "ProofResult", "fit_relation",
            "write_outputs", "read_image", "coordinates_for", "GENERATOR"]
+
+log = logging.getLogger(__name__)
 
 GENERATOR = "pneumohil table 2"
 #: a cell whose proof fails is lowered by its deficit plus this [m]
@@ -104,6 +109,16 @@ class GridSpec:
     #: the stroke kernel: "rk4" (fixed step h = 0.1 ms, the default) or "dopri5" (adaptive, to ``rtol``)
     method: str = "rk4"
     rtol: float = 1e-8
+    #: the promise's limit: no image is made whose every impact is not bounded by this [m/s]
+    max_impact: float = 0.15
+    #: the bound over each cell (tools.guarantee): the safety factor on the curvature of the
+    #: cliff found at the cells' edge midpoints
+    safety: float = SAFETY
+    #: rounds that split the cells whose bound is above max_impact, and the most nodes they may make
+    refine: int = 6
+    max_points: int = 2000
+    #: strokes of the falsification's searches (tools.falsify); None: FALSIFY_PER_CELL a cell
+    budget: int | None = None
 
     def validate(self) -> "GridSpec":
         for name in ("stroke", "mass", "pressure"):
@@ -131,6 +146,18 @@ class GridSpec:
             raise ParameterError(f"method must be rk4 or dopri5, got {self.method!r}")
         if isinstance(self.rtol, bool) or not (isinstance(self.rtol, (int, float)) and 1e-12 <= self.rtol <= 1e-3):
             raise ParameterError(f"rtol must be within 1e-12..1e-3, got {self.rtol!r}")
+        if isinstance(self.max_impact, bool) or not (isinstance(self.max_impact, (int, float))
+                                                     and 0 < self.max_impact <= 10):
+            raise ParameterError(f"max_impact must be within 0..10 m/s (exclusive of 0), got {self.max_impact!r}")
+        if isinstance(self.safety, bool) or not (isinstance(self.safety, (int, float)) and 1 <= self.safety <= 100):
+            raise ParameterError(f"safety must be a factor within 1..100, got {self.safety!r}")
+        for name, hi in (("refine", 20), ("max_points", 100_000)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, int) and 0 <= v <= hi):
+                raise ParameterError(f"{name} must be a whole number in 0..{hi}, got {v!r}")
+        if self.budget is not None and (isinstance(self.budget, bool) or not (isinstance(self.budget, int)
+                                                                             and 0 <= self.budget <= 10 ** 8)):
+            raise ParameterError(f"budget must be a whole number of strokes in 0..1e8, got {self.budget!r}")
         if self.uncertainty is not None:
             self.uncertainty.validate()
         for p in self.cylinders():
@@ -166,6 +193,8 @@ class TableResult:
     strokes: int = 0
     seconds: float = 0.0
     proof_seconds: float = 0.0
+    grid: "BoundedGrid | None" = None         #: what the bound over the cells settled on
+    falsification: object = None              #: tools.falsify.Falsification of the image made
 
 
 class _Context:
@@ -288,24 +317,31 @@ def _states_after(st: Strokes, d: Braking, u, y0, dwell, latch):
     return st.run(d, u[:, None], y0, dwell, latch=latch)["y_end"][:, 0]
 
 
-def _cliffs(st: Strokes, d: Braking, spec: GridSpec, y0, nv: int, memo: dict):
+def _cliffs(st: Strokes, d: Braking, spec: GridSpec, y0, nv: int, memo: dict, target: bool = True):
     """:func:`tools.cliff.search` for every row of d from y0, the nv plants of each cylinder as
     one group (plant-major rows); the same search (direction and start states) is made once."""
-    key = (d.direction, None if y0 is None else np.asarray(y0, dtype=float).tobytes())
+    key = (d.direction, None if y0 is None else np.asarray(y0, dtype=float).tobytes(), target)
     if key not in memo:
         groups = np.arange(len(d)) % (len(d) // nv) if nv > 1 else None
         memo[key] = cliff.search(d, st, target_velocity=spec.target_velocity, resolution=spec.resolution, y0=y0,
-                                 groups=groups, k=_k_section())
+                                 groups=groups, k=_k_section(), target=target)
     return memo[key]
 
 
-def _entries(st: Strokes, d: Braking, spec: GridSpec, states, nv=1, memo=None):
+def _entries(st: Strokes, d: Braking, spec: GridSpec, states, nv=1, memo=None, full: bool = True):
     """Table braking distances for one direction, safe from every start state in ``states``
     (each (n, NSTATE) or None for rest) and, for a robust table, for every one of the ``nv``
     plants of each cylinder (d's rows plant-major); velocities on time and late, largest
-    impact (the worst over the plants)."""
+    impact (the worst over the plants).  ``full`` False: the cliff only (what the bound needs of
+    the edges' midpoints: no target, no figures; the entry the clearance below the cliff)."""
     memo = {} if memo is None else memo
-    parts = [_cliffs(st, d, spec, y0, nv, memo) for y0 in states]
+    parts = [_cliffs(st, d, spec, y0, nv, memo, full) for y0 in states]
+    if not full:
+        u_crit = _over_plants(np.min([c.u_crit for c in parts], axis=0), nv, np.min)
+        delta = _over_plants(np.max([c.vmax for c in parts], axis=0), nv, np.max) * (spec.scan_period + spec.latency)
+        nan = np.full(len(d), np.nan)
+        return {"u_crit": u_crit, "u_target": u_crit, "u": np.maximum(u_crit - spec.cliff_clearance, 0.0),
+                "delta": delta, "v_on_time": nan, "v_worst": nan, "impact": nan}
     u_crit = _over_plants(np.min([c.u_crit for c in parts], axis=0), nv, np.min)
     u_target = _over_plants(np.max([c.u_target for c in parts], axis=0), nv, np.max)
     delta = _over_plants(np.max([c.vmax for c in parts], axis=0), nv, np.max) * (spec.scan_period + spec.latency)
@@ -326,25 +362,29 @@ def _entries(st: Strokes, d: Braking, spec: GridSpec, states, nv=1, memo=None):
             "v_on_time": v_on, "v_worst": v_late, "impact": imp}
 
 
-def _cycle_entries(st: Strokes, params, spec: GridSpec, nv=1):
+def _cycle_entries(st: Strokes, params, spec: GridSpec, nv=1, full: bool = True):
     """Both directions' entries for the spec's operating cycle (``nv`` plants per cylinder,
-    plant-major: one entry for all of them)."""
+    plant-major: one entry for all of them; ``full`` False: the cliffs only, :func:`_entries`)."""
     ext, ret = Braking(params, "extend"), Braking(params, "retract")
     memo = {}
+    _entries_ = functools.partial(_entries, full=full)
     if spec.dwell is None:
-        return _entries(st, ext, spec, [None], nv, memo), _entries(st, ret, spec, [None], nv, memo)
+        e, r = _entries_(st, ext, spec, [None], nv, memo), _entries_(st, ret, spec, [None], nv, memo)
+        e["states"], r["states"] = [None], [None]
+        return e, r
     rest = np.array([initial_state(p, "extend") for p in params])
     # round 0: the first extend from rest, and the retract after it
-    e0 = _entries(st, ext, spec, [rest], nv, memo)
+    e0 = _entries_(st, ext, spec, [rest], nv, memo)
     lat = spec.scan_period + spec.latency
     r1 = _states_after(st, ext, e0["u"], rest, spec.dwell, lat)
-    q0 = _entries(st, ret, spec, [r1], nv, memo)
+    q0 = _entries_(st, ret, spec, [r1], nv, memo)
     s_e = _states_after(st, ret, q0["u"], r1, spec.dwell, lat)
     # round 1: extends from rest (the search of round 0) and from the cycle's state, retracts after each
-    e1 = _entries(st, ext, spec, [rest, s_e], nv, memo)
+    e1 = _entries_(st, ext, spec, [rest, s_e], nv, memo)
     r1 = _states_after(st, ext, e1["u"], rest, spec.dwell, lat)
     r2 = _states_after(st, ext, e1["u"], s_e, spec.dwell, lat)
-    q1 = _entries(st, ret, spec, [r1, r2], nv, memo)
+    q1 = _entries_(st, ret, spec, [r1, r2], nv, memo)
+    e1["states"], q1["states"] = [rest, s_e], [r1, r2]     # where the strokes start (plant-major rows)
     return e1, q1
 
 
@@ -384,48 +424,257 @@ def generate_table(spec: GridSpec, base: CylinderParams = CylinderParams(), sequ
         return _generate(spec, base, sequence, progress, prove)
 
 
+#: the falsification's budget where the spec gives none: strokes a cell
+FALSIFY_PER_CELL = 400
+
+
+@dataclass
+class BoundedGrid:
+    """The grid the bound settled on and what it found (tools.guarantee), per direction."""
+
+    axes: list
+    u: dict                 #: direction -> (nodes...) braking distances of the entries [m]
+    bounds: dict            #: direction -> tools.guarantee.CellBound (with its impact bound)
+    rounds: int = 0         #: refinement rounds
+    points: int = 0         #: cylinders whose cliff the bound searched (nodes and midpoints)
+    stopped: str = ""       #: why the refinement stopped short, if it did
+
+
+def _key(q) -> tuple:
+    return tuple(round(float(v), 9) for v in q)
+
+
+def _cylinder_data(st: Strokes, spec: GridSpec, base: CylinderParams, keys, memo: dict, full: bool = True) -> None:
+    """The cycle's entries of every cylinder of ``keys`` not in ``memo``, one batch:
+    memo[key][direction] = {u_crit, u_target, delta, v_on_time, v_worst, impact, states, plants}
+    (the worst over the plants of a robust table's set; states and plants one row a plant).
+    ``full`` False: the cliffs only (the edges' midpoints); a node needs the whole entry."""
+    todo = list(dict.fromkeys(k for k in keys if k not in memo or (full and not memo[k]["full"])))
+    if not todo:
+        return
+    params = [base.replace(L=L, m=m, pm=p, P=float(spec.load)) for L, m, p in todo]
+    unc = spec.uncertainty
+    nv = 1 if unc is None else unc.count()
+    plants = unc.plants(params) if unc is not None else params
+    e, r = _cycle_entries(st, plants, spec, nv, full)
+    n = len(todo)
+    for j, key in enumerate(todo):
+        rows = j + n * np.arange(nv)
+        memo[key] = {"full": full} | {d: {**{k: float(v[j]) for k, v in x.items() if k != "states"},
+                         "states": [None if y is None else np.asarray(y)[rows] for y in x["states"]],
+                         "plants": [plants[i] for i in rows]}
+                     for d, x in (("extend", e), ("retract", r))}
+
+
+def _grid_keys(axes) -> list:
+    return [_key(q) for q in np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)]
+
+
+def _impacts_at_depths(st: Strokes, spec: GridSpec, memo: dict, keys: list, direction: str, depths: np.ndarray):
+    """The largest impact of strokes braking ``depths`` (n, DEPTHS) below each cylinder's own
+    cliff, from every start state of its cycle, the worst over its plants: (n, DEPTHS)."""
+    rows = [memo[k][direction] for k in keys]
+    nv = len(rows[0]["plants"])
+    P = [p for r in rows for p in r["plants"]]
+    U = np.maximum(np.repeat(np.array([r["u_crit"] for r in rows])[:, None] - depths, nv, axis=0), 0.0)
+    hold = max(spec.dwell or 0.0, spec.settle)
+    out = np.zeros((len(rows) * nv, depths.shape[1]))
+    for s in range(len(rows[0]["states"])):
+        y0 = None if rows[0]["states"][s] is None else np.concatenate([r["states"][s] for r in rows])
+        res = st.run(Braking(P, direction), U, y0, hold, latch=spec.scan_period + spec.latency, impacts_only=True)
+        out = np.maximum(out, res["impact"])
+    return out.reshape(len(rows), nv, -1).max(axis=1)
+
+
+def _depths(clearance: float, late: np.ndarray, deepest: np.ndarray) -> np.ndarray:
+    """The depths below its own cliff at which a point's impacts bound its cells' (n, DEPTHS):
+    the clearance, the clearance and the late window (where a table with no interpolation error
+    would switch late), then evenly on to the deepest braking of the lookup late."""
+    rest = np.linspace(0, 1, DEPTHS - 1)[None, 1:]
+    second = clearance + late
+    return np.concatenate([np.full((len(late), 1), clearance), second[:, None],
+                           second[:, None] + (deepest - second)[:, None] * rest], axis=1)
+
+
+def _bound_grid(st: Strokes, spec: GridSpec, axes, memo: dict, base: CylinderParams, u_given=None) -> dict:
+    """The bound of every cell of ``axes`` for both directions (the cliffs of the nodes and of
+    the edges' midpoints searched where the memo has none), the entries' braking distances
+    (lowered by it; ``u_given`` {direction: (nodes...)}: the entries as they are, after the
+    proof's corrections) and the impact bound of every cell."""
+    shape = tuple(len(a) for a in axes)
+    nodes = _grid_keys(axes)
+    mids = edge_midpoints(axes)
+    mid_keys = [None if m is None else [_key(q) for q in m.reshape(-1, 3)] for m in mids]
+    _cylinder_data(st, spec, base, nodes, memo)
+    _cylinder_data(st, spec, base, [k for mk in mid_keys if mk for k in mk], memo, full=False)
+    out = {}
+    for direction in ("extend", "retract"):
+        val = lambda keys, f: np.array([memo[k][direction][f] for k in keys])  # noqa: E731
+        g = val(nodes, "u_crit").reshape(shape)
+        g_mid = [None if mk is None else val(mk, "u_crit").reshape(m.shape[:3]) for mk, m in zip(mid_keys, mids)]
+        cb = cell_bound(axes, g, g_mid, spec.safety)
+        u = np.maximum(np.minimum(val(nodes, "u_target").reshape(shape) + val(nodes, "delta").reshape(shape),
+                                  g - spec.cliff_clearance - cb.node_lowering), 0.0)
+        if u_given is not None:
+            u = u_given[direction]
+        delta_n = val(nodes, "delta").reshape(shape)
+        delta_m = [None if mk is None else val(mk, "delta").reshape(m.shape[:3]) for mk, m in zip(mid_keys, mids)]
+        cs = cb.e_plus.shape
+        d_on, d_late = np.zeros(cs), np.zeros(cs)
+        # each point's depth: the deepest of the cells it belongs to
+        dn = np.zeros(shape)
+        dm = [None if m is None else np.zeros(m.shape[:3]) for m in mids]
+        cell_pts = {}
+        for c in np.ndindex(cs):
+            corners, cmids = corners_and_midpoints(axes, c)
+            d_on[c] = max(g[k] - u[k] for k in corners) + cb.e_minus[c]
+            late = max([delta_n[k] for k in corners] + [delta_m[i][k] for i, k in cmids]) * LATE_FACTOR
+            d_late[c] = d_on[c] + late
+            for k in corners:
+                dn[k] = max(dn[k], d_late[c])
+            for i, k in cmids:
+                dm[i][k] = max(dm[i][k], d_late[c])
+            cell_pts[c] = (corners, cmids)
+        keys = nodes + [k for mk in mid_keys if mk for k in mk]
+        D = np.concatenate([dn.reshape(-1)] + [d.reshape(-1) for d in dm if d is not None])
+        late = val(keys, "delta") * LATE_FACTOR
+        imp = _impacts_at_depths(st, spec, memo, keys, direction,
+                                 _depths(spec.cliff_clearance, late, np.maximum(D, spec.cliff_clearance + late)))
+        where = {k: j for j, k in enumerate(keys)}
+        node_grid = np.arange(len(nodes)).reshape(shape)
+        mid_grid = []
+        off = len(nodes)
+        for mk, m in zip(mid_keys, mids):
+            if mk is None:
+                mid_grid.append(None)
+                continue
+            mid_grid.append(off + np.arange(len(mk)).reshape(m.shape[:3]))
+            off += len(mk)
+        bound, floor = np.zeros(cs), np.zeros(cs)
+        for c, (corners, cmids) in cell_pts.items():
+            idx = [node_grid[k] for k in corners] + [mid_grid[i][k] for i, k in cmids]
+            bound[c] = float(np.max(imp[idx]))
+            floor[c] = float(np.max(imp[idx, :2]))     # the best any grid could do: no interpolation error
+        cb.d_on, cb.d_late, cb.impact, cb.impact_floor = d_on, d_late, bound, floor
+        cb.extra = {"points": len(where)}
+        out[direction] = (u, cb)
+    return out
+
+
+def _nodes_needed(axes, got: dict, spec: GridSpec) -> float:
+    """About how many nodes a grid needs whose cells keep ``spec.max_impact``: each cell above
+    it finer by :func:`tools.guarantee.finer_factor` along the axes that make its error (the
+    impact taken as linear in the depth from the cell's floor to its bound)."""
+    from tools.guarantee import finer_factor
+    shape = [len(a) for a in axes]
+    cs = got["extend"][1].impact.shape
+    f = np.ones(cs)
+    for _, cb in got.values():
+        for c in np.ndindex(cs):
+            if cb.impact[c] <= spec.max_impact or cb.impact_floor[c] > spec.max_impact:
+                continue
+            e = float(cb.e_plus[c] + cb.e_minus[c])
+            share = (spec.max_impact - cb.impact_floor[c]) / max(cb.impact[c] - cb.impact_floor[c], 1e-12)
+            f[c] = max(f[c], finer_factor(e, e * share))
+    if not np.all(np.isfinite(f)):
+        return math.inf
+    total = 1.0
+    for i in range(3):
+        if shape[i] < 2:
+            continue
+        other = tuple(k for k in range(3) if k != i)
+        total *= 1 + float(np.sum(np.ceil(f.max(axis=other) - 1e-9)))
+    return total
+
+
+def _refined_grid(st: Strokes, spec: GridSpec, base: CylinderParams, memo: dict) -> BoundedGrid:
+    """Split the cells whose impact bound is above the limit until none is, nothing more can be
+    gained, or the grid is as large as ``spec.max_points`` allows (tools.guarantee)."""
+    axes = [np.asarray(a, dtype=float) for a in (spec.stroke, spec.mass, spec.pressure)]
+    stopped = ""
+    for rnd in range(spec.refine + 1):
+        got = _bound_grid(st, spec, axes, memo, base)
+        over = np.zeros(got["extend"][1].impact.shape, dtype=bool)
+        contrib = np.zeros(over.shape + (3,))
+        for direction in ("extend", "retract"):
+            cb = got[direction][1]
+            o = (cb.impact > spec.max_impact) & (cb.impact_floor <= spec.max_impact)
+            over |= o
+            contrib += np.where(o[..., None], cb.contrib, 0.0)
+        log.info("bound round %d: grid %s, %d cliffs searched, %d of %d cells above %.3f m/s (bound up to %.3f, "
+                 "floor up to %.3f)", rnd, "x".join(str(len(a)) for a in axes), len(memo), int(over.sum()), over.size,
+                 spec.max_impact, max(float(np.max(got[d][1].impact)) for d in got),
+                 max(float(np.max(got[d][1].impact_floor)) for d in got))
+        if not over.any():
+            break
+        need = _nodes_needed(axes, got, spec)
+        if need > spec.max_points:
+            stopped = (f"keeping {spec.max_impact:g} m/s needs a grid of about {need:.0f} nodes here, "
+                       f"more than {spec.max_points}" if math.isfinite(need) else
+                       f"a cell's floor is at the limit of {spec.max_impact:g} m/s: no grid keeps it")
+            break
+        new = splits(axes, over, contrib)
+        if not new:
+            break
+        if rnd == spec.refine:
+            stopped = f"after {spec.refine} refinement rounds"
+            break
+        trial = [sorted(set(a.tolist()) | {v for i, v in new if i == k}) for k, a in enumerate(axes)]
+        if int(np.prod([len(a) for a in trial])) > spec.max_points:
+            stopped = f"the next split would make more than {spec.max_points} nodes"
+            break
+        axes = [np.asarray(a, dtype=float) for a in trial]
+    return BoundedGrid(axes, {d: got[d][0] for d in got}, {d: got[d][1] for d in got}, rnd,
+                       len(memo), stopped)
+
+
 def _generate(spec, base, sequence, progress, prove) -> TableResult:
     t0 = time.perf_counter()
-    params = spec.cylinders(base)
     st = Strokes(_strokes, progress)
     counter = st.counter
-    n = len(params)
-    unc = spec.uncertainty
-    plants = unc.plants(params) if unc is not None else params
-    e, r = _cycle_entries(st, plants, spec, 1 if unc is None else unc.count())
-    e, r = ({k: v[:n] for k, v in x.items()} for x in (e, r))
-    shape = spec.shape
+    memo = {}
+    grid = _refined_grid(st, spec, base, memo)
+    axes = grid.axes
+    shape = tuple(len(a) for a in axes)
+    keys = _grid_keys(axes)
+    params = [base.replace(L=L, m=m, pm=p, P=float(spec.load)) for L, m, p in keys]
     ext, ret = Braking(params, "extend"), Braking(params, "retract")
-    entries = _on_the_image_grid(np.stack([ext.x1(e["u"]), ext.far, ret.x1(r["u"]), ret.far],
+    u_e, u_r = grid.u["extend"].reshape(-1), grid.u["retract"].reshape(-1)
+    entries = _on_the_image_grid(np.stack([ext.x1(u_e), ext.far, ret.x1(u_r), ret.far],
                                           axis=1).reshape(shape + (4,)))
-    both = lambda key: np.stack([e[key], r[key]], axis=1).reshape(shape + (2,))  # noqa: E731
+    fig = lambda d, f: np.array([memo[k][d][f] for k in keys])  # noqa: E731
+    both = lambda f: np.stack([fig("extend", f), fig("retract", f)], axis=1).reshape(shape + (2,))  # noqa: E731
     meta = _metadata(spec, base)
-    xc = np.stack([ext.x1(e["u_crit"]), ret.x1(r["u_crit"])], axis=1).reshape(shape + (2,))
-    xt = np.stack([ext.x1(e["u_target"]), ret.x1(r["u_target"])], axis=1).reshape(shape + (2,))
+    xc = np.stack([ext.x1(fig("extend", "u_crit")), ret.x1(fig("retract", "u_crit"))], axis=1).reshape(shape + (2,))
+    xt = np.stack([ext.x1(fig("extend", "u_target")), ret.x1(fig("retract", "u_target"))],
+                  axis=1).reshape(shape + (2,))
     v_on, v_w, imp = both("v_on_time"), both("v_worst"), both("impact")
     meta["entries"] = _entry_meta(v_on, v_w, imp)
-    table = CoordinateTable(np.array(spec.stroke, float), np.array(spec.mass, float), np.array(spec.pressure, float),
-                            entries, FIG1_MAP, sequence, meta).validate()
+    table = CoordinateTable(axes[0].copy(), axes[1].copy(), axes[2].copy(), entries, FIG1_MAP, sequence,
+                            meta).validate()
     out = TableResult(table, spec, xc, xt, v_on, v_w, imp, strokes=counter[0] - _CTX.hits)
+    out.grid = grid
     t1 = time.perf_counter()
     if prove:
-        # rounds that only screen for cells to lower (the strokes near the cliff and those of the
-        # cycle), then the whole proof, which answers those from the memo; cells it finds
-        # unsafe are lowered and screened again
+        # the proof's cylinder is the grid's: its load too (the grid varies L, m and pm)
+        kw = dict(base=base.replace(P=spec.load), points_per_cell=spec.proof_points, seed=spec.seed,
+                  progress=progress, counter=counter)
         for rounds in range(4):
-            # the proof's cylinder is the grid's: its load too (the grid varies L, m and pm)
-            kw = dict(base=base.replace(P=spec.load), points_per_cell=spec.proof_points, seed=spec.seed,
-                      progress=progress, counter=counter)
-            proof = prove_table(table, screen=True, **kw)
-            if proof.safe:
-                proof = prove_table(table, **kw)
-                if proof.safe:
-                    break
+            proof = _proof_rounds(table, out, kw)
+            fz = _falsify(table, proof, spec, kw)
+            if not fz.failures:
+                break
             if rounds == 3:
-                raise TableError(f"the table is not safe between its nodes after 3 corrections: {proof.summary()}")
-            _lower_cells(table, proof)
+                raise TableError(f"the falsification still finds cylinders that turn back after 3 corrections: "
+                                 f"{_failure_text(fz.failures)}")
+            _lower_cells(table, ProofResult(0, 0, 0.0, fz.failures, 0.0, 0.0, 0.0, 0, 0))
             out.corrections += 1
-        out.proof = proof
+        out.proof, out.falsification = proof, fz
+        # the bound again, with the entries as they now are (the corrections brake later)
+        actual = {"extend": Braking(params, "extend").u(table.entries[..., 0].reshape(-1)).reshape(shape),
+                  "retract": Braking(params, "retract").u(table.entries[..., 2].reshape(-1)).reshape(shape)}
+        bound = _bound_grid(st, spec, axes, memo, base, u_given=actual)
+        grid.bounds = {d: bound[d][1] for d in bound}
         # the figures of the entries as they stand after the corrections
         out.v_on_time, out.v_worst = proof.node_figures["v_on_time"], proof.node_figures["v_late"]
         out.impact_max = proof.node_figures["impact"]
@@ -433,12 +682,165 @@ def _generate(spec, base, sequence, progress, prove) -> TableResult:
         table.metadata["entries"]["air_supply_nl"] = [round(float(v), 3) for v in
                                                       proof.node_figures["air"].reshape(-1)]
         table.metadata["proof"] = proof.metadata()
-        table.metadata["promise"] = proof.promise()
+        table.metadata["guarantee"] = _guarantee_meta(spec, grid, fz)
+        table.metadata["promise"] = _promise(proof, grid, fz)
         out.proof_seconds = time.perf_counter() - t1
+        _keep_the_limit(table, spec, grid)
     out.strokes = counter[0] - _CTX.hits      # strokes simulated (the memo's answers aside)
     out.fit = fit_relation(table)
     out.seconds = time.perf_counter() - t0
     return out
+
+
+def _proof_rounds(table, out, kw) -> "ProofResult":
+    """Rounds that only screen for cells to lower (the strokes near the cliff and those of the
+    cycle), then the whole proof, which answers those from the memo; cells it finds unsafe are
+    lowered and screened again."""
+    for rounds in range(4):
+        proof = prove_table(table, screen=True, **kw)
+        if proof.safe:
+            proof = prove_table(table, **kw)
+            if proof.safe:
+                return proof
+        if rounds == 3:
+            raise TableError(f"the table is not safe between its nodes after 3 corrections: {proof.summary()}")
+        _lower_cells(table, proof)
+        out.corrections += 1
+    return proof
+
+
+def _falsify(table, proof, spec: GridSpec, kw, budget=None):
+    """The falsification (tools.falsify) of every cell of ``table``, its searches started at the
+    proof's worst points of each cell."""
+    from tools.falsify import cells_of, falsify
+    axes = [np.asarray(table.stroke), np.asarray(table.mass), np.asarray(table.pressure)]
+    cells = cells_of(axes)
+    if budget is None:
+        budget = spec.budget if spec.budget is not None else FALSIFY_PER_CELL * len(cells)
+
+    def evaluate(q, cc, screen):
+        return prove_table(table, points=(q, cc), screen=screen, **{k: v for k, v in kw.items()
+                                                                    if k in ("base", "progress", "counter")})
+    return falsify(axes, evaluate, budget=budget, seed=spec.seed, seeds=_worst_points(axes, proof))
+
+
+def _worst_points(axes, proof) -> dict:
+    """The proof's worst points of each cell as starts of its searches: {cell index: [(unit
+    point, objective, direction index)]}, the least arrival velocity near the cliff and the largest
+    impact of each direction."""
+    from tools.falsify import cells_of
+    pp = proof.per_point if proof is not None else {}
+    if not pp or "q" not in pp:
+        return {}
+    index = {c: i for i, c in enumerate(cells_of(axes))}
+    out = {}
+    q = pp["q"]
+    imp = pp["impact"] if isinstance(pp["impact"], np.ndarray) else None
+    best = {}
+    for j in range(len(q)):
+        # which cell: the one whose box holds the point (nodes belong to a cell too)
+        c = tuple(_interval(a, v) for a, v in zip(axes, q[j]))
+        ci = index.get(c)
+        if ci is None:
+            continue
+        for di in (0, 1):
+            for obj, val in (("margin", pp["near_v"][j, di]), ("impact", -imp[j, di] if imp is not None else None)):
+                if val is None or not np.isfinite(val):
+                    continue
+                k = (ci, obj, di)
+                if k not in best or val < best[k][0]:
+                    best[k] = (val, j)
+    for (ci, obj, di), (_, j) in best.items():
+        lo, hi = _cell_box(axes, ci)
+        u = np.where(hi > lo, (q[j] - lo) / np.where(hi > lo, hi - lo, 1.0), 0.0)
+        out.setdefault(ci, []).append((u, obj, di))
+    return out
+
+
+def _interval(a, v) -> tuple:
+    a = np.asarray(a)
+    if len(a) < 2:
+        return (0, 0)
+    i = int(np.clip(np.searchsorted(a, v, side="right") - 1, 0, len(a) - 2))
+    return (i, i + 1)
+
+
+def _cell_box(axes, ci) -> tuple:
+    from tools.falsify import cells_of
+    c = cells_of(axes)[ci]
+    return (np.array([axes[k][c[k][0]] for k in range(3)]), np.array([axes[k][c[k][1]] for k in range(3)]))
+
+
+def _failure_text(failures) -> str:
+    f = max(failures, key=lambda f: f["deficit_m"])
+    return (f"{len(failures)} checks; worst at L={f['L'] * 1e3:.2f} mm, m={f['m']:.2f} kg, pm={f['p'] * 1e-6:.4f} MPa "
+            f"({f['direction']}, start {f['state']}), {f['deficit_m'] * 1e3:.3f} mm to make up")
+
+
+def _guarantee_meta(spec: GridSpec, grid: BoundedGrid, fz) -> dict:
+    """What the image says of its bound over every cell: the method, its assumptions, its figures."""
+    cells = grid.bounds["extend"].impact.size
+    return {"method": "cell bound: trilinear interpolation error from the cliff's curvature",
+            "assumptions": [f"within a cell the cliff's curvature along each axis lies within {spec.safety:g} times "
+                            "the extremes found at the midpoints of the cell's edges along that axis",
+                            "at a given depth below the cliff the impact is largest at the cell's corners or "
+                            f"edge midpoints (simulated at {DEPTHS} depths from the clearance to the deepest "
+                            "braking of the lookup, late by the largest late window times "
+                            f"{LATE_FACTOR:g})",
+                            "the plant is the model of the image's params (and its uncertainty set)"],
+            "safety_factor": spec.safety, "cells": int(cells), "refinement_rounds": int(grid.rounds),
+            "cliffs_searched": int(grid.points),
+            "interpolation_error_mm": round(1e3 * max(float(np.max(b.e_plus + b.e_minus)) for b in grid.bounds.values()),
+                                            4),
+            "max_depth_late_mm": round(1e3 * max(float(np.max(b.d_late)) for b in grid.bounds.values()), 4),
+            "bound_max_impact_m_s": round(max(float(np.max(b.impact)) for b in grid.bounds.values()), 4),
+            "cell_impact_m_s": [round(float(v), 4) for v in
+                                np.stack([grid.bounds["extend"].impact, grid.bounds["retract"].impact],
+                                         axis=-1).reshape(-1)],
+            "max_impact_limit_m_s": spec.max_impact,
+            "falsification": fz.metadata()}
+
+
+def _promise(proof, grid: BoundedGrid, fz) -> dict:
+    """The table's promise: the largest figures over its nodes and the proof's points, and every
+    impact bounded over every cell (the bound, and anything the falsification found above it)."""
+    pr = proof.promise()
+    worst = max([pr["max_impact_m_s"], max(float(np.max(b.impact)) for b in grid.bounds.values())]
+                + ([fz.worst_impact()] if fz is not None and math.isfinite(fz.worst_impact()) else []))
+    pr["max_impact_m_s"] = round(math.ceil(worst * 1e4) / 1e4, 4)
+    return pr
+
+
+def _keep_the_limit(table, spec: GridSpec, grid: BoundedGrid) -> None:
+    """Refuse a table whose promise is above ``spec.max_impact``, naming its cells and how much
+    finer the grid must be there (or that no grid can: the cell hits hard at the clearance)."""
+    from dbc.errors import PromiseError
+    from tools.falsify import cells_of
+    from tools.guarantee import finer_factor
+    promise = table.metadata["promise"]["max_impact_m_s"]
+    if promise <= spec.max_impact:
+        return
+    axes = grid.axes
+    cells = cells_of(axes)
+    bad = []
+    for direction, cb in grid.bounds.items():
+        for flat in np.flatnonzero(cb.impact.reshape(-1) > spec.max_impact):
+            c = cells[flat]
+            idx = np.unravel_index(flat, cb.impact.shape)
+            e = float(cb.e_plus[idx] + cb.e_minus[idx])
+            room = max(0.0, e * (spec.max_impact - cb.impact_floor[idx]) / max(cb.impact[idx] - cb.impact_floor[idx],
+                                                                             1e-9))
+            how = ("no finer grid helps: it hits at {:.3f} m/s braking only the clearance from its cliff"
+                   .format(cb.impact_floor[idx]) if cb.impact_floor[idx] > spec.max_impact
+                   else f"about {finer_factor(e, room):.1f}x finer there")
+            box = ", ".join(f"{n} {axes[k][c[k][0]] * f:g}..{axes[k][c[k][1]] * f:g} {u}"
+                            for k, (n, f, u) in enumerate((("L", 1e3, "mm"), ("m", 1, "kg"), ("pm", 1e-6, "MPa"))))
+            bad.append((float(cb.impact[idx]), f"{direction} {box}: up to {cb.impact[idx]:.3f} m/s ({how})"))
+    bad.sort(reverse=True)
+    shown = "; ".join(t for _, t in bad[:8]) + (f"; and {len(bad) - 8} more" if len(bad) > 8 else "")
+    raise PromiseError(f"the table would promise impacts up to {promise:.3f} m/s, above --max-impact "
+                       f"{spec.max_impact:g} m/s, in {len(bad)} cell(s): {shown}"
+                       + (f" (the refinement stopped: {grid.stopped})" if grid.stopped else ""))
 
 
 def _entry_meta(v_on, v_late, imp) -> dict:
@@ -506,6 +908,10 @@ class ProofResult:
     seconds: float = 0.0
     #: a screening proof (prove_table's ``screen``): clearance to the cliff only, no figures
     screen: bool = False
+    #: each point's figures, extend and retract (N, 2): ``near_v`` the arrival velocity braking the
+    #: clearance nearer the cliff (-1: it does not arrive), ``impact`` the largest impact on time or
+    #: late (inf: a stroke does not arrive; nan when screening); ``q`` the points (N, 3) [SI]
+    per_point: dict = field(default_factory=dict)
 
     @property
     def safe(self) -> bool:
@@ -561,7 +967,7 @@ def _proof_points(table: CoordinateTable, per_cell: int, seed: int):
 
 def prove_table(table: CoordinateTable, *, base: CylinderParams | None = None, points_per_cell: int = 10,
                 seed: int = 1, clearance: float | None = None, progress=None, counter=None,
-                engine=None, screen: bool = False) -> ProofResult:
+                engine=None, screen: bool = False, points=None) -> ProofResult:
     """Simulate the controller's own lookup between the table's nodes (see the module docstring).
 
     The cylinder, the cycle, the scan period, the latency, the clearance, the uncertainty set
@@ -573,22 +979,52 @@ def prove_table(table: CoordinateTable, *, base: CylinderParams | None = None, p
     ``screen``: only the strokes near the cliff and those that lead from one start state of the
     cycle to the next (the generator's rounds that find the cells to lower; its last round is
     the whole proof, whose strokes near the cliff it answers from its memo): no figures, and
-    ``safe`` says only that every point is clear of the cliff by the clearance."""
+    ``safe`` says only that every point is clear of the cliff by the clearance.
+
+    ``points``: (q (N, 3) in SI, the cell of each point) instead of the nodes, centres and random
+    points (the falsification's candidates, :mod:`tools.falsify`): no node figures then, and the
+    result's ``per_point`` holds each point's figures."""
     if _CTX.active:
-        return _prove(table, base, points_per_cell, seed, clearance, progress, counter, screen)
+        return _prove(table, base, points_per_cell, seed, clearance, progress, counter, screen, points)
+    with _image_running(table, engine):   # a stroke asked twice runs once
+        return _prove(table, base, points_per_cell, seed, clearance, progress, counter, screen, points)
+
+
+def _image_running(table: CoordinateTable, engine=None):
+    """The context the strokes of an image's proof run in: its kernel, an engine for a robust
+    image, a memo (a stroke asked twice runs once)."""
     meta = table.metadata
     kern = meta.get("kernel") if isinstance(meta.get("kernel"), dict) else {}
-    method, rtol = str(kern.get("method", "rk4")), float(kern.get("rtol", 1e-8))
+    method, rtol = kern.get("method", "rk4"), kern.get("rtol", 1e-8)
     if method not in ("rk4", "dopri5"):
-        raise TableError(f"the image's kernel {method!r} is not one of rk4, dopri5")
+        raise TableError(f"the image's kernel.method {method!r} is not one of rk4, dopri5")
+    if isinstance(rtol, bool) or not isinstance(rtol, (int, float)) or not 1e-12 <= rtol <= 1e-3:
+        raise TableError(f"the image's kernel.rtol {rtol!r} is not a number within 1e-12..1e-3")
     if engine is None and isinstance(meta.get("uncertainty"), dict):
         from tools.distribute import InlineEngine
         engine = InlineEngine()
-    with _running(engine, method, rtol, memo={}):   # a stroke asked twice runs once
-        return _prove(table, base, points_per_cell, seed, clearance, progress, counter, screen)
+    return _running(engine, method, float(rtol), memo={})
 
 
-def _prove(table, base, points_per_cell, seed, clearance, progress, counter, screen=False) -> ProofResult:
+def falsify_table(table: CoordinateTable, *, budget: int, proof: "ProofResult | None" = None,
+                  base: CylinderParams | None = None, seed: int | None = None, progress=None, engine=None):
+    """The falsification (:mod:`tools.falsify`) of any image: in every cell, searches for the
+    cylinder with the least margin to its cliff and the one with the largest impact, with the
+    controller's own lookup, scan and latency and the image's cycle (and every plant of its
+    uncertainty set), ``budget`` strokes in all; started at ``proof``'s worst points of each cell
+    where a proof of the image is given."""
+    if seed is None:
+        seed = int((table.metadata.get("proof") or {}).get("seed", 1))
+    spec = GridSpec((1.0,), (1.0,), (1.0,), seed=seed)
+    kw = {"base": base, "progress": progress, "counter": None}
+    if _CTX.active:
+        return _falsify(table, proof, spec, kw, budget)
+    with _image_running(table, engine):
+        return _falsify(table, proof, spec, kw, budget)
+
+
+def _prove(table, base, points_per_cell, seed, clearance, progress, counter, screen=False,
+           points=None) -> ProofResult:
     t0 = time.perf_counter()
     meta = table.metadata
     if base is None:
@@ -601,7 +1037,8 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter, scr
     hold = max(dwell or 0.0, float(meta.get("settle", 0.5)))
     st = Strokes(_strokes, progress, counter)
     n0, h0 = st.count, _CTX.hits
-    q, cells = _proof_points(table, points_per_cell, seed)
+    q, cells = _proof_points(table, points_per_cell, seed) if points is None else points
+    q = np.asarray(q, dtype=float).reshape(-1, 3)
     params = [base.replace(L=float(L), m=float(m), pm=float(p)) for L, m, p in q]
     coords = np.array([table.lookup(L, m, p) for L, m, p in q])
     nv = 1
@@ -614,7 +1051,7 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter, scr
     u = {"extend": dirs["extend"].u(coords[:, 0]), "retract": dirs["retract"].u(coords[:, 2])}
     x2 = {"extend": coords[:, 1], "retract": coords[:, 3]}
 
-    nn = int(np.prod(table.entries.shape[:3]))
+    nn = int(np.prod(table.entries.shape[:3])) if points is None else 0
     at_node = np.arange(len(params)) % (len(params) // nv) < nn
 
     def side_by_side(direction, y0, cols):
@@ -668,6 +1105,11 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter, scr
     v_on_max = v_late_max = imp_max = 0.0
     worst = math.inf
     fig = {k: np.zeros((nn, 2)) for k in ("v_on_time", "v_late", "impact", "air")}
+    # every point's own figures (every plant's row): the arrival velocity braking the clearance
+    # nearer the cliff (-1 where it does not arrive: the falsification's margin), the largest
+    # impact on time or late (inf where a stroke does not arrive)
+    pp_near = np.full((len(params), 2), np.inf)
+    pp_imp = np.zeros((len(params), 2))
 
     def nodes(a):   # at the nodes, the worst over the plants of the set
         return np.fmax.reduce(np.asarray(a).reshape(nv, -1)[:, :nn], axis=0)
@@ -680,6 +1122,7 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter, scr
         near, on, late = got["near"], got.get("on"), got.get("late")
         safe = near["ok"]
         checks += len(params)
+        pp_near[:, di] = np.minimum(pp_near[:, di], np.where(near["ok"], np.nan_to_num(near["v"], nan=-1.0), -1.0))
         if on is not None:
             checks += 2 * len(params)
             safe = safe & on["ok"]
@@ -692,6 +1135,7 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter, scr
             fig["impact"][:, di] = np.maximum(fig["impact"][:, di], nodes(np.maximum(on["impact"], late["impact"])))
             # the air bill: supply air of the stroke on time and its window [NL], the larger start
             fig["air"][:, di] = np.maximum(fig["air"][:, di], nodes(on["air"] / rho * 1e3))
+            pp_imp[:, di] = np.maximum(pp_imp[:, di], np.where(safe, np.maximum(on["impact"], late["impact"]), np.inf))
         bad = np.flatnonzero(~safe)
         # how far each point is from its cliff: a lower bound where safe (the clearance);
         # at the unsafe ones, the cliff itself (the deficit that the cell must be lowered by)
@@ -712,8 +1156,12 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter, scr
     res = ProofResult(points=len(params), checks=checks, worst_clearance=worst if math.isfinite(worst) else clearance,
                       failures=failures, v_on_time_max=v_on_max, v_late_max=v_late_max, impact_max=imp_max, seed=seed,
                       points_per_cell=points_per_cell,
-                      node_figures={k: v.reshape(table.entries.shape[:3] + (2,)) for k, v in fig.items()},
+                      node_figures={} if points is not None else
+                      {k: v.reshape(table.entries.shape[:3] + (2,)) for k, v in fig.items()},
                       screen=bool(screen))
+    n1 = len(params) // nv     # each point's worst over the plants of the set
+    res.per_point = {"near_v": pp_near.reshape(nv, n1, 2).min(axis=0), "q": q[:n1],
+                     "impact": np.nan if screen else pp_imp.reshape(nv, n1, 2).max(axis=0)}
     if screen:      # nothing measured but the clearance: no figure claims a value
         res.v_on_time_max = res.v_late_max = res.impact_max = math.nan
         res.node_figures = {k: np.full_like(v, np.nan) for k, v in res.node_figures.items()}

@@ -18,6 +18,8 @@ __all__ = ["add_subparser", "MAX_AXIS_POINTS", "MAX_GRID_POINTS"]
 MAX_AXIS_POINTS = 100
 MAX_GRID_POINTS = 2000
 MAX_PROOF_POINTS = 1000
+#: the most nodes --max-points lets the refinement make
+MAX_REFINED_POINTS = 20_000
 
 
 def _axis(text: str, name: str, scale: float):
@@ -83,7 +85,17 @@ def add_subparser(sub) -> None:
                    help="every lookup stays at least this far on the safe side of its cliff (default 0.05)")
     g.add_argument("--proof-points", type=arg_whole(0, MAX_PROOF_POINTS), default=10, metavar="N",
                    help=f"random points per cell the proof simulates, besides the centre (default 10, "
-                        f"at most {MAX_PROOF_POINTS})")
+                        f"at most {MAX_PROOF_POINTS}): the second, independent check")
+    g.add_argument("--max-impact", type=arg_number(0.0, 10.0, "m/s", lo_open=True), default=0.15, metavar="M/S",
+                   help="no image is written whose promise (its bound on every impact, over every cell) is above "
+                        "this; cells above it are split first (default 0.15 m/s, the bench's limit)")
+    g.add_argument("--safety", type=arg_number(1.0, 100.0, ""), default=2.0, metavar="F",
+                   help="safety factor of the bound over each cell on the cliff's curvature found at the cells' "
+                        "edge midpoints (default 2)")
+    g.add_argument("--max-points", type=arg_whole(1, MAX_REFINED_POINTS), default=MAX_GRID_POINTS, metavar="N",
+                   help=f"the most nodes the refinement may make (default {MAX_GRID_POINTS})")
+    g.add_argument("--budget", type=arg_whole(0, 10 ** 8), default=None, metavar="STROKES",
+                   help="strokes of the falsification's searches in every cell (default 400 a cell)")
     g.add_argument("--uncertainty", metavar="FILE",
                    help="a robust table: bounds on mass, supply pressure, valve dead times, friction and b (TOML, "
                         "see tools/robust.py); every entry holds for every plant of the set")
@@ -119,11 +131,17 @@ def add_subparser(sub) -> None:
             q.add_argument("--max-impact", type=arg_number(0.0, 10.0, "m/s", lo_open=True), default=0.15,
                            metavar="M/S", help="a table whose lookups hit harder than this anywhere fails "
                                                "(default 0.15 m/s, the bench's limit)")
+            q.add_argument("--budget", type=arg_whole(0, 10 ** 8), default=None, metavar="STROKES",
+                           help="strokes of the falsification: in every cell an optimiser searches for the "
+                                "cylinder with the least margin to its cliff and the one with the largest "
+                                "impact (default 400 a cell; 0: none)")
             q.add_argument("--no-progress", action="store_true")
         q.set_defaults(func=_do_show if name == "show" else _do_verify)
     i = s.add_parser("install", help="write an image into a controller's emulated flash offline")
     i.add_argument("file")
     i.add_argument("--flash", required=True, metavar="DIR")
+    i.add_argument("--max-impact", type=arg_number(0.0, 10.0, "m/s", lo_open=True), default=0.15, metavar="M/S",
+                   help="refuse an image whose promise is above this (default 0.15 m/s, the controller's)")
     i.add_argument("--json", action="store_true")
     i.set_defaults(func=_do_install)
 
@@ -164,7 +182,8 @@ def _do_generate(args) -> int:
                     target_velocity=args.target_velocity, scan_period=args.scan_period * 1e-3,
                     latency=args.latency * 1e-3, cliff_clearance=args.clearance * 1e-3,
                     dwell=None if args.from_rest else args.dwell * 1e-3,
-                    proof_points=args.proof_points, uncertainty=unc, method=args.kernel, rtol=args.rtol)
+                    proof_points=args.proof_points, uncertainty=unc, method=args.kernel, rtol=args.rtol,
+                    max_impact=args.max_impact, safety=args.safety, max_points=args.max_points, budget=args.budget)
     n = int(np.prod(spec.shape))
     if n > MAX_GRID_POINTS:
         raise ParameterError(f"the grid has {n} points (cylinders), more than {MAX_GRID_POINTS}: "
@@ -197,7 +216,11 @@ def _do_generate(args) -> int:
                     "sequence": args.sequence, "kernel": args.kernel, "strokes": res.strokes,
                     "duration_wall_s": res.seconds, "proof_wall_s": res.proof_seconds, "corrections": res.corrections,
                     "proof": {"safe": res.proof.safe, "summary": res.proof.summary(), **res.proof.metadata()},
-                    "promise": pr, "soft": pr["max_impact_m_s"] <= 0.15,
+                    "promise": pr, "soft": pr["max_impact_m_s"] <= args.max_impact,
+                    "guarantee": _guarantee_json(res.table.metadata.get("guarantee")),
+                    "axes": {"stroke_mm": [round(v * 1e3, 6) for v in res.table.stroke],
+                             "mass_kg": [round(v, 6) for v in res.table.mass],
+                             "pressure_mpa": [round(v * 1e-6, 9) for v in res.table.pressure]},
                     "fit": {"target": fit["target"], "units": fit["units"], "terms": list(fit["terms"]),
                             "coefficients_over_l": [float(c) for c in fit["coefficients"]],
                             "rms_error_over_l": fit["rms_error"], "max_error_over_l": fit["max_error"],
@@ -211,10 +234,18 @@ def _do_generate(args) -> int:
           f"to {np.max(res.table.entries[..., 0] / res.table.stroke[:, None, None]):.4f}")
     print(f"  proof between the nodes: {res.proof.summary()}"
           + (f" (after lowering the failing cells {res.corrections} time(s))" if res.corrections else ""))
+    gu = res.table.metadata.get("guarantee") or {}
+    fz = gu.get("falsification") or {}
+    shape = "x".join(str(len(a)) for a in (res.table.stroke, res.table.mass, res.table.pressure))
+    print(f"  bound over every cell: grid {shape} after {gu.get('refinement_rounds')} refinement round(s) "
+          f"({gu.get('cliffs_searched')} cliffs searched), interpolation error <= {gu.get('interpolation_error_mm')} "
+          f"mm (safety factor {gu.get('safety_factor')}), every impact <= {gu.get('bound_max_impact_m_s')} m/s")
+    print(f"  falsification: {fz.get('strokes')} strokes, {fz.get('counter_examples')} counter-examples, largest "
+          f"impact found {fz.get('max_impact_m_s')} m/s")
     if pr["max_impact_m_s"] > 0.15:
         print(f"  WARNING: the table promises impacts up to {pr['max_impact_m_s']:.3f} m/s, above the bench's "
-              "default limit of 0.15 m/s: the open-loop coordinates cannot brake this cylinder softly "
-              "(a slower scan, a slow valve?)")
+              f"default limit of 0.15 m/s (allowed here by --max-impact {args.max_impact:g}): a controller or "
+              "table install takes it only when told the same limit")
     print(f"  the table's promise: final velocity on time <= {pr['v_on_time_max_m_s']:.4f} m/s, switching one scan "
           f"+ latency late <= {pr['v_late_max_m_s']:.4f} m/s, every impact <= {pr['max_impact_m_s']:.4f} m/s "
           f"(target {spec.target_velocity} m/s: the clearance to the cliff, not the target, sets the late figure)")
@@ -226,6 +257,17 @@ def _do_generate(args) -> int:
     for path in plots:
         print(f"  plot {path}")
     return 0
+
+
+def _cells(t) -> int:
+    return int(np.prod([max(len(a) - 1, 1) for a in (t.stroke, t.mass, t.pressure)]))
+
+
+def _guarantee_json(gu) -> dict | None:
+    """The image's guarantee in ``--json`` output (the per-cell list left in the image)."""
+    if not isinstance(gu, dict):
+        return None
+    return {k: v for k, v in gu.items() if k != "cell_impact_m_s"}
 
 
 def _load(path):
@@ -262,8 +304,19 @@ def _do_show(args) -> int:
     if isinstance(md.get("kernel"), dict):
         print(f"  stroke kernel {md['kernel'].get('method')} (rtol {md['kernel'].get('rtol')})")
     if isinstance(md.get("proof"), dict):
-        print(f"  proof: {md['proof'].get('points')} points, safe: {md['proof'].get('safe')}, clearance >= "
-              f"{md['proof'].get('worst_clearance_mm')} mm")
+        print(f"  proof (random points, a second check): {md['proof'].get('points')} points, safe: "
+              f"{md['proof'].get('safe')}, clearance >= {md['proof'].get('worst_clearance_mm')} mm")
+    gu = md.get("guarantee")
+    if isinstance(gu, dict):
+        fz = gu.get("falsification") if isinstance(gu.get("falsification"), dict) else {}
+        print(f"  guarantee over every cell ({gu.get('method')}): {gu.get('cells')} cells, interpolation error <= "
+              f"{gu.get('interpolation_error_mm')} mm, every impact <= {gu.get('bound_max_impact_m_s')} m/s; "
+              f"falsification {fz.get('strokes')} strokes, {fz.get('counter_examples')} counter-examples, "
+              f"largest impact found {fz.get('max_impact_m_s')} m/s")
+        for a in gu.get("assumptions") or []:
+            print(f"    assumes: {a}")
+    else:
+        print("  no guarantee over the cells: the image states none (made by an older generator or by hand)")
 
     def v(x):
         return "-" if x is None else f"{x:.4f}"
@@ -280,7 +333,7 @@ def _do_show(args) -> int:
 #: every key of ``table verify --json``, with or without --simulate (null where it was not simulated)
 VERIFY_KEYS = ("file", "sequence", "grid_points", "crc_valid", "simulated", "safe", "soft", "max_impact_limit_m_s",
                "summary", "points", "checks", "seed", "points_per_cell", "worst_clearance_mm", "promise", "strokes",
-               "duration_wall_s", "failures")
+               "duration_wall_s", "failures", "falsification")
 
 
 def _failure_json(f: dict) -> dict:
@@ -306,19 +359,30 @@ def _do_verify(args) -> int:
     with progress_bar(None, "proof", not args.no_progress) as up:
         proof = prove_table(t, points_per_cell=args.proof_points, seed=seed, progress=up,
                             clearance=None if args.clearance is None else args.clearance * 1e-3)
+    fz = None
+    budget = args.budget if args.budget is not None else 400 * _cells(t)
+    if budget:
+        from tools.table import falsify_table
+        with progress_bar(None, "falsification", not args.no_progress) as up:
+            fz = falsify_table(t, budget=budget, proof=proof, seed=seed, progress=up)
+        proof.failures += [f for f in fz.failures if f not in proof.failures]
+        proof.impact_max = max(proof.impact_max, fz.worst_impact() if fz.max_impact.size else 0.0)
     # safe from the cliff is not enough: a table that brakes too late (or not at all) is safe from
     # it and hits hard everywhere
     soft = proof.impact_max <= args.max_impact
     if args.json:
         doc.update(simulated=True, safe=proof.safe, soft=soft, max_impact_limit_m_s=args.max_impact,
                    summary=proof.summary(), **{k: v for k, v in proof.metadata().items() if k != "safe"},
-                   promise=proof.promise(), strokes=proof.strokes, duration_wall_s=proof.seconds,
-                   failures=[_failure_json(f) for f in proof.failures[:50]])
+                   promise=proof.promise(), strokes=proof.strokes + (fz.strokes if fz else 0),
+                   duration_wall_s=proof.seconds, failures=[_failure_json(f) for f in proof.failures[:50]],
+                   falsification=None if fz is None else fz.metadata())
         print_json(doc, "table.verify")
     else:
         verdict = "ok" if proof.safe and soft else "UNSAFE" if not proof.safe else "TOO HARD"
+        fzs = "" if fz is None else (f"; falsification ({fz.strokes} strokes): {len(fz.failures)} counter-examples, "
+                                     f"largest impact found {fz.worst_impact():.4f} m/s")
         print(f"{verdict}: {args.file}: table sequence {t.sequence}: {proof.summary()} "
-              f"({proof.strokes} strokes in {proof.seconds:.1f} s)"
+              f"({proof.strokes} strokes in {proof.seconds:.1f} s){fzs}"
               + ("" if soft else f"; the largest impact {proof.impact_max:.4f} m/s is above the limit of "
                                  f"{args.max_impact:g} m/s"))
     return 0 if proof.safe and soft else 3
@@ -330,7 +394,8 @@ def _do_install(args) -> int:
     from firmware_sim.table import unpack
     check_input(args.file, "table install")
     image = read_image(args.file)
-    unpack(image)          # refused before the flash is touched
+    from firmware_sim.table import check_promise
+    check_promise(unpack(image), args.max_impact)          # refused before the flash is touched
     banks = FlashBanks(args.flash)
     old = banks.table.sequence if banks.table else None
     t = banks.install(image)

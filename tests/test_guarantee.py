@@ -1,0 +1,191 @@
+"""The table's guarantee over each whole cell (tools.guarantee), the falsification's search
+(tools.falsify), and the promise the limit holds (table generate / install / the controller)."""
+import itertools
+
+import numpy as np
+import pytest
+
+from dbc.errors import PromiseError
+from firmware_sim.table import CoordinateTable, check_promise
+from tools.falsify import cells_of, falsify
+from tools.guarantee import cell_bound, corners_and_midpoints, edge_midpoints, splits
+
+
+def _trilinear(axes, values, q):
+    """An independent trilinear interpolation (scipy's RegularGridInterpolator)."""
+    from scipy.interpolate import RegularGridInterpolator
+    return RegularGridInterpolator(axes, values, method="linear")(q)
+
+
+def _cliff(q):
+    """A bent cliff [m] over (L [m], m [kg], pm [Pa]): convex in pm, an S in m, a dip in L."""
+    L, m, p = q[..., 0], q[..., 1], q[..., 2]
+    return (0.02 + 0.004 * ((L - 0.44) / 0.1) ** 2 + 0.003 * np.tanh((m - 275) / 40)
+            + 0.006 * (0.4e6 / p) ** 3)
+
+
+AXES = [np.array([0.3, 0.4, 0.5]), np.array([200.0, 275.0, 350.0]), np.array([0.4e6, 0.5e6, 0.6e6])]
+
+
+def _bound(axes, f, safety):
+    g = f(np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1))
+    return g, cell_bound(axes, g, [None if m is None else f(m) for m in edge_midpoints(axes)], safety)
+
+
+def test_the_lowered_lookup_never_crosses_a_quadratic_cliff_anywhere_in_its_cells():
+    # on a cliff quadratic along every axis the midpoint estimate is exact: with safety 1 the
+    # lowered interpolant stays below the cliff at every one of 20 000 points, and the bound
+    # is tight (the largest excess found is within 3 % of E+)
+    def f(q):
+        return 0.02 + 30 * (q[..., 0] - 0.41) ** 2 + 1e-7 * (q[..., 1] - 260) ** 2 + 4e-15 * (q[..., 2] - 0.45e6) ** 2
+    g, b = _bound(AXES, f, 1.0)
+    u = g - b.node_lowering
+    rng = np.random.default_rng(3)
+    q = np.array([a[0] for a in AXES]) + rng.random((20000, 3)) * np.array([a[-1] - a[0] for a in AXES])
+    excess = _trilinear(AXES, g, q) - f(q)
+    assert np.all(_trilinear(AXES, u, q) <= f(q) + 1e-12)
+    assert excess.max() <= b.e_plus.max() * (1 + 1e-9)
+    assert excess.max() >= 0.97 * b.e_plus.max()
+
+
+def test_the_bound_holds_between_the_samples_of_a_bent_cliff_with_the_safety_factor():
+    g, b = _bound(AXES, _cliff, 2.0)
+    u = g - b.node_lowering
+    rng = np.random.default_rng(5)
+    q = np.array([a[0] for a in AXES]) + rng.random((50000, 3)) * np.array([a[-1] - a[0] for a in AXES])
+    assert np.all(_trilinear(AXES, u, q) <= _cliff(q))
+    # and the depth below the cliff is bounded by the cell's own figure (max corner depth + E-)
+    depth = _cliff(q) - _trilinear(AXES, u, q)
+    cells = cells_of(AXES)
+    for c in cells:
+        corners, _ = corners_and_midpoints(AXES, tuple(p[0] for p in c))
+        inside = np.all([(q[:, k] >= AXES[k][c[k][0]]) & (q[:, k] <= AXES[k][c[k][1]]) for k in range(3)], axis=0)
+        ci = tuple(p[0] for p in c)
+        d_on = max(g[k] - u[k] for k in corners) + b.e_minus[ci]
+        assert depth[inside].max() <= d_on + 1e-12
+    # without lowering the same interpolant crosses this cliff: the test can fail
+    assert np.any(_trilinear(AXES, g, q) > _cliff(q) + 1e-4)
+
+
+def test_a_cell_split_along_the_axis_that_bends_most_and_its_new_nodes_are_the_old_midpoints():
+    g, b = _bound(AXES, _cliff, 2.0)
+    over = np.zeros(b.e_plus.shape, dtype=bool)
+    over[0, 0, 0] = True
+    new = splits(AXES, over, b.contrib)
+    # independently: the chord's largest distance from the cliff at the cell's edges, per axis
+    dev = []
+    for i in range(3):
+        worst = 0.0
+        for corner in itertools.product(*[(AXES[k][0], AXES[k][1]) for k in range(3)]):
+            if corner[i] != AXES[i][0]:
+                continue
+            a, bb = np.array(corner), np.array(corner)
+            bb[i] = AXES[i][1]
+            worst = max(worst, abs((_cliff(a) + _cliff(bb)) / 2 - _cliff((a + bb) / 2)))
+        dev.append(worst)
+    i = int(np.argmax(dev))
+    assert new == [(i, (AXES[i][0] + AXES[i][1]) / 2)]
+    mids = edge_midpoints(AXES)[i]
+    assert np.allclose(mids[0, 0, 0][i], (AXES[i][0] + AXES[i][1]) / 2)
+
+
+def test_one_value_axes_have_no_cells_along_them():
+    axes = [np.array([0.45]), np.array([300.0]), np.array([0.4e6, 0.5e6])]
+    g, b = _bound(axes, _cliff, 2.0)
+    assert b.e_plus.shape == (1, 1, 1) and b.contrib[0, 0, 0, 0] == 0 and b.contrib[0, 0, 0, 1] == 0
+    assert b.node_lowering.shape == (1, 1, 2) and np.all(b.node_lowering == b.e_plus[0, 0, 0])
+    assert cells_of(axes) == [((0, 0), (0, 0), (0, 1))]
+
+
+class _Planted:
+    """An evaluator with a planted worst point per cell: the arrival velocity near the cliff
+    grows with the distance from it, the impact falls with it (the searches must find both)."""
+
+    def __init__(self, axes, rng):
+        self.axes = axes
+        self.worst = {c: rng.random(3) for c in cells_of(axes)}
+        self.strokes = 0
+
+    def __call__(self, q, cells, screen):
+        from tools.table import ProofResult
+        out = np.empty((len(q), 2))
+        for j, (x, c) in enumerate(zip(q, cells)):
+            lo = np.array([self.axes[k][c[k][0]] for k in range(3)])
+            hi = np.array([self.axes[k][c[k][1]] for k in range(3)])
+            out[j] = np.linalg.norm((x - lo) / np.where(hi > lo, hi - lo, 1) - self.worst[c])
+        pr = ProofResult(len(q), len(q), 0.0, [], 0.0, 0.0, 0.0, 0, 0)
+        pr.strokes = 7 * len(q)
+        pr.per_point = {"near_v": 0.05 + out, "impact": 0.2 - out}
+        self.strokes += pr.strokes
+        return pr
+
+
+def test_the_falsification_finds_each_cells_planted_worst_point_within_its_budget():
+    rng = np.random.default_rng(11)
+    ev = _Planted(AXES, rng)
+    fz = falsify(AXES, ev, budget=200_000, seed=2)
+    assert fz.strokes == ev.strokes and not fz.exhausted
+    # every cell's least margin and largest impact found within a few hundredths of the cell
+    assert np.all(fz.least_near_v < 0.05 + 0.05) and np.all(fz.max_impact > 0.2 - 0.05)
+    # a budget is a budget: it stops within one round of it
+    small = falsify(AXES, _Planted(AXES, rng), budget=2000, seed=2)
+    assert small.exhausted and small.strokes < 2000 + 8 * 2 * 2 * 2 * 8 * 7
+
+
+def test_the_falsification_stops_a_search_at_its_counter_example():
+    class Unsafe(_Planted):
+        def __call__(self, q, cells, screen):
+            pr = super().__call__(q, cells, screen)
+            pr.per_point["near_v"] = np.where(pr.per_point["near_v"] < 0.1, -1.0, pr.per_point["near_v"])
+            return pr
+    fz = falsify(AXES, Unsafe(AXES, np.random.default_rng(1)), budget=200_000, seed=2)
+    assert fz.found_unsafe and np.all(fz.least_near_v == -1.0)
+
+
+def _promised(v, safe=True):
+    t = CoordinateTable(np.array([0.3, 0.4]), np.array([200.0]), np.array([0.5e6]), np.zeros((2, 1, 1, 4)),
+                        metadata={"promise": {"max_impact_m_s": v}, "proof": {"safe": safe}})
+    t.entries[..., 0] = t.stroke[:, None, None] * 0.9
+    t.entries[..., 1] = t.stroke[:, None, None] - 0.01
+    t.entries[..., 2] = 0.03
+    t.entries[..., 3] = 0.01
+    return t.validate()
+
+
+def test_a_promise_above_the_limit_is_refused_unless_the_limit_is_named():
+    check_promise(_promised(0.149))
+    with pytest.raises(PromiseError, match="0.2 m/s, above this controller's limit of 0.15"):
+        check_promise(_promised(0.2))
+    check_promise(_promised(0.2), 0.25)
+    with pytest.raises(PromiseError, match="not safe"):
+        check_promise(_promised(0.1, safe=False), 1.0)
+    # an image that states no promise promises nothing: taken as it is
+    t = _promised(0.1)
+    del t.metadata["promise"]
+    check_promise(t)
+
+
+def test_table_install_and_the_controller_refuse_a_promise_above_their_limit(tmp_path, capsys):
+    from firmware_sim import Coordinates, EngineConfig
+    from firmware_sim.flash import FlashBanks
+    from firmware_sim.node import ControllerNode
+    from firmware_sim.table import pack
+    from tools.cli import main
+    import dbc
+    img = tmp_path / "hard.bin"
+    img.write_bytes(pack(_promised(0.2)))
+    fl = tmp_path / "fl"
+    assert main(["table", "install", str(img), "--flash", str(fl)]) == 3
+    assert "above this controller's limit of 0.15" in capsys.readouterr().err
+    assert not (fl / "bank_a.img").exists() and not (fl / "bank_b.img").exists()
+    assert main(["table", "install", str(img), "--flash", str(fl), "--max-impact", "0.25"]) == 0
+    capsys.readouterr()
+    # the controller: its own limit decides (the bank stays, no stroke takes it)
+    net = dbc.Network(dbc.open_bus(dbc.private_bus_config()))
+    try:
+        for limit, takes in ((0.15, False), (0.25, True)):
+            node = ControllerNode(net, Coordinates(0.355, 0.385, 0.045, 0.015), EngineConfig(clock="lockstep"),
+                                  flash_dir=str(fl), cylinder=(0.35, 200.0, 0.5e6), max_impact=limit)
+            assert ("above this controller's limit" in node.table_note) != takes, node.table_note
+    finally:
+        net.shutdown()
