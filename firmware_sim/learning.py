@@ -93,6 +93,9 @@ class LearnConfig:
     back_step: float = 1e-3       #: after a turn-back, this much later [m]
     floor_margin: float = 0.5e-3  #: never again this close to a turn-back [m]
     turn_back: float = 5e-3       #: a velocity against the stroke beyond this is a turn-back [m/s]
+    #: a learned braking start keeps at least this fraction of the table's braking zone (from the
+    #: table's x1 to the x2 in use): never so late that the piston is not braked
+    keep_braking: float = 0.5
 
     def validate(self) -> "LearnConfig":
         _finite_in("target", self.target, 1e-4, 0.9)
@@ -109,6 +112,7 @@ class LearnConfig:
         _finite_in("back step", self.back_step, 1e-6, 0.05)
         _finite_in("floor margin", self.floor_margin, 0.0, 0.05)
         _finite_in("turn-back velocity", self.turn_back, 1e-4, 1.0)
+        _finite_in("kept braking zone", self.keep_braking, 0.05, 1.0)
         return self
 
 
@@ -145,6 +149,9 @@ class _Stroke:
     w_prev: float = math.nan
     seq_last: int = -1
     seq_prev: int = -1
+    x1_used: float = math.nan     #: the braking start the stroke used [m]
+    c_used: float = math.nan      #: the correction it amounted to [m] (the learned one, unless held)
+    clamped: str | None = None    #: why the learned start was held within Learner.bounds
 
 
 #: a secant of v² over less than this [m²/s²] is measurement noise, not a slope
@@ -153,6 +160,8 @@ SECANT_NOISE = 2e-3
 LIMIT = 0.02
 #: at most this many (mass, direction, start) entries; the one learned from least goes first
 MAX_ENTRIES = 256
+#: a learned braking start lies at least this far past its stroke's start [m] (an image's rule)
+MIN_ACCELERATION = 1e-6
 
 
 class Learner:
@@ -181,6 +190,7 @@ class Learner:
         self._stroke: _Stroke | None = None
         self._from_rest = True
         self.history: list[dict] = []  #: every update: direction, correction used, measurement, next
+        self.clamps: dict[tuple, str | None] = {}   #: per state: why its braking start was last held
         self.evicted = 0
 
     # -- state --------------------------------------------------------------------------------
@@ -209,18 +219,46 @@ class Learner:
         self.states.clear()
         self._stroke = None
 
+    def bounds(self, d: Direction, x1: float, x2: float) -> tuple[float, float]:
+        """The earliest and the latest braking start a correction may give direction ``d`` [m],
+        from the table's ``x1`` and the braking end ``x2`` in use: inside the stroke, at least
+        :data:`MIN_ACCELERATION` past its start (as an image must be: else the piston never gets
+        going), and no later than the table's start plus ``1 - config.keep_braking`` of the
+        braking zone to ``x2`` (a start at x2 never brakes: a record at its ±LIMIT on a short
+        braking zone put extend x1 past the cap and the piston hit unbraked at 0.37 m/s)."""
+        keep = self.config.keep_braking
+        if d == Direction.EXTEND:
+            early = self.x_lo + MIN_ACCELERATION
+            late = x1 + (1.0 - keep) * (x2 - x1) if x2 > x1 else x2
+            return early, max(min(late, x2, self.x_hi), early)
+        early = self.x_hi - MIN_ACCELERATION
+        late = x1 - (1.0 - keep) * (x1 - x2) if x1 > x2 else x2
+        return early, min(max(late, x2, self.x_lo), early)
+
     def coordinates(self, d: Direction, x1: float, x2: float) -> tuple[float, float]:
+        """(x1, x2) for direction ``d`` from the table's: x2 ``gap`` before the cap, x1 moved by
+        the learned correction and held within :meth:`bounds`; a held start is noted (the
+        stroke's history entry and :meth:`report` say so)."""
         ds = 1.0 if d == Direction.EXTEND else -1.0
         cap = self.x_hi if ds > 0 else self.x_lo
         if self.config.gap is not None:
             x2 = cap - ds * self.config.gap
-        x1 = x1 + ds * self.state(d).correction
-        # x1 within the stroke and not past x2
-        if ds > 0:
-            x1 = min(max(x1, self.x_lo), x2)
-        else:
-            x1 = max(min(x1, self.x_hi), x2)
-        return x1, x2
+        key = self.key(d)
+        c = self.state(d).correction
+        early, late = self.bounds(d, x1, x2)
+        want = x1 + ds * c
+        x1_used = min(max(want, early), late) if ds > 0 else max(min(want, early), late)
+        note = None
+        if x1_used != want:
+            note = (f"the learned {c * 1e3:+.3f} mm would brake at {want * 1e3:.3f} mm, "
+                    + ("past the latest start that still brakes" if ds * (want - late) > 0 else
+                       "before the stroke leaves room to accelerate")
+                    + f"; held at {x1_used * 1e3:.3f} mm ({ds * (x1_used - x1) * 1e3:+.3f} mm)")
+        self.clamps[key] = note
+        s = self._stroke
+        if s is not None and s.direction == d:
+            s.x1_used, s.c_used, s.clamped = x1_used, ds * (x1_used - x1) if note else c, note
+        return x1_used, x2
 
     # -- measuring ----------------------------------------------------------------------------
     def begin(self, d: Direction, from_rest: bool = False) -> None:
@@ -287,13 +325,15 @@ class Learner:
             return entry
         cfg = self.config
         st = self.state(s.direction, key=s.key)
-        c = st.correction
+        # the law learns from the start the stroke used: a held one is where it stands
+        c = s.c_used if s.clamped else st.correction
         first = st.strokes == 0
         st.strokes = min(st.strokes + 1, 65535)
         early = s.turned_back or bool(s.rescued)
         entry = {"direction": s.direction.name.lower(), "from_rest": bool(s.key[2]), "mass_kg": s.key[0],
                  "correction_mm": c * 1e3, "arrival_m_s": s.v_arrival, "turned_back": early,
-                 "rescued": s.rescued or None, "travel_back_mm": s.back * 1e3}
+                 "rescued": s.rescued or None, "travel_back_mm": s.back * 1e3,
+                 "x1_mm": None if s.x1_used != s.x1_used else s.x1_used * 1e3, "clamped": s.clamped}
         if early:
             st.turned_back += 1
             st.floor = max(st.floor, c + cfg.floor_margin)
@@ -346,7 +386,8 @@ class Learner:
             out[key] = {"correction_mm": st.correction * 1e3, "mode": MODES[st.mode], "strokes": st.strokes,
                         "slope_m2_s2_per_mm": st.slope * 1e-3,
                         "last_arrival_m_s": None if st.last_v != st.last_v else st.last_v,
-                        "turn_backs": st.turned_back, "floor_mm": None if st.floor == -math.inf else st.floor * 1e3}
+                        "turn_backs": st.turned_back, "floor_mm": None if st.floor == -math.inf else st.floor * 1e3,
+                        "clamped": self.clamps.get((m, d, fr))}
         return out
 
 

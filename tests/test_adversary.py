@@ -582,3 +582,42 @@ def test_firmware_checks_every_value_against_its_cylinder_given_or_default(argv,
         rc = main(["firmware", *argv, "--max-scans", "1", "--channel", bus_cfg.channel, "--port", str(bus_cfg.port)]
                   if "--max-scans" not in argv else ["firmware", *argv])
     assert rc == 2 and needle in err.getvalue(), err.getvalue()
+
+
+# -- a learned record at its limit (issue 25, item 6) ---------------------------------------------
+def test_a_learned_record_at_its_limit_keeps_the_braking_start_inside_the_stroke_and_braking():
+    """A valid record of +20 mm (its limit) on the paper's cylinder, whose braking zone is ~18 mm:
+    the start it asks for lies past the extend cap (391.671 mm) and below the retract one
+    (7.033 mm).  It used to be held at x2 itself: no braking, impacts of 0.374 / 0.349 m/s.  Now
+    it is held where the piston still brakes, inside the stroke, and the history, the learner's
+    report and the bench report say so."""
+    from firmware_sim.learning import LIMIT, DirectionState, LearnConfig, decode_record, encode_record
+    from firmware_sim.program import Coordinates, Direction
+    from plant.params import CylinderParams
+    from tools.closedloop import ClosedLoop, compensation_for
+    from tools.report import _learned_x1
+    from tools.table import coordinates_for
+    p = CylinderParams()
+    (e1, e2), (r1, r2), _ = coordinates_for(p)
+    table = Coordinates(e1, e2, r1, r2)
+    record = encode_record({(0.0, int(Direction.EXTEND), 1): DirectionState(LIMIT),
+                            (0.0, int(Direction.RETRACT), 0): DirectionState(LIMIT)}, 1)
+    _, states = decode_record(record)                  # valid: a controller would load it
+    loop = ClosedLoop(p, table, compensation=compensation_for(p), learn=LearnConfig(), learned=states)
+    assert (e1 + LIMIT) * 1e3 > p.x_end * 1e3 and (r1 - LIMIT) < p.x_start     # what it asks for
+    rs = loop.run_cycles(1)
+    for r in rs:
+        assert p.x_start * 1e3 < r.x1_mm < p.x_end * 1e3, r
+        # the braking zone is never empty: half of the table's to x2 is kept
+        assert abs(r.x2_mm - r.x1_mm) >= 0.5 * abs(r.x2_mm - (e1 if r.direction == "extend" else r1) * 1e3) - 1e-6
+        assert r.reached and r.max_impact_m_s < 0.3, r      # braked (unbraked: 0.374 / 0.349 m/s)
+    hist = loop.learner.history
+    assert all(h["clamped"] and "held at" in h["clamped"] for h in hist), hist
+    assert [round(h["x1_mm"], 3) for h in hist] == [round(r.x1_mm, 3) for r in rs]
+    assert all(d["clamped"] for d in loop.learner.report().values())
+    # the bench report shows the x1 used, not the table's plus the record (391.671 mm)
+    strokes = [{"direction": r.direction, "x1_mm": (e1 if r.direction == "extend" else r1) * 1e3,
+                "braking_start_position_mm": None} for r in rs]
+    _learned_x1(strokes, {"history": hist})
+    assert [s["x1_mm"] for s in strokes] == [h["x1_mm"] for h in hist]
+    assert all(s["x1_clamped"] for s in strokes)

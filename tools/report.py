@@ -303,7 +303,10 @@ def _learned_x1(strokes: list, learning: dict | None) -> None:
             continue
         h = queue.pop(0)
         sgn = 1.0 if s["direction"] == "extend" else -1.0
-        s["x1_mm"] = s["x1_table_mm"] + sgn * h["correction_mm"]
+        # the start the controller used (held inside the stroke where the record asked more)
+        used = h.get("x1_mm")
+        s["x1_mm"] = used if used is not None else s["x1_table_mm"] + sgn * h["correction_mm"]
+        s["x1_clamped"] = h.get("clamped")
         if s["braking_start_position_mm"] is not None:
             s["switching_error_mm"] = (s["braking_start_position_mm"] - s["x1_mm"]) * sgn
 

@@ -254,7 +254,7 @@ def print_report(rep: dict) -> None:
         for i, h in enumerate(lr["history"], 1):
             print(f"  {i:3d} {h['direction']:<8} x1 {h['correction_mm']:+7.3f} mm: arrival {h['arrival_m_s']:.4f} m/s"
                   + (" TURNED BACK" if h["turned_back"] else "") + f" -> next {h['next_correction_mm']:+7.3f} mm "
-                  f"({h['mode']})")
+                  f"({h['mode']})" + (f"\n      x1 HELD: {h['clamped']}" if h.get("clamped") else ""))
         for k, d in lr["directions"].items():
             print(f"  learned {k}: {d['correction_mm']:+.3f} mm ({d['mode']}, {d['strokes']} strokes, "
                   f"{d['turn_backs']} turn-backs)")
