@@ -621,3 +621,148 @@ def test_a_learned_record_at_its_limit_keeps_the_braking_start_inside_the_stroke
     _learned_x1(strokes, {"history": hist})
     assert [s["x1_mm"] for s in strokes] == [h["x1_mm"] for h in hist]
     assert all(s["x1_clamped"] for s in strokes)
+
+
+# -- silent peers (issue 25, item 8) --------------------------------------------------------------
+class _SilentListener:
+    """A TCP listener on 127.0.0.1 that accepts every connection and never sends a byte."""
+
+    def __init__(self):
+        import socket
+        self.sock = socket.socket()
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.listen(16)
+        self.sock.settimeout(0.2)
+        self.port = self.sock.getsockname()[1]
+        self.accepted = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        while not self._stop.is_set():
+            try:
+                c, _ = self.sock.accept()
+            except OSError:
+                continue
+            self.accepted.append(c)
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(5)
+        for c in self.accepted:
+            c.close()
+        self.sock.close()
+
+
+@pytest.fixture
+def silent_port():
+    s = _SilentListener()
+    try:
+        yield s
+    finally:
+        s.close()
+
+
+def test_a_scheduler_that_accepts_and_never_speaks_is_refused_within_the_connect_timeout(silent_port, tmp_path):
+    """dask bounds only the TCP connect by Client(timeout=...), not the handshake after it: the
+    command waited for ever (past 120 s with a 10 s timeout).  Now: error: and 2 in about 10 s."""
+    t0 = time.monotonic()
+    rc, out, err = _cli("table", "generate", "--scheduler", f"tcp://127.0.0.1:{silent_port.port}", "--stroke", "400",
+                        "--mass", "250", "--pressure", "0.6", "--out", str(tmp_path / "t"), "--no-progress",
+                        timeout=90.0)
+    took = time.monotonic() - t0
+    assert rc == 2 and "error: --scheduler" in err and "handshake" in err, err
+    assert silent_port.accepted, "the listener was never reached"
+    assert took < 60.0, took
+    assert not list(tmp_path.iterdir())
+
+
+def test_the_dask_engine_bounds_its_connection_as_a_whole(silent_port):
+    """In this process, bounded by the test: the attempt runs in a thread given 30 s (were it to
+    hang, closing the listener's sockets at the fixture's end lets it go)."""
+    from tools.distribute import DaskEngine, SchedulerError
+    got = []
+
+    def attempt():
+        try:
+            DaskEngine(f"tcp://127.0.0.1:{silent_port.port}", connect_timeout=2.0).close()
+            got.append(None)
+        except BaseException as e:
+            got.append(e)
+
+    t0 = time.monotonic()
+    th = threading.Thread(target=attempt, daemon=True)
+    th.start()
+    th.join(30.0)
+    assert not th.is_alive(), "the connection attempt to a silent peer was still waiting after 30 s"
+    assert isinstance(got[0], SchedulerError) and "never answered" in str(got[0]), got
+    assert time.monotonic() - t0 < 20.0
+
+
+_RELEASE = threading.Event()
+
+
+def _stuck_task(args):
+    """A task that never finishes (until the test lets it go)."""
+    _RELEASE.wait(30.0)
+
+
+def test_a_round_in_which_no_task_finishes_ends_at_the_stall_timeout(monkeypatch):
+    """A cluster whose workers never finish (hung, or a scheduler gone quiet): the round ends in
+    SchedulerError after stall_timeout with no finished task, never waits for ever."""
+    distributed = pytest.importorskip("distributed")
+    import tools.distribute as td
+    release = _RELEASE
+    release.clear()
+    monkeypatch.setattr(td, "run_task", _stuck_task)
+    cluster = distributed.LocalCluster(host="127.0.0.1", dashboard_address=None, n_workers=1, threads_per_worker=1,
+                                       processes=False, protocol="tcp")
+    try:
+        with td.DaskEngine(cluster.scheduler_address, stall_timeout=2.0) as eng:
+            t0 = time.monotonic()
+            with pytest.raises(td.SchedulerError, match="no task finished for 2 s"):
+                eng.map([(i,) for i in range(3)])
+            assert time.monotonic() - t0 < 20.0
+    finally:
+        release.set()
+        cluster.close()
+
+
+@pytest.mark.parametrize("more", [(), ("--scheduler", "tcp://127.0.0.1:9")], ids=["no scheduler", "remote"])
+def test_workers_without_a_local_cluster_are_refused_not_ignored(more, tmp_path):
+    rc, out, err = _cli("table", "generate", "--workers", "3", *more, "--stroke", "400", "--mass", "250",
+                        "--pressure", "0.6", "--out", str(tmp_path / "t"), "--no-progress")
+    assert rc == 2 and err.startswith("error: --workers 3 is for --scheduler local"), err
+    assert not list(tmp_path.iterdir())
+
+
+# -- an uncertainty set against the grid it is used with (issue 25, item 11) -----------------------
+def test_an_uncertainty_set_beyond_what_an_image_holds_is_refused_before_any_work(tmp_path):
+    """A pressure factor of 10 made a 6 MPa supply at the grid's 0.6 MPa (the image's bound is
+    1.6 MPa): accepted, worked on and written.  Now refused by name, exit 2, nothing written."""
+    unc = tmp_path / "unc.toml"
+    unc.write_text("pressure = [1.0, 10.0]\n")
+    t0 = time.monotonic()
+    rc, out, err = _cli("table", "generate", "--uncertainty", str(unc), "--stroke", "400", "--mass", "250",
+                        "--pressure", "0.6", "--out", str(tmp_path / "t"), "--no-progress")
+    assert rc == 2 and "error: uncertainty pressure factor 10" in err and "6 MPa" in err and "1.6 MPa" in err, err
+    assert "grid points" not in err, err                     # before any work
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["unc.toml"]
+    assert time.monotonic() - t0 < 30.0
+
+
+def test_every_plant_of_an_uncertainty_set_is_checked_against_the_grid_it_is_used_with():
+    import numpy as np
+    from plant.params import CylinderParams
+    from tools.robust import UncertaintySet
+    base = CylinderParams()
+    axes = (np.array([0.4]), np.array([100.0, 250.0]), np.array([0.4e6, 0.6e6]))
+    UncertaintySet(mass=(0.9, 1.1), pressure=(0.95, 1.05)).validate(base, axes)      # the README's: fine
+    heavy = (np.array([0.4]), np.array([2000.0]), np.array([0.6e6]))
+    for kw, grid, needle in ((dict(pressure=(1.0, 10.0)), axes, "supply pressure of 6 MPa"),
+                             (dict(pressure=(0.3, 1.0)), axes, "supply pressure of 0.12 MPa"),
+                             (dict(mass=(1.0, 10.0)), heavy, "moving mass of 20000 kg")):
+        with pytest.raises(dbc.errors.ParameterError, match=needle):
+            UncertaintySet(**kw).validate(base, grid)
+        UncertaintySet(**kw).validate(base)                  # without the grid: the factors alone

@@ -43,6 +43,11 @@ log = logging.getLogger(__name__)
 #: median 0.32 s of one thread in the default robust grid; benchmarks/bench_table.py prints the
 #: seconds a task took)
 TASK_STROKES = {"rk4": 512, "dopri5": 2048}
+#: a round ends in SchedulerError when no task of it finished for this long [s] (a task is
+#: ~0.5 s of work; a worker's first also loads or compiles the kernels)
+STALL_TIMEOUT = 900.0
+#: how often a round looks at its scheduler's state while it waits [s]
+_POLL = 2.0
 _ADDRESS = re.compile(r"^tcp://(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.-]+):([0-9]{1,5})$")
 
 
@@ -117,10 +122,15 @@ class DaskEngine:
     ``tcp://HOST:PORT`` of a running scheduler.  A context manager: leaving it closes the client
     and stops a cluster it started (on errors and Ctrl-C too); ``close()`` is safe twice."""
 
-    def __init__(self, address: str, workers: int = 2, progress=None, connect_timeout: float = 10.0):
+    def __init__(self, address: str, workers: int | None = 2, progress=None, connect_timeout: float = 10.0,
+                 stall_timeout: float = STALL_TIMEOUT):
         check_address(address)
+        workers = 2 if workers is None else workers
         if isinstance(workers, bool) or not isinstance(workers, int) or not 1 <= workers <= 64:
             raise ParameterError(f"--workers must be a whole number in 1..64, got {workers!r}")
+        for name, v in (("connect timeout", connect_timeout), ("stall timeout", stall_timeout)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v <= 86_400:
+                raise ParameterError(f"the scheduler's {name} must be within 0..86400 s, got {v!r}")
         try:
             import distributed
         except ImportError:
@@ -138,27 +148,42 @@ class DaskEngine:
         self.cluster = None
         self.client = None
         self.name = address
+        self.connect_timeout = float(connect_timeout)
+        self.stall_timeout = float(stall_timeout)
         try:
             if address == "local":
                 self.cluster = distributed.LocalCluster(host="127.0.0.1", dashboard_address=None, n_workers=workers,
                                                         threads_per_worker=1, processes=True,
                                                         silence_logs=logging.ERROR, scheduler_port=0)
-                self.client = distributed.Client(self.cluster, timeout=f"{connect_timeout}s")
+                self.client = _bounded_client(distributed)(self.cluster, timeout=f"{connect_timeout}s")
             else:
-                self.client = distributed.Client(address, timeout=f"{connect_timeout}s")
+                self.client = _bounded_client(distributed)(address, timeout=f"{connect_timeout}s")
         except BaseException as e:
             self.close()
             if isinstance(e, (KeyboardInterrupt, SystemExit)):
                 raise
             raise SchedulerError(f"--scheduler {address}: cannot reach the scheduler: {e}") from None
-        self.workers = len(self.client.scheduler_info(n_workers=-1)["workers"]) \
-            if _takes_n_workers(self.client) else len(self.client.scheduler_info()["workers"])
+        try:
+            # over the connection just made, but a scheduler can go silent after its handshake:
+            # bounded like the connection (Client.scheduler_info() waits for ever)
+            kw = {"n_workers": -1} if _takes_n_workers(self.client) else {}
+            info = self.client.sync(self.client.scheduler.identity, callback_timeout=self.connect_timeout, **kw)
+        except BaseException as e:
+            self.close()
+            if isinstance(e, (KeyboardInterrupt, SystemExit)):
+                raise
+            raise SchedulerError(f"--scheduler {address}: the scheduler did not say who its workers are within "
+                                 f"{connect_timeout:g} s: {e or type(e).__name__}") from None
+        self.workers = len(info.get("workers") or {})
         if self.workers == 0:
             self.close()
             raise SchedulerError(f"--scheduler {address}: the scheduler has no workers")
 
     def map(self, tasks: list) -> list:
-        from distributed import as_completed
+        """The tasks' results in task order.  Bounded: a round in which no task finishes for
+        ``stall_timeout`` seconds, or whose scheduler is lost, ends in :class:`SchedulerError`
+        (dask itself would wait for ever)."""
+        from distributed import wait
         with warnings.catch_warnings():
             # a round's tasks carry their strokes' cylinders and states (~125 kB a task): the
             # graph of a big round passes 10 MB, which dask warns of.  Scattering them instead
@@ -168,15 +193,37 @@ class DaskEngine:
             futs = self.client.map(run_task, [t + (True,) for t in tasks], pure=False)
         index = {f.key: i for i, f in enumerate(futs)}
         out = [None] * len(tasks)
+        pending = set(futs)
+        last = time.monotonic()
         try:
-            for f, res in as_completed(futs, with_results=True):
-                out[index[f.key]] = res
-                self.task_seconds.append(res[3])
-                self.tasks += 1
-                if self.progress:
-                    self.progress(1)
+            while pending:
+                if self.client.status != "running":
+                    raise SchedulerError(f"--scheduler {self.name}: lost the scheduler "
+                                         f"({len(pending)} of {len(futs)} tasks of the round unfinished)")
+                try:
+                    done, pending = wait(list(pending), timeout=min(_POLL, self.stall_timeout),
+                                         return_when="FIRST_COMPLETED")
+                except TimeoutError:
+                    if time.monotonic() - last > self.stall_timeout:
+                        raise SchedulerError(f"--scheduler {self.name}: no task finished for "
+                                             f"{self.stall_timeout:g} s ({len(pending)} of {len(futs)} tasks of "
+                                             "the round unfinished)") from None
+                    continue
+                pending = set(pending)
+                for f in done:
+                    res = f.result(timeout=self.stall_timeout)
+                    out[index[f.key]] = res
+                    self.task_seconds.append(res[3])
+                    self.tasks += 1
+                    if self.progress:
+                        self.progress(1)
+                last = time.monotonic()
+        except TimeoutError:
+            raise SchedulerError(f"--scheduler {self.name}: a finished task's result did not arrive within "
+                                 f"{self.stall_timeout:g} s") from None
         except BaseException:
-            self.client.cancel(futs)
+            if self.client is not None and self.client.status == "running":
+                self.client.cancel(futs)
             raise
         return out
 
@@ -204,6 +251,36 @@ class DaskEngine:
         self.close()
 
 
+_CLIENT = None
+
+
+def _bounded_client(distributed):
+    """``distributed.Client`` whose connection is bounded by its ``timeout`` as a whole.
+
+    Since dask/distributed#7698 (2023.4) ``Client(timeout=...)`` and ``distributed.comm.
+    timeouts.connect`` bound only the TCP connect: the handshake that follows (``comm.read()``
+    in ``distributed.comm.core.connect``) and the reply to ``register-client`` wait for ever, so a
+    listener that accepts and never speaks hung ``table generate --scheduler`` past 120 s with
+    a 10 s timeout.  The whole attempt, handshake included, is bounded here; on expiry it fails
+    as dask's own connect failures do (OSError), so that the client closes itself."""
+    global _CLIENT
+    if _CLIENT is None:
+        import asyncio
+
+        class BoundedClient(distributed.Client):
+            async def _ensure_connected(self, timeout=None):
+                if timeout is None:
+                    return await super()._ensure_connected(timeout=timeout)
+                try:
+                    return await asyncio.wait_for(super()._ensure_connected(timeout=timeout), timeout)
+                except asyncio.TimeoutError:
+                    raise OSError(f"no dask handshake within {timeout:g} s (the peer accepted the connection "
+                                  "and never answered: not a dask scheduler, or a stuck one)") from None
+
+        _CLIENT = BoundedClient
+    return _CLIENT
+
+
 def _takes_n_workers(client) -> bool:
     import inspect
     return "n_workers" in inspect.signature(client.scheduler_info).parameters
@@ -218,7 +295,7 @@ def check_address(address: str) -> None:
         raise ParameterError(f"--scheduler must be 'local' or tcp://HOST:PORT (a dask scheduler), got {address!r}")
 
 
-def make_engine(scheduler: str | None, workers: int = 2, progress=None):
+def make_engine(scheduler: str | None, workers: int | None = 2, progress=None):
     """The engine a ``--scheduler`` option asks for (None: in-process)."""
     if scheduler is None:
         return InlineEngine(progress)

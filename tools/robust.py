@@ -45,6 +45,8 @@ DIMENSIONS = {
     "friction": ("friction", 1.0, "factor on the seal friction F0, fc, cv"),
     "b": ("b", 1.0, "critical pressure ratio b1 = b2"),
 }
+#: field of the set -> its factor to SI (what a message divides by)
+DIMENSIONS_SCALE = {field_: scale for field_, scale, _ in DIMENSIONS.values()}
 #: bounds on the set (each plant multiplies the work of the whole table)
 MAX_PLANTS = 128
 MAX_SAMPLES = 64
@@ -65,7 +67,13 @@ class UncertaintySet:
     samples: int = 3
     seed: int = 1
 
-    def validate(self, base: CylinderParams | None = None) -> "UncertaintySet":
+    def validate(self, base: CylinderParams | None = None, axes=None) -> "UncertaintySet":
+        """Refuse a set that cannot be, naming the key; with ``base`` (the nominal cylinder)
+        what it needs of it, and with ``axes`` (the grid it is used with: stroke [m], mass [kg],
+        supply pressure [Pa], as a mapping or in that order) every plant it makes at every
+        grid point: each within the physical bounds an image has (firmware_sim.table.PLAUSIBLE:
+        a pressure factor of 10 made a 6 MPa supply, and the table was written) and a cylinder
+        the model takes (CylinderParams.validate)."""
         for name, (field_, scale, what) in DIMENSIONS.items():
             v = getattr(self, field_)
             if v is None:
@@ -101,7 +109,42 @@ class UncertaintySet:
             if self.b is not None and base.C1 == 0 and base.C2 == 0:
                 raise ParameterError("uncertainty b is the critical pressure ratio of ISO 6358 lines, but the "
                                      "cylinder has the paper's orifices (C1 = C2 = 0): give it C1, C2")
+        if axes is not None:
+            self._check_plants(base or CylinderParams(), axes)
         return self
+
+    def _check_plants(self, base: CylinderParams, axes) -> None:
+        """Every plant of the set at every grid point inside what an image may hold: the mass and
+        the supply the factors give at the grid's bounds (the plants lie inside the box: its
+        corners are the extremes), then each plant at the grid's corners as the model takes it."""
+        from firmware_sim.table import PLAUSIBLE
+        if isinstance(axes, dict):
+            axes = (axes["stroke"], axes["mass"], axes["pressure"])
+        stroke, mass, pressure = (np.atleast_1d(np.asarray(a, dtype=float)) for a in axes)
+        for name, field_, grid in (("mass", "mass", mass), ("pressure", "pressure", pressure)):
+            v = getattr(self, field_)
+            if v is None:
+                continue
+            unit, f, lo, hi = PLAUSIBLE[name]
+            what = "moving mass" if name == "mass" else "supply pressure"
+            for factor, node in ((v[0], float(grid.min())), (v[1], float(grid.max()))):
+                x = factor * node
+                if not lo * (1 - 1e-9) <= x <= hi * (1 + 1e-9):
+                    raise ParameterError(
+                        f"uncertainty {name} factor {factor:g} on the grid's {node * f:g} {unit} makes a plant "
+                        f"with a {what} of {x * f:g} {unit}, outside the physical {lo * f:g}..{hi * f:g} {unit} "
+                        f"an image holds (narrow the set's {name} bounds or the --{name} grid)")
+        corners = [base.replace(L=float(L), m=float(m), pm=float(pm))
+                   for L in (stroke.min(), stroke.max()) for m in (mass.min(), mass.max())
+                   for pm in (pressure.min(), pressure.max())]
+        for pt in self.points():
+            for c in corners:
+                try:
+                    self.apply(c, pt).validate()
+                except ParameterError as e:
+                    shown = ", ".join(f"{k} {pt[k] / DIMENSIONS_SCALE[k]:g}" for k in sorted(pt))
+                    raise ParameterError(f"uncertainty set: its plant ({shown}) at L {c.L * 1e3:g} mm, m {c.m:g} kg, "
+                                         f"pm {c.pm * 1e-6:g} MPa is not a cylinder: {e}") from None
 
     def varying(self) -> list:
         return [f for f in ("mass", "pressure", "tau_on", "tau_off", "friction", "b")
@@ -182,9 +225,14 @@ class UncertaintySet:
         return cls(**kw)
 
 
-def load_uncertainty(path: str, base: CylinderParams | None = None) -> UncertaintySet:
-    """Read and check an uncertainty file (TOML); every fault names the key."""
+def load_uncertainty(path: str, base: CylinderParams | None = None, axes=None) -> UncertaintySet:
+    """Read and check an uncertainty file (TOML); every fault names the key (with ``axes``, the
+    grid it is used with: every plant it makes there, see :meth:`UncertaintySet.validate`)."""
     from dbc.options import load_toml
     doc = load_toml(path, "--uncertainty")
-    return UncertaintySet.from_dict(doc, where=f"--uncertainty {path}").validate(base)
+    try:
+        return UncertaintySet.from_dict(doc, where=f"--uncertainty {path}").validate(base, axes)
+    except ParameterError as e:
+        msg = str(e)
+        raise ParameterError(msg if msg.startswith("--uncertainty") else f"--uncertainty {path}: {msg}") from None
 

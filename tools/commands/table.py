@@ -106,7 +106,7 @@ def add_subparser(sub) -> None:
     g.add_argument("--scheduler", metavar="ADDR",
                    help="run the strokes on a dask.distributed cluster: tcp://HOST:PORT of a running scheduler, or "
                         "'local' for a LocalCluster of worker processes here (default: in this process)")
-    g.add_argument("--workers", type=arg_whole(1, 64), default=2, metavar="N",
+    g.add_argument("--workers", type=arg_whole(1, 64), default=None, metavar="N",
                    help="worker processes of --scheduler local (default 2)")
     g.add_argument("--sequence", type=arg_whole(0, MAX_SEQUENCE), default=1,
                    help=f"sequence number (the newer bank wins), 0..{MAX_SEQUENCE}")
@@ -167,6 +167,10 @@ def _base_cylinder(args):
 
 def _do_generate(args) -> int:
     from tools.table import GridSpec, generate_table, write_outputs
+    if args.workers is not None and args.scheduler != "local":   # never ignored: the processes it starts
+        raise ParameterError(f"--workers {args.workers} is for --scheduler local (the worker processes it starts), "
+                             + ("given without --scheduler" if args.scheduler is None else
+                                f"not {args.scheduler}, whose workers are the cluster's"))
     _check_outputs(args)
     base = _base_cylinder(args)
     unc = None
@@ -189,6 +193,8 @@ def _do_generate(args) -> int:
         raise ParameterError(f"the grid has {n} points (cylinders), more than {MAX_GRID_POINTS}: "
                              "use coarser axes or several tables")
     spec.validate()
+    if unc is not None:   # every plant of the set on this grid, within what an image holds: before any work
+        unc.validate(base, (spec.stroke, spec.mass, spec.pressure))
     plants = "" if unc is None else f" x {unc.count()} plants of the uncertainty set"
     announce(f"table: {n} grid points (cylinders){plants}, each optimised in both directions")
     if args.scheduler is None:
