@@ -766,3 +766,150 @@ def test_every_plant_of_an_uncertainty_set_is_checked_against_the_grid_it_is_use
         with pytest.raises(dbc.errors.ParameterError, match=needle):
             UncertaintySet(**kw).validate(base, grid)
         UncertaintySet(**kw).validate(base)                  # without the grid: the factors alone
+
+
+# -- reports under corruption (issue 25, item 10) ----------------------------------------------------
+def _forged_run(spoof=None):
+    """A lockstep one-cycle run on a 200 mm stroke, frame by frame as the bench records it: scan
+    k's valve frame (extend for k < 600, then retract), the plant's answer, a PlantStatus every
+    10 scans (an impact at 0.05 m/s at each arrival).  ``spoof(k, valve_values)`` may return the
+    values of a frame a spoofer slipped in before the controller's (raced with its counter)."""
+    import can
+    fid = {n: dbc.face.frame_id(n) for n in ("ValveCommand", "PlantKinematics", "PlantStatus")}
+    frames, t = [], 0.0
+    impacts = 0
+
+    def put(name, v):
+        nonlocal t
+        t += 1e-4
+        frames.append(can.Message(timestamp=t, arbitration_id=fid[name], is_extended_id=False,
+                                  data=dbc.encode(name, v)))
+
+    x, arrived = 10.0, []
+    for k in range(1200):
+        ext = k < 600
+        d = 1 if ext else 2
+        if k == 600:
+            x = 190.0
+        u = 190.0 - x if ext else x - 10.0            # left to the cap [mm]
+        w = 0.0 if u <= 0 else (0.5 if u > 10.0 else 0.04)   # braked for the last 10 mm [m/s]
+        x = min(x + w, 190.0) if ext else max(x - w, 10.0)
+        moving = w > 0
+        phase = 1 if u > 10.0 else (2 if moving else 3)
+        valve = {"ValveY": int(not ext), "Direction": d, "Phase": phase, "CtrlState": 1, "Lockstep": 1,
+                 "ScanCounter": k, "ValveY2": 0, "EdgeOffset": 0}
+        if spoof is not None:
+            fake = spoof(k, valve)
+            if fake is not None:
+                put("ValveCommand", fake)
+        put("ValveCommand", valve)
+        at = x >= 190.0 if ext else x <= 10.0
+        put("PlantKinematics", {"Position": x, "Velocity": 0.0 if at else (w if ext else -w),
+                                "EndRetracted": int(x <= 10.0), "EndExtended": int(x >= 190.0), "Seq": k % 256})
+        if at and d not in arrived:
+            arrived.append(d)
+            impacts += 1
+        if k % 10 == 1:
+            put("PlantStatus", {"SimTime": k * 1e-3, "ImpactVelocity": 0.05, "ImpactStop": 2 if k < 600 else 1,
+                                "ImpactCount": impacts, "MalformedCount": 0})
+    return frames
+
+
+def _corrupt(frames, name, which, **values):
+    """The ``which``-th frame of ``name`` with some signals changed (its counter kept)."""
+    import can
+    fid = dbc.face.frame_id(name)
+    idx = [i for i, f in enumerate(frames) if f.arbitration_id == fid][which]
+    f = frames[idx]
+    v = dict(dbc.decode(name, f.data), **values)
+    frames[idx] = can.Message(timestamp=f.timestamp, arbitration_id=fid, is_extended_id=False,
+                              data=dbc.encode(name, v))
+    return frames
+
+
+def _forged_scenario():
+    return Scenario(params={"L": 200.0}, cycles=1, extend=(0.18, 0.19), retract=(0.02, 0.01))
+
+
+def test_the_forged_run_reports_two_clean_strokes():
+    from tools.report import analyse
+    rep = analyse(_forged_run(), _forged_scenario())
+    assert [(s["direction"], s["reached"]) for s in rep["strokes"]] == [("extend", True), ("retract", True)]
+    assert all(s["rebound_mm"] < 0.01 and s["max_impact_m_s"] < 0.06 for s in rep["strokes"]), rep["strokes"]
+    assert rep["wire"]["implausible_frames"] == {} and rep["wire"]["contested_frames"] == {}
+
+
+@pytest.mark.parametrize("name, which, values, figure", [
+    # a flipped bit in the position's top byte: 10485.76 mm on a 200 mm cylinder ("turned back 10485.4 mm")
+    ("PlantKinematics", 200, {"Position": 10485.76 + 110.0}, "rebound_mm"),
+    ("PlantKinematics", 200, {"Position": 20971.52 + 110.0}, "rebound_mm"),
+    # inside the cylinder, but 60 mm from where the piston was a millisecond before and after
+    ("PlantKinematics", 200, {"Position": 50.0}, "rebound_mm"),
+    # a velocity the positions around it contradict: an approach of 3 m/s to the cap
+    ("PlantKinematics", 588, {"Velocity": 3.0}, "max_impact_m_s"),
+    # an impact report faster than the piston ever moved
+    ("PlantStatus", 37, {"ImpactVelocity": 6.5, "ImpactCount": 2}, "max_impact_m_s"),
+])
+def test_a_value_the_plant_cannot_have_is_dropped_counted_and_said_never_a_figure(name, which, values, figure):
+    from tools.report import _explain, analyse
+    sc = _forged_scenario()
+    clean = analyse(_forged_run(), sc)
+    rep = analyse(_corrupt(_forged_run(), name, which, **values), sc)
+    for s, c in zip(rep["strokes"], clean["strokes"]):
+        assert s[figure] == pytest.approx(c[figure], abs=1e-9), (s, c)
+        assert s["ok"], s["failure"]
+    assert rep["wire"]["implausible_frames"] == {name: 1}, rep["wire"]
+    rep["outcome"] = "completed"
+    text = _explain(rep, sc)
+    assert "1 frame(s) held values the plant cannot have" in text and "dropped" in text, text
+
+
+def test_strokes_come_only_from_the_controllers_own_sequence_when_a_spoofer_races_it():
+    """A spoofer sends each counter from 100 to 400 before the controller does, with the other
+    direction; it wins the race at every other counter.  The first frame of a counter used to
+    be taken: the report followed the spoofer (a one-cycle bench run listed 136 strokes).  A
+    counter two contents claim is used for neither: the controller's two strokes, and the
+    contest counted and said."""
+    from tools.report import _explain, analyse
+
+    def spoof(k, valve):
+        if 100 <= k <= 400:
+            return dict(valve, Direction=3 - valve["Direction"], ValveY=1 - valve["ValveY"])
+        return None
+
+    frames = _forged_run(spoof)
+    # the race is lost at every other counter: the spoofer's frame comes after the controller's
+    fid = dbc.face.frame_id("ValveCommand")
+    vi = [i for i, f in enumerate(frames) if f.arbitration_id == fid]
+    for a, b in zip(vi, vi[1:]):
+        va, vb = dbc.decode("ValveCommand", frames[a].data), dbc.decode("ValveCommand", frames[b].data)
+        if va["ScanCounter"] == vb["ScanCounter"] and va["ScanCounter"] % 2:
+            frames[a], frames[b] = frames[b], frames[a]
+            frames[a].timestamp, frames[b].timestamp = frames[b].timestamp, frames[a].timestamp
+    sc = _forged_scenario()
+    rep = analyse(frames, sc)
+    assert [(s["direction"], s["commanded"]) for s in rep["strokes"]] == [("extend", True), ("retract", True)], \
+        [(s["direction"], s["commanded"]) for s in rep["strokes"]]
+    assert rep["wire"]["contested_frames"] == {"ValveCommand": 2 * 301}, rep["wire"]["contested_frames"]
+    rep["outcome"] = "completed"
+    assert "602 frame(s) shared their counter with a frame of other content" in _explain(rep, sc)
+
+
+def test_kills_after_the_run_are_reported_as_not_fired():
+    from tools.relay import Faults
+    from tools.report import kills_not_fired
+    f = Faults(kill_plant_at=1.0, kill_controller_at=2.0)
+    assert kills_not_fired(f, {"plant"}, 0.8) == [
+        "the scenario's kill of the controller at 2 s did not fire: the run ended at 0.800 s"]
+    assert kills_not_fired(f, {"plant", "controller"}, 3.0) == []
+    assert kills_not_fired(Faults(), set(), 0.5) == []
+
+
+def test_a_lockstep_run_that_ends_before_its_kill_is_not_a_clean_completed(scenario):
+    from tools.commands.bench import EXIT_STATUS
+    from tools.relay import Faults
+    rep = run_bench(replace(scenario, faults=Faults(kill_controller_at=30.0))).report
+    assert rep["outcome"] == "kill not fired", rep["explanation"]
+    assert "kill of the controller at 30 s did not fire: the run ended at" in rep["explanation"], rep["explanation"]
+    assert EXIT_STATUS.get(rep["outcome"], 1) == 1
+    assert not any(p["alive"] for p in rep["processes"].values()), rep["processes"]

@@ -28,7 +28,7 @@ from plant import ParameterError, from_user_units
 from tools.processes import NodeProcess, node_command
 from tools.recording import Recorder, check_log_path, foreign_frames, read_json
 from tools.relay import Faults
-from tools.report import (APPROACH_SLACK, DIRECTION_PERSISTS, _decode_all, _explain, _learned_x1,  # noqa: F401
+from tools.report import (APPROACH_SLACK, DIRECTION_PERSISTS, _decode_all, _explain, _learned_x1, kills_not_fired,  # noqa: F401
                           _unsaturate_scan, analyse, unwrap_counter)
 
 __all__ = ["Scenario", "BenchError", "BenchResult", "run_bench", "analyse", "load_scenario"]
@@ -422,6 +422,8 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
     t0 = time.monotonic()
     bus = recorder = relay = None
     ran = False
+    killed = set()
+    t_cmd, t_end = t0, None
     try:
         bus = dbc.open_bus(ctrl_cfg)
         writer = None
@@ -445,7 +447,6 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
             own.append(_send(bus, "ControllerCommand", {"Command": int(Command.RUN_CYCLES), "CommandSeq": seq, "Cycles": sc.cycles,
                                                         "PayloadMass": 0.0}))
             time.sleep(0.01)
-        killed = set()
         want = 2 * sc.cycles
         seen_run = False
         while True:
@@ -489,6 +490,7 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
                 outcome = "timeout"
                 break
             time.sleep(0.01)
+        t_end = time.monotonic() - t_cmd
         if outcome in ("controller FAULT", "controller stopped") or not plant.alive():
             time.sleep(0.15)   # let the status and last frames of the fault arrive
         if fw.alive():
@@ -516,8 +518,14 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
     if log_path and sc.log_time == "simulated":
         _write_simulated(log_path, frames, sc.period, log_extra)
     rep = analyse(frames, _as_flashed(sc))
+    # a kill the scenario asked for that never came (its instant after the run's end: lockstep
+    # runs faster than real time) is no clean run: the scenario did not happen as written
+    unfired = kills_not_fired(sc.faults, killed, t_end)
+    events += unfired
     if outcome == "completed" and not all(r["ok"] for r in rep["strokes"]):
         outcome = "impact limit exceeded"
+    if outcome == "completed" and unfired:
+        outcome = "kill not fired"
     rep["outcome"] = outcome
     rep["coordinates"] = coords_note
     rep["wire"]["bus"] = ctrl_cfg.describe()

@@ -14,7 +14,7 @@ from dbc.face import ControllerState, ValvePhase, modulus, span
 if TYPE_CHECKING:  # pragma: no cover
     from tools.bench import Scenario
 
-__all__ = ["analyse", "unwrap_counter", "simulated_times", "APPROACH_SLACK", "DIRECTION_PERSISTS"]
+__all__ = ["analyse", "unwrap_counter", "simulated_times", "kills_not_fired", "APPROACH_SLACK", "DIRECTION_PERSISTS"]
 
 
 def _decode_all(frames):
@@ -184,12 +184,135 @@ def _stroke_report(ext, x1, x2, cap, valves, i0, i1, kin, pstat, status_before, 
     return row
 
 
-def _sequenced(dec, name, field, mod, clock):
-    """[(t, values)] of the frames of ``name`` that are in their counter's sequence."""
+def _sequenced(dec, name, field, mod, clock, contested: dict | None = None):
+    """[(t, values)] of the frames of ``name`` that are in their counter's sequence: the
+    sender's own.  A counter that two frames of other content carry (someone raced the sender
+    with its next counter) is contested: neither frame is known to be the sender's, and neither
+    is used (the race used to take the first, so a spoofer that won it became the controller:
+    136 strokes of a one-cycle run).  How many frames that left out goes to ``contested[name]``."""
     from tools.recording import in_sequence, sequence_window
     seq = [(t, v, tuple(sorted(v.items()))) for t, n, v in dec if n == name]
-    return [(seq[i][0], seq[i][1]) for i, verdict in in_sequence(seq, field, mod, sequence_window(clock, mod))
-            if verdict in (None, "counter jump")]
+    keep, n = [], 0
+    for i, verdict in in_sequence(seq, field, mod, sequence_window(clock, mod)):
+        if verdict in (None, "counter jump"):
+            keep.append(i)
+        elif verdict == "same counter, other content":
+            c = int(seq[i][1][field])
+            while keep and int(seq[keep[-1]][1][field]) == c:   # the one taken first, too
+                keep.pop()
+                n += 1
+            n += 1
+    if contested is not None and n:
+        contested[name] = contested.get(name, 0) + n
+    return [(seq[i][0], seq[i][1]) for i in keep]
+
+
+#: what a kinematics frame may say beyond its neighbours: a piston moves continuously, at most
+#: the faster neighbour's speed plus KIN_SPEED_SLACK [m/s] between two frames, plus
+#: KIN_POSITION_SLACK [m] (the wire's resolution and more)
+KIN_SPEED_SLACK = 0.5
+KIN_POSITION_SLACK = 1e-4
+#: a velocity that differs from both neighbours' and from the travel between them by more than
+#: this [m/s] plus half as much again as the fastest of them is not the piston's
+KIN_VELOCITY_SLACK = 0.1
+#: an impact report faster than any velocity frame of the IMPACT_LOOKBACK seconds before it by
+#: more than IMPACT_SLACK [m/s] is not the plant's
+IMPACT_SLACK = 0.1
+IMPACT_LOOKBACK = 0.2
+
+
+def _kin_step(a, b, interval) -> float:
+    """The time between two kinematics frames [s], from their alive counters."""
+    return (((int(b["Seq"]) - int(a["Seq"])) % modulus("PlantKinematics", "Seq")) or 1) * interval
+
+
+def _jump_ok(a, b, interval) -> bool:
+    """Kinematics frame b can follow a: no faster than the faster of them plus the slack."""
+    vmax = max(abs(a["Velocity"]), abs(b["Velocity"])) + KIN_SPEED_SLACK
+    return abs(b["Position"] - a["Position"]) * 1e-3 <= vmax * _kin_step(a, b, interval) + KIN_POSITION_SLACK
+
+
+def _implausible_kinematics(kin, length, interval):
+    """(kept, dropped): kinematics frames whose position lies outside the cylinder [0, L], that
+    jump away from both neighbours faster than the piston moves, or whose velocity both
+    neighbours and the travel between them contradict (a flipped bit: "turned back 10485.4 mm"
+    on a 400 mm stroke).  dropped: [(t, what)]."""
+    dropped, inside = [], []
+    for t, v in kin:
+        x = v["Position"] * 1e-3
+        if not -KIN_POSITION_SLACK <= x <= length + KIN_POSITION_SLACK:
+            dropped.append((t, f"position {v['Position']:.2f} mm, outside the cylinder's 0..{length * 1e3:g} mm"))
+        else:
+            inside.append((t, v))
+    kept = []
+    n = len(inside)
+    for i, (t, v) in enumerate(inside):
+        a = inside[i - 1][1] if i > 0 else None
+        b = inside[i + 1][1] if i + 1 < n else None
+        if (a is not None or b is not None) and not ((a is not None and _jump_ok(a, v, interval))
+                                                     or (b is not None and _jump_ok(v, b, interval))):
+            near = ", ".join(f"{w['Position']:.2f}" for w in (a, b) if w is not None)
+            dropped.append((t, f"position {v['Position']:.2f} mm, a jump from its neighbours' {near} mm"))
+            continue
+        if a is not None and b is not None:
+            c = (b["Position"] - a["Position"]) * 1e-3 / _kin_step(a, b, interval)
+            lim = KIN_VELOCITY_SLACK + 1.5 * max(abs(a["Velocity"]), abs(b["Velocity"]), abs(c))
+            w = v["Velocity"]
+            if min(abs(w - a["Velocity"]), abs(w - b["Velocity"]), abs(w - c)) > lim:
+                dropped.append((t, f"velocity {w:.4f} m/s between {a['Velocity']:.4f} and {b['Velocity']:.4f} m/s"))
+                continue
+        kept.append((t, v))
+    return kept, sorted(dropped, key=lambda d: d[0])
+
+
+def _implausible_status(pstat, kin):
+    """(kept, dropped): PlantStatus frames whose impact count is a blip (both neighbours agree
+    on another), or that report a new impact faster than any velocity frame of the
+    IMPACT_LOOKBACK seconds before it shows."""
+    mod = modulus("PlantStatus", "ImpactCount")
+    kept, dropped = [], []
+    prev = None
+    n = len(pstat)
+    for i, (t, v) in enumerate(pstat):
+        c = v["ImpactCount"]
+        if 0 < i < n - 1 and pstat[i - 1][1]["ImpactCount"] == pstat[i + 1][1]["ImpactCount"] != c:
+            dropped.append((t, f"impact count {c} between two of {pstat[i - 1][1]['ImpactCount']}"))
+            continue
+        if prev is not None and (c - prev) % mod:
+            seen = [abs(w["Velocity"]) for tk, w in kin if t - IMPACT_LOOKBACK <= tk <= t]
+            if seen and v["ImpactVelocity"] > max(seen) + IMPACT_SLACK:
+                dropped.append((t, f"an impact at {v['ImpactVelocity']:.4f} m/s where the piston moved at most "
+                                   f"{max(seen):.4f} m/s"))
+                continue
+        prev = c
+        kept.append((t, v))
+    return kept, dropped
+
+
+def _implausible_air(air):
+    """(kept, dropped): PlantAir frames whose running totals do not lie between their
+    neighbours' (they only grow, modulo their wrap)."""
+    kept, dropped = [], []
+    n = len(air)
+    for i, (t, v) in enumerate(air):
+        if 0 < i < n - 1:
+            a, b = air[i - 1][1], air[i + 1][1]
+            bad = [k for k in ("SupplyAir", "VentedAir")
+                   if (v[k] - a[k]) % _AIR_WRAP > (b[k] - a[k]) % _AIR_WRAP + 1e-9]
+            if bad:
+                k = bad[0]
+                dropped.append((t, f"{k} {v[k]:.7f} kg, not between its neighbours' {a[k]:.7f} and {b[k]:.7f} kg"))
+                continue
+        kept.append((t, v))
+    return kept, dropped
+
+
+def _implausible(kin, pstat, air, length, interval):
+    """The frames a report may use, and what was dropped: {message: [(t, what)]}."""
+    kin, dk = _implausible_kinematics(kin, length, interval)
+    pstat, ds = _implausible_status(pstat, kin)
+    air, da = _implausible_air(air)
+    return kin, pstat, air, {k: d for k, d in (("PlantKinematics", dk), ("PlantStatus", ds), ("PlantAir", da)) if d}
 
 
 #: the PlantAir signals wrap (at 2**32 steps of 1e-7 kg)
@@ -214,11 +337,17 @@ def analyse(frames: list, sc: Scenario) -> dict:
     lock = sc.clock == "lockstep"
     # the controller's and the plant's own sequences: a foreign frame (listed by
     # tools.recording.foreign_frames) must not open a stroke or move the piston in the report
-    valves = _sequenced(dec, "ValveCommand", "ScanCounter", modulus("ValveCommand", "ScanCounter"), sc.clock)
-    kin = _sequenced(dec, "PlantKinematics", "Seq", modulus("PlantKinematics", "Seq"), sc.clock)
+    contested: dict = {}
+    valves = _sequenced(dec, "ValveCommand", "ScanCounter", modulus("ValveCommand", "ScanCounter"), sc.clock,
+                        contested)
+    kin = _sequenced(dec, "PlantKinematics", "Seq", modulus("PlantKinematics", "Seq"), sc.clock, contested)
     status = [(t, v) for t, n, v in dec if n == "ControllerStatus"]
     pstat = [(t, v) for t, n, v in dec if n == "PlantStatus"]
     air = [(t, v) for t, n, v in dec if n == "PlantAir"]
+    cap = from_user_units(sc.params)
+    interval = sc.period if lock else (dbc.face.cycle_time("PlantKinematics") or 1e-3)
+    # a value the plant cannot have (a corrupted frame) never becomes a figure: dropped, counted
+    kin, pstat, air, implausible = _implausible(kin, pstat, air, cap.L, interval)
     t_first = frames[0].timestamp if frames else 0.0
     # a time base: the scan grid in lockstep (what the plant simulated), wall time in realtime
     scan_no = unwrap_counter([v["ScanCounter"] for _, v in valves])
@@ -228,7 +357,6 @@ def analyse(frames: list, sc: Scenario) -> dict:
     else:
         def tv(i):
             return valves[i][0] - t_first
-    cap = from_user_units(sc.params)
     windows = _stroke_windows(valves)
     out = []
     for n, (d, i0) in enumerate(windows):
@@ -238,7 +366,7 @@ def analyse(frames: list, sc: Scenario) -> dict:
         before = [v["ImpactCount"] for t, v in pstat if t < valves[i0][0]]
         out.append(_stroke_report(ext, x1, x2, cap.x_end if ext else cap.x_start, valves, i0, i1, kin, pstat,
                                   before[-1] if before else None, tv, lock, sc.max_impact,
-                                  frame_interval=sc.period if lock else (dbc.face.cycle_time("PlantKinematics") or 1e-3)))
+                                  frame_interval=interval))
         out[-1].update(_air_of_window(air, valves[i0][0], valves[i1][0] if i1 < len(valves) else math.inf, cap))
         out[-1]["commanded"] = n < 2 * sc.cycles
         if not out[-1]["commanded"] and not out[-1]["reached"]:
@@ -280,7 +408,12 @@ def analyse(frames: list, sc: Scenario) -> dict:
             "bus_load_percent": 100.0 * (bits / dur / sc.bitrate) if dur > 0 else 0.0,
             "valve_frames_missing": missing, "valve_frames_repeated": repeated, "valve_frames_late": late,
             "malformed": malformed, "unknown": unknown,
-            "plant_reported_malformed": pstat[-1][1]["MalformedCount"] if pstat else None}
+            "plant_reported_malformed": pstat[-1][1]["MalformedCount"] if pstat else None,
+            # frames left out: a counter two contents claim; values the plant cannot have
+            "contested_frames": contested,
+            "implausible_frames": {k: len(d) for k, d in implausible.items()},
+            "implausible_examples": [{"t_s": round(t - t_first, 4), "message": k, "what": w}
+                                     for k, d in implausible.items() for t, w in d[:3]]}
     nl = [r["air_supply_nl"] for r in out]
     air_bill = {"air_supply_nl": round(sum(nl), 3) if nl and None not in nl else None,
                 "air_supply_nl_per_cycle": round(sum(nl) / sc.cycles, 3) if len(nl) == 2 * sc.cycles
@@ -341,8 +474,33 @@ def _fault_name(code: int) -> str:
         return f"code {code}"
 
 
+def kills_not_fired(faults, killed: set, t_end: float | None) -> list[str]:
+    """What a run must say of the scenario's kills that never came: [one line per kill] (the
+    instant fell after the run's end; lockstep runs faster than real time)."""
+    out = []
+    for who, at in (("plant", faults.kill_plant_at), ("controller", faults.kill_controller_at)):
+        if at is not None and who not in killed:
+            out.append(f"the scenario's kill of the {who} at {at:g} s did not fire: "
+                       + (f"the run ended at {t_end:.3f} s" if t_end is not None else "the run never got going"))
+    return out
+
+
 def _explain(rep: dict, sc: Scenario) -> str:
     text = _explain_outcome(rep, sc)
+    w = rep.get("wire") or {}
+    bad = w.get("implausible_frames") or {}
+    if bad:
+        ex = (w.get("implausible_examples") or [{}])[0]
+        text += (f"; {sum(bad.values())} frame(s) held values the plant cannot have ("
+                 + ", ".join(f"{n} {k}" for k, n in sorted(bad.items()))
+                 + (f"; the first: {ex['message']} {ex['what']}" if ex else "") + "): dropped, no figure uses them")
+    if rep.get("outcome") != "kill not fired":
+        text += "".join(f"; {e}" for e in rep.get("events", []) if "did not fire" in e)
+    raced = w.get("contested_frames") or {}
+    if raced:
+        text += (f"; {sum(raced.values())} frame(s) shared their counter with a frame of other content ("
+                 + ", ".join(f"{n} {k}" for k, n in sorted(raced.items()))
+                 + "; a race for the counter, or a corrupted one): neither was used")
     ff = rep.get("foreign_frames") or {}
     if ff.get("count"):
         kinds = ", ".join(f"{n} {k}" for k, n in sorted(ff["by_kind"].items()))
@@ -357,6 +515,11 @@ def _explain_outcome(rep: dict, sc: Scenario) -> str:
         return (f"{len(rep['strokes'])} strokes arrived, every impact at most "
                 f"{max(r['max_impact_m_s'] or 0.0 for r in rep['strokes']):.3f} m/s "
                 f"(limit {sc.max_impact:g} m/s)")
+    if o == "kill not fired":
+        return (f"{len(rep['strokes'])} strokes arrived, but not as the scenario said: "
+                + "; ".join(e for e in rep.get("events", []) if "did not fire" in e)
+                + (" (lockstep runs faster than real time: give the kill an earlier instant)"
+                   if sc.clock == "lockstep" else ""))
     if o == "impact limit exceeded":
         bad = [f"stroke {i + 1} ({r['direction']}) {r['failure']}" for i, r in enumerate(rep["strokes"])
                if not r["ok"]]

@@ -236,7 +236,11 @@ def print_report(rep: dict) -> None:
     print(f"wire: {w['frames']} frames in {dur:.2f} s ({base}), bus load {w['bus_load_percent']:.1f} % at "
           f"{w['bitrate_bit_s'] // 1000} kbit/s (worst-case stuffing); valve frames missing {w['valve_frames_missing']}, "
           f"repeated {w['valve_frames_repeated']}, late {w['valve_frames_late']}; malformed {w['malformed']}, "
-          f"unknown {w['unknown']}, malformed datagrams {w.get('malformed_datagrams', 0)}")
+          f"unknown {w['unknown']}, malformed datagrams {w.get('malformed_datagrams', 0)}"
+          + "".join(f"; {n} {k} frame(s) dropped: values the plant cannot have"
+                    for k, n in sorted((w.get("implausible_frames") or {}).items()))
+          + "".join(f"; {n} {k} frame(s) on a contested counter, not used"
+                    for k, n in sorted((w.get("contested_frames") or {}).items())))
     ff = rep.get("foreign_frames") or {}
     if ff.get("count"):
         print(f"foreign frames: {ff['count']} (" + ", ".join(f"{n} {k}" for k, n in sorted(ff["by_kind"].items()))
