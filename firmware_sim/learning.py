@@ -320,7 +320,8 @@ class Learner:
             c = st.correction if st is not None else self.config.start_offset
             entry = {"direction": s.direction.name.lower(), "from_rest": bool(s.key[2]), "mass_kg": s.key[0],
                      "correction_mm": c * 1e3, "arrival_m_s": None, "turned_back": False, "rescued": None,
-                     "travel_back_mm": None, "next_correction_mm": c * 1e3, "mode": "not learned (did not move)"}
+                     "travel_back_mm": None, "x1_mm": None, "clamped": None, "next_correction_mm": c * 1e3,
+                     "mode": "not learned (did not move)"}
             self.history.append(entry)
             return entry
         cfg = self.config

@@ -427,6 +427,7 @@ def _learned_x1(strokes: list, learning: dict | None) -> None:
     shows the x1 it used (``x1_table_mm`` the table's) and its switching error against that."""
     for s in strokes:
         s.setdefault("x1_table_mm", s["x1_mm"])
+        s.setdefault("x1_clamped", None)     # why the learned start was held (Learner.bounds), if it was
     if not learning:
         return
     hist = {d: [h for h in learning["history"] if h["direction"] == d] for d in ("extend", "retract")}
