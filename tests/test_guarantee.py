@@ -189,3 +189,74 @@ def test_table_install_and_the_controller_refuse_a_promise_above_their_limit(tmp
             assert ("above this controller's limit" in node.table_note) != takes, node.table_note
     finally:
         net.shutdown()
+
+
+# -- the case of the issue: a small table that said "safe" and crashed a cylinder between its nodes
+COARSE = dict(stroke=(0.3, 0.4, 0.5), mass=(200.0, 350.0), pressure=(0.4e6, 0.6e6))
+
+
+@pytest.fixture(scope="module")
+def coarse(run_cache):
+    from tools.table import GridSpec, generate_table
+    # this grid's bound is 0.39 m/s without refinement (the retract cliff bends by millimetres
+    # across its cells): made at a limit it can keep unrefined, named
+    return run_cache.get("guarantee-coarse", lambda _: generate_table(GridSpec(**COARSE, max_impact=0.4)))
+
+
+def _as_the_bench_runs_it(table, L, m, pm):
+    """One cycle from rest, 300 ms dwell, 1 ms scan, 0.2 ms to the valve, the controller's own
+    lookup: what a lockstep bench run with this table flashed does (bit for bit)."""
+    from plant import CylinderParams, SampledController, simulate_cycle
+    p = CylinderParams(L=L, m=m, pm=pm)
+    e1, e2, r1, r2 = table.lookup(L, m, pm)
+    return simulate_cycle(p, (e1, e2), (r1, r2), cycles=1, dwell=0.3, settle=0.5,
+                          controller=SampledController(1e-3, 0.2e-3), record=False).strokes
+
+
+@pytest.mark.slow
+def test_the_cylinder_that_crashed_between_the_nodes_arrives_within_the_promise(coarse):
+    # the issue's cylinder: L 450 mm, m 300 kg, pm 0.45 MPa hit the cap at 0.536 m/s on the
+    # retract with the old generator's image of this grid (which said "safe: True")
+    # (a stroke past the cliff turns back by tens of millimetres; the sampled controller's
+    # strokes may move back a micrometre as the valve switches: 0.1 mm tells them apart)
+    promise = coarse.table.metadata["promise"]["max_impact_m_s"]
+    strokes = _as_the_bench_runs_it(coarse.table, 0.45, 300.0, 0.45e6)
+    assert len(strokes) == 2 and all(s.reached and s.rebound < 1e-4 for s in strokes)
+    assert all(s.max_impact <= promise for s in strokes), [s.max_impact for s in strokes]
+    # and anywhere else in its range: 40 random cylinders, as the bench runs them
+    rng = np.random.default_rng(20)
+    lo, hi = np.array([0.3, 200.0, 0.4e6]), np.array([0.5, 350.0, 0.6e6])
+    for q in lo + (hi - lo) * rng.random((40, 3)):
+        for s in _as_the_bench_runs_it(coarse.table, *q):
+            assert s.reached and s.rebound < 1e-4 and s.max_impact <= promise, (q, s.max_impact)
+    gu = coarse.table.metadata["guarantee"]
+    assert gu["falsification"]["counter_examples"] == 0 and len(gu["assumptions"]) == 3
+    assert gu["cell_impact_m_s"] and max(gu["cell_impact_m_s"]) <= promise
+
+
+@pytest.mark.slow
+def test_generate_refuses_a_promise_above_the_limit_naming_the_cells_and_how_much_finer(tmp_path, capsys):
+    from tools.cli import main
+    # the refinement allowed no node more: the bound of the grid as it is decides
+    rc = main(["table", "generate", "--stroke", "300:500:100", "--mass", "200:350:150", "--pressure", "0.4:0.6:0.2",
+               "--max-points", "12", "--no-progress", "--out", str(tmp_path / "t")])
+    err = capsys.readouterr().err
+    assert rc == 3, err
+    assert "above --max-impact 0.15 m/s" in err and "retract L 400..500 mm, m 200..350 kg, pm 0.4..0.6 MPa" in err
+    assert "x finer there" in err and "more than 12 nodes (--max-points)" in err
+    assert not any(tmp_path.iterdir())            # nothing written
+
+
+@pytest.mark.slow
+def test_show_states_the_guarantee_and_verify_runs_the_falsification(coarse, tmp_path, capsys):
+    from tools.cli import main
+    from tools.table import write_outputs
+    paths = write_outputs(coarse, str(tmp_path / "t"))
+    assert main(["table", "show", paths["bin"]]) == 0
+    out = capsys.readouterr().out
+    assert "guarantee over every cell" in out and out.count("assumes:") == 3
+    assert main(["table", "verify", paths["bin"], "--simulate", "--budget", "600", "--max-impact", "0.4",
+                 "--proof-points", "2", "--no-progress", "--json"]) == 0
+    doc = __import__("json").loads(capsys.readouterr().out)
+    assert doc["falsification"]["strokes"] >= 600 and doc["falsification"]["counter_examples"] == 0
+    assert doc["promise"]["max_impact_m_s"] <= coarse.table.metadata["promise"]["max_impact_m_s"]

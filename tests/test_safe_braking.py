@@ -27,8 +27,11 @@ LOCKSTEP = SampledController(1e-3, position_resolution=1e-5)   # what a lockstep
 def tables(run_cache, tmp_path_factory):
     """Small generated tables for cycles with no dwell and with 0.3 s, flashed (generated once a
     run; each module instance flashes its own directory: a controller writes to its flash)."""
+    # with no dwell this grid's bound is 0.19 m/s (the strokes start from each other's arrival):
+    # above the bench's 0.15, so the limit is named (and the benches below hold each table to
+    # its own promise)
     made = run_cache.get("safe_braking-tables", lambda _: {dwell: generate_table(
-        GridSpec(**GRID, dwell=dwell, proof_points=6), sequence=1) for dwell in (0.0, 0.3)})
+        GridSpec(**GRID, dwell=dwell, proof_points=6, max_impact=0.2), sequence=1) for dwell in (0.0, 0.3)})
     out = {}
     for dwell, res in made.items():
         flash = tmp_path_factory.mktemp(f"flash-{dwell:g}")
@@ -167,7 +170,12 @@ def test_generated_tables_record_their_cycle_and_are_proved_safe(tables):
     for dwell, (res, _) in tables.items():
         md = res.table.metadata
         assert md["cycle"] == {"from_rest": False, "dwell_s": dwell}
-        assert md["proof"]["safe"] and md["proof"]["points"] == 4 + 1 * (1 + 6)
+        t = res.table
+        cells = (len(t.stroke) - 1) * (len(t.mass) - 1)
+        assert md["proof"]["safe"] and md["proof"]["points"] == t.entries.size // 4 + cells * (1 + 6)
+        gu = md["guarantee"]
+        assert gu["cells"] == cells and gu["falsification"]["counter_examples"] == 0
+        assert md["promise"]["max_impact_m_s"] >= gu["bound_max_impact_m_s"] - 1e-4
         pr = md["promise"]
         assert pr["v_on_time_max_m_s"] <= pr["v_late_max_m_s"] + 1e-9 <= pr["max_impact_m_s"] + 2e-9
         rows = table_rows(res.table)

@@ -232,7 +232,9 @@ def test_controller_takes_its_coordinates_from_the_flash_and_again_on_a_mass_com
 
 
 def test_generation_fit_and_files(tmp_path):
-    spec = GridSpec(stroke=(0.3, 0.4), mass=(150.0, 300.0), pressure=(0.6e6,))
+    # 150 kg cannot be braked below 0.18 m/s by this open-loop method (the bound's floor): a
+    # limit that lets the image be made, named
+    spec = GridSpec(stroke=(0.3, 0.4), mass=(150.0, 300.0), pressure=(0.6e6,), max_impact=0.3)
     res = generate_table(spec)
     r = res.table.entries[..., 0] / res.table.stroke[:, None, None]
     assert np.all(r[1] > r[0])              # rises with the stroke
@@ -250,8 +252,12 @@ def test_generation_fit_and_files(tmp_path):
 @pytest.mark.slow
 def test_end_to_end_generate_install_bench_between_grid_points(tmp_path, bus_cfg):
     from tools.bench import Scenario, run_bench
-    spec = GridSpec(stroke=(0.3, 0.5), mass=(150.0, 350.0), pressure=(0.6e6,), scan_period=1e-3, latency=0.0)
+    # 150 kg: no table brakes it below 0.15 m/s open loop; the limit is named at every step
+    spec = GridSpec(stroke=(0.3, 0.5), mass=(150.0, 350.0), pressure=(0.6e6,), scan_period=1e-3, latency=0.0,
+                    max_impact=0.3)
     res = generate_table(spec)
+    promise = res.table.metadata["promise"]["max_impact_m_s"]
+    assert 0.15 < promise <= 0.3
     flash = tmp_path / "flash"
     write_outputs(res, str(tmp_path / "gen"))
     # flash it over UDS into a running controller (empty flash), as a user would
@@ -259,16 +265,18 @@ def test_end_to_end_generate_install_bench_between_grid_points(tmp_path, bus_cfg
     from tools.processes import NodeProcess, node_command
     with NodeProcess(node_command("firmware_sim", "--channel", bus_cfg.channel, "--port", str(bus_cfg.port),
                                   "--flash", str(flash), "--stroke", "400", "--mass", "250", "--pressure", "0.6",
-                                  "--duration", "30", "--dev-secret"), "firmware"):
+                                  "--duration", "30", "--dev-secret", "--max-impact", "0.3"), "firmware"):
         with dbc.Network(dbc.open_bus(bus_cfg)) as net:
             assert net.wait_for("ControllerStatus", timeout=20)
         flash_image(read_image(str(tmp_path / "gen.hex")), bus_cfg)
     assert FlashBanks(str(flash)).table.sequence == 1
     # the dwell the table was made for (300 ms): the controller takes a table only for its own cycle
-    sc = Scenario(params={"L": 400, "m": 250}, bus=bus_cfg, flash_dir=str(flash), cycles=1, dwell=0.3, timeout=60)
+    sc = Scenario(params={"L": 400, "m": 250}, bus=bus_cfg, flash_dir=str(flash), cycles=1, dwell=0.3, timeout=60,
+                  max_impact=0.3)
     rep = run_bench(sc).report
     assert rep["outcome"] == "completed", rep["explanation"]
     ext = rep["strokes"][0]
+    assert all(s["impact_velocity_m_s"] <= promise for s in rep["strokes"])
     bound = float(np.nanmax(res.v_worst[..., 0])) + 0.02   # target plus the margin's worst case
     assert ext["impact_velocity_m_s"] <= bound
     assert ext["rebound_mm"] < 0.5

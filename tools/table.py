@@ -115,8 +115,8 @@ class GridSpec:
     #: cliff found at the cells' edge midpoints
     safety: float = SAFETY
     #: rounds that split the cells whose bound is above max_impact, and the most nodes they may make
-    refine: int = 6
-    max_points: int = 2000
+    refine: int = 4
+    max_points: int = 1000
     #: strokes of the falsification's searches (tools.falsify); None: FALSIFY_PER_CELL a cell
     budget: int | None = None
 
@@ -425,7 +425,7 @@ def generate_table(spec: GridSpec, base: CylinderParams = CylinderParams(), sequ
 
 
 #: the falsification's budget where the spec gives none: strokes a cell
-FALSIFY_PER_CELL = 400
+FALSIFY_PER_CELL = 300
 
 
 @dataclass
@@ -561,6 +561,10 @@ def _bound_grid(st: Strokes, spec: GridSpec, axes, memo: dict, base: CylinderPar
     return out
 
 
+def _size(axes) -> int:
+    return int(np.prod([len(a) for a in axes]))
+
+
 def _nodes_needed(axes, got: dict, spec: GridSpec) -> float:
     """About how many nodes a grid needs whose cells keep ``spec.max_impact``: each cell above
     it finer by :func:`tools.guarantee.finer_factor` along the axes that make its error (the
@@ -587,6 +591,18 @@ def _nodes_needed(axes, got: dict, spec: GridSpec) -> float:
     return total
 
 
+def _plain_grid(st: Strokes, spec: GridSpec, base: CylinderParams, memo: dict) -> BoundedGrid:
+    """The spec's grid, its entries the clearance from each node's own cliff: no bound, no
+    refinement (``generate_table(prove=False)``: what the generator made before the bound,
+    which the proof and the falsification must be able to refuse)."""
+    axes = [np.asarray(a, dtype=float) for a in (spec.stroke, spec.mass, spec.pressure)]
+    nodes = _grid_keys(axes)
+    _cylinder_data(st, spec, base, nodes, memo)
+    shape = tuple(len(a) for a in axes)
+    u = {d: np.array([memo[k][d]["u"] for k in nodes]).reshape(shape) for d in ("extend", "retract")}
+    return BoundedGrid(axes, u, {}, 0, len(memo), "")
+
+
 def _refined_grid(st: Strokes, spec: GridSpec, base: CylinderParams, memo: dict) -> BoundedGrid:
     """Split the cells whose impact bound is above the limit until none is, nothing more can be
     gained, or the grid is as large as ``spec.max_points`` allows (tools.guarantee)."""
@@ -607,21 +623,24 @@ def _refined_grid(st: Strokes, spec: GridSpec, base: CylinderParams, memo: dict)
                  max(float(np.max(got[d][1].impact_floor)) for d in got))
         if not over.any():
             break
-        need = _nodes_needed(axes, got, spec)
-        if need > spec.max_points:
-            stopped = (f"keeping {spec.max_impact:g} m/s needs a grid of about {need:.0f} nodes here, "
-                       f"more than {spec.max_points}" if math.isfinite(need) else
-                       f"a cell's floor is at the limit of {spec.max_impact:g} m/s: no grid keeps it")
+        if any(np.any(got[d][1].impact_floor > spec.max_impact) for d in got):
+            stopped = ("a cell hits harder than the limit braking only the clearance from its cliff: no grid "
+                       "keeps it there")
             break
+        # (an estimate for the message: the bound falls faster than the square of the width
+        # where the floor is sampled more finely, so it runs high)
+        need = _nodes_needed(axes, got, spec)
+        guess = (f"; a grid of about {need:.0f} nodes might keep {spec.max_impact:g} m/s here"
+                 if math.isfinite(need) else "")
         new = splits(axes, over, contrib)
         if not new:
             break
         if rnd == spec.refine:
-            stopped = f"after {spec.refine} refinement rounds"
+            stopped = f"after {spec.refine} refinement rounds ({_size(axes)} nodes){guess}"
             break
         trial = [sorted(set(a.tolist()) | {v for i, v in new if i == k}) for k, a in enumerate(axes)]
         if int(np.prod([len(a) for a in trial])) > spec.max_points:
-            stopped = f"the next split would make more than {spec.max_points} nodes"
+            stopped = f"the next split would make more than {spec.max_points} nodes (--max-points){guess}"
             break
         axes = [np.asarray(a, dtype=float) for a in trial]
     return BoundedGrid(axes, {d: got[d][0] for d in got}, {d: got[d][1] for d in got}, rnd,
@@ -633,7 +652,7 @@ def _generate(spec, base, sequence, progress, prove) -> TableResult:
     st = Strokes(_strokes, progress)
     counter = st.counter
     memo = {}
-    grid = _refined_grid(st, spec, base, memo)
+    grid = _refined_grid(st, spec, base, memo) if prove else _plain_grid(st, spec, base, memo)
     axes = grid.axes
     shape = tuple(len(a) for a in axes)
     keys = _grid_keys(axes)
@@ -654,6 +673,10 @@ def _generate(spec, base, sequence, progress, prove) -> TableResult:
                             meta).validate()
     out = TableResult(table, spec, xc, xt, v_on, v_w, imp, strokes=counter[0] - _CTX.hits)
     out.grid = grid
+    if prove and grid.stopped:      # the limit cannot be kept: refused before the proof's minutes
+        table.metadata["promise"] = {"max_impact_m_s": round(max(float(np.max(b.impact))
+                                                                 for b in grid.bounds.values()), 4)}
+        _keep_the_limit(table, spec, grid)
     t1 = time.perf_counter()
     if prove:
         # the proof's cylinder is the grid's: its load too (the grid varies L, m and pm)
@@ -833,7 +856,8 @@ def _keep_the_limit(table, spec: GridSpec, grid: BoundedGrid) -> None:
             how = ("no finer grid helps: it hits at {:.3f} m/s braking only the clearance from its cliff"
                    .format(cb.impact_floor[idx]) if cb.impact_floor[idx] > spec.max_impact
                    else f"about {finer_factor(e, room):.1f}x finer there")
-            box = ", ".join(f"{n} {axes[k][c[k][0]] * f:g}..{axes[k][c[k][1]] * f:g} {u}"
+            box = ", ".join(f"{n} {axes[k][c[k][0]] * f:g}" + (f"..{axes[k][c[k][1]] * f:g}" if c[k][1] != c[k][0]
+                                                                  else "") + f" {u}"
                             for k, (n, f, u) in enumerate((("L", 1e3, "mm"), ("m", 1, "kg"), ("pm", 1e-6, "MPa"))))
             bad.append((float(cb.impact[idx]), f"{direction} {box}: up to {cb.impact[idx]:.3f} m/s ({how})"))
     bad.sort(reverse=True)
