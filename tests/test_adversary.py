@@ -913,3 +913,22 @@ def test_a_lockstep_run_that_ends_before_its_kill_is_not_a_clean_completed(scena
     assert "kill of the controller at 30 s did not fire: the run ended at" in rep["explanation"], rep["explanation"]
     assert EXIT_STATUS.get(rep["outcome"], 1) == 1
     assert not any(p["alive"] for p in rep["processes"].values()), rep["processes"]
+
+
+def test_a_realtime_plant_that_falls_behind_is_not_taken_for_corruption():
+    """A realtime plant on a loaded machine sent one kinematics frame for 4.4 ms of travel under
+    Seq + 1 (1.2 mm at 0.345 m/s): the time between frames is the recording's where it is
+    longer than the counters say; such a frame is kept, a real jump is still dropped."""
+    from tools.report import _implausible_kinematics
+    kin, t, x = [], 0.0, 30.0
+    for k in range(20):
+        dt = 4.4e-3 if k == 10 else 1e-3
+        t += dt
+        x -= 0.345 * dt * 1e3
+        kin.append((t, {"Position": round(x, 2), "Velocity": -0.345, "EndRetracted": 0, "EndExtended": 0,
+                        "Seq": k}))
+    kept, dropped = _implausible_kinematics(kin, 0.4, 1e-3)
+    assert dropped == [] and len(kept) == 20
+    kin[5] = (kin[5][0], dict(kin[5][1], Position=kin[5][1]["Position"] + 5.0))
+    kept, dropped = _implausible_kinematics(kin, 0.4, 1e-3)
+    assert len(dropped) == 1 and "a jump from its neighbours" in dropped[0][1]

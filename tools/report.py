@@ -221,15 +221,21 @@ IMPACT_SLACK = 0.1
 IMPACT_LOOKBACK = 0.2
 
 
-def _kin_step(a, b, interval) -> float:
-    """The time between two kinematics frames [s], from their alive counters."""
-    return (((int(b["Seq"]) - int(a["Seq"])) % modulus("PlantKinematics", "Seq")) or 1) * interval
+def _kin_step(ta, a, tb, b, interval) -> float:
+    """The time between two kinematics frames [s]: their alive counters apart times the frame
+    interval, or the recording's clock between them if longer (a realtime plant that falls behind
+    sends one frame for the longer step: 4.4 ms of travel under Seq + 1 was seen on a loaded
+    machine)."""
+    n = ((int(b["Seq"]) - int(a["Seq"])) % modulus("PlantKinematics", "Seq")) or 1
+    return max(n * interval, abs(tb - ta))
 
 
-def _jump_ok(a, b, interval) -> bool:
-    """Kinematics frame b can follow a: no faster than the faster of them plus the slack."""
+def _jump_ok(ta, a, tb, b, interval) -> bool:
+    """Kinematics frame b can follow a: no faster than the faster of them plus the slack, over
+    the time between them and one more frame interval (the recording's clock jitters)."""
     vmax = max(abs(a["Velocity"]), abs(b["Velocity"])) + KIN_SPEED_SLACK
-    return abs(b["Position"] - a["Position"]) * 1e-3 <= vmax * _kin_step(a, b, interval) + KIN_POSITION_SLACK
+    dt = _kin_step(ta, a, tb, b, interval) + interval
+    return abs(b["Position"] - a["Position"]) * 1e-3 <= vmax * dt + KIN_POSITION_SLACK
 
 
 def _implausible_kinematics(kin, length, interval):
@@ -247,19 +253,20 @@ def _implausible_kinematics(kin, length, interval):
     kept = []
     n = len(inside)
     for i, (t, v) in enumerate(inside):
-        a = inside[i - 1][1] if i > 0 else None
-        b = inside[i + 1][1] if i + 1 < n else None
-        if (a is not None or b is not None) and not ((a is not None and _jump_ok(a, v, interval))
-                                                     or (b is not None and _jump_ok(v, b, interval))):
-            near = ", ".join(f"{w['Position']:.2f}" for w in (a, b) if w is not None)
+        a = inside[i - 1] if i > 0 else None
+        b = inside[i + 1] if i + 1 < n else None
+        if (a is not None or b is not None) and not ((a is not None and _jump_ok(*a, t, v, interval))
+                                                     or (b is not None and _jump_ok(t, v, *b, interval))):
+            near = ", ".join(f"{w[1]['Position']:.2f}" for w in (a, b) if w is not None)
             dropped.append((t, f"position {v['Position']:.2f} mm, a jump from its neighbours' {near} mm"))
             continue
         if a is not None and b is not None:
-            c = (b["Position"] - a["Position"]) * 1e-3 / _kin_step(a, b, interval)
-            lim = KIN_VELOCITY_SLACK + 1.5 * max(abs(a["Velocity"]), abs(b["Velocity"]), abs(c))
+            (ta, va), (tb, vb) = a, b
+            c = (vb["Position"] - va["Position"]) * 1e-3 / _kin_step(ta, va, tb, vb, interval)
+            lim = KIN_VELOCITY_SLACK + 1.5 * max(abs(va["Velocity"]), abs(vb["Velocity"]), abs(c))
             w = v["Velocity"]
-            if min(abs(w - a["Velocity"]), abs(w - b["Velocity"]), abs(w - c)) > lim:
-                dropped.append((t, f"velocity {w:.4f} m/s between {a['Velocity']:.4f} and {b['Velocity']:.4f} m/s"))
+            if min(abs(w - va["Velocity"]), abs(w - vb["Velocity"]), abs(w - c)) > lim:
+                dropped.append((t, f"velocity {w:.4f} m/s between {va['Velocity']:.4f} and {vb['Velocity']:.4f} m/s"))
                 continue
         kept.append((t, v))
     return kept, sorted(dropped, key=lambda d: d[0])
