@@ -1,6 +1,7 @@
 """Wall time of the default switching-coordinate table grid, and the proof's share of it.
 
 Run:  python benchmarks/bench_table.py [--quick] [--from-rest]
+      python benchmarks/bench_table.py --guarantee default|coarse [--max-impact M/S] [--mc N]
       python benchmarks/bench_table.py --robust [--grid default|small] [--kernel dopri5|rk4]
 
 The default grid of ``pneumohil table generate``: stroke 200..500 mm step 50, mass 100..350 kg
@@ -9,6 +10,13 @@ step 50, supply 0.4..0.7 MPa step 0.1 (168 cylinders, both directions), for the 
 nodes (every node, cell centre and 10 random points per cell), against the same grid searched
 one cylinder at a time with tools.optimize.critical_braking (from rest, no proof; measured on
 a sample and scaled), side by side.
+
+``--guarantee GRID``: the table of the default grid or of issue 20's coarse grid made with its
+bound over every cell (refined where the bound is above ``--max-impact``), then per cell the
+falsification's least margin (the arrival velocity braking the clearance nearer the cliff) and
+largest impact beside the bound, and a Monte Carlo of ``--mc`` random cylinders over the whole
+range run as a lockstep bench runs them: how many are above the promise, above the limit, or
+turned back; the wall times and the machine floor before and after.
 
 ``--robust``: the grid with a 16-corner uncertainty set (mass +-5 %, supply +-3 %, valve dead
 times 0..4 ms energising and 0..6 ms releasing: 16 corners and the centre, 17 plants a grid
@@ -75,8 +83,89 @@ def robust(grid: str, kernel: str) -> None:
     print(f"  promise: {res.table.metadata['promise']}; proof: {res.proof.summary()}")
 
 
+GRIDS = {
+    "default": (tuple(np.arange(200, 501, 50) * 1e-3), tuple(np.arange(100, 351, 50) * 1.0),
+                tuple(np.round(np.arange(0.4, 0.71, 0.1), 2) * 1e6)),
+    # the grid of issue 20: its old image said "safe: True" and crashed L 450, m 300, pm 0.45
+    "coarse": ((0.3, 0.4, 0.5), (200.0, 350.0), (0.4e6, 0.6e6)),
+}
+
+
+def monte_carlo(table, n: int, seed: int = 7):
+    """n random cylinders over the table's whole range, each run as a lockstep bench runs it
+    (one cycle from rest, 300 ms dwell, 1 ms scan, 0.2 ms latency, the controller's own lookup):
+    their largest impacts (n, 2) and whether any turned back before arriving."""
+    from plant import CylinderParams, SampledController, simulate_cycle
+    rng = np.random.default_rng(seed)
+    lo = np.array([table.stroke[0], table.mass[0], table.pressure[0]])
+    hi = np.array([table.stroke[-1], table.mass[-1], table.pressure[-1]])
+    ctrl = SampledController(1e-3, 0.2e-3)
+    imp = np.full((n, 2), np.inf)
+    back = np.zeros(n, dtype=bool)
+    for i, (L, m, p) in enumerate(lo + (hi - lo) * rng.random((n, 3))):
+        e1, e2, r1, r2 = table.lookup(L, m, p)
+        st = simulate_cycle(CylinderParams(L=L, m=m, pm=p), (e1, e2), (r1, r2), cycles=1, dwell=0.3, settle=0.5,
+                            controller=ctrl, record=False).strokes
+        for j, s in enumerate(st):
+            imp[i, j] = s.max_impact if s.reached else np.inf
+            back[i] |= (not s.reached) or s.rebound > 1e-4
+    return imp, back
+
+
+def guarantee(grid: str, max_impact: float, mc: int, max_points: int) -> None:
+    """Make the table of a grid with its guarantee, then print the falsification per cell and a
+    Monte Carlo of ``mc`` cylinders run as the bench runs them, with the floor and wall times."""
+    from _floor import rk4_step_us
+    from dbc.errors import PromiseError
+    generate_table(GridSpec((0.3,), (200.0,), (0.6e6,)))   # compile the kernels first
+    f0 = rk4_step_us()
+    spec = GridSpec(*GRIDS[grid], max_impact=max_impact, max_points=max_points)
+    t = time.perf_counter()
+    try:
+        res = generate_table(spec)
+    except PromiseError as e:
+        print(f"{grid} grid {spec.shape} at --max-impact {max_impact:g}: REFUSED after {time.perf_counter() - t:.1f} s "
+              f"(floor {f0:.3f} / {rk4_step_us():.3f} us per RK4 step): {e}")
+        return
+    dt = time.perf_counter() - t
+    f1 = rk4_step_us()
+    md = res.table.metadata
+    gu, pr = md["guarantee"], md["promise"]
+    fz = res.falsification
+    shape = tuple(len(a) for a in (res.table.stroke, res.table.mass, res.table.pressure))
+    print(f"{grid} grid {spec.shape} at --max-impact {max_impact:g}: made in {dt:.1f} s ({res.strokes} strokes; "
+          f"bound {dt - res.proof_seconds:.1f} s, proof + falsification {res.proof_seconds:.1f} s), floor "
+          f"{f0:.3f} / {f1:.3f} us per RK4 step before / after")
+    print(f"  grid after refinement {shape} ({gu['refinement_rounds']} rounds, {gu['cliffs_searched']} cliffs), "
+          f"interpolation error <= {gu['interpolation_error_mm']} mm, bound: every impact <= "
+          f"{gu['bound_max_impact_m_s']} m/s; promise {pr}")
+    print(f"  falsification: {fz.strokes} strokes ({fz.evaluations} points, converged: {not fz.exhausted}), "
+          f"{len(fz.failures)} counter-examples; per cell (extend, retract):")
+    for ci, c in enumerate(fz.cells):
+        box = " ".join(f"{a[k[0]] * f:g}..{a[k[1]] * f:g}" for a, k, f in
+                       zip((res.table.stroke, res.table.mass, res.table.pressure), c, (1e3, 1.0, 1e-6)))
+        print(f"    L,m,pm {box}: least arrival v braking the clearance nearer "
+              f"{fz.least_near_v[ci, 0]:.4f} / {fz.least_near_v[ci, 1]:.4f} m/s, largest impact "
+              f"{fz.max_impact[ci, 0]:.4f} / {fz.max_impact[ci, 1]:.4f} m/s, bound "
+              f"{gu['cell_impact_m_s'][2 * ci]:.4f} / {gu['cell_impact_m_s'][2 * ci + 1]:.4f}")
+    t = time.perf_counter()
+    imp, back = monte_carlo(res.table, mc)
+    dmc = time.perf_counter() - t
+    worst = float(np.max(imp))
+    print(f"  Monte Carlo, {mc} random cylinders as the bench runs them ({dmc:.1f} s, floor {rk4_step_us():.3f} us): "
+          f"largest impact {worst:.4f} m/s (promise {pr['max_impact_m_s']}), {int(np.sum(np.max(imp, axis=1) > pr['max_impact_m_s']))} "
+          f"above the promise, {int(np.sum(np.max(imp, axis=1) > max_impact))} above the limit {max_impact:g}, "
+          f"{int(back.sum())} turned back; above 0.15 m/s: {int(np.sum(np.max(imp, axis=1) > 0.15))}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
+    ap.add_argument("--guarantee", choices=tuple(GRIDS),
+                    help="make this grid's table with its guarantee, then its falsification per cell and a "
+                         "Monte Carlo as the bench runs it")
+    ap.add_argument("--max-impact", type=float, default=0.15, help="of --guarantee (default 0.15 m/s)")
+    ap.add_argument("--mc", type=int, default=1000, help="random cylinders of --guarantee's Monte Carlo")
+    ap.add_argument("--max-points", type=int, default=1000, help="of --guarantee's refinement")
     ap.add_argument("--quick", action="store_true", help="a 2 x 2 x 2 grid")
     ap.add_argument("--from-rest", action="store_true", help="strokes from rest instead of the default cycle")
     ap.add_argument("--robust", action="store_true", help="the grid with a 16-corner uncertainty set, in-process "
@@ -84,6 +173,9 @@ def main() -> None:
     ap.add_argument("--grid", choices=("default", "small"), default="default", help="of --robust")
     ap.add_argument("--kernel", choices=("dopri5", "rk4"), default="dopri5", help="of --robust")
     args = ap.parse_args()
+    if args.guarantee:
+        guarantee(args.guarantee, args.max_impact, args.mc, args.max_points)
+        return
     if args.robust:
         robust(args.grid, args.kernel)
         return

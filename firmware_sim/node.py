@@ -595,7 +595,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 DEFAULT_STROKE_MM = 400.0
 
 
-def _check_against_the_cylinder(args, coords: Coordinates) -> None:
+def _check_against_the_cylinder(args, coords: Coordinates | None) -> None:
     """Every position against the cylinder it will be used with, given (--stroke) or the
     default (the paper's 400 mm): the dead length leaves a stroke, and each coordinate lies
     within that stroke, [x01, L - x01] (before, only with --stroke, --learn or --flash)."""
@@ -603,6 +603,8 @@ def _check_against_the_cylinder(args, coords: Coordinates) -> None:
     which = f"--stroke {L:g} mm" if args.stroke is not None else f"the default stroke {L:g} mm (give --stroke)"
     if not 2 * args.x01 < L:
         raise ParameterError(f"--x01 {args.x01:g} mm leaves no stroke of {which}")
+    if coords is None:
+        return
     lo, hi = args.x01 * 1e-3, (L - args.x01) * 1e-3
     for name, v in (("--extend x1", coords.extend_x1), ("--extend x2", coords.extend_x2),
                     ("--retract x1", coords.retract_x1), ("--retract x2", coords.retract_x2)):
@@ -617,7 +619,9 @@ def run_from_args(args) -> int:
     if args.coords:
         (e1, e2), (r1, r2) = _coords_file(args.coords)
     coords = Coordinates(e1, e2, r1, r2).validate()
-    _check_against_the_cylinder(args, coords)
+    # a controller with a flash runs its table, never the options' coordinates (the bench's
+    # defaults, 355,385, lie outside a 350 mm stroke): only the dead length is checked then
+    _check_against_the_cylinder(args, None if args.flash else coords)
     cfg = EngineConfig(period=args.period * 1e-3, clock=args.clock,
                        watchdog_time=None if args.watchdog_time is None else args.watchdog_time * 1e-3,
                        watchdog_sensitivity=args.watchdog_sensitivity, input_timeout=args.input_timeout * 1e-3,

@@ -86,14 +86,16 @@ def test_console_script_entry_point_runs():
 
 def test_table_generate_show_verify_install(capsys, tmp_path):
     stem = str(tmp_path / "t")
-    rc, out, _ = run(capsys, "table", "generate", "--stroke", "300,400", "--mass", "150,300", "--pressure", "0.6",
+    rc, out, _ = run(capsys, "table", "generate", "--stroke", "300,400", "--mass", "250,300", "--pressure", "0.6",
                      "--out", stem, "--no-progress", "--plot-dir", str(tmp_path / "figs"))
     assert rc == 0 and "fit error" in out and "wrote" in out
     assert len(list((tmp_path / "figs").glob("fig1*.png"))) == 3
     rc, out, _ = run(capsys, "table", "verify", stem + ".hex")
     assert rc == 0 and out.startswith("ok:")
     rc, out, _ = run(capsys, "table", "show", stem + ".bin", "--json")
-    assert rc == 0 and len(json.loads(out)["entries"]) == 4
+    # the 2 x 2 grid, or finer where its bound needed it (each split's nodes are entries too)
+    rows = open(stem + ".csv").read().splitlines()[1:]
+    assert rc == 0 and len(json.loads(out)["entries"]) == len(rows) >= 4
     rc, out, _ = run(capsys, "table", "install", stem + ".bin", "--flash", str(tmp_path / "flash"))
     assert rc == 0 and "installed table sequence 1" in out
     broken = tmp_path / "bad.bin"

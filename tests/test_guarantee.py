@@ -260,3 +260,12 @@ def test_show_states_the_guarantee_and_verify_runs_the_falsification(coarse, tmp
     doc = __import__("json").loads(capsys.readouterr().out)
     assert doc["falsification"]["strokes"] >= 600 and doc["falsification"]["counter_examples"] == 0
     assert doc["promise"]["max_impact_m_s"] <= coarse.table.metadata["promise"]["max_impact_m_s"]
+
+
+def test_a_grid_point_that_hits_hard_at_its_own_entry_is_refused_before_the_bound():
+    from tools.table import GridSpec, generate_table
+    # 200 mm, 100 kg, 0.7 MPa: the piston hits at ~0.25 m/s even braking the clearance from its
+    # cliff (it bounces off the cap and is driven back onto it): no grid keeps 0.15 there
+    with pytest.raises(PromiseError, match=r"1 of 2 grid points hit harder than --max-impact 0.15 m/s .*"
+                                           r"L 200 mm, m 100 kg, pm 0.7 MPa: 0\.2"):
+        generate_table(GridSpec((0.2,), (100.0, 350.0), (0.7e6,)))

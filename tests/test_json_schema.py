@@ -19,7 +19,7 @@ COUNTS = ("events", "impacts", "steps", "strokes", "frames", "scans", "points", 
           "commands", "edges", "refusals", "errors", "received", "sent", "own", "failures", "zone", "turn_backs",
           "control_map", "rows", "cells", "iterations", "entries", "index", "cell", "seq", "nodes",
           "proof_points", "grid_points", "sample", "corners", "tasks", "workers", "valve", "plants", "corrections",
-          "bank", "bytes", "blocks", "checks")
+          "bank", "bytes", "blocks", "checks", "starts", "rounds", "cliffs", "factor")
 
 
 def _numbers(o, path="", unit=False):

@@ -581,6 +581,7 @@ def test_a_compensating_controller_refuses_a_table_made_for_a_valve_with_dead_ti
     node.io = type("IO", (), {"valve_type": 0})()
     node.dead_length = 0.01
     node.cylinder = (0.4, 350.0, 0.6e6)
+    node.max_impact = 0.15
     node.engine = type("E", (), {"config": EngineConfig()})()
     node.program = ControlProgram(Coordinates(0.3, 0.35, 0.1, 0.05), compensation=Compensation())
     with pytest.raises(TableError, match="dead times"):

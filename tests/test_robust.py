@@ -16,7 +16,10 @@ from tools.table import GridSpec, generate_table, prove_table
 #: a small robust table: 2 x 2 x 1 grid, mass +-5 % and an energising dead time of 0..4 ms
 #: (4 corners + centre + 1 sample = 6 plants), the adaptive kernel
 UNC = UncertaintySet(mass=(0.95, 1.05), tau_on=(0.0, 0.004), samples=1)
-SPEC = GridSpec((0.3, 0.4), (200.0, 300.0), (0.6e6,), proof_points=1, uncertainty=UNC, method="dopri5")
+# every plant of the set at 200 kg hits at ~0.22 m/s braking the clearance from its cliff: the
+# limit these tests make their tables at is named
+SPEC = GridSpec((0.3, 0.4), (200.0, 300.0), (0.6e6,), proof_points=1, uncertainty=UNC, method="dopri5",
+                max_impact=0.4)
 
 
 def image(result) -> bytes:
@@ -127,7 +130,8 @@ def test_nominal_table_is_not_robust_where_the_robust_one_is(inline):
     """The set matters: the nominal table's extend entries brake earlier (a longer braking
     distance) than the robust ones, and some plant of the set braking at a nominal entry moved
     the clearance towards the cliff turns back; at the robust entries none does (above)."""
-    nominal = generate_table(GridSpec(SPEC.stroke, SPEC.mass, SPEC.pressure, proof_points=1, method="dopri5"))
+    nominal = generate_table(GridSpec(SPEC.stroke, SPEC.mass, SPEC.pressure, proof_points=1, method="dopri5",
+                                      max_impact=SPEC.max_impact))
     ne, re_ = nominal.table.entries, inline.table.entries
     assert np.all(ne[..., 0] <= re_[..., 0]) and np.any(ne[..., 0] < re_[..., 0] - 1e-4)   # extend x1 [m]
     turned = 0

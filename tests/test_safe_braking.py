@@ -205,11 +205,22 @@ def _unsafe_image():
 
 
 def test_the_proof_finds_an_interpolation_that_crosses_the_cliff_and_the_generator_mends_it():
+    import tools.table as T
     t = _unsafe_image()
     proof = prove_table(t, points_per_cell=4)
     assert not proof.safe and proof.failures[0]["deficit_m"] > 0
+    # the generator's correction mends it (lowering the failing cell's nodes by its deficit)
+    from firmware_sim.table import pack, unpack
+    mended = unpack(pack(t))
+    T._lower_cells(mended, proof)
+    assert prove_table(mended, points_per_cell=4).safe and prove_table(mended, points_per_cell=4, seed=7).safe
+    # and the generator's own image needs no mending: its bound over the cell braked later
+    # than the old entries where they crossed the cliff, before any proof
     res = generate_table(GridSpec((0.45,), (300.0,), (0.4e6, 0.5e6), dwell=None, proof_points=4))
-    assert res.corrections >= 1 and res.proof.safe
+    assert res.proof.safe and res.corrections == 0 and not res.falsification.failures
+    e_old, e_new = t.entries.reshape(-1, 4), res.table.entries.reshape(-1, 4)
+    assert np.all(e_new[:, 0] >= e_old[:, 0]) and np.all(e_new[:, 2] <= e_old[:, 2])
+    assert np.any(e_new[:, 0] > e_old[:, 0] + 1e-5) or np.any(e_new[:, 2] < e_old[:, 2] - 1e-5)
     assert prove_table(res.table, points_per_cell=4, seed=7).safe     # and at points it never saw
 
 
@@ -232,7 +243,7 @@ def test_a_screening_proof_finds_the_same_failures_for_fewer_strokes_and_claims_
     n_bad, n_points = (int(x) for x in re.match(r"(\d+) of (\d+) points unsafe", full.summary()).groups())
     assert 0 < n_bad <= n_points == full.points and f"of {full.checks} checks" in full.summary()
     res = generate_table(GridSpec((0.45,), (300.0,), (0.4e6, 0.5e6), dwell=0.3, proof_points=4))
-    assert res.proof.safe and not res.proof.screen and res.corrections >= 1
+    assert res.proof.safe and not res.proof.screen
     with T._running(None, "rk4", 1e-8, memo={}):
         s1 = prove_table(res.table, points_per_cell=4, screen=True)
         hits = T._CTX.hits

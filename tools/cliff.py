@@ -233,6 +233,8 @@ class Cliff:
     vmax: np.ndarray
     #: every stroke the search ran, per row, when asked (``trace``): (u, ok, v) arrays
     samples: list | None = None
+    #: the smallest braking distance found that does not arrive (the cliff's bracket: u_crit..u_bad)
+    u_bad: np.ndarray | None = None
 
 
 def _describe(p: CylinderParams) -> str:
@@ -242,7 +244,7 @@ def _describe(p: CylinderParams) -> str:
 def search(d: Braking, strokes: Strokes, *, target_velocity: float, resolution: float = 1e-5,
            y0=None, target_resolution: float | None = None, scan_fraction: float = SCAN_FRACTION,
            scan_points: int = SCAN_POINTS, k: int | None = K, groups=None, trace: bool = False,
-           target: bool = True) -> Cliff:
+           target: bool = True, known=None) -> Cliff:
     """The cliff, the target's braking distance and the top speed there, for every row of d
     (start states y0 (n, NSTATE) or None: from rest).  ``groups``: a group number per row (the
     plants of one cylinder): only each group's smallest cliff and largest target are then exact
@@ -250,7 +252,9 @@ def search(d: Braking, strokes: Strokes, *, target_velocity: float, resolution: 
     curve, as ``optimize --plot`` draws it).  ``k``: points a k-section round (None: as few as
     close the brackets in K's rounds, :func:`rounds_k`: a kernel that shares the strokes' common
     start pays for every point's own end, not for the round).  ``target`` False: the cliff only
-    (u_target is then the cliff, vmax that stroke's)."""
+    (u_target is then the cliff, vmax that stroke's).  ``known``: (lo, hi) arrays, a bracket of
+    each row's cliff from an earlier search of the same stroke (nan where there is none): those
+    rows skip the scan and start the k-section there."""
     n = len(d)
     target_resolution = resolution if target_resolution is None else target_resolution
     ys = None if y0 is None else np.asarray(y0, dtype=float)
@@ -267,27 +271,14 @@ def search(d: Braking, strokes: Strokes, *, target_velocity: float, resolution: 
         return r
 
     everyone = np.arange(n)
-    # 1. a coarse scan of u from 0 (no braking) over the last part of the stroke
-    frac = np.linspace(0.0, scan_fraction, scan_points)
-    U = d.travel[:, None] * frac[None, :]
-    ok = run(everyone, U)["ok"]
-    if np.any(ok.all(axis=1)) and scan_fraction < WIDE_FRACTION:   # not there: look further
-        frac = np.linspace(0.0, WIDE_FRACTION, 3 * scan_points)
-        U = d.travel[:, None] * frac[None, :]
-        ok = run(everyone, U)["ok"]
-    if not np.all(ok[:, 0]):
-        i = int(np.argmin(ok[:, 0]))
-        raise ParameterError(f"cylinder {_describe(d.params[i])} does not arrive even without braking: "
-                             "check pressure, load and mass")
-    S = U.shape[1]
-    first_bad = np.where(~ok, np.arange(S)[None, :], S).min(axis=1)
-    if np.any(first_bad == S):
-        i = int(np.argmax(first_bad == S))
-        raise ParameterError(f"cylinder {_describe(d.params[i])}: every braking start within the last "
-                             f"{max(scan_fraction, WIDE_FRACTION) * 100:g} % of the stroke arrives without "
-                             "turning back: no cliff there")
-    lo = U[everyone, first_bad - 1]   # ok
-    hi = U[everyone, first_bad]       # not ok
+    # 1. a coarse scan of u from 0 (no braking) over the last part of the stroke, for the rows
+    # whose cliff is not known already (``known``: a bracket from an earlier search)
+    have = np.zeros(n, dtype=bool) if known is None else (np.isfinite(known[0]) & np.isfinite(known[1]))
+    lo, hi = np.empty(n), np.empty(n)
+    lo[have], hi[have] = (np.asarray(known[0])[have], np.asarray(known[1])[have]) if have.any() else ((), ())
+    todo = np.flatnonzero(~have)
+    if todo.size:
+        lo[todo], hi[todo] = _scan(d, todo, run, scan_fraction, scan_points)
     # 2. the cliff: the largest braking distance that still arrives without turning back
     u_crit, u_bad = bisect(lambda Uk, rows: run(rows, Uk)["ok"], lo, hi, resolution, k, groups, "min")
     # 3. the target: v falls as u grows towards the cliff and the target lies a little below
@@ -296,7 +287,7 @@ def search(d: Braking, strokes: Strokes, *, target_velocity: float, resolution: 
     # bracketed by its first failing u.
     exact = u_bad - u_crit <= resolution
     if not target:
-        return Cliff(u_crit, u_crit.copy(), run(everyone, u_crit[:, None])["vmax"][:, 0], None)
+        return Cliff(u_crit, u_crit.copy(), run(everyone, u_crit[:, None])["vmax"][:, 0], None, u_bad)
     top = np.where(exact, u_crit, u_bad)
     probe = below(top, target_resolution)
     rr = run(everyone, probe)
@@ -314,4 +305,28 @@ def search(d: Braking, strokes: Strokes, *, target_velocity: float, resolution: 
     samples = None
     if log is not None:
         samples = [tuple(np.concatenate(c) for c in zip(*[(u, o, v) for u, o, v in rows])) for rows in log]
-    return Cliff(u_crit, u_target, vmax, samples)
+    return Cliff(u_crit, u_target, vmax, samples, u_bad)
+
+
+def _scan(d: Braking, rows, run, scan_fraction: float, scan_points: int):
+    """The coarse scan of the rows ``rows``: the bracket (last ok, first not ok) of each."""
+    frac = np.linspace(0.0, scan_fraction, scan_points)
+    U = d.travel[rows, None] * frac[None, :]
+    ok = run(rows, U)["ok"]
+    if np.any(ok.all(axis=1)) and scan_fraction < WIDE_FRACTION:   # not there: look further
+        frac = np.linspace(0.0, WIDE_FRACTION, 3 * scan_points)
+        U = d.travel[rows, None] * frac[None, :]
+        ok = run(rows, U)["ok"]
+    if not np.all(ok[:, 0]):
+        i = rows[int(np.argmin(ok[:, 0]))]
+        raise ParameterError(f"cylinder {_describe(d.params[i])} does not arrive even without braking: "
+                             "check pressure, load and mass")
+    S = U.shape[1]
+    first_bad = np.where(~ok, np.arange(S)[None, :], S).min(axis=1)
+    if np.any(first_bad == S):
+        i = rows[int(np.argmax(first_bad == S))]
+        raise ParameterError(f"cylinder {_describe(d.params[i])}: every braking start within the last "
+                             f"{max(scan_fraction, WIDE_FRACTION) * 100:g} % of the stroke arrives without "
+                             "turning back: no cliff there")
+    r = np.arange(len(rows))
+    return U[r, first_bad - 1], U[r, first_bad]

@@ -135,7 +135,9 @@ def falsify(axes, evaluate, *, budget: int, starts: int = DEFAULT_STARTS, seed: 
                 continue
             r = rows[sel]
             pr = evaluate(q[sel], [cells[track_cell[i]] for i in r], margin)
-            res.strokes += pr.strokes
+            # the strokes asked, not those a memo left to simulate: the search (and what the
+            # image says of it) is the same whatever the memo holds
+            res.strokes += pr.asked or pr.strokes
             res.evaluations += sel.size
             pp = pr.per_point
             key = "near_v" if margin else "impact"

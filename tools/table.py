@@ -208,6 +208,9 @@ class _Context:
     memo = None
     #: strokes answered from the memo
     hits = 0
+    #: the exact cliffs found while this table is made: (direction, cylinder, start state,
+    #: resolution) -> (u_crit, u_bad); a later search of the same stroke starts there
+    cliffs = None
 
 
 _CTX = _Context()
@@ -221,12 +224,13 @@ MEMO_K = 4
 
 @contextlib.contextmanager
 def _running(engine, method, rtol, memo=None):
-    saved = (_CTX.engine, _CTX.method, _CTX.rtol, _CTX.active, _CTX.memo, _CTX.hits)
+    saved = (_CTX.engine, _CTX.method, _CTX.rtol, _CTX.active, _CTX.memo, _CTX.hits, _CTX.cliffs)
     _CTX.engine, _CTX.method, _CTX.rtol, _CTX.active, _CTX.memo, _CTX.hits = engine, method, rtol, True, memo, 0
+    _CTX.cliffs = None if memo is None else {}
     try:
         yield
     finally:
-        _CTX.engine, _CTX.method, _CTX.rtol, _CTX.active, _CTX.memo, _CTX.hits = saved
+        _CTX.engine, _CTX.method, _CTX.rtol, _CTX.active, _CTX.memo, _CTX.hits, _CTX.cliffs = saved
 
 
 def _strokes(P, X1, X2, direction, Y0, hold, latch, k, turn_back=0.0, impacts_only=False):
@@ -323,9 +327,26 @@ def _cliffs(st: Strokes, d: Braking, spec: GridSpec, y0, nv: int, memo: dict, ta
     key = (d.direction, None if y0 is None else np.asarray(y0, dtype=float).tobytes(), target)
     if key not in memo:
         groups = np.arange(len(d)) % (len(d) // nv) if nv > 1 else None
-        memo[key] = cliff.search(d, st, target_velocity=spec.target_velocity, resolution=spec.resolution, y0=y0,
-                                 groups=groups, k=_k_section(), target=target)
+        rows = _cliff_keys(d, y0, spec)
+        known = _CTX.cliffs
+        got = [known.get(r) if known is not None else None for r in rows]
+        kb = (np.array([np.nan if g is None else g[0] for g in got]), np.array([np.nan if g is None else g[1]
+                                                                               for g in got]))
+        c = cliff.search(d, st, target_velocity=spec.target_velocity, resolution=spec.resolution, y0=y0,
+                         groups=groups, k=_k_section(), target=target, known=kb)
+        if known is not None:      # the exact cliffs, for a later search of the same strokes
+            for r, a, b in zip(rows, c.u_crit, c.u_bad):
+                if b - a <= spec.resolution:
+                    known[r] = (float(a), float(b))
+        memo[key] = c
     return memo[key]
+
+
+def _cliff_keys(d: Braking, y0, spec: GridSpec) -> list:
+    """What makes a row's cliff the same in another search: the cylinder, the direction, its
+    start state, the cliff's resolution."""
+    ys = [None] * len(d) if y0 is None else [row.tobytes() for row in np.asarray(y0, dtype=float)]
+    return [(d.direction, p, y, spec.resolution) for p, y in zip(d.params, ys)]
 
 
 def _entries(st: Strokes, d: Braking, spec: GridSpec, states, nv=1, memo=None, full: bool = True):
@@ -561,6 +582,25 @@ def _bound_grid(st: Strokes, spec: GridSpec, axes, memo: dict, base: CylinderPar
     return out
 
 
+def _nodes_keep_the_limit(st: Strokes, spec: GridSpec, axes, memo: dict, base: CylinderParams) -> None:
+    """Refuse at once (before the edges' midpoints are searched) a grid with a node that hits
+    harder than ``spec.max_impact`` at its own entry, on time or one scan plus the latency late:
+    no table keeps the limit there, however fine."""
+    from dbc.errors import PromiseError
+    nodes = _grid_keys(axes)
+    _cylinder_data(st, spec, base, nodes, memo)
+    bad = sorted(((max(memo[k][d]["impact"] for d in ("extend", "retract")), k) for k in nodes
+                  if max(memo[k][d]["impact"] for d in ("extend", "retract")) > spec.max_impact), reverse=True)
+    if not bad:
+        return
+    shown = "; ".join(f"L {k[0] * 1e3:g} mm, m {k[1]:g} kg, pm {k[2] * 1e-6:g} MPa: {v:.3f} m/s" for v, k in bad[:6])
+    raise PromiseError(f"{len(bad)} of {len(nodes)} grid points hit harder than --max-impact {spec.max_impact:g} m/s "
+                       f"at their own entries (braking the clearance from the cliff, switching on time or one scan "
+                       f"plus the latency late), so no table keeps the limit there however fine its grid: {shown}"
+                       + ("; ..." if len(bad) > 6 else "") + ". Leave them out of the grid (lighter masses and "
+                       "shorter strokes hit harder), or name a higher --max-impact")
+
+
 def _size(axes) -> int:
     return int(np.prod([len(a) for a in axes]))
 
@@ -607,6 +647,7 @@ def _refined_grid(st: Strokes, spec: GridSpec, base: CylinderParams, memo: dict)
     """Split the cells whose impact bound is above the limit until none is, nothing more can be
     gained, or the grid is as large as ``spec.max_points`` allows (tools.guarantee)."""
     axes = [np.asarray(a, dtype=float) for a in (spec.stroke, spec.mass, spec.pressure)]
+    _nodes_keep_the_limit(st, spec, axes, memo, base)
     stopped = ""
     for rnd in range(spec.refine + 1):
         got = _bound_grid(st, spec, axes, memo, base)
@@ -932,6 +973,8 @@ class ProofResult:
     seconds: float = 0.0
     #: a screening proof (prove_table's ``screen``): clearance to the cliff only, no figures
     screen: bool = False
+    #: strokes asked, the memo's answers included (``strokes``: those simulated)
+    asked: int = 0
     #: each point's figures, extend and retract (N, 2): ``near_v`` the arrival velocity braking the
     #: clearance nearer the cliff (-1: it does not arrive), ``impact`` the largest impact on time or
     #: late (inf: a stroke does not arrive; nan when screening); ``q`` the points (N, 3) [SI]
@@ -1190,6 +1233,7 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter, scr
         res.v_on_time_max = res.v_late_max = res.impact_max = math.nan
         res.node_figures = {k: np.full_like(v, np.nan) for k, v in res.node_figures.items()}
     res.strokes = (st.count - n0) - (_CTX.hits - h0)
+    res.asked = st.count - n0          # the memo's answers too: the same whatever the memo holds
     res.seconds = time.perf_counter() - t0
     return res
 

@@ -95,7 +95,7 @@ def add_subparser(sub) -> None:
     g.add_argument("--max-points", type=arg_whole(1, MAX_REFINED_POINTS), default=MAX_GRID_POINTS, metavar="N",
                    help=f"the most nodes the refinement may make (default {MAX_GRID_POINTS})")
     g.add_argument("--budget", type=arg_whole(0, 10 ** 8), default=None, metavar="STROKES",
-                   help="strokes of the falsification's searches in every cell (default 400 a cell)")
+                   help="strokes of the falsification's searches (default 300 a cell)")
     g.add_argument("--uncertainty", metavar="FILE",
                    help="a robust table: bounds on mass, supply pressure, valve dead times, friction and b (TOML, "
                         "see tools/robust.py); every entry holds for every plant of the set")
@@ -134,7 +134,7 @@ def add_subparser(sub) -> None:
             q.add_argument("--budget", type=arg_whole(0, 10 ** 8), default=None, metavar="STROKES",
                            help="strokes of the falsification: in every cell an optimiser searches for the "
                                 "cylinder with the least margin to its cliff and the one with the largest "
-                                "impact (default 400 a cell; 0: none)")
+                                "impact (default 300 a cell; 0: none)")
             q.add_argument("--no-progress", action="store_true")
         q.set_defaults(func=_do_show if name == "show" else _do_verify)
     i = s.add_parser("install", help="write an image into a controller's emulated flash offline")
@@ -366,9 +366,9 @@ def _do_verify(args) -> int:
         proof = prove_table(t, points_per_cell=args.proof_points, seed=seed, progress=up,
                             clearance=None if args.clearance is None else args.clearance * 1e-3)
     fz = None
-    budget = args.budget if args.budget is not None else 400 * _cells(t)
+    from tools.table import FALSIFY_PER_CELL, falsify_table
+    budget = args.budget if args.budget is not None else FALSIFY_PER_CELL * _cells(t)
     if budget:
-        from tools.table import falsify_table
         with progress_bar(None, "falsification", not args.no_progress) as up:
             fz = falsify_table(t, budget=budget, proof=proof, seed=seed, progress=up)
         proof.failures += [f for f in fz.failures if f not in proof.failures]
