@@ -636,8 +636,10 @@ def robust_mass_table(run_cache):
     from tools.robust import UncertaintySet
     from tools.table import GridSpec, generate_table
     unc = UncertaintySet(mass=(0.8, 1.2), samples=2, seed=1)
+    # one entry for masses 280..420 kg: the light plants, braking at the heavy ones' cliff, hit at
+    # up to 0.24 m/s: the limit is named (and the controller below told it)
     spec = GridSpec((0.4,), (350.0,), (0.6e6,), load=PAPER.P, scan_period=1e-3, latency=0.0, dwell=0.3,
-                    proof_points=1, uncertainty=unc)
+                    proof_points=1, uncertainty=unc, max_impact=0.3)
     return run_cache.get("learning-robust_mass_table", lambda _: generate_table(spec, PAPER).table)
 
 
@@ -666,7 +668,7 @@ def test_a_learning_controller_starts_at_a_robust_tables_braking_start(robust_ma
         net = dbc.Network(None)
         node = ControllerNode(net, Coordinates(0.37, 0.39, 0.03, 0.01), EngineConfig(clock="lockstep"),
                               dwell_scans=300, flash_dir=flash, cylinder=(0.4, 350.0, 0.6e6), learn=LearnConfig(),
-                              learned_dir=str(tmp_path / "rec"), learn_start_auto=True)
+                              learned_dir=str(tmp_path / "rec"), learn_start_auto=True, max_impact=0.3)
         assert node.program.learner.config.start_offset == want, (flash, node.table_note)
 
 

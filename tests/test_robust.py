@@ -112,6 +112,11 @@ def test_robust_table_records_its_set_and_holds_for_every_plant(inline):
     assert md["uncertainty"] == {"mass": [0.95, 1.05], "tau_on_ms": [0.0, 4.0], "samples": 1, "seed": 1, "plants": 6}
     assert md["kernel"] == {"method": "dopri5", "rtol": 1e-8}
     assert inline.proof.safe and inline.proof.points == 6 * 6   # (4 nodes + centre + 1 point) x 6 plants
+    # the bound over the cell and the falsification, every plant of the set at every point
+    gu = md["guarantee"]
+    assert gu["cells"] == 1 and gu["falsification"]["counter_examples"] == 0 and gu["falsification"]["strokes"] > 0
+    assert md["promise"]["max_impact_m_s"] >= max(gu["cell_impact_m_s"])
+    assert inline.falsification.max_impact.shape == (1, 2) and np.all(np.isfinite(inline.falsification.max_impact))
     # independently of the generator: at every node, each corner plant braking at the entry moved
     # most of the clearance (0.04 of 0.05 mm: the kernels' cliffs differ by micrometres) towards
     # the cliff still arrives without turning back (the fixed-step kernel here)
@@ -130,8 +135,9 @@ def test_nominal_table_is_not_robust_where_the_robust_one_is(inline):
     """The set matters: the nominal table's extend entries brake earlier (a longer braking
     distance) than the robust ones, and some plant of the set braking at a nominal entry moved
     the clearance towards the cliff turns back; at the robust entries none does (above)."""
+    # the nominal nodes' own entries (no bound over the cell, which would lower them on its own)
     nominal = generate_table(GridSpec(SPEC.stroke, SPEC.mass, SPEC.pressure, proof_points=1, method="dopri5",
-                                      max_impact=SPEC.max_impact))
+                                      max_impact=SPEC.max_impact), prove=False)
     ne, re_ = nominal.table.entries, inline.table.entries
     assert np.all(ne[..., 0] <= re_[..., 0]) and np.any(ne[..., 0] < re_[..., 0] - 1e-4)   # extend x1 [m]
     turned = 0

@@ -598,7 +598,9 @@ def _nodes_keep_the_limit(st: Strokes, spec: GridSpec, axes, memo: dict, base: C
                        f"at their own entries (braking the clearance from the cliff, switching on time or one scan "
                        f"plus the latency late), so no table keeps the limit there however fine its grid: {shown}"
                        + ("; ..." if len(bad) > 6 else "") + ". Leave them out of the grid (lighter masses and "
-                       "shorter strokes hit harder), or name a higher --max-impact")
+                       "shorter strokes hit harder" + (", and one entry for every plant of an uncertainty set "
+                                                      "makes its light plants hit harder" if spec.uncertainty else "")
+                       + "), or name a higher --max-impact")
 
 
 def _size(axes) -> int:
