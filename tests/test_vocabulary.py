@@ -22,20 +22,24 @@ def _bus(argv, env=None, monkeypatch=None):
 
 def test_python_cans_short_options_and_bus_kwargs_reach_can_bus():
     cfg = _bus(["-i", "socketcan", "-c", "vcan0", "-b", "250000", "--bus-kwargs", "receive_own_messages=True",
-                "app_name=bench"])
+                "local_loopback=False"])
     kw = cfg.kwargs()
     assert kw["interface"] == "socketcan" and kw["channel"] == "vcan0" and kw["bitrate"] == 250000
-    assert kw["receive_own_messages"] is True and kw["app_name"] == "bench"
+    assert kw["receive_own_messages"] is True and kw["local_loopback"] is False
+    # a keyword of another interface (Vector's app_name) is not passed on to socketcan, which
+    # would ignore it: refused by name
+    with pytest.raises(dbc.ParameterError, match="app_name unknown to python-can's socketcan interface"):
+        _bus(["-i", "socketcan", "-c", "vcan0", "--bus-kwargs", "app_name=bench"]).kwargs()
     assert "options" in cfg.describe()
     with pytest.raises(SystemExit):
         _bus(["--bus-kwargs", "not a pair"])
 
 
-def test_a_bus_table_takes_any_can_bus_keyword_and_refuses_what_it_cannot_be(tmp_path):
+def test_a_bus_table_takes_its_interfaces_keywords_and_refuses_what_it_cannot_be(tmp_path):
     f = tmp_path / "bus.toml"
-    f.write_text('[bus]\ninterface = "socketcan"\nchannel = "vcan1"\napp_name = "bench"\nreceive_own_messages = true\n')
+    f.write_text('[bus]\ninterface = "socketcan"\nchannel = "vcan1"\nlocal_loopback = false\nreceive_own_messages = true\n')
     kw = _bus(["--bus-config", str(f)]).kwargs()
-    assert kw["app_name"] == "bench" and kw["receive_own_messages"] is True and kw["channel"] == "vcan1"
+    assert kw["local_loopback"] is False and kw["receive_own_messages"] is True and kw["channel"] == "vcan1"
     for body, needle in (('[bus]\nhop_limit = 5\n', "hop_limit"), ('[bus]\nfilters = [1, 2]\n', "filters"),
                          ('[bus]\nchannel = 5\n', "channel"), ('[buss]\nchannel = "x"\n', "buss")):
         f.write_text(body)
