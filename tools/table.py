@@ -446,7 +446,7 @@ def generate_table(spec: GridSpec, base: CylinderParams = CylinderParams(), sequ
 
 
 #: the falsification's budget where the spec gives none: strokes a cell
-FALSIFY_PER_CELL = 300
+FALSIFY_PER_CELL = 1000
 
 
 @dataclass
