@@ -31,7 +31,7 @@ from .learning import CONSERVATIVE, OFF, LearnConfig, LearnedStore, Learner, enc
 from .program import ControlProgram, Coordinates, Direction, InputImage, OutputImage
 from .security import DEFAULT_SECRET
 from .states import Event, State
-from .table import DEFAULT_MAX_IMPACT, check_promise
+from .table import DEFAULT_MAX_IMPACT, MIN_ACCELERATION, check_promise
 
 __all__ = ["ControllerIO", "ControllerNode", "add_arguments", "run_from_args", "main", "parse_pair_mm"]
 
@@ -611,6 +611,13 @@ def _check_against_the_cylinder(args, coords: Coordinates | None) -> None:
         if not lo - 1e-12 <= v <= hi + 1e-12:
             raise ParameterError(f"{name} = {v * 1e3:g} mm is outside the stroke [{lo * 1e3:g}, {hi * 1e3:g}] mm "
                                  f"of {which}")
+    # the rule of the table image (firmware_sim.table.MIN_ACCELERATION): a braking start at the
+    # stroke's own start leaves no acceleration, the piston would never get going
+    for name, v, start in (("--extend x1", coords.extend_x1, lo + MIN_ACCELERATION),
+                           ("--retract x1", coords.retract_x1, hi - MIN_ACCELERATION)):
+        if (v <= start + 1e-12) if name.startswith("--extend") else (v >= start - 1e-12):
+            raise ParameterError(f"{name} = {v * 1e3:g} mm is at the stroke's start ({(lo if name.startswith('--e') else hi) * 1e3:g} "
+                                 f"mm) of {which}: no acceleration, the piston would never get going")
 
 
 def run_from_args(args) -> int:

@@ -95,7 +95,10 @@ def load_secret(path: str | None = None, env=None, dev: bool = False, *,
         if mode & (stat.S_IRGRP | stat.S_IROTH):
             log.warning("--secret-file %s can be read by other users (chmod 600 it)", path)
         return parse_secret(text, f"--secret-file {path}"), f"file {path}"
-    if SECRET_ENV in env and not dev:
+    if SECRET_ENV in env and dev:
+        raise ParameterError(f"${SECRET_ENV} and --dev-secret: choose one (unset ${SECRET_ENV} to use the public "
+                             "development secret)")
+    if SECRET_ENV in env:
         if not env[SECRET_ENV].strip():
             raise ParameterError(f"${SECRET_ENV} is set but empty (unset it, or set the secret's hex)")
         return parse_secret(env[SECRET_ENV], f"${SECRET_ENV}"), f"${SECRET_ENV}"

@@ -172,8 +172,8 @@ class CoordinateTable:
                                  f"[{x01 * 1e3:.3f}, {(self.stroke[i[0]] - x01) * 1e3:.3f}] mm")
         # a braking start at the stroke's own start leaves no acceleration: the piston would
         # never get going (the controller starts no stroke, table verify cannot simulate one)
-        for j, start, name in ((0, np.broadcast_to(lo + 1e-9 + 1e-6, e[..., 0].shape), "extend x1"),
-                               (2, np.broadcast_to(hi - 1e-9 - 1e-6, e[..., 2].shape), "retract x1")):
+        for j, start, name in ((0, np.broadcast_to(lo + 1e-9 + MIN_ACCELERATION, e[..., 0].shape), "extend x1"),
+                               (2, np.broadcast_to(hi - 1e-9 - MIN_ACCELERATION, e[..., 2].shape), "retract x1")):
             bad = (e[..., j] <= start) if j == 0 else (e[..., j] >= start)
             if np.any(bad):
                 i = tuple(int(v) for v in np.argwhere(bad)[0])
@@ -280,6 +280,9 @@ class CoordinateTable:
         return float(end - out[0]), float(end - out[1]), float(x01 + out[2]), float(x01 + out[3])
 
 
+#: a braking start lies at least this far past its stroke's start [m] (else no acceleration: the
+#: piston would never get going); the image and the controller's options alike
+MIN_ACCELERATION = 1e-6
 #: the controller's own limit on a table's promise where it is not told another [m/s] (the bench's)
 DEFAULT_MAX_IMPACT = 0.15
 

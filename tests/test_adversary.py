@@ -10,6 +10,7 @@ import threading
 import time
 from dataclasses import replace
 
+import numpy as np
 import pytest
 
 import dbc
@@ -496,6 +497,10 @@ def test_the_public_secret_only_by_name_and_every_use_warns(tmp_path, bus_cfg, c
     assert "warning: security access uses the public development secret" in capsys.readouterr().err
     with pytest.raises(dbc.ParameterError, match="PNEUMOHIL_SECRET is set but empty"):
         load_secret(None, env={"PNEUMOHIL_SECRET": ""})
+    # the environment's secret is never overridden silently by the public one (nor checked away)
+    for value in ("ab" * 16, "abab"):
+        with pytest.raises(dbc.ParameterError, match=r"PNEUMOHIL_SECRET and --dev-secret: choose one"):
+            load_secret(None, env={"PNEUMOHIL_SECRET": value}, dev=True)
     img = tmp_path / "t.bin"
     img.write_bytes(b"\0" * 64)
     from tools.cli import main
@@ -932,3 +937,33 @@ def test_a_realtime_plant_that_falls_behind_is_not_taken_for_corruption():
     kin[5] = (kin[5][0], dict(kin[5][1], Position=kin[5][1]["Position"] + 5.0))
     kept, dropped = _implausible_kinematics(kin, 0.4, 1e-3)
     assert len(dropped) == 1 and "a jump from its neighbours" in dropped[0][1]
+
+
+def test_a_braking_start_at_the_strokes_start_is_refused_on_the_command_line_as_in_an_image(capsys):
+    """The image's rule (firmware_sim.table.MIN_ACCELERATION) for the controller's options too: a
+    bench with --extend 10,390 ran until its timeout, the piston never getting going."""
+    from firmware_sim.node import main as firmware_main
+    for argv, needle in ((["--extend", "10,390"], "--extend x1 = 10 mm is at the stroke's start"),
+                         (["--retract", "390,10"], "--retract x1 = 390 mm is at the stroke's start"),
+                         (["--stroke", "300", "--extend", "10,290"], "--extend x1 = 10 mm is at the stroke's start")):
+        rc = firmware_main(argv + ["--max-scans", "1", "--channel", "ff11::1:2", "--port", "1"])
+        assert rc == 2 and needle in capsys.readouterr().err, argv
+
+
+def test_an_image_whose_braking_ends_are_not_its_strokes_ends_is_judged_by_verify(tmp_path, capsys):
+    """Metadata x01 = 1 mm on entries made for 10 mm: the braking ends lie 9 mm before the ends.
+    Install takes it (a controller with --x01 1 runs it) and table verify --simulate judges it
+    (its late strokes brake over nothing, never past x2): exit 3 with the failure named, not 2
+    with 'x1 = 299.000 is after x2 = 290.000' about a braking start that is in no image."""
+    from firmware_sim.table import CoordinateTable, pack
+    from tools.cli import main
+    t = CoordinateTable(np.array([0.3]), np.array([100.0]), np.array([0.6e6]), np.zeros((1, 1, 1, 4)), sequence=2,
+                        metadata={"params": {"x01": 0.001}})
+    t.entries[0, 0, 0] = (0.27, 0.29, 0.03, 0.01)
+    img = tmp_path / "x01.bin"
+    img.write_bytes(pack(t))
+    assert main(["table", "install", str(img), "--flash", str(tmp_path / "fl")]) == 0
+    capsys.readouterr()
+    rc = main(["table", "verify", str(img), "--simulate", "--budget", "40", "--proof-points", "1", "--no-progress"])
+    out, err = capsys.readouterr()
+    assert rc == 3 and out.startswith("UNSAFE:") and "is after" not in err, (out, err)

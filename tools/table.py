@@ -1119,6 +1119,9 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter, scr
     dirs = {"extend": Braking(params, "extend"), "retract": Braking(params, "retract")}
     u = {"extend": dirs["extend"].u(coords[:, 0]), "retract": dirs["retract"].u(coords[:, 2])}
     x2 = {"extend": coords[:, 1], "retract": coords[:, 3]}
+    # a braking start never past its braking end (an image may brake to a point before the end:
+    # its late strokes then brake over nothing, not past x2)
+    u_end = {d: np.maximum(dirs[d].u(x2[d]), 0.0) for d in dirs}
 
     nn = int(np.prod(table.entries.shape[:3])) if points is None else 0
     at_node = np.arange(len(params)) % (len(params) // nv) < nn
@@ -1155,10 +1158,10 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter, scr
             cols.append(("on", uu, hold, period, False, None))
             if lead:
                 vmax = side_by_side(direction, y0, cols[1:2])["lead"]["vmax"]
-                cols.append(("late", np.maximum(uu - vmax * period, 0.0), hold, period, False, True))
+                cols.append(("late", np.maximum(uu - vmax * period, u_end[direction]), hold, period, False, True))
         out = side_by_side(direction, y0, cols)
         if not screen and not lead:
-            late = np.maximum(uu - out["on"]["vmax"] * period, 0.0)
+            late = np.maximum(uu - out["on"]["vmax"] * period, u_end[direction])
             out["late"] = side_by_side(direction, y0, [("late", late, hold, period, False, True)])["late"]
         return out
 
@@ -1210,7 +1213,7 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter, scr
         # at the unsafe ones, the cliff itself (the deficit that the cell must be lowered by)
         if bad.size:
             w_crit, exact = _deficits(st, dirs[direction].take(bad), uu[bad], None if start is None else start[bad],
-                                      x2[direction][bad], clearance, [cells[i] for i in bad])
+                                      x2[direction][bad], clearance, [cells[i] for i in bad], u_end[direction][bad])
             for i, wc, ex in zip(bad, w_crit, exact):
                 failures.append({"L": float(q[i, 0]), "m": float(q[i, 1]), "p": float(q[i, 2]),
                                  "direction": direction, "direction_index": di, "state": name,
@@ -1246,7 +1249,7 @@ DEFICIT_FIRST = 5e-6
 DEFICIT_RESOLUTION = 1e-6
 
 
-def _deficits(st: Strokes, d: Braking, u, y0, x2, clearance: float, cells: list):
+def _deficits(st: Strokes, d: Braking, u, y0, x2, clearance: float, cells: list, u_floor=None):
     """Where the cliff lies at proof points that failed: w (n,), the cliff's braking distance
     less the looked-up one (the point's clearance: the cell must come down by clearance - w),
     and which of them are exact.  Only each cell's largest deficit is wanted (it lowers the
@@ -1257,7 +1260,8 @@ def _deficits(st: Strokes, d: Braking, u, y0, x2, clearance: float, cells: list)
     n = len(d)
 
     def ok_(W, rows):   # does it still arrive braking w further than the lookup?
-        return st.run(d.take(rows), np.maximum(u[rows, None] + W, 0.0), None if y0 is None else y0[rows], 0.0,
+        floor = 0.0 if u_floor is None else np.asarray(u_floor)[rows, None]
+        return st.run(d.take(rows), np.maximum(u[rows, None] + W, floor), None if y0 is None else y0[rows], 0.0,
                       x2=x2[rows], arrival_only=True)["ok"]
     W = cliff.below(u + clearance, DEFICIT_FIRST) - u[:, None]     # ascending, from u = 0 to the clearance
     lo, hi = cliff.first_false(ok_(W, np.arange(n)), W, -u, clearance)

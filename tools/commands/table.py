@@ -385,8 +385,10 @@ def _do_verify(args) -> int:
         print_json(doc, "table.verify")
     else:
         verdict = "ok" if proof.safe and soft else "UNSAFE" if not proof.safe else "TOO HARD"
+        found = fz.worst_impact() if fz is not None else math.nan
         fzs = "" if fz is None else (f"; falsification ({fz.strokes} strokes): {len(fz.failures)} counter-examples, "
-                                     f"largest impact found {fz.worst_impact():.4f} m/s")
+                                     + (f"largest impact found {found:.4f} m/s" if math.isfinite(found) else
+                                        "no stroke it tried arrived"))
         print(f"{verdict}: {args.file}: table sequence {t.sequence}: {proof.summary()} "
               f"({proof.strokes} strokes in {proof.seconds:.1f} s){fzs}"
               + ("" if soft else f"; the largest impact {proof.impact_max:.4f} m/s is above the limit of "
