@@ -45,6 +45,9 @@ __all__ = ["Nrc", "UdsError", "UdsServer", "IsoTpLink", "REQUEST_ID", "RESPONSE_
 
 log = logging.getLogger(__name__)
 
+#: the largest ISO-TP message either side takes [bytes]: a whole learned record (up to 256
+#: entries, 16 144 bytes) must cross in one WriteDataByIdentifier / ReadDataByIdentifier
+ISOTP_MAX_FRAME = 32768
 REQUEST_ID = 0x7E0
 RESPONSE_ID = 0x7E8
 CHECK_ROUTINE = 0xFF01
@@ -396,7 +399,7 @@ class IsoTpLink:
         addr = isotp.Address(isotp.AddressingMode.Normal_11bits, txid=txid, rxid=rxid)
         self.stack = isotp.TransportLayerLogic(self._rxfn, self._txfn, addr,
                                                params={"stmin": 0, "blocksize": 0, "tx_padding": 0x00,
-                                                       "max_frame_size": 8192})
+                                                       "max_frame_size": ISOTP_MAX_FRAME})
         self._txid = txid
         self.errors = 0
 

@@ -326,3 +326,34 @@ def test_there_is_no_secret_option_on_the_command_line(capsys):
     from tools.cli import main
     assert main(["flash", "x.bin", "--secret", "0x1234"]) == 2
     assert "unrecognized arguments: --secret" in capsys.readouterr().err
+
+
+def test_a_whole_learned_record_of_its_largest_size_crosses_iso_tp_both_ways():
+    """A record of MAX_ENTRIES entries (16 kB) is one WriteDataByIdentifier: both ISO-TP stacks
+    (the controller's and the flashing client's parameters) must carry it whole (8192 bytes
+    did not: FrameTooLongError, then an overflow)."""
+    import collections
+    import isotp
+    from firmware_sim.learning import _CRC, _ENTRY, _HEAD, MAX_ENTRIES, record_length_ok
+    from firmware_sim.uds import ISOTP_MAX_FRAME
+    n = _HEAD.size + MAX_ENTRIES * _ENTRY.size + _CRC.size
+    assert record_length_ok(n) and not record_length_ok(n + _ENTRY.size)
+    message = 3 + n            # 2E F1 A0 and the record
+    qa, qb, errors = collections.deque(), collections.deque(), []
+
+    def stack(rx, tx, txid, rxid):
+        return isotp.TransportLayerLogic(lambda t: rx.popleft() if rx else None, tx.append,
+                                         isotp.Address(isotp.AddressingMode.Normal_11bits, txid=txid, rxid=rxid),
+                                         params={"stmin": 0, "blocksize": 0, "tx_padding": 0,
+                                                 "max_frame_size": ISOTP_MAX_FRAME},
+                                         error_handler=errors.append)
+    a, b = stack(qa, qb, 0x7E0, 0x7E8), stack(qb, qa, 0x7E8, 0x7E0)
+    payload = bytes(range(256)) * (message // 256) + bytes(message % 256)
+    for src, dst in ((a, b), (b, a)):
+        src.send(payload)
+        for _ in range(20000):
+            src.process()
+            dst.process()
+            if dst.available():
+                break
+        assert dst.available() and dst.recv() == payload and not errors, errors

@@ -12,7 +12,7 @@ import logging
 import dbc
 from dbc.errors import FlashError
 from firmware_sim.table import FLASH_ADDRESS, unpack
-from firmware_sim.uds import CHECK_ROUTINE, DEFAULT_SECRET, REQUEST_ID, RESPONSE_ID, key_from_seed
+from firmware_sim.uds import CHECK_ROUTINE, DEFAULT_SECRET, ISOTP_MAX_FRAME, REQUEST_ID, RESPONSE_ID, key_from_seed
 
 __all__ = ["FlashFailed", "flash_image"]
 
@@ -41,7 +41,7 @@ def flash_image(image: bytes, bus_cfg: dbc.BusConfig | None = None, *, secret: b
     bus = dbc.open_bus(bus_cfg or dbc.BusConfig())
     addr = isotp.Address(isotp.AddressingMode.Normal_11bits, txid=REQUEST_ID, rxid=RESPONSE_ID)
     stack = isotp.CanStack(bus, address=addr, params={"stmin": 0, "blocksize": 0, "tx_padding": 0x00,
-                                                      "max_frame_size": 8192, "rx_flowcontrol_timeout": 2000,
+                                                      "max_frame_size": ISOTP_MAX_FRAME, "rx_flowcontrol_timeout": 2000,
                                                       "rx_consecutive_frame_timeout": 2000})
     conn = PythonIsoTpConnection(stack)
     config = dict(udsoncan.configs.default_client_config)
