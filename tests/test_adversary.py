@@ -869,6 +869,95 @@ def test_a_value_the_plant_cannot_have_is_dropped_counted_and_said_never_a_figur
     assert "1 frame(s) held values the plant cannot have" in text and "dropped" in text, text
 
 
+def _kin_index_at(frames, mm):
+    """The index (among the kinematics frames) of the first one at ``mm`` or past it (extend)."""
+    fid = dbc.face.frame_id("PlantKinematics")
+    pos = [dbc.decode("PlantKinematics", f.data)["Position"] for f in frames if f.arbitration_id == fid]
+    return next(i for i, x in enumerate(pos) if x >= mm)
+
+
+@pytest.mark.parametrize("which, values", [
+    # one flipped end-switch bit at ~110 mm of the 200 mm cylinder's extend stroke: it used to be
+    # the arrival (0.201 s against 0.591 s, 0.48 m/s, "turned back 79 mm", ok False)
+    (200, {"EndExtended": 1}),
+    # the same on the retract stroke
+    (800, {"EndRetracted": 1}),
+    # 2 mm from the cap (within the slack of the position rule), but open in both neighbours where
+    # a touch holds the switch for 10 ms: a blip, not an arrival 2 mm early
+    ("188 mm", {"EndExtended": 1}),
+])
+def test_an_end_switch_the_piston_contradicts_is_never_an_arrival(which, values):
+    from tools.report import _explain, analyse
+    sc = _forged_scenario()
+    clean = analyse(_forged_run(), sc)
+    frames = _forged_run()
+    if which == "188 mm":
+        which = _kin_index_at(frames, 188.0)
+    rep = analyse(_corrupt(frames, "PlantKinematics", which, **values), sc)
+    for s, c in zip(rep["strokes"], clean["strokes"]):
+        for k in ("stroke_time_s", "impact_velocity_m_s", "max_impact_m_s", "travel_back_mm", "rebound_mm"):
+            assert s[k] == pytest.approx(c[k], abs=1e-9), (k, s, c)
+        assert s["ok"], s["failure"]
+    assert rep["wire"]["implausible_frames"] == {"PlantKinematics": 1}, rep["wire"]
+    assert "End" in rep["wire"]["implausible_examples"][0]["what"], rep["wire"]["implausible_examples"]
+    rep["outcome"] = "completed"
+    text = _explain(rep, sc)
+    assert "1 frame(s) held values the plant cannot have" in text and "dropped" in text, text
+
+
+def test_the_reports_end_switch_hold_is_the_plants():
+    from plant.node import END_SWITCH_HOLD
+    from tools import report
+    assert report.END_SWITCH_HOLD == END_SWITCH_HOLD
+
+
+def _first_braking(frames):
+    fid = dbc.face.frame_id("ValveCommand")
+    ph = [dbc.decode("ValveCommand", f.data)["Phase"] for f in frames if f.arbitration_id == fid]
+    return ph.index(2)
+
+
+@pytest.mark.parametrize("which, values", [
+    # a braking frame early in the extend stroke: it used to be the braking start (60 mm, a
+    # switching error of -120 mm, a reaction latency of -50 ms), the stroke still ok
+    (100, {"Phase": 2}),
+    # positioning for one scan in the middle of the acceleration
+    (100, {"Phase": 3}),
+    # one flipped bit in the braking frame's edge offset: 32768 us, more than the 1 ms scan (the
+    # braking start 196.4 mm, past the braking end, 16.4 mm of switching error)
+    ("first braking", {"EdgeOffset": 32768}),
+])
+def test_a_valve_frame_the_controller_cannot_send_is_dropped_counted_and_said(which, values):
+    from tools.report import _explain, analyse
+    sc = _forged_scenario()
+    clean = analyse(_forged_run(), sc)
+    frames = _forged_run()
+    if which == "first braking":
+        which = _first_braking(frames)
+    rep = analyse(_corrupt(frames, "ValveCommand", which, **values), sc)
+    for s, c in zip(rep["strokes"], clean["strokes"]):
+        # at most one scan later (0.04 mm of braking travel) where the braking frame itself is dropped
+        assert s["braking_start_position_mm"] == pytest.approx(c["braking_start_position_mm"], abs=0.05), (s, c)
+        assert s["switching_error_mm"] == pytest.approx(c["switching_error_mm"], abs=0.05), (s, c)
+        assert 0.0 <= s["reaction_latency_ms"] <= c["reaction_latency_ms"] + 1.0, (s, c)
+        assert s["stroke_time_s"] == pytest.approx(c["stroke_time_s"], abs=1e-9)
+        assert s["ok"], s["failure"]
+    assert rep["wire"]["implausible_frames"] == {"ValveCommand": 1}, rep["wire"]
+    # the wire's own figures are of every frame in sequence: a dropped one is not also missing
+    assert rep["wire"]["valve_frames_missing"] == 0 and rep["wire"]["valve_frames_repeated"] == 0
+    rep["outcome"] = "completed"
+    text = _explain(rep, sc)
+    assert "1 frame(s) held values the controller cannot have (1 ValveCommand" in text and "dropped" in text, text
+
+
+def test_a_stroke_that_brakes_for_one_scan_only_keeps_its_braking_frame():
+    """acceleration -> braking -> positioning in three scans is a stroke's own order, no blip."""
+    from tools.report import _implausible_valves
+    v = [(k * 1e-3, {"Direction": 1, "Phase": p, "EdgeOffset": 0}) for k, p in enumerate([1, 1, 2, 3, 3])]
+    kept, dropped = _implausible_valves(v, 1e-3)
+    assert dropped == [] and len(kept) == 5
+
+
 def test_strokes_come_only_from_the_controllers_own_sequence_when_a_spoofer_races_it():
     """A spoofer sends each counter from 100 to 400 before the controller does, with the other
     direction; it wins the race at every other counter.  The first frame of a counter used to
@@ -900,22 +989,34 @@ def test_strokes_come_only_from_the_controllers_own_sequence_when_a_spoofer_race
     assert "602 frame(s) shared their counter with a frame of other content" in _explain(rep, sc)
 
 
-def test_kills_after_the_run_are_reported_as_not_fired():
+def test_timed_faults_after_the_run_are_reported_as_not_fired():
+    """Every timed fault of a scenario (Faults.TIMED: the kills and the counter freeze), not the
+    kills alone: a freeze at 100 s of a run that ended at 3.35 s was a clean 'completed'."""
     from tools.relay import Faults
-    from tools.report import kills_not_fired
+    from tools.report import faults_not_fired
     f = Faults(kill_plant_at=1.0, kill_controller_at=2.0)
-    assert kills_not_fired(f, {"plant"}, 0.8) == [
+    assert faults_not_fired(f, {"kill_plant_at"}, 0.8) == [
         "the scenario's kill of the controller at 2 s did not fire: the run ended at 0.800 s"]
-    assert kills_not_fired(f, {"plant", "controller"}, 3.0) == []
-    assert kills_not_fired(Faults(), set(), 0.5) == []
+    assert faults_not_fired(f, {"kill_plant_at", "kill_controller_at"}, 3.0) == []
+    assert faults_not_fired(Faults(), set(), 0.5) == []
+    assert faults_not_fired(Faults(freeze_counter_at=100.0), set(), 3.35) == [
+        "the scenario's freeze of the alive counters (ScanCounter, Seq) at 100 s did not fire: "
+        "the run ended at 3.350 s"]
+    assert faults_not_fired(Faults(freeze_counter_at=1.0), {"freeze_counter_at"}, 3.35) == []
+    assert set(Faults.TIMED) == {n for n in Faults.__dataclass_fields__ if n.endswith("_at")}
 
 
-def test_a_lockstep_run_that_ends_before_its_kill_is_not_a_clean_completed(scenario):
+@pytest.mark.parametrize("faults, said", [
+    ({"kill_controller_at": 30.0}, "kill of the controller at 30 s did not fire: the run ended at"),
+    ({"freeze_counter_at": 100.0}, "freeze of the alive counters (ScanCounter, Seq) at 100 s did not fire: "
+                                   "the run ended at"),
+])
+def test_a_lockstep_run_that_ends_before_its_timed_fault_is_not_a_clean_completed(scenario, faults, said):
     from tools.commands.bench import EXIT_STATUS
     from tools.relay import Faults
-    rep = run_bench(replace(scenario, faults=Faults(kill_controller_at=30.0))).report
-    assert rep["outcome"] == "kill not fired", rep["explanation"]
-    assert "kill of the controller at 30 s did not fire: the run ended at" in rep["explanation"], rep["explanation"]
+    rep = run_bench(replace(scenario, faults=Faults(**faults))).report
+    assert rep["outcome"] == "fault not fired", rep["explanation"]
+    assert said in rep["explanation"], rep["explanation"]
     assert EXIT_STATUS.get(rep["outcome"], 1) == 1
     assert not any(p["alive"] for p in rep["processes"].values()), rep["processes"]
 

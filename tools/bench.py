@@ -28,7 +28,7 @@ from plant import ParameterError, from_user_units
 from tools.processes import NodeProcess, node_command
 from tools.recording import Recorder, check_log_path, foreign_frames, read_json
 from tools.relay import Faults
-from tools.report import (APPROACH_SLACK, DIRECTION_PERSISTS, _decode_all, _explain, _learned_x1, kills_not_fired,  # noqa: F401
+from tools.report import (APPROACH_SLACK, DIRECTION_PERSISTS, _decode_all, _explain, _learned_x1, faults_not_fired,  # noqa: F401
                           _unsaturate_scan, analyse, unwrap_counter)
 
 __all__ = ["Scenario", "BenchError", "BenchResult", "run_bench", "analyse", "load_scenario"]
@@ -518,14 +518,17 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
     if log_path and sc.log_time == "simulated":
         _write_simulated(log_path, frames, sc.period, log_extra)
     rep = analyse(frames, _as_flashed(sc))
-    # a kill the scenario asked for that never came (its instant after the run's end: lockstep
-    # runs faster than real time) is no clean run: the scenario did not happen as written
-    unfired = kills_not_fired(sc.faults, killed, t_end)
+    # a timed fault the scenario asked for that never came (its instant after the run's end:
+    # lockstep runs faster than real time) is no clean run: the scenario did not happen as written.
+    # What fired: the processes killed, the counters the relay froze
+    fired = {f"kill_{who}_at" for who in killed} | (
+        {"freeze_counter_at"} if (relay_stats or {}).get("frozen") else set())
+    unfired = faults_not_fired(sc.faults, fired, t_end)
     events += unfired
     if outcome == "completed" and not all(r["ok"] for r in rep["strokes"]):
         outcome = "impact limit exceeded"
     if outcome == "completed" and unfired:
-        outcome = "kill not fired"
+        outcome = "fault not fired"
     rep["outcome"] = outcome
     rep["coordinates"] = coords_note
     rep["wire"]["bus"] = ctrl_cfg.describe()

@@ -21,6 +21,7 @@ import threading
 import time
 from collections import Counter
 from dataclasses import dataclass
+from typing import ClassVar
 
 import can
 
@@ -41,11 +42,16 @@ class Faults:
     kill_controller_at: float | None = None  #: SIGKILL the controller then [s]
     seed: int = 1
 
+    #: the faults that happen at an instant [s]: field -> what happens then (one list for the
+    #: checks and for the report of a fault whose instant the run never reached)
+    TIMED: ClassVar[dict] = {"freeze_counter_at": "freeze of the alive counters (ScanCounter, Seq)",
+                             "kill_plant_at": "kill of the plant", "kill_controller_at": "kill of the controller"}
+
     def validate(self) -> "Faults":
         for name in ("drop", "corrupt"):
             number(f"faults.{name} (a fraction)", getattr(self, name), 0.0, 1.0, hi_open=True)
         number("faults.delay", self.delay, 0.0, 1.0, "s")
-        for name in ("freeze_counter_at", "kill_plant_at", "kill_controller_at"):
+        for name in self.TIMED:
             v = getattr(self, name)
             if v is not None:
                 number(f"faults.{name}", v, 0.0, 3600.0, "s")

@@ -14,7 +14,7 @@ from dbc.face import ControllerState, ValvePhase, modulus, span
 if TYPE_CHECKING:  # pragma: no cover
     from tools.bench import Scenario
 
-__all__ = ["analyse", "unwrap_counter", "simulated_times", "kills_not_fired", "APPROACH_SLACK", "DIRECTION_PERSISTS"]
+__all__ = ["analyse", "unwrap_counter", "simulated_times", "faults_not_fired", "APPROACH_SLACK", "DIRECTION_PERSISTS"]
 
 
 def _decode_all(frames):
@@ -219,6 +219,11 @@ KIN_VELOCITY_SLACK = 0.1
 #: more than IMPACT_SLACK [m/s] is not the plant's
 IMPACT_SLACK = 0.1
 IMPACT_LOOKBACK = 0.2
+#: an end switch closes within 0.01 mm of its stop and a touch holds it END_SWITCH_HOLD [s]
+#: (plant.node's, not imported: that loads the simulator); one closed further from its cap than
+#: END_FLAG_SLACK [m] plus the travel of that hold is not the plant's
+END_SWITCH_HOLD = 0.01
+END_FLAG_SLACK = 2e-3
 
 
 def _kin_step(ta, a, tb, b, interval) -> float:
@@ -238,11 +243,12 @@ def _jump_ok(ta, a, tb, b, interval) -> bool:
     return abs(b["Position"] - a["Position"]) * 1e-3 <= vmax * dt + KIN_POSITION_SLACK
 
 
-def _implausible_kinematics(kin, length, interval):
+def _implausible_kinematics(kin, length, interval, ends=None):
     """(kept, dropped): kinematics frames whose position lies outside the cylinder [0, L], that
-    jump away from both neighbours faster than the piston moves, or whose velocity both
+    jump away from both neighbours faster than the piston moves, whose velocity both
     neighbours and the travel between them contradict (a flipped bit: "turned back 10485.4 mm"
-    on a 400 mm stroke).  dropped: [(t, what)]."""
+    on a 400 mm stroke), or whose end switch the position contradicts (:func:`_implausible_end_flags`;
+    ``ends``: the stops (x_start, x_end) [m], by default 0 and L).  dropped: [(t, what)]."""
     dropped, inside = [], []
     for t, v in kin:
         x = v["Position"] * 1e-3
@@ -269,7 +275,72 @@ def _implausible_kinematics(kin, length, interval):
                 dropped.append((t, f"velocity {w:.4f} m/s between {va['Velocity']:.4f} and {vb['Velocity']:.4f} m/s"))
                 continue
         kept.append((t, v))
-    return kept, sorted(dropped, key=lambda d: d[0])
+    kept, de = _implausible_end_flags(kept, ends if ends is not None else (0.0, length), interval)
+    return kept, sorted(dropped + de, key=lambda d: d[0])
+
+
+def _implausible_end_flags(kin, ends, interval):
+    """(kept, dropped): kinematics frames with an end switch closed where the piston cannot be at
+    that cap: further from it than END_FLAG_SLACK plus the travel of a touch's hold at the
+    fastest of the frame's and its neighbours' speeds, or closed for one frame with both
+    neighbours open where a touch would still be held in the next frame (a flipped
+    bit at 110 mm of a 200 mm stroke used to be its arrival: 0.201 s, 0.48 m/s, "turned back
+    79 mm").  dropped: [(t, what)]."""
+    kept, dropped = [], []
+    n = len(kin)
+    for i, (t, v) in enumerate(kin):
+        a = kin[i - 1] if i > 0 else None
+        b = kin[i + 1] if i + 1 < n else None
+        speed = max(abs(w["Velocity"]) for _, w in [(t, v)] + [w for w in (a, b) if w is not None])
+        reach = END_FLAG_SLACK + speed * (END_SWITCH_HOLD + interval)
+        x = v["Position"] * 1e-3
+        what = None
+        for flag, cap, name in (("EndRetracted", ends[0], "retracted"), ("EndExtended", ends[1], "extended")):
+            if not v[flag]:
+                continue
+            if abs(x - cap) > reach:
+                what = (f"{flag} closed at {v['Position']:.2f} mm, {abs(x - cap) * 1e3:.1f} mm from the {name} "
+                        f"cap at {cap * 1e3:g} mm")
+            elif (a is not None and b is not None and not a[1][flag] and not b[1][flag]
+                  and _kin_step(*a, t, v, interval) + interval <= END_SWITCH_HOLD):
+                # the plant forgets a touch after a frame only once it is END_SWITCH_HOLD old: one
+                # since the frame before is in the next frame too (one interval of jitter allowed)
+                what = (f"{flag} closed for one frame at {v['Position']:.2f} mm, open in both neighbours "
+                        f"(a touch holds it {END_SWITCH_HOLD * 1e3:g} ms)")
+            if what:
+                break
+        if what:
+            dropped.append((t, what))
+        else:
+            kept.append((t, v))
+    return kept, dropped
+
+
+def _implausible_valves(valves, period):
+    """(kept, dropped): ValveCommand frames the controller cannot have sent: an EdgeOffset not
+    below the scan period (the DBC: an edge lies between two scans; a flipped bit of 32768 us
+    put the braking start past the cap), or a phase that disagrees with both neighbours of its
+    direction and is no step of a stroke's acceleration -> braking -> positioning (one braking
+    frame early in a stroke gave a braking start at 60 mm, a switching error of -120 mm and a
+    reaction latency of -50 ms).  dropped: [(t, what)]."""
+    kept, dropped = [], []
+    n = len(valves)
+    for i, (t, v) in enumerate(valves):
+        edge = v.get("EdgeOffset", 0) * 1e-6
+        if edge >= period - 1e-9:
+            dropped.append((t, f"edge offset {v['EdgeOffset']} us, not below the scan period of "
+                               f"{period * 1e6:g} us"))
+            continue
+        if 0 < i < n - 1:
+            a, b = valves[i - 1][1], valves[i + 1][1]
+            p = v["Phase"]
+            if (a["Direction"] == v["Direction"] == b["Direction"] and p != a["Phase"] and p != b["Phase"]
+                    and not a["Phase"] < p < b["Phase"]):
+                dropped.append((t, f"phase {ValvePhase(p).name} for one scan between "
+                                   f"{ValvePhase(a['Phase']).name} and {ValvePhase(b['Phase']).name}"))
+                continue
+        kept.append((t, v))
+    return kept, dropped
 
 
 def _implausible_status(pstat, kin):
@@ -314,12 +385,14 @@ def _implausible_air(air):
     return kept, dropped
 
 
-def _implausible(kin, pstat, air, length, interval):
+def _implausible(valves, kin, pstat, air, cap, interval, period):
     """The frames a report may use, and what was dropped: {message: [(t, what)]}."""
-    kin, dk = _implausible_kinematics(kin, length, interval)
+    valves, dv = _implausible_valves(valves, period)
+    kin, dk = _implausible_kinematics(kin, cap.L, interval, (cap.x_start, cap.x_end))
     pstat, ds = _implausible_status(pstat, kin)
     air, da = _implausible_air(air)
-    return kin, pstat, air, {k: d for k, d in (("PlantKinematics", dk), ("PlantStatus", ds), ("PlantAir", da)) if d}
+    return valves, kin, pstat, air, {k: d for k, d in (("ValveCommand", dv), ("PlantKinematics", dk),
+                                                       ("PlantStatus", ds), ("PlantAir", da)) if d}
 
 
 #: the PlantAir signals wrap (at 2**32 steps of 1e-7 kg)
@@ -354,7 +427,9 @@ def analyse(frames: list, sc: Scenario) -> dict:
     cap = from_user_units(sc.params)
     interval = sc.period if lock else (dbc.face.cycle_time("PlantKinematics") or 1e-3)
     # a value the plant cannot have (a corrupted frame) never becomes a figure: dropped, counted
-    kin, pstat, air, implausible = _implausible(kin, pstat, air, cap.L, interval)
+    # (the wire's own figures, below, are of every valve frame in sequence, kept or not)
+    wire_valves = valves
+    valves, kin, pstat, air, implausible = _implausible(valves, kin, pstat, air, cap, interval, T)
     t_first = frames[0].timestamp if frames else 0.0
     # a time base: the scan grid in lockstep (what the plant simulated), wall time in realtime
     scan_no = unwrap_counter([v["ScanCounter"] for _, v in valves])
@@ -392,23 +467,24 @@ def analyse(frames: list, sc: Scenario) -> dict:
         faults = [v for _, v in status if v["State"] == ControllerState.FAULT]
         if faults:
             scan["fault_seen"] = _fault_name(faults[0]["FaultCode"])
-    if len(valves) > 1:
-        gaps = sorted(valves[i + 1][0] - valves[i][0] for i in range(len(valves) - 1))
+    if len(wire_valves) > 1:
+        gaps = sorted(wire_valves[i + 1][0] - wire_valves[i][0] for i in range(len(wire_valves) - 1))
         scan["valve_interval_ms"] = {"p50": gaps[len(gaps) // 2] * 1e3, "p99": gaps[int(len(gaps) * 0.99)] * 1e3,
                                      "max": gaps[-1] * 1e3}
     # the wire
     dur = (frames[-1].timestamp - frames[0].timestamp) if len(frames) > 1 else 0.0
     bits = sum(dbc.frame_bits_worst_case(len(f.data), f.is_extended_id) for f in frames if len(f.data) <= 8)
-    if lock and len(valves) > 1:
+    counters = [v["ScanCounter"] for _, v in wire_valves]
+    if lock and len(wire_valves) > 1:
         # lockstep runs faster than real time: the load a real bus would carry is per simulated second
-        dur = (scan_no[-1] - scan_no[0]) * T
-    counters = [v["ScanCounter"] for _, v in valves]
+        wire_scans = unwrap_counter(counters)
+        dur = (wire_scans[-1] - wire_scans[0]) * T
     mod = modulus("ValveCommand", "ScanCounter")
     missing = sum(max(0, ((b - a) % mod) - 1) for a, b in zip(counters, counters[1:]) if (b - a) % mod < mod // 2)
     repeated = sum(1 for a, b in zip(counters, counters[1:]) if a == b)
     late = 0
-    if not lock and len(valves) > 1:
-        late = sum(1 for i in range(len(valves) - 1) if valves[i + 1][0] - valves[i][0] > 1.5 * T)
+    if not lock and len(wire_valves) > 1:
+        late = sum(1 for i in range(len(wire_valves) - 1) if wire_valves[i + 1][0] - wire_valves[i][0] > 1.5 * T)
     # lockstep runs on simulated time (the scan counters), realtime on the wall clock: one key each
     wire = {"frames": len(frames), "duration_simulated_s": dur if lock else None,
             "duration_wall_s": None if lock else dur, "bitrate_bit_s": sc.bitrate,
@@ -482,13 +558,16 @@ def _fault_name(code: int) -> str:
         return f"code {code}"
 
 
-def kills_not_fired(faults, killed: set, t_end: float | None) -> list[str]:
-    """What a run must say of the scenario's kills that never came: [one line per kill] (the
-    instant fell after the run's end; lockstep runs faster than real time)."""
+def faults_not_fired(faults, fired: set, t_end: float | None) -> list[str]:
+    """What a run must say of the scenario's timed faults (``Faults.TIMED``: the kills, the
+    counter freeze) that never came: [one line per fault].  ``fired``: the fields of those that
+    happened (a process killed, frames frozen by the relay); any other with an instant fell after
+    the run's end (lockstep runs faster than real time)."""
     out = []
-    for who, at in (("plant", faults.kill_plant_at), ("controller", faults.kill_controller_at)):
-        if at is not None and who not in killed:
-            out.append(f"the scenario's kill of the {who} at {at:g} s did not fire: "
+    for name, what in type(faults).TIMED.items():
+        at = getattr(faults, name)
+        if at is not None and name not in fired:
+            out.append(f"the scenario's {what} at {at:g} s did not fire: "
                        + (f"the run ended at {t_end:.3f} s" if t_end is not None else "the run never got going"))
     return out
 
@@ -499,10 +578,12 @@ def _explain(rep: dict, sc: Scenario) -> str:
     bad = w.get("implausible_frames") or {}
     if bad:
         ex = (w.get("implausible_examples") or [{}])[0]
-        text += (f"; {sum(bad.values())} frame(s) held values the plant cannot have ("
+        who = " and ".join(n for n, own in (("the controller", "ValveCommand" in bad),
+                                             ("the plant", set(bad) - {"ValveCommand"})) if own)
+        text += (f"; {sum(bad.values())} frame(s) held values {who} cannot have ("
                  + ", ".join(f"{n} {k}" for k, n in sorted(bad.items()))
                  + (f"; the first: {ex['message']} {ex['what']}" if ex else "") + "): dropped, no figure uses them")
-    if rep.get("outcome") != "kill not fired":
+    if rep.get("outcome") != "fault not fired":
         text += "".join(f"; {e}" for e in rep.get("events", []) if "did not fire" in e)
     raced = w.get("contested_frames") or {}
     if raced:
@@ -523,10 +604,10 @@ def _explain_outcome(rep: dict, sc: Scenario) -> str:
         return (f"{len(rep['strokes'])} strokes arrived, every impact at most "
                 f"{max(r['max_impact_m_s'] or 0.0 for r in rep['strokes']):.3f} m/s "
                 f"(limit {sc.max_impact:g} m/s)")
-    if o == "kill not fired":
+    if o == "fault not fired":
         return (f"{len(rep['strokes'])} strokes arrived, but not as the scenario said: "
                 + "; ".join(e for e in rep.get("events", []) if "did not fire" in e)
-                + (" (lockstep runs faster than real time: give the kill an earlier instant)"
+                + (" (lockstep runs faster than real time: give the fault an earlier instant)"
                    if sc.clock == "lockstep" else ""))
     if o == "impact limit exceeded":
         bad = [f"stroke {i + 1} ({r['direction']}) {r['failure']}" for i, r in enumerate(rep["strokes"])
