@@ -321,9 +321,12 @@ def _states_after(st: Strokes, d: Braking, u, y0, dwell, latch):
     return st.run(d, u[:, None], y0, dwell, latch=latch)["y_end"][:, 0]
 
 
-def _cliffs(st: Strokes, d: Braking, spec: GridSpec, y0, nv: int, memo: dict, target: bool = True):
+def _cliffs(st: Strokes, d: Braking, spec: GridSpec, y0, nv: int, memo: dict, target: bool = True, prior=None):
     """:func:`tools.cliff.search` for every row of d from y0, the nv plants of each cylinder as
-    one group (plant-major rows); the same search (direction and start states) is made once."""
+    one group (plant-major rows); the same search (direction and start states) is made once.
+    A row whose exact cliff an earlier search of the same stroke found starts there; one with a
+    ``prior`` (lo, hi) bracket (an edge's midpoint: around the chord of its ends' cliffs) starts
+    from it where its two strokes confirm it (lo arrives, hi turns back), else it is scanned."""
     key = (d.direction, None if y0 is None else np.asarray(y0, dtype=float).tobytes(), target)
     if key not in memo:
         groups = np.arange(len(d)) % (len(d) // nv) if nv > 1 else None
@@ -332,6 +335,14 @@ def _cliffs(st: Strokes, d: Braking, spec: GridSpec, y0, nv: int, memo: dict, ta
         got = [known.get(r) if known is not None else None for r in rows]
         kb = (np.array([np.nan if g is None else g[0] for g in got]), np.array([np.nan if g is None else g[1]
                                                                                for g in got]))
+        if prior is not None:
+            lo, hi = (np.asarray(v, dtype=float) for v in prior)
+            ask = np.flatnonzero(np.isnan(kb[0]) & np.isfinite(lo) & np.isfinite(hi) & (hi > lo))
+            if ask.size:
+                r = st.run(d.take(ask), np.stack([lo[ask], hi[ask]], axis=1), None if y0 is None else y0[ask],
+                           arrival_only=True)
+                good = ask[r["ok"][:, 0] & ~r["ok"][:, 1]]
+                kb[0][good], kb[1][good] = lo[good], hi[good]
         c = cliff.search(d, st, target_velocity=spec.target_velocity, resolution=spec.resolution, y0=y0,
                          groups=groups, k=_k_section(), target=target, known=kb)
         if known is not None:      # the exact cliffs, for a later search of the same strokes
@@ -349,19 +360,23 @@ def _cliff_keys(d: Braking, y0, spec: GridSpec) -> list:
     return [(d.direction, p, y, spec.resolution) for p, y in zip(d.params, ys)]
 
 
-def _entries(st: Strokes, d: Braking, spec: GridSpec, states, nv=1, memo=None, full: bool = True):
+def _entries(st: Strokes, d: Braking, spec: GridSpec, states, nv=1, memo=None, full: bool = True, priors=None):
     """Table braking distances for one direction, safe from every start state in ``states``
     (each (n, NSTATE) or None for rest) and, for a robust table, for every one of the ``nv``
     plants of each cylinder (d's rows plant-major); velocities on time and late, largest
     impact (the worst over the plants).  ``full`` False: the cliff only (what the bound needs of
-    the edges' midpoints: no target, no figures; the entry the clearance below the cliff)."""
+    the edges' midpoints: no target, no figures; the entry the clearance below the cliff).
+    ``priors``: {(direction, start state index): (lo, hi)} brackets to try before a cliff's
+    scan (:func:`_cliffs`)."""
     memo = {} if memo is None else memo
-    parts = [_cliffs(st, d, spec, y0, nv, memo, full) for y0 in states]
+    parts = [_cliffs(st, d, spec, y0, nv, memo, full, None if priors is None else priors.get((d.direction, s)))
+             for s, y0 in enumerate(states)]
+    each = [c.u_crit for c in parts]
     if not full:
         u_crit = _over_plants(np.min([c.u_crit for c in parts], axis=0), nv, np.min)
         delta = _over_plants(np.max([c.vmax for c in parts], axis=0), nv, np.max) * (spec.scan_period + spec.latency)
         nan = np.full(len(d), np.nan)
-        return {"u_crit": u_crit, "u_target": u_crit, "u": np.maximum(u_crit - spec.cliff_clearance, 0.0),
+        return {"u_each": each, "u_crit": u_crit, "u_target": u_crit, "u": np.maximum(u_crit - spec.cliff_clearance, 0.0),
                 "delta": delta, "v_on_time": nan, "v_worst": nan, "impact": nan}
     u_crit = _over_plants(np.min([c.u_crit for c in parts], axis=0), nv, np.min)
     u_target = _over_plants(np.max([c.u_target for c in parts], axis=0), nv, np.max)
@@ -379,16 +394,16 @@ def _entries(st: Strokes, d: Braking, spec: GridSpec, states, nv=1, memo=None, f
         imp = np.maximum(imp, r["impact"].max(axis=1))
     v_on, v_late = _over_plants(v_on, nv, np.fmax.reduce), _over_plants(v_late, nv, np.fmax.reduce)
     imp = _over_plants(imp, nv, np.max)
-    return {"u_crit": u_crit, "u_target": u_target, "u": u_table, "delta": delta,
+    return {"u_each": each, "u_crit": u_crit, "u_target": u_target, "u": u_table, "delta": delta,
             "v_on_time": v_on, "v_worst": v_late, "impact": imp}
 
 
-def _cycle_entries(st: Strokes, params, spec: GridSpec, nv=1, full: bool = True):
+def _cycle_entries(st: Strokes, params, spec: GridSpec, nv=1, full: bool = True, priors=None):
     """Both directions' entries for the spec's operating cycle (``nv`` plants per cylinder,
     plant-major: one entry for all of them; ``full`` False: the cliffs only, :func:`_entries`)."""
     ext, ret = Braking(params, "extend"), Braking(params, "retract")
     memo = {}
-    _entries_ = functools.partial(_entries, full=full)
+    _entries_ = functools.partial(_entries, full=full, priors=priors)
     if spec.dwell is None:
         e, r = _entries_(st, ext, spec, [None], nv, memo), _entries_(st, ret, spec, [None], nv, memo)
         e["states"], r["states"] = [None], [None]
@@ -465,11 +480,19 @@ def _key(q) -> tuple:
     return tuple(round(float(v), 9) for v in q)
 
 
-def _cylinder_data(st: Strokes, spec: GridSpec, base: CylinderParams, keys, memo: dict, full: bool = True) -> None:
+#: a midpoint's prior bracket: the chord of its ends' cliffs, widened by half their difference
+#: and this [m] on either side
+PRIOR_WIDTH = 1e-3
+
+
+def _cylinder_data(st: Strokes, spec: GridSpec, base: CylinderParams, keys, memo: dict, full: bool = True,
+                   ends: dict | None = None) -> None:
     """The cycle's entries of every cylinder of ``keys`` not in ``memo``, one batch:
     memo[key][direction] = {u_crit, u_target, delta, v_on_time, v_worst, impact, states, plants}
     (the worst over the plants of a robust table's set; states and plants one row a plant).
-    ``full`` False: the cliffs only (the edges' midpoints); a node needs the whole entry."""
+    ``full`` False: the cliffs only (the edges' midpoints); a node needs the whole entry.
+    ``ends``: {key: (key a, key b)}, the nodes of a midpoint's edge (in the memo): its cliff
+    searches start from a bracket around their chord."""
     todo = list(dict.fromkeys(k for k in keys if k not in memo or (full and not memo[k]["full"])))
     if not todo:
         return
@@ -477,14 +500,35 @@ def _cylinder_data(st: Strokes, spec: GridSpec, base: CylinderParams, keys, memo
     unc = spec.uncertainty
     nv = 1 if unc is None else unc.count()
     plants = unc.plants(params) if unc is not None else params
-    e, r = _cycle_entries(st, plants, spec, nv, full)
+    e, r = _cycle_entries(st, plants, spec, nv, full, _priors(todo, nv, memo, ends))
     n = len(todo)
     for j, key in enumerate(todo):
         rows = j + n * np.arange(nv)
-        memo[key] = {"full": full} | {d: {**{k: float(v[j]) for k, v in x.items() if k != "states"},
+        memo[key] = {"full": full} | {d: {**{k: float(v[j]) for k, v in x.items() if k not in ("states", "u_each")},
                          "states": [None if y is None else np.asarray(y)[rows] for y in x["states"]],
+                         "u_each": [np.asarray(u)[rows] for u in x["u_each"]],
                          "plants": [plants[i] for i in rows]}
                      for d, x in (("extend", e), ("retract", r))}
+
+
+def _priors(todo: list, nv: int, memo: dict, ends: dict | None):
+    """The prior brackets of the cliffs of ``todo`` (plant-major rows, nan where a cylinder has
+    no ends in the memo): {(direction, start state index): (lo, hi)}."""
+    if not ends:
+        return None
+    out = {}
+    for d in ("extend", "retract"):
+        for s in range(2):
+            lo, hi = np.full((nv, len(todo)), np.nan), np.full((nv, len(todo)), np.nan)
+            for j, key in enumerate(todo):
+                ab = ends.get(key)
+                if ab is None or any(k not in memo or len(memo[k][d].get("u_each", ())) <= s for k in ab):
+                    continue
+                ua, ub = memo[ab[0]][d]["u_each"][s], memo[ab[1]][d]["u_each"][s]
+                mid, half = (ua + ub) / 2, np.abs(ua - ub) / 2 + PRIOR_WIDTH
+                lo[:, j], hi[:, j] = np.maximum(mid - half, 0.0), mid + half
+            out[(d, s)] = (lo.reshape(-1), hi.reshape(-1))
+    return out
 
 
 def _grid_keys(axes) -> list:
@@ -527,7 +571,16 @@ def _bound_grid(st: Strokes, spec: GridSpec, axes, memo: dict, base: CylinderPar
     mids = edge_midpoints(axes)
     mid_keys = [None if m is None else [_key(q) for q in m.reshape(-1, 3)] for m in mids]
     _cylinder_data(st, spec, base, nodes, memo)
-    _cylinder_data(st, spec, base, [k for mk in mid_keys if mk for k in mk], memo, full=False)
+    ends = {}
+    for i, (mk, m) in enumerate(zip(mid_keys, mids)):
+        if mk is None:
+            continue
+        for flat, idx in enumerate(np.ndindex(m.shape[:3])):
+            hi = list(idx)
+            hi[i] += 1
+            ends[mk[flat]] = (nodes[int(np.ravel_multi_index(idx, shape))],
+                              nodes[int(np.ravel_multi_index(tuple(hi), shape))])
+    _cylinder_data(st, spec, base, [k for mk in mid_keys if mk for k in mk], memo, full=False, ends=ends)
     out = {}
     for direction in ("extend", "retract"):
         val = lambda keys, f: np.array([memo[k][direction][f] for k in keys])  # noqa: E731
