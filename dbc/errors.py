@@ -19,7 +19,7 @@ Every class has an ``exit_status``: what the command line exits with when it end
 from __future__ import annotations
 
 __all__ = ["PneumohilError", "ParameterError", "TableError", "PromiseError", "EncodeError", "DecodeError", "BusError",
-           "NetworkError", "BenchError", "FlashError", "exit_status", "EXIT_OK", "EXIT_INCOMPLETE",
+           "NetworkError", "BenchError", "FlashError", "OutputError", "exit_status", "EXIT_OK", "EXIT_INCOMPLETE",
            "EXIT_INPUT", "EXIT_FAILED", "EXIT_INTERRUPTED"]
 
 EXIT_OK = 0
@@ -68,6 +68,11 @@ class DecodeError(PneumohilError, ValueError):
 
 class BusError(PneumohilError, OSError):
     """A CAN bus could not be opened or failed (interface missing, socket error)."""
+
+
+class OutputError(PneumohilError, OSError):
+    """An output file could not be written (disk full, permission, a vanished directory); the
+    message names the option and the file.  What was there before stays whole."""
 
 
 class NetworkError(PneumohilError, RuntimeError):

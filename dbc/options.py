@@ -24,15 +24,16 @@ The file rules, one place for every file the project reads or writes (README, "E
 from __future__ import annotations
 
 import argparse
+import errno
 import math
 import os
 import stat
 import tempfile
 
-from .errors import ParameterError
+from .errors import OutputError, ParameterError
 
 __all__ = ["number", "whole", "arg_number", "arg_whole", "check_output", "check_input", "fmt_range", "read_input",
-           "read_text", "load_toml", "open_nofollow", "check_directory", "nonempty", "MAX_INPUT_BYTES",
+           "read_text", "load_toml", "open_nofollow", "write_files", "check_directory", "nonempty", "MAX_INPUT_BYTES",
            "MAX_TEXT_BYTES"]
 
 #: the largest file any reader takes (a table image is at most 16 MiB, firmware_sim.table.MAX_IMAGE)
@@ -279,7 +280,6 @@ def open_nofollow(path: str, flags: int = os.O_WRONLY | os.O_CREAT | os.O_TRUNC,
     """``os.open`` for a file the project writes as a record or a flash bank: never through a
     symbolic link (OSError ELOOP, the link's target untouched) and never onto anything but a
     regular file (a FIFO there would block the writer: OSError)."""
-    import errno
     try:
         fd = os.open(path, flags | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
                      | getattr(os, "O_CLOEXEC", 0), mode)
@@ -294,6 +294,50 @@ def open_nofollow(path: str, flags: int = os.O_WRONLY | os.O_CREAT | os.O_TRUNC,
         os.close(fd)
         raise
     return fd
+
+
+def write_files(files: dict, option: str) -> list:
+    """Write every ``{path: text or bytes}`` whole or not at all, as one set: each new or regular
+    file through a temporary file in its own directory, renamed over it only when every file of
+    the set is complete (a symbolic link there is replaced, never written through; the old file
+    stays whole until then); a special file that already exists (``/dev/null``) written in place.
+    On any error the temporary files are removed, nothing of the set is renamed, and
+    :class:`OutputError` names the option and the file.  Returns the paths."""
+    temps, done = {}, []
+    try:
+        for path, data in files.items():
+            raw = data.encode() if isinstance(data, str) else bytes(data)
+            try:
+                st = os.stat(path) if os.path.lexists(path) and not os.path.islink(path) else None
+                if st is not None and not stat.S_ISREG(st.st_mode) and not stat.S_ISDIR(st.st_mode):
+                    if stat.S_ISFIFO(st.st_mode):
+                        raise OSError(errno.EINVAL, "is a FIFO (an output is a file)")
+                    with open(path, "wb") as f:      # /dev/null, /dev/full: in place
+                        f.write(raw)
+                    done.append(path)
+                    continue
+                fd, tmp = tempfile.mkstemp(prefix=".pneumohil-", suffix=".part",
+                                           dir=os.path.dirname(os.path.abspath(path)))
+                temps[path] = tmp
+                with os.fdopen(fd, "wb") as f:
+                    f.write(raw)
+                    f.flush()
+                    os.fsync(f.fileno())
+                os.chmod(tmp, stat.S_IMODE(st.st_mode) if st is not None else 0o644)
+            except OSError as e:
+                raise OutputError(f"{option} {path}: cannot be written ({e.strerror or e}); "
+                                  f"nothing of this output was written") from None
+        for path, tmp in temps.items():
+            try:
+                os.replace(tmp, path)
+            except OSError as e:
+                raise OutputError(f"{option} {path}: cannot be written ({e.strerror or e})") from None
+            done.append(path)
+    finally:
+        for tmp in temps.values():
+            if os.path.lexists(tmp):
+                os.unlink(tmp)
+    return done
 
 
 def check_directory(path: str, option: str) -> str:

@@ -23,7 +23,7 @@ from dbc import Network, add_bus_options, bus_config_from_args, open_bus, poll_s
 from dbc.face import Command, cycle_time, edge_microseconds, saturate, wrap
 from dbc.errors import EXIT_INCOMPLETE, ParameterError
 from dbc.nodecli import add_cpu_option, node_main, pin_to_cpus, stop_on_signals
-from dbc.options import arg_number, arg_whole, check_directory, check_output
+from dbc.options import arg_number, arg_whole, check_directory, check_output, write_files
 
 from .compensation import Compensation
 from .engine import EngineConfig, ScanEngine, prepare_process_for_scanning
@@ -702,8 +702,7 @@ def run_from_args(args) -> int:
         finally:
             rep = node.report()
             if args.stats:
-                with open(args.stats, "w") as f:
-                    json.dump(rep, f, indent=2)
+                write_files({args.stats: json.dumps(rep, indent=2)}, "--stats")
             net.check()
     if node.engine.state == State.FAULT:
         print(f"error: the controller ended in FAULT ({node.engine.fault.meaning})", file=sys.stderr)

@@ -31,7 +31,7 @@ from dbc import Network, add_bus_options, bus_config_from_args, database, open_b
 from dbc.face import ImpactStop, modulus, saturate, span, wrap
 from dbc.errors import ParameterError
 from dbc.nodecli import add_cpu_option, node_main, pin_to_cpus, stop_on_signals
-from dbc.options import arg_number, check_output
+from dbc.options import arg_number, check_output, write_files
 
 from . import _kernels as K
 from . import valve as VALVE
@@ -440,8 +440,7 @@ def run_from_args(args, params: CylinderParams | None = None) -> int:
             node.run(stop, args.duration)
         finally:
             if args.stats:
-                with open(args.stats, "w") as f:
-                    json.dump(node.report(), f, indent=2)
+                write_files({args.stats: json.dumps(node.report(), indent=2)}, "--stats")
     return 0
 
 

@@ -1068,3 +1068,78 @@ def test_an_image_whose_braking_ends_are_not_its_strokes_ends_is_judged_by_verif
     rc = main(["table", "verify", str(img), "--simulate", "--budget", "40", "--proof-points", "1", "--no-progress"])
     out, err = capsys.readouterr()
     assert rc == 3 and out.startswith("UNSAFE:") and "is after" not in err, (out, err)
+
+
+# -- outputs: whole or not at all, named when they cannot be written -----------------------------
+
+def _a_result():
+    from test_acceptance import good_table
+    from tools.table import GridSpec, TableResult
+    t = good_table(seq=1)
+    shape = (len(t.stroke), len(t.mass), len(t.pressure), 2)
+    spec = GridSpec(np.asarray(t.stroke), np.asarray(t.mass), np.asarray(t.pressure))
+    return TableResult(t, spec, np.zeros(shape), np.zeros(shape), np.zeros(shape), np.zeros(shape))
+
+
+def test_a_full_device_as_an_output_is_an_error_naming_the_file():
+    from dbc.errors import OutputError
+    from dbc.options import write_files
+    if not os.path.exists("/dev/full"):
+        pytest.skip("no /dev/full here")
+    with pytest.raises(OutputError, match=r"--stats /dev/full: cannot be written \(No space left on device\)"):
+        write_files({"/dev/full": "{}"}, "--stats")
+    assert write_files({os.devnull: b"x"}, "--stats") == [os.devnull]     # /dev/null stays usable
+
+
+def test_a_table_output_that_fails_midway_leaves_the_old_set_whole_and_no_part_files(tmp_path, monkeypatch):
+    import dbc.options
+    from dbc.errors import OutputError
+    from tools.table import write_outputs
+    stem = str(tmp_path / "t")
+    write_outputs(_a_result(), stem)
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    assert sorted(before) == ["t.bin", "t.csv", "t.hex", "t.json"]
+    real = os.fsync
+    calls = []
+
+    def full(fd):          # the third file of the set meets a full disk
+        calls.append(fd)
+        if len(calls) == 3:
+            raise OSError(28, "No space left on device")
+        return real(fd)
+    monkeypatch.setattr(dbc.options.os, "fsync", full)
+    with pytest.raises(OutputError, match=r"--out .*t\.csv: cannot be written \(No space left on device\); "
+                                          r"nothing of this output was written"):
+        write_outputs(_a_result(), stem)
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+
+
+def test_an_output_that_is_a_symlink_is_replaced_never_written_through(tmp_path):
+    from tools.table import write_outputs
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious\n")
+    os.symlink(victim, tmp_path / "t.json")
+    write_outputs(_a_result(), str(tmp_path / "t"))
+    assert victim.read_text() == "precious\n"
+    assert not os.path.islink(tmp_path / "t.json") and b'"entries"' in (tmp_path / "t.json").read_bytes()
+
+
+def test_a_node_stats_file_on_a_full_disk_is_named(tmp_path):
+    if not os.path.exists("/dev/full"):
+        pytest.skip("no /dev/full here")
+    from dbc.options import write_files
+    from dbc.errors import OutputError, exit_status
+    with pytest.raises(OutputError) as e:
+        write_files({"/dev/full": b"{}"}, "--stats")
+    assert exit_status(e.value) == 3 and "/dev/full" in str(e.value)
+
+
+@pytest.mark.parametrize("cmd", [["table", "show"], ["table", "install", "--flash", "FL"], ["flash", "--dev-secret"]])
+def test_a_refused_image_names_its_file(cmd, tmp_path, capsys):
+    from tools.cli import main
+    bad = tmp_path / "junk.bin"
+    bad.write_bytes(b"\x89PNG" + bytes(60))
+    argv = [str(tmp_path / "fl") if a == "FL" else a for a in cmd] + [str(bad)]
+    assert main(argv) == 2
+    assert re.search(r"^error: .*junk\.bin: bad magic .*expected b'PNHT'", capsys.readouterr().err, re.M)
+    assert not (tmp_path / "fl").exists()          # refused before the flash is touched

@@ -15,13 +15,26 @@ def _plt():
     return plt
 
 
+def _save(fig, path: str, option: str = "--plot") -> None:
+    """The figure to ``path`` whole or not at all (:func:`dbc.options.write_files`: a full disk
+    is an error naming the file, an old figure stays whole), its type from the suffix."""
+    import io
+    import os
+    from dbc.options import write_files
+    buf = io.BytesIO()
+    fig.savefig(buf, format=os.path.splitext(path)[1].lstrip(".").lower() or "png", dpi=110)
+    write_files({path: buf.getvalue()}, option)
+
+
 def _finish(plt, fig, axes, path: str) -> None:
     """Grid on every axis, tight layout, save, close."""
     for a in axes:
         a.grid(True, alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        _save(fig, path)
+    finally:
+        plt.close(fig)
 
 
 def _shade_valve(ax, t, Y):
@@ -94,7 +107,7 @@ def plot_surface(grid, path: str, held: str = "") -> None:
     ax.set_title("final velocity over the braking coordinates (paper Fig. 6)" + (f"\n{held}" if held else ""),
                  fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    _save(fig, path)
     plt.close(fig)
 
 
@@ -131,7 +144,7 @@ def plot_critical(res, path: str, held: str = "") -> None:
     ax.set_title(f"critical braking start, {res.direction} (paper Fig. 7)" + (f"\n{held}" if held else ""),
                  fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    _save(fig, path)
     plt.close(fig)
 
 
@@ -212,7 +225,7 @@ def plot_table(res, directory: str) -> list:
     ax.set_zlabel("x1 / L")
     ax.set_title(f"braking start ratio at pm = {t.pressure[k] * 1e-6:g} MPa (Fig. 11)")
     paths.append(os.path.join(directory, "fig11_ratio_surface.png"))
-    fig.savefig(paths[-1], dpi=110)
+    _save(fig, paths[-1], "--plot-dir")
     plt.close(fig)
     for fig_no, (axis_vals, label, pick) in ((12, (t.pressure * 1e-6, "pm = {:g} MPa", lambda i: ratio[:, -1, i])),
                                              (13, (t.mass, "m = {:g} kg", lambda i: ratio[:, i, k]))):
@@ -225,7 +238,7 @@ def plot_table(res, directory: str) -> list:
         ax.legend(loc="best")
         ax.set_title(f"braking start ratio (Fig. {fig_no})")
         paths.append(os.path.join(directory, f"fig{fig_no}_ratio.png"))
-        fig.savefig(paths[-1], dpi=110)
+        _save(fig, paths[-1], "--plot-dir")
         plt.close(fig)
     return paths
 
@@ -281,5 +294,5 @@ def plot_learning(rep: dict, path: str, goal: float = 0.05) -> None:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    _save(fig, path)
     plt.close(fig)

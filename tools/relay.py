@@ -27,7 +27,7 @@ import can
 
 import dbc
 from dbc.bus import recv_frame
-from dbc.options import number, whole
+from dbc.options import number, whole, write_files
 
 __all__ = ["Faults", "Relay"]
 
@@ -227,8 +227,7 @@ def main(argv=None) -> int:
     finally:
         relay.stop()
         if args.stats:
-            with open(args.stats, "w") as f:
-                json.dump(dict(relay.counts), f)
+            write_files({args.stats: json.dumps(dict(relay.counts))}, "--stats")
     return 0
 
 

@@ -56,6 +56,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import functools
+import io
 import json
 import math
 import time
@@ -65,7 +66,8 @@ import logging
 
 import numpy as np
 
-from firmware_sim.table import FIG1_MAP, FLASH_ADDRESS, CoordinateTable, TableError, pack
+from dbc.options import read_input, write_files
+from firmware_sim.table import FIG1_MAP, FLASH_ADDRESS, CoordinateTable, TableError, pack, unpack
 from plant import CylinderParams, ParameterError, simulate_strokes
 from plant.layout import NMET, NSTATE
 from plant.model import initial_state
@@ -76,7 +78,7 @@ from tools.guarantee import DEPTHS, LATE_FACTOR, SAFETY, cell_bound, corners_and
 from tools.robust import UncertaintySet
 
 __all__ = ["GridSpec", "TableResult", "generate_table", "prove_table", "falsify_table", "ProofResult", "fit_relation",
-           "write_outputs", "read_image", "coordinates_for", "GENERATOR"]
+           "write_outputs", "read_image", "load_image", "coordinates_for", "GENERATOR"]
 
 log = logging.getLogger(__name__)
 
@@ -1407,21 +1409,18 @@ def table_rows(table: CoordinateTable) -> list[dict]:
 
 
 def write_outputs(result: TableResult, stem: str) -> dict:
-    """stem.bin (raw image), stem.hex (Intel HEX at FLASH_ADDRESS), stem.csv, stem.json."""
+    """stem.bin (raw image), stem.hex (Intel HEX at FLASH_ADDRESS), stem.csv, stem.json: all four
+    or none (:func:`dbc.options.write_files`)."""
     import bincopy
     image = pack(result.table)
     paths = {"bin": stem + ".bin", "hex": stem + ".hex", "csv": stem + ".csv", "json": stem + ".json"}
-    with open(paths["bin"], "wb") as f:
-        f.write(image)
     bf = bincopy.BinFile()
     bf.add_binary(image, address=FLASH_ADDRESS)
-    with open(paths["hex"], "w") as f:
-        f.write(bf.as_ihex())
     rows = table_rows(result.table)
-    with open(paths["csv"], "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    buf = io.StringIO(newline="")
+    w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    w.writeheader()
+    w.writerows(rows)
     doc = {"sequence": result.table.sequence, "flash_address": f"0x{FLASH_ADDRESS:08X}",
            "image_bytes": len(image), "metadata": result.table.metadata, "fit": result.fit,
            "entries": rows, "x_critical_mm": np.round(result.x_critical * 1e3, 3).tolist(),
@@ -1430,8 +1429,9 @@ def write_outputs(result: TableResult, stem: str) -> dict:
            "seconds": round(result.seconds, 2), "proof_seconds": round(result.proof_seconds, 2)}
     # serialised whole before the file is opened; a value JSON cannot hold (NaN) is null
     text = json.dumps(_json_safe(doc), indent=1, allow_nan=False, default=lambda o: None)
-    with open(paths["json"], "w") as f:
-        f.write(text)
+    # the four files as one set: all of them or none (an old set stays whole on a full disk)
+    write_files({paths["bin"]: image, paths["hex"]: bf.as_ihex(), paths["csv"]: buf.getvalue(),
+                 paths["json"]: text}, "--out")
     return paths
 
 
@@ -1445,20 +1445,30 @@ def _json_safe(o):
     return o
 
 
-def read_image(path: str) -> bytes:
-    """The raw image from a .bin or an Intel HEX file (.hex/.ihex) written at FLASH_ADDRESS."""
+def read_image(path: str, option: str = "table") -> bytes:
+    """The raw image from a .bin or an Intel HEX file (.hex/.ihex) written at FLASH_ADDRESS, read
+    under the file rules (:func:`dbc.options.read_input`: a regular file, bounded)."""
+    raw = read_input(path, option)
     if path.lower().endswith((".hex", ".ihex")):
         import bincopy
         bf = bincopy.BinFile()
-        with open(path) as f:
-            try:
-                bf.add_ihex(f.read())
-            except Exception as e:
-                raise TableError(f"{path}: not a valid Intel HEX file: {e}") from None
+        try:
+            bf.add_ihex(raw.decode("ascii"))
+        except Exception as e:
+            raise TableError(f"{path}: not a valid Intel HEX file: {e}") from None
         if bf.minimum_address is None:
             raise TableError(f"{path}: the Intel HEX file holds no data")
         if bf.minimum_address != FLASH_ADDRESS:
             raise TableError(f"{path}: image starts at 0x{bf.minimum_address:08X}, expected 0x{FLASH_ADDRESS:08X}")
         return bytes(bf.as_binary())
-    with open(path, "rb") as f:
-        return f.read()
+    return raw
+
+
+def load_image(path: str, option: str = "table") -> tuple[bytes, CoordinateTable]:
+    """The raw image of ``path`` (:func:`read_image`) and the table it holds, checked as the
+    controller checks it; a refusal names the file."""
+    image = read_image(path, option)
+    try:
+        return image, unpack(image)
+    except TableError as e:
+        raise type(e)(f"{path}: {e}") from None

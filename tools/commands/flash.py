@@ -31,12 +31,12 @@ def add_subparser(sub) -> None:
 def _do_flash(args) -> int:
     from firmware_sim.security import load_secret
     from tools.flash import flash_image
-    from tools.table import read_image
+    from tools.table import load_image
     from .common import progress_bar
-    check_input(args.file, "flash")
+    check_input(args.file, "flash")             # what the file is, before the secret is looked up
     secret, _ = load_secret(args.secret_file, dev=args.dev_secret)
+    image, _ = load_image(args.file, "flash")   # refused here, naming the file, before the bus opens
     bus_cfg = dbc.bus_config_from_args(args)
-    image = read_image(args.file)
     with progress_bar(len(image), "flash", not args.no_progress) as up:
         done = flash_image(image, bus_cfg, secret=secret, progress=up, reset=not args.no_reset,
                            timeout=args.timeout)

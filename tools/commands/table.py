@@ -277,10 +277,8 @@ def _guarantee_json(gu) -> dict | None:
 
 
 def _load(path):
-    from firmware_sim.table import unpack
-    from tools.table import read_image
-    check_input(path, "table")
-    return unpack(read_image(path))
+    from tools.table import load_image
+    return load_image(path, "table")[1]
 
 
 def _do_show(args) -> int:
@@ -398,12 +396,10 @@ def _do_verify(args) -> int:
 
 def _do_install(args) -> int:
     from firmware_sim.flash import FlashBanks
-    from tools.table import read_image
-    from firmware_sim.table import unpack
-    check_input(args.file, "table install")
-    image = read_image(args.file)
     from firmware_sim.table import check_promise
-    check_promise(unpack(image), args.max_impact)          # refused before the flash is touched
+    from tools.table import load_image
+    image, table = load_image(args.file, "table install")
+    check_promise(table, args.max_impact)          # refused before the flash is touched
     banks = FlashBanks(args.flash)
     old = banks.table.sequence if banks.table else None
     t = banks.install(image)
