@@ -22,6 +22,7 @@ from collections import Counter, deque
 from dbc import Network, add_bus_options, bus_config_from_args, open_bus, poll_spin_from_args
 from dbc.face import Command, cycle_time, edge_microseconds, saturate, wrap
 from dbc.errors import EXIT_INCOMPLETE, ParameterError
+from dbc.valves import VALVE_NAMES, VALVE_TYPES
 from dbc.nodecli import add_cpu_option, node_main, pin_to_cpus, stop_on_signals
 from dbc.options import arg_number, arg_whole, check_directory, check_output, write_files
 
@@ -40,7 +41,6 @@ log = logging.getLogger(__name__)
 
 
 #: valve types the controller drives (as plant.valve numbers them): name -> code
-VALVE_TYPES = {"4/2": 0, "5/2": 1, "5/3-closed": 2, "5/3-exhaust": 3}
 
 
 def solenoids(out: OutputImage, valve_type: int) -> tuple[int, int]:
@@ -283,7 +283,6 @@ class ControllerNode:
         L, m, p = cylinder or self.cylinder
         x01 = self.dead_length
         if table.valve != self.io.valve_type:
-            from .table import VALVE_NAMES
             raise TableError(f"made for a {VALVE_NAMES.get(table.valve, table.valve)} valve, this controller "
                              f"drives a {VALVE_NAMES.get(self.io.valve_type, self.io.valve_type)}")
         if abs(table.x01 - x01) > 1e-6:

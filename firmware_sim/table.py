@@ -57,6 +57,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dbc.errors import TableError
+from dbc.valves import VALVE_NAMES, describe_valves
 
 __all__ = ["MAGIC", "FORMAT_VERSION", "HEADER", "TableError", "CoordinateTable", "pack", "unpack", "check_promise",
            "FLASH_ADDRESS", "FIG1_MAP"]
@@ -74,8 +75,6 @@ MAX_IMAGE = 16 * 1024 * 1024
 #: the largest sequence number an image may carry (0xFFFFFFFF is reserved: a newer one must fit)
 MAX_SEQUENCE = 0xFFFF_FFFE
 MAX_JSON_DEPTH = 32
-#: valve types as plant.valve numbers them (the controller's positions follow Fig. 1's map on each)
-VALVE_NAMES = {0: "4/2", 1: "5/2", 2: "5/3-closed", 3: "5/3-exhaust"}
 #: axis name -> (unit label, factor SI -> label, low, high [SI])
 PLAUSIBLE = {"stroke": ("mm", 1e3, 0.01, 2.0), "mass": ("kg", 1.0, 0.1, 10_000.0),
              "pressure": ("MPa", 1e-6, 0.15e6, 1.6e6)}
@@ -224,7 +223,7 @@ class CoordinateTable:
         valve = params.get("valve", 0)
         if isinstance(valve, bool) or not isinstance(valve, int) or valve not in VALVE_NAMES:
             raise TableError(f"metadata params.valve = {valve!r} is no valve type "
-                             f"({', '.join(f'{k} {v}' for k, v in VALVE_NAMES.items())})")
+                             f"({describe_valves()})")
         L_min = float(np.min(self.stroke))
         for key, (lo, hi) in PARAM_KEYS.items():
             if key not in params:

@@ -13,6 +13,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from dbc.errors import ParameterError
+from dbc.valves import VALVE_NAMES, VALVE_TYPES, describe_valves, valve_code
 
 __all__ = [
     "CylinderParams",
@@ -176,9 +177,8 @@ class CylinderParams:
         for name in ("fc1", "fc2"):
             if not getattr(self, name) > 0:
                 raise ParameterError(f"{name} (cushion throttle area) must be > 0, got {getattr(self, name)!r}")
-        if self.valve not in (0, 1, 2, 3):
-            raise ParameterError(f"valve must be one of 0 (4/2), 1 (5/2), 2 (5/3 closed centre), "
-                                 f"3 (5/3 exhaust centre), got {self.valve!r}")
+        if isinstance(self.valve, bool) or self.valve not in VALVE_NAMES:
+            raise ParameterError(f"valve must be one of {describe_valves()}, got {self.valve!r}")
 
     @property
     def valve_timed(self) -> bool:
@@ -295,14 +295,12 @@ USER_UNITS: dict[str, tuple[str, float]] = {
     "tau_on": ("ms", 1e-3),
     "tau_off": ("ms", 1e-3),
     "t_open": ("ms", 1e-3),
-    "valve": ("4/2, 5/2, 5/3-closed, 5/3-exhaust", 1.0),
+    "valve": (", ".join(VALVE_TYPES), 1.0),
     "lc1": ("mm", 1e-3),
     "lc2": ("mm", 1e-3),
     "fc1": ("mm²", 1e-6),
     "fc2": ("mm²", 1e-6),
 }
-#: valve type names -> codes (CylinderParams.valve)
-VALVE_CODES = {"4/2": 0, "5/2": 1, "5/3-closed": 2, "5/3-exhaust": 3}
 
 
 def from_user_units(values: Mapping[str, Any], base: CylinderParams | None = None) -> CylinderParams:
@@ -313,10 +311,7 @@ def from_user_units(values: Mapping[str, Any], base: CylinderParams | None = Non
         if name not in USER_UNITS:
             raise ParameterError(f"unknown parameter {name!r} (known: {', '.join(PARAM_FIELDS)})")
         if name == "valve":
-            code = VALVE_CODES.get(str(value).strip().lower(), None)
-            if code is None:
-                raise ParameterError(f"valve must be one of {', '.join(VALVE_CODES)}, got {value!r}")
-            changes[name] = code
+            changes[name] = valve_code(str(value))
             continue
         if isinstance(value, bool) or not isinstance(value, (int, float, str, np.integer, np.floating)):
             raise ParameterError(f"{name} must be a number, got {value!r}")   # TOML's true is not 1 kg

@@ -40,11 +40,9 @@ from numba import njit
 from .layout import _TOFF, _TON, _TOPEN, _VTYPE
 from .model import _connections
 
-__all__ = ["VALVE_TYPES", "VALVE_NAMES", "NVALVE", "new_valve", "command", "update", "position_at",
+__all__ = ["NVALVE", "new_valve", "command", "update", "position_at",
            "next_break", "connections", "target_of_solenoids", "timed"]
 
-VALVE_TYPES = {"4/2": 0, "5/2": 1, "5/3-closed": 2, "5/3-exhaust": 3}
-VALVE_NAMES = {v: k for k, v in VALVE_TYPES.items()}
 
 # the valve-state layout: plant.layout
 from .layout import MAXPEND, NVALVE, VS_CMD, VS_FROM, VS_N, VS_PEND, VS_T0, VS_T1, VS_TO, VS_U  # noqa: E402,F401

@@ -91,3 +91,35 @@ def test_every_layout_is_whole_and_the_vectors_have_its_lengths():
     assert b.metrics.shape == (1, L.NMET) and b.y_end.shape == (1, L.NSTATE)
     assert b.metrics[0, L.M_VFINAL] == b.final_velocity[0] and np.isfinite(b.metrics[0, L.M_VMAX])
     assert L.RECW == L.NSTATE + 2 and L.NVALVE == L.VS_PEND + 2 * L.MAXPEND
+
+
+def test_every_packages_all_is_true():
+    """Each name a package's ``__all__`` lists is there, and ``tools.__all__`` names every one of
+    its modules (it is a namespace of modules: ``from tools import *`` brings them all)."""
+    import importlib
+    import pkgutil
+    for pkg in ("plant", "firmware_sim", "dbc", "tools"):
+        m = importlib.import_module(pkg)
+        for name in m.__all__:
+            assert hasattr(m, name) or importlib.util.find_spec(f"{pkg}.{name}") is not None, (pkg, name)
+    import tools
+    mods = {i.name for i in pkgutil.iter_modules(tools.__path__) if i.name != "__main__"}
+    assert set(tools.__all__) == mods
+
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_the_valve_names_have_one_home():
+    """The valve types are named and numbered in dbc.valves only; every layer imports them."""
+    import re
+    from dbc.valves import VALVE_NAMES, VALVE_TYPES
+    assert VALVE_NAMES == {v: k for k, v in VALVE_TYPES.items()}
+    # a table of them: "5/3-closed": 2 or 2: "5/3-closed" (a preset's value "5/3-closed" is data)
+    pattern = re.compile(r"""["']5/3-(closed|exhaust)["']\s*:\s*\d|\d\s*:\s*["']5/3-(closed|exhaust)["']""")
+    for pkg in ("plant", "firmware_sim", "dbc", "tools"):
+        for root, _, files in os.walk(os.path.join(ROOT, pkg)):
+            for f in files:
+                if f.endswith(".py") and not (pkg == "dbc" and f == "valves.py"):
+                    text = open(os.path.join(root, f), encoding="utf-8").read()
+                    assert not pattern.search(text), f"{root}/{f} spells the valve table itself"

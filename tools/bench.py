@@ -330,9 +330,8 @@ def _learning_args(sc: Scenario) -> list[str]:
 
 def _valve_name(sc: Scenario) -> str:
     """The valve of the bench's cylinder, for the controller's outputs."""
-    from plant.params import VALVE_CODES
-    code = from_user_units(sc.params).valve
-    return next(k for k, v in VALVE_CODES.items() if v == code)
+    from dbc.valves import VALVE_NAMES
+    return VALVE_NAMES[from_user_units(sc.params).valve]
 
 
 def _coordinate_args(sc: Scenario) -> list[str]:
