@@ -3,6 +3,10 @@
 Load the database once (:func:`database`), encode and decode by message name, strictly
 (:func:`encode`, :func:`decode`), compute the worst-case bus load (:func:`bus_load`), and open a
 python-can bus from interface/channel options (:func:`open_bus`).
+
+``dbc`` is the ground floor: the wire and the few helpers every node process shares (the errors
+and their exit statuses, the checks of options, the node command line) live here and import
+nothing of ``plant``, ``firmware_sim`` or ``tools`` (docs/can.md).
 """
 from .errors import (BenchError, BusError, FlashError, NetworkError, ParameterError, PneumohilError, TableError,
                      exit_status)

@@ -6,7 +6,7 @@ layering (``tools`` -> (``plant``, ``firmware_sim``) -> ``dbc``).  As in python-
 meaning it has, so ``except ValueError`` still catches a bad parameter.
 
 Every class has an ``exit_status``: what the command line exits with when it ends on that error
-(README, "Exit status")::
+(docs/errors.md, "Errors and exit statuses")::
 
     0    success
     1    pneumohil bench: the run did not go through (FAULT, refused, stopped, a node or the

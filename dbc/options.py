@@ -9,7 +9,7 @@ here (TOML's ``true`` is not 1 kg), and NaN or infinity is never in range.
 :func:`check_output` and :func:`check_input` look at a path before the work: an output's
 directory must exist and take a new file, an input must be a readable file.
 
-The file rules, one place for every file the project reads or writes (README, "Errors"):
+The file rules, one place for every file the project reads or writes (docs/errors.md, "The file rules"):
 
 * every input (:func:`check_input`, :func:`read_input`, :func:`read_text`, :func:`load_toml`) is
   a *regular* file (a FIFO, a device such as ``/dev/zero``, a socket or a directory is refused

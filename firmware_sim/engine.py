@@ -224,8 +224,8 @@ def default_watchdog_time(period: float, clock: str) -> float:
     reported, the deadline grid moved on); the watchdog is for a program that hangs or a host that
     cannot keep up at all, as a PLC's maximum cycle time is (an S7-1500's default is 150 ms
     whatever its cycle).  It was the period itself: a controller on a non-realtime host went to
-    FAULT, idle, whenever the scheduler took its core for three scans in a row (a README flash
-    example on a loaded 2-core machine).  Lockstep runs as fast as it can and only a program that
+    FAULT, idle, whenever the scheduler took its core for three scans in a row (the flash
+    example of docs/tables.md on a loaded 2-core machine).  Lockstep runs as fast as it can and only a program that
     hangs (100 ms of wall time) is a watchdog matter."""
     return max(10.0 * period, 10e-3) if clock == "realtime" else 0.1
 

@@ -1,7 +1,7 @@
 """The control program: the control map of the paper's Fig. 1, and stroke sequencing.
 
 Pure logic on the process image: it never sees a clock or a bus.  Positions are in metres.
-While a stroke is under way the phase is a function of the *current* position (MODEL.md): a
+While a stroke is under way the phase is a function of the *current* position (docs/model.md): a
 piston that rebounds below the braking start is in acceleration again.  Arrival (the stroke's
 end switch seen) ends the stroke: from then on the positioning signal is held until the next
 stroke begins (after the dwell in a cycle, or the next command).
@@ -133,7 +133,7 @@ class ControlProgram:
     _dwell_left: int = field(default=0, repr=False)
     _arrived: bool = field(default=False, repr=False)
     #: the valve output held while no stroke runs; 1 at power-up: the cylinder rests retracted,
-    #: held by the energised valve (MODEL.md's initial state p1 = pa, p2 = pm)
+    #: held by the energised valve (docs/model.md's initial state p1 = pa, p2 = pm)
     hold_valve: int = 1
     #: dead-time compensation (None: switch at the scan that sees the coordinate crossed)
     compensation: Compensation | None = None
@@ -274,7 +274,7 @@ class ControlProgram:
                 d = self.direction = Direction.RETRACT if d == Direction.EXTEND else Direction.EXTEND
                 self._arrived = False
                 self._begin_stroke(from_rest=False)
-        # arrival ends the stroke (MODEL.md): the positioning signal is held until the next
+        # arrival ends the stroke (docs/model.md): the positioning signal is held until the next
         # stroke begins, whatever the position; a piston pushed back off the cap is pressed
         # back against it instead of being braked, driven back and accelerated again
         edge = 0.0

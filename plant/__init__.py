@@ -1,4 +1,4 @@
-"""The plant: the pneumatic cylinder model of MODEL.md, its integrator and the plant CAN node."""
+"""The plant: the pneumatic cylinder model of docs/model.md, its integrator and the plant CAN node."""
 from .params import CylinderParams, ParameterError, from_user_units, to_user_units  # noqa: F401 (the API)
 
 #: the model and the simulator load numba and compile or load their kernels: imported on first

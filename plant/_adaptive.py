@@ -10,7 +10,7 @@ few dozen steps.  Here the step size follows the local error estimate of the Dor
 crossings (the valve is commanded there), the impacts on either stop, the cushions' edges, the
 breakaway of a piston held by stiction, the stop of a moving piston (friction) and the
 reversal of a port's flow.  Arrival ends the stroke and the hold after it is integrated the
-same way, so the impacts after the arrival are counted too (MODEL.md).
+same way, so the impacts after the arrival are counted too (docs/model.md).
 
 The valve (:mod:`plant.valve`, dead times and a moving spool) is one code path for every
 valve: a step never spans a break of the valve's schedule, and while the spool moves each

@@ -479,7 +479,7 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
 
     ``surf`` are the ascending switching positions, ``ymap[r]`` the valve signal in region r
     (r = number of surfaces at or below x).  The stroke arrives on entering ``term_region``;
-    arrival ends the stroke (MODEL.md): for ``hold`` seconds after it the positioning signal
+    arrival ends the stroke (docs/model.md): for ``hold`` seconds after it the positioning signal
     ``ymap[term_region]`` is held, whatever the position, and every impact on either stop until
     then is counted (the piston pushed back off the cap by the braking chamber comes back).
     A sampled controller sees the arrival only at its next scan: for the first ``latch`` seconds
@@ -737,7 +737,7 @@ def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, h
     controller samples x (rounded to ``quantum`` when > 0) and the end switches (within
     :data:`END_SWITCH_BAND` of a stop).  While a stroke is under way the valve follows the
     region of the sampled position; once the stroke's end switch is seen the stroke has arrived
-    and the positioning signal is held (MODEL.md).  From that scan the next stroke begins
+    and the positioning signal is held (docs/model.md).  From that scan the next stroke begins
     ``max(1, dwell_scans) - 1`` scans later (the program's dwell); the last stroke is followed
     for ``hold`` seconds after its arrival (0: it ends at the arrival).  A decision reaches the
     valve ``delay`` seconds after its scan; between decisions the plant integrates with

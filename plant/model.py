@@ -1,4 +1,4 @@
-"""The pneumatic model of MODEL.md: flow function, reversible port flows, right-hand side.
+"""The pneumatic model of docs/model.md: flow function, reversible port flows, right-hand side.
 
 The physics lives once, in small compiled scalar functions (numba), so that the same code serves
 one stroke in the plant node and ten thousand strokes at once in the optimiser.  The public
@@ -69,7 +69,7 @@ _AREA_PER_C = _RHO0 * math.sqrt(288.0 * _T0 / 1.4) / 0.579
 
 @njit(cache=True, error_model="numpy")
 def _phi(sigma, k):
-    """Flow function φ(σ) of MODEL.md (σ = p_down / p_up, 0 < σ <= 1)."""
+    """Flow function φ(σ) of docs/model.md, 'Equations' (σ = p_down / p_up, 0 < σ <= 1)."""
     if sigma < SIGMA_CRIT:
         return PHI_CHOKED
     if sigma >= 1.0:
@@ -379,7 +379,7 @@ def rhs(y, Y, params: CylinderParams | np.ndarray = CylinderParams()):
 
 
 def flow_function(sigma, k: float = 1.4):
-    """φ(σ) of MODEL.md over an array of pressure ratios 0 < σ <= 1."""
+    """φ(σ) of docs/model.md over an array of pressure ratios 0 < σ <= 1."""
     sigma = np.asarray(sigma, dtype=np.float64)
     if np.any(~(sigma > 0)) or np.any(sigma > 1):
         raise ValueError("pressure ratio sigma must lie in (0, 1]")
@@ -409,7 +409,7 @@ def net_force(y, params: CylinderParams):
 
 
 def initial_state(params: CylinderParams, direction: str = "extend") -> np.ndarray:
-    """The rest state before a stroke (MODEL.md): at the start stop, the driving chamber at
+    """The rest state before a stroke (docs/model.md): at the start stop, the driving chamber at
     atmosphere and the other at supply pressure, both at Ta.  Retract mirrors it at x_end."""
     y = np.zeros(NSTATE)
     y[T1] = y[T2] = params.Ta

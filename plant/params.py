@@ -33,7 +33,7 @@ class CylinderParams:
     """A double-acting cylinder driven by a monostable 4/2 valve (paper defaults).
 
     Chamber 1 is the piston (cap) side, chamber 2 the rod side; x grows as the piston extends.
-    The piston travels from ``x_start = x01`` to ``x_end = L - x01`` (MODEL.md).
+    The piston travels from ``x_start = x01`` to ``x_end = L - x01`` (docs/model.md).
     """
 
     k: float = 1.4            #: adiabatic index of air [-]
@@ -97,7 +97,7 @@ class CylinderParams:
 
     @property
     def x_end(self) -> float:
-        """Position at which the extend stroke ends (MODEL.md: L − x01) [m]."""
+        """Position at which the extend stroke ends (docs/model.md: L − x01) [m]."""
         return self.L - self.x01
 
     # -- validation -------------------------------------------------------------------------

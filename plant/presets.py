@@ -43,7 +43,7 @@ _CUSHIONS = {
 PRESETS: dict[str, dict] = {
     "paper": {
         "description": "the paper's cylinder: 100 mm bore, 40 mm rod, 400 mm stroke, 350 kg, 700 N, an ideal "
-                       "4/2 valve (Strizhak, Rogovyi, Iglin; MODEL.md)",
+                       "4/2 valve (Strizhak, Rogovyi, Iglin; docs/model.md)",
         "params": {},
     },
     "paper-valve": {

@@ -124,7 +124,7 @@ def _normal_litres(mass_kg, params: CylinderParams):
 
 @dataclass
 class StrokeResult:
-    """Metrics of one stroke (MODEL.md, 'What is measured on a stroke'), SI units."""
+    """Metrics of one stroke (docs/model.md, 'What is measured on a stroke'), SI units."""
 
     direction: str
     x1: float

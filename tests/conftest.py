@@ -155,7 +155,7 @@ def run_cache(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def paper():
-    """The paper's cylinder (MODEL.md defaults)."""
+    """The paper's cylinder (docs/model.md, 'Parameters (paper defaults)')."""
     return CylinderParams()
 
 

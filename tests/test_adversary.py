@@ -763,7 +763,7 @@ def test_every_plant_of_an_uncertainty_set_is_checked_against_the_grid_it_is_use
     from tools.robust import UncertaintySet
     base = CylinderParams()
     axes = (np.array([0.4]), np.array([100.0, 250.0]), np.array([0.4e6, 0.6e6]))
-    UncertaintySet(mass=(0.9, 1.1), pressure=(0.95, 1.05)).validate(base, axes)      # the README's: fine
+    UncertaintySet(mass=(0.9, 1.1), pressure=(0.95, 1.05)).validate(base, axes)      # examples/plant-set.toml's (docs/tables.md): fine
     heavy = (np.array([0.4]), np.array([2000.0]), np.array([0.6e6]))
     for kw, grid, needle in ((dict(pressure=(1.0, 10.0)), axes, "supply pressure of 6 MPa"),
                              (dict(pressure=(0.3, 1.0)), axes, "supply pressure of 0.12 MPa"),

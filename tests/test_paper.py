@@ -1,4 +1,4 @@
-"""Reproduction of what the paper reports (MODEL.md, 'What the paper reports')."""
+"""Reproduction of what the paper reports (docs/model.md, 'What the paper reports')."""
 import numpy as np
 import pytest
 

@@ -29,7 +29,7 @@ EVERYTHING = {k: v for d in EFFECTS.values() for k, v in d.items()}
 
 def test_with_every_effect_off_the_baseline_is_the_papers_to_the_bit():
     r = simulate_stroke(PAPER, 0.355, 0.385, record=False)
-    assert r.final_velocity == 0.6331100769943359       # the README's figure, unchanged
+    assert r.final_velocity == 0.6331100769943359       # docs/real-plant.md's figure, unchanged
     assert r.stroke_time == 1.54632092874149
 
 
@@ -237,7 +237,7 @@ def test_a_too_tight_cushion_bounces_the_piston_back():
 
 @pytest.mark.parametrize("kw", [CUSHION, dict(lc2=0.02, fc2=1e-6)], ids=["tuned", "tight"])
 def test_cushions_agree_with_the_solve_ivp_reference(kw):
-    """The throttled chamber spends long near the choking ratio, where MODEL.md's flow function
+    """The throttled chamber spends long near the choking ratio, where docs/model.md's flow function
     jumps by 0.04 % (0.528 / 0.579, not located): RK4 converges there at first order, to 1e-3."""
     p = PAPER.replace(**kw)
     r = simulate_stroke(p, 0.39, 0.39, h=5e-5, record=False)

@@ -9,7 +9,7 @@ from plant import (ParameterError, SampledController, simulate_cycle, simulate_s
                    simulate_strokes)
 from plant.reference import reference_stroke
 
-# cases away from the cliff of MODEL.md
+# cases away from the cliff of docs/model.md
 CASES = [(0.355, 0.385, "extend"), (0.33, 0.37, "extend"), (0.30, 0.35, "extend"),
          (0.045, 0.015, "retract")]
 

@@ -1,7 +1,7 @@
 """The cliff search: one batched search for the critical braking start, for one cylinder or many.
 
 Braking to the end of the stroke, the braking distance u (measured from the end the stroke runs
-to: u = 0 is no braking at all) has a *cliff* (MODEL.md): the largest u with which the piston
+to: u = 0 is no braking at all) has a *cliff* (docs/model.md): the largest u with which the piston
 still arrives without turning back.  Beyond it the piston stops short, turns back and hits
 hard.  :func:`search` finds, for every row of a batch (cylinders, start states, plants of an
 uncertainty set):

@@ -5,7 +5,7 @@ people and flash tools read (Intel HEX, raw binary, CSV, JSON).
 **What an entry is.**  For every grid point and both directions the braking start (braking to
 the end of the stroke) is found from the braking distance u (from the end the stroke runs to):
 
-* u_crit, the cliff of MODEL.md: the largest braking distance with which the piston still
+* u_crit, the cliff of docs/model.md: the largest braking distance with which the piston still
   arrives without turning back (it stops short, turns back and hits hard beyond it);
 * u_target, the braking distance that gives the target final velocity (just below u_crit);
 * the entry u = min(u_target + delta, u_crit - clearance), delta the travel of one scan period

@@ -37,7 +37,7 @@ def add_subparser(sub) -> None:
                    help="cylinder parameter in user units (mm, MPa, kg, N)")
     p.add_argument("--flash", metavar="DIR", help="controller's emulated flash: coordinates from its table")
     p.add_argument("--busy-wait", action="store_true",
-                   help="realtime: the controller never sleeps and gets a CPU of its own (see README)")
+                   help="realtime: the controller never sleeps and gets a CPU of its own (see docs/bench.md)")
     p.add_argument("--max-impact", type=arg_number(0.0, 10.0, "m/s", lo_open=True), metavar="M/S",
                    help="a stroke whose largest impact on either cap exceeds this fails the run "
                         "(default 0.15 m/s; exit status 3)")

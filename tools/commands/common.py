@@ -183,7 +183,7 @@ def progress_bar(total: int, desc: str, enabled: bool = True, unit: str = "strok
         bar.close()
 
 
-#: the version of every --json document's layout (README "JSON output"); a document says
+#: the version of every --json document's layout (docs/json.md); a document says
 #: which one it follows in its first key, ``schema`` = "pneumohil.<command>/<version>"
 SCHEMA_VERSION = 3   # 3: table verify's failures in user units; 2: the air bill's air_supply_* keys
 
