@@ -232,3 +232,27 @@ def test_a_node_that_cannot_start_gives_a_clear_error_and_no_orphan(bus_cfg, mon
     assert started and not any(os.path.exists(f"/proc/{p}") and
                                open(f"/proc/{p}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"
                                for p in started)
+
+
+def test_the_live_counter_takes_no_single_flipped_end_bit_for_an_arrival():
+    """A run ends 'completed' when the live counter has seen every stroke arrive: one corrupted
+    kinematics frame whose end bit is set mid-stroke is no arrival (the run would end early)."""
+    from tools.bench import _Tap
+    tap = _Tap()
+
+    def kin(x, ext=0, ret=0):
+        tap.on_message_received(dbc.make_message("PlantKinematics", {"Position": x, "Velocity": 0.5, "EndRetracted": ret,
+                                                                     "EndExtended": ext, "Seq": 0}))
+    tap.on_message_received(dbc.make_message("ValveCommand", {"ValveY": 0, "ValveY2": 0, "Direction": 1, "Phase": 0,
+                                                              "CtrlState": 1, "Lockstep": 1, "EdgeOffset": 0,
+                                                              "ScanCounter": 0}))
+    kin(10.0, ret=1)
+    kin(100.0)
+    kin(110.0, ext=1)            # one flipped bit
+    kin(120.0)
+    assert tap.strokes_done == 0
+    kin(390.0, ext=1)
+    assert tap.strokes_done == 0
+    kin(390.0, ext=1)            # held: the arrival
+    kin(390.0, ext=1)
+    assert tap.strokes_done == 1

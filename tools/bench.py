@@ -243,7 +243,12 @@ def load_scenario(path: str, base: Scenario | None = None) -> Scenario:
 # -- recording -----------------------------------------------------------------------------------
 class _Tap(can.Listener):
     """Keeps every frame, and follows the run live: strokes arrive when the end switch of the
-    commanded direction closes after having been open during that stroke."""
+    commanded direction closes after having been open during that stroke, and stays closed for
+    :attr:`HOLD` kinematics frames in a row (a piston at its cap stays there for the dwell; one
+    corrupted frame with its end bit flipped is no arrival, so it never ends a run early)."""
+
+    #: kinematics frames in a row with the end switch closed that make an arrival
+    HOLD = 2
 
     def __init__(self):
         self.frames: list[can.Message] = []
@@ -253,6 +258,7 @@ class _Tap(can.Listener):
         self._dir = 0
         self._left = False
         self._counted = False
+        self._closed = 0
 
     def on_message_received(self, msg: can.Message) -> None:
         with self.lock:
@@ -263,14 +269,16 @@ class _Tap(can.Listener):
             return
         self.latest[name] = (msg.timestamp, values)
         if name == "ValveCommand" and values["Direction"] and values["Direction"] != self._dir:
-            self._dir, self._left, self._counted = values["Direction"], False, False
+            self._dir, self._left, self._counted, self._closed = values["Direction"], False, False, 0
         elif name == "PlantKinematics" and self._dir:
             at_end = values["EndExtended"] if self._dir == 1 else values["EndRetracted"]
             if not at_end:
-                self._left = True
+                self._left, self._closed = True, 0
             elif self._left and not self._counted:
-                self._counted = True
-                self.strokes_done += 1
+                self._closed += 1
+                if self._closed >= self.HOLD:
+                    self._counted = True
+                    self.strokes_done += 1
 
 
 @dataclass
