@@ -243,9 +243,12 @@ def test_the_live_counter_takes_no_single_flipped_end_bit_for_an_arrival():
     def kin(x, ext=0, ret=0):
         tap.on_message_received(dbc.make_message("PlantKinematics", {"Position": x, "Velocity": 0.5, "EndRetracted": ret,
                                                                      "EndExtended": ext, "Seq": 0}))
-    tap.on_message_received(dbc.make_message("ValveCommand", {"ValveY": 0, "ValveY2": 0, "Direction": 1, "Phase": 0,
-                                                              "CtrlState": 1, "Lockstep": 1, "EdgeOffset": 0,
-                                                              "ScanCounter": 0}))
+
+    def valve(direction):
+        tap.on_message_received(dbc.make_message("ValveCommand", {"ValveY": 0, "ValveY2": 0, "Direction": direction,
+                                                                  "Phase": 0, "CtrlState": 1, "Lockstep": 1,
+                                                                  "EdgeOffset": 0, "ScanCounter": 0}))
+    valve(1)
     kin(10.0, ret=1)
     kin(100.0)
     kin(110.0, ext=1)            # one flipped bit
@@ -256,3 +259,8 @@ def test_the_live_counter_takes_no_single_flipped_end_bit_for_an_arrival():
     kin(390.0, ext=1)            # held: the arrival
     kin(390.0, ext=1)
     assert tap.strokes_done == 1
+    valve(2)                     # retract; no dwell: one frame at the cap, then the turn
+    kin(300.0)
+    kin(10.0, ret=1)
+    valve(1)
+    assert tap.strokes_done == 2

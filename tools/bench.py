@@ -245,7 +245,9 @@ class _Tap(can.Listener):
     """Keeps every frame, and follows the run live: strokes arrive when the end switch of the
     commanded direction closes after having been open during that stroke, and stays closed for
     :attr:`HOLD` kinematics frames in a row (a piston at its cap stays there for the dwell; one
-    corrupted frame with its end bit flipped is no arrival, so it never ends a run early)."""
+    corrupted frame with its end bit flipped is no arrival, so it never ends a run early); a
+    stroke the controller turns from at once (no dwell) arrived if its end switch was closed
+    in the frame before the turn."""
 
     #: kinematics frames in a row with the end switch closed that make an arrival
     HOLD = 2
@@ -269,6 +271,8 @@ class _Tap(can.Listener):
             return
         self.latest[name] = (msg.timestamp, values)
         if name == "ValveCommand" and values["Direction"] and values["Direction"] != self._dir:
+            if self._dir and self._left and not self._counted and self._closed:
+                self.strokes_done += 1      # the controller turned at once (no dwell): it had arrived
             self._dir, self._left, self._counted, self._closed = values["Direction"], False, False, 0
         elif name == "PlantKinematics" and self._dir:
             at_end = values["EndExtended"] if self._dir == 1 else values["EndRetracted"]
