@@ -1,6 +1,6 @@
-"""Every ``pneumohil`` command in the README runs as written.
+"""Every ``pneumohil`` command in the README and in ``docs/*.md`` runs as written.
 
-Each indented code block is a session in a fresh directory holding ``examples/``; its commands
+Each indented code block of each of those files is a session in a fresh directory holding ``examples/``; its commands
 run in order with the installed console script (a block whose commands stand alone is one
 session a command).  The bus is private to the test run without
 touching a command: python-can's own configuration (``CAN_INTERFACE``/``CAN_CHANNEL``/
@@ -8,7 +8,9 @@ touching a command: python-can's own configuration (``CAN_INTERFACE``/``CAN_CHAN
 runs in the background until ``kill %1`` (or the block's end); one that runs until interrupted
 (a node) is interrupted after a few seconds and must stop cleanly.  The exit status a line's
 comment promises (``exit status 3``) is the one expected, else 0.  A command with a placeholder
-the reader fills in (``HOST``) is not run."""
+the reader fills in (``HOST``) is not run.  A test's id names the file and the line of its first
+command (``docs/tables.md line 3``).  Every relative link of those files resolves, to a file and
+to a heading where it names one."""
 import os
 import re
 import shlex
@@ -21,7 +23,9 @@ import sys
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-README = os.path.join(ROOT, "README.md")
+#: the files whose commands run: the README and every page of docs/, as paths from the root
+DOCS = ["README.md"] + sorted(os.path.join("docs", f) for f in os.listdir(os.path.join(ROOT, "docs"))
+                              if f.endswith(".md"))
 PNEUMOHIL = os.path.join(os.path.dirname(sys.executable), "pneumohil")
 #: commands that run until they are stopped: run this long, then SIGINT
 RUNS_UNTIL_STOPPED = ("pneumohil plant", "pneumohil firmware")
@@ -38,9 +42,10 @@ def _try_af_can():
 HAS_AF_CAN = _try_af_can()
 
 
-def _blocks():
-    """[(first line number, [(line number, command, comment)])] of the README's code blocks."""
-    lines = open(README, encoding="utf-8").read().splitlines()
+def _blocks(doc):
+    """[(first line number, [(line number, command, comment)])] of the code blocks of ``doc`` (a
+    path from the root)."""
+    lines = open(os.path.join(ROOT, doc), encoding="utf-8").read().splitlines()
     blocks, cur, start = [], [], None
     i = 0
     while i < len(lines):
@@ -78,7 +83,8 @@ def _blocks():
     return out
 
 
-BLOCKS = _blocks()
+#: {file: its blocks}
+BLOCKS = {doc: _blocks(doc) for doc in DOCS}
 
 #: the options whose value is a file or directory a command writes
 OUTPUTS = ("--out", "--log", "--plot", "--plot-dir", "--stats")
@@ -102,16 +108,44 @@ def _independent(cmds) -> bool:
     return True
 
 
-#: (first line, commands) of each session the test runs: an independent block's commands each a
-#: session of its own (they then spread over the test workers), every other block whole
-SESSIONS = [(c[0], [c]) for _, cmds in BLOCKS if _independent(cmds) for c in cmds] + \
-    [(start, cmds) for start, cmds in BLOCKS if not _independent(cmds)]
+#: (file, first line, commands) of each session the test runs: an independent block's commands
+#: each a session of its own (they then spread over the test workers), every other block whole
+SESSIONS = [(doc, c[0], [c]) for doc in DOCS for _, cmds in BLOCKS[doc] if _independent(cmds) for c in cmds] + \
+    [(doc, start, cmds) for doc in DOCS for start, cmds in BLOCKS[doc] if not _independent(cmds)]
 
 
-def test_the_readme_has_the_commands_this_test_runs():
-    n = sum(len(c) for _, c in BLOCKS)
+def test_the_readme_and_the_docs_have_the_commands_this_test_runs():
+    assert len(DOCS) > 5 and "docs/model.md" in DOCS, DOCS
+    n = sum(len(c) for blocks in BLOCKS.values() for _, c in blocks)
     assert n >= 25, n
-    assert not any("&&" in c for _, cs in BLOCKS for _, c, _ in cs)
+    assert sum(len(c) for _, c in BLOCKS["README.md"]) >= 8           # the commands to try
+    assert not any("&&" in c for blocks in BLOCKS.values() for _, cs in blocks for _, c, _ in cs)
+    assert len({(doc, start) for doc, start, _ in SESSIONS}) == len(SESSIONS)   # one id a session
+
+
+def _slug(heading):
+    """The anchor a heading gets (GitHub's rule: lower case, punctuation dropped, spaces to -)."""
+    return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+
+
+def test_every_relative_link_resolves_and_the_readme_links_every_page():
+    anchors, links = {}, []
+    for doc in DOCS:
+        text = open(os.path.join(ROOT, doc), encoding="utf-8").read()
+        prose = re.sub(r"```.*?```", "", text, flags=re.S)
+        anchors[doc] = {_slug(h) for h in re.findall(r"^#+ (.*)$", prose, re.M)}
+        links += [(doc, t) for t in re.findall(r"\]\(([^)\s]+)\)", prose)]
+    bad = []
+    for doc, target in links:
+        if re.match(r"[a-z]+:", target):
+            continue                                        # https:, mailto:: not a relative link
+        path, _, frag = target.partition("#")
+        to = os.path.normpath(os.path.join(os.path.dirname(doc), path)) if path else doc
+        if not os.path.exists(os.path.join(ROOT, to)) or (frag and frag not in anchors.get(to, set())):
+            bad.append(f"{doc}: ({target})")
+    assert not bad, bad
+    linked = {os.path.normpath(t) for d, t in links if d == "README.md"}
+    assert set(DOCS[1:]) <= linked, set(DOCS[1:]) - linked
 
 
 def _env(bus_cfg):
@@ -122,8 +156,8 @@ def _env(bus_cfg):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("start,cmds", SESSIONS, ids=[f"README line {s}" for s, _ in SESSIONS])
-def test_every_readme_command_runs_as_written(start, cmds, tmp_path, bus_cfg):
+@pytest.mark.parametrize("doc,start,cmds", SESSIONS, ids=[f"{d} line {s}" for d, s, _ in SESSIONS])
+def test_every_readme_command_runs_as_written(doc, start, cmds, tmp_path, bus_cfg):
     shutil.copytree(os.path.join(ROOT, "examples"), tmp_path / "examples")
     env = _env(bus_cfg)
     background = []
@@ -132,7 +166,7 @@ def test_every_readme_command_runs_as_written(start, cmds, tmp_path, bus_cfg):
             if cmd == "kill %1":
                 p = background.pop(0)
                 p.send_signal(signal.SIGINT)
-                assert p.wait(20) in (0, 130), f"line {n}: the background command did not stop cleanly"
+                assert p.wait(20) in (0, 130), f"{doc} line {n}: the background command did not stop cleanly"
                 continue
             bg = cmd.endswith("&")
             argv = shlex.split(cmd.rstrip("&").strip())
@@ -159,7 +193,7 @@ def test_every_readme_command_runs_as_written(start, cmds, tmp_path, bus_cfg):
                     rc = 0 if p.wait(20) in (0, 130) else p.returncode
                 err = p.stderr.read()
                 # alone, without its peer, a controller's job ends in FAULT (input timeout): 1
-                assert rc in (0, 1), f"line {n}: {cmd}: status {rc}\n{err[-2000:]}"
+                assert rc in (0, 1), f"{doc} line {n}: {cmd}: status {rc}\n{err[-2000:]}"
                 assert "Traceback" not in err, err
                 continue
             r = subprocess.run(argv, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
@@ -167,16 +201,16 @@ def test_every_readme_command_runs_as_written(start, cmds, tmp_path, bus_cfg):
                 re.search(r"WATCHDOG|overruns [1-9]|late [1-9]", r.stdout)
             # a realtime run on a loaded 2-core machine may miss its deadlines: it must still run
             # and say so (FAULT by the watchdog, late valve frames); lockstep runs may not
-            assert r.returncode == want or timing, f"README line {n}: {cmd}: status {r.returncode}, want {want}\n" \
+            assert r.returncode == want or timing, f"{doc} line {n}: {cmd}: status {r.returncode}, want {want}\n" \
                                                    f"{r.stdout[-1500:]}\n{r.stderr[-1500:]}"
             if "bench" in argv[:2] and "--interface" not in cmd and "--channel" not in cmd:
                 assert bus_cfg.channel in r.stdout or bus_cfg.channel in r.stderr or "--json" in cmd, \
-                    f"line {n}: the run was not on the test's private bus"
+                    f"{doc} line {n}: the run was not on the test's private bus"
             assert "Traceback" not in r.stderr, r.stderr
             if want == 3 and "socketcan" in cmd:
                 assert "cannot open the CAN bus" in r.stderr
             if r.returncode == 0:
-                _check_outputs(n, cmd, argv, r.stdout, tmp_path)
+                _check_outputs(f"{doc} line {n}", cmd, argv, r.stdout, tmp_path)
     finally:
         for p in background:
             p.kill()
@@ -192,12 +226,12 @@ def _option(argv, name):
     return None
 
 
-def _check_outputs(n, cmd, argv, stdout, cwd):
+def _check_outputs(line, cmd, argv, stdout, cwd):
     """What a command that succeeded says it writes is there and is what it says: a plot a PNG
     (or the format its name says) of some size, a recording not empty, a table's four files, a
     --json document strict JSON with its schema."""
     import json
-    where = f"README line {n}: {cmd}"
+    where = f"{line}: {cmd}"
     plot = _option(argv, "--plot")
     if plot:
         data = (cwd / plot).read_bytes()
@@ -219,10 +253,17 @@ def _check_outputs(n, cmd, argv, stdout, cwd):
         assert str(doc.get("schema", "")).startswith("pneumohil."), f"{where}: no schema"
 
 
-def test_the_readmes_python_snippets_run():
-    """Every ```python block of the README runs as written."""
-    text = open(README, encoding="utf-8").read()
-    blocks = re.findall(r"```python\n(.*?)```", text, re.S)
-    assert blocks
-    for code in blocks:
-        exec(compile(code, "README", "exec"), {})
+#: (file, line, code) of every ```python block of the README and of docs/
+SNIPPETS = [(doc, text[:m.start()].count("\n") + 1, m.group(1))
+            for doc in DOCS for text in [open(os.path.join(ROOT, doc), encoding="utf-8").read()]
+            for m in re.finditer(r"```python\n(.*?)```", text, re.S)]
+
+
+def test_there_is_python_to_run():
+    assert SNIPPETS
+
+
+@pytest.mark.parametrize("doc,line,code", SNIPPETS, ids=[f"{d} line {n}" for d, n, _ in SNIPPETS])
+def test_the_readmes_python_snippets_run(doc, line, code):
+    """Every ```python block of the README and of docs/ runs as written."""
+    exec(compile("\n" * line + code, doc, "exec"), {})
