@@ -55,11 +55,52 @@ def test_position_has_0_01_mm_resolution_and_room_for_2_m():
     assert back["Position"] == pytest.approx(1999.99, abs=0.005)
 
 
+#: the units a signal of the contract may carry
+UNITS = {"mm", "m/s", "MPa", "K", "kg", "s", "ms", "us"}
+
+
+def _documented_frames():
+    """{message: (frame id, sender, cycle [ms], 0 = on an event only)} of docs/can.md's table."""
+    import os
+    import re
+    doc = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "docs", "can.md")
+    out = {}
+    for line in open(doc, encoding="utf-8"):
+        m = re.match(r"\| (0x[0-9A-Fa-f]+) \| (\w+) \| (\w+) \| ([^|]+) \|", line)
+        if m:
+            cycle = 0 if m.group(4).strip() == "event" else int(re.search(r"(\d+) ms", m.group(4)).group(1))
+            out[m.group(2)] = (int(m.group(1), 16), m.group(3), cycle)
+    return out
+
+
 def test_every_message_has_units_ranges_and_a_cycle_time_attribute():
+    documented = _documented_frames()
+    assert set(documented) == {m.name for m in dbc.database().messages}, documented
     for m in dbc.database().messages:
         assert "GenMsgCycleTime" in m.dbc.attributes, m.name
+        # the cycle (and id, sender) the documentation states: 0 for an event-only message
+        assert (m.frame_id, m.senders[0], m.dbc.attributes["GenMsgCycleTime"].value) == documented[m.name], m.name
         for s in m.signals:
-            assert s.minimum is not None and s.maximum is not None, (m.name, s.name)
+            where = (m.name, s.name)
+            # units: every scaled (physical) signal has one, and only units of the set; a signal
+            # without one is a count, a flag, a counter or an enumeration: whole raw values
+            if s.unit:
+                assert s.unit in UNITS, (where, s.unit)
+            else:
+                assert s.scale == 1 and s.offset == 0 and s.minimum >= 0, where
+            if s.scale != 1 or s.offset != 0:
+                assert s.unit, f"{where}: a scaled signal without a unit"
+            # ranges: stated, not empty, and representable in the signal's raw field
+            assert s.minimum is not None and s.maximum is not None, where
+            assert s.minimum < s.maximum, where
+            raw_lo, raw_hi = ((v - s.offset) / s.scale for v in (s.minimum, s.maximum))
+            lo, hi = (-(1 << (s.length - 1)), (1 << (s.length - 1)) - 1) if s.is_signed else (0, (1 << s.length) - 1)
+            assert lo <= round(raw_lo) and round(raw_hi) <= hi, (where, raw_lo, raw_hi, s.length)
+    units = {(m.name, s.name): s.unit for m in dbc.database().messages for s in m.signals}
+    assert units[("PlantKinematics", "Position")] == "mm" and units[("PlantKinematics", "Velocity")] == "m/s"
+    assert units[("PlantPressures", "P1")] == "MPa" and units[("PlantTemperatures", "T1")] == "K"
+    assert units[("ValveCommand", "EdgeOffset")] == "us" and units[("PlantAir", "SupplyAir")] == "kg"
+    assert units[("ControllerStatus", "MaxScanTime")] == "ms" and units[("PlantStatus", "SimTime")] == "s"
 
 
 def test_encoding_is_strict():

@@ -194,10 +194,25 @@ def test_an_exhaust_centre_valve_vents_both_chambers():
     assert y[0] == pytest.approx(p.pa, rel=1e-3) and y[2] == pytest.approx(p.pa, rel=1e-3)
 
 
-def test_a_bistable_valve_is_the_same_flow_path_as_the_monostable():
-    a = simulate_stroke(PAPER, 0.355, 0.385, record=False)
-    b = simulate_stroke(PAPER.replace(valve=1), 0.355, 0.385, record=False)
-    assert a.final_velocity == b.final_velocity
+@pytest.mark.parametrize("ctrl", [None, SampledController(1e-3, 0.2e-3)], ids=["event", "sampled"])
+def test_a_bistable_valve_is_the_same_flow_path_as_the_monostable(ctrl):
+    """Without dead times the 5/2's two positions connect the chambers as the 4/2's do: two cycles
+    of both directions (the holds after each arrival and the dwells included) are the same run
+    to the bit: every sample of every state row (both pressures and temperatures, position,
+    velocity, the air totals), the valve signal, and every stroke's metrics and final state."""
+    from plant.simulate import simulate_cycle
+    a, b = (simulate_cycle(p, (0.355, 0.385), (0.045, 0.015), cycles=2, dwell=0.3, controller=ctrl)
+            for p in (PAPER, PAPER.replace(valve=1)))
+    np.testing.assert_array_equal(a.trajectory.t, b.trajectory.t)
+    np.testing.assert_array_equal(a.trajectory.y, b.trajectory.y)
+    np.testing.assert_array_equal(a.trajectory.Y, b.trajectory.Y)
+    assert set(np.unique(a.trajectory.Y)) == {0.0, 1.0}          # the valve did switch both ways
+    assert a.stroke_offsets == b.stroke_offsets
+    assert [s.direction for s in a.strokes] == ["extend", "retract"] * 2
+    for sa, sb in zip(a.strokes, b.strokes, strict=True):
+        assert sa.reached and sa.to_dict() == sb.to_dict()
+        np.testing.assert_array_equal(sa.final_state, sb.final_state)
+        assert sa.final_valve == sb.final_valve
 
 
 @pytest.mark.parametrize("ctrl", [None, SampledController(1e-3)], ids=["event", "sampled"])

@@ -232,16 +232,46 @@ def test_random_iso_tp_frames_on_the_request_id_never_stop_the_controller(tmp_pa
     t.entries[..., 0], t.entries[..., 1] = 0.9 * L[:, None, None], L[:, None, None] - 0.01
     t.entries[..., 2], t.entries[..., 3] = 0.1 * L[:, None, None], 0.01
     FlashBanks(str(tmp_path)).install(pack(t))
+    from dbc.face import Command, wrap
+    from firmware_sim import FaultCode, State
     net = dbc.Network(None)
-    node = ControllerNode(net, Coordinates(0.355, 0.385, 0.045, 0.015), EngineConfig(period=1e-4, spin=0),
+    # the input timeout and the watchdog far above what a loaded machine's scan can take: a
+    # request that blocked the scan for half a second would still trip them
+    node = ControllerNode(net, Coordinates(0.355, 0.385, 0.045, 0.015),
+                          EngineConfig(period=1e-4, spin=0, input_timeout=1.0, watchdog_time=0.5),
                           flash_dir=str(tmp_path), cylinder=(0.4, 250.0, 0.6e6))
+    k = 0
+
+    def kinematics():
+        """The plant's next frame: the piston moving out of its start slowly (still accelerating)."""
+        nonlocal k
+        net.inject(dbc.make_message("PlantKinematics", {
+            "Position": 10.0 + 0.01 * k, "Velocity": 0.1 if k else 0.0, "EndRetracted": int(k == 0),
+            "EndExtended": 0, "Seq": wrap("PlantKinematics", "Seq", k)}))
+        k += 1
+
+    kinematics()
+    net.inject(dbc.make_message("ControllerCommand", {"Command": int(Command.RUN_CYCLES), "CommandSeq": 1,
+                                                      "Cycles": 5, "PayloadMass": 0.0}))
+    node.engine.scan()
+    assert node.engine.state == State.RUN, node.engine.reported_fault
     rng = random.Random(3)
+    states = Counter()
     for i in range(3000):
         data = bytes(rng.randrange(256) for _ in range(rng.randrange(9)))
         if rng.random() < 0.3:       # plausible PCI bytes: single, first, consecutive, flow control
             data = bytes([rng.choice([0x02, 0x10, 0x21, 0x30, 0x07])]) + data[1:]
         net.inject(can.Message(arbitration_id=0x7E0, is_extended_id=False, data=data))
         if i % 10 == 0:
+            kinematics()
             node.engine.scan()
-    node.engine.run(max_scans=node.engine.stats.scans + 5)
-    assert node.io.table_id == 1 and node.engine.stats.scans > 300
+            states[node.engine.state] += 1
+    for _ in range(5):
+        kinematics()
+        node.engine.scan()
+        states[node.engine.state] += 1
+    # in RUN at every scan, never in FAULT, the stroke still under way and the table still active
+    assert states == Counter({State.RUN: 305}), states
+    assert node.engine.fault == FaultCode.NONE and node.engine.reported_fault == FaultCode.NONE
+    assert node.program.busy and node.engine.stats.scans == 306
+    assert node.io.table_id == 1 and net.counts["raw"] == 3000
