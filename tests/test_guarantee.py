@@ -127,9 +127,9 @@ def test_the_falsification_finds_each_cells_planted_worst_point_within_its_budge
     assert fz.strokes == ev.strokes and not fz.exhausted
     # every cell's least margin and largest impact found within a few hundredths of the cell
     assert np.all(fz.least_near_v < 0.05 + 0.05) and np.all(fz.max_impact > 0.2 - 0.05)
-    # a budget is a budget: it stops within one round of it
+    # a budget is a budget: its last round takes only the searches it pays for
     small = falsify(AXES, _Planted(AXES, rng), budget=2000, seed=2)
-    assert small.exhausted and small.strokes < 2000 + 8 * 2 * 2 * 2 * 8 * 7
+    assert small.exhausted and 2000 - 2 * 7 < small.strokes <= 2000
 
 
 def test_the_falsification_stops_a_search_at_its_counter_example():
@@ -269,3 +269,25 @@ def test_a_grid_point_that_hits_hard_at_its_own_entry_is_refused_before_the_boun
     with pytest.raises(PromiseError, match=r"1 of 2 grid points hit harder than --max-impact 0.15 m/s .*"
                                            r"L 200 mm, m 100 kg, pm 0.7 MPa: 0\.2"):
         generate_table(GridSpec((0.2,), (100.0, 350.0), (0.7e6,)))
+
+
+def test_every_node_of_the_default_grid_keeps_the_limit_at_its_own_entry():
+    """The default grid is the range where the open-loop controller can keep the bench's
+    0.15 m/s: every node's floor (braking the clearance from its cliff, on time and one scan
+    plus the latency late) is below it with room for the interpolation; 150 kg at its shortest
+    stroke is not (docs/tables.md, "A default table")."""
+    from tools.cliff import Strokes
+    from tools.commands.table import DEFAULT_GRID, _axis
+    from tools.table import CylinderParams, GridSpec, _cylinder_data, _grid_keys, _running, _strokes
+    axes = (_axis(DEFAULT_GRID["stroke"], "--stroke", 1e-3), _axis(DEFAULT_GRID["mass"], "--mass", 1.0),
+            _axis(DEFAULT_GRID["pressure"], "--pressure", 1e6))
+    light = (axes[0][:1], (150.0,), axes[2])
+    spec = GridSpec(*axes)
+    memo = {}
+    with _running(None, spec.method, spec.rtol, memo={}):
+        st = Strokes(_strokes)
+        for ax in (axes, light):
+            _cylinder_data(st, spec, CylinderParams(), _grid_keys(ax), memo)
+    floor = lambda ax: max(memo[k][d]["impact"] for k in _grid_keys(ax) for d in ("extend", "retract"))  # noqa: E731
+    assert floor(axes) < 0.135 < spec.max_impact
+    assert floor(light) > spec.max_impact

@@ -164,11 +164,21 @@ def falsify(axes, evaluate, *, budget: int, starts: int = DEFAULT_STARTS, seed: 
     # the axes tried at the current step without a gain: the step halves once every one has been
     tried = np.zeros((len(x), 3), dtype=bool)
     tried[:, ~live_axes] = True
+    out_of_budget = False
     while live.size and res.strokes < budget:
         active &= (step >= min_step) & ~(is_margin & (fx < 0))    # converged, or a counter-example found
         rows = np.flatnonzero(active)
         if rows.size == 0:
             break
+        # the budget is a budget: a last round that would overrun it takes only the tracks it
+        # pays for (each evaluation's strokes as they have gone so far), the worst first
+        per_eval = res.strokes / max(res.evaluations, 1)
+        fits = int((budget - res.strokes) // max(2 * per_eval, 1e-9))
+        if fits < rows.size:
+            if fits <= 0:
+                out_of_budget = True
+                break
+            rows = rows[np.argsort(fx[rows], kind="stable")[:fits]]
         res.iterations += 1
         # a random axis not yet tried at this step, both ways
         pick_w = np.where(tried[rows], 0.0, rng.random((rows.size, 3)) + 1e-9)
@@ -188,5 +198,6 @@ def falsify(axes, evaluate, *, budget: int, starts: int = DEFAULT_STARTS, seed: 
         spent = rows[np.all(tried[rows], axis=1)]
         step[spent] *= 0.5
         tried[spent] = ~live_axes
-    res.exhausted = bool(np.any(active & (step >= min_step) & ~(is_margin & (fx < 0)))) and res.strokes >= budget
+    res.exhausted = bool(np.any(active & (step >= min_step) & ~(is_margin & (fx < 0)))) and (
+        out_of_budget or res.strokes >= budget)
     return res
