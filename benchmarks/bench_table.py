@@ -1,11 +1,13 @@
 """Wall time of the default switching-coordinate table grid, and the proof's share of it.
 
 Run:  python benchmarks/bench_table.py [--quick] [--from-rest]
-      python benchmarks/bench_table.py --guarantee default|coarse [--max-impact M/S] [--mc N]
-      python benchmarks/bench_table.py --robust [--grid default|small] [--kernel dopri5|rk4]
+      python benchmarks/bench_table.py --guarantee default|wide|coarse [--max-impact M/S] [--mc N]
+      python benchmarks/bench_table.py --robust [--grid default|wide|small] [--kernel dopri5|rk4]
 
-The default grid of ``pneumohil table generate``: stroke 200..500 mm step 50, mass 100..350 kg
-step 50, supply 0.4..0.7 MPa step 0.1 (168 cylinders, both directions), for the default cycle
+The default grid of ``pneumohil table generate`` (tools.commands.table.DEFAULT_GRID): stroke
+300..500 mm step 50, mass 250..350 kg step 50, supply 0.4..0.7 MPa step 0.1 (60 cylinders, both
+directions; ``wide``: the 168-cylinder grid 200..500 mm x 100..350 kg that was the default
+before issue 20, refused at 0.15 m/s), for the default cycle
 (300 ms dwell; ``--from-rest`` for strokes from rest), batched, with the proof between the
 nodes (every node, cell centre and 10 random points per cell), against the same grid searched
 one cylinder at a time with tools.optimize.critical_braking (from rest, no proof; measured on
@@ -39,6 +41,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 sys.path.insert(0, os.path.dirname(__file__))
 
 from tools.optimize import critical_braking  # noqa: E402
+from tools.commands.table import DEFAULT_GRID  # noqa: E402
 from tools.table import GridSpec, generate_table  # noqa: E402
 
 
@@ -52,10 +55,10 @@ def robust(grid: str, kernel: str) -> None:
     from tools.distribute import DaskEngine, InlineEngine
     from tools.robust import UncertaintySet
     unc = UncertaintySet(**ROBUST_SET)
-    axes = (tuple(np.arange(200, 501, 50) * 1e-3), tuple(np.arange(100, 351, 50) * 1.0),
-            tuple(np.round(np.arange(0.4, 0.71, 0.1), 2) * 1e6)) if grid == "default" else \
-        ((0.2, 0.35, 0.5), (100.0, 350.0), (0.4e6, 0.7e6))
-    spec = GridSpec(*axes, uncertainty=unc, method=kernel)
+    axes = GRIDS[grid] if grid in GRIDS else ((0.2, 0.35, 0.5), (100.0, 350.0), (0.4e6, 0.7e6))
+    # the cost of making the table: its promise is printed, not judged (a robust table's light
+    # plants hit harder than the bench's 0.15 m/s on the wide grid)
+    spec = GridSpec(*axes, uncertainty=unc, method=kernel, max_impact=10.0)
     generate_table(GridSpec((0.3,), (200.0,), (0.6e6,), method=kernel, proof_points=0))   # compiled first
     n = int(np.prod(spec.shape))
     print(f"robust table: grid {spec.shape} = {n} cylinders x {unc.count()} plants (16 corners + centre of "
@@ -83,9 +86,19 @@ def robust(grid: str, kernel: str) -> None:
     print(f"  promise: {res.table.metadata['promise']}; proof: {res.proof.summary()}")
 
 
+def _cli_axes(grid: dict) -> tuple:
+    """A grid in the CLI's user units ('A:B:STEP') in SI, as ``table generate`` reads it."""
+    from tools.commands.table import _axis
+    return (_axis(grid["stroke"], "--stroke", 1e-3), _axis(grid["mass"], "--mass", 1.0),
+            _axis(grid["pressure"], "--pressure", 1e6))
+
+
+#: the grid table generate made by default before issue 20 (168 cylinders): refused at 0.15 m/s
+WIDE = {"stroke": "200:500:50", "mass": "100:350:50", "pressure": "0.4:0.7:0.1"}
+
 GRIDS = {
-    "default": (tuple(np.arange(200, 501, 50) * 1e-3), tuple(np.arange(100, 351, 50) * 1.0),
-                tuple(np.round(np.arange(0.4, 0.71, 0.1), 2) * 1e6)),
+    "default": _cli_axes(DEFAULT_GRID),     # table generate's, tools.commands.table.DEFAULT_GRID
+    "wide": _cli_axes(WIDE),
     # the grid of issue 20: its old image said "safe: True" and crashed L 450, m 300, pm 0.45
     "coarse": ((0.3, 0.4, 0.5), (200.0, 350.0), (0.4e6, 0.6e6)),
 }
@@ -170,7 +183,8 @@ def main() -> None:
     ap.add_argument("--from-rest", action="store_true", help="strokes from rest instead of the default cycle")
     ap.add_argument("--robust", action="store_true", help="the grid with a 16-corner uncertainty set, in-process "
                                                           "and on LocalCluster with 1 and 2 workers")
-    ap.add_argument("--grid", choices=("default", "small"), default="default", help="of --robust")
+    ap.add_argument("--grid", choices=("default", "wide", "small"), default="default",
+                    help="of --robust (wide: the 168-point grid that was the default before issue 20)")
     ap.add_argument("--kernel", choices=("dopri5", "rk4"), default="dopri5", help="of --robust")
     args = ap.parse_args()
     if args.guarantee:
@@ -181,10 +195,9 @@ def main() -> None:
         return
     dwell = None if args.from_rest else 0.3
     if args.quick:
-        spec = GridSpec((0.2, 0.5), (100.0, 350.0), (0.4e6, 0.7e6), dwell=dwell)
+        spec = GridSpec((0.3, 0.5), (250.0, 350.0), (0.4e6, 0.7e6), dwell=dwell)
     else:
-        spec = GridSpec(tuple(np.arange(200, 501, 50) * 1e-3), tuple(np.arange(100, 351, 50) * 1.0),
-                        tuple(np.round(np.arange(0.4, 0.71, 0.1), 2) * 1e6), dwell=dwell)
+        spec = GridSpec(*GRIDS["default"], dwell=dwell)
     generate_table(GridSpec((0.3,), (200.0,), (0.6e6,)))   # compile the kernels first
     t = time.perf_counter()
     res = generate_table(spec)

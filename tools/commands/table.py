@@ -22,6 +22,15 @@ MAX_PROOF_POINTS = 1000
 MAX_REFINED_POINTS = 20_000
 
 
+#: the default grid of ``table generate`` (user units: mm, kg, MPa, as its options take them):
+#: the range a table keeps the bench's 0.15 m/s over with the open-loop controller (1 ms scan,
+#: 0.2 ms latency).  Lighter and shorter cylinders cannot: braking the clearance from the cliff,
+#: at their own entries, 100 kg hits at 0.21-0.26 m/s and 200 kg at 0.13-0.18 m/s (even at a
+#: 0.1 ms scan with no latency: the piston still arrives hard just on the safe side of the
+#: cliff), so no grid over them keeps the limit (docs/tables.md, "A default table").
+DEFAULT_GRID = {"stroke": "300:500:50", "mass": "250:350:50", "pressure": "0.4:0.7:0.1"}
+
+
 def _axis(text: str, name: str, scale: float):
     """'A:B:STEP' or 'A,B,C' or 'A' in user units -> tuple in SI; finite, increasing, at most
     MAX_AXIS_POINTS values (counted before any array is made), each a plausible cylinder
@@ -60,9 +69,10 @@ def add_subparser(sub) -> None:
     s = p.add_subparsers(dest="table_cmd", metavar="ACTION")
     s.required = True
     g = s.add_parser("generate", help="optimise every grid point and write the image and its companions")
-    g.add_argument("--stroke", default="200:500:50", metavar="MM", help="grid of strokes (default 200:500:50)")
-    g.add_argument("--mass", default="100:350:50", metavar="KG", help="grid of masses (default 100:350:50)")
-    g.add_argument("--pressure", default="0.4:0.7:0.1", metavar="MPA", help="grid of supply pressures")
+    for axis, unit, what in (("stroke", "MM", "strokes"), ("mass", "KG", "masses"), ("pressure", "MPA", "supply pressures")):
+        g.add_argument(f"--{axis}", default=DEFAULT_GRID[axis], metavar=unit,
+                       help=f"grid of {what} (default {DEFAULT_GRID[axis]}: the range the default table keeps "
+                            f"0.15 m/s over)" if axis == "mass" else f"grid of {what} (default {DEFAULT_GRID[axis]})")
     g.add_argument("--load", type=arg_number(-1e6, 1e6, "N"), metavar="N",
                    help="load opposing extension [N] (default: the cylinder's, 700 N for the paper's)")
     g.add_argument("--preset", metavar="NAME",
