@@ -1,7 +1,8 @@
 """Wall time of the default switching-coordinate table grid, and the proof's share of it.
 
 Run:  python benchmarks/bench_table.py [--quick] [--from-rest]
-      python benchmarks/bench_table.py --guarantee default|wide|coarse [--max-impact M/S] [--mc N]
+      python benchmarks/bench_table.py --guarantee default|wide|coarse|heavy [--max-impact M/S] [--mc N]
+                                       [--compensate]
       python benchmarks/bench_table.py --robust [--grid default|wide|small] [--kernel dopri5|rk4]
 
 The default grid of ``pneumohil table generate`` (tools.commands.table.DEFAULT_GRID): stroke
@@ -101,18 +102,23 @@ GRIDS = {
     "wide": _cli_axes(WIDE),
     # the grid of issue 20: its old image said "safe: True" and crashed L 450, m 300, pm 0.45
     "coarse": ((0.3, 0.4, 0.5), (200.0, 350.0), (0.4e6, 0.6e6)),
+    # where a table for the compensating controller keeps 0.10 m/s (on the default grid 19 of 60
+    # nodes hit above it at their own entries even with the late window closed)
+    "heavy": _cli_axes({"stroke": "400:500:50", "mass": "300:350:50", "pressure": "0.4:0.7:0.1"}),
 }
 
 
 def monte_carlo(table, n: int, seed: int = 7):
     """n random cylinders over the table's whole range, each run as a lockstep bench runs it
-    (one cycle from rest, 300 ms dwell, 1 ms scan, 0.2 ms latency, the controller's own lookup):
-    their largest impacts (n, 2) and whether any turned back before arriving."""
+    (one cycle from rest, 300 ms dwell, 1 ms scan, 0.2 ms latency, the controller's own lookup;
+    for a table made for the compensating controller, that controller: timestamped edges at the
+    crossing it predicts from the wire's position and velocity): their largest impacts (n, 2)
+    and whether any turned back before arriving."""
     from plant import CylinderParams, SampledController, simulate_cycle
     rng = np.random.default_rng(seed)
     lo = np.array([table.stroke[0], table.mass[0], table.pressure[0]])
     hi = np.array([table.stroke[-1], table.mass[-1], table.pressure[-1]])
-    ctrl = SampledController(1e-3, 0.2e-3)
+    ctrl = SampledController(1e-3, 0.2e-3, compensate=table.metadata.get("compensated") is True)
     imp = np.full((n, 2), np.inf)
     back = np.zeros(n, dtype=bool)
     for i, (L, m, p) in enumerate(lo + (hi - lo) * rng.random((n, 3))):
@@ -125,14 +131,14 @@ def monte_carlo(table, n: int, seed: int = 7):
     return imp, back
 
 
-def guarantee(grid: str, max_impact: float, mc: int, max_points: int) -> None:
+def guarantee(grid: str, max_impact: float, mc: int, max_points: int, compensate: bool = False) -> None:
     """Make the table of a grid with its guarantee, then print the falsification per cell and a
     Monte Carlo of ``mc`` cylinders run as the bench runs them, with the floor and wall times."""
     from _floor import rk4_step_us
     from dbc.errors import PromiseError
     generate_table(GridSpec((0.3,), (200.0,), (0.6e6,)))   # compile the kernels first
     f0 = rk4_step_us()
-    spec = GridSpec(*GRIDS[grid], max_impact=max_impact, max_points=max_points)
+    spec = GridSpec(*GRIDS[grid], max_impact=max_impact, max_points=max_points, compensate=compensate)
     t = time.perf_counter()
     try:
         res = generate_table(spec)
@@ -146,7 +152,8 @@ def guarantee(grid: str, max_impact: float, mc: int, max_points: int) -> None:
     gu, pr = md["guarantee"], md["promise"]
     fz = res.falsification
     shape = tuple(len(a) for a in (res.table.stroke, res.table.mass, res.table.pressure))
-    print(f"{grid} grid {spec.shape} at --max-impact {max_impact:g}: made in {dt:.1f} s ({res.strokes} strokes; "
+    print(f"{grid} grid {spec.shape}{' for the compensating controller' if compensate else ''} at --max-impact "
+          f"{max_impact:g}: made in {dt:.1f} s ({res.strokes} strokes; "
           f"bound {dt - res.proof_seconds:.1f} s, proof + falsification {res.proof_seconds:.1f} s), floor "
           f"{f0:.3f} / {f1:.3f} us per RK4 step before / after")
     print(f"  grid after refinement {shape} ({gu['refinement_rounds']} rounds, {gu['cliffs_searched']} cliffs), "
@@ -179,6 +186,8 @@ def main() -> None:
     ap.add_argument("--max-impact", type=float, default=0.15, help="of --guarantee (default 0.15 m/s)")
     ap.add_argument("--mc", type=int, default=1000, help="random cylinders of --guarantee's Monte Carlo")
     ap.add_argument("--max-points", type=int, default=1000, help="of --guarantee's refinement")
+    ap.add_argument("--compensate", action="store_true",
+                    help="of --guarantee: the table for the compensating controller, and its Monte Carlo with it")
     ap.add_argument("--quick", action="store_true", help="a 2 x 2 x 2 grid")
     ap.add_argument("--from-rest", action="store_true", help="strokes from rest instead of the default cycle")
     ap.add_argument("--robust", action="store_true", help="the grid with a 16-corner uncertainty set, in-process "
@@ -188,7 +197,7 @@ def main() -> None:
     ap.add_argument("--kernel", choices=("dopri5", "rk4"), default="dopri5", help="of --robust")
     args = ap.parse_args()
     if args.guarantee:
-        guarantee(args.guarantee, args.max_impact, args.mc, args.max_points)
+        guarantee(args.guarantee, args.max_impact, args.mc, args.max_points, args.compensate)
         return
     if args.robust:
         robust(args.grid, args.kernel)

@@ -303,6 +303,10 @@ class ControllerNode:
             if abs(dwell - cyc["dwell_s"]) > max(period, 1e-3):
                 raise TableError(f"made for cycles with a {cyc['dwell_s'] * 1e3:g} ms dwell, this controller "
                                  f"dwells {dwell * 1e3:g} ms")
+        if md.get("compensated") is True and self.program.compensation is None:
+            raise TableError("made for the compensating controller (timestamped edges: its late window is "
+                             f"{md.get('late_window', 0) * 1e3:g} ms), this controller switches at its scans "
+                             "(--compensate)")
         made_for = md.get("params") if isinstance(md.get("params"), dict) else {}
         taus = [made_for.get(k) for k in ("tau_on", "tau_off")]
         if self.program.compensation is not None and any(isinstance(t, (int, float)) and t > 0 for t in taus):

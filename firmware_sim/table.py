@@ -60,7 +60,7 @@ from dbc.errors import TableError
 from dbc.valves import VALVE_NAMES, describe_valves
 
 __all__ = ["MAGIC", "FORMAT_VERSION", "HEADER", "TableError", "CoordinateTable", "pack", "unpack", "check_promise",
-           "FLASH_ADDRESS", "FIG1_MAP"]
+           "late_window", "FLASH_ADDRESS", "FIG1_MAP"]
 
 MAGIC = b"PNHT"
 FORMAT_VERSION = 1
@@ -83,7 +83,9 @@ META_KEYS = {"generator": str, "created": str, "params": dict,
              "target_velocity": (float, 0.0, 10.0), "scan_period": (float, 1e-5, 1.0),
              "latency": (float, 0.0, 1.0), "cliff_clearance": (float, 0.0, 0.1), "settle": (float, 0.0, 60.0),
              "cycle": dict, "entries": dict, "proof": dict, "promise": dict, "guarantee": dict,
-             "uncertainty": dict, "kernel": dict}
+             "uncertainty": dict, "kernel": dict,
+             # a table made for the compensating controller (timestamped edges): its late window [s]
+             "compensated": bool, "late_window": (float, 0.0, 1.0)}
 #: inside those objects: key -> bool, "whole" (an int >= 0), "list" (of numbers or null), or
 #: (low, high) for a number that may also be null
 META_NESTED = {"cycle": {"from_rest": bool, "dwell_s": (0.0, 60.0)},
@@ -304,7 +306,18 @@ def check_promise(table: CoordinateTable, limit: float = DEFAULT_MAX_IMPACT) -> 
     return table
 
 
-_JSON_NAME = {str: "string", dict: "object", list: "array"}
+def late_window(meta) -> float:
+    """How late after the piston crosses a coordinate the valve may switch, as the table was made
+    for [s]: its ``late_window`` (a table for the compensating controller), else one scan plus
+    the latency (the open-loop controller's)."""
+    meta = meta if isinstance(meta, dict) else {}
+    w = meta.get("late_window")
+    if _is_number(w):
+        return float(w)
+    return float(meta.get("scan_period", 1e-3)) + float(meta.get("latency", 0.2e-3))
+
+
+_JSON_NAME = {str: "string", dict: "object", list: "array", bool: "boolean"}
 
 
 def _is_number(v) -> bool:

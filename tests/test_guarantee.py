@@ -291,3 +291,64 @@ def test_every_node_of_the_default_grid_keeps_the_limit_at_its_own_entry():
     floor = lambda ax: max(memo[k][d]["impact"] for k in _grid_keys(ax) for d in ("extend", "retract"))  # noqa: E731
     assert floor(axes) < 0.135 < spec.max_impact
     assert floor(light) > spec.max_impact
+
+
+# -- a table for the compensating controller ------------------------------------------------------
+
+def test_a_table_for_the_compensating_controller_says_so_and_only_that_controller_takes_it(tmp_path):
+    from firmware_sim import Coordinates, EngineConfig
+    from firmware_sim.compensation import Compensation
+    from firmware_sim.flash import FlashBanks
+    from firmware_sim.node import ControllerNode
+    from firmware_sim.table import late_window, pack, unpack
+    from tools.table import COMPENSATED_WINDOW, GridSpec
+    import dbc
+    assert GridSpec((0.3,), (200.0,), (0.5e6,)).late_window == pytest.approx(1.2e-3)
+    assert GridSpec((0.3,), (200.0,), (0.5e6,), compensate=True).late_window == COMPENSATED_WINDOW
+    with pytest.raises(dbc.ParameterError, match="compensate must be true or false"):
+        GridSpec((0.3,), (200.0,), (0.5e6,), compensate="yes").validate()
+    t = _promised(0.09)
+    t.metadata.update(compensated=True, late_window=COMPENSATED_WINDOW, scan_period=1e-3, latency=0.2e-3)
+    assert late_window(unpack(pack(t)).metadata) == COMPENSATED_WINDOW
+    assert late_window(_promised(0.09).metadata) == pytest.approx(1.2e-3)
+    bad = _promised(0.09)
+    bad.metadata["compensated"] = "yes"
+    with pytest.raises(dbc.TableError, match="metadata compensated must be a JSON boolean"):
+        bad.validate()
+    fl = tmp_path / "fl"
+    FlashBanks(str(fl)).install(pack(t))
+    net = dbc.Network(dbc.open_bus(dbc.private_bus_config()))
+    try:
+        for comp, takes in ((None, False), (Compensation(latency=0.2e-3), True)):
+            node = ControllerNode(net, Coordinates(0.355, 0.385, 0.045, 0.015), EngineConfig(clock="lockstep"),
+                                  flash_dir=str(fl), cylinder=(0.35, 200.0, 0.5e6), compensation=comp)
+            assert ("made for the compensating controller" in node.table_note) != takes, node.table_note
+    finally:
+        net.shutdown()
+
+
+def test_a_compensated_table_holds_its_promise_with_the_compensating_controller(tmp_path, capsys):
+    """Made with --compensate (late window 0.1 ms, not 1.2 ms), its promise below 0.10 m/s, and
+    held by the compensating controller itself (timestamped edges at the predicted crossing)
+    on cylinders between its nodes; the open-loop controller is not what it was made for."""
+    from firmware_sim.table import unpack
+    from plant import CylinderParams, SampledController, simulate_cycle
+    from tools.cli import main
+    out = tmp_path / "c"
+    assert main(["table", "generate", "--stroke", "450:500:50", "--mass", "300:350:50", "--pressure", "0.6",
+                 "--compensate", "--max-impact", "0.10", "--out", str(out), "--no-progress"]) == 0
+    t = unpack((tmp_path / "c.bin").read_bytes())
+    md = t.metadata
+    assert md["compensated"] is True and md["late_window"] == 0.1e-3
+    assert md["promise"]["max_impact_m_s"] <= 0.10
+    assert any("the controller compensates" in a for a in md["guarantee"]["assumptions"])
+    main(["table", "show", str(tmp_path / "c.bin")])
+    assert "compensation on (firmware --compensate): switching at most 0.1 ms late" in capsys.readouterr().out
+    ctrl = SampledController(1e-3, 0.2e-3, compensate=True)
+    rng = np.random.default_rng(5)
+    for L, m in zip(0.45 + 0.05 * rng.random(6), 300.0 + 50.0 * rng.random(6)):
+        e1, e2, r1, r2 = t.lookup(L, m, 0.6e6)
+        st = simulate_cycle(CylinderParams(L=L, m=m, pm=0.6e6), (e1, e2), (r1, r2), cycles=1, dwell=0.3, settle=0.5,
+                            controller=ctrl, record=False).strokes
+        for s in st:
+            assert s.reached and s.rebound <= 1e-4 and s.max_impact <= md["promise"]["max_impact_m_s"], (L, m, s)

@@ -67,7 +67,7 @@ import logging
 import numpy as np
 
 from dbc.options import read_input, write_files
-from firmware_sim.table import FIG1_MAP, FLASH_ADDRESS, CoordinateTable, TableError, pack, unpack
+from firmware_sim.table import FIG1_MAP, FLASH_ADDRESS, CoordinateTable, TableError, late_window, pack, unpack
 from plant import CylinderParams, ParameterError, simulate_strokes
 from plant.layout import NMET, NSTATE
 from plant.model import initial_state
@@ -85,6 +85,14 @@ log = logging.getLogger(__name__)
 GENERATOR = "pneumohil table 2"
 #: a cell whose proof fails is lowered by its deficit plus this [m]
 CORRECTION_EXTRA = 5e-6
+
+#: the late window of a table made for the compensating controller [s]: its edge is placed at
+#: the crossing it predicts from the wire's position (0.01 mm) and velocity, to the microsecond,
+#: so it is late by the prediction's error only (tens of microseconds at 0.6 m/s), covered here
+#: with a margin; early by less than the clearance's travel, which the proof and the search
+#: check (braking the clearance nearer the cliff).  The Monte Carlo of
+#: benchmarks/bench_table.py runs the compensating controller itself against the promise.
+COMPENSATED_WINDOW = 0.1e-3
 
 
 @dataclass(frozen=True)
@@ -121,6 +129,16 @@ class GridSpec:
     max_points: int = 1000
     #: strokes of the falsification's searches (tools.falsify); None: FALSIFY_PER_CELL a cell
     budget: int | None = None
+    #: made for the compensating controller (timestamped edges, ``firmware --compensate``): it
+    #: switches at the predicted crossing, so the late window is COMPENSATED_WINDOW, not one scan
+    #: plus the latency; the controller takes such a table only with its compensation on
+    compensate: bool = False
+
+    @property
+    def late_window(self) -> float:
+        """How late after the piston crosses a coordinate the valve may switch [s]: one scan plus
+        the latency, or for a compensating controller its residual :data:`COMPENSATED_WINDOW`."""
+        return COMPENSATED_WINDOW if self.compensate else self.scan_period + self.latency
 
     def validate(self) -> "GridSpec":
         for name in ("stroke", "mass", "pressure"):
@@ -157,6 +175,8 @@ class GridSpec:
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, int) and 0 <= v <= hi):
                 raise ParameterError(f"{name} must be a whole number in 0..{hi}, got {v!r}")
+        if not isinstance(self.compensate, bool):
+            raise ParameterError(f"compensate must be true or false, got {self.compensate!r}")
         if self.budget is not None and (isinstance(self.budget, bool) or not (isinstance(self.budget, int)
                                                                              and 0 <= self.budget <= 10 ** 8)):
             raise ParameterError(f"budget must be a whole number of strokes in 0..1e8, got {self.budget!r}")
@@ -376,13 +396,13 @@ def _entries(st: Strokes, d: Braking, spec: GridSpec, states, nv=1, memo=None, f
     each = [c.u_crit for c in parts]
     if not full:
         u_crit = _over_plants(np.min([c.u_crit for c in parts], axis=0), nv, np.min)
-        delta = _over_plants(np.max([c.vmax for c in parts], axis=0), nv, np.max) * (spec.scan_period + spec.latency)
+        delta = _over_plants(np.max([c.vmax for c in parts], axis=0), nv, np.max) * (spec.late_window)
         nan = np.full(len(d), np.nan)
         return {"u_each": each, "u_crit": u_crit, "u_target": u_crit, "u": np.maximum(u_crit - spec.cliff_clearance, 0.0),
                 "delta": delta, "v_on_time": nan, "v_worst": nan, "impact": nan}
     u_crit = _over_plants(np.min([c.u_crit for c in parts], axis=0), nv, np.min)
     u_target = _over_plants(np.max([c.u_target for c in parts], axis=0), nv, np.max)
-    delta = _over_plants(np.max([c.vmax for c in parts], axis=0), nv, np.max) * (spec.scan_period + spec.latency)
+    delta = _over_plants(np.max([c.vmax for c in parts], axis=0), nv, np.max) * (spec.late_window)
     u_table = np.maximum(np.minimum(u_target + delta, u_crit - spec.cliff_clearance), 0.0)
     hold = max(spec.dwell or 0.0, spec.settle)
     v_on = np.zeros(len(d))
@@ -390,7 +410,7 @@ def _entries(st: Strokes, d: Braking, spec: GridSpec, states, nv=1, memo=None, f
     imp = np.zeros(len(d))
     for y0 in states:
         r = st.run(d, np.stack([u_table, np.maximum(u_table - delta, 0.0)], axis=1), y0, hold,
-                   latch=spec.scan_period + spec.latency, impacts_only=True)
+                   latch=spec.late_window, impacts_only=True)
         v_on = np.fmax(v_on, np.where(r["ok"][:, 0], r["v"][:, 0], np.nan))
         v_late = np.fmax(v_late, np.where(r["ok"][:, 1], r["v"][:, 1], np.nan))
         imp = np.maximum(imp, r["impact"].max(axis=1))
@@ -413,7 +433,7 @@ def _cycle_entries(st: Strokes, params, spec: GridSpec, nv=1, full: bool = True,
     rest = np.array([initial_state(p, "extend") for p in params])
     # round 0: the first extend from rest, and the retract after it
     e0 = _entries_(st, ext, spec, [rest], nv, memo)
-    lat = spec.scan_period + spec.latency
+    lat = spec.late_window
     r1 = _states_after(st, ext, e0["u"], rest, spec.dwell, lat)
     q0 = _entries_(st, ret, spec, [r1], nv, memo)
     s_e = _states_after(st, ret, q0["u"], r1, spec.dwell, lat)
@@ -431,7 +451,8 @@ def _metadata(spec: GridSpec, base: CylinderParams) -> dict:
             "params": {k: v for k, v in base.to_dict().items() if k not in ("L", "m", "pm", "P")} | {"P": spec.load},
             "target_velocity": spec.target_velocity, "scan_period": spec.scan_period, "latency": spec.latency,
             "cliff_clearance": spec.cliff_clearance, "cycle": spec.cycle, "settle": spec.settle,
-            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())} | _robust_meta(spec)
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())} | _robust_meta(spec) | (
+        {"compensated": True, "late_window": spec.late_window} if spec.compensate else {})
 
 
 def _robust_meta(spec: GridSpec) -> dict:
@@ -548,7 +569,7 @@ def _impacts_at_depths(st: Strokes, spec: GridSpec, memo: dict, keys: list, dire
     out = np.zeros((len(rows) * nv, depths.shape[1]))
     for s in range(len(rows[0]["states"])):
         y0 = None if rows[0]["states"][s] is None else np.concatenate([r["states"][s] for r in rows])
-        res = st.run(Braking(P, direction), U, y0, hold, latch=spec.scan_period + spec.latency, impacts_only=True)
+        res = st.run(Braking(P, direction), U, y0, hold, latch=spec.late_window, impacts_only=True)
         out = np.maximum(out, res["impact"])
     return out.reshape(len(rows), nv, -1).max(axis=1)
 
@@ -908,7 +929,9 @@ def _guarantee_meta(spec: GridSpec, grid: BoundedGrid, fz) -> dict:
                             f"edge midpoints (simulated at {DEPTHS} depths from the clearance to the deepest "
                             "braking of the lookup, late by the largest late window times "
                             f"{LATE_FACTOR:g})",
-                            "the plant is the model of the image's params (and its uncertainty set)"],
+                            "the plant is the model of the image's params (and its uncertainty set)"]
+            + ([f"the controller compensates (timestamped edges): it switches at most {spec.late_window * 1e3:g} ms "
+                "after the crossing and earlier by less than the clearance's travel"] if spec.compensate else []),
             "safety_factor": spec.safety, "cells": int(cells), "refinement_rounds": int(grid.rounds),
             "cliffs_searched": int(grid.points),
             "interpolation_error_mm": round(1e3 * max(float(np.max(b.e_plus + b.e_minus)) for b in grid.bounds.values()),
@@ -1155,7 +1178,7 @@ def _prove(table, base, points_per_cell, seed, clearance, progress, counter, scr
         base = CylinderParams().replace(**{k: float(v) for k, v in meta.get("params", {}).items()
                                            if k in CylinderParams.__dataclass_fields__})
     clearance = float(meta.get("cliff_clearance", 0.05e-3)) if clearance is None else clearance
-    period = float(meta.get("scan_period", 1e-3)) + float(meta.get("latency", 0.2e-3))
+    period = late_window(meta)
     cyc = meta.get("cycle", {"from_rest": True, "dwell_s": None})
     dwell = None if cyc.get("from_rest", True) else float(cyc.get("dwell_s") or 0.0)
     hold = max(dwell or 0.0, float(meta.get("settle", 0.5)))

@@ -86,6 +86,10 @@ def add_subparser(sub) -> None:
                    help="of the controller")
     g.add_argument("--latency", type=arg_number(0.0, 100.0, "ms"), default=0.2, metavar="MS",
                    help="scan start to valve")
+    g.add_argument("--compensate", action="store_true",
+                   help="made for the compensating controller (firmware --compensate: timestamped edges "
+                        "at the predicted crossing): its late window is 0.1 ms, not one scan plus the "
+                        "latency; the controller takes it only with its compensation on")
     cyc = g.add_mutually_exclusive_group()
     cyc.add_argument("--dwell", type=arg_number(0.0, 60_000.0, "ms"), default=300.0, metavar="MS",
                      help="the operating cycle the table is made for: dwell between strokes [ms] "
@@ -197,7 +201,8 @@ def _do_generate(args) -> int:
                     latency=args.latency * 1e-3, cliff_clearance=args.clearance * 1e-3,
                     dwell=None if args.from_rest else args.dwell * 1e-3,
                     proof_points=args.proof_points, uncertainty=unc, method=args.kernel, rtol=args.rtol,
-                    max_impact=args.max_impact, safety=args.safety, max_points=args.max_points, budget=args.budget)
+                    max_impact=args.max_impact, safety=args.safety, max_points=args.max_points, budget=args.budget,
+                    compensate=args.compensate)
     n = int(np.prod(spec.shape))
     if n > MAX_GRID_POINTS:
         raise ParameterError(f"the grid has {n} points (cylinders), more than {MAX_GRID_POINTS}: "
@@ -306,6 +311,12 @@ def _do_show(args) -> int:
     if cyc is not None:
         print("  made for " + ("strokes from rest" if cyc.get("from_rest") else
                                f"cycles with a {float(cyc.get('dwell_s') or 0) * 1e3:g} ms dwell"))
+    from firmware_sim.table import late_window
+    print(f"  made for a {float(md.get('scan_period', 1e-3)) * 1e3:g} ms scan"
+          + (f" with the controller's compensation on (firmware --compensate): switching at most "
+             f"{late_window(md) * 1e3:g} ms late" if md.get("compensated") is True else
+             f" and {float(md.get('latency', 0.2e-3)) * 1e3:g} ms latency: switching up to "
+             f"{late_window(md) * 1e3:g} ms late"))
     if isinstance(md.get("promise"), dict):
         pr = md["promise"]
         print(f"  promise: on time <= {pr.get('v_on_time_max_m_s')} m/s, at the latest switching <= "
