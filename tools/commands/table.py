@@ -109,7 +109,8 @@ def add_subparser(sub) -> None:
     g.add_argument("--max-points", type=arg_whole(1, MAX_REFINED_POINTS), default=MAX_GRID_POINTS, metavar="N",
                    help=f"the most nodes the refinement may make (default {MAX_GRID_POINTS})")
     g.add_argument("--budget", type=arg_whole(0, 10 ** 8), default=None, metavar="STROKES",
-                   help="strokes of the falsification's searches (default 1000 a cell)")
+                   help="strokes of the falsification's searches (default 1000 a cell; every search's "
+                        "start is evaluated whatever the budget, then the steps stop when it is spent)")
     g.add_argument("--uncertainty", metavar="FILE",
                    help="a robust table: bounds on mass, supply pressure, valve dead times, friction and b (TOML, "
                         "see tools/robust.py); every entry holds for every plant of the set")
@@ -148,7 +149,8 @@ def add_subparser(sub) -> None:
             q.add_argument("--budget", type=arg_whole(0, 10 ** 8), default=None, metavar="STROKES",
                            help="strokes of the falsification: in every cell an optimiser searches for the "
                                 "cylinder with the least margin to its cliff and the one with the largest "
-                                "impact (default 1000 a cell; 0: none)")
+                                "impact (default 1000 a cell; 0: none; every search's start is evaluated "
+                                "whatever the budget, then the steps stop when it is spent)")
             q.add_argument("--no-progress", action="store_true")
         q.set_defaults(func=_do_show if name == "show" else _do_verify)
     i = s.add_parser("install", help="write an image into a controller's emulated flash offline")
