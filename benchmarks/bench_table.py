@@ -2,7 +2,7 @@
 
 Run:  python benchmarks/bench_table.py [--quick] [--from-rest]
       python benchmarks/bench_table.py --guarantee default|wide|coarse|heavy [--max-impact M/S] [--mc N]
-                                       [--compensate]
+                                       [--compensate] [--kernel rk4|dopri5]
       python benchmarks/bench_table.py --robust [--grid default|wide|small] [--kernel dopri5|rk4]
 
 The default grid of ``pneumohil table generate`` (tools.commands.table.DEFAULT_GRID): stroke
@@ -131,14 +131,15 @@ def monte_carlo(table, n: int, seed: int = 7):
     return imp, back
 
 
-def guarantee(grid: str, max_impact: float, mc: int, max_points: int, compensate: bool = False) -> None:
+def guarantee(grid: str, max_impact: float, mc: int, max_points: int, compensate: bool = False,
+              kernel: str = "rk4") -> None:
     """Make the table of a grid with its guarantee, then print the falsification per cell and a
     Monte Carlo of ``mc`` cylinders run as the bench runs them, with the floor and wall times."""
     from _floor import rk4_step_us
     from dbc.errors import PromiseError
-    generate_table(GridSpec((0.3,), (200.0,), (0.6e6,)))   # compile the kernels first
+    generate_table(GridSpec((0.3,), (200.0,), (0.6e6,), method=kernel))   # compile the kernels first
     f0 = rk4_step_us()
-    spec = GridSpec(*GRIDS[grid], max_impact=max_impact, max_points=max_points, compensate=compensate)
+    spec = GridSpec(*GRIDS[grid], max_impact=max_impact, max_points=max_points, compensate=compensate, method=kernel)
     t = time.perf_counter()
     try:
         res = generate_table(spec)
@@ -152,7 +153,8 @@ def guarantee(grid: str, max_impact: float, mc: int, max_points: int, compensate
     gu, pr = md["guarantee"], md["promise"]
     fz = res.falsification
     shape = tuple(len(a) for a in (res.table.stroke, res.table.mass, res.table.pressure))
-    print(f"{grid} grid {spec.shape}{' for the compensating controller' if compensate else ''} at --max-impact "
+    print(f"{grid} grid {spec.shape}{' for the compensating controller' if compensate else ''}, kernel {kernel}, "
+          f"at --max-impact "
           f"{max_impact:g}: made in {dt:.1f} s ({res.strokes} strokes; "
           f"bound {dt - res.proof_seconds:.1f} s, proof + falsification {res.proof_seconds:.1f} s), floor "
           f"{f0:.3f} / {f1:.3f} us per RK4 step before / after")
@@ -194,10 +196,14 @@ def main() -> None:
                                                           "and on LocalCluster with 1 and 2 workers")
     ap.add_argument("--grid", choices=("default", "wide", "small"), default="default",
                     help="of --robust (wide: the 168-point grid that was the default before issue 20)")
-    ap.add_argument("--kernel", choices=("dopri5", "rk4"), default="dopri5", help="of --robust")
+    ap.add_argument("--kernel", choices=("dopri5", "rk4"), default=None,
+                    help="of --robust (default dopri5) and --guarantee (default rk4, table generate's)")
     args = ap.parse_args()
+    args.kernel_given = args.kernel is not None
+    args.kernel = args.kernel or "dopri5"
     if args.guarantee:
-        guarantee(args.guarantee, args.max_impact, args.mc, args.max_points, args.compensate)
+        guarantee(args.guarantee, args.max_impact, args.mc, args.max_points, args.compensate,
+                  args.kernel if args.kernel_given else "rk4")
         return
     if args.robust:
         robust(args.grid, args.kernel)

@@ -151,13 +151,18 @@ def check_output(path: str, option: str, suffixes=None) -> str:
     d = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(d):
         raise ParameterError(f"{option} {path}: directory {d} does not exist")
-    if os.path.exists(path):
-        try:
+    if len(os.fsencode(os.path.basename(path))) > 255:
+        raise ParameterError(f"{option} {path}: the file name is longer than 255 bytes")
+    if os.path.exists(path) and not stat.S_ISREG(os.stat(path).st_mode):
+        if stat.S_ISFIFO(os.stat(path).st_mode):
+            raise ParameterError(f"{option} {path}: is a FIFO, not a file")
+        try:                      # a device (/dev/null) is written in place
             with open(path, "r+b"):
                 pass
         except OSError as e:
             raise ParameterError(f"{option} {path}: cannot be written ({e.strerror or e})") from None
         return path
+    # a new file, or a regular one replaced through a new file beside it: the directory must take one
     try:
         fd, probe = tempfile.mkstemp(prefix=".pneumohil-probe-", dir=d)
     except OSError as e:
@@ -304,6 +309,18 @@ def write_files(files: dict, option: str) -> list:
     On any error the temporary files are removed, nothing of the set is renamed, and
     :class:`OutputError` names the option and the file.  Returns the paths."""
     temps, done = {}, []
+    for path in files:       # what a rename would trip on, before anything is written
+        name = os.path.basename(path)
+        d = os.path.dirname(os.path.abspath(path))
+        try:
+            name_max = os.pathconf(d, "PC_NAME_MAX")
+        except (OSError, ValueError):
+            name_max = 255
+        if not name or os.path.isdir(path) and not os.path.islink(path):
+            raise OutputError(f"{option} {path}: is a directory, not a file; nothing of this output was written")
+        if len(os.fsencode(name)) > name_max:
+            raise OutputError(f"{option} {path}: the file name is longer than the {name_max} bytes its directory "
+                              f"takes; nothing of this output was written")
     try:
         for path, data in files.items():
             raw = data.encode() if isinstance(data, str) else bytes(data)

@@ -372,7 +372,7 @@ class ControllerNode:
             self.program.coordinates = Coordinates(e1, e2, r1, r2).validate()
         except (TableError, ValueError) as e:
             self.engine.inhibit = FaultCode.OUT_OF_TABLE
-            self.table_note = f"table {t.sequence} has no entry for this cylinder ({e}); no stroke will start"
+            self.table_note = f"table {t.sequence} cannot be used for this cylinder: {e}; no stroke will start"
             log.warning("%s", self.table_note)
             return False
         self.engine.inhibit = FaultCode.NONE
@@ -560,7 +560,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "either, security access is refused and nothing can be flashed); never on the command line")
     p.add_argument("--dev-secret", action="store_true",
                    help="use the public development secret (anyone can compute its keys; warns on stderr)")
-    p.add_argument("--valve", choices=tuple(VALVE_TYPES), default="4/2",
+    p.add_argument("--valve", choices=tuple(VALVE_TYPES), default="4/2", type=lambda s: s.strip().lower(),
                    help="the valve the outputs drive (default the paper's monostable 4/2)")
     p.add_argument("--fault-output", choices=("deenergise", "retract", "extend"), default="deenergise",
                    help="outputs in FAULT: every solenoid off (the valve's own safe state; a 4/2 then "

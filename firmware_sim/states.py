@@ -37,7 +37,8 @@ _MEANING = {
     FaultCode.COMMANDED: "fault commanded",
     FaultCode.OUT_OF_TABLE: ("the flashed table does not fit this controller: the cylinder (stroke, mass, supply "
                              "pressure) is outside its axes, or it was made for another dead length, valve, scan "
-                             "period or cycle (the controller's stats say which)"),
+                             "period, cycle or controller (compensating or not), or it promises more than this "
+                             "controller's limit (the controller's stats say which)"),
 }
 
 

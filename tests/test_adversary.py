@@ -1143,3 +1143,66 @@ def test_a_refused_image_names_its_file(cmd, tmp_path, capsys):
     assert main(argv) == 2
     assert re.search(r"^error: .*junk\.bin: bad magic .*expected b'PNHT'", capsys.readouterr().err, re.M)
     assert not (tmp_path / "fl").exists()          # refused before the flash is touched
+
+
+def test_a_sparse_hex_file_is_refused_by_its_span_before_it_fills_memory(tmp_path, capsys):
+    import bincopy
+    from firmware_sim.table import pack
+    from test_acceptance import good_table
+    from tools.cli import main
+    b = bincopy.BinFile()
+    b.add_binary(pack(good_table(seq=1)), address=0x08008000)
+    b.add_binary(b"\0", address=0xFFFFFF00)          # 5 kB of text, 4 GB of image
+    f = tmp_path / "sparse.hex"
+    f.write_text(b.as_ihex())
+    t = time.perf_counter()
+    assert main(["table", "show", str(f)]) == 2
+    assert time.perf_counter() - t < 10
+    assert re.search(r"sparse\.hex: the Intel HEX file spans \d+ bytes .* more than an image's 16777216",
+                     capsys.readouterr().err)
+
+
+def test_an_output_set_with_a_target_no_rename_can_take_writes_nothing(tmp_path):
+    from dbc.errors import OutputError
+    from dbc.options import write_files
+    (tmp_path / "a").write_text("old a")
+    (tmp_path / "dir").mkdir()
+    with pytest.raises(OutputError, match=r"dir: is a directory, not a file; nothing of this output was written"):
+        write_files({str(tmp_path / "a"): "new", str(tmp_path / "dir"): "new"}, "--out")
+    long = str(tmp_path / ("t" * 300))
+    with pytest.raises(OutputError, match=r"the file name is longer than the \d+ bytes its directory takes"):
+        write_files({str(tmp_path / "a"): "new", long: "new"}, "--out")
+    assert (tmp_path / "a").read_text() == "old a"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "dir"]      # no part files either
+
+
+def test_an_out_stem_that_names_a_directory_is_refused_before_the_work(tmp_path, capsys):
+    from tools.cli import main
+    assert main(["table", "generate", "--stroke", "400", "--mass", "300", "--pressure", "0.6",
+                 "--out", str(tmp_path) + os.sep]) == 2
+    assert "a stem names the files (STEM.bin, ...), not a directory" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_closed_pipe_ends_the_command_quietly_with_sigpipes_status(tmp_path):
+    exe = os.path.join(os.path.dirname(sys.executable), "pneumohil")
+    p = subprocess.run(f"'{exe}' simulate --json | head -c 10 >/dev/null; exit ${{PIPESTATUS[0]}}",
+                       shell=True, capture_output=True, text=True, timeout=120, executable="/bin/bash")
+    assert "Broken pipe" not in p.stderr and "Traceback" not in p.stderr, p.stderr
+    assert p.returncode == 141
+
+
+def test_a_budget_of_nothing_searches_nothing():
+    from tools.falsify import falsify
+    calls = []
+    fz = falsify([np.array([0.3, 0.4]), np.array([200.0]), np.array([0.5e6])],
+                 lambda *a: calls.append(a), budget=0)
+    assert calls == [] and fz.strokes == 0 and fz.exhausted
+
+
+def test_firmware_takes_a_valve_name_as_plant_params_do():
+    import argparse
+    from firmware_sim.node import add_arguments
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    assert p.parse_args(["--valve", " 5/3-Closed"]).valve == "5/3-closed"

@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 
 from dbc.errors import EXIT_INPUT, EXIT_INTERRUPTED, PneumohilError, exit_status
@@ -68,6 +69,10 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: the status when stdout's reader closed it early (a pipe into head): as SIGPIPE would end it
+EXIT_BROKEN_PIPE = 141
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     try:
@@ -79,6 +84,14 @@ def main(argv=None) -> int:
     logging.getLogger("dbc.bus").setLevel(logging.INFO)   # every command says which bus it opened
     try:
         return int(args.func(args) or 0)
+    except BrokenPipeError:
+        # the reader went away (pneumohil table show t.bin | head): say nothing more, as a
+        # program that SIGPIPE ends would (status 128 + 13)
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except OSError:
+            pass
+        return EXIT_BROKEN_PIPE
     except Exception as e:
         status = exit_status(e)
         if status is None or args.debug:

@@ -157,6 +157,9 @@ def falsify(axes, evaluate, *, budget: int, starts: int = DEFAULT_STARTS, seed: 
                     res.failures.append(fl)
         return f
 
+    if budget == 0:              # none asked for: no search at all (not even its starts)
+        res.exhausted = bool(len(x))
+        return res
     rows = np.arange(len(x))
     fx = score(rows, x) if len(x) else np.empty(0)
     active = np.ones(len(x), dtype=bool)

@@ -631,6 +631,9 @@ def _explain_outcome(rep: dict, sc: Scenario) -> str:
         from firmware_sim.states import FaultCode
         name = scan.get("fault", "?")
         meaning = FaultCode[name].meaning if name in FaultCode.__members__ else name
+        note = ((rep.get("nodes") or {}).get("controller") or {}).get("table")
+        if name == "OUT_OF_TABLE" and isinstance(note, str) and note:
+            meaning = note          # the controller's own words: which rule the table broke
         return f"the controller refused to start the cycles ({name}: {meaning})"
     if o == "controller process ended":
         return "the controller process ended before the cycles were done" + (

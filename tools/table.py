@@ -1483,6 +1483,11 @@ def read_image(path: str, option: str = "table") -> bytes:
             raise TableError(f"{path}: the Intel HEX file holds no data")
         if bf.minimum_address != FLASH_ADDRESS:
             raise TableError(f"{path}: image starts at 0x{bf.minimum_address:08X}, expected 0x{FLASH_ADDRESS:08X}")
+        from firmware_sim.table import MAX_IMAGE
+        span = bf.maximum_address - bf.minimum_address
+        if span > MAX_IMAGE:          # a sparse file: a few records far apart would fill memory
+            raise TableError(f"{path}: the Intel HEX file spans {span} bytes from 0x{FLASH_ADDRESS:08X}, more than "
+                             f"an image's {MAX_IMAGE}")
         return bytes(bf.as_binary())
     return raw
 

@@ -153,6 +153,14 @@ def _do_bench(args) -> int:
     if sys.stderr.isatty():
         print("\r", end="", file=sys.stderr)
     rep = res.report
+    # the report first: a plot that cannot be written (a full disk) loses no result
+    if args.json:
+        print_json(rep, "bench")
+    else:
+        print_report(rep)
+        if args.log:
+            print(f"frames recorded to {args.log}")
+    sys.stdout.flush()
     if args.plot:
         if rep.get("learning"):
             from tools.plotting import plot_learning
@@ -160,13 +168,7 @@ def _do_bench(args) -> int:
         else:
             from tools.plotting import plot_bench
             plot_bench(res.frames, sc, args.plot)
-    if args.json:
-        print_json(rep, "bench")
-    else:
-        print_report(rep)
-        if args.log:
-            print(f"frames recorded to {args.log}")
-        if args.plot:
+        if not args.json:
             print(f"plot written to {args.plot}")
     return EXIT_STATUS.get(rep["outcome"], 1)
 

@@ -1,6 +1,8 @@
 """``pneumohil simulate``: one stroke or whole cycles, metrics, --json, --plot."""
 from __future__ import annotations
 
+import sys
+
 import plant
 
 from dbc.errors import ParameterError
@@ -78,6 +80,12 @@ def _do_simulate(args) -> int:
         r = plant.simulate_stroke(params, x1, x2, args.direction, h=h, t_max=args.t_max,
                             controller=ctrl, method=args.integrator, record=record, hold=dwell_s)
         strokes, traj = [r], r.trajectory
+    # the metrics first: a plot that cannot be written (a full disk) loses no result
+    if args.json:
+        print_json({"strokes": [s.to_dict("user") for s in strokes]}, "simulate")
+    else:
+        _print_table(strokes)
+    sys.stdout.flush()
     if args.plot:
         from tools.plotting import plot_trajectory
         held = (f"L = {params.L * 1e3:g} mm, m = {params.m:g} kg, pm = {params.pm * 1e-6:g} MPa, "
@@ -85,12 +93,8 @@ def _do_simulate(args) -> int:
         plot_trajectory(traj, args.plot, title=f"{args.direction}: x1 {x1 * 1e3:.2f} mm, x2 {x2 * 1e3:.2f} mm",
                         x1=x1 if args.direction != "cycle" else None, x2=x2 if args.direction != "cycle" else None,
                         held=held)
-    if args.json:
-        print_json({"strokes": [s.to_dict("user") for s in strokes]}, "simulate")
-    else:
-        _print_table(strokes)
-        if args.plot:
-            print(f"plot written to {args.plot}")
+    if args.plot and not args.json:
+        print(f"plot written to {args.plot}")
     return 0
 
 

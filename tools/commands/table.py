@@ -110,7 +110,8 @@ def add_subparser(sub) -> None:
                    help=f"the most nodes the refinement may make (default {MAX_GRID_POINTS})")
     g.add_argument("--budget", type=arg_whole(0, 10 ** 8), default=None, metavar="STROKES",
                    help="strokes of the falsification's searches (default 1000 a cell; every search's "
-                        "start is evaluated whatever the budget, then the steps stop when it is spent)")
+                        "start is evaluated whatever the budget, then the steps stop when it is spent; 0: "
+                        "none, and the image says so)")
     g.add_argument("--uncertainty", metavar="FILE",
                    help="a robust table: bounds on mass, supply pressure, valve dead times, friction and b (TOML, "
                         "see tools/robust.py); every entry holds for every plant of the set")
@@ -164,11 +165,14 @@ def add_subparser(sub) -> None:
 
 def _check_outputs(args) -> None:
     """Everything the run will write, checked before it starts (the work takes minutes)."""
+    if not os.path.basename(args.out) or args.out.endswith(os.sep):
+        raise ParameterError(f"--out {args.out}: a stem names the files (STEM.bin, ...), not a directory: "
+                             f"give {os.path.join(args.out, 'table')}, say")
     for ext in ("bin", "hex", "csv", "json"):
         check_output(f"{args.out}.{ext}", "--out")
     if args.plot_dir:
         d = args.plot_dir
-        if os.path.exists(d) and not os.path.isdir(d):
+        if os.path.lexists(d) and not os.path.isdir(d):
             raise ParameterError(f"--plot-dir {d}: not a directory")
         check_output(os.path.join(d if os.path.isdir(d) else os.path.dirname(os.path.abspath(d)), "probe.png"),
                      "--plot-dir")
@@ -269,8 +273,10 @@ def _do_generate(args) -> int:
         print(f"  WARNING: the table promises impacts up to {pr['max_impact_m_s']:.3f} m/s, above the bench's "
               f"default limit of 0.15 m/s (allowed here by --max-impact {args.max_impact:g}): a controller or "
               "table install takes it only when told the same limit")
-    print(f"  the table's promise: final velocity on time <= {pr['v_on_time_max_m_s']:.4f} m/s, switching one scan "
-          f"+ latency late <= {pr['v_late_max_m_s']:.4f} m/s, every impact <= {pr['max_impact_m_s']:.4f} m/s "
+    late = (f"{spec.late_window * 1e3:g} ms late (the compensating controller's window)" if spec.compensate
+            else "one scan + latency late")
+    print(f"  the table's promise: final velocity on time <= {pr['v_on_time_max_m_s']:.4f} m/s, switching {late} "
+          f"<= {pr['v_late_max_m_s']:.4f} m/s, every impact <= {pr['max_impact_m_s']:.4f} m/s "
           f"(target {spec.target_velocity} m/s: the clearance to the cliff, not the target, sets the late figure)")
     print(f"  generalised relation {fit['target']} = " + " + ".join(
         f"{c:+.4g}*{t}" for c, t in zip(fit["coefficients"], fit["terms"])) + f"  ({fit['units']})")
