@@ -1186,7 +1186,8 @@ def test_an_out_stem_that_names_a_directory_is_refused_before_the_work(tmp_path,
 
 def test_a_closed_pipe_ends_the_command_quietly_with_sigpipes_status(tmp_path):
     exe = os.path.join(os.path.dirname(sys.executable), "pneumohil")
-    p = subprocess.run(f"'{exe}' simulate --json | head -c 10 >/dev/null; exit ${{PIPESTATUS[0]}}",
+    # the reader is gone long before the simulation writes (a reader that has read what it wanted)
+    p = subprocess.run(f"'{exe}' simulate --json | true; exit ${{PIPESTATUS[0]}}",
                        shell=True, capture_output=True, text=True, timeout=120, executable="/bin/bash")
     assert "Broken pipe" not in p.stderr and "Traceback" not in p.stderr, p.stderr
     assert p.returncode == 141

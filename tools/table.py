@@ -116,7 +116,8 @@ class GridSpec:
     #: a robust table: every entry holds for every plant of this set (tools.robust); None: the
     #: nominal cylinder only
     uncertainty: UncertaintySet | None = None
-    #: the stroke kernel: "rk4" (fixed step h = 0.1 ms, the default) or "dopri5" (adaptive, to ``rtol``)
+    #: the stroke kernel: "rk4" (fixed step h = 0.1 ms, the library's default) or "dopri5" (adaptive,
+    #: to ``rtol``; ``table generate``'s default: the default grid in 39 s, not 10 minutes)
     method: str = "rk4"
     rtol: float = 1e-8
     #: the promise's limit: no image is made whose every impact is not bounded by this [m/s]

@@ -115,8 +115,11 @@ def add_subparser(sub) -> None:
     g.add_argument("--uncertainty", metavar="FILE",
                    help="a robust table: bounds on mass, supply pressure, valve dead times, friction and b (TOML, "
                         "see tools/robust.py); every entry holds for every plant of the set")
-    g.add_argument("--kernel", choices=("rk4", "dopri5"), default="rk4",
-                   help="stroke kernel: rk4 (fixed step, default) or dopri5 (adaptive, error-controlled)")
+    g.add_argument("--kernel", choices=("rk4", "dopri5"), default="dopri5",
+                   help="stroke kernel: dopri5 (adaptive, error-controlled to --rtol; the default: it shares a "
+                        "cylinder's steps between strokes and ends an impacts-only hold once the piston is pinned, "
+                        "the default table in under a minute) or rk4 (fixed step 0.1 ms, the plant node's "
+                        "arithmetic; the default table in about 10 minutes)")
     g.add_argument("--rtol", type=arg_number(1e-12, 1e-3, ""), default=1e-8, metavar="TOL",
                    help="relative tolerance of --kernel dopri5 (default 1e-8)")
     g.add_argument("--scheduler", metavar="ADDR",
