@@ -69,7 +69,7 @@ class FlashBanks:
         if not os.path.lexists(self.path(bank)):
             raise TableError("empty (erased)")
         try:   # a regular file of at most a bank, never through a symbolic link
-            data = read_input(self.path(bank), f"bank {bank}", self.bank_size, follow=False)
+            data = read_input(self.path(bank), "file", self.bank_size, follow=False)   # "bank a: file ...: why"
         except ParameterError as e:
             raise TableError(str(e)) from None
         if not data:

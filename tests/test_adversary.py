@@ -1207,3 +1207,13 @@ def test_firmware_takes_a_valve_name_as_plant_params_do():
     p = argparse.ArgumentParser()
     add_arguments(p)
     assert p.parse_args(["--valve", " 5/3-Closed"]).valve == "5/3-closed"
+
+
+def test_table_show_names_the_valve_and_dead_length_the_controller_checks(tmp_path, capsys):
+    from firmware_sim.table import pack
+    from test_acceptance import good_table
+    from tools.cli import main
+    f = tmp_path / "t.bin"
+    f.write_bytes(pack(good_table(seq=1)))
+    assert main(["table", "show", str(f)]) == 0
+    assert re.search(r"made for a 4/2 valve and a dead length x01 = \d+(\.\d+)? mm", capsys.readouterr().out)

@@ -322,7 +322,10 @@ def _do_show(args) -> int:
     if cyc is not None:
         print("  made for " + ("strokes from rest" if cyc.get("from_rest") else
                                f"cycles with a {float(cyc.get('dwell_s') or 0) * 1e3:g} ms dwell"))
+    from dbc.valves import VALVE_NAMES
     from firmware_sim.table import late_window
+    print(f"  made for a {VALVE_NAMES.get(t.valve, t.valve)} valve and a dead length x01 = {t.x01 * 1e3:g} mm "
+          "(the controller takes it for no other)")
     print(f"  made for a {float(md.get('scan_period', 1e-3)) * 1e3:g} ms scan"
           + (f" with the controller's compensation on (firmware --compensate): switching at most "
              f"{late_window(md) * 1e3:g} ms late" if md.get("compensated") is True else
