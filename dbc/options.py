@@ -306,8 +306,10 @@ def write_files(files: dict, option: str) -> list:
     file through a temporary file in its own directory, renamed over it only when every file of
     the set is complete (a symbolic link there is replaced, never written through; the old file
     stays whole until then); a special file that already exists (``/dev/null``) written in place.
-    On any error the temporary files are removed, nothing of the set is renamed, and
-    :class:`OutputError` names the option and the file.  Returns the paths."""
+    Every target is checked first (not a directory, a name its directory takes); an error while
+    writing removes the temporary files and renames nothing; a rename that still fails after
+    that (a disk error mid-way) leaves the set's earlier files renamed.  :class:`OutputError`
+    names the option and the file.  Returns the paths."""
     temps, done = {}, []
     for path in files:       # what a rename would trip on, before anything is written
         name = os.path.basename(path)
