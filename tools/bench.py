@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 import shutil
 import tempfile
 import threading
 import time
 from dataclasses import asdict, dataclass, field, replace
+from functools import cached_property
+from typing import Callable
 
 import can
 
@@ -24,16 +25,21 @@ import dbc
 from dbc.face import Command, ControllerState, modulus
 from dbc.errors import BenchError
 from dbc.options import number, whole
-from plant import ParameterError, from_user_units
+from plant import CylinderParams, ParameterError, from_user_units
 from tools.processes import NodeProcess, node_command
-from tools.recording import Recorder, check_log_path, foreign_frames, read_json
+from tools.recording import Recorder, check_log_path, read_json
 from tools.relay import Faults
-from tools.report import (APPROACH_SLACK, DIRECTION_PERSISTS, _decode_all, _explain, _learned_x1, faults_not_fired,  # noqa: F401
-                          _unsaturate_scan, analyse, unwrap_counter)
+from tools.report import BenchRun, analyse, bench_report
 
-__all__ = ["Scenario", "BenchError", "BenchResult", "run_bench", "analyse", "load_scenario"]
+__all__ = ["Scenario", "BenchError", "BenchResult", "run_bench", "analyse", "load_scenario", "resolve_coordinates",
+           "NodeFlag", "NODE_FLAGS", "node_args", "REALTIME_LATENCY"]
 
 log = logging.getLogger(__name__)
+
+
+#: the bus latency the realtime bench assumes, scan to valve [s] (the coordinates' rule and the
+#: compensating controller take it; lockstep has none)
+REALTIME_LATENCY = 0.2e-3
 
 
 @dataclass(frozen=True)
@@ -79,11 +85,30 @@ class Scenario:
     #: (a lockstep run on a virtual bus does not care; a real bus would lose frames)
     force_bus_load: bool = False
 
-    def validate(self) -> "Scenario":
-        """Every field of the right type, finite and in range, before anything starts."""
+    @cached_property
+    def cylinder(self) -> CylinderParams:
+        """The cylinder of ``params`` in SI units: converted (and checked, naming the field) here
+        only, once per scenario; every helper of the bench and the report uses this."""
         if not isinstance(self.params, dict):
             raise ParameterError(f"params must be a table of cylinder parameters, got {self.params!r}")
-        p = from_user_units(self.params)
+        return from_user_units(self.params)
+
+    @property
+    def latency(self) -> float:
+        """From the controller's scan to the plant applying its frame, on the bench's bus [s]:
+        none in lockstep (the plant steps on each frame), :data:`REALTIME_LATENCY` in realtime."""
+        return 0.0 if self.clock == "lockstep" else REALTIME_LATENCY
+
+    def replace(self, **changes) -> "Scenario":
+        """:func:`dataclasses.replace`, the converted cylinder kept while ``params`` stay."""
+        new = replace(self, **changes)
+        if "params" not in changes and "cylinder" in self.__dict__:
+            new.__dict__["cylinder"] = self.__dict__["cylinder"]
+        return new
+
+    def validate(self) -> "Scenario":
+        """Every field of the right type, finite and in range, before anything starts."""
+        p = self.cylinder
         number("scan period", self.period, 1e-4 - 1e-12, 0.1, "s")
         if self.clock not in ("lockstep", "realtime"):
             raise ParameterError(f"clock must be lockstep or realtime, got {self.clock!r}")
@@ -154,16 +179,15 @@ def resolve_coordinates(sc: Scenario) -> tuple[Scenario, str]:
         return sc, "as given"
     given = "extend" if sc.extend is not None else "retract" if sc.retract is not None else None
     from tools.table import coordinates_for
-    p = from_user_units(sc.params)
-    latency = 0.0 if sc.clock == "lockstep" else 0.2e-3
+    p = sc.cylinder
     if sc.compensate or sc.learn:
         # the controller places its edges early by the valve's dead times itself: it needs the
         # coordinates where the spool should move, i.e. those of the same valve switching at once
         # (the generator's rule for the real valve has the dead times in them already)
         p = replace(p, tau_on=0.0, tau_off=0.0)
-    e, r, info = coordinates_for(p, scan_period=sc.period, latency=latency, dwell=sc.dwell)
+    e, r, info = coordinates_for(p, scan_period=sc.period, latency=sc.latency, dwell=sc.dwell)
     um = lambda c: tuple(round(v * 1e3, 3) * 1e-3 for v in c)  # noqa: E731  (what the controller is told)
-    sc = replace(sc, extend=sc.extend or um(e), retract=sc.retract or um(r))
+    sc = sc.replace(extend=sc.extend or um(e), retract=sc.retract or um(r))
     if given:
         other = "retract" if given == "extend" else "extend"
         k = 1 if other == "retract" else 0
@@ -293,64 +317,111 @@ class BenchResult:
     frames: list = field(repr=False, default_factory=list)
 
 
-def _as_flashed(sc: Scenario) -> Scenario:
-    """With a flashed table the controller brakes where the table says: report against that."""
-    if not sc.flash_dir:
-        return sc
-    from firmware_sim.flash import FlashBanks
-    t = FlashBanks(sc.flash_dir).table
-    p = from_user_units(sc.params)
-    try:
-        e1, e2, r1, r2 = t.lookup(p.L, p.m, p.pm)
-    except (AttributeError, ValueError):   # no table, or outside its axes: the controller refuses
-        return replace(sc, extend=(math.nan, math.nan), retract=(math.nan, math.nan))
-    return replace(sc, extend=(e1, e2), retract=(r1, r2))
+# -- the nodes' command lines ----------------------------------------------------------------------
+@dataclass(frozen=True)
+class NodeFlag:
+    """One row of :data:`NODE_FLAGS`: a node option and how the scenario gives its value, in the
+    option's unit.  ``value(sc)``: None leaves the option out, True gives it alone, a list gives
+    ``--flag=item`` once per item, anything else ``--flag text``."""
+    nodes: tuple                                  #: "plant", "controller" or both
+    flag: str
+    value: Callable[[Scenario], object]
 
 
-def _flash_args(sc: Scenario) -> list[str]:
-    if not sc.flash_dir:
-        return []
-    p = from_user_units(sc.params)
-    # the bench's impact limit is the controller's for a table's promise too
-    return ["--flash", sc.flash_dir, "--mass", f"{p.m:g}", "--pressure", f"{p.pm * 1e-6:g}",
-            "--max-impact", f"{sc.max_impact:g}"]
+def _ms(seconds: float) -> str:
+    return f"{seconds * 1e3:g}"
 
 
-def _cylinder_args(sc: Scenario) -> list[str]:
-    """The stroke and dead length the controller checks every coordinate against (always: a
-    controller without them checks against the paper's 400 mm)."""
-    p = from_user_units(sc.params)
-    return ["--stroke", f"{p.L * 1e3:g}", "--x01", f"{p.x01 * 1e3:g}"]
+def _mm_pair(pair) -> str:
+    return f"{pair[0] * 1e3:.6f},{pair[1] * 1e3:.6f}"
 
 
-def _learning_args(sc: Scenario) -> list[str]:
-    """The controller's compensation and learning options: the valve's dead times as its data
-    sheet gives them (the cylinder's), the latency of the bench's bus (none in lockstep)."""
-    if not (sc.compensate or sc.learn):
-        return []
-    p = from_user_units(sc.params)
-    latency = 0.0 if sc.clock == "lockstep" else 0.2
-    out = ["--compensate", "--latency", f"{latency:g}", "--tau-on", f"{p.tau_on * 1e3:g}",
-           "--tau-off", f"{p.tau_off * 1e3:g}"]
-    if sc.learn:
-        out += ["--learn"]
-        d = sc.learned_dir or sc.flash_dir
-        if d:
-            out += ["--learned-dir", d]
-    return out
+def _cpu(sc: Scenario, node: str) -> str | None:
+    """A busy-waiting controller gets a CPU of its own (the last one) and the plant another (the
+    first), where there are two; otherwise they share what there is."""
+    cpus = sorted(os.sched_getaffinity(0)) if sc.busy_wait else []
+    if len(cpus) < 2:
+        return None
+    return str(cpus[0] if node == "plant" else cpus[-1])
 
 
-def _valve_name(sc: Scenario) -> str:
-    """The valve of the bench's cylinder, for the controller's outputs."""
+def _compensating(sc: Scenario) -> bool:
+    """The controller compensates the valve's dead times (learning does too)."""
+    return sc.compensate or sc.learn
+
+
+def _if_flash(text):
+    """With a flashed table only: the cylinder the controller looks up in it, and the bench's
+    impact limit as the largest promise it takes."""
+    return lambda sc: text(sc) if sc.flash_dir else None
+
+
+def _if_compensating(text):
+    """The valve's dead times as its data sheet gives them (the cylinder's) and the latency of
+    the bench's bus, for a compensating controller only."""
+    return lambda sc: text(sc) if _compensating(sc) else None
+
+
+_PLANT, _CONTROLLER, _BOTH = ("plant",), ("controller",), ("plant", "controller")
+
+#: every scenario field a node is told, and the option it becomes (the nodes' units: ms, mm,
+#: MPa, us); the bus and the statistics file are the run's, not the scenario's (:func:`_start`)
+NODE_FLAGS: tuple[NodeFlag, ...] = (
+    NodeFlag(_BOTH, "--clock", lambda sc: sc.clock),
+    NodeFlag(_BOTH, "--scan-period", lambda sc: _ms(sc.period)),
+    NodeFlag(_BOTH, "--poll-spin", lambda sc: f"{sc.poll_spin * 1e6:g}"),
+    # a node outlives a bench that could not stop it by no more than this
+    NodeFlag(_BOTH, "--duration", lambda sc: str(sc.timeout + 10)),
+    NodeFlag(_CONTROLLER, "--busy-wait", lambda sc: sc.busy_wait or None),
+    NodeFlag(_PLANT, "--cpu", lambda sc: _cpu(sc, "plant")),
+    NodeFlag(_CONTROLLER, "--cpu", lambda sc: _cpu(sc, "controller")),
+    # with a flashed table the controller's coordinates are the table's
+    NodeFlag(_CONTROLLER, "--extend", lambda sc: None if sc.flash_dir else _mm_pair(sc.extend)),
+    NodeFlag(_CONTROLLER, "--retract", lambda sc: None if sc.flash_dir else _mm_pair(sc.retract)),
+    NodeFlag(_CONTROLLER, "--dwell", lambda sc: _ms(sc.dwell)),
+    NodeFlag(_CONTROLLER, "--input-timeout", lambda sc: _ms(sc.input_timeout)),
+    NodeFlag(_CONTROLLER, "--watchdog-time", lambda sc: _ms(sc.watchdog_time) if sc.watchdog_time else None),
+    # the stroke and dead length the controller checks every coordinate against (always: a
+    # controller without them checks against the paper's 400 mm), the valve its outputs drive
+    NodeFlag(_CONTROLLER, "--stroke", lambda sc: f"{sc.cylinder.L * 1e3:g}"),
+    NodeFlag(_CONTROLLER, "--x01", lambda sc: f"{sc.cylinder.x01 * 1e3:g}"),
+    NodeFlag(_CONTROLLER, "--valve", lambda sc: _valve_name(sc.cylinder.valve)),
+    NodeFlag(_CONTROLLER, "--flash", _if_flash(lambda sc: sc.flash_dir)),
+    NodeFlag(_CONTROLLER, "--mass", _if_flash(lambda sc: f"{sc.cylinder.m:g}")),
+    NodeFlag(_CONTROLLER, "--pressure", _if_flash(lambda sc: f"{sc.cylinder.pm * 1e-6:g}")),
+    NodeFlag(_CONTROLLER, "--max-impact", _if_flash(lambda sc: f"{sc.max_impact:g}")),
+    NodeFlag(_CONTROLLER, "--compensate", _if_compensating(lambda sc: True)),
+    NodeFlag(_CONTROLLER, "--latency", _if_compensating(lambda sc: _ms(sc.latency))),
+    NodeFlag(_CONTROLLER, "--tau-on", _if_compensating(lambda sc: _ms(sc.cylinder.tau_on))),
+    NodeFlag(_CONTROLLER, "--tau-off", _if_compensating(lambda sc: _ms(sc.cylinder.tau_off))),
+    NodeFlag(_CONTROLLER, "--learn", lambda sc: sc.learn or None),
+    # the learned record: its own directory, else the flash's (validate: learned_dir needs learn)
+    NodeFlag(_CONTROLLER, "--learned-dir", lambda sc: (sc.learned_dir or sc.flash_dir or None) if sc.learn else None),
+    NodeFlag(_PLANT, "--param", lambda sc: [f"{k}={v}" for k, v in sc.params.items()]),
+)
+
+
+def _valve_name(code: int) -> str:
     from dbc.valves import VALVE_NAMES
-    return VALVE_NAMES[from_user_units(sc.params).valve]
+    return VALVE_NAMES[code]
 
 
-def _coordinate_args(sc: Scenario) -> list[str]:
-    if sc.flash_dir:
-        return []
-    return ["--extend", f"{sc.extend[0] * 1e3:.6f},{sc.extend[1] * 1e3:.6f}",
-            "--retract", f"{sc.retract[0] * 1e3:.6f},{sc.retract[1] * 1e3:.6f}"]
+def node_args(sc: Scenario, node: str) -> list[str]:
+    """The options that tell ``node`` ("plant" or "controller") the scenario, by :data:`NODE_FLAGS`."""
+    out = []
+    for row in NODE_FLAGS:
+        if node not in row.nodes:
+            continue
+        v = row.value(sc)
+        if v is None:
+            continue
+        if v is True:
+            out.append(row.flag)
+        elif isinstance(v, list):
+            out += [f"{row.flag}={item}" for item in v]
+        else:
+            out += [row.flag, str(v)]
+    return out
 
 
 def _cfg_dict(cfg: dbc.BusConfig) -> dict:
@@ -389,184 +460,192 @@ def _plant_bus(cfg: dbc.BusConfig) -> dbc.BusConfig:
     return dbc.BusConfig(channel=str(group), port=kw["port"] + 1 if kw["port"] < 65535 else kw["port"] - 1)
 
 
-def _busy_wait_args(sc: Scenario) -> tuple[list, list]:
-    """A busy-waiting controller gets a CPU of its own (the last one) and the plant another
-    (the first), where there are two; otherwise they share what there is."""
-    if not sc.busy_wait:
-        return [], []
-    cpus = sorted(os.sched_getaffinity(0))
-    if len(cpus) < 2:
-        return [], ["--busy-wait"]
-    return ["--cpu", str(cpus[0])], ["--busy-wait", "--cpu", str(cpus[-1])]
+# -- the run ---------------------------------------------------------------------------------------
+@dataclass
+class _Run:
+    """What a run starts, and :func:`_stop` stops: the node processes (the relay with faults on
+    the wire), the bench's bus and recorder, the nodes' statistics directory."""
+    sc: Scenario
+    ctrl_cfg: dbc.BusConfig
+    plant_cfg: dbc.BusConfig
+    work: str                                     #: the nodes' statistics files
+    stats: dict
+    plant: NodeProcess
+    fw: NodeProcess
+    relay: NodeProcess | None = None              #: made (and started) by :func:`_start`
+    log_path: str | None = None
+    log_extra: dict = field(default_factory=dict)
+    tap: _Tap = field(default_factory=lambda: _Tap())
+    own: list = field(default_factory=list)       #: the frames the bench sent: anything else is someone else's
+    bus: object = None
+    recorder: Recorder | None = None
+    t0: float = 0.0
+
+
+@dataclass
+class _Watch:
+    """How the watch of a run went (:func:`_supervise`)."""
+    outcome: str = "incomplete"
+    events: list = field(default_factory=list)
+    killed: set = field(default_factory=set)      #: the nodes the scenario killed
+    t_end: float | None = None                    #: from the cycles' command to the end [s]
+    seen_run: bool = False
+
+
+def _prepare(sc: Scenario, log_path: str | None) -> _Run:
+    """The command lines of both nodes (:data:`NODE_FLAGS`) and their statistics directory;
+    nothing started yet."""
+    ctrl_cfg = sc.bus
+    plant_cfg = _plant_bus(ctrl_cfg) if sc.faults.any_on_the_wire else ctrl_cfg
+    # a candump .log names its channel: the bus's own (python-can writes "vcan0" on any bus)
+    log_extra = {"channel": str(ctrl_cfg.kwargs()["channel"])} if log_path and log_path.lower().endswith(".log") \
+        else {}
+    plant_args = [*_bus_args(plant_cfg), *node_args(sc, "plant")]
+    fw_args = [*_bus_args(ctrl_cfg), *node_args(sc, "controller")]
+    work = tempfile.mkdtemp(prefix="pneumohil-bench-")
+    stats = {n: os.path.join(work, f"{n}.json") for n in ("plant", "controller", "relay")}
+    plant = NodeProcess(node_command("plant", *plant_args, "--stats", stats["plant"]), "plant")
+    fw = NodeProcess(node_command("firmware_sim", *fw_args, "--stats", stats["controller"]), "controller")
+    return _Run(sc, ctrl_cfg, plant_cfg, work, stats, plant, fw, log_path=log_path, log_extra=log_extra)
+
+
+def _start(run: _Run) -> None:
+    """The bus, the recorder (and the log writer), the relay and both nodes, until both are
+    heard on the bus (:func:`_wait_alive`).  Whatever it started, :func:`_stop` stops."""
+    sc = run.sc
+    run.t0 = time.monotonic()
+    run.bus = dbc.open_bus(run.ctrl_cfg)
+    writer = None
+    if run.log_path and sc.log_time == "wall":
+        writer = can.Logger(run.log_path, **run.log_extra)
+    run.recorder = Recorder(run.bus, [run.tap] + ([writer] if writer else [])).start()
+    if sc.faults.any_on_the_wire:
+        run.relay = NodeProcess(node_command(
+            "tools.relay", "--controller-bus", json.dumps(_cfg_dict(run.ctrl_cfg)),
+            "--plant-bus", json.dumps(_cfg_dict(run.plant_cfg)), "--faults", json.dumps(asdict(sc.faults)),
+            "--stats", run.stats["relay"], "--duration", str(sc.timeout + 10)), "relay").start()
+    run.plant.start()
+    run.fw.start()
+    _wait_alive(run.tap, run.plant, run.fw, timeout=30.0, recorder=run.recorder)
+
+
+def _supervise(run: _Run, progress=None) -> _Watch:
+    """Command the cycles, watch the run to its end (:func:`_watch`), then stop the controller
+    over the bus."""
+    sc = run.sc
+    w = _Watch()
+    t_cmd = time.monotonic()
+    for _ in range(3):  # the command may be lost on a lossy wire; the controller de-duplicates
+        run.own.append(_send(run.bus, "ControllerCommand", {"Command": int(Command.RUN_CYCLES), "CommandSeq": 1,
+                                                            "Cycles": sc.cycles, "PayloadMass": 0.0}))
+        time.sleep(0.01)
+    while w.outcome == "incomplete":
+        _watch(run, w, t_cmd, progress)
+    w.t_end = time.monotonic() - t_cmd
+    if w.outcome in ("controller FAULT", "controller stopped") or not run.plant.alive():
+        time.sleep(0.15)   # let the status and last frames of the fault arrive
+    if run.fw.alive():
+        run.own.append(_send(run.bus, "ControllerCommand", {"Command": int(Command.STOP), "CommandSeq": 2,
+                                                            "Cycles": 0, "PayloadMass": 0.0}))
+        time.sleep(0.05)
+    return w
+
+
+def _watch(run: _Run, w: _Watch, t_cmd: float, progress=None) -> None:
+    """One look at the run: the scenario's kills when due, then the first of its ends that has
+    come into ``w.outcome`` (else it stays "incomplete", after a short sleep)."""
+    sc, tap, fw, plant = run.sc, run.tap, run.fw, run.plant
+    now = time.monotonic()
+    t_run = now - t_cmd
+    want = 2 * sc.cycles
+    if progress:
+        progress(tap.strokes_done, want)
+    for who, at, proc in (("plant", sc.faults.kill_plant_at, plant), ("controller", sc.faults.kill_controller_at, fw)):
+        if at is not None and who not in w.killed and t_run >= at:
+            proc.proc.kill()
+            w.killed.add(who)
+            w.events.append(f"{who} killed by the scenario at {t_run:.3f} s")
+    st = tap.latest.get("ControllerStatus")
+    state = st[1]["State"] if st else None
+    if run.recorder.error is not None:
+        w.outcome = "recorder failed"
+        w.events.append(f"the recorder failed: {type(run.recorder.error).__name__}: {run.recorder.error}")
+    elif state == ControllerState.FAULT:
+        w.outcome = "controller FAULT"
+    elif state == ControllerState.STOP and st[1]["FaultCode"] and t_run > 0.2 and tap.strokes_done == 0:
+        w.outcome = "controller refused"
+    elif tap.strokes_done >= want:
+        w.outcome = "completed"
+        _settle(tap, sc, fw, plant)
+    elif state == ControllerState.STOP and w.seen_run:
+        w.outcome = "controller stopped"
+    elif not fw.alive():
+        w.outcome = "controller process ended"
+    elif not plant.alive() and "plant" not in w.killed:
+        w.outcome = "plant process ended"
+    elif now - run.t0 > sc.timeout:
+        w.outcome = "timeout"
+    else:
+        w.seen_run = w.seen_run or state == ControllerState.RUN
+        time.sleep(0.01)
+
+
+def _stop(run: _Run, ran: bool) -> None:
+    """Stop everything the run started, by its PID (always: after an error and Ctrl-C too);
+    without a run (``ran`` False) the nodes' statistics go with their directory."""
+    run.fw.stop()
+    run.plant.stop()
+    if run.relay:
+        run.relay.stop()
+    if run.recorder:
+        run.recorder.stop()   # also stops (flushes and closes) the log writer
+    if run.bus:
+        run.bus.shutdown()
+    if not ran:               # an error or Ctrl-C: the nodes' statistics are of no use now
+        shutil.rmtree(run.work, ignore_errors=True)
+
+
+def _processes(run: _Run) -> dict:
+    """Each process the run started: its PID, exit status, whether it still runs, and the tail of
+    what a node that failed said."""
+    procs = {"plant": run.plant, "controller": run.fw, **({"relay": run.relay} if run.relay else {})}
+    out = {name: {"pid": p.pid, "returncode": p.proc.returncode, "alive": p.alive()} for name, p in procs.items()}
+    for name in ("plant", "controller"):
+        err = procs[name].stderr.strip().splitlines()
+        if err and procs[name].proc.returncode not in (0, -9, -15):
+            out[name]["stderr_tail"] = err[-5:]
+    return out
 
 
 def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> BenchResult:
-    """Run the scenario; always stops every process it started (and a bench that is itself
-    killed takes them with it: :func:`dbc.nodecli.die_with_parent`)."""
+    """Run the scenario: start, supervise, stop (always: every process it started is stopped by
+    its PID, and a bench that is itself killed takes them with it:
+    :func:`dbc.nodecli.die_with_parent`), then the report of the recording
+    (:func:`tools.report.bench_report`)."""
     sc.validate()
     if log_path:
         check_log_path(log_path)
     sc, coords_note = resolve_coordinates(sc)
-    params_args = [f"--param={k}={v}" for k, v in sc.params.items()]
-    ctrl_cfg = sc.bus
-    wire_faults = sc.faults.any_on_the_wire
-    plant_cfg = _plant_bus(ctrl_cfg) if wire_faults else ctrl_cfg
-    per_ms = f"{sc.period * 1e3:g}"
-    spin = ["--poll-spin", f"{sc.poll_spin * 1e6:g}"]
-    plant_cpu, fw_extra = _busy_wait_args(sc)
-    work = tempfile.mkdtemp(prefix="pneumohil-bench-")
-    stats = {n: os.path.join(work, f"{n}.json") for n in ("plant", "controller", "relay")}
-    plant = NodeProcess(node_command("plant", *_bus_args(plant_cfg), "--clock", sc.clock, "--scan-period", per_ms,
-                                     "--duration", str(sc.timeout + 10), "--stats", stats["plant"], *spin,
-                                     *plant_cpu, *params_args), "plant")
-    fw = NodeProcess(node_command(
-        "firmware_sim", *_bus_args(ctrl_cfg), "--clock", sc.clock, "--scan-period", per_ms, *spin, *fw_extra,
-        *_coordinate_args(sc),
-        "--dwell", f"{sc.dwell * 1e3:g}", "--input-timeout", f"{sc.input_timeout * 1e3:g}",
-        *(["--watchdog-time", f"{sc.watchdog_time * 1e3:g}"] if sc.watchdog_time else []),
-        *_cylinder_args(sc), *_flash_args(sc), *_learning_args(sc), "--stats", stats["controller"],
-        "--valve", _valve_name(sc), "--duration", str(sc.timeout + 10)), "controller")
-    tap = _Tap()
-    own: list[tuple[int, bytes]] = []   # the frames the bench sent: anything else is someone else's
-    events = []
-    outcome = "incomplete"
-    t0 = time.monotonic()
-    bus = recorder = relay = None
+    run = _prepare(sc, log_path)
     ran = False
-    killed = set()
-    t_cmd, t_end = t0, None
     try:
-        bus = dbc.open_bus(ctrl_cfg)
-        writer = None
-        # a candump .log names its channel: the bus's own (python-can writes "vcan0" on any bus)
-        log_extra = {"channel": str(ctrl_cfg.kwargs()["channel"])} if log_path and log_path.lower().endswith(".log") \
-            else {}
-        if log_path and sc.log_time == "wall":
-            writer = can.Logger(log_path, **log_extra)
-        recorder = Recorder(bus, [tap] + ([writer] if writer else [])).start()
-        if wire_faults:
-            relay = NodeProcess(node_command(
-                "tools.relay", "--controller-bus", json.dumps(_cfg_dict(ctrl_cfg)),
-                "--plant-bus", json.dumps(_cfg_dict(plant_cfg)), "--faults", json.dumps(asdict(sc.faults)),
-                "--stats", stats["relay"], "--duration", str(sc.timeout + 10)), "relay").start()
-        plant.start()
-        fw.start()
-        _wait_alive(tap, plant, fw, timeout=30.0, recorder=recorder)
-        t_cmd = time.monotonic()
-        seq = 1
-        for _ in range(3):  # the command may be lost on a lossy wire; the controller de-duplicates
-            own.append(_send(bus, "ControllerCommand", {"Command": int(Command.RUN_CYCLES), "CommandSeq": seq, "Cycles": sc.cycles,
-                                                        "PayloadMass": 0.0}))
-            time.sleep(0.01)
-        want = 2 * sc.cycles
-        seen_run = False
-        while True:
-            now = time.monotonic()
-            t_run = now - t_cmd
-            if progress:
-                progress(tap.strokes_done, want)
-            for who, at, proc in (("plant", sc.faults.kill_plant_at, plant),
-                                  ("controller", sc.faults.kill_controller_at, fw)):
-                if at is not None and who not in killed and t_run >= at:
-                    proc.proc.kill()
-                    killed.add(who)
-                    events.append(f"{who} killed by the scenario at {t_run:.3f} s")
-            if recorder.error is not None:
-                outcome = "recorder failed"
-                events.append(f"the recorder failed: {type(recorder.error).__name__}: {recorder.error}")
-                break
-            st = tap.latest.get("ControllerStatus")
-            if st and st[1]["State"] == ControllerState.FAULT:
-                outcome = "controller FAULT"
-                break
-            if st and st[1]["State"] == ControllerState.STOP and st[1]["FaultCode"] and t_run > 0.2 and tap.strokes_done == 0:
-                outcome = "controller refused"
-                break
-            if tap.strokes_done >= want:
-                outcome = "completed"
-                _settle(tap, sc, fw, plant)
-                break
-            if st and st[1]["State"] == ControllerState.RUN:
-                seen_run = True
-            elif st and st[1]["State"] == ControllerState.STOP and seen_run:
-                outcome = "controller stopped"
-                break
-            if not fw.alive():
-                outcome = "controller process ended"
-                break
-            if not plant.alive() and "plant" not in killed:
-                outcome = "plant process ended"
-                break
-            if now - t0 > sc.timeout:
-                outcome = "timeout"
-                break
-            time.sleep(0.01)
-        t_end = time.monotonic() - t_cmd
-        if outcome in ("controller FAULT", "controller stopped") or not plant.alive():
-            time.sleep(0.15)   # let the status and last frames of the fault arrive
-        if fw.alive():
-            own.append(_send(bus, "ControllerCommand", {"Command": int(Command.STOP), "CommandSeq": 2, "Cycles": 0,
-                                                        "PayloadMass": 0.0}))
-            time.sleep(0.05)
+        _start(run)
+        w = _supervise(run, progress)
         ran = True
     finally:
-        fw.stop()
-        plant.stop()
-        if relay:
-            relay.stop()
-        if recorder:
-            recorder.stop()   # also stops (flushes and closes) the log writer
-        if bus:
-            bus.shutdown()
-        if not ran:           # an error or Ctrl-C: the nodes' statistics are of no use now
-            shutil.rmtree(work, ignore_errors=True)
+        _stop(run, ran)
     # the nodes' statistics, read before anything else can fail: the directory never stays behind
-    nodes = {n: read_json(stats[n]) for n in ("plant", "controller")}
-    relay_stats = read_json(stats["relay"]) if relay else None
-    shutil.rmtree(work, ignore_errors=True)
-    with tap.lock:
-        frames = list(tap.frames)
+    nodes = {n: read_json(run.stats[n]) for n in ("plant", "controller")}
+    relay_stats = read_json(run.stats["relay"]) if run.relay else None
+    shutil.rmtree(run.work, ignore_errors=True)
+    with run.tap.lock:
+        frames = list(run.tap.frames)
     if log_path and sc.log_time == "simulated":
-        _write_simulated(log_path, frames, sc.period, log_extra)
-    rep = analyse(frames, _as_flashed(sc))
-    # a timed fault the scenario asked for that never came (its instant after the run's end:
-    # lockstep runs faster than real time) is no clean run: the scenario did not happen as written.
-    # What fired: the processes killed, the counters the relay froze
-    fired = {f"kill_{who}_at" for who in killed} | (
-        {"freeze_counter_at"} if (relay_stats or {}).get("frozen") else set())
-    unfired = faults_not_fired(sc.faults, fired, t_end)
-    events += unfired
-    if outcome == "completed" and not all(r["ok"] for r in rep["strokes"]):
-        outcome = "impact limit exceeded"
-    if outcome == "completed" and unfired:
-        outcome = "fault not fired"
-    rep["outcome"] = outcome
-    rep["coordinates"] = coords_note
-    rep["wire"]["bus"] = ctrl_cfg.describe()
-    rep["wire"]["malformed_datagrams"] = sum(recorder.malformed.values())
-    rep["wire"]["malformed_reasons"] = dict(recorder.malformed)
-    rep["events"] = events + [f"fault on the wire: {d}" for d in sc.faults.describe()
-                              if not d.startswith("kill")]
-    if relay:
-        rep["relay"] = relay_stats
-    rep["nodes"] = {n: {k: v for k, v in r.items() if k in ("stats", "network", "commands_refused", "uds",
-                                                            "state", "fault", "table")}
-                    for n, r in nodes.items() if r}
-    rep["foreign_frames"] = foreign_frames(frames, own, sc.clock, nodes.get("plant"))
-    ctl = nodes.get("controller") or {}
-    _unsaturate_scan(rep["scan"], ctl.get("stats"))
-    _learned_x1(rep["strokes"], ctl.get("learning"))
-    rep["compensation"] = ctl.get("compensation")
-    rep["learning"] = ctl.get("learning")
-    rep["processes"] = {"plant": {"pid": plant.pid, "returncode": plant.proc.returncode, "alive": plant.alive()},
-                        "controller": {"pid": fw.pid, "returncode": fw.proc.returncode, "alive": fw.alive()}}
-    if relay:
-        rep["processes"]["relay"] = {"pid": relay.pid, "returncode": relay.proc.returncode, "alive": relay.alive()}
-    for name, proc in (("plant", plant), ("controller", fw)):
-        err = proc.stderr.strip().splitlines()
-        if err and proc.proc.returncode not in (0, -9, -15):
-            rep["processes"][name]["stderr_tail"] = err[-5:]
-    rep["explanation"] = _explain(rep, sc)
+        _write_simulated(log_path, frames, sc.period, run.log_extra)
+    rep = bench_report(frames, sc, BenchRun(
+        outcome=w.outcome, t_end=w.t_end, events=w.events, killed=w.killed, nodes=nodes, relay=relay_stats,
+        own=run.own, malformed=dict(run.recorder.malformed), coordinates=coords_note,
+        bus=run.ctrl_cfg.describe(), processes=_processes(run)))
     return BenchResult(sc, rep, log_path, frames)   # the scenario as run: its coordinates filled in
 
 

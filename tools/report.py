@@ -1,20 +1,94 @@
-"""The bench's report: pure functions of the recorded frames (and the scenario they were
-recorded for), nothing that starts, stops or waits.  :func:`analyse` makes the report of a run;
-``tools.bench`` records the frames and adds what only the processes know (their own statistics,
-which replace the wire's saturated counters, and what the controller learned)."""
+"""The bench's report: functions of the recorded frames (and the scenario they were recorded
+for), nothing that starts, stops or waits.  :func:`analyse` makes the report of the frames alone;
+:func:`bench_report` the whole report of a bench run, adding what only the processes know
+(:class:`BenchRun`: their own statistics, which replace the wire's saturated counters, what the
+controller learned, how the run ended)."""
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Callable
 
 import dbc
-from plant import from_user_units
 from dbc.face import ControllerState, ValvePhase, modulus, span
 
 if TYPE_CHECKING:  # pragma: no cover
     from tools.bench import Scenario
 
-__all__ = ["analyse", "unwrap_counter", "simulated_times", "faults_not_fired", "APPROACH_SLACK", "DIRECTION_PERSISTS"]
+__all__ = ["analyse", "bench_report", "BenchRun", "unwrap_counter", "simulated_times", "faults_not_fired",
+           "APPROACH_SLACK", "DIRECTION_PERSISTS"]
+
+
+@dataclass
+class BenchRun:
+    """What the bench knows of a run beside its recorded frames (:func:`bench_report`)."""
+    outcome: str                                  #: how the watch ended: "completed", "timeout", ...
+    t_end: float | None = None                    #: from the cycles' command to that end [s]
+    events: list = field(default_factory=list)    #: what happened during the run, a line each
+    killed: set = field(default_factory=set)      #: the nodes the scenario killed ("plant", "controller")
+    nodes: dict = field(default_factory=dict)     #: each node's own statistics {"plant": .., "controller": ..}
+    relay: dict | None = None                     #: the relay's statistics; None: no relay ran
+    own: list = field(default_factory=list)       #: the frames the bench sent [(id, data)]
+    malformed: dict = field(default_factory=dict)  #: the recorder's malformed datagrams, by reason
+    coordinates: str = ""                         #: where the braking coordinates came from
+    bus: str = ""                                 #: the bench's bus, described
+    processes: dict = field(default_factory=dict)  #: {name: {"pid", "returncode", "alive"[, "stderr_tail"]}}
+
+
+#: the keys of a node's statistics that the report keeps
+_NODE_KEYS = ("stats", "network", "commands_refused", "uds", "state", "fault", "table")
+
+
+def bench_report(frames: list, sc: Scenario, run: BenchRun) -> dict:
+    """The report of a bench run: :func:`analyse` of the frames (against the flashed table's
+    coordinates, where the controller ran one), its outcome judged (a stroke over the impact
+    limit, a timed fault that never fired), the foreign frames, and what the processes reported."""
+    from tools.recording import foreign_frames
+    rep = analyse(frames, _as_flashed(sc))
+    # a timed fault the scenario asked for that never came (its instant after the run's end:
+    # lockstep runs faster than real time) is no clean run: the scenario did not happen as written.
+    # What fired: the processes killed, the counters the relay froze
+    fired = {f"kill_{who}_at" for who in run.killed} | (
+        {"freeze_counter_at"} if (run.relay or {}).get("frozen") else set())
+    unfired = faults_not_fired(sc.faults, fired, run.t_end)
+    outcome = run.outcome
+    if outcome == "completed" and not all(r["ok"] for r in rep["strokes"]):
+        outcome = "impact limit exceeded"
+    if outcome == "completed" and unfired:
+        outcome = "fault not fired"
+    rep["outcome"] = outcome
+    rep["coordinates"] = run.coordinates
+    rep["wire"]["bus"] = run.bus
+    rep["wire"]["malformed_datagrams"] = sum(run.malformed.values())
+    rep["wire"]["malformed_reasons"] = dict(run.malformed)
+    rep["events"] = run.events + unfired + [f"fault on the wire: {d}" for d in sc.faults.describe()
+                                            if not d.startswith("kill")]
+    if run.relay is not None:
+        rep["relay"] = run.relay
+    rep["nodes"] = {n: {k: v for k, v in r.items() if k in _NODE_KEYS} for n, r in run.nodes.items() if r}
+    rep["foreign_frames"] = foreign_frames(frames, run.own, sc.clock, run.nodes.get("plant"))
+    ctl = run.nodes.get("controller") or {}
+    _unsaturate_scan(rep["scan"], ctl.get("stats"))
+    _learned_x1(rep["strokes"], ctl.get("learning"))
+    rep["compensation"] = ctl.get("compensation")
+    rep["learning"] = ctl.get("learning")
+    rep["processes"] = run.processes
+    rep["explanation"] = _explain(rep, sc)
+    return rep
+
+
+def _as_flashed(sc: Scenario) -> Scenario:
+    """With a flashed table the controller brakes where the table says: report against that."""
+    if not sc.flash_dir:
+        return sc
+    from firmware_sim.flash import FlashBanks
+    t = FlashBanks(sc.flash_dir).table
+    p = sc.cylinder
+    try:
+        e1, e2, r1, r2 = t.lookup(p.L, p.m, p.pm)
+    except (AttributeError, ValueError):   # no table, or outside its axes: the controller refuses
+        return sc.replace(extend=(math.nan, math.nan), retract=(math.nan, math.nan))
+    return sc.replace(extend=(e1, e2), retract=(r1, r2))
 
 
 def _decode_all(frames):
@@ -90,21 +164,75 @@ def _stroke_windows(valves):
     return out
 
 
-def _stroke_report(ext, x1, x2, cap, valves, i0, i1, kin, pstat, status_before, tv, lock, max_impact,
-                   frame_interval=1e-3):
+@dataclass(frozen=True)
+class _Frames:
+    """What every stroke of a report is read from: the frames that are in sequence and plausible,
+    the time base, and the run's limits."""
+    valves: list                    #: [(t, values)] of the ValveCommand frames
+    kin: list                       #: ... PlantKinematics
+    pstat: list                     #: ... PlantStatus
+    tv: Callable                    #: a valve frame's index -> its time [s] (the scan grid in lockstep)
+    lock: bool                      #: lockstep (else realtime: wall time)
+    interval: float                 #: between two kinematics frames [s]
+    max_impact: float               #: the limit a stroke's impacts are judged by [m/s]
+
+
+@dataclass(frozen=True)
+class _Stroke:
+    """One stroke's window: valve frames i0..i1-1, towards the cap at ``cap`` [m]."""
+    ext: bool
+    x1: float
+    x2: float
+    cap: float
+    i0: int
+    i1: int
+    status_before: int | None       #: the plant's impact count before the window
+
+
+def _stroke_report(fr: _Frames, s: _Stroke) -> dict:
     """One stroke's row, from the frames of its window (valve frames i0..i1-1)."""
-    wall0 = valves[i0][0]
-    wall1 = valves[i1][0] if i1 < len(valves) else float("inf")
-    ks = [(t, v) for t, v in kin if wall0 <= t < wall1]
-    own = (lambda v: v["EndExtended"]) if ext else (lambda v: v["EndRetracted"])
-    sgn = 1.0 if ext else -1.0
-    # before the arrival: the largest reverse travel; after it: the travel back from the cap
-    # and, from the same frames, the speed with which the piston came to either cap each time:
-    # the last position frame before a switch closes (a cross-check of the plant's impact
-    # reports, which carry no counter of their own and can be forged or lost)
+    valves = fr.valves
+    wall0 = valves[s.i0][0]
+    wall1 = valves[s.i1][0] if s.i1 < len(valves) else float("inf")
+    ks = [(t, v) for t, v in fr.kin if wall0 <= t < wall1]
+    sgn = 1.0 if s.ext else -1.0
+    reb, arrive, back, approach = _travel(ks, s, sgn)
+    impacts, vmax, first = _impacts(fr.pstat, wall0, wall1, s)
+    first, vmax = _worst_impacts(first, vmax, arrive, approach, APPROACH_SLACK * max(1.0, fr.interval / 1e-3))
+    row = {"direction": "extend" if s.ext else "retract", "x1_mm": s.x1 * 1e3, "x2_mm": s.x2 * 1e3,
+           "reached": arrive is not None, "impact_velocity_m_s": first, "max_impact_m_s": vmax,
+           "impacts": impacts, "rebound_mm": reb * 1e3,
+           "travel_back_mm": back * 1e3 if arrive is not None else None,
+           "stroke_time_s": None, "braking_start_time_s": None, "braking_start_position_mm": None,
+           "switching_error_mm": None, "reaction_latency_ms": None}
+    if arrive is not None:
+        if fr.lock:
+            j = next((k for k in range(s.i0, len(valves)) if valves[k][0] >= arrive[0]), len(valves) - 1)
+            row["stroke_time_s"] = fr.tv(j) - fr.tv(s.i0)
+        else:
+            row["stroke_time_s"] = arrive[0] - wall0
+    _braking(row, fr, s, ks, sgn)
+    why = None
+    if arrive is None:
+        why = "did not arrive at its end cap"
+    elif vmax is not None and vmax > fr.max_impact:
+        why = (f"hit the cap at {vmax:.3f} m/s, above the limit of {fr.max_impact:g} m/s"
+               + (f" (it turned back {reb * 1e3:.1f} mm before it arrived)" if reb > 1e-3 else "")
+               + (f" ({impacts} impacts)" if impacts > 1 else ""))
+    row["ok"] = why is None
+    row["failure"] = why
+    return row
+
+
+def _travel(ks: list, s: _Stroke, sgn: float):
+    """(rebound, arrival, travel back, approach speeds) of a stroke's kinematics frames ``ks``:
+    before the arrival the largest reverse travel [m]; the arrival (t, values) or None; after it
+    the travel back from the cap [m]; and, from the same frames, the speed with which the piston
+    came to either cap each time: the last position frame before a switch closes (a cross-check
+    of the plant's impact reports, which carry no counter of their own and can be forged or lost)."""
+    own = (lambda v: v["EndExtended"]) if s.ext else (lambda v: v["EndRetracted"])
     reb, run, arrive, back = 0.0, None, None, 0.0
     approach = []
-    slack = APPROACH_SLACK * max(1.0, frame_interval / 1e-3)
     prev_v = None
     prev_at = None
     for t, v in ks:
@@ -120,9 +248,14 @@ def _stroke_report(ext, x1, x2, cap, valves, i0, i1, kin, pstat, status_before, 
             if own(v):
                 arrive = (t, v)
         else:
-            back = max(back, sgn * (cap - x))
-    # impacts on either stop, from the plant's status frames (count deltas modulo the counter)
-    prev = status_before
+            back = max(back, sgn * (s.cap - x))
+    return reb, arrive, back, approach
+
+
+def _impacts(pstat: list, wall0: float, wall1: float, s: _Stroke):
+    """(count, fastest, first on the stroke's own cap) of the impacts on either stop in the
+    window, from the plant's status frames (count deltas modulo the counter)."""
+    prev = s.status_before
     impacts, vmax, first = 0, None, None
     for t, v in pstat:
         if not wall0 <= t < wall1:
@@ -135,8 +268,14 @@ def _stroke_report(ext, x1, x2, cap, valves, i0, i1, kin, pstat, status_before, 
         impacts += d
         vi = v["ImpactVelocity"]
         vmax = vi if vmax is None else max(vmax, vi)
-        if first is None and v["ImpactStop"] == (2 if ext else 1):
+        if first is None and v["ImpactStop"] == (2 if s.ext else 1):
             first = vi
+    return impacts, vmax, first
+
+
+def _worst_impacts(first, vmax, arrive, approach: list, slack: float):
+    """(arrival impact, largest impact) [m/s] as the report believes them: the plant's reports
+    held against the approach speeds the position frames show."""
     if first is None and arrive is not None:     # the switch closed before the piston touched
         first = abs(arrive[1]["Velocity"])
     if first is not None and approach:
@@ -147,41 +286,27 @@ def _stroke_report(ext, x1, x2, cap, valves, i0, i1, kin, pstat, status_before, 
         vmax = first if vmax is None else max(vmax, first)
     if approach:
         vmax = max(vmax or 0.0, max(approach) - slack)
-    row = {"direction": "extend" if ext else "retract", "x1_mm": x1 * 1e3, "x2_mm": x2 * 1e3,
-           "reached": arrive is not None, "impact_velocity_m_s": first, "max_impact_m_s": vmax,
-           "impacts": impacts, "rebound_mm": reb * 1e3,
-           "travel_back_mm": back * 1e3 if arrive is not None else None,
-           "stroke_time_s": None, "braking_start_time_s": None, "braking_start_position_mm": None,
-           "switching_error_mm": None, "reaction_latency_ms": None}
-    if arrive is not None:
-        if lock:
-            j = next((k for k in range(i0, len(valves)) if valves[k][0] >= arrive[0]), len(valves) - 1)
-            row["stroke_time_s"] = tv(j) - tv(i0)
-        else:
-            row["stroke_time_s"] = arrive[0] - wall0
-    brake = next((k for k in range(i0, i1) if valves[k][1]["Phase"] == ValvePhase.BRAKING), None)
-    if brake is not None:
-        # a timestamped edge switches the valve EdgeOffset after its frame
-        edge = valves[brake][1].get("EdgeOffset", 0) * 1e-6
-        row["braking_start_time_s"] = tv(brake) - tv(i0) + edge
-        seen = [(t, v) for t, v in ks if t <= valves[brake][0]]
-        if seen:
-            xb = seen[-1][1]["Position"] * 1e-3 + seen[-1][1]["Velocity"] * edge
-            row["braking_start_position_mm"] = xb * 1e3
-            row["switching_error_mm"] = (xb - x1) * 1e3 * sgn
-            first_past = next((t for t, v in ks if sgn * (v["Position"] * 1e-3 - x1) >= 0), None)
-            if first_past is not None:
-                row["reaction_latency_ms"] = (valves[brake][0] - first_past) * 1e3
-    why = None
-    if arrive is None:
-        why = "did not arrive at its end cap"
-    elif vmax is not None and vmax > max_impact:
-        why = (f"hit the cap at {vmax:.3f} m/s, above the limit of {max_impact:g} m/s"
-               + (f" (it turned back {reb * 1e3:.1f} mm before it arrived)" if reb > 1e-3 else "")
-               + (f" ({impacts} impacts)" if impacts > 1 else ""))
-    row["ok"] = why is None
-    row["failure"] = why
-    return row
+    return first, vmax
+
+
+def _braking(row: dict, fr: _Frames, s: _Stroke, ks: list, sgn: float) -> None:
+    """The braking start of a stroke's row: when and where, its switching error, the reaction
+    latency (from the first kinematics frame past x1 to the braking frame)."""
+    valves = fr.valves
+    brake = next((k for k in range(s.i0, s.i1) if valves[k][1]["Phase"] == ValvePhase.BRAKING), None)
+    if brake is None:
+        return
+    # a timestamped edge switches the valve EdgeOffset after its frame
+    edge = valves[brake][1].get("EdgeOffset", 0) * 1e-6
+    row["braking_start_time_s"] = fr.tv(brake) - fr.tv(s.i0) + edge
+    seen = [(t, v) for t, v in ks if t <= valves[brake][0]]
+    if seen:
+        xb = seen[-1][1]["Position"] * 1e-3 + seen[-1][1]["Velocity"] * edge
+        row["braking_start_position_mm"] = xb * 1e3
+        row["switching_error_mm"] = (xb - s.x1) * 1e3 * sgn
+        first_past = next((t for t, v in ks if sgn * (v["Position"] * 1e-3 - s.x1) >= 0), None)
+        if first_past is not None:
+            row["reaction_latency_ms"] = (valves[brake][0] - first_past) * 1e3
 
 
 def _sequenced(dec, name, field, mod, clock, contested: dict | None = None):
@@ -424,38 +549,69 @@ def analyse(frames: list, sc: Scenario) -> dict:
     status = [(t, v) for t, n, v in dec if n == "ControllerStatus"]
     pstat = [(t, v) for t, n, v in dec if n == "PlantStatus"]
     air = [(t, v) for t, n, v in dec if n == "PlantAir"]
-    cap = from_user_units(sc.params)
+    cap = sc.cylinder
     interval = sc.period if lock else (dbc.face.cycle_time("PlantKinematics") or 1e-3)
     # a value the plant cannot have (a corrupted frame) never becomes a figure: dropped, counted
     # (the wire's own figures, below, are of every valve frame in sequence, kept or not)
     wire_valves = valves
     valves, kin, pstat, air, implausible = _implausible(valves, kin, pstat, air, cap, interval, T)
     t_first = frames[0].timestamp if frames else 0.0
-    # a time base: the scan grid in lockstep (what the plant simulated), wall time in realtime
+    fr = _Frames(valves, kin, pstat, _time_base(valves, lock, T, t_first), lock, interval, sc.max_impact)
+    out = _strokes(fr, air, sc)
+    # lockstep runs on simulated time (the scan counters), realtime on the wall clock: one key each
+    wire = {**_wire_figures(frames, wire_valves, sc),
+            "malformed": malformed, "unknown": unknown,
+            "plant_reported_malformed": pstat[-1][1]["MalformedCount"] if pstat else None,
+            # frames left out: a counter two contents claim; values the plant cannot have
+            "contested_frames": contested,
+            "implausible_frames": {k: len(d) for k, d in implausible.items()},
+            "implausible_examples": [{"t_s": round(t - t_first, 4), "message": k, "what": w}
+                                     for k, d in implausible.items() for t, w in d[:3]]}
+    nl = [r["air_supply_nl"] for r in out]
+    air_bill = {"air_supply_nl": round(sum(nl), 3) if nl and None not in nl else None,
+                "air_supply_nl_per_cycle": round(sum(nl) / sc.cycles, 3) if len(nl) == 2 * sc.cycles
+                and None not in nl else None}
+    return {"clock": sc.clock, "scan_period_ms": T * 1e3, "cycles": sc.cycles, "strokes": out,
+            "air": air_bill, "scan": _scan_figures(status, wire_valves), "wire": wire}
+
+
+def _time_base(valves: list, lock: bool, period: float, t_first: float) -> Callable:
+    """A valve frame's index -> its time [s]: the scan grid in lockstep (what the plant
+    simulated), wall time from the first frame in realtime."""
     scan_no = unwrap_counter([v["ScanCounter"] for _, v in valves])
     if lock and valves:
         def tv(i):
-            return scan_no[i] * T
+            return scan_no[i] * period
     else:
         def tv(i):
             return valves[i][0] - t_first
+    return tv
+
+
+def _strokes(fr: _Frames, air: list, sc: Scenario) -> list:
+    """A row per stroke (:func:`_stroke_report`), with its supply air; a stroke beyond those the
+    bench commanded is reported, not judged, unless it hit hard."""
+    valves, cap = fr.valves, sc.cylinder
     windows = _stroke_windows(valves)
     out = []
     for n, (d, i0) in enumerate(windows):
         i1 = windows[n + 1][1] if n + 1 < len(windows) else len(valves)
         ext = d == 1
         x1, x2 = sc.extend if ext else sc.retract
-        before = [v["ImpactCount"] for t, v in pstat if t < valves[i0][0]]
-        out.append(_stroke_report(ext, x1, x2, cap.x_end if ext else cap.x_start, valves, i0, i1, kin, pstat,
-                                  before[-1] if before else None, tv, lock, sc.max_impact,
-                                  frame_interval=interval))
+        before = [v["ImpactCount"] for t, v in fr.pstat if t < valves[i0][0]]
+        out.append(_stroke_report(fr, _Stroke(ext, x1, x2, cap.x_end if ext else cap.x_start, i0, i1,
+                                              before[-1] if before else None)))
         out[-1].update(_air_of_window(air, valves[i0][0], valves[i1][0] if i1 < len(valves) else math.inf, cap))
         out[-1]["commanded"] = n < 2 * sc.cycles
         if not out[-1]["commanded"] and not out[-1]["reached"]:
             # a stroke the bench did not command (someone else's command: see foreign_frames),
             # cut short when the run ended: reported, not judged; one that hit hard still fails
             out[-1]["ok"], out[-1]["failure"] = True, None
-    # scan statistics, from the controller's status frames and the valve frames' arrival
+    return out
+
+
+def _scan_figures(status: list, wire_valves: list) -> dict:
+    """Scan statistics, from the controller's status frames and the valve frames' arrival."""
     scan = {}
     if status:
         scan["max_scan_time_ms"] = max(v["MaxScanTime"] for _, v in status)
@@ -471,7 +627,14 @@ def analyse(frames: list, sc: Scenario) -> dict:
         gaps = sorted(wire_valves[i + 1][0] - wire_valves[i][0] for i in range(len(wire_valves) - 1))
         scan["valve_interval_ms"] = {"p50": gaps[len(gaps) // 2] * 1e3, "p99": gaps[int(len(gaps) * 0.99)] * 1e3,
                                      "max": gaps[-1] * 1e3}
-    # the wire
+    return scan
+
+
+def _wire_figures(frames: list, wire_valves: list, sc: Scenario) -> dict:
+    """The wire: frames, duration (simulated in lockstep, wall in realtime), bus load, the valve
+    frames missing, repeated and late."""
+    T = sc.period
+    lock = sc.clock == "lockstep"
     dur = (frames[-1].timestamp - frames[0].timestamp) if len(frames) > 1 else 0.0
     bits = sum(dbc.frame_bits_worst_case(len(f.data), f.is_extended_id) for f in frames if len(f.data) <= 8)
     counters = [v["ScanCounter"] for _, v in wire_valves]
@@ -485,24 +648,10 @@ def analyse(frames: list, sc: Scenario) -> dict:
     late = 0
     if not lock and len(wire_valves) > 1:
         late = sum(1 for i in range(len(wire_valves) - 1) if wire_valves[i + 1][0] - wire_valves[i][0] > 1.5 * T)
-    # lockstep runs on simulated time (the scan counters), realtime on the wall clock: one key each
-    wire = {"frames": len(frames), "duration_simulated_s": dur if lock else None,
+    return {"frames": len(frames), "duration_simulated_s": dur if lock else None,
             "duration_wall_s": None if lock else dur, "bitrate_bit_s": sc.bitrate,
             "bus_load_percent": 100.0 * (bits / dur / sc.bitrate) if dur > 0 else 0.0,
-            "valve_frames_missing": missing, "valve_frames_repeated": repeated, "valve_frames_late": late,
-            "malformed": malformed, "unknown": unknown,
-            "plant_reported_malformed": pstat[-1][1]["MalformedCount"] if pstat else None,
-            # frames left out: a counter two contents claim; values the plant cannot have
-            "contested_frames": contested,
-            "implausible_frames": {k: len(d) for k, d in implausible.items()},
-            "implausible_examples": [{"t_s": round(t - t_first, 4), "message": k, "what": w}
-                                     for k, d in implausible.items() for t, w in d[:3]]}
-    nl = [r["air_supply_nl"] for r in out]
-    air_bill = {"air_supply_nl": round(sum(nl), 3) if nl and None not in nl else None,
-                "air_supply_nl_per_cycle": round(sum(nl) / sc.cycles, 3) if len(nl) == 2 * sc.cycles
-                and None not in nl else None}
-    return {"clock": sc.clock, "scan_period_ms": T * 1e3, "cycles": sc.cycles, "strokes": out,
-            "air": air_bill, "scan": scan, "wire": wire}
+            "valve_frames_missing": missing, "valve_frames_repeated": repeated, "valve_frames_late": late}
 
 
 def _learned_x1(strokes: list, learning: dict | None) -> None:
