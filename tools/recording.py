@@ -164,18 +164,37 @@ def foreign_frames(frames: list, own: list, clock: str, plant_report: dict | Non
     * two consecutive frames with the same counter and different content.
 
     Returns {"count": n, "by_kind": {...}, "frames": [the first MAX_FOREIGN], "effect": text}."""
-    t_first = frames[0].timestamp if frames else 0.0
-    left = Counter(own)
-    items: list[dict] = []
-    kinds: Counter = Counter()
+    found = _Foreign(frames[0].timestamp if frames else 0.0)
+    status, series = _status_and_series(frames)
+    _commands_not_sent(frames, own, status, found)
+    for name, field in (("ValveCommand", "ScanCounter"), ("PlantKinematics", "Seq")):
+        _out_of_sequence(series[name], name, field, clock, found)
+    effect = None
+    if plant_report and plant_report.get("stats"):
+        ps = plant_report["stats"]
+        effect = (f"the plant ignored {ps.get('out_of_sequence', 0)} out-of-sequence valve frame(s) "
+                  f"and followed {ps.get('resyncs', 0)} new sequence(s)")
+    return {"count": sum(found.kinds.values()), "by_kind": dict(found.kinds), "frames": found.items,
+            **({"plant": effect} if effect else {})}
 
-    def note(kind, t, message, what, effect=None):
-        kinds[kind] += 1
-        if len(items) < MAX_FOREIGN:
-            items.append({"kind": kind, "t_s": round(t - t_first, 4), "message": message, "what": what,
-                          **({"effect": effect} if effect else {})})
 
-    cmd_id = dbc.message("ControllerCommand").frame_id
+class _Foreign:
+    """The foreign frames found: counted by kind, the first MAX_FOREIGN kept."""
+
+    def __init__(self, t_first: float):
+        self.t_first = t_first
+        self.items: list[dict] = []
+        self.kinds: Counter = Counter()
+
+    def note(self, kind, t, message, what, effect=None) -> None:
+        self.kinds[kind] += 1
+        if len(self.items) < MAX_FOREIGN:
+            self.items.append({"kind": kind, "t_s": round(t - self.t_first, 4), "message": message, "what": what,
+                               **({"effect": effect} if effect else {})})
+
+
+def _status_and_series(frames: list):
+    """([(t, controller state)], {"ValveCommand": [(t, values, data)], "PlantKinematics": [...]})."""
     status = []
     series = {"ValveCommand": [], "PlantKinematics": []}
     for f in frames:
@@ -189,6 +208,14 @@ def foreign_frames(frames: list, own: list, clock: str, plant_report: dict | Non
             status.append((f.timestamp, v["State"]))
         elif name in series:
             series[name].append((f.timestamp, v, bytes(f.data)))
+    return status, series
+
+
+def _commands_not_sent(frames: list, own: list, status: list, found: _Foreign) -> None:
+    """Every ControllerCommand the bench did not send (``own``), with what the controller's state
+    did within half a second of it."""
+    left = Counter(own)
+    cmd_id = dbc.message("ControllerCommand").frame_id
     for f in frames:
         if f.arbitration_id != cmd_id or f.is_extended_id:
             continue
@@ -206,30 +233,25 @@ def foreign_frames(frames: list, own: list, clock: str, plant_report: dict | Non
         changed = next((s for s in after if s != was), None)
         effect = (f"the controller went from {STATE_NAMES[was]} to {STATE_NAMES[changed]}"
                   if changed is not None and was is not None else "no change of the controller's state seen")
-        note("command not sent by the bench", f.timestamp, "ControllerCommand",
-             f"{COMMAND_NAMES.get(int(v['Command']), v['Command'])} (CommandSeq {int(v['CommandSeq'])})", effect)
-    for name, field in (("ValveCommand", "ScanCounter"), ("PlantKinematics", "Seq")):
-        mod = dbc.face.modulus(name, field)
-        seq = series[name]
-        cur = None
-        for i, verdict in in_sequence(seq, field, mod, sequence_window(clock, mod)):
-            t, v, _ = seq[i]
-            c = int(v[field])
-            if verdict == "same counter, other content":
-                note(verdict, t, name, f"{field} {c} again with other signals")
-            elif verdict == "out of sequence":
-                off = (c - cur) % mod
-                off = off if off < mod // 2 else off - mod
-                note(verdict, t, name, f"{field} {c}, {abs(off)} {'ahead of' if off > 0 else 'behind'} "
-                                       f"the sequence at {cur}")
-            elif verdict == "counter jump":
-                note(verdict, t, name, f"{field} jumped from {cur} to {c} and went on from there")
-            if verdict in (None, "counter jump"):
-                cur = c
-    effect = None
-    if plant_report and plant_report.get("stats"):
-        ps = plant_report["stats"]
-        effect = (f"the plant ignored {ps.get('out_of_sequence', 0)} out-of-sequence valve frame(s) "
-                  f"and followed {ps.get('resyncs', 0)} new sequence(s)")
-    return {"count": sum(kinds.values()), "by_kind": dict(kinds), "frames": items,
-            **({"plant": effect} if effect else {})}
+        found.note("command not sent by the bench", f.timestamp, "ControllerCommand",
+                   f"{COMMAND_NAMES.get(int(v['Command']), v['Command'])} (CommandSeq {int(v['CommandSeq'])})", effect)
+
+
+def _out_of_sequence(seq: list, name: str, field: str, clock: str, found: _Foreign) -> None:
+    """The frames of one counter's series ``seq`` [(t, values, data)] that are not in its sequence."""
+    mod = dbc.face.modulus(name, field)
+    cur = None
+    for i, verdict in in_sequence(seq, field, mod, sequence_window(clock, mod)):
+        t, v, _ = seq[i]
+        c = int(v[field])
+        if verdict == "same counter, other content":
+            found.note(verdict, t, name, f"{field} {c} again with other signals")
+        elif verdict == "out of sequence":
+            off = (c - cur) % mod
+            off = off if off < mod // 2 else off - mod
+            found.note(verdict, t, name, f"{field} {c}, {abs(off)} {'ahead of' if off > 0 else 'behind'} "
+                                         f"the sequence at {cur}")
+        elif verdict == "counter jump":
+            found.note(verdict, t, name, f"{field} jumped from {cur} to {c} and went on from there")
+        if verdict in (None, "counter jump"):
+            cur = c
