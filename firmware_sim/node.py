@@ -10,6 +10,7 @@ payload mass (applied between strokes) are always taken.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import json
@@ -18,6 +19,7 @@ import math
 import threading
 import time
 from collections import Counter, deque
+from dataclasses import dataclass
 
 from dbc import Network, add_bus_options, bus_config_from_args, open_bus, poll_spin_from_args
 from dbc.face import Command, cycle_time, edge_microseconds, saturate, wrap
@@ -34,7 +36,8 @@ from .security import DEFAULT_SECRET
 from .states import Event, State
 from .table import DEFAULT_MAX_IMPACT, MIN_ACCELERATION, check_promise
 
-__all__ = ["ControllerIO", "ControllerNode", "add_arguments", "run_from_args", "main", "parse_pair_mm"]
+__all__ = ["ControllerIO", "ControllerNode", "ControllerSettings", "add_arguments", "run_from_args",
+           "settings_from_args", "main", "parse_pair_mm"]
 
 log = logging.getLogger(__name__)
 
@@ -201,77 +204,99 @@ class ControllerIO:
             engine.rejected_events += 1
 
 
+@dataclass(frozen=True)
+class ControllerSettings:
+    """What a :class:`ControllerNode` is made of beside its bus, coordinates and scan engine."""
+    dwell_scans: int = 0                          #: scans a cycle dwells at each end
+    flash_dir: str | None = None                  #: emulated flash (two banks): coordinates from its table
+    cylinder: tuple | None = None                 #: (stroke [m], mass [kg], pressure [Pa]) for the table
+    secret: bytes | None = DEFAULT_SECRET         #: the security-access secret (None: access refused)
+    dead_length: float = 0.01                     #: x01 [m]: the stroke runs x01 .. L - x01
+    valve_type: int = 0                           #: the valve the outputs drive (dbc.valves)
+    compensation: Compensation | None = None      #: dead-time compensation (None: edges at the scans)
+    learn: LearnConfig | None = None              #: learning of the braking start (None: off)
+    learned_dir: str | None = None                #: where the learned record is kept
+    stroke_ends: tuple | None = None              #: the learner's stroke [m] (default x01 .. L - x01)
+    #: the learner's first stroke starts at the table's braking start when the table is robust
+    #: (made over an uncertainty set: late of the cliff for every plant of the set, by its
+    #: proof), else the conservative offset later
+    learn_start_auto: bool = False
+    #: the largest promise of a table this controller takes [m/s] (firmware_sim.table.check_promise)
+    max_impact: float = DEFAULT_MAX_IMPACT
+
+
 class ControllerNode:
     """Network + program + engine (+ the flashed table); a context manager that always shuts
-    the bus down."""
+    the bus down.  ``settings`` (:class:`ControllerSettings`), or its fields as keywords."""
 
     def __init__(self, network: Network, coordinates: Coordinates, config: EngineConfig,
-                 dwell_scans: int = 0, flash_dir: str | None = None, cylinder=None,
-                 secret: bytes | None = DEFAULT_SECRET, dead_length: float = 0.01, valve_type: int = 0,
-                 compensation: Compensation | None = None, learn: LearnConfig | None = None,
-                 learned_dir: str | None = None, stroke_ends: tuple[float, float] | None = None,
-                 learn_start_auto: bool = False, max_impact: float = DEFAULT_MAX_IMPACT):
+                 settings: ControllerSettings | None = None, **fields):
+        s = dataclasses.replace(settings or ControllerSettings(), **fields)
+        self.settings = s
         self.network = network
-        #: the largest promise of a table this controller takes [m/s] (firmware_sim.table.check_promise)
-        self.max_impact = max_impact
+        self.max_impact = s.max_impact
         self.io = ControllerIO(network, config.clock == "lockstep", config.status_period,
                                polling=config.busy_wait)
         self.io.period = config.period
         self.learned_store = None
-        learner = None
-        if learn is not None:
-            if stroke_ends is None:
-                if cylinder is None:
-                    raise ParameterError("learning needs the cylinder's stroke: --stroke (and --x01)")
-                stroke_ends = (dead_length, cylinder[0] - dead_length)
-            states = {}
-            if learned_dir:
-                check_directory(learned_dir, "--learned-dir")   # a file, unwritable, /proc/...: refused
-                self.learned_store = LearnedStore(learned_dir)
-                states = self.learned_store.load(learn)
-                for slot, why in self.learned_store.errors.items():
-                    log.warning("learned record slot %s refused: %s", slot, why)
-            # realtime: the plant sends kinematics at their DBC cycle, lockstep one per scan
-            seq_interval = config.period if config.clock == "lockstep" else (cycle_time("PlantKinematics") or config.period)
-            learner = Learner(learn, *stroke_ends, states=states, on_update=self._learned, seq_interval=seq_interval,
-                              mass=cylinder[1] if cylinder is not None else 0.0)
-        if compensation is not None:
-            compensation = compensation.validate()
+        learner = self._learner(config, s) if s.learn is not None else None
+        compensation = s.compensation.validate() if s.compensation is not None else None
         self.io.learner = learner
-        #: the learner's first stroke starts at the table's braking start when the table is robust
-        #: (made over an uncertainty set: late of the cliff for every plant of the set, by its
-        #: proof), else the conservative offset later
-        self.learn_start_auto = learn_start_auto
+        self.learn_start_auto = s.learn_start_auto
         self.io.compensating = compensation is not None
-        self.program = ControlProgram(coordinates.validate(), dwell_scans=dwell_scans, compensation=compensation,
+        self.program = ControlProgram(coordinates.validate(), dwell_scans=s.dwell_scans, compensation=compensation,
                                       period=config.period, learner=learner,
                                       rescue=compensation is not None or learner is not None,
                                       seq_interval=None if config.clock == "lockstep" else cycle_time("PlantKinematics"))
-        if flash_dir is None and learner is not None:
+        if s.flash_dir is None and learner is not None:
             self.io.on_housekeeping = self._payload_only   # a payload mass selects what is learned for it
         self.engine = ScanEngine(self.program, self.io, config)
         self.fallback = coordinates
-        self.cylinder = cylinder          # (stroke [m], mass [kg], pressure [Pa]) for the table
-        self.dead_length = dead_length    # x01 of this cylinder [m]: the stroke runs x01 .. L - x01
-        self.io.valve_type = valve_type   # before the table is looked at: a table is for one valve
+        self.cylinder = s.cylinder          # (stroke [m], mass [kg], pressure [Pa]) for the table
+        self.dead_length = s.dead_length    # x01 of this cylinder [m]: the stroke runs x01 .. L - x01
+        self.io.valve_type = s.valve_type   # before the table is looked at: a table is for one valve
         self.banks = None
         self.table_note = "no table: coordinates from the options"
         self.uds = None
         self._link = None
-        if flash_dir:
-            from .flash import FlashBanks
-            from .uds import IsoTpLink, UdsServer
-            if cylinder is None:
-                raise ParameterError("a flashed table needs the cylinder: --stroke, --mass and --pressure")
-            self.banks = FlashBanks(flash_dir, accept=self.fits)
-            self.apply_table()
-            self.uds = UdsServer(self.banks, busy=self._moving, on_activate=lambda t: self.apply_table(),
-                                 on_reset=self._ecu_reset, secret=secret)
-            if self.program.learner is not None:
-                self.uds.learned = _LearnedAccess(self)
-            self._link = IsoTpLink(network, self.uds)
-            self.io.on_housekeeping = self._between_strokes
-            self.io.refuse_strokes = lambda: "a table download is open" if self.uds.download_open else None
+        if s.flash_dir:
+            self._attach_flash(s)
+
+    def _learner(self, config: EngineConfig, s: ControllerSettings) -> Learner:
+        """The learner of the braking start, with the record its directory holds (the store kept
+        in :attr:`learned_store`)."""
+        stroke_ends = s.stroke_ends
+        if stroke_ends is None:
+            if s.cylinder is None:
+                raise ParameterError("learning needs the cylinder's stroke: --stroke (and --x01)")
+            stroke_ends = (s.dead_length, s.cylinder[0] - s.dead_length)
+        states = {}
+        if s.learned_dir:
+            check_directory(s.learned_dir, "--learned-dir")   # a file, unwritable, /proc/...: refused
+            self.learned_store = LearnedStore(s.learned_dir)
+            states = self.learned_store.load(s.learn)
+            for slot, why in self.learned_store.errors.items():
+                log.warning("learned record slot %s refused: %s", slot, why)
+        # realtime: the plant sends kinematics at their DBC cycle, lockstep one per scan
+        seq_interval = config.period if config.clock == "lockstep" else (cycle_time("PlantKinematics") or config.period)
+        return Learner(s.learn, *stroke_ends, states=states, on_update=self._learned, seq_interval=seq_interval,
+                       mass=s.cylinder[1] if s.cylinder is not None else 0.0)
+
+    def _attach_flash(self, s: ControllerSettings) -> None:
+        """The flash banks, their table applied, and the UDS server that downloads the next."""
+        from .flash import FlashBanks
+        from .uds import IsoTpLink, UdsServer
+        if s.cylinder is None:
+            raise ParameterError("a flashed table needs the cylinder: --stroke, --mass and --pressure")
+        self.banks = FlashBanks(s.flash_dir, accept=self.fits)
+        self.apply_table()
+        self.uds = UdsServer(self.banks, busy=self._moving, on_activate=lambda t: self.apply_table(),
+                             on_reset=self._ecu_reset, secret=s.secret)
+        if self.program.learner is not None:
+            self.uds.learned = _LearnedAccess(self)
+        self._link = IsoTpLink(self.network, self.uds)
+        self.io.on_housekeeping = self._between_strokes
+        self.io.refuse_strokes = lambda: "a table download is open" if self.uds.download_open else None
 
     def fits(self, table, cylinder=None) -> tuple[float, float, float, float]:
         """The coordinates for this controller's cylinder, or TableError for a valid table that
@@ -623,7 +648,8 @@ def _check_against_the_cylinder(args, coords: Coordinates | None) -> None:
                                  f"mm) of {which}: no acceleration, the piston would never get going")
 
 
-def run_from_args(args) -> int:
+def _coordinates_from_args(args) -> Coordinates:
+    """--extend/--retract (or --coords), checked against the cylinder they will be used with."""
     e1, e2 = parse_pair_mm(args.extend, "--extend")
     r1, r2 = parse_pair_mm(args.retract, "--retract")
     if args.coords:
@@ -632,52 +658,91 @@ def run_from_args(args) -> int:
     # a controller with a flash runs its table, never the options' coordinates (the bench's
     # defaults, 355,385, lie outside a 350 mm stroke): only the dead length is checked then
     _check_against_the_cylinder(args, None if args.flash else coords)
-    cfg = EngineConfig(period=args.period * 1e-3, clock=args.clock,
-                       watchdog_time=None if args.watchdog_time is None else args.watchdog_time * 1e-3,
-                       watchdog_sensitivity=args.watchdog_sensitivity, input_timeout=args.input_timeout * 1e-3,
-                       spin=min(args.spin * 1e-6, args.period * 1e-3), busy_wait=args.busy_wait,
-                       extra_program_time=args.extra_program_time * 1e-3,
-                       fault_output=args.fault_output).validate()
-    job = None
-    if args.start:
-        if args.start in ("extend", "retract"):
-            job = (Direction.EXTEND if args.start == "extend" else Direction.RETRACT, 0)
-        elif args.start.startswith("cycles:") and args.start[7:].isdigit() and 0 < int(args.start[7:]) <= 1000:
-            job = (Direction.EXTEND, int(args.start[7:]))
-        else:
-            raise ParameterError(f"--start must be extend, retract or cycles:N (N 1..1000), got {args.start!r}")
+    return coords
+
+
+def _engine_config_from_args(args) -> EngineConfig:
+    return EngineConfig(period=args.period * 1e-3, clock=args.clock,
+                        watchdog_time=None if args.watchdog_time is None else args.watchdog_time * 1e-3,
+                        watchdog_sensitivity=args.watchdog_sensitivity, input_timeout=args.input_timeout * 1e-3,
+                        spin=min(args.spin * 1e-6, args.period * 1e-3), busy_wait=args.busy_wait,
+                        extra_program_time=args.extra_program_time * 1e-3,
+                        fault_output=args.fault_output).validate()
+
+
+def _job_from_args(args):
+    """--start: (direction, cycles) to go to RUN with at once, or None."""
+    if not args.start:
+        return None
+    if args.start in ("extend", "retract"):
+        return (Direction.EXTEND if args.start == "extend" else Direction.RETRACT, 0)
+    if args.start.startswith("cycles:") and args.start[7:].isdigit() and 0 < int(args.start[7:]) <= 1000:
+        return (Direction.EXTEND, int(args.start[7:]))
+    raise ParameterError(f"--start must be extend, retract or cycles:N (N 1..1000), got {args.start!r}")
+
+
+def _compensation_from_args(args) -> Compensation | None:
+    if args.compensate:
+        return Compensation(latency=args.latency * 1e-3, tau_on=args.tau_on * 1e-3,
+                            tau_off=args.tau_off * 1e-3, valve_type=VALVE_TYPES[args.valve]).validate()
+    if args.latency or args.tau_on or args.tau_off:
+        raise ParameterError("--latency, --tau-on and --tau-off are for --compensate")
+    return None
+
+
+def _learning_from_args(args) -> tuple[LearnConfig | None, tuple | None]:
+    """(the learner's configuration, its stroke ends [m]), or (None, None) without --learn."""
+    if not args.learn:
+        if args.learned_dir:
+            raise ParameterError("--learned-dir is for --learn")
+        return None, None
+    if args.stroke is None:
+        raise ParameterError("--learn needs --stroke (the learner places x2 before the cap)")
+    if not 2 * args.x01 < args.stroke:
+        raise ParameterError(f"--x01 {args.x01:g} mm leaves no stroke of --stroke {args.stroke:g} mm")
+    target = args.learn_target * 1e-3
+    start = LearnConfig.start_offset if args.learn_start is None else args.learn_start * 1e-3
+    learn = LearnConfig(start_offset=start, target=target,
+                        accept=min(max(LearnConfig.accept, target + 0.01), 1.0)).validate()
+    return learn, (args.x01 * 1e-3, (args.stroke - args.x01) * 1e-3)
+
+
+def _cylinder_from_args(args) -> tuple | None:
+    """The cylinder a flashed table is looked up for: (stroke [m], mass [kg], pressure [Pa])."""
+    if not args.flash:
+        return None
+    if None in (args.stroke, args.mass, args.pressure):
+        raise ParameterError("--flash needs --stroke, --mass and --pressure (the cylinder to look up)")
+    if not 2 * args.x01 < args.stroke:
+        raise ParameterError(f"--x01 {args.x01:g} mm leaves no stroke of --stroke {args.stroke:g} mm")
+    return (args.stroke * 1e-3, args.mass, args.pressure * 1e6)
+
+
+def settings_from_args(args) -> tuple[Coordinates, EngineConfig, ControllerSettings, tuple | None]:
+    """The node the options describe: (coordinates, engine configuration, settings, the job of
+    --start), every option checked (ParameterError naming it) before anything opens."""
+    coords = _coordinates_from_args(args)
+    cfg = _engine_config_from_args(args)
+    job = _job_from_args(args)
     if args.stats:
         check_output(args.stats, "--stats")
-    compensation = learn = None
-    if args.compensate:
-        compensation = Compensation(latency=args.latency * 1e-3, tau_on=args.tau_on * 1e-3,
-                                    tau_off=args.tau_off * 1e-3, valve_type=VALVE_TYPES[args.valve]).validate()
-    elif args.latency or args.tau_on or args.tau_off:
-        raise ParameterError("--latency, --tau-on and --tau-off are for --compensate")
-    stroke_ends = None
-    if args.learn:
-        if args.stroke is None:
-            raise ParameterError("--learn needs --stroke (the learner places x2 before the cap)")
-        if not 2 * args.x01 < args.stroke:
-            raise ParameterError(f"--x01 {args.x01:g} mm leaves no stroke of --stroke {args.stroke:g} mm")
-        target = args.learn_target * 1e-3
-        start = LearnConfig.start_offset if args.learn_start is None else args.learn_start * 1e-3
-        learn = LearnConfig(start_offset=start, target=target,
-                            accept=min(max(LearnConfig.accept, target + 0.01), 1.0)).validate()
-        stroke_ends = (args.x01 * 1e-3, (args.stroke - args.x01) * 1e-3)
-    elif args.learned_dir:
-        raise ParameterError("--learned-dir is for --learn")
-    cyl = None
-    if args.flash:
-        if None in (args.stroke, args.mass, args.pressure):
-            raise ParameterError("--flash needs --stroke, --mass and --pressure (the cylinder to look up)")
-        if not 2 * args.x01 < args.stroke:
-            raise ParameterError(f"--x01 {args.x01:g} mm leaves no stroke of --stroke {args.stroke:g} mm")
-        cyl = (args.stroke * 1e-3, args.mass, args.pressure * 1e6)
+    compensation = _compensation_from_args(args)
+    learn, stroke_ends = _learning_from_args(args)
+    cyl = _cylinder_from_args(args)
     from .security import load_secret
     secret, source = load_secret(args.secret_file, dev=args.dev_secret, required=False)
     if args.flash and secret is None:
         log.warning("%s: security access is refused, nothing can be flashed or written", source)
+    settings = ControllerSettings(
+        dwell_scans=int(round(args.dwell / args.period)), flash_dir=args.flash, cylinder=cyl, secret=secret,
+        dead_length=args.x01 * 1e-3, valve_type=VALVE_TYPES[args.valve], compensation=compensation, learn=learn,
+        learned_dir=args.learned_dir or args.flash if args.learn else None, stroke_ends=stroke_ends,
+        learn_start_auto=args.learn and args.learn_start is None, max_impact=args.max_impact)
+    return coords, cfg, settings, job
+
+
+def run_from_args(args) -> int:
+    coords, cfg, settings, job = settings_from_args(args)
     bus_cfg = bus_config_from_args(args)
     poll_spin = poll_spin_from_args(args)
     pin_to_cpus(args.cpu)
@@ -688,12 +753,7 @@ def run_from_args(args) -> int:
     net = Network(open_bus(bus_cfg), own_names=("ValveCommand", "ControllerStatus", "ControllerLearning"))
     net.poll_spin = poll_spin
     try:
-        node = ControllerNode(net, coords, cfg, dwell_scans=int(round(args.dwell / args.period)),
-                              flash_dir=args.flash, cylinder=cyl, secret=secret, dead_length=args.x01 * 1e-3,
-                              valve_type=VALVE_TYPES[args.valve], compensation=compensation, learn=learn,
-                              learned_dir=args.learned_dir or args.flash if args.learn else None,
-                              stroke_ends=stroke_ends, learn_start_auto=args.learn and args.learn_start is None,
-                              max_impact=args.max_impact)
+        node = ControllerNode(net, coords, cfg, settings)
     except BaseException:
         net.shutdown()
         raise
