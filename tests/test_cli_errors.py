@@ -18,7 +18,7 @@ import sys
 
 import pytest
 
-#: a directory the embedded bus config of no test uses: the rows never open a bus anyway
+#: scenario files (bench --scenario) and cylinder files (--config) with one thing wrong each
 _SCENARIO_BAD = {
     "dwell_text.toml": '[bench]\ndwell_ms = "x"\n',
     "dwell_nan.toml": "[bench]\ndwell_ms = nan\n",
@@ -109,6 +109,8 @@ ROWS = [
     ("--param without =", ["simulate", "--param", "m"], "--param expects NAME=VALUE, got 'm'", 2),
     ("range: not START:STOP:STEP", ["optimize", "--method", "grid", "--x1-range", "1:2"],
      "--x1-range must be START:STOP:STEP in mm (STEP > 0, STOP >= START) or a comma list, got '1:2'", 2),
+    ("range: STOP before START", ["optimize", "--method", "grid", "--x1-range", "2:1:1"],
+     "--x1-range must be START:STOP:STEP in mm (STEP > 0, STOP >= START) or a comma list, got '2:1:1'", 2),
     ("range: too many points", ["optimize", "--method", "grid", "--x1-range", "0:2000:0.0001"],
      "--x1-range '0:2000:0.0001' has 20000001 values, more than 2000", 2),
     ("range: a list of no numbers", ["optimize", "--method", "grid", "--x1-range", "a,b"],
