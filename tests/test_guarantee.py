@@ -276,18 +276,16 @@ def test_every_node_of_the_default_grid_keeps_the_limit_at_its_own_entry():
     0.15 m/s: every node's floor (braking the clearance from its cliff, on time and one scan
     plus the latency late) is below it with room for the interpolation; 150 kg at its shortest
     stroke is not (docs/tables.md, "A default table")."""
-    from tools.cliff import Strokes
     from tools.commands.table import DEFAULT_GRID, _axis
-    from tools.table import CylinderParams, GridSpec, _cylinder_data, _grid_keys, _running, _strokes
+    from tools.table import CylinderParams, GridSpec, StrokeRunner, _cylinder_data, _grid_keys
     axes = (_axis(DEFAULT_GRID["stroke"], "--stroke", 1e-3), _axis(DEFAULT_GRID["mass"], "--mass", 1.0),
             _axis(DEFAULT_GRID["pressure"], "--pressure", 1e6))
     light = (axes[0][:1], (150.0,), axes[2])
     spec = GridSpec(*axes)
     memo = {}
-    with _running(None, spec.method, spec.rtol, memo={}):
-        st = Strokes(_strokes)
-        for ax in (axes, light):
-            _cylinder_data(st, spec, CylinderParams(), _grid_keys(ax), memo)
+    st = StrokeRunner.for_spec(spec).strokes()
+    for ax in (axes, light):
+        _cylinder_data(st, spec, CylinderParams(), _grid_keys(ax), memo)
     floor = lambda ax: max(memo[k][d]["impact"] for k in _grid_keys(ax) for d in ("extend", "retract"))  # noqa: E731
     assert floor(axes) < 0.135 < spec.max_impact
     assert floor(light) > spec.max_impact

@@ -180,12 +180,13 @@ def test_robust_table_same_bytes_in_process_and_on_a_local_cluster_with_a_worker
     assert proof.safe and proof.points == 6 * 6
 
 
-def test_the_stroke_memo_changes_no_byte_of_the_image(inline, monkeypatch):
+def test_the_stroke_memo_changes_no_byte_of_the_image(inline):
     """The memo answers a stroke asked again by value (a proof correction round, a cycle state
     met twice); made without it, the image is the same bytes and more strokes were simulated."""
     import tools.table as T
-    monkeypatch.setattr(T, "MEMO_K", 0)          # no batch goes through the memo
-    plain = generate_table(SPEC)
+    runner = T.StrokeRunner.for_spec(SPEC, memo_k=0)      # no batch goes through the memo
+    plain = generate_table(SPEC, runner=runner)
+    assert runner.hits == 0 and runner.memo == {}
     assert image(plain) == image(inline)
     assert plain.strokes > inline.strokes
 

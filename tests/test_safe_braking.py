@@ -244,12 +244,12 @@ def test_a_screening_proof_finds_the_same_failures_for_fewer_strokes_and_claims_
     assert 0 < n_bad <= n_points == full.points and f"of {full.checks} checks" in full.summary()
     res = generate_table(GridSpec((0.45,), (300.0,), (0.4e6, 0.5e6), dwell=0.3, proof_points=4))
     assert res.proof.safe and not res.proof.screen
-    with T._running(None, "rk4", 1e-8, memo={}):
-        s1 = prove_table(res.table, points_per_cell=4, screen=True)
-        hits = T._CTX.hits
-        f1 = prove_table(res.table, points_per_cell=4)
-        assert s1.safe and "screened" in s1.summary() and f1.safe
-        assert T._CTX.hits - hits >= s1.strokes        # every screening stroke answered again from the memo
+    runner = T.StrokeRunner("rk4", 1e-8)                 # one memo for both proofs
+    s1 = prove_table(res.table, points_per_cell=4, screen=True, runner=runner)
+    hits = runner.hits
+    f1 = prove_table(res.table, points_per_cell=4, runner=runner)
+    assert s1.safe and "screened" in s1.summary() and f1.safe
+    assert runner.hits - hits >= s1.strokes        # every screening stroke answered again from the memo
     again = prove_table(res.table, points_per_cell=4)
     assert again.safe and again.promise() == f1.promise() and "m/s" in again.summary()
 

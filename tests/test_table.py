@@ -296,7 +296,8 @@ def test_coordinates_for_remembers_by_value_and_hands_out_copies(monkeypatch):
     T._coordinates_for.cache_clear()
     e, r, info = T.coordinates_for(p, scan_period=1e-3)
     runs = []
-    monkeypatch.setattr(T, "_strokes", lambda *a, **k: runs.append(1) or (_ for _ in ()).throw(AssertionError))
+    monkeypatch.setattr(T.StrokeRunner, "simulate",
+                        lambda *a, **k: runs.append(1) or (_ for _ in ()).throw(AssertionError))
     info["v_on_time_m_s"][0] = -1.0               # the caller's copy: not the remembered one
     e2, r2, info2 = T.coordinates_for(dc_replace(p), scan_period=0.001)   # equal by value, another object
     assert (e2, r2) == (e, r) and info2["v_on_time_m_s"][0] > 0 and not runs

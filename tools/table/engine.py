@@ -1,0 +1,208 @@
+"""How a table's strokes run: :class:`StrokeRunner`, an explicit object that a caller creates
+(or that :func:`tools.table.generate_table`, :func:`tools.table.prove_table`,
+:func:`tools.table.falsify_table` and :func:`tools.table.coordinates_for` create for it) and
+that is passed down to every search, proof and falsification of one table.
+
+It holds the kernel (``method``, ``rtol``), the engine that runs the strokes
+(:mod:`tools.distribute`: None runs them here, in one call a round), the memo of the strokes
+already run while the table is made (by value; ``hits`` counts its answers) and the memo of the
+exact cliffs found.  Two runners share nothing: two tables made at once (or a test's runner and
+the generator's) never answer each other's strokes.  The strokes of a search run through
+:meth:`StrokeRunner.strokes`, a :class:`tools.cliff.Strokes` that names its runner.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from firmware_sim.table import TableError
+from plant import simulate_strokes
+from plant.layout import NMET, NSTATE
+from plant.simulate import ADAPTIVE_METHODS, StrokeBatch, options_per_stroke
+from tools import cliff
+from tools.cliff import Strokes
+
+__all__ = ["MEMO_K", "StrokeOptions", "StrokeRunner", "RunnerStrokes"]
+
+#: batches of at most this many strokes per row go through the memo: the strokes of a cycle's
+#: states, of the entries on time and late, and of the proof, which a correction round, the
+#: whole proof after the screening rounds and the cycle's second round ask again (the
+#: k-section's strokes, hardly ever asked twice, pass through it only in rounds this small)
+MEMO_K = 4
+
+
+@dataclass(frozen=True)
+class StrokeOptions:
+    """A round's stroke options (``plant.simulate_strokes``' of those names), each one value or
+    one a stroke: the hold after the arrival and the valve's latch in it [s], the reverse travel
+    after which a stroke that turns back may stop [m], and whether only the hold's impacts are
+    asked."""
+
+    hold: object = 0.0
+    latch: object = 0.0
+    turn_back: object = 0.0
+    impacts_only: object = False
+
+    @property
+    def per_stroke(self) -> bool:
+        return any(np.ndim(v) > 0 for v in self.values())
+
+    def values(self) -> tuple:
+        return (self.hold, self.latch, self.turn_back, self.impacts_only)
+
+    def broadcast(self, n: int) -> "StrokeOptions":
+        """One value a stroke (float, float, float, bool arrays of n)."""
+        return StrokeOptions(*options_per_stroke(n, *self.values()))
+
+    def take(self, rows) -> "StrokeOptions":
+        """The strokes ``rows`` of broadcast options, as one value where they are all the same
+        (every kernel takes that), as arrays otherwise (the adaptive kernel's)."""
+        out = []
+        for a in self.values():
+            a = np.asarray(a)[rows]
+            out.append(a.dtype.type(a[0]).item() if a.size and np.all(a == a[0]) else a)
+        return StrokeOptions(*out)
+
+    def part(self, a: int, b: int) -> "StrokeOptions":
+        """Strokes a..b of options that are one value or one a stroke."""
+        return StrokeOptions(*(v[a:b] if np.ndim(v) > 0 else v for v in self.values()))
+
+
+class StrokeRunner:
+    """Runs one table's strokes (see the module docstring).
+
+    ``method``, ``rtol``: the kernel; ``engine``: a :mod:`tools.distribute` engine (None: here);
+    ``memo``: remember the strokes run, by value, and the exact cliffs found (False: neither);
+    ``memo_k``: only batches of at most this many strokes a row go through the memo."""
+
+    def __init__(self, method: str = "rk4", rtol: float = 1e-8, *, engine=None, memo: bool = True,
+                 memo_k: int = MEMO_K):
+        self.method = method
+        self.rtol = rtol
+        self.engine = engine
+        self.memo_k = memo_k
+        #: strokes already run, by value (None: no memo)
+        self.memo = {} if memo else None
+        #: strokes answered from the memo
+        self.hits = 0
+        #: strokes asked of this runner, by every :meth:`strokes` of it (the memo's answers too)
+        self.counter = [0]
+        #: the exact cliffs found: (direction, cylinder, start state, resolution) -> (u_crit,
+        #: u_bad); a later search of the same stroke starts there
+        self.cliffs = {} if memo else None
+
+    @classmethod
+    def for_spec(cls, spec, engine=None, **kw) -> "StrokeRunner":
+        """The runner of a table made to ``spec``: its kernel; a robust table's strokes in the
+        tasks that a cluster would run (tools.distribute.InlineEngine where no engine is given),
+        so that the image is the same."""
+        if engine is None and spec.uncertainty is not None:
+            from tools.distribute import InlineEngine
+            engine = InlineEngine()
+        return cls(spec.method, spec.rtol, engine=engine, **kw)
+
+    @classmethod
+    def for_image(cls, table, engine=None, **kw) -> "StrokeRunner":
+        """The runner of an image's proof: the kernel its metadata names (rk4 where none), an
+        engine for a robust image, a memo (a stroke asked twice runs once)."""
+        meta = table.metadata
+        kern = meta.get("kernel") if isinstance(meta.get("kernel"), dict) else {}
+        method, rtol = kern.get("method", "rk4"), kern.get("rtol", 1e-8)
+        if method not in ("rk4", "dopri5"):
+            raise TableError(f"the image's kernel.method {method!r} is not one of rk4, dopri5")
+        if isinstance(rtol, bool) or not isinstance(rtol, (int, float)) or not 1e-12 <= rtol <= 1e-3:
+            raise TableError(f"the image's kernel.rtol {rtol!r} is not a number within 1e-12..1e-3")
+        if engine is None and isinstance(meta.get("uncertainty"), dict):
+            from tools.distribute import InlineEngine
+            engine = InlineEngine()
+        return cls(method, float(rtol), engine=engine, **kw)
+
+    @property
+    def adaptive(self) -> bool:
+        return self.method in ADAPTIVE_METHODS
+
+    @property
+    def k_section(self) -> int | None:
+        """Points a k-section round: as few as keep K's rounds where the kernel shares the
+        strokes' common start (the adaptive one: a round costs one start and every point's own
+        end), K for the fixed-step kernel (which shares the start only in batches of 16 strokes
+        or more)."""
+        return None if self.adaptive else cliff.K
+
+    def strokes(self, progress=None) -> "RunnerStrokes":
+        """A :class:`tools.cliff.Strokes` whose strokes this runner runs, counted in its
+        ``counter`` (``progress(n)`` told of every batch)."""
+        return RunnerStrokes(self, progress)
+
+    def simulate(self, P, X1, X2, direction, Y0, hold, latch, k, turn_back=0.0, impacts_only=False) -> StrokeBatch:
+        """:class:`tools.cliff.Strokes`' simulate: k strokes per cylinder, cylinder after cylinder
+        (hold, latch, turn_back, impacts_only one value or one a stroke)."""
+        return self.run(P, X1, X2, direction, Y0, StrokeOptions(hold, latch, turn_back, impacts_only), k)
+
+    def run(self, P, X1, X2, direction: str, Y0, opts: StrokeOptions, k: int) -> StrokeBatch:
+        """One round's strokes with the options ``opts`` (``turn_back``, ``impacts_only``: the
+        adaptive kernel's savings; the fixed-step one runs every stroke in full).  A stroke asked
+        again (the same cylinder, start state, coordinates and options: every stroke is its own
+        computation, whatever batch it is in) is answered from the memo."""
+        if not self.adaptive:
+            opts = replace(opts, turn_back=0.0, impacts_only=False)
+        if self.memo is None or k > self.memo_k:
+            return self._run(P, X1, X2, direction, Y0, opts, k)
+        n = len(P)
+        o = opts.broadcast(n)
+        keys = [(P[i], float(X1[i]), float(X2[i]), None if Y0 is None else Y0[i].tobytes(), direction,
+                 float(o.hold[i]), float(o.latch[i]), float(o.turn_back[i]), bool(o.impacts_only[i]))
+                for i in range(n)]
+        memo = self.memo
+        todo = [i for i, key in enumerate(keys) if key not in memo]
+        self.hits += n - len(todo)
+        if todo:
+            t = np.asarray(todo)
+            b = self._run([P[i] for i in todo], X1[t], X2[t], direction, None if Y0 is None else Y0[t], o.take(t), 1)
+            for j, i in enumerate(todo):
+                memo[keys[i]] = (b.metrics[j], b.y0[j], b.y_end[j])
+        rows = [memo[key] for key in keys]
+        met, y0, y_end = (np.array([r[c] for r in rows]) for c in range(3))
+        return StrokeBatch(direction, np.asarray(X1, dtype=float), np.asarray(X2, dtype=float), met, y0, y_end,
+                           list(P))
+
+    def _run(self, P, X1, X2, direction, Y0, opts: StrokeOptions, k) -> StrokeBatch:
+        if opts.per_stroke and not self.adaptive:
+            return self._run_each_set(P, X1, X2, direction, Y0, opts)
+        if self.engine is None:
+            return simulate_strokes(P, X1, X2, direction, t_max=5.0, y0=Y0, hold=opts.hold, latch=opts.latch,
+                                    method=self.method, rtol=self.rtol, turn_back=opts.turn_back,
+                                    impacts_only=opts.impacts_only)
+        from tools.distribute import gather_batch, split_tasks
+        tasks = []
+        for a, b in split_tasks(k, len(P) // k, self.method):
+            o = opts.part(a * k, b * k)
+            tasks.append((P[a * k:b * k], X1[a * k:b * k], X2[a * k:b * k], direction,
+                          None if Y0 is None else Y0[a * k:b * k], o.hold, o.latch, self.method, self.rtol,
+                          o.turn_back, o.impacts_only))
+        met, y0, y_end = gather_batch(self.engine.map(tasks))
+        return StrokeBatch(direction, X1, X2, met, y0, y_end, P)
+
+    def _run_each_set(self, P, X1, X2, direction, Y0, opts: StrokeOptions) -> StrokeBatch:
+        """The fixed-step kernel takes one set of options a batch: a batch for each set."""
+        n = len(P)
+        every = np.stack(opts.broadcast(n).values(), axis=1).astype(float)
+        sets, which = np.unique(every, axis=0, return_inverse=True)
+        met, y0, y_end = np.empty((n, NMET)), np.empty((n, NSTATE)), np.empty((n, NSTATE))
+        for j, (h, la, tb, io) in enumerate(sets):
+            rows = np.flatnonzero(which.reshape(-1) == j)
+            b = self._run([P[i] for i in rows], X1[rows], X2[rows], direction, None if Y0 is None else Y0[rows],
+                          StrokeOptions(float(h), float(la), float(tb), bool(io)), 1)
+            met[rows], y0[rows], y_end[rows] = b.metrics, b.y0, b.y_end
+        return StrokeBatch(direction, X1, X2, met, y0, y_end, P)
+
+
+class RunnerStrokes(Strokes):
+    """:class:`tools.cliff.Strokes` run by a :class:`StrokeRunner`, which it names (``runner``:
+    its kernel's k-section, its memo of cliffs, its memo's hits) and whose ``counter`` it counts
+    in."""
+
+    def __init__(self, runner: StrokeRunner, progress=None):
+        super().__init__(runner.simulate, progress, runner.counter)
+        self.runner = runner

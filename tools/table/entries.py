@@ -1,0 +1,192 @@
+"""The entries of a table's grid points: the cliff and the target of every cylinder of a batch
+from every start state of the operating cycle (:func:`tools.cliff.search`, the plants of a
+robust table's set as one group), the entry's braking distance, its figures on time and late,
+and the memo of the cylinders searched (by their grid key)."""
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+
+from plant import CylinderParams
+from plant.model import initial_state
+from tools import cliff
+from tools.cliff import Braking
+
+from .engine import RunnerStrokes
+from .spec import GridSpec
+
+def _over_plants(a, nv, reduce):
+    """Reduce (nv * n,) plant-major values over the nv plants of each cylinder and repeat the
+    result for every plant again (nv = 1: the values themselves)."""
+    a = np.asarray(a)
+    return np.tile(reduce(a.reshape(nv, -1), axis=0), nv)
+
+
+def _states_after(st: RunnerStrokes, d: Braking, u, y0, dwell, latch):
+    """The state a stroke of braking distance u from y0 (None: rest) and the dwell after it
+    leave: where the next stroke of the cycle starts."""
+    return st.run(d, u[:, None], y0, dwell, latch=latch)["y_end"][:, 0]
+
+
+def _cliffs(st: RunnerStrokes, d: Braking, spec: GridSpec, y0, nv: int, memo: dict, target: bool = True, prior=None):
+    """:func:`tools.cliff.search` for every row of d from y0, the nv plants of each cylinder as
+    one group (plant-major rows); the same search (direction and start states) is made once.
+    A row whose exact cliff an earlier search of the same stroke found starts there; one with a
+    ``prior`` (lo, hi) bracket (an edge's midpoint: around the chord of its ends' cliffs) starts
+    from it where its two strokes confirm it (lo arrives, hi turns back), else it is scanned."""
+    key = (d.direction, None if y0 is None else np.asarray(y0, dtype=float).tobytes(), target)
+    if key not in memo:
+        groups = np.arange(len(d)) % (len(d) // nv) if nv > 1 else None
+        rows = _cliff_keys(d, y0, spec)
+        known = st.runner.cliffs
+        got = [known.get(r) if known is not None else None for r in rows]
+        kb = (np.array([np.nan if g is None else g[0] for g in got]), np.array([np.nan if g is None else g[1]
+                                                                               for g in got]))
+        if prior is not None:
+            lo, hi = (np.asarray(v, dtype=float) for v in prior)
+            ask = np.flatnonzero(np.isnan(kb[0]) & np.isfinite(lo) & np.isfinite(hi) & (hi > lo))
+            if ask.size:
+                r = st.run(d.take(ask), np.stack([lo[ask], hi[ask]], axis=1), None if y0 is None else y0[ask],
+                           arrival_only=True)
+                good = ask[r["ok"][:, 0] & ~r["ok"][:, 1]]
+                kb[0][good], kb[1][good] = lo[good], hi[good]
+        c = cliff.search(d, st, target_velocity=spec.target_velocity, resolution=spec.resolution, y0=y0,
+                         groups=groups, k=st.runner.k_section, target=target, known=kb)
+        if known is not None:      # the exact cliffs, for a later search of the same strokes
+            for r, a, b in zip(rows, c.u_crit, c.u_bad):
+                if b - a <= spec.resolution:
+                    known[r] = (float(a), float(b))
+        memo[key] = c
+    return memo[key]
+
+
+def _cliff_keys(d: Braking, y0, spec: GridSpec) -> list:
+    """What makes a row's cliff the same in another search: the cylinder, the direction, its
+    start state, the cliff's resolution."""
+    ys = [None] * len(d) if y0 is None else [row.tobytes() for row in np.asarray(y0, dtype=float)]
+    return [(d.direction, p, y, spec.resolution) for p, y in zip(d.params, ys)]
+
+
+def _entries(st: RunnerStrokes, d: Braking, spec: GridSpec, states, nv=1, memo=None, full: bool = True, priors=None):
+    """Table braking distances for one direction, safe from every start state in ``states``
+    (each (n, NSTATE) or None for rest) and, for a robust table, for every one of the ``nv``
+    plants of each cylinder (d's rows plant-major); velocities on time and late, largest
+    impact (the worst over the plants).  ``full`` False: the cliff only (what the bound needs of
+    the edges' midpoints: no target, no figures; the entry the clearance below the cliff).
+    ``priors``: {(direction, start state index): (lo, hi)} brackets to try before a cliff's
+    scan (:func:`_cliffs`)."""
+    memo = {} if memo is None else memo
+    parts = [_cliffs(st, d, spec, y0, nv, memo, full, None if priors is None else priors.get((d.direction, s)))
+             for s, y0 in enumerate(states)]
+    each = [c.u_crit for c in parts]
+    if not full:
+        u_crit = _over_plants(np.min([c.u_crit for c in parts], axis=0), nv, np.min)
+        delta = _over_plants(np.max([c.vmax for c in parts], axis=0), nv, np.max) * (spec.late_window)
+        nan = np.full(len(d), np.nan)
+        return {"u_each": each, "u_crit": u_crit, "u_target": u_crit, "u": np.maximum(u_crit - spec.cliff_clearance, 0.0),
+                "delta": delta, "v_on_time": nan, "v_worst": nan, "impact": nan}
+    u_crit = _over_plants(np.min([c.u_crit for c in parts], axis=0), nv, np.min)
+    u_target = _over_plants(np.max([c.u_target for c in parts], axis=0), nv, np.max)
+    delta = _over_plants(np.max([c.vmax for c in parts], axis=0), nv, np.max) * (spec.late_window)
+    u_table = np.maximum(np.minimum(u_target + delta, u_crit - spec.cliff_clearance), 0.0)
+    hold = max(spec.dwell or 0.0, spec.settle)
+    v_on = np.zeros(len(d))
+    v_late = np.zeros(len(d))
+    imp = np.zeros(len(d))
+    for y0 in states:
+        r = st.run(d, np.stack([u_table, np.maximum(u_table - delta, 0.0)], axis=1), y0, hold,
+                   latch=spec.late_window, impacts_only=True)
+        v_on = np.fmax(v_on, np.where(r["ok"][:, 0], r["v"][:, 0], np.nan))
+        v_late = np.fmax(v_late, np.where(r["ok"][:, 1], r["v"][:, 1], np.nan))
+        imp = np.maximum(imp, r["impact"].max(axis=1))
+    v_on, v_late = _over_plants(v_on, nv, np.fmax.reduce), _over_plants(v_late, nv, np.fmax.reduce)
+    imp = _over_plants(imp, nv, np.max)
+    return {"u_each": each, "u_crit": u_crit, "u_target": u_target, "u": u_table, "delta": delta,
+            "v_on_time": v_on, "v_worst": v_late, "impact": imp}
+
+
+def _cycle_entries(st: RunnerStrokes, params, spec: GridSpec, nv=1, full: bool = True, priors=None):
+    """Both directions' entries for the spec's operating cycle (``nv`` plants per cylinder,
+    plant-major: one entry for all of them; ``full`` False: the cliffs only, :func:`_entries`)."""
+    ext, ret = Braking(params, "extend"), Braking(params, "retract")
+    memo = {}
+    _entries_ = functools.partial(_entries, full=full, priors=priors)
+    if spec.dwell is None:
+        e, r = _entries_(st, ext, spec, [None], nv, memo), _entries_(st, ret, spec, [None], nv, memo)
+        e["states"], r["states"] = [None], [None]
+        return e, r
+    rest = np.array([initial_state(p, "extend") for p in params])
+    # round 0: the first extend from rest, and the retract after it
+    e0 = _entries_(st, ext, spec, [rest], nv, memo)
+    lat = spec.late_window
+    r1 = _states_after(st, ext, e0["u"], rest, spec.dwell, lat)
+    q0 = _entries_(st, ret, spec, [r1], nv, memo)
+    s_e = _states_after(st, ret, q0["u"], r1, spec.dwell, lat)
+    # round 1: extends from rest (the search of round 0) and from the cycle's state, retracts after each
+    e1 = _entries_(st, ext, spec, [rest, s_e], nv, memo)
+    r1 = _states_after(st, ext, e1["u"], rest, spec.dwell, lat)
+    r2 = _states_after(st, ext, e1["u"], s_e, spec.dwell, lat)
+    q1 = _entries_(st, ret, spec, [r1, r2], nv, memo)
+    e1["states"], q1["states"] = [rest, s_e], [r1, r2]     # where the strokes start (plant-major rows)
+    return e1, q1
+
+
+def _key(q) -> tuple:
+    return tuple(round(float(v), 9) for v in q)
+
+
+#: a midpoint's prior bracket: the chord of its ends' cliffs, widened by half their difference
+#: and this [m] on either side
+PRIOR_WIDTH = 1e-3
+
+
+def _cylinder_data(st: RunnerStrokes, spec: GridSpec, base: CylinderParams, keys, memo: dict, full: bool = True,
+                   ends: dict | None = None) -> None:
+    """The cycle's entries of every cylinder of ``keys`` not in ``memo``, one batch:
+    memo[key][direction] = {u_crit, u_target, delta, v_on_time, v_worst, impact, states, plants}
+    (the worst over the plants of a robust table's set; states and plants one row a plant).
+    ``full`` False: the cliffs only (the edges' midpoints); a node needs the whole entry.
+    ``ends``: {key: (key a, key b)}, the nodes of a midpoint's edge (in the memo): its cliff
+    searches start from a bracket around their chord."""
+    todo = list(dict.fromkeys(k for k in keys if k not in memo or (full and not memo[k]["full"])))
+    if not todo:
+        return
+    params = [base.replace(L=L, m=m, pm=p, P=float(spec.load)) for L, m, p in todo]
+    unc = spec.uncertainty
+    nv = 1 if unc is None else unc.count()
+    plants = unc.plants(params) if unc is not None else params
+    e, r = _cycle_entries(st, plants, spec, nv, full, _priors(todo, nv, memo, ends))
+    n = len(todo)
+    for j, key in enumerate(todo):
+        rows = j + n * np.arange(nv)
+        memo[key] = {"full": full} | {d: {**{k: float(v[j]) for k, v in x.items() if k not in ("states", "u_each")},
+                         "states": [None if y is None else np.asarray(y)[rows] for y in x["states"]],
+                         "u_each": [np.asarray(u)[rows] for u in x["u_each"]],
+                         "plants": [plants[i] for i in rows]}
+                     for d, x in (("extend", e), ("retract", r))}
+
+
+def _priors(todo: list, nv: int, memo: dict, ends: dict | None):
+    """The prior brackets of the cliffs of ``todo`` (plant-major rows, nan where a cylinder has
+    no ends in the memo): {(direction, start state index): (lo, hi)}."""
+    if not ends:
+        return None
+    out = {}
+    for d in ("extend", "retract"):
+        for s in range(2):
+            lo, hi = np.full((nv, len(todo)), np.nan), np.full((nv, len(todo)), np.nan)
+            for j, key in enumerate(todo):
+                ab = ends.get(key)
+                if ab is None or any(k not in memo or len(memo[k][d].get("u_each", ())) <= s for k in ab):
+                    continue
+                ua, ub = memo[ab[0]][d]["u_each"][s], memo[ab[1]][d]["u_each"][s]
+                mid, half = (ua + ub) / 2, np.abs(ua - ub) / 2 + PRIOR_WIDTH
+                lo[:, j], hi[:, j] = np.maximum(mid - half, 0.0), mid + half
+            out[(d, s)] = (lo.reshape(-1), hi.reshape(-1))
+    return out
+
+
+def _grid_keys(axes) -> list:
+    return [_key(q) for q in np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)]
+

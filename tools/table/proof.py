@@ -1,0 +1,557 @@
+"""The proof that a table is safe between its nodes and the promise it makes: the controller's
+own lookup simulated at every cell's centre and random points (:func:`prove_table`), the cells
+lowered where it fails, the falsification's searches (:func:`falsify_table`, :mod:`tools.falsify`)
+and the refusal of a table whose promise is above the limit (see the package docstring)."""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from firmware_sim.table import CoordinateTable, TableError, late_window
+from plant import CylinderParams
+from plant.model import initial_state
+from tools import cliff
+from tools.cliff import Braking
+from tools.robust import UncertaintySet
+
+from .bound import BoundedGrid
+from .engine import RunnerStrokes, StrokeRunner
+from .image import _on_the_image_grid
+from .spec import GridSpec
+
+__all__ = ["ProofResult", "prove_table", "falsify_table", "FALSIFY_PER_CELL"]
+
+
+#: a cell whose proof fails is lowered by its deficit plus this [m]
+CORRECTION_EXTRA = 5e-6
+
+
+#: the falsification's budget where the spec gives none: strokes a cell
+FALSIFY_PER_CELL = 1000
+
+
+@dataclass
+class ProofResult:
+    """What :func:`prove_table` found at its points (SI)."""
+
+    points: int
+    checks: int
+    worst_clearance: float          #: smallest distance of a lookup from its cliff found [m] (lower bound)
+    failures: list                  #: points where the lookup plus the clearance crossed the cliff
+    v_on_time_max: float
+    v_late_max: float
+    impact_max: float
+    seed: int
+    points_per_cell: int
+    #: at the nodes: final velocity on time, at the latest switching, largest impact (after the
+    #: arrival too), each the worst over the cycle's start states; (nL, nm, np, 2) [m/s]
+    node_figures: dict = field(default_factory=dict)
+    strokes: int = 0
+    seconds: float = 0.0
+    #: a screening proof (prove_table's ``screen``): clearance to the cliff only, no figures
+    screen: bool = False
+    #: strokes asked, the memo's answers included (``strokes``: those simulated)
+    asked: int = 0
+    #: each point's figures, extend and retract (N, 2): ``near_v`` the arrival velocity braking the
+    #: clearance nearer the cliff (-1: it does not arrive), ``impact`` the largest impact on time or
+    #: late (inf: a stroke does not arrive; nan when screening); ``q`` the points (N, 3) [SI]
+    per_point: dict = field(default_factory=dict)
+
+    @property
+    def safe(self) -> bool:
+        return not self.failures
+
+    def summary(self) -> str:
+        if self.safe and self.screen:
+            return (f"{self.points} points clear of the cliff by at least {self.worst_clearance * 1e3:.3f} mm "
+                    "(screened: no velocities, no impacts)")
+        if self.safe:
+            return (f"{self.points} points x {self.checks // max(self.points, 1)} checks safe; clearance to the cliff "
+                    f"at least {self.worst_clearance * 1e3:.3f} mm; final velocity on time <= "
+                    f"{self.v_on_time_max:.4f} m/s, at the latest switching <= {self.v_late_max:.4f} m/s, every "
+                    f"impact <= {self.impact_max:.4f} m/s")
+        f = max(self.failures, key=lambda f: f["deficit_m"])
+        bad = len({(f["L"], f["m"], f["p"], f["plant"]) for f in self.failures})
+        return (f"{bad} of {self.points} points unsafe ({len(self.failures)} of {self.checks} checks); worst at "
+                f"L={f['L'] * 1e3:.2f} mm, m={f['m']:.2f} kg, pm={f['p'] * 1e-6:.4f} MPa ({f['direction']}, start "
+                f"{f['state']}): the lookup must brake {f['deficit_m'] * 1e3:.3f} mm later to keep its clearance "
+                + (f"(it is {-f['clearance_m'] * 1e3:.3f} mm past the cliff)" if f["clearance_m"] < 0 else
+                   f"(it is {f['clearance_m'] * 1e3:.3f} mm from the cliff)"))
+
+    def metadata(self) -> dict:
+        return {"points": self.points, "checks": self.checks, "seed": self.seed,
+                "points_per_cell": self.points_per_cell, "safe": self.safe,
+                "worst_clearance_mm": round(self.worst_clearance * 1e3, 4)}
+
+    def promise(self) -> dict:
+        """The table's promise: the largest figures over its nodes and the proof's points."""
+        return {"v_on_time_max_m_s": round(self.v_on_time_max, 4), "v_late_max_m_s": round(self.v_late_max, 4),
+                "max_impact_m_s": round(self.impact_max, 4)}
+
+
+def _proof_points(table: CoordinateTable, per_cell: int, seed: int):
+    """The nodes (C order), then cell centres plus ``per_cell`` random points in every cell:
+    (q (N, 3), the cell of each point as index pairs per axis)."""
+    rng = np.random.default_rng(seed)
+    axes = [np.asarray(table.stroke), np.asarray(table.mass), np.asarray(table.pressure)]
+    spans = [[(i, i + 1) for i in range(len(a) - 1)] or [(0, 0)] for a in axes]
+    pts = [np.array([(L, m, p) for L in axes[0] for m in axes[1] for p in axes[2]])]
+    cells = [((i, i), (j, j), (k, k)) for i in range(len(axes[0])) for j in range(len(axes[1]))
+             for k in range(len(axes[2]))]
+    for ci in spans[0]:
+        for cj in spans[1]:
+            for ck in spans[2]:
+                lo = np.array([axes[0][ci[0]], axes[1][cj[0]], axes[2][ck[0]]])
+                hi = np.array([axes[0][ci[1]], axes[1][cj[1]], axes[2][ck[1]]])
+                f = np.vstack([np.full(3, 0.5), rng.random((per_cell, 3))])
+                pts.append(lo + (hi - lo) * f)
+                cells += [(ci, cj, ck)] * f.shape[0]
+    return np.vstack(pts), cells
+
+
+def prove_table(table: CoordinateTable, *, base: CylinderParams | None = None, points_per_cell: int = 10,
+                seed: int = 1, clearance: float | None = None, progress=None, runner: StrokeRunner | None = None,
+                engine=None, screen: bool = False, points=None) -> ProofResult:
+    """Simulate the controller's own lookup between the table's nodes (see the package docstring).
+
+    The cylinder, the cycle, the scan period, the latency, the clearance, the uncertainty set
+    (a robust table: every point is simulated for every plant of the set) and the kernel come
+    from the image's metadata (``base``/``clearance`` override them).  A point fails where its
+    braking start moved a further ``clearance`` towards the cliff turns back (or where the
+    lookup itself does); the failures carry the deficit.
+
+    ``screen``: only the strokes near the cliff and those that lead from one start state of the
+    cycle to the next (the generator's rounds that find the cells to lower; its last round is
+    the whole proof, whose strokes near the cliff it answers from its memo): no figures, and
+    ``safe`` says only that every point is clear of the cliff by the clearance.
+
+    ``points``: (q (N, 3) in SI, the cell of each point) instead of the nodes, centres and random
+    points (the falsification's candidates, :mod:`tools.falsify`): no node figures then, and the
+    result's ``per_point`` holds each point's figures.
+
+    ``runner``: the :class:`tools.table.StrokeRunner` the strokes run with (its kernel, engine,
+    memo and stroke count: the generator's, say); None: one made for the image
+    (:meth:`StrokeRunner.for_image`, with ``engine``), with a memo of its own (a stroke asked
+    twice runs once)."""
+    if runner is None:
+        runner = StrokeRunner.for_image(table, engine)
+    return _prove(table, runner.strokes(progress), base, points_per_cell, seed, clearance, screen, points)
+
+
+def falsify_table(table: CoordinateTable, *, budget: int, proof: "ProofResult | None" = None,
+                  base: CylinderParams | None = None, seed: int | None = None, progress=None, engine=None,
+                  runner: StrokeRunner | None = None):
+    """The falsification (:mod:`tools.falsify`) of any image: in every cell, searches for the
+    cylinder with the least margin to its cliff and the one with the largest impact, with the
+    controller's own lookup, scan and latency and the image's cycle (and every plant of its
+    uncertainty set), ``budget`` strokes in all; started at ``proof``'s worst points of each cell
+    where a proof of the image is given.  ``runner``: as :func:`prove_table`'s."""
+    if seed is None:
+        seed = int((table.metadata.get("proof") or {}).get("seed", 1))
+    spec = GridSpec((1.0,), (1.0,), (1.0,), seed=seed)
+    if runner is None:
+        runner = StrokeRunner.for_image(table, engine)
+    return _falsify(table, proof, spec, {"base": base, "progress": progress, "runner": runner}, budget)
+
+
+def _prove(table, st: RunnerStrokes, base, points_per_cell, seed, clearance, screen=False,
+           points=None) -> ProofResult:
+    t0 = time.perf_counter()
+    n0, h0 = st.count, st.runner.hits
+    pt = _ProofPoints.of(table, st, base, (points_per_cell, seed, points), clearance, screen)
+    tally = _Tally.start(pt)
+    # the cycle's start states in order, each from the strokes of the one before it (with the
+    # looked-up coordinates themselves)
+    if pt.dwell is None:
+        order = [("extend", "rest", False), ("retract", "rest", False)]
+    else:
+        order = [("extend", "rest", True), ("retract", "after the first extend", True),
+                 ("extend", "in the cycle", True), ("retract", "in the cycle", False)]
+    y0 = None if pt.dwell is None else np.array([initial_state(p, "extend") for p in pt.params])
+    for direction, name, lead in order:
+        got = pt.strokes(direction, y0, lead)
+        tally.add(pt, direction, name, y0, got)
+        if lead:
+            y0 = got["lead"]["y_end"]
+    res = tally.result(pt, seed, points_per_cell, points is not None)
+    res.strokes = (st.count - n0) - (st.runner.hits - h0)
+    res.asked = st.count - n0          # the memo's answers too: the same whatever the memo holds
+    res.seconds = time.perf_counter() - t0
+    return res
+
+
+@dataclass
+class _ProofPoints:
+    """One proof's points and what their strokes need: the points ``q`` (N, 3) (a robust
+    table's every plant at every point, plant-major rows), their cells and cylinders, the
+    looked-up braking distances ``u`` and braking ends ``x2`` per direction (``u_end``: a braking
+    start never past its braking end), which rows are the nodes, and the image's cycle."""
+
+    st: RunnerStrokes
+    q: np.ndarray
+    cells: list
+    params: list
+    nv: int
+    dirs: dict
+    u: dict
+    x2: dict
+    u_end: dict
+    nn: int                 #: nodes (0: the falsification's points)
+    at_node: np.ndarray
+    clearance: float
+    period: float           #: the late window
+    dwell: float | None
+    hold: float
+    screen: bool
+    rho: float              #: air at ISO 8778 normal conditions [kg/m^3]
+    grid_shape: tuple       #: the image's nodes (nL, nm, np)
+
+    @classmethod
+    def of(cls, table, st, base, which, clearance, screen) -> "_ProofPoints":
+        """``which``: (points per cell, seed, the points given or None)."""
+        points_per_cell, seed, points = which
+        meta = table.metadata
+        if base is None:
+            base = CylinderParams().replace(**{k: float(v) for k, v in meta.get("params", {}).items()
+                                               if k in CylinderParams.__dataclass_fields__})
+        clearance = float(meta.get("cliff_clearance", 0.05e-3)) if clearance is None else clearance
+        cyc = meta.get("cycle", {"from_rest": True, "dwell_s": None})
+        dwell = None if cyc.get("from_rest", True) else float(cyc.get("dwell_s") or 0.0)
+        hold = max(dwell or 0.0, float(meta.get("settle", 0.5)))
+        q, cells = _proof_points(table, points_per_cell, seed) if points is None else points
+        q = np.asarray(q, dtype=float).reshape(-1, 3)
+        params = [base.replace(L=float(L), m=float(m), pm=float(p)) for L, m, p in q]
+        coords = np.array([table.lookup(L, m, p) for L, m, p in q])
+        nv = 1
+        if isinstance(meta.get("uncertainty"), dict):     # a robust table: every plant at every point
+            unc = UncertaintySet.from_dict(meta["uncertainty"], where="the image's uncertainty set").validate(base)
+            nv = unc.count()
+            params = unc.plants(params)
+            q, coords, cells = np.tile(q, (nv, 1)), np.tile(coords, (nv, 1)), cells * nv
+        dirs = {"extend": Braking(params, "extend"), "retract": Braking(params, "retract")}
+        u = {"extend": dirs["extend"].u(coords[:, 0]), "retract": dirs["retract"].u(coords[:, 2])}
+        x2 = {"extend": coords[:, 1], "retract": coords[:, 3]}
+        # a braking start never past its braking end (an image may brake to a point before the end:
+        # its late strokes then brake over nothing, not past x2)
+        u_end = {d: np.maximum(dirs[d].u(x2[d]), 0.0) for d in dirs}
+        nn = int(np.prod(table.entries.shape[:3])) if points is None else 0
+        at_node = np.arange(len(params)) % (len(params) // nv) < nn
+        return cls(st, q, cells, params, nv, dirs, u, x2, u_end, nn, at_node, clearance, late_window(meta), dwell,
+                   hold, bool(screen), 100e3 / (base.R * 293.15), table.entries.shape[:3])
+
+    def side_by_side(self, direction, y0, cols):
+        """Strokes of one start state side by side (one cylinder from one state: the kernel
+        shares their start), a column each: (braking distances, hold, latch, arrival only,
+        impacts only: None for the nodes' in full (their air is the table's air bill), the other
+        points' for their impacts) -> {column name: results}."""
+        out = {}
+        for rows, imp in ((np.flatnonzero(self.at_node), False), (np.flatnonzero(~self.at_node), True)):
+            if rows.size == 0:
+                continue
+            r = self.st.run(self.dirs[direction].take(rows), np.stack([c[1][rows] for c in cols], axis=1),
+                            None if y0 is None else y0[rows], hold=[c[2] for c in cols],
+                            x2=self.x2[direction][rows], latch=[c[3] for c in cols],
+                            arrival_only=[c[4] for c in cols], impacts_only=[imp if c[5] is None else c[5] for c in cols])
+            for key, v in r.items():
+                out.setdefault(key, np.empty((len(self.params),) + v.shape[1:], dtype=v.dtype))[rows] = v
+        return {c[0]: {key: v[:, j] for key, v in out.items()} for j, c in enumerate(cols)}
+
+    def strokes(self, direction, y0, lead):
+        """A start state's strokes: near the cliff (does it still arrive?), with ``lead`` the
+        stroke and dwell that lead to the cycle's next start state, and unless screening on time
+        and late.  The late window is the on-time stroke's top speed times the period; the stroke
+        to the next state is the same stroke up to its arrival (the same top speed, and after
+        the screening rounds a memo's answer), so where there is one the late strokes join the
+        others' batch."""
+        uu, period, hold, u_end = self.u[direction], self.period, self.hold, self.u_end[direction]
+        cols = [("near", uu + self.clearance, 0.0, 0.0, True, False)]
+        if lead:
+            cols.append(("lead", uu, self.dwell, period, False, False))
+        if not self.screen:
+            cols.append(("on", uu, hold, period, False, None))
+            if lead:
+                vmax = self.side_by_side(direction, y0, cols[1:2])["lead"]["vmax"]
+                cols.append(("late", np.maximum(uu - vmax * period, u_end), hold, period, False, True))
+        out = self.side_by_side(direction, y0, cols)
+        if not self.screen and not lead:
+            late = np.maximum(uu - out["on"]["vmax"] * period, u_end)
+            out["late"] = self.side_by_side(direction, y0, [("late", late, hold, period, False, True)])["late"]
+        return out
+
+    def nodes(self, a):
+        """At the nodes, the worst over the plants of the set."""
+        return np.fmax.reduce(np.asarray(a).reshape(self.nv, -1)[:, :self.nn], axis=0)
+
+
+@dataclass
+class _Tally:
+    """What a proof has found so far: its failures and checks, the largest figures, the nodes'
+    figures (``fig``) and every point's own (every plant's row): ``pp_near`` the arrival velocity
+    braking the clearance nearer the cliff (-1 where it does not arrive: the falsification's
+    margin), ``pp_imp`` the largest impact on time or late (inf where a stroke does not arrive)."""
+
+    fig: dict
+    pp_near: np.ndarray
+    pp_imp: np.ndarray
+    failures: list = field(default_factory=list)
+    checks: int = 0
+    v_on_max: float = 0.0
+    v_late_max: float = 0.0
+    imp_max: float = 0.0
+    worst: float = math.inf
+
+    @classmethod
+    def start(cls, pt: _ProofPoints) -> "_Tally":
+        n = len(pt.params)
+        return cls({k: np.zeros((pt.nn, 2)) for k in ("v_on_time", "v_late", "impact", "air")},
+                   np.full((n, 2), np.inf), np.zeros((n, 2)))
+
+    def add(self, pt: _ProofPoints, direction: str, name: str, start, got: dict) -> None:
+        """A start state's strokes (:meth:`_ProofPoints.strokes`): their figures, and where a
+        point is not safe, how far its cliff is (the deficit its cell must be lowered by)."""
+        di = 0 if direction == "extend" else 1
+        near, on, late = got["near"], got.get("on"), got.get("late")
+        safe = near["ok"]
+        n = len(pt.params)
+        self.checks += n
+        self.pp_near[:, di] = np.minimum(self.pp_near[:, di], np.where(near["ok"], np.nan_to_num(near["v"], nan=-1.0),
+                                                                       -1.0))
+        if on is not None:
+            self.checks += 2 * n
+            safe = safe & on["ok"]
+            self._figures(pt, di, on, late, safe)
+        bad = np.flatnonzero(~safe)
+        # how far each point is from its cliff: a lower bound where safe (the clearance);
+        # at the unsafe ones, the cliff itself (the deficit that the cell must be lowered by)
+        if bad.size:
+            self._failures(pt, (direction, name, di), bad, start)
+        if np.any(safe):
+            self.worst = min(self.worst, pt.clearance)
+
+    def _figures(self, pt: _ProofPoints, di: int, on: dict, late: dict, safe) -> None:
+        fig, nodes = self.fig, pt.nodes
+        self.v_on_max = max(self.v_on_max, float(np.nanmax(np.where(on["ok"], on["v"], np.nan), initial=0.0)))
+        self.v_late_max = max(self.v_late_max, float(np.nanmax(np.where(late["ok"], late["v"], np.nan), initial=0.0)))
+        self.imp_max = max(self.imp_max, float(np.max(np.where(safe, np.maximum(on["impact"], late["impact"]), 0.0),
+                                                      initial=0.0)))
+        fig["v_on_time"][:, di] = np.fmax(fig["v_on_time"][:, di], nodes(np.where(on["ok"], on["v"], np.nan)))
+        fig["v_late"][:, di] = np.fmax(fig["v_late"][:, di], nodes(np.where(late["ok"], late["v"], np.nan)))
+        fig["impact"][:, di] = np.maximum(fig["impact"][:, di], nodes(np.maximum(on["impact"], late["impact"])))
+        # the air bill: supply air of the stroke on time and its window [NL], the larger start
+        fig["air"][:, di] = np.maximum(fig["air"][:, di], nodes(on["air"] / pt.rho * 1e3))
+        self.pp_imp[:, di] = np.maximum(self.pp_imp[:, di],
+                                        np.where(safe, np.maximum(on["impact"], late["impact"]), np.inf))
+
+    def _failures(self, pt: _ProofPoints, where: tuple, bad, start) -> None:
+        direction, name, di = where
+        q, cells = pt.q, pt.cells
+        w_crit, exact = _deficits(pt.st, pt.dirs[direction].take(bad), pt.u[direction][bad],
+                                  None if start is None else start[bad], pt.x2[direction][bad], pt.clearance,
+                                  [cells[i] for i in bad], pt.u_end[direction][bad])
+        for i, wc, ex in zip(bad, w_crit, exact):
+            self.failures.append({"L": float(q[i, 0]), "m": float(q[i, 1]), "p": float(q[i, 2]),
+                                  "direction": direction, "direction_index": di, "state": name,
+                                  "plant": int(i // (len(pt.params) // pt.nv)),
+                                  "cell": cells[i], "deficit_m": float(pt.clearance - wc), "clearance_m": float(wc),
+                                  "exact": bool(ex)})
+            self.worst = min(self.worst, float(wc))
+
+    def result(self, pt: _ProofPoints, seed: int, points_per_cell: int, given: bool) -> ProofResult:
+        """The proof's result (``given``: the falsification's points, no node figures)."""
+        screen, nv = pt.screen, pt.nv
+        res = ProofResult(points=len(pt.params), checks=self.checks,
+                          worst_clearance=self.worst if math.isfinite(self.worst) else pt.clearance,
+                          failures=self.failures, v_on_time_max=self.v_on_max, v_late_max=self.v_late_max,
+                          impact_max=self.imp_max, seed=seed, points_per_cell=points_per_cell,
+                          node_figures={} if given else
+                          {k: v.reshape(pt.grid_shape + (2,)) for k, v in self.fig.items()},
+                          screen=bool(screen))
+        n1 = len(pt.params) // nv     # each point's worst over the plants of the set
+        res.per_point = {"near_v": self.pp_near.reshape(nv, n1, 2).min(axis=0), "q": pt.q[:n1],
+                         "impact": np.nan if screen else self.pp_imp.reshape(nv, n1, 2).max(axis=0)}
+        if screen:      # nothing measured but the clearance: no figure claims a value
+            res.v_on_time_max = res.v_late_max = res.impact_max = math.nan
+            res.node_figures = {k: np.full_like(v, np.nan) for k, v in res.node_figures.items()}
+        return res
+
+
+#: the deficit search's first round: distances below the looked-up braking start plus the
+#: clearance, from this [m] growing geometrically to the whole braking distance
+DEFICIT_FIRST = 5e-6
+
+
+DEFICIT_RESOLUTION = 1e-6
+
+
+def _deficits(st: RunnerStrokes, d: Braking, u, y0, x2, clearance: float, cells: list, u_floor=None):
+    """Where the cliff lies at proof points that failed: w (n,), the cliff's braking distance
+    less the looked-up one (the point's clearance: the cell must come down by clearance - w),
+    and which of them are exact.  Only each cell's largest deficit is wanted (it lowers the
+    cell's nodes): a point whose cliff is known to lie above its cell's smallest stops there
+    (its w a lower bound: ``exact`` False), the cell's own to DEFICIT_RESOLUTION.  A first round
+    at geometric steps below the clearance (deficits are micrometres to millimetres), then
+    k-section."""
+    n = len(d)
+
+    def ok_(W, rows):   # does it still arrive braking w further than the lookup?
+        floor = 0.0 if u_floor is None else np.asarray(u_floor)[rows, None]
+        return st.run(d.take(rows), np.maximum(u[rows, None] + W, floor), None if y0 is None else y0[rows], 0.0,
+                      x2=x2[rows], arrival_only=True)["ok"]
+    W = cliff.below(u + clearance, DEFICIT_FIRST) - u[:, None]     # ascending, from u = 0 to the clearance
+    lo, hi = cliff.first_false(ok_(W, np.arange(n)), W, -u, clearance)
+    ids = {c: j for j, c in enumerate(dict.fromkeys(map(str, cells)))}
+    groups = np.array([ids[str(c)] for c in cells])
+    lo, hi = cliff.bisect(ok_, lo, hi, DEFICIT_RESOLUTION, st.runner.k_section, groups, "min")
+    return lo, hi - lo <= DEFICIT_RESOLUTION
+
+
+def _lower_cells(table: CoordinateTable, proof: "ProofResult") -> None:
+    """Lower the braking distance at the nodes of every cell where the proof failed, by that
+    cell's largest deficit (a smaller braking distance is on the safe side of the cliff)."""
+    x01 = table.x01
+    x_end = np.asarray(table.stroke)[:, None, None] - x01
+    low = np.zeros(table.entries.shape[:3] + (2,))
+    for f in proof.failures:
+        cell = [ax[0] for ax in f["cell"]], [ax[1] for ax in f["cell"]]
+        for i in {cell[0][0], cell[1][0]}:
+            for j in {cell[0][1], cell[1][1]}:
+                for k in {cell[0][2], cell[1][2]}:
+                    di = f["direction_index"]
+                    low[i, j, k, di] = max(low[i, j, k, di], f["deficit_m"] + CORRECTION_EXTRA)
+    e = table.entries
+    e[..., 0] = np.minimum(e[..., 0] + low[..., 0], x_end)            # extend: later = closer to the end
+    e[..., 2] = np.maximum(e[..., 2] - low[..., 1], x01)              # retract: closer to x01
+    _on_the_image_grid(e)
+    table.validate()
+
+
+def _proof_rounds(table, out, kw) -> "ProofResult":
+    """Rounds that only screen for cells to lower (the strokes near the cliff and those of the
+    cycle), then the whole proof, which answers those from the memo; cells it finds unsafe are
+    lowered and screened again."""
+    for rounds in range(4):
+        proof = prove_table(table, screen=True, **kw)
+        if proof.safe:
+            proof = prove_table(table, **kw)
+            if proof.safe:
+                return proof
+        if rounds == 3:
+            raise TableError(f"the table is not safe between its nodes after 3 corrections: {proof.summary()}")
+        _lower_cells(table, proof)
+        out.corrections += 1
+    return proof
+
+
+def _falsify(table, proof, spec: GridSpec, kw, budget=None):
+    """The falsification (tools.falsify) of every cell of ``table``, its searches started at the
+    proof's worst points of each cell."""
+    from tools.falsify import cells_of, falsify
+    axes = [np.asarray(table.stroke), np.asarray(table.mass), np.asarray(table.pressure)]
+    cells = cells_of(axes)
+    if budget is None:
+        budget = spec.budget if spec.budget is not None else FALSIFY_PER_CELL * len(cells)
+
+    def evaluate(q, cc, screen):
+        return prove_table(table, points=(q, cc), screen=screen, **{k: v for k, v in kw.items()
+                                                                    if k in ("base", "progress", "runner")})
+    return falsify(axes, evaluate, budget=budget, seed=spec.seed, seeds=_worst_points(axes, proof))
+
+
+def _worst_points(axes, proof) -> dict:
+    """The proof's worst points of each cell as starts of its searches: {cell index: [(unit
+    point, objective, direction index)]}, the least arrival velocity near the cliff and the largest
+    impact of each direction."""
+    from tools.falsify import cells_of
+    pp = proof.per_point if proof is not None else {}
+    if not pp or "q" not in pp:
+        return {}
+    index = {c: i for i, c in enumerate(cells_of(axes))}
+    out = {}
+    q = pp["q"]
+    imp = pp["impact"] if isinstance(pp["impact"], np.ndarray) else None
+    best = {}
+    for j in range(len(q)):
+        # which cell: the one whose box holds the point (nodes belong to a cell too)
+        c = tuple(_interval(a, v) for a, v in zip(axes, q[j]))
+        ci = index.get(c)
+        if ci is None:
+            continue
+        for di in (0, 1):
+            for obj, val in (("margin", pp["near_v"][j, di]), ("impact", -imp[j, di] if imp is not None else None)):
+                if val is None or not np.isfinite(val):
+                    continue
+                k = (ci, obj, di)
+                if k not in best or val < best[k][0]:
+                    best[k] = (val, j)
+    for (ci, obj, di), (_, j) in best.items():
+        lo, hi = _cell_box(axes, ci)
+        u = np.where(hi > lo, (q[j] - lo) / np.where(hi > lo, hi - lo, 1.0), 0.0)
+        out.setdefault(ci, []).append((u, obj, di))
+    return out
+
+
+def _interval(a, v) -> tuple:
+    a = np.asarray(a)
+    if len(a) < 2:
+        return (0, 0)
+    i = int(np.clip(np.searchsorted(a, v, side="right") - 1, 0, len(a) - 2))
+    return (i, i + 1)
+
+
+def _cell_box(axes, ci) -> tuple:
+    from tools.falsify import cells_of
+    c = cells_of(axes)[ci]
+    return (np.array([axes[k][c[k][0]] for k in range(3)]), np.array([axes[k][c[k][1]] for k in range(3)]))
+
+
+def _failure_text(failures) -> str:
+    f = max(failures, key=lambda f: f["deficit_m"])
+    return (f"{len(failures)} checks; worst at L={f['L'] * 1e3:.2f} mm, m={f['m']:.2f} kg, pm={f['p'] * 1e-6:.4f} MPa "
+            f"({f['direction']}, start {f['state']}), {f['deficit_m'] * 1e3:.3f} mm to make up")
+
+
+def _promise(proof, grid: BoundedGrid, fz) -> dict:
+    """The table's promise: the largest figures over its nodes and the proof's points, and every
+    impact bounded over every cell (the bound, and anything the falsification found above it)."""
+    pr = proof.promise()
+    worst = max([pr["max_impact_m_s"], max(float(np.max(b.impact)) for b in grid.bounds.values())]
+                + ([fz.worst_impact()] if fz is not None and math.isfinite(fz.worst_impact()) else []))
+    pr["max_impact_m_s"] = round(math.ceil(worst * 1e4) / 1e4, 4)
+    return pr
+
+
+def _keep_the_limit(table, spec: GridSpec, grid: BoundedGrid) -> None:
+    """Refuse a table whose promise is above ``spec.max_impact``, naming its cells and how much
+    finer the grid must be there (or that no grid can: the cell hits hard at the clearance)."""
+    from dbc.errors import PromiseError
+    from tools.falsify import cells_of
+    from tools.guarantee import finer_factor
+    promise = table.metadata["promise"]["max_impact_m_s"]
+    if promise <= spec.max_impact:
+        return
+    axes = grid.axes
+    cells = cells_of(axes)
+    bad = []
+    for direction, cb in grid.bounds.items():
+        for flat in np.flatnonzero(cb.impact.reshape(-1) > spec.max_impact):
+            c = cells[flat]
+            idx = np.unravel_index(flat, cb.impact.shape)
+            e = float(cb.e_plus[idx] + cb.e_minus[idx])
+            room = max(0.0, e * (spec.max_impact - cb.impact_floor[idx]) / max(cb.impact[idx] - cb.impact_floor[idx],
+                                                                             1e-9))
+            how = ("no finer grid helps: it hits at {:.3f} m/s braking only the clearance from its cliff"
+                   .format(cb.impact_floor[idx]) if cb.impact_floor[idx] > spec.max_impact
+                   else f"about {finer_factor(e, room):.1f}x finer there")
+            box = ", ".join(f"{n} {axes[k][c[k][0]] * f:g}" + (f"..{axes[k][c[k][1]] * f:g}" if c[k][1] != c[k][0]
+                                                                  else "") + f" {u}"
+                            for k, (n, f, u) in enumerate((("L", 1e3, "mm"), ("m", 1, "kg"), ("pm", 1e-6, "MPa"))))
+            bad.append((float(cb.impact[idx]), f"{direction} {box}: up to {cb.impact[idx]:.3f} m/s ({how})"))
+    bad.sort(reverse=True)
+    shown = "; ".join(t for _, t in bad[:8]) + (f"; and {len(bad) - 8} more" if len(bad) > 8 else "")
+    raise PromiseError(f"the table would promise impacts up to {promise:.3f} m/s, above --max-impact "
+                       f"{spec.max_impact:g} m/s, in {len(bad)} cell(s): {shown}"
+                       + (f" (the refinement stopped: {grid.stopped})" if grid.stopped else ""))
+
