@@ -39,7 +39,8 @@ import numpy as np
 from plant import CylinderParams, ParameterError
 from plant.layout import M_VMAX
 
-__all__ = ["NO_REBOUND", "Braking", "Strokes", "Cliff", "search", "bisect", "rounds_k", "below", "first_false"]
+__all__ = ["NO_REBOUND", "Braking", "Strokes", "Cliff", "SearchSettings", "search", "bisect", "rounds_k", "below",
+           "first_false"]
 
 #: Below this reverse travel before the arrival [m] a stroke counts as arriving without turning back.
 NO_REBOUND = 1e-6
@@ -241,22 +242,35 @@ def _describe(p: CylinderParams) -> str:
     return f"L={p.L * 1e3:g} mm, m={p.m:g} kg, pm={p.pm * 1e-6:g} MPa"
 
 
+@dataclass(frozen=True)
+class SearchSettings:
+    """How :func:`search` scans and what it keeps besides its results: the first scan over the
+    last ``scan_fraction`` of the travel at ``scan_points`` points, the target's resolution
+    (None: the cliff's), and ``trace``: every stroke's (u, ok, v) per row (one cylinder's curve,
+    as ``optimize --plot`` draws it)."""
+
+    scan_fraction: float = SCAN_FRACTION
+    scan_points: int = SCAN_POINTS
+    target_resolution: float | None = None
+    trace: bool = False
+
+
 def search(d: Braking, strokes: Strokes, *, target_velocity: float, resolution: float = 1e-5,
-           y0=None, target_resolution: float | None = None, scan_fraction: float = SCAN_FRACTION,
-           scan_points: int = SCAN_POINTS, k: int | None = K, groups=None, trace: bool = False,
-           target: bool = True, known=None) -> Cliff:
+           y0=None, k: int | None = K, groups=None, target: bool = True, known=None,
+           settings: SearchSettings = SearchSettings()) -> Cliff:
     """The cliff, the target's braking distance and the top speed there, for every row of d
     (start states y0 (n, NSTATE) or None: from rest).  ``groups``: a group number per row (the
     plants of one cylinder): only each group's smallest cliff and largest target are then exact
-    (the module docstring).  ``trace``: keep every stroke's (u, ok, v) per row (one cylinder's
-    curve, as ``optimize --plot`` draws it).  ``k``: points a k-section round (None: as few as
-    close the brackets in K's rounds, :func:`rounds_k`: a kernel that shares the strokes' common
-    start pays for every point's own end, not for the round).  ``target`` False: the cliff only
-    (u_target is then the cliff, vmax that stroke's).  ``known``: (lo, hi) arrays, a bracket of
-    each row's cliff from an earlier search of the same stroke (nan where there is none): those
-    rows skip the scan and start the k-section there."""
+    (the module docstring).  ``k``: points a k-section round (None: as few as close the brackets
+    in K's rounds, :func:`rounds_k`: a kernel that shares the strokes' common start pays for
+    every point's own end, not for the round).  ``target`` False: the cliff only (u_target is
+    then the cliff, vmax that stroke's).  ``known``: (lo, hi) arrays, a bracket of each row's
+    cliff from an earlier search of the same stroke (nan where there is none): those rows skip
+    the scan and start the k-section there.  ``settings``: the scan, the target's resolution and
+    the trace (:class:`SearchSettings`)."""
     n = len(d)
-    target_resolution = resolution if target_resolution is None else target_resolution
+    trace = settings.trace
+    target_resolution = resolution if settings.target_resolution is None else settings.target_resolution
     ys = None if y0 is None else np.asarray(y0, dtype=float)
     log = [[] for _ in range(n)] if trace else None
 
@@ -278,7 +292,7 @@ def search(d: Braking, strokes: Strokes, *, target_velocity: float, resolution: 
     lo[have], hi[have] = (np.asarray(known[0])[have], np.asarray(known[1])[have]) if have.any() else ((), ())
     todo = np.flatnonzero(~have)
     if todo.size:
-        lo[todo], hi[todo] = _scan(d, todo, run, scan_fraction, scan_points)
+        lo[todo], hi[todo] = _scan(d, todo, run, settings.scan_fraction, settings.scan_points)
     # 2. the cliff: the largest braking distance that still arrives without turning back
     u_crit, u_bad = bisect(lambda Uk, rows: run(rows, Uk)["ok"], lo, hi, resolution, k, groups, "min")
     # 3. the target: v falls as u grows towards the cliff and the target lies a little below

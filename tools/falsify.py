@@ -95,102 +95,125 @@ def falsify(axes, evaluate, *, budget: int, starts: int = DEFAULT_STARTS, seed: 
         raise ValueError(f"budget must be a whole number of strokes >= 0, got {budget!r}")
     if isinstance(starts, bool) or not isinstance(starts, int) or starts < 1:
         raise ValueError(f"starts must be a whole number >= 1, got {starts!r}")
-    axes = [np.asarray(a, dtype=float) for a in axes]
-    cells = cells_of(axes)
-    lo = np.array([[axes[k][c[k][0]] for k in range(3)] for c in cells])
-    hi = np.array([[axes[k][c[k][1]] for k in range(3)] for c in cells])
-    live_axes = np.array([len(a) > 1 for a in axes])
-    rng = np.random.default_rng(seed)
-    nc = len(cells)
-    # the searches: (cell, direction, objective, start)
-    track_cell, track_dir, track_obj, x0 = [], [], [], []
-    for ci in range(nc):
-        given = (seeds or {}).get(ci, [])
-        for di in (0, 1):
-            for obj in ("margin", "impact"):
-                mine = [np.asarray(u, dtype=float) for u, o, d in given if o == obj and d == di][:starts]
-                while len(mine) < starts:
-                    mine.append(np.full(3, 0.5) if not mine else rng.random(3))
-                for u in mine:
-                    track_cell.append(ci)
-                    track_dir.append(di)
-                    track_obj.append(obj)
-                    x0.append(np.where(live_axes, np.clip(u, 0.0, 1.0), 0.0))
-    track_cell, track_dir = np.array(track_cell), np.array(track_dir)
-    is_margin = np.array([o == "margin" for o in track_obj])
-    x = np.array(x0)
-    step = np.full(len(x), FIRST_STEP)
-    res = Falsification(cells, np.full((nc, 2), np.inf), np.full((nc, 2, 3), np.nan), np.full((nc, 2), -np.inf),
-                        np.full((nc, 2, 3), np.nan), starts=starts, budget=budget)
-    seen_failures = set()
+    s = _Searches(axes, evaluate, starts, np.random.default_rng(seed), seeds)
+    s.res.budget = budget
+    if budget == 0:              # none asked for: no search at all (not even its starts)
+        s.res.exhausted = bool(len(s.x))
+        return s.res
+    s.run(budget, min_step)
+    return s.res
 
-    def score(rows, U):
+
+class _Searches:
+    """Every search of every cell (a cell, a direction, an objective, a start: a *track*), its
+    point ``x`` in the cell's unit cube, its objective ``fx`` there and its ``step``."""
+
+    def __init__(self, axes, evaluate, starts: int, rng, seeds):
+        axes = [np.asarray(a, dtype=float) for a in axes]
+        self.evaluate, self.rng = evaluate, rng
+        self.cells = cells = cells_of(axes)
+        self.lo = np.array([[axes[k][c[k][0]] for k in range(3)] for c in cells])
+        self.hi = np.array([[axes[k][c[k][1]] for k in range(3)] for c in cells])
+        self.live_axes = np.array([len(a) > 1 for a in axes])
+        nc = len(cells)
+        track_cell, track_dir, track_obj, x0 = [], [], [], []
+        for ci in range(nc):
+            given = (seeds or {}).get(ci, [])
+            for di in (0, 1):
+                for obj in ("margin", "impact"):
+                    mine = [np.asarray(u, dtype=float) for u, o, d in given if o == obj and d == di][:starts]
+                    while len(mine) < starts:
+                        mine.append(np.full(3, 0.5) if not mine else rng.random(3))
+                    for u in mine:
+                        track_cell.append(ci)
+                        track_dir.append(di)
+                        track_obj.append(obj)
+                        x0.append(np.where(self.live_axes, np.clip(u, 0.0, 1.0), 0.0))
+        self.track_cell, self.track_dir = np.array(track_cell), np.array(track_dir)
+        self.is_margin = np.array([o == "margin" for o in track_obj])
+        self.x = np.array(x0)
+        self.step = np.full(len(self.x), FIRST_STEP)
+        self.res = Falsification(cells, np.full((nc, 2), np.inf), np.full((nc, 2, 3), np.nan),
+                                 np.full((nc, 2), -np.inf), np.full((nc, 2, 3), np.nan), starts=starts)
+        self.seen_failures = set()
+
+    def score(self, rows, U):
         """Evaluate the tracks ``rows`` at unit points U: the objective (smaller is worse for
         the table: the arrival velocity near the cliff, minus the impact)."""
-        q = lo[track_cell[rows]] + (hi - lo)[track_cell[rows]] * U
+        q = self.lo[self.track_cell[rows]] + (self.hi - self.lo)[self.track_cell[rows]] * U
         f = np.empty(len(rows))
+        res = self.res
         for margin in (True, False):
-            sel = np.flatnonzero(is_margin[rows] == margin)
+            sel = np.flatnonzero(self.is_margin[rows] == margin)
             if sel.size == 0:
                 continue
             r = rows[sel]
-            pr = evaluate(q[sel], [cells[track_cell[i]] for i in r], margin)
+            pr = self.evaluate(q[sel], [self.cells[self.track_cell[i]] for i in r], margin)
             # the strokes asked, not those a memo left to simulate: the search (and what the
             # image says of it) is the same whatever the memo holds
             res.strokes += pr.asked or pr.strokes
             res.evaluations += sel.size
-            pp = pr.per_point
-            key = "near_v" if margin else "impact"
-            vals = pp[key][np.arange(sel.size), track_dir[r]]
+            vals = pr.per_point["near_v" if margin else "impact"][np.arange(sel.size), self.track_dir[r]]
             f[sel] = vals if margin else -vals
-            for j, i in enumerate(r):
-                c, di = track_cell[i], track_dir[i]
-                nv_all, imp_all = pp["near_v"][j], pp["impact"][j] if not margin else None
-                if nv_all[di] < res.least_near_v[c, di]:
-                    res.least_near_v[c, di], res.least_near_q[c, di] = nv_all[di], q[sel][j]
-                if imp_all is not None and imp_all[di] > res.max_impact[c, di]:
-                    res.max_impact[c, di], res.max_impact_q[c, di] = imp_all[di], q[sel][j]
-            for fl in pr.failures:
-                k = (fl["L"], fl["m"], fl["p"], fl["direction"], fl["state"], fl["plant"])
-                if k not in seen_failures:
-                    seen_failures.add(k)
-                    res.failures.append(fl)
+            self._record(pr, r, q[sel], margin)
         return f
 
-    if budget == 0:              # none asked for: no search at all (not even its starts)
-        res.exhausted = bool(len(x))
-        return res
-    rows = np.arange(len(x))
-    fx = score(rows, x) if len(x) else np.empty(0)
-    active = np.ones(len(x), dtype=bool)
-    live = np.flatnonzero(live_axes)
-    # the axes tried at the current step without a gain: the step halves once every one has been
-    tried = np.zeros((len(x), 3), dtype=bool)
-    tried[:, ~live_axes] = True
-    out_of_budget = False
-    while live.size and res.strokes < budget:
-        active &= (step >= min_step) & ~(is_margin & (fx < 0))    # converged, or a counter-example found
-        rows = np.flatnonzero(active)
-        if rows.size == 0:
-            break
-        # the budget is a budget: a last round that would overrun it takes only the tracks it
-        # pays for (each evaluation's strokes as they have gone so far), the worst first
-        per_eval = res.strokes / max(res.evaluations, 1)
-        fits = int((budget - res.strokes) // max(2 * per_eval, 1e-9))
-        if fits < rows.size:
-            if fits <= 0:
-                out_of_budget = True
+    def _record(self, pr, r, q, margin: bool) -> None:
+        """The worst found of each cell and direction, and the proof failures not seen before."""
+        res, pp = self.res, pr.per_point
+        for j, i in enumerate(r):
+            c, di = self.track_cell[i], self.track_dir[i]
+            nv_all, imp_all = pp["near_v"][j], pp["impact"][j] if not margin else None
+            if nv_all[di] < res.least_near_v[c, di]:
+                res.least_near_v[c, di], res.least_near_q[c, di] = nv_all[di], q[j]
+            if imp_all is not None and imp_all[di] > res.max_impact[c, di]:
+                res.max_impact[c, di], res.max_impact_q[c, di] = imp_all[di], q[j]
+        for fl in pr.failures:
+            k = (fl["L"], fl["m"], fl["p"], fl["direction"], fl["state"], fl["plant"])
+            if k not in self.seen_failures:
+                self.seen_failures.add(k)
+                res.failures.append(fl)
+
+    def run(self, budget: int, min_step: float) -> None:
+        """The compass searches until each has converged or found a counter-example, or the
+        budget is spent."""
+        res, x = self.res, self.x
+        self.fx = self.score(np.arange(len(x)), x) if len(x) else np.empty(0)
+        active = np.ones(len(x), dtype=bool)
+        live = np.flatnonzero(self.live_axes)
+        # the axes tried at the current step without a gain: the step halves once every one has been
+        self.tried = np.zeros((len(x), 3), dtype=bool)
+        self.tried[:, ~self.live_axes] = True
+        out_of_budget = False
+        while live.size and res.strokes < budget:
+            active &= (self.step >= min_step) & ~(self.is_margin & (self.fx < 0))    # converged, or a counter-example
+            rows = np.flatnonzero(active)
+            if rows.size == 0:
                 break
-            rows = rows[np.argsort(fx[rows], kind="stable")[:fits]]
-        res.iterations += 1
-        # a random axis not yet tried at this step, both ways
-        pick_w = np.where(tried[rows], 0.0, rng.random((rows.size, 3)) + 1e-9)
+            # the budget is a budget: a last round that would overrun it takes only the tracks it
+            # pays for (each evaluation's strokes as they have gone so far), the worst first
+            per_eval = res.strokes / max(res.evaluations, 1)
+            fits = int((budget - res.strokes) // max(2 * per_eval, 1e-9))
+            if fits < rows.size:
+                if fits <= 0:
+                    out_of_budget = True
+                    break
+                rows = rows[np.argsort(self.fx[rows], kind="stable")[:fits]]
+            res.iterations += 1
+            self._iterate(rows)
+        res.exhausted = bool(np.any(active & (self.step >= min_step) & ~(self.is_margin & (self.fx < 0)))) and (
+            out_of_budget or res.strokes >= budget)
+
+    def _iterate(self, rows) -> None:
+        """One step of the tracks ``rows``: a random axis not yet tried at this step, both ways."""
+        x, fx, step, tried, live_axes = self.x, self.fx, self.step, self.tried, self.live_axes
+        pick_w = np.where(tried[rows], 0.0, self.rng.random((rows.size, 3)) + 1e-9)
         ax = np.argmax(pick_w, axis=1)
         cand = np.concatenate([x[rows], x[rows]])
         cand[np.arange(rows.size), ax] += step[rows]
         cand[rows.size + np.arange(rows.size), ax] -= step[rows]
         cand = np.clip(cand, 0.0, 1.0)
-        fc = score(np.concatenate([rows, rows]), cand).reshape(2, -1)
+        fc = self.score(np.concatenate([rows, rows]), cand).reshape(2, -1)
         best = np.argmin(fc, axis=0)
         fbest = fc[best, np.arange(rows.size)]
         better = fbest < fx[rows]
@@ -201,6 +224,3 @@ def falsify(axes, evaluate, *, budget: int, starts: int = DEFAULT_STARTS, seed: 
         spent = rows[np.all(tried[rows], axis=1)]
         step[spent] *= 0.5
         tried[spent] = ~live_axes
-    res.exhausted = bool(np.any(active & (step >= min_step) & ~(is_margin & (fx < 0)))) and (
-        out_of_budget or res.strokes >= budget)
-    return res

@@ -208,8 +208,9 @@ def critical_braking(params: CylinderParams, direction: str = "extend", *,
 
     st = cliff.Strokes(simulate, progress)
     d = cliff.Braking([params], direction)
-    c = cliff.search(d, st, target_velocity=target_velocity, resolution=resolution, target_resolution=resolution / 10,
-                     scan_fraction=1.0, scan_points=scan_points, k=k, trace=True)
+    c = cliff.search(d, st, target_velocity=target_velocity, resolution=resolution, k=k,
+                     settings=cliff.SearchSettings(scan_fraction=1.0, scan_points=scan_points,
+                                                   target_resolution=resolution / 10, trace=True))
     fin = plant.simulate_strokes(params, d.x1(c.u_target), d.far, direction, h=h, t_max=t_max)
     u, ok, v = c.samples[0]
     u, first = np.unique(u, return_index=True)      # each braking start once, in order

@@ -69,6 +69,21 @@ def add_subparser(sub) -> None:
     s = p.add_subparsers(dest="table_cmd", metavar="ACTION")
     s.required = True
     g = s.add_parser("generate", help="optimise every grid point and write the image and its companions")
+    _add_grid_options(g)
+    _add_work_options(g)
+    g.set_defaults(func=_do_generate)
+    _add_show_and_verify(s)
+    i = s.add_parser("install", help="write an image into a controller's emulated flash offline")
+    i.add_argument("file")
+    i.add_argument("--flash", required=True, metavar="DIR")
+    i.add_argument("--max-impact", type=arg_number(0.0, 10.0, "m/s", lo_open=True), default=0.15, metavar="M/S",
+                   help="refuse an image whose promise is above this (default 0.15 m/s, the controller's)")
+    i.add_argument("--json", action="store_true")
+    i.set_defaults(func=_do_install)
+
+
+def _add_grid_options(g) -> None:
+    """``table generate``'s grid, cylinder, controller and cycle."""
     for axis, unit, what in (("stroke", "MM", "strokes"), ("mass", "KG", "masses"), ("pressure", "MPA", "supply pressures")):
         g.add_argument(f"--{axis}", default=DEFAULT_GRID[axis], metavar=unit,
                        help=f"grid of {what} (default {DEFAULT_GRID[axis]}: the range the default table keeps "
@@ -95,6 +110,10 @@ def add_subparser(sub) -> None:
                      help="the operating cycle the table is made for: dwell between strokes [ms] "
                           "(default 300, the bench's)")
     cyc.add_argument("--from-rest", action="store_true", help="strokes from rest instead of a cycle")
+
+
+def _add_work_options(g) -> None:
+    """``table generate``'s clearance, proof, limit, refinement, kernel, cluster and outputs."""
     g.add_argument("--clearance", type=arg_number(0.0, 10.0, "mm"), default=0.05, metavar="MM",
                    help="every lookup stays at least this far on the safe side of its cliff (default 0.05)")
     g.add_argument("--proof-points", type=arg_whole(0, MAX_PROOF_POINTS), default=10, metavar="N",
@@ -133,7 +152,9 @@ def add_subparser(sub) -> None:
     g.add_argument("--plot-dir", metavar="DIR", help="figures like the paper's Figs. 11-13")
     g.add_argument("--json", action="store_true", help="what was made as JSON (the files are written as without it)")
     g.add_argument("--no-progress", action="store_true")
-    g.set_defaults(func=_do_generate)
+
+
+def _add_show_and_verify(s) -> None:
     for name, helptext in (("show", "print a table image (.bin or .hex)"), ("verify", "check an image")):
         q = s.add_parser(name, help=helptext)
         q.add_argument("file")
@@ -157,13 +178,6 @@ def add_subparser(sub) -> None:
                                 "whatever the budget, then the steps stop when it is spent)")
             q.add_argument("--no-progress", action="store_true")
         q.set_defaults(func=_do_show if name == "show" else _do_verify)
-    i = s.add_parser("install", help="write an image into a controller's emulated flash offline")
-    i.add_argument("file")
-    i.add_argument("--flash", required=True, metavar="DIR")
-    i.add_argument("--max-impact", type=arg_number(0.0, 10.0, "m/s", lo_open=True), default=0.15, metavar="M/S",
-                   help="refuse an image whose promise is above this (default 0.15 m/s, the controller's)")
-    i.add_argument("--json", action="store_true")
-    i.set_defaults(func=_do_install)
 
 
 def _check_outputs(args) -> None:
@@ -189,7 +203,29 @@ def _base_cylinder(args):
 
 
 def _do_generate(args) -> int:
-    from tools.table import GridSpec, generate_table, write_outputs
+    from tools.table import write_outputs
+    spec, base, n = _generate_spec(args)
+    res = _run_generation(args, spec, base, n)
+    paths = write_outputs(res, args.out)
+    plots = []
+    if args.plot_dir:
+        from tools.plotting import plot_table
+        plots = list(plot_table(res, args.plot_dir))
+    if args.json:
+        print_json(_generate_json(args, res, n, paths, plots), "table.generate")
+        return 0
+    _print_generation(args, res, n)
+    for k, v in paths.items():
+        print(f"  wrote {v}")
+    for path in plots:
+        print(f"  plot {path}")
+    return 0
+
+
+def _generate_spec(args):
+    """The grid spec ``table generate`` is asked for, its base cylinder and its number of grid
+    points, every option checked (and the outputs) before any work."""
+    from tools.table import GridSpec
     if args.workers is not None and args.scheduler != "local":   # never ignored: the processes it starts
         raise ParameterError(f"--workers {args.workers} is for --scheduler local (the worker processes it starts), "
                              + ("given without --scheduler" if args.scheduler is None else
@@ -221,6 +257,12 @@ def _do_generate(args) -> int:
         unc.validate(base, (spec.stroke, spec.mass, spec.pressure))
     plants = "" if unc is None else f" x {unc.count()} plants of the uncertainty set"
     announce(f"table: {n} grid points (cylinders){plants}, each optimised in both directions")
+    return spec, base, n
+
+
+def _run_generation(args, spec, base, n: int):
+    """The table, here or on ``--scheduler``'s cluster."""
+    from tools.table import generate_table
     if args.scheduler is None:
         with progress_bar(None, f"table ({n} cylinders)", not args.no_progress) as up:
             res = generate_table(spec, base=base, sequence=args.sequence, progress=up)
@@ -232,31 +274,36 @@ def _do_generate(args) -> int:
             with DaskEngine(args.scheduler, args.workers, progress=up) as eng:
                 announce(f"table: {eng.workers} worker(s) at {args.scheduler}")
                 res = generate_table(spec, base=base, sequence=args.sequence, engine=eng)
-    paths = write_outputs(res, args.out)
-    plots = []
-    if args.plot_dir:
-        from tools.plotting import plot_table
-        plots = list(plot_table(res, args.plot_dir))
+    return res
+
+
+def _generate_json(args, res, n: int, paths: dict, plots: list) -> dict:
+    """``table generate --json``'s document."""
+    spec, unc = res.spec, res.spec.uncertainty
     fit = res.fit
     pr = res.table.metadata["promise"]
-    if args.json:
-        print_json({"grid_points": n, "plants": 1 if unc is None else unc.count(),
-                    "cycle": {"from_rest": spec.dwell is None, "dwell_ms": None if spec.dwell is None
-                              else spec.dwell * 1e3},
-                    "sequence": args.sequence, "kernel": args.kernel, "strokes": res.strokes,
-                    "duration_wall_s": res.seconds, "proof_wall_s": res.proof_seconds, "corrections": res.corrections,
-                    "proof": {"safe": res.proof.safe, "summary": res.proof.summary(), **res.proof.metadata()},
-                    "promise": pr, "soft": pr["max_impact_m_s"] <= args.max_impact,
-                    "guarantee": _guarantee_json(res.table.metadata.get("guarantee")),
-                    "axes": {"stroke_mm": [round(v * 1e3, 6) for v in res.table.stroke],
-                             "mass_kg": [round(v, 6) for v in res.table.mass],
-                             "pressure_mpa": [round(v * 1e-6, 9) for v in res.table.pressure]},
-                    "fit": {"target": fit["target"], "units": fit["units"], "terms": list(fit["terms"]),
-                            "coefficients_over_l": [float(c) for c in fit["coefficients"]],
-                            "rms_error_over_l": fit["rms_error"], "max_error_over_l": fit["max_error"],
-                            "points": fit["points"]},
-                    "files": dict(paths), "plots": plots}, "table.generate")
-        return 0
+    return {"grid_points": n, "plants": 1 if unc is None else unc.count(),
+            "cycle": {"from_rest": spec.dwell is None, "dwell_ms": None if spec.dwell is None
+                      else spec.dwell * 1e3},
+            "sequence": args.sequence, "kernel": args.kernel, "strokes": res.strokes,
+            "duration_wall_s": res.seconds, "proof_wall_s": res.proof_seconds, "corrections": res.corrections,
+            "proof": {"safe": res.proof.safe, "summary": res.proof.summary(), **res.proof.metadata()},
+            "promise": pr, "soft": pr["max_impact_m_s"] <= args.max_impact,
+            "guarantee": _guarantee_json(res.table.metadata.get("guarantee")),
+            "axes": {"stroke_mm": [round(v * 1e3, 6) for v in res.table.stroke],
+                     "mass_kg": [round(v, 6) for v in res.table.mass],
+                     "pressure_mpa": [round(v * 1e-6, 9) for v in res.table.pressure]},
+            "fit": {"target": fit["target"], "units": fit["units"], "terms": list(fit["terms"]),
+                    "coefficients_over_l": [float(c) for c in fit["coefficients"]],
+                    "rms_error_over_l": fit["rms_error"], "max_error_over_l": fit["max_error"],
+                    "points": fit["points"]},
+            "files": dict(paths), "plots": plots}
+
+
+def _print_generation(args, res, n: int) -> None:
+    """What ``table generate`` made, for people."""
+    spec, fit = res.spec, res.fit
+    pr = res.table.metadata["promise"]
     cycle = "strokes from rest" if spec.dwell is None else f"cycles with a {spec.dwell * 1e3:g} ms dwell"
     print(f"table: {n} grid points for {cycle}, {res.strokes} strokes in {res.seconds:.1f} s "
           f"(the proof {res.proof_seconds:.1f} s of it), sequence {args.sequence}")
@@ -284,11 +331,6 @@ def _do_generate(args) -> int:
     print(f"  generalised relation {fit['target']} = " + " + ".join(
         f"{c:+.4g}*{t}" for c, t in zip(fit["coefficients"], fit["terms"])) + f"  ({fit['units']})")
     print(f"  fit error: rms {fit['rms_error']:.2e}, max {fit['max_error']:.2e} over {fit['points']} points")
-    for k, v in paths.items():
-        print(f"  wrote {v}")
-    for path in plots:
-        print(f"  plot {path}")
-    return 0
 
 
 def _cells(t) -> int:
