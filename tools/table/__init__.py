@@ -63,9 +63,9 @@ engine (:mod:`tools.distribute`) each round is cut into tasks that run here or o
 
 from __future__ import annotations
 
-from .bound import BoundedGrid, _bound_grid, _refined_grid  # noqa: F401
+from .bound import BoundedGrid  # noqa: F401
 from .engine import MEMO_K, RunnerStrokes, StrokeOptions, StrokeRunner  # noqa: F401
-from .entries import _cycle_entries, _cylinder_data, _grid_keys  # noqa: F401
+from .entries import _cylinder_data, _grid_keys  # noqa: F401
 from .generation import _coordinates_for, coordinates_for, generate_table  # noqa: F401
 from .image import IMAGE_RESOLUTION, load_image, read_image, table_rows, write_outputs  # noqa: F401
 from .proof import (CORRECTION_EXTRA, DEFICIT_RESOLUTION, FALSIFY_PER_CELL, ProofResult, _lower_cells,  # noqa: F401

@@ -25,7 +25,8 @@ __all__ = ["generate_table", "coordinates_for"]
 
 
 def generate_table(spec: GridSpec, base: CylinderParams = CylinderParams(), sequence: int = 1,
-                   progress=None, prove: bool = True, engine=None, *, runner: StrokeRunner | None = None) -> TableResult:
+                   progress=None, prove: bool = True, engine=None, *,
+                   runner: StrokeRunner | None = None) -> TableResult:
     """Entries for every grid point, then (``prove``) the proof between the nodes, lowering the
     cells where it fails; raises :class:`TableError` if a cell cannot be made safe.
 

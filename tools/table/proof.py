@@ -254,7 +254,8 @@ class _ProofPoints:
             r = self.st.run(self.dirs[direction].take(rows), np.stack([c[1][rows] for c in cols], axis=1),
                             None if y0 is None else y0[rows], hold=[c[2] for c in cols],
                             x2=self.x2[direction][rows], latch=[c[3] for c in cols],
-                            arrival_only=[c[4] for c in cols], impacts_only=[imp if c[5] is None else c[5] for c in cols])
+                            arrival_only=[c[4] for c in cols],
+                            impacts_only=[imp if c[5] is None else c[5] for c in cols])
             for key, v in r.items():
                 out.setdefault(key, np.empty((len(self.params),) + v.shape[1:], dtype=v.dtype))[rows] = v
         return {c[0]: {key: v[:, j] for key, v in out.items()} for j, c in enumerate(cols)}
