@@ -30,7 +30,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 sys.path.insert(0, os.path.dirname(__file__))
 
-from plant import CylinderParams, simulate_strokes  # noqa: E402
+from plant import CylinderParams, Solver, simulate_strokes  # noqa: E402
 from plant.layout import M_STEPS  # noqa: E402
 from plant.reference import reference_stroke  # noqa: E402
 from tools.optimize import grid_surface  # noqa: E402
@@ -87,8 +87,9 @@ def distinct_cylinders(quick: bool) -> None:
         return float(np.max(np.abs(np.asarray(v)[:n_ivp][ok] - tight[ok]) / tight[ok]))
 
     rows = {}
-    for name, kw in [(f"RK4 h={h:.1e}", dict(h=h)) for h in (1e-4, 2.5e-4, 6.3e-4)] + \
-                    [(f"dopri5 rtol={r:.0e}", dict(method="dopri5", rtol=r)) for r in (1e-6, 1e-7, 1e-8, 1e-9, 1e-10)]:
+    for name, kw in [(f"RK4 h={h:.1e}", dict(solver=Solver(h=h))) for h in (1e-4, 2.5e-4, 6.3e-4)] + \
+                    [(f"dopri5 rtol={r:.0e}", dict(solver=Solver("dopri5", rtol=r)))
+                     for r in (1e-6, 1e-7, 1e-8, 1e-9, 1e-10)]:
         simulate_strokes(cyl[:8], x1[:8], x2[:8], **kw)                 # compiled (or loaded) first
         b, dt = timed(simulate_strokes, cyl, x1, x2, **kw)
         rows[name] = (n / dt, err(b.final_velocity), float(np.mean(b.metrics[:, M_STEPS])))
@@ -172,8 +173,8 @@ def main() -> None:
 
     rk = {}
     for h in (1e-4, 1.6e-4, 2.5e-4, 4e-4, 6.3e-4, 1e-3, 1.6e-3, 2.5e-3, 4e-3):   # five a decade
-        err = rel_err(simulate_strokes(p, x1[:n_ivp], x2[:n_ivp], h=h).final_velocity)
-        simulate_strokes(p, x1[:32], x2[:32], h=h)
+        err = rel_err(simulate_strokes(p, x1[:n_ivp], x2[:n_ivp], solver=Solver(h=h)).final_velocity)
+        simulate_strokes(p, x1[:32], x2[:32], solver=Solver(h=h))
         _, dt = timed(simulate_strokes, p, x1, x2, h=h)
         rk[h] = (n_batch / dt, err)
     distinct = [p.replace() for _ in range(n_batch)]  # distinct objects: no shared prefix

@@ -8,6 +8,7 @@ _LAZY = {
                      "STATE_NAMES"), "model"),
     **dict.fromkeys(("SampledController", "StrokeResult", "StrokeBatch", "CycleResult", "Trajectory",
                      "simulate_stroke", "simulate_strokes", "simulate_cycle", "CONTROL_MAP"), "simulate"),
+    **dict.fromkeys(("Solver", "StrokeOptions"), "options"),
 }
 
 
@@ -49,4 +50,6 @@ __all__ = [
     "simulate_strokes",
     "simulate_cycle",
     "CONTROL_MAP",
+    "Solver",
+    "StrokeOptions",
 ]

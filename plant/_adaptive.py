@@ -1,6 +1,6 @@
 """The adaptive stroke kernel: an embedded Runge–Kutta pair with error-controlled steps.
 
-Private: :mod:`plant.simulate` is the public face (``simulate_strokes(..., method="dopri5")``).
+Private: :mod:`plant.simulate` is the public face (``simulate_strokes(..., solver=Solver("dopri5"))``).
 
 The fixed-step RK4 of :mod:`plant._kernels` takes ~10 000 steps a stroke at h = 0.1 ms whatever
 the stroke does; most of a stroke is a smooth acceleration that a 5th-order method crosses in a
@@ -31,8 +31,8 @@ import numpy as np
 from numba import njit, prange
 
 from . import valve as VALVE
-from ._kernels import (BREAKAWAY_TOL, EQUILIBRIUM, _settled, _stiction_margin, cushion_edge, new_track, note_impact,
-                       record, region_of, track, write_metrics)
+from ._events import BREAKAWAY_TOL, EQUILIBRIUM, _settled, _stiction_margin, cushion_edge
+from ._track import new_track, note_impact, record, region_of, track, write_metrics
 from .integrate import Tableau, make_crossing_locator, make_level_locator
 from .layout import (_A1, _A2, _ALPHA, _FRIC, _K, _KR, _L, _P, _PA, _PM, _R, _TA, _TM, _X01, _X02, AL_BUDGET,
                      AL_EVENTS, AL_H, AL_NREC, AL_REACHED, AL_REGION, AL_STALL, AL_STEPS, AL_T, AL_TBRAKE,
@@ -109,7 +109,7 @@ locate_level = make_level_locator(ramp_step)
 # -- the hold: a chamber held at its reservoir's pressure ----------------------------------------
 #: In the hold a piston resting on its stop, pressed there, with the valve at rest in an end
 #: position, leaves each chamber a fixed volume on one line.  Once a chamber's pressure is within
-#: plant._kernels.EQUILIBRIUM of its reservoir's it is *held* there: its pressure is the
+#: plant._events.EQUILIBRIUM of its reservoir's it is *held* there: its pressure is the
 #: reservoir's and the line passes exactly the flow that keeps it so (the line's conductance
 #: grows without bound as the pressure ratio goes to 1: the limit of the model), its
 #: temperature follows the wall's heat alone.  The explicit step otherwise flips the pressure
@@ -219,10 +219,10 @@ def error_norm(y, yn, K, E, h, rtol, scale, u, q, band):
 
     Left out: the air accumulators (nothing depends on them; they follow the step); the
     pressure and temperature of a chamber in equilibrium with its reservoir at both ends of the
-    step (:func:`plant._kernels._settled`: the flow function's infinite slope at sigma = 1 flips
+    step (:func:`plant._events._settled`: the flow function's infinite slope at sigma = 1 flips
     the flow by millipascals there, which no step size resolves and nothing depends on; the
     fixed kernel leaves those flips alone too); the pressure alone of a chamber within ``band``
-    of its reservoir's (the stroke passes :data:`plant._kernels.EQUILIBRIUM`, which adds
+    of its reservoir's (the stroke passes :data:`plant._events.EQUILIBRIUM`, which adds
     nothing, the hold :data:`HOLD_EQUILIBRIUM`); x and v of a piston held by stiction at the
     step's start (where it breaks away inside the step, :func:`physical_event` cuts the step at
     the breakaway, up to which the piston does not move)."""

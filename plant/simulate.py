@@ -20,10 +20,8 @@ from . import _kernels as K
 from .integrate import TABLEAUS, get_tableau
 from .layout import AIR, NQ, NSTATE, X
 from .model import initial_state
+from .options import ADAPTIVE_METHODS, DEFAULT_SOLVER, NO_OPTIONS, Solver, StrokeOptions  # noqa: F401
 from .params import CylinderParams, ParameterError
-
-#: adaptive methods (plant._adaptive; the module is compiled only when one is asked for)
-ADAPTIVE_METHODS = ("dopri5",)
 
 __all__ = [
     "DIRECTIONS",
@@ -355,135 +353,148 @@ def simulate_strokes(
     x2,
     direction: str = "extend",
     *,
-    h: float = 1e-4,
-    t_max: float = 5.0,
+    solver: Solver = DEFAULT_SOLVER,
+    options: StrokeOptions = NO_OPTIONS,
     y0=None,
     controller: SampledController | None = None,
     valve0=None,
-    method: str = "rk4",
-    hold: float = 0.0,
-    latch: float = 0.0,
-    chunk: int = 512,
     progress: Callable[[int], None] | None = None,
-    rtol: float = 1e-6,
-    turn_back: float = 0.0,
-    impacts_only: bool = False,
 ) -> StrokeBatch:
     """Simulate N strokes at once; params, x1, x2 (m) and y0 broadcast against each other.
 
-    Without ``controller`` every switching crossing is located inside the RK step (the
+    Without ``controller`` every switching crossing is located inside the integration step (the
     continuous control map).  With a :class:`SampledController`, decisions are taken only at scan
     instants.  ``valve0`` is the valve signal before the first decision reaches the valve
-    (sampled mode; default: the positioning signal of the other direction).  Arrival ends a
-    stroke: for ``hold`` seconds after it the positioning signal is held and every impact on
-    either stop is counted (``impacts``, ``max_impact``, ``travel_back``); event mode: for the first
-    ``latch`` seconds of it the valve stays as it was (a sampled controller sees the arrival only
-    at its next scan: ``latch`` = its period plus its latency is the latest).  ``progress`` is
-    called with the number of strokes finished after each chunk.
-
-    ``method`` is a fixed-step tableau (``"rk4"``, the default, with step ``h``) or an adaptive
-    embedded pair (``"dopri5"``: error-controlled steps to the relative tolerance ``rtol``,
-    ``h`` unused; event mode only, see :mod:`plant._adaptive`).
-
-    ``turn_back`` [m] > 0 (adaptive methods): a stroke that has travelled back that far before
-    arriving stops there, not arrived, its metrics those of that instant: the question "does it
-    arrive without turning back further than ``turn_back``?" answered for a fraction of the work
-    (such a stroke would otherwise run on to ``t_max``); every other stroke is unchanged.
-    ``impacts_only`` (adaptive methods): of the hold only its impacts are wanted: it ends once
-    the piston rests pinned on its stop (``plant._adaptive.PINNED_BAND``), every impact, rebound
-    and travel back as the full hold gives them; ``y_end`` and ``air`` of such a stroke are nan.
-    With an adaptive method ``hold``, ``latch``, ``turn_back`` and ``impacts_only`` may each be
-    one value a stroke (the strokes of one cylinder from one start state then share their steps
-    whatever they ask of the hold: a proof point's strokes on time, late and near the cliff).
+    (sampled mode; default: the positioning signal of the other direction).  ``solver``
+    (:class:`plant.options.Solver`) is how the strokes are integrated: RK4 with a fixed step by
+    default, or an adaptive pair (``Solver("dopri5", rtol=1e-8)``, event mode only).  Arrival ends
+    a stroke; ``options`` (:class:`plant.options.StrokeOptions`) says what follows it (the hold and
+    the latch) and how a stroke may end early (turn_back, impacts_only: adaptive methods).
+    ``progress`` is called with the number of strokes finished after each chunk.
     """
-    # a numpy scalar or a 0-d array is its one value
-    hold, latch, turn_back, impacts_only = (v.item() if isinstance(v, (np.generic, np.ndarray)) and np.ndim(v) == 0
-                                            else v for v in (hold, latch, turn_back, impacts_only))
-    per_stroke = any(np.ndim(v) > 0 for v in (hold, latch, turn_back, impacts_only))
-    if per_stroke:
-        hold, latch, turn_back, impacts_only = _stroke_options(direction, h, t_max, hold, latch, turn_back,
-                                                               impacts_only, method)
-    else:
-        _validate_run(direction, h, t_max, hold, latch)
-        _check_turn_back(turn_back)
-        _check_impacts_only(impacts_only)
-    if method in ADAPTIVE_METHODS:
-        return _simulate_adaptive(params, x1, x2, direction, t_max=t_max, y0=y0, controller=controller,
-                                  valve0=valve0, method=method, hold=hold, latch=latch, chunk=chunk,
-                                  progress=progress, rtol=rtol, turn_back=turn_back, impacts_only=impacts_only)
-    for name, v in (("turn_back", turn_back), ("impacts_only", impacts_only)):
-        if np.any(v):
-            raise ParameterError(f"{name} is a feature of the adaptive methods ({', '.join(ADAPTIVE_METHODS)}), "
-                                 f"not of {method!r}")
-    tab = get_tableau(method)
+    _check_direction(direction)
+    _check_values(solver=(solver, Solver), options=(options, StrokeOptions))
+    if solver.adaptive:
+        if controller is not None:
+            raise ParameterError(f"method {solver.method!r} runs the event mode only (no sampled controller): use a "
+                                 f"fixed-step method ({', '.join(TABLEAUS)}) with a controller")
+        return _simulate_adaptive(params, x1, x2, direction, solver, options, y0=y0, valve0=valve0,
+                                  progress=progress)
+    one = options.for_fixed_step(solver.method)
+    tab = get_tableau(solver.method)
     plist, Q, x1, x2, Y0 = _prepare(params, x1, x2, direction, y0)
     n = Q.shape[0]
-    if per_stroke:     # one value for the batch (_stroke_options refused several), of the right length
-        hold, latch, turn_back, impacts_only = (a[0].item() for a in options_per_stroke(n, hold, latch, turn_back,
-                                                                                  impacts_only))
+    if options.per_stroke:     # one value for the batch (for_fixed_step refused several), of the right length
+        options.arrays(n)
     if controller is not None and controller.compensate and (controller.tau_on is None or controller.tau_off is None) \
             and len({(p.tau_on, p.tau_off, p.valve) for p in plist}) > 1:
         raise ParameterError("a compensating controller over cylinders with different valves: give its tau_on and "
                              "tau_off (what it is told), or simulate them apart")
-    surf, ymap, term_region, brake_region, dsign, term_stop = _switching(direction, Q, x1, x2)
+    surf, ymap, term_region, brake_region, dsign, _ = _switching(direction, Q, x1, x2)
+    maps = _Maps(direction, ymap, term_region, brake_region, dsign)
     surf = np.ascontiguousarray(surf)
     if controller is not None:
         controller.validate()
-        if valve0 is None:
-            valve0 = _default_valve0(direction)
-        V0 = np.broadcast_to(np.asarray(valve0, dtype=np.float64).reshape(-1), (n,)).copy()
-    MET = np.zeros((n, K.NMET))
-    Yw = Y0.copy()
-    T0 = np.zeros(n)
-    TRK0 = np.zeros((n, K.NTRACK))
-    RS0 = np.zeros((n, K.NRESUME))
-    todo = np.ones(n, dtype=bool)       # strokes that still need a run of their own
+    v0 = _valve0s(direction, valve0, n)
+    W = _Work.start(Y0)
     uniq = {p: p for p in plist}.values()     # by value: equal parameter sets are one cylinder
     timed = any(p.valve_timed for p in uniq)
     # (a timed valve's state and the cushions' edges are not in the shared phases' bookkeeping)
     # (nor friction's breakaway events: the shared prefix does not locate them)
     if controller is None and n >= 16 and not timed and not any(p.lc1 > 0 or p.lc2 > 0 or p.friction
                                                                 for p in uniq):
-        # strokes of one cylinder (equal parameters, whichever objects hold them) from one starting
-        # state share work
-        groups: dict[tuple, list[int]] = {}
-        for i, p in enumerate(plist):
-            groups.setdefault((p, Y0[i].tobytes()), []).append(i)
-        shared = [np.asarray(idx) for idx in groups.values() if len(idx) >= 4]
-        for sel in shared:
-            _share_prefix(plist[sel[0]], Y0[sel[0]], direction, x1, x2, sel, ymap, dsign, brake_region, h,
-                          t_max, tab, Yw, T0, TRK0, RS0)
-        done = _share_branches(direction, shared, Q, x1, x2, ymap, term_region, brake_region, dsign, h,
-                               t_max, hold, latch, tab, MET, Yw, T0, TRK0, RS0, todo)
+        done = _share(plist, Q, x1, x2, maps, solver, one, tab, W)
         if progress is not None and done:
             progress(done)
-    run = np.flatnonzero(todo)
-    for a in range(0, run.size, chunk):
-        sl = run[a:a + chunk]
+    run = np.flatnonzero(W.todo)
+    for a in range(0, run.size, solver.chunk):
+        sl = run[a:a + solver.chunk]
         contiguous = sl.size == 0 or sl[-1] - sl[0] == sl.size - 1
         part = slice(int(sl[0]), int(sl[-1]) + 1) if contiguous else sl
-        yw, met = Yw[part], MET[part]
+        yw, met = W.Y[part], W.MET[part]
         if controller is None and timed:
-            v0 = np.full(yw.shape[0], _default_valve0(direction)) if valve0 is None else \
-                np.broadcast_to(np.asarray(valve0, dtype=np.float64).reshape(-1), (n,))[part].copy()
-            K.batch_timed(yw, Q[part], surf[part], ymap, term_region, brake_region, dsign, h, t_max, hold,
-                          latch, v0, tab.A, tab.b, met)
+            K.batch_timed(yw, Q[part], surf[part], ymap, term_region, brake_region, dsign, solver.h, solver.t_max,
+                          one.hold, one.latch, v0[part].copy(), tab.A, tab.b, met)
         elif controller is None:
-            K.batch_event(yw, Q[part], surf[part], ymap, term_region, brake_region, dsign,
-                          h, t_max, hold, latch, tab.A, tab.b, met, T0[part], TRK0[part], RS0[part])
+            K.batch_event(yw, Q[part], surf[part], ymap, term_region, brake_region, dsign, solver.h, solver.t_max,
+                          one.hold, one.latch, tab.A, tab.b, met, W.T0[part], W.TRK0[part], W.RS0[part])
         else:
             d = DIRECTIONS.index(direction)
             surf2 = np.zeros((yw.shape[0], 2, 3))
             surf2[:, d] = surf[part]
             ym2, term2, brake2 = _sampled_maps()
-            K.batch_sampled(yw, Q[part], surf2, ym2, term2, brake2, d, hold,
+            K.batch_sampled(yw, Q[part], surf2, ym2, term2, brake2, d, one.hold,
                             controller.period, controller.delay, controller.position_resolution,
-                            V0[part], h, t_max, tab.A, tab.b, met, yw, controller.comp_vector(plist[0]))
+                            v0[part].copy(), solver.h, solver.t_max, tab.A, tab.b, met, yw,
+                            controller.comp_vector(plist[0]))
         if not contiguous:   # fancy indexing ran on copies
-            Yw[part], MET[part] = yw, met
+            W.Y[part], W.MET[part] = yw, met
         if progress is not None:
             progress(sl.size)
-    return StrokeBatch(direction, x1, x2, MET, Y0, Yw, plist)
+    return StrokeBatch(direction, x1, x2, W.MET, Y0, W.Y, plist)
+
+
+@dataclass(frozen=True)
+class _Maps:
+    """A direction's control map as the kernels take it."""
+
+    direction: str
+    ymap: np.ndarray
+    term_region: int
+    brake_region: int
+    dsign: float
+
+
+@dataclass
+class _Work:
+    """A batch's working state: the states, metrics and resume records the drivers fill, and which
+    strokes still need a run of their own."""
+
+    Y: np.ndarray
+    MET: np.ndarray
+    T0: np.ndarray
+    TRK0: np.ndarray
+    RS0: np.ndarray
+    todo: np.ndarray
+
+    @classmethod
+    def start(cls, Y0) -> "_Work":
+        n = Y0.shape[0]
+        return cls(Y0.copy(), np.zeros((n, K.NMET)), np.zeros(n), np.zeros((n, K.NTRACK)),
+                   np.zeros((n, K.NRESUME)), np.ones(n, dtype=bool))
+
+
+def _check_direction(direction) -> None:
+    if direction not in CONTROL_MAP:
+        raise ParameterError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
+
+
+def _check_values(**given) -> None:
+    """Each keyword's value an instance of its class, or a ParameterError naming it."""
+    for name, (v, cls) in given.items():
+        if not isinstance(v, cls):
+            raise ParameterError(f"{name} must be a {cls.__module__}.{cls.__name__}, got {v!r}")
+
+
+def _valve0s(direction, valve0, n) -> np.ndarray:
+    """The valve signal before each stroke's first decision (default: the positioning signal of
+    the other direction)."""
+    if valve0 is None:
+        return np.full(n, float(_default_valve0(direction)))
+    return np.broadcast_to(np.asarray(valve0, dtype=np.float64).reshape(-1), (n,)).copy()
+
+
+def _share(plist, Q, x1, x2, maps, solver, one, tab, W) -> int:
+    """Strokes of one cylinder (equal parameters, whichever objects hold them) from one starting
+    state share work: the acceleration prefix, then the braking branches.  Returns how many
+    strokes were finished without a run of their own."""
+    groups: dict[tuple, list[int]] = {}
+    for i, p in enumerate(plist):
+        groups.setdefault((p, W.Y[i].tobytes()), []).append(i)
+    shared = [np.asarray(idx) for idx in groups.values() if len(idx) >= 4]
+    for sel in shared:
+        _share_prefix(plist[sel[0]], W.Y[sel[0]].copy(), x1, x2, sel, maps, solver, tab, W)
+    return _share_branches(shared, Q, x1, x2, maps, solver, one, tab, W)
 
 
 def _prepare(params, x1, x2, direction, y0):
@@ -519,41 +530,44 @@ def _prepare(params, x1, x2, direction, y0):
     return plist, Q, x1, x2, Y0
 
 
-def _simulate_adaptive(params, x1, x2, direction, *, t_max, y0, controller, valve0, method, hold, latch, chunk,
-                       progress, rtol, hold_band=None, turn_back=0.0, impacts_only=False,
-                       hold_held=True, share=True) -> StrokeBatch:
+@dataclass(frozen=True)
+class AdaptiveTuning:
+    """The adaptive kernel's knobs a test compares: ``hold_band``, the equilibrium band of the hold
+    after the arrival (default ``plant._adaptive.HOLD_EQUILIBRIUM``; a test compares it with the
+    stroke's tight one); ``hold_held`` False: no chamber held at its reservoir in the hold
+    (plant._adaptive.hold_chambers); ``share`` False: every stroke runs alone."""
+
+    hold_band: float | None = None
+    hold_held: bool = True
+    share: bool = True
+
+
+def _simulate_adaptive(params, x1, x2, direction, solver: Solver, options: StrokeOptions, *, y0=None, valve0=None,
+                       progress=None, tuning: AdaptiveTuning = AdaptiveTuning()) -> StrokeBatch:
     """:func:`simulate_strokes` with an adaptive method (plant._adaptive), one kernel for every
     valve.  Strokes of one cylinder (by value) from one start state share their steps up to
-    where their switching surfaces part (``share``; the same bits either way: the kernel's
-    comment).  ``hold_band``: the equilibrium band of the hold after the arrival (default
-    ``plant._adaptive.HOLD_EQUILIBRIUM``; a test compares it with the stroke's tight one);
-    ``hold_held`` False: no chamber held at its reservoir in the hold
-    (plant._adaptive.hold_chambers; a test compares the two)."""
+    where their switching surfaces part (``tuning.share``; the same bits either way: the kernel's
+    comment)."""
     from . import _adaptive as AD
-    if controller is not None:
-        raise ParameterError(f"method {method!r} runs the event mode only (no sampled controller): use a "
-                             f"fixed-step method ({', '.join(TABLEAUS)}) with a controller")
-    if isinstance(rtol, bool) or not isinstance(rtol, (int, float)) or not (1e-12 <= rtol <= 1e-2):
-        raise ParameterError(f"rtol must be within 1e-12..1e-2, got {rtol!r}")
-    tab, E = AD.METHODS[method]
+    tab, E = AD.METHODS[solver.method]
     plist, Q, x1, x2, Y0 = _prepare(params, x1, x2, direction, y0)
     n = Q.shape[0]
     surf, ymap, term_region, brake_region, dsign, _ = _switching(direction, Q, x1, x2)
     surf = np.ascontiguousarray(surf)
-    v0 = np.full(n, float(_default_valve0(direction))) if valve0 is None else \
-        np.broadcast_to(np.asarray(valve0, dtype=np.float64).reshape(-1), (n,)).copy()
+    v0 = _valve0s(direction, valve0, n)
     timed = np.array([p.valve_timed for p in plist], dtype=np.bool_).reshape(n)
-    HOLD, LATCH, TURNB, IMPO = options_per_stroke(n, hold, latch, turn_back, impacts_only)
-    gstart, gidx = _stroke_groups(plist, Y0, v0, x1, dsign, share)
+    HOLD, LATCH, TURNB, IMPO = options.arrays(n)
+    gstart, gidx = _stroke_groups(plist, Y0, v0, x1, dsign, tuning.share)
     MET = np.zeros((n, K.NMET))
     Yw = Y0.copy()
+    band = AD.HOLD_EQUILIBRIUM if tuning.hold_band is None else float(tuning.hold_band)
     g0 = 0
     while g0 < gstart.size - 1:
-        g1 = int(np.searchsorted(gstart, gstart[g0] + chunk, side="left"))
+        g1 = int(np.searchsorted(gstart, gstart[g0] + solver.chunk, side="left"))
         g1 = min(max(g1, g0 + 1), gstart.size - 1)
-        AD.batch_adaptive(Yw, Q, surf, ymap, term_region, brake_region, dsign, float(rtol), t_max, HOLD, LATCH, v0,
-                          timed, tab.A, tab.b, E, MET, AD.HOLD_EQUILIBRIUM if hold_band is None else float(hold_band),
-                          TURNB, IMPO, bool(hold_held), gstart[g0:g1 + 1], gidx)
+        AD.batch_adaptive(Yw, Q, surf, ymap, term_region, brake_region, dsign, solver.rtol, solver.t_max, HOLD,
+                          LATCH, v0, timed, tab.A, tab.b, E, MET, band, TURNB, IMPO, bool(tuning.hold_held),
+                          gstart[g0:g1 + 1], gidx)
         if progress is not None:
             progress(int(gstart[g1] - gstart[g0]))
         g0 = g1
@@ -580,67 +594,10 @@ def _stroke_groups(plist, Y0, v0, x1, dsign, share):
     return np.asarray(gstart, dtype=np.int64), np.asarray(gidx, dtype=np.int64)
 
 
-def _check_turn_back(v) -> None:
-    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float)) or not (0.0 <= v <= 1.0):
-        raise ParameterError(f"turn_back must be a distance within 0..1 m, got {v!r}")
-
-
-def _check_impacts_only(v) -> None:
-    if not isinstance(v, (bool, np.bool_)):
-        raise ParameterError(f"impacts_only must be True or False, got {v!r}")
-
-
-def _stroke_options(direction, h, t_max, hold, latch, turn_back, impacts_only, method):
-    """hold, latch, turn_back and impacts_only given per stroke (any of them a sequence): each
-    value checked as a single one would be; arrays for the adaptive methods, the one value for a
-    fixed-step method (which takes one for the whole batch: a sequence of several is refused)."""
-    arrays = []
-    for name, v, kind in (("hold", hold, float), ("latch", latch, float), ("turn_back", turn_back, float),
-                          ("impacts_only", impacts_only, bool)):
-        a = np.asarray(v)
-        if a.ndim > 1 or (kind is float and a.dtype.kind not in "iuf") or (kind is bool and a.dtype.kind != "b"):
-            raise ParameterError(f"{name} per stroke must be {'numbers' if kind is float else 'True or False'} "
-                                 f"(one value or one a stroke), got {v!r}")
-        arrays.append(a.astype(np.float64 if kind is float else np.bool_).reshape(-1))
-    hold_a, latch_a, tb_a, io_a = arrays
-    for hv in np.unique(hold_a):
-        _validate_run(direction, h, t_max, float(hv), 0.0)
-    for lv in np.unique(latch_a):
-        _validate_run(direction, h, t_max, 0.0, float(lv))
-    for tv in np.unique(tb_a):
-        _check_turn_back(float(tv))
-    if method not in ADAPTIVE_METHODS:
-        for name, a in zip(("hold", "latch", "turn_back", "impacts_only"), arrays):
-            if np.unique(a).size > 1:
-                raise ParameterError(f"{name} per stroke is a feature of the adaptive methods "
-                                     f"({', '.join(ADAPTIVE_METHODS)}), not of {method!r}: one value for the batch")
-    return hold_a, latch_a, tb_a, io_a
-
-
 def options_per_stroke(n, hold, latch, turn_back, impacts_only):
     """hold, latch, turn_back and impacts_only broadcast to n strokes (float, float, float, bool
-    arrays), each refused by name where it has another length than 1 or n."""
-    out = []
-    for name, v, dt in (("hold", hold, np.float64), ("latch", latch, np.float64), ("turn_back", turn_back, np.float64),
-                        ("impacts_only", impacts_only, np.bool_)):
-        a = np.asarray(v, dtype=dt).reshape(-1)
-        if a.size not in (1, n):
-            raise ParameterError(f"{name} takes one value or one for each of the {n} strokes, got {a.size}")
-        out.append(np.ascontiguousarray(np.broadcast_to(a, (n,))))
-    return out
-
-
-def _validate_run(direction: str, h: float, t_max: float, hold: float = 0.0, latch: float = 0.0) -> None:
-    if direction not in CONTROL_MAP:
-        raise ParameterError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
-    if not (math.isfinite(h) and 0 < h <= 0.01):
-        raise ParameterError(f"step h must be in (0, 0.01] s, got {h!r}")
-    if not (math.isfinite(t_max) and t_max > 0):
-        raise ParameterError(f"t_max must be > 0 s, got {t_max!r}")
-    if isinstance(hold, bool) or not (isinstance(hold, (int, float)) and math.isfinite(hold) and 0 <= hold <= 600):
-        raise ParameterError(f"hold after the arrival must be within 0..600 s, got {hold!r}")
-    if isinstance(latch, bool) or not (isinstance(latch, (int, float)) and math.isfinite(latch) and 0 <= latch <= 10):
-        raise ParameterError(f"latch delay must be within 0..10 s, got {latch!r}")
+    arrays), each checked as :class:`StrokeOptions` checks it."""
+    return StrokeOptions(hold, latch, turn_back, impacts_only).arrays(n)
 
 
 def _default_valve0(direction: str) -> float:
@@ -652,12 +609,12 @@ def _brake_nonempty(direction, x1, x2):
     return x2 > x1 if direction == "extend" else x2 < x1
 
 
-def _share_prefix(params, y0, direction, x1, x2, sel, ymap, dsign, brake_region, h, t_max, tab, Yw, T0, TRK0,
-                  RS0):
+def _share_prefix(params, y0, x1, x2, sel, maps: _Maps, solver: Solver, tab, W: _Work):
     """Strokes of one cylinder (one parameter object, one starting state ``y0``) are identical until their braking start:
     integrate that acceleration phase once and start each stroke ``sel`` at its own x1 (the same
     numbers, steps and events included; less work)."""
     uniq, inverse = np.unique(x1[sel], return_inverse=True)
+    dsign = maps.dsign
     order = uniq if dsign > 0 else uniq[::-1]
     m = order.shape[0]
     OUT = np.zeros((m, NSTATE))
@@ -665,30 +622,30 @@ def _share_prefix(params, y0, direction, x1, x2, sel, ymap, dsign, brake_region,
     TRK = np.zeros((m, K.NTRACK))
     RS = np.zeros((m, K.NRESUME))
     OK = np.zeros(m, dtype=np.bool_)
-    yacc = float(ymap[0] if dsign > 0 else ymap[3])
-    K.prefix_states(y0.copy(), params.to_vector(), yacc, order, dsign, brake_region,
-                    h, t_max, tab.A, tab.b, OUT, TOUT, TRK, RS, OK)
+    yacc = float(maps.ymap[0] if dsign > 0 else maps.ymap[3])
+    K.prefix_states(y0.copy(), params.to_vector(), yacc, order, dsign, maps.brake_region,
+                    solver.h, solver.t_max, tab.A, tab.b, OUT, TOUT, TRK, RS, OK)
     if dsign < 0:
         OUT, TOUT, TRK, RS, OK = OUT[::-1], TOUT[::-1], TRK[::-1], RS[::-1], OK[::-1]
     use = OK[inverse]
     idx, src = sel[use], inverse[use]
-    Yw[idx] = OUT[src]
-    T0[idx] = TOUT[src]
-    TRK0[idx] = TRK[src]
-    RS0[idx] = RS[src]
+    W.Y[idx] = OUT[src]
+    W.T0[idx] = TOUT[src]
+    W.TRK0[idx] = TRK[src]
+    W.RS0[idx] = RS[src]
     # the braking start time, where this stroke has a braking region at all
-    brake = (RS0[idx, K.RS_ON] == 1.0) & _brake_nonempty(direction, x1[idx], x2[idx])
-    RS0[idx[brake], K.RS_TBRAKE] = T0[idx[brake]]
-    RS0[idx[brake], K.RS_XBRAKE] = x1[idx[brake]]
+    brake = (W.RS0[idx, K.RS_ON] == 1.0) & _brake_nonempty(maps.direction, x1[idx], x2[idx])
+    W.RS0[idx[brake], K.RS_TBRAKE] = W.T0[idx[brake]]
+    W.RS0[idx[brake], K.RS_XBRAKE] = x1[idx[brake]]
 
 
-def _share_branches(direction, groups, Q, x1, x2, ymap, term_region, brake_region, dsign, h, t_max, hold, latch,
-                    tab, MET, Yw, T0, TRK0, RS0, todo) -> int:
+def _share_branches(groups, Q, x1, x2, maps: _Maps, solver: Solver, one: StrokeOptions, tab, W: _Work) -> int:
     """Strokes of one cylinder with the same braking start are identical until the first time
     the piston reaches their braking end.  Run one parent per such family, braking to the end
     of the stroke, that hands each member its state there; members whose braking end the
     parent never reaches (the piston turns back and oscillates, say) are the parent, so they
     take its results without a run.  Returns how many strokes were finished that way."""
+    direction = maps.direction
     fams = []
     for sel in groups:
         q = Q[sel[0]]
@@ -712,7 +669,7 @@ def _share_branches(direction, groups, Q, x1, x2, ymap, term_region, brake_regio
     P = len(fams)
     mw = max(f[2].size for f in fams)
     tmpl = np.array([f[0][0] for f in fams])
-    Yp = Yw[tmpl].copy()
+    Yp = W.Y[tmpl].copy()
     METp = np.zeros((P, K.NMET))
     NW = np.array([f[2].size for f in fams], dtype=np.int64)
     WATCH = np.zeros((P, mw))
@@ -722,20 +679,20 @@ def _share_branches(direction, groups, Q, x1, x2, ymap, term_region, brake_regio
     WT = np.zeros((P, mw))
     WTRK = np.zeros((P, mw, K.NTRACK))
     WRS = np.zeros((P, mw, K.NRESUME))
-    K.batch_branches(Yp, Q[tmpl], np.array([f[3] for f in fams], dtype=np.float64), ymap, term_region,
-                     brake_region, dsign, h, t_max, hold, latch, tab.A, tab.b, METp, T0[tmpl].copy(), TRK0[tmpl].copy(),
-                     RS0[tmpl].copy(), NW, WATCH, WY, WT, WTRK, WRS)
+    K.batch_branches(Yp, Q[tmpl], np.array([f[3] for f in fams], dtype=np.float64), maps.ymap, maps.term_region,
+                     maps.brake_region, maps.dsign, solver.h, solver.t_max, one.hold, one.latch, tab.A, tab.b, METp,
+                     W.T0[tmpl].copy(), W.TRK0[tmpl].copy(), W.RS0[tmpl].copy(), NW, WATCH, WY, WT, WTRK, WRS)
     done = 0
     for i, (members, end, ws, _) in enumerate(fams):
         j = np.searchsorted(ws, x2[members]) if direction == "extend" \
             else ws.size - 1 - np.searchsorted(ws[::-1], x2[members])
         hit = WRS[i, j, K.RS_ON] == 1.0
         go = members[hit]
-        Yw[go], T0[go], TRK0[go], RS0[go] = WY[i, j[hit]], WT[i, j[hit]], WTRK[i, j[hit]], WRS[i, j[hit]]
+        W.Y[go], W.T0[go], W.TRK0[go], W.RS0[go] = WY[i, j[hit]], WT[i, j[hit]], WTRK[i, j[hit]], WRS[i, j[hit]]
         same = np.concatenate([members[~hit], end])
-        MET[same] = METp[i]
-        Yw[same] = Yp[i]
-        todo[same] = False
+        W.MET[same] = METp[i]
+        W.Y[same] = Yp[i]
+        W.todo[same] = False
         done += same.size
     return done
 
@@ -773,24 +730,28 @@ def simulate_stroke(
     x2: float = 0.385,
     direction: str = "extend",
     *,
-    h: float = 1e-4,
-    t_max: float = 5.0,
+    solver: Solver = DEFAULT_SOLVER,
+    options: StrokeOptions = NO_OPTIONS,
     y0=None,
     controller: SampledController | None = None,
     valve0=None,
-    method: str = "rk4",
-    hold: float = 0.0,
     record: bool = True,
 ) -> StrokeResult:
-    """Simulate one stroke; with ``record`` the result carries every step in ``trajectory``.
+    """Simulate one stroke; with ``record`` the result carries every step in ``trajectory`` (a
+    fixed-step method: an adaptive one runs without a record, as :func:`simulate_strokes`).
 
-    Arrival ends the stroke; for ``hold`` seconds after it the positioning signal is held and
-    every impact on either stop is counted (``impacts``, ``max_impact``, ``travel_back``)."""
+    Arrival ends the stroke; for ``options.hold`` seconds after it the positioning signal is held
+    and every impact on either stop is counted (``impacts``, ``max_impact``, ``travel_back``)."""
     if not record:
-        return simulate_strokes(params, x1, x2, direction, h=h, t_max=t_max, y0=y0,
-                                controller=controller, valve0=valve0, method=method, hold=hold)[0]
-    _validate_run(direction, h, t_max, hold)
-    tab = get_tableau(method)
+        return simulate_strokes(params, x1, x2, direction, solver=solver, options=options, y0=y0,
+                                controller=controller, valve0=valve0)[0]
+    _check_direction(direction)
+    _check_values(solver=(solver, Solver), options=(options, StrokeOptions))
+    if solver.adaptive:
+        raise ParameterError(f"a recorded stroke runs a fixed-step method ({', '.join(TABLEAUS)}), not "
+                             f"{solver.method!r}: record=False for the adaptive one")
+    one = options.for_fixed_step(solver.method)
+    tab = get_tableau(solver.method)
     params.validate()
     Q = params.to_vector()[None, :]
     x1a = np.array([float(x1)])
@@ -800,36 +761,36 @@ def simulate_stroke(
     if y0 is not None:
         _validate_states(y_start[None, :], Q)
     y = y_start.copy()
-    if controller is None:
-        surf, ymap, term_region, brake_region, dsign, _ = _switching(direction, Q, x1a, x2a)
-        met = np.zeros(K.NMET)
-        nrec = 2 * int(t_max / h) + 2 * int(hold / h) + 1000  # a row per step and per located crossing
-        rec = np.empty((nrec, K.RECW))
-        if params.valve_timed:
-            K.stroke_timed(y, Q[0], np.ascontiguousarray(surf[0]), ymap, term_region, brake_region, dsign, h,
-                           t_max, hold, 0.0, float(_default_valve0(direction) if valve0 is None else valve0),
-                           tab.A, tab.b, rec, met)
-        else:
-            K.stroke_event(y, Q[0], np.ascontiguousarray(surf[0]), ymap, term_region, brake_region,
-                           dsign, h, t_max, hold, 0.0, tab.A, tab.b, rec, met, 0.0, np.zeros(K.NTRACK),
-                           np.zeros(K.NRESUME), *K.no_watch())
-        n = int(met[K.M_NREC])
-        traj = Trajectory(rec[:n, 0].copy(), rec[:n, 1:1 + NSTATE].T.copy(), rec[:n, NSTATE + 1].copy())
-        r = StrokeBatch(direction, x1a, x2a, met[None, :], y_start[None, :], y[None, :], [params])[0]
-        r.trajectory = traj
-        return r
-    if valve0 is None:
-        valve0 = _default_valve0(direction)
-    c = _run_sampled(params, y, [(direction, x1, x2)], 0, controller, float(valve0), h, t_max, hold,
-                     method, True)
-    return c.strokes[0]
+    if controller is not None:
+        c = _run_sampled(params, y, [(direction, x1, x2)], 0, controller,
+                         float(_default_valve0(direction) if valve0 is None else valve0), solver, one.hold, True)
+        return c.strokes[0]
+    h, t_max = solver.h, solver.t_max
+    surf, ymap, term_region, brake_region, dsign, _ = _switching(direction, Q, x1a, x2a)
+    met = np.zeros(K.NMET)
+    nrec = 2 * int(t_max / h) + 2 * int(one.hold / h) + 1000  # a row per step and per located crossing
+    rec = np.empty((nrec, K.RECW))
+    if params.valve_timed:
+        K.stroke_timed(y, Q[0], np.ascontiguousarray(surf[0]), ymap, term_region, brake_region, dsign, h,
+                       t_max, one.hold, one.latch, float(_default_valve0(direction) if valve0 is None else valve0),
+                       tab.A, tab.b, rec, met)
+    else:
+        K.stroke_event(y, Q[0], np.ascontiguousarray(surf[0]), ymap, term_region, brake_region,
+                       dsign, h, t_max, one.hold, one.latch, tab.A, tab.b, rec, met, 0.0, np.zeros(K.NTRACK),
+                       np.zeros(K.NRESUME), *K.no_watch())
+    n = int(met[K.M_NREC])
+    traj = Trajectory(rec[:n, 0].copy(), rec[:n, 1:1 + NSTATE].T.copy(), rec[:n, NSTATE + 1].copy())
+    r = StrokeBatch(direction, x1a, x2a, met[None, :], y_start[None, :], y[None, :], [params])[0]
+    r.trajectory = traj
+    return r
 
 
-def _run_sampled(params, y, strokes, dwell_scans, controller, valve0, h, t_max, hold, method, record):
+def _run_sampled(params, y, strokes, dwell_scans, controller, valve0, solver: Solver, hold, record):
     """Strokes (direction, x1, x2) in turn under a sampled controller on one scan grid: the
     controller program of the controller node, run by :func:`plant._kernels.cycle_sampled`."""
     controller.validate()
-    tab = get_tableau(method)
+    tab = get_tableau(solver.method)
+    h, t_max = solver.h, solver.t_max
     Q = params.to_vector()[None, :]
     surf2 = None
     for direction, a, b in strokes[:2]:
@@ -876,10 +837,8 @@ def simulate_cycle(
     cycles: int = 1,
     dwell: float = 0.5,
     settle: float = 0.5,
-    h: float = 1e-4,
-    t_max: float = 5.0,
+    solver: Solver = DEFAULT_SOLVER,
     controller: SampledController | None = None,
-    method: str = "rk4",
     record: bool = True,
 ) -> CycleResult:
     """Extend, dwell, retract, dwell, ... ``cycles`` times; each stroke starts from the state the
@@ -889,7 +848,9 @@ def simulate_cycle(
     the positioning signal is held, and every impact on either stop until the next stroke
     begins belongs to the stroke.  With a :class:`SampledController` the whole cycle runs on one
     scan grid with the controller node's program (the dwell counted in scans, as the controller
-    counts it), so that a lockstep bench run equals it bit for bit."""
+    counts it), so that a lockstep bench run equals it bit for bit.  ``solver`` as
+    :func:`simulate_strokes` takes it (an adaptive method with ``record=False`` only)."""
+    _check_values(solver=(solver, Solver))
     params.validate()
     if isinstance(cycles, bool) or not isinstance(cycles, int) or not 1 <= cycles <= 10_000:
         raise ParameterError(f"cycles must be a whole number in 1..10000, got {cycles!r}")
@@ -900,18 +861,18 @@ def simulate_cycle(
         retract = (params.x_start + params.x_end - extend[0], params.x_start + params.x_end - extend[1])
     params.validate_coordinates("extend", *extend)
     params.validate_coordinates("retract", *retract)
-    _validate_run("extend", h, t_max, settle)
+    StrokeOptions(hold=settle)
     y = initial_state(params, "extend")
     plan = [("extend", *extend), ("retract", *retract)] * cycles
     if controller is not None:
         controller.validate()
         scans = int(round(dwell / controller.period))
-        return _run_sampled(params, y, plan, scans, controller, 1.0, h, t_max, settle, method, record)
+        return _run_sampled(params, y, plan, scans, controller, 1.0, solver, settle, record)
     strokes, parts, offsets = [], [], []
     t = 0.0
     for i, (direction, a, b) in enumerate(plan):
         hold = dwell if i + 1 < len(plan) else settle
-        r = simulate_stroke(params, a, b, direction, h=h, t_max=t_max, y0=y, method=method, hold=hold,
+        r = simulate_stroke(params, a, b, direction, solver=solver, options=StrokeOptions(hold=hold), y0=y,
                             record=record)
         strokes.append(r)
         offsets.append(t)

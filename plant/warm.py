@@ -22,12 +22,13 @@ def _event():
     import numpy as np
 
     from .params import CylinderParams
+    from .options import StrokeOptions
     from .simulate import simulate_stroke, simulate_strokes
     p = CylinderParams()
     simulate_strokes(p, [0.36, 0.37], [0.385, 0.39])
-    simulate_strokes(p, [0.36, 0.37], [0.385, 0.39], hold=0.3, latch=1e-3)
-    simulate_strokes(p, np.full(4, 0.36), np.linspace(0.36, 0.39, 4), hold=0.3)
-    simulate_strokes([p, p.replace(m=250.0)], [0.36, 0.37], [0.385, 0.39], hold=0.3)
+    simulate_strokes(p, [0.36, 0.37], [0.385, 0.39], options=StrokeOptions(hold=0.3, latch=1e-3))
+    simulate_strokes(p, np.full(4, 0.36), np.linspace(0.36, 0.39, 4), options=StrokeOptions(hold=0.3))
+    simulate_strokes([p, p.replace(m=250.0)], [0.36, 0.37], [0.385, 0.39], options=StrokeOptions(hold=0.3))
     simulate_stroke(p, 0.37, 0.39)
 
 
@@ -43,10 +44,11 @@ def _sampled():
 
 def _timed():
     from .params import CylinderParams
+    from .options import StrokeOptions
     from .simulate import SampledController, simulate_strokes
     p = CylinderParams().replace(tau_on=0.004, tau_off=0.006)
     simulate_strokes(p, [0.36], [0.39])
-    simulate_strokes(p, [0.36], [0.39], hold=0.3, latch=1e-3)
+    simulate_strokes(p, [0.36], [0.39], options=StrokeOptions(hold=0.3, latch=1e-3))
     simulate_strokes(p, [0.36], [0.39], controller=SampledController(1e-3))
 
 
@@ -59,11 +61,13 @@ def _node():
 
 def _adaptive():
     from .params import CylinderParams
+    from .options import Solver, StrokeOptions
     from .simulate import simulate_strokes
     p = CylinderParams()
-    simulate_strokes(p, [0.36], [0.39], method="dopri5")
-    simulate_strokes(p, [0.36], [0.39], method="dopri5", hold=0.3, latch=1e-3)
-    simulate_strokes(p, [0.36], [0.39], method="dopri5", hold=0.3, latch=1e-3, impacts_only=True, turn_back=1e-6)
+    simulate_strokes(p, [0.36], [0.39], solver=Solver("dopri5"))
+    simulate_strokes(p, [0.36], [0.39], solver=Solver("dopri5"), options=StrokeOptions(hold=0.3, latch=1e-3))
+    simulate_strokes(p, [0.36], [0.39], solver=Solver("dopri5"),
+                     options=StrokeOptions(hold=0.3, latch=1e-3, impacts_only=True, turn_back=1e-6))
 
 
 #: part -> what runs its kernels once

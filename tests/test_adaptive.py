@@ -3,7 +3,7 @@ and the same events as the fixed-step kernel."""
 import numpy as np
 import pytest
 
-from plant import CylinderParams, ParameterError, SampledController, simulate_strokes
+from plant import CylinderParams, ParameterError, SampledController, Solver, StrokeOptions, simulate_strokes
 from plant.reference import reference_stroke
 
 #: every effect of a real plant on (benchmarks/bench_simulate.py's EFFECTS): ISO 6358 lines with
@@ -21,7 +21,7 @@ def test_adaptive_kernel_agrees_with_solve_ivp_with_every_effect_on(direction, x
     """Stated tolerance at rtol 1e-8: final velocity to 1e-5 relative, stroke time and braking
     start to 1 us (solve_ivp DOP853 at rtol 1e-9 with events as the reference)."""
     ref = reference_stroke(REAL, x1, x2, direction, rtol=1e-9)
-    b = simulate_strokes(REAL, [x1], [x2], direction, method="dopri5", rtol=1e-8)
+    b = simulate_strokes(REAL, [x1], [x2], direction, solver=Solver("dopri5", rtol=1e-8))
     assert ref["reached"] and b.reached[0]
     np.testing.assert_allclose(b.final_velocity[0], ref["final_velocity"], rtol=1e-5)
     assert abs(b.stroke_time[0] - ref["stroke_time"]) < 1e-6
@@ -34,7 +34,7 @@ def test_adaptive_kernel_is_more_accurate_than_fixed_rk4_where_the_spool_moves()
     d, x1, x2 = STROKES[0]
     ref = reference_stroke(REAL, x1, x2, d, rtol=1e-9)["final_velocity"]
     fixed = simulate_strokes(REAL, [x1], [x2], d).final_velocity[0]
-    ad = simulate_strokes(REAL, [x1], [x2], d, method="dopri5", rtol=1e-8).final_velocity[0]
+    ad = simulate_strokes(REAL, [x1], [x2], d, solver=Solver("dopri5", rtol=1e-8)).final_velocity[0]
     assert abs(ad - ref) < 0.1 * abs(fixed - ref)
 
 
@@ -44,9 +44,9 @@ def test_adaptive_kernel_locates_every_event_as_the_fixed_kernel(params):
     events, the braking start exactly on x1, the arrival exactly at the cap, in far fewer steps."""
     x1 = np.array([0.33, 0.35, 0.36, 0.37])
     x2 = np.array([0.39, 0.385, 0.39, 0.38])
-    kw = dict(hold=0.5, latch=1.2e-3)
+    kw = dict(options=StrokeOptions(hold=0.5, latch=1.2e-3))
     f = simulate_strokes([params.replace() for _ in x1], x1, x2, **kw)
-    a = simulate_strokes([params.replace() for _ in x1], x1, x2, method="dopri5", rtol=1e-9, **kw)
+    a = simulate_strokes([params.replace() for _ in x1], x1, x2, solver=Solver("dopri5", rtol=1e-9), **kw)
     np.testing.assert_array_equal(a.reached, f.reached)
     np.testing.assert_array_equal(a.metrics[:, 8], f.metrics[:, 8])          # events in the stroke
     np.testing.assert_array_equal(a.impacts, f.impacts)                       # impacts until the window's end
@@ -63,7 +63,7 @@ def test_adaptive_kernel_between_tolerances_converges():
     ref = reference_stroke(p, 0.355, 0.385, rtol=1e-11)["final_velocity"]
     errs, steps = [], []
     for rtol in (1e-5, 1e-7, 1e-9):
-        b = simulate_strokes(p, [0.355], [0.385], method="dopri5", rtol=rtol)
+        b = simulate_strokes(p, [0.355], [0.385], solver=Solver("dopri5", rtol=rtol))
         errs.append(abs(b.final_velocity[0] - ref))
         steps.append(b.metrics[0, 7])
     assert errs[2] < errs[0] and errs[2] < 1e-7 * 10 and steps[0] < steps[1] < steps[2]
@@ -71,24 +71,24 @@ def test_adaptive_kernel_between_tolerances_converges():
 
 def test_adaptive_method_refuses_what_it_does_not_do():
     with pytest.raises(ParameterError, match="rtol"):
-        simulate_strokes(CylinderParams(), [0.35], [0.385], method="dopri5", rtol=0.5)
+        simulate_strokes(CylinderParams(), [0.35], [0.385], solver=Solver("dopri5", rtol=0.5))
     with pytest.raises(ParameterError, match="rtol"):
-        simulate_strokes(CylinderParams(), [0.35], [0.385], method="dopri5", rtol=float("nan"))
+        simulate_strokes(CylinderParams(), [0.35], [0.385], solver=Solver("dopri5", rtol=float("nan")))
     with pytest.raises(ParameterError, match="event mode"):
-        simulate_strokes(CylinderParams(), [0.35], [0.385], method="dopri5", controller=SampledController(1e-3))
+        simulate_strokes(CylinderParams(), [0.35], [0.385], solver=Solver("dopri5"),
+                         controller=SampledController(1e-3))
     with pytest.raises(ParameterError, match="outside the stroke"):
-        simulate_strokes(CylinderParams(), [0.5], [0.385], method="dopri5")
+        simulate_strokes(CylinderParams(), [0.5], [0.385], solver=Solver("dopri5"))
 
 
 def _hard_to_soft(params, direction="extend", latch=1.2e-3):
     """Five strokes of ``params`` braking from hard (bouncing) to soft, to the end, with a 0.5 s
-    hold: (cylinders, x1, x2, the keywords of plant.simulate._simulate_adaptive)."""
+    hold: (cylinders, x1, x2, the solver and options of plant.simulate._simulate_adaptive)."""
     x1 = np.array([0.30, 0.33, 0.35, 0.36, 0.37])
     end = params.x_end
     if direction == "retract":                # the same distances before the other cap
         x1, end = params.x_start + params.x_end - x1, params.x_start
-    kw = dict(t_max=5.0, y0=None, controller=None, valve0=None, method="dopri5", hold=0.5, latch=latch,
-              chunk=512, progress=None, rtol=1e-8)
+    kw = dict(solver=Solver("dopri5", rtol=1e-8), options=StrokeOptions(hold=0.5, latch=latch))
     return [params.replace() for _ in x1], x1, np.full(x1.shape, end), kw
 
 
@@ -102,10 +102,10 @@ def test_the_holds_wider_equilibrium_band_changes_nothing_that_is_reported(param
     within the kernel's stated 1e-5 of its velocity; hard hits that bounce included."""
     from plant import _adaptive as AD
     from plant import _kernels as K
-    from plant.simulate import _simulate_adaptive
+    from plant.simulate import AdaptiveTuning, _simulate_adaptive
     plist, x1, x2, kw = _hard_to_soft(params)
     wide = _simulate_adaptive(plist, x1, x2, "extend", **kw)
-    tight = _simulate_adaptive(plist, x1, x2, "extend", hold_band=K.EQUILIBRIUM, **kw)
+    tight = _simulate_adaptive(plist, x1, x2, "extend", tuning=AdaptiveTuning(hold_band=K.EQUILIBRIUM), **kw)
     assert AD.HOLD_EQUILIBRIUM > 10 * K.EQUILIBRIUM
     for m in (K.M_REACHED, K.M_VFINAL, K.M_TEND, K.M_TBRAKE, K.M_STEPS, K.M_EVENTS):   # the stroke itself
         np.testing.assert_array_equal(wide.metrics[:, m], tight.metrics[:, m])
@@ -118,7 +118,7 @@ def test_the_holds_wider_equilibrium_band_changes_nothing_that_is_reported(param
     np.testing.assert_allclose(wide.y_end[:, [1, 3]], tight.y_end[:, [1, 3]], rtol=3e-3)  # T1, T2
     np.testing.assert_allclose(wide.air[:, 0], tight.air[:, 0], rtol=1e-4)                # supply air
     nxt = [simulate_strokes(plist, np.full(x1.shape, 0.06), np.full(x1.shape, params.x_start), "retract",
-                            y0=b.y_end, method="dopri5", rtol=1e-8) for b in (wide, tight)]
+                            y0=b.y_end, solver=Solver("dopri5", rtol=1e-8)) for b in (wide, tight)]
     assert np.all(nxt[1].reached)
     np.testing.assert_allclose(nxt[0].final_velocity, nxt[1].final_velocity, rtol=1e-5)
 
@@ -131,9 +131,10 @@ def test_turn_back_stops_only_the_strokes_that_turned_back():
     P = [p for p in ps for _ in range(40)]
     x1 = np.concatenate([np.linspace(p.x01 + 0.6 * (p.x_end - p.x01), p.x_end, 40) for p in ps])
     x2 = np.array([p.x_end for p in P])
-    kw = dict(method="dopri5", rtol=1e-8, hold=0.2, latch=1.2e-3)
-    full = simulate_strokes(P, x1, x2, "extend", **kw)
-    cut = simulate_strokes(P, x1, x2, "extend", turn_back=1e-6, **kw)
+    kw = dict(solver=Solver("dopri5", rtol=1e-8))
+    o = StrokeOptions(hold=0.2, latch=1.2e-3)
+    full = simulate_strokes(P, x1, x2, "extend", options=o, **kw)
+    cut = simulate_strokes(P, x1, x2, "extend", options=o.but(turn_back=1e-6), **kw)
     ok_full = full.reached & (full.rebound < 1e-6)
     ok_cut = cut.reached & (cut.rebound < 1e-6)
     assert np.array_equal(ok_full, ok_cut) and ok_full.any() and (~ok_full).any()
@@ -149,13 +150,13 @@ def test_turn_back_stops_only_the_strokes_that_turned_back():
 def test_turn_back_refuses_what_is_not_a_distance(bad):
     p = CylinderParams()
     with pytest.raises(ParameterError, match="turn_back"):
-        simulate_strokes(p, 0.15, p.x_end, method="dopri5", turn_back=bad)
+        simulate_strokes(p, 0.15, p.x_end, solver=Solver("dopri5"), options=StrokeOptions(turn_back=bad))
 
 
 def test_turn_back_is_refused_by_the_fixed_step_kernel_by_name():
     p = CylinderParams()
     with pytest.raises(ParameterError, match="turn_back is a feature of the adaptive methods"):
-        simulate_strokes(p, 0.15, p.x_end, turn_back=1e-6)
+        simulate_strokes(p, 0.15, p.x_end, options=StrokeOptions(turn_back=1e-6))
 
 
 @pytest.mark.parametrize("params,direction", [(CylinderParams().replace(tau_on=0.004, tau_off=0.006, m=60.0), "extend"),
@@ -174,9 +175,10 @@ def test_a_hold_for_its_impacts_only_ends_pinned_with_the_same_metrics(params, d
     x1 = lo + (hi - lo) * np.linspace(0.7, 1.0, 30)
     x2 = np.full(x1.shape, hi)
     plist = [params.replace() for _ in x1]
-    kw = dict(method="dopri5", rtol=1e-8, hold=0.5, latch=1.2e-3)
-    full = simulate_strokes(plist, x1, x2, direction, **kw)
-    cut = simulate_strokes(plist, x1, x2, direction, impacts_only=True, **kw)
+    kw = dict(solver=Solver("dopri5", rtol=1e-8))
+    o = StrokeOptions(hold=0.5, latch=1.2e-3)
+    full = simulate_strokes(plist, x1, x2, direction, options=o, **kw)
+    cut = simulate_strokes(plist, x1, x2, direction, options=o.but(impacts_only=True), **kw)
     assert full.reached.sum() >= 8 and np.any(full.impacts > 1)
     np.testing.assert_array_equal(full.metrics, cut.metrics)
     ended = np.isnan(cut.y_end[:, 4])
@@ -189,9 +191,9 @@ def test_a_hold_for_its_impacts_only_ends_pinned_with_the_same_metrics(params, d
 def test_impacts_only_is_refused_where_it_is_not_a_flag_or_not_the_kernels():
     p = CylinderParams()
     with pytest.raises(ParameterError, match="impacts_only must be True or False"):
-        simulate_strokes(p, 0.15, p.x_end, method="dopri5", impacts_only="yes")
+        simulate_strokes(p, 0.15, p.x_end, solver=Solver("dopri5"), options=StrokeOptions(impacts_only="yes"))
     with pytest.raises(ParameterError, match="impacts_only is a feature of the adaptive methods"):
-        simulate_strokes(p, 0.15, p.x_end, impacts_only=True)
+        simulate_strokes(p, 0.15, p.x_end, options=StrokeOptions(impacts_only=True))
 
 
 DEAD = CylinderParams().replace(tau_on=0.004, tau_off=0.006)
@@ -216,10 +218,10 @@ def test_a_chamber_held_at_its_reservoir_in_the_hold_changes_nothing_but_the_fli
     What differs is the explicit step's flips about the reservoir: air drawn in from the
     atmosphere into a chamber that only vents, warming it (never more than without the hold)."""
     from plant import _kernels as K
-    from plant.simulate import _simulate_adaptive
+    from plant.simulate import AdaptiveTuning, _simulate_adaptive
     plist, x1, x2, kw = _hard_to_soft(params, direction, latch)
     held = _simulate_adaptive(plist, x1, x2, direction, **kw)
-    free = _simulate_adaptive(plist, x1, x2, direction, hold_held=False, **kw)
+    free = _simulate_adaptive(plist, x1, x2, direction, tuning=AdaptiveTuning(hold_held=False), **kw)
     assert held.reached.all()
     for m in (K.M_REACHED, K.M_VFINAL, K.M_TEND, K.M_TBRAKE, K.M_STEPS, K.M_EVENTS):
         np.testing.assert_array_equal(held.metrics[:, m], free.metrics[:, m])
@@ -234,7 +236,7 @@ def test_a_chamber_held_at_its_reservoir_in_the_hold_changes_nothing_but_the_fli
     back = "retract" if direction == "extend" else "extend"        # the next stroke, from the held state
     rx1 = np.full(x1.shape, params.x01 + 0.08 if back == "retract" else params.x_end - 0.07)
     rx2 = np.full(x1.shape, params.x_start if back == "retract" else params.x_end)
-    nxt = dict(kw, hold=0.0)
+    nxt = dict(kw, options=kw["options"].but(hold=0.0))
     a = _simulate_adaptive(plist, rx1, rx2, back, **dict(nxt, y0=held.y_end))
     b = _simulate_adaptive(plist, rx1, rx2, back, **dict(nxt, y0=free.y_end))
     assert a.reached.all() and b.reached.all()
@@ -254,23 +256,23 @@ def test_strokes_sharing_their_start_are_the_same_bits_as_alone(params, opts):
     bits as each stroke run alone, braking from behind the start to past the end, across the
     cliff, to x2 short of the end, from rest and from a state a stroke and its hold left, with
     two cylinders and duplicates interleaved."""
-    from plant.simulate import _simulate_adaptive, _stroke_groups
+    from plant.simulate import AdaptiveTuning, _simulate_adaptive, _stroke_groups
     rng = np.random.default_rng(3)
     other = params.replace(m=params.m * 1.07)
     lo, hi = params.x01 + 1e-3, params.x_end - 1e-3
     x1 = np.concatenate([rng.uniform(lo, hi, 6), rng.uniform(lo + 0.85 * (hi - lo), hi, 12), [hi, hi]])
     x2 = np.where(rng.random(x1.size) < 0.6, params.x_end, np.minimum(x1 + rng.uniform(0, 0.03, x1.size), params.x_end))
     P = [params if i % 3 else other for i in range(x1.size)]
-    kw = dict(t_max=5.0, controller=None, valve0=None, method="dopri5", chunk=7, progress=None, rtol=1e-8)
-    kw.update({"hold": 0.0, "latch": 0.0} | opts)
+    kw = dict(solver=Solver("dopri5", rtol=1e-8, chunk=7), options=StrokeOptions(**({"hold": 0.0, "latch": 0.0} | opts)))
     for direction, y0 in (("extend", None), ("retract", None), ("retract", "cycle")):
         a, b = (x1, x2) if direction == "extend" else (params.L - x1, params.L - x2)
         if y0 == "cycle":
-            first = simulate_strokes(params, hi - 0.02, params.x_end, "extend", method="dopri5", hold=0.3)
+            first = simulate_strokes(params, hi - 0.02, params.x_end, "extend", solver=Solver("dopri5"),
+                                     options=StrokeOptions(hold=0.3))
             y0 = np.repeat(first.y_end, x1.size, axis=0)
             assert np.all(np.isfinite(y0))
-        alone = _simulate_adaptive(P, a, b, direction, y0=y0, share=False, **kw)
-        grouped = _simulate_adaptive(P, a, b, direction, y0=y0, share=True, **kw)
+        alone = _simulate_adaptive(P, a, b, direction, y0=y0, tuning=AdaptiveTuning(share=False), **kw)
+        grouped = _simulate_adaptive(P, a, b, direction, y0=y0, tuning=AdaptiveTuning(share=True), **kw)
         assert np.array_equal(alone.metrics, grouped.metrics, equal_nan=True)
         assert np.array_equal(alone.y_end, grouped.y_end, equal_nan=True)
         gstart, gidx = _stroke_groups(P, alone.y0, np.zeros(x1.size), a, 1.0 if direction == "extend" else -1.0, True)
@@ -310,10 +312,12 @@ def test_options_per_stroke_are_the_same_bits_as_batches_of_one_option(params):
     which = np.arange(24) % len(opts)
     P = [params if i % 8 < 4 else params.replace(m=params.m * 1.1) for i in range(24)]
     per = {key: np.array([opts[w][key] for w in which]) for key in opts[0]}
-    mixed = simulate_strokes(P, x1, params.x_end, "extend", method="dopri5", rtol=1e-8, **per)
+    mixed = simulate_strokes(P, x1, params.x_end, "extend", solver=Solver("dopri5", rtol=1e-8),
+                             options=StrokeOptions(**per))
     for w, o in enumerate(opts):
         rows = np.flatnonzero(which == w)
-        alone = simulate_strokes([P[i] for i in rows], x1[rows], params.x_end, "extend", method="dopri5", rtol=1e-8, **o)
+        alone = simulate_strokes([P[i] for i in rows], x1[rows], params.x_end, "extend",
+                                 solver=Solver("dopri5", rtol=1e-8), options=StrokeOptions(**o))
         assert np.array_equal(mixed.metrics[rows], alone.metrics, equal_nan=True), o
         assert np.array_equal(mixed.y_end[rows], alone.y_end, equal_nan=True), o
     turned = ~(mixed.reached | (mixed.rebound < 1e-6))
@@ -333,7 +337,8 @@ def test_options_per_stroke_are_the_same_bits_as_batches_of_one_option(params):
 @pytest.mark.parametrize("method", ["dopri5", "rk4"])
 def test_options_per_stroke_refuse_what_one_option_refuses(kw, match, method):
     with pytest.raises(ParameterError, match=match):
-        simulate_strokes(CylinderParams(), [0.36, 0.37], 0.39, "extend", method=method, **kw)
+        simulate_strokes(CylinderParams(), [0.36, 0.37], 0.39, "extend", solver=Solver(method),
+                         options=StrokeOptions(**kw))
 
 
 @pytest.mark.parametrize("kw", [dict(hold=np.float32(0.1)), dict(hold=np.int64(0)), dict(hold=np.array(0.05)),
@@ -341,15 +346,17 @@ def test_options_per_stroke_refuse_what_one_option_refuses(kw, match, method):
                                 dict(impacts_only=np.array(True)), dict(impacts_only=np.bool_(False))])
 def test_a_numpy_scalar_is_one_value(kw):
     """A numpy scalar or a 0-d array is the one value it holds (was refused as not a number)."""
-    b = simulate_strokes(CylinderParams(), [0.375, 0.38], 0.39, "extend", method="dopri5", **kw)
+    b = simulate_strokes(CylinderParams(), [0.375, 0.38], 0.39, "extend", solver=Solver("dopri5"),
+                         options=StrokeOptions(**kw))
     assert b.reached.all()          # braking after the cliff (371.7 mm): both arrive
 
 
 def test_the_fixed_step_kernel_takes_one_option_for_the_batch():
     p = CylinderParams()
-    one = simulate_strokes(p, [0.36, 0.37], 0.39, "extend", hold=[0.2, 0.2])
-    assert np.array_equal(one.metrics, simulate_strokes(p, [0.36, 0.37], 0.39, "extend", hold=0.2).metrics)
+    one = simulate_strokes(p, [0.36, 0.37], 0.39, "extend", options=StrokeOptions(hold=[0.2, 0.2]))
+    assert np.array_equal(one.metrics, simulate_strokes(p, [0.36, 0.37], 0.39, "extend",
+                                                        options=StrokeOptions(hold=0.2)).metrics)
     with pytest.raises(ParameterError, match="hold per stroke is a feature of the adaptive methods"):
-        simulate_strokes(p, [0.36, 0.37], 0.39, "extend", hold=[0.2, 0.3])
+        simulate_strokes(p, [0.36, 0.37], 0.39, "extend", options=StrokeOptions(hold=[0.2, 0.3]))
     with pytest.raises(ParameterError, match="hold takes one value or one for each of the 2 strokes, got 3"):
-        simulate_strokes(p, [0.36, 0.37], 0.39, "extend", hold=[0.2, 0.2, 0.2])
+        simulate_strokes(p, [0.36, 0.37], 0.39, "extend", options=StrokeOptions(hold=[0.2, 0.2, 0.2]))

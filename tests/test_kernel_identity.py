@@ -28,7 +28,7 @@ import hashlib
 import numpy as np
 import pytest
 
-from plant import CylinderParams, SampledController, simulate_cycle, simulate_strokes
+from plant import CylinderParams, SampledController, Solver, StrokeOptions, simulate_cycle, simulate_strokes
 from plant.presets import preset
 
 pytestmark = pytest.mark.slow
@@ -105,46 +105,56 @@ def _parts():
                                   tau_on=0.01, tau_off=0.012)
     parts = {}
     # event mode, RK4: one cylinder, many braking starts (prefix + branches), both directions
-    parts["event-rk4-shared"] = lambda: _batch(simulate_strokes(P["paper"], x1s, 0.385, "extend", h=1e-4,
-                                                                hold=0.3, latch=1.2e-3))
-    parts["event-rk4-retract"] = lambda: _batch(simulate_strokes(P["paper"], r1s, 0.025, "retract", h=2e-4,
-                                                                 hold=0.2))
+    parts["event-rk4-shared"] = lambda: _batch(simulate_strokes(P["paper"], x1s, 0.385, "extend",
+                                                                solver=Solver(h=1e-4),
+                                                                options=StrokeOptions(hold=0.3, latch=1.2e-3)))
+    parts["event-rk4-retract"] = lambda: _batch(simulate_strokes(P["paper"], r1s, 0.025, "retract",
+                                                                 solver=Solver(h=2e-4),
+                                                                 options=StrokeOptions(hold=0.2)))
     # event mode, RK4: distinct cylinders with every effect (timed valves among them)
     plist = list(P.values())
     ext1 = np.array([p.x_end - 0.04 for p in plist])
     ext2 = np.array([p.x_end - 0.01 for p in plist])
     ret1 = np.array([p.x_start + 0.04 for p in plist])
     ret2 = np.array([p.x_start + 0.005 for p in plist])
-    parts["event-rk4-plants"] = lambda: _batch(simulate_strokes(plist, ext1, ext2, "extend", h=1e-4, hold=0.3))
-    parts["event-rk4-plants-retract"] = lambda: _batch(simulate_strokes(plist, ret1, ret2, "retract", h=1e-4,
-                                                                        hold=0.3, latch=1e-3))
+    parts["event-rk4-plants"] = lambda: _batch(simulate_strokes(plist, ext1, ext2, "extend", solver=Solver(h=1e-4),
+                                                                options=StrokeOptions(hold=0.3)))
+    parts["event-rk4-plants-retract"] = lambda: _batch(simulate_strokes(plist, ret1, ret2, "retract",
+                                                                        solver=Solver(h=1e-4),
+                                                                        options=StrokeOptions(hold=0.3, latch=1e-3)))
     # adaptive dopri5: shared groups, per-stroke options, turn_back, impacts_only
     n = x1s.size
-    parts["adaptive-shared"] = lambda: _batch(simulate_strokes(
-        P["paper"], x1s, 0.385, "extend", method="dopri5", rtol=1e-8, hold=np.where(np.arange(n) % 2, 0.3, 0.0),
-        latch=1.2e-3, turn_back=np.where(np.arange(n) % 3 == 0, 0.02, 0.0),
-        impacts_only=np.arange(n) % 4 == 1))
-    parts["adaptive-plants"] = lambda: _batch(simulate_strokes(plist, ext1, ext2, "extend", method="dopri5",
-                                                               rtol=1e-7, hold=0.3))
+    parts["adaptive-shared"] = lambda: _batch(simulate_strokes(P["paper"], x1s, 0.385, "extend",
+                                                               solver=Solver("dopri5", rtol=1e-8),
+                                                               options=StrokeOptions(hold=np.where(np.arange(n) % 2, 0.3, 0.0), latch=1.2e-3, turn_back=np.where(np.arange(n) % 3 == 0, 0.02, 0.0), impacts_only=np.arange(n) % 4 == 1)))
+    parts["adaptive-plants"] = lambda: _batch(simulate_strokes(plist, ext1, ext2, "extend",
+                                                               solver=Solver("dopri5", rtol=1e-7),
+                                                               options=StrokeOptions(hold=0.3)))
     parts["adaptive-plants-retract"] = lambda: _batch(simulate_strokes(plist, ret1, ret2, "retract",
-                                                                       method="dopri5", rtol=1e-6, hold=0.2,
-                                                                       turn_back=0.01, impacts_only=True))
+                                                                       solver=Solver("dopri5", rtol=1e-6),
+                                                                       options=StrokeOptions(hold=0.2, turn_back=0.01, impacts_only=True)))
     # sampled controller, strokes: plain and compensating
-    parts["sampled-strokes"] = lambda: _batch(simulate_strokes(plist, ext1, ext2, "extend", h=1e-4,
-                                                               controller=sc, hold=0.3))
-    parts["sampled-strokes-comp"] = lambda: _batch(simulate_strokes(plist, ret1, ret2, "retract", h=1e-4,
-                                                                    controller=comp_told, hold=0.3))
+    parts["sampled-strokes"] = lambda: _batch(simulate_strokes(plist, ext1, ext2, "extend", solver=Solver(h=1e-4),
+                                                               options=StrokeOptions(hold=0.3), controller=sc))
+    parts["sampled-strokes-comp"] = lambda: _batch(simulate_strokes(plist, ret1, ret2, "retract",
+                                                                    solver=Solver(h=1e-4),
+                                                                    options=StrokeOptions(hold=0.3),
+                                                                    controller=comp_told))
     # cycles with a dwell: the sampled controller's whole-cycle program, and the event mode
     for name in ("paper", "real", "cushioned", "5/3-closed"):
-        parts[f"cycle-sampled-{name}"] = (lambda p=P[name]: _cycle(simulate_cycle(
-            p, (0.35, 0.385), (0.06, 0.015), cycles=2, dwell=0.2, settle=0.2, h=1e-4, controller=sc)))
-        parts[f"cycle-comp-{name}"] = (lambda p=P[name]: _cycle(simulate_cycle(
-            p, (0.35, 0.385), (0.06, 0.015), cycles=1, dwell=0.2, settle=0.2, h=1e-4, controller=comp,
-            record=False)))
-        parts[f"cycle-event-{name}"] = (lambda p=P[name]: _cycle(simulate_cycle(
-            p, (0.35, 0.385), (0.06, 0.015), cycles=1, dwell=0.2, settle=0.2, h=1e-4)))
+        parts[f"cycle-sampled-{name}"] = (lambda p=P[name]: _cycle(simulate_cycle(p, (0.35, 0.385), (0.06, 0.015),
+                                                                                  cycles=2, dwell=0.2, settle=0.2,
+                                                                                  solver=Solver(h=1e-4),
+                                                                                  controller=sc)))
+        parts[f"cycle-comp-{name}"] = (lambda p=P[name]: _cycle(simulate_cycle(p, (0.35, 0.385), (0.06, 0.015),
+                                                                               cycles=1, dwell=0.2, settle=0.2,
+                                                                               solver=Solver(h=1e-4),
+                                                                               controller=comp, record=False)))
+        parts[f"cycle-event-{name}"] = (lambda p=P[name]: _cycle(simulate_cycle(p, (0.35, 0.385), (0.06, 0.015),
+                                                                                cycles=1, dwell=0.2, settle=0.2,
+                                                                                solver=Solver(h=1e-4))))
     parts["cycle-dopri5"] = lambda: _cycle(simulate_cycle(P["real"], (0.35, 0.385), (0.06, 0.015), cycles=1,
-                                                          dwell=0.2, settle=0.2, method="dopri5",
+                                                          dwell=0.2, settle=0.2, solver=Solver("dopri5"),
                                                           record=False))
     return parts
 

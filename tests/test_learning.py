@@ -19,6 +19,7 @@ from firmware_sim.learning import (APPROACHING, LearnConfig, LearnedStore, Learn
 from firmware_sim.program import ControlProgram, Coordinates, Direction, InputImage, Phase
 from plant.node import PlantModel, PlantNode
 from plant.params import CylinderParams
+from plant.options import StrokeOptions
 from plant.simulate import simulate_stroke
 from tools.closedloop import ClosedLoop, compensation_for, edge_on_wire
 
@@ -171,7 +172,7 @@ def test_with_compensation_the_arrival_no_longer_depends_on_where_the_crossing_f
     for dx in np.linspace(0.0, 0.7e-3, 12):
         x1 = table_coords.extend_x1 + 2e-3 + dx
         c = dc.replace(table_coords, extend_x1=x1, extend_x2=x2)
-        on_time = simulate_stroke(PAPER, x1, x2, "extend", hold=0.3).final_velocity
+        on_time = simulate_stroke(PAPER, x1, x2, "extend", options=StrokeOptions(hold=0.3)).final_velocity
         for mode in worst:
             loop = ClosedLoop(PAPER, c, compensation=Compensation() if mode == "comp" else None)
             r = _first_extend(loop)
@@ -189,7 +190,7 @@ def test_compensation_cancels_a_known_valve_dead_time(table_coords):
     for dx in (0.0, 0.35e-3):
         x1 = table_coords.extend_x1 + 2e-3 + dx
         c = dc.replace(table_coords, extend_x1=x1, extend_x2=x2)
-        ref = simulate_stroke(ideal, x1, x2, "extend", hold=0.3).final_velocity
+        ref = simulate_stroke(ideal, x1, x2, "extend", options=StrokeOptions(hold=0.3)).final_velocity
         comp = _first_extend(ClosedLoop(slow, c, compensation=compensation_for(slow))).arrival_m_s
         late = _first_extend(ClosedLoop(slow, c)).arrival_m_s
         assert abs(comp - ref) <= 0.015, (comp, ref)
@@ -427,8 +428,9 @@ def test_in_the_sampled_simulation_the_edge_lands_between_the_scans_at_the_braki
     for dx in np.linspace(0, 0.6e-3, 7):
         x1 = 0.3737 + dx
         for comp in (True, False):
-            r = simulate_stroke(PAPER, x1, 0.3895, "extend", controller=SampledController(1e-3, 1e-5, compensate=comp),
-                                hold=0.3, record=False)
+            r = simulate_stroke(PAPER, x1, 0.3895, "extend",
+                                controller=SampledController(1e-3, 1e-5, compensate=comp),
+                                options=StrokeOptions(hold=0.3), record=False)
             errs[comp].append(r.braking_start_position - x1)
             if comp:
                 frac = (r.braking_start_time / 1e-3) % 1.0

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from plant import CylinderParams, ParameterError, SampledController, chamber_masses, from_user_units, simulate_stroke
+from plant import (CylinderParams, ParameterError, SampledController, Solver, StrokeOptions, chamber_masses,
+                   from_user_units, simulate_stroke)
 from plant.model import _port, _port_iso
 from plant.params import iso6358_area
 from plant.reference import reference_stroke
@@ -50,7 +51,7 @@ def test_iso6358_conductance_converts_to_about_5_mm2_per_dm3_s_bar():
 @pytest.mark.slow
 def test_each_effect_agrees_with_the_solve_ivp_reference(name):
     p = PAPER.replace(**(EVERYTHING if name == "everything" else EFFECTS[name]))
-    r = simulate_stroke(p, 0.355, 0.385, h=5e-5, record=False)
+    r = simulate_stroke(p, 0.355, 0.385, solver=Solver(h=5e-5), record=False)
     ref = reference_stroke(p, 0.355, 0.385, rtol=1e-10)
     assert r.reached and ref["reached"]
     assert_allclose(r.final_velocity, ref["final_velocity"], rtol=2e-4)
@@ -68,7 +69,7 @@ def test_each_effect_changes_the_stroke():
 @pytest.mark.parametrize("ctrl", [None, SampledController(1e-3)], ids=["event", "sampled"])
 def test_the_air_mass_balance_closes_with_every_effect_on(ctrl):
     p = PAPER.replace(**EVERYTHING)
-    r = simulate_stroke(p, 0.355, 0.385, controller=ctrl, hold=0.5)
+    r = simulate_stroke(p, 0.355, 0.385, controller=ctrl, options=StrokeOptions(hold=0.5))
     y0, y1 = r.trajectory.y[:, 0], r.final_state
     m0 = sum(chamber_masses(y0, p))
     m1 = sum(chamber_masses(y1, p))
@@ -81,19 +82,19 @@ def test_below_breakaway_the_piston_does_not_creep():
     p = PAPER.replace(F0=3000.0, Fs_ratio=4000.0 / 3000.0)
     y0 = np.array([0.3e6, 293.0, 0.3e6, 293.0, 0.2, 0.0, 0, 0, 0, 0])
     for ctrl in (None, SampledController(1e-3)):
-        r = simulate_stroke(p, 0.355, 0.385, y0=y0, t_max=1.0, controller=ctrl)
+        r = simulate_stroke(p, 0.355, 0.385, y0=y0, solver=Solver(t_max=1.0), controller=ctrl)
         assert not r.reached
         assert np.all(r.trajectory.x == 0.2) and np.all(r.trajectory.v == 0.0)
     # and just above it, it breaks away and moves
     p2 = PAPER.replace(F0=2000.0, Fs_ratio=1.2)
-    r = simulate_stroke(p2, 0.355, 0.385, y0=y0, t_max=1.0, record=False)
+    r = simulate_stroke(p2, 0.355, 0.385, y0=y0, solver=Solver(t_max=1.0), record=False)
     assert r.max_speed > 0.01
 
 
 def test_a_piston_that_stops_against_friction_is_held_by_stiction():
     """Braking hard with strong friction: the piston stops short of the end and stays."""
     p = PAPER.replace(F0=800.0, fc=400e-6, Fs_ratio=1.5, cv=500.0)
-    r = simulate_stroke(p, 0.30, 0.385, t_max=3.0)
+    r = simulate_stroke(p, 0.30, 0.385, solver=Solver(t_max=3.0))
     tr = r.trajectory
     still = (tr.v == 0.0) & (tr.x > p.x_start + 1e-3) & (tr.x < p.x_end - 1e-3)
     assert np.any(still), "the piston should stick somewhere mid-stroke"
@@ -104,8 +105,8 @@ def test_a_piston_that_stops_against_friction_is_held_by_stiction():
 
 
 def test_wall_heat_transfer_relaxes_the_chambers_after_a_stop_and_adiabatic_is_its_limit():
-    hot = simulate_stroke(PAPER.replace(alpha=50.0, Tw=293.0), 0.37173, 0.39, hold=3.0)
-    adiabatic = simulate_stroke(PAPER, 0.37173, 0.39, hold=3.0)
+    hot = simulate_stroke(PAPER.replace(alpha=50.0, Tw=293.0), 0.37173, 0.39, options=StrokeOptions(hold=3.0))
+    adiabatic = simulate_stroke(PAPER, 0.37173, 0.39, options=StrokeOptions(hold=3.0))
     tiny = simulate_stroke(PAPER.replace(alpha=1e-9), 0.37173, 0.39, record=False)
     assert tiny.final_velocity == pytest.approx(adiabatic.final_velocity, rel=1e-8)
     T_end_hot = hot.final_state[[1, 3]]
@@ -143,7 +144,7 @@ def test_valve_timing_agrees_with_the_solve_ivp_reference(name):
     """The reference takes the spool's ramp at every instant exactly; the kernels take each
     step's middle position."""
     p = PAPER.replace(**VALVES[name])
-    r = simulate_stroke(p, 0.355, 0.385, h=5e-5, record=False)
+    r = simulate_stroke(p, 0.355, 0.385, solver=Solver(h=5e-5), record=False)
     ref = reference_stroke(p, 0.355, 0.385, rtol=1e-10)
     assert_allclose(r.final_velocity, ref["final_velocity"], rtol=1e-5)
     assert_allclose(r.stroke_time, ref["stroke_time"], atol=1e-6)
@@ -171,7 +172,7 @@ def test_a_closed_centre_valve_holds_the_piston_where_it_is():
     from plant import _kernels as K
     from plant.integrate import get_tableau
     p = PAPER.replace(valve=2)
-    r = simulate_stroke(p, 0.39, 0.39, t_max=0.9, record=False)       # accelerating, mid-stroke at 0.9 s
+    r = simulate_stroke(p, 0.39, 0.39, solver=Solver(t_max=0.9), record=False)       # accelerating, mid-stroke at 0.9 s
     assert not r.reached and 0.05 < r.final_state[4] < 0.35
     y = r.final_state.copy()
     x0 = y[4]
@@ -218,7 +219,7 @@ def test_a_bistable_valve_is_the_same_flow_path_as_the_monostable(ctrl):
 @pytest.mark.parametrize("ctrl", [None, SampledController(1e-3)], ids=["event", "sampled"])
 def test_the_mass_balance_closes_with_a_moving_spool(ctrl):
     p = PAPER.replace(valve=3, tau_on=0.004, tau_off=0.002, t_open=0.01, **EVERYTHING)
-    r = simulate_stroke(p, 0.355, 0.385, controller=ctrl, hold=0.3)
+    r = simulate_stroke(p, 0.355, 0.385, controller=ctrl, options=StrokeOptions(hold=0.3))
     m0 = sum(chamber_masses(r.trajectory.y[:, 0], p))
     m1 = sum(chamber_masses(r.final_state, p))
     net = r.air_supply - r.air_returned - r.air_vented + r.air_drawn
@@ -239,8 +240,8 @@ CUSHION = dict(lc2=0.03, fc2=6e-6, lc1=0.03, fc1=6e-6)
 
 
 def test_a_tuned_cushion_lowers_the_impact_of_an_unbraked_stroke():
-    bare = simulate_stroke(PAPER, 0.39, 0.39, hold=0.5, record=False)
-    cushioned = simulate_stroke(PAPER.replace(**CUSHION), 0.39, 0.39, hold=0.5, record=False)
+    bare = simulate_stroke(PAPER, 0.39, 0.39, options=StrokeOptions(hold=0.5), record=False)
+    cushioned = simulate_stroke(PAPER.replace(**CUSHION), 0.39, 0.39, options=StrokeOptions(hold=0.5), record=False)
     assert bare.max_impact > 0.35
     assert cushioned.reached and cushioned.max_impact < 0.1
 
@@ -255,7 +256,7 @@ def test_cushions_agree_with_the_solve_ivp_reference(kw):
     """The throttled chamber spends long near the choking ratio, where docs/model.md's flow function
     jumps by 0.04 % (0.528 / 0.579, not located): RK4 converges there at first order, to 1e-3."""
     p = PAPER.replace(**kw)
-    r = simulate_stroke(p, 0.39, 0.39, h=5e-5, record=False)
+    r = simulate_stroke(p, 0.39, 0.39, solver=Solver(h=5e-5), record=False)
     ref = reference_stroke(p, 0.39, 0.39, rtol=1e-10)
     assert_allclose(r.final_velocity, ref["final_velocity"], rtol=1e-3)
     assert_allclose(r.rebound, ref["rebound"], atol=1e-5)
@@ -263,7 +264,7 @@ def test_cushions_agree_with_the_solve_ivp_reference(kw):
 
 def test_the_mass_balance_closes_through_a_cushion():
     p = PAPER.replace(**CUSHION)
-    r = simulate_stroke(p, 0.39, 0.39, hold=0.3)
+    r = simulate_stroke(p, 0.39, 0.39, options=StrokeOptions(hold=0.3))
     m0, m1 = sum(chamber_masses(r.trajectory.y[:, 0], p)), sum(chamber_masses(r.final_state, p))
     assert_allclose(m1 - m0, r.air_supply - r.air_returned - r.air_vented + r.air_drawn, rtol=1e-6, atol=1e-9)
 

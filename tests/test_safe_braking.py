@@ -13,7 +13,8 @@ import pytest
 from firmware_sim.flash import FlashBanks
 from firmware_sim.program import ControlProgram, Coordinates, Direction, InputImage, Phase
 from firmware_sim.table import CoordinateTable, pack
-from plant import CylinderParams, SampledController, from_user_units, simulate_cycle, simulate_stroke, simulate_strokes
+from plant import (CylinderParams, SampledController, StrokeOptions, from_user_units, simulate_cycle, simulate_stroke,
+                   simulate_strokes)
 from tools.bench import Scenario, run_bench
 from tools.cli import main
 from tools.optimize import critical_braking
@@ -73,7 +74,8 @@ def test_in_a_cycle_the_dwell_holds_positioning_and_then_the_next_stroke_begins(
 def test_a_soft_arrival_is_not_followed_by_a_hard_second_impact(ctrl):
     """Braking to the end: the braking chamber pushes the piston back off the cap; with the
     positioning signal held it comes back softly (braked again it came back at 0.64 m/s)."""
-    r = simulate_stroke(CylinderParams(), 0.37173, 0.39, controller=ctrl, hold=0.5, record=False)
+    r = simulate_stroke(CylinderParams(), 0.37173, 0.39, controller=ctrl, options=StrokeOptions(hold=0.5),
+                        record=False)
     assert r.reached and r.final_velocity < 0.07
     assert r.impacts >= 2
     assert r.max_impact < 0.1
@@ -329,8 +331,9 @@ def test_a_slow_scan_sees_an_arrival_that_bounces_off_within_the_scan(period):
     """At 5-10 ms the piston can touch the cap and leave it again between two scans; the plant
     holds the touch in its end switch, so the controller latches the arrival instead of braking
     again (it then hit at 0.69-0.74 m/s)."""
-    r = simulate_stroke(CylinderParams(), 0.371671, 0.39, controller=SampledController(period, position_resolution=1e-5),
-                        hold=0.5, record=False)
+    r = simulate_stroke(CylinderParams(), 0.371671, 0.39,
+                        controller=SampledController(period, position_resolution=1e-5),
+                        options=StrokeOptions(hold=0.5), record=False)
     assert r.reached and r.max_impact < 0.2 and r.travel_back < 5e-3
 
 

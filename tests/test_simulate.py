@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from plant import (ParameterError, SampledController, simulate_cycle, simulate_stroke,
+from plant import (ParameterError, SampledController, Solver, StrokeOptions, simulate_cycle, simulate_stroke,
                    simulate_strokes)
 from plant.reference import reference_stroke
 
@@ -15,11 +15,11 @@ CASES = [(0.355, 0.385, "extend"), (0.33, 0.37, "extend"), (0.30, 0.35, "extend"
 
 
 def test_baseline_final_velocity_converges_as_the_step_shrinks(paper):
-    a = simulate_stroke(paper, 0.355, 0.385, h=1e-4, record=False)
-    b = simulate_stroke(paper, 0.355, 0.385, h=2.5e-5, record=False)
+    a = simulate_stroke(paper, 0.355, 0.385, solver=Solver(h=1e-4), record=False)
+    b = simulate_stroke(paper, 0.355, 0.385, solver=Solver(h=2.5e-5), record=False)
     assert abs(a.final_velocity - b.final_velocity) / b.final_velocity < 0.005
     # and it converges at the rate of a 4th-order method with located switching, not 1st
-    c = simulate_stroke(paper, 0.355, 0.385, h=1e-3, record=False)
+    c = simulate_stroke(paper, 0.355, 0.385, solver=Solver(h=1e-3), record=False)
     assert abs(c.final_velocity - b.final_velocity) / b.final_velocity < 1e-3
 
 
@@ -30,13 +30,13 @@ def test_the_papers_1_ms_step_is_accurate_to_1e_5_with_located_switching_and_gra
     around it keep RK4 at its order; with a fixed step across the sqrt(1 - sigma) of a reversing
     port the 1 ms error was ~1e-4, and ~1e-3 with switching quantised to the step."""
     ref = reference_stroke(paper, x1, x2, direction, rtol=1e-11)
-    r = simulate_stroke(paper, x1, x2, direction, h=1e-3, record=False)
+    r = simulate_stroke(paper, x1, x2, direction, solver=Solver(h=1e-3), record=False)
     assert abs(r.final_velocity / ref["final_velocity"] - 1) < 2e-5
 
 
 def test_switching_is_located_inside_the_step_not_quantised_to_it(paper):
     # with the paper's 1 ms step a quantised switch would land up to 0.38 mm late
-    r = simulate_stroke(paper, 0.35512, 0.385, h=1e-3, record=False)
+    r = simulate_stroke(paper, 0.35512, 0.385, solver=Solver(h=1e-3), record=False)
     assert_allclose(r.braking_start_position, 0.35512, atol=1e-9)
 
 
@@ -85,7 +85,7 @@ def test_shared_prefixes_and_branches_change_no_number(paper, direction, plant, 
     if start == "cycle":   # the state an earlier stroke and a dwell leave
         prev = "retract" if direction == "extend" else "extend"
         far = (0.028, 0.01) if prev == "retract" else (0.3717, 0.39)
-        y0 = simulate_stroke(paper, *far, prev, hold=0.2, record=False).final_state
+        y0 = simulate_stroke(paper, *far, prev, options=StrokeOptions(hold=0.2), record=False).final_state
     if direction == "extend":
         x1, x2 = _grid(0.25, 0.39, 12, direction)
         x2 = np.concatenate([x2, [paper.x_end] * 3])        # braking to the end: the parent itself
@@ -94,7 +94,7 @@ def test_shared_prefixes_and_branches_change_no_number(paper, direction, plant, 
         x1, x2 = _grid(0.012, 0.15, 12, direction)
         x2 = np.concatenate([x2, [paper.x_start] * 2])
         x1 = np.concatenate([x1, [0.05, 0.03]])
-    kw = dict(t_max=2.5, hold=hold, latch=1.2e-3, y0=y0)
+    kw = dict(solver=Solver(t_max=2.5), options=StrokeOptions(hold=hold, latch=1.2e-3), y0=y0)
     shared = simulate_strokes(paper, x1, x2, direction, **kw)
     alone = simulate_strokes([paper.replace() for _ in x1], x1, x2, direction, **kw)
     assert shared.reached.any() and (~shared.reached).any()    # both kinds are in the grid
@@ -123,7 +123,7 @@ def test_stroke_reports_every_metric(paper):
 
 
 def test_too_early_braking_never_arrives_and_says_so(paper):
-    r = simulate_stroke(paper, 0.2, 0.28, record=False, t_max=3.0)
+    r = simulate_stroke(paper, 0.2, 0.28, record=False, solver=Solver(t_max=3.0))
     assert not r.reached
     assert np.isnan(r.final_velocity)
     assert r.stroke_time == pytest.approx(3.0, abs=1e-3)
@@ -171,7 +171,8 @@ def test_sampled_controller_switches_late_by_at_most_one_scan(paper):
 
 def test_sampled_controller_converges_to_the_event_mode(paper):
     ev = simulate_stroke(paper, 0.355, 0.385, record=False)
-    r = simulate_stroke(paper, 0.355, 0.385, controller=SampledController(1e-5), h=1e-5, record=False)
+    r = simulate_stroke(paper, 0.355, 0.385, controller=SampledController(1e-5), solver=Solver(h=1e-5),
+                        record=False)
     assert_allclose(r.final_velocity, ev.final_velocity, rtol=2e-3)
 
 
@@ -223,7 +224,7 @@ def test_other_tableaus_agree_with_rk4(paper, method, rtol):
     """The stage loop runs any Butcher tableau: the 3/8 rule (a full A) and Heun's method
     (two stages) land where RK4 does."""
     ref = simulate_stroke(paper, 0.355, 0.385, record=False)
-    r = simulate_stroke(paper, 0.355, 0.385, method=method, record=False)
+    r = simulate_stroke(paper, 0.355, 0.385, solver=Solver(method), record=False)
     assert r.reached and abs(r.final_velocity / ref.final_velocity - 1) < rtol
 
 
@@ -261,11 +262,11 @@ def test_the_parallel_kernels_give_the_same_bits_on_two_threads():
         import hashlib
         import numba
         import numpy as np
-        from plant import CylinderParams, simulate_strokes
+        from plant import CylinderParams, Solver, simulate_strokes
         p = [CylinderParams(m=float(m)) for m in np.linspace(200.0, 300.0, 12)]
         h = hashlib.sha256()
         for method in ("rk4", "dopri5"):
-            b = simulate_strokes(p + p[:1], np.full(13, 0.37), np.full(13, 0.39), "extend", method=method)
+            b = simulate_strokes(p + p[:1], np.full(13, 0.37), np.full(13, 0.39), "extend", solver=Solver(method))
             h.update(np.ascontiguousarray(b.metrics).tobytes())
             h.update(np.ascontiguousarray(b.y_end).tobytes())
         print(numba.get_num_threads(), h.hexdigest())

@@ -153,11 +153,11 @@ def test_an_option_that_would_not_apply_is_refused_by_name(capsys, argv, needle)
 def test_the_integration_step_is_one_option_in_ms_for_the_commands_and_the_plant_node(capsys):
     """simulate --step and the plant node's --step (--plant-step its old name) are one option in
     ms: the same stroke at 0.05 ms is the one simulate_stroke gives at h = 5e-5 s."""
-    from plant import CylinderParams, simulate_stroke
+    from plant import CylinderParams, Solver, simulate_stroke
     from plant.node import add_arguments
     assert main(["simulate", "--step", "0.05", "--dwell", "0", "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
-    ref = simulate_stroke(CylinderParams(), 0.355, 0.385, h=5e-5, record=False)
+    ref = simulate_stroke(CylinderParams(), 0.355, 0.385, solver=Solver(h=5e-5), record=False)
     assert abs(doc["strokes"][0]["final_velocity_m_s"] - ref.final_velocity) <= 5e-6
     assert doc["strokes"][0]["steps"] == ref.steps            # 0.05 ms, not 0.05 s nor the default
     p = argparse.ArgumentParser()

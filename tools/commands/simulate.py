@@ -40,6 +40,7 @@ def add_subparser(sub) -> None:
 
 
 def _do_simulate(args) -> int:
+    from plant import Solver, StrokeOptions
     if args.plot:
         check_output(args.plot, "--plot", PLOT_SUFFIXES)
     params = params_from_args(args)
@@ -71,14 +72,15 @@ def _do_simulate(args) -> int:
                 raise ParameterError("give both --retract-x1 and --retract-x2")
             rx = (args.retract_x1 * 1e-3, args.retract_x2 * 1e-3)
         res = plant.simulate_cycle(params, (x1, x2), rx, cycles=args.cycles, dwell=dwell_s, settle=dwell_s,
-                             h=h,
-                             t_max=args.t_max, controller=ctrl, method=args.integrator, record=record)
+                                   solver=Solver(args.integrator, h=h, t_max=args.t_max), controller=ctrl,
+                                   record=record)
         strokes, traj = res.strokes, res.trajectory
     else:
         # arrival ends the stroke; the dwell after it is watched for impacts (the piston pushed
         # back off the cap comes back)
-        r = plant.simulate_stroke(params, x1, x2, args.direction, h=h, t_max=args.t_max,
-                            controller=ctrl, method=args.integrator, record=record, hold=dwell_s)
+        r = plant.simulate_stroke(params, x1, x2, args.direction,
+                                  solver=Solver(args.integrator, h=h, t_max=args.t_max),
+                                  options=StrokeOptions(hold=dwell_s), controller=ctrl, record=record)
         strokes, traj = [r], r.trajectory
     # the metrics first: a plot that cannot be written (a full disk) loses no result
     if args.json:

@@ -17,7 +17,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from firmware_sim.table import TableError
-from plant import simulate_strokes
+import plant
+from plant import Solver, simulate_strokes
 from plant.layout import NMET, NSTATE
 from plant.simulate import ADAPTIVE_METHODS, StrokeBatch, options_per_stroke
 from tools import cliff
@@ -171,9 +172,9 @@ class StrokeRunner:
         if opts.per_stroke and not self.adaptive:
             return self._run_each_set(P, X1, X2, direction, Y0, opts)
         if self.engine is None:
-            return simulate_strokes(P, X1, X2, direction, t_max=5.0, y0=Y0, hold=opts.hold, latch=opts.latch,
-                                    method=self.method, rtol=self.rtol, turn_back=opts.turn_back,
-                                    impacts_only=opts.impacts_only)
+            return simulate_strokes(P, X1, X2, direction, solver=Solver(self.method, rtol=self.rtol, t_max=5.0),
+                                    options=plant.StrokeOptions(opts.hold, opts.latch, opts.turn_back,
+                                                                opts.impacts_only), y0=Y0)
         from tools.distribute import gather_batch, split_tasks
         tasks = []
         for a, b in split_tasks(k, len(P) // k, self.method):

@@ -1,0 +1,235 @@
+"""The fixed-step core: the RK step of the model, its locators and events, the flow-reversal cut,
+:func:`advance` (the valve held for a while, impacts located) and the hold after the arrival.
+
+Private: :mod:`plant.simulate` is the public face (plant._kernels names the drivers).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from ._track import new_track, note_impact, record, track
+from ._events import REFINE_SUB, _settled, _stiction_margin, breaks_away, cushion_edge, near_reversal, reverses
+from .integrate import make_crossing_locator, make_level_locator, make_switched_erk_step
+from .layout import NSTATE, P1, P2, TK_IMPMAX, TK_NIMPACT, TK_REBOUND, V, X, _FRIC, _L, _PA, _PM, _X01
+from .model import derivs, derivs_paper, paper_applies
+
+
+#: the paper's model takes a step of its own right-hand side (a small leaf function), anything
+#: else the full one: the choice is made once per step
+erk_step = make_switched_erk_step(derivs_paper, derivs, paper_applies)
+locate_crossing = make_crossing_locator(erk_step)
+locate_level = make_level_locator(erk_step)
+
+
+@njit(cache=True, error_model="numpy")
+def reversal_cut(y, yn, Y, q, h, A, b, K, ytmp, yc, pr1, pr2):
+    """Where a port's flow reverses inside the step y -> yn (a chamber pressure crossing pr1 or
+    pr2, the pressure of the reservoir the valve connects it to), the step must end there: the
+    flow function has an infinite slope at that point, which costs RK4 its order (with the
+    graded steps of :data:`REFINE_ZONE` around it).  Returns the sub-step to the earliest
+    reversal with the state just past it in ``yc``, or h (nothing reverses; yc = yn)."""
+    c1 = (y[P1] - pr1) * (yn[P1] - pr1) < 0.0 and not _settled(y[P1], yn[P1], pr1)
+    c2 = (y[P2] - pr2) * (yn[P2] - pr2) < 0.0 and not _settled(y[P2], yn[P2], pr2)
+    if not (c1 or c2):
+        for j in range(NSTATE):
+            yc[j] = yn[j]
+        return h
+    s = h
+    if c1:
+        s = locate_level(y, Y, q, h, P1, pr1, A, b, K, ytmp, yc)
+    if c2:
+        y2 = np.empty(NSTATE)
+        s2 = locate_level(y, Y, q, h, P2, pr2, A, b, K, ytmp, y2)
+        if s2 < s:
+            s = s2
+            for j in range(NSTATE):
+                yc[j] = y2[j]
+    return s
+
+
+@njit(cache=True, error_model="numpy")
+def locate_breakaway(y0, u, q, h, A, b, K, ytmp, out):
+    """The sub-step at which the pneumatic force reaches the breakaway level (while the piston
+    is held, a step from y0 of any length up to there is exact: it does not move), by false
+    position on the stiction margin; ``out`` holds the state there.  Returns s."""
+    lo, hi = 0.0, h
+    glo = _stiction_margin(y0, q)
+    erk_step(y0, u, q, h, A, b, K, ytmp, out)
+    ghi = _stiction_margin(out, q)
+    if ghi > 0.0:           # the margin says it holds to the end: it is the stage values that slip
+        return h
+    for _ in range(60):
+        if hi - lo <= 1e-13 * h:
+            break
+        s = lo + glo * (hi - lo) / (glo - ghi) if glo != ghi else 0.5 * (lo + hi)
+        if not (lo < s < hi):
+            s = 0.5 * (lo + hi)
+        erk_step(y0, u, q, s, A, b, K, ytmp, out)
+        g = _stiction_margin(out, q)
+        if g > 0.0:
+            lo, glo = s, g
+        else:
+            hi, ghi = s, g
+    erk_step(y0, u, q, lo, A, b, K, ytmp, out)
+    out[V] = 0.0            # still held there: the slip starts from rest
+    return lo
+
+
+@njit(cache=True, error_model="numpy")
+def advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0):
+    """Integrate for ``duration`` seconds with valve Y held, in ceil(duration/h) equal substeps.
+
+    Impacts on either stop are located inside the substep: the impact velocity and time go to
+    ``trk``, the piston is left at rest against the stop, and the substep is completed from
+    there.  A flow reversing through a port ends a piece of the substep too (see
+    :func:`reversal_cut`).  Returns the new record count.
+    """
+    if duration <= 0.0:
+        return nrec
+    n = int(math.ceil(duration / h - 1e-9))
+    if n < 1:
+        n = 1
+    hs = duration / n
+    x_lo = q[_X01]
+    x_hi = q[_L] - q[_X01]
+    K = np.empty(b.shape[0] * NSTATE)   # stage derivatives, flat (stage s at s * NSTATE)
+    ytmp = np.empty(NSTATE)
+    yn = np.empty(NSTATE)
+    yc = np.empty(NSTATE)
+    pr1 = q[_PA] if Y > 0.5 else q[_PM]   # the reservoirs the valve connects the chambers to
+    pr2 = q[_PM] if Y > 0.5 else q[_PA]
+    for i in range(n):
+        rem = hs
+        tl = t0 + i * hs
+        fresh = False            # yn is the step of the remaining rem from y
+        for piece in range(64):  # an impact, a reversal or a refined step ends a piece
+            erk_step(y, Y, q, rem, A, b, K, ytmp, yn)
+            fresh = True
+            step = rem
+            if near_reversal(y, yn, pr1, pr2) and rem > hs / REFINE_SUB * 1.000001:
+                step = hs / REFINE_SUB
+                erk_step(y, Y, q, step, A, b, K, ytmp, yn)
+                fresh = False
+            stop = 0
+            if yn[X] > x_hi and yn[V] > 0.0:
+                stop = 1
+            elif yn[X] < x_lo and yn[V] < 0.0:
+                stop = -1
+            if stop != 0:
+                target = x_hi if stop == 1 else x_lo
+                s = locate_crossing(y, Y, q, step, X, V, target, A, b, K, ytmp, yc)
+                note_impact(trk, yc[V], tl + s, stop)
+                yc[X] = target
+                yc[V] = 0.0
+                track(yc, tl + s, trk)
+            elif not math.isnan(cushion_edge(y, yn, q)):
+                xc = cushion_edge(y, yn, q)
+                s = locate_crossing(y, Y, q, step, X, V, xc, A, b, K, ytmp, yc)
+                yc[X] = xc
+            elif breaks_away(y, yn, q) and step > 1e-9 * hs:
+                s = locate_breakaway(y, Y, q, step, A, b, K, ytmp, yc)
+                if s <= 0.0:
+                    s = step
+                    for j in range(NSTATE):
+                        yc[j] = yn[j]
+            elif q[_FRIC] > 0.0 and y[V] * yn[V] < 0.0:
+                s = locate_level(y, Y, q, step, V, 0.0, A, b, K, ytmp, yc)
+                yc[V] = 0.0      # the piston stops: stiction holds it or it slips back
+            elif reverses(y, yn, pr1, pr2):
+                s = reversal_cut(y, yn, Y, q, step, A, b, K, ytmp, yc, pr1, pr2)
+            elif step == rem:
+                break
+            else:                # a refined piece, taken as it is
+                s = step
+                for j in range(NSTATE):
+                    yc[j] = yn[j]
+            for j in range(NSTATE):
+                y[j] = yc[j]
+            fresh = False
+            rem -= s
+            tl += s
+            if rem <= 1e-15 * hs:
+                rem = 0.0
+                break
+        if rem > 0.0:
+            if not fresh:        # 64 pieces were not enough: the rest in one step
+                erk_step(y, Y, q, rem, A, b, K, ytmp, yn)
+            for j in range(NSTATE):
+                y[j] = yn[j]
+            if y[X] > x_hi:      # only after 64 pieces: rest against the stop
+                y[X] = x_hi
+                y[V] = 0.0
+            elif y[X] < x_lo:
+                y[X] = x_lo
+                y[V] = 0.0
+        t = t0 + (i + 1) * hs
+        track(y, t, trk)
+        nrec = record(rec, nrec, t, y, Y)
+    return nrec
+
+
+@njit(cache=True, error_model="numpy")
+def _land(y, yc):
+    """The step ends at the located state ``yc``."""
+    for j in range(NSTATE):
+        y[j] = yc[j]
+
+
+@njit(cache=True, error_model="numpy")
+def _hit_stop(y, yn, Y, q, hs, t, x_lo, x_hi, trk, A, b, K, ytmp, yc):
+    """The step from ``y`` to ``yn`` runs into a stop: it ends there, the impact counted in
+    ``trk``, the piston at rest against the stop.  Returns the time taken."""
+    target = x_lo if yn[X] < x_lo else x_hi
+    s = locate_crossing(y, Y, q, hs, X, V, target, A, b, K, ytmp, yc)
+    note_impact(trk, yc[V], t + s, -1.0 if target == x_lo else 1.0)
+    yc[X] = target
+    yc[V] = 0.0
+    _land(y, yc)
+    return s
+
+
+@njit(cache=True, error_model="numpy")
+def _at_position(y, Y, q, hs, xc, A, b, K, ytmp, yc):
+    """The step from ``y`` ends where the piston reaches ``xc`` (a cushion's edge).  Returns the
+    time taken."""
+    s = locate_crossing(y, Y, q, hs, X, V, xc, A, b, K, ytmp, yc)
+    yc[X] = xc
+    _land(y, yc)
+    return s
+
+
+@njit(cache=True, error_model="numpy")
+def _at_rest(y, Y, q, hs, A, b, K, ytmp, yc):
+    """The velocity passes zero inside the step from ``y``: the step ends there with the piston
+    at rest (stiction holds it, the right-hand side keeping it at rest while the force stays below
+    breakaway, or it slips back at once).  Returns the time taken."""
+    s = locate_level(y, Y, q, hs, V, 0.0, A, b, K, ytmp, yc)
+    yc[V] = 0.0
+    _land(y, yc)
+    return s
+
+
+@njit(cache=True, error_model="numpy")
+def _kept(box, value):
+    """``value``, also kept in ``box[0]``: a value located inside a condition, used in its branch."""
+    box[0] = value
+    return value
+
+
+@njit(cache=True, error_model="numpy")
+def _hold_after(y, ylast, Yhold, q, hold, latch, h, A, b, rec, nrec, t, dsign, nimpact, impmax):
+    """After the arrival: for ``hold`` seconds the positioning signal ``Yhold`` (for the first
+    ``latch`` of them the valve ``ylast`` the piston arrived with, a sampled controller seeing the
+    arrival only at its next scan), every impact on either stop counted.  Returns (impacts, largest
+    impact [m/s], largest travel back from the cap [m], the window's end, the record count)."""
+    post = new_track(dsign, y)
+    post[TK_NIMPACT] = nimpact
+    post[TK_IMPMAX] = impmax
+    late = latch if latch < hold else hold
+    if late > 0.0:
+        nrec = advance(y, ylast, q, late, h, A, b, post, rec, nrec, t)
+    nrec = advance(y, Yhold, q, hold - late, h, A, b, post, rec, nrec, t + late)
+    return post[TK_NIMPACT], post[TK_IMPMAX], post[TK_REBOUND], t + hold, nrec

@@ -1,0 +1,408 @@
+"""The sampled-controller driver: strokes under a controller that decides only at scan instants, as
+the controller node's program does (with its dead-time compensation), on one scan grid.
+
+Private: :mod:`plant.simulate` is the public face (plant._kernels names the drivers).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from dbc import face as _face
+
+from . import valve as VALVE
+from ._track import new_track, record, region_of
+from ._fixed import advance
+from ._timed import advance_timed
+from .layout import (M_BACK, M_EVENTS, M_IMPMAX, M_NIMPACT, M_NREC, M_REACHED, M_REBOUND, M_STEPS, M_TBRAKE, M_TEND,
+                     M_TMOTION, M_TWINDOW, M_VALVE, M_VFINAL, M_VMAX, M_XBRAKE, NSTATE, RECW, TK_IMPMAX, TK_IMPSTOP,
+                     TK_IMPT, TK_IMPV, TK_NIMPACT, TK_REBOUND, TK_TMOTION, TK_UMAX, TK_VMAX, V, X, _L, _X01)
+
+
+# -- the compensating controller (firmware_sim.compensation, operation for operation) -----------
+#: comp vector of cycle_sampled: on, latency [s], tau_on [s], tau_off [s], valve type
+NCOMP = 5
+_NO_CROSSING = np.inf
+#: the rescue of firmware_sim.program (on with compensation)
+RESCUE_VELOCITY = 5e-3
+STALL_VELOCITY = 1e-3
+STALL_TIME = 0.05
+
+
+@njit(cache=True, error_model="numpy")
+def predict_crossing(x, v, a, target, dsign, horizon):
+    """``firmware_sim.compensation.predict_crossing``, the same expression."""
+    gap = dsign * (target - x)
+    if gap <= 0.0:
+        return 0.0
+    w = dsign * v
+    al = dsign * a
+    disc = w * w + 2.0 * al * gap
+    if disc < 0.0:
+        return _NO_CROSSING
+    den = w + math.sqrt(disc)
+    if den <= 0.0:
+        return _NO_CROSSING
+    tau = 2.0 * gap / den
+    if tau > horizon:
+        return _NO_CROSSING
+    return tau
+
+
+@njit(cache=True, error_model="numpy")
+def _lead(comp, cur, target):
+    vt = comp[4]
+    if vt >= 2.0:
+        en = abs(target - 0.5) > abs(cur - 0.5)
+    else:
+        en = target > cur
+    return comp[1] + (comp[2] if en else comp[3])
+
+
+@njit(cache=True, error_model="numpy")
+def _compensated(comp, d, SURF, YMAP, BRAKE, TERM, xs, vq, a, period, yout):
+    """The region the compensating program decides for the coming scan, and its edge [s]
+    (``firmware_sim.program.ControlProgram._compensated``)."""
+    acc_r = 0 if d == 0 else 3
+    if d == 0:
+        x1 = SURF[d, 0]
+        ds = 1.0
+    else:
+        x1 = SURF[d, 2]
+        ds = -1.0
+    x2 = SURF[d, 1]
+    y_acc = YMAP[d, acc_r]
+    y_brk = YMAP[d, BRAKE[d]]
+    lead_b = _lead(comp, y_acc, y_brk)
+    lead_p = _lead(comp, y_brk, y_acc)
+    t1 = predict_crossing(xs, vq, a, x1, ds, lead_b + period)
+    t2 = predict_crossing(xs, vq, a, x2, ds, lead_p + period)
+    e1 = t1 - lead_b
+    e2 = t2 - lead_p
+    if 0.0 < e1 < period and e2 < period and yout == y_acc:
+        return BRAKE[d], e1
+    if e2 < period:
+        return TERM[d], max(0.0, e2)
+    if e1 < period:
+        return BRAKE[d], max(0.0, e1)
+    return acc_r, 0.0
+
+
+#: the kinematics frame's resolution and range, from the DBC (frozen into the compiled kernels:
+#: numba's cache does not see a changed DBC; clear plant/__pycache__ after changing it)
+_POS_LO, _POS_HI = _face.signal_range("PlantKinematics", "Position")
+_POS_Q = _face.scale("PlantKinematics", "Position")
+_VEL_LO, _VEL_HI = _face.signal_range("PlantKinematics", "Velocity")
+_VEL_Q = _face.scale("PlantKinematics", "Velocity")
+_EDGE_MAX = float(_face.signal_range("ValveCommand", "EdgeOffset")[1])
+
+
+@njit(cache=True, error_model="numpy")
+def _wire_position(x):
+    """x as the controller reads it from PlantKinematics (mm on the wire), decoded as raw * scale."""
+    mm = min(max(x * 1e3, _POS_LO), _POS_HI)
+    return (np.rint(mm / _POS_Q) * _POS_Q) * 1e-3
+
+
+@njit(cache=True, error_model="numpy")
+def _wire_velocity(v):
+    return np.rint(min(max(v, _VEL_LO), _VEL_HI) / _VEL_Q) * _VEL_Q
+
+
+@njit(cache=True, error_model="numpy")
+def _wire_edge(e, period):
+    """The edge as the ValveCommand frame carries it: whole microseconds within the period."""
+    if e <= 0.0:
+        return 0.0
+    us = np.rint(e * 1e6)
+    top = np.rint(period * 1e6) - 1.0
+    if us > top:
+        us = top
+    if us > _EDGE_MAX:
+        us = _EDGE_MAX
+    if us < 0.0:
+        us = 0.0
+    return us * 1e-6
+
+
+#: The plant's end switches close within this distance of a stop [m] (plant.node reports them
+#: from the same rule; the sampled controller below reads them as the controller node does).
+END_SWITCH_BAND = 1e-5
+
+
+@njit(cache=True, error_model="numpy")
+def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, hold, period, delay,
+                  quantum, valve0, h, t_max, A, b, rec, MET, Y0S, YENDS, comp):
+    """Strokes under a sampled controller that runs the control program scan by scan, as the
+    controller node does (``firmware_sim.program.ControlProgram``), on one continuous scan grid.
+
+    Direction d (0 extend, 1 retract; the first is ``first``, then alternating) has ascending
+    switching positions ``SURF[d]``, the valve signal ``YMAP[d, r]`` of region r, its terminal
+    region ``TERM[d]`` and braking region ``BRAKE[d]``.  At every scan instant t_k = k·period the
+    controller samples x (rounded to ``quantum`` when > 0) and the end switches (within
+    :data:`END_SWITCH_BAND` of a stop).  While a stroke is under way the valve follows the
+    region of the sampled position; once the stroke's end switch is seen the stroke has arrived
+    and the positioning signal is held (docs/model.md).  From that scan the next stroke begins
+    ``max(1, dwell_scans) - 1`` scans later (the program's dwell); the last stroke is followed
+    for ``hold`` seconds after its arrival (0: it ends at the arrival).  A decision reaches the
+    valve ``delay`` seconds after its scan; between decisions the plant integrates with
+    :func:`advance`, exactly as the plant node does.
+
+    With ``comp[0]`` on, the controller compensates as ``firmware_sim.program`` does with a
+    ``Compensation(latency=comp[1], tau_on=comp[2], tau_off=comp[3], valve_type=comp[4])``: it
+    reads x and v at the wire's resolution, predicts each coordinate's crossing and sends a
+    timestamped edge (whole microseconds) that the plant applies ``delay`` + edge after the
+    scan; a turn-back or a stall in braking is rescued (driven on to the cap).
+
+    Per stroke ``MET[s]`` gets the metrics row (times relative to the stroke's first scan;
+    arrival = the impact on the stroke's own stop), ``Y0S[s]``/``YENDS[s]`` the states at the
+    start and end of its window.  Returns the number of strokes begun.
+    """
+    x_lo = q[_X01]
+    x_hi = q[_L] - q[_X01]
+    tv = VALVE.timed(q)
+    vs = VALVE.new_valve(valve0)
+    nd = int(math.floor(delay / period + 1e-12))
+    rem = delay - nd * period
+    if rem < 1e-15:
+        rem = 0.0
+    ring = np.empty(nd + 1)
+    ring_r = np.empty(nd + 1, dtype=np.int64)
+    ring_s = np.empty(nd + 1, dtype=np.int64)
+    ring_e = np.zeros(nd + 1)
+    compensating = comp[0] > 0.0
+    v_prev = np.nan
+    accel = 0.0
+    yout = valve0             # the controller's last output (its hold_valve)
+    rescued = False
+    moving = False
+    still = 0
+    spill = False             # an edge of the scan before that falls into this period
+    spill_rel = 0.0
+    spill_Y = 0.0
+    spill_brk = False
+    bp_rel = np.zeros(3)
+    bp_Y = np.zeros(3)
+    bp_brk = np.zeros(3, dtype=np.bool_)
+    Ycur = valve0
+    nrec = record(rec, 0, 0.0, y, Ycur)
+    s = 0
+    d = first
+    dsign = 1.0 if d == 0 else -1.0
+    trk = new_track(dsign, y)
+    for j in range(NSTATE):
+        Y0S[0, j] = y[j]
+    t_start = 0.0
+    k_start = 0
+    t_brake = -1.0
+    x_brake = np.nan
+    arrived = False           # the controller has seen the end switch of this stroke
+    reached = False           # the plant reported the impact on this stroke's own stop
+    hit = False               # ... and it was an impact (not only the end switch seen)
+    touched = False           # the stroke's own cap was hit since the last scan
+    vfinal = np.nan
+    t_arr = 0.0
+    reb = 0.0
+    vmax = 0.0
+    dwell_left = 0
+    k = 0
+    while True:
+        t = k * period
+        # -- the controller's scan at t: input image, program, output --------------------------
+        xs = y[X]
+        vq = y[V]
+        if compensating:
+            xs = _wire_position(xs)
+            vq = _wire_velocity(vq)
+            if v_prev == v_prev:
+                accel = (vq - v_prev) / period
+            v_prev = vq
+        elif quantum > 0.0:
+            xs = np.round(xs / quantum) * quantum
+        # the end switch as the plant reports it: closed within the band, or touched since the
+        # last scan (the plant holds a touch for the next frame: a piston that hits the cap and
+        # leaves it again within one scan is not missed)
+        at_end = (y[X] >= x_hi - END_SWITCH_BAND if d == 0 else y[X] <= x_lo + END_SWITCH_BAND) or touched
+        touched = False
+        if at_end and not arrived:
+            arrived = True
+            if not reached:   # the switch closed before the piston touched the cap
+                reached = True
+                hit = False
+                trk[TK_IMPV] = y[V]
+                trk[TK_IMPT] = t
+                vfinal, t_arr, reb, vmax = _sampled_arrival(trk, y, dsign, x_hi if d == 0 else x_lo)
+            if s + 1 < nstrokes:
+                dwell_left = dwell_scans if dwell_scans > 1 else 1
+        if dwell_left > 0:
+            dwell_left -= 1
+            if dwell_left == 0:   # the dwell is over: this scan begins the next stroke
+                _sampled_close(MET[s], YENDS[s], y, trk, reached, vfinal, t_arr, t_start, t_brake,
+                               x_brake, k - k_start, Ycur, reb, vmax, t)
+                s += 1
+                d = 1 - d
+                dsign = 1.0 if d == 0 else -1.0
+                trk = new_track(dsign, y)
+                if trk[TK_TMOTION] == 0.0:
+                    trk[TK_TMOTION] = t
+                for j in range(NSTATE):
+                    Y0S[s, j] = y[j]
+                t_start = t
+                k_start = k
+                t_brake = -1.0
+                x_brake = np.nan
+                arrived = False
+                reached = False
+                hit = False
+                vfinal = np.nan
+                rescued = False
+                moving = False
+                still = 0
+        last = s + 1 >= nstrokes
+        if last and reached and t >= t_arr + hold - 1e-12:
+            break                 # the last stroke is followed for ``hold`` after its arrival
+        if t - t_start >= t_max - 1e-12:
+            break
+        edge = 0.0
+        if compensating and not arrived and not rescued:
+            w = dsign * vq
+            if w > 10.0 * RESCUE_VELOCITY:
+                moving = True
+            if moving:
+                if w < -RESCUE_VELOCITY:
+                    rescued = True
+                elif abs(w) < STALL_VELOCITY and yout == YMAP[d, BRAKE[d]]:
+                    still += 1
+                    if still * period >= STALL_TIME:
+                        rescued = True
+                else:
+                    still = 0
+        if arrived or rescued:
+            r = TERM[d]
+        elif compensating:
+            r, edge = _compensated(comp, d, SURF, YMAP, BRAKE, TERM, xs, vq, accel, period, yout)
+        else:
+            r = region_of(xs, SURF[d])
+        if YMAP[d, r] == yout:
+            edge = 0.0
+        yout = YMAP[d, r]
+        slot = k % (nd + 1)
+        ring[slot] = YMAP[d, r]
+        ring_r[slot] = r
+        ring_s[slot] = s
+        ring_e[slot] = _wire_edge(edge, period)
+        # -- the plant over [t, t + period] ----------------------------------------------------
+        # the valve changes at the breakpoints: an edge of the scan before that spilled into
+        # this period, and the decision of scan k - nd at delay + its edge
+        nb = 0
+        if spill:
+            bp_rel[nb] = spill_rel
+            bp_Y[nb] = spill_Y
+            bp_brk[nb] = spill_brk
+            nb += 1
+            spill = False
+        if k - nd >= 0:
+            s2 = (k - nd) % (nd + 1)
+            rel = rem + ring_e[s2]
+            brk = ring_s[s2] == s and ring_r[s2] == BRAKE[d]
+            if rel < period:
+                bp_rel[nb] = rel
+                bp_Y[nb] = ring[s2]
+                bp_brk[nb] = brk
+                nb += 1
+            else:
+                spill = True
+                spill_rel = rel - period
+                spill_Y = ring[s2]
+                spill_brk = brk
+        done = False
+        pos = 0.0
+        for i in range(nb + 1):
+            end = bp_rel[i] if i < nb else period
+            if end - pos > 0.0:
+                n0 = trk[TK_NIMPACT]
+                nrec = _valve_advance(y, Ycur, vs, tv, q, end - pos, h, A, b, trk, rec, nrec, t + pos)
+                if trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == dsign:
+                    touched = True
+                if not hit and trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == dsign:
+                    if reached:     # the switch was seen first: the arrival is this impact
+                        vfinal, t_arr = abs(trk[TK_IMPV]), trk[TK_IMPT]
+                    else:
+                        vfinal, t_arr, reb, vmax = _sampled_arrival(trk, y, dsign, x_hi if d == 0 else x_lo)
+                    reached = hit = True
+                    done = last and hold <= 0.0
+                    if done:
+                        break
+            if i < nb:
+                Ycur = bp_Y[i]
+                if bp_brk[i] and t_brake < 0.0:
+                    t_brake = t + bp_rel[i] - t_start
+                    x_brake = y[X]
+            pos = end
+        k += 1
+        if done:
+            break             # the last stroke ends at its arrival
+    _sampled_close(MET[s], YENDS[s], y, trk, reached, vfinal, t_arr, t_start, t_brake, x_brake,
+                   k - k_start, Ycur, reb, vmax, k * period if not (reached and hold <= 0.0) else t_arr)
+    MET[s, M_NREC] = nrec
+    return s + 1
+
+
+@njit(cache=True, error_model="numpy")
+def _valve_advance(y, Y, vs, timed_valve, q, duration, h, A, b, trk, rec, nrec, t0):
+    """The plant over ``duration`` with the valve commanded to Y at t0: at once (the paper's
+    valve) or through its dead times and spool travel."""
+    if not timed_valve:
+        return advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0)
+    VALVE.command(vs, t0, Y, q)
+    return advance_timed(y, vs, q, duration, h, A, b, trk, rec, nrec, t0)
+
+
+@njit(cache=True, error_model="numpy")
+def _sampled_arrival(trk, y, dsign, cap):
+    """At the impact on the stroke's own stop: (velocity, time, rebound and top speed of the
+    stroke up to here); from here ``trk`` measures the travel back from the cap."""
+    out = (abs(trk[TK_IMPV]), trk[TK_IMPT], trk[TK_REBOUND], trk[TK_VMAX])
+    trk[TK_UMAX] = dsign * cap
+    trk[TK_REBOUND] = max(0.0, trk[TK_UMAX] - dsign * y[X])
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def _sampled_close(met, yend, y, trk, reached, vfinal, t_arr, t_start, t_brake, x_brake, scans, valve,
+                   reb, vmax, t_window):
+    """The metrics row of a stroke of :func:`cycle_sampled` at the end of its window."""
+    for j in range(NSTATE):
+        yend[j] = y[j]
+    if not reached:
+        reb = trk[TK_REBOUND]
+        vmax = trk[TK_VMAX]
+    met[M_REACHED] = 1.0 if reached else 0.0
+    met[M_VFINAL] = vfinal
+    met[M_REBOUND] = reb
+    met[M_TEND] = (t_arr if reached else t_window) - t_start
+    met[M_TMOTION] = trk[TK_TMOTION] - t_start if trk[TK_TMOTION] >= 0.0 else -1.0
+    met[M_TBRAKE] = t_brake
+    met[M_XBRAKE] = x_brake
+    met[M_STEPS] = scans
+    met[M_EVENTS] = trk[TK_NIMPACT]
+    met[M_VMAX] = vmax
+    met[M_VALVE] = valve
+    met[M_NIMPACT] = trk[TK_NIMPACT]
+    met[M_IMPMAX] = max(trk[TK_IMPMAX], vfinal) if reached else trk[TK_IMPMAX]
+    met[M_BACK] = trk[TK_REBOUND] if reached else 0.0
+    met[M_TWINDOW] = t_window - t_start
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def batch_sampled(Y0, Q, SURF, YMAP, TERM, BRAKE, first, hold, period, delay, quantum, valve0, h, t_max,
+                  A, b, MET, YEND, comp):
+    """Single strokes of :func:`cycle_sampled`, one per row."""
+    n = Y0.shape[0]
+    for i in prange(n):
+        rec = np.empty((0, RECW))
+        y0s = np.empty((1, NSTATE))
+        cycle_sampled(Y0[i], Q[i], SURF[i], YMAP, TERM, BRAKE, first, 1, 0, hold, period, delay, quantum,
+                      valve0[i], h, t_max, A, b, rec, MET[i:i + 1], y0s, YEND[i:i + 1], comp)
