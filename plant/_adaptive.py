@@ -31,7 +31,8 @@ import numpy as np
 from numba import njit, prange
 
 from . import valve as VALVE
-from ._events import BREAKAWAY_TOL, EQUILIBRIUM, _settled, _stiction_margin, cushion_edge
+from ._events import (EQUILIBRIUM, _settled, _stiction_margin, breaks_away, cushion_edge, into_stop, make_events,
+                      stops_moving)
 from ._track import new_track, note_impact, record, region_of, track, write_metrics
 from .integrate import Tableau, make_crossing_locator, make_level_locator
 from .layout import (_A1, _A2, _ALPHA, _FRIC, _K, _KR, _L, _P, _PA, _PM, _R, _TA, _TM, _X01, _X02, AL_BUDGET,
@@ -104,6 +105,8 @@ def ramp_step(y, u, q, h, A, b, K, ytmp, out):
 
 locate_crossing = make_crossing_locator(ramp_step)
 locate_level = make_level_locator(ramp_step)
+#: the contact events (plant._events) for this kernel's step
+hit_stop, at_edge, locate_breakaway, at_rest = make_events(ramp_step, locate_crossing, locate_level)
 
 
 # -- the hold: a chamber held at its reservoir's pressure ----------------------------------------
@@ -251,33 +254,6 @@ def error_norm(y, yn, K, E, h, rtol, scale, u, q, band):
 
 
 @njit(cache=True, error_model="numpy")
-def _breakaway(y0, u, q, h, A, b, K, ytmp, out):
-    """The sub-step at which a piston held by stiction breaks away (false position on the
-    stiction margin, as :func:`plant._kernels.locate_breakaway`), state in ``out``."""
-    lo, hi = 0.0, h
-    glo = _stiction_margin(y0, q)
-    ramp_step(y0, u, q, h, A, b, K, ytmp, out)
-    ghi = _stiction_margin(out, q)
-    if ghi > 0.0:
-        return h
-    for _ in range(60):
-        if hi - lo <= 1e-13 * h:
-            break
-        s = lo + glo * (hi - lo) / (glo - ghi) if glo != ghi else 0.5 * (lo + hi)
-        if not (lo < s < hi):
-            s = 0.5 * (lo + hi)
-        ramp_step(y0, u, q, s, A, b, K, ytmp, out)
-        g = _stiction_margin(out, q)
-        if g > 0.0:
-            lo, glo = s, g
-        else:
-            hi, ghi = s, g
-    ramp_step(y0, u, q, lo, A, b, K, ytmp, out)
-    out[V] = 0.0
-    return lo
-
-
-@njit(cache=True, error_model="numpy")
 def _crossed(a, b, pr):
     return (a - pr) * (b - pr) < 0.0 and not _settled(a, b, pr)
 
@@ -302,28 +278,21 @@ def physical_event(y, yn, u, q, hs, A, b, K, ytmp, yc, trk, t, stall):
             yc[X] = x_hi if yc[X] > x_hi else x_lo
             yc[V] = 0.0
         ev = 0
-    elif q[_FRIC] > 0.0 and y[V] == 0.0 and yn[V] != 0.0 and _stiction_margin(y, q) > BREAKAWAY_TOL:
-        s = _breakaway(y, u, q, hs, A, b, K, ytmp, yc)
+    elif breaks_away(y, yn, q):
+        s = locate_breakaway(y, u, q, hs, A, b, K, ytmp, yc)
         if s <= 0.0:
             s = hs
             for j in range(n):
                 yc[j] = yn[j]
         ev = 1
-    elif yn[X] > x_hi and yn[V] > 0.0 or yn[X] < x_lo and yn[V] < 0.0:
-        target = x_lo if yn[X] < x_lo else x_hi
-        s = locate_crossing(y, u, q, hs, X, V, target, A, b, K, ytmp, yc)
-        note_impact(trk, yc[V], t + s, -1.0 if target == x_lo else 1.0)
-        yc[X] = target
-        yc[V] = 0.0
+    elif into_stop(yn, q):
+        s = hit_stop(y, yn, u, q, hs, t, trk, A, b, K, ytmp, yc)
         ev = 1
     elif not math.isnan(cushion_edge(y, yn, q)):
-        xc = cushion_edge(y, yn, q)
-        s = locate_crossing(y, u, q, hs, X, V, xc, A, b, K, ytmp, yc)
-        yc[X] = xc
+        s = at_edge(y, u, q, hs, cushion_edge(y, yn, q), A, b, K, ytmp, yc)
         ev = 1
-    elif q[_FRIC] > 0.0 and y[V] * yn[V] < 0.0:
-        s = locate_level(y, u, q, hs, V, 0.0, A, b, K, ytmp, yc)
-        yc[V] = 0.0
+    elif stops_moving(y, yn, q):
+        s = at_rest(y, u, q, hs, A, b, K, ytmp, yc)
         ev = 1
     else:
         s = hs

@@ -12,11 +12,11 @@ import numpy as np
 from numba import njit, prange
 
 from ._track import new_track, note_impact, record, region_of, track, write_metrics
-from ._events import REFINE_SUB, breaks_away, cushion_edge, near_reversal, reverses
-from ._fixed import (_at_position, _at_rest, _hit_stop, _hold_after, _kept, _land, erk_step, locate_breakaway,
-                     locate_crossing, reversal_cut)
+from ._events import REFINE_SUB, breaks_away, cushion_edge, into_stop, land, near_reversal, reverses, stops_moving
+from ._fixed import (_hold_after, _kept, at_edge, at_rest, erk_step, hit_stop, locate_breakaway, locate_crossing,
+                     reversal_cut)
 from .layout import (NRESUME, NSTATE, NTRACK, RECW, RS_EVENTS, RS_ON, RS_REGION, RS_STEPS, RS_TBRAKE, RS_XBRAKE,
-                     RS_YLAST, RS_ZERO, RS_ZONE, TK_DSIGN, TK_IMPMAX, TK_NIMPACT, V, X, _FRIC, _L, _PA, _PM, _X01)
+                     RS_YLAST, RS_ZERO, RS_ZONE, TK_DSIGN, TK_IMPMAX, TK_NIMPACT, V, X, _PA, _PM)
 
 
 @njit(cache=True, error_model="numpy")
@@ -91,7 +91,7 @@ def _cross_surface(y, Y, q, hs, surf, region, rn, A, b, K, ytmp, yc):
         newr = region - 1
     s = locate_crossing(y, Y, q, hs, X, V, target, A, b, K, ytmp, yc)
     yc[X] = target
-    _land(y, yc)
+    land(y, yc)
     return s, newr
 
 
@@ -125,8 +125,6 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
     yn = np.empty(NSTATE)
     yc = np.empty(NSTATE)
     box = np.empty(1)
-    x_lo = q[_X01]
-    x_hi = q[_L] - q[_X01]
     t = t0
     trk, region, steps, events, zero_run, t_brake, x_brake, zone = _resume(y, surf, brake_region, dsign, t0,
                                                                            trk0, rs0)
@@ -169,7 +167,7 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
         if rn != region and zero_run >= 3:
             # sliding on a surface (the piston at rest on it, each side pushing it across):
             # take the step as it is instead of switching back and forth in zero time
-            _land(y, yn)
+            land(y, yn)
             t += hs
             region = rn
             zero_run = 0
@@ -188,31 +186,31 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
                 reached = True
                 vfinal = abs(y[V])
                 note_impact(trk, y[V], t, dsign)
-        elif yn[X] < x_lo and yn[V] < 0.0 or yn[X] > x_hi and yn[V] > 0.0:
-            t += _hit_stop(y, yn, Y, q, hs, t, x_lo, x_hi, trk, A, b, K, ytmp, yc)
+        elif into_stop(yn, q):
+            t += hit_stop(y, yn, Y, q, hs, t, trk, A, b, K, ytmp, yc)
             events += 1
         elif not math.isnan(cushion_edge(y, yn, q)):
-            t += _at_position(y, Y, q, hs, cushion_edge(y, yn, q), A, b, K, ytmp, yc)
+            t += at_edge(y, Y, q, hs, cushion_edge(y, yn, q), A, b, K, ytmp, yc)
             events += 1
             ylast = Y
         elif breaks_away(y, yn, q) and _kept(box, locate_breakaway(y, Y, q, hs, A, b, K, ytmp, yc)) > 0.0:
             # held by stiction, the piston breaks away inside the step: the step ends there
-            _land(y, yc)
+            land(y, yc)
             t += box[0]
             events += 1
             ylast = Y
-        elif q[_FRIC] > 0.0 and y[V] * yn[V] < 0.0:
-            t += _at_rest(y, Y, q, hs, A, b, K, ytmp, yc)
+        elif stops_moving(y, yn, q):
+            t += at_rest(y, Y, q, hs, A, b, K, ytmp, yc)
             events += 1
             ylast = Y
         elif reverses(y, yn, pr1, pr2):
             # a flow reversing through a port: the step ends at the reversal
             s = reversal_cut(y, yn, Y, q, hs, A, b, K, ytmp, yc, pr1, pr2)
-            _land(y, yc)
+            land(y, yc)
             t += s
             ylast = Y
         else:
-            _land(y, yn)
+            land(y, yn)
             t += hs
             ylast = Y
         track(y, t, trk)

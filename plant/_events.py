@@ -11,7 +11,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .layout import P1, P2, V, X, _A1, _A2, _FR0, _FRC, _FRIC, _FRS, _P, _XC1, _XC2
+from ._track import note_impact
+from .layout import NSTATE, P1, P2, V, X, _A1, _A2, _FR0, _FRC, _FRIC, _FRS, _L, _P, _X01, _XC1, _XC2
 
 
 #: Steps near a flow reversal: within REFINE_ZONE times a step's pressure change of the
@@ -76,3 +77,97 @@ def _stiction_margin(y, q):
 def breaks_away(y, yn, q):
     """A piston held by stiction (v = 0 exactly, off its stops) starts to slip in the step."""
     return q[_FRIC] > 0.0 and y[V] == 0.0 and yn[V] != 0.0 and _stiction_margin(y, q) > BREAKAWAY_TOL
+
+
+@njit(cache=True, error_model="numpy")
+def into_stop(yn, q):
+    """The step ends beyond a stop, moving into it: an impact inside the step."""
+    x_lo = q[_X01]
+    x_hi = q[_L] - q[_X01]
+    return yn[X] > x_hi and yn[V] > 0.0 or yn[X] < x_lo and yn[V] < 0.0
+
+
+@njit(cache=True, error_model="numpy")
+def stops_moving(y, yn, q):
+    """With friction, the velocity passes zero inside the step: the piston stops there (stiction
+    then holds it, or it slips back at once)."""
+    return q[_FRIC] > 0.0 and y[V] * yn[V] < 0.0
+
+
+@njit(cache=True, error_model="numpy")
+def land(y, yc):
+    """The step ends at the located state ``yc``."""
+    for j in range(NSTATE):
+        y[j] = yc[j]
+
+
+def make_events(step, locate_crossing, locate_level):
+    """Compile the located events for a driver's step function ``step(y, u, q, h, A, b, K, ytmp,
+    out)`` (the fixed kernels' switched RK step, the adaptive kernel's ramp step) and its
+    locators (:mod:`plant.integrate`): ``(hit_stop, at_edge, locate_breakaway, at_rest)``.  Each
+    takes the step from ``y`` (valve input ``u``, size ``hs``) up to its event: ``hit_stop`` and
+    ``at_edge`` and ``at_rest`` leave ``y`` there (in ``yc`` too) and return the time taken;
+    ``locate_breakaway`` returns the sub-step and the state there in ``out`` (the caller decides
+    whether to take it).  One factory call per step function: numba's cache knows a closure by
+    its name and signature, and the two step functions take different valve inputs (a position,
+    a position and rate)."""
+
+    @njit(cache=True, error_model="numpy")
+    def hit_stop(y, yn, u, q, hs, t, trk, A, b, K, ytmp, yc):
+        """The step from ``y`` to ``yn`` runs into a stop (:func:`into_stop`): it ends there, the
+        impact counted in ``trk``, the piston at rest against the stop.  Returns the time taken."""
+        x_lo = q[_X01]
+        target = x_lo if yn[X] < x_lo else q[_L] - q[_X01]
+        s = locate_crossing(y, u, q, hs, X, V, target, A, b, K, ytmp, yc)
+        note_impact(trk, yc[V], t + s, -1.0 if target == x_lo else 1.0)
+        yc[X] = target
+        yc[V] = 0.0
+        land(y, yc)
+        return s
+
+    @njit(cache=True, error_model="numpy")
+    def at_edge(y, u, q, hs, xc, A, b, K, ytmp, yc):
+        """The step from ``y`` ends where the piston reaches ``xc`` (a cushion's edge,
+        :func:`cushion_edge`).  Returns the time taken."""
+        s = locate_crossing(y, u, q, hs, X, V, xc, A, b, K, ytmp, yc)
+        yc[X] = xc
+        land(y, yc)
+        return s
+
+    @njit(cache=True, error_model="numpy")
+    def locate_breakaway(y0, u, q, h, A, b, K, ytmp, out):
+        """The sub-step at which the pneumatic force reaches the breakaway level (:func:`breaks_away`;
+        while the piston is held, a step from y0 of any length up to there is exact: it does not
+        move), by false position on the stiction margin; ``out`` holds the state there.  Returns s."""
+        lo, hi = 0.0, h
+        glo = _stiction_margin(y0, q)
+        step(y0, u, q, h, A, b, K, ytmp, out)
+        ghi = _stiction_margin(out, q)
+        if ghi > 0.0:           # the margin says it holds to the end: it is the stage values that slip
+            return h
+        for _ in range(60):
+            if hi - lo <= 1e-13 * h:
+                break
+            s = lo + glo * (hi - lo) / (glo - ghi) if glo != ghi else 0.5 * (lo + hi)
+            if not (lo < s < hi):
+                s = 0.5 * (lo + hi)
+            step(y0, u, q, s, A, b, K, ytmp, out)
+            g = _stiction_margin(out, q)
+            if g > 0.0:
+                lo, glo = s, g
+            else:
+                hi, ghi = s, g
+        step(y0, u, q, lo, A, b, K, ytmp, out)
+        out[V] = 0.0            # still held there: the slip starts from rest
+        return lo
+
+    @njit(cache=True, error_model="numpy")
+    def at_rest(y, u, q, hs, A, b, K, ytmp, yc):
+        """The velocity passes zero inside the step from ``y`` (:func:`stops_moving`): the step
+        ends there with the piston at rest.  Returns the time taken."""
+        s = locate_level(y, u, q, hs, V, 0.0, A, b, K, ytmp, yc)
+        yc[V] = 0.0
+        land(y, yc)
+        return s
+
+    return hit_stop, at_edge, locate_breakaway, at_rest

@@ -10,10 +10,11 @@ import math
 import numpy as np
 from numba import njit
 
-from ._track import new_track, note_impact, record, track
-from ._events import REFINE_SUB, _settled, _stiction_margin, breaks_away, cushion_edge, near_reversal, reverses
+from ._track import new_track, record, track
+from ._events import (REFINE_SUB, _settled, breaks_away, cushion_edge, into_stop, make_events, near_reversal,
+                      reverses, stops_moving)
 from .integrate import make_crossing_locator, make_level_locator, make_switched_erk_step
-from .layout import NSTATE, P1, P2, TK_IMPMAX, TK_NIMPACT, TK_REBOUND, V, X, _FRIC, _L, _PA, _PM, _X01
+from .layout import NSTATE, P1, P2, TK_IMPMAX, TK_NIMPACT, TK_REBOUND, V, X, _L, _PA, _PM, _X01
 from .model import derivs, derivs_paper, paper_applies
 
 
@@ -22,6 +23,8 @@ from .model import derivs, derivs_paper, paper_applies
 erk_step = make_switched_erk_step(derivs_paper, derivs, paper_applies)
 locate_crossing = make_crossing_locator(erk_step)
 locate_level = make_level_locator(erk_step)
+#: the contact events (plant._events) for this step
+hit_stop, at_edge, locate_breakaway, at_rest = make_events(erk_step, locate_crossing, locate_level)
 
 
 @njit(cache=True, error_model="numpy")
@@ -48,34 +51,6 @@ def reversal_cut(y, yn, Y, q, h, A, b, K, ytmp, yc, pr1, pr2):
             for j in range(NSTATE):
                 yc[j] = y2[j]
     return s
-
-
-@njit(cache=True, error_model="numpy")
-def locate_breakaway(y0, u, q, h, A, b, K, ytmp, out):
-    """The sub-step at which the pneumatic force reaches the breakaway level (while the piston
-    is held, a step from y0 of any length up to there is exact: it does not move), by false
-    position on the stiction margin; ``out`` holds the state there.  Returns s."""
-    lo, hi = 0.0, h
-    glo = _stiction_margin(y0, q)
-    erk_step(y0, u, q, h, A, b, K, ytmp, out)
-    ghi = _stiction_margin(out, q)
-    if ghi > 0.0:           # the margin says it holds to the end: it is the stage values that slip
-        return h
-    for _ in range(60):
-        if hi - lo <= 1e-13 * h:
-            break
-        s = lo + glo * (hi - lo) / (glo - ghi) if glo != ghi else 0.5 * (lo + hi)
-        if not (lo < s < hi):
-            s = 0.5 * (lo + hi)
-        erk_step(y0, u, q, s, A, b, K, ytmp, out)
-        g = _stiction_margin(out, q)
-        if g > 0.0:
-            lo, glo = s, g
-        else:
-            hi, ghi = s, g
-    erk_step(y0, u, q, lo, A, b, K, ytmp, out)
-    out[V] = 0.0            # still held there: the slip starts from rest
-    return lo
 
 
 @njit(cache=True, error_model="numpy")
@@ -113,31 +88,19 @@ def advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0):
                 step = hs / REFINE_SUB
                 erk_step(y, Y, q, step, A, b, K, ytmp, yn)
                 fresh = False
-            stop = 0
-            if yn[X] > x_hi and yn[V] > 0.0:
-                stop = 1
-            elif yn[X] < x_lo and yn[V] < 0.0:
-                stop = -1
-            if stop != 0:
-                target = x_hi if stop == 1 else x_lo
-                s = locate_crossing(y, Y, q, step, X, V, target, A, b, K, ytmp, yc)
-                note_impact(trk, yc[V], tl + s, stop)
-                yc[X] = target
-                yc[V] = 0.0
+            if into_stop(yn, q):
+                s = hit_stop(y, yn, Y, q, step, tl, trk, A, b, K, ytmp, yc)
                 track(yc, tl + s, trk)
             elif not math.isnan(cushion_edge(y, yn, q)):
-                xc = cushion_edge(y, yn, q)
-                s = locate_crossing(y, Y, q, step, X, V, xc, A, b, K, ytmp, yc)
-                yc[X] = xc
+                s = at_edge(y, Y, q, step, cushion_edge(y, yn, q), A, b, K, ytmp, yc)
             elif breaks_away(y, yn, q) and step > 1e-9 * hs:
                 s = locate_breakaway(y, Y, q, step, A, b, K, ytmp, yc)
                 if s <= 0.0:
                     s = step
                     for j in range(NSTATE):
                         yc[j] = yn[j]
-            elif q[_FRIC] > 0.0 and y[V] * yn[V] < 0.0:
-                s = locate_level(y, Y, q, step, V, 0.0, A, b, K, ytmp, yc)
-                yc[V] = 0.0      # the piston stops: stiction holds it or it slips back
+            elif stops_moving(y, yn, q):
+                s = at_rest(y, Y, q, step, A, b, K, ytmp, yc)   # stiction holds it or it slips back
             elif reverses(y, yn, pr1, pr2):
                 s = reversal_cut(y, yn, Y, q, step, A, b, K, ytmp, yc, pr1, pr2)
             elif step == rem:
@@ -169,47 +132,6 @@ def advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0):
         track(y, t, trk)
         nrec = record(rec, nrec, t, y, Y)
     return nrec
-
-
-@njit(cache=True, error_model="numpy")
-def _land(y, yc):
-    """The step ends at the located state ``yc``."""
-    for j in range(NSTATE):
-        y[j] = yc[j]
-
-
-@njit(cache=True, error_model="numpy")
-def _hit_stop(y, yn, Y, q, hs, t, x_lo, x_hi, trk, A, b, K, ytmp, yc):
-    """The step from ``y`` to ``yn`` runs into a stop: it ends there, the impact counted in
-    ``trk``, the piston at rest against the stop.  Returns the time taken."""
-    target = x_lo if yn[X] < x_lo else x_hi
-    s = locate_crossing(y, Y, q, hs, X, V, target, A, b, K, ytmp, yc)
-    note_impact(trk, yc[V], t + s, -1.0 if target == x_lo else 1.0)
-    yc[X] = target
-    yc[V] = 0.0
-    _land(y, yc)
-    return s
-
-
-@njit(cache=True, error_model="numpy")
-def _at_position(y, Y, q, hs, xc, A, b, K, ytmp, yc):
-    """The step from ``y`` ends where the piston reaches ``xc`` (a cushion's edge).  Returns the
-    time taken."""
-    s = locate_crossing(y, Y, q, hs, X, V, xc, A, b, K, ytmp, yc)
-    yc[X] = xc
-    _land(y, yc)
-    return s
-
-
-@njit(cache=True, error_model="numpy")
-def _at_rest(y, Y, q, hs, A, b, K, ytmp, yc):
-    """The velocity passes zero inside the step from ``y``: the step ends there with the piston
-    at rest (stiction holds it, the right-hand side keeping it at rest while the force stays below
-    breakaway, or it slips back at once).  Returns the time taken."""
-    s = locate_level(y, Y, q, hs, V, 0.0, A, b, K, ytmp, yc)
-    yc[V] = 0.0
-    _land(y, yc)
-    return s
 
 
 @njit(cache=True, error_model="numpy")

@@ -12,10 +12,10 @@ from numba import njit, prange
 
 from . import valve as VALVE
 from ._track import new_track, note_impact, record, region_of, track, write_metrics
-from ._events import breaks_away, cushion_edge
-from ._fixed import _at_position, _at_rest, _hit_stop, _kept, _land, advance, erk_step, locate_breakaway
+from ._events import breaks_away, cushion_edge, into_stop, land, stops_moving
+from ._fixed import _kept, advance, at_edge, at_rest, erk_step, hit_stop, locate_breakaway
 from ._event_mode import _cross_surface
-from .layout import NSTATE, RECW, TK_IMPMAX, TK_NIMPACT, TK_REBOUND, V, X, _FRIC, _L, _X01
+from .layout import NSTATE, RECW, TK_IMPMAX, TK_NIMPACT, TK_REBOUND, V, X
 
 
 # -- a valve with dead times and a moving spool (plant.valve) ------------------------------------
@@ -54,8 +54,6 @@ def stroke_timed(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
     yn = np.empty(NSTATE)
     yc = np.empty(NSTATE)
     box = np.empty(1)
-    x_lo = q[_X01]
-    x_hi = q[_L] - q[_X01]
     vs = VALVE.new_valve(valve0)
     t = 0.0
     trk = new_track(dsign, y)
@@ -108,18 +106,18 @@ def stroke_timed(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
                 reached = True
                 vfinal = abs(y[V])
                 note_impact(trk, y[V], t, dsign)
-        elif yn[X] < x_lo and yn[V] < 0.0 or yn[X] > x_hi and yn[V] > 0.0:
-            t += _hit_stop(y, yn, u, q, hs, t, x_lo, x_hi, trk, A, b, K, ytmp, yc)
+        elif into_stop(yn, q):
+            t += hit_stop(y, yn, u, q, hs, t, trk, A, b, K, ytmp, yc)
             events += 1
         elif not math.isnan(cushion_edge(y, yn, q)):
-            t += _at_position(y, u, q, hs, cushion_edge(y, yn, q), A, b, K, ytmp, yc)
+            t += at_edge(y, u, q, hs, cushion_edge(y, yn, q), A, b, K, ytmp, yc)
             events += 1
         elif breaks_away(y, yn, q) and _kept(box, locate_breakaway(y, u, q, hs, A, b, K, ytmp, yc)) > 0.0:
-            _land(y, yc)
+            land(y, yc)
             t += box[0]
             events += 1
-        elif q[_FRIC] > 0.0 and y[V] * yn[V] < 0.0:
-            t += _at_rest(y, u, q, hs, A, b, K, ytmp, yc)
+        elif stops_moving(y, yn, q):
+            t += at_rest(y, u, q, hs, A, b, K, ytmp, yc)
             events += 1
         else:
             for j in range(NSTATE):
