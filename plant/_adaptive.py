@@ -95,12 +95,12 @@ SCALE = np.array([1e3, 1.0, 1e3, 1.0, 1e-3, 1e-3, 1e-6, 1e-6, 1e-6, 1e-6])
 
 
 @njit(cache=True, error_model="numpy")
-def ramp_step(y, u, q, h, A, b, K, ytmp, out):
+def ramp_step(y, u, q, h, W, out):
     """One explicit RK step of size h from y with the valve position ``u[0] + u[1] * tau`` at
     each stage's instant tau (u[1] = 0: a valve at rest).  Same contract as the fixed kernels'
     ``erk_step`` (K holds every stage's derivative afterwards), so the locators of
     :mod:`plant.integrate` run on it."""
-    ramp_step_held(y, u, q, h, A, b, K, ytmp, out, 0)
+    ramp_step_held(y, u, q, h, W, out, 0)
 
 
 locate_crossing = make_crossing_locator(ramp_step)
@@ -149,9 +149,10 @@ def _held_chamber(y, u0, q, out, off, i):
 
 
 @njit(cache=True, error_model="numpy")
-def ramp_step_held(y, u, q, h, A, b, K, ytmp, out, held):
+def ramp_step_held(y, u, q, h, W, out, held):
     """:func:`ramp_step` with the chambers in ``held`` (bit 1: chamber 1, bit 2: chamber 2; 0:
     none) held at their reservoirs (:func:`hold_chambers`: only with the valve at rest)."""
+    A, b, K, ytmp = W
     ns = b.shape[0]
     n = y.shape[0]
     for s in range(ns):
@@ -259,7 +260,7 @@ def _crossed(a, b, pr):
 
 
 @njit(cache=True, error_model="numpy")
-def physical_event(y, yn, u, q, hs, A, b, K, ytmp, yc, trk, t, stall):
+def physical_event(y, yn, u, q, hs, W, yc, trk, t, stall):
     """Whatever ends the accepted step y -> yn of size hs early, besides a switching surface:
     an impact on a stop (noted in ``trk``, the piston left at rest on it), a cushion's edge,
     the breakaway of a held piston, the stop of a moving one (friction), a port's flow reversal
@@ -279,20 +280,20 @@ def physical_event(y, yn, u, q, hs, A, b, K, ytmp, yc, trk, t, stall):
             yc[V] = 0.0
         ev = 0
     elif breaks_away(y, yn, q):
-        s = locate_breakaway(y, u, q, hs, A, b, K, ytmp, yc)
+        s = locate_breakaway(y, u, q, hs, W, yc)
         if s <= 0.0:
             s = hs
             for j in range(n):
                 yc[j] = yn[j]
         ev = 1
     elif into_stop(yn, q):
-        s = hit_stop(y, yn, u, q, hs, t, trk, A, b, K, ytmp, yc)
+        s = hit_stop(y, yn, u, q, hs, t, trk, W, yc)
         ev = 1
     elif not math.isnan(cushion_edge(y, yn, q)):
-        s = at_edge(y, u, q, hs, cushion_edge(y, yn, q), A, b, K, ytmp, yc)
+        s = at_edge(y, u, q, hs, cushion_edge(y, yn, q), W, yc)
         ev = 1
     elif stops_moving(y, yn, q):
-        s = at_rest(y, u, q, hs, A, b, K, ytmp, yc)
+        s = at_rest(y, u, q, hs, W, yc)
         ev = 1
     else:
         s = hs
@@ -305,10 +306,10 @@ def physical_event(y, yn, u, q, hs, A, b, K, ytmp, yc, trk, t, stall):
             c1 = _crossed(y[P1], yn[P1], pr1)
             c2 = _crossed(y[P2], yn[P2], pr2)
             if c1:
-                s = locate_level(y, u, q, hs, P1, pr1, A, b, K, ytmp, yc)
+                s = locate_level(y, u, q, hs, P1, pr1, W, yc)
             if c2:
                 y2 = np.empty(n)
-                s2 = locate_level(y, u, q, hs, P2, pr2, A, b, K, ytmp, y2)
+                s2 = locate_level(y, u, q, hs, P2, pr2, W, y2)
                 if not c1 or s2 < s:
                     s = s2
                     for j in range(n):
@@ -319,7 +320,7 @@ def physical_event(y, yn, u, q, hs, A, b, K, ytmp, yc, trk, t, stall):
 
 
 @njit(cache=True, error_model="numpy")
-def friction_stop(y, vs, t, q, h, A, b, K, ytmp, yc, u):
+def friction_stop(y, vs, t, q, h, W, yc, u):
     """A moving piston that friction brings to rest within the next trial step h, where
     stiction then holds it: the friction force jumps from opposing the motion to holding the
     piston, so no step across that instant passes the error test (the stages on the far side
@@ -328,6 +329,7 @@ def friction_stop(y, vs, t, q, h, A, b, K, ytmp, yc, u):
     left at rest, as the fixed kernel's located stop leaves it.  Returns s, or -1 (no such
     stop: the step goes on as usual; a piston that slips back crosses v = 0 with a kink only,
     which the error control takes)."""
+    K = W[2]
     if q[_FRIC] <= 0.0 or y[V] == 0.0 or _stiction_margin(y, q) <= 0.0:
         return -1.0
     VALVE.update(vs, t, q)
@@ -337,7 +339,7 @@ def friction_stop(y, vs, t, q, h, A, b, K, ytmp, yc, u):
     if a * y[V] >= 0.0 or -y[V] / a >= h:
         return -1.0
     s = -y[V] / a
-    ramp_step(y, u, q, s, A, b, K, ytmp, yc)
+    ramp_step(y, u, q, s, W, yc)
     yc[V] = 0.0
     for j in range(NSTATE):
         y[j] = yc[j]
@@ -356,11 +358,12 @@ def valve_input(vs, t, u):
 
 
 @njit(cache=True, error_model="numpy")
-def controlled_step(y, t, h, vs, q, rtol, A, b, E, K, ytmp, yn, u, scale, limit, band, held=0):
+def controlled_step(y, t, h, vs, q, rtol, W, E, yn, u, scale, limit, band, held=0):
     """Trial steps from y at t until one passes the error test; the step never crosses the
     valve's next break nor ``limit``; ``held``: chambers held at their reservoirs
     (:func:`hold_chambers`).  Returns (the accepted step, the next trial step, rejections); yn
     holds the step's end, u the valve input it took."""
+    K = W[2]
     VALVE.update(vs, t, q)
     tb = valve_input(vs, t, u)
     rej = 0
@@ -373,9 +376,9 @@ def controlled_step(y, t, h, vs, q, rtol, A, b, E, K, ytmp, yn, u, scale, limit,
         if hs < 1e-14:
             hs = 1e-14
         if held:
-            ramp_step_held(y, u, q, hs, A, b, K, ytmp, yn, held)
+            ramp_step_held(y, u, q, hs, W, yn, held)
         else:
-            ramp_step(y, u, q, hs, A, b, K, ytmp, yn)
+            ramp_step(y, u, q, hs, W, yn)
         err = error_norm(y, yn, K, E, hs, rtol, scale, u, q, band)
         if err != err:                 # a nan (a stage outside the model's domain): shrink
             err = 1e10
@@ -419,6 +422,7 @@ def hold_adaptive(y, vs, q, t0, duration, h, rtol, A, b, E, trk, scale, rec, nre
     trial step, records, ended pinned)."""
     K = np.empty(b.shape[0] * NSTATE)
     ytmp = np.empty(NSTATE)
+    W = (A, b, K, ytmp)        # the work arrays: tableau, stage derivatives, a stage's state
     yn = np.empty(NSTATE)
     yc = np.empty(NSTATE)
     u = np.zeros(2)
@@ -431,19 +435,19 @@ def hold_adaptive(y, vs, q, t0, duration, h, rtol, A, b, E, trk, scale, rec, nre
             VALVE.update(vs, t_end, q)
             return h, nrec, True
         budget += 1
-        s = friction_stop(y, vs, t, q, min(h, t_end - t), A, b, K, ytmp, yc, u)
+        s = friction_stop(y, vs, t, q, min(h, t_end - t), W, yc, u)
         if s >= 0.0:
             t += s
             track(y, t, trk)
             continue
         held = hold_chambers(y, vs, t, q, trk[TK_DSIGN]) if hold_held else 0
-        hs, h, _ = controlled_step(y, t, h, vs, q, rtol, A, b, E, K, ytmp, yn, u, scale, t_end, band, held)
+        hs, h, _ = controlled_step(y, t, h, vs, q, rtol, W, E, yn, u, scale, t_end, band, held)
         if held and yn[V] == 0.0:
             s, ev = hs, 0              # at rest on its stop, pressed there: the step as it is
             for j in range(NSTATE):
                 y[j] = yn[j]
         else:
-            s, ev = physical_event(y, yn, u, q, hs, A, b, K, ytmp, yc, trk, t, stall)
+            s, ev = physical_event(y, yn, u, q, hs, W, yc, trk, t, stall)
         stall = stall + 1 if ev == 1 and s == 0.0 else 0
         t += s
         track(y, t, trk)
@@ -496,7 +500,7 @@ def _same(a, b):
 
 
 @njit(cache=True, error_model="numpy")
-def _apply(y, yn, u, hs, q, surf, ymap, term_region, brake_region, dsign, A, b, K, ytmp, yc, vs, trk, ls, rec):
+def _apply(y, yn, u, hs, q, surf, ymap, term_region, brake_region, dsign, W, yc, vs, trk, ls, rec):
     """The accepted step y -> yn (size hs, valve input u) taken by the stroke of loop state ``ls``
     with switching surfaces ``surf``: a crossing of a surface located in the step and the valve
     commanded there (arrival in the terminal region ends the stroke), or else the physical
@@ -521,7 +525,7 @@ def _apply(y, yn, u, hs, q, surf, ymap, term_region, brake_region, dsign, A, b, 
         else:
             target = surf[region - 1]
             newr = region - 1
-        s = locate_crossing(y, u, q, hs, X, V, target, A, b, K, ytmp, yc)
+        s = locate_crossing(y, u, q, hs, X, V, target, W, yc)
         zero_run = zero_run + 1 if s == 0.0 else 0
         if s > 0.0:
             ls[AL_YLAST] = VALVE.position_at(vs, t + s)
@@ -540,7 +544,7 @@ def _apply(y, yn, u, hs, q, surf, ymap, term_region, brake_region, dsign, A, b, 
             ls[AL_VFINAL] = abs(y[V])
             note_impact(trk, y[V], t, dsign)
     else:
-        s, ev = physical_event(y, yn, u, q, hs, A, b, K, ytmp, yc, trk, t, stall)
+        s, ev = physical_event(y, yn, u, q, hs, W, yc, trk, t, stall)
         stall = stall + 1 if ev == 1 and s == 0.0 else 0
         ls[AL_EVENTS] += ev
         t += s
@@ -577,11 +581,13 @@ def _advance(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_max, A,
     it; one still following at the end gets the end state."""
     K = np.empty(b.shape[0] * NSTATE)
     ytmp = np.empty(NSTATE)
+    W = (A, b, K, ytmp)        # the work arrays: tableau, stage derivatives, a stage's state
     yn = np.empty(NSTATE)
     yc = np.empty(NSTATE)
     u = np.zeros(2)
     Kf = np.empty(b.shape[0] * NSTATE)
     ytf = np.empty(NSTATE)
+    Wf = (A, b, Kf, ytf)       # the followers' work arrays
     ycf = np.empty(NSTATE)
     norec = np.empty((0, RECW))
     scale = SCALE
@@ -600,14 +606,14 @@ def _advance(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_max, A,
             break
         ls[AL_BUDGET] += 1.0
         t = ls[AL_T]
-        s = friction_stop(y, vs, t, q, ls[AL_H], A, b, K, ytmp, yc, u)
+        s = friction_stop(y, vs, t, q, ls[AL_H], W, yc, u)
         if s >= 0.0:
             t += s
             ls[AL_T] = t
             ls[AL_EVENTS] += 1.0
             track(y, t, trk)
             continue
-        hs, h, _ = controlled_step(y, t, ls[AL_H], vs, q, rtol, A, b, E, K, ytmp, yn, u, scale, t_max, EQUILIBRIUM)
+        hs, h, _ = controlled_step(y, t, ls[AL_H], vs, q, rtol, W, E, yn, u, scale, t_max, EQUILIBRIUM)
         ls[AL_H] = h
         ls[AL_STEPS] += 1.0
         if npend > 0:
@@ -626,11 +632,11 @@ def _advance(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_max, A,
                                                  (fs[nr] > fs[nr - 1]) == (surf[nr] > surf[nr - 1]))
                 if not same:
                     _copy_state(j, y, ls, vs, trk, fy, fls, fvs, ftrk)
-                    _apply(fy[j], yn, u, hs, q, fs, ymap, term_region, brake_region, dsign, A, b, Kf, ytf, ycf,
+                    _apply(fy[j], yn, u, hs, q, fs, ymap, term_region, brake_region, dsign, Wf, ycf,
                            fvs[j], ftrk[j], fls[j], norec)
                     pend[j] = False
                     npend -= 1
-        _apply(y, yn, u, hs, q, surf, ymap, term_region, brake_region, dsign, A, b, K, ytmp, yc, vs, trk, ls, rec)
+        _apply(y, yn, u, hs, q, surf, ymap, term_region, brake_region, dsign, W, yc, vs, trk, ls, rec)
     for j in range(pend.shape[0]):
         if pend[j]:
             _copy_state(j, y, ls, vs, trk, fy, fls, fvs, ftrk)

@@ -44,7 +44,7 @@ def _resume(y, surf, brake_region, dsign, t0, trk0, rs0):
 
 @njit(cache=True, error_model="numpy")
 def _branch_out(jw, w, y, yn, Y, q, hs, t, surf, region, branch_to, zero_run, trk, steps, events, t_brake,
-                x_brake, zone, ylast, A, b, K, ytmp, yc, WY, WT, WTRK, WRS):
+                x_brake, zone, ylast, W, yc, WY, WT, WTRK, WRS):
     """The state of the stroke that brakes only up to ``w`` (its braking end), written to row
     ``jw`` of ``WY, WT, WTRK, WRS``: this stroke's state after its own crossing of ``w`` inside
     the step from ``y`` to ``yn``; up to there both take the same steps."""
@@ -58,7 +58,7 @@ def _branch_out(jw, w, y, yn, Y, q, hs, t, surf, region, branch_to, zero_run, tr
         WRS[jw, RS_REGION] = region_of(yn[X], cs)
         WRS[jw, RS_ZERO] = 0.0
     else:
-        sw = locate_crossing(y, Y, q, hs, X, V, w, A, b, K, ytmp, yc)
+        sw = locate_crossing(y, Y, q, hs, X, V, w, W, yc)
         yc[X] = w
         for j in range(NSTATE):
             WY[jw, j] = yc[j]
@@ -80,7 +80,7 @@ def _branch_out(jw, w, y, yn, Y, q, hs, t, surf, region, branch_to, zero_run, tr
 
 
 @njit(cache=True, error_model="numpy")
-def _cross_surface(y, Y, q, hs, surf, region, rn, A, b, K, ytmp, yc):
+def _cross_surface(y, Y, q, hs, surf, region, rn, W, yc):
     """The step from ``y`` leaves ``region`` towards ``rn``: it ends on the surface between them
     (the valve switches there).  Returns (time taken, the new region)."""
     if rn > region:
@@ -89,7 +89,7 @@ def _cross_surface(y, Y, q, hs, surf, region, rn, A, b, K, ytmp, yc):
     else:
         target = surf[region - 1]
         newr = region - 1
-    s = locate_crossing(y, Y, q, hs, X, V, target, A, b, K, ytmp, yc)
+    s = locate_crossing(y, Y, q, hs, X, V, target, W, yc)
     yc[X] = target
     land(y, yc)
     return s, newr
@@ -122,6 +122,7 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
     """
     K = np.empty(b.shape[0] * NSTATE)   # stage derivatives, flat (stage s at s * NSTATE)
     ytmp = np.empty(NSTATE)
+    W = (A, b, K, ytmp)        # the work arrays: tableau, stage derivatives, a stage's state
     yn = np.empty(NSTATE)
     yc = np.empty(NSTATE)
     box = np.empty(1)
@@ -146,21 +147,21 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
         # from here if it would pass close to a flow reversal)
         if zone > 0:
             hs = h / REFINE_SUB
-            erk_step(y, Y, q, hs, A, b, K, ytmp, yn)
+            erk_step(y, Y, q, hs, W, yn)
             zone -= 1
         else:
-            erk_step(y, Y, q, h, A, b, K, ytmp, yn)
+            erk_step(y, Y, q, h, W, yn)
             hs = h
             if near_reversal(y, yn, pr1, pr2):
                 hs = h / REFINE_SUB
-                erk_step(y, Y, q, hs, A, b, K, ytmp, yn)
+                erk_step(y, Y, q, hs, W, yn)
                 zone = REFINE_SUB - 1
         steps += 1
         # 2. the strokes braking only up to a braking end inside this step leave this one here
         while jw < nw and region == brake_region and (
                 yn[X] >= watch[jw] if dsign > 0 else yn[X] < watch[jw]):
             _branch_out(jw, watch[jw], y, yn, Y, q, hs, t, surf, region, branch_to, zero_run, trk, steps, events,
-                        t_brake, x_brake, zone, ylast, A, b, K, ytmp, yc, WY, WT, WTRK, WRS)
+                        t_brake, x_brake, zone, ylast, W, yc, WY, WT, WTRK, WRS)
             jw += 1
         # 3. the first event inside the step ends it
         rn = region_of(yn[X], surf)
@@ -173,7 +174,7 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
             zero_run = 0
             events += 1
         elif rn != region:
-            s, region = _cross_surface(y, Y, q, hs, surf, region, rn, A, b, K, ytmp, yc)
+            s, region = _cross_surface(y, Y, q, hs, surf, region, rn, W, yc)
             zero_run = zero_run + 1 if s == 0.0 else 0
             if s > 0.0:
                 ylast = Y
@@ -187,25 +188,25 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
                 vfinal = abs(y[V])
                 note_impact(trk, y[V], t, dsign)
         elif into_stop(yn, q):
-            t += hit_stop(y, yn, Y, q, hs, t, trk, A, b, K, ytmp, yc)
+            t += hit_stop(y, yn, Y, q, hs, t, trk, W, yc)
             events += 1
         elif not math.isnan(cushion_edge(y, yn, q)):
-            t += at_edge(y, Y, q, hs, cushion_edge(y, yn, q), A, b, K, ytmp, yc)
+            t += at_edge(y, Y, q, hs, cushion_edge(y, yn, q), W, yc)
             events += 1
             ylast = Y
-        elif breaks_away(y, yn, q) and _kept(box, locate_breakaway(y, Y, q, hs, A, b, K, ytmp, yc)) > 0.0:
+        elif breaks_away(y, yn, q) and _kept(box, locate_breakaway(y, Y, q, hs, W, yc)) > 0.0:
             # held by stiction, the piston breaks away inside the step: the step ends there
             land(y, yc)
             t += box[0]
             events += 1
             ylast = Y
         elif stops_moving(y, yn, q):
-            t += at_rest(y, Y, q, hs, A, b, K, ytmp, yc)
+            t += at_rest(y, Y, q, hs, W, yc)
             events += 1
             ylast = Y
         elif reverses(y, yn, pr1, pr2):
             # a flow reversing through a port: the step ends at the reversal
-            s = reversal_cut(y, yn, Y, q, hs, A, b, K, ytmp, yc, pr1, pr2)
+            s = reversal_cut(y, yn, Y, q, hs, W, yc, pr1, pr2)
             land(y, yc)
             t += s
             ylast = Y
@@ -248,6 +249,7 @@ def prefix_states(y, q, Yacc, pos, dsign, brake_region, h, t_max, A, b, OUT, TOU
     """
     K = np.empty(b.shape[0] * NSTATE)   # stage derivatives, flat (stage s at s * NSTATE)
     ytmp = np.empty(NSTATE)
+    W = (A, b, K, ytmp)        # the work arrays: tableau, stage derivatives, a stage's state
     yn = np.empty(NSTATE)
     yc = np.empty(NSTATE)
     trk = new_track(dsign, y)
@@ -271,19 +273,19 @@ def prefix_states(y, q, Yacc, pos, dsign, brake_region, h, t_max, A, b, OUT, TOU
         # inlined by numba) it cost 9 % of the simulator's throughput
         if zone > 0:
             hs = h / REFINE_SUB
-            erk_step(y, Yacc, q, hs, A, b, K, ytmp, yn)
+            erk_step(y, Yacc, q, hs, W, yn)
             zone -= 1
         else:
-            erk_step(y, Yacc, q, h, A, b, K, ytmp, yn)
+            erk_step(y, Yacc, q, h, W, yn)
             hs = h
             if near_reversal(y, yn, pr1, pr2):
                 hs = h / REFINE_SUB
-                erk_step(y, Yacc, q, hs, A, b, K, ytmp, yn)
+                erk_step(y, Yacc, q, hs, W, yn)
                 zone = REFINE_SUB - 1
         steps += 1
         # crossing braking start pos[j]: x >= pos (extend) or x < pos (retract), as region_of
         while j < m and (yn[X] >= pos[j] if dsign > 0 else yn[X] < pos[j]):
-            s = locate_crossing(y, Yacc, q, hs, X, V, pos[j], A, b, K, ytmp, yc)
+            s = locate_crossing(y, Yacc, q, hs, X, V, pos[j], W, yc)
             yc[X] = pos[j]
             OUT[j] = yc
             TOUT[j] = t + s
@@ -307,7 +309,7 @@ def prefix_states(y, q, Yacc, pos, dsign, brake_region, h, t_max, A, b, OUT, TOU
         s = hs
         src = yn
         if reverses(y, yn, pr1, pr2):
-            s = reversal_cut(y, yn, Yacc, q, hs, A, b, K, ytmp, yc, pr1, pr2)
+            s = reversal_cut(y, yn, Yacc, q, hs, W, yc, pr1, pr2)
             src = yc
         for i in range(NSTATE):
             y[i] = src[i]

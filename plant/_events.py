@@ -102,7 +102,7 @@ def land(y, yc):
 
 
 def make_events(step, locate_crossing, locate_level):
-    """Compile the located events for a driver's step function ``step(y, u, q, h, A, b, K, ytmp,
+    """Compile the located events for a driver's step function ``step(y, u, q, h, W,
     out)`` (the fixed kernels' switched RK step, the adaptive kernel's ramp step) and its
     locators (:mod:`plant.integrate`): ``(hit_stop, at_edge, locate_breakaway, at_rest)``.  Each
     takes the step from ``y`` (valve input ``u``, size ``hs``) up to its event: ``hit_stop`` and
@@ -113,12 +113,12 @@ def make_events(step, locate_crossing, locate_level):
     a position and rate)."""
 
     @njit(cache=True, error_model="numpy")
-    def hit_stop(y, yn, u, q, hs, t, trk, A, b, K, ytmp, yc):
+    def hit_stop(y, yn, u, q, hs, t, trk, W, yc):
         """The step from ``y`` to ``yn`` runs into a stop (:func:`into_stop`): it ends there, the
         impact counted in ``trk``, the piston at rest against the stop.  Returns the time taken."""
         x_lo = q[_X01]
         target = x_lo if yn[X] < x_lo else q[_L] - q[_X01]
-        s = locate_crossing(y, u, q, hs, X, V, target, A, b, K, ytmp, yc)
+        s = locate_crossing(y, u, q, hs, X, V, target, W, yc)
         note_impact(trk, yc[V], t + s, -1.0 if target == x_lo else 1.0)
         yc[X] = target
         yc[V] = 0.0
@@ -126,22 +126,22 @@ def make_events(step, locate_crossing, locate_level):
         return s
 
     @njit(cache=True, error_model="numpy")
-    def at_edge(y, u, q, hs, xc, A, b, K, ytmp, yc):
+    def at_edge(y, u, q, hs, xc, W, yc):
         """The step from ``y`` ends where the piston reaches ``xc`` (a cushion's edge,
         :func:`cushion_edge`).  Returns the time taken."""
-        s = locate_crossing(y, u, q, hs, X, V, xc, A, b, K, ytmp, yc)
+        s = locate_crossing(y, u, q, hs, X, V, xc, W, yc)
         yc[X] = xc
         land(y, yc)
         return s
 
     @njit(cache=True, error_model="numpy")
-    def locate_breakaway(y0, u, q, h, A, b, K, ytmp, out):
+    def locate_breakaway(y0, u, q, h, W, out):
         """The sub-step at which the pneumatic force reaches the breakaway level (:func:`breaks_away`;
         while the piston is held, a step from y0 of any length up to there is exact: it does not
         move), by false position on the stiction margin; ``out`` holds the state there.  Returns s."""
         lo, hi = 0.0, h
         glo = _stiction_margin(y0, q)
-        step(y0, u, q, h, A, b, K, ytmp, out)
+        step(y0, u, q, h, W, out)
         ghi = _stiction_margin(out, q)
         if ghi > 0.0:           # the margin says it holds to the end: it is the stage values that slip
             return h
@@ -151,21 +151,21 @@ def make_events(step, locate_crossing, locate_level):
             s = lo + glo * (hi - lo) / (glo - ghi) if glo != ghi else 0.5 * (lo + hi)
             if not (lo < s < hi):
                 s = 0.5 * (lo + hi)
-            step(y0, u, q, s, A, b, K, ytmp, out)
+            step(y0, u, q, s, W, out)
             g = _stiction_margin(out, q)
             if g > 0.0:
                 lo, glo = s, g
             else:
                 hi, ghi = s, g
-        step(y0, u, q, lo, A, b, K, ytmp, out)
+        step(y0, u, q, lo, W, out)
         out[V] = 0.0            # still held there: the slip starts from rest
         return lo
 
     @njit(cache=True, error_model="numpy")
-    def at_rest(y, u, q, hs, A, b, K, ytmp, yc):
+    def at_rest(y, u, q, hs, W, yc):
         """The velocity passes zero inside the step from ``y`` (:func:`stops_moving`): the step
         ends there with the piston at rest.  Returns the time taken."""
-        s = locate_level(y, u, q, hs, V, 0.0, A, b, K, ytmp, yc)
+        s = locate_level(y, u, q, hs, V, 0.0, W, yc)
         yc[V] = 0.0
         land(y, yc)
         return s

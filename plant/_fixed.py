@@ -28,7 +28,7 @@ hit_stop, at_edge, locate_breakaway, at_rest = make_events(erk_step, locate_cros
 
 
 @njit(cache=True, error_model="numpy")
-def reversal_cut(y, yn, Y, q, h, A, b, K, ytmp, yc, pr1, pr2):
+def reversal_cut(y, yn, Y, q, h, W, yc, pr1, pr2):
     """Where a port's flow reverses inside the step y -> yn (a chamber pressure crossing pr1 or
     pr2, the pressure of the reservoir the valve connects it to), the step must end there: the
     flow function has an infinite slope at that point, which costs RK4 its order (with the
@@ -42,10 +42,10 @@ def reversal_cut(y, yn, Y, q, h, A, b, K, ytmp, yc, pr1, pr2):
         return h
     s = h
     if c1:
-        s = locate_level(y, Y, q, h, P1, pr1, A, b, K, ytmp, yc)
+        s = locate_level(y, Y, q, h, P1, pr1, W, yc)
     if c2:
         y2 = np.empty(NSTATE)
-        s2 = locate_level(y, Y, q, h, P2, pr2, A, b, K, ytmp, y2)
+        s2 = locate_level(y, Y, q, h, P2, pr2, W, y2)
         if s2 < s:
             s = s2
             for j in range(NSTATE):
@@ -72,6 +72,7 @@ def advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0):
     x_hi = q[_L] - q[_X01]
     K = np.empty(b.shape[0] * NSTATE)   # stage derivatives, flat (stage s at s * NSTATE)
     ytmp = np.empty(NSTATE)
+    W = (A, b, K, ytmp)        # the work arrays: tableau, stage derivatives, a stage's state
     yn = np.empty(NSTATE)
     yc = np.empty(NSTATE)
     pr1 = q[_PA] if Y > 0.5 else q[_PM]   # the reservoirs the valve connects the chambers to
@@ -81,28 +82,28 @@ def advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0):
         tl = t0 + i * hs
         fresh = False            # yn is the step of the remaining rem from y
         for piece in range(64):  # an impact, a reversal or a refined step ends a piece
-            erk_step(y, Y, q, rem, A, b, K, ytmp, yn)
+            erk_step(y, Y, q, rem, W, yn)
             fresh = True
             step = rem
             if near_reversal(y, yn, pr1, pr2) and rem > hs / REFINE_SUB * 1.000001:
                 step = hs / REFINE_SUB
-                erk_step(y, Y, q, step, A, b, K, ytmp, yn)
+                erk_step(y, Y, q, step, W, yn)
                 fresh = False
             if into_stop(yn, q):
-                s = hit_stop(y, yn, Y, q, step, tl, trk, A, b, K, ytmp, yc)
+                s = hit_stop(y, yn, Y, q, step, tl, trk, W, yc)
                 track(yc, tl + s, trk)
             elif not math.isnan(cushion_edge(y, yn, q)):
-                s = at_edge(y, Y, q, step, cushion_edge(y, yn, q), A, b, K, ytmp, yc)
+                s = at_edge(y, Y, q, step, cushion_edge(y, yn, q), W, yc)
             elif breaks_away(y, yn, q) and step > 1e-9 * hs:
-                s = locate_breakaway(y, Y, q, step, A, b, K, ytmp, yc)
+                s = locate_breakaway(y, Y, q, step, W, yc)
                 if s <= 0.0:
                     s = step
                     for j in range(NSTATE):
                         yc[j] = yn[j]
             elif stops_moving(y, yn, q):
-                s = at_rest(y, Y, q, step, A, b, K, ytmp, yc)   # stiction holds it or it slips back
+                s = at_rest(y, Y, q, step, W, yc)   # stiction holds it or it slips back
             elif reverses(y, yn, pr1, pr2):
-                s = reversal_cut(y, yn, Y, q, step, A, b, K, ytmp, yc, pr1, pr2)
+                s = reversal_cut(y, yn, Y, q, step, W, yc, pr1, pr2)
             elif step == rem:
                 break
             else:                # a refined piece, taken as it is
@@ -119,7 +120,7 @@ def advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0):
                 break
         if rem > 0.0:
             if not fresh:        # 64 pieces were not enough: the rest in one step
-                erk_step(y, Y, q, rem, A, b, K, ytmp, yn)
+                erk_step(y, Y, q, rem, W, yn)
             for j in range(NSTATE):
                 y[j] = yn[j]
             if y[X] > x_hi:      # only after 64 pieces: rest against the stop

@@ -51,6 +51,7 @@ def stroke_timed(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
     valve's position before the stroke."""
     K = np.empty(b.shape[0] * NSTATE)
     ytmp = np.empty(NSTATE)
+    W = (A, b, K, ytmp)        # the work arrays: tableau, stage derivatives, a stage's state
     yn = np.empty(NSTATE)
     yc = np.empty(NSTATE)
     box = np.empty(1)
@@ -80,7 +81,7 @@ def stroke_timed(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
             mov = VALVE.moving(vs, t)
         hs = h if tb - t > h else tb - t
         u = VALVE.position_at(vs, t + 0.5 * hs) if mov else u_rest
-        erk_step(y, u, q, hs, A, b, K, ytmp, yn)
+        erk_step(y, u, q, hs, W, yn)
         steps += 1
         rn = region_of(yn[X], surf)
         if rn != region and zero_run >= 3:
@@ -93,7 +94,7 @@ def stroke_timed(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
             VALVE.command(vs, t, ymap[region], q)
             tb = -1.0
         elif rn != region:
-            s, region = _cross_surface(y, u, q, hs, surf, region, rn, A, b, K, ytmp, yc)
+            s, region = _cross_surface(y, u, q, hs, surf, region, rn, W, yc)
             zero_run = zero_run + 1 if s == 0.0 else 0
             t += s
             events += 1
@@ -107,17 +108,17 @@ def stroke_timed(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
                 vfinal = abs(y[V])
                 note_impact(trk, y[V], t, dsign)
         elif into_stop(yn, q):
-            t += hit_stop(y, yn, u, q, hs, t, trk, A, b, K, ytmp, yc)
+            t += hit_stop(y, yn, u, q, hs, t, trk, W, yc)
             events += 1
         elif not math.isnan(cushion_edge(y, yn, q)):
-            t += at_edge(y, u, q, hs, cushion_edge(y, yn, q), A, b, K, ytmp, yc)
+            t += at_edge(y, u, q, hs, cushion_edge(y, yn, q), W, yc)
             events += 1
-        elif breaks_away(y, yn, q) and _kept(box, locate_breakaway(y, u, q, hs, A, b, K, ytmp, yc)) > 0.0:
+        elif breaks_away(y, yn, q) and _kept(box, locate_breakaway(y, u, q, hs, W, yc)) > 0.0:
             land(y, yc)
             t += box[0]
             events += 1
         elif stops_moving(y, yn, q):
-            t += at_rest(y, u, q, hs, A, b, K, ytmp, yc)
+            t += at_rest(y, u, q, hs, W, yc)
             events += 1
         else:
             for j in range(NSTATE):

@@ -54,13 +54,15 @@ def make_switched_erk_step(fun_fast, fun_full, fast_applies):
     (each writes dy/dt into ``out[off:off + n]``): ``fun_fast`` (a simpler right-hand side, for
     where ``fast_applies(u, q)``) and ``fun_full``; the choice is made once per step.
 
-    The result is ``erk_step(y, u, q, h, A, b, K, ytmp, out)``: one step of size h from y with
-    input u, tableau (A, b); ``K`` is a flat work array of stages * n, ``ytmp`` an n work vector.
+    The result is ``erk_step(y, u, q, h, W, out)``: one step of size h from y with input u; the
+    work arrays ``W = (A, b, K, ytmp)`` are one value: the tableau (A, b), ``K`` a flat work array
+    of stages * n (every stage's derivative afterwards), ``ytmp`` an n work vector.
     (One factory instance each: numba's cache knows a closure by its name, not by what it
     closes over, so one factory must not build two kernels of the same signature.)"""
 
     @njit(cache=True, error_model="numpy")
-    def erk_step_switched(y, u, q, h, A, b, K, ytmp, out):
+    def erk_step_switched(y, u, q, h, W, out):
+        A, b, K, ytmp = W
         ns = b.shape[0]
         n = y.shape[0]
         fast = fast_applies(u, q)
@@ -84,11 +86,11 @@ def make_switched_erk_step(fun_fast, fun_full, fast_applies):
 
 
 def make_crossing_locator(erk_step):
-    """Compile ``locate_crossing(y0, u, q, h, ix, iv, target, A, b, K, ytmp, out)`` for a step
+    """Compile ``locate_crossing(y0, u, q, h, ix, iv, target, W, out)`` for a step
     function made by :func:`make_switched_erk_step`."""
 
     @njit(cache=True, error_model="numpy")
-    def locate_crossing(y0, u, q, h, ix, iv, target, A, b, K, ytmp, out):
+    def locate_crossing(y0, u, q, h, ix, iv, target, W, out):
         """Find the sub-step s in [0, h] at which component ``ix`` of a step from y0 equals target.
 
         The caller knows that the full step crosses the target.  Newton's method on s (the
@@ -98,7 +100,7 @@ def make_crossing_locator(erk_step):
         x0 = y0[ix]
         sgn = 1.0
         # g(s) = sgn * (x(s) - target) rises from <= 0 at s=0 to >= 0 at s=h
-        erk_step(y0, u, q, h, A, b, K, ytmp, out)
+        erk_step(y0, u, q, h, W, out)
         xh = out[ix]
         if xh < x0:
             sgn = -1.0
@@ -115,7 +117,7 @@ def make_crossing_locator(erk_step):
             s = 0.5 * h
         tol = 1e-13 * (1.0 + abs(target))
         for _ in range(60):
-            erk_step(y0, u, q, s, A, b, K, ytmp, out)
+            erk_step(y0, u, q, s, W, out)
             g = sgn * (out[ix] - target)
             if abs(g) <= tol:
                 return s
@@ -130,19 +132,19 @@ def make_crossing_locator(erk_step):
             s = s_new
             if hi - lo <= 1e-15 * h:
                 break
-        erk_step(y0, u, q, s, A, b, K, ytmp, out)
+        erk_step(y0, u, q, s, W, out)
         return s
 
     return locate_crossing
 
 
 def make_level_locator(erk_step):
-    """Compile ``locate_level(y0, u, q, h, ix, level, A, b, K, ytmp, out)`` for a step function
+    """Compile ``locate_level(y0, u, q, h, ix, level, W, out)`` for a step function
     made by :func:`make_switched_erk_step`: where no state component is the derivative of component ix
     (a pressure, say), so Newton's method is not at hand."""
 
     @njit(cache=True, error_model="numpy")
-    def locate_level(y0, u, q, h, ix, level, A, b, K, ytmp, out):
+    def locate_level(y0, u, q, h, ix, level, W, out):
         """The sub-step s in (0, h] at which component ``ix`` of a step from y0 has crossed
         ``level`` (the caller knows the full step crosses it), to 1e-14 h, by false position
         with the Illinois modification.  ``out`` holds the state at s, just past the level, so
@@ -152,7 +154,7 @@ def make_level_locator(erk_step):
         lo = 0.0
         hi = h
         glo = sg * g0
-        erk_step(y0, u, q, h, A, b, K, ytmp, out)
+        erk_step(y0, u, q, h, W, out)
         ghi = sg * (out[ix] - level)
         side = 0
         for _ in range(100):
@@ -161,7 +163,7 @@ def make_level_locator(erk_step):
             s = lo - glo * (hi - lo) / (ghi - glo) if ghi != glo else 0.5 * (lo + hi)
             if not (lo < s < hi):
                 s = 0.5 * (lo + hi)
-            erk_step(y0, u, q, s, A, b, K, ytmp, out)
+            erk_step(y0, u, q, s, W, out)
             g = sg * (out[ix] - level)
             if g >= 0.0:
                 hi = s
@@ -175,7 +177,7 @@ def make_level_locator(erk_step):
                 if side == -1:
                     ghi *= 0.5
                 side = -1
-        erk_step(y0, u, q, hi, A, b, K, ytmp, out)
+        erk_step(y0, u, q, hi, W, out)
         return hi
 
     return locate_level
