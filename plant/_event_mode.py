@@ -6,15 +6,12 @@ Private: :mod:`plant.simulate` is the public face (plant._kernels names the driv
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numba import njit, prange
 
 from ._track import new_track, note_impact, record, region_of, track, write_metrics
-from ._events import REFINE_SUB, breaks_away, cushion_edge, into_stop, land, near_reversal, reverses, stops_moving
-from ._fixed import (_hold_after, _kept, at_edge, at_rest, erk_step, hit_stop, locate_breakaway, locate_crossing,
-                     reversal_cut)
+from ._events import REFINE_SUB, land, near_reversal, reverses
+from ._fixed import _hold_after, contact_event, erk_step, locate_crossing, reversal_cut
 from .layout import (NRESUME, NSTATE, NTRACK, RECW, RS_EVENTS, RS_ON, RS_REGION, RS_STEPS, RS_TBRAKE, RS_XBRAKE,
                      RS_YLAST, RS_ZERO, RS_ZONE, TK_DSIGN, TK_IMPMAX, TK_NIMPACT, V, X, _PA, _PM)
 
@@ -125,7 +122,6 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
     W = (A, b, K, ytmp)        # the work arrays: tableau, stage derivatives, a stage's state
     yn = np.empty(NSTATE)
     yc = np.empty(NSTATE)
-    box = np.empty(1)
     t = t0
     trk, region, steps, events, zero_run, t_brake, x_brake, zone = _resume(y, surf, brake_region, dsign, t0,
                                                                            trk0, rs0)
@@ -187,33 +183,20 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
                 reached = True
                 vfinal = abs(y[V])
                 note_impact(trk, y[V], t, dsign)
-        elif into_stop(yn, q):
-            t += hit_stop(y, yn, Y, q, hs, t, trk, W, yc)
-            events += 1
-        elif not math.isnan(cushion_edge(y, yn, q)):
-            t += at_edge(y, Y, q, hs, cushion_edge(y, yn, q), W, yc)
-            events += 1
-            ylast = Y
-        elif breaks_away(y, yn, q) and _kept(box, locate_breakaway(y, Y, q, hs, W, yc)) > 0.0:
-            # held by stiction, the piston breaks away inside the step: the step ends there
-            land(y, yc)
-            t += box[0]
-            events += 1
-            ylast = Y
-        elif stops_moving(y, yn, q):
-            t += at_rest(y, Y, q, hs, W, yc)
-            events += 1
-            ylast = Y
-        elif reverses(y, yn, pr1, pr2):
-            # a flow reversing through a port: the step ends at the reversal
-            s = reversal_cut(y, yn, Y, q, hs, W, yc, pr1, pr2)
-            land(y, yc)
-            t += s
-            ylast = Y
         else:
-            land(y, yn)
-            t += hs
-            ylast = Y
+            dt, ev = contact_event(y, yn, Y, q, hs, t, trk, W, yc)
+            if ev > 0:
+                t += dt
+                events += 1
+            elif reverses(y, yn, pr1, pr2):
+                # a flow reversing through a port: the step ends at the reversal
+                t += reversal_cut(y, yn, Y, q, hs, W, yc, pr1, pr2)
+                land(y, yc)
+            else:
+                land(y, yn)
+                t += hs
+            if ev != 1:
+                ylast = Y
         track(y, t, trk)
         nrec = record(rec, nrec, t, y, Y)
     nimpact = trk[TK_NIMPACT]

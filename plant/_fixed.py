@@ -11,7 +11,7 @@ import numpy as np
 from numba import njit
 
 from ._track import new_track, record, track
-from ._events import (REFINE_SUB, _settled, breaks_away, cushion_edge, into_stop, make_events, near_reversal,
+from ._events import (REFINE_SUB, _settled, breaks_away, cushion_edge, into_stop, land, make_events, near_reversal,
                       reverses, stops_moving)
 from .integrate import make_crossing_locator, make_level_locator, make_switched_erk_step
 from .layout import NSTATE, P1, P2, TK_IMPMAX, TK_NIMPACT, TK_REBOUND, V, X, _L, _PA, _PM, _X01
@@ -136,10 +136,23 @@ def advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0):
 
 
 @njit(cache=True, error_model="numpy")
-def _kept(box, value):
-    """``value``, also kept in ``box[0]``: a value located inside a condition, used in its branch."""
-    box[0] = value
-    return value
+def contact_event(y, yn, u, q, hs, t, trk, W, yc):
+    """The first contact event inside the step from ``y`` to ``yn`` (valve input ``u``), in the
+    event drivers' order: a stop, a cushion's edge, a breakaway (where it is inside the step), the
+    velocity passing zero.  The step is taken up to it (``y`` there, the impact counted in
+    ``trk``).  Returns (the time taken, 0: none, y unchanged; 1: a stop; 2: another)."""
+    if into_stop(yn, q):
+        return hit_stop(y, yn, u, q, hs, t, trk, W, yc), 1
+    if not math.isnan(cushion_edge(y, yn, q)):
+        return at_edge(y, u, q, hs, cushion_edge(y, yn, q), W, yc), 2
+    if breaks_away(y, yn, q):
+        s = locate_breakaway(y, u, q, hs, W, yc)
+        if s > 0.0:          # held by stiction, the piston breaks away inside the step
+            land(y, yc)
+            return s, 2
+    if stops_moving(y, yn, q):
+        return at_rest(y, u, q, hs, W, yc), 2
+    return 0.0, 0
 
 
 @njit(cache=True, error_model="numpy")

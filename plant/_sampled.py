@@ -1,6 +1,22 @@
 """The sampled-controller driver: strokes under a controller that decides only at scan instants, as
 the controller node's program does (with its dead-time compensation), on one scan grid.
 
+How :func:`cycle_sampled` runs the controller: at every scan instant t_k = k·period it samples x
+(rounded to ``quantum`` when > 0) and the end switches (within :data:`END_SWITCH_BAND` of a
+stop).  While a stroke is under way the valve follows the region of the sampled position; once
+the stroke's end switch is seen the stroke has arrived and the positioning signal is held
+(docs/model.md).  From that scan the next stroke begins ``max(1, dwell_scans) - 1`` scans later
+(the program's dwell); the last stroke is followed for ``hold`` seconds after its arrival (0: it
+ends at the arrival).  A decision reaches the valve ``delay`` seconds after its scan; between
+decisions the plant integrates with :func:`plant._fixed.advance` (:func:`_plant_period`), exactly
+as the plant node does.
+
+With ``comp[0]`` on, the controller compensates as ``firmware_sim.program`` does with a
+``Compensation(latency=comp[1], tau_on=comp[2], tau_off=comp[3], valve_type=comp[4])``: it reads
+x and v at the wire's resolution, predicts each coordinate's crossing and sends a timestamped
+edge (whole microseconds) that the plant applies ``delay`` + edge after the scan; a turn-back or
+a stall in braking is rescued (driven on to the cap, :func:`_rescue`).
+
 Private: :mod:`plant.simulate` is the public face (plant._kernels names the drivers).
 """
 from __future__ import annotations
@@ -133,33 +149,127 @@ END_SWITCH_BAND = 1e-5
 
 
 @njit(cache=True, error_model="numpy")
+def _scan_inputs(y, compensating, quantum, v_prev, accel, period):
+    """The controller's input image at a scan: the position and velocity it reads (at the wire's
+    resolution when it compensates, its acceleration from the last two scans' velocities; else
+    the position rounded to ``quantum`` when > 0).  Returns (x, v, v_prev, accel)."""
+    xs = y[X]
+    vq = y[V]
+    if compensating:
+        xs = _wire_position(xs)
+        vq = _wire_velocity(vq)
+        if v_prev == v_prev:
+            accel = (vq - v_prev) / period
+        v_prev = vq
+    elif quantum > 0.0:
+        xs = np.round(xs / quantum) * quantum
+    return xs, vq, v_prev, accel
+
+
+@njit(cache=True, error_model="numpy")
+def _rescue(w, moving, still, braking, period):
+    """The compensating controller's rescue (firmware_sim.program), scan by scan: ``w`` the
+    velocity along the stroke; once moving, a turn back or a stall in braking (``braking``: the
+    output is the braking signal) for STALL_TIME rescues the stroke (driven on to the cap).
+    Returns (rescued, moving, still)."""
+    rescued = False
+    if w > 10.0 * RESCUE_VELOCITY:
+        moving = True
+    if moving:
+        if w < -RESCUE_VELOCITY:
+            rescued = True
+        elif abs(w) < STALL_VELOCITY and braking:
+            still += 1
+            if still * period >= STALL_TIME:
+                rescued = True
+        else:
+            still = 0
+    return rescued, moving, still
+
+
+@njit(cache=True, error_model="numpy")
+def _breakpoint(bp_rel, bp_Y, bp_brk, nb, rel, Y, brk):
+    """A valve change within the plant's period: at ``rel`` after the scan, to ``Y`` (``brk``:
+    the braking signal of the stroke under way).  Returns the number of breakpoints."""
+    bp_rel[nb] = rel
+    bp_Y[nb] = Y
+    bp_brk[nb] = brk
+    return nb + 1
+
+
+@njit(cache=True, error_model="numpy")
+def _pipeline(nd):
+    """The valve's pipeline of a controller whose decisions reach it ``nd`` whole scans late: the
+    ring of the last nd + 1 decisions (signal, region, stroke, edge) and the breakpoints of one
+    period (when, to what, braking)."""
+    return (np.empty(nd + 1), np.empty(nd + 1, dtype=np.int64), np.empty(nd + 1, dtype=np.int64),
+            np.zeros(nd + 1), np.zeros(3), np.zeros(3), np.zeros(3, dtype=np.bool_))
+
+
+@njit(cache=True, error_model="numpy")
+def _begin_stroke(Y0S, s, d, y, t):
+    """Stroke ``s`` (direction ``d``: 0 extend, 1 retract) begins at t from the state y: its start
+    state kept in ``Y0S[s]``.  Returns (its direction's sign, its tracking row)."""
+    dsign = 1.0 if d == 0 else -1.0
+    trk = new_track(dsign, y)
+    if trk[TK_TMOTION] == 0.0:
+        trk[TK_TMOTION] = t
+    for j in range(NSTATE):
+        Y0S[s, j] = y[j]
+    return dsign, trk
+
+
+@njit(cache=True, error_model="numpy")
+def _plant_period(y, vs, tv, q, h, A, b, trk, rec, nrec, t, period, bp, dsign, cap, Ycur, arr, brake, t_start,
+                  end_at_arrival):
+    """The plant over [t, t + period] as the plant node runs it: the valve ``Ycur`` changes at the
+    breakpoints ``bp = (n, when, to what, braking)``, impacts located.  ``arr = (reached, hit,
+    vfinal, t_arr, rebound, vmax)`` is the stroke's arrival so far (an impact on its own stop,
+    ``cap``, is its arrival), ``brake = (t_brake, x_brake)`` where its braking began (``t_start``
+    its start); ``end_at_arrival``: the last stroke ends at its arrival.  Returns (the record
+    count, the valve, the stroke's cap touched, arr, brake, the stroke ended)."""
+    nb, bp_rel, bp_Y, bp_brk = bp
+    reached, hit, vfinal, t_arr, reb, vmax = arr
+    t_brake, x_brake = brake
+    touched = False
+    done = False
+    pos = 0.0
+    for i in range(nb + 1):
+        end = bp_rel[i] if i < nb else period
+        if end - pos > 0.0:
+            n0 = trk[TK_NIMPACT]
+            nrec = _valve_advance(y, Ycur, vs, tv, q, end - pos, h, A, b, trk, rec, nrec, t + pos)
+            if trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == dsign:
+                touched = True
+            if not hit and trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == dsign:
+                if reached:     # the switch was seen first: the arrival is this impact
+                    vfinal, t_arr = abs(trk[TK_IMPV]), trk[TK_IMPT]
+                else:
+                    vfinal, t_arr, reb, vmax = _sampled_arrival(trk, y, dsign, cap)
+                reached = hit = True
+                done = end_at_arrival
+                if done:
+                    break
+        if i < nb:
+            Ycur = bp_Y[i]
+            if bp_brk[i] and t_brake < 0.0:
+                t_brake = t + bp_rel[i] - t_start
+                x_brake = y[X]
+        pos = end
+    return nrec, Ycur, touched, (reached, hit, vfinal, t_arr, reb, vmax), (t_brake, x_brake), done
+
+
+@njit(cache=True, error_model="numpy")
 def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, hold, period, delay,
                   quantum, valve0, h, t_max, A, b, rec, MET, Y0S, YENDS, comp):
     """Strokes under a sampled controller that runs the control program scan by scan, as the
-    controller node does (``firmware_sim.program.ControlProgram``), on one continuous scan grid.
-
-    Direction d (0 extend, 1 retract; the first is ``first``, then alternating) has ascending
-    switching positions ``SURF[d]``, the valve signal ``YMAP[d, r]`` of region r, its terminal
-    region ``TERM[d]`` and braking region ``BRAKE[d]``.  At every scan instant t_k = k·period the
-    controller samples x (rounded to ``quantum`` when > 0) and the end switches (within
-    :data:`END_SWITCH_BAND` of a stop).  While a stroke is under way the valve follows the
-    region of the sampled position; once the stroke's end switch is seen the stroke has arrived
-    and the positioning signal is held (docs/model.md).  From that scan the next stroke begins
-    ``max(1, dwell_scans) - 1`` scans later (the program's dwell); the last stroke is followed
-    for ``hold`` seconds after its arrival (0: it ends at the arrival).  A decision reaches the
-    valve ``delay`` seconds after its scan; between decisions the plant integrates with
-    :func:`advance`, exactly as the plant node does.
-
-    With ``comp[0]`` on, the controller compensates as ``firmware_sim.program`` does with a
-    ``Compensation(latency=comp[1], tau_on=comp[2], tau_off=comp[3], valve_type=comp[4])``: it
-    reads x and v at the wire's resolution, predicts each coordinate's crossing and sends a
-    timestamped edge (whole microseconds) that the plant applies ``delay`` + edge after the
-    scan; a turn-back or a stall in braking is rescued (driven on to the cap).
-
-    Per stroke ``MET[s]`` gets the metrics row (times relative to the stroke's first scan;
-    arrival = the impact on the stroke's own stop), ``Y0S[s]``/``YENDS[s]`` the states at the
-    start and end of its window.  Returns the number of strokes begun.
-    """
+    controller node does (``firmware_sim.program.ControlProgram``), on one continuous scan grid
+    (the module's docstring says how).  Direction d (0 extend, 1 retract; the first is ``first``,
+    then alternating) has ascending switching positions ``SURF[d]``, the valve signal ``YMAP[d, r]``
+    of region r, its terminal region ``TERM[d]`` and braking region ``BRAKE[d]``.  Per stroke
+    ``MET[s]`` gets the metrics row (times relative to the stroke's first scan; arrival = the
+    impact on the stroke's own stop), ``Y0S[s]``/``YENDS[s]`` the states at the start and end of
+    its window.  Returns the number of strokes begun."""
     x_lo = q[_X01]
     x_hi = q[_L] - q[_X01]
     tv = VALVE.timed(q)
@@ -168,59 +278,30 @@ def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, h
     rem = delay - nd * period
     if rem < 1e-15:
         rem = 0.0
-    ring = np.empty(nd + 1)
-    ring_r = np.empty(nd + 1, dtype=np.int64)
-    ring_s = np.empty(nd + 1, dtype=np.int64)
-    ring_e = np.zeros(nd + 1)
+    ring, ring_r, ring_s, ring_e, bp_rel, bp_Y, bp_brk = _pipeline(nd)
     compensating = comp[0] > 0.0
-    v_prev = np.nan
-    accel = 0.0
-    yout = valve0             # the controller's last output (its hold_valve)
-    rescued = False
-    moving = False
-    still = 0
-    spill = False             # an edge of the scan before that falls into this period
-    spill_rel = 0.0
-    spill_Y = 0.0
-    spill_brk = False
-    bp_rel = np.zeros(3)
-    bp_Y = np.zeros(3)
-    bp_brk = np.zeros(3, dtype=np.bool_)
+    # the controller: the last velocity it read, its acceleration estimate, its last output (its
+    # hold_valve), the rescue's state
+    v_prev, accel, yout = np.nan, 0.0, valve0
+    rescued, moving, still = False, False, 0
+    # an edge of the scan before that falls into this period: (when, to what, braking)
+    spill, spill_rel, spill_Y, spill_brk = False, 0.0, 0.0, False
     Ycur = valve0
     nrec = record(rec, 0, 0.0, y, Ycur)
-    s = 0
-    d = first
-    dsign = 1.0 if d == 0 else -1.0
-    trk = new_track(dsign, y)
-    for j in range(NSTATE):
-        Y0S[0, j] = y[j]
-    t_start = 0.0
-    k_start = 0
-    t_brake = -1.0
-    x_brake = np.nan
+    s, d = 0, first
+    dsign, trk = _begin_stroke(Y0S, s, d, y, 0.0)
+    t_start, k_start, t_brake, x_brake = 0.0, 0, -1.0, np.nan
     arrived = False           # the controller has seen the end switch of this stroke
     reached = False           # the plant reported the impact on this stroke's own stop
     hit = False               # ... and it was an impact (not only the end switch seen)
     touched = False           # the stroke's own cap was hit since the last scan
-    vfinal = np.nan
-    t_arr = 0.0
-    reb = 0.0
-    vmax = 0.0
+    vfinal, t_arr, reb, vmax = np.nan, 0.0, 0.0, 0.0
     dwell_left = 0
     k = 0
     while True:
         t = k * period
         # -- the controller's scan at t: input image, program, output --------------------------
-        xs = y[X]
-        vq = y[V]
-        if compensating:
-            xs = _wire_position(xs)
-            vq = _wire_velocity(vq)
-            if v_prev == v_prev:
-                accel = (vq - v_prev) / period
-            v_prev = vq
-        elif quantum > 0.0:
-            xs = np.round(xs / quantum) * quantum
+        xs, vq, v_prev, accel = _scan_inputs(y, compensating, quantum, v_prev, accel, period)
         # the end switch as the plant reports it: closed within the band, or touched since the
         # last scan (the plant holds a touch for the next frame: a piston that hits the cap and
         # leaves it again within one scan is not missed)
@@ -241,25 +322,11 @@ def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, h
             if dwell_left == 0:   # the dwell is over: this scan begins the next stroke
                 _sampled_close(MET[s], YENDS[s], y, trk, reached, vfinal, t_arr, t_start, t_brake,
                                x_brake, k - k_start, Ycur, reb, vmax, t)
-                s += 1
-                d = 1 - d
-                dsign = 1.0 if d == 0 else -1.0
-                trk = new_track(dsign, y)
-                if trk[TK_TMOTION] == 0.0:
-                    trk[TK_TMOTION] = t
-                for j in range(NSTATE):
-                    Y0S[s, j] = y[j]
-                t_start = t
-                k_start = k
-                t_brake = -1.0
-                x_brake = np.nan
-                arrived = False
-                reached = False
-                hit = False
-                vfinal = np.nan
-                rescued = False
-                moving = False
-                still = 0
+                s, d = s + 1, 1 - d
+                dsign, trk = _begin_stroke(Y0S, s, d, y, t)
+                t_start, k_start, t_brake, x_brake = t, k, -1.0, np.nan
+                arrived, reached, hit, vfinal = False, False, False, np.nan
+                rescued, moving, still = False, False, 0
         last = s + 1 >= nstrokes
         if last and reached and t >= t_arr + hold - 1e-12:
             break                 # the last stroke is followed for ``hold`` after its arrival
@@ -267,18 +334,7 @@ def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, h
             break
         edge = 0.0
         if compensating and not arrived and not rescued:
-            w = dsign * vq
-            if w > 10.0 * RESCUE_VELOCITY:
-                moving = True
-            if moving:
-                if w < -RESCUE_VELOCITY:
-                    rescued = True
-                elif abs(w) < STALL_VELOCITY and yout == YMAP[d, BRAKE[d]]:
-                    still += 1
-                    if still * period >= STALL_TIME:
-                        rescued = True
-                else:
-                    still = 0
+            rescued, moving, still = _rescue(dsign * vq, moving, still, yout == YMAP[d, BRAKE[d]], period)
         if arrived or rescued:
             r = TERM[d]
         elif compensating:
@@ -298,49 +354,22 @@ def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, h
         # this period, and the decision of scan k - nd at delay + its edge
         nb = 0
         if spill:
-            bp_rel[nb] = spill_rel
-            bp_Y[nb] = spill_Y
-            bp_brk[nb] = spill_brk
-            nb += 1
+            nb = _breakpoint(bp_rel, bp_Y, bp_brk, nb, spill_rel, spill_Y, spill_brk)
             spill = False
         if k - nd >= 0:
             s2 = (k - nd) % (nd + 1)
             rel = rem + ring_e[s2]
             brk = ring_s[s2] == s and ring_r[s2] == BRAKE[d]
             if rel < period:
-                bp_rel[nb] = rel
-                bp_Y[nb] = ring[s2]
-                bp_brk[nb] = brk
-                nb += 1
+                nb = _breakpoint(bp_rel, bp_Y, bp_brk, nb, rel, ring[s2], brk)
             else:
-                spill = True
-                spill_rel = rel - period
-                spill_Y = ring[s2]
-                spill_brk = brk
-        done = False
-        pos = 0.0
-        for i in range(nb + 1):
-            end = bp_rel[i] if i < nb else period
-            if end - pos > 0.0:
-                n0 = trk[TK_NIMPACT]
-                nrec = _valve_advance(y, Ycur, vs, tv, q, end - pos, h, A, b, trk, rec, nrec, t + pos)
-                if trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == dsign:
-                    touched = True
-                if not hit and trk[TK_NIMPACT] > n0 and trk[TK_IMPSTOP] == dsign:
-                    if reached:     # the switch was seen first: the arrival is this impact
-                        vfinal, t_arr = abs(trk[TK_IMPV]), trk[TK_IMPT]
-                    else:
-                        vfinal, t_arr, reb, vmax = _sampled_arrival(trk, y, dsign, x_hi if d == 0 else x_lo)
-                    reached = hit = True
-                    done = last and hold <= 0.0
-                    if done:
-                        break
-            if i < nb:
-                Ycur = bp_Y[i]
-                if bp_brk[i] and t_brake < 0.0:
-                    t_brake = t + bp_rel[i] - t_start
-                    x_brake = y[X]
-            pos = end
+                spill, spill_rel, spill_Y, spill_brk = True, rel - period, ring[s2], brk
+        nrec, Ycur, touched, arr, brake, done = _plant_period(
+            y, vs, tv, q, h, A, b, trk, rec, nrec, t, period, (nb, bp_rel, bp_Y, bp_brk), dsign,
+            x_hi if d == 0 else x_lo, Ycur, (reached, hit, vfinal, t_arr, reb, vmax), (t_brake, x_brake), t_start,
+            last and hold <= 0.0)
+        reached, hit, vfinal, t_arr, reb, vmax = arr
+        t_brake, x_brake = brake
         k += 1
         if done:
             break             # the last stroke ends at its arrival

@@ -5,15 +5,13 @@ Private: :mod:`plant.simulate` is the public face (plant._kernels names the driv
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numba import njit, prange
 
 from . import valve as VALVE
 from ._track import new_track, note_impact, record, region_of, track, write_metrics
-from ._events import breaks_away, cushion_edge, into_stop, land, stops_moving
-from ._fixed import _kept, advance, at_edge, at_rest, erk_step, hit_stop, locate_breakaway
+from ._events import land
+from ._fixed import advance, contact_event, erk_step
 from ._event_mode import _cross_surface
 from .layout import NSTATE, RECW, TK_IMPMAX, TK_NIMPACT, TK_REBOUND, V, X
 
@@ -54,7 +52,6 @@ def stroke_timed(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
     W = (A, b, K, ytmp)        # the work arrays: tableau, stage derivatives, a stage's state
     yn = np.empty(NSTATE)
     yc = np.empty(NSTATE)
-    box = np.empty(1)
     vs = VALVE.new_valve(valve0)
     t = 0.0
     trk = new_track(dsign, y)
@@ -107,23 +104,14 @@ def stroke_timed(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
                 reached = True
                 vfinal = abs(y[V])
                 note_impact(trk, y[V], t, dsign)
-        elif into_stop(yn, q):
-            t += hit_stop(y, yn, u, q, hs, t, trk, W, yc)
-            events += 1
-        elif not math.isnan(cushion_edge(y, yn, q)):
-            t += at_edge(y, u, q, hs, cushion_edge(y, yn, q), W, yc)
-            events += 1
-        elif breaks_away(y, yn, q) and _kept(box, locate_breakaway(y, u, q, hs, W, yc)) > 0.0:
-            land(y, yc)
-            t += box[0]
-            events += 1
-        elif stops_moving(y, yn, q):
-            t += at_rest(y, u, q, hs, W, yc)
-            events += 1
         else:
-            for j in range(NSTATE):
-                y[j] = yn[j]
-            t += hs
+            dt, ev = contact_event(y, yn, u, q, hs, t, trk, W, yc)
+            if ev > 0:
+                t += dt
+                events += 1
+            else:
+                land(y, yn)
+                t += hs
         track(y, t, trk)
         nrec = record(rec, nrec, t, y, u)
     nimpact = trk[TK_NIMPACT]
