@@ -33,7 +33,7 @@ from numba import njit, prange
 from . import valve as VALVE
 from ._events import (EQUILIBRIUM, _settled, _stiction_margin, breaks_away, cushion_edge, into_stop, make_events,
                       stops_moving)
-from ._track import new_track, note_impact, record, region_of, track, write_metrics
+from ._track import entered, hold_track, new_track, record, region_of, surface_between, track, write_metrics
 from .integrate import Tableau, make_crossing_locator, make_level_locator
 from .layout import (_A1, _A2, _ALPHA, _FRIC, _K, _KR, _L, _P, _PA, _PM, _R, _TA, _TM, _X01, _X02, AL_BUDGET,
                      AL_EVENTS, AL_H, AL_NREC, AL_REACHED, AL_REGION, AL_STALL, AL_STEPS, AL_T, AL_TBRAKE,
@@ -519,12 +519,7 @@ def _apply(y, yn, u, hs, q, surf, ymap, term_region, brake_region, dsign, W, yc,
         ls[AL_EVENTS] += 1.0
         VALVE.command(vs, t, ymap[region], q)
     elif rn != region:
-        if rn > region:
-            target = surf[region]
-            newr = region + 1
-        else:
-            target = surf[region - 1]
-            newr = region - 1
+        target, newr = surface_between(surf, region, rn)
         s = locate_crossing(y, u, q, hs, X, V, target, W, yc)
         zero_run = zero_run + 1 if s == 0.0 else 0
         if s > 0.0:
@@ -536,13 +531,11 @@ def _apply(y, yn, u, hs, q, surf, ymap, term_region, brake_region, dsign, W, yc,
         region = newr
         ls[AL_EVENTS] += 1.0
         VALVE.command(vs, t, ymap[region], q)
-        if region == brake_region and ls[AL_TBRAKE] < 0.0 and surf[region] > surf[region - 1]:
-            ls[AL_TBRAKE] = t
-            ls[AL_XBRAKE] = target
-        if region == term_region:
+        ls[AL_TBRAKE], ls[AL_XBRAKE], arrived, vfinal = entered(region, t, y, trk, surf, brake_region, term_region,
+                                                                 dsign, ls[AL_TBRAKE], ls[AL_XBRAKE])
+        if arrived:
             ls[AL_REACHED] = 1.0
-            ls[AL_VFINAL] = abs(y[V])
-            note_impact(trk, y[V], t, dsign)
+            ls[AL_VFINAL] = vfinal
     else:
         s, ev = physical_event(y, yn, u, q, hs, W, yc, trk, t, stall)
         stall = stall + 1 if ev == 1 and s == 0.0 else 0
@@ -659,9 +652,7 @@ def _finish(y, q, ymap, term_region, dsign, rtol, hold, latch, timed, A, b, E, m
     if reached:
         y[V] = 0.0
         if hold > 0.0:
-            post = new_track(dsign, y)
-            post[TK_NIMPACT] = nimpact
-            post[TK_IMPMAX] = impmax
+            post = hold_track(dsign, y, nimpact, impmax)
             late = latch if latch < hold else hold
             if not timed:
                 # the paper's valve: the sampled controller that sees the arrival ``latch`` late

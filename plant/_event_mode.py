@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from ._track import new_track, note_impact, record, region_of, track, write_metrics
+from ._track import entered, new_track, record, region_of, surface_between, track, write_metrics
 from ._events import REFINE_SUB, land, near_reversal, reverses
 from ._fixed import _hold_after, contact_event, erk_step, locate_crossing, reversal_cut
 from .layout import (NRESUME, NSTATE, NTRACK, RECW, RS_EVENTS, RS_ON, RS_REGION, RS_STEPS, RS_TBRAKE, RS_XBRAKE,
@@ -80,12 +80,7 @@ def _branch_out(jw, w, y, yn, Y, q, hs, t, surf, region, branch_to, zero_run, tr
 def _cross_surface(y, Y, q, hs, surf, region, rn, W, yc):
     """The step from ``y`` leaves ``region`` towards ``rn``: it ends on the surface between them
     (the valve switches there).  Returns (time taken, the new region)."""
-    if rn > region:
-        target = surf[region]
-        newr = region + 1
-    else:
-        target = surf[region - 1]
-        newr = region - 1
+    target, newr = surface_between(surf, region, rn)
     s = locate_crossing(y, Y, q, hs, X, V, target, W, yc)
     yc[X] = target
     land(y, yc)
@@ -176,13 +171,8 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
                 ylast = Y
             t += s
             events += 1
-            if region == brake_region and t_brake < 0.0 and surf[region] > surf[region - 1]:
-                t_brake = t
-                x_brake = y[X]
-            if region == term_region:
-                reached = True
-                vfinal = abs(y[V])
-                note_impact(trk, y[V], t, dsign)
+            t_brake, x_brake, reached, vfinal = entered(region, t, y, trk, surf, brake_region, term_region, dsign,
+                                                        t_brake, x_brake)
         else:
             dt, ev = contact_event(y, yn, Y, q, hs, t, trk, W, yc)
             if ev > 0:

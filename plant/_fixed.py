@@ -10,7 +10,7 @@ import math
 import numpy as np
 from numba import njit
 
-from ._track import new_track, record, track
+from ._track import hold_track, record, track
 from ._events import (REFINE_SUB, _settled, breaks_away, cushion_edge, into_stop, land, make_events, near_reversal,
                       reverses, stops_moving)
 from .integrate import make_crossing_locator, make_level_locator, make_switched_erk_step
@@ -161,9 +161,7 @@ def _hold_after(y, ylast, Yhold, q, hold, latch, h, A, b, rec, nrec, t, dsign, n
     ``latch`` of them the valve ``ylast`` the piston arrived with, a sampled controller seeing the
     arrival only at its next scan), every impact on either stop counted.  Returns (impacts, largest
     impact [m/s], largest travel back from the cap [m], the window's end, the record count)."""
-    post = new_track(dsign, y)
-    post[TK_NIMPACT] = nimpact
-    post[TK_IMPMAX] = impmax
+    post = hold_track(dsign, y, nimpact, impmax)
     late = latch if latch < hold else hold
     if late > 0.0:
         nrec = advance(y, ylast, q, late, h, A, b, post, rec, nrec, t)

@@ -9,7 +9,7 @@ import numpy as np
 from numba import njit, prange
 
 from . import valve as VALVE
-from ._track import new_track, note_impact, record, region_of, track, write_metrics
+from ._track import entered, hold_track, new_track, record, region_of, track, write_metrics
 from ._events import land
 from ._fixed import advance, contact_event, erk_step
 from ._event_mode import _cross_surface
@@ -97,13 +97,8 @@ def stroke_timed(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
             events += 1
             VALVE.command(vs, t, ymap[region], q)
             tb = -1.0
-            if region == brake_region and t_brake < 0.0 and surf[region] > surf[region - 1]:
-                t_brake = t
-                x_brake = y[X]
-            if region == term_region:
-                reached = True
-                vfinal = abs(y[V])
-                note_impact(trk, y[V], t, dsign)
+            t_brake, x_brake, reached, vfinal = entered(region, t, y, trk, surf, brake_region, term_region, dsign,
+                                                        t_brake, x_brake)
         else:
             dt, ev = contact_event(y, yn, u, q, hs, t, trk, W, yc)
             if ev > 0:
@@ -121,9 +116,7 @@ def stroke_timed(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
     if reached:
         y[V] = 0.0
         if hold > 0.0:
-            post = new_track(dsign, y)
-            post[TK_NIMPACT] = nimpact
-            post[TK_IMPMAX] = impmax
+            post = hold_track(dsign, y, nimpact, impmax)
             # the controller that sees the arrival ``latch`` late commands positioning then
             late = latch if latch < hold else hold
             if late > 0.0:

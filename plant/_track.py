@@ -102,3 +102,38 @@ def write_metrics(met, reached, vfinal, t_end, t_brake, x_brake, steps, events, 
     met[M_IMPMAX] = impmax
     met[M_BACK] = back
     met[M_TWINDOW] = t_window
+
+
+@njit(cache=True, error_model="numpy")
+def surface_between(surf, region, rn):
+    """The switching surface between ``region`` and its neighbour towards ``rn``: (its position,
+    the region beyond it)."""
+    if rn > region:
+        return surf[region], region + 1
+    return surf[region - 1], region - 1
+
+
+@njit(cache=True, error_model="numpy")
+def entered(region, t, y, trk, surf, brake_region, term_region, dsign, t_brake, x_brake):
+    """A switching crossing into ``region`` at t, the piston at y: the braking start where it
+    enters a non-empty braking region the first time, the arrival where it enters the terminal
+    region (its impact noted in ``trk``).  Returns (t_brake, x_brake, arrived, final velocity or
+    nan)."""
+    if region == brake_region and t_brake < 0.0 and surf[region] > surf[region - 1]:
+        t_brake = t
+        x_brake = y[X]
+    if region == term_region:
+        vfinal = abs(y[V])
+        note_impact(trk, y[V], t, dsign)
+        return t_brake, x_brake, True, vfinal
+    return t_brake, x_brake, False, np.nan
+
+
+@njit(cache=True, error_model="numpy")
+def hold_track(dsign, y, nimpact, impmax):
+    """The tracking row of the hold after an arrival: new from the arrival's state, counting on
+    from the stroke's impacts."""
+    post = new_track(dsign, y)
+    post[TK_NIMPACT] = nimpact
+    post[TK_IMPMAX] = impmax
+    return post

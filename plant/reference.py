@@ -21,6 +21,72 @@ _ATOL = np.array([1e-3, 1e-8, 1e-3, 1e-8, 1e-12, 1e-12, 1e-14, 1e-14, 1e-14, 1e-
 # (friction: the stick event below; the breakaway needs none, the friction force is continuous there)
 
 
+def _rhs(params, q, Y, vs, rhs_api, out):
+    """The right-hand side of one piece: the valve's schedule (``vs``) at every instant, else the
+    valve ``Y`` held; the compiled scalar function or the public array one (``rhs_api``)."""
+    if vs is not None:
+        from . import valve as VALVE
+
+        def fun(tt, yy):
+            derivs(yy, VALVE.position_at(vs, tt), q, out, 0)
+            return out.copy()
+    elif rhs_api == "compiled":
+        def fun(_t, yy):
+            derivs(yy, Y, q, out, 0)
+            return out.copy()
+    else:
+        from .model import rhs as rhs_numpy
+
+        def fun(_t, yy):
+            return rhs_numpy(yy, Y, params)
+    return fun
+
+
+def _level(ix, level, direction):
+    """A terminal solve_ivp event: component ``ix`` crossing ``level`` (``direction`` as scipy's)."""
+    ev = (lambda _t, yy: yy[ix] - level)
+    ev.terminal, ev.direction = True, direction
+    return ev
+
+
+def _piece_events(surf, region, q, y, stops, friction) -> tuple[list, list]:
+    """The events that end a piece from y in ``region``: the surfaces either side, the cushions'
+    edges (the exhaust area changes there), the stops, and with friction the velocity passing
+    zero (the piston stops, and stiction may hold it).  Returns (events, what each one is:
+    (kind, direction, position))."""
+    events, kinds = [], []
+    if region < surf.shape[0]:
+        events.append(_level(X, surf[region], 1.0))
+        kinds.append(("surface", +1, surf[region]))
+    if region > 0:
+        events.append(_level(X, surf[region - 1], -1.0))
+        kinds.append(("surface", -1, surf[region - 1]))
+    x_lo, x_hi = stops
+    for xc in (q[_XC1], q[_XC2]):
+        if x_lo < xc < x_hi and abs(y[X] - xc) > 1e-12:
+            events.append(_level(X, xc, 0.0))
+            kinds.append(("cushion", 0, xc))
+    for stop, d in ((x_lo, -1.0), (x_hi, 1.0)):
+        if any(k[0] == "surface" and k[2] == stop and k[1] == d for k in kinds):
+            continue
+        # offset by a hair: a piston resting on the stop keeps x - stop exactly 0, which
+        # solve_ivp would report as a crossing at every restart
+        events.append(_level(X, stop + d * 1e-12, d))
+        kinds.append(("stop", int(d), stop))
+    if friction and y[V] != 0.0:
+        events.append(_level(V, 0.0, -math.copysign(1.0, y[V])))
+        kinds.append(("stick", 0, 0.0))
+    return events, kinds
+
+
+def _rebound(sol, dsign, umax, rebound) -> tuple[float, float]:
+    """The largest travel back so far over the dense output of a piece: (rebound, furthest)."""
+    ts = np.linspace(sol.t[0], sol.t[-1], max(2, int((sol.t[-1] - sol.t[0]) / 1e-4)))
+    xs = sol.sol(ts)[X] * dsign
+    run = np.maximum.accumulate(np.maximum(xs, umax))
+    return max(rebound, float(np.max(run - xs))), float(run[-1])
+
+
 def reference_stroke(params: CylinderParams, x1: float, x2: float, direction: str = "extend", *,
                      rtol: float = 1e-9, t_max: float = 5.0, method: str = "DOP853",
                      rhs_api: str = "compiled") -> dict:
@@ -32,24 +98,17 @@ def reference_stroke(params: CylinderParams, x1: float, x2: float, direction: st
     """
     if rhs_api not in ("compiled", "numpy"):
         raise ValueError(f"rhs_api must be 'compiled' or 'numpy', got {rhs_api!r}")
-    from .model import rhs as rhs_numpy
     params.validate()
     params.validate_coordinates(direction, x1, x2)
     q = params.to_vector()
-    Q = q[None, :]
-    surf, ymap, term_region, brake_region, dsign, _ = _switching(direction, Q, np.array([x1]), np.array([x2]))
+    surf, ymap, term_region, brake_region, dsign, _ = _switching(direction, q[None, :], np.array([x1]),
+                                                                 np.array([x2]))
     surf = surf[0]
-    x_lo, x_hi = params.x_start, params.x_end
     y = initial_state(params, direction)
     region = int(np.sum(surf <= y[X]))
     out = np.empty(NSTATE)
-    t = 0.0
-    umax = dsign * y[X]
-    rebound = 0.0
-    t_brake = math.nan
-    nfev = 0
-    reached = False
-    v_final = math.nan
+    t, nfev, umax, rebound = 0.0, 0, dsign * y[X], 0.0
+    t_brake, reached, v_final = math.nan, False, math.nan
     vs = None
     if params.valve_timed:
         # the valve's own schedule (plant.valve): the controller commands at each crossing, the
@@ -59,69 +118,16 @@ def reference_stroke(params: CylinderParams, x1: float, x2: float, direction: st
         vs = VALVE.new_valve(1.0 if direction == "extend" else 0.0)   # the other direction's positioning
         VALVE.command(vs, 0.0, float(ymap[region]), q)
     while t < t_max:
-        Y = float(ymap[region])
         t_seg = t_max
         if vs is not None:
             VALVE.update(vs, t, q)
             t_seg = min(t_max, VALVE.next_break(vs, t))
-
-        if vs is not None:
-            def fun(tt, yy, vs=vs):
-                derivs(yy, VALVE.position_at(vs, tt), q, out, 0)
-                return out.copy()
-        elif rhs_api == "compiled":
-            def fun(_t, yy, Y=Y):
-                derivs(yy, Y, q, out, 0)
-                return out.copy()
-        else:
-            def fun(_t, yy, Y=Y):
-                return rhs_numpy(yy, Y, params)
-
-        events = []
-        kinds = []
-        if region < surf.shape[0]:
-            up = surf[region]
-            ev = (lambda _t, yy, s=up: yy[X] - s)
-            ev.terminal, ev.direction = True, 1.0
-            events.append(ev)
-            kinds.append(("surface", +1, up))
-        if region > 0:
-            dn = surf[region - 1]
-            ev = (lambda _t, yy, s=dn: yy[X] - s)
-            ev.terminal, ev.direction = True, -1.0
-            events.append(ev)
-            kinds.append(("surface", -1, dn))
-        for xc in (q[_XC1], q[_XC2]):          # a cushion's edge: the exhaust area changes there
-            if x_lo < xc < x_hi:
-                ev = (lambda _t, yy, s=xc: yy[X] - s)
-                ev.terminal, ev.direction = True, 0.0
-                if abs(y[X] - xc) > 1e-12:
-                    events.append(ev)
-                    kinds.append(("cushion", 0, xc))
-        for stop, d in ((x_lo, -1.0), (x_hi, 1.0)):
-            if any(k[0] == "surface" and k[2] == stop and k[1] == d for k in kinds):
-                continue
-            # offset by a hair: a piston resting on the stop keeps x - stop exactly 0, which
-            # solve_ivp would report as a crossing at every restart
-            ev = (lambda _t, yy, s=stop + d * 1e-12: yy[X] - s)
-            ev.terminal, ev.direction = True, d
-            events.append(ev)
-            kinds.append(("stop", int(d), stop))
-        if params.friction and y[V] != 0.0:
-            # the velocity passing zero: the piston stops, and stiction may hold it
-            ev = (lambda _t, yy: yy[V])
-            ev.terminal, ev.direction = True, -math.copysign(1.0, y[V])
-            events.append(ev)
-            kinds.append(("stick", 0, 0.0))
+        fun = _rhs(params, q, float(ymap[region]), vs, rhs_api, out)
+        events, kinds = _piece_events(surf, region, q, y, (params.x_start, params.x_end), params.friction)
         sol = solve_ivp(fun, (t, t_seg), y, method=method, rtol=rtol, atol=_ATOL, events=events,
                         dense_output=True)
         nfev += sol.nfev
-        # rebound over the dense output of this piece
-        ts = np.linspace(sol.t[0], sol.t[-1], max(2, int((sol.t[-1] - sol.t[0]) / 1e-4)))
-        xs = sol.sol(ts)[X] * dsign
-        run = np.maximum.accumulate(np.maximum(xs, umax))
-        rebound = max(rebound, float(np.max(run - xs)))
-        umax = float(run[-1])
+        rebound, umax = _rebound(sol, dsign, umax, rebound)
         hit = [(i, te[0]) for i, te in enumerate(sol.t_events) if len(te)]
         if not hit:
             t = sol.t[-1]
@@ -136,12 +142,10 @@ def reference_stroke(params: CylinderParams, x1: float, x2: float, direction: st
         if kind == "stick":
             y[V] = 0.0
             continue
-        if kind == "cushion":
-            y[X] = s
-            continue
         y[X] = s
         if kind == "stop":
             y[V] = 0.0
+        if kind != "surface":          # a cushion's edge or a stop: the piece goes on from there
             continue
         region += 1 if d > 0 else -1
         if vs is not None:
@@ -149,8 +153,7 @@ def reference_stroke(params: CylinderParams, x1: float, x2: float, direction: st
         if region == brake_region and math.isnan(t_brake):
             t_brake = t
         if region == term_region:
-            reached = True
-            v_final = abs(y[V])
+            reached, v_final = True, abs(y[V])
             break
     return {"final_velocity": v_final, "rebound": rebound, "stroke_time": t,
             "braking_start_time": t_brake, "reached": reached, "nfev": nfev}

@@ -380,18 +380,17 @@ def simulate_strokes(
                                  f"fixed-step method ({', '.join(TABLEAUS)}) with a controller")
         return _simulate_adaptive(params, x1, x2, direction, solver, options, y0=y0, valve0=valve0,
                                   progress=progress)
-    one = options.for_fixed_step(solver.method)
     tab = get_tableau(solver.method)
     plist, Q, x1, x2, Y0 = _prepare(params, x1, x2, direction, y0)
     n = Q.shape[0]
-    if options.per_stroke:     # one value for the batch (for_fixed_step refused several), of the right length
-        options.arrays(n)
+    options.arrays(n)          # each option one value or one a stroke
+    one = options.for_fixed_step(solver.method)
     if controller is not None and controller.compensate and (controller.tau_on is None or controller.tau_off is None) \
             and len({(p.tau_on, p.tau_off, p.valve) for p in plist}) > 1:
         raise ParameterError("a compensating controller over cylinders with different valves: give its tau_on and "
                              "tau_off (what it is told), or simulate them apart")
-    surf, ymap, term_region, brake_region, dsign, _ = _switching(direction, Q, x1, x2)
-    maps = _Maps(direction, ymap, term_region, brake_region, dsign)
+    surf, *rows, _ = _switching(direction, Q, x1, x2)
+    maps = _Maps(direction, *rows)
     surf = np.ascontiguousarray(surf)
     if controller is not None:
         controller.validate()
@@ -412,26 +411,37 @@ def simulate_strokes(
         contiguous = sl.size == 0 or sl[-1] - sl[0] == sl.size - 1
         part = slice(int(sl[0]), int(sl[-1]) + 1) if contiguous else sl
         yw, met = W.Y[part], W.MET[part]
-        if controller is None and timed:
-            K.batch_timed(yw, Q[part], surf[part], ymap, term_region, brake_region, dsign, solver.h, solver.t_max,
-                          one.hold, one.latch, v0[part].copy(), tab.A, tab.b, met)
-        elif controller is None:
-            K.batch_event(yw, Q[part], surf[part], ymap, term_region, brake_region, dsign, solver.h, solver.t_max,
-                          one.hold, one.latch, tab.A, tab.b, met, W.T0[part], W.TRK0[part], W.RS0[part])
-        else:
-            d = DIRECTIONS.index(direction)
-            surf2 = np.zeros((yw.shape[0], 2, 3))
-            surf2[:, d] = surf[part]
-            ym2, term2, brake2 = _sampled_maps()
-            K.batch_sampled(yw, Q[part], surf2, ym2, term2, brake2, d, one.hold,
-                            controller.period, controller.delay, controller.position_resolution,
-                            v0[part].copy(), solver.h, solver.t_max, tab.A, tab.b, met, yw,
-                            controller.comp_vector(plist[0]))
+        driver = "sampled" if controller is not None else "timed" if timed else "event"
+        _fixed_chunk(driver, part, (Q, surf, maps, v0), (solver, one, tab), controller, (yw, met, W), plist[0])
         if not contiguous:   # fancy indexing ran on copies
             W.Y[part], W.MET[part] = yw, met
         if progress is not None:
             progress(sl.size)
     return StrokeBatch(direction, x1, x2, W.MET, Y0, W.Y, plist)
+
+
+def _fixed_chunk(driver, part, batch, how, controller, out, first_params) -> None:
+    """One chunk ``part`` of a fixed-step batch through its driver (``"event"``, ``"timed"`` or
+    ``"sampled"``): ``batch = (Q, surf, maps, v0)``, ``how = (solver, options, tableau)``, the
+    results into ``out = (Y, MET, work)`` (the chunk's rows of the states and metrics)."""
+    Q, surf, maps, v0 = batch
+    solver, one, tab = how
+    yw, met, W = out
+    if driver == "timed":
+        K.batch_timed(yw, Q[part], surf[part], maps.ymap, maps.term_region, maps.brake_region, maps.dsign, solver.h,
+                      solver.t_max, one.hold, one.latch, v0[part].copy(), tab.A, tab.b, met)
+    elif driver == "event":
+        K.batch_event(yw, Q[part], surf[part], maps.ymap, maps.term_region, maps.brake_region, maps.dsign, solver.h,
+                      solver.t_max, one.hold, one.latch, tab.A, tab.b, met, W.T0[part], W.TRK0[part], W.RS0[part])
+    else:
+        d = DIRECTIONS.index(maps.direction)
+        surf2 = np.zeros((yw.shape[0], 2, 3))
+        surf2[:, d] = surf[part]
+        ym2, term2, brake2 = _sampled_maps()
+        K.batch_sampled(yw, Q[part], surf2, ym2, term2, brake2, d, one.hold,
+                        controller.period, controller.delay, controller.position_resolution,
+                        v0[part].copy(), solver.h, solver.t_max, tab.A, tab.b, met, yw,
+                        controller.comp_vector(first_params))
 
 
 @dataclass(frozen=True)
@@ -750,6 +760,7 @@ def simulate_stroke(
     if solver.adaptive:
         raise ParameterError(f"a recorded stroke runs a fixed-step method ({', '.join(TABLEAUS)}), not "
                              f"{solver.method!r}: record=False for the adaptive one")
+    options.arrays(1)
     one = options.for_fixed_step(solver.method)
     tab = get_tableau(solver.method)
     params.validate()

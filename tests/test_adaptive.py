@@ -263,7 +263,8 @@ def test_strokes_sharing_their_start_are_the_same_bits_as_alone(params, opts):
     x1 = np.concatenate([rng.uniform(lo, hi, 6), rng.uniform(lo + 0.85 * (hi - lo), hi, 12), [hi, hi]])
     x2 = np.where(rng.random(x1.size) < 0.6, params.x_end, np.minimum(x1 + rng.uniform(0, 0.03, x1.size), params.x_end))
     P = [params if i % 3 else other for i in range(x1.size)]
-    kw = dict(solver=Solver("dopri5", rtol=1e-8, chunk=7), options=StrokeOptions(**({"hold": 0.0, "latch": 0.0} | opts)))
+    kw = dict(solver=Solver("dopri5", rtol=1e-8, chunk=7),
+              options=StrokeOptions(**({"hold": 0.0, "latch": 0.0} | opts)))
     for direction, y0 in (("extend", None), ("retract", None), ("retract", "cycle")):
         a, b = (x1, x2) if direction == "extend" else (params.L - x1, params.L - x2)
         if y0 == "cycle":

@@ -61,8 +61,8 @@ def test_bisect_by_groups_gives_each_groups_extreme_bit_for_bit_for_fewer_evalua
 def test_one_cylinder_is_the_batchs_case():
     """A cylinder searched alone and in a batch of others: the same numbers."""
     ps = [CylinderParams().replace(m=m) for m in (30.0, 45.0, 60.0)]
-    run = cliff.Strokes(lambda P, X1, X2, d, Y0, hold, latch, k, **kw: simulate_strokes(P, X1, X2, d, y0=Y0,
-                                                                                        options=StrokeOptions(hold=hold, latch=latch)))
+    run = cliff.Strokes(lambda P, X1, X2, d, Y0, hold, latch, k, **kw: simulate_strokes(
+        P, X1, X2, d, y0=Y0, options=StrokeOptions(hold=hold, latch=latch)))
     many = cliff.search(cliff.Braking(ps, "extend"), run, target_velocity=0.03, resolution=1e-5)
     one = cliff.search(cliff.Braking(ps[1:2], "extend"), run, target_velocity=0.03, resolution=1e-5)
     assert many.u_crit[1] == one.u_crit[0] and many.u_target[1] == one.u_target[0] and many.vmax[1] == one.vmax[0]

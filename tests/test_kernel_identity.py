@@ -124,15 +124,17 @@ def _parts():
                                                                         options=StrokeOptions(hold=0.3, latch=1e-3)))
     # adaptive dopri5: shared groups, per-stroke options, turn_back, impacts_only
     n = x1s.size
+    per = StrokeOptions(hold=np.where(np.arange(n) % 2, 0.3, 0.0), latch=1.2e-3,
+                        turn_back=np.where(np.arange(n) % 3 == 0, 0.02, 0.0), impacts_only=np.arange(n) % 4 == 1)
     parts["adaptive-shared"] = lambda: _batch(simulate_strokes(P["paper"], x1s, 0.385, "extend",
-                                                               solver=Solver("dopri5", rtol=1e-8),
-                                                               options=StrokeOptions(hold=np.where(np.arange(n) % 2, 0.3, 0.0), latch=1.2e-3, turn_back=np.where(np.arange(n) % 3 == 0, 0.02, 0.0), impacts_only=np.arange(n) % 4 == 1)))
+                                                               solver=Solver("dopri5", rtol=1e-8), options=per))
     parts["adaptive-plants"] = lambda: _batch(simulate_strokes(plist, ext1, ext2, "extend",
                                                                solver=Solver("dopri5", rtol=1e-7),
                                                                options=StrokeOptions(hold=0.3)))
     parts["adaptive-plants-retract"] = lambda: _batch(simulate_strokes(plist, ret1, ret2, "retract",
                                                                        solver=Solver("dopri5", rtol=1e-6),
-                                                                       options=StrokeOptions(hold=0.2, turn_back=0.01, impacts_only=True)))
+                                                                       options=StrokeOptions(hold=0.2, turn_back=0.01,
+                                                                                             impacts_only=True)))
     # sampled controller, strokes: plain and compensating
     parts["sampled-strokes"] = lambda: _batch(simulate_strokes(plist, ext1, ext2, "extend", solver=Solver(h=1e-4),
                                                                options=StrokeOptions(hold=0.3), controller=sc))

@@ -22,7 +22,7 @@ from typing import Callable
 import numpy as np
 
 import plant
-from plant import CylinderParams, ParameterError, Solver, StrokeOptions
+from plant import CylinderParams, ParameterError
 
 __all__ = [
     "METHODS",
@@ -77,7 +77,7 @@ def nelder_mead(params: CylinderParams, direction: str = "extend", x0=(0.355, 0.
             params.validate_coordinates(direction, a, b)
         except ParameterError:
             return 10.0
-        r = plant.simulate_strokes(params, a, b, direction, solver=Solver(h=h, t_max=t_max))
+        r = plant.simulate_strokes(params, a, b, direction, solver=plant.Solver(h=h, t_max=t_max))
         v = float(r.final_velocity[0])
         val = v if r.reached[0] else 10.0
         history.append((a, b, val))
@@ -90,7 +90,7 @@ def nelder_mead(params: CylinderParams, direction: str = "extend", x0=(0.355, 0.
                    options={"maxiter": maxiter, "xatol": xatol, "fatol": fatol,
                             "initial_simplex": _simplex(params, direction, x0)})
     a, b = float(res.x[0]), float(res.x[1])
-    final = plant.simulate_strokes(params, a, b, direction, solver=Solver(h=h, t_max=t_max))
+    final = plant.simulate_strokes(params, a, b, direction, solver=plant.Solver(h=h, t_max=t_max))
     return NelderMeadResult(a, b, float(final.final_velocity[0]), float(final.rebound[0]),
                             float(final.stroke_time[0]), int(res.nfev), bool(res.success),
                             str(res.message), history)
@@ -156,7 +156,7 @@ def grid_surface(params: CylinderParams, x1_values, x2_values, direction: str = 
     RB = np.full(X1.shape, np.nan)
     RE = np.zeros(X1.shape, dtype=bool)
     if np.any(feas):
-        b = plant.simulate_strokes(params, X1[feas], X2[feas], direction, solver=Solver(h=h, t_max=t_max),
+        b = plant.simulate_strokes(params, X1[feas], X2[feas], direction, solver=plant.Solver(h=h, t_max=t_max),
                                    progress=progress)
         V[feas] = np.where(b.reached, b.final_velocity, np.nan)
         RB[feas] = b.rebound
@@ -205,15 +205,15 @@ def critical_braking(params: CylinderParams, direction: str = "extend", *,
     from tools import cliff
 
     def simulate(P, X1, X2, direction_, Y0, hold, latch, k_, **_):   # rk4: every stroke in full
-        return plant.simulate_strokes(P, X1, X2, direction_, solver=Solver(h=h, t_max=t_max),
-                                      options=StrokeOptions(hold=hold, latch=latch), y0=Y0)
+        return plant.simulate_strokes(P, X1, X2, direction_, solver=plant.Solver(h=h, t_max=t_max),
+                                      options=plant.StrokeOptions(hold=hold, latch=latch), y0=Y0)
 
     st = cliff.Strokes(simulate, progress)
     d = cliff.Braking([params], direction)
     c = cliff.search(d, st, target_velocity=target_velocity, resolution=resolution, k=k,
                      settings=cliff.SearchSettings(scan_fraction=1.0, scan_points=scan_points,
                                                    target_resolution=resolution / 10, trace=True))
-    fin = plant.simulate_strokes(params, d.x1(c.u_target), d.far, direction, solver=Solver(h=h, t_max=t_max))
+    fin = plant.simulate_strokes(params, d.x1(c.u_target), d.far, direction, solver=plant.Solver(h=h, t_max=t_max))
     u, ok, v = c.samples[0]
     u, first = np.unique(u, return_index=True)      # each braking start once, in order
     return CriticalResult(direction, float(d.x1(c.u_crit)[0]), float(d.x1(c.u_target)[0]), float(d.far[0]),
