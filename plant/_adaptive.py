@@ -37,11 +37,12 @@ from ._track import entered, hold_track, new_track, record, region_of, surface_b
 from .integrate import Tableau, make_crossing_locator, make_level_locator
 from .layout import (_A1, _A2, _ALPHA, _FRIC, _K, _KR, _L, _P, _PA, _PM, _R, _TA, _TM, _X01, _X02, AL_BUDGET,
                      AL_EVENTS, AL_H, AL_NREC, AL_REACHED, AL_REGION, AL_STALL, AL_STEPS, AL_T, AL_TBRAKE,
-                     AL_VFINAL, AL_XBRAKE, AL_YLAST, AL_ZERO, MAI, MSI, MSO, MVE, NALOOP, NPHYS, NSTATE, NTRACK, P1,
-                     P2, RECW, T1, T2, TK_DSIGN, TK_IMPMAX, TK_NIMPACT, TK_REBOUND, X, V)
+                     AL_VFINAL, AL_XBRAKE, AL_YLAST, AL_ZERO, MAI, MSI, MSO, MVE, NALOOP, NPHYS, NSTATE, NTRACK,
+                     OP_HOLD, OP_IMPACTS_ONLY, OP_LATCH, OP_TURN_BACK, P1, P2, RECW, T1, T2, TK_DSIGN, TK_IMPMAX,
+                     TK_NIMPACT, TK_REBOUND, X, V)
 from .model import _wall_heat, derivs
 
-__all__ = ["DOPRI5", "METHODS", "H_MAX", "H_FIRST", "batch_adaptive", "stroke_adaptive"]
+__all__ = ["DOPRI5", "METHODS", "H_MAX", "H_FIRST", "batch_adaptive"]
 
 _t = lambda rows: np.array(rows, dtype=np.float64)  # noqa: E731
 
@@ -677,34 +678,20 @@ def _finish(y, q, ymap, term_region, dsign, rtol, hold, latch, timed, A, b, E, m
                   back, t_window)
 
 
-@njit(cache=True, error_model="numpy")
-def stroke_adaptive(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_max, hold, latch, valve0, timed,
-                    A, b, E, met, rec, hold_band, turn_back, impacts_only, hold_held):
-    """One stroke of :func:`plant._kernels.stroke_event` (``timed``: of ``stroke_timed``, the
-    valve ``valve0`` before it) with error-controlled steps; same metrics row (M_STEPS: the
-    accepted steps); ``hold_band``: the hold's :data:`HOLD_EQUILIBRIUM`; ``turn_back`` > 0: a
-    stroke that has travelled back that far [m] before arriving stops there, not arrived (the
-    metrics up to that instant); ``impacts_only``: the hold ends once the piston is
-    :func:`pinned` on its stop (its impacts are all there are; y is then left nan: no end state,
-    no air); ``hold_held``: the hold holds a chamber at its reservoir while the piston is
-    pressed on its stop (:func:`hold_chambers`)."""
-    ls = np.empty(NALOOP)
-    vs, trk = _begin(y, q, surf, ymap, term_region, brake_region, dsign, valve0, timed, ls, rec)
-    none = np.zeros(0, dtype=np.bool_)
-    _advance(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_max, A, b, E, ls, vs, trk, rec, turn_back,
-             np.empty((0, surf.shape[0])), np.empty(0), none, np.empty((0, NSTATE)), np.empty((0, NALOOP)),
-             np.empty((0, vs.shape[0])), np.empty((0, NTRACK)))
-    _finish(y, q, ymap, term_region, dsign, rtol, hold, latch, timed, A, b, E, met, rec, hold_band, impacts_only,
-            hold_held, ls, vs, trk)
-
-
 @njit(cache=True, parallel=True, error_model="numpy")
-def batch_adaptive(Y0, Q, SURF, ymap, term_region, brake_region, dsign, rtol, t_max, HOLD, LATCH, valve0, TIMED,
-                   A, b, E, MET, hold_band, TURNB, IMPO, hold_held, GSTART, GIDX):
+def batch_adaptive(Y0, Q, SURF, ymap, term_region, brake_region, dsign, rtol, t_max, OPT, valve0, TIMED, A, b, E, MET,
+                   hold_band, hold_held, GSTART, GIDX):
     """Strokes in groups (the strokes ``GIDX[GSTART[g]:GSTART[g + 1]]``, leader first: one
     cylinder, start state and valve; the module comment above): each group one after the other
-    on one thread, the groups in parallel.  HOLD, LATCH, TURNB (turn_back), IMPO (impacts_only):
-    each stroke's own.  Y0 rows become the end states."""
+    on one thread, the groups in parallel.  ``OPT[i]``: stroke i's options (plant.layout.OP_*:
+    hold, latch, turn_back, impacts_only).  Y0 rows become the end states.
+
+    Each stroke: :func:`_advance` to the arrival (a stroke that has travelled back
+    ``turn_back`` > 0 before arriving stops there, not arrived), then :func:`_finish`, the hold
+    and the metrics row (M_STEPS: the accepted steps; ``impacts_only``: the hold ends once the
+    piston is :func:`pinned` on its stop, y then left nan: no end state, no air); ``hold_band``:
+    the hold's :data:`HOLD_EQUILIBRIUM`; ``hold_held``: the hold holds a chamber at its reservoir
+    while the piston is pressed on its stop (:func:`hold_chambers`)."""
     rec = np.empty((0, RECW))
     for g in prange(GSTART.shape[0] - 1):
         a = GSTART[g]
@@ -724,7 +711,7 @@ def batch_adaptive(Y0, Q, SURF, ymap, term_region, brake_region, dsign, rtol, t_
             f = GIDX[a + 1 + j]
             for k in range(SURF.shape[1]):
                 fsurf[j, k] = SURF[f, k]
-            ftb[j] = TURNB[f]
+            ftb[j] = OPT[f, OP_TURN_BACK]
             for k in range(NSTATE):
                 fy[j, k] = Y0[f, k]
             vf, tf = _begin(fy[j], Q[f], SURF[f], ymap, term_region, brake_region, dsign, valve0[f], TIMED[f],
@@ -734,9 +721,9 @@ def batch_adaptive(Y0, Q, SURF, ymap, term_region, brake_region, dsign, rtol, t_
             # a follower that starts otherwise (its surfaces put it in another region) runs alone
             pend[j] = _same(fls[j], ls) and _same(vf, vs) and _same(tf, trk) and _same(fy[j], y)
         _advance(y, Q[i], SURF[i], ymap, term_region, brake_region, dsign, rtol, t_max, A, b, E, ls, vs, trk, rec,
-                 TURNB[i], fsurf, ftb, pend, fy, fls, fvs, ftrk)
-        _finish(y, Q[i], ymap, term_region, dsign, rtol, HOLD[i], LATCH[i], TIMED[i], A, b, E, MET[i], rec, hold_band,
-                IMPO[i], hold_held, ls, vs, trk)
+                 OPT[i, OP_TURN_BACK], fsurf, ftb, pend, fy, fls, fvs, ftrk)
+        _finish(y, Q[i], ymap, term_region, dsign, rtol, OPT[i, OP_HOLD], OPT[i, OP_LATCH], TIMED[i], A, b, E, MET[i],
+                rec, hold_band, OPT[i, OP_IMPACTS_ONLY] != 0.0, hold_held, ls, vs, trk)
         none = np.zeros(0, dtype=np.bool_)
         for j in range(m):
             f = GIDX[a + 1 + j]
@@ -747,7 +734,7 @@ def batch_adaptive(Y0, Q, SURF, ymap, term_region, brake_region, dsign, rtol, t_
             vsf = fvs[j].copy()
             tkf = ftrk[j].copy()
             _advance(yf, Q[f], SURF[f], ymap, term_region, brake_region, dsign, rtol, t_max, A, b, E, lsf, vsf, tkf,
-                     rec, TURNB[f], np.empty((0, SURF.shape[1])), np.empty(0), none, np.empty((0, NSTATE)),
+                     rec, OPT[f, OP_TURN_BACK], np.empty((0, SURF.shape[1])), np.empty(0), none, np.empty((0, NSTATE)),
                      np.empty((0, NALOOP)), np.empty((0, vsf.shape[0])), np.empty((0, NTRACK)))
-            _finish(yf, Q[f], ymap, term_region, dsign, rtol, HOLD[f], LATCH[f], TIMED[f], A, b, E, MET[f], rec,
-                    hold_band, IMPO[f], hold_held, lsf, vsf, tkf)
+            _finish(yf, Q[f], ymap, term_region, dsign, rtol, OPT[f, OP_HOLD], OPT[f, OP_LATCH], TIMED[f], A, b, E,
+                    MET[f], rec, hold_band, OPT[f, OP_IMPACTS_ONLY] != 0.0, hold_held, lsf, vsf, tkf)

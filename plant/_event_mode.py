@@ -12,8 +12,9 @@ from numba import njit, prange
 from ._track import entered, new_track, record, region_of, surface_between, track, write_metrics
 from ._events import REFINE_SUB, land, near_reversal, reverses
 from ._fixed import _hold_after, contact_event, erk_step, locate_crossing, reversal_cut
-from .layout import (NRESUME, NSTATE, NTRACK, RECW, RS_EVENTS, RS_ON, RS_REGION, RS_STEPS, RS_TBRAKE, RS_XBRAKE,
-                     RS_YLAST, RS_ZERO, RS_ZONE, TK_DSIGN, TK_IMPMAX, TK_NIMPACT, V, X, _PA, _PM)
+from .layout import (NRESUME, NSTATE, NTRACK, OP_HOLD, OP_LATCH, RECW, RS_EVENTS, RS_ON, RS_REGION, RS_STEPS,
+                     RS_TBRAKE, RS_XBRAKE, RS_YLAST, RS_ZERO, RS_ZONE, TK_DSIGN, TK_IMPMAX, TK_NIMPACT, V, X, _PA,
+                     _PM)
 
 
 @njit(cache=True, error_model="numpy")
@@ -294,24 +295,23 @@ def prefix_states(y, q, Yacc, pos, dsign, brake_region, h, t_max, A, b, OUT, TOU
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def batch_event(Y0, Q, SURF, ymap, term_region, brake_region, dsign, h, t_max, hold, latch, A, b, MET, T0, TRK0,
-                RS0):
+def batch_event(Y0, Q, SURF, ymap, term_region, brake_region, dsign, h, t_max, OPT, A, b, MET, T0, TRK0, RS0):
     n = Y0.shape[0]
     for i in prange(n):
         rec = np.empty((0, RECW))
         w, wy, wt, wtrk, wrs = no_watch()
-        stroke_event(Y0[i], Q[i], SURF[i], ymap, term_region, brake_region, dsign, h, t_max, hold, latch,
-                     A, b, rec, MET[i], T0[i], TRK0[i], RS0[i], w, wy, wt, wtrk, wrs)
+        stroke_event(Y0[i], Q[i], SURF[i], ymap, term_region, brake_region, dsign, h, t_max, OPT[i, OP_HOLD],
+                     OPT[i, OP_LATCH], A, b, rec, MET[i], T0[i], TRK0[i], RS0[i], w, wy, wt, wtrk, wrs)
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def batch_branches(Y0, Q, SURF, ymap, term_region, brake_region, dsign, h, t_max, hold, latch, A, b, MET, T0,
-                   TRK0, RS0, NW, WATCH, WY, WT, WTRK, WRS):
+def batch_branches(Y0, Q, SURF, ymap, term_region, brake_region, dsign, h, t_max, OPT, A, b, MET, T0, TRK0, RS0, NW,
+                   WATCH, WY, WT, WTRK, WRS):
     """Parent strokes (braking to the end) that hand out the states of their branches."""
     n = Y0.shape[0]
     for i in prange(n):
         rec = np.empty((0, RECW))
         m = NW[i]
-        stroke_event(Y0[i], Q[i], SURF[i], ymap, term_region, brake_region, dsign, h, t_max, hold, latch,
-                     A, b, rec, MET[i], T0[i], TRK0[i], RS0[i], WATCH[i, :m], WY[i, :m], WT[i, :m],
+        stroke_event(Y0[i], Q[i], SURF[i], ymap, term_region, brake_region, dsign, h, t_max, OPT[i, OP_HOLD],
+                     OPT[i, OP_LATCH], A, b, rec, MET[i], T0[i], TRK0[i], RS0[i], WATCH[i, :m], WY[i, :m], WT[i, :m],
                      WTRK[i, :m], WRS[i, :m])

@@ -33,8 +33,9 @@ from ._track import new_track, record, region_of
 from ._fixed import advance
 from ._timed import advance_timed
 from .layout import (M_BACK, M_EVENTS, M_IMPMAX, M_NIMPACT, M_NREC, M_REACHED, M_REBOUND, M_STEPS, M_TBRAKE, M_TEND,
-                     M_TMOTION, M_TWINDOW, M_VALVE, M_VFINAL, M_VMAX, M_XBRAKE, NSTATE, RECW, TK_IMPMAX, TK_IMPSTOP,
-                     TK_IMPT, TK_IMPV, TK_NIMPACT, TK_REBOUND, TK_TMOTION, TK_UMAX, TK_VMAX, V, X, _L, _X01)
+                     M_TMOTION, M_TWINDOW, M_VALVE, M_VFINAL, M_VMAX, M_XBRAKE, NSTATE, OP_HOLD, RECW, TK_IMPMAX,
+                     TK_IMPSTOP, TK_IMPT, TK_IMPV, TK_NIMPACT, TK_REBOUND, TK_TMOTION, TK_UMAX, TK_VMAX, V, X, _L,
+                     _X01)
 
 
 # -- the compensating controller (firmware_sim.compensation, operation for operation) -----------
@@ -426,12 +427,12 @@ def _sampled_close(met, yend, y, trk, reached, vfinal, t_arr, t_start, t_brake, 
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def batch_sampled(Y0, Q, SURF, YMAP, TERM, BRAKE, first, hold, period, delay, quantum, valve0, h, t_max,
+def batch_sampled(Y0, Q, SURF, YMAP, TERM, BRAKE, first, OPT, period, delay, quantum, valve0, h, t_max,
                   A, b, MET, YEND, comp):
     """Single strokes of :func:`cycle_sampled`, one per row."""
     n = Y0.shape[0]
     for i in prange(n):
         rec = np.empty((0, RECW))
         y0s = np.empty((1, NSTATE))
-        cycle_sampled(Y0[i], Q[i], SURF[i], YMAP, TERM, BRAKE, first, 1, 0, hold, period, delay, quantum,
+        cycle_sampled(Y0[i], Q[i], SURF[i], YMAP, TERM, BRAKE, first, 1, 0, OPT[i, OP_HOLD], period, delay, quantum,
                       valve0[i], h, t_max, A, b, rec, MET[i:i + 1], y0s, YEND[i:i + 1], comp)

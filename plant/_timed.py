@@ -13,7 +13,7 @@ from ._track import entered, hold_track, new_track, record, region_of, track, wr
 from ._events import land
 from ._fixed import advance, contact_event, erk_step
 from ._event_mode import _cross_surface
-from .layout import NSTATE, RECW, TK_IMPMAX, TK_NIMPACT, TK_REBOUND, V, X
+from .layout import NSTATE, OP_HOLD, OP_LATCH, RECW, TK_IMPMAX, TK_NIMPACT, TK_REBOUND, V, X
 
 
 # -- a valve with dead times and a moving spool (plant.valve) ------------------------------------
@@ -132,9 +132,9 @@ def stroke_timed(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def batch_timed(Y0, Q, SURF, ymap, term_region, brake_region, dsign, h, t_max, hold, latch, valve0, A, b, MET):
+def batch_timed(Y0, Q, SURF, ymap, term_region, brake_region, dsign, h, t_max, OPT, valve0, A, b, MET):
     n = Y0.shape[0]
     for i in prange(n):
         rec = np.empty((0, RECW))
-        stroke_timed(Y0[i], Q[i], SURF[i], ymap, term_region, brake_region, dsign, h, t_max, hold, latch,
-                     valve0[i], A, b, rec, MET[i])
+        stroke_timed(Y0[i], Q[i], SURF[i], ymap, term_region, brake_region, dsign, h, t_max, OPT[i, OP_HOLD],
+                     OPT[i, OP_LATCH], valve0[i], A, b, rec, MET[i])

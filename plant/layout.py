@@ -54,6 +54,10 @@ NTRACK = 10
 RS_ON, RS_REGION, RS_STEPS, RS_EVENTS, RS_ZERO, RS_TBRAKE, RS_XBRAKE, RS_ZONE, RS_YLAST = range(9)
 NRESUME = 9
 
+# -- a stroke's options as the kernels' entries take them (plant.options.StrokeOptions.rows) ------
+OP_HOLD, OP_LATCH, OP_TURN_BACK, OP_IMPACTS_ONLY = range(4)
+NOPT = 4
+
 # -- the loop state of an adaptive stroke between two steps (plant._adaptive) --------------------
 AL_T, AL_H, AL_STEPS, AL_EVENTS, AL_ZERO, AL_YLAST, AL_TBRAKE, AL_XBRAKE, AL_REGION, AL_REACHED, AL_VFINAL, \
     AL_NREC, AL_BUDGET, AL_STALL = range(14)

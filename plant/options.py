@@ -158,6 +158,16 @@ class StrokeOptions:
             out.append(np.ascontiguousarray(np.broadcast_to(a, (n,))))
         return tuple(out)
 
+    def rows(self, n: int) -> np.ndarray:
+        """The options as the kernels' entries take them: an (n, NOPT) array, a row a stroke
+        (columns plant.layout.OP_*: hold, latch, turn_back, impacts_only as 0 or 1)."""
+        from .layout import NOPT, OP_HOLD, OP_IMPACTS_ONLY, OP_LATCH, OP_TURN_BACK
+        hold, latch, turn_back, impacts_only = self.arrays(n)
+        out = np.empty((n, NOPT))
+        out[:, OP_HOLD], out[:, OP_LATCH], out[:, OP_TURN_BACK] = hold, latch, turn_back
+        out[:, OP_IMPACTS_ONLY] = impacts_only
+        return out
+
     def for_fixed_step(self, method: str) -> "StrokeOptions":
         """The one value of each option for a fixed-step method's batch: several values a stroke,
         or a turn_back or impacts_only at all, are refused by name (they are the adaptive methods')."""

@@ -385,6 +385,7 @@ def simulate_strokes(
     n = Q.shape[0]
     options.arrays(n)          # each option one value or one a stroke
     one = options.for_fixed_step(solver.method)
+    opt = one.rows(n)
     if controller is not None and controller.compensate and (controller.tau_on is None or controller.tau_off is None) \
             and len({(p.tau_on, p.tau_off, p.valve) for p in plist}) > 1:
         raise ParameterError("a compensating controller over cylinders with different valves: give its tau_on and "
@@ -412,7 +413,7 @@ def simulate_strokes(
         part = slice(int(sl[0]), int(sl[-1]) + 1) if contiguous else sl
         yw, met = W.Y[part], W.MET[part]
         driver = "sampled" if controller is not None else "timed" if timed else "event"
-        _fixed_chunk(driver, part, (Q, surf, maps, v0), (solver, one, tab), controller, (yw, met, W), plist[0])
+        _fixed_chunk(driver, part, (Q, surf, maps, v0), (solver, opt, tab), controller, (yw, met, W), plist[0])
         if not contiguous:   # fancy indexing ran on copies
             W.Y[part], W.MET[part] = yw, met
         if progress is not None:
@@ -422,23 +423,23 @@ def simulate_strokes(
 
 def _fixed_chunk(driver, part, batch, how, controller, out, first_params) -> None:
     """One chunk ``part`` of a fixed-step batch through its driver (``"event"``, ``"timed"`` or
-    ``"sampled"``): ``batch = (Q, surf, maps, v0)``, ``how = (solver, options, tableau)``, the
+    ``"sampled"``): ``batch = (Q, surf, maps, v0)``, ``how = (solver, the options' rows, tableau)``, the
     results into ``out = (Y, MET, work)`` (the chunk's rows of the states and metrics)."""
     Q, surf, maps, v0 = batch
-    solver, one, tab = how
+    solver, opt, tab = how
     yw, met, W = out
     if driver == "timed":
         K.batch_timed(yw, Q[part], surf[part], maps.ymap, maps.term_region, maps.brake_region, maps.dsign, solver.h,
-                      solver.t_max, one.hold, one.latch, v0[part].copy(), tab.A, tab.b, met)
+                      solver.t_max, opt[part], v0[part].copy(), tab.A, tab.b, met)
     elif driver == "event":
         K.batch_event(yw, Q[part], surf[part], maps.ymap, maps.term_region, maps.brake_region, maps.dsign, solver.h,
-                      solver.t_max, one.hold, one.latch, tab.A, tab.b, met, W.T0[part], W.TRK0[part], W.RS0[part])
+                      solver.t_max, opt[part], tab.A, tab.b, met, W.T0[part], W.TRK0[part], W.RS0[part])
     else:
         d = DIRECTIONS.index(maps.direction)
         surf2 = np.zeros((yw.shape[0], 2, 3))
         surf2[:, d] = surf[part]
         ym2, term2, brake2 = _sampled_maps()
-        K.batch_sampled(yw, Q[part], surf2, ym2, term2, brake2, d, one.hold,
+        K.batch_sampled(yw, Q[part], surf2, ym2, term2, brake2, d, opt[part],
                         controller.period, controller.delay, controller.position_resolution,
                         v0[part].copy(), solver.h, solver.t_max, tab.A, tab.b, met, yw,
                         controller.comp_vector(first_params))
@@ -566,7 +567,7 @@ def _simulate_adaptive(params, x1, x2, direction, solver: Solver, options: Strok
     surf = np.ascontiguousarray(surf)
     v0 = _valve0s(direction, valve0, n)
     timed = np.array([p.valve_timed for p in plist], dtype=np.bool_).reshape(n)
-    HOLD, LATCH, TURNB, IMPO = options.arrays(n)
+    OPT = options.rows(n)
     gstart, gidx = _stroke_groups(plist, Y0, v0, x1, dsign, tuning.share)
     MET = np.zeros((n, K.NMET))
     Yw = Y0.copy()
@@ -575,9 +576,8 @@ def _simulate_adaptive(params, x1, x2, direction, solver: Solver, options: Strok
     while g0 < gstart.size - 1:
         g1 = int(np.searchsorted(gstart, gstart[g0] + solver.chunk, side="left"))
         g1 = min(max(g1, g0 + 1), gstart.size - 1)
-        AD.batch_adaptive(Yw, Q, surf, ymap, term_region, brake_region, dsign, solver.rtol, solver.t_max, HOLD,
-                          LATCH, v0, timed, tab.A, tab.b, E, MET, band, TURNB, IMPO, bool(tuning.hold_held),
-                          gstart[g0:g1 + 1], gidx)
+        AD.batch_adaptive(Yw, Q, surf, ymap, term_region, brake_region, dsign, solver.rtol, solver.t_max, OPT, v0,
+                          timed, tab.A, tab.b, E, MET, band, bool(tuning.hold_held), gstart[g0:g1 + 1], gidx)
         if progress is not None:
             progress(int(gstart[g1] - gstart[g0]))
         g0 = g1
@@ -690,7 +690,7 @@ def _share_branches(groups, Q, x1, x2, maps: _Maps, solver: Solver, one: StrokeO
     WTRK = np.zeros((P, mw, K.NTRACK))
     WRS = np.zeros((P, mw, K.NRESUME))
     K.batch_branches(Yp, Q[tmpl], np.array([f[3] for f in fams], dtype=np.float64), maps.ymap, maps.term_region,
-                     maps.brake_region, maps.dsign, solver.h, solver.t_max, one.hold, one.latch, tab.A, tab.b, METp,
+                     maps.brake_region, maps.dsign, solver.h, solver.t_max, one.rows(P), tab.A, tab.b, METp,
                      W.T0[tmpl].copy(), W.TRK0[tmpl].copy(), W.RS0[tmpl].copy(), NW, WATCH, WY, WT, WTRK, WRS)
     done = 0
     for i, (members, end, ws, _) in enumerate(fams):
