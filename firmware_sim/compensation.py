@@ -11,7 +11,7 @@ so a decelerating piston is predicted to stop, not to come back, and a piston th
 crossed is never predicted to cross again.
 
 Pure arithmetic on floats (no numpy), so that the sampled simulator's compiled copy
-(``plant._kernels._predict_crossing``) is the same expression, operation for operation;
+(``plant._sampled.predict_crossing``) is the same expression, operation for operation;
 ``tests/test_learning.py`` holds the two together bit for bit.
 """
 from __future__ import annotations

@@ -17,15 +17,11 @@ drivers run many in parallel threads (``prange``).  The modules, by what they dr
 from __future__ import annotations
 
 from ._event_mode import batch_branches, batch_event, no_watch, prefix_states, stroke_event  # noqa: F401
-from ._events import BREAKAWAY_TOL, EQUILIBRIUM, REFINE_SUB, REFINE_ZONE, _settled  # noqa: F401
-from ._fixed import advance, erk_step, locate_breakaway  # noqa: F401
-from ._sampled import (END_SWITCH_BAND, NCOMP, RESCUE_VELOCITY, STALL_TIME, STALL_VELOCITY,  # noqa: F401
-                       batch_sampled, cycle_sampled, predict_crossing)
+from ._events import EQUILIBRIUM  # noqa: F401
+from ._fixed import advance  # noqa: F401
+from ._sampled import END_SWITCH_BAND, NCOMP, batch_sampled, cycle_sampled, predict_crossing  # noqa: F401
 from ._timed import advance_timed, batch_timed, stroke_timed  # noqa: F401
-from ._track import IMPACT_MIN, new_track, note_impact, record, track  # noqa: F401
-# the metrics, tracking and resume layouts (plant.layout), named here too for the drivers' callers
+from ._track import new_track  # noqa: F401
 from .layout import (M_BACK, M_EVENTS, M_IMPMAX, M_NIMPACT, M_NREC, M_REACHED, M_REBOUND, M_STEPS,  # noqa: F401
                      M_TBRAKE, M_TEND, M_TMOTION, M_TWINDOW, M_VALVE, M_VFINAL, M_VMAX, M_XBRAKE, NMET, NRESUME,
-                     NTRACK, RECW, RS_EVENTS, RS_ON, RS_REGION, RS_STEPS, RS_TBRAKE, RS_XBRAKE, RS_YLAST, RS_ZERO,
-                     RS_ZONE, TK_DSIGN, TK_IMPMAX, TK_IMPSTOP, TK_IMPT, TK_IMPV, TK_NIMPACT, TK_REBOUND, TK_TMOTION,
-                     TK_UMAX, TK_VMAX)
+                     NTRACK, RECW, RS_ON, RS_TBRAKE, RS_XBRAKE, TK_IMPSTOP, TK_IMPT, TK_IMPV, TK_NIMPACT)
