@@ -120,7 +120,11 @@ class StrokeOptions:
                 a = np.asarray(v)
                 if a.ndim > 1 or a.dtype.kind not in "iuf":
                     raise ParameterError(f"{name} per stroke must be numbers (one value or one a stroke), got {v!r}")
-                vals[name] = tuple(_number(name, float(x), lo, hi, what) for x in a.reshape(-1))
+                a = a.astype(np.float64).reshape(-1)
+                bad = ~(np.isfinite(a) & (a >= lo) & (a <= hi))
+                if bad.any():
+                    _number(name, float(a[np.argmax(bad)]), lo, hi, what)
+                vals[name] = tuple(a.tolist())
             else:
                 vals[name] = _number(name, v, lo, hi, what)
         v = vals["impacts_only"]
@@ -129,7 +133,7 @@ class StrokeOptions:
             if a.ndim > 1 or a.dtype.kind != "b":
                 raise ParameterError(f"impacts_only per stroke must be True or False (one value or one a stroke), "
                                      f"got {v!r}")
-            vals["impacts_only"] = tuple(bool(x) for x in a.reshape(-1))
+            vals["impacts_only"] = tuple(a.reshape(-1).tolist())
         elif not isinstance(v, (bool, np.bool_)):
             raise ParameterError(f"impacts_only must be True or False, got {v!r}")
         else:
@@ -145,6 +149,31 @@ class StrokeOptions:
     def but(self, **changes) -> "StrokeOptions":
         """A copy with ``changes`` (checked as a new one is)."""
         return replace(self, **changes)
+
+    def values(self) -> tuple:
+        """(hold, latch, turn_back, impacts_only)."""
+        return (self.hold, self.latch, self.turn_back, self.impacts_only)
+
+    def broadcast(self, n: int) -> "StrokeOptions":
+        """One value a stroke for n strokes (each option refused by name where it has another
+        length than 1 or n)."""
+        return StrokeOptions(*self.arrays(n))
+
+    def take(self, rows) -> "StrokeOptions":
+        """The strokes ``rows`` of options given one a stroke, as one value where they are all the
+        same (every kernel takes that), one a stroke otherwise (the adaptive kernel's)."""
+        out = []
+        for v in self.values():
+            if not isinstance(v, tuple):
+                out.append(v)
+                continue
+            a = np.asarray(v)[rows]
+            out.append(a[0].item() if a.size and np.all(a == a[0]) else a)
+        return StrokeOptions(*out)
+
+    def part(self, a: int, b: int) -> "StrokeOptions":
+        """Strokes a..b of options that are one value or one a stroke."""
+        return StrokeOptions(*(v[a:b] if isinstance(v, tuple) else v for v in self.values()))
 
     def arrays(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """hold, latch, turn_back and impacts_only broadcast to n strokes (float, float, float, bool

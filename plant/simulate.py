@@ -604,12 +604,6 @@ def _stroke_groups(plist, Y0, v0, x1, dsign, share):
     return np.asarray(gstart, dtype=np.int64), np.asarray(gidx, dtype=np.int64)
 
 
-def options_per_stroke(n, hold, latch, turn_back, impacts_only):
-    """hold, latch, turn_back and impacts_only broadcast to n strokes (float, float, float, bool
-    arrays), each checked as :class:`StrokeOptions` checks it."""
-    return StrokeOptions(hold, latch, turn_back, impacts_only).arrays(n)
-
-
 def _default_valve0(direction: str) -> float:
     """The valve before a stroke: the positioning signal of the other direction."""
     return CONTROL_MAP["retract" if direction == "extend" else "extend"][2]

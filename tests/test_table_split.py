@@ -14,6 +14,7 @@ import pytest
 
 import tools.table as T
 from firmware_sim.table import TableError, pack
+from plant import ParameterError
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -106,15 +107,21 @@ def test_a_runner_for_an_image_takes_its_kernel_and_refuses_a_bad_one():
 
 
 def test_stroke_options_are_one_value_or_one_a_stroke():
-    o = T.StrokeOptions(hold=[0.3, 0.3, 0.5], latch=1.2e-3, turn_back=0.0, impacts_only=[True, True, False])
-    assert o.per_stroke and not T.StrokeOptions(0.3, 1e-3).per_stroke
+    """The table's rounds carry plant's StrokeOptions (one name for it: tools.table has none of its
+    own), one value or one a stroke (a tuple), cut and taken by rows."""
+    from plant import StrokeOptions
+    assert not hasattr(T, "StrokeOptions")
+    o = StrokeOptions(hold=[0.3, 0.3, 0.5], latch=1.2e-3, turn_back=0.0, impacts_only=[True, True, False])
+    assert o.per_stroke and not StrokeOptions(0.3, 1e-3).per_stroke
     b = o.broadcast(3)
-    assert b.latch.tolist() == [1.2e-3] * 3 and b.impacts_only.dtype == bool
+    assert b.latch == (1.2e-3,) * 3 and b.impacts_only == (True, True, False)
     same = b.take(np.array([0, 1]))
     assert (same.hold, same.latch, same.impacts_only) == (0.3, 1.2e-3, True) and type(same.hold) is float
     mixed = b.take(np.array([1, 2]))
-    assert mixed.hold.tolist() == [0.3, 0.5] and mixed.latch == 1.2e-3
-    assert o.part(1, 3).hold == [0.3, 0.5] and o.part(1, 3).latch == 1.2e-3
+    assert mixed.hold == (0.3, 0.5) and mixed.latch == 1.2e-3
+    assert o.part(1, 3).hold == (0.3, 0.5) and o.part(1, 3).latch == 1.2e-3
+    with pytest.raises(ParameterError, match="hold takes one value or one for each of the 2 strokes, got 3"):
+        o.broadcast(2)
 
 
 def _sizes(path):

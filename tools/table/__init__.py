@@ -64,7 +64,7 @@ engine (:mod:`tools.distribute`) each round is cut into tasks that run here or o
 from __future__ import annotations
 
 from .bound import BoundedGrid  # noqa: F401
-from .engine import MEMO_K, RunnerStrokes, StrokeOptions, StrokeRunner  # noqa: F401
+from .engine import MEMO_K, RunnerStrokes, StrokeRunner  # noqa: F401
 from .entries import _cylinder_data, _grid_keys  # noqa: F401
 from .generation import _coordinates_for, coordinates_for, generate_table  # noqa: F401
 from .image import IMAGE_RESOLUTION, load_image, read_image, table_rows, write_outputs  # noqa: F401
@@ -75,5 +75,4 @@ from .spec import COMPENSATED_WINDOW, GENERATOR, GridSpec, TableResult  # noqa: 
 from plant import CylinderParams  # noqa: F401,E402  (tools.table.CylinderParams, as before the split)
 
 __all__ = ["GridSpec", "TableResult", "generate_table", "prove_table", "falsify_table", "ProofResult", "fit_relation",
-           "write_outputs", "read_image", "load_image", "coordinates_for", "GENERATOR", "StrokeRunner",
-           "StrokeOptions"]
+           "write_outputs", "read_image", "load_image", "coordinates_for", "GENERATOR", "StrokeRunner"]

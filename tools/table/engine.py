@@ -12,62 +12,25 @@ the generator's) never answer each other's strokes.  The strokes of a search run
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 
 from firmware_sim.table import TableError
-import plant
 from plant import Solver, simulate_strokes
+from plant.options import StrokeOptions
 from plant.layout import NMET, NSTATE
-from plant.simulate import ADAPTIVE_METHODS, StrokeBatch, options_per_stroke
+from plant.simulate import ADAPTIVE_METHODS, StrokeBatch
 from tools import cliff
 from tools.cliff import Strokes
 
-__all__ = ["MEMO_K", "StrokeOptions", "StrokeRunner", "RunnerStrokes"]
+__all__ = ["MEMO_K", "StrokeRunner", "RunnerStrokes"]
 
 #: batches of at most this many strokes per row go through the memo: the strokes of a cycle's
 #: states, of the entries on time and late, and of the proof, which a correction round, the
 #: whole proof after the screening rounds and the cycle's second round ask again (the
 #: k-section's strokes, hardly ever asked twice, pass through it only in rounds this small)
 MEMO_K = 4
-
-
-@dataclass(frozen=True)
-class StrokeOptions:
-    """A round's stroke options (``plant.simulate_strokes``' of those names), each one value or
-    one a stroke: the hold after the arrival and the valve's latch in it [s], the reverse travel
-    after which a stroke that turns back may stop [m], and whether only the hold's impacts are
-    asked."""
-
-    hold: object = 0.0
-    latch: object = 0.0
-    turn_back: object = 0.0
-    impacts_only: object = False
-
-    @property
-    def per_stroke(self) -> bool:
-        return any(np.ndim(v) > 0 for v in self.values())
-
-    def values(self) -> tuple:
-        return (self.hold, self.latch, self.turn_back, self.impacts_only)
-
-    def broadcast(self, n: int) -> "StrokeOptions":
-        """One value a stroke (float, float, float, bool arrays of n)."""
-        return StrokeOptions(*options_per_stroke(n, *self.values()))
-
-    def take(self, rows) -> "StrokeOptions":
-        """The strokes ``rows`` of broadcast options, as one value where they are all the same
-        (every kernel takes that), as arrays otherwise (the adaptive kernel's)."""
-        out = []
-        for a in self.values():
-            a = np.asarray(a)[rows]
-            out.append(a.dtype.type(a[0]).item() if a.size and np.all(a == a[0]) else a)
-        return StrokeOptions(*out)
-
-    def part(self, a: int, b: int) -> "StrokeOptions":
-        """Strokes a..b of options that are one value or one a stroke."""
-        return StrokeOptions(*(v[a:b] if np.ndim(v) > 0 else v for v in self.values()))
 
 
 class StrokeRunner:
@@ -173,8 +136,7 @@ class StrokeRunner:
             return self._run_each_set(P, X1, X2, direction, Y0, opts)
         if self.engine is None:
             return simulate_strokes(P, X1, X2, direction, solver=Solver(self.method, rtol=self.rtol, t_max=5.0),
-                                    options=plant.StrokeOptions(opts.hold, opts.latch, opts.turn_back,
-                                                                opts.impacts_only), y0=Y0)
+                                    options=opts, y0=Y0)
         from tools.distribute import gather_batch, split_tasks
         tasks = []
         for a, b in split_tasks(k, len(P) // k, self.method):
