@@ -139,3 +139,25 @@ def test_no_function_of_the_table_is_over_80_lines_or_10_parameters():
     big = [f"{p}: {name} {lines} lines, {params} parameters" for p in SIZED for name, lines, params in _sizes(p)
            if lines > 80 or params > 10]
     assert not big, big
+
+
+#: the image of SPEC with SOURCE_DATE_EPOCH=0, as the table code made it before it was split
+#: (tools/table.py, one module, at acbe87a): its SHA-256 (x86-64, numba without fast-math)
+SPEC_IMAGE_SHA256 = "f8a2e5286ebeb0bd4585400ccf2e4a3e3becc02ea0e09c1bae3ade39bdcb8d2d"
+
+
+def test_source_date_epoch_makes_the_same_bytes_and_a_bad_one_is_refused_first(monkeypatch):
+    import hashlib
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "0")
+    a = T.generate_table(SPEC)
+    b = T.generate_table(SPEC)
+    assert a.table.metadata["created"] == "1970-01-01T00:00:00Z"
+    assert pack(a.table) == pack(b.table)
+    if SPEC_IMAGE_SHA256 is not None:
+        assert hashlib.sha256(pack(a.table)).hexdigest() == SPEC_IMAGE_SHA256
+    for bad in ("-1", "1e9", "soon", "999999999999"):
+        monkeypatch.setenv("SOURCE_DATE_EPOCH", bad)
+        runner = T.StrokeRunner.for_spec(SPEC)
+        with pytest.raises(ParameterError, match="SOURCE_DATE_EPOCH must be whole seconds since 1970"):
+            T.generate_table(SPEC, runner=runner)
+        assert runner.counter[0] == 0          # refused before any stroke

@@ -5,12 +5,13 @@ for one cylinder."""
 from __future__ import annotations
 
 import functools
+import os
 import time
 
 import numpy as np
 
 from firmware_sim.table import FIG1_MAP, CoordinateTable, TableError
-from plant import CylinderParams
+from plant import CylinderParams, ParameterError
 from tools.cliff import Braking
 
 from .bound import _bound_grid, _guarantee_meta, _plain_grid, _refined_grid
@@ -35,8 +36,10 @@ def generate_table(spec: GridSpec, base: CylinderParams = CylinderParams(), sequ
     ``runner``: the :class:`tools.table.StrokeRunner` every stroke of the table runs with, its
     memo and count shared by the search, the proof and the falsification (None: a new one for
     ``spec``, :meth:`StrokeRunner.for_spec` with ``engine``); the image is the same bytes with
-    any runner of the spec's kernel."""
+    any runner of the spec's kernel; ``SOURCE_DATE_EPOCH`` set: the image's ``created`` is that
+    time, and the same table the same bytes."""
     spec.validate()
+    _created()                  # a bad SOURCE_DATE_EPOCH refused before any work
     if spec.uncertainty is not None:
         spec.uncertainty.validate(base)
     if runner is None:
@@ -147,8 +150,19 @@ def _metadata(spec: GridSpec, base: CylinderParams) -> dict:
             "params": {k: v for k, v in base.to_dict().items() if k not in ("L", "m", "pm", "P")} | {"P": spec.load},
             "target_velocity": spec.target_velocity, "scan_period": spec.scan_period, "latency": spec.latency,
             "cliff_clearance": spec.cliff_clearance, "cycle": spec.cycle, "settle": spec.settle,
-            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())} | _robust_meta(spec) | (
+            "created": _created()} | _robust_meta(spec) | (
         {"compensated": True, "late_window": spec.late_window} if spec.compensate else {})
+
+
+def _created() -> str:
+    """When the image is made (UTC), or the time ``SOURCE_DATE_EPOCH`` gives (whole seconds since
+    1970, the reproducible-builds convention): the same table then makes the same bytes."""
+    epoch = os.environ.get("SOURCE_DATE_EPOCH")
+    if epoch is None:
+        return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    if not epoch.strip().isdigit() or int(epoch) > 253402300799:
+        raise ParameterError(f"SOURCE_DATE_EPOCH must be whole seconds since 1970 (up to the year 9999), got {epoch!r}")
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(int(epoch)))
 
 
 def _robust_meta(spec: GridSpec) -> dict:
