@@ -42,6 +42,19 @@ def _try_af_can():
 HAS_AF_CAN = _try_af_can()
 
 
+def _environment(cmd):
+    """A command's leading ``NAME=value`` assignments (as a shell takes them: its environment)
+    and the command without them."""
+    env = {}
+    m = re.match(r"((?:[A-Z][A-Z0-9_]*=\S*\s+)+)(.*)$", cmd)
+    if not m:
+        return env, cmd
+    for a in m.group(1).split():
+        name, _, value = a.partition("=")
+        env[name] = value
+    return env, m.group(2)
+
+
 def _blocks(doc):
     """[(first line number, [(line number, command, comment)])] of the code blocks of ``doc`` (a
     path from the root)."""
@@ -76,7 +89,8 @@ def _blocks(doc):
             cmd = cmd.strip()
             if cmd.startswith(".venv/bin/"):
                 cmd = cmd[len(".venv/bin/"):]
-            if (cmd.startswith("pneumohil ") or cmd == "pneumohil" or cmd == "kill %1") and "HOST" not in cmd:
+            bare = _environment(cmd)[1]
+            if (bare.startswith("pneumohil ") or bare == "pneumohil" or cmd == "kill %1") and "HOST" not in cmd:
                 runnable.append((n, cmd, comment))
         if runnable:
             out.append((start, runnable))
@@ -168,6 +182,8 @@ def test_every_readme_command_runs_as_written(doc, start, cmds, tmp_path, bus_cf
                 p.send_signal(signal.SIGINT)
                 assert p.wait(20) in (0, 130), f"{doc} line {n}: the background command did not stop cleanly"
                 continue
+            assigned, cmd = _environment(cmd)
+            env = dict(_env(bus_cfg), **assigned)
             bg = cmd.endswith("&")
             argv = shlex.split(cmd.rstrip("&").strip())
             argv[0] = PNEUMOHIL
