@@ -1,7 +1,8 @@
 """Every refusal the command line can raise, reached from the command line (issue 22, item 3).
 
-One row per ``raise ...Error("...")`` of tools/cli.py, tools/commands/*.py (but table.py, whose
-refusals tests/test_table.py covers) and dbc/options.py: the argv that reaches it, the start of
+One row per ``raise ...Error("...")`` of tools/cli.py, tools/commands/*.py and dbc/options.py
+(table.py's axes, outputs and grid size here; its image and verify refusals in tests/test_table.py
+and tests/test_adversary.py): the argv that reaches it, the start of
 the line it prints after ``error: `` and the exit status (2 bad input, 3 a failure).  A row's
 ``{tmp}`` is the test's own directory; ``{fifo}``, ``{sock}`` ... are files a fixture made there.
 
@@ -179,6 +180,28 @@ ROWS = [
     ("input: not utf-8", ["bench", "--scenario", "{latin1}"], "--scenario {latin1}: not valid TOML: not utf-8 text (byte 0:",
      2),
     ("input: not TOML", ["bench", "--scenario", "{not_toml}"], "--scenario {not_toml}: not valid TOML: ", 2),
+    # tools/commands/table.py: the axes, the outputs, the grid's size (before any work)
+    ("table: an axis' form", ["table", "generate", "--stroke", "300:200:50", "--out", "{tmp}/t"],
+     "--stroke must be START:STOP:STEP (finite, STEP > 0, STOP >= START) or a comma list, got '300:200:50'", 2),
+    ("table: a range of too many", ["table", "generate", "--stroke", "300:500:0.1", "--out", "{tmp}/t"],
+     "--stroke '300:500:0.1' has 2001 values, more than 100", 2),
+    ("table: a list of too many", ["table", "generate", "--mass", ",".join(str(100 + i) for i in range(101)),
+                                   "--out", "{tmp}/t"], "--mass has 101 values, more than 100", 2),
+    ("table: not finite", ["table", "generate", "--pressure", "0.5,nan", "--out", "{tmp}/t"],
+     "--pressure values must be finite, got '0.5,nan'", 2),
+    ("table: not increasing", ["table", "generate", "--mass", "300,250", "--out", "{tmp}/t"],
+     "--mass values must be strictly increasing, got '300,250'", 2),
+    ("table: not a cylinder", ["table", "generate", "--stroke", "5000", "--out", "{tmp}/t"],
+     "--stroke values must be within 10..2000 mm, got '5000'", 2),
+    ("table: --out a directory", ["table", "generate", "--out", "{tmp}/"],
+     "--out {tmp}/: a stem names the files (STEM.bin, ...), not a directory", 2),
+    ("table: --plot-dir a file", ["table", "generate", "--out", "{tmp}/t", "--plot-dir", "{plain}"],
+     "--plot-dir {plain}: not a directory", 2),
+    ("table: --workers without local", ["table", "generate", "--out", "{tmp}/t", "--workers", "2"],
+     "--workers 2 is for --scheduler local", 2),
+    ("table: a grid too large", ["table", "generate", "--stroke", "100:1090:10", "--mass", "100:2100:100",
+                                 "--pressure", "0.6", "--out", "{tmp}/t"],
+     "the grid has 2100 points (cylinders), more than 2000: use coarser axes or several tables", 2),
     # dbc/options.py: check_directory
     ("directory: a file", ["bench", "--learn", "--learned-dir", "{plain}"], "--learned-dir {plain}: is a file, not a directory",
      2),

@@ -48,6 +48,8 @@ def _axis(text: str, name: str, scale: float):
             vals = np.array([float(v) for v in text.split(",")])
             if len(vals) > MAX_AXIS_POINTS:
                 raise ParameterError(f"{name} has {len(vals)} values, more than {MAX_AXIS_POINTS}")
+    except ParameterError:          # (a ValueError too: the count's own message, not the form's)
+        raise
     except ValueError:
         raise ParameterError(f"{name} must be START:STOP:STEP (finite, STEP > 0, STOP >= START) or a comma "
                              f"list, got {text!r}") from None
