@@ -2,14 +2,16 @@
 
 Private: :mod:`plant.simulate` is the public face (``simulate_strokes(..., solver=Solver("dopri5"))``).
 
-The fixed-step RK4 of :mod:`plant._kernels` takes ~10 000 steps a stroke at h = 0.1 ms whatever
+The fixed-step RK4 of :mod:`plant._fixed` takes ~10 000 steps a stroke at h = 0.1 ms whatever
 the stroke does; most of a stroke is a smooth acceleration that a 5th-order method crosses in a
 few dozen steps.  Here the step size follows the local error estimate of the Dormand–Prince
-5(4) pair, and every event is located inside the step exactly as the fixed-step kernel does it
-(the same locators of :mod:`plant.integrate`, driven by this kernel's step): the switching
-crossings (the valve is commanded there), the impacts on either stop, the cushions' edges, the
-breakaway of a piston held by stiction, the stop of a moving piston (friction) and the
-reversal of a port's flow.  Arrival ends the stroke and the hold after it is integrated the
+5(4) pair, and every event is located inside the step with the fixed-step kernels' locators
+(:mod:`plant.integrate`) and contact events (:func:`plant._events.make_events`), made for this
+kernel's step: the switching crossings (the valve is commanded there), the impacts on either
+stop, the cushions' edges, the breakaway of a piston held by stiction, the stop of a moving
+piston (friction; here also predicted before a step, :func:`friction_stop`) and the reversal of
+a port's flow.  The order differs in one place: a breakaway is looked for before a stop
+(:func:`physical_event`), and three events in a row at zero time take the step as it is.  Arrival ends the stroke and the hold after it is integrated the
 same way, so the impacts after the arrival are counted too (docs/model.md).
 
 The valve (:mod:`plant.valve`, dead times and a moving spool) is one code path for every

@@ -1,8 +1,11 @@
-"""The contact events of a stroke, one definition each for every driver: the impact on a stop, a
-cushion's edge, the breakaway of a piston held by stiction, the stop of a moving one
-(friction), and a port's flow reversing.  Each is a test on a step (does the step y -> yn
-cross it?) and, made by :func:`make_events` for a driver's step function, where it is inside
-the step and the state there.
+"""The events of a stroke, one definition each for every driver.  The contact events: the impact
+on a stop, a cushion's edge, the breakaway of a piston held by stiction, the stop of a moving one
+(friction); each is a test on a step (does the step y -> yn cross it? :func:`into_stop`,
+:func:`cushion_edge`, :func:`breaks_away`, :func:`stops_moving`) and, made by
+:func:`make_events` for a driver's step function, where it is inside the step and the state
+there.  A port's flow reversing: the tests (:func:`reverses`, :func:`near_reversal`); the fixed
+step cuts the step there (:func:`plant._fixed.reversal_cut`), the adaptive one locates the
+level with its own step (:func:`plant._adaptive.physical_event`).
 
 Private: :mod:`plant.simulate` is the public face (plant._kernels names the drivers).
 """

@@ -32,7 +32,7 @@ def reversal_cut(y, yn, Y, q, h, W, yc, pr1, pr2):
     """Where a port's flow reverses inside the step y -> yn (a chamber pressure crossing pr1 or
     pr2, the pressure of the reservoir the valve connects it to), the step must end there: the
     flow function has an infinite slope at that point, which costs RK4 its order (with the
-    graded steps of :data:`REFINE_ZONE` around it).  Returns the sub-step to the earliest
+    graded steps of :data:`plant._events.REFINE_ZONE` around it).  Returns the sub-step to the earliest
     reversal with the state just past it in ``yc``, or h (nothing reverses; yc = yn)."""
     c1 = (y[P1] - pr1) * (yn[P1] - pr1) < 0.0 and not _settled(y[P1], yn[P1], pr1)
     c2 = (y[P2] - pr2) * (yn[P2] - pr2) < 0.0 and not _settled(y[P2], yn[P2], pr2)
@@ -46,7 +46,7 @@ def reversal_cut(y, yn, Y, q, h, W, yc, pr1, pr2):
     if c2:
         y2 = np.empty(NSTATE)
         s2 = locate_level(y, Y, q, h, P2, pr2, W, y2)
-        if s2 < s:
+        if not c1 or s2 < s:      # (s2 == h: yc is the state there too, not a stale one)
             s = s2
             for j in range(NSTATE):
                 yc[j] = y2[j]

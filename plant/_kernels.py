@@ -5,8 +5,9 @@ Private: :mod:`plant.simulate` is the public face.  Each driver runs one cylinde
 drivers run many in parallel threads (``prange``).  The modules, by what they drive:
 
 - :mod:`plant._track`: what a driver keeps of a stroke (region, tracking, record, metrics);
-- :mod:`plant._events`: the contact events (stop, cushion edge, breakaway, stick, flow
-  reversal), one definition each, made for any driver's step function by ``make_events``;
+- :mod:`plant._events`: the contact events (stop, cushion edge, breakaway, stick), one
+  definition each, made for any driver's step function by ``make_events``, and the tests of a
+  flow reversal;
 - :mod:`plant._fixed`: the fixed-step core (the RK step, its locators and events, ``advance``,
   the hold after the arrival);
 - :mod:`plant._event_mode`: every switching located inside the step (shared work, batches);

@@ -41,7 +41,7 @@ def advance_timed(y, vs, q, duration, h, A, b, trk, rec, nrec, t0):
 @njit(cache=True, error_model="numpy")
 def stroke_timed(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, hold, latch, valve0, A, b,
                  rec, met):
-    """One stroke of :func:`stroke_event` (the valve commanded at every located crossing) for a
+    """One stroke of :func:`plant._event_mode.stroke_event` (the valve commanded at every located crossing) for a
     valve with dead times and a moving spool: the valve follows the commands as
     :func:`plant.valve.update` says; steps end where the spool starts or stops moving, and a
     step while it moves takes its middle position.  Flow reversals are not located here (a

@@ -15,7 +15,7 @@ Usage::
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
@@ -57,18 +57,20 @@ class Solver:
     def __post_init__(self):
         if self.method not in METHODS:
             raise ParameterError(f"unknown integration method {self.method!r} (known: {', '.join(METHODS)})")
-        if isinstance(self.h, bool) or not isinstance(self.h, (int, float)) or not (math.isfinite(self.h)
-                                                                                 and 0 < self.h <= 0.01):
-            raise ParameterError(f"step h must be in (0, 0.01] s, got {self.h!r}")
-        if isinstance(self.t_max, bool) or not isinstance(self.t_max, (int, float)) \
-                or not (math.isfinite(self.t_max) and self.t_max > 0):
-            raise ParameterError(f"t_max must be > 0 s, got {self.t_max!r}")
-        if isinstance(self.rtol, bool) or not isinstance(self.rtol, (int, float)) or not (1e-12 <= self.rtol <= 1e-2):
-            raise ParameterError(f"rtol must be within 1e-12..1e-2, got {self.rtol!r}")
-        if isinstance(self.chunk, bool) or not isinstance(self.chunk, int) or self.chunk < 1:
-            raise ParameterError(f"chunk must be a whole number >= 1, got {self.chunk!r}")
-        for name in ("h", "rtol", "t_max"):
-            object.__setattr__(self, name, float(getattr(self, name)))
+        object.__setattr__(self, "method", str(self.method))
+        self._number("h", 1e-7, 1e-2, "step h must be within 1e-07..0.01 s")
+        self._number("t_max", 1e-6, 600.0, "t_max must be within 0..600 s (a stroke that has not arrived by then ends)")
+        self._number("rtol", 1e-12, 1e-2, "rtol must be within 1e-12..1e-2")
+        c = self.chunk
+        if isinstance(c, (bool, np.bool_)) or not isinstance(c, (int, np.integer)) or not 1 <= c <= 1_000_000:
+            raise ParameterError(f"chunk must be a whole number within 1..1000000, got {c!r}")
+        object.__setattr__(self, "chunk", int(c))
+
+    def _number(self, name, lo, hi, what) -> None:
+        """Field ``name`` a number within lo..hi (a numpy scalar or 0-d array its one value),
+        stored as a float."""
+        v = _one(getattr(self, name))
+        object.__setattr__(self, name, _number(name, v, lo, hi, f"{what}"))
 
     @property
     def adaptive(self) -> bool:
@@ -76,13 +78,22 @@ class Solver:
 
     def but(self, **changes) -> "Solver":
         """A copy with ``changes`` (checked as a new one is)."""
-        return replace(self, **changes)
+        return _but(self, changes)
 
 
 #: (field, what a value must be, lo, hi) for the numeric options
 _RANGES = (("hold", "hold after the arrival must be within 0..600 s", 0.0, 600.0),
            ("latch", "latch delay must be within 0..10 s", 0.0, 10.0),
            ("turn_back", "turn_back must be a distance within 0..1 m", 0.0, 1.0))
+
+
+def _but(value, changes):
+    """``value`` (a frozen dataclass) with ``changes``, an unknown field refused by name."""
+    known = [f.name for f in fields(value)]
+    unknown = sorted(set(changes) - set(known))
+    if unknown:
+        raise ParameterError(f"{type(value).__name__} has no {', '.join(unknown)} (its fields: {', '.join(known)})")
+    return replace(value, **changes)
 
 
 def _one(v):
@@ -104,7 +115,9 @@ class StrokeOptions:
 
     With an adaptive method each may be one value a stroke (a sequence; stored as a tuple): the
     strokes of one cylinder from one start state then share their steps whatever they ask of the
-    hold.  A fixed-step method takes one value for the whole batch."""
+    hold.  A fixed-step method takes one value for the whole batch (one a stroke, all equal, is
+    that value).  ``latch`` is the event mode's: with a sampled controller it is refused (the
+    controller's scan is its latch)."""
 
     hold: float | tuple = 0.0
     latch: float | tuple = 0.0
@@ -148,7 +161,7 @@ class StrokeOptions:
 
     def but(self, **changes) -> "StrokeOptions":
         """A copy with ``changes`` (checked as a new one is)."""
-        return replace(self, **changes)
+        return _but(self, changes)
 
     def values(self) -> tuple:
         """(hold, latch, turn_back, impacts_only)."""

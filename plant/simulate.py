@@ -18,7 +18,7 @@ import numpy as np
 
 from . import _kernels as K
 from .integrate import TABLEAUS, get_tableau
-from .layout import AIR, NQ, NSTATE, X
+from .layout import AIR, NQ, NSTATE, V, X
 from .model import initial_state
 from .options import ADAPTIVE_METHODS, DEFAULT_SOLVER, NO_OPTIONS, Solver, StrokeOptions  # noqa: F401
 from .params import CylinderParams, ParameterError
@@ -74,13 +74,20 @@ class SampledController:
                          params.tau_on if self.tau_on is None else self.tau_on,
                          params.tau_off if self.tau_off is None else self.tau_off, float(params.valve)])
 
+    def __post_init__(self):
+        self.validate()
+
     def validate(self) -> "SampledController":
-        if not (math.isfinite(self.period) and self.period > 0):
-            raise ParameterError(f"scan period must be > 0 s, got {self.period!r}")
+        for name in ("period", "delay", "position_resolution"):
+            v = getattr(self, name)
+            if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float)):
+                raise ParameterError(f"{name} must be a number [s or m], got {v!r}")
+        if not (math.isfinite(self.period) and 1e-5 <= self.period <= 1.0):
+            raise ParameterError(f"scan period must be within 0.01..1000 ms, got {self.period!r} s")
         if not (math.isfinite(self.delay) and 0 <= self.delay <= 1000 * self.period):
             raise ParameterError(f"delay must be in [0, 1000 periods], got {self.delay!r} s")
-        if not (math.isfinite(self.position_resolution) and self.position_resolution >= 0):
-            raise ParameterError(f"position_resolution must be >= 0 m, got {self.position_resolution!r}")
+        if not (math.isfinite(self.position_resolution) and 0 <= self.position_resolution <= 1e-2):
+            raise ParameterError(f"position_resolution must be within 0..10 mm, got {self.position_resolution!r} m")
         if not isinstance(self.compensate, bool):
             raise ParameterError(f"compensate must be true or false, got {self.compensate!r}")
         for name in ("latency", "tau_on", "tau_off"):
@@ -374,6 +381,7 @@ def simulate_strokes(
     """
     _check_direction(direction)
     _check_values(solver=(solver, Solver), options=(options, StrokeOptions))
+    _check_run(controller, options, progress)
     if solver.adaptive:
         if controller is not None:
             raise ParameterError(f"method {solver.method!r} runs the event mode only (no sampled controller): use a "
@@ -476,8 +484,20 @@ class _Work:
 
 
 def _check_direction(direction) -> None:
-    if direction not in CONTROL_MAP:
+    if not isinstance(direction, str) or direction not in CONTROL_MAP:
         raise ParameterError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
+
+
+def _check_run(controller, options, progress) -> None:
+    """The controller a SampledController (or None), no latch with one (its own scan is its
+    latch: the event mode's option), the progress callable (or None)."""
+    if controller is not None and not isinstance(controller, SampledController):
+        raise ParameterError(f"controller must be a plant.SampledController or None, got {controller!r}")
+    if controller is not None and np.any(np.asarray(options.latch) != 0.0):
+        raise ParameterError("latch is the event mode's (a controller switching at scan instants sees the arrival "
+                             "at its next scan by itself): give it without a controller, or 0")
+    if progress is not None and not callable(progress):
+        raise ParameterError(f"progress must be a callable or None, got {progress!r}")
 
 
 def _check_values(**given) -> None:
@@ -489,10 +509,30 @@ def _check_values(**given) -> None:
 
 def _valve0s(direction, valve0, n) -> np.ndarray:
     """The valve signal before each stroke's first decision (default: the positioning signal of
-    the other direction)."""
+    the other direction): 0..1 (the spool's position), one value or one a stroke."""
     if valve0 is None:
         return np.full(n, float(_default_valve0(direction)))
-    return np.broadcast_to(np.asarray(valve0, dtype=np.float64).reshape(-1), (n,)).copy()
+    v = _numbers("valve0", valve0, 1).reshape(-1)
+    if v.size not in (1, n) or not np.all((v >= 0.0) & (v <= 1.0)):
+        raise ParameterError(f"valve0 must be within 0..1 (the valve's position), one value or one for each of "
+                             f"the {n} strokes, got {valve0!r}")
+    return np.broadcast_to(v, (n,)).copy()
+
+
+def _numbers(name, v, ndim_max) -> np.ndarray:
+    """``v`` as a float array of at most ``ndim_max`` dimensions, finite, or a ParameterError."""
+    try:
+        a = np.asarray(v, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ParameterError(f"{name} must be numbers, got {v!r}") from None
+    if isinstance(v, (str, bytes)) or a.ndim > ndim_max or not np.all(np.isfinite(a)):
+        raise ParameterError(f"{name} must be finite numbers (at most {ndim_max}-d), got {v!r}")
+    return a
+
+
+def _positions(name, v) -> np.ndarray:
+    """A coordinate: one position [m] or one a stroke."""
+    return _numbers(name, v, 32).reshape(-1)
 
 
 def _share(plist, Q, x1, x2, maps, solver, one, tab, W) -> int:
@@ -514,15 +554,21 @@ def _prepare(params, x1, x2, direction, y0):
     plist = _as_param_list(params)
     for p in {p: p for p in plist}.values():
         p.validate()
-    x1 = np.asarray(x1, dtype=np.float64)
-    x2 = np.asarray(x2, dtype=np.float64)
-    y0_arr = None if y0 is None else np.asarray(y0, dtype=np.float64)
-    n = int(np.broadcast_shapes(x1.reshape(-1).shape, x2.reshape(-1).shape, (len(plist),),
-                                (1,) if y0_arr is None or y0_arr.ndim == 1 else (y0_arr.shape[0],))[0])
+    x1, x2 = _positions("x1", x1), _positions("x2", x2)
+    y0_arr = None if y0 is None else _numbers("y0", y0, 2)
+    if y0_arr is not None and (y0_arr.ndim == 0 or y0_arr.shape[-1] != NSTATE):
+        raise ParameterError(f"y0 must have {NSTATE} entries per stroke, got shape {y0_arr.shape}")
+    sizes = {"x1": x1.size, "x2": x2.size, "params": len(plist)} | ({} if y0_arr is None or y0_arr.ndim == 1
+                                                                    else {"y0": y0_arr.shape[0]})
+    if 0 in sizes.values():
+        raise ParameterError("no strokes: x1, x2 and params each need one value at least, got "
+                             + ", ".join(f"{k} {v}" for k, v in sizes.items()))
+    n = max(sizes.values())
+    if any(v not in (1, n) for v in sizes.values()):
+        raise ParameterError("x1, x2, params and y0 take one value or one a stroke: got "
+                             + ", ".join(f"{k} {v}" for k, v in sizes.items()))
     if len(plist) == 1:
         plist = plist * n
-    elif len(plist) != n:
-        raise ParameterError(f"{len(plist)} parameter sets for {n} strokes")
     vec = {p: None for p in plist}          # by value: each cylinder's vector made once
     for p in vec:
         vec[p] = p.to_vector()
@@ -726,6 +772,10 @@ def _validate_states(Y0, Q):
     x = Y0[:, X]
     if np.any(~np.isfinite(x) | (x < x_lo - 1e-12) | (x > x_hi + 1e-12)):
         raise ParameterError("initial position x is outside the stroke")
+    if np.any(~np.isfinite(Y0[:, V]) | (np.abs(Y0[:, V]) > 100.0)):
+        raise ParameterError("initial velocity v must be finite and within 100 m/s")
+    if np.any(~np.isfinite(Y0[:, V + 1:])):
+        raise ParameterError("initial air counts (y0[6:]) must be finite")
 
 
 def simulate_stroke(
@@ -741,15 +791,18 @@ def simulate_stroke(
     valve0=None,
     record: bool = True,
 ) -> StrokeResult:
-    """Simulate one stroke; with ``record`` the result carries every step in ``trajectory`` (a
-    fixed-step method: an adaptive one runs without a record, as :func:`simulate_strokes`).
+    """Simulate one stroke (one cylinder, one x1, one x2; :func:`simulate_strokes` takes many);
+    with ``record`` the result carries every step in ``trajectory`` (a fixed-step method only:
+    an adaptive solver needs ``record=False``).
 
     Arrival ends the stroke; for ``options.hold`` seconds after it the positioning signal is held
     and every impact on either stop is counted (``impacts``, ``max_impact``, ``travel_back``)."""
+    _check_one_stroke(params, x1, x2, record)
     if not record:
         return simulate_strokes(params, x1, x2, direction, solver=solver, options=options, y0=y0,
                                 controller=controller, valve0=valve0)[0]
     _check_direction(direction)
+    _check_run(controller, options, None)
     _check_values(solver=(solver, Solver), options=(options, StrokeOptions))
     if solver.adaptive:
         raise ParameterError(f"a recorded stroke runs a fixed-step method ({', '.join(TABLEAUS)}), not "
@@ -790,10 +843,30 @@ def simulate_stroke(
     return r
 
 
+def _check_one_stroke(params, x1, x2, record) -> None:
+    """simulate_stroke's one cylinder, one x1 and one x2 (numbers), ``record`` True or False."""
+    if not isinstance(params, CylinderParams):
+        raise ParameterError(f"params must be one plant.CylinderParams (simulate_strokes takes several), got "
+                             f"{type(params).__name__}")
+    for name, v in (("x1", x1), ("x2", x2)):
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)) \
+                or not math.isfinite(v):
+            raise ParameterError(f"{name} must be one finite position [m] (simulate_strokes takes several), got {v!r}")
+    _check_flag("record", record)
+
+
+def _check_flag(name, v) -> None:
+    if not isinstance(v, (bool, np.bool_)):
+        raise ParameterError(f"{name} must be True or False, got {v!r}")
+
+
 def _run_sampled(params, y, strokes, dwell_scans, controller, valve0, solver: Solver, hold, record):
     """Strokes (direction, x1, x2) in turn under a sampled controller on one scan grid: the
     controller program of the controller node, run by :func:`plant._kernels.cycle_sampled`."""
     controller.validate()
+    if solver.adaptive:
+        raise ParameterError(f"method {solver.method!r} runs the event mode only (no sampled controller): use a "
+                             f"fixed-step method ({', '.join(TABLEAUS)}) with a controller")
     tab = get_tableau(solver.method)
     h, t_max = solver.h, solver.t_max
     Q = params.to_vector()[None, :]
@@ -854,8 +927,17 @@ def simulate_cycle(
     begins belongs to the stroke.  With a :class:`SampledController` the whole cycle runs on one
     scan grid with the controller node's program (the dwell counted in scans, as the controller
     counts it), so that a lockstep bench run equals it bit for bit.  ``solver`` as
-    :func:`simulate_strokes` takes it (an adaptive method with ``record=False`` only)."""
-    _check_values(solver=(solver, Solver))
+    :func:`simulate_strokes` takes it: an adaptive method without a controller and with
+    ``record=False`` only."""
+    _check_values(solver=(solver, Solver), params=(params, CylinderParams))
+    _check_flag("record", record)
+    if controller is not None and not isinstance(controller, SampledController):
+        raise ParameterError(f"controller must be a plant.SampledController or None, got {controller!r}")
+    for name, pair in (("extend", extend), ("retract", retract)):
+        if pair is not None and not (isinstance(pair, (tuple, list)) and len(pair) == 2 and all(
+                isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+                for v in pair)):
+            raise ParameterError(f"{name} must be a pair (x1, x2) of positions [m], got {pair!r}")
     params.validate()
     if isinstance(cycles, bool) or not isinstance(cycles, int) or not 1 <= cycles <= 10_000:
         raise ParameterError(f"cycles must be a whole number in 1..10000, got {cycles!r}")

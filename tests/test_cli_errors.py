@@ -266,7 +266,7 @@ def test_an_output_that_cannot_take_its_bytes_is_refused_after_the_run(bus_cfg):
 # * write_files ``is a directory, not a file`` and ``the file name is longer than ...``: every
 #   command's output is refused by check_output before the run for the same reasons (rows
 #   above); write_files keeps them for a target that changed during the run and for callers
-#   without check_output (tools/table.py's set of outputs) - tested directly below.  Its last
+#   without check_output (tools/table/'s set of outputs) - tested directly below.  Its last
 #   ``cannot be written`` (a rename that fails once every file is complete) needs a disk error
 #   between two renames: no input makes one.
 # * open_nofollow's OSError (a symbolic link, not a regular file): raised to the flash banks and

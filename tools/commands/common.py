@@ -51,7 +51,9 @@ def add_param_options(p, integration: tuple = ("step", "t_max", "integrator")) -
         n.add_argument("--t-max", type=arg_number(0.0, 60.0, "s", lo_open=True), default=5.0, metavar="S",
                        help="time limit per stroke [s], up to 60 (default 5)")
     if "integrator" in integration:
-        n.add_argument("--integrator", default="rk4", help="Runge-Kutta tableau (rk4, rk38, heun)")
+        n.add_argument("--integrator", default="rk4", choices=("rk4", "rk38", "heun", "dopri5"),
+                       help="rk4 (default), rk38, heun: a fixed step (--step); dopri5: adaptive steps to a "
+                            "relative tolerance of 1e-6, the event mode only (no --scan-period, no --plot)")
 
 
 def load_toml(path: str, option: str = "--config") -> dict:

@@ -16,7 +16,7 @@ __all__ = ["add_subparser"]
 def add_subparser(sub) -> None:
     p = sub.add_parser("simulate", help="simulate a stroke or a cycle and report its metrics",
                        description="Simulate one stroke (or extend/dwell/retract cycles) with the "
-                                   "paper's RK4 model; coordinates in mm.")
+                                   "paper's model (RK4 by default, --integrator); coordinates in mm.")
     p.add_argument("--direction", choices=("extend", "retract", "cycle"), default="extend")
     mm = arg_number(0.0, 2000.0, "mm")
     p.add_argument("--x1", type=mm, default=355.0, metavar="MM", help="braking start [mm] (default 355)")
@@ -48,8 +48,14 @@ def _do_simulate(args) -> int:
     dwell_s = args.dwell * 1e-3
     dwell = 2 * args.cycles * dwell_s if args.direction == "cycle" else 0.0
     h = args.step * 1e-3
-    steps = check_work((strokes * args.t_max + dwell) / h, f"simulate ({strokes} stroke(s))",
-                       record=bool(args.plot))
+    if args.integrator == "dopri5":
+        for given, option in ((args.plot, "--plot (it records every step)"),
+                              (args.scan_period is not None, "--scan-period (a sampled controller)")):
+            if given:
+                raise ParameterError(f"{option} needs a fixed-step --integrator (rk4, rk38, heun), not dopri5")
+    # the work a fixed step takes (dopri5 takes its own steps, --step unused: its kernel's step limit bounds it)
+    steps = 0 if args.integrator == "dopri5" else check_work((strokes * args.t_max + dwell) / h,
+                                                             f"simulate ({strokes} stroke(s))", record=bool(args.plot))
     if args.cycles != 1 and args.direction != "cycle":
         raise ParameterError("--cycles needs --direction cycle")
     if steps > 1_000_000:
