@@ -851,7 +851,8 @@ def _check_one_stroke(params, x1, x2, record) -> None:
     for name, v in (("x1", x1), ("x2", x2)):
         if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)) \
                 or not math.isfinite(v):
-            raise ParameterError(f"{name} must be one finite position [m] (simulate_strokes takes several), got {v!r}")
+            raise ParameterError(f"{name} must be finite, one position [m] (simulate_strokes takes several), "
+                                 f"got {v!r}")
     _check_flag("record", record)
 
 

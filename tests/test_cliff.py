@@ -3,7 +3,7 @@ and ``optimize --method critical`` and the table generator on it."""
 import numpy as np
 import pytest
 
-from plant import CylinderParams, ParameterError, Solver, StrokeOptions, simulate_stroke, simulate_strokes
+from plant import CylinderParams, ParameterError, Solver, simulate_stroke, simulate_strokes
 from tools import cliff
 from tools.optimize import critical_braking
 from tools.robust import UncertaintySet
@@ -61,8 +61,8 @@ def test_bisect_by_groups_gives_each_groups_extreme_bit_for_bit_for_fewer_evalua
 def test_one_cylinder_is_the_batchs_case():
     """A cylinder searched alone and in a batch of others: the same numbers."""
     ps = [CylinderParams().replace(m=m) for m in (30.0, 45.0, 60.0)]
-    run = cliff.Strokes(lambda P, X1, X2, d, Y0, hold, latch, k, **kw: simulate_strokes(
-        P, X1, X2, d, y0=Y0, options=StrokeOptions(hold=hold, latch=latch)))
+    run = cliff.Strokes(lambda P, X1, X2, d, Y0, opts, k: simulate_strokes(
+        P, X1, X2, d, y0=Y0, options=opts.but(turn_back=0.0, impacts_only=False)))
     many = cliff.search(cliff.Braking(ps, "extend"), run, target_velocity=0.03, resolution=1e-5)
     one = cliff.search(cliff.Braking(ps[1:2], "extend"), run, target_velocity=0.03, resolution=1e-5)
     assert many.u_crit[1] == one.u_crit[0] and many.u_target[1] == one.u_target[0] and many.vmax[1] == one.vmax[0]
@@ -76,9 +76,8 @@ def test_groups_keep_the_robust_extremes_of_the_plants():
     plants = UncertaintySet(mass=(0.9, 1.1), pressure=(0.95, 1.05), samples=0).plants(base)
     d = cliff.Braking(plants, "extend")
 
-    def sim(P, X1, X2, direction, Y0, hold, latch, k, **kw):
-        return simulate_strokes(P, X1, X2, direction, y0=Y0, solver=Solver("dopri5", rtol=1e-8),
-                                options=StrokeOptions(hold=hold, latch=latch, **kw))
+    def sim(P, X1, X2, direction, Y0, opts, k):
+        return simulate_strokes(P, X1, X2, direction, y0=Y0, solver=Solver("dopri5", rtol=1e-8), options=opts)
     full_run, grp_run = cliff.Strokes(sim), cliff.Strokes(sim)
     full = cliff.search(d, full_run, target_velocity=0.03, resolution=1e-5)
     grp = cliff.search(d, grp_run, target_velocity=0.03, resolution=1e-5, groups=np.arange(len(plants)) % 2)
@@ -109,8 +108,7 @@ def test_critical_braking_and_the_table_find_the_same_cliff():
 
 def test_the_search_refuses_what_has_no_cliff_by_name():
     weak = CylinderParams().replace(pm=0.2e6, P=3000.0)
-    run = cliff.Strokes(lambda P, X1, X2, d, Y0, hold, latch, k, **kw: simulate_strokes(P, X1, X2, d,
-                                                                                        solver=Solver(t_max=2.0)))
+    run = cliff.Strokes(lambda P, X1, X2, d, Y0, opts, k: simulate_strokes(P, X1, X2, d, solver=Solver(t_max=2.0)))
     with pytest.raises(ParameterError, match="does not arrive even without braking"):
         cliff.search(cliff.Braking([weak], "extend"), run, target_velocity=0.03)
     with pytest.raises(ParameterError, match="scan_points"):
@@ -161,9 +159,9 @@ def test_the_target_is_where_independent_strokes_put_it(target, method, k):
     p = CylinderParams().replace(m=60.0)
     d = cliff.Braking([p], "extend")
 
-    def sim(P, X1, X2, direction, Y0, hold, latch, k_, **kw):
+    def sim(P, X1, X2, direction, Y0, opts, k_):
         return simulate_strokes(P, X1, X2, direction, y0=Y0, solver=Solver(method, rtol=1e-8),
-                                options=StrokeOptions(hold=hold, latch=latch, **({} if method == "rk4" else kw)))
+                                options=opts.but(turn_back=0.0, impacts_only=False) if method == "rk4" else opts)
     c = cliff.search(d, cliff.Strokes(sim), target_velocity=target, resolution=1e-5, k=k)
     assert c.u_target[0] < c.u_crit[0] - 2e-5 or target == 0.03
 

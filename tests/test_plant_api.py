@@ -44,7 +44,7 @@ CASES = [
     ("controller text", lambda: simulate_strokes(P, 0.36, 0.39, controller="x"),
      "controller must be a plant.SampledController"),
     ("one stroke of two", lambda: simulate_stroke(P, [0.36, 0.37], 0.39, record=False),
-     "x1 must be one finite position"),
+     "x1 must be finite, one position [m]"),
     ("one stroke, a list of cylinders", lambda: simulate_stroke([P], 0.36, 0.39),
      "params must be one plant.CylinderParams"),
     ("record text", lambda: simulate_stroke(P, 0.36, 0.39, record="no"), "record must be True or False"),

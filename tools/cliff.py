@@ -83,13 +83,13 @@ class Braking:
 class Strokes:
     """Runs the strokes of a search and counts them.
 
-    ``simulate(P, X1, X2, direction, Y0, hold, latch, k, turn_back=, impacts_only=)`` simulates k
-    strokes of each of the cylinders (P, X1, X2, Y0 flattened cylinder after cylinder; Y0 None:
-    from rest) and returns a :class:`plant.simulate.StrokeBatch`; ``turn_back`` > 0 [m] and
-    ``impacts_only`` allow it to stop a stroke that has travelled back that far before arriving
-    and to end a hold once the piston is pinned on its stop (``plant.simulate_strokes``' options
-    of those names: savings where the kernel has them, the same answers either way);
-    ``progress(n)`` is told of every batch."""
+    ``simulate(P, X1, X2, direction, Y0, options, k)`` simulates k strokes of each of the
+    cylinders (P, X1, X2, Y0 flattened cylinder after cylinder; Y0 None: from rest) with the
+    :class:`plant.StrokeOptions` ``options`` (one value or one a stroke) and returns a
+    :class:`plant.simulate.StrokeBatch`; its ``turn_back`` > 0 [m] and ``impacts_only`` allow it to
+    stop a stroke that has travelled back that far before arriving and to end a hold once the
+    piston is pinned on its stop (savings where the kernel has them, the same answers either
+    way); ``progress(n)`` is told of every batch."""
 
     def __init__(self, simulate: Callable, progress: Callable[[int], None] | None = None, counter=None):
         self.simulate = simulate
@@ -114,6 +114,7 @@ class Strokes:
         ``hold``, ``latch``, ``arrival_only``, ``impacts_only``: one value, or one for each of the k
         columns (a proof point's strokes on time, late and near the cliff side by side: a kernel
         that shares their common start runs them as one)."""
+        from plant import StrokeOptions         # (plant.options loads numba: not at import)
         U = np.asarray(U, dtype=float)
         n, k = U.shape
         P = [p for p in d.params for _ in range(k)]
@@ -125,10 +126,10 @@ class Strokes:
                 return np.tile(np.broadcast_to(np.asarray(v, dtype=dt).reshape(-1), (k,)), n)
             h, la = cols(hold, float), cols(latch, float)
             tb, io = np.where(cols(arrival_only, bool), NO_REBOUND, 0.0), cols(impacts_only, bool)
-            b = self.simulate(P, X1, X2, d.direction, Y0, h, np.minimum(la, h), k, turn_back=tb, impacts_only=io)
+            opts = StrokeOptions(h, np.minimum(la, h), tb, io)
         else:
-            b = self.simulate(P, X1, X2, d.direction, Y0, hold, min(latch, hold), k,
-                              turn_back=NO_REBOUND if arrival_only else 0.0, impacts_only=impacts_only)
+            opts = StrokeOptions(hold, min(latch, hold), NO_REBOUND if arrival_only else 0.0, impacts_only)
+        b = self.simulate(P, X1, X2, d.direction, Y0, opts, k)
         self.counter[0] += len(b)
         if self.progress:
             self.progress(len(b))

@@ -70,19 +70,18 @@ _THREADS_SET = False
 
 
 def run_task(args):
-    """One task: a :func:`plant.simulate_strokes` call; returns (metrics, y0, y_end, seconds of
-    work)."""
+    """One task: a :func:`plant.simulate_strokes` call, ``(params, x1, x2, direction, y0, solver,
+    options, single)`` (``single``: the worker runs one thread); returns (metrics, y0, y_end,
+    seconds of work)."""
     global _THREADS_SET
-    from plant import Solver, StrokeOptions, simulate_strokes
-    params, x1, x2, direction, y0, hold, latch, method, rtol, turn_back, impacts_only, single = args
+    from plant import simulate_strokes
+    params, x1, x2, direction, y0, solver, options, single = args
     if single and not _THREADS_SET:
         import numba
         numba.set_num_threads(1)
         _THREADS_SET = True
     t0 = time.perf_counter()
-    b = simulate_strokes(params, x1, x2, direction, solver=Solver(method, rtol=rtol, t_max=5.0),
-                         options=StrokeOptions(hold=hold, latch=latch, turn_back=turn_back, impacts_only=impacts_only),
-                         y0=y0)
+    b = simulate_strokes(params, x1, x2, direction, solver=solver, options=options, y0=y0)
     return b.metrics, b.y0, b.y_end, time.perf_counter() - t0
 
 

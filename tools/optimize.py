@@ -204,9 +204,9 @@ def critical_braking(params: CylinderParams, direction: str = "extend", *,
             raise ParameterError(f"{name} must be a whole number in {lo}..10000, got {v!r}")
     from tools import cliff
 
-    def simulate(P, X1, X2, direction_, Y0, hold, latch, k_, **_):   # rk4: every stroke in full
+    def simulate(P, X1, X2, direction_, Y0, opts, k_):   # rk4: every stroke in full
         return plant.simulate_strokes(P, X1, X2, direction_, solver=plant.Solver(h=h, t_max=t_max),
-                                      options=plant.StrokeOptions(hold=hold, latch=latch), y0=Y0)
+                                      options=opts.but(turn_back=0.0, impacts_only=False), y0=Y0)
 
     st = cliff.Strokes(simulate, progress)
     d = cliff.Braking([params], direction)

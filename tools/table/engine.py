@@ -99,14 +99,10 @@ class StrokeRunner:
         ``counter`` (``progress(n)`` told of every batch)."""
         return RunnerStrokes(self, progress)
 
-    def simulate(self, P, X1, X2, direction, Y0, hold, latch, k, turn_back=0.0, impacts_only=False) -> StrokeBatch:
-        """:class:`tools.cliff.Strokes`' simulate: k strokes per cylinder, cylinder after cylinder
-        (hold, latch, turn_back, impacts_only one value or one a stroke)."""
-        return self.run(P, X1, X2, direction, Y0, StrokeOptions(hold, latch, turn_back, impacts_only), k)
-
-    def run(self, P, X1, X2, direction: str, Y0, opts: StrokeOptions, k: int) -> StrokeBatch:
-        """One round's strokes with the options ``opts`` (``turn_back``, ``impacts_only``: the
-        adaptive kernel's savings; the fixed-step one runs every stroke in full).  A stroke asked
+    def simulate(self, P, X1, X2, direction: str, Y0, opts: StrokeOptions, k: int) -> StrokeBatch:
+        """:class:`tools.cliff.Strokes`' simulate: one round's strokes, k per cylinder, cylinder after
+        cylinder, with the options ``opts`` (``turn_back``, ``impacts_only``: the adaptive kernel's
+        savings; the fixed-step one runs every stroke in full).  A stroke asked
         again (the same cylinder, start state, coordinates and options: every stroke is its own
         computation, whatever batch it is in) is answered from the memo."""
         if not self.adaptive:
@@ -142,8 +138,7 @@ class StrokeRunner:
         for a, b in split_tasks(k, len(P) // k, self.method):
             o = opts.part(a * k, b * k)
             tasks.append((P[a * k:b * k], X1[a * k:b * k], X2[a * k:b * k], direction,
-                          None if Y0 is None else Y0[a * k:b * k], o.hold, o.latch, self.method, self.rtol,
-                          o.turn_back, o.impacts_only))
+                          None if Y0 is None else Y0[a * k:b * k], Solver(self.method, rtol=self.rtol, t_max=5.0), o))
         met, y0, y_end = gather_batch(self.engine.map(tasks))
         return StrokeBatch(direction, X1, X2, met, y0, y_end, P)
 
