@@ -180,6 +180,10 @@ ROWS = [
     ("input: not utf-8", ["bench", "--scenario", "{latin1}"], "--scenario {latin1}: not valid TOML: not utf-8 text (byte 0:",
      2),
     ("input: not TOML", ["bench", "--scenario", "{not_toml}"], "--scenario {not_toml}: not valid TOML: ", 2),
+    ("simulate: dopri5 with --plot", ["simulate", "--integrator", "dopri5", "--plot", "{tmp}/a.png"],
+     "--plot (it records every step) needs a fixed-step --integrator (rk4, rk38, heun), not dopri5", 2),
+    ("simulate: dopri5 with --scan-period", ["simulate", "--integrator", "dopri5", "--scan-period", "1"],
+     "--scan-period (a sampled controller) needs a fixed-step --integrator (rk4, rk38, heun), not dopri5", 2),
     # tools/commands/table.py: the axes, the outputs, the grid's size (before any work)
     ("table: an axis' form", ["table", "generate", "--stroke", "300:200:50", "--out", "{tmp}/t"],
      "--stroke must be START:STOP:STEP (finite, STEP > 0, STOP >= START) or a comma list, got '300:200:50'", 2),
@@ -227,6 +231,18 @@ def test_every_cli_refusal_is_reached_and_says_what_it_is(argv, prefix, status, 
     want = "error: " + prefix.format(**files)
     assert err.startswith(want), (argv, err)
     assert rc == status, (argv, rc, err)
+
+
+@pytest.mark.parametrize("epoch", ["soon", "-1", "1e9", "\u00b2", "\uff11\uff12", "9" * 5000, ""])
+def test_a_bad_source_date_epoch_is_refused_before_the_cluster_and_any_line(epoch, tmp_path, monkeypatch, capsys):
+    """table generate: SOURCE_DATE_EPOCH (the image's created time) ASCII whole seconds, checked with
+    the options: before a scheduler is reached (an unreachable one here) and before any line."""
+    import time
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", epoch)
+    t0 = time.monotonic()
+    rc, err = _run(["table", "generate", "--out", str(tmp_path / "t"), "--scheduler", "tcp://127.0.0.1:1"], capsys)
+    assert err.startswith("error: SOURCE_DATE_EPOCH must be whole seconds since 1970") and rc == 2, err
+    assert capsys.readouterr().out == "" and time.monotonic() - t0 < 5.0
 
 
 @pytest.mark.skipif(_write_only_sysfs_file() is None, reason="no write-only sysfs attribute here")

@@ -161,3 +161,24 @@ def test_source_date_epoch_makes_the_same_bytes_and_a_bad_one_is_refused_first(m
         with pytest.raises(ParameterError, match="SOURCE_DATE_EPOCH must be whole seconds since 1970"):
             T.generate_table(SPEC, runner=runner)
         assert runner.counter[0] == 0          # refused before any stroke
+
+
+def test_a_runner_of_another_kernel_or_beside_an_engine_is_refused():
+    """generate_table/prove_table/falsify_table run with the runner given only if it runs the
+    spec's or the image's kernel (an rk4 runner on a dopri5 spec wrote a dopri5 label on rk4
+    strokes), and never beside an engine (which the runner's own would silently replace)."""
+    from tools.distribute import InlineEngine
+    with pytest.raises(ParameterError, match="runner runs rk4 .* the spec is made with dopri5"):
+        T.generate_table(SPEC, runner=T.StrokeRunner("rk4"), prove=False)
+    with pytest.raises(ParameterError, match="runner runs dopri5 \\(rtol 1e-06\\), the spec is made with dopri5"):
+        T.generate_table(SPEC, runner=T.StrokeRunner("dopri5", 1e-6), prove=False)
+    with pytest.raises(ParameterError, match="give engine= or runner=, not both"):
+        T.generate_table(SPEC, runner=T.StrokeRunner.for_spec(SPEC), engine=InlineEngine(), prove=False)
+    t = T.generate_table(SPEC, prove=False).table
+    for call in (lambda r: T.prove_table(t, points_per_cell=1, runner=r),
+                 lambda r: T.falsify_table(t, budget=1, runner=r)):
+        with pytest.raises(ParameterError, match="runner runs rk4 .* the image is made with dopri5"):
+            call(T.StrokeRunner("rk4"))
+    for bad in (dict(method="rk38"), dict(rtol=True), dict(memo_k=-1)):
+        with pytest.raises(ParameterError):
+            T.StrokeRunner(**bad)

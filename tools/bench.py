@@ -407,7 +407,13 @@ def _valve_name(code: int) -> str:
 
 
 def node_args(sc: Scenario, node: str) -> list[str]:
-    """The options that tell ``node`` ("plant" or "controller") the scenario, by :data:`NODE_FLAGS`."""
+    """The options that tell ``node`` ("plant" or "controller") the scenario, by :data:`NODE_FLAGS`
+    (the controller's: the scenario's coordinates resolved, :func:`resolve_coordinates`)."""
+    if node not in ("plant", "controller"):
+        raise ParameterError(f"node must be 'plant' or 'controller', got {node!r}")
+    if node == "controller" and sc.flash_dir is None and (sc.extend is None or sc.retract is None):
+        raise ParameterError("the controller's options need the scenario's coordinates: resolve_coordinates(sc) "
+                             "first")
     out = []
     for row in NODE_FLAGS:
         if node not in row.nodes:

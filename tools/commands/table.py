@@ -228,6 +228,8 @@ def _generate_spec(args):
     """The grid spec ``table generate`` is asked for, its base cylinder and its number of grid
     points, every option checked (and the outputs) before any work."""
     from tools.table import GridSpec
+    from tools.table.generation import created
+    created()          # SOURCE_DATE_EPOCH, if set, a time: before a cluster is reached or a line printed
     if args.workers is not None and args.scheduler != "local":   # never ignored: the processes it starts
         raise ParameterError(f"--workers {args.workers} is for --scheduler local (the worker processes it starts), "
                              + ("given without --scheduler" if args.scheduler is None else

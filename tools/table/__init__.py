@@ -8,8 +8,9 @@ one table, which the entry points make or a caller passes as ``runner=``), :mod:
 cliffs and entries of a batch of cylinders), :mod:`.bound` (the bound over the cells and the
 refinement), :mod:`.proof` (the proof between the nodes, the falsification's glue, the promise),
 :mod:`.generation` (:func:`generate_table`, :func:`coordinates_for`), :mod:`.image` (the image's
-micrometre grid and its files), :mod:`.relation` (the generalised relation).  Every public name is
-imported from here.
+micrometre grid and its files), :mod:`.relation` (the generalised relation).  Every public name
+(``__all__``) is imported from here, and the private ones the tests use; the old module's
+incidental imports (``Braking``, ``TableError``, ``pack``, ...) are their own modules'.
 
 **What an entry is.**  For every grid point and both directions the braking start (braking to
 the end of the stroke) is found from the braking distance u (from the end the stroke runs to):

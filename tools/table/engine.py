@@ -17,7 +17,7 @@ from dataclasses import replace
 import numpy as np
 
 from firmware_sim.table import TableError
-from plant import Solver, simulate_strokes
+from plant import ParameterError, Solver, simulate_strokes
 from plant.options import StrokeOptions
 from plant.layout import NMET, NSTATE
 from plant.simulate import ADAPTIVE_METHODS, StrokeBatch
@@ -42,6 +42,12 @@ class StrokeRunner:
 
     def __init__(self, method: str = "rk4", rtol: float = 1e-8, *, engine=None, memo: bool = True,
                  memo_k: int = MEMO_K):
+        if method not in ("rk4", "dopri5"):
+            raise ParameterError(f"a table's kernel is rk4 or dopri5, got {method!r}")
+        if isinstance(rtol, bool) or not isinstance(rtol, (int, float)) or not 1e-12 <= rtol <= 1e-3:
+            raise ParameterError(f"rtol must be a number within 1e-12..1e-3, got {rtol!r}")
+        if isinstance(memo_k, bool) or not isinstance(memo_k, int) or memo_k < 0:
+            raise ParameterError(f"memo_k must be a whole number >= 0, got {memo_k!r}")
         self.method = method
         self.rtol = rtol
         self.engine = engine
@@ -81,6 +87,18 @@ class StrokeRunner:
             from tools.distribute import InlineEngine
             engine = InlineEngine()
         return cls(method, float(rtol), engine=engine, **kw)
+
+    def check(self, method: str, rtol: float, engine, what: str) -> "StrokeRunner":
+        """This runner, refused where it would run another kernel than ``what`` (a spec, an image)
+        is made with (its method; the tolerance of an adaptive one) or where an ``engine`` is given
+        beside it (the runner holds its own)."""
+        if (self.method, self.rtol if self.adaptive else None) != (method, rtol if method in ADAPTIVE_METHODS
+                                                                    else None):
+            raise ParameterError(f"runner runs {self.method} (rtol {self.rtol:g}), {what} is made with {method} "
+                                 f"(rtol {rtol:g}): a runner of its kernel (StrokeRunner.for_spec/for_image)")
+        if engine is not None and engine is not self.engine:
+            raise ParameterError("give engine= or runner=, not both (the runner holds its engine)")
+        return self
 
     @property
     def adaptive(self) -> bool:

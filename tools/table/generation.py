@@ -39,11 +39,11 @@ def generate_table(spec: GridSpec, base: CylinderParams = CylinderParams(), sequ
     any runner of the spec's kernel; ``SOURCE_DATE_EPOCH`` set: the image's ``created`` is that
     time, and the same table the same bytes."""
     spec.validate()
-    _created()                  # a bad SOURCE_DATE_EPOCH refused before any work
+    created()                  # a bad SOURCE_DATE_EPOCH refused before any work
     if spec.uncertainty is not None:
         spec.uncertainty.validate(base)
-    if runner is None:
-        runner = StrokeRunner.for_spec(spec, engine)
+    runner = StrokeRunner.for_spec(spec, engine) if runner is None else runner.check(spec.method, spec.rtol,
+                                                                                        engine, "the spec")
     return _generate(spec, base, sequence, (progress, prove), runner)
 
 
@@ -150,19 +150,20 @@ def _metadata(spec: GridSpec, base: CylinderParams) -> dict:
             "params": {k: v for k, v in base.to_dict().items() if k not in ("L", "m", "pm", "P")} | {"P": spec.load},
             "target_velocity": spec.target_velocity, "scan_period": spec.scan_period, "latency": spec.latency,
             "cliff_clearance": spec.cliff_clearance, "cycle": spec.cycle, "settle": spec.settle,
-            "created": _created()} | _robust_meta(spec) | (
+            "created": created()} | _robust_meta(spec) | (
         {"compensated": True, "late_window": spec.late_window} if spec.compensate else {})
 
 
-def _created() -> str:
+def created() -> str:
     """When the image is made (UTC), or the time ``SOURCE_DATE_EPOCH`` gives (whole seconds since
     1970, the reproducible-builds convention): the same table then makes the same bytes."""
     epoch = os.environ.get("SOURCE_DATE_EPOCH")
     if epoch is None:
         return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-    if not epoch.strip().isdigit() or int(epoch) > 253402300799:
+    digits = epoch.strip()
+    if not (0 < len(digits) <= 12 and digits.isascii() and digits.isdigit()) or int(digits) > 253402300799:
         raise ParameterError(f"SOURCE_DATE_EPOCH must be whole seconds since 1970 (up to the year 9999), got {epoch!r}")
-    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(int(epoch)))
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(int(digits)))
 
 
 def _robust_meta(spec: GridSpec) -> dict:

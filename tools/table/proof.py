@@ -112,6 +112,13 @@ def _proof_points(table: CoordinateTable, per_cell: int, seed: int):
     return np.vstack(pts), cells
 
 
+def _image_runner(table, runner, engine) -> StrokeRunner:
+    """The runner of an image's strokes: the one given, if it runs the image's kernel, else a new
+    one for the image."""
+    own = StrokeRunner.for_image(table, engine if runner is None else None)
+    return own if runner is None else runner.check(own.method, own.rtol, engine, "the image")
+
+
 def prove_table(table: CoordinateTable, *, base: CylinderParams | None = None, points_per_cell: int = 10,
                 seed: int = 1, clearance: float | None = None, progress=None, runner: StrokeRunner | None = None,
                 engine=None, screen: bool = False, points=None) -> ProofResult:
@@ -136,8 +143,7 @@ def prove_table(table: CoordinateTable, *, base: CylinderParams | None = None, p
     memo and stroke count: the generator's, say); None: one made for the image
     (:meth:`StrokeRunner.for_image`, with ``engine``), with a memo of its own (a stroke asked
     twice runs once)."""
-    if runner is None:
-        runner = StrokeRunner.for_image(table, engine)
+    runner = _image_runner(table, runner, engine)
     return _prove(table, runner.strokes(progress), base, points_per_cell, seed, clearance, screen, points)
 
 
@@ -152,8 +158,7 @@ def falsify_table(table: CoordinateTable, *, budget: int, proof: "ProofResult | 
     if seed is None:
         seed = int((table.metadata.get("proof") or {}).get("seed", 1))
     spec = GridSpec((1.0,), (1.0,), (1.0,), seed=seed)
-    if runner is None:
-        runner = StrokeRunner.for_image(table, engine)
+    runner = _image_runner(table, runner, engine)
     return _falsify(table, proof, spec, {"base": base, "progress": progress, "runner": runner}, budget)
 
 
