@@ -75,7 +75,7 @@ class SampledController:
                          params.tau_off if self.tau_off is None else self.tau_off, float(params.valve)])
 
     def __post_init__(self):
-        self.validate()
+        self.validate()          # (frozen, and dataclasses.replace runs this too: an instance is always valid)
 
     def validate(self) -> "SampledController":
         for name in ("period", "delay", "position_resolution"):
@@ -401,8 +401,6 @@ def simulate_strokes(
     surf, *rows, _ = _switching(direction, Q, x1, x2)
     maps = _Maps(direction, *rows)
     surf = np.ascontiguousarray(surf)
-    if controller is not None:
-        controller.validate()
     v0 = _valve0s(direction, valve0, n)
     W = _Work.start(Y0)
     uniq = {p: p for p in plist}.values()     # by value: equal parameter sets are one cylinder
@@ -864,7 +862,6 @@ def _check_flag(name, v) -> None:
 def _run_sampled(params, y, strokes, dwell_scans, controller, valve0, solver: Solver, hold, record):
     """Strokes (direction, x1, x2) in turn under a sampled controller on one scan grid: the
     controller program of the controller node, run by :func:`plant._kernels.cycle_sampled`."""
-    controller.validate()
     if solver.adaptive:
         raise ParameterError(f"method {solver.method!r} runs the event mode only (no sampled controller): use a "
                              f"fixed-step method ({', '.join(TABLEAUS)}) with a controller")
@@ -953,7 +950,6 @@ def simulate_cycle(
     y = initial_state(params, "extend")
     plan = [("extend", *extend), ("retract", *retract)] * cycles
     if controller is not None:
-        controller.validate()
         scans = int(round(dwell / controller.period))
         return _run_sampled(params, y, plan, scans, controller, 1.0, solver, settle, record)
     strokes, parts, offsets = [], [], []

@@ -67,7 +67,7 @@ def compare(params: CylinderParams, *, cycles: int = 3, dwell: float = 0.3, scan
     default: the cylinder's own cushions, or :data:`DEFAULT_CUSHION` where it has none."""
     from tools.table import coordinates_for
     params.validate()
-    ctrl = SampledController(scan_period, latency, 1e-5).validate()
+    ctrl = SampledController(scan_period, latency, 1e-5)
     e, r, _ = coordinates_for(params, scan_period=scan_period, latency=latency, dwell=dwell)
     a = simulate_cycle(params, e, r, cycles=cycles, dwell=dwell, settle=dwell, controller=ctrl, record=record)
     if cushion is None:

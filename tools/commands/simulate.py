@@ -64,7 +64,7 @@ def _do_simulate(args) -> int:
     if (args.compensate or args.latency) and args.scan_period is None:
         raise ParameterError("--latency and --compensate are for a sampled controller: give --scan-period")
     if args.scan_period is not None:
-        ctrl = plant.SampledController(args.scan_period * 1e-3, args.latency * 1e-3, compensate=args.compensate).validate()
+        ctrl = plant.SampledController(args.scan_period * 1e-3, args.latency * 1e-3, compensate=args.compensate)
     x1, x2 = args.x1 * 1e-3, args.x2 * 1e-3
     record = bool(args.plot)
     retract_given = args.retract_x1 is not None or args.retract_x2 is not None
