@@ -1,6 +1,6 @@
 """The valve types, one home for their names and codes.
 
-Every layer speaks of the same four valves: the plant's model (``CylinderParams.valve``, the
+Every layer speaks of the same valves: the plant's model (``CylinderParams.valve``, the
 kernels' connections), the controller's outputs (which solenoids a wanted position needs) and a
 table image (made for one valve, ``metadata.params.valve``).  The codes are the numbers the
 model and the image hold; the names are what a user writes (``--valve``, ``--param valve=5/2``).
@@ -9,10 +9,21 @@ from __future__ import annotations
 
 from .errors import ParameterError
 
-__all__ = ["VALVE_TYPES", "VALVE_NAMES", "valve_code", "describe_valves"]
+__all__ = ["VALVE_TYPES", "VALVE_NAMES", "valve_code", "describe_valves", "PORT_VALVES", "PORTS", "PORT_BITS",
+           "port_state", "port_name", "port_valves"]
 
-#: valve type name -> code
-VALVE_TYPES = {"4/2": 0, "5/2": 1, "5/3-closed": 2, "5/3-exhaust": 3}
+#: valve type name -> code.  Codes 0-3 are one directional valve (a spool); 4 is the
+#: independent-port topology: a 2/2 valve from each chamber to the supply and to the exhaust,
+#: and an optional cross-over 2/2 valve between the chambers.
+VALVE_TYPES = {"4/2": 0, "5/2": 1, "5/3-closed": 2, "5/3-exhaust": 3, "2/2": 4}
+#: the independent-port topology's code
+PORTS = 4
+#: its valves, in the order of their bits in a state (chamber 1 to the supply, chamber 1 to the
+#: exhaust, chamber 2 to the supply, chamber 2 to the exhaust, chamber 1 to chamber 2)
+PORT_VALVES = ("S1", "E1", "S2", "E2", "X")
+#: valve name -> its bit in a state (the state is the sum of the open valves' bits)
+PORT_BITS = {name: 1 << i for i, name in enumerate(PORT_VALVES)}
+_CHAMBER = {"S": 0, "E": 1, "C": None}
 #: code -> valve type name
 VALVE_NAMES = {v: k for k, v in VALVE_TYPES.items()}
 
@@ -31,3 +42,48 @@ def valve_code(value, field: str = "valve") -> int:
     if code is None:
         raise ParameterError(f"{field} must be one of {', '.join(VALVE_TYPES)}, got {value!r}")
     return code
+
+
+def port_state(value, field: str = "state") -> int:
+    """The code of an independent-port valve state: two letters, one a chamber (chamber 1
+    first), ``S`` supplied, ``E`` exhausted, ``C`` closed, then ``X`` if the cross-over valve
+    is open: ``"SE"`` is a 4/2's extend position, ``"CE"`` chamber 1 cut off with chamber 2 to
+    the exhaust, ``"CCX"`` both closed to the reservoirs and connected to each other.  A code
+    (0..31) is taken as it is, unless it opens a chamber to the supply and the exhaust at once."""
+    if isinstance(value, int) and not isinstance(value, bool):
+        code = value
+    elif isinstance(value, str):
+        t = value.strip().upper()
+        if not (len(t) in (2, 3) and t[0] in _CHAMBER and t[1] in _CHAMBER and (len(t) == 2 or t[2] == "X")):
+            raise ParameterError(f"{field} must be two letters of S (supplied), E (exhausted), C (closed), chamber 1 "
+                                 f"first, then X if the cross-over is open (e.g. SE, CE, CCX), got {value!r}")
+        code = 0
+        for i, letter in enumerate(t[:2]):
+            k = _CHAMBER[letter]
+            if k is not None:
+                code |= 1 << (2 * i + k)
+        if len(t) == 3:
+            code |= PORT_BITS["X"]
+    else:
+        raise ParameterError(f"{field} must be a state name (e.g. SE, CE, CCX) or a code, got {value!r}")
+    if not 0 <= code < 32:
+        raise ParameterError(f"{field} must be a state code within 0..31, got {value!r}")
+    for i in (1, 2):
+        if code & PORT_BITS[f"S{i}"] and code & PORT_BITS[f"E{i}"]:
+            raise ParameterError(f"{field} {value!r} opens chamber {i} to the supply and the exhaust at once "
+                                 "(it blows supply air straight to the exhaust)")
+    return code
+
+
+def port_name(code: int) -> str:
+    """The name of a state code (:func:`port_state`'s inverse)."""
+    code = int(code)
+    out = ""
+    for i in (1, 2):
+        out += "S" if code & PORT_BITS[f"S{i}"] else "E" if code & PORT_BITS[f"E{i}"] else "C"
+    return out + ("X" if code & PORT_BITS["X"] else "")
+
+
+def port_valves(code: int) -> tuple[bool, ...]:
+    """Which of :data:`PORT_VALVES` a state opens (the solenoid outputs, in that order)."""
+    return tuple(bool(int(code) & (1 << i)) for i in range(len(PORT_VALVES)))

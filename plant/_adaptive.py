@@ -42,7 +42,7 @@ from .layout import (_A1, _A2, _ALPHA, _FRIC, _K, _KR, _L, _P, _PA, _PM, _R, _TA
                      AL_VFINAL, AL_XBRAKE, AL_YLAST, AL_ZERO, MAI, MSI, MSO, MVE, NALOOP, NPHYS, NSTATE, NTRACK,
                      OP_HOLD, OP_IMPACTS_ONLY, OP_LATCH, OP_TURN_BACK, P1, P2, RECW, T1, T2, TK_DSIGN, TK_IMPMAX,
                      TK_NIMPACT, TK_REBOUND, X, V)
-from .model import _wall_heat, derivs
+from .model import _wall_heat, derivs, reservoirs
 
 __all__ = ["DOPRI5", "METHODS", "H_MAX", "H_FIRST", "batch_adaptive"]
 
@@ -208,8 +208,7 @@ def hold_chambers(y, vs, t, q, dsign):
     f = y[P1] * q[_A1] - y[P2] * q[_A2] - q[_P]
     if dsign * f <= 0.0:
         return 0
-    pr1 = q[_PA] if u0 > 0.5 else q[_PM]
-    pr2 = q[_PM] if u0 > 0.5 else q[_PA]
+    pr1, pr2 = reservoirs(u0, q)
     held = 0
     if abs(y[P1] - pr1) <= EQUILIBRIUM * pr1:
         y[P1] = pr1
@@ -237,8 +236,7 @@ def error_norm(y, yn, K, E, h, rtol, scale, u, q, band):
     worst = 0.0
     skip1 = skip2 = wide1 = wide2 = False
     if u[1] == 0.0 and (u[0] == 0.0 or u[0] == 1.0):
-        pr1 = q[_PA] if u[0] > 0.5 else q[_PM]
-        pr2 = q[_PM] if u[0] > 0.5 else q[_PA]
+        pr1, pr2 = reservoirs(u[0], q)
         skip1 = _settled(y[P1], yn[P1], pr1)
         skip2 = _settled(y[P2], yn[P2], pr2)
         wide1 = abs(y[P1] - pr1) < band * pr1 and abs(yn[P1] - pr1) < band * pr1
@@ -304,8 +302,7 @@ def physical_event(y, yn, u, q, hs, W, yc, trk, t, stall):
             yc[j] = yn[j]
         ev = 0
         if u[1] == 0.0 and (u[0] == 0.0 or u[0] == 1.0):
-            pr1 = q[_PA] if u[0] > 0.5 else q[_PM]
-            pr2 = q[_PM] if u[0] > 0.5 else q[_PA]
+            pr1, pr2 = reservoirs(u[0], q)
             c1 = _crossed(y[P1], yn[P1], pr1)
             c2 = _crossed(y[P2], yn[P2], pr2)
             if c1:
@@ -403,8 +400,7 @@ def pinned(y, vs, t, q, dsign):
     u0 = rest_on_stop(y, vs, t, q, dsign)
     if u0 < 0.0 or VALVE.next_break(vs, t) < math.inf:
         return False
-    pr1 = q[_PA] if u0 > 0.5 else q[_PM]
-    pr2 = q[_PM] if u0 > 0.5 else q[_PA]
+    pr1, pr2 = reservoirs(u0, q)
     B = PINNED_BAND
     if abs(y[P1] - pr1) > B * pr1 or abs(y[P2] - pr2) > B * pr2:
         return False

@@ -12,6 +12,7 @@ from numba import njit, prange
 from ._track import entered, new_track, record, region_of, surface_between, track, write_metrics
 from ._events import REFINE_SUB, land, near_reversal, reverses
 from ._fixed import _hold_after, contact_event, erk_step, locate_crossing, reversal_cut
+from .model import reservoirs
 from .layout import (NRESUME, NSTATE, NTRACK, OP_HOLD, OP_LATCH, RECW, RS_EVENTS, RS_ON, RS_REGION, RS_STEPS,
                      RS_TBRAKE, RS_XBRAKE, RS_YLAST, RS_ZERO, RS_ZONE, TK_DSIGN, TK_IMPMAX, TK_NIMPACT, V, X, _PA,
                      _PM)
@@ -133,8 +134,7 @@ def stroke_event(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
     nrec = record(rec, 0, t, y, Y)
     while not reached and t < t_max:
         Y = ymap[region]
-        pr1 = q[_PA] if Y > 0.5 else q[_PM]   # the reservoirs the valve connects the chambers to
-        pr2 = q[_PM] if Y > 0.5 else q[_PA]
+        pr1, pr2 = reservoirs(Y, q)   # the reservoirs the valve connects the chambers to
         # 1. the trial step: inside a graded stretch the small step, else the full one (graded
         # from here if it would pass close to a flow reversal)
         if zone > 0:
@@ -239,8 +239,7 @@ def prefix_states(y, q, Yacc, pos, dsign, brake_region, h, t_max, A, b, OUT, TOU
         RS[j, RS_ON] = 0.0        # starts beyond its braking start: a fresh stroke from here
         OK[j] = True
         j += 1
-    pr1 = q[_PA] if Yacc > 0.5 else q[_PM]
-    pr2 = q[_PM] if Yacc > 0.5 else q[_PA]
+    pr1, pr2 = reservoirs(Yacc, q)
     zone = 0
     while j < m and t < t_max and monotonic:
         # the same graded step as stroke_event's, written out: as a function call (even

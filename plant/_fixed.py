@@ -15,7 +15,7 @@ from ._events import (REFINE_SUB, _settled, breaks_away, cushion_edge, into_stop
                       reverses, stops_moving)
 from .integrate import make_crossing_locator, make_level_locator, make_switched_erk_step
 from .layout import NSTATE, P1, P2, TK_IMPMAX, TK_NIMPACT, TK_REBOUND, V, X, _L, _PA, _PM, _X01
-from .model import derivs, derivs_paper, paper_applies
+from .model import derivs, derivs_paper, paper_applies, reservoirs
 
 
 #: the paper's model takes a step of its own right-hand side (a small leaf function), anything
@@ -75,8 +75,7 @@ def advance(y, Y, q, duration, h, A, b, trk, rec, nrec, t0):
     W = (A, b, K, ytmp)        # the work arrays: tableau, stage derivatives, a stage's state
     yn = np.empty(NSTATE)
     yc = np.empty(NSTATE)
-    pr1 = q[_PA] if Y > 0.5 else q[_PM]   # the reservoirs the valve connects the chambers to
-    pr2 = q[_PM] if Y > 0.5 else q[_PA]
+    pr1, pr2 = reservoirs(Y, q)   # the reservoirs the valve connects the chambers to
     for i in range(n):
         rem = hs
         tl = t0 + i * hs

@@ -37,8 +37,9 @@ AIR = slice(MSI, MAI + 1)
 _K, _R, _TM, _TA, _PM, _PA, _F1, _F2, _A1, _A2, _X01, _X02, _L, _M, _P, \
     _CSUP, _CATM, _SQKR, _KR, \
     _C1, _C2, _B1, _B2, _SM1, _SM2, _FR0, _FRC, _FRS, _VS, _CV, _ALPHA, _TW, \
-    _TON, _TOFF, _TOPEN, _VTYPE, _LC1, _LC2, _FC1, _FC2, _PIBORE, _FRIC, _XC1, _XC2, _PLAIN = range(45)
-NQ = 45
+    _TON, _TOFF, _TOPEN, _VTYPE, _LC1, _LC2, _FC1, _FC2, _FE1, _FE2, _FX, _CE1, _CE2, _CX, \
+    _PIBORE, _FRIC, _XC1, _XC2, _PLAIN = range(51)
+NQ = 51
 
 # -- a finished stroke's metrics row -------------------------------------------------------------
 M_REACHED, M_VFINAL, M_REBOUND, M_TEND, M_TMOTION, M_TBRAKE, M_XBRAKE, M_STEPS, M_EVENTS, \

@@ -54,7 +54,8 @@ SIGMA_CRIT = 0.528
 PHI_CHOKED = 0.579
 
 # the parameter-vector layout (CylinderParams.to_vector): plant.layout
-from .layout import (_A1, _A2, _ALPHA, _B1, _B2, _C1, _C2, _CATM, _CSUP, _CV, _F1, _F2, _FC1, _FC2,  # noqa: F401
+from .layout import (_A1, _A2, _ALPHA, _B1, _B2, _C1, _C2, _CATM, _CE1, _CE2, _CSUP, _CV, _CX, _F1, _F2,  # noqa: F401
+                     _FC1, _FC2, _FE1, _FE2, _FX,
                      _FR0, _FRC, _FRIC, _FRS, _K, _KR, _L, _LC1, _LC2, _M, _P, _PA, _PIBORE, _PLAIN, _PM, _R,
                      _SM1, _SM2, _SQKR, _TA, _TM, _TOFF, _TON, _TOPEN, _TW, _VS, _VTYPE, _X01, _X02, _XC1, _XC2,
                      NQ)
@@ -144,7 +145,12 @@ def _line(p, T, pr, Tr, cr, i, q, x=0.0):
 @njit(cache=True, error_model="numpy")
 def _connections(u, vtype):
     """The open fractions (chamber to supply, chamber 1 to exhaust, ...) at spool position u;
-    see :func:`plant.valve.connections` (written out here: the model may not import it)."""
+    see :func:`plant.valve.connections` (written out here: the model may not import it).  For the
+    independent-port topology (type 4) u is a state code (dbc.valves.port_state): each valve
+    open (1) or closed (0)."""
+    if vtype == 4.0:
+        c = int(u)
+        return float(c & 1), float((c >> 1) & 1), float((c >> 2) & 1), float((c >> 3) & 1)
     if vtype < 2.0:
         return 1.0 - u, u, u, 1.0 - u
     if u <= 0.5:
@@ -156,6 +162,22 @@ def _connections(u, vtype):
     if vtype == 2.0:
         return 0.0, w, w, 0.0
     return 0.0, 1.0, w, 1.0 - w
+
+
+@njit(cache=True, error_model="numpy")
+def reservoirs(Y, q):
+    """The pressures of the reservoirs the valve in state Y connects chambers 1 and 2 to, where
+    a port's flow can reverse (the drivers locate that): a directional valve's by its side of the
+    centre; for the independent ports a chamber open to the supply or to the exhaust alone, nan
+    for a closed one (no reversal to locate)."""
+    if q[_VTYPE] == 4.0:
+        c = int(Y)
+        pr1 = q[_PM] if c & 1 else q[_PA] if c & 2 else np.nan
+        pr2 = q[_PM] if c & 4 else q[_PA] if c & 8 else np.nan
+        return pr1, pr2
+    if Y > 0.5:
+        return q[_PA], q[_PM]
+    return q[_PM], q[_PA]
 
 
 @njit(cache=True, error_model="numpy")
@@ -178,10 +200,79 @@ def _split(p, T, fs, fe, i, q, x):
     return g, tc, gs, ge
 
 
+@njit(cache=True, error_model="numpy")
+def _valve_flow(p, T, pr, Tr, cr, f, C, bcr, mexp, i, q, x):
+    """Signed flow into chamber i (p, T) from a reservoir (pr, Tr) through one 2/2 valve of the
+    independent-port topology: ISO 6358 (conductance C, with b, m) where C > 0, else the paper's
+    orifice of area f; air leaving a chamber in its cushion passes only the cushion throttle."""
+    if C > 0.0:
+        g, tc = _port_iso(p, T, pr, Tr, C, bcr, mexp)
+        full = C * _AREA_PER_C
+    else:
+        g, tc = _port(p, T, pr, Tr, cr, f, q[_K], q[_SQKR])
+        full = f
+    if g < 0.0 and i > 0:       # (i = 0: the cross-over, inside the cylinder's ports)
+        fc = q[_FC1] if i == 1 else q[_FC2]
+        cushioned = x < q[_XC1] if i == 1 else x > q[_XC2]
+        if cushioned and fc < full:
+            g *= fc / full
+    return g, tc
+
+
+@njit(cache=True, error_model="numpy")
+def _port_flows(p1, t1, p2, t2, x, code, q):
+    """The independent-port topology in state ``code``: (G1, T*1, G2, T*2, from the supply, from
+    the atmosphere).  Each chamber's supply valve is its line (f_i or C_i); its exhaust valve
+    fe_i or Ce_i (0: the line's); the cross-over fx or Cx moves air between the chambers and
+    counts to neither reservoir.  A chamber with several streams takes their energy as one
+    stream at the mean crossing temperature (as :func:`_split`)."""
+    c = int(code)
+    iso = q[_C1] > 0.0 or q[_C2] > 0.0
+    g1 = e1 = g2 = e2 = sup = atm = 0.0
+    for i in (1, 2):
+        p, T = (p1, t1) if i == 1 else (p2, t2)
+        f = q[_F1] if i == 1 else q[_F2]
+        C = q[_C1] if i == 1 else q[_C2]
+        bcr = q[_B1] if i == 1 else q[_B2]
+        mexp = q[_SM1] if i == 1 else q[_SM2]
+        g = 0.0
+        e = 0.0
+        if c & (1 if i == 1 else 4):
+            gs, ts = _valve_flow(p, T, q[_PM], q[_TM], q[_CSUP], f, C, bcr, mexp, i, q, x)
+            g += gs
+            e += gs * ts
+            sup += gs
+        if c & (2 if i == 1 else 8):
+            fe = q[_FE1] if i == 1 else q[_FE2]
+            ce = q[_CE1] if i == 1 else q[_CE2]
+            ge, te = _valve_flow(p, T, q[_PA], q[_TA], q[_CATM], fe if fe > 0.0 else f,
+                                 (ce if ce > 0.0 else C) if iso else 0.0, bcr, mexp, i, q, x)
+            g += ge
+            e += ge * te
+            atm += ge
+        if i == 1:
+            g1, e1 = g, e
+        else:
+            g2, e2 = g, e
+    if c & 16 and (q[_FX] > 0.0 or q[_CX] > 0.0):
+        # chamber 2 is chamber 1's reservoir through the cross-over (either way)
+        gx, tx = _valve_flow(p1, t1, p2, t2, math.sqrt(q[_K] / (q[_R] * t2)), q[_FX], q[_CX], q[_B1], q[_SM1],
+                             0, q, x)
+        g1 += gx
+        e1 += gx * tx
+        g2 -= gx
+        e2 -= gx * tx
+    ts1 = e1 / g1 if g1 != 0.0 else t1
+    ts2 = e2 / g2 if g2 != 0.0 else t2
+    return g1, ts1, g2, ts2, sup, atm
+
+
 @njit(cache=True, error_model="numpy", inline="never")
 def _flows(p1, t1, p2, t2, x, Y, q):
     """Both lines' flows for anything but the paper's orifices and valve position:
     (G1, T*1, G2, T*2, from the supply, from the atmosphere)."""
+    if q[_VTYPE] == 4.0:
+        return _port_flows(p1, t1, p2, t2, x, Y, q)
     if q[_VTYPE] == 0.0 and (Y == 0.0 or Y == 1.0):
         # the 4/2 in one of its positions, through ISO 6358 lines or cushions
         if Y > 0.5:  # energised: chamber 1 -> atmosphere, chamber 2 -> supply

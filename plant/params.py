@@ -13,7 +13,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from dbc.errors import ParameterError
-from dbc.valves import VALVE_NAMES, VALVE_TYPES, describe_valves, valve_code
+from dbc.valves import PORTS, VALVE_NAMES, VALVE_TYPES, describe_valves, valve_code
 
 __all__ = [
     "CylinderParams",
@@ -88,6 +88,17 @@ class CylinderParams:
     lc2: float = 0.0
     fc1: float = 0.3e-6
     fc2: float = 0.3e-6
+    #: the independent-port topology (``valve`` 4, "2/2"; :mod:`plant.valve`): the supply valve
+    #: of chamber i is its line (f_i, or C_i, b_i, m_i); its exhaust valve has the effective area
+    #: fe_i [m²] (lines by ISO 6358: the sonic conductance Ce_i [m³/(s·Pa)], with b_i, m_i); 0: the
+    #: same as the supply valve's.  The cross-over valve between the chambers: fx [m²] or Cx
+    #: (with b1, m1); both 0: there is none.  The other valve types ignore them.
+    fe1: float = 0.0
+    fe2: float = 0.0
+    fx: float = 0.0
+    Ce1: float = 0.0
+    Ce2: float = 0.0
+    Cx: float = 0.0
 
     # -- derived geometry -------------------------------------------------------------------
     @property
@@ -152,7 +163,7 @@ class CylinderParams:
             raise ParameterError(f"F2 must be smaller than F1 (annulus {self.F2} m² >= piston {self.F1} m²)")
         if self.x_end <= self.x_start:
             raise ParameterError(f"L must exceed 2*x01 so that the piston can travel (L={self.L} m, x01={self.x01} m)")
-        for name in ("C1", "C2", "F0", "fc", "cv", "alpha"):
+        for name in ("C1", "C2", "F0", "fc", "cv", "alpha", "fe1", "fe2", "fx", "Ce1", "Ce2", "Cx"):
             if getattr(self, name) < 0:
                 raise ParameterError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         for name in ("b1", "b2"):
@@ -179,6 +190,15 @@ class CylinderParams:
                 raise ParameterError(f"{name} (cushion throttle area) must be > 0, got {getattr(self, name)!r}")
         if isinstance(self.valve, bool) or self.valve not in VALVE_NAMES:
             raise ParameterError(f"valve must be one of {describe_valves()}, got {self.valve!r}")
+        if self.valve == PORTS and self.t_open > 0:
+            raise ParameterError(f"t_open (a spool's travel) is a directional valve's: the 2/2 valves (valve 4) open "
+                                 f"and close a dead time after their command, give t_open = 0, got "
+                                 f"{self.t_open * 1e3:g} ms")
+
+    @property
+    def crossover(self) -> bool:
+        """The independent-port topology has a cross-over valve between the chambers."""
+        return self.valve == PORTS and (self.fx > 0 or self.Cx > 0)
 
     @property
     def valve_timed(self) -> bool:
@@ -300,6 +320,12 @@ USER_UNITS: dict[str, tuple[str, float]] = {
     "lc2": ("mm", 1e-3),
     "fc1": ("mm²", 1e-6),
     "fc2": ("mm²", 1e-6),
+    "fe1": ("mm²", 1e-6),
+    "fe2": ("mm²", 1e-6),
+    "fx": ("mm²", 1e-6),
+    "Ce1": ("dm³/(s·bar)", 1e-8),
+    "Ce2": ("dm³/(s·bar)", 1e-8),
+    "Cx": ("dm³/(s·bar)", 1e-8),
 }
 
 

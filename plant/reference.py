@@ -13,9 +13,8 @@ from scipy.integrate import solve_ivp
 from .layout import _XC1, _XC2, NSTATE, X, V
 from .model import derivs, initial_state
 from .params import CylinderParams
-from .simulate import _switching
 
-__all__ = ["reference_stroke"]
+__all__ = ["reference_stroke", "reference_program"]
 
 _ATOL = np.array([1e-3, 1e-8, 1e-3, 1e-8, 1e-12, 1e-12, 1e-14, 1e-14, 1e-14, 1e-14])
 # (friction: the stick event below; the breakaway needs none, the friction force is continuous there)
@@ -96,15 +95,58 @@ def reference_stroke(params: CylinderParams, x1: float, x2: float, direction: st
     the public array function :func:`plant.model.rhs`, as a plain scipy user would.
     Returns final_velocity, rebound, stroke_time, braking_start_time, reached, nfev.
     """
+    params.validate()
+    params.validate_coordinates(direction, x1, x2)
+    from .program import four_two
+    return reference_program(params, four_two(direction), [x1, x2], rtol=rtol, t_max=t_max, method=method,
+                             rhs_api=rhs_api)
+
+
+def reference_program(params: CylinderParams, program, coords, *, rtol: float = 1e-9, t_max: float = 5.0,
+                      method: str = "DOP853", rhs_api: str = "compiled", y0=None, hold: float = 0.0) -> dict:
+    """:func:`reference_stroke` for a switching program (:mod:`plant.program`) with its
+    coordinates [m]; ``y0`` the state it starts from (default: at rest,
+    :func:`plant.initial_state`); ``hold`` [s]: after the arrival the program's hold is integrated
+    for that long too.  Returns :func:`reference_stroke`'s figures and ``y_end``, the state at the
+    end (the arrival, or the end of the hold)."""
     if rhs_api not in ("compiled", "numpy"):
         raise ValueError(f"rhs_api must be 'compiled' or 'numpy', got {rhs_api!r}")
     params.validate()
-    params.validate_coordinates(direction, x1, x2)
+    program.check_cylinder(params)
     q = params.to_vector()
-    surf, ymap, term_region, brake_region, dsign, _ = _switching(direction, q[None, :], np.array([x1]),
-                                                                 np.array([x2]))
+    C = program.coordinates(q[None, :], np.asarray(coords, dtype=np.float64).reshape(1, -1))
+    direction = program.direction
+    surf, ymap, term_region, brake_region, dsign = program.maps(q[None, :], C)
     surf = surf[0]
-    y = initial_state(params, direction)
+    y = initial_state(params, direction) if y0 is None else np.asarray(y0, dtype=np.float64).copy()
+    out = _pieces(params, q, y, surf, ymap, (term_region, brake_region, dsign), program.mirror().hold,
+                  rtol, t_max, method, rhs_api)
+    if hold > 0.0 and (params.valve_timed or params.friction):
+        raise ValueError("reference_program's hold takes a valve without dead times and no friction")
+    if hold > 0.0 and out["reached"]:
+        y = out["y_end"]
+        fun = _rhs(params, q, float(ymap[term_region]), None, rhs_api, np.empty(NSTATE))
+        events, kinds = _piece_events(np.array([]), 0, q, y, (params.x_start, params.x_end), params.friction)
+        t = out["stroke_time"]
+        while t < out["stroke_time"] + hold - 1e-12:
+            sol = solve_ivp(fun, (t, out["stroke_time"] + hold), y, method=method, rtol=rtol, atol=_ATOL,
+                            events=[e for e, k in zip(events, kinds) if k[0] == "stop"])
+            out["nfev"] += sol.nfev
+            hit = [(i, te[0]) for i, te in enumerate(sol.t_events) if len(te)]
+            if not hit:
+                y = sol.y[:, -1].copy()
+                break
+            i, te = min(hit, key=lambda a: a[1])
+            y = sol.y_events[i][0].copy()
+            y[V] = 0.0
+            t = float(te)
+        out["y_end"] = y
+    return out
+
+
+def _pieces(params, q, y, surf, ymap, regions, valve0, rtol, t_max, method, rhs_api) -> dict:
+    """The stroke from y piece by piece between its events (reference_stroke's loop)."""
+    term_region, brake_region, dsign = regions
     region = int(np.sum(surf <= y[X]))
     out = np.empty(NSTATE)
     t, nfev, umax, rebound = 0.0, 0, dsign * y[X], 0.0
@@ -115,7 +157,7 @@ def reference_stroke(params: CylinderParams, x1: float, x2: float, direction: st
         # spool follows after its dead time along its ramp, which the right-hand side takes at
         # every instant exactly (the fixed-step kernels take each step's middle position)
         from . import valve as VALVE
-        vs = VALVE.new_valve(1.0 if direction == "extend" else 0.0)   # the other direction's positioning
+        vs = VALVE.new_valve(float(valve0))   # the valve before the stroke: the other direction's hold
         VALVE.command(vs, 0.0, float(ymap[region]), q)
     while t < t_max:
         t_seg = t_max
@@ -156,4 +198,4 @@ def reference_stroke(params: CylinderParams, x1: float, x2: float, direction: st
             reached, v_final = True, abs(y[V])
             break
     return {"final_velocity": v_final, "rebound": rebound, "stroke_time": t,
-            "braking_start_time": t_brake, "reached": reached, "nfev": nfev}
+            "braking_start_time": t_brake, "reached": reached, "nfev": nfev, "y_end": y}

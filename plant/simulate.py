@@ -219,6 +219,8 @@ class StrokeBatch:
     y0: np.ndarray             # (N, NSTATE)
     y_end: np.ndarray          # (N, NSTATE)
     params: list               # CylinderParams per stroke (shared objects)
+    program: object = None     # the plant.program.Program the strokes ran (None: the 4/2's x1, x2)
+    coords: np.ndarray | None = None   # (N, ncoords) its coordinates [m]
 
     def __len__(self) -> int:
         return self.metrics.shape[0]
@@ -312,36 +314,23 @@ class CycleResult:
 
 
 def _switching(direction: str, params_rows: np.ndarray, x1: np.ndarray, x2: np.ndarray):
-    """Surfaces (ascending), control map per region, terminal and braking region."""
-    acc, brake, pos = CONTROL_MAP[direction]
-    x_lo = params_rows[:, 10]
-    x_hi = params_rows[:, 12] - params_rows[:, 10]
-    if direction == "extend":
-        surf = np.stack([x1, x2, x_hi], axis=1)
-        ymap = np.array([acc, brake, pos, pos], dtype=np.float64)
-        return surf, ymap, 3, 1, 1.0, 1.0
-    surf = np.stack([x_lo, x2, x1], axis=1)
-    ymap = np.array([pos, pos, brake, acc], dtype=np.float64)
-    return surf, ymap, 0, 2, -1.0, -1.0
+    """Surfaces (ascending), control map per region, terminal and braking region (the 4/2's
+    program, :func:`plant.program.four_two`)."""
+    from .program import four_two
+    surf, ymap, term, brake, dsign = four_two(direction).maps(params_rows, np.stack([x1, x2], axis=1))
+    return surf, ymap, term, brake, dsign, dsign
 
 
-def _sampled_maps():
+def _sampled_maps(program=None):
     """Valve signal per region, terminal and braking region, for both directions (extend, retract),
-    as :func:`plant._kernels.cycle_sampled` takes them."""
-    ae, be, pe = CONTROL_MAP["extend"]
-    ar, br, pr = CONTROL_MAP["retract"]
-    ymap = np.array([[ae, be, pe, pe], [pr, pr, br, ar]], dtype=np.float64)
-    return ymap, np.array([3, 0], dtype=np.int64), np.array([1, 2], dtype=np.int64)
-
-
-def _surfaces2(Q, d: int, x1, x2, surf2=None):
-    """(n, 2, 3) switching positions of both directions, direction d filled from x1, x2."""
-    surf, *_ = _switching(DIRECTIONS[d], Q, np.asarray(x1, dtype=np.float64).reshape(-1),
-                          np.asarray(x2, dtype=np.float64).reshape(-1))
-    if surf2 is None:
-        surf2 = np.zeros((Q.shape[0], 2, 3))
-    surf2[:, d] = surf
-    return surf2
+    as :func:`plant._kernels.cycle_sampled` takes them: ``program`` (default the 4/2's) for its
+    direction, its mirror for the other."""
+    from .program import four_two
+    program = four_two("extend") if program is None else program
+    pair = (program, program.mirror()) if program.direction == "extend" else (program.mirror(), program)
+    maps = [p.maps(np.zeros((1, NQ)), np.zeros((1, p.ncoords))) for p in pair]
+    return (np.array([m[1] for m in maps], dtype=np.float64), np.array([m[2] for m in maps], dtype=np.int64),
+            np.array([m[3] for m in maps], dtype=np.int64))
 
 
 def _as_param_list(params) -> list:
@@ -388,8 +377,18 @@ def simulate_strokes(
                                  f"fixed-step method ({', '.join(TABLEAUS)}) with a controller")
         return _simulate_adaptive(params, x1, x2, direction, solver, options, y0=y0, valve0=valve0,
                                   progress=progress)
-    tab = get_tableau(solver.method)
     plist, Q, x1, x2, Y0 = _prepare(params, x1, x2, direction, y0)
+    from .program import four_two
+    return _run_fixed(plist, Q, Y0, four_two(direction), np.stack([x1, x2], axis=1), solver, options, controller,
+                      valve0, progress)
+
+
+def _run_fixed(plist, Q, Y0, program, C, solver: Solver, options: StrokeOptions, controller, valve0, progress):
+    """A fixed-step batch of ``program`` strokes with coordinates C (n, ncoords), checked: the
+    event, timed-valve or sampled driver in chunks; the 4/2's strokes of one cylinder share
+    their work."""
+    direction = program.direction
+    tab = get_tableau(solver.method)
     n = Q.shape[0]
     options.arrays(n)          # each option one value or one a stroke
     one = options.for_fixed_step(solver.method)
@@ -398,18 +397,18 @@ def simulate_strokes(
             and len({(p.tau_on, p.tau_off, p.valve) for p in plist}) > 1:
         raise ParameterError("a compensating controller over cylinders with different valves: give its tau_on and "
                              "tau_off (what it is told), or simulate them apart")
-    surf, *rows, _ = _switching(direction, Q, x1, x2)
-    maps = _Maps(direction, *rows)
-    surf = np.ascontiguousarray(surf)
-    v0 = _valve0s(direction, valve0, n)
+    _check_compensation(controller, program)
+    surf, ymap, term, brake, dsign = program.maps(Q, C)
+    maps = _Maps(direction, ymap, term, brake, dsign, program)
+    v0 = _valve0s(program, valve0, n)
     W = _Work.start(Y0)
     uniq = {p: p for p in plist}.values()     # by value: equal parameter sets are one cylinder
     timed = any(p.valve_timed for p in uniq)
     # (a timed valve's state and the cushions' edges are not in the shared phases' bookkeeping)
     # (nor friction's breakaway events: the shared prefix does not locate them)
-    if controller is None and n >= 16 and not timed and not any(p.lc1 > 0 or p.lc2 > 0 or p.friction
-                                                                for p in uniq):
-        done = _share(plist, Q, x1, x2, maps, solver, one, tab, W)
+    if controller is None and n >= 16 and not timed and program.name == "4/2" and not program.ports \
+            and not any(p.lc1 > 0 or p.lc2 > 0 or p.friction for p in uniq):
+        done = _share(plist, Q, C[:, 0].copy(), C[:, 1].copy(), maps, solver, one, tab, W)
         if progress is not None and done:
             progress(done)
     run = np.flatnonzero(W.todo)
@@ -424,7 +423,93 @@ def simulate_strokes(
             W.Y[part], W.MET[part] = yw, met
         if progress is not None:
             progress(sl.size)
-    return StrokeBatch(direction, x1, x2, W.MET, Y0, W.Y, plist)
+    return StrokeBatch(direction, C[:, 0].copy(), C[:, -1].copy(), W.MET, Y0, W.Y, plist, program=program,
+                       coords=C)
+
+
+def _check_compensation(controller, program) -> None:
+    """The compensating controller predicts the 4/2's two crossings; a program of other phases
+    runs under the plain scan-by-scan controller."""
+    if controller is not None and controller.compensate and (program.ports or program.ncoords != 2):
+        raise ParameterError(f"compensate: the compensating controller runs the 4/2 program only (its two "
+                             f"crossings); program {program.name or program.describe()!r} runs with compensate=False")
+
+
+def _simulate_program(params, program, coords, *, solver: Solver, options: StrokeOptions, y0, controller, valve0,
+                      progress) -> StrokeBatch:
+    """:func:`plant.program.simulate_program`: checked, then the fixed-step drivers or the
+    adaptive one."""
+    _check_values(solver=(solver, Solver), options=(options, StrokeOptions))
+    _check_run(controller, options, progress)
+    plist = _as_param_list(params)
+    for p in {p: p for p in plist}.values():
+        p.validate()
+        program.check_cylinder(p)
+    C = _numbers("coords", coords, 2)
+    if C.ndim == 0:
+        C = C.reshape(1, 1)
+    if C.ndim == 1:
+        C = C[None, :] if program.ncoords != 1 or C.size == 1 else C[:, None]
+    if C.shape[-1] != program.ncoords:
+        raise ParameterError(f"program {program.name or program.describe()!r} takes {program.ncoords} coordinates a "
+                             f"stroke, got shape {np.shape(coords)}")
+    if program.ncoords:
+        first, last = C[:, 0], C[:, -1]
+    else:             # one phase to the stop: no coordinate (the stop stands in for the checks)
+        stop = np.array([p.x_end if program.direction == "extend" else p.x_start for p in plist])
+        first = last = stop if stop.size > 1 else np.full(C.shape[0] or 1, stop[0])
+        C = np.zeros((first.size, 0))
+    plist, Q, _, _, Y0 = _prepare(plist, first, last, program.direction, y0)
+    C = program.coordinates(Q, C)
+    if solver.adaptive:
+        if controller is not None:
+            raise ParameterError(f"method {solver.method!r} runs the event mode only (no sampled controller): use a "
+                                 f"fixed-step method ({', '.join(TABLEAUS)}) with a controller")
+        return _adaptive_run(plist, Q, Y0, program, C, solver, options, valve0, progress, AdaptiveTuning(share=False))
+    return _run_fixed(plist, Q, Y0, program, C, solver, options, controller, valve0, progress)
+
+
+def _program_cycle(params, extend, retract, *, cycles, dwell, settle, solver: Solver, controller, record):
+    """:func:`plant.program.simulate_program_cycle`, checked."""
+    from .program import Program
+    _check_values(solver=(solver, Solver), params=(params, CylinderParams))
+    _check_flag("record", record)
+    if controller is not None and not isinstance(controller, SampledController):
+        raise ParameterError(f"controller must be a plant.SampledController or None, got {controller!r}")
+    params.validate()
+    Q = params.to_vector()[None, :]
+    for name, pair in (("extend", extend), ("retract", retract)):
+        if not (isinstance(pair, (tuple, list)) and len(pair) == 2 and isinstance(pair[0], Program)):
+            raise ParameterError(f"{name} must be (Program, coordinates), got {pair!r}")
+        if pair[0].direction != name:
+            raise ParameterError(f"the {name} program is written for {pair[0].direction!r}")
+        pair[0].check_cylinder(params)
+        pair[0].coordinates(Q, pair[1])
+    if isinstance(cycles, bool) or not isinstance(cycles, int) or not 1 <= cycles <= 10_000:
+        raise ParameterError(f"cycles must be a whole number in 1..10000, got {cycles!r}")
+    for name, v in (("dwell", dwell), ("settle", settle)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and 0 <= v <= 600):
+            raise ParameterError(f"{name} must be within 0..600 s, got {v!r}")
+    y = initial_state(params, "extend")
+    plan = [tuple(extend), tuple(retract)] * cycles
+    if controller is not None:
+        scans = int(round(dwell / controller.period))
+        return _run_sampled(params, y, plan, scans, controller, float(retract[0].hold), solver, settle, record)
+    if record:
+        raise ParameterError("record: a program's cycle records under a sampled controller only (give one, or "
+                             "record=False)")
+    strokes, offsets, t = [], [], 0.0
+    for i, (prog, c) in enumerate(plan):
+        hold = dwell if i + 1 < len(plan) else settle
+        r = _simulate_program(params, prog, c, solver=solver, options=StrokeOptions(hold=hold), y0=y,
+                              controller=None, valve0=None, progress=None)[0]
+        strokes.append(r)
+        offsets.append(t)
+        if not r.reached:
+            break
+        t += r.window
+        y = r.final_state.copy()
+    return CycleResult(strokes, None, offsets)
 
 
 def _fixed_chunk(driver, part, batch, how, controller, out, first_params) -> None:
@@ -442,9 +527,9 @@ def _fixed_chunk(driver, part, batch, how, controller, out, first_params) -> Non
                       solver.t_max, opt[part], tab.A, tab.b, met, W.T0[part], W.TRK0[part], W.RS0[part])
     else:
         d = DIRECTIONS.index(maps.direction)
-        surf2 = np.zeros((yw.shape[0], 2, 3))
+        surf2 = np.zeros((yw.shape[0], 2, surf.shape[1]))
         surf2[:, d] = surf[part]
-        ym2, term2, brake2 = _sampled_maps()
+        ym2, term2, brake2 = _sampled_maps(maps.program)
         K.batch_sampled(yw, Q[part], surf2, ym2, term2, brake2, d, opt[part],
                         controller.period, controller.delay, controller.position_resolution,
                         v0[part].copy(), solver.h, solver.t_max, tab.A, tab.b, met, yw,
@@ -460,6 +545,7 @@ class _Maps:
     term_region: int
     brake_region: int
     dsign: float
+    program: object = None     #: the plant.program.Program it is the map of
 
 
 @dataclass
@@ -505,15 +591,27 @@ def _check_values(**given) -> None:
             raise ParameterError(f"{name} must be a {cls.__module__}.{cls.__name__}, got {v!r}")
 
 
-def _valve0s(direction, valve0, n) -> np.ndarray:
-    """The valve signal before each stroke's first decision (default: the positioning signal of
-    the other direction): 0..1 (the spool's position), one value or one a stroke."""
+def _valve0s(program, valve0, n) -> np.ndarray:
+    """The valve signal before each stroke's first decision (default: the hold of the program of
+    the other direction): a spool position 0..1, or a state code of the independent ports, one
+    value or one a stroke (``program`` a direction: the 4/2's)."""
+    from .program import Program, four_two
+    if not isinstance(program, Program):
+        program = four_two(program)
     if valve0 is None:
-        return np.full(n, float(_default_valve0(direction)))
+        return np.full(n, float(program.mirror().hold))
     v = _numbers("valve0", valve0, 1).reshape(-1)
-    if v.size not in (1, n) or not np.all((v >= 0.0) & (v <= 1.0)):
-        raise ParameterError(f"valve0 must be within 0..1 (the valve's position), one value or one for each of "
-                             f"the {n} strokes, got {valve0!r}")
+    if program.ports:
+        from dbc.valves import port_state
+        ok = v.size in (1, n) and np.all(v == np.round(v))
+        if ok:
+            for c in np.unique(v):
+                port_state(int(c), "valve0")
+    else:
+        ok = v.size in (1, n) and np.all((v >= 0.0) & (v <= 1.0))
+    if not ok:
+        what = "a state code of the independent ports" if program.ports else "within 0..1 (the valve's position)"
+        raise ParameterError(f"valve0 must be {what}, one value or one for each of the {n} strokes, got {valve0!r}")
     return np.broadcast_to(v, (n,)).copy()
 
 
@@ -603,15 +701,22 @@ def _simulate_adaptive(params, x1, x2, direction, solver: Solver, options: Strok
     valve.  Strokes of one cylinder (by value) from one start state share their steps up to
     where their switching surfaces part (``tuning.share``; the same bits either way: the kernel's
     comment)."""
+    from .program import four_two
+    plist, Q, x1, x2, Y0 = _prepare(params, x1, x2, direction, y0)
+    return _adaptive_run(plist, Q, Y0, four_two(direction), np.stack([x1, x2], axis=1), solver, options, valve0,
+                         progress, tuning)
+
+
+def _adaptive_run(plist, Q, Y0, program, C, solver: Solver, options: StrokeOptions, valve0, progress,
+                  tuning: AdaptiveTuning) -> StrokeBatch:
     from . import _adaptive as AD
     tab, E = AD.METHODS[solver.method]
-    plist, Q, x1, x2, Y0 = _prepare(params, x1, x2, direction, y0)
     n = Q.shape[0]
-    surf, ymap, term_region, brake_region, dsign, _ = _switching(direction, Q, x1, x2)
-    surf = np.ascontiguousarray(surf)
-    v0 = _valve0s(direction, valve0, n)
+    surf, ymap, term_region, brake_region, dsign = program.maps(Q, C)
+    v0 = _valve0s(program, valve0, n)
     timed = np.array([p.valve_timed for p in plist], dtype=np.bool_).reshape(n)
     OPT = options.rows(n)
+    x1 = C[:, 0] if C.shape[1] else np.zeros(n)
     gstart, gidx = _stroke_groups(plist, Y0, v0, x1, dsign, tuning.share)
     MET = np.zeros((n, K.NMET))
     Yw = Y0.copy()
@@ -625,7 +730,8 @@ def _simulate_adaptive(params, x1, x2, direction, solver: Solver, options: Strok
         if progress is not None:
             progress(int(gstart[g1] - gstart[g0]))
         g0 = g1
-    return StrokeBatch(direction, x1, x2, MET, Y0, Yw, plist)
+    return StrokeBatch(program.direction, C[:, 0].copy() if C.shape[1] else x1, C[:, -1].copy() if C.shape[1] else x1,
+                       MET, Y0, Yw, plist, program=program, coords=C)
 
 
 def _stroke_groups(plist, Y0, v0, x1, dsign, share):
@@ -860,19 +966,35 @@ def _check_flag(name, v) -> None:
 
 
 def _run_sampled(params, y, strokes, dwell_scans, controller, valve0, solver: Solver, hold, record):
-    """Strokes (direction, x1, x2) in turn under a sampled controller on one scan grid: the
-    controller program of the controller node, run by :func:`plant._kernels.cycle_sampled`."""
+    """Strokes in turn under a sampled controller on one scan grid: the controller program of the
+    controller node, run by :func:`plant._kernels.cycle_sampled`.  ``strokes`` are (direction, x1,
+    x2) of the 4/2 or (Program, coordinates); the first two give the two directions' maps."""
+    from .program import Program, four_two
     if solver.adaptive:
         raise ParameterError(f"method {solver.method!r} runs the event mode only (no sampled controller): use a "
                              f"fixed-step method ({', '.join(TABLEAUS)}) with a controller")
+    plan = [(st[0], np.asarray(st[1], dtype=np.float64).reshape(-1)) if isinstance(st[0], Program)
+            else (four_two(st[0]), np.array([float(st[1]), float(st[2])])) for st in strokes]
     tab = get_tableau(solver.method)
     h, t_max = solver.h, solver.t_max
     Q = params.to_vector()[None, :]
-    surf2 = None
-    for direction, a, b in strokes[:2]:
-        surf2 = _surfaces2(Q, DIRECTIONS.index(direction), a, b, surf2)
-    ymap, term, brake = _sampled_maps()
-    ns = len(strokes)
+    k = len(plan[0][0].states)
+    if any(len(pr.states) != k for pr, _ in plan):
+        raise ParameterError("the programs of a cycle must have as many phases each (the controller's map)")
+    for pr, _ in plan:
+        _check_compensation(controller, pr)
+    surf2 = np.zeros((1, 2, k))
+    maps2 = {}
+    for pr, c in plan[:2]:
+        d = DIRECTIONS.index(pr.direction)
+        surf2[0, d] = pr.maps(Q, pr.coordinates(Q, c))[0][0]
+        maps2[d] = pr
+    pair = [maps2.get(0) or maps2[1].mirror(), maps2.get(1) or maps2[0].mirror()]
+    mp = [pr.maps(Q, np.zeros((1, pr.ncoords))) for pr in pair]
+    ymap = np.array([m[1] for m in mp])
+    term = np.array([m[2] for m in mp], dtype=np.int64)
+    brake = np.array([m[3] for m in mp], dtype=np.int64)
+    ns = len(plan)
     met = np.zeros((ns, K.NMET))
     y0s = np.zeros((ns, NSTATE))
     yends = np.zeros((ns, NSTATE))
@@ -882,7 +1004,7 @@ def _run_sampled(params, y, strokes, dwell_scans, controller, valve0, solver: So
         rec = np.empty((int((span / controller.period + 2) * per) + 1000, K.RECW))
     else:
         rec = np.empty((0, K.RECW))
-    first = DIRECTIONS.index(strokes[0][0])
+    first = DIRECTIONS.index(plan[0][0].direction)
     done = K.cycle_sampled(y, Q[0], surf2[0], ymap, term, brake, first, ns, int(dwell_scans), hold,
                            controller.period, controller.delay, controller.position_resolution, valve0, h,
                            t_max, tab.A, tab.b, rec, met, y0s, yends, controller.comp_vector(params))
@@ -892,9 +1014,9 @@ def _run_sampled(params, y, strokes, dwell_scans, controller, valve0, solver: So
         traj = Trajectory(rec[:nrec, 0].copy(), rec[:nrec, 1:1 + NSTATE].T.copy(), rec[:nrec, NSTATE + 1].copy())
     out, offsets, t = [], [], 0.0
     for i in range(done):
-        direction, a, b = strokes[i]
-        r = StrokeBatch(direction, np.array([float(a)]), np.array([float(b)]), met[i:i + 1], y0s[i:i + 1],
-                        yends[i:i + 1], [params])[0]
+        pr, c = plan[i]
+        r = StrokeBatch(pr.direction, c[:1].copy(), c[-1:].copy(), met[i:i + 1], y0s[i:i + 1], yends[i:i + 1],
+                        [params], program=pr, coords=c[None, :])[0]
         if traj is not None:
             lo, hi = t, t + r.window
             sel = (traj.t >= lo - 1e-12) & (traj.t <= hi + 1e-12)

@@ -13,7 +13,9 @@ two-position valve, away from the centre on a three-position one; ``tau_off`` ot
 moves at a constant rate, ``t_open`` for the whole way between two adjacent positions (the flow
 areas ramp with it).  Commands queue up while earlier ones wait out their dead time.
 
-Valve types (``CylinderParams.valve``):
+Valve types (``CylinderParams.valve``; the independent ports, type 4, have a state code in place
+of a spool position: the sum of the open valves' bits, :func:`dbc.valves.port_state`, and each
+valve opens or closes a dead time after its command, no spool travel):
 
 ====  ============================  ==========================================================
 code  valve                          both solenoids off
@@ -22,6 +24,7 @@ code  valve                          both solenoids off
 1     5/2 bistable                   holds the last position
 2     5/3 closed centre              centre: both chambers closed, the piston held by the air
 3     5/3 exhaust centre             centre: both chambers to the exhaust
+4     2/2 per port (+ cross-over)    every valve closed: both chambers closed
 ====  ============================  ==========================================================
 
 The solenoid outputs of a controller (``ValveY``: towards retract, ``ValveY2``: towards
@@ -74,9 +77,51 @@ def _energises(cur, target, q) -> bool:
 
 
 @njit(cache=True, error_model="numpy")
+def _queue(vs, ta, value, floor) -> None:
+    """Queue (ta, value) in time order, no earlier than ``floor`` (a full queue: the newest
+    replaces the last)."""
+    n = int(vs[VS_N])
+    if ta < floor:
+        ta = floor
+    if n == MAXPEND:
+        n -= 1
+    j = n
+    while j > 0 and vs[VS_PEND + 2 * (j - 1)] > ta:
+        vs[VS_PEND + 2 * j] = vs[VS_PEND + 2 * (j - 1)]
+        vs[VS_PEND + 2 * j + 1] = vs[VS_PEND + 2 * (j - 1) + 1]
+        j -= 1
+    vs[VS_PEND + 2 * j] = ta
+    vs[VS_PEND + 2 * j + 1] = value
+    vs[VS_N] = n + 1
+
+
+@njit(cache=True, error_model="numpy")
+def _command_ports(vs, t, target, q) -> None:
+    """The independent ports: each valve whose state changes opens ``tau_on`` (its solenoid
+    energised) or closes ``tau_off`` after t, on its own; a valve's edges keep their order.  A
+    queued edge is (instant, ±(bit index + 1)): open or close that valve."""
+    cur = int(vs[VS_CMD])
+    tg = int(target)
+    for i in range(5):
+        bit = 1 << i
+        if (cur & bit) == (tg & bit):
+            continue
+        opening = (tg & bit) != 0
+        floor = -1e300
+        for j in range(int(vs[VS_N])):
+            if abs(vs[VS_PEND + 2 * j + 1]) == i + 1 and vs[VS_PEND + 2 * j] > floor:
+                floor = vs[VS_PEND + 2 * j]
+        _queue(vs, t + (q[_TON] if opening else q[_TOFF]), float(i + 1) if opening else -float(i + 1), floor)
+    vs[VS_CMD] = target
+
+
+@njit(cache=True, error_model="numpy")
 def command(vs, t, target, q) -> None:
     """The controller commands ``target`` at instant t [s]."""
     if target == vs[VS_CMD]:
+        return
+    if q[_VTYPE] == 4.0:
+        _command_ports(vs, t, target, q)
         return
     tau = q[_TON] if _energises(vs[VS_CMD], target, q) else q[_TOFF]
     vs[VS_CMD] = target
@@ -108,7 +153,13 @@ def update(vs, t, q) -> float:
     while n > 0 and vs[VS_PEND] <= t + 1e-15:
         ta = vs[VS_PEND]
         tg = vs[VS_PEND + 1]
-        u = position_at(vs, ta)
+        if q[_VTYPE] == 4.0:          # one valve of the independent ports opens or closes
+            code = int(vs[VS_TO])
+            bit = 1 << (int(abs(tg)) - 1)
+            tg = float(code | bit) if tg > 0.0 else float(code & ~bit)
+            u = tg
+        else:
+            u = position_at(vs, ta)
         # the full way between two adjacent positions takes t_open: 1 in u on two positions,
         # 0.5 on three
         full = q[_TOPEN] * (2.0 if q[_VTYPE] >= 2.0 else 1.0)

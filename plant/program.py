@@ -1,0 +1,233 @@
+"""Switching programs: a stroke's control map as an ordered list of phases.
+
+A phase is a valve state held until the piston reaches a position (the last phase: until it
+arrives at its stop); after the arrival the program's holding state is held through the dwell.
+The paper's braking is the three-phase program of a 4/2 valve (:func:`four_two`): accelerate
+up to x1, reverse up to x2, position.  On the independent-port topology (``valve`` 4, one 2/2
+valve per chamber and reservoir and an optional cross-over, :mod:`dbc.valves`) a state is a
+code such as ``"SE"`` (chamber 1 supplied, chamber 2 exhausted), ``"CE"`` (chamber 1 cut off
+from the supply, its air expanding) or ``"CC"`` (both closed: braking on the trapped air), and a
+program such as ``SE -> xc -> CE -> xb -> CC -> arrival, hold CE`` cuts the supply early and
+brakes on the air the exhaust chamber traps (:data:`TEMPLATES`).
+
+A program is written for one direction in the order of travel; :meth:`Program.mirror` is the same
+program for the other direction (chambers swapped).  Its coordinates are the positions where
+the phases but the last end (metres, in the order met: ascending extending, descending
+retracting).
+
+Usage::
+
+    from plant import CylinderParams
+    from plant.program import template, simulate_program
+    p = CylinderParams(valve=4)
+    prog = template("cutoff", "extend")
+    r = simulate_program(p, prog, [0.25, 0.3644])[0]
+    r.final_velocity, r.air_supply_nl
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from dbc.errors import ParameterError
+from dbc.valves import PORT_BITS, PORTS, port_name, port_state
+
+from .params import CylinderParams
+
+__all__ = ["Program", "four_two", "ports_program", "template", "TEMPLATES", "simulate_program",
+           "simulate_program_cycle", "mirror_state"]
+
+_DIRECTIONS = ("extend", "retract")
+
+
+def mirror_state(code: int) -> int:
+    """A port state with the chambers swapped (the cross-over stays as it is)."""
+    c = int(code)
+    s1, e1, s2, e2, x = (c >> 0) & 1, (c >> 1) & 1, (c >> 2) & 1, (c >> 3) & 1, c & 16
+    return s2 | (e2 << 1) | (s1 << 2) | (e1 << 3) | x
+
+
+@dataclass(frozen=True)
+class Program:
+    """A stroke's switching program (module docstring).
+
+    ``states``: the valve signal of each phase in the order of travel (a spool position 0..1 for
+    a directional valve, a state code of :func:`dbc.valves.port_state` for the independent
+    ports); ``hold``: the signal held after the arrival; ``brake``: the phase whose start is
+    reported as the braking start; ``ports``: the signals are port states (the program runs on
+    valve 4 only), else spool positions (the other valve types)."""
+
+    direction: str
+    states: tuple
+    hold: float
+    brake: int = 1
+    ports: bool = False
+    name: str = ""
+
+    def __post_init__(self):
+        if self.direction not in _DIRECTIONS:
+            raise ParameterError(f"direction must be one of {_DIRECTIONS}, got {self.direction!r}")
+        if not isinstance(self.states, tuple) or not 1 <= len(self.states) <= 8:
+            raise ParameterError(f"a program has 1..8 phases (a tuple of valve states), got {self.states!r}")
+        for s in self.states + (self.hold,):
+            if self.ports:
+                port_state(int(s) if float(s) == int(s) else -1, "program state")
+            elif isinstance(s, bool) or not (isinstance(s, (int, float)) and 0.0 <= s <= 1.0):
+                raise ParameterError(f"a directional valve's program state is a spool position 0..1, got {s!r}")
+        if isinstance(self.brake, bool) or not isinstance(self.brake, int) or not 0 <= self.brake < len(self.states):
+            raise ParameterError(f"brake must be the index of one of the {len(self.states)} phases, got {self.brake!r}")
+
+    # -- what it is ----------------------------------------------------------------------------
+    @property
+    def ncoords(self) -> int:
+        """How many coordinates the program takes (the ends of all phases but the last)."""
+        return len(self.states) - 1
+
+    @property
+    def dsign(self) -> float:
+        return 1.0 if self.direction == "extend" else -1.0
+
+    def describe(self) -> str:
+        """``SE -> CE -> CC, hold CE`` (ports) or ``0 -> 1 -> 0, hold 0`` (spool positions)."""
+        name = (lambda s: port_name(int(s))) if self.ports else (lambda s: f"{s:g}")
+        return " -> ".join(name(s) for s in self.states) + f", hold {name(self.hold)}"
+
+    def uses_crossover(self) -> bool:
+        return self.ports and any(int(s) & PORT_BITS["X"] for s in self.states + (self.hold,))
+
+    def mirror(self) -> "Program":
+        """The same program for the other direction: chambers swapped (a spool position u becomes
+        1 - u)."""
+        flip = mirror_state if self.ports else (lambda u: 1.0 - u)
+        return Program("retract" if self.direction == "extend" else "extend",
+                       tuple(float(flip(s)) for s in self.states), float(flip(self.hold)), self.brake,
+                       self.ports, self.name)
+
+    def check_cylinder(self, params: CylinderParams) -> None:
+        """The program runs on this cylinder's valve, or a ParameterError naming why not."""
+        if self.ports != (params.valve == PORTS):
+            what = "independent-port states" if self.ports else "spool positions"
+            raise ParameterError(f"program {self.name or self.describe()!r} is made of {what}: it runs on "
+                                 f"{'valve 2/2 (4)' if self.ports else 'a directional valve (0..3)'}, this "
+                                 f"cylinder has valve {params.valve}")
+        if self.uses_crossover() and not params.crossover:
+            raise ParameterError(f"program {self.name or self.describe()!r} opens the cross-over valve: give the "
+                                 "cylinder one (fx or Cx > 0)")
+
+    # -- the kernels' control map ----------------------------------------------------------------
+    def coordinates(self, Q: np.ndarray, coords) -> np.ndarray:
+        """(n, ncoords) coordinates checked against the strokes of the parameter rows Q: each
+        within the stroke, in the order of travel; ParameterError naming the first bad one."""
+        n = Q.shape[0]
+        try:
+            C = np.asarray(coords, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ParameterError(f"program coordinates must be numbers [m], got {coords!r}") from None
+        if C.ndim == 1:
+            C = C[None, :] if self.ncoords != 1 or C.size == 1 else C[:, None]
+        if C.ndim != 2 or C.shape[1] != self.ncoords or C.shape[0] not in (1, n):
+            raise ParameterError(f"program {self.name or self.describe()!r} takes {self.ncoords} coordinates a stroke "
+                                 f"(one row, or one for each of the {n} strokes), got shape {np.shape(coords)}")
+        C = np.ascontiguousarray(np.broadcast_to(C, (n, self.ncoords)))
+        lo = Q[:, 10]
+        hi = Q[:, 12] - Q[:, 10]
+        tol = 1e-12
+        for j in range(self.ncoords):
+            c = C[:, j]
+            bad = ~np.isfinite(c) | (c < lo - tol) | (c > hi + tol)
+            if np.any(bad):
+                i = int(np.argmax(bad))
+                raise ParameterError(f"{self.direction} coordinate {j + 1} of stroke {i} = {c[i] * 1e3:.3f} mm is "
+                                     f"outside the stroke [{lo[i] * 1e3:.3f}, {hi[i] * 1e3:.3f}] mm")
+        if self.ncoords > 1:
+            d = np.diff(C, axis=1) * self.dsign
+            bad = np.any(d < -tol, axis=1)
+            if np.any(bad):
+                i = int(np.argmax(bad))
+                raise ParameterError(f"{self.direction} coordinates of stroke {i} "
+                                     f"({', '.join(f'{v * 1e3:.3f}' for v in C[i])} mm) are not in the order of "
+                                     f"travel ({'ascending' if self.dsign > 0 else 'descending'})")
+        return C
+
+    def maps(self, Q: np.ndarray, C: np.ndarray):
+        """The kernels' control map for coordinates C (n, ncoords): (surfaces (n, k) ascending,
+        the signal per region (k + 1), the terminal region, the braking region, dsign), where k is
+        the number of phases and region r holds the piston with r surfaces at or below it."""
+        n, k = Q.shape[0], len(self.states)
+        if self.direction == "extend":
+            surf = np.concatenate([C, (Q[:, 12] - Q[:, 10])[:, None]], axis=1)
+            ymap = np.array(self.states + (self.hold,), dtype=np.float64)
+            return np.ascontiguousarray(surf), ymap, k, self.brake, 1.0
+        surf = np.concatenate([Q[:, 10][:, None], C[:, ::-1]], axis=1)
+        ymap = np.array((self.hold,) + self.states[::-1], dtype=np.float64)
+        return np.ascontiguousarray(surf.reshape(n, k)), ymap, 0, k - self.brake, -1.0
+
+
+def four_two(direction: str = "extend") -> Program:
+    """The paper's program of a directional valve (its Fig. 1): accelerate to x1, reverse the
+    chamber pressures to x2, position; hold the positioning signal."""
+    acc, brake, pos = (0.0, 1.0, 0.0) if direction == "extend" else (1.0, 0.0, 1.0)
+    return Program(direction, (acc, brake, pos), pos, 1, False, "4/2")
+
+
+def ports_program(direction: str, states: Sequence, hold, *, brake: int = 1, name: str = "") -> Program:
+    """A program of independent-port states given by name (``"SE"``) or code, written for
+    ``direction``."""
+    return Program(direction, tuple(float(port_state(s, "program state")) for s in states),
+                   float(port_state(hold, "program hold")), brake, True, name)
+
+
+#: The program templates of the independent ports, written for the extend stroke (the retract
+#: stroke is the mirror): name -> (phases, hold, braking phase, what it does).
+TEMPLATES = {
+    "4/2": (("SE", "ES", "SE"), "SE", 1,
+            "the paper's braking on 2/2 valves: reverse the chambers from x1 to x2"),
+    "cutoff": (("SE", "CE", "CC"), "CE", 2,
+               "cut chamber 1 off the supply at xc (its air expands), close chamber 2 at xb (brake on "
+               "its trapped air); hold on chamber 1's trapped air"),
+    "cutoff-supply-hold": (("SE", "CE", "CC"), "SE", 2,
+                           "cutoff, but hold with chamber 1 at the supply (where the trapped air does not "
+                           "hold the load)"),
+    "cutoff-counter": (("SE", "CE", "CS", "CC"), "CE", 2,
+                       "cutoff, then supply chamber 2 from xb to xe (counter-pressure) and close it"),
+    "crossover": (("CCX", "SE", "CE", "CC"), "CE", 3,
+                  "first let chamber 2's air over into chamber 1 up to xa (the cross-over valve), then cutoff"),
+}
+
+
+def template(name: str, direction: str = "extend") -> Program:
+    """A program of :data:`TEMPLATES` for a direction."""
+    try:
+        states, hold, brake, _ = TEMPLATES[name]
+    except KeyError:
+        raise ParameterError(f"unknown program template {name!r} (known: {', '.join(TEMPLATES)})") from None
+    p = ports_program("extend", states, hold, brake=brake, name=name)
+    return p if direction == "extend" else p.mirror()
+
+
+# -- simulating programs ---------------------------------------------------------------------------
+def simulate_program(params, program: Program, coords, *, solver=None, options=None, y0=None, controller=None,
+                     valve0=None, progress=None):
+    """:func:`plant.simulate_strokes` for a switching program: N strokes of ``program`` with
+    coordinates ``coords`` ((ncoords,) or (N, ncoords) [m]); params, coords and y0 broadcast.
+    ``valve0`` (sampled mode) defaults to the mirror program's hold.  Returns a
+    :class:`plant.StrokeBatch` (its x1 and x2 are the first and last coordinates)."""
+    from . import simulate as S
+    if not isinstance(program, Program):
+        raise ParameterError(f"program must be a plant.program.Program, got {program!r}")
+    return S._simulate_program(params, program, coords, solver=S.DEFAULT_SOLVER if solver is None else solver,
+                               options=S.NO_OPTIONS if options is None else options, y0=y0, controller=controller,
+                               valve0=valve0, progress=progress)
+
+
+def simulate_program_cycle(params: CylinderParams, extend: tuple, retract: tuple, *, cycles: int = 1,
+                           dwell: float = 0.5, settle: float = 0.5, solver=None, controller=None,
+                           record: bool = False):
+    """:func:`plant.simulate_cycle` for switching programs: ``extend`` and ``retract`` are each
+    (Program, coordinates); the first stroke starts from rest (:func:`plant.initial_state`)."""
+    from . import simulate as S
+    return S._program_cycle(params, extend, retract, cycles=cycles, dwell=dwell, settle=settle,
+                            solver=S.DEFAULT_SOLVER if solver is None else solver, controller=controller,
+                            record=record)
