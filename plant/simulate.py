@@ -423,8 +423,16 @@ def _run_fixed(plist, Q, Y0, program, C, solver: Solver, options: StrokeOptions,
             W.Y[part], W.MET[part] = yw, met
         if progress is not None:
             progress(sl.size)
-    return StrokeBatch(direction, C[:, 0].copy(), C[:, -1].copy(), W.MET, Y0, W.Y, plist, program=program,
-                       coords=C)
+    ends = _first_last(program, C, plist)
+    return StrokeBatch(direction, *ends, W.MET, Y0, W.Y, plist, program=program, coords=C)
+
+
+def _first_last(program, C, plist):
+    """A batch's x1 and x2: the first and last coordinates (a program without any: its stop)."""
+    if C.shape[1]:
+        return C[:, 0].copy(), C[:, -1].copy()
+    stop = np.array([p.x_end if program.direction == "extend" else p.x_start for p in plist], dtype=np.float64)
+    return stop, stop.copy()
 
 
 def _check_compensation(controller, program) -> None:
@@ -459,7 +467,7 @@ def _simulate_program(params, program, coords, *, solver: Solver, options: Strok
         stop = np.array([p.x_end if program.direction == "extend" else p.x_start for p in plist])
         first = last = stop if stop.size > 1 else np.full(C.shape[0] or 1, stop[0])
         C = np.zeros((first.size, 0))
-    plist, Q, _, _, Y0 = _prepare(plist, first, last, program.direction, y0)
+    plist, Q, _, _, Y0 = _prepare(plist, first, last, program.direction, y0, check=False)
     C = program.coordinates(Q, C)
     if solver.adaptive:
         if controller is not None:
@@ -644,7 +652,7 @@ def _share(plist, Q, x1, x2, maps, solver, one, tab, W) -> int:
     return _share_branches(shared, Q, x1, x2, maps, solver, one, tab, W)
 
 
-def _prepare(params, x1, x2, direction, y0):
+def _prepare(params, x1, x2, direction, y0, check: bool = True):
     """Parameters, coordinates and start states of a batch, broadcast and checked:
     (plist, Q, x1, x2, Y0) with n rows each."""
     plist = _as_param_list(params)
@@ -671,7 +679,8 @@ def _prepare(params, x1, x2, direction, y0):
     Q = np.array([vec[p] for p in plist]).reshape(n, NQ)
     x1 = np.broadcast_to(x1.reshape(-1), (n,)).copy()
     x2 = np.broadcast_to(x2.reshape(-1), (n,)).copy()
-    _validate_coordinates(direction, Q, x1, x2)
+    if check:          # (a program checks its own coordinates)
+        _validate_coordinates(direction, Q, x1, x2)
     if y0_arr is None:
         uniq = {p: initial_state(p, direction) for p in vec}
         Y0 = np.array([uniq[p] for p in plist]).reshape(n, NSTATE)
@@ -730,8 +739,8 @@ def _adaptive_run(plist, Q, Y0, program, C, solver: Solver, options: StrokeOptio
         if progress is not None:
             progress(int(gstart[g1] - gstart[g0]))
         g0 = g1
-    return StrokeBatch(program.direction, C[:, 0].copy() if C.shape[1] else x1, C[:, -1].copy() if C.shape[1] else x1,
-                       MET, Y0, Yw, plist, program=program, coords=C)
+    return StrokeBatch(program.direction, *_first_last(program, C, plist), MET, Y0, Yw, plist, program=program,
+                       coords=C)
 
 
 def _stroke_groups(plist, Y0, v0, x1, dsign, share):
