@@ -200,6 +200,11 @@ class Network:
             fn(r)
         return r
 
+    def refuse(self, name: str, why: str) -> None:
+        """A frame of ``name`` that decoded but whose content its receiver refuses (it contradicts
+        itself or the receiver): counted as malformed, with ``why`` among the reasons."""
+        self._malformed(f"{name}: {why}")
+
     def _malformed(self, why: str) -> None:
         with self._cond:
             self.counts["malformed"] += 1

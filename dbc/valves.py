@@ -10,7 +10,8 @@ from __future__ import annotations
 from .errors import ParameterError
 
 __all__ = ["VALVE_TYPES", "VALVE_NAMES", "valve_code", "describe_valves", "PORT_VALVES", "PORTS", "PORT_BITS",
-           "port_state", "port_name", "port_valves"]
+           "port_state", "port_name", "port_valves", "PORT_SIGNALS", "port_mirror", "port_signals",
+           "port_state_of_signals"]
 
 #: valve type name -> code.  Codes 0-3 are one directional valve (a spool); 4 is the
 #: independent-port topology: a 2/2 valve from each chamber to the supply and to the exhaust,
@@ -87,3 +88,29 @@ def port_name(code: int) -> str:
 def port_valves(code: int) -> tuple[bool, ...]:
     """Which of :data:`PORT_VALVES` a state opens (the solenoid outputs, in that order)."""
     return tuple(bool(int(code) & (1 << i)) for i in range(len(PORT_VALVES)))
+
+
+#: the ValveCommand signal of each of :data:`PORT_VALVES` (its solenoid output)
+PORT_SIGNALS = tuple(f"Valve{name}" for name in PORT_VALVES)
+
+
+def port_mirror(code: int) -> int:
+    """A port state with the chambers swapped (S1 <-> S2, E1 <-> E2; the cross-over stays): the
+    state of the other direction's program."""
+    c = int(code)
+    return ((c >> 2) & 3) | ((c & 3) << 2) | (c & PORT_BITS["X"])
+
+
+def port_signals(code: int) -> dict:
+    """The solenoid signals of a state code (the ValveCommand frame's ``Valve*`` outputs)."""
+    return {sig: int(on) for sig, on in zip(PORT_SIGNALS, port_valves(code))}
+
+
+def port_state_of_signals(values: dict) -> int:
+    """The state code the ``Valve*`` solenoid signals of a ValveCommand frame command; a
+    ParameterError naming the chamber whose supply and exhaust valves are both on."""
+    code = sum(PORT_BITS[name] for name, sig in zip(PORT_VALVES, PORT_SIGNALS) if int(values.get(sig, 0)))
+    for i in (1, 2):
+        if code & PORT_BITS[f"S{i}"] and code & PORT_BITS[f"E{i}"]:
+            raise ParameterError(f"ValveS{i} and ValveE{i} both on (chamber {i} to the supply and the exhaust at once)")
+    return code

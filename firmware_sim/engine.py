@@ -379,7 +379,7 @@ class ScanEngine:
         elif self.state == State.STOP:
             # outputs in STOP hold their last value (the cylinder stays where the last stroke
             # left it); only FAULT forces the spring position
-            out = OutputImage(self.program.hold_valve, Direction.NONE, Phase.IDLE)
+            out = self.program.idle_output()
         else:
             out = FAULT_OUTPUTS[cfg.fault_output]
         # watchdog: consecutive scans over the watchdog time.  A scan already over it before its

@@ -24,20 +24,20 @@ from dataclasses import dataclass
 from dbc import Network, add_bus_options, bus_config_from_args, open_bus, poll_spin_from_args
 from dbc.face import Command, cycle_time, edge_microseconds, saturate, wrap
 from dbc.errors import EXIT_INCOMPLETE, ParameterError
-from dbc.valves import VALVE_NAMES, VALVE_TYPES
+from dbc.valves import PORTS, VALVE_NAMES, VALVE_TYPES, port_name, port_signals, port_state
 from dbc.nodecli import add_cpu_option, node_main, pin_to_cpus, stop_on_signals
 from dbc.options import arg_number, arg_whole, check_directory, check_output, write_files
 
 from .compensation import Compensation
 from .engine import EngineConfig, ScanEngine, prepare_process_for_scanning
 from .learning import CONSERVATIVE, OFF, LearnConfig, LearnedStore, Learner, encode_record
-from .program import ControlProgram, Coordinates, Direction, InputImage, OutputImage
+from .program import ControlProgram, Coordinates, Direction, InputImage, OutputImage, parse_program, program_plans
 from .security import DEFAULT_SECRET
 from .states import Event, State
 from .table import DEFAULT_MAX_IMPACT, MIN_ACCELERATION, check_promise
 
 __all__ = ["ControllerIO", "ControllerNode", "ControllerSettings", "add_arguments", "run_from_args",
-           "settings_from_args", "main", "parse_pair_mm"]
+           "settings_from_args", "main", "parse_pair_mm", "parse_coords_mm", "valve_signals"]
 
 log = logging.getLogger(__name__)
 
@@ -48,12 +48,32 @@ log = logging.getLogger(__name__)
 
 def solenoids(out: OutputImage, valve_type: int) -> tuple[int, int]:
     """(ValveY, ValveY2) for the wanted position: a monostable 4/2 has one solenoid (energised =
-    retract); 5/2 and 5/3 valves one per position, held on while the position is wanted."""
-    if out.deenergised:
+    retract); 5/2 and 5/3 valves one per position, held on while the position is wanted; the
+    independent ports have neither (:func:`valve_signals`)."""
+    if out.deenergised or valve_type == PORTS:
         return 0, 0
     if valve_type == 0:
         return int(out.valve), 0
     return (1, 0) if out.valve else (0, 1)
+
+
+#: a position of a directional valve as the independent ports give it (the fault outputs
+#: "extend" and "retract" on a 2/2 valve set): 0 extend (SE), 1 retract (ES)
+_PORT_POSITIONS = {0: port_state("SE"), 1: port_state("ES")}
+
+
+def valve_signals(out: OutputImage, valve_type: int) -> dict:
+    """Every solenoid signal of the ValveCommand frame for the output image: ValveY/ValveY2 of a
+    directional valve (:func:`solenoids`), the port solenoids ValveS1..ValveX of the independent
+    ports (the state code of a program's output, or the position of a fault output; all off when
+    de-energised: every valve closed); the others 0."""
+    y_retract, y_extend = solenoids(out, valve_type)
+    code = 0
+    if valve_type == PORTS and not out.deenergised:
+        code = int(out.valve) if out.ports else _PORT_POSITIONS[int(out.valve)]
+    elif out.ports and not out.deenergised:
+        raise ParameterError(f"a port state ({port_name(int(out.valve))}) for a {VALVE_NAMES[valve_type]} valve")
+    return {"ValveY": y_retract, "ValveY2": y_extend, **port_signals(code)}
 
 
 class ControllerIO:
@@ -116,12 +136,11 @@ class ControllerIO:
         return r is not None
 
     def write_outputs(self, out: OutputImage, state: State, counter: int) -> None:
-        y_retract, y_extend = solenoids(out, self.valve_type)
         edge_us = edge_microseconds(out.edge, self.period)
-        sig = {"ValveY": y_retract, "Direction": int(out.direction), "Phase": int(out.phase),
+        sig = {"Direction": int(out.direction), "Phase": int(out.phase),
                "CtrlState": int(state), "Lockstep": int(self.lockstep),
                "ScanCounter": wrap("ValveCommand", "ScanCounter", counter),
-               "ValveY2": y_extend, "EdgeOffset": edge_us}
+               "EdgeOffset": edge_us, **valve_signals(out, self.valve_type)}
         self._last_valve = sig
         self._sent_at = time.monotonic()
         self.net.send("ValveCommand", sig)
@@ -223,6 +242,8 @@ class ControllerSettings:
     learn_start_auto: bool = False
     #: the largest promise of a table this controller takes [m/s] (firmware_sim.table.check_promise)
     max_impact: float = DEFAULT_MAX_IMPACT
+    #: a switching program ({Direction: firmware_sim.program.PhasePlan}) in place of the 4/2 map
+    plans: dict | None = None
 
 
 class ControllerNode:
@@ -244,8 +265,12 @@ class ControllerNode:
         self.io.learner = learner
         self.learn_start_auto = s.learn_start_auto
         self.io.compensating = compensation is not None
-        self.program = ControlProgram(coordinates.validate(), dwell_scans=s.dwell_scans, compensation=compensation,
-                                      period=config.period, learner=learner,
+        if s.plans is not None and (s.flash_dir or learner is not None or compensation is not None):
+            raise ParameterError("a switching program runs with its own coordinates, without a table, learning or "
+                                 "compensation (those are the 4/2's)")
+        self.program = ControlProgram(coordinates.validate() if coordinates is not None else None,
+                                      dwell_scans=s.dwell_scans, compensation=compensation,
+                                      period=config.period, learner=learner, plans=s.plans,
                                       rescue=compensation is not None or learner is not None,
                                       seq_interval=None if config.clock == "lockstep" else cycle_time("PlantKinematics"))
         if s.flash_dir is None and learner is not None:
@@ -447,10 +472,15 @@ class ControllerNode:
         self.network.shutdown()
 
     def report(self) -> dict:
-        c = self.program.coordinates
+        c, plans = self.program.coordinates, self.program.plans
+        coords = [c.extend_x1 * 1e3, c.extend_x2 * 1e3, c.retract_x1 * 1e3, c.retract_x2 * 1e3] if plans is None \
+            else [[v * 1e3 for v in plans[d].coords] for d in (Direction.EXTEND, Direction.RETRACT)]
         return {"state": self.engine.state.name, "fault": self.engine.fault.name,
                 "inhibit": self.engine.inhibit.name,
-                "coordinates_mm": [c.extend_x1 * 1e3, c.extend_x2 * 1e3, c.retract_x1 * 1e3, c.retract_x2 * 1e3],
+                "coordinates_mm": coords,
+                "program": None if plans is None else {d.name.lower(): {"name": plans[d].name, "phases": plans[d].describe(),
+                                                                        "braking_phase": plans[d].brake}
+                                                       for d in (Direction.EXTEND, Direction.RETRACT)},
                 "table": self.table_note, "table_sequence": self.io.table_id,
                 "fault_meaning": self.engine.fault.meaning, "strokes_done": self.program.strokes_done,
                 "stats": self.engine.stats.as_dict(),
@@ -513,6 +543,21 @@ class _LearnedAccess:
         self.node.io.send_learning()
 
 
+def parse_coords_mm(text: str, name: str) -> tuple:
+    """'X1,X2,...' in mm -> the coordinates in m (1..7 of them); each finite, within 0..2000 mm."""
+    try:
+        vals = tuple(float(v) for v in str(text).split(","))
+    except ValueError:
+        raise ParameterError(f"{name} must be coordinates in mm separated by commas (X1,X2,...), got {text!r}") \
+            from None
+    if not 1 <= len(vals) <= 7:
+        raise ParameterError(f"{name} must be 1..7 coordinates in mm, got {text!r}")
+    for v in vals:
+        if not (v == v and 0.0 <= v <= 2000.0):
+            raise ParameterError(f"{name} must be finite coordinates within 0..2000 mm, got {text!r}")
+    return tuple(v * 1e-3 for v in vals)
+
+
 def parse_pair_mm(text: str, name: str) -> tuple[float, float]:
     """'X1,X2' in mm -> (x1, x2) in m; both finite, within 0..2000 mm."""
     try:
@@ -525,7 +570,7 @@ def parse_pair_mm(text: str, name: str) -> tuple[float, float]:
     return a * 1e-3, b * 1e-3
 
 
-def _coords_file(path: str):
+def _coords_file(path: str, n: int | None = None):
     from dbc.options import load_toml, number
     doc = load_toml(path, "--coords")
     unknown = set(doc) - {"extend", "retract"}
@@ -534,8 +579,9 @@ def _coords_file(path: str):
     out = []
     for key in ("extend", "retract"):
         v = doc.get(key)
-        if not (isinstance(v, list) and len(v) == 2):
-            raise ParameterError(f"{path}: {key} must be [x1, x2] in mm")
+        if not (isinstance(v, list) and (len(v) == 2 if n is None else len(v) == n)):
+            raise ParameterError(f"{path}: {key} must be [x1, x2] in mm" if n is None else
+                                 f"{path}: {key} must be the program's {n} coordinate(s) in mm")
         out.append(tuple(number(f"{path}: {key}", a, 0.0, 2000.0, "mm") * 1e-3 for a in v))
     return out
 
@@ -548,10 +594,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scan-period", dest="period", type=arg_number(0.1, 100.0, "ms"), default=1.0, metavar="MS",
                    help="scan period [ms] (0.1..100)")
     p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
-    p.add_argument("--extend", default="355,385", metavar="X1,X2", help="extend braking start,end [mm]")
-    p.add_argument("--retract", default="45,15", metavar="X1,X2", help="retract braking start,end [mm]")
+    p.add_argument("--extend", default=None, metavar="X1,X2",
+                   help="extend braking start,end [mm] (default 355,385); with --program the program's coordinates "
+                        "of the extend stroke, as many as it has phases less one, in the order met")
+    p.add_argument("--retract", default=None, metavar="X1,X2",
+                   help="retract braking start,end [mm] (default 45,15); with --program those of the retract "
+                        "stroke (descending)")
     p.add_argument("--coords", metavar="FILE.toml",
-                   help="coordinates from a file: extend = [x1, x2], retract = [x1, x2] in mm")
+                   help="coordinates from a file: extend = [x1, x2], retract = [x1, x2] in mm (with --program: "
+                        "the program's)")
+    p.add_argument("--program", metavar="[NAME=]P1,...,Pk/HOLD",
+                   help="a switching program for the independent ports (--valve 2/2) in place of the 4/2 map: "
+                        "each phase's valve state for the extend stroke (SE, CE, CC, CCX, ...; the braking phase "
+                        "marked *), / the state held after the arrival, e.g. cutoff=SE,CE,*CC/CE; the retract "
+                        "stroke runs its mirror.  pneumohil firmware also takes a template's name (cutoff, ...; "
+                        "4/2 on a directional valve: the paper's map).  Not with --compensate, --learn or --flash")
     p.add_argument("--watchdog-time", type=arg_number(0.0, 10_000.0, "ms", lo_open=True), metavar="MS",
                    help="scan time that counts towards the watchdog (default: 10 scan periods, at least 10 "
                         "ms, realtime; 100 ms lockstep)")
@@ -623,6 +680,58 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 DEFAULT_STROKE_MM = 400.0
 
 
+def _check_program_against_the_cylinder(args, plans: dict) -> None:
+    """A program's coordinates within the stroke [x01, L - x01] of the cylinder (given or the
+    default), named by option."""
+    L = DEFAULT_STROKE_MM if args.stroke is None else args.stroke
+    which = f"--stroke {L:g} mm" if args.stroke is not None else f"the default stroke {L:g} mm (give --stroke)"
+    lo, hi = args.x01 * 1e-3, (L - args.x01) * 1e-3
+    for d, opt in ((Direction.EXTEND, "--extend"), (Direction.RETRACT, "--retract")):
+        for j, v in enumerate(plans[d].coords):
+            if not lo - 1e-12 <= v <= hi + 1e-12:
+                raise ParameterError(f"{opt} coordinate {j + 1} = {v * 1e3:g} mm is outside the stroke "
+                                     f"[{lo * 1e3:g}, {hi * 1e3:g}] mm of {which}")
+
+
+def _plans_from_args(args) -> dict | None:
+    """--program (with --extend/--retract or --coords): the switching program's plans, or None
+    for the paper's 4/2 map; every refusal names the option."""
+    text = getattr(args, "program", None)
+    valve = VALVE_TYPES[args.valve]
+    if text is None or (text.strip() == "4/2" and valve != PORTS):
+        if valve == PORTS:
+            raise ParameterError("--valve 2/2 (independent ports) runs a switching program: give --program (e.g. "
+                                 "cutoff=SE,CE,*CC/CE; pneumohil firmware also takes a template's name)")
+        return None
+    if "/" not in text or text.strip() == "4/2":
+        raise ParameterError(f"--program {text!r} is no program of phases ([NAME=]P1,...,Pk/HOLD, e.g. "
+                             "cutoff=SE,CE,*CC/CE): a template's name is resolved by pneumohil firmware and pneumohil "
+                             "bench, python -m firmware_sim takes the phases")
+    spec = parse_program(text)
+    label = spec.name or text
+    if valve != PORTS:
+        raise ParameterError(f"--program {label!r} is made of independent-port states: it runs on --valve 2/2, this "
+                             f"controller drives a {args.valve} valve")
+    for opt in ("compensate", "learn"):
+        if getattr(args, opt):
+            raise ParameterError(f"--{opt} runs the 4/2 program only (its two crossings): not with --program "
+                                 f"{label!r}")
+    if args.flash:
+        raise ParameterError(f"--flash: a table holds the 4/2's coordinates (tables of switching programs are not "
+                             f"built yet): not with --program {label!r}")
+    n = len(spec.states) - 1
+    if args.coords:
+        ext, ret = _coords_file(args.coords, n)
+    else:
+        if args.extend is None or args.retract is None:
+            raise ParameterError(f"--program {label!r} takes {n} coordinate(s) a stroke: give --extend and --retract "
+                                 f"(or --coords)")
+        ext, ret = parse_coords_mm(args.extend, "--extend"), parse_coords_mm(args.retract, "--retract")
+    plans = program_plans(spec, ext, ret)
+    _check_program_against_the_cylinder(args, plans)
+    return plans
+
+
 def _check_against_the_cylinder(args, coords: Coordinates | None) -> None:
     """Every position against the cylinder it will be used with, given (--stroke) or the
     default (the paper's 400 mm): the dead length leaves a stroke, and each coordinate lies
@@ -650,8 +759,8 @@ def _check_against_the_cylinder(args, coords: Coordinates | None) -> None:
 
 def _coordinates_from_args(args) -> Coordinates:
     """--extend/--retract (or --coords), checked against the cylinder they will be used with."""
-    e1, e2 = parse_pair_mm(args.extend, "--extend")
-    r1, r2 = parse_pair_mm(args.retract, "--retract")
+    e1, e2 = parse_pair_mm("355,385" if args.extend is None else args.extend, "--extend")
+    r1, r2 = parse_pair_mm("45,15" if args.retract is None else args.retract, "--retract")
     if args.coords:
         (e1, e2), (r1, r2) = _coords_file(args.coords)
     coords = Coordinates(e1, e2, r1, r2).validate()
@@ -721,7 +830,8 @@ def _cylinder_from_args(args) -> tuple | None:
 def settings_from_args(args) -> tuple[Coordinates, EngineConfig, ControllerSettings, tuple | None]:
     """The node the options describe: (coordinates, engine configuration, settings, the job of
     --start), every option checked (ParameterError naming it) before anything opens."""
-    coords = _coordinates_from_args(args)
+    plans = _plans_from_args(args)
+    coords = _coordinates_from_args(args) if plans is None else None
     cfg = _engine_config_from_args(args)
     job = _job_from_args(args)
     if args.stats:
@@ -737,7 +847,7 @@ def settings_from_args(args) -> tuple[Coordinates, EngineConfig, ControllerSetti
         dwell_scans=int(round(args.dwell / args.period)), flash_dir=args.flash, cylinder=cyl, secret=secret,
         dead_length=args.x01 * 1e-3, valve_type=VALVE_TYPES[args.valve], compensation=compensation, learn=learn,
         learned_dir=args.learned_dir or args.flash if args.learn else None, stroke_ends=stroke_ends,
-        learn_start_auto=args.learn and args.learn_start is None, max_impact=args.max_impact)
+        learn_start_auto=args.learn and args.learn_start is None, max_impact=args.max_impact, plans=plans)
     return coords, cfg, settings, job
 
 

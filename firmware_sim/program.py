@@ -9,6 +9,12 @@ stroke begins (after the dwell in a cycle, or the next command).
 ``plant.simulate``'s sampled mode runs the same program scan by scan
 (``plant._kernels.cycle_sampled``), so that a lockstep bench run equals the simulation bit for bit;
 ``tests/test_bench.py`` holds the two together.
+
+A switching program (:class:`PhasePlan`, one per direction: a valve state per phase, the
+coordinates where the phases but the last end, the state held after the arrival) runs the same
+way: the phase is the region of the current position among the coordinates (a coordinate
+belongs to the phase after it, as ``plant._track.region_of`` counts), and the arrival holds the
+program's hold state.  Without one the program is the paper's 4/2 control map above.
 """
 from __future__ import annotations
 
@@ -16,7 +22,9 @@ import math
 from dataclasses import dataclass, field
 from enum import IntEnum
 
+from dbc.errors import ParameterError
 from dbc.face import modulus as _modulus
+from dbc.valves import port_mirror, port_name, port_state
 
 from .compensation import Compensation, predict_crossing
 
@@ -25,7 +33,7 @@ from .compensation import Compensation, predict_crossing
 _SEQ_MOD = _modulus("PlantKinematics", "Seq")
 
 __all__ = ["Direction", "Phase", "Coordinates", "InputImage", "OutputImage", "ControlProgram",
-           "CONTROL_MAP", "phase_of"]
+           "CONTROL_MAP", "phase_of", "PhasePlan", "parse_program", "program_plans"]
 
 
 class Direction(IntEnum):
@@ -88,6 +96,107 @@ def phase_of(direction: Direction, x: float, c: Coordinates) -> Phase:
     return Phase.IDLE
 
 
+#: a program has this many phases at most (as plant.program.Program)
+MAX_PHASES = 8
+
+
+@dataclass(frozen=True)
+class ProgramSpec:
+    """A switching program as it is written, for the extend stroke (the retract stroke is its
+    mirror, chambers swapped): the independent-port state of each phase, the state held after
+    the arrival, the braking phase (its start is the reported braking start)."""
+
+    name: str
+    states: tuple
+    hold: int
+    brake: int = 1
+
+    def text(self) -> str:
+        """The ``--program`` text of this program (:func:`parse_program` reads it back)."""
+        phases = ",".join(("*" if i == self.brake else "") + port_name(s) for i, s in enumerate(self.states))
+        return f"{self.name}={phases}/{port_name(self.hold)}" if self.name else f"{phases}/{port_name(self.hold)}"
+
+
+def parse_program(text: str, option: str = "--program") -> ProgramSpec:
+    """``[NAME=]P1,P2,...,Pk/HOLD``: the phases of the extend stroke in the order of travel, each
+    an independent-port state (SE, CE, CC, CCX, ... or a code 0..31), the braking phase marked
+    ``*`` (default the second), then ``/`` and the state held after the arrival, e.g.
+    ``cutoff=SE,CE,*CC/CE``.  A ParameterError naming ``option`` and what is wrong otherwise."""
+    if not isinstance(text, str) or not text.strip():
+        raise ParameterError(f"{option} must be [NAME=]P1,...,Pk/HOLD (e.g. cutoff=SE,CE,*CC/CE), got {text!r}")
+    name, _, body = text.strip().rpartition("=") if "=" in text else ("", "", text.strip())
+    phases, slash, hold = body.rpartition("/")
+    if not slash or not phases.strip() or not hold.strip():
+        raise ParameterError(f"{option} {text!r}: give the phases, then / and the state held after the arrival "
+                             "(e.g. cutoff=SE,CE,*CC/CE)")
+    items = [t.strip() for t in phases.split(",")]
+    if not 1 <= len(items) <= MAX_PHASES:
+        raise ParameterError(f"{option} {text!r}: a program has 1..{MAX_PHASES} phases, got {len(items)}")
+    marked = [i for i, t in enumerate(items) if t.startswith("*")]
+    if len(marked) > 1:
+        raise ParameterError(f"{option} {text!r}: one braking phase (*), got {len(marked)}")
+    brake = marked[0] if marked else (1 if len(items) > 1 else 0)
+
+    def state(t, what):
+        t = t.lstrip("*").strip()
+        return port_state(int(t) if t.isdigit() else t, f"{option} {what}")
+    states = tuple(state(t, f"phase {i + 1}") for i, t in enumerate(items))
+    return ProgramSpec(name.strip(), states, state(hold, "hold"), brake)
+
+
+@dataclass(frozen=True)
+class PhasePlan:
+    """One direction's switching program as the controller runs it: the valve state of each
+    phase in the order of travel (independent-port codes), the coordinates where the phases but
+    the last end [m] (in the order met: ascending extending, descending retracting), the state
+    held after the arrival, the braking phase."""
+
+    direction: Direction
+    states: tuple
+    coords: tuple
+    hold: int
+    brake: int = 1
+    name: str = ""
+
+    def validate(self) -> "PhasePlan":
+        what = f"program {self.name!r}" if self.name else "the program"
+        opt = "--extend" if self.direction == Direction.EXTEND else "--retract"
+        if len(self.coords) != len(self.states) - 1:
+            raise ParameterError(f"{what} has {len(self.states)} phases: it takes {len(self.states) - 1} "
+                                 f"coordinate(s) a stroke, {opt} gives {len(self.coords)}")
+        for v in self.coords:
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v == v and 0.0 <= v <= 2.0):
+                raise ParameterError(f"{opt} coordinates must be finite and within 0..2000 mm, got {v!r} m")
+        ds = 1.0 if self.direction == Direction.EXTEND else -1.0
+        for a, b in zip(self.coords, self.coords[1:]):
+            if ds * (b - a) < 0:
+                raise ParameterError(f"{opt} coordinates {', '.join(f'{c * 1e3:g}' for c in self.coords)} mm are not "
+                                     f"in the order of travel ({'ascending' if ds > 0 else 'descending'})")
+        if not 0 <= self.brake < len(self.states):
+            raise ParameterError(f"{what}: the braking phase {self.brake} is not one of its {len(self.states)}")
+        return self
+
+    def phase_at(self, x: float) -> int:
+        """The phase at position x [m]: how many coordinates the piston has reached (a coordinate
+        belongs to the phase after it; retracting, x == a coordinate has not passed it), the
+        regions of plant._track.region_of."""
+        if self.direction == Direction.EXTEND:
+            return sum(1 for c in self.coords if c <= x)
+        return sum(1 for c in self.coords if x < c)
+
+    def describe(self) -> str:
+        return " -> ".join(port_name(s) for s in self.states) + f", hold {port_name(self.hold)}"
+
+
+def program_plans(spec: ProgramSpec, extend: tuple, retract: tuple) -> dict:
+    """{Direction: PhasePlan} of a program written for the extend stroke and its mirror, with each
+    direction's coordinates [m], checked (ParameterError naming the option)."""
+    ext = PhasePlan(Direction.EXTEND, tuple(spec.states), tuple(extend), spec.hold, spec.brake, spec.name)
+    ret = PhasePlan(Direction.RETRACT, tuple(port_mirror(s) for s in spec.states), tuple(retract),
+                    port_mirror(spec.hold), spec.brake, spec.name)
+    return {Direction.EXTEND: ext.validate(), Direction.RETRACT: ret.validate()}
+
+
 @dataclass
 class InputImage:
     """Snapshot of the inputs at the start of a scan."""
@@ -112,6 +221,10 @@ class OutputImage:
     #: when ``valve`` takes effect after the scan [s] (a timestamped edge; 0: at once); until
     #: then the previous output holds
     edge: float = 0.0
+    #: ``valve`` is an independent-port state code (dbc.valves.port_state), not a position
+    ports: bool = False
+    #: the switching program's phase (0.. in the order of travel; -1: none, or the 4/2 map)
+    step: int = -1
 
 
 #: rescue thresholds: a velocity against the stroke beyond this is a turn-back [m/s]; slower
@@ -125,7 +238,7 @@ STALL_TIME = 0.05
 class ControlProgram:
     """Holds the coordinates and the sequence (direction, cycles left, dwell)."""
 
-    coordinates: Coordinates
+    coordinates: Coordinates | None
     dwell_scans: int = 0
     direction: Direction = Direction.NONE
     cycles_left: int = 0            #: whole extend+retract cycles still to run (0: single stroke)
@@ -152,6 +265,23 @@ class ControlProgram:
     _v_prev: float = field(default=math.nan, repr=False)
     _seq_prev: int = field(default=-1, repr=False)
     _accel: float = field(default=0.0, repr=False)
+    #: a switching program ({Direction: PhasePlan}) in place of the 4/2 control map (its valve
+    #: outputs are independent-port states); None: the paper's 4/2
+    plans: dict | None = None
+
+    def __post_init__(self):
+        if self.plans is not None:
+            if self.compensation is not None or self.learner is not None or self.rescue:
+                raise ParameterError("compensation, learning and the rescue run the 4/2 program only (its two "
+                                     "crossings)")
+            # at power-up the cylinder rests retracted, held as the retract stroke's program holds it
+            self.hold_valve = self.plans[Direction.RETRACT].hold
+        elif self.coordinates is None:
+            raise ParameterError("the 4/2 control map needs its coordinates")
+
+    def idle_output(self) -> OutputImage:
+        """What the outputs hold while no stroke runs (STOP, or no direction)."""
+        return OutputImage(self.hold_valve, Direction.NONE, Phase.IDLE, ports=self.plans is not None)
 
     def command(self, direction: Direction, cycles: int = 0) -> None:
         """Start one stroke in ``direction`` (cycles = 0) or ``cycles`` extend/retract cycles."""
@@ -255,7 +385,7 @@ class ControlProgram:
         d = self.direction
         self._estimate(image)
         if d == Direction.NONE:
-            return OutputImage(self.hold_valve, Direction.NONE, Phase.IDLE)
+            return self.idle_output()
         at_end = image.end_extended if d == Direction.EXTEND else image.end_retracted
         if self.learner is not None:
             self.learner.sample(d, image, at_end)
@@ -277,6 +407,8 @@ class ControlProgram:
         # arrival ends the stroke (docs/model.md): the positioning signal is held until the next
         # stroke begins, whatever the position; a piston pushed back off the cap is pressed
         # back against it instead of being braked, driven back and accelerated again
+        if self.plans is not None:
+            return self._run_plan(self.plans[d], d, image)
         edge = 0.0
         if self.rescue and not self._arrived and not self._rescued:
             self._watch(d, image)
@@ -293,6 +425,18 @@ class ControlProgram:
             edge = 0.0
         self.hold_valve = y
         return OutputImage(y, d, phase, edge=edge)
+
+
+    def _run_plan(self, plan: PhasePlan, d: Direction, image: InputImage) -> OutputImage:
+        """A switching program's scan: the phase of the position, or the hold after the arrival
+        (plant._sampled.cycle_sampled's regions, decision for decision)."""
+        if self._arrived:
+            y, phase, i = plan.hold, Phase.POSITIONING, len(plan.states)
+        else:
+            i = plan.phase_at(image.position)
+            y, phase = plan.states[i], Phase.ACCELERATION if i < plan.brake else Phase.BRAKING
+        self.hold_valve = y
+        return OutputImage(y, d, phase, ports=True, step=i)
 
 
 def _as_coordinates(d: Direction, x1: float, x2: float, c: Coordinates) -> Coordinates:

@@ -32,6 +32,7 @@ from dbc.face import ImpactStop, modulus, saturate, span, wrap
 from dbc.errors import ParameterError
 from dbc.nodecli import add_cpu_option, node_main, pin_to_cpus, stop_on_signals
 from dbc.options import arg_number, check_output, write_files
+from dbc.valves import PORT_SIGNALS, PORTS, port_state_of_signals
 
 from . import _kernels as K
 from . import valve as VALVE
@@ -72,7 +73,9 @@ class PlantModel:
         self.tab = get_tableau(method)
         self.y = initial_state(params, direction)
         self.t = 0.0
-        self.valve = 1.0 if direction == "extend" else 0.0   #: the commanded spool position
+        #: the commanded spool position (the independent ports: the state code; at power-up every
+        #: valve closed, their solenoids' rest state)
+        self.valve = 0.0 if params.valve == PORTS else 1.0 if direction == "extend" else 0.0
         self.vs = VALVE.new_valve(self.valve)                 #: the valve's schedule (plant.valve)
         self.timed = params.valve_timed
         self.trk = K.new_track(1.0, self.y)
@@ -99,21 +102,32 @@ class PlantModel:
             self.impact_log.append((float(self.trk[K.TK_IMPT]), self.impact_stop, self.impact_velocity))
             self._touched[self.impact_stop] = float(self.trk[K.TK_IMPT])
 
-    def step(self, duration: float, y_retract: int, y_extend: int = 0, edge: float = 0.0) -> None:
+    def step(self, duration: float, y_retract: int, y_extend: int = 0, edge: float = 0.0, ports=None) -> None:
         """One scan period of lockstep: the solenoids of the valve frame take effect ``edge``
         seconds into it (a timestamped edge; 0: at once), then the model runs to its end."""
-        if 0.0 < edge < duration:
-            self.advance(edge)
-            self.command(y_retract, y_extend)
-            self.advance(duration - edge)
-        else:
-            self.command(y_retract, y_extend)
-            self.advance(duration)
+        self.run_period(duration, [(edge if 0.0 < edge < duration else 0.0, (y_retract, y_extend, ports))])
 
-    def command(self, y_retract: int, y_extend: int = 0) -> None:
-        """The controller's solenoid outputs, now: the valve moves as its type and timing say."""
-        self.valve = float(VALVE.target_of_solenoids(bool(y_retract), bool(y_extend), self.valve,
-                                                     float(self.params.valve)))
+    def run_period(self, duration: float, changes) -> None:
+        """One period of ``duration`` [s] with the valve commands ``changes`` = [(when into the
+        period [s], (ValveY, ValveY2, port state or None))] applied in that order at their
+        instants, as the simulator's sampled controller splits its period (plant._sampled)."""
+        pos = 0.0
+        for rel, cmd in changes:
+            if rel - pos > 0.0:
+                self.advance(rel - pos)
+            self.command(*cmd)
+            pos = rel
+        if duration - pos > 0.0:
+            self.advance(duration - pos)
+
+    def command(self, y_retract: int, y_extend: int = 0, ports=None) -> None:
+        """The controller's solenoid outputs, now: the valve moves as its type and timing say
+        (``ports``: the state code the port solenoids command, for the independent ports)."""
+        if self.params.valve == PORTS:
+            self.valve = float(0 if ports is None else ports)
+        else:
+            self.valve = float(VALVE.target_of_solenoids(bool(y_retract), bool(y_extend), self.valve,
+                                                         float(self.params.valve)))
         if self.timed:
             VALVE.command(self.vs, self.t, self.valve, self.q)
 
@@ -153,9 +167,23 @@ class PlantNode:
     """The model on the bus.  Context manager; ``run()`` returns on ``stop`` or the duration."""
 
     def __init__(self, network: Network, model: PlantModel, clock: str = "realtime",
-                 period: float = 1e-3):
+                 period: float = 1e-3, latency: float = 0.0):
         if clock not in ("realtime", "lockstep"):
             raise ValueError(f"clock must be realtime or lockstep, got {clock!r}")
+        if not (latency == latency and 0.0 <= latency <= 0.1) or (latency and clock != "lockstep"):
+            raise ParameterError(f"latency must be within 0..100 ms and is for the lockstep clock (realtime has the "
+                                 f"bus's own), got {latency * 1e3:g} ms with {clock}")
+        #: lockstep: a valve frame acts this long after the start of the period it advances [s],
+        #: as a bus between the controller and the valve would delay it (the simulator's
+        #: SampledController.delay: whole periods late, then the rest into a period)
+        self.latency = latency
+        self._late_scans = int(latency / period + 1e-12)
+        self._late_rest = latency - self._late_scans * period
+        if self._late_rest < 1e-15:
+            self._late_rest = 0.0
+        self._pipe: list = []           #: lockstep with a latency: (edge, command) of frames still on their way
+        self._spill = None              #: (when into the next period, command): an effect past this period's end
+        self._direction = None          #: the Direction of the last valve frame acted upon
         self.net = network
         self.model = model
         self.clock = clock
@@ -166,7 +194,8 @@ class PlantNode:
         self._candidate = None          #: an out-of-sequence counter, followed if its sender confirms it
         self._candidate_n = 0           #: how often it came in a row
         self.stats = {"steps": 0, "duplicates": 0, "stale": 0, "resyncs": 0, "clock_mismatch": 0,
-                      "commands": 0, "out_of_sequence": 0, "edges": 0, "edges_beyond_period": 0}
+                      "commands": 0, "out_of_sequence": 0, "edges": 0, "edges_beyond_period": 0,
+                      "refused": 0}
         self._pending: list = []        #: realtime: (instant [s], frame) of edges still to come
         #: frames whose value hit its signal's limit (sent saturated), by message.signal
         self.saturated: dict[str, int] = {}
@@ -295,10 +324,42 @@ class PlantNode:
         if bool(cmd.values["Lockstep"]) != (self.clock == "lockstep"):
             self.stats["clock_mismatch"] += 1
 
-    def _apply(self, cmd) -> None:
-        self._count(cmd)
+    def _valve_command(self, cmd):
+        """(ValveY, ValveY2, port state or None) of a valve frame, or None: a frame whose solenoids
+        contradict themselves (supply and exhaust of one chamber both on) or this plant's valve
+        (port solenoids on for a directional valve, ValveY/ValveY2 for the independent ports) is
+        refused and counted as malformed, and never acted upon."""
         v = cmd.values
-        self.model.command(int(v["ValveY"]), int(v.get("ValveY2", 0)))
+        try:
+            if self.model.params.valve == PORTS:
+                if int(v["ValveY"]) or int(v.get("ValveY2", 0)):
+                    raise ParameterError("ValveY/ValveY2 on for the independent ports (a directional valve's "
+                                         "controller?)")
+                return (0, 0, port_state_of_signals(v))
+            on = [s for s in PORT_SIGNALS if int(v.get(s, 0))]
+            if on:
+                raise ParameterError(f"{', '.join(on)} on for a directional valve (an independent ports' controller?)")
+        except ParameterError as e:
+            self.stats["refused"] += 1
+            self.net.refuse("ValveCommand", str(e))
+            return None
+        return (int(v["ValveY"]), int(v.get("ValveY2", 0)), None)
+
+    def _stroke_begins(self, cmd) -> None:
+        """A valve frame that begins a stroke (its Direction changes to one): the air totals of
+        the instant before it acts, at once (the air bill of each stroke from its two starts)."""
+        d = int(cmd.values["Direction"])
+        if d and d != self._direction:
+            self.publish(["PlantAir"])
+        self._direction = d
+
+    def _apply(self, cmd) -> None:
+        c = self._valve_command(cmd)
+        if c is None:
+            return
+        self._count(cmd)
+        self._stroke_begins(cmd)
+        self.model.command(*c)
 
     def _receive_realtime(self, cmd, wall0: float) -> None:
         """A valve frame in realtime: at once, or at its timestamped edge after it arrived."""
@@ -358,16 +419,21 @@ class PlantNode:
                     self.stats["out_of_sequence"] += 1
                     return
                 self.stats["resyncs"] += 1          # repeated: a controller that restarted or skipped
+        valve = self._valve_command(cmd)
+        if valve is None:
+            return                                  # refused: not answered, as a frame that did not decode
         self._candidate = None
         self.last_counter = c
         self._count(cmd)
+        self._stroke_begins(cmd)
         v = cmd.values
         edge = int(v.get("EdgeOffset", 0)) * 1e-6
         if edge >= self.period:
             self.stats["edges_beyond_period"] += 1
+            edge = 0.0
         elif edge > 0:
             self.stats["edges"] += 1
-        self.model.step(self.period, int(v["ValveY"]), int(v.get("ValveY2", 0)), edge)
+        self.model.run_period(self.period, self._changes(edge, valve))
         self.stats["steps"] += 1
         self._seq = (c + 1) % _SCAN_MOD
         names = [n for n in self._due(self.model.t) if n != "PlantKinematics"]
@@ -375,6 +441,25 @@ class PlantNode:
         # of this instant (an impact report above all) is on the bus before the next scan's
         # valve frame, and a recorder sees them in the order of the simulated time
         self.publish(names + ["PlantKinematics"])
+
+    def _changes(self, edge: float, valve) -> list:
+        """Lockstep: the valve commands that act in the period this frame advances, [(when into
+        it, command)]: an effect of the frame before that spilled past its period's end first,
+        then the frame ``_late_scans`` periods back at the latency's rest plus its edge (past the
+        period's end: in the next), as plant._sampled.cycle_sampled places them."""
+        out = []
+        if self._spill is not None:
+            out.append(self._spill)
+            self._spill = None
+        self._pipe.append((edge, valve))
+        if len(self._pipe) > self._late_scans:
+            e, cmd = self._pipe.pop(0)
+            rel = self._late_rest + e
+            if rel < self.period:
+                out.append((rel, cmd))
+            else:
+                self._spill = (rel - self.period, cmd)
+        return out
 
     def run(self, stop: threading.Event | None = None, duration: float | None = None) -> None:
         stop = stop or threading.Event()
@@ -402,6 +487,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--step", "--plant-step", dest="plant_step", type=arg_number(0.001, 0.1, "ms"), default=0.1,
                    metavar="MS", help="integration step [ms] (0.001..0.1; no more than a scan period), as simulate and "
                                       "optimize take it (--plant-step: the same option by its old name)")
+    p.add_argument("--latency", type=arg_number(0.0, 100.0, "ms"), default=0.0, metavar="MS",
+                   help="lockstep: each valve frame acts this long after the start of the period it advances, as a "
+                        "bus would deliver it (the simulator's SampledController delay; default 0)")
     p.add_argument("--direction", choices=("extend", "retract"), default="extend",
                    help="start at the stop this stroke leaves from")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
@@ -425,6 +513,8 @@ def run_from_args(args, params: CylinderParams | None = None) -> int:
         params = from_user_units(values)
     if args.stats:
         check_output(args.stats, "--stats")
+    if args.latency and args.clock != "lockstep":
+        raise ParameterError("--latency is for the lockstep clock (realtime has the bus's own)")
     model = PlantModel(params, h=args.plant_step * 1e-3, direction=args.direction)
     bus_cfg = bus_config_from_args(args)
     poll_spin = poll_spin_from_args(args)
@@ -434,7 +524,7 @@ def run_from_args(args, params: CylinderParams | None = None) -> int:
     net = Network(open_bus(bus_cfg), own_names=("PlantKinematics", "PlantPressures",
                                                  "PlantTemperatures", "PlantStatus", "PlantAir"))
     net.poll_spin = poll_spin
-    node = PlantNode(net, model, args.clock, args.period * 1e-3)
+    node = PlantNode(net, model, args.clock, args.period * 1e-3, args.latency / 1000.0)
     with node:
         try:
             node.run(stop, args.duration)

@@ -802,7 +802,7 @@ def _forged_run(spoof=None):
         moving = w > 0
         phase = 1 if u > 10.0 else (2 if moving else 3)
         valve = {"ValveY": int(not ext), "Direction": d, "Phase": phase, "CtrlState": 1, "Lockstep": 1,
-                 "ScanCounter": k, "ValveY2": 0, "EdgeOffset": 0}
+                 "ScanCounter": k, "ValveY2": 0, "ValveS1": 0, "ValveE1": 0, "ValveS2": 0, "ValveE2": 0, "ValveX": 0, "EdgeOffset": 0}
         if spoof is not None:
             fake = spoof(k, valve)
             if fake is not None:

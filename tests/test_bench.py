@@ -245,7 +245,7 @@ def test_the_live_counter_takes_no_single_flipped_end_bit_for_an_arrival():
                                                                      "EndExtended": ext, "Seq": 0}))
 
     def valve(direction):
-        tap.on_message_received(dbc.make_message("ValveCommand", {"ValveY": 0, "ValveY2": 0, "Direction": direction,
+        tap.on_message_received(dbc.make_message("ValveCommand", {"ValveY": 0, "ValveY2": 0, "ValveS1": 0, "ValveE1": 0, "ValveS2": 0, "ValveE2": 0, "ValveX": 0, "Direction": direction,
                                                                   "Phase": 0, "CtrlState": 1, "Lockstep": 1,
                                                                   "EdgeOffset": 0, "ScanCounter": 0}))
     valve(1)

@@ -109,7 +109,7 @@ def test_encoding_is_strict():
                                        "EndExtended": 0, "Seq": 0})
     with pytest.raises(EncodeError, match="ValveCommand"):
         dbc.encode("ValveCommand", {"ValveY": 2, "Direction": 1, "Phase": 1, "CtrlState": 1,
-                                    "Lockstep": 0, "ScanCounter": 1, "ValveY2": 0, "EdgeOffset": 0})
+                                    "Lockstep": 0, "ScanCounter": 1, "ValveY2": 0, "ValveS1": 0, "ValveE1": 0, "ValveS2": 0, "ValveE2": 0, "ValveX": 0, "EdgeOffset": 0})
 
 
 def test_decoding_refuses_wrong_length_and_unknown_ids():
@@ -153,7 +153,7 @@ def test_frames_cross_the_embedded_bus():
     cfg = dbc.private_bus_config()
     with dbc.open_bus(cfg) as a, dbc.open_bus(cfg) as b:
         a.send(dbc.make_message("ValveCommand", {"ValveY": 1, "Direction": 1, "Phase": 2, "CtrlState": 1,
-                                                 "Lockstep": 0, "ScanCounter": 42, "ValveY2": 0, "EdgeOffset": 0}))
+                                                 "Lockstep": 0, "ScanCounter": 42, "ValveY2": 0, "ValveS1": 0, "ValveE1": 0, "ValveS2": 0, "ValveE2": 0, "ValveX": 0, "EdgeOffset": 0}))
         frame = b.recv(2.0)
     assert frame is not None
     name, values = dbc.decode_message(frame)
@@ -220,7 +220,7 @@ def test_fast_codec_decodes_exactly_as_cantools(name, data):
 
 def test_fast_codec_names_the_signal_and_keeps_choice_names():
     fast = dbc.codec.fast_codec(dbc.message("ValveCommand"))
-    good = {"ValveY": 1, "Direction": 1, "Phase": 2, "CtrlState": 1, "Lockstep": 0, "ScanCounter": 7, "ValveY2": 0, "EdgeOffset": 0}
+    good = {"ValveY": 1, "Direction": 1, "Phase": 2, "CtrlState": 1, "Lockstep": 0, "ScanCounter": 7, "ValveY2": 0, "ValveS1": 0, "ValveE1": 0, "ValveS2": 0, "ValveE2": 0, "ValveX": 0, "EdgeOffset": 0}
     with pytest.raises(KeyError, match="ScanCounter"):
         fast.encode({k: v for k, v in good.items() if k != "ScanCounter"})
     with pytest.raises(KeyError, match="Typo"):

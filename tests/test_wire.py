@@ -170,7 +170,7 @@ def _plant(clock):
 def _valve(net, counter, y=1):
     net.inject(can.Message(arbitration_id=0x100, is_extended_id=False, data=dbc.encode(
         "ValveCommand", {"ValveY": y, "Direction": 1, "Phase": 1, "CtrlState": 1, "Lockstep": 1,
-                         "ScanCounter": counter & 0xFFFF, "ValveY2": 0, "EdgeOffset": 0})))
+                         "ScanCounter": counter & 0xFFFF, "ValveY2": 0, "ValveS1": 0, "ValveE1": 0, "ValveS2": 0, "ValveE2": 0, "ValveX": 0, "EdgeOffset": 0})))
 
 
 def test_lockstep_plant_ignores_a_jump_and_answers_the_controller_next_frame():

@@ -84,6 +84,13 @@ class Scenario:
     #: run even when the contract's worst-case bus load at this scan and bitrate exceeds 100 %
     #: (a lockstep run on a virtual bus does not care; a real bus would lose frames)
     force_bus_load: bool = False
+    #: a switching program in place of the 4/2 map: a template's name (plant.program.TEMPLATES)
+    #: or its phases ([NAME=]P1,...,Pk/HOLD); ``extend``/``retract`` are then its coordinates
+    #: (as many as it has phases less one, in the order met) and must be given
+    program: str | None = None
+    #: lockstep: the plant applies each valve frame this long after its scan, as a bus would
+    #: deliver it (the simulator's SampledController.delay) [s]; realtime has the bus's own
+    lockstep_latency: float = 0.0
 
     @cached_property
     def cylinder(self) -> CylinderParams:
@@ -97,13 +104,38 @@ class Scenario:
     def latency(self) -> float:
         """From the controller's scan to the plant applying its frame, on the bench's bus [s]:
         none in lockstep (the plant steps on each frame), :data:`REALTIME_LATENCY` in realtime."""
-        return 0.0 if self.clock == "lockstep" else REALTIME_LATENCY
+        return self.lockstep_latency if self.clock == "lockstep" else REALTIME_LATENCY
+
+    @cached_property
+    def programs(self):
+        """(extend, retract) :class:`plant.program.Program` of ``program``, or None for the 4/2 map
+        (no program, or 4/2 on a directional valve)."""
+        from tools.programs import is_four_two, plant_program
+        if is_four_two(self.program, self.cylinder.valve):
+            return None
+        return plant_program(self.program, self.cylinder.valve, "extend"), \
+            plant_program(self.program, self.cylinder.valve, "retract")
+
+    def braking_coordinates(self, direction: str) -> tuple:
+        """(braking start, last coordinate) of a direction [m], as the report judges a stroke: the
+        4/2's (x1, x2), a program's start of its braking phase (the stroke's start where that is
+        the first) and its last coordinate."""
+        c = self.extend if direction == "extend" else self.retract
+        progs = self.programs
+        if progs is None:
+            return tuple(c)
+        prog = progs[0] if direction == "extend" else progs[1]
+        start = self.cylinder.x_start if direction == "extend" else self.cylinder.x_end
+        x1 = c[prog.brake - 1] if prog.brake > 0 else start
+        return x1, (c[-1] if c else x1)
 
     def replace(self, **changes) -> "Scenario":
         """:func:`dataclasses.replace`, the converted cylinder kept while ``params`` stay."""
         new = replace(self, **changes)
         if "params" not in changes and "cylinder" in self.__dict__:
             new.__dict__["cylinder"] = self.__dict__["cylinder"]
+            if "program" not in changes and "programs" in self.__dict__:
+                new.__dict__["programs"] = self.__dict__["programs"]
         return new
 
     def validate(self) -> "Scenario":
@@ -142,16 +174,20 @@ class Scenario:
         if self.flash_dir and not os.path.isdir(self.flash_dir):
             raise ParameterError(f"flash directory {self.flash_dir!r} does not exist (install a table into it "
                                  "first: pneumohil table install IMAGE --flash DIR)")
-        for name in ("extend", "retract"):
-            v = getattr(self, name)
-            if v is None:               # computed for the cylinder (resolve_coordinates)
-                continue
-            if not (isinstance(v, (tuple, list)) and len(v) == 2):
-                raise ParameterError(f"{name} must be (x1, x2), got {v!r}")
-            for a in v:
-                number(f"{name} coordinate", a, 0.0, 2.0, "m")
-            if not self.flash_dir:   # with a flashed table the controller's coordinates are the table's
-                p.validate_coordinates(name, *v)
+        number("lockstep latency", self.lockstep_latency, 0.0, 0.1, "s")
+        if self.lockstep_latency and self.clock != "lockstep":
+            raise ParameterError("lockstep_latency is for the lockstep clock (realtime has the bus's own)")
+        if not self._validate_program():
+            for name in ("extend", "retract"):
+                v = getattr(self, name)
+                if v is None:               # computed for the cylinder (resolve_coordinates)
+                    continue
+                if not (isinstance(v, (tuple, list)) and len(v) == 2):
+                    raise ParameterError(f"{name} must be (x1, x2), got {v!r}")
+                for a in v:
+                    number(f"{name} coordinate", a, 0.0, 2.0, "m")
+                if not self.flash_dir:   # with a flashed table the controller's coordinates are the table's
+                    p.validate_coordinates(name, *v)
         self.faults.validate()
         self.bus.kwargs()
         load = self.bus_load()
@@ -160,6 +196,42 @@ class Scenario:
                                  f"{load:.0%} of the bus (worst-case stuffing): it does not fit; a slower scan or a "
                                  "faster bitrate, or force_bus_load (--force-bus-load) to run it anyway")
         return self
+
+    def _validate_program(self) -> bool:
+        """A switching program and its coordinates, checked (every refusal names it); False: the
+        4/2 map runs (and the cylinder's valve can run it)."""
+        import numpy as np
+        from dbc.valves import PORTS
+        if self.program is not None and not isinstance(self.program, str):
+            raise ParameterError(f"program must be a template's name or phases, got {self.program!r}")
+        progs = self.programs
+        p = self.cylinder
+        if progs is None:
+            if p.valve == PORTS:
+                raise ParameterError("valve 2/2 (independent ports) runs a switching program: give program "
+                                     "(--program cutoff, ...)")
+            return False
+        name = progs[0].name or self.program
+        progs[0].check_cylinder(p)
+        for flag, on in (("compensate", self.compensate), ("learn", self.learn)):
+            if on:
+                raise ParameterError(f"{flag} runs the 4/2 program only (its two crossings): not with program "
+                                     f"{name!r}")
+        if self.flash_dir:
+            raise ParameterError(f"flash: a table holds the 4/2's coordinates (tables of switching programs are not "
+                                 f"built yet): not with program {name!r}")
+        Q = p.to_vector()[None, :]
+        for prog, key in zip(progs, ("extend", "retract")):
+            v = getattr(self, key)
+            if v is None:
+                raise ParameterError(f"program {name!r} takes {prog.ncoords} coordinate(s) a stroke: give {key} "
+                                     f"(--{key})")
+            if not (isinstance(v, (tuple, list)) and len(v) == prog.ncoords):
+                raise ParameterError(f"program {name!r} takes {prog.ncoords} {key} coordinate(s), got {v!r}")
+            for a in v:
+                number(f"{key} coordinate", a, 0.0, 2.0, "m")
+            prog.coordinates(Q, np.asarray(v, dtype=float)[None, :])
+        return True
 
     def bus_load(self) -> float:
         """The contract's worst-case bus load at this scan period and bitrate (a fraction)."""
@@ -177,6 +249,8 @@ def resolve_coordinates(sc: Scenario) -> tuple[Scenario, str]:
         return sc, "from the controller's flashed table"
     if sc.extend is not None and sc.retract is not None:
         return sc, "as given"
+    if sc.programs is not None:
+        raise ParameterError(f"program {sc.program!r}: its coordinates must be given (extend, retract)")
     given = "extend" if sc.extend is not None else "retract" if sc.retract is not None else None
     from tools.table import coordinates_for
     p = sc.cylinder
@@ -204,7 +278,8 @@ def load_scenario(path: str, base: Scenario | None = None) -> Scenario:
     """A scenario TOML: [bench] (clock, scan_period_ms, cycles, dwell_ms, timeout_s, extend,
     retract (mm), bitrate, input_timeout_ms), [params] (user units), [bus], [faults]
     (drop, delay_ms, corrupt, freeze_counter_at_s, kill_plant_at_s, kill_controller_at_s, seed);
-    [bench] also takes busy_wait (true/false) and poll_spin_us."""
+    [bench] also takes busy_wait (true/false), poll_spin_us, program (a switching program:
+    extend and retract are then its coordinates) and latency_ms (lockstep)."""
     from tools.commands.common import load_toml
     doc = load_toml(path, "--scenario")
     unknown = set(doc) - {"bench", "params", "bus", "faults"}
@@ -216,14 +291,16 @@ def load_scenario(path: str, base: Scenario | None = None) -> Scenario:
     s = base or Scenario()
     b = doc.get("bench", {})
     keys = {"clock", "scan_period_ms", "cycles", "dwell_ms", "timeout_s", "extend", "retract", "bitrate",
-            "input_timeout_ms", "watchdog_time_ms", "busy_wait", "poll_spin_us", "max_impact_m_s", "settle_s"}
+            "input_timeout_ms", "watchdog_time_ms", "busy_wait", "poll_spin_us", "max_impact_m_s", "settle_s",
+            "program", "latency_ms"}
     if set(b) - keys:
         raise ParameterError(f"{path}: unknown [bench] key(s) {', '.join(sorted(set(b) - keys))}")
     ch = {}
     for k, (name, scale) in {"scan_period_ms": ("period", 1e-3), "dwell_ms": ("dwell", 1e-3),
                              "timeout_s": ("timeout", 1.0), "input_timeout_ms": ("input_timeout", 1e-3),
                              "watchdog_time_ms": ("watchdog_time", 1e-3), "poll_spin_us": ("poll_spin", 1e-6),
-                             "max_impact_m_s": ("max_impact", 1.0), "settle_s": ("settle", 1.0)}.items():
+                             "max_impact_m_s": ("max_impact", 1.0), "settle_s": ("settle", 1.0),
+                             "latency_ms": ("lockstep_latency", 1e-3)}.items():
         if k in b:
             ch[name] = number(f"{path}: [bench] {k}", b[k]) * scale
     if "clock" in b:
@@ -235,10 +312,16 @@ def load_scenario(path: str, base: Scenario | None = None) -> Scenario:
         if not isinstance(b["busy_wait"], bool):
             raise ParameterError(f"{path}: [bench] busy_wait must be true or false")
         ch["busy_wait"] = b["busy_wait"]
+    if "program" in b:
+        if not isinstance(b["program"], str):
+            raise ParameterError(f"{path}: [bench] program must be a template's name or phases (a string)")
+        ch["program"] = b["program"]
     for k in ("extend", "retract"):
         if k in b:
             v = b[k]
-            if not (isinstance(v, list) and len(v) == 2):
+            if "program" in b and not (isinstance(v, list) and 1 <= len(v) <= 7):
+                raise ParameterError(f"{path}: [bench] {k} must be the program's coordinates in mm, [x1, ...]")
+            if "program" not in b and not (isinstance(v, list) and len(v) == 2):
                 raise ParameterError(f"{path}: [bench] {k} must be [x1, x2] in mm")
             ch[k] = tuple(number(f"{path}: [bench] {k}", a, 0.0, 2000.0, "mm") * 1e-3 for a in v)
     if "params" in doc:
@@ -333,7 +416,14 @@ def _ms(seconds: float) -> str:
 
 
 def _mm_pair(pair) -> str:
-    return f"{pair[0] * 1e3:.6f},{pair[1] * 1e3:.6f}"
+    """Coordinates [m] as the controller's option takes them (mm; two for the 4/2, a program's
+    as many as it has)."""
+    return ",".join(f"{v * 1e3:.6f}" for v in pair)
+
+
+def _program_text(sc: Scenario) -> str:
+    from tools.programs import program_text
+    return program_text(sc.program, sc.cylinder.valve)
 
 
 def _cpu(sc: Scenario, node: str) -> str | None:
@@ -378,6 +468,9 @@ NODE_FLAGS: tuple[NodeFlag, ...] = (
     # with a flashed table the controller's coordinates are the table's
     NodeFlag(_CONTROLLER, "--extend", lambda sc: None if sc.flash_dir else _mm_pair(sc.extend)),
     NodeFlag(_CONTROLLER, "--retract", lambda sc: None if sc.flash_dir else _mm_pair(sc.retract)),
+    # a switching program, its phases written out (the controller does not know the templates)
+    NodeFlag(_CONTROLLER, "--program", lambda sc: None if sc.programs is None else _program_text(sc)),
+    NodeFlag(_PLANT, "--latency", lambda sc: _ms(sc.lockstep_latency) if sc.lockstep_latency else None),
     NodeFlag(_CONTROLLER, "--dwell", lambda sc: _ms(sc.dwell)),
     NodeFlag(_CONTROLLER, "--input-timeout", lambda sc: _ms(sc.input_timeout)),
     NodeFlag(_CONTROLLER, "--watchdog-time", lambda sc: _ms(sc.watchdog_time) if sc.watchdog_time else None),

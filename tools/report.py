@@ -524,13 +524,18 @@ def _implausible(valves, kin, pstat, air, cap, interval, period):
 _AIR_WRAP = span("PlantAir", "SupplyAir")
 
 
-def _air_of_window(air, wall0, wall1, params) -> dict:
-    """Supply air over a stroke's window, from the plant's PlantAir frames in it (first to last:
-    up to one frame cycle, 10 ms, of flow is left out at each end)."""
+def _air_of_window(air, wall0, wall1, params, last: bool = False) -> dict:
+    """Supply air over a stroke's window, from the plant's PlantAir frames: from the first frame
+    in it to the first frame of the next window (the plant sends one at once when a valve frame
+    begins a stroke, with the totals of that instant: then the window's air exactly, to the
+    frame's resolution; from a plant that does not, up to one frame cycle, 10 ms, is off at each
+    end); the last stroke's to the last frame of the run."""
     inside = [v for t, v in air if wall0 <= t < wall1]
-    if len(inside) < 2:
+    after = None if last else next((v for t, v in air if t >= wall1), None)
+    end = after if after is not None else (inside[-1] if inside else None)
+    if not inside or end is None or (after is None and len(inside) < 2):
         return {"air_supply_kg": None, "air_supply_nl": None}
-    kg = (inside[-1]["SupplyAir"] - inside[0]["SupplyAir"]) % _AIR_WRAP
+    kg = (end["SupplyAir"] - inside[0]["SupplyAir"]) % _AIR_WRAP
     rho = 100e3 / (params.R * 293.15)            # ISO 8778 normal conditions
     return {"air_supply_kg": round(kg, 7), "air_supply_nl": round(kg / rho * 1e3, 3)}
 
@@ -568,9 +573,14 @@ def analyse(frames: list, sc: Scenario) -> dict:
             "implausible_examples": [{"t_s": round(t - t_first, 4), "message": k, "what": w}
                                      for k, d in implausible.items() for t, w in d[:3]]}
     nl = [r["air_supply_nl"] for r in out]
+    kg = [r["air_supply_kg"] for r in out]
+    whole = len(nl) == 2 * sc.cycles and None not in nl
     air_bill = {"air_supply_nl": round(sum(nl), 3) if nl and None not in nl else None,
-                "air_supply_nl_per_cycle": round(sum(nl) / sc.cycles, 3) if len(nl) == 2 * sc.cycles
-                and None not in nl else None}
+                "air_supply_nl_per_cycle": round(sum(nl) / sc.cycles, 3) if whole else None,
+                "air_supply_kg_per_cycle": round(sum(kg) / sc.cycles, 7) if whole else None,
+                # each cycle's own (extend + retract), the PlantAir frames' resolution
+                "air_supply_kg_cycles": [round(kg[2 * i] + kg[2 * i + 1], 7) for i in range(sc.cycles)]
+                if whole else None}
     return {"clock": sc.clock, "scan_period_ms": T * 1e3, "cycles": sc.cycles, "strokes": out,
             "air": air_bill, "scan": _scan_figures(status, wire_valves), "wire": wire}
 
@@ -597,11 +607,12 @@ def _strokes(fr: _Frames, air: list, sc: Scenario) -> list:
     for n, (d, i0) in enumerate(windows):
         i1 = windows[n + 1][1] if n + 1 < len(windows) else len(valves)
         ext = d == 1
-        x1, x2 = sc.extend if ext else sc.retract
+        x1, x2 = sc.braking_coordinates("extend" if ext else "retract")
         before = [v["ImpactCount"] for t, v in fr.pstat if t < valves[i0][0]]
         out.append(_stroke_report(fr, _Stroke(ext, x1, x2, cap.x_end if ext else cap.x_start, i0, i1,
                                               before[-1] if before else None)))
-        out[-1].update(_air_of_window(air, valves[i0][0], valves[i1][0] if i1 < len(valves) else math.inf, cap))
+        out[-1].update(_air_of_window(air, valves[i0][0], valves[i1][0] if i1 < len(valves) else math.inf, cap,
+                                      last=i1 >= len(valves)))
         out[-1]["commanded"] = n < 2 * sc.cycles
         if not out[-1]["commanded"] and not out[-1]["reached"]:
             # a stroke the bench did not command (someone else's command: see foreign_frames),

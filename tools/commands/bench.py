@@ -28,6 +28,15 @@ def add_subparser(sub) -> None:
                    help="extend braking start,end [mm] (default: computed for the cylinder by the table "
                         "generator's rule; 355,385 is the paper's baseline)")
     p.add_argument("--retract", metavar="X1,X2", help="retract braking start,end [mm] (default: computed)")
+    p.add_argument("--program", metavar="TEMPLATE",
+                   help="a switching program in place of the 4/2 map, for --param valve=2/2: a template's name "
+                        "(cutoff, cutoff-counter, crossover, 4/2, ...: plant.program.TEMPLATES) or its phases "
+                        "([NAME=]P1,...,Pk/HOLD, e.g. cutoff=SE,CE,*CC/CE); --extend and --retract are then its "
+                        "coordinates [mm], as many as it has phases less one, in the order met (e.g. --extend "
+                        "250,364.4 --retract 150,35.6).  Not with --compensate, --learn or --flash")
+    p.add_argument("--latency", type=arg_number(0.0, 100.0, "ms"), metavar="MS",
+                   help="lockstep: the plant applies each valve frame this long after its scan, as a bus would "
+                        "(the simulator's SampledController delay; default 0)")
     p.add_argument("--dwell", type=arg_number(0.0, 60_000.0, "ms"), metavar="MS",
                    help="dwell at each end [ms] (default 300)")
     p.add_argument("--timeout", type=arg_number(0.0, 3600.0, "s", lo_open=True), metavar="S",
@@ -68,7 +77,7 @@ def _scenario_tables(path: str) -> set:
 
 
 def scenario_from_args(args):
-    from firmware_sim.node import parse_pair_mm
+    from firmware_sim.node import parse_coords_mm, parse_pair_mm
     from tools.bench import Scenario, load_scenario
     if args.scenario:
         check_input(args.scenario, "--scenario")
@@ -80,10 +89,17 @@ def scenario_from_args(args):
         ch["clock"] = args.clock
     if args.scan_period is not None:
         ch["period"] = args.scan_period * 1e-3
+    if args.program is not None:
+        ch["program"] = args.program
+    if args.latency is not None:
+        ch["lockstep_latency"] = args.latency * 1e-3
+    # the 4/2's two coordinates a stroke; a program's as many as it has phases less one
+    program = args.program if args.program is not None else sc.program
+    parse = parse_pair_mm if program is None else parse_coords_mm
     if args.extend:
-        ch["extend"] = parse_pair_mm(args.extend, "--extend")
+        ch["extend"] = parse(args.extend, "--extend")
     if args.retract:
-        ch["retract"] = parse_pair_mm(args.retract, "--retract")
+        ch["retract"] = parse(args.retract, "--retract")
     if args.dwell is not None:
         ch["dwell"] = args.dwell * 1e-3
     if args.timeout is not None:
