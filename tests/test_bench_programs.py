@@ -1,0 +1,249 @@
+"""Switching programs on the bench: the controller node runs a program scan by scan, the plant
+node drives the independent ports from the ValveCommand frame's port solenoids, and a lockstep
+bench of a program cycle equals its sampled simulation (impacts to the wire's 0.1 mm/s, the air
+bill to the PlantAir frame's 1e-7 kg)."""
+from __future__ import annotations
+
+
+import pytest
+
+import dbc
+from dbc.errors import ParameterError
+from dbc.nodecli import Parser
+from dbc.valves import port_state
+from firmware_sim.node import add_arguments, settings_from_args, valve_signals
+from firmware_sim.program import (ControlProgram, Direction, InputImage, OutputImage, Phase, parse_program,
+                                  program_plans)
+from plant import CylinderParams, SampledController, simulate_cycle
+from plant.program import template, simulate_program_cycle
+from tools.bench import Scenario, node_args, run_bench
+from tools.cli import main
+from tools.programs import plant_program, program_text
+
+#: the cutoff cycle of the tests: the paper's cylinder with 2/2 valves; extend cut off at 250 mm,
+#: closed at 364.4 mm; retract cut off at 80 mm and closed at 30 mm (the mirror of the extend's,
+#: 150/35.6 mm, leaves the second extend stalled mid-stroke: the bench would never complete)
+EXT, RET = (0.25, 0.3644), (0.08, 0.03)
+LOCKSTEP = SampledController(1e-3, 0.2e-3, 1e-5)   # 1 ms scan, 0.2 ms to the valve, the wire's 0.01 mm
+q = lambda v: int(round(v * 1e4))                  # noqa: E731  (the DBC's 0.1 mm/s)
+
+
+def _img(x, ext=False, ret=False):
+    return InputImage(position=x, end_extended=ext, end_retracted=ret, valid=True, kinematics_age=0.0)
+
+
+def _cutoff_plans():
+    return program_plans(parse_program(program_text("cutoff", 4)), EXT, RET)
+
+
+# -- the controller's program ----------------------------------------------------------------------
+def test_a_template_is_written_out_as_phases_and_read_back():
+    assert program_text("cutoff", 4) == "cutoff=SE,CE,*CC/CE"
+    spec = parse_program("cutoff=SE,CE,*CC/CE")
+    assert spec.states == (port_state("SE"), port_state("CE"), port_state("CC")) and spec.hold == port_state("CE")
+    assert spec.brake == 2 and parse_program(spec.text()) == spec
+    p = plant_program(spec.text(), 4)
+    t = template("cutoff")
+    assert (p.states, p.hold, p.brake) == (t.states, t.hold, t.brake)
+    assert program_text("4/2", 0) == "4/2"                 # the paper's map on a directional valve
+    assert program_text("4/2", 4) == "4/2=SE,*ES,SE/SE"   # the 4/2 on 2/2 valves
+    for bad, why in (("SE,CE", "then / and the state"), ("SE,*CE,*CC/CE", "one braking phase"),
+                     ("SE,SC,XX/CE", "two letters"), ("SE,CE,CC/SEX2", "two letters")):
+        with pytest.raises(ParameterError, match=why):
+            parse_program(bad)
+
+
+def test_the_program_phase_is_the_region_of_the_position_and_the_hold_follows_the_arrival():
+    prog = ControlProgram(None, dwell_scans=3, plans=_cutoff_plans())
+    assert prog.idle_output().valve == port_state("EC") and prog.idle_output().ports   # the retract's hold
+    prog.command(Direction.EXTEND, cycles=1)
+    outs = [prog.run(_img(x)) for x in (0.01, 0.2499, 0.25, 0.3643, 0.3644, 0.39)]
+    assert [o.valve for o in outs] == [port_state(s) for s in ("SE", "SE", "CE", "CE", "CC", "CC")]
+    assert [o.phase for o in outs] == [Phase.ACCELERATION] * 4 + [Phase.BRAKING] * 2
+    assert [o.step for o in outs] == [0, 0, 1, 1, 2, 2]
+    o = prog.run(_img(0.39, ext=True))
+    assert (o.valve, o.phase) == (port_state("CE"), Phase.POSITIONING)
+    assert prog.run(_img(0.2)).valve == port_state("CE")   # pushed off the cap: still held
+    o = prog.run(_img(0.39))                               # the third scan of the dwell: the retract
+    assert o.direction == Direction.RETRACT and o.valve == port_state("ES")
+    outs = [prog.run(_img(x)) for x in (0.08, 0.0799, 0.03, 0.0299)]
+    # retracting a coordinate belongs to the phase before it until the piston is below it
+    assert [o.valve for o in outs] == [port_state(s) for s in ("ES", "EC", "EC", "CC")]
+
+
+def test_the_controller_writes_a_state_as_its_port_solenoids():
+    sig = valve_signals(OutputImage(port_state("SE"), ports=True), 4)
+    assert sig == {"ValveY": 0, "ValveY2": 0, "ValveS1": 1, "ValveE1": 0, "ValveS2": 0, "ValveE2": 1, "ValveX": 0}
+    assert not any(valve_signals(OutputImage(port_state("SE"), ports=True, deenergised=True), 4).values())
+    assert valve_signals(OutputImage(1), 4)["ValveS2"] == 1          # a fault output "retract": ES
+    assert valve_signals(OutputImage(1), 0) == {"ValveY": 1, "ValveY2": 0, **{s: 0 for s in
+                                                ("ValveS1", "ValveE1", "ValveS2", "ValveE2", "ValveX")}}
+    with pytest.raises(ParameterError, match="port state"):
+        valve_signals(OutputImage(9, ports=True), 0)
+
+
+# -- the plant: the port solenoids, a contradiction refused ----------------------------------------
+def _plant(valve=4):
+    from plant.node import PlantModel, PlantNode
+    net = dbc.Network(None)
+    node = PlantNode(net, PlantModel(CylinderParams(valve=valve)), "lockstep", 1e-3)
+    node.publish = lambda names: None          # no bus: what it would send is not the point here
+    return net, node
+
+
+def _valve_frame(k, **on):
+    sig = {"ValveY": 0, "Direction": 1, "Phase": 1, "CtrlState": 1, "Lockstep": 1, "ScanCounter": k, "ValveY2": 0,
+           "ValveS1": 0, "ValveE1": 0, "ValveS2": 0, "ValveE2": 0, "ValveX": 0, "EdgeOffset": 0}
+    return dbc.make_message("ValveCommand", {**sig, **on})
+
+
+def test_the_plant_drives_the_ports_from_the_solenoids_and_refuses_a_chamber_open_both_ways():
+    net, node = _plant()
+    assert node.model.valve == 0.0                      # power-up: every valve closed
+    net.inject(_valve_frame(0, ValveS1=1, ValveE2=1))
+    assert node.model.valve == port_state("SE") and node.stats["steps"] == 1
+    net.inject(_valve_frame(1, ValveS1=1, ValveE1=1, ValveE2=1))
+    assert node.stats["steps"] == 1 and node.stats["refused"] == 1 and node.model.valve == port_state("SE")
+    assert net.malformed == 1 and any("ValveS1 and ValveE1 both on" in r for r in net.malformed_reasons)
+    net.inject(_valve_frame(1, ValveY=1))               # a 4/2 controller's frame on 2/2 valves
+    assert node.stats["refused"] == 2 and node.stats["steps"] == 1
+    net.inject(_valve_frame(1, ValveE1=1, ValveS2=1))   # the controller's next frame: taken
+    assert node.stats["steps"] == 2 and node.model.valve == port_state("ES")
+    net, node = _plant(0)
+    net.inject(_valve_frame(0, ValveS1=1))              # port solenoids for a 4/2
+    assert node.stats["refused"] == 1 and node.stats["steps"] == 0
+
+
+def test_the_lockstep_latency_delays_each_frame_into_its_period():
+    from plant.node import PlantModel, PlantNode
+    node = PlantNode(dbc.Network(None), PlantModel(CylinderParams()), "lockstep", 1e-3, latency=2.3e-3)
+    cmds = [node._changes(0.0, (k, 0, None)) for k in range(4)]
+    assert cmds[0] == cmds[1] == [] and cmds[2] == [(pytest.approx(0.3e-3), (0, 0, None))]
+    node = PlantNode(dbc.Network(None), PlantModel(CylinderParams()), "lockstep", 1e-3, latency=0.6e-3)
+    assert node._changes(0.5e-3, "a") == []                       # 0.6 + 0.5 ms: into the next period
+    assert node._changes(0.0, "b") == [(pytest.approx(0.1e-3), "a"), (pytest.approx(0.6e-3), "b")]
+    with pytest.raises(ParameterError, match="lockstep"):
+        PlantNode(dbc.Network(None), PlantModel(CylinderParams()), "realtime", 1e-3, latency=1e-3)
+
+
+# -- refused before any process starts ---------------------------------------------------------------
+PROG = dict(params={"valve": "2/2"}, program="cutoff", extend=EXT, retract=RET)
+
+
+@pytest.mark.parametrize("change,why", [
+    (dict(params={}), "independent-port states: it runs on valve 2/2"),
+    (dict(params={"valve": "5/3-closed"}), "independent-port states: it runs on valve 2/2"),
+    (dict(program="crossover", extend=(0.01, 0.25, 0.3644), retract=(0.39, 0.08, 0.03)), "cross-over"),
+    (dict(compensate=True), "compensate runs the 4/2 program only"),
+    (dict(learn=True), "learn runs the 4/2 program only"),
+    (dict(flash_dir="."), "tables of switching programs are not built yet"),
+    (dict(extend=(0.25,)), "takes 2 extend coordinate"),
+    (dict(retract=(0.03, 0.08)), "not in the order of travel"),
+    (dict(extend=(0.25, 0.395)), "outside the stroke"),
+    (dict(extend=None), "give extend"),
+    (dict(program="sawtooth"), "unknown program template 'sawtooth'"),
+    (dict(program=None), "valve 2/2 .* runs a switching program"),
+    (dict(clock="realtime", lockstep_latency=2e-4), "lockstep_latency is for the lockstep clock"),
+])
+def test_a_bench_of_a_program_is_refused_by_name_before_anything_starts(bus_cfg, monkeypatch, change, why):
+    import tools.bench as bench
+    started = []
+    monkeypatch.setattr(bench.NodeProcess, "start", lambda self: started.append(self) or self)
+    with pytest.raises(ParameterError, match=why):
+        run_bench(Scenario(bus=bus_cfg, **{**PROG, **change}))
+    assert not started
+
+
+def _controller(argv):
+    p = Parser(prog="firmware")
+    add_arguments(p)
+    return settings_from_args(p.parse_args(argv))
+
+
+@pytest.mark.parametrize("argv,why", [
+    (["--program", "cutoff=SE,CE,*CC/CE", "--extend", "250,364.4", "--retract", "80,30"],
+     "it runs on --valve 2/2, this controller drives a 4/2 valve"),
+    (["--valve", "2/2"], "--valve 2/2 .* give --program"),
+    (["--valve", "2/2", "--program", "cutoff"], "a template's name is resolved by pneumohil firmware"),
+    (["--valve", "2/2", "--program", "cutoff=SE,CE,*CC/CE", "--extend", "250,364.4", "--retract", "80,30",
+      "--compensate"], "--compensate runs the 4/2 program only"),
+    (["--valve", "2/2", "--program", "cutoff=SE,CE,*CC/CE", "--extend", "250,364.4", "--retract", "80,30",
+      "--learn", "--stroke", "400"], "--learn runs the 4/2 program only"),
+    (["--valve", "2/2", "--program", "cutoff=SE,CE,*CC/CE", "--extend", "250,364.4", "--retract", "80,30",
+      "--flash", "f", "--stroke", "400", "--mass", "200", "--pressure", "0.6"], "tables of switching programs"),
+    (["--valve", "2/2", "--program", "cutoff=SE,CE,*CC/CE", "--extend", "250", "--retract", "80,30"],
+     "it takes 2 coordinate\\(s\\) a stroke, --extend gives 1"),
+    (["--valve", "2/2", "--program", "cutoff=SE,CE,*CC/CE", "--extend", "250,364.4", "--retract", "30,80"],
+     "--retract coordinates 30, 80 mm are not in the order of travel"),
+    (["--valve", "2/2", "--program", "cutoff=SE,CE,*CC/CE", "--extend", "250,394", "--retract", "80,30"],
+     "--extend coordinate 2 = 394 mm is outside the stroke"),
+    (["--valve", "2/2", "--program", "cutoff=SE,CE,*CC/CE"], "give --extend and --retract"),
+])
+def test_the_controller_refuses_a_program_it_cannot_run_by_name(argv, why):
+    with pytest.raises(ParameterError, match=why):
+        _controller(argv)
+
+
+def test_pneumohil_firmware_takes_a_templates_name_and_refuses_a_bad_one(capsys, monkeypatch):
+    import firmware_sim.node as fw
+    seen = []
+    monkeypatch.setattr(fw, "run_from_args", lambda args: seen.append(settings_from_args(args)) or 0)
+    assert main(["firmware", "--valve", "2/2", "--program", "cutoff", "--extend", "250,364.4",
+                 "--retract", "80,30"]) == 0
+    plans = seen[0][2].plans
+    assert plans[Direction.EXTEND].describe() == "SE -> CE -> CC, hold CE"
+    assert plans[Direction.RETRACT].describe() == "ES -> EC -> CC, hold EC"
+    assert plans[Direction.RETRACT].coords == (0.08, 0.03)
+    monkeypatch.undo()
+    assert main(["firmware", "--valve", "2/2", "--program", "sawtooth", "--extend", "1", "--retract", "1"]) != 0
+    assert "unknown program template 'sawtooth'" in capsys.readouterr().err
+
+
+def test_the_bench_passes_the_program_written_out_and_the_latency_to_its_nodes():
+    sc = Scenario(**PROG, lockstep_latency=0.2e-3).validate()
+    a = node_args(sc, "controller")
+    assert a[a.index("--program") + 1] == "cutoff=SE,CE,*CC/CE" and a[a.index("--valve") + 1] == "2/2"
+    assert a[a.index("--extend") + 1] == "250.000000,364.400000"
+    assert "--latency" not in a and node_args(sc, "plant")[node_args(sc, "plant").index("--latency") + 1] == "0.2"
+    coords, _, settings, _ = _controller(a)
+    assert coords is None and settings.plans[Direction.EXTEND].coords == EXT
+    assert "--program" not in node_args(Scenario(extend=(0.355, 0.385), retract=(0.045, 0.015)), "controller")
+
+
+# -- the bench equals the simulation -----------------------------------------------------------------
+def test_a_lockstep_bench_of_the_cutoff_cycle_equals_its_sampled_simulation(bus_cfg):
+    """Two cycles of the cutoff program (1 ms scan, 0.2 ms latency, 300 ms dwell): every stroke's
+    impacts to the wire's 0.1 mm/s, and its supply air, from the plant's PlantAir frames, to the
+    frame's 1e-7 kg (the retract strokes land hard: the limit is lifted, this is about equality)."""
+    res = run_bench(Scenario(bus=bus_cfg, **PROG, cycles=2, dwell=0.3, lockstep_latency=0.2e-3, max_impact=10.0,
+                             timeout=120.0))
+    rep = res.report
+    assert rep["outcome"] == "completed", rep["explanation"]
+    sim = simulate_program_cycle(CylinderParams(valve=4), (template("cutoff", "extend"), list(EXT)),
+                                 (template("cutoff", "retract"), list(RET)), cycles=2, dwell=0.3, settle=0.5,
+                                 controller=LOCKSTEP)
+    assert len(rep["strokes"]) == len(sim.strokes) == 4
+    for s, r in zip(rep["strokes"], sim.strokes):
+        assert s["reached"] and r.reached
+        assert q(s["impact_velocity_m_s"]) == q(r.final_velocity)
+        assert q(s["max_impact_m_s"]) == q(r.max_impact)
+        assert s["impacts"] == r.impacts
+        assert s["stroke_time_s"] == pytest.approx(r.stroke_time, abs=1.01e-3)
+        assert s["air_supply_kg"] == pytest.approx(r.air_supply, abs=1.01e-7)
+    per_cycle = [sim.strokes[i].air_supply + sim.strokes[i + 1].air_supply for i in (0, 2)]
+    assert rep["air"]["air_supply_kg_cycles"] == pytest.approx(per_cycle, abs=2.01e-7)
+    assert rep["air"]["air_supply_kg_per_cycle"] == pytest.approx(sum(per_cycle) / 2, abs=2.01e-7)
+    # the braking start reported is the program's braking phase (chamber 2 closed at 364.4 mm)
+    assert rep["strokes"][0]["braking_start_time_s"] == pytest.approx(sim.strokes[0].braking_start_time, abs=1.01e-3)
+
+
+def test_a_lockstep_4_2_bench_with_a_latency_equals_the_sampled_simulation(bus_cfg):
+    """The latency is the plant's, whatever the program: the paper's 4/2 with 0.2 ms to the valve."""
+    e, r = (0.37173, 0.39), (0.0272, 0.01)
+    res = run_bench(Scenario(bus=bus_cfg, extend=e, retract=r, cycles=1, dwell=0.3, lockstep_latency=0.2e-3,
+                             max_impact=10.0, timeout=90.0))
+    rep = res.report
+    assert rep["outcome"] == "completed", rep["explanation"]
+    sim = simulate_cycle(CylinderParams(), e, r, cycles=1, dwell=0.3, settle=0.5, controller=LOCKSTEP, record=False)
+    for s, st in zip(rep["strokes"], sim.strokes, strict=True):
+        assert q(s["impact_velocity_m_s"]) == q(st.final_velocity) and s["impacts"] == st.impacts
