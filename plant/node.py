@@ -195,7 +195,7 @@ class PlantNode:
         self._candidate_n = 0           #: how often it came in a row
         self.stats = {"steps": 0, "duplicates": 0, "stale": 0, "resyncs": 0, "clock_mismatch": 0,
                       "commands": 0, "out_of_sequence": 0, "edges": 0, "edges_beyond_period": 0,
-                      "refused": 0}
+                      "refused_frames": 0}
         self._pending: list = []        #: realtime: (instant [s], frame) of edges still to come
         #: frames whose value hit its signal's limit (sent saturated), by message.signal
         self.saturated: dict[str, int] = {}
@@ -340,7 +340,7 @@ class PlantNode:
             if on:
                 raise ParameterError(f"{', '.join(on)} on for a directional valve (an independent ports' controller?)")
         except ParameterError as e:
-            self.stats["refused"] += 1
+            self.stats["refused_frames"] += 1
             self.net.refuse("ValveCommand", str(e))
             return None
         return (int(v["ValveY"]), int(v.get("ValveY2", 0)), None)

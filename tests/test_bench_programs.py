@@ -103,15 +103,15 @@ def test_the_plant_drives_the_ports_from_the_solenoids_and_refuses_a_chamber_ope
     net.inject(_valve_frame(0, ValveS1=1, ValveE2=1))
     assert node.model.valve == port_state("SE") and node.stats["steps"] == 1
     net.inject(_valve_frame(1, ValveS1=1, ValveE1=1, ValveE2=1))
-    assert node.stats["steps"] == 1 and node.stats["refused"] == 1 and node.model.valve == port_state("SE")
+    assert node.stats["steps"] == 1 and node.stats["refused_frames"] == 1 and node.model.valve == port_state("SE")
     assert net.malformed == 1 and any("ValveS1 and ValveE1 both on" in r for r in net.malformed_reasons)
     net.inject(_valve_frame(1, ValveY=1))               # a 4/2 controller's frame on 2/2 valves
-    assert node.stats["refused"] == 2 and node.stats["steps"] == 1
+    assert node.stats["refused_frames"] == 2 and node.stats["steps"] == 1
     net.inject(_valve_frame(1, ValveE1=1, ValveS2=1))   # the controller's next frame: taken
     assert node.stats["steps"] == 2 and node.model.valve == port_state("ES")
     net, node = _plant(0)
     net.inject(_valve_frame(0, ValveS1=1))              # port solenoids for a 4/2
-    assert node.stats["refused"] == 1 and node.stats["steps"] == 0
+    assert node.stats["refused_frames"] == 1 and node.stats["steps"] == 0
 
 
 def test_the_lockstep_latency_delays_each_frame_into_its_period():
@@ -231,7 +231,7 @@ def test_a_lockstep_bench_of_the_cutoff_cycle_equals_its_sampled_simulation(bus_
         assert s["stroke_time_s"] == pytest.approx(r.stroke_time, abs=1.01e-3)
         assert s["air_supply_kg"] == pytest.approx(r.air_supply, abs=1.01e-7)
     per_cycle = [sim.strokes[i].air_supply + sim.strokes[i + 1].air_supply for i in (0, 2)]
-    assert rep["air"]["air_supply_kg_cycles"] == pytest.approx(per_cycle, abs=2.01e-7)
+    assert rep["air"]["cycle_air_supply_kg"] == pytest.approx(per_cycle, abs=2.01e-7)
     assert rep["air"]["air_supply_kg_per_cycle"] == pytest.approx(sum(per_cycle) / 2, abs=2.01e-7)
     # the braking start reported is the program's braking phase (chamber 2 closed at 364.4 mm)
     assert rep["strokes"][0]["braking_start_time_s"] == pytest.approx(sim.strokes[0].braking_start_time, abs=1.01e-3)

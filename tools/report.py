@@ -579,7 +579,7 @@ def analyse(frames: list, sc: Scenario) -> dict:
                 "air_supply_nl_per_cycle": round(sum(nl) / sc.cycles, 3) if whole else None,
                 "air_supply_kg_per_cycle": round(sum(kg) / sc.cycles, 7) if whole else None,
                 # each cycle's own (extend + retract), the PlantAir frames' resolution
-                "air_supply_kg_cycles": [round(kg[2 * i] + kg[2 * i + 1], 7) for i in range(sc.cycles)]
+                "cycle_air_supply_kg": [round(kg[2 * i] + kg[2 * i + 1], 7) for i in range(sc.cycles)]
                 if whole else None}
     return {"clock": sc.clock, "scan_period_ms": T * 1e3, "cycles": sc.cycles, "strokes": out,
             "air": air_bill, "scan": _scan_figures(status, wire_valves), "wire": wire}
