@@ -3,4 +3,4 @@ runs (the optimiser, table generation and its guarantee, the flashing client, th
 report, the relay, the robust sweeps).  Import a module by name (``from tools import table``);
 the package itself imports nothing, so a node process that needs one tool loads only that one."""
 __all__ = ["bench", "cli", "cliff", "closedloop", "commands", "compare", "distribute", "falsify", "flash", "guarantee",
-           "optimize", "plotting", "processes", "recording", "relay", "report", "robust", "table"]
+           "optimize", "plotting", "processes", "programs", "recording", "relay", "report", "robust", "table"]
