@@ -247,3 +247,9 @@ def test_a_lockstep_4_2_bench_with_a_latency_equals_the_sampled_simulation(bus_c
     sim = simulate_cycle(CylinderParams(), e, r, cycles=1, dwell=0.3, settle=0.5, controller=LOCKSTEP, record=False)
     for s, st in zip(rep["strokes"], sim.strokes, strict=True):
         assert q(s["impact_velocity_m_s"]) == q(st.final_velocity) and s["impacts"] == st.impacts
+
+
+def test_the_controllers_mirror_of_a_state_is_the_simulators():
+    from dbc.valves import port_mirror
+    from plant.program import mirror_state
+    assert [port_mirror(c) for c in range(32)] == [mirror_state(c) for c in range(32)]
