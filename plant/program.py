@@ -185,25 +185,35 @@ TEMPLATES = {
     "4/2": (("SE", "ES", "SE"), "SE", 1,
             "the paper's braking on 2/2 valves: reverse the chambers from x1 to x2"),
     "cutoff": (("SE", "CE", "CC"), "CE", 2,
-               "cut chamber 1 off the supply at xc (its air expands), close chamber 2 at xb (brake on "
-               "its trapped air); hold on chamber 1's trapped air"),
-    "cutoff-supply-hold": (("SE", "CE", "CC"), "SE", 2,
-                           "cutoff, but hold with chamber 1 at the supply (where the trapped air does not "
-                           "hold the load)"),
-    "cutoff-counter": (("SE", "CE", "CS", "CC"), "CE", 2,
-                       "cutoff, then supply chamber 2 from xb to xe (counter-pressure) and close it"),
-    "crossover": (("CCX", "SE", "CE", "CC"), "CE", 3,
-                  "first let chamber 2's air over into chamber 1 up to xa (the cross-over valve), then cutoff"),
+               "cut chamber 1 off the supply at xc (its air expands), close chamber 2 at xb (brake on its "
+               "trapped air); hold on chamber 1's trapped air"),
+    "cutoff-creep": (("SE", "CE", "CC", "CE"), "CE", 2,
+                     "cutoff, then open chamber 2 to the exhaust again at xe: the piston creeps in on chamber "
+                     "1's expanding air"),
+    "cutoff-push": (("SE", "CE", "CC", "SE"), "CE", 2,
+                    "cutoff, then supply chamber 1 again from xe to the stop (a push over the last millimetres)"),
+    "cutoff-counter": (("SE", "CE", "CS", "CE"), "CE", 2,
+                       "cutoff, brake with supply air in chamber 2 from xb, exhaust it again at xe and creep in"),
+    "expand": (("SE", "CE"), "CE", 1,
+               "cut chamber 1 off the supply at xc and let its air expand to the stop (a cylinder whose "
+               "cushions brake it; hold on the trapped air)"),
+    "expand-push": (("SE", "CE", "SE"), "CE", 1,
+                    "expand, then supply chamber 1 again from xe to the stop"),
+    "crossover": (("CCX", "SE", "CE"), "CE", 2,
+                  "let chamber 2's air over into chamber 1 up to xa (the cross-over valve), then expand"),
 }
 
 
-def template(name: str, direction: str = "extend") -> Program:
-    """A program of :data:`TEMPLATES` for a direction."""
+def template(name: str, direction: str = "extend", hold=None) -> Program:
+    """A program of :data:`TEMPLATES` for a direction; ``hold`` (a state, as the template writes
+    it for the extend stroke; the retract stroke mirrors it too) in place of its own."""
     try:
-        states, hold, brake, _ = TEMPLATES[name]
+        states, own, brake, _ = TEMPLATES[name]
     except KeyError:
         raise ParameterError(f"unknown program template {name!r} (known: {', '.join(TEMPLATES)})") from None
-    p = ports_program("extend", states, hold, brake=brake, name=name)
+    p = ports_program("extend", states, own if hold is None else hold, brake=brake,
+                      name=name if hold is None or port_state(hold) == port_state(own) else
+                      f"{name}/hold {port_name(port_state(hold))}")
     return p if direction == "extend" else p.mirror()
 
 

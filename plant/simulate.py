@@ -259,6 +259,16 @@ class StrokeBatch:
         return self.metrics[:, K.M_BACK]
 
     @property
+    def max_speed(self) -> np.ndarray:
+        """The largest |v| of each stroke up to its arrival [m/s]."""
+        return self.metrics[:, K.M_VMAX]
+
+    @property
+    def window(self) -> np.ndarray:
+        """From each stroke's start to the end of its window (the arrival and the hold) [s]."""
+        return self.metrics[:, K.M_TWINDOW]
+
+    @property
     def braking_start_time(self) -> np.ndarray:
         t = self.metrics[:, K.M_TBRAKE].copy()
         t[t < 0] = np.nan

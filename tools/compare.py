@@ -33,9 +33,15 @@ class Comparison:
     air_saved: float       #: fraction of the conventional drive's supply air that braking saves
     cycles: object = None  #: (braking CycleResult, cushioned CycleResult), for plots
 
+    programs: dict = None  #: valve topology -> the air-optimal program's figures (tools.air)
+
     def as_dict(self) -> dict:
-        return {"braking": self.braking, "cushioned": self.cushioned,
-                "air_saved_percent": round(100.0 * self.air_saved, 2)}
+        out = {"braking": self.braking | {"air_saved_percent": round(100.0 * self.air_saved, 2)},
+               "cushioned": self.cushioned | {"air_saved_percent": 0.0},
+               "air_saved_percent": round(100.0 * self.air_saved, 2)}
+        if self.programs:
+            out["programs"] = self.programs
+        return out
 
 
 def _figures(c, params: CylinderParams, cycles: int, coords) -> dict:
@@ -82,3 +88,35 @@ def compare(params: CylinderParams, *, cycles: int = 3, dwell: float = 0.3, scan
     for f in (fa, fb):
         f["air_supply_kg_per_cycle"] = round(f["air_supply_kg_per_cycle"], 8)
     return Comparison(params, fa, fb, saved, (a, b))
+
+
+#: the valve topologies ``compare --valves`` takes: name -> (what it is, the cross-over area [m²])
+TOPOLOGIES = {"2/2": ("four 2/2 valves, one a chamber and reservoir", 0.0),
+              "2/2-crossover": ("four 2/2 valves and a cross-over 2/2 valve of the supply line's area", None)}
+
+
+def air_optimal(comp: Comparison, valves, spec=None) -> dict:
+    """The air-optimal program (tools.air.optimize_air) for each valve topology of ``valves``
+    (:data:`TOPOLOGIES`) on the compared cylinder and cycle; each entry has the drive's figures
+    under the sampled controller and its own ``air_saved_percent`` against the cushioned drive
+    measured here (or why no program meets the constraints)."""
+    from tools.air import optimize_air
+    out = {}
+    for name in valves:
+        if name not in TOPOLOGIES:
+            raise ValueError(f"unknown valve topology {name!r} (known: {', '.join(TOPOLOGIES)})")
+    for name in valves:
+        cross = TOPOLOGIES[name][1]
+        cross = comp.params.f1 if cross is None else cross
+        r = optimize_air(comp.params, spec, crossover=cross, comparison=comp)
+        if r.best is None:
+            out[name] = {"feasible": False, "why": r.templates}
+            continue
+        f = dict(r.figures)
+        f["program"] = r.best.describe()
+        f["feasible"] = True
+        f["air_saved_percent"] = round(100.0 * (1.0 - f["air_supply_kg_per_cycle"]
+                                                / comp.cushioned["air_supply_kg_per_cycle"]), 2)
+        out[name] = f
+    comp.programs = out
+    return out

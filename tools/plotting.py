@@ -296,3 +296,30 @@ def plot_learning(rep: dict, path: str, goal: float = 0.05) -> None:
     fig.tight_layout()
     _save(fig, path)
     plt.close(fig)
+
+
+def plot_air_front(res, path: str) -> None:
+    """The air optimiser's trade-off: the least supply air per cycle for each cycle-time bound,
+    with the cushioned drive, the 4/2 braking and the chosen program on the same axes."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(8, 5.5))
+    if res.front:
+        t, a = zip(*res.front)
+        ax.step(t, a, where="post", color="tab:green", label="least air on 2/2 valves (every impact and the hold met)")
+        ax.plot(t, a, "o", color="tab:green", ms=3)
+    for key, marker, colour, name in (("cushioned", "s", "tab:orange", "cushioned drive (4/2, end-switched)"),
+                                      ("4/2", "^", "tab:blue", "position-switched braking (4/2)")):
+        f = res.baseline[key]
+        ax.plot([f["cycle_time_s"]], [f["air_supply_nl_per_cycle"]], marker, color=colour, ms=9,
+                label=f"{name}: {f['air_supply_nl_per_cycle']:.2f} NL")
+    if res.figures is not None:
+        f = res.figures
+        ax.plot([f["cycle_time_s"]], [f["air_supply_nl_per_cycle"]], "*", color="tab:red", ms=14,
+                label=f"chosen: {res.best.name}, {f['air_supply_nl_per_cycle']:.2f} NL "
+                      f"({100 * res.air_saved:+.1f} %), under the sampled controller")
+    ax.axvline(res.max_cycle_time, color="grey", ls="--", lw=1, label=f"cycle-time bound {res.max_cycle_time:.3f} s")
+    ax.set_xlabel("cycle time [s]")
+    ax.set_ylabel("supply air per cycle [NL, ISO 8778]")
+    ax.set_title(f"air against cycle time, every impact <= {res.spec.max_impact:g} m/s", fontsize=10)
+    ax.legend(loc="best", fontsize=8)
+    _finish(plt, fig, [ax], path)

@@ -7,7 +7,7 @@ import numpy as np
 from tools.optimize import METHODS, critical_braking, grid_surface, nelder_mead
 
 from dbc.errors import ParameterError
-from dbc.options import arg_number, check_output
+from dbc.options import arg_number, arg_whole, check_output
 
 from .common import (PLOT_SUFFIXES, add_param_options, announce, params_from_args, parse_range, print_json,
                      progress_bar)
@@ -26,7 +26,12 @@ __all__ = ["add_subparser"]
 def add_subparser(sub) -> None:
     p = sub.add_parser("optimize", help="find braking coordinates",
                        description="Find braking coordinates (mm) for a cylinder.")
-    p.add_argument("--method", dest="opt_method", choices=tuple(METHODS), default="critical")
+    p.add_argument("--objective", choices=("coordinates", "air"), default="coordinates",
+                   help="coordinates (default): braking coordinates of the 4/2 by --method; air: the switching "
+                        "program on independent 2/2 chamber valves that takes the least supply air per cycle "
+                        "(docs/air.md)")
+    p.add_argument("--method", dest="opt_method", choices=tuple(METHODS), default=None,
+                   help="coordinates: critical (default), nelder-mead or grid")
     p.add_argument("--direction", choices=("extend", "retract"), default="extend")
     p.add_argument("--target-velocity", type=arg_number(0.0, 10.0, "m/s", lo_open=True), default=None, metavar="M/S",
                    help="critical: requested final velocity (default 0.03)")
@@ -34,8 +39,27 @@ def add_subparser(sub) -> None:
     p.add_argument("--x1-range", default=None, metavar="START:STOP:STEP",
                    help="grid: braking starts [mm] (or a comma list; default 100 values over the far half)")
     p.add_argument("--x2-range", default=None, metavar="START:STOP:STEP", help="grid: braking ends [mm]")
+    a = p.add_argument_group("--objective air")
+    a.add_argument("--templates", metavar="NAMES", help="program templates, comma-separated (plant.program.TEMPLATES; "
+                                                        "default: those the cylinder's cushions and valves suit)")
+    a.add_argument("--holds", metavar="STATES", help="holding states to try, as for the extend stroke's end "
+                                                     "(e.g. CE,SE,EE; default: CE/SE at the extend end, CE/EE at the "
+                                                     "retract end)")
+    a.add_argument("--max-impact", type=arg_number(0.001, 2.0, "m/s"), metavar="M/S",
+                   help="every impact at most this (default 0.05)")
+    a.add_argument("--max-cycle-time", type=arg_number(0.0, 600.0, "s", lo_open=True), metavar="S",
+                   help="cycle time bound (default 1.15 x the cushioned drive's)")
+    a.add_argument("--hold-margin", type=arg_number(0.0, 1e6, "N"), metavar="N",
+                   help="holding force beyond the load at each end (default 20 %% of the load, at least 100 N)")
+    a.add_argument("--cycles", type=arg_whole(1, 20), metavar="N", help="cycles, the first from rest (default 3)")
+    a.add_argument("--dwell", type=arg_number(0.0, 60_000.0, "ms"), metavar="MS", help="dwell at each end (default 300)")
+    a.add_argument("--scan-period", type=arg_number(0.01, 100.0, "ms"), metavar="MS", help="controller scan (default 1)")
+    a.add_argument("--latency", type=arg_number(0.0, 100.0, "ms"), metavar="MS", help="scan to valve (default 0.2)")
+    a.add_argument("--crossover", type=arg_number(0.0, 1000.0, "mm²"), metavar="MM2",
+                   help="give the 2/2 valves a cross-over valve of this area (the crossover template)")
     p.add_argument("--json", action="store_true")
-    p.add_argument("--plot", metavar="FILE.png", help="grid: the surface; critical: the curve")
+    p.add_argument("--plot", metavar="FILE.png", help="grid: the surface; critical: the curve; air: the trade-off "
+                                                      "of air against cycle time")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_param_options(p, integration=("step", "t_max"))     # RK4 at --step
     p.set_defaults(func=_do_optimize)
@@ -61,7 +85,21 @@ KEYS = ("method", "direction", "x1_mm", "x2_mm", "final_velocity_m_s", "rebound_
         "reached", "zones", "surface")
 
 
+#: the options of --objective air (the coordinates objective refuses them by name)
+_AIR_OPTIONS = {"templates": "--templates", "holds": "--holds", "max_impact": "--max-impact",
+                "max_cycle_time": "--max-cycle-time", "hold_margin": "--hold-margin", "cycles": "--cycles",
+                "dwell": "--dwell", "scan_period": "--scan-period", "latency": "--latency",
+                "crossover": "--crossover"}
+
+
 def _do_optimize(args) -> int:
+    if args.objective == "air":
+        from .air import do_air
+        return do_air(args)
+    for attr, flag in _AIR_OPTIONS.items():
+        if getattr(args, attr) is not None:
+            raise ParameterError(f"{flag} is an option of --objective air")
+    args.opt_method = args.opt_method or "critical"
     for attr, (flag, methods) in _METHOD_OPTIONS.items():
         if getattr(args, attr) is not None and args.opt_method not in methods.split(" or "):
             raise ParameterError(f"{flag} is an option of --method {methods}, not of --method {args.opt_method}")

@@ -1,0 +1,505 @@
+"""The air optimiser: switching programs that take the least supply air per cycle.
+
+A drive is a pair of switching programs (:mod:`plant.program`), one a direction, with their
+coordinates.  For a program template on the independent ports (``valve`` 4) the optimiser
+chooses the coordinates that minimise the supply air per cycle subject to:
+
+* every stroke arrives, and every impact on either stop stays at or below ``max_impact``;
+* the end position is held through the dwell: the piston does not leave its stop (travel back
+  at most :data:`HELD_TRAVEL`) and at the end of the dwell the air presses it there with at
+  least ``hold_margin`` (default 20 % of the load, at least 100 N);
+* the cycle (both strokes and both dwells) takes at most ``max_cycle_time`` (default
+  :data:`CYCLE_TIME_FACTOR` times the cushioned drive's on the same cylinder and dwell);
+* robust to the controller's scan: as the tables are (tools.table), each stroke is run with
+  every switching on time and with every switching late by one scan plus the latency (each
+  coordinate moved along the travel by the stroke's top speed times that window); the
+  constraints hold for both, the air and the cycle time are the worse of the two.
+
+How: the last coordinate of a program (where it closes the braking chamber: the knife edge) is
+found for each choice of the others by bisection on the late run (the latest position at which
+switching late still arrives at or below 0.9 ``max_impact``); the others (where the supply is
+cut off, say) are searched over a grid, then refined around the best.  The two directions are
+solved in turn from the states the other leaves (the first extend from rest), the Pareto-best
+candidates of each paired, and every pair run over the whole cycle, on time and late.  The
+chosen drive is finally run under the sampled controller itself (the scan, the latency), as a
+lockstep bench runs it: those are the figures reported.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from dbc.errors import ParameterError
+from plant import CylinderParams, SampledController, Solver, StrokeOptions, initial_state
+from dbc.valves import port_name, port_state
+from plant.program import TEMPLATES, Program, mirror_state, simulate_program, simulate_program_cycle, template
+
+__all__ = ["AirSpec", "Drive", "Candidate", "AirResult", "optimize_air", "evaluate", "drive_figures",
+           "HELD_TRAVEL", "CYCLE_TIME_FACTOR"]
+
+#: a piston that travels back from its stop by more than this during the dwell is not held [m]
+HELD_TRAVEL = 0.1e-3
+#: the default cycle-time bound over the cushioned drive's cycle
+CYCLE_TIME_FACTOR = 1.15
+#: the bisection aims the late run at this fraction of max_impact (the sampled run's spread)
+AIM = 0.9
+
+
+@dataclass(frozen=True)
+class AirSpec:
+    """What the optimiser holds a drive to (SI units)."""
+
+    cycles: int = 3
+    dwell: float = 0.3
+    scan_period: float = 1e-3
+    latency: float = 0.2e-3
+    max_impact: float = 0.05
+    max_cycle_time: float | None = None        #: None: CYCLE_TIME_FACTOR x the cushioned cycle
+    hold_margin: float | None = None           #: [N]; None: 20 % of the load, at least 100 N
+    step: float = 1e-4
+    t_max: float = 4.0
+    resolution: float = 2e-5                   #: of the bisected coordinate [m]
+    grid: int = 10                             #: grid points per searched coordinate
+
+    def validate(self) -> "AirSpec":
+        checks = (("cycles", 1, 20), ("dwell", 0.0, 60.0), ("scan_period", 1e-5, 0.1), ("latency", 0.0, 0.1),
+                  ("max_impact", 1e-3, 2.0), ("step", 1e-6, 1e-3), ("t_max", 0.1, 60.0),
+                  ("resolution", 1e-7, 1e-3), ("grid", 2, 64))
+        for name, lo, hi in checks:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and lo <= v <= hi):
+                raise ParameterError(f"{name} must be within {lo:g}..{hi:g}, got {v!r}")
+        for name in ("cycles", "grid"):
+            if not isinstance(getattr(self, name), int):
+                raise ParameterError(f"{name} must be a whole number, got {getattr(self, name)!r}")
+        if self.max_cycle_time is not None and not (isinstance(self.max_cycle_time, (int, float))
+                                                    and math.isfinite(self.max_cycle_time)
+                                                    and 0 < self.max_cycle_time <= 600):
+            raise ParameterError(f"max_cycle_time must be within 0..600 s, got {self.max_cycle_time!r}")
+        if self.hold_margin is not None and not (isinstance(self.hold_margin, (int, float))
+                                                 and math.isfinite(self.hold_margin) and 0 <= self.hold_margin <= 1e6):
+            raise ParameterError(f"hold_margin must be within 0..1e6 N, got {self.hold_margin!r}")
+        return self
+
+    @property
+    def window(self) -> float:
+        """How late a switching may come: one scan plus the latency [s]."""
+        return self.scan_period + self.latency
+
+    def margin_for(self, params: CylinderParams) -> float:
+        return self.hold_margin if self.hold_margin is not None else max(0.2 * abs(params.P), 100.0)
+
+    @property
+    def solver(self) -> Solver:
+        return Solver(h=self.step, t_max=self.t_max)
+
+    def controller(self) -> SampledController:
+        return SampledController(self.scan_period, self.latency, 1e-5)
+
+
+@dataclass
+class Drive:
+    """A drive to run: the cylinder (its valve) and a program with coordinates a direction."""
+
+    name: str
+    params: CylinderParams
+    extend: tuple        #: (Program, coordinates [m])
+    retract: tuple
+
+    def describe(self) -> dict:
+        return {"name": self.name, "valve": int(self.params.valve),
+                "extend": {"program": self.extend[0].describe(),
+                           "coordinates_mm": [round(float(v) * 1e3, 3) for v in np.ravel(self.extend[1])]},
+                "retract": {"program": self.retract[0].describe(),
+                            "coordinates_mm": [round(float(v) * 1e3, 3) for v in np.ravel(self.retract[1])]}}
+
+
+def _litres(kg, params: CylinderParams) -> float:
+    from plant.simulate import NORMAL_DENSITY_CONDITIONS
+    T, p = NORMAL_DENSITY_CONDITIONS
+    return float(kg) / (p / (params.R * T)) * 1e3
+
+
+def _press(y, params: CylinderParams, direction: str) -> np.ndarray:
+    """The force the air presses the piston onto its stop with [N] (states y, (n, NSTATE))."""
+    f = y[:, 0] * params.F1 - y[:, 2] * params.F2 - params.P
+    return f if direction == "extend" else -f
+
+
+# -- the cycle of many candidates at once ----------------------------------------------------------
+def _shift(program: Program, C: np.ndarray, delta: np.ndarray, params: CylinderParams) -> np.ndarray:
+    """Coordinates C moved along the travel by delta (n,) [m], inside the stroke."""
+    return np.clip(C + program.dsign * delta[:, None], params.x_start, params.x_end)
+
+
+def _stroke(params, program, C, y0, hold, spec: AirSpec):
+    return simulate_program(params, program, C, y0=y0, solver=spec.solver, options=StrokeOptions(hold=hold))
+
+
+def _chain(params, pe, Ce, pr, Cr, spec: AirSpec, deltas=None) -> list[dict]:
+    """``spec.cycles`` cycles of n candidates from rest, on time (``deltas`` None) or late by
+    ``deltas`` (per stroke, (n,) [m]): per stroke its figures (arrays over the candidates)."""
+    n = Ce.shape[0]
+    y = np.tile(initial_state(params, "extend"), (n, 1))
+    out = []
+    for i in range(2 * spec.cycles):
+        prog, C = (pe, Ce) if i % 2 == 0 else (pr, Cr)
+        if deltas is not None:
+            C = _shift(prog, C, deltas[i], params)
+        b = _stroke(params, prog, C, y, spec.dwell, spec)
+        out.append({"reached": b.reached, "impact": np.where(np.isnan(b.max_impact), np.inf, b.max_impact),
+                    "air": b.air[:, 0], "window": b.window, "press": _press(b.y_end, params, prog.direction),
+                    "back": b.travel_back, "vmax": b.max_speed, "time": b.stroke_time})
+        y = b.y_end.copy()
+    return out
+
+
+@dataclass
+class Candidate:
+    """A drive's figures over the cycle (the worse of on time and late), and what binds it."""
+
+    extend: np.ndarray
+    retract: np.ndarray
+    air_kg: float
+    cycle_time: float
+    max_impact: float
+    hold_margin: float
+    travel_back: float
+    arrived: bool
+    binds: list = field(default_factory=list)
+
+    @property
+    def feasible(self) -> bool:
+        return not self.binds
+
+
+def evaluate(params, pe: Program, Ce, pr: Program, Cr, spec: AirSpec, max_cycle_time: float) -> list[Candidate]:
+    """n drives (coordinates Ce (n, ke), Cr (n, kr)) over the cycle, at every lateness of
+    :data:`LATENESS` (each run's switchings late by that fraction of the window times each
+    stroke's top speed on time)."""
+    Ce, Cr = np.atleast_2d(np.asarray(Ce, float)), np.atleast_2d(np.asarray(Cr, float))
+    on = _chain(params, pe, Ce, pr, Cr, spec)
+    runs = [on] + [_chain(params, pe, Ce, pr, Cr, spec, [np.nan_to_num(s["vmax"]) * spec.window * f for s in on])
+                   for f in LATENESS[1:]]
+    need = spec.margin_for(params)
+    out = []
+    for j in range(Ce.shape[0]):
+        arrived = bool(all(all(s["reached"][j] for s in run) for run in runs))
+        imp = max(max(s["impact"][j] for s in run) for run in runs)
+        air = max(sum(s["air"][j] for s in run) for run in runs) / spec.cycles
+        ct = max(sum(s["window"][j] for s in run) for run in runs) / spec.cycles
+        press = min(min(s["press"][j] for s in run) for run in runs)
+        back = max(max(s["back"][j] for s in run) for run in runs)
+        binds = []
+        if not arrived:
+            binds.append("arrival")
+        if not imp <= spec.max_impact:
+            binds.append("impact")
+        if not (press >= need and back <= HELD_TRAVEL):
+            binds.append("hold")
+        if not ct <= max_cycle_time:
+            binds.append("cycle time")
+        out.append(Candidate(Ce[j].copy(), Cr[j].copy(), float(air), float(ct), float(imp), float(press - need),
+                             float(back), arrived, binds))
+    return out
+
+
+# -- one direction's coordinates --------------------------------------------------------------------
+#: the fractions of the late window a robust drive is run at (0: on time, 1: one scan plus the
+#: latency late): the feasible set is not convex near the knife edge, so the ends alone do not
+#: bound the inside
+LATENESS = (0.0, 1.0 / 3.0, 2.0 / 3.0, 1.0)
+
+
+#: where the search looks for each coordinate of a template (fractions of the travel from the
+#: stroke's start: from, to, points); the knife edge needs a fine grid near the stop.  A program
+#: not named here: each coordinate over the whole travel (:attr:`AirSpec.grid` points).
+SEARCH = {
+    "4/2": ((0.6, 0.995, 24), (0.7, 1.0, 24)),
+    "cutoff": ((0.15, 0.9, 16), (0.5, 1.0, 96)),
+    "cutoff-creep": ((0.3, 0.75, 6), (0.7, 0.995, 28), (0.93, 1.0, 8)),
+    "cutoff-push": ((0.3, 0.75, 6), (0.7, 0.995, 28), (0.93, 1.0, 8)),
+    "cutoff-counter": ((0.3, 0.75, 6), (0.7, 0.995, 28), (0.93, 1.0, 8)),
+    "expand": ((0.05, 1.0, 96),),
+    "expand-push": ((0.1, 0.95, 24), (0.8, 1.0, 24)),
+    "crossover": ((0.0, 0.3, 12), (0.1, 1.0, 48)),
+}
+
+
+def _grid(params, program: Program, spec: AirSpec, around=None, step=None) -> np.ndarray:
+    """Candidate coordinate rows, in the order of travel: a grid over :data:`SEARCH`'s ranges
+    (each coordinate no earlier than the one before), or a finer one ``around`` a row (``step``
+    apart)."""
+    k = program.ncoords
+    if k == 0:
+        return np.zeros((1, 0))
+    a, b = params.x_start, params.x_end
+    if around is None:
+        base = program.name.split("/")[0]
+        where = SEARCH.get(base, ((0.0, 1.0, spec.grid),) * k)
+        axes = [np.linspace(lo, hi, n) for lo, hi, n in where]
+        u = np.array(np.meshgrid(*axes, indexing="ij")).reshape(k, -1).T
+        u = u[np.all(np.diff(u, axis=1) >= 0, axis=1)] if k > 1 else u
+        rows = a + (b - a) * u
+    else:
+        axes = [np.clip(c + step * np.arange(-2, 3), a, b) if program.dsign > 0
+                else np.clip((a + b) - c + step * np.arange(-2, 3), a, b) for c in around]
+        rows = np.array(np.meshgrid(*axes, indexing="ij")).reshape(k, -1).T
+        rows = rows[np.all(np.diff(rows, axis=1) >= 0, axis=1)] if k > 1 else rows
+    rows = np.unique(np.round(rows, 9), axis=0)
+    return rows if program.dsign > 0 else (a + b) - rows
+
+
+def _robust(params, program: Program, C: np.ndarray, states: list, spec: AirSpec):
+    """Single strokes of rows C from every start state, at every lateness of :data:`LATENESS`:
+    (arrives at or below max_impact in all of them, the worst air [kg], the worst stroke time)."""
+    ok, air, time = np.ones(len(C), bool), np.zeros(len(C)), np.zeros(len(C))
+    for y0 in states:
+        vmax = None
+        for f in LATENESS:
+            Cf = C if f == 0.0 else _shift(program, C, vmax * spec.window * f, params)
+            b = _stroke(params, program, Cf, y0, 0.0, spec)
+            if vmax is None:
+                vmax = np.nan_to_num(b.max_speed)
+            ok &= b.reached & (np.nan_to_num(b.max_impact, nan=np.inf) <= spec.max_impact)
+            air = np.maximum(air, b.air[:, 0])
+            time = np.maximum(time, b.stroke_time)
+    return ok, air, time
+
+
+def _violation(params, program, C, states, spec: AirSpec) -> np.ndarray:
+    """How far each row's strokes, on time, miss from the worst start state: 0 arrives at or
+    below max_impact, else the impact's excess over it (in max_impacts), 10 not arriving."""
+    v = np.zeros(len(C))
+    for y0 in states:
+        b = _stroke(params, program, C, y0, 0.0, spec)
+        imp = np.nan_to_num(b.max_impact, nan=np.inf)
+        v = np.maximum(v, np.where(b.reached, np.maximum(imp - spec.max_impact, 0.0) / spec.max_impact, 10.0))
+    return v
+
+
+def _direction(params, program: Program, states: list, spec: AirSpec, keep: int = 8) -> np.ndarray:
+    """Coordinates of one direction: the grid sieved on time (:func:`_violation`), what passes
+    run late too (:func:`_robust`); then finer grids around the best (the robust ones with the
+    least air, or where none is robust yet the rows that miss least); of what is robust from
+    every start state the Pareto front of air against stroke time, least air first (at most
+    ``keep`` rows)."""
+    rows = _grid(params, program, spec)
+    found = []
+    step = (params.x_end - params.x_start) / 200.0
+    for _ in range(4):
+        miss = _violation(params, program, rows, states, spec)
+        cand = rows[miss == 0.0]
+        if len(cand):
+            ok, air, time = _robust(params, program, cand, states, spec)
+            found += [(a, t, tuple(c)) for a, t, c, o in zip(air, time, cand, ok) if o]
+        if step < spec.resolution or program.ncoords == 0:
+            break
+        if found:
+            best = [np.array(c) for _, _, c in sorted(set(found))[:3]]
+        else:
+            order = np.argsort(miss, kind="stable")
+            best = [rows[i] for i in order[:3] if miss[i] < 10.0]
+            if not best:
+                break
+        rows = np.unique(np.concatenate([_grid(params, program, spec, c, step) for c in best]), axis=0)
+        step /= 4.0
+    front = []
+    for a, t, c in sorted(set(found), key=lambda f: (f[1], f[0])):   # by time: keep each that saves air
+        if not front or a < front[-1][0] - 1e-12:
+            front.append((a, t, c))
+    front.sort(key=lambda f: f[0])
+    return np.array([f[2] for f in front[:keep]]) if front else np.zeros((0, program.ncoords))
+
+
+# -- the drive over its cycle, as the bench runs it ---------------------------------------------------
+def drive_figures(cycle, params: CylinderParams, spec: AirSpec) -> dict:
+    """The figures of a sampled cycle (plant.CycleResult): air per cycle, cycle time, impacts,
+    the holding force's margin and the travel back during the dwells."""
+    ss = cycle.strokes
+    n = len(ss)
+    air = sum(s.air_supply for s in ss)
+    press = [float(_press(s.final_state[None, :], params, s.direction)[0]) for s in ss]
+    imp = [s.max_impact for s in ss if np.isfinite(s.max_impact)]
+    return {"all_arrived": n == 2 * spec.cycles and all(s.reached for s in ss),
+            "air_supply_kg_per_cycle": round(air / spec.cycles, 8),
+            "air_supply_nl_per_cycle": round(_litres(air / spec.cycles, params), 3),
+            "cycle_time_s": round(sum(s.window for s in ss) / spec.cycles, 4),
+            "stroke_time_s": {d: round(float(np.mean([s.stroke_time for s in ss if s.direction == d])), 4)
+                              for d in ("extend", "retract")},
+            "max_impact_m_s": {d: (round(float(max(v)), 4) if (v := [s.max_impact for s in ss if s.direction == d
+                                                                   and np.isfinite(s.max_impact)]) else None)
+                               for d in ("extend", "retract")},
+            "largest_impact_m_s": round(float(max(imp)), 4) if imp else None,
+            "hold_force_n": round(min(press), 1) if press else None,
+            "hold_margin_n": round(min(press) - spec.margin_for(params), 1) if press else None,
+            "travel_back_mm": round(max(s.travel_back for s in ss) * 1e3, 4) if ss else None,
+            "impacts": int(sum(s.impacts for s in ss))}
+
+
+def run_drive(drive: Drive, spec: AirSpec):
+    """A drive over ``spec.cycles`` cycles under the sampled controller (the scan, the latency),
+    as a lockstep bench runs it: (plant.CycleResult, its figures)."""
+    c = simulate_program_cycle(drive.params, drive.extend, drive.retract, cycles=spec.cycles, dwell=spec.dwell,
+                               settle=spec.dwell, solver=spec.solver, controller=spec.controller())
+    return c, drive_figures(c, drive.params, spec)
+
+
+@dataclass
+class AirResult:
+    """What :func:`optimize_air` found."""
+
+    spec: AirSpec
+    max_cycle_time: float
+    best: Drive | None
+    robust: Candidate | None                 #: the best drive's figures on time and late
+    figures: dict | None                     #: ... and under the sampled controller
+    baseline: dict                           #: {"cushioned": figures, "4/2": figures}
+    templates: dict                          #: template -> its best air [NL] or why none
+    front: list                              #: [(cycle time [s], least air [NL])], the trade-off
+    evaluated: int = 0                       #: drives run over the whole cycle
+
+    @property
+    def air_saved(self) -> float | None:
+        """The fraction of the cushioned drive's air the best drive saves (sampled figures)."""
+        if self.figures is None:
+            return None
+        return 1.0 - self.figures["air_supply_kg_per_cycle"] / self.baseline["cushioned"]["air_supply_kg_per_cycle"]
+
+    def as_dict(self) -> dict:
+        saved = self.air_saved
+        return {"objective": "air", "max_impact_m_s": self.spec.max_impact,
+                "max_cycle_time_s": round(self.max_cycle_time, 4),
+                "hold_margin_required_n": round(self.spec.margin_for(self.best.params if self.best else
+                                                                     CylinderParams()), 1),
+                "best": None if self.best is None else self.best.describe() | {"figures": self.figures},
+                "air_saved_percent": None if saved is None else round(100.0 * saved, 2),
+                "baseline": self.baseline, "templates": self.templates,
+                "front": [{"cycle_time_s": round(t, 4), "air_supply_nl_per_cycle": round(a, 3)} for t, a in self.front],
+                "evaluated": self.evaluated}
+
+
+def _baseline(params: CylinderParams, spec: AirSpec, c=None) -> dict:
+    """The cushioned drive and the paper's 4/2 braking on the same cylinder, cycle and controller
+    (tools.compare, or its Comparison ``c`` made already), as figures."""
+    from tools.compare import compare
+    p = params.replace(valve=0) if params.valve == 4 else params
+    if c is None:
+        c = compare(p, cycles=spec.cycles, dwell=spec.dwell, scan_period=spec.scan_period, latency=spec.latency)
+    out = {}
+    for key, cyc in (("4/2", c.cycles[0]), ("cushioned", c.cycles[1])):
+        f = c.braking if key == "4/2" else c.cushioned
+        f = dict(f)
+        f["air_supply_kg_per_cycle"] = float(f["air_supply_kg_per_cycle"])
+        imp = [v for v in f["max_impact_m_s"].values() if v is not None]
+        f["largest_impact_m_s"] = max(imp) if imp else None
+        out[key] = f
+    return out
+
+
+def _after(params, program, C, y0, spec: AirSpec) -> np.ndarray:
+    """The state a stroke (one row of C) and its dwell leave."""
+    return _stroke(params, program, C[None, :], y0, spec.dwell, spec).y_end[0].copy()
+
+
+#: the holding states the optimiser tries (written for the extend stroke's end, mirrored for the
+#: retract stroke's): the air chamber 1 traps, chamber 1 at the supply, both chambers vented
+#: (the load alone holds)
+HOLDS = ("CE", "SE", "EE")
+#: the (extend, retract) holds tried by default: on trapped air or the supply at the extend
+#: stroke's end (against the load), on trapped air or vented at the retract stroke's end (where
+#: the load helps)
+HOLD_PAIRS = (("CE", "CE"), ("CE", "EE"), ("SE", "CE"), ("SE", "EE"))
+
+
+def _template_drives(pp, variant, spec: AirSpec, bound: float):
+    """One template's candidate drives (``variant``: (template, extend hold, retract hold)): each
+    direction solved from the states the other leaves, then every pair over the whole cycle.
+    Returns (candidates, why none or None)."""
+    name, he, hr = variant
+    pe, pr = template(name, "extend", he), template(name, "retract", hr)
+    rest = initial_state(pp, "extend")
+    E = _direction(pp, pe, [rest], spec)
+    if not len(E):
+        return [], "no extend stroke arrives at or below max_impact switching late (the knife edge is " \
+                   "narrower than the late window)"
+    s_r = _after(pp, pe, E[0], rest, spec)
+    R = _direction(pp, pr, [s_r], spec)
+    if not len(R):
+        return [], "no retract stroke arrives at or below max_impact switching late"
+    s_e = _after(pp, pr, R[0], s_r, spec)
+    E = _direction(pp, pe, [rest, s_e], spec)
+    if not len(E):
+        return [], "no extend stroke arrives from rest and from the cycle's state"
+    R = _direction(pp, pr, [s_r, _after(pp, pe, E[0], s_e, spec)], spec)
+    if not len(R):
+        return [], "no retract stroke arrives from the states the extends leave"
+    ie, ir = np.meshgrid(np.arange(len(E)), np.arange(len(R)), indexing="ij")
+    cands = evaluate(pp, pe, E[ie.ravel()], pr, R[ir.ravel()], spec, bound)
+    return [((pe, pr), c) for c in cands], None
+
+
+def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=None, crossover: float = 0.0,
+                 holds=None, progress=None, comparison=None) -> AirResult:
+    """The drive on independent ports (``params`` with valve 4; another valve: the same cylinder
+    with 2/2 valves of its lines' areas) that takes the least supply air per cycle under
+    ``spec``'s constraints, among ``templates`` (default: every template the valves allow; the
+    cross-over ones with ``crossover`` [m²] > 0 or the cylinder's own cross-over valve)."""
+    spec = spec.validate()
+    params.validate()
+    pp = params if params.valve == 4 else params.replace(valve=4, t_open=0.0)
+    if crossover:
+        pp = pp.replace(fx=float(crossover))
+    pp = pp.validate()
+    names = list(templates) if templates else [t for t in TEMPLATES if pp.crossover or "X" not in "".join(
+        TEMPLATES[t][0])]
+    for t in names:
+        template(t).check_cylinder(pp)           # unknown, or a cross-over without the valve: by name
+    base = _baseline(params, spec, comparison)
+    bound = spec.max_cycle_time or CYCLE_TIME_FACTOR * base["cushioned"]["cycle_time_s"]
+    everything, why = [], {}
+    for variant in _variants(names, holds):
+        cands, reason = _template_drives(pp, variant, spec, bound)
+        everything += cands
+        ok = [c for _, c in cands if c.feasible]
+        key = f"{variant[0]} (hold {variant[1]} / {port_name(mirror_state(port_state(variant[2])))})"
+        why[key] = {"air_supply_nl_per_cycle": round(_litres(min(c.air_kg for c in ok), pp), 3)} if ok else \
+            {"none": reason or "no pair of strokes meets " + _worst_binding([c for _, c in cands])}
+        if progress is not None:
+            progress(key)
+    front = _front(everything, pp)
+    feasible = [(t, c) for t, c in everything if c.feasible]
+    if not feasible:
+        return AirResult(spec, bound, None, None, None, base, why, front, len(everything))
+    (pe, pr), c = min(feasible, key=lambda tc: tc[1].air_kg)
+    drive = Drive(pe.name, pp, (pe, c.extend), (pr, c.retract))
+    _, fig = run_drive(drive, spec)
+    return AirResult(spec, bound, drive, c, fig, base, why, front, len(everything))
+
+
+def _variants(names, holds):
+    """(template, extend hold, retract hold) to try: each template with each pair of ``holds``
+    (the retract's written as for the extend stroke and mirrored; default :data:`HOLD_PAIRS`)."""
+    pairs = HOLD_PAIRS if holds is None else [(a, b) for a in holds for b in holds]
+    return [(t, a, b) for t in names for a, b in pairs]
+
+
+def _worst_binding(cands) -> str:
+    """The constraint that binds most often among candidates (for the message)."""
+    from collections import Counter
+    n = Counter(b for c in cands for b in c.binds)
+    return ", ".join(f"{k} ({v} of {len(cands)})" for k, v in n.most_common()) or "nothing"
+
+
+def _front(everything, pp) -> list:
+    """The trade-off: for each cycle time bound from the fastest drive that meets every other
+    constraint up, the least air [NL per cycle]."""
+    pts = sorted((c.cycle_time, c.air_kg) for _, c in everything if set(c.binds) <= {"cycle time"})
+    out, best = [], math.inf
+    for t, a in pts:
+        if a < best - 1e-12:
+            best = a
+            out.append((t, _litres(a, pp)))
+    return out
