@@ -31,6 +31,8 @@ import math
 import numpy as np
 from numba import njit
 
+from dbc.valves import PORT_BITS, PORT_VALVES
+
 from .params import CylinderParams
 
 __all__ = [
@@ -59,6 +61,9 @@ from .layout import (_A1, _A2, _ALPHA, _B1, _B2, _C1, _C2, _CATM, _CE1, _CE2, _C
                      _FR0, _FRC, _FRIC, _FRS, _K, _KR, _L, _LC1, _LC2, _M, _P, _PA, _PIBORE, _PLAIN, _PM, _R,
                      _SM1, _SM2, _SQKR, _TA, _TM, _TOFF, _TON, _TOPEN, _TW, _VS, _VTYPE, _X01, _X02, _XC1, _XC2,
                      NQ)
+
+#: the independent ports' valve bits in a state code (dbc.valves.PORT_BITS, as compile-time ints)
+_S1, _E1, _S2, _E2, _XO = (PORT_BITS[v] for v in PORT_VALVES)
 
 #: ISO 6358 reference conditions (ANR)
 _RHO0 = 1.185
@@ -150,7 +155,8 @@ def _connections(u, vtype):
     open (1) or closed (0)."""
     if vtype == 4.0:
         c = int(u)
-        return float(c & 1), float((c >> 1) & 1), float((c >> 2) & 1), float((c >> 3) & 1)
+        return (1.0 if c & _S1 else 0.0), (1.0 if c & _E1 else 0.0), (1.0 if c & _S2 else 0.0), \
+            (1.0 if c & _E2 else 0.0)
     if vtype < 2.0:
         return 1.0 - u, u, u, 1.0 - u
     if u <= 0.5:
@@ -172,8 +178,8 @@ def reservoirs(Y, q):
     for a closed one (no reversal to locate)."""
     if q[_VTYPE] == 4.0:
         c = int(Y)
-        pr1 = q[_PM] if c & 1 else q[_PA] if c & 2 else np.nan
-        pr2 = q[_PM] if c & 4 else q[_PA] if c & 8 else np.nan
+        pr1 = q[_PM] if c & _S1 else q[_PA] if c & _E1 else np.nan
+        pr2 = q[_PM] if c & _S2 else q[_PA] if c & _E2 else np.nan
         return pr1, pr2
     if Y > 0.5:
         return q[_PA], q[_PM]
@@ -237,12 +243,12 @@ def _port_flows(p1, t1, p2, t2, x, code, q):
         mexp = q[_SM1] if i == 1 else q[_SM2]
         g = 0.0
         e = 0.0
-        if c & (1 if i == 1 else 4):
+        if c & (_S1 if i == 1 else _S2):
             gs, ts = _valve_flow(p, T, q[_PM], q[_TM], q[_CSUP], f, C, bcr, mexp, i, q, x)
             g += gs
             e += gs * ts
             sup += gs
-        if c & (2 if i == 1 else 8):
+        if c & (_E1 if i == 1 else _E2):
             fe = q[_FE1] if i == 1 else q[_FE2]
             ce = q[_CE1] if i == 1 else q[_CE2]
             ge, te = _valve_flow(p, T, q[_PA], q[_TA], q[_CATM], fe if fe > 0.0 else f,
@@ -254,7 +260,7 @@ def _port_flows(p1, t1, p2, t2, x, code, q):
             g1, e1 = g, e
         else:
             g2, e2 = g, e
-    if c & 16 and (q[_FX] > 0.0 or q[_CX] > 0.0):
+    if c & _XO and (q[_FX] > 0.0 or q[_CX] > 0.0):
         # chamber 2 is chamber 1's reservoir through the cross-over (either way)
         gx, tx = _valve_flow(p1, t1, p2, t2, math.sqrt(q[_K] / (q[_R] * t2)), q[_FX], q[_CX], q[_B1], q[_SM1],
                              0, q, x)

@@ -45,8 +45,9 @@ _DIRECTIONS = ("extend", "retract")
 def mirror_state(code: int) -> int:
     """A port state with the chambers swapped (the cross-over stays as it is)."""
     c = int(code)
-    s1, e1, s2, e2, x = (c >> 0) & 1, (c >> 1) & 1, (c >> 2) & 1, (c >> 3) & 1, c & 16
-    return s2 | (e2 << 1) | (s1 << 2) | (e1 << 3) | x
+    b = PORT_BITS
+    swap = (("S1", "S2"), ("E1", "E2"), ("S2", "S1"), ("E2", "E1"), ("X", "X"))
+    return sum(b[to] for frm, to in swap if c & b[frm])
 
 
 @dataclass(frozen=True)

@@ -19,6 +19,8 @@ from plant.simulate import simulate_cycle, simulate_strokes
 
 PORTS = CylinderParams(valve=4)
 CROSS = CylinderParams(valve=4, fx=8e-6)
+#: let chamber 2's air over into chamber 1 first, then the cutoff
+CROSS_CUTOFF = ports_program("extend", ["CCX", "SE", "CE", "CC"], "CE", brake=3, name="crossover-cutoff")
 
 
 def test_state_names_round_trip_and_refuse_a_short_circuit():
@@ -42,7 +44,7 @@ def test_parameters_refused_by_name():
         with pytest.raises(ParameterError, match=name):
             CylinderParams(valve=4, **{name: -1e-6}).validate()
     with pytest.raises(ParameterError, match="cross-over"):
-        simulate_program(PORTS, template("crossover"), [0.05, 0.25, 0.364])
+        simulate_program(PORTS, template("crossover"), [0.05, 0.25])
     with pytest.raises(ParameterError, match="valve 2/2"):
         simulate_program(CylinderParams(), template("cutoff"), [0.25, 0.364])
     with pytest.raises(ParameterError, match="directional valve"):
@@ -99,9 +101,9 @@ def test_closed_chamber_keeps_its_air_exactly():
     (PORTS, template("cutoff"), [0.25, 0.3644]),
     (PORTS, template("cutoff", "retract"), [0.2, 0.08]),
     (PORTS, template("cutoff-counter"), [0.22, 0.33, 0.36]),
-    (CROSS, template("crossover"), [0.03, 0.24, 0.3644]),
+    (CROSS, CROSS_CUTOFF, [0.03, 0.24, 0.3644]),
     (CylinderParams(valve=4, C1=2.8e-8, C2=2.6e-8, b1=0.3, b2=0.3, Ce1=4e-8, Ce2=4e-8, Cx=1e-8),
-     template("crossover"), [0.03, 0.22, 0.3675]),
+     CROSS_CUTOFF, [0.03, 0.22, 0.3675]),
     (CylinderParams(valve=4, fe1=20e-6, fe2=20e-6, tau_on=0.012, tau_off=0.006), template("cutoff"), [0.25, 0.36]),
 ])
 def test_programs_agree_with_the_solve_ivp_reference(params, program, coords):

@@ -145,9 +145,15 @@ def _after_the_proof(out: TableResult, st, memo: dict, base: CylinderParams, fou
     table.metadata["promise"] = _promise(proof, grid, fz)
 
 
+#: the independent ports' valve areas (CylinderParams): an image leaves them out where they are 0
+#: (every directional valve's, so that its bytes are what they were before the fields existed)
+PORT_FIELDS = ("fe1", "fe2", "fx", "Ce1", "Ce2", "Cx")
+
+
 def _metadata(spec: GridSpec, base: CylinderParams) -> dict:
     return {"generator": GENERATOR,
-            "params": {k: v for k, v in base.to_dict().items() if k not in ("L", "m", "pm", "P")} | {"P": spec.load},
+            "params": {k: v for k, v in base.to_dict().items() if k not in ("L", "m", "pm", "P")
+                       and not (k in PORT_FIELDS and v == 0.0)} | {"P": spec.load},
             "target_velocity": spec.target_velocity, "scan_period": spec.scan_period, "latency": spec.latency,
             "cliff_clearance": spec.cliff_clearance, "cycle": spec.cycle, "settle": spec.settle,
             "created": created()} | _robust_meta(spec) | (
