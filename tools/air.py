@@ -61,17 +61,20 @@ class AirSpec:
     step: float = 1e-4
     t_max: float = 4.0
     resolution: float = 2e-5                   #: of the bisected coordinate [m]
-    grid: int = 10                             #: grid points per searched coordinate
+    grid: int = 10                             #: the search grid's density (10: SEARCH's points; 5 half)
+    keep: int = 8                              #: candidates a direction keeps for the pairs
+    held_travel: float = HELD_TRAVEL           #: the end position is held: travel back at most this [m]
 
     def validate(self) -> "AirSpec":
         checks = (("cycles", 1, 20), ("dwell", 0.0, 60.0), ("scan_period", 1e-5, 0.1), ("latency", 0.0, 0.1),
                   ("max_impact", 1e-3, 2.0), ("step", 1e-6, 1e-3), ("t_max", 0.1, 60.0),
-                  ("resolution", 1e-7, 1e-3), ("grid", 2, 64))
+                  ("resolution", 1e-7, 1e-3), ("grid", 2, 64), ("held_travel", 0.0, 0.05),
+                  ("keep", 1, 64))
         for name, lo, hi in checks:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and lo <= v <= hi):
                 raise ParameterError(f"{name} must be within {lo:g}..{hi:g}, got {v!r}")
-        for name in ("cycles", "grid"):
+        for name in ("cycles", "grid", "keep"):
             if not isinstance(getattr(self, name), int):
                 raise ParameterError(f"{name} must be a whole number, got {getattr(self, name)!r}")
         if self.max_cycle_time is not None and not (isinstance(self.max_cycle_time, (int, float))
@@ -197,7 +200,7 @@ def evaluate(params, pe: Program, Ce, pr: Program, Cr, spec: AirSpec, max_cycle_
             binds.append("arrival")
         if not imp <= spec.max_impact:
             binds.append("impact")
-        if not (press >= need and back <= HELD_TRAVEL):
+        if not (press >= need and back <= spec.held_travel):
             binds.append("hold")
         if not ct <= max_cycle_time:
             binds.append("cycle time")
@@ -218,7 +221,7 @@ LATENESS = (0.0, 1.0 / 3.0, 2.0 / 3.0, 1.0)
 #: not named here: each coordinate over the whole travel (:attr:`AirSpec.grid` points).
 SEARCH = {
     "4/2": ((0.6, 0.995, 24), (0.7, 1.0, 24)),
-    "cutoff": ((0.15, 0.9, 16), (0.5, 1.0, 96)),
+    "cutoff": ((0.15, 0.9, 12), (0.5, 1.0, 64)),
     "cutoff-creep": ((0.3, 0.75, 6), (0.7, 0.995, 28), (0.93, 1.0, 8)),
     "cutoff-push": ((0.3, 0.75, 6), (0.7, 0.995, 28), (0.93, 1.0, 8)),
     "cutoff-counter": ((0.3, 0.75, 6), (0.7, 0.995, 28), (0.93, 1.0, 8)),
@@ -239,7 +242,7 @@ def _grid(params, program: Program, spec: AirSpec, around=None, step=None) -> np
     if around is None:
         base = program.name.split("/")[0]
         where = SEARCH.get(base, ((0.0, 1.0, spec.grid),) * k)
-        axes = [np.linspace(lo, hi, n) for lo, hi, n in where]
+        axes = [np.linspace(lo, hi, max(2, round(n * spec.grid / 10))) for lo, hi, n in where]
         u = np.array(np.meshgrid(*axes, indexing="ij")).reshape(k, -1).T
         u = u[np.all(np.diff(u, axis=1) >= 0, axis=1)] if k > 1 else u
         rows = a + (b - a) * u
@@ -280,7 +283,7 @@ def _violation(params, program, C, states, spec: AirSpec) -> np.ndarray:
     return v
 
 
-def _direction(params, program: Program, states: list, spec: AirSpec, keep: int = 8) -> np.ndarray:
+def _direction(params, program: Program, states: list, spec: AirSpec) -> np.ndarray:
     """Coordinates of one direction: the grid sieved on time (:func:`_violation`), what passes
     run late too (:func:`_robust`); then finer grids around the best (the robust ones with the
     least air, or where none is robust yet the rows that miss least); of what is robust from
@@ -289,7 +292,7 @@ def _direction(params, program: Program, states: list, spec: AirSpec, keep: int 
     rows = _grid(params, program, spec)
     found = []
     step = (params.x_end - params.x_start) / 200.0
-    for _ in range(4):
+    for _ in range(3):
         miss = _violation(params, program, rows, states, spec)
         cand = rows[miss == 0.0]
         if len(cand):
@@ -306,12 +309,39 @@ def _direction(params, program: Program, states: list, spec: AirSpec, keep: int 
                 break
         rows = np.unique(np.concatenate([_grid(params, program, spec, c, step) for c in best]), axis=0)
         step /= 4.0
+    for c in [np.array(c) for _, _, c in sorted(set(found))[:3]]:
+        found += _descend(params, program, c, states, spec)
     front = []
     for a, t, c in sorted(set(found), key=lambda f: (f[1], f[0])):   # by time: keep each that saves air
         if not front or a < front[-1][0] - 1e-12:
             front.append((a, t, c))
     front.sort(key=lambda f: f[0])
-    return np.array([f[2] for f in front[:keep]]) if front else np.zeros((0, program.ncoords))
+    return np.array([f[2] for f in front[:spec.keep]]) if front else np.zeros((0, program.ncoords))
+
+
+#: the descent's lattices: offsets of the first coordinate against the travel [m], one round each
+DESCENT = (np.arange(1, 49) * 1e-3, np.arange(1, 17) * 62.5e-6)
+
+
+def _descend(params, program: Program, c: np.ndarray, states: list, spec: AirSpec) -> list:
+    """From a robust row, the first coordinate (where the supply is cut off: the air) moved
+    earlier on :data:`DESCENT`'s lattices while the strokes stay robust and take less air (the
+    feasible set is not convex: each round tries its whole lattice and keeps the earliest that
+    passes).  Returns the robust rows found, as _direction's (air, time, row)."""
+    if program.ncoords == 0:
+        return []
+    out = []
+    for offsets in DESCENT:
+        rows = np.repeat(c[None, :], len(offsets), axis=0)
+        rows[:, 0] = np.clip(c[0] - program.dsign * offsets, params.x_start, params.x_end)
+        if program.ncoords > 1:       # the order of travel kept: a later coordinate no earlier
+            rows[:, 1:] = np.maximum(rows[:, 1:] * program.dsign, rows[:, :1] * program.dsign) * program.dsign
+        ok, air, time = _robust(params, program, rows, states, spec)
+        good = [(a, t, tuple(r)) for a, t, r, o in zip(air, time, rows, ok) if o]
+        out += good
+        if good:
+            c = np.array(min(good, key=lambda g: g[0])[2])
+    return out
 
 
 # -- the drive over its cycle, as the bench runs it ---------------------------------------------------
@@ -386,8 +416,13 @@ def _baseline(params: CylinderParams, spec: AirSpec, c=None) -> dict:
     (tools.compare, or its Comparison ``c`` made already), as figures."""
     from tools.compare import compare
     p = params.replace(valve=0) if params.valve == 4 else params
+    cushion = None
+    if p.lc1 > 0 or p.lc2 > 0:       # the 4/2 braking runs without them, the cushioned drive with them
+        cushion = (max(p.lc1, p.lc2), p.fc2 if p.lc2 > 0 else p.fc1)
+        p = p.replace(lc1=0.0, lc2=0.0)
     if c is None:
-        c = compare(p, cycles=spec.cycles, dwell=spec.dwell, scan_period=spec.scan_period, latency=spec.latency)
+        c = compare(p, cycles=spec.cycles, dwell=spec.dwell, scan_period=spec.scan_period, latency=spec.latency,
+                    cushion=cushion)
     out = {}
     for key, cyc in (("4/2", c.cycles[0]), ("cushioned", c.cycles[1])):
         f = c.braking if key == "4/2" else c.cushioned
@@ -423,19 +458,19 @@ def _template_drives(pp, variant, spec: AirSpec, bound: float):
     rest = initial_state(pp, "extend")
     E = _direction(pp, pe, [rest], spec)
     if not len(E):
-        return [], "no extend stroke arrives at or below max_impact switching late (the knife edge is " \
-                   "narrower than the late window)"
-    s_r = _after(pp, pe, E[0], rest, spec)
-    R = _direction(pp, pr, [s_r], spec)
+        return [], "no extend stroke from rest arrives at or below max_impact at every lateness"
+    R = _direction(pp, pr, [_after(pp, pe, E[0], rest, spec)], spec)
     if not len(R):
-        return [], "no retract stroke arrives at or below max_impact switching late"
-    s_e = _after(pp, pr, R[0], s_r, spec)
-    E = _direction(pp, pe, [rest, s_e], spec)
-    if not len(E):
-        return [], "no extend stroke arrives from rest and from the cycle's state"
-    R = _direction(pp, pr, [s_r, _after(pp, pe, E[0], s_e, spec)], spec)
-    if not len(R):
-        return [], "no retract stroke arrives from the states the extends leave"
+        return [], "no retract stroke arrives at or below max_impact at every lateness"
+    if spec.cycles > 1:      # the later cycles start from the state the retract leaves
+        s_e = _after(pp, pr, R[0], _after(pp, pe, E[0], rest, spec), spec)
+        E = _direction(pp, pe, [rest, s_e], spec)
+        if not len(E):
+            return [], "no extend stroke arrives at or below max_impact both from rest and from the cycle's state"
+        # the retract from the states the chosen extend leaves, from rest and in the cycle
+        R = _direction(pp, pr, [_after(pp, pe, E[0], rest, spec), _after(pp, pe, E[0], s_e, spec)], spec)
+        if not len(R):
+            return [], "no retract stroke arrives at or below max_impact from the states the extends leave"
     ie, ir = np.meshgrid(np.arange(len(E)), np.arange(len(R)), indexing="ij")
     cands = evaluate(pp, pe, E[ie.ravel()], pr, R[ir.ravel()], spec, bound)
     return [((pe, pr), c) for c in cands], None
@@ -459,6 +494,9 @@ def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=No
         template(t).check_cylinder(pp)           # unknown, or a cross-over without the valve: by name
     base = _baseline(params, spec, comparison)
     bound = spec.max_cycle_time or CYCLE_TIME_FACTOR * base["cushioned"]["cycle_time_s"]
+    # a stroke longer than the whole cycle's bound cannot be part of a feasible cycle: stalled
+    # strokes (which run to t_max) end there
+    spec = replace(spec, t_max=min(spec.t_max, max(bound - 2 * spec.dwell, 0.5)))
     everything, why = [], {}
     for variant in _variants(names, holds):
         cands, reason = _template_drives(pp, variant, spec, bound)

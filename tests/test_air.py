@@ -1,0 +1,110 @@
+"""The air optimiser (tools.air, pneumohil optimize --objective air, compare --valves): it finds
+the least air where the constraints allow one, says what binds where they do not, and refuses
+bad input by name before any work."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from dbc.errors import ParameterError
+from plant import CylinderParams
+from plant.program import template
+from tools.air import AirSpec, evaluate, optimize_air, run_drive
+
+PAPER = CylinderParams()
+
+
+def _cli(*args, timeout=600):
+    return subprocess.run([sys.executable, "-m", "tools", *args], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def relaxed():
+    """Constraints loose enough that the cutoff's own limit binds: the earliest cutoff whose
+    strokes still arrive, at every lateness, from rest and in the cycle."""
+    spec = AirSpec(cycles=1, max_impact=2.0, hold_margin=0.0, held_travel=0.05, max_cycle_time=600.0, t_max=3.0,
+                   grid=5, keep=3)
+    return spec, optimize_air(PAPER, spec, templates=["expand"], holds=["SE"])
+
+
+def test_the_optimiser_finds_the_least_air_the_constraints_allow(relaxed):
+    spec, r = relaxed
+    assert r.best is not None and r.figures["all_arrived"]
+    f = r.figures
+    # under the sampled controller (as a bench runs it) every constraint holds
+    assert f["largest_impact_m_s"] <= spec.max_impact
+    assert f["cycle_time_s"] <= r.max_cycle_time
+    # it takes less air than the cushioned drive and the 4/2 braking on the same cylinder
+    assert f["air_supply_kg_per_cycle"] < r.baseline["cushioned"]["air_supply_kg_per_cycle"]
+    assert f["air_supply_kg_per_cycle"] < r.baseline["4/2"]["air_supply_kg_per_cycle"]
+    assert r.air_saved == pytest.approx(1 - f["air_supply_kg_per_cycle"]
+                                        / r.baseline["cushioned"]["air_supply_kg_per_cycle"])
+    # least air: no drive with an earlier cutoff (in the order of travel), on a 1-mm lattice over
+    # 40 mm, one direction at a time, meets the constraints with less air
+    pe, pr = r.best.extend[0], r.best.retract[0]
+    ce, cr = np.asarray(r.best.extend[1], float), np.asarray(r.best.retract[1], float)
+    off = np.arange(1, 41) * 1e-3
+    E = np.concatenate([np.clip(ce[0] - off, PAPER.x_start, PAPER.x_end)[:, None], np.tile(ce, (40, 1))])
+    R = np.concatenate([np.tile(cr, (40, 1)), np.clip(cr[0] + off, PAPER.x_start, PAPER.x_end)[:, None]])
+    for cand in evaluate(r.best.params, pe, E, pr, R, spec, r.max_cycle_time):
+        assert not cand.feasible or cand.air_kg >= r.robust.air_kg - 1e-9, cand
+    # ... and a later cutoff takes more air
+    later = evaluate(r.best.params, pe, (ce + 20e-3)[None, :], pr, (cr - 20e-3)[None, :], spec, r.max_cycle_time)[0]
+    assert later.air_kg > r.robust.air_kg
+    # the trade-off is a staircase: more time allowed, never more air
+    t = [a for _, a in r.front]
+    assert t == sorted(t, reverse=True)
+
+
+def test_the_reported_figures_are_the_sampled_run(relaxed):
+    spec, r = relaxed
+    c, f = run_drive(r.best, spec)
+    assert f == r.figures
+    assert len(c.strokes) == 2 * spec.cycles
+
+
+def test_infeasible_says_what_binds():
+    """At the default 0.05 m/s the expand program on a cylinder without cushions cannot arrive
+    softly (nothing brakes it): no drive, and the reason per variant."""
+    r = optimize_air(PAPER, AirSpec(cycles=1), templates=["expand"], holds=["CE"])
+    assert r.best is None and r.figures is None and r.air_saved is None
+    (why,) = r.templates.values()
+    assert "none" in why and ("max_impact" in why["none"] or "impact" in why["none"])
+    d = r.as_dict()
+    assert d["best"] is None and d["air_saved_percent"] is None
+    json.dumps(d)
+
+
+def test_spec_refused_by_name():
+    for kw, name in ((dict(cycles=0), "cycles"), (dict(max_impact=0.0), "max_impact"),
+                     (dict(dwell=-1.0), "dwell"), (dict(max_cycle_time=-1.0), "max_cycle_time"),
+                     (dict(hold_margin=float("nan")), "hold_margin"), (dict(cycles=1.5), "cycles"),
+                     (dict(grid=True), "grid"), (dict(held_travel=1.0), "held_travel")):
+        with pytest.raises(ParameterError, match=name):
+            AirSpec(**kw).validate()
+    with pytest.raises(ParameterError, match="cross-over"):
+        optimize_air(PAPER, AirSpec(cycles=1), templates=["crossover"])
+    with pytest.raises(ParameterError, match="unknown program template"):
+        optimize_air(PAPER, AirSpec(cycles=1), templates=["nope"])
+    assert template("cutoff", "extend", "SE").name == "cutoff/hold SE"
+
+
+@pytest.mark.parametrize("args,message", [
+    (["optimize", "--objective", "air", "--method", "grid"], "--method is an option of --objective coordinates"),
+    (["optimize", "--max-impact", "0.1"], "--max-impact is an option of --objective air"),
+    (["optimize", "--objective", "air", "--templates", "cutoff,nope"], "unknown template(s) nope"),
+    (["optimize", "--objective", "air", "--templates", "crossover"], "cross-over"),
+    (["optimize", "--objective", "air", "--holds", "XX"], "--holds"),
+    (["optimize", "--objective", "air", "--direction", "retract"], "whole cycle"),
+    (["optimize", "--objective", "air", "--max-impact", "0"], "--max-impact"),
+    (["optimize", "--objective", "air", "--plot", "/nonexistent/dir/a.png"], "--plot"),
+    (["compare", "--valves", "2/2,4/3"], "--valves must be a comma list"),
+    (["compare", "--max-impact", "0.1"], "--max-impact is an option of --valves"),
+])
+def test_cli_refuses_before_any_work(args, message):
+    p = _cli(*args, timeout=120)
+    assert p.returncode == 2, (p.stdout, p.stderr)
+    assert message in p.stderr, p.stderr
+    assert p.stdout == ""
