@@ -12,6 +12,7 @@ from dbc.errors import ParameterError
 from plant import CylinderParams
 from plant.program import template
 from tools.air import AirSpec, evaluate, optimize_air, run_drive
+from tools.compare import air_optimal, compare
 
 PAPER = CylinderParams()
 
@@ -26,11 +27,13 @@ def relaxed():
     strokes still arrive, at every lateness, from rest and in the cycle."""
     spec = AirSpec(cycles=1, max_impact=2.0, hold_margin=0.0, held_travel=0.05, max_cycle_time=600.0, t_max=3.0,
                    grid=5, keep=3)
-    return spec, optimize_air(PAPER, spec, templates=["expand"], holds=["SE"])
+    comp = compare(PAPER, cycles=1, dwell=spec.dwell, scan_period=spec.scan_period, latency=spec.latency)
+    air_optimal(comp, ["2/2"], spec, templates=["expand"], holds=["SE"])      # compare --valves 2/2
+    return spec, comp.results["2/2"], comp
 
 
 def test_the_optimiser_finds_the_least_air_the_constraints_allow(relaxed):
-    spec, r = relaxed
+    spec, r, _ = relaxed
     assert r.best is not None and r.figures["all_arrived"]
     f = r.figures
     # under the sampled controller (as a bench runs it) every constraint holds
@@ -59,7 +62,7 @@ def test_the_optimiser_finds_the_least_air_the_constraints_allow(relaxed):
 
 
 def test_the_reported_figures_are_the_sampled_run(relaxed):
-    spec, r = relaxed
+    spec, r, _ = relaxed
     c, f = run_drive(r.best, spec)
     assert f == r.figures
     assert len(c.strokes) == 2 * spec.cycles
@@ -108,3 +111,28 @@ def test_cli_refuses_before_any_work(args, message):
     assert p.returncode == 2, (p.stdout, p.stderr)
     assert message in p.stderr, p.stderr
     assert p.stdout == ""
+
+
+def test_the_json_document_follows_the_schema(relaxed, capsys):
+    from test_json_schema import check_document
+    from tools.commands.common import print_json
+    _, r, _ = relaxed
+    print_json(r.as_dict(), "optimize-air")
+    doc = json.loads(capsys.readouterr().out)
+    check_document(doc, "optimize-air")
+    assert doc["best"]["figures"]["air_supply_nl_per_cycle"] == r.figures["air_supply_nl_per_cycle"]
+    assert doc["baseline"]["cushioned"]["air_saved_percent"] == 0.0
+
+
+def test_compare_puts_the_program_beside_both_drives(relaxed):
+    """compare --valves 2/2: the program's figures beside the cushioned drive and the 4/2
+    braking, each with its own saving against the cushioned drive measured in the same run."""
+    _, r, comp = relaxed
+    d = comp.as_dict()
+    f = d["programs"]["2/2"]
+    assert f["feasible"] and f["program"]["name"] == r.best.name
+    assert f["air_supply_nl_per_cycle"] == r.figures["air_supply_nl_per_cycle"]
+    assert f["air_saved_percent"] == pytest.approx(100 * r.air_saved, abs=0.01)
+    assert d["cushioned"]["air_saved_percent"] == 0.0
+    assert d["braking"]["air_saved_percent"] == d["air_saved_percent"]
+    assert r.baseline["cushioned"]["air_supply_kg_per_cycle"] == pytest.approx(comp.cushioned["air_supply_kg_per_cycle"])

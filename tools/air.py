@@ -34,7 +34,7 @@ import numpy as np
 from dbc.errors import ParameterError
 from plant import CylinderParams, SampledController, Solver, StrokeOptions, initial_state
 from dbc.valves import port_name, port_state
-from plant.program import TEMPLATES, Program, mirror_state, simulate_program, simulate_program_cycle, template
+from plant.program import Program, mirror_state, simulate_program, simulate_program_cycle, template
 
 __all__ = ["AirSpec", "Drive", "Candidate", "AirResult", "optimize_air", "evaluate", "drive_figures",
            "HELD_TRAVEL", "CYCLE_TIME_FACTOR"]
@@ -408,7 +408,7 @@ class AirResult:
                 "air_saved_percent": None if saved is None else round(100.0 * saved, 2),
                 "baseline": self.baseline, "templates": self.templates,
                 "front": [{"cycle_time_s": round(t, 4), "air_supply_nl_per_cycle": round(a, 3)} for t, a in self.front],
-                "evaluated": self.evaluated}
+                "evaluations": self.evaluated}
 
 
 def _baseline(params: CylinderParams, spec: AirSpec, c=None) -> dict:
@@ -430,6 +430,7 @@ def _baseline(params: CylinderParams, spec: AirSpec, c=None) -> dict:
         f["air_supply_kg_per_cycle"] = float(f["air_supply_kg_per_cycle"])
         imp = [v for v in f["max_impact_m_s"].values() if v is not None]
         f["largest_impact_m_s"] = max(imp) if imp else None
+        f["air_saved_percent"] = 0.0 if key == "cushioned" else round(100.0 * c.air_saved, 2)
         out[key] = f
     return out
 
@@ -488,8 +489,7 @@ def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=No
     if crossover:
         pp = pp.replace(fx=float(crossover))
     pp = pp.validate()
-    names = list(templates) if templates else [t for t in TEMPLATES if pp.crossover or "X" not in "".join(
-        TEMPLATES[t][0])]
+    names = list(templates) if templates else default_templates(pp)
     for t in names:
         template(t).check_cylinder(pp)           # unknown, or a cross-over without the valve: by name
     base = _baseline(params, spec, comparison)
@@ -515,6 +515,15 @@ def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=No
     drive = Drive(pe.name, pp, (pe, c.extend), (pr, c.retract))
     _, fig = run_drive(drive, spec)
     return AirResult(spec, bound, drive, c, fig, base, why, front, len(everything))
+
+
+def default_templates(params: CylinderParams) -> list:
+    """The templates tried when none are named: on a cylinder with cushions the ones that let them
+    brake (expand: cut off and let the air expand), without the ones that brake on trapped air;
+    the cross-over where the cylinder has the valve."""
+    cushioned = params.lc1 > 0 or params.lc2 > 0
+    names = ["expand", "expand-push"] if cushioned else ["cutoff", "cutoff-push", "expand"]
+    return names + (["crossover"] if params.crossover else [])
 
 
 def _variants(names, holds):

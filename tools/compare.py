@@ -12,7 +12,7 @@ counted per cycle in kg and in normal litres (ISO 8778: 20 °C, 100 kPa), over w
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -34,6 +34,7 @@ class Comparison:
     cycles: object = None  #: (braking CycleResult, cushioned CycleResult), for plots
 
     programs: dict = None  #: valve topology -> the air-optimal program's figures (tools.air)
+    results: dict = field(default_factory=dict)   #: ... and its tools.air.AirResult
 
     def as_dict(self) -> dict:
         out = {"braking": self.braking | {"air_saved_percent": round(100.0 * self.air_saved, 2)},
@@ -95,7 +96,7 @@ TOPOLOGIES = {"2/2": ("four 2/2 valves, one a chamber and reservoir", 0.0),
               "2/2-crossover": ("four 2/2 valves and a cross-over 2/2 valve of the supply line's area", None)}
 
 
-def air_optimal(comp: Comparison, valves, spec=None) -> dict:
+def air_optimal(comp: Comparison, valves, spec=None, *, templates=None, holds=None) -> dict:
     """The air-optimal program (tools.air.optimize_air) for each valve topology of ``valves``
     (:data:`TOPOLOGIES`) on the compared cylinder and cycle; each entry has the drive's figures
     under the sampled controller and its own ``air_saved_percent`` against the cushioned drive
@@ -108,7 +109,8 @@ def air_optimal(comp: Comparison, valves, spec=None) -> dict:
     for name in valves:
         cross = TOPOLOGIES[name][1]
         cross = comp.params.f1 if cross is None else cross
-        r = optimize_air(comp.params, spec, crossover=cross, comparison=comp)
+        r = optimize_air(comp.params, spec, templates=templates, holds=holds, crossover=cross, comparison=comp)
+        comp.results[name] = r
         if r.best is None:
             out[name] = {"feasible": False, "why": r.templates}
             continue

@@ -1,0 +1,103 @@
+"""The air bill of switching programs on independent 2/2 chamber valves against the cushioned drive.
+
+Run:  python benchmarks/bench_air.py [--cases paper,paper-real] [--templates cutoff,expand]
+                                     [--ladder 0.05,0.15,0.5] [--cycles 3]
+
+For each cylinder (the paper's; the ``paper-real`` preset) the air optimiser
+(``pneumohil optimize --objective air``, tools.air) looks for the program that takes the least
+supply air per cycle: every impact <= the rung's limit, the end positions held (20 % of the load,
+at least 100 N, the piston no more than 0.1 mm off its stop through the dwell), a cycle no longer
+than 1.15 x the cushioned drive's, robust to switching up to one scan plus the latency late.  The
+cycle: 1 ms scan, 0.2 ms latency, 300 ms dwell, ``--cycles`` cycles from rest.  It prints side by
+side, measured in this run: the cushioned drive (the same cylinder with 30 mm / 6 mm² cushions,
+the 4/2 switched at the ends), the paper's 4/2 braking, and the program under the sampled
+controller (what a lockstep bench runs), with the saving; the goals (the issue's) at the first
+rung (0.05 m/s): at least 40 % less air than the cushioned drive on the paper's cylinder, 30 % on
+``paper-real``.  Where a rung has no program it says which constraints bind; the next rungs say
+how far the impact limit must be relaxed for one to exist, and what it would save there.  Exit
+status 1 if a goal is missed.
+
+The figures are simulated air and impacts, not timings: they do not depend on the machine's load
+(the wall time and the machine floor are printed for scale).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+from _floor import rk4_step_us  # noqa: E402
+
+from plant import CylinderParams  # noqa: E402
+from plant.presets import preset  # noqa: E402
+from tools.air import AirSpec, optimize_air  # noqa: E402
+
+GOALS = {"paper": 0.40, "paper-real": 0.30}
+
+
+def _case(name: str) -> CylinderParams:
+    return CylinderParams() if name == "paper" else preset(name)
+
+
+def _row(label, f, cushioned):
+    saved = 100.0 * (1.0 - f["air_supply_kg_per_cycle"] / cushioned["air_supply_kg_per_cycle"])
+    imp = f.get("largest_impact_m_s")
+    return (f"  {label:44} {f['air_supply_nl_per_cycle']:9.3f} {saved:+8.2f} % {f['cycle_time_s']:8.3f} "
+            f"{imp if imp is not None else float('nan'):10.4f}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--cases", default="paper,paper-real")
+    ap.add_argument("--templates", default=None, help="program templates (default: the optimiser's)")
+    ap.add_argument("--ladder", default="0.05,0.15,0.5", help="impact limits to try, the first is the goal's")
+    ap.add_argument("--cycles", type=int, default=3)
+    args = ap.parse_args(argv)
+    templates = args.templates.split(",") if args.templates else None
+    ladder = [float(v) for v in args.ladder.split(",")]
+    print(f"machine floor: {rk4_step_us():.3f} us per RK4 step (one thread, now)")
+    missed = False
+    for name in args.cases.split(","):
+        p = _case(name)
+        print(f"\n{name}: L={p.L * 1e3:g} mm, m={p.m:g} kg, pm={p.pm * 1e-6:g} MPa, P={p.P:g} N; "
+              f"{args.cycles} cycles, 300 ms dwell, 1 ms scan + 0.2 ms latency")
+        print(f"  {'drive':44} {'NL/cycle':>9} {'saved':>10} {'cycle s':>8} {'impact m/s':>10}")
+        first = True
+        for limit in ladder:
+            t0 = time.perf_counter()
+            r = optimize_air(p, AirSpec(cycles=args.cycles, max_impact=limit), templates=templates)
+            wall = time.perf_counter() - t0
+            if first:
+                print(_row("cushioned (4/2 at the ends, 30 mm / 6 mm²)", r.baseline["cushioned"], r.baseline["cushioned"]))
+                print(_row("position-switched braking (4/2)", r.baseline["4/2"], r.baseline["cushioned"]))
+            label = f"2/2 program, impacts <= {limit:g} m/s"
+            if r.best is None:
+                print(f"  {label:44} none ({r.evaluated} drives over the cycle, {wall:.0f} s): ")
+                for k, v in r.templates.items():
+                    print(f"      {k}: {v.get('none', v)}")
+            else:
+                print(_row(f"{label}: {r.best.name}", r.figures, r.baseline["cushioned"])
+                      + f"  ({r.evaluated} drives, {wall:.0f} s)")
+                d = r.best.describe()
+                print(f"      extend  {d['extend']['program']} at {d['extend']['coordinates_mm']} mm")
+                print(f"      retract {d['retract']['program']} at {d['retract']['coordinates_mm']} mm; "
+                      f"holding margin {r.figures['hold_margin_n']:+g} N")
+            if first and name in GOALS:
+                goal = GOALS[name]
+                got = r.air_saved
+                if got is None or got < goal:
+                    missed = True
+                    print(f"  GOAL MISSED: at least {100 * goal:.0f} % less air with every impact <= {limit:g} m/s: "
+                          + ("no program meets the constraints (above: what binds)" if got is None else
+                             f"{100 * got:.1f} %, {100 * (goal - got):.1f} points short"))
+                else:
+                    print(f"  goal met: {100 * got:.1f} % >= {100 * goal:.0f} %")
+            first = False
+    return 1 if missed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
