@@ -10,19 +10,22 @@ chooses the coordinates that minimise the supply air per cycle subject to:
   least ``hold_margin`` (default 20 % of the load, at least 100 N);
 * the cycle (both strokes and both dwells) takes at most ``max_cycle_time`` (default
   :data:`CYCLE_TIME_FACTOR` times the cushioned drive's on the same cylinder and dwell);
-* robust to the controller's scan: as the tables are (tools.table), each stroke is run with
-  every switching on time and with every switching late by one scan plus the latency (each
-  coordinate moved along the travel by the stroke's top speed times that window); the
-  constraints hold for both, the air and the cycle time are the worse of the two.
+* robust to the controller's scan: as the tables are (tools.table), each stroke is run with its
+  switchings on time and late by the fractions of :data:`LATENESS` of one scan plus the latency
+  (each coordinate moved along the travel by the stroke's top speed times that), from rest and
+  from the state the cycle leaves; the constraints hold in all of them, the air and the cycle
+  time are the worst of them.
 
-How: the last coordinate of a program (where it closes the braking chamber: the knife edge) is
-found for each choice of the others by bisection on the late run (the latest position at which
-switching late still arrives at or below 0.9 ``max_impact``); the others (where the supply is
-cut off, say) are searched over a grid, then refined around the best.  The two directions are
-solved in turn from the states the other leaves (the first extend from rest), the Pareto-best
-candidates of each paired, and every pair run over the whole cycle, on time and late.  The
-chosen drive is finally run under the sampled controller itself (the scan, the latency), as a
-lockstep bench runs it: those are the figures reported.
+How: a grid over each template's coordinates (:data:`SEARCH`: finer near the stop, where the
+knife edge is), sieved on time, what passes run late too; finer grids around the best robust
+points (or, while there are none, around the points that miss least); then each cutoff moved
+earlier on 1-mm and 62.5-um lattices while the strokes stay robust (:func:`_descend`: the feasible
+set is not convex).  Each direction is solved from the states the other leaves (the first extend
+from rest), the Pareto-best candidates of each paired, and every pair run over the whole cycle at
+every lateness.  The chosen drive is finally run under the sampled controller itself (the scan,
+the latency), as a lockstep bench runs it: those are the figures reported.  A heuristic search:
+it finds what its grids and lattices reach (tests/test_air.py holds it to a 1-mm lattice over the
+40 mm before its optimum).
 """
 from __future__ import annotations
 
@@ -43,8 +46,6 @@ __all__ = ["AirSpec", "Drive", "Candidate", "AirResult", "optimize_air", "evalua
 HELD_TRAVEL = 0.1e-3
 #: the default cycle-time bound over the cushioned drive's cycle
 CYCLE_TIME_FACTOR = 1.15
-#: the bisection aims the late run at this fraction of max_impact (the sampled run's spread)
-AIM = 0.9
 
 
 @dataclass(frozen=True)
