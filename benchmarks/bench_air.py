@@ -57,7 +57,18 @@ def main(argv=None) -> int:
     ap.add_argument("--cycles", type=int, default=3)
     args = ap.parse_args(argv)
     templates = args.templates.split(",") if args.templates else None
-    ladder = [float(v) for v in args.ladder.split(",")]
+    try:
+        ladder = [float(v) for v in args.ladder.split(",")]
+    except ValueError:
+        ap.error(f"--ladder must be impact limits in m/s, comma-separated, got {args.ladder!r}")
+    if not all(0.001 <= v <= 2.0 for v in ladder):
+        ap.error(f"--ladder: each limit within 0.001..2 m/s, got {args.ladder!r}")
+    from plant.presets import preset_names
+    bad = [c for c in args.cases.split(",") if c != "paper" and c not in preset_names()]
+    if bad:
+        ap.error(f"--cases: unknown {', '.join(bad)} (paper, or a preset: {', '.join(preset_names())})")
+    if not 1 <= args.cycles <= 20:
+        ap.error(f"--cycles must be within 1..20, got {args.cycles}")
     print(f"machine floor: {rk4_step_us():.3f} us per RK4 step (one thread, now)")
     missed = False
     for name in args.cases.split(","):

@@ -190,10 +190,38 @@ class CylinderParams:
                 raise ParameterError(f"{name} (cushion throttle area) must be > 0, got {getattr(self, name)!r}")
         if isinstance(self.valve, bool) or self.valve not in VALVE_NAMES:
             raise ParameterError(f"valve must be one of {describe_valves()}, got {self.valve!r}")
+        self._check_ports()
         if self.valve == PORTS and self.t_open > 0:
             raise ParameterError(f"t_open (a spool's travel) is a directional valve's: the 2/2 valves (valve 4) open "
                                  f"and close a dead time after their command, give t_open = 0, got "
                                  f"{self.t_open * 1e3:g} ms")
+
+    def _check_ports(self) -> None:
+        """The independent ports' valve areas: a 2/2 valve's only, each by the law its line takes
+        (an orifice area with orifice lines, a conductance with ISO 6358 lines; the cross-over by
+        one law or the other), none larger than the bore (Ce, Cx: 1000 dm³/(s·bar))."""
+        given = [n for n in ("fe1", "fe2", "fx", "Ce1", "Ce2", "Cx") if getattr(self, n) > 0]
+        if self.valve != PORTS and given:
+            raise ParameterError(f"{given[0]} is a valve area of the 2/2 valves (valve 4), this cylinder has valve "
+                                 f"{self.valve}")
+        iso = self.C1 > 0 or self.C2 > 0
+        for n in ("fe1", "fe2"):
+            if iso and getattr(self, n) > 0:
+                raise ParameterError(f"{n} is an orifice area, the lines are ISO 6358 (C1, C2): give "
+                                     f"Ce{n[-1]} for the exhaust valve")
+        for n in ("Ce1", "Ce2"):
+            if not iso and getattr(self, n) > 0:
+                raise ParameterError(f"{n} is an ISO 6358 conductance, the lines are orifices (f1, f2): give "
+                                     f"fe{n[-1]} for the exhaust valve")
+        if self.fx > 0 and self.Cx > 0:
+            raise ParameterError("the cross-over valve takes one law: fx (an orifice area) or Cx (ISO 6358), not both")
+        for n in ("fe1", "fe2", "fx"):
+            if getattr(self, n) > self.F1:
+                raise ParameterError(f"{n} must be at most the piston area F1 ({self.F1 * 1e6:g} mm²), got "
+                                     f"{getattr(self, n) * 1e6:g} mm²")
+        for n in ("Ce1", "Ce2", "Cx"):
+            if getattr(self, n) > 1e-5:
+                raise ParameterError(f"{n} must be at most 1000 dm³/(s·bar), got {getattr(self, n) * 1e8:g}")
 
     @property
     def crossover(self) -> bool:

@@ -73,8 +73,13 @@ class Program:
         if not isinstance(self.states, tuple) or not 1 <= len(self.states) <= 8:
             raise ParameterError(f"a program has 1..8 phases (a tuple of valve states), got {self.states!r}")
         for s in self.states + (self.hold,):
+            if isinstance(s, bool) or not isinstance(s, (int, float, np.integer, np.floating)) or not np.isfinite(s):
+                raise ParameterError(f"a program state is a number (a spool position, or a port state code: "
+                                     f"plant.program.ports_program takes names), got {s!r}")
             if self.ports:
-                port_state(int(s) if float(s) == int(s) else -1, "program state")
+                if float(s) != int(s):
+                    raise ParameterError(f"a port state is a whole code 0..31, got {s!r}")
+                port_state(int(s), "program state")
             elif isinstance(s, bool) or not (isinstance(s, (int, float)) and 0.0 <= s <= 1.0):
                 raise ParameterError(f"a directional valve's program state is a spool position 0..1, got {s!r}")
         if isinstance(self.brake, bool) or not isinstance(self.brake, int) or not 0 <= self.brake < len(self.states):
@@ -208,9 +213,11 @@ TEMPLATES = {
 def template(name: str, direction: str = "extend", hold=None) -> Program:
     """A program of :data:`TEMPLATES` for a direction; ``hold`` (a state, as the template writes
     it for the extend stroke; the retract stroke mirrors it too) in place of its own."""
+    if direction not in _DIRECTIONS:
+        raise ParameterError(f"direction must be one of {_DIRECTIONS}, got {direction!r}")
     try:
         states, own, brake, _ = TEMPLATES[name]
-    except KeyError:
+    except (KeyError, TypeError):
         raise ParameterError(f"unknown program template {name!r} (known: {', '.join(TEMPLATES)})") from None
     p = ports_program("extend", states, own if hold is None else hold, brake=brake,
                       name=name if hold is None or port_state(hold) == port_state(own) else

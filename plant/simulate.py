@@ -618,6 +618,8 @@ def _valve0s(program, valve0, n) -> np.ndarray:
         program = four_two(program)
     if valve0 is None:
         return np.full(n, float(program.mirror().hold))
+    if isinstance(valve0, (bool, np.bool_)):
+        raise ParameterError(f"valve0 must be a number (a spool position or a port state code), got {valve0!r}")
     v = _numbers("valve0", valve0, 1).reshape(-1)
     if program.ports:
         from dbc.valves import port_state

@@ -136,3 +136,14 @@ def test_compare_puts_the_program_beside_both_drives(relaxed):
     assert d["cushioned"]["air_saved_percent"] == 0.0
     assert d["braking"]["air_saved_percent"] == d["air_saved_percent"]
     assert r.baseline["cushioned"]["air_supply_kg_per_cycle"] == pytest.approx(comp.cushioned["air_supply_kg_per_cycle"])
+
+
+def test_optimiser_inputs_refused_before_the_search():
+    with pytest.raises(ParameterError, match="own cross-over"):
+        optimize_air(CylinderParams(valve=4, Cx=1e-8), AirSpec(cycles=1), templates=["expand"], crossover=5e-6)
+    with pytest.raises(ParameterError, match="cross-over"):
+        optimize_air(PAPER, AirSpec(cycles=1), templates=["expand"], holds=["CE", "CCX"])
+    for args, message in ((["compare", "--valves", "2/2, 2/2"], "twice"),
+                          (["optimize", "--objective", "air", "--templates", "cutoff,CUTOFF"], "twice")):
+        p = _cli(*args, timeout=120)
+        assert p.returncode == 2 and message in p.stderr, p.stderr

@@ -181,3 +181,20 @@ def test_program_cycle_sampled_and_event_agree():
         assert a.reached and b.reached
         assert abs(a.max_impact - b.max_impact) < 2e-3
         assert b.air_supply == pytest.approx(a.air_supply, rel=5e-3)
+
+
+def test_review_refusals():
+    """What a review found silently ignored or answered by a Python exception (helper-12)."""
+    for kw, name in ((dict(valve=0, fe1=1e-6), "fe1"), (dict(valve=4, Ce1=1e-8), "Ce1"),
+                     (dict(valve=4, C1=1e-8, C2=1e-8, fe2=1e-6), "fe2"), (dict(valve=4, fx=1e-6, Cx=1e-8), "one law"),
+                     (dict(valve=4, fx=1.0), "fx"), (dict(valve=4, C1=1e-8, Ce1=1.0), "Ce1")):
+        with pytest.raises(ParameterError, match=name):
+            CylinderParams(**kw).validate()
+    with pytest.raises(ParameterError, match="direction"):
+        template("cutoff", "sideways")
+    for states, match in ((("SE", "CE"), "a number"), ((float("nan"), 9.0), "a number"),
+                          ((float("inf"), 9.0), "a number"), ((8.5, 9.0), "whole code")):
+        with pytest.raises(ParameterError, match=match):
+            Program("extend", states, 8.0, 1, True)
+    with pytest.raises(ParameterError, match="valve0"):
+        simulate_program(PORTS, template("cutoff"), [0.25, 0.364], valve0=True, controller=SampledController(1e-3))

@@ -478,21 +478,31 @@ def _template_drives(pp, variant, spec: AirSpec, bound: float):
     return [((pe, pr), c) for c in cands], None
 
 
-def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=None, crossover: float = 0.0,
+def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=None, crossover: float | None = 0.0,
                  holds=None, progress=None, comparison=None) -> AirResult:
     """The drive on independent ports (``params`` with valve 4; another valve: the same cylinder
     with 2/2 valves of its lines' areas) that takes the least supply air per cycle under
     ``spec``'s constraints, among ``templates`` (default: every template the valves allow; the
-    cross-over ones with ``crossover`` [m²] > 0 or the cylinder's own cross-over valve)."""
+    cross-over ones with ``crossover`` [m²] > 0 or the cylinder's own cross-over valve; None: the
+    valves without a cross-over, whatever the cylinder has).  A directional valve's cylinder is
+    taken with 2/2 valves of its lines' areas and no spool travel (t_open 0)."""
     spec = spec.validate()
     params.validate()
-    pp = params if params.valve == 4 else params.replace(valve=4, t_open=0.0)
-    if crossover:
+    pp = params if params.valve == 4 else params.replace(valve=4, t_open=0.0)   # (a 2/2 valve has no spool)
+    if crossover is None:             # no cross-over valve: the topology without one
+        pp = pp.replace(fx=0.0, Cx=0.0)
+    elif crossover:
+        if pp.crossover:
+            raise ParameterError("crossover: the cylinder has its own cross-over valve (fx or Cx); give one or the other")
         pp = pp.replace(fx=float(crossover))
     pp = pp.validate()
-    names = list(templates) if templates else default_templates(pp)
-    for t in names:
-        template(t).check_cylinder(pp)           # unknown, or a cross-over without the valve: by name
+    names = list(dict.fromkeys(templates)) if templates else default_templates(pp)
+    if holds is not None:
+        holds = list(dict.fromkeys(port_name(port_state(h, "hold")) for h in holds))
+    for t in names:                  # unknown, or a cross-over without the valve: by name, before any work
+        for he, hr in (HOLD_PAIRS if holds is None else [(a, b) for a in holds for b in holds]):
+            template(t, "extend", he).check_cylinder(pp)
+            template(t, "retract", hr).check_cylinder(pp)
     base = _baseline(params, spec, comparison)
     bound = spec.max_cycle_time or CYCLE_TIME_FACTOR * base["cushioned"]["cycle_time_s"]
     # a stroke longer than the whole cycle's bound cannot be part of a feasible cycle: stalled

@@ -91,9 +91,11 @@ def compare(params: CylinderParams, *, cycles: int = 3, dwell: float = 0.3, scan
     return Comparison(params, fa, fb, saved, (a, b))
 
 
-#: the valve topologies ``compare --valves`` takes: name -> (what it is, the cross-over area [m²])
-TOPOLOGIES = {"2/2": ("four 2/2 valves, one a chamber and reservoir", 0.0),
-              "2/2-crossover": ("four 2/2 valves and a cross-over 2/2 valve of the supply line's area", None)}
+#: the valve topologies ``compare --valves`` takes: name -> (what it is, the cross-over area [m²]:
+#: None none, 0 the cylinder's own, else the supply line's area ``"f1"``)
+TOPOLOGIES = {"2/2": ("four 2/2 valves, one a chamber and reservoir, no cross-over", None),
+              "2/2-crossover": ("four 2/2 valves and a cross-over 2/2 valve (the cylinder's, else of the supply "
+                                "line's area)", "f1")}
 
 
 def air_optimal(comp: Comparison, valves, spec=None, *, templates=None, holds=None) -> dict:
@@ -108,7 +110,8 @@ def air_optimal(comp: Comparison, valves, spec=None, *, templates=None, holds=No
             raise ValueError(f"unknown valve topology {name!r} (known: {', '.join(TOPOLOGIES)})")
     for name in valves:
         cross = TOPOLOGIES[name][1]
-        cross = comp.params.f1 if cross is None else cross
+        if cross == "f1":
+            cross = 0.0 if comp.params.crossover else comp.params.f1
         r = optimize_air(comp.params, spec, templates=templates, holds=holds, crossover=cross, comparison=comp)
         comp.results[name] = r
         if r.best is None:

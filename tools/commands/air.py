@@ -30,9 +30,11 @@ def _spec(args):
 def _names(text, what, known=None):
     if text is None:
         return None
-    names = [t.strip() for t in text.split(",") if t.strip()]
+    names = [t.strip().lower() if known is not None else t.strip() for t in text.split(",") if t.strip()]
     if not names:
         raise ParameterError(f"{what} must name at least one, got {text!r}")
+    if len(set(n.upper() for n in names)) != len(names):
+        raise ParameterError(f"{what} names one twice: {text!r}")
     if known is not None:
         bad = [t for t in names if t not in known]
         if bad:
@@ -67,11 +69,11 @@ def do_air(args) -> int:
         plot_air_front(r, args.plot)
     if args.json:
         print_json(r.as_dict(), "optimize-air")
-        return 0
-    _print(r)
-    if args.plot:
-        print(f"plot written to {args.plot}")
-    return 0 if r.best is not None else 1
+    else:
+        _print(r)
+        if args.plot:
+            print(f"plot written to {args.plot}")
+    return 0 if r.best is not None else 1        # (exit status 1: no program meets the constraints)
 
 
 def _print(r) -> None:

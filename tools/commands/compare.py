@@ -100,6 +100,8 @@ def _valves(text):
     from tools.compare import TOPOLOGIES
     names = [t.strip() for t in text.split(",") if t.strip()]
     bad = [t for t in names if t not in TOPOLOGIES]
+    if len(set(names)) != len(names):
+        raise ParameterError(f"--valves names a topology twice: {text!r}")
     if not names or bad:
         raise ParameterError(f"--valves must be a comma list of {', '.join(TOPOLOGIES)}, got {text!r}")
     return names
