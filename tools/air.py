@@ -5,9 +5,10 @@ coordinates.  For a program template on the independent ports (``valve`` 4) the 
 chooses the coordinates that minimise the supply air per cycle subject to:
 
 * every stroke arrives, and every impact on either stop stays at or below ``max_impact``;
-* the end position is held through the dwell: the piston does not leave its stop (travel back
-  at most :data:`HELD_TRAVEL`) and at the end of the dwell the air presses it there with at
-  least ``hold_margin`` (default 20 % of the load, at least 100 N);
+* the end position is held through the dwell: at its end the piston is on its stop (within
+  :data:`HELD_TRAVEL`) and the air presses it there with at least ``hold_margin`` (default 20 %
+  of the load, at least 100 N); a bounce off the stop after the arrival comes back as an impact,
+  which the impact limit bounds;
 * the cycle (both strokes and both dwells) takes at most ``max_cycle_time`` (default
   :data:`CYCLE_TIME_FACTOR` times the cushioned drive's on the same cylinder and dwell);
 * robust to the controller's scan: as the tables are (tools.table), each stroke is run with its
@@ -42,7 +43,7 @@ from plant.program import Program, mirror_state, simulate_program, simulate_prog
 __all__ = ["AirSpec", "Drive", "Candidate", "AirResult", "optimize_air", "evaluate", "drive_figures",
            "HELD_TRAVEL", "CYCLE_TIME_FACTOR"]
 
-#: a piston that travels back from its stop by more than this during the dwell is not held [m]
+#: a piston further than this from its stop at the end of the dwell is not held [m]
 HELD_TRAVEL = 0.1e-3
 #: the default cycle-time bound over the cushioned drive's cycle
 CYCLE_TIME_FACTOR = 1.15
@@ -64,7 +65,7 @@ class AirSpec:
     resolution: float = 2e-5                   #: of the bisected coordinate [m]
     grid: int = 10                             #: the search grid's density (10: SEARCH's points; 5 half)
     keep: int = 8                              #: candidates a direction keeps for the pairs
-    held_travel: float = HELD_TRAVEL           #: the end position is held: travel back at most this [m]
+    held_travel: float = HELD_TRAVEL           #: held: at the dwell's end at most this off the stop [m]
 
     def validate(self) -> "AirSpec":
         checks = (("cycles", 1, 20), ("dwell", 0.0, 60.0), ("scan_period", 1e-5, 0.1), ("latency", 0.0, 0.1),
@@ -153,9 +154,10 @@ def _chain(params, pe, Ce, pr, Cr, spec: AirSpec, deltas=None) -> list[dict]:
         if deltas is not None:
             C = _shift(prog, C, deltas[i], params)
         b = _stroke(params, prog, C, y, spec.dwell, spec)
+        stop = params.x_end if prog.direction == "extend" else params.x_start
         out.append({"reached": b.reached, "impact": np.where(np.isnan(b.max_impact), np.inf, b.max_impact),
                     "air": b.air[:, 0], "window": b.window, "press": _press(b.y_end, params, prog.direction),
-                    "back": b.travel_back, "vmax": b.max_speed, "time": b.stroke_time})
+                    "back": np.abs(b.y_end[:, 4] - stop), "vmax": b.max_speed, "time": b.stroke_time})
         y = b.y_end.copy()
     return out
 
@@ -170,7 +172,7 @@ class Candidate:
     cycle_time: float
     max_impact: float
     hold_margin: float
-    travel_back: float
+    off_stop: float                          #: the furthest from its stop at a dwell's end [m]
     arrived: bool
     binds: list = field(default_factory=list)
 
