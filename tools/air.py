@@ -37,6 +37,7 @@ import numpy as np
 
 from dbc.errors import ParameterError
 from plant import CylinderParams, SampledController, Solver, StrokeOptions, initial_state
+from plant.layout import P1, P2, X
 from dbc.valves import port_name, port_state
 from plant.program import Program, mirror_state, simulate_program, simulate_program_cycle, template
 
@@ -129,7 +130,7 @@ def _litres(kg, params: CylinderParams) -> float:
 
 def _press(y, params: CylinderParams, direction: str) -> np.ndarray:
     """The force the air presses the piston onto its stop with [N] (states y, (n, NSTATE))."""
-    f = y[:, 0] * params.F1 - y[:, 2] * params.F2 - params.P
+    f = y[:, P1] * params.F1 - y[:, P2] * params.F2 - params.P
     return f if direction == "extend" else -f
 
 
@@ -157,7 +158,7 @@ def _chain(params, pe, Ce, pr, Cr, spec: AirSpec, deltas=None) -> list[dict]:
         stop = params.x_end if prog.direction == "extend" else params.x_start
         out.append({"reached": b.reached, "impact": np.where(np.isnan(b.max_impact), np.inf, b.max_impact),
                     "air": b.air[:, 0], "window": b.window, "press": _press(b.y_end, params, prog.direction),
-                    "back": np.abs(b.y_end[:, 4] - stop), "vmax": b.max_speed, "time": b.stroke_time})
+                    "back": np.abs(b.y_end[:, X] - stop), "vmax": b.max_speed, "time": b.stroke_time})
         y = b.y_end.copy()
     return out
 
@@ -440,7 +441,8 @@ def _baseline(params: CylinderParams, spec: AirSpec, c=None) -> dict:
 
 def _after(params, program, C, y0, spec: AirSpec) -> np.ndarray:
     """The state a stroke (one row of C) and its dwell leave."""
-    return _stroke(params, program, C[None, :], y0, spec.dwell, spec).y_end[0].copy()
+    (y,) = _stroke(params, program, C[None, :], y0, spec.dwell, spec).y_end
+    return y.copy()
 
 
 #: the holding states the optimiser tries (written for the extend stroke's end, mirrored for the
