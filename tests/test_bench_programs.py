@@ -253,3 +253,12 @@ def test_the_controllers_mirror_of_a_state_is_the_simulators():
     from dbc.valves import port_mirror
     from plant.program import mirror_state
     assert [port_mirror(c) for c in range(32)] == [mirror_state(c) for c in range(32)]
+
+
+def test_the_report_names_the_program_and_its_coordinates():
+    """A program's bench says which program ran and every coordinate it switched at (a review
+    found only its last coordinate in the report)."""
+    from tools.bench import Scenario, resolve_coordinates
+    sc = Scenario(params={"valve": "2/2"}, program="cutoff", extend=(0.25, 0.3644), retract=(0.08, 0.03))
+    _, how = resolve_coordinates(sc)
+    assert "program cutoff" in how and "250, 364.4 mm" in how and "80, 30 mm" in how

@@ -248,6 +248,10 @@ def resolve_coordinates(sc: Scenario) -> tuple[Scenario, str]:
     if sc.flash_dir:
         return sc, "from the controller's flashed table"
     if sc.extend is not None and sc.retract is not None:
+        if sc.programs is not None:   # the program and every coordinate it switches at, named
+            mm = (lambda v: ", ".join(f"{x * 1e3:g}" for x in v))
+            return sc, (f"as given, program {sc.program}: extend {mm(sc.extend)} mm, retract {mm(sc.retract)} mm "
+                        f"(x1 below: where its braking phase starts)")
         return sc, "as given"
     if sc.programs is not None:
         raise ParameterError(f"program {sc.program!r}: its coordinates must be given (extend, retract)")
