@@ -147,3 +147,12 @@ def test_optimiser_inputs_refused_before_the_search():
                           (["optimize", "--objective", "air", "--templates", "cutoff,CUTOFF"], "twice")):
         p = _cli(*args, timeout=120)
         assert p.returncode == 2 and message in p.stderr, p.stderr
+
+
+def test_the_trade_off_plot(relaxed, tmp_path):
+    """--plot: the trade-off with both baselines and the chosen drive drawn (a file matplotlib wrote)."""
+    from tools.plotting import plot_air_front
+    _, r, _ = relaxed
+    out = tmp_path / "front.png"
+    plot_air_front(r, str(out))
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
