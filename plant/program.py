@@ -34,6 +34,7 @@ import numpy as np
 from dbc.errors import ParameterError
 from dbc.valves import PORT_BITS, PORTS, port_name, port_state
 
+from .layout import _L, _X01
 from .params import CylinderParams
 
 __all__ = ["Program", "four_two", "ports_program", "template", "TEMPLATES", "simulate_program",
@@ -123,22 +124,31 @@ class Program:
                                  "cylinder one (fx or Cx > 0)")
 
     # -- the kernels' control map ----------------------------------------------------------------
-    def coordinates(self, Q: np.ndarray, coords) -> np.ndarray:
-        """(n, ncoords) coordinates checked against the strokes of the parameter rows Q: each
-        within the stroke, in the order of travel; ParameterError naming the first bad one."""
-        n = Q.shape[0]
+    def rows(self, coords, n=None) -> np.ndarray:
+        """Coordinates [m] as rows (k, ncoords): one row, or one a stroke (a flat list is one row,
+        unless the program takes one coordinate: then one a stroke); ``n``: the strokes there
+        are (k must be 1 or n).  ParameterError naming what is wrong."""
         try:
             C = np.asarray(coords, dtype=np.float64)
         except (TypeError, ValueError):
             raise ParameterError(f"program coordinates must be numbers [m], got {coords!r}") from None
+        if C.ndim == 0:
+            C = C.reshape(1, 1)
         if C.ndim == 1:
             C = C[None, :] if self.ncoords != 1 or C.size == 1 else C[:, None]
-        if C.ndim != 2 or C.shape[1] != self.ncoords or C.shape[0] not in (1, n):
+        if C.ndim != 2 or C.shape[1] != self.ncoords or (n is not None and C.shape[0] not in (1, n)):
+            each = "" if n is None else f", or one for each of the {n} strokes"
             raise ParameterError(f"program {self.name or self.describe()!r} takes {self.ncoords} coordinates a stroke "
-                                 f"(one row, or one for each of the {n} strokes), got shape {np.shape(coords)}")
-        C = np.ascontiguousarray(np.broadcast_to(C, (n, self.ncoords)))
-        lo = Q[:, 10]
-        hi = Q[:, 12] - Q[:, 10]
+                                 f"(one row{each}), got shape {np.shape(coords)}")
+        return C
+
+    def coordinates(self, Q: np.ndarray, coords) -> np.ndarray:
+        """(n, ncoords) coordinates checked against the strokes of the parameter rows Q: each
+        within the stroke, in the order of travel; ParameterError naming the first bad one."""
+        n = Q.shape[0]
+        C = np.ascontiguousarray(np.broadcast_to(self.rows(coords, n), (n, self.ncoords)))
+        lo = Q[:, _X01]
+        hi = Q[:, _L] - Q[:, _X01]
         tol = 1e-12
         for j in range(self.ncoords):
             c = C[:, j]
@@ -163,10 +173,10 @@ class Program:
         the number of phases and region r holds the piston with r surfaces at or below it."""
         n, k = Q.shape[0], len(self.states)
         if self.direction == "extend":
-            surf = np.concatenate([C, (Q[:, 12] - Q[:, 10])[:, None]], axis=1)
+            surf = np.concatenate([C, (Q[:, _L] - Q[:, _X01])[:, None]], axis=1)
             ymap = np.array(self.states + (self.hold,), dtype=np.float64)
             return np.ascontiguousarray(surf), ymap, k, self.brake, 1.0
-        surf = np.concatenate([Q[:, 10][:, None], C[:, ::-1]], axis=1)
+        surf = np.concatenate([Q[:, _X01][:, None], C[:, ::-1]], axis=1)
         ymap = np.array((self.hold,) + self.states[::-1], dtype=np.float64)
         return np.ascontiguousarray(surf.reshape(n, k)), ymap, 0, k - self.brake, -1.0
 

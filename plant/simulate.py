@@ -331,16 +331,17 @@ def _switching(direction: str, params_rows: np.ndarray, x1: np.ndarray, x2: np.n
     return surf, ymap, term, brake, dsign, dsign
 
 
-def _sampled_maps(program=None):
-    """Valve signal per region, terminal and braking region, for both directions (extend, retract),
-    as :func:`plant._kernels.cycle_sampled` takes them: ``program`` (default the 4/2's) for its
-    direction, its mirror for the other."""
-    from .program import four_two
-    program = four_two("extend") if program is None else program
-    pair = (program, program.mirror()) if program.direction == "extend" else (program.mirror(), program)
-    maps = [p.maps(np.zeros((1, NQ)), np.zeros((1, p.ncoords))) for p in pair]
+def _sampled_maps(extend, retract):
+    """Valve signal per region, terminal and braking region, for both directions' programs
+    (extend, retract), as :func:`plant._kernels.cycle_sampled` takes them."""
+    maps = [p.maps(np.zeros((1, NQ)), np.zeros((1, p.ncoords))) for p in (extend, retract)]
     return (np.array([m[1] for m in maps], dtype=np.float64), np.array([m[2] for m in maps], dtype=np.int64),
             np.array([m[3] for m in maps], dtype=np.int64))
+
+
+def _pair(program):
+    """(extend, retract) programs: ``program`` for its direction, its mirror for the other."""
+    return (program, program.mirror()) if program.direction == "extend" else (program.mirror(), program)
 
 
 def _as_param_list(params) -> list:
@@ -463,14 +464,7 @@ def _simulate_program(params, program, coords, *, solver: Solver, options: Strok
     for p in {p: p for p in plist}.values():
         p.validate()
         program.check_cylinder(p)
-    C = _numbers("coords", coords, 2)
-    if C.ndim == 0:
-        C = C.reshape(1, 1)
-    if C.ndim == 1:
-        C = C[None, :] if program.ncoords != 1 or C.size == 1 else C[:, None]
-    if C.shape[-1] != program.ncoords:
-        raise ParameterError(f"program {program.name or program.describe()!r} takes {program.ncoords} coordinates a "
-                             f"stroke, got shape {np.shape(coords)}")
+    C = program.rows(_numbers("coords", coords, 2))
     if program.ncoords:
         first, last = C[:, 0], C[:, -1]
     else:             # one phase to the stop: no coordinate (the stop stands in for the checks)
@@ -547,7 +541,7 @@ def _fixed_chunk(driver, part, batch, how, controller, out, first_params) -> Non
         d = DIRECTIONS.index(maps.direction)
         surf2 = np.zeros((yw.shape[0], 2, surf.shape[1]))
         surf2[:, d] = surf[part]
-        ym2, term2, brake2 = _sampled_maps(maps.program)
+        ym2, term2, brake2 = _sampled_maps(*_pair(maps.program))
         K.batch_sampled(yw, Q[part], surf2, ym2, term2, brake2, d, opt[part],
                         controller.period, controller.delay, controller.position_resolution,
                         v0[part].copy(), solver.h, solver.t_max, tab.A, tab.b, met, yw,
@@ -1010,11 +1004,7 @@ def _run_sampled(params, y, strokes, dwell_scans, controller, valve0, solver: So
         d = DIRECTIONS.index(pr.direction)
         surf2[0, d] = pr.maps(Q, pr.coordinates(Q, c))[0][0]
         maps2[d] = pr
-    pair = [maps2.get(0) or maps2[1].mirror(), maps2.get(1) or maps2[0].mirror()]
-    mp = [pr.maps(Q, np.zeros((1, pr.ncoords))) for pr in pair]
-    ymap = np.array([m[1] for m in mp])
-    term = np.array([m[2] for m in mp], dtype=np.int64)
-    brake = np.array([m[3] for m in mp], dtype=np.int64)
+    ymap, term, brake = _sampled_maps(maps2.get(0) or maps2[1].mirror(), maps2.get(1) or maps2[0].mirror())
     ns = len(plan)
     met = np.zeros((ns, K.NMET))
     y0s = np.zeros((ns, NSTATE))

@@ -15,7 +15,7 @@ chooses the coordinates that minimise the supply air per cycle subject to:
   switchings on time and late by the fractions of :data:`LATENESS` of one scan plus the latency
   (each coordinate moved along the travel by the stroke's top speed times that), from rest and
   from the state the cycle leaves; the constraints hold in all of them, the air and the cycle
-  time are the worst of them.
+  time are the worst of them.  Four points of the window: a sample, not a bound over it.
 
 How: a grid over each template's coordinates (:data:`SEARCH`: finer near the stop, where the
 knife edge is), sieved on time, what passes run late too; finer grids around the best robust
@@ -504,7 +504,7 @@ def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=No
     if holds is not None:
         holds = list(dict.fromkeys(port_name(port_state(h, "hold")) for h in holds))
     for t in names:                  # unknown, or a cross-over without the valve: by name, before any work
-        for he, hr in (HOLD_PAIRS if holds is None else [(a, b) for a in holds for b in holds]):
+        for he, hr in _hold_pairs(holds):
             template(t, "extend", he).check_cylinder(pp)
             template(t, "retract", hr).check_cylinder(pp)
     base = _baseline(params, spec, comparison)
@@ -544,8 +544,12 @@ def default_templates(params: CylinderParams) -> list:
 def _variants(names, holds):
     """(template, extend hold, retract hold) to try: each template with each pair of ``holds``
     (the retract's written as for the extend stroke and mirrored; default :data:`HOLD_PAIRS`)."""
-    pairs = HOLD_PAIRS if holds is None else [(a, b) for a in holds for b in holds]
-    return [(t, a, b) for t in names for a, b in pairs]
+    return [(t, a, b) for t in names for a, b in _hold_pairs(holds)]
+
+
+def _hold_pairs(holds) -> list:
+    """(extend, retract) holds: every pair of ``holds``, or :data:`HOLD_PAIRS`."""
+    return list(HOLD_PAIRS) if holds is None else [(a, b) for a in holds for b in holds]
 
 
 def _worst_binding(cands) -> str:
