@@ -20,6 +20,7 @@ import math
 from dataclasses import dataclass
 
 from dbc.errors import ParameterError
+from dbc.valves import PORTS
 
 __all__ = ["Compensation", "predict_crossing", "energises", "NO_CROSSING"]
 
@@ -65,7 +66,8 @@ class Compensation:
     latency: from the scan to the plant applying the frame [s] (the bus; 0 in lockstep, where
     the frame's period starts at the scan); tau_on / tau_off: the valve's dead times for an
     edge that energises / de-energises a solenoid [s] (the data sheet's response times);
-    valve_type: as ``plant.valve`` numbers them (0: 4/2).
+    valve_type: as ``plant.valve`` numbers them (0: 4/2; 4: the independent ports, whose
+    switching program's every coordinate is predicted).
     """
 
     latency: float = 0.0
@@ -78,10 +80,21 @@ class Compensation:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and 0 <= v <= 0.2):
                 raise ParameterError(f"compensation {name} must be within 0..200 ms, got {v!r} s")
-        if self.valve_type not in (0, 1, 2, 3):
-            raise ParameterError(f"compensation valve type must be 0..3, got {self.valve_type!r}")
+        if self.valve_type not in (0, 1, 2, 3, PORTS):
+            raise ParameterError(f"compensation valve type must be 0..{PORTS}, got {self.valve_type!r}")
         return self
 
     def lead(self, current: float, target: float) -> float:
-        """How long before the spool should move the edge must be sent [s]."""
+        """How long before the spool should move the edge must be sent [s].  On the independent
+        ports (valve type 4, ``current``/``target`` state codes): the slowest valve the transition
+        moves, ``tau_on`` for those it opens, ``tau_off`` for those it closes
+        (``plant._sampled._port_lead``, the same expression)."""
+        if self.valve_type == PORTS:
+            a, b = int(current), int(target)
+            tau = 0.0
+            if (b & ~a) != 0:
+                tau = self.tau_on
+            if (a & ~b) != 0 and self.tau_off > tau:
+                tau = self.tau_off
+            return self.latency + tau
         return self.latency + (self.tau_on if energises(current, target, self.valve_type) else self.tau_off)

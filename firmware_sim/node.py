@@ -265,13 +265,13 @@ class ControllerNode:
         self.io.learner = learner
         self.learn_start_auto = s.learn_start_auto
         self.io.compensating = compensation is not None
-        if s.plans is not None and (s.flash_dir or learner is not None or compensation is not None):
-            raise ParameterError("a switching program runs with its own coordinates, without a table, learning or "
-                                 "compensation (those are the 4/2's)")
+        if s.plans is not None and (s.flash_dir or learner is not None):
+            raise ParameterError("a switching program runs with its own coordinates, without a table or learning "
+                                 "(those are the 4/2's)")
         self.program = ControlProgram(coordinates.validate() if coordinates is not None else None,
                                       dwell_scans=s.dwell_scans, compensation=compensation,
                                       period=config.period, learner=learner, plans=s.plans,
-                                      rescue=compensation is not None or learner is not None,
+                                      rescue=s.plans is None and (compensation is not None or learner is not None),
                                       seq_interval=None if config.clock == "lockstep" else cycle_time("PlantKinematics"))
         if s.flash_dir is None and learner is not None:
             self.io.on_housekeeping = self._payload_only   # a payload mass selects what is learned for it
@@ -712,10 +712,8 @@ def _plans_from_args(args) -> dict | None:
     if valve != PORTS:
         raise ParameterError(f"--program {label!r} is made of independent-port states: it runs on --valve 2/2, this "
                              f"controller drives a {args.valve} valve")
-    for opt in ("compensate", "learn"):
-        if getattr(args, opt):
-            raise ParameterError(f"--{opt} runs the 4/2 program only (its two crossings): not with --program "
-                                 f"{label!r}")
+    if args.learn:
+        raise ParameterError(f"--learn runs the 4/2 program only (its two crossings): not with --program {label!r}")
     if args.flash:
         raise ParameterError(f"--flash: a table holds the 4/2's coordinates (tables of switching programs are not "
                              f"built yet): not with --program {label!r}")

@@ -24,7 +24,7 @@ from enum import IntEnum
 
 from dbc.errors import ParameterError
 from dbc.face import modulus as _modulus
-from dbc.valves import port_mirror, port_name, port_state
+from dbc.valves import PORTS, port_mirror, port_name, port_state
 
 from .compensation import Compensation, predict_crossing
 
@@ -260,6 +260,7 @@ class ControlProgram:
     #: braking start into a hard impact; on with compensation or learning
     rescue: bool = False
     _rescued: bool = field(default=False, repr=False)
+    _step_out: int = field(default=0, repr=False)   #: the program phase of the output (compensating)
     _moving: bool = field(default=False, repr=False)
     _still: int = field(default=0, repr=False)
     _v_prev: float = field(default=math.nan, repr=False)
@@ -271,9 +272,11 @@ class ControlProgram:
 
     def __post_init__(self):
         if self.plans is not None:
-            if self.compensation is not None or self.learner is not None or self.rescue:
-                raise ParameterError("compensation, learning and the rescue run the 4/2 program only (its two "
-                                     "crossings)")
+            if self.learner is not None or self.rescue:
+                raise ParameterError("learning and the rescue run the 4/2 program only (its two crossings)")
+            if self.compensation is not None and self.compensation.valve_type != PORTS:
+                raise ParameterError(f"a switching program runs on the independent ports: its compensation takes "
+                                     f"valve type {PORTS}, got {self.compensation.valve_type}")
             # at power-up the cylinder rests retracted, held as the retract stroke's program holds it
             self.hold_valve = self.plans[Direction.RETRACT].hold
         elif self.coordinates is None:
@@ -308,6 +311,7 @@ class ControlProgram:
         """A stroke begins: by a command (from rest) or when a cycle's dwell is over."""
         self._rescued = self._moving = False
         self._still = 0
+        self._step_out = 0
         if self.learner is not None and self.direction != Direction.NONE:
             self.learner.begin(self.direction, from_rest)
 
@@ -430,13 +434,41 @@ class ControlProgram:
     def _run_plan(self, plan: PhasePlan, d: Direction, image: InputImage) -> OutputImage:
         """A switching program's scan: the phase of the position, or the hold after the arrival
         (plant._sampled.cycle_sampled's regions, decision for decision)."""
+        edge = 0.0
         if self._arrived:
             y, phase, i = plan.hold, Phase.POSITIONING, len(plan.states)
         else:
-            i = plan.phase_at(image.position)
+            if self.compensation is None:
+                i = plan.phase_at(image.position)
+            else:
+                i, edge = self._compensated_plan(plan, image)
+                self._step_out = i
             y, phase = plan.states[i], Phase.ACCELERATION if i < plan.brake else Phase.BRAKING
+        if y == self.hold_valve:
+            edge = 0.0
         self.hold_valve = y
-        return OutputImage(y, d, phase, ports=True, step=i)
+        return OutputImage(y, d, phase, ports=True, step=i, edge=edge)
+
+    def _compensated_plan(self, plan: PhasePlan, image: InputImage) -> tuple[int, float]:
+        """The phase a compensating controller decides for the coming scan of a switching program
+        and its edge: each coordinate's crossing predicted and its edge placed the transition's
+        lead earlier; of the transitions due within the scan (a prefix of the coordinates), the
+        first still ahead of the output whose edge is not late yet is sent, else the last at its
+        edge (at once if late).  ``plant._sampled._compensated_ports``, decision for decision."""
+        comp = self.compensation
+        ds = 1.0 if plan.direction == Direction.EXTEND else -1.0
+        last, e_last = -1, 0.0
+        for j, c in enumerate(plan.coords):
+            lead = comp.lead(plan.states[j], plan.states[j + 1])
+            e = predict_crossing(image.position, image.velocity, self._accel, c, ds, lead + self.period) - lead
+            if not e < self.period:
+                break
+            if last >= 0 and e_last > 0.0 and self._step_out <= last:
+                return last + 1, e_last
+            last, e_last = j, e
+        if last < 0:
+            return 0, 0.0
+        return last + 1, max(0.0, e_last)
 
 
 def _as_coordinates(d: Direction, x1: float, x2: float, c: Coordinates) -> Coordinates:

@@ -14,8 +14,10 @@ as the plant node does.
 With ``comp[0]`` on, the controller compensates as ``firmware_sim.program`` does with a
 ``Compensation(latency=comp[1], tau_on=comp[2], tau_off=comp[3], valve_type=comp[4])``: it reads
 x and v at the wire's resolution, predicts each coordinate's crossing and sends a timestamped
-edge (whole microseconds) that the plant applies ``delay`` + edge after the scan; a turn-back or
-a stall in braking is rescued (driven on to the cap, :func:`_rescue`).
+edge (whole microseconds) that the plant applies ``delay`` + edge after the scan; a 4/2 stroke's
+turn-back or stall in braking is rescued (driven on to the cap, :func:`_rescue`).  On the
+independent ports (valve type 4) every coordinate of the switching program is predicted so
+(:func:`_compensated_ports`); a program has no rescue (its phases say what follows a stall).
 
 Private: :mod:`plant.simulate` is the public face (plant._kernels names the drivers).
 """
@@ -27,6 +29,7 @@ import numpy as np
 from numba import njit, prange
 
 from dbc import face as _face
+from dbc.valves import PORTS as _PORTS
 
 from . import valve as VALVE
 from ._track import new_track, record, region_of
@@ -105,6 +108,49 @@ def _compensated(comp, d, SURF, YMAP, BRAKE, TERM, xs, vq, a, period, yout):
     if e1 < period:
         return BRAKE[d], max(0.0, e1)
     return acc_r, 0.0
+
+
+@njit(cache=True, error_model="numpy")
+def _port_lead(comp, cur, target):
+    """The lead of an independent-port transition (``firmware_sim.compensation``): the latency and
+    the slowest of the valves it moves (``tau_on`` for those it opens, ``tau_off`` for those it
+    closes), so that the last valve of the transition moves at the coordinate."""
+    a = int(cur)
+    b = int(target)
+    tau = 0.0
+    if (b & ~a) != 0:
+        tau = comp[2]
+    if (a & ~b) != 0 and comp[3] > tau:
+        tau = comp[3]
+    return comp[1] + tau
+
+
+@njit(cache=True, error_model="numpy")
+def _compensated_ports(comp, d, SURF, YMAP, xs, vq, a, period, iout):
+    """The phase (in the order of travel) a compensating controller decides for the coming scan
+    of a switching program on the independent ports, and its edge [s]
+    (``firmware_sim.program.ControlProgram._compensated_plan``): each coordinate's crossing
+    predicted, the transitions due within the scan (a prefix of the coordinates); of two or more
+    due, the first still ahead of the output ``iout`` whose edge is not late yet is sent, else
+    the last at its edge (at once if late)."""
+    k = SURF.shape[1]
+    ds = 1.0 if d == 0 else -1.0
+    last, e_last = -1, 0.0
+    for j in range(k - 1):
+        if d == 0:
+            c, ya, yb = SURF[d, j], YMAP[d, j], YMAP[d, j + 1]
+        else:
+            c, ya, yb = SURF[d, k - 1 - j], YMAP[d, k - j], YMAP[d, k - 1 - j]
+        lead = _port_lead(comp, ya, yb)
+        e = predict_crossing(xs, vq, a, c, ds, lead + period) - lead
+        if not e < period:
+            break
+        if last >= 0 and e_last > 0.0 and iout <= last:
+            return last + 1, e_last
+        last, e_last = j, e
+    if last < 0:
+        return 0, 0.0
+    return last + 1, max(0.0, e_last)
 
 
 #: the kinematics frame's resolution and range, from the DBC (frozen into the compiled kernels:
@@ -281,10 +327,12 @@ def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, h
         rem = 0.0
     ring, ring_r, ring_s, ring_e, bp_rel, bp_Y, bp_brk = _pipeline(nd)
     compensating = comp[0] > 0.0
+    ports = comp[4] == _PORTS   # a switching program on the independent ports
     # the controller: the last velocity it read, its acceleration estimate, its last output (its
     # hold_valve), the rescue's state
     v_prev, accel, yout = np.nan, 0.0, valve0
     rescued, moving, still = False, False, 0
+    iout = 0                  # the phase of its output (a program on the ports, compensating)
     # an edge of the scan before that falls into this period: (when, to what, braking)
     spill, spill_rel, spill_Y, spill_brk = False, 0.0, 0.0, False
     Ycur = valve0
@@ -328,16 +376,20 @@ def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, h
                 t_start, k_start, t_brake, x_brake = t, k, -1.0, np.nan
                 arrived, reached, hit, vfinal = False, False, False, np.nan
                 rescued, moving, still = False, False, 0
+                iout = 0
         last = s + 1 >= nstrokes
         if last and reached and t >= t_arr + hold - 1e-12:
             break                 # the last stroke is followed for ``hold`` after its arrival
         if t - t_start >= t_max - 1e-12:
             break
         edge = 0.0
-        if compensating and not arrived and not rescued:
+        if compensating and not ports and not arrived and not rescued:
             rescued, moving, still = _rescue(dsign * vq, moving, still, yout == YMAP[d, BRAKE[d]], period)
         if arrived or rescued:
             r = TERM[d]
+        elif compensating and ports:
+            iout, edge = _compensated_ports(comp, d, SURF, YMAP, xs, vq, accel, period, iout)
+            r = iout if d == 0 else SURF.shape[1] - iout
         elif compensating:
             r, edge = _compensated(comp, d, SURF, YMAP, BRAKE, TERM, xs, vq, accel, period, yout)
         else:

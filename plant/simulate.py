@@ -447,11 +447,12 @@ def _first_last(program, C, plist):
 
 
 def _check_compensation(controller, program) -> None:
-    """The compensating controller predicts the 4/2's two crossings; a program of other phases
-    runs under the plain scan-by-scan controller."""
-    if controller is not None and controller.compensate and (program.ports or program.ncoords != 2):
-        raise ParameterError(f"compensate: the compensating controller runs the 4/2 program only (its two "
-                             f"crossings); program {program.name or program.describe()!r} runs with compensate=False")
+    """The compensating controller predicts every crossing of a program on the independent ports,
+    and the two of a directional valve's three-phase program (the 4/2's)."""
+    if controller is not None and controller.compensate and not program.ports and program.ncoords != 2:
+        raise ParameterError(f"compensate: on a directional valve the compensating controller runs the 4/2's three "
+                             f"phases (its two crossings); program {program.name or program.describe()!r} runs with "
+                             "compensate=False")
 
 
 def _simulate_program(params, program, coords, *, solver: Solver, options: StrokeOptions, y0, controller, valve0,

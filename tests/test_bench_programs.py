@@ -134,7 +134,6 @@ PROG = dict(params={"valve": "2/2"}, program="cutoff", extend=EXT, retract=RET)
     (dict(params={}), "independent-port states: it runs on valve 2/2"),
     (dict(params={"valve": "5/3-closed"}), "independent-port states: it runs on valve 2/2"),
     (dict(program="crossover", extend=(0.01, 0.25, 0.3644), retract=(0.39, 0.08, 0.03)), "cross-over"),
-    (dict(compensate=True), "compensate runs the 4/2 program only"),
     (dict(learn=True), "learn runs the 4/2 program only"),
     (dict(flash_dir="."), "tables of switching programs are not built yet"),
     (dict(extend=(0.25,)), "takes 2 extend coordinate"),
@@ -165,8 +164,6 @@ def _controller(argv):
      "it runs on --valve 2/2, this controller drives a 4/2 valve"),
     (["--valve", "2/2"], "--valve 2/2 .* give --program"),
     (["--valve", "2/2", "--program", "cutoff"], "a template's name is resolved by pneumohil firmware"),
-    (["--valve", "2/2", "--program", "cutoff=SE,CE,*CC/CE", "--extend", "250,364.4", "--retract", "80,30",
-      "--compensate"], "--compensate runs the 4/2 program only"),
     (["--valve", "2/2", "--program", "cutoff=SE,CE,*CC/CE", "--extend", "250,364.4", "--retract", "80,30",
       "--learn", "--stroke", "400"], "--learn runs the 4/2 program only"),
     (["--valve", "2/2", "--program", "cutoff=SE,CE,*CC/CE", "--extend", "250,364.4", "--retract", "80,30",
@@ -235,6 +232,33 @@ def test_a_lockstep_bench_of_the_cutoff_cycle_equals_its_sampled_simulation(bus_
     assert rep["air"]["air_supply_kg_per_cycle"] == pytest.approx(sum(per_cycle) / 2, abs=2.01e-7)
     # the braking start reported is the program's braking phase (chamber 2 closed at 364.4 mm)
     assert rep["strokes"][0]["braking_start_time_s"] == pytest.approx(sim.strokes[0].braking_start_time, abs=1.01e-3)
+
+
+def test_a_lockstep_bench_of_a_compensated_program_equals_its_sampled_simulation(bus_cfg):
+    """The compensating controller on a program: a timestamped edge at each coordinate's predicted
+    crossing, on the bench as in the simulation (one cycle, 0.2 ms latency, 300 ms dwell)."""
+    res = run_bench(Scenario(bus=bus_cfg, **PROG, cycles=1, dwell=0.3, lockstep_latency=0.2e-3, max_impact=10.0,
+                             compensate=True, timeout=120.0))
+    rep = res.report
+    assert rep["outcome"] == "completed", rep["explanation"]
+    ctrl = SampledController(1e-3, 0.2e-3, compensate=True)
+    sim = simulate_program_cycle(CylinderParams(valve=4), (template("cutoff", "extend"), list(EXT)),
+                                 (template("cutoff", "retract"), list(RET)), cycles=1, dwell=0.3, settle=0.5,
+                                 controller=ctrl)
+    plain = simulate_program_cycle(CylinderParams(valve=4), (template("cutoff", "extend"), list(EXT)),
+                                   (template("cutoff", "retract"), list(RET)), cycles=1, dwell=0.3, settle=0.5,
+                                   controller=LOCKSTEP)
+    assert len(rep["strokes"]) == len(sim.strokes) == 2
+    for s, r in zip(rep["strokes"], sim.strokes):
+        assert s["reached"] and r.reached
+        assert q(s["impact_velocity_m_s"]) == q(r.final_velocity) and q(s["max_impact_m_s"]) == q(r.max_impact)
+        assert s["impacts"] == r.impacts
+        assert s["air_supply_kg"] == pytest.approx(r.air_supply, abs=1.01e-7)
+    # compensated, chamber 2 closes at the coordinate; at the scans it closes late, and the
+    # extend arrives harder (0.024 against 0.051 m/s)
+    assert abs(sim.strokes[0].braking_start_position - EXT[1]) < 20e-6
+    assert plain.strokes[0].braking_start_position - EXT[1] > 0.1e-3
+    assert sim.strokes[0].final_velocity < 0.04 < plain.strokes[0].final_velocity
 
 
 def test_a_lockstep_4_2_bench_with_a_latency_equals_the_sampled_simulation(bus_cfg):

@@ -55,8 +55,8 @@ def test_parameters_refused_by_name():
         simulate_program(PORTS, template("cutoff"), [0.30, 0.25])
     with pytest.raises(ParameterError, match="outside the stroke"):
         simulate_program(PORTS, template("cutoff"), [0.25, 0.5])
-    with pytest.raises(ParameterError, match="compensat"):
-        simulate_program(PORTS, template("cutoff"), [0.25, 0.364],
+    with pytest.raises(ParameterError, match="compensate: on a directional valve .* three phases"):
+        simulate_program(CylinderParams(), Program("extend", (0.0, 1.0), 0.0), [0.3],
                          controller=SampledController(1e-3, 2e-4, compensate=True))
     with pytest.raises(ParameterError, match="unknown program template"):
         template("nope")

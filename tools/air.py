@@ -16,6 +16,10 @@ chooses the coordinates that minimise the supply air per cycle subject to:
   (each coordinate moved along the travel by the stroke's top speed times that), from rest and
   from the state the cycle leaves; the constraints hold in all of them, the air and the cycle
   time are the worst of them.  Four points of the window: a sample, not a bound over it.
+  With ``compensate`` the controller places a timestamped edge at every coordinate's predicted
+  crossing (``firmware --compensate``): the strokes are then run switching up to
+  :data:`COMPENSATION_RESIDUAL` early and late instead, and the final figures are the
+  compensating controller's.
 
 How: a grid over each template's coordinates (:data:`SEARCH`: finer near the stop, where the
 knife edge is), sieved on time, what passes run late too; finer grids around the best robust
@@ -48,6 +52,10 @@ __all__ = ["AirSpec", "Drive", "Candidate", "AirResult", "optimize_air", "evalua
 HELD_TRAVEL = 0.1e-3
 #: the default cycle-time bound over the cushioned drive's cycle
 CYCLE_TIME_FACTOR = 1.15
+#: how far from its coordinate the compensating controller switches at most [m]: the kinematics
+#: frame's 10-um position step, the whole-microsecond edge and the acceleration estimate's error
+#: (tests/test_ports.py holds every switching of a program within it at 1 ms scans)
+COMPENSATION_RESIDUAL = 25e-6
 
 
 @dataclass(frozen=True)
@@ -67,12 +75,17 @@ class AirSpec:
     grid: int = 10                             #: the search grid's density (10: SEARCH's points; 5 half)
     keep: int = 8                              #: candidates a direction keeps for the pairs
     held_travel: float = HELD_TRAVEL           #: held: at the dwell's end at most this off the stop [m]
+    #: the controller compensates (timestamped edges at every coordinate's predicted crossing, as
+    #: ``firmware --compensate`` does): each stroke is then held robust to the compensation's
+    #: residual, ``residual`` early and late, instead of one scan plus the latency late
+    compensate: bool = False
+    residual: float = COMPENSATION_RESIDUAL    #: [m]
 
     def validate(self) -> "AirSpec":
         checks = (("cycles", 1, 20), ("dwell", 0.0, 60.0), ("scan_period", 1e-5, 0.1), ("latency", 0.0, 0.1),
                   ("max_impact", 1e-3, 2.0), ("step", 1e-6, 1e-3), ("t_max", 0.1, 60.0),
                   ("resolution", 1e-7, 1e-3), ("grid", 2, 64), ("held_travel", 0.0, 0.05),
-                  ("keep", 1, 64))
+                  ("keep", 1, 64), ("residual", 0.0, 1e-3))
         for name, lo, hi in checks:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and lo <= v <= hi):
@@ -84,6 +97,8 @@ class AirSpec:
                                                     and math.isfinite(self.max_cycle_time)
                                                     and 0 < self.max_cycle_time <= 600):
             raise ParameterError(f"max_cycle_time must be within 0..600 s, got {self.max_cycle_time!r}")
+        if not isinstance(self.compensate, bool):
+            raise ParameterError(f"compensate must be true or false, got {self.compensate!r}")
         if self.hold_margin is not None and not (isinstance(self.hold_margin, (int, float))
                                                  and math.isfinite(self.hold_margin) and 0 <= self.hold_margin <= 1e6):
             raise ParameterError(f"hold_margin must be within 0..1e6 N, got {self.hold_margin!r}")
@@ -94,6 +109,14 @@ class AirSpec:
         """How late a switching may come: one scan plus the latency [s]."""
         return self.scan_period + self.latency
 
+    def shifts(self, vmax: np.ndarray) -> list:
+        """The switching errors a robust stroke is run at besides on time, along the travel [m]
+        (vmax: each stroke's top speed on time): late by the fractions of :data:`LATENESS` of the
+        window at that speed; compensating, ``residual`` early and late and a third of it each way."""
+        if self.compensate:
+            return [np.full(np.shape(vmax), (2.0 * f - 1.0) * self.residual) for f in LATENESS]
+        return [np.nan_to_num(vmax) * self.window * f for f in LATENESS[1:]]
+
     def margin_for(self, params: CylinderParams) -> float:
         return self.hold_margin if self.hold_margin is not None else max(0.2 * abs(params.P), 100.0)
 
@@ -102,7 +125,7 @@ class AirSpec:
         return Solver(h=self.step, t_max=self.t_max)
 
     def controller(self) -> SampledController:
-        return SampledController(self.scan_period, self.latency, 1e-5)
+        return SampledController(self.scan_period, self.latency, 1e-5, compensate=self.compensate)
 
 
 @dataclass
@@ -183,13 +206,13 @@ class Candidate:
 
 
 def evaluate(params, pe: Program, Ce, pr: Program, Cr, spec: AirSpec, max_cycle_time: float) -> list[Candidate]:
-    """n drives (coordinates Ce (n, ke), Cr (n, kr)) over the cycle, at every lateness of
-    :data:`LATENESS` (each run's switchings late by that fraction of the window times each
-    stroke's top speed on time)."""
+    """n drives (coordinates Ce (n, ke), Cr (n, kr)) over the cycle, on time and at every
+    switching error of :meth:`AirSpec.shifts` (late by fractions of the window times each stroke's
+    top speed on time; compensating, within the residual either way)."""
     Ce, Cr = np.atleast_2d(np.asarray(Ce, float)), np.atleast_2d(np.asarray(Cr, float))
     on = _chain(params, pe, Ce, pr, Cr, spec)
-    runs = [on] + [_chain(params, pe, Ce, pr, Cr, spec, [np.nan_to_num(s["vmax"]) * spec.window * f for s in on])
-                   for f in LATENESS[1:]]
+    late = [spec.shifts(s["vmax"]) for s in on]       # per stroke, per switching error
+    runs = [on] + [_chain(params, pe, Ce, pr, Cr, spec, [d[i] for d in late]) for i in range(len(late[0]))]
     need = spec.margin_for(params)
     out = []
     for j in range(Ce.shape[0]):
@@ -260,16 +283,14 @@ def _grid(params, program: Program, spec: AirSpec, around=None, step=None) -> np
 
 
 def _robust(params, program: Program, C: np.ndarray, states: list, spec: AirSpec):
-    """Single strokes of rows C from every start state, at every lateness of :data:`LATENESS`:
-    (arrives at or below max_impact in all of them, the worst air [kg], the worst stroke time)."""
+    """Single strokes of rows C from every start state, on time and at every switching error of
+    :meth:`AirSpec.shifts`: (arrives at or below max_impact in all of them, the worst air [kg],
+    the worst stroke time)."""
     ok, air, time = np.ones(len(C), bool), np.zeros(len(C)), np.zeros(len(C))
     for y0 in states:
-        vmax = None
-        for f in LATENESS:
-            Cf = C if f == 0.0 else _shift(program, C, vmax * spec.window * f, params)
-            b = _stroke(params, program, Cf, y0, 0.0, spec)
-            if vmax is None:
-                vmax = np.nan_to_num(b.max_speed)
+        on = _stroke(params, program, C, y0, 0.0, spec)
+        for b in [on] + [_stroke(params, program, _shift(program, C, d, params), y0, 0.0, spec)
+                         for d in spec.shifts(on.max_speed)]:
             ok &= b.reached & (np.nan_to_num(b.max_impact, nan=np.inf) <= spec.max_impact)
             air = np.maximum(air, b.air[:, 0])
             time = np.maximum(time, b.stroke_time)
@@ -404,7 +425,7 @@ class AirResult:
 
     def as_dict(self) -> dict:
         saved = self.air_saved
-        return {"objective": "air", "max_impact_m_s": self.spec.max_impact,
+        return {"objective": "air", "max_impact_m_s": self.spec.max_impact, "compensate": self.spec.compensate,
                 "max_cycle_time_s": round(self.max_cycle_time, 4),
                 "hold_margin_required_n": round(self.spec.margin_for(self.best.params if self.best else
                                                                      CylinderParams()), 1),

@@ -213,10 +213,8 @@ class Scenario:
             return False
         name = progs[0].name or self.program
         progs[0].check_cylinder(p)
-        for flag, on in (("compensate", self.compensate), ("learn", self.learn)):
-            if on:
-                raise ParameterError(f"{flag} runs the 4/2 program only (its two crossings): not with program "
-                                     f"{name!r}")
+        if self.learn:
+            raise ParameterError(f"learn runs the 4/2 program only (its two crossings): not with program {name!r}")
         if self.flash_dir:
             raise ParameterError(f"flash: a table holds the 4/2's coordinates (tables of switching programs are not "
                                  f"built yet): not with program {name!r}")

@@ -24,6 +24,8 @@ def _spec(args):
             kw[key] = v * scale
     if args.cycles is not None:
         kw["cycles"] = args.cycles
+    if args.compensate:
+        kw["compensate"] = True
     return AirSpec(step=args.step * 1e-3, t_max=args.t_max, **kw).validate()
 
 

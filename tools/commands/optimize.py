@@ -55,6 +55,9 @@ def add_subparser(sub) -> None:
     a.add_argument("--dwell", type=arg_number(0.0, 60_000.0, "ms"), metavar="MS", help="dwell at each end (default 300)")
     a.add_argument("--scan-period", type=arg_number(0.01, 100.0, "ms"), metavar="MS", help="controller scan (default 1)")
     a.add_argument("--latency", type=arg_number(0.0, 100.0, "ms"), metavar="MS", help="scan to valve (default 0.2)")
+    a.add_argument("--compensate", action="store_const", const=True, default=None,
+                   help="the controller compensates (timestamped edges at every coordinate, as firmware "
+                        "--compensate): the strokes held robust to its residual instead of a scan's lateness")
     a.add_argument("--crossover", type=arg_number(0.0, 1000.0, "mm²"), metavar="MM2",
                    help="give the 2/2 valves a cross-over valve of this area (the crossover template)")
     p.add_argument("--json", action="store_true")
@@ -89,7 +92,7 @@ KEYS = ("method", "direction", "x1_mm", "x2_mm", "final_velocity_m_s", "rebound_
 _AIR_OPTIONS = {"templates": "--templates", "holds": "--holds", "max_impact": "--max-impact",
                 "max_cycle_time": "--max-cycle-time", "hold_margin": "--hold-margin", "cycles": "--cycles",
                 "dwell": "--dwell", "scan_period": "--scan-period", "latency": "--latency",
-                "crossover": "--crossover"}
+                "crossover": "--crossover", "compensate": "--compensate"}
 
 
 def _do_optimize(args) -> int:
