@@ -1,7 +1,7 @@
 """The air bill of switching programs on independent 2/2 chamber valves against the cushioned drive.
 
 Run:  python benchmarks/bench_air.py [--cases paper,paper-real] [--templates cutoff,expand]
-                                     [--ladder 0.05,0.15,0.5] [--cycles 3]
+                                     [--ladder 0.05,0.15,0.5] [--cycles 3] [--controllers open,compensating]
 
 For each cylinder (the paper's; the ``paper-real`` preset) the air optimiser
 (``pneumohil optimize --objective air``, tools.air) looks for the program that takes the least
@@ -14,8 +14,11 @@ the 4/2 switched at the ends), the paper's 4/2 braking, and the program under th
 controller (what a lockstep bench runs), with the saving; the goals (the issue's) at the first
 rung (0.05 m/s): at least 40 % less air than the cushioned drive on the paper's cylinder, 30 % on
 ``paper-real``.  Where a rung has no program it says which constraints bind; the next rungs say
-how far the impact limit must be relaxed for one to exist, and what it would save there.  Exit
-status 1 if a goal is missed.
+how far the impact limit must be relaxed for one to exist, and what it would save there.  With
+``--controllers open,compensating`` each rung is solved for both controllers side by side: the
+open-loop one (switching at its scans, robust to up to one scan plus the latency late) and the
+compensating one (a timestamped edge at every coordinate's predicted crossing, robust to 25 um
+either way).  Exit status 1 if a goal is missed by every controller run.
 
 The figures are simulated air and impacts, not timings: they do not depend on the machine's load
 (the wall time and the machine floor are printed for scale).
@@ -55,7 +58,11 @@ def main(argv=None) -> int:
     ap.add_argument("--templates", default=None, help="program templates (default: the optimiser's)")
     ap.add_argument("--ladder", default="0.05,0.15,0.5", help="impact limits to try, the first is the goal's")
     ap.add_argument("--cycles", type=int, default=3)
+    ap.add_argument("--controllers", default="open", help="open, compensating or both (comma-separated)")
     args = ap.parse_args(argv)
+    ctrls = [c.strip() for c in args.controllers.split(",") if c.strip()]
+    if not ctrls or any(c not in ("open", "compensating") for c in ctrls) or len(set(ctrls)) != len(ctrls):
+        ap.error(f"--controllers: open, compensating or both, got {args.controllers!r}")
     templates = args.templates.split(",") if args.templates else None
     try:
         ladder = [float(v) for v in args.ladder.split(",")]
@@ -70,21 +77,22 @@ def main(argv=None) -> int:
     if not 1 <= args.cycles <= 20:
         ap.error(f"--cycles must be within 1..20, got {args.cycles}")
     print(f"machine floor: {rk4_step_us():.3f} us per RK4 step (one thread, now)")
-    missed = False
+    missed = {}
     for name in args.cases.split(","):
         p = _case(name)
         print(f"\n{name}: L={p.L * 1e3:g} mm, m={p.m:g} kg, pm={p.pm * 1e-6:g} MPa, P={p.P:g} N; "
               f"{args.cycles} cycles, 300 ms dwell, 1 ms scan + 0.2 ms latency")
         print(f"  {'drive':44} {'NL/cycle':>9} {'saved':>10} {'cycle s':>8} {'impact m/s':>10}")
         first = True
-        for limit in ladder:
+        for limit, ctrl in [(v, c) for v in ladder for c in ctrls]:
             t0 = time.perf_counter()
-            r = optimize_air(p, AirSpec(cycles=args.cycles, max_impact=limit), templates=templates)
+            r = optimize_air(p, AirSpec(cycles=args.cycles, max_impact=limit, compensate=ctrl == "compensating"),
+                             templates=templates)
             wall = time.perf_counter() - t0
             if first:
                 print(_row("cushioned (4/2 at the ends, 30 mm / 6 mm²)", r.baseline["cushioned"], r.baseline["cushioned"]))
                 print(_row("position-switched braking (4/2)", r.baseline["4/2"], r.baseline["cushioned"]))
-            label = f"2/2 program, impacts <= {limit:g} m/s"
+            label = f"2/2 program, {ctrl}, impacts <= {limit:g} m/s"
             if r.best is None:
                 print(f"  {label:44} none ({r.evaluated} drives over the cycle, {wall:.0f} s): ")
                 for k, v in r.templates.items():
@@ -96,18 +104,18 @@ def main(argv=None) -> int:
                 print(f"      extend  {d['extend']['program']} at {d['extend']['coordinates_mm']} mm")
                 print(f"      retract {d['retract']['program']} at {d['retract']['coordinates_mm']} mm; "
                       f"holding margin {r.figures['hold_margin_n']:+g} N")
-            if first and name in GOALS:
+            if limit == ladder[0] and name in GOALS:
                 goal = GOALS[name]
                 got = r.air_saved
                 if got is None or got < goal:
-                    missed = True
+                    missed.setdefault(name, []).append(ctrl)
                     print(f"  GOAL MISSED: at least {100 * goal:.0f} % less air with every impact <= {limit:g} m/s: "
                           + ("no program meets the constraints (above: what binds)" if got is None else
                              f"{100 * got:.1f} %, {100 * (goal - got):.1f} points short"))
                 else:
                     print(f"  goal met: {100 * got:.1f} % >= {100 * goal:.0f} %")
             first = False
-    return 1 if missed else 0
+    return 1 if any(len(v) == len(ctrls) for v in missed.values()) else 0
 
 
 if __name__ == "__main__":

@@ -84,7 +84,8 @@ def test_spec_refused_by_name():
     for kw, name in ((dict(cycles=0), "cycles"), (dict(max_impact=0.0), "max_impact"),
                      (dict(dwell=-1.0), "dwell"), (dict(max_cycle_time=-1.0), "max_cycle_time"),
                      (dict(hold_margin=float("nan")), "hold_margin"), (dict(cycles=1.5), "cycles"),
-                     (dict(grid=True), "grid"), (dict(held_travel=1.0), "held_travel")):
+                     (dict(grid=True), "grid"), (dict(held_travel=1.0), "held_travel"),
+                     (dict(compensate=1), "compensate"), (dict(residual=-1e-6), "residual")):
         with pytest.raises(ParameterError, match=name):
             AirSpec(**kw).validate()
     with pytest.raises(ParameterError, match="cross-over"):
@@ -94,9 +95,21 @@ def test_spec_refused_by_name():
     assert template("cutoff", "extend", "SE").name == "cutoff/hold SE"
 
 
+def test_the_compensating_spec_holds_strokes_to_the_residual_either_way():
+    """Open loop: late by fractions of one scan plus the latency at each stroke's top speed;
+    compensating: the residual early and late, whatever the speed; and its controller compensates."""
+    vmax = np.array([0.5, 1.0])
+    open_ = AirSpec(scan_period=1e-3, latency=0.2e-3)
+    np.testing.assert_allclose(open_.shifts(vmax), [[0.5 * 1.2e-3 * f, 1.2e-3 * f] for f in (1 / 3, 2 / 3, 1)])
+    comp = AirSpec(compensate=True, residual=30e-6)
+    np.testing.assert_allclose(comp.shifts(vmax), [[v, v] for v in (-30e-6, -10e-6, 10e-6, 30e-6)])
+    assert comp.controller().compensate and not open_.controller().compensate
+
+
 @pytest.mark.parametrize("args,message", [
     (["optimize", "--objective", "air", "--method", "grid"], "--method is an option of --objective coordinates"),
     (["optimize", "--max-impact", "0.1"], "--max-impact is an option of --objective air"),
+    (["optimize", "--compensate"], "--compensate is an option of --objective air"),
     (["optimize", "--objective", "air", "--templates", "cutoff,nope"], "unknown template(s) nope"),
     (["optimize", "--objective", "air", "--templates", "crossover"], "cross-over"),
     (["optimize", "--objective", "air", "--holds", "XX"], "--holds"),
