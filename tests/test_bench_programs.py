@@ -286,3 +286,29 @@ def test_the_report_names_the_program_and_its_coordinates():
     sc = Scenario(params={"valve": "2/2"}, program="cutoff", extend=(0.25, 0.3644), retract=(0.08, 0.03))
     _, how = resolve_coordinates(sc)
     assert "program cutoff" in how and "250, 364.4 mm" in how and "80, 30 mm" in how
+
+
+@pytest.mark.timing
+@pytest.mark.parametrize("compensate", [False, True], ids=["at-the-scans", "compensated"])
+def test_a_realtime_bench_of_a_program_runs_its_cycle_within_the_wall_clocks_envelope(bus_cfg, compensate):
+    """The cutoff cycle on the wall clock (braking end 1.6 mm late of the cliff, where the impact
+    grows smoothly with a late switching): every stroke arrives, the extend's impact between the
+    sampled simulation's with the valve reaching 0 and 10 ms after the scan (a loaded 2-core
+    machine's wall clock), the air from the PlantAir frames within 3 % of the simulation's, the
+    scan at its 1 ms."""
+    ext = (0.25, 0.366)
+    res = run_bench(Scenario(bus=bus_cfg, params={"valve": "2/2"}, program="cutoff", extend=ext, retract=RET,
+                             cycles=1, dwell=0.2, clock="realtime", compensate=compensate, input_timeout=0.3,
+                             watchdog_time=0.05, max_impact=10.0, timeout=60.0))
+    rep = res.report
+    assert rep["outcome"] == "completed", rep["explanation"]
+    assert all(s["reached"] for s in rep["strokes"]) and len(rep["strokes"]) == 2
+    pe, pr = template("cutoff", "extend"), template("cutoff", "retract")
+    sims = [simulate_program_cycle(CylinderParams(valve=4), (pe, list(ext)), (pr, list(RET)), cycles=1, dwell=0.2,
+                                   settle=0.5, controller=SampledController(1e-3, d, 1e-5))
+            for d in (0.0, 10e-3)]
+    v = [s.strokes[0].final_velocity for s in sims]
+    assert min(v) - 0.03 <= rep["strokes"][0]["impact_velocity_m_s"] <= max(v) + 0.03, (v, rep["strokes"][0])
+    air = sims[0].strokes[0].air_supply + sims[0].strokes[1].air_supply
+    assert rep["air"]["air_supply_kg_per_cycle"] == pytest.approx(air, rel=0.03)
+    assert rep["scan"]["valve_interval_ms"]["p50"] == pytest.approx(1.0, abs=0.1)
