@@ -33,6 +33,7 @@ from dbc.errors import ParameterError
 from dbc.nodecli import add_cpu_option, node_main, pin_to_cpus, stop_on_signals
 from dbc.options import arg_number, check_output, write_files
 from dbc.valves import PORT_SIGNALS, PORTS, port_state_of_signals
+from dbc.canopen import add_canopen_options
 
 from . import _kernels as K
 from . import valve as VALVE
@@ -40,6 +41,7 @@ from .integrate import get_tableau
 from .layout import MSI, MVE, P1, P2, T1, T2, V, X
 from .model import initial_state
 from .params import CylinderParams
+from . import canopen as _canopen
 
 __all__ = ["PlantModel", "PlantNode", "add_arguments", "run_from_args", "main"]
 
@@ -499,6 +501,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stats", metavar="FILE.json", help="write the final report here at exit")
     add_cpu_option(p)
     add_bus_options(p)
+    add_canopen_options(p, devices=True)
 
 
 def run_from_args(args, params: CylinderParams | None = None) -> int:
@@ -515,12 +518,15 @@ def run_from_args(args, params: CylinderParams | None = None) -> int:
         check_output(args.stats, "--stats")
     if args.latency and args.clock != "lockstep":
         raise ParameterError("--latency is for the lockstep clock (realtime has the bus's own)")
+    canopen = _canopen.settings_from_args(args) if getattr(args, "profile", "dbc") == "canopen" else None
     model = PlantModel(params, h=args.plant_step * 1e-3, direction=args.direction)
     bus_cfg = bus_config_from_args(args)
     poll_spin = poll_spin_from_args(args)
     pin_to_cpus(args.cpu)
     stop = threading.Event()
     stop_on_signals(stop)
+    if canopen is not None:
+        return _canopen.run_canopen(canopen, args, model, open_bus(bus_cfg), stop)
     net = Network(open_bus(bus_cfg), own_names=("PlantKinematics", "PlantPressures",
                                                  "PlantTemperatures", "PlantStatus", "PlantAir"))
     net.poll_spin = poll_spin
