@@ -1,0 +1,223 @@
+"""The CANopen devices without a bus: scripted frames in (DeviceNetwork.feed), the frames they
+send kept.  NMT slave states, PDOs only in OPERATIONAL, SDO aborts with their CiA 301 codes,
+PDOs of the wrong length, EMCY on a fault, and fuzzed frames that never crash a node."""
+import struct
+
+import can
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from dbc.canopen import Device, DeviceNetwork, NmtState, eds_path
+from dbc.canopen import profile as P
+from plant import CylinderParams
+from plant.canopen import CanopenPlant
+from plant.node import PlantModel
+
+
+class Wire:
+    """A bus stand-in: keeps what is sent."""
+
+    def __init__(self):
+        self.sent = []
+
+    def send(self, msg):
+        self.sent.append((msg.arbitration_id, bytes(msg.data)))
+
+    def shutdown(self):
+        pass
+
+    def of(self, cob):
+        return [d for c, d in self.sent if c == cob]
+
+
+def frame(cob, data):
+    return can.Message(arbitration_id=cob, data=bytes(data), is_extended_id=False)
+
+
+def device(name="encoder", node_id=1, **kw):
+    wire = Wire()
+    net = DeviceNetwork(wire)
+    return Device(net, node_id, eds_path(name), name=name, **kw), net, wire
+
+
+def sdo_write(net, node_id, index, sub, value, size=4):
+    cmd = 0x23 | ((4 - size) << 2)
+    net.feed(frame(0x600 + node_id, struct.pack("<BHBI", cmd, index, sub, value & 0xFFFFFFFF)), 0.0)
+
+
+def sdo_read(net, node_id, index, sub):
+    net.feed(frame(0x600 + node_id, struct.pack("<BHBI", 0x40, index, sub, 0)), 0.0)
+
+
+def answer(wire, node_id):
+    """The last SDO response: ('abort', code) or ('ok', value)."""
+    d = wire.of(0x580 + node_id)[-1]
+    if d[0] == 0x80:
+        return "abort", struct.unpack_from("<I", d, 4)[0]
+    return "ok", struct.unpack_from("<I", d, 4)[0]
+
+
+def test_boot_sends_the_boot_up_message_and_enters_pre_operational_then_heartbeats():
+    d, net, wire = device()
+    d.boot(0.0)
+    assert wire.of(0x701) == [b"\x00"] and d.state == NmtState.PRE_OPERATIONAL
+    d.tick(0.0)
+    d.tick(0.05)                                   # 0x1017 = 100 ms: not yet
+    d.tick(0.1)
+    assert wire.of(0x701)[1:] == [bytes([127]), bytes([127])]
+
+
+def test_nmt_to_another_node_or_of_the_wrong_length_is_ignored_broadcast_is_taken():
+    d, net, wire = device(node_id=5)
+    d.boot(0.0)
+    net.feed(frame(0, [0x01, 6]), 0.0)
+    net.feed(frame(0, [0x01]), 0.0)
+    net.feed(frame(0, [0x01, 5, 0]), 0.0)
+    assert d.state == NmtState.PRE_OPERATIONAL
+    assert d.stats["nmt_other_node"] == 1 and d.stats["nmt_malformed"] == 2
+    net.feed(frame(0, [0x01, 0]), 0.0)
+    assert d.state == NmtState.OPERATIONAL
+    net.feed(frame(0, [0x82, 5]), 0.0)           # reset communication: boot-up again
+    assert d.state == NmtState.PRE_OPERATIONAL and wire.of(0x705).count(b"\x00") == 2
+
+
+def test_tpdos_only_in_operational_on_sync_by_transmission_type_and_by_event_timer():
+    d, net, wire = device(own_sync=True)
+    d.boot(0.0)
+    sdo_write(net, 1, 0x1800, 2, 1, size=1)      # TPDO1 on every SYNC
+    assert answer(wire, 1) == ("ok", 0)
+    d.set(0x6004, 0, 123456)
+    net.feed(frame(0x80, []), 0.0)
+    assert wire.of(0x181) == []                  # PRE-OPERATIONAL: no PDO
+    net.feed(frame(0, [0x01, 1]), 0.0)
+    net.feed(frame(0x80, []), 0.001)
+    assert len(wire.of(0x181)) == 1
+    assert struct.unpack_from("<i", wire.of(0x181)[0])[0] == 123456   # the value of the dictionary
+    d.tick(0.002)
+    assert len(wire.of(0x181)) == 1              # not by the timer with a synchronous type
+    assert len(wire.of(0x281)) == 1              # TPDO2: 254, its event timer 100 ms
+    d.tick(0.05)
+    d.tick(0.103)
+    assert len(wire.of(0x281)) == 2
+    net.feed(frame(0, [0x02, 1]), 0.2)           # STOPPED: nothing
+    net.feed(frame(0x80, []), 0.2)
+    d.tick(0.5)
+    assert len(wire.of(0x181)) == 1 and len(wire.of(0x281)) == 2
+
+
+@pytest.mark.parametrize("index,sub,value,size,code", [
+    (0x1006, 0, 200_000, 4, 0x06090030),         # above the EDS's HighLimit
+    (0x6005, 1, 0, 4, 0x06090030),               # below its LowLimit
+    (0x1800, 2, 245, 1, 0x06090030),             # a reserved transmission type
+    (0x6004, 0, 5, 4, 0x06010002),               # read-only
+    (0x1000, 0, 5, 4, 0x06010002),               # const
+    (0x5000, 0, 5, 4, 0x06020000),               # absent
+    (0x6005, 7, 5, 4, 0x06090011),               # absent sub-index
+    (0x1017, 0, 5, 4, 0x06070010),               # 4 bytes for an UNSIGNED16
+    (0x1A00, 1, 0x50000020, 4, 0x06020000),      # maps an absent object
+    (0x1A00, 1, 0x60050120, 4, 0x06040041),      # maps an object that is not mappable
+    (0x1A00, 1, 0x60040010, 4, 0x06040042),      # maps it with the wrong length
+])
+def test_sdo_write_refused_with_the_cia_301_abort_code(index, sub, value, size, code):
+    d, net, wire = device()
+    d.boot(0.0)
+    before = dict(d.node.data_store)
+    sdo_write(net, 1, index, sub, value, size)
+    assert answer(wire, 1) == ("abort", code)
+    assert d.node.data_store == before           # nothing stored
+
+
+def test_sdo_read_of_an_absent_object_aborts_and_a_short_request_is_counted_not_answered():
+    d, net, wire = device()
+    d.boot(0.0)
+    sdo_read(net, 1, 0x5000, 0)
+    assert answer(wire, 1) == ("abort", 0x06020000)
+    n = len(wire.of(0x581))
+    net.feed(frame(0x601, [0x40, 0x00, 0x10]), 0.0)
+    assert len(wire.of(0x581)) == n and d.stats["sdo_malformed"] == 1
+    sdo_read(net, 1, 0x1000, 0)
+    assert answer(wire, 1) == ("ok", 0x00070196)
+
+
+def test_mapping_longer_than_a_frame_is_refused():
+    d, net, wire = device()
+    d.boot(0.0)
+    sdo_write(net, 1, 0x1A00, 0, 0, size=1)
+    for k in range(1, 4):
+        sdo_write(net, 1, 0x1A00, k, 0x60040020)
+    sdo_write(net, 1, 0x1A00, 0, 3, size=1)     # 96 bits
+    assert answer(wire, 1) == ("abort", 0x06040042)
+
+
+@pytest.fixture(scope="module")
+def model_4_2():
+    return PlantModel(CylinderParams())
+
+
+def plant(model):
+    wire = Wire()
+    p = CanopenPlant(wire, model, "lockstep")
+    p.boot(0.0)
+    p.net.feed(frame(0, [0x01, 0]), 0.0)
+    return p, wire
+
+
+def test_rpdo_of_the_wrong_length_is_counted_ignored_and_answered_with_emcy(model_4_2):
+    p, wire = plant(model_4_2)
+    before = p._stored_word()
+    p.net.feed(frame(0x202, [0x00]), 0.0)
+    p.net.feed(frame(0x202, [0x00, 0x00, 0x00]), 0.0)
+    assert p.vt.stats["pdo_wrong_length"] == 2 and p._stored_word() == before
+    codes = [struct.unpack_from("<H", d)[0] for d in wire.of(0x82)]
+    assert codes == [0x8210, 0x8220]
+
+
+def test_an_output_without_a_solenoid_is_refused_with_emcy(model_4_2):
+    p, wire = plant(model_4_2)
+    p.net.feed(frame(0x202, [0b10, 0]), 0.0)     # solenoid 12 of a monostable 4/2
+    assert p.stats["outputs_refused"] == 1 and p._stored_word() == 1
+    d = wire.of(0x82)[-1]
+    assert struct.unpack_from("<H", d)[0] == P.EMCY["not_fitted"] and d[2] & 0x81 == 0x81
+    assert p.vt.get(0x1001) & 0x80
+    p.net.feed(frame(0x202, [0b0, 0]), 0.0)      # a good one is taken
+    assert p._stored_word() == 0
+
+
+def test_ports_with_supply_and_exhaust_of_one_chamber_both_on_are_refused():
+    p, wire = plant(PlantModel(CylinderParams(valve=4)))
+    assert p.vt.get(0x2001) == 0x155
+    p.net.feed(frame(0x202, [0b0101, 0]), 0.0)   # S1 and E1
+    assert p.stats["outputs_refused"] == 1
+    assert struct.unpack_from("<H", wire.of(0x82)[-1])[0] == P.EMCY["contradiction"]
+    p.net.feed(frame(0x202, [0b1000001, 0]), 0.0)   # S1 and E2: extend (SE)
+    assert p._stored_word() == 0b1000001
+
+
+def test_a_lost_sync_sends_emcy_and_the_next_sync_resets_it():
+    d, net, wire = device(own_sync=True)
+    d.boot(0.0)
+    sdo_write(net, 1, 0x1006, 0, 1000)           # 1 ms communication cycle
+    net.feed(frame(0, [0x01, 1]), 0.0)
+    net.feed(frame(0x80, []), 0.0)
+    d.tick(0.001)
+    assert wire.of(0x81) == []
+    d.tick(0.0016)
+    d.tick(0.003)
+    assert [struct.unpack_from("<H", x)[0] for x in wire.of(0x81)] == [0x8100]
+    net.feed(frame(0x80, []), 0.004)
+    assert [struct.unpack_from("<H", x)[0] for x in wire.of(0x81)] == [0x8100, 0x0000]
+    assert d.get(0x1001) == 0
+
+
+_ids = st.sampled_from([0x000, 0x080, 0x081, 0x082, 0x181, 0x202, 0x601, 0x602, 0x603, 0x701, 0x7FF, 0x123])
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.lists(st.tuples(_ids, st.binary(max_size=8)), max_size=20))
+def test_fuzzed_frames_never_crash_a_node(model_4_2, frames):
+    p, wire = plant(model_4_2)
+    for cob, data in frames:
+        p.net.feed(frame(cob, data), 0.0)
+    assert p.net.counts["refused"] == 0, p.net.reasons     # every frame handled, none by the safety net
+    for d in p.devices.values():
+        assert d.state in NmtState
