@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import os
 import sys
 import json
@@ -26,6 +27,7 @@ from dbc.face import Command, cycle_time, edge_microseconds, saturate, wrap
 from dbc.errors import EXIT_INCOMPLETE, ParameterError
 from dbc.valves import PORTS, VALVE_NAMES, VALVE_TYPES, port_name, port_signals, port_state
 from dbc.nodecli import add_cpu_option, node_main, pin_to_cpus, stop_on_signals
+from dbc.canopen import add_canopen_options
 from dbc.options import arg_number, arg_whole, check_directory, check_output, write_files
 
 from .compensation import Compensation
@@ -244,6 +246,9 @@ class ControllerSettings:
     max_impact: float = DEFAULT_MAX_IMPACT
     #: a switching program ({Direction: firmware_sim.program.PhasePlan}) in place of the 4/2 map
     plans: dict | None = None
+    #: the process image's I/O: (network, lockstep, status period, polling=) -> an object like
+    #: ControllerIO (None: ControllerIO, the DBC profile; firmware_sim.canopen.CanopenIO)
+    io_factory: object = None
 
 
 class ControllerNode:
@@ -256,8 +261,8 @@ class ControllerNode:
         self.settings = s
         self.network = network
         self.max_impact = s.max_impact
-        self.io = ControllerIO(network, config.clock == "lockstep", config.status_period,
-                               polling=config.busy_wait)
+        self.io = (s.io_factory or ControllerIO)(network, config.clock == "lockstep", config.status_period,
+                                                 polling=config.busy_wait)
         self.io.period = config.period
         self.learned_store = None
         learner = self._learner(config, s) if s.learn is not None else None
@@ -500,7 +505,8 @@ class ControllerNode:
                 "uds": None if self.uds is None else {"refusals": self.uds.refusals, "last_error": self.uds.last_error,
                                                       "transport_errors": self._link.errors},
                 "network": {"received": dict(self.network.counts), "sent": dict(self.network.sent),
-                            "malformed_reasons": dict(self.network.malformed_reasons)}}
+                            "malformed_reasons": dict(self.network.malformed_reasons)},
+                **({"canopen": self.io.report()} if hasattr(self.io, "report") else {})}
 
 
 class _LearnedAccess:
@@ -674,6 +680,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    metavar="MM/S", help=f"arrival velocity aimed at (default {LearnConfig.target * 1e3:g})")
     add_cpu_option(p)
     add_bus_options(p)
+    add_canopen_options(p)
+    p.add_argument("--eds", action="append", default=[], metavar="DEVICE=FILE",
+                   help="CANopen: a real device's EDS file in place of ours (dbc/canopen/eds)")
 
 
 #: the cylinder a controller without --stroke is checked against: the paper's, 400 mm [mm]
@@ -851,6 +860,10 @@ def settings_from_args(args) -> tuple[Coordinates, EngineConfig, ControllerSetti
 
 def run_from_args(args) -> int:
     coords, cfg, settings, job = settings_from_args(args)
+    if getattr(args, "profile", "dbc") == "canopen":
+        from . import canopen
+        settings = dataclasses.replace(settings, io_factory=functools.partial(
+            canopen.CanopenIO, master=canopen.settings_from_args(args)))
     bus_cfg = bus_config_from_args(args)
     poll_spin = poll_spin_from_args(args)
     pin_to_cpus(args.cpu)

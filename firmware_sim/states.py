@@ -22,6 +22,7 @@ class FaultCode(IntEnum):
     TABLE_INVALID = 4
     COMMANDED = 5
     OUT_OF_TABLE = 6
+    DEVICE_LOST = 7
 
     @property
     def meaning(self) -> str:
@@ -39,6 +40,8 @@ _MEANING = {
                              "pressure) is outside its axes, or it was made for another dead length, valve, scan "
                              "period, cycle or controller (compensating or not), or it promises more than this "
                              "controller's limit (the controller's stats say which)"),
+    FaultCode.DEVICE_LOST: ("device lost: a CANopen device's heartbeat did not come within its consumer time, or "
+                            "it left OPERATIONAL (the controller's stats name the device)"),
 }
 
 

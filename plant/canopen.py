@@ -78,8 +78,8 @@ class CanopenPlant:
         #: the outputs acting on the model now: at power-up those of the model's own start (the
         #: DBC profile's too: held retracted for an extend stroke), until the master writes others
         self._word = P.outputs_of_signals(self._signals_of_model(), prm.valve)
-        self.vt.set(P.OUTPUTS.index, 1, self._word & 0xFF)
-        self.vt.set(P.OUTPUTS.index, 2, self._word >> 8)
+        for sub, b in enumerate(P.output_bytes(self._word), 1):
+            self.vt.set(P.OUTPUTS.index, sub, b)
         self._fresh = True               #: lockstep: no SYNC answered since the encoder became OPERATIONAL
         self._last_counter = None
         self._wall0 = None
@@ -91,8 +91,7 @@ class CanopenPlant:
         gets its supply and exhaust at once; else EMCY and abort 0x06090030."""
         if index != P.OUTPUTS.index or sub not in (1, 2):
             return
-        word = self._stored_word()
-        word = (word & ~(0xFF << (8 * (sub - 1)))) | (int(value) << (8 * (sub - 1)))
+        word = P.with_output_byte(self._stored_word(), sub, value)
         try:
             self._command_of(word)
         except ParameterError as e:
@@ -168,7 +167,7 @@ class CanopenPlant:
         m.switches_reported()
         enc.set(P.AREA_STATE.index, 1, (P.AREA_RETRACTED if lo else 0) | (P.AREA_EXTENDED if hi else 0))
         enc.set(P.SIM_TIME.index, 0, _clip(m.t * 1e4, 32, False))
-        enc.set(P.IMPACT.index, 1, m.impacts % 256)
+        enc.set(P.IMPACT.index, 1, m.impacts % P.IMPACT_COUNT_MOD)
         enc.set(P.IMPACT.index, 2, _clip(m.impact_velocity * 1e4, 16, False))
         enc.set(P.IMPACT.index, 3, int(m.impact_stop))
         for sub, p in ((1, y[P1]), (2, y[P2]), (3, m.params.pm)):

@@ -32,7 +32,7 @@ __all__ = ["EDS_DIR", "DEVICES", "DeviceSpec", "eds_path", "DEFAULT_NODE_IDS", "
            "POSITION", "STEPS", "SPEED", "AREA_STATE", "AREA_LOW", "AREA_HIGH", "CYCLIC_TIMER", "SIM_TIME",
            "IMPACT", "OUTPUTS", "TOPOLOGY", "FITTED", "PRESSURES", "TEMPERATURES", "PRESSURE_STEP", "AREA_RETRACTED",
            "AREA_EXTENDED", "parse_node_ids", "parse_eds_defaults", "HEARTBEAT", "COMM_CYCLE", "ENCODER", "VALVES",
-           "PRESSURE"]
+           "PRESSURE", "IMPACT_COUNT_MOD", "output_bytes", "with_output_byte"]
 
 EDS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "eds")
 
@@ -135,6 +135,21 @@ def signals_of_outputs(word: int, valve_type: int) -> dict:
         raise ParameterError(f"output {n} (valve position {n // 2}, solenoid {14 if n % 2 == 0 else 12}) is set but "
                              f"has no solenoid on a {VALVE_NAMES[int(valve_type)]} valve")
     return {s: (int(word) >> b) & 1 for s, b in bits.items()}
+
+
+#: 0x2001:01 counts impacts modulo this (an UNSIGNED8)
+IMPACT_COUNT_MOD = 1 << 8
+
+
+def output_bytes(word: int) -> tuple[int, int]:
+    """The 16 outputs as 0x6200:01 (outputs 0..7) and 0x6200:02 (outputs 8..15)."""
+    return int(word) & 0xFF, (int(word) >> 8) & 0xFF
+
+
+def with_output_byte(word: int, sub: int, value: int) -> int:
+    """``word`` with 0x6200:``sub`` (1 or 2) replaced by ``value``."""
+    shift = 8 * (sub - 1)
+    return (int(word) & ~(0xFF << shift)) | ((int(value) & 0xFF) << shift)
 
 
 def parse_node_ids(items, option: str = "--node-id") -> dict:

@@ -1,0 +1,308 @@
+"""The controller as a CANopen master (``pneumohil firmware --profile canopen``, docs/canopen.md).
+
+The scan engine and the program are the DBC profile's; only the process image's I/O differs
+(:class:`CanopenIO`, a :class:`firmware_sim.node.ControllerIO` whose inputs and outputs are
+CANopen devices; commands from the tool and the controller's status stay on our contract).
+The devices are the ``canopen`` library's ``RemoteNode``s, each built from its EDS file (ours
+in dbc/canopen/eds by default, a real device's with ``--eds DEVICE=FILE``), on
+:class:`MasterNetwork`: canopen's ``Network`` riding on our :class:`dbc.Network` (its frames
+come in as raw frames of their ids, in the scan thread in lockstep, and go out through
+``send_raw``), so that python-can is still touched in one place.
+
+Before the first scan the master boots the devices (NMT reset communication, each boot-up
+awaited), checks their device types (CiA 406, CiA 401), configures over SDO: the encoder's
+TPDO1 maps position 0x6004, speed 0x6030:01 and the area state 0x6400:01 on every SYNC; the
+valve terminal's RPDO1 maps 0x6200:01 (and :02 for a topology with more than 8 outputs),
+asynchronous (the outputs switch when it arrives); the pressure inputs' TPDO1 every 10th SYNC;
+each heartbeat producer at :data:`HEARTBEAT_MS`; in realtime the SYNC consumer's 0x1006.  Then
+NMT start.  Every scan writes RPDO1 and then the SYNC; the encoder's answer to the SYNC is the
+next scan's input.  Lockstep: the SYNC carries a counter; the first one (counter 1, before the
+first scan) asks for the instant the plant stands at, a resend repeats the counter.  A device
+whose heartbeat is older than :data:`HEARTBEAT_TIMEOUT` or that reports any state but
+OPERATIONAL puts the controller into FAULT ``DEVICE_LOST``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+import time
+from collections import Counter
+
+import canopen
+
+from dbc.canopen import DEFAULT_NODE_IDS, eds_path, outputs_of_signals
+from dbc.canopen import profile as P
+from dbc.errors import BusError, ParameterError
+
+from .node import ControllerIO, valve_signals
+from .program import InputImage
+from .states import Event, FaultCode, State
+
+__all__ = ["MasterNetwork", "MasterSettings", "CanopenIO", "HEARTBEAT_MS", "HEARTBEAT_TIMEOUT", "settings_from_args"]
+
+log = logging.getLogger(__name__)
+
+#: the heartbeat the master asks of each device [ms], and how old one may be before the device
+#: counts as lost [s] (five periods: a loaded host delays a heartbeat by tens of ms)
+HEARTBEAT_MS = 100
+HEARTBEAT_TIMEOUT = 0.5
+#: how long a device has to send its boot-up message after the reset [s]
+BOOT_TIMEOUT = 3.0
+#: the pressure inputs' TPDO1 on every n-th SYNC (the DBC profile's pressures: 10 ms at a 1 ms scan)
+PRESSURE_EVERY = 10
+#: CiA 301: a SYNC counter runs 1..240
+SYNC_COUNTER_MAX = 240
+_PROFILES = {P.ENCODER: 0x196, P.VALVES: 0x191, P.PRESSURE: 0x191}
+
+
+class MasterNetwork(canopen.Network):
+    """canopen's Network riding on a :class:`dbc.Network` (which owns the bus)."""
+
+    def __init__(self, net):
+        super().__init__(None)
+        self.dbc = net
+        self._routed: set = set()
+        self.errors = Counter()
+
+    def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
+        self.dbc.send_raw(can_id, bytes(data))
+
+    def send_periodic(self, *args, **kwargs):
+        raise RuntimeError("the master sends its cyclic frames from the scan")
+
+    def route(self) -> None:
+        """Hand every id canopen listens to over to it (call after subscriptions change)."""
+        for cob in list(self.subscribers):
+            if cob not in self._routed:
+                self.dbc.subscribe_raw(cob, self._feed)
+                self._routed.add(cob)
+
+    def _feed(self, frame) -> None:
+        try:
+            self.notify(frame.arbitration_id, bytes(frame.data), time.monotonic())
+        except Exception as e:   # a frame the library chokes on is counted, never the end of the scan
+            self.errors[f"0x{frame.arbitration_id:03X}: {type(e).__name__}"[:64]] += 1
+
+
+@dataclasses.dataclass(frozen=True)
+class MasterSettings:
+    node_ids: dict = dataclasses.field(default_factory=lambda: dict(DEFAULT_NODE_IDS))
+    eds: dict = dataclasses.field(default_factory=dict)     #: device -> EDS file (default ours)
+
+    def eds_of(self, name: str) -> str:
+        return self.eds.get(name) or eds_path(name)
+
+
+class CanopenIO(ControllerIO):
+    """The process image from and to CANopen devices (the engine's I/O object)."""
+
+    def __init__(self, network, lockstep: bool, status_period: float = 0.1, polling: bool = False,
+                 master: MasterSettings | None = None):
+        super().__init__(network, lockstep, status_period, polling)
+        self.settings = master or MasterSettings()
+        self.co = MasterNetwork(network)
+        self.nodes = {name: self.co.add_node(self.settings.node_ids[name], self.settings.eds_of(name))
+                      for name in P.DEVICES}
+        self.co.route()
+        self.ready = False
+        self.lost: Counter = Counter()         #: device -> times it was found lost
+        self.boot_report: dict = {}
+        self._answers = 0
+        self._cond = threading.Condition()
+        self._sent_n = 0
+        self._last = None                      #: (RPDO data, SYNC data) of the last scan
+        self._enc_vars = None
+        self._steps = (1e-8, 1e-4)             #: position step [m], speed step [m/s]
+        self._rpdo_cob = None
+        self._rpdo_len = 1
+
+    # -- boot and configuration --------------------------------------------------------------
+    def configure(self) -> None:
+        """NMT boot, device check, PDO configuration over SDO, NMT start (before the first scan)."""
+        helper = None
+        if not self.net._threaded:            # poll mode: someone must read the SDO answers meanwhile
+            done = threading.Event()
+
+            def pump():
+                while not done.is_set():
+                    self.net.poll(0.005)
+            helper = threading.Thread(target=pump, name="canopen-config", daemon=True)
+            helper.start()
+        try:
+            self._configure()
+        finally:
+            if helper is not None:
+                done.set()
+                helper.join(2.0)
+        self.ready = True
+
+    def _configure(self) -> None:
+        booted = {name: threading.Event() for name in self.nodes}
+        for name, node in self.nodes.items():
+            node.nmt.add_heartbeat_callback(lambda state, e=booted[name]: state == 0 and e.set())
+        self.co.nmt.send_command(0x82)       # reset communication, every node
+        t0 = time.monotonic()
+        for name, e in booted.items():
+            if not e.wait(max(0.0, BOOT_TIMEOUT - (time.monotonic() - t0))):
+                raise BusError(f"CANopen: the {name} (node {self.nodes[name].id}) sent no boot-up message within "
+                               f"{BOOT_TIMEOUT:g} s of the NMT reset (is it on the bus, with that node id?)")
+        try:
+            self._setup()
+        except canopen.SdoAbortedError as e:
+            raise BusError(f"CANopen configuration refused: {e}") from None
+        except canopen.SdoCommunicationError as e:
+            raise BusError(f"CANopen configuration: no SDO answer: {e}") from None
+        self.co.route()
+        now = time.monotonic()
+        for node in self.nodes.values():
+            node.nmt.send_command(0x01)       # start (the library then expects OPERATIONAL)
+            node.nmt.timestamp = now          # supervision from the start on
+
+    def _setup(self) -> None:
+        for name, node in self.nodes.items():
+            dt = node.sdo[0x1000].raw
+            if dt & 0xFFFF != _PROFILES[name]:
+                raise BusError(f"CANopen: the {name} (node {node.id}) has device type 0x{dt:08X}, not a CiA "
+                               f"{_PROFILES[name]:d} device")
+            self.boot_report[name] = {"node_id": node.id, "device_type": f"0x{dt:08X}"}
+            node.sdo[0x1017].raw = HEARTBEAT_MS
+            if 0x1006 in node.object_dictionary:
+                node.sdo[0x1006].raw = 0 if self.lockstep else int(round(self.period * 1e6))
+        enc = self.nodes[P.ENCODER]
+        enc.tpdo.read()
+        m = enc.tpdo[1]
+        m.clear()
+        for obj in (P.POSITION, P.SPEED, P.AREA_STATE):
+            if m.add_variable(obj.index, obj.sub) is None:
+                raise BusError(f"CANopen: the encoder's EDS has no 0x{obj.index:04X}:{obj.sub}")
+        m.trans_type, m.enabled = 1, True
+        enc.tpdo.save()
+        self._enc_vars = list(m.map)
+        self._steps = (enc.sdo[P.STEPS.index][P.STEPS.sub].raw * 1e-9, enc.sdo[0x6005][2].raw * 1e-6)
+        m.add_callback(self._answer)
+        vt = self.nodes[P.VALVES]
+        if P.TOPOLOGY.index in vt.object_dictionary:
+            topo = vt.sdo[P.TOPOLOGY.index].raw
+            if topo != self.valve_type:
+                raise BusError(f"CANopen: the valve terminal drives valve type {topo}, this controller {self.valve_type}"
+                               " (--valve)")
+        vt.rpdo.read()
+        r = vt.rpdo[1]
+        r.clear()
+        subs = (1, 2) if P.fitted_outputs(self.valve_type) > 0xFF else (1,)
+        for sub in subs:
+            r.add_variable(P.OUTPUTS.index, sub)
+        r.trans_type, r.enabled = 255, True
+        vt.rpdo.save()
+        self._rpdo_cob, self._rpdo_len = r.cob_id, len(subs)
+        pr = self.nodes[P.PRESSURE]
+        pr.tpdo.read()
+        pr.tpdo[1].trans_type = PRESSURE_EVERY
+        pr.tpdo.save()
+
+    def _answer(self, m) -> None:
+        with self._cond:
+            self._answers += 1
+            self._cond.notify_all()
+
+    # -- the process image -------------------------------------------------------------------
+    def read_inputs(self) -> InputImage:
+        if not self.ready:
+            self.configure()
+        if self.polling:
+            self.net.drain()
+        m = self.nodes[P.ENCODER].tpdo[1]
+        if m.timestamp is None or self._enc_vars is None:
+            return InputImage()
+        pos, speed, area = (v.raw for v in self._enc_vars)
+        return InputImage(position=pos * self._steps[0], velocity=speed * self._steps[1],
+                          end_retracted=bool(area & P.AREA_RETRACTED), end_extended=bool(area & P.AREA_EXTENDED),
+                          kinematics_age=time.monotonic() - m.timestamp, seq=self._answers % 256, valid=True)
+
+    def write_outputs(self, out, state, counter: int) -> None:
+        if not self.ready:
+            return
+        word = outputs_of_signals(valve_signals(out, self.valve_type), self.valve_type)
+        data = bytes(P.output_bytes(word)[:self._rpdo_len])
+        sync = bytes([(counter + 1) % SYNC_COUNTER_MAX + 1]) if self.lockstep else b""
+        self._last = (data, sync)
+        self._send()
+
+    def _send(self) -> None:
+        data, sync = self._last
+        self.co.send_message(self._rpdo_cob, data)
+        with self._cond:
+            self._sent_n = self._answers
+        self._sent_at = time.monotonic()
+        self.co.send_message(self.co.sync.cob_id, sync)
+
+    def resend(self) -> None:
+        if self._last is not None:
+            self._send()
+
+    def wait_inputs(self, k: int, timeout: float) -> bool:
+        if not self.ready:
+            self.configure()
+        if self._last is None:                # before the first scan: the instant the plant stands at
+            with self._cond:
+                self._sent_n = self._answers
+            self._last = (None, b"\x01")
+            self.co.send_message(self.co.sync.cob_id, b"\x01")
+        end = time.monotonic() + timeout
+        while True:
+            with self._cond:
+                if self._answers > self._sent_n:
+                    return True
+                left = end - time.monotonic()
+                if left <= 0:
+                    return False
+                if self.net._threaded:
+                    self._cond.wait(left)
+                    continue
+            self.net.poll(left)
+
+    def housekeeping(self, engine) -> None:
+        super().housekeeping(engine)
+        if not self.ready:
+            return
+        now = time.monotonic()
+        for name, node in self.nodes.items():
+            ts = node.nmt.timestamp
+            late = ts is None or now - ts > HEARTBEAT_TIMEOUT
+            if late or node.nmt.state != "OPERATIONAL":
+                self.lost[name] += 1
+                if engine.state != State.FAULT:
+                    log.warning("CANopen: the %s (node %d) is lost (%s)", name, node.id,
+                                "no heartbeat" if late else f"in {node.nmt.state}")
+                    engine.event(Event.FAULT, FaultCode.DEVICE_LOST)
+
+    def report(self) -> dict:
+        return {"profile": "canopen", "devices": self.boot_report, "lost": dict(self.lost),
+                "emcy": {name: [f"0x{e.code:04X}" for e in node.emcy.log] for name, node in self.nodes.items()},
+                "errors": dict(self.co.errors)}
+
+
+def settings_from_args(args) -> MasterSettings:
+    """--node-id and --eds, checked before anything opens (the controller takes --compensate only
+    with the DBC profile)."""
+    import os
+    from dbc.canopen import parse_node_ids
+    if args.compensate:
+        raise ParameterError("--compensate places timestamped edges between scans: a CiA 401 valve terminal switches "
+                             "when its RPDO arrives, so with --profile canopen the edges are at the scans "
+                             "(docs/canopen.md)")
+    eds = {}
+    for item in args.eds or ():
+        name, sep, path = str(item).partition("=")
+        name = name.strip().lower()
+        if not sep or name not in P.DEVICES:
+            raise ParameterError(f"--eds expects DEVICE=FILE with DEVICE one of {', '.join(P.DEVICES)}, got {item!r}")
+        if not os.path.isfile(path):
+            raise ParameterError(f"--eds {name}: no such file {path!r}")
+        try:
+            canopen.import_od(path)
+        except Exception as e:
+            raise ParameterError(f"--eds {name}: {path} is no EDS canopen can read: {e}") from None
+        eds[name] = path
+    return MasterSettings(parse_node_ids(args.node_id), eds)
