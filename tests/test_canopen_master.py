@@ -82,3 +82,78 @@ def test_a_device_whose_heartbeat_stops_puts_the_controller_into_fault_device_lo
     assert rep["state"] == "FAULT" and rep["fault"] == "DEVICE_LOST", rep
     assert rep["canopen"]["lost"].keys() == {"valves"}
     assert FaultCode.DEVICE_LOST.meaning.startswith("device lost")
+
+
+class BareDevices:
+    """The three devices as bare canopen LocalNodes on canopen's own Network (its notifier, its
+    SDO server, its NMT slave and heartbeat thread), from the same EDS files, with only the glue a
+    LocalNode lacks written here: the boot-up after a reset, TPDO1 on SYNC from the dictionary,
+    and a cylinder that moves 0.3 m/s towards extend while ValveY is off, 0.1 m/s while it is on."""
+
+    def __init__(self, cfg):
+        self.net = canopen.Network()
+        self.net.connect(**cfg.kwargs())
+        self.nodes = {n: self.net.create_node(P.DEFAULT_NODE_IDS[n], eds_path(n)) for n in P.DEVICES}
+        for node in self.nodes.values():
+            self.net.subscribe(0, functools.partial(self._nmt, node))
+        self.net.subscribe(0x80, self._sync)
+        self.x = 0.010
+        self.outputs = []
+        self.lock = threading.Lock()
+        for node in self.nodes.values():
+            node.nmt.send_command(0x81)       # power-up: boot-up message
+            node.nmt.state = "PRE-OPERATIONAL"
+
+    def _nmt(self, node, can_id, data, ts):
+        if len(data) == 2 and data[1] in (0, node.id) and data[0] in (0x81, 0x82):
+            node.nmt.send_command(0x81)       # the library stays in INITIALISING: boot up
+            node.nmt.state = "PRE-OPERATIONAL"
+
+    def _sync(self, can_id, data, ts):
+        enc, vt = self.nodes[P.ENCODER], self.nodes[P.VALVES]
+        if enc.nmt.state != "OPERATIONAL":
+            return
+        with self.lock:
+            word = vt.rpdo[1].data[0] if vt.rpdo[1].data else 0
+            self.outputs.append(word)
+            v = 0.1 if word & 1 else 0.3
+            self.x = min(self.x + v * 1e-3, 0.390)
+            enc.sdo[0x6004].raw = int(round(self.x * 1e5))
+            enc.sdo[0x6030][1].raw = int(v * 1e4)
+            enc.sdo[0x6400][1].raw = P.AREA_EXTENDED if self.x >= 0.3899 else 0
+            m = enc.tpdo[1]
+            m.read()
+            for var in m.map:
+                var.raw = enc.sdo[var.index].raw if var.subindex == 0 else enc.sdo[var.index][var.subindex].raw
+            m.transmit()
+
+    def start_rpdo(self):
+        vt = self.nodes[P.VALVES]
+        vt.rpdo.read()
+
+    def close(self):
+        for node in self.nodes.values():
+            node.nmt.stop_heartbeat()
+        self.net.disconnect()
+
+
+def test_controller_drives_bare_canopen_localnodes_built_from_the_eds_files(bus_cfg):
+    dev = BareDevices(bus_cfg)
+    try:
+        node = controller(bus_cfg, "realtime")
+        with node:
+            node.engine.run(duration=0.05)             # boots and configures them
+            dev.start_rpdo()                           # the library's LocalNode: its RPDO map read once
+            enc = dev.nodes[P.ENCODER]
+            assert enc.sdo[0x1800][2].raw == 1 and enc.sdo[0x1A00][0].raw == 3   # configured over SDO
+            assert enc.sdo[0x1017].raw == 100 and dev.nodes[P.VALVES].sdo[0x1400][2].raw == 255
+            node.engine.start_stroke(Direction.EXTEND)
+            node.engine.run(duration=2.0)
+        rep = node.report()
+    finally:
+        dev.close()
+    assert rep["fault"] == "NONE" and rep["strokes_done"] == 1, rep
+    with dev.lock:
+        outs = list(dev.outputs)
+    assert 1 in outs and outs[-1] == 0              # braked (ValveY on) and then positioned
+    assert dev.x == pytest.approx(0.390)
