@@ -89,6 +89,7 @@ class MasterNetwork(canopen.Network):
 class MasterSettings:
     node_ids: dict = dataclasses.field(default_factory=lambda: dict(DEFAULT_NODE_IDS))
     eds: dict = dataclasses.field(default_factory=dict)     #: device -> EDS file (default ours)
+    image_frame: bool = False                               #: see CanopenIO.image_frame
 
     def eds_of(self, name: str) -> str:
         return self.eds.get(name) or eds_path(name)
@@ -101,6 +102,9 @@ class CanopenIO(ControllerIO):
                  master: MasterSettings | None = None):
         super().__init__(network, lockstep, status_period, polling)
         self.settings = master or MasterSettings()
+        #: also send the DBC profile's ValveCommand each scan, the output image with its direction,
+        #: phase, state and scan counter, for a recorder (the bench's report); nobody acts on it
+        self.image_frame = self.settings.image_frame
         self.co = MasterNetwork(network)
         self.nodes = {name: self.co.add_node(self.settings.node_ids[name], self.settings.eds_of(name))
                       for name in P.DEVICES}
@@ -223,6 +227,8 @@ class CanopenIO(ControllerIO):
     def write_outputs(self, out, state, counter: int) -> None:
         if not self.ready:
             return
+        if self.image_frame:
+            super().write_outputs(out, state, counter)
         word = outputs_of_signals(valve_signals(out, self.valve_type), self.valve_type)
         data = bytes(P.output_bytes(word)[:self._rpdo_len])
         sync = bytes([(counter + 1) % SYNC_COUNTER_MAX + 1]) if self.lockstep else b""
@@ -238,8 +244,12 @@ class CanopenIO(ControllerIO):
         self.co.send_message(self.co.sync.cob_id, sync)
 
     def resend(self) -> None:
-        if self._last is not None:
+        if self._last is not None and self._last[0] is not None:
+            if self.image_frame:
+                super().resend()
             self._send()
+        elif self._last is not None:
+            self.co.send_message(self.co.sync.cob_id, self._last[1])   # the first SYNC again
 
     def wait_inputs(self, k: int, timeout: float) -> bool:
         if not self.ready:
@@ -305,4 +315,4 @@ def settings_from_args(args) -> MasterSettings:
         except Exception as e:
             raise ParameterError(f"--eds {name}: {path} is no EDS canopen can read: {e}") from None
         eds[name] = path
-    return MasterSettings(parse_node_ids(args.node_id), eds)
+    return MasterSettings(parse_node_ids(args.node_id), eds, image_frame=args.image_frame)

@@ -683,6 +683,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_canopen_options(p)
     p.add_argument("--eds", action="append", default=[], metavar="DEVICE=FILE",
                    help="CANopen: a real device's EDS file in place of ours (dbc/canopen/eds)")
+    p.add_argument("--image-frame", action="store_true",
+                   help="CANopen: also send the DBC profile's ValveCommand each scan (the output image, for a "
+                        "recorder such as the bench's; its id 0x100 is CANopen's TIME: not on a bus with TIME consumers)")
 
 
 #: the cylinder a controller without --stroke is checked against: the paper's, 400 mm [mm]

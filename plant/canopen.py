@@ -80,6 +80,7 @@ class CanopenPlant:
         self._word = P.outputs_of_signals(self._signals_of_model(), prm.valve)
         for sub, b in enumerate(P.output_bytes(self._word), 1):
             self.vt.set(P.OUTPUTS.index, sub, b)
+        self._impacts_sent = 0
         self._fresh = True               #: lockstep: no SYNC answered since the encoder became OPERATIONAL
         self._last_counter = None
         self._wall0 = None
@@ -197,8 +198,25 @@ class CanopenPlant:
             self._advance_to(now)
             self._apply_outputs()
         self.publish_values()
-        for d in due:
+        self._impact_report()
+        for d in sorted(due, key=lambda d: d is self.enc):   # the encoder's last: the master waits for it
             d.sync_out()
+        if self.clock == "lockstep":
+            for d in self.devices.values():
+                d.tick(now, self.model.t)       # event timers by the simulated time
+
+    def _impact_report(self) -> None:
+        """The encoder's TPDO2 at once on an impact (an event of its event-driven type 254/255),
+        as the DBC profile's PlantStatus goes out on one."""
+        n = self.model.impacts
+        if n == self._impacts_sent:
+            return
+        self._impacts_sent = n
+        if self.enc.state != NmtState.OPERATIONAL:
+            return
+        m = self.enc.node.tpdo.map.get(2)
+        if m in self.enc._tpdos and m.trans_type in (254, 255):
+            self.enc.transmit(m)
 
     # -- running -----------------------------------------------------------------------------
     def __enter__(self):
@@ -238,6 +256,7 @@ class CanopenPlant:
                     self._advance_to(now)
                     self._apply_outputs()
                 self.publish_values()
+                self._impact_report()
                 for d in self.devices.values():
                     d.tick(now, None if self.clock == "realtime" else self.model.t)
 

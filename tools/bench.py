@@ -26,6 +26,7 @@ from dbc.face import Command, ControllerState, modulus
 from dbc.errors import BenchError
 from dbc.options import number, whole
 from plant import CylinderParams, ParameterError, from_user_units
+from tools import canopen_bench as _canopen_bench
 from tools.processes import NodeProcess, node_command
 from tools.recording import Recorder, check_log_path, read_json
 from tools.relay import Faults
@@ -91,6 +92,9 @@ class Scenario:
     #: lockstep: the plant applies each valve frame this long after its scan, as a bus would
     #: deliver it (the simulator's SampledController.delay) [s]; realtime has the bus's own
     lockstep_latency: float = 0.0
+    #: the wire: "dbc" (our contract) or "canopen" (the nodes as CANopen master and devices; the
+    #: report reads the recording through dbc.canopen.translate; docs/canopen.md)
+    profile: str = "dbc"
 
     @cached_property
     def cylinder(self) -> CylinderParams:
@@ -144,6 +148,7 @@ class Scenario:
         number("scan period", self.period, 1e-4 - 1e-12, 0.1, "s")
         if self.clock not in ("lockstep", "realtime"):
             raise ParameterError(f"clock must be lockstep or realtime, got {self.clock!r}")
+        _canopen_bench.check(self)
         whole("cycles", self.cycles, 1, 1000)
         number("dwell", self.dwell, 0.0, 60.0, "s")
         number("timeout", self.timeout, 0.0, 3600.0, "s", lo_open=True)
@@ -361,7 +366,9 @@ class _Tap(can.Listener):
     #: kinematics frames in a row with the end switch closed that make an arrival
     HOLD = 2
 
-    def __init__(self):
+    def __init__(self, view=None):
+        #: the recording read as the contract's frames (dbc.canopen.translate.ContractView), or None
+        self.view = view
         self.frames: list[can.Message] = []
         self.lock = threading.Lock()
         self.latest: dict[str, tuple[float, dict]] = {}
@@ -372,6 +379,13 @@ class _Tap(can.Listener):
         self._closed = 0
 
     def on_message_received(self, msg: can.Message) -> None:
+        if self.view is not None:
+            for m in self.view.feed(msg):
+                self._received(m)
+            return
+        self._received(msg)
+
+    def _received(self, msg: can.Message) -> None:
         with self.lock:
             self.frames.append(msg)
         try:
@@ -493,6 +507,7 @@ NODE_FLAGS: tuple[NodeFlag, ...] = (
     # the learned record: its own directory, else the flash's (validate: learned_dir needs learn)
     NodeFlag(_CONTROLLER, "--learned-dir", lambda sc: (sc.learned_dir or sc.flash_dir or None) if sc.learn else None),
     NodeFlag(_PLANT, "--param", lambda sc: [f"{k}={v}" for k, v in sc.params.items()]),
+    *(NodeFlag(*row) for row in _canopen_bench.NODE_FLAGS),
 )
 
 
@@ -607,7 +622,8 @@ def _prepare(sc: Scenario, log_path: str | None) -> _Run:
     stats = {n: os.path.join(work, f"{n}.json") for n in ("plant", "controller", "relay")}
     plant = NodeProcess(node_command("plant", *plant_args, "--stats", stats["plant"]), "plant")
     fw = NodeProcess(node_command("firmware_sim", *fw_args, "--stats", stats["controller"]), "controller")
-    return _Run(sc, ctrl_cfg, plant_cfg, work, stats, plant, fw, log_path=log_path, log_extra=log_extra)
+    return _Run(sc, ctrl_cfg, plant_cfg, work, stats, plant, fw, log_path=log_path, log_extra=log_extra,
+                tap=_Tap(_canopen_bench.view(sc)))
 
 
 def _start(run: _Run) -> None:

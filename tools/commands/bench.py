@@ -62,6 +62,9 @@ def add_subparser(sub) -> None:
     p.add_argument("--learn", action="store_true",
                    help="commissioning: the controller learns the braking start from stroke to stroke "
                         "(compensating too); prints each stroke's impact and stores the learned record")
+    p.add_argument("--profile", choices=("dbc", "canopen"), default=None,
+                   help="the wire: dbc (our contract, default) or canopen (the plant as CiA 406/401 devices, the "
+                        "controller their master; docs/canopen.md)")
     p.add_argument("--force-bus-load", action="store_true",
                    help="run even if the worst-case bus load at this scan and bitrate is over 100 %%")
     p.add_argument("--learned-dir", metavar="DIR",
@@ -114,6 +117,8 @@ def scenario_from_args(args):
         ch["log_time"] = args.log_time
     if args.force_bus_load:
         ch["force_bus_load"] = True
+    if args.profile:
+        ch["profile"] = args.profile
     if args.compensate:
         ch["compensate"] = True
     if args.learn:
