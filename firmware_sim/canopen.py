@@ -47,6 +47,8 @@ log = logging.getLogger(__name__)
 #: counts as lost [s] (five periods: a loaded host delays a heartbeat by tens of ms)
 HEARTBEAT_MS = 100
 HEARTBEAT_TIMEOUT = 0.5
+#: heartbeats within this long of the NMT start may still tell the state before it [s]
+START_GRACE = 2 * HEARTBEAT_MS * 1e-3
 #: how long a device has to send its boot-up message after the reset [s]
 BOOT_TIMEOUT = 3.0
 #: the pressure inputs' TPDO1 on every n-th SYNC (the DBC profile's pressures: 10 ms at a 1 ms scan)
@@ -90,6 +92,9 @@ class MasterSettings:
     node_ids: dict = dataclasses.field(default_factory=lambda: dict(DEFAULT_NODE_IDS))
     eds: dict = dataclasses.field(default_factory=dict)     #: device -> EDS file (default ours)
     image_frame: bool = False                               #: see CanopenIO.image_frame
+    #: the SYNC's COB-ID, written into every device's 0x1005 (CiA 301's 0x080 is also our
+    #: contract's ControllerCommand: with pneumohil's tool on the bus choose another, e.g. 0x07F)
+    sync_cob_id: int = 0x080
 
     def eds_of(self, name: str) -> str:
         return self.eds.get(name) or eds_path(name)
@@ -109,6 +114,7 @@ class CanopenIO(ControllerIO):
         self.nodes = {name: self.co.add_node(self.settings.node_ids[name], self.settings.eds_of(name))
                       for name in P.DEVICES}
         self.co.route()
+        self.co.sync.cob_id = self.settings.sync_cob_id
         self.ready = False
         self.lost: Counter = Counter()         #: device -> times it was found lost
         self.boot_report: dict = {}
@@ -120,6 +126,8 @@ class CanopenIO(ControllerIO):
         self._steps = (1e-8, 1e-4)             #: position step [m], speed step [m/s]
         self._rpdo_cob = None
         self._rpdo_len = 1
+        self._heard: dict = {}                 #: device -> (when [s], NMT state) of its last heartbeat
+        self._started_at = 0.0
 
     # -- boot and configuration --------------------------------------------------------------
     def configure(self) -> None:
@@ -159,9 +167,12 @@ class CanopenIO(ControllerIO):
             raise BusError(f"CANopen configuration: no SDO answer: {e}") from None
         self.co.route()
         now = time.monotonic()
-        for node in self.nodes.values():
+        self._started_at = now
+        for name, node in self.nodes.items():
             node.nmt.send_command(0x01)       # start (the library then expects OPERATIONAL)
-            node.nmt.timestamp = now          # supervision from the start on
+            self._heard[name] = (now, 5)      # supervision from the start on
+            node.nmt.add_heartbeat_callback(
+                lambda state, n=name: self._heard.__setitem__(n, (time.monotonic(), state)))
 
     def _setup(self) -> None:
         for name, node in self.nodes.items():
@@ -171,6 +182,8 @@ class CanopenIO(ControllerIO):
                                f"{_PROFILES[name]:d} device")
             self.boot_report[name] = {"node_id": node.id, "device_type": f"0x{dt:08X}"}
             node.sdo[0x1017].raw = HEARTBEAT_MS
+            if node.sdo[0x1005].raw & 0x7FF != self.settings.sync_cob_id:
+                node.sdo[0x1005].raw = self.settings.sync_cob_id
             if 0x1006 in node.object_dictionary:
                 node.sdo[0x1006].raw = 0 if self.lockstep else int(round(self.period * 1e6))
         enc = self.nodes[P.ENCODER]
@@ -278,13 +291,15 @@ class CanopenIO(ControllerIO):
             return
         now = time.monotonic()
         for name, node in self.nodes.items():
-            ts = node.nmt.timestamp
-            late = ts is None or now - ts > HEARTBEAT_TIMEOUT
-            if late or node.nmt.state != "OPERATIONAL":
+            ts, state = self._heard[name]
+            late = now - ts > HEARTBEAT_TIMEOUT
+            # a heartbeat sent before the device took the start command may come after it
+            left = state != 5 and ts - self._started_at > START_GRACE
+            if late or left:
                 self.lost[name] += 1
                 if engine.state != State.FAULT:
                     log.warning("CANopen: the %s (node %d) is lost (%s)", name, node.id,
-                                "no heartbeat" if late else f"in {node.nmt.state}")
+                                "no heartbeat" if late else f"NMT state {state}")
                     engine.event(Event.FAULT, FaultCode.DEVICE_LOST)
 
     def report(self) -> dict:
@@ -315,4 +330,10 @@ def settings_from_args(args) -> MasterSettings:
         except Exception as e:
             raise ParameterError(f"--eds {name}: {path} is no EDS canopen can read: {e}") from None
         eds[name] = path
-    return MasterSettings(parse_node_ids(args.node_id), eds, image_frame=args.image_frame)
+    try:
+        sync = int(str(args.sync_cob_id), 0)
+    except ValueError:
+        sync = -1
+    if not 1 <= sync <= 0x7FF:
+        raise ParameterError(f"--sync-cob-id must be a CAN id 0x001..0x7FF, got {args.sync_cob_id!r}")
+    return MasterSettings(parse_node_ids(args.node_id), eds, image_frame=args.image_frame, sync_cob_id=sync)

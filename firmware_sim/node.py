@@ -683,6 +683,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_canopen_options(p)
     p.add_argument("--eds", action="append", default=[], metavar="DEVICE=FILE",
                    help="CANopen: a real device's EDS file in place of ours (dbc/canopen/eds)")
+    p.add_argument("--sync-cob-id", default="0x080", metavar="ID",
+                   help="CANopen: the SYNC's COB-ID, written into each device's 0x1005 (default 0x080, CiA 301's; "
+                        "our tool's ControllerCommand has that id too: with pneumohil bench or flash on the bus give "
+                        "another, e.g. 0x07F)")
     p.add_argument("--image-frame", action="store_true",
                    help="CANopen: also send the DBC profile's ValveCommand each scan (the output image, for a "
                         "recorder such as the bench's; its id 0x100 is CANopen's TIME: not on a bus with TIME consumers)")

@@ -278,7 +278,31 @@ def settings_from_args(args) -> tuple[dict, dict]:
     from dbc.canopen import parse_eds_defaults, parse_node_ids
     if args.latency:
         raise ParameterError("--latency is for the DBC profile (a CANopen bus delays frames itself)")
-    return parse_node_ids(args.node_id), parse_eds_defaults(args.eds_default)
+    ids, defaults = parse_node_ids(args.node_id), parse_eds_defaults(args.eds_default)
+    check_defaults(defaults)
+    return ids, defaults
+
+
+#: what the plant sets in its devices' dictionaries itself: (device, index)
+_OWN = {(P.VALVES, P.TOPOLOGY.index), (P.VALVES, P.FITTED.index), (P.ENCODER, P.AREA_LOW.index),
+        (P.ENCODER, P.AREA_HIGH.index)}
+
+
+def check_defaults(defaults: dict) -> None:
+    """Each --eds-default against its device's EDS: the object exists and the value is within
+    its limits (ParameterError naming it)."""
+    import canopen
+    from dbc.canopen.device import _check_range, _find
+    for dev, vals in defaults.items():
+        od = canopen.import_od(eds_path(dev), 1)
+        for (index, sub), value in vals.items():
+            if (dev, index) in _OWN:
+                raise ParameterError(f"--eds-default {dev}:0x{index:04X}:{sub}: set by the plant itself (from its valve "
+                                     "and stroke), not configurable")
+            var = _find(od, index, sub)
+            if var is None:
+                raise ParameterError(f"--eds-default {dev}:0x{index:04X}:{sub}: no such object in {eds_path(dev)}")
+            _check_range(var, value, f"--eds-default {dev}:0x{index:04X}:{sub}")
 
 
 def run_canopen(settings: tuple, args, model, bus, stop: threading.Event) -> int:

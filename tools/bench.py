@@ -369,6 +369,7 @@ class _Tap(can.Listener):
     def __init__(self, view=None):
         #: the recording read as the contract's frames (dbc.canopen.translate.ContractView), or None
         self.view = view
+        self.raw: list[can.Message] = []    #: with a view: the frames as they were on the wire
         self.frames: list[can.Message] = []
         self.lock = threading.Lock()
         self.latest: dict[str, tuple[float, dict]] = {}
@@ -380,6 +381,8 @@ class _Tap(can.Listener):
 
     def on_message_received(self, msg: can.Message) -> None:
         if self.view is not None:
+            with self.lock:
+                self.raw.append(msg)
             for m in self.view.feed(msg):
                 self._received(m)
             return
@@ -763,6 +766,9 @@ def run_bench(sc: Scenario, log_path: str | None = None, progress=None) -> Bench
         outcome=w.outcome, t_end=w.t_end, events=w.events, killed=w.killed, nodes=nodes, relay=relay_stats,
         own=run.own, malformed=dict(run.recorder.malformed), coordinates=coords_note,
         bus=run.ctrl_cfg.describe(), processes=_processes(run)))
+    if run.tap.view is not None:
+        with run.tap.lock:
+            _canopen_bench.amend(rep, sc, list(run.tap.raw), nodes)
     return BenchResult(sc, rep, log_path, frames)   # the scenario as run: its coordinates filled in
 
 

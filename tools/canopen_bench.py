@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from dbc.errors import ParameterError
 
-__all__ = ["PROFILES", "check", "NODE_FLAGS", "view"]
+__all__ = ["PROFILES", "check", "NODE_FLAGS", "view", "amend"]
 
 PROFILES = ("dbc", "canopen")
 
@@ -21,7 +21,11 @@ PROFILES = ("dbc", "canopen")
 NODE_FLAGS = (
     (("plant", "controller"), "--profile", lambda sc: None if sc.profile == "dbc" else sc.profile),
     (("controller",), "--image-frame", lambda sc: sc.profile == "canopen" or None),
+    # the bench's ControllerCommand has CiA 301's SYNC id, 0x080: the SYNC goes on another
+    (("controller",), "--sync-cob-id", lambda sc: SYNC_COB_ID if sc.profile == "canopen" else None),
 )
+#: the SYNC's COB-ID on the bench (0x002..0x07F: no CiA 301 service uses them)
+SYNC_COB_ID = "0x07F"
 
 
 def check(sc) -> None:
@@ -42,3 +46,26 @@ def view(sc):
         return None
     from dbc.canopen.translate import ContractView
     return ContractView(lockstep=sc.clock == "lockstep")
+
+
+def amend(rep: dict, sc, raw: list, nodes: dict | None = None) -> None:
+    """The report of a CANopen run: which profile, and the CANopen wire's own figures beside the
+    contract's (``rep["wire"]`` counts the frames as read, the image frame among them): the
+    frames on the wire and their load without the image frame, and the profile's worst case at
+    this SYNC period (dbc.canopen.busload)."""
+    import dbc
+    from dbc.canopen.busload import canopen_bus_load
+    image = dbc.message("ValveCommand").frame_id
+    w = rep["wire"]
+    dur = w["duration_simulated_s"] if w["duration_simulated_s"] is not None else w["duration_wall_s"]
+    on_wire = [f for f in raw if f.arbitration_id != image and len(f.data) <= 8]
+    bits = sum(dbc.frame_bits_worst_case(len(f.data), f.is_extended_id) for f in on_wire)
+    rep["profile"] = "canopen"
+    for node, key in (("plant", "devices"), ("controller", "canopen")):   # the nodes' CANopen figures
+        got = ((nodes or {}).get(node) or {}).get(key)
+        if got is not None and node in rep.get("nodes", {}):
+            rep["nodes"][node][key] = got
+    w["canopen"] = {"frames": len(on_wire), "image_frames": len(raw) - len(on_wire),
+                    "bus_load_percent": 100.0 * bits / dur / sc.bitrate if dur else 0.0,
+                    "cyclic_bus_load_percent": 100.0 * canopen_bus_load(sc.period, sc.bitrate, sc.cylinder.valve,
+                                                                           sync_counter=sc.clock == "lockstep")["total"]}

@@ -264,6 +264,11 @@ def print_report(rep: dict) -> None:
                     for k, n in sorted((w.get("implausible_frames") or {}).items()))
           + "".join(f"; {n} {k} frame(s) on a contested counter, not used"
                     for k, n in sorted((w.get("contested_frames") or {}).items())))
+    if w.get("canopen"):
+        co = w["canopen"]
+        print(f"canopen: {co['frames']} frames on the wire, bus load {co['bus_load_percent']:.1f} % without the "
+              f"controller's {co['image_frames']} image frames (its cyclic frames at this SYNC: "
+              f"{co['cyclic_bus_load_percent']:.1f} %, the rest configuration, heartbeats, EMCY); the line above reads them as the contract's frames")
     ff = rep.get("foreign_frames") or {}
     if ff.get("count"):
         print(f"foreign frames: {ff['count']} (" + ", ".join(f"{n} {k}" for k, n in sorted(ff["by_kind"].items()))
