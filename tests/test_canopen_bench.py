@@ -1,0 +1,61 @@
+"""pneumohil bench --profile canopen: the same cycle and the same report over CANopen; in lockstep
+the SYNC paces the plant and every impact equals the DBC profile's to 0.1 mm/s."""
+from dataclasses import replace
+
+import pytest
+
+from dbc.canopen.translate import ContractView
+from tools.bench import Scenario, run_bench
+from tools.cli import main
+
+pytestmark = pytest.mark.slow
+
+
+def _impacts(rep):
+    return [(s["direction"], s["impact_velocity_m_s"], s["max_impact_m_s"], s["impacts"]) for s in rep["strokes"]]
+
+
+def test_lockstep_bench_over_canopen_equals_the_dbc_profile_to_a_tenth_of_a_mm_per_s(bus_cfg):
+    base = Scenario(bus=bus_cfg, timeout=90.0)
+    dbc_rep = run_bench(base).report
+    co = run_bench(replace(base, profile="canopen")).report
+    assert dbc_rep["outcome"] == co["outcome"] == "completed", co["explanation"]
+    assert co["profile"] == "canopen" and "profile" not in dbc_rep
+    assert len(co["strokes"]) == len(dbc_rep["strokes"]) == 2
+    for a, b in zip(dbc_rep["strokes"], co["strokes"]):
+        assert a["direction"] == b["direction"] and a["impacts"] == b["impacts"]
+        assert b["impact_velocity_m_s"] == pytest.approx(a["impact_velocity_m_s"], abs=1e-4)
+        assert b["max_impact_m_s"] == pytest.approx(a["max_impact_m_s"], abs=1e-4)
+        assert b["stroke_time_s"] == pytest.approx(a["stroke_time_s"], abs=2e-3)
+    assert co["air"]["air_supply_nl"] is None          # no CANopen object carries the air bill
+    devices = co["nodes"]["plant"]["devices"]
+    assert {d["state"] for d in devices.values()} == {"OPERATIONAL"}
+    assert all(not d["emcy"] for d in devices.values()), devices     # the bench's commands are no SYNC
+    assert devices["valves"]["stats"]["rpdo"] > 1000
+    w = co["wire"]["canopen"]
+    assert w["image_frames"] > 1000 and 40.0 < w["bus_load_percent"] < 70.0
+
+
+def test_canopen_bench_refuses_what_the_profile_cannot_do(capsys):
+    assert main(["bench", "--profile", "canopen", "--compensate"]) == 2
+    assert "not on the CANopen profile" in capsys.readouterr().err
+    assert main(["bench", "--profile", "canopen", "--latency", "1"]) == 2
+
+
+def test_the_contract_view_answers_the_lockstep_counter_and_ignores_canopen_services():
+    import can
+    import dbc
+    from dbc.valves import port_signals
+    v = ContractView(lockstep=True)
+    enc = can.Message(arbitration_id=0x181, data=bytes.fromhex("e8030000640004"), is_extended_id=False)
+    (k,) = v.feed(enc)
+    assert dbc.decode_message(k)[1]["Seq"] == 0 and dbc.decode_message(k)[1]["Position"] == 10.0
+    img = can.Message(arbitration_id=dbc.message("ValveCommand").frame_id, is_extended_id=False,
+                      data=dbc.encode("ValveCommand", {"ValveY": 1, "ValveY2": 0, "Direction": 1, "Phase": 1,
+                                                       "CtrlState": 1, "Lockstep": 1, "ScanCounter": 41, "EdgeOffset": 0,
+                                                       **port_signals(0)}))
+    assert v.feed(img) == [img]
+    name, values = dbc.decode_message(v.feed(enc)[0])
+    assert name == "PlantKinematics" and values["Seq"] == 42 and values["EndRetracted"] == 1
+    for cob, data in ((0x07F, b"\x01"), (0x202, b"\x01"), (0x701, b"\x05"), (0x581, bytes(8)), (0x181, b"\x00")):
+        assert v.feed(can.Message(arbitration_id=cob, data=data, is_extended_id=False)) == []
