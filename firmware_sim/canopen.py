@@ -49,8 +49,9 @@ HEARTBEAT_MS = 100
 HEARTBEAT_TIMEOUT = 0.5
 #: heartbeats within this long of the NMT start may still tell the state before it [s]
 START_GRACE = 2 * HEARTBEAT_MS * 1e-3
-#: how long a device has to send its boot-up message after the reset [s]
-BOOT_TIMEOUT = 3.0
+#: how long the devices have to send their boot-up messages [s], the NMT reset repeated every BOOT_RETRY
+BOOT_TIMEOUT = 10.0
+BOOT_RETRY = 0.5
 #: the pressure inputs' TPDO1 on every n-th SYNC (the DBC profile's pressures: 10 ms at a 1 ms scan)
 PRESSURE_EVERY = 10
 #: CiA 301: a SYNC counter runs 1..240
@@ -153,12 +154,18 @@ class CanopenIO(ControllerIO):
         booted = {name: threading.Event() for name in self.nodes}
         for name, node in self.nodes.items():
             node.nmt.add_heartbeat_callback(lambda state, e=booted[name]: state == 0 and e.set())
-        self.co.nmt.send_command(0x82)       # reset communication, every node
         t0 = time.monotonic()
-        for name, e in booted.items():
-            if not e.wait(max(0.0, BOOT_TIMEOUT - (time.monotonic() - t0))):
-                raise BusError(f"CANopen: the {name} (node {self.nodes[name].id}) sent no boot-up message within "
-                               f"{BOOT_TIMEOUT:g} s of the NMT reset (is it on the bus, with that node id?)")
+        while True:   # reset communication, every node, again until each has booted (one that came up late)
+            self.co.nmt.send_command(0x82)
+            for e in booted.values():
+                e.wait(max(0.0, min(BOOT_RETRY, BOOT_TIMEOUT - (time.monotonic() - t0))))
+            missing = [name for name, e in booted.items() if not e.is_set()]
+            if not missing:
+                break
+            if time.monotonic() - t0 >= BOOT_TIMEOUT:
+                raise BusError("CANopen: " + ", ".join(f"the {n} (node {self.nodes[n].id})" for n in missing)
+                               + f" sent no boot-up message within {BOOT_TIMEOUT:g} s of the NMT resets (on the bus, "
+                                 "with that node id and bit rate?)")
         try:
             self._setup()
         except canopen.SdoAbortedError as e:
