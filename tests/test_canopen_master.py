@@ -157,3 +157,18 @@ def test_controller_drives_bare_canopen_localnodes_built_from_the_eds_files(bus_
         outs = list(dev.outputs)
     assert 1 in outs and outs[-1] == 0              # braked (ValveY on) and then positioned
     assert dev.x == pytest.approx(0.390)
+
+
+def test_the_controller_learns_over_canopen_as_over_the_dbc_profile(bus_cfg, tmp_path):
+    from firmware_sim.learning import LearnConfig
+    with plant_devices(bus_cfg):
+        node = controller(bus_cfg, learn=LearnConfig(), stroke_ends=(0.010, 0.390), learned_dir=str(tmp_path))
+        with node:
+            node.engine.start_stroke(Direction.EXTEND)
+            node.engine.run(max_scans=2500)
+        rep = node.report()
+    assert rep["fault"] == "NONE" and rep["strokes_done"] == 1, rep
+    hist = rep["learning"]["history"]
+    assert len(hist) == 1 and hist[0]["direction"] == "extend"
+    assert 0.0 < hist[0]["arrival_m_s"] < 1.0                     # measured from the encoder's samples
+    assert rep["learning"]["record"]["stored"]

@@ -7,7 +7,8 @@ direction, phase, state and scan counter, which no CANopen frame carries) is on 
 The bench's tap reads the recording through :class:`dbc.canopen.translate.ContractView`, so the
 run is reported by the same code as the DBC profile's.  Not on this profile: faults on the wire
 (the relay knows our contract's frames), compensation (a CiA 401 terminal switches when its RPDO
-arrives), a plant latency, simulated log times, and the air bill (no CANopen object carries it).
+arrives) and so the bench's learning (which compensates too), a plant latency, simulated log
+times, and the air bill (no CANopen object carries it).
 """
 from __future__ import annotations
 
@@ -35,6 +36,7 @@ def check(sc) -> None:
     if sc.profile == "dbc":
         return
     for what, on in (("faults on the wire", sc.faults.any_on_the_wire), ("--compensate", sc.compensate),
+                     ("--learn (the bench's learning compensates too)", sc.learn),
                      ("--latency", bool(sc.lockstep_latency)), ("--log-time simulated", sc.log_time == "simulated")):
         if on:
             raise ParameterError(f"{what} is not on the CANopen profile (docs/canopen.md): use --profile dbc")
