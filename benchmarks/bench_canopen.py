@@ -37,7 +37,7 @@ def main(argv=None) -> int:
     for i in range(args.runs):
         for k, profile in enumerate(rows):
             sc = Scenario(clock="realtime", cycles=args.cycles, timeout=120.0, profile=profile,
-                          bus=dbc.private_bus_config((os.getpid() + 31 * i + 7 * k) & 0xFFFF))
+                          bus=dbc.private_bus_config(os.getpid() + 31 * i + 7 * k))
             t = time.monotonic()
             rep = run_bench(sc).report
             ok &= rep["outcome"] == "completed"

@@ -34,6 +34,7 @@ import canopen
 from dbc.canopen import DEFAULT_NODE_IDS, eds_path, outputs_of_signals
 from dbc.canopen import profile as P
 from dbc.errors import BusError, ParameterError
+from dbc.face import wrap
 
 from .node import ControllerIO, valve_signals
 from .program import InputImage
@@ -95,7 +96,7 @@ class MasterSettings:
     image_frame: bool = False                               #: see CanopenIO.image_frame
     #: the SYNC's COB-ID, written into every device's 0x1005 (CiA 301's 0x080 is also our
     #: contract's ControllerCommand: with pneumohil's tool on the bus choose another, e.g. 0x07F)
-    sync_cob_id: int = 0x080
+    sync_cob_id: int = P.SYNC_COB_ID
 
     def eds_of(self, name: str) -> str:
         return self.eds.get(name) or eds_path(name)
@@ -184,7 +185,7 @@ class CanopenIO(ControllerIO):
     def _setup(self) -> None:
         for name, node in self.nodes.items():
             dt = node.sdo[0x1000].raw
-            if dt & 0xFFFF != _PROFILES[name]:
+            if P.device_profile(dt) != _PROFILES[name]:
                 raise BusError(f"CANopen: the {name} (node {node.id}) has device type 0x{dt:08X}, not a CiA "
                                f"{_PROFILES[name]:d} device")
             self.boot_report[name] = {"node_id": node.id, "device_type": f"0x{dt:08X}"}
@@ -242,7 +243,8 @@ class CanopenIO(ControllerIO):
         pos, speed, area = (v.raw for v in self._enc_vars)
         return InputImage(position=pos * self._steps[0], velocity=speed * self._steps[1],
                           end_retracted=bool(area & P.AREA_RETRACTED), end_extended=bool(area & P.AREA_EXTENDED),
-                          kinematics_age=time.monotonic() - m.timestamp, seq=self._answers % 256, valid=True)
+                          kinematics_age=time.monotonic() - m.timestamp, seq=wrap("PlantKinematics", "Seq", self._answers),
+                          valid=True)
 
     def write_outputs(self, out, state, counter: int) -> None:
         if not self.ready:

@@ -32,7 +32,7 @@ __all__ = ["EDS_DIR", "DEVICES", "DeviceSpec", "eds_path", "DEFAULT_NODE_IDS", "
            "POSITION", "STEPS", "SPEED", "AREA_STATE", "AREA_LOW", "AREA_HIGH", "CYCLIC_TIMER", "SIM_TIME",
            "IMPACT", "OUTPUTS", "TOPOLOGY", "FITTED", "PRESSURES", "TEMPERATURES", "PRESSURE_STEP", "AREA_RETRACTED",
            "AREA_EXTENDED", "parse_node_ids", "parse_eds_defaults", "HEARTBEAT", "COMM_CYCLE", "ENCODER", "VALVES",
-           "PRESSURE", "IMPACT_COUNT_MOD", "output_bytes", "with_output_byte"]
+           "PRESSURE", "SYNC_COB_ID", "device_profile", "IMPACT_COUNT_MOD", "output_bytes", "with_output_byte"]
 
 EDS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "eds")
 
@@ -135,6 +135,15 @@ def signals_of_outputs(word: int, valve_type: int) -> dict:
         raise ParameterError(f"output {n} (valve position {n // 2}, solenoid {14 if n % 2 == 0 else 12}) is set but "
                              f"has no solenoid on a {VALVE_NAMES[int(valve_type)]} valve")
     return {s: (int(word) >> b) & 1 for s, b in bits.items()}
+
+
+#: CiA 301's COB-ID of the SYNC (the EDS's 0x1005 default)
+SYNC_COB_ID = 0x080
+
+
+def device_profile(device_type: int) -> int:
+    """The CiA profile number of a device type (0x1000's low 16 bits: 0x196 = CiA 406)."""
+    return int(device_type) & 0xFFFF
 
 
 #: 0x2001:01 counts impacts modulo this (an UNSIGNED8)
