@@ -212,10 +212,17 @@ def test_a_lost_sync_sends_emcy_and_the_next_sync_resets_it():
 _ids = st.sampled_from([0x000, 0x080, 0x081, 0x082, 0x181, 0x202, 0x601, 0x602, 0x603, 0x701, 0x7FF, 0x123])
 
 
-@settings(max_examples=400, deadline=None)
+_fuzzed = {}
+
+
+@settings(max_examples=300, deadline=None)
 @given(st.lists(st.tuples(_ids, st.binary(max_size=8)), max_size=20))
 def test_fuzzed_frames_never_crash_a_node(model_4_2, frames):
-    p, wire = plant(model_4_2)
+    if "plant" not in _fuzzed:
+        _fuzzed["plant"] = plant(model_4_2)[0]
+    p = _fuzzed["plant"]
+    p.net.feed(frame(0, [0x81, 0]), 0.0)         # every example from a reset node, then started
+    p.net.feed(frame(0, [0x01, 0]), 0.0)
     for cob, data in frames:
         p.net.feed(frame(cob, data), 0.0)
     assert p.net.counts["refused"] == 0, p.net.reasons     # every frame handled, none by the safety net

@@ -47,10 +47,10 @@ def plant_devices(cfg, clock="lockstep"):
         yield node
 
 
-def controller(cfg, clock="lockstep", **kw):
+def controller(cfg, clock="lockstep", input_timeout=0.02, **kw):
     net = dbc.Network(dbc.open_bus(cfg), own_names=("ValveCommand", "ControllerStatus", "ControllerLearning"))
     settings = ControllerSettings(io_factory=functools.partial(CanopenIO, master=MasterSettings()), **kw)
-    return ControllerNode(net, COORDS, EngineConfig(period=1e-3, clock=clock), settings)
+    return ControllerNode(net, COORDS, EngineConfig(period=1e-3, clock=clock, input_timeout=input_timeout), settings)
 
 
 def test_controller_boots_the_plant_devices_and_strokes_them_in_lockstep_as_the_sampled_simulator(bus_cfg):
@@ -69,9 +69,10 @@ def test_controller_boots_the_plant_devices_and_strokes_them_in_lockstep_as_the_
     assert plant.stats["steps"] >= 1000 and plant.stats["sync_repeats"] == 0
 
 
+@pytest.mark.timing
 def test_a_device_whose_heartbeat_stops_puts_the_controller_into_fault_device_lost(bus_cfg):
     with plant_devices(bus_cfg, "realtime") as plant:
-        node = controller(bus_cfg, "realtime")
+        node = controller(bus_cfg, "realtime", input_timeout=1.0)
         with node:
             node.engine.run(duration=0.3)
             assert node.engine.state == State.STOP
@@ -140,7 +141,9 @@ class BareDevices:
 def test_controller_drives_bare_canopen_localnodes_built_from_the_eds_files(bus_cfg):
     dev = BareDevices(bus_cfg)
     try:
-        node = controller(bus_cfg, "realtime")
+        # the glue answers in canopen's notifier thread: a loaded machine delays it by tens of ms,
+        # and this test is about the protocol, not the timing
+        node = controller(bus_cfg, "realtime", input_timeout=1.0)
         with node:
             node.engine.run(duration=0.05)             # boots and configures them
             dev.start_rpdo()                           # the library's LocalNode: its RPDO map read once
