@@ -15,7 +15,6 @@ counter repeats the one before (a master's resend), are answered without steppin
 """
 from __future__ import annotations
 
-import json
 import logging
 import threading
 import time
@@ -30,7 +29,7 @@ from dbc.valves import PORTS, port_signals, port_state_of_signals
 from .layout import P1, P2, T1, T2, V, X
 from . import _kernels as K
 
-__all__ = ["CanopenPlant", "run_canopen", "settings_from_args"]
+__all__ = ["CanopenPlant", "node_of", "settings_from_args"]
 
 log = logging.getLogger(__name__)
 
@@ -305,19 +304,12 @@ def check_defaults(defaults: dict) -> None:
             _check_range(var, value, f"--eds-default {dev}:0x{index:04X}:{sub}")
 
 
-def run_canopen(settings: tuple, args, model, bus, stop: threading.Event) -> int:
-    """``pneumohil plant --profile canopen``: the model on the bus as the devices."""
-    from dbc.options import write_files
+def node_of(settings: tuple, args, model, bus) -> CanopenPlant:
+    """``pneumohil plant --profile canopen``: the model on ``bus`` as the devices (the bus shut
+    down if they cannot be made)."""
     ids, defaults = settings
     try:
-        node = CanopenPlant(bus, model, args.clock, args.period * 1e-3, ids, defaults)
+        return CanopenPlant(bus, model, args.clock, args.period * 1e-3, ids, defaults)
     except BaseException:
         bus.shutdown()
         raise
-    with node:
-        try:
-            node.run(stop, args.duration)
-        finally:
-            if args.stats:
-                write_files({args.stats: json.dumps(node.report(), indent=2)}, "--stats")
-    return 0

@@ -526,11 +526,12 @@ def run_from_args(args, params: CylinderParams | None = None) -> int:
     stop = threading.Event()
     stop_on_signals(stop)
     if canopen is not None:
-        return _canopen.run_canopen(canopen, args, model, open_bus(bus_cfg), stop)
-    net = Network(open_bus(bus_cfg), own_names=("PlantKinematics", "PlantPressures",
-                                                 "PlantTemperatures", "PlantStatus", "PlantAir"))
-    net.poll_spin = poll_spin
-    node = PlantNode(net, model, args.clock, args.period * 1e-3, args.latency / 1000.0)
+        node = _canopen.node_of(canopen, args, model, open_bus(bus_cfg))
+    else:
+        net = Network(open_bus(bus_cfg), own_names=("PlantKinematics", "PlantPressures",
+                                                     "PlantTemperatures", "PlantStatus", "PlantAir"))
+        net.poll_spin = poll_spin
+        node = PlantNode(net, model, args.clock, args.period * 1e-3, args.latency / 1000.0)
     with node:
         try:
             node.run(stop, args.duration)

@@ -2,9 +2,7 @@
 configured only from our EDS files) boots the plant's devices, configures their PDOs over SDO,
 reads the encoder's PDOs and commands the valve terminal through a whole stroke."""
 import contextlib
-import struct
 import threading
-import time
 
 import canopen
 import pytest

@@ -4,7 +4,6 @@ the EDS files, scans with SYNC, and supervises heartbeats.  Against the plant's 
 LocalNodes on canopen's own Network, built only from the same EDS files."""
 import contextlib
 import functools
-import struct
 import threading
 import time
 
@@ -77,7 +76,6 @@ def test_a_device_whose_heartbeat_stops_puts_the_controller_into_fault_device_lo
             node.engine.run(duration=0.3)
             assert node.engine.state == State.STOP
             plant.vt.node.data_store.setdefault(0x1017, {})[0] = b"\x00\x00"   # the terminal falls silent
-            t0 = time.monotonic()
             node.engine.run(duration=HEARTBEAT_TIMEOUT + 1.0)
         rep = node.report()
     assert rep["state"] == "FAULT" and rep["fault"] == "DEVICE_LOST", rep
@@ -89,7 +87,7 @@ class BareDevices:
     """The three devices as bare canopen LocalNodes on canopen's own Network (its notifier, its
     SDO server, its NMT slave and heartbeat thread), from the same EDS files, with only the glue a
     LocalNode lacks written here: the boot-up after a reset, TPDO1 on SYNC from the dictionary,
-    and a cylinder that moves 0.3 m/s towards extend while ValveY is off, 0.1 m/s while it is on."""
+    and a cylinder that moves 0.3 mm a SYNC towards extend while ValveY is off, 0.1 mm while it is on."""
 
     def __init__(self, cfg):
         self.net = canopen.Network()
@@ -151,7 +149,10 @@ def test_controller_drives_bare_canopen_localnodes_built_from_the_eds_files(bus_
             assert enc.sdo[0x1800][2].raw == 1 and enc.sdo[0x1A00][0].raw == 3   # configured over SDO
             assert enc.sdo[0x1017].raw == 100 and dev.nodes[P.VALVES].sdo[0x1400][2].raw == 255
             node.engine.start_stroke(Direction.EXTEND)
-            node.engine.run(duration=2.0)
+            for _ in range(50):                        # a stroke is some 1500 SYNCs: however fast they come
+                node.engine.run(duration=0.2)
+                if node.program.strokes_done:
+                    break
         rep = node.report()
     finally:
         dev.close()
