@@ -80,6 +80,7 @@ class CanopenPlant:
         for sub, b in enumerate(P.output_bytes(self._word), 1):
             self.vt.set(P.OUTPUTS.index, sub, b)
         self._impacts_sent = 0
+        self._published_at = -1.0        #: when the dictionary last took the model's state (wall clock) [s]
         self._fresh = True               #: lockstep: no SYNC answered since the encoder became OPERATIONAL
         self._last_counter = None
         self._wall0 = None
@@ -159,8 +160,8 @@ class CanopenPlant:
         m = self.model
         y = m.y.tolist()
         enc, pr = self.enc, self.pr
-        steps = int(enc.get(P.STEPS.index, P.STEPS.sub)) or 1
-        speed_step = int(enc.get(0x6005, 2)) or 1
+        steps = int(enc.cached(P.STEPS.index, P.STEPS.sub)) or 1
+        speed_step = int(enc.cached(0x6005, 2)) or 1
         enc.set(P.POSITION.index, 0, _clip(y[X] * 1e9 / steps, 32, True))
         enc.set(P.SPEED.index, 1, _clip(y[V] * 1e6 / speed_step, 16, True))
         lo, hi = m.end_switches()
@@ -197,6 +198,7 @@ class CanopenPlant:
             self._advance_to(now)
             self._apply_outputs()
         self.publish_values()
+        self._published_at = now
         self._impact_report()
         for d in sorted(due, key=lambda d: d is self.enc):   # the encoder's last: the master waits for it
             d.sync_out()
@@ -211,6 +213,7 @@ class CanopenPlant:
         if n == self._impacts_sent:
             return
         self._impacts_sent = n
+        self.publish_values()
         if self.enc.state != NmtState.OPERATIONAL:
             return
         m = self.enc.node.tpdo.map.get(2)
@@ -254,7 +257,9 @@ class CanopenPlant:
                 if self.clock == "realtime":
                     self._advance_to(now)
                     self._apply_outputs()
-                self.publish_values()
+                if now - self._published_at >= tick:    # a SYNC within the tick has just done it
+                    self.publish_values()
+                    self._published_at = now
                 self._impact_report()
                 for d in self.devices.values():
                     d.tick(now, None if self.clock == "realtime" else self.model.t)

@@ -75,7 +75,7 @@ def test_a_device_whose_heartbeat_stops_puts_the_controller_into_fault_device_lo
         with node:
             node.engine.run(duration=0.3)
             assert node.engine.state == State.STOP
-            plant.vt.node.data_store.setdefault(0x1017, {})[0] = b"\x00\x00"   # the terminal falls silent
+            node.io.nodes["valves"].sdo[0x1017].raw = 0     # the terminal's heartbeat off: it falls silent
             node.engine.run(duration=HEARTBEAT_TIMEOUT + 1.0)
         rep = node.report()
     assert rep["state"] == "FAULT" and rep["fault"] == "DEVICE_LOST", rep

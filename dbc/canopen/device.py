@@ -186,6 +186,8 @@ class Device:
         self._next_hb = 0.0
         self._next_event: dict = {}
         self._faults: set = set()         #: EMCY codes active now (sent once at their onset)
+        self._cache: dict = {}            #: (index, sub) -> value, of what the scan reads every period
+        self._setters: dict = {}          #: (index, sub) -> (index, sub, struct) of set()
         self.emcy_sent: list = []         #: (code, register) in order
 
     # -- dictionary access -------------------------------------------------------------------
@@ -200,10 +202,27 @@ class Device:
         var = self.var(index, sub)
         return var.decode_raw(self.node.get_data(index, sub))
 
+    def cached(self, index: int, sub: int = 0):
+        """:meth:`get`, kept until the object is written or the device boots (what every tick and
+        SYNC reads: heartbeat time, SYNC id, communication cycle, measuring steps)."""
+        key = (index, sub)
+        try:
+            return self._cache[key]
+        except KeyError:
+            v = self._cache[key] = self.get(index, sub)
+            return v
+
     def set(self, index: int, sub: int, value) -> None:
         """The device's own value (a measurement): stored without the checks of a write."""
-        var = self.var(index, sub)
-        self.node.data_store.setdefault(index, {})[sub] = var.encode_raw(value)
+        key = (index, sub)
+        st = self._setters.get(key)
+        if st is None:
+            var = self.var(index, sub)
+            if var.data_type not in cod.NUMBER_TYPES or var.data_type in cod.FLOAT_TYPES:
+                self.node.data_store.setdefault(index, {})[sub] = var.encode_raw(value)
+                return
+            st = self._setters[key] = var.STRUCT_TYPES[var.data_type]
+        self.node.data_store.setdefault(index, {})[sub] = st.pack(value)
 
     # -- NMT ---------------------------------------------------------------------------------
     def boot(self, now: float = 0.0) -> None:
@@ -215,6 +234,7 @@ class Device:
         self._pdo_dirty = True
         self._pending.clear()
         self._faults.clear()
+        self._cache.clear()
         self.set(0x1001, 0, 0)
         self._subscribe_sync()
         self.network.send_message(0x700 + self.id, b"\x00")
@@ -285,6 +305,7 @@ class Device:
             self._sync_cob = None
         for fn in self.on_write:
             fn(index, subindex, value)
+        self._cache.pop((index, subindex), None)   # (stored next by the library)
 
     def _check_pdo_param(self, index: int, sub: int, value) -> None:
         mapping = (0x1600 <= index < 0x1800) or (0x1A00 <= index < 0x1C00)
@@ -372,14 +393,19 @@ class Device:
 
     def transmit(self, m) -> None:
         """A TPDO now, from the dictionary (the link the library does not make, #558)."""
-        for var in m.map:
-            var.set_data(self.node.get_data(var.index, var.subindex))
-        self.network.send_message(m.cob_id, bytes(m.data))
+        get = self.node.get_data
+        if all(v.offset % 8 == 0 and v.length == len(v.od) for v in m.map):   # whole bytes: as they are
+            data = b"".join(get(v.index, v.subindex) for v in m.map)
+        else:
+            for var in m.map:
+                var.set_data(get(var.index, var.subindex))
+            data = bytes(m.data)
+        self.network.send_message(m.cob_id, data)
         self.stats["tpdo"] += 1
 
     # -- SYNC --------------------------------------------------------------------------------
     def sync_cob(self) -> int:
-        return int(self.get(0x1005)) & 0x7FF
+        return int(self.cached(0x1005)) & 0x7FF
 
     def _subscribe_sync(self) -> None:
         if not self._own_sync:
@@ -427,7 +453,7 @@ class Device:
         ``pdo_time`` (default ``now``; lockstep gives the simulated time)."""
         if self.state == NmtState.INITIALISING:
             return
-        hb = int(self.get(0x1017))
+        hb = int(self.cached(0x1017))
         if hb and now >= self._next_hb:
             self.network.send_message(0x700 + self.id, bytes([int(self.state)]))
             self._next_hb = max(self._next_hb + hb * 1e-3, now)
@@ -436,7 +462,7 @@ class Device:
             return
         if self._pdo_dirty:
             self._load_pdos()
-        cycle = int(self.get(0x1006)) * 1e-6
+        cycle = int(self.cached(0x1006)) * 1e-6
         if cycle and self._last_sync is not None and now - self._last_sync > 1.5 * cycle:
             self.emcy("sync_lost", "communication")
         t = now if pdo_time is None else pdo_time
