@@ -340,7 +340,7 @@ def settings_from_args(args) -> MasterSettings:
             raise ParameterError(f"--eds {name}: {path} is no EDS canopen can read: {e}") from None
         eds[name] = path
     try:
-        sync = int(str(args.sync_cob_id), 0)
+        sync = P.SYNC_COB_ID if args.sync_cob_id is None else int(str(args.sync_cob_id), 0)
     except ValueError:
         sync = -1
     if not 1 <= sync <= 0x7FF:

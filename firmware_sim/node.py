@@ -27,7 +27,7 @@ from dbc.face import Command, cycle_time, edge_microseconds, saturate, wrap
 from dbc.errors import EXIT_INCOMPLETE, ParameterError
 from dbc.valves import PORTS, VALVE_NAMES, VALVE_TYPES, port_name, port_signals, port_state
 from dbc.nodecli import add_cpu_option, node_main, pin_to_cpus, stop_on_signals
-from dbc.canopen import add_canopen_options
+from dbc.canopen import add_canopen_options, check_profile_options
 from dbc.options import arg_number, arg_whole, check_directory, check_output, write_files
 
 from .compensation import Compensation
@@ -683,7 +683,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_canopen_options(p)
     p.add_argument("--eds", action="append", default=[], metavar="DEVICE=FILE",
                    help="CANopen: a real device's EDS file in place of ours (dbc/canopen/eds)")
-    p.add_argument("--sync-cob-id", default="0x080", metavar="ID",
+    p.add_argument("--sync-cob-id", default=None, metavar="ID",
                    help="CANopen: the SYNC's COB-ID, written into each device's 0x1005 (default 0x080, CiA 301's; "
                         "our tool's ControllerCommand has that id too: with pneumohil bench or flash on the bus give "
                         "another, e.g. 0x07F)")
@@ -867,6 +867,8 @@ def settings_from_args(args) -> tuple[Coordinates, EngineConfig, ControllerSetti
 
 def run_from_args(args) -> int:
     coords, cfg, settings, job = settings_from_args(args)
+    check_profile_options(args, (("node_id", "--node-id"), ("eds", "--eds"), ("image_frame", "--image-frame"),
+                                 ("sync_cob_id", "--sync-cob-id")))
     if getattr(args, "profile", "dbc") == "canopen":
         from . import canopen
         settings = dataclasses.replace(settings, io_factory=functools.partial(

@@ -34,6 +34,10 @@ __all__ = ["CanopenPlant", "node_of", "settings_from_args"]
 log = logging.getLogger(__name__)
 
 
+#: the encoder's TPDO1 event timer, which CiA 406's cyclic timer 0x6200 sets
+_TPDO1_TIMER = (0x1800, 5)
+
+
 def _clip(v: float, bits: int, signed: bool) -> int:
     lo, hi = (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if signed else (0, (1 << bits) - 1)
     return max(lo, min(hi, int(round(v))))
@@ -68,6 +72,10 @@ class CanopenPlant:
         self.devices = {name: Device(self.net, ids[name], eds_path(name), defaults.get(name), name, own_sync=False)
                         for name in P.DEVICES}
         self.enc, self.vt, self.pr = (self.devices[n] for n in (P.ENCODER, P.VALVES, P.PRESSURE))
+        self.enc.on_write.append(self._cyclic_timer)
+        timer = defaults.get(P.ENCODER, {}).get((P.CYCLIC_TIMER.index, 0))
+        if timer is not None:                 # the EDS default of 0x6200 is TPDO1's event timer too
+            self.enc.var(*_TPDO1_TIMER).default = timer
         self.vt.on_write.append(self._check_outputs)
         self.vt.on_rpdo.append(self._outputs_arrived)
         self.enc.on_state.append(self._encoder_state)
@@ -101,6 +109,13 @@ class CanopenPlant:
             self.vt.emcy(what, data=word.to_bytes(2, "little"), once=False)
             log.info("valve terminal: %s", e)
             raise SdoAbortedError(ABORT_RANGE) from None
+
+    def _cyclic_timer(self, index, sub, value) -> None:
+        """CiA 406: the cyclic timer 0x6200 is TPDO1's event timer (0x1800:05), written either way."""
+        if (index, sub) == (P.CYCLIC_TIMER.index, 0):
+            self.enc.store(*_TPDO1_TIMER, value)
+        elif (index, sub) == _TPDO1_TIMER:
+            self.enc.store(P.CYCLIC_TIMER.index, 0, value)
 
     def _command_of(self, word: int):
         """(ValveY, ValveY2, port state or None) the outputs command; ParameterError if refused."""

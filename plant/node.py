@@ -33,7 +33,7 @@ from dbc.errors import ParameterError
 from dbc.nodecli import add_cpu_option, node_main, pin_to_cpus, stop_on_signals
 from dbc.options import arg_number, check_output, write_files
 from dbc.valves import PORT_SIGNALS, PORTS, port_state_of_signals
-from dbc.canopen import add_canopen_options
+from dbc.canopen import add_canopen_options, check_profile_options
 
 from . import _kernels as K
 from . import valve as VALVE
@@ -518,6 +518,7 @@ def run_from_args(args, params: CylinderParams | None = None) -> int:
         check_output(args.stats, "--stats")
     if args.latency and args.clock != "lockstep":
         raise ParameterError("--latency is for the lockstep clock (realtime has the bus's own)")
+    check_profile_options(args, (("node_id", "--node-id"), ("eds_default", "--eds-default")))
     canopen = _canopen.settings_from_args(args) if getattr(args, "profile", "dbc") == "canopen" else None
     model = PlantModel(params, h=args.plant_step * 1e-3, direction=args.direction)
     bus_cfg = bus_config_from_args(args)

@@ -33,3 +33,11 @@ def test_an_eds_file_that_is_no_eds_is_refused(tmp_path, capsys):
     bad.write_text("[1000]\nParameterName=x\nObjectType=0x7\nDataType=0x0099\n")
     assert main(["firmware", "--profile", "canopen", "--eds", f"encoder={bad}", "--duration", "0.1"]) == 2
     assert "no EDS canopen can read" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv", [["plant", "--node-id", "encoder=5"], ["plant", "--eds-default", "encoder:0x6200=2"],
+                                  ["firmware", "--node-id", "encoder=5"], ["firmware", "--image-frame"],
+                                  ["firmware", "--sync-cob-id", "0x07F"]])
+def test_canopen_options_with_the_dbc_profile_are_refused(argv, capsys):
+    assert main(argv + ["--duration", "0.1"]) == 2
+    assert "for --profile canopen" in capsys.readouterr().err

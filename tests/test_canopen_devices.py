@@ -228,3 +228,34 @@ def test_fuzzed_frames_never_crash_a_node(model_4_2, frames):
     assert p.net.counts["refused"] == 0, p.net.reasons     # every frame handled, none by the safety net
     for d in p.devices.values():
         assert d.state in NmtState
+
+
+def test_node_ids_and_eds_defaults_are_configurable_and_0x6200_is_tpdo1s_event_timer(model_4_2):
+    wire = Wire()
+    p = CanopenPlant(wire, model_4_2, "realtime", node_ids={"encoder": 10, "valves": 11, "pressures": 12},
+                     defaults={"encoder": {(0x6200, 0): 5}, "valves": {(0x1017, 0): 50}})
+    p.boot(0.0)
+    assert [c for c, d in wire.sent if d == b"\x00"] == [0x70A, 0x70B, 0x70C]
+    assert p.enc.get(0x1800, 5) == 5 and p.vt.get(0x1017) == 50
+    p.net.feed(frame(0, [0x01, 10]), 0.0)
+    for t in (0.0, 0.002, 0.005, 0.0075, 0.010):
+        p.enc.tick(t)
+    assert len(wire.of(0x18A)) == 3                  # every 5 ms
+    p.net.feed(frame(0x60A, struct.pack("<BHBI", 0x2B, 0x6200, 0, 2)), 0.0)
+    assert answer(wire, 10) == ("ok", 0) and p.enc.get(0x1800, 5) == 2
+    p.net.feed(frame(0x60A, struct.pack("<BHBI", 0x2B, 0x1800, 5, 7)), 0.0)
+    assert p.enc.get(0x6200) == 7
+
+
+def test_a_synchronous_rpdo_acts_at_the_next_sync_an_asynchronous_one_at_once(model_4_2):
+    p, wire = plant(model_4_2)
+    p.net.feed(frame(0x202, [0, 0]), 0.0)
+    assert p._stored_word() == 0                     # 255: at once
+    p.net.feed(frame(0, [0x80, 2]), 0.0)              # pre-operational to configure
+    p.net.feed(frame(0x602, struct.pack("<BHBI", 0x2F, 0x1400, 2, 0)), 0.0)   # transmission type 0
+    assert answer(wire, 2) == ("ok", 0)
+    p.net.feed(frame(0, [0x01, 2]), 0.0)
+    p.net.feed(frame(0x202, [1, 0]), 0.0)
+    assert p._stored_word() == 0                     # waits for the SYNC
+    p.net.feed(frame(0x80, []), 0.001)
+    assert p._stored_word() == 1

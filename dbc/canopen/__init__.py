@@ -6,7 +6,7 @@ from .profile import (DEFAULT_NODE_IDS, DEVICES, EDS_DIR, EMCY, eds_path, fitted
                       parse_eds_defaults, parse_node_ids, signals_of_outputs, solenoid_bits)
 from .device import Device, DeviceNetwork, NmtCommand, NmtState, SdoAbortedError
 
-__all__ = ["DEFAULT_NODE_IDS", "DEVICES", "EDS_DIR", "EMCY", "eds_path", "fitted_outputs", "outputs_of_signals",
+__all__ = ["check_profile_options", "DEFAULT_NODE_IDS", "DEVICES", "EDS_DIR", "EMCY", "eds_path", "fitted_outputs", "outputs_of_signals",
            "parse_eds_defaults", "parse_node_ids", "signals_of_outputs", "solenoid_bits", "Device", "DeviceNetwork",
            "NmtCommand", "NmtState", "SdoAbortedError", "add_canopen_options", "PROFILES"]
 
@@ -27,3 +27,14 @@ def add_canopen_options(p, devices: bool = False) -> None:
         g.add_argument("--eds-default", action="append", default=[], metavar="DEVICE:INDEX[:SUB]=VALUE",
                        help="CANopen: replace a default value of a device's EDS, e.g. encoder:0x6200=2 (checked "
                             "against the EDS: the object exists, the value within its limits)")
+
+
+def check_profile_options(args, names) -> None:
+    """The CANopen options (``names``: attribute, option) given with the DBC profile are refused
+    by name (they would be ignored)."""
+    from ..errors import ParameterError
+    if getattr(args, "profile", "dbc") == "canopen":
+        return
+    given = [opt for attr, opt in names if getattr(args, attr, None)]
+    if given:
+        raise ParameterError(f"{', '.join(given)} {'is' if len(given) == 1 else 'are'} for --profile canopen")

@@ -224,6 +224,14 @@ class Device:
             st = self._setters[key] = var.STRUCT_TYPES[var.data_type]
         self.node.data_store.setdefault(index, {})[sub] = st.pack(value)
 
+    def store(self, index: int, sub: int, value) -> None:
+        """:meth:`set` for a parameter (one the device derives from another write): the caches
+        and, for a PDO parameter, the PDO maps follow it."""
+        self.set(index, sub, value)
+        self._cache.pop((index, sub), None)
+        if index in _PDO_PARAMS:
+            self._pdo_dirty = True
+
     # -- NMT ---------------------------------------------------------------------------------
     def boot(self, now: float = 0.0) -> None:
         """Power-up (or a reset): the dictionary's communication part to its defaults, boot-up
