@@ -15,8 +15,12 @@ def _impacts(rep):
     return [(s["direction"], s["impact_velocity_m_s"], s["max_impact_m_s"], s["impacts"]) for s in rep["strokes"]]
 
 
-def test_lockstep_bench_over_canopen_equals_the_dbc_profile_to_a_tenth_of_a_mm_per_s(bus_cfg):
-    base = Scenario(bus=bus_cfg, timeout=90.0)
+PORTS = dict(params={"valve": "2/2"}, program="cutoff", extend=(0.250, 0.3644), retract=(0.080, 0.030), max_impact=1.0)
+
+
+@pytest.mark.parametrize("kind", [{}, PORTS], ids=["4/2", "2/2 cutoff"])
+def test_lockstep_bench_over_canopen_equals_the_dbc_profile_to_a_tenth_of_a_mm_per_s(bus_cfg, kind):
+    base = Scenario(bus=bus_cfg, timeout=90.0, **kind)
     dbc_rep = run_bench(base).report
     co = run_bench(replace(base, profile="canopen")).report
     assert dbc_rep["outcome"] == co["outcome"] == "completed", co["explanation"]
