@@ -129,6 +129,9 @@ class CanopenIO(ControllerIO):
         self._rpdo_cob = None
         self._rpdo_len = 1
         self._heard: dict = {}                 #: device -> (when [s], NMT state) of its last heartbeat
+        self._echo = None                      #: lockstep: the PDO variable of the encoder's SYNC echo
+        self._echoed = None                    #: ... its value in the last answer
+        self._want = None                      #: ... the counter of the SYNC last sent
         self._started_at = 0.0
 
     # -- boot and configuration --------------------------------------------------------------
@@ -164,7 +167,8 @@ class CanopenIO(ControllerIO):
             if not missing:
                 break
             if time.monotonic() - t0 >= BOOT_TIMEOUT:
-                raise BusError("CANopen: " + ", ".join(f"the {n} (node {self.nodes[n].id})" for n in missing)
+                raise BusError("CANopen: " + ", ".join(f"the {P.DEVICES[n].noun} (node {self.nodes[n].id})"
+                                                       for n in missing)
                                + f" sent no boot-up message within {BOOT_TIMEOUT:g} s of the NMT resets (on the bus, "
                                  "with that node id and bit rate?)")
         try:
@@ -186,7 +190,7 @@ class CanopenIO(ControllerIO):
         for name, node in self.nodes.items():
             dt = node.sdo[0x1000].raw
             if P.device_profile(dt) != _PROFILES[name]:
-                raise BusError(f"CANopen: the {name} (node {node.id}) has device type 0x{dt:08X}, not a CiA "
+                raise BusError(f"CANopen: the {P.DEVICES[name].noun} (node {node.id}) has device type 0x{dt:08X}, not a CiA "
                                f"{_PROFILES[name]:d} device")
             self.boot_report[name] = {"node_id": node.id, "device_type": f"0x{dt:08X}"}
             node.sdo[0x1017].raw = HEARTBEAT_MS
@@ -201,9 +205,12 @@ class CanopenIO(ControllerIO):
         for obj in (P.POSITION, P.SPEED, P.AREA_STATE):
             if m.add_variable(obj.index, obj.sub) is None:
                 raise BusError(f"CANopen: the encoder's EDS has no 0x{obj.index:04X}:{obj.sub}")
+        self._enc_vars = list(m.map)
+        if self.lockstep and P.SYNC_ECHO.index in enc.object_dictionary:
+            # the counter of the SYNC answered: an answer that comes after a resend is not the next one's
+            self._echo = m.add_variable(P.SYNC_ECHO.index)
         m.trans_type, m.enabled = 1, True
         enc.tpdo.save()
-        self._enc_vars = list(m.map)
         self._steps = (enc.sdo[P.STEPS.index][P.STEPS.sub].raw * 1e-9, enc.sdo[0x6005][2].raw * 1e-6)
         m.add_callback(self._answer)
         vt = self.nodes[P.VALVES]
@@ -229,7 +236,14 @@ class CanopenIO(ControllerIO):
     def _answer(self, m) -> None:
         with self._cond:
             self._answers += 1
+            self._echoed = self._echo.raw if self._echo is not None else None
             self._cond.notify_all()
+
+    def _answered(self) -> bool:
+        """An answer to the SYNC last sent has come (with the echo: the one that carries its counter)."""
+        if self._answers <= self._sent_n:
+            return False
+        return self._echo is None or self._echoed == self._want
 
     # -- the process image -------------------------------------------------------------------
     def read_inputs(self) -> InputImage:
@@ -262,6 +276,7 @@ class CanopenIO(ControllerIO):
         self.co.send_message(self._rpdo_cob, data)
         with self._cond:
             self._sent_n = self._answers
+            self._want = sync[0] if sync else None
         self._sent_at = time.monotonic()
         self.co.send_message(self.co.sync.cob_id, sync)
 
@@ -271,6 +286,8 @@ class CanopenIO(ControllerIO):
                 super().resend()
             self._send()
         elif self._last is not None:
+            with self._cond:
+                self._sent_n = self._answers
             self.co.send_message(self.co.sync.cob_id, self._last[1])   # the first SYNC again
 
     def wait_inputs(self, k: int, timeout: float) -> bool:
@@ -279,12 +296,13 @@ class CanopenIO(ControllerIO):
         if self._last is None:                # before the first scan: the instant the plant stands at
             with self._cond:
                 self._sent_n = self._answers
+                self._want = 1
             self._last = (None, b"\x01")
             self.co.send_message(self.co.sync.cob_id, b"\x01")
         end = time.monotonic() + timeout
         while True:
             with self._cond:
-                if self._answers > self._sent_n:
+                if self._answered():
                     return True
                 left = end - time.monotonic()
                 if left <= 0:
@@ -307,7 +325,7 @@ class CanopenIO(ControllerIO):
             if late or left:
                 self.lost[name] += 1
                 if engine.state != State.FAULT:
-                    log.warning("CANopen: the %s (node %d) is lost (%s)", name, node.id,
+                    log.warning("CANopen: the %s (node %d) is lost (%s)", P.DEVICES[name].noun, node.id,
                                 "no heartbeat" if late else f"NMT state {state}")
                     engine.event(Event.FAULT, FaultCode.DEVICE_LOST)
 

@@ -209,6 +209,7 @@ class CanopenPlant:
                 self.stats["steps"] += 1
             self._fresh = False
             self._last_counter = counter
+            self.enc.set(P.SYNC_ECHO.index, 0, counter or 0)
         else:
             self._advance_to(now)
             self._apply_outputs()

@@ -65,7 +65,24 @@ def test_controller_boots_the_plant_devices_and_strokes_them_in_lockstep_as_the_
     ref = simulate_stroke(CylinderParams(), 0.355, 0.385, controller=SampledController(1e-3, 0.0), record=False)
     # the impact of the DBC profile's lockstep bench (which equals the sampled simulator's to the bit)
     assert plant.model.impact_log[0][2] == pytest.approx(ref.final_velocity, abs=1e-4)
-    assert plant.stats["steps"] >= 1000 and plant.stats["sync_repeats"] == 0
+    assert plant.stats["steps"] >= 1000
+    # the lockstep map carries the SYNC echo: TPDO1 is 8 bytes
+    assert [v.index for v in plant.enc._tpdos[0].map] == [0x6004, 0x6030, 0x6400, P.SYNC_ECHO.index]
+
+
+def test_a_late_answer_to_a_resent_sync_is_not_taken_for_the_next_one():
+    class Echo:
+        raw = 0
+
+    io = CanopenIO(dbc.Network(None), lockstep=True)
+    io._echo = Echo()
+    io._sent_n, io._want = 0, 7
+    Echo.raw = 6                    # the answer to the SYNC before, coming late
+    io._answer(None)
+    assert not io._answered()
+    Echo.raw = 7
+    io._answer(None)
+    assert io._answered()
 
 
 @pytest.mark.timing

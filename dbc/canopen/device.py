@@ -464,7 +464,8 @@ class Device:
         hb = int(self.cached(0x1017))
         if hb and now >= self._next_hb:
             self.network.send_message(0x700 + self.id, bytes([int(self.state)]))
-            self._next_hb = max(self._next_hb + hb * 1e-3, now)
+            nxt = self._next_hb + hb * 1e-3
+            self._next_hb = nxt if nxt > now else now + hb * 1e-3     # behind (a stall): from now on
             self.stats["heartbeats"] += 1
         if self.state != NmtState.OPERATIONAL:
             return

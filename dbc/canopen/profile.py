@@ -29,7 +29,7 @@ from ..valves import PORT_SIGNALS, PORTS, VALVE_NAMES
 
 __all__ = ["EDS_DIR", "DEVICES", "DeviceSpec", "eds_path", "DEFAULT_NODE_IDS", "Obj", "EMCY", "ERROR_REGISTER",
            "solenoid_bits", "fitted_outputs", "outputs_of_signals", "signals_of_outputs", "SOLENOID_SIGNALS",
-           "POSITION", "STEPS", "SPEED", "AREA_STATE", "AREA_LOW", "AREA_HIGH", "CYCLIC_TIMER", "SIM_TIME",
+           "POSITION", "STEPS", "SPEED", "AREA_STATE", "AREA_LOW", "AREA_HIGH", "CYCLIC_TIMER", "SIM_TIME", "SYNC_ECHO",
            "IMPACT", "OUTPUTS", "TOPOLOGY", "FITTED", "PRESSURES", "TEMPERATURES", "PRESSURE_STEP", "AREA_RETRACTED",
            "AREA_EXTENDED", "parse_node_ids", "parse_eds_defaults", "HEARTBEAT", "COMM_CYCLE", "ENCODER", "VALVES",
            "PRESSURE", "SYNC_COB_ID", "device_profile", "IMPACT_COUNT_MOD", "output_bytes", "with_output_byte"]
@@ -44,13 +44,16 @@ class DeviceSpec:
     name: str          #: the device's name on the command line (--node-id NAME=ID)
     eds: str           #: its EDS file in dbc/canopen/eds/
     profile: str       #: what it is
+    noun: str = ""     #: how a message names it
 
 
 #: the plant's devices, in the order the master boots them
 DEVICES = {
-    ENCODER: DeviceSpec(ENCODER, "pneumohil_encoder.eds", "CiA 406 linear encoder (position, speed, end switches)"),
-    VALVES: DeviceSpec(VALVES, "pneumohil_valves.eds", "CiA 401 valve terminal (the solenoids)"),
-    PRESSURE: DeviceSpec(PRESSURE, "pneumohil_pressures.eds", "CiA 401 analogue inputs (p1, p2, supply)"),
+    ENCODER: DeviceSpec(ENCODER, "pneumohil_encoder.eds", "CiA 406 linear encoder (position, speed, end switches)",
+                        "encoder"),
+    VALVES: DeviceSpec(VALVES, "pneumohil_valves.eds", "CiA 401 valve terminal (the solenoids)", "valve terminal"),
+    PRESSURE: DeviceSpec(PRESSURE, "pneumohil_pressures.eds", "CiA 401 analogue inputs (p1, p2, supply)",
+                         "pressure inputs"),
 }
 DEFAULT_NODE_IDS = {ENCODER: 1, VALVES: 2, PRESSURE: 3}
 
@@ -79,6 +82,7 @@ AREA_LOW = Obj(ENCODER, 0x6401, 1)
 AREA_HIGH = Obj(ENCODER, 0x6402, 1)
 SIM_TIME = Obj(ENCODER, 0x2000)           #: simulated time [100 us]
 IMPACT = Obj(ENCODER, 0x2001)             #: sub 1 count, 2 velocity [0.1 mm/s], 3 stop
+SYNC_ECHO = Obj(ENCODER, 0x2002)          #: the counter of the SYNC the TPDOs answer (lockstep)
 OUTPUTS = Obj(VALVES, 0x6200)             #: sub 1 outputs 0..7, sub 2 outputs 8..15
 TOPOLOGY = Obj(VALVES, 0x2000)
 FITTED = Obj(VALVES, 0x2001)

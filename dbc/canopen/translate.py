@@ -6,7 +6,8 @@ way (docs/canopen.md).
 frames it means: the encoder's TPDO1 is a PlantKinematics (its Seq: in lockstep the low byte of
 the ScanCounter + 1 of the controller's last ValveCommand image, as the DBC plant answers; in
 realtime an alive counter), its TPDO2 a PlantStatus, the pressure inputs' TPDO1 a
-PlantPressures.  Frames of our contract (the controller's status, its ValveCommand image, the
+PlantPressures (an 8th byte of TPDO1, the lockstep SYNC echo 0x2002, is not the contract's).
+Frames of our contract (the controller's status, its ValveCommand image, the
 tool's commands) pass as they are; CANopen's own (SYNC, RPDO, NMT, heartbeat, SDO, EMCY) mean
 nothing of the contract.  There is no PlantAir on the CANopen profile (the air bill is not
 reported).
@@ -48,8 +49,8 @@ class ContractView:
         if frame.is_extended_id or frame.is_error_frame or frame.is_remote_frame:
             return []
         fid, data = frame.arbitration_id, bytes(frame.data)
-        if fid == self._tpdo1 and len(data) == 7:
-            pos, speed, area = struct.unpack("<ihB", data)
+        if fid == self._tpdo1 and len(data) in (7, 8):        # 8: with the lockstep SYNC echo
+            pos, speed, area = struct.unpack_from("<ihB", data)
             if self.lockstep:
                 seq = 0 if self._counter is None else (self._counter + 1) % _SEQ
             else:
