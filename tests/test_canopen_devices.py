@@ -259,3 +259,21 @@ def test_a_synchronous_rpdo_acts_at_the_next_sync_an_asynchronous_one_at_once(mo
     assert p._stored_word() == 0                     # waits for the SYNC
     p.net.feed(frame(0x80, []), 0.001)
     assert p._stored_word() == 1
+
+
+@pytest.mark.parametrize("name", ["encoder", "valves", "pressures"])
+def test_the_sdo_server_answers_every_object_of_the_eds(name, model_4_2):
+    import canopen
+    p, wire = plant(model_4_2)
+    d = p.devices[name]
+    od = canopen.import_od(eds_path(name), d.id)
+    n = 0
+    for index in od:
+        obj = od[index]
+        subs = [0] if isinstance(obj, canopen.objectdictionary.ODVariable) else list(obj.subindices)
+        for sub in subs:
+            sdo_read(p.net, d.id, index, sub)
+            reply = wire.of(0x580 + d.id)[-1]
+            assert reply[0] != 0x80, (name, hex(index), sub, hex(struct.unpack_from("<I", reply, 4)[0]))
+            n += 1
+    assert n == d.stats["sdo_requests"] and n > 10
