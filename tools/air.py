@@ -476,28 +476,49 @@ HOLDS = ("CE", "SE", "EE")
 HOLD_PAIRS = (("CE", "CE"), ("CE", "EE"), ("SE", "CE"), ("SE", "EE"))
 
 
+def _cycle_states(pp, pe: Program, e, pr: Program, r, spec: AirSpec) -> tuple[list, list]:
+    """The states each direction's strokes start from over ``spec.cycles`` cycles from rest,
+    with the rows e (extend) and r (retract): (extend starts, retract starts)."""
+    y = initial_state(pp, "extend")
+    se, sr = [], []
+    for _ in range(spec.cycles):
+        se.append(y)
+        y = _after(pp, pe, e, y, spec)
+        sr.append(y)
+        y = _after(pp, pr, r, y, spec)
+    return se, sr
+
+
+#: rounds of solving each direction from the states the other's chosen row leaves in the cycle
+#: (a braking on trapped air moves its knife edge by a millimetre between the state at rest and
+#: the cycle's: the start states must be those of the rows chosen)
+STATE_ROUNDS = 2
+
+
 def _template_drives(pp, variant, spec: AirSpec, bound: float):
     """One template's candidate drives (``variant``: (template, extend hold, retract hold)): each
-    direction solved from the states the other leaves, then every pair over the whole cycle.
-    Returns (candidates, why none or None)."""
+    direction solved from the states the other leaves (first from rest, then in rounds of
+    :data:`STATE_ROUNDS` from every start state of the cycle the rows chosen so far make), then
+    every pair over the whole cycle.  Returns (candidates, why none or None)."""
     name, he, hr = variant
     pe, pr = template(name, "extend", he), template(name, "retract", hr)
     rest = initial_state(pp, "extend")
     E = _direction(pp, pe, [rest], spec)
     if not len(E):
-        return [], "no extend stroke from rest arrives at or below max_impact at every lateness"
+        return [], "no extend stroke from rest arrives at or below max_impact at every switching error"
     R = _direction(pp, pr, [_after(pp, pe, E[0], rest, spec)], spec)
     if not len(R):
-        return [], "no retract stroke arrives at or below max_impact at every lateness"
-    if spec.cycles > 1:      # the later cycles start from the state the retract leaves
-        s_e = _after(pp, pr, R[0], _after(pp, pe, E[0], rest, spec), spec)
-        E = _direction(pp, pe, [rest, s_e], spec)
+        return [], "no retract stroke arrives at or below max_impact at every switching error"
+    for _ in range(STATE_ROUNDS if spec.cycles > 1 else 0):   # the later cycles start from what they leave
+        se, _sr = _cycle_states(pp, pe, E[0], pr, R[0], spec)
+        E = _direction(pp, pe, se, spec)
         if not len(E):
-            return [], "no extend stroke arrives at or below max_impact both from rest and from the cycle's state"
-        # the retract from the states the chosen extend leaves, from rest and in the cycle
-        R = _direction(pp, pr, [_after(pp, pe, E[0], rest, spec), _after(pp, pe, E[0], s_e, spec)], spec)
+            return [], ("no extend stroke arrives at or below max_impact both from rest and from the cycle's "
+                        "states")
+        _se, sr = _cycle_states(pp, pe, E[0], pr, R[0], spec)
+        R = _direction(pp, pr, sr, spec)
         if not len(R):
-            return [], "no retract stroke arrives at or below max_impact from the states the extends leave"
+            return [], "no retract stroke arrives at or below max_impact from every state the extends leave"
     ie, ir = np.meshgrid(np.arange(len(E)), np.arange(len(R)), indexing="ij")
     cands = evaluate(pp, pe, E[ie.ravel()], pr, R[ir.ravel()], spec, bound)
     return [((pe, pr), c) for c in cands], None
