@@ -133,6 +133,7 @@ class CanopenIO(ControllerIO):
         self._echoed = None                    #: ... its value in the last answer
         self._want = None                      #: ... the counter of the SYNC last sent
         self._started_at = 0.0
+        self._timer = None                     #: realtime, compensating: the RPDO waiting for its edge
 
     # -- boot and configuration --------------------------------------------------------------
     def configure(self) -> None:
@@ -269,11 +270,24 @@ class CanopenIO(ControllerIO):
         data = bytes(P.output_bytes(word)[:self._rpdo_len])
         sync = bytes([(counter + 1) % SYNC_COUNTER_MAX + 1]) if self.lockstep else b""
         self._last = (data, sync)
-        self._send()
+        self._send(out.edge if not self.lockstep else 0.0)
 
-    def _send(self) -> None:
+    def _send(self, edge: float = 0.0) -> None:
+        """The scan's RPDO1, then its SYNC.  With an edge (realtime, compensating) the SYNC goes at
+        once and the RPDO ``edge`` seconds later: a CiA 401 terminal switches when its RPDO
+        arrives, so the edge's instant is when the RPDO is sent (a later scan's output takes its
+        place if it is still waiting)."""
         data, sync = self._last
-        self.co.send_message(self._rpdo_cob, data)
+        t = self._timer
+        if t is not None:
+            t.cancel()
+            self._timer = None
+        if edge > 0.0:
+            self._timer = threading.Timer(edge, self.co.send_message, (self._rpdo_cob, data))
+            self._timer.daemon = True
+            self._timer.start()
+        else:
+            self.co.send_message(self._rpdo_cob, data)
         with self._cond:
             self._sent_n = self._answers
             self._want = sync[0] if sync else None
@@ -336,14 +350,14 @@ class CanopenIO(ControllerIO):
 
 
 def settings_from_args(args) -> MasterSettings:
-    """--node-id and --eds, checked before anything opens (the controller takes --compensate only
-    with the DBC profile)."""
+    """--node-id and --eds, checked before anything opens (--compensate in realtime only: the
+    edge is when the RPDO is sent; in lockstep the plant applies it at its SYNC)."""
     import os
     from dbc.canopen import parse_node_ids
-    if args.compensate:
-        raise ParameterError("--compensate places timestamped edges between scans: a CiA 401 valve terminal switches "
-                             "when its RPDO arrives, so with --profile canopen the edges are at the scans "
-                             "(docs/canopen.md)")
+    if args.compensate and args.clock == "lockstep":
+        raise ParameterError("--compensate with --profile canopen runs on the realtime clock: a CiA 401 valve terminal "
+                             "switches when its RPDO arrives, so the controller sends it at the edge's instant; in "
+                             "lockstep the plant applies every RPDO at its SYNC (docs/canopen.md)")
     eds = {}
     for item in args.eds or ():
         name, sep, path = str(item).partition("=")

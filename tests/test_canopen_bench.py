@@ -41,9 +41,49 @@ def test_lockstep_bench_over_canopen_equals_the_dbc_profile_to_a_tenth_of_a_mm_p
 
 
 def test_canopen_bench_refuses_what_the_profile_cannot_do(capsys):
-    assert main(["bench", "--profile", "canopen", "--compensate"]) == 2
-    assert "not on the CANopen profile" in capsys.readouterr().err
+    assert main(["bench", "--profile", "canopen", "--compensate"]) == 2      # (lockstep, the bench's default)
+    assert "--compensate in lockstep" in capsys.readouterr().err
     assert main(["bench", "--profile", "canopen", "--latency", "1"]) == 2
+
+
+def test_compensating_over_canopen_the_rpdo_goes_out_at_the_edges_instant():
+    """Realtime, compensating: the SYNC at the scan, the valve terminal's RPDO ``edge`` later
+    (the terminal switches when it arrives); a later scan's output takes the place of an RPDO
+    still waiting; without an edge both at once, the RPDO first."""
+    import threading
+    import time
+
+    from firmware_sim.canopen import CanopenIO
+    sent = []
+
+    class Co:
+        class sync:
+            cob_id = 0x07F
+
+        def send_message(self, cob, data):
+            sent.append((cob, bytes(data), time.monotonic()))
+    io = CanopenIO.__new__(CanopenIO)
+    io.co, io._cond, io._answers, io._timer, io._rpdo_cob = Co(), threading.Condition(), 0, None, 0x211
+    io._last = (b"\x01", b"")
+    t0 = time.monotonic()
+    io._send(0.0)
+    assert [c for c, _, _ in sent] == [0x211, 0x07F]
+    sent.clear()
+    io._last = (b"\x02", b"")
+    t0 = time.monotonic()
+    io._send(0.004)
+    assert [c for c, _, _ in sent] == [0x07F]                    # the SYNC at once, the RPDO waits
+    deadline = time.monotonic() + 2.0
+    while len(sent) < 2 and time.monotonic() < deadline:
+        time.sleep(0.001)
+    assert sent[1][:2] == (0x211, b"\x02") and sent[1][2] - t0 >= 0.004
+    sent.clear()
+    io._last = (b"\x04", b"")
+    io._send(0.5)                                                 # waits half a second ...
+    io._last = (b"\x08", b"")
+    io._send(0.0)                                                 # ... the next scan's output replaces it
+    time.sleep(0.6)
+    assert [(c, d) for c, d, _ in sent] == [(0x07F, b""), (0x211, b"\x08"), (0x07F, b"")]
 
 
 def test_the_contract_view_answers_the_lockstep_counter_and_ignores_canopen_services():

@@ -16,7 +16,7 @@ from tools.cli import main
     (["plant", "--profile", "canopen", "--eds-default", "encoder=3"], "DEVICE:INDEX"),
     (["plant", "--profile", "canopen", "--clock", "lockstep", "--latency", "1"], "--latency"),
     (["plant", "--profile", "modbus"], "invalid choice"),
-    (["firmware", "--profile", "canopen", "--compensate"], "RPDO arrives"),
+    (["firmware", "--profile", "canopen", "--compensate", "--clock", "lockstep"], "runs on the realtime clock"),
     (["firmware", "--profile", "canopen", "--sync-cob-id", "0x900"], "0x001..0x7FF"),
     (["firmware", "--profile", "canopen", "--sync-cob-id", "sync"], "0x001..0x7FF"),
     (["firmware", "--profile", "canopen", "--eds", "encoder=/nonexistent.eds"], "no such file"),

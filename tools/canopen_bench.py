@@ -6,8 +6,9 @@ master, with ``--image-frame`` so that its output image (the DBC profile's Valve
 direction, phase, state and scan counter, which no CANopen frame carries) is on the recording.
 The bench's tap reads the recording through :class:`dbc.canopen.translate.ContractView`, so the
 run is reported by the same code as the DBC profile's.  Not on this profile: faults on the wire
-(the relay knows our contract's frames), compensation (a CiA 401 terminal switches when its RPDO
-arrives) and so the bench's learning (which compensates too), a plant latency, simulated log
+(the relay knows our contract's frames), compensation in lockstep (a CiA 401 terminal switches
+when its RPDO arrives: the controller sends it at the edge's instant, which only the realtime
+clock has) and the bench's learning (which compensates too), a plant latency, simulated log
 times, and the air bill (no CANopen object carries it).
 """
 from __future__ import annotations
@@ -35,7 +36,9 @@ def check(sc) -> None:
         raise ParameterError(f"profile must be one of {', '.join(PROFILES)}, got {sc.profile!r}")
     if sc.profile == "dbc":
         return
-    for what, on in (("faults on the wire", sc.faults.any_on_the_wire), ("--compensate", sc.compensate),
+    for what, on in (("faults on the wire", sc.faults.any_on_the_wire),
+                     ("--compensate in lockstep (a CiA 401 terminal switches when its RPDO arrives: the controller "
+                      "sends it at the edge's instant, on the realtime clock)", sc.compensate and sc.clock == "lockstep"),
                      ("--learn (the bench's learning compensates too)", sc.learn),
                      ("--latency", bool(sc.lockstep_latency)), ("--log-time simulated", sc.log_time == "simulated")):
         if on:
