@@ -131,6 +131,27 @@ def test_five_lockstep_cycles_equal_the_sampled_simulation(tables, bus_cfg, poin
         assert s["max_impact_m_s"] <= promise + 1e-4
 
 
+@pytest.mark.slow
+def test_a_flashed_table_runs_over_canopen_as_over_the_contract(tables, bus_cfg):
+    """The controller as a CANopen master with a flashed table: it looks the coordinates up for
+    the cylinder and the lockstep bench over CANopen lands as the sampled simulation of the
+    table's lookup does, impact for impact (to the wire's 0.1 mm/s)."""
+    res, flash = tables[0.3]
+    params = {"L": 400.0, "m": 275.0, "pm": 0.6}
+    rep = run_bench(Scenario(bus=bus_cfg, cycles=1, dwell=0.3, flash_dir=flash, params=params, profile="canopen",
+                             timeout=120.0, max_impact=0.2)).report
+    assert rep["outcome"] == "completed", rep["explanation"]
+    assert rep["profile"] == "canopen"
+    p = from_user_units(params)
+    e1, e2, r1, r2 = res.table.lookup(p.L, p.m, p.pm)
+    assert [s["x1_mm"] for s in rep["strokes"]] == pytest.approx([e1 * 1e3, r1 * 1e3], abs=1e-3)
+    sim = simulate_cycle(p, (e1, e2), (r1, r2), cycles=1, dwell=0.3, settle=0.5, controller=LOCKSTEP, record=False)
+    q = lambda v: int(round(v * 1e4))   # noqa: E731  (the DBC's 0.1 mm/s)
+    for s, r in zip(rep["strokes"], sim.strokes, strict=True):
+        assert s["reached"] and r.reached
+        assert q(s["impact_velocity_m_s"]) == q(r.final_velocity) and s["impacts"] == r.impacts
+
+
 def test_a_stroke_past_the_cliff_fails_the_run_with_exit_status_3(bus_cfg, capsys):
     rc = main(["bench", "--channel", bus_cfg.channel, "--port", str(bus_cfg.port), "--json",
                "--extend", "355,385", "--retract", "45,15"])
