@@ -19,6 +19,7 @@ answered as if it had not been there.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import queue
@@ -88,6 +89,9 @@ class PlantModel:
         # on the bus: a first compile takes seconds, longer than a lockstep peer waits
         K.advance(self.y.copy(), self.valve, self.q, 0.0, self.h, self.tab.A, self.tab.b, self.trk.copy(),
                   self._rec, 0, 0.0)
+
+    def close(self) -> None:
+        """Nothing to free (an FMU in the model's place has: :class:`plant.fmu.FmuPlant`)."""
 
     def advance(self, duration: float) -> None:
         if duration <= 0:
@@ -499,6 +503,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=arg_number(0.0, 1e6, "s", lo_open=True), metavar="S",
                    help="stop after this long")
     p.add_argument("--stats", metavar="FILE.json", help="write the final report here at exit")
+    p.add_argument("--fmu", metavar="FILE.fmu", help="run this FMU (FMI 2.0, co-simulation or model exchange) as the "
+                                                    "plant: docs/fmi.md")
+    p.add_argument("--map", dest="fmu_map", metavar="FILE.toml",
+                   help="with --fmu: which FMU variable is which signal (default: the names of fmu export)")
     add_cpu_option(p)
     add_bus_options(p)
     add_canopen_options(p, devices=True)
@@ -520,7 +528,7 @@ def run_from_args(args, params: CylinderParams | None = None) -> int:
         raise ParameterError("--latency is for the lockstep clock (realtime has the bus's own)")
     check_profile_options(args, (("node_id", "--node-id"), ("eds_default", "--eds-default")))
     canopen = _canopen.settings_from_args(args) if getattr(args, "profile", "dbc") == "canopen" else None
-    model = PlantModel(params, h=args.plant_step * 1e-3, direction=args.direction)
+    model = _plant_model(args, params)
     bus_cfg = bus_config_from_args(args)
     poll_spin = poll_spin_from_args(args)
     pin_to_cpus(args.cpu)
@@ -533,13 +541,23 @@ def run_from_args(args, params: CylinderParams | None = None) -> int:
                                                      "PlantTemperatures", "PlantStatus", "PlantAir"))
         net.poll_spin = poll_spin
         node = PlantNode(net, model, args.clock, args.period * 1e-3, args.latency / 1000.0)
-    with node:
+    with node, contextlib.closing(model):     # an FMU is freed, its files removed
         try:
             node.run(stop, args.duration)
         finally:
             if args.stats:
                 write_files({args.stats: json.dumps(node.report(), indent=2)}, "--stats")
     return 0
+
+
+def _plant_model(args, params: CylinderParams):
+    """Our model, or with --fmu an FMU in its place (plant.fmu: FMPy, imported only then)."""
+    if args.fmu is None:
+        if args.fmu_map:
+            raise ParameterError("--map is for --fmu (which FMU variable is which signal)")
+        return PlantModel(params, h=args.plant_step * 1e-3, direction=args.direction)
+    from .fmu import FmuPlant
+    return FmuPlant(args.fmu, params, args.fmu_map, direction=args.direction)
 
 
 def main(argv=None) -> int:

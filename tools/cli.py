@@ -21,6 +21,7 @@ COMMANDS = {
     "bench": "tools.commands.bench",
     "compare": "tools.commands.compare",
     "nodes": "tools.commands.nodes",      # plant, firmware
+    "fmu": "tools.commands.fmu",
 }
 
 

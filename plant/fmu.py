@@ -1,0 +1,630 @@
+"""An FMU as the plant node's plant (``pneumohil plant --fmu FILE [--map FILE.toml]``), through FMPy.
+
+:class:`FmuPlant` stands where :class:`plant.node.PlantModel` stands: the node decodes the valve
+frames, steps and publishes exactly as it does for our own model, and the FMU does the physics.
+A co-simulation FMU takes one ``doStep`` per scan in lockstep (two when a timestamped edge falls
+inside the scan), a realtime run one per stretch of wall clock the node advances; a
+model-exchange FMU is integrated by FMPy's solver (CVode, with its state and time events) over
+the same stretches, its inputs set in event mode.
+
+The **map** (a TOML file, docs/fmi.md) names which FMU variable carries which contract signal::
+
+    [inputs]                  # the ValveCommand solenoids -> FMU inputs (Boolean, Integer or Real)
+    ValveY = "u_retract"
+    [outputs]                 # contract signal <- FMU variable, in SI (or with a scale into SI)
+    Position = "pos"                               # m
+    Velocity = { var = "vel_mm_s", scale = 1e-3 }  # m/s
+    [start]                   # FMU variable = value, set before its initialisation
+    k_spring = 2000.0
+    [fmu]
+    kind = "model-exchange"   # or "co-simulation" (default: co-simulation where it offers it)
+    max_step = 1e-3           # model exchange: the solver's largest step [s]
+
+Without a map the FMU's names are those of ``pneumohil fmu export`` (:data:`DEFAULT_MAP`).
+Required: the solenoid inputs of the cylinder's valve (:func:`inputs_of`), ``Position`` and
+``Velocity``; the rest is optional: an unmapped pressure is sent as the atmosphere's, a
+temperature as the atmosphere's, the air as 0, the supply pressure as the cylinder's ``pm``.
+Without ``EndRetracted``/``EndExtended`` the node closes the switches from the position (as it
+does for its own model), and without ``ImpactCount``/``ImpactVelocity`` it finds the impacts in
+the kinematics: a position that reaches a stop's switch band from outside it is an impact, at
+the larger speed of the last two communication points (a scan's resolution, not a located
+instant).  Everything is checked before the run (:func:`load_fmu`): a file that is not a zip, a
+missing or malformed ``modelDescription.xml``, no binary for this machine, the wrong FMI version
+or kind, a required signal unmapped or a mapped variable the FMU does not have: each refused
+naming it.  An FMU that fails during the run (``doStep`` or the solver) raises :class:`FmuError`
+naming the call, the time and what the FMU logged.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import os
+import shutil
+import weakref
+import zipfile
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dbc.errors import ParameterError, PneumohilError
+from dbc.face import ImpactStop
+from dbc.valves import PORT_SIGNALS, PORTS, VALVE_NAMES, port_signals
+
+from . import valve as VALVE
+from .layout import MSI, MVE, NSTATE, P1, P2, T1, T2, V, X
+from .node import PlantModel
+from .params import CylinderParams
+
+__all__ = ["FmuError", "FmuMap", "FmuPlant", "DEFAULT_MAP", "OUTPUT_SIGNALS", "inputs_of", "load_map", "load_fmu",
+           "check_fmu"]
+
+log = logging.getLogger(__name__)
+
+
+class FmuError(PneumohilError, RuntimeError):
+    """An FMU failed while it ran (a ``doStep``, the solver, an event); the message names the call,
+    the simulated time and what the FMU logged."""
+
+
+#: the contract's output signals an FMU can give: signal -> (state row or None, what it is, unit)
+OUTPUT_SIGNALS = {
+    "Position": (X, "piston position", "m"),
+    "Velocity": (V, "piston velocity", "m/s"),
+    "P1": (P1, "pressure in chamber 1", "Pa"),
+    "P2": (P2, "pressure in chamber 2", "Pa"),
+    "T1": (T1, "temperature in chamber 1", "K"),
+    "T2": (T2, "temperature in chamber 2", "K"),
+    "Psupply": (None, "supply pressure", "Pa"),
+    "SupplyAir": (MSI, "air taken from the supply since the start", "kg"),
+    "VentedAir": (MVE, "air vented since the start", "kg"),
+    "EndRetracted": (None, "end switch at the retracted stop", "-"),
+    "EndExtended": (None, "end switch at the extended stop", "-"),
+    "ImpactCount": (None, "impacts since the start", "-"),
+    "ImpactVelocity": (None, "speed of the last impact", "m/s"),
+    "ImpactStop": (None, "stop of the last impact (1 retracted, 2 extended)", "-"),
+    "ImpactTime": (None, "time of the last impact", "s"),
+}
+_REQUIRED_OUTPUTS = ("Position", "Velocity")
+
+#: the names of ``pneumohil fmu export`` (tools.fmu): the map without --map
+DEFAULT_MAP = {
+    "inputs": {s: s for s in ("ValveY", "ValveY2", *PORT_SIGNALS)},
+    "outputs": {"Position": "x", "Velocity": "v", "P1": "p1", "P2": "p2", "T1": "T1", "T2": "T2",
+                "Psupply": "p_supply", "SupplyAir": "air_supply", "VentedAir": "air_vented",
+                "EndRetracted": "end_retracted", "EndExtended": "end_extended", "ImpactCount": "impact_count",
+                "ImpactVelocity": "impact_velocity", "ImpactStop": "impact_stop", "ImpactTime": "impact_time"},
+}
+
+_KINDS = {"co-simulation": "CoSimulation", "model-exchange": "ModelExchange"}
+
+
+def inputs_of(valve: int, crossover: bool = False) -> tuple[str, ...]:
+    """The solenoid outputs a valve topology's controller drives (ValveCommand signals): the
+    4/2's ``ValveY``, a 5/2's or 5/3's ``ValveY ValveY2``, the 2/2 ports' ``ValveS1 ValveE1
+    ValveS2 ValveE2`` and ``ValveX`` with a cross-over."""
+    if valve == PORTS:
+        return tuple(s for s in PORT_SIGNALS if crossover or s != "ValveX")
+    return ("ValveY",) if valve == 0 else ("ValveY", "ValveY2")
+
+
+@dataclass(frozen=True)
+class _Var:
+    name: str                 #: the FMU's variable
+    scale: float = 1.0        #: SI = value * scale + offset
+    offset: float = 0.0
+
+
+@dataclass(frozen=True)
+class FmuMap:
+    """A map as read (:func:`load_map`): signal -> FMU variable, start values, the kind."""
+
+    inputs: dict = field(default_factory=dict)
+    outputs: dict = field(default_factory=dict)
+    start: dict = field(default_factory=dict)
+    kind: str | None = None
+    max_step: float = 1e-3
+    #: the map is the default one (optional names the FMU does not have are skipped)
+    default: bool = False
+    source: str = "the default map (the names of pneumohil fmu export)"
+
+
+def _var(entry, where: str) -> _Var:
+    if isinstance(entry, str) and entry:
+        return _Var(entry)
+    if isinstance(entry, dict):
+        unknown = set(entry) - {"var", "scale", "offset"}
+        if unknown or not isinstance(entry.get("var"), str) or not entry.get("var"):
+            raise ParameterError(f"{where} must be a variable name or {{ var = NAME, scale = .., offset = .. }}, "
+                                 f"got {entry!r}")
+        out = {}
+        for k in ("scale", "offset"):
+            v = entry.get(k, 1.0 if k == "scale" else 0.0)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ParameterError(f"{where} {k} must be a finite number, got {v!r}")
+            out[k] = float(v)
+        if out["scale"] == 0.0:
+            raise ParameterError(f"{where} scale must not be 0")
+        return _Var(entry["var"], **out)
+    raise ParameterError(f"{where} must be a variable name or {{ var = NAME, scale = .. }}, got {entry!r}")
+
+
+def load_map(path: str | None) -> FmuMap:
+    """The map of ``--map FILE.toml`` (None: :data:`DEFAULT_MAP`), every key checked by name."""
+    if path is None:
+        return FmuMap(inputs={k: _Var(v) for k, v in DEFAULT_MAP["inputs"].items()},
+                      outputs={k: _Var(v) for k, v in DEFAULT_MAP["outputs"].items()}, default=True)
+    from dbc.options import load_toml
+    doc = load_toml(path, "--map")
+    unknown = set(doc) - {"inputs", "outputs", "start", "fmu"}
+    if unknown:
+        raise ParameterError(f"--map {path}: unknown table(s) {', '.join(sorted(map(str, unknown)))} "
+                             "(known: [inputs], [outputs], [start], [fmu])")
+    for t in ("inputs", "outputs", "start", "fmu"):
+        if t in doc and not isinstance(doc[t], dict):
+            raise ParameterError(f"--map {path}: [{t}] must be a table")
+    ins = doc.get("inputs", {})
+    bad = set(ins) - set(DEFAULT_MAP["inputs"])
+    if bad:
+        raise ParameterError(f"--map {path}: [inputs] {', '.join(sorted(bad))} is not a solenoid of the ValveCommand "
+                             f"frame (known: {', '.join(DEFAULT_MAP['inputs'])})")
+    outs = doc.get("outputs", {})
+    bad = set(outs) - set(OUTPUT_SIGNALS)
+    if bad:
+        raise ParameterError(f"--map {path}: [outputs] {', '.join(sorted(bad))} is not a plant signal (known: "
+                             f"{', '.join(OUTPUT_SIGNALS)})")
+    start = {}
+    for k, v in doc.get("start", {}).items():
+        if isinstance(v, bool) or isinstance(v, (int, float)) and math.isfinite(v):
+            start[k] = v
+        else:
+            raise ParameterError(f"--map {path}: [start] {k} must be a finite number or true/false, got {v!r}")
+    f = doc.get("fmu", {})
+    bad = set(f) - {"kind", "max_step"}
+    if bad:
+        raise ParameterError(f"--map {path}: unknown [fmu] key(s) {', '.join(sorted(bad))} (known: kind, max_step)")
+    kind = f.get("kind")
+    if kind is not None and kind not in _KINDS:
+        raise ParameterError(f"--map {path}: [fmu] kind must be one of {', '.join(_KINDS)}, got {kind!r}")
+    max_step = f.get("max_step", 1e-3)
+    if isinstance(max_step, bool) or not isinstance(max_step, (int, float)) or not 1e-7 <= max_step <= 1.0:
+        raise ParameterError(f"--map {path}: [fmu] max_step must be within 1e-7..1 s, got {max_step!r}")
+    return FmuMap(inputs={k: _var(v, f"--map {path}: [inputs] {k}") for k, v in ins.items()},
+                  outputs={k: _var(v, f"--map {path}: [outputs] {k}") for k, v in outs.items()},
+                  start=start, kind=kind, max_step=float(max_step), source=f"--map {path}")
+
+
+# -- the file -------------------------------------------------------------------------------------
+def _fmpy():
+    try:
+        import fmpy
+    except ImportError as e:   # pragma: no cover
+        raise ParameterError(f"--fmu needs FMPy (pip install -e \".[fmi]\"): {e}") from None
+    return fmpy
+
+
+def read_description(path: str):
+    """(the FMU's model description (FMPy's), the archive's file names), every fault of the file
+    refused naming it."""
+    _fmpy()
+    from fmpy import read_model_description
+    if not os.path.isfile(path):
+        raise ParameterError(f"--fmu {path}: no such file")
+    if not zipfile.is_zipfile(path):
+        raise ParameterError(f"--fmu {path}: not an FMU (not a zip archive)")
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = set(z.namelist())
+    except (zipfile.BadZipFile, OSError) as e:
+        raise ParameterError(f"--fmu {path}: not an FMU (a broken zip archive: {e})") from None
+    if "modelDescription.xml" not in names:
+        raise ParameterError(f"--fmu {path}: not an FMU (no modelDescription.xml in the archive)")
+    try:
+        md = read_model_description(path, validate=False)
+    except Exception as e:   # lxml's syntax errors, FMPy's own
+        raise ParameterError(f"--fmu {path}: modelDescription.xml is malformed: {e}") from None
+    if md.fmiVersion != "2.0":
+        raise ParameterError(f"--fmu {path}: FMI {md.fmiVersion}; the plant node runs FMI 2.0 FMUs")
+    return md, names
+
+
+def _kind(path: str, md, wanted: str | None) -> str:
+    offered = [k for k, attr in _KINDS.items() if getattr(md, "coSimulation" if attr == "CoSimulation"
+                                                           else "modelExchange") is not None]
+    if not offered:
+        raise ParameterError(f"--fmu {path}: offers neither co-simulation nor model exchange")
+    kind = wanted or offered[0]
+    if kind not in offered:
+        raise ParameterError(f"--fmu {path}: has no {kind} interface (it offers {', '.join(offered)})")
+    return kind
+
+
+def _binary(path: str, md, names: set, kind: str) -> str:
+    from fmpy import platform, sharedLibraryExtension
+    ident = (md.coSimulation if kind == "co-simulation" else md.modelExchange).modelIdentifier
+    want = f"binaries/{platform}/{ident}{sharedLibraryExtension}"
+    if want not in names:
+        have = sorted({n.split("/")[1] for n in names if n.startswith("binaries/") and n.count("/") >= 2
+                       and n.split("/")[1]})
+        raise ParameterError(f"--fmu {path}: no binary for this machine ({want}; it has "
+                             f"{', '.join(have) if have else 'no binaries'})")
+    return want
+
+
+def _resolve(path: str, md, fmap: FmuMap, params: CylinderParams) -> tuple[dict, dict]:
+    """(signal -> (_Var, the FMU's variable)) of the inputs and the outputs, refusing by name."""
+    by_name = {v.name: v for v in md.modelVariables}
+    valve = VALVE_NAMES[params.valve]
+    ins = {}
+    for sig in inputs_of(params.valve, params.crossover):
+        entry = fmap.inputs.get(sig)
+        if entry is None:
+            raise ParameterError(f"--fmu {path}: the solenoid {sig} of the cylinder's valve ({valve}) is not mapped: "
+                                 f"name its FMU input in [inputs] of {fmap.source}")
+        var = by_name.get(entry.name)
+        if var is None or var.causality != "input":
+            what = "has no variable" if var is None else f"has {entry.name!r} as {var.causality}, not an input:"
+            raise ParameterError(f"--fmu {path}: {what} {entry.name!r} for the solenoid {sig} ({valve}; "
+                                 f"{fmap.source})")
+        ins[sig] = (entry, var)
+    extra = set(fmap.inputs) - set(inputs_of(params.valve, params.crossover))
+    if extra and not fmap.default:
+        raise ParameterError(f"--fmu {path}: [inputs] {', '.join(sorted(extra))} of {fmap.source}: not a solenoid of "
+                             f"the cylinder's valve ({valve}: {', '.join(inputs_of(params.valve, params.crossover))})")
+    outs = {}
+    for sig in OUTPUT_SIGNALS:
+        entry = fmap.outputs.get(sig)
+        if entry is None:
+            if sig in _REQUIRED_OUTPUTS:
+                raise ParameterError(f"--fmu {path}: {sig} is required and not mapped: name its FMU output in "
+                                     f"[outputs] of {fmap.source}")
+            continue
+        var = by_name.get(entry.name)
+        if var is None or var.causality not in ("output", "local"):
+            if fmap.default and sig not in _REQUIRED_OUTPUTS and var is None:
+                continue       # the default map: an optional signal this FMU does not give
+            what = "has no variable" if var is None else f"has {entry.name!r} as {var.causality}, not an output:"
+            raise ParameterError(f"--fmu {path}: {what} {entry.name!r} for {sig} ({fmap.source})")
+        outs[sig] = (entry, var)
+    if ("ImpactCount" in outs) != ("ImpactVelocity" in outs):
+        raise ParameterError(f"--fmu {path}: ImpactCount and ImpactVelocity go together ({fmap.source}): map both, or "
+                             "neither and the node finds the impacts in the kinematics")
+    if ("EndRetracted" in outs) != ("EndExtended" in outs):
+        raise ParameterError(f"--fmu {path}: EndRetracted and EndExtended go together ({fmap.source})")
+    for name in fmap.start:
+        var = by_name.get(name)
+        if var is None:
+            raise ParameterError(f"--fmu {path}: has no variable {name!r} ([start] of {fmap.source})")
+        if var.causality not in ("parameter", "input") and var.variability != "tunable":
+            if var.initial not in ("exact", "approx"):
+                raise ParameterError(f"--fmu {path}: {name!r} is {var.causality} without a start value: it cannot "
+                                     f"be set ([start] of {fmap.source})")
+    return ins, outs
+
+
+@dataclass
+class _Loaded:
+    path: str
+    md: object
+    kind: str
+    binary: str
+    inputs: dict
+    outputs: dict
+    fmap: FmuMap
+
+
+def load_fmu(path: str, params: CylinderParams, map_path: str | None = None) -> _Loaded:
+    """Everything about an FMU that can be checked before it runs (nothing is instantiated)."""
+    params.validate()
+    fmap = load_map(map_path)
+    md, names = read_description(path)
+    kind = _kind(path, md, fmap.kind)
+    binary = _binary(path, md, names, kind)
+    ins, outs = _resolve(path, md, fmap, params)
+    return _Loaded(path, md, kind, binary, ins, outs, fmap)
+
+
+def check_fmu(path: str, params: CylinderParams, map_path: str | None = None) -> list[str]:
+    """What ``pneumohil fmu check`` prints: the FMU, FMPy's validation, the map resolved."""
+    from fmpy.validation import validate_fmu
+    ld = load_fmu(path, params, map_path)
+    md = ld.md
+    lines = [f"{path}: FMI {md.fmiVersion} {ld.kind}, model {md.modelName!r} ({md.generationTool or 'unknown tool'}), "
+             f"binary {ld.binary}"]
+    problems = validate_fmu(path)
+    lines.append("validation (FMPy): " + ("passed" if not problems else f"{len(problems)} problem(s)"))
+    lines += [f"  {p}" for p in problems]
+    lines.append(f"map: {ld.fmap.source}; the cylinder's valve {VALVE_NAMES[params.valve]}")
+    for sig, (e, v) in ld.inputs.items():
+        lines.append(f"  in   {sig:<15} -> {e.name} ({v.type})")
+    for sig, (e, v) in ld.outputs.items():
+        sc = f" * {e.scale:g}" if e.scale != 1.0 else ""
+        sc += f" + {e.offset:g}" if e.offset else ""
+        lines.append(f"  out  {sig:<15} <- {e.name}{sc} ({v.type}{', ' + v.unit if v.unit else ''})")
+    if "ImpactCount" not in ld.outputs:
+        lines.append("  impacts: found by the node in the kinematics (the FMU reports none)")
+    if "EndRetracted" not in ld.outputs:
+        lines.append("  end switches: closed by the node from the position")
+    for k, v in ld.fmap.start.items():
+        lines.append(f"  start {k} = {v!r}")
+    return lines
+
+
+# -- the running FMU ------------------------------------------------------------------------------
+def _getter(fmu, var):
+    t = var.type
+    if t == "Real":
+        return lambda: fmu.getReal([var.valueReference])[0]
+    if t == "Boolean":
+        return lambda: float(fmu.getBoolean([var.valueReference])[0])
+    return lambda: float(fmu.getInteger([var.valueReference])[0])
+
+
+def _setter(fmu, var):
+    t = var.type
+    if t == "Real":
+        return lambda on: fmu.setReal([var.valueReference], [1.0 if on else 0.0])
+    if t == "Boolean":
+        return lambda on: fmu.setBoolean([var.valueReference], [bool(on)])
+    return lambda on: fmu.setInteger([var.valueReference], [1 if on else 0])
+
+
+class FmuPlant(PlantModel):
+    """An FMU in :class:`PlantModel`'s place (the node's stepping, decoding and publishing are
+    PlantModel's and the node's own: :meth:`run_period`, :meth:`end_switches` are inherited).
+    Close it (or use it as a context manager): the instance is freed and its files removed."""
+
+    def __init__(self, path: str, params: CylinderParams, map_path: str | None = None,
+                 direction: str = "extend", instance: str = "plant"):
+        from fmpy import extract
+        from fmpy.simulation import instantiate_fmu
+        self._ld = ld = load_fmu(path, params, map_path)
+        self.path = path
+        self.params = params
+        self.kind = ld.kind
+        self.h = ld.fmap.max_step
+        self.timed = False                  #: no spool schedule of ours: the FMU has its valve
+        self.t = 0.0
+        self.y = np.zeros(NSTATE)
+        self.impact_log: list[tuple[float, int, float]] = []
+        self._touched: dict[int, float] = {}
+        self._n_impacts, self._imp_v, self._imp_stop = 0, 0.0, 0
+        self._messages: deque = deque(maxlen=8)
+        self._me = None
+        self.fmu = None
+        # the solenoids at power-up, as PlantModel's valve: a directional valve's retract
+        # solenoid holds the piston at the retracted stop; the 2/2 valves all closed
+        self.valve = 0.0 if params.valve == PORTS else 1.0 if direction == "extend" else 0.0
+        self._solenoids = {"ValveY": self.valve == 1.0, "ValveY2": False}
+        self._unzip = extract(path)
+        # its files go at the interpreter's exit at the latest, if nothing closed it before
+        self._cleanup = weakref.finalize(self, shutil.rmtree, self._unzip, True)
+        try:
+            self.fmu = instantiate_fmu(self._unzip, ld.md, _KINDS[ld.kind], logger=self._logger)
+            self._get = {sig: (e, _getter(self.fmu, v)) for sig, (e, v) in ld.outputs.items()}
+            self._set = {sig: _setter(self.fmu, v) for sig, (e, v) in ld.inputs.items()}
+            self._initialise(ld)
+        except BaseException as e:
+            self.close()
+            if isinstance(e, (PneumohilError, KeyboardInterrupt)):
+                raise
+            raise FmuError(f"--fmu {path}: could not be instantiated and initialised: {self._why(e)}") from None
+        self._read()
+        if "Psupply" in self._get:
+            # the supply pressure the node publishes (PlantPressures): the FMU's, read once here
+            self.params = dataclasses.replace(params, pm=self._supply0)
+        self._x_prev, self._v_prev = self.y[X], self.y[V]
+        self._stop_prev = self._at_stop(self.y[X])
+
+    # -- FMI ---------------------------------------------------------------------------------
+    def _logger(self, component, instance, status, category, message):
+        try:
+            text = message.decode("utf-8", "replace") if isinstance(message, bytes) else str(message)
+        except Exception:   # pragma: no cover - a logger must not raise into the FMU
+            text = repr(message)
+        if status >= 2:
+            self._messages.append(text.strip())
+        log.debug("FMU %s: %s", self.path, text)
+
+    def _why(self, e: BaseException) -> str:
+        said = "; ".join(m for m in self._messages if m)
+        self._messages.clear()
+        return f"{e}" + (f" (the FMU said: {said[-600:]})" if said else "")
+
+    def _initialise(self, ld: _Loaded) -> None:
+        from fmpy.simulation import apply_start_values
+        fmu, md = self.fmu, ld.md
+        fmu.setupExperiment(startTime=0.0)
+        start = dict(ld.fmap.start)
+        apply_start_values(fmu, md, start)
+        if start:
+            raise ParameterError(f"--fmu {self.path}: could not set {', '.join(start)} ([start])")
+        fmu.enterInitializationMode()
+        self._apply_inputs()
+        fmu.exitInitializationMode()
+        if self.kind == "model-exchange":
+            self._me = _ModelExchange(fmu, md, self.h)
+
+    def _apply_inputs(self) -> None:
+        if self.params.valve == PORTS:
+            sig = port_signals(int(self.valve))
+            for name, put in self._set.items():
+                put(sig[name])
+        else:
+            on = self._solenoids
+            for name, put in self._set.items():
+                put(on[name])
+
+    def _read(self) -> None:
+        p = self.params
+        y = self.y
+        y[P1] = y[P2] = p.pa
+        y[T1] = y[T2] = p.Ta
+        for sig, (e, get) in self._get.items():
+            value = get() * e.scale + e.offset
+            row = OUTPUT_SIGNALS[sig][0]
+            if row is not None:
+                y[row] = value
+            elif sig == "Psupply":
+                self._supply0 = value
+            else:
+                setattr(self, "_out_" + sig, value)
+
+    # -- PlantModel's face -------------------------------------------------------------------
+    def advance(self, duration: float) -> None:
+        if duration <= 0:
+            return
+        t0 = self.t
+        try:
+            if self._me is not None:
+                self._me.advance(t0, t0 + duration)
+            else:
+                self.fmu.doStep(currentCommunicationPoint=t0, communicationStepSize=duration)
+        except Exception as e:
+            call = "the model-exchange solver" if self._me is not None else "doStep"
+            raise FmuError(f"FMU {self.path}: {call} from t = {t0:.6f} s by {duration * 1e3:g} ms failed: "
+                           f"{self._why(e)}") from None
+        self.t = t0 + duration
+        self._read()
+        self._impacts()
+
+    def command(self, y_retract: int, y_extend: int = 0, ports=None) -> None:
+        if self.params.valve == PORTS:
+            self.valve = float(0 if ports is None else ports)
+        else:
+            self.valve = float(VALVE.target_of_solenoids(bool(y_retract), bool(y_extend), self.valve,
+                                                         float(self.params.valve)))
+        self._solenoids = {"ValveY": bool(y_retract), "ValveY2": bool(y_extend)}
+        if self._me is not None:
+            self._me.event(self.t, self._apply_inputs)
+        else:
+            self._apply_inputs()
+
+    @property
+    def impacts(self) -> int:
+        return self._n_impacts
+
+    @property
+    def impact_velocity(self) -> float:
+        return self._imp_v
+
+    @property
+    def impact_stop(self) -> int:
+        return int(self._imp_stop)
+
+    def end_switches(self) -> tuple[bool, bool]:
+        if "EndRetracted" in self._get:
+            return bool(self._out_EndRetracted), bool(self._out_EndExtended)
+        return super().end_switches()
+
+    # -- impacts -----------------------------------------------------------------------------
+    def _at_stop(self, x: float) -> int:
+        from ._sampled import END_SWITCH_BAND
+        if x <= self.params.x_start + END_SWITCH_BAND:
+            return int(ImpactStop.RETRACTED)
+        if x >= self.params.x_end - END_SWITCH_BAND:
+            return int(ImpactStop.EXTENDED)
+        return 0
+
+    def _impacts(self) -> None:
+        x, v = float(self.y[X]), float(self.y[V])
+        if "ImpactCount" in self._get:
+            n = int(round(self._out_ImpactCount))
+            if n != self._n_impacts:
+                self._n_impacts = n
+                self._imp_v = abs(float(self._out_ImpactVelocity))
+                if "ImpactStop" in self._get:
+                    self._imp_stop = int(round(self._out_ImpactStop))
+                else:   # the stop it is at, else the one it was moving towards
+                    self._imp_stop = self._at_stop(x) or int(ImpactStop.EXTENDED if self._v_prev > 0
+                                                             else ImpactStop.RETRACTED)
+                when = float(self._out_ImpactTime) if "ImpactTime" in self._get else self.t
+                self._note_impact(when)
+        else:
+            stop = self._at_stop(x)
+            if stop and stop != self._stop_prev:   # reached a stop's band from outside it
+                self._n_impacts += 1
+                self._imp_v = max(abs(v), abs(self._v_prev))
+                self._imp_stop = stop
+                self._note_impact(self.t)
+            self._stop_prev = stop
+        self._x_prev, self._v_prev = x, v
+
+    def _note_impact(self, when: float) -> None:
+        self.impact_log.append((when, self._imp_stop, self._imp_v))
+        if self._imp_stop:
+            self._touched[self._imp_stop] = when
+
+    # -- the end -----------------------------------------------------------------------------
+    def close(self) -> None:
+        """Terminate and free the instance, remove its extracted files (safe to call twice)."""
+        fmu, self.fmu = self.fmu, None
+        self._me = None
+        if fmu is not None:
+            for call in (fmu.terminate, fmu.freeInstance):
+                try:
+                    call()
+                except Exception as e:   # a failed FMU may refuse to terminate: it is freed anyway
+                    log.debug("FMU %s: %s: %s", self.path, call.__name__, e)
+        if getattr(self, "_cleanup", None) is not None:
+            self._cleanup()
+
+    def __enter__(self) -> "FmuPlant":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class _ModelExchange:
+    """A model-exchange FMU integrated by FMPy's CVode solver from one instant to the next, its
+    time and state events handled as FMPy's own simulateME handles them; inputs change in event
+    mode (:meth:`event`)."""
+
+    def __init__(self, fmu, md, max_step: float):
+        from fmpy.simulation import Input
+        from fmpy.sundials import CVodeSolver
+        self.fmu = fmu
+        self.needs_completed = bool(md.modelExchange.needsCompletedIntegratorStep)
+        self.next_event = math.inf
+        self._discrete_update()
+        fmu.enterContinuousTimeMode()
+        self.solver = CVodeSolver(nx=md.numberOfContinuousStates, nz=md.numberOfEventIndicators,
+                                  get_x=fmu.getContinuousStates, set_x=fmu.setContinuousStates,
+                                  get_dx=fmu.getDerivatives, get_z=fmu.getEventIndicators,
+                                  get_nominals=fmu.getNominalsOfContinuousStates, set_time=fmu.setTime,
+                                  input=Input(fmu, md, None), startTime=0.0, maxStep=max_step,
+                                  relativeTolerance=1e-8, maxNumSteps=100_000)
+
+    def _discrete_update(self) -> None:
+        needed, terminate = True, False
+        while needed and not terminate:
+            needed, terminate, _, _, defined, t_next = self.fmu.newDiscreteStates()
+        if terminate:
+            raise FmuError("the FMU asked to terminate (fmi2NewDiscreteStates)")
+        self.next_event = t_next if defined else math.inf
+
+    def event(self, t: float, change=None) -> None:
+        """An event at t: ``change()`` (the inputs) in event mode, the discrete states updated."""
+        fmu = self.fmu
+        fmu.enterEventMode()
+        if change is not None:
+            change()
+        self._discrete_update()
+        fmu.enterContinuousTimeMode()
+        self.solver.reset(t)
+
+    def advance(self, t: float, t_end: float) -> None:
+        while t < t_end and not math.isclose(t, t_end, rel_tol=0.0, abs_tol=1e-12):
+            target = min(t_end, self.next_event)
+            state_event, _, t = self.solver.step(t, target)
+            self.fmu.setTime(t)
+            step_event = False
+            if self.needs_completed:
+                step_event, terminate = self.fmu.completedIntegratorStep()
+                if terminate:
+                    raise FmuError(f"the FMU asked to terminate at t = {t:.6f} s (fmi2CompletedIntegratorStep)")
+            time_event = math.isclose(t, self.next_event, rel_tol=0.0, abs_tol=1e-12)
+            if state_event or step_event or time_event:
+                self.event(t)
