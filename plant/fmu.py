@@ -401,7 +401,9 @@ class FmuPlant(PlantModel):
         # its files go at the interpreter's exit at the latest, if nothing closed it before
         self._cleanup = weakref.finalize(self, shutil.rmtree, self._unzip, True)
         try:
-            self.fmu = instantiate_fmu(self._unzip, ld.md, _KINDS[ld.kind], logger=self._logger)
+            # logging on: pythonfmu passes on a Python exception's text only then (the FMU's
+            # messages below a warning go to this module's debug log)
+            self.fmu = instantiate_fmu(self._unzip, ld.md, _KINDS[ld.kind], logger=self._logger, debug_logging=True)
             self._get = {sig: (e, _getter(self.fmu, v)) for sig, (e, v) in ld.outputs.items()}
             self._set = {sig: _setter(self.fmu, v) for sig, (e, v) in ld.inputs.items()}
             self._initialise(ld)
@@ -428,7 +430,7 @@ class FmuPlant(PlantModel):
         log.debug("FMU %s: %s", self.path, text)
 
     def _why(self, e: BaseException) -> str:
-        said = "; ".join(m for m in self._messages if m)
+        said = "; ".join(" ".join(m.split()) for m in self._messages if m)
         self._messages.clear()
         return f"{e}" + (f" (the FMU said: {said[-600:]})" if said else "")
 
@@ -436,10 +438,9 @@ class FmuPlant(PlantModel):
         from fmpy.simulation import apply_start_values
         fmu, md = self.fmu, ld.md
         fmu.setupExperiment(startTime=0.0)
-        start = dict(ld.fmap.start)
-        apply_start_values(fmu, md, start)
-        if start:
-            raise ParameterError(f"--fmu {self.path}: could not set {', '.join(start)} ([start])")
+        left = apply_start_values(fmu, md, dict(ld.fmap.start))
+        if left:
+            raise ParameterError(f"--fmu {self.path}: could not set {', '.join(left)} ([start] of {ld.fmap.source})")
         fmu.enterInitializationMode()
         self._apply_inputs()
         fmu.exitInitializationMode()

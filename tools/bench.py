@@ -95,6 +95,9 @@ class Scenario:
     #: the wire: "dbc" (our contract) or "canopen" (the nodes as CANopen master and devices; the
     #: report reads the recording through dbc.canopen.translate; docs/canopen.md)
     profile: str = "dbc"
+    #: an FMU in our model's place (the plant node's --fmu, docs/fmi.md), with its map (--map)
+    fmu: str | None = None
+    fmu_map: str | None = None
 
     @cached_property
     def cylinder(self) -> CylinderParams:
@@ -180,6 +183,7 @@ class Scenario:
             raise ParameterError(f"flash directory {self.flash_dir!r} does not exist (install a table into it "
                                  "first: pneumohil table install IMAGE --flash DIR)")
         number("lockstep latency", self.lockstep_latency, 0.0, 0.1, "s")
+        self._validate_fmu()
         if self.lockstep_latency and self.clock != "lockstep":
             raise ParameterError("lockstep_latency is for the lockstep clock (realtime has the bus's own)")
         if not self._validate_program():
@@ -201,6 +205,14 @@ class Scenario:
                                  f"{load:.0%} of the bus (worst-case stuffing): it does not fit; a slower scan or a "
                                  "faster bitrate, or force_bus_load (--force-bus-load) to run it anyway")
         return self
+
+    def _validate_fmu(self) -> None:
+        """An FMU plant, checked as the plant node will load it (every refusal names it)."""
+        if self.fmu_map is not None and self.fmu is None:
+            raise ParameterError("fmu_map (--map) is for an FMU plant (--fmu)")
+        if self.fmu is not None:
+            from plant.fmu import load_fmu
+            load_fmu(self.fmu, self.cylinder, self.fmu_map)
 
     def _validate_program(self) -> bool:
         """A switching program and its coordinates, checked (every refusal names it); False: the
@@ -511,6 +523,8 @@ NODE_FLAGS: tuple[NodeFlag, ...] = (
     NodeFlag(_CONTROLLER, "--learned-dir", lambda sc: (sc.learned_dir or sc.flash_dir or None) if sc.learn else None),
     NodeFlag(_PLANT, "--param", lambda sc: [f"{k}={v}" for k, v in sc.params.items()]),
     *(NodeFlag(*row) for row in _canopen_bench.NODE_FLAGS),
+    NodeFlag(_PLANT, "--fmu", lambda sc: sc.fmu and os.path.abspath(sc.fmu)),
+    NodeFlag(_PLANT, "--map", lambda sc: sc.fmu_map and os.path.abspath(sc.fmu_map)),
 )
 
 

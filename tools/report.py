@@ -758,6 +758,15 @@ def _explain(rep: dict, sc: Scenario) -> str:
 
 
 def _explain_outcome(rep: dict, sc: Scenario) -> str:
+    text = _outcome_text(rep, sc)
+    plant = (rep.get("processes") or {}).get("plant") or {}
+    if plant.get("stderr_tail") and rep["outcome"] not in ("completed", "impact limit exceeded"):
+        # a plant that failed by itself (an FMU's doStep, say): its own last word names the cause
+        text += f"; the plant node failed (exit status {plant.get('returncode')}): {plant['stderr_tail'][-1]}"
+    return text
+
+
+def _outcome_text(rep: dict, sc: Scenario) -> str:
     o = rep["outcome"]
     scan = rep.get("scan", {})
     if o == "completed":

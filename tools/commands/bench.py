@@ -45,6 +45,10 @@ def add_subparser(sub) -> None:
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="cylinder parameter in user units (mm, MPa, kg, N)")
     p.add_argument("--flash", metavar="DIR", help="controller's emulated flash: coordinates from its table")
+    p.add_argument("--fmu", metavar="FILE.fmu", help="the plant node runs this FMU as its plant (docs/fmi.md); the "
+                                                    "controller is told the cylinder of --preset/--param")
+    p.add_argument("--map", dest="fmu_map", metavar="FILE.toml",
+                   help="with --fmu: which FMU variable is which signal (default: the names of fmu export)")
     p.add_argument("--busy-wait", action="store_true",
                    help="realtime: the controller never sleeps and gets a CPU of its own (see docs/bench.md)")
     p.add_argument("--max-impact", type=arg_number(0.0, 10.0, "m/s", lo_open=True), metavar="M/S",
@@ -111,6 +115,10 @@ def scenario_from_args(args):
         ch["max_impact"] = args.max_impact
     if args.flash:
         ch["flash_dir"] = args.flash
+    if args.fmu:
+        ch["fmu"] = args.fmu
+    if args.fmu_map:
+        ch["fmu_map"] = args.fmu_map
     if args.busy_wait:
         ch["busy_wait"] = True
     if args.log_time:
