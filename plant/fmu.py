@@ -404,6 +404,7 @@ class FmuPlant(PlantModel):
             # logging on: pythonfmu passes on a Python exception's text only then (the FMU's
             # messages below a warning go to this module's debug log)
             self.fmu = instantiate_fmu(self._unzip, ld.md, _KINDS[ld.kind], logger=self._logger, debug_logging=True)
+            _hold_pythonfmu_module(self._unzip)
             self._get = {sig: (e, _getter(self.fmu, v)) for sig, (e, v) in ld.outputs.items()}
             self._set = {sig: _setter(self.fmu, v) for sig, (e, v) in ld.inputs.items()}
             self._initialise(ld)
@@ -576,6 +577,28 @@ class FmuPlant(PlantModel):
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+#: module dicts of pythonfmu FMUs, one entry an instantiation (:func:`_hold_pythonfmu_module`)
+_HELD: list = []
+
+
+def _hold_pythonfmu_module(unzip: str) -> None:
+    """pythonfmu 0.7's native wrapper (``findClass``, PySlaveInstance.cpp) releases its script
+    module's dict once more than it holds it (``Py_DECREF`` of ``PyModule_GetDict``'s borrowed
+    reference) at every instantiation: the second or third instance in one process then finds
+    the module emptied ("module has no attribute") or crashes the interpreter.  One reference
+    kept here per instantiation gives back what it took.  Our own FMUs do it themselves (their
+    script sets ``PYTHONFMU_DICT_HELD``: they may run in any importer)."""
+    import sys
+    try:
+        with open(os.path.join(unzip, "resources", "slavemodule.txt"), encoding="utf-8") as f:
+            name = f.read().strip()
+    except OSError:
+        return                    # not a pythonfmu FMU
+    mod = sys.modules.get(name)
+    if mod is not None and not getattr(mod, "PYTHONFMU_DICT_HELD", False):
+        _HELD.append(mod.__dict__)
 
 
 class _ModelExchange:

@@ -532,3 +532,18 @@ def test_an_fmu_parameter_set_through_the_map_reaches_the_model(spring, paper, t
         bad = tmp_path / "bad.toml"
         bad.write_text(open(mapping).read() + "[start]\nnothing = 1.0\n")
         load_fmu(path, paper, str(bad))
+
+
+def test_fmus_instantiated_again_and_again_in_one_process_stay_whole(paper_fmu, hardware_fmu, spring, paper):
+    """pythonfmu 0.7 releases a script module's dict once too often per instantiation (without
+    the reference given back the third instance found its module emptied, or the interpreter
+    crashed later): ours and a foreign pythonfmu FMU, each many times."""
+    import gc
+    path, mapping = spring
+    for _ in range(8):
+        for p, mp in ((paper_fmu, None), (hardware_fmu, None), (path, mapping)):
+            with FmuPlant(p, paper, mp) as m:
+                m.run_period(1e-3, [(0.0, (0, 0, None))])
+                assert m.t == pytest.approx(1e-3)
+        gc.collect()
+    assert _fmpy_stroke(paper_fmu)["n"] == 1
