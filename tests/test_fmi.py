@@ -240,6 +240,19 @@ def test_a_lockstep_bench_on_the_exported_fmu_equals_the_native_one(bus_cfg, har
     assert fmu["air"]["air_supply_nl"] == pytest.approx(native["air"]["air_supply_nl"], abs=1e-3)
 
 
+@pytest.mark.timing
+@pytest.mark.slow
+def test_a_realtime_bench_on_the_exported_fmu_lands_where_the_native_plant_would(bus_cfg, paper_fmu):
+    """The baseline stroke in realtime (tests/test_bench.py's envelope: the sampled simulation
+    with the valve 0..10 ms after its scan): the FMU stepped by the wall clock."""
+    from conftest import realtime_envelope
+    rep = _bench(bus_cfg, fmu=paper_fmu, clock="realtime", dwell=0.2, input_timeout=0.3, watchdog_time=0.05,
+                 extend=(0.355, 0.385), retract=(0.045, 0.015), max_impact=10.0)
+    assert rep["outcome"] == "completed", rep["explanation"]
+    lo, hi = realtime_envelope()
+    assert lo <= rep["strokes"][0]["impact_velocity_m_s"] <= hi
+
+
 @pytest.mark.slow
 def test_a_bench_on_an_independent_fmu_through_a_map_runs_and_reports(bus_cfg, spring):
     path, mapping = spring
