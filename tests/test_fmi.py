@@ -6,9 +6,7 @@ import re
 import shutil
 import subprocess
 import zipfile
-from dataclasses import replace
 
-import numpy as np
 import pytest
 
 from dbc.errors import ParameterError
@@ -155,12 +153,23 @@ def test_without_its_initial_unknowns_the_fmu_fails_fmpys_checker(paper_fmu, tmp
     assert any("InitialUnknowns does not contain the expected set of variables" in p for p in problems), problems
 
 
-def test_the_port_valves_fmu_takes_the_port_solenoids(run_cache):
-    path = _export(run_cache, "fmi-ports", CylinderParams(valve=4, fx=2e-6))
+def test_the_port_valves_fmu_takes_the_port_solenoids_and_steps_as_the_node(run_cache):
+    from dbc.valves import port_state
+    from plant.node import PlantModel
+    params = CylinderParams(valve=4, fx=2e-6, tau_on=5e-3, tau_off=8e-3)
+    path = _export(run_cache, "fmi-ports", params)
     assert validate_fmu(path) == []
     md = read_model_description(path)
     assert [v.name for v in md.modelVariables if v.causality == "input"] == \
         ["ValveS1", "ValveE1", "ValveS2", "ValveE2", "ValveX"]
+    native = PlantModel(params)
+    with FmuPlant(path, params) as fmu:
+        for state, scans in (("SE", 400), ("CE", 100), ("CCX", 50), ("ES", 200)):
+            for _ in range(scans):
+                for m in (native, fmu):
+                    m.run_period(1e-3, [(0.0, (0, 0, port_state(state)))])
+            assert fmu.y[X] == native.y[X] and fmu.y[V] == native.y[V], state
+        assert fmu.impacts == native.impacts
 
 
 def test_fmu_export_refuses_a_bad_output_and_step(tmp_path, capsys):
