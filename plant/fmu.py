@@ -28,10 +28,8 @@ Without ``EndRetracted``/``EndExtended`` the node closes the switches from the p
 does for its own model), and without ``ImpactCount``/``ImpactVelocity`` it finds the impacts in
 the kinematics: a position that reaches a stop's switch band from outside it is an impact, at
 the larger speed of the last two communication points (a scan's resolution, not a located
-instant).  Everything is checked before the run (:func:`load_fmu`): a file that is not a zip, a
-missing or malformed ``modelDescription.xml``, no binary for this machine, the wrong FMI version
-or kind, a required signal unmapped or a mapped variable the FMU does not have: each refused
-naming it.  An FMU that fails during the run (``doStep`` or the solver) raises :class:`FmuError`
+instant).  Everything is checked before the run (:func:`plant.fmu_map.load_fmu`, which also
+holds the map's reading).  An FMU that fails during the run (``doStep`` or the solver) raises :class:`FmuError`
 naming the call, the time and what the FMU logged.
 """
 from __future__ import annotations
@@ -42,23 +40,23 @@ import math
 import os
 import shutil
 import weakref
-import zipfile
 from collections import deque
-from dataclasses import dataclass, field
 
 import numpy as np
 
 from dbc.errors import ParameterError, PneumohilError
 from dbc.face import ImpactStop
-from dbc.valves import PORT_SIGNALS, PORTS, VALVE_NAMES, port_signals
+from dbc.valves import PORTS, port_signals
 
 from . import valve as VALVE
-from .layout import MSI, MVE, NSTATE, P1, P2, T1, T2, V, X
+from .fmu_map import (DEFAULT_MAP, KINDS, OUTPUT_SIGNALS, FmuMap, check_fmu, inputs_of, load_fmu, load_map,
+                      read_description)
+from .layout import NSTATE, P1, P2, T1, T2, V, X
 from .node import PlantModel
 from .params import CylinderParams
 
-__all__ = ["FmuError", "FmuMap", "FmuPlant", "DEFAULT_MAP", "OUTPUT_SIGNALS", "inputs_of", "load_map", "load_fmu",
-           "check_fmu"]
+__all__ = ["FmuError", "FmuPlant", "FmuMap", "DEFAULT_MAP", "OUTPUT_SIGNALS", "inputs_of", "load_map", "load_fmu",
+           "check_fmu", "read_description"]
 
 log = logging.getLogger(__name__)
 
@@ -66,289 +64,6 @@ log = logging.getLogger(__name__)
 class FmuError(PneumohilError, RuntimeError):
     """An FMU failed while it ran (a ``doStep``, the solver, an event); the message names the call,
     the simulated time and what the FMU logged."""
-
-
-#: the contract's output signals an FMU can give: signal -> (state row or None, what it is, unit)
-OUTPUT_SIGNALS = {
-    "Position": (X, "piston position", "m"),
-    "Velocity": (V, "piston velocity", "m/s"),
-    "P1": (P1, "pressure in chamber 1", "Pa"),
-    "P2": (P2, "pressure in chamber 2", "Pa"),
-    "T1": (T1, "temperature in chamber 1", "K"),
-    "T2": (T2, "temperature in chamber 2", "K"),
-    "Psupply": (None, "supply pressure", "Pa"),
-    "SupplyAir": (MSI, "air taken from the supply since the start", "kg"),
-    "VentedAir": (MVE, "air vented since the start", "kg"),
-    "EndRetracted": (None, "end switch at the retracted stop", "-"),
-    "EndExtended": (None, "end switch at the extended stop", "-"),
-    "ImpactCount": (None, "impacts since the start", "-"),
-    "ImpactVelocity": (None, "speed of the last impact", "m/s"),
-    "ImpactStop": (None, "stop of the last impact (1 retracted, 2 extended)", "-"),
-    "ImpactTime": (None, "time of the last impact", "s"),
-}
-_REQUIRED_OUTPUTS = ("Position", "Velocity")
-
-#: the names of ``pneumohil fmu export`` (tools.fmu): the map without --map
-DEFAULT_MAP = {
-    "inputs": {s: s for s in ("ValveY", "ValveY2", *PORT_SIGNALS)},
-    "outputs": {"Position": "x", "Velocity": "v", "P1": "p1", "P2": "p2", "T1": "T1", "T2": "T2",
-                "Psupply": "p_supply", "SupplyAir": "air_supply", "VentedAir": "air_vented",
-                "EndRetracted": "end_retracted", "EndExtended": "end_extended", "ImpactCount": "impact_count",
-                "ImpactVelocity": "impact_velocity", "ImpactStop": "impact_stop", "ImpactTime": "impact_time"},
-}
-
-_KINDS = {"co-simulation": "CoSimulation", "model-exchange": "ModelExchange"}
-
-
-def inputs_of(valve: int, crossover: bool = False) -> tuple[str, ...]:
-    """The solenoid outputs a valve topology's controller drives (ValveCommand signals): the
-    4/2's ``ValveY``, a 5/2's or 5/3's ``ValveY ValveY2``, the 2/2 ports' ``ValveS1 ValveE1
-    ValveS2 ValveE2`` and ``ValveX`` with a cross-over."""
-    if valve == PORTS:
-        return tuple(s for s in PORT_SIGNALS if crossover or s != "ValveX")
-    return ("ValveY",) if valve == 0 else ("ValveY", "ValveY2")
-
-
-@dataclass(frozen=True)
-class _Var:
-    name: str                 #: the FMU's variable
-    scale: float = 1.0        #: SI = value * scale + offset
-    offset: float = 0.0
-
-
-@dataclass(frozen=True)
-class FmuMap:
-    """A map as read (:func:`load_map`): signal -> FMU variable, start values, the kind."""
-
-    inputs: dict = field(default_factory=dict)
-    outputs: dict = field(default_factory=dict)
-    start: dict = field(default_factory=dict)
-    kind: str | None = None
-    max_step: float = 1e-3
-    #: the map is the default one (optional names the FMU does not have are skipped)
-    default: bool = False
-    source: str = "the default map (the names of pneumohil fmu export)"
-
-
-def _var(entry, where: str) -> _Var:
-    if isinstance(entry, str) and entry:
-        return _Var(entry)
-    if isinstance(entry, dict):
-        unknown = set(entry) - {"var", "scale", "offset"}
-        if unknown or not isinstance(entry.get("var"), str) or not entry.get("var"):
-            raise ParameterError(f"{where} must be a variable name or {{ var = NAME, scale = .., offset = .. }}, "
-                                 f"got {entry!r}")
-        out = {}
-        for k in ("scale", "offset"):
-            v = entry.get(k, 1.0 if k == "scale" else 0.0)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise ParameterError(f"{where} {k} must be a finite number, got {v!r}")
-            out[k] = float(v)
-        if out["scale"] == 0.0:
-            raise ParameterError(f"{where} scale must not be 0")
-        return _Var(entry["var"], **out)
-    raise ParameterError(f"{where} must be a variable name or {{ var = NAME, scale = .. }}, got {entry!r}")
-
-
-def load_map(path: str | None) -> FmuMap:
-    """The map of ``--map FILE.toml`` (None: :data:`DEFAULT_MAP`), every key checked by name."""
-    if path is None:
-        return FmuMap(inputs={k: _Var(v) for k, v in DEFAULT_MAP["inputs"].items()},
-                      outputs={k: _Var(v) for k, v in DEFAULT_MAP["outputs"].items()}, default=True)
-    from dbc.options import load_toml
-    doc = load_toml(path, "--map")
-    unknown = set(doc) - {"inputs", "outputs", "start", "fmu"}
-    if unknown:
-        raise ParameterError(f"--map {path}: unknown table(s) {', '.join(sorted(map(str, unknown)))} "
-                             "(known: [inputs], [outputs], [start], [fmu])")
-    for t in ("inputs", "outputs", "start", "fmu"):
-        if t in doc and not isinstance(doc[t], dict):
-            raise ParameterError(f"--map {path}: [{t}] must be a table")
-    ins = doc.get("inputs", {})
-    bad = set(ins) - set(DEFAULT_MAP["inputs"])
-    if bad:
-        raise ParameterError(f"--map {path}: [inputs] {', '.join(sorted(bad))} is not a solenoid of the ValveCommand "
-                             f"frame (known: {', '.join(DEFAULT_MAP['inputs'])})")
-    outs = doc.get("outputs", {})
-    bad = set(outs) - set(OUTPUT_SIGNALS)
-    if bad:
-        raise ParameterError(f"--map {path}: [outputs] {', '.join(sorted(bad))} is not a plant signal (known: "
-                             f"{', '.join(OUTPUT_SIGNALS)})")
-    start = {}
-    for k, v in doc.get("start", {}).items():
-        if isinstance(v, bool) or isinstance(v, (int, float)) and math.isfinite(v):
-            start[k] = v
-        else:
-            raise ParameterError(f"--map {path}: [start] {k} must be a finite number or true/false, got {v!r}")
-    f = doc.get("fmu", {})
-    bad = set(f) - {"kind", "max_step"}
-    if bad:
-        raise ParameterError(f"--map {path}: unknown [fmu] key(s) {', '.join(sorted(bad))} (known: kind, max_step)")
-    kind = f.get("kind")
-    if kind is not None and kind not in _KINDS:
-        raise ParameterError(f"--map {path}: [fmu] kind must be one of {', '.join(_KINDS)}, got {kind!r}")
-    max_step = f.get("max_step", 1e-3)
-    if isinstance(max_step, bool) or not isinstance(max_step, (int, float)) or not 1e-7 <= max_step <= 1.0:
-        raise ParameterError(f"--map {path}: [fmu] max_step must be within 1e-7..1 s, got {max_step!r}")
-    return FmuMap(inputs={k: _var(v, f"--map {path}: [inputs] {k}") for k, v in ins.items()},
-                  outputs={k: _var(v, f"--map {path}: [outputs] {k}") for k, v in outs.items()},
-                  start=start, kind=kind, max_step=float(max_step), source=f"--map {path}")
-
-
-# -- the file -------------------------------------------------------------------------------------
-def _fmpy():
-    try:
-        import fmpy
-    except ImportError as e:   # pragma: no cover
-        raise ParameterError(f"--fmu needs FMPy (pip install -e \".[fmi]\"): {e}") from None
-    return fmpy
-
-
-def read_description(path: str):
-    """(the FMU's model description (FMPy's), the archive's file names), every fault of the file
-    refused naming it."""
-    _fmpy()
-    from fmpy import read_model_description
-    if not os.path.isfile(path):
-        raise ParameterError(f"--fmu {path}: no such file")
-    if not zipfile.is_zipfile(path):
-        raise ParameterError(f"--fmu {path}: not an FMU (not a zip archive)")
-    try:
-        with zipfile.ZipFile(path) as z:
-            names = set(z.namelist())
-    except (zipfile.BadZipFile, OSError) as e:
-        raise ParameterError(f"--fmu {path}: not an FMU (a broken zip archive: {e})") from None
-    if "modelDescription.xml" not in names:
-        raise ParameterError(f"--fmu {path}: not an FMU (no modelDescription.xml in the archive)")
-    try:
-        md = read_model_description(path, validate=False)
-    except Exception as e:   # lxml's syntax errors, FMPy's own
-        raise ParameterError(f"--fmu {path}: modelDescription.xml is malformed: {e}") from None
-    if md.fmiVersion != "2.0":
-        raise ParameterError(f"--fmu {path}: FMI {md.fmiVersion}; the plant node runs FMI 2.0 FMUs")
-    return md, names
-
-
-def _kind(path: str, md, wanted: str | None) -> str:
-    offered = [k for k, attr in _KINDS.items() if getattr(md, "coSimulation" if attr == "CoSimulation"
-                                                           else "modelExchange") is not None]
-    if not offered:
-        raise ParameterError(f"--fmu {path}: offers neither co-simulation nor model exchange")
-    kind = wanted or offered[0]
-    if kind not in offered:
-        raise ParameterError(f"--fmu {path}: has no {kind} interface (it offers {', '.join(offered)})")
-    return kind
-
-
-def _binary(path: str, md, names: set, kind: str) -> str:
-    from fmpy import platform, sharedLibraryExtension
-    ident = (md.coSimulation if kind == "co-simulation" else md.modelExchange).modelIdentifier
-    want = f"binaries/{platform}/{ident}{sharedLibraryExtension}"
-    if want not in names:
-        have = sorted({n.split("/")[1] for n in names if n.startswith("binaries/") and n.count("/") >= 2
-                       and n.split("/")[1]})
-        raise ParameterError(f"--fmu {path}: no binary for this machine ({want}; it has "
-                             f"{', '.join(have) if have else 'no binaries'})")
-    return want
-
-
-def _resolve(path: str, md, fmap: FmuMap, params: CylinderParams) -> tuple[dict, dict]:
-    """(signal -> (_Var, the FMU's variable)) of the inputs and the outputs, refusing by name."""
-    by_name = {v.name: v for v in md.modelVariables}
-    valve = VALVE_NAMES[params.valve]
-    ins = {}
-    for sig in inputs_of(params.valve, params.crossover):
-        entry = fmap.inputs.get(sig)
-        if entry is None:
-            raise ParameterError(f"--fmu {path}: the solenoid {sig} of the cylinder's valve ({valve}) is not mapped: "
-                                 f"name its FMU input in [inputs] of {fmap.source}")
-        var = by_name.get(entry.name)
-        if var is None or var.causality != "input":
-            what = "has no variable" if var is None else f"has {entry.name!r} as {var.causality}, not an input:"
-            raise ParameterError(f"--fmu {path}: {what} {entry.name!r} for the solenoid {sig} ({valve}; "
-                                 f"{fmap.source})")
-        ins[sig] = (entry, var)
-    extra = set(fmap.inputs) - set(inputs_of(params.valve, params.crossover))
-    if extra and not fmap.default:
-        raise ParameterError(f"--fmu {path}: [inputs] {', '.join(sorted(extra))} of {fmap.source}: not a solenoid of "
-                             f"the cylinder's valve ({valve}: {', '.join(inputs_of(params.valve, params.crossover))})")
-    outs = {}
-    for sig in OUTPUT_SIGNALS:
-        entry = fmap.outputs.get(sig)
-        if entry is None:
-            if sig in _REQUIRED_OUTPUTS:
-                raise ParameterError(f"--fmu {path}: {sig} is required and not mapped: name its FMU output in "
-                                     f"[outputs] of {fmap.source}")
-            continue
-        var = by_name.get(entry.name)
-        if var is None or var.causality not in ("output", "local"):
-            if fmap.default and sig not in _REQUIRED_OUTPUTS and var is None:
-                continue       # the default map: an optional signal this FMU does not give
-            what = "has no variable" if var is None else f"has {entry.name!r} as {var.causality}, not an output:"
-            raise ParameterError(f"--fmu {path}: {what} {entry.name!r} for {sig} ({fmap.source})")
-        outs[sig] = (entry, var)
-    if ("ImpactCount" in outs) != ("ImpactVelocity" in outs):
-        raise ParameterError(f"--fmu {path}: ImpactCount and ImpactVelocity go together ({fmap.source}): map both, or "
-                             "neither and the node finds the impacts in the kinematics")
-    if ("EndRetracted" in outs) != ("EndExtended" in outs):
-        raise ParameterError(f"--fmu {path}: EndRetracted and EndExtended go together ({fmap.source})")
-    for name in fmap.start:
-        var = by_name.get(name)
-        if var is None:
-            raise ParameterError(f"--fmu {path}: has no variable {name!r} ([start] of {fmap.source})")
-        if var.causality not in ("parameter", "input") and var.variability != "tunable":
-            if var.initial not in ("exact", "approx"):
-                raise ParameterError(f"--fmu {path}: {name!r} is {var.causality} without a start value: it cannot "
-                                     f"be set ([start] of {fmap.source})")
-    return ins, outs
-
-
-@dataclass
-class _Loaded:
-    path: str
-    md: object
-    kind: str
-    binary: str
-    inputs: dict
-    outputs: dict
-    fmap: FmuMap
-
-
-def load_fmu(path: str, params: CylinderParams, map_path: str | None = None) -> _Loaded:
-    """Everything about an FMU that can be checked before it runs (nothing is instantiated)."""
-    params.validate()
-    fmap = load_map(map_path)
-    md, names = read_description(path)
-    kind = _kind(path, md, fmap.kind)
-    binary = _binary(path, md, names, kind)
-    ins, outs = _resolve(path, md, fmap, params)
-    return _Loaded(path, md, kind, binary, ins, outs, fmap)
-
-
-def check_fmu(path: str, params: CylinderParams, map_path: str | None = None) -> list[str]:
-    """What ``pneumohil fmu check`` prints: the FMU, FMPy's validation, the map resolved."""
-    from fmpy.validation import validate_fmu
-    ld = load_fmu(path, params, map_path)
-    md = ld.md
-    lines = [f"{path}: FMI {md.fmiVersion} {ld.kind}, model {md.modelName!r} ({md.generationTool or 'unknown tool'}), "
-             f"binary {ld.binary}"]
-    problems = validate_fmu(path)
-    lines.append("validation (FMPy): " + ("passed" if not problems else f"{len(problems)} problem(s)"))
-    lines += [f"  {p}" for p in problems]
-    lines.append(f"map: {ld.fmap.source}; the cylinder's valve {VALVE_NAMES[params.valve]}")
-    for sig, (e, v) in ld.inputs.items():
-        lines.append(f"  in   {sig:<15} -> {e.name} ({v.type})")
-    for sig, (e, v) in ld.outputs.items():
-        sc = f" * {e.scale:g}" if e.scale != 1.0 else ""
-        sc += f" + {e.offset:g}" if e.offset else ""
-        lines.append(f"  out  {sig:<15} <- {e.name}{sc} ({v.type}{', ' + v.unit if v.unit else ''})")
-    if "ImpactCount" not in ld.outputs:
-        lines.append("  impacts: found by the node in the kinematics (the FMU reports none)")
-    if "EndRetracted" not in ld.outputs:
-        lines.append("  end switches: closed by the node from the position")
-    for k, v in ld.fmap.start.items():
-        lines.append(f"  start {k} = {v!r}")
-    return lines
 
 
 # -- the running FMU ------------------------------------------------------------------------------
@@ -403,7 +118,7 @@ class FmuPlant(PlantModel):
         try:
             # logging on: pythonfmu passes on a Python exception's text only then (the FMU's
             # messages below a warning go to this module's debug log)
-            self.fmu = instantiate_fmu(self._unzip, ld.md, _KINDS[ld.kind], logger=self._logger, debug_logging=True)
+            self.fmu = instantiate_fmu(self._unzip, ld.md, KINDS[ld.kind], logger=self._logger, debug_logging=True)
             _hold_pythonfmu_module(self._unzip)
             self._get = {sig: (e, _getter(self.fmu, v)) for sig, (e, v) in ld.outputs.items()}
             self._set = {sig: _setter(self.fmu, v) for sig, (e, v) in ld.inputs.items()}
@@ -435,7 +150,7 @@ class FmuPlant(PlantModel):
         self._messages.clear()
         return f"{e}" + (f" (the FMU said: {said[-600:]})" if said else "")
 
-    def _initialise(self, ld: _Loaded) -> None:
+    def _initialise(self, ld) -> None:
         from fmpy.simulation import apply_start_values
         fmu, md = self.fmu, ld.md
         fmu.setupExperiment(startTime=0.0)

@@ -211,7 +211,7 @@ class Scenario:
         if self.fmu_map is not None and self.fmu is None:
             raise ParameterError("fmu_map (--map) is for an FMU plant (--fmu)")
         if self.fmu is not None:
-            from plant.fmu import load_fmu
+            from plant.fmu_map import load_fmu
             load_fmu(self.fmu, self.cylinder, self.fmu_map)
 
     def _validate_program(self) -> bool:

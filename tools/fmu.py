@@ -45,7 +45,7 @@ from xml.etree.ElementTree import Element, SubElement
 
 from dbc.errors import ParameterError
 from dbc.valves import PORTS, VALVE_NAMES
-from plant.fmu import inputs_of
+from plant.fmu_map import inputs_of
 
 __all__ = ["SI_UNITS", "MODEL_IDENTIFIER", "OUTPUTS", "model_identifier", "export_fmu", "PlantSlave"]
 

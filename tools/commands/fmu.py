@@ -47,7 +47,7 @@ def _do_export(args) -> int:
 
 
 def _do_check(args) -> int:
-    from plant.fmu import check_fmu
+    from plant.fmu_map import check_fmu
     params = params_from_args(args)
     for line in check_fmu(args.fmu, params, args.map):
         print(line)
