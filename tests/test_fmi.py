@@ -15,15 +15,14 @@ from plant.layout import V, X
 from plant.params import PARAM_FIELDS
 from plant.presets import preset, user_values
 
-fmpy = pytest.importorskip("fmpy")
-pytest.importorskip("pythonfmu")
+# the fmi extra is in the test extra: a machine without it fails here, it does not skip
+import fmpy
+from fmpy import read_model_description
+from fmpy.simulation import instantiate_fmu, simulate_fmu
+from fmpy.validation import validate_fmu
 
-from fmpy import read_model_description                    # noqa: E402
-from fmpy.simulation import instantiate_fmu, simulate_fmu  # noqa: E402
-from fmpy.validation import validate_fmu                   # noqa: E402
-
-from plant.fmu import FmuError, FmuPlant, check_fmu, load_fmu  # noqa: E402
-from tools.cli import main                                     # noqa: E402
+from plant.fmu import FmuError, FmuPlant, check_fmu, load_fmu
+from tools.cli import main
 
 #: the real-hardware preset of these tests: a real 4/2 valve (ISO 6358 lines, 12/18 ms dead
 #: times, 4 ms spool travel)
