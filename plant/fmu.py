@@ -34,6 +34,7 @@ naming the call, the time and what the FMU logged.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import math
@@ -59,6 +60,9 @@ __all__ = ["FmuError", "FmuPlant", "FmuMap", "DEFAULT_MAP", "OUTPUT_SIGNALS", "i
            "check_fmu", "read_description"]
 
 log = logging.getLogger(__name__)
+
+#: FMI 2.0's fmi2Fatal status
+_FMI2_FATAL = 4
 
 
 class FmuError(PneumohilError, RuntimeError):
@@ -108,6 +112,7 @@ class FmuPlant(PlantModel):
         self._messages: deque = deque(maxlen=8)
         self._me = None
         self.fmu = None
+        self._fatal = False             #: the FMU returned fmi2Fatal: it is never called again
         # the solenoids at power-up, as PlantModel's valve: a directional valve's retract
         # solenoid holds the piston at the retracted stop; the 2/2 valves all closed
         self.valve = 0.0 if params.valve == PORTS else 1.0 if direction == "extend" else 0.0
@@ -124,6 +129,7 @@ class FmuPlant(PlantModel):
             self._set = {sig: _setter(self.fmu, v) for sig, (e, v) in ld.inputs.items()}
             self._initialise(ld)
         except BaseException as e:
+            self._fatal = getattr(e, "status", None) == _FMI2_FATAL
             self.close()
             if isinstance(e, (PneumohilError, KeyboardInterrupt)):
                 raise
@@ -193,18 +199,30 @@ class FmuPlant(PlantModel):
         if duration <= 0:
             return
         t0 = self.t
-        try:
+        call = "the model-exchange solver" if self._me is not None else "doStep"
+        with self._calling(f"{call} from t = {t0:.6f} s by {duration * 1e3:g} ms"):
             if self._me is not None:
                 self._me.advance(t0, t0 + duration)
             else:
                 self.fmu.doStep(currentCommunicationPoint=t0, communicationStepSize=duration)
-        except Exception as e:
-            call = "the model-exchange solver" if self._me is not None else "doStep"
-            raise FmuError(f"FMU {self.path}: {call} from t = {t0:.6f} s by {duration * 1e3:g} ms failed: "
-                           f"{self._why(e)}") from None
         self.t = t0 + duration
-        self._read()
+        with self._calling(f"reading its outputs at t = {self.t:.6f} s"):
+            self._read()
         self._impacts()
+
+    @contextlib.contextmanager
+    def _calling(self, what: str):
+        """FMI calls: a failure becomes an FmuError naming ``what`` and what the FMU logged; after
+        fmi2Fatal no function of the FMU may be called again (FMI 2.0, 2.1.3), not even
+        fmi2FreeInstance (pythonfmu's, after a Python exception, would release its objects twice)."""
+        try:
+            yield
+        except FmuError:
+            raise
+        except Exception as e:
+            if getattr(e, "status", None) == _FMI2_FATAL:
+                self._fatal = True
+            raise FmuError(f"FMU {self.path}: {what} failed: {self._why(e)}") from None
 
     def command(self, y_retract: int, y_extend: int = 0, ports=None) -> None:
         if self.params.valve == PORTS:
@@ -213,10 +231,11 @@ class FmuPlant(PlantModel):
             self.valve = float(VALVE.target_of_solenoids(bool(y_retract), bool(y_extend), self.valve,
                                                          float(self.params.valve)))
         self._solenoids = {"ValveY": bool(y_retract), "ValveY2": bool(y_extend)}
-        if self._me is not None:
-            self._me.event(self.t, self._apply_inputs)
-        else:
-            self._apply_inputs()
+        with self._calling(f"setting its inputs at t = {self.t:.6f} s"):
+            if self._me is not None:
+                self._me.event(self.t, self._apply_inputs)
+            else:
+                self._apply_inputs()
 
     @property
     def impacts(self) -> int:
@@ -278,7 +297,7 @@ class FmuPlant(PlantModel):
         """Terminate and free the instance, remove its extracted files (safe to call twice)."""
         fmu, self.fmu = self.fmu, None
         self._me = None
-        if fmu is not None:
+        if fmu is not None and not self._fatal:
             for call in (fmu.terminate, fmu.freeInstance):
                 try:
                     call()

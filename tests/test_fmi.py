@@ -295,15 +295,24 @@ def test_the_spring_steps_in_process_and_its_impacts_come_from_its_kinematics(sp
         assert m.impact_velocity > 0.5 and m.impact_log[0][1] == 2
 
 
-def test_an_fmu_whose_step_fails_raises_naming_the_call_and_the_time(spring, paper, tmp_path):
+def test_an_fmu_whose_step_fails_raises_naming_the_call_and_the_time(spring, paper, paper_fmu, tmp_path):
+    import gc
     path, mapping = spring
     broken = tmp_path / "broken.toml"
     broken.write_text(open(mapping).read() + "[start]\nfail_at = 0.005\n")
-    with FmuPlant(path, paper, str(broken)) as m:
-        m.run_period(1e-3, [(0.0, (0, 0, None))])
-        with pytest.raises(FmuError, match=r"doStep from t = 0\.00[34]\d+ s .*failed.*spring broke"):
-            for _ in range(10):
-                m.run_period(1e-3, [(0.0, (0, 0, None))])
+    for _ in range(3):
+        with FmuPlant(path, paper, str(broken)) as m:
+            m.run_period(1e-3, [(0.0, (0, 0, None))])
+            with pytest.raises(FmuError, match=r"doStep from t = 0\.00[34]\d+ s by 1 ms failed.*spring broke"):
+                for _ in range(10):
+                    m.run_period(1e-3, [(0.0, (0, 0, None))])
+            assert m._fatal      # fmi2Fatal: never called again, not even freed
+    # after a fatal status pythonfmu's freeInstance would release its objects a second time: this
+    # process went on to crash in a later garbage collection; it does not
+    for p, mp in ((path, mapping), (paper_fmu, None)):
+        with FmuPlant(p, paper, mp) as m:
+            m.run_period(1e-3, [(0.0, (0, 0, None))])
+    gc.collect()
 
 
 # -- model exchange: a C FMU compiled here ----------------------------------------------------
