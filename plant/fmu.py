@@ -63,6 +63,8 @@ log = logging.getLogger(__name__)
 
 #: FMI 2.0's fmi2Fatal status
 _FMI2_FATAL = 4
+#: FMUs that returned fmi2Fatal: never called again, never freed (:meth:`FmuPlant.close`)
+_FATAL: list = []
 
 
 class FmuError(PneumohilError, RuntimeError):
@@ -297,7 +299,11 @@ class FmuPlant(PlantModel):
         """Terminate and free the instance, remove its extracted files (safe to call twice)."""
         fmu, self.fmu = self.fmu, None
         self._me = None
-        if fmu is not None and not self._fatal:
+        if fmu is not None and self._fatal:
+            # kept, with the callbacks it was given, for as long as the process lives: the
+            # library's instance still points at them
+            _FATAL.append(fmu)
+        elif fmu is not None:
             for call in (fmu.terminate, fmu.freeInstance):
                 try:
                     call()
