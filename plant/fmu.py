@@ -299,6 +299,8 @@ class FmuPlant(PlantModel):
         """Terminate and free the instance, remove its extracted files (safe to call twice)."""
         fmu, self.fmu = self.fmu, None
         self._me = None
+        if fmu is not None:
+            _drop_pythonfmu_state(fmu)
         if fmu is not None and self._fatal:
             # kept, with the callbacks it was given, for as long as the process lives: the
             # library's instance still points at them
@@ -339,6 +341,24 @@ def _hold_pythonfmu_module(unzip: str) -> None:
     mod = sys.modules.get(name)
     if mod is not None and not getattr(mod, "PYTHONFMU_DICT_HELD", False):
         _HELD.append(mod.__dict__)
+
+
+def _drop_pythonfmu_state(fmu) -> None:
+    """pythonfmu 0.7's Linux wrapper keeps a static ``std::shared_ptr<PyState>`` that its own
+    static destructor frees at the process's exit, after which the library's
+    ``__attribute__((destructor))`` assigns it nullptr once more: a use after free (valgrind:
+    "Invalid read ... in finalizePythonInterpreter", the block freed in __run_exit_handlers) that
+    now and then corrupted the heap and aborted the process at its exit (about one run in
+    twenty).  The wrapper exports that function: called here, while the process runs, it empties
+    the pointer (in a Python host its PyState owns no interpreter: nothing else happens), and the
+    two at the exit find it empty.  The next instance makes a new one."""
+    fn = getattr(getattr(fmu, "dll", None), "finalizePythonInterpreter", None)
+    if fn is None:
+        return                    # not a pythonfmu FMU
+    try:
+        fn()
+    except Exception as e:   # pragma: no cover - ctypes raises only on a missing symbol
+        log.debug("finalizePythonInterpreter: %s", e)
 
 
 class _ModelExchange:

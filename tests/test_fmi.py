@@ -577,3 +577,32 @@ def test_fmus_instantiated_again_and_again_in_one_process_stay_whole(paper_fmu, 
                 assert m.t == pytest.approx(1e-3)
         gc.collect()
     assert _fmpy_stroke(paper_fmu)["n"] == 1
+
+
+@pytest.mark.slow
+def test_a_process_that_ran_pythonfmu_fmus_exits_cleanly(paper_fmu, spring, tmp_path):
+    """pythonfmu's Linux wrapper releases its static PyState twice at the process's exit (a use
+    after free that aborted about one process in twenty that ran its FMUs): the plant node
+    empties it when it closes an FMU.  Processes that open, run, fail and close ours and the
+    spring exit with status 0."""
+    import sys
+    path, mapping = spring
+    broken = tmp_path / "broken.toml"
+    broken.write_text(open(mapping).read() + "[start]\nfail_at = 0.003\n")
+    script = tmp_path / "run.py"
+    script.write_text(f"""
+from plant import CylinderParams
+from plant.fmu import FmuError, FmuPlant
+p = CylinderParams()
+for fmu, mp in [({paper_fmu!r}, None), ({path!r}, {mapping!r}), ({path!r}, {str(broken)!r})] * 3:
+    try:
+        with FmuPlant(fmu, p, mp) as m:
+            for _ in range(5):
+                m.run_period(1e-3, [(0.0, (0, 0, None))])
+    except FmuError:
+        pass
+print("ran")
+""")
+    for _ in range(6):
+        r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+        assert (r.returncode, r.stdout.strip()) == (0, "ran"), r.stderr[-500:]
