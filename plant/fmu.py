@@ -73,13 +73,15 @@ class FmuError(PneumohilError, RuntimeError):
 
 
 # -- the running FMU ------------------------------------------------------------------------------
-def _getter(fmu, var):
-    t = var.type
-    if t == "Real":
-        return lambda: fmu.getReal([var.valueReference])[0]
-    if t == "Boolean":
-        return lambda: float(fmu.getBoolean([var.valueReference])[0])
-    return lambda: float(fmu.getInteger([var.valueReference])[0])
+def _readers(fmu, outputs: dict) -> list:
+    """[(get(vrs), vrs, [(signal, its map entry)])]: one FMI call per variable type for all the
+    outputs (each call crosses ctypes and, for pythonfmu, the embedded interpreter's lock)."""
+    get = {"Real": fmu.getReal, "Boolean": fmu.getBoolean, "Integer": fmu.getInteger,
+           "Enumeration": fmu.getInteger}
+    groups: dict = {}
+    for sig, (e, v) in outputs.items():
+        groups.setdefault(v.type, []).append((sig, e, v.valueReference))
+    return [(get[t], [vr for _, _, vr in rows], [(sig, e) for sig, e, _ in rows]) for t, rows in groups.items()]
 
 
 def _setter(fmu, var):
@@ -127,7 +129,8 @@ class FmuPlant(PlantModel):
             # messages below a warning go to this module's debug log)
             self.fmu = instantiate_fmu(self._unzip, ld.md, KINDS[ld.kind], logger=self._logger, debug_logging=True)
             _hold_pythonfmu_module(self._unzip)
-            self._get = {sig: (e, _getter(self.fmu, v)) for sig, (e, v) in ld.outputs.items()}
+            self._get = dict(ld.outputs)                    #: signal -> (map entry, FMU variable)
+            self._readers = _readers(self.fmu, ld.outputs)
             self._set = {sig: _setter(self.fmu, v) for sig, (e, v) in ld.inputs.items()}
             self._initialise(ld)
         except BaseException as e:
@@ -186,15 +189,16 @@ class FmuPlant(PlantModel):
         y = self.y
         y[P1] = y[P2] = p.pa
         y[T1] = y[T2] = p.Ta
-        for sig, (e, get) in self._get.items():
-            value = get() * e.scale + e.offset
-            row = OUTPUT_SIGNALS[sig][0]
-            if row is not None:
-                y[row] = value
-            elif sig == "Psupply":
-                self._supply0 = value
-            else:
-                setattr(self, "_out_" + sig, value)
+        for get, vrs, rows in self._readers:
+            for (sig, e), raw in zip(rows, get(vrs)):
+                value = float(raw) * e.scale + e.offset
+                row = OUTPUT_SIGNALS[sig][0]
+                if row is not None:
+                    y[row] = value
+                elif sig == "Psupply":
+                    self._supply0 = value
+                else:
+                    setattr(self, "_out_" + sig, value)
 
     # -- PlantModel's face -------------------------------------------------------------------
     def advance(self, duration: float) -> None:
