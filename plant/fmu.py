@@ -7,20 +7,8 @@ inside the scan), a realtime run one per stretch of wall clock the node advances
 model-exchange FMU is integrated by FMPy's solver (CVode, with its state and time events) over
 the same stretches, its inputs set in event mode.
 
-The **map** (a TOML file, docs/fmi.md) names which FMU variable carries which contract signal::
-
-    [inputs]                  # the ValveCommand solenoids -> FMU inputs (Boolean, Integer or Real)
-    ValveY = "u_retract"
-    [outputs]                 # contract signal <- FMU variable, in SI (or with a scale into SI)
-    Position = "pos"                               # m
-    Velocity = { var = "vel_mm_s", scale = 1e-3 }  # m/s
-    [start]                   # FMU variable = value, set before its initialisation
-    k_spring = 2000.0
-    [fmu]
-    kind = "model-exchange"   # or "co-simulation" (default: co-simulation where it offers it)
-    max_step = 1e-3           # model exchange: the solver's largest step [s]
-
-Without a map the FMU's names are those of ``pneumohil fmu export`` (:data:`DEFAULT_MAP`).
+The **map** (a TOML file: :mod:`plant.fmu_map`, docs/fmi.md) names which FMU variable carries which
+contract signal.  Without a map the FMU's names are those of ``pneumohil fmu export`` (:data:`DEFAULT_MAP`).
 Required: the solenoid inputs of the cylinder's valve (:func:`inputs_of`), ``Position`` and
 ``Velocity``; the rest is optional: an unmapped pressure is sent as the atmosphere's, a
 temperature as the atmosphere's, the air as 0, the supply pressure as the cylinder's ``pm``.
