@@ -26,7 +26,7 @@ from dbc.canopen import profile as P
 from dbc.errors import ParameterError
 from dbc.valves import PORTS, port_signals, port_state_of_signals
 
-from .layout import P1, P2, T1, T2, V, X
+from .layout import MSI, MVE, P1, P2, T1, T2, V, X
 from . import _kernels as K
 
 __all__ = ["CanopenPlant", "node_of", "settings_from_args"]
@@ -148,8 +148,20 @@ class CanopenPlant:
         except ParameterError:        # stored by a reset or a default: not acted upon
             return
         self._word = word
+        self._air_report()
         self.model.command(*cmd)
         self.stats["outputs_applied"] += 1
+
+    def _air_report(self) -> None:
+        """The pressure inputs' TPDO2 (the air totals) at once when the valve outputs change, with
+        the totals of the instant before the change acts (an event of its event-driven type
+        254/255), as the DBC plant's PlantAir goes out at each stroke's start."""
+        if self.pr.state != NmtState.OPERATIONAL:
+            return
+        m = self.pr.node.tpdo.map.get(2)
+        if m in self.pr._tpdos and m.trans_type in (254, 255):
+            self.publish_values()
+            self.pr.transmit(m)
 
     def _encoder_state(self, state) -> None:
         if state == NmtState.OPERATIONAL:
@@ -190,6 +202,8 @@ class CanopenPlant:
             pr.set(P.PRESSURES.index, sub, _clip(p / P.PRESSURE_STEP, 16, True))
         pr.set(P.TEMPERATURES.index, 1, _clip(y[T1] * 100, 16, False))
         pr.set(P.TEMPERATURES.index, 2, _clip(y[T2] * 100, 16, False))
+        for sub, kg in ((1, y[MSI]), (2, y[MVE])):      # running totals, wrapping as PlantAir's
+            pr.set(P.AIR.index, sub, int(round(kg / P.AIR_STEP)) % (1 << 32))
 
     # -- SYNC --------------------------------------------------------------------------------
     def _on_sync(self, can_id, data, now) -> None:

@@ -84,8 +84,10 @@ def test_cantools_decode_reads_a_canopen_log_with_the_pdo_dbc():
 
 def test_bus_load_at_a_1_ms_sync_and_500_kbit_s_worst_case_stuffing_beside_the_dbc_profile():
     co, ours = canopen_bus_load(1e-3, 500_000), bus_load(500_000)
-    # SYNC 11 %, RPDO1 13 %, encoder TPDO1 25 % at every scan: fewer bits than ValveCommand + kinematics
-    assert co["total"] == pytest.approx(0.525, abs=0.002)
+    # SYNC 11 %, RPDO1 13 %, encoder TPDO1 25 % at every scan: fewer bits than ValveCommand + kinematics;
+    # the air totals (the pressure inputs' TPDO2, 8 bytes at 10 ms) 2.7 % as PlantAir is
+    assert co["total"] == pytest.approx(0.552, abs=0.002)
+    assert co["frames"]["pressures TPDO2 (air)"] == pytest.approx(ours["messages"]["PlantAir"])
     assert co["total"] < ours["total"] == pytest.approx(0.561, abs=0.001)
     assert co["frames"]["encoder TPDO1"] == pytest.approx(ours["messages"]["PlantKinematics"])
     assert canopen_bus_load(1e-3, 500_000, valve_type=4, sync_counter=True)["total"] > co["total"]

@@ -8,8 +8,9 @@ The bench's tap reads the recording through :class:`dbc.canopen.translate.Contra
 run is reported by the same code as the DBC profile's.  Not on this profile: faults on the wire
 (the relay knows our contract's frames), compensation in lockstep (a CiA 401 terminal switches
 when its RPDO arrives: the controller sends it at the edge's instant, which only the realtime
-clock has) and the bench's learning (which compensates too), a plant latency, simulated log
-times, and the air bill (no CANopen object carries it).
+clock has) and the bench's learning (which compensates too), a plant latency and simulated log
+times.  The air bill comes from the pressure inputs' TPDO2 (the air totals, 0x2001), read as the
+contract's PlantAir.
 """
 from __future__ import annotations
 

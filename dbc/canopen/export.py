@@ -18,7 +18,7 @@ import os
 import sys
 import tempfile
 
-from .profile import DEFAULT_NODE_IDS, DEVICES, ENCODER, OUTPUTS, PRESSURE, VALVES, eds_path, fitted_outputs
+from .profile import AIR, DEFAULT_NODE_IDS, DEVICES, ENCODER, OUTPUTS, PRESSURE, VALVES, eds_path, fitted_outputs
 
 __all__ = ["pdo_database", "DBC_PATH", "main"]
 
@@ -28,15 +28,17 @@ _PRESSURE_EVERY = 10
 
 
 def _scales(od) -> dict:
-    """{(index, sub): (factor, unit)}: the physical value of each object the profile defines
-    (the encoder's by its EDS's measuring steps)."""
+    """{device: {(index, sub): (factor, unit)}}: the physical value of each object the profile
+    defines, device by device (a manufacturer index means another object on each; the encoder's
+    by its EDS's measuring steps)."""
     from decimal import Decimal     # canmatrix writes a float's every binary digit, a Decimal as it is
     step_mm = Decimal(od[0x6005][1].default) / Decimal(10 ** 6)
     speed = Decimal(od[0x6005][2].default if _speed_step_in_eds(od) else 100) / Decimal(10 ** 6)
     tenth = Decimal("0.0001")
-    return {(0x6004, 0): (step_mm, "mm"), (0x6030, 1): (speed, "m/s"), (0x2000, 0): (tenth, "s"),
-            (0x2001, 2): (tenth, "m/s"), (0x6401, 1): (tenth, "MPa"), (0x6401, 2): (tenth, "MPa"),
-            (0x6401, 3): (tenth, "MPa")}
+    return {ENCODER: {(0x6004, 0): (step_mm, "mm"), (0x6030, 1): (speed, "m/s"), (0x2000, 0): (tenth, "s"),
+                      (0x2001, 2): (tenth, "m/s")},
+            PRESSURE: {(0x6401, 1): (tenth, "MPa"), (0x6401, 2): (tenth, "MPa"), (0x6401, 3): (tenth, "MPa"),
+                       (AIR.index, 1): (tenth, "g"), (AIR.index, 2): (tenth, "g")}}   # 1e-7 kg a digit
 
 
 def _speed_step_in_eds(od) -> bool:
@@ -64,12 +66,10 @@ def pdo_database(node_ids: dict | None = None, valve_type: int = 0) -> str:
     ids = dict(DEFAULT_NODE_IDS, **(node_ids or {}))
     net = canopen.Network()
     combined = canmatrix.CanMatrix()
-    scales = {}
+    scales = _scales(canopen.import_od(eds_path(ENCODER), ids[ENCODER]))
     for name in DEVICES:
         node = canopen.RemoteNode(ids[name], eds_path(name))
         net.add_node(node)
-        if name == ENCODER:
-            scales.update(_scales(node.object_dictionary))
         for maps in (node.tpdo, node.rpdo):
             maps.read(from_od=True)
         if name == VALVES:
@@ -81,7 +81,7 @@ def pdo_database(node_ids: dict | None = None, valve_type: int = 0) -> str:
             node.tpdo[1].trans_type = _PRESSURE_EVERY
         for maps in (node.tpdo, node.rpdo):
             for m in maps.map.values():
-                _typed_limits(m, scales)
+                _typed_limits(m, scales.get(name, {}))
             if not any(m.enabled and m.map for m in maps.map.values()):
                 continue
             with tempfile.TemporaryDirectory() as d:

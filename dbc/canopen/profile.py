@@ -30,7 +30,8 @@ from ..valves import PORT_SIGNALS, PORTS, VALVE_NAMES
 __all__ = ["EDS_DIR", "DEVICES", "DeviceSpec", "eds_path", "DEFAULT_NODE_IDS", "Obj", "EMCY", "ERROR_REGISTER",
            "solenoid_bits", "fitted_outputs", "outputs_of_signals", "signals_of_outputs", "SOLENOID_SIGNALS",
            "POSITION", "STEPS", "SPEED", "AREA_STATE", "AREA_LOW", "AREA_HIGH", "CYCLIC_TIMER", "SIM_TIME", "SYNC_ECHO",
-           "IMPACT", "OUTPUTS", "TOPOLOGY", "FITTED", "PRESSURES", "TEMPERATURES", "PRESSURE_STEP", "AREA_RETRACTED",
+           "IMPACT", "OUTPUTS", "TOPOLOGY", "FITTED", "PRESSURES", "TEMPERATURES", "PRESSURE_STEP", "AIR", "AIR_STEP",
+           "AREA_RETRACTED",
            "AREA_EXTENDED", "parse_node_ids", "parse_eds_defaults", "HEARTBEAT", "COMM_CYCLE", "ENCODER", "VALVES",
            "PRESSURE", "SYNC_COB_ID", "device_profile", "IMPACT_COUNT_MOD", "output_bytes", "with_output_byte"]
 
@@ -89,6 +90,11 @@ FITTED = Obj(VALVES, 0x2001)
 PRESSURES = Obj(PRESSURE, 0x6401)         #: sub 1 p1, 2 p2, 3 supply [100 Pa]
 TEMPERATURES = Obj(PRESSURE, 0x2000)      #: sub 1 T1, 2 T2 [0.01 K]
 PRESSURE_STEP = 100.0                     #: [Pa] a digit of 0x6401
+#: sub 1 air taken from the supply, 2 vented: running totals [AIR_STEP kg] (TPDO2 every 10 ms and at
+#: each change of the valve outputs, with the totals of the instant before it acts: the contract's
+#: PlantAir, which the DBC plant sends at each stroke's start)
+AIR = Obj(PRESSURE, 0x2001)
+AIR_STEP = 1e-7                           #: [kg] a digit of 0x2001 (PlantAir's scale)
 AREA_EXTENDED, AREA_RETRACTED = 1 << 1, 1 << 2
 SPEED_STEP_DEFAULT = 100                  #: [um/s]
 

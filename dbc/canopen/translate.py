@@ -9,8 +9,7 @@ realtime an alive counter), its TPDO2 a PlantStatus, the pressure inputs' TPDO1 
 PlantPressures (an 8th byte of TPDO1, the lockstep SYNC echo 0x2002, is not the contract's).
 Frames of our contract (the controller's status, its ValveCommand image, the
 tool's commands) pass as they are; CANopen's own (SYNC, RPDO, NMT, heartbeat, SDO, EMCY) mean
-nothing of the contract.  There is no PlantAir on the CANopen profile (the air bill is not
-reported).
+nothing of the contract.  The pressure inputs' TPDO2 (the air totals, 0x2001) is a PlantAir.
 """
 from __future__ import annotations
 
@@ -20,7 +19,7 @@ import can
 
 from ..contract import DecodeError, decode_message, encode, message
 from ..face import modulus, saturate
-from .profile import AREA_EXTENDED, AREA_RETRACTED, DEFAULT_NODE_IDS, ENCODER, PRESSURE, PRESSURE_STEP
+from .profile import AIR_STEP, AREA_EXTENDED, AREA_RETRACTED, DEFAULT_NODE_IDS, ENCODER, PRESSURE, PRESSURE_STEP
 
 __all__ = ["ContractView"]
 
@@ -37,6 +36,7 @@ class ContractView:
         self.lockstep = lockstep
         self.steps = (position_step, speed_step)   #: [m], [m/s] a digit (0x6005:01, :02)
         self._tpdo1, self._tpdo2, self._pressures = 0x180 + ids[ENCODER], 0x280 + ids[ENCODER], 0x180 + ids[PRESSURE]
+        self._air = 0x280 + ids[PRESSURE]
         self._counter = None
         self._alive = 0
 
@@ -69,6 +69,10 @@ class ContractView:
             p = [round(x * PRESSURE_STEP * 1e-6, 4) for x in struct.unpack("<hhh", data)]
             return [self._msg(frame, "PlantPressures", {"P1": max(p[0], 0.0), "P2": max(p[1], 0.0),
                                                         "Psupply": max(p[2], 0.0), "Seq": self._alive})]
+        if fid == self._air and len(data) == 8:
+            supply, vented = struct.unpack("<II", data)
+            return [self._msg(frame, "PlantAir", {"SupplyAir": round(supply * AIR_STEP, 7),
+                                                  "VentedAir": round(vented * AIR_STEP, 7)})]
         try:
             name, values = decode_message(frame)
         except DecodeError:
