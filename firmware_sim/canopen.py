@@ -136,6 +136,11 @@ class CanopenIO(ControllerIO):
         self._timer = None                     #: realtime, compensating: the RPDO waiting for its edge
 
     # -- boot and configuration --------------------------------------------------------------
+    def prepare(self) -> None:
+        """Boot and configure before the first scan (run_from_args), not within its input timeout."""
+        if not self.ready:
+            self.configure()
+
     def configure(self) -> None:
         """NMT boot, device check, PDO configuration over SDO, NMT start (before the first scan)."""
         helper = None

@@ -108,6 +108,11 @@ class ControllerIO:
         self.refused = Counter()    #: refused commands, by reason
         network.subscribe("ControllerCommand", self.commands.append)
 
+    def prepare(self) -> None:
+        """Before the first scan: whatever the I/O needs set up (the CANopen master boots and
+        configures its devices), so that it does not count against the first scans' input
+        timeout.  Nothing on our contract."""
+
     def idle(self) -> None:
         """Busy wait between scans: process at most one frame that has arrived."""
         self.net.poll(0.0)
@@ -888,6 +893,7 @@ def run_from_args(args) -> int:
         net.shutdown()
         raise
     with node:
+        node.io.prepare()
         if job:
             node.engine.start_stroke(*job)
         try:
