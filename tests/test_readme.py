@@ -169,6 +169,35 @@ def _env(bus_cfg):
     return env
 
 
+#: how long a node may take to open its bus (it logs "bus opened") [s]
+UP_WITHIN = 90.0
+
+
+def _until_up(p):
+    """Read a node's stderr until it says its bus is open, it ends, or UP_WITHIN passes: (up, the
+    lines read).  A node SIGINTed while still importing would end with a traceback, not stop."""
+    import selectors
+    import time
+    lines, end = [], time.monotonic() + UP_WITHIN
+    sel = selectors.DefaultSelector()
+    sel.register(p.stderr, selectors.EVENT_READ)
+    try:
+        while time.monotonic() < end:
+            if not sel.select(timeout=0.2):
+                if p.poll() is not None:
+                    return False, lines
+                continue
+            line = p.stderr.readline()
+            if not line:
+                return False, lines
+            lines.append(line)
+            if "bus opened" in line:
+                return True, lines
+        return False, lines
+    finally:
+        sel.unregister(p.stderr)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("doc,start,cmds", SESSIONS, ids=[f"{d} line {s}" for d, s, _ in SESSIONS])
 def test_every_readme_command_runs_as_written(doc, start, cmds, tmp_path, bus_cfg):
@@ -190,9 +219,9 @@ def test_every_readme_command_runs_as_written(doc, start, cmds, tmp_path, bus_cf
             if bg:
                 background.append(subprocess.Popen(argv, cwd=tmp_path, env=env, stdout=subprocess.DEVNULL,
                                                    stderr=subprocess.PIPE, text=True))
-                import time
-                time.sleep(3.0)          # the controller is up (it prints nothing until then)
-                assert background[-1].poll() is None, background[-1].stderr.read()
+                up, early = _until_up(background[-1])
+                assert background[-1].poll() is None, "".join(early) + background[-1].stderr.read()
+                assert up, f"{doc} line {n}: {cmd}: not up within {UP_WITHIN:g} s\n{''.join(early)}"
                 continue
             m = re.search(r"exit status (\d+)", comment)
             want = int(m.group(1)) if m else 0
@@ -201,13 +230,16 @@ def test_every_readme_command_runs_as_written(doc, start, cmds, tmp_path, bus_cf
             if cmd.startswith(RUNS_UNTIL_STOPPED) and "--flash" not in cmd:
                 p = subprocess.Popen(argv, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                      text=True)
+                # up first (its bus opened: a loaded machine takes seconds to import numba), then
+                # a few seconds of running before it is interrupted
+                _, early = _until_up(p)
                 try:
                     p.wait(4.0)
                     rc = p.returncode          # ended by itself (e.g. a job that went to FAULT)
                 except subprocess.TimeoutExpired:
                     p.send_signal(signal.SIGINT)
                     rc = 0 if p.wait(20) in (0, 130) else p.returncode
-                err = p.stderr.read()
+                err = "".join(early) + p.stderr.read()
                 # alone, without its peer, a controller's job ends in FAULT (input timeout): 1
                 assert rc in (0, 1), f"{doc} line {n}: {cmd}: status {rc}\n{err[-2000:]}"
                 assert "Traceback" not in err, err
