@@ -28,6 +28,9 @@ import logging
 import math
 import os
 import shutil
+import sys
+import threading
+import time
 import weakref
 from collections import deque
 
@@ -58,6 +61,47 @@ _FATAL: list = []
 class FmuError(PneumohilError, RuntimeError):
     """An FMU failed while it ran (a ``doStep``, the solver, an event); the message names the call,
     the simulated time and what the FMU logged."""
+
+
+#: an FMU call (a doStep, the solver over a step, setting inputs, reading outputs) that has not
+#: returned after this long ends the plant node with exit status 3, naming the call [s]
+CALL_TIMEOUT = 10.0
+#: the exit status of a plant node whose FMU failed (as an FmuError ends it)
+FMU_FAILED = 3
+
+
+class _Watchdog:
+    """One daemon thread that ends the process when an FMU call it was armed for overruns its
+    deadline: the message to stderr, then ``os._exit`` (the call holds the main thread; nothing
+    else could end it, and its library's state cannot be trusted to unwind)."""
+
+    def __init__(self):
+        self._armed = None            #: (deadline [monotonic s], message) or None
+        self._thread = None
+        self._lock = threading.Lock()
+
+    def arm(self, message: str) -> None:
+        self._armed = (time.monotonic() + CALL_TIMEOUT, message)
+        if self._thread is None:
+            with self._lock:
+                if self._thread is None:
+                    self._thread = threading.Thread(target=self._watch, name="fmu-watchdog", daemon=True)
+                    self._thread.start()
+
+    def disarm(self) -> None:
+        self._armed = None
+
+    def _watch(self) -> None:
+        while True:
+            time.sleep(0.1)
+            a = self._armed
+            if a is not None and time.monotonic() > a[0]:
+                sys.stderr.write(f"error: {a[1]}\n")
+                sys.stderr.flush()
+                os._exit(FMU_FAILED)
+
+
+_WATCHDOG = _Watchdog()
 
 
 # -- the running FMU ------------------------------------------------------------------------------
@@ -112,6 +156,7 @@ class FmuPlant(PlantModel):
         self._unzip = extract(path)
         # its files go at the interpreter's exit at the latest, if nothing closed it before
         self._cleanup = weakref.finalize(self, shutil.rmtree, self._unzip, True)
+        _WATCHDOG.arm(f"FMU {path}: instantiating and initialising it did not return within {CALL_TIMEOUT:g} s")
         try:
             # logging on: pythonfmu passes on a Python exception's text only then (the FMU's
             # messages below a warning go to this module's debug log)
@@ -127,6 +172,8 @@ class FmuPlant(PlantModel):
             if isinstance(e, (PneumohilError, KeyboardInterrupt)):
                 raise
             raise FmuError(f"--fmu {path}: could not be instantiated and initialised: {self._why(e)}") from None
+        finally:
+            _WATCHDOG.disarm()
         self._read()
         if "Psupply" in self._get:
             # the supply pressure the node publishes (PlantPressures): the FMU's, read once here
@@ -180,6 +227,8 @@ class FmuPlant(PlantModel):
         for get, vrs, rows in self._readers:
             for (sig, e), raw in zip(rows, get(vrs)):
                 value = float(raw) * e.scale + e.offset
+                if not math.isfinite(value):
+                    raise FmuError(f"FMU {self.path}: its output {e.name!r} ({sig}) is {value} at t = {self.t:.6f} s")
                 row = OUTPUT_SIGNALS[sig][0]
                 if row is not None:
                     y[row] = value
@@ -208,7 +257,11 @@ class FmuPlant(PlantModel):
     def _calling(self, what: str):
         """FMI calls: a failure becomes an FmuError naming ``what`` and what the FMU logged; after
         fmi2Fatal no function of the FMU may be called again (FMI 2.0, 2.1.3), not even
-        fmi2FreeInstance (pythonfmu's, after a Python exception, would release its objects twice)."""
+        fmi2FreeInstance (pythonfmu's, after a Python exception, would release its objects twice).
+        A call that does not return within :data:`CALL_TIMEOUT` ends the process (:class:`_Watchdog`):
+        a thread cannot interrupt a foreign library, nor does a signal's handler run while it holds
+        the main thread."""
+        _WATCHDOG.arm(f"FMU {self.path}: {what} did not return within {CALL_TIMEOUT:g} s")
         try:
             yield
         except FmuError:
@@ -217,6 +270,8 @@ class FmuPlant(PlantModel):
             if getattr(e, "status", None) == _FMI2_FATAL:
                 self._fatal = True
             raise FmuError(f"FMU {self.path}: {what} failed: {self._why(e)}") from None
+        finally:
+            _WATCHDOG.disarm()
 
     def command(self, y_retract: int, y_extend: int = 0, ports=None) -> None:
         if self.params.valve == PORTS:

@@ -236,6 +236,7 @@ def _resolve(path: str, md, fmap: FmuMap, params: CylinderParams) -> tuple[dict,
             what = "has no variable" if var is None else f"has {entry.name!r} as {var.causality}, not an input:"
             raise ParameterError(f"--fmu {path}: {what} {entry.name!r} for the solenoid {sig} ({valve}; "
                                  f"{fmap.source})")
+        _check_type(path, var, f"the solenoid {sig}", fmap)
         ins[sig] = (entry, var)
     extra = set(fmap.inputs) - set(inputs_of(params.valve, params.crossover))
     if extra and not fmap.default:
@@ -255,6 +256,7 @@ def _resolve(path: str, md, fmap: FmuMap, params: CylinderParams) -> tuple[dict,
                 continue       # the default map: an optional signal this FMU does not give
             what = "has no variable" if var is None else f"has {entry.name!r} as {var.causality}, not an output:"
             raise ParameterError(f"--fmu {path}: {what} {entry.name!r} for {sig} ({fmap.source})")
+        _check_type(path, var, sig, fmap)
         outs[sig] = (entry, var)
     if ("ImpactCount" in outs) != ("ImpactVelocity" in outs):
         raise ParameterError(f"--fmu {path}: ImpactCount and ImpactVelocity go together ({fmap.source}): map both, or "
@@ -270,6 +272,40 @@ def _resolve(path: str, md, fmap: FmuMap, params: CylinderParams) -> tuple[dict,
                 raise ParameterError(f"--fmu {path}: {name!r} is {var.causality} without a start value: it cannot "
                                      f"be set ([start] of {fmap.source})")
     return ins, outs
+
+
+#: the FMI 2.0 variable types a signal can be carried by (a String cannot)
+_SIGNAL_TYPES = ("Real", "Integer", "Boolean", "Enumeration")
+
+
+def _check_type(path: str, var, what: str, fmap: FmuMap) -> None:
+    if var.type not in _SIGNAL_TYPES:
+        raise ParameterError(f"--fmu {path}: {var.name!r} for {what} is a {var.type} variable: a signal must be "
+                             f"{', '.join(_SIGNAL_TYPES)} ({fmap.source})")
+
+
+def _check_cylinder(path: str, md, fmap: FmuMap, params: CylinderParams) -> None:
+    """An FMU that ``pneumohil fmu export`` wrote declares its cylinder (every parameter's start
+    value): it must be the cylinder the node and the controller are told of (the map's [start]
+    counts as the FMU's), or the controller drives a valve or a stroke the FMU does not have."""
+    from .params import PARAM_FIELDS
+    if not str(md.description or "").startswith("pneumohil:"):
+        return                      # a foreign FMU: its parameters are its own business
+    by_name = {v.name: v for v in md.modelVariables}
+    diff = []
+    for name in PARAM_FIELDS:
+        v = by_name.get(name)
+        if v is None or v.causality != "parameter" or v.start is None:
+            continue
+        have = float(fmap.start.get(name, v.start))
+        want = float(getattr(params, name))
+        if not math.isclose(have, want, rel_tol=1e-9, abs_tol=1e-15):
+            diff.append(f"{name} {have:g} (the cylinder's {want:g})")
+    if diff:
+        raise ParameterError(f"--fmu {path}: exported for another cylinder: {', '.join(diff[:6])}"
+                             f"{', ...' if len(diff) > 6 else ''}: give the cylinder it was exported for (the same "
+                             f"--preset and --param), or set those parameters to the cylinder's in [start] of the "
+                             f"map")
 
 
 @dataclass
@@ -291,6 +327,7 @@ def load_fmu(path: str, params: CylinderParams, map_path: str | None = None) -> 
     kind = _kind(path, md, fmap.kind)
     binary = _binary(path, md, names, kind)
     ins, outs = _resolve(path, md, fmap, params)
+    _check_cylinder(path, md, fmap, params)
     return _Loaded(path, md, kind, binary, ins, outs, fmap)
 
 

@@ -7,6 +7,7 @@ import shutil
 import subprocess
 import zipfile
 
+import numpy as np
 import pytest
 
 from dbc.errors import ParameterError
@@ -574,8 +575,8 @@ def test_fmus_instantiated_again_and_again_in_one_process_stay_whole(paper_fmu, 
     import gc
     path, mapping = spring
     for _ in range(8):
-        for p, mp in ((paper_fmu, None), (hardware_fmu, None), (path, mapping)):
-            with FmuPlant(p, paper, mp) as m:
+        for p, mp, cyl in ((paper_fmu, None, paper), (hardware_fmu, None, preset(HARDWARE)), (path, mapping, paper)):
+            with FmuPlant(p, cyl, mp) as m:
                 m.run_period(1e-3, [(0.0, (0, 0, None))])
                 assert m.t == pytest.approx(1e-3)
         gc.collect()
@@ -609,3 +610,78 @@ print("ran")
     for _ in range(6):
         r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
         assert (r.returncode, r.stdout.strip()) == (0, "ran"), r.stderr[-500:]
+
+
+# -- after the review ---------------------------------------------------------------------------
+def test_an_exported_fmu_is_refused_beside_another_cylinder(paper_fmu, hardware_fmu, tmp_path):
+    """The exported FMU declares its cylinder: run beside the cylinder it was exported for it
+    loads; beside another (the review: a 5/2 preset's FMU on a 4/2 bench never moved) it is
+    refused by name, unless the map sets the FMU's values to the cylinder's."""
+    load_fmu(paper_fmu, CylinderParams())
+    load_fmu(hardware_fmu, preset(HARDWARE))
+    with pytest.raises(ParameterError, match=r"exported for another cylinder: .*m 350 \(the cylinder's 123\)"):
+        load_fmu(paper_fmu, CylinderParams(m=123.0))
+    with pytest.raises(ParameterError, match="exported for another cylinder"):
+        load_fmu(hardware_fmu, CylinderParams())
+    from plant.fmu_map import DEFAULT_MAP
+    m = tmp_path / "m.toml"
+    m.write_text(_map_with_start(DEFAULT_MAP, {"m": 123.0}))
+    load_fmu(paper_fmu, CylinderParams(m=123.0), str(m))
+
+
+def _map_with_start(default_map, start: dict) -> str:
+    """The default map written out as TOML, with a [start] table."""
+    lines = []
+    lines += ["[inputs]", 'ValveY = "ValveY"']                    # (the 4/2's one solenoid)
+    lines += ["[outputs]"] + [f'{k} = "{v}"' for k, v in default_map["outputs"].items()]
+    lines += ["[start]"] + [f"{k} = {v!r}" for k, v in start.items()]
+    return "\n".join(lines) + "\n"
+
+
+def test_a_string_variable_cannot_carry_a_signal(spring, paper):
+    """A String variable mapped as the position is refused before the run (the review: it
+    failed at instantiation with a bare KeyError)."""
+    from plant.fmu_map import _check_type, load_map
+    fmap = load_map(spring[1])
+
+    class Var:
+        name, type = "label", "String"
+    with pytest.raises(ParameterError, match="'label' for Position is a String variable"):
+        _check_type(spring[0], Var, "Position", fmap)
+
+
+def test_an_fmu_call_that_never_returns_ends_the_node_naming_it():
+    """A doStep that hangs (the review: the node ignored SIGINT and SIGTERM until SIGKILL) ends
+    the process after the call timeout with exit status 3 and the call named."""
+    import sys
+    import textwrap
+    import time
+    code = textwrap.dedent("""
+        import time
+        import plant.fmu as F
+        F.CALL_TIMEOUT = 0.3
+        p = F.FmuPlant.__new__(F.FmuPlant)
+        p.path = "hang.fmu"
+        with p._calling("doStep from t = 0.199000 s by 1 ms"):
+            time.sleep(30)
+    """)
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 3, (r.returncode, r.stderr)
+    assert "error: FMU hang.fmu: doStep from t = 0.199000 s by 1 ms did not return within 0.3 s" in r.stderr
+    assert time.monotonic() - t0 < 20
+
+
+def test_an_fmu_output_that_is_not_finite_is_an_fmu_error():
+    """NaN from the FMU is its failure, named with the variable and the time (the review: it
+    became a contract error, exit status 2)."""
+    import plant.fmu as F
+    p = F.FmuPlant.__new__(F.FmuPlant)
+    p.path, p.t, p.params = "nan.fmu", 0.25, CylinderParams()
+    p.y = np.zeros(10)
+
+    class E:
+        name, scale, offset = "x", 1.0, 0.0
+    p._readers = [(lambda vrs: [float("nan")], [0], [("Position", E)])]
+    with pytest.raises(FmuError, match=r"its output 'x' \(Position\) is nan at t = 0.250000 s"):
+        p._read()
