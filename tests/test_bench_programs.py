@@ -32,6 +32,13 @@ def _img(x, ext=False, ret=False):
     return InputImage(position=x, end_extended=ext, end_retracted=ret, valid=True, kinematics_age=0.0)
 
 
+def _cutoff_cycle(cycles, controller, ext=EXT, dwell=0.3):
+    """The sampled simulation of the tests' cutoff cycle (extend ``ext``, retract RET)."""
+    return simulate_program_cycle(CylinderParams(valve=4), (template("cutoff", "extend"), list(ext)),
+                                  (template("cutoff", "retract"), list(RET)), cycles=cycles, dwell=dwell, settle=0.5,
+                                  controller=controller)
+
+
 def _cutoff_plans():
     return program_plans(parse_program(program_text("cutoff", 4)), EXT, RET)
 
@@ -216,9 +223,7 @@ def test_a_lockstep_bench_of_the_cutoff_cycle_equals_its_sampled_simulation(bus_
                              timeout=120.0))
     rep = res.report
     assert rep["outcome"] == "completed", rep["explanation"]
-    sim = simulate_program_cycle(CylinderParams(valve=4), (template("cutoff", "extend"), list(EXT)),
-                                 (template("cutoff", "retract"), list(RET)), cycles=2, dwell=0.3, settle=0.5,
-                                 controller=LOCKSTEP)
+    sim = _cutoff_cycle(2, LOCKSTEP)
     assert len(rep["strokes"]) == len(sim.strokes) == 4
     for s, r in zip(rep["strokes"], sim.strokes):
         assert s["reached"] and r.reached
@@ -241,13 +246,8 @@ def test_a_lockstep_bench_of_a_compensated_program_equals_its_sampled_simulation
                              compensate=True, timeout=120.0))
     rep = res.report
     assert rep["outcome"] == "completed", rep["explanation"]
-    ctrl = SampledController(1e-3, 0.2e-3, compensate=True)
-    sim = simulate_program_cycle(CylinderParams(valve=4), (template("cutoff", "extend"), list(EXT)),
-                                 (template("cutoff", "retract"), list(RET)), cycles=1, dwell=0.3, settle=0.5,
-                                 controller=ctrl)
-    plain = simulate_program_cycle(CylinderParams(valve=4), (template("cutoff", "extend"), list(EXT)),
-                                   (template("cutoff", "retract"), list(RET)), cycles=1, dwell=0.3, settle=0.5,
-                                   controller=LOCKSTEP)
+    sim = _cutoff_cycle(1, SampledController(1e-3, 0.2e-3, compensate=True))
+    plain = _cutoff_cycle(1, LOCKSTEP)
     assert len(rep["strokes"]) == len(sim.strokes) == 2
     for s, r in zip(rep["strokes"], sim.strokes):
         assert s["reached"] and r.reached
@@ -303,10 +303,7 @@ def test_a_realtime_bench_of_a_program_runs_its_cycle_within_the_wall_clocks_env
     rep = res.report
     assert rep["outcome"] == "completed", rep["explanation"]
     assert all(s["reached"] for s in rep["strokes"]) and len(rep["strokes"]) == 2
-    pe, pr = template("cutoff", "extend"), template("cutoff", "retract")
-    sims = [simulate_program_cycle(CylinderParams(valve=4), (pe, list(ext)), (pr, list(RET)), cycles=1, dwell=0.2,
-                                   settle=0.5, controller=SampledController(1e-3, d, 1e-5))
-            for d in (0.0, 10e-3)]
+    sims = [_cutoff_cycle(1, SampledController(1e-3, d, 1e-5), ext, dwell=0.2) for d in (0.0, 10e-3)]
     v = [s.strokes[0].final_velocity for s in sims]
     assert min(v) - 0.03 <= rep["strokes"][0]["impact_velocity_m_s"] <= max(v) + 0.03, (v, rep["strokes"][0])
     air = sims[0].strokes[0].air_supply + sims[0].strokes[1].air_supply
