@@ -218,6 +218,19 @@ def _binary(path: str, md, names: set, kind: str) -> str:
                        and n.split("/")[1]})
         raise ParameterError(f"--fmu {path}: no binary for this machine ({want}; it has "
                              f"{', '.join(have) if have else 'no binaries'})")
+    with zipfile.ZipFile(path) as z:
+        head = z.open(want).read(4)
+        if sharedLibraryExtension == ".so" and head != b"\x7fELF":
+            raise ParameterError(f"--fmu {path}: its binary {want} is no shared library "
+                                 f"({'empty' if not head else 'not ELF'})")
+        if str(md.generationTool or "").startswith("PythonFMU"):
+            # pythonfmu's wrapper loads the script resources/slavemodule.txt names; without it the
+            # wrapper dereferences nothing and the process dies (a review saw a segfault)
+            script = z.read("resources/slavemodule.txt").decode(errors="replace").strip() \
+                if "resources/slavemodule.txt" in names else None
+            if not script or f"resources/{script}.py" not in names:
+                raise ParameterError(f"--fmu {path}: a pythonfmu FMU without its script (resources/"
+                                     f"{'slavemodule.txt' if not script else script + '.py'} is missing)")
     return want
 
 

@@ -685,3 +685,18 @@ def test_an_fmu_output_that_is_not_finite_is_an_fmu_error():
     p._readers = [(lambda vrs: [float("nan")], [0], [("Position", E)])]
     with pytest.raises(FmuError, match=r"its output 'x' \(Position\) is nan at t = 0.250000 s"):
         p._read()
+
+
+def test_an_fmu_without_its_resources_or_with_an_empty_binary_is_refused(paper_fmu, tmp_path, capsys):
+    """The review: without resources/ a pythonfmu FMU segfaulted the plant node, an empty binary
+    passed fmu check; both are refused by name before anything runs."""
+    from fmpy import platform, read_model_description, sharedLibraryExtension
+    ident = read_model_description(paper_fmu).coSimulation.modelIdentifier
+    nores = tmp_path / "nores.fmu"
+    _rezip(paper_fmu, nores, drop=("resources/",))
+    assert main(["fmu", "check", str(nores)]) == 2
+    assert "a pythonfmu FMU without its script (resources/slavemodule.txt is missing)" in capsys.readouterr().err
+    empty = tmp_path / "empty.fmu"
+    _rezip(paper_fmu, empty, replace_with={f"binaries/{platform}/{ident}{sharedLibraryExtension}": b""})
+    assert main(["fmu", "check", str(empty)]) == 2
+    assert "is no shared library (empty)" in capsys.readouterr().err
