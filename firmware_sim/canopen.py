@@ -95,7 +95,7 @@ class MasterSettings:
     eds: dict = dataclasses.field(default_factory=dict)     #: device -> EDS file (default ours)
     image_frame: bool = False                               #: see CanopenIO.image_frame
     #: the SYNC's COB-ID, written into every device's 0x1005 (CiA 301's 0x080 is also our
-    #: contract's ControllerCommand: with pneumohil's tool on the bus choose another, e.g. 0x07F)
+    #: contract's ControllerCommand: with pneumohil's tool on the bus choose another, e.g. 0x200, the bench's)
     sync_cob_id: int = P.SYNC_COB_ID
 
     def eds_of(self, name: str) -> str:
@@ -382,4 +382,28 @@ def settings_from_args(args) -> MasterSettings:
         sync = -1
     if not 1 <= sync <= 0x7FF:
         raise ParameterError(f"--sync-cob-id must be a CAN id 0x001..0x7FF, got {args.sync_cob_id!r}")
-    return MasterSettings(parse_node_ids(args.node_id), eds, image_frame=args.image_frame, sync_cob_id=sync)
+    settings = MasterSettings(parse_node_ids(args.node_id), eds, image_frame=args.image_frame, sync_cob_id=sync)
+    check_sync_cob_id(settings, f"--sync-cob-id 0x{sync:03X}")
+    return settings
+
+
+def check_sync_cob_id(settings: MasterSettings, what: str) -> None:
+    """The SYNC's COB-ID is none that CiA 301 7.3.5 restricts, none of a configured device's
+    frames (SDO, heartbeat, EMCY, PDOs: a device would count its own RPDO as a SYNC), and not
+    ValveCommand's with --image-frame (the contract's other frames this controller sends,
+    ControllerStatus and ControllerLearning, are in 0x101..0x180); ParameterError naming the clash."""
+    from dbc.contract import message
+    sync = settings.sync_cob_id
+    if P.restricted_cob_id(sync):
+        lo, hi = next(r for r in P.RESTRICTED_COB_IDS if r[0] <= sync <= r[1])
+        raise ParameterError(f"{what} is in a range CiA 301 7.3.5 restricts (0x{lo:03X}..0x{hi:03X}): "
+                             "choose another, e.g. 0x080 or 0x200")
+    for name in P.DEVICES:
+        nid = settings.node_ids[name]
+        od = canopen.import_od(settings.eds_of(name), nid)
+        used = P.device_cob_ids(od, nid)
+        if sync in used:
+            raise ParameterError(f"{what} is the {used[sync]} COB-ID of the {P.DEVICES[name].noun} (node {nid}): "
+                                 "it would take that frame for a SYNC")
+    if settings.image_frame and message("ValveCommand").frame_id == sync:
+        raise ParameterError(f"{what} is the id of ValveCommand (dbc/pneumohil.dbc), which --image-frame sends")

@@ -691,7 +691,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sync-cob-id", default=None, metavar="ID",
                    help="CANopen: the SYNC's COB-ID, written into each device's 0x1005 (default 0x080, CiA 301's; "
                         "our tool's ControllerCommand has that id too: with pneumohil bench or flash on the bus give "
-                        "another, e.g. 0x07F)")
+                        "another, e.g. 0x200; refused: CiA 301's restricted ids, a device's own and our frames)")
     p.add_argument("--image-frame", action="store_true",
                    help="CANopen: also send the DBC profile's ValveCommand each scan (the output image, for a "
                         "recorder such as the bench's; its id 0x100 is CANopen's TIME: not on a bus with TIME consumers)")

@@ -313,7 +313,7 @@ def settings_from_args(args) -> tuple[dict, dict]:
     if args.latency:
         raise ParameterError("--latency is for the DBC profile (a CANopen bus delays frames itself)")
     ids, defaults = parse_node_ids(args.node_id), parse_eds_defaults(args.eds_default)
-    check_defaults(defaults)
+    check_defaults(defaults, ids)
     return ids, defaults
 
 
@@ -322,21 +322,32 @@ _OWN = {(P.VALVES, P.TOPOLOGY.index), (P.VALVES, P.FITTED.index), (P.ENCODER, P.
         (P.ENCODER, P.AREA_HIGH.index)}
 
 
-def check_defaults(defaults: dict) -> None:
-    """Each --eds-default against its device's EDS: the object exists and the value is within
-    its limits (ParameterError naming it)."""
+def check_defaults(defaults: dict, ids: dict | None = None) -> None:
+    """Each --eds-default against its device's EDS with the checks an SDO write gets
+    (:func:`dbc.canopen.device.check_defaults`: the object, its type and limits, reserved
+    values, the PDO mapping rules, restricted and colliding COB-IDs), and no two devices on one
+    COB-ID (ParameterError naming it)."""
     import canopen
-    from dbc.canopen.device import _check_range, _find
+    from dbc.canopen.device import check_defaults as check_device
+    ids = dict(DEFAULT_NODE_IDS, **(ids or {}))
     for dev, vals in defaults.items():
-        od = canopen.import_od(eds_path(dev), 1)
-        for (index, sub), value in vals.items():
+        for (index, sub) in vals:
             if (dev, index) in _OWN:
                 raise ParameterError(f"--eds-default {dev}:0x{index:04X}:{sub}: set by the plant itself (from its valve "
                                      "and stroke), not configurable")
-            var = _find(od, index, sub)
-            if var is None:
-                raise ParameterError(f"--eds-default {dev}:0x{index:04X}:{sub}: no such object in {eds_path(dev)}")
-            _check_range(var, value, f"--eds-default {dev}:0x{index:04X}:{sub}")
+    taken: dict = {}
+    for dev in P.DEVICES:
+        od = canopen.import_od(eds_path(dev), ids[dev])
+        vals = defaults.get(dev, {})
+        check_device(od, ids[dev], vals, dev, eds_path(dev))
+        for (index, sub), value in vals.items():
+            od_var = od[index] if sub == 0 and not hasattr(od[index], "subindices") else od[index][sub]
+            od_var.default = value
+        for cob, what in P.device_cob_ids(od, ids[dev]).items():
+            if cob in taken and taken[cob][0] != dev:
+                raise ParameterError(f"--eds-default: COB-ID 0x{cob:03X} is the {P.DEVICES[taken[cob][0]].noun}'s "
+                                     f"{taken[cob][1]} and the {P.DEVICES[dev].noun}'s {what}")
+            taken[cob] = (dev, what)
 
 
 def node_of(settings: tuple, args, model, bus) -> CanopenPlant:

@@ -63,7 +63,7 @@ def test_compensating_over_canopen_the_rpdo_goes_out_at_the_edges_instant():
 
     class Co:
         class sync:
-            cob_id = 0x07F
+            cob_id = 0x200
 
         def send_message(self, cob, data):
             sent.append((cob, bytes(data), time.monotonic()))
@@ -72,12 +72,12 @@ def test_compensating_over_canopen_the_rpdo_goes_out_at_the_edges_instant():
     io._last = (b"\x01", b"")
     t0 = time.monotonic()
     io._send(0.0)
-    assert [c for c, _, _ in sent] == [0x211, 0x07F]
+    assert [c for c, _, _ in sent] == [0x211, 0x200]
     sent.clear()
     io._last = (b"\x02", b"")
     t0 = time.monotonic()
     io._send(0.004)
-    assert [c for c, _, _ in sent] == [0x07F]                    # the SYNC at once, the RPDO waits
+    assert [c for c, _, _ in sent] == [0x200]                    # the SYNC at once, the RPDO waits
     deadline = time.monotonic() + 2.0
     while len(sent) < 2 and time.monotonic() < deadline:
         time.sleep(0.001)
@@ -88,7 +88,7 @@ def test_compensating_over_canopen_the_rpdo_goes_out_at_the_edges_instant():
     io._last = (b"\x08", b"")
     io._send(0.0)                                                 # ... the next scan's output replaces it
     time.sleep(0.6)
-    assert [(c, d) for c, d, _ in sent] == [(0x07F, b""), (0x211, b"\x08"), (0x07F, b"")]
+    assert [(c, d) for c, d, _ in sent] == [(0x200, b""), (0x211, b"\x08"), (0x200, b"")]
 
 
 def test_the_contract_view_answers_the_lockstep_counter_and_ignores_canopen_services():
@@ -106,5 +106,5 @@ def test_the_contract_view_answers_the_lockstep_counter_and_ignores_canopen_serv
     assert v.feed(img) == [img]
     name, values = dbc.decode_message(v.feed(enc)[0])
     assert name == "PlantKinematics" and values["Seq"] == 42 and values["EndRetracted"] == 1
-    for cob, data in ((0x07F, b"\x01"), (0x202, b"\x01"), (0x701, b"\x05"), (0x581, bytes(8)), (0x181, b"\x00")):
+    for cob, data in ((0x200, b"\x01"), (0x202, b"\x01"), (0x701, b"\x05"), (0x581, bytes(8)), (0x181, b"\x00")):
         assert v.feed(can.Message(arbitration_id=cob, data=data, is_extended_id=False)) == []

@@ -14,12 +14,37 @@ from tools.cli import main
     (["plant", "--profile", "canopen", "--eds-default", "encoder:0x1006=200000"], "within 0..100000"),
     (["plant", "--profile", "canopen", "--eds-default", "valves:0x2001=3"], "set by the plant itself"),
     (["plant", "--profile", "canopen", "--eds-default", "encoder=3"], "DEVICE:INDEX"),
+    # F6: the checks an SDO write gets (each was accepted: the string object, a reserved
+    # transmission type, an absent or empty mapping entry, the SYNC on the device's own TPDO1)
+    (["plant", "--profile", "canopen", "--eds-default", "encoder:0x1008=5"], "0x1008:0: 'Manufacturer device name' is a VISIBLE_STRING, not a number"),
+    (["plant", "--profile", "canopen", "--eds-default", "encoder:0x1800:2=245"], "0x1800:2: transmission type 245 is reserved"),
+    (["plant", "--profile", "canopen", "--eds-default", "encoder:0x1A00:1=0x99990020"], "0x1A00:1: entry 1 (0x99990020) maps 0x9999:0, which is not in the dictionary"),
+    (["plant", "--profile", "canopen", "--eds-default", "encoder:0x1A00:1=0x60050120"], "which is not mappable"),
+    (["plant", "--profile", "canopen", "--eds-default", "encoder:0x1A00:0=8"], "0x1A00:0: sub-index 0 maps 8 objects but entry 4 is empty"),
+    (["plant", "--profile", "canopen", "--eds-default", "encoder:0x1005=0x181"], "encoder:0x1005:0: COB-ID 0x181 (SYNC) is also the encoder's TPDO1"),
+    (["plant", "--profile", "canopen", "--eds-default", "encoder:0x1800:1=0x281"], "encoder:0x1800:1: COB-ID 0x281 (TPDO1) is also the encoder's TPDO2"),
+    (["plant", "--profile", "canopen", "--eds-default", "encoder:0x1800:1=0x601"], "0x1800:1: COB-ID 0x601 is in a range CiA 301 7.3.5 restricts"),
+    (["plant", "--profile", "canopen", "--eds-default", "encoder:0x1014=0x701"], "0x1014:0: COB-ID 0x701 (EMCY) is in a range"),
+    (["plant", "--profile", "canopen", "--eds-default", "encoder:0x1800:1=0x202"], "COB-ID 0x202 is the encoder's TPDO1 and the valve terminal's RPDO1"),
     (["plant", "--profile", "canopen", "--clock", "lockstep", "--latency", "1"], "--latency"),
     (["plant", "--profile", "modbus"], "invalid choice"),
     (["firmware", "--profile", "canopen", "--compensate", "--clock", "lockstep"], "runs on the realtime clock"),
     (["firmware", "--profile", "canopen", "--sync-cob-id", "0x900"], "0x001..0x7FF"),
     (["firmware", "--profile", "canopen", "--sync-cob-id", "sync"], "0x001..0x7FF"),
     (["firmware", "--profile", "canopen", "--eds", "encoder=/nonexistent.eds"], "no such file"),
+    # F1: a SYNC on a device's own COB-ID (the valve terminal counted its RPDO1 as a SYNC), on the
+    # image frame's, or in a range CiA 301 7.3.5 restricts
+    (["firmware", "--profile", "canopen", "--sync-cob-id", "0x202"], "RPDO1 COB-ID of the valve terminal (node 2)"),
+    (["firmware", "--profile", "canopen", "--sync-cob-id", "0x181"], "TPDO1 COB-ID of the encoder (node 1)"),
+    (["firmware", "--profile", "canopen", "--sync-cob-id", "0x283"], "TPDO2 COB-ID of the pressure inputs (node 3)"),
+    (["firmware", "--profile", "canopen", "--sync-cob-id", "0x081"], "EMCY COB-ID of the encoder"),
+    (["firmware", "--profile", "canopen", "--node-id", "valves=9", "--sync-cob-id", "0x209"], "node 9"),
+    (["firmware", "--profile", "canopen", "--sync-cob-id", "0x601"], "CiA 301 7.3.5 restricts (0x601..0x67F"),
+    (["firmware", "--profile", "canopen", "--sync-cob-id", "0x701"], "restricts (0x701..0x77F"),
+    (["firmware", "--profile", "canopen", "--sync-cob-id", "0x07F"], "restricts (0x001..0x07F"),
+    (["firmware", "--profile", "canopen", "--sync-cob-id", "0x7FF"], "restricts (0x780..0x7FF"),
+    (["firmware", "--profile", "canopen", "--sync-cob-id", "0x120"], "restricts (0x101..0x180"),
+    (["firmware", "--profile", "canopen", "--image-frame", "--sync-cob-id", "0x100"], "ValveCommand"),
     (["firmware", "--profile", "canopen", "--eds", "encoder"], "DEVICE=FILE"),
     (["bench", "--profile", "canopen", "--learn"], "--learn"),
 ])
@@ -37,7 +62,7 @@ def test_an_eds_file_that_is_no_eds_is_refused(tmp_path, capsys):
 
 @pytest.mark.parametrize("argv", [["plant", "--node-id", "encoder=5"], ["plant", "--eds-default", "encoder:0x6200=2"],
                                   ["firmware", "--node-id", "encoder=5"], ["firmware", "--image-frame"],
-                                  ["firmware", "--sync-cob-id", "0x07F"]])
+                                  ["firmware", "--sync-cob-id", "0x200"]])
 def test_canopen_options_with_the_dbc_profile_are_refused(argv, capsys):
     assert main(argv + ["--duration", "0.1"]) == 2
     assert "for --profile canopen" in capsys.readouterr().err

@@ -121,6 +121,8 @@ def test_tpdos_only_in_operational_on_sync_by_transmission_type_and_by_event_tim
 def test_sdo_write_refused_with_the_cia_301_abort_code(index, sub, value, size, code):
     d, net, wire = device()
     d.boot(0.0)
+    if 0x1A00 <= index < 0x1C00:
+        unlock_mapping(net, wire, index)
     before = dict(d.node.data_store)
     sdo_write(net, 1, index, sub, value, size)
     assert answer(wire, 1) == ("abort", code)
@@ -139,10 +141,19 @@ def test_sdo_read_of_an_absent_object_aborts_and_a_short_request_is_counted_not_
     assert answer(wire, 1) == ("ok", 0x00070196)
 
 
+def unlock_mapping(net, wire, index, node_id=1):
+    """CiA 301's order to change a mapping: the PDO not valid (COB-ID bit 31), sub-index 0 to 0."""
+    cob = 0x180 + 0x100 * (index - 0x1A00) + node_id
+    sdo_write(net, node_id, index - 0x200, 1, 0x80000000 | cob)
+    assert answer(wire, node_id) == ("ok", 0)
+    sdo_write(net, node_id, index, 0, 0, size=1)
+    assert answer(wire, node_id) == ("ok", 0)
+
+
 def test_mapping_longer_than_a_frame_is_refused():
     d, net, wire = device()
     d.boot(0.0)
-    sdo_write(net, 1, 0x1A00, 0, 0, size=1)
+    unlock_mapping(net, wire, 0x1A00)
     for k in range(1, 4):
         sdo_write(net, 1, 0x1A00, k, 0x60040020)
     sdo_write(net, 1, 0x1A00, 0, 3, size=1)     # 96 bits
@@ -203,8 +214,11 @@ def test_a_lost_sync_sends_emcy_and_the_next_sync_resets_it():
     assert wire.of(0x81) == []
     d.tick(0.0016)
     d.tick(0.003)
+    d.tick(0.049)                                # a loaded host's jitter, 49 periods late: not lost yet
+    assert wire.of(0x81) == []
+    d.tick(0.0505)                               # SYNC_LOSS_MIN (50 ms) without a SYNC
     assert [struct.unpack_from("<H", x)[0] for x in wire.of(0x81)] == [0x8100]
-    net.feed(frame(0x80, []), 0.004)
+    net.feed(frame(0x80, []), 0.051)
     assert [struct.unpack_from("<H", x)[0] for x in wire.of(0x81)] == [0x8100, 0x0000]
     assert d.get(0x1001) == 0
 
@@ -225,9 +239,16 @@ def test_fuzzed_frames_never_crash_a_node(model_4_2, frames):
     p.net.feed(frame(0, [0x01, 0]), 0.0)
     for cob, data in frames:
         p.net.feed(frame(cob, data), 0.0)
-    assert p.net.counts["refused"] == 0, p.net.reasons     # every frame handled, none by the safety net
-    for d in p.devices.values():
-        assert d.state in NmtState
+    # every frame handled, none by the safety net, and none by the library's SDO server's (an
+    # exception it caught is answered with the general error 0x08000000)
+    assert p.net.counts["refused"] == 0, p.net.reasons
+    assert sum(d.stats["sdo_general_error"] for d in p.devices.values()) == 0, p.net.reasons
+    wire = p.net.bus
+    p.net.feed(frame(0, [0x80, 0]), 0.0)         # and each node still works: pre-operational, SDO answered
+    for name, d in p.devices.items():
+        assert d.state == NmtState.PRE_OPERATIONAL
+        sdo_read(p.net, d.id, 0x1000, 0)
+        assert answer(wire, d.id) == ("ok", d.get(0x1000)), name
 
 
 def test_node_ids_and_eds_defaults_are_configurable_and_0x6200_is_tpdo1s_event_timer(model_4_2):
@@ -277,3 +298,64 @@ def test_the_sdo_server_answers_every_object_of_the_eds(name, model_4_2):
             assert reply[0] != 0x80, (name, hex(index), sub, hex(struct.unpack_from("<I", reply, 4)[0]))
             n += 1
     assert n == d.stats["sdo_requests"] and n > 10
+
+
+def test_a_segment_of_no_transfer_is_aborted_not_a_general_error():
+    d, net, wire = device()
+    d.boot(0.0)
+    for cmd in (0x00, 0x01, 0x60, 0x70):           # download and upload segments, no initiate before
+        net.feed(frame(0x601, bytes([cmd]) + bytes(7)), 0.0)
+        assert answer(wire, 1) == ("abort", 0x05040001)
+    assert d.stats["sdo_general_error"] == 0 and d.stats["sdo_out_of_sequence"] == 4
+    net.feed(frame(0x601, struct.pack("<BHBI", 0x40, 0x1008, 0, 0)), 0.0)   # a segmented upload still works
+    assert wire.of(0x581)[-1][0] == 0x41
+    net.feed(frame(0x601, bytes([0x60]) + bytes(7)), 0.0)
+    assert wire.of(0x581)[-1][0] & 0xE0 == 0x00
+
+
+def test_cia_301_pdo_rules_mapping_and_cob_id_only_while_the_pdo_is_not_valid():
+    """F7: the reviewer's sequence on an OPERATIONAL encoder with TPDO1 valid was answered OK and
+    the next SYNC sent a 4-byte TPDO on 0x185."""
+    d, net, wire = device(own_sync=True)
+    d.boot(0.0)
+    sdo_write(net, 1, 0x1800, 2, 1, size=1)        # on every SYNC
+    assert answer(wire, 1) == ("ok", 0)
+    net.feed(frame(0, [0x01, 1]), 0.0)
+    for index, sub, value, size, code in (
+            (0x1A00, 0, 0, 1, 0x08000022),          # a mapping of a valid PDO
+            (0x1A00, 1, 0x60040020, 4, 0x08000022),
+            (0x1800, 1, 0x185, 4, 0x06090030),      # its COB-ID while valid
+            (0x1801, 1, 0x701, 4, 0x06090030),      # another id for a valid one (TPDO2 is valid)
+    ):
+        sdo_write(net, 1, index, sub, value, size)
+        assert answer(wire, 1) == ("abort", code), (hex(index), sub)
+    net.feed(frame(0x80, []), 0.001)
+    assert [len(x) for x in wire.of(0x181)] == [7] and wire.of(0x185) == []   # TPDO1 as it was
+    # invalid: the COB-ID changes, the mapping's entries only with sub-index 0 at 0
+    sdo_write(net, 1, 0x1800, 1, 0x80000185)
+    assert answer(wire, 1) == ("ok", 0)
+    sdo_write(net, 1, 0x1A00, 1, 0x60040020)
+    assert answer(wire, 1) == ("abort", 0x06040043)     # sub 0 is 3
+    sdo_write(net, 1, 0x1A00, 0, 0, size=1)
+    assert answer(wire, 1) == ("ok", 0)
+    sdo_write(net, 1, 0x1A00, 1, 0x60040020)
+    assert answer(wire, 1) == ("ok", 0)
+    sdo_write(net, 1, 0x1A00, 0, 4, size=1)
+    assert answer(wire, 1) == ("abort", 0x06040043)     # entry 4 is empty
+    sdo_write(net, 1, 0x1A00, 0, 1, size=1)
+    assert answer(wire, 1) == ("ok", 0)
+    for cob, code in ((0x601, 0x06090030), (0x701, 0x06090030), (0x281, 0x06090030), (0x080, 0x06090030),
+                      (0x081, 0x06090030), (0x07F, 0x06090030)):
+        sdo_write(net, 1, 0x1800, 1, cob)          # restricted, or TPDO2's, the SYNC's, the EMCY's
+        assert answer(wire, 1) == ("abort", code), hex(cob)
+    for cob in (0x601, 0x701):
+        sdo_write(net, 1, 0x1014, 0, cob)           # the EMCY's: valid, so not changed, and restricted
+        assert answer(wire, 1)[0] == "abort", hex(cob)
+        sdo_write(net, 1, 0x1005, 0, cob)           # the SYNC's
+        assert answer(wire, 1) == ("abort", 0x06090030), hex(cob)
+    sdo_write(net, 1, 0x1005, 0, 0x185)             # the SYNC on its own TPDO1 (not valid, but its id)
+    assert answer(wire, 1) == ("abort", 0x06090030)
+    sdo_write(net, 1, 0x1800, 1, 0x185)             # valid again, on its new id: 4 bytes on the next SYNC
+    assert answer(wire, 1) == ("ok", 0)
+    net.feed(frame(0x80, []), 0.002)
+    assert [len(x) for x in wire.of(0x185)] == [4]

@@ -27,8 +27,13 @@ NODE_FLAGS = (
     # the bench's ControllerCommand has CiA 301's SYNC id, 0x080: the SYNC goes on another
     (("controller",), "--sync-cob-id", lambda sc: SYNC_COB_ID if sc.profile == "canopen" else None),
 )
-#: the SYNC's COB-ID on the bench (0x002..0x07F: no CiA 301 service uses them)
-SYNC_COB_ID = "0x07F"
+#: the SYNC's COB-ID on the bench: not CiA 301's 0x080 (our contract's ControllerCommand, which
+#: the bench sends), nor in a range CiA 301 7.3.5 restricts (0x001..0x07F among them), nor any
+#: contract id (0x080, 0x100, 0x110..0x114, 0x120, 0x121, UDS 0x7E0/0x7E8), nor any device's:
+#: 0x081..0x0FF are the EMCYs and 0x181..0x57F the default PDOs of nodes 1..127, and 0x200 is the
+#: RPDO1 slot of node 0, which no device has; the highest-priority id left (it wins arbitration
+#: over every RPDO and TPDO2..4 on a real bus)
+SYNC_COB_ID = "0x200"
 
 
 def check(sc) -> None:

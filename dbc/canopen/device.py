@@ -20,8 +20,13 @@ exactly that and no second stack:
   dictionary (0x06020000 absent, 0x06040041 not mappable, 0x06040042 longer than 8 bytes),
   reserved transmission types refused (0x06090030); read-only objects and absent ones get the
   library's own aborts (0x06010002, 0x06020000);
-* SYNC supervision by 0x1006 (EMCY 0x8100 when a SYNC is 1.5 periods late) and EMCY with the
-  error register 0x1001 kept.
+* PDO rules of CiA 301: a mapping written only while its PDO is not valid (abort 0x08000022)
+  and its entries only while sub-index 0 is 0 (0x06040043), no empty entry within the count; a
+  PDO's or the EMCY's COB-ID not changed while valid (0x06090030); no COB-ID (PDO, EMCY, SYNC) in
+  a range CiA 301 7.3.5 restricts or taken by another of the device's frames (0x06090030); the
+  EDS defaults a user gives (:func:`check_defaults`) checked by the same rules;
+* SYNC supervision by 0x1006 (EMCY 0x8100 when no SYNC came for SYNC_LOSS_PERIODS cycles, at
+  least SYNC_LOSS_MIN) and EMCY with the error register 0x1001 kept (the last EMCY_KEPT).
 
 :class:`DeviceNetwork` is the canopen ``Network`` these devices sit on: frames come in through
 :meth:`DeviceNetwork.feed` from our own receive path (``dbc.bus.recv_frame``: a malformed
@@ -32,7 +37,7 @@ from __future__ import annotations
 import logging
 import math
 import struct
-from collections import Counter
+from collections import Counter, deque
 from enum import IntEnum
 
 import can
@@ -42,9 +47,11 @@ from canopen.sdo import SdoAbortedError
 
 from ..bus import frame_fault
 from ..errors import ParameterError
+from . import profile as P
 from .profile import EMCY, ERROR_REGISTER
 
-__all__ = ["NmtState", "NmtCommand", "TRANSITIONS", "Device", "DeviceNetwork", "SdoAbortedError"]
+__all__ = ["NmtState", "NmtCommand", "TRANSITIONS", "Device", "DeviceNetwork", "SdoAbortedError", "check_defaults",
+           "SYNC_LOSS_PERIODS", "SYNC_LOSS_MIN", "EMCY_KEPT"]
 
 log = logging.getLogger(__name__)
 
@@ -80,8 +87,36 @@ ABORT_RANGE = 0x06090030
 ABORT_NOT_MAPPABLE = 0x06040041
 ABORT_PDO_LENGTH = 0x06040042
 ABORT_ABSENT = 0x06020000
+ABORT_INCOMPATIBLE = 0x06040043          #: general parameter incompatibility
+ABORT_STATE = 0x08000022                 #: not now: the present device state
 #: the communication and mapping parameters of the PDOs
 _PDO_PARAMS = range(0x1400, 0x1C00)
+_VALID_OFF = 0x80000000                  #: bit 31 of a PDO's or the EMCY's COB-ID: not valid
+_COB_BITS = 0x3FFFFFFF                   #: bits 0..29, which CiA 301 keeps while the object is valid
+
+#: SYNC supervision (0x1006): lost after this many communication cycles without a SYNC and at
+#: least SYNC_LOSS_MIN [s] (CiA 301 leaves the criterion to the device; 1.5 cycles fired on
+#: the ordinary jitter of a loaded host: hundreds of EMCY pairs a bench)
+SYNC_LOSS_PERIODS = 5
+SYNC_LOSS_MIN = 0.05
+#: the EMCYs a device keeps (the last ones; ``stats["emcy"]`` counts them all)
+EMCY_KEPT = 32
+
+
+def _is_comm(index: int) -> bool:
+    return 0x1400 <= index < 0x1600 or 0x1800 <= index < 0x1A00
+
+
+def _is_mapping(index: int) -> bool:
+    return 0x1600 <= index < 0x1800 or 0x1A00 <= index < 0x1C00
+
+
+ABORT_COMMAND = 0x05040001               #: command specifier not valid (a segment of no transfer)
+#: an SDO segment's command specifier -> the transfer it continues
+_SEGMENT_OF = {0x00: "download", 0x60: "upload"}
+
+_TYPE_NAMES = {getattr(cod, n): n for n in ("VISIBLE_STRING", "OCTET_STRING", "UNICODE_STRING", "DOMAIN", "BOOLEAN")
+               if hasattr(cod, n)}
 
 
 class DeviceNetwork(canopen.Network):
@@ -152,12 +187,9 @@ class Device:
             raise ParameterError(f"node id of {name or eds} must be 1..127, got {node_id!r}")
         self.name = name or eds
         od = canopen.import_od(eds, int(node_id))
+        check_defaults(od, int(node_id), defaults or {}, self.name, eds)
         for (index, sub), value in (defaults or {}).items():
-            var = _find(od, index, sub)
-            if var is None:
-                raise ParameterError(f"{self.name}: object 0x{index:04X}:{sub} is not in its EDS ({eds})")
-            _check_range(var, value, f"{self.name}: 0x{index:04X}:{sub}")
-            var.default = value
+            _find(od, index, sub).default = value
         self.od = od
         self.id = int(node_id)
         self.network = network
@@ -165,6 +197,10 @@ class Device:
         # the heartbeat is ours (tick): the library would start a python-can thread on a write of 0x1017
         self.node._write_callbacks.remove(self.node.nmt.on_write)
         self.node.add_write_callback(self._check_write)
+        self._lib_abort = self.node.sdo.abort
+        self._sdo_transfer = None         #: "download", "upload": the segmented transfer open
+        self._aborted = False
+        self.node.sdo.abort = self._sdo_abort
         self.on_write: list = []          #: fn(index, sub, value) -> None; raise to refuse
         self.on_rpdo: list = []           #: fn(now) after an RPDO was written into the dictionary
         self.on_state: list = []          #: fn(new NmtState)
@@ -188,7 +224,8 @@ class Device:
         self._faults: set = set()         #: EMCY codes active now (sent once at their onset)
         self._cache: dict = {}            #: (index, sub) -> value, of what the scan reads every period
         self._setters: dict = {}          #: (index, sub) -> (index, sub, struct) of set()
-        self.emcy_sent: list = []         #: (code, register) in order
+        #: the last EMCY_KEPT EMCYs, (code, register) in order (all of them counted in stats["emcy"])
+        self.emcy_sent: deque = deque(maxlen=EMCY_KEPT)
 
     # -- dictionary access -------------------------------------------------------------------
     def var(self, index: int, sub: int = 0):
@@ -297,7 +334,38 @@ class Device:
         sdo = self.node.sdo
         if sdo._index is None:
             sdo._index, sdo._subindex = 0, 0         # the library's abort packs them
+        cmd = data[0]
+        ccs = cmd & 0xE0
+        # a segment belongs to the transfer its initiate opened: the library's server assumes one
+        # (a segment of none raised AttributeError, answered 0x08000000): abort 0x05040001 else
+        want = _SEGMENT_OF.get(ccs)
+        if want is not None and self._sdo_transfer != want:
+            self.stats["sdo_out_of_sequence"] += 1
+            self._sdo_transfer = None
+            self._lib_abort(ABORT_COMMAND)
+            return
+        if want is None:
+            self._sdo_transfer = None                # a new request ends any transfer
+            sdo._buffer = None
         sdo.on_request(can_id, data, timestamp)
+        if self._aborted:
+            self._aborted = False
+            self._sdo_transfer = None
+        elif ccs == 0x20 and not cmd & 0x02:         # initiate download, not expedited: segments follow
+            self._sdo_transfer = "download"
+        elif ccs in (0x40, 0xA0) and sdo._buffer:    # initiate upload of more than 4 bytes
+            self._sdo_transfer = "upload"
+        elif (ccs == 0x00 and cmd & 0x01) or (ccs == 0x60 and not sdo._buffer):
+            self._sdo_transfer = None                # the last segment
+
+    def _sdo_abort(self, abort_code=0x08000000):
+        """The library's SDO abort, with the general error (0x08000000: what its server answers for
+        an exception it caught, i.e. a bug of ours or its) counted in stats["sdo_general_error"]."""
+        self._aborted = True
+        if abort_code == 0x08000000:
+            self.stats["sdo_general_error"] += 1
+            self.network.count("sdo_general_error", f"{self.name} 0x{self.node.sdo._index or 0:04X}")
+        self._lib_abort(abort_code)
 
     def _check_write(self, index, subindex, od, data, **_) -> None:
         """Every write (SDO download, RPDO): limits, PDO rules, then the owner's hooks."""
@@ -309,25 +377,73 @@ class Device:
         if index in _PDO_PARAMS:
             self._check_pdo_param(index, subindex, value)
             self._pdo_dirty = True
+        if index == 0x1014 and subindex == 0:
+            self._check_cob_write(index, 0, value)
         if index == 0x1005:
+            self._check_cob_id(int(value) & 0x7FF, (index, 0))
             self._sync_cob = None
         for fn in self.on_write:
             fn(index, subindex, value)
         self._cache.pop((index, subindex), None)   # (stored next by the library)
 
+    def _value(self, index: int, sub: int):
+        """An object's value now, None where it is absent or no number."""
+        var = _find(self.od, index, sub)
+        if var is None or var.data_type not in cod.NUMBER_TYPES:
+            return None
+        try:
+            return int(self.get(index, sub))
+        except (KeyError, SdoAbortedError, TypeError, ValueError):
+            return None
+
+    def _check_cob_id(self, cob: int, written: tuple) -> None:
+        """A COB-ID (11 bits) about to be taken by the object ``written``: not restricted by CiA
+        301 7.3.5 and none of this device's other frames (abort 0x06090030)."""
+        if P.restricted_cob_id(cob):
+            raise SdoAbortedError(ABORT_RANGE)
+        used = P.device_cob_ids(self.od, self.id, lambda i, s: None if (i, s) == written else self._value(i, s))
+        sync = self._value(0x1005, 0)
+        if written != (0x1005, 0) and sync is not None:
+            used[sync & 0x7FF] = "SYNC"
+        if cob in used:
+            raise SdoAbortedError(ABORT_RANGE)
+
+    def _check_cob_write(self, index: int, sub: int, value: int) -> None:
+        """A PDO's or the EMCY's COB-ID: bits 0..29 not changed while it stays valid (bit 31 clear;
+        a write that makes it not valid may change them, as CANopenNode and canopen's PdoMap.save do),
+        a valid one neither restricted nor taken (abort 0x06090030, CiA 301 7.5.2.35/36)."""
+        value = int(value)
+        cur = self._value(index, sub)
+        if cur is not None and not cur & _VALID_OFF and not value & _VALID_OFF and \
+                (value & _COB_BITS) != (cur & _COB_BITS):
+            raise SdoAbortedError(ABORT_RANGE)
+        if not value & _VALID_OFF:
+            self._check_cob_id(value & 0x7FF, (index, sub))
+
     def _check_pdo_param(self, index: int, sub: int, value) -> None:
-        mapping = (0x1600 <= index < 0x1800) or (0x1A00 <= index < 0x1C00)
-        if not mapping:
+        if not _is_mapping(index):
+            if sub == 1:
+                self._check_cob_write(index, 1, value)
             if sub == 2 and 241 <= value <= 251:
                 raise SdoAbortedError(ABORT_RANGE)     # reserved transmission types
             return
+        # CiA 301 7.5.2.36/38: a mapping changes only while its PDO is not valid, its entries
+        # only while sub-index 0 is 0
+        cob = self._value(index - 0x200, 1)
+        if cob is not None and not cob & _VALID_OFF:
+            raise SdoAbortedError(ABORT_STATE)
         if sub == 0:
             total = 0
             for k in range(1, value + 1):
-                total += self._mapped_length(self._mapping_entry(index, k))
+                entry = self._mapping_entry(index, k)
+                if entry == 0:
+                    raise SdoAbortedError(ABORT_INCOMPATIBLE)   # an empty entry within the count
+                total += self._mapped_length(entry)
             if total > 64:
                 raise SdoAbortedError(ABORT_PDO_LENGTH)
             return
+        if self._value(index, 0):
+            raise SdoAbortedError(ABORT_INCOMPATIBLE)
         self._mapped_length(value)
 
     def _mapping_entry(self, index: int, sub: int) -> int:
@@ -472,7 +588,8 @@ class Device:
         if self._pdo_dirty:
             self._load_pdos()
         cycle = int(self.cached(0x1006)) * 1e-6
-        if cycle and self._last_sync is not None and now - self._last_sync > 1.5 * cycle:
+        if cycle and self._last_sync is not None and \
+                now - self._last_sync > max(SYNC_LOSS_PERIODS * cycle, SYNC_LOSS_MIN):
             self.emcy("sync_lost", "communication")
         t = now if pdo_time is None else pdo_time
         for m in self._tpdos:
@@ -510,6 +627,90 @@ class Device:
             if not cob & 0x80000000:
                 self.network.send_message(cob & 0x7FF, struct.pack("<HB5s", 0, 0, b""))
             self.emcy_sent.append((0, 0))
+
+
+def check_defaults(od, node_id: int, defaults: dict, device: str, eds: str = "") -> None:
+    """EDS defaults {(index, sub): value} given by a user, by the rules an SDO write gets: the
+    object exists and holds a number, the value within its limits, no reserved transmission type,
+    every mapping entry within sub-index 0's count an object that exists, is mappable and has that
+    length (at most 8 bytes a PDO), no COB-ID restricted by CiA 301 7.3.5 and no two of the
+    device's frames on one; ParameterError naming the object ("--eds-default DEVICE:INDEX:SUB")."""
+    def name(index, sub):
+        return f"--eds-default {device}:0x{index:04X}:{sub}"
+
+    for (index, sub), value in defaults.items():
+        var = _find(od, index, sub)
+        if var is None:
+            raise ParameterError(f"{name(index, sub)}: no such object in {eds or 'its EDS'}")
+        if var.data_type not in cod.NUMBER_TYPES:
+            raise ParameterError(f"{name(index, sub)}: {var.name!r} is a "
+                                 f"{_TYPE_NAMES.get(var.data_type, f'type 0x{var.data_type:04X}')}, not a number")
+        _check_range(var, value, name(index, sub))
+
+    def value(index, sub):
+        if (index, sub) in defaults:
+            return int(defaults[index, sub])
+        var = _find(od, index, sub)
+        if var is None or var.data_type not in cod.NUMBER_TYPES:
+            return None
+        try:
+            return int(var.default)
+        except (TypeError, ValueError):
+            return None
+
+    def given(index, sub=None):   # the object a fault is named by: the default given, else the index
+        keys = [k for k in defaults if k[0] == index and (sub is None or k[1] == sub)]
+        return name(*keys[0]) if keys else f"{device} 0x{index:04X}" + ("" if sub is None else f":{sub}")
+
+    for index in sorted(i for i in od.indices if _is_comm(i)):
+        tt = value(index, 2)
+        if tt is not None and 241 <= tt <= 251:
+            raise ParameterError(f"{given(index, 2)}: transmission type {tt} is reserved (CiA 301: 241..251)")
+    for index in sorted(i for i in od.indices if _is_mapping(i)):
+        n = value(index, 0) or 0
+        total = 0
+        for k in range(1, n + 1):
+            entry = value(index, k)
+            if not entry:
+                raise ParameterError(f"{given(index)}: sub-index 0 maps {n} objects but entry {k} is empty")
+            i, s, bits = entry >> 16, (entry >> 8) & 0xFF, entry & 0xFF
+            var = _find(od, i, s)
+            what = f"{given(index)}: entry {k} (0x{entry:08X}) maps 0x{i:04X}:{s}"
+            if var is None:
+                raise ParameterError(f"{what}, which is not in the dictionary")
+            if not var.pdo_mappable:
+                raise ParameterError(f"{what}, which is not mappable")
+            if bits != len(var):
+                raise ParameterError(f"{what} with {bits} bits; it has {len(var)}")
+            total += bits
+        if total > 64:
+            raise ParameterError(f"{given(index)}: maps {total} bits, a PDO has at most 64")
+    nid = int(node_id)
+    frames = [(0x600 + nid, "SDO request", None), (0x580 + nid, "SDO response", None), (0x700 + nid, "heartbeat", None)]
+    sync = value(0x1005, 0)
+    if sync is not None:
+        frames.append((sync & 0x7FF, "SYNC", (0x1005, 0)))
+    emcy = value(0x1014, 0)
+    if emcy is not None and not emcy & _VALID_OFF:
+        frames.append((emcy & 0x7FF, "EMCY", (0x1014, 0)))
+    for index in sorted(i for i in od.indices if _is_comm(i)):
+        cob = value(index, 1)
+        if cob is not None:
+            kind = "RPDO" if index < 0x1800 else "TPDO"
+            frames.append((cob & 0x7FF, f"{kind}{index - (0x1400 if index < 0x1800 else 0x1800) + 1}", (index, 1)))
+            if not cob & _VALID_OFF and P.restricted_cob_id(cob & 0x7FF):
+                raise ParameterError(f"{given(index, 1)}: COB-ID 0x{cob & 0x7FF:03X} is in a range CiA 301 7.3.5 "
+                                     "restricts")
+    for cob, what, key in frames:
+        if key in ((0x1005, 0), (0x1014, 0)) and P.restricted_cob_id(cob):
+            raise ParameterError(f"{given(*key)}: COB-ID 0x{cob:03X} ({what}) is in a range CiA 301 7.3.5 restricts")
+    for i, (cob, what, key) in enumerate(frames):
+        for cob2, what2, key2 in frames[i + 1:]:
+            if cob == cob2:
+                mine = key2 if key2 in defaults or key is None else key
+                other = what if mine == key2 else what2
+                raise ParameterError(f"{given(*mine)}: COB-ID 0x{cob:03X} ({what2 if mine == key2 else what}) is also "
+                                     f"the {device}'s {other}")
 
 
 def _find(od, index: int, sub: int):

@@ -33,7 +33,7 @@ __all__ = ["EDS_DIR", "DEVICES", "DeviceSpec", "eds_path", "DEFAULT_NODE_IDS", "
            "IMPACT", "OUTPUTS", "TOPOLOGY", "FITTED", "PRESSURES", "TEMPERATURES", "PRESSURE_STEP", "AIR", "AIR_STEP",
            "AREA_RETRACTED",
            "AREA_EXTENDED", "parse_node_ids", "parse_eds_defaults", "HEARTBEAT", "COMM_CYCLE", "ENCODER", "VALVES",
-           "PRESSURE", "SYNC_COB_ID", "device_profile", "IMPACT_COUNT_MOD", "output_bytes", "with_output_byte"]
+           "PRESSURE", "SYNC_COB_ID", "RESTRICTED_COB_IDS", "restricted_cob_id", "device_cob_ids", "device_profile", "IMPACT_COUNT_MOD", "output_bytes", "with_output_byte"]
 
 EDS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "eds")
 
@@ -149,6 +149,52 @@ def signals_of_outputs(word: int, valve_type: int) -> dict:
 
 #: CiA 301's COB-ID of the SYNC (the EDS's 0x1005 default)
 SYNC_COB_ID = 0x080
+
+
+#: CiA 301 7.3.5: the COB-IDs no configurable object (SYNC, TIME, EMCY, PDO) may take: NMT, the
+#: predefined SDO and NMT error control ids and the ranges kept for them and for LSS
+RESTRICTED_COB_IDS = ((0x000, 0x000), (0x001, 0x07F), (0x101, 0x180), (0x581, 0x5FF), (0x601, 0x67F),
+                      (0x6E0, 0x6FF), (0x701, 0x77F), (0x780, 0x7FF))
+
+
+def restricted_cob_id(cob: int) -> bool:
+    """A COB-ID (11 bits) that CiA 301 7.3.5 keeps from SYNC, TIME, EMCY and PDOs."""
+    return any(lo <= int(cob) <= hi for lo, hi in RESTRICTED_COB_IDS)
+
+
+def device_cob_ids(od, node_id: int, value=None) -> dict:
+    """{COB-ID: what} of every frame a device with this dictionary and node id sends or takes:
+    its SDO server's two (0x1200, else the predefined 0x600/0x580 + id), boot-up and heartbeat
+    (0x700 + id), EMCY (0x1014) and every PDO's (0x1400..0x15FF, 0x1800..0x19FF sub 1), valid or
+    not (a master may enable it).  ``value(index, sub)`` gives an object's value (default: the
+    dictionary's default), None where it is absent."""
+    nid = int(node_id)
+    out = {0x600 + nid: "SDO request", 0x580 + nid: "SDO response", 0x700 + nid: "heartbeat"}
+
+    def default(index, sub):
+        if value is not None:
+            return value(index, sub)
+        if index not in od:
+            return None
+        obj = od[index]
+        try:
+            var = obj if sub == 0 and not hasattr(obj, "subindices") else obj[sub]
+        except (KeyError, TypeError):
+            return None
+        try:
+            return int(var.default)
+        except (TypeError, ValueError):
+            return None
+    for what, index, sub in (("SDO request", 0x1200, 1), ("SDO response", 0x1200, 2), ("EMCY", 0x1014, 0)):
+        v = default(index, sub)
+        if v is not None and not v & 0x80000000:
+            out[v & 0x7FF] = what
+    for base, kind in ((0x1400, "RPDO"), (0x1800, "TPDO")):
+        for index in range(base, base + 0x200):
+            v = default(index, 1)
+            if v is not None:
+                out[v & 0x7FF] = f"{kind}{index - base + 1}"
+    return out
 
 
 def device_profile(device_type: int) -> int:
