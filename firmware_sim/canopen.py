@@ -32,6 +32,7 @@ from collections import Counter
 import canopen
 
 from dbc.canopen import DEFAULT_NODE_IDS, eds_path, outputs_of_signals
+from dbc.canopen.device import EMCY_KEPT
 from dbc.canopen import profile as P
 from dbc.errors import BusError, ParameterError
 from dbc.face import wrap
@@ -119,6 +120,7 @@ class CanopenIO(ControllerIO):
         self.co.sync.cob_id = self.settings.sync_cob_id
         self.ready = False
         self.lost: Counter = Counter()         #: device -> times it was found lost
+        self.emcy_dropped: Counter = Counter()  #: device -> EMCYs received and no longer in its log
         self.boot_report: dict = {}
         self._answers = 0
         self._cond = threading.Condition()
@@ -337,6 +339,10 @@ class CanopenIO(ControllerIO):
             return
         now = time.monotonic()
         for name, node in self.nodes.items():
+            log_ = node.emcy.log                   # the library keeps every EMCY: the last EMCY_KEPT, counted
+            if len(log_) > 2 * EMCY_KEPT:
+                self.emcy_dropped[name] += len(log_) - EMCY_KEPT
+                del log_[:-EMCY_KEPT]
             ts, state = self._heard[name]
             late = now - ts > HEARTBEAT_TIMEOUT
             # a heartbeat sent before the device took the start command may come after it
@@ -350,7 +356,9 @@ class CanopenIO(ControllerIO):
 
     def report(self) -> dict:
         return {"profile": "canopen", "devices": self.boot_report, "lost": dict(self.lost),
-                "emcy": {name: [f"0x{e.code:04X}" for e in node.emcy.log] for name, node in self.nodes.items()},
+                "emcy": {name: [f"0x{e.code:04X}" for e in node.emcy.log[-EMCY_KEPT:]]
+                         for name, node in self.nodes.items()},
+                "emcy_count": {name: self.emcy_dropped[name] + len(node.emcy.log) for name, node in self.nodes.items()},
                 "errors": dict(self.co.errors)}
 
 

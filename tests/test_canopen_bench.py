@@ -108,3 +108,33 @@ def test_the_contract_view_answers_the_lockstep_counter_and_ignores_canopen_serv
     assert name == "PlantKinematics" and values["Seq"] == 42 and values["EndRetracted"] == 1
     for cob, data in ((0x200, b"\x01"), (0x202, b"\x01"), (0x701, b"\x05"), (0x581, bytes(8)), (0x181, b"\x00")):
         assert v.feed(can.Message(arbitration_id=cob, data=data, is_extended_id=False)) == []
+
+
+def test_a_recorded_lockstep_bench_decodes_with_the_shipped_lockstep_dbc(bus_cfg, tmp_path, capsys):
+    """F5: every encoder TPDO1 of a lockstep recording has 8 bytes (the SYNC echo): cantools said
+    "Wrong data size" for each with the realtime DBC.  Also F8 (the profile from the scenario
+    file, the report's header naming it, the air line) and F4 (the EMCY count in the report)."""
+    import subprocess
+    import sys
+    from dbc.canopen.export import DBC_PATH, LOCKSTEP_DBC_PATH
+    log = tmp_path / "run.log"
+    scen = tmp_path / "co.toml"
+    scen.write_text('[bench]\nprofile = "canopen"\ncycles = 1\n')
+    assert main(["bench", "--scenario", str(scen), "--log", str(log), "--channel", bus_cfg.channel,
+                 "--port", str(bus_cfg.port)]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("bench: canopen profile, lockstep clock")
+    assert "\nair: " in out and " NL from the supply" in out
+    assert "canopen: EMCY 0 frames, 0 errors" in out
+    text = log.read_text()
+    n = sum(1 for line in text.splitlines() if " 181#" in line)
+    assert n > 1000
+    run = [sys.executable, "-m", "cantools", "decode", "--single-line"]
+    dec = subprocess.run(run + [LOCKSTEP_DBC_PATH], input=text, capture_output=True, text=True, timeout=60)
+    assert dec.returncode == 0, dec.stderr
+    assert "Wrong data size" not in dec.stdout
+    enc = [line for line in dec.stdout.splitlines() if "encoder_TxPDO1_node1(" in line]
+    assert len(enc) == n and "SYNC_counter_answered: " in enc[-1] and " mm" in enc[-1]
+    assert sum("pressures_TxPDO2_node3(" in line for line in dec.stdout.splitlines()) > 10
+    rt = subprocess.run(run + [DBC_PATH], input=text, capture_output=True, text=True, timeout=60)
+    assert rt.stdout.count("Wrong data size") == n               # why the lockstep map is its own file

@@ -359,3 +359,32 @@ def test_cia_301_pdo_rules_mapping_and_cob_id_only_while_the_pdo_is_not_valid():
     assert answer(wire, 1) == ("ok", 0)
     net.feed(frame(0x80, []), 0.002)
     assert [len(x) for x in wire.of(0x185)] == [4]
+
+
+def test_sync_jitter_of_a_loaded_host_is_no_sync_loss_and_the_emcy_log_is_bounded(model_4_2):
+    """F4: with 0x1006 at the scan period, a SYNC 1.5 periods late sent EMCY 0x8100 and 0x0000 at
+    the next: 757 pairs a device in one realtime bench; and the plant kept every EMCY."""
+    import random
+    from dbc.canopen.device import EMCY_KEPT
+    d, net, wire = device(own_sync=True)
+    d.boot(0.0)
+    sdo_write(net, 1, 0x1006, 0, 1000)               # the master's: the 1 ms scan period
+    net.feed(frame(0, [0x01, 1]), 0.0)
+    rng = random.Random(7)
+    t = 0.0
+    for _ in range(2000):                            # SYNCs 0.2 .. 20 ms apart, ticked every 0.5 ms
+        gap = rng.choice([0.0002, 0.001, 0.001, 0.001, 0.0025, 0.004, 0.008, 0.020])
+        end = t + gap
+        while t < end:
+            t += 0.0005
+            d.tick(t)
+        net.feed(frame(0x80, []), t)
+    assert wire.of(0x81) == [] and d.stats["emcy"] == 0
+    d.tick(t + 0.2)                                  # a SYNC really lost: once
+    d.tick(t + 0.3)
+    assert [struct.unpack_from("<H", x)[0] for x in wire.of(0x81)] == [0x8100]
+    p, wire = plant(model_4_2)
+    for _ in range(500):                             # EMCYs by the hundred: counted, the last EMCY_KEPT kept
+        p.net.feed(frame(0x202, [0x00]), 0.0)
+    rep = p.report()["devices"]["valves"]
+    assert rep["emcy_count"] == 500 and len(rep["emcy"]) == EMCY_KEPT and len(wire.of(0x82)) == 500

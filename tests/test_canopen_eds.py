@@ -68,6 +68,17 @@ def test_the_pdo_dbc_in_the_repository_is_what_the_eds_files_give():
         assert f.read() == pdo_database(), "regenerate it: python -m dbc.canopen.export " + DBC_PATH
 
 
+def test_the_lockstep_pdo_dbc_in_the_repository_is_what_the_eds_files_give_with_the_sync_echo():
+    from dbc.canopen.export import LOCKSTEP_DBC_PATH
+    with open(LOCKSTEP_DBC_PATH, encoding="utf-8") as f:
+        text = f.read()
+    assert text == pdo_database(lockstep=True), \
+        "regenerate it: python -m dbc.canopen.export --lockstep " + LOCKSTEP_DBC_PATH
+    import cantools
+    db = cantools.database.load_string(text, strict=True)
+    assert db.get_message_by_frame_id(0x181).length == 8          # the echo 0x2002 as the 8th byte
+
+
 def test_cantools_decode_reads_a_canopen_log_with_the_pdo_dbc():
     log = ("(0.001000) vcan0 181#A0860100640004\n"          # 100000 steps of 10 um: 1000 mm
            "(0.001100) vcan0 202#01\n"

@@ -298,7 +298,8 @@ def load_scenario(path: str, base: Scenario | None = None) -> Scenario:
     retract (mm), bitrate, input_timeout_ms), [params] (user units), [bus], [faults]
     (drop, delay_ms, corrupt, freeze_counter_at_s, kill_plant_at_s, kill_controller_at_s, seed);
     [bench] also takes busy_wait (true/false), poll_spin_us, program (a switching program:
-    extend and retract are then its coordinates) and latency_ms (lockstep)."""
+    extend and retract are then its coordinates), latency_ms (lockstep) and profile ("dbc" or
+    "canopen", as --profile; the command line's wins)."""
     from tools.commands.common import load_toml
     doc = load_toml(path, "--scenario")
     unknown = set(doc) - {"bench", "params", "bus", "faults"}
@@ -311,7 +312,7 @@ def load_scenario(path: str, base: Scenario | None = None) -> Scenario:
     b = doc.get("bench", {})
     keys = {"clock", "scan_period_ms", "cycles", "dwell_ms", "timeout_s", "extend", "retract", "bitrate",
             "input_timeout_ms", "watchdog_time_ms", "busy_wait", "poll_spin_us", "max_impact_m_s", "settle_s",
-            "program", "latency_ms"}
+            "program", "latency_ms", "profile"}
     if set(b) - keys:
         raise ParameterError(f"{path}: unknown [bench] key(s) {', '.join(sorted(set(b) - keys))}")
     ch = {}
@@ -324,6 +325,11 @@ def load_scenario(path: str, base: Scenario | None = None) -> Scenario:
             ch[name] = number(f"{path}: [bench] {k}", b[k]) * scale
     if "clock" in b:
         ch["clock"] = b["clock"]
+    if "profile" in b:
+        from tools.canopen_bench import PROFILES
+        if b["profile"] not in PROFILES:
+            raise ParameterError(f"{path}: [bench] profile must be one of {', '.join(PROFILES)}, got {b['profile']!r}")
+        ch["profile"] = b["profile"]
     for k in ("cycles", "bitrate"):
         if k in b:
             ch[k] = whole(f"{path}: [bench] {k}", b[k])

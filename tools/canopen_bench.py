@@ -76,7 +76,15 @@ def amend(rep: dict, sc, raw: list, nodes: dict | None = None) -> None:
         got = ((nodes or {}).get(node) or {}).get(key)
         if got is not None and node in rep.get("nodes", {}):
             rep["nodes"][node][key] = got
+    # the EMCYs on the wire (CiA 301's 0x080 + node id, 8 bytes; 0x0000 is a reset: the error gone)
+    codes: dict = {}
+    for f in on_wire:
+        if 0x081 <= f.arbitration_id <= 0x0FF and len(f.data) == 8:
+            code = f"0x{int.from_bytes(bytes(f.data[:2]), 'little'):04X}"
+            codes[code] = codes.get(code, 0) + 1
     w["canopen"] = {"frames": len(on_wire), "image_frames": len(raw) - len(on_wire),
+                    "emcy": {"frames": sum(codes.values()), "errors": sum(n for c, n in codes.items() if c != "0x0000"),
+                             "by_code": dict(sorted(codes.items()))},
                     "bus_load_percent": 100.0 * bits / dur / sc.bitrate if dur else 0.0,
                     "cyclic_bus_load_percent": 100.0 * canopen_bus_load(sc.period, sc.bitrate, sc.cylinder.valve,
                                                                            sync_counter=sc.clock == "lockstep")["total"]}

@@ -627,6 +627,7 @@ class Device:
             if not cob & 0x80000000:
                 self.network.send_message(cob & 0x7FF, struct.pack("<HB5s", 0, 0, b""))
             self.emcy_sent.append((0, 0))
+            self.stats["emcy_reset"] += 1
 
 
 def check_defaults(od, node_id: int, defaults: dict, device: str, eds: str = "") -> None:

@@ -6,10 +6,13 @@ EDS files, exported by the ``canopen`` library through canmatrix (its ``db_expor
 canopen 2.4 hands canmatrix 1.3 a signal without limits when the object has none in its EDS,
 which canmatrix's DBC writer cannot compare; the type's own range is given instead.
 
-    python -m dbc.canopen.export OUT.dbc [--node-id DEVICE=ID ...] [--valve 2/2]
+    python -m dbc.canopen.export OUT.dbc [--node-id DEVICE=ID ...] [--valve 2/2] [--lockstep]
 
-``dbc/canopen/pneumohil_canopen.dbc`` is this file for the default node ids and the 4/2 valve
-(tests/test_canopen_eds.py checks that it is what the EDS files give).
+``dbc/canopen/pneumohil_canopen.dbc`` is this file for the default node ids and the 4/2 valve on
+the realtime clock, ``dbc/canopen/pneumohil_canopen_lockstep.dbc`` with ``--lockstep`` (the
+bench's default clock: the encoder's TPDO1 then carries the SYNC echo 0x2002 as an 8th byte, and
+cantools refuses a frame of another length than its DBC's, so the two maps are two files);
+tests/test_canopen_eds.py checks that both are what the EDS files give.
 """
 from __future__ import annotations
 
@@ -18,11 +21,14 @@ import os
 import sys
 import tempfile
 
-from .profile import AIR, DEFAULT_NODE_IDS, DEVICES, ENCODER, OUTPUTS, PRESSURE, VALVES, eds_path, fitted_outputs
+from .profile import (AIR, DEFAULT_NODE_IDS, DEVICES, ENCODER, OUTPUTS, PRESSURE, SYNC_ECHO, VALVES, eds_path,
+                      fitted_outputs)
 
-__all__ = ["pdo_database", "DBC_PATH", "main"]
+__all__ = ["pdo_database", "DBC_PATH", "LOCKSTEP_DBC_PATH", "main"]
 
 DBC_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "pneumohil_canopen.dbc")
+#: the lockstep map (the bench's default clock): the encoder's TPDO1 with the SYNC echo
+LOCKSTEP_DBC_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "pneumohil_canopen_lockstep.dbc")
 #: the pressure inputs' TPDO1 goes out on every 10th SYNC (firmware_sim.canopen.PRESSURE_EVERY)
 _PRESSURE_EVERY = 10
 
@@ -58,8 +64,9 @@ def _typed_limits(pdo_map, scales: dict) -> None:
         od.max = hi if od.max is None else od.max
 
 
-def pdo_database(node_ids: dict | None = None, valve_type: int = 0) -> str:
-    """The DBC text of every PDO the profile's devices send or receive."""
+def pdo_database(node_ids: dict | None = None, valve_type: int = 0, lockstep: bool = False) -> str:
+    """The DBC text of every PDO the profile's devices send or receive (``lockstep``: as the
+    controller maps them on the lockstep clock, the encoder's TPDO1 with the SYNC echo)."""
     import canopen
     import canmatrix
     from canmatrix import formats
@@ -79,6 +86,8 @@ def pdo_database(node_ids: dict | None = None, valve_type: int = 0) -> str:
                 r.add_variable(OUTPUTS.index, sub)
         if name == PRESSURE:
             node.tpdo[1].trans_type = _PRESSURE_EVERY
+        if name == ENCODER and lockstep:
+            node.tpdo[1].add_variable(SYNC_ECHO.index)     # as firmware_sim.canopen maps it
         for maps in (node.tpdo, node.rpdo):
             for m in maps.map.values():
                 _typed_limits(m, scales.get(name, {}))
@@ -107,9 +116,11 @@ def main(argv=None) -> int:
     p.add_argument("out", help="the DBC file to write")
     p.add_argument("--node-id", action="append", default=[], metavar="DEVICE=ID")
     p.add_argument("--valve", default="4/2", choices=tuple(VALVE_TYPES))
+    p.add_argument("--lockstep", action="store_true",
+                   help="the lockstep map (the bench's default clock): the encoder's TPDO1 with the SYNC echo 0x2002")
     args = p.parse_args(argv)
     try:
-        text = pdo_database(parse_node_ids(args.node_id), valve_code(args.valve))
+        text = pdo_database(parse_node_ids(args.node_id), valve_code(args.valve), lockstep=args.lockstep)
     except PneumohilError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -226,7 +226,7 @@ def _record_line(rec: dict | None) -> str:
 
 
 def print_report(rep: dict) -> None:
-    print(f"bench: {rep['clock']} clock, scan {rep['scan_period_ms']:g} ms, {rep['cycles']} cycle(s): "
+    print(f"bench: {rep.get('profile', 'dbc')} profile, {rep['clock']} clock, scan {rep['scan_period_ms']:g} ms, {rep['cycles']} cycle(s): "
           f"{rep['outcome']} - {rep['explanation']}")
     if rep.get("coordinates"):
         print(f"coordinates: {rep['coordinates']}")
@@ -277,6 +277,9 @@ def print_report(rep: dict) -> None:
         print(f"canopen: {co['frames']} frames on the wire, bus load {co['bus_load_percent']:.1f} % without the "
               f"controller's {co['image_frames']} image frames (its cyclic frames at this SYNC: "
               f"{co['cyclic_bus_load_percent']:.1f} %, the rest configuration, heartbeats, EMCY); the line above reads them as the contract's frames")
+        em = co.get("emcy") or {}
+        print(f"canopen: EMCY {em.get('frames', 0)} frames, {em.get('errors', 0)} errors"
+              + (" (" + ", ".join(f"{n} x {c}" for c, n in em["by_code"].items()) + ")" if em.get("by_code") else ""))
     ff = rep.get("foreign_frames") or {}
     if ff.get("count"):
         print(f"foreign frames: {ff['count']} (" + ", ".join(f"{n} {k}" for k, n in sorted(ff["by_kind"].items()))
