@@ -185,11 +185,20 @@ def test_the_controller_learns_over_canopen_as_over_the_dbc_profile(bus_cfg, tmp
     with plant_devices(bus_cfg):
         node = controller(bus_cfg, learn=LearnConfig(), stroke_ends=(0.010, 0.390), learned_dir=str(tmp_path))
         with node:
-            node.engine.start_stroke(Direction.EXTEND)
-            node.engine.run(max_scans=2500)
+            for n, d in enumerate((Direction.EXTEND, Direction.RETRACT, Direction.EXTEND), 1):
+                assert node.engine.start_stroke(d)
+                node.engine.run(max_scans=2500 * n)       # (the scans since the start)
         rep = node.report()
-    assert rep["fault"] == "NONE" and rep["strokes_done"] == 1, rep
+    assert rep["fault"] == "NONE" and rep["strokes_done"] == 3, rep
     hist = rep["learning"]["history"]
-    assert len(hist) == 1 and hist[0]["direction"] == "extend"
-    assert 0.0 < hist[0]["arrival_m_s"] < 1.0                     # measured from the encoder's samples
+    print([(h["direction"], h["correction_mm"], h["arrival_m_s"], h["next_correction_mm"]) for h in hist])
+    assert [h["direction"] for h in hist] == ["extend", "retract", "extend"]
+    assert all(0.0 < h["arrival_m_s"] < 1.0 for h in hist)        # measured from the encoder's samples
+    # something is learned: the second extend brakes where the first one's arrival moved it, and
+    # the move is towards the target (a faster arrival than aimed at: braking earlier, and back)
+    first, again = hist[0], hist[2]
+    assert first["next_correction_mm"] != first["correction_mm"]
+    assert again["correction_mm"] == pytest.approx(first["next_correction_mm"], abs=1e-9)
+    target = LearnConfig().target
+    assert abs(again["arrival_m_s"] - target) < abs(first["arrival_m_s"] - target)
     assert rep["learning"]["record"]["stored"]
