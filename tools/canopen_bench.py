@@ -66,6 +66,7 @@ def amend(rep: dict, sc, raw: list, nodes: dict | None = None) -> None:
     this SYNC period (dbc.canopen.busload)."""
     import dbc
     from dbc.canopen.busload import canopen_bus_load
+    from dbc.canopen.profile import EMCY_COB_IDS
     image = dbc.message("ValveCommand").frame_id
     w = rep["wire"]
     dur = w["duration_simulated_s"] if w["duration_simulated_s"] is not None else w["duration_wall_s"]
@@ -79,7 +80,7 @@ def amend(rep: dict, sc, raw: list, nodes: dict | None = None) -> None:
     # the EMCYs on the wire (CiA 301's 0x080 + node id, 8 bytes; 0x0000 is a reset: the error gone)
     codes: dict = {}
     for f in on_wire:
-        if 0x081 <= f.arbitration_id <= 0x0FF and len(f.data) == 8:
+        if f.arbitration_id in EMCY_COB_IDS and len(f.data) == 8:
             code = f"0x{int.from_bytes(bytes(f.data[:2]), 'little'):04X}"
             codes[code] = codes.get(code, 0) + 1
     w["canopen"] = {"frames": len(on_wire), "image_frames": len(raw) - len(on_wire),

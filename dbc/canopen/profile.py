@@ -33,7 +33,7 @@ __all__ = ["EDS_DIR", "DEVICES", "DeviceSpec", "eds_path", "DEFAULT_NODE_IDS", "
            "IMPACT", "OUTPUTS", "TOPOLOGY", "FITTED", "PRESSURES", "TEMPERATURES", "PRESSURE_STEP", "AIR", "AIR_STEP",
            "AREA_RETRACTED",
            "AREA_EXTENDED", "parse_node_ids", "parse_eds_defaults", "HEARTBEAT", "COMM_CYCLE", "ENCODER", "VALVES",
-           "PRESSURE", "SYNC_COB_ID", "RESTRICTED_COB_IDS", "restricted_cob_id", "device_cob_ids", "device_profile", "IMPACT_COUNT_MOD", "output_bytes", "with_output_byte"]
+           "PRESSURE", "SYNC_COB_ID", "RESTRICTED_COB_IDS", "restricted_cob_id", "EMCY_COB_IDS", "device_cob_ids", "device_profile", "IMPACT_COUNT_MOD", "output_bytes", "with_output_byte"]
 
 EDS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "eds")
 
@@ -155,6 +155,10 @@ SYNC_COB_ID = 0x080
 #: predefined SDO and NMT error control ids and the ranges kept for them and for LSS
 RESTRICTED_COB_IDS = ((0x000, 0x000), (0x001, 0x07F), (0x101, 0x180), (0x581, 0x5FF), (0x601, 0x67F),
                       (0x6E0, 0x6FF), (0x701, 0x77F), (0x780, 0x7FF))
+
+
+#: CiA 301's default EMCY COB-IDs (0x080 + node id 1..127)
+EMCY_COB_IDS = range(0x081, 0x100)
 
 
 def restricted_cob_id(cob: int) -> bool:
