@@ -2,6 +2,7 @@
 opens (no bus, no model)."""
 import pytest
 
+from conftest import bus_args
 from tools.cli import main
 
 
@@ -48,8 +49,9 @@ from tools.cli import main
     (["firmware", "--profile", "canopen", "--eds", "encoder"], "DEVICE=FILE"),
     (["bench", "--profile", "canopen", "--learn"], "--learn"),
 ])
-def test_bad_canopen_option_is_refused_by_name_with_status_2(argv, says, capsys, tmp_path):
-    assert main(argv + ["--duration", "0.1"] if argv[0] != "bench" else argv) == 2
+def test_bad_canopen_option_is_refused_by_name_with_status_2(argv, says, capsys, tmp_path, bus_cfg):
+    # (a private bus: a value wrongly accepted runs the node for 0.1 s, not on the default group)
+    assert main(argv + ["--duration", "0.1"] + bus_args(bus_cfg) if argv[0] != "bench" else argv) == 2
     assert says in capsys.readouterr().err
 
 

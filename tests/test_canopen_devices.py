@@ -230,11 +230,13 @@ _fuzzed = {}
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.lists(st.tuples(_ids, st.binary(max_size=8)), max_size=20))
+@given(st.lists(st.tuples(_ids, st.binary(max_size=8))
+                | st.tuples(st.sampled_from([0x601, 0x602, 0x603]), st.binary(min_size=8, max_size=8)), max_size=20))
 def test_fuzzed_frames_never_crash_a_node(model_4_2, frames):
     if "plant" not in _fuzzed:
         _fuzzed["plant"] = plant(model_4_2)[0]
     p = _fuzzed["plant"]
+    p.net.bus.sent.clear()
     p.net.feed(frame(0, [0x81, 0]), 0.0)         # every example from a reset node, then started
     p.net.feed(frame(0, [0x01, 0]), 0.0)
     for cob, data in frames:
@@ -242,8 +244,10 @@ def test_fuzzed_frames_never_crash_a_node(model_4_2, frames):
     # every frame handled, none by the safety net, and none by the library's SDO server's (an
     # exception it caught is answered with the general error 0x08000000)
     assert p.net.counts["refused"] == 0, p.net.reasons
-    assert sum(d.stats["sdo_general_error"] for d in p.devices.values()) == 0, p.net.reasons
     wire = p.net.bus
+    general = [(c, d.hex()) for c, d in wire.sent if 0x581 <= c <= 0x5FF and d[:1] == b"\x80" and d[4:8] == bytes.fromhex("00000008")]
+    assert not general, general                  # (seen on the wire: the library's server answers so)
+    assert sum(d.stats["sdo_general_error"] for d in p.devices.values()) == 0, p.net.reasons
     p.net.feed(frame(0, [0x80, 0]), 0.0)         # and each node still works: pre-operational, SDO answered
     for name, d in p.devices.items():
         assert d.state == NmtState.PRE_OPERATIONAL
