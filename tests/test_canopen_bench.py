@@ -32,8 +32,6 @@ def test_lockstep_bench_over_canopen_equals_the_dbc_profile_to_a_tenth_of_a_mm_p
         assert b["max_impact_m_s"] == pytest.approx(a["max_impact_m_s"], abs=1e-4)
         assert b["stroke_time_s"] == pytest.approx(a["stroke_time_s"], abs=2e-3)
     # the air bill from the pressure inputs' TPDO2 (the air totals), as the DBC plant's PlantAir
-    got = [(s["air_supply_kg"], s["air_supply_nl"]) for s in co["strokes"]]
-    print("air, DBC:", [(s["air_supply_kg"], s["air_supply_nl"]) for s in dbc_rep["strokes"]], "CANopen:", got)
     for a, b in zip(dbc_rep["strokes"], co["strokes"]):
         assert b["air_supply_kg"] == pytest.approx(a["air_supply_kg"], abs=2.01e-7)
     assert co["air"]["air_supply_nl"] == pytest.approx(dbc_rep["air"]["air_supply_nl"], abs=2e-3)

@@ -12,7 +12,7 @@ import pytest
 
 from dbc.errors import ParameterError
 from plant import CylinderParams
-from plant.layout import V, X
+from plant.layout import NSTATE, V, X
 from plant.params import PARAM_FIELDS
 from plant.presets import preset, user_values
 
@@ -678,7 +678,7 @@ def test_an_fmu_output_that_is_not_finite_is_an_fmu_error():
     import plant.fmu as F
     p = F.FmuPlant.__new__(F.FmuPlant)
     p.path, p.t, p.params = "nan.fmu", 0.25, CylinderParams()
-    p.y = np.zeros(10)
+    p.y = np.zeros(NSTATE)
 
     class E:
         name, scale, offset = "x", 1.0, 0.0

@@ -54,7 +54,8 @@ HELD_TRAVEL = 0.1e-3
 CYCLE_TIME_FACTOR = 1.15
 #: how far from its coordinate the compensating controller switches at most [m]: the kinematics
 #: frame's 10-um position step, the whole-microsecond edge and the acceleration estimate's error
-#: (tests/test_ports.py holds every switching of a program within it at 1 ms scans)
+#: (tests/test_program_compensation.py holds every switching of three templates within 20 um at
+#: 1 ms scans, at the latencies and offsets it samples: a measurement, not a bound)
 COMPENSATION_RESIDUAL = 25e-6
 
 
