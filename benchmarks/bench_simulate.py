@@ -139,6 +139,111 @@ def distinct_cylinders(quick: bool) -> None:
                   f"the compiled rhs, {r / rate_np:7.1f}x against the numpy API")
 
 
+def near_cliff(quick: bool) -> None:
+    """Distinct cylinders braking near the cliff to the end (issue 20's strokes: where tables
+    live): each cylinder's own cliff found first, then each braking a few millimetres late of it
+    with the braking end at the stroke's end; the kernels against a loop of solve_ivp (LSODA,
+    events) at matched accuracy, measured side by side in this run."""
+    from _floor import rk4_step_us
+
+    from tools import cliff
+    floor0 = rk4_step_us()
+    rng = np.random.default_rng(2)
+    n = 400 if quick else 2000
+    n_ivp = 12 if quick else 100
+    half = n // 2
+    cyl = [CylinderParams(L=float(L), m=float(m), pm=float(pm))
+           for L, m, pm in zip(rng.uniform(0.3, 0.5, n), rng.uniform(250, 350, n), rng.uniform(0.4e6, 0.7e6, n))]
+    dirs = (("extend", slice(0, half)), ("retract", slice(half, n)))
+
+    def search(P, X1, X2, d, Y0, opts, k):
+        return simulate_strokes(P, X1, X2, d, solver=Solver("dopri5", rtol=1e-9),
+                                options=opts.but(turn_back=0.0, impacts_only=False), y0=Y0)
+
+    x1, x2, t_cliff = np.empty(n), np.empty(n), time.perf_counter()
+    late = rng.uniform(0.05e-3, 3e-3, n)     # late of the cliff (less braking): the piston arrives
+    for direction, sl in dirs:
+        d = cliff.Braking(cyl[sl], direction)
+        c = cliff.search(d, cliff.Strokes(search), target_velocity=0.03, resolution=1e-5, target=False)
+        x1[sl] = d.x1(c.u_crit - late[sl])
+        x2[sl] = d.far
+    t_cliff = time.perf_counter() - t_cliff
+    # the accuracy sample: the first n_ivp / 2 strokes of each direction
+    sub = [i for _, sl in dirs for i in range(sl.start, sl.start + n_ivp // 2)]
+
+    def ref(i, **kw):
+        return reference_stroke(cyl[i], x1[i], x2[i], "extend" if i < half else "retract", **kw)["final_velocity"]
+
+    tight = np.array([ref(i, rtol=1e-11) for i in sub])
+    ok = np.isfinite(tight)
+
+    def err(v, mask):
+        """(the largest, the second largest) absolute error of the final velocity [m/s] over the
+        sample's strokes in ``mask``"""
+        a = np.sort(np.abs(np.asarray(v)[mask] - tight[mask]))
+        return float(a[-1]), float(a[-2])
+
+    def run(kw):
+        out = np.empty(n)
+        steps = 0.0
+        t = 0.0
+        for direction, sl in dirs:
+            simulate_strokes(cyl[sl][:4], x1[sl][:4], x2[sl][:4], direction, **kw)     # compiled (or loaded) first
+            b, dt = timed(simulate_strokes, cyl[sl], x1[sl], x2[sl], direction, **kw)
+            out[sl] = b.final_velocity
+            steps += float(np.sum(b.metrics[:, M_STEPS]))
+            t += dt
+        return n / t, out, steps / n
+
+    rows = {}
+    for name, kw in [(f"RK4 h={h:.1e}", dict(solver=Solver(h=h))) for h in (1e-4, 2.5e-4, 1e-3)] + \
+                    [(f"dopri5 rtol={r:.0e}", dict(solver=Solver("dopri5", rtol=r))) for r in (1e-6, 1e-7, 1e-8, 1e-9)]:
+        rows[name] = run(kw)
+    ivp = {}
+    for rtol in (1e-5, 1e-6, 1e-7):
+        v, each = [], []
+        for i in sub:
+            t0 = time.perf_counter()
+            try:
+                v.append(ref(i, rtol=rtol, method="LSODA"))
+            except ValueError:          # its event location needs a sign change its interpolant lacks
+                v.append(np.nan)
+            each.append(time.perf_counter() - t0)
+        ivp[rtol] = (len(sub) / sum(each), 1.0 / float(np.median(each)), np.array(v))
+    floor1 = rk4_step_us()
+    print(f"near the cliff: {n} distinct cylinders (L 300..500 mm, m 250..350 kg, pm 0.4..0.7 MPa), half extending, "
+          f"half retracting, each braking 0.05..3 mm late of its own cliff (found in {t_cliff:.1f} s) to the end of "
+          f"the stroke; error: the largest (second largest) absolute error of the final velocity against solve_ivp "
+          f"rtol=1e-11 on {int(ok.sum())} of them (on those the loop got through, for the ratios); machine floor "
+          f"{floor0:.3f} us per RK4 step on one thread before, {floor1:.3f} after")
+    for name, (rate, v, steps) in rows.items():
+        e1, e2 = err(v[sub], ok)
+        lost = int(np.sum(~np.isfinite(v)))
+        print(f"  {name:<18}: {rate:9.1f} strokes/s, error {e1:.1e} ({e2:.1e}) m/s, {steps:6.0f} steps a stroke"
+              + (f", {lost} not arrived" if lost else ""))
+    for rtol, (rate, med, v) in ivp.items():
+        good = ok & np.isfinite(v)
+        e1, e2 = err(v, good)
+        failed = len(sub) - int(good.sum())
+        print(f"  solve_ivp LSODA rtol={rtol:.0e} with events (compiled rhs): {rate:6.1f} strokes/s over the loop, "
+              f"{med:6.1f} at its median stroke, error {e1:.1e} ({e2:.1e}) m/s"
+              + (f"; raised on {failed} of {len(sub)} strokes (not in its error)" if failed else ""))
+    print("ratio at matched accuracy (the fastest kernel setting whose largest error, on the strokes the loop got "
+          "through, is at most the loop's; goal >= 100x), against the loop's rate and against its median stroke:")
+    for rtol, (rate, med, v) in ivp.items():
+        good = ok & np.isfinite(v)
+        e = err(v, good)[0]
+        for kind in ("RK4", "dopri5"):
+            cand = [(r, nm, err(kv[sub], good)[0]) for nm, (r, kv, _) in rows.items()
+                    if nm.startswith(kind) and err(kv[sub], good)[0] <= e]
+            if not cand:
+                print(f"  LSODA rtol={rtol:.0e} (error {e:.1e}): no {kind} setting above is that accurate")
+                continue
+            r, nm, ee = max(cand)
+            print(f"  LSODA rtol={rtol:.0e} (error {e:.1e}) vs {nm} (error {ee:.1e}): {r / rate:7.1f}x the loop, "
+                  f"{r / med:7.1f}x its median stroke")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="smaller sizes (a smoke run)")
@@ -146,6 +251,8 @@ def main() -> None:
                     help="only distinct-cylinder throughput: fixed and adaptive kernels against solve_ivp (LSODA)")
     ap.add_argument("--effects-only", action="store_true",
                     help="only the throughput with every real-hardware effect on beside the paper model")
+    ap.add_argument("--near-cliff", action="store_true",
+                    help="only distinct cylinders braking near their cliff to the end against solve_ivp (LSODA)")
     args = ap.parse_args()
     p = CylinderParams()
     rng = np.random.default_rng(0)
@@ -155,6 +262,9 @@ def main() -> None:
     x2 = rng.uniform(0.375, 0.39, n_batch)
     if args.distinct_only:
         distinct_cylinders(args.quick)
+        return
+    if args.near_cliff:
+        near_cliff(args.quick)
         return
     effects(p, x1, x2)
     if args.effects_only:
@@ -223,6 +333,7 @@ def main() -> None:
         print(f"surface {n}x{n} (x1, x2 in 200..390 mm, {int(g.feasible.sum())} feasible strokes), "
               f"h={h:.1e} s: {dt:6.2f} s wall (goal < 10 s); max |dv| vs h=1e-4: {dv:.1e} m/s")
     distinct_cylinders(args.quick)
+    near_cliff(args.quick)
 
 
 if __name__ == "__main__":

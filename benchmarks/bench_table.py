@@ -2,7 +2,7 @@
 
 Run:  python benchmarks/bench_table.py [--quick] [--from-rest]
       python benchmarks/bench_table.py --guarantee default|wide|coarse|heavy [--max-impact M/S] [--mc N]
-                                       [--compensate] [--kernel rk4|dopri5]
+                                       [--compensate] [--braking-end MM] [--kernel rk4|dopri5]
       python benchmarks/bench_table.py --robust [--grid default|wide|small] [--kernel dopri5|rk4]
 
 The default grid of ``pneumohil table generate`` (tools.commands.table.DEFAULT_GRID): stroke
@@ -132,14 +132,15 @@ def monte_carlo(table, n: int, seed: int = 7):
 
 
 def guarantee(grid: str, max_impact: float, mc: int, max_points: int, compensate: bool = False,
-              kernel: str = "rk4") -> None:
+              kernel: str = "rk4", braking_end: float = 0.0) -> None:
     """Make the table of a grid with its guarantee, then print the falsification per cell and a
     Monte Carlo of ``mc`` cylinders run as the bench runs them, with the floor and wall times."""
     from _floor import rk4_step_us
     from dbc.errors import PromiseError
     generate_table(GridSpec((0.3,), (200.0,), (0.6e6,), method=kernel))   # compile the kernels first
     f0 = rk4_step_us()
-    spec = GridSpec(*GRIDS[grid], max_impact=max_impact, max_points=max_points, compensate=compensate, method=kernel)
+    spec = GridSpec(*GRIDS[grid], max_impact=max_impact, max_points=max_points, compensate=compensate, method=kernel,
+                    braking_end=braking_end).validate()
     t = time.perf_counter()
     try:
         res = generate_table(spec)
@@ -153,7 +154,8 @@ def guarantee(grid: str, max_impact: float, mc: int, max_points: int, compensate
     gu, pr = md["guarantee"], md["promise"]
     fz = res.falsification
     shape = tuple(len(a) for a in (res.table.stroke, res.table.mass, res.table.pressure))
-    print(f"{grid} grid {spec.shape}{' for the compensating controller' if compensate else ''}, kernel {kernel}, "
+    print(f"{grid} grid {spec.shape}{' for the compensating controller' if compensate else ''}"
+          f"{f', braking to {braking_end * 1e3:g} mm before the end' if braking_end else ''}, kernel {kernel}, "
           f"at --max-impact "
           f"{max_impact:g}: made in {dt:.1f} s ({res.strokes} strokes; "
           f"bound {dt - res.proof_seconds:.1f} s, proof + falsification {res.proof_seconds:.1f} s), floor "
@@ -190,6 +192,9 @@ def main() -> None:
     ap.add_argument("--max-points", type=int, default=1000, help="of --guarantee's refinement")
     ap.add_argument("--compensate", action="store_true",
                     help="of --guarantee: the table for the compensating controller, and its Monte Carlo with it")
+    ap.add_argument("--braking-end", type=float, default=0.0, metavar="MM",
+                    help="of --guarantee: the braking end this far before the end of the stroke (table generate "
+                         "--braking-end)")
     ap.add_argument("--quick", action="store_true", help="a 2 x 2 x 2 grid")
     ap.add_argument("--from-rest", action="store_true", help="strokes from rest instead of the default cycle")
     ap.add_argument("--robust", action="store_true", help="the grid with a 16-corner uncertainty set, in-process "
@@ -203,7 +208,7 @@ def main() -> None:
     args.kernel = args.kernel or "dopri5"
     if args.guarantee:
         guarantee(args.guarantee, args.max_impact, args.mc, args.max_points, args.compensate,
-                  args.kernel if args.kernel_given else "rk4")
+                  args.kernel if args.kernel_given else "rk4", args.braking_end * 1e-3)
         return
     if args.robust:
         robust(args.grid, args.kernel)

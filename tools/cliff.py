@@ -54,17 +54,22 @@ K = 15
 
 
 class Braking:
-    """Braking distance u <-> braking start x1 for one direction of many cylinders."""
+    """Braking distance u <-> braking start x1 for one direction of many cylinders, braking to
+    ``end_offset`` [m] before the end of the stroke (0: to the end; the braking end x2, where the
+    valve returns to driving: ``end``)."""
 
-    def __init__(self, params: list, direction: str):
+    def __init__(self, params: list, direction: str, end_offset: float = 0.0):
         self.params = list(params)
         self.direction = direction
         self.ext = direction == "extend"
+        self.end_offset = float(end_offset)
         self.far = np.array([p.x_end if self.ext else p.x_start for p in params], dtype=float)
         self.travel = np.array([p.x_end - p.x_start for p in params], dtype=float)
         self.sgn = -1.0 if self.ext else 1.0   # x1 = far + sgn * u
         self.lo = np.array([p.x_start for p in params], dtype=float)
         self.hi = np.array([p.x_end for p in params], dtype=float)
+        #: the braking end x2 [m]
+        self.end = self.far + self.sgn * self.end_offset
 
     def __len__(self) -> int:
         return len(self.params)
@@ -77,7 +82,7 @@ class Braking:
 
     def take(self, rows) -> "Braking":
         """The rows ``rows`` (indices) as a batch of their own."""
-        return Braking([self.params[i] for i in np.asarray(rows, dtype=int)], self.direction)
+        return Braking([self.params[i] for i in np.asarray(rows, dtype=int)], self.direction, self.end_offset)
 
 
 class Strokes:
@@ -103,7 +108,8 @@ class Strokes:
     def run(self, d: Braking, U, y0=None, hold=0.0, x2=None, latch=0.0,
             arrival_only=False, impacts_only=False) -> dict:
         """Strokes of braking distances U (n, k) for the n rows of d (start states y0 (n, NSTATE)
-        or None: from rest), braking to the end (or to ``x2`` (n,)).  -> dict of (n, k) arrays:
+        or None: from rest), braking to d's braking end (or to ``x2`` (n,)); a braking start
+        past the braking end brakes over nothing (x1 = x2).  -> dict of (n, k) arrays:
         ok (arrives without turning back), v (final velocity, nan where it does not arrive),
         impact (largest impact, inf where it does not arrive), vmax, y_end, air.
 
@@ -118,8 +124,9 @@ class Strokes:
         U = np.asarray(U, dtype=float)
         n, k = U.shape
         P = [p for p in d.params for _ in range(k)]
+        X2 = np.repeat(d.end if x2 is None else np.asarray(x2, dtype=float), k)
         X1 = np.clip(d.far[:, None] + d.sgn * U, d.lo[:, None], d.hi[:, None]).reshape(-1)
-        X2 = np.repeat(d.far if x2 is None else np.asarray(x2, dtype=float), k)
+        X1 = np.minimum(X1, X2) if d.ext else np.maximum(X1, X2)
         Y0 = None if y0 is None else np.repeat(np.asarray(y0, dtype=float), k, axis=0)
         if any(np.ndim(v) > 0 for v in (hold, latch, arrival_only, impacts_only)):
             def cols(v, dt):

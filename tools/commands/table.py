@@ -107,6 +107,10 @@ def _add_grid_options(g) -> None:
                    help="made for the compensating controller (firmware --compensate: timestamped edges "
                         "at the predicted crossing): its late window is 0.1 ms, not one scan plus the "
                         "latency; the controller takes it only with its compensation on")
+    g.add_argument("--braking-end", type=arg_number(0.0, 5.0, "mm"), default=0.0, metavar="MM",
+                   help="the braking end x2 this far before the end of the stroke (default 0: braking to the "
+                        "end): the valve drives again there and the driving chamber fills before the arrival, "
+                        "so the braking air does not push the piston back off its stop (docs/tables.md)")
     cyc = g.add_mutually_exclusive_group()
     cyc.add_argument("--dwell", type=arg_number(0.0, 60_000.0, "ms"), default=300.0, metavar="MS",
                      help="the operating cycle the table is made for: dwell between strokes [ms] "
@@ -251,7 +255,7 @@ def _generate_spec(args):
                     dwell=None if args.from_rest else args.dwell * 1e-3,
                     proof_points=args.proof_points, uncertainty=unc, method=args.kernel, rtol=args.rtol,
                     max_impact=args.max_impact, safety=args.safety, max_points=args.max_points, budget=args.budget,
-                    compensate=args.compensate)
+                    compensate=args.compensate, braking_end=args.braking_end * 1e-3)
     n = int(np.prod(spec.shape))
     if n > MAX_GRID_POINTS:
         raise ParameterError(f"the grid has {n} points (cylinders), more than {MAX_GRID_POINTS}: "
@@ -377,6 +381,9 @@ def _do_show(args) -> int:
              f"{late_window(md) * 1e3:g} ms late" if md.get("compensated") is True else
              f" and {float(md.get('latency', 0.2e-3)) * 1e3:g} ms latency: switching up to "
              f"{late_window(md) * 1e3:g} ms late"))
+    if isinstance(md.get("braking_end_before_end"), (int, float)):
+        print(f"  braking ends {float(md['braking_end_before_end']) * 1e3:g} mm before the end of the stroke "
+              "(x2; there the valve drives again)")
     if isinstance(md.get("promise"), dict):
         pr = md["promise"]
         print(f"  promise: on time <= {pr.get('v_on_time_max_m_s')} m/s, at the latest switching <= "

@@ -13,7 +13,7 @@ micrometre grid and its files), :mod:`.relation` (the generalised relation).  Ev
 incidental imports (``Braking``, ``TableError``, ``pack``, ...) are their own modules'.
 
 **What an entry is.**  For every grid point and both directions the braking start (braking to
-the end of the stroke) is found from the braking distance u (from the end the stroke runs to):
+the end of the stroke, or to ``GridSpec.braking_end`` before it) is found from the braking distance u (from the end the stroke runs to):
 
 * u_crit, the cliff of docs/model.md: the largest braking distance with which the piston still
   arrives without turning back (it stops short, turns back and hits hard beyond it);
@@ -72,7 +72,7 @@ from .image import IMAGE_RESOLUTION, load_image, read_image, table_rows, write_o
 from .proof import (CORRECTION_EXTRA, DEFICIT_RESOLUTION, FALSIFY_PER_CELL, ProofResult, _lower_cells,  # noqa: F401
                     falsify_table, prove_table)
 from .relation import FEATURES, fit_relation  # noqa: F401
-from .spec import COMPENSATED_WINDOW, GENERATOR, GridSpec, TableResult  # noqa: F401
+from .spec import BRAKING_END_MAX, COMPENSATED_WINDOW, GENERATOR, GridSpec, TableResult  # noqa: F401
 from plant import CylinderParams  # noqa: F401,E402  (tools.table.CylinderParams, as before the split)
 
 __all__ = ["GridSpec", "TableResult", "generate_table", "prove_table", "falsify_table", "ProofResult", "fit_relation",

@@ -10,7 +10,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from plant import CylinderParams
-from tools.cliff import Braking
 from tools.guarantee import DEPTHS, LATE_FACTOR, cell_bound, corners_and_midpoints, edge_midpoints, splits
 
 from .engine import RunnerStrokes
@@ -43,7 +42,7 @@ def _impacts_at_depths(st: RunnerStrokes, spec: GridSpec, memo: dict, keys: list
     out = np.zeros((len(rows) * nv, depths.shape[1]))
     for s in range(len(rows[0]["states"])):
         y0 = None if rows[0]["states"][s] is None else np.concatenate([r["states"][s] for r in rows])
-        res = st.run(Braking(P, direction), U, y0, hold, latch=spec.late_window, impacts_only=True)
+        res = st.run(spec.braking(P, direction), U, y0, hold, latch=spec.late_window, impacts_only=True)
         out = np.maximum(out, res["impact"])
     return out.reshape(len(rows), nv, -1).max(axis=1)
 

@@ -63,9 +63,9 @@ def _cliffs(st: RunnerStrokes, d: Braking, spec: GridSpec, y0, nv: int, memo: di
 
 def _cliff_keys(d: Braking, y0, spec: GridSpec) -> list:
     """What makes a row's cliff the same in another search: the cylinder, the direction, its
-    start state, the cliff's resolution."""
+    start state, the braking end, the cliff's resolution."""
     ys = [None] * len(d) if y0 is None else [row.tobytes() for row in np.asarray(y0, dtype=float)]
-    return [(d.direction, p, y, spec.resolution) for p, y in zip(d.params, ys)]
+    return [(d.direction, p, y, d.end_offset, spec.resolution) for p, y in zip(d.params, ys)]
 
 
 def _entries(st: RunnerStrokes, d: Braking, spec: GridSpec, states, nv=1, memo=None, full: bool = True, priors=None):
@@ -109,7 +109,7 @@ def _entries(st: RunnerStrokes, d: Braking, spec: GridSpec, states, nv=1, memo=N
 def _cycle_entries(st: RunnerStrokes, params, spec: GridSpec, nv=1, full: bool = True, priors=None):
     """Both directions' entries for the spec's operating cycle (``nv`` plants per cylinder,
     plant-major: one entry for all of them; ``full`` False: the cliffs only, :func:`_entries`)."""
-    ext, ret = Braking(params, "extend"), Braking(params, "retract")
+    ext, ret = spec.braking(params, "extend"), spec.braking(params, "retract")
     memo = {}
     _entries_ = functools.partial(_entries, full=full, priors=priors)
     if spec.dwell is None:

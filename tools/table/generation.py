@@ -12,7 +12,6 @@ import numpy as np
 
 from firmware_sim.table import FIG1_MAP, CoordinateTable, TableError
 from plant import CylinderParams, ParameterError
-from tools.cliff import Braking
 
 from .bound import _bound_grid, _guarantee_meta, _plain_grid, _refined_grid
 from .engine import StrokeRunner
@@ -86,9 +85,9 @@ def _table_of(grid, spec: GridSpec, base: CylinderParams, memo: dict, sequence: 
     shape = tuple(len(a) for a in axes)
     keys = _grid_keys(axes)
     params = [base.replace(L=L, m=m, pm=p, P=float(spec.load)) for L, m, p in keys]
-    ext, ret = Braking(params, "extend"), Braking(params, "retract")
+    ext, ret = spec.braking(params, "extend"), spec.braking(params, "retract")
     u_e, u_r = grid.u["extend"].reshape(-1), grid.u["retract"].reshape(-1)
-    entries = _on_the_image_grid(np.stack([ext.x1(u_e), ext.far, ret.x1(u_r), ret.far],
+    entries = _on_the_image_grid(np.stack([ext.x1(u_e), ext.end, ret.x1(u_r), ret.end],
                                           axis=1).reshape(shape + (4,)))
     fig = lambda d, f: np.array([memo[k][d][f] for k in keys])  # noqa: E731
     both = lambda f: np.stack([fig("extend", f), fig("retract", f)], axis=1).reshape(shape + (2,))  # noqa: E731
@@ -131,8 +130,8 @@ def _after_the_proof(out: TableResult, st, memo: dict, base: CylinderParams, fou
     axes = grid.axes
     shape = tuple(len(a) for a in axes)
     params = [base.replace(L=L, m=m, pm=p, P=float(spec.load)) for L, m, p in _grid_keys(axes)]
-    actual = {"extend": Braking(params, "extend").u(table.entries[..., 0].reshape(-1)).reshape(shape),
-              "retract": Braking(params, "retract").u(table.entries[..., 2].reshape(-1)).reshape(shape)}
+    actual = {"extend": spec.braking(params, "extend").u(table.entries[..., 0].reshape(-1)).reshape(shape),
+              "retract": spec.braking(params, "retract").u(table.entries[..., 2].reshape(-1)).reshape(shape)}
     bound = _bound_grid(st, spec, axes, memo, base, u_given=actual)
     grid.bounds = {d: bound[d][1] for d in bound}
     out.v_on_time, out.v_worst = proof.node_figures["v_on_time"], proof.node_figures["v_late"]
@@ -157,7 +156,8 @@ def _metadata(spec: GridSpec, base: CylinderParams) -> dict:
             "target_velocity": spec.target_velocity, "scan_period": spec.scan_period, "latency": spec.latency,
             "cliff_clearance": spec.cliff_clearance, "cycle": spec.cycle, "settle": spec.settle,
             "created": created()} | _robust_meta(spec) | (
-        {"compensated": True, "late_window": spec.late_window} if spec.compensate else {})
+        {"compensated": True, "late_window": spec.late_window} if spec.compensate else {}) | (
+        {"braking_end_before_end": spec.braking_end} if spec.braking_end else {})
 
 
 def created() -> str:
@@ -212,11 +212,11 @@ def _coordinates_for(params, spec):
     cyl = [params]
     runner = StrokeRunner(spec.method, spec.rtol, memo=False)     # no memo: the result is remembered
     e, r = _cycle_entries(runner.strokes(), cyl, spec)
-    ext, ret = Braking(cyl, "extend"), Braking(cyl, "retract")
+    ext, ret = spec.braking(cyl, "extend"), spec.braking(cyl, "retract")
     info = {"v_on_time_m_s": [float(e["v_on_time"][0]), float(r["v_on_time"][0])],
             "v_late_m_s": [float(e["v_worst"][0]), float(r["v_worst"][0])],
             "max_impact_m_s": [float(e["impact"][0]), float(r["impact"][0])],
             "critical_mm": [float(ext.x1(e["u_crit"])[0] * 1e3), float(ret.x1(r["u_crit"])[0] * 1e3)]}
-    return ((float(ext.x1(e["u"])[0]), float(ext.far[0])), (float(ret.x1(r["u"])[0]), float(ret.far[0])),
+    return ((float(ext.x1(e["u"])[0]), float(ext.end[0])), (float(ret.x1(r["u"])[0]), float(ret.end[0])),
             tuple((k, tuple(v)) for k, v in info.items()))
 

@@ -417,8 +417,6 @@ def _deficits(st: RunnerStrokes, d: Braking, u, y0, x2, clearance: float, cells:
 def _lower_cells(table: CoordinateTable, proof: "ProofResult") -> None:
     """Lower the braking distance at the nodes of every cell where the proof failed, by that
     cell's largest deficit (a smaller braking distance is on the safe side of the cliff)."""
-    x01 = table.x01
-    x_end = np.asarray(table.stroke)[:, None, None] - x01
     low = np.zeros(table.entries.shape[:3] + (2,))
     for f in proof.failures:
         cell = [ax[0] for ax in f["cell"]], [ax[1] for ax in f["cell"]]
@@ -428,8 +426,8 @@ def _lower_cells(table: CoordinateTable, proof: "ProofResult") -> None:
                     di = f["direction_index"]
                     low[i, j, k, di] = max(low[i, j, k, di], f["deficit_m"] + CORRECTION_EXTRA)
     e = table.entries
-    e[..., 0] = np.minimum(e[..., 0] + low[..., 0], x_end)            # extend: later = closer to the end
-    e[..., 2] = np.maximum(e[..., 2] - low[..., 1], x01)              # retract: closer to x01
+    e[..., 0] = np.minimum(e[..., 0] + low[..., 0], e[..., 1])        # extend: later = closer to the end
+    e[..., 2] = np.maximum(e[..., 2] - low[..., 1], e[..., 3])        # retract: closer to x01
     _on_the_image_grid(e)
     table.validate()
 

@@ -12,7 +12,7 @@ from plant import CylinderParams, ParameterError
 from tools.guarantee import SAFETY
 from tools.robust import UncertaintySet
 
-__all__ = ["GENERATOR", "COMPENSATED_WINDOW", "GridSpec", "TableResult"]
+__all__ = ["GENERATOR", "COMPENSATED_WINDOW", "BRAKING_END_MAX", "GridSpec", "TableResult"]
 
 GENERATOR = "pneumohil table 2"
 
@@ -24,6 +24,9 @@ GENERATOR = "pneumohil table 2"
 #: check (braking the clearance nearer the cliff).  The Monte Carlo of
 #: benchmarks/bench_table.py runs the compensating controller itself against the promise.
 COMPENSATED_WINDOW = 0.1e-3
+#: the largest braking end before the end of the stroke a table takes [m]: the piston crosses
+#: it near rest and is driven again from there (tools.table.GridSpec.braking_end)
+BRAKING_END_MAX = 5e-3
 
 
 @dataclass(frozen=True)
@@ -65,6 +68,16 @@ class GridSpec:
     #: switches at the predicted crossing, so the late window is COMPENSATED_WINDOW, not one scan
     #: plus the latency; the controller takes such a table only with its compensation on
     compensate: bool = False
+    #: the braking end x2 lies this far before the end of the stroke [m] (0: braking to the end).
+    #: There the valve returns to driving: the driving chamber fills before the arrival, so that
+    #: the piston is not pushed back off its stop by the braking air and returned onto it (the
+    #: impact after the arrival that bounds a table braking to the end; docs/tables.md)
+    braking_end: float = 0.0
+
+    def braking(self, params, direction: str):
+        """:class:`tools.cliff.Braking` of ``params`` in ``direction``, to this table's braking end."""
+        from tools.cliff import Braking
+        return Braking(params, direction, self.braking_end)
 
     @property
     def late_window(self) -> float:
@@ -107,6 +120,10 @@ class GridSpec:
             v = getattr(self, name)
             if isinstance(v, bool) or not (isinstance(v, int) and 0 <= v <= hi):
                 raise ParameterError(f"{name} must be a whole number in 0..{hi}, got {v!r}")
+        if isinstance(self.braking_end, bool) or not (isinstance(self.braking_end, (int, float))
+                                                      and 0 <= self.braking_end <= BRAKING_END_MAX):
+            raise ParameterError(f"braking_end must be within 0..{BRAKING_END_MAX * 1e3:g} mm before the end of the "
+                                 f"stroke, got {self.braking_end!r} m")
         if not isinstance(self.compensate, bool):
             raise ParameterError(f"compensate must be true or false, got {self.compensate!r}")
         if self.budget is not None and (isinstance(self.budget, bool) or not (isinstance(self.budget, int)

@@ -1,0 +1,88 @@
+"""A table that brakes to a point before the end of the stroke (``table generate --braking-end``,
+GridSpec.braking_end): the paper's braking end x2, where the valve drives again."""
+import numpy as np
+import pytest
+
+from dbc.errors import ParameterError
+
+
+def test_the_braking_end_is_checked_by_name():
+    from tools.table import BRAKING_END_MAX, GridSpec
+    assert BRAKING_END_MAX == 5e-3        # the CLI's --braking-end range (0..5 mm)
+    for bad in (-1e-4, 5.01e-3, float("nan"), float("inf"), True, "0.5"):
+        with pytest.raises(ParameterError, match="braking_end must be within 0..5 mm before the end"):
+            GridSpec((0.3,), (250.0,), (0.5e6,), braking_end=bad).validate()
+    GridSpec((0.3,), (250.0,), (0.5e6,), braking_end=BRAKING_END_MAX).validate()
+
+
+@pytest.mark.parametrize("value", ["-0.1", "5.01", "nan", "x"])
+def test_the_cli_refuses_a_braking_end_out_of_range(value, capsys):
+    from tools.cli import main
+    assert main(["table", "generate", "--braking-end", value, "--out", "/nonexistent/never"]) == 2
+    assert "argument --braking-end" in capsys.readouterr().err
+
+
+def test_braking_ends_before_the_end_and_a_start_past_it_brakes_over_nothing():
+    from plant import CylinderParams, Solver, simulate_strokes
+    from tools.cliff import Braking, Strokes
+    p = CylinderParams(L=0.3, m=250.0, pm=0.5e6)
+    for direction, sign in (("extend", -1.0), ("retract", 1.0)):
+        d = Braking([p, p], direction, 0.75e-3)
+        far = p.x_end if direction == "extend" else p.x_start
+        assert np.allclose(d.end, far + sign * 0.75e-3)
+        assert d.take([1]).end_offset == 0.75e-3
+        seen = []
+
+        def sim(P, X1, X2, dr, Y0, opts, k):
+            seen.append((X1.copy(), X2.copy()))
+            return simulate_strokes(P, X1, X2, dr, solver=Solver("dopri5", rtol=1e-8), options=opts, y0=Y0)
+
+        # a braking distance shorter than the braking end's: x1 = x2, no braking at all
+        r = Strokes(sim).run(d, np.array([[0.2e-3, 30e-3], [0.5e-3, 40e-3]]))
+        X1, X2 = seen[0]
+        assert np.allclose(X2, far + sign * 0.75e-3)
+        assert X1[0] == X2[0] and X1[2] == X2[2]
+        assert np.allclose(X1[[1, 3]], far + sign * np.array([30e-3, 40e-3]))
+        assert r["ok"][0, 0]                  # unbraked: it arrives, hard
+        assert r["v"][0, 0] > 0.3
+
+
+def test_a_braking_end_before_the_end_lowers_the_floor_a_table_braking_to_the_end_cannot(tmp_path, capsys):
+    """A short light cylinder (300-350 mm, 250-300 kg, 0.5 MPa) braking to the end arrives at
+    ~5 mm/s just late of its cliff, but the braking air then pushes it back off its stop and
+    the drive returns it at 0.11-0.12 m/s: no compensated table of it keeps 0.10 m/s.  Braking
+    to 0.75 mm before the end one does, and the compensating controller holds its promise on
+    cylinders between the nodes, in cycles."""
+    from dbc.errors import PromiseError  # noqa: F401  (the refusal's exit status is 3)
+    from firmware_sim.table import unpack
+    from plant import CylinderParams, SampledController, simulate_cycle
+    from tools.cli import main
+    grid = ["--stroke", "300:350:50", "--mass", "250:300:50", "--pressure", "0.5", "--compensate",
+            "--max-impact", "0.10", "--no-progress"]
+    assert main(["table", "generate", *grid, "--out", str(tmp_path / "end")]) == 3
+    assert "hit harder than --max-impact" in capsys.readouterr().err
+    out = tmp_path / "x2"
+    assert main(["table", "generate", *grid, "--braking-end", "0.75", "--out", str(out)]) == 0
+    t = unpack((tmp_path / "x2.bin").read_bytes())
+    md = t.metadata
+    assert md["braking_end_before_end"] == pytest.approx(0.75e-3)
+    assert md["promise"]["max_impact_m_s"] <= 0.10
+    e = t.entries
+    x01 = t.x01
+    L = np.asarray(t.stroke)[:, None, None]
+    assert np.allclose(e[..., 1], L - x01 - 0.75e-3, atol=1e-8)     # extend x2
+    assert np.allclose(e[..., 3], x01 + 0.75e-3, atol=1e-8)         # retract x2
+    main(["table", "show", str(tmp_path / "x2.bin")])
+    assert "braking ends 0.75 mm before the end of the stroke" in capsys.readouterr().out
+    ctrl = SampledController(1e-3, 0.2e-3, compensate=True)
+    rng = np.random.default_rng(7)
+    worst = 0.0
+    for Lq, m in zip(0.3 + 0.05 * rng.random(6), 250.0 + 50.0 * rng.random(6)):
+        e1, e2, r1, r2 = t.lookup(Lq, m, 0.5e6)
+        assert e2 == pytest.approx(Lq - x01 - 0.75e-3, abs=1e-8)     # interpolated, still 0.75 mm short
+        st = simulate_cycle(CylinderParams(L=Lq, m=m, pm=0.5e6), (e1, e2), (r1, r2), cycles=2, dwell=0.3,
+                            settle=0.5, controller=ctrl, record=False).strokes
+        for s in st:
+            assert s.reached and s.rebound <= 1e-4 and s.max_impact <= md["promise"]["max_impact_m_s"], (Lq, m, s)
+            worst = max(worst, s.max_impact)
+    assert worst > 0.0
