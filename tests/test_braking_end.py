@@ -60,7 +60,8 @@ def test_a_braking_end_before_the_end_lowers_the_floor_a_table_braking_to_the_en
     grid = ["--stroke", "300:350:50", "--mass", "250:300:50", "--pressure", "0.5", "--compensate",
             "--max-impact", "0.10", "--no-progress"]
     assert main(["table", "generate", *grid, "--out", str(tmp_path / "end")]) == 3
-    assert "hit harder than --max-impact" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "hit harder than --max-impact" in err and "--braking-end 0.75" in err
     out = tmp_path / "x2"
     assert main(["table", "generate", *grid, "--braking-end", "0.75", "--out", str(out)]) == 0
     t = unpack((tmp_path / "x2.bin").read_bytes())

@@ -149,7 +149,10 @@ def _nodes_keep_the_limit(st: RunnerStrokes, spec: GridSpec, axes, memo: dict, b
                        + ("; ..." if len(bad) > 6 else "") + ". Leave them out of the grid (lighter masses and "
                        "shorter strokes hit harder" + (", and one entry for every plant of an uncertainty set "
                                                       "makes its light plants hit harder" if spec.uncertainty else "")
-                       + "), or name a higher --max-impact")
+                       + "), " + ("brake to a point before the end (--braking-end 0.75: the braking air then does not "
+                                  "push the piston back off its stop after the arrival, docs/tables.md), "
+                                  if not spec.braking_end else "")
+                       + "or name a higher --max-impact")
 
 
 def _size(axes) -> int:
