@@ -1,8 +1,12 @@
 """pneumohil bench --profile canopen: the same cycle and the same report over CANopen; in lockstep
 the SYNC paces the plant and every impact equals the DBC profile's to 0.1 mm/s."""
+import json
+import os
 from dataclasses import replace
 
 import pytest
+
+from conftest import bus_args
 
 from dbc.canopen.translate import ContractView
 from tools.bench import Scenario, run_bench
@@ -43,10 +47,85 @@ def test_lockstep_bench_over_canopen_equals_the_dbc_profile_to_a_tenth_of_a_mm_p
     assert w["image_frames"] > 1000 and 40.0 < w["bus_load_percent"] < 70.0
 
 
-def test_canopen_bench_refuses_what_the_profile_cannot_do(capsys):
+def test_canopen_bench_refuses_what_the_profile_cannot_do(capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
     assert main(["bench", "--profile", "canopen", "--compensate"]) == 2      # (lockstep, the bench's default)
     assert "--compensate in lockstep" in capsys.readouterr().err
+    # the bench's learning compensates: in lockstep refused with its reason, before anything is made
+    assert main(["bench", "--profile", "canopen", "--learn"]) == 2
+    err = capsys.readouterr().err
+    assert "--learn (the bench's learning compensates) in lockstep is not on the CANopen profile" in err
+    assert "switches when its RPDO arrives" in err and "--clock realtime" in err
+    assert main(["bench", "--profile", "canopen", "--clock", "lockstep", "--learn", "--learned-dir", "rec"]) == 2
+    assert "--learn (the bench's learning compensates) in lockstep" in capsys.readouterr().err
+    assert os.listdir(tmp_path) == []                                          # no learned directory made
     assert main(["bench", "--profile", "canopen", "--latency", "1"]) == 2
+
+
+@pytest.mark.timing
+def test_the_realtime_bench_learns_over_canopen_and_keeps_what_it_learned_in_learned_dir(bus_cfg, tmp_path, capsys):
+    """``bench --profile canopen --clock realtime --learn``, twice on one --learned-dir (two
+    cycles each): every stroke is learned from (its arrival measured from the encoder's TPDO1),
+    each stroke brakes where the stroke before it of its kind (direction, and from rest or in a
+    cycle) left the correction, across the two runs too (the second controller is a new process:
+    only the record carries it), the braking start moves earlier from the untaught +5 mm, and the
+    arrivals get softer.  Bounds for realtime on a loaded machine: the first stroke at +5 mm
+    arrives at 0.2-0.32 m/s, a learned one 0.07-0.2 (one stroke of 24 at 0.34, a late edge)."""
+    from firmware_sim.learning import LearnConfig, LearnedStore
+    from firmware_sim.program import Direction
+    cfg = LearnConfig()
+    d = tmp_path / "learned"
+    reps = []
+    for _ in range(2):
+        rc = main(["bench", "--profile", "canopen", "--clock", "realtime", "--learn", "--learned-dir", str(d),
+                   "--cycles", "2", "--timeout", "60", "--json", *bus_args(bus_cfg)])
+        rep = json.loads(capsys.readouterr().out)
+        # the first strokes of an untaught cylinder may pass the learning bench's 0.3 m/s (exit 3)
+        assert rc in (0, 3) and rep["outcome"] in ("completed", "impact limit exceeded"), rep["explanation"]
+        assert rep["profile"] == "canopen" and rep["clock"] == "realtime"
+        assert [s["reached"] for s in rep["strokes"]] == [True] * 4
+        assert [h["direction"] for h in rep["learning"]["history"]] == ["extend", "retract"] * 2
+        rec = rep["learning"]["record"]
+        assert rec and rec["directory"] == str(d) and rec["stored"] and rec["write_errors"] == 0, rec
+        reps.append(rep)
+    hist = [h for rep in reps for h in rep["learning"]["history"]]
+    strokes = [s for rep in reps for s in rep["strokes"]]
+    # every stroke learned from, its arrival the controller's own measurement of the encoder's
+    # samples, close to the impact the plant reported (its TPDO2), which the learner never reads
+    assert all(h["arrival_m_s"] is not None and 0.0 < h["arrival_m_s"] < 1.0 for h in hist), hist
+    diffs = sorted(abs(h["arrival_m_s"] - s["impact_velocity_m_s"]) for h, s in zip(hist, strokes))
+    assert diffs[len(diffs) // 2] < 0.02 and diffs[-1] < 0.1, diffs
+    # each stroke uses the correction its kind's last stroke left (Learner.state: a kind's first
+    # stroke starts at +5 mm, or one back step behind the other start state of its direction)
+    left, backs = {}, {}
+    for i, h in enumerate(hist):
+        k = (h["direction"], h["from_rest"])
+        other = (h["direction"], not h["from_rest"])
+        if k in left:
+            want = left[k]
+        elif other in left and not backs[other]:
+            want = min(cfg.start_offset * 1e3, left[other] + cfg.back_step * 1e3)
+        else:
+            want = cfg.start_offset * 1e3
+        assert h["correction_mm"] == pytest.approx(want, abs=1e-3), (i, hist)
+        left[k], backs[k] = h["next_correction_mm"], backs.get(k, 0) + h["turned_back"]
+    assert hist[0]["correction_mm"] == hist[1]["correction_mm"] == pytest.approx(5.0)
+    # what the second run started from is the record the first left in the directory
+    stored = {(Direction(dr).name.lower(), bool(fr)): st.correction * 1e3
+              for (_, dr, fr), st in LearnedStore(str(d)).load().items()}
+    assert stored == pytest.approx(left, abs=1e-3)          # (the JSON: mm to 4 decimals)
+    # the braking start moves: at least 2 mm earlier than the untaught start, in both directions
+    # (the first step alone is 0.7 (v^2 - 0.025^2) / 10 m^2/s^2/m: 3 mm at 0.21 m/s)
+    for direction in ("extend", "retract"):
+        mine = [(h, s) for h, s in zip(hist, strokes) if h["direction"] == direction]
+        assert min(h["correction_mm"] for h, _ in mine) <= 5.0 - 2.0, mine
+        assert mine[-1][0]["correction_mm"] < 5.0
+        # and arrives softer: the best learned stroke (of three) below the untaught first by 0.02 m/s
+        first = mine[0][1]["impact_velocity_m_s"]
+        assert min(s["impact_velocity_m_s"] for _, s in mine[1:]) < first - 0.02, mine
+        for h, s in mine:                 # the report's x1: the table's plus what was learned
+            sgn = 1.0 if direction == "extend" else -1.0
+            assert s["x1_mm"] == pytest.approx(s["x1_table_mm"] + sgn * h["correction_mm"], abs=1e-6)
 
 
 def test_compensating_over_canopen_the_rpdo_goes_out_at_the_edges_instant():

@@ -37,18 +37,24 @@ SYNC_COB_ID = "0x200"
 
 
 def check(sc) -> None:
-    """The scenario's profile, and what it cannot combine with, refused by name."""
+    """The scenario's profile, and what it cannot combine with, refused by name (and why)."""
     if sc.profile not in PROFILES:
         raise ParameterError(f"profile must be one of {', '.join(PROFILES)}, got {sc.profile!r}")
     if sc.profile == "dbc":
         return
     for what, on in (("faults on the wire", sc.faults.any_on_the_wire),
-                     ("--compensate in lockstep (a CiA 401 terminal switches when its RPDO arrives: the controller "
-                      "sends it at the edge's instant, on the realtime clock)", sc.compensate and sc.clock == "lockstep"),
-                     ("--learn (the bench's learning compensates too)", sc.learn),
                      ("--latency", bool(sc.lockstep_latency)), ("--log-time simulated", sc.log_time == "simulated")):
         if on:
             raise ParameterError(f"{what} is not on the CANopen profile (docs/canopen.md): use --profile dbc")
+    if sc.clock == "lockstep":
+        # a CiA 401 terminal switches when its RPDO arrives: a compensated edge is the instant the
+        # controller sends it, which the lockstep plant (stepping on each SYNC) does not have
+        why = ("a CiA 401 valve terminal switches when its RPDO arrives, so the controller sends it at the "
+               "edge's instant, on the realtime clock; in lockstep the plant applies every RPDO at its SYNC")
+        for what, on in (("--compensate", sc.compensate), ("--learn (the bench's learning compensates)", sc.learn)):
+            if on:
+                raise ParameterError(f"{what} in lockstep is not on the CANopen profile: {why} (docs/canopen.md): "
+                                     "use --clock realtime, or --profile dbc")
 
 
 def view(sc):
