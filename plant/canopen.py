@@ -303,7 +303,9 @@ class CanopenPlant:
                 "stats": dict(self.stats),
                 "devices": {n: {"node_id": d.id, "state": d.state.name, "stats": dict(d.stats),
                                 "emcy": [f"0x{c:04X}" for c, _ in d.emcy_sent],      # the last EMCY_KEPT
-                                "emcy_count": d.stats["emcy"] + d.stats["emcy_reset"]}
+                                "emcy_count": d.stats["emcy"] + d.stats["emcy_reset"],
+                                # not sent: the inhibit time's queue (0x1015) was full, or dropped
+                                "emcy_suppressed": d.stats["emcy_suppressed"]}
                             for n, d in self.devices.items()},
                 "network": {"received": dict(self.net.counts), "reasons": dict(self.net.reasons),
                             "sent": {f"0x{k:03X}": v for k, v in sorted(self.net.sent.items())}}}

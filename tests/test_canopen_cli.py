@@ -68,3 +68,66 @@ def test_an_eds_file_that_is_no_eds_is_refused(tmp_path, capsys):
 def test_canopen_options_with_the_dbc_profile_are_refused(argv, capsys):
     assert main(argv + ["--duration", "0.1"]) == 2
     assert "for --profile canopen" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_the_plant_takes_an_emcy_inhibit_time_and_holds_an_emcy_storm_on_the_bus_to_it(bus_cfg, tmp_path):
+    """``--eds-default valves:0x1015=200`` (20 ms): a master floods the valve terminal with RPDOs of
+    the wrong length (each an EMCY 0x8210) for about a second; on the bus the terminal's EMCYs
+    are at most one an inhibit time over the span they came in (the bus's receive times: 30 ms
+    of slack for a loaded host), and the plant's statistics count every EMCY, the frames sent
+    and the rest suppressed."""
+    import json
+    import struct
+    import time
+
+    import can
+
+    import dbc
+    from dbc.canopen import profile as P
+    from tools.processes import NodeProcess, node_command
+    nid = P.DEFAULT_NODE_IDS[P.VALVES]
+    stats = tmp_path / "plant.json"
+    bus = dbc.open_bus(bus_cfg)
+    try:
+        with NodeProcess(node_command("plant", "--profile", "canopen", "--eds-default", "valves:0x1015=200",
+                                      "--duration", "60", "--stats", str(stats), *bus_args(bus_cfg)), "plant") as pl:
+            end = time.monotonic() + 30.0
+            while time.monotonic() < end:            # its heartbeat: up (importing numba takes seconds)
+                m = bus.recv(0.5)
+                if m is not None and m.arbitration_id == 0x700 + nid:
+                    break
+                assert pl.alive(), pl.stderr
+            else:
+                pytest.fail("no heartbeat of the valve terminal")
+            bus.send(can.Message(arbitration_id=0, data=[0x01, nid], is_extended_id=False))   # NMT start
+            time.sleep(0.2)
+            emcy, t_flood = [], time.monotonic()
+            bad = can.Message(arbitration_id=0x200 + nid, data=[0x00], is_extended_id=False)
+            flood = 0
+            while time.monotonic() - t_flood < 1.0:
+                bus.send(bad)
+                flood += 1
+                time.sleep(0.001)
+                while (m := bus.recv(0)) is not None:
+                    if m.arbitration_id == 0x80 + nid:
+                        emcy.append((m.timestamp, struct.unpack_from("<H", bytes(m.data))[0]))
+            t_end = time.monotonic() + 1.0                # the queue drains (EMCY_QUEUE x 20 ms)
+            while time.monotonic() < t_end:
+                m = bus.recv(0.05)
+                if m is not None and m.arbitration_id == 0x80 + nid:
+                    emcy.append((m.timestamp, struct.unpack_from("<H", bytes(m.data))[0]))
+            pl.stop()
+            assert pl.proc.returncode == 0, pl.stderr
+    finally:
+        bus.shutdown()
+    rep = json.loads(stats.read_text())["devices"]["valves"]
+    got = rep["stats"]["pdo_wrong_length"]
+    assert got > 200, (got, flood)                    # (a loaded host sends fewer than 1000 a second)
+    assert {c for _, c in emcy} == {0x8210}
+    span = emcy[-1][0] - emcy[0][0]
+    assert len(emcy) <= (span + 0.03) / 0.02 + 1, (len(emcy), span)
+    assert len(emcy) >= min(got, 1.0 / 0.02 * 0.5)    # and it sends: about one an inhibit time
+    assert rep["emcy_count"] == rep["stats"]["emcy"] == got
+    assert rep["stats"]["emcy_frames"] == len(emcy)
+    assert rep["emcy_suppressed"] == got - len(emcy) > 0

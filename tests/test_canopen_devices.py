@@ -392,3 +392,129 @@ def test_sync_jitter_of_a_loaded_host_is_no_sync_loss_and_the_emcy_log_is_bounde
         p.net.feed(frame(0x202, [0x00]), 0.0)
     rep = p.report()["devices"]["valves"]
     assert rep["emcy_count"] == 500 and len(rep["emcy"]) == EMCY_KEPT and len(wire.of(0x82)) == 500
+
+
+# -- the EMCY inhibit time (0x1015) ---------------------------------------------------------------
+class TimedWire(Wire):
+    """A Wire that also notes the time the test says it is at each frame sent."""
+
+    def __init__(self):
+        super().__init__()
+        self.now = 0.0
+        self.times = []
+
+    def send(self, msg):
+        super().send(msg)
+        self.times.append((msg.arbitration_id, self.now))
+
+    def times_of(self, cob):
+        return [t for c, t in self.times if c == cob]
+
+
+def timed_plant(model, inhibit_100us):
+    wire = TimedWire()
+    p = CanopenPlant(wire, model, "realtime", defaults={P.VALVES: {(0x1015, 0): inhibit_100us}})
+    p.boot(0.0)
+    p.net.feed(frame(0, [0x01, 0]), 0.0)
+    return p, wire
+
+
+def test_every_device_has_the_emcy_inhibit_time_unsigned16_rw_default_0_in_its_eds():
+    import canopen
+    from canopen.objectdictionary import UNSIGNED16
+    from eds_utils.core.file_io.read_eds import read_eds
+    for name in P.DEVICES:
+        od = canopen.import_od(eds_path(name), 1)
+        var = od[P.EMCY_INHIBIT.index]
+        assert (var.name, var.data_type, var.access_type, var.default, var.pdo_mappable) == \
+            ("Inhibit time EMCY", UNSIGNED16, "rw", 0, False), name
+        eds, errors = read_eds(eds_path(name))
+        assert errors == [] and P.EMCY_INHIBIT.index in eds.indexes, name
+
+
+def test_the_emcy_inhibit_time_is_read_and_written_over_sdo_as_any_rw_unsigned16():
+    d, net, wire = device("valves", node_id=2)
+    d.boot(0.0)
+    sdo_read(net, 2, 0x1015, 0)
+    assert answer(wire, 2) == ("ok", 0) and wire.of(0x582)[-1][0] == 0x4B        # 2 bytes, expedited
+    sdo_write(net, 2, 0x1015, 0, 100, size=2)                # PRE-OPERATIONAL, the EMCY valid: taken
+    assert answer(wire, 2) == ("ok", 0) and d.get(0x1015) == 100 and d.emcy_inhibit() == pytest.approx(0.01)
+    net.feed(frame(0, [0x01, 2]), 0.0)
+    sdo_write(net, 2, 0x1015, 0, 0xFFFF, size=2)             # OPERATIONAL: taken (6.5535 s)
+    assert answer(wire, 2) == ("ok", 0)
+    sdo_read(net, 2, 0x1015, 0)
+    assert answer(wire, 2) == ("ok", 0xFFFF)
+    for size in (1, 4):                                       # not its length: the library's abort
+        sdo_write(net, 2, 0x1015, 0, 5, size=size)
+        assert answer(wire, 2) == ("abort", 0x06070010), size
+    assert d.get(0x1015) == 0xFFFF
+    sdo_write(net, 2, 0x1015, 1, 5, size=2)                   # a VAR has no sub-index 1 (the library
+    assert answer(wire, 2) == ("abort", 0x06090011)           # took it, stored beside 0x1015:00)
+    sdo_read(net, 2, 0x1015, 1)
+    assert answer(wire, 2) == ("abort", 0x06090011)
+    assert d.node.data_store[0x1015] == {0: b"\xff\xff"}
+    net.feed(frame(0, [0x82, 2]), 0.0)                        # reset communication: the EDS's 0 again
+    assert d.get(0x1015) == 0
+
+
+def test_with_an_inhibit_time_an_emcy_storm_sends_one_emcy_an_inhibit_time_and_counts_the_rest(model_4_2):
+    """500 RPDOs of the wrong length, one a millisecond, each an EMCY 0x8210 (once=False), at an
+    inhibit time of 10 ms: in the 0.5 s of the storm at most 51 EMCY frames, none sooner than
+    10 ms after the one before; EMCY_QUEUE of them wait and go out after it, in order; the rest
+    are counted as suppressed, and all 500 as EMCYs."""
+    from dbc.canopen.device import EMCY_QUEUE
+    p, wire = timed_plant(model_4_2, 100)
+    vt = p.vt
+    n = 500
+    for k in range(n):
+        t = k * 1e-3
+        wire.now = t
+        p.net.feed(frame(0x202, [0x00]), t)       # RPDO1 maps 0x6200:01 and :02 (2 bytes): too short
+        vt.tick(t + 0.5e-3)
+        wire.now = t + 0.5e-3
+    in_storm = wire.times_of(0x82)
+    assert len(in_storm) <= 0.5 / 0.01 + 1 and len(in_storm) >= 0.5 / 0.01 - 1, len(in_storm)
+    gaps = [b - a for a, b in zip(in_storm, in_storm[1:])]
+    assert min(gaps) >= 0.01 - 1e-9, min(gaps)
+    assert len(vt._emcy_queue) == EMCY_QUEUE
+    t = n * 1e-3
+    while t < n * 1e-3 + 0.5:                     # the storm over: the queue drains, one each 10 ms
+        t += 1e-3
+        wire.now = t
+        vt.tick(t)
+    codes = [struct.unpack_from("<H", x)[0] for x in wire.of(0x82)]
+    assert codes == [0x8210] * len(codes) and len(codes) == len(in_storm) + EMCY_QUEUE
+    all_times = wire.times_of(0x82)
+    assert min(b - a for a, b in zip(all_times, all_times[1:])) >= 0.01 - 1e-9
+    assert vt.stats["emcy"] == n and vt.stats["emcy_frames"] == len(codes)
+    assert vt.stats["emcy_suppressed"] == n - len(codes) > 0
+    rep = p.report()["devices"]["valves"]
+    assert rep["emcy_count"] == n and rep["emcy_suppressed"] == n - len(codes)
+
+
+def test_an_error_and_its_reset_within_the_inhibit_time_go_out_in_order_and_a_stop_drops_what_waits():
+    d, net, wire = device(own_sync=True)
+    d.boot(0.0)
+    sdo_write(net, 1, 0x1015, 0, 200, size=2)              # 20 ms
+    sdo_write(net, 1, 0x1006, 0, 1000)
+    net.feed(frame(0, [0x01, 1]), 0.0)
+    net.feed(frame(0x80, []), 0.0)
+    d.tick(0.1)                                            # SYNC lost: 0x8100 at once
+    net.feed(frame(0x80, []), 0.105)                       # back: the reset waits for 0.12
+    assert [struct.unpack_from("<H", x)[0] for x in wire.of(0x81)] == [0x8100]
+    d.tick(0.119)
+    assert len(wire.of(0x81)) == 1
+    d.tick(0.121)
+    assert [struct.unpack_from("<H", x)[0] for x in wire.of(0x81)] == [0x8100, 0x0000]
+    net.feed(frame(0x80, b"\x01\x02"), 0.13)               # a SYNC too long: 0x8240, waits for 0.141
+    net.feed(frame(0, [0x02, 1]), 0.131)                   # STOPPED: no EMCY (CiA 301), what waited goes
+    d.tick(0.2)
+    assert len(wire.of(0x81)) == 2 and d.stats["emcy_suppressed"] == 1
+    # without an inhibit time every EMCY goes out at once, as before
+    net.feed(frame(0, [0x80, 1]), 0.2)                     # PRE-OPERATIONAL: SDO again
+    sdo_write(net, 1, 0x1015, 0, 0, size=2)
+    assert answer(wire, 1) == ("ok", 0)
+    net.feed(frame(0, [0x01, 1]), 0.2)
+    for _ in range(3):
+        net.feed(frame(0x80, b"\x01\x02"), 0.2)
+    assert [struct.unpack_from("<H", x)[0] for x in wire.of(0x81)] == [0x8100, 0x0000] + [0x8240] * 3

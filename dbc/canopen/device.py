@@ -26,7 +26,18 @@ exactly that and no second stack:
   a range CiA 301 7.3.5 restricts or taken by another of the device's frames (0x06090030); the
   EDS defaults a user gives (:func:`check_defaults`) checked by the same rules;
 * SYNC supervision by 0x1006 (EMCY 0x8100 when no SYNC came for SYNC_LOSS_PERIODS cycles, at
-  least SYNC_LOSS_MIN) and EMCY with the error register 0x1001 kept (the last EMCY_KEPT).
+  least SYNC_LOSS_MIN) and EMCY with the error register 0x1001 kept (the last EMCY_KEPT);
+* the EMCY inhibit time 0x1015 (CiA 301: UNSIGNED16 in multiples of 100 us, 0 no inhibit, the
+  EDS's default): no EMCY frame goes out sooner than that after the one before it.  CiA 301
+  defines the minimum interval and leaves open what becomes of an EMCY raised within it; here
+  it waits in a queue of EMCY_QUEUE (in order: an error and its reset are never swapped), as
+  CANopenNode's and Lely's EMCY producers queue them, and goes out when the time has passed
+  (:meth:`Device.tick`); one that finds the queue full is never sent and counted in
+  ``stats["emcy_suppressed"]``, as are those queued when the device stops, resets or its EMCY
+  is made not valid; none is raised in STOPPED (an error's reset neither, which was sent).  A
+  write of 0x1015 is taken in PRE-OPERATIONAL and OPERATIONAL whether the EMCY is valid or not
+  (the device manuals that quote CiA 301's "not while valid" for 0x1014 state no such condition
+  for 0x1015, and CANopenNode and Lely take it at any time); it counts from the last EMCY sent.
 
 :class:`DeviceNetwork` is the canopen ``Network`` these devices sit on: frames come in through
 :meth:`DeviceNetwork.feed` from our own receive path (``dbc.bus.recv_frame``: a malformed
@@ -51,7 +62,7 @@ from . import profile as P
 from .profile import EMCY, ERROR_REGISTER
 
 __all__ = ["NmtState", "NmtCommand", "TRANSITIONS", "Device", "DeviceNetwork", "SdoAbortedError", "check_defaults",
-           "SYNC_LOSS_PERIODS", "SYNC_LOSS_MIN", "EMCY_KEPT"]
+           "SYNC_LOSS_PERIODS", "SYNC_LOSS_MIN", "EMCY_KEPT", "EMCY_QUEUE"]
 
 log = logging.getLogger(__name__)
 
@@ -87,6 +98,7 @@ ABORT_RANGE = 0x06090030
 ABORT_NOT_MAPPABLE = 0x06040041
 ABORT_PDO_LENGTH = 0x06040042
 ABORT_ABSENT = 0x06020000
+ABORT_NO_SUB = 0x06090011                #: sub-index does not exist
 ABORT_INCOMPATIBLE = 0x06040043          #: general parameter incompatibility
 ABORT_STATE = 0x08000022                 #: not now: the present device state
 #: the communication and mapping parameters of the PDOs
@@ -101,6 +113,8 @@ SYNC_LOSS_PERIODS = 5
 SYNC_LOSS_MIN = 0.05
 #: the EMCYs a device keeps (the last ones; ``stats["emcy"]`` counts them all)
 EMCY_KEPT = 32
+#: the EMCYs that may wait for the inhibit time (0x1015) to pass; more are suppressed (counted)
+EMCY_QUEUE = 16
 
 
 def _is_comm(index: int) -> bool:
@@ -197,6 +211,16 @@ class Device:
         # the heartbeat is ours (tick): the library would start a python-can thread on a write of 0x1017
         self.node._write_callbacks.remove(self.node.nmt.on_write)
         self.node.add_write_callback(self._check_write)
+        # the library finds a VAR for any sub-index (0x1017:03 was read as the VAR and a write of
+        # it stored beside it): a VAR has sub-index 0 only, the rest is 0x06090011 (CiA 301)
+        lib_find = self.node._find_object
+
+        def find(index, subindex):
+            obj = lib_find(index, subindex)
+            if obj.subindex != subindex:
+                raise SdoAbortedError(ABORT_NO_SUB)
+            return obj
+        self.node._find_object = find
         self._lib_abort = self.node.sdo.abort
         self._sdo_transfer = None         #: "download", "upload": the segmented transfer open
         self._aborted = False
@@ -224,8 +248,12 @@ class Device:
         self._faults: set = set()         #: EMCY codes active now (sent once at their onset)
         self._cache: dict = {}            #: (index, sub) -> value, of what the scan reads every period
         self._setters: dict = {}          #: (index, sub) -> (index, sub, struct) of set()
-        #: the last EMCY_KEPT EMCYs, (code, register) in order (all of them counted in stats["emcy"])
+        #: the last EMCY_KEPT EMCYs raised, (code, register) in order (all of them counted in
+        #: stats["emcy"] and stats["emcy_reset"]; those never sent in stats["emcy_suppressed"])
         self.emcy_sent: deque = deque(maxlen=EMCY_KEPT)
+        self._emcy_queue: deque = deque()  #: EMCY frames waiting for the inhibit time (0x1015)
+        self._emcy_at = -math.inf         #: when the last EMCY frame was sent [s]
+        self._now = -math.inf             #: the latest time a frame or a tick brought [s]
 
     # -- dictionary access -------------------------------------------------------------------
     def var(self, index: int, sub: int = 0):
@@ -280,6 +308,9 @@ class Device:
         self._pending.clear()
         self._faults.clear()
         self._cache.clear()
+        self._clock(now)
+        self._drop_emcy_queue()
+        self._emcy_at = -math.inf
         self.set(0x1001, 0, 0)
         self._subscribe_sync()
         self.network.send_message(0x700 + self.id, b"\x00")
@@ -300,7 +331,13 @@ class Device:
             for fn in self.on_state:
                 fn(state)
 
+    def _clock(self, now) -> None:
+        """The device's idea of now: the latest time a frame or a tick brought (never backwards)."""
+        if now is not None and now > self._now:
+            self._now = now
+
     def _on_nmt(self, can_id, data, timestamp) -> None:
+        self._clock(timestamp)
         if len(data) != 2:
             self.stats["nmt_malformed"] += 1
             return
@@ -321,9 +358,12 @@ class Device:
             self.boot(timestamp)
         else:
             self._enter(new)
+            if new == NmtState.STOPPED:
+                self._drop_emcy_queue()                 # no EMCY in STOPPED (CiA 301)
 
     # -- SDO ---------------------------------------------------------------------------------
     def _on_sdo(self, can_id, data, timestamp) -> None:
+        self._clock(timestamp)
         if len(data) != 8:
             self.stats["sdo_malformed"] += 1     # CiA 301: an SDO request has 8 bytes
             return
@@ -489,6 +529,7 @@ class Device:
         self._pdo_dirty = False
 
     def _on_rpdo(self, m, data, timestamp) -> None:
+        self._clock(timestamp)
         if self.state != NmtState.OPERATIONAL:
             self.stats["pdo_not_operational"] += 1
             return
@@ -546,6 +587,7 @@ class Device:
 
     def sync_in(self, data: bytes, now: float) -> bool:
         """A SYNC arrived: synchronous RPDOs act; True where its TPDOs are due (OPERATIONAL)."""
+        self._clock(now)
         if len(data) > 1:
             self.stats["sync_malformed"] += 1
             self.emcy("sync_length", "communication", once=False)
@@ -577,6 +619,9 @@ class Device:
         ``pdo_time`` (default ``now``; lockstep gives the simulated time)."""
         if self.state == NmtState.INITIALISING:
             return
+        self._clock(now)
+        if self._emcy_queue:
+            self._flush_emcy()
         hb = int(self.cached(0x1017))
         if hb and now >= self._next_hb:
             self.network.send_message(0x700 + self.id, bytes([int(self.state)]))
@@ -603,16 +648,16 @@ class Device:
 
     # -- EMCY --------------------------------------------------------------------------------
     def emcy(self, what: str, register: str = "manufacturer", data: bytes = b"", once: bool = True) -> None:
-        """An EMCY (profile.EMCY[what]), once at its onset (``once``) or every time."""
+        """An EMCY (profile.EMCY[what]), once at its onset (``once``) or every time; on the wire
+        no sooner than the inhibit time 0x1015 after the EMCY before it (:meth:`_emit`)."""
         code = EMCY[what]
         if once and code in self._faults:
             return
         self._faults.add(code)
         reg = int(self.get(0x1001)) | ERROR_REGISTER["generic"] | ERROR_REGISTER[register]
         self.set(0x1001, 0, reg)
-        cob = int(self.get(0x1014))
-        if not cob & 0x80000000 and self.state != NmtState.STOPPED:
-            self.network.send_message(cob & 0x7FF, struct.pack("<HB5s", code, reg, bytes(data)[:5]))
+        if self.state != NmtState.STOPPED:
+            self._emit(struct.pack("<HB5s", code, reg, bytes(data)[:5]))
         self.emcy_sent.append((code, reg))
         self.stats["emcy"] += 1
 
@@ -623,11 +668,48 @@ class Device:
         self._faults.discard(code)
         if not self._faults:
             self.set(0x1001, 0, 0)
-            cob = int(self.get(0x1014))
-            if not cob & 0x80000000:
-                self.network.send_message(cob & 0x7FF, struct.pack("<HB5s", 0, 0, b""))
+            if self.state != NmtState.STOPPED:
+                self._emit(struct.pack("<HB5s", 0, 0, b""))
             self.emcy_sent.append((0, 0))
             self.stats["emcy_reset"] += 1
+
+    def _emcy_cob(self) -> int | None:
+        """The EMCY's COB-ID (0x1014) while it is valid, else None."""
+        cob = int(self.get(0x1014))
+        return None if cob & _VALID_OFF else cob & 0x7FF
+
+    def emcy_inhibit(self) -> float:
+        """The EMCY inhibit time 0x1015 [s] (0 where the dictionary has none)."""
+        v = self._value(P.EMCY_INHIBIT.index, P.EMCY_INHIBIT.sub)
+        return (v or 0) * 100e-6
+
+    def _emit(self, frame: bytes) -> None:
+        """An EMCY frame out now, or queued behind the inhibit time (suppressed when the queue is
+        full); none while the EMCY is not valid."""
+        if self._emcy_cob() is None:
+            return
+        if len(self._emcy_queue) >= EMCY_QUEUE:
+            self.stats["emcy_suppressed"] += 1
+            return
+        self._emcy_queue.append(frame)
+        self._flush_emcy()
+
+    def _flush_emcy(self) -> None:
+        """The queued EMCY frames whose inhibit time has passed, in order."""
+        inhibit = self.emcy_inhibit()
+        while self._emcy_queue and (inhibit <= 0.0 or self._now - self._emcy_at >= inhibit - 1e-9):
+            cob = self._emcy_cob()
+            if cob is None:                  # made not valid meanwhile: what waited is not sent
+                self._drop_emcy_queue()
+                return
+            self.network.send_message(cob, self._emcy_queue.popleft())
+            self._emcy_at = self._now
+            self.stats["emcy_frames"] += 1
+
+    def _drop_emcy_queue(self) -> None:
+        if self._emcy_queue:
+            self.stats["emcy_suppressed"] += len(self._emcy_queue)
+            self._emcy_queue.clear()
 
 
 def check_defaults(od, node_id: int, defaults: dict, device: str, eds: str = "") -> None:

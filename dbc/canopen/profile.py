@@ -32,7 +32,7 @@ __all__ = ["EDS_DIR", "DEVICES", "DeviceSpec", "eds_path", "DEFAULT_NODE_IDS", "
            "POSITION", "STEPS", "SPEED", "AREA_STATE", "AREA_LOW", "AREA_HIGH", "CYCLIC_TIMER", "SIM_TIME", "SYNC_ECHO",
            "IMPACT", "OUTPUTS", "TOPOLOGY", "FITTED", "PRESSURES", "TEMPERATURES", "PRESSURE_STEP", "AIR", "AIR_STEP",
            "AREA_RETRACTED",
-           "AREA_EXTENDED", "parse_node_ids", "parse_eds_defaults", "HEARTBEAT", "COMM_CYCLE", "ENCODER", "VALVES",
+           "AREA_EXTENDED", "parse_node_ids", "parse_eds_defaults", "HEARTBEAT", "COMM_CYCLE", "EMCY_INHIBIT", "ENCODER", "VALVES",
            "PRESSURE", "SYNC_COB_ID", "RESTRICTED_COB_IDS", "restricted_cob_id", "EMCY_COB_IDS", "device_cob_ids", "device_profile", "IMPACT_COUNT_MOD", "output_bytes", "with_output_byte"]
 
 EDS_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "eds")
@@ -73,6 +73,7 @@ class Obj:
 
 HEARTBEAT = Obj(None, 0x1017)
 COMM_CYCLE = Obj(None, 0x1006)            #: [us]; the SYNC consumer's supervision (0: off)
+EMCY_INHIBIT = Obj(None, 0x1015)          #: [100 us]; the least time between two EMCYs (0: none)
 POSITION = Obj(ENCODER, 0x6004)           #: INTEGER32, in the step of STEPS:1
 STEPS = Obj(ENCODER, 0x6005, 1)           #: position step [nm]
 SPEED_STEP = Obj(ENCODER, 0x6005, 2)      #: speed step [um/s]
