@@ -136,6 +136,11 @@ class CanopenIO(ControllerIO):
         self._want = None                      #: ... the counter of the SYNC last sent
         self._started_at = 0.0
         self._timer = None                     #: realtime, compensating: the RPDO waiting for its edge
+        #: realtime: the SYNC last sent, in scan periods since the first (its send time, rounded,
+        #: never the same twice), and that of the SYNC the encoder's last answer answers
+        self._sync_tick = -1
+        self._sync_t0 = None
+        self._answer_tick = -1
 
     # -- boot and configuration --------------------------------------------------------------
     def prepare(self) -> None:
@@ -241,8 +246,22 @@ class CanopenIO(ControllerIO):
         pr.tpdo[1].trans_type = PRESSURE_EVERY
         pr.tpdo.save()
 
+    def seq_interval(self, period: float) -> float | None:
+        """The encoder answers every SYNC, one a scan: the alive counter counts scan periods (in
+        realtime by the SYNCs' send times, :meth:`_sync_sent`: a scan late by two periods is
+        three counts, so the acceleration over it is not taken as if it were one)."""
+        return period
+
+    def _sync_sent(self, now: float) -> None:
+        """Realtime: the tick of a SYNC sent at ``now``, in periods since the first, rounded and
+        at least one more than the last."""
+        if self._sync_t0 is None:
+            self._sync_t0 = now
+        self._sync_tick = max(self._sync_tick + 1, int(round((now - self._sync_t0) / self.period)))
+
     def _answer(self, m) -> None:
         with self._cond:
+            self._answer_tick = self._sync_tick
             self._answers += 1
             self._echoed = self._echo.raw if self._echo is not None else None
             self._cond.notify_all()
@@ -265,7 +284,8 @@ class CanopenIO(ControllerIO):
         pos, speed, area = (v.raw for v in self._enc_vars)
         return InputImage(position=pos * self._steps[0], velocity=speed * self._steps[1],
                           end_retracted=bool(area & P.AREA_RETRACTED), end_extended=bool(area & P.AREA_EXTENDED),
-                          kinematics_age=time.monotonic() - m.timestamp, seq=wrap("PlantKinematics", "Seq", self._answers),
+                          kinematics_age=time.monotonic() - m.timestamp,
+                          seq=wrap("PlantKinematics", "Seq", self._answers if self.lockstep else self._answer_tick),
                           valid=True)
 
     def write_outputs(self, out, state, counter: int) -> None:
@@ -299,6 +319,8 @@ class CanopenIO(ControllerIO):
             self._sent_n = self._answers
             self._want = sync[0] if sync else None
         self._sent_at = time.monotonic()
+        if not self.lockstep:
+            self._sync_sent(self._sent_at)
         self.co.send_message(self.co.sync.cob_id, sync)
 
     def resend(self) -> None:

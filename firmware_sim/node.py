@@ -108,6 +108,13 @@ class ControllerIO:
         self.refused = Counter()    #: refused commands, by reason
         network.subscribe("ControllerCommand", self.commands.append)
 
+    def seq_interval(self, period: float) -> float | None:
+        """The time one count of the kinematics' alive counter (``InputImage.seq``) stands for
+        [s], with which the program and the learner turn a velocity difference into an
+        acceleration; None: one scan (lockstep answers every scan).  Realtime: the plant's
+        PlantKinematics cycle (its own clock)."""
+        return None if self.lockstep else cycle_time("PlantKinematics")
+
     def prepare(self) -> None:
         """Before the first scan: whatever the I/O needs set up (the CANopen master boots and
         configures its devices), so that it does not count against the first scans' input
@@ -282,7 +289,7 @@ class ControllerNode:
                                       dwell_scans=s.dwell_scans, compensation=compensation,
                                       period=config.period, learner=learner, plans=s.plans,
                                       rescue=s.plans is None and (compensation is not None or learner is not None),
-                                      seq_interval=None if config.clock == "lockstep" else cycle_time("PlantKinematics"))
+                                      seq_interval=self.io.seq_interval(config.period))
         if s.flash_dir is None and learner is not None:
             self.io.on_housekeeping = self._payload_only   # a payload mass selects what is learned for it
         self.engine = ScanEngine(self.program, self.io, config)
@@ -312,8 +319,9 @@ class ControllerNode:
             states = self.learned_store.load(s.learn)
             for slot, why in self.learned_store.errors.items():
                 log.warning("learned record slot %s refused: %s", slot, why)
-        # realtime: the plant sends kinematics at their DBC cycle, lockstep one per scan
-        seq_interval = config.period if config.clock == "lockstep" else (cycle_time("PlantKinematics") or config.period)
+        # realtime: the plant sends kinematics at their DBC cycle (a CANopen encoder at each SYNC),
+        # lockstep one per scan
+        seq_interval = self.io.seq_interval(config.period) or config.period
         return Learner(s.learn, *stroke_ends, states=states, on_update=self._learned, seq_interval=seq_interval,
                        mass=s.cylinder[1] if s.cylinder is not None else 0.0)
 

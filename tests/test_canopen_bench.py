@@ -146,6 +146,7 @@ def test_compensating_over_canopen_the_rpdo_goes_out_at_the_edges_instant():
             sent.append((cob, bytes(data), time.monotonic()))
     io = CanopenIO.__new__(CanopenIO)
     io.co, io._cond, io._answers, io._timer, io._rpdo_cob = Co(), threading.Condition(), 0, None, 0x211
+    io.lockstep, io.period, io._sync_tick, io._sync_t0 = False, 1e-3, -1, None
     io._last = (b"\x01", b"")
     t0 = time.monotonic()
     io._send(0.0)

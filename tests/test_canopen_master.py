@@ -85,6 +85,25 @@ def test_a_late_answer_to_a_resent_sync_is_not_taken_for_the_next_one():
     assert io._answered()
 
 
+def test_in_realtime_the_encoders_alive_counter_counts_scan_periods_by_the_syncs_send_times():
+    """The encoder answers each SYNC: its sample is as old as the SYNC's instant.  A scan that
+    overran by two periods put the next sample three periods after the last one, and the
+    counter said one: the learner's arrival (the last two samples' acceleration carried to the
+    cap) and the compensation's acceleration took three periods' change in velocity for one
+    (the learner measured 0.000 m/s for a plant's 0.028 and stopped learning, 0.158 for 0.176)."""
+    io = CanopenIO(dbc.Network(None), lockstep=False)
+    io.period = 1e-3
+    assert io.seq_interval(1e-3) == 1e-3
+    ticks = []
+    for t in (10.0, 10.001, 10.002, 10.0052, 10.0059, 10.0061, 10.0075):
+        io._sync_sent(t)
+        io._answer(None)
+        ticks.append(io._answer_tick)
+    assert ticks == [0, 1, 2, 5, 6, 7, 8]             # never the same twice (10.0061 rounds to 6)
+    lock = CanopenIO(dbc.Network(None), lockstep=True)   # lockstep: one answer a scan, counted
+    assert lock.seq_interval(1e-3) == 1e-3
+
+
 @pytest.mark.timing
 def test_a_device_whose_heartbeat_stops_puts_the_controller_into_fault_device_lost(bus_cfg):
     with plant_devices(bus_cfg, "realtime") as plant:
