@@ -247,10 +247,11 @@ class CanopenIO(ControllerIO):
         pr.tpdo.save()
 
     def seq_interval(self, period: float) -> float | None:
-        """The encoder answers every SYNC, one a scan: the alive counter counts scan periods (in
-        realtime by the SYNCs' send times, :meth:`_sync_sent`: a scan late by two periods is
-        three counts, so the acceleration over it is not taken as if it were one)."""
-        return period
+        """The encoder answers every SYNC, one a scan: in realtime the alive counter counts scan
+        periods by the SYNCs' send times (:meth:`_sync_sent`: a scan late by two periods is three
+        counts, so the acceleration over it is not taken as if it were one); lockstep, as on
+        the DBC profile, one scan between two answers (None)."""
+        return None if self.lockstep else period
 
     def _sync_sent(self, now: float) -> None:
         """Realtime: the tick of a SYNC sent at ``now``, in periods since the first, rounded and

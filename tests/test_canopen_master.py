@@ -100,8 +100,8 @@ def test_in_realtime_the_encoders_alive_counter_counts_scan_periods_by_the_syncs
         io._answer(None)
         ticks.append(io._answer_tick)
     assert ticks == [0, 1, 2, 5, 6, 7, 8]             # never the same twice (10.0061 rounds to 6)
-    lock = CanopenIO(dbc.Network(None), lockstep=True)   # lockstep: one answer a scan, counted
-    assert lock.seq_interval(1e-3) == 1e-3
+    lock = CanopenIO(dbc.Network(None), lockstep=True)   # lockstep: one step a scan, as on the DBC profile
+    assert lock.seq_interval(1e-3) is None
 
 
 @pytest.mark.timing
