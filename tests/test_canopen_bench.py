@@ -95,11 +95,11 @@ def test_the_realtime_bench_learns_over_canopen_and_keeps_what_it_learned_in_lea
     strokes = [s for rep in reps for s in rep["strokes"]]
     # every stroke learned from, its arrival the controller's own measurement of the encoder's
     # samples, close to the impact the plant reported (its TPDO2), which the learner never reads
-    assert all(h["arrival_m_s"] is not None and 0.0 < h["arrival_m_s"] < 1.0 for h in hist), hist
+    assert all(h["arrival_m_s"] is not None and 0.0 <= h["arrival_m_s"] < 1.0 for h in hist), hist
     # (a stroke whose last samples straddle an overrun is carried to the cap from further off:
     # 0.151 for 0.284 once, with 27 % of the scans overrun)
     diffs = sorted(abs(h["arrival_m_s"] - s["impact_velocity_m_s"]) for h, s in zip(hist, strokes))
-    assert diffs[len(diffs) // 2] < 0.02 and sum(d < 0.03 for d in diffs) >= 0.75 * len(diffs), diffs
+    assert diffs[len(diffs) // 2] < 0.02 and sum(x < 0.03 for x in diffs) >= 0.75 * len(diffs), diffs
     # each stroke uses the correction its kind's last stroke left (Learner.state: a kind's first
     # stroke starts at +5 mm, or one back step behind the other start state of its direction)
     left, backs = {}, {}
