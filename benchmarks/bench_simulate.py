@@ -36,6 +36,12 @@ from plant.reference import reference_stroke  # noqa: E402
 from tools.optimize import grid_surface  # noqa: E402
 
 
+def matched(settings, e):
+    """The fastest of ``settings`` ((rate, name, error) each) at least as accurate as ``e``, or None."""
+    ok = [c for c in settings if c[2] <= e]
+    return max(ok) if ok else None
+
+
 def timed(fn, *a, **k):
     t = time.perf_counter()
     r = fn(*a, **k)
@@ -130,11 +136,11 @@ def distinct_cylinders(quick: bool) -> None:
     print("ratio at matched accuracy (the fastest kernel setting at least as accurate; goal >= 100x):")
     for (method, rtol), (rate, rate_np, e, _) in ivp.items():
         for kind in ("RK4", "dopri5"):
-            cand = [(r, nm, ee) for nm, (r, ee, _) in rows.items() if nm.startswith(kind) and ee <= e]
-            if not cand:
+            best = matched([(r, nm, ee) for nm, (r, ee, _) in rows.items() if nm.startswith(kind)], e)
+            if best is None:
                 print(f"  solve_ivp {method} rtol={rtol:.0e} (error {e:.1e}): no {kind} setting above is that accurate")
                 continue
-            r, nm, ee = max(cand)
+            r, nm, ee = best
             print(f"  solve_ivp {method} rtol={rtol:.0e} (error {e:.1e}) vs {nm} (error {ee:.1e}): {r / rate:7.1f}x against "
                   f"the compiled rhs, {r / rate_np:7.1f}x against the numpy API")
 
@@ -234,12 +240,11 @@ def near_cliff(quick: bool) -> None:
         good = ok & np.isfinite(v)
         e = err(v, good)[0]
         for kind in ("RK4", "dopri5"):
-            cand = [(r, nm, err(kv[sub], good)[0]) for nm, (r, kv, _) in rows.items()
-                    if nm.startswith(kind) and err(kv[sub], good)[0] <= e]
-            if not cand:
+            best = matched([(r, nm, err(kv[sub], good)[0]) for nm, (r, kv, _) in rows.items() if nm.startswith(kind)], e)
+            if best is None:
                 print(f"  LSODA rtol={rtol:.0e} (error {e:.1e}): no {kind} setting above is that accurate")
                 continue
-            r, nm, ee = max(cand)
+            r, nm, ee = best
             print(f"  LSODA rtol={rtol:.0e} (error {e:.1e}) vs {nm} (error {ee:.1e}): {r / rate:7.1f}x the loop, "
                   f"{r / med:7.1f}x its median stroke")
 
