@@ -234,6 +234,35 @@ def test_a_node_that_cannot_start_gives_a_clear_error_and_no_orphan(bus_cfg, mon
                                for p in started)
 
 
+def test_the_bring_up_is_bounded_by_the_runs_timeout_and_stops_the_silent_nodes(bus_cfg, monkeypatch):
+    """Nodes that start but never speak on the bus: the bench gives up within its --timeout (was:
+    30 s whatever the timeout), names the timeout, and stops both processes."""
+    import sys
+    import time
+    import tools.bench as bench
+
+    def silent(module, *args):
+        return [sys.executable, "-c", "import time; time.sleep(120)"]
+    monkeypatch.setattr(bench, "node_command", silent)
+    started = []
+    orig_start = bench.NodeProcess.start
+
+    def spy(self):
+        r = orig_start(self)
+        started.append(self.pid)
+        return r
+    monkeypatch.setattr(bench.NodeProcess, "start", spy)
+    t0 = time.monotonic()
+    with pytest.raises(BenchError, match=r"no frames from the plant and the controller within 2(\.\d+)? s "
+                                         r"\(the run's --timeout\): check the bus options"):
+        run_bench(Scenario(bus=bus_cfg, timeout=2.5))
+    assert time.monotonic() - t0 < 20.0                 # not the 30 s of the bring-up's own limit
+    assert len(started) == 2
+    time.sleep(0.2)
+    assert not any(os.path.exists(f"/proc/{p}") and open(f"/proc/{p}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"
+                   for p in started)
+
+
 def test_the_live_counter_takes_no_single_flipped_end_bit_for_an_arrival():
     """A run ends 'completed' when the live counter has seen every stroke arrive: one corrupted
     kinematics frame whose end bit is set mid-stroke is no arrival (the run would end early)."""

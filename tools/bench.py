@@ -41,6 +41,10 @@ log = logging.getLogger(__name__)
 #: the bus latency the realtime bench assumes, scan to valve [s] (the coordinates' rule and the
 #: compensating controller take it; lockstep has none)
 REALTIME_LATENCY = 0.2e-3
+#: the longest the bench waits for both nodes to be heard on the bus after it starts them [s]
+#: (a node's first run on a cold numba cache compiles its kernels first); never past the run's
+#: own --timeout
+STARTUP_TIMEOUT = 30.0
 
 
 @dataclass(frozen=True)
@@ -666,7 +670,10 @@ def _start(run: _Run) -> None:
             "--stats", run.stats["relay"], "--duration", str(sc.timeout + 10)), "relay").start()
     run.plant.start()
     run.fw.start()
-    _wait_alive(run.tap, run.plant, run.fw, timeout=30.0, recorder=run.recorder)
+    # the bring-up is part of the run: within its --timeout too
+    left = sc.timeout - (time.monotonic() - run.t0)
+    _wait_alive(run.tap, run.plant, run.fw, timeout=max(0.0, min(STARTUP_TIMEOUT, left)), recorder=run.recorder,
+                what="" if left >= STARTUP_TIMEOUT else " (the run's --timeout)")
 
 
 def _supervise(run: _Run, progress=None) -> _Watch:
@@ -823,7 +830,8 @@ def _send(bus, name, signals) -> tuple[int, bytes]:
     return msg.arbitration_id, bytes(msg.data)
 
 
-def _wait_alive(tap: _Tap, plant: NodeProcess, fw: NodeProcess, timeout: float, recorder=None) -> None:
+def _wait_alive(tap: _Tap, plant: NodeProcess, fw: NodeProcess, timeout: float, recorder=None,
+                what: str = "") -> None:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         if "PlantKinematics" in tap.latest and "ControllerStatus" in tap.latest:
@@ -837,7 +845,8 @@ def _wait_alive(tap: _Tap, plant: NodeProcess, fw: NodeProcess, timeout: float, 
                                  + (proc.stderr.strip().splitlines() or ["(no output)"])[-1])
         time.sleep(0.01)
     missing = [n for n, m in (("plant", "PlantKinematics"), ("controller", "ControllerStatus")) if m not in tap.latest]
-    raise BenchError(f"no frames from the {' and the '.join(missing)} within {timeout:g} s: check the bus options")
+    raise BenchError(f"no frames from the {' and the '.join(missing)} within {timeout:g} s{what}: check the bus "
+                     "options")
 
 
 # -- the report ------------------------------------------------------------------------------------
