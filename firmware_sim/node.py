@@ -103,8 +103,9 @@ class ControllerIO:
         self._seq_at = 0.0
         self.table_id = 0
         self.on_housekeeping = None
-        #: why a stroke command must be refused now (None: it may start), e.g. a download open
-        self.refuse_strokes = lambda: None
+        #: why the stroke command ``cmd`` must be refused now (None: it may start), e.g. a download
+        #: open, or cycles with a table made for strokes from rest
+        self.refuse_strokes = lambda cmd: None
         self.refused = Counter()    #: refused commands, by reason
         network.subscribe("ControllerCommand", self.commands.append)
 
@@ -215,7 +216,7 @@ class ControllerIO:
         self._last_cmd_seq = v["CommandSeq"]
         cmd = int(v["Command"])
         if cmd in (Command.EXTEND, Command.RETRACT, Command.RUN_CYCLES):
-            why = self.refuse_strokes()
+            why = self.refuse_strokes(cmd)
             if why:
                 self.refused[why] += 1
                 engine.rejected_events += 1
@@ -339,7 +340,19 @@ class ControllerNode:
             self.uds.learned = _LearnedAccess(self)
         self._link = IsoTpLink(self.network, self.uds)
         self.io.on_housekeeping = self._between_strokes
-        self.io.refuse_strokes = lambda: "a table download is open" if self.uds.download_open else None
+        self.io.refuse_strokes = self._refuse_strokes
+
+    def _refuse_strokes(self, cmd) -> str | None:
+        """Why the flashed controller refuses the stroke command ``cmd`` now: a download open, or
+        cycles with a table made for strokes from rest (only a cycle's first stroke starts from
+        rest: the ones after it start from the state the stroke and the dwell before leave, for
+        which that table has no proof; single strokes it takes)."""
+        if self.uds.download_open:
+            return "a table download is open"
+        cyc = self.banks.table.metadata.get("cycle") if self.banks.table is not None else None
+        if cmd == Command.RUN_CYCLES and isinstance(cyc, dict) and cyc.get("from_rest") is True:
+            return "the table is made for strokes from rest, not for cycles"
+        return None
 
     def fits(self, table, cylinder=None) -> tuple[float, float, float, float]:
         """The coordinates for this controller's cylinder, or TableError for a valid table that

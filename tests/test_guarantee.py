@@ -325,6 +325,45 @@ def test_a_table_for_the_compensating_controller_says_so_and_only_that_controlle
         net.shutdown()
 
 
+def test_a_table_made_for_strokes_from_rest_runs_single_strokes_but_no_cycles(tmp_path, bus_cfg):
+    """A table made with --from-rest proves a cycle's first stroke only: the controller refuses
+    the cycles command with it by name (single strokes it starts), and the bench, which runs
+    cycles, refuses it before anything starts (a retract after an extend hit 0.092 m/s against
+    such a table's promise of 0.074)."""
+    from types import SimpleNamespace
+
+    import dbc
+    from dbc.face import Command
+    from firmware_sim import Coordinates, EngineConfig
+    from firmware_sim.flash import FlashBanks
+    from firmware_sim.node import ControllerNode
+    from firmware_sim.table import pack
+    from tools.bench import Scenario
+    fl = {}
+    for kind, cycle in (("rest", {"from_rest": True, "dwell_s": None}), ("cycle", {"from_rest": False, "dwell_s": 0.3})):
+        t = _promised(0.09)
+        t.metadata["cycle"] = cycle
+        fl[kind] = tmp_path / kind
+        FlashBanks(str(fl[kind])).install(pack(t.validate()))
+    net = dbc.Network(dbc.open_bus(dbc.private_bus_config()))
+    try:
+        for kind in ("rest", "cycle"):
+            node = ControllerNode(net, Coordinates(0.355, 0.385, 0.045, 0.015), EngineConfig(clock="lockstep"),
+                                  flash_dir=str(fl[kind]), cylinder=(0.35, 200.0, 0.5e6), dwell_scans=300)
+            cmd = lambda c, seq: node.io._command(node.engine, SimpleNamespace(values={   # noqa: E731
+                "Command": int(c), "CommandSeq": seq, "Cycles": 2, "PayloadMass": 0.0}))
+            cmd(Command.RUN_CYCLES, 1)
+            want = {"the table is made for strokes from rest, not for cycles": 1} if kind == "rest" else {}
+            assert dict(node.io.refused) == want, kind
+            cmd(Command.EXTEND, 2)
+            assert dict(node.io.refused) == want, kind      # a single stroke starts
+    finally:
+        net.shutdown()
+    with pytest.raises(dbc.ParameterError, match=r"is made for strokes from rest, the bench runs cycles"):
+        Scenario(bus=bus_cfg, flash_dir=str(fl["rest"])).validate()
+    Scenario(bus=bus_cfg, flash_dir=str(fl["cycle"])).validate()
+
+
 def test_a_compensated_table_holds_its_promise_with_the_compensating_controller(tmp_path, capsys):
     """Made with --compensate (late window 0.1 ms, not 1.2 ms), its promise below 0.10 m/s, and
     held by the compensating controller itself (timestamped edges at the predicted crossing)

@@ -186,6 +186,8 @@ class Scenario:
         if self.flash_dir and not os.path.isdir(self.flash_dir):
             raise ParameterError(f"flash directory {self.flash_dir!r} does not exist (install a table into it "
                                  "first: pneumohil table install IMAGE --flash DIR)")
+        if self.flash_dir:
+            _check_flashed_cycle(self.flash_dir)
         number("lockstep latency", self.lockstep_latency, 0.0, 0.1, "s")
         self._validate_fmu()
         if self.lockstep_latency and self.clock != "lockstep":
@@ -479,6 +481,24 @@ def _cpu(sc: Scenario, node: str) -> str | None:
 def _compensating(sc: Scenario) -> bool:
     """The controller compensates the valve's dead times (learning does too)."""
     return sc.compensate or sc.learn
+
+
+def _check_flashed_cycle(flash_dir: str) -> None:
+    """The bench runs cycles: a flashed table made for strokes from rest (whose proof covers a
+    cycle's first stroke only) is refused before anything starts, as the controller refuses the
+    cycles command with it."""
+    from firmware_sim.flash import FlashBanks, FlashError
+    from firmware_sim.table import TableError
+    try:
+        t = FlashBanks(flash_dir).table
+    except (FlashError, TableError, OSError, ValueError):
+        return                      # the controller names what is wrong with its flash
+    cyc = t.metadata.get("cycle") if t is not None else None
+    if isinstance(cyc, dict) and cyc.get("from_rest") is True:
+        raise ParameterError(f"the table in {flash_dir} (sequence {t.sequence}) is made for strokes from rest, the "
+                             "bench runs cycles: each stroke after the first starts from the state the one before "
+                             "and the dwell leave, which its proof does not cover (make it for the bench's dwell: "
+                             "table generate --dwell MS)")
 
 
 def _if_flash(text):
