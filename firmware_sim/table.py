@@ -85,7 +85,9 @@ META_KEYS = {"generator": str, "created": str, "params": dict,
              "cycle": dict, "entries": dict, "proof": dict, "promise": dict, "guarantee": dict,
              "uncertainty": dict, "kernel": dict,
              # a table made for the compensating controller (timestamped edges): its late window [s]
-             "compensated": bool, "late_window": (float, 0.0, 1.0)}
+             "compensated": bool, "late_window": (float, 0.0, 1.0),
+             # a table that brakes to a point before the end of the stroke [m] (its entries' x2 say so too)
+             "braking_end_before_end": (float, 0.0, 5e-3)}
 #: inside those objects: key -> bool, "whole" (an int >= 0), "list" (of numbers or null), or
 #: (low, high) for a number that may also be null
 META_NESTED = {"cycle": {"from_rest": bool, "dwell_s": (0.0, 60.0)},
@@ -187,6 +189,14 @@ class CoordinateTable:
         if np.any(e[..., 2] < e[..., 3]):
             i = tuple(int(v) for v in np.argwhere(e[..., 2] < e[..., 3])[0])
             raise TableError(f"retract x1 below x2 at grid point {i}")
+        be = self.metadata.get("braking_end_before_end")
+        if be is not None:        # what the image says of its braking ends is what its entries hold
+            short = np.stack([L - x01 - e[..., 1], e[..., 3] - x01], axis=-1)
+            off = np.abs(short - be) > 1.5e-6             # (the image's micrometre grid)
+            if np.any(off):
+                i = tuple(int(v) for v in np.argwhere(off)[0])
+                raise TableError(f"metadata braking_end_before_end = {be * 1e3:g} mm, but at grid point {i[:3]} the "
+                                 f"{('extend', 'retract')[i[3]]} braking end is {short[i] * 1e3:.3f} mm before the end")
         cmap = tuple(self.control_map)
         if cmap != FIG1_MAP:
             shown = " ".join(str(v) for v in cmap)

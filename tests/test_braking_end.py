@@ -87,3 +87,34 @@ def test_a_braking_end_before_the_end_lowers_the_floor_a_table_braking_to_the_en
             assert s.reached and s.rebound <= 1e-4 and s.max_impact <= md["promise"]["max_impact_m_s"], (Lq, m, s)
             worst = max(worst, s.max_impact)
     assert worst > 0.0
+
+
+def test_an_images_braking_end_is_checked_against_its_entries():
+    """metadata.braking_end_before_end is a number within 0..5 mm and what every entry's x2 holds;
+    an image that says otherwise is refused by name (table show printed 1000 mm for a forged one)."""
+    from firmware_sim.table import CoordinateTable, TableError, pack, unpack
+
+    def image(x2_short, said):
+        t = CoordinateTable(np.array([0.3, 0.4]), np.array([250.0]), np.array([0.5e6]), np.zeros((2, 1, 1, 4)),
+                            metadata={} if said is None else {"braking_end_before_end": said})
+        t.entries[..., 0] = t.stroke[:, None, None] * 0.9
+        t.entries[..., 1] = t.stroke[:, None, None] - 0.01 - x2_short
+        t.entries[..., 2] = 0.03
+        t.entries[..., 3] = 0.01 + x2_short
+        return t
+    assert unpack(pack(image(0.75e-3, 0.75e-3).validate())).metadata["braking_end_before_end"] == 0.75e-3
+    image(0.75e-3, None).validate()                   # an image may brake short without saying so
+    for said, why in ((True, "must be a number within 0..0.005"), (-0.004, "must be a number within 0..0.005"),
+                      (1e300, "must be a number within 0..0.005"), ("0.75", "must be a number within 0..0.005"),
+                      (0.5e-3, "braking_end_before_end = 0.5 mm, but at grid point (0, 0, 0) the extend braking "
+                               "end is 0.750 mm before the end")):
+        with pytest.raises(TableError, match=why.replace("(", r"\(").replace(")", r"\)")):
+            image(0.75e-3, said).validate()
+
+
+def test_a_braking_end_longer_than_a_tenth_of_the_travel_is_refused_by_name():
+    from tools.table import GridSpec
+    with pytest.raises(ParameterError, match=r"braking_end 5 mm is more than a tenth of the travel of the 21 mm "
+                                             r"stroke \(1 mm\)"):
+        GridSpec((0.021, 0.3), (250.0,), (0.5e6,), braking_end=5e-3, max_impact=5).validate()
+    GridSpec((0.07, 0.3), (250.0,), (0.5e6,), braking_end=5e-3).validate()

@@ -133,6 +133,11 @@ class GridSpec:
             self.uncertainty.validate()
         for p in self.cylinders():
             p.validate()
+            travel = p.x_end - p.x_start
+            if self.braking_end > travel / 10:
+                raise ParameterError(f"braking_end {self.braking_end * 1e3:g} mm is more than a tenth of the travel "
+                                     f"of the {p.L * 1e3:g} mm stroke ({travel * 1e3:g} mm): the braking must "
+                                     "end near the end of the stroke")
         return self
 
     def cylinders(self, base: CylinderParams = CylinderParams()) -> list:
