@@ -108,23 +108,23 @@ GRIDS = {
 }
 
 
-def monte_carlo(table, n: int, seed: int = 7):
+def monte_carlo(table, n: int, seed: int = 7, cycles: int = 1):
     """n random cylinders over the table's whole range, each run as a lockstep bench runs it
-    (one cycle from rest, 300 ms dwell, 1 ms scan, 0.2 ms latency, the controller's own lookup;
+    (``cycles`` cycles from rest, 300 ms dwell, 1 ms scan, 0.2 ms latency, the controller's own lookup;
     for a table made for the compensating controller, that controller: timestamped edges at the
     crossing it predicts from the wire's position and velocity): their largest impacts (n, 2)
-    and whether any turned back before arriving."""
+    and whether any turned back before arriving: (n, 2 * cycles) impacts, (n,) turned back."""
     from plant import CylinderParams, SampledController, simulate_cycle
     rng = np.random.default_rng(seed)
     lo = np.array([table.stroke[0], table.mass[0], table.pressure[0]])
     hi = np.array([table.stroke[-1], table.mass[-1], table.pressure[-1]])
     ctrl = SampledController(1e-3, 0.2e-3, compensate=table.metadata.get("compensated") is True)
-    imp = np.full((n, 2), np.inf)
+    imp = np.full((n, 2 * cycles), np.inf)
     back = np.zeros(n, dtype=bool)
     for i, (L, m, p) in enumerate(lo + (hi - lo) * rng.random((n, 3))):
         e1, e2, r1, r2 = table.lookup(L, m, p)
-        st = simulate_cycle(CylinderParams(L=L, m=m, pm=p), (e1, e2), (r1, r2), cycles=1, dwell=0.3, settle=0.5,
-                            controller=ctrl, record=False).strokes
+        st = simulate_cycle(CylinderParams(L=L, m=m, pm=p), (e1, e2), (r1, r2), cycles=cycles, dwell=0.3,
+                            settle=0.5, controller=ctrl, record=False).strokes
         for j, s in enumerate(st):
             imp[i, j] = s.max_impact if s.reached else np.inf
             back[i] |= (not s.reached) or s.rebound > 1e-4
@@ -132,7 +132,7 @@ def monte_carlo(table, n: int, seed: int = 7):
 
 
 def guarantee(grid: str, max_impact: float, mc: int, max_points: int, compensate: bool = False,
-              kernel: str = "rk4", braking_end: float = 0.0) -> None:
+              kernel: str = "rk4", braking_end: float = 0.0, mc_cycles: int = 1) -> None:
     """Make the table of a grid with its guarantee, then print the falsification per cell and a
     Monte Carlo of ``mc`` cylinders run as the bench runs them, with the floor and wall times."""
     from _floor import rk4_step_us
@@ -173,10 +173,12 @@ def guarantee(grid: str, max_impact: float, mc: int, max_points: int, compensate
               f"{fz.max_impact[ci, 0]:.4f} / {fz.max_impact[ci, 1]:.4f} m/s, bound "
               f"{gu['cell_impact_m_s'][2 * ci]:.4f} / {gu['cell_impact_m_s'][2 * ci + 1]:.4f}")
     t = time.perf_counter()
-    imp, back = monte_carlo(res.table, mc)
+    imp, back = monte_carlo(res.table, mc, cycles=mc_cycles)
     dmc = time.perf_counter() - t
     worst = float(np.max(imp))
-    print(f"  Monte Carlo, {mc} random cylinders as the bench runs them ({dmc:.1f} s, floor {rk4_step_us():.3f} us): "
+    per = ", ".join(f"{float(np.max(imp[:, j])):.4f}" for j in range(imp.shape[1]))
+    print(f"  Monte Carlo, {mc} random cylinders as the bench runs them, {mc_cycles} cycle(s) from rest ({dmc:.1f} s, "
+          f"floor {rk4_step_us():.3f} us): largest impact of each stroke of the cycles {per}; "
           f"largest impact {worst:.4f} m/s (promise {pr['max_impact_m_s']}), {int(np.sum(np.max(imp, axis=1) > pr['max_impact_m_s']))} "
           f"above the promise, {int(np.sum(np.max(imp, axis=1) > max_impact))} above the limit {max_impact:g}, "
           f"{int(back.sum())} turned back; above 0.15 m/s: {int(np.sum(np.max(imp, axis=1) > 0.15))}")
@@ -189,6 +191,9 @@ def main() -> None:
                          "Monte Carlo as the bench runs it")
     ap.add_argument("--max-impact", type=float, default=0.15, help="of --guarantee (default 0.15 m/s)")
     ap.add_argument("--mc", type=int, default=1000, help="random cylinders of --guarantee's Monte Carlo")
+    ap.add_argument("--mc-cycles", type=int, default=2,
+                    help="cycles from rest each of the Monte Carlo's cylinders runs (default 2: the second "
+                         "cycle's strokes start from what the cycle leaves)")
     ap.add_argument("--max-points", type=int, default=1000, help="of --guarantee's refinement")
     ap.add_argument("--compensate", action="store_true",
                     help="of --guarantee: the table for the compensating controller, and its Monte Carlo with it")
@@ -208,7 +213,7 @@ def main() -> None:
     args.kernel = args.kernel or "dopri5"
     if args.guarantee:
         guarantee(args.guarantee, args.max_impact, args.mc, args.max_points, args.compensate,
-                  args.kernel if args.kernel_given else "rk4", args.braking_end * 1e-3)
+                  args.kernel if args.kernel_given else "rk4", args.braking_end * 1e-3, args.mc_cycles)
         return
     if args.robust:
         robust(args.grid, args.kernel)
