@@ -201,10 +201,17 @@ def near_cliff(quick: bool) -> None:
             t += dt
         return n / t, out, steps / n
 
-    rows = {}
+    import numba
+    rows, one = {}, {}
+    threads = numba.get_num_threads()
     for name, kw in [(f"RK4 h={h:.1e}", dict(solver=Solver(h=h))) for h in (1e-4, 2.5e-4, 1e-3)] + \
                     [(f"dopri5 rtol={r:.0e}", dict(solver=Solver("dopri5", rtol=r))) for r in (1e-6, 1e-7, 1e-8, 1e-9)]:
         rows[name] = run(kw)
+        numba.set_num_threads(1)           # the same on one thread: the loop has one
+        try:
+            one[name] = run(kw)[0]
+        finally:
+            numba.set_num_threads(threads)
     ivp = {}
     for rtol in (1e-5, 1e-6, 1e-7):
         v, each = [], []
@@ -225,7 +232,8 @@ def near_cliff(quick: bool) -> None:
     for name, (rate, v, steps) in rows.items():
         e1, e2 = err(v[sub], ok)
         lost = int(np.sum(~np.isfinite(v)))
-        print(f"  {name:<18}: {rate:9.1f} strokes/s, error {e1:.1e} ({e2:.1e}) m/s, {steps:6.0f} steps a stroke"
+        print(f"  {name:<18}: {rate:9.1f} strokes/s on {threads} threads, {one[name]:9.1f} on one, error {e1:.1e} "
+              f"({e2:.1e}) m/s, {steps:6.0f} steps a stroke"
               + (f", {lost} not arrived" if lost else ""))
     for rtol, (rate, med, v) in ivp.items():
         good = ok & np.isfinite(v)
@@ -235,7 +243,8 @@ def near_cliff(quick: bool) -> None:
               f"{med:6.1f} at its median stroke, error {e1:.1e} ({e2:.1e}) m/s"
               + (f"; raised on {failed} of {len(sub)} strokes (not in its error)" if failed else ""))
     print("ratio at matched accuracy (the fastest kernel setting whose largest error, on the strokes the loop got "
-          "through, is at most the loop's; goal >= 100x), against the loop's rate and against its median stroke:")
+          "through, is at most the loop's; goal >= 100x), against the loop's rate and against its median stroke, "
+          f"the kernels on {threads} threads and on one:")
     for rtol, (rate, med, v) in ivp.items():
         good = ok & np.isfinite(v)
         e = err(v, good)[0]
@@ -246,7 +255,7 @@ def near_cliff(quick: bool) -> None:
                 continue
             r, nm, ee = best
             print(f"  LSODA rtol={rtol:.0e} (error {e:.1e}) vs {nm} (error {ee:.1e}): {r / rate:7.1f}x the loop, "
-                  f"{r / med:7.1f}x its median stroke")
+                  f"{r / med:7.1f}x its median stroke; on one thread {one[nm] / rate:7.1f}x, {one[nm] / med:7.1f}x")
 
 
 def main() -> None:
