@@ -109,6 +109,8 @@ class CanopenPlant:
             self.vt.emcy(what, data=word.to_bytes(2, "little"), once=False)
             log.info("valve terminal: %s", e)
             raise SdoAbortedError(ABORT_RANGE) from None
+        self.vt.clear_fault("not_fitted")        # a write the terminal takes: the refused one is over
+        self.vt.clear_fault("contradiction")
 
     def _cyclic_timer(self, index, sub, value) -> None:
         """CiA 406: the cyclic timer 0x6200 is TPDO1's event timer (0x1800:05), written either way."""

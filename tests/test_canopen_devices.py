@@ -223,6 +223,32 @@ def test_a_lost_sync_sends_emcy_and_the_next_sync_resets_it():
     assert d.get(0x1001) == 0
 
 
+def test_a_repeated_event_is_over_at_the_next_good_frame_and_a_sync_loss_after_it_is_reset():
+    """A SYNC of the wrong length, then good ones: the length error is over (error reset, 0x1001
+    clear), so a SYNC loss after it is reset when the SYNC comes back (review: the length
+    error stayed active for good, and after the recovery no reset ever came)."""
+    d, net, wire = device(own_sync=True)
+    d.boot(0.0)
+    sdo_write(net, 1, 0x1006, 0, 1000)
+    net.feed(frame(0, [0x01, 1]), 0.0)
+    net.feed(frame(0x80, [1, 2]), 0.0)            # a SYNC two bytes long
+    assert d.get(0x1001) & 0x11 == 0x11
+    net.feed(frame(0x80, []), 0.0005)
+    codes = lambda: [struct.unpack_from("<H", x)[0] for x in wire.of(0x81)]  # noqa: E731
+    assert codes() == [0x8240, 0x0000] and d.get(0x1001) == 0
+    d.tick(0.06)                                  # lost
+    net.feed(frame(0x80, []), 0.061)              # and back
+    assert codes() == [0x8240, 0x0000, 0x8100, 0x0000] and d.get(0x1001) == 0
+
+
+def test_a_refused_output_is_over_at_the_next_write_the_terminal_takes(model_4_2):
+    p, wire = plant(model_4_2)
+    p.net.feed(frame(0x202, [0b10, 0]), 0.0)     # solenoid 12 of a monostable 4/2: refused
+    p.net.feed(frame(0x202, [0b1, 0]), 0.0)      # a good one
+    assert [struct.unpack_from("<H", x)[0] for x in wire.of(0x82)] == [P.EMCY["not_fitted"], 0x0000]
+    assert p.vt.get(0x1001) == 0
+
+
 _ids = st.sampled_from([0x000, 0x080, 0x081, 0x082, 0x181, 0x202, 0x601, 0x602, 0x603, 0x701, 0x7FF, 0x123])
 
 

@@ -538,6 +538,9 @@ class Device:
             self.stats["pdo_wrong_length"] += 1
             self.emcy("pdo_length" if len(data) < want else "pdo_too_long", "communication", once=False)
             return
+        # a PDO of the right length again: the length error is over (CANopenNode resets it so)
+        self.clear_fault("pdo_length")
+        self.clear_fault("pdo_too_long")
         if m.trans_type is not None and m.trans_type <= 240:
             self._pending[m.cob_id] = bytes(data)       # acts at the next SYNC
             return
@@ -592,6 +595,7 @@ class Device:
             self.stats["sync_malformed"] += 1
             self.emcy("sync_length", "communication", once=False)
             return False
+        self.clear_fault("sync_length")          # a SYNC of the right length again
         if self.state != NmtState.OPERATIONAL:
             return False
         if self._pdo_dirty:
@@ -662,6 +666,9 @@ class Device:
         self.stats["emcy"] += 1
 
     def clear_fault(self, what: str) -> None:
+        """The condition of EMCY ``what`` is over; with none left active the error register is
+        cleared and the error reset (EMCY 0x0000) sent.  A repeated event (a PDO or SYNC of the
+        wrong length, an output refused) is over at the next good one."""
         code = EMCY[what]
         if code not in self._faults:
             return
