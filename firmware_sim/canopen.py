@@ -106,6 +106,8 @@ class MasterSettings:
 class CanopenIO(ControllerIO):
     """The process image from and to CANopen devices (the engine's I/O object)."""
 
+    PROFILE = "canopen"
+
     def __init__(self, network, lockstep: bool, status_period: float = 0.1, polling: bool = False,
                  master: MasterSettings | None = None):
         super().__init__(network, lockstep, status_period, polling)

@@ -57,7 +57,7 @@ from .program import Direction, InputImage
 #: the kinematics frame's alive counter wraps at this (the DBC's)
 _SEQ_MOD = _modulus("PlantKinematics", "Seq")
 
-__all__ = ["LearnConfig", "DirectionState", "Learner", "LearnedStore", "RecordError", "MODES",
+__all__ = ["LearnConfig", "DirectionState", "Learner", "LearnedStore", "RECORD_NAMES", "RecordError", "MODES",
            "encode_record", "decode_record"]
 
 #: learning state of a direction, as ControllerLearning reports it
@@ -466,6 +466,12 @@ def decode_record(data: bytes, config: LearnConfig | None = None) -> tuple[int, 
     return seq, states
 
 
+#: the learned record's file name a profile: corrections learned over CANopen hold the RPDO's
+#: lateness on the wire (docs/canopen.md), so that a DBC-profile controller with its exact edges
+#: would brake earlier with them, nearer the cliff; each profile reads only its own
+RECORD_NAMES = {"dbc": "learned", "canopen": "learned-canopen"}
+
+
 class LearnedStore:
     """The learned record in the flash directory: two slots, the newer valid one counts; a write
     goes to the other slot (written, flushed, fsynced), so that a kill during it leaves the last
@@ -473,8 +479,10 @@ class LearnedStore:
 
     SLOTS = ("a", "b")
 
-    def __init__(self, directory: str):
+    def __init__(self, directory: str, name: str = "learned"):
         self.dir = directory
+        #: the record's file name (``NAME_a.rec``, ``NAME_b.rec``): one a profile (:data:`RECORD_NAMES`)
+        self.name = name
         try:
             os.makedirs(directory, exist_ok=True)
         except OSError as e:
@@ -490,7 +498,7 @@ class LearnedStore:
         self._writer = None
 
     def path(self, slot: str) -> str:
-        return os.path.join(self.dir, f"learned_{slot}.rec")
+        return os.path.join(self.dir, f"{self.name}_{slot}.rec")
 
     def load(self, config: LearnConfig | None = None) -> dict:
         """The newest valid record's states ({} if none); why a slot was refused is in ``errors``."""

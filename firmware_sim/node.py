@@ -32,7 +32,7 @@ from dbc.options import arg_number, arg_whole, check_directory, check_output, wr
 
 from .compensation import Compensation
 from .engine import EngineConfig, ScanEngine, prepare_process_for_scanning
-from .learning import CONSERVATIVE, OFF, LearnConfig, LearnedStore, Learner, encode_record
+from .learning import CONSERVATIVE, OFF, RECORD_NAMES, LearnConfig, LearnedStore, Learner, encode_record
 from .program import ControlProgram, Coordinates, Direction, InputImage, OutputImage, parse_program, program_plans
 from .security import DEFAULT_SECRET
 from .states import Event, State
@@ -80,6 +80,9 @@ def valve_signals(out: OutputImage, valve_type: int) -> dict:
 
 class ControllerIO:
     """Process image <-> frames.  Knows the DBC names; never touches python-can itself."""
+
+    #: the wire's profile (its learned record is its own: firmware_sim.learning.RECORD_NAMES)
+    PROFILE = "dbc"
 
     def __init__(self, network: Network, lockstep: bool, status_period: float = 0.1,
                  polling: bool = False):
@@ -316,7 +319,7 @@ class ControllerNode:
         states = {}
         if s.learned_dir:
             check_directory(s.learned_dir, "--learned-dir")   # a file, unwritable, /proc/...: refused
-            self.learned_store = LearnedStore(s.learned_dir)
+            self.learned_store = LearnedStore(s.learned_dir, RECORD_NAMES[self.io.PROFILE])
             states = self.learned_store.load(s.learn)
             for slot, why in self.learned_store.errors.items():
                 log.warning("learned record slot %s refused: %s", slot, why)

@@ -117,8 +117,11 @@ def test_the_realtime_bench_learns_over_canopen_and_keeps_what_it_learned_in_lea
     assert hist[0]["correction_mm"] == hist[1]["correction_mm"] == pytest.approx(5.0)
     # what the second run started from is the record the first left in the directory
     stored = {(Direction(dr).name.lower(), bool(fr)): st.correction * 1e3
-              for (_, dr, fr), st in LearnedStore(str(d)).load().items()}
+              for (_, dr, fr), st in LearnedStore(str(d), "learned-canopen").load().items()}
     assert stored == pytest.approx(left, abs=1e-3)          # (the JSON: mm to 4 decimals)
+    # the profile's own record: a DBC-profile controller does not read it (it holds the RPDO's lateness)
+    assert sorted(os.listdir(d)) == ["learned-canopen_a.rec", "learned-canopen_b.rec"] and \
+        LearnedStore(str(d)).load() == {}
     # the braking start moves: at least 2 mm earlier than the untaught start, in both directions
     # (the first step alone is 0.7 (v^2 - 0.025^2) / 10 m^2/s^2/m: 3 mm at 0.21 m/s)
     for direction in ("extend", "retract"):

@@ -294,6 +294,21 @@ def test_the_record_round_trips_and_refuses_crc_valid_nonsense(tmp_path):
     assert got[(0.0, 1, 1)].correction == 1.5e-3
 
 
+def test_each_profile_keeps_its_own_learned_record_in_one_directory(tmp_path):
+    """Corrections learned over CANopen hold the RPDO's lateness: a DBC-profile controller (exact
+    edges) starting from them would brake earlier, nearer the cliff.  Each profile reads and
+    writes only its own record (RECORD_NAMES); the other's stays as it was."""
+    from firmware_sim.learning import RECORD_NAMES, DirectionState
+    dbc_store, co_store = (LearnedStore(str(tmp_path), RECORD_NAMES[k]) for k in ("dbc", "canopen"))
+    st = {(0.0, 1, 1): DirectionState(correction=1.5e-3)}
+    co_store.save(st)
+    assert sorted(os.listdir(tmp_path)) == ["learned-canopen_a.rec"]
+    assert LearnedStore(str(tmp_path), RECORD_NAMES["dbc"]).load() == {}
+    dbc_store.save({(0.0, 1, 1): DirectionState(correction=-0.5e-3)})
+    got = {k: LearnedStore(str(tmp_path), RECORD_NAMES[k]).load()[(0.0, 1, 1)].correction for k in RECORD_NAMES}
+    assert got == {"dbc": -0.5e-3, "canopen": 1.5e-3}
+
+
 _WRITER = r"""
 import sys, math
 sys.path.insert(0, sys.argv[2])
