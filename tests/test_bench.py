@@ -210,7 +210,28 @@ def test_ctrl_c_leaves_no_node_behind(bus_cfg, tmp_path):
             p.wait()
 
 
-def test_a_node_that_cannot_start_gives_a_clear_error_and_no_orphan(bus_cfg, monkeypatch):
+@pytest.fixture
+def started(monkeypatch):
+    """The PIDs of the node processes the bench starts (NodeProcess.start watched), and a check
+    that none of them is left running (a zombie is reaped by nobody but is no orphan)."""
+    import tools.bench as bench
+    pids = []
+    orig_start = bench.NodeProcess.start
+
+    def spy(self):
+        r = orig_start(self)
+        pids.append(self.pid)
+        return r
+    monkeypatch.setattr(bench.NodeProcess, "start", spy)
+    return pids
+
+
+def _none_running(pids) -> bool:
+    return not any(os.path.exists(f"/proc/{p}") and open(f"/proc/{p}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"
+                   for p in pids)
+
+
+def test_a_node_that_cannot_start_gives_a_clear_error_and_no_orphan(bus_cfg, monkeypatch, started):
     import tools.bench as bench
     real = bench.node_command
 
@@ -219,22 +240,12 @@ def test_a_node_that_cannot_start_gives_a_clear_error_and_no_orphan(bus_cfg, mon
             return real(module, *args, "--param", "m=-1")
         return real(module, *args)
     monkeypatch.setattr(bench, "node_command", broken)
-    started = []
-    orig_start = bench.NodeProcess.start
-
-    def spy(self):
-        r = orig_start(self)
-        started.append(self.pid)
-        return r
-    monkeypatch.setattr(bench.NodeProcess, "start", spy)
     with pytest.raises(BenchError, match="plant node exited with status 2 before it came up: error: m must be > 0"):
         run_bench(Scenario(bus=bus_cfg, timeout=30))
-    assert started and not any(os.path.exists(f"/proc/{p}") and
-                               open(f"/proc/{p}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"
-                               for p in started)
+    assert started and _none_running(started)
 
 
-def test_the_bring_up_is_bounded_by_the_runs_timeout_and_stops_the_silent_nodes(bus_cfg, monkeypatch):
+def test_the_bring_up_is_bounded_by_the_runs_timeout_and_stops_the_silent_nodes(bus_cfg, monkeypatch, started):
     """Nodes that start but never speak on the bus: the bench gives up within its --timeout (was:
     30 s whatever the timeout), names the timeout, and stops both processes."""
     import sys
@@ -244,14 +255,6 @@ def test_the_bring_up_is_bounded_by_the_runs_timeout_and_stops_the_silent_nodes(
     def silent(module, *args):
         return [sys.executable, "-c", "import time; time.sleep(120)"]
     monkeypatch.setattr(bench, "node_command", silent)
-    started = []
-    orig_start = bench.NodeProcess.start
-
-    def spy(self):
-        r = orig_start(self)
-        started.append(self.pid)
-        return r
-    monkeypatch.setattr(bench.NodeProcess, "start", spy)
     t0 = time.monotonic()
     with pytest.raises(BenchError, match=r"no frames from the plant and the controller within 2(\.\d+)? s "
                                          r"\(the run's --timeout\): check the bus options"):
@@ -259,8 +262,7 @@ def test_the_bring_up_is_bounded_by_the_runs_timeout_and_stops_the_silent_nodes(
     assert time.monotonic() - t0 < 20.0                 # not the 30 s of the bring-up's own limit
     assert len(started) == 2
     time.sleep(0.2)
-    assert not any(os.path.exists(f"/proc/{p}") and open(f"/proc/{p}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"
-                   for p in started)
+    assert _none_running(started)
 
 
 def test_the_live_counter_takes_no_single_flipped_end_bit_for_an_arrival():
