@@ -202,7 +202,11 @@ class Network:
 
     def refuse(self, name: str, why: str) -> None:
         """A frame of ``name`` that decoded but whose content its receiver refuses (it contradicts
-        itself or the receiver): counted as malformed, with ``why`` among the reasons."""
+        itself or the receiver): counted as malformed, with ``why`` among the reasons, and no
+        longer as a frame of ``name`` (each frame is counted once)."""
+        with self._cond:
+            if self.counts[name] > 0:
+                self.counts[name] -= 1
         self._malformed(f"{name}: {why}")
 
     def _malformed(self, why: str) -> None:
