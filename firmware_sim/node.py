@@ -350,10 +350,10 @@ class ControllerNode:
         cycles with a table made for strokes from rest (only a cycle's first stroke starts from
         rest: the ones after it start from the state the stroke and the dwell before leave, for
         which that table has no proof; single strokes it takes)."""
+        from .table import made_from_rest
         if self.uds.download_open:
             return "a table download is open"
-        cyc = self.banks.table.metadata.get("cycle") if self.banks.table is not None else None
-        if cmd == Command.RUN_CYCLES and isinstance(cyc, dict) and cyc.get("from_rest") is True:
+        if cmd == Command.RUN_CYCLES and self.banks.table is not None and made_from_rest(self.banks.table.metadata):
             return "the table is made for strokes from rest, not for cycles"
         return None
 

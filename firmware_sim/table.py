@@ -60,7 +60,7 @@ from dbc.errors import TableError
 from dbc.valves import VALVE_NAMES, describe_valves
 
 __all__ = ["MAGIC", "FORMAT_VERSION", "HEADER", "TableError", "CoordinateTable", "pack", "unpack", "check_promise",
-           "late_window", "FLASH_ADDRESS", "FIG1_MAP"]
+           "late_window", "made_from_rest", "FLASH_ADDRESS", "FIG1_MAP"]
 
 MAGIC = b"PNHT"
 FORMAT_VERSION = 1
@@ -325,6 +325,13 @@ def late_window(meta) -> float:
     if _is_number(w):
         return float(w)
     return float(meta.get("scan_period", 1e-3)) + float(meta.get("latency", 0.2e-3))
+
+
+def made_from_rest(meta) -> bool:
+    """Whether the table was made for strokes from rest (``table generate --from-rest``): its
+    proof covers a cycle's first stroke only, not the ones after it."""
+    cyc = meta.get("cycle") if isinstance(meta, dict) else None
+    return isinstance(cyc, dict) and cyc.get("from_rest") is True
 
 
 _JSON_NAME = {str: "string", dict: "object", list: "array", bool: "boolean"}

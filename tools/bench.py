@@ -488,13 +488,12 @@ def _check_flashed_cycle(flash_dir: str) -> None:
     cycle's first stroke only) is refused before anything starts, as the controller refuses the
     cycles command with it."""
     from firmware_sim.flash import FlashBanks, FlashError
-    from firmware_sim.table import TableError
+    from firmware_sim.table import TableError, made_from_rest
     try:
         t = FlashBanks(flash_dir).table
     except (FlashError, TableError, OSError, ValueError):
         return                      # the controller names what is wrong with its flash
-    cyc = t.metadata.get("cycle") if t is not None else None
-    if isinstance(cyc, dict) and cyc.get("from_rest") is True:
+    if t is not None and made_from_rest(t.metadata):
         raise ParameterError(f"the table in {flash_dir} (sequence {t.sequence}) is made for strokes from rest, the "
                              "bench runs cycles: each stroke after the first starts from the state the one before "
                              "and the dwell leave, which its proof does not cover (make it for the bench's dwell: "

@@ -9,6 +9,7 @@ import numpy as np
 
 from firmware_sim.table import CoordinateTable
 from plant import CylinderParams, ParameterError
+from tools.cliff import Braking
 from tools.guarantee import SAFETY
 from tools.robust import UncertaintySet
 
@@ -76,7 +77,6 @@ class GridSpec:
 
     def braking(self, params, direction: str):
         """:class:`tools.cliff.Braking` of ``params`` in ``direction``, to this table's braking end."""
-        from tools.cliff import Braking
         return Braking(params, direction, self.braking_end)
 
     @property
