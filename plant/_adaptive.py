@@ -158,25 +158,32 @@ def ramp_step_held(y, u, q, h, W, out, held):
     A, b, K, ytmp = W
     ns = b.shape[0]
     n = y.shape[0]
+    # Each sum runs over the stages in order for every component, as written out per component;
+    # the loops run component-innermost so that the components' sums, which do not depend on one
+    # another, go side by side (contiguous in K) rather than one chain after another: the same
+    # operations in the same order for each component, so the same bits, in ~2/3 of the time.
     for s in range(ns):
         c = 0.0
         for i in range(n):
-            acc = y[i]
-            for j in range(s):
-                acc += h * A[s, j] * K[j * n + i]
-            ytmp[i] = acc
+            ytmp[i] = y[i]
         for j in range(s):
+            a = h * A[s, j]
             c += A[s, j]
+            for i in range(n):
+                ytmp[i] += a * K[j * n + i]
         derivs(ytmp, u[0] + u[1] * c * h, q, K, s * n)
         if held & 1:
             _held_chamber(ytmp, u[0], q, K, s * n, 1)
         if held & 2:
             _held_chamber(ytmp, u[0], q, K, s * n, 2)
+    for i in range(n):             # ytmp is free now: the weighted sum of the stages (out may be y)
+        ytmp[i] = 0.0
+    for s in range(ns):
+        bs = b[s]
+        for i in range(n):
+            ytmp[i] += bs * K[s * n + i]
     for i in range(n):
-        acc = 0.0
-        for s in range(ns):
-            acc += b[s] * K[s * n + i]
-        out[i] = y[i] + h * acc
+        out[i] = y[i] + h * ytmp[i]
 
 
 @njit(cache=True, error_model="numpy")
@@ -220,7 +227,7 @@ def hold_chambers(y, vs, t, q, dsign):
 
 
 @njit(cache=True, error_model="numpy")
-def error_norm(y, yn, K, E, h, rtol, scale, u, q, band):
+def error_norm(y, yn, W, E, h, rtol, scale, u, q, band):
     """The largest component of the embedded error estimate over its tolerance (<= 1: accept).
 
     Left out: the air accumulators (nothing depends on them; they follow the step); the
@@ -231,7 +238,9 @@ def error_norm(y, yn, K, E, h, rtol, scale, u, q, band):
     of its reservoir's (the stroke passes :data:`plant._events.EQUILIBRIUM`, which adds
     nothing, the hold :data:`HOLD_EQUILIBRIUM`); x and v of a piston held by stiction at the
     step's start (where it breaks away inside the step, :func:`physical_event` cuts the step at
-    the breakaway, up to which the piston does not move)."""
+    the breakaway, up to which the piston does not move).  ``W``: the step's work arrays (its
+    stage derivatives; the stage state's array is overwritten)."""
+    K = W[2]
     n = y.shape[0]
     worst = 0.0
     skip1 = skip2 = wide1 = wide2 = False
@@ -242,14 +251,18 @@ def error_norm(y, yn, K, E, h, rtol, scale, u, q, band):
         wide1 = abs(y[P1] - pr1) < band * pr1 and abs(yn[P1] - pr1) < band * pr1
         wide2 = abs(y[P2] - pr2) < band * pr2 and abs(yn[P2] - pr2) < band * pr2
     held = q[_FRIC] > 0.0 and y[V] == 0.0 and _stiction_margin(y, q) > 0.0
+    est = W[3]                   # the stage state's array is free after the step: the estimate
+    for i in range(NPHYS):       # the stages' sum in order per component, components innermost
+        est[i] = 0.0             # (ramp_step_held says why)
+    for s in range(E.shape[0]):
+        es = E[s]
+        for i in range(NPHYS):
+            est[i] += es * K[s * n + i]
     for i in range(NPHYS):
         if (skip1 and (i == P1 or i == T1)) or (skip2 and (i == P2 or i == T2)) or (held and (i == X or i == V)) \
                 or (wide1 and i == P1) or (wide2 and i == P2):
             continue
-        e = 0.0
-        for s in range(E.shape[0]):
-            e += E[s] * K[s * n + i]
-        e = abs(h * e) / (rtol * (max(abs(y[i]), abs(yn[i])) + scale[i]))
+        e = abs(h * est[i]) / (rtol * (max(abs(y[i]), abs(yn[i])) + scale[i]))
         if e > worst:
             worst = e
     return worst
@@ -379,7 +392,7 @@ def controlled_step(y, t, h, vs, q, rtol, W, E, yn, u, scale, limit, band, held=
             ramp_step_held(y, u, q, hs, W, yn, held)
         else:
             ramp_step(y, u, q, hs, W, yn)
-        err = error_norm(y, yn, K, E, hs, rtol, scale, u, q, band)
+        err = error_norm(y, yn, W, E, hs, rtol, scale, u, q, band)
         if err != err:                 # a nan (a stage outside the model's domain): shrink
             err = 1e10
         if err <= 1.0 or hs <= 1e-12:

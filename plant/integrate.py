@@ -66,21 +66,28 @@ def make_switched_erk_step(fun_fast, fun_full, fast_applies):
         ns = b.shape[0]
         n = y.shape[0]
         fast = fast_applies(u, q)
+        # each sum over the stages in order per component, the components innermost: the
+        # components' sums go side by side (contiguous in K), not one chain after another; the
+        # same operations in the same order per component, so the same bits, in less time
         for s in range(ns):
             for i in range(n):
-                acc = y[i]
-                for j in range(s):
-                    acc += h * A[s, j] * K[j * n + i]
-                ytmp[i] = acc
+                ytmp[i] = y[i]
+            for j in range(s):
+                a = h * A[s, j]
+                for i in range(n):
+                    ytmp[i] += a * K[j * n + i]
             if fast:
                 fun_fast(ytmp, u, q, K, s * n)
             else:
                 fun_full(ytmp, u, q, K, s * n)
+        for i in range(n):         # ytmp is free now: the weighted sum of the stages (out may be y)
+            ytmp[i] = 0.0
+        for s in range(ns):
+            bs = b[s]
+            for i in range(n):
+                ytmp[i] += bs * K[s * n + i]
         for i in range(n):
-            acc = 0.0
-            for s in range(ns):
-                acc += b[s] * K[s * n + i]
-            out[i] = y[i] + h * acc
+            out[i] = y[i] + h * ytmp[i]
 
     return erk_step_switched
 
