@@ -23,7 +23,8 @@ with no dead time and no travel.
 Error control: a step is accepted where, in every physical state component i (see
 :func:`error_norm` for the ones left out and why), ``|err_i| <= rtol * (max(|y_i|, |y_new_i|)
 + SCALE_i)``; the next step is
-``0.9 * err^(-1/5)`` times the last, between 0.2x and 5x, at most :data:`H_MAX`.
+``0.9 * err^(-1/5)`` times the last, between 0.2x and 5x, at most :data:`H_MAX`, and no larger
+than the last after a rejected trial (the step size does not see-saw across a kink).
 """
 from __future__ import annotations
 
@@ -65,8 +66,11 @@ DOPRI5_E = _t([71 / 57600, 0, -71 / 16695, 71 / 1920, -17253 / 339200, 22 / 525,
 METHODS = {"dopri5": (DOPRI5, DOPRI5_E)}
 
 #: the largest step [s]: no stroke event is shorter-lived than this needs to resolve (the
-#: valve's schedule, the surfaces and the stops are located, not stepped over)
-H_MAX = 1e-2
+#: valve's schedule, the surfaces and the stops are located, not stepped over).  50 ms (it was
+#: 10 ms): near the cliff a stroke at rtol 1e-6 took 209 steps, most of them this bound's across
+#: the smooth acceleration, and takes 139 with the same errors against DOP853 at rtol 1e-11
+#: (docs/performance.md, "Near the cliff")
+H_MAX = 5e-2
 #: a stroke (or its hold) gives up after this many steps and stops where it is (not reached):
 #: a bound on the work of a pathological plant, never met by a sane one (~10^2..10^4 steps)
 MAX_STEPS = 1_000_000
@@ -400,6 +404,8 @@ def controlled_step(y, t, h, vs, q, rtol, W, E, yn, u, scale, limit, band, held=
             if fac > 5.0:
                 fac = 5.0
             hn = hs * fac if hs >= h * 0.999 else max(h, hs * fac)   # cut by a break: keep h
+            if rej > 0 and hn > hs:
+                hn = hs                # no growth right after a rejection (Hairer, Norsett, Wanner)
             return hs, min(hn, H_MAX), rej
         rej += 1
         fac = 0.9 * err ** -0.2

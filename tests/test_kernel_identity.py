@@ -33,16 +33,18 @@ from plant.presets import preset
 
 pytestmark = pytest.mark.slow
 
-#: part -> SHA-256 of its result arrays, measured on the code before the kernels were split
+#: part -> SHA-256 of its result arrays, measured on the code before the kernels were split (the
+#: adaptive parts: since dopri5's largest step went from 10 to 50 ms and its step stopped growing
+#: right after a rejection)
 DIGESTS = {
-    'adaptive-plants': '649ecf218db8fed15060ca43df35e998f13509337693864bc378ec15a6c630be',
-    'adaptive-plants-retract': '063200320264a7bb77f834592c85b169bf1be3cb7d558c27a36acb3090206ebe',
-    'adaptive-shared': '6bdefd33af68242d398b4b85a864af5d8956c2ffa55cc871f402cf3982b13895',
+    'adaptive-plants': '3f5365047bb352fd20988a616ed9e8c23e609ecd7969e438636cdd384c0a5c83',
+    'adaptive-plants-retract': 'dc4528fbfd82db21005f8dfc9e3af69f3403d2d2c97b6a259cc1683d95ae01d6',
+    'adaptive-shared': '5ea0aeabe0b6aadf4c335939a0713ff02f8baf186de32f2783b0107e5158ea2c',
     'cycle-comp-5/3-closed': 'e617ba983a46f9b175b0c6c11865987cebf8f08f33ea5958bd5442d080cd0b75',
     'cycle-comp-cushioned': '55103e8c8b23876fab745e6d3a47f8c5a86a19d95ce2b00510f7030072cbf6a6',
     'cycle-comp-paper': '87216ca91136c8d97cda09dc58e57799c1145b1b706a786a70795a15e698111d',
     'cycle-comp-real': '7e53b86ff8a6747bbb0f2dadde31b9ee093d287e027516f7cff6d67f004e479a',
-    'cycle-dopri5': '57aa99edaaa7793a3c6d90409f4c494a9514dc5fef33f0cf693d021becddf2d7',
+    'cycle-dopri5': '7e4e752457db83c50b00d7160172fe78980814ac4c6c97e8c775d00a609f73c3',
     'cycle-event-5/3-closed': '267362ee5f47c79e82b7f1b81f1c6ba89827b768bdfd32a77b8e8213acedd258',
     'cycle-event-cushioned': '45e2b84e3a45998fd9fb8aef913cb2e55aa3f4dc46275c8cc7f9b5885bdb9876',
     'cycle-event-paper': '950a73815f08d9605c64c94fcbc692b2ab4fe791ca786b4290f97d73f63fb427',

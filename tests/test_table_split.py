@@ -142,8 +142,10 @@ def test_no_function_of_the_table_is_over_80_lines_or_10_parameters():
 
 
 #: the image of SPEC with SOURCE_DATE_EPOCH=0, as the table code made it before it was split
-#: (tools/table.py, one module, at acbe87a): its SHA-256 (x86-64, numba without fast-math)
-SPEC_IMAGE_SHA256 = "f8a2e5286ebeb0bd4585400ccf2e4a3e3becc02ea0e09c1bae3ade39bdcb8d2d"
+#: (tools/table.py, one module, at acbe87a): its SHA-256 (x86-64, numba without fast-math); made
+#: anew when dopri5's largest step went from 10 to 50 ms (the same entries and promise, other
+#: digits in the proof's figures)
+SPEC_IMAGE_SHA256 = "ec4f75fe345ff8fa1838f4d863b8f0f3010330a4b1a4345107ad272c29185d88"
 
 
 def test_source_date_epoch_makes_the_same_bytes_and_a_bad_one_is_refused_first(monkeypatch):
