@@ -37,7 +37,7 @@ from . import valve as VALVE
 from ._events import (EQUILIBRIUM, _settled, _stiction_margin, breaks_away, cushion_edge, into_stop, make_events,
                       stops_moving)
 from ._track import entered, hold_track, new_track, record, region_of, surface_between, track, write_metrics
-from .integrate import Tableau, make_crossing_locator, make_level_locator
+from .integrate import Tableau, make_crossing_locator, make_level_locator, stage_state, step_end
 from .layout import (_A1, _A2, _ALPHA, _FRIC, _K, _KR, _L, _P, _PA, _PM, _R, _TA, _TM, _X01, _X02, AL_BUDGET,
                      AL_EVENTS, AL_H, AL_NREC, AL_REACHED, AL_REGION, AL_STALL, AL_STEPS, AL_T, AL_TBRAKE,
                      AL_VFINAL, AL_XBRAKE, AL_YLAST, AL_ZERO, MAI, MSI, MSO, MVE, NALOOP, NPHYS, NSTATE, NTRACK,
@@ -160,34 +160,15 @@ def ramp_step_held(y, u, q, h, W, out, held):
     """:func:`ramp_step` with the chambers in ``held`` (bit 1: chamber 1, bit 2: chamber 2; 0:
     none) held at their reservoirs (:func:`hold_chambers`: only with the valve at rest)."""
     A, b, K, ytmp = W
-    ns = b.shape[0]
     n = y.shape[0]
-    # Each sum runs over the stages in order for every component, as written out per component;
-    # the loops run component-innermost so that the components' sums, which do not depend on one
-    # another, go side by side (contiguous in K) rather than one chain after another: the same
-    # operations in the same order for each component, so the same bits, in ~2/3 of the time.
-    for s in range(ns):
-        c = 0.0
-        for i in range(n):
-            ytmp[i] = y[i]
-        for j in range(s):
-            a = h * A[s, j]
-            c += A[s, j]
-            for i in range(n):
-                ytmp[i] += a * K[j * n + i]
+    for s in range(b.shape[0]):
+        c = stage_state(y, A, K, s, h, ytmp)
         derivs(ytmp, u[0] + u[1] * c * h, q, K, s * n)
         if held & 1:
             _held_chamber(ytmp, u[0], q, K, s * n, 1)
         if held & 2:
             _held_chamber(ytmp, u[0], q, K, s * n, 2)
-    for i in range(n):             # ytmp is free now: the weighted sum of the stages (out may be y)
-        ytmp[i] = 0.0
-    for s in range(ns):
-        bs = b[s]
-        for i in range(n):
-            ytmp[i] += bs * K[s * n + i]
-    for i in range(n):
-        out[i] = y[i] + h * ytmp[i]
+    step_end(y, b, K, h, ytmp, out)
 
 
 @njit(cache=True, error_model="numpy")

@@ -49,6 +49,42 @@ def get_tableau(name: str) -> Tableau:
         raise ValueError(f"unknown integration method {name!r} (known: {', '.join(TABLEAUS)})") from None
 
 
+# The stage sums of an explicit step.  Each runs over the stages in order for every component, as
+# written out one component at a time, but with the components innermost: the components' sums,
+# which do not depend on one another, go side by side (contiguous in K) instead of one chain of
+# additions after another.  The same operations in the same order for each component: the same
+# bits, in ~2/3 of the time.  Inlined into each step function (numba's inline="always").
+
+@njit(cache=True, error_model="numpy", inline="always")
+def stage_state(y, A, K, s, h, ytmp):
+    """ytmp = y + h * sum_{j<s} A[s, j] * K_j (stage s's state); returns sum_{j<s} A[s, j] (its
+    node c_s, summed as the stage's weights are)."""
+    n = y.shape[0]
+    c = 0.0
+    for i in range(n):
+        ytmp[i] = y[i]
+    for j in range(s):
+        a = h * A[s, j]
+        c += A[s, j]
+        for i in range(n):
+            ytmp[i] += a * K[j * n + i]
+    return c
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def step_end(y, b, K, h, ytmp, out):
+    """out = y + h * sum_s b[s] * K_s, ytmp the work vector (out may be y)."""
+    n = y.shape[0]
+    for i in range(n):
+        ytmp[i] = 0.0
+    for s in range(b.shape[0]):
+        bs = b[s]
+        for i in range(n):
+            ytmp[i] += bs * K[s * n + i]
+    for i in range(n):
+        out[i] = y[i] + h * ytmp[i]
+
+
 def make_switched_erk_step(fun_fast, fun_full, fast_applies):
     """Compile one explicit RK step for two derivative functions ``fun(y, u, q, out, off)``
     (each writes dy/dt into ``out[off:off + n]``): ``fun_fast`` (a simpler right-hand side, for
@@ -66,28 +102,13 @@ def make_switched_erk_step(fun_fast, fun_full, fast_applies):
         ns = b.shape[0]
         n = y.shape[0]
         fast = fast_applies(u, q)
-        # each sum over the stages in order per component, the components innermost: the
-        # components' sums go side by side (contiguous in K), not one chain after another; the
-        # same operations in the same order per component, so the same bits, in less time
         for s in range(ns):
-            for i in range(n):
-                ytmp[i] = y[i]
-            for j in range(s):
-                a = h * A[s, j]
-                for i in range(n):
-                    ytmp[i] += a * K[j * n + i]
+            stage_state(y, A, K, s, h, ytmp)
             if fast:
                 fun_fast(ytmp, u, q, K, s * n)
             else:
                 fun_full(ytmp, u, q, K, s * n)
-        for i in range(n):         # ytmp is free now: the weighted sum of the stages (out may be y)
-            ytmp[i] = 0.0
-        for s in range(ns):
-            bs = b[s]
-            for i in range(n):
-                ytmp[i] += bs * K[s * n + i]
-        for i in range(n):
-            out[i] = y[i] + h * ytmp[i]
+        step_end(y, b, K, h, ytmp, out)
 
     return erk_step_switched
 
