@@ -123,3 +123,32 @@ def test_the_valve_names_have_one_home():
                 if f.endswith(".py") and not (pkg == "dbc" and f == "valves.py"):
                     text = open(os.path.join(root, f), encoding="utf-8").read()
                     assert not pattern.search(text), f"{root}/{f} spells the valve table itself"
+
+
+def test_every_data_file_of_the_packages_is_in_the_package_data():
+    """A wheel (a non-editable install) carries a package's data files only where pyproject's
+    package-data names them: the CANopen DBC files were missing from it once.  Every file in a
+    listed package's folder that is not Python must match a pattern of its own package."""
+    import fnmatch
+    import tomllib
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    with open(os.path.join(root, "pyproject.toml"), "rb") as f:
+        st = tomllib.load(f)["tool"]["setuptools"]
+    packages, data = st["packages"], st.get("package-data", {})
+    missing = []
+    for pkg in packages:
+        folder = os.path.join(root, *pkg.split("."))
+        for name in sorted(os.listdir(folder)):
+            path = os.path.join(folder, name)
+            if not os.path.isfile(path) or name.endswith((".py", ".pyc")):
+                continue
+            if not any(fnmatch.fnmatch(name, pat) for pat in data.get(pkg, [])):
+                missing.append(f"{pkg}: {name}")
+    # every folder below a package that holds anything but Python is a package of its own
+    for pkg in packages:
+        folder = os.path.join(root, *pkg.split("."))
+        for name in sorted(os.listdir(folder)):
+            sub = os.path.join(folder, name)
+            if os.path.isdir(sub) and name != "__pycache__" and f"{pkg}.{name}" not in packages:
+                missing.append(f"{pkg}.{name}: a folder not in packages")
+    assert not missing, missing
