@@ -515,6 +515,9 @@ class ControllerNode:
                 "program": None if plans is None else {d.name.lower(): {"name": plans[d].name, "phases": plans[d].describe(),
                                                                         "braking_phase": plans[d].brake}
                                                        for d in (Direction.EXTEND, Direction.RETRACT)},
+                # the coordinates of the extend stroke a command begins (from rest), where it has its own
+                "first_extend_mm": None if plans is None or plans[Direction.EXTEND].first_coords is None
+                else [v * 1e3 for v in plans[Direction.EXTEND].first_coords],
                 "table": self.table_note, "table_sequence": self.io.table_id,
                 "fault_meaning": self.engine.fault.meaning, "strokes_done": self.program.strokes_done,
                 "stats": self.engine.stats.as_dict(),
@@ -605,15 +608,22 @@ def parse_pair_mm(text: str, name: str) -> tuple[float, float]:
     return a * 1e-3, b * 1e-3
 
 
-def _coords_file(path: str, n: int | None = None):
+def _coords_file(path: str, n: int | None = None, first: bool = False):
+    """extend = [...], retract = [...] in mm (the 4/2's two each, or a program's ``n``); with
+    ``first`` (a program's) also first_extend = [...], the coordinates of the extend stroke a
+    command begins: then (extend, retract, first_extend or None)."""
     from dbc.options import load_toml, number
     doc = load_toml(path, "--coords")
-    unknown = set(doc) - {"extend", "retract"}
+    keys = ("extend", "retract", "first_extend") if first else ("extend", "retract")
+    unknown = set(doc) - set(keys)
     if unknown:
-        raise ParameterError(f"{path}: unknown key(s) {', '.join(sorted(map(str, unknown)))} (extend, retract)")
+        raise ParameterError(f"{path}: unknown key(s) {', '.join(sorted(map(str, unknown)))} ({', '.join(keys)})")
     out = []
-    for key in ("extend", "retract"):
+    for key in keys:
         v = doc.get(key)
+        if key == "first_extend" and v is None:
+            out.append(None)
+            continue
         if not (isinstance(v, list) and (len(v) == 2 if n is None else len(v) == n)):
             raise ParameterError(f"{path}: {key} must be [x1, x2] in mm" if n is None else
                                  f"{path}: {key} must be the program's {n} coordinate(s) in mm")
@@ -635,9 +645,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--retract", default=None, metavar="X1,X2",
                    help="retract braking start,end [mm] (default 45,15); with --program those of the retract "
                         "stroke (descending)")
+    p.add_argument("--first-extend", default=None, metavar="X1,...",
+                   help="with --program: the coordinates of the extend stroke a command begins (EXTEND, the first "
+                        "stroke of a cycles command: from rest) [mm], as many as --extend; the strokes begun "
+                        "after a cycle's dwell run --extend's (default: --extend's for every extend)")
     p.add_argument("--coords", metavar="FILE.toml",
                    help="coordinates from a file: extend = [x1, x2], retract = [x1, x2] in mm (with --program: "
-                        "the program's)")
+                        "the program's, and first_extend = [...] as --first-extend)")
     p.add_argument("--program", metavar="[NAME=]P1,...,Pk/HOLD",
                    help="a switching program for the independent ports (--valve 2/2) in place of the 4/2 map: "
                         "each phase's valve state for the extend stroke (SE, CE, CC, CCX, ...; the braking phase "
@@ -731,8 +745,9 @@ def _check_program_against_the_cylinder(args, plans: dict) -> None:
     L = DEFAULT_STROKE_MM if args.stroke is None else args.stroke
     which = f"--stroke {L:g} mm" if args.stroke is not None else f"the default stroke {L:g} mm (give --stroke)"
     lo, hi = args.x01 * 1e-3, (L - args.x01) * 1e-3
-    for d, opt in ((Direction.EXTEND, "--extend"), (Direction.RETRACT, "--retract")):
-        for j, v in enumerate(plans[d].coords):
+    for coords, opt in ((plans[Direction.EXTEND].coords, "--extend"), (plans[Direction.RETRACT].coords, "--retract"),
+                        (plans[Direction.EXTEND].first_coords or (), "--first-extend")):
+        for j, v in enumerate(coords):
             if not lo - 1e-12 <= v <= hi + 1e-12:
                 raise ParameterError(f"{opt} coordinate {j + 1} = {v * 1e3:g} mm is outside the stroke "
                                      f"[{lo * 1e3:g}, {hi * 1e3:g}] mm of {which}")
@@ -744,6 +759,9 @@ def _plans_from_args(args) -> dict | None:
     text = getattr(args, "program", None)
     valve = VALVE_TYPES[args.valve]
     if text is None or (text.strip() == "4/2" and valve != PORTS):
+        if getattr(args, "first_extend", None) is not None:
+            raise ParameterError("--first-extend is for --program (a switching program's first stroke from rest); "
+                                 "the 4/2 map runs --extend on every extend stroke")
         if valve == PORTS:
             raise ParameterError("--valve 2/2 (independent ports) runs a switching program: give --program (e.g. "
                                  "cutoff=SE,CE,*CC/CE; pneumohil firmware also takes a template's name)")
@@ -763,14 +781,19 @@ def _plans_from_args(args) -> dict | None:
         raise ParameterError(f"--flash: a table holds the 4/2's coordinates (tables of switching programs are not "
                              f"built yet): not with --program {label!r}")
     n = len(spec.states) - 1
+    given = getattr(args, "first_extend", None)
+    first = None if given is None else parse_coords_mm(given, "--first-extend")
     if args.coords:
-        ext, ret = _coords_file(args.coords, n)
+        ext, ret, in_file = _coords_file(args.coords, n, first=True)
+        if in_file is not None and first is not None:
+            raise ParameterError(f"--first-extend and {args.coords}'s first_extend: give one or the other")
+        first = first if in_file is None else in_file
     else:
         if args.extend is None or args.retract is None:
             raise ParameterError(f"--program {label!r} takes {n} coordinate(s) a stroke: give --extend and --retract "
                                  f"(or --coords)")
         ext, ret = parse_coords_mm(args.extend, "--extend"), parse_coords_mm(args.retract, "--retract")
-    plans = program_plans(spec, ext, ret)
+    plans = program_plans(spec, ext, ret, first)
     _check_program_against_the_cylinder(args, plans)
     return plans
 

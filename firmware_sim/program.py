@@ -157,24 +157,44 @@ class PhasePlan:
     hold: int
     brake: int = 1
     name: str = ""
+    #: the extend stroke a command begins (from rest: EXTEND, or the first stroke of RUN_CYCLES)
+    #: switches at these coordinates [m] instead of ``coords`` (the strokes begun after a dwell);
+    #: None: at ``coords``.  The extend's plan only.
+    first_coords: tuple | None = None
 
     def validate(self) -> "PhasePlan":
         what = f"program {self.name!r}" if self.name else "the program"
         opt = "--extend" if self.direction == Direction.EXTEND else "--retract"
-        if len(self.coords) != len(self.states) - 1:
-            raise ParameterError(f"{what} has {len(self.states)} phases: it takes {len(self.states) - 1} "
-                                 f"coordinate(s) a stroke, {opt} gives {len(self.coords)}")
-        for v in self.coords:
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v == v and 0.0 <= v <= 2.0):
-                raise ParameterError(f"{opt} coordinates must be finite and within 0..2000 mm, got {v!r} m")
-        ds = 1.0 if self.direction == Direction.EXTEND else -1.0
-        for a, b in zip(self.coords, self.coords[1:]):
-            if ds * (b - a) < 0:
-                raise ParameterError(f"{opt} coordinates {', '.join(f'{c * 1e3:g}' for c in self.coords)} mm are not "
-                                     f"in the order of travel ({'ascending' if ds > 0 else 'descending'})")
+        self._check_coords(self.coords, opt, what)
+        if self.first_coords is not None:
+            if self.direction != Direction.EXTEND:
+                raise ParameterError(f"{what}: first-stroke coordinates are the extend's (the stroke a command "
+                                     "begins from rest), not the retract's")
+            self._check_coords(self.first_coords, "--first-extend", what)
         if not 0 <= self.brake < len(self.states):
             raise ParameterError(f"{what}: the braking phase {self.brake} is not one of its {len(self.states)}")
         return self
+
+    def _check_coords(self, coords, opt: str, what: str) -> None:
+        if not isinstance(coords, tuple):
+            raise ParameterError(f"{opt} coordinates must be a tuple of positions [m], got {coords!r}")
+        if len(coords) != len(self.states) - 1:
+            raise ParameterError(f"{what} has {len(self.states)} phases: it takes {len(self.states) - 1} "
+                                 f"coordinate(s) a stroke, {opt} gives {len(coords)}")
+        for v in coords:
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v == v and 0.0 <= v <= 2.0):
+                raise ParameterError(f"{opt} coordinates must be finite and within 0..2000 mm, got {v!r} m")
+        ds = 1.0 if self.direction == Direction.EXTEND else -1.0
+        for a, b in zip(coords, coords[1:]):
+            if ds * (b - a) < 0:
+                raise ParameterError(f"{opt} coordinates {', '.join(f'{c * 1e3:g}' for c in coords)} mm are not "
+                                     f"in the order of travel ({'ascending' if ds > 0 else 'descending'})")
+
+    def first_stroke(self) -> "PhasePlan":
+        """The plan of the stroke a command begins: its own coordinates where it has them."""
+        if self.first_coords is None:
+            return self
+        return PhasePlan(self.direction, self.states, self.first_coords, self.hold, self.brake, self.name)
 
     def phase_at(self, x: float) -> int:
         """The phase at position x [m]: how many coordinates the piston has reached (a coordinate
@@ -188,10 +208,12 @@ class PhasePlan:
         return " -> ".join(port_name(s) for s in self.states) + f", hold {port_name(self.hold)}"
 
 
-def program_plans(spec: ProgramSpec, extend: tuple, retract: tuple) -> dict:
+def program_plans(spec: ProgramSpec, extend: tuple, retract: tuple, first: tuple | None = None) -> dict:
     """{Direction: PhasePlan} of a program written for the extend stroke and its mirror, with each
-    direction's coordinates [m], checked (ParameterError naming the option)."""
-    ext = PhasePlan(Direction.EXTEND, tuple(spec.states), tuple(extend), spec.hold, spec.brake, spec.name)
+    direction's coordinates [m] (``first``: the extend stroke's a command begins, from rest;
+    None: ``extend``'s), checked (ParameterError naming the option)."""
+    ext = PhasePlan(Direction.EXTEND, tuple(spec.states), tuple(extend), spec.hold, spec.brake, spec.name,
+                    None if first is None else tuple(first))
     ret = PhasePlan(Direction.RETRACT, tuple(port_mirror(s) for s in spec.states), tuple(retract),
                     port_mirror(spec.hold), spec.brake, spec.name)
     return {Direction.EXTEND: ext.validate(), Direction.RETRACT: ret.validate()}
@@ -271,7 +293,12 @@ class ControlProgram:
     plans: dict | None = None
 
     def __post_init__(self):
+        #: the plan of the extend stroke a command begins (its own coordinates), if it has them
+        self._first_plan = None
+        #: the stroke under way was begun by a command (from rest), not after a cycle's dwell
+        self._commanded = False
         if self.plans is not None:
+            self._first_plan = self.plans[Direction.EXTEND].first_stroke()
             if self.learner is not None or self.rescue:
                 raise ParameterError("learning and the rescue run the 4/2 program only (its two crossings)")
             if self.compensation is not None and self.compensation.valve_type != PORTS:
@@ -312,6 +339,7 @@ class ControlProgram:
         self._rescued = self._moving = False
         self._still = 0
         self._step_out = 0
+        self._commanded = from_rest
         if self.learner is not None and self.direction != Direction.NONE:
             self.learner.begin(self.direction, from_rest)
 
@@ -412,7 +440,8 @@ class ControlProgram:
         # stroke begins, whatever the position; a piston pushed back off the cap is pressed
         # back against it instead of being braked, driven back and accelerated again
         if self.plans is not None:
-            return self._run_plan(self.plans[d], d, image)
+            plan = self._first_plan if self._commanded and d == Direction.EXTEND else self.plans[d]
+            return self._run_plan(plan, d, image)
         edge = 0.0
         if self.rescue and not self._arrived and not self._rescued:
             self._watch(d, image)

@@ -307,18 +307,24 @@ def _plant_period(y, vs, tv, q, h, A, b, trk, rec, nrec, t, period, bp, dsign, c
 
 
 @njit(cache=True, error_model="numpy")
-def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, hold, period, delay,
+def cycle_sampled(y, q, SURF, SURF0, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, hold, period, delay,
                   quantum, valve0, h, t_max, A, b, rec, MET, Y0S, YENDS, comp):
     """Strokes under a sampled controller that runs the control program scan by scan, as the
     controller node does (``firmware_sim.program.ControlProgram``), on one continuous scan grid
     (the module's docstring says how).  Direction d (0 extend, 1 retract; the first is ``first``,
     then alternating) has ascending switching positions ``SURF[d]``, the valve signal ``YMAP[d, r]``
-    of region r, its terminal region ``TERM[d]`` and braking region ``BRAKE[d]``.  Per stroke
+    of region r, its terminal region ``TERM[d]`` and braking region ``BRAKE[d]``; the first stroke
+    (from rest) switches at ``SURF0`` instead of ``SURF[first]`` (its own coordinates; equal ones
+    give the same bits).  Per stroke
     ``MET[s]`` gets the metrics row (times relative to the stroke's first scan; arrival = the
     impact on the stroke's own stop), ``Y0S[s]``/``YENDS[s]`` the states at the start and end of
     its window.  Returns the number of strokes begun."""
     x_lo = q[_X01]
     x_hi = q[_L] - q[_X01]
+    # the surfaces of the stroke under way: the first stroke's own, then each direction's
+    S = SURF.copy()
+    for j in range(S.shape[1]):
+        S[first, j] = SURF0[j]
     tv = VALVE.timed(q)
     vs = VALVE.new_valve(valve0)
     nd = int(math.floor(delay / period + 1e-12))
@@ -372,6 +378,8 @@ def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, h
                 _sampled_close(MET[s], YENDS[s], y, trk, reached, vfinal, t_arr, t_start, t_brake,
                                x_brake, k - k_start, Ycur, reb, vmax, t)
                 s, d = s + 1, 1 - d
+                for j in range(S.shape[1]):
+                    S[d, j] = SURF[d, j]
                 dsign, trk = _begin_stroke(Y0S, s, d, y, t)
                 t_start, k_start, t_brake, x_brake = t, k, -1.0, np.nan
                 arrived, reached, hit, vfinal = False, False, False, np.nan
@@ -388,12 +396,12 @@ def cycle_sampled(y, q, SURF, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, h
         if arrived or rescued:
             r = TERM[d]
         elif compensating and ports:
-            iout, edge = _compensated_ports(comp, d, SURF, YMAP, xs, vq, accel, period, iout)
-            r = iout if d == 0 else SURF.shape[1] - iout
+            iout, edge = _compensated_ports(comp, d, S, YMAP, xs, vq, accel, period, iout)
+            r = iout if d == 0 else S.shape[1] - iout
         elif compensating:
-            r, edge = _compensated(comp, d, SURF, YMAP, BRAKE, TERM, xs, vq, accel, period, yout)
+            r, edge = _compensated(comp, d, S, YMAP, BRAKE, TERM, xs, vq, accel, period, yout)
         else:
-            r = region_of(xs, SURF[d])
+            r = region_of(xs, S[d])
         if YMAP[d, r] == yout:
             edge = 0.0
         yout = YMAP[d, r]
@@ -486,5 +494,5 @@ def batch_sampled(Y0, Q, SURF, YMAP, TERM, BRAKE, first, OPT, period, delay, qua
     for i in prange(n):
         rec = np.empty((0, RECW))
         y0s = np.empty((1, NSTATE))
-        cycle_sampled(Y0[i], Q[i], SURF[i], YMAP, TERM, BRAKE, first, 1, 0, OPT[i, OP_HOLD], period, delay, quantum,
+        cycle_sampled(Y0[i], Q[i], SURF[i], SURF[i, first], YMAP, TERM, BRAKE, first, 1, 0, OPT[i, OP_HOLD], period, delay, quantum,
                       valve0[i], h, t_max, A, b, rec, MET[i:i + 1], y0s, YEND[i:i + 1], comp)

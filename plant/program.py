@@ -252,10 +252,13 @@ def simulate_program(params, program: Program, coords, *, solver=None, options=N
 
 def simulate_program_cycle(params: CylinderParams, extend: tuple, retract: tuple, *, cycles: int = 1,
                            dwell: float = 0.5, settle: float = 0.5, solver=None, controller=None,
-                           record: bool = False):
+                           record: bool = False, first=None):
     """:func:`plant.simulate_cycle` for switching programs: ``extend`` and ``retract`` are each
-    (Program, coordinates); the first stroke starts from rest (:func:`plant.initial_state`)."""
+    (Program, coordinates); the first stroke starts from rest (:func:`plant.initial_state`).
+    ``first``: the first stroke's own coordinates [m] (the extend from rest, the extend
+    program's; the in-cycle extends run ``extend``'s), as a controller runs the stroke a
+    command begins (``firmware --first-extend``); None: ``extend``'s, as before."""
     from . import simulate as S
     return S._program_cycle(params, extend, retract, cycles=cycles, dwell=dwell, settle=settle,
                             solver=S.DEFAULT_SOLVER if solver is None else solver, controller=controller,
-                            record=record)
+                            record=record, first=first)

@@ -482,7 +482,8 @@ def _simulate_program(params, program, coords, *, solver: Solver, options: Strok
     return _run_fixed(plist, Q, Y0, program, C, solver, options, controller, valve0, progress)
 
 
-def _program_cycle(params, extend, retract, *, cycles, dwell, settle, solver: Solver, controller, record):
+def _program_cycle(params, extend, retract, *, cycles, dwell, settle, solver: Solver, controller, record,
+                   first=None):
     """:func:`plant.program.simulate_program_cycle`, checked."""
     from .program import Program
     _check_values(solver=(solver, Solver), params=(params, CylinderParams))
@@ -498,6 +499,11 @@ def _program_cycle(params, extend, retract, *, cycles, dwell, settle, solver: So
             raise ParameterError(f"the {name} program is written for {pair[0].direction!r}")
         pair[0].check_cylinder(params)
         pair[0].coordinates(Q, pair[1])
+    if first is not None:            # the first stroke's own coordinates (the extend from rest)
+        try:
+            extend[0].coordinates(Q, first)
+        except ParameterError as e:
+            raise ParameterError(f"first (the first stroke's coordinates, from rest): {e}") from None
     if isinstance(cycles, bool) or not isinstance(cycles, int) or not 1 <= cycles <= 10_000:
         raise ParameterError(f"cycles must be a whole number in 1..10000, got {cycles!r}")
     for name, v in (("dwell", dwell), ("settle", settle)):
@@ -505,6 +511,8 @@ def _program_cycle(params, extend, retract, *, cycles, dwell, settle, solver: So
             raise ParameterError(f"{name} must be within 0..600 s, got {v!r}")
     y = initial_state(params, "extend")
     plan = [tuple(extend), tuple(retract)] * cycles
+    if first is not None:
+        plan[0] = (extend[0], first)
     if controller is not None:
         scans = int(round(dwell / controller.period))
         return _run_sampled(params, y, plan, scans, controller, float(retract[0].hold), solver, settle, record)
@@ -1001,10 +1009,13 @@ def _run_sampled(params, y, strokes, dwell_scans, controller, valve0, solver: So
         _check_compensation(controller, pr)
     surf2 = np.zeros((1, 2, k))
     maps2 = {}
-    for pr, c in plan[:2]:
+    # each direction's surfaces: those of its strokes after the first (a cycle's first stroke,
+    # from rest, may have coordinates of its own: surf0), or the first's where there are none
+    for pr, c in plan[:3]:
         d = DIRECTIONS.index(pr.direction)
         surf2[0, d] = pr.maps(Q, pr.coordinates(Q, c))[0][0]
         maps2[d] = pr
+    surf0 = plan[0][0].maps(Q, plan[0][0].coordinates(Q, plan[0][1]))[0][0]
     ymap, term, brake = _sampled_maps(maps2.get(0) or maps2[1].mirror(), maps2.get(1) or maps2[0].mirror())
     ns = len(plan)
     met = np.zeros((ns, K.NMET))
@@ -1017,7 +1028,7 @@ def _run_sampled(params, y, strokes, dwell_scans, controller, valve0, solver: So
     else:
         rec = np.empty((0, K.RECW))
     first = DIRECTIONS.index(plan[0][0].direction)
-    done = K.cycle_sampled(y, Q[0], surf2[0], ymap, term, brake, first, ns, int(dwell_scans), hold,
+    done = K.cycle_sampled(y, Q[0], surf2[0], surf0, ymap, term, brake, first, ns, int(dwell_scans), hold,
                            controller.period, controller.delay, controller.position_resolution, valve0, h,
                            t_max, tab.A, tab.b, rec, met, y0s, yends, controller.comp_vector(params))
     nrec = int(met[done - 1, K.M_NREC])

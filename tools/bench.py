@@ -93,6 +93,9 @@ class Scenario:
     #: or its phases ([NAME=]P1,...,Pk/HOLD); ``extend``/``retract`` are then its coordinates
     #: (as many as it has phases less one, in the order met) and must be given
     program: str | None = None
+    #: with a program: the coordinates of a cycle's first stroke, the extend from rest [m] (the
+    #: controller's --first-extend); None: ``extend``'s, as every later extend
+    first_extend: tuple | None = None
     #: lockstep: the plant applies each valve frame this long after its scan, as a bus would
     #: deliver it (the simulator's SampledController.delay) [s]; realtime has the bus's own
     lockstep_latency: float = 0.0
@@ -127,11 +130,14 @@ class Scenario:
         return plant_program(self.program, self.cylinder.valve, "extend"), \
             plant_program(self.program, self.cylinder.valve, "retract")
 
-    def braking_coordinates(self, direction: str) -> tuple:
+    def braking_coordinates(self, direction: str, first: bool = False) -> tuple:
         """(braking start, last coordinate) of a direction [m], as the report judges a stroke: the
         4/2's (x1, x2), a program's start of its braking phase (the stroke's start where that is
-        the first) and its last coordinate."""
+        the first) and its last coordinate; ``first``: of the cycle's first stroke (a program's
+        ``first_extend`` where it has them)."""
         c = self.extend if direction == "extend" else self.retract
+        if first and direction == "extend" and self.first_extend is not None and self.programs is not None:
+            c = self.first_extend
         progs = self.programs
         if progs is None:
             return tuple(c)
@@ -230,6 +236,9 @@ class Scenario:
         progs = self.programs
         p = self.cylinder
         if progs is None:
+            if self.first_extend is not None:
+                raise ParameterError("first_extend (--first-extend) is for a switching program (program, "
+                                     "--program): the 4/2 map runs extend on every extend stroke")
             if p.valve == PORTS:
                 raise ParameterError("valve 2/2 (independent ports) runs a switching program: give program "
                                      "(--program cutoff, ...)")
@@ -242,8 +251,10 @@ class Scenario:
             raise ParameterError(f"flash: a table holds the 4/2's coordinates (tables of switching programs are not "
                                  f"built yet): not with program {name!r}")
         Q = p.to_vector()[None, :]
-        for prog, key in zip(progs, ("extend", "retract")):
+        for prog, key in zip(progs + progs[:1], ("extend", "retract", "first_extend")):
             v = getattr(self, key)
+            if v is None and key == "first_extend":
+                continue
             if v is None:
                 raise ParameterError(f"program {name!r} takes {prog.ncoords} coordinate(s) a stroke: give {key} "
                                      f"(--{key})")
@@ -271,8 +282,9 @@ def resolve_coordinates(sc: Scenario) -> tuple[Scenario, str]:
     if sc.extend is not None and sc.retract is not None:
         if sc.programs is not None:   # the program and every coordinate it switches at, named
             mm = (lambda v: ", ".join(f"{x * 1e3:g}" for x in v))
-            return sc, (f"as given, program {sc.program}: extend {mm(sc.extend)} mm, retract {mm(sc.retract)} mm "
-                        f"(x1 below: where its braking phase starts)")
+            first = "" if sc.first_extend is None else f", the first extend (from rest) {mm(sc.first_extend)} mm"
+            return sc, (f"as given, program {sc.program}: extend {mm(sc.extend)} mm, retract {mm(sc.retract)} mm"
+                        f"{first} (x1 below: where its braking phase starts)")
         return sc, "as given"
     if sc.programs is not None:
         raise ParameterError(f"program {sc.program!r}: its coordinates must be given (extend, retract)")
@@ -304,8 +316,9 @@ def load_scenario(path: str, base: Scenario | None = None) -> Scenario:
     retract (mm), bitrate, input_timeout_ms), [params] (user units), [bus], [faults]
     (drop, delay_ms, corrupt, freeze_counter_at_s, kill_plant_at_s, kill_controller_at_s, seed);
     [bench] also takes busy_wait (true/false), poll_spin_us, program (a switching program:
-    extend and retract are then its coordinates), latency_ms (lockstep) and profile ("dbc" or
-    "canopen", as --profile; the command line's wins)."""
+    extend and retract are then its coordinates, first_extend those of the first stroke from
+    rest), latency_ms (lockstep) and profile ("dbc" or "canopen", as --profile; the command
+    line's wins)."""
     from tools.commands.common import load_toml
     doc = load_toml(path, "--scenario")
     unknown = set(doc) - {"bench", "params", "bus", "faults"}
@@ -318,7 +331,7 @@ def load_scenario(path: str, base: Scenario | None = None) -> Scenario:
     b = doc.get("bench", {})
     keys = {"clock", "scan_period_ms", "cycles", "dwell_ms", "timeout_s", "extend", "retract", "bitrate",
             "input_timeout_ms", "watchdog_time_ms", "busy_wait", "poll_spin_us", "max_impact_m_s", "settle_s",
-            "program", "latency_ms", "profile"}
+            "program", "latency_ms", "profile", "first_extend"}
     if set(b) - keys:
         raise ParameterError(f"{path}: unknown [bench] key(s) {', '.join(sorted(set(b) - keys))}")
     ch = {}
@@ -347,7 +360,9 @@ def load_scenario(path: str, base: Scenario | None = None) -> Scenario:
         if not isinstance(b["program"], str):
             raise ParameterError(f"{path}: [bench] program must be a template's name or phases (a string)")
         ch["program"] = b["program"]
-    for k in ("extend", "retract"):
+    if "first_extend" in b and "program" not in b:
+        raise ParameterError(f"{path}: [bench] first_extend is for a switching program (give program)")
+    for k in ("extend", "retract", "first_extend"):
         if k in b:
             v = b[k]
             if "program" in b and not (isinstance(v, list) and 1 <= len(v) <= 7):
@@ -530,6 +545,7 @@ NODE_FLAGS: tuple[NodeFlag, ...] = (
     NodeFlag(_CONTROLLER, "--retract", lambda sc: None if sc.flash_dir else _mm_pair(sc.retract)),
     # a switching program, its phases written out (the controller does not know the templates)
     NodeFlag(_CONTROLLER, "--program", lambda sc: None if sc.programs is None else _program_text(sc)),
+    NodeFlag(_CONTROLLER, "--first-extend", lambda sc: None if sc.first_extend is None else _mm_pair(sc.first_extend)),
     NodeFlag(_PLANT, "--latency", lambda sc: _ms(sc.lockstep_latency) if sc.lockstep_latency else None),
     NodeFlag(_CONTROLLER, "--dwell", lambda sc: _ms(sc.dwell)),
     NodeFlag(_CONTROLLER, "--input-timeout", lambda sc: _ms(sc.input_timeout)),

@@ -607,7 +607,7 @@ def _strokes(fr: _Frames, air: list, sc: Scenario) -> list:
     for n, (d, i0) in enumerate(windows):
         i1 = windows[n + 1][1] if n + 1 < len(windows) else len(valves)
         ext = d == 1
-        x1, x2 = sc.braking_coordinates("extend" if ext else "retract")
+        x1, x2 = sc.braking_coordinates("extend" if ext else "retract", first=n == 0)
         before = [v["ImpactCount"] for t, v in fr.pstat if t < valves[i0][0]]
         out.append(_stroke_report(fr, _Stroke(ext, x1, x2, cap.x_end if ext else cap.x_start, i0, i1,
                                               before[-1] if before else None)))

@@ -34,6 +34,10 @@ def add_subparser(sub) -> None:
                         "([NAME=]P1,...,Pk/HOLD, e.g. cutoff=SE,CE,*CC/CE); --extend and --retract are then its "
                         "coordinates [mm], as many as it has phases less one, in the order met (e.g. --extend "
                         "250,364.4 --retract 150,35.6).  Not with --compensate, --learn or --flash")
+    p.add_argument("--first-extend", metavar="X1,...",
+                   help="with --program: the coordinates of the first stroke, the extend from rest [mm], as many as "
+                        "--extend (the controller's --first-extend); the later extends run --extend's (default: "
+                        "--extend's for every extend)")
     p.add_argument("--latency", type=arg_number(0.0, 100.0, "ms"), metavar="MS",
                    help="lockstep: the plant applies each valve frame this long after its scan, as a bus would "
                         "(the simulator's SampledController delay; default 0)")
@@ -107,6 +111,10 @@ def scenario_from_args(args):
         ch["extend"] = parse(args.extend, "--extend")
     if args.retract:
         ch["retract"] = parse(args.retract, "--retract")
+    if args.first_extend:
+        if program is None:
+            raise ParameterError("--first-extend is for --program (a switching program's first stroke from rest)")
+        ch["first_extend"] = parse_coords_mm(args.first_extend, "--first-extend")
     if args.dwell is not None:
         ch["dwell"] = args.dwell * 1e-3
     if args.timeout is not None:
