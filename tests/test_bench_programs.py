@@ -150,6 +150,11 @@ PROG = dict(params={"valve": "2/2"}, program="cutoff", extend=EXT, retract=RET)
     (dict(program="sawtooth"), "unknown program template 'sawtooth'"),
     (dict(program=None), "valve 2/2 .* runs a switching program"),
     (dict(clock="realtime", lockstep_latency=2e-4), "lockstep_latency is for the lockstep clock"),
+    (dict(first_extend=(0.25,)), "takes 2 first_extend coordinate"),
+    (dict(first_extend=(0.3644, 0.25)), "not in the order of travel"),
+    (dict(first_extend=(0.25, 0.395)), "outside the stroke"),
+    (dict(params={"valve": "5/3-closed"}, program=None, extend=(0.355, 0.385), retract=(0.045, 0.015),
+          first_extend=(0.355, 0.385)), "first_extend .* is for a switching program"),
 ])
 def test_a_bench_of_a_program_is_refused_by_name_before_anything_starts(bus_cfg, monkeypatch, change, why):
     import tools.bench as bench
@@ -212,6 +217,39 @@ def test_the_bench_passes_the_program_written_out_and_the_latency_to_its_nodes()
     coords, _, settings, _ = _controller(a)
     assert coords is None and settings.plans[Direction.EXTEND].coords == EXT
     assert "--program" not in node_args(Scenario(extend=(0.355, 0.385), retract=(0.045, 0.015)), "controller")
+    assert "--first-extend" not in a
+
+
+def test_the_bench_passes_the_first_strokes_coordinates_to_the_controller():
+    sc = Scenario(**PROG, first_extend=(0.25, 0.3654)).validate()
+    a = node_args(sc, "controller")
+    assert a[a.index("--first-extend") + 1] == "250.000000,365.400000"
+    _, _, settings, _ = _controller(a)
+    plan = settings.plans[Direction.EXTEND]
+    assert plan.coords == EXT and plan.first_coords == (0.25, 0.3654)
+
+
+def test_a_scenario_file_and_the_bench_options_take_first_extend_and_refuse_it_without_a_program(tmp_path):
+    from tools.bench import load_scenario
+    from tools.commands.bench import scenario_from_args
+    f = tmp_path / "s.toml"
+    f.write_text('[bench]\nprogram = "cutoff"\nextend = [250, 363.4]\nretract = [80, 30]\n'
+                 'first_extend = [250, 364.4]\n[params]\nvalve = "2/2"\n')
+    sc = load_scenario(str(f)).validate()
+    assert sc.first_extend == pytest.approx((0.25, 0.3644)) and sc.extend == pytest.approx((0.25, 0.3634))
+    f.write_text('[bench]\nextend = [355, 385]\nfirst_extend = [355, 385]\n')
+    with pytest.raises(ParameterError, match="first_extend is for a switching program"):
+        load_scenario(str(f))
+    p = Parser(prog="pneumohil")
+    sub = p.add_subparsers()
+    from tools.commands.bench import add_subparser
+    add_subparser(sub)
+    args = p.parse_args(["bench", "--param", "valve=2/2", "--program", "cutoff", "--extend", "250,363.4",
+                         "--retract", "80,30", "--first-extend", "250,364.4"])
+    assert scenario_from_args(args).first_extend == pytest.approx((0.25, 0.3644))
+    args = p.parse_args(["bench", "--extend", "355,385", "--first-extend", "355,385"])
+    with pytest.raises(ParameterError, match="--first-extend is for --program"):
+        scenario_from_args(args)
 
 
 # -- the bench equals the simulation -----------------------------------------------------------------
@@ -237,6 +275,41 @@ def test_a_lockstep_bench_of_the_cutoff_cycle_equals_its_sampled_simulation(bus_
     assert rep["air"]["air_supply_kg_per_cycle"] == pytest.approx(sum(per_cycle) / 2, abs=2.01e-7)
     # the braking start reported is the program's braking phase (chamber 2 closed at 364.4 mm)
     assert rep["strokes"][0]["braking_start_time_s"] == pytest.approx(sim.strokes[0].braking_start_time, abs=1.01e-3)
+
+
+#: a cycle whose first stroke has coordinates of its own: from rest chamber 2 closes at 364.4 mm,
+#: after a dwell at 363.4 mm (the cycle's extend starts with chamber 2 nearer the atmosphere)
+FIRST, IN_CYCLE = (0.25, 0.3644), (0.25, 0.3634)
+
+
+@pytest.mark.parametrize("compensate", [False, True], ids=["at-the-scans", "compensated"])
+def test_a_lockstep_bench_with_first_stroke_coordinates_equals_its_sampled_simulation(bus_cfg, compensate):
+    """Two cycles with a 300 ms dwell, the first extend at its own coordinates, the second at the
+    cycle's: every stroke's impacts to the wire's 0.1 mm/s and its air to the PlantAir frame's
+    1e-7 kg, as the sampled simulation with ``first``; and the first extend is not the one the
+    in-cycle coordinates would make."""
+    res = run_bench(Scenario(bus=bus_cfg, **{**PROG, "extend": IN_CYCLE}, first_extend=FIRST, cycles=2, dwell=0.3,
+                             lockstep_latency=0.2e-3, max_impact=10.0, compensate=compensate, timeout=120.0))
+    rep = res.report
+    assert rep["outcome"] == "completed", rep["explanation"]
+    ctl = SampledController(1e-3, 0.2e-3, compensate=True) if compensate else LOCKSTEP
+    sim = simulate_program_cycle(CylinderParams(valve=4), (template("cutoff", "extend"), list(IN_CYCLE)),
+                                 (template("cutoff", "retract"), list(RET)), cycles=2, dwell=0.3, settle=0.5,
+                                 controller=ctl, first=list(FIRST))
+    same = simulate_program_cycle(CylinderParams(valve=4), (template("cutoff", "extend"), list(IN_CYCLE)),
+                                  (template("cutoff", "retract"), list(RET)), cycles=2, dwell=0.3, settle=0.5,
+                                  controller=ctl)
+    assert len(rep["strokes"]) == len(sim.strokes) == 4
+    for s, r in zip(rep["strokes"], sim.strokes):
+        assert s["reached"] and r.reached
+        assert q(s["impact_velocity_m_s"]) == q(r.final_velocity)
+        assert q(s["max_impact_m_s"]) == q(r.max_impact)
+        assert s["impacts"] == r.impacts
+        assert s["air_supply_kg"] == pytest.approx(r.air_supply, abs=1.01e-7)
+    assert q(sim.strokes[0].final_velocity) != q(same.strokes[0].final_velocity)
+    # the first extend's braking starts at its own braking end, the second's at the cycle's
+    assert abs(rep["strokes"][0]["braking_start_position_mm"] * 1e-3 - FIRST[1]) < 0.6e-3
+    assert abs(rep["strokes"][2]["braking_start_position_mm"] * 1e-3 - IN_CYCLE[1]) < 0.6e-3
 
 
 def test_a_lockstep_bench_of_a_compensated_program_equals_its_sampled_simulation(bus_cfg):
