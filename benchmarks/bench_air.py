@@ -96,12 +96,15 @@ def main(argv=None) -> int:
             if r.best is None:
                 print(f"  {label:44} none ({r.evaluated} drives over the cycle, {wall:.0f} s): ")
                 for k, v in r.templates.items():
-                    print(f"      {k}: {v.get('none', v)}")
+                    rounds = "" if "state_rounds" not in v else \
+                        f" [{v['state_rounds']} round(s), {'a fixed point' if v['fixed_point'] else 'no fixed point'}]"
+                    print(f"      {k}: {v.get('none', v)}{rounds}")
             else:
                 print(_row(f"{label}: {r.best.name}", r.figures, r.baseline["cushioned"])
                       + f"  ({r.evaluated} drives, {wall:.0f} s)")
                 d = r.best.describe()
-                print(f"      extend  {d['extend']['program']} at {d['extend']['coordinates_mm']} mm")
+                print(f"      extend  {d['extend']['program']} at {d['extend']['coordinates_mm']} mm after a dwell, "
+                      f"from rest at {d['extend']['first_stroke_coordinates_mm']} mm")
                 print(f"      retract {d['retract']['program']} at {d['retract']['coordinates_mm']} mm; "
                       f"holding margin {r.figures['hold_margin_n']:+g} N")
             if limit == ladder[0] and name in GOALS:

@@ -169,3 +169,61 @@ def test_the_trade_off_plot(relaxed, tmp_path):
     out = tmp_path / "front.png"
     plot_air_front(r, str(out))
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
+
+
+# -- the first stroke from rest, with coordinates of its own -------------------------------------------
+def test_evaluate_with_first_stroke_coordinates_equal_to_the_cycles_gives_the_same_figures():
+    from plant.program import template
+    spec = AirSpec(cycles=2, max_impact=2.0, hold_margin=0.0, held_travel=0.05, max_cycle_time=600.0, t_max=3.0)
+    pp = CylinderParams(valve=4)
+    pe, pr = template("cutoff", "extend"), template("cutoff", "retract")
+    E = np.array([[0.25, 0.3644], [0.24, 0.3650], [0.26, 0.3634]])
+    R = np.array([[0.08, 0.03], [0.09, 0.03], [0.08, 0.031]])
+    a = evaluate(pp, pe, E, pr, R, spec, 600.0)
+    b = evaluate(pp, pe, E, pr, R, spec, 600.0, first=E.copy())
+    for x, y in zip(a, b):
+        assert (x.air_kg, x.cycle_time, x.max_impact, x.hold_margin, x.off_stop, x.binds) == \
+            (y.air_kg, y.cycle_time, y.max_impact, y.hold_margin, y.off_stop, y.binds)
+    c = evaluate(pp, pe, E, pr, R, spec, 600.0, first=np.array([[0.20, 0.3644]] * 3))
+    assert all(u.air_kg < x.air_kg for u, x in zip(c, a))          # an earlier cutoff from rest: less air
+    with pytest.raises(ParameterError, match="first must be one row"):
+        evaluate(pp, pe, E, pr, R, spec, 600.0, first=E[:2])
+
+
+@pytest.fixture(scope="module")
+def cycled():
+    """Two cycles of the expand program (hold SE), constraints loose enough that the earliest
+    cutoff whose strokes arrive binds: from rest that is another cutoff than in the cycle."""
+    spec = AirSpec(cycles=2, max_impact=2.0, hold_margin=0.0, held_travel=0.05, max_cycle_time=600.0, t_max=3.0,
+                   grid=3, keep=2)
+    return spec, optimize_air(PAPER, spec, templates=["expand"], holds=["SE"])
+
+
+def test_the_first_stroke_is_solved_from_rest_and_the_cycles_from_the_states_the_cycle_leaves(cycled):
+    from plant import initial_state
+    from tools.air import _cycle_states, _robust
+    spec, r = cycled
+    d = r.best
+    assert d is not None and d.first is not None
+    pe, pr, pp = d.extend[0], d.retract[0], d.params
+    f, e, rr = (np.asarray(c, float) for c in (d.first, d.extend[1], d.retract[1]))
+    se, sr = _cycle_states(pp, pe, f, e, pr, rr, spec)
+    assert len(se) == spec.cycles - 1 and len(sr) == spec.cycles
+    assert _robust(pp, pe, f[None, :], [initial_state(pp, "extend")], spec)[0].all()   # from rest
+    assert _robust(pp, pe, e[None, :], se, spec)[0].all()                              # after a dwell
+    assert _robust(pp, pr, rr[None, :], sr, spec)[0].all()
+    # from rest the supply is cut off earlier than the cycle allows: one set could not do both
+    assert pe.dsign * (e[0] - f[0]) > 1e-3
+    assert not _robust(pp, pe, f[None, :], se, spec)[0].all()
+    (why,) = r.templates.values()
+    assert why["fixed_point"] and 2 <= why["state_rounds"]
+    # the figures reported are the sampled cycle with both sets of coordinates
+    c, fig = run_drive(d, spec)
+    assert fig == r.figures
+    assert c.strokes[0].x1 == pytest.approx(f[0])
+    from plant.program import simulate_program_cycle
+    ev = simulate_program_cycle(pp, (pe, e), (pr, rr), cycles=2, dwell=spec.dwell, solver=spec.solver, first=f)
+    assert [s.x1 for s in ev.strokes[::2]] == [pytest.approx(f[0]), pytest.approx(e[0])]
+    desc = d.describe()
+    assert desc["extend"]["first_stroke_coordinates_mm"] == [round(f[0] * 1e3, 3)]
+    assert desc["extend"]["coordinates_mm"] == [round(e[0] * 1e3, 3)]

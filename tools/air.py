@@ -25,9 +25,14 @@ How: a grid over each template's coordinates (:data:`SEARCH`: finer near the sto
 knife edge is), sieved on time, what passes run late too; finer grids around the best robust
 points (or, while there are none, around the points that miss least); then each cutoff moved
 earlier on 1-mm and 62.5-um lattices while the strokes stay robust (:func:`_descend`: the feasible
-set is not convex).  Each direction is solved from the states the other leaves (the first extend
-from rest), the Pareto-best candidates of each paired, and every pair run over the whole cycle at
-every lateness.  The chosen drive is finally run under the sampled controller itself (the scan,
+set is not convex).  The cycle's first stroke, the extend from rest, has coordinates of its own
+(the controller's ``--first-extend``: from rest chamber 2 starts at the supply pressure and
+ambient temperature, in the cycle from what the retract and the dwell leave, and the cutoff's
+knife edge moves by about a millimetre between the two): it is solved from rest alone, the
+in-cycle extends from the states the cycle leaves them, the retracts from every state the
+extends leave, the two directions in rounds until the rows chosen repeat (a fixed point of the
+start states, :data:`STATE_ROUNDS` rounds at most); the Pareto-best candidates of the three
+are combined and every combination run over the whole cycle at every lateness.  The chosen drive is finally run under the sampled controller itself (the scan,
 the latency), as a lockstep bench runs it: those are the figures reported.  A heuristic search:
 it finds what its grids and lattices reach (tests/test_air.py holds it to a 1-mm lattice over the
 40 mm before its optimum).
@@ -131,19 +136,27 @@ class AirSpec:
 
 @dataclass
 class Drive:
-    """A drive to run: the cylinder (its valve) and a program with coordinates a direction."""
+    """A drive to run: the cylinder (its valve) and a program with coordinates a direction; the
+    cycle's first stroke (the extend from rest) at coordinates of its own, ``first`` (None: the
+    extend's)."""
 
     name: str
     params: CylinderParams
-    extend: tuple        #: (Program, coordinates [m])
+    extend: tuple        #: (Program, coordinates [m]) of the extends after a dwell (in the cycle)
     retract: tuple
+    first: object = None  #: the first extend's (from rest) coordinates [m]; None: ``extend``'s
+
+    @property
+    def first_coordinates(self) -> np.ndarray:
+        return np.ravel(self.extend[1] if self.first is None else self.first)
 
     def describe(self) -> dict:
+        mm = (lambda c: [round(float(v) * 1e3, 3) for v in np.ravel(c)])   # noqa: E731
         return {"name": self.name, "valve": int(self.params.valve),
-                "extend": {"program": self.extend[0].describe(),
-                           "coordinates_mm": [round(float(v) * 1e3, 3) for v in np.ravel(self.extend[1])]},
-                "retract": {"program": self.retract[0].describe(),
-                            "coordinates_mm": [round(float(v) * 1e3, 3) for v in np.ravel(self.retract[1])]}}
+                "extend": {"program": self.extend[0].describe(), "coordinates_mm": mm(self.extend[1]),
+                           # the first stroke of a cycle, from rest (the controller's --first-extend)
+                           "first_stroke_coordinates_mm": mm(self.first_coordinates)},
+                "retract": {"program": self.retract[0].describe(), "coordinates_mm": mm(self.retract[1])}}
 
 
 def _litres(kg, params: CylinderParams) -> float:
@@ -168,14 +181,15 @@ def _stroke(params, program, C, y0, hold, spec: AirSpec):
     return simulate_program(params, program, C, y0=y0, solver=spec.solver, options=StrokeOptions(hold=hold))
 
 
-def _chain(params, pe, Ce, pr, Cr, spec: AirSpec, deltas=None) -> list[dict]:
+def _chain(params, pe, Ce, pr, Cr, spec: AirSpec, deltas=None, Cf=None) -> list[dict]:
     """``spec.cycles`` cycles of n candidates from rest, on time (``deltas`` None) or late by
-    ``deltas`` (per stroke, (n,) [m]): per stroke its figures (arrays over the candidates)."""
+    ``deltas`` (per stroke, (n,) [m]): per stroke its figures (arrays over the candidates).  The
+    first stroke switches at ``Cf`` (None: ``Ce``)."""
     n = Ce.shape[0]
     y = np.tile(initial_state(params, "extend"), (n, 1))
     out = []
     for i in range(2 * spec.cycles):
-        prog, C = (pe, Ce) if i % 2 == 0 else (pr, Cr)
+        prog, C = (pe, Ce if i or Cf is None else Cf) if i % 2 == 0 else (pr, Cr)
         if deltas is not None:
             C = _shift(prog, C, deltas[i], params)
         b = _stroke(params, prog, C, y, spec.dwell, spec)
@@ -200,20 +214,27 @@ class Candidate:
     off_stop: float                          #: the furthest from its stop at a dwell's end [m]
     arrived: bool
     binds: list = field(default_factory=list)
+    first: np.ndarray | None = None          #: the first extend's (from rest) row; None: ``extend``
 
     @property
     def feasible(self) -> bool:
         return not self.binds
 
 
-def evaluate(params, pe: Program, Ce, pr: Program, Cr, spec: AirSpec, max_cycle_time: float) -> list[Candidate]:
-    """n drives (coordinates Ce (n, ke), Cr (n, kr)) over the cycle, on time and at every
-    switching error of :meth:`AirSpec.shifts` (late by fractions of the window times each stroke's
-    top speed on time; compensating, within the residual either way)."""
+def evaluate(params, pe: Program, Ce, pr: Program, Cr, spec: AirSpec, max_cycle_time: float,
+             first=None) -> list[Candidate]:
+    """n drives (coordinates Ce (n, ke), Cr (n, kr); the first extend, from rest, at ``first``
+    (n, ke), None: at Ce) over the cycle, on time and at every switching error of
+    :meth:`AirSpec.shifts` (late by fractions of the window times each stroke's top speed on
+    time; compensating, within the residual either way)."""
     Ce, Cr = np.atleast_2d(np.asarray(Ce, float)), np.atleast_2d(np.asarray(Cr, float))
-    on = _chain(params, pe, Ce, pr, Cr, spec)
+    Cf = None if first is None else np.atleast_2d(np.asarray(first, float))
+    if Cf is not None and Cf.shape != Ce.shape:
+        raise ParameterError(f"first must be one row of extend coordinates a drive, shape {Ce.shape}, got "
+                             f"{Cf.shape}")
+    on = _chain(params, pe, Ce, pr, Cr, spec, Cf=Cf)
     late = [spec.shifts(s["vmax"]) for s in on]       # per stroke, per switching error
-    runs = [on] + [_chain(params, pe, Ce, pr, Cr, spec, [d[i] for d in late]) for i in range(len(late[0]))]
+    runs = [on] + [_chain(params, pe, Ce, pr, Cr, spec, [d[i] for d in late], Cf=Cf) for i in range(len(late[0]))]
     need = spec.margin_for(params)
     out = []
     for j in range(Ce.shape[0]):
@@ -233,7 +254,7 @@ def evaluate(params, pe: Program, Ce, pr: Program, Cr, spec: AirSpec, max_cycle_
         if not ct <= max_cycle_time:
             binds.append("cycle time")
         out.append(Candidate(Ce[j].copy(), Cr[j].copy(), float(air), float(ct), float(imp), float(press - need),
-                             float(back), arrived, binds))
+                             float(back), arrived, binds, None if Cf is None else Cf[j].copy()))
     return out
 
 
@@ -399,7 +420,8 @@ def run_drive(drive: Drive, spec: AirSpec):
     """A drive over ``spec.cycles`` cycles under the sampled controller (the scan, the latency),
     as a lockstep bench runs it: (plant.CycleResult, its figures)."""
     c = simulate_program_cycle(drive.params, drive.extend, drive.retract, cycles=spec.cycles, dwell=spec.dwell,
-                               settle=spec.dwell, solver=spec.solver, controller=spec.controller())
+                               settle=spec.dwell, solver=spec.solver, controller=spec.controller(),
+                               first=None if drive.first is None else list(np.ravel(drive.first)))
     return c, drive_figures(c, drive.params, spec)
 
 
@@ -477,52 +499,71 @@ HOLDS = ("CE", "SE", "EE")
 HOLD_PAIRS = (("CE", "CE"), ("CE", "EE"), ("SE", "CE"), ("SE", "EE"))
 
 
-def _cycle_states(pp, pe: Program, e, pr: Program, r, spec: AirSpec) -> tuple[list, list]:
-    """The states each direction's strokes start from over ``spec.cycles`` cycles from rest,
-    with the rows e (extend) and r (retract): (extend starts, retract starts)."""
+def _cycle_states(pp, pe: Program, f, e, pr: Program, r, spec: AirSpec) -> tuple[list, list]:
+    """The states each direction's strokes start from over ``spec.cycles`` cycles from rest, the
+    first extend with the row f, the later ones with e, the retracts with r: (the later extends'
+    starts (cycles 2..), every retract's start)."""
     y = initial_state(pp, "extend")
     se, sr = [], []
-    for _ in range(spec.cycles):
-        se.append(y)
-        y = _after(pp, pe, e, y, spec)
+    for i in range(spec.cycles):
+        if i:
+            se.append(y)
+        y = _after(pp, pe, f if i == 0 else e, y, spec)
         sr.append(y)
         y = _after(pp, pr, r, y, spec)
     return se, sr
 
 
-#: rounds of solving each direction from the states the other's chosen row leaves in the cycle
-#: (a braking on trapped air moves its knife edge by a millimetre between the state at rest and
-#: the cycle's: the start states must be those of the rows chosen)
-STATE_ROUNDS = 2
+#: at most this many rounds of solving each direction from the states the other's chosen rows
+#: leave in the cycle, until the rows chosen repeat (then the start states do too: a fixed
+#: point); a braking on trapped air moves its knife edge by a millimetre between the state at
+#: rest and the cycle's
+STATE_ROUNDS = 4
+#: the first stroke's (from rest) candidates combined with the in-cycle ones (the best in air)
+FIRST_KEEP = 3
 
 
 def _template_drives(pp, variant, spec: AirSpec, bound: float):
-    """One template's candidate drives (``variant``: (template, extend hold, retract hold)): each
-    direction solved from the states the other leaves (first from rest, then in rounds of
-    :data:`STATE_ROUNDS` from every start state of the cycle the rows chosen so far make), then
-    every pair over the whole cycle.  Returns (candidates, why none or None)."""
+    """One template's candidate drives (``variant``: (template, extend hold, retract hold)): the
+    first extend solved from rest alone (its own coordinates), the retract from the state it
+    leaves; then, over more than one cycle, in rounds until the rows chosen repeat (at most
+    :data:`STATE_ROUNDS`), the in-cycle extends from every state the cycle starts them from and
+    the retracts from every state the extends leave; then every combination over the whole
+    cycle.  Returns (candidates, why none or None, the rounds and whether they reached a fixed
+    point)."""
     name, he, hr = variant
     pe, pr = template(name, "extend", he), template(name, "retract", hr)
     rest = initial_state(pp, "extend")
-    E = _direction(pp, pe, [rest], spec)
-    if not len(E):
-        return [], "no extend stroke from rest arrives at or below max_impact at every switching error"
-    R = _direction(pp, pr, [_after(pp, pe, E[0], rest, spec)], spec)
+    F = _direction(pp, pe, [rest], spec)
+    if not len(F):
+        return [], "no extend stroke from rest arrives at or below max_impact at every switching error", None
+    R = _direction(pp, pr, [_after(pp, pe, F[0], rest, spec)], spec)
     if not len(R):
-        return [], "no retract stroke arrives at or below max_impact at every switching error"
-    for _ in range(STATE_ROUNDS if spec.cycles > 1 else 0):   # the later cycles start from what they leave
-        se, _sr = _cycle_states(pp, pe, E[0], pr, R[0], spec)
+        return [], "no retract stroke arrives at or below max_impact at every switching error", None
+    E, rounds, fixed = F, 0, spec.cycles == 1
+    chosen = None
+    while spec.cycles > 1 and rounds < STATE_ROUNDS:
+        rounds += 1
+        se, _sr = _cycle_states(pp, pe, F[0], E[0], pr, R[0], spec)
         E = _direction(pp, pe, se, spec)
         if not len(E):
-            return [], ("no extend stroke arrives at or below max_impact both from rest and from the cycle's "
-                        "states")
-        _se, sr = _cycle_states(pp, pe, E[0], pr, R[0], spec)
+            return [], ("no extend stroke after a dwell arrives at or below max_impact from every state the cycle "
+                        "starts it from (the first, from rest, has its own coordinates)"), (rounds, False)
+        _se, sr = _cycle_states(pp, pe, F[0], E[0], pr, R[0], spec)
         R = _direction(pp, pr, sr, spec)
         if not len(R):
-            return [], "no retract stroke arrives at or below max_impact from every state the extends leave"
-    ie, ir = np.meshgrid(np.arange(len(E)), np.arange(len(R)), indexing="ij")
-    cands = evaluate(pp, pe, E[ie.ravel()], pr, R[ir.ravel()], spec, bound)
-    return [((pe, pr), c) for c in cands], None
+            return [], "no retract stroke arrives at or below max_impact from every state the extends leave", \
+                (rounds, False)
+        now = (tuple(E[0]), tuple(R[0]))
+        if now == chosen:
+            fixed = True
+            break
+        chosen = now
+    Fk = F[:FIRST_KEEP]
+    i_f, i_e, i_r = (a.ravel() for a in np.meshgrid(np.arange(len(Fk)), np.arange(len(E)), np.arange(len(R)),
+                                                   indexing="ij"))
+    cands = evaluate(pp, pe, E[i_e], pr, R[i_r], spec, bound, first=Fk[i_f])
+    return [((pe, pr), c) for c in cands], None, (rounds, fixed)
 
 
 def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=None, crossover: float | None = 0.0,
@@ -557,12 +598,14 @@ def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=No
     spec = replace(spec, t_max=min(spec.t_max, max(bound - 2 * spec.dwell, 0.5)))
     everything, why = [], {}
     for variant in _variants(names, holds):
-        cands, reason = _template_drives(pp, variant, spec, bound)
+        cands, reason, rounds = _template_drives(pp, variant, spec, bound)
         everything += cands
         ok = [c for _, c in cands if c.feasible]
         key = f"{variant[0]} (hold {variant[1]} / {port_name(mirror_state(port_state(variant[2])))})"
         why[key] = {"air_supply_nl_per_cycle": round(_litres(min(c.air_kg for c in ok), pp), 3)} if ok else \
-            {"none": reason or "no pair of strokes meets " + _worst_binding([c for _, c in cands])}
+            {"none": reason or "no drive of its strokes meets " + _worst_binding([c for _, c in cands])}
+        if rounds is not None:       # the rounds of start states, and whether they reached a fixed point
+            why[key].update(state_rounds=rounds[0], fixed_point=rounds[1])
         if progress is not None:
             progress(key)
     front = _front(everything, pp)
@@ -570,7 +613,7 @@ def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=No
     if not feasible:
         return AirResult(spec, bound, None, None, None, base, why, front, len(everything))
     (pe, pr), c = min(feasible, key=lambda tc: tc[1].air_kg)
-    drive = Drive(pe.name, pp, (pe, c.extend), (pr, c.retract))
+    drive = Drive(pe.name, pp, (pe, c.extend), (pr, c.retract), c.first)
     _, fig = run_drive(drive, spec)
     return AirResult(spec, bound, drive, c, fig, base, why, front, len(everything))
 

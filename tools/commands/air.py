@@ -95,12 +95,17 @@ def _print(r) -> None:
         d = r.best.describe()
         print(f"{'best: ' + r.best.name:40} {f['air_supply_nl_per_cycle']:9.3f} {f['cycle_time_s']:8.3f} "
               f"{f['largest_impact_m_s'] or float('nan'):15.4f}")
-        print(f"  extend  {d['extend']['program']} at {', '.join(f'{v:g}' for v in d['extend']['coordinates_mm'])} mm")
+        print(f"  extend  {d['extend']['program']} at {', '.join(f'{v:g}' for v in d['extend']['coordinates_mm'])} mm"
+              f" (after a dwell); the first, from rest, at "
+              f"{', '.join(f'{v:g}' for v in d['extend']['first_stroke_coordinates_mm'])} mm")
         print(f"  retract {d['retract']['program']} at {', '.join(f'{v:g}' for v in d['retract']['coordinates_mm'])} mm")
         print(f"  holding force {f['hold_force_n']:g} N (margin {f['hold_margin_n']:+g} N), travel back "
               f"{f['travel_back_mm']:g} mm; air saved {100 * r.air_saved:+.2f} % of the cushioned drive's")
     for name, v in r.templates.items():
-        print(f"  {name}: " + (f"{v['air_supply_nl_per_cycle']:.3f} NL/cycle" if "none" not in v else v["none"]))
+        rounds = "" if "state_rounds" not in v else \
+            f" [{v['state_rounds']} round(s) of start states{'' if v['fixed_point'] else ', no fixed point'}]"
+        print(f"  {name}: " + (f"{v['air_supply_nl_per_cycle']:.3f} NL/cycle" if "none" not in v else v["none"])
+              + rounds)
     if r.front:
         print("trade-off (least air for each cycle-time bound):")
         for t, a in r.front:
