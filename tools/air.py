@@ -527,9 +527,10 @@ def _template_drives(pp, variant, spec: AirSpec, bound: float):
     """One template's candidate drives (``variant``: (template, extend hold, retract hold)): the
     first extend solved from rest alone (its own coordinates), the retract from the state it
     leaves; then, over more than one cycle, in rounds until the rows chosen repeat (at most
-    :data:`STATE_ROUNDS`), the in-cycle extends from every state the cycle starts them from and
-    the retracts from every state the extends leave; then every combination over the whole
-    cycle.  Returns (candidates, why none or None, the rounds and whether they reached a fixed
+    :data:`STATE_ROUNDS`), the in-cycle extends from every state the cycle starts them from (the
+    first round from the second extend's start alone: the later ones depend on the in-cycle row,
+    not chosen yet) and the retracts from every state the extends leave; then every combination
+    over the whole cycle.  Returns (candidates, why none or None, the rounds and whether they reached a fixed
     point)."""
     name, he, hr = variant
     pe, pr = template(name, "extend", he), template(name, "retract", hr)
@@ -545,7 +546,10 @@ def _template_drives(pp, variant, spec: AirSpec, bound: float):
     while spec.cycles > 1 and rounds < STATE_ROUNDS:
         rounds += 1
         se, _sr = _cycle_states(pp, pe, F[0], E[0], pr, R[0], spec)
-        E = _direction(pp, pe, se, spec)
+        # the first round from the second extend's start alone (it depends on the first extend and
+        # the retract chosen only; the later ones on the in-cycle extend, not chosen yet), then
+        # from every in-cycle start
+        E = _direction(pp, pe, se[:1] if rounds == 1 else se, spec)
         if not len(E):
             return [], ("no extend stroke after a dwell arrives at or below max_impact from every state the cycle "
                         "starts it from (the first, from rest, has its own coordinates)"), (rounds, False)
