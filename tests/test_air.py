@@ -193,9 +193,12 @@ def test_evaluate_with_first_stroke_coordinates_equal_to_the_cycles_gives_the_sa
 @pytest.fixture(scope="module")
 def cycled():
     """Two cycles of the expand program (hold SE), constraints loose enough that the earliest
-    cutoff whose strokes arrive binds: from rest that is another cutoff than in the cycle."""
+    cutoff whose strokes arrive binds: from rest that is another cutoff than in the cycle.  RK4 at
+    0.4 ms (error ~1e-6 m/s near the cliff, docs/performance.md): what is checked here, which set
+    each stroke runs and from which state, does not hang on the step; at the default 0.1 ms the
+    fixture took 230 s, at 0.4 ms 46 s."""
     spec = AirSpec(cycles=2, max_impact=2.0, hold_margin=0.0, held_travel=0.05, max_cycle_time=600.0, t_max=3.0,
-                   grid=3, keep=2)
+                   grid=3, keep=2, step=4e-4)
     return spec, optimize_air(PAPER, spec, templates=["expand"], holds=["SE"])
 
 
