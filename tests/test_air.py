@@ -230,3 +230,37 @@ def test_the_first_stroke_is_solved_from_rest_and_the_cycles_from_the_states_the
     desc = d.describe()
     assert desc["extend"]["first_stroke_coordinates_mm"] == [round(f[0] * 1e3, 3)]
     assert desc["extend"]["coordinates_mm"] == [round(e[0] * 1e3, 3)]
+
+
+def test_a_drive_the_search_passes_but_the_sampled_controller_fails_is_not_the_answer(monkeypatch):
+    """The search's strokes are the event mode's at sampled lateness; the answer is the drive of
+    least air whose run under the sampled controller meets the constraints too (a drive of less
+    air whose sampled run does not is passed over), and with none, none (what failed named)."""
+    import tools.air as A
+    from tools.air import Candidate, sampled_binds
+    spec = AirSpec(cycles=1, max_impact=2.0, hold_margin=0.0, held_travel=0.05, max_cycle_time=600.0, t_max=3.0)
+    pe, pr = template("cutoff", "extend"), template("cutoff", "retract")
+    stalls = Candidate(np.array([0.02, 0.03]), np.array([0.08, 0.03]), 1e-4, 2.0, 0.1, 1e3, 0.0, True, [])
+    good = Candidate(np.array([0.25, 0.3644]), np.array([0.08, 0.03]), 2e-4, 2.0, 0.1, 1e3, 0.0, True, [])
+    offered = [[((pe, pr), stalls), ((pe, pr), good)]]
+    monkeypatch.setattr(A, "_template_drives", lambda pp, variant, sp, bound: (offered[0], None, None))
+    r = optimize_air(PAPER, spec, templates=["cutoff"], holds=["SE"])
+    assert r.best is not None and list(r.best.extend[1]) == [0.25, 0.3644]
+    assert sampled_binds(r.figures, r.spec, r.max_cycle_time) == [] and r.figures["all_arrived"]
+    assert "sampled run" not in r.templates
+    offered[0] = [((pe, pr), stalls)]
+    r = optimize_air(PAPER, spec, templates=["cutoff"], holds=["SE"])
+    assert r.best is None and r.figures is None
+    assert "arrival" in r.templates["sampled run"]["none"] and "[20.0, 30.0]" in r.templates["sampled run"]["none"]
+
+
+def test_sampled_binds_names_each_constraint():
+    from tools.air import sampled_binds
+    spec = AirSpec(max_impact=0.05)
+    ok = {"all_arrived": True, "largest_impact_m_s": 0.04, "hold_margin_n": 10.0, "cycle_time_s": 3.0}
+    assert sampled_binds(ok, spec, 3.5) == []
+    assert sampled_binds(ok | {"all_arrived": False}, spec, 3.5) == ["arrival"]
+    assert sampled_binds(ok | {"largest_impact_m_s": 0.06}, spec, 3.5) == ["impact"]
+    assert sampled_binds(ok | {"hold_margin_n": -1.0}, spec, 3.5) == ["hold"]
+    assert sampled_binds(ok | {"hold_margin_n": None}, spec, 3.5) == ["hold"]
+    assert sampled_binds(ok, spec, 2.9) == ["cycle time"]

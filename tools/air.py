@@ -51,7 +51,7 @@ from dbc.valves import port_name, port_state
 from plant.program import Program, mirror_state, simulate_program, simulate_program_cycle, template
 
 __all__ = ["AirSpec", "Drive", "Candidate", "AirResult", "optimize_air", "evaluate", "drive_figures",
-           "HELD_TRAVEL", "CYCLE_TIME_FACTOR"]
+           "sampled_binds", "HELD_TRAVEL", "CYCLE_TIME_FACTOR", "SAMPLED_TRIES"]
 
 #: a piston further than this from its stop at the end of the dwell is not held [m]
 HELD_TRAVEL = 0.1e-3
@@ -404,8 +404,8 @@ def drive_figures(cycle, params: CylinderParams, spec: AirSpec) -> dict:
             "air_supply_kg_per_cycle": round(air / spec.cycles, 8),
             "air_supply_nl_per_cycle": round(_litres(air / spec.cycles, params), 3),
             "cycle_time_s": round(sum(s.window for s in ss) / spec.cycles, 4),
-            "stroke_time_s": {d: round(float(np.mean([s.stroke_time for s in ss if s.direction == d])), 4)
-                              for d in ("extend", "retract")},
+            "stroke_time_s": {d: (round(float(np.mean(v)), 4) if (v := [s.stroke_time for s in ss if s.direction == d])
+                                  else None) for d in ("extend", "retract")},       # None: no such stroke ran
             "max_impact_m_s": {d: (round(float(max(v)), 4) if (v := [s.max_impact for s in ss if s.direction == d
                                                                    and np.isfinite(s.max_impact)]) else None)
                                for d in ("extend", "retract")},
@@ -616,10 +616,42 @@ def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=No
     feasible = [(t, c) for t, c in everything if c.feasible]
     if not feasible:
         return AirResult(spec, bound, None, None, None, base, why, front, len(everything))
-    (pe, pr), c = min(feasible, key=lambda tc: tc[1].air_kg)
-    drive = Drive(pe.name, pp, (pe, c.extend), (pr, c.retract), c.first)
-    _, fig = run_drive(drive, spec)
-    return AirResult(spec, bound, drive, c, fig, base, why, front, len(everything))
+    # the least air whose run under the sampled controller (the scan, the latency: what the bench
+    # runs) meets the constraints too: the search's strokes are the event mode's, at sampled
+    # lateness; a drive they pass may still fail there (a sampled stroke that runs out of t_max in
+    # its dwell, say), and is then not the answer
+    failed = []
+    for (pe, pr), c in sorted(feasible, key=lambda tc: tc[1].air_kg)[:SAMPLED_TRIES]:
+        drive = Drive(pe.name, pp, (pe, c.extend), (pr, c.retract), c.first)
+        _, fig = run_drive(drive, spec)
+        binds = sampled_binds(fig, spec, bound)
+        if not binds:
+            return AirResult(spec, bound, drive, c, fig, base, why, front, len(everything))
+        failed.append(f"{pe.name} {drive.describe()['extend']['coordinates_mm']} / "
+                      f"{drive.describe()['retract']['coordinates_mm']} mm: {', '.join(binds)}")
+    why["sampled run"] = {"none": f"the {len(failed)} drive(s) of least air the search passed fail under the "
+                                  f"sampled controller: " + "; ".join(failed)}
+    return AirResult(spec, bound, None, None, None, base, why, front, len(everything))
+
+
+#: how many of the search's feasible drives, least air first, are run under the sampled
+#: controller for one that meets the constraints there too
+SAMPLED_TRIES = 4
+
+
+def sampled_binds(fig: dict, spec: AirSpec, bound: float) -> list:
+    """What a drive's sampled run (:func:`drive_figures`) misses of ``spec``'s constraints, in the
+    words of :class:`Candidate`'s ``binds``; [] where it meets them all."""
+    out = []
+    if not fig["all_arrived"]:
+        out.append("arrival")
+    if fig["largest_impact_m_s"] is not None and fig["largest_impact_m_s"] > spec.max_impact:
+        out.append("impact")
+    if fig["hold_margin_n"] is None or fig["hold_margin_n"] < 0:      # pressed on its stop at the end
+        out.append("hold")
+    if fig["cycle_time_s"] > bound:
+        out.append("cycle time")
+    return out
 
 
 def default_templates(params: CylinderParams) -> list:
