@@ -500,6 +500,11 @@ def _program_cycle(params, extend, retract, *, cycles, dwell, settle, solver: So
         pair[0].check_cylinder(params)
         pair[0].coordinates(Q, pair[1])
     if first is not None:            # the first stroke's own coordinates (the extend from rest)
+        if not (isinstance(first, (list, tuple, np.ndarray)) and np.ndim(np.asarray(first, dtype=object)) == 1) \
+                or any(isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating))
+                       for v in first):
+            raise ParameterError(f"first (the first stroke's coordinates, from rest) must be one row of positions "
+                                 f"[m], got {first!r}")
         try:
             extend[0].coordinates(Q, first)
         except ParameterError as e:

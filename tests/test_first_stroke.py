@@ -89,7 +89,10 @@ def test_the_event_cycles_first_stroke_is_the_stroke_from_rest_and_the_next_exte
     ([0.25], "first .*takes 2 coordinates"),
     ([0.25, 0.395], "first .*outside the stroke"),
     ([0.3644, 0.25], "first .*not in the order of travel"),
-    ("x", "first .*must be numbers"),
+    ("x", r"first .*must be one row of positions \[m\], got 'x'"),
+    ([True, 0.3644], r"first .*must be one row of positions \[m\], got \[True"),      # not read as 1 m
+    ([None, 0.3644], r"first .*must be one row of positions \[m\], got \[None"),
+    ([[0.25, 0.3644]], r"first .*must be one row of positions \[m\], got \[\[0.25"),
 ])
 def test_bad_first_stroke_coordinates_are_refused_by_name_before_anything_runs(first, why):
     with pytest.raises(ParameterError, match=why):

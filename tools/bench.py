@@ -262,7 +262,10 @@ class Scenario:
                 raise ParameterError(f"program {name!r} takes {prog.ncoords} {key} coordinate(s), got {v!r}")
             for a in v:
                 number(f"{key} coordinate", a, 0.0, 2.0, "m")
-            prog.coordinates(Q, np.asarray(v, dtype=float)[None, :])
+            try:           # the order of travel and the stroke, named by the option that gave them
+                prog.coordinates(Q, np.asarray(v, dtype=float)[None, :])
+            except ParameterError as e:
+                raise ParameterError(f"{key} (--{key.replace('_', '-')}): {e}") from None
         return True
 
     def bus_load(self) -> float:
