@@ -388,8 +388,8 @@ def cycle_sampled(y, q, SURF, SURF0, YMAP, TERM, BRAKE, first, nstrokes, dwell_s
         last = s + 1 >= nstrokes
         if last and reached and t >= t_arr + hold - 1e-12:
             break                 # the last stroke is followed for ``hold`` after its arrival
-        if t - t_start >= t_max - 1e-12:
-            break
+        if not arrived and t - t_start >= t_max - 1e-12:
+            break                 # t_max bounds a stroke up to its arrival, as in the event mode (not its dwell)
         edge = 0.0
         if compensating and not ports and not arrived and not rescued:
             rescued, moving, still = _rescue(dsign * vq, moving, still, yout == YMAP[d, BRAKE[d]], period)
