@@ -145,18 +145,27 @@ def distinct_cylinders(quick: bool) -> None:
                   f"the compiled rhs, {r / rate_np:7.1f}x against the numpy API")
 
 
+#: dopri5's tolerances near the cliff: a grid finer than decades, so that a match does not jump
+#: a decade on the last digit of one error
+NEAR_CLIFF_RTOLS = (1e-6, 5e-7, 3e-7, 2e-7, 1e-7, 5e-8, 1e-8)
+
+
 def near_cliff(quick: bool) -> None:
     """Distinct cylinders braking near the cliff to the end (issue 20's strokes: where tables
     live): each cylinder's own cliff found first, then each braking a few millimetres late of it
     with the braking end at the stroke's end; the kernels against a loop of solve_ivp (LSODA,
-    events) at matched accuracy, measured side by side in this run."""
+    events) at matched accuracy, measured side by side in this run.
+
+    Matched: the fastest kernel setting whose largest error on the strokes the loop got through
+    is at most the loop's (and, with a margin, at most half of it); each kernel's largest error
+    over the whole sample (the loop has no answer on the strokes it raised on) beside it."""
     from _floor import rk4_step_us
 
     from tools import cliff
     floor0 = rk4_step_us()
     rng = np.random.default_rng(2)
     n = 400 if quick else 2000
-    n_ivp = 12 if quick else 100
+    n_ivp = 12 if quick else 200
     half = n // 2
     cyl = [CylinderParams(L=float(L), m=float(m), pm=float(pm))
            for L, m, pm in zip(rng.uniform(0.3, 0.5, n), rng.uniform(250, 350, n), rng.uniform(0.4e6, 0.7e6, n))]
@@ -205,7 +214,7 @@ def near_cliff(quick: bool) -> None:
     rows, one = {}, {}
     threads = numba.get_num_threads()
     for name, kw in [(f"RK4 h={h:.1e}", dict(solver=Solver(h=h))) for h in (1e-4, 2.5e-4, 1e-3)] + \
-                    [(f"dopri5 rtol={r:.0e}", dict(solver=Solver("dopri5", rtol=r))) for r in (1e-6, 1e-7, 1e-8, 1e-9)]:
+                    [(f"dopri5 rtol={r:.0e}", dict(solver=Solver("dopri5", rtol=r))) for r in NEAR_CLIFF_RTOLS]:
         rows[name] = run(kw)
         numba.set_num_threads(1)           # the same on one thread: the loop has one
         try:
@@ -227,13 +236,13 @@ def near_cliff(quick: bool) -> None:
     print(f"near the cliff: {n} distinct cylinders (L 300..500 mm, m 250..350 kg, pm 0.4..0.7 MPa), half extending, "
           f"half retracting, each braking 0.05..3 mm late of its own cliff (found in {t_cliff:.1f} s) to the end of "
           f"the stroke; error: the largest (second largest) absolute error of the final velocity against solve_ivp "
-          f"rtol=1e-11 on {int(ok.sum())} of them (on those the loop got through, for the ratios); machine floor "
-          f"{floor0:.3f} us per RK4 step on one thread before, {floor1:.3f} after")
+          f"rtol=1e-11 on all {int(ok.sum())} of the sample, and on those the loop got through (for the ratios); "
+          f"machine floor {floor0:.3f} us per RK4 step on one thread before, {floor1:.3f} after")
     for name, (rate, v, steps) in rows.items():
         e1, e2 = err(v[sub], ok)
         lost = int(np.sum(~np.isfinite(v)))
         print(f"  {name:<18}: {rate:9.1f} strokes/s on {threads} threads, {one[name]:9.1f} on one, error {e1:.1e} "
-              f"({e2:.1e}) m/s, {steps:6.0f} steps a stroke"
+              f"({e2:.1e}) m/s on all, {steps:6.0f} steps a stroke"
               + (f", {lost} not arrived" if lost else ""))
     for rtol, (rate, med, v) in ivp.items():
         good = ok & np.isfinite(v)
@@ -243,19 +252,24 @@ def near_cliff(quick: bool) -> None:
               f"{med:6.1f} at its median stroke, error {e1:.1e} ({e2:.1e}) m/s"
               + (f"; raised on {failed} of {len(sub)} strokes (not in its error)" if failed else ""))
     print("ratio at matched accuracy (the fastest kernel setting whose largest error, on the strokes the loop got "
-          "through, is at most the loop's; goal >= 100x), against the loop's rate and against its median stroke, "
-          f"the kernels on {threads} threads and on one:")
+          "through, is at most the loop's; 'margin 2': at most half of it; goal >= 100x), against the loop's rate and "
+          f"against its median stroke, the kernels on one thread (like for like: the loop has one) and on {threads}:")
     for rtol, (rate, med, v) in ivp.items():
         good = ok & np.isfinite(v)
         e = err(v, good)[0]
         for kind in ("RK4", "dopri5"):
-            best = matched([(r, nm, err(kv[sub], good)[0]) for nm, (r, kv, _) in rows.items() if nm.startswith(kind)], e)
-            if best is None:
-                print(f"  LSODA rtol={rtol:.0e} (error {e:.1e}): no {kind} setting above is that accurate")
-                continue
-            r, nm, ee = best
-            print(f"  LSODA rtol={rtol:.0e} (error {e:.1e}) vs {nm} (error {ee:.1e}): {r / rate:7.1f}x the loop, "
-                  f"{r / med:7.1f}x its median stroke; on one thread {one[nm] / rate:7.1f}x, {one[nm] / med:7.1f}x")
+            for margin in (1.0, 2.0):
+                cand = [(one[nm], nm, err(kv[sub], good)[0]) for nm, (r, kv, _) in rows.items() if nm.startswith(kind)]
+                best = matched(cand, e / margin)
+                tag = f"LSODA rtol={rtol:.0e} (error {e:.1e}){', margin 2' if margin > 1 else ''}"
+                if best is None:
+                    print(f"  {tag}: no {kind} setting above is that accurate")
+                    continue
+                r1, nm, ee = best
+                r = rows[nm][0]
+                print(f"  {tag} vs {nm} (error {ee:.1e}; {err(rows[nm][1][sub], ok)[0]:.1e} on all): "
+                      f"one thread {r1 / rate:7.1f}x the loop, {r1 / med:7.1f}x its median stroke; on {threads} "
+                      f"threads {r / rate:7.1f}x, {r / med:7.1f}x")
 
 
 def main() -> None:

@@ -12,7 +12,10 @@ stop, the cushions' edges, the breakaway of a piston held by stiction, the stop 
 piston (friction; here also predicted before a step, :func:`friction_stop`) and the reversal of
 a port's flow.  The order differs in one place: a breakaway is looked for before a stop
 (:func:`physical_event`), and three events in a row at zero time take the step as it is.  Arrival ends the stroke and the hold after it is integrated the
-same way, so the impacts after the arrival are counted too (docs/model.md).
+same way, so the impacts after the arrival are counted too (docs/model.md).  A chamber at its
+reservoir's pressure is held at its balance there rather than stepped through the stiff balance
+of the flow function's infinite slope at sigma = 1: in the stroke (:func:`stroke_held`) and in
+the hold after it (:func:`hold_chambers`).
 
 The valve (:mod:`plant.valve`, dead times and a moving spool) is one code path for every
 valve: a step never spans a break of the valve's schedule, and while the spool moves each
@@ -38,7 +41,7 @@ from ._events import (EQUILIBRIUM, _settled, _stiction_margin, breaks_away, cush
                       stops_moving)
 from ._track import entered, hold_track, new_track, record, region_of, surface_between, track, write_metrics
 from .integrate import Tableau, make_crossing_locator, make_level_locator, stage_state, step_end
-from .layout import (_A1, _A2, _ALPHA, _FRIC, _K, _KR, _L, _P, _PA, _PM, _R, _TA, _TM, _X01, _X02, AL_BUDGET,
+from .layout import (_A1, _A2, _ALPHA, _VTYPE, _FRIC, _K, _KR, _L, _P, _PA, _PM, _R, _TA, _TM, _X01, _X02, AL_BUDGET,
                      AL_EVENTS, AL_H, AL_NREC, AL_REACHED, AL_REGION, AL_STALL, AL_STEPS, AL_T, AL_TBRAKE,
                      AL_VFINAL, AL_XBRAKE, AL_YLAST, AL_ZERO, MAI, MSI, MSO, MVE, NALOOP, NPHYS, NSTATE, NTRACK,
                      OP_HOLD, OP_IMPACTS_ONLY, OP_LATCH, OP_TURN_BACK, P1, P2, RECW, T1, T2, TK_DSIGN, TK_IMPMAX,
@@ -137,15 +140,24 @@ def _held_chamber(y, u0, q, out, off, i):
     the wall's heat H calls for, the temperature it gives, and that flow in the air bill."""
     k = q[_K]
     h1, h2 = _wall_heat(y[T1], y[T2], y[X], q)
-    H = h1 if i == 1 else h2
+    H = (h1 if i == 1 else h2) if q[_ALPHA] > 0.0 else 0.0
     T = y[T1] if i == 1 else y[T2]
     p = y[P1] if i == 1 else y[P2]
     vol = q[_A1] * (q[_X01] + y[X]) if i == 1 else q[_A2] * (q[_L] + q[_X02] - y[X])
+    dv = q[_A1] * y[V] if i == 1 else -q[_A2] * y[V]
     to_atm = (u0 > 0.5) == (i == 1)          # chamber 1 vents with the valve energised
-    ts = T if H > 0.0 else (q[_TA] if to_atm else q[_TM])      # outflow at T, inflow at the reservoir's
-    g = -(k - 1.0) * H / (q[_KR] * ts) if q[_ALPHA] > 0.0 else 0.0
+    if dv == 0.0:
+        # at rest (the hold on a stop): the wall's heat alone
+        ts = T if H > 0.0 else (q[_TA] if to_atm else q[_TM])      # outflow at T, inflow at the reservoir's
+        g = -(k - 1.0) * H / (q[_KR] * ts) if q[_ALPHA] > 0.0 else 0.0
+        out[off + (T1 if i == 1 else T2)] = -q[_R] * T * T * g / (p * vol)
+    else:
+        # a moving piston (the stroke): the flow that keeps the pressure as the volume changes
+        num = k * p * dv - (k - 1.0) * H
+        ts = T if num < 0.0 else (q[_TA] if to_atm else q[_TM])
+        g = num / (q[_KR] * ts)
+        out[off + (T1 if i == 1 else T2)] = T * (dv / vol - q[_R] * T * g / (p * vol))
     out[off + (P1 if i == 1 else P2)] = 0.0
-    out[off + (T1 if i == 1 else T2)] = -q[_R] * T * T * g / (p * vol)
     # the air bill: this chamber's line alone feeds its accumulators in an end position
     if to_atm:
         out[off + MVE] = -g if g < 0.0 else 0.0
@@ -209,6 +221,93 @@ def hold_chambers(y, vs, t, q, dsign):
         y[P2] = pr2
         held |= 2
     return held
+
+
+@njit(cache=True, error_model="numpy")
+def stroke_held(y, vs, t, q, W):
+    """Which chambers to hold at their reservoirs for the stroke's next step from y at t (bits
+    1, 2; 0: none; the held chamber's pressure is set to its reservoir's): the valve at rest in
+    an end position of a directional valve, the chamber within EQUILIBRIUM of its reservoir, and
+    the chamber's own line pushing its pressure back into that band at the band's edge on the
+    side the motion and the wall's heat pull it to (so the pressure the model gives stays
+    within the band: the line's conductance grows without bound as the pressure ratio goes to
+    1, the pressure follows the piston quasi-statically).  That is where a filling chamber sits
+    at the supply while the piston leaves its stop and creeps off: the explicit step stepped it
+    at ~0.1 ms there, flipping the pressure about the reservoir's (module comment above the
+    hold).  W's stage arrays are scratch here."""
+    if q[_VTYPE] == 4.0 or q[_ALPHA] > 0.0:
+        return 0
+    VALVE.update(vs, t, q)
+    if VALVE.moving(vs, t):
+        return 0
+    u0 = VALVE.position_at(vs, t)
+    if not (u0 == 0.0 or u0 == 1.0):
+        return 0
+    K = W[2]
+    yt = W[3]
+    pr1, pr2 = reservoirs(u0, q)
+    held = 0
+    ph1 = pr1
+    ph2 = pr2
+    for c in range(2):
+        i = P1 if c == 0 else P2
+        pr = pr1 if c == 0 else pr2
+        band = EQUILIBRIUM * pr
+        if not abs(y[i] - pr) <= band:
+            continue
+        for j in range(NSTATE):
+            yt[j] = y[j]
+        yt[i] = pr
+        derivs(yt, u0, q, K, 0)
+        d0 = K[i]
+        ph = pr
+        if d0 != 0.0:
+            side = 1.0 if d0 > 0.0 else -1.0
+            yt[i] = pr + side * band
+            derivs(yt, u0, q, K, 0)
+            de = K[i]
+            if not de * side < 0.0:
+                continue
+            ph = _balance(yt, u0, q, K, i, pr, d0, pr + side * band, de)
+        held |= 1 << c
+        if c == 0:
+            ph1 = ph
+        else:
+            ph2 = ph
+    if held & 1:
+        y[P1] = ph1
+    if held & 2:
+        y[P2] = ph2
+    return held
+
+
+@njit(cache=True, error_model="numpy")
+def _balance(yt, u0, q, K, i, a, fa, b, fb):
+    """The pressure of component i in (a, b) at which its derivative (fa at a, fb at b, of
+    opposite signs) is zero, the rest of the state as yt: the pressure a chamber held by
+    :func:`stroke_held` sits at, where its line passes the flow the motion and the wall's heat
+    call for.  False position with the Illinois modification, to 1e-13 of the pressure."""
+    side = 0
+    for _ in range(60):
+        if abs(b - a) <= 1e-13 * abs(b):
+            break
+        s = b - fb * (b - a) / (fb - fa)
+        yt[i] = s
+        derivs(yt, u0, q, K, 0)
+        fs = K[i]
+        if fs == 0.0:
+            return s
+        if (fs > 0.0) == (fb > 0.0):
+            b, fb = s, fs
+            if side == 1:
+                fa *= 0.5
+            side = 1
+        else:
+            a, fa = s, fs
+            if side == -1:
+                fb *= 0.5
+            side = -1
+    return b if abs(fb) < abs(fa) else a
 
 
 @njit(cache=True, error_model="numpy")
@@ -564,13 +663,14 @@ def _copy_state(j, y, ls, vs, trk, fy, fls, fvs, ftrk):
 
 @njit(cache=True, error_model="numpy")
 def _advance(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_max, A, b, E, ls, vs, trk, rec, turn_back,
-             fsurf, ftb, pend, fy, fls, fvs, ftrk):
+             fsurf, ftb, pend, fy, fls, fvs, ftrk, stroke_hold):
     """The stroke's steps from loop state ``ls`` until it arrives, gives up (``t_max``, the step
     budget) or turns back ``turn_back`` > 0.  Followers (rows of fsurf: their surfaces; those
     with ``pend`` True still follow): at the first step whose outcome a follower's surfaces
     change, its state after that step (its own outcome) is written to its rows of fy, fls, fvs,
     ftrk and ``pend`` cleared; so at the step a follower's own ``ftb`` > 0 (its turn_back) stops
-    it; one still following at the end gets the end state."""
+    it; one still following at the end gets the end state.  ``stroke_hold``: a chamber at its
+    reservoir's balance is held there (:func:`stroke_held`)."""
     K = np.empty(b.shape[0] * NSTATE)
     ytmp = np.empty(NSTATE)
     W = (A, b, K, ytmp)        # the work arrays: tableau, stage derivatives, a stage's state
@@ -605,7 +705,8 @@ def _advance(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_max, A,
             ls[AL_EVENTS] += 1.0
             track(y, t, trk)
             continue
-        hs, h, _ = controlled_step(y, t, ls[AL_H], vs, q, rtol, W, E, yn, u, scale, t_max, EQUILIBRIUM)
+        held = stroke_held(y, vs, t, q, W) if stroke_hold else 0
+        hs, h, _ = controlled_step(y, t, ls[AL_H], vs, q, rtol, W, E, yn, u, scale, t_max, EQUILIBRIUM, held)
         ls[AL_H] = h
         ls[AL_STEPS] += 1.0
         if npend > 0:
@@ -678,7 +779,7 @@ def _finish(y, q, ymap, term_region, dsign, rtol, hold, latch, timed, A, b, E, m
 
 @njit(cache=True, parallel=True, error_model="numpy")
 def batch_adaptive(Y0, Q, SURF, ymap, term_region, brake_region, dsign, rtol, t_max, OPT, valve0, TIMED, A, b, E, MET,
-                   hold_band, hold_held, GSTART, GIDX):
+                   hold_band, hold_held, GSTART, GIDX, stroke_hold):
     """Strokes in groups (the strokes ``GIDX[GSTART[g]:GSTART[g + 1]]``, leader first: one
     cylinder, start state and valve; the module comment above): each group one after the other
     on one thread, the groups in parallel.  ``OPT[i]``: stroke i's options (plant.layout.OP_*:
@@ -689,7 +790,8 @@ def batch_adaptive(Y0, Q, SURF, ymap, term_region, brake_region, dsign, rtol, t_
     and the metrics row (M_STEPS: the accepted steps; ``impacts_only``: the hold ends once the
     piston is :func:`pinned` on its stop, y then left nan: no end state, no air); ``hold_band``:
     the hold's :data:`HOLD_EQUILIBRIUM`; ``hold_held``: the hold holds a chamber at its reservoir
-    while the piston is pressed on its stop (:func:`hold_chambers`)."""
+    while the piston is pressed on its stop (:func:`hold_chambers`); ``stroke_hold``: the stroke
+    holds a chamber at its reservoir's balance (:func:`stroke_held`)."""
     rec = np.empty((0, RECW))
     for g in prange(GSTART.shape[0] - 1):
         a = GSTART[g]
@@ -719,7 +821,7 @@ def batch_adaptive(Y0, Q, SURF, ymap, term_region, brake_region, dsign, rtol, t_
             # a follower that starts otherwise (its surfaces put it in another region) runs alone
             pend[j] = _same(fls[j], ls) and _same(vf, vs) and _same(tf, trk) and _same(fy[j], y)
         _advance(y, Q[i], SURF[i], ymap, term_region, brake_region, dsign, rtol, t_max, A, b, E, ls, vs, trk, rec,
-                 OPT[i, OP_TURN_BACK], fsurf, ftb, pend, fy, fls, fvs, ftrk)
+                 OPT[i, OP_TURN_BACK], fsurf, ftb, pend, fy, fls, fvs, ftrk, stroke_hold)
         _finish(y, Q[i], ymap, term_region, dsign, rtol, OPT[i, OP_HOLD], OPT[i, OP_LATCH], TIMED[i], A, b, E, MET[i],
                 rec, hold_band, OPT[i, OP_IMPACTS_ONLY] != 0.0, hold_held, ls, vs, trk)
         none = np.zeros(0, dtype=np.bool_)
@@ -733,6 +835,6 @@ def batch_adaptive(Y0, Q, SURF, ymap, term_region, brake_region, dsign, rtol, t_
             tkf = ftrk[j].copy()
             _advance(yf, Q[f], SURF[f], ymap, term_region, brake_region, dsign, rtol, t_max, A, b, E, lsf, vsf, tkf,
                      rec, OPT[f, OP_TURN_BACK], np.empty((0, SURF.shape[1])), np.empty(0), none, np.empty((0, NSTATE)),
-                     np.empty((0, NALOOP)), np.empty((0, vsf.shape[0])), np.empty((0, NTRACK)))
+                     np.empty((0, NALOOP)), np.empty((0, vsf.shape[0])), np.empty((0, NTRACK)), stroke_hold)
             _finish(yf, Q[f], ymap, term_region, dsign, rtol, OPT[f, OP_HOLD], OPT[f, OP_LATCH], TIMED[f], A, b, E,
                     MET[f], rec, hold_band, OPT[f, OP_IMPACTS_ONLY] != 0.0, hold_held, lsf, vsf, tkf)

@@ -717,10 +717,12 @@ class AdaptiveTuning:
     """The adaptive kernel's knobs a test compares: ``hold_band``, the equilibrium band of the hold
     after the arrival (default ``plant._adaptive.HOLD_EQUILIBRIUM``; a test compares it with the
     stroke's tight one); ``hold_held`` False: no chamber held at its reservoir in the hold
-    (plant._adaptive.hold_chambers); ``share`` False: every stroke runs alone."""
+    (plant._adaptive.hold_chambers); ``stroke_held`` False: none held in the stroke either
+    (plant._adaptive.stroke_held); ``share`` False: every stroke runs alone."""
 
     hold_band: float | None = None
     hold_held: bool = True
+    stroke_held: bool = True
     share: bool = True
 
 
@@ -755,7 +757,8 @@ def _adaptive_run(plist, Q, Y0, program, C, solver: Solver, options: StrokeOptio
         g1 = int(np.searchsorted(gstart, gstart[g0] + solver.chunk, side="left"))
         g1 = min(max(g1, g0 + 1), gstart.size - 1)
         AD.batch_adaptive(Yw, Q, surf, ymap, term_region, brake_region, dsign, solver.rtol, solver.t_max, OPT, v0,
-                          timed, tab.A, tab.b, E, MET, band, bool(tuning.hold_held), gstart[g0:g1 + 1], gidx)
+                          timed, tab.A, tab.b, E, MET, band, bool(tuning.hold_held), gstart[g0:g1 + 1], gidx,
+                          bool(tuning.stroke_held))
         if progress is not None:
             progress(int(gstart[g1] - gstart[g0]))
         g0 = g1

@@ -3,7 +3,8 @@ and the same events as the fixed-step kernel."""
 import numpy as np
 import pytest
 
-from plant import CylinderParams, ParameterError, SampledController, Solver, StrokeOptions, simulate_strokes
+from plant import (CylinderParams, ParameterError, SampledController, Solver, StrokeOptions, chamber_masses,
+                   simulate_strokes)
 from plant.reference import reference_stroke
 
 #: every effect of a real plant on (benchmarks/bench_simulate.py's EFFECTS): ISO 6358 lines with
@@ -361,3 +362,69 @@ def test_the_fixed_step_kernel_takes_one_option_for_the_batch():
         simulate_strokes(p, [0.36, 0.37], 0.39, "extend", options=StrokeOptions(hold=[0.2, 0.3]))
     with pytest.raises(ParameterError, match="hold takes one value or one for each of the 2 strokes, got 3"):
         simulate_strokes(p, [0.36, 0.37], 0.39, "extend", options=StrokeOptions(hold=[0.2, 0.2, 0.2]))
+
+
+def _near_cliff(n, direction, seed):
+    """n distinct cylinders of the default table range braking 0.05-3 mm late of their own
+    cliff to the end of the stroke (benchmarks/bench_simulate.py --near-cliff's strokes)."""
+    from tools import cliff
+    rng = np.random.default_rng(seed)
+    cyl = [CylinderParams(L=float(L), m=float(m), pm=float(pm))
+           for L, m, pm in zip(rng.uniform(0.3, 0.5, n), rng.uniform(250, 350, n), rng.uniform(0.4e6, 0.7e6, n))]
+
+    def search(P, X1, X2, d, Y0, opts, k):
+        return simulate_strokes(P, X1, X2, d, solver=Solver("dopri5", rtol=1e-9),
+                                options=opts.but(turn_back=0.0, impacts_only=False), y0=Y0)
+
+    d = cliff.Braking(cyl, direction)
+    c = cliff.search(d, cliff.Strokes(search), target_velocity=0.03, resolution=1e-5, target=False)
+    return cyl, d.x1(c.u_crit - rng.uniform(0.05e-3, 3e-3, n)), np.full(n, d.far)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("direction", ["extend", "retract"])
+def test_a_chamber_held_at_its_balance_in_the_stroke_keeps_the_stroke_as_solve_ivp_has_it(direction):
+    """A filling chamber at the supply while the piston leaves its stop is held at the pressure
+    where its line passes what the motion calls for (plant._adaptive.stroke_held), instead of
+    being stepped at ~0.1 ms through the stiff balance there.  Near the cliff, where the final
+    velocity magnifies every error, at rtol 1e-7: the held and the stepped stroke each within
+    2e-6 m/s of solve_ivp at rtol 1e-11 (their largest errors here are 3-7e-7) and within 1 us of its
+    arrival, the air's mass balance closing to 1e-6 on each, the supply air within 1e-4 of each
+    other (the stepped one's flips about the supply draw and return air); and the held one takes
+    fewer steps."""
+    from plant import _kernels as K
+    from plant.simulate import AdaptiveTuning, _simulate_adaptive
+    cyl, x1, x2 = _near_cliff(4, direction, 5)
+    ref = [reference_stroke(c, a, b, direction, rtol=1e-11) for c, a, b in zip(cyl, x1, x2)]
+    kw = dict(solver=Solver("dopri5", rtol=1e-7), options=StrokeOptions())
+    held = _simulate_adaptive(cyl, x1, x2, direction, **kw)
+    free = _simulate_adaptive(cyl, x1, x2, direction, tuning=AdaptiveTuning(stroke_held=False), **kw)
+    assert held.reached.all() and free.reached.all() and all(r["reached"] for r in ref)
+    for b in (held, free):
+        np.testing.assert_allclose(b.final_velocity, [r["final_velocity"] for r in ref], atol=2e-6, rtol=0)
+        np.testing.assert_allclose(b.stroke_time, [r["stroke_time"] for r in ref], atol=1e-6, rtol=0)
+    for b in (held, free):          # the air's mass balance closes on either
+        for j, c in enumerate(cyl):
+            r = b[j]
+            net = r.air_supply - r.air_returned - r.air_vented + r.air_drawn
+            np.testing.assert_allclose(sum(chamber_masses(b.y_end[j], c)) - sum(chamber_masses(b.y0[j], c)), net,
+                                       rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(held.air[:, 0], free.air[:, 0], rtol=1e-4)
+    steps, stepped = held.metrics[:, K.M_STEPS], free.metrics[:, K.M_STEPS]
+    assert np.all(steps <= stepped) and np.any(steps < 0.8 * stepped)        # 146-185 against 241-507
+
+
+@pytest.mark.parametrize("params", [CylinderParams().replace(alpha=30.0, Tw=300.0, cv=300.0), REAL],
+                         ids=["wall heat", "every effect"])
+def test_no_chamber_is_held_in_the_stroke_with_wall_heat(params):
+    """With wall heat the stroke steps every chamber (a held chamber there moved a stroke's
+    arrival by 1-2 us against solve_ivp with every effect on, more than the test above allows):
+    the same bits with and without the stroke's hold."""
+    from plant.simulate import AdaptiveTuning, _simulate_adaptive
+    x1 = np.array([0.33, 0.36])
+    x2 = np.full(2, 0.385)
+    kw = dict(solver=Solver("dopri5", rtol=1e-7), options=StrokeOptions(hold=0.2))
+    a = _simulate_adaptive(params, x1, x2, "extend", **kw)
+    b = _simulate_adaptive(params, x1, x2, "extend", tuning=AdaptiveTuning(stroke_held=False), **kw)
+    np.testing.assert_array_equal(a.metrics, b.metrics)
+    np.testing.assert_array_equal(a.y_end, b.y_end)

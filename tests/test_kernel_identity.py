@@ -35,11 +35,12 @@ pytestmark = pytest.mark.slow
 
 #: part -> SHA-256 of its result arrays, measured on the code before the kernels were split (the
 #: adaptive parts: since dopri5's largest step went from 10 to 50 ms and its step stopped growing
-#: right after a rejection)
+#: right after a rejection, then since a stroke holds a chamber at its reservoir's balance,
+#: plant._adaptive.stroke_held)
 DIGESTS = {
-    'adaptive-plants': '3f5365047bb352fd20988a616ed9e8c23e609ecd7969e438636cdd384c0a5c83',
-    'adaptive-plants-retract': 'dc4528fbfd82db21005f8dfc9e3af69f3403d2d2c97b6a259cc1683d95ae01d6',
-    'adaptive-shared': '5ea0aeabe0b6aadf4c335939a0713ff02f8baf186de32f2783b0107e5158ea2c',
+    'adaptive-plants': 'fd2d58ef3f7586ac3f89ef3c903bdfc0403e6dd267451899cc0b10daac74ca00',
+    'adaptive-plants-retract': 'b173dbca96d3f53c6867f2d5650554d2b6eeb0a533ccc623ebc3f3ad4bffcd59',
+    'adaptive-shared': '0515a33ae2906d280ff6227b7d2a5da72b2c855362b61f51b61ad7e4132e4dec',
     'cycle-comp-5/3-closed': 'e617ba983a46f9b175b0c6c11865987cebf8f08f33ea5958bd5442d080cd0b75',
     'cycle-comp-cushioned': '55103e8c8b23876fab745e6d3a47f8c5a86a19d95ce2b00510f7030072cbf6a6',
     'cycle-comp-paper': '87216ca91136c8d97cda09dc58e57799c1145b1b706a786a70795a15e698111d',
