@@ -28,6 +28,18 @@ LOCKSTEP = SampledController(1e-3, 0.2e-3, 1e-5)   # 1 ms scan, 0.2 ms to the va
 q = lambda v: int(round(v * 1e4))                  # noqa: E731  (the DBC's 0.1 mm/s)
 
 
+def _strokes_equal(report_strokes, sim_strokes) -> None:
+    """Each bench stroke as its simulated one: arrived, its impacts to the wire's 0.1 mm/s, their
+    count, and its supply air to the PlantAir frame's 1e-7 kg."""
+    assert len(report_strokes) == len(sim_strokes)
+    for s, r in zip(report_strokes, sim_strokes):
+        assert s["reached"] and r.reached
+        assert q(s["impact_velocity_m_s"]) == q(r.final_velocity)
+        assert q(s["max_impact_m_s"]) == q(r.max_impact)
+        assert s["impacts"] == r.impacts
+        assert s["air_supply_kg"] == pytest.approx(r.air_supply, abs=1.01e-7)
+
+
 def _img(x, ext=False, ret=False):
     return InputImage(position=x, end_extended=ext, end_retracted=ret, valid=True, kinematics_age=0.0)
 
@@ -262,14 +274,10 @@ def test_a_lockstep_bench_of_the_cutoff_cycle_equals_its_sampled_simulation(bus_
     rep = res.report
     assert rep["outcome"] == "completed", rep["explanation"]
     sim = _cutoff_cycle(2, LOCKSTEP)
-    assert len(rep["strokes"]) == len(sim.strokes) == 4
+    assert len(sim.strokes) == 4
+    _strokes_equal(rep["strokes"], sim.strokes)
     for s, r in zip(rep["strokes"], sim.strokes):
-        assert s["reached"] and r.reached
-        assert q(s["impact_velocity_m_s"]) == q(r.final_velocity)
-        assert q(s["max_impact_m_s"]) == q(r.max_impact)
-        assert s["impacts"] == r.impacts
         assert s["stroke_time_s"] == pytest.approx(r.stroke_time, abs=1.01e-3)
-        assert s["air_supply_kg"] == pytest.approx(r.air_supply, abs=1.01e-7)
     per_cycle = [sim.strokes[i].air_supply + sim.strokes[i + 1].air_supply for i in (0, 2)]
     assert rep["air"]["cycle_air_supply_kg"] == pytest.approx(per_cycle, abs=2.01e-7)
     assert rep["air"]["air_supply_kg_per_cycle"] == pytest.approx(sum(per_cycle) / 2, abs=2.01e-7)
@@ -299,13 +307,8 @@ def test_a_lockstep_bench_with_first_stroke_coordinates_equals_its_sampled_simul
     same = simulate_program_cycle(CylinderParams(valve=4), (template("cutoff", "extend"), list(IN_CYCLE)),
                                   (template("cutoff", "retract"), list(RET)), cycles=2, dwell=0.3, settle=0.5,
                                   controller=ctl)
-    assert len(rep["strokes"]) == len(sim.strokes) == 4
-    for s, r in zip(rep["strokes"], sim.strokes):
-        assert s["reached"] and r.reached
-        assert q(s["impact_velocity_m_s"]) == q(r.final_velocity)
-        assert q(s["max_impact_m_s"]) == q(r.max_impact)
-        assert s["impacts"] == r.impacts
-        assert s["air_supply_kg"] == pytest.approx(r.air_supply, abs=1.01e-7)
+    assert len(sim.strokes) == 4
+    _strokes_equal(rep["strokes"], sim.strokes)
     assert q(sim.strokes[0].final_velocity) != q(same.strokes[0].final_velocity)
     # the first extend's braking starts at its own braking end, the second's at the cycle's
     assert abs(rep["strokes"][0]["braking_start_position_mm"] * 1e-3 - FIRST[1]) < 0.6e-3
@@ -321,12 +324,8 @@ def test_a_lockstep_bench_of_a_compensated_program_equals_its_sampled_simulation
     assert rep["outcome"] == "completed", rep["explanation"]
     sim = _cutoff_cycle(1, SampledController(1e-3, 0.2e-3, compensate=True))
     plain = _cutoff_cycle(1, LOCKSTEP)
-    assert len(rep["strokes"]) == len(sim.strokes) == 2
-    for s, r in zip(rep["strokes"], sim.strokes):
-        assert s["reached"] and r.reached
-        assert q(s["impact_velocity_m_s"]) == q(r.final_velocity) and q(s["max_impact_m_s"]) == q(r.max_impact)
-        assert s["impacts"] == r.impacts
-        assert s["air_supply_kg"] == pytest.approx(r.air_supply, abs=1.01e-7)
+    assert len(sim.strokes) == 2
+    _strokes_equal(rep["strokes"], sim.strokes)
     # compensated, chamber 2 closes at the coordinate; at the scans it closes late, and the
     # extend arrives harder (0.024 against 0.051 m/s)
     assert abs(sim.strokes[0].braking_start_position - EXT[1]) < 20e-6

@@ -140,15 +140,11 @@ def test_every_data_file_of_the_packages_is_in_the_package_data():
         folder = os.path.join(root, *pkg.split("."))
         for name in sorted(os.listdir(folder)):
             path = os.path.join(folder, name)
-            if not os.path.isfile(path) or name.endswith((".py", ".pyc")):
-                continue
-            if not any(fnmatch.fnmatch(name, pat) for pat in data.get(pkg, [])):
+            if os.path.isdir(path):
+                # every folder below a package (but the cache) is a package of its own
+                if name != "__pycache__" and f"{pkg}.{name}" not in packages:
+                    missing.append(f"{pkg}.{name}: a folder not in packages")
+            elif not name.endswith((".py", ".pyc")) and not any(fnmatch.fnmatch(name, pat)
+                                                                 for pat in data.get(pkg, [])):
                 missing.append(f"{pkg}: {name}")
-    # every folder below a package that holds anything but Python is a package of its own
-    for pkg in packages:
-        folder = os.path.join(root, *pkg.split("."))
-        for name in sorted(os.listdir(folder)):
-            sub = os.path.join(folder, name)
-            if os.path.isdir(sub) and name != "__pycache__" and f"{pkg}.{name}" not in packages:
-                missing.append(f"{pkg}.{name}: a folder not in packages")
     assert not missing, missing

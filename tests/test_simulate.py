@@ -281,3 +281,36 @@ def test_the_parallel_kernels_give_the_same_bits_on_two_threads():
         assert threads == n
         out[n] = digest
     assert out["1"] == out["2"]
+
+
+@pytest.mark.parametrize("program", [False, True], ids=["4/2", "cutoff program"])
+def test_t_max_bounds_a_sampled_stroke_up_to_its_arrival_not_its_dwell(program):
+    """A stroke that arrives within t_max whose dwell runs past it goes on to the next stroke
+    (51495f0: the dwell's end once ended the sampled cycle there, while the event mode went on):
+    with t_max a little above the longest stroke and under the stroke plus its dwell, the cycle
+    is the one a generous t_max gives, bit for bit; with t_max under a stroke that stroke does
+    not arrive and the cycle ends there."""
+    from plant import CylinderParams
+    from plant.program import simulate_program_cycle, template
+    ctl = SampledController(1e-3, 0.2e-3)
+
+    def cycle(t_max):
+        sv = Solver(t_max=t_max)
+        if program:
+            return simulate_program_cycle(CylinderParams(valve=4), (template("cutoff", "extend"), [0.25, 0.3644]),
+                                          (template("cutoff", "retract"), [0.08, 0.03]), cycles=2, dwell=0.3,
+                                          settle=0.5, solver=sv, controller=ctl)
+        return simulate_cycle(CylinderParams(), (0.37173, 0.39), (0.0272, 0.01), cycles=2, dwell=0.3, settle=0.5,
+                              solver=sv, controller=ctl, record=False)
+
+    free = cycle(10.0)
+    assert len(free.strokes) == 4 and all(s.reached for s in free.strokes)
+    longest = max(s.stroke_time for s in free.strokes)
+    tight = cycle(longest + 0.05)                 # under the stroke plus its 0.3 s dwell
+    assert longest + 0.05 < longest + 0.3
+    assert len(tight.strokes) == 4
+    for a, b in zip(tight.strokes, free.strokes):
+        assert a.reached and a.final_velocity == b.final_velocity and a.max_impact == b.max_impact
+        assert a.air_supply == b.air_supply and np.array_equal(a.final_state, b.final_state)
+    short = cycle(min(s.stroke_time for s in free.strokes) - 0.05)
+    assert not short.strokes[-1].reached and len(short.strokes) < 4

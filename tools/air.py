@@ -627,8 +627,9 @@ def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=No
         binds = sampled_binds(fig, spec, bound)
         if not binds:
             return AirResult(spec, bound, drive, c, fig, base, why, front, len(everything))
-        failed.append(f"{pe.name} {drive.describe()['extend']['coordinates_mm']} / "
-                      f"{drive.describe()['retract']['coordinates_mm']} mm: {', '.join(binds)}")
+        d = drive.describe()
+        failed.append(f"{pe.name} {d['extend']['coordinates_mm']} / {d['retract']['coordinates_mm']} mm: "
+                      f"{', '.join(binds)}")
     why["sampled run"] = {"none": f"the {len(failed)} drive(s) of least air the search passed fail under the "
                                   f"sampled controller: " + "; ".join(failed)}
     return AirResult(spec, bound, None, None, None, base, why, front, len(everything))
