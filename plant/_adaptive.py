@@ -114,7 +114,9 @@ def ramp_step(y, u, q, h, W, out):
 
 
 locate_crossing = make_crossing_locator(ramp_step)
-locate_level = make_level_locator(ramp_step)
+#: a flow reversal to the roundoff of the pressure (the bracket's last dozen halvings at the
+#: roundoff of the step were ~14 of a near-cliff stroke's ~227 steps)
+locate_level = make_level_locator(ramp_step, True)
 #: the contact events (plant._events) for this kernel's step
 hit_stop, at_edge, locate_breakaway, at_rest = make_events(ramp_step, locate_crossing, locate_level)
 

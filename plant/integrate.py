@@ -166,10 +166,13 @@ def make_crossing_locator(erk_step):
     return locate_crossing
 
 
-def make_level_locator(erk_step):
+def make_level_locator(erk_step, at_roundoff=False):
     """Compile ``locate_level(y0, u, q, h, ix, level, W, out)`` for a step function
     made by :func:`make_switched_erk_step`: where no state component is the derivative of component ix
-    (a pressure, say), so Newton's method is not at hand."""
+    (a pressure, say), so Newton's method is not at hand.  ``at_roundoff``: it also ends once
+    the side past the level is within a few ulps of the level (the component can come no
+    closer; the bracket otherwise halves a dozen times more, at the roundoff of the step)."""
+    near = 8.0 * np.finfo(np.float64).eps if at_roundoff else -1.0
 
     @njit(cache=True, error_model="numpy")
     def locate_level(y0, u, q, h, ix, level, W, out):
@@ -185,8 +188,9 @@ def make_level_locator(erk_step):
         erk_step(y0, u, q, h, W, out)
         ghi = sg * (out[ix] - level)
         side = 0
+        gpast = ghi              # the function at hi itself (Illinois halves ghi)
         for _ in range(100):
-            if hi - lo <= 1e-14 * h:
+            if hi - lo <= 1e-14 * h or gpast <= near * abs(level):
                 break
             s = lo - glo * (hi - lo) / (ghi - glo) if ghi != glo else 0.5 * (lo + hi)
             if not (lo < s < hi):
@@ -196,6 +200,7 @@ def make_level_locator(erk_step):
             if g >= 0.0:
                 hi = s
                 ghi = g
+                gpast = g
                 if side == 1:
                     glo *= 0.5
                 side = 1

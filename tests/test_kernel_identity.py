@@ -36,16 +36,17 @@ pytestmark = pytest.mark.slow
 #: part -> SHA-256 of its result arrays, measured on the code before the kernels were split (the
 #: adaptive parts: since dopri5's largest step went from 10 to 50 ms and its step stopped growing
 #: right after a rejection, then since a stroke holds a chamber at its reservoir's balance,
-#: plant._adaptive.stroke_held)
+#: plant._adaptive.stroke_held, and since its flow reversals are located to the pressure's
+#: roundoff, plant.integrate.make_level_locator's at_roundoff)
 DIGESTS = {
-    'adaptive-plants': 'fd2d58ef3f7586ac3f89ef3c903bdfc0403e6dd267451899cc0b10daac74ca00',
-    'adaptive-plants-retract': 'b173dbca96d3f53c6867f2d5650554d2b6eeb0a533ccc623ebc3f3ad4bffcd59',
-    'adaptive-shared': '0515a33ae2906d280ff6227b7d2a5da72b2c855362b61f51b61ad7e4132e4dec',
+    'adaptive-plants': 'e90a6c3a3ee0c7974f32f4ff984ac084c988b07c01aba322e138cff7f470472c',
+    'adaptive-plants-retract': '3f3c9e71e096d7e28f274a52848efdbed9229f62804d5a2b7e67584e2bcfd2c8',
+    'adaptive-shared': '96d576543f77e5006d6438a2866aa8a73fcc04416b62d9f4103c3c292c563209',
     'cycle-comp-5/3-closed': 'e617ba983a46f9b175b0c6c11865987cebf8f08f33ea5958bd5442d080cd0b75',
     'cycle-comp-cushioned': '55103e8c8b23876fab745e6d3a47f8c5a86a19d95ce2b00510f7030072cbf6a6',
     'cycle-comp-paper': '87216ca91136c8d97cda09dc58e57799c1145b1b706a786a70795a15e698111d',
     'cycle-comp-real': '7e53b86ff8a6747bbb0f2dadde31b9ee093d287e027516f7cff6d67f004e479a',
-    'cycle-dopri5': '7e4e752457db83c50b00d7160172fe78980814ac4c6c97e8c775d00a609f73c3',
+    'cycle-dopri5': 'e68b76887c1d4efc1c68d06170d243a6909aa9deaaac3ebec7f3736485eee166',
     'cycle-event-5/3-closed': '267362ee5f47c79e82b7f1b81f1c6ba89827b768bdfd32a77b8e8213acedd258',
     'cycle-event-cushioned': '45e2b84e3a45998fd9fb8aef913cb2e55aa3f4dc46275c8cc7f9b5885bdb9876',
     'cycle-event-paper': '950a73815f08d9605c64c94fcbc692b2ab4fe791ca786b4290f97d73f63fb427',
