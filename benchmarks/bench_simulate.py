@@ -211,16 +211,29 @@ def near_cliff(quick: bool) -> None:
         return n / t, out, steps / n
 
     import numba
-    rows, one = {}, {}
     threads = numba.get_num_threads()
-    for name, kw in [(f"RK4 h={h:.1e}", dict(solver=Solver(h=h))) for h in (1e-4, 2.5e-4, 1e-3)] + \
-                    [(f"dopri5 rtol={r:.0e}", dict(solver=Solver("dopri5", rtol=r))) for r in NEAR_CLIFF_RTOLS]:
-        rows[name] = run(kw)
-        numba.set_num_threads(1)           # the same on one thread: the loop has one
-        try:
-            one[name] = run(kw)[0]
-        finally:
-            numba.set_num_threads(threads)
+    settings = [(f"RK4 h={h:.1e}", dict(solver=Solver(h=h))) for h in (1e-4, 2.5e-4, 1e-3)] + \
+               [(f"dopri5 rtol={r:.0e}", dict(solver=Solver("dopri5", rtol=r))) for r in NEAR_CLIFF_RTOLS]
+    two_r = {name: [] for name, _ in settings}
+    one_r = {name: [] for name, _ in settings}
+    rows = {}
+    floors = [floor0]
+
+    def timing_round():
+        """Every kernel setting on all threads and on one (the loop has one): one round of the
+        timings, interleaved with the loop's so that a slow minute of this VM falls on both."""
+        for name, kw in settings:
+            r2, v, steps = run(kw)
+            rows.setdefault(name, (r2, v, steps))
+            two_r[name].append(r2)
+            numba.set_num_threads(1)
+            try:
+                one_r[name].append(run(kw)[0])
+            finally:
+                numba.set_num_threads(threads)
+        floors.append(rk4_step_us())
+
+    timing_round()
     ivp = {}
     for rtol in (1e-5, 1e-6, 1e-7):
         v, each = [], []
@@ -232,12 +245,21 @@ def near_cliff(quick: bool) -> None:
                 v.append(np.nan)
             each.append(time.perf_counter() - t0)
         ivp[rtol] = (len(sub) / sum(each), 1.0 / float(np.median(each)), np.array(v))
-    floor1 = rk4_step_us()
+        timing_round()
+    # each kernel's rate: the median of its rounds (before the loop and after each tolerance's)
+    one = {name: float(np.median(r)) for name, r in one_r.items()}
+    rows = {name: (float(np.median(two_r[name])), v, steps) for name, (_, v, steps) in rows.items()}
+    floor1 = floors[-1]
     print(f"near the cliff: {n} distinct cylinders (L 300..500 mm, m 250..350 kg, pm 0.4..0.7 MPa), half extending, "
           f"half retracting, each braking 0.05..3 mm late of its own cliff (found in {t_cliff:.1f} s) to the end of "
           f"the stroke; error: the largest (second largest) absolute error of the final velocity against solve_ivp "
           f"rtol=1e-11 on all {int(ok.sum())} of the sample, and on those the loop got through (for the ratios); "
-          f"machine floor {floor0:.3f} us per RK4 step on one thread before, {floor1:.3f} after")
+          f"the kernels' rates: the median of {len(floors) - 1} rounds, one before the loop and one after each of "
+          f"its tolerances; machine floor {floor0:.3f} us per RK4 step on one thread before, "
+          f"{', '.join(f'{f:.3f}' for f in floors[1:])} after each round")
+    for name in two_r:
+        print(f"  {name:<18} rounds: {' '.join(f'{r:8.1f}' for r in two_r[name])} on {threads} threads; "
+              f"{' '.join(f'{r:8.1f}' for r in one_r[name])} on one")
     for name, (rate, v, steps) in rows.items():
         e1, e2 = err(v[sub], ok)
         lost = int(np.sum(~np.isfinite(v)))
