@@ -10,7 +10,7 @@ import math
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from .layout import _XC1, _XC2, NSTATE, X, V
+from .layout import _A1, _A2, _FR0, _FRC, _FRS, _P, _XC1, _XC2, NSTATE, P1, P2, X, V
 from .model import derivs, initial_state
 from .params import CylinderParams
 
@@ -75,7 +75,31 @@ def _piece_events(surf, region, q, y, stops, friction) -> tuple[list, list]:
     if friction and y[V] != 0.0:
         events.append(_level(V, 0.0, -math.copysign(1.0, y[V])))
         kinds.append(("stick", 0, 0.0))
+    elif friction and x_lo + 1e-9 < y[X] < x_hi - 1e-9:
+        # at rest between the stops: held by stiction until the pneumatic force reaches the
+        # breakaway level; breaking away, until the velocity passes zero the other way (without
+        # these a piston that slips and sticks again inside one piece chatters about v = 0 in
+        # steps of picoseconds: a stroke of paper-real, braked to a stop mid-stroke, ran for
+        # hours with its dense output growing)
+        margin = _stiction(q)
+        if margin(0.0, y) < 0.0:
+            margin.terminal, margin.direction = True, 1.0
+            events.append(margin)
+            kinds.append(("breakaway", 0, 0.0))
+        else:
+            f = y[P1] * q[_A1] - y[P2] * q[_A2] - q[_P]
+            events.append(_level(V, 0.0, -math.copysign(1.0, f)))
+            kinds.append(("stick", 0, 0.0))
     return events, kinds
+
+
+def _stiction(q):
+    """The pneumatic force's magnitude over the breakaway level at the state [N] (< 0: stiction
+    holds a piston at rest), as a solve_ivp event function."""
+    def margin(_t, yy):
+        f = yy[P1] * q[_A1] - yy[P2] * q[_A2] - q[_P]
+        return abs(f) - q[_FRS] * (q[_FR0] + q[_FRC] * (yy[P1] + yy[P2]))
+    return margin
 
 
 def _rebound(sol, dsign, umax, rebound) -> tuple[float, float]:
@@ -183,6 +207,8 @@ def _pieces(params, q, y, surf, ymap, regions, valve0, rtol, t_max, method, rhs_
         kind, d, s = kinds[i]
         if kind == "stick":
             y[V] = 0.0
+            continue
+        if kind == "breakaway":        # the piece goes on from there, the piston breaking away
             continue
         y[X] = s
         if kind == "stop":

@@ -11,7 +11,7 @@ import pytest
 from numpy.testing import assert_allclose
 
 from plant import (CylinderParams, ParameterError, SampledController, Solver, StrokeOptions, chamber_masses,
-                   from_user_units, simulate_stroke)
+                   from_user_units, simulate_stroke, simulate_strokes)
 from plant.model import _port, _port_iso
 from plant.params import iso6358_area
 from plant.reference import reference_stroke
@@ -352,3 +352,29 @@ def test_a_lockstep_bench_with_a_closed_centre_valve_equals_the_sampled_simulati
         # the air bill from the plant's PlantAir frames: the window less up to 10 ms at each end
         assert s["air_supply_nl"] == pytest.approx(r.air_supply_nl, rel=0.03)
     assert rep["air"]["air_supply_nl_per_cycle"] == pytest.approx(sum(r.air_supply_nl for r in sim.strokes), rel=0.03)
+
+
+def test_the_reference_follows_a_piston_that_sticks_mid_stroke_and_breaks_away_again():
+    """paper-real braked at 250 mm to 300 mm is pushed back, stops mid-stroke, is held by
+    stiction, breaks away and drives on to the end.  The reference once chattered about v = 0
+    inside one piece in steps of picoseconds there (it ran for hours, its dense output
+    growing): now it ends each stick and breakaway with an event, in a second here (a
+    subprocess with a timeout, so that a hang fails the test), and agrees with the adaptive
+    kernel: the arrival to 2e-5 relative, its time to 1 us."""
+    import json
+    import subprocess
+    import sys
+
+    from plant.presets import preset
+    code = ("import json; from plant.presets import preset; from plant.reference import reference_stroke; "
+            "r = reference_stroke(preset('paper-real'), 0.25, 0.30, rtol=1e-8); "
+            "print(json.dumps({k: float(r[k]) for k in ('final_velocity', 'stroke_time', 'rebound', 'nfev')} "
+            "| {'reached': bool(r['reached'])}))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    ref = json.loads(out.stdout.strip().splitlines()[-1])
+    b = simulate_strokes(preset("paper-real"), [0.25], [0.30], "extend", solver=Solver("dopri5", rtol=1e-8))
+    assert ref["reached"] and b.reached[0]
+    assert ref["rebound"] > 0.05                          # it was pushed back ~79 mm first
+    assert_allclose(b.final_velocity[0], ref["final_velocity"], rtol=2e-5)
+    assert abs(b.stroke_time[0] - ref["stroke_time"]) < 1e-6
+    assert ref["nfev"] < 100_000
