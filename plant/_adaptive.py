@@ -170,6 +170,28 @@ def _held_chamber(y, u0, q, out, off, i):
 
 
 @njit(cache=True, error_model="numpy")
+def set_held(y, u0, q, i, p):
+    """Set chamber i's (1 or 2) pressure to p, the valve at rest in end position u0, and book the
+    air that takes in the accounts of the chamber's line (supplied or returned; drawn in or
+    vented): a held chamber's pressure is set where its line would have brought it, so the air's
+    mass balance closes across the setting too."""
+    ip = P1 if i == 1 else P2
+    T = y[T1] if i == 1 else y[T2]
+    vol = q[_A1] * (q[_X01] + y[X]) if i == 1 else q[_A2] * (q[_L] + q[_X02] - y[X])
+    dm = (p - y[ip]) * vol / (q[_R] * T)
+    y[ip] = p
+    if (u0 > 0.5) == (i == 1):           # this chamber's line is open to the atmosphere
+        if dm > 0.0:
+            y[MAI] += dm
+        else:
+            y[MVE] -= dm
+    elif dm > 0.0:
+        y[MSI] += dm
+    else:
+        y[MSO] -= dm
+
+
+@njit(cache=True, error_model="numpy")
 def ramp_step_held(y, u, q, h, W, out, held):
     """:func:`ramp_step` with the chambers in ``held`` (bit 1: chamber 1, bit 2: chamber 2; 0:
     none) held at their reservoirs (:func:`hold_chambers`: only with the valve at rest)."""
@@ -217,10 +239,10 @@ def hold_chambers(y, vs, t, q, dsign):
     pr1, pr2 = reservoirs(u0, q)
     held = 0
     if abs(y[P1] - pr1) <= EQUILIBRIUM * pr1:
-        y[P1] = pr1
+        set_held(y, u0, q, 1, pr1)
         held |= 1
     if abs(y[P2] - pr2) <= EQUILIBRIUM * pr2:
-        y[P2] = pr2
+        set_held(y, u0, q, 2, pr2)
         held |= 2
     return held
 
@@ -236,7 +258,9 @@ def stroke_held(y, vs, t, q, W):
     1, the pressure follows the piston quasi-statically).  That is where a filling chamber sits
     at the supply while the piston leaves its stop and creeps off: the explicit step stepped it
     at ~0.1 ms there, flipping the pressure about the reservoir's (module comment above the
-    hold).  W's stage arrays are scratch here."""
+    hold).  The stroke asks only before its braking starts (a review found strokes that turn
+    back after the braking start arriving up to 6.8 us early at rtol 1e-7 when held there too);
+    the air the setting takes is booked (:func:`set_held`).  W's stage arrays are scratch here."""
     if q[_VTYPE] == 4.0 or q[_ALPHA] > 0.0:
         return 0
     VALVE.update(vs, t, q)
@@ -277,9 +301,9 @@ def stroke_held(y, vs, t, q, W):
         else:
             ph2 = ph
     if held & 1:
-        y[P1] = ph1
+        set_held(y, u0, q, 1, ph1)
     if held & 2:
-        y[P2] = ph2
+        set_held(y, u0, q, 2, ph2)
     return held
 
 
@@ -707,7 +731,7 @@ def _advance(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_max, A,
             ls[AL_EVENTS] += 1.0
             track(y, t, trk)
             continue
-        held = stroke_held(y, vs, t, q, W) if stroke_hold else 0
+        held = stroke_held(y, vs, t, q, W) if stroke_hold and ls[AL_TBRAKE] < 0.0 else 0
         hs, h, _ = controlled_step(y, t, ls[AL_H], vs, q, rtol, W, E, yn, u, scale, t_max, EQUILIBRIUM, held)
         ls[AL_H] = h
         ls[AL_STEPS] += 1.0

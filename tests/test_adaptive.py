@@ -428,3 +428,44 @@ def test_no_chamber_is_held_in_the_stroke_with_wall_heat(params):
     b = _simulate_adaptive(params, x1, x2, "extend", tuning=AdaptiveTuning(stroke_held=False), **kw)
     np.testing.assert_array_equal(a.metrics, b.metrics)
     np.testing.assert_array_equal(a.y_end, b.y_end)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("rtol", [1e-7, 1e-9])
+def test_the_strokes_hold_ends_at_the_braking_start_so_turn_backs_arrive_on_time(rtol):
+    """A review found the stroke's held chamber biasing strokes that brake just past their cliff,
+    turn back and come again: the held kernel arrived early by up to 6.8 us at rtol 1e-7 and
+    0.7 us at 1e-9 (a bias that did not shrink with rtol), and the pressure it set was not in the
+    air's accounts (up to 6e-5 of the net air).  Now a chamber is held only before the braking
+    starts (where the filling chamber sits at the supply as the piston leaves its stop) and the
+    air it takes is booked: turn-back retracts 0.3 mm past the cliff and extends 20 mm late of
+    it, on four cylinders, arrive within 1 us of solve_ivp at rtol 1e-11 (the stepped kernel's
+    figure) and the mass balance closes to 1e-6."""
+    from plant.simulate import AdaptiveTuning, _simulate_adaptive
+    from tools import cliff
+    base = CylinderParams()
+    cyl = [base, base.replace(L=1.2), base.replace(pm=0.3e6), base.replace(P=2500.0)]
+
+    def search(P, X1, X2, d, Y0, opts, k):
+        return simulate_strokes(P, X1, X2, d, solver=Solver("dopri5", rtol=1e-9),
+                                options=opts.but(turn_back=0.0, impacts_only=False), y0=Y0)
+
+    for direction, late in (("retract", -0.3e-3), ("extend", 20e-3)):
+        d = cliff.Braking(cyl, direction)
+        c = cliff.search(d, cliff.Strokes(search), target_velocity=0.03, resolution=1e-5, target=False)
+        x1, x2 = d.x1(c.u_crit - late), np.full(len(cyl), d.far)
+        ref = [reference_stroke(p, a, b, direction, rtol=1e-11) for p, a, b in zip(cyl, x1, x2)]
+        kw = dict(solver=Solver("dopri5", rtol=rtol), options=StrokeOptions())
+        held = _simulate_adaptive(cyl, x1, x2, direction, **kw)
+        free = _simulate_adaptive(cyl, x1, x2, direction, tuning=AdaptiveTuning(stroke_held=False), **kw)
+        assert held.reached.all() and all(r["reached"] for r in ref)
+        if direction == "retract":
+            assert all(r["rebound"] > 0.0 for r in ref)            # they do turn back
+        t_ref = np.array([r["stroke_time"] for r in ref])
+        assert np.all(np.abs(held.stroke_time - t_ref) < 1e-6), held.stroke_time - t_ref
+        assert np.all(np.abs(held.stroke_time - t_ref) <= np.abs(free.stroke_time - t_ref) + 0.5e-6)
+        for j, p in enumerate(cyl):
+            r = held[j]
+            net = r.air_supply - r.air_returned - r.air_vented + r.air_drawn
+            np.testing.assert_allclose(sum(chamber_masses(held.y_end[j], p)) - sum(chamber_masses(held.y0[j], p)),
+                                       net, rtol=1e-6, atol=1e-9)

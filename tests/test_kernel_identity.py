@@ -37,11 +37,12 @@ pytestmark = pytest.mark.slow
 #: adaptive parts: since dopri5's largest step went from 10 to 50 ms and its step stopped growing
 #: right after a rejection, then since a stroke holds a chamber at its reservoir's balance,
 #: plant._adaptive.stroke_held, and since its flow reversals are located to the pressure's
-#: roundoff, plant.integrate.make_level_locator's at_roundoff)
+#: roundoff, plant.integrate.make_level_locator's at_roundoff, and since the stroke holds a
+#: chamber only before its braking starts and books the air a held chamber's setting takes)
 DIGESTS = {
-    'adaptive-plants': 'e90a6c3a3ee0c7974f32f4ff984ac084c988b07c01aba322e138cff7f470472c',
-    'adaptive-plants-retract': '3f3c9e71e096d7e28f274a52848efdbed9229f62804d5a2b7e67584e2bcfd2c8',
-    'adaptive-shared': '96d576543f77e5006d6438a2866aa8a73fcc04416b62d9f4103c3c292c563209',
+    'adaptive-plants': '9956aacf3573e9570485fb5b37cee900c2d8a4f2213e91aec34ef270fbaa038d',
+    'adaptive-plants-retract': 'f6273e984c54b6d9e5f988b6c5675c263a55cbb9b7701abb3e432ae86358e47b',
+    'adaptive-shared': '70a2ee95840319cad1fde8666cc41a438369461bdf21ed8d4bf242c47c8a2f5e',
     'cycle-comp-5/3-closed': 'e617ba983a46f9b175b0c6c11865987cebf8f08f33ea5958bd5442d080cd0b75',
     'cycle-comp-cushioned': '55103e8c8b23876fab745e6d3a47f8c5a86a19d95ce2b00510f7030072cbf6a6',
     'cycle-comp-paper': '87216ca91136c8d97cda09dc58e57799c1145b1b706a786a70795a15e698111d',
