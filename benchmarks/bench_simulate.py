@@ -240,7 +240,7 @@ def near_cliff(quick: bool) -> None:
         for i in sub:
             t0 = time.perf_counter()
             try:
-                v.append(ref(i, rtol=rtol, method="LSODA"))
+                v.append(ref(i, rtol=rtol, method="LSODA", rebound=False))   # the least a loop does
             except ValueError:          # its event location needs a sign change its interpolant lacks
                 v.append(np.nan)
             each.append(time.perf_counter() - t0)

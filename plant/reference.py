@@ -112,22 +112,25 @@ def _rebound(sol, dsign, umax, rebound) -> tuple[float, float]:
 
 def reference_stroke(params: CylinderParams, x1: float, x2: float, direction: str = "extend", *,
                      rtol: float = 1e-9, t_max: float = 5.0, method: str = "DOP853",
-                     rhs_api: str = "compiled") -> dict:
+                     rhs_api: str = "compiled", rebound: bool = True) -> dict:
     """One stroke integrated piecewise between switching events.
 
     ``rhs_api='compiled'`` calls the compiled scalar right-hand side; ``'numpy'`` goes through
     the public array function :func:`plant.model.rhs`, as a plain scipy user would.
+    ``rebound`` False: no dense output and no rebound (nan), the least a loop that wants the
+    arrival does (what a benchmark times the loop at).
     Returns final_velocity, rebound, stroke_time, braking_start_time, reached, nfev.
     """
     params.validate()
     params.validate_coordinates(direction, x1, x2)
     from .program import four_two
     return reference_program(params, four_two(direction), [x1, x2], rtol=rtol, t_max=t_max, method=method,
-                             rhs_api=rhs_api)
+                             rhs_api=rhs_api, rebound=rebound)
 
 
 def reference_program(params: CylinderParams, program, coords, *, rtol: float = 1e-9, t_max: float = 5.0,
-                      method: str = "DOP853", rhs_api: str = "compiled", y0=None, hold: float = 0.0) -> dict:
+                      method: str = "DOP853", rhs_api: str = "compiled", y0=None, hold: float = 0.0,
+                      rebound: bool = True) -> dict:
     """:func:`reference_stroke` for a switching program (:mod:`plant.program`) with its
     coordinates [m]; ``y0`` the state it starts from (default: at rest,
     :func:`plant.initial_state`); ``hold`` [s]: after the arrival the program's hold is integrated
@@ -135,6 +138,8 @@ def reference_program(params: CylinderParams, program, coords, *, rtol: float = 
     end (the arrival, or the end of the hold)."""
     if rhs_api not in ("compiled", "numpy"):
         raise ValueError(f"rhs_api must be 'compiled' or 'numpy', got {rhs_api!r}")
+    if not isinstance(rebound, bool):
+        raise ValueError(f"rebound must be True or False, got {rebound!r}")
     params.validate()
     program.check_cylinder(params)
     q = params.to_vector()
@@ -144,7 +149,7 @@ def reference_program(params: CylinderParams, program, coords, *, rtol: float = 
     surf = surf[0]
     y = initial_state(params, direction) if y0 is None else np.asarray(y0, dtype=np.float64).copy()
     out = _pieces(params, q, y, surf, ymap, (term_region, brake_region, dsign), program.mirror().hold,
-                  rtol, t_max, method, rhs_api)
+                  rtol, t_max, method, rhs_api, rebound)
     if hold > 0.0 and (params.valve_timed or params.friction):
         raise ValueError("reference_program's hold takes a valve without dead times and no friction")
     if hold > 0.0 and out["reached"]:
@@ -168,7 +173,7 @@ def reference_program(params: CylinderParams, program, coords, *, rtol: float = 
     return out
 
 
-def _pieces(params, q, y, surf, ymap, regions, valve0, rtol, t_max, method, rhs_api) -> dict:
+def _pieces(params, q, y, surf, ymap, regions, valve0, rtol, t_max, method, rhs_api, dense=True) -> dict:
     """The stroke from y piece by piece between its events (reference_stroke's loop)."""
     term_region, brake_region, dsign = regions
     region = int(np.sum(surf <= y[X]))
@@ -191,9 +196,12 @@ def _pieces(params, q, y, surf, ymap, regions, valve0, rtol, t_max, method, rhs_
         fun = _rhs(params, q, float(ymap[region]), vs, rhs_api, out)
         events, kinds = _piece_events(surf, region, q, y, (params.x_start, params.x_end), params.friction)
         sol = solve_ivp(fun, (t, t_seg), y, method=method, rtol=rtol, atol=_ATOL, events=events,
-                        dense_output=True)
+                        dense_output=dense)
         nfev += sol.nfev
-        rebound, umax = _rebound(sol, dsign, umax, rebound)
+        if dense:
+            rebound, umax = _rebound(sol, dsign, umax, rebound)
+        else:
+            rebound = math.nan
         hit = [(i, te[0]) for i, te in enumerate(sol.t_events) if len(te)]
         if not hit:
             t = sol.t[-1]
