@@ -946,6 +946,11 @@ def run_from_args(args) -> int:
         try:
             node.engine.run(max_scans=args.max_scans, duration=args.duration, stop=stop)
         finally:
+            if node.program.learner is not None:
+                # learn from the stroke under way before the report, as the exit does: a run that
+                # ends in its last stroke's dwell (no next stroke closes it) reported one stroke
+                # less than it learned from (a realtime test under load saw 3 of 4)
+                node.program.stop()
             rep = node.report()
             if args.stats:
                 write_files({args.stats: json.dumps(rep, indent=2)}, "--stats")
