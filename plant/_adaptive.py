@@ -250,7 +250,7 @@ def hold_chambers(y, vs, t, q, dsign):
 @njit(cache=True, error_model="numpy")
 def stroke_held(y, vs, t, q, W):
     """Which chambers to hold at their reservoirs for the stroke's next step from y at t (bits
-    1, 2; 0: none; the held chamber's pressure is set to its reservoir's): the valve at rest in
+    1, 2; 0: none; the held chamber's pressure is set to its balance, :func:`_balance`): the valve at rest in
     an end position of a directional valve, the chamber within EQUILIBRIUM of its reservoir, and
     the chamber's own line pushing its pressure back into that band at the band's edge on the
     side the motion and the wall's heat pull it to (so the pressure the model gives stays

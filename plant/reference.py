@@ -87,18 +87,21 @@ def _piece_events(surf, region, q, y, stops, friction) -> tuple[list, list]:
             events.append(margin)
             kinds.append(("breakaway", 0, 0.0))
         else:
-            f = y[P1] * q[_A1] - y[P2] * q[_A2] - q[_P]
-            events.append(_level(V, 0.0, -math.copysign(1.0, f)))
+            events.append(_level(V, 0.0, -math.copysign(1.0, _pneumatic(q, y))))
             kinds.append(("stick", 0, 0.0))
     return events, kinds
+
+
+def _pneumatic(q, y) -> float:
+    """The air's net force on the piston less the load [N] (positive: towards the extend)."""
+    return y[P1] * q[_A1] - y[P2] * q[_A2] - q[_P]
 
 
 def _stiction(q):
     """The pneumatic force's magnitude over the breakaway level at the state [N] (< 0: stiction
     holds a piston at rest), as a solve_ivp event function."""
     def margin(_t, yy):
-        f = yy[P1] * q[_A1] - yy[P2] * q[_A2] - q[_P]
-        return abs(f) - q[_FRS] * (q[_FR0] + q[_FRC] * (yy[P1] + yy[P2]))
+        return abs(_pneumatic(q, yy)) - q[_FRS] * (q[_FR0] + q[_FRC] * (yy[P1] + yy[P2]))
     return margin
 
 

@@ -439,12 +439,15 @@ def test_the_strokes_hold_ends_at_the_braking_start_so_turn_backs_arrive_on_time
     air's accounts (up to 6e-5 of the net air).  Now a chamber is held only before the braking
     starts (where the filling chamber sits at the supply as the piston leaves its stop) and the
     air it takes is booked: turn-back retracts 0.3 mm past the cliff and extends 20 mm late of
-    it, on four cylinders, arrive within 1 us of solve_ivp at rtol 1e-11 (the stepped kernel's
+    it, on five cylinders (one with friction and a dead-time valve), arrive within 1 us of
+    solve_ivp at rtol 1e-11 (the stepped kernel's
     figure) and the mass balance closes to 1e-6."""
     from plant.simulate import AdaptiveTuning, _simulate_adaptive
     from tools import cliff
     base = CylinderParams()
-    cyl = [base, base.replace(L=1.2), base.replace(pm=0.3e6), base.replace(P=2500.0)]
+    cyl = [base, base.replace(L=1.2), base.replace(pm=0.3e6), base.replace(P=2500.0),
+           # a plant unlike the paper's: seal friction and a valve with dead times and a moving spool
+           base.replace(F0=150.0, fc=200e-6, Fs_ratio=1.4, tau_on=0.012, tau_off=0.018, t_open=0.004)]
 
     def search(P, X1, X2, d, Y0, opts, k):
         return simulate_strokes(P, X1, X2, d, solver=Solver("dopri5", rtol=1e-9),
