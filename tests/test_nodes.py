@@ -261,21 +261,27 @@ def test_short_realtime_run_arrives_like_the_sampled_simulation(bus_cfg, recorde
     assert lo <= ext[0]["velocity"] <= hi
 
 
+FROZEN_FOR = 1.5     # s the frozen frame is sent for, unless the controller trips first
+
+
 def test_a_frozen_alive_counter_trips_the_input_timeout_like_silence(bus_cfg, recorder):
     T, timeout = 2e-3, 20e-3
     for attempt in range(3):
         recorder.clear()                            # each trial judged on its own controller's frames
         t_trial = time.monotonic()
-        with firmware(bus_cfg, "--scan-period", "2", "--input-timeout", "20", "--start", "extend", "--duration", "3"):
+        with firmware(bus_cfg, "--scan-period", "2", "--input-timeout", "20", "--start", "extend", "--duration", "5"):
             sends = feed(recorder, 0.2, since=t_trial)   # fresh frames while the controller scans
             stuck = kin(200.0)
             t_freeze = time.monotonic()
-            end = t_freeze + 0.3
-            while time.monotonic() < end:           # the same frame again and again
-                recorder.send("PlantKinematics", stuck)
+            end = t_freeze + FROZEN_FOR
+
+            def faulted(r):
+                return r.values["CtrlState"] == State.FAULT and r.timestamp > t_trial
+
+            while time.monotonic() < end and not any(faulted(r) for r in valve_frames(recorder)):
+                recorder.send("PlantKinematics", stuck)   # the same frame again and again
                 time.sleep(0.002)
-            first = recorder.wait("ValveCommand", lambda r: r.values["CtrlState"] == State.FAULT
-                                  and r.timestamp > t_trial, 2.0)
+            first = recorder.wait("ValveCommand", faulted, 2.0)
             assert first is not None
             # a feeder stalled for the timeout before the freeze, or a node slow to receive after
             # its job went to RUN, rightly tripped it early (see the silenced-plant test)
@@ -284,7 +290,9 @@ def test_a_frozen_alive_counter_trips_the_input_timeout_like_silence(bus_cfg, re
                 continue
             assert not early, f"in every attempt: {early}"
             # not before the input timeout has run since the counter froze (the frames kept coming:
-            # only the frozen counter can have tripped it), and not much after it
+            # only the frozen counter can have tripped it), and while the frozen frames still came:
+            # a controller that saw only silence trips no sooner than FROZEN_FOR + timeout after the
+            # freeze; the slack between is for a loaded machine (CI saw one trip 203 ms after it)
             assert first.timestamp - t_freeze >= timeout - T
-            assert first.timestamp - t_freeze <= timeout + T + 100e-3
+            assert first.timestamp - t_freeze <= FROZEN_FOR - 0.5, "tripped by the silence after the freeze"
             break
