@@ -7,11 +7,13 @@ model and the image hold; the names are what a user writes (``--valve``, ``--par
 """
 from __future__ import annotations
 
+import math
+
 from .errors import ParameterError
 
 __all__ = ["VALVE_TYPES", "VALVE_NAMES", "valve_code", "describe_valves", "PORT_VALVES", "PORTS", "PORT_BITS",
            "port_state", "port_name", "port_valves", "PORT_SIGNALS", "port_mirror", "port_signals",
-           "port_state_of_signals"]
+           "port_state_of_signals", "SpeedRule", "parse_phase", "phase_text", "braking_curve"]
 
 #: valve type name -> code.  Codes 0-3 are one directional valve (a spool); 4 is the
 #: independent-port topology: a 2/2 valve from each chamber to the supply and to the exhaust,
@@ -114,3 +116,78 @@ def port_state_of_signals(values: dict) -> int:
         if code & PORT_BITS[f"S{i}"] and code & PORT_BITS[f"E{i}"]:
             raise ParameterError(f"ValveS{i} and ValveE{i} both on (chamber {i} to the supply and the exhaust at once)")
     return code
+
+
+# -- a phase that sees the speed -------------------------------------------------------------------
+#: the limits of a speed rule's braking curve: the speed at the stop [m/s], the deceleration [m/s^2]
+RULE_SPEED = (1e-3, 5.0)
+RULE_DECEL = (0.0, 200.0)
+
+
+class SpeedRule(tuple):
+    """A phase's speed rule: at each scan of the phase the valve takes ``state`` while the piston
+    is faster (along its travel) than the braking curve ``sqrt(v_stop^2 + 2 decel d)`` (d: the
+    distance left to the stroke's stop; 0 past it), and the phase's own state otherwise: the
+    controller brakes on a curve that ends at ``v_stop`` on the stop, decided from the
+    kinematics frame's position and velocity.  Written ``CE>CS@0.03:1.5`` (phase CE; CS above
+    the curve to 0.03 m/s with 1.5 m/s^2)."""
+
+    __slots__ = ()
+
+    def __new__(cls, state, v_stop, decel, field: str = "speed rule"):
+        code = port_state(state, f"{field} state")
+        for name, v, (lo, hi), unit in (("speed at the stop", v_stop, RULE_SPEED, "m/s"),
+                                        ("deceleration", decel, RULE_DECEL, "m/s^2")):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v == v and lo <= v <= hi):
+                raise ParameterError(f"{field}: the braking curve's {name} must be within {lo:g}..{hi:g} {unit}, "
+                                     f"got {v!r}")
+        return super().__new__(cls, (code, float(v_stop), float(decel)))
+
+    @property
+    def state(self) -> int:
+        return self[0]
+
+    @property
+    def v_stop(self) -> float:
+        return self[1]
+
+    @property
+    def decel(self) -> float:
+        return self[2]
+
+    def mirror(self) -> "SpeedRule":
+        """The rule of the other direction's program (its state's chambers swapped)."""
+        return SpeedRule(port_mirror(self.state), self.v_stop, self.decel)
+
+    def text(self) -> str:
+        return f"{port_name(self.state)}@{self.v_stop:g}:{self.decel:g}"
+
+
+def braking_curve(v_stop: float, decel: float, dist: float) -> float:
+    """The speed a speed rule allows at ``dist`` [m] before the stop (:class:`SpeedRule`); the
+    sampled kernel (``plant._sampled._rule_signal``) computes the same expression."""
+    return math.sqrt(v_stop * v_stop + 2.0 * decel * max(dist, 0.0))
+
+
+def parse_phase(value, field: str = "phase"):
+    """(state code, SpeedRule or None) of a phase written ``SE``, a code, or ``CE>CS@0.03:1.5``
+    (:class:`SpeedRule`); ParameterError naming ``field`` and what is wrong."""
+    if not isinstance(value, str) or ">" not in value:
+        return port_state(value, field), None
+    own, _, rule = value.partition(">")
+    state, at, curve = rule.partition("@")
+    v, colon, a = curve.partition(":")
+    if not at or not colon:
+        raise ParameterError(f"{field} {value!r}: a speed rule is STATE>BRAKE@V_STOP:DECEL (e.g. CE>CS@0.03:1.5: CE, "
+                             "and CS while faster than the curve to 0.03 m/s at the stop with 1.5 m/s^2)")
+    try:
+        v_stop, decel = float(v), float(a)
+    except ValueError:
+        raise ParameterError(f"{field} {value!r}: the speed at the stop and the deceleration are numbers "
+                             "(m/s, m/s^2)") from None
+    return port_state(own.strip(), field), SpeedRule(state.strip(), v_stop, decel, f"{field} {value!r}")
+
+
+def phase_text(state: int, rule=None) -> str:
+    """A phase as :func:`parse_phase` reads it."""
+    return port_name(state) + ("" if rule is None else ">" + SpeedRule(*rule).text())

@@ -793,7 +793,13 @@ def _plans_from_args(args) -> dict | None:
             raise ParameterError(f"--program {label!r} takes {n} coordinate(s) a stroke: give --extend and --retract "
                                  f"(or --coords)")
         ext, ret = parse_coords_mm(args.extend, "--extend"), parse_coords_mm(args.retract, "--retract")
-    plans = program_plans(spec, ext, ret, first)
+    stops = None
+    if spec.rules:
+        if args.stroke is None:
+            raise ParameterError(f"--program {label!r} has a speed rule: its braking curve ends at the stroke's stop, "
+                                 "give --stroke (and --x01) of the cylinder")
+        stops = (args.x01 * 1e-3, (args.stroke - args.x01) * 1e-3)
+    plans = program_plans(spec, ext, ret, first, stops)
     _check_program_against_the_cylinder(args, plans)
     return plans
 

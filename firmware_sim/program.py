@@ -14,7 +14,10 @@ A switching program (:class:`PhasePlan`, one per direction: a valve state per ph
 coordinates where the phases but the last end, the state held after the arrival) runs the same
 way: the phase is the region of the current position among the coordinates (a coordinate
 belongs to the phase after it, as ``plant._track.region_of`` counts), and the arrival holds the
-program's hold state.  Without one the program is the paper's 4/2 control map above.
+program's hold state.  A phase may have a speed rule (:class:`dbc.valves.SpeedRule`): at each of
+its scans the rule's state while the kinematics frame's velocity is above the braking curve to
+the stroke's stop, the phase's own state otherwise.  Without a plan the program is the paper's
+4/2 control map above.
 """
 from __future__ import annotations
 
@@ -24,7 +27,7 @@ from enum import IntEnum
 
 from dbc.errors import ParameterError
 from dbc.face import modulus as _modulus
-from dbc.valves import PORTS, port_mirror, port_name, port_state
+from dbc.valves import PORTS, SpeedRule, braking_curve, parse_phase, phase_text, port_mirror, port_name, port_state
 
 from .compensation import Compensation, predict_crossing
 
@@ -110,10 +113,14 @@ class ProgramSpec:
     states: tuple
     hold: int
     brake: int = 1
+    #: a speed rule (dbc.valves.SpeedRule) or None per phase; (): none
+    rules: tuple = ()
 
     def text(self) -> str:
         """The ``--program`` text of this program (:func:`parse_program` reads it back)."""
-        phases = ",".join(("*" if i == self.brake else "") + port_name(s) for i, s in enumerate(self.states))
+        rules = self.rules or (None,) * len(self.states)
+        phases = ",".join(("*" if i == self.brake else "") + phase_text(s, r)
+                          for i, (s, r) in enumerate(zip(self.states, rules)))
         return f"{self.name}={phases}/{port_name(self.hold)}" if self.name else f"{phases}/{port_name(self.hold)}"
 
 
@@ -121,7 +128,9 @@ def parse_program(text: str, option: str = "--program") -> ProgramSpec:
     """``[NAME=]P1,P2,...,Pk/HOLD``: the phases of the extend stroke in the order of travel, each
     an independent-port state (SE, CE, CC, CCX, ... or a code 0..31), the braking phase marked
     ``*`` (default the second), then ``/`` and the state held after the arrival, e.g.
-    ``cutoff=SE,CE,*CC/CE``.  A ParameterError naming ``option`` and what is wrong otherwise."""
+    ``cutoff=SE,CE,*CC/CE``; a phase may carry a speed rule, ``CE>CS@0.03:1.5``
+    (:func:`dbc.valves.parse_phase`).  A ParameterError naming ``option`` and what is wrong
+    otherwise."""
     if not isinstance(text, str) or not text.strip():
         raise ParameterError(f"{option} must be [NAME=]P1,...,Pk/HOLD (e.g. cutoff=SE,CE,*CC/CE), got {text!r}")
     name, _, body = text.strip().rpartition("=") if "=" in text else ("", "", text.strip())
@@ -137,11 +146,16 @@ def parse_program(text: str, option: str = "--program") -> ProgramSpec:
         raise ParameterError(f"{option} {text!r}: one braking phase (*), got {len(marked)}")
     brake = marked[0] if marked else (1 if len(items) > 1 else 0)
 
-    def state(t, what):
+    def phase(t, what):
         t = t.lstrip("*").strip()
-        return port_state(int(t) if t.isdigit() else t, f"{option} {what}")
-    states = tuple(state(t, f"phase {i + 1}") for i, t in enumerate(items))
-    return ProgramSpec(name.strip(), states, state(hold, "hold"), brake)
+        return parse_phase(int(t) if t.isdigit() else t, f"{option} {what}")
+    phases = [phase(t, f"phase {i + 1}") for i, t in enumerate(items)]
+    hold_state, hold_rule = phase(hold, "hold")
+    if hold_rule is not None:
+        raise ParameterError(f"{option} {text!r}: the hold after the arrival has no speed rule")
+    rules = tuple(r for _, r in phases)
+    return ProgramSpec(name.strip(), tuple(c for c, _ in phases), hold_state, brake,
+                       rules if any(r is not None for r in rules) else ())
 
 
 @dataclass(frozen=True)
@@ -161,6 +175,11 @@ class PhasePlan:
     #: switches at these coordinates [m] instead of ``coords`` (the strokes begun after a dwell);
     #: None: at ``coords``.  The extend's plan only.
     first_coords: tuple | None = None
+    #: a speed rule (SpeedRule) or None per phase; (): none
+    rules: tuple = ()
+    #: the position of the stroke's stop [m], where a speed rule's braking curve ends (needed
+    #: with rules)
+    stop: float | None = None
 
     def validate(self) -> "PhasePlan":
         what = f"program {self.name!r}" if self.name else "the program"
@@ -173,6 +192,14 @@ class PhasePlan:
             self._check_coords(self.first_coords, "--first-extend", what)
         if not 0 <= self.brake < len(self.states):
             raise ParameterError(f"{what}: the braking phase {self.brake} is not one of its {len(self.states)}")
+        if self.rules:
+            if len(self.rules) != len(self.states) or not all(r is None or isinstance(r, SpeedRule)
+                                                              for r in self.rules):
+                raise ParameterError(f"{what}: one speed rule (or None) for each of its {len(self.states)} phases")
+            if self.stop is None or isinstance(self.stop, bool) or not isinstance(self.stop, (int, float)) \
+                    or not (self.stop == self.stop and 0.0 <= self.stop <= 2.0):
+                raise ParameterError(f"{what}: a speed rule brakes on a curve that ends at the stroke's stop: give "
+                                     f"the stop's position (--stroke and --x01), got {self.stop!r}")
         return self
 
     def _check_coords(self, coords, opt: str, what: str) -> None:
@@ -194,7 +221,8 @@ class PhasePlan:
         """The plan of the stroke a command begins: its own coordinates where it has them."""
         if self.first_coords is None:
             return self
-        return PhasePlan(self.direction, self.states, self.first_coords, self.hold, self.brake, self.name)
+        return PhasePlan(self.direction, self.states, self.first_coords, self.hold, self.brake, self.name,
+                         rules=self.rules, stop=self.stop)
 
     def phase_at(self, x: float) -> int:
         """The phase at position x [m]: how many coordinates the piston has reached (a coordinate
@@ -204,18 +232,36 @@ class PhasePlan:
             return sum(1 for c in self.coords if c <= x)
         return sum(1 for c in self.coords if x < c)
 
+    def state_at(self, i: int, image: "InputImage") -> int:
+        """Phase i's state at a scan: its speed rule's state while the piston is faster along its
+        travel than the rule's braking curve to the stop (``plant._sampled._rule_signal``, the
+        same decision), else its own."""
+        r = self.rules[i] if self.rules else None
+        if r is None:
+            return self.states[i]
+        ds = 1.0 if self.direction == Direction.EXTEND else -1.0
+        if ds * image.velocity > braking_curve(r.v_stop, r.decel, ds * (self.stop - image.position)):
+            return r.state
+        return self.states[i]
+
     def describe(self) -> str:
-        return " -> ".join(port_name(s) for s in self.states) + f", hold {port_name(self.hold)}"
+        rules = self.rules or (None,) * len(self.states)
+        return " -> ".join(phase_text(s, r) for s, r in zip(self.states, rules)) + f", hold {port_name(self.hold)}"
 
 
-def program_plans(spec: ProgramSpec, extend: tuple, retract: tuple, first: tuple | None = None) -> dict:
+def program_plans(spec: ProgramSpec, extend: tuple, retract: tuple, first: tuple | None = None,
+                  stops: tuple | None = None) -> dict:
     """{Direction: PhasePlan} of a program written for the extend stroke and its mirror, with each
     direction's coordinates [m] (``first``: the extend stroke's a command begins, from rest;
-    None: ``extend``'s), checked (ParameterError naming the option)."""
+    None: ``extend``'s), checked (ParameterError naming the option).  ``stops``: the positions
+    of the retracted and the extended stop [m], where the speed rules' curves end (needed with
+    rules)."""
+    lo, hi = (None, None) if stops is None else stops
     ext = PhasePlan(Direction.EXTEND, tuple(spec.states), tuple(extend), spec.hold, spec.brake, spec.name,
-                    None if first is None else tuple(first))
+                    None if first is None else tuple(first), tuple(spec.rules), hi)
     ret = PhasePlan(Direction.RETRACT, tuple(port_mirror(s) for s in spec.states), tuple(retract),
-                    port_mirror(spec.hold), spec.brake, spec.name)
+                    port_mirror(spec.hold), spec.brake, spec.name, None,
+                    tuple(None if r is None else r.mirror() for r in spec.rules), lo)
     return {Direction.EXTEND: ext.validate(), Direction.RETRACT: ret.validate()}
 
 
@@ -472,7 +518,7 @@ class ControlProgram:
             else:
                 i, edge = self._compensated_plan(plan, image)
                 self._step_out = i
-            y, phase = plan.states[i], Phase.ACCELERATION if i < plan.brake else Phase.BRAKING
+            y, phase = plan.state_at(i, image), Phase.ACCELERATION if i < plan.brake else Phase.BRAKING
         if y == self.hold_valve:
             edge = 0.0
         self.hold_valve = y

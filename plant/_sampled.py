@@ -190,6 +190,25 @@ def _wire_edge(e, period):
     return us * 1e-6
 
 
+@njit(cache=True, error_model="numpy")
+def _rule_signal(RULE, d, r, sig, y, dsign, stop):
+    """The signal of region r under its speed rule (``RULE[d, r]``: state, speed at the stop,
+    deceleration; NaN: none): the rule's state while the piston, as the kinematics frame
+    carries it, is faster along its travel than the braking curve to ``stop``
+    (``dbc.valves.braking_curve``, the same expression; ``firmware_sim.program``'s
+    ``ControlProgram._run_plan`` decides the same), else ``sig``."""
+    alt = RULE[d, r, 0]
+    if alt != alt:
+        return sig
+    x = _wire_position(y[X])
+    v = _wire_velocity(y[V])
+    vs = RULE[d, r, 1]
+    top = math.sqrt(vs * vs + 2.0 * RULE[d, r, 2] * max(dsign * (stop - x), 0.0))
+    if dsign * v > top:
+        return alt
+    return sig
+
+
 #: The plant's end switches close within this distance of a stop [m] (plant.node reports them
 #: from the same rule; the sampled controller below reads them as the controller node does).
 END_SWITCH_BAND = 1e-5
@@ -307,13 +326,14 @@ def _plant_period(y, vs, tv, q, h, A, b, trk, rec, nrec, t, period, bp, dsign, c
 
 
 @njit(cache=True, error_model="numpy")
-def cycle_sampled(y, q, SURF, SURF0, YMAP, TERM, BRAKE, first, nstrokes, dwell_scans, hold, period, delay,
+def cycle_sampled(y, q, SURF, SURF0, YMAP, TERM, BRAKE, RULE, first, nstrokes, dwell_scans, hold, period, delay,
                   quantum, valve0, h, t_max, A, b, rec, MET, Y0S, YENDS, comp):
     """Strokes under a sampled controller that runs the control program scan by scan, as the
     controller node does (``firmware_sim.program.ControlProgram``), on one continuous scan grid
     (the module's docstring says how).  Direction d (0 extend, 1 retract; the first is ``first``,
     then alternating) has ascending switching positions ``SURF[d]``, the valve signal ``YMAP[d, r]``
-    of region r, its terminal region ``TERM[d]`` and braking region ``BRAKE[d]``; the first stroke
+    of region r (and its speed rule ``RULE[d, r]``, :func:`_rule_signal`), its terminal region
+    ``TERM[d]`` and braking region ``BRAKE[d]``; the first stroke
     (from rest) switches at ``SURF0`` instead of ``SURF[first]`` (its own coordinates; equal ones
     give the same bits).  Per stroke
     ``MET[s]`` gets the metrics row (times relative to the stroke's first scan; arrival = the
@@ -402,11 +422,14 @@ def cycle_sampled(y, q, SURF, SURF0, YMAP, TERM, BRAKE, first, nstrokes, dwell_s
             r, edge = _compensated(comp, d, S, YMAP, BRAKE, TERM, xs, vq, accel, period, yout)
         else:
             r = region_of(xs, S[d])
-        if YMAP[d, r] == yout:
+        sig = YMAP[d, r]
+        if not arrived and not rescued:
+            sig = _rule_signal(RULE, d, r, sig, y, dsign, x_hi if d == 0 else x_lo)
+        if sig == yout:
             edge = 0.0
-        yout = YMAP[d, r]
+        yout = sig
         slot = k % (nd + 1)
-        ring[slot] = YMAP[d, r]
+        ring[slot] = sig
         ring_r[slot] = r
         ring_s[slot] = s
         ring_e[slot] = _wire_edge(edge, period)
@@ -487,12 +510,12 @@ def _sampled_close(met, yend, y, trk, reached, vfinal, t_arr, t_start, t_brake, 
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def batch_sampled(Y0, Q, SURF, YMAP, TERM, BRAKE, first, OPT, period, delay, quantum, valve0, h, t_max,
+def batch_sampled(Y0, Q, SURF, YMAP, TERM, BRAKE, RULE, first, OPT, period, delay, quantum, valve0, h, t_max,
                   A, b, MET, YEND, comp):
     """Single strokes of :func:`cycle_sampled`, one per row."""
     n = Y0.shape[0]
     for i in prange(n):
         rec = np.empty((0, RECW))
         y0s = np.empty((1, NSTATE))
-        cycle_sampled(Y0[i], Q[i], SURF[i], SURF[i, first], YMAP, TERM, BRAKE, first, 1, 0, OPT[i, OP_HOLD], period, delay, quantum,
+        cycle_sampled(Y0[i], Q[i], SURF[i], SURF[i, first], YMAP, TERM, BRAKE, RULE, first, 1, 0, OPT[i, OP_HOLD], period, delay, quantum,
                       valve0[i], h, t_max, A, b, rec, MET[i:i + 1], y0s, YEND[i:i + 1], comp)

@@ -32,7 +32,7 @@ from typing import Sequence
 import numpy as np
 
 from dbc.errors import ParameterError
-from dbc.valves import PORT_BITS, PORTS, port_name, port_state
+from dbc.valves import PORT_BITS, PORTS, SpeedRule, parse_phase, phase_text, port_name, port_state
 
 from .layout import _L, _X01
 from .params import CylinderParams
@@ -67,6 +67,10 @@ class Program:
     brake: int = 1
     ports: bool = False
     name: str = ""
+    #: a speed rule per phase (None: the phase's state throughout), or () for none at all: the
+    #: phase's state, and the rule's state at each scan where the piston is faster than its
+    #: braking curve (:class:`dbc.valves.SpeedRule`; the sampled controller only, ports only)
+    rules: tuple = ()
 
     def __post_init__(self):
         if self.direction not in _DIRECTIONS:
@@ -85,6 +89,18 @@ class Program:
                 raise ParameterError(f"a directional valve's program state is a spool position 0..1, got {s!r}")
         if isinstance(self.brake, bool) or not isinstance(self.brake, int) or not 0 <= self.brake < len(self.states):
             raise ParameterError(f"brake must be the index of one of the {len(self.states)} phases, got {self.brake!r}")
+        if not isinstance(self.rules, tuple) or (self.rules and len(self.rules) != len(self.states)):
+            raise ParameterError(f"rules must be () or one entry (a speed rule or None) for each of the "
+                                 f"{len(self.states)} phases, got {self.rules!r}")
+        if any(r is not None for r in self.rules):
+            if not self.ports:
+                raise ParameterError("a speed rule switches independent-port states: a program of spool positions "
+                                     "has none")
+            rules = tuple(None if r is None else r if isinstance(r, SpeedRule) else SpeedRule(*r)
+                          for r in self.rules)
+            object.__setattr__(self, "rules", rules)
+        elif self.rules:
+            object.__setattr__(self, "rules", ())
 
     # -- what it is ----------------------------------------------------------------------------
     @property
@@ -97,9 +113,27 @@ class Program:
         return 1.0 if self.direction == "extend" else -1.0
 
     def describe(self) -> str:
-        """``SE -> CE -> CC, hold CE`` (ports) or ``0 -> 1 -> 0, hold 0`` (spool positions)."""
+        """``SE -> CE -> CC, hold CE`` (ports; a phase with a speed rule ``CE>CS@0.03:1.5``) or
+        ``0 -> 1 -> 0, hold 0`` (spool positions)."""
         name = (lambda s: port_name(int(s))) if self.ports else (lambda s: f"{s:g}")
-        return " -> ".join(name(s) for s in self.states) + f", hold {name(self.hold)}"
+        rules = self.rules or (None,) * len(self.states)
+        return " -> ".join(name(s) if r is None else phase_text(int(s), r) for s, r in zip(self.states, rules)) \
+            + f", hold {name(self.hold)}"
+
+    @property
+    def has_rules(self) -> bool:
+        """A phase of it sees the speed (a sampled controller runs it)."""
+        return bool(self.rules)
+
+    def rule_map(self) -> np.ndarray:
+        """The kernels' speed rules (k + 1, 3) in the regions of :meth:`maps` (rows: the rule's
+        state, its speed at the stop, its deceleration; NaN: no rule, as the hold has none)."""
+        k = len(self.states)
+        out = np.full((k + 1, 3), np.nan)
+        for i, r in enumerate(self.rules):
+            if r is not None:
+                out[i if self.direction == "extend" else k - i] = (float(r.state), r.v_stop, r.decel)
+        return out
 
     def uses_crossover(self) -> bool:
         return self.ports and any(int(s) & PORT_BITS["X"] for s in self.states + (self.hold,))
@@ -110,7 +144,7 @@ class Program:
         flip = mirror_state if self.ports else (lambda u: 1.0 - u)
         return Program("retract" if self.direction == "extend" else "extend",
                        tuple(float(flip(s)) for s in self.states), float(flip(self.hold)), self.brake,
-                       self.ports, self.name)
+                       self.ports, self.name, tuple(None if r is None else r.mirror() for r in self.rules))
 
     def check_cylinder(self, params: CylinderParams) -> None:
         """The program runs on this cylinder's valve, or a ParameterError naming why not."""
@@ -188,11 +222,22 @@ def four_two(direction: str = "extend") -> Program:
     return Program(direction, (acc, brake, pos), pos, 1, False, "4/2")
 
 
-def ports_program(direction: str, states: Sequence, hold, *, brake: int = 1, name: str = "") -> Program:
-    """A program of independent-port states given by name (``"SE"``) or code, written for
-    ``direction``."""
-    return Program(direction, tuple(float(port_state(s, "program state")) for s in states),
-                   float(port_state(hold, "program hold")), brake, True, name)
+def ports_program(direction: str, states: Sequence, hold, *, brake: int = 1, name: str = "",
+                  rules: Sequence = ()) -> Program:
+    """A program of independent-port states given by name (``"SE"``; with a speed rule
+    ``"CE>CS@0.03:1.5"``, :func:`dbc.valves.parse_phase`) or code, written for ``direction``;
+    ``rules``: a speed rule (or None) per phase, for phases given as codes."""
+    parsed = [parse_phase(s, f"program phase {i + 1}") for i, s in enumerate(states)]
+    given = tuple(rules) or (None,) * len(parsed)
+    if len(given) != len(parsed):
+        raise ParameterError(f"rules: one entry (a speed rule or None) for each of the {len(parsed)} phases, "
+                             f"got {len(given)}")
+    both = [r if g is None else g if r is None else None for (_, r), g in zip(parsed, given)]
+    for i, ((_, r), g) in enumerate(zip(parsed, given)):
+        if r is not None and g is not None:
+            raise ParameterError(f"program phase {i + 1} has a speed rule in its text and in rules: give one")
+    return Program(direction, tuple(float(c) for c, _ in parsed), float(port_state(hold, "program hold")), brake,
+                   True, name, tuple(both) if any(r is not None for r in both) else ())
 
 
 #: The program templates of the independent ports, written for the extend stroke (the retract
@@ -215,6 +260,10 @@ TEMPLATES = {
                "cushions brake it; hold on the trapped air)"),
     "expand-push": (("SE", "CE", "SE"), "CE", 1,
                     "expand, then supply chamber 1 again from xe to the stop"),
+    "cutoff-curve": (("SE", "CE", "CE>CS@0.03:1.5"), "CE", 2,
+                     "cut chamber 1 off the supply at xc; from xr on, at every scan, supply chamber 2 while the "
+                     "piston is faster than a braking curve (0.03 m/s at the stop, 1.5 m/s^2), else let it coast "
+                     "on chamber 1's air; hold on chamber 1's trapped air (a sampled controller only)"),
     "crossover": (("CCX", "SE", "CE"), "CE", 2,
                   "let chamber 2's air over into chamber 1 up to xa (the cross-over valve), then expand"),
 }

@@ -332,11 +332,13 @@ def _switching(direction: str, params_rows: np.ndarray, x1: np.ndarray, x2: np.n
 
 
 def _sampled_maps(extend, retract):
-    """Valve signal per region, terminal and braking region, for both directions' programs
-    (extend, retract), as :func:`plant._kernels.cycle_sampled` takes them."""
+    """Valve signal per region, terminal and braking region, and the speed rules per region, for
+    both directions' programs (extend, retract), as :func:`plant._kernels.cycle_sampled` takes
+    them."""
     maps = [p.maps(np.zeros((1, NQ)), np.zeros((1, p.ncoords))) for p in (extend, retract)]
     return (np.array([m[1] for m in maps], dtype=np.float64), np.array([m[2] for m in maps], dtype=np.int64),
-            np.array([m[3] for m in maps], dtype=np.int64))
+            np.array([m[3] for m in maps], dtype=np.int64),
+            np.ascontiguousarray(np.stack([extend.rule_map(), retract.rule_map()])))
 
 
 def _pair(program):
@@ -455,6 +457,15 @@ def _check_compensation(controller, program) -> None:
                              "compensate=False")
 
 
+def _check_rules(program, controller) -> None:
+    """A speed rule is decided at the controller's scans, from the kinematics frame's position
+    and velocity: a program with one runs under a sampled controller only."""
+    if controller is None and program.has_rules:
+        raise ParameterError(f"program {program.name or program.describe()!r} has a speed rule, decided at the "
+                             "controller's scans: simulate it with a sampled controller (controller="
+                             "SampledController(...)); the event mode switches at positions only")
+
+
 def _simulate_program(params, program, coords, *, solver: Solver, options: StrokeOptions, y0, controller, valve0,
                       progress) -> StrokeBatch:
     """:func:`plant.program.simulate_program`: checked, then the fixed-step drivers or the
@@ -465,6 +476,7 @@ def _simulate_program(params, program, coords, *, solver: Solver, options: Strok
     for p in {p: p for p in plist}.values():
         p.validate()
         program.check_cylinder(p)
+    _check_rules(program, controller)
     C = program.rows(_numbers("coords", coords, 2))
     if program.ncoords:
         first, last = C[:, 0], C[:, -1]
@@ -498,6 +510,7 @@ def _program_cycle(params, extend, retract, *, cycles, dwell, settle, solver: So
         if pair[0].direction != name:
             raise ParameterError(f"the {name} program is written for {pair[0].direction!r}")
         pair[0].check_cylinder(params)
+        _check_rules(pair[0], controller)
         pair[0].coordinates(Q, pair[1])
     if first is not None:            # the first stroke's own coordinates (the extend from rest)
         if not (isinstance(first, (list, tuple, np.ndarray)) and np.ndim(np.asarray(first, dtype=object)) == 1) \
@@ -555,8 +568,8 @@ def _fixed_chunk(driver, part, batch, how, controller, out, first_params) -> Non
         d = DIRECTIONS.index(maps.direction)
         surf2 = np.zeros((yw.shape[0], 2, surf.shape[1]))
         surf2[:, d] = surf[part]
-        ym2, term2, brake2 = _sampled_maps(*_pair(maps.program))
-        K.batch_sampled(yw, Q[part], surf2, ym2, term2, brake2, d, opt[part],
+        ym2, term2, brake2, rule2 = _sampled_maps(*_pair(maps.program))
+        K.batch_sampled(yw, Q[part], surf2, ym2, term2, brake2, rule2, d, opt[part],
                         controller.period, controller.delay, controller.position_resolution,
                         v0[part].copy(), solver.h, solver.t_max, tab.A, tab.b, met, yw,
                         controller.comp_vector(first_params))
@@ -1024,7 +1037,7 @@ def _run_sampled(params, y, strokes, dwell_scans, controller, valve0, solver: So
         surf2[0, d] = pr.maps(Q, pr.coordinates(Q, c))[0][0]
         maps2[d] = pr
     surf0 = plan[0][0].maps(Q, plan[0][0].coordinates(Q, plan[0][1]))[0][0]
-    ymap, term, brake = _sampled_maps(maps2.get(0) or maps2[1].mirror(), maps2.get(1) or maps2[0].mirror())
+    ymap, term, brake, rule = _sampled_maps(maps2.get(0) or maps2[1].mirror(), maps2.get(1) or maps2[0].mirror())
     ns = len(plan)
     met = np.zeros((ns, K.NMET))
     y0s = np.zeros((ns, NSTATE))
@@ -1036,7 +1049,7 @@ def _run_sampled(params, y, strokes, dwell_scans, controller, valve0, solver: So
     else:
         rec = np.empty((0, K.RECW))
     first = DIRECTIONS.index(plan[0][0].direction)
-    done = K.cycle_sampled(y, Q[0], surf2[0], surf0, ymap, term, brake, first, ns, int(dwell_scans), hold,
+    done = K.cycle_sampled(y, Q[0], surf2[0], surf0, ymap, term, brake, rule, first, ns, int(dwell_scans), hold,
                            controller.period, controller.delay, controller.position_resolution, valve0, h,
                            t_max, tab.A, tab.b, rec, met, y0s, yends, controller.comp_vector(params))
     nrec = int(met[done - 1, K.M_NREC])

@@ -37,7 +37,7 @@ def plant_program(value: str, valve: int, direction: str = "extend"):
                              "[NAME=]P1,...,Pk/HOLD, e.g. cutoff=SE,CE,*CC/CE)")
     from firmware_sim.program import parse_program
     spec = parse_program(v, "program")
-    p = ports_program("extend", spec.states, spec.hold, brake=spec.brake, name=spec.name)
+    p = ports_program("extend", spec.states, spec.hold, brake=spec.brake, name=spec.name, rules=spec.rules)
     return p if direction == "extend" else p.mirror()
 
 
@@ -51,4 +51,4 @@ def program_text(value: str, valve: int) -> str:
     if not p.ports:
         raise ParameterError(f"program {value!r} is made of spool positions: the controller runs the 4/2 map "
                              "or independent-port programs")
-    return ProgramSpec(p.name, tuple(int(s) for s in p.states), int(p.hold), p.brake).text()
+    return ProgramSpec(p.name, tuple(int(s) for s in p.states), int(p.hold), p.brake, p.rules).text()

@@ -1,0 +1,175 @@
+"""A phase that sees the speed (dbc.valves.SpeedRule): at each scan of the phase the valve takes
+the rule's state while the piston is faster than a braking curve to the stop, the phase's own
+state otherwise.  The program text carries it (``CE>CS@0.03:1.5``), the plant's Program and the
+controller's PhasePlan mirror it for the retract, the sampled kernel and the controller decide
+alike (a lockstep bench equals the sampled simulation), and the event mode, which switches at
+positions only, refuses it by name."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from dbc.errors import ParameterError
+from dbc.valves import SpeedRule, braking_curve, parse_phase, phase_text, port_state
+from firmware_sim.program import Direction, InputImage, parse_program, program_plans
+from plant import CylinderParams, SampledController
+from plant.program import Program, ports_program, simulate_program, simulate_program_cycle, template
+from tools.bench import Scenario, run_bench
+from tools.programs import plant_program, program_text
+
+LOCKSTEP = SampledController(1e-3, 0.2e-3, 1e-5)   # 1 ms scan, 0.2 ms to the valve, the wire's 0.01 mm
+EXT, RET = (0.30, 0.30), (0.20, 0.10)               # cutoff at 300 / 200 mm, the curve from 300 / 100 mm
+q = lambda v: int(round(v * 1e4))                   # noqa: E731  (the DBC's 0.1 mm/s)
+
+
+# -- the text and the program ------------------------------------------------------------------------
+def test_a_phase_with_a_speed_rule_is_written_and_read_back():
+    assert parse_phase("CE>CS@0.03:1.5") == (port_state("CE"), SpeedRule("CS", 0.03, 1.5))
+    assert parse_phase("SE") == (port_state("SE"), None)
+    assert phase_text(*parse_phase("CE>CS@0.03:1.5")) == "CE>CS@0.03:1.5"
+    spec = parse_program("c=SE,CE,*CE>CS@0.03:1.5/CE")
+    assert spec.rules == (None, None, SpeedRule("CS", 0.03, 1.5)) and spec.brake == 2
+    assert parse_program(spec.text()) == spec
+    assert program_text("cutoff-curve", 4) == "cutoff-curve=SE,CE,*CE>CS@0.03:1.5/CE"
+    # the simulator's program of that text is the template's, and its mirror swaps the rule's chambers
+    assert plant_program(program_text("cutoff-curve", 4), 4) == template("cutoff-curve")
+    ret = template("cutoff-curve", "retract")
+    assert ret.describe() == "ES -> EC -> EC>SC@0.03:1.5, hold EC"
+    assert ret.mirror() == template("cutoff-curve")
+
+
+@pytest.mark.parametrize("text,why", [
+    ("CE>CS@0:1.5", "speed at the stop must be within"),
+    ("CE>CS@0.03:-1", "deceleration must be within"),
+    ("CE>CS@nan:1", "speed at the stop must be within"),
+    ("CE>CS@x:1", "are numbers"),
+    ("CE>CS0.03:1", "STATE>BRAKE@V_STOP:DECEL"),
+    ("CE>SSE@0.03:1", "two letters"),
+    ("CE>SEX@0.03:1", None),                 # a valid state (the cross-over opened): taken
+])
+def test_a_bad_speed_rule_is_refused_by_name(text, why):
+    if why is None:
+        assert parse_phase(text)[1].state == port_state("SEX")
+        return
+    with pytest.raises(ParameterError, match=why):
+        parse_phase(text)
+    with pytest.raises(ParameterError, match="--program phase 2"):
+        parse_program(f"SE,{text}/CE")
+
+
+def test_the_hold_and_a_spool_program_have_no_speed_rule():
+    with pytest.raises(ParameterError, match="hold after the arrival has no speed rule"):
+        parse_program("SE,CE/CE>CS@0.03:1")
+    with pytest.raises(ParameterError, match="spool positions"):
+        Program("extend", (0.0, 1.0), 0.0, 1, False, "", (None, (port_state("CS"), 0.03, 1.0)))
+    with pytest.raises(ParameterError, match="one entry"):
+        Program("extend", (9.0, 8.0), 8.0, 1, True, "", (None,))
+    with pytest.raises(ParameterError, match="in its text and in rules"):
+        ports_program("extend", ["SE", "CE>CS@0.03:1"], "CE", rules=(None, SpeedRule("CS", 0.03, 1.0)))
+
+
+def test_the_kernels_speed_rules_are_in_their_regions():
+    ext, ret = template("cutoff-curve"), template("cutoff-curve", "retract")
+    m = ext.rule_map()                       # extend: region r is phase r; the last region the hold
+    assert np.isnan(m[[0, 1, 3]]).all() and tuple(m[2]) == (port_state("CS"), 0.03, 1.5)
+    m = ret.rule_map()                       # retract: region 0 the hold, region k - i phase i
+    assert np.isnan(m[[0, 2, 3]]).all() and tuple(m[1]) == (port_state("SC"), 0.03, 1.5)
+
+
+def test_the_event_mode_refuses_a_speed_rule_by_name():
+    p = CylinderParams(valve=4)
+    with pytest.raises(ParameterError, match="speed rule.*sampled controller"):
+        simulate_program(p, template("cutoff-curve"), list(EXT))
+    with pytest.raises(ParameterError, match="speed rule.*sampled controller"):
+        simulate_program_cycle(p, (template("cutoff-curve"), list(EXT)),
+                               (template("cutoff-curve", "retract"), list(RET)))
+
+
+# -- the decision ------------------------------------------------------------------------------------
+def test_the_controller_and_the_kernel_decide_the_rule_alike_on_and_about_the_curve():
+    """PhasePlan.state_at and the sampled kernel's _rule_signal on the same wire values: positions
+    before, at and past the stop, velocities about the curve (the values the DBC can carry
+    nearest above and below it, and on it where it can), both directions."""
+    from plant._sampled import _rule_signal, _wire_position, _wire_velocity
+    from plant.layout import NSTATE, V, X
+    p = CylinderParams(valve=4)
+    plans = program_plans(parse_program(program_text("cutoff-curve", 4)), EXT, RET, stops=(p.x_start, p.x_end))
+    progs = {Direction.EXTEND: template("cutoff-curve"), Direction.RETRACT: template("cutoff-curve", "retract")}
+    rules = np.stack([progs[Direction.EXTEND].rule_map(), progs[Direction.RETRACT].rule_map()])
+    y = np.zeros(NSTATE)
+    seen = set()
+    for d, plan in plans.items():
+        di, ds = (0, 1.0) if d == Direction.EXTEND else (1, -1.0)
+        stop = p.x_end if di == 0 else p.x_start
+        r = 2 if di == 0 else 1              # the region of the rule's phase
+        for gap_mm in (-0.5, 0.0, 0.01, 0.3, 5.0, 40.0, 120.0):
+            x = _wire_position(stop - ds * gap_mm * 1e-3)
+            top = braking_curve(0.03, 1.5, ds * (stop - x))
+            for v in (top - 1e-4, top, top + 1e-4, 0.0, -0.2, 2.0):
+                y[X], y[V] = x, ds * v
+                vw = _wire_velocity(y[V])
+                img = InputImage(position=_wire_position(y[X]), velocity=vw, valid=True, kinematics_age=0.0)
+                got = plan.state_at(2, img)
+                assert got == _rule_signal(rules, di, r, float(plan.states[2]), y, ds, stop)
+                seen.add(got == plan.rules[2].state)
+                assert (got == plan.rules[2].state) == (ds * vw > top)
+    assert seen == {True, False}
+
+
+def test_the_controller_refuses_a_speed_rule_without_the_stroke():
+    from dbc.nodecli import Parser
+    from firmware_sim.node import add_arguments, settings_from_args
+    p = Parser(prog="firmware_sim")
+    add_arguments(p)
+    base = ["--valve", "2/2", "--program", program_text("cutoff-curve", 4), "--extend", "300,300",
+            "--retract", "200,100"]
+    with pytest.raises(ParameterError, match="speed rule.*give --stroke"):
+        settings_from_args(p.parse_args(base))
+    settings_from_args(p.parse_args(base + ["--stroke", "400"]))
+
+
+# -- what it does to a stroke ------------------------------------------------------------------------
+def _curve_cycle(cycles, controller, prog="cutoff-curve", dwell=0.3):
+    return simulate_program_cycle(CylinderParams(valve=4), (plant_program(prog, 4), list(EXT)),
+                                  (plant_program(prog, 4, "retract"), list(RET)), cycles=cycles, dwell=dwell,
+                                  settle=0.5, controller=controller)
+
+
+def test_the_rule_brakes_on_its_curve_where_the_same_phases_without_it_crash():
+    """Three cycles at 1 ms + 0.2 ms: with the rule every stroke arrives at 0.03-0.07 m/s (the
+    curve's 0.03 m/s and a scan's lateness); the same phases without it (chamber 2 never
+    supplied) arrive at 0.08-0.48 m/s, as the start state falls; and the rule's state was taken
+    (the air in chamber 2)."""
+    ruled = _curve_cycle(3, LOCKSTEP)
+    plain = _curve_cycle(3, LOCKSTEP, prog="plain=SE,CE,*CE/CE")
+    assert len(ruled.strokes) == 6 and all(s.reached for s in ruled.strokes)
+    for s in ruled.strokes:     # (the bounce after the arrival is the hold's: not the rule's business)
+        assert 0.02 < s.final_velocity < 0.07, (s.direction, s.final_velocity)
+    worst = max(s.final_velocity for s in ruled.strokes)
+    assert max(s.final_velocity for s in plain.strokes) > max(0.3, 4 * worst)
+    # the braking start reported is the first scan of the rule's phase (its coordinate)
+    assert abs(ruled.strokes[0].braking_start_position - EXT[1]) < 1e-3
+    assert ruled.strokes[0].air_supply > plain.strokes[0].air_supply
+
+
+@pytest.mark.parametrize("compensate", [False, True], ids=["at-the-scans", "compensated"])
+def test_a_lockstep_bench_of_the_curve_cycle_equals_its_sampled_simulation(bus_cfg, compensate):
+    """Two cycles of cutoff-curve (1 ms scan, 0.2 ms latency, 300 ms dwell): every stroke's
+    impacts to the wire's 0.1 mm/s and its supply air from the PlantAir frames to the frame's
+    1e-7 kg, as the sampled simulation decides them scan by scan."""
+    res = run_bench(Scenario(bus=bus_cfg, params={"valve": "2/2"}, program="cutoff-curve", extend=EXT,
+                             retract=RET, cycles=2, dwell=0.3, lockstep_latency=0.2e-3, max_impact=10.0,
+                             compensate=compensate, timeout=120.0))
+    rep = res.report
+    assert rep["outcome"] == "completed", rep["explanation"]
+    sim = _curve_cycle(2, SampledController(1e-3, 0.2e-3, compensate=True) if compensate else LOCKSTEP)
+    assert len(rep["strokes"]) == len(sim.strokes) == 4
+    for s, r in zip(rep["strokes"], sim.strokes):
+        assert s["reached"] and r.reached
+        assert q(s["impact_velocity_m_s"]) == q(r.final_velocity)
+        assert q(s["max_impact_m_s"]) == q(r.max_impact)
+        assert s["impacts"] == r.impacts
+        assert s["air_supply_kg"] == pytest.approx(r.air_supply, abs=1.01e-7)
+        assert r.final_velocity < 0.08
