@@ -2,6 +2,7 @@
 
 Run:  python benchmarks/bench_air.py [--cases paper,paper-real] [--templates cutoff,expand]
                                      [--ladder 0.05,0.15,0.5] [--cycles 3] [--controllers open,compensating]
+                                     [--holds CE,EE]
 
 For each cylinder (the paper's; the ``paper-real`` preset) the air optimiser
 (``pneumohil optimize --objective air``, tools.air) looks for the program that takes the least
@@ -18,7 +19,11 @@ how far the impact limit must be relaxed for one to exist, and what it would sav
 ``--controllers open,compensating`` each rung is solved for both controllers side by side: the
 open-loop one (switching at its scans, robust to up to one scan plus the latency late) and the
 compensating one (a timestamped edge at every coordinate's predicted crossing, robust to 25 um
-either way).  Exit status 1 if a goal is missed by every controller run.
+either way).  ``--holds`` names the holding states tried (default the optimiser's four pairs;
+``--holds CE``: on trapped air at both ends only).  The speed-rule template ``cutoff-curve``
+(``--templates cutoff-curve``, not among the defaults: three braking curves a pair of holds, a
+minute or more each) is searched over the whole cycle under the sampled controller.  Exit status
+1 if a goal is missed by every controller run.
 
 The figures are simulated air and impacts, not timings: they do not depend on the machine's load
 (the wall time and the machine floor are printed for scale).
@@ -59,11 +64,13 @@ def main(argv=None) -> int:
     ap.add_argument("--ladder", default="0.05,0.15,0.5", help="impact limits to try, the first is the goal's")
     ap.add_argument("--cycles", type=int, default=3)
     ap.add_argument("--controllers", default="open", help="open, compensating or both (comma-separated)")
+    ap.add_argument("--holds", default=None, help="holding states to try, e.g. CE,EE (default: the optimiser's pairs)")
     args = ap.parse_args(argv)
     ctrls = [c.strip() for c in args.controllers.split(",") if c.strip()]
     if not ctrls or any(c not in ("open", "compensating") for c in ctrls) or len(set(ctrls)) != len(ctrls):
         ap.error(f"--controllers: open, compensating or both, got {args.controllers!r}")
     templates = args.templates.split(",") if args.templates else None
+    holds = [h.strip() for h in args.holds.split(",") if h.strip()] if args.holds else None
     try:
         ladder = [float(v) for v in args.ladder.split(",")]
     except ValueError:
@@ -87,7 +94,7 @@ def main(argv=None) -> int:
         for limit, ctrl in [(v, c) for v in ladder for c in ctrls]:
             t0 = time.perf_counter()
             r = optimize_air(p, AirSpec(cycles=args.cycles, max_impact=limit, compensate=ctrl == "compensating"),
-                             templates=templates)
+                             templates=templates, holds=holds)
             wall = time.perf_counter() - t0
             if first:
                 print(_row("cushioned (4/2 at the ends, 30 mm / 6 mm²)", r.baseline["cushioned"], r.baseline["cushioned"]))

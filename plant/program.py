@@ -269,9 +269,10 @@ TEMPLATES = {
 }
 
 
-def template(name: str, direction: str = "extend", hold=None) -> Program:
+def template(name: str, direction: str = "extend", hold=None, curve=None) -> Program:
     """A program of :data:`TEMPLATES` for a direction; ``hold`` (a state, as the template writes
-    it for the extend stroke; the retract stroke mirrors it too) in place of its own."""
+    it for the extend stroke; the retract stroke mirrors it too) in place of its own; ``curve``
+    (speed at the stop [m/s], deceleration [m/s^2]) in place of its speed rules' braking curve."""
     if direction not in _DIRECTIONS:
         raise ParameterError(f"direction must be one of {_DIRECTIONS}, got {direction!r}")
     try:
@@ -281,6 +282,13 @@ def template(name: str, direction: str = "extend", hold=None) -> Program:
     p = ports_program("extend", states, own if hold is None else hold, brake=brake,
                       name=name if hold is None or port_state(hold) == port_state(own) else
                       f"{name}/hold {port_name(port_state(hold))}")
+    if curve is not None:
+        if not p.has_rules:
+            raise ParameterError(f"curve: template {name!r} has no speed rule")
+        if not (isinstance(curve, (tuple, list)) and len(curve) == 2):
+            raise ParameterError(f"curve must be (speed at the stop [m/s], deceleration [m/s^2]), got {curve!r}")
+        p = Program(p.direction, p.states, p.hold, p.brake, True, p.name,
+                    tuple(None if r is None else SpeedRule(r.state, curve[0], curve[1], "curve") for r in p.rules))
     return p if direction == "extend" else p.mirror()
 
 

@@ -14,6 +14,9 @@ from plant.program import template
 from tools.air import AirSpec, evaluate, optimize_air, run_drive
 from tools.compare import air_optimal, compare
 
+#: the module's fixtures run the optimiser (a minute each): all its tests on one worker, each fixture once
+pytestmark = pytest.mark.xdist_group("air")
+
 PAPER = CylinderParams()
 
 

@@ -173,3 +173,36 @@ def test_a_lockstep_bench_of_the_curve_cycle_equals_its_sampled_simulation(bus_c
         assert s["impacts"] == r.impacts
         assert s["air_supply_kg"] == pytest.approx(r.air_supply, abs=1.01e-7)
         assert r.final_velocity < 0.08
+
+
+# -- the air optimiser -------------------------------------------------------------------------------
+def test_the_air_optimiser_searches_a_speed_rule_template_over_the_whole_cycle(monkeypatch):
+    """cutoff-curve on the paper's cylinder, one cycle, impacts <= 0.10 m/s, one curve and a small
+    search: a drive is found; its figures are its sampled run's; run again at every lateness of
+    the window (the decisions up to a scan later than the latency) as whole cycles, every stroke
+    arrives within the limit, held; and it takes less air than the cushioned drive."""
+    import tools.air as A
+    from tools.air import AirSpec, optimize_air, run_drive
+    monkeypatch.setattr(A, "CURVES", ((0.6, 0.7),))
+    monkeypatch.setattr(A, "CURVE_ROWS", 32)
+    monkeypatch.setattr(A, "CURVE_ROUNDS", 2)
+    spec = AirSpec(cycles=1, max_impact=0.10)
+    p = CylinderParams(valve=4)
+    r = optimize_air(p, spec, templates=["cutoff-curve"], holds=["CE"])
+    assert r.best is not None, r.templates
+    (key,) = r.templates
+    assert "curve 0.06 m/s, 0.7 m/s^2" in key
+    pe, ce = r.best.extend
+    pr, cr = r.best.retract
+    assert pe.rules[2] == SpeedRule("CS", 0.06, 0.7) and pr.rules[2] == SpeedRule("SC", 0.06, 0.7)
+    assert r.figures == run_drive(r.best, spec)[1]
+    assert r.robust.max_impact <= spec.max_impact and r.robust.cycle_time <= r.max_cycle_time
+    need = spec.margin_for(p)
+    for f in A.LATENESS:
+        c = simulate_program_cycle(p, (pe, list(ce)), (pr, list(cr)), cycles=1, dwell=spec.dwell,
+                                   settle=spec.dwell, controller=SampledController(1e-3, 0.2e-3 + f * 1e-3, 1e-5))
+        fig = A.drive_figures(c, p, spec)
+        assert fig["all_arrived"], f
+        assert fig["largest_impact_m_s"] <= spec.max_impact, (f, fig)
+        assert fig["hold_force_n"] >= need, (f, fig)
+    assert r.air_saved > 0.2

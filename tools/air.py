@@ -177,22 +177,42 @@ def _shift(program: Program, C: np.ndarray, delta: np.ndarray, params: CylinderP
     return np.clip(C + program.dsign * delta[:, None], params.x_start, params.x_end)
 
 
-def _stroke(params, program, C, y0, hold, spec: AirSpec):
+def _stroke(params, program, C, y0, hold, spec: AirSpec, late: float = 0.0):
+    """Strokes of the rows C from the states y0, followed ``hold`` after the arrival: in the event
+    mode (switching at the coordinates), or, for a program with a speed rule (decided at the
+    scans), under the sampled controller, ``late`` (a fraction of the scan) later than its
+    latency; each stroke's valve starts in the program's mirror's hold."""
+    if program.has_rules:
+        ctl = SampledController(spec.scan_period, spec.latency + late * spec.scan_period, 1e-5,
+                                compensate=spec.compensate)
+        return simulate_program(params, program, C, y0=y0, solver=spec.solver, options=StrokeOptions(hold=hold),
+                                controller=ctl)
     return simulate_program(params, program, C, y0=y0, solver=spec.solver, options=StrokeOptions(hold=hold))
 
 
-def _chain(params, pe, Ce, pr, Cr, spec: AirSpec, deltas=None, Cf=None) -> list[dict]:
+def _late(spec: AirSpec, program: Program, on) -> list:
+    """The switching errors a robust stroke of ``program`` is run at besides on time (``on``: its
+    batch on time): coordinates moved along the travel (:meth:`AirSpec.shifts`, event mode), or,
+    with a speed rule, the sampled controller's decisions late by :data:`LATENESS`'s fractions
+    of a scan beyond its latency ((C-shift None, late) pairs)."""
+    if program.has_rules:
+        return [(None, f) for f in LATENESS[1:]]
+    return [(d, 0.0) for d in spec.shifts(on.max_speed)]
+
+
+def _chain(params, pe, Ce, pr, Cr, spec: AirSpec, deltas=None, Cf=None, late: float = 0.0) -> list[dict]:
     """``spec.cycles`` cycles of n candidates from rest, on time (``deltas`` None) or late by
-    ``deltas`` (per stroke, (n,) [m]): per stroke its figures (arrays over the candidates).  The
-    first stroke switches at ``Cf`` (None: ``Ce``)."""
+    ``deltas`` (per stroke, (n,) [m]; a program with a speed rule: its decisions ``late``, a
+    fraction of a scan): per stroke its figures (arrays over the candidates).  The first stroke
+    switches at ``Cf`` (None: ``Ce``)."""
     n = Ce.shape[0]
     y = np.tile(initial_state(params, "extend"), (n, 1))
     out = []
     for i in range(2 * spec.cycles):
         prog, C = (pe, Ce if i or Cf is None else Cf) if i % 2 == 0 else (pr, Cr)
-        if deltas is not None:
+        if deltas is not None and deltas[i] is not None:
             C = _shift(prog, C, deltas[i], params)
-        b = _stroke(params, prog, C, y, spec.dwell, spec)
+        b = _stroke(params, prog, C, y, spec.dwell, spec, late)
         stop = params.x_end if prog.direction == "extend" else params.x_start
         out.append({"reached": b.reached, "impact": np.where(np.isnan(b.max_impact), np.inf, b.max_impact),
                     "air": b.air[:, 0], "window": b.window, "press": _press(b.y_end, params, prog.direction),
@@ -233,8 +253,12 @@ def evaluate(params, pe: Program, Ce, pr: Program, Cr, spec: AirSpec, max_cycle_
         raise ParameterError(f"first must be one row of extend coordinates a drive, shape {Ce.shape}, got "
                              f"{Cf.shape}")
     on = _chain(params, pe, Ce, pr, Cr, spec, Cf=Cf)
-    late = [spec.shifts(s["vmax"]) for s in on]       # per stroke, per switching error
-    runs = [on] + [_chain(params, pe, Ce, pr, Cr, spec, [d[i] for d in late], Cf=Cf) for i in range(len(late[0]))]
+    if pe.has_rules or pr.has_rules:     # decided at the scans: the decisions late (sampled)
+        runs = [on] + [_chain(params, pe, Ce, pr, Cr, spec, Cf=Cf, late=f) for f in LATENESS[1:]]
+    else:
+        late = [spec.shifts(s["vmax"]) for s in on]       # per stroke, per switching error
+        runs = [on] + [_chain(params, pe, Ce, pr, Cr, spec, [d[i] for d in late], Cf=Cf)
+                       for i in range(len(late[0]))]
     need = spec.margin_for(params)
     out = []
     for j in range(Ce.shape[0]):
@@ -277,6 +301,8 @@ SEARCH = {
     "expand": ((0.05, 1.0, 96),),
     "expand-push": ((0.1, 0.95, 24), (0.8, 1.0, 24)),
     "crossover": ((0.0, 0.3, 12), (0.1, 1.0, 48)),
+    # the speed rule brakes on its curve wherever it begins: no knife edge to look for
+    "cutoff-curve": ((0.3, 0.95, 14), (0.3, 0.98, 14)),
 }
 
 
@@ -311,8 +337,8 @@ def _robust(params, program: Program, C: np.ndarray, states: list, spec: AirSpec
     ok, air, time = np.ones(len(C), bool), np.zeros(len(C)), np.zeros(len(C))
     for y0 in states:
         on = _stroke(params, program, C, y0, 0.0, spec)
-        for b in [on] + [_stroke(params, program, _shift(program, C, d, params), y0, 0.0, spec)
-                         for d in spec.shifts(on.max_speed)]:
+        for b in [on] + [_stroke(params, program, C if d is None else _shift(program, C, d, params), y0, 0.0,
+                                 spec, f) for d, f in _late(spec, program, on)]:
             ok &= b.reached & (np.nan_to_num(b.max_impact, nan=np.inf) <= spec.max_impact)
             air = np.maximum(air, b.air[:, 0])
             time = np.maximum(time, b.stroke_time)
@@ -570,6 +596,61 @@ def _template_drives(pp, variant, spec: AirSpec, bound: float):
     return [((pe, pr), c) for c in cands], None, (rounds, fixed)
 
 
+# -- programs with a speed rule: a search over the whole cycle ---------------------------------------
+#: the braking curves a speed-rule template is searched with: (speed at the stop as a fraction of
+#: max_impact, deceleration [m/s^2]); each its own variant
+CURVES = ((0.3, 0.7), (0.6, 0.7), (0.3, 1.5))
+#: rows (whole drives) a round of the search runs, and its rounds
+CURVE_ROWS = 64
+CURVE_ROUNDS = 4
+
+
+def _miss(c: Candidate, spec: AirSpec, bound: float, need: float) -> float:
+    """How far a drive misses the constraints (0: it meets them all): the impact's excess in
+    max_impacts, the cycle time's in bounds, the holding force's deficit in margins, 10 for a
+    stroke that does not arrive."""
+    return (0.0 if c.arrived else 10.0) + max(0.0, c.max_impact - spec.max_impact) / spec.max_impact \
+        + max(0.0, c.cycle_time - bound) / bound + max(0.0, -c.hold_margin) / max(need, 1.0) \
+        + max(0.0, c.off_stop - spec.held_travel) / 1e-3
+
+
+def _curve_drives(pp, variant, spec: AirSpec, bound: float):
+    """A speed-rule template's candidate drives (``variant``: (template, extend hold, retract hold,
+    curve)): rounds of :data:`CURVE_ROWS` whole drives (both directions' coordinates, a Sobol
+    sample of :data:`SEARCH`'s ranges, then of a box a quarter as wide about the best: the
+    feasible drive of least air, or where there is none yet the one that misses least), each run
+    over the cycle on time and late by :data:`LATENESS` (:func:`evaluate`: the sampled controller,
+    as the rule is decided at the scans).  The speed rule makes the arrival a matter of the curve,
+    not of a knife edge in the coordinates: no per-direction bisection.  Returns (candidates, why
+    none or None, None)."""
+    from scipy.stats import qmc
+    name, he, hr, curve = variant
+    v_frac, decel = curve
+    cv = (v_frac * spec.max_impact, decel)
+    pe, pr = template(name, "extend", he, curve=cv), template(name, "retract", hr, curve=cv)
+    a, b = pp.x_start, pp.x_end
+    where = SEARCH.get(name, ((0.0, 1.0, 0),) * pe.ncoords)
+    lo = np.array([w[0] for w in where] * 2)
+    hi = np.array([w[1] for w in where] * 2)
+    need = spec.margin_for(pp)
+    k = pe.ncoords
+    out, best = [], None
+    for rnd in range(CURVE_ROUNDS):
+        u = qmc.Sobol(2 * k, seed=rnd).random(CURVE_ROWS)
+        u = lo + (hi - lo) * u
+        ue, ur = np.sort(u[:, :k], axis=1), np.sort(u[:, k:], axis=1)   # each in the order of travel
+        Ce = a + (b - a) * ue
+        Cr = b - (b - a) * ur
+        cands = evaluate(pp, pe, Ce, pr, Cr, spec, bound)
+        out += cands
+        ok = [c for c in out if c.feasible]
+        best = min(ok, key=lambda c: c.air_kg) if ok else min(out, key=lambda c: _miss(c, spec, bound, need))
+        centre = np.concatenate([(best.extend - a) / (b - a), (b - best.retract) / (b - a)])
+        width = (hi - lo) / 4.0
+        lo, hi = np.clip(centre - width / 2, 0.0, 1.0), np.clip(centre + width / 2, 0.0, 1.0)
+    return [((pe, pr), c) for c in out], None, None
+
+
 def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=None, crossover: float | None = 0.0,
                  holds=None, progress=None, comparison=None) -> AirResult:
     """The drive on independent ports (``params`` with valve 4; another valve: the same cylinder
@@ -602,10 +683,12 @@ def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=No
     spec = replace(spec, t_max=min(spec.t_max, max(bound - 2 * spec.dwell, 0.5)))
     everything, why = [], {}
     for variant in _variants(names, holds):
-        cands, reason, rounds = _template_drives(pp, variant, spec, bound)
+        ruled = template(variant[0]).has_rules
+        cands, reason, rounds = (_curve_drives if ruled else _template_drives)(pp, variant, spec, bound)
         everything += cands
         ok = [c for _, c in cands if c.feasible]
-        key = f"{variant[0]} (hold {variant[1]} / {port_name(mirror_state(port_state(variant[2])))})"
+        key = f"{variant[0]} (hold {variant[1]} / {port_name(mirror_state(port_state(variant[2])))}" + \
+            (f", curve {variant[3][0] * spec.max_impact:g} m/s, {variant[3][1]:g} m/s^2)" if ruled else ")")
         why[key] = {"air_supply_nl_per_cycle": round(_litres(min(c.air_kg for c in ok), pp), 3)} if ok else \
             {"none": reason or "no drive of its strokes meets " + _worst_binding([c for _, c in cands])}
         if rounds is not None:       # the rounds of start states, and whether they reached a fixed point
@@ -666,8 +749,10 @@ def default_templates(params: CylinderParams) -> list:
 
 def _variants(names, holds):
     """(template, extend hold, retract hold) to try: each template with each pair of ``holds``
-    (the retract's written as for the extend stroke and mirrored; default :data:`HOLD_PAIRS`)."""
-    return [(t, a, b) for t in names for a, b in _hold_pairs(holds)]
+    (the retract's written as for the extend stroke and mirrored; default :data:`HOLD_PAIRS`);
+    a template with a speed rule also with each of :data:`CURVES` (a fourth entry)."""
+    return [(t, a, b) + ((c,) if template(t).has_rules else ()) for t in names for a, b in _hold_pairs(holds)
+            for c in (CURVES if template(t).has_rules else (None,))]
 
 
 def _hold_pairs(holds) -> list:
