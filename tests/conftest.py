@@ -92,12 +92,23 @@ def _timing(item):
     return item is not None and item.get_closest_marker("timing") is not None
 
 
+#: (module, fixture) built once a run through run_cache whose tests run on one worker: a worker
+#: that needs it while the other builds it waits for the build, a core idle (the suite's log: the
+#: safe_braking tables' setup 92 s on one worker, 74 s of waiting on the other)
+SHARED_FIXTURES = {("test_safe_braking", "tables"), ("test_paper", "relation")}
+
+
 def pytest_collection_modifyitems(config, items):
     # every timing test on one worker (--dist loadgroup), one after another: the machine is
     # taken once for all of them, not once each
     for item in items:
         if _timing(item):
             item.add_marker(pytest.mark.xdist_group("timing"))
+            continue
+        module = item.module.__name__.rpartition(".")[2] if getattr(item, "module", None) else ""
+        for mod, fixture in SHARED_FIXTURES:
+            if module == mod and fixture in getattr(item, "fixturenames", ()):
+                item.add_marker(pytest.mark.xdist_group(f"{mod}-{fixture}"))
 
 
 @pytest.hookimpl(hookwrapper=True)

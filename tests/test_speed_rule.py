@@ -206,3 +206,11 @@ def test_the_air_optimiser_searches_a_speed_rule_template_over_the_whole_cycle(m
         assert fig["largest_impact_m_s"] <= spec.max_impact, (f, fig)
         assert fig["hold_force_n"] >= need, (f, fig)
     assert r.air_saved > 0.2
+    # the bench command it prints runs this drive: its program text reads back as the drive's programs
+    import shlex
+    cmd = shlex.split(r.best.bench_command(spec))
+    text = cmd[cmd.index("--program") + 1]
+    assert plant_program(text, 4) == pe and plant_program(text, 4, "retract") == pr
+    ext = [float(v) * 1e-3 for v in cmd[cmd.index("--extend") + 1].split(",")]
+    assert ext == pytest.approx(list(ce), abs=1e-6)
+    assert cmd[cmd.index("--latency") + 1] == "0.2" and cmd[cmd.index("--cycles") + 1] == "1"

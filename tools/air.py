@@ -150,6 +150,22 @@ class Drive:
     def first_coordinates(self) -> np.ndarray:
         return np.ravel(self.extend[1] if self.first is None else self.first)
 
+    def bench_command(self, spec: "AirSpec") -> str:
+        """The ``pneumohil bench`` command that runs this drive as the optimiser's sampled run
+        does (lockstep, the scan and the latency, the cycles and the dwell; the program written
+        out, its speed rules' curves with it)."""
+        from firmware_sim.program import ProgramSpec
+        pe = self.extend[0]
+        text = ProgramSpec(pe.name.split("/")[0], tuple(int(v) for v in pe.states), int(pe.hold), pe.brake,
+                           pe.rules).text()
+        mm = (lambda c: ",".join(f"{float(v) * 1e3:.3f}" for v in np.ravel(c)))   # noqa: E731
+        cmd = (f'pneumohil bench --param valve=2/2 --program "{text}" --extend {mm(self.extend[1])} '
+               f"--retract {mm(self.retract[1])}")
+        if self.first is not None:
+            cmd += f" --first-extend {mm(self.first)}"
+        return cmd + (f" --scan-period {spec.scan_period * 1e3:g} --latency {spec.latency * 1e3:g} "
+                      f"--cycles {spec.cycles} --dwell {spec.dwell * 1e3:g}" + (" --compensate" if spec.compensate else ""))
+
     def describe(self) -> dict:
         mm = (lambda c: [round(float(v) * 1e3, 3) for v in np.ravel(c)])   # noqa: E731
         return {"name": self.name, "valve": int(self.params.valve),

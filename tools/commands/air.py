@@ -101,6 +101,9 @@ def _print(r) -> None:
         print(f"  retract {d['retract']['program']} at {', '.join(f'{v:g}' for v in d['retract']['coordinates_mm'])} mm")
         print(f"  holding force {f['hold_force_n']:g} N (margin {f['hold_margin_n']:+g} N), travel back "
               f"{f['travel_back_mm']:g} mm; air saved {100 * r.air_saved:+.2f} % of the cushioned drive's")
+        paper = r.best.params == __import__("plant").CylinderParams(valve=4)
+        print(f"  on the bench: {r.best.bench_command(s)}" + ("" if paper else "  (and this cylinder's --preset / "
+                                                                            "--param options)"))
     for name, v in r.templates.items():
         rounds = "" if "state_rounds" not in v else \
             f" [{v['state_rounds']} round(s) of start states{'' if v['fixed_point'] else ', no fixed point'}]"
