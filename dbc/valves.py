@@ -8,6 +8,7 @@ model and the image hold; the names are what a user writes (``--valve``, ``--par
 from __future__ import annotations
 
 import math
+import numbers
 
 from .errors import ParameterError
 
@@ -135,12 +136,14 @@ class SpeedRule(tuple):
     __slots__ = ()
 
     def __new__(cls, state, v_stop, decel, field: str = "speed rule"):
+        if isinstance(state, str) and state.strip().isdigit():
+            state = int(state.strip())
         code = port_state(state, f"{field} state")
         for name, v, (lo, hi), unit in (("speed at the stop", v_stop, RULE_SPEED, "m/s"),
                                         ("deceleration", decel, RULE_DECEL, "m/s^2")):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v == v and lo <= v <= hi):
-                raise ParameterError(f"{field}: the braking curve's {name} must be within {lo:g}..{hi:g} {unit}, "
-                                     f"got {v!r}")
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not (v == v and lo <= float(v) <= hi):
+                raise ParameterError(f"{field}: the braking curve's {name} must be a number within {lo:g}..{hi:g} "
+                                     f"{unit}, got {v!r}")
         return super().__new__(cls, (code, float(v_stop), float(decel)))
 
     @property
@@ -160,7 +163,15 @@ class SpeedRule(tuple):
         return SpeedRule(port_mirror(self.state), self.v_stop, self.decel)
 
     def text(self) -> str:
-        return f"{port_name(self.state)}@{self.v_stop:g}:{self.decel:g}"
+        """``CS@0.03:1.5``: the numbers as Python writes them back exactly (a controller given
+        the text runs the same curve to the bit)."""
+        return f"{port_name(self.state)}@{_short(self.v_stop)}:{_short(self.decel)}"
+
+
+def _short(v: float) -> str:
+    """A float written back exactly, without a trailing ``.0`` (1.5 -> '1.5', 2.0 -> '2')."""
+    r = repr(float(v))
+    return r[:-2] if r.endswith(".0") else r
 
 
 def braking_curve(v_stop: float, decel: float, dist: float) -> float:
@@ -185,7 +196,9 @@ def parse_phase(value, field: str = "phase"):
     except ValueError:
         raise ParameterError(f"{field} {value!r}: the speed at the stop and the deceleration are numbers "
                              "(m/s, m/s^2)") from None
-    return port_state(own.strip(), field), SpeedRule(state.strip(), v_stop, decel, f"{field} {value!r}")
+    own = own.strip()
+    return port_state(int(own) if own.isdigit() else own, field), \
+        SpeedRule(state.strip(), v_stop, decel, f"{field} {value!r}")
 
 
 def phase_text(state: int, rule=None) -> str:

@@ -257,6 +257,9 @@ def program_plans(spec: ProgramSpec, extend: tuple, retract: tuple, first: tuple
     of the retracted and the extended stop [m], where the speed rules' curves end (needed with
     rules)."""
     lo, hi = (None, None) if stops is None else stops
+    if stops is not None and not (isinstance(lo, (int, float)) and isinstance(hi, (int, float)) and lo < hi):
+        raise ParameterError(f"stops must be (the retracted stop, the extended stop) [m], the first below the "
+                             f"second, got {stops!r}")
     ext = PhasePlan(Direction.EXTEND, tuple(spec.states), tuple(extend), spec.hold, spec.brake, spec.name,
                     None if first is None else tuple(first), tuple(spec.rules), hi)
     ret = PhasePlan(Direction.RETRACT, tuple(port_mirror(s) for s in spec.states), tuple(retract),

@@ -96,8 +96,14 @@ class Program:
             if not self.ports:
                 raise ParameterError("a speed rule switches independent-port states: a program of spool positions "
                                      "has none")
-            rules = tuple(None if r is None else r if isinstance(r, SpeedRule) else SpeedRule(*r)
-                          for r in self.rules)
+            rules = []
+            for i, r in enumerate(self.rules):
+                if r is not None and not isinstance(r, SpeedRule) and not (isinstance(r, (tuple, list)) and len(r) == 3):
+                    raise ParameterError(f"rules: phase {i + 1}'s speed rule must be None or (state, speed at the "
+                                         f"stop [m/s], deceleration [m/s^2]), got {r!r}")
+                rules.append(r if r is None or isinstance(r, SpeedRule)
+                             else SpeedRule(*r, f"phase {i + 1}'s speed rule"))
+            rules = tuple(rules)
             object.__setattr__(self, "rules", rules)
         elif self.rules:
             object.__setattr__(self, "rules", ())
@@ -136,7 +142,9 @@ class Program:
         return out
 
     def uses_crossover(self) -> bool:
-        return self.ports and any(int(s) & PORT_BITS["X"] for s in self.states + (self.hold,))
+        """A state of it (a phase's, the hold's, a speed rule's) opens the cross-over valve."""
+        rules = tuple(r.state for r in self.rules if r is not None)
+        return self.ports and any(int(s) & PORT_BITS["X"] for s in self.states + (self.hold,) + rules)
 
     def mirror(self) -> "Program":
         """The same program for the other direction: chambers swapped (a spool position u becomes
@@ -228,6 +236,8 @@ def ports_program(direction: str, states: Sequence, hold, *, brake: int = 1, nam
     ``"CE>CS@0.03:1.5"``, :func:`dbc.valves.parse_phase`) or code, written for ``direction``;
     ``rules``: a speed rule (or None) per phase, for phases given as codes."""
     parsed = [parse_phase(s, f"program phase {i + 1}") for i, s in enumerate(states)]
+    if isinstance(rules, str) or not isinstance(rules, (tuple, list)):
+        raise ParameterError(f"rules must be a sequence with a speed rule (or None) for each phase, got {rules!r}")
     given = tuple(rules) or (None,) * len(parsed)
     if len(given) != len(parsed):
         raise ParameterError(f"rules: one entry (a speed rule or None) for each of the {len(parsed)} phases, "

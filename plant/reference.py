@@ -10,6 +10,8 @@ import math
 import numpy as np
 from scipy.integrate import solve_ivp
 
+from dbc.errors import ParameterError
+
 from .layout import _A1, _A2, _FR0, _FRC, _FRS, _P, _XC1, _XC2, NSTATE, P1, P2, X, V
 from .model import derivs, initial_state
 from .params import CylinderParams
@@ -145,6 +147,10 @@ def reference_program(params: CylinderParams, program, coords, *, rtol: float = 
         raise ValueError(f"rebound must be True or False, got {rebound!r}")
     params.validate()
     program.check_cylinder(params)
+    if program.has_rules:
+        raise ParameterError(f"program {program.name or program.describe()!r} has a speed rule, decided at a "
+                             "controller's scans: the reference switches at positions only (simulate it with a "
+                             "sampled controller)")
     q = params.to_vector()
     C = program.coordinates(q[None, :], np.asarray(coords, dtype=np.float64).reshape(1, -1))
     direction = program.direction

@@ -20,7 +20,7 @@ from tools.bench import Scenario, run_bench
 from tools.programs import plant_program, program_text
 
 LOCKSTEP = SampledController(1e-3, 0.2e-3, 1e-5)   # 1 ms scan, 0.2 ms to the valve, the wire's 0.01 mm
-EXT, RET = (0.30, 0.30), (0.20, 0.10)               # cutoff at 300 / 200 mm, the curve from 300 / 100 mm
+EXT, RET = (0.28, 0.30), (0.20, 0.10)               # cutoff at 280 / 200 mm, the curve from 300 / 100 mm
 q = lambda v: int(round(v * 1e4))                   # noqa: E731  (the DBC's 0.1 mm/s)
 
 
@@ -29,6 +29,12 @@ def test_a_phase_with_a_speed_rule_is_written_and_read_back():
     assert parse_phase("CE>CS@0.03:1.5") == (port_state("CE"), SpeedRule("CS", 0.03, 1.5))
     assert parse_phase("SE") == (port_state("SE"), None)
     assert phase_text(*parse_phase("CE>CS@0.03:1.5")) == "CE>CS@0.03:1.5"
+    # the numbers written back exactly (the bench gives the controller the text: the same curve to
+    # the bit), codes taken as codes
+    exact = "CE>CS@0.0123456789:1.23456789"
+    assert phase_text(*parse_phase(exact)) == exact
+    assert parse_phase("8>4@0.05:2") == parse_phase("CE>CS@0.05:2")
+    assert phase_text(*parse_phase("CE>CS@0.05:2.0")) == "CE>CS@0.05:2"
     spec = parse_program("c=SE,CE,*CE>CS@0.03:1.5/CE")
     assert spec.rules == (None, None, SpeedRule("CS", 0.03, 1.5)) and spec.brake == 2
     assert parse_program(spec.text()) == spec
@@ -41,9 +47,9 @@ def test_a_phase_with_a_speed_rule_is_written_and_read_back():
 
 
 @pytest.mark.parametrize("text,why", [
-    ("CE>CS@0:1.5", "speed at the stop must be within"),
-    ("CE>CS@0.03:-1", "deceleration must be within"),
-    ("CE>CS@nan:1", "speed at the stop must be within"),
+    ("CE>CS@0:1.5", "speed at the stop must be a number within"),
+    ("CE>CS@0.03:-1", "deceleration must be a number within"),
+    ("CE>CS@nan:1", "speed at the stop must be a number within"),
     ("CE>CS@x:1", "are numbers"),
     ("CE>CS0.03:1", "STATE>BRAKE@V_STOP:DECEL"),
     ("CE>SSE@0.03:1", "two letters"),
@@ -68,6 +74,19 @@ def test_the_hold_and_a_spool_program_have_no_speed_rule():
         Program("extend", (9.0, 8.0), 8.0, 1, True, "", (None,))
     with pytest.raises(ParameterError, match="in its text and in rules"):
         ports_program("extend", ["SE", "CE>CS@0.03:1"], "CE", rules=(None, SpeedRule("CS", 0.03, 1.0)))
+
+
+def test_a_rule_that_opens_the_cross_over_needs_the_valve_and_the_reference_refuses_rules():
+    from plant.reference import reference_program
+    prog = ports_program("extend", ["SE", "CE", "CE>CSX@0.06:0.7"], "CE", brake=2)
+    assert prog.uses_crossover()
+    with pytest.raises(ParameterError, match="opens the cross-over valve"):
+        prog.check_cylinder(CylinderParams(valve=4))
+    prog.check_cylinder(CylinderParams(valve=4, fx=2e-6))
+    with pytest.raises(ParameterError, match="speed rule.*reference switches at positions only"):
+        reference_program(CylinderParams(valve=4), template("cutoff-curve"), list(EXT))
+    with pytest.raises(ParameterError, match="stops must be"):
+        program_plans(parse_program(program_text("cutoff-curve", 4)), EXT, RET, stops=(0.39, 0.01))
 
 
 def test_the_kernels_speed_rules_are_in_their_regions():
@@ -154,17 +173,32 @@ def test_the_rule_brakes_on_its_curve_where_the_same_phases_without_it_crash():
     assert ruled.strokes[0].air_supply > plain.strokes[0].air_supply
 
 
-@pytest.mark.parametrize("compensate", [False, True], ids=["at-the-scans", "compensated"])
-def test_a_lockstep_bench_of_the_curve_cycle_equals_its_sampled_simulation(bus_cfg, compensate):
+#: a cylinder whose stroke and dead length are no whole millimetres (the controller's stop comes
+#: from --stroke and --x01 in mm, the simulator's from L - x01 in m), and a curve of many digits
+ODD = dict(params={"valve": "2/2", "L": 412.3456, "x01": 10.1234},      # (--param units: mm)
+           program="odd=SE,CE,*CE>CS@0.0312345678:1.2345678/CE")
+
+
+@pytest.mark.parametrize("case", ["at-the-scans", "compensated", "odd-stroke"])
+def test_a_lockstep_bench_of_the_curve_cycle_equals_its_sampled_simulation(bus_cfg, case):
     """Two cycles of cutoff-curve (1 ms scan, 0.2 ms latency, 300 ms dwell): every stroke's
     impacts to the wire's 0.1 mm/s and its supply air from the PlantAir frames to the frame's
-    1e-7 kg, as the sampled simulation decides them scan by scan."""
-    res = run_bench(Scenario(bus=bus_cfg, params={"valve": "2/2"}, program="cutoff-curve", extend=EXT,
-                             retract=RET, cycles=2, dwell=0.3, lockstep_latency=0.2e-3, max_impact=10.0,
-                             compensate=compensate, timeout=120.0))
+    1e-7 kg, as the sampled simulation decides them scan by scan; compensated; and on a stroke of
+    no whole millimetres with a curve of ten digits."""
+    compensate = case == "compensated"
+    how = ODD if case == "odd-stroke" else dict(params={"valve": "2/2"}, program="cutoff-curve")
+    res = run_bench(Scenario(bus=bus_cfg, **how, extend=EXT, retract=RET, cycles=2, dwell=0.3,
+                             lockstep_latency=0.2e-3, max_impact=10.0, compensate=compensate, timeout=120.0))
     rep = res.report
     assert rep["outcome"] == "completed", rep["explanation"]
-    sim = _curve_cycle(2, SampledController(1e-3, 0.2e-3, compensate=True) if compensate else LOCKSTEP)
+    ctl = SampledController(1e-3, 0.2e-3, compensate=True) if compensate else LOCKSTEP
+    if case == "odd-stroke":
+        p = CylinderParams(valve=4, L=0.4123456, x01=0.0101234)
+        sim = simulate_program_cycle(p, (plant_program(ODD["program"], 4), list(EXT)),
+                                     (plant_program(ODD["program"], 4, "retract"), list(RET)), cycles=2, dwell=0.3,
+                                     settle=0.5, controller=ctl)
+    else:
+        sim = _curve_cycle(2, ctl)
     assert len(rep["strokes"]) == len(sim.strokes) == 4
     for s, r in zip(rep["strokes"], sim.strokes):
         assert s["reached"] and r.reached
@@ -214,3 +248,9 @@ def test_the_air_optimiser_searches_a_speed_rule_template_over_the_whole_cycle(m
     ext = [float(v) * 1e-3 for v in cmd[cmd.index("--extend") + 1].split(",")]
     assert ext == pytest.approx(list(ce), abs=1e-6)
     assert cmd[cmd.index("--latency") + 1] == "0.2" and cmd[cmd.index("--cycles") + 1] == "1"
+    assert cmd[cmd.index("--max-impact") + 1] == "0.1"
+    # a drive whose holds are not each other's mirror is no one program and its mirror: no command
+    from tools.air import Drive
+    odd = Drive("x", p, (pe, ce), (template("cutoff-curve", "retract", "EE", curve=(0.06, 0.7)), cr))
+    assert odd.bench_command(spec) is None
+    assert r.figures["turn_back_mm"] <= 1.0

@@ -5,6 +5,8 @@ coordinates.  For a program template on the independent ports (``valve`` 4) the 
 chooses the coordinates that minimise the supply air per cycle subject to:
 
 * every stroke arrives, and every impact on either stop stays at or below ``max_impact``;
+* no stroke turns back more than ``max_turn_back`` (default 1 mm) before it arrives (one that
+  stalls short of its stop and is pushed back arrives softly, late, and is no soft braking);
 * the end position is held through the dwell: at its end the piston is on its stop (within
   :data:`HELD_TRAVEL`) and the air presses it there with at least ``hold_margin`` (default 20 %
   of the load, at least 100 N); a bounce off the stop after the arrival comes back as an impact,
@@ -57,6 +59,8 @@ __all__ = ["AirSpec", "Drive", "Candidate", "AirResult", "optimize_air", "evalua
 HELD_TRAVEL = 0.1e-3
 #: the default cycle-time bound over the cushioned drive's cycle
 CYCLE_TIME_FACTOR = 1.15
+#: the default of AirSpec.max_turn_back [m]
+MAX_TURN_BACK = 1e-3
 #: how far from its coordinate the compensating controller switches at most [m]: the kinematics
 #: frame's 10-um position step, the whole-microsecond edge and the acceleration estimate's error
 #: (tests/test_program_compensation.py holds every switching of three templates within 20 um at
@@ -81,6 +85,9 @@ class AirSpec:
     grid: int = 10                             #: the search grid's density (10: SEARCH's points; 5 half)
     keep: int = 8                              #: candidates a direction keeps for the pairs
     held_travel: float = HELD_TRAVEL           #: held: at the dwell's end at most this off the stop [m]
+    #: a stroke may turn back at most this far before it arrives [m] (one that stalls short of its
+    #: stop and is pushed back along its travel arrives late and is no soft arrival)
+    max_turn_back: float = MAX_TURN_BACK
     #: the controller compensates (timestamped edges at every coordinate's predicted crossing, as
     #: ``firmware --compensate`` does): each stroke is then held robust to the compensation's
     #: residual, ``residual`` early and late, instead of one scan plus the latency late
@@ -91,6 +98,7 @@ class AirSpec:
         checks = (("cycles", 1, 20), ("dwell", 0.0, 60.0), ("scan_period", 1e-5, 0.1), ("latency", 0.0, 0.1),
                   ("max_impact", 1e-3, 2.0), ("step", 1e-6, 1e-3), ("t_max", 0.1, 60.0),
                   ("resolution", 1e-7, 1e-3), ("grid", 2, 64), ("held_travel", 0.0, 0.05),
+                  ("max_turn_back", 0.0, 1.0),
                   ("keep", 1, 64), ("residual", 0.0, 1e-3))
         for name, lo, hi in checks:
             v = getattr(self, name)
@@ -150,21 +158,26 @@ class Drive:
     def first_coordinates(self) -> np.ndarray:
         return np.ravel(self.extend[1] if self.first is None else self.first)
 
-    def bench_command(self, spec: "AirSpec") -> str:
+    def bench_command(self, spec: "AirSpec") -> str | None:
         """The ``pneumohil bench`` command that runs this drive as the optimiser's sampled run
-        does (lockstep, the scan and the latency, the cycles and the dwell; the program written
-        out, its speed rules' curves with it)."""
+        does (lockstep, the scan and the latency, the cycles and the dwell, the impact limit; the
+        program written out, its speed rules' curves with it), or None where the bench cannot
+        run it: the bench runs one program and its mirror, and this drive's retract is not the
+        extend's mirror (its holds are not each other's mirror)."""
         from firmware_sim.program import ProgramSpec
-        pe = self.extend[0]
+        pe, pr = self.extend[0], self.retract[0]
+        if pe.mirror() != replace(pr, name=pe.name):
+            return None
         text = ProgramSpec(pe.name.split("/")[0], tuple(int(v) for v in pe.states), int(pe.hold), pe.brake,
                            pe.rules).text()
-        mm = (lambda c: ",".join(f"{float(v) * 1e3:.3f}" for v in np.ravel(c)))   # noqa: E731
+        mm = (lambda c: ",".join(f"{float(v) * 1e3:.12g}" for v in np.ravel(c)))   # noqa: E731
         cmd = (f'pneumohil bench --param valve=2/2 --program "{text}" --extend {mm(self.extend[1])} '
                f"--retract {mm(self.retract[1])}")
         if self.first is not None:
             cmd += f" --first-extend {mm(self.first)}"
-        return cmd + (f" --scan-period {spec.scan_period * 1e3:g} --latency {spec.latency * 1e3:g} "
-                      f"--cycles {spec.cycles} --dwell {spec.dwell * 1e3:g}" + (" --compensate" if spec.compensate else ""))
+        return cmd + (f" --scan-period {spec.scan_period * 1e3:.12g} --latency {spec.latency * 1e3:.12g} "
+                      f"--cycles {spec.cycles} --dwell {spec.dwell * 1e3:.12g} --max-impact {spec.max_impact:.12g}"
+                      + (" --compensate" if spec.compensate else ""))
 
     def describe(self) -> dict:
         mm = (lambda c: [round(float(v) * 1e3, 3) for v in np.ravel(c)])   # noqa: E731
@@ -232,7 +245,8 @@ def _chain(params, pe, Ce, pr, Cr, spec: AirSpec, deltas=None, Cf=None, late: fl
         stop = params.x_end if prog.direction == "extend" else params.x_start
         out.append({"reached": b.reached, "impact": np.where(np.isnan(b.max_impact), np.inf, b.max_impact),
                     "air": b.air[:, 0], "window": b.window, "press": _press(b.y_end, params, prog.direction),
-                    "back": np.abs(b.y_end[:, X] - stop), "vmax": b.max_speed, "time": b.stroke_time})
+                    "back": np.abs(b.y_end[:, X] - stop), "vmax": b.max_speed, "time": b.stroke_time,
+                    "turn_back": np.nan_to_num(b.rebound)})
         y = b.y_end.copy()
     return out
 
@@ -251,6 +265,7 @@ class Candidate:
     arrived: bool
     binds: list = field(default_factory=list)
     first: np.ndarray | None = None          #: the first extend's (from rest) row; None: ``extend``
+    turn_back: float = 0.0                   #: the largest turn back of a stroke before its arrival [m]
 
     @property
     def feasible(self) -> bool:
@@ -284,9 +299,12 @@ def evaluate(params, pe: Program, Ce, pr: Program, Cr, spec: AirSpec, max_cycle_
         ct = max(sum(s["window"][j] for s in run) for run in runs) / spec.cycles
         press = min(min(s["press"][j] for s in run) for run in runs)
         back = max(max(s["back"][j] for s in run) for run in runs)
+        turn = max(max(s["turn_back"][j] for s in run) for run in runs)
         binds = []
         if not arrived:
             binds.append("arrival")
+        if not turn <= spec.max_turn_back:
+            binds.append("turn-back")
         if not imp <= spec.max_impact:
             binds.append("impact")
         if not (press >= need and back <= spec.held_travel):
@@ -294,7 +312,7 @@ def evaluate(params, pe: Program, Ce, pr: Program, Cr, spec: AirSpec, max_cycle_
         if not ct <= max_cycle_time:
             binds.append("cycle time")
         out.append(Candidate(Ce[j].copy(), Cr[j].copy(), float(air), float(ct), float(imp), float(press - need),
-                             float(back), arrived, binds, None if Cf is None else Cf[j].copy()))
+                             float(back), arrived, binds, None if Cf is None else Cf[j].copy(), float(turn)))
     return out
 
 
@@ -455,6 +473,8 @@ def drive_figures(cycle, params: CylinderParams, spec: AirSpec) -> dict:
             "hold_force_n": round(min(press), 1) if press else None,
             "hold_margin_n": round(min(press) - spec.margin_for(params), 1) if press else None,
             "travel_back_mm": round(max(s.travel_back for s in ss) * 1e3, 4) if ss else None,
+            # the largest turn back of a stroke before its arrival
+            "turn_back_mm": round(max(s.rebound for s in ss) * 1e3, 4) if ss else None,
             "impacts": int(sum(s.impacts for s in ss))}
 
 
@@ -627,7 +647,7 @@ def _miss(c: Candidate, spec: AirSpec, bound: float, need: float) -> float:
     stroke that does not arrive."""
     return (0.0 if c.arrived else 10.0) + max(0.0, c.max_impact - spec.max_impact) / spec.max_impact \
         + max(0.0, c.cycle_time - bound) / bound + max(0.0, -c.hold_margin) / max(need, 1.0) \
-        + max(0.0, c.off_stop - spec.held_travel) / 1e-3
+        + max(0.0, c.off_stop - spec.held_travel) / 1e-3 + max(0.0, c.turn_back - spec.max_turn_back) / 1e-3
 
 
 def _curve_drives(pp, variant, spec: AirSpec, bound: float):
@@ -745,6 +765,8 @@ def sampled_binds(fig: dict, spec: AirSpec, bound: float) -> list:
     out = []
     if not fig["all_arrived"]:
         out.append("arrival")
+    if fig["turn_back_mm"] is None or fig["turn_back_mm"] > spec.max_turn_back * 1e3 + 1e-9:
+        out.append("turn-back")
     if fig["largest_impact_m_s"] is not None and fig["largest_impact_m_s"] > spec.max_impact:
         out.append("impact")
     if fig["hold_margin_n"] is None or fig["hold_margin_n"] < 0:      # pressed on its stop at the end

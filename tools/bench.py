@@ -555,8 +555,9 @@ NODE_FLAGS: tuple[NodeFlag, ...] = (
     NodeFlag(_CONTROLLER, "--watchdog-time", lambda sc: _ms(sc.watchdog_time) if sc.watchdog_time else None),
     # the stroke and dead length the controller checks every coordinate against (always: a
     # controller without them checks against the paper's 400 mm), the valve its outputs drive
-    NodeFlag(_CONTROLLER, "--stroke", lambda sc: f"{sc.cylinder.L * 1e3:g}"),
-    NodeFlag(_CONTROLLER, "--x01", lambda sc: f"{sc.cylinder.x01 * 1e3:g}"),
+    # (to 12 digits: a speed rule's braking curve ends at L - x01, where the simulator's does)
+    NodeFlag(_CONTROLLER, "--stroke", lambda sc: f"{sc.cylinder.L * 1e3:.12g}"),
+    NodeFlag(_CONTROLLER, "--x01", lambda sc: f"{sc.cylinder.x01 * 1e3:.12g}"),
     NodeFlag(_CONTROLLER, "--valve", lambda sc: _valve_name(sc.cylinder.valve)),
     NodeFlag(_CONTROLLER, "--flash", _if_flash(lambda sc: sc.flash_dir)),
     NodeFlag(_CONTROLLER, "--mass", _if_flash(lambda sc: f"{sc.cylinder.m:g}")),

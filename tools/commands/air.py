@@ -102,8 +102,12 @@ def _print(r) -> None:
         print(f"  holding force {f['hold_force_n']:g} N (margin {f['hold_margin_n']:+g} N), travel back "
               f"{f['travel_back_mm']:g} mm; air saved {100 * r.air_saved:+.2f} % of the cushioned drive's")
         paper = r.best.params == __import__("plant").CylinderParams(valve=4)
-        print(f"  on the bench: {r.best.bench_command(s)}" + ("" if paper else "  (and this cylinder's --preset / "
-                                                                            "--param options)"))
+        cmd = r.best.bench_command(s)
+        if cmd is None:
+            print("  on the bench: not as one program (its holds are not each other's mirror; the bench runs a "
+                  "program and its mirror)")
+        else:
+            print(f"  on the bench: {cmd}" + ("" if paper else "  (and this cylinder's --preset / --param options)"))
     for name, v in r.templates.items():
         rounds = "" if "state_rounds" not in v else \
             f" [{v['state_rounds']} round(s) of start states{'' if v['fixed_point'] else ', no fixed point'}]"
