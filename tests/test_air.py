@@ -29,7 +29,7 @@ def relaxed():
     """Constraints loose enough that the cutoff's own limit binds: the earliest cutoff whose
     strokes still arrive, at every lateness, from rest and in the cycle."""
     spec = AirSpec(cycles=1, max_impact=2.0, hold_margin=0.0, held_travel=0.05, max_cycle_time=600.0, t_max=3.0,
-                   grid=5, keep=3)
+                   grid=5, keep=3, max_turn_back=1.0)
     comp = compare(PAPER, cycles=1, dwell=spec.dwell, scan_period=spec.scan_period, latency=spec.latency)
     air_optimal(comp, ["2/2"], spec, templates=["expand"], holds=["SE"])      # compare --valves 2/2
     return spec, comp.results["2/2"], comp
@@ -201,7 +201,7 @@ def cycled():
     each stroke runs and from which state, does not hang on the step; at the default 0.1 ms the
     fixture took 230 s, at 0.4 ms 46 s."""
     spec = AirSpec(cycles=2, max_impact=2.0, hold_margin=0.0, held_travel=0.05, max_cycle_time=600.0, t_max=3.0,
-                   grid=3, keep=2, step=4e-4)
+                   grid=3, keep=2, step=4e-4, max_turn_back=1.0)
     return spec, optimize_air(PAPER, spec, templates=["expand"], holds=["SE"])
 
 
@@ -260,9 +260,12 @@ def test_a_drive_the_search_passes_but_the_sampled_controller_fails_is_not_the_a
 def test_sampled_binds_names_each_constraint():
     from tools.air import sampled_binds
     spec = AirSpec(max_impact=0.05)
-    ok = {"all_arrived": True, "largest_impact_m_s": 0.04, "hold_margin_n": 10.0, "cycle_time_s": 3.0}
+    ok = {"all_arrived": True, "largest_impact_m_s": 0.04, "hold_margin_n": 10.0, "cycle_time_s": 3.0,
+          "turn_back_mm": 0.5}
     assert sampled_binds(ok, spec, 3.5) == []
     assert sampled_binds(ok | {"all_arrived": False}, spec, 3.5) == ["arrival"]
+    assert sampled_binds(ok | {"turn_back_mm": 1.01}, spec, 3.5) == ["turn-back"]
+    assert sampled_binds(ok | {"turn_back_mm": 20.0}, AirSpec(max_impact=0.05, max_turn_back=0.05), 3.5) == []
     assert sampled_binds(ok | {"largest_impact_m_s": 0.06}, spec, 3.5) == ["impact"]
     assert sampled_binds(ok | {"hold_margin_n": -1.0}, spec, 3.5) == ["hold"]
     assert sampled_binds(ok | {"hold_margin_n": None}, spec, 3.5) == ["hold"]

@@ -254,3 +254,18 @@ def test_the_air_optimiser_searches_a_speed_rule_template_over_the_whole_cycle(m
     odd = Drive("x", p, (pe, ce), (template("cutoff-curve", "retract", "EE", curve=(0.06, 0.7)), cr))
     assert odd.bench_command(spec) is None
     assert r.figures["turn_back_mm"] <= 1.0
+
+
+def test_a_drive_whose_stroke_stalls_and_is_pushed_back_is_bound_by_its_turn_back():
+    """The first measured 0.10 m/s drive (a review found it): its retracts stall short of the stop,
+    are pushed back tens of millimetres and then arrive softly; the optimiser's evaluation binds
+    it on the turn back (and on nothing else), and passes it with a bound above that turn back."""
+    from tools.air import AirSpec, evaluate
+    p = CylinderParams(valve=4)
+    cv = (0.06, 0.7)
+    pe, pr = template("cutoff-curve", "extend", curve=cv), template("cutoff-curve", "retract", curve=cv)
+    ce, cr = [[0.299726, 0.349375]], [[0.132614, 0.091878]]
+    (c,) = evaluate(p, pe, ce, pr, cr, AirSpec(max_impact=0.10), 3.606)
+    assert c.binds == ["turn-back"] and c.turn_back > 0.02, (c.binds, c.turn_back)
+    (c2,) = evaluate(p, pe, ce, pr, cr, AirSpec(max_impact=0.10, max_turn_back=1.01 * c.turn_back), 3.606)
+    assert c2.feasible and c2.turn_back == c.turn_back
