@@ -139,7 +139,9 @@ class SpeedRule(tuple):
         if isinstance(state, str) and state.strip().isdigit():
             state = int(state.strip())
         code = port_state(state, f"{field} state")
-        for name, v, (lo, hi), unit in (("speed at the stop", v_stop, RULE_SPEED, "m/s"),
+        from .face import signal_range
+        top = min(RULE_SPEED[1], signal_range("PlantKinematics", "Velocity")[1])   # (above the wire's: never fires)
+        for name, v, (lo, hi), unit in (("speed at the stop", v_stop, (RULE_SPEED[0], top), "m/s"),
                                         ("deceleration", decel, RULE_DECEL, "m/s^2")):
             if isinstance(v, bool) or not isinstance(v, numbers.Real) or not (v == v and lo <= float(v) <= hi):
                 raise ParameterError(f"{field}: the braking curve's {name} must be a number within {lo:g}..{hi:g} "
@@ -197,8 +199,12 @@ def parse_phase(value, field: str = "phase"):
         raise ParameterError(f"{field} {value!r}: the speed at the stop and the deceleration are numbers "
                              "(m/s, m/s^2)") from None
     own = own.strip()
-    return port_state(int(own) if own.isdigit() else own, field), \
+    code, r = port_state(int(own) if own.isdigit() else own, field), \
         SpeedRule(state.strip(), v_stop, decel, f"{field} {value!r}")
+    if r.state == code:
+        raise ParameterError(f"{field} {value!r}: the speed rule's state is the phase's own ({port_name(code)}): "
+                             "it would do nothing")
+    return code, r
 
 
 def phase_text(state: int, rule=None) -> str:

@@ -104,6 +104,10 @@ class Program:
                 rules.append(r if r is None or isinstance(r, SpeedRule)
                              else SpeedRule(*r, f"phase {i + 1}'s speed rule"))
             rules = tuple(rules)
+            for i, (st, r) in enumerate(zip(self.states, rules)):
+                if r is not None and r.state == int(st):
+                    raise ParameterError(f"rules: phase {i + 1}'s speed rule switches to its own state "
+                                         f"({port_name(int(st))}): it would do nothing")
             object.__setattr__(self, "rules", rules)
         elif self.rules:
             object.__setattr__(self, "rules", ())

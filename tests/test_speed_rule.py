@@ -54,6 +54,8 @@ def test_a_phase_with_a_speed_rule_is_written_and_read_back():
     ("CE>CS0.03:1", "STATE>BRAKE@V_STOP:DECEL"),
     ("CE>SSE@0.03:1", "two letters"),
     ("CE>SEX@0.03:1", None),                 # a valid state (the cross-over opened): taken
+    ("CE>CE@0.03:1", "the phase's own \\(CE\\): it would do nothing"),
+    ("CE>CS@3.3:1", "speed at the stop must be a number within 0.001..3.2767"),   # above the wire's: never fires
 ])
 def test_a_bad_speed_rule_is_refused_by_name(text, why):
     if why is None:
