@@ -133,7 +133,10 @@ def test_the_realtime_bench_learns_over_canopen_and_keeps_what_it_learned_in_lea
         assert min(s["impact_velocity_m_s"] for _, s in mine[1:]) < first - 0.02, mine
         for h, s in mine:                 # the report's x1: the table's plus what was learned
             sgn = 1.0 if direction == "extend" else -1.0
-            assert s["x1_mm"] == pytest.approx(s["x1_table_mm"] + sgn * h["correction_mm"], abs=1e-6)
+            # (to the table image's 1 um: CI saw 25.118 against 25.1179 mm once, the x1 the
+            # controller used against the table's entry plus the correction, each as the reports
+            # round them; a learned step is millimetres)
+            assert s["x1_mm"] == pytest.approx(s["x1_table_mm"] + sgn * h["correction_mm"], abs=1e-3)
 
 
 def test_compensating_over_canopen_the_rpdo_goes_out_at_the_edges_instant():
