@@ -185,6 +185,8 @@ def braking_curve(v_stop: float, decel: float, dist: float) -> float:
 def parse_phase(value, field: str = "phase"):
     """(state code, SpeedRule or None) of a phase written ``SE``, a code, or ``CE>CS@0.03:1.5``
     (:class:`SpeedRule`); ParameterError naming ``field`` and what is wrong."""
+    if isinstance(value, str) and value.strip().isdigit():
+        value = int(value.strip())
     if not isinstance(value, str) or ">" not in value:
         return port_state(value, field), None
     own, _, rule = value.partition(">")

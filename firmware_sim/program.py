@@ -148,7 +148,7 @@ def parse_program(text: str, option: str = "--program") -> ProgramSpec:
 
     def phase(t, what):
         t = t.lstrip("*").strip()
-        return parse_phase(int(t) if t.isdigit() else t, f"{option} {what}")
+        return parse_phase(t, f"{option} {what}")
     phases = [phase(t, f"phase {i + 1}") for i, t in enumerate(items)]
     hold_state, hold_rule = phase(hold, "hold")
     if hold_rule is not None:

@@ -101,7 +101,8 @@ def _print(r) -> None:
         print(f"  retract {d['retract']['program']} at {', '.join(f'{v:g}' for v in d['retract']['coordinates_mm'])} mm")
         print(f"  holding force {f['hold_force_n']:g} N (margin {f['hold_margin_n']:+g} N), travel back "
               f"{f['travel_back_mm']:g} mm; air saved {100 * r.air_saved:+.2f} % of the cushioned drive's")
-        paper = r.best.params == __import__("plant").CylinderParams(valve=4)
+        from plant import CylinderParams
+        paper = r.best.params == CylinderParams(valve=4)
         cmd = r.best.bench_command(s)
         if cmd is None:
             print("  on the bench: not as one program (its holds are not each other's mirror; the bench runs a "
