@@ -120,9 +120,11 @@ def port_state_of_signals(values: dict) -> int:
 
 
 # -- a phase that sees the speed -------------------------------------------------------------------
-#: the limits of a speed rule's braking curve: the speed at the stop [m/s], the deceleration [m/s^2]
+#: the limits of a speed rule's braking curve: the speed at the stop [m/s], the deceleration
+#: [m/s^2], the lead [s] (how far ahead it takes the speed, at the acceleration estimate)
 RULE_SPEED = (1e-3, 5.0)
 RULE_DECEL = (0.0, 200.0)
+RULE_LEAD = (0.0, 0.1)
 
 
 class SpeedRule(tuple):
@@ -130,23 +132,29 @@ class SpeedRule(tuple):
     is faster (along its travel) than the braking curve ``sqrt(v_stop^2 + 2 decel d)`` (d: the
     distance left to the stroke's stop; 0 past it), and the phase's own state otherwise: the
     controller brakes on a curve that ends at ``v_stop`` on the stop, decided from the
-    kinematics frame's position and velocity.  Written ``CE>CS@0.03:1.5`` (phase CE; CS above
-    the curve to 0.03 m/s with 1.5 m/s^2)."""
+    kinematics frame's position and velocity.  With a ``lead`` [s] the speed it compares is the
+    one ``lead`` ahead at the controller's acceleration estimate (``v + lead * a``, ``a`` from
+    the velocities of the last two kinematics frames, as the compensating controller estimates
+    it): a valve whose chamber takes milliseconds to build or lose its pressure is switched back
+    before the piston has been braked below the curve, not after.  Written ``CE>CS@0.03:1.5``
+    (phase CE; CS above the curve to 0.03 m/s with 1.5 m/s^2) or ``CE>CS@0.03:1.5:0.01`` (a
+    10 ms lead)."""
 
     __slots__ = ()
 
-    def __new__(cls, state, v_stop, decel, field: str = "speed rule"):
+    def __new__(cls, state, v_stop, decel, lead=0.0, *, field: str = "speed rule"):
         if isinstance(state, str) and state.strip().isdigit():
             state = int(state.strip())
         code = port_state(state, f"{field} state")
         from .face import signal_range
         top = min(RULE_SPEED[1], signal_range("PlantKinematics", "Velocity")[1])   # (above the wire's: never fires)
         for name, v, (lo, hi), unit in (("speed at the stop", v_stop, (RULE_SPEED[0], top), "m/s"),
-                                        ("deceleration", decel, RULE_DECEL, "m/s^2")):
+                                        ("deceleration", decel, RULE_DECEL, "m/s^2"),
+                                        ("lead", lead, RULE_LEAD, "s")):
             if isinstance(v, bool) or not isinstance(v, numbers.Real) or not (v == v and lo <= float(v) <= hi):
                 raise ParameterError(f"{field}: the braking curve's {name} must be a number within {lo:g}..{hi:g} "
                                      f"{unit}, got {v!r}")
-        return super().__new__(cls, (code, float(v_stop), float(decel)))
+        return super().__new__(cls, (code, float(v_stop), float(decel), float(lead)))
 
     @property
     def state(self) -> int:
@@ -160,14 +168,27 @@ class SpeedRule(tuple):
     def decel(self) -> float:
         return self[2]
 
+    @property
+    def lead(self) -> float:
+        return self[3]
+
     def mirror(self) -> "SpeedRule":
         """The rule of the other direction's program (its state's chambers swapped)."""
-        return SpeedRule(port_mirror(self.state), self.v_stop, self.decel)
+        return SpeedRule(port_mirror(self.state), self.v_stop, self.decel, self.lead)
+
+    def fires(self, ds: float, position: float, velocity: float, accel: float, stop: float) -> bool:
+        """Whether the rule's state is taken at a scan: the piston at ``position`` [m] moving at
+        ``velocity`` [m/s] with the acceleration estimate ``accel`` [m/s^2], travelling in the
+        sense ``ds`` (+1 extending, -1 retracting) to ``stop`` [m], is faster along its travel
+        than the curve (``plant._sampled._rule_signal`` decides the same, in the same order of
+        operations)."""
+        return ds * (velocity + self.lead * accel) > braking_curve(self.v_stop, self.decel, ds * (stop - position))
 
     def text(self) -> str:
-        """``CS@0.03:1.5``: the numbers as Python writes them back exactly (a controller given
-        the text runs the same curve to the bit)."""
-        return f"{port_name(self.state)}@{_short(self.v_stop)}:{_short(self.decel)}"
+        """``CS@0.03:1.5`` (``CS@0.03:1.5:0.01`` with a lead): the numbers as Python writes them
+        back exactly (a controller given the text runs the same curve to the bit)."""
+        return f"{port_name(self.state)}@{_short(self.v_stop)}:{_short(self.decel)}" + \
+            (f":{_short(self.lead)}" if self.lead else "")
 
 
 def _short(v: float) -> str:
@@ -191,22 +212,32 @@ def parse_phase(value, field: str = "phase"):
         return port_state(value, field), None
     own, _, rule = value.partition(">")
     state, at, curve = rule.partition("@")
-    v, colon, a = curve.partition(":")
-    if not at or not colon:
-        raise ParameterError(f"{field} {value!r}: a speed rule is STATE>BRAKE@V_STOP:DECEL (e.g. CE>CS@0.03:1.5: CE, "
-                             "and CS while faster than the curve to 0.03 m/s at the stop with 1.5 m/s^2)")
+    nums = curve.split(":")
+    if not at or len(nums) not in (2, 3):
+        raise ParameterError(f"{field} {value!r}: a speed rule is STATE>BRAKE@V_STOP:DECEL[:LEAD] (e.g. CE>CS@0.03:1.5: "
+                             "CE, and CS while faster than the curve to 0.03 m/s at the stop with 1.5 m/s^2; "
+                             "CE>CS@0.03:1.5:0.01 compares the speed 10 ms ahead)")
     try:
-        v_stop, decel = float(v), float(a)
+        v_stop, decel, lead = (_number(n) for n in nums + ["0"] * (3 - len(nums)))
     except ValueError:
-        raise ParameterError(f"{field} {value!r}: the speed at the stop and the deceleration are numbers "
-                             "(m/s, m/s^2)") from None
+        raise ParameterError(f"{field} {value!r}: the speed at the stop, the deceleration and the lead are numbers "
+                             "(m/s, m/s^2, s)") from None
     own = own.strip()
     code, r = port_state(int(own) if own.isdigit() else own, field), \
-        SpeedRule(state.strip(), v_stop, decel, f"{field} {value!r}")
+        SpeedRule(state.strip(), v_stop, decel, lead, field=f"{field} {value!r}")
     if r.state == code:
         raise ParameterError(f"{field} {value!r}: the speed rule's state is the phase's own ({port_name(code)}): "
                              "it would do nothing")
     return code, r
+
+
+def _number(text: str) -> float:
+    """A number of a rule's text: a decimal as written (no digit-group underscores, which
+    ``float`` would take)."""
+    t = text.strip()
+    if "_" in t:
+        raise ValueError(t)
+    return float(t)
 
 
 def phase_text(state: int, rule=None) -> str:

@@ -27,7 +27,7 @@ from enum import IntEnum
 
 from dbc.errors import ParameterError
 from dbc.face import modulus as _modulus
-from dbc.valves import PORTS, SpeedRule, braking_curve, parse_phase, phase_text, port_mirror, port_name, port_state
+from dbc.valves import PORTS, SpeedRule, parse_phase, phase_text, port_mirror, port_name, port_state
 
 from .compensation import Compensation, predict_crossing
 
@@ -232,17 +232,16 @@ class PhasePlan:
             return sum(1 for c in self.coords if c <= x)
         return sum(1 for c in self.coords if x < c)
 
-    def state_at(self, i: int, image: "InputImage") -> int:
+    def state_at(self, i: int, image: "InputImage", accel: float = 0.0) -> int:
         """Phase i's state at a scan: its speed rule's state while the piston is faster along its
-        travel than the rule's braking curve to the stop (``plant._sampled._rule_signal``, the
-        same decision), else its own."""
+        travel than the rule's braking curve to the stop (with the rule's lead, at the
+        acceleration estimate ``accel`` [m/s^2]; ``plant._sampled._rule_signal``, the same
+        decision), else its own."""
         r = self.rules[i] if self.rules else None
         if r is None:
             return self.states[i]
         ds = 1.0 if self.direction == Direction.EXTEND else -1.0
-        if ds * image.velocity > braking_curve(r.v_stop, r.decel, ds * (self.stop - image.position)):
-            return r.state
-        return self.states[i]
+        return r.state if r.fires(ds, image.position, image.velocity, accel, self.stop) else self.states[i]
 
     def describe(self) -> str:
         rules = self.rules or (None,) * len(self.states)
@@ -521,7 +520,7 @@ class ControlProgram:
             else:
                 i, edge = self._compensated_plan(plan, image)
                 self._step_out = i
-            y, phase = plan.state_at(i, image), Phase.ACCELERATION if i < plan.brake else Phase.BRAKING
+            y, phase = plan.state_at(i, image, self._accel), Phase.ACCELERATION if i < plan.brake else Phase.BRAKING
         if y == self.hold_valve:
             edge = 0.0
         self.hold_valve = y

@@ -191,12 +191,13 @@ def _wire_edge(e, period):
 
 
 @njit(cache=True, error_model="numpy")
-def _rule_signal(RULE, d, r, sig, y, dsign, stop):
+def _rule_signal(RULE, d, r, sig, y, dsign, stop, accel):
     """The signal of region r under its speed rule (``RULE[d, r]``: state, speed at the stop,
-    deceleration; NaN: none): the rule's state while the piston, as the kinematics frame
-    carries it, is faster along its travel than the braking curve to ``stop``
-    (``dbc.valves.braking_curve``, the same expression; ``firmware_sim.program``'s
-    ``ControlProgram._run_plan`` decides the same), else ``sig``."""
+    deceleration, lead; NaN: none): the rule's state while the piston, as the kinematics frame
+    carries it, is faster along its travel, ``lead`` ahead at the acceleration estimate
+    ``accel``, than the braking curve to ``stop`` (``dbc.valves.SpeedRule.fires``, the same
+    expression; ``firmware_sim.program``'s ``ControlProgram._run_plan`` decides the same), else
+    ``sig``."""
     alt = RULE[d, r, 0]
     if alt != alt:
         return sig
@@ -204,7 +205,7 @@ def _rule_signal(RULE, d, r, sig, y, dsign, stop):
     v = _wire_velocity(y[V])
     vs = RULE[d, r, 1]
     top = math.sqrt(vs * vs + 2.0 * RULE[d, r, 2] * max(dsign * (stop - x), 0.0))
-    if dsign * v > top:
+    if dsign * (v + RULE[d, r, 3] * accel) > top:
         return alt
     return sig
 
@@ -217,16 +218,19 @@ END_SWITCH_BAND = 1e-5
 @njit(cache=True, error_model="numpy")
 def _scan_inputs(y, compensating, quantum, v_prev, accel, period):
     """The controller's input image at a scan: the position and velocity it reads (at the wire's
-    resolution when it compensates, its acceleration from the last two scans' velocities; else
-    the position rounded to ``quantum`` when > 0).  Returns (x, v, v_prev, accel)."""
+    resolution when it compensates; else the position rounded to ``quantum`` when > 0), and its
+    acceleration from the last two scans' velocities at the wire's resolution (in every mode,
+    as the controller node estimates it at every frame: compensation and the speed rules' lead
+    use it).  Returns (x, v, v_prev, accel)."""
     xs = y[X]
     vq = y[V]
+    vw = _wire_velocity(vq)
+    if v_prev == v_prev:
+        accel = (vw - v_prev) / period
+    v_prev = vw
     if compensating:
         xs = _wire_position(xs)
-        vq = _wire_velocity(vq)
-        if v_prev == v_prev:
-            accel = (vq - v_prev) / period
-        v_prev = vq
+        vq = vw
     elif quantum > 0.0:
         xs = np.round(xs / quantum) * quantum
     return xs, vq, v_prev, accel
@@ -424,7 +428,7 @@ def cycle_sampled(y, q, SURF, SURF0, YMAP, TERM, BRAKE, RULE, first, nstrokes, d
             r = region_of(xs, S[d])
         sig = YMAP[d, r]
         if not arrived and not rescued:
-            sig = _rule_signal(RULE, d, r, sig, y, dsign, x_hi if d == 0 else x_lo)
+            sig = _rule_signal(RULE, d, r, sig, y, dsign, x_hi if d == 0 else x_lo, accel)
         if sig == yout:
             edge = 0.0
         yout = sig

@@ -98,11 +98,11 @@ class Program:
                                      "has none")
             rules = []
             for i, r in enumerate(self.rules):
-                if r is not None and not isinstance(r, SpeedRule) and not (isinstance(r, (tuple, list)) and len(r) == 3):
+                if r is not None and not isinstance(r, SpeedRule) and not (isinstance(r, (tuple, list)) and len(r) in (3, 4)):
                     raise ParameterError(f"rules: phase {i + 1}'s speed rule must be None or (state, speed at the "
-                                         f"stop [m/s], deceleration [m/s^2]), got {r!r}")
+                                         f"stop [m/s], deceleration [m/s^2][, lead [s]]), got {r!r}")
                 rules.append(r if r is None or isinstance(r, SpeedRule)
-                             else SpeedRule(*r, f"phase {i + 1}'s speed rule"))
+                             else SpeedRule(*r, field=f"phase {i + 1}'s speed rule"))
             rules = tuple(rules)
             for i, (st, r) in enumerate(zip(self.states, rules)):
                 if r is not None and r.state == int(st):
@@ -136,13 +136,14 @@ class Program:
         return bool(self.rules)
 
     def rule_map(self) -> np.ndarray:
-        """The kernels' speed rules (k + 1, 3) in the regions of :meth:`maps` (rows: the rule's
-        state, its speed at the stop, its deceleration; NaN: no rule, as the hold has none)."""
+        """The kernels' speed rules (k + 1, 4) in the regions of :meth:`maps` (rows: the rule's
+        state, its speed at the stop, its deceleration, its lead; NaN: no rule, as the hold has
+        none)."""
         k = len(self.states)
-        out = np.full((k + 1, 3), np.nan)
+        out = np.full((k + 1, 4), np.nan)
         for i, r in enumerate(self.rules):
             if r is not None:
-                out[i if self.direction == "extend" else k - i] = (float(r.state), r.v_stop, r.decel)
+                out[i if self.direction == "extend" else k - i] = (float(r.state), r.v_stop, r.decel, r.lead)
         return out
 
     def uses_crossover(self) -> bool:
@@ -286,7 +287,8 @@ TEMPLATES = {
 def template(name: str, direction: str = "extend", hold=None, curve=None) -> Program:
     """A program of :data:`TEMPLATES` for a direction; ``hold`` (a state, as the template writes
     it for the extend stroke; the retract stroke mirrors it too) in place of its own; ``curve``
-    (speed at the stop [m/s], deceleration [m/s^2]) in place of its speed rules' braking curve."""
+    (speed at the stop [m/s], deceleration [m/s^2][, lead [s]]) in place of its speed rules'
+    braking curve."""
     if direction not in _DIRECTIONS:
         raise ParameterError(f"direction must be one of {_DIRECTIONS}, got {direction!r}")
     try:
@@ -299,10 +301,11 @@ def template(name: str, direction: str = "extend", hold=None, curve=None) -> Pro
     if curve is not None:
         if not p.has_rules:
             raise ParameterError(f"curve: template {name!r} has no speed rule")
-        if not (isinstance(curve, (tuple, list)) and len(curve) == 2):
-            raise ParameterError(f"curve must be (speed at the stop [m/s], deceleration [m/s^2]), got {curve!r}")
+        if not (isinstance(curve, (tuple, list)) and len(curve) in (2, 3)):
+            raise ParameterError(f"curve must be (speed at the stop [m/s], deceleration [m/s^2][, lead [s]]), "
+                                 f"got {curve!r}")
         p = Program(p.direction, p.states, p.hold, p.brake, True, p.name,
-                    tuple(None if r is None else SpeedRule(r.state, curve[0], curve[1], "curve") for r in p.rules))
+                    tuple(None if r is None else SpeedRule(r.state, *curve, field="curve") for r in p.rules))
     return p if direction == "extend" else p.mirror()
 
 

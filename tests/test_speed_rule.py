@@ -35,6 +35,13 @@ def test_a_phase_with_a_speed_rule_is_written_and_read_back():
     assert phase_text(*parse_phase(exact)) == exact
     assert parse_phase("8>4@0.05:2") == parse_phase("CE>CS@0.05:2")
     assert phase_text(*parse_phase("CE>CS@0.05:2.0")) == "CE>CS@0.05:2"
+    # a lead (the speed compared is the one that far ahead at the acceleration estimate): a third
+    # number, written back exactly, none when 0 (the rule of before, to the bit)
+    assert parse_phase("CE>CS@0.03:1.5:0.01") == (port_state("CE"), SpeedRule("CS", 0.03, 1.5, 0.01))
+    assert phase_text(*parse_phase("CE>CS@0.03:1.5:0.0123456789")) == "CE>CS@0.03:1.5:0.0123456789"
+    assert parse_phase("CE>CS@0.03:1.5:0") == parse_phase("CE>CS@0.03:1.5")
+    assert phase_text(*parse_phase("CE>CS@0.03:1.5:0")) == "CE>CS@0.03:1.5"
+    assert SpeedRule("CS", 0.03, 1.5, 0.01).mirror() == SpeedRule("SC", 0.03, 1.5, 0.01)
     spec = parse_program("c=SE,CE,*CE>CS@0.03:1.5/CE")
     assert spec.rules == (None, None, SpeedRule("CS", 0.03, 1.5)) and spec.brake == 2
     assert parse_program(spec.text()) == spec
@@ -56,6 +63,11 @@ def test_a_phase_with_a_speed_rule_is_written_and_read_back():
     ("CE>SEX@0.03:1", None),                 # a valid state (the cross-over opened): taken
     ("CE>CE@0.03:1", "the phase's own \\(CE\\): it would do nothing"),
     ("CE>CS@3.3:1", "speed at the stop must be a number within 0.001..3.2767"),   # above the wire's: never fires
+    ("CE>CS@0.03:1:-0.01", "lead must be a number within 0..0.1 s"),
+    ("CE>CS@0.03:1:0.5", "lead must be a number within 0..0.1 s"),
+    ("CE>CS@0.03:1:0.01:2", "STATE>BRAKE@V_STOP:DECEL\\[:LEAD\\]"),
+    ("CE>CS@0.0_3:1", "are numbers"),              # (float() would take the digit group)
+    ("CE>CS@0.03:1:", "are numbers"),
 ])
 def test_a_bad_speed_rule_is_refused_by_name(text, why):
     if why is None:
@@ -94,9 +106,11 @@ def test_a_rule_that_opens_the_cross_over_needs_the_valve_and_the_reference_refu
 def test_the_kernels_speed_rules_are_in_their_regions():
     ext, ret = template("cutoff-curve"), template("cutoff-curve", "retract")
     m = ext.rule_map()                       # extend: region r is phase r; the last region the hold
-    assert np.isnan(m[[0, 1, 3]]).all() and tuple(m[2]) == (port_state("CS"), 0.03, 1.5)
+    assert np.isnan(m[[0, 1, 3]]).all() and tuple(m[2]) == (port_state("CS"), 0.03, 1.5, 0.0)
     m = ret.rule_map()                       # retract: region 0 the hold, region k - i phase i
-    assert np.isnan(m[[0, 2, 3]]).all() and tuple(m[1]) == (port_state("SC"), 0.03, 1.5)
+    assert np.isnan(m[[0, 2, 3]]).all() and tuple(m[1]) == (port_state("SC"), 0.03, 1.5, 0.0)
+    m = template("cutoff-curve", "retract", curve=(0.04, 0.7, 0.012)).rule_map()
+    assert tuple(m[1]) == (port_state("SC"), 0.04, 0.7, 0.012)
 
 
 def test_the_event_mode_refuses_a_speed_rule_by_name():
@@ -109,15 +123,19 @@ def test_the_event_mode_refuses_a_speed_rule_by_name():
 
 
 # -- the decision ------------------------------------------------------------------------------------
-def test_the_controller_and_the_kernel_decide_the_rule_alike_on_and_about_the_curve():
+@pytest.mark.parametrize("lead", [0.0, 0.012])
+def test_the_controller_and_the_kernel_decide_the_rule_alike_on_and_about_the_curve(lead):
     """PhasePlan.state_at and the sampled kernel's _rule_signal on the same wire values: positions
     before, at and past the stop, velocities about the curve (the values the DBC can carry
-    nearest above and below it, and on it where it can), both directions."""
+    nearest above and below it, and on it where it can), accelerations either way, both
+    directions; with a lead the speed compared is v + lead * a."""
     from plant._sampled import _rule_signal, _wire_position, _wire_velocity
     from plant.layout import NSTATE, V, X
     p = CylinderParams(valve=4)
-    plans = program_plans(parse_program(program_text("cutoff-curve", 4)), EXT, RET, stops=(p.x_start, p.x_end))
-    progs = {Direction.EXTEND: template("cutoff-curve"), Direction.RETRACT: template("cutoff-curve", "retract")}
+    text = phase_text(port_state("CE"), SpeedRule("CS", 0.03, 1.5, lead))
+    prog = f"c=SE,CE,*{text}/CE"
+    plans = program_plans(parse_program(prog), EXT, RET, stops=(p.x_start, p.x_end))
+    progs = {Direction.EXTEND: plant_program(prog, 4), Direction.RETRACT: plant_program(prog, 4, "retract")}
     rules = np.stack([progs[Direction.EXTEND].rule_map(), progs[Direction.RETRACT].rule_map()])
     y = np.zeros(NSTATE)
     seen = set()
@@ -129,13 +147,16 @@ def test_the_controller_and_the_kernel_decide_the_rule_alike_on_and_about_the_cu
             x = _wire_position(stop - ds * gap_mm * 1e-3)
             top = braking_curve(0.03, 1.5, ds * (stop - x))
             for v in (top - 1e-4, top, top + 1e-4, 0.0, -0.2, 2.0):
-                y[X], y[V] = x, ds * v
-                vw = _wire_velocity(y[V])
-                img = InputImage(position=_wire_position(y[X]), velocity=vw, valid=True, kinematics_age=0.0)
-                got = plan.state_at(2, img)
-                assert got == _rule_signal(rules, di, r, float(plan.states[2]), y, ds, stop)
-                seen.add(got == plan.rules[2].state)
-                assert (got == plan.rules[2].state) == (ds * vw > top)
+                for a in (0.0, -2.0, 0.3, 15.0):            # along the travel
+                    y[X], y[V] = x, ds * v
+                    vw = _wire_velocity(y[V])
+                    img = InputImage(position=_wire_position(y[X]), velocity=vw, valid=True, kinematics_age=0.0)
+                    got = plan.state_at(2, img, ds * a)
+                    assert got == _rule_signal(rules, di, r, float(plan.states[2]), y, ds, stop, ds * a)
+                    seen.add(got == plan.rules[2].state)
+                    assert (got == plan.rules[2].state) == (ds * vw + lead * a > top)
+                    if lead and a == -2.0 and v == top + 1e-4:
+                        assert got == plan.states[2]     # above the curve, braked hard: the lead lets it be
     assert seen == {True, False}
 
 
@@ -181,14 +202,19 @@ ODD = dict(params={"valve": "2/2", "L": 412.3456, "x01": 10.1234},      # (--par
            program="odd=SE,CE,*CE>CS@0.0312345678:1.2345678/CE")
 
 
-@pytest.mark.parametrize("case", ["at-the-scans", "compensated", "odd-stroke"])
+#: the curve with a lead, at the scans and compensated (the acceleration estimate: the controller's
+LEAD = "lead=SE,CE,*CE>CS@0.03:1.5:0.012/CE"
+
+
+@pytest.mark.parametrize("case", ["at-the-scans", "compensated", "odd-stroke", "lead", "lead-compensated"])
 def test_a_lockstep_bench_of_the_curve_cycle_equals_its_sampled_simulation(bus_cfg, case):
     """Two cycles of cutoff-curve (1 ms scan, 0.2 ms latency, 300 ms dwell): every stroke's
     impacts to the wire's 0.1 mm/s and its supply air from the PlantAir frames to the frame's
     1e-7 kg, as the sampled simulation decides them scan by scan; compensated; and on a stroke of
     no whole millimetres with a curve of ten digits."""
-    compensate = case == "compensated"
-    how = ODD if case == "odd-stroke" else dict(params={"valve": "2/2"}, program="cutoff-curve")
+    compensate = case.endswith("compensated")
+    prog = LEAD if case.startswith("lead") else "cutoff-curve"
+    how = ODD if case == "odd-stroke" else dict(params={"valve": "2/2"}, program=prog)
     res = run_bench(Scenario(bus=bus_cfg, **how, extend=EXT, retract=RET, cycles=2, dwell=0.3,
                              lockstep_latency=0.2e-3, max_impact=10.0, compensate=compensate, timeout=120.0))
     rep = res.report
@@ -200,7 +226,7 @@ def test_a_lockstep_bench_of_the_curve_cycle_equals_its_sampled_simulation(bus_c
                                      (plant_program(ODD["program"], 4, "retract"), list(RET)), cycles=2, dwell=0.3,
                                      settle=0.5, controller=ctl)
     else:
-        sim = _curve_cycle(2, ctl)
+        sim = _curve_cycle(2, ctl, prog=prog)
     assert len(rep["strokes"]) == len(sim.strokes) == 4
     for s, r in zip(rep["strokes"], sim.strokes):
         assert s["reached"] and r.reached

@@ -661,8 +661,7 @@ def _curve_drives(pp, variant, spec: AirSpec, bound: float):
     none or None, None)."""
     from scipy.stats import qmc
     name, he, hr, curve = variant
-    v_frac, decel = curve
-    cv = (v_frac * spec.max_impact, decel)
+    cv = (curve[0] * spec.max_impact,) + tuple(curve[1:])
     pe, pr = template(name, "extend", he, curve=cv), template(name, "retract", hr, curve=cv)
     a, b = pp.x_start, pp.x_end
     where = SEARCH.get(name, ((0.0, 1.0, 0),) * pe.ncoords)
@@ -724,7 +723,9 @@ def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=No
         everything += cands
         ok = [c for _, c in cands if c.feasible]
         key = f"{variant[0]} (hold {variant[1]} / {port_name(mirror_state(port_state(variant[2])))}" + \
-            (f", curve {variant[3][0] * spec.max_impact:g} m/s, {variant[3][1]:g} m/s^2)" if ruled else ")")
+            (f", curve {variant[3][0] * spec.max_impact:g} m/s, {variant[3][1]:g} m/s^2"
+             + (f", lead {variant[3][2] * 1e3:g} ms" if len(variant[3]) > 2 and variant[3][2] else "") + ")"
+             if ruled else ")")
         why[key] = {"air_supply_nl_per_cycle": round(_litres(min(c.air_kg for c in ok), pp), 3)} if ok else \
             {"none": reason or "no drive of its strokes meets " + _worst_binding([c for _, c in cands])}
         if rounds is not None:       # the rounds of start states, and whether they reached a fixed point
