@@ -41,9 +41,39 @@ from _floor import rk4_step_us  # noqa: E402
 
 from plant import CylinderParams  # noqa: E402
 from plant.presets import preset  # noqa: E402
-from tools.air import AirSpec, optimize_air  # noqa: E402
+from tools.air import AirSpec, Drive, optimize_air, run_drive, window_check  # noqa: E402
 
 GOALS = {"paper": 0.40, "paper-real": 0.30}
+#: plants that differ from the model the drive was made for: (what, parameter, factor)
+OFF_NOMINAL = (("mass -10 %", "m", 0.9), ("mass +10 %", "m", 1.1), ("load -10 %", "P", 0.9),
+               ("load +10 %", "P", 1.1), ("supply -5 %", "pm", 0.95), ("supply +5 %", "pm", 1.05))
+
+
+def _checks(r, spec: AirSpec, limit: float) -> bool:
+    """The chosen drive beyond what the optimiser held it to: over the whole late window (a grid
+    and a search between its points, tools.air.window_check), over twice the cycles, and on
+    plants that differ from the model (OFF_NOMINAL, run on time). Prints them; returns whether
+    the window check holds every constraint of the impact limit (the figure the goal needs)."""
+    ruled = r.best.extend[0].has_rules or r.best.retract[0].has_rules
+    ok = True
+    for n in (spec.cycles, 2 * spec.cycles) if ruled else ():
+        t0 = time.perf_counter()
+        w = window_check(r.best, spec, cycles=n)
+        held = w["all_arrived"] and w["largest_impact_m_s"] <= limit and w["turn_back_mm"] <= spec.max_turn_back * 1e3 \
+            and w["hold_margin_n"] >= 0 and (w["cycle_drift_bar"] is None or w["cycle_drift_bar"] * 1e5 <= spec.max_drift)
+        ok = ok and held
+        print(f"      window check, {n} cycles ({w['runs']} runs late by 0..1 scan, a grid and a search between, "
+              f"{time.perf_counter() - t0:.0f} s): largest impact {w['largest_impact_m_s']:.4f} m/s "
+              f"({w['worst_lateness_scans']:.3f} scan late), turn back {w['turn_back_mm']:.2f} mm, holding margin "
+              f"{w['hold_margin_n']:+.0f} N, drift {w['cycle_drift_bar']} bar, air <= {w['air_supply_nl_per_cycle']:.3f} NL"
+              f" -> {'held' if held else 'NOT HELD'}")
+    for what, key, k in OFF_NOMINAL:
+        p = r.best.params.replace(**{key: getattr(r.best.params, key) * k})
+        _, f = run_drive(Drive(r.best.name, p, r.best.extend, r.best.retract, r.best.first), spec)
+        print(f"      off nominal, {what:12}: {'arrived' if f['all_arrived'] else 'NOT ALL ARRIVED'}, largest impact "
+              f"{f['largest_impact_m_s']} m/s, turn back {f['turn_back_mm']} mm, holding margin {f['hold_margin_n']:+} N, "
+              f"{f['air_supply_nl_per_cycle']} NL/cycle")
+    return ok
 
 
 def _case(name: str) -> CylinderParams:
@@ -62,7 +92,8 @@ def main(argv=None) -> int:
     ap.add_argument("--cases", default="paper,paper-real")
     ap.add_argument("--templates", default=None, help="program templates (default: the optimiser's)")
     ap.add_argument("--ladder", default="0.05,0.15,0.5", help="impact limits to try, the first is the goal's")
-    ap.add_argument("--cycles", type=int, default=3)
+    ap.add_argument("--cycles", type=int, default=8, help="cycles from rest (enough for the periodic state: "
+                    "the optimiser binds a drive whose last cycle still drifts)")
     ap.add_argument("--controllers", default="open", help="open, compensating or both (comma-separated)")
     ap.add_argument("--holds", default=None, help="holding states to try, e.g. CE,EE (default: the optimiser's pairs)")
     args = ap.parse_args(argv)
@@ -93,8 +124,9 @@ def main(argv=None) -> int:
         first = True
         for limit, ctrl in [(v, c) for v in ladder for c in ctrls]:
             t0 = time.perf_counter()
-            r = optimize_air(p, AirSpec(cycles=args.cycles, max_impact=limit, compensate=ctrl == "compensating"),
-                             templates=templates, holds=holds)
+            windowed = True
+            spec = AirSpec(cycles=args.cycles, max_impact=limit, compensate=ctrl == "compensating")
+            r = optimize_air(p, spec, templates=templates, holds=holds)
             wall = time.perf_counter() - t0
             if first:
                 print(_row("cushioned (4/2 at the ends, 30 mm / 6 mm²)", r.baseline["cushioned"], r.baseline["cushioned"]))
@@ -113,11 +145,17 @@ def main(argv=None) -> int:
                 print(f"      extend  {d['extend']['program']} at {d['extend']['coordinates_mm']} mm after a dwell, "
                       f"from rest at {d['extend']['first_stroke_coordinates_mm']} mm")
                 print(f"      retract {d['retract']['program']} at {d['retract']['coordinates_mm']} mm; "
-                      f"holding margin {r.figures['hold_margin_n']:+g} N")
+                      f"holding margin {r.figures['hold_margin_n']:+g} N, drift of the last cycle "
+                      f"{r.figures['cycle_drift_bar']} bar")
+                windowed = _checks(r, spec, limit)
             if limit == ladder[0] and name in GOALS:
                 goal = GOALS[name]
                 got = r.air_saved
-                if got is None or got < goal:
+                if got is not None and not windowed:
+                    missed.setdefault(name, []).append(ctrl)
+                    print(f"  GOAL MISSED: {100 * got:.1f} % less air, but the window check above finds a lateness "
+                          f"where a constraint of {limit:g} m/s fails")
+                elif got is None or got < goal:
                     missed.setdefault(name, []).append(ctrl)
                     print(f"  GOAL MISSED: at least {100 * goal:.0f} % less air with every impact <= {limit:g} m/s: "
                           + ("no program meets the constraints (above: what binds)" if got is None else

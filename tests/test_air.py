@@ -199,9 +199,11 @@ def cycled():
     cutoff whose strokes arrive binds: from rest that is another cutoff than in the cycle.  RK4 at
     0.4 ms (error ~1e-6 m/s near the cliff, docs/performance.md): what is checked here, which set
     each stroke runs and from which state, does not hang on the step; at the default 0.1 ms the
-    fixture took 230 s, at 0.4 ms 46 s."""
+    fixture took 230 s, at 0.4 ms 46 s.  Two cycles are no periodic state (the second begins
+    where the first from rest left it): the drift is not bound here (max_drift), the first
+    stroke's own coordinates are what this checks."""
     spec = AirSpec(cycles=2, max_impact=2.0, hold_margin=0.0, held_travel=0.05, max_cycle_time=600.0, t_max=3.0,
-                   grid=3, keep=2, step=4e-4, max_turn_back=1.0)
+                   grid=3, keep=2, step=4e-4, max_turn_back=1.0, max_drift=1e6)
     return spec, optimize_air(PAPER, spec, templates=["expand"], holds=["SE"])
 
 
@@ -261,8 +263,11 @@ def test_sampled_binds_names_each_constraint():
     from tools.air import sampled_binds
     spec = AirSpec(max_impact=0.05)
     ok = {"all_arrived": True, "largest_impact_m_s": 0.04, "hold_margin_n": 10.0, "cycle_time_s": 3.0,
-          "turn_back_mm": 0.5}
+          "turn_back_mm": 0.5, "cycle_drift_bar": 0.01}
     assert sampled_binds(ok, spec, 3.5) == []
+    assert sampled_binds(ok | {"cycle_drift_bar": 0.06}, spec, 3.5) == ["periodic"]
+    assert sampled_binds(ok | {"cycle_drift_bar": None}, spec, 3.5) == []          # one cycle: nothing to compare
+    assert sampled_binds(ok | {"cycle_drift_bar": 0.06}, AirSpec(max_drift=7e3), 3.5) == []
     assert sampled_binds(ok | {"all_arrived": False}, spec, 3.5) == ["arrival"]
     assert sampled_binds(ok | {"turn_back_mm": 1.01}, spec, 3.5) == ["turn-back"]
     assert sampled_binds(ok | {"turn_back_mm": 20.0}, AirSpec(max_impact=0.05, max_turn_back=0.05), 3.5) == []

@@ -7,6 +7,7 @@ positions only, refuses it by name."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -293,7 +294,66 @@ def test_a_drive_whose_stroke_stalls_and_is_pushed_back_is_bound_by_its_turn_bac
     cv = (0.06, 0.7)
     pe, pr = template("cutoff-curve", "extend", curve=cv), template("cutoff-curve", "retract", curve=cv)
     ce, cr = [[0.299726, 0.349375]], [[0.132614, 0.091878]]
-    (c,) = evaluate(p, pe, ce, pr, cr, AirSpec(max_impact=0.10), 3.606)
+    spec = AirSpec(max_impact=0.10, cycles=3, max_drift=1e6)    # (the three cycles of the measurement)
+    (c,) = evaluate(p, pe, ce, pr, cr, spec, 3.606)
     assert c.binds == ["turn-back"] and c.turn_back > 0.02, (c.binds, c.turn_back)
-    (c2,) = evaluate(p, pe, ce, pr, cr, AirSpec(max_impact=0.10, max_turn_back=1.01 * c.turn_back), 3.606)
+    (c2,) = evaluate(p, pe, ce, pr, cr, replace(spec, max_turn_back=1.01 * c.turn_back), 3.606)
     assert c2.feasible and c2.turn_back == c.turn_back
+
+
+#: a drive that meets every constraint of 0.05 m/s over three cycles from rest (the first measured
+#: 0.05 m/s drive with a lead): its trapped air drifts from cycle to cycle, and from the fifth
+#: cycle on its retracts turn back tens of millimetres and arrive hard
+DRIFTING = dict(curve=(0.03, 0.7, 0.02), extend=[0.283083, 0.375857], retract=[0.09724, 0.034932])
+
+
+def _drifting():
+    from tools.air import Drive
+    cv = DRIFTING["curve"]
+    pe, pr = template("cutoff-curve", "extend", curve=cv), template("cutoff-curve", "retract", curve=cv)
+    return Drive("cutoff-curve", CylinderParams(valve=4), (pe, DRIFTING["extend"]), (pr, DRIFTING["retract"]))
+
+
+def test_a_drive_whose_trapped_air_still_drifts_is_bound_as_not_periodic():
+    """Over three cycles every stroke of DRIFTING arrives within 0.05 m/s, but the last cycle's
+    chambers end 0.6 bar from the cycle's before: the optimiser binds it on that alone; over
+    eight cycles it has settled (drift below the bound) and what it does then binds it: turn
+    back, impact, hold.  The sampled run's figures give the drift and sampled_binds names it."""
+    from tools.air import AirSpec, evaluate, run_drive, sampled_binds
+    d = _drifting()
+    (c3,) = evaluate(d.params, d.extend[0], [d.extend[1]], d.retract[0], [d.retract[1]], AirSpec(cycles=3), 3.606)
+    assert c3.binds == ["periodic"] and c3.drift > 0.3e5 and c3.max_impact <= 0.05, (c3.binds, c3.drift)
+    (c8,) = evaluate(d.params, d.extend[0], [d.extend[1]], d.retract[0], [d.retract[1]], AirSpec(cycles=8), 3.606)
+    assert c8.drift < 5e3 and {"turn-back", "impact", "hold"} <= set(c8.binds), (c8.binds, c8.drift)
+    assert c8.turn_back > 0.01 and c8.max_impact > 0.1
+    _, f3 = run_drive(d, AirSpec(cycles=3))
+    assert f3["cycle_drift_bar"] > 0.3 and sampled_binds(f3, AirSpec(cycles=3), 3.606) == ["periodic"]
+    _, f1 = run_drive(d, AirSpec(cycles=1))
+    assert f1["cycle_drift_bar"] is None and "periodic" not in sampled_binds(f1, AirSpec(cycles=1), 3.606)
+    # the bound is the spec's: relaxed, the three cycles pass
+    (c3r,) = evaluate(d.params, d.extend[0], [d.extend[1]], d.retract[0], [d.retract[1]],
+                      AirSpec(cycles=3, max_drift=1.01 * c3.drift), 3.606)
+    assert c3r.feasible
+    with pytest.raises(ParameterError, match="max_drift"):
+        AirSpec(max_drift=-1.0).validate()
+
+
+def test_the_window_check_searches_between_the_latenesses_the_optimiser_holds():
+    """window_check runs a drive late by a grid of fractions of a scan over the whole window and a
+    bounded search about the grid's worst: its worst impact is the largest of every run, each
+    run equal to the sampled simulation at that lateness; bad arguments are refused."""
+    from tools.air import AirSpec, drive_figures, window_check
+    d = _drifting()
+    spec = AirSpec(cycles=2)
+    w = window_check(d, spec, points=5, budget=4)
+    assert 5 < w["runs"] <= 5 + 4 and w["cycles"] == 2 and w["all_arrived"]
+    f = w["worst_lateness_scans"]
+    assert 0.0 <= f <= 1.0
+    c = simulate_program_cycle(d.params, d.extend, d.retract, cycles=2, dwell=spec.dwell, settle=spec.dwell,
+                               controller=SampledController(1e-3, 0.2e-3 + f * 1e-3, 1e-5))
+    assert drive_figures(c, d.params, spec)["largest_impact_m_s"] == w["largest_impact_m_s"]
+    grid = [window_check(d, spec, points=5, budget=0)["largest_impact_m_s"]]
+    assert w["largest_impact_m_s"] >= grid[0]
+    for bad in (dict(points=1), dict(budget=-1), dict(points=2.5)):
+        with pytest.raises(ParameterError, match="points must be"):
+            window_check(d, spec, **bad)

@@ -61,6 +61,8 @@ HELD_TRAVEL = 0.1e-3
 CYCLE_TIME_FACTOR = 1.15
 #: the default of AirSpec.max_turn_back [m]
 MAX_TURN_BACK = 1e-3
+#: the default of AirSpec.max_drift [Pa]: a cycle's chambers end within 0.05 bar of the cycle's before
+MAX_DRIFT = 5e3
 #: how far from its coordinate the compensating controller switches at most [m]: the kinematics
 #: frame's 10-um position step, the whole-microsecond edge and the acceleration estimate's error
 #: (tests/test_program_compensation.py holds every switching of three templates within 20 um at
@@ -72,7 +74,7 @@ COMPENSATION_RESIDUAL = 25e-6
 class AirSpec:
     """What the optimiser holds a drive to (SI units)."""
 
-    cycles: int = 3
+    cycles: int = 8
     dwell: float = 0.3
     scan_period: float = 1e-3
     latency: float = 0.2e-3
@@ -93,12 +95,18 @@ class AirSpec:
     #: residual, ``residual`` early and late, instead of one scan plus the latency late
     compensate: bool = False
     residual: float = COMPENSATION_RESIDUAL    #: [m]
+    #: the drive is periodic: the last cycle ends with both chambers' pressures within this of
+    #: the cycle before's ends [Pa] (after each stroke and its dwell).  A drive whose trapped air
+    #: still drifts from cycle to cycle is not yet what it runs as (a drive that met every
+    #: constraint over three cycles from rest turned its retracts back 29 mm from the fifth on).
+    #: Not checked over one cycle.
+    max_drift: float = MAX_DRIFT
 
     def validate(self) -> "AirSpec":
         checks = (("cycles", 1, 20), ("dwell", 0.0, 60.0), ("scan_period", 1e-5, 0.1), ("latency", 0.0, 0.1),
                   ("max_impact", 1e-3, 2.0), ("step", 1e-6, 1e-3), ("t_max", 0.1, 60.0),
                   ("resolution", 1e-7, 1e-3), ("grid", 2, 64), ("held_travel", 0.0, 0.05),
-                  ("max_turn_back", 0.0, 1.0),
+                  ("max_turn_back", 0.0, 1.0), ("max_drift", 0.0, 1e6),
                   ("keep", 1, 64), ("residual", 0.0, 1e-3))
         for name, lo, hi in checks:
             v = getattr(self, name)
@@ -246,9 +254,19 @@ def _chain(params, pe, Ce, pr, Cr, spec: AirSpec, deltas=None, Cf=None, late: fl
         out.append({"reached": b.reached, "impact": np.where(np.isnan(b.max_impact), np.inf, b.max_impact),
                     "air": b.air[:, 0], "window": b.window, "press": _press(b.y_end, params, prog.direction),
                     "back": np.abs(b.y_end[:, X] - stop), "vmax": b.max_speed, "time": b.stroke_time,
-                    "turn_back": np.nan_to_num(b.rebound)})
+                    "turn_back": np.nan_to_num(b.rebound), "y_end": b.y_end[:, [P1, P2]].copy()})
         y = b.y_end.copy()
     return out
+
+
+def _drift(run: list) -> np.ndarray:
+    """How far the last cycle of a chain (:func:`_chain`) ends from the cycle before, per row: the
+    largest change of a chamber's pressure at the end of either stroke (its dwell included) [Pa];
+    0 for one cycle (nothing to compare)."""
+    if len(run) < 4:
+        return np.zeros(run[0]["y_end"].shape[0])
+    return np.maximum(np.abs(run[-1]["y_end"] - run[-3]["y_end"]).max(axis=1),
+                      np.abs(run[-2]["y_end"] - run[-4]["y_end"]).max(axis=1))
 
 
 @dataclass
@@ -266,6 +284,7 @@ class Candidate:
     binds: list = field(default_factory=list)
     first: np.ndarray | None = None          #: the first extend's (from rest) row; None: ``extend``
     turn_back: float = 0.0                   #: the largest turn back of a stroke before its arrival [m]
+    drift: float = 0.0                       #: how far the last cycle ends from the one before [Pa]
 
     @property
     def feasible(self) -> bool:
@@ -300,6 +319,7 @@ def evaluate(params, pe: Program, Ce, pr: Program, Cr, spec: AirSpec, max_cycle_
         press = min(min(s["press"][j] for s in run) for run in runs)
         back = max(max(s["back"][j] for s in run) for run in runs)
         turn = max(max(s["turn_back"][j] for s in run) for run in runs)
+        drift = max(float(_drift(run)[j]) for run in runs)
         binds = []
         if not arrived:
             binds.append("arrival")
@@ -311,8 +331,11 @@ def evaluate(params, pe: Program, Ce, pr: Program, Cr, spec: AirSpec, max_cycle_
             binds.append("hold")
         if not ct <= max_cycle_time:
             binds.append("cycle time")
+        if not drift <= spec.max_drift:
+            binds.append("periodic")
         out.append(Candidate(Ce[j].copy(), Cr[j].copy(), float(air), float(ct), float(imp), float(press - need),
-                             float(back), arrived, binds, None if Cf is None else Cf[j].copy(), float(turn)))
+                             float(back), arrived, binds, None if Cf is None else Cf[j].copy(), float(turn),
+                             drift))
     return out
 
 
@@ -475,6 +498,10 @@ def drive_figures(cycle, params: CylinderParams, spec: AirSpec) -> dict:
             "travel_back_mm": round(max(s.travel_back for s in ss) * 1e3, 4) if ss else None,
             # the largest turn back of a stroke before its arrival
             "turn_back_mm": round(max(s.rebound for s in ss) * 1e3, 4) if ss else None,
+            # how far the last cycle's chambers end from the cycle before's [bar] (None: one cycle)
+            "cycle_drift_bar": (round(max(abs(float(a.final_state[k] - b.final_state[k])) for a, b in
+                                          ((ss[-1], ss[-3]), (ss[-2], ss[-4])) for k in (P1, P2)) / 1e5, 4)
+                                if n >= 4 and n == 2 * spec.cycles else None),
             "impacts": int(sum(s.impacts for s in ss))}
 
 
@@ -485,6 +512,54 @@ def run_drive(drive: Drive, spec: AirSpec):
                                settle=spec.dwell, solver=spec.solver, controller=spec.controller(),
                                first=None if drive.first is None else list(np.ravel(drive.first)))
     return c, drive_figures(c, drive.params, spec)
+
+
+def window_check(drive: Drive, spec: AirSpec, points: int = 17, budget: int = 10, cycles: int | None = None) -> dict:
+    """A drive with a speed rule run as a lockstep bench runs it (``cycles`` cycles from rest,
+    default ``spec.cycles``) with the controller's decisions late by fractions ``f`` of a scan
+    beyond its latency, over the whole window ``0 <= f <= 1``: a grid of ``points``, then a
+    bounded search (``scipy.optimize.minimize_scalar``, ``budget`` runs) for the largest impact
+    between the grid's worst point and its neighbours.  The optimiser holds its drives at
+    :data:`LATENESS`'s four fractions only; this looks between them.  Returns the worst figures
+    over every run (the largest impact and where, the largest turn back, the least holding
+    margin, the longest cycle, the most air, the largest drift of the last cycle), whether every
+    stroke arrived, and the runs made."""
+    from scipy.optimize import minimize_scalar
+    if not (isinstance(points, int) and points >= 2 and isinstance(budget, int) and budget >= 0):
+        raise ParameterError(f"points must be an integer >= 2 and budget >= 0, got {points!r}, {budget!r}")
+    n = spec.cycles if cycles is None else cycles
+    runs = {}
+
+    def run(f: float) -> dict:
+        f = min(max(float(f), 0.0), 1.0)
+        if f not in runs:
+            ctl = SampledController(spec.scan_period, spec.latency + f * spec.scan_period, 1e-5,
+                                    compensate=spec.compensate)
+            c = simulate_program_cycle(drive.params, drive.extend, drive.retract, cycles=n, dwell=spec.dwell,
+                                       settle=spec.dwell, solver=spec.solver, controller=ctl,
+                                       first=None if drive.first is None else list(np.ravel(drive.first)))
+            runs[f] = drive_figures(c, drive.params, replace(spec, cycles=n))
+        return runs[f]
+
+    def impact(f: float) -> float:
+        r = run(f)
+        return r["largest_impact_m_s"] if r["all_arrived"] and r["largest_impact_m_s"] is not None else np.inf
+
+    grid = np.linspace(0.0, 1.0, points)
+    worst = int(np.argmax([impact(f) for f in grid]))
+    if budget and np.isfinite(impact(grid[worst])):
+        lo, hi = grid[max(worst - 1, 0)], grid[min(worst + 1, points - 1)]
+        minimize_scalar(lambda f: -impact(f), bounds=(lo, hi), method="bounded",
+                        options={"maxiter": budget, "xatol": 1e-3})
+    figs = list(runs.values())
+    at = max(runs, key=impact)
+    return {"runs": len(runs), "cycles": n, "all_arrived": all(r["all_arrived"] for r in figs),
+            "largest_impact_m_s": impact(at), "worst_lateness_scans": float(at),
+            "turn_back_mm": max(r["turn_back_mm"] or 0.0 for r in figs),
+            "hold_margin_n": min((r["hold_margin_n"] if r["hold_margin_n"] is not None else -np.inf) for r in figs),
+            "cycle_time_s": max(r["cycle_time_s"] for r in figs),
+            "air_supply_nl_per_cycle": max(r["air_supply_nl_per_cycle"] for r in figs),
+            "cycle_drift_bar": None if n < 2 else max(r["cycle_drift_bar"] for r in figs)}
 
 
 @dataclass
@@ -634,11 +709,17 @@ def _template_drives(pp, variant, spec: AirSpec, bound: float):
 
 # -- programs with a speed rule: a search over the whole cycle ---------------------------------------
 #: the braking curves a speed-rule template is searched with: (speed at the stop as a fraction of
-#: max_impact, deceleration [m/s^2]); each its own variant
-CURVES = ((0.3, 0.7), (0.6, 0.7), (0.3, 1.5))
+#: max_impact, deceleration [m/s^2], lead [s]); each its own variant.  Without a lead no drive of
+#: the paper's cylinder kept its impacts within 0.05 m/s (measured 2026-12-24, docs/air.md): the
+#: rule braked on chamber 2's pressure as it lagged the command by some 10 ms
+CURVES = ((0.3, 0.7, 0.02), (0.6, 0.7, 0.02))
 #: rows (whole drives) a round of the search runs, and its rounds
 CURVE_ROWS = 64
 CURVE_ROUNDS = 4
+#: the descent after the rounds: each coordinate moved either way by a step [m] from the first
+#: to the last (halved when no move helps), at most this many batches of moves
+CURVE_STEPS = (8e-3, 0.25e-3)
+CURVE_DESCENT = 24
 
 
 def _miss(c: Candidate, spec: AirSpec, bound: float, need: float) -> float:
@@ -647,7 +728,8 @@ def _miss(c: Candidate, spec: AirSpec, bound: float, need: float) -> float:
     stroke that does not arrive."""
     return (0.0 if c.arrived else 10.0) + max(0.0, c.max_impact - spec.max_impact) / spec.max_impact \
         + max(0.0, c.cycle_time - bound) / bound + max(0.0, -c.hold_margin) / max(need, 1.0) \
-        + max(0.0, c.off_stop - spec.held_travel) / 1e-3 + max(0.0, c.turn_back - spec.max_turn_back) / 1e-3
+        + max(0.0, c.off_stop - spec.held_travel) / 1e-3 + max(0.0, c.turn_back - spec.max_turn_back) / 1e-3 \
+        + max(0.0, c.drift - spec.max_drift) / max(spec.max_drift, 1e3)
 
 
 def _curve_drives(pp, variant, spec: AirSpec, bound: float):
@@ -657,8 +739,9 @@ def _curve_drives(pp, variant, spec: AirSpec, bound: float):
     feasible drive of least air, or where there is none yet the one that misses least), each run
     over the cycle on time and late by :data:`LATENESS` (:func:`evaluate`: the sampled controller,
     as the rule is decided at the scans).  The speed rule makes the arrival a matter of the curve,
-    not of a knife edge in the coordinates: no per-direction bisection.  Returns (candidates, why
-    none or None, None)."""
+    not of a knife edge in the coordinates: no per-direction bisection.  From the best feasible
+    drive of the rounds, :func:`_curve_descend` moves the coordinates while that takes less air.
+    Returns (candidates, why none or None, None)."""
     from scipy.stats import qmc
     name, he, hr, curve = variant
     cv = (curve[0] * spec.max_impact,) + tuple(curve[1:])
@@ -683,7 +766,46 @@ def _curve_drives(pp, variant, spec: AirSpec, bound: float):
         centre = np.concatenate([(best.extend - a) / (b - a), (b - best.retract) / (b - a)])
         width = (hi - lo) / 4.0
         lo, hi = np.clip(centre - width / 2, 0.0, 1.0), np.clip(centre + width / 2, 0.0, 1.0)
+    if best is not None and best.feasible:
+        out += _curve_descend(pp, pe, pr, best, spec, bound)
     return [((pe, pr), c) for c in out], None, None
+
+
+def _curve_descend(pp, pe: Program, pr: Program, best: Candidate, spec: AirSpec, bound: float) -> list:
+    """A pattern search from a feasible drive: every coordinate of either direction moved by a
+    step either way (the rows that keep each direction's coordinates in the order of travel
+    within the stroke), run as :func:`evaluate` runs them; the feasible move of least air is
+    taken while it takes less air than the drive, else the step is halved, from
+    ``CURVE_STEPS[0]`` down to ``CURVE_STEPS[1]``, at most :data:`CURVE_DESCENT` batches.  Returns
+    every drive it ran (the feasible ones among them no worse than ``best``'s air, the last
+    one taken the least)."""
+    a, b = pp.x_start, pp.x_end
+    k = pe.ncoords
+    cur, step, out = best, CURVE_STEPS[0], []
+    for _ in range(CURVE_DESCENT):
+        if step < CURVE_STEPS[1] * (1 - 1e-9):
+            break
+        x = np.concatenate([cur.extend, cur.retract])
+        rows = []
+        for i in range(2 * k):
+            for sgn in (-1.0, 1.0):
+                z = x.copy()
+                z[i] += sgn * step
+                e, r = z[:k], z[k:]
+                if a < e.min() and e.max() < b and a < r.min() and r.max() < b and \
+                        np.all(np.diff(e) >= 0) and np.all(np.diff(r) <= 0):
+                    rows.append(z)
+        if not rows:
+            break
+        Z = np.array(rows)
+        cands = evaluate(pp, pe, Z[:, :k], pr, Z[:, k:], spec, bound)
+        out += cands
+        ok = [c for c in cands if c.feasible and c.air_kg < cur.air_kg]
+        if ok:
+            cur = min(ok, key=lambda c: c.air_kg)
+        else:
+            step /= 2.0
+    return out
 
 
 def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=None, crossover: float | None = 0.0,
@@ -774,6 +896,8 @@ def sampled_binds(fig: dict, spec: AirSpec, bound: float) -> list:
         out.append("hold")
     if fig["cycle_time_s"] > bound:
         out.append("cycle time")
+    if fig["cycle_drift_bar"] is not None and fig["cycle_drift_bar"] * 1e5 > spec.max_drift * (1 + 1e-9):
+        out.append("periodic")
     return out
 
 
