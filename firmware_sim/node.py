@@ -796,7 +796,7 @@ def _plans_from_args(args) -> dict | None:
                                  f"(or --coords)")
         ext, ret = parse_coords_mm(args.extend, "--extend"), parse_coords_mm(args.retract, "--retract")
     stops = None
-    if spec.rules:
+    if any(r is not None for r in spec.all_rules):
         if args.stroke is None:
             raise ParameterError(f"--program {label!r} has a speed rule: its braking curve ends at the stroke's stop, "
                                  "give --stroke (and --x01) of the cylinder")

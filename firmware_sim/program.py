@@ -22,7 +22,7 @@ the stroke's stop, the phase's own state otherwise.  Without a plan the program 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import IntEnum
 
 from dbc.errors import ParameterError
@@ -106,8 +106,9 @@ MAX_PHASES = 8
 @dataclass(frozen=True)
 class ProgramSpec:
     """A switching program as it is written, for the extend stroke (the retract stroke is its
-    mirror, chambers swapped): the independent-port state of each phase, the state held after
-    the arrival, the braking phase (its start is the reported braking start)."""
+    mirror, chambers swapped, unless ``retract`` gives the retract's own): the independent-port
+    state of each phase, the state held after the arrival, the braking phase (its start is the
+    reported braking start)."""
 
     name: str
     states: tuple
@@ -115,13 +116,25 @@ class ProgramSpec:
     brake: int = 1
     #: a speed rule (dbc.valves.SpeedRule) or None per phase; (): none
     rules: tuple = ()
+    #: the retract stroke's own program (a ProgramSpec without a name, written for the retract
+    #: stroke in its order of travel: its states as the valves take them); None: the mirror
+    retract: "ProgramSpec | None" = None
 
-    def text(self) -> str:
-        """The ``--program`` text of this program (:func:`parse_program` reads it back)."""
+    def _phases(self) -> str:
         rules = self.rules or (None,) * len(self.states)
         phases = ",".join(("*" if i == self.brake else "") + phase_text(s, r)
                           for i, (s, r) in enumerate(zip(self.states, rules)))
-        return f"{self.name}={phases}/{port_name(self.hold)}" if self.name else f"{phases}/{port_name(self.hold)}"
+        return f"{phases}/{port_name(self.hold)}"
+
+    def text(self) -> str:
+        """The ``--program`` text of this program (:func:`parse_program` reads it back)."""
+        body = self._phases() + ("" if self.retract is None else "|" + self.retract._phases())
+        return f"{self.name}={body}" if self.name else body
+
+    @property
+    def all_rules(self) -> tuple:
+        """The speed rules of both directions' phases (None where a phase has none)."""
+        return tuple(self.rules) + (() if self.retract is None else tuple(self.retract.rules))
 
 
 def parse_program(text: str, option: str = "--program") -> ProgramSpec:
@@ -129,32 +142,48 @@ def parse_program(text: str, option: str = "--program") -> ProgramSpec:
     an independent-port state (SE, CE, CC, CCX, ... or a code 0..31), the braking phase marked
     ``*`` (default the second), then ``/`` and the state held after the arrival, e.g.
     ``cutoff=SE,CE,*CC/CE``; a phase may carry a speed rule, ``CE>CS@0.03:1.5``
-    (:func:`dbc.valves.parse_phase`).  A ParameterError naming ``option`` and what is wrong
-    otherwise."""
+    (:func:`dbc.valves.parse_phase`).  The retract stroke runs its mirror, or, after a ``|``,
+    its own phases written the same way for the retract stroke (in its order of travel, its
+    states as the valves take them: ``SE,CE,*CE>CS@0.03:1.5/CE|ES,EC,*EC>CC@0.03:1.5/EC``).  A
+    ParameterError naming ``option`` and what is wrong otherwise."""
     if not isinstance(text, str) or not text.strip():
         raise ParameterError(f"{option} must be [NAME=]P1,...,Pk/HOLD (e.g. cutoff=SE,CE,*CC/CE), got {text!r}")
     name, _, body = text.strip().rpartition("=") if "=" in text else ("", "", text.strip())
+    parts = body.split("|")
+    if len(parts) > 2:
+        raise ParameterError(f"{option} {text!r}: the extend's phases, and after one | the retract's own; "
+                             f"got {len(parts)} parts")
+    ext = _parse_phases(parts[0], text, option, "")
+    ret = None if len(parts) == 1 else _parse_phases(parts[1], text, option, "retract ")
+    if ret is not None and len(ret.states) != len(ext.states):
+        raise ParameterError(f"{option} {text!r}: the retract's own phases must be as many as the extend's "
+                             f"({len(ext.states)}: one coordinate list a direction), got {len(ret.states)}")
+    return replace(ext, name=name.strip(), retract=ret)
+
+
+def _parse_phases(body: str, text: str, option: str, which: str) -> ProgramSpec:
+    """One direction's ``P1,...,Pk/HOLD`` of a program's text (``which``: how messages name it)."""
     phases, slash, hold = body.rpartition("/")
     if not slash or not phases.strip() or not hold.strip():
-        raise ParameterError(f"{option} {text!r}: give the phases, then / and the state held after the arrival "
-                             "(e.g. cutoff=SE,CE,*CC/CE)")
+        raise ParameterError(f"{option} {text!r}: give the {which}phases, then / and the state held after the "
+                             "arrival (e.g. cutoff=SE,CE,*CC/CE)")
     items = [t.strip() for t in phases.split(",")]
     if not 1 <= len(items) <= MAX_PHASES:
-        raise ParameterError(f"{option} {text!r}: a program has 1..{MAX_PHASES} phases, got {len(items)}")
+        raise ParameterError(f"{option} {text!r}: a program has 1..{MAX_PHASES} {which}phases, got {len(items)}")
     marked = [i for i, t in enumerate(items) if t.startswith("*")]
     if len(marked) > 1:
-        raise ParameterError(f"{option} {text!r}: one braking phase (*), got {len(marked)}")
+        raise ParameterError(f"{option} {text!r}: one {which}braking phase (*), got {len(marked)}")
     brake = marked[0] if marked else (1 if len(items) > 1 else 0)
 
     def phase(t, what):
         t = t.lstrip("*").strip()
-        return parse_phase(t, f"{option} {what}")
+        return parse_phase(t, f"{option} {which}{what}")
     phases = [phase(t, f"phase {i + 1}") for i, t in enumerate(items)]
     hold_state, hold_rule = phase(hold, "hold")
     if hold_rule is not None:
-        raise ParameterError(f"{option} {text!r}: the hold after the arrival has no speed rule")
+        raise ParameterError(f"{option} {text!r}: the {which}hold after the arrival has no speed rule")
     rules = tuple(r for _, r in phases)
-    return ProgramSpec(name.strip(), tuple(c for c, _ in phases), hold_state, brake,
+    return ProgramSpec("", tuple(c for c, _ in phases), hold_state, brake,
                        rules if any(r is not None for r in rules) else ())
 
 
@@ -250,7 +279,8 @@ class PhasePlan:
 
 def program_plans(spec: ProgramSpec, extend: tuple, retract: tuple, first: tuple | None = None,
                   stops: tuple | None = None) -> dict:
-    """{Direction: PhasePlan} of a program written for the extend stroke and its mirror, with each
+    """{Direction: PhasePlan} of a program written for the extend stroke and its mirror (or the
+    retract's own, ``spec.retract``), with each
     direction's coordinates [m] (``first``: the extend stroke's a command begins, from rest;
     None: ``extend``'s), checked (ParameterError naming the option).  ``stops``: the positions
     of the retracted and the extended stop [m], where the speed rules' curves end (needed with
@@ -261,9 +291,14 @@ def program_plans(spec: ProgramSpec, extend: tuple, retract: tuple, first: tuple
                              f"second, got {stops!r}")
     ext = PhasePlan(Direction.EXTEND, tuple(spec.states), tuple(extend), spec.hold, spec.brake, spec.name,
                     None if first is None else tuple(first), tuple(spec.rules), hi)
-    ret = PhasePlan(Direction.RETRACT, tuple(port_mirror(s) for s in spec.states), tuple(retract),
-                    port_mirror(spec.hold), spec.brake, spec.name, None,
-                    tuple(None if r is None else r.mirror() for r in spec.rules), lo)
+    if spec.retract is None:     # the mirror: chambers swapped
+        ret = PhasePlan(Direction.RETRACT, tuple(port_mirror(s) for s in spec.states), tuple(retract),
+                        port_mirror(spec.hold), spec.brake, spec.name, None,
+                        tuple(None if r is None else r.mirror() for r in spec.rules), lo)
+    else:
+        r = spec.retract
+        ret = PhasePlan(Direction.RETRACT, tuple(r.states), tuple(retract), r.hold, r.brake, spec.name, None,
+                        tuple(r.rules), lo)
     return {Direction.EXTEND: ext.validate(), Direction.RETRACT: ret.validate()}
 
 

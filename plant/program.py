@@ -37,8 +37,8 @@ from dbc.valves import PORT_BITS, PORTS, SpeedRule, parse_phase, phase_text, por
 from .layout import _L, _X01
 from .params import CylinderParams
 
-__all__ = ["Program", "four_two", "ports_program", "template", "TEMPLATES", "simulate_program",
-           "simulate_program_cycle", "mirror_state"]
+__all__ = ["Program", "four_two", "ports_program", "template", "TEMPLATES", "RETRACT_TEMPLATES",
+           "simulate_program", "simulate_program_cycle", "mirror_state"]
 
 _DIRECTIONS = ("extend", "retract")
 
@@ -279,13 +279,25 @@ TEMPLATES = {
                      "cut chamber 1 off the supply at xc; from xr on, at every scan, supply chamber 2 while the "
                      "piston is faster than a braking curve (0.03 m/s at the stop, 1.5 m/s^2), else let it coast "
                      "on chamber 1's air; hold on chamber 1's trapped air (a sampled controller only)"),
+    "cutoff-curve-trap": (("SE", "CE", "CE>CS@0.03:1.5"), "CE", 2,
+                          "cutoff-curve extending (brake on supply air in chamber 2); retracting, where the load "
+                          "drives the piston, brake on the air chamber 1 traps instead: from xr on close it while "
+                          "the piston is faster than the curve, else let it vent (RETRACT_TEMPLATES)"),
     "crossover": (("CCX", "SE", "CE"), "CE", 2,
                   "let chamber 2's air over into chamber 1 up to xa (the cross-over valve), then expand"),
 }
 
+#: templates whose retract stroke is not the extend's mirror: the retract's own (phases, hold,
+#: braking phase), written as for the extend stroke and mirrored like the others (so ``CE>CC``
+#: here is the retract's ``EC>CC``: chamber 1 closed above the curve, vented below it)
+RETRACT_TEMPLATES = {
+    "cutoff-curve-trap": (("SE", "CE", "CE>CC@0.03:1.5"), "CE", 2),
+}
+
 
 def template(name: str, direction: str = "extend", hold=None, curve=None) -> Program:
-    """A program of :data:`TEMPLATES` for a direction; ``hold`` (a state, as the template writes
+    """A program of :data:`TEMPLATES` for a direction (the retract stroke's the mirror, or its own
+    of :data:`RETRACT_TEMPLATES`); ``hold`` (a state, as the template writes
     it for the extend stroke; the retract stroke mirrors it too) in place of its own; ``curve``
     (speed at the stop [m/s], deceleration [m/s^2][, lead [s]]) in place of its speed rules'
     braking curve."""
@@ -295,6 +307,8 @@ def template(name: str, direction: str = "extend", hold=None, curve=None) -> Pro
         states, own, brake, _ = TEMPLATES[name]
     except (KeyError, TypeError):
         raise ParameterError(f"unknown program template {name!r} (known: {', '.join(TEMPLATES)})") from None
+    if direction == "retract" and name in RETRACT_TEMPLATES:
+        states, own, brake = RETRACT_TEMPLATES[name]
     p = ports_program("extend", states, own if hold is None else hold, brake=brake,
                       name=name if hold is None or port_state(hold) == port_state(own) else
                       f"{name}/hold {port_name(port_state(hold))}")

@@ -174,9 +174,9 @@ def test_the_controller_refuses_a_speed_rule_without_the_stroke():
 
 
 # -- what it does to a stroke ------------------------------------------------------------------------
-def _curve_cycle(cycles, controller, prog="cutoff-curve", dwell=0.3):
-    return simulate_program_cycle(CylinderParams(valve=4), (plant_program(prog, 4), list(EXT)),
-                                  (plant_program(prog, 4, "retract"), list(RET)), cycles=cycles, dwell=dwell,
+def _curve_cycle(cycles, controller, prog="cutoff-curve", dwell=0.3, coords=(EXT, RET)):
+    return simulate_program_cycle(CylinderParams(valve=4), (plant_program(prog, 4), list(coords[0])),
+                                  (plant_program(prog, 4, "retract"), list(coords[1])), cycles=cycles, dwell=dwell,
                                   settle=0.5, controller=controller)
 
 
@@ -205,18 +205,23 @@ ODD = dict(params={"valve": "2/2", "L": 412.3456, "x01": 10.1234},      # (--par
 
 #: the curve with a lead, at the scans and compensated (the acceleration estimate: the controller's
 LEAD = "lead=SE,CE,*CE>CS@0.03:1.5:0.012/CE"
+#: the drive the optimiser found on the paper's cylinder at 0.05 m/s (2026-12-24, docs/air.md; its
+#: coordinates to the micrometre): its retract its own, braking on chamber 1's trapped air
+TRAP_DRIVE = dict(program="cutoff-curve-trap=SE,CE,*CE>CS@0.015:0.7:0.02/CE|ES,EC,*EC>CC@0.015:0.7:0.02/EC",
+                  extend=(0.336558, 0.366851), retract=(0.136434, 0.103987))
 
 
-@pytest.mark.parametrize("case", ["at-the-scans", "compensated", "odd-stroke", "lead", "lead-compensated"])
+@pytest.mark.parametrize("case", ["at-the-scans", "compensated", "odd-stroke", "lead", "lead-compensated", "trap"])
 def test_a_lockstep_bench_of_the_curve_cycle_equals_its_sampled_simulation(bus_cfg, case):
     """Two cycles of cutoff-curve (1 ms scan, 0.2 ms latency, 300 ms dwell): every stroke's
     impacts to the wire's 0.1 mm/s and its supply air from the PlantAir frames to the frame's
     1e-7 kg, as the sampled simulation decides them scan by scan; compensated; and on a stroke of
     no whole millimetres with a curve of ten digits."""
     compensate = case.endswith("compensated")
-    prog = LEAD if case.startswith("lead") else "cutoff-curve"
+    prog = LEAD if case.startswith("lead") else TRAP_DRIVE["program"] if case == "trap" else "cutoff-curve"
     how = ODD if case == "odd-stroke" else dict(params={"valve": "2/2"}, program=prog)
-    res = run_bench(Scenario(bus=bus_cfg, **how, extend=EXT, retract=RET, cycles=2, dwell=0.3,
+    ext, ret = (TRAP_DRIVE["extend"], TRAP_DRIVE["retract"]) if case == "trap" else (EXT, RET)
+    res = run_bench(Scenario(bus=bus_cfg, **how, extend=ext, retract=ret, cycles=2, dwell=0.3,
                              lockstep_latency=0.2e-3, max_impact=10.0, compensate=compensate, timeout=120.0))
     rep = res.report
     assert rep["outcome"] == "completed", rep["explanation"]
@@ -227,7 +232,7 @@ def test_a_lockstep_bench_of_the_curve_cycle_equals_its_sampled_simulation(bus_c
                                      (plant_program(ODD["program"], 4, "retract"), list(RET)), cycles=2, dwell=0.3,
                                      settle=0.5, controller=ctl)
     else:
-        sim = _curve_cycle(2, ctl, prog=prog)
+        sim = _curve_cycle(2, ctl, prog=prog, coords=(ext, ret))
     assert len(rep["strokes"]) == len(sim.strokes) == 4
     for s, r in zip(rep["strokes"], sim.strokes):
         assert s["reached"] and r.reached
@@ -278,10 +283,14 @@ def test_the_air_optimiser_searches_a_speed_rule_template_over_the_whole_cycle(m
     assert ext == pytest.approx(list(ce), abs=1e-6)
     assert cmd[cmd.index("--latency") + 1] == "0.2" and cmd[cmd.index("--cycles") + 1] == "1"
     assert cmd[cmd.index("--max-impact") + 1] == "0.1"
-    # a drive whose holds are not each other's mirror is no one program and its mirror: no command
+    # a drive whose retract is not the extend's mirror (its holds are not): the retract's own phases
     from tools.air import Drive
-    odd = Drive("x", p, (pe, ce), (template("cutoff-curve", "retract", "EE", curve=(0.06, 0.7)), cr))
-    assert odd.bench_command(spec) is None
+    odd_r = template("cutoff-curve", "retract", "EE", curve=(0.06, 0.7))
+    odd = Drive("x", p, (pe, ce), (odd_r, cr))
+    cmd = shlex.split(odd.bench_command(spec))
+    text = cmd[cmd.index("--program") + 1]
+    assert "|" in text and plant_program(text, 4) == pe
+    assert plant_program(text, 4, "retract") == replace(odd_r, name=pe.name)
     assert r.figures["turn_back_mm"] <= 1.0
 
 
@@ -357,3 +366,83 @@ def test_the_window_check_searches_between_the_latenesses_the_optimiser_holds():
     for bad in (dict(points=1), dict(budget=-1), dict(points=2.5)):
         with pytest.raises(ParameterError, match="points must be"):
             window_check(d, spec, **bad)
+
+
+def test_a_speed_rule_template_is_a_default_tried_with_the_trapped_air_holds():
+    """The speed-rule templates are the defaults of a cylinder without cushions (none with them:
+    they brake on trapped air); their variants are the trapped-air holds with each curve of
+    CURVES (each with a lead) unless holds are named, the other templates the four pairs."""
+    from tools.air import CURVES, HOLD_PAIRS, _variants, default_templates
+    assert default_templates(CylinderParams(valve=4)) == ["cutoff-curve-trap", "cutoff-curve"]
+    assert not {"cutoff-curve", "cutoff-curve-trap"} & set(default_templates(CylinderParams(valve=4, lc1=0.03, lc2=0.03)))
+    v = _variants(["cutoff-curve", "cutoff"], None)
+    assert [x for x in v if x[0] == "cutoff-curve"] == [("cutoff-curve", "CE", "CE", c) for c in CURVES]
+    assert [x[1:] for x in v if x[0] == "cutoff"] == list(HOLD_PAIRS)
+    assert len(_variants(["cutoff-curve"], ["CE", "SE"])) == 4 * len(CURVES)
+    assert all(len(c) == 3 and c[2] > 0 for c in CURVES)
+
+
+# -- a retract of its own -----------------------------------------------------------------------------
+TRAP = "t=SE,CE,*CE>CS@0.03:1.5/CE|ES,EC,*EC>CC@0.02:0.7:0.01/EC"
+
+
+def test_a_program_with_a_retract_of_its_own_is_written_read_and_run_as_given():
+    """After a |, the retract's own phases in its order of travel and its own states: the
+    controller's retract plan takes them as they are (no mirror), the simulator's retract
+    program is the same, the text reads back exactly, and a retract that is the mirror is
+    written without one.  Refused by name: three parts, a different number of phases, a rule in
+    the retract's hold; a rule in the retract only still needs --stroke."""
+    spec = parse_program(TRAP)
+    assert spec.retract is not None and spec.retract.states == (port_state("ES"), port_state("EC"), port_state("EC"))
+    assert spec.retract.rules[2] == SpeedRule("CC", 0.02, 0.7, 0.01) and spec.retract.hold == port_state("EC")
+    assert parse_program(spec.text()) == spec and spec.text() == TRAP
+    p = CylinderParams(valve=4)
+    plans = program_plans(spec, EXT, RET, stops=(p.x_start, p.x_end))
+    r = plans[Direction.RETRACT]
+    assert r.states == spec.retract.states and r.rules == spec.retract.rules and r.hold == port_state("EC")
+    assert plans[Direction.EXTEND].states == spec.states
+    pr = plant_program(TRAP, 4, "retract")
+    assert pr.direction == "retract" and pr.describe() == "ES -> EC -> EC>CC@0.02:0.7:0.01, hold EC"
+    assert plant_program(TRAP, 4) == ports_program("extend", ["SE", "CE", "CE>CS@0.03:1.5"], "CE", brake=2, name="t")
+    # the template: the simulator's and the controller's agree, the text carries the retract
+    assert program_text("cutoff-curve-trap", 4) == "cutoff-curve-trap=SE,CE,*CE>CS@0.03:1.5/CE|ES,EC,*EC>CC@0.03:1.5/EC"
+    assert plant_program(program_text("cutoff-curve-trap", 4), 4, "retract") == template("cutoff-curve-trap", "retract")
+    # a retract written out that is the mirror: no | part when written back from the programs
+    from tools.programs import programs_text
+    mirror = "m=SE,CE,*CE>CS@0.03:1.5/CE|ES,EC,*EC>SC@0.03:1.5/EC"
+    assert programs_text(plant_program(mirror, 4), plant_program(mirror, 4, "retract")) == \
+        "m=SE,CE,*CE>CS@0.03:1.5/CE"
+    for bad, why in (("SE,CE/CE|ES,EC/EC|ES/EC", "after one \\|"), ("SE,CE,*CC/CE|ES,EC/EC", "as many as the extend's"),
+                     ("SE,CE/CE|ES,EC/EC>SC@0.03:1", "retract hold after the arrival has no speed rule"),
+                     ("SE,CE/CE|ES,EX/EC", "retract phase 2")):
+        with pytest.raises(ParameterError, match=why):
+            parse_program(bad)
+    from dbc.nodecli import Parser
+    from firmware_sim.node import add_arguments, settings_from_args
+    ap = Parser(prog="firmware_sim")
+    add_arguments(ap)
+    base = ["--valve", "2/2", "--program", "r=SE,CE,CE/CE|ES,EC,EC>CC@0.03:1/EC", "--extend", "300,300",
+            "--retract", "200,100"]
+    with pytest.raises(ParameterError, match="speed rule.*give --stroke"):
+        settings_from_args(ap.parse_args(base))
+    settings_from_args(ap.parse_args(base + ["--stroke", "400"]))
+
+
+def test_the_retract_brakes_on_the_air_chamber_1_traps():
+    """cutoff-curve-trap's retract closes chamber 1 above the curve (no supply air) and vents it
+    below: over two cycles at 1 ms + 0.2 ms every stroke arrives within 0.05 m/s from the
+    coordinates of a drive the optimiser found, and its retracts take less supply air than the
+    same drive's retracts braked on supply air (cutoff-curve)."""
+    p = CylinderParams(valve=4)
+    cv = (0.015, 0.7, 0.02)
+    ext, ret = list(TRAP_DRIVE["extend"]), list(TRAP_DRIVE["retract"])
+    assert plant_program(TRAP_DRIVE["program"], 4, "retract") == template("cutoff-curve-trap", "retract", curve=cv)
+    runs = {}
+    for name in ("cutoff-curve-trap", "cutoff-curve"):
+        runs[name] = simulate_program_cycle(p, (template(name, curve=cv), ext), (template(name, "retract", curve=cv), ret),
+                                            cycles=2, dwell=0.3, settle=0.3, controller=LOCKSTEP)
+    trap = runs["cutoff-curve-trap"]
+    assert all(s.reached for s in trap.strokes) and len(trap.strokes) == 4
+    assert max(s.max_impact for s in trap.strokes) <= 0.05, [s.max_impact for s in trap.strokes]
+    air = {k: sum(s.air_supply for s in c.strokes if s.direction == "retract") for k, c in runs.items()}
+    assert air["cutoff-curve-trap"] < air["cutoff-curve"], air

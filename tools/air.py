@@ -166,18 +166,13 @@ class Drive:
     def first_coordinates(self) -> np.ndarray:
         return np.ravel(self.extend[1] if self.first is None else self.first)
 
-    def bench_command(self, spec: "AirSpec") -> str | None:
+    def bench_command(self, spec: "AirSpec") -> str:
         """The ``pneumohil bench`` command that runs this drive as the optimiser's sampled run
         does (lockstep, the scan and the latency, the cycles and the dwell, the impact limit; the
-        program written out, its speed rules' curves with it), or None where the bench cannot
-        run it: the bench runs one program and its mirror, and this drive's retract is not the
-        extend's mirror (its holds are not each other's mirror)."""
-        from firmware_sim.program import ProgramSpec
-        pe, pr = self.extend[0], self.retract[0]
-        if pe.mirror() != replace(pr, name=pe.name):
-            return None
-        text = ProgramSpec(pe.name.split("/")[0], tuple(int(v) for v in pe.states), int(pe.hold), pe.brake,
-                           pe.rules).text()
+        program written out, its speed rules' curves with it, and the retract's own phases where
+        it is not the extend's mirror)."""
+        from tools.programs import programs_text
+        text = programs_text(self.extend[0], self.retract[0])
         mm = (lambda c: ",".join(f"{float(v) * 1e3:.12g}" for v in np.ravel(c)))   # noqa: E731
         cmd = (f'pneumohil bench --param valve=2/2 --program "{text}" --extend {mm(self.extend[1])} '
                f"--retract {mm(self.retract[1])}")
@@ -360,6 +355,7 @@ SEARCH = {
     "crossover": ((0.0, 0.3, 12), (0.1, 1.0, 48)),
     # the speed rule brakes on its curve wherever it begins: no knife edge to look for
     "cutoff-curve": ((0.3, 0.95, 14), (0.3, 0.98, 14)),
+    "cutoff-curve-trap": ((0.3, 0.95, 14), (0.3, 0.98, 14)),
 }
 
 
@@ -634,6 +630,10 @@ HOLDS = ("CE", "SE", "EE")
 #: stroke's end (against the load), on trapped air or vented at the retract stroke's end (where
 #: the load helps)
 HOLD_PAIRS = (("CE", "CE"), ("CE", "EE"), ("SE", "CE"), ("SE", "EE"))
+#: the holds a speed-rule template is tried with by default: trapped air at both ends (each of
+#: its variants, a pair of holds and a curve, takes minutes over the periodic cycle; a supply
+#: hold refills chamber 1 at every arrival, a vented one gives up the air the next stroke starts on)
+RULE_HOLD_PAIRS = (("CE", "CE"),)
 
 
 def _cycle_states(pp, pe: Program, f, e, pr: Program, r, spec: AirSpec) -> tuple[list, list]:
@@ -903,19 +903,26 @@ def sampled_binds(fig: dict, spec: AirSpec, bound: float) -> list:
 
 def default_templates(params: CylinderParams) -> list:
     """The templates tried when none are named: on a cylinder with cushions the ones that let them
-    brake (expand: cut off and let the air expand), without the ones that brake on trapped air;
-    the cross-over where the cylinder has the valve."""
+    brake (expand: cut off and let the air expand), without the ones that brake on trapped air
+    (the speed rule's, the only ones measured to keep 0.05 m/s over the periodic cycle,
+    docs/air.md; the position-ended cutoff templates by name); the cross-over where the cylinder
+    has the valve."""
     cushioned = params.lc1 > 0 or params.lc2 > 0
-    names = ["expand", "expand-push"] if cushioned else ["cutoff", "cutoff-push", "expand"]
+    names = ["expand", "expand-push"] if cushioned else ["cutoff-curve-trap", "cutoff-curve"]
     return names + (["crossover"] if params.crossover else [])
 
 
 def _variants(names, holds):
     """(template, extend hold, retract hold) to try: each template with each pair of ``holds``
-    (the retract's written as for the extend stroke and mirrored; default :data:`HOLD_PAIRS`);
-    a template with a speed rule also with each of :data:`CURVES` (a fourth entry)."""
-    return [(t, a, b) + ((c,) if template(t).has_rules else ()) for t in names for a, b in _hold_pairs(holds)
-            for c in (CURVES if template(t).has_rules else (None,))]
+    (the retract's written as for the extend stroke and mirrored; default :data:`HOLD_PAIRS`, a
+    template with a speed rule :data:`RULE_HOLD_PAIRS`); a template with a speed rule also with
+    each of :data:`CURVES` (a fourth entry)."""
+    out = []
+    for t in names:
+        ruled = template(t).has_rules
+        pairs = list(RULE_HOLD_PAIRS) if ruled and holds is None else _hold_pairs(holds)
+        out += [(t, a, b) + ((c,) if ruled else ()) for a, b in pairs for c in (CURVES if ruled else (None,))]
+    return out
 
 
 def _hold_pairs(holds) -> list:

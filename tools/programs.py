@@ -11,7 +11,7 @@ from __future__ import annotations
 from dbc.errors import ParameterError
 from dbc.valves import PORTS
 
-__all__ = ["plant_program", "program_text", "is_four_two"]
+__all__ = ["plant_program", "program_text", "programs_text", "is_four_two"]
 
 
 def is_four_two(value: str | None, valve: int) -> bool:
@@ -38,7 +38,12 @@ def plant_program(value: str, valve: int, direction: str = "extend"):
     from firmware_sim.program import parse_program
     spec = parse_program(v, "program")
     p = ports_program("extend", spec.states, spec.hold, brake=spec.brake, name=spec.name, rules=spec.rules)
-    return p if direction == "extend" else p.mirror()
+    if direction == "extend":
+        return p
+    if spec.retract is None:
+        return p.mirror()
+    r = spec.retract
+    return ports_program("retract", r.states, r.hold, brake=r.brake, name=spec.name, rules=r.rules)
 
 
 def program_text(value: str, valve: int) -> str:
@@ -46,9 +51,25 @@ def program_text(value: str, valve: int) -> str:
     a directional valve stays the name of the paper's map)."""
     if is_four_two(value, valve):
         return "4/2"
-    from firmware_sim.program import ProgramSpec
     p = plant_program(value, valve, "extend")
     if not p.ports:
         raise ParameterError(f"program {value!r} is made of spool positions: the controller runs the 4/2 map "
                              "or independent-port programs")
-    return ProgramSpec(p.name, tuple(int(s) for s in p.states), int(p.hold), p.brake, p.rules).text()
+    return programs_text(p, plant_program(value, valve, "retract"))
+
+
+def programs_text(extend, retract) -> str:
+    """The controller's ``--program`` text of an extend and a retract
+    :class:`plant.program.Program` on the independent ports: the extend's phases, and the
+    retract's own after a ``|`` where it is not the extend's mirror (the numbers of the speed
+    rules written back exactly).  The name is the extend's up to a ``/`` (the optimiser's
+    ``name/hold XY``)."""
+    from dataclasses import replace
+    from firmware_sim.program import ProgramSpec
+    if not (extend.ports and retract.ports) or extend.direction != "extend" or retract.direction != "retract":
+        raise ParameterError("programs_text takes an extend and a retract program on the independent ports")
+
+    def spec(p, name):
+        return ProgramSpec(name, tuple(int(s) for s in p.states), int(p.hold), p.brake, p.rules)
+    own = None if extend.mirror() == replace(retract, name=extend.name) else spec(retract, "")
+    return replace(spec(extend, extend.name.split("/")[0]), retract=own).text()

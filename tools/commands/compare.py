@@ -14,7 +14,9 @@ def add_subparser(sub) -> None:
                                    "(coordinates by the table generator's rule) against the same cylinder with "
                                    "end-position cushions and the valve switched only at the ends; supply air "
                                    "per cycle (kg, NL), cycle and stroke times, impacts.")
-    p.add_argument("--cycles", type=arg_whole(1, 50), default=3, help="cycles, the first from rest (1..50, default 3)")
+    p.add_argument("--cycles", type=arg_whole(1, 50), default=None,
+                   help="cycles, the first from rest (1..50; default 3, with --valves 8: the programs must reach "
+                        "their periodic state)")
     p.add_argument("--dwell", type=arg_number(0.0, 60_000.0, "ms"), default=300.0, metavar="MS",
                    help="dwell at each end [ms] (default 300)")
     p.add_argument("--scan-period", type=arg_number(0.1, 100.0, "ms"), default=1.0, metavar="MS",
@@ -51,6 +53,8 @@ def _do_compare(args) -> int:
     if args.max_impact is not None and not valves:
         from dbc.errors import ParameterError
         raise ParameterError("--max-impact is an option of --valves (the programs' constraint)")
+    if args.cycles is None:
+        args.cycles = 8 if valves else 3
     comp = compare(params, cycles=args.cycles, dwell=args.dwell * 1e-3, scan_period=args.scan_period * 1e-3,
                    latency=args.latency * 1e-3, cushion=cushion, record=bool(args.plot))
     if valves:

@@ -44,14 +44,16 @@ def add_subparser(sub) -> None:
                                                         "default: those the cylinder's cushions and valves suit)")
     a.add_argument("--holds", metavar="STATES", help="holding states to try, as for the extend stroke's end "
                                                      "(e.g. CE,SE,EE; default: CE/SE at the extend end, CE/EE at the "
-                                                     "retract end)")
+                                                     "retract end; a speed-rule template: CE at both)")
     a.add_argument("--max-impact", type=arg_number(0.001, 2.0, "m/s"), metavar="M/S",
                    help="every impact at most this (default 0.05)")
     a.add_argument("--max-cycle-time", type=arg_number(0.0, 600.0, "s", lo_open=True), metavar="S",
                    help="cycle time bound (default 1.15 x the cushioned drive's)")
     a.add_argument("--hold-margin", type=arg_number(0.0, 1e6, "N"), metavar="N",
                    help="holding force beyond the load at each end (default 20 %% of the load, at least 100 N)")
-    a.add_argument("--cycles", type=arg_whole(1, 20), metavar="N", help="cycles, the first from rest (default 3)")
+    a.add_argument("--cycles", type=arg_whole(1, 20), metavar="N",
+                   help="cycles, the first from rest (default 8); the last must end within 0.05 bar of the one "
+                        "before (a drive that still drifts is not periodic)")
     a.add_argument("--dwell", type=arg_number(0.0, 60_000.0, "ms"), metavar="MS", help="dwell at each end (default 300)")
     a.add_argument("--scan-period", type=arg_number(0.01, 100.0, "ms"), metavar="MS", help="controller scan (default 1)")
     a.add_argument("--latency", type=arg_number(0.0, 100.0, "ms"), metavar="MS", help="scan to valve (default 0.2)")
