@@ -147,6 +147,7 @@ def main(argv=None) -> int:
                 print(f"      retract {d['retract']['program']} at {d['retract']['coordinates_mm']} mm; "
                       f"holding margin {r.figures['hold_margin_n']:+g} N, drift of the last cycle "
                       f"{r.figures['cycle_drift_bar']} bar")
+                print(f"      on the bench: {r.best.bench_command(spec)}")
                 windowed = _checks(r, spec, limit)
             if limit == ladder[0] and name in GOALS:
                 goal = GOALS[name]

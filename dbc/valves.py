@@ -143,7 +143,7 @@ class SpeedRule(tuple):
     __slots__ = ()
 
     def __new__(cls, state, v_stop, decel, lead=0.0, *, field: str = "speed rule"):
-        if isinstance(state, str) and state.strip().isdigit():
+        if isinstance(state, str) and state.strip().isascii() and state.strip().isdigit():
             state = int(state.strip())
         code = port_state(state, f"{field} state")
         from .face import signal_range
@@ -206,7 +206,7 @@ def braking_curve(v_stop: float, decel: float, dist: float) -> float:
 def parse_phase(value, field: str = "phase"):
     """(state code, SpeedRule or None) of a phase written ``SE``, a code, or ``CE>CS@0.03:1.5``
     (:class:`SpeedRule`); ParameterError naming ``field`` and what is wrong."""
-    if isinstance(value, str) and value.strip().isdigit():
+    if isinstance(value, str) and value.strip().isascii() and value.strip().isdigit():
         value = int(value.strip())
     if not isinstance(value, str) or ">" not in value:
         return port_state(value, field), None
@@ -223,7 +223,7 @@ def parse_phase(value, field: str = "phase"):
         raise ParameterError(f"{field} {value!r}: the speed at the stop, the deceleration and the lead are numbers "
                              "(m/s, m/s^2, s)") from None
     own = own.strip()
-    code, r = port_state(int(own) if own.isdigit() else own, field), \
+    code, r = port_state(int(own) if own.isascii() and own.isdigit() else own, field), \
         SpeedRule(state.strip(), v_stop, decel, lead, field=f"{field} {value!r}")
     if r.state == code:
         raise ParameterError(f"{field} {value!r}: the speed rule's state is the phase's own ({port_name(code)}): "

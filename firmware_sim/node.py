@@ -655,9 +655,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--program", metavar="[NAME=]P1,...,Pk/HOLD",
                    help="a switching program for the independent ports (--valve 2/2) in place of the 4/2 map: "
                         "each phase's valve state for the extend stroke (SE, CE, CC, CCX, ...; the braking phase "
-                        "marked *; a phase with a speed rule CE>CS@V:A: CS while faster than the braking curve to "
-                        "V m/s at the stop with A m/s^2, needs --stroke), / the state held after the arrival, e.g. "
-                        "cutoff=SE,CE,*CC/CE; the retract stroke runs its mirror.  pneumohil firmware also takes a "
+                        "marked *; a phase with a speed rule CE>CS@V:A[:LEAD]: CS while faster than the braking "
+                        "curve to V m/s at the stop with A m/s^2, the speed taken LEAD s ahead, needs --stroke), / "
+                        "the state held after the arrival, e.g. cutoff=SE,CE,*CC/CE; the retract stroke runs its "
+                        "mirror, or after a | its own phases as the retract's valves take them (as many; e.g. "
+                        "...|ES,EC,*EC>CC@0.015:0.7:0.02/EC).  pneumohil firmware also takes a "
                         "template's name (cutoff, cutoff-curve, ...; 4/2 on a directional valve: the paper's map).  "
                         "Not with --learn or --flash")
     p.add_argument("--watchdog-time", type=arg_number(0.0, 10_000.0, "ms", lo_open=True), metavar="MS",

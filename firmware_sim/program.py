@@ -148,11 +148,15 @@ def parse_program(text: str, option: str = "--program") -> ProgramSpec:
     ParameterError naming ``option`` and what is wrong otherwise."""
     if not isinstance(text, str) or not text.strip():
         raise ParameterError(f"{option} must be [NAME=]P1,...,Pk/HOLD (e.g. cutoff=SE,CE,*CC/CE), got {text!r}")
-    name, _, body = text.strip().rpartition("=") if "=" in text else ("", "", text.strip())
-    parts = body.split("|")
-    if len(parts) > 2:
+    head, bar, tail = text.strip().partition("|")
+    name, _, body = head.rpartition("=") if "=" in head else ("", "", head)
+    if "=" in tail:
+        raise ParameterError(f"{option} {text!r}: the name goes before the extend's phases (NAME=...|...), the "
+                             "retract's own phases after the | have none")
+    parts = [body] + ([tail] if bar else [])
+    if len(parts) > 1 and "|" in tail:
         raise ParameterError(f"{option} {text!r}: the extend's phases, and after one | the retract's own; "
-                             f"got {len(parts)} parts")
+                             f"got {text.count('|') + 1} parts")
     ext = _parse_phases(parts[0], text, option, "")
     ret = None if len(parts) == 1 else _parse_phases(parts[1], text, option, "retract ")
     if ret is not None and len(ret.states) != len(ext.states):

@@ -540,8 +540,11 @@ def _program_cycle(params, extend, retract, *, cycles, dwell, settle, solver: So
     strokes, offsets, t = [], [], 0.0
     for i, (prog, c) in enumerate(plan):
         hold = dwell if i + 1 < len(plan) else settle
+        # the valve starts in the hold the stroke before left (from rest: the retract's, as the
+        # sampled cycle's); the program's mirror's hold is another where the retract is its own
+        before = (retract if i % 2 == 0 else extend)[0].hold
         r = _simulate_program(params, prog, c, solver=solver, options=StrokeOptions(hold=hold), y0=y,
-                              controller=None, valve0=None, progress=None)[0]
+                              controller=None, valve0=float(before), progress=None)[0]
         strokes.append(r)
         offsets.append(t)
         if not r.reached:

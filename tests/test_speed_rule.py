@@ -414,7 +414,10 @@ def test_a_program_with_a_retract_of_its_own_is_written_read_and_run_as_given():
         "m=SE,CE,*CE>CS@0.03:1.5/CE"
     for bad, why in (("SE,CE/CE|ES,EC/EC|ES/EC", "after one \\|"), ("SE,CE,*CC/CE|ES,EC/EC", "as many as the extend's"),
                      ("SE,CE/CE|ES,EC/EC>SC@0.03:1", "retract hold after the arrival has no speed rule"),
-                     ("SE,CE/CE|ES,EX/EC", "retract phase 2")):
+                     ("SE,CE/CE|ES,EX/EC", "retract phase 2"),
+                     # a name after the | would have made the extend's phases the name (a review found it)
+                     ("n=SE,CE/CE|r=ES,EC/EC", "the retract's own phases after the \\| have none"),
+                     ("SE,CE/CE|x=ES,EC/EC", "the retract's own phases after the \\| have none")):
         with pytest.raises(ParameterError, match=why):
             parse_program(bad)
     from dbc.nodecli import Parser
@@ -446,3 +449,40 @@ def test_the_retract_brakes_on_the_air_chamber_1_traps():
     assert max(s.max_impact for s in trap.strokes) <= 0.05, [s.max_impact for s in trap.strokes]
     air = {k: sum(s.air_supply for s in c.strokes if s.direction == "retract") for k, c in runs.items()}
     assert air["cutoff-curve-trap"] < air["cutoff-curve"], air
+
+
+def test_review_findings_on_a_retract_of_its_own():
+    """What a review found: the bench checks the retract's own program against the cylinder too
+    (a cross-over there needs the valve); the event-mode cycle starts each stroke's valve in the
+    hold the stroke before left, not the program's mirror's; program_text keeps a name with a /;
+    a code in another script's digits is refused by name; window_check takes a run whose strokes
+    do not all arrive."""
+    from plant.program import simulate_program
+    from tools.air import AirSpec, Drive, window_check
+    with pytest.raises(ParameterError, match="cross-over"):
+        Scenario(params={"valve": "2/2"}, program="x=SE,CE/CE|ES,ECX/EC", extend=(0.25,), retract=(0.15,))._validate_program()
+    with pytest.raises(ParameterError, match="cross-over"):
+        Scenario(params={"valve": "2/2"}, program="x=SE,CE/CE|ES,EC>ECX@0.03:1.5/EC", extend=(0.25,),
+                 retract=(0.15,))._validate_program()
+    # valves with dead times, holds that are not each other's mirror
+    p = CylinderParams(valve=4, tau_on=0.01, tau_off=0.01)
+    text = "x=SE/CE|ES/EE"                          # supplied to the stop, holds CE and EE
+    pe, pr = plant_program(text, 4), plant_program(text, 4, "retract")
+    c = simulate_program_cycle(p, (pe, []), (pr, []), cycles=2, dwell=0.3, settle=0.3)
+    assert len(c.strokes) == 4 and all(s.reached for s in c.strokes)
+    from plant import StrokeOptions
+    after = c.strokes[1].final_state                 # the retract's end (its dwell included)
+    own = simulate_program(p, pe, [], y0=after, valve0=float(pr.hold), options=StrokeOptions(hold=0.3))[0]
+    mirrored = simulate_program(p, pe, [], y0=after, options=StrokeOptions(hold=0.3))[0]   # from EC
+    assert c.strokes[2].stroke_time == own.stroke_time != mirrored.stroke_time
+    assert program_text("4/2", 4).startswith("4/2=") and program_text("a/b=SE,CE/CE", 4).startswith("a/b=")
+    with pytest.raises(ParameterError):
+        parse_phase("\u00b2")
+    with pytest.raises(ParameterError):
+        parse_phase("CE>\u00b2@0.03:1")
+    cv = (0.015, 0.7, 0.02)
+    pp = CylinderParams(valve=4)
+    d = Drive("s", pp, (template("cutoff-curve-trap", curve=cv), [pp.x_start + 0.002, pp.x_start + 0.003]),
+              (template("cutoff-curve-trap", "retract", curve=cv), list(TRAP_DRIVE["retract"])))
+    w = window_check(d, AirSpec(cycles=2, t_max=1.0), points=2, budget=0)
+    assert not w["all_arrived"] and w["largest_impact_m_s"] == float("inf") and w["cycle_drift_bar"] is None

@@ -209,17 +209,19 @@ def _shift(program: Program, C: np.ndarray, delta: np.ndarray, params: CylinderP
     return np.clip(C + program.dsign * delta[:, None], params.x_start, params.x_end)
 
 
-def _stroke(params, program, C, y0, hold, spec: AirSpec, late: float = 0.0):
+def _stroke(params, program, C, y0, hold, spec: AirSpec, late: float = 0.0, valve0=None):
     """Strokes of the rows C from the states y0, followed ``hold`` after the arrival: in the event
     mode (switching at the coordinates), or, for a program with a speed rule (decided at the
     scans), under the sampled controller, ``late`` (a fraction of the scan) later than its
-    latency; each stroke's valve starts in the program's mirror's hold."""
+    latency; each stroke's valve starts in ``valve0`` (the other direction's hold; None: the
+    program's mirror's hold)."""
     if program.has_rules:
         ctl = SampledController(spec.scan_period, spec.latency + late * spec.scan_period, 1e-5,
                                 compensate=spec.compensate)
         return simulate_program(params, program, C, y0=y0, solver=spec.solver, options=StrokeOptions(hold=hold),
-                                controller=ctl)
-    return simulate_program(params, program, C, y0=y0, solver=spec.solver, options=StrokeOptions(hold=hold))
+                                controller=ctl, valve0=valve0)
+    return simulate_program(params, program, C, y0=y0, solver=spec.solver, options=StrokeOptions(hold=hold),
+                            valve0=valve0)
 
 
 def _late(spec: AirSpec, program: Program, on) -> list:
@@ -244,7 +246,8 @@ def _chain(params, pe, Ce, pr, Cr, spec: AirSpec, deltas=None, Cf=None, late: fl
         prog, C = (pe, Ce if i or Cf is None else Cf) if i % 2 == 0 else (pr, Cr)
         if deltas is not None and deltas[i] is not None:
             C = _shift(prog, C, deltas[i], params)
-        b = _stroke(params, prog, C, y, spec.dwell, spec, late)
+        # the valve starts in the hold the stroke before left (from rest: the retract's hold)
+        b = _stroke(params, prog, C, y, spec.dwell, spec, late, float((pr if i % 2 == 0 else pe).hold))
         stop = params.x_end if prog.direction == "extend" else params.x_start
         out.append({"reached": b.reached, "impact": np.where(np.isnan(b.max_impact), np.inf, b.max_impact),
                     "air": b.air[:, 0], "window": b.window, "press": _press(b.y_end, params, prog.direction),
@@ -496,7 +499,7 @@ def drive_figures(cycle, params: CylinderParams, spec: AirSpec) -> dict:
             "turn_back_mm": round(max(s.rebound for s in ss) * 1e3, 4) if ss else None,
             # how far the last cycle's chambers end from the cycle before's [bar] (None: one cycle)
             "cycle_drift_bar": (round(max(abs(float(a.final_state[k] - b.final_state[k])) for a, b in
-                                          ((ss[-1], ss[-3]), (ss[-2], ss[-4])) for k in (P1, P2)) / 1e5, 4)
+                                          ((ss[-1], ss[-3]), (ss[-2], ss[-4])) for k in (P1, P2)) / 1e5, 7)
                                 if n >= 4 and n == 2 * spec.cycles else None),
             "impacts": int(sum(s.impacts for s in ss))}
 
@@ -555,7 +558,9 @@ def window_check(drive: Drive, spec: AirSpec, points: int = 17, budget: int = 10
             "hold_margin_n": min((r["hold_margin_n"] if r["hold_margin_n"] is not None else -np.inf) for r in figs),
             "cycle_time_s": max(r["cycle_time_s"] for r in figs),
             "air_supply_nl_per_cycle": max(r["air_supply_nl_per_cycle"] for r in figs),
-            "cycle_drift_bar": None if n < 2 else max(r["cycle_drift_bar"] for r in figs)}
+            # (None: one cycle, or no run whose strokes all ran: nothing to compare)
+            "cycle_drift_bar": max((r["cycle_drift_bar"] for r in figs if r["cycle_drift_bar"] is not None),
+                                   default=None)}
 
 
 @dataclass
@@ -840,7 +845,7 @@ def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=No
     spec = replace(spec, t_max=min(spec.t_max, max(bound - 2 * spec.dwell, 0.5)))
     everything, why = [], {}
     for variant in _variants(names, holds):
-        ruled = template(variant[0]).has_rules
+        ruled = _ruled(variant[0])
         cands, reason, rounds = (_curve_drives if ruled else _template_drives)(pp, variant, spec, bound)
         everything += cands
         ok = [c for _, c in cands if c.feasible]
@@ -919,10 +924,15 @@ def _variants(names, holds):
     each of :data:`CURVES` (a fourth entry)."""
     out = []
     for t in names:
-        ruled = template(t).has_rules
+        ruled = _ruled(t)
         pairs = list(RULE_HOLD_PAIRS) if ruled and holds is None else _hold_pairs(holds)
         out += [(t, a, b) + ((c,) if ruled else ()) for a, b in pairs for c in (CURVES if ruled else (None,))]
     return out
+
+
+def _ruled(name: str) -> bool:
+    """A template with a speed rule in either direction's program (searched over whole drives)."""
+    return template(name).has_rules or template(name, "retract").has_rules
 
 
 def _hold_pairs(holds) -> list:

@@ -245,6 +245,7 @@ class Scenario:
             return False
         name = progs[0].name or self.program
         progs[0].check_cylinder(p)
+        progs[1].check_cylinder(p)          # (a retract of its own may open the cross-over alone)
         if self.learn:
             raise ParameterError(f"learn runs the 4/2 program only (its two crossings): not with program {name!r}")
         if self.flash_dir:

@@ -62,8 +62,7 @@ def programs_text(extend, retract) -> str:
     """The controller's ``--program`` text of an extend and a retract
     :class:`plant.program.Program` on the independent ports: the extend's phases, and the
     retract's own after a ``|`` where it is not the extend's mirror (the numbers of the speed
-    rules written back exactly).  The name is the extend's up to a ``/`` (the optimiser's
-    ``name/hold XY``)."""
+    rules written back exactly).  The name is the extend's, less the optimiser's ``/hold XY``."""
     from dataclasses import replace
     from firmware_sim.program import ProgramSpec
     if not (extend.ports and retract.ports) or extend.direction != "extend" or retract.direction != "retract":
@@ -72,4 +71,4 @@ def programs_text(extend, retract) -> str:
     def spec(p, name):
         return ProgramSpec(name, tuple(int(s) for s in p.states), int(p.hold), p.brake, p.rules)
     own = None if extend.mirror() == replace(retract, name=extend.name) else spec(retract, "")
-    return replace(spec(extend, extend.name.split("/")[0]), retract=own).text()
+    return replace(spec(extend, extend.name.split("/hold ")[0]), retract=own).text()

@@ -104,11 +104,7 @@ def _print(r) -> None:
         from plant import CylinderParams
         paper = r.best.params == CylinderParams(valve=4)
         cmd = r.best.bench_command(s)
-        if cmd is None:
-            print("  on the bench: not as one program (its holds are not each other's mirror; the bench runs a "
-                  "program and its mirror)")
-        else:
-            print(f"  on the bench: {cmd}" + ("" if paper else "  (and this cylinder's --preset / --param options)"))
+        print(f"  on the bench: {cmd}" + ("" if paper else "  (and this cylinder's --preset / --param options)"))
     for name, v in r.templates.items():
         rounds = "" if "state_rounds" not in v else \
             f" [{v['state_rounds']} round(s) of start states{'' if v['fixed_point'] else ', no fixed point'}]"

@@ -30,9 +30,11 @@ def add_subparser(sub) -> None:
     p.add_argument("--retract", metavar="X1,X2", help="retract braking start,end [mm] (default: computed)")
     p.add_argument("--program", metavar="TEMPLATE",
                    help="a switching program in place of the 4/2 map, for --param valve=2/2: a template's name "
-                        "(cutoff, cutoff-counter, cutoff-curve, crossover, 4/2, ...: plant.program.TEMPLATES) or "
+                        "(cutoff, cutoff-counter, cutoff-curve, cutoff-curve-trap, crossover, 4/2, ...: "
+                        "plant.program.TEMPLATES) or "
                         "its phases ([NAME=]P1,...,Pk/HOLD, e.g. cutoff=SE,CE,*CC/CE; a phase with a speed rule "
-                        "CE>CS@0.03:1.5, docs/air.md); --extend and --retract are then its coordinates [mm], as "
+                        "CE>CS@0.03:1.5 or with a lead CE>CS@0.015:0.7:0.02; after a | the retract's own phases, "
+                        "else its mirror; docs/air.md); --extend and --retract are then its coordinates [mm], as "
                         "many as it has phases less one, in the order met (e.g. --extend 250,364.4 --retract "
                         "150,35.6).  Not with --learn or --flash")
     p.add_argument("--first-extend", metavar="X1,...",

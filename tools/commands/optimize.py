@@ -53,7 +53,7 @@ def add_subparser(sub) -> None:
                    help="holding force beyond the load at each end (default 20 %% of the load, at least 100 N)")
     a.add_argument("--cycles", type=arg_whole(1, 20), metavar="N",
                    help="cycles, the first from rest (default 8); the last must end within 0.05 bar of the one "
-                        "before (a drive that still drifts is not periodic)")
+                        "before (a drive that still drifts is not periodic; not checked over one cycle)")
     a.add_argument("--dwell", type=arg_number(0.0, 60_000.0, "ms"), metavar="MS", help="dwell at each end (default 300)")
     a.add_argument("--scan-period", type=arg_number(0.01, 100.0, "ms"), metavar="MS", help="controller scan (default 1)")
     a.add_argument("--latency", type=arg_number(0.0, 100.0, "ms"), metavar="MS", help="scan to valve (default 0.2)")
