@@ -333,18 +333,38 @@ def test_a_drive_whose_trapped_air_still_drifts_is_bound_as_not_periodic():
     (c3,) = evaluate(d.params, d.extend[0], [d.extend[1]], d.retract[0], [d.retract[1]], AirSpec(cycles=3), 3.606)
     assert c3.binds == ["periodic"] and c3.drift > 0.3e5 and c3.max_impact <= 0.05, (c3.binds, c3.drift)
     (c8,) = evaluate(d.params, d.extend[0], [d.extend[1]], d.retract[0], [d.retract[1]], AirSpec(cycles=8), 3.606)
-    assert c8.drift < 5e3 and {"turn-back", "impact", "hold"} <= set(c8.binds), (c8.binds, c8.drift)
+    assert {"turn-back", "impact", "hold"} <= set(c8.binds), (c8.binds, c8.drift)
     assert c8.turn_back > 0.01 and c8.max_impact > 0.1
     _, f3 = run_drive(d, AirSpec(cycles=3))
-    assert f3["cycle_drift_bar"] > 0.3 and sampled_binds(f3, AirSpec(cycles=3), 3.606) == ["periodic"]
+    assert f3["cycle_drift_bar"] > 0.3 and f3["drift_to_periodic_bar"] >= f3["cycle_drift_bar"]
+    assert sampled_binds(f3, AirSpec(cycles=3), 3.606) == ["periodic"]
     _, f1 = run_drive(d, AirSpec(cycles=1))
-    assert f1["cycle_drift_bar"] is None and "periodic" not in sampled_binds(f1, AirSpec(cycles=1), 3.606)
+    assert f1["drift_to_periodic_bar"] is None and "periodic" not in sampled_binds(f1, AirSpec(cycles=1), 3.606)
     # the bound is the spec's: relaxed, the three cycles pass
     (c3r,) = evaluate(d.params, d.extend[0], [d.extend[1]], d.retract[0], [d.retract[1]],
                       AirSpec(cycles=3, max_drift=1.01 * c3.drift), 3.606)
     assert c3r.feasible
     with pytest.raises(ParameterError, match="max_drift"):
         AirSpec(max_drift=-1.0).validate()
+
+
+def test_the_drift_still_to_come_is_estimated_from_the_last_cycles_changes():
+    """_settle: one cycle 0; two, the last change; more, the last change d times r/(1 - r), r
+    the last change over the one before, at most SETTLE_RATIO (a steady drift is far from
+    periodic even where each change is small); per row; both strokes' ends count."""
+    from tools.air import SETTLE_RATIO, _settle
+    def ends(p1s):          # one row; each cycle's extend end and retract end (chamber 2 fixed)
+        return [np.array([[v, 1e5]]) for v in p1s]
+    assert _settle(ends([3e5, 1e5]))[0] == 0.0
+    assert _settle(ends([3e5, 1e5, 2.9e5, 1e5]))[0] == pytest.approx(1e4)
+    halving = _settle(ends([3e5, 1e5, 2.9e5, 1e5, 2.85e5, 1e5]))[0]       # 10 kPa, then 5 kPa: 5 kPa to come
+    assert halving == pytest.approx(5e3)
+    steady = _settle(ends([3e5, 1e5, 2.99e5, 1e5, 2.98e5, 1e5]))[0]       # 1 kPa a cycle, steadily
+    assert steady == pytest.approx(1e3 * SETTLE_RATIO / (1 - SETTLE_RATIO))
+    # the retract's end counts as the extend's does; two rows apart
+    two = [np.array([[3e5, 1e5], [3e5, 1e5]]), np.array([[1e5, 2e5], [1e5, 2e5]]),
+           np.array([[3e5, 1e5], [3e5, 1e5]]), np.array([[1e5, 2e5], [1e5, 2.2e5]])]
+    assert list(_settle(two)) == [0.0, pytest.approx(2e4)]
 
 
 def test_the_window_check_searches_between_the_latenesses_the_optimiser_holds():

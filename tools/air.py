@@ -95,11 +95,11 @@ class AirSpec:
     #: residual, ``residual`` early and late, instead of one scan plus the latency late
     compensate: bool = False
     residual: float = COMPENSATION_RESIDUAL    #: [m]
-    #: the drive is periodic: the last cycle ends with both chambers' pressures within this of
-    #: the cycle before's ends [Pa] (after each stroke and its dwell).  A drive whose trapped air
-    #: still drifts from cycle to cycle is not yet what it runs as (a drive that met every
-    #: constraint over three cycles from rest turned its retracts back 29 mm from the fifth on).
-    #: Not checked over one cycle.
+    #: the drive is periodic: after its last cycle its chambers' pressures are within this of
+    #: the periodic state [Pa], as :func:`_settle` estimates it from the last cycles' changes.
+    #: A drive whose trapped air still drifts from cycle to cycle is not yet what it runs as (a
+    #: drive that met every constraint over three cycles from rest turned its retracts back
+    #: 29 mm from the fifth on).  Not checked over one cycle.
     max_drift: float = MAX_DRIFT
 
     def validate(self) -> "AirSpec":
@@ -257,14 +257,40 @@ def _chain(params, pe, Ce, pr, Cr, spec: AirSpec, deltas=None, Cf=None, late: fl
     return out
 
 
+#: the largest contraction a cycle's change is taken at to estimate the drift still to come
+#: (:func:`_settle`): a change that shrinks slower is taken to shrink this fast
+SETTLE_RATIO = 0.95
+
+
+def _settle(ends: list) -> np.ndarray:
+    """How far a drive still is from its periodic state after its last cycle, per row [Pa]:
+    ``ends`` the chambers' pressures (n, 2) at the end of each stroke (its dwell included), two a
+    cycle.  d, the last cycle's change (the largest of a chamber's pressure at the end of either
+    stroke against the cycle before), shrinks from cycle to cycle by a ratio r (the last change
+    over the one before, at most :data:`SETTLE_RATIO`): the drift still to come is d·r/(1 - r),
+    and d itself where there are two cycles only (no ratio); 0 for one.  A drive whose trapped
+    air drifts steadily (r near 1) is far from its periodic state even where its last change is
+    small: measured, one whose last of 8 cycles changed by 0.048 bar had drifted 0.16 bar more by
+    the 16th and turned its retracts back 28 mm."""
+    c = len(ends) // 2
+    if c < 2:
+        return np.zeros(ends[0].shape[0])
+
+    def change(k):            # cycle k's ends against cycle k - 1's (k counted from 1)
+        return np.maximum(np.abs(ends[2 * k - 1] - ends[2 * k - 3]).max(axis=1),
+                          np.abs(ends[2 * k - 2] - ends[2 * k - 4]).max(axis=1))
+    d = change(c)
+    if c < 3:
+        return d
+    prev = change(c - 1)
+    r = np.where(prev > 0, d / np.where(prev > 0, prev, 1.0), np.where(d > 0, SETTLE_RATIO, 0.0))
+    r = np.minimum(r, SETTLE_RATIO)
+    return d * r / (1.0 - r)
+
+
 def _drift(run: list) -> np.ndarray:
-    """How far the last cycle of a chain (:func:`_chain`) ends from the cycle before, per row: the
-    largest change of a chamber's pressure at the end of either stroke (its dwell included) [Pa];
-    0 for one cycle (nothing to compare)."""
-    if len(run) < 4:
-        return np.zeros(run[0]["y_end"].shape[0])
-    return np.maximum(np.abs(run[-1]["y_end"] - run[-3]["y_end"]).max(axis=1),
-                      np.abs(run[-2]["y_end"] - run[-4]["y_end"]).max(axis=1))
+    """:func:`_settle` of a chain (:func:`_chain`), per row [Pa]."""
+    return _settle([s["y_end"] for s in run])
 
 
 @dataclass
@@ -497,10 +523,14 @@ def drive_figures(cycle, params: CylinderParams, spec: AirSpec) -> dict:
             "travel_back_mm": round(max(s.travel_back for s in ss) * 1e3, 4) if ss else None,
             # the largest turn back of a stroke before its arrival
             "turn_back_mm": round(max(s.rebound for s in ss) * 1e3, 4) if ss else None,
-            # how far the last cycle's chambers end from the cycle before's [bar] (None: one cycle)
+            # how far the last cycle's chambers end from the cycle before's [bar], and how far the
+            # drive still is from its periodic state (tools.air._settle) (None: one cycle, or not
+            # every stroke ran)
             "cycle_drift_bar": (round(max(abs(float(a.final_state[k] - b.final_state[k])) for a, b in
                                           ((ss[-1], ss[-3]), (ss[-2], ss[-4])) for k in (P1, P2)) / 1e5, 7)
                                 if n >= 4 and n == 2 * spec.cycles else None),
+            "drift_to_periodic_bar": (round(float(_settle([s.final_state[None, [P1, P2]] for s in ss])[0]) / 1e5, 7)
+                                      if n >= 4 and n == 2 * spec.cycles else None),
             "impacts": int(sum(s.impacts for s in ss))}
 
 
@@ -560,7 +590,9 @@ def window_check(drive: Drive, spec: AirSpec, points: int = 17, budget: int = 10
             "air_supply_nl_per_cycle": max(r["air_supply_nl_per_cycle"] for r in figs),
             # (None: one cycle, or no run whose strokes all ran: nothing to compare)
             "cycle_drift_bar": max((r["cycle_drift_bar"] for r in figs if r["cycle_drift_bar"] is not None),
-                                   default=None)}
+                                   default=None),
+            "drift_to_periodic_bar": max((r["drift_to_periodic_bar"] for r in figs
+                                          if r["drift_to_periodic_bar"] is not None), default=None)}
 
 
 @dataclass
@@ -901,7 +933,7 @@ def sampled_binds(fig: dict, spec: AirSpec, bound: float) -> list:
         out.append("hold")
     if fig["cycle_time_s"] > bound:
         out.append("cycle time")
-    if fig["cycle_drift_bar"] is not None and fig["cycle_drift_bar"] * 1e5 > spec.max_drift * (1 + 1e-9):
+    if fig["drift_to_periodic_bar"] is not None and fig["drift_to_periodic_bar"] * 1e5 > spec.max_drift * (1 + 1e-6):
         out.append("periodic")
     return out
 
