@@ -60,12 +60,14 @@ def _checks(r, spec: AirSpec, limit: float) -> bool:
         t0 = time.perf_counter()
         w = window_check(r.best, spec, cycles=n)
         held = w["all_arrived"] and w["largest_impact_m_s"] <= limit and w["turn_back_mm"] <= spec.max_turn_back * 1e3 \
-            and w["hold_margin_n"] >= 0 and (w["cycle_drift_bar"] is None or w["cycle_drift_bar"] * 1e5 <= spec.max_drift)
+            and w["hold_margin_n"] >= 0 and (w["drift_to_periodic_bar"] is None
+                                             or w["drift_to_periodic_bar"] * 1e5 <= spec.max_drift)
         ok = ok and held
         print(f"      window check, {n} cycles ({w['runs']} runs late by 0..1 scan, a grid and a search between, "
               f"{time.perf_counter() - t0:.0f} s): largest impact {w['largest_impact_m_s']:.4f} m/s "
               f"({w['worst_lateness_scans']:.3f} scan late), turn back {w['turn_back_mm']:.2f} mm, holding margin "
-              f"{w['hold_margin_n']:+.0f} N, drift {w['cycle_drift_bar']} bar, air <= {w['air_supply_nl_per_cycle']:.3f} NL"
+              f"{w['hold_margin_n']:+.0f} N, last change {w['cycle_drift_bar']} bar, to come "
+              f"{w['drift_to_periodic_bar']} bar, air <= {w['air_supply_nl_per_cycle']:.3f} NL"
               f" -> {'held' if held else 'NOT HELD'}")
     for what, key, k in OFF_NOMINAL:
         p = r.best.params.replace(**{key: getattr(r.best.params, key) * k})
@@ -145,8 +147,8 @@ def main(argv=None) -> int:
                 print(f"      extend  {d['extend']['program']} at {d['extend']['coordinates_mm']} mm after a dwell, "
                       f"from rest at {d['extend']['first_stroke_coordinates_mm']} mm")
                 print(f"      retract {d['retract']['program']} at {d['retract']['coordinates_mm']} mm; "
-                      f"holding margin {r.figures['hold_margin_n']:+g} N, drift of the last cycle "
-                      f"{r.figures['cycle_drift_bar']} bar")
+                      f"holding margin {r.figures['hold_margin_n']:+g} N, the last cycle's change "
+                      f"{r.figures['cycle_drift_bar']} bar, to come {r.figures['drift_to_periodic_bar']} bar")
                 print(f"      on the bench: {r.best.bench_command(spec)}")
                 windowed = _checks(r, spec, limit)
             if limit == ladder[0] and name in GOALS:

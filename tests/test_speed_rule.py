@@ -205,8 +205,10 @@ ODD = dict(params={"valve": "2/2", "L": 412.3456, "x01": 10.1234},      # (--par
 
 #: the curve with a lead, at the scans and compensated (the acceleration estimate: the controller's
 LEAD = "lead=SE,CE,*CE>CS@0.03:1.5:0.012/CE"
-#: the drive the optimiser found on the paper's cylinder at 0.05 m/s (2026-12-24, docs/air.md; its
-#: coordinates to the micrometre): its retract its own, braking on chamber 1's trapped air
+#: a drive the optimiser found on the paper's cylinder at 0.05 m/s (2026-12-24, docs/air.md; its
+#: coordinates to the micrometre; 43.2 % less air over 8 cycles, but not periodic: from about the
+#: tenth cycle its retracts turn back, which the periodic bound now refuses): its retract its
+#: own, braking on chamber 1's trapped air
 TRAP_DRIVE = dict(program="cutoff-curve-trap=SE,CE,*CE>CS@0.015:0.7:0.02/CE|ES,EC,*EC>CC@0.015:0.7:0.02/EC",
                   extend=(0.336558, 0.366851), retract=(0.136434, 0.103987))
 
