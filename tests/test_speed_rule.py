@@ -206,9 +206,9 @@ ODD = dict(params={"valve": "2/2", "L": 412.3456, "x01": 10.1234},      # (--par
 #: the curve with a lead, at the scans and compensated (the acceleration estimate: the controller's
 LEAD = "lead=SE,CE,*CE>CS@0.03:1.5:0.012/CE"
 #: a drive the optimiser found on the paper's cylinder at 0.05 m/s (2026-12-24, docs/air.md; its
-#: coordinates to the micrometre; 43.2 % less air over 8 cycles, but not periodic: from about the
-#: tenth cycle its retracts turn back, which the periodic bound now refuses): its retract its
-#: own, braking on chamber 1's trapped air
+#: coordinates to the micrometre; 43.2 % less air over 8 cycles, but not periodic: from the 11th
+#: cycle its retracts turn back, from the 13th they arrive at up to 0.18 m/s; the periodic bound
+#: now refuses it): its retract its own, braking on chamber 1's trapped air
 TRAP_DRIVE = dict(program="cutoff-curve-trap=SE,CE,*CE>CS@0.015:0.7:0.02/CE|ES,EC,*EC>CC@0.015:0.7:0.02/EC",
                   extend=(0.336558, 0.366851), retract=(0.136434, 0.103987))
 
@@ -348,6 +348,15 @@ def test_a_drive_whose_trapped_air_still_drifts_is_bound_as_not_periodic():
     assert c3r.feasible
     with pytest.raises(ParameterError, match="max_drift"):
         AirSpec(max_drift=-1.0).validate()
+    # the 43.2 % drive: over 8 cycles every constraint but the periodic one holds (its last change,
+    # 0.048 bar, was under the old bound on the last change alone); the drift still to come is
+    # estimated at nearly a bar, and over 16 cycles it fails on the turn back and the impact
+    trap_e, trap_r = plant_program(TRAP_DRIVE["program"], 4), plant_program(TRAP_DRIVE["program"], 4, "retract")
+    (t8,) = evaluate(d.params, trap_e, [TRAP_DRIVE["extend"]], trap_r, [TRAP_DRIVE["retract"]], AirSpec(cycles=8), 3.626)
+    assert t8.binds == ["periodic"] and t8.drift > 0.5e5, (t8.binds, t8.drift)
+    (t16,) = evaluate(d.params, trap_e, [TRAP_DRIVE["extend"]], trap_r, [TRAP_DRIVE["retract"]], AirSpec(cycles=16),
+                      3.626)
+    assert {"turn-back", "impact"} <= set(t16.binds), t16.binds
 
 
 def test_the_drift_still_to_come_is_estimated_from_the_last_cycles_changes():
