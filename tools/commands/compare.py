@@ -31,7 +31,7 @@ def add_subparser(sub) -> None:
                    help="also the air-optimal switching program on these valve topologies, comma-separated: "
                         "2/2 (a 2/2 valve a chamber and reservoir), 2/2-crossover (and a cross-over valve); "
                         "optimize --objective air's constraints (every impact <= --max-impact, the ends held, "
-                        "the cycle <= 1.15 x the cushioned one); a minute or more each")
+                        "the cycle <= 1.15 x the cushioned one, periodic over the cycles); several minutes each")
     p.add_argument("--max-impact", type=arg_number(0.001, 2.0, "m/s"), default=None, metavar="M/S",
                    help="--valves: every impact of the programs at most this (default 0.05)")
     p.add_argument("--json", action="store_true")
