@@ -269,9 +269,9 @@ def _settle(ends: list) -> np.ndarray:
     stroke against the cycle before), shrinks from cycle to cycle by a ratio r (the last change
     over the one before, at most :data:`SETTLE_RATIO`): the drift still to come is d·r/(1 - r),
     and d itself where there are two cycles only (no ratio); 0 for one.  A drive whose trapped
-    air drifts steadily (r near 1) is far from its periodic state even where its last change is
-    small: measured, one whose last of 8 cycles changed by 0.048 bar had drifted 0.16 bar more by
-    the 16th and turned its retracts back 28 mm."""
+    air does not settle (r near 1 or above) is far from its periodic state even where its last
+    change is small: measured, one whose last of 8 cycles changed by 0.048 bar changed by up to
+    0.16 bar in its 16th and turned its retracts back 28 mm."""
     c = len(ends) // 2
     if c < 2:
         return np.zeros(ends[0].shape[0])
