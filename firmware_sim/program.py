@@ -154,7 +154,7 @@ def parse_program(text: str, option: str = "--program") -> ProgramSpec:
         raise ParameterError(f"{option} {text!r}: the name goes before the extend's phases (NAME=...|...), the "
                              "retract's own phases after the | have none")
     parts = [body] + ([tail] if bar else [])
-    if len(parts) > 1 and "|" in tail:
+    if "|" in tail:
         raise ParameterError(f"{option} {text!r}: the extend's phases, and after one | the retract's own; "
                              f"got {text.count('|') + 1} parts")
     ext = _parse_phases(parts[0], text, option, "")

@@ -61,7 +61,7 @@ HELD_TRAVEL = 0.1e-3
 CYCLE_TIME_FACTOR = 1.15
 #: the default of AirSpec.max_turn_back [m]
 MAX_TURN_BACK = 1e-3
-#: the default of AirSpec.max_drift [Pa]: a cycle's chambers end within 0.05 bar of the cycle's before
+#: the default of AirSpec.max_drift [Pa]: the drift still to come, 0.05 bar (tools.air._settle)
 MAX_DRIFT = 5e3
 #: how far from its coordinate the compensating controller switches at most [m]: the kinematics
 #: frame's 10-um position step, the whole-microsecond edge and the acceleration estimate's error
@@ -275,17 +275,20 @@ def _settle(ends: list) -> np.ndarray:
     c = len(ends) // 2
     if c < 2:
         return np.zeros(ends[0].shape[0])
-
-    def change(k):            # cycle k's ends against cycle k - 1's (k counted from 1)
-        return np.maximum(np.abs(ends[2 * k - 1] - ends[2 * k - 3]).max(axis=1),
-                          np.abs(ends[2 * k - 2] - ends[2 * k - 4]).max(axis=1))
-    d = change(c)
+    d = _last_change(ends[:2 * c])
     if c < 3:
         return d
-    prev = change(c - 1)
+    prev = _last_change(ends[:2 * c - 2])
     r = np.where(prev > 0, d / np.where(prev > 0, prev, 1.0), np.where(d > 0, SETTLE_RATIO, 0.0))
     r = np.minimum(r, SETTLE_RATIO)
     return d * r / (1.0 - r)
+
+
+def _last_change(ends: list) -> np.ndarray:
+    """The last cycle's change, per row [Pa]: the largest of a chamber's pressure at the end of
+    either stroke against the cycle before's (``ends`` as :func:`_settle` takes them, two or
+    more cycles)."""
+    return np.maximum(np.abs(ends[-1] - ends[-3]).max(axis=1), np.abs(ends[-2] - ends[-4]).max(axis=1))
 
 
 def _drift(run: list) -> np.ndarray:
@@ -308,7 +311,7 @@ class Candidate:
     binds: list = field(default_factory=list)
     first: np.ndarray | None = None          #: the first extend's (from rest) row; None: ``extend``
     turn_back: float = 0.0                   #: the largest turn back of a stroke before its arrival [m]
-    drift: float = 0.0                       #: how far the last cycle ends from the one before [Pa]
+    drift: float = 0.0                       #: the drift still to come after the last cycle [Pa] (_settle)
 
     @property
     def feasible(self) -> bool:
@@ -508,6 +511,8 @@ def drive_figures(cycle, params: CylinderParams, spec: AirSpec) -> dict:
     air = sum(s.air_supply for s in ss)
     press = [float(_press(s.final_state[None, :], params, s.direction)[0]) for s in ss]
     imp = [s.max_impact for s in ss if np.isfinite(s.max_impact)]
+    # the chambers' pressures at each stroke's end, for the drift (two cycles or more, all run)
+    ends = [s.final_state[None, [P1, P2]] for s in ss] if n >= 4 and n == 2 * spec.cycles else []
     return {"all_arrived": n == 2 * spec.cycles and all(s.reached for s in ss),
             "air_supply_kg_per_cycle": round(air / spec.cycles, 8),
             "air_supply_nl_per_cycle": round(_litres(air / spec.cycles, params), 3),
@@ -526,11 +531,8 @@ def drive_figures(cycle, params: CylinderParams, spec: AirSpec) -> dict:
             # how far the last cycle's chambers end from the cycle before's [bar], and how far the
             # drive still is from its periodic state (tools.air._settle) (None: one cycle, or not
             # every stroke ran)
-            "cycle_drift_bar": (round(max(abs(float(a.final_state[k] - b.final_state[k])) for a, b in
-                                          ((ss[-1], ss[-3]), (ss[-2], ss[-4])) for k in (P1, P2)) / 1e5, 7)
-                                if n >= 4 and n == 2 * spec.cycles else None),
-            "drift_to_periodic_bar": (round(float(_settle([s.final_state[None, [P1, P2]] for s in ss])[0]) / 1e5, 7)
-                                      if n >= 4 and n == 2 * spec.cycles else None),
+            "cycle_drift_bar": round(float(_last_change(ends)[0]) / 1e5, 7) if ends else None,
+            "drift_to_periodic_bar": round(float(_settle(ends)[0]) / 1e5, 7) if ends else None,
             "impacts": int(sum(s.impacts for s in ss))}
 
 
@@ -941,9 +943,9 @@ def sampled_binds(fig: dict, spec: AirSpec, bound: float) -> list:
 def default_templates(params: CylinderParams) -> list:
     """The templates tried when none are named: on a cylinder with cushions the ones that let them
     brake (expand: cut off and let the air expand), without the ones that brake on trapped air
-    (the speed rule's, the only ones measured to keep 0.05 m/s over the periodic cycle,
-    docs/air.md; the position-ended cutoff templates by name); the cross-over where the cylinder
-    has the valve."""
+    (the speed rule's, the only ones measured to keep 0.05 m/s over eight cycles from rest,
+    though not periodic there, docs/air.md; the position-ended cutoff templates by name); the
+    cross-over where the cylinder has the valve."""
     cushioned = params.lc1 > 0 or params.lc2 > 0
     names = ["expand", "expand-push"] if cushioned else ["cutoff-curve-trap", "cutoff-curve"]
     return names + (["crossover"] if params.crossover else [])
