@@ -51,12 +51,13 @@ OFF_NOMINAL = (("mass -10 %", "m", 0.9), ("mass +10 %", "m", 1.1), ("load -10 %"
 
 def _checks(r, spec: AirSpec, limit: float) -> bool:
     """The chosen drive beyond what the optimiser held it to: over the whole late window (a grid
-    and a search between its points, tools.air.window_check), over twice the cycles, and on
+    and a search between its points, tools.air.window_check), over the cycles and over twice
+    them or, where the sampled run ran on to its periodic state, over the cycles it ran, and on
     plants that differ from the model (OFF_NOMINAL, run on time). Prints them; returns whether
     the window check holds every constraint of the impact limit (the figure the goal needs)."""
     ruled = r.best.extend[0].has_rules or r.best.retract[0].has_rules
     ok = True
-    for n in (spec.cycles, 2 * spec.cycles) if ruled else ():
+    for n in sorted({spec.cycles, max(2 * spec.cycles, r.figures["cycles"])}) if ruled else ():
         t0 = time.perf_counter()
         w = window_check(r.best, spec, cycles=n)
         held = w["all_arrived"] and w["largest_impact_m_s"] <= limit and w["turn_back_mm"] <= spec.max_turn_back * 1e3 \
@@ -67,7 +68,8 @@ def _checks(r, spec: AirSpec, limit: float) -> bool:
               f"{time.perf_counter() - t0:.0f} s): largest impact {w['largest_impact_m_s']:.4f} m/s "
               f"({w['worst_lateness_scans']:.3f} scan late), turn back {w['turn_back_mm']:.2f} mm, holding margin "
               f"{w['hold_margin_n']:+.0f} N, last change {w['cycle_drift_bar']} bar, to come "
-              f"{w['drift_to_periodic_bar']} bar, air <= {w['air_supply_nl_per_cycle']:.3f} NL"
+              f"{w['drift_to_periodic_bar']} bar (periodic from cycle {w['periodic_from_cycle']}), "
+              f"air <= {w['air_supply_nl_per_cycle']:.3f} NL"
               f" -> {'held' if held else 'NOT HELD'}")
     for what, key, k in OFF_NOMINAL:
         p = r.best.params.replace(**{key: getattr(r.best.params, key) * k})
@@ -94,8 +96,8 @@ def main(argv=None) -> int:
     ap.add_argument("--cases", default="paper,paper-real")
     ap.add_argument("--templates", default=None, help="program templates (default: the optimiser's)")
     ap.add_argument("--ladder", default="0.05,0.15,0.5", help="impact limits to try, the first is the goal's")
-    ap.add_argument("--cycles", type=int, default=8, help="cycles from rest (enough for the periodic state: "
-                    "the optimiser binds a drive whose last cycle still drifts)")
+    ap.add_argument("--cycles", type=int, default=8, help="cycles from rest the air is averaged over (a drive "
+                    "that still drifts is run on to its periodic state, at most AirSpec.max_cycles)")
     ap.add_argument("--controllers", default="open", help="open, compensating or both (comma-separated)")
     ap.add_argument("--holds", default=None, help="holding states to try, e.g. CE,EE (default: the optimiser's pairs)")
     args = ap.parse_args(argv)
@@ -149,7 +151,10 @@ def main(argv=None) -> int:
                 print(f"      retract {d['retract']['program']} at {d['retract']['coordinates_mm']} mm; "
                       f"holding margin {r.figures['hold_margin_n']:+g} N, the last cycle's change "
                       f"{r.figures['cycle_drift_bar']} bar, to come {r.figures['drift_to_periodic_bar']} bar")
-                print(f"      on the bench: {r.best.bench_command(spec)}")
+                print(f"      run over {r.figures['cycles']} cycles from rest, periodic from cycle "
+                      f"{r.figures['periodic_from_cycle']}: its last cycle took "
+                      f"{r.figures['last_cycle_air_supply_nl']} NL (the mean above: the first {spec.cycles})")
+                print(f"      on the bench: {r.best.bench_command(spec, r.figures['cycles'])}")
                 windowed = _checks(r, spec, limit)
             if limit == ladder[0] and name in GOALS:
                 goal = GOALS[name]

@@ -263,9 +263,9 @@ def test_sampled_binds_names_each_constraint():
     from tools.air import sampled_binds
     spec = AirSpec(max_impact=0.05)
     ok = {"all_arrived": True, "largest_impact_m_s": 0.04, "hold_margin_n": 10.0, "cycle_time_s": 3.0,
-          "turn_back_mm": 0.5, "cycle_drift_bar": 0.01, "drift_to_periodic_bar": 0.02}
+          "turn_back_mm": 0.5, "cycle_drift_bar": 0.005, "drift_to_periodic_bar": 0.008}
     assert sampled_binds(ok, spec, 3.5) == []
-    assert sampled_binds(ok | {"drift_to_periodic_bar": 0.06}, spec, 3.5) == ["periodic"]
+    assert sampled_binds(ok | {"drift_to_periodic_bar": 0.012}, spec, 3.5) == ["periodic"]     # over 0.01 bar
     assert sampled_binds(ok | {"drift_to_periodic_bar": None}, spec, 3.5) == []     # one cycle: nothing to compare
     assert sampled_binds(ok | {"drift_to_periodic_bar": 0.06}, AirSpec(max_drift=7e3), 3.5) == []
     assert sampled_binds(ok | {"all_arrived": False}, spec, 3.5) == ["arrival"]

@@ -305,7 +305,7 @@ def test_a_drive_whose_stroke_stalls_and_is_pushed_back_is_bound_by_its_turn_bac
     cv = (0.06, 0.7)
     pe, pr = template("cutoff-curve", "extend", curve=cv), template("cutoff-curve", "retract", curve=cv)
     ce, cr = [[0.299726, 0.349375]], [[0.132614, 0.091878]]
-    spec = AirSpec(max_impact=0.10, cycles=3, max_drift=1e6)    # (the three cycles of the measurement)
+    spec = AirSpec(max_impact=0.10, cycles=3, max_drift=1e6, max_cycles=3)    # (the three cycles of the measurement)
     (c,) = evaluate(p, pe, ce, pr, cr, spec, 3.606)
     assert c.binds == ["turn-back"] and c.turn_back > 0.02, (c.binds, c.turn_back)
     (c2,) = evaluate(p, pe, ce, pr, cr, replace(spec, max_turn_back=1.01 * c.turn_back), 3.606)
@@ -327,36 +327,61 @@ def _drifting():
 
 def test_a_drive_whose_trapped_air_still_drifts_is_bound_as_not_periodic():
     """Over three cycles every stroke of DRIFTING arrives within 0.05 m/s, but the last cycle's
-    chambers end 0.6 bar from the cycle's before: the optimiser binds it on that alone; over
-    eight cycles it has settled (drift below the bound) and what it does then binds it: turn
-    back, impact, hold.  The sampled run's figures give the drift and sampled_binds names it."""
-    from tools.air import AirSpec, evaluate, run_drive, sampled_binds
+    chambers end 0.6 bar from the cycle's before: held to three cycles (max_cycles 3) the
+    optimiser binds it on that alone; run on towards its periodic state (the default) or over
+    eight cycles, what it does then binds it: turn back, impact, hold.  The sampled run's
+    figures give the drift and sampled_binds names it."""
+    from tools.air import AirSpec, Drive, evaluate, run_drive, sampled_binds
     d = _drifting()
-    (c3,) = evaluate(d.params, d.extend[0], [d.extend[1]], d.retract[0], [d.retract[1]], AirSpec(cycles=3), 3.606)
+    three = AirSpec(cycles=3, max_cycles=3)
+    (c3,) = evaluate(d.params, d.extend[0], [d.extend[1]], d.retract[0], [d.retract[1]], three, 3.606)
     assert c3.binds == ["periodic"] and c3.drift > 0.3e5 and c3.max_impact <= 0.05, (c3.binds, c3.drift)
+    assert c3.cycles == 3
+    (on,) = evaluate(d.params, d.extend[0], [d.extend[1]], d.retract[0], [d.retract[1]], AirSpec(cycles=3), 3.606)
+    assert 3 < on.cycles <= 8 and {"turn-back"} <= set(on.binds) and on.air_kg == c3.air_kg, (on.binds, on.cycles)
     (c8,) = evaluate(d.params, d.extend[0], [d.extend[1]], d.retract[0], [d.retract[1]], AirSpec(cycles=8), 3.606)
     assert {"turn-back", "impact", "hold"} <= set(c8.binds), (c8.binds, c8.drift)
-    assert c8.turn_back > 0.01 and c8.max_impact > 0.1
-    _, f3 = run_drive(d, AirSpec(cycles=3))
+    assert c8.turn_back > 0.01 and c8.max_impact > 0.1 and c8.cycles == 8
+    _, f3 = run_drive(d, three)
     assert f3["cycle_drift_bar"] > 0.3 and f3["drift_to_periodic_bar"] >= f3["cycle_drift_bar"]
-    assert sampled_binds(f3, AirSpec(cycles=3), 3.606) == ["periodic"]
+    assert sampled_binds(f3, three, 3.606) == ["periodic"] and f3["periodic_from_cycle"] is None
+    # run on (the default): from rest over max_cycles, where the turn back shows
+    _, fon = run_drive(d, AirSpec(cycles=3))
+    assert fon["cycles"] == 40 and {"turn-back", "impact"} <= set(sampled_binds(fon, AirSpec(cycles=3), 3.606))
+    assert fon["air_supply_nl_per_cycle"] == f3["air_supply_nl_per_cycle"]      # (the first three cycles')
     _, f1 = run_drive(d, AirSpec(cycles=1))
     assert f1["drift_to_periodic_bar"] is None and "periodic" not in sampled_binds(f1, AirSpec(cycles=1), 3.606)
+    assert f1["cycles"] == 1
     # the bound is the spec's: relaxed, the three cycles pass
     (c3r,) = evaluate(d.params, d.extend[0], [d.extend[1]], d.retract[0], [d.retract[1]],
-                      AirSpec(cycles=3, max_drift=1.01 * c3.drift), 3.606)
+                      replace(three, max_drift=1.01 * c3.drift), 3.606)
     assert c3r.feasible
     with pytest.raises(ParameterError, match="max_drift"):
         AirSpec(max_drift=-1.0).validate()
+    for bad in (2, 3.0, 201, True):
+        with pytest.raises(ParameterError, match="max_cycles"):
+            AirSpec(cycles=3, max_cycles=bad).validate()
     # the 43.2 % drive: over 8 cycles every constraint but the periodic one holds (its last change,
     # 0.048 bar, was under the old bound on the last change alone); the drift still to come is
-    # estimated at nearly a bar, and over 16 cycles it fails on the turn back and the impact
+    # estimated at nearly a bar; run on, its retracts turn back in the 11th cycle
     trap_e, trap_r = plant_program(TRAP_DRIVE["program"], 4), plant_program(TRAP_DRIVE["program"], 4, "retract")
-    (t8,) = evaluate(d.params, trap_e, [TRAP_DRIVE["extend"]], trap_r, [TRAP_DRIVE["retract"]], AirSpec(cycles=8), 3.626)
+    ce, cr = [TRAP_DRIVE["extend"]], [TRAP_DRIVE["retract"]]
+    (t8,) = evaluate(d.params, trap_e, ce, trap_r, cr, AirSpec(cycles=8, max_cycles=8), 3.626)
     assert t8.binds == ["periodic"] and t8.drift > 0.5e5, (t8.binds, t8.drift)
-    (t16,) = evaluate(d.params, trap_e, [TRAP_DRIVE["extend"]], trap_r, [TRAP_DRIVE["retract"]], AirSpec(cycles=16),
-                      3.626)
-    assert {"turn-back", "impact"} <= set(t16.binds), t16.binds
+    (ton,) = evaluate(d.params, trap_e, ce, trap_r, cr, AirSpec(cycles=8), 3.626)
+    assert "turn-back" in ton.binds and ton.cycles == 11 and ton.air_kg == t8.air_kg, (ton.binds, ton.cycles)
+    # running on is running the chain longer: the figures of 11 cycles straight from rest
+    (t11,) = evaluate(d.params, trap_e, ce, trap_r, cr, AirSpec(cycles=11, max_cycles=11), 3.626)
+    assert (t11.turn_back, t11.max_impact, t11.hold_margin, t11.off_stop, t11.arrived) == \
+        (ton.turn_back, ton.max_impact, ton.hold_margin, ton.off_stop, ton.arrived)
+    assert t11.air_last_kg == ton.air_last_kg
+    # and the sampled run, run on over 40 cycles from rest: periodic from the 20th, its retracts
+    # turned back 36 mm and arriving at 0.19 m/s there
+    drive = Drive("trap", d.params, (trap_e, TRAP_DRIVE["extend"]), (trap_r, TRAP_DRIVE["retract"]))
+    _, ft = run_drive(drive, AirSpec())
+    assert ft["cycles"] == 40 and 15 <= ft["periodic_from_cycle"] <= 25, ft["periodic_from_cycle"]
+    assert ft["turn_back_mm"] > 30 and ft["largest_impact_m_s"] > 0.15 and ft["air_supply_nl_per_cycle"] == 18.318
+    assert ft["last_cycle_air_supply_nl"] < 14.0
 
 
 def test_the_drift_still_to_come_is_estimated_from_the_last_cycles_changes():

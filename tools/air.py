@@ -61,8 +61,8 @@ HELD_TRAVEL = 0.1e-3
 CYCLE_TIME_FACTOR = 1.15
 #: the default of AirSpec.max_turn_back [m]
 MAX_TURN_BACK = 1e-3
-#: the default of AirSpec.max_drift [Pa]: the drift still to come, 0.05 bar (tools.air._settle)
-MAX_DRIFT = 5e3
+#: the default of AirSpec.max_drift [Pa]: the drift still to come, 0.01 bar (tools.air._settle)
+MAX_DRIFT = 1e3
 #: how far from its coordinate the compensating controller switches at most [m]: the kinematics
 #: frame's 10-um position step, the whole-microsecond edge and the acceleration estimate's error
 #: (tests/test_program_compensation.py holds every switching of three templates within 20 um at
@@ -101,20 +101,29 @@ class AirSpec:
     #: drive that met every constraint over three cycles from rest turned its retracts back
     #: 29 mm from the fifth on).  Not checked over one cycle.
     max_drift: float = MAX_DRIFT
+    #: over two cycles or more, a drive whose chambers still drift after ``cycles`` is run on,
+    #: cycle by cycle, until they are within ``max_drift`` of its periodic state, at most this
+    #: many cycles from rest in all; every cycle it runs is held to the constraints, and one not
+    #: periodic by then binds as "periodic".  ``cycles``: the drift only estimated, as before.
+    #: Measured (docs/air.md): the 43.2 % drive met every constraint over 8 cycles from rest and
+    #: reached its periodic state in the 21st, where its retracts turn back 36 mm
+    max_cycles: int = 40
 
     def validate(self) -> "AirSpec":
         checks = (("cycles", 1, 20), ("dwell", 0.0, 60.0), ("scan_period", 1e-5, 0.1), ("latency", 0.0, 0.1),
                   ("max_impact", 1e-3, 2.0), ("step", 1e-6, 1e-3), ("t_max", 0.1, 60.0),
                   ("resolution", 1e-7, 1e-3), ("grid", 2, 64), ("held_travel", 0.0, 0.05),
                   ("max_turn_back", 0.0, 1.0), ("max_drift", 0.0, 1e6),
-                  ("keep", 1, 64), ("residual", 0.0, 1e-3))
+                  ("keep", 1, 64), ("residual", 0.0, 1e-3), ("max_cycles", 1, 200))
         for name, lo, hi in checks:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and lo <= v <= hi):
                 raise ParameterError(f"{name} must be within {lo:g}..{hi:g}, got {v!r}")
-        for name in ("cycles", "grid", "keep"):
+        for name in ("cycles", "grid", "keep", "max_cycles"):
             if not isinstance(getattr(self, name), int):
                 raise ParameterError(f"{name} must be a whole number, got {getattr(self, name)!r}")
+        if self.max_cycles < self.cycles:
+            raise ParameterError(f"max_cycles must be at least cycles ({self.cycles}), got {self.max_cycles!r}")
         if self.max_cycle_time is not None and not (isinstance(self.max_cycle_time, (int, float))
                                                     and math.isfinite(self.max_cycle_time)
                                                     and 0 < self.max_cycle_time <= 600):
@@ -166,11 +175,12 @@ class Drive:
     def first_coordinates(self) -> np.ndarray:
         return np.ravel(self.extend[1] if self.first is None else self.first)
 
-    def bench_command(self, spec: "AirSpec") -> str:
+    def bench_command(self, spec: "AirSpec", cycles: int | None = None) -> str:
         """The ``pneumohil bench`` command that runs this drive as the optimiser's sampled run
-        does (lockstep, the scan and the latency, the cycles and the dwell, the impact limit; the
-        program written out, its speed rules' curves with it, and the retract's own phases where
-        it is not the extend's mirror)."""
+        does (lockstep, the scan and the latency, the cycles (``cycles``, default
+        ``spec.cycles``: the sampled run's figures' own ``"cycles"`` where it ran on to the
+        periodic state) and the dwell, the impact limit; the program written out, its speed
+        rules' curves with it, and the retract's own phases where it is not the extend's mirror)."""
         from tools.programs import programs_text
         text = programs_text(self.extend[0], self.retract[0])
         mm = (lambda c: ",".join(f"{float(v) * 1e3:.12g}" for v in np.ravel(c)))   # noqa: E731
@@ -179,7 +189,7 @@ class Drive:
         if self.first is not None:
             cmd += f" --first-extend {mm(self.first)}"
         return cmd + (f" --scan-period {spec.scan_period * 1e3:.12g} --latency {spec.latency * 1e3:.12g} "
-                      f"--cycles {spec.cycles} --dwell {spec.dwell * 1e3:.12g} --max-impact {spec.max_impact:.12g}"
+                      f"--cycles {spec.cycles if cycles is None else cycles} --dwell {spec.dwell * 1e3:.12g} --max-impact {spec.max_impact:.12g}"
                       + (" --compensate" if spec.compensate else ""))
 
     def describe(self) -> dict:
@@ -234,16 +244,18 @@ def _late(spec: AirSpec, program: Program, on) -> list:
     return [(d, 0.0) for d in spec.shifts(on.max_speed)]
 
 
-def _chain(params, pe, Ce, pr, Cr, spec: AirSpec, deltas=None, Cf=None, late: float = 0.0) -> list[dict]:
-    """``spec.cycles`` cycles of n candidates from rest, on time (``deltas`` None) or late by
-    ``deltas`` (per stroke, (n,) [m]; a program with a speed rule: its decisions ``late``, a
-    fraction of a scan): per stroke its figures (arrays over the candidates).  The first stroke
-    switches at ``Cf`` (None: ``Ce``)."""
+def _chain(params, pe, Ce, pr, Cr, spec: AirSpec, deltas=None, Cf=None, late: float = 0.0, y0=None,
+           strokes: int | None = None) -> list[dict]:
+    """``spec.cycles`` cycles of n candidates from rest (or ``strokes`` strokes from the states
+    ``y0`` (n, NSTATE) an earlier chain's retracts left, the extend first), on time (``deltas``
+    None) or late by ``deltas`` (per stroke, (n,) [m]; a program with a speed rule: its decisions
+    ``late``, a fraction of a scan): per stroke its figures (arrays over the candidates).  The
+    first stroke from rest switches at ``Cf`` (None: ``Ce``)."""
     n = Ce.shape[0]
-    y = np.tile(initial_state(params, "extend"), (n, 1))
+    y = np.tile(initial_state(params, "extend"), (n, 1)) if y0 is None else y0
     out = []
-    for i in range(2 * spec.cycles):
-        prog, C = (pe, Ce if i or Cf is None else Cf) if i % 2 == 0 else (pr, Cr)
+    for i in range(2 * spec.cycles if strokes is None else strokes):
+        prog, C = (pe, Ce if i or Cf is None or y0 is not None else Cf) if i % 2 == 0 else (pr, Cr)
         if deltas is not None and deltas[i] is not None:
             C = _shift(prog, C, deltas[i], params)
         # the valve starts in the hold the stroke before left (from rest: the retract's hold)
@@ -252,7 +264,8 @@ def _chain(params, pe, Ce, pr, Cr, spec: AirSpec, deltas=None, Cf=None, late: fl
         out.append({"reached": b.reached, "impact": np.where(np.isnan(b.max_impact), np.inf, b.max_impact),
                     "air": b.air[:, 0], "window": b.window, "press": _press(b.y_end, params, prog.direction),
                     "back": np.abs(b.y_end[:, X] - stop), "vmax": b.max_speed, "time": b.stroke_time,
-                    "turn_back": np.nan_to_num(b.rebound), "y_end": b.y_end[:, [P1, P2]].copy()})
+                    "turn_back": np.nan_to_num(b.rebound), "y_end": b.y_end[:, [P1, P2]].copy(),
+                    "state": b.y_end.copy()})
         y = b.y_end.copy()
     return out
 
@@ -312,6 +325,8 @@ class Candidate:
     first: np.ndarray | None = None          #: the first extend's (from rest) row; None: ``extend``
     turn_back: float = 0.0                   #: the largest turn back of a stroke before its arrival [m]
     drift: float = 0.0                       #: the drift still to come after the last cycle [Pa] (_settle)
+    cycles: int = 0                          #: cycles from rest it was run (on to its periodic state)
+    air_last_kg: float = 0.0                 #: its last cycle's air [kg] (periodic: the air it runs on)
 
     @property
     def feasible(self) -> bool:
@@ -323,7 +338,9 @@ def evaluate(params, pe: Program, Ce, pr: Program, Cr, spec: AirSpec, max_cycle_
     """n drives (coordinates Ce (n, ke), Cr (n, kr); the first extend, from rest, at ``first``
     (n, ke), None: at Ce) over the cycle, on time and at every switching error of
     :meth:`AirSpec.shifts` (late by fractions of the window times each stroke's top speed on
-    time; compensating, within the residual either way)."""
+    time; compensating, within the residual either way): ``spec.cycles`` cycles from rest, then
+    each drive that meets the constraints so far and still drifts run on (:func:`_run_on`) until
+    it is periodic, at most ``spec.max_cycles`` cycles."""
     Ce, Cr = np.atleast_2d(np.asarray(Ce, float)), np.atleast_2d(np.asarray(Cr, float))
     Cf = None if first is None else np.atleast_2d(np.asarray(first, float))
     if Cf is not None and Cf.shape != Ce.shape:
@@ -337,33 +354,101 @@ def evaluate(params, pe: Program, Ce, pr: Program, Cr, spec: AirSpec, max_cycle_
         runs = [on] + [_chain(params, pe, Ce, pr, Cr, spec, [d[i] for d in late], Cf=Cf)
                        for i in range(len(late[0]))]
     need = spec.margin_for(params)
+    fig = _run_figures(runs, spec)
+    if spec.cycles >= 2 and spec.max_cycles > spec.cycles:
+        _run_on(params, pe, Ce, pr, Cr, spec, runs, fig, need, max_cycle_time)
     out = []
     for j in range(Ce.shape[0]):
-        arrived = bool(all(all(s["reached"][j] for s in run) for run in runs))
-        imp = max(max(s["impact"][j] for s in run) for run in runs)
-        air = max(sum(s["air"][j] for s in run) for run in runs) / spec.cycles
-        ct = max(sum(s["window"][j] for s in run) for run in runs) / spec.cycles
-        press = min(min(s["press"][j] for s in run) for run in runs)
-        back = max(max(s["back"][j] for s in run) for run in runs)
-        turn = max(max(s["turn_back"][j] for s in run) for run in runs)
-        drift = max(float(_drift(run)[j]) for run in runs)
-        binds = []
-        if not arrived:
-            binds.append("arrival")
-        if not turn <= spec.max_turn_back:
-            binds.append("turn-back")
-        if not imp <= spec.max_impact:
-            binds.append("impact")
-        if not (press >= need and back <= spec.held_travel):
-            binds.append("hold")
-        if not ct <= max_cycle_time:
-            binds.append("cycle time")
-        if not drift <= spec.max_drift:
-            binds.append("periodic")
-        out.append(Candidate(Ce[j].copy(), Cr[j].copy(), float(air), float(ct), float(imp), float(press - need),
-                             float(back), arrived, binds, None if Cf is None else Cf[j].copy(), float(turn),
-                             drift))
+        out.append(Candidate(Ce[j].copy(), Cr[j].copy(), float(fig["air"][j]), float(fig["ct"][j]),
+                             float(fig["imp"][j]), float(fig["press"][j] - need), float(fig["back"][j]),
+                             bool(fig["arrived"][j]), _binds(fig, j, spec, need, max_cycle_time),
+                             None if Cf is None else Cf[j].copy(), float(fig["turn"][j]), float(fig["drift"][j]),
+                             int(fig["cycles"][j]), float(fig["air_last"][j])))
     return out
+
+
+def _run_figures(runs: list, spec: AirSpec) -> dict:
+    """Per row (arrays over the candidates), the worst over the chains ``runs`` (on time and
+    late) of: arrival, impact, air and time per cycle (their means), holding force, distance off
+    the stop, turn back, the drift still to come (:func:`_settle`), the last cycle's air; and the
+    cycles run."""
+    def worst(key, red=np.maximum, acc=np.max):
+        return red.reduce([acc([s[key] for s in run], axis=0) for run in runs])
+    n = len(runs[0][0]["air"])
+    return {"arrived": np.logical_and.reduce([np.all([s["reached"] for s in run], axis=0) for run in runs]),
+            "imp": worst("impact"), "press": worst("press", np.minimum, np.min), "back": worst("back"),
+            "turn": worst("turn_back"),
+            "air": np.maximum.reduce([np.sum([s["air"] for s in run], axis=0) for run in runs]) / spec.cycles,
+            "ct": np.maximum.reduce([np.sum([s["window"] for s in run], axis=0) for run in runs]) / spec.cycles,
+            "drift": np.maximum.reduce([_drift(run) for run in runs]),
+            "air_last": np.maximum.reduce([run[-1]["air"] + (run[-2]["air"] if len(run) > 1 else 0.0)
+                                           for run in runs]),
+            "cycles": np.full(n, spec.cycles)}
+
+
+def _binds(fig: dict, j: int, spec: AirSpec, need: float, max_cycle_time: float) -> list:
+    """What row j of :func:`_run_figures`' figures misses of ``spec``'s constraints."""
+    binds = []
+    if not fig["arrived"][j]:
+        binds.append("arrival")
+    if not fig["turn"][j] <= spec.max_turn_back:
+        binds.append("turn-back")
+    if not fig["imp"][j] <= spec.max_impact:
+        binds.append("impact")
+    if not (fig["press"][j] >= need and fig["back"][j] <= spec.held_travel):
+        binds.append("hold")
+    if not fig["ct"][j] <= max_cycle_time:
+        binds.append("cycle time")
+    if not fig["drift"][j] <= spec.max_drift:
+        binds.append("periodic")
+    return binds
+
+
+def _run_on(params, pe: Program, Ce, pr: Program, Cr, spec: AirSpec, runs: list, fig: dict, need: float,
+            max_cycle_time: float) -> None:
+    """The rows of ``fig`` that meet every constraint but the periodic one after ``spec.cycles``
+    cycles, run on cycle by cycle in each chain of ``runs`` (on time and late, as they ran) from
+    the states they ended in, until they are periodic (the drift still to come within
+    ``spec.max_drift``) or miss a constraint, at most ``spec.max_cycles`` cycles in all; ``fig``
+    updated in place (the worst over every cycle run; a later cycle's time is held to the
+    bound on its own)."""
+    ruled = pe.has_rules or pr.has_rules
+    states = [run[-1]["state"].copy() for run in runs]
+    hist = [[s["y_end"].copy() for s in run[-6:]] for run in runs]
+
+    def going(rows):
+        return np.array([j for j in rows if _binds(fig, j, spec, need, max_cycle_time) == ["periodic"]], int)
+
+    rows = going(range(len(fig["air"])))
+    for c in range(spec.cycles + 1, spec.max_cycles + 1):
+        if not len(rows):
+            break
+        ce, cr = Ce[rows], Cr[rows]
+        segs = []
+        for k in range(len(runs)):
+            if ruled or k == 0:
+                seg = _chain(params, pe, ce, pr, cr, spec, late=LATENESS[k] if ruled else 0.0,
+                             y0=states[k][rows], strokes=2)
+            else:
+                seg = _chain(params, pe, ce, pr, cr, spec, [spec.shifts(s["vmax"])[k - 1] for s in segs[0]],
+                             y0=states[k][rows], strokes=2)
+            segs.append(seg)
+            states[k][rows] = seg[-1]["state"]
+            for s in seg:
+                h = hist[k][-2].copy()
+                h[rows] = s["y_end"]
+                hist[k].append(h)
+            hist[k] = hist[k][-6:]
+        fig["arrived"][rows] &= np.logical_and.reduce([s["reached"] for seg in segs for s in seg])
+        for key, src, red in (("imp", "impact", np.maximum), ("press", "press", np.minimum),
+                              ("back", "back", np.maximum), ("turn", "turn_back", np.maximum)):
+            fig[key][rows] = red.reduce([fig[key][rows]] + [s[src] for seg in segs for s in seg])
+        fig["ct"][rows] = np.maximum(fig["ct"][rows],
+                                     np.maximum.reduce([seg[0]["window"] + seg[1]["window"] for seg in segs]))
+        fig["air_last"][rows] = np.maximum.reduce([seg[0]["air"] + seg[1]["air"] for seg in segs])
+        fig["drift"][rows] = np.maximum.reduce([_settle(h)[rows] for h in hist])
+        fig["cycles"][rows] = c
+        rows = going(rows)
 
 
 # -- one direction's coordinates --------------------------------------------------------------------
@@ -503,20 +588,32 @@ def _descend(params, program: Program, c: np.ndarray, states: list, spec: AirSpe
 
 
 # -- the drive over its cycle, as the bench runs it ---------------------------------------------------
-def drive_figures(cycle, params: CylinderParams, spec: AirSpec) -> dict:
-    """The figures of a sampled cycle (plant.CycleResult): air per cycle, cycle time, impacts,
-    the holding force's margin and the travel back during the dwells."""
+def drive_figures(cycle, params: CylinderParams, spec: AirSpec, cycles: int | None = None) -> dict:
+    """The figures of a sampled cycle (plant.CycleResult) of ``cycles`` cycles (default
+    ``spec.cycles``): air and cycle time per cycle (the means over the first ``spec.cycles``; a
+    later cycle's time counts on its own, and the last cycle's air is given too), impacts, the
+    holding force's margin, the travel back during the dwells, the drift and the cycle from rest
+    by which the drive is periodic (:func:`_settle` within ``spec.max_drift``)."""
     ss = cycle.strokes
     n = len(ss)
-    air = sum(s.air_supply for s in ss)
+    want = spec.cycles if cycles is None else cycles
+    held = min(spec.cycles, want)
+    air = sum(s.air_supply for s in ss[:2 * held])
     press = [float(_press(s.final_state[None, :], params, s.direction)[0]) for s in ss]
     imp = [s.max_impact for s in ss if np.isfinite(s.max_impact)]
     # the chambers' pressures at each stroke's end, for the drift (two cycles or more, all run)
-    ends = [s.final_state[None, [P1, P2]] for s in ss] if n >= 4 and n == 2 * spec.cycles else []
-    return {"all_arrived": n == 2 * spec.cycles and all(s.reached for s in ss),
-            "air_supply_kg_per_cycle": round(air / spec.cycles, 8),
-            "air_supply_nl_per_cycle": round(_litres(air / spec.cycles, params), 3),
-            "cycle_time_s": round(sum(s.window for s in ss) / spec.cycles, 4),
+    ends = [s.final_state[None, [P1, P2]] for s in ss] if n >= 4 and n == 2 * want else []
+    ct = sum(s.window for s in ss[:2 * held]) / held
+    ct = max([ct] + [ss[i].window + ss[i + 1].window for i in range(2 * held, n - 1, 2)])
+    periodic = next((c for c in range(2, n // 2 + 1) if _settle(ends[:2 * c])[0] <= spec.max_drift), None) \
+        if ends else None
+    return {"all_arrived": n == 2 * want and all(s.reached for s in ss),
+            "cycles": want,
+            "air_supply_kg_per_cycle": round(air / held, 8),
+            "air_supply_nl_per_cycle": round(_litres(air / held, params), 3),
+            # the last cycle's (periodic: what the drive runs on)
+            "last_cycle_air_supply_nl": round(_litres(sum(s.air_supply for s in ss[-2:]), params), 3) if n else None,
+            "cycle_time_s": round(ct, 4),
             "stroke_time_s": {d: (round(float(np.mean(v)), 4) if (v := [s.stroke_time for s in ss if s.direction == d])
                                   else None) for d in ("extend", "retract")},       # None: no such stroke ran
             "max_impact_m_s": {d: (round(float(max(v)), 4) if (v := [s.max_impact for s in ss if s.direction == d
@@ -530,19 +627,33 @@ def drive_figures(cycle, params: CylinderParams, spec: AirSpec) -> dict:
             "turn_back_mm": round(max(s.rebound for s in ss) * 1e3, 4) if ss else None,
             # how far the last cycle's chambers end from the cycle before's [bar], and how far the
             # drive still is from its periodic state (tools.air._settle) (None: one cycle, or not
-            # every stroke ran)
+            # every stroke ran); the first cycle from rest by which it is within max_drift
             "cycle_drift_bar": round(float(_last_change(ends)[0]) / 1e5, 7) if ends else None,
             "drift_to_periodic_bar": round(float(_settle(ends)[0]) / 1e5, 7) if ends else None,
+            "periodic_from_cycle": periodic,
             "impacts": int(sum(s.impacts for s in ss))}
 
 
-def run_drive(drive: Drive, spec: AirSpec):
+def _sampled_cycle(drive: Drive, spec: AirSpec, cycles: int, controller=None):
+    return simulate_program_cycle(drive.params, drive.extend, drive.retract, cycles=cycles, dwell=spec.dwell,
+                                  settle=spec.dwell, solver=spec.solver,
+                                  controller=spec.controller() if controller is None else controller,
+                                  first=None if drive.first is None else list(np.ravel(drive.first)))
+
+
+def run_drive(drive: Drive, spec: AirSpec, cycles: int | None = None):
     """A drive over ``spec.cycles`` cycles under the sampled controller (the scan, the latency),
-    as a lockstep bench runs it: (plant.CycleResult, its figures)."""
-    c = simulate_program_cycle(drive.params, drive.extend, drive.retract, cycles=spec.cycles, dwell=spec.dwell,
-                               settle=spec.dwell, solver=spec.solver, controller=spec.controller(),
-                               first=None if drive.first is None else list(np.ravel(drive.first)))
-    return c, drive_figures(c, drive.params, spec)
+    as a lockstep bench runs it: (plant.CycleResult, its figures).  Where it meets the
+    constraints there but still drifts (two cycles or more), it is run again from rest over
+    ``spec.max_cycles`` cycles, as the optimiser runs it on; ``cycles``: that many, as given."""
+    n = spec.cycles if cycles is None else cycles
+    c = _sampled_cycle(drive, spec, n)
+    f = drive_figures(c, drive.params, spec, n)
+    if cycles is None and spec.cycles >= 2 and spec.max_cycles > spec.cycles \
+            and sampled_binds(f, spec, math.inf) == ["periodic"]:
+        c = _sampled_cycle(drive, spec, spec.max_cycles)
+        f = drive_figures(c, drive.params, spec, spec.max_cycles)
+    return c, f
 
 
 def window_check(drive: Drive, spec: AirSpec, points: int = 17, budget: int = 10, cycles: int | None = None) -> dict:
@@ -566,10 +677,7 @@ def window_check(drive: Drive, spec: AirSpec, points: int = 17, budget: int = 10
         if f not in runs:
             ctl = SampledController(spec.scan_period, spec.latency + f * spec.scan_period, 1e-5,
                                     compensate=spec.compensate)
-            c = simulate_program_cycle(drive.params, drive.extend, drive.retract, cycles=n, dwell=spec.dwell,
-                                       settle=spec.dwell, solver=spec.solver, controller=ctl,
-                                       first=None if drive.first is None else list(np.ravel(drive.first)))
-            runs[f] = drive_figures(c, drive.params, replace(spec, cycles=n))
+            runs[f] = drive_figures(_sampled_cycle(drive, spec, n, ctl), drive.params, spec, n)
         return runs[f]
 
     def impact(f: float) -> float:
@@ -594,7 +702,10 @@ def window_check(drive: Drive, spec: AirSpec, points: int = 17, budget: int = 10
             "cycle_drift_bar": max((r["cycle_drift_bar"] for r in figs if r["cycle_drift_bar"] is not None),
                                    default=None),
             "drift_to_periodic_bar": max((r["drift_to_periodic_bar"] for r in figs
-                                          if r["drift_to_periodic_bar"] is not None), default=None)}
+                                          if r["drift_to_periodic_bar"] is not None), default=None),
+            # the latest cycle by which a run is periodic (None: one of them is not, over its cycles)
+            "periodic_from_cycle": None if any(r["periodic_from_cycle"] is None for r in figs)
+            else max(r["periodic_from_cycle"] for r in figs)}
 
 
 @dataclass

@@ -22,8 +22,9 @@ def _spec(args):
         v = getattr(args, attr)
         if v is not None:
             kw[key] = v * scale
-    if args.cycles is not None:
-        kw["cycles"] = args.cycles
+    for attr in ("cycles", "max_cycles"):
+        if getattr(args, attr) is not None:
+            kw[attr] = getattr(args, attr)
     if args.compensate:
         kw["compensate"] = True
     return AirSpec(step=args.step * 1e-3, t_max=args.t_max, **kw).validate()
@@ -80,7 +81,8 @@ def do_air(args) -> int:
 
 def _print(r) -> None:
     s = r.spec
-    print(f"air objective over {s.cycles} cycle(s), {s.dwell * 1e3:g} ms dwell, {s.scan_period * 1e3:g} ms scan + "
+    on = f" (run on to at most {s.max_cycles} while drifting)" if s.cycles >= 2 and s.max_cycles > s.cycles else ""
+    print(f"air objective over {s.cycles} cycle(s){on}, {s.dwell * 1e3:g} ms dwell, {s.scan_period * 1e3:g} ms scan + "
           f"{s.latency * 1e3:g} ms latency: every impact <= {s.max_impact:g} m/s, cycle <= {r.max_cycle_time:.3f} s, "
           f"holding margin >= {s.margin_for(r.best.params if r.best else __import__('plant').CylinderParams()):g} N")
     print(f"{'drive':40} {'NL/cycle':>9} {'cycle s':>8} {'max impact m/s':>15}")
@@ -103,7 +105,7 @@ def _print(r) -> None:
               f"{f['travel_back_mm']:g} mm; air saved {100 * r.air_saved:+.2f} % of the cushioned drive's")
         from plant import CylinderParams
         paper = r.best.params == CylinderParams(valve=4)
-        cmd = r.best.bench_command(s)
+        cmd = r.best.bench_command(s, f["cycles"])
         print(f"  on the bench: {cmd}" + ("" if paper else "  (and this cylinder's --preset / --param options)"))
     for name, v in r.templates.items():
         rounds = "" if "state_rounds" not in v else \

@@ -52,8 +52,12 @@ def add_subparser(sub) -> None:
     a.add_argument("--hold-margin", type=arg_number(0.0, 1e6, "N"), metavar="N",
                    help="holding force beyond the load at each end (default 20 %% of the load, at least 100 N)")
     a.add_argument("--cycles", type=arg_whole(1, 20), metavar="N",
-                   help="cycles, the first from rest (default 8); the last must end within 0.05 bar of the one "
-                        "before (a drive that still drifts is not periodic; not checked over one cycle)")
+                   help="cycles, the first from rest (default 8), over which the air and the cycle time are "
+                        "averaged; a drive that still drifts then is run on, cycle by cycle, until its chambers are "
+                        "within 0.01 bar of its periodic state (--max-cycles; not checked over one cycle)")
+    a.add_argument("--max-cycles", type=arg_whole(1, 200), metavar="N",
+                   help="cycles from rest a drive is run on to at most (default 40; every one held to the "
+                        "constraints); one still drifting then binds as not periodic; = --cycles: no run-on")
     a.add_argument("--dwell", type=arg_number(0.0, 60_000.0, "ms"), metavar="MS", help="dwell at each end (default 300)")
     a.add_argument("--scan-period", type=arg_number(0.01, 100.0, "ms"), metavar="MS", help="controller scan (default 1)")
     a.add_argument("--latency", type=arg_number(0.0, 100.0, "ms"), metavar="MS", help="scan to valve (default 0.2)")
@@ -93,6 +97,7 @@ KEYS = ("method", "direction", "x1_mm", "x2_mm", "final_velocity_m_s", "rebound_
 #: the options of --objective air (the coordinates objective refuses them by name)
 _AIR_OPTIONS = {"templates": "--templates", "holds": "--holds", "max_impact": "--max-impact",
                 "max_cycle_time": "--max-cycle-time", "hold_margin": "--hold-margin", "cycles": "--cycles",
+                "max_cycles": "--max-cycles",
                 "dwell": "--dwell", "scan_period": "--scan-period", "latency": "--latency",
                 "crossover": "--crossover", "compensate": "--compensate"}
 
