@@ -156,6 +156,11 @@ class SpeedRule(tuple):
                                      f"{unit}, got {v!r}")
         return super().__new__(cls, (code, float(v_stop), float(decel), float(lead)))
 
+    def __getnewargs__(self):
+        # pickle and copy rebuild it from its four fields (a tuple's default passes the tuple
+        # whole, which __new__ refuses): a rule travels to Dask workers and node processes
+        return tuple(self)
+
     @property
     def state(self) -> int:
         return self[0]

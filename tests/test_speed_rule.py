@@ -80,6 +80,25 @@ def test_a_bad_speed_rule_is_refused_by_name(text, why):
         parse_program(f"SE,{text}/CE")
 
 
+def test_a_speed_rule_and_its_programs_pickle_and_copy():
+    """A rule travels (Dask workers, node processes, copies): pickle and deepcopy rebuild it, and
+    the programs and drives that hold it, equal to the original and still a SpeedRule."""
+    import copy
+    import pickle
+    from tools.air import Drive
+    rule = SpeedRule("CS", 0.03, 1.5, 0.01)
+    for back in (pickle.loads(pickle.dumps(rule)), copy.deepcopy(rule), copy.copy(rule)):
+        assert back == rule and type(back) is SpeedRule and back.lead == 0.01
+    prog = template("cutoff-curve-trap")
+    assert pickle.loads(pickle.dumps(prog)) == prog and prog.has_rules
+    p = CylinderParams(valve=4)
+    drive = Drive("trap", p, (prog, np.array([0.3, 0.35])), (template("cutoff-curve-trap", "retract"),
+                                                             np.array([0.15, 0.1])))
+    back = pickle.loads(pickle.dumps(drive))
+    assert back.extend[0] == drive.extend[0] and back.retract[0] == drive.retract[0]
+    assert back.describe() == drive.describe()
+
+
 def test_the_hold_and_a_spool_program_have_no_speed_rule():
     with pytest.raises(ParameterError, match="hold after the arrival has no speed rule"):
         parse_program("SE,CE/CE>CS@0.03:1")
