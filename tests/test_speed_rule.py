@@ -403,6 +403,27 @@ def test_a_drive_whose_trapped_air_still_drifts_is_bound_as_not_periodic():
     assert ft["last_cycle_air_supply_nl"] < 14.0
 
 
+def test_a_steady_drift_under_the_scans_jitter_is_run_on_until_it_binds():
+    """What the optimiser passed on the paper's cylinder (cutoff-curve, the curve to 0.03 m/s):
+    its retracts' chamber 2 lost 0.006-0.012 bar a cycle, jittered by the rule's decisions at
+    the scans, and the ratio of two changes put it within 0.01 bar of its periodic state in the
+    11th cycle; the sampled run over 40 cycles turns its retracts back from the 23rd (19 mm in
+    the 24th).  With the three-cycle means compared it is run on to its 23rd cycle, where the
+    turn back binds, as in the sampled run; the first eight cycles' figures are the same."""
+    from tools.air import AirSpec, evaluate, run_drive, sampled_binds, Drive
+    p = CylinderParams(valve=4)
+    cv = (0.03, 0.7, 0.02)
+    pe, pr = template("cutoff-curve", "extend", "CE", curve=cv), template("cutoff-curve", "retract", "CE", curve=cv)
+    e, r = np.array([0.281456, 0.341169]), np.array([0.089489, 0.03946])
+    (c,) = evaluate(p, pe, [e], pr, [r], AirSpec(), 3.5983)
+    assert "turn-back" in c.binds and c.cycles == 23, (c.binds, c.cycles)
+    assert c.max_impact <= 0.05 and c.air_kg == pytest.approx(0.0233426537, rel=1e-6)
+    (c8,) = evaluate(p, pe, [e], pr, [r], AirSpec(max_cycles=8), 3.5983)
+    assert c8.binds == ["periodic"] and c8.air_kg == c.air_kg
+    _, f = run_drive(Drive("cutoff-curve", p, (pe, e), (pr, r)), AirSpec())
+    assert f["cycles"] == 40 and f["turn_back_mm"] > 15 and "turn-back" in sampled_binds(f, AirSpec(), 3.5983)
+
+
 def test_the_drift_still_to_come_is_estimated_from_the_last_cycles_changes():
     """_settle: one cycle 0; two, the last change; more, the last change d times r/(1 - r), r
     the last change over the one before, at most SETTLE_RATIO (a steady drift is far from
@@ -420,6 +441,25 @@ def test_the_drift_still_to_come_is_estimated_from_the_last_cycles_changes():
     two = [np.array([[3e5, 1e5], [3e5, 1e5]]), np.array([[1e5, 2e5], [1e5, 2e5]]),
            np.array([[3e5, 1e5], [3e5, 1e5]]), np.array([[1e5, 2e5], [1e5, 2.2e5]])]
     assert list(_settle(two)) == [0.0, pytest.approx(2e4)]
+    # a steady drift of 0.8 kPa a cycle with a jitter on it (1.2 kPa, then 0.4 kPa): the ratio
+    # of the last two changes (1/3) puts it 0.2 kPa from periodic; the three-cycle means moved
+    # more than 2 kPa, which the estimate takes from six cycles on (SETTLE_BLOCK)
+    from tools.air import SETTLE_BLOCK
+    assert SETTLE_BLOCK == 3
+    p1, v = [], 3e5
+    for i in range(8):
+        p1 += [v, 1e5]
+        v -= 1.2e3 if i % 2 == 0 else 0.4e3
+    assert _settle(ends(p1[:10]))[0] == pytest.approx(0.4e3 * (1 / 3) / (1 - 1 / 3))     # five cycles: the ratio alone
+    # seven cycles: the last change 0.4 kPa after 1.2 kPa again, but the means of cycles 5-7 and
+    # 2-4 are (2.0 + 2.8 + 2.0) / 3 kPa apart
+    assert _settle(ends(p1[:14]))[0] == pytest.approx(6.8e3 / 3)
+    # settled: the means agree, the estimate is the ratio's (0 here)
+    flat = ends([3e5, 1e5] * 3 + [2.9e5, 1e5] + [2.9e5, 1e5] * 5)
+    assert _settle(flat)[0] == 0.0
+    assert _settle(flat[:12])[0] == pytest.approx(1e4)              # a step of 10 kPa between the blocks
+    assert _settle(flat[:14])[0] == pytest.approx(2e4 / 3)          # ... in the block before, its last
+    assert _settle(flat[:16])[0] == pytest.approx(1e4 / 3)          # ... its second
 
 
 def test_the_window_check_searches_between_the_latenesses_the_optimiser_holds():

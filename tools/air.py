@@ -273,6 +273,9 @@ def _chain(params, pe, Ce, pr, Cr, spec: AirSpec, deltas=None, Cf=None, late: fl
 #: the largest contraction a cycle's change is taken at to estimate the drift still to come
 #: (:func:`_settle`): a change that shrinks slower is taken to shrink this fast
 SETTLE_RATIO = 0.95
+#: the cycles of a block whose mean :func:`_settle` compares with the block's before, from twice
+#: this many cycles on: a steady drift with the scan's jitter on it fools the cycle-to-cycle ratio
+SETTLE_BLOCK = 3
 
 
 def _settle(ends: list) -> np.ndarray:
@@ -284,7 +287,13 @@ def _settle(ends: list) -> np.ndarray:
     and d itself where there are two cycles only (no ratio); 0 for one.  A drive whose trapped
     air does not settle (r near 1 or above) is far from its periodic state even where its last
     change is small: measured, one whose last of 8 cycles changed by 0.048 bar changed by up to
-    0.16 bar in its 16th and turned its retracts back 28 mm."""
+    0.16 bar in its 16th and turned its retracts back 28 mm.  From ``2 * SETTLE_BLOCK`` cycles
+    on, the estimate is at least the change of the mean over the last :data:`SETTLE_BLOCK` cycles
+    against the mean over the block before (each chamber at the end of either stroke): a speed
+    rule's decisions at the scans put a jitter on a steady drift, and the ratio of two jittered
+    changes can be small where the drift does not shrink at all (measured: a drive drifting by
+    0.006-0.012 bar a cycle was estimated at 0.006 bar from its periodic state in its 11th cycle;
+    in its 24th its retracts turned back 19 mm)."""
     c = len(ends) // 2
     if c < 2:
         return np.zeros(ends[0].shape[0])
@@ -294,7 +303,14 @@ def _settle(ends: list) -> np.ndarray:
     prev = _last_change(ends[:2 * c - 2])
     r = np.where(prev > 0, d / np.where(prev > 0, prev, 1.0), np.where(d > 0, SETTLE_RATIO, 0.0))
     r = np.minimum(r, SETTLE_RATIO)
-    return d * r / (1.0 - r)
+    est = d * r / (1.0 - r)
+    k = SETTLE_BLOCK
+    if c >= 2 * k:
+        y = np.stack(ends[2 * (c - 2 * k):2 * c])            # (4k, n, 2): the last 2k cycles' ends
+        y = y.reshape(2, k, 2, *y.shape[1:])                   # block, cycle, stroke, row, chamber
+        block = np.abs(y[1].mean(axis=0) - y[0].mean(axis=0)).max(axis=(0, 2))
+        est = np.maximum(est, block)
+    return est
 
 
 def _last_change(ends: list) -> np.ndarray:
@@ -414,7 +430,8 @@ def _run_on(params, pe: Program, Ce, pr: Program, Cr, spec: AirSpec, runs: list,
     bound on its own)."""
     ruled = pe.has_rules or pr.has_rules
     states = [run[-1]["state"].copy() for run in runs]
-    hist = [[s["y_end"].copy() for s in run[-6:]] for run in runs]
+    keep = 4 * SETTLE_BLOCK          # the ends of the last 2 * SETTLE_BLOCK cycles (_settle)
+    hist = [[s["y_end"].copy() for s in run[-keep:]] for run in runs]
 
     def going(rows):
         return np.array([j for j in rows if _binds(fig, j, spec, need, max_cycle_time) == ["periodic"]], int)
@@ -438,7 +455,7 @@ def _run_on(params, pe: Program, Ce, pr: Program, Cr, spec: AirSpec, runs: list,
                 h = hist[k][-2].copy()
                 h[rows] = s["y_end"]
                 hist[k].append(h)
-            hist[k] = hist[k][-6:]
+            hist[k] = hist[k][-keep:]
         fig["arrived"][rows] &= np.logical_and.reduce([s["reached"] for seg in segs for s in seg])
         for key, src, red in (("imp", "impact", np.maximum), ("press", "press", np.minimum),
                               ("back", "back", np.maximum), ("turn", "turn_back", np.maximum)):
