@@ -1,7 +1,8 @@
 """The air bill of switching programs on independent 2/2 chamber valves against the cushioned drive.
 
 Run:  python benchmarks/bench_air.py [--cases paper,paper-real] [--templates cutoff,expand]
-                                     [--ladder 0.05,0.15,0.5] [--cycles 3] [--controllers open,compensating]
+                                     [--ladder 0.05,0.15,0.5] [--cycles 8] [--max-cycles 40]
+                                     [--controllers open,compensating]
                                      [--holds CE,EE]
 
 For each cylinder (the paper's; the ``paper-real`` preset) the air optimiser
@@ -52,12 +53,12 @@ OFF_NOMINAL = (("mass -10 %", "m", 0.9), ("mass +10 %", "m", 1.1), ("load -10 %"
 def _checks(r, spec: AirSpec, limit: float) -> bool:
     """The chosen drive beyond what the optimiser held it to: over the whole late window (a grid
     and a search between its points, tools.air.window_check), over the cycles and over twice
-    them or, where the sampled run ran on to its periodic state, over the cycles it ran, and on
-    plants that differ from the model (OFF_NOMINAL, run on time). Prints them; returns whether
+    them and over AirSpec.max_cycles (or the cycles the sampled run ran on, if more), and on
+    plants that differ from the model (OFF_NOMINAL, run on time over max_cycles). Prints them; returns whether
     the window check holds every constraint of the impact limit (the figure the goal needs)."""
     ruled = r.best.extend[0].has_rules or r.best.retract[0].has_rules
     ok = True
-    for n in sorted({spec.cycles, max(2 * spec.cycles, r.figures["cycles"])}) if ruled else ():
+    for n in sorted({spec.cycles, 2 * spec.cycles, max(spec.max_cycles, r.figures["cycles"])}) if ruled else ():
         t0 = time.perf_counter()
         w = window_check(r.best, spec, cycles=n)
         held = w["all_arrived"] and w["largest_impact_m_s"] <= limit and w["turn_back_mm"] <= spec.max_turn_back * 1e3 \
@@ -73,10 +74,12 @@ def _checks(r, spec: AirSpec, limit: float) -> bool:
               f" -> {'held' if held else 'NOT HELD'}")
     for what, key, k in OFF_NOMINAL:
         p = r.best.params.replace(**{key: getattr(r.best.params, key) * k})
-        _, f = run_drive(Drive(r.best.name, p, r.best.extend, r.best.retract, r.best.first), spec)
+        off = Drive(r.best.name, p, r.best.extend, r.best.retract, r.best.first)
+        _, f = run_drive(off, spec, spec.max_cycles)
         print(f"      off nominal, {what:12}: {'arrived' if f['all_arrived'] else 'NOT ALL ARRIVED'}, largest impact "
               f"{f['largest_impact_m_s']} m/s, turn back {f['turn_back_mm']} mm, holding margin {f['hold_margin_n']:+} N, "
-              f"{f['air_supply_nl_per_cycle']} NL/cycle")
+              f"{f['air_supply_nl_per_cycle']} NL/cycle (the last of {f['cycles']}: "
+              f"{f['last_cycle_air_supply_nl']} NL, periodic from cycle {f['periodic_from_cycle']})")
     return ok
 
 
@@ -97,7 +100,9 @@ def main(argv=None) -> int:
     ap.add_argument("--templates", default=None, help="program templates (default: the optimiser's)")
     ap.add_argument("--ladder", default="0.05,0.15,0.5", help="impact limits to try, the first is the goal's")
     ap.add_argument("--cycles", type=int, default=8, help="cycles from rest the air is averaged over (a drive "
-                    "that still drifts is run on to its periodic state, at most AirSpec.max_cycles)")
+                    "that still drifts is run on to its periodic state, at most --max-cycles)")
+    ap.add_argument("--max-cycles", type=int, default=40, help="cycles from rest a drive is run on to at most, and "
+                    "the chosen drive checked over (default 40)")
     ap.add_argument("--controllers", default="open", help="open, compensating or both (comma-separated)")
     ap.add_argument("--holds", default=None, help="holding states to try, e.g. CE,EE (default: the optimiser's pairs)")
     args = ap.parse_args(argv)
@@ -118,6 +123,8 @@ def main(argv=None) -> int:
         ap.error(f"--cases: unknown {', '.join(bad)} (paper, or a preset: {', '.join(preset_names())})")
     if not 1 <= args.cycles <= 20:
         ap.error(f"--cycles must be within 1..20, got {args.cycles}")
+    if not args.cycles <= args.max_cycles <= 200:
+        ap.error(f"--max-cycles must be within --cycles ({args.cycles})..200, got {args.max_cycles}")
     print(f"machine floor: {rk4_step_us():.3f} us per RK4 step (one thread, now)")
     missed = {}
     for name in args.cases.split(","):
@@ -129,7 +136,8 @@ def main(argv=None) -> int:
         for limit, ctrl in [(v, c) for v in ladder for c in ctrls]:
             t0 = time.perf_counter()
             windowed = True
-            spec = AirSpec(cycles=args.cycles, max_impact=limit, compensate=ctrl == "compensating")
+            spec = AirSpec(cycles=args.cycles, max_cycles=args.max_cycles, max_impact=limit,
+                           compensate=ctrl == "compensating")
             r = optimize_air(p, spec, templates=templates, holds=holds)
             wall = time.perf_counter() - t0
             if first:
