@@ -53,12 +53,12 @@ OFF_NOMINAL = (("mass -10 %", "m", 0.9), ("mass +10 %", "m", 1.1), ("load -10 %"
 def _checks(r, spec: AirSpec, limit: float) -> bool:
     """The chosen drive beyond what the optimiser held it to: over the whole late window (a grid
     and a search between its points, tools.air.window_check), over the cycles and over twice
-    them and over AirSpec.max_cycles (or the cycles the sampled run ran on, if more), and on
+    them and over AirSpec.max_cycles (all the sampled run runs on to), and on
     plants that differ from the model (OFF_NOMINAL, run on time over max_cycles). Prints them; returns whether
     the window check holds every constraint of the impact limit (the figure the goal needs)."""
     ruled = r.best.extend[0].has_rules or r.best.retract[0].has_rules
     ok = True
-    for n in sorted({spec.cycles, 2 * spec.cycles, max(spec.max_cycles, r.figures["cycles"])}) if ruled else ():
+    for n in sorted({spec.cycles, 2 * spec.cycles, spec.max_cycles}) if ruled else ():
         t0 = time.perf_counter()
         w = window_check(r.best, spec, cycles=n)
         held = w["all_arrived"] and w["largest_impact_m_s"] <= limit and w["turn_back_mm"] <= spec.max_turn_back * 1e3 \

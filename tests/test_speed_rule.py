@@ -409,7 +409,8 @@ def test_a_steady_drift_under_the_scans_jitter_is_run_on_until_it_binds():
     the scans, and the ratio of two changes put it within 0.01 bar of its periodic state in the
     11th cycle; the sampled run over 40 cycles turns its retracts back from the 23rd (19 mm in
     the 24th).  With the three-cycle means compared it is run on to its 23rd cycle, where the
-    turn back binds, as in the sampled run; the first eight cycles' figures are the same."""
+    turn back binds, as in the sampled run; the first eight cycles' figures are the same.  From
+    three cycles (fewer than the block means need) it is run on all the same."""
     from tools.air import AirSpec, evaluate, run_drive, sampled_binds, Drive
     p = CylinderParams(valve=4)
     cv = (0.03, 0.7, 0.02)
@@ -420,8 +421,17 @@ def test_a_steady_drift_under_the_scans_jitter_is_run_on_until_it_binds():
     assert c.max_impact <= 0.05 and c.air_kg == pytest.approx(0.0233426537, rel=1e-6)
     (c8,) = evaluate(p, pe, [e], pr, [r], AirSpec(max_cycles=8), 3.5983)
     assert c8.binds == ["periodic"] and c8.air_kg == c.air_kg
-    _, f = run_drive(Drive("cutoff-curve", p, (pe, e), (pr, r)), AirSpec())
+    # from three cycles: run on to six at least (the block means need them), then on to the 23rd
+    (c3,) = evaluate(p, pe, [e], pr, [r], AirSpec(cycles=3), 3.5983)
+    assert "turn-back" in c3.binds and c3.cycles == 23, (c3.binds, c3.cycles)
+    drive = Drive("cutoff-curve", p, (pe, e), (pr, r))
+    _, f = run_drive(drive, AirSpec())
     assert f["cycles"] == 40 and f["turn_back_mm"] > 15 and "turn-back" in sampled_binds(f, AirSpec(), 3.5983)
+    # periodic from the cycle the estimate stays within the bound to the last: not the 11th,
+    # where it first dipped under it; here none (the 40th is over it)
+    assert f["periodic_from_cycle"] is None and f["drift_to_periodic_bar"] > 0.01, f
+    _, f3 = run_drive(drive, AirSpec(cycles=3))          # three cycles pass: run again over forty
+    assert f3["cycles"] == 40 and "turn-back" in sampled_binds(f3, AirSpec(cycles=3), 3.5983)
 
 
 def test_the_drift_still_to_come_is_estimated_from_the_last_cycles_changes():

@@ -433,10 +433,14 @@ def _run_on(params, pe: Program, Ce, pr: Program, Cr, spec: AirSpec, runs: list,
     keep = 4 * SETTLE_BLOCK          # the ends of the last 2 * SETTLE_BLOCK cycles (_settle)
     hist = [[s["y_end"].copy() for s in run[-keep:]] for run in runs]
 
-    def going(rows):
-        return np.array([j for j in rows if _binds(fig, j, spec, need, max_cycle_time) == ["periodic"]], int)
+    # the block means (_settle) need 2 * SETTLE_BLOCK cycles: a drive is not taken as periodic before
+    least = min(2 * SETTLE_BLOCK, spec.max_cycles)
 
-    rows = going(range(len(fig["air"])))
+    def going(rows, done):
+        return np.array([j for j in rows if _binds(fig, j, spec, need, max_cycle_time)
+                         in (["periodic"], [] if done < least else ["periodic"])], int)
+
+    rows = going(range(len(fig["air"])), spec.cycles)
     for c in range(spec.cycles + 1, spec.max_cycles + 1):
         if not len(rows):
             break
@@ -465,7 +469,7 @@ def _run_on(params, pe: Program, Ce, pr: Program, Cr, spec: AirSpec, runs: list,
         fig["air_last"][rows] = np.maximum.reduce([seg[0]["air"] + seg[1]["air"] for seg in segs])
         fig["drift"][rows] = np.maximum.reduce([_settle(h)[rows] for h in hist])
         fig["cycles"][rows] = c
-        rows = going(rows)
+        rows = going(rows, c)
 
 
 # -- one direction's coordinates --------------------------------------------------------------------
@@ -622,8 +626,12 @@ def drive_figures(cycle, params: CylinderParams, spec: AirSpec, cycles: int | No
     ends = [s.final_state[None, [P1, P2]] for s in ss] if n >= 4 and n == 2 * want else []
     ct = sum(s.window for s in ss[:2 * held]) / held
     ct = max([ct] + [ss[i].window + ss[i + 1].window for i in range(2 * held, n - 1, 2)])
-    periodic = next((c for c in range(2, n // 2 + 1) if _settle(ends[:2 * c])[0] <= spec.max_drift), None) \
-        if ends else None
+    # the first cycle from which the estimate stays within the bound to the last (None: over it there)
+    periodic = None
+    for c in range(n // 2, 1, -1) if ends else ():
+        if _settle(ends[:2 * c])[0] > spec.max_drift:
+            break
+        periodic = c
     return {"all_arrived": n == 2 * want and all(s.reached for s in ss),
             "cycles": want,
             "air_supply_kg_per_cycle": round(air / held, 8),
@@ -661,13 +669,16 @@ def _sampled_cycle(drive: Drive, spec: AirSpec, cycles: int, controller=None):
 def run_drive(drive: Drive, spec: AirSpec, cycles: int | None = None):
     """A drive over ``spec.cycles`` cycles under the sampled controller (the scan, the latency),
     as a lockstep bench runs it: (plant.CycleResult, its figures).  Where it meets the
-    constraints there but still drifts (two cycles or more), it is run again from rest over
-    ``spec.max_cycles`` cycles, as the optimiser runs it on; ``cycles``: that many, as given."""
+    constraints there (the cycle time aside) but still drifts, or ran fewer than the
+    ``2 * SETTLE_BLOCK`` cycles the estimate needs (two cycles or more), it is run again from
+    rest over all of ``spec.max_cycles`` cycles (the optimiser's run-on stops where the drive is
+    periodic: this checks the cycles after too); ``cycles``: that many, as given."""
     n = spec.cycles if cycles is None else cycles
     c = _sampled_cycle(drive, spec, n)
     f = drive_figures(c, drive.params, spec, n)
+    short = spec.cycles < 2 * SETTLE_BLOCK
     if cycles is None and spec.cycles >= 2 and spec.max_cycles > spec.cycles \
-            and sampled_binds(f, spec, math.inf) == ["periodic"]:
+            and sampled_binds(f, spec, math.inf) in (["periodic"], [] if short else ["periodic"]):
         c = _sampled_cycle(drive, spec, spec.max_cycles)
         f = drive_figures(c, drive.params, spec, spec.max_cycles)
     return c, f
