@@ -200,10 +200,10 @@ def cycled():
     0.4 ms (error ~1e-6 m/s near the cliff, docs/performance.md): what is checked here, which set
     each stroke runs and from which state, does not hang on the step; at the default 0.1 ms the
     fixture took 230 s, at 0.4 ms 46 s.  Two cycles are no periodic state (the second begins
-    where the first from rest left it): the drift is not bound here (max_drift), the first
-    stroke's own coordinates are what this checks."""
+    where the first from rest left it): the drift is not bound here (max_drift) nor run on
+    (max_cycles), the first stroke's own coordinates are what this checks."""
     spec = AirSpec(cycles=2, max_impact=2.0, hold_margin=0.0, held_travel=0.05, max_cycle_time=600.0, t_max=3.0,
-                   grid=3, keep=2, step=4e-4, max_turn_back=1.0, max_drift=1e6)
+                   grid=3, keep=2, step=4e-4, max_turn_back=1.0, max_drift=1e6, max_cycles=2)
     return spec, optimize_air(PAPER, spec, templates=["expand"], holds=["SE"])
 
 

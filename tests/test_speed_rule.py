@@ -315,6 +315,47 @@ def test_the_air_optimiser_searches_a_speed_rule_template_over_the_whole_cycle(m
     assert r.figures["turn_back_mm"] <= 1.0
 
 
+def test_a_rule_drive_that_fails_between_the_latenesses_is_not_the_answer(monkeypatch):
+    """The search holds a speed-rule drive at four latenesses; the answer must hold over the
+    whole window (window_check): a drive of less air whose window check finds an impact above
+    the limit between them (measured on paper-real: 0.060 m/s at 0.94 scan late) is passed over
+    for the next, and with none, none, the window's failure named with where it is.  window_binds
+    names each constraint as sampled_binds does."""
+    import tools.air as A
+    from tools.air import AirSpec, Candidate, optimize_air, window_binds
+    spec = AirSpec(cycles=1, max_impact=0.1)
+    pe, pr = template("cutoff-curve", "extend", "CE"), template("cutoff-curve", "retract", "CE")
+    edge = Candidate(np.array([0.25, 0.3]), np.array([0.15, 0.1]), 1e-4, 2.0, 0.04, 1e3, 0.0, True, [])
+    good = Candidate(np.array([0.26, 0.31]), np.array([0.15, 0.1]), 2e-4, 2.0, 0.04, 1e3, 0.0, True, [])
+    offered = [[((pe, pr), edge), ((pe, pr), good)]]
+    fig = {"all_arrived": True, "turn_back_mm": 0.0, "largest_impact_m_s": 0.04, "hold_margin_n": 500.0,
+           "cycle_time_s": 2.0, "drift_to_periodic_bar": None, "cycles": 1}
+    win = dict(fig, runs=27, worst_lateness_scans=0.0, largest_impact_m_s=0.04)
+    seen = []
+
+    def window(drive, sp, cycles=None, **kw):
+        seen.append((float(drive.extend[1][0]), cycles))
+        return dict(win, largest_impact_m_s=0.16, worst_lateness_scans=0.94) if drive.extend[1][0] == 0.25 else win
+    monkeypatch.setattr(A, "CURVES", ((0.6, 0.7, 0.02),))
+    monkeypatch.setattr(A, "_curve_drives", lambda pp, variant, sp, bound: (offered[0], None, None))
+    monkeypatch.setattr(A, "run_drive", lambda drive, sp, cycles=None: (None, dict(fig)))
+    monkeypatch.setattr(A, "window_check", window)
+    r = optimize_air(CylinderParams(valve=4), spec, templates=["cutoff-curve"], holds=["CE"])
+    assert r.best is not None and list(r.best.extend[1]) == [0.26, 0.31]
+    assert seen == [(0.25, 1), (0.26, 1)]
+    offered[0] = [((pe, pr), edge)]
+    r = optimize_air(CylinderParams(valve=4), spec, templates=["cutoff-curve"], holds=["CE"])
+    assert r.best is None
+    why = r.templates["sampled run"]["none"]
+    assert "window: impact (the largest impact 0.1600 m/s, 0.940 scan late, over 1 cycles)" in why, why
+    # each constraint by name
+    assert window_binds(win, spec, 3.0) == []
+    bad = dict(win, all_arrived=False, turn_back_mm=2.0, largest_impact_m_s=float("inf"), hold_margin_n=-1.0,
+               cycle_time_s=4.0, drift_to_periodic_bar=0.5)
+    assert window_binds(bad, spec, 3.0) == ["arrival", "turn-back", "hold", "cycle time", "periodic"]
+    assert window_binds(dict(win, largest_impact_m_s=0.11), spec, 3.0) == ["impact"]
+
+
 def test_a_drive_whose_stroke_stalls_and_is_pushed_back_is_bound_by_its_turn_back():
     """The first measured 0.10 m/s drive (a review found it): its retracts stall short of the stop,
     are pushed back tens of millimetres and then arrive softly; the optimiser's evaluation binds

@@ -53,7 +53,7 @@ from dbc.valves import port_name, port_state
 from plant.program import Program, mirror_state, simulate_program, simulate_program_cycle, template
 
 __all__ = ["AirSpec", "Drive", "Candidate", "AirResult", "optimize_air", "evaluate", "drive_figures",
-           "sampled_binds", "HELD_TRAVEL", "CYCLE_TIME_FACTOR", "SAMPLED_TRIES"]
+           "sampled_binds", "window_binds", "HELD_TRAVEL", "CYCLE_TIME_FACTOR", "SAMPLED_TRIES"]
 
 #: a piston further than this from its stop at the end of the dwell is not held [m]
 HELD_TRAVEL = 0.1e-3
@@ -1040,11 +1040,22 @@ def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=No
     # runs) meets the constraints too: the search's strokes are the event mode's, at sampled
     # lateness; a drive they pass may still fail there (a sampled stroke that runs out of t_max in
     # its dwell, say), and is then not the answer
+    # A drive with a speed rule decides at the scans: the search held it at LATENESS's four
+    # latenesses only, and between them the knife edge can be crossed (measured on paper-real:
+    # 0.060 m/s at 0.94 of a scan late, a drive held within 0.05 m/s at all four); it is then run
+    # over the whole window too (window_check: a grid and a search between its points, over
+    # max_cycles from rest where the drive runs on), and refused where a constraint fails there
     failed = []
     for (pe, pr), c in sorted(feasible, key=lambda tc: tc[1].air_kg)[:SAMPLED_TRIES]:
         drive = Drive(pe.name, pp, (pe, c.extend), (pr, c.retract), c.first)
         _, fig = run_drive(drive, spec)
         binds = sampled_binds(fig, spec, bound)
+        if not binds and (pe.has_rules or pr.has_rules):
+            w = window_check(drive, spec, cycles=spec.max_cycles if spec.cycles >= 2 else spec.cycles)
+            binds = ["window: " + b for b in window_binds(w, spec, bound)]
+            if binds:
+                binds[-1] += f" (the largest impact {w['largest_impact_m_s']:.4f} m/s, " \
+                             f"{w['worst_lateness_scans']:.3f} scan late, over {w['cycles']} cycles)"
         if not binds:
             return AirResult(spec, bound, drive, c, fig, base, why, front, len(everything))
         d = drive.describe()
@@ -1056,8 +1067,27 @@ def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=No
 
 
 #: how many of the search's feasible drives, least air first, are run under the sampled
-#: controller for one that meets the constraints there too
-SAMPLED_TRIES = 4
+#: controller (a speed rule's over the whole late window) for one that meets the constraints there too
+SAMPLED_TRIES = 8
+
+
+def window_binds(w: dict, spec: AirSpec, bound: float) -> list:
+    """What a :func:`window_check`'s figures miss of ``spec``'s constraints, in the words of
+    :func:`sampled_binds`; [] where the drive meets them all at every lateness it ran."""
+    out = []
+    if not w["all_arrived"]:
+        out.append("arrival")
+    if w["turn_back_mm"] > spec.max_turn_back * 1e3 + 1e-9:
+        out.append("turn-back")
+    if w["all_arrived"] and w["largest_impact_m_s"] > spec.max_impact:
+        out.append("impact")
+    if w["hold_margin_n"] < 0:
+        out.append("hold")
+    if w["cycle_time_s"] > bound:
+        out.append("cycle time")
+    if w["drift_to_periodic_bar"] is not None and w["drift_to_periodic_bar"] * 1e5 > spec.max_drift * (1 + 1e-6):
+        out.append("periodic")
+    return out
 
 
 def sampled_binds(fig: dict, spec: AirSpec, bound: float) -> list:
