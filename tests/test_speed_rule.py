@@ -315,6 +315,29 @@ def test_the_air_optimiser_searches_a_speed_rule_template_over_the_whole_cycle(m
     assert r.figures["turn_back_mm"] <= 1.0
 
 
+def test_the_bench_command_of_a_drive_carries_its_cylinder():
+    """The command the optimiser prints runs the drive on its own cylinder: a preset's valve,
+    friction and wall heat as --param values that read back to the same parameters (the
+    paper-real drive's command once ran the paper's ideal cylinder); the paper's own, none."""
+    import shlex
+    from plant.params import from_user_units
+    from plant.presets import preset
+    from tools.air import AirSpec, Drive
+    pe, pr = template("cutoff-curve", "extend", "CE"), template("cutoff-curve", "retract", "CE")
+    for p in (preset("paper-real").replace(valve=4, t_open=0.0), CylinderParams(valve=4),
+              CylinderParams(valve=4, m=123.456789, L=0.3333, alpha=30.0)):
+        cmd = shlex.split(Drive("d", p, (pe, [0.25, 0.3]), (pr, [0.15, 0.1])).bench_command(AirSpec()))
+        pairs = dict(cmd[i + 1].split("=", 1) for i, a in enumerate(cmd) if a == "--param")
+        assert pairs.pop("valve") == "2/2"
+        back = from_user_units({**pairs, "valve": "2/2"})
+        assert back == p.validate() or all(math.isclose(getattr(back, k), getattr(p, k), rel_tol=1e-15)
+                                           for k in ("L", "m", "alpha")), pairs
+        if p.alpha == 30.0 and p.C1:             # the preset's values, from user units: exactly
+            assert back == p.validate()
+    assert [a for a in shlex.split(Drive("d", CylinderParams(valve=4), (pe, [0.25, 0.3]), (pr, [0.15, 0.1]))
+                                   .bench_command(AirSpec())) if a.startswith("--param")] == ["--param"]
+
+
 def test_a_rule_drive_that_fails_between_the_latenesses_is_not_the_answer(monkeypatch):
     """The search holds a speed-rule drive at four latenesses; the answer must hold over the
     whole window (window_check): a drive of less air whose window check finds an impact above

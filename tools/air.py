@@ -179,12 +179,18 @@ class Drive:
         """The ``pneumohil bench`` command that runs this drive as the optimiser's sampled run
         does (lockstep, the scan and the latency, the cycles (``cycles``, default
         ``spec.cycles``: the sampled run's figures' own ``"cycles"`` where it ran on to the
-        periodic state) and the dwell, the impact limit; the program written out, its speed
-        rules' curves with it, and the retract's own phases where it is not the extend's mirror)."""
+        periodic state) and the dwell, the impact limit; the cylinder's parameters off the
+        default; the program written out, its speed rules' curves with it, and the retract's own
+        phases where it is not the extend's mirror)."""
+        from plant.params import to_user_units
         from tools.programs import programs_text
         text = programs_text(self.extend[0], self.retract[0])
         mm = (lambda c: ",".join(f"{float(v) * 1e3:.12g}" for v in np.ravel(c)))   # noqa: E731
-        cmd = (f'pneumohil bench --param valve=2/2 --program "{text}" --extend {mm(self.extend[1])} '
+        # the cylinder itself: every parameter off the default, in --param's units (a preset's
+        # valve, friction and wall heat; the valve is the 2/2's)
+        own, default = to_user_units(self.params), to_user_units(CylinderParams())
+        params = "".join(f" --param {k}={float(own[k])!r}" for k in own if k != "valve" and own[k] != default[k])
+        cmd = (f'pneumohil bench --param valve=2/2{params} --program "{text}" --extend {mm(self.extend[1])} '
                f"--retract {mm(self.retract[1])}")
         if self.first is not None:
             cmd += f" --first-extend {mm(self.first)}"
