@@ -350,7 +350,8 @@ def test_a_rule_drive_that_fails_between_the_latenesses_is_not_the_answer(monkey
     pe, pr = template("cutoff-curve", "extend", "CE"), template("cutoff-curve", "retract", "CE")
     edge = Candidate(np.array([0.25, 0.3]), np.array([0.15, 0.1]), 1e-4, 2.0, 0.04, 1e3, 0.0, True, [])
     good = Candidate(np.array([0.26, 0.31]), np.array([0.15, 0.1]), 2e-4, 2.0, 0.04, 1e3, 0.0, True, [])
-    offered = [[((pe, pr), edge), ((pe, pr), good)]]
+    twice = Candidate(edge.extend.copy(), edge.retract.copy(), 1.5e-4, 2.0, 0.04, 1e3, 0.0, True, [])
+    offered = [[((pe, pr), edge), ((pe, pr), twice), ((pe, pr), good)]]      # one drive twice: tried once
     fig = {"all_arrived": True, "turn_back_mm": 0.0, "largest_impact_m_s": 0.04, "hold_margin_n": 500.0,
            "cycle_time_s": 2.0, "drift_to_periodic_bar": None, "cycles": 1}
     win = dict(fig, runs=27, worst_lateness_scans=0.0, largest_impact_m_s=0.04)

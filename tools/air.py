@@ -1051,8 +1051,14 @@ def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=No
     # 0.060 m/s at 0.94 of a scan late, a drive held within 0.05 m/s at all four); it is then run
     # over the whole window too (window_check: a grid and a search between its points, over
     # max_cycles from rest where the drive runs on), and refused where a constraint fails there
-    failed = []
-    for (pe, pr), c in sorted(feasible, key=lambda tc: tc[1].air_kg)[:SAMPLED_TRIES]:
+    failed, tried = [], []
+    for (pe, pr), c in sorted(feasible, key=lambda tc: tc[1].air_kg):
+        key = (pe, pr, tuple(c.extend), tuple(c.retract), None if c.first is None else tuple(c.first))
+        if key in tried:             # (the descent can reach one drive twice)
+            continue
+        if len(tried) == SAMPLED_TRIES:
+            break
+        tried.append(key)
         drive = Drive(pe.name, pp, (pe, c.extend), (pr, c.retract), c.first)
         _, fig = run_drive(drive, spec)
         binds = sampled_binds(fig, spec, bound)
