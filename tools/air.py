@@ -1085,21 +1085,10 @@ SAMPLED_TRIES = 8
 
 def window_binds(w: dict, spec: AirSpec, bound: float) -> list:
     """What a :func:`window_check`'s figures miss of ``spec``'s constraints, in the words of
-    :func:`sampled_binds`; [] where the drive meets them all at every lateness it ran."""
-    out = []
-    if not w["all_arrived"]:
-        out.append("arrival")
-    if w["turn_back_mm"] > spec.max_turn_back * 1e3 + 1e-9:
-        out.append("turn-back")
-    if w["all_arrived"] and w["largest_impact_m_s"] > spec.max_impact:
-        out.append("impact")
-    if w["hold_margin_n"] < 0:
-        out.append("hold")
-    if w["cycle_time_s"] > bound:
-        out.append("cycle time")
-    if w["drift_to_periodic_bar"] is not None and w["drift_to_periodic_bar"] * 1e5 > spec.max_drift * (1 + 1e-6):
-        out.append("periodic")
-    return out
+    :func:`sampled_binds`; [] where the drive meets them all at every lateness it ran (a run
+    whose strokes did not all arrive binds as arrival, not as an infinite impact)."""
+    return sampled_binds(dict(w, largest_impact_m_s=w["largest_impact_m_s"] if w["all_arrived"] else None),
+                         spec, bound)
 
 
 def sampled_binds(fig: dict, spec: AirSpec, bound: float) -> list:
