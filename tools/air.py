@@ -195,8 +195,8 @@ class Drive:
         if self.first is not None:
             cmd += f" --first-extend {mm(self.first)}"
         return cmd + (f" --scan-period {spec.scan_period * 1e3:.12g} --latency {spec.latency * 1e3:.12g} "
-                      f"--cycles {spec.cycles if cycles is None else cycles} --dwell {spec.dwell * 1e3:.12g} --max-impact {spec.max_impact:.12g}"
-                      + (" --compensate" if spec.compensate else ""))
+                      f"--cycles {spec.cycles if cycles is None else cycles} --dwell {spec.dwell * 1e3:.12g} "
+                      f"--max-impact {spec.max_impact:.12g}" + (" --compensate" if spec.compensate else ""))
 
     def describe(self) -> dict:
         mm = (lambda c: [round(float(v) * 1e3, 3) for v in np.ravel(c)])   # noqa: E731
@@ -426,6 +426,12 @@ def _binds(fig: dict, j: int, spec: AirSpec, need: float, max_cycle_time: float)
     return binds
 
 
+def _runs_on(binds: list, short: bool) -> bool:
+    """Whether a drive is run on: it misses the periodic bound alone, or it meets every bound
+    after fewer cycles (``short``) than the block means of :func:`_settle` need."""
+    return binds == ["periodic"] or (short and not binds)
+
+
 def _run_on(params, pe: Program, Ce, pr: Program, Cr, spec: AirSpec, runs: list, fig: dict, need: float,
             max_cycle_time: float) -> None:
     """The rows of ``fig`` that meet every constraint but the periodic one after ``spec.cycles``
@@ -443,8 +449,7 @@ def _run_on(params, pe: Program, Ce, pr: Program, Cr, spec: AirSpec, runs: list,
     least = min(2 * SETTLE_BLOCK, spec.max_cycles)
 
     def going(rows, done):
-        return np.array([j for j in rows if _binds(fig, j, spec, need, max_cycle_time)
-                         in (["periodic"], [] if done < least else ["periodic"])], int)
+        return np.array([j for j in rows if _runs_on(_binds(fig, j, spec, need, max_cycle_time), done < least)], int)
 
     rows = going(range(len(fig["air"])), spec.cycles)
     for c in range(spec.cycles + 1, spec.max_cycles + 1):
@@ -682,9 +687,8 @@ def run_drive(drive: Drive, spec: AirSpec, cycles: int | None = None):
     n = spec.cycles if cycles is None else cycles
     c = _sampled_cycle(drive, spec, n)
     f = drive_figures(c, drive.params, spec, n)
-    short = spec.cycles < 2 * SETTLE_BLOCK
     if cycles is None and spec.cycles >= 2 and spec.max_cycles > spec.cycles \
-            and sampled_binds(f, spec, math.inf) in (["periodic"], [] if short else ["periodic"]):
+            and _runs_on(sampled_binds(f, spec, math.inf), spec.cycles < 2 * SETTLE_BLOCK):
         c = _sampled_cycle(drive, spec, spec.max_cycles)
         f = drive_figures(c, drive.params, spec, spec.max_cycles)
     return c, f

@@ -103,10 +103,8 @@ def _print(r) -> None:
         print(f"  retract {d['retract']['program']} at {', '.join(f'{v:g}' for v in d['retract']['coordinates_mm'])} mm")
         print(f"  holding force {f['hold_force_n']:g} N (margin {f['hold_margin_n']:+g} N), travel back "
               f"{f['travel_back_mm']:g} mm; air saved {100 * r.air_saved:+.2f} % of the cushioned drive's")
-        from plant import CylinderParams
-        paper = r.best.params == CylinderParams(valve=4)
-        cmd = r.best.bench_command(s, f["cycles"])
-        print(f"  on the bench: {cmd}" + ("" if paper else "  (and this cylinder's --preset / --param options)"))
+        # (the command carries the cylinder's own parameters: Drive.bench_command)
+        print(f"  on the bench: {r.best.bench_command(s, f['cycles'])}")
     for name, v in r.templates.items():
         rounds = "" if "state_rounds" not in v else \
             f" [{v['state_rounds']} round(s) of start states{'' if v['fixed_point'] else ', no fixed point'}]"
