@@ -163,6 +163,9 @@ def main(argv=None) -> int:
                       f"{r.figures['periodic_from_cycle']}: its last cycle took "
                       f"{r.figures['last_cycle_air_supply_nl']} NL (the mean above: the first {spec.cycles})")
                 print(f"      on the bench: {r.best.bench_command(spec, r.figures['cycles'])}")
+                if r.search_impact is not None and r.search_impact < limit:
+                    print(f"      the search held it to {r.search_impact:.4g} m/s at its four latenesses (lowered "
+                          f"from {limit:g} where the whole window found more: the window rounds)")
                 windowed = _checks(r, spec, limit)
             if limit == ladder[0] and name in GOALS:
                 goal = GOALS[name]

@@ -380,6 +380,76 @@ def test_a_rule_drive_that_fails_between_the_latenesses_is_not_the_answer(monkey
     assert window_binds(dict(win, largest_impact_m_s=0.11), spec, 3.0) == ["impact"]
 
 
+def test_where_the_window_refuses_every_try_on_its_impact_the_search_is_held_tighter(monkeypatch):
+    """The drives of least air sit on the edge of what the search holds at its four latenesses;
+    where the whole window finds an impact above the limit on every try, the template is searched
+    again with the impact it holds its drives to lowered by the window's excess (limit² / found x
+    WINDOW_SHRINK), at most WINDOW_ROUNDS times; the answer is held to the limit itself, and the
+    result says what the search was held to.  A failure of the window on anything but the impact
+    does not tighten the search."""
+    import tools.air as A
+    from tools.air import AirSpec, Candidate, optimize_air
+    spec = AirSpec(cycles=1, max_impact=0.05)
+    pe, pr = template("cutoff-curve", "extend", "CE"), template("cutoff-curve", "retract", "CE")
+
+    def cand(x, air):
+        return Candidate(np.array([x, 0.31]), np.array([0.15, 0.1]), air, 2.0, 0.04, 1e3, 0.0, True, [])
+    held, impact_at = [], {}
+
+    def search(pp, variant, sp, bound):
+        held.append(sp.held_impact)
+        x = 0.25 + 0.01 * len(held)                # a drive of its own each round
+        # (the window finds more on a drive of a looser search; its curve stays the limit's)
+        impact_at[x] = 0.06 if sp.held_impact > 0.045 else 0.049
+        return [((pe, pr), cand(x, 1e-4 * len(held)))], None, None
+    fig = {"all_arrived": True, "turn_back_mm": 0.0, "largest_impact_m_s": 0.04, "hold_margin_n": 500.0,
+           "cycle_time_s": 2.0, "drift_to_periodic_bar": None, "cycles": 1, "air_supply_kg_per_cycle": 1e-4}
+
+    def window(drive, sp, cycles=None, **kw):
+        assert sp.max_impact == 0.05 and sp.search_impact is None    # the answer: held to the limit
+        return dict(fig, runs=27, worst_lateness_scans=0.94, largest_impact_m_s=impact_at[drive.extend[1][0]])
+    monkeypatch.setattr(A, "CURVES", ((0.6, 0.7, 0.02),))
+    monkeypatch.setattr(A, "_curve_drives", search)
+    monkeypatch.setattr(A, "run_drive", lambda drive, sp, cycles=None: (None, dict(fig)))
+    monkeypatch.setattr(A, "window_check", window)
+    r = optimize_air(CylinderParams(valve=4), spec, templates=["cutoff-curve"], holds=["CE"])
+    assert held[0] == 0.05 and held[1] == pytest.approx(0.05 * 0.05 / 0.06 * A.WINDOW_SHRINK)
+    assert r.best is not None and r.best.extend[1][0] == pytest.approx(0.27)
+    assert r.search_impact == pytest.approx(held[1]) and r.as_dict()["search_impact_m_s"] == pytest.approx(held[1], 1e-5)
+    assert any("window round 1" in k for k in r.templates), r.templates
+    # every round refused on its impact: WINDOW_ROUNDS rounds, then none, each failure named
+    held.clear()
+    monkeypatch.setattr(A, "window_check", lambda drive, sp, cycles=None, **kw:
+                        dict(fig, runs=27, worst_lateness_scans=0.94, largest_impact_m_s=0.06))
+    r = optimize_air(CylinderParams(valve=4), spec, templates=["cutoff-curve"], holds=["CE"])
+    assert r.best is None and len(held) == 1 + A.WINDOW_ROUNDS
+    assert held == sorted(held, reverse=True) and held[-1] < held[-2] < 0.05
+    assert r.templates["sampled run"]["none"].count("window: impact") == 1 + A.WINDOW_ROUNDS
+    # a window that fails on the cycle time alone: no tighter search
+    held.clear()
+    monkeypatch.setattr(A, "window_check", lambda drive, sp, cycles=None, **kw:
+                        dict(fig, runs=27, worst_lateness_scans=0.5, largest_impact_m_s=0.04, cycle_time_s=9.0))
+    r = optimize_air(CylinderParams(valve=4), spec, templates=["cutoff-curve"], holds=["CE"])
+    assert r.best is None and len(held) == 1
+
+
+def test_the_search_impact_is_refused_out_of_its_range_and_binds_the_search():
+    """search_impact: within 1e-4..max_impact, by name; a candidate held to it binds on its
+    impact where the limit alone would not."""
+    from tools.air import AirSpec, evaluate
+    for bad in (0.06, 0.0, float("nan"), True, "0.01"):
+        with pytest.raises(ParameterError, match="search_impact"):
+            AirSpec(search_impact=bad).validate()
+    p = CylinderParams(valve=4)
+    pe, pr = template("cutoff", "extend", "SE"), template("cutoff", "retract", "SE")
+    Ce, Cr = np.array([[0.25, 0.3645]]), np.array([[0.15, 0.0355]])
+    loose = evaluate(p, pe, Ce, pr, Cr, AirSpec(cycles=1, max_impact=2.0), 99.0)[0]
+    assert np.isfinite(loose.max_impact) and "impact" not in loose.binds
+    tight = evaluate(p, pe, Ce, pr, Cr, AirSpec(cycles=1, max_impact=2.0, search_impact=loose.max_impact * 0.5),
+                     99.0)[0]
+    assert "impact" in tight.binds and tight.max_impact == loose.max_impact
+
+
 def test_a_drive_whose_stroke_stalls_and_is_pushed_back_is_bound_by_its_turn_back():
     """The first measured 0.10 m/s drive (a review found it): its retracts stall short of the stop,
     are pushed back tens of millimetres and then arrive softly; the optimiser's evaluation binds
@@ -447,11 +517,12 @@ def test_a_drive_whose_trapped_air_still_drifts_is_bound_as_not_periodic():
             AirSpec(cycles=3, max_cycles=bad).validate()
     # the 43.2 % drive: over 8 cycles every constraint but the periodic one holds (its last change,
     # 0.048 bar, was under the old bound on the last change alone); the drift still to come is
-    # estimated at nearly a bar; run on, its retracts turn back in the 11th cycle
+    # estimated at 0.18 bar (the least over the periods of one to three cycles; at lag 1 alone
+    # nearly a bar); run on, its retracts turn back in the 11th cycle
     trap_e, trap_r = plant_program(TRAP_DRIVE["program"], 4), plant_program(TRAP_DRIVE["program"], 4, "retract")
     ce, cr = [TRAP_DRIVE["extend"]], [TRAP_DRIVE["retract"]]
     (t8,) = evaluate(d.params, trap_e, ce, trap_r, cr, AirSpec(cycles=8, max_cycles=8), 3.626)
-    assert t8.binds == ["periodic"] and t8.drift > 0.5e5, (t8.binds, t8.drift)
+    assert t8.binds == ["periodic"] and t8.drift > 0.1e5, (t8.binds, t8.drift)
     (ton,) = evaluate(d.params, trap_e, ce, trap_r, cr, AirSpec(cycles=8), 3.626)
     assert "turn-back" in ton.binds and ton.cycles == 11 and ton.air_kg == t8.air_kg, (ton.binds, ton.cycles)
     # running on is running the chain longer: the figures of 11 cycles straight from rest
@@ -493,8 +564,10 @@ def test_a_steady_drift_under_the_scans_jitter_is_run_on_until_it_binds():
     _, f = run_drive(drive, AirSpec())
     assert f["cycles"] == 40 and f["turn_back_mm"] > 15 and "turn-back" in sampled_binds(f, AirSpec(), 3.5983)
     # periodic from the cycle the estimate stays within the bound to the last: not the 11th,
-    # where it first dipped under it; here none (the 40th is over it)
-    assert f["periodic_from_cycle"] is None and f["drift_to_periodic_bar"] > 0.01, f
+    # where it first dipped under it.  Its periodic state is the turned-back one (27 mm every
+    # retract from the 30th on, chamber 2 at 1.747-1.751 bar at the retracts' ends, a jitter
+    # the estimate reads as 70-3400 Pa still to come): at most the last cycles are within the bound
+    assert f["periodic_from_cycle"] is None or f["periodic_from_cycle"] > 35, f
     _, f3 = run_drive(drive, AirSpec(cycles=3))          # three cycles pass: run again over forty
     assert f3["cycles"] == 40 and "turn-back" in sampled_binds(f3, AirSpec(cycles=3), 3.5983)
 
@@ -517,24 +590,63 @@ def test_the_drift_still_to_come_is_estimated_from_the_last_cycles_changes():
            np.array([[3e5, 1e5], [3e5, 1e5]]), np.array([[1e5, 2e5], [1e5, 2.2e5]])]
     assert list(_settle(two)) == [0.0, pytest.approx(2e4)]
     # a steady drift of 0.8 kPa a cycle with a jitter on it (1.2 kPa, then 0.4 kPa): the ratio
-    # of the last two changes (1/3) puts it 0.2 kPa from periodic; the three-cycle means moved
-    # more than 2 kPa, which the estimate takes from six cycles on (SETTLE_BLOCK)
+    # of the last two changes alone (1/3) would put it 0.2 kPa from periodic; from four cycles
+    # on the larger of the last two ratios counts (3, taken at SETTLE_RATIO); the three-cycle
+    # means moved more than 2 kPa, which the estimate takes from six cycles on (SETTLE_BLOCK)
     from tools.air import SETTLE_BLOCK
     assert SETTLE_BLOCK == 3
     p1, v = [], 3e5
     for i in range(8):
         p1 += [v, 1e5]
         v -= 1.2e3 if i % 2 == 0 else 0.4e3
-    assert _settle(ends(p1[:10]))[0] == pytest.approx(0.4e3 * (1 / 3) / (1 - 1 / 3))     # five cycles: the ratio alone
-    # seven cycles: the last change 0.4 kPa after 1.2 kPa again, but the means of cycles 5-7 and
-    # 2-4 are (2.0 + 2.8 + 2.0) / 3 kPa apart
-    assert _settle(ends(p1[:14]))[0] == pytest.approx(6.8e3 / 3)
+    jittered = 0.4e3 * SETTLE_RATIO / (1 - SETTLE_RATIO)
+    assert _settle(ends(p1[:6]))[0] == pytest.approx(0.4e3 * (1 / 3) / (1 - 1 / 3))     # three cycles: one ratio
+    assert _settle(ends(p1[:10]))[0] == pytest.approx(jittered)                          # five: the larger of two
+    # seven cycles: lag 1 as at five; lag 2 reads the steady 1.6 kPa every two cycles (14.8 kPa
+    # to come); the means of cycles 5-7 and 2-4 are (2.0 + 2.8 + 2.0) / 3 kPa apart
+    assert _settle(ends(p1[:14]))[0] == pytest.approx(jittered) and jittered > 6.8e3 / 3
     # settled: the means agree, the estimate is the ratio's (0 here)
     flat = ends([3e5, 1e5] * 3 + [2.9e5, 1e5] + [2.9e5, 1e5] * 5)
     assert _settle(flat)[0] == 0.0
     assert _settle(flat[:12])[0] == pytest.approx(1e4)              # a step of 10 kPa between the blocks
     assert _settle(flat[:14])[0] == pytest.approx(2e4 / 3)          # ... in the block before, its last
     assert _settle(flat[:16])[0] == pytest.approx(1e4 / 3)          # ... its second
+    # a drive that repeats itself every three cycles (the scan's phase against the cycle) has
+    # nothing to come, from the ten cycles lag 3 needs on; at lags 1 and 2 alone it reads as a
+    # drift (at lag 2 its changes go 50, 700, 650 Pa: both of the last two ratios count); with a
+    # shrinking drift on top, the drift is what is left
+    from tools.air import SETTLE_PERIODS
+    assert SETTLE_PERIODS == 3
+    three = ends([3e5, 3.4842e5, 3e5, 3.4912e5, 3e5, 3.4847e5] * 5)
+    before = [_settle(three[:2 * c])[0] for c in range(3, 10)]
+    assert min(before) > 400 and max(before) > 1e4, before        # 8450, 650, 13300, 12350, 650, 6017, 463 Pa
+    assert _settle(three[:20])[0] == 0.0 and _settle(three)[0] == 0.0
+    decaying = [np.array([[v[0][0], v[0][1] + 4e3 * 0.5 ** (i // 2)]]) for i, v in enumerate(three)]
+    # 13 cycles: at lag 3, 4 kPa x (0.5^9 - 0.5^12) after 4 kPa x (0.5^6 - 0.5^9): r = 1/8, and
+    # d r / (1 - r) = 4 kPa x 0.5^12, what is left indeed; the three-cycle means moved more
+    left = 4e3 * 0.5 ** 12
+    block = 4e3 * (0.5 ** 7 + 0.5 ** 8 + 0.5 ** 9) * (1 - 0.5 ** 3) / 3
+    assert _settle(decaying[:26])[0] == pytest.approx(block) and block > left
+    assert _settle([e[:, ::-1] for e in decaying[:26]])[0] == pytest.approx(block)     # either chamber
+
+
+def test_a_drive_that_repeats_itself_every_three_cycles_is_periodic():
+    """What the search passed on the paper's cylinder with wall heat (alpha 30, Tw 293 K;
+    cutoff-curve, the curve to 0.015 m/s): from its 11th cycle it repeats itself every three
+    cycles (chamber 2 at 3.4842, 3.4912, 3.4847 bar at the retract's end), which the cycle-to-cycle
+    estimate alone read as up to 0.13 bar still to come, and the sampled run refused it as
+    "periodic".  With lag 3 it is periodic from its 13th cycle in the sampled run and the search
+    takes it at its 15th; every constraint holds at the search's latenesses."""
+    from tools.air import AirSpec, Drive, evaluate, run_drive, sampled_binds
+    p = CylinderParams(valve=4, alpha=30.0, Tw=293.0)
+    cv = (0.015, 0.7, 0.02)
+    pe, pr = template("cutoff-curve", "extend", "CE", curve=cv), template("cutoff-curve", "retract", "CE", curve=cv)
+    e, r = np.array([0.230408, 0.265435]), np.array([0.059324, 0.048628])
+    _, f = run_drive(Drive("cutoff-curve", p, (pe, e), (pr, r)), AirSpec())
+    assert f["cycles"] == 40 and f["periodic_from_cycle"] is not None and 10 <= f["periodic_from_cycle"] <= 20, f
+    assert sampled_binds(f, AirSpec(), 99.0) == [] and f["cycle_drift_bar"] > 0.005     # it still changes a cycle
+    (c,) = evaluate(p, pe, [e], pr, [r], AirSpec(), 99.0)
+    assert c.binds == [] and 10 <= c.cycles <= 20 and c.drift <= AirSpec().max_drift, (c.binds, c.cycles, c.drift)
 
 
 def test_the_window_check_searches_between_the_latenesses_the_optimiser_holds():

@@ -53,7 +53,8 @@ from dbc.valves import port_name, port_state
 from plant.program import Program, mirror_state, simulate_program, simulate_program_cycle, template
 
 __all__ = ["AirSpec", "Drive", "Candidate", "AirResult", "optimize_air", "evaluate", "drive_figures",
-           "sampled_binds", "window_binds", "HELD_TRAVEL", "CYCLE_TIME_FACTOR", "SAMPLED_TRIES"]
+           "sampled_binds", "window_binds", "HELD_TRAVEL", "CYCLE_TIME_FACTOR", "SAMPLED_TRIES",
+           "WINDOW_ROUNDS"]
 
 #: a piston further than this from its stop at the end of the dwell is not held [m]
 HELD_TRAVEL = 0.1e-3
@@ -108,6 +109,11 @@ class AirSpec:
     #: Measured (docs/air.md): the 43.2 % drive met every constraint over 8 cycles from rest and
     #: reached its periodic state in the 21st, where its retracts turn back 36 mm
     max_cycles: int = 40
+    #: the impact the search holds its drives to at its switching errors [m/s] (None:
+    #: ``max_impact``); the answer is held to ``max_impact`` under the sampled controller and,
+    #: with a speed rule, over the whole late window (:func:`window_check`).  The optimiser
+    #: lowers it itself where the window finds more than the search saw (:data:`WINDOW_ROUNDS`)
+    search_impact: float | None = None
 
     def validate(self) -> "AirSpec":
         checks = (("cycles", 1, 20), ("dwell", 0.0, 60.0), ("scan_period", 1e-5, 0.1), ("latency", 0.0, 0.1),
@@ -122,6 +128,12 @@ class AirSpec:
         for name in ("cycles", "grid", "keep", "max_cycles"):
             if not isinstance(getattr(self, name), int):
                 raise ParameterError(f"{name} must be a whole number, got {getattr(self, name)!r}")
+        if self.search_impact is not None and not (isinstance(self.search_impact, (int, float))
+                                                   and not isinstance(self.search_impact, bool)
+                                                   and math.isfinite(self.search_impact)
+                                                   and 1e-4 <= self.search_impact <= self.max_impact):
+            raise ParameterError(f"search_impact must be within 1e-4..max_impact ({self.max_impact:g}) m/s, "
+                                 f"got {self.search_impact!r}")
         if self.max_cycles < self.cycles:
             raise ParameterError(f"max_cycles must be at least cycles ({self.cycles}), got {self.max_cycles!r}")
         if self.max_cycle_time is not None and not (isinstance(self.max_cycle_time, (int, float))
@@ -134,6 +146,11 @@ class AirSpec:
                                                  and math.isfinite(self.hold_margin) and 0 <= self.hold_margin <= 1e6):
             raise ParameterError(f"hold_margin must be within 0..1e6 N, got {self.hold_margin!r}")
         return self
+
+    @property
+    def held_impact(self) -> float:
+        """The impact the search holds a drive to [m/s]: ``search_impact``, or ``max_impact``."""
+        return self.max_impact if self.search_impact is None else self.search_impact
 
     @property
     def window(self) -> float:
@@ -284,32 +301,55 @@ SETTLE_RATIO = 0.95
 SETTLE_BLOCK = 3
 
 
+#: the longest period (in cycles) :func:`_settle` takes a drive's periodic state to have: the
+#: scan's phase against the cycle can make a drive repeat itself every few cycles, not every one
+#: (measured: a drive on the paper's cylinder with wall heat, chamber 2 at 3.4842, 3.4912, 3.4847
+#: bar at the ends of three cycles, then the same again, read as 0.13 bar still to come at lag 1)
+SETTLE_PERIODS = 3
+
+
 def _settle(ends: list) -> np.ndarray:
     """How far a drive still is from its periodic state after its last cycle, per row [Pa]:
     ``ends`` the chambers' pressures (n, 2) at the end of each stroke (its dwell included), two a
-    cycle.  d, the last cycle's change (the largest of a chamber's pressure at the end of either
-    stroke against the cycle before), shrinks from cycle to cycle by a ratio r (the last change
-    over the one before, at most :data:`SETTLE_RATIO`): the drift still to come is d·r/(1 - r),
-    and d itself where there are two cycles only (no ratio); 0 for one.  A drive whose trapped
-    air does not settle (r near 1 or above) is far from its periodic state even where its last
-    change is small: measured, one whose last of 8 cycles changed by 0.048 bar changed by up to
-    0.16 bar in its 16th and turned its retracts back 28 mm.  From ``2 * SETTLE_BLOCK`` cycles
-    on, the estimate is at least the change of the mean over the last :data:`SETTLE_BLOCK` cycles
-    against the mean over the block before (each chamber at the end of either stroke): a speed
-    rule's decisions at the scans put a jitter on a steady drift, and the ratio of two jittered
-    changes can be small where the drift does not shrink at all (measured: a drive drifting by
-    0.006-0.012 bar a cycle was estimated at 0.006 bar from its periodic state in its 11th cycle;
-    in its 24th its retracts turned back 19 mm)."""
+    cycle.  For a period of k cycles (k = 1 .. :data:`SETTLE_PERIODS`), d_k, the last change at
+    lag k (the largest of a chamber's pressure at the end of either stroke against k cycles
+    before), shrinks from one k cycles to the next by a ratio r (d_k over the one k cycles
+    before, at most :data:`SETTLE_RATIO` ** k; from 3k + 1 cycles on the larger of the last two
+    such ratios): the drift still to come is d_k·r/(1 - r), and d_1 itself where there are two
+    cycles only (no ratio); 0 for one.  The estimate is the least over the periods k that the
+    cycles run allow (k = 1 from 3 cycles, a longer one from 3k + 1): a drive that repeats
+    itself every k cycles has nothing to come at lag k, and a drift that shrinks geometrically
+    reads the same at every lag.  Two ratios, as one ratio of jittered changes can be small where
+    nothing shrinks: a period of three read at lag 1 changes by 700, 650, 50 Pa in turn.  A
+    drive whose trapped air does not settle (r near 1 or above) is far from its periodic state
+    even where its last change is small: measured, one whose last of 8 cycles changed by
+    0.048 bar changed by up to 0.16 bar in its 16th and turned its retracts back 28 mm.  From ``2 * SETTLE_BLOCK`` cycles on, the estimate is at least the change of
+    the mean over the last :data:`SETTLE_BLOCK` cycles against the mean over the block before
+    (each chamber at the end of either stroke): a speed rule's decisions at the scans put a
+    jitter on a steady drift, and the ratio of two jittered changes can be small where the
+    drift does not shrink at all (measured: a drive drifting by 0.006-0.012 bar a cycle was
+    estimated at 0.006 bar from its periodic state in its 11th cycle; in its 24th its retracts
+    turned back 19 mm).  The blocks' means are those of whole periods of one and three cycles; a
+    drive of period two reads as a third of its swing there."""
     c = len(ends) // 2
     if c < 2:
         return np.zeros(ends[0].shape[0])
-    d = _last_change(ends[:2 * c])
     if c < 3:
-        return d
-    prev = _last_change(ends[:2 * c - 2])
-    r = np.where(prev > 0, d / np.where(prev > 0, prev, 1.0), np.where(d > 0, SETTLE_RATIO, 0.0))
-    r = np.minimum(r, SETTLE_RATIO)
-    est = d * r / (1.0 - r)
+        return _last_change(ends[:2 * c])
+    def ratio(d, prev, cap):
+        return np.minimum(np.where(prev > 0, d / np.where(prev > 0, prev, 1.0), np.where(d > 0, cap, 0.0)), cap)
+    est = None
+    for k in range(1, SETTLE_PERIODS + 1):
+        if c < (3 if k == 1 else 3 * k + 1):
+            break
+        d = _last_change(ends[:2 * c], k)
+        prev = _last_change(ends[:2 * (c - k)], k)
+        cap = SETTLE_RATIO ** k
+        r = ratio(d, prev, cap)
+        if c >= 3 * k + 1:      # the larger of its last two ratios (a jitter, or a period read at another lag)
+            r = np.maximum(r, ratio(prev, _last_change(ends[:2 * (c - 2 * k)], k), cap))
+        e = d * r / (1.0 - r)
+        est = e if est is None else np.minimum(est, e)
     k = SETTLE_BLOCK
     if c >= 2 * k:
         y = np.stack(ends[2 * (c - 2 * k):2 * c])            # (4k, n, 2): the last 2k cycles' ends
@@ -319,11 +359,12 @@ def _settle(ends: list) -> np.ndarray:
     return est
 
 
-def _last_change(ends: list) -> np.ndarray:
+def _last_change(ends: list, lag: int = 1) -> np.ndarray:
     """The last cycle's change, per row [Pa]: the largest of a chamber's pressure at the end of
-    either stroke against the cycle before's (``ends`` as :func:`_settle` takes them, two or
-    more cycles)."""
-    return np.maximum(np.abs(ends[-1] - ends[-3]).max(axis=1), np.abs(ends[-2] - ends[-4]).max(axis=1))
+    either stroke against ``lag`` cycles before (``ends`` as :func:`_settle` takes them, ``lag``
+    + 1 cycles or more)."""
+    b = 2 * lag
+    return np.maximum(np.abs(ends[-1] - ends[-1 - b]).max(axis=1), np.abs(ends[-2] - ends[-2 - b]).max(axis=1))
 
 
 def _drift(run: list) -> np.ndarray:
@@ -415,7 +456,7 @@ def _binds(fig: dict, j: int, spec: AirSpec, need: float, max_cycle_time: float)
         binds.append("arrival")
     if not fig["turn"][j] <= spec.max_turn_back:
         binds.append("turn-back")
-    if not fig["imp"][j] <= spec.max_impact:
+    if not fig["imp"][j] <= spec.held_impact:
         binds.append("impact")
     if not (fig["press"][j] >= need and fig["back"][j] <= spec.held_travel):
         binds.append("hold")
@@ -541,7 +582,7 @@ def _robust(params, program: Program, C: np.ndarray, states: list, spec: AirSpec
         on = _stroke(params, program, C, y0, 0.0, spec)
         for b in [on] + [_stroke(params, program, C if d is None else _shift(program, C, d, params), y0, 0.0,
                                  spec, f) for d, f in _late(spec, program, on)]:
-            ok &= b.reached & (np.nan_to_num(b.max_impact, nan=np.inf) <= spec.max_impact)
+            ok &= b.reached & (np.nan_to_num(b.max_impact, nan=np.inf) <= spec.held_impact)
             air = np.maximum(air, b.air[:, 0])
             time = np.maximum(time, b.stroke_time)
     return ok, air, time
@@ -554,7 +595,7 @@ def _violation(params, program, C, states, spec: AirSpec) -> np.ndarray:
     for y0 in states:
         b = _stroke(params, program, C, y0, 0.0, spec)
         imp = np.nan_to_num(b.max_impact, nan=np.inf)
-        v = np.maximum(v, np.where(b.reached, np.maximum(imp - spec.max_impact, 0.0) / spec.max_impact, 10.0))
+        v = np.maximum(v, np.where(b.reached, np.maximum(imp - spec.held_impact, 0.0) / spec.held_impact, 10.0))
     return v
 
 
@@ -759,6 +800,9 @@ class AirResult:
     templates: dict                          #: template -> its best air [NL] or why none
     front: list                              #: [(cycle time [s], least air [NL])], the trade-off
     evaluated: int = 0                       #: drives run over the whole cycle
+    #: the impact the search held its drives to at its switching errors [m/s] (the last window
+    #: round's: :data:`WINDOW_ROUNDS`); None: ``spec``'s held impact
+    search_impact: float | None = None
 
     @property
     def air_saved(self) -> float | None:
@@ -775,6 +819,8 @@ class AirResult:
                                                                      CylinderParams()), 1),
                 "best": None if self.best is None else self.best.describe() | {"figures": self.figures},
                 "air_saved_percent": None if saved is None else round(100.0 * saved, 2),
+                "search_impact_m_s": round(self.search_impact if self.search_impact is not None
+                                           else self.spec.held_impact, 6),
                 "baseline": self.baseline, "templates": self.templates,
                 "front": [{"cycle_time_s": round(t, 4), "air_supply_nl_per_cycle": round(a, 3)} for t, a in self.front],
                 "evaluations": self.evaluated}
@@ -914,7 +960,7 @@ def _miss(c: Candidate, spec: AirSpec, bound: float, need: float) -> float:
     """How far a drive misses the constraints (0: it meets them all): the impact's excess in
     max_impacts, the cycle time's in bounds, the holding force's deficit in margins, 10 for a
     stroke that does not arrive."""
-    return (0.0 if c.arrived else 10.0) + max(0.0, c.max_impact - spec.max_impact) / spec.max_impact \
+    return (0.0 if c.arrived else 10.0) + max(0.0, c.max_impact - spec.held_impact) / spec.held_impact \
         + max(0.0, c.cycle_time - bound) / bound + max(0.0, -c.hold_margin) / max(need, 1.0) \
         + max(0.0, c.off_stop - spec.held_travel) / 1e-3 + max(0.0, c.turn_back - spec.max_turn_back) / 1e-3 \
         + max(0.0, c.drift - spec.max_drift) / max(spec.max_drift, 1e3)
@@ -1026,25 +1072,13 @@ def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=No
     # a stroke longer than the whole cycle's bound cannot be part of a feasible cycle: stalled
     # strokes (which run to t_max) end there
     spec = replace(spec, t_max=min(spec.t_max, max(bound - 2 * spec.dwell, 0.5)))
-    everything, why = [], {}
+    everything, why, found = [], {}, {}
     for variant in _variants(names, holds):
-        ruled = _ruled(variant[0])
-        cands, reason, rounds = (_curve_drives if ruled else _template_drives)(pp, variant, spec, bound)
-        everything += cands
-        ok = [c for _, c in cands if c.feasible]
-        key = f"{variant[0]} (hold {variant[1]} / {port_name(mirror_state(port_state(variant[2])))}" + \
-            (f", curve {variant[3][0] * spec.max_impact:g} m/s, {variant[3][1]:g} m/s^2"
-             + (f", lead {variant[3][2] * 1e3:g} ms" if len(variant[3]) > 2 and variant[3][2] else "") + ")"
-             if ruled else ")")
-        why[key] = {"air_supply_nl_per_cycle": round(_litres(min(c.air_kg for c in ok), pp), 3)} if ok else \
-            {"none": reason or "no drive of its strokes meets " + _worst_binding([c for _, c in cands])}
-        if rounds is not None:       # the rounds of start states, and whether they reached a fixed point
-            why[key].update(state_rounds=rounds[0], fixed_point=rounds[1])
-        if progress is not None:
-            progress(key)
+        key = _variant_key(variant, spec)
+        found[key] = _search_variant(pp, variant, spec, bound, key, why, progress)
+        everything += found[key]
     front = _front(everything, pp)
-    feasible = [(t, c) for t, c in everything if c.feasible]
-    if not feasible:
+    if not any(c.feasible for _, c in everything):
         return AirResult(spec, bound, None, None, None, base, why, front, len(everything))
     # the least air whose run under the sampled controller (the scan, the latency: what the bench
     # runs) meets the constraints too: the search's strokes are the event mode's, at sampled
@@ -1054,14 +1088,75 @@ def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=No
     # latenesses only, and between them the knife edge can be crossed (measured on paper-real:
     # 0.060 m/s at 0.94 of a scan late, a drive held within 0.05 m/s at all four); it is then run
     # over the whole window too (window_check: a grid and a search between its points, over
-    # max_cycles from rest where the drive runs on), and refused where a constraint fails there
+    # max_cycles from rest where the drive runs on), and refused where a constraint fails there.
+    # Where every drive tried fails the window on its impact, the templates they came from are
+    # searched again with the impact the search holds them to lowered by the window's excess
+    # (WINDOW_ROUNDS rounds): the drives of least air sit on the edge of what the search holds
     failed, tried = [], []
-    for (pe, pr), c in sorted(feasible, key=lambda tc: tc[1].air_kg):
+    feasible = [(k, t, c) for k, tc in found.items() for t, c in tc if c.feasible]
+    search = spec
+    for rnd in range(WINDOW_ROUNDS + 1):
+        answer, over = _first_held(pp, feasible, spec, bound, tried, failed)
+        if answer is not None:
+            drive, c, fig = answer
+            return AirResult(spec, bound, drive, c, fig, base, why, _front(everything, pp), len(everything),
+                             search.held_impact)
+        if rnd == WINDOW_ROUNDS or not over:
+            break
+        worst = max(over.values())
+        search = replace(spec, search_impact=max(search.held_impact * spec.max_impact / worst * WINDOW_SHRINK, 1e-4))
+        feasible = []
+        for key in over:
+            variant = next(v for v in _variants(names, holds) if _variant_key(v, spec) == key)
+            again = f"{key}, held to {search.held_impact:.4g} m/s in the search (window round {rnd + 1})"
+            cands = _search_variant(pp, variant, search, bound, again, why, progress)
+            everything += cands
+            feasible += [(key, t, c) for t, c in cands if c.feasible]
+        if not feasible:
+            break
+    why["sampled run"] = {"none": f"the {len(failed)} drive(s) of least air the search passed fail under the "
+                                  f"sampled controller: " + "; ".join(failed)}
+    return AirResult(spec, bound, None, None, None, base, why, _front(everything, pp), len(everything),
+                     search.held_impact)
+
+
+def _variant_key(variant, spec: AirSpec) -> str:
+    """A variant's name in the optimiser's ``templates`` figures."""
+    ruled = _ruled(variant[0])
+    return f"{variant[0]} (hold {variant[1]} / {port_name(mirror_state(port_state(variant[2])))}" + \
+        (f", curve {variant[3][0] * spec.max_impact:g} m/s, {variant[3][1]:g} m/s^2"
+         + (f", lead {variant[3][2] * 1e3:g} ms" if len(variant[3]) > 2 and variant[3][2] else "") + ")"
+         if ruled else ")")
+
+
+def _search_variant(pp, variant, spec: AirSpec, bound: float, key: str, why: dict, progress) -> list:
+    """One variant's search (a speed rule's: :func:`_curve_drives`, else :func:`_template_drives`):
+    its candidates; what it found (its least air, or why none) written to ``why[key]``."""
+    cands, reason, rounds = (_curve_drives if _ruled(variant[0]) else _template_drives)(pp, variant, spec, bound)
+    ok = [c for _, c in cands if c.feasible]
+    why[key] = {"air_supply_nl_per_cycle": round(_litres(min(c.air_kg for c in ok), pp), 3)} if ok else \
+        {"none": reason or "no drive of its strokes meets " + _worst_binding([c for _, c in cands])}
+    if rounds is not None:       # the rounds of start states, and whether they reached a fixed point
+        why[key].update(state_rounds=rounds[0], fixed_point=rounds[1])
+    if progress is not None:
+        progress(key)
+    return cands
+
+
+def _first_held(pp, feasible: list, spec: AirSpec, bound: float, tried: list, failed: list):
+    """The drive of least air among ``feasible`` ((variant key, programs, candidate)) that meets
+    ``spec``'s constraints under the sampled controller, a speed rule's over the whole window
+    too, at most :data:`SAMPLED_TRIES` not ``tried`` before (``tried`` and ``failed``, the
+    failures in words, extended): ((drive, candidate, sampled figures) or None, {variant key: the
+    largest impact the window found} of the tries the window refused on their impact)."""
+    over, n = {}, 0
+    for vkey, (pe, pr), c in sorted(feasible, key=lambda t: t[2].air_kg):
         key = (pe, pr, tuple(c.extend), tuple(c.retract), None if c.first is None else tuple(c.first))
         if key in tried:             # (the descent can reach one drive twice)
             continue
-        if len(tried) == SAMPLED_TRIES:
+        if n == SAMPLED_TRIES:
             break
+        n += 1
         tried.append(key)
         drive = Drive(pe.name, pp, (pe, c.extend), (pr, c.retract), c.first)
         _, fig = run_drive(drive, spec)
@@ -1072,14 +1167,22 @@ def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=No
             if binds:
                 binds[-1] += f" (the largest impact {w['largest_impact_m_s']:.4f} m/s, " \
                              f"{w['worst_lateness_scans']:.3f} scan late, over {w['cycles']} cycles)"
+            if any(b.startswith("window: impact") for b in binds) and np.isfinite(w["largest_impact_m_s"]):
+                over[vkey] = max(over.get(vkey, 0.0), float(w["largest_impact_m_s"]))
         if not binds:
-            return AirResult(spec, bound, drive, c, fig, base, why, front, len(everything))
+            return (drive, c, fig), over
         d = drive.describe()
         failed.append(f"{pe.name} {d['extend']['coordinates_mm']} / {d['retract']['coordinates_mm']} mm: "
                       f"{', '.join(binds)}")
-    why["sampled run"] = {"none": f"the {len(failed)} drive(s) of least air the search passed fail under the "
-                                  f"sampled controller: " + "; ".join(failed)}
-    return AirResult(spec, bound, None, None, None, base, why, front, len(everything))
+    return None, over
+
+
+#: how many times the optimiser searches a speed-rule template again with the impact it holds its
+#: drives to lowered, where every drive it tried failed the whole window on its impact; and the
+#: margin on the window's excess each time (the new bound: the old times max_impact over the
+#: largest impact the window found, times this)
+WINDOW_ROUNDS = 2
+WINDOW_SHRINK = 0.97
 
 
 #: how many of the search's feasible drives, least air first, are run under the sampled
