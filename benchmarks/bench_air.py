@@ -45,6 +45,9 @@ from plant.presets import preset  # noqa: E402
 from tools.air import AirSpec, Drive, optimize_air, run_drive, window_check  # noqa: E402
 
 GOALS = {"paper": 0.40, "paper-real": 0.30}
+#: cases run beside the goals' own, with the goal they are read against and why they are not it
+BESIDE = {"paper-heat": (0.40, "the paper's cylinder with wall heat, which the paper's model has not: not the "
+                               "goal's case")}
 #: plants that differ from the model the drive was made for: (what, parameter, factor)
 OFF_NOMINAL = (("mass -10 %", "m", 0.9), ("mass +10 %", "m", 1.1), ("load -10 %", "P", 0.9),
                ("load +10 %", "P", 1.1), ("supply -5 %", "pm", 0.95), ("supply +5 %", "pm", 1.05))
@@ -181,6 +184,14 @@ def main(argv=None) -> int:
                              f"{100 * got:.1f} %, {100 * (goal - got):.1f} points short"))
                 else:
                     print(f"  goal met: {100 * got:.1f} % >= {100 * goal:.0f} %")
+            elif limit == ladder[0] and name in BESIDE:
+                goal, why = BESIDE[name]
+                got = r.air_saved
+                print(f"  beside the goals ({why}): "
+                      + ("no program meets the constraints" if got is None else
+                         f"{100 * got:.1f} % less air, {'at or above' if got >= goal and windowed else 'short of'} "
+                         f"the paper's cylinder's {100 * goal:.0f} %"
+                         + ("" if windowed else " (the window check above fails)")))
             first = False
     return 1 if any(len(v) == len(ctrls) for v in missed.values()) else 0
 

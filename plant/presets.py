@@ -50,6 +50,11 @@ PRESETS: dict[str, dict] = {
         "description": "the paper's cylinder behind a real 4/2 solenoid valve (ISO 6358 ratings, response times)",
         "params": dict(_VALVE),
     },
+    "paper-heat": {
+        "description": "the paper's cylinder with wall heat alone (the paper's model has none: air trapped from "
+                       "stroke to stroke cools from cycle to cycle; docs/air.md)",
+        "params": dict(_HEAT),
+    },
     "paper-real": {
         "description": "the paper's cylinder as hardware: real valve, seal friction, wall heat",
         "params": {**_VALVE, **_FRICTION, **_HEAT},

@@ -4,6 +4,7 @@ bad input by name before any work."""
 import json
 import subprocess
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -64,6 +65,20 @@ def test_the_optimiser_finds_the_least_air_the_constraints_allow(relaxed):
     assert t == sorted(t, reverse=True)
 
 
+def test_a_search_held_tighter_than_its_answer_refuses_it(relaxed):
+    """search_impact: the search holds its strokes to it at every switching error, not to
+    max_impact: held just under the relaxed answer's impact (the least its retract reaches) it
+    finds none and says so with the bound it held; the result carries the bound."""
+    spec, r, _ = relaxed
+    tight = 0.999 * r.robust.max_impact
+    t = optimize_air(PAPER, replace(spec, search_impact=tight), templates=["expand"], holds=["SE"])
+    assert t.best is None and t.search_impact == tight
+    why = t.templates["expand (hold SE / ES)"]["none"]
+    assert f"at or below {tight:g} m/s" in why, why
+    assert t.as_dict()["search_impact_m_s"] == pytest.approx(tight, abs=1e-6)
+    assert r.as_dict()["search_impact_m_s"] == spec.max_impact
+
+
 def test_the_reported_figures_are_the_sampled_run(relaxed):
     spec, r, _ = relaxed
     c, f = run_drive(r.best, spec)
@@ -118,6 +133,10 @@ def test_the_compensating_spec_holds_strokes_to_the_residual_either_way():
     (["optimize", "--objective", "air", "--holds", "XX"], "--holds"),
     (["optimize", "--objective", "air", "--direction", "retract"], "whole cycle"),
     (["optimize", "--objective", "air", "--max-impact", "0"], "--max-impact"),
+    (["optimize", "--objective", "air", "--search-impact", "0.06"], "--search-impact must be at most --max-impact"),
+    (["optimize", "--objective", "air", "--max-impact", "0.1", "--search-impact", "0.2"], "(0.1 m/s)"),
+    (["optimize", "--objective", "air", "--search-impact", "0"], "--search-impact"),
+    (["optimize", "--search-impact", "0.01"], "--search-impact is an option of --objective air"),
     (["optimize", "--objective", "air", "--plot", "/nonexistent/dir/a.png"], "--plot"),
     (["compare", "--valves", "2/2,4/3"], "--valves must be a comma list"),
     (["compare", "--max-impact", "0.1"], "--max-impact is an option of --valves"),

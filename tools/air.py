@@ -575,7 +575,7 @@ def _grid(params, program: Program, spec: AirSpec, around=None, step=None) -> np
 
 def _robust(params, program: Program, C: np.ndarray, states: list, spec: AirSpec):
     """Single strokes of rows C from every start state, on time and at every switching error of
-    :meth:`AirSpec.shifts`: (arrives at or below max_impact in all of them, the worst air [kg],
+    :meth:`AirSpec.shifts`: (arrives at or below the held impact in all of them, the worst air [kg],
     the worst stroke time)."""
     ok, air, time = np.ones(len(C), bool), np.zeros(len(C)), np.zeros(len(C))
     for y0 in states:
@@ -908,10 +908,12 @@ def _template_drives(pp, variant, spec: AirSpec, bound: float):
     rest = initial_state(pp, "extend")
     F = _direction(pp, pe, [rest], spec)
     if not len(F):
-        return [], "no extend stroke from rest arrives at or below max_impact at every switching error", None
+        return [], (f"no extend stroke from rest arrives at or below {spec.held_impact:g} m/s at every "
+                    "switching error"), None
     R = _direction(pp, pr, [_after(pp, pe, F[0], rest, spec)], spec)
     if not len(R):
-        return [], "no retract stroke arrives at or below max_impact at every switching error", None
+        return [], (f"no retract stroke arrives at or below {spec.held_impact:g} m/s at every switching "
+                    "error"), None
     E, rounds, fixed = F, 0, spec.cycles == 1
     chosen = None
     while spec.cycles > 1 and rounds < STATE_ROUNDS:
@@ -922,13 +924,13 @@ def _template_drives(pp, variant, spec: AirSpec, bound: float):
         # from every in-cycle start
         E = _direction(pp, pe, se[:1] if rounds == 1 else se, spec)
         if not len(E):
-            return [], ("no extend stroke after a dwell arrives at or below max_impact from every state the cycle "
-                        "starts it from (the first, from rest, has its own coordinates)"), (rounds, False)
+            return [], (f"no extend stroke after a dwell arrives at or below {spec.held_impact:g} m/s from every "
+                        "state the cycle starts it from (the first, from rest, has its own coordinates)"), (rounds, False)
         _se, sr = _cycle_states(pp, pe, F[0], E[0], pr, R[0], spec)
         R = _direction(pp, pr, sr, spec)
         if not len(R):
-            return [], "no retract stroke arrives at or below max_impact from every state the extends leave", \
-                (rounds, False)
+            return [], (f"no retract stroke arrives at or below {spec.held_impact:g} m/s from every state the "
+                        "extends leave"), (rounds, False)
         now = (tuple(E[0]), tuple(R[0]))
         if now == chosen:
             fixed = True
@@ -1079,7 +1081,7 @@ def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=No
         everything += found[key]
     front = _front(everything, pp)
     if not any(c.feasible for _, c in everything):
-        return AirResult(spec, bound, None, None, None, base, why, front, len(everything))
+        return AirResult(spec, bound, None, None, None, base, why, front, len(everything), spec.held_impact)
     # the least air whose run under the sampled controller (the scan, the latency: what the bench
     # runs) meets the constraints too: the search's strokes are the event mode's, at sampled
     # lateness; a drive they pass may still fail there (a sampled stroke that runs out of t_max in

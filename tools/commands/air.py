@@ -16,7 +16,8 @@ _COORD_OPTIONS = {"opt_method": "--method", "x0": "--x0", "x1_range": "--x1-rang
 def _spec(args):
     from tools.air import AirSpec
     kw = {}
-    for attr, key, scale in (("max_impact", "max_impact", 1.0), ("max_cycle_time", "max_cycle_time", 1.0),
+    for attr, key, scale in (("max_impact", "max_impact", 1.0), ("search_impact", "search_impact", 1.0),
+                             ("max_cycle_time", "max_cycle_time", 1.0),
                              ("hold_margin", "hold_margin", 1.0), ("dwell", "dwell", 1e-3),
                              ("scan_period", "scan_period", 1e-3), ("latency", "latency", 1e-3)):
         v = getattr(args, attr)
@@ -27,6 +28,9 @@ def _spec(args):
             kw[attr] = getattr(args, attr)
     if args.compensate:
         kw["compensate"] = True
+    limit = kw.get("max_impact", AirSpec.max_impact)
+    if kw.get("search_impact", 0.0) > limit:
+        raise ParameterError(f"--search-impact must be at most --max-impact ({limit:g} m/s), got {kw['search_impact']:g}")
     return AirSpec(step=args.step * 1e-3, t_max=args.t_max, **kw).validate()
 
 
@@ -105,6 +109,9 @@ def _print(r) -> None:
               f"{f['travel_back_mm']:g} mm; air saved {100 * r.air_saved:+.2f} % of the cushioned drive's")
         # (the command carries the cylinder's own parameters: Drive.bench_command)
         print(f"  on the bench: {r.best.bench_command(s, f['cycles'])}")
+    if r.search_impact is not None and r.search_impact < s.max_impact:
+        print(f"  the search held its drives to {r.search_impact:.4g} m/s at its four latenesses (the answer, and "
+              f"every drive refused, to {s.max_impact:g} m/s over the whole window)")
     for name, v in r.templates.items():
         rounds = "" if "state_rounds" not in v else \
             f" [{v['state_rounds']} round(s) of start states{'' if v['fixed_point'] else ', no fixed point'}]"

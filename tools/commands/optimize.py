@@ -47,6 +47,10 @@ def add_subparser(sub) -> None:
                                                      "retract end; a speed-rule template: CE at both)")
     a.add_argument("--max-impact", type=arg_number(0.001, 2.0, "m/s"), metavar="M/S",
                    help="every impact at most this (default 0.05)")
+    a.add_argument("--search-impact", type=arg_number(1e-4, 2.0, "m/s"), metavar="M/S",
+                   help="the impact the search holds its drives to at its four latenesses, at most --max-impact "
+                        "(default --max-impact, lowered by the optimiser itself where the whole late window finds "
+                        "more); the answer is held to --max-impact")
     a.add_argument("--max-cycle-time", type=arg_number(0.0, 600.0, "s", lo_open=True), metavar="S",
                    help="cycle time bound (default 1.15 x the cushioned drive's)")
     a.add_argument("--hold-margin", type=arg_number(0.0, 1e6, "N"), metavar="N",
@@ -95,7 +99,7 @@ KEYS = ("method", "direction", "x1_mm", "x2_mm", "final_velocity_m_s", "rebound_
 
 
 #: the options of --objective air (the coordinates objective refuses them by name)
-_AIR_OPTIONS = {"templates": "--templates", "holds": "--holds", "max_impact": "--max-impact",
+_AIR_OPTIONS = {"templates": "--templates", "holds": "--holds", "max_impact": "--max-impact", "search_impact": "--search-impact",
                 "max_cycle_time": "--max-cycle-time", "hold_margin": "--hold-margin", "cycles": "--cycles",
                 "max_cycles": "--max-cycles",
                 "dwell": "--dwell", "scan_period": "--scan-period", "latency": "--latency",
