@@ -92,7 +92,7 @@ def test_infeasible_says_what_binds():
     r = optimize_air(PAPER, AirSpec(cycles=1), templates=["expand"], holds=["CE"])
     assert r.best is None and r.figures is None and r.air_saved is None
     (why,) = r.templates.values()
-    assert "none" in why and ("max_impact" in why["none"] or "impact" in why["none"])
+    assert "none" in why and ("at or below 0.05 m/s" in why["none"] or "impact" in why["none"]), why
     d = r.as_dict()
     assert d["best"] is None and d["air_saved_percent"] is None
     json.dumps(d)
