@@ -42,7 +42,7 @@ from _floor import rk4_step_us  # noqa: E402
 
 from plant import CylinderParams  # noqa: E402
 from plant.presets import preset  # noqa: E402
-from tools.air import AirSpec, Drive, optimize_air, run_drive, window_check  # noqa: E402
+from tools.air import AirSpec, Drive, optimize_air, run_drive, window_binds, window_check  # noqa: E402
 
 GOALS = {"paper": 0.40, "paper-real": 0.30}
 #: cases run beside the goals' own, with the goal they are read against and why they are not it
@@ -64,9 +64,13 @@ def _checks(r, spec: AirSpec, limit: float) -> bool:
     for n in sorted({spec.cycles, 2 * spec.cycles, spec.max_cycles}) if ruled else ():
         t0 = time.perf_counter()
         w = window_check(r.best, spec, cycles=n)
-        held = w["all_arrived"] and w["largest_impact_m_s"] <= limit and w["turn_back_mm"] <= spec.max_turn_back * 1e3 \
-            and w["hold_margin_n"] >= 0 and (w["drift_to_periodic_bar"] is None
-                                             or w["drift_to_periodic_bar"] * 1e5 <= spec.max_drift)
+        # every cycle run is held to every constraint; the periodic one at the end of the run-on
+        # alone (the optimiser's: a drive runs on to at most max_cycles until it is periodic), so
+        # a shorter run still drifting says "not periodic yet" and binds nothing
+        binds = window_binds(w, spec, r.max_cycle_time)
+        if n < spec.max_cycles:
+            binds = [b for b in binds if b != "periodic"]
+        held = not binds
         ok = ok and held
         print(f"      window check, {n} cycles ({w['runs']} runs late by 0..1 scan, a grid and a search between, "
               f"{time.perf_counter() - t0:.0f} s): largest impact {w['largest_impact_m_s']:.4f} m/s "
@@ -74,7 +78,9 @@ def _checks(r, spec: AirSpec, limit: float) -> bool:
               f"{w['hold_margin_n']:+.0f} N, last change {w['cycle_drift_bar']} bar, to come "
               f"{w['drift_to_periodic_bar']} bar (periodic from cycle {w['periodic_from_cycle']}), "
               f"air <= {w['air_supply_nl_per_cycle']:.3f} NL"
-              f" -> {'held' if held else 'NOT HELD'}")
+              f" -> {'held' if held else 'NOT HELD: ' + ', '.join(binds)}"
+              + (" (not periodic yet: run on, as the optimiser runs it)" if held and n < spec.max_cycles
+                 and "periodic" in window_binds(w, spec, r.max_cycle_time) else ""))
     for what, key, k in OFF_NOMINAL:
         p = r.best.params.replace(**{key: getattr(r.best.params, key) * k})
         off = Drive(r.best.name, p, r.best.extend, r.best.retract, r.best.first)

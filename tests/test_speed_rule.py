@@ -425,7 +425,21 @@ def test_where_the_window_refuses_every_try_on_its_impact_the_search_is_held_tig
     assert r.best is None and len(held) == 1 + A.WINDOW_ROUNDS
     assert held == sorted(held, reverse=True) and held[-1] < held[-2] < 0.05
     assert r.templates["sampled run"]["none"].count("window: impact") == 1 + A.WINDOW_ROUNDS
+    # a window that fails on the turn back alone (1.025 mm, as measured on paper-real at 0.47 of a
+    # scan late): the turn back the search holds is lowered, its impact not
+    held.clear()
+    turns = []
+    monkeypatch.setattr(A, "_curve_drives", lambda pp, variant, sp, bound: (turns.append(sp.held_turn_back),
+                                                                            search(pp, variant, sp, bound))[1])
+    monkeypatch.setattr(A, "window_check", lambda drive, sp, cycles=None, **kw:
+                        dict(fig, runs=27, worst_lateness_scans=0.5, largest_impact_m_s=0.04, turn_back_mm=1.025))
+    r = optimize_air(CylinderParams(valve=4), spec, templates=["cutoff-curve"], holds=["CE"])
+    assert r.best is None and held == [0.05] * (1 + A.WINDOW_ROUNDS)
+    assert turns[0] == 1e-3 and turns[1] == pytest.approx(1e-3 / 1.025 * A.WINDOW_SHRINK) and turns[2] < turns[1]
+    assert r.search_turn_back == turns[-1] and any("turn back of" in k for k in r.templates), r.templates
+    assert r.as_dict()["search_turn_back_mm"] == pytest.approx(1e3 * turns[-1], abs=1e-4)
     # a window that fails on the cycle time alone: no tighter search
+    monkeypatch.setattr(A, "_curve_drives", search)
     held.clear()
     monkeypatch.setattr(A, "window_check", lambda drive, sp, cycles=None, **kw:
                         dict(fig, runs=27, worst_lateness_scans=0.5, largest_impact_m_s=0.04, cycle_time_s=9.0))
@@ -657,7 +671,7 @@ def test_the_window_check_searches_between_the_latenesses_the_optimiser_holds():
     d = _drifting()
     spec = AirSpec(cycles=2)
     w = window_check(d, spec, points=5, budget=4)
-    assert 5 < w["runs"] <= 5 + 4 and w["cycles"] == 2 and w["all_arrived"]
+    assert 5 < w["runs"] <= 5 + 2 * 4 and w["cycles"] == 2 and w["all_arrived"]      # a search each: impact, turn back
     f = w["worst_lateness_scans"]
     assert 0.0 <= f <= 1.0
     c = simulate_program_cycle(d.params, d.extend, d.retract, cycles=2, dwell=spec.dwell, settle=spec.dwell,
@@ -665,6 +679,11 @@ def test_the_window_check_searches_between_the_latenesses_the_optimiser_holds():
     assert drive_figures(c, d.params, spec)["largest_impact_m_s"] == w["largest_impact_m_s"]
     grid = [window_check(d, spec, points=5, budget=0)["largest_impact_m_s"]]
     assert w["largest_impact_m_s"] >= grid[0]
+    # the turn back's worst lateness is where the largest turn back of every run is
+    ft = w["worst_turn_back_lateness_scans"]
+    c = simulate_program_cycle(d.params, d.extend, d.retract, cycles=2, dwell=spec.dwell, settle=spec.dwell,
+                               controller=SampledController(1e-3, 0.2e-3 + ft * 1e-3, 1e-5))
+    assert drive_figures(c, d.params, spec)["turn_back_mm"] == w["turn_back_mm"]
     for bad in (dict(points=1), dict(budget=-1), dict(points=2.5)):
         with pytest.raises(ParameterError, match="points must be"):
             window_check(d, spec, **bad)

@@ -114,6 +114,9 @@ class AirSpec:
     #: with a speed rule, over the whole late window (:func:`window_check`).  The optimiser
     #: lowers it itself where the window finds more than the search saw (:data:`WINDOW_ROUNDS`)
     search_impact: float | None = None
+    #: the same for the turn back [m] (None: ``max_turn_back``); lowered where the window finds a
+    #: turn back over ``max_turn_back``
+    search_turn_back: float | None = None
 
     def validate(self) -> "AirSpec":
         checks = (("cycles", 1, 20), ("dwell", 0.0, 60.0), ("scan_period", 1e-5, 0.1), ("latency", 0.0, 0.1),
@@ -134,6 +137,12 @@ class AirSpec:
                                                    and 1e-4 <= self.search_impact <= self.max_impact):
             raise ParameterError(f"search_impact must be within 1e-4..max_impact ({self.max_impact:g}) m/s, "
                                  f"got {self.search_impact!r}")
+        if self.search_turn_back is not None and not (isinstance(self.search_turn_back, (int, float))
+                                                      and not isinstance(self.search_turn_back, bool)
+                                                      and math.isfinite(self.search_turn_back)
+                                                      and 0 <= self.search_turn_back <= self.max_turn_back):
+            raise ParameterError(f"search_turn_back must be within 0..max_turn_back ({self.max_turn_back:g}) m, "
+                                 f"got {self.search_turn_back!r}")
         if self.max_cycles < self.cycles:
             raise ParameterError(f"max_cycles must be at least cycles ({self.cycles}), got {self.max_cycles!r}")
         if self.max_cycle_time is not None and not (isinstance(self.max_cycle_time, (int, float))
@@ -151,6 +160,11 @@ class AirSpec:
     def held_impact(self) -> float:
         """The impact the search holds a drive to [m/s]: ``search_impact``, or ``max_impact``."""
         return self.max_impact if self.search_impact is None else self.search_impact
+
+    @property
+    def held_turn_back(self) -> float:
+        """The turn back the search holds a drive to [m]: ``search_turn_back``, or ``max_turn_back``."""
+        return self.max_turn_back if self.search_turn_back is None else self.search_turn_back
 
     @property
     def window(self) -> float:
@@ -454,7 +468,7 @@ def _binds(fig: dict, j: int, spec: AirSpec, need: float, max_cycle_time: float)
     binds = []
     if not fig["arrived"][j]:
         binds.append("arrival")
-    if not fig["turn"][j] <= spec.max_turn_back:
+    if not fig["turn"][j] <= spec.held_turn_back:
         binds.append("turn-back")
     if not fig["imp"][j] <= spec.held_impact:
         binds.append("impact")
@@ -735,16 +749,24 @@ def run_drive(drive: Drive, spec: AirSpec, cycles: int | None = None):
     return c, f
 
 
-def window_check(drive: Drive, spec: AirSpec, points: int = 17, budget: int = 10, cycles: int | None = None) -> dict:
+#: the latenesses window_check runs on a grid over the whole window (0..1 of a scan beyond the
+#: latency), before its searches: measured on paper-real, a drive that met every constraint at 17
+#: turned back 1.025 mm (the bound 1 mm) in its 4th cycle at 0.467-0.47 of a scan late
+WINDOW_POINTS = 33
+
+
+def window_check(drive: Drive, spec: AirSpec, points: int = WINDOW_POINTS, budget: int = 10,
+                 cycles: int | None = None) -> dict:
     """A drive with a speed rule run as a lockstep bench runs it (``cycles`` cycles from rest,
     default ``spec.cycles``) with the controller's decisions late by fractions ``f`` of a scan
-    beyond its latency, over the whole window ``0 <= f <= 1``: a grid of ``points``, then a
-    bounded search (``scipy.optimize.minimize_scalar``, ``budget`` runs) for the largest impact
-    between the grid's worst point and its neighbours.  The optimiser holds its drives at
-    :data:`LATENESS`'s four fractions only; this looks between them.  Returns the worst figures
-    over every run (the largest impact and where, the largest turn back, the least holding
-    margin, the longest cycle, the most air, the largest drift of the last cycle), whether every
-    stroke arrived, and the runs made."""
+    beyond its latency, over the whole window ``0 <= f <= 1``: a grid of ``points``, then for each
+    of the impact and the turn back a bounded search (``scipy.optimize.minimize_scalar``,
+    ``budget`` runs) for its largest between the grid's worst point and its neighbours.  The
+    optimiser holds its drives at :data:`LATENESS`'s four fractions only; this looks between
+    them (still a search, not a bound).  Returns the worst figures over every run (the largest
+    impact and where, the largest turn back and where, the least holding margin, the longest
+    cycle, the most air, the largest drift of the last cycle), whether every stroke arrived, and
+    the runs made."""
     from scipy.optimize import minimize_scalar
     if not (isinstance(points, int) and points >= 2 and isinstance(budget, int) and budget >= 0):
         raise ParameterError(f"points must be an integer >= 2 and budget >= 0, got {points!r}, {budget!r}")
@@ -759,21 +781,31 @@ def window_check(drive: Drive, spec: AirSpec, points: int = 17, budget: int = 10
             runs[f] = drive_figures(_sampled_cycle(drive, spec, n, ctl), drive.params, spec, n)
         return runs[f]
 
+    def arrived(r: dict) -> bool:
+        return r["all_arrived"] and r["largest_impact_m_s"] is not None
+
     def impact(f: float) -> float:
         r = run(f)
-        return r["largest_impact_m_s"] if r["all_arrived"] and r["largest_impact_m_s"] is not None else np.inf
+        return r["largest_impact_m_s"] if arrived(r) else np.inf
+
+    def turn(f: float) -> float:
+        r = run(f)
+        return r["turn_back_mm"] if arrived(r) and r["turn_back_mm"] is not None else np.inf
 
     grid = np.linspace(0.0, 1.0, points)
-    worst = int(np.argmax([impact(f) for f in grid]))
-    if budget and np.isfinite(impact(grid[worst])):
-        lo, hi = grid[max(worst - 1, 0)], grid[min(worst + 1, points - 1)]
-        minimize_scalar(lambda f: -impact(f), bounds=(lo, hi), method="bounded",
-                        options={"maxiter": budget, "xatol": 1e-3})
+    for measure in (impact, turn):
+        worst = int(np.argmax([measure(f) for f in grid]))
+        if budget and np.isfinite(measure(grid[worst])):
+            lo, hi = grid[max(worst - 1, 0)], grid[min(worst + 1, points - 1)]
+            minimize_scalar(lambda f: -measure(f), bounds=(lo, hi), method="bounded",
+                            options={"maxiter": budget, "xatol": 1e-3})
     figs = list(runs.values())
     at = max(runs, key=impact)
+    tat = max(runs, key=turn)
     return {"runs": len(runs), "cycles": n, "all_arrived": all(r["all_arrived"] for r in figs),
             "largest_impact_m_s": impact(at), "worst_lateness_scans": float(at),
             "turn_back_mm": max(r["turn_back_mm"] or 0.0 for r in figs),
+            "worst_turn_back_lateness_scans": float(tat),
             "hold_margin_n": min((r["hold_margin_n"] if r["hold_margin_n"] is not None else -np.inf) for r in figs),
             "cycle_time_s": max(r["cycle_time_s"] for r in figs),
             "air_supply_nl_per_cycle": max(r["air_supply_nl_per_cycle"] for r in figs),
@@ -803,6 +835,7 @@ class AirResult:
     #: the impact the search held its drives to at its switching errors [m/s] (the last window
     #: round's: :data:`WINDOW_ROUNDS`); None: ``spec``'s held impact
     search_impact: float | None = None
+    search_turn_back: float | None = None    #: ... and the turn back [m]
 
     @property
     def air_saved(self) -> float | None:
@@ -821,6 +854,8 @@ class AirResult:
                 "air_saved_percent": None if saved is None else round(100.0 * saved, 2),
                 "search_impact_m_s": round(self.search_impact if self.search_impact is not None
                                            else self.spec.held_impact, 6),
+                "search_turn_back_mm": round(1e3 * (self.search_turn_back if self.search_turn_back is not None
+                                                    else self.spec.held_turn_back), 4),
                 "baseline": self.baseline, "templates": self.templates,
                 "front": [{"cycle_time_s": round(t, 4), "air_supply_nl_per_cycle": round(a, 3)} for t, a in self.front],
                 "evaluations": self.evaluated}
@@ -964,7 +999,7 @@ def _miss(c: Candidate, spec: AirSpec, bound: float, need: float) -> float:
     stroke that does not arrive."""
     return (0.0 if c.arrived else 10.0) + max(0.0, c.max_impact - spec.held_impact) / spec.held_impact \
         + max(0.0, c.cycle_time - bound) / bound + max(0.0, -c.hold_margin) / max(need, 1.0) \
-        + max(0.0, c.off_stop - spec.held_travel) / 1e-3 + max(0.0, c.turn_back - spec.max_turn_back) / 1e-3 \
+        + max(0.0, c.off_stop - spec.held_travel) / 1e-3 + max(0.0, c.turn_back - spec.held_turn_back) / 1e-3 \
         + max(0.0, c.drift - spec.max_drift) / max(spec.max_drift, 1e3)
 
 
@@ -1081,7 +1116,8 @@ def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=No
         everything += found[key]
     front = _front(everything, pp)
     if not any(c.feasible for _, c in everything):
-        return AirResult(spec, bound, None, None, None, base, why, front, len(everything), spec.held_impact)
+        return AirResult(spec, bound, None, None, None, base, why, front, len(everything), spec.held_impact,
+                         spec.held_turn_back)
     # the least air whose run under the sampled controller (the scan, the latency: what the bench
     # runs) meets the constraints too: the search's strokes are the event mode's, at sampled
     # lateness; a drive they pass may still fail there (a sampled stroke that runs out of t_max in
@@ -1102,15 +1138,21 @@ def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=No
         if answer is not None:
             drive, c, fig = answer
             return AirResult(spec, bound, drive, c, fig, base, why, _front(everything, pp), len(everything),
-                             search.held_impact)
+                             search.held_impact, search.held_turn_back)
         if rnd == WINDOW_ROUNDS or not over:
             break
-        worst = max(over.values())
-        search = replace(spec, search_impact=max(search.held_impact * spec.max_impact / worst * WINDOW_SHRINK, 1e-4))
+        imp = max(v[0] for v in over.values())
+        turn = max(v[1] for v in over.values())
+        search = replace(search, search_impact=max(search.held_impact * min(spec.max_impact / imp, 1.0)
+                                                   * (WINDOW_SHRINK if imp > spec.max_impact else 1.0), 1e-4),
+                         search_turn_back=search.held_turn_back * min(spec.max_turn_back / max(turn, 1e-12), 1.0)
+                         * (WINDOW_SHRINK if turn > spec.max_turn_back else 1.0))
         feasible = []
         for key in over:
             variant = next(v for v in _variants(names, holds) if _variant_key(v, spec) == key)
-            again = f"{key}, held to {search.held_impact:.4g} m/s in the search (window round {rnd + 1})"
+            again = f"{key}, held to {search.held_impact:.4g} m/s" + \
+                (f" and a turn back of {search.held_turn_back * 1e3:.4g} mm"
+                 if search.held_turn_back < spec.max_turn_back else "") + f" in the search (window round {rnd + 1})"
             cands = _search_variant(pp, variant, search, bound, again, why, progress)
             everything += cands
             feasible += [(key, t, c) for t, c in cands if c.feasible]
@@ -1119,7 +1161,7 @@ def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=No
     why["sampled run"] = {"none": f"the {len(failed)} drive(s) of least air the search passed fail under the "
                                   f"sampled controller: " + "; ".join(failed)}
     return AirResult(spec, bound, None, None, None, base, why, _front(everything, pp), len(everything),
-                     search.held_impact)
+                     search.held_impact, search.held_turn_back)
 
 
 def _variant_key(variant, spec: AirSpec) -> str:
@@ -1149,8 +1191,9 @@ def _first_held(pp, feasible: list, spec: AirSpec, bound: float, tried: list, fa
     """The drive of least air among ``feasible`` ((variant key, programs, candidate)) that meets
     ``spec``'s constraints under the sampled controller, a speed rule's over the whole window
     too, at most :data:`SAMPLED_TRIES` not ``tried`` before (``tried`` and ``failed``, the
-    failures in words, extended): ((drive, candidate, sampled figures) or None, {variant key: the
-    largest impact the window found} of the tries the window refused on their impact)."""
+    failures in words, extended): ((drive, candidate, sampled figures) or None, {variant key: (the
+    largest impact [m/s], the largest turn back [m]) the window found} of the tries the window
+    refused on their impact or turn back)."""
     over, n = {}, 0
     for vkey, (pe, pr), c in sorted(feasible, key=lambda t: t[2].air_kg):
         key = (pe, pr, tuple(c.extend), tuple(c.retract), None if c.first is None else tuple(c.first))
@@ -1169,8 +1212,11 @@ def _first_held(pp, feasible: list, spec: AirSpec, bound: float, tried: list, fa
             if binds:
                 binds[-1] += f" (the largest impact {w['largest_impact_m_s']:.4f} m/s, " \
                              f"{w['worst_lateness_scans']:.3f} scan late, over {w['cycles']} cycles)"
-            if any(b.startswith("window: impact") for b in binds) and np.isfinite(w["largest_impact_m_s"]):
-                over[vkey] = max(over.get(vkey, 0.0), float(w["largest_impact_m_s"]))
+            # (what the window found beyond the search: its impact and turn back, where either binds)
+            if any(b.startswith(("window: impact", "window: turn-back")) for b in binds) and \
+                    np.isfinite(w["largest_impact_m_s"]):
+                was = over.get(vkey, (0.0, 0.0))
+                over[vkey] = (max(was[0], float(w["largest_impact_m_s"])), max(was[1], w["turn_back_mm"] * 1e-3))
         if not binds:
             return (drive, c, fig), over
         d = drive.describe()
