@@ -454,6 +454,9 @@ def test_the_search_impact_is_refused_out_of_its_range_and_binds_the_search():
     for bad in (0.06, 0.0, float("nan"), True, "0.01"):
         with pytest.raises(ParameterError, match="search_impact"):
             AirSpec(search_impact=bad).validate()
+    for bad in (2e-3, -1e-4, float("inf"), True):
+        with pytest.raises(ParameterError, match="search_turn_back"):
+            AirSpec(search_turn_back=bad).validate()
     p = CylinderParams(valve=4)
     pe, pr = template("cutoff", "extend", "SE"), template("cutoff", "retract", "SE")
     Ce, Cr = np.array([[0.25, 0.3645]]), np.array([[0.15, 0.0355]])
@@ -687,6 +690,23 @@ def test_the_window_check_searches_between_the_latenesses_the_optimiser_holds():
     for bad in (dict(points=1), dict(budget=-1), dict(points=2.5)):
         with pytest.raises(ParameterError, match="points must be"):
             window_check(d, spec, **bad)
+
+
+def test_the_window_check_finds_the_turn_back_between_the_latenesses_of_a_coarser_grid():
+    """The drive the optimiser chose on paper-real (cutoff-curve-trap, 61.4 % less air than the
+    cushioned drive over 8 cycles) met every constraint at 17 latenesses and in the search about
+    their worst impact; at 0.467-0.47 of a scan late its 4th extend turns back 1.025 mm (the bound
+    1 mm).  The window check's 33 latenesses see it, and it binds."""
+    from plant.presets import preset
+    from tools.air import AirSpec, Drive, window_binds, window_check
+    from tools.programs import plant_program
+    text = "cutoff-curve-trap=SE,CE,*CE>CS@0.015:0.7:0.02/CE|ES,EC,*EC>CC@0.015:0.7:0.02/EC"
+    p = preset("paper-real").replace(valve=4, t_open=0.0)
+    d = Drive("cutoff-curve-trap", p, (plant_program(text, 4), np.array([303.076175545, 354.826722436]) * 1e-3),
+              (plant_program(text, 4, "retract"), np.array([293.589753866, 31.0809949492]) * 1e-3))
+    w = window_check(d, AirSpec(), cycles=4)
+    assert w["turn_back_mm"] == pytest.approx(1.0249, abs=1e-4) and 0.46 <= w["worst_turn_back_lateness_scans"] <= 0.47
+    assert "turn-back" in window_binds(w, AirSpec(), 4.09) and w["largest_impact_m_s"] <= 0.05
 
 
 def test_a_speed_rule_template_is_a_default_tried_with_the_trapped_air_holds():
