@@ -438,7 +438,40 @@ def test_where_the_window_refuses_every_try_on_its_impact_the_search_is_held_tig
     assert turns[0] == 1e-3 and turns[1] == pytest.approx(1e-3 / 1.025 * A.WINDOW_SHRINK) and turns[2] < turns[1]
     assert r.search_turn_back == turns[-1] and any("turn back of" in k for k in r.templates), r.templates
     assert r.as_dict()["search_turn_back_mm"] == pytest.approx(1e3 * turns[-1], abs=1e-4)
+    # two variants (two curves): the window refuses the first's eight least-air drives on their
+    # impact, and the second's drive (more air, ninth) was never tried; in the round after, that
+    # drive stays in the pool beside what the first's tighter search finds, and it is the answer
+    # where it holds and takes less air than the new ones
+    monkeypatch.setattr(A, "CURVES", ((0.6, 0.7, 0.02), (0.3, 0.7, 0.02)))
+    offer = {}
+
+    def two(pp, variant, sp, bound):
+        k = variant[3][0]
+        if k not in offer or sp.search_impact is not None:
+            base = 0.2 if k == 0.6 else 0.3
+            n = 8 if k == 0.6 else 1
+            tight = sp.search_impact is not None
+            offer[k] = [((pe, pr), cand(base + 0.001 * i + (0.05 if tight else 0.0), (5e-4 if tight else 1e-4)
+                                        * (1 + i) * (1 if k == 0.6 else 10))) for i in range(n)]
+        return offer[k], None, None
+
+    def win2(drive, sp, cycles=None, **kw):
+        x = float(drive.extend[1][0])
+        return dict(fig, runs=27, worst_lateness_scans=0.9, largest_impact_m_s=0.06 if x < 0.25 else 0.04)
+    monkeypatch.setattr(A, "_curve_drives", two)
+    monkeypatch.setattr(A, "window_check", win2)
+    r = optimize_air(CylinderParams(valve=4), spec, templates=["cutoff-curve"], holds=["CE"])
+    assert r.best is not None and r.best.extend[1][0] == pytest.approx(0.25), r.templates   # the tighter search's
+    assert r.robust.air_kg == pytest.approx(5e-4)
+    monkeypatch.setattr(A, "window_check", lambda drive, sp, cycles=None, **kw:
+                        dict(fig, runs=27, worst_lateness_scans=0.9,
+                             largest_impact_m_s=0.06 if float(drive.extend[1][0]) < 0.3 else 0.04))
+    offer.clear()
+    r = optimize_air(CylinderParams(valve=4), spec, templates=["cutoff-curve"], holds=["CE"])
+    # the first variant's tighter drives (0.25..) fail too; the second's untried one (0.3) holds
+    assert r.best is not None and r.best.extend[1][0] == pytest.approx(0.3), r.templates
     # a window that fails on the cycle time alone: no tighter search
+    monkeypatch.setattr(A, "CURVES", ((0.6, 0.7, 0.02),))
     monkeypatch.setattr(A, "_curve_drives", search)
     held.clear()
     monkeypatch.setattr(A, "window_check", lambda drive, sp, cycles=None, **kw:

@@ -1147,7 +1147,9 @@ def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=No
                                                    * (WINDOW_SHRINK if imp > spec.max_impact else 1.0), 1e-4),
                          search_turn_back=search.held_turn_back * min(spec.max_turn_back / max(turn, 1e-12), 1.0)
                          * (WINDOW_SHRINK if turn > spec.max_turn_back else 1.0))
-        feasible = []
+        # the other variants' drives not tried yet stay in the pool; those of the variants searched
+        # again give way to what their tighter search finds
+        feasible = [x for x in feasible if x[0] not in over and _drive_key(x[1], x[2]) not in tried]
         for key in over:
             variant = next(v for v in _variants(names, holds) if _variant_key(v, spec) == key)
             again = f"{key}, held to {search.held_impact:.4g} m/s" + \
@@ -1196,7 +1198,7 @@ def _first_held(pp, feasible: list, spec: AirSpec, bound: float, tried: list, fa
     refused on their impact or turn back)."""
     over, n = {}, 0
     for vkey, (pe, pr), c in sorted(feasible, key=lambda t: t[2].air_kg):
-        key = (pe, pr, tuple(c.extend), tuple(c.retract), None if c.first is None else tuple(c.first))
+        key = _drive_key((pe, pr), c)
         if key in tried:             # (the descent can reach one drive twice)
             continue
         if n == SAMPLED_TRIES:
@@ -1223,6 +1225,12 @@ def _first_held(pp, feasible: list, spec: AirSpec, bound: float, tried: list, fa
         failed.append(f"{pe.name} {d['extend']['coordinates_mm']} / {d['retract']['coordinates_mm']} mm: "
                       f"{', '.join(binds)}")
     return None, over
+
+
+def _drive_key(programs: tuple, c: Candidate) -> tuple:
+    """What makes a drive the one tried before: its programs and coordinates."""
+    pe, pr = programs
+    return pe, pr, tuple(c.extend), tuple(c.retract), None if c.first is None else tuple(c.first)
 
 
 #: how many times the optimiser searches a speed-rule template again with the impact it holds its
