@@ -190,15 +190,20 @@ def test_lockstep_extend_stroke_over_the_bus_equals_the_sampled_simulation(bus_c
 
 
 def test_lockstep_does_not_stall_or_step_twice_on_lost_and_repeated_frames(bus_cfg, recorder, tmp_path):
-    """The test injects duplicates of the valve frame; the plant must answer without stepping."""
+    """The test injects duplicates of the valve frame; the plant must answer without stepping.
+    Each counter is repeated once: the recorder's newest frame can lag the controller by a scan,
+    and the same old counter sent three times in a row is what a restarted controller waiting
+    for its answer sends (RESYNC_REPEATS: the plant then resyncs to it, by design; CI saw 401
+    steps when the injector repeated a lagging frame every 5 ms)."""
     ps, fs = tmp_path / "plant.json", tmp_path / "fw.json"
     with plant(bus_cfg, "--clock", "lockstep", "--scan-period", "1", "--duration", "60", "--stats", ps) as pl:
         with firmware(bus_cfg, "--clock", "lockstep", "--scan-period", "1", "--start", "extend",
                       "--max-scans", "400", "--stats", fs) as fw:
-            sent = 0
+            sent, last = 0, None
             while fw.alive() and sent < 30:
                 vc = recorder.of("ValveCommand")
-                if vc:
+                if vc and vc[-1].values["ScanCounter"] != last:
+                    last = vc[-1].values["ScanCounter"]
                     recorder.send("ValveCommand", vc[-1].values)   # a repeated frame
                     sent += 1
                 time.sleep(0.005)
