@@ -67,9 +67,8 @@ def _checks(r, spec: AirSpec, limit: float) -> bool:
         # every cycle run is held to every constraint; the periodic one at the end of the run-on
         # alone (the optimiser's: a drive runs on to at most max_cycles until it is periodic), so
         # a shorter run still drifting says "not periodic yet" and binds nothing
-        binds = window_binds(w, spec, r.max_cycle_time)
-        if n < spec.max_cycles:
-            binds = [b for b in binds if b != "periodic"]
+        every = window_binds(w, spec, r.max_cycle_time)
+        binds = [b for b in every if b != "periodic"] if n < spec.max_cycles else every
         held = not binds
         ok = ok and held
         print(f"      window check, {n} cycles ({w['runs']} runs late by 0..1 scan, a grid and a search between, "
@@ -79,8 +78,7 @@ def _checks(r, spec: AirSpec, limit: float) -> bool:
               f"{w['drift_to_periodic_bar']} bar (periodic from cycle {w['periodic_from_cycle']}), "
               f"air <= {w['air_supply_nl_per_cycle']:.3f} NL"
               f" -> {'held' if held else 'NOT HELD: ' + ', '.join(binds)}"
-              + (" (not periodic yet: run on, as the optimiser runs it)" if held and n < spec.max_cycles
-                 and "periodic" in window_binds(w, spec, r.max_cycle_time) else ""))
+              + (" (not periodic yet: run on, as the optimiser runs it)" if held and binds != every else ""))
     for what, key, k in OFF_NOMINAL:
         p = r.best.params.replace(**{key: getattr(r.best.params, key) * k})
         off = Drive(r.best.name, p, r.best.extend, r.best.retract, r.best.first)

@@ -415,7 +415,8 @@ def test_where_the_window_refuses_every_try_on_its_impact_the_search_is_held_tig
     r = optimize_air(CylinderParams(valve=4), spec, templates=["cutoff-curve"], holds=["CE"])
     assert held[0] == 0.05 and held[1] == pytest.approx(0.05 * 0.05 / 0.06 * A.WINDOW_SHRINK)
     assert r.best is not None and r.best.extend[1][0] == pytest.approx(0.27)
-    assert r.search_impact == pytest.approx(held[1]) and r.as_dict()["search_impact_m_s"] == pytest.approx(held[1], 1e-5)
+    assert r.search_impact == pytest.approx(held[1])
+    assert r.as_dict()["search_impact_m_s"] == pytest.approx(held[1], 1e-5)
     assert any("window round 1" in k for k in r.templates), r.templates
     # every round refused on its impact: WINDOW_ROUNDS rounds, then none, each failure named
     held.clear()

@@ -131,18 +131,12 @@ class AirSpec:
         for name in ("cycles", "grid", "keep", "max_cycles"):
             if not isinstance(getattr(self, name), int):
                 raise ParameterError(f"{name} must be a whole number, got {getattr(self, name)!r}")
-        if self.search_impact is not None and not (isinstance(self.search_impact, (int, float))
-                                                   and not isinstance(self.search_impact, bool)
-                                                   and math.isfinite(self.search_impact)
-                                                   and 1e-4 <= self.search_impact <= self.max_impact):
-            raise ParameterError(f"search_impact must be within 1e-4..max_impact ({self.max_impact:g}) m/s, "
-                                 f"got {self.search_impact!r}")
-        if self.search_turn_back is not None and not (isinstance(self.search_turn_back, (int, float))
-                                                      and not isinstance(self.search_turn_back, bool)
-                                                      and math.isfinite(self.search_turn_back)
-                                                      and 0 <= self.search_turn_back <= self.max_turn_back):
-            raise ParameterError(f"search_turn_back must be within 0..max_turn_back ({self.max_turn_back:g}) m, "
-                                 f"got {self.search_turn_back!r}")
+        for name, lo, bound, unit in (("search_impact", 1e-4, "max_impact", "m/s"),
+                                      ("search_turn_back", 0.0, "max_turn_back", "m")):
+            v, hi = getattr(self, name), getattr(self, bound)
+            if v is not None and not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                                      and lo <= v <= hi):
+                raise ParameterError(f"{name} must be within {lo:g}..{bound} ({hi:g}) {unit}, got {v!r}")
         if self.max_cycles < self.cycles:
             raise ParameterError(f"max_cycles must be at least cycles ({self.cycles}), got {self.max_cycles!r}")
         if self.max_cycle_time is not None and not (isinstance(self.max_cycle_time, (int, float))
@@ -337,8 +331,9 @@ def _settle(ends: list) -> np.ndarray:
     nothing shrinks: a period of three read at lag 1 changes by 700, 650, 50 Pa in turn.  A
     drive whose trapped air does not settle (r near 1 or above) is far from its periodic state
     even where its last change is small: measured, one whose last of 8 cycles changed by
-    0.048 bar changed by up to 0.16 bar in its 16th and turned its retracts back 28 mm.  From ``2 * SETTLE_BLOCK`` cycles on, the estimate is at least the change of
-    the mean over the last :data:`SETTLE_BLOCK` cycles against the mean over the block before
+    0.048 bar changed by up to 0.16 bar in its 16th and turned its retracts back 28 mm.  From
+    ``2 * SETTLE_BLOCK`` cycles on, the estimate is at least the change of the mean over the last
+    :data:`SETTLE_BLOCK` cycles against the mean over the block before
     (each chamber at the end of either stroke): a speed rule's decisions at the scans put a
     jitter on a steady drift, and the ratio of two jittered changes can be small where the
     drift does not shrink at all (measured: a drive drifting by 0.006-0.012 bar a cycle was
@@ -350,6 +345,7 @@ def _settle(ends: list) -> np.ndarray:
         return np.zeros(ends[0].shape[0])
     if c < 3:
         return _last_change(ends[:2 * c])
+
     def ratio(d, prev, cap):
         return np.minimum(np.where(prev > 0, d / np.where(prev > 0, prev, 1.0), np.where(d > 0, cap, 0.0)), cap)
     est = None
@@ -960,7 +956,8 @@ def _template_drives(pp, variant, spec: AirSpec, bound: float):
         E = _direction(pp, pe, se[:1] if rounds == 1 else se, spec)
         if not len(E):
             return [], (f"no extend stroke after a dwell arrives at or below {spec.held_impact:g} m/s from every "
-                        "state the cycle starts it from (the first, from rest, has its own coordinates)"), (rounds, False)
+                        "state the cycle starts it from (the first, from rest, has its own coordinates)"), \
+                (rounds, False)
         _se, sr = _cycle_states(pp, pe, F[0], E[0], pr, R[0], spec)
         R = _direction(pp, pr, sr, spec)
         if not len(R):
@@ -1110,8 +1107,8 @@ def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=No
     # strokes (which run to t_max) end there
     spec = replace(spec, t_max=min(spec.t_max, max(bound - 2 * spec.dwell, 0.5)))
     everything, why, found = [], {}, {}
-    for variant in _variants(names, holds):
-        key = _variant_key(variant, spec)
+    variants = {_variant_key(v, spec): v for v in _variants(names, holds)}
+    for key, variant in variants.items():
         found[key] = _search_variant(pp, variant, spec, bound, key, why, progress)
         everything += found[key]
     front = _front(everything, pp)
@@ -1151,11 +1148,10 @@ def optimize_air(params: CylinderParams, spec: AirSpec = AirSpec(), templates=No
         # again give way to what their tighter search finds
         feasible = [x for x in feasible if x[0] not in over and _drive_key(x[1], x[2]) not in tried]
         for key in over:
-            variant = next(v for v in _variants(names, holds) if _variant_key(v, spec) == key)
             again = f"{key}, held to {search.held_impact:.4g} m/s" + \
                 (f" and a turn back of {search.held_turn_back * 1e3:.4g} mm"
                  if search.held_turn_back < spec.max_turn_back else "") + f" in the search (window round {rnd + 1})"
-            cands = _search_variant(pp, variant, search, bound, again, why, progress)
+            cands = _search_variant(pp, variants[key], search, bound, again, why, progress)
             everything += cands
             feasible += [(key, t, c) for t, c in cands if c.feasible]
         if not feasible:

@@ -30,7 +30,8 @@ def _spec(args):
         kw["compensate"] = True
     limit = kw.get("max_impact", AirSpec.max_impact)
     if kw.get("search_impact", 0.0) > limit:
-        raise ParameterError(f"--search-impact must be at most --max-impact ({limit:g} m/s), got {kw['search_impact']:g}")
+        raise ParameterError(f"--search-impact must be at most --max-impact ({limit:g} m/s), "
+                             f"got {kw['search_impact']:g}")
     return AirSpec(step=args.step * 1e-3, t_max=args.t_max, **kw).validate()
 
 

@@ -99,7 +99,8 @@ KEYS = ("method", "direction", "x1_mm", "x2_mm", "final_velocity_m_s", "rebound_
 
 
 #: the options of --objective air (the coordinates objective refuses them by name)
-_AIR_OPTIONS = {"templates": "--templates", "holds": "--holds", "max_impact": "--max-impact", "search_impact": "--search-impact",
+_AIR_OPTIONS = {"templates": "--templates", "holds": "--holds", "max_impact": "--max-impact",
+                "search_impact": "--search-impact",
                 "max_cycle_time": "--max-cycle-time", "hold_margin": "--hold-margin", "cycles": "--cycles",
                 "max_cycles": "--max-cycles",
                 "dwell": "--dwell", "scan_period": "--scan-period", "latency": "--latency",
