@@ -127,6 +127,30 @@ def test_lockstep_survives_a_lossy_wire_and_counts_the_recovery(scenario):
     assert _all_gone(rep)
 
 
+def test_the_last_strokes_air_is_to_the_settle_after_its_arrival_however_long_the_run_went_on(scenario):
+    """The last stroke has no next stroke to end its air window: it ends the settle after the
+    arrival, in the plant's steps, not at the last frame of the run (the bench's stop takes a few
+    scans more or less run to run; the last stroke's air differed by up to 8e-7 kg between two
+    lockstep runs, DBC and CANopen, and a CI run failed on it).  Read at 0.3 s, where the chamber
+    still fills (6e-6 kg a step), from the same recording cut short at three places after it."""
+    from tools.report import analyse
+    res = run_bench(replace(scenario, cycles=1))
+    assert res.report["outcome"] == "completed", res.report["explanation"]
+    kin = dbc.face.frame_id("PlantKinematics")
+    ends = [i for i, m in enumerate(res.frames) if m.arbitration_id == kin]
+    assert len(ends) > 2000
+    at = replace(res.scenario, settle=0.3)
+    full = analyse(res.frames, at)["strokes"][-1]["air_supply_kg"]
+    for cut in (ends[-1], ends[-60], ends[-150]):       # the run went on for 0.5 s after the arrival
+        assert analyse(res.frames[:cut], at)["strokes"][-1]["air_supply_kg"] == full
+    # at the run's settle (0.5 s) more: the filling went on; and a settle longer than the run
+    # recorded: to the run's end, which a shorter recording moves
+    assert res.report["strokes"][-1]["air_supply_kg"] > full + 1e-6
+    longer = replace(res.scenario, settle=5.0)
+    tail = [analyse(res.frames[:cut], longer)["strokes"][-1]["air_supply_kg"] for cut in (ends[-1], ends[-150])]
+    assert tail[0] > tail[1]
+
+
 def test_bad_scenarios_are_refused_before_anything_starts(tmp_path, bus_cfg):
     with pytest.raises(ValueError, match="cycles"):
         run_bench(Scenario(bus=bus_cfg, cycles=0))

@@ -9,6 +9,7 @@ nodes sit on two buses joined by a fault-injecting :class:`tools.relay.Relay`.
 from __future__ import annotations
 
 import json
+import math
 import logging
 import os
 import shutil
@@ -22,7 +23,7 @@ from typing import Callable
 import can
 
 import dbc
-from dbc.face import Command, ControllerState, modulus
+from dbc.face import Command, ControllerState
 from dbc.errors import BenchError
 from dbc.options import number, whole
 from plant import CylinderParams, ParameterError, from_user_units
@@ -421,6 +422,7 @@ class _Tap(can.Listener):
         self._left = False
         self._counted = False
         self._closed = 0
+        self.kin_frames = 0                 #: the plant's kinematics frames so far (its steps in lockstep)
 
     def on_message_received(self, msg: can.Message) -> None:
         if self.view is not None:
@@ -443,7 +445,10 @@ class _Tap(can.Listener):
             if self._dir and self._left and not self._counted and self._closed:
                 self.strokes_done += 1      # the controller turned at once (no dwell): it had arrived
             self._dir, self._left, self._counted, self._closed = values["Direction"], False, False, 0
-        elif name == "PlantKinematics" and self._dir:
+        elif name == "PlantKinematics":
+            self.kin_frames += 1
+            if not self._dir:
+                return
             at_end = values["EndExtended"] if self._dir == 1 else values["EndRetracted"]
             if not at_end:
                 self._left, self._closed = True, 0
@@ -851,16 +856,18 @@ def _write_simulated(path: str, frames: list, period: float, extra: dict) -> Non
 
 def _settle(tap: "_Tap", sc: Scenario, fw: NodeProcess, plant: NodeProcess) -> None:
     """Let the run go on for ``sc.settle`` after the last arrival (simulated time in lockstep:
-    the scan counter), so that the impacts after it are recorded; bounded in wall time."""
+    the plant's kinematics frames, one a step, so that what the plant did in the settle is
+    recorded, the last stroke's air to its end too: :func:`tools.report._last_air_end`; the
+    controller's scan counter runs ahead of the plant by as many scans as the plant lags), so
+    that the impacts after it are recorded; bounded in wall time."""
     if sc.settle <= 0:
         return
-    start = tap.latest.get("ValveCommand")
+    k0 = tap.kin_frames
+    frames = math.ceil(sc.settle / max(sc.period, dbc.face.cycle_time("PlantKinematics") or 1e-3)) + 1
     end_wall = time.monotonic() + (sc.settle if sc.clock == "realtime" else sc.settle + 5.0)
     while time.monotonic() < end_wall and fw.alive() and plant.alive():
-        if sc.clock == "lockstep" and start is not None:
-            now = tap.latest["ValveCommand"][1]["ScanCounter"]
-            if ((now - start[1]["ScanCounter"]) % modulus("ValveCommand", "ScanCounter")) * sc.period >= sc.settle:
-                return
+        if sc.clock == "lockstep" and tap.kin_frames - k0 >= frames:
+            return
         time.sleep(0.005)
 
 

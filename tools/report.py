@@ -524,18 +524,23 @@ def _implausible(valves, kin, pstat, air, cap, interval, period):
 _AIR_WRAP = span("PlantAir", "SupplyAir")
 
 
-def _air_of_window(air, wall0, wall1, params, last: bool = False) -> dict:
+def _air_of_window(air, wall0, wall1, params, last: bool = False, end: float | None = None) -> dict:
     """Supply air over a stroke's window, from the plant's PlantAir frames: from the first frame
     in it to the first frame of the next window (the plant sends one at once when a valve frame
     begins a stroke, with the totals of that instant: then the window's air exactly, to the
     frame's resolution; from a plant that does not, up to one frame cycle, 10 ms, is off at each
-    end); the last stroke's to the last frame of the run."""
+    end); ``end``, the supply total at the window's end where it is known otherwise (the last
+    stroke's in lockstep: :func:`_last_air_end`); else with ``last`` to the last frame of the run."""
     inside = [v for t, v in air if wall0 <= t < wall1]
-    after = None if last else next((v for t, v in air if t >= wall1), None)
-    end = after if after is not None else (inside[-1] if inside else None)
-    if not inside or end is None or (after is None and len(inside) < 2):
+    if end is None:
+        after = None if last else next((v for t, v in air if t >= wall1), None)
+        stop = after if after is not None else (inside[-1] if inside else None)
+        if not inside or stop is None or (after is None and len(inside) < 2):
+            return {"air_supply_kg": None, "air_supply_nl": None}
+        end = stop["SupplyAir"]
+    elif not inside:
         return {"air_supply_kg": None, "air_supply_nl": None}
-    kg = (end["SupplyAir"] - inside[0]["SupplyAir"]) % _AIR_WRAP
+    kg = (end - inside[0]["SupplyAir"]) % _AIR_WRAP
     rho = 100e3 / (params.R * 293.15)            # ISO 8778 normal conditions
     return {"air_supply_kg": round(kg, 7), "air_supply_nl": round(kg / rho * 1e3, 3)}
 
@@ -609,16 +614,51 @@ def _strokes(fr: _Frames, air: list, sc: Scenario) -> list:
         ext = d == 1
         x1, x2 = sc.braking_coordinates("extend" if ext else "retract", first=n == 0)
         before = [v["ImpactCount"] for t, v in fr.pstat if t < valves[i0][0]]
-        out.append(_stroke_report(fr, _Stroke(ext, x1, x2, cap.x_end if ext else cap.x_start, i0, i1,
-                                              before[-1] if before else None)))
-        out[-1].update(_air_of_window(air, valves[i0][0], valves[i1][0] if i1 < len(valves) else math.inf, cap,
-                                      last=i1 >= len(valves)))
+        stroke = _Stroke(ext, x1, x2, cap.x_end if ext else cap.x_start, i0, i1, before[-1] if before else None)
+        out.append(_stroke_report(fr, stroke))
+        last = i1 >= len(valves)
+        end = _last_air_end(fr, air, stroke, out[-1]["stroke_time_s"], sc.settle) if last else None
+        out[-1].update(_air_of_window(air, valves[i0][0], valves[i1][0] if not last else math.inf, cap,
+                                      last=last, end=end))
         out[-1]["commanded"] = n < 2 * sc.cycles
         if not out[-1]["commanded"] and not out[-1]["reached"]:
             # a stroke the bench did not command (someone else's command: see foreign_frames),
             # cut short when the run ended: reported, not judged; one that hit hard still fails
             out[-1]["ok"], out[-1]["failure"] = True, None
     return out
+
+
+def _last_air_end(fr: _Frames, air: list, s: _Stroke, stroke_time: float | None, settle: float) -> float | None:
+    """In lockstep, the supply total [kg] the bench's settle after the last stroke's arrival, or
+    None (realtime, a stroke that did not arrive, a run that ended sooner): then its air is to the
+    end of the run.  The run goes on for the settle after the arrival, and longer by as many
+    scans as the bench's stop takes, which differ run to run: to the end of the run, the last
+    stroke's air differed between two lockstep runs by up to 8e-7 kg (the chamber filling).
+    The settle is counted in the plant's kinematics frames from its arrival frame (their Seq; the
+    plant sends a step's kinematics before its air), and the total interpolated between the
+    two PlantAir frames about that frame: a valve frame's wall time is not when the plant got to
+    its scan (it may lag the controller by several scans), and the PlantAir frames' 10 ms grid
+    lies where the run's first command fell, not where the stroke began.  Half a second after
+    the arrival a chamber has filled (2e-9 kg a step), so a step's skew between a profile's
+    kinematics and air frames costs nothing; at the dwell's end (0.3 s) it cost 1.5e-6 kg."""
+    if stroke_time is None or not fr.lock:
+        return None
+    ks = [(t, v) for t, v in fr.kin if t >= fr.valves[s.i0][0]]
+    arrive = _travel(ks, s, 1.0 if s.ext else -1.0)[1]
+    after = [(t, v["Seq"]) for t, v in ks if t >= arrive[0]]
+    steps = unwrap_counter([q for _, q in after], bits=modulus("PlantKinematics", "Seq").bit_length() - 1)
+    want = settle / max(fr.interval, dbc.face.cycle_time("PlantKinematics") or 1e-3)
+    points, k = [], 0           # (kinematics frames since the arrival, the supply total) of each PlantAir frame
+    for t, v in air:
+        if t < arrive[0]:
+            continue
+        while k + 1 < len(after) and after[k + 1][0] <= t:
+            k += 1
+        points.append((steps[k], v["SupplyAir"]))
+    for (n0, m0), (n1, m1) in zip(points, points[1:]):
+        if n0 <= want <= n1 and n1 > n0:
+            return m0 + ((m1 - m0) % _AIR_WRAP) * (want - n0) / (n1 - n0)
+    return None
 
 
 def _scan_figures(status: list, wire_valves: list) -> dict:
