@@ -17,6 +17,7 @@ def _spec(args):
     from tools.air import AirSpec
     kw = {}
     for attr, key, scale in (("max_impact", "max_impact", 1.0), ("search_impact", "search_impact", 1.0),
+                             ("search_margin", "search_margin", 1.0),
                              ("max_cycle_time", "max_cycle_time", 1.0),
                              ("hold_margin", "hold_margin", 1.0), ("dwell", "dwell", 1e-3),
                              ("scan_period", "scan_period", 1e-3), ("latency", "latency", 1e-3)):
@@ -111,8 +112,9 @@ def _print(r) -> None:
         # (the command carries the cylinder's own parameters: Drive.bench_command)
         print(f"  on the bench: {r.best.bench_command(s, f['cycles'])}")
     if r.search_impact is not None and r.search_impact < s.max_impact:
-        print(f"  the search held its drives to {r.search_impact:.4g} m/s at its four latenesses (the answer, and "
-              f"every drive refused, to {s.max_impact:g} m/s over the whole window)")
+        print(f"  the search held its drives to {r.search_impact:.4g} m/s and a turn back of "
+              f"{(r.search_turn_back if r.search_turn_back is not None else s.held_turn_back) * 1e3:.4g} mm at its four latenesses (the answer, and every drive refused, to "
+              f"{s.max_impact:g} m/s and {s.max_turn_back * 1e3:g} mm over the whole window)")
     for name, v in r.templates.items():
         rounds = "" if "state_rounds" not in v else \
             f" [{v['state_rounds']} round(s) of start states{'' if v['fixed_point'] else ', no fixed point'}]"

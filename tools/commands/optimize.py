@@ -51,6 +51,10 @@ def add_subparser(sub) -> None:
                    help="the impact the search holds its drives to at its four latenesses, at most --max-impact "
                         "(default --max-impact, lowered by the optimiser itself where the whole late window finds "
                         "more); the answer is held to --max-impact")
+    a.add_argument("--search-margin", type=arg_number(0.5, 1.0), metavar="F",
+                   help="where --search-impact is not given, the search holds its drives to this fraction of "
+                        "--max-impact and of the 1 mm turn back (default 0.9: the least-air drive then does not "
+                        "sit on the bounds' edges, where the whole late window finds more than four latenesses)")
     a.add_argument("--max-cycle-time", type=arg_number(0.0, 600.0, "s", lo_open=True), metavar="S",
                    help="cycle time bound (default 1.15 x the cushioned drive's)")
     a.add_argument("--hold-margin", type=arg_number(0.0, 1e6, "N"), metavar="N",
@@ -100,7 +104,7 @@ KEYS = ("method", "direction", "x1_mm", "x2_mm", "final_velocity_m_s", "rebound_
 
 #: the options of --objective air (the coordinates objective refuses them by name)
 _AIR_OPTIONS = {"templates": "--templates", "holds": "--holds", "max_impact": "--max-impact",
-                "search_impact": "--search-impact",
+                "search_impact": "--search-impact", "search_margin": "--search-margin",
                 "max_cycle_time": "--max-cycle-time", "hold_margin": "--hold-margin", "cycles": "--cycles",
                 "max_cycles": "--max-cycles",
                 "dwell": "--dwell", "scan_period": "--scan-period", "latency": "--latency",
