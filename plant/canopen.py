@@ -232,11 +232,14 @@ class CanopenPlant:
         self.publish_values()
         self._published_at = now
         self._impact_report()
+        if self.clock == "lockstep":
+            # event timers by the simulated time, before the SYNC's TPDOs: the encoder's is the
+            # step's last frame, as the DBC plant's kinematics (every frame of an instant, the air
+            # totals too, is on the bus before the master's next SYNC, in the simulated time's order)
+            for d in self.devices.values():
+                d.tick(now, self.model.t)
         for d in sorted(due, key=lambda d: d is self.enc):   # the encoder's last: the master waits for it
             d.sync_out()
-        if self.clock == "lockstep":
-            for d in self.devices.values():
-                d.tick(now, self.model.t)       # event timers by the simulated time
 
     def _impact_report(self) -> None:
         """The encoder's TPDO2 at once on an impact (an event of its event-driven type 254/255),

@@ -127,22 +127,26 @@ def test_lockstep_survives_a_lossy_wire_and_counts_the_recovery(scenario):
     assert _all_gone(rep)
 
 
-def test_the_last_strokes_air_is_to_the_settle_after_its_arrival_however_long_the_run_went_on(scenario):
+@pytest.mark.parametrize("period", [1e-3, 0.5e-3], ids=["1ms", "0.5ms"])
+def test_the_last_strokes_air_is_to_the_settle_after_its_arrival_however_long_the_run_went_on(scenario, period):
     """The last stroke has no next stroke to end its air window: it ends the settle after the
     arrival, in the plant's steps, not at the last frame of the run (the bench's stop takes a few
     scans more or less run to run; the last stroke's air differed by up to 8e-7 kg between two
     lockstep runs, DBC and CANopen, and a CI run failed on it).  Read at 0.3 s, where the chamber
-    still fills (6e-6 kg a step), from the same recording cut short at three places after it."""
+    still fills (6e-6 kg a step), from the same recording cut short at three places after it; at
+    a 0.5 ms scan too (a kinematics frame a step: the settle counted in steps, not milliseconds)."""
     from tools.report import analyse
-    res = run_bench(replace(scenario, cycles=1))
+    res = run_bench(replace(scenario, cycles=1, period=period, bitrate=1_000_000))
     assert res.report["outcome"] == "completed", res.report["explanation"]
     kin = dbc.face.frame_id("PlantKinematics")
     ends = [i for i, m in enumerate(res.frames) if m.arbitration_id == kin]
     assert len(ends) > 2000
-    at = replace(res.scenario, settle=0.3)
-    full = analyse(res.frames, at)["strokes"][-1]["air_supply_kg"]
-    for cut in (ends[-1], ends[-60], ends[-150]):       # the run went on for 0.5 s after the arrival
-        assert analyse(res.frames[:cut], at)["strokes"][-1]["air_supply_kg"] == full
+    # (and at the arrival itself, before the first PlantAir frame after it)
+    for settle in (0.0, 0.3):
+        at = replace(res.scenario, settle=settle)
+        full = analyse(res.frames, at)["strokes"][-1]["air_supply_kg"]
+        for cut in (ends[-1], ends[-60], ends[-150]):       # the run went on for 0.5 s after the arrival
+            assert analyse(res.frames[:cut], at)["strokes"][-1]["air_supply_kg"] == full, (settle, cut)
     # at the run's settle (0.5 s) more: the filling went on; and a settle longer than the run
     # recorded: to the run's end, which a shorter recording moves
     assert res.report["strokes"][-1]["air_supply_kg"] > full + 1e-6

@@ -25,8 +25,9 @@ PORTS = dict(params={"valve": "2/2"}, program="cutoff", extend=(0.250, 0.3644), 
 @pytest.mark.parametrize("kind", [{}, PORTS], ids=["4/2", "2/2 cutoff"])
 def test_lockstep_bench_over_canopen_equals_the_dbc_profile_to_a_tenth_of_a_mm_per_s(bus_cfg, kind):
     base = Scenario(bus=bus_cfg, timeout=90.0, **kind)
-    dbc_rep = run_bench(base).report
-    co = run_bench(replace(base, profile="canopen")).report
+    dbc_run = run_bench(base)
+    co_run = run_bench(replace(base, profile="canopen"))
+    dbc_rep, co = dbc_run.report, co_run.report
     assert dbc_rep["outcome"] == co["outcome"] == "completed", co["explanation"]
     assert co["profile"] == "canopen" and "profile" not in dbc_rep
     assert len(co["strokes"]) == len(dbc_rep["strokes"]) == 2
@@ -39,6 +40,12 @@ def test_lockstep_bench_over_canopen_equals_the_dbc_profile_to_a_tenth_of_a_mm_p
     for a, b in zip(dbc_rep["strokes"], co["strokes"]):
         assert b["air_supply_kg"] == pytest.approx(a["air_supply_kg"], abs=2.01e-7)
     assert co["air"]["air_supply_nl"] == pytest.approx(dbc_rep["air"]["air_supply_nl"], abs=2e-3)
+    # the last stroke's air to the settle after its arrival, counted in the plant's steps: read at
+    # 0.3 s, where the 4/2's chamber still fills (1.5e-6 kg a step: a step's skew between the
+    # profiles' frames would show; the cutoff's holds closed), from the same recordings
+    from tools.report import analyse
+    at = [analyse(r.frames, replace(r.scenario, settle=0.3))["strokes"][-1]["air_supply_kg"] for r in (dbc_run, co_run)]
+    assert at[1] == pytest.approx(at[0], abs=2.01e-7) and at[0] <= dbc_rep["strokes"][-1]["air_supply_kg"]
     devices = co["nodes"]["plant"]["devices"]
     assert {d["state"] for d in devices.values()} == {"OPERATIONAL"}
     assert all(not d["emcy"] for d in devices.values()), devices     # the bench's commands are no SYNC

@@ -398,6 +398,10 @@ def load_scenario(path: str, base: Scenario | None = None) -> Scenario:
     return replace(s, **ch)
 
 
+#: the kinematics frames' Seq wraps here
+_KIN_SEQ = dbc.face.modulus("PlantKinematics", "Seq")
+
+
 # -- recording -----------------------------------------------------------------------------------
 class _Tap(can.Listener):
     """Keeps every frame, and follows the run live: strokes arrive when the end switch of the
@@ -422,7 +426,8 @@ class _Tap(can.Listener):
         self._left = False
         self._counted = False
         self._closed = 0
-        self.kin_frames = 0                 #: the plant's kinematics frames so far (its steps in lockstep)
+        self.plant_steps = 0                #: the plant's steps so far (its kinematics frames' Seq, unwrapped)
+        self._seq = None
 
     def on_message_received(self, msg: can.Message) -> None:
         if self.view is not None:
@@ -446,7 +451,11 @@ class _Tap(can.Listener):
                 self.strokes_done += 1      # the controller turned at once (no dwell): it had arrived
             self._dir, self._left, self._counted, self._closed = values["Direction"], False, False, 0
         elif name == "PlantKinematics":
-            self.kin_frames += 1
+            # a frame answered again keeps its Seq (no step); one that goes back is stale
+            if self._seq is not None:
+                d = (values["Seq"] - self._seq) % _KIN_SEQ
+                self.plant_steps += d if d < _KIN_SEQ // 2 else 0
+            self._seq = values["Seq"]
             if not self._dir:
                 return
             at_end = values["EndExtended"] if self._dir == 1 else values["EndRetracted"]
@@ -856,17 +865,18 @@ def _write_simulated(path: str, frames: list, period: float, extra: dict) -> Non
 
 def _settle(tap: "_Tap", sc: Scenario, fw: NodeProcess, plant: NodeProcess) -> None:
     """Let the run go on for ``sc.settle`` after the last arrival (simulated time in lockstep:
-    the plant's kinematics frames, one a step, so that what the plant did in the settle is
+    the plant's steps, its kinematics frames' Seq, so that what the plant did in the settle is
     recorded, the last stroke's air to its end too: :func:`tools.report._last_air_end`; the
     controller's scan counter runs ahead of the plant by as many scans as the plant lags), so
     that the impacts after it are recorded; bounded in wall time."""
     if sc.settle <= 0:
         return
-    k0 = tap.kin_frames
-    frames = math.ceil(sc.settle / max(sc.period, dbc.face.cycle_time("PlantKinematics") or 1e-3)) + 1
+    k0 = tap.plant_steps
+    # and a PlantAir cycle more: the report interpolates between the PlantAir frames about it
+    steps = math.ceil((sc.settle + (dbc.face.cycle_time("PlantAir") or 0.01)) / sc.period) + 1
     end_wall = time.monotonic() + (sc.settle if sc.clock == "realtime" else sc.settle + 5.0)
     while time.monotonic() < end_wall and fw.alive() and plant.alive():
-        if sc.clock == "lockstep" and tap.kin_frames - k0 >= frames:
+        if sc.clock == "lockstep" and tap.plant_steps - k0 >= steps:
             return
         time.sleep(0.005)
 

@@ -5,6 +5,7 @@ for), nothing that starts, stops or waits.  :func:`analyse` makes the report of 
 controller learned, how the run ended)."""
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Callable
@@ -634,27 +635,32 @@ def _last_air_end(fr: _Frames, air: list, s: _Stroke, stroke_time: float | None,
     end of the run.  The run goes on for the settle after the arrival, and longer by as many
     scans as the bench's stop takes, which differ run to run: to the end of the run, the last
     stroke's air differed between two lockstep runs by up to 8e-7 kg (the chamber filling).
-    The settle is counted in the plant's kinematics frames from its arrival frame (their Seq; the
-    plant sends a step's kinematics before its air), and the total interpolated between the
-    two PlantAir frames about that frame: a valve frame's wall time is not when the plant got to
-    its scan (it may lag the controller by several scans), and the PlantAir frames' 10 ms grid
-    lies where the run's first command fell, not where the stroke began.  Half a second after
-    the arrival a chamber has filled (2e-9 kg a step), so a step's skew between a profile's
-    kinematics and air frames costs nothing; at the dwell's end (0.3 s) it cost 1.5e-6 kg."""
+    The settle is counted in the plant's steps (the kinematics frames' Seq, one a step; a frame
+    answered again keeps its Seq) from its arrival frame, and the total interpolated between the
+    two PlantAir frames about that step.  A plant sends a step's other frames before its
+    kinematics (DBC and CANopen alike: the kinematics, the encoder's TPDO, is what the controller
+    waits for), so a PlantAir frame is of the step of the next kinematics frame.  A valve frame's
+    wall time is not when the plant got to its scan (it may lag the controller by several), and
+    the PlantAir frames' 10 ms grid lies where the run's first command fell, not where the
+    stroke began."""
     if stroke_time is None or not fr.lock:
         return None
-    ks = [(t, v) for t, v in fr.kin if t >= fr.valves[s.i0][0]]
+    wall0 = fr.valves[s.i0][0]
+    ks = [(t, v) for t, v in fr.kin if t >= wall0]
     arrive = _travel(ks, s, 1.0 if s.ext else -1.0)[1]
-    after = [(t, v["Seq"]) for t, v in ks if t >= arrive[0]]
-    steps = unwrap_counter([q for _, q in after], bits=modulus("PlantKinematics", "Seq").bit_length() - 1)
-    want = settle / max(fr.interval, dbc.face.cycle_time("PlantKinematics") or 1e-3)
-    points, k = [], 0           # (kinematics frames since the arrival, the supply total) of each PlantAir frame
+    if arrive is None:
+        return None
+    steps = unwrap_counter([v["Seq"] for _, v in ks], bits=modulus("PlantKinematics", "Seq").bit_length() - 1)
+    times = [t for t, _ in ks]
+    want = steps[next(i for i, (_, v) in enumerate(ks) if v is arrive[1])] + settle / fr.interval
+    points = []                 # (the plant's step, the supply total) of each PlantAir frame in the window
     for t, v in air:
-        if t < arrive[0]:
+        if t < wall0:
             continue
-        while k + 1 < len(after) and after[k + 1][0] <= t:
-            k += 1
-        points.append((steps[k], v["SupplyAir"]))
+        j = bisect.bisect_left(times, t)
+        if j == len(times):
+            break               # no kinematics frame after it: its step is not known
+        points.append((steps[j], v["SupplyAir"]))
     for (n0, m0), (n1, m1) in zip(points, points[1:]):
         if n0 <= want <= n1 and n1 > n0:
             return m0 + ((m1 - m0) % _AIR_WRAP) * (want - n0) / (n1 - n0)
