@@ -76,7 +76,7 @@ def test_a_search_held_tighter_than_its_answer_refuses_it(relaxed):
     why = t.templates["expand (hold SE / ES)"]["none"]
     assert f"at or below {tight:g} m/s" in why, why
     assert t.as_dict()["search_impact_m_s"] == pytest.approx(tight, abs=1e-6)
-    assert r.as_dict()["search_impact_m_s"] == pytest.approx(spec.max_impact * spec.search_margin, abs=1e-6)
+    assert r.as_dict()["search_impact_m_s"] == spec.max_impact
 
 
 def test_the_reported_figures_are_the_sampled_run(relaxed):
@@ -92,8 +92,7 @@ def test_infeasible_says_what_binds():
     r = optimize_air(PAPER, AirSpec(cycles=1), templates=["expand"], holds=["CE"])
     assert r.best is None and r.figures is None and r.air_saved is None
     (why,) = r.templates.values()
-    # (the search holds its drives to 0.9 of the limit: tools.air.SEARCH_MARGIN)
-    assert "none" in why and ("at or below 0.045 m/s" in why["none"] or "impact" in why["none"]), why
+    assert "none" in why and ("at or below 0.05 m/s" in why["none"] or "impact" in why["none"]), why
     d = r.as_dict()
     assert d["best"] is None and d["air_saved_percent"] is None
     json.dumps(d)
@@ -138,9 +137,10 @@ def test_the_compensating_spec_holds_strokes_to_the_residual_either_way():
     (["optimize", "--objective", "air", "--max-impact", "0.1", "--search-impact", "0.2"], "(0.1 m/s)"),
     (["optimize", "--objective", "air", "--search-impact", "0"], "--search-impact"),
     (["optimize", "--search-impact", "0.01"], "--search-impact is an option of --objective air"),
-    (["optimize", "--objective", "air", "--search-margin", "0.4"], "--search-margin"),
-    (["optimize", "--objective", "air", "--search-margin", "1.5"], "--search-margin"),
-    (["optimize", "--search-margin", "0.9"], "--search-margin is an option of --objective air"),
+    (["optimize", "--objective", "air", "--turn-back-margin", "0.4"], "--turn-back-margin"),
+    (["optimize", "--objective", "air", "--impact-margin", "1.5"], "--impact-margin"),
+    (["optimize", "--turn-back-margin", "0.9"], "--turn-back-margin is an option of --objective air"),
+    (["optimize", "--impact-margin", "0.9"], "--impact-margin is an option of --objective air"),
     (["optimize", "--objective", "air", "--plot", "/nonexistent/dir/a.png"], "--plot"),
     (["compare", "--valves", "2/2,4/3"], "--valves must be a comma list"),
     (["compare", "--max-impact", "0.1"], "--max-impact is an option of --valves"),

@@ -389,7 +389,7 @@ def test_where_the_window_refuses_every_try_on_its_impact_the_search_is_held_tig
     does not tighten the search."""
     import tools.air as A
     from tools.air import AirSpec, Candidate, optimize_air
-    spec = AirSpec(search_margin=1.0, cycles=1, max_impact=0.05)
+    spec = AirSpec(turn_back_margin=1.0, cycles=1, max_impact=0.05)
     pe, pr = template("cutoff-curve", "extend", "CE"), template("cutoff-curve", "retract", "CE")
 
     def cand(x, air):
@@ -499,17 +499,20 @@ def test_the_search_impact_is_refused_out_of_its_range_and_binds_the_search():
     tight = evaluate(p, pe, Ce, pr, Cr, AirSpec(cycles=1, max_impact=2.0, search_impact=loose.max_impact * 0.5),
                      99.0)[0]
     assert "impact" in tight.binds and tight.max_impact == loose.max_impact
-    # by default the search holds 0.9 of each bound (tools.air.SEARCH_MARGIN), so that its least-air
-    # drive does not sit on their edges; search_margin 1 holds the bounds themselves; out of range refused
-    assert AirSpec().held_impact == pytest.approx(0.045) and AirSpec().held_turn_back == pytest.approx(0.9e-3)
-    assert AirSpec(search_margin=1.0).held_impact == 0.05 and AirSpec(search_impact=0.03).held_impact == 0.03
-    for bad in (0.4, 1.01, float("nan"), True):
-        with pytest.raises(ParameterError, match="search_margin"):
-            AirSpec(search_margin=bad).validate()
+    # by default the search holds 0.9 of the turn back's bound (tools.air.TURN_BACK_MARGIN), so that its
+    # least-air drive does not sit on its edge, and the impact's bound itself (IMPACT_MARGIN);
+    # a margin of 1 holds a bound itself; out of range refused by name
+    assert AirSpec().held_impact == 0.05 and AirSpec().held_turn_back == pytest.approx(0.9e-3)
+    assert AirSpec(turn_back_margin=1.0).held_turn_back == 1e-3 and AirSpec(search_impact=0.03).held_impact == 0.03
+    assert AirSpec(impact_margin=0.8).held_impact == pytest.approx(0.04)
+    for name in ("impact_margin", "turn_back_margin"):
+        for bad in (0.4, 1.01, float("nan"), True):
+            with pytest.raises(ParameterError, match=name):
+                AirSpec(**{name: bad}).validate()
     at = loose.max_impact
-    edge = evaluate(p, pe, Ce, pr, Cr, AirSpec(cycles=1, max_impact=at / 0.95), 99.0)[0]    # held to 0.9 / 0.95
+    edge = evaluate(p, pe, Ce, pr, Cr, AirSpec(cycles=1, max_impact=at / 0.95, impact_margin=0.9), 99.0)[0]
     assert "impact" in edge.binds
-    bounds = evaluate(p, pe, Ce, pr, Cr, AirSpec(cycles=1, max_impact=at / 0.95, search_margin=1.0), 99.0)[0]
+    bounds = evaluate(p, pe, Ce, pr, Cr, AirSpec(cycles=1, max_impact=at / 0.95), 99.0)[0]
     assert "impact" not in bounds.binds
 
 
@@ -523,7 +526,7 @@ def test_a_drive_whose_stroke_stalls_and_is_pushed_back_is_bound_by_its_turn_bac
     pe, pr = template("cutoff-curve", "extend", curve=cv), template("cutoff-curve", "retract", curve=cv)
     ce, cr = [[0.299726, 0.349375]], [[0.132614, 0.091878]]
     # (the three cycles of the measurement)
-    spec = AirSpec(search_margin=1.0, max_impact=0.10, cycles=3, max_drift=1e6, max_cycles=3)
+    spec = AirSpec(turn_back_margin=1.0, max_impact=0.10, cycles=3, max_drift=1e6, max_cycles=3)
     (c,) = evaluate(p, pe, ce, pr, cr, spec, 3.606)
     assert c.binds == ["turn-back"] and c.turn_back > 0.02, (c.binds, c.turn_back)
     (c2,) = evaluate(p, pe, ce, pr, cr, replace(spec, max_turn_back=1.01 * c.turn_back), 3.606)
@@ -551,15 +554,15 @@ def test_a_drive_whose_trapped_air_still_drifts_is_bound_as_not_periodic():
     figures give the drift and sampled_binds names it."""
     from tools.air import AirSpec, Drive, evaluate, run_drive, sampled_binds
     d = _drifting()
-    three = AirSpec(search_margin=1.0, cycles=3, max_cycles=3)
+    three = AirSpec(turn_back_margin=1.0, cycles=3, max_cycles=3)
     (c3,) = evaluate(d.params, d.extend[0], [d.extend[1]], d.retract[0], [d.retract[1]], three, 3.606)
     assert c3.binds == ["periodic"] and c3.drift > 0.3e5 and c3.max_impact <= 0.05, (c3.binds, c3.drift)
     assert c3.cycles == 3
     (on,) = evaluate(d.params, d.extend[0], [d.extend[1]], d.retract[0], [d.retract[1]],
-                      AirSpec(search_margin=1.0, cycles=3), 3.606)
+                      AirSpec(turn_back_margin=1.0, cycles=3), 3.606)
     assert 3 < on.cycles <= 8 and {"turn-back"} <= set(on.binds) and on.air_kg == c3.air_kg, (on.binds, on.cycles)
     (c8,) = evaluate(d.params, d.extend[0], [d.extend[1]], d.retract[0], [d.retract[1]],
-                      AirSpec(search_margin=1.0, cycles=8), 3.606)
+                      AirSpec(turn_back_margin=1.0, cycles=8), 3.606)
     assert {"turn-back", "impact", "hold"} <= set(c8.binds), (c8.binds, c8.drift)
     assert c8.turn_back > 0.01 and c8.max_impact > 0.1 and c8.cycles == 8
     _, f3 = run_drive(d, three)
@@ -587,12 +590,12 @@ def test_a_drive_whose_trapped_air_still_drifts_is_bound_as_not_periodic():
     # nearly a bar); run on, its retracts turn back in the 11th cycle
     trap_e, trap_r = plant_program(TRAP_DRIVE["program"], 4), plant_program(TRAP_DRIVE["program"], 4, "retract")
     ce, cr = [TRAP_DRIVE["extend"]], [TRAP_DRIVE["retract"]]
-    (t8,) = evaluate(d.params, trap_e, ce, trap_r, cr, AirSpec(search_margin=1.0, cycles=8, max_cycles=8), 3.626)
+    (t8,) = evaluate(d.params, trap_e, ce, trap_r, cr, AirSpec(turn_back_margin=1.0, cycles=8, max_cycles=8), 3.626)
     assert t8.binds == ["periodic"] and t8.drift > 0.1e5, (t8.binds, t8.drift)
-    (ton,) = evaluate(d.params, trap_e, ce, trap_r, cr, AirSpec(search_margin=1.0, cycles=8), 3.626)
+    (ton,) = evaluate(d.params, trap_e, ce, trap_r, cr, AirSpec(turn_back_margin=1.0, cycles=8), 3.626)
     assert "turn-back" in ton.binds and ton.cycles == 11 and ton.air_kg == t8.air_kg, (ton.binds, ton.cycles)
     # running on is running the chain longer: the figures of 11 cycles straight from rest
-    (t11,) = evaluate(d.params, trap_e, ce, trap_r, cr, AirSpec(search_margin=1.0, cycles=11, max_cycles=11), 3.626)
+    (t11,) = evaluate(d.params, trap_e, ce, trap_r, cr, AirSpec(turn_back_margin=1.0, cycles=11, max_cycles=11), 3.626)
     assert (t11.turn_back, t11.max_impact, t11.hold_margin, t11.off_stop, t11.arrived) == \
         (ton.turn_back, ton.max_impact, ton.hold_margin, ton.off_stop, ton.arrived)
     assert t11.air_last_kg == ton.air_last_kg
@@ -618,13 +621,13 @@ def test_a_steady_drift_under_the_scans_jitter_is_run_on_until_it_binds():
     cv = (0.03, 0.7, 0.02)
     pe, pr = template("cutoff-curve", "extend", "CE", curve=cv), template("cutoff-curve", "retract", "CE", curve=cv)
     e, r = np.array([0.281456, 0.341169]), np.array([0.089489, 0.03946])
-    (c,) = evaluate(p, pe, [e], pr, [r], AirSpec(search_margin=1.0), 3.5983)
+    (c,) = evaluate(p, pe, [e], pr, [r], AirSpec(turn_back_margin=1.0), 3.5983)
     assert "turn-back" in c.binds and c.cycles == 23, (c.binds, c.cycles)
     assert c.max_impact <= 0.05 and c.air_kg == pytest.approx(0.0233426537, rel=1e-6)
-    (c8,) = evaluate(p, pe, [e], pr, [r], AirSpec(search_margin=1.0, max_cycles=8), 3.5983)
+    (c8,) = evaluate(p, pe, [e], pr, [r], AirSpec(turn_back_margin=1.0, max_cycles=8), 3.5983)
     assert c8.binds == ["periodic"] and c8.air_kg == c.air_kg
     # from three cycles: run on to six at least (the block means need them), then on to the 23rd
-    (c3,) = evaluate(p, pe, [e], pr, [r], AirSpec(search_margin=1.0, cycles=3), 3.5983)
+    (c3,) = evaluate(p, pe, [e], pr, [r], AirSpec(turn_back_margin=1.0, cycles=3), 3.5983)
     assert "turn-back" in c3.binds and c3.cycles == 23, (c3.binds, c3.cycles)
     drive = Drive("cutoff-curve", p, (pe, e), (pr, r))
     _, f = run_drive(drive, AirSpec())
@@ -711,7 +714,7 @@ def test_a_drive_that_repeats_itself_every_three_cycles_is_periodic():
     _, f = run_drive(Drive("cutoff-curve", p, (pe, e), (pr, r)), AirSpec())
     assert f["cycles"] == 40 and f["periodic_from_cycle"] is not None and 10 <= f["periodic_from_cycle"] <= 20, f
     assert sampled_binds(f, AirSpec(), 99.0) == [] and f["cycle_drift_bar"] > 0.005     # it still changes a cycle
-    (c,) = evaluate(p, pe, [e], pr, [r], AirSpec(search_margin=1.0), 99.0)
+    (c,) = evaluate(p, pe, [e], pr, [r], AirSpec(turn_back_margin=1.0), 99.0)
     assert c.binds == [] and 10 <= c.cycles <= 20 and c.drift <= AirSpec().max_drift, (c.binds, c.cycles, c.drift)
 
 

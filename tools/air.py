@@ -54,7 +54,7 @@ from plant.program import Program, mirror_state, simulate_program, simulate_prog
 
 __all__ = ["AirSpec", "Drive", "Candidate", "AirResult", "optimize_air", "evaluate", "drive_figures",
            "sampled_binds", "window_binds", "HELD_TRAVEL", "CYCLE_TIME_FACTOR", "SAMPLED_TRIES",
-           "WINDOW_ROUNDS", "SEARCH_MARGIN"]
+           "WINDOW_ROUNDS", "TURN_BACK_MARGIN", "IMPACT_MARGIN"]
 
 #: a piston further than this from its stop at the end of the dwell is not held [m]
 HELD_TRAVEL = 0.1e-3
@@ -62,12 +62,15 @@ HELD_TRAVEL = 0.1e-3
 CYCLE_TIME_FACTOR = 1.15
 #: the default of AirSpec.max_turn_back [m]
 MAX_TURN_BACK = 1e-3
-#: the default of AirSpec.search_margin: the search holds its drives to this fraction of the
-#: impact and turn-back bounds, so that the least-air drive it finds does not sit on their edges,
-#: where the whole late window finds what the search's four latenesses did not (docs/air.md: the
-#: 61.4 % paper-real drive, searched to the bounds themselves, turned back 0.97 mm over 47
-#: latenesses and 1.008 mm at one lateness of 65; the paper-heat drive struck at 0.0497 m/s)
-SEARCH_MARGIN = 0.9
+#: the defaults of AirSpec.turn_back_margin and impact_margin: the search holds its drives to
+#: these fractions of the turn-back and impact bounds.  The turn back's, so that the least-air
+#: drive does not sit on its edge, where the whole late window finds what the search's four
+#: latenesses did not (docs/air.md: the 61.4 % paper-real drive, searched to 1 mm, turned back
+#: 0.97 mm over 47 latenesses and 1.008 mm at one lateness of 65); the impact's stays 1: held to
+#: 0.9 of 0.05 m/s the search found no drive at all on paper-real (the speed rule's arrivals are
+#: near 0.045 m/s at the late end of the window), and the window check holds the answer to it
+TURN_BACK_MARGIN = 0.9
+IMPACT_MARGIN = 1.0
 #: the default of AirSpec.max_drift [Pa]: the drift still to come, 0.01 bar (tools.air._settle)
 MAX_DRIFT = 1e3
 #: how far from its coordinate the compensating controller switches at most [m]: the kinematics
@@ -116,23 +119,26 @@ class AirSpec:
     #: reached its periodic state in the 21st, where its retracts turn back 36 mm
     max_cycles: int = 40
     #: the impact the search holds its drives to at its switching errors [m/s] (None:
-    #: ``max_impact`` x ``search_margin``); the answer is held to ``max_impact`` under the sampled controller and,
+    #: ``max_impact`` x ``impact_margin``); the answer is held to ``max_impact`` under the sampled controller and,
     #: with a speed rule, over the whole late window (:func:`window_check`).  The optimiser
     #: lowers it itself where the window finds more than the search saw (:data:`WINDOW_ROUNDS`)
     search_impact: float | None = None
-    #: the same for the turn back [m] (None: ``max_turn_back`` x ``search_margin``); lowered where the window finds a
+    #: the same for the turn back [m] (None: ``max_turn_back`` x ``turn_back_margin``); lowered where the window finds a
     #: turn back over ``max_turn_back``
     search_turn_back: float | None = None
-    #: where ``search_impact`` or ``search_turn_back`` is None, the search holds its drives to this
-    #: fraction of ``max_impact`` and ``max_turn_back`` (:data:`SEARCH_MARGIN`; 1: to the bounds)
-    search_margin: float = SEARCH_MARGIN
+    #: where ``search_impact`` / ``search_turn_back`` is None, the search holds its drives to this
+    #: fraction of ``max_impact`` / ``max_turn_back`` (:data:`IMPACT_MARGIN`,
+    #: :data:`TURN_BACK_MARGIN`; 1: to the bound itself)
+    impact_margin: float = IMPACT_MARGIN
+    turn_back_margin: float = TURN_BACK_MARGIN
 
     def validate(self) -> "AirSpec":
         checks = (("cycles", 1, 20), ("dwell", 0.0, 60.0), ("scan_period", 1e-5, 0.1), ("latency", 0.0, 0.1),
                   ("max_impact", 1e-3, 2.0), ("step", 1e-6, 1e-3), ("t_max", 0.1, 60.0),
                   ("resolution", 1e-7, 1e-3), ("grid", 2, 64), ("held_travel", 0.0, 0.05),
                   ("max_turn_back", 0.0, 1.0), ("max_drift", 0.0, 1e6),
-                  ("keep", 1, 64), ("residual", 0.0, 1e-3), ("max_cycles", 1, 200), ("search_margin", 0.5, 1.0))
+                  ("keep", 1, 64), ("residual", 0.0, 1e-3), ("max_cycles", 1, 200), ("impact_margin", 0.5, 1.0),
+                  ("turn_back_margin", 0.5, 1.0))
         for name, lo, hi in checks:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and lo <= v <= hi):
@@ -162,14 +168,14 @@ class AirSpec:
     @property
     def held_impact(self) -> float:
         """The impact the search holds a drive to [m/s]: ``search_impact``, or ``max_impact`` x
-        ``search_margin``."""
-        return self.max_impact * self.search_margin if self.search_impact is None else self.search_impact
+        ``impact_margin``."""
+        return self.max_impact * self.impact_margin if self.search_impact is None else self.search_impact
 
     @property
     def held_turn_back(self) -> float:
         """The turn back the search holds a drive to [m]: ``search_turn_back``, or ``max_turn_back``
-        x ``search_margin``."""
-        return self.max_turn_back * self.search_margin if self.search_turn_back is None else self.search_turn_back
+        x ``turn_back_margin``."""
+        return self.max_turn_back * self.turn_back_margin if self.search_turn_back is None else self.search_turn_back
 
     @property
     def window(self) -> float:

@@ -17,7 +17,8 @@ def _spec(args):
     from tools.air import AirSpec
     kw = {}
     for attr, key, scale in (("max_impact", "max_impact", 1.0), ("search_impact", "search_impact", 1.0),
-                             ("search_margin", "search_margin", 1.0),
+                             ("impact_margin", "impact_margin", 1.0),
+                             ("turn_back_margin", "turn_back_margin", 1.0),
                              ("max_cycle_time", "max_cycle_time", 1.0),
                              ("hold_margin", "hold_margin", 1.0), ("dwell", "dwell", 1e-3),
                              ("scan_period", "scan_period", 1e-3), ("latency", "latency", 1e-3)):
@@ -111,10 +112,12 @@ def _print(r) -> None:
               f"{f['travel_back_mm']:g} mm; air saved {100 * r.air_saved:+.2f} % of the cushioned drive's")
         # (the command carries the cylinder's own parameters: Drive.bench_command)
         print(f"  on the bench: {r.best.bench_command(s, f['cycles'])}")
-    if r.search_impact is not None and r.search_impact < s.max_impact:
-        print(f"  the search held its drives to {r.search_impact:.4g} m/s and a turn back of "
-              f"{(r.search_turn_back if r.search_turn_back is not None else s.held_turn_back) * 1e3:.4g} mm at its four latenesses (the answer, and every drive refused, to "
-              f"{s.max_impact:g} m/s and {s.max_turn_back * 1e3:g} mm over the whole window)")
+    imp = r.search_impact if r.search_impact is not None else s.held_impact
+    turn = r.search_turn_back if r.search_turn_back is not None else s.held_turn_back
+    if imp < s.max_impact or turn < s.max_turn_back:
+        print(f"  the search held its drives to {imp:.4g} m/s and a turn back of {turn * 1e3:.4g} mm at its four "
+              f"latenesses (the answer, and every drive refused, to {s.max_impact:g} m/s and "
+              f"{s.max_turn_back * 1e3:g} mm over the whole window)")
     for name, v in r.templates.items():
         rounds = "" if "state_rounds" not in v else \
             f" [{v['state_rounds']} round(s) of start states{'' if v['fixed_point'] else ', no fixed point'}]"

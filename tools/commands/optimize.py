@@ -51,10 +51,13 @@ def add_subparser(sub) -> None:
                    help="the impact the search holds its drives to at its four latenesses, at most --max-impact "
                         "(default --max-impact, lowered by the optimiser itself where the whole late window finds "
                         "more); the answer is held to --max-impact")
-    a.add_argument("--search-margin", type=arg_number(0.5, 1.0), metavar="F",
+    a.add_argument("--turn-back-margin", type=arg_number(0.5, 1.0), metavar="F",
+                   help="the search holds its drives to this fraction of the 1 mm turn back (default 0.9: the "
+                        "least-air drive then does not sit on the bound's edge, where the whole late window finds "
+                        "more than four latenesses); the answer is held to 1 mm")
+    a.add_argument("--impact-margin", type=arg_number(0.5, 1.0), metavar="F",
                    help="where --search-impact is not given, the search holds its drives to this fraction of "
-                        "--max-impact and of the 1 mm turn back (default 0.9: the least-air drive then does not "
-                        "sit on the bounds' edges, where the whole late window finds more than four latenesses)")
+                        "--max-impact (default 1)")
     a.add_argument("--max-cycle-time", type=arg_number(0.0, 600.0, "s", lo_open=True), metavar="S",
                    help="cycle time bound (default 1.15 x the cushioned drive's)")
     a.add_argument("--hold-margin", type=arg_number(0.0, 1e6, "N"), metavar="N",
@@ -104,7 +107,8 @@ KEYS = ("method", "direction", "x1_mm", "x2_mm", "final_velocity_m_s", "rebound_
 
 #: the options of --objective air (the coordinates objective refuses them by name)
 _AIR_OPTIONS = {"templates": "--templates", "holds": "--holds", "max_impact": "--max-impact",
-                "search_impact": "--search-impact", "search_margin": "--search-margin",
+                "search_impact": "--search-impact", "impact_margin": "--impact-margin",
+                "turn_back_margin": "--turn-back-margin",
                 "max_cycle_time": "--max-cycle-time", "hold_margin": "--hold-margin", "cycles": "--cycles",
                 "max_cycles": "--max-cycles",
                 "dwell": "--dwell", "scan_period": "--scan-period", "latency": "--latency",
