@@ -499,11 +499,11 @@ def test_the_search_impact_is_refused_out_of_its_range_and_binds_the_search():
     tight = evaluate(p, pe, Ce, pr, Cr, AirSpec(cycles=1, max_impact=2.0, search_impact=loose.max_impact * 0.5),
                      99.0)[0]
     assert "impact" in tight.binds and tight.max_impact == loose.max_impact
-    # by default the search holds 0.9 of the turn back's bound (tools.air.TURN_BACK_MARGIN), so that its
-    # least-air drive does not sit on its edge, and the impact's bound itself (IMPACT_MARGIN);
-    # a margin of 1 holds a bound itself; out of range refused by name
-    assert AirSpec().held_impact == 0.05 and AirSpec().held_turn_back == pytest.approx(0.9e-3)
-    assert AirSpec(turn_back_margin=1.0).held_turn_back == 1e-3 and AirSpec(search_impact=0.03).held_impact == 0.03
+    # by default the search holds the bounds themselves (tools.air.TURN_BACK_MARGIN, IMPACT_MARGIN: on
+    # paper-real no drive has a margin); a margin below 1 holds a fraction; out of range refused by name
+    assert AirSpec().held_impact == 0.05 and AirSpec().held_turn_back == 1e-3
+    assert AirSpec(turn_back_margin=0.9).held_turn_back == pytest.approx(0.9e-3)
+    assert AirSpec(search_impact=0.03).held_impact == 0.03
     assert AirSpec(impact_margin=0.8).held_impact == pytest.approx(0.04)
     for name in ("impact_margin", "turn_back_margin"):
         for bad in (0.4, 1.01, float("nan"), True):

@@ -63,13 +63,13 @@ CYCLE_TIME_FACTOR = 1.15
 #: the default of AirSpec.max_turn_back [m]
 MAX_TURN_BACK = 1e-3
 #: the defaults of AirSpec.turn_back_margin and impact_margin: the search holds its drives to
-#: these fractions of the turn-back and impact bounds.  The turn back's, so that the least-air
-#: drive does not sit on its edge, where the whole late window finds what the search's four
-#: latenesses did not (docs/air.md: the 61.4 % paper-real drive, searched to 1 mm, turned back
-#: 0.97 mm over 47 latenesses and 1.008 mm at one lateness of 65); the impact's stays 1: held to
-#: 0.9 of 0.05 m/s the search found no drive at all on paper-real (the speed rule's arrivals are
-#: near 0.045 m/s at the late end of the window), and the window check holds the answer to it
-TURN_BACK_MARGIN = 0.9
+#: these fractions of the turn-back and impact bounds (1: the bounds themselves).  A margin
+#: would keep the least-air drive off the bounds' edges, where the whole late window finds what
+#: the search's four latenesses did not (the 61.4 % paper-real drive turned back 0.97 mm over
+#: 47 latenesses and 1.008 mm at one lateness of 65), but on paper-real there is no drive with
+#: one (docs/air.md, 2026-12-25): held to 0.9 of 0.05 m/s, or to 0.9 of 1 mm, the search found
+#: none (every cutoff-curve-trap stroke that arrives softly turns back 0.9 to 1 mm first)
+TURN_BACK_MARGIN = 1.0
 IMPACT_MARGIN = 1.0
 #: the default of AirSpec.max_drift [Pa]: the drift still to come, 0.01 bar (tools.air._settle)
 MAX_DRIFT = 1e3

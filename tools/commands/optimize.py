@@ -52,8 +52,8 @@ def add_subparser(sub) -> None:
                         "(default --max-impact, lowered by the optimiser itself where the whole late window finds "
                         "more); the answer is held to --max-impact")
     a.add_argument("--turn-back-margin", type=arg_number(0.5, 1.0), metavar="F",
-                   help="the search holds its drives to this fraction of the 1 mm turn back (default 0.9: the "
-                        "least-air drive then does not sit on the bound's edge, where the whole late window finds "
+                   help="the search holds its drives to this fraction of the 1 mm turn back (default 1; below "
+                        "1 the least-air drive does not sit on the bound's edge, where the whole late window finds "
                         "more than four latenesses); the answer is held to 1 mm")
     a.add_argument("--impact-margin", type=arg_number(0.5, 1.0), metavar="F",
                    help="where --search-impact is not given, the search holds its drives to this fraction of "
