@@ -41,11 +41,13 @@ def test_lockstep_bench_over_canopen_equals_the_dbc_profile_to_a_tenth_of_a_mm_p
         assert b["air_supply_kg"] == pytest.approx(a["air_supply_kg"], abs=2.01e-7)
     assert co["air"]["air_supply_nl"] == pytest.approx(dbc_rep["air"]["air_supply_nl"], abs=2e-3)
     # the last stroke's air to the settle after its arrival, counted in the plant's steps: read at
-    # 0.3 s, where the 4/2's chamber still fills (1.5e-6 kg a step: a step's skew between the
-    # profiles' frames would show; the cutoff's holds closed), from the same recordings
+    # 0.3 s, where the 4/2's chamber still fills (6e-6 kg a step: a step's skew between the
+    # profiles' frames would show; the cutoff's holds closed), from the same recordings.  Within
+    # 1e-6 kg: the interpolation between PlantAir frames 10 steps apart, whose phase differs run to
+    # run, is off by up to an eighth of the flow's change over them, about 6e-7 kg there (CI: 4e-7)
     from tools.report import analyse
     at = [analyse(r.frames, replace(r.scenario, settle=0.3))["strokes"][-1]["air_supply_kg"] for r in (dbc_run, co_run)]
-    assert at[1] == pytest.approx(at[0], abs=2.01e-7) and at[0] <= dbc_rep["strokes"][-1]["air_supply_kg"]
+    assert at[1] == pytest.approx(at[0], abs=1e-6) and at[0] <= dbc_rep["strokes"][-1]["air_supply_kg"]
     devices = co["nodes"]["plant"]["devices"]
     assert {d["state"] for d in devices.values()} == {"OPERATIONAL"}
     assert all(not d["emcy"] for d in devices.values()), devices     # the bench's commands are no SYNC
