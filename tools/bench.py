@@ -9,8 +9,8 @@ nodes sit on two buses joined by a fault-injecting :class:`tools.relay.Relay`.
 from __future__ import annotations
 
 import json
-import math
 import logging
+import math
 import os
 import shutil
 import tempfile

@@ -618,7 +618,7 @@ def _strokes(fr: _Frames, air: list, sc: Scenario) -> list:
         stroke = _Stroke(ext, x1, x2, cap.x_end if ext else cap.x_start, i0, i1, before[-1] if before else None)
         out.append(_stroke_report(fr, stroke))
         last = i1 >= len(valves)
-        end = _last_air_end(fr, air, stroke, out[-1]["stroke_time_s"], sc.settle) if last else None
+        end = _last_air_end(fr, air, stroke, sc.settle) if last else None
         out[-1].update(_air_of_window(air, valves[i0][0], valves[i1][0] if not last else math.inf, cap,
                                       last=last, end=end))
         out[-1]["commanded"] = n < 2 * sc.cycles
@@ -629,7 +629,7 @@ def _strokes(fr: _Frames, air: list, sc: Scenario) -> list:
     return out
 
 
-def _last_air_end(fr: _Frames, air: list, s: _Stroke, stroke_time: float | None, settle: float) -> float | None:
+def _last_air_end(fr: _Frames, air: list, s: _Stroke, settle: float) -> float | None:
     """In lockstep, the supply total [kg] the bench's settle after the last stroke's arrival, or
     None (realtime, a stroke that did not arrive, a run that ended sooner): then its air is to the
     end of the run.  The run goes on for the settle after the arrival, and longer by as many
@@ -643,7 +643,7 @@ def _last_air_end(fr: _Frames, air: list, s: _Stroke, stroke_time: float | None,
     wall time is not when the plant got to its scan (it may lag the controller by several), and
     the PlantAir frames' 10 ms grid lies where the run's first command fell, not where the
     stroke began."""
-    if stroke_time is None or not fr.lock:
+    if not fr.lock:
         return None
     wall0 = fr.valves[s.i0][0]
     ks = [(t, v) for t, v in fr.kin if t >= wall0]
