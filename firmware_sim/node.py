@@ -287,8 +287,9 @@ class ControllerNode:
         self.learn_start_auto = s.learn_start_auto
         self.io.compensating = compensation is not None
         if s.plans is not None and (s.flash_dir or learner is not None):
-            raise ParameterError("a switching program runs with its own coordinates, without a table or learning "
-                                 "(those are the 4/2's)")
+            raise ParameterError("a switching program given as an option runs with its own coordinates, without a "
+                                 "table or learning (a table of programs brings its program: table generate "
+                                 "--program)")
         self.program = ControlProgram(coordinates.validate() if coordinates is not None else None,
                                       dwell_scans=s.dwell_scans, compensation=compensation,
                                       period=config.period, learner=learner, plans=s.plans,
@@ -398,6 +399,8 @@ class ControllerNode:
                              "compensating controller needs a table made for on-time switching (tau_on = tau_off = 0): "
                              "it places the edges early itself")
         check_promise(table, self.max_impact)
+        if table.program is not None:
+            return self._program_fits(table, L, m, p)
         e1, e2, r1, r2 = table.lookup(L, m, p)
         for name, v in (("extend x1", e1), ("extend x2", e2), ("retract x1", r1), ("retract x2", r2)):
             if not x01 - 1e-9 <= v <= L - x01 + 1e-9:
@@ -408,6 +411,29 @@ class ControllerNode:
         except ValueError as e:
             raise TableError(f"coordinates for this cylinder: {e}") from None
         return e1, e2, r1, r2
+
+    def _program_fits(self, table, L: float, m: float, p: float) -> tuple:
+        """A table of programs' coordinates for this cylinder (``fits``), checked as the plans it makes."""
+        from .table import TableError
+        spec = table.program_spec()
+        if self.program.learner is not None:
+            raise TableError(f"a table of switching programs ({spec.name or table.program}): learning runs the "
+                             "4/2 program only (--learn)")
+        coords = table.lookup(L, m, p)
+        self._program_plans(table, coords, L)
+        return coords
+
+    def _program_plans(self, table, coords: tuple, L: float) -> dict:
+        from .table import TableError
+        k, x01 = table.ncoords, self.dead_length
+        for i, v in enumerate(coords):
+            if not x01 - 1e-9 <= v <= L - x01 + 1e-9:
+                raise TableError(f"{('extend', 'retract')[i // k]} coordinate {i % k + 1} = {v * 1e3:.3f} mm for this "
+                                 f"cylinder is outside its stroke [{x01 * 1e3:.3f}, {(L - x01) * 1e3:.3f}] mm")
+        try:
+            return program_plans(table.program_spec(), coords[:k], coords[k:], stops=(x01, L - x01))
+        except ParameterError as e:
+            raise TableError(f"the table's program for this cylinder: {e}") from None
 
     def _payload_only(self, engine) -> None:
         """Without a flashed table a payload mass only selects the learned corrections."""
@@ -452,8 +478,12 @@ class ControllerNode:
             if self.program.learner is not None:
                 self.program.learner.mass_key = float(mass)   # corrections are kept per payload mass
         try:
-            e1, e2, r1, r2 = self.fits(t, (L, m, p))
-            self.program.coordinates = Coordinates(e1, e2, r1, r2).validate()
+            coords = self.fits(t, (L, m, p))
+            if t.program is None:
+                self.program.coordinates = Coordinates(*coords).validate()
+                self.program.use_plans(None)
+            else:
+                self.program.use_plans(self._program_plans(t, coords, L))
         except (TableError, ValueError) as e:
             self.engine.inhibit = FaultCode.OUT_OF_TABLE
             self.table_note = f"table {t.sequence} cannot be used for this cylinder: {e}; no stroke will start"
@@ -471,9 +501,11 @@ class ControllerNode:
                 log.info("learning starts %s", "at the robust table's braking start (late of the cliff for "
                          "every plant of its uncertainty set)" if robust else f"{start * 1e3:g} mm later than the table")
         self.io.table_id = t.sequence
-        self.table_note = (f"table {t.sequence}: extend {e1 * 1e3:.3f}/{e2 * 1e3:.3f} mm, "
-                           f"retract {r1 * 1e3:.3f}/{r2 * 1e3:.3f} mm for L={L * 1e3:g} mm, m={m:g} kg, "
-                           f"pm={p * 1e-6:g} MPa")
+        k = t.ncoords
+        mm = lambda c: "/".join(f"{v * 1e3:.3f}" for v in c)  # noqa: E731
+        self.table_note = (f"table {t.sequence}: " + ("" if t.program is None else f"program {t.program}, ")
+                           + f"extend {mm(coords[:k])} mm, retract {mm(coords[k:])} mm for L={L * 1e3:g} mm, "
+                           f"m={m:g} kg, pm={p * 1e-6:g} MPa")
         log.info("%s", self.table_note)
         return True
 
@@ -766,9 +798,10 @@ def _plans_from_args(args) -> dict | None:
         if getattr(args, "first_extend", None) is not None:
             raise ParameterError("--first-extend is for --program (a switching program's first stroke from rest); "
                                  "the 4/2 map runs --extend on every extend stroke")
-        if valve == PORTS:
+        if valve == PORTS and not args.flash:
             raise ParameterError("--valve 2/2 (independent ports) runs a switching program: give --program (e.g. "
-                                 "cutoff=SE,CE,*CC/CE; pneumohil firmware also takes a template's name)")
+                                 "cutoff=SE,CE,*CC/CE; pneumohil firmware also takes a template's name), or "
+                                 "--flash a table of programs (table generate --program)")
         return None
     if "/" not in text or text.strip() == "4/2":
         raise ParameterError(f"--program {text!r} is no program of phases ([NAME=]P1,...,Pk/HOLD, e.g. "
@@ -782,8 +815,8 @@ def _plans_from_args(args) -> dict | None:
     if args.learn:
         raise ParameterError(f"--learn runs the 4/2 program only (its two crossings): not with --program {label!r}")
     if args.flash:
-        raise ParameterError(f"--flash: a table holds the 4/2's coordinates (tables of switching programs are not "
-                             f"built yet): not with --program {label!r}")
+        raise ParameterError(f"--flash: a flashed table brings its own program and coordinates (a table of "
+                             f"programs: table generate --program): not with --program {label!r}")
     n = len(spec.states) - 1
     given = getattr(args, "first_extend", None)
     first = None if given is None else parse_coords_mm(given, "--first-extend")

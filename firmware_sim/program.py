@@ -396,6 +396,27 @@ class ControlProgram:
         elif self.coordinates is None:
             raise ParameterError("the 4/2 control map needs its coordinates")
 
+    def use_plans(self, plans: dict | None) -> None:
+        """Run ``plans`` ({Direction: PhasePlan}, a flashed table of programs) from the next
+        stroke on, or (None) the 4/2 map with :attr:`coordinates`; asked between strokes.  Where
+        the kind changes, the output held at rest becomes the new program's hold at the end the
+        piston rests at (extended after an extend, else retracted)."""
+        if plans is not None:
+            if self.learner is not None:
+                raise ParameterError("learning and the rescue run the 4/2 program only (its two crossings)")
+            if self.compensation is not None and self.compensation.valve_type != PORTS:
+                raise ParameterError(f"a switching program runs on the independent ports: its compensation takes "
+                                     f"valve type {PORTS}, got {self.compensation.valve_type}")
+        elif self.coordinates is None:
+            raise ParameterError("the 4/2 control map needs its coordinates")
+        end = Direction.EXTEND if self.direction == Direction.EXTEND else Direction.RETRACT
+        if (plans is None) != (self.plans is None):
+            self.hold_valve = CONTROL_MAP[end][Phase.POSITIONING] if plans is None else plans[end].hold
+        self.plans = plans
+        self._first_plan = None if plans is None else plans[Direction.EXTEND].first_stroke()
+        if plans is not None:
+            self.rescue = False
+
     def idle_output(self) -> OutputImage:
         """What the outputs hold while no stroke runs (STOP, or no direction)."""
         return OutputImage(self.hold_valve, Direction.NONE, Phase.IDLE, ports=self.plans is not None)

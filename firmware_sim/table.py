@@ -21,6 +21,17 @@ Layout (little-endian; all coordinates as integers in micrometres)::
     ...     6     control map: Y of (acceleration, braking, positioning), extend then retract
     ...     4+n   metadata: u32 length, then UTF-8 JSON (generator, model parameters, margins)
 
+**Format version 2: a table of switching programs** (issue 21; :data:`PROGRAM_FORMAT`).  The
+same header, its first reserved field (offset 26) the number k of coordinates a stroke (1..7);
+the axes as above; then for every grid point, C order, 2k x u32 [um]: the extend program's k
+coordinates in its order of travel (ascending), then the retract's (descending); then the
+program itself, u16 length and its ASCII text as the controller's ``--program`` takes it
+(:func:`firmware_sim.program.parse_program`, e.g. ``cutoff=SE,CE,*CC/CE``: phases, the braking
+phase marked, the hold after the arrival; k + 1 phases); then the metadata as above.  There is
+no control map: the program is the control map.  A 4/2 table is still written as version 1,
+byte for byte as before, and both versions are read; a controller that cannot run a program
+(one whose valve is not the independent ports, or that learns) refuses a version 2 image by name.
+
 :func:`pack` and :func:`unpack` are the one pair that reads and writes it; :func:`unpack`
 refuses anything malformed with a :class:`TableError` that names the fault, and raises nothing
 else whatever the bytes (a CRC is no proof of sense: anyone can compute one).
@@ -59,11 +70,17 @@ import numpy as np
 from dbc.errors import TableError
 from dbc.valves import VALVE_NAMES, describe_valves
 
-__all__ = ["MAGIC", "FORMAT_VERSION", "HEADER", "TableError", "CoordinateTable", "pack", "unpack", "check_promise",
+__all__ = ["MAGIC", "FORMAT_VERSION", "PROGRAM_FORMAT", "HEADER", "TableError", "CoordinateTable", "pack", "unpack", "check_promise",
            "late_window", "made_from_rest", "FLASH_ADDRESS", "FIG1_MAP"]
 
 MAGIC = b"PNHT"
 FORMAT_VERSION = 1
+#: the format version of a table of switching programs (module docstring)
+PROGRAM_FORMAT = 2
+#: the most coordinates a program's stroke has (its phases but the last: firmware_sim.program.MAX_PHASES - 1)
+MAX_PROGRAM_COORDS = 7
+#: the longest program text an image holds [bytes]
+MAX_PROGRAM_TEXT = 1024
 HEADER = struct.Struct("<4sHHIIIHHHHI")
 assert HEADER.size == 32
 #: Where the image lives in the controller's flash (Intel HEX files are written at this address).
@@ -87,16 +104,20 @@ META_KEYS = {"generator": str, "created": str, "params": dict,
              # a table made for the compensating controller (timestamped edges): its late window [s]
              "compensated": bool, "late_window": (float, 0.0, 1.0),
              # a table that brakes to a point before the end of the stroke [m] (its entries' x2 say so too)
-             "braking_end_before_end": (float, 0.0, 5e-3)}
+             "braking_end_before_end": (float, 0.0, 5e-3),
+             # a table of programs: the rule that places its coordinates (tools.table.program)
+             "program_rule": dict}
 #: inside those objects: key -> bool, "whole" (an int >= 0), "list" (of numbers or null), or
 #: (low, high) for a number that may also be null
 META_NESTED = {"cycle": {"from_rest": bool, "dwell_s": (0.0, 60.0)},
                "proof": {"seed": "whole", "points": "whole", "checks": "whole", "points_per_cell": "whole",
                          "safe": bool, "worst_clearance_mm": (-1e6, 1e6)},
                "promise": {"v_on_time_max_m_s": (0.0, 100.0), "v_late_max_m_s": (0.0, 100.0),
-                           "max_impact_m_s": (0.0, 100.0)},
+                           "max_impact_m_s": (0.0, 100.0),
+                           # a table of programs: the least holding force beyond the load at its nodes, the margin [N]
+                           "min_hold_force_n": (-1e7, 1e7), "hold_margin_n": (0.0, 1e6)},
                "entries": {"v_on_time_m_s": "list", "v_late_m_s": "list", "max_impact_m_s": "list",
-                           "air_supply_nl": "list"},
+                           "air_supply_nl": "list", "hold_force_n": "list"},
                # the stroke kernel the proof used, for table verify to prove it again the same way
                "kernel": {"method": frozenset({"rk4", "dopri5"}), "rtol": ("number", 1e-14, 1e-1)}}
 #: metadata ``params`` (the model's cylinder, SI): key -> (low, high); x01/x02 also below L/2
@@ -113,10 +134,40 @@ class CoordinateTable:
     stroke: np.ndarray         # (nL,) [m]
     mass: np.ndarray           # (nm,) [kg]
     pressure: np.ndarray       # (np,) [Pa]
-    entries: np.ndarray        # (nL, nm, np, 4) [m]: extend x1, x2, retract x1, x2
+    #: (nL, nm, np, 4) [m]: extend x1, x2, retract x1, x2; a table of programs (``program``
+    #: given): (nL, nm, np, 2k), the extend program's k coordinates, then the retract's
+    entries: np.ndarray
     control_map: tuple = FIG1_MAP
     sequence: int = 1
     metadata: dict = field(default_factory=dict)
+    #: a table of switching programs (format version 2): the program's text, as the controller's
+    #: ``--program`` takes it (``NAME=P1,...,Pk/HOLD``); None: the paper's 4/2 (version 1)
+    program: str | None = None
+
+    @property
+    def format_version(self) -> int:
+        return FORMAT_VERSION if self.program is None else PROGRAM_FORMAT
+
+    @property
+    def ncoords(self) -> int:
+        """Coordinates a stroke: the 4/2's two (x1, x2), or the program's k."""
+        return int(np.shape(self.entries)[-1]) // 2 if np.ndim(self.entries) == 4 else 2
+
+    def program_spec(self):
+        """The program (:class:`firmware_sim.program.ProgramSpec`) of a table of programs, or
+        TableError naming what is wrong with its text; None for a 4/2 table."""
+        if self.program is None:
+            return None
+        from .program import parse_program
+        from dbc.errors import ParameterError
+        if not isinstance(self.program, str) or not self.program.isascii() or not self.program.strip() \
+                or len(self.program) > MAX_PROGRAM_TEXT:
+            raise TableError(f"the table's program must be ASCII text of 1..{MAX_PROGRAM_TEXT} characters "
+                             f"(NAME=P1,...,Pk/HOLD), got {str(self.program)[:80]!r}")
+        try:
+            return parse_program(self.program, "the table's program")
+        except ParameterError as e:
+            raise TableError(str(e)) from None
 
     @property
     def valve(self) -> int:
@@ -154,18 +205,28 @@ class CoordinateTable:
                 raise TableError(f"{name} axis value {v * f:g} {unit} is outside the plausible "
                                  f"{lo * f:g}..{hi * f:g} {unit}")
         self._validate_metadata()
-        shape = (len(self.stroke), len(self.mass), len(self.pressure), 4)
+        spec = self.program_spec()
+        width = 4 if spec is None else 2 * (len(spec.states) - 1)
+        if spec is not None and not 1 <= width // 2 <= MAX_PROGRAM_COORDS:
+            raise TableError(f"the table's program {self.program!r} has {len(spec.states)} phase(s): a table holds "
+                             f"programs of 2..{MAX_PROGRAM_COORDS + 1} phases (1..{MAX_PROGRAM_COORDS} coordinates "
+                             "a stroke)")
+        shape = (len(self.stroke), len(self.mass), len(self.pressure), width)
         e = np.asarray(self.entries, dtype=float)
         if e.shape != shape:
-            raise TableError(f"entries have shape {e.shape}, the axes say {shape}")
-        if e.size // 4 > MAX_POINTS:
-            raise TableError(f"{e.size // 4} grid points is more than {MAX_POINTS}")
+            raise TableError(f"entries have shape {e.shape}, the axes say {shape}"
+                             + ("" if spec is None else f" (the program's {width // 2} coordinates a stroke)"))
+        if e.size // width > MAX_POINTS:
+            raise TableError(f"{e.size // width} grid points is more than {MAX_POINTS}")
         if not np.all(np.isfinite(e)):
             i = np.argwhere(~np.isfinite(e))[0]
             raise TableError(f"entry {tuple(int(v) for v in i[:3])} holds a non-finite coordinate")
         x01 = self.x01
         L = np.asarray(self.stroke, dtype=float)[:, None, None]
         lo, hi = x01 - 1e-9, L - x01 + 1e-9
+        if spec is not None:
+            self._validate_program(spec, e, L, lo, hi)
+            return self._validate_rest()
         names = ("extend x1", "extend x2", "retract x1", "retract x2")
         for j, name in enumerate(names):
             bad = (e[..., j] < lo) | (e[..., j] > hi)
@@ -197,6 +258,43 @@ class CoordinateTable:
                 i = tuple(int(v) for v in np.argwhere(off)[0])
                 raise TableError(f"metadata braking_end_before_end = {be * 1e3:g} mm, but at grid point {i[:3]} the "
                                  f"{('extend', 'retract')[i[3]]} braking end is {short[i] * 1e3:.3f} mm before the end")
+        return self._validate_rest()
+
+    def _validate_program(self, spec, e, L, lo, hi) -> None:
+        """A table of programs: made for the independent ports, each direction's coordinates
+        within its stroke, in its order of travel, the first past the stroke's start."""
+        from dbc.valves import PORTS
+        if self.valve != PORTS:
+            raise TableError(f"a table of switching programs is made for the independent ports (valve type {PORTS}, "
+                             f"metadata params.valve), this one says {self.valve} "
+                             f"({VALVE_NAMES.get(self.valve, '?')})")
+        if self.metadata.get("braking_end_before_end") is not None:
+            raise TableError("metadata braking_end_before_end is the 4/2 table's; a program's coordinates say "
+                             "where its phases end")
+        k = e.shape[-1] // 2
+        for d, name, sgn in ((0, "extend", 1.0), (1, "retract", -1.0)):
+            c = e[..., d * k:(d + 1) * k]
+            bad = (c < np.asarray(lo)[..., None]) | (c > np.asarray(hi)[..., None])
+            if np.any(bad):
+                i = tuple(int(v) for v in np.argwhere(bad)[0])
+                raise TableError(f"{name} coordinate {i[3] + 1} at grid point {i[:3]} = {c[i] * 1e3:.3f} mm is "
+                                 f"outside the stroke [{self.x01 * 1e3:.3f}, "
+                                 f"{(self.stroke[i[0]] - self.x01) * 1e3:.3f}] mm")
+            if k > 1 and np.any(sgn * np.diff(c, axis=-1) < 0):
+                i = tuple(int(v) for v in np.argwhere(sgn * np.diff(c, axis=-1) < 0)[0])
+                raise TableError(f"{name} coordinates at grid point {i[:3]} are not in the order of travel "
+                                 f"({'ascending' if sgn > 0 else 'descending'}): coordinate {i[3] + 2} is before "
+                                 f"coordinate {i[3] + 1}")
+            first = c[..., 0]
+            start = np.broadcast_to((lo + 1e-9 + MIN_ACCELERATION) if sgn > 0 else (hi - 1e-9 - MIN_ACCELERATION),
+                                    first.shape)
+            bad = first <= start if sgn > 0 else first >= start
+            if np.any(bad):
+                i = tuple(int(v) for v in np.argwhere(bad)[0])
+                raise TableError(f"{name} coordinate 1 at grid point {i} = {first[i] * 1e3:.3f} mm is at the "
+                                 "stroke's start: the first phase would end before the piston got going")
+
+    def _validate_rest(self) -> "CoordinateTable":
         cmap = tuple(self.control_map)
         if cmap != FIG1_MAP:
             shown = " ".join(str(v) for v in cmap)
@@ -255,8 +353,9 @@ class CoordinateTable:
             raise TableError(f"pressure axis starts at {float(np.min(self.pressure)) * 1e-6:g} MPa, not above "
                              f"the atmosphere params.pa = {pa * 1e-6:g} MPa")
 
-    def lookup(self, stroke: float, mass: float, pressure: float) -> tuple[float, float, float, float]:
-        """Coordinates [m] for a cylinder between grid points.
+    def lookup(self, stroke: float, mass: float, pressure: float) -> tuple:
+        """Coordinates [m] for a cylinder between grid points: (extend x1, x2, retract x1, x2),
+        or a table of programs' 2k (the extend's k, then the retract's; :meth:`lookup_program`).
 
         Trilinear interpolation of each coordinate's distance from the end its stroke moves
         towards (extend: from L - x01, retract: from x01), so that braking "to the end" stays at
@@ -268,9 +367,10 @@ class CoordinateTable:
                 raise TableError(f"{name} {v:g} is outside the table's axis {a[0]:g}..{a[-1]:g}")
         x01 = self.x01
         x_end = np.asarray(self.stroke, dtype=float)[:, None, None] - x01
+        k = self.ncoords
         dist = np.empty_like(self.entries)
-        dist[..., 0:2] = x_end[..., None] - self.entries[..., 0:2]
-        dist[..., 2:4] = self.entries[..., 2:4] - x01
+        dist[..., 0:k] = x_end[..., None] - self.entries[..., 0:k]
+        dist[..., k:] = self.entries[..., k:] - x01
         idx, w = [], []
         for a, v in zip((self.stroke, self.mass, self.pressure), q):
             if len(a) == 1:
@@ -280,7 +380,7 @@ class CoordinateTable:
             i = int(np.clip(np.searchsorted(a, v) - 1, 0, len(a) - 2))
             idx.append((i, i + 1))
             w.append((v - a[i]) / (a[i + 1] - a[i]))
-        out = np.zeros(4)
+        out = np.zeros(2 * k)
         for a_ in (0, 1):
             for b_ in (0, 1):
                 for c_ in (0, 1):
@@ -288,7 +388,14 @@ class CoordinateTable:
                     if wt:
                         out += wt * dist[idx[0][a_], idx[1][b_], idx[2][c_]]
         end = stroke - x01
-        return float(end - out[0]), float(end - out[1]), float(x01 + out[2]), float(x01 + out[3])
+        return tuple(float(end - v) for v in out[:k]) + tuple(float(x01 + v) for v in out[k:])
+
+    def lookup_program(self, stroke: float, mass: float, pressure: float) -> tuple[tuple, tuple]:
+        """A table of programs' coordinates [m] for a cylinder: (the extend's k, the retract's k)."""
+        if self.program is None:
+            raise TableError("a 4/2 table holds braking coordinates, not a program's (lookup)")
+        c, k = self.lookup(stroke, mass, pressure), self.ncoords
+        return c[:k], c[k:]
 
 
 #: a braking start lies at least this far past its stroke's start [m] (else no acceleration: the
@@ -452,11 +559,17 @@ def pack(table: CoordinateTable) -> bytes:
         meta = json.dumps(table.metadata, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
     except (TypeError, ValueError) as e:
         raise TableError(f"metadata is not plain JSON: {e}") from None
+    if table.program is None:
+        middle = bytes(table.control_map)
+    else:
+        text = table.program.encode("ascii")
+        middle = struct.pack("<H", len(text)) + text
     body = b"".join(a.astype("<u4").tobytes() for a in axes) + ent.astype("<u4").tobytes() \
-        + bytes(table.control_map) + struct.pack("<I", len(meta)) + meta
+        + middle + struct.pack("<I", len(meta)) + meta
     total = HEADER.size + len(body)
-    head = HEADER.pack(MAGIC, FORMAT_VERSION, HEADER.size, total, int(table.sequence), 0,
-                       len(table.stroke), len(table.mass), len(table.pressure), 0, 0)
+    head = HEADER.pack(MAGIC, table.format_version, HEADER.size, total, int(table.sequence), 0,
+                       len(table.stroke), len(table.mass), len(table.pressure),
+                       0 if table.program is None else table.ncoords, 0)
     crc = zlib.crc32(head + body)
     return head[:16] + struct.pack("<I", crc) + head[20:] + body
 
@@ -479,8 +592,9 @@ def _unpack(image: bytes) -> CoordinateTable:
     magic, ver, hlen, total, seq, crc, nL, nm, npr, r1, r2 = HEADER.unpack_from(image)
     if magic != MAGIC:
         raise TableError(f"bad magic {magic!r} (expected {MAGIC!r})")
-    if ver != FORMAT_VERSION:
-        raise TableError(f"format version {ver} is not supported (this controller reads {FORMAT_VERSION})")
+    if ver not in (FORMAT_VERSION, PROGRAM_FORMAT):
+        raise TableError(f"format version {ver} is not supported (this controller reads {FORMAT_VERSION}, the 4/2's "
+                         f"braking coordinates, and {PROGRAM_FORMAT}, switching programs)")
     if hlen != HEADER.size:
         raise TableError(f"header length {hlen}, expected {HEADER.size}")
     if total != len(image):
@@ -490,15 +604,19 @@ def _unpack(image: bytes) -> CoordinateTable:
     check = zlib.crc32(image[:16] + b"\0\0\0\0" + image[20:])
     if check != crc:
         raise TableError(f"CRC mismatch: stored 0x{crc:08X}, computed 0x{check:08X}")
-    if r1 or r2:
+    if r2 or (ver == FORMAT_VERSION and r1):
         raise TableError("reserved header fields are not zero")
+    if ver == PROGRAM_FORMAT and not 1 <= r1 <= MAX_PROGRAM_COORDS:
+        raise TableError(f"a table of programs (format version {PROGRAM_FORMAT}) has 1..{MAX_PROGRAM_COORDS} "
+                         f"coordinates a stroke, the header says {r1}")
+    width = 4 if ver == FORMAT_VERSION else 2 * r1
     if min(nL, nm, npr) == 0:
         raise TableError("an axis is empty")
     n = nL * nm * npr
     if n > MAX_POINTS:
         raise TableError(f"{n} grid points is more than {MAX_POINTS}")
     off = HEADER.size
-    need = off + 4 * (nL + nm + npr) + 16 * n + 6 + 4
+    need = off + 4 * (nL + nm + npr) + 4 * width * n + (6 if ver == FORMAT_VERSION else 2) + 4
     if len(image) < need:
         raise TableError(f"image is truncated: {len(image)} bytes, the axes need at least {need}")
 
@@ -510,13 +628,26 @@ def _unpack(image: bytes) -> CoordinateTable:
     stroke = take(nL) * 1e-6
     mass = take(nm) * 1e-3
     pressure = take(npr)
-    entries = take(4 * n).reshape(nL, nm, npr, 4) * 1e-6
-    cmap = tuple(image[off:off + 6])
-    off += 6
+    entries = take(width * n).reshape(nL, nm, npr, width) * 1e-6
+    program = None
+    if ver == FORMAT_VERSION:
+        cmap = tuple(image[off:off + 6])
+        off += 6
+    else:
+        cmap = FIG1_MAP
+        (plen,) = struct.unpack_from("<H", image, off)
+        off += 2
+        if not 0 < plen <= MAX_PROGRAM_TEXT or off + plen + 4 > len(image):
+            raise TableError(f"program length {plen} is not 1..{MAX_PROGRAM_TEXT} bytes within the image")
+        raw = image[off:off + plen]
+        off += plen
+        if not raw.isascii():
+            raise TableError("the table's program text is not ASCII")
+        program = raw.decode("ascii")
     (mlen,) = struct.unpack_from("<I", image, off)
     off += 4
     if off + mlen != len(image):
         raise TableError(f"metadata length {mlen} does not match the image's remaining {len(image) - off} bytes")
     meta = _load_metadata(image[off:off + mlen])
-    t = CoordinateTable(stroke, mass, pressure, entries, cmap, seq, meta)
+    t = CoordinateTable(stroke, mass, pressure, entries, cmap, seq, meta, program)
     return t.validate()

@@ -240,9 +240,9 @@ class Scenario:
             if self.first_extend is not None:
                 raise ParameterError("first_extend (--first-extend) is for a switching program (program, "
                                      "--program): the 4/2 map runs extend on every extend stroke")
-            if p.valve == PORTS:
+            if p.valve == PORTS and not self.flash_dir:
                 raise ParameterError("valve 2/2 (independent ports) runs a switching program: give program "
-                                     "(--program cutoff, ...)")
+                                     "(--program cutoff, ...), or flash a table of programs (flash_dir, --flash)")
             return False
         name = progs[0].name or self.program
         progs[0].check_cylinder(p)
@@ -250,8 +250,8 @@ class Scenario:
         if self.learn:
             raise ParameterError(f"learn runs the 4/2 program only (its two crossings): not with program {name!r}")
         if self.flash_dir:
-            raise ParameterError(f"flash: a table holds the 4/2's coordinates (tables of switching programs are not "
-                                 f"built yet): not with program {name!r}")
+            raise ParameterError(f"flash: a flashed table brings its own program and coordinates (a table of "
+                                 f"programs, table generate --program): not with program {name!r}")
         Q = p.to_vector()[None, :]
         for prog, key in zip(progs + progs[:1], ("extend", "retract", "first_extend")):
             v = getattr(self, key)
@@ -562,7 +562,8 @@ NODE_FLAGS: tuple[NodeFlag, ...] = (
     NodeFlag(_CONTROLLER, "--extend", lambda sc: None if sc.flash_dir else _mm_pair(sc.extend)),
     NodeFlag(_CONTROLLER, "--retract", lambda sc: None if sc.flash_dir else _mm_pair(sc.retract)),
     # a switching program, its phases written out (the controller does not know the templates)
-    NodeFlag(_CONTROLLER, "--program", lambda sc: None if sc.programs is None else _program_text(sc)),
+    # (with a flashed table the controller runs the table's program, or its 4/2 map)
+    NodeFlag(_CONTROLLER, "--program", lambda sc: None if sc.programs is None or sc.flash_dir else _program_text(sc)),
     NodeFlag(_CONTROLLER, "--first-extend", lambda sc: None if sc.first_extend is None else _mm_pair(sc.first_extend)),
     NodeFlag(_PLANT, "--latency", lambda sc: _ms(sc.lockstep_latency) if sc.lockstep_latency else None),
     NodeFlag(_CONTROLLER, "--dwell", lambda sc: _ms(sc.dwell)),

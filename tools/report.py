@@ -86,10 +86,13 @@ def _as_flashed(sc: Scenario) -> Scenario:
     t = FlashBanks(sc.flash_dir).table
     p = sc.cylinder
     try:
-        e1, e2, r1, r2 = t.lookup(p.L, p.m, p.pm)
+        c = t.lookup(p.L, p.m, p.pm)
     except (AttributeError, ValueError):   # no table, or outside its axes: the controller refuses
         return sc.replace(extend=(math.nan, math.nan), retract=(math.nan, math.nan))
-    return sc.replace(extend=(e1, e2), retract=(r1, r2))
+    k = t.ncoords
+    if t.program is not None:            # a table of programs: the controller runs its program
+        return sc.replace(program=t.program, extend=c[:k], retract=c[k:])
+    return sc.replace(extend=c[:k], retract=c[k:])
 
 
 def _decode_all(frames):

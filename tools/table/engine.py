@@ -26,6 +26,9 @@ from tools.cliff import Strokes
 
 __all__ = ["MEMO_K", "StrokeRunner", "RunnerStrokes"]
 
+#: StrokeRunner.check without a rule to compare (an image's runner: its own)
+_ANY = object()
+
 #: batches of at most this many strokes per row go through the memo: the strokes of a cycle's
 #: states, of the entries on time and late, and of the proof, which a correction round, the
 #: whole proof after the screening rounds and the cycle's second round ask again (the
@@ -41,16 +44,22 @@ class StrokeRunner:
     ``memo_k``: only batches of at most this many strokes a row go through the memo."""
 
     def __init__(self, method: str = "rk4", rtol: float = 1e-8, *, engine=None, memo: bool = True,
-                 memo_k: int = MEMO_K):
+                 memo_k: int = MEMO_K, rule=None):
         if method not in ("rk4", "dopri5"):
             raise ParameterError(f"a table's kernel is rk4 or dopri5, got {method!r}")
         if isinstance(rtol, bool) or not isinstance(rtol, (int, float)) or not 1e-12 <= rtol <= 1e-3:
             raise ParameterError(f"rtol must be a number within 1e-12..1e-3, got {rtol!r}")
         if isinstance(memo_k, bool) or not isinstance(memo_k, int) or memo_k < 0:
             raise ParameterError(f"memo_k must be a whole number >= 0, got {memo_k!r}")
+        if rule is not None and engine is not None:
+            raise ParameterError("a table of programs runs its strokes here (robust tables of programs, on an "
+                                 "engine, are not built yet)")
         self.method = method
         self.rtol = rtol
         self.engine = engine
+        #: a table of programs: the tools.table.program.ProgramRule its strokes run (x1 the braking
+        #: coordinate, x2 the braking end); None: the 4/2's strokes
+        self.rule = rule
         self.memo_k = memo_k
         #: strokes already run, by value (None: no memo)
         self.memo = {} if memo else None
@@ -70,7 +79,7 @@ class StrokeRunner:
         if engine is None and spec.uncertainty is not None:
             from tools.distribute import InlineEngine
             engine = InlineEngine()
-        return cls(spec.method, spec.rtol, engine=engine, **kw)
+        return cls(spec.method, spec.rtol, engine=engine, rule=spec.rule, **kw)
 
     @classmethod
     def for_image(cls, table, engine=None, **kw) -> "StrokeRunner":
@@ -86,9 +95,12 @@ class StrokeRunner:
         if engine is None and isinstance(meta.get("uncertainty"), dict):
             from tools.distribute import InlineEngine
             engine = InlineEngine()
+        if "rule" not in kw:
+            from .program import ProgramRule
+            kw["rule"] = getattr(table, "rule", None) if table.program is None else ProgramRule.from_metadata(meta)
         return cls(method, float(rtol), engine=engine, **kw)
 
-    def check(self, method: str, rtol: float, engine, what: str) -> "StrokeRunner":
+    def check(self, method: str, rtol: float, engine, what: str, rule=_ANY) -> "StrokeRunner":
         """This runner, refused where it would run another kernel than ``what`` (a spec, an image)
         is made with (its method; the tolerance of an adaptive one) or where an ``engine`` is given
         beside it (the runner holds its own)."""
@@ -98,6 +110,9 @@ class StrokeRunner:
                                  f"(rtol {rtol:g}): a runner of its kernel (StrokeRunner.for_spec/for_image)")
         if engine is not None and engine is not self.engine:
             raise ParameterError("give engine= or runner=, not both (the runner holds its engine)")
+        if rule is not _ANY and rule != self.rule:
+            raise ParameterError(f"runner runs {'the 4/2' if self.rule is None else self.rule.template}'s strokes, {what} "
+                                 f"is made of {'the 4/2' if rule is None else rule.template}'s")
         return self
 
     @property
@@ -148,6 +163,12 @@ class StrokeRunner:
     def _run(self, P, X1, X2, direction, Y0, opts: StrokeOptions, k) -> StrokeBatch:
         if opts.per_stroke and not self.adaptive:
             return self._run_each_set(P, X1, X2, direction, Y0, opts)
+        if self.rule is not None:
+            from plant.program import simulate_program
+            b = simulate_program(P, self.rule.program(direction), self.rule.coords(P, direction, X1, X2),
+                                 solver=Solver(self.method, rtol=self.rtol, t_max=5.0), options=opts, y0=Y0)
+            return StrokeBatch(direction, np.asarray(X1, dtype=float), np.asarray(X2, dtype=float), b.metrics, b.y0,
+                               b.y_end, list(P))
         if self.engine is None:
             return simulate_strokes(P, X1, X2, direction, solver=Solver(self.method, rtol=self.rtol, t_max=5.0),
                                     options=opts, y0=Y0)

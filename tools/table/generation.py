@@ -11,6 +11,7 @@ import time
 import numpy as np
 
 from firmware_sim.table import FIG1_MAP, CoordinateTable, TableError
+from dbc.valves import PORTS
 from plant import CylinderParams, ParameterError
 
 from .bound import _bound_grid, _guarantee_meta, _plain_grid, _refined_grid
@@ -18,6 +19,7 @@ from .engine import StrokeRunner
 from .entries import _cycle_entries, _grid_keys
 from .image import _on_the_image_grid
 from .proof import ProofResult, _failure_text, _falsify, _keep_the_limit, _lower_cells, _promise, _proof_rounds
+from .program import ProgramView, program_image
 from .relation import fit_relation
 from .spec import GENERATOR, GridSpec, TableResult
 
@@ -41,8 +43,11 @@ def generate_table(spec: GridSpec, base: CylinderParams = CylinderParams(), sequ
     created()                  # a bad SOURCE_DATE_EPOCH refused before any work
     if spec.uncertainty is not None:
         spec.uncertainty.validate(base)
+    if spec.program is not None and base.valve != PORTS:
+        raise ParameterError(f"a table of programs ({spec.program}) is made for the independent ports (valve 2/2), "
+                             f"the cylinder has valve {base.valve}")
     runner = StrokeRunner.for_spec(spec, engine) if runner is None else runner.check(spec.method, spec.rtol,
-                                                                                        engine, "the spec")
+                                                                                        engine, "the spec", spec.rule)
     return _generate(spec, base, sequence, (progress, prove), runner)
 
 
@@ -75,6 +80,8 @@ def _generate(spec, base, sequence, how, runner: StrokeRunner) -> TableResult:
         _keep_the_limit(table, spec, grid)
     out.strokes = simulated()
     out.fit = fit_relation(table)
+    if spec.program is not None:           # the image: the program's coordinates of every node
+        out.table = program_image(table)
     out.seconds = time.perf_counter() - t0
     return out
 
@@ -97,8 +104,12 @@ def _table_of(grid, spec: GridSpec, base: CylinderParams, memo: dict, sequence: 
                   axis=1).reshape(shape + (2,))
     v_on, v_w, imp = both("v_on_time"), both("v_worst"), both("impact")
     meta["entries"] = _entry_meta(v_on, v_w, imp)
-    table = CoordinateTable(axes[0].copy(), axes[1].copy(), axes[2].copy(), entries, FIG1_MAP, sequence,
-                            meta).validate()
+    if spec.program is None:
+        table = CoordinateTable(axes[0].copy(), axes[1].copy(), axes[2].copy(), entries, FIG1_MAP, sequence,
+                                meta).validate()
+    else:     # the 4/2 view of a table of programs (x1 each direction's braking coordinate)
+        table = ProgramView(axes[0].copy(), axes[1].copy(), axes[2].copy(), entries, FIG1_MAP, sequence, meta,
+                            None, spec.rule).validate()
     out = TableResult(table, spec, xc, xt, v_on, v_w, imp)
     out.grid = grid
     return out
@@ -142,6 +153,29 @@ def _after_the_proof(out: TableResult, st, memo: dict, base: CylinderParams, fou
     table.metadata["proof"] = proof.metadata()
     table.metadata["guarantee"] = _guarantee_meta(spec, grid, fz)
     table.metadata["promise"] = _promise(proof, grid, fz)
+    if spec.program is not None:
+        _the_hold(table, spec, proof.node_figures["hold"])
+
+
+def _the_hold(table, spec: GridSpec, hold: np.ndarray) -> None:
+    """A table of programs holds each end against the load: the force the air presses the piston
+    onto its stop with at the end of the hold (the cycle's dwell or the settle, on time, the
+    smallest over the cycle's start states), at every node; refused (TableError naming the
+    nodes) where it is below ``spec.margin``."""
+    table.metadata["entries"]["hold_force_n"] = [None if not np.isfinite(v) else round(float(v), 1)
+                                                 for v in hold.reshape(-1)]
+    need = spec.margin
+    table.metadata["promise"]["min_hold_force_n"] = round(float(np.min(hold)), 1)
+    table.metadata["promise"]["hold_margin_n"] = need
+    low = np.argwhere(~(hold >= need))
+    if low.size:
+        axes = (table.stroke, table.mass, table.pressure)
+        where = "; ".join(f"{('extend', 'retract')[d]} at L {axes[0][i] * 1e3:g} mm, m {axes[1][j]:g} kg, "
+                          f"pm {axes[2][k] * 1e-6:g} MPa: {hold[i, j, k, d]:.0f} N" for i, j, k, d in low[:6])
+        raise TableError(f"{len(low)} node(s) of the table of programs hold their end with less than the margin of "
+                         f"{need:g} N beyond the load (the air pressing the piston onto its stop at the end of the "
+                         f"hold): {where}{' ...' if len(low) > 6 else ''}. A smaller gap (the cutoff later: "
+                         "more air trapped), another hold, or a smaller --hold-margin")
 
 
 #: the independent ports' valve areas (CylinderParams): an image leaves them out where they are 0
@@ -157,7 +191,8 @@ def _metadata(spec: GridSpec, base: CylinderParams) -> dict:
             "cliff_clearance": spec.cliff_clearance, "cycle": spec.cycle, "settle": spec.settle,
             "created": created()} | _robust_meta(spec) | (
         {"compensated": True, "late_window": spec.late_window} if spec.compensate else {}) | (
-        {"braking_end_before_end": spec.braking_end} if spec.braking_end else {})
+        {"braking_end_before_end": spec.braking_end} if spec.braking_end else {}) | (
+        {"program_rule": spec.rule.metadata()} if spec.program is not None else {})
 
 
 def created() -> str:

@@ -116,7 +116,7 @@ def _image_runner(table, runner, engine) -> StrokeRunner:
     """The runner of an image's strokes: the one given, if it runs the image's kernel, else a new
     one for the image."""
     own = StrokeRunner.for_image(table, engine if runner is None else None)
-    return own if runner is None else runner.check(own.method, own.rtol, engine, "the image")
+    return own if runner is None else runner.check(own.method, own.rtol, engine, "the image", own.rule)
 
 
 def prove_table(table: CoordinateTable, *, base: CylinderParams | None = None, points_per_cell: int = 10,
@@ -312,8 +312,9 @@ class _Tally:
     @classmethod
     def start(cls, pt: _ProofPoints) -> "_Tally":
         n = len(pt.params)
-        return cls({k: np.zeros((pt.nn, 2)) for k in ("v_on_time", "v_late", "impact", "air")},
-                   np.full((n, 2), np.inf), np.zeros((n, 2)))
+        fig = {k: np.zeros((pt.nn, 2)) for k in ("v_on_time", "v_late", "impact", "air")}
+        fig["hold"] = np.full((pt.nn, 2), np.inf)
+        return cls(fig, np.full((n, 2), np.inf), np.zeros((n, 2)))
 
     def add(self, pt: _ProofPoints, direction: str, name: str, start, got: dict) -> None:
         """A start state's strokes (:meth:`_ProofPoints.strokes`): their figures, and where a
@@ -348,6 +349,13 @@ class _Tally:
         fig["impact"][:, di] = np.maximum(fig["impact"][:, di], nodes(np.maximum(on["impact"], late["impact"])))
         # the air bill: supply air of the stroke on time and its window [NL], the larger start
         fig["air"][:, di] = np.maximum(fig["air"][:, di], nodes(on["air"] / pt.rho * 1e3))
+        # the force the air presses the piston onto its stop with at the hold's end [N] (the
+        # smallest over the start states; a stroke that does not arrive holds nothing)
+        y = on["y_end"]
+        F1, F2, P = (np.array([getattr(p, a) for p in pt.params]) for a in ("F1", "F2", "P"))
+        press = (y[:, 0] * F1 - y[:, 2] * F2 - P) * (1.0 if di == 0 else -1.0)
+        press = np.where(on["ok"] & np.isfinite(press), press, -np.inf)
+        fig["hold"][:, di] = np.minimum(fig["hold"][:, di], -pt.nodes(-press))
         self.pp_imp[:, di] = np.maximum(self.pp_imp[:, di],
                                         np.where(safe, np.maximum(on["impact"], late["impact"]), np.inf))
 

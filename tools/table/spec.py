@@ -74,6 +74,33 @@ class GridSpec:
     #: the piston is not pushed back off its stop by the braking air and returned onto it (the
     #: impact after the arrival that bounds a table braking to the end; docs/tables.md)
     braking_end: float = 0.0
+    #: a table of switching programs (format version 2): the template (tools.table.program:
+    #: ``cutoff``, or ``4/2`` on the independent ports) whose braking coordinate the table finds;
+    #: None: the 4/2's braking coordinates (version 1)
+    program: str | None = None
+    #: the program's gaps (extend, retract), fractions of the travel from each coordinate before
+    #: the braking coordinate to the next (tools.table.program.ProgramRule); None: the template's
+    gap: tuple | None = None
+    #: the retract stroke's template (None: tools.table.program.DEFAULT_RETRACT's for ``program``)
+    retract_program: str | None = None
+    #: a table of programs holds each end with at least this force beyond the load [N] (None:
+    #: 20 % of the load, at least 100 N, as ``pneumohil optimize --objective air``)
+    hold_margin: float | None = None
+
+    @property
+    def margin(self) -> float:
+        """The holding force a table of programs keeps beyond the load [N]."""
+        return float(self.hold_margin) if self.hold_margin is not None else max(0.2 * abs(self.load), 100.0)
+
+    @property
+    def rule(self):
+        """The :class:`tools.table.program.ProgramRule` of a table of programs, or None."""
+        if self.program is None:
+            if self.gap is not None or self.retract_program is not None:
+                raise ParameterError("gap and retract_program are for a table of programs (program)")
+            return None
+        from .program import ProgramRule
+        return ProgramRule(self.program, self.gap, self.retract_program)
 
     def braking(self, params, direction: str):
         """:class:`tools.cliff.Braking` of ``params`` in ``direction``, to this table's braking end."""
@@ -131,6 +158,12 @@ class GridSpec:
             raise ParameterError(f"budget must be a whole number of strokes in 0..1e8, got {self.budget!r}")
         if self.uncertainty is not None:
             self.uncertainty.validate()
+        if self.rule is not None:
+            self.rule.check_spec(self)
+        if self.hold_margin is not None and (isinstance(self.hold_margin, bool) or not (
+                isinstance(self.hold_margin, (int, float)) and math.isfinite(self.hold_margin)
+                and 0 <= self.hold_margin <= 1e6)):
+            raise ParameterError(f"hold_margin must be within 0..1e6 N, got {self.hold_margin!r}")
         for p in self.cylinders():
             p.validate()
             travel = p.x_end - p.x_start

@@ -1,0 +1,251 @@
+"""Tables of switching programs (format version 2, issue 21 item 4): the image, its refusals,
+the controller's lookup of a program's coordinates, the controller and the bench running a
+flashed table of programs, and the refusals where a controller cannot run one."""
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+import pytest
+
+import dbc
+from dbc.errors import ParameterError, TableError
+from dbc.valves import PORTS
+from firmware_sim.engine import EngineConfig
+from firmware_sim.flash import FlashBanks
+from firmware_sim.node import ControllerNode
+from firmware_sim.program import Coordinates, Direction
+from firmware_sim.table import FORMAT_VERSION, PROGRAM_FORMAT, CoordinateTable, pack, unpack
+from plant import CylinderParams, SampledController
+from plant.program import simulate_program_cycle, template
+from tools.bench import Scenario, node_args, run_bench
+
+CUTOFF = "cutoff=SE,CE,*CC/CE"
+#: the tests' cutoff cycle on the paper's cylinder (tests/test_bench_programs.py): each
+#: coordinate's distance from the end its stroke runs to, the same for every stroke of the grid
+EXT_FROM_END, RET_FROM_START = (0.14, 0.0256), (0.07, 0.02)
+LOCKSTEP = SampledController(1e-3, 0.2e-3, 1e-5)
+q = lambda v: int(round(v * 1e4))                  # noqa: E731  (the DBC's 0.1 mm/s)
+
+
+def program_table(seq=1, program=CUTOFF, strokes=(0.35, 0.45), mass=(350.0,), pressure=(0.6e6,), valve=PORTS):
+    """A table of the cutoff program over ``strokes``: each stroke's coordinates at the same
+    distances from its ends (so that the cylinder between them looks up those distances)."""
+    L = np.asarray(strokes, dtype=float)
+    e = np.zeros((len(L), len(mass), len(pressure), 4))
+    x01 = 0.01
+    for i, Li in enumerate(L):
+        e[i, ..., 0] = Li - x01 - EXT_FROM_END[0]
+        e[i, ..., 1] = Li - x01 - EXT_FROM_END[1]
+        e[i, ..., 2] = x01 + RET_FROM_START[0]
+        e[i, ..., 3] = x01 + RET_FROM_START[1]
+    return CoordinateTable(L, np.asarray(mass), np.asarray(pressure), e, sequence=seq,
+                           metadata={"params": {"x01": x01, "valve": valve}, "generator": "test"},
+                           program=program).validate()
+
+
+def four_two_table(seq=1, valve=PORTS):
+    L = np.array([0.35, 0.45])
+    e = np.zeros((2, 1, 1, 4))
+    e[:, 0, 0, 0], e[:, 0, 0, 1] = 0.9 * L, L - 0.01
+    e[:, 0, 0, 2], e[:, 0, 0, 3] = 0.1 * L, 0.01
+    return CoordinateTable(L, np.array([350.0]), np.array([0.6e6]), e, sequence=seq,
+                           metadata={"params": {"x01": 0.01, "valve": valve}, "generator": "test"}).validate()
+
+
+def reseal(img: bytearray) -> bytes:
+    import zlib
+    img[16:20] = b"\0\0\0\0"
+    img[16:20] = struct.pack("<I", zlib.crc32(bytes(img)))
+    return bytes(img)
+
+
+# -- the image ---------------------------------------------------------------------------------------
+def test_a_table_of_programs_is_format_2_and_reads_back_its_program_and_coordinates():
+    t = program_table(seq=5)
+    img = pack(t)
+    ver, = struct.unpack_from("<H", img, 4)
+    k, = struct.unpack_from("<H", img, 26)
+    assert ver == PROGRAM_FORMAT == 2 and k == 2
+    u = unpack(img)
+    assert u.program == CUTOFF and u.ncoords == 2 and u.sequence == 5 and u.format_version == 2
+    np.testing.assert_allclose(u.entries, t.entries, atol=0.5e-6)
+    assert pack(u) == img
+    assert u.program_spec().name == "cutoff" and u.program_spec().brake == 2
+
+
+def test_a_4_2_table_is_still_format_1_byte_for_byte():
+    t = four_two_table()
+    img = pack(t)
+    assert struct.unpack_from("<H", img, 4)[0] == FORMAT_VERSION == 1
+    assert struct.unpack_from("<H", img, 26)[0] == 0
+    assert img[32 + 4 * 4 + 16 * 2:32 + 4 * 4 + 16 * 2 + 6] == bytes((0, 1, 0, 1, 0, 1))   # its control map
+    assert unpack(img).program is None and unpack(img).ncoords == 2
+
+
+def test_the_lookup_interpolates_each_programs_coordinates_distance_from_its_end():
+    t = program_table()
+    ext, ret = t.lookup_program(0.4, 350.0, 0.6e6)
+    assert ext == pytest.approx((0.25, 0.3644), abs=1e-12) and ret == pytest.approx((0.08, 0.03), abs=1e-12)
+    ext, ret = t.lookup_program(0.37, 350.0, 0.6e6)
+    assert ext == pytest.approx((0.37 - 0.15, 0.37 - 0.0356), abs=1e-12)
+    with pytest.raises(TableError, match="outside the table's axis"):
+        t.lookup_program(0.46, 350.0, 0.6e6)
+    with pytest.raises(TableError, match="not a program's"):
+        four_two_table().lookup_program(0.4, 350.0, 0.6e6)
+
+
+@pytest.mark.parametrize("change,why", [
+    (dict(program="cutoff=SE,CE,*XX/CE"), "the table's program"),
+    (dict(program="SE/CE"), "1 phase"),
+    (dict(program="cutoff=SE,CE,CC,CE/CE"), r"entries have shape .*program's 3 coordinates"),
+    (dict(valve=0), "made for the independent ports"),
+    (dict(program="cutoff=SE,CE,*CC/CE\u00e9"), "ASCII"),
+])
+def test_a_bad_table_of_programs_is_refused_by_name(change, why):
+    with pytest.raises(TableError, match=why):
+        program_table(**change)
+
+
+def test_coordinates_out_of_order_or_outside_the_stroke_are_refused_by_name():
+    t = program_table()
+    t.entries[0, 0, 0, 0], t.entries[0, 0, 0, 1] = t.entries[0, 0, 0, 1], t.entries[0, 0, 0, 0]
+    with pytest.raises(TableError, match=r"extend coordinates at grid point \(0, 0, 0\) are not in the order"):
+        t.validate()
+    t = program_table()
+    t.entries[1, 0, 0, 3] = t.entries[1, 0, 0, 2] + 0.01
+    with pytest.raises(TableError, match=r"retract coordinates .*\(descending\)"):
+        t.validate()
+    t = program_table()
+    t.entries[1, 0, 0, 1] = 0.445
+    with pytest.raises(TableError, match="extend coordinate 2 at grid point .* outside the stroke"):
+        t.validate()
+    t = program_table()
+    t.entries[0, 0, 0, 0] = 0.01
+    with pytest.raises(TableError, match="extend coordinate 1 .* at the stroke's start"):
+        t.validate()
+    t = program_table()
+    t.metadata["braking_end_before_end"] = 1e-3
+    with pytest.raises(TableError, match="braking_end_before_end is the 4/2"):
+        t.validate()
+
+
+def test_a_damaged_header_or_program_field_is_refused_by_name():
+    good = bytearray(pack(program_table()))
+    for k, why in ((0, "header says 0"), (8, "header says 8")):
+        b = bytearray(good)
+        b[26:28] = struct.pack("<H", k)
+        with pytest.raises(TableError, match=why):
+            unpack(reseal(b))
+    b = bytearray(good)
+    b[4:6] = struct.pack("<H", 3)
+    with pytest.raises(TableError, match="format version 3 is not supported"):
+        unpack(reseal(b))
+    off = 32 + 4 * 4 + 16 * 2              # after the axes and the entries: the program's length
+    for plen in (0, 5000):
+        b = bytearray(good)
+        b[off:off + 2] = struct.pack("<H", plen)
+        with pytest.raises(TableError, match=f"program length {plen}"):
+            unpack(reseal(b))
+    b = bytearray(good)
+    b[off + 2] = 0xC3                      # a non-ASCII byte in the program's text
+    with pytest.raises(TableError, match="not ASCII"):
+        unpack(reseal(b))
+    b = bytearray(good)
+    b[off + 2 + 7:off + 2 + 9] = b"QQ"     # a phase changed to no port state: the program does not parse
+    with pytest.raises(TableError, match="the table's program"):
+        unpack(reseal(b))
+    # a 4/2 image relabelled as format 2 reads its control map as a program's length: refused
+    b = bytearray(pack(four_two_table()))
+    b[4:6] = struct.pack("<H", 2)
+    b[26:28] = struct.pack("<H", 2)
+    with pytest.raises(TableError):
+        unpack(reseal(b))
+
+
+# -- the controller ----------------------------------------------------------------------------------
+def _node(tmp_path, valve=PORTS, **kw):
+    return ControllerNode(dbc.Network(None), Coordinates(0.355, 0.385, 0.045, 0.015), EngineConfig(period=1e-3, spin=0),
+                          flash_dir=str(tmp_path), cylinder=(0.4, 350.0, 0.6e6), valve_type=valve, **kw)
+
+
+def test_the_controller_runs_the_program_of_its_flashed_table_for_its_cylinder(tmp_path):
+    FlashBanks(str(tmp_path)).install(pack(program_table(seq=3)))
+    node = _node(tmp_path)
+    assert node.engine.inhibit == 0, node.table_note
+    plans = node.program.plans
+    assert plans[Direction.EXTEND].coords == pytest.approx((0.25, 0.3644), abs=1e-9)
+    assert plans[Direction.RETRACT].coords == pytest.approx((0.08, 0.03), abs=1e-9)
+    assert plans[Direction.EXTEND].name == "cutoff" and plans[Direction.EXTEND].brake == 2
+    assert "program cutoff=SE,CE,*CC/CE" in node.table_note and "250.000/364.400" in node.table_note
+    # at rest, retracted, the outputs hold the retract program's hold (chamber 1 exhausted, 2 closed)
+    assert node.program.hold_valve == plans[Direction.RETRACT].hold
+    # a 4/2 table downloaded next: the 4/2 map again, its coordinates the table's
+    node.banks.install(pack(four_two_table(seq=4)))
+    assert node.apply_table() and node.program.plans is None
+    assert node.program.coordinates.extend_x1 == pytest.approx(0.36)
+    assert node.program.hold_valve == 1
+    node.banks.install(pack(program_table(seq=5)))
+    assert node.apply_table() and node.program.plans is not None and node.io.table_id == 5
+
+
+def test_a_controller_that_cannot_run_a_program_refuses_the_table_by_name_and_starts_no_stroke(tmp_path):
+    FlashBanks(str(tmp_path)).install(pack(program_table()))
+    node = _node(tmp_path, valve=0)
+    assert node.engine.inhibit != 0
+    assert "made for a 2/2" in node.table_note and "no stroke will start" in node.table_note
+
+
+def test_a_download_of_a_program_table_the_controller_cannot_run_keeps_the_old_table(tmp_path):
+    FlashBanks(str(tmp_path)).install(pack(four_two_table(seq=1, valve=0)))
+    node = _node(tmp_path, valve=0)
+    assert node.engine.inhibit == 0 and node.io.table_id == 1
+    img = pack(program_table(seq=2))
+    node.banks.begin(len(img))
+    node.banks.write(img)
+    with pytest.raises(TableError, match="made for a 2/2"):
+        node.banks.finish()
+    assert node.banks.table.sequence == 1 and node.program.plans is None
+
+
+def test_the_firmware_takes_a_flash_on_the_independent_ports_without_a_program_and_refuses_both(tmp_path):
+    from dbc.nodecli import Parser
+    from firmware_sim.node import add_arguments, settings_from_args
+    p = Parser()
+    add_arguments(p)
+    base = ["--valve", "2/2", "--stroke", "400", "--mass", "350", "--pressure", "0.6"]
+    _, _, s, _ = settings_from_args(p.parse_args(base + ["--flash", str(tmp_path)]))
+    assert s.plans is None and s.flash_dir == str(tmp_path)
+    with pytest.raises(ParameterError, match="a flashed table brings its own program"):
+        settings_from_args(p.parse_args(base + ["--flash", str(tmp_path), "--program", CUTOFF,
+                                                "--extend", "250,364.4", "--retract", "80,30"]))
+    with pytest.raises(ParameterError, match="or --flash a table of programs"):
+        settings_from_args(p.parse_args(base))
+
+
+# -- the bench ---------------------------------------------------------------------------------------
+def test_a_lockstep_bench_of_a_flashed_table_of_programs_equals_its_sampled_simulation(bus_cfg, tmp_path):
+    """The cutoff cycle of tests/test_bench_programs.py, its coordinates looked up by the
+    controller in a flashed table (a cylinder between the table's strokes): two cycles, every
+    stroke's impacts to the wire's 0.1 mm/s and its air to the PlantAir frame's 1e-7 kg."""
+    t = program_table(seq=9)
+    FlashBanks(str(tmp_path)).install(pack(t))
+    sc = Scenario(bus=bus_cfg, params={"valve": "2/2"}, flash_dir=str(tmp_path), cycles=2, dwell=0.3,
+                  lockstep_latency=0.2e-3, max_impact=10.0, timeout=120.0)
+    args = node_args(sc, "controller")
+    assert "--flash" in args and "--program" not in args and "--extend" not in args
+    res = run_bench(sc)
+    rep = res.report
+    assert rep["outcome"] == "completed", rep["explanation"]
+    p = CylinderParams(valve=PORTS)
+    ext, ret = t.lookup_program(p.L, p.m, p.pm)
+    sim = simulate_program_cycle(p, (template("cutoff", "extend"), list(ext)), (template("cutoff", "retract"), list(ret)),
+                                 cycles=2, dwell=0.3, settle=0.5, controller=LOCKSTEP)
+    assert len(rep["strokes"]) == len(sim.strokes) == 4
+    for s, r in zip(rep["strokes"], sim.strokes):
+        assert s["reached"] and r.reached
+        assert q(s["impact_velocity_m_s"]) == q(r.final_velocity)
+        assert q(s["max_impact_m_s"]) == q(r.max_impact)
+        assert s["air_supply_kg"] == pytest.approx(r.air_supply, abs=1.01e-7)
+    # the report judges the strokes by the table's program: the braking start is chamber 2's closing
+    assert rep["strokes"][0]["braking_start_time_s"] == pytest.approx(sim.strokes[0].braking_start_time, abs=1.01e-3)

@@ -1,0 +1,261 @@
+"""Tables of switching programs (issue 21 item 4): a program template's coordinates over the
+grid, found by the 4/2 table's own search, bound, proof and falsification.
+
+**The rule.**  A program's braking coordinate (the start of its braking phase: ``cutoff``'s xb,
+where chamber 2 is closed and the piston brakes on the air it traps) has the knife edge that the
+4/2's braking start has: a few tenths of a millimetre early and the piston stops short and turns
+back.  The table finds it per node exactly as it finds the 4/2's x1 (the cliff, the target
+velocity, the late window, the clearance; :mod:`tools.table.entries`).  Every coordinate before
+it (``cutoff``'s xc, where chamber 1 is cut off the supply) lies a stated fraction of the travel
+before it (:attr:`ProgramRule.gap`, one per direction); a coordinate after it, where the
+template has one (the ``4/2`` template's braking end), is the braking end, to the end of the
+stroke or ``GridSpec.braking_end`` before it.  The whole program therefore moves with its braking
+coordinate: a stroke that switches its braking coordinate a late window late switches the cutoff
+that late too, and the proof's, the bound's and the falsification's strokes (braking earlier,
+later, nearer the cliff) move every coordinate together.
+
+**Between the nodes.**  The controller interpolates each coordinate's distance from the end its
+stroke runs to.  The cutoff's distance is the braking coordinate's plus ``gap`` times the travel,
+which is linear in the stroke, so its interpolation is the rule's value at the interpolated
+braking coordinate (trilinear interpolation is exact for what is linear in each axis), up to the
+image's micrometre rounding of each node (under 1 um): the guarantee over the braking coordinate
+is the program's.  The proof and the falsification run the program with that rule.
+
+**What is not in it (yet).**  Templates with a speed rule (``cutoff-curve``,
+``cutoff-curve-trap``: a sampled controller decides their braking) and robust tables of programs
+are refused by name; the cutoff's gap is the user's (``--gap``), not optimised per node for the
+air (the per-node air optimisation, ``pneumohil optimize --objective air``, takes 25-50 min a
+cylinder); the hold after the arrival is checked by the impacts the proof counts over the settle
+and by the holding force the image states per node, not by a bound over the cell.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from dbc.errors import ParameterError, TableError
+from dbc.valves import PORTS
+
+__all__ = ["ProgramRule", "DEFAULT_GAPS", "TABLE_TEMPLATES", "ProgramView", "program_view", "program_image"]
+
+#: the templates a table can hold, and the default gap of each (a fraction of the travel, from
+#: each coordinate before the braking coordinate to the next): ``cutoff`` cuts chamber 1 off the
+#: supply a fifth of the travel before it closes chamber 2 (on the paper's cylinder from rest:
+#: 8.4 NL an extend against the 4/2's 18.8, the trapped air holding 1100 N beyond the load;
+#: at 0.3 the holding margin near the cliff falls to ~60 N, below the 20 % of the load asked)
+DEFAULT_GAPS = {"cutoff": 0.2, "4/2": ()}
+TABLE_TEMPLATES = tuple(DEFAULT_GAPS)
+#: the retract stroke's template where none is given: the 4/2's (the cutoff's mirror brakes a
+#: retract on the air chamber 1 traps, a steep cliff: 0.24 m/s at the clearance from it on the
+#: paper's cylinder; tools.table.program's docstring)
+DEFAULT_RETRACT = {"cutoff": "4/2", "4/2": "4/2"}
+
+
+def _gap_of(template: str, gap, direction: str, before: int) -> tuple:
+    g = DEFAULT_GAPS[template] if gap is None else gap
+    g = (g,) if isinstance(g, (int, float)) and not isinstance(g, bool) else g
+    if not isinstance(g, (tuple, list)):
+        raise ParameterError(f"the {direction} gap must be fractions of the travel, got {gap!r}")
+    g = tuple(g)
+    if len(g) != before:
+        raise ParameterError(f"the {direction} program {template!r} has {before} coordinate(s) before its braking "
+                             f"coordinate: its gap takes {before} fraction(s) of the travel, got {g!r}")
+    for v in g:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not 0 <= v <= 0.9:
+            raise ParameterError(f"the {direction} gap must be fractions of the travel within 0..0.9, got {v!r}")
+    if sum(g) > 0.9:
+        raise ParameterError(f"the {direction} gaps add up to {sum(g):g} of the travel: more than 0.9 leaves the "
+                             "piston no acceleration")
+    return tuple(float(v) for v in g)
+
+
+def _table_template(name, direction: str):
+    from plant.program import TEMPLATES, template
+    if not isinstance(name, str) or name not in TEMPLATES:
+        raise ParameterError(f"{direction} program {name!r} is no template ({', '.join(TEMPLATES)})")
+    p = template(name, direction)
+    if p.has_rules:
+        raise ParameterError(f"program {name!r} has a speed rule (a sampled controller decides its braking): a table "
+                             f"holds position-switched templates only ({', '.join(TABLE_TEMPLATES)})")
+    if name not in DEFAULT_GAPS:
+        raise ParameterError(f"program {name!r}: a table holds the templates {', '.join(TABLE_TEMPLATES)} (its "
+                             "braking coordinate found as the 4/2's braking start is, the others by a rule from it)")
+    return p
+
+
+@dataclass(frozen=True)
+class ProgramRule:
+    """Program templates (the extend's, the retract's) and the rule that places their
+    coordinates from each braking coordinate (module docstring): ``gap`` (extend, retract), the
+    fractions of the travel from each coordinate before the braking coordinate to the next, in
+    the order of travel."""
+
+    template: str
+    gap: tuple = None             #: (extend, retract): each a fraction or a tuple of them; None: the templates'
+    #: the retract stroke's template (None: :data:`DEFAULT_RETRACT`'s); the extend template's
+    #: own mirror is named by its own name
+    retract: str | None = None
+
+    def __post_init__(self):
+        _table_template(self.template, "extend")
+        retract = DEFAULT_RETRACT.get(self.template, self.template) if self.retract is None else self.retract
+        _table_template(retract, "retract")
+        object.__setattr__(self, "retract", retract)
+        gap = (None, None) if self.gap is None else self.gap
+        if not (isinstance(gap, (tuple, list)) and len(gap) == 2):
+            raise ParameterError(f"gap must be (extend, retract), got {gap!r}")
+        pe, pr = self.program("extend"), self.program("retract")
+        if pe.ncoords != pr.ncoords:
+            raise ParameterError(f"the extend program {self.template!r} takes {pe.ncoords} coordinates a stroke, the "
+                                 f"retract's {retract!r} {pr.ncoords}: a table holds as many a direction")
+        object.__setattr__(self, "gap", (_gap_of(self.template, gap[0], "extend", pe.brake - 1),
+                                         _gap_of(retract, gap[1], "retract", pr.brake - 1)))
+
+    @classmethod
+    def from_metadata(cls, meta, where: str = "the image") -> "ProgramRule":
+        r = meta.get("program_rule") if isinstance(meta, dict) else None
+        if not isinstance(r, dict) or not isinstance(r.get("template"), str):
+            raise TableError(f"{where} is a table of programs without its rule (metadata program_rule: template, "
+                             "gap): it cannot be proved again")
+        try:
+            return cls(r["template"], (tuple(r.get("gap_extend", ())), tuple(r.get("gap_retract", ()))),
+                       r.get("retract_template"))
+        except (ParameterError, TypeError) as e:
+            raise TableError(f"{where}'s program_rule: {e}") from None
+
+    def metadata(self) -> dict:
+        return {"template": self.template, "retract_template": self.retract, "gap_extend": list(self.gap[0]),
+                "gap_retract": list(self.gap[1]),
+                "rule": "each coordinate before the braking coordinate lies gap x travel before the next; "
+                        "the braking coordinate is found as the 4/2's braking start; one after it is the braking end"}
+
+    def program(self, direction: str):
+        from plant.program import template
+        return template(self.template if direction == "extend" else self.retract, direction)
+
+    @property
+    def name(self) -> str:
+        return self.template if self.retract == self.template else f"{self.template}+{self.retract}"
+
+    @property
+    def text(self) -> str:
+        """The program as the controller's ``--program`` takes it (the image's program): the
+        extend's phases, and after a ``|`` the retract's own where it is not the mirror."""
+        from dbc.valves import phase_text, port_name
+        from tools.programs import program_text
+        if self.retract == self.template:
+            return program_text(self.template, PORTS)
+        r = self.program("retract")
+        phases = ",".join(("*" if i == r.brake else "") + phase_text(int(c)) for i, c in enumerate(r.states))
+        return f"{self.name}={program_text(self.template, PORTS).split('=', 1)[1]}|{phases}/{port_name(int(r.hold))}"
+
+    @property
+    def ncoords(self) -> int:
+        return self.program("extend").ncoords
+
+    def after(self, direction: str = "extend") -> bool:
+        """The direction's template has a coordinate after its braking coordinate (the braking end)."""
+        p = self.program(direction)
+        return p.ncoords > p.brake
+
+    def coords(self, params, direction: str, x1, x2) -> np.ndarray:
+        """(n, ncoords) [m]: the program's coordinates for braking coordinates x1 and braking ends
+        x2 (n,) of the cylinders ``params`` (a list of CylinderParams, or the strokes' (start, end)
+        arrays): the coordinates before x1 by the gaps, clipped to the stroke; the one after,
+        where the template has one, x2."""
+        x1 = np.asarray(x1, dtype=float).reshape(-1)
+        x2 = np.asarray(x2, dtype=float).reshape(-1)
+        ext = direction == "extend"
+        lo, hi = _ends(params)
+        travel = hi - lo
+        sgn = 1.0 if ext else -1.0
+        cols, c = [], x1.copy()
+        for g in reversed(self.gap[0 if ext else 1]):
+            c = np.clip(c - sgn * g * travel, lo, hi)
+            cols.insert(0, c)
+        cols.append(x1)
+        if self.after(direction):
+            cols.append(x2)
+        return np.stack(cols, axis=1)
+
+    def entries(self, view, params) -> np.ndarray:
+        """A table's program entries (.., 2 ncoords) of its 4/2 view's (.., 4): x1 the braking
+        coordinate, x2 the braking end, of the nodes' strokes ``params`` (C order)."""
+        shape = view.shape[:3]
+        e = view.reshape(-1, 4)
+        ce = self.coords(params, "extend", e[:, 0], e[:, 1])
+        cr = self.coords(params, "retract", e[:, 2], e[:, 3])
+        return np.concatenate([ce, cr], axis=1).reshape(shape + (2 * self.ncoords,))
+
+    def view_entries(self, entries, params) -> np.ndarray:
+        """The 4/2 view (.., 4) of program entries: (braking coordinate, braking end) a direction."""
+        k = self.ncoords
+        be, br = self.program("extend").brake - 1, self.program("retract").brake - 1
+        shape = entries.shape[:3]
+        e = entries.reshape(-1, 2 * k)
+        lo, hi = _ends(params)
+        x2e = e[:, be + 1] if self.after("extend") else hi
+        x2r = e[:, k + br + 1] if self.after("retract") else lo
+        return np.stack([e[:, be], x2e, e[:, k + br], x2r], axis=1).reshape(shape + (4,))
+
+    def check_spec(self, spec) -> None:
+        """What a table of this program cannot be made with, refused by name."""
+        if spec.uncertainty is not None:
+            raise ParameterError("robust tables of programs are not built yet: the uncertainty set runs the 4/2's "
+                                 "tables only")
+        if spec.braking_end:
+            raise ParameterError(f"braking_end: a table of programs brakes to the arrival (program "
+                                 f"{self.template!r}); a braking end before it is the 4/2 table's")
+
+
+def program_view(table, rule: "ProgramRule | None" = None):
+    """The 4/2 view of a table of programs (a :class:`ProgramView`: x1 each direction's braking
+    coordinate, x2 its braking end), which the proof, the bound and the falsification take, or
+    the table itself where it is the 4/2's."""
+    if table.program is None:
+        return table
+    rule = ProgramRule.from_metadata(table.metadata) if rule is None else rule
+    if rule.text != table.program.strip():
+        raise TableError(f"the image's program {table.program!r} is not its rule's template {rule.template!r} "
+                         f"({rule.text})")
+    params = _node_ends(table)
+    v = ProgramView(table.stroke, table.mass, table.pressure, rule.view_entries(np.asarray(table.entries), params),
+                    table.control_map, table.sequence, table.metadata, None, rule)
+    return v
+
+
+def program_image(view, params: list | None = None):
+    """The table of programs (format version 2) of a :class:`ProgramView` as it now stands."""
+    from firmware_sim.table import CoordinateTable
+    from .image import _on_the_image_grid
+    rule = view.rule
+    params = _node_ends(view) if params is None else params
+    return CoordinateTable(view.stroke, view.mass, view.pressure,
+                           _on_the_image_grid(rule.entries(np.asarray(view.entries), params)), view.control_map,
+                           view.sequence, view.metadata, rule.text).validate()
+
+
+def _node_ends(table) -> tuple:
+    """The nodes' strokes (C order): (start, end) arrays, x01 .. L - x01."""
+    x01 = table.x01
+    L = np.repeat(np.asarray(table.stroke, dtype=float), len(table.mass) * len(table.pressure))
+    return np.full(L.shape, x01), L - x01
+
+
+def _ends(params) -> tuple:
+    if isinstance(params, tuple) and len(params) == 2 and isinstance(params[0], np.ndarray):
+        return params
+    return (np.array([p.x_start for p in params], dtype=float), np.array([p.x_end for p in params], dtype=float))
+
+
+from firmware_sim.table import CoordinateTable as _CT  # noqa: E402
+from dataclasses import dataclass as _dc  # noqa: E402
+
+
+@_dc
+class ProgramView(_CT):
+    """A table of programs seen as the 4/2's (x1 the braking coordinate, x2 the braking end a
+    direction), with the rule that makes the program of it (:func:`program_view`)."""
+    rule: ProgramRule = None
