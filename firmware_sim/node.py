@@ -425,10 +425,11 @@ class ControllerNode:
 
     def _program_plans(self, table, coords: tuple, L: float) -> dict:
         from .table import TableError
-        k, x01 = table.ncoords, self.dead_length
+        k, x01 = table.coord_counts[0], self.dead_length
         for i, v in enumerate(coords):
             if not x01 - 1e-9 <= v <= L - x01 + 1e-9:
-                raise TableError(f"{('extend', 'retract')[i // k]} coordinate {i % k + 1} = {v * 1e3:.3f} mm for this "
+                d, j = ("extend", i) if i < k else ("retract", i - k)
+                raise TableError(f"{d} coordinate {j + 1} = {v * 1e3:.3f} mm for this "
                                  f"cylinder is outside its stroke [{x01 * 1e3:.3f}, {(L - x01) * 1e3:.3f}] mm")
         try:
             return program_plans(table.program_spec(), coords[:k], coords[k:], stops=(x01, L - x01))
@@ -501,7 +502,7 @@ class ControllerNode:
                 log.info("learning starts %s", "at the robust table's braking start (late of the cliff for "
                          "every plant of its uncertainty set)" if robust else f"{start * 1e3:g} mm later than the table")
         self.io.table_id = t.sequence
-        k = t.ncoords
+        k = t.coord_counts[0]
         mm = lambda c: "/".join(f"{v * 1e3:.3f}" for v in c)  # noqa: E731
         self.table_note = (f"table {t.sequence}: " + ("" if t.program is None else f"program {t.program}, ")
                            + f"extend {mm(coords[:k])} mm, retract {mm(coords[k:])} mm for L={L * 1e3:g} mm, "
@@ -640,8 +641,13 @@ def parse_pair_mm(text: str, name: str) -> tuple[float, float]:
     return a * 1e-3, b * 1e-3
 
 
-def _coords_file(path: str, n: int | None = None, first: bool = False):
-    """extend = [...], retract = [...] in mm (the 4/2's two each, or a program's ``n``); with
+def _counts_text(n: tuple) -> str:
+    return f"{n[0]} coordinate(s)" if n[0] == n[1] else f"{n[0]} coordinate(s) extending and {n[1]} retracting"
+
+
+def _coords_file(path: str, n: tuple | None = None, first: bool = False):
+    """extend = [...], retract = [...] in mm (the 4/2's two each, or a program's ``n``: (extend,
+    retract)); with
     ``first`` (a program's) also first_extend = [...], the coordinates of the extend stroke a
     command begins: then (extend, retract, first_extend or None)."""
     from dbc.options import load_toml, number
@@ -656,9 +662,10 @@ def _coords_file(path: str, n: int | None = None, first: bool = False):
         if key == "first_extend" and v is None:
             out.append(None)
             continue
-        if not (isinstance(v, list) and (len(v) == 2 if n is None else len(v) == n)):
+        want = None if n is None else n[1] if key == "retract" else n[0]
+        if not (isinstance(v, list) and (len(v) == 2 if n is None else len(v) == want)):
             raise ParameterError(f"{path}: {key} must be [x1, x2] in mm" if n is None else
-                                 f"{path}: {key} must be the program's {n} coordinate(s) in mm")
+                                 f"{path}: {key} must be the program's {want} coordinate(s) in mm")
         out.append(tuple(number(f"{path}: {key}", a, 0.0, 2000.0, "mm") * 1e-3 for a in v))
     return out
 
@@ -817,7 +824,7 @@ def _plans_from_args(args) -> dict | None:
     if args.flash:
         raise ParameterError(f"--flash: a flashed table brings its own program and coordinates (a table of "
                              f"programs: table generate --program): not with --program {label!r}")
-    n = len(spec.states) - 1
+    n = spec.counts
     given = getattr(args, "first_extend", None)
     first = None if given is None else parse_coords_mm(given, "--first-extend")
     if args.coords:
@@ -827,8 +834,8 @@ def _plans_from_args(args) -> dict | None:
         first = first if in_file is None else in_file
     else:
         if args.extend is None or args.retract is None:
-            raise ParameterError(f"--program {label!r} takes {n} coordinate(s) a stroke: give --extend and --retract "
-                                 f"(or --coords)")
+            raise ParameterError(f"--program {label!r} takes {_counts_text(n)} a stroke: give --extend and "
+                                 "--retract (or --coords)")
         ext, ret = parse_coords_mm(args.extend, "--extend"), parse_coords_mm(args.retract, "--retract")
     stops = None
     if any(r is not None for r in spec.all_rules):

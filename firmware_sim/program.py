@@ -132,6 +132,11 @@ class ProgramSpec:
         return f"{self.name}={body}" if self.name else body
 
     @property
+    def counts(self) -> tuple:
+        """The coordinates a stroke takes: (extend, retract), one fewer than each one's phases."""
+        return (len(self.states) - 1, len(self.states if self.retract is None else self.retract.states) - 1)
+
+    @property
     def all_rules(self) -> tuple:
         """The speed rules of both directions' phases (None where a phase has none)."""
         return tuple(self.rules) + (() if self.retract is None else tuple(self.retract.rules))
@@ -158,10 +163,9 @@ def parse_program(text: str, option: str = "--program") -> ProgramSpec:
         raise ParameterError(f"{option} {text!r}: the extend's phases, and after one | the retract's own; "
                              f"got {text.count('|') + 1} parts")
     ext = _parse_phases(parts[0], text, option, "")
+    # (the retract's own phases may be more or fewer than the extend's: each direction takes its
+    # own coordinates, one fewer than its phases)
     ret = None if len(parts) == 1 else _parse_phases(parts[1], text, option, "retract ")
-    if ret is not None and len(ret.states) != len(ext.states):
-        raise ParameterError(f"{option} {text!r}: the retract's own phases must be as many as the extend's "
-                             f"({len(ext.states)}: one coordinate list a direction), got {len(ret.states)}")
     return replace(ext, name=name.strip(), retract=ret)
 
 

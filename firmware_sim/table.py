@@ -22,12 +22,14 @@ Layout (little-endian; all coordinates as integers in micrometres)::
     ...     4+n   metadata: u32 length, then UTF-8 JSON (generator, model parameters, margins)
 
 **Format version 2: a table of switching programs** (issue 21; :data:`PROGRAM_FORMAT`).  The
-same header, its first reserved field (offset 26) the number k of coordinates a stroke (1..7);
-the axes as above; then for every grid point, C order, 2k x u32 [um]: the extend program's k
-coordinates in its order of travel (ascending), then the retract's (descending); then the
+same header, its first reserved field (offset 26, u16) the numbers of coordinates a stroke,
+the extend's ke in its low byte and the retract's kr in its high byte (1..7 each); the axes as
+above; then for every grid point, C order, (ke + kr) x u32 [um]: the extend program's ke
+coordinates in its order of travel (ascending), then the retract's kr (descending); then the
 program itself, u16 length and its ASCII text as the controller's ``--program`` takes it
 (:func:`firmware_sim.program.parse_program`, e.g. ``cutoff=SE,CE,*CC/CE``: phases, the braking
-phase marked, the hold after the arrival; k + 1 phases); then the metadata as above.  There is
+phase marked, the hold after the arrival; ke + 1 phases, and after a ``|`` the retract's own
+kr + 1 where it is not the mirror); then the metadata as above.  There is
 no control map: the program is the control map.  A 4/2 table is still written as version 1,
 byte for byte as before, and both versions are read; a controller that cannot run a program
 (one whose valve is not the independent ports, or that learns) refuses a version 2 image by name.
@@ -135,7 +137,7 @@ class CoordinateTable:
     mass: np.ndarray           # (nm,) [kg]
     pressure: np.ndarray       # (np,) [Pa]
     #: (nL, nm, np, 4) [m]: extend x1, x2, retract x1, x2; a table of programs (``program``
-    #: given): (nL, nm, np, 2k), the extend program's k coordinates, then the retract's
+    #: given): (nL, nm, np, ke + kr), the extend program's ke coordinates, then the retract's kr
     entries: np.ndarray
     control_map: tuple = FIG1_MAP
     sequence: int = 1
@@ -149,9 +151,11 @@ class CoordinateTable:
         return FORMAT_VERSION if self.program is None else PROGRAM_FORMAT
 
     @property
-    def ncoords(self) -> int:
-        """Coordinates a stroke: the 4/2's two (x1, x2), or the program's k."""
-        return int(np.shape(self.entries)[-1]) // 2 if np.ndim(self.entries) == 4 else 2
+    def coord_counts(self) -> tuple:
+        """Coordinates a stroke, (extend, retract): the 4/2's two (x1, x2) each, or the program's
+        (one fewer than each direction's phases)."""
+        spec = self.program_spec()
+        return (2, 2) if spec is None else spec.counts
 
     def program_spec(self):
         """The program (:class:`firmware_sim.program.ProgramSpec`) of a table of programs, or
@@ -206,16 +210,17 @@ class CoordinateTable:
                                  f"{lo * f:g}..{hi * f:g} {unit}")
         self._validate_metadata()
         spec = self.program_spec()
-        width = 4 if spec is None else 2 * (len(spec.states) - 1)
-        if spec is not None and not 1 <= width // 2 <= MAX_PROGRAM_COORDS:
-            raise TableError(f"the table's program {self.program!r} has {len(spec.states)} phase(s): a table holds "
-                             f"programs of 2..{MAX_PROGRAM_COORDS + 1} phases (1..{MAX_PROGRAM_COORDS} coordinates "
-                             "a stroke)")
+        counts = (2, 2) if spec is None else spec.counts
+        width = sum(counts)
+        if spec is not None and not all(1 <= k <= MAX_PROGRAM_COORDS for k in counts):
+            raise TableError(f"the table's program {self.program!r} has {counts[0] + 1} phase(s) extending and "
+                             f"{counts[1] + 1} retracting: a table holds programs of 2..{MAX_PROGRAM_COORDS + 1} "
+                             f"phases (1..{MAX_PROGRAM_COORDS} coordinates a stroke)")
         shape = (len(self.stroke), len(self.mass), len(self.pressure), width)
         e = np.asarray(self.entries, dtype=float)
         if e.shape != shape:
             raise TableError(f"entries have shape {e.shape}, the axes say {shape}"
-                             + ("" if spec is None else f" (the program's {width // 2} coordinates a stroke)"))
+                             + ("" if spec is None else f" (the program's {counts[0]} + {counts[1]} coordinates)"))
         if e.size // width > MAX_POINTS:
             raise TableError(f"{e.size // width} grid points is more than {MAX_POINTS}")
         if not np.all(np.isfinite(e)):
@@ -225,7 +230,7 @@ class CoordinateTable:
         L = np.asarray(self.stroke, dtype=float)[:, None, None]
         lo, hi = x01 - 1e-9, L - x01 + 1e-9
         if spec is not None:
-            self._validate_program(spec, e, L, lo, hi)
+            self._validate_program(counts, e, L, lo, hi)
             return self._validate_rest()
         names = ("extend x1", "extend x2", "retract x1", "retract x2")
         for j, name in enumerate(names):
@@ -260,7 +265,7 @@ class CoordinateTable:
                                  f"{('extend', 'retract')[i[3]]} braking end is {short[i] * 1e3:.3f} mm before the end")
         return self._validate_rest()
 
-    def _validate_program(self, spec, e, L, lo, hi) -> None:
+    def _validate_program(self, counts, e, L, lo, hi) -> None:
         """A table of programs: made for the independent ports, each direction's coordinates
         within its stroke, in its order of travel, the first past the stroke's start."""
         from dbc.valves import PORTS
@@ -271,9 +276,9 @@ class CoordinateTable:
         if self.metadata.get("braking_end_before_end") is not None:
             raise TableError("metadata braking_end_before_end is the 4/2 table's; a program's coordinates say "
                              "where its phases end")
-        k = e.shape[-1] // 2
         for d, name, sgn in ((0, "extend", 1.0), (1, "retract", -1.0)):
-            c = e[..., d * k:(d + 1) * k]
+            c = e[..., :counts[0]] if d == 0 else e[..., counts[0]:]
+            k = c.shape[-1]
             bad = (c < np.asarray(lo)[..., None]) | (c > np.asarray(hi)[..., None])
             if np.any(bad):
                 i = tuple(int(v) for v in np.argwhere(bad)[0])
@@ -355,7 +360,7 @@ class CoordinateTable:
 
     def lookup(self, stroke: float, mass: float, pressure: float) -> tuple:
         """Coordinates [m] for a cylinder between grid points: (extend x1, x2, retract x1, x2),
-        or a table of programs' 2k (the extend's k, then the retract's; :meth:`lookup_program`).
+        or a table of programs' ke + kr (the extend's, then the retract's; :meth:`lookup_program`).
 
         Trilinear interpolation of each coordinate's distance from the end its stroke moves
         towards (extend: from L - x01, retract: from x01), so that braking "to the end" stays at
@@ -367,7 +372,7 @@ class CoordinateTable:
                 raise TableError(f"{name} {v:g} is outside the table's axis {a[0]:g}..{a[-1]:g}")
         x01 = self.x01
         x_end = np.asarray(self.stroke, dtype=float)[:, None, None] - x01
-        k = self.ncoords
+        k = self.coord_counts[0]
         dist = np.empty_like(self.entries)
         dist[..., 0:k] = x_end[..., None] - self.entries[..., 0:k]
         dist[..., k:] = self.entries[..., k:] - x01
@@ -380,7 +385,7 @@ class CoordinateTable:
             i = int(np.clip(np.searchsorted(a, v) - 1, 0, len(a) - 2))
             idx.append((i, i + 1))
             w.append((v - a[i]) / (a[i + 1] - a[i]))
-        out = np.zeros(2 * k)
+        out = np.zeros(dist.shape[-1])
         for a_ in (0, 1):
             for b_ in (0, 1):
                 for c_ in (0, 1):
@@ -391,10 +396,10 @@ class CoordinateTable:
         return tuple(float(end - v) for v in out[:k]) + tuple(float(x01 + v) for v in out[k:])
 
     def lookup_program(self, stroke: float, mass: float, pressure: float) -> tuple[tuple, tuple]:
-        """A table of programs' coordinates [m] for a cylinder: (the extend's k, the retract's k)."""
+        """A table of programs' coordinates [m] for a cylinder: (the extend's, the retract's)."""
         if self.program is None:
             raise TableError("a 4/2 table holds braking coordinates, not a program's (lookup)")
-        c, k = self.lookup(stroke, mass, pressure), self.ncoords
+        c, k = self.lookup(stroke, mass, pressure), self.coord_counts[0]
         return c[:k], c[k:]
 
 
@@ -569,7 +574,7 @@ def pack(table: CoordinateTable) -> bytes:
     total = HEADER.size + len(body)
     head = HEADER.pack(MAGIC, table.format_version, HEADER.size, total, int(table.sequence), 0,
                        len(table.stroke), len(table.mass), len(table.pressure),
-                       0 if table.program is None else table.ncoords, 0)
+                       0 if table.program is None else table.coord_counts[0] | table.coord_counts[1] << 8, 0)
     crc = zlib.crc32(head + body)
     return head[:16] + struct.pack("<I", crc) + head[20:] + body
 
@@ -606,10 +611,11 @@ def _unpack(image: bytes) -> CoordinateTable:
         raise TableError(f"CRC mismatch: stored 0x{crc:08X}, computed 0x{check:08X}")
     if r2 or (ver == FORMAT_VERSION and r1):
         raise TableError("reserved header fields are not zero")
-    if ver == PROGRAM_FORMAT and not 1 <= r1 <= MAX_PROGRAM_COORDS:
+    ke, kr = r1 & 0xFF, r1 >> 8
+    if ver == PROGRAM_FORMAT and not (1 <= ke <= MAX_PROGRAM_COORDS and 1 <= kr <= MAX_PROGRAM_COORDS):
         raise TableError(f"a table of programs (format version {PROGRAM_FORMAT}) has 1..{MAX_PROGRAM_COORDS} "
-                         f"coordinates a stroke, the header says {r1}")
-    width = 4 if ver == FORMAT_VERSION else 2 * r1
+                         f"coordinates a stroke, the header says {ke} extending and {kr} retracting")
+    width = 4 if ver == FORMAT_VERSION else ke + kr
     if min(nL, nm, npr) == 0:
         raise TableError("an axis is empty")
     n = nL * nm * npr

@@ -66,9 +66,9 @@ def test_a_table_of_programs_is_format_2_and_reads_back_its_program_and_coordina
     img = pack(t)
     ver, = struct.unpack_from("<H", img, 4)
     k, = struct.unpack_from("<H", img, 26)
-    assert ver == PROGRAM_FORMAT == 2 and k == 2
+    assert ver == PROGRAM_FORMAT == 2 and k == 2 | 2 << 8      # the extend's two, the retract's two
     u = unpack(img)
-    assert u.program == CUTOFF and u.ncoords == 2 and u.sequence == 5 and u.format_version == 2
+    assert u.program == CUTOFF and u.coord_counts == (2, 2) and u.sequence == 5 and u.format_version == 2
     np.testing.assert_allclose(u.entries, t.entries, atol=0.5e-6)
     assert pack(u) == img
     assert u.program_spec().name == "cutoff" and u.program_spec().brake == 2
@@ -80,7 +80,7 @@ def test_a_4_2_table_is_still_format_1_byte_for_byte():
     assert struct.unpack_from("<H", img, 4)[0] == FORMAT_VERSION == 1
     assert struct.unpack_from("<H", img, 26)[0] == 0
     assert img[32 + 4 * 4 + 16 * 2:32 + 4 * 4 + 16 * 2 + 6] == bytes((0, 1, 0, 1, 0, 1))   # its control map
-    assert unpack(img).program is None and unpack(img).ncoords == 2
+    assert unpack(img).program is None and unpack(img).coord_counts == (2, 2)
 
 
 def test_the_lookup_interpolates_each_programs_coordinates_distance_from_its_end():
@@ -98,7 +98,8 @@ def test_the_lookup_interpolates_each_programs_coordinates_distance_from_its_end
 @pytest.mark.parametrize("change,why", [
     (dict(program="cutoff=SE,CE,*XX/CE"), "the table's program"),
     (dict(program="SE/CE"), "1 phase"),
-    (dict(program="cutoff=SE,CE,CC,CE/CE"), r"entries have shape .*program's 3 coordinates"),
+    (dict(program="cutoff=SE,CE,CC,CE/CE"), r"entries have shape .*program's 3 \+ 3 coordinates"),
+    (dict(program="cutoff=SE,CE,*CC/CE|ES,SE,SE,ES/ES"), r"entries have shape .*program's 2 \+ 3 coordinates"),
     (dict(valve=0), "made for the independent ports"),
     (dict(program="cutoff=SE,CE,*CC/CE\u00e9"), "ASCII"),
 ])
@@ -132,7 +133,9 @@ def test_coordinates_out_of_order_or_outside_the_stroke_are_refused_by_name():
 
 def test_a_damaged_header_or_program_field_is_refused_by_name():
     good = bytearray(pack(program_table()))
-    for k, why in ((0, "header says 0"), (8, "header says 8")):
+    for k, why in ((0, "header says 0 extending and 0"), (8 | 2 << 8, "header says 8 extending and 2"),
+                   (2 | 9 << 8, "says 2 extending and 9 retracting"),
+                   (3 | 2 << 8, "")):           # the entries then read past their end: refused somehow
         b = bytearray(good)
         b[26:28] = struct.pack("<H", k)
         with pytest.raises(TableError, match=why):

@@ -805,7 +805,9 @@ def test_a_program_with_a_retract_of_its_own_is_written_read_and_run_as_given():
     mirror = "m=SE,CE,*CE>CS@0.03:1.5/CE|ES,EC,*EC>SC@0.03:1.5/EC"
     assert programs_text(plant_program(mirror, 4), plant_program(mirror, 4, "retract")) == \
         "m=SE,CE,*CE>CS@0.03:1.5/CE"
-    for bad, why in (("SE,CE/CE|ES,EC/EC|ES/EC", "after one \\|"), ("SE,CE,*CC/CE|ES,EC/EC", "as many as the extend's"),
+    # the retract's own phases may be more or fewer than the extend's (each takes its own coordinates)
+    assert parse_program("SE,CE,*CC/CE|ES,EC/EC").counts == (2, 1)
+    for bad, why in (("SE,CE/CE|ES,EC/EC|ES/EC", "after one \\|"),
                      ("SE,CE/CE|ES,EC/EC>SC@0.03:1", "retract hold after the arrival has no speed rule"),
                      ("SE,CE/CE|ES,EX/EC", "retract phase 2"),
                      # a name after the | would have made the extend's phases the name (a review found it)

@@ -89,7 +89,7 @@ def _as_flashed(sc: Scenario) -> Scenario:
         c = t.lookup(p.L, p.m, p.pm)
     except (AttributeError, ValueError):   # no table, or outside its axes: the controller refuses
         return sc.replace(extend=(math.nan, math.nan), retract=(math.nan, math.nan))
-    k = t.ncoords
+    k = t.coord_counts[0]
     if t.program is not None:            # a table of programs: the controller runs its program
         return sc.replace(program=t.program, extend=c[:k], retract=c[k:])
     return sc.replace(extend=c[:k], retract=c[k:])

@@ -45,12 +45,12 @@ __all__ = ["ProgramRule", "DEFAULT_GAPS", "TABLE_TEMPLATES", "ProgramView", "pro
 #: supply a fifth of the travel before it closes chamber 2 (on the paper's cylinder from rest:
 #: 8.4 NL an extend against the 4/2's 18.8, the trapped air holding 1100 N beyond the load;
 #: at 0.3 the holding margin near the cliff falls to ~60 N, below the 20 % of the load asked)
-DEFAULT_GAPS = {"cutoff": 0.2, "4/2": ()}
+DEFAULT_GAPS = {"cutoff": 0.2, "cutoff-creep": 0.2, "4/2": ()}
 TABLE_TEMPLATES = tuple(DEFAULT_GAPS)
 #: the retract stroke's template where none is given: the 4/2's (the cutoff's mirror brakes a
 #: retract on the air chamber 1 traps, a steep cliff: 0.24 m/s at the clearance from it on the
 #: paper's cylinder; tools.table.program's docstring)
-DEFAULT_RETRACT = {"cutoff": "4/2", "4/2": "4/2"}
+DEFAULT_RETRACT = {"cutoff": "4/2", "cutoff-creep": "4/2", "4/2": "4/2"}
 
 
 def _gap_of(template: str, gap, direction: str, before: int) -> tuple:
@@ -107,9 +107,6 @@ class ProgramRule:
         if not (isinstance(gap, (tuple, list)) and len(gap) == 2):
             raise ParameterError(f"gap must be (extend, retract), got {gap!r}")
         pe, pr = self.program("extend"), self.program("retract")
-        if pe.ncoords != pr.ncoords:
-            raise ParameterError(f"the extend program {self.template!r} takes {pe.ncoords} coordinates a stroke, the "
-                                 f"retract's {retract!r} {pr.ncoords}: a table holds as many a direction")
         object.__setattr__(self, "gap", (_gap_of(self.template, gap[0], "extend", pe.brake - 1),
                                          _gap_of(retract, gap[1], "retract", pr.brake - 1)))
 
@@ -152,8 +149,9 @@ class ProgramRule:
         return f"{self.name}={program_text(self.template, PORTS).split('=', 1)[1]}|{phases}/{port_name(int(r.hold))}"
 
     @property
-    def ncoords(self) -> int:
-        return self.program("extend").ncoords
+    def counts(self) -> tuple:
+        """Coordinates a stroke: (the extend's, the retract's)."""
+        return self.program("extend").ncoords, self.program("retract").ncoords
 
     def after(self, direction: str = "extend") -> bool:
         """The direction's template has a coordinate after its braking coordinate (the braking end)."""
@@ -181,20 +179,20 @@ class ProgramRule:
         return np.stack(cols, axis=1)
 
     def entries(self, view, params) -> np.ndarray:
-        """A table's program entries (.., 2 ncoords) of its 4/2 view's (.., 4): x1 the braking
+        """A table's program entries (.., ke + kr) of its 4/2 view's (.., 4): x1 the braking
         coordinate, x2 the braking end, of the nodes' strokes ``params`` (C order)."""
         shape = view.shape[:3]
         e = view.reshape(-1, 4)
         ce = self.coords(params, "extend", e[:, 0], e[:, 1])
         cr = self.coords(params, "retract", e[:, 2], e[:, 3])
-        return np.concatenate([ce, cr], axis=1).reshape(shape + (2 * self.ncoords,))
+        return np.concatenate([ce, cr], axis=1).reshape(shape + (sum(self.counts),))
 
     def view_entries(self, entries, params) -> np.ndarray:
         """The 4/2 view (.., 4) of program entries: (braking coordinate, braking end) a direction."""
-        k = self.ncoords
+        k = self.counts[0]
         be, br = self.program("extend").brake - 1, self.program("retract").brake - 1
         shape = entries.shape[:3]
-        e = entries.reshape(-1, 2 * k)
+        e = entries.reshape(-1, sum(self.counts))
         lo, hi = _ends(params)
         x2e = e[:, be + 1] if self.after("extend") else hi
         x2r = e[:, k + br + 1] if self.after("retract") else lo
@@ -205,9 +203,10 @@ class ProgramRule:
         if spec.uncertainty is not None:
             raise ParameterError("robust tables of programs are not built yet: the uncertainty set runs the 4/2's "
                                  "tables only")
-        if spec.braking_end:
-            raise ParameterError(f"braking_end: a table of programs brakes to the arrival (program "
-                                 f"{self.template!r}); a braking end before it is the 4/2 table's")
+        for d, name in (("extend", self.template), ("retract", self.retract)):
+            if spec.braking_end and not self.after(d):
+                raise ParameterError(f"braking_end: the {d} program {name!r} brakes to the arrival (it has no "
+                                     "braking end before it; cutoff-creep's xe and the 4/2's x2 are one)")
 
 
 def program_view(table, rule: "ProgramRule | None" = None):
@@ -232,9 +231,13 @@ def program_image(view, params: list | None = None):
     from .image import _on_the_image_grid
     rule = view.rule
     params = _node_ends(view) if params is None else params
+    meta = dict(view.metadata)
+    be = meta.pop("braking_end_before_end", None)      # (the 4/2's key: here the entries hold the braking end)
+    if be is not None:
+        meta["program_rule"] = dict(meta.get("program_rule", {}), braking_end_before_end_m=be)
     return CoordinateTable(view.stroke, view.mass, view.pressure,
                            _on_the_image_grid(rule.entries(np.asarray(view.entries), params)), view.control_map,
-                           view.sequence, view.metadata, rule.text).validate()
+                           view.sequence, meta, rule.text).validate()
 
 
 def _node_ends(table) -> tuple:
