@@ -111,6 +111,20 @@ def _add_grid_options(g) -> None:
                    help="the braking end x2 this far before the end of the stroke (default 0: braking to the "
                         "end): the valve drives again there and the driving chamber fills before the arrival, "
                         "so the braking air does not push the piston back off its stop (docs/tables.md)")
+    g.add_argument("--program", metavar="TEMPLATE",
+                   help="a table of switching programs on the independent ports (valve 2/2; format version 2): "
+                        "cutoff-creep (chamber 1 cut off the supply, braking on the air chamber 2 traps, chamber 2 "
+                        "vented again at the braking end), cutoff, or 4/2; its braking coordinate is found as the "
+                        "4/2's braking start, the others by --gap (docs/tables.md, tables of switching programs)")
+    g.add_argument("--retract-program", metavar="TEMPLATE",
+                   help="the retract stroke's template (default 4/2: the cutoff's mirror brakes a retract on a "
+                        "steep cliff)")
+    g.add_argument("--gap", type=arg_number(0.0, 0.9, ""), default=None, metavar="F",
+                   help="the program's cutoff this fraction of the travel before its braking coordinate "
+                        "(default 0.2; larger: less air, a weaker hold)")
+    g.add_argument("--hold-margin", type=arg_number(0.0, 1e6, "N"), default=None, metavar="N",
+                   help="a table of programs holds each end with at least this force beyond the load (default "
+                        "20 %% of the load, at least 100 N)")
     cyc = g.add_mutually_exclusive_group()
     cyc.add_argument("--dwell", type=arg_number(0.0, 60_000.0, "ms"), default=300.0, metavar="MS",
                      help="the operating cycle the table is made for: dwell between strokes [ms] "
@@ -202,10 +216,17 @@ def _check_outputs(args) -> None:
 
 
 def _base_cylinder(args):
-    """The cylinder whose stroke, mass, pressure and load the grid varies (the paper's by default)."""
+    """The cylinder whose stroke, mass, pressure and load the grid varies (the paper's by default;
+    a table of programs: on the independent ports, valve 2/2, unless another valve is named, which
+    the spec then refuses)."""
+    from dbc.valves import PORTS
     from plant import from_user_units
     from .common import param_items, preset_base
-    return from_user_units(param_items(args.param), base=preset_base(args.preset))
+    items = param_items(args.param)
+    base = from_user_units(items, base=preset_base(args.preset))
+    if getattr(args, "program", None) is not None and "valve" not in items and base.valve != PORTS:
+        base = base.replace(valve=PORTS)
+    return base
 
 
 def _do_generate(args) -> int:
@@ -255,7 +276,9 @@ def _generate_spec(args):
                     dwell=None if args.from_rest else args.dwell * 1e-3,
                     proof_points=args.proof_points, uncertainty=unc, method=args.kernel, rtol=args.rtol,
                     max_impact=args.max_impact, safety=args.safety, max_points=args.max_points, budget=args.budget,
-                    compensate=args.compensate, braking_end=args.braking_end * 1e-3)
+                    compensate=args.compensate, braking_end=args.braking_end * 1e-3, program=args.program,
+                    retract_program=args.retract_program,
+                    gap=None if args.gap is None else (args.gap, None), hold_margin=args.hold_margin)
     n = int(np.prod(spec.shape))
     if n > MAX_GRID_POINTS:
         raise ParameterError(f"the grid has {n} points (cylinders), more than {MAX_GRID_POINTS}: "
@@ -315,8 +338,11 @@ def _print_generation(args, res, n: int) -> None:
     cycle = "strokes from rest" if spec.dwell is None else f"cycles with a {spec.dwell * 1e3:g} ms dwell"
     print(f"table: {n} grid points for {cycle}, {res.strokes} strokes in {res.seconds:.1f} s "
           f"(the proof {res.proof_seconds:.1f} s of it), sequence {args.sequence}")
-    print(f"  extend x1/L from {np.min(res.table.entries[..., 0] / res.table.stroke[:, None, None]):.4f} "
-          f"to {np.max(res.table.entries[..., 0] / res.table.stroke[:, None, None]):.4f}")
+    if res.table.program is None:
+        print(f"  extend x1/L from {np.min(res.table.entries[..., 0] / res.table.stroke[:, None, None]):.4f} "
+              f"to {np.max(res.table.entries[..., 0] / res.table.stroke[:, None, None]):.4f}")
+    else:
+        _print_program(res.table)
     print(f"  proof between the nodes: {res.proof.summary()}"
           + (f" (after lowering the failing cells {res.corrections} time(s))" if res.corrections else ""))
     gu = res.table.metadata.get("guarantee") or {}
@@ -339,6 +365,24 @@ def _print_generation(args, res, n: int) -> None:
     print(f"  generalised relation {fit['target']} = " + " + ".join(
         f"{c:+.4g}*{t}" for c, t in zip(fit["coefficients"], fit["terms"])) + f"  ({fit['units']})")
     print(f"  fit error: rms {fit['rms_error']:.2e}, max {fit['max_error']:.2e} over {fit['points']} points")
+
+
+def _print_program(t) -> None:
+    """A table of programs: its program, its rule, its air and its hold, for people."""
+    md = t.metadata
+    rule = md.get("program_rule") if isinstance(md.get("program_rule"), dict) else {}
+    figs = md.get("entries") if isinstance(md.get("entries"), dict) else {}
+    print(f"  program {t.program} (format version {t.format_version}; extend {rule.get('template')}, retract "
+          f"{rule.get('retract_template')}; gaps {rule.get('gap_extend')} / {rule.get('gap_retract')} of the travel "
+          "before the braking coordinate)")
+    air = figs.get("air_supply_nl")
+    if isinstance(air, list) and air and all(isinstance(v, (int, float)) for v in air):
+        cyc = [air[i] + air[i + 1] for i in range(0, len(air) - 1, 2)]
+        print(f"  supply air a cycle at the nodes {min(cyc):.2f}..{max(cyc):.2f} NL (extend and retract on time)")
+    pr = md.get("promise") if isinstance(md.get("promise"), dict) else {}
+    if "min_hold_force_n" in pr:
+        print(f"  hold: the air presses each end onto its stop with >= {pr['min_hold_force_n']} N beyond the load at "
+              f"every node (asked: {pr.get('hold_margin_n')} N)")
 
 
 def _cells(t) -> int:
@@ -367,7 +411,10 @@ def _do_show(args) -> int:
         return 0
     md = t.metadata
     print(f"table sequence {t.sequence}: {len(t.stroke)} strokes x {len(t.mass)} masses x {len(t.pressure)} "
-          f"pressures; control map {t.control_map}; generator {md.get('generator', '?')}")
+          f"pressures; " + (f"control map {t.control_map}" if t.program is None else
+                            "a table of switching programs") + f"; generator {md.get('generator', '?')}")
+    if t.program is not None:
+        _print_program(t)
     cyc = md.get("cycle") if isinstance(md.get("cycle"), dict) else None
     if cyc is not None:
         print("  made for " + ("strokes from rest" if cyc.get("from_rest") else
@@ -412,6 +459,9 @@ def _do_show(args) -> int:
 
     def v(x):
         return "-" if x is None else f"{x:.4f}"
+    if t.program is not None:
+        _print_program_rows(t, v)
+        return 0
     print(f"{'L mm':>7} {'m kg':>7} {'pm MPa':>7} {'ext x1':>9} {'ext x2':>9} {'ret x1':>9} {'ret x2':>9} "
           f"{'ext on':>7} {'ext late':>8} {'ret on':>7} {'ret late':>8}  [m/s]")
     for r in table_rows(t):
@@ -420,6 +470,21 @@ def _do_show(args) -> int:
               f"{v(r['extend_v_on_time_m_s']):>7} {v(r['extend_v_late_m_s']):>8} {v(r['retract_v_on_time_m_s']):>7} "
               f"{v(r['retract_v_late_m_s']):>8}")
     return 0
+
+
+def _print_program_rows(t, v) -> None:
+    from tools.table import table_rows
+    ke, kr = t.coord_counts
+    print(f"{'L mm':>7} {'m kg':>7} {'pm MPa':>7} {'extend coordinates mm':>{9 * ke}} {'retract mm':>{9 * kr}} "
+          f"{'ext late':>8} {'ret late':>8} {'air NL':>7} {'hold N':>7}")
+    for r in table_rows(t):
+        ext = " ".join(f"{r[f'extend_c{c + 1}_mm']:8.3f}" for c in range(ke))
+        ret = " ".join(f"{r[f'retract_c{c + 1}_mm']:8.3f}" for c in range(kr))
+        air = [r["extend_air_supply_nl"], r["retract_air_supply_nl"]]
+        hold = [h for h in (r["extend_hold_force_n"], r["retract_hold_force_n"]) if h is not None]
+        print(f"{r['stroke_mm']:7.1f} {r['mass_kg']:7.1f} {r['pressure_mpa']:7.3f} {ext:>{9 * ke}} {ret:>{9 * kr}} "
+              f"{v(r['extend_v_late_m_s']):>8} {v(r['retract_v_late_m_s']):>8} "
+              f"{'-' if None in air else f'{sum(air):7.2f}':>7} {'-' if not hold else f'{min(hold):7.0f}':>7}")
 
 
 #: every key of ``table verify --json``, with or without --simulate (null where it was not simulated)
@@ -439,12 +504,13 @@ def _failure_json(f: dict) -> dict:
 def _do_verify(args) -> int:
     t = _load(args.file)   # raises with the fault named
     doc = dict.fromkeys(VERIFY_KEYS)
-    doc.update(file=args.file, sequence=t.sequence, grid_points=t.entries.size // 4, crc_valid=True, simulated=False)
+    points = int(np.prod(t.entries.shape[:3]))
+    doc.update(file=args.file, sequence=t.sequence, grid_points=points, crc_valid=True, simulated=False)
     if not args.simulate:
         if args.json:
             print_json(doc, "table.verify")
         else:
-            print(f"ok: {args.file}: table sequence {t.sequence}, {t.entries.size // 4} grid points, CRC valid")
+            print(f"ok: {args.file}: table sequence {t.sequence}, {points} grid points, CRC valid")
         return 0
     from tools.table import prove_table
     seed = args.seed if args.seed is not None else int((t.metadata.get("proof") or {}).get("seed", 1))

@@ -41,8 +41,12 @@ ENTRY_FIGURES = (("v_on_time_m_s", "on time"), ("v_late_m_s", "at the latest swi
 
 def table_rows(table: CoordinateTable) -> list[dict]:
     """One row per grid point, in user units, with the entry's figures where the image has them
-    (final velocity on time and at the latest switching, largest impact; extend and retract)."""
+    (final velocity on time and at the latest switching, largest impact; extend and retract); a
+    table of programs' rows hold each direction's coordinates (``extend_c1_mm`` ...) and the
+    holding force beyond the load."""
     figs = table.metadata.get("entries") if isinstance(table.metadata.get("entries"), dict) else {}
+    if table.program is not None:
+        return _program_rows(table, figs)
     rows = []
     n = 0
     for i, L in enumerate(table.stroke):
@@ -60,6 +64,23 @@ def table_rows(table: CoordinateTable) -> list[dict]:
                     row["retract_" + key] = vals[2 * n + 1] if ok else None
                 rows.append(row)
                 n += 1
+    return rows
+
+
+def _program_rows(table: CoordinateTable, figs: dict) -> list[dict]:
+    ke, kr = table.coord_counts
+    rows = []
+    for n, (L, m, p, e) in enumerate((L, m, p, table.entries[i, j, k]) for i, L in enumerate(table.stroke)
+                                      for j, m in enumerate(table.mass) for k, p in enumerate(table.pressure)):
+        row = {"stroke_mm": round(L * 1e3, 3), "mass_kg": round(m, 3), "pressure_mpa": round(p * 1e-6, 6)}
+        row |= {f"extend_c{c + 1}_mm": round(e[c] * 1e3, 3) for c in range(ke)}
+        row |= {f"retract_c{c + 1}_mm": round(e[ke + c] * 1e3, 3) for c in range(kr)}
+        for key, _ in ENTRY_FIGURES + (("hold_force_n", "holding force beyond the load"),):
+            vals = figs.get(key)
+            ok = isinstance(vals, list) and len(vals) >= 2 * (n + 1)
+            row["extend_" + key] = vals[2 * n] if ok else None
+            row["retract_" + key] = vals[2 * n + 1] if ok else None
+        rows.append(row)
     return rows
 
 

@@ -228,16 +228,18 @@ def program_view(table, rule: "ProgramRule | None" = None):
 def program_image(view, params: list | None = None):
     """The table of programs (format version 2) of a :class:`ProgramView` as it now stands."""
     from firmware_sim.table import CoordinateTable
-    from .image import _on_the_image_grid
+    from .image import IMAGE_RESOLUTION
     rule = view.rule
     params = _node_ends(view) if params is None else params
     meta = dict(view.metadata)
     be = meta.pop("braking_end_before_end", None)      # (the 4/2's key: here the entries hold the braking end)
     if be is not None:
         meta["program_rule"] = dict(meta.get("program_rule", {}), braking_end_before_end_m=be)
-    return CoordinateTable(view.stroke, view.mass, view.pressure,
-                           _on_the_image_grid(rule.entries(np.asarray(view.entries), params)), view.control_map,
-                           view.sequence, meta, rule.text).validate()
+    # the braking coordinates and ends are the view's, on the image's micrometre grid already (the
+    # proof passed them); the coordinates before them, by the rule, to the nearest micrometre
+    e = np.round(rule.entries(np.asarray(view.entries), params) / IMAGE_RESOLUTION) * IMAGE_RESOLUTION
+    return CoordinateTable(view.stroke, view.mass, view.pressure, e, view.control_map, view.sequence, meta,
+                           rule.text).validate()
 
 
 def _node_ends(table) -> tuple:

@@ -20,6 +20,7 @@ from tools.robust import UncertaintySet
 from .bound import BoundedGrid
 from .engine import RunnerStrokes, StrokeRunner
 from .image import _on_the_image_grid
+from .program import program_view
 from .spec import GridSpec
 
 __all__ = ["ProofResult", "prove_table", "falsify_table", "FALSIFY_PER_CELL"]
@@ -142,7 +143,9 @@ def prove_table(table: CoordinateTable, *, base: CylinderParams | None = None, p
     ``runner``: the :class:`tools.table.StrokeRunner` the strokes run with (its kernel, engine,
     memo and stroke count: the generator's, say); None: one made for the image
     (:meth:`StrokeRunner.for_image`, with ``engine``), with a memo of its own (a stroke asked
-    twice runs once)."""
+    twice runs once).  A table of programs is proved as its 4/2 view (:func:`tools.table.program.program_view`:
+    each direction's braking coordinate and braking end, the other coordinates by its rule)."""
+    table = program_view(table)
     runner = _image_runner(table, runner, engine)
     return _prove(table, runner.strokes(progress), base, points_per_cell, seed, clearance, screen, points)
 
@@ -155,6 +158,7 @@ def falsify_table(table: CoordinateTable, *, budget: int, proof: "ProofResult | 
     controller's own lookup, scan and latency and the image's cycle (and every plant of its
     uncertainty set), ``budget`` strokes in all; started at ``proof``'s worst points of each cell
     where a proof of the image is given.  ``runner``: as :func:`prove_table`'s."""
+    table = program_view(table)
     if seed is None:
         seed = int((table.metadata.get("proof") or {}).get("seed", 1))
     spec = GridSpec((1.0,), (1.0,), (1.0,), seed=seed)
