@@ -1013,6 +1013,24 @@ def _check_flag(name, v) -> None:
         raise ParameterError(f"{name} must be True or False, got {v!r}")
 
 
+def _padded(pr, c: np.ndarray, k: int):
+    """(program, coordinates) with ``k`` phases: the first phase repeated in front, over nothing
+    (at its first coordinate; a program without any: at the stop it runs to)."""
+    from dataclasses import replace as _replace
+    extra = k - len(pr.states)
+    if extra <= 0:
+        return pr, c
+    if pr.ports is False:
+        raise ParameterError("the programs of a cycle on a directional valve must have as many phases each")
+    first = c[:1] if c.size else None
+    if first is None:
+        raise ParameterError("a program of one phase cannot run in a cycle with programs of more (no coordinate to "
+                             "repeat)")
+    rules = () if not pr.rules else (pr.rules[0],) * extra + tuple(pr.rules)
+    padded = _replace(pr, states=(pr.states[0],) * extra + tuple(pr.states), brake=pr.brake + extra, rules=rules)
+    return padded, np.concatenate([np.repeat(first, extra), c])
+
+
 def _run_sampled(params, y, strokes, dwell_scans, controller, valve0, solver: Solver, hold, record):
     """Strokes in turn under a sampled controller on one scan grid: the controller program of the
     controller node, run by :func:`plant._kernels.cycle_sampled`.  ``strokes`` are (direction, x1,
@@ -1026,9 +1044,11 @@ def _run_sampled(params, y, strokes, dwell_scans, controller, valve0, solver: So
     tab = get_tableau(solver.method)
     h, t_max = solver.h, solver.t_max
     Q = params.to_vector()[None, :]
-    k = len(plan[0][0].states)
-    if any(len(pr.states) != k for pr, _ in plan):
-        raise ParameterError("the programs of a cycle must have as many phases each (the controller's map)")
+    given = plan
+    # the kernel's map holds as many phases a direction: a program with fewer runs its first phase
+    # again over nothing (its first coordinate repeated), the same valve signal at every position
+    k = max(len(pr.states) for pr, _ in plan)
+    plan = [_padded(pr, c, k) for pr, c in plan]
     for pr, _ in plan:
         _check_compensation(controller, pr)
     surf2 = np.zeros((1, 2, k))
@@ -1061,7 +1081,7 @@ def _run_sampled(params, y, strokes, dwell_scans, controller, valve0, solver: So
         traj = Trajectory(rec[:nrec, 0].copy(), rec[:nrec, 1:1 + NSTATE].T.copy(), rec[:nrec, NSTATE + 1].copy())
     out, offsets, t = [], [], 0.0
     for i in range(done):
-        pr, c = plan[i]
+        pr, c = given[i]
         r = StrokeBatch(pr.direction, c[:1].copy(), c[-1:].copy(), met[i:i + 1], y0s[i:i + 1], yends[i:i + 1],
                         [params], program=pr, coords=c[None, :])[0]
         if traj is not None:

@@ -252,3 +252,143 @@ def test_a_lockstep_bench_of_a_flashed_table_of_programs_equals_its_sampled_simu
         assert s["air_supply_kg"] == pytest.approx(r.air_supply, abs=1.01e-7)
     # the report judges the strokes by the table's program: the braking start is chamber 2's closing
     assert rep["strokes"][0]["braking_start_time_s"] == pytest.approx(sim.strokes[0].braking_start_time, abs=1.01e-3)
+
+
+# -- the generator -----------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def made(tmp_path_factory):
+    """A table of cutoff-creep programs (the retract's 4/2) over L 350-450 mm (m 350 kg, pm 0.6
+    MPa: a 2x2 grid takes 5 min, benchmarks/bench_table.py --programs runs one), made by ``table
+    generate --program`` and written as a user's files."""
+    from tools.cli import main
+    d = tmp_path_factory.mktemp("programs")
+    stem = str(d / "t")
+    rc = main(["table", "generate", "--stroke", "350:450:100", "--mass", "350", "--pressure", "0.6",
+               "--program", "cutoff-creep", "--braking-end", "0.75", "--out", stem, "--no-progress"])
+    assert rc == 0
+    from tools.table import load_image
+    return stem, load_image(stem + ".bin")[1]
+
+
+def test_table_generate_program_writes_a_table_of_programs_that_keeps_the_limit_and_holds(made):
+    stem, t = made
+    assert t.format_version == 2 and t.program == "cutoff-creep+4/2=SE,CE,*CC,CE/CE|ES,*SE,ES/ES"
+    assert t.coord_counts == (3, 2) and t.valve == PORTS
+    md = t.metadata
+    assert md["program_rule"]["template"] == "cutoff-creep" and md["program_rule"]["retract_template"] == "4/2"
+    assert md["program_rule"]["braking_end_before_end_m"] == pytest.approx(0.75e-3)
+    pr = md["promise"]
+    assert pr["max_impact_m_s"] <= 0.15 and md["guarantee"]["bound_max_impact_m_s"] <= 0.15
+    assert md["guarantee"]["falsification"]["counter_examples"] == 0
+    assert pr["min_hold_force_n"] >= pr["hold_margin_n"] == 140.0
+    e = t.entries.reshape(-1, 5)
+    L = np.repeat(t.stroke, len(t.mass) * len(t.pressure))
+    travel = L - 0.02
+    # the rule: the cutoff a fifth of the travel before the braking coordinate (to the micrometre),
+    # the braking end 0.75 mm before the end, the retract's braking end 0.75 mm before its end
+    assert e[:, 0] == pytest.approx(e[:, 1] - 0.2 * travel, abs=1e-6)
+    assert e[:, 2] == pytest.approx(L - 0.01 - 0.75e-3, abs=1e-9) and e[:, 4] == pytest.approx(0.01075, abs=1e-9)
+    assert len(md["entries"]["hold_force_n"]) == 2 * len(e) and len(md["entries"]["air_supply_nl"]) == 2 * len(e)
+
+
+def test_a_table_of_programs_holds_its_promise_between_its_nodes_as_the_controller_runs_it(made):
+    """The independent check: random cylinders of the table's range, each run as a lockstep bench
+    runs it (two cycles from rest, 300 ms dwell, the sampled controller: 1 ms scan, 0.2 ms
+    latency, the wire's 0.01 mm), with the controller's own lookup: every stroke arrives, none
+    turns back before it, every impact within the promise, every hold above its margin (the
+    extend's three coordinates against the retract's two: the sampled kernel runs the shorter
+    program's first phase again over nothing)."""
+    from plant.layout import P1, P2
+    from tools.programs import plant_program
+    _, t = made
+    pe, pr_ = plant_program(t.program, PORTS, "extend"), plant_program(t.program, PORTS, "retract")
+    promise = t.metadata["promise"]
+    rng = np.random.default_rng(7)
+    for L in np.concatenate([rng.uniform(0.35, 0.45, 6), t.stroke[1:-1] + 1e-6, [0.35, 0.45]]):
+        m = 350.0
+        p = CylinderParams(valve=PORTS, L=float(L), m=m)
+        ext, ret = t.lookup_program(p.L, p.m, p.pm)
+        c = simulate_program_cycle(p, (pe, list(ext)), (pr_, list(ret)), cycles=2, dwell=0.3, settle=0.5,
+                                   controller=LOCKSTEP)
+        assert len(c.strokes) == 4
+        for s in c.strokes:
+            # (turned back: more than 0.1 mm, benchmarks/bench_table.py's criterion for a bench run; the
+            # sampled controller's 0.01 mm wire leaves micrometres where the proof's 1 um is the cliff's)
+            assert s.reached and s.rebound < 1e-4, (L, m, s.direction, s.rebound)
+            assert s.max_impact <= promise["max_impact_m_s"] + 1e-9, (L, m, s.direction, s.max_impact)
+            y = s.final_state
+            press = (y[P1] * p.F1 - y[P2] * p.F2 - p.P) * (1 if s.direction == "extend" else -1)
+            assert press >= promise["hold_margin_n"], (L, m, s.direction, press)
+
+
+def test_table_verify_simulates_a_table_of_programs_and_refuses_one_whose_rule_is_not_its_program(made, tmp_path,
+                                                                                                 capsys):
+    from tools.cli import main
+    stem, t = made
+    assert main(["table", "verify", stem + ".bin", "--simulate", "--no-progress", "--budget", "200"]) == 0
+    assert capsys.readouterr().out.startswith("ok:")
+    assert main(["table", "show", stem + ".bin"]) == 0
+    out = capsys.readouterr().out
+    assert "a table of switching programs" in out and "cutoff-creep+4/2" in out and "hold:" in out
+    # the rule names another template than the program the image holds: refused, never proved as it
+    bad = CoordinateTable(t.stroke, t.mass, t.pressure, t.entries, t.control_map, t.sequence,
+                          dict(t.metadata, program_rule=dict(t.metadata["program_rule"], template="cutoff")),
+                          t.program).validate()
+    (tmp_path / "bad.bin").write_bytes(pack(bad))
+    assert main(["table", "verify", str(tmp_path / "bad.bin"), "--simulate", "--no-progress"]) != 0
+    assert "is not its rule's template 'cutoff'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("extra,why", [
+    (["--program", "cutoff-curve"], "has a speed rule"),
+    (["--program", "crossover"], "a table holds the templates"),
+    (["--program", "sawtooth"], "is no template"),
+    (["--program", "cutoff", "--braking-end", "0.75"], "brakes to the arrival"),
+    (["--program", "cutoff", "--param", "valve=4/2"], "made for the independent ports"),
+    (["--program", "cutoff", "--retract-program", "cutoff-curve"], "has a speed rule"),
+    (["--gap", "0.2"], "are for a table of programs"),
+    (["--program", "4/2", "--gap", "0.2"], "has 0 coordinate"),
+])
+def test_table_generate_refuses_a_program_it_cannot_make_by_name_before_any_work(tmp_path, extra, why, capsys):
+    import re
+    from tools.cli import main
+    assert main(["table", "generate", "--stroke", "400", "--mass", "350", "--pressure", "0.6", "--out",
+                 str(tmp_path / "t"), "--no-progress"] + extra) == 2
+    err = capsys.readouterr().err
+    assert re.search(why, err), err
+    assert not list(tmp_path.iterdir())
+
+
+def test_a_hold_below_its_margin_is_refused_naming_the_nodes(tmp_path):
+    from tools.table import GridSpec, generate_table
+    spec = GridSpec((0.4,), (350.0,), (0.6e6,), program="cutoff-creep", braking_end=0.75e-3, method="dopri5",
+                    hold_margin=5000.0)
+    with pytest.raises(TableError, match=r"hold their end with less than the margin of 5000 N.*extend at L 400 mm"):
+        generate_table(spec, CylinderParams(valve=PORTS))
+
+
+def test_a_lockstep_bench_of_a_generated_table_of_programs_equals_its_sampled_simulation(made, bus_cfg, tmp_path):
+    """The generated table (the extend's cutoff-creep, three coordinates; the retract's 4/2, two)
+    flashed, a cylinder between its nodes: two cycles on the bench equal the sampled simulation of
+    the looked-up programs stroke for stroke (impacts to the wire's 0.1 mm/s, air to 1e-7 kg), and
+    the bench's air bill is the cycle's."""
+    from tools.programs import plant_program
+    _, t = made
+    FlashBanks(str(tmp_path)).install(pack(t))
+    L = 0.4125
+    sc = Scenario(bus=bus_cfg, params={"valve": "2/2", "L": L * 1e3}, flash_dir=str(tmp_path), cycles=2, dwell=0.3,
+                  lockstep_latency=0.2e-3, timeout=120.0)
+    rep = run_bench(sc).report
+    assert rep["outcome"] == "completed", rep["explanation"]
+    p = CylinderParams(valve=PORTS, L=L)
+    ext, ret = t.lookup_program(p.L, p.m, p.pm)
+    sim = simulate_program_cycle(p, (plant_program(t.program, PORTS, "extend"), list(ext)),
+                                 (plant_program(t.program, PORTS, "retract"), list(ret)), cycles=2, dwell=0.3,
+                                 settle=0.5, controller=LOCKSTEP)
+    assert len(rep["strokes"]) == len(sim.strokes) == 4
+    for s, r in zip(rep["strokes"], sim.strokes):
+        assert s["reached"] and r.reached
+        assert q(s["impact_velocity_m_s"]) == q(r.final_velocity)
+        assert q(s["max_impact_m_s"]) == q(r.max_impact)
+        assert s["air_supply_kg"] == pytest.approx(r.air_supply, abs=1.01e-7)
+    assert max(s["max_impact_m_s"] for s in rep["strokes"]) <= t.metadata["promise"]["max_impact_m_s"]
