@@ -4,6 +4,8 @@ Run:  python benchmarks/bench_table.py [--quick] [--from-rest]
       python benchmarks/bench_table.py --guarantee default|wide|coarse|heavy [--max-impact M/S] [--mc N]
                                        [--compensate] [--braking-end MM] [--kernel rk4|dopri5]
       python benchmarks/bench_table.py --robust [--grid default|wide|small] [--kernel dopri5|rk4]
+      python benchmarks/bench_table.py --programs cutoff-creep [--program-grid programs|default] [--mc N]
+                                       [--air N] [--braking-end MM]
 
 The default grid of ``pneumohil table generate`` (tools.commands.table.DEFAULT_GRID): stroke
 300..500 mm step 50, mass 250..350 kg step 50, supply 0.4..0.7 MPa step 0.1 (60 cylinders, both
@@ -28,6 +30,16 @@ processes (127.0.0.1 only), with the seconds a task took, whether the images are
 bytes, and the machine floor (one RK4 step on one thread) before and after each figure.  Goal
 for the default grid: under 5 minutes on this 2-core machine.  ``--grid small`` (3 x 2 x 2)
 for a run that fits in a few minutes.
+
+``--programs TEMPLATE``: a table of switching programs (``table generate --program``; the
+retract's template the default's, the 4/2) on ``--program-grid`` (``programs``: L 350..450 mm x
+m 350..450 kg at 0.6 MPa, about 5 minutes; ``default``: the default grid) with its guarantee,
+then a Monte Carlo of ``--mc`` random cylinders of its range run as the bench runs them (two
+cycles from rest, the controller's own lookup: impacts against the promise, the holding force
+against its margin), and on the first ``--air`` of them the supply air per cycle side by side
+(three cycles from rest, ``pneumohil compare``'s figures): the table's programs against the
+cushioned drive and the 4/2 braking of the same cylinder (on the paper's valve), the median
+saving and the worst point, with the machine floor.
 """
 from __future__ import annotations
 
@@ -184,6 +196,88 @@ def guarantee(grid: str, max_impact: float, mc: int, max_points: int, compensate
           f"{int(back.sum())} turned back; above 0.15 m/s: {int(np.sum(np.max(imp, axis=1) > 0.15))}")
 
 
+PROGRAM_GRIDS = {"programs": ((0.35, 0.45), (350.0, 450.0), (0.6e6,)), "default": GRIDS["default"]}
+
+
+def programs(template: str, grid: str, mc: int, air: int, braking_end: float, max_impact: float,
+             gap: float | None = None) -> None:
+    """The table of programs of ``grid`` with its guarantee, its Monte Carlo, its air bill."""
+    from _floor import rk4_step_us
+    from dbc.errors import PromiseError
+    from dbc.valves import PORTS
+    from plant import CylinderParams, SampledController
+    from plant.layout import P1, P2
+    from plant.program import simulate_program_cycle
+    from tools.compare import compare
+    from tools.programs import plant_program
+    f0 = rk4_step_us()
+    spec = GridSpec(*PROGRAM_GRIDS[grid], program=template, braking_end=braking_end, method="dopri5",
+                    max_impact=max_impact, gap=None if gap is None else (gap, None)).validate()
+    t = time.perf_counter()
+    try:
+        res = generate_table(spec, CylinderParams(valve=PORTS))
+    except PromiseError as e:
+        print(f"programs {template} on the {grid} grid {spec.shape}: REFUSED after {time.perf_counter() - t:.1f} s "
+              f"(floor {f0:.3f} / {rk4_step_us():.3f} us per RK4 step): {e}")
+        return
+    dt = time.perf_counter() - t
+    tab = res.table
+    md = tab.metadata
+    gu, pr = md["guarantee"], md["promise"]
+    print(f"programs {tab.program} on the {grid} grid {spec.shape}, gap {spec.rule.gap[0]} of the travel, braking end "
+          f"{braking_end * 1e3:g} mm: made in "
+          f"{dt:.1f} s ({res.strokes} strokes), floor {f0:.3f} / {rk4_step_us():.3f} us per RK4 step before / after")
+    print(f"  grid after refinement {tab.entries.shape[:3]}, bound: every impact <= {gu['bound_max_impact_m_s']} m/s; "
+          f"falsification {gu['falsification']['strokes']} strokes, {gu['falsification']['counter_examples']} "
+          f"counter-examples; promise {pr}")
+    pe, pr_ = plant_program(tab.program, PORTS, "extend"), plant_program(tab.program, PORTS, "retract")
+    ctrl = SampledController(1e-3, 0.2e-3, 1e-5)
+    rng = np.random.default_rng(7)
+    lo = np.array([tab.stroke[0], tab.mass[0], tab.pressure[0]])
+    hi = np.array([tab.stroke[-1], tab.mass[-1], tab.pressure[-1]])
+    pts = lo + (hi - lo) * rng.random((mc, 3))
+    imp, hold, back = np.zeros(mc), np.zeros(mc), 0
+    t = time.perf_counter()
+    for i, (L, m, p) in enumerate(pts):
+        cyl = CylinderParams(valve=PORTS, L=L, m=m, pm=p)
+        e, r = tab.lookup_program(L, m, p)
+        st = simulate_program_cycle(cyl, (pe, list(e)), (pr_, list(r)), cycles=2, dwell=0.3, settle=0.5,
+                                    controller=ctrl).strokes
+        imp[i] = max(s.max_impact if s.reached else np.inf for s in st)
+        back += any((not s.reached) or s.rebound > 1e-4 for s in st)
+        hold[i] = min((s.final_state[P1] * cyl.F1 - s.final_state[P2] * cyl.F2 - cyl.P)
+                      * (1 if s.direction == "extend" else -1) for s in st)
+    dmc = time.perf_counter() - t
+    print(f"  Monte Carlo, {mc} random cylinders as the bench runs them, 2 cycles from rest ({dmc:.1f} s): largest "
+          f"impact {imp.max():.4f} m/s (promise {pr['max_impact_m_s']}), {int(np.sum(imp > pr['max_impact_m_s']))} "
+          f"above the promise, {int(np.sum(imp > 0.15))} above 0.15 m/s, {back} turned back; least holding force "
+          f"{hold.min():.0f} N beyond the load (margin {pr['hold_margin_n']} N), {int(np.sum(hold < pr['hold_margin_n']))} "
+          "below it")
+    rows = []
+    t = time.perf_counter()
+    for L, m, p in pts[:air]:
+        cyl = CylinderParams(valve=PORTS, L=L, m=m, pm=p)
+        e, r = tab.lookup_program(L, m, p)
+        st = simulate_program_cycle(cyl, (pe, list(e)), (pr_, list(r)), cycles=3, dwell=0.3, settle=0.3,
+                                    controller=ctrl).strokes
+        prog = sum(s.air_supply for s in st) / 3
+        c = compare(CylinderParams(L=L, m=m, pm=p), cycles=3)
+        rows.append((L, m, p, prog, c.cushioned["air_supply_kg_per_cycle"], c.braking["air_supply_kg_per_cycle"]))
+    if rows:
+        a = np.array(rows)
+        vs_cush, vs_42 = 100 * (1 - a[:, 3] / a[:, 4]), 100 * (1 - a[:, 3] / a[:, 5])
+        w = int(np.argmin(vs_cush))
+        from plant.simulate import NORMAL_DENSITY_CONDITIONS
+        T, p0 = NORMAL_DENSITY_CONDITIONS
+        nl = 1e3 * CylinderParams().R * T / p0          # kg -> NL (ISO 8778), as pneumohil compare
+        print(f"  air, {len(rows)} of them, 3 cycles from rest ({time.perf_counter() - t:.1f} s): the table's programs "
+              f"{np.median(a[:, 3]) * nl:.2f} NL a cycle (median), the cushioned drive {np.median(a[:, 4]) * nl:.2f}, "
+              f"the 4/2 braking {np.median(a[:, 5]) * nl:.2f}; saved against the cushioned drive: median "
+              f"{np.median(vs_cush):.1f} %, worst {vs_cush[w]:.1f} % (L {a[w, 0] * 1e3:.1f} mm, m {a[w, 1]:.1f} kg, "
+              f"pm {a[w, 2] * 1e-6:.3f} MPa), best {vs_cush.max():.1f} %; against the 4/2 braking: median "
+              f"{np.median(vs_42):.1f} %, worst {vs_42.min():.1f} %")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--guarantee", choices=tuple(GRIDS),
@@ -208,7 +302,19 @@ def main() -> None:
                     help="of --robust (wide: the 168-point grid that was the default before issue 20)")
     ap.add_argument("--kernel", choices=("dopri5", "rk4"), default=None,
                     help="of --robust (default dopri5) and --guarantee (default rk4, table generate's)")
+    ap.add_argument("--programs", metavar="TEMPLATE",
+                    help="a table of switching programs of this template (cutoff-creep, cutoff, 4/2), its "
+                         "guarantee, its Monte Carlo and its air bill against the cushioned drive and the 4/2")
+    ap.add_argument("--program-grid", choices=tuple(PROGRAM_GRIDS), default="programs", help="of --programs")
+    ap.add_argument("--gap", type=float, default=None, help="of --programs (default: the template's)")
+    ap.add_argument("--air", type=int, default=40, help="of --programs: cylinders of the Monte Carlo whose air is "
+                                                        "compared (default 40)")
     args = ap.parse_args()
+    if args.programs:
+        programs(args.programs, args.program_grid, args.mc, args.air,
+                 (0.75 if args.braking_end == 0.0 and args.programs == "cutoff-creep" else args.braking_end) * 1e-3,
+                 args.max_impact, args.gap)
+        return
     args.kernel_given = args.kernel is not None
     args.kernel = args.kernel or "dopri5"
     if args.guarantee:

@@ -212,7 +212,8 @@ def plot_table(res, directory: str) -> list:
     import os
     plt = _plt()
     os.makedirs(directory, exist_ok=True)
-    t = res.table
+    from tools.table.program import program_view
+    t = program_view(res.table)       # a table of programs: its braking coordinate (xb) a direction
     ratio = t.entries[..., 0] / t.stroke[:, None, None]
     k = len(t.pressure) // 2
     paths = []

@@ -142,7 +142,13 @@ def _nodes_keep_the_limit(st: RunnerStrokes, spec: GridSpec, axes, memo: dict, b
                   if max(memo[k][d]["impact"] for d in ("extend", "retract")) > spec.max_impact), reverse=True)
     if not bad:
         return
-    shown = "; ".join(f"L {k[0] * 1e3:g} mm, m {k[1]:g} kg, pm {k[2] * 1e-6:g} MPa: {v:.3f} m/s" for v, k in bad[:6])
+    def which(k):          # the directions that hit (a table of programs: its two templates differ)
+        return "/".join(d for d in ("extend", "retract") if memo[k][d]["impact"] > spec.max_impact)
+    shown = "; ".join(f"L {k[0] * 1e3:g} mm, m {k[1]:g} kg, pm {k[2] * 1e-6:g} MPa: {v:.3f} m/s ({which(k)})"
+                      for v, k in bad[:6])
+    gap = ""
+    if spec.program is not None and spec.rule.gap[0] and any("extend" in which(k) for _, k in bad):
+        gap = f"a smaller --gap than {spec.rule.gap[0][0]:g} (the cutoff later, for more air), "
     raise PromiseError(f"{len(bad)} of {len(nodes)} grid points hit harder than --max-impact {spec.max_impact:g} m/s "
                        f"at their own entries (braking the clearance from the cliff, switching on time or one scan "
                        f"plus the latency late), so no table keeps the limit there however fine its grid: {shown}"
@@ -151,7 +157,7 @@ def _nodes_keep_the_limit(st: RunnerStrokes, spec: GridSpec, axes, memo: dict, b
                                                       "makes its light plants hit harder" if spec.uncertainty else "")
                        + "), " + ("brake to a point before the end (--braking-end 0.75: the braking air then does not "
                                   "push the piston back off its stop after the arrival, docs/tables.md), "
-                                  if not spec.braking_end else "")
+                                  if not spec.braking_end else "") + gap
                        + "or name a higher --max-impact")
 
 
