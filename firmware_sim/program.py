@@ -388,6 +388,11 @@ class ControlProgram:
         self._first_plan = None
         #: the stroke under way was begun by a command (from rest), not after a cycle's dwell
         self._commanded = False
+        #: the end the piston last arrived at (at power-up it rests retracted): where it rests
+        #: when a table of another kind is applied between strokes (use_plans)
+        self._last_end = Direction.RETRACT
+        #: the 4/2 map's rescue as made (use_plans turns it off for a program, on again after)
+        self._rescue_4_2 = self.rescue
         if self.plans is not None:
             self._first_plan = self.plans[Direction.EXTEND].first_stroke()
             if self.learner is not None or self.rescue:
@@ -413,13 +418,13 @@ class ControlProgram:
                                      f"valve type {PORTS}, got {self.compensation.valve_type}")
         elif self.coordinates is None:
             raise ParameterError("the 4/2 control map needs its coordinates")
-        end = Direction.EXTEND if self.direction == Direction.EXTEND else Direction.RETRACT
+        end = self._last_end
         if (plans is None) != (self.plans is None):
             self.hold_valve = CONTROL_MAP[end][Phase.POSITIONING] if plans is None else plans[end].hold
         self.plans = plans
         self._first_plan = None if plans is None else plans[Direction.EXTEND].first_stroke()
-        if plans is not None:
-            self.rescue = False
+        # the rescue is the 4/2's: off while a program runs, as it was made again with the 4/2
+        self.rescue = False if plans is not None else self._rescue_4_2
 
     def idle_output(self) -> OutputImage:
         """What the outputs hold while no stroke runs (STOP, or no direction)."""
@@ -535,6 +540,7 @@ class ControlProgram:
             self.learner.sample(d, image, at_end)
         if at_end and not self._arrived:
             self._arrived = True
+            self._last_end = d
             self.strokes_done += 1
             if self.cycles_left > 0:
                 if d == Direction.RETRACT:

@@ -169,9 +169,16 @@ class CoordinateTable:
             raise TableError(f"the table's program must be ASCII text of 1..{MAX_PROGRAM_TEXT} characters "
                              f"(NAME=P1,...,Pk/HOLD), got {str(self.program)[:80]!r}")
         try:
-            return parse_program(self.program, "the table's program")
+            spec = parse_program(self.program, "the table's program")
         except ParameterError as e:
             raise TableError(str(e)) from None
+        if not all(c.isalnum() or c in "_+-./" for c in spec.name):
+            raise TableError(f"the table's program name {spec.name!r} may hold letters, digits and _+-./ only")
+        if spec.all_rules and any(r is not None for r in spec.all_rules):
+            raise TableError(f"the table's program {spec.name or self.program!r} has a speed rule: a table holds "
+                             "position-switched programs (no bound over a cell exists for a braking a sampled "
+                             "controller decides)")
+        return spec
 
     @property
     def valve(self) -> int:
@@ -231,6 +238,7 @@ class CoordinateTable:
         lo, hi = x01 - 1e-9, L - x01 + 1e-9
         if spec is not None:
             self._validate_program(counts, e, L, lo, hi)
+            self._validate_hold(e.size // width)
             return self._validate_rest()
         names = ("extend x1", "extend x2", "retract x1", "retract x2")
         for j, name in enumerate(names):
@@ -298,6 +306,22 @@ class CoordinateTable:
                 i = tuple(int(v) for v in np.argwhere(bad)[0])
                 raise TableError(f"{name} coordinate 1 at grid point {i} = {first[i] * 1e3:.3f} mm is at the "
                                  "stroke's start: the first phase would end before the piston got going")
+
+    def _validate_hold(self, n: int) -> None:
+        """A table of programs' holding forces, where it states them: one a node and direction,
+        and none below the margin it states (its own figures say it does not hold)."""
+        ent = self.metadata.get("entries") if isinstance(self.metadata.get("entries"), dict) else {}
+        hold = ent.get("hold_force_n")
+        if hold is not None and len(hold) != 2 * n:
+            raise TableError(f"metadata entries.hold_force_n has {len(hold)} values, the grid's {n} nodes need "
+                             f"{2 * n} (extend and retract)")
+        pr = self.metadata.get("promise") if isinstance(self.metadata.get("promise"), dict) else {}
+        need = pr.get("hold_margin_n")
+        if _is_number(need):
+            low = [v for v in (hold or []) + [pr.get("min_hold_force_n")] if _is_number(v) and v < need]
+            if low or (hold is not None and None in hold):
+                raise TableError(f"the table of programs says it holds an end with "
+                                 f"{min(low) if low else 'no'} N beyond the load, below its own margin of {need:g} N")
 
     def _validate_rest(self) -> "CoordinateTable":
         cmap = tuple(self.control_map)
@@ -655,5 +679,8 @@ def _unpack(image: bytes) -> CoordinateTable:
     if off + mlen != len(image):
         raise TableError(f"metadata length {mlen} does not match the image's remaining {len(image) - off} bytes")
     meta = _load_metadata(image[off:off + mlen])
-    t = CoordinateTable(stroke, mass, pressure, entries, cmap, seq, meta, program)
-    return t.validate()
+    t = CoordinateTable(stroke, mass, pressure, entries, cmap, seq, meta, program).validate()
+    if program is not None and (ke, kr) != t.coord_counts:
+        raise TableError(f"the header says {ke} coordinates extending and {kr} retracting, the program "
+                         f"{program!r} takes {t.coord_counts[0]} and {t.coord_counts[1]}")
+    return t

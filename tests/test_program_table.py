@@ -326,7 +326,8 @@ def test_table_verify_simulates_a_table_of_programs_and_refuses_one_whose_rule_i
     from tools.cli import main
     stem, t = made
     assert main(["table", "verify", stem + ".bin", "--simulate", "--no-progress", "--budget", "200"]) == 0
-    assert capsys.readouterr().out.startswith("ok:")
+    out = capsys.readouterr().out
+    assert out.startswith("ok:") and "the hold at the nodes: >= " in out and "(margin 140 N)" in out
     assert main(["table", "show", stem + ".bin"]) == 0
     out = capsys.readouterr().out
     assert "a table of switching programs" in out and "cutoff-creep+4/2" in out and "hold:" in out
@@ -392,3 +393,74 @@ def test_a_lockstep_bench_of_a_generated_table_of_programs_equals_its_sampled_si
         assert q(s["max_impact_m_s"]) == q(r.max_impact)
         assert s["air_supply_kg"] == pytest.approx(r.air_supply, abs=1.01e-7)
     assert max(s["max_impact_m_s"] for s in rep["strokes"]) <= t.metadata["promise"]["max_impact_m_s"]
+
+
+# -- found by a review (helper-30): kept as cases -------------------------------------------------
+def test_table_verify_refuses_an_image_whose_coordinates_are_not_its_rules(made, tmp_path, capsys):
+    """The proof runs the rule's coordinates; an image whose cutoff was moved (CRC resealed) is
+    refused, not proved as the rule's (it passed as "ok" and crashed the bench at 0.57 m/s)."""
+    from tools.cli import main
+    _, t = made
+    e = t.entries.copy()
+    e[..., 0] = e[..., 1]                          # every extend cutoff moved onto xb
+    bad = CoordinateTable(t.stroke, t.mass, t.pressure, e, t.control_map, t.sequence, t.metadata, t.program)
+    (tmp_path / "noc.bin").write_bytes(pack(bad.validate()))
+    assert main(["table", "verify", str(tmp_path / "noc.bin"), "--simulate", "--no-progress", "--budget", "0"]) != 0
+    assert "extend coordinate 1 at grid point (0, 0, 0)" in capsys.readouterr().err
+
+
+def test_the_header_counts_must_be_the_programs_split_not_only_its_total():
+    t = CoordinateTable(np.array([0.4]), np.array([350.0]), np.array([0.6e6]),
+                        np.array([[[[0.25, 0.3644, 0.389, 0.08, 0.03]]]]),
+                        metadata={"params": {"x01": 0.01, "valve": PORTS}},
+                        program="cutoff-creep+4/2=SE,CE,*CC,CE/CE|ES,*SE,ES/ES")
+    good = bytearray(pack(t.validate()))
+    for ke, kr in ((2, 3), (1, 4)):
+        b = bytearray(good)
+        b[26:28] = struct.pack("<H", ke | kr << 8)
+        with pytest.raises(TableError, match=f"header says {ke} coordinates extending and {kr} retracting"):
+            unpack(reseal(b))
+
+
+def test_a_table_of_programs_that_says_it_does_not_hold_is_refused():
+    t = program_table()
+    t.metadata["promise"] = {"max_impact_m_s": 0.1, "min_hold_force_n": -500.0, "hold_margin_n": 140.0}
+    with pytest.raises(TableError, match="holds an end with -500.0 N beyond the load, below its own margin of 140 N"):
+        t.validate()
+    t = program_table()
+    t.metadata["entries"] = {"hold_force_n": [1000.0]}
+    with pytest.raises(TableError, match="hold_force_n has 1 values, the grid's 2 nodes need 4"):
+        t.validate()
+
+
+@pytest.mark.parametrize("text,why", [
+    ("a\nb=SE,CE,*CC/CE", "name 'a\\\\nb' may hold"),
+    ("SE,*CE>CS@0.03:1.5,CE/CE", "has a speed rule"),
+])
+def test_a_program_a_table_must_not_hold_is_refused_by_name(text, why):
+    with pytest.raises(TableError, match=why):
+        program_table(program=text)
+
+
+def test_a_table_of_the_other_kind_applied_at_rest_holds_the_end_the_piston_rests_at(tmp_path):
+    """Extended and stopped (the direction NONE), a download of a program table: the output held
+    is the extend program's hold (chamber 1 closed on its air, CE), never the retract's (ES,
+    which would drive the resting piston back); and back to a 4/2 table: the 4/2's extended
+    hold (Y = 0); the rescue of a compensating controller is back with the 4/2 table."""
+    from dbc.valves import port_state
+    from firmware_sim.compensation import Compensation
+    from firmware_sim.program import InputImage
+    FlashBanks(str(tmp_path)).install(pack(four_two_table(seq=1)))
+    node = _node(tmp_path, compensation=Compensation(latency=0.2e-3, valve_type=PORTS))
+    prog = node.program
+    assert prog.plans is None and prog.rescue
+    prog.command(Direction.EXTEND)
+    prog.run(InputImage(position=0.39, end_extended=True, end_retracted=False, valid=True, kinematics_age=0.0))
+    prog.stop()
+    assert prog.direction == Direction.NONE
+    node.banks.install(pack(program_table(seq=2)))
+    assert node.apply_table() and prog.plans is not None and not prog.rescue
+    assert prog.hold_valve == port_state("CE") == prog.plans[Direction.EXTEND].hold
+    node.banks.install(pack(four_two_table(seq=3)))
+    assert node.apply_table() and prog.plans is None
+    assert prog.hold_valve == 0 and prog.rescue

@@ -490,7 +490,9 @@ def _print_program_rows(t, v) -> None:
 #: every key of ``table verify --json``, with or without --simulate (null where it was not simulated)
 VERIFY_KEYS = ("file", "sequence", "grid_points", "crc_valid", "simulated", "safe", "soft", "max_impact_limit_m_s",
                "summary", "points", "checks", "seed", "points_per_cell", "worst_clearance_mm", "promise", "strokes",
-               "duration_wall_s", "failures", "falsification")
+               "duration_wall_s", "failures", "falsification",
+               # a table of programs: the least holding force beyond the load at its nodes, and its margin
+               "min_hold_force_n", "hold_margin_n")
 
 
 def _failure_json(f: dict) -> dict:
@@ -528,15 +530,19 @@ def _do_verify(args) -> int:
     # safe from the cliff is not enough: a table that brakes too late (or not at all) is safe from
     # it and hits hard everywhere
     soft = proof.impact_max <= args.max_impact
+    held = _holds(t, proof)
     if args.json:
         doc.update(simulated=True, safe=proof.safe, soft=soft, max_impact_limit_m_s=args.max_impact,
                    summary=proof.summary(), **{k: v for k, v in proof.metadata().items() if k != "safe"},
                    promise=proof.promise(), strokes=proof.strokes + (fz.strokes if fz else 0),
                    duration_wall_s=proof.seconds, failures=[_failure_json(f) for f in proof.failures[:50]],
-                   falsification=None if fz is None else fz.metadata())
+                   falsification=None if fz is None else fz.metadata(),
+                   min_hold_force_n=None if held is None else round(held[0], 1),
+                   hold_margin_n=None if held is None else held[1])
         print_json(doc, "table.verify")
     else:
-        verdict = "ok" if proof.safe and soft else "UNSAFE" if not proof.safe else "TOO HARD"
+        verdict = ("ok" if held is None or held[0] >= held[1] else "DOES NOT HOLD") if proof.safe and soft else \
+            "UNSAFE" if not proof.safe else "TOO HARD"
         found = fz.worst_impact() if fz is not None else math.nan
         fzs = "" if fz is None else (f"; falsification ({fz.strokes} strokes): {len(fz.failures)} counter-examples, "
                                      + (f"largest impact found {found:.4f} m/s" if math.isfinite(found) else
@@ -544,8 +550,21 @@ def _do_verify(args) -> int:
         print(f"{verdict}: {args.file}: table sequence {t.sequence}: {proof.summary()} "
               f"({proof.strokes} strokes in {proof.seconds:.1f} s){fzs}"
               + ("" if soft else f"; the largest impact {proof.impact_max:.4f} m/s is above the limit of "
-                                 f"{args.max_impact:g} m/s"))
-    return 0 if proof.safe and soft else 3
+                                 f"{args.max_impact:g} m/s")
+              + ("" if held is None else f"; the hold at the nodes: >= {held[0]:.0f} N beyond the load "
+                                         f"(margin {held[1]:g} N)"))
+    return 0 if proof.safe and soft and (held is None or held[0] >= held[1]) else 3
+
+
+def _holds(t, proof):
+    """A table of programs: (the least holding force beyond the load at its nodes as the proof
+    simulated them, the margin it is held to) [N]; None for a 4/2 table."""
+    if t.program is None or "hold" not in proof.node_figures:
+        return None
+    pr = t.metadata.get("promise") if isinstance(t.metadata.get("promise"), dict) else {}
+    load = float((t.metadata.get("params") or {}).get("P", 700.0))
+    need = pr.get("hold_margin_n", max(0.2 * abs(load), 100.0))
+    return float(np.min(proof.node_figures["hold"])), float(need)
 
 
 def _do_install(args) -> int:

@@ -220,9 +220,21 @@ def program_view(table, rule: "ProgramRule | None" = None):
         raise TableError(f"the image's program {table.program!r} is not its rule's template {rule.template!r} "
                          f"({rule.text})")
     params = _node_ends(table)
-    v = ProgramView(table.stroke, table.mass, table.pressure, rule.view_entries(np.asarray(table.entries), params),
-                    table.control_map, table.sequence, table.metadata, None, rule)
-    return v
+    view = rule.view_entries(np.asarray(table.entries), params)
+    # the proof runs the rule's coordinates: the image's own must be those (to its micrometre
+    # rounding), or what the controller runs is not what is proved
+    want = rule.entries(view, params)
+    off = np.abs(np.asarray(table.entries) - want) > 1.5e-6
+    if np.any(off):
+        i = tuple(int(v) for v in np.argwhere(off)[0])
+        ke = rule.counts[0]
+        d, c = ("extend", i[3]) if i[3] < ke else ("retract", i[3] - ke)
+        raise TableError(f"the image's {d} coordinate {c + 1} at grid point {i[:3]} is "
+                         f"{table.entries[i] * 1e3:.3f} mm, its rule ({rule.template}/{rule.retract}, gaps "
+                         f"{list(rule.gap[0])}/{list(rule.gap[1])}) places it at {want[i] * 1e3:.3f} mm: the proof "
+                         "would not be of the coordinates the controller runs")
+    return ProgramView(table.stroke, table.mass, table.pressure, view, table.control_map, table.sequence,
+                       table.metadata, None, rule)
 
 
 def program_image(view, params: list | None = None):
