@@ -27,7 +27,7 @@ from tools.cliff import Strokes
 __all__ = ["MEMO_K", "StrokeRunner", "RunnerStrokes"]
 
 #: StrokeRunner.check without a rule to compare (an image's runner: its own)
-_ANY = object()
+_ANY = "any rule"
 
 #: batches of at most this many strokes per row go through the memo: the strokes of a cycle's
 #: states, of the entries on time and late, and of the proof, which a correction round, the

@@ -38,23 +38,29 @@ import numpy as np
 from dbc.errors import ParameterError, TableError
 from dbc.valves import PORTS
 
-__all__ = ["ProgramRule", "DEFAULT_GAPS", "TABLE_TEMPLATES", "ProgramView", "program_view", "program_image"]
+__all__ = ["ProgramRule", "TABLE_TEMPLATES", "ProgramView", "program_view", "program_image"]
 
-#: the templates a table can hold, and the default gap of each (a fraction of the travel, from
-#: each coordinate before the braking coordinate to the next): ``cutoff`` cuts chamber 1 off the
-#: supply a fifth of the travel before it closes chamber 2 (on the paper's cylinder from rest:
-#: 8.4 NL an extend against the 4/2's 18.8, the trapped air holding 1100 N beyond the load;
-#: at 0.3 the holding margin near the cliff falls to ~60 N, below the 20 % of the load asked)
-DEFAULT_GAPS = {"cutoff": 0.2, "cutoff-creep": 0.2, "4/2": ()}
-TABLE_TEMPLATES = tuple(DEFAULT_GAPS)
-#: the retract stroke's template where none is given: the 4/2's (the cutoff's mirror brakes a
-#: retract on the air chamber 1 traps, a steep cliff: 0.24 m/s at the clearance from it on the
-#: paper's cylinder; tools.table.program's docstring)
-DEFAULT_RETRACT = {"cutoff": "4/2", "cutoff-creep": "4/2", "4/2": "4/2"}
+#: the templates a table can hold: (template, its default gap, the retract's template where none
+#: is given).  The gap is a fraction of the travel, from each coordinate before the braking
+#: coordinate to the next: ``cutoff`` cuts chamber 1 off the supply a fifth of the travel before
+#: it closes chamber 2.  Measured on the paper's cylinder from rest, braking at its cliff:
+#: 11.3 NL an extend at 0.2 and 9.5 NL at 0.3, the trapped air holding 1100 and 560 N beyond the
+#: load.  At 0.3 the extend's own entries on L 350 and 450 mm (m 350 kg, pm 0.6 MPa, a 300 ms
+#: dwell) hit 0.16 and 0.19 m/s, above the 0.15 limit; at 0.2, 0.14 and 0.10 (cutoff-creep).  On
+#: the default grid at 0.2, L 500 mm, m 250 kg, pm 0.7 MPa hits 0.172 m/s at its own entry; at
+#: 0.15, 0.123.  The retract's default is the 4/2's: the
+#: cutoff's mirror brakes a retract on the air chamber 1 traps, a steep cliff (0.24 m/s at the
+#: clearance from it on a 350 mm stroke).
+_TEMPLATES = (("cutoff-creep", 0.2, "4/2"), ("cutoff", 0.2, "4/2"), ("4/2", (), "4/2"))
+TABLE_TEMPLATES = tuple(t for t, _, _ in _TEMPLATES)
+
+
+def _default(name: str, column: int):
+    return next(row[column] for row in _TEMPLATES if row[0] == name)
 
 
 def _gap_of(template: str, gap, direction: str, before: int) -> tuple:
-    g = DEFAULT_GAPS[template] if gap is None else gap
+    g = _default(template, 1) if gap is None else gap
     g = (g,) if isinstance(g, (int, float)) and not isinstance(g, bool) else g
     if not isinstance(g, (tuple, list)):
         raise ParameterError(f"the {direction} gap must be fractions of the travel, got {gap!r}")
@@ -79,7 +85,7 @@ def _table_template(name, direction: str):
     if p.has_rules:
         raise ParameterError(f"program {name!r} has a speed rule (a sampled controller decides its braking): a table "
                              f"holds position-switched templates only ({', '.join(TABLE_TEMPLATES)})")
-    if name not in DEFAULT_GAPS:
+    if name not in TABLE_TEMPLATES:
         raise ParameterError(f"program {name!r}: a table holds the templates {', '.join(TABLE_TEMPLATES)} (its "
                              "braking coordinate found as the 4/2's braking start is, the others by a rule from it)")
     return p
@@ -94,13 +100,13 @@ class ProgramRule:
 
     template: str
     gap: tuple = None             #: (extend, retract): each a fraction or a tuple of them; None: the templates'
-    #: the retract stroke's template (None: :data:`DEFAULT_RETRACT`'s); the extend template's
+    #: the retract stroke's template (None: the template's default, :data:`TABLE_TEMPLATES`); the extend template's
     #: own mirror is named by its own name
     retract: str | None = None
 
     def __post_init__(self):
         _table_template(self.template, "extend")
-        retract = DEFAULT_RETRACT.get(self.template, self.template) if self.retract is None else self.retract
+        retract = _default(self.template, 2) if self.retract is None else self.retract
         _table_template(retract, "retract")
         object.__setattr__(self, "retract", retract)
         gap = (None, None) if self.gap is None else self.gap

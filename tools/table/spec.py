@@ -81,7 +81,7 @@ class GridSpec:
     #: the program's gaps (extend, retract), fractions of the travel from each coordinate before
     #: the braking coordinate to the next (tools.table.program.ProgramRule); None: the template's
     gap: tuple | None = None
-    #: the retract stroke's template (None: tools.table.program.DEFAULT_RETRACT's for ``program``)
+    #: the retract stroke's template (None: the default of tools.table.program for ``program``, the 4/2)
     retract_program: str | None = None
     #: a table of programs holds each end with at least this force beyond the load [N] (None:
     #: 20 % of the load, at least 100 N, as ``pneumohil optimize --objective air``)
