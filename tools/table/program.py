@@ -45,10 +45,11 @@ __all__ = ["ProgramRule", "TABLE_TEMPLATES", "ProgramView", "program_view", "pro
 #: coordinate to the next: ``cutoff`` cuts chamber 1 off the supply a fifth of the travel before
 #: it closes chamber 2.  Measured on the paper's cylinder from rest, braking at its cliff:
 #: 11.3 NL an extend at 0.2 and 9.5 NL at 0.3, the trapped air holding 1100 and 560 N beyond the
-#: load.  At 0.3 the extend's own entries on L 350 and 450 mm (m 350 kg, pm 0.6 MPa, a 300 ms
-#: dwell) hit 0.16 and 0.19 m/s, above the 0.15 limit; at 0.2, 0.14 and 0.10 (cutoff-creep).  On
-#: the default grid at 0.2, L 500 mm, m 250 kg, pm 0.7 MPa hits 0.172 m/s at its own entry; at
-#: 0.15, 0.123.  The retract's default is the 4/2's: the
+#: load.  ``cutoff`` (braking to the arrival) at 0.3: the extend's own entries on L 350 and 450 mm
+#: (m 350 kg, pm 0.6 MPa, a 300 ms dwell) hit 0.16 and 0.19 m/s, above the 0.15 limit; at 0.2,
+#: 0.14 and 0.15; ``cutoff-creep`` at 0.2 with a 0.75 mm braking end, 0.08 and 0.09.  On the
+#: default grid cutoff-creep at 0.2 hits 0.172 m/s at L 500 mm, m 250 kg, pm 0.7 MPa at its own
+#: entry; at 0.15, 0.123.  The retract's default is the 4/2's: the
 #: cutoff's mirror brakes a retract on the air chamber 1 traps, a steep cliff (0.24 m/s at the
 #: clearance from it on a 350 mm stroke).
 _TEMPLATES = (("cutoff-creep", 0.2, "4/2"), ("cutoff", 0.2, "4/2"), ("4/2", (), "4/2"))
