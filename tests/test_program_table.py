@@ -53,6 +53,17 @@ def four_two_table(seq=1, valve=PORTS):
                            metadata={"params": {"x01": 0.01, "valve": valve}, "generator": "test"}).validate()
 
 
+def _strokes_equal(bench, sim) -> None:
+    """Each bench stroke as its simulated one: arrived, its impacts to the wire's 0.1 mm/s, its
+    supply air to the PlantAir frame's 1e-7 kg."""
+    assert len(bench) == len(sim) == 4
+    for s, r in zip(bench, sim):
+        assert s["reached"] and r.reached
+        assert q(s["impact_velocity_m_s"]) == q(r.final_velocity)
+        assert q(s["max_impact_m_s"]) == q(r.max_impact)
+        assert s["air_supply_kg"] == pytest.approx(r.air_supply, abs=1.01e-7)
+
+
 def reseal(img: bytearray) -> bytes:
     import zlib
     img[16:20] = b"\0\0\0\0"
@@ -244,12 +255,7 @@ def test_a_lockstep_bench_of_a_flashed_table_of_programs_equals_its_sampled_simu
     ext, ret = t.lookup_program(p.L, p.m, p.pm)
     sim = simulate_program_cycle(p, (template("cutoff", "extend"), list(ext)), (template("cutoff", "retract"), list(ret)),
                                  cycles=2, dwell=0.3, settle=0.5, controller=LOCKSTEP)
-    assert len(rep["strokes"]) == len(sim.strokes) == 4
-    for s, r in zip(rep["strokes"], sim.strokes):
-        assert s["reached"] and r.reached
-        assert q(s["impact_velocity_m_s"]) == q(r.final_velocity)
-        assert q(s["max_impact_m_s"]) == q(r.max_impact)
-        assert s["air_supply_kg"] == pytest.approx(r.air_supply, abs=1.01e-7)
+    _strokes_equal(rep["strokes"], sim.strokes)
     # the report judges the strokes by the table's program: the braking start is chamber 2's closing
     assert rep["strokes"][0]["braking_start_time_s"] == pytest.approx(sim.strokes[0].braking_start_time, abs=1.01e-3)
 
@@ -386,12 +392,7 @@ def test_a_lockstep_bench_of_a_generated_table_of_programs_equals_its_sampled_si
     sim = simulate_program_cycle(p, (plant_program(t.program, PORTS, "extend"), list(ext)),
                                  (plant_program(t.program, PORTS, "retract"), list(ret)), cycles=2, dwell=0.3,
                                  settle=0.5, controller=LOCKSTEP)
-    assert len(rep["strokes"]) == len(sim.strokes) == 4
-    for s, r in zip(rep["strokes"], sim.strokes):
-        assert s["reached"] and r.reached
-        assert q(s["impact_velocity_m_s"]) == q(r.final_velocity)
-        assert q(s["max_impact_m_s"]) == q(r.max_impact)
-        assert s["air_supply_kg"] == pytest.approx(r.air_supply, abs=1.01e-7)
+    _strokes_equal(rep["strokes"], sim.strokes)
     assert max(s["max_impact_m_s"] for s in rep["strokes"]) <= t.metadata["promise"]["max_impact_m_s"]
 
 
