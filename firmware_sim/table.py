@@ -635,7 +635,7 @@ def _unpack(image: bytes) -> CoordinateTable:
         raise TableError(f"CRC mismatch: stored 0x{crc:08X}, computed 0x{check:08X}")
     if r2 or (ver == FORMAT_VERSION and r1):
         raise TableError("reserved header fields are not zero")
-    ke, kr = r1 & 0xFF, r1 >> 8
+    kr, ke = divmod(r1, 256)          # the extend's count in the low byte, the retract's in the high
     if ver == PROGRAM_FORMAT and not (1 <= ke <= MAX_PROGRAM_COORDS and 1 <= kr <= MAX_PROGRAM_COORDS):
         raise TableError(f"a table of programs (format version {PROGRAM_FORMAT}) has 1..{MAX_PROGRAM_COORDS} "
                          f"coordinates a stroke, the header says {ke} extending and {kr} retracting")
