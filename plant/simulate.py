@@ -1020,15 +1020,14 @@ def _padded(pr, c: np.ndarray, k: int):
     extra = k - len(pr.states)
     if extra <= 0:
         return pr, c
-    if pr.ports is False:
+    if not pr.ports:
         raise ParameterError("the programs of a cycle on a directional valve must have as many phases each")
-    first = c[:1] if c.size else None
-    if first is None:
+    if not c.size:
         raise ParameterError("a program of one phase cannot run in a cycle with programs of more (no coordinate to "
                              "repeat)")
     rules = () if not pr.rules else (pr.rules[0],) * extra + tuple(pr.rules)
     padded = _replace(pr, states=(pr.states[0],) * extra + tuple(pr.states), brake=pr.brake + extra, rules=rules)
-    return padded, np.concatenate([np.repeat(first, extra), c])
+    return padded, np.concatenate([np.repeat(c[:1], extra), c])
 
 
 def _run_sampled(params, y, strokes, dwell_scans, controller, valve0, solver: Solver, hold, record):

@@ -191,7 +191,8 @@ class AirSpec:
         return [np.nan_to_num(vmax) * self.window * f for f in LATENESS[1:]]
 
     def margin_for(self, params: CylinderParams) -> float:
-        return self.hold_margin if self.hold_margin is not None else max(0.2 * abs(params.P), 100.0)
+        from tools.table.spec import default_hold_margin
+        return self.hold_margin if self.hold_margin is not None else default_hold_margin(params.P)
 
     @property
     def solver(self) -> Solver:

@@ -562,8 +562,9 @@ def _holds(t, proof):
     if t.program is None or "hold" not in proof.node_figures:
         return None
     pr = t.metadata.get("promise") if isinstance(t.metadata.get("promise"), dict) else {}
+    from tools.table.spec import default_hold_margin
     load = float((t.metadata.get("params") or {}).get("P", 700.0))
-    need = pr.get("hold_margin_n", max(0.2 * abs(load), 100.0))
+    need = pr.get("hold_margin_n", default_hold_margin(load))
     return float(np.min(proof.node_figures["hold"])), float(need)
 
 

@@ -37,6 +37,7 @@ import numpy as np
 
 from dbc.errors import ParameterError, TableError
 from dbc.valves import PORTS
+from firmware_sim.table import CoordinateTable
 
 __all__ = ["ProgramRule", "TABLE_TEMPLATES", "ProgramView", "program_view", "program_image"]
 
@@ -244,12 +245,11 @@ def program_view(table, rule: "ProgramRule | None" = None):
                        table.metadata, None, rule)
 
 
-def program_image(view, params: list | None = None):
+def program_image(view):
     """The table of programs (format version 2) of a :class:`ProgramView` as it now stands."""
-    from firmware_sim.table import CoordinateTable
     from .image import IMAGE_RESOLUTION
     rule = view.rule
-    params = _node_ends(view) if params is None else params
+    params = _node_ends(view)
     meta = dict(view.metadata)
     be = meta.pop("braking_end_before_end", None)      # (the 4/2's key: here the entries hold the braking end)
     if be is not None:
@@ -274,12 +274,8 @@ def _ends(params) -> tuple:
     return (np.array([p.x_start for p in params], dtype=float), np.array([p.x_end for p in params], dtype=float))
 
 
-from firmware_sim.table import CoordinateTable as _CT  # noqa: E402
-from dataclasses import dataclass as _dc  # noqa: E402
-
-
-@_dc
-class ProgramView(_CT):
+@dataclass
+class ProgramView(CoordinateTable):
     """A table of programs seen as the 4/2's (x1 the braking coordinate, x2 the braking end a
     direction), with the rule that makes the program of it (:func:`program_view`)."""
     rule: ProgramRule = None

@@ -13,7 +13,13 @@ from tools.cliff import Braking
 from tools.guarantee import SAFETY
 from tools.robust import UncertaintySet
 
-__all__ = ["GENERATOR", "COMPENSATED_WINDOW", "BRAKING_END_MAX", "GridSpec", "TableResult"]
+__all__ = ["GENERATOR", "COMPENSATED_WINDOW", "BRAKING_END_MAX", "GridSpec", "TableResult", "default_hold_margin"]
+
+
+def default_hold_margin(load: float) -> float:
+    """The holding force a drive keeps beyond the load where none is named [N]: 20 % of the
+    load, at least 100 N (tables of programs, ``pneumohil optimize --objective air``)."""
+    return max(0.2 * abs(load), 100.0)
 
 GENERATOR = "pneumohil table 2"
 
@@ -90,7 +96,7 @@ class GridSpec:
     @property
     def margin(self) -> float:
         """The holding force a table of programs keeps beyond the load [N]."""
-        return float(self.hold_margin) if self.hold_margin is not None else max(0.2 * abs(self.load), 100.0)
+        return float(self.hold_margin) if self.hold_margin is not None else default_hold_margin(self.load)
 
     @property
     def rule(self):
