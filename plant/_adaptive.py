@@ -41,12 +41,12 @@ from ._events import (EQUILIBRIUM, _settled, _stiction_margin, breaks_away, cush
                       stops_moving)
 from ._track import entered, hold_track, new_track, record, region_of, surface_between, track, write_metrics
 from .integrate import Tableau, make_crossing_locator, make_level_locator, stage_state, step_end
-from .layout import (_A1, _A2, _ALPHA, _VTYPE, _FRIC, _K, _KR, _L, _P, _PA, _PM, _R, _TA, _TM, _X01, _X02, AL_BUDGET,
+from .layout import (_A1, _A2, _ALPHA, _TW, _VTYPE, _FRIC, _K, _KR, _L, _P, _PA, _PM, _R, _TA, _TM, _X01, _X02, AL_BUDGET,
                      AL_EVENTS, AL_H, AL_NREC, AL_REACHED, AL_REGION, AL_STALL, AL_STEPS, AL_T, AL_TBRAKE,
                      AL_VFINAL, AL_XBRAKE, AL_YLAST, AL_ZERO, MAI, MSI, MSO, MVE, NALOOP, NPHYS, NSTATE, NTRACK,
                      OP_HOLD, OP_IMPACTS_ONLY, OP_LATCH, OP_TURN_BACK, P1, P2, RECW, T1, T2, TK_DSIGN, TK_IMPMAX,
                      TK_NIMPACT, TK_REBOUND, X, V)
-from .model import _wall_heat, derivs, reservoirs
+from .model import _wall_heat, derivs, line_to_atm, reservoirs, resting
 
 __all__ = ["DOPRI5", "METHODS", "H_MAX", "H_FIRST", "batch_adaptive"]
 
@@ -147,7 +147,7 @@ def _held_chamber(y, u0, q, out, off, i):
     p = y[P1] if i == 1 else y[P2]
     vol = q[_A1] * (q[_X01] + y[X]) if i == 1 else q[_A2] * (q[_L] + q[_X02] - y[X])
     dv = q[_A1] * y[V] if i == 1 else -q[_A2] * y[V]
-    to_atm = (u0 > 0.5) == (i == 1)          # chamber 1 vents with the valve energised
+    to_atm = line_to_atm(u0, q, i)
     if dv == 0.0:
         # at rest (the hold on a stop): the wall's heat alone
         ts = T if H > 0.0 else (q[_TA] if to_atm else q[_TM])      # outflow at T, inflow at the reservoir's
@@ -180,7 +180,7 @@ def set_held(y, u0, q, i, p):
     vol = q[_A1] * (q[_X01] + y[X]) if i == 1 else q[_A2] * (q[_L] + q[_X02] - y[X])
     dm = (p - y[ip]) * vol / (q[_R] * T)
     y[ip] = p
-    if (u0 > 0.5) == (i == 1):           # this chamber's line is open to the atmosphere
+    if line_to_atm(u0, q, i):            # this chamber's line is open to the atmosphere
         if dm > 0.0:
             y[MAI] += dm
         else:
@@ -209,9 +209,10 @@ def ramp_step_held(y, u, q, h, W, out, held):
 
 @njit(cache=True, error_model="numpy")
 def rest_on_stop(y, vs, t, q, dsign):
-    """The valve's position (0 or 1) when the piston rests on the stop of direction ``dsign`` and
-    the valve rests in an end position with nothing queued (what :func:`hold_chambers` and
-    :func:`pinned` ask first); -1 otherwise."""
+    """The valve's position (0 or 1; the independent ports: their state's code) when the piston
+    rests on the stop of direction ``dsign`` and the valve rests (:func:`plant.model.resting`)
+    with nothing queued (what :func:`hold_chambers` and :func:`pinned` ask first); -1
+    otherwise."""
     if y[V] != 0.0:
         return -1.0
     if (dsign > 0.0 and y[X] < q[_L] - q[_X01]) or (dsign < 0.0 and y[X] > q[_X01]):
@@ -219,7 +220,7 @@ def rest_on_stop(y, vs, t, q, dsign):
     if VALVE.moving(vs, t) or vs[VALVE.VS_N] > 0.0:
         return -1.0
     u0 = VALVE.position_at(vs, t)
-    if not (u0 == 0.0 or u0 == 1.0):
+    if not resting(u0, 0.0, q):
         return -1.0
     return u0
 
@@ -354,7 +355,7 @@ def error_norm(y, yn, W, E, h, rtol, scale, u, q, band):
     n = y.shape[0]
     worst = 0.0
     skip1 = skip2 = wide1 = wide2 = False
-    if u[1] == 0.0 and (u[0] == 0.0 or u[0] == 1.0):
+    if resting(u[0], u[1], q):
         pr1, pr2 = reservoirs(u[0], q)
         skip1 = _settled(y[P1], yn[P1], pr1)
         skip2 = _settled(y[P2], yn[P2], pr2)
@@ -424,7 +425,7 @@ def physical_event(y, yn, u, q, hs, W, yc, trk, t, stall):
         for j in range(n):
             yc[j] = yn[j]
         ev = 0
-        if u[1] == 0.0 and (u[0] == 0.0 or u[0] == 1.0):
+        if resting(u[0], u[1], q):
             pr1, pr2 = reservoirs(u[0], q)
             c1 = _crossed(y[P1], yn[P1], pr1)
             c2 = _crossed(y[P2], yn[P2], pr2)
@@ -526,14 +527,33 @@ def pinned(y, vs, t, q, dsign):
     if u0 < 0.0 or VALVE.next_break(vs, t) < math.inf:
         return False
     pr1, pr2 = reservoirs(u0, q)
-    B = PINNED_BAND
-    if abs(y[P1] - pr1) > B * pr1 or abs(y[P2] - pr2) > B * pr2:
+    lo1, hi1 = _pinned_range(y[P1], y[T1], pr1, q)
+    lo2, hi2 = _pinned_range(y[P2], y[T2], pr2, q)
+    if lo1 != lo1 or lo2 != lo2:
         return False
     if dsign > 0.0:
-        f = pr1 * (1.0 - B) * q[_A1] - pr2 * (1.0 + B) * q[_A2] - q[_P]
+        f = lo1 * q[_A1] - hi2 * q[_A2] - q[_P]
     else:
-        f = q[_P] + pr2 * (1.0 - B) * q[_A2] - pr1 * (1.0 + B) * q[_A1]
+        f = q[_P] + lo2 * q[_A2] - hi1 * q[_A1]
     return f > 0.0
+
+
+@njit(cache=True, error_model="numpy")
+def _pinned_range(p, T, pr, q):
+    """The pressures a chamber of a piston resting on its stop can take for the rest of the hold
+    (:func:`pinned`): within :data:`PINNED_BAND` of its reservoir ``pr``, (nan, nan) where it is
+    not there yet; a closed chamber (the independent ports; ``pr`` nan) keeps its air in a fixed
+    volume, so its pressure goes with its temperature alone: from p to p Tw / T as the wall's
+    heat brings it to the wall's temperature, p for good without the wall's heat."""
+    if pr == pr:
+        B = PINNED_BAND
+        if abs(p - pr) > B * pr:
+            return np.nan, np.nan
+        return pr * (1.0 - B), pr * (1.0 + B)
+    if q[_ALPHA] > 0.0:
+        pw = p * q[_TW] / T
+        return min(p, pw), max(p, pw)
+    return p, p
 
 
 @njit(cache=True, error_model="numpy")

@@ -171,6 +171,30 @@ def _connections(u, vtype):
 
 
 @njit(cache=True, error_model="numpy")
+def resting(Y, rate, q):
+    """The valve input Y (changing at ``rate``) rests in a state whose chambers each see one
+    reservoir through their own line, or none (closed): a directional valve in one of its end
+    positions, the independent ports in any state without the cross-over open (whose chambers
+    feed each other).  Where :func:`reservoirs` names each chamber's reservoir for the drivers'
+    flow reversals, settled chambers and holds."""
+    if rate != 0.0:
+        return False
+    if q[_VTYPE] == 4.0:
+        return Y == int(Y) and (int(Y) & _XO) == 0
+    return Y == 0.0 or Y == 1.0
+
+
+@njit(cache=True, error_model="numpy")
+def line_to_atm(Y, q, i):
+    """Chamber i's (1 or 2) line is open to the atmosphere in the resting valve state Y
+    (:func:`resting`): a directional valve's chamber 1 with the valve energised, chamber 2 with
+    it at rest; a port's chamber with its exhaust valve open."""
+    if q[_VTYPE] == 4.0:
+        return (int(Y) & (_E1 if i == 1 else _E2)) != 0
+    return (Y > 0.5) == (i == 1)
+
+
+@njit(cache=True, error_model="numpy")
 def reservoirs(Y, q):
     """The pressures of the reservoirs the valve in state Y connects chambers 1 and 2 to, where
     a port's flow can reverse (the drivers locate that): a directional valve's by its side of the

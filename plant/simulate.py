@@ -467,9 +467,9 @@ def _check_rules(program, controller) -> None:
 
 
 def _simulate_program(params, program, coords, *, solver: Solver, options: StrokeOptions, y0, controller, valve0,
-                      progress) -> StrokeBatch:
+                      progress, tuning: "AdaptiveTuning | None" = None) -> StrokeBatch:
     """:func:`plant.program.simulate_program`: checked, then the fixed-step drivers or the
-    adaptive one."""
+    adaptive one (``tuning``: its knobs a test compares; None: a program's, every stroke alone)."""
     _check_values(solver=(solver, Solver), options=(options, StrokeOptions))
     _check_run(controller, options, progress)
     plist = _as_param_list(params)
@@ -490,7 +490,8 @@ def _simulate_program(params, program, coords, *, solver: Solver, options: Strok
         if controller is not None:
             raise ParameterError(f"method {solver.method!r} runs the event mode only (no sampled controller): use a "
                                  f"fixed-step method ({', '.join(TABLEAUS)}) with a controller")
-        return _adaptive_run(plist, Q, Y0, program, C, solver, options, valve0, progress, AdaptiveTuning(share=False))
+        return _adaptive_run(plist, Q, Y0, program, C, solver, options, valve0, progress,
+                             AdaptiveTuning(share=False) if tuning is None else tuning)
     return _run_fixed(plist, Q, Y0, program, C, solver, options, controller, valve0, progress)
 
 

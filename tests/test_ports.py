@@ -198,3 +198,76 @@ def test_review_refusals():
             Program("extend", states, 8.0, 1, True)
     with pytest.raises(ParameterError, match="valve0"):
         simulate_program(PORTS, template("cutoff"), [0.25, 0.364], valve0=True, controller=SampledController(1e-3))
+
+
+def _braking_sweep(params, name, direction):
+    """Strokes of template ``name`` whose braking coordinate runs from far before the stop to
+    just short of it (hard hits, soft arrivals, strokes that stall and turn back); every other
+    coordinate a fifth of the travel before it, a braking end 0.75 mm before the stop."""
+    prog = template(name, direction)
+    ext = direction == "extend"
+    lo, hi = (params.x_start, params.x_end) if ext else (params.x_end, params.x_start)
+    sgn = 1.0 if ext else -1.0
+    xb = hi - sgn * np.linspace(0.08, 0.002, 24)
+    cols = [xb - sgn * 0.2 * abs(hi - lo)] * (prog.brake - 1) + [xb]
+    if prog.ncoords > prog.brake:
+        cols.append(np.full(xb.shape, hi - sgn * 0.75e-3))
+    return [params] * len(xb), prog, np.stack(cols, axis=1)
+
+
+@pytest.mark.parametrize("params,name,direction", [
+    (PORTS, "cutoff-creep", "extend"), (PORTS, "cutoff", "extend"), (PORTS, "4/2", "retract"),
+    (PORTS.replace(tau_on=0.004, tau_off=0.006, m=300.0), "cutoff-creep", "extend"),
+    (PORTS.replace(alpha=30.0, Tw=300.0), "cutoff-creep", "extend"),
+    (PORTS.replace(fe1=20e-6, fe2=20e-6, P=-300.0), "4/2", "retract")],
+    ids=["cutoff-creep", "cutoff", "4/2 on the ports, retract", "dead times", "wall heat",
+         "exhaust valves, a load that pulls"])
+def test_a_ports_hold_holds_its_open_chambers_and_ends_pinned(params, name, direction):
+    """The hold after a program's arrival on the independent ports: a chamber open to its
+    reservoir is held there once within EQUILIBRIUM of it (plant._adaptive.hold_chambers, as a
+    directional valve's), and an impacts_only hold ends once the piston is pinned, a closed
+    chamber's pressure bounded by its temperature's way to the wall's (plant._adaptive.pinned).
+    Against the hold that steps every chamber through the stiff balance at its reservoir: the
+    stroke bit for bit, the same impacts, rebound and travel back, the state it leaves within
+    1e-5 in pressure and the supply air within 1e-4 (each hold took ~30 ms a stroke before, 60x
+    a directional valve's); impacts_only gives the full hold's metrics bit for bit."""
+    from plant import Solver, _kernels as K
+    from plant.simulate import AdaptiveTuning, _simulate_program
+    plist, prog, C = _braking_sweep(params, name, direction)
+    kw = dict(solver=Solver("dopri5", rtol=1e-8), y0=None, controller=None, valve0=None, progress=None)
+    o = StrokeOptions(hold=0.5, latch=1.2e-3)
+    held = _simulate_program(plist, prog, C, options=o, **kw)
+    free = _simulate_program(plist, prog, C, options=o, tuning=AdaptiveTuning(share=False, hold_held=False), **kw)
+    assert held.reached.sum() >= 8
+    for m in (K.M_REACHED, K.M_VFINAL, K.M_TEND, K.M_TBRAKE, K.M_STEPS, K.M_EVENTS):
+        np.testing.assert_array_equal(held.metrics[:, m], free.metrics[:, m])
+    np.testing.assert_array_equal(held.impacts, free.impacts)
+    np.testing.assert_allclose(held.max_impact, free.max_impact, rtol=1e-6)
+    np.testing.assert_allclose(held.travel_back, free.travel_back, atol=1e-7)
+    np.testing.assert_allclose(held.y_end[:, X], free.y_end[:, X], atol=1e-9)
+    np.testing.assert_allclose(held.y_end[:, [P1, P2]], free.y_end[:, [P1, P2]], rtol=1e-5)
+    np.testing.assert_allclose(held.air[:, 0], free.air[:, 0], rtol=1e-4)
+    cut = _simulate_program(plist, prog, C, options=o.but(impacts_only=True), **kw)
+    np.testing.assert_array_equal(cut.metrics, held.metrics)
+    ended = np.isnan(cut.y_end[:, X])
+    assert ended[held.reached].sum() >= 0.5 * held.reached.sum()        # most holds end pinned
+    assert not ended[~held.reached].any()
+    np.testing.assert_array_equal(cut.y_end[~ended], held.y_end[~ended])
+
+
+def test_a_hold_with_the_crossover_open_is_not_held_nor_pinned():
+    """A chamber of a hold with the cross-over open feeds the other one: neither is held at a
+    reservoir nor is the hold cut short (the resting states are plant.model.resting's)."""
+    from plant.model import resting
+    q = CROSS.to_vector()
+    assert not resting(float(port_state("CCX")), 0.0, q) and resting(float(port_state("CE")), 0.0, q)
+    assert resting(0.0, 0.0, q) and not resting(float(port_state("CE")), 1.0, q)
+    cross_hold = ports_program("extend", ["SE", "CE", "CC"], "CCX", brake=2, name="cross-hold")
+    from plant import Solver
+    o = StrokeOptions(hold=0.3)
+    a = simulate_program(CROSS, cross_hold, [0.25, 0.3644], solver=Solver("dopri5", rtol=1e-8), options=o)
+    b = simulate_program(CROSS, cross_hold, [0.25, 0.3644], solver=Solver("dopri5", rtol=1e-8),
+                         options=o.but(impacts_only=True))
+    assert a.reached.all()
+    np.testing.assert_array_equal(a.metrics, b.metrics)
+    np.testing.assert_array_equal(a.y_end, b.y_end)                     # never pinned: the whole hold
