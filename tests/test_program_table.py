@@ -146,7 +146,8 @@ def test_a_damaged_header_or_program_field_is_refused_by_name():
     good = bytearray(pack(program_table()))
     for k, why in ((0, "header says 0 extending and 0"), (8 | 2 << 8, "header says 8 extending and 2"),
                    (2 | 9 << 8, "says 2 extending and 9 retracting"),
-                   (3 | 2 << 8, "")):           # the entries then read past their end: refused somehow
+                   # the entries then read into the program's field: its length is then nonsense
+                   (3 | 2 << 8, r"program length \d+ is not 1\.\.1024 bytes")):
         b = bytearray(good)
         b[26:28] = struct.pack("<H", k)
         with pytest.raises(TableError, match=why):

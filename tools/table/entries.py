@@ -117,18 +117,28 @@ def _cycle_entries(st: RunnerStrokes, params, spec: GridSpec, nv=1, full: bool =
         e["states"], r["states"] = [None], [None]
         return e, r
     rest = np.array([initial_state(p, "extend") for p in params])
+    lat = spec.late_window
+    # a table of programs holds its end on air the program trapped (cutoff-creep's CE: chamber 1
+    # closed since its cutoff), so the next stroke starts from a state that depends on where the
+    # stroke before switched: from the states after it switched on time and a late window late
+    # (the controller's own lateness; and the bound's and the proof's lowering of the entries,
+    # which are within it).  The 4/2's hold refills the chamber from the supply whatever came
+    # before: on time only, as before.
+    late = spec.program is not None
+
+    def after(d: Braking, x: dict, starts: list) -> list:
+        u = [x["u"]] + ([np.maximum(x["u"] - x["delta"], 0.0)] if late else [])
+        return [_states_after(st, d, v, y0, spec.dwell, lat) for y0 in starts for v in u]
     # round 0: the first extend from rest, and the retract after it
     e0 = _entries_(st, ext, spec, [rest], nv, memo)
-    lat = spec.late_window
-    r1 = _states_after(st, ext, e0["u"], rest, spec.dwell, lat)
-    q0 = _entries_(st, ret, spec, [r1], nv, memo)
-    s_e = _states_after(st, ret, q0["u"], r1, spec.dwell, lat)
-    # round 1: extends from rest (the search of round 0) and from the cycle's state, retracts after each
-    e1 = _entries_(st, ext, spec, [rest, s_e], nv, memo)
-    r1 = _states_after(st, ext, e1["u"], rest, spec.dwell, lat)
-    r2 = _states_after(st, ext, e1["u"], s_e, spec.dwell, lat)
-    q1 = _entries_(st, ret, spec, [r1, r2], nv, memo)
-    e1["states"], q1["states"] = [rest, s_e], [r1, r2]     # where the strokes start (plant-major rows)
+    r0 = after(ext, e0, [rest])
+    q0 = _entries_(st, ret, spec, r0, nv, memo)
+    s_e = after(ret, q0, r0[:1])
+    # round 1: extends from rest (the search of round 0) and from the cycle's states, retracts after each
+    e1 = _entries_(st, ext, spec, [rest] + s_e, nv, memo)
+    r1 = after(ext, e1, [rest] + s_e[:1])
+    q1 = _entries_(st, ret, spec, r1, nv, memo)
+    e1["states"], q1["states"] = [rest] + s_e, r1     # where the strokes start (plant-major rows)
     return e1, q1
 
 
@@ -174,7 +184,7 @@ def _priors(todo: list, nv: int, memo: dict, ends: dict | None):
         return None
     out = {}
     for d in ("extend", "retract"):
-        for s in range(2):
+        for s in range(MAX_STATES):
             lo, hi = np.full((nv, len(todo)), np.nan), np.full((nv, len(todo)), np.nan)
             for j, key in enumerate(todo):
                 ab = ends.get(key)
@@ -185,6 +195,12 @@ def _priors(todo: list, nv: int, memo: dict, ends: dict | None):
                 lo[:, j], hi[:, j] = np.maximum(mid - half, 0.0), mid + half
             out[(d, s)] = (lo.reshape(-1), hi.reshape(-1))
     return out
+
+
+#: the most start states a direction's entries are searched from (:func:`_cycle_entries`: a
+#: table of programs' retract from the states after the extend on time and late, from rest and
+#: in the cycle)
+MAX_STATES = 4
 
 
 def _grid_keys(axes) -> list:
