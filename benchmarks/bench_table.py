@@ -248,6 +248,9 @@ def programs(template: str, grid: str, mc: int, air: int, braking_end: float, ma
         hold[i] = min((s.final_state[P1] * cyl.F1 - s.final_state[P2] * cyl.F2 - cyl.P)
                       * (1 if s.direction == "extend" else -1) for s in st)
     dmc = time.perf_counter() - t
+    if mc < 1:
+        print("  no Monte Carlo (--mc 0), no air bill (it runs on the Monte Carlo's cylinders)")
+        return
     print(f"  Monte Carlo, {mc} random cylinders as the bench runs them, 2 cycles from rest ({dmc:.1f} s): largest "
           f"impact {imp.max():.4f} m/s (promise {pr['max_impact_m_s']}), {int(np.sum(imp > pr['max_impact_m_s']))} "
           f"above the promise, {int(np.sum(imp > 0.15))} above 0.15 m/s, {back} turned back; least holding force "
@@ -310,6 +313,10 @@ def main() -> None:
     ap.add_argument("--air", type=int, default=40, help="of --programs: cylinders of the Monte Carlo whose air is "
                                                         "compared (default 40)")
     args = ap.parse_args()
+    for name in ("mc", "air", "mc_cycles", "max_points"):
+        if getattr(args, name) < (1 if name in ("mc_cycles", "max_points") else 0):
+            ap.error(f"--{name.replace('_', '-')} must be a whole number >= "
+                     f"{1 if name in ('mc_cycles', 'max_points') else 0}, got {getattr(args, name)}")
     if args.programs:
         programs(args.programs, args.program_grid, args.mc, args.air,
                  (0.75 if args.braking_end == 0.0 and args.programs == "cutoff-creep" else args.braking_end) * 1e-3,

@@ -16,7 +16,7 @@ from firmware_sim.flash import FlashBanks
 from firmware_sim.node import ControllerNode
 from firmware_sim.program import Coordinates, Direction
 from firmware_sim.table import FORMAT_VERSION, PROGRAM_FORMAT, CoordinateTable, pack, unpack
-from plant import CylinderParams, SampledController
+from plant import CylinderParams, SampledController, StrokeOptions
 from plant.program import simulate_program_cycle, template
 from tools.bench import Scenario, node_args, run_bench
 
@@ -466,3 +466,32 @@ def test_a_table_of_the_other_kind_applied_at_rest_holds_the_end_the_piston_rest
     node.banks.install(pack(four_two_table(seq=3)))
     assert node.apply_table() and prog.plans is None
     assert prog.hold_valve == 0 and prog.rescue
+
+
+def test_the_retract_of_a_table_of_programs_arrives_after_an_extend_that_switched_late(made):
+    """A program's hold keeps the air it trapped, so where the extend switched moves the retract's
+    cliff: the retract's entries are searched from the states after the extend switched on time
+    and a late window late (tools.table.entries._cycle_entries).  At every node, after an extend
+    whose every coordinate is that late (its top speed times one scan plus the latency) and the
+    300 ms dwell, the retract still arrives braking the clearance nearer its cliff than the
+    table's entry, and does not turn back."""
+    from plant import Solver
+    from plant.program import simulate_program
+    from tools.programs import plant_program
+    _, t = made
+    pe, pr_ = plant_program(t.program, PORTS, "extend"), plant_program(t.program, PORTS, "retract")
+    late = t.metadata["scan_period"] + t.metadata["latency"]
+    clearance = t.metadata["cliff_clearance"]
+    sol = Solver("dopri5", rtol=1e-8, t_max=5.0)
+    for L in t.stroke:
+        p = CylinderParams(valve=PORTS, L=float(L), m=float(t.mass[0]), pm=float(t.pressure[0]))
+        ext, ret = (np.asarray(c) for c in t.lookup_program(p.L, p.m, p.pm))
+        on = simulate_program(p, pe, ext, solver=sol)[0]
+        for shift in (0.0, on.max_speed * late):
+            e = simulate_program(p, pe, np.minimum(ext + shift, p.x_end), solver=sol,
+                                 options=StrokeOptions(hold=0.3))[0]
+            assert e.reached
+            near = ret.copy()
+            near[0] -= clearance           # the retract's braking coordinate the clearance nearer its cliff
+            r = simulate_program(p, pr_, near, solver=sol, y0=e.final_state, options=StrokeOptions(turn_back=1e-6))[0]
+            assert r.reached and r.rebound < 1e-6, (L, shift, r.reached, r.rebound)
