@@ -334,7 +334,7 @@ def test_table_verify_simulates_a_table_of_programs_and_refuses_one_whose_rule_i
     stem, t = made
     assert main(["table", "verify", stem + ".bin", "--simulate", "--no-progress", "--budget", "200"]) == 0
     out = capsys.readouterr().out
-    assert out.startswith("ok:") and "the hold at the nodes: >= " in out and "(margin 140 N)" in out
+    assert out.startswith("ok:") and "the hold over every cell: >= " in out and "(margin 140 N)" in out
     assert main(["table", "show", stem + ".bin"]) == 0
     out = capsys.readouterr().out
     assert "a table of switching programs" in out and "cutoff-creep+4/2" in out and "hold:" in out
@@ -495,3 +495,47 @@ def test_the_retract_of_a_table_of_programs_arrives_after_an_extend_that_switche
             near[0] -= clearance           # the retract's braking coordinate the clearance nearer its cliff
             r = simulate_program(p, pr_, near, solver=sol, y0=e.final_state, options=StrokeOptions(turn_back=1e-6))[0]
             assert r.reached and r.rebound < 1e-6, (L, shift, r.reached, r.rebound)
+
+
+def test_the_hold_bound_covers_a_curved_force_over_the_whole_cell_and_a_cell_below_the_margin_is_refused():
+    """tools.table.proof.hold_bound on a known force field: a force curved along the stroke and
+    the mass is bounded over each whole cell (a dense grid of the cell never goes below it),
+    below the least corner where the force sags between the nodes; _the_hold refuses a cell
+    whose bound is below the margin though every node holds, naming the cell."""
+    from types import SimpleNamespace
+    from tools.table.generation import _the_hold
+    from tools.table.proof import _proof_points, hold_bound
+    from tools.table.spec import GridSpec
+
+    def force(L, m, p):          # sags by 60 N in the middle of each stroke cell, linear in m and p
+        return 900.0 + 400.0 * (L - 0.35) - 0.2 * (m - 350.0) + 100.0 * (p - 0.6e6) * 1e-6 \
+            - 60.0 * np.sin(np.pi * (L - 0.35) / 0.05) ** 2
+    t = SimpleNamespace(stroke=np.array([0.35, 0.40, 0.45]), mass=np.array([300.0, 400.0]),
+                        pressure=np.array([0.5e6, 0.6e6]))
+    t.entries = np.zeros((3, 2, 2, 4))
+    q, cells = _proof_points(t, 10, 3)
+    pt = SimpleNamespace(q=q, cells=cells, axes=(t.stroke, t.mass, t.pressure))
+    node = np.stack([force(*np.meshgrid(t.stroke, t.mass, t.pressure, indexing="ij"))] * 2, axis=-1)
+    pts = np.stack([force(q[:, 0], q[:, 1], q[:, 2])] * 2, axis=1)
+    b = hold_bound(pt, node, pts)
+    assert b.shape == (2, 1, 1, 2)
+    for i in range(2):
+        L = np.linspace(t.stroke[i], t.stroke[i + 1], 41)
+        LL, MM, PP = np.meshgrid(L, t.mass, t.pressure, indexing="ij")
+        true_min = force(LL, MM, PP).min()
+        assert b[i, 0, 0, 0] <= true_min < node[i:i + 2].min() - 20.0       # it sags: below the corners
+    # a field linear between the nodes: the bound is the least corner, nothing taken off
+    lin = lambda L, m, p: 900.0 + 400.0 * L - 0.2 * m  # noqa: E731
+    node_l = np.stack([lin(*np.meshgrid(t.stroke, t.mass, t.pressure, indexing="ij"))] * 2, axis=-1)
+    bl = hold_bound(pt, node_l, np.stack([lin(q[:, 0], q[:, 1], q[:, 2])] * 2, axis=1))
+    assert bl[0, 0, 0, 0] == pytest.approx(node_l[0:2].min(), abs=1e-6)
+    spec = GridSpec(tuple(t.stroke), tuple(t.mass), tuple(t.pressure), program="cutoff-creep", hold_margin=850.0)
+    table = SimpleNamespace(stroke=t.stroke, mass=t.mass, pressure=t.pressure,
+                            metadata={"entries": {}, "promise": {}, "guarantee": {"assumptions": []}})
+    assert node.min() >= 850.0 > b.min()
+    with pytest.raises(TableError, match=r"cell\(s\) of the table of programs may hold their end with less than the "
+                                         r"margin of 850 N .* extend in L 350\.\.400 mm, m 300\.\.400 kg"):
+        _the_hold(table, spec, node, b)
+    _the_hold(table, spec.__class__(**{**spec.__dict__, "hold_margin": 700.0}), node, b)   # within the margin
+    assert table.metadata["promise"]["min_hold_force_n"] <= b.min() + 0.1
+    assert table.metadata["guarantee"]["hold"]["safety"] == 2.0 and table.metadata["guarantee"]["assumptions"]

@@ -381,8 +381,11 @@ def _print_program(t) -> None:
         print(f"  supply air a cycle at the nodes {min(cyc):.2f}..{max(cyc):.2f} NL (extend and retract on time)")
     pr = md.get("promise") if isinstance(md.get("promise"), dict) else {}
     if "min_hold_force_n" in pr:
-        print(f"  hold: the air presses each end onto its stop with >= {pr['min_hold_force_n']} N beyond the load at "
-              f"every node (asked: {pr.get('hold_margin_n')} N)")
+        gu = md.get("guarantee") if isinstance(md.get("guarantee"), dict) else {}
+        where = (f"over every cell (a bound: safety {gu['hold'].get('safety')} on the departure from the nodes' "
+                 "interpolation)" if isinstance(gu.get("hold"), dict) else "at every node")
+        print(f"  hold: the air presses each end onto its stop with >= {pr['min_hold_force_n']} N beyond the load "
+              f"{where} (asked: {pr.get('hold_margin_n')} N)")
 
 
 def _cells(t) -> int:
@@ -551,21 +554,25 @@ def _do_verify(args) -> int:
               f"({proof.strokes} strokes in {proof.seconds:.1f} s){fzs}"
               + ("" if soft else f"; the largest impact {proof.impact_max:.4f} m/s is above the limit of "
                                  f"{args.max_impact:g} m/s")
-              + ("" if held is None else f"; the hold at the nodes: >= {held[0]:.0f} N beyond the load "
+              + ("" if held is None else f"; the hold over every cell: >= {held[0]:.0f} N beyond the load "
                                          f"(margin {held[1]:g} N)"))
     return 0 if proof.safe and soft and (held is None or held[0] >= held[1]) else 3
 
 
 def _holds(t, proof):
-    """A table of programs: (the least holding force beyond the load at its nodes as the proof
-    simulated them, the margin it is held to) [N]; None for a 4/2 table."""
+    """A table of programs: (the least holding force beyond the load as the proof simulated it,
+    at the nodes and bounded over every cell, tools.table.proof.hold_bound; the margin it is
+    held to) [N]; None for a 4/2 table."""
     if t.program is None or "hold" not in proof.node_figures:
         return None
     pr = t.metadata.get("promise") if isinstance(t.metadata.get("promise"), dict) else {}
     from tools.table.spec import default_hold_margin
     load = float((t.metadata.get("params") or {}).get("P", 700.0))
     need = pr.get("hold_margin_n", default_hold_margin(load))
-    return float(np.min(proof.node_figures["hold"])), float(need)
+    least = float(np.min(proof.node_figures["hold"]))
+    if proof.hold_bound is not None:      # over every cell, not only at the nodes
+        least = min(least, float(np.min(proof.hold_bound)))
+    return least, float(need)
 
 
 def _do_install(args) -> int:

@@ -5,6 +5,7 @@ for one cylinder."""
 from __future__ import annotations
 
 import functools
+import math
 import os
 import time
 
@@ -154,20 +155,48 @@ def _after_the_proof(out: TableResult, st, memo: dict, base: CylinderParams, fou
     table.metadata["guarantee"] = _guarantee_meta(spec, grid, fz)
     table.metadata["promise"] = _promise(proof, grid, fz)
     if spec.program is not None:
-        _the_hold(table, spec, proof.node_figures["hold"])
+        _the_hold(table, spec, proof.node_figures["hold"], proof.hold_bound)
 
 
-def _the_hold(table, spec: GridSpec, hold: np.ndarray) -> None:
+def _the_hold(table, spec: GridSpec, hold: np.ndarray, bound: np.ndarray | None = None) -> None:
     """A table of programs holds each end against the load: the force the air presses the piston
     onto its stop with at the end of the hold (the cycle's dwell or the settle, on time, the
-    smallest over the cycle's start states), at every node; refused (TableError naming the
-    nodes) where it is below ``spec.margin``."""
+    smallest over the cycle's start states), at every node and bounded over every cell
+    (``bound``, tools.table.proof.hold_bound); refused (TableError naming the nodes, or the
+    cells) where it is below ``spec.margin``.  The promise's ``min_hold_force_n`` is the least
+    of the bound."""
+    from .proof import HOLD_SAFETY
     table.metadata["entries"]["hold_force_n"] = [None if not np.isfinite(v) else round(float(v), 1)
                                                  for v in hold.reshape(-1)]
     need = spec.margin
-    table.metadata["promise"]["min_hold_force_n"] = round(float(np.min(hold)), 1)
+    least = float(np.min(hold)) if bound is None else min(float(np.min(hold)), float(np.min(bound)))
+    table.metadata["promise"]["min_hold_force_n"] = math.floor(least * 10) / 10 if math.isfinite(least) else least
     table.metadata["promise"]["hold_margin_n"] = need
+    if bound is not None:
+        table.metadata["guarantee"]["hold"] = {
+            "bound_min_force_n": table.metadata["promise"]["min_hold_force_n"], "safety": HOLD_SAFETY,
+            "method": "the least holding force over each cell: the least of its corners and of the proof's points "
+                      "in it, less the safety factor times the largest departure from the corners' trilinear "
+                      "interpolation found at those points (assumed nowhere larger than that)"}
+        gu = table.metadata["guarantee"]
+        if isinstance(gu.get("assumptions"), list):
+            gu["assumptions"].append(f"within a cell the holding force departs from its trilinear interpolation "
+                                     f"between the nodes by at most {HOLD_SAFETY:g} times the largest departure found "
+                                     "at the proof's points in it (its centre and its random points)")
     low = np.argwhere(~(hold >= need))
+    if not low.size and bound is not None and np.any(~(bound >= need)):
+        cl = np.argwhere(~(bound >= need))
+        ax = (table.stroke, table.mass, table.pressure)
+
+        def span(a, i):
+            hi = ax[a][min(i + 1, len(ax[a]) - 1)]
+            return f"{ax[a][i] * (1e3, 1, 1e-6)[a]:g}..{hi * (1e3, 1, 1e-6)[a]:g}"
+        where = "; ".join(f"{('extend', 'retract')[d]} in L {span(0, i)} mm, m {span(1, j)} kg, pm {span(2, k)} MPa: "
+                          f"{bound[i, j, k, d]:.0f} N" for i, j, k, d in cl[:6])
+        raise TableError(f"{len(cl)} cell(s) of the table of programs may hold their end with less than the margin "
+                         f"of {need:g} N beyond the load between their nodes (the bound over the cell, safety "
+                         f"{HOLD_SAFETY:g} on the departure from the nodes' interpolation): {where}"
+                         f"{' ...' if len(cl) > 6 else ''}. A finer grid there, a smaller gap, or a smaller --hold-margin")
     if low.size:
         axes = (table.stroke, table.mass, table.pressure)
         where = "; ".join(f"{('extend', 'retract')[d]} at L {axes[0][i] * 1e3:g} mm, m {axes[1][j]:g} kg, "

@@ -60,6 +60,9 @@ class ProofResult:
     #: clearance nearer the cliff (-1: it does not arrive), ``impact`` the largest impact on time or
     #: late (inf: a stroke does not arrive; nan when screening); ``q`` the points (N, 3) [SI]
     per_point: dict = field(default_factory=dict)
+    #: a table of programs: the least holding force beyond the load over each whole cell
+    #: (cells..., 2: extend, retract) [N], :func:`hold_bound`; None where the proof has none
+    hold_bound: np.ndarray | None = None
 
     @property
     def safe(self) -> bool:
@@ -217,6 +220,7 @@ class _ProofPoints:
     screen: bool
     rho: float              #: air at ISO 8778 normal conditions [kg/m^3]
     grid_shape: tuple       #: the image's nodes (nL, nm, np)
+    axes: tuple = ()        #: the image's axes (stroke, mass, supply) [SI]
 
     @classmethod
     def of(cls, table, st, base, which, clearance, screen) -> "_ProofPoints":
@@ -249,7 +253,8 @@ class _ProofPoints:
         nn = int(np.prod(table.entries.shape[:3])) if points is None else 0
         at_node = np.arange(len(params)) % (len(params) // nv) < nn
         return cls(st, q, cells, params, nv, dirs, u, x2, u_end, nn, at_node, clearance, late_window(meta), dwell,
-                   hold, bool(screen), 100e3 / (base.R * 293.15), table.entries.shape[:3])
+                   hold, bool(screen), 100e3 / (base.R * 293.15), table.entries.shape[:3],
+                   (table.stroke, table.mass, table.pressure))
 
     def side_by_side(self, direction, y0, cols):
         """Strokes of one start state side by side (one cylinder from one state: the kernel
@@ -281,7 +286,9 @@ class _ProofPoints:
         if lead:
             cols.append(("lead", uu, self.dwell, period, False, False))
         if not self.screen:
-            cols.append(("on", uu, hold, period, False, None))
+            # a table of programs: every point's hold in full (its holding force is bounded over
+            # the cells, hold_bound); else the nodes' only (the air bill), the rest for impacts
+            cols.append(("on", uu, hold, period, False, False if self.st.runner.rule is not None else None))
             if lead:
                 vmax = self.side_by_side(direction, y0, cols[1:2])["lead"]["vmax"]
                 cols.append(("late", np.maximum(uu - vmax * period, u_end), hold, period, False, True))
@@ -306,6 +313,7 @@ class _Tally:
     fig: dict
     pp_near: np.ndarray
     pp_imp: np.ndarray
+    pp_hold: np.ndarray       #: each point's holding force beyond the load, the least over its starts [N]
     failures: list = field(default_factory=list)
     checks: int = 0
     v_on_max: float = 0.0
@@ -318,7 +326,7 @@ class _Tally:
         n = len(pt.params)
         fig = {k: np.zeros((pt.nn, 2)) for k in ("v_on_time", "v_late", "impact", "air")}
         fig["hold"] = np.full((pt.nn, 2), np.inf)
-        return cls(fig, np.full((n, 2), np.inf), np.zeros((n, 2)))
+        return cls(fig, np.full((n, 2), np.inf), np.zeros((n, 2)), np.full((n, 2), np.inf))
 
     def add(self, pt: _ProofPoints, direction: str, name: str, start, got: dict) -> None:
         """A start state's strokes (:meth:`_ProofPoints.strokes`): their figures, and where a
@@ -360,6 +368,7 @@ class _Tally:
         press = (y[:, 0] * F1 - y[:, 2] * F2 - P) * (1.0 if di == 0 else -1.0)
         press = np.where(on["ok"] & np.isfinite(press), press, -np.inf)
         fig["hold"][:, di] = np.minimum(fig["hold"][:, di], -pt.nodes(-press))
+        self.pp_hold[:, di] = np.minimum(self.pp_hold[:, di], press)
         self.pp_imp[:, di] = np.maximum(self.pp_imp[:, di],
                                         np.where(safe, np.maximum(on["impact"], late["impact"]), np.inf))
 
@@ -390,10 +399,51 @@ class _Tally:
         n1 = len(pt.params) // nv     # each point's worst over the plants of the set
         res.per_point = {"near_v": self.pp_near.reshape(nv, n1, 2).min(axis=0), "q": pt.q[:n1],
                          "impact": np.nan if screen else self.pp_imp.reshape(nv, n1, 2).max(axis=0)}
+        if pt.st.runner.rule is not None and not screen and not given:
+            res.per_point["hold"] = self.pp_hold.reshape(nv, n1, 2).min(axis=0)
+            res.hold_bound = hold_bound(pt, res.node_figures["hold"], res.per_point["hold"])
         if screen:      # nothing measured but the clearance: no figure claims a value
             res.v_on_time_max = res.v_late_max = res.impact_max = math.nan
             res.node_figures = {k: np.full_like(v, np.nan) for k, v in res.node_figures.items()}
         return res
+
+
+#: the safety factor on the holding force's departure from its interpolation between the
+#: nodes, found at the proof's points (:func:`hold_bound`)
+HOLD_SAFETY = 2.0
+
+
+def hold_bound(pt: "_ProofPoints", node_hold: np.ndarray, point_hold: np.ndarray) -> np.ndarray:
+    """The least holding force beyond the load over each whole cell (cells..., 2) [N], bounded
+    as the cliff is (tools.guarantee): the force is smooth in the stroke, the mass and the
+    supply where every stroke arrives, and over a cell it is its trilinear interpolation between
+    the corners (whose least is the least corner) plus a departure, which the proof's points
+    (the cell's centre and its random points) sample.  The bound is the least of the corners and
+    of the points, less :data:`HOLD_SAFETY` times the largest departure found; -inf where a
+    stroke did not arrive.  Its assumption (stated in the image): the departure nowhere exceeds
+    HOLD_SAFETY times the largest at the points."""
+    axes = [np.asarray(a, dtype=float) for a in pt.axes]
+    shape = tuple(max(len(a) - 1, 1) for a in axes)
+    out = np.full(shape + (2,), np.inf)
+    dev = np.zeros(shape + (2,))
+    n1 = len(point_hold)
+    for i in range(n1):
+        (i0, i1), (j0, j1), (k0, k1) = pt.cells[i]
+        c = (min(i0, shape[0] - 1), min(j0, shape[1] - 1), min(k0, shape[2] - 1))
+        def w(a, at):          # the trilinear weight of corner index ``at`` along axis a
+            lo, hi = pt.cells[i][a]
+            if hi == lo:
+                return 1.0
+            f = (pt.q[i, a] - axes[a][lo]) / (axes[a][hi] - axes[a][lo])
+            return f if at == hi else 1.0 - f
+        for d in range(2):
+            corners = [(node_hold[ii, jj, kk, d], w(0, ii) * w(1, jj) * w(2, kk))
+                       for ii in {i0, i1} for jj in {j0, j1} for kk in {k0, k1}]
+            interp = sum(v * w for v, w in corners) / sum(w for _, w in corners)
+            out[c + (d,)] = min(out[c + (d,)], point_hold[i, d], min(v for v, _ in corners))
+            if np.isfinite(point_hold[i, d]) and np.isfinite(interp):
+                dev[c + (d,)] = max(dev[c + (d,)], abs(point_hold[i, d] - interp))
+    return out - HOLD_SAFETY * dev
 
 
 #: the deficit search's first round: distances below the looked-up braking start plus the
