@@ -326,6 +326,10 @@ def test_a_table_of_programs_holds_its_promise_between_its_nodes_as_the_controll
             y = s.final_state
             press = (y[P1] * p.F1 - y[P2] * p.F2 - p.P) * (1 if s.direction == "extend" else -1)
             assert press >= promise["hold_margin_n"], (L, m, s.direction, press)
+        # the air a cycle within the promise over the cells (the proof's kernel is dopri5, this
+        # run the sampled controller's RK4, late by up to a scan: 1 % between the two)
+        cycle_air = (c.strokes[2].air_supply + c.strokes[3].air_supply) * 1e3 * p.R * 293.15 / 100e3   # NL
+        assert cycle_air <= promise["max_air_supply_nl_cycle"] * 1.01, (L, cycle_air)
 
 
 def test_table_verify_simulates_a_table_of_programs_and_refuses_one_whose_rule_is_not_its_program(made, tmp_path,

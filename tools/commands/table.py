@@ -380,6 +380,9 @@ def _print_program(t) -> None:
         cyc = [air[i] + air[i + 1] for i in range(0, len(air) - 1, 2)]
         print(f"  supply air a cycle at the nodes {min(cyc):.2f}..{max(cyc):.2f} NL (extend and retract on time)")
     pr = md.get("promise") if isinstance(md.get("promise"), dict) else {}
+    if isinstance(pr.get("max_air_supply_nl_cycle"), (int, float)):
+        print(f"  supply air a cycle over every cell: <= {pr['max_air_supply_nl_cycle']:.3f} NL (a bound: each "
+              "direction's most over the cells, added)")
     if "min_hold_force_n" in pr:
         gu = md.get("guarantee") if isinstance(md.get("guarantee"), dict) else {}
         where = (f"over every cell (a bound: safety {gu['hold'].get('safety')} on the departure from the nodes' "

@@ -156,6 +156,10 @@ def _after_the_proof(out: TableResult, st, memo: dict, base: CylinderParams, fou
     table.metadata["promise"] = _promise(proof, grid, fz)
     if spec.program is not None:
         _the_hold(table, spec, proof.node_figures["hold"], proof.hold_bound)
+        if proof.air_bound is not None:
+            # the air a cycle promised over every cell: each direction's most, added (conservative)
+            a = np.max(proof.air_bound, axis=tuple(range(proof.air_bound.ndim - 1)))
+            table.metadata["promise"]["max_air_supply_nl_cycle"] = math.ceil(float(np.sum(a)) * 1e3) / 1e3
 
 
 def _the_hold(table, spec: GridSpec, hold: np.ndarray, bound: np.ndarray | None = None) -> None:
@@ -180,9 +184,10 @@ def _the_hold(table, spec: GridSpec, hold: np.ndarray, bound: np.ndarray | None 
                       "interpolation found at those points (assumed nowhere larger than that)"}
         gu = table.metadata["guarantee"]
         if isinstance(gu.get("assumptions"), list):
-            gu["assumptions"].append(f"within a cell the holding force departs from its trilinear interpolation "
-                                     f"between the nodes by at most {HOLD_SAFETY:g} times the largest departure found "
-                                     "at the proof's points in it (its centre and its random points)")
+            gu["assumptions"].append(f"within a cell the holding force and the supply air a stroke depart from "
+                                     f"their trilinear interpolation between the nodes by at most {HOLD_SAFETY:g} "
+                                     "times the largest departure found at the proof's points in it (its centre and "
+                                     "its random points)")
     low = np.argwhere(~(hold >= need))
     if not low.size and bound is not None and np.any(~(bound >= need)):
         cl = np.argwhere(~(bound >= need))

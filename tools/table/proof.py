@@ -63,6 +63,9 @@ class ProofResult:
     #: a table of programs: the least holding force beyond the load over each whole cell
     #: (cells..., 2: extend, retract) [N], :func:`hold_bound`; None where the proof has none
     hold_bound: np.ndarray | None = None
+    #: a table of programs: the most supply air a stroke on time over each whole cell (cells...,
+    #: 2) [NL], the same bound from above
+    air_bound: np.ndarray | None = None
 
     @property
     def safe(self) -> bool:
@@ -314,6 +317,7 @@ class _Tally:
     pp_near: np.ndarray
     pp_imp: np.ndarray
     pp_hold: np.ndarray       #: each point's holding force beyond the load, the least over its starts [N]
+    pp_air: np.ndarray = None  #: each point's supply air a stroke on time, the most over its starts [NL]
     failures: list = field(default_factory=list)
     checks: int = 0
     v_on_max: float = 0.0
@@ -326,7 +330,7 @@ class _Tally:
         n = len(pt.params)
         fig = {k: np.zeros((pt.nn, 2)) for k in ("v_on_time", "v_late", "impact", "air")}
         fig["hold"] = np.full((pt.nn, 2), np.inf)
-        return cls(fig, np.full((n, 2), np.inf), np.zeros((n, 2)), np.full((n, 2), np.inf))
+        return cls(fig, np.full((n, 2), np.inf), np.zeros((n, 2)), np.full((n, 2), np.inf), np.zeros((n, 2)))
 
     def add(self, pt: _ProofPoints, direction: str, name: str, start, got: dict) -> None:
         """A start state's strokes (:meth:`_ProofPoints.strokes`): their figures, and where a
@@ -369,6 +373,7 @@ class _Tally:
         press = np.where(on["ok"] & np.isfinite(press), press, -np.inf)
         fig["hold"][:, di] = np.minimum(fig["hold"][:, di], -pt.nodes(-press))
         self.pp_hold[:, di] = np.minimum(self.pp_hold[:, di], press)
+        self.pp_air[:, di] = np.fmax(self.pp_air[:, di], np.where(on["ok"], on["air"] / pt.rho * 1e3, np.inf))
         self.pp_imp[:, di] = np.maximum(self.pp_imp[:, di],
                                         np.where(safe, np.maximum(on["impact"], late["impact"]), np.inf))
 
@@ -401,7 +406,9 @@ class _Tally:
                          "impact": np.nan if screen else self.pp_imp.reshape(nv, n1, 2).max(axis=0)}
         if pt.st.runner.rule is not None and not screen and not given:
             res.per_point["hold"] = self.pp_hold.reshape(nv, n1, 2).min(axis=0)
+            res.per_point["air"] = self.pp_air.reshape(nv, n1, 2).max(axis=0)
             res.hold_bound = hold_bound(pt, res.node_figures["hold"], res.per_point["hold"])
+            res.air_bound = -hold_bound(pt, -res.node_figures["air"], -res.per_point["air"])
         if screen:      # nothing measured but the clearance: no figure claims a value
             res.v_on_time_max = res.v_late_max = res.impact_max = math.nan
             res.node_figures = {k: np.full_like(v, np.nan) for k, v in res.node_figures.items()}
@@ -414,7 +421,8 @@ HOLD_SAFETY = 2.0
 
 
 def hold_bound(pt: "_ProofPoints", node_hold: np.ndarray, point_hold: np.ndarray) -> np.ndarray:
-    """The least holding force beyond the load over each whole cell (cells..., 2) [N], bounded
+    """The least holding force beyond the load over each whole cell (cells..., 2) [N] (of any
+    figure given at the nodes and the proof's points; the most, of its negative: the air), bounded
     as the cliff is (tools.guarantee): the force is smooth in the stroke, the mass and the
     supply where every stroke arrives, and over a cell it is its trilinear interpolation between
     the corners (whose least is the least corner) plus a departure, which the proof's points
