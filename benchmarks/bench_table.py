@@ -5,7 +5,7 @@ Run:  python benchmarks/bench_table.py [--quick] [--from-rest]
                                        [--compensate] [--braking-end MM] [--kernel rk4|dopri5]
       python benchmarks/bench_table.py --robust [--grid default|wide|small] [--kernel dopri5|rk4]
       python benchmarks/bench_table.py --programs cutoff-creep [--program-grid programs|default] [--mc N]
-                                       [--air N] [--braking-end MM]
+                                       [--air N] [--braking-end MM] [--gap F] [--per-cylinder N]
 
 The default grid of ``pneumohil table generate`` (tools.commands.table.DEFAULT_GRID): stroke
 300..500 mm step 50, mass 250..350 kg step 50, supply 0.4..0.7 MPa step 0.1 (60 cylinders, both
@@ -39,7 +39,11 @@ cycles from rest, the controller's own lookup: impacts against the promise, the 
 against its margin), and on the first ``--air`` of them the supply air per cycle side by side
 (three cycles from rest, ``pneumohil compare``'s figures): the table's programs against the
 cushioned drive and the 4/2 braking of the same cylinder (on the paper's valve), the median
-saving and the worst point, with the machine floor.
+saving and the worst point, with the machine floor.  ``--per-cylinder N``: no table; ``N``
+random cylinders of the grid's range, each with its own program (the generator's rule for one
+node, its proof and falsification) at the largest gap of PER_CYLINDER_GAPS with which it keeps
+the limit and its hold, then the same air bill: what a drive made for its one cylinder saves
+where the grid's table is refused.
 """
 from __future__ import annotations
 
@@ -200,7 +204,7 @@ PROGRAM_GRIDS = {"programs": ((0.35, 0.45), (350.0, 450.0), (0.6e6,)), "default"
 
 
 def programs(template: str, grid: str, mc: int, air: int, braking_end: float, max_impact: float,
-             gap: float | None = None) -> None:
+             gap: float | None = None, cycles: int = 2) -> None:
     """The table of programs of ``grid`` with its guarantee, its Monte Carlo, its air bill."""
     from _floor import rk4_step_us
     from dbc.errors import PromiseError
@@ -208,7 +212,6 @@ def programs(template: str, grid: str, mc: int, air: int, braking_end: float, ma
     from plant import CylinderParams, SampledController
     from plant.layout import P1, P2
     from plant.program import simulate_program_cycle
-    from tools.compare import compare
     from tools.programs import plant_program
     f0 = rk4_step_us()
     spec = GridSpec(*PROGRAM_GRIDS[grid], program=template, braking_end=braking_end, method="dopri5",
@@ -241,7 +244,7 @@ def programs(template: str, grid: str, mc: int, air: int, braking_end: float, ma
     for i, (L, m, p) in enumerate(pts):
         cyl = CylinderParams(valve=PORTS, L=L, m=m, pm=p)
         e, r = tab.lookup_program(L, m, p)
-        st = simulate_program_cycle(cyl, (pe, list(e)), (pr_, list(r)), cycles=2, dwell=0.3, settle=0.5,
+        st = simulate_program_cycle(cyl, (pe, list(e)), (pr_, list(r)), cycles=cycles, dwell=0.3, settle=0.5,
                                     controller=ctrl).strokes
         imp[i] = max(s.max_impact if s.reached else np.inf for s in st)
         back += any((not s.reached) or s.rebound > 1e-4 for s in st)
@@ -251,34 +254,100 @@ def programs(template: str, grid: str, mc: int, air: int, braking_end: float, ma
     if mc < 1:
         print("  no Monte Carlo (--mc 0), no air bill (it runs on the Monte Carlo's cylinders)")
         return
-    print(f"  Monte Carlo, {mc} random cylinders as the bench runs them, 2 cycles from rest ({dmc:.1f} s): largest "
+    print(f"  Monte Carlo, {mc} random cylinders as the bench runs them, {cycles} cycles from rest ({dmc:.1f} s): largest "
           f"impact {imp.max():.4f} m/s (promise {pr['max_impact_m_s']}), {int(np.sum(imp > pr['max_impact_m_s']))} "
           f"above the promise, {int(np.sum(imp > 0.15))} above 0.15 m/s, {back} turned back; least holding force "
           f"{hold.min():.0f} N beyond the load (margin {pr['hold_margin_n']} N), {int(np.sum(hold < pr['hold_margin_n']))} "
           "below it")
-    rows = []
     t = time.perf_counter()
-    for L, m, p in pts[:air]:
-        cyl = CylinderParams(valve=PORTS, L=L, m=m, pm=p)
-        e, r = tab.lookup_program(L, m, p)
-        st = simulate_program_cycle(cyl, (pe, list(e)), (pr_, list(r)), cycles=3, dwell=0.3, settle=0.3,
-                                    controller=ctrl).strokes
-        prog = sum(s.air_supply for s in st) / 3
-        c = compare(CylinderParams(L=L, m=m, pm=p), cycles=3)
-        rows.append((L, m, p, prog, c.cushioned["air_supply_kg_per_cycle"], c.braking["air_supply_kg_per_cycle"]))
-    if rows:
-        a = np.array(rows)
-        vs_cush, vs_42 = 100 * (1 - a[:, 3] / a[:, 4]), 100 * (1 - a[:, 3] / a[:, 5])
-        w = int(np.argmin(vs_cush))
-        from plant.simulate import NORMAL_DENSITY_CONDITIONS
-        T, p0 = NORMAL_DENSITY_CONDITIONS
-        nl = 1e3 * CylinderParams().R * T / p0          # kg -> NL (ISO 8778), as pneumohil compare
-        print(f"  air, {len(rows)} of them, 3 cycles from rest ({time.perf_counter() - t:.1f} s): the table's programs "
-              f"{np.median(a[:, 3]) * nl:.2f} NL a cycle (median), the cushioned drive {np.median(a[:, 4]) * nl:.2f}, "
-              f"the 4/2 braking {np.median(a[:, 5]) * nl:.2f}; saved against the cushioned drive: median "
-              f"{np.median(vs_cush):.1f} %, worst {vs_cush[w]:.1f} % (L {a[w, 0] * 1e3:.1f} mm, m {a[w, 1]:.1f} kg, "
-              f"pm {a[w, 2] * 1e-6:.3f} MPa), best {vs_cush.max():.1f} %; against the 4/2 braking: median "
-              f"{np.median(vs_42):.1f} %, worst {vs_42.min():.1f} %")
+    rows = [_air_row(L, m, p, *tab.lookup_program(L, m, p), (pe, pr_)) for L, m, p in pts[:air]]
+    _air_line(rows, f"air, {len(rows)} of them, 3 cycles from rest ({time.perf_counter() - t:.1f} s): the table's "
+                    "programs")
+
+
+def _air_row(L, m, p, e, r, progs) -> tuple:
+    """(L, m, pm, the program's supply air a cycle, the cushioned drive's, the 4/2 braking's [kg],
+    the program's largest impact [m/s], whether a stroke turned back) over three cycles from rest
+    under the lockstep bench's sampled controller, ``pneumohil compare``'s figures beside."""
+    from dbc.valves import PORTS
+    from plant import CylinderParams, SampledController
+    from plant.program import simulate_program_cycle
+    from tools.compare import compare
+    cyl = CylinderParams(valve=PORTS, L=L, m=m, pm=p)
+    st = simulate_program_cycle(cyl, (progs[0], list(e)), (progs[1], list(r)), cycles=3, dwell=0.3, settle=0.3,
+                                controller=SampledController(1e-3, 0.2e-3, 1e-5)).strokes
+    c = compare(CylinderParams(L=L, m=m, pm=p), cycles=3)
+    return (L, m, p, sum(s.air_supply for s in st) / 3, c.cushioned["air_supply_kg_per_cycle"],
+            c.braking["air_supply_kg_per_cycle"], max(s.max_impact if s.reached else np.inf for s in st),
+            any((not s.reached) or s.rebound > 1e-4 for s in st))
+
+
+def _air_line(rows: list, what: str) -> None:
+    """The air bill of :func:`_air_row`'s rows: medians, the saving, the worst point."""
+    if not rows:
+        return
+    from plant import CylinderParams
+    from plant.simulate import NORMAL_DENSITY_CONDITIONS
+    a = np.array([r[:7] for r in rows], dtype=float)
+    vs_cush, vs_42 = 100 * (1 - a[:, 3] / a[:, 4]), 100 * (1 - a[:, 3] / a[:, 5])
+    w = int(np.argmin(vs_cush))
+    T, p0 = NORMAL_DENSITY_CONDITIONS
+    nl = 1e3 * CylinderParams().R * T / p0          # kg -> NL (ISO 8778), as pneumohil compare
+    print(f"  {what} {np.median(a[:, 3]) * nl:.2f} NL a cycle (median), the cushioned drive "
+          f"{np.median(a[:, 4]) * nl:.2f}, the 4/2 braking {np.median(a[:, 5]) * nl:.2f}; saved against the cushioned "
+          f"drive: median {np.median(vs_cush):.1f} %, worst {vs_cush[w]:.1f} % (L {a[w, 0] * 1e3:.1f} mm, m "
+          f"{a[w, 1]:.1f} kg, pm {a[w, 2] * 1e-6:.3f} MPa), best {vs_cush.max():.1f} %; against the 4/2 braking: "
+          f"median {np.median(vs_42):.1f} %, worst {vs_42.min():.1f} %; largest impact {a[:, 6].max():.4f} m/s, "
+          f"{sum(bool(r[7]) for r in rows)} turned back")
+    for r in rows:
+        if r[6] > 0.15 or r[7]:
+            print(f"    L {r[0] * 1e3:.1f} mm, m {r[1]:.1f} kg, pm {r[2] * 1e-6:.3f} MPa: largest impact {r[6]:.4f} m/s"
+                  f"{', turned back' if r[7] else ''}" + (f" ({r[8]})" if len(r) > 8 else ""))
+
+
+#: the gaps the per-cylinder programs try, largest first (the largest a cylinder takes saves most)
+PER_CYLINDER_GAPS = (0.4, 0.35, 0.3, 0.25, 0.2, 0.15, 0.1)
+
+
+def per_cylinder(template: str, grid: str, n: int, braking_end: float, max_impact: float) -> None:
+    """``n`` random cylinders of ``grid``'s range, each with its own program: the table
+    generator's rule for one node (its cliff, its late window, its hold; the proof and the
+    falsification of that one node) at the largest gap of PER_CYLINDER_GAPS it keeps
+    ``max_impact`` and the holding margin with; then its air bill, run as the bench runs it."""
+    from _floor import rk4_step_us
+    from dbc.errors import ParameterError, TableError
+    from dbc.valves import PORTS
+    from plant import CylinderParams
+    from tools.programs import plant_program
+    f0 = rk4_step_us()
+    axes = PROGRAM_GRIDS[grid]
+    lo = np.array([axes[0][0], axes[1][0], axes[2][0]])
+    hi = np.array([axes[0][-1], axes[1][-1], axes[2][-1]])
+    pts = lo + (hi - lo) * np.random.default_rng(7).random((n, 3))
+    rows, gaps, none = [], [], []
+    t = time.perf_counter()
+    for L, m, p in pts:
+        for gap in PER_CYLINDER_GAPS:
+            spec = GridSpec((float(L),), (float(m),), (float(p),), program=template, braking_end=braking_end,
+                            method="dopri5", max_impact=max_impact, gap=(gap, None)).validate()
+            try:
+                tab = generate_table(spec, CylinderParams(valve=PORTS)).table
+            except (TableError, ParameterError):      # too hard, too weak a hold, or no arrival at all
+                continue
+            progs = (plant_program(tab.program, PORTS, "extend"), plant_program(tab.program, PORTS, "retract"))
+            rows.append(_air_row(L, m, p, *tab.lookup_program(L, m, p), progs) + (f"gap {gap:g}",))
+            gaps.append(gap)
+            break
+        else:
+            none.append((L, m, p))
+    print(f"programs {template}, one a cylinder, on {n} random cylinders of the {grid} grid's range "
+          f"(L {lo[0] * 1e3:g}..{hi[0] * 1e3:g} mm, m {lo[1]:g}..{hi[1]:g} kg, pm {lo[2] * 1e-6:g}..{hi[2] * 1e-6:g} "
+          f"MPa; {time.perf_counter() - t:.1f} s, floor {f0:.3f} / {rk4_step_us():.3f} us per RK4 step before / "
+          f"after): the largest gap each keeps {max_impact:g} m/s and its hold with: "
+          + ", ".join(f"{g:g}: {gaps.count(g)}" for g in PER_CYLINDER_GAPS if gaps.count(g))
+          + (f"; none of {PER_CYLINDER_GAPS} for {len(none)}: " + "; ".join(
+              f"L {L * 1e3:.1f} mm, m {m:.1f} kg, pm {p * 1e-6:.3f} MPa" for L, m, p in none[:4]) if none else ""))
+    _air_line(rows, f"air, {len(rows)} of them, 3 cycles from rest: the programs")
 
 
 def main() -> None:
@@ -312,15 +381,23 @@ def main() -> None:
     ap.add_argument("--gap", type=float, default=None, help="of --programs (default: the template's)")
     ap.add_argument("--air", type=int, default=40, help="of --programs: cylinders of the Monte Carlo whose air is "
                                                         "compared (default 40)")
+    ap.add_argument("--per-cylinder", type=int, default=0, metavar="N",
+                    help="of --programs: instead of a table, N random cylinders of --program-grid's range, each "
+                         "with its own program at the largest gap it keeps the limit and its hold with")
     args = ap.parse_args()
-    for name in ("mc", "air", "mc_cycles", "max_points"):
+    for name in ("mc", "air", "mc_cycles", "max_points", "per_cylinder"):
         if getattr(args, name) < (1 if name in ("mc_cycles", "max_points") else 0):
             ap.error(f"--{name.replace('_', '-')} must be a whole number >= "
                      f"{1 if name in ('mc_cycles', 'max_points') else 0}, got {getattr(args, name)}")
+    if args.programs and args.per_cylinder:
+        per_cylinder(args.programs, args.program_grid, args.per_cylinder,
+                     (0.75 if args.braking_end == 0.0 and args.programs == "cutoff-creep" else args.braking_end) * 1e-3,
+                     args.max_impact)
+        return
     if args.programs:
         programs(args.programs, args.program_grid, args.mc, args.air,
                  (0.75 if args.braking_end == 0.0 and args.programs == "cutoff-creep" else args.braking_end) * 1e-3,
-                 args.max_impact, args.gap)
+                 args.max_impact, args.gap, args.mc_cycles)
         return
     args.kernel_given = args.kernel is not None
     args.kernel = args.kernel or "dopri5"

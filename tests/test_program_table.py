@@ -265,7 +265,7 @@ def test_a_lockstep_bench_of_a_flashed_table_of_programs_equals_its_sampled_simu
 @pytest.fixture(scope="module")
 def made(tmp_path_factory):
     """A table of cutoff-creep programs (the retract's 4/2) over L 350-450 mm (m 350 kg, pm 0.6
-    MPa: a 2x2 grid takes 5 min, benchmarks/bench_table.py --programs runs one), made by ``table
+    MPa: a few seconds; benchmarks/bench_table.py --programs runs one), made by ``table
     generate --program`` and written as a user's files."""
     from tools.cli import main
     d = tmp_path_factory.mktemp("programs")
@@ -543,3 +543,14 @@ def test_the_hold_bound_covers_a_curved_force_over_the_whole_cell_and_a_cell_bel
     _the_hold(table, spec.__class__(**{**spec.__dict__, "hold_margin": 700.0}), node, b)   # within the margin
     assert table.metadata["promise"]["min_hold_force_n"] <= b.min() + 0.1
     assert table.metadata["guarantee"]["hold"]["safety"] == 2.0 and table.metadata["guarantee"]["assumptions"]
+
+
+def test_a_gap_too_large_for_the_piston_to_arrive_is_refused_naming_the_gap():
+    """A cutoff so early that the expanding air does not carry the piston to its end: refused
+    before any table is written, the message naming the gap and what to change."""
+    from tools.table import GridSpec, generate_table
+    spec = GridSpec((0.425,), (340.0,), (0.63e6,), program="cutoff-creep", braking_end=0.75e-3, method="dopri5",
+                    gap=(0.4, None))
+    with pytest.raises(ParameterError, match=r"does not arrive even without braking.*the extend's 0\.4 of the "
+                                             r"travel; a smaller --gap"):
+        generate_table(spec, CylinderParams(valve=PORTS))

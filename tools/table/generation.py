@@ -49,7 +49,15 @@ def generate_table(spec: GridSpec, base: CylinderParams = CylinderParams(), sequ
                              f"the cylinder has valve {base.valve}")
     runner = StrokeRunner.for_spec(spec, engine) if runner is None else runner.check(spec.method, spec.rtol,
                                                                                         engine, "the spec", spec.rule)
-    return _generate(spec, base, sequence, (progress, prove), runner)
+    try:
+        return _generate(spec, base, sequence, (progress, prove), runner)
+    except ParameterError as e:
+        if spec.program is None or "does not arrive even without braking" not in str(e):
+            raise
+        gaps = "; ".join(f"the {d}'s {', '.join(f'{v:g}' for v in g)} of the travel" for d, g in
+                         zip(("extend", "retract"), spec.rule.gap) if g)
+        raise ParameterError(f"{e} (a table of programs: its cutoff before the braking coordinate by {gaps}; a "
+                             "smaller --gap lets the supply drive the piston further)") from None
 
 
 def _generate(spec, base, sequence, how, runner: StrokeRunner) -> TableResult:
