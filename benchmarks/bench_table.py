@@ -262,7 +262,7 @@ def programs(template: str, grid: str, mc: int, air: int, braking_end: float, ma
     t = time.perf_counter()
     rows = [_air_row(L, m, p, *tab.lookup_program(L, m, p), (pe, pr_)) for L, m, p in pts[:air]]
     _air_line(rows, f"air, {len(rows)} of them, 3 cycles from rest ({time.perf_counter() - t:.1f} s): the table's "
-                    "programs")
+                    "programs", max_impact)
 
 
 def _air_row(L, m, p, e, r, progs) -> tuple:
@@ -282,7 +282,7 @@ def _air_row(L, m, p, e, r, progs) -> tuple:
             any((not s.reached) or s.rebound > 1e-4 for s in st))
 
 
-def _air_line(rows: list, what: str) -> None:
+def _air_line(rows: list, what: str, limit: float = 0.15) -> None:
     """The air bill of :func:`_air_row`'s rows: medians, the saving, the worst point."""
     if not rows:
         return
@@ -300,7 +300,7 @@ def _air_line(rows: list, what: str) -> None:
           f"median {np.median(vs_42):.1f} %, worst {vs_42.min():.1f} %; largest impact {a[:, 6].max():.4f} m/s, "
           f"{sum(bool(r[7]) for r in rows)} turned back")
     for r in rows:
-        if r[6] > 0.15 or r[7]:
+        if r[6] > limit or r[7]:
             print(f"    L {r[0] * 1e3:.1f} mm, m {r[1]:.1f} kg, pm {r[2] * 1e-6:.3f} MPa: largest impact {r[6]:.4f} m/s"
                   f"{', turned back' if r[7] else ''}" + (f" ({r[8]})" if len(r) > 8 else ""))
 
@@ -347,7 +347,7 @@ def per_cylinder(template: str, grid: str, n: int, braking_end: float, max_impac
           + ", ".join(f"{g:g}: {gaps.count(g)}" for g in PER_CYLINDER_GAPS if gaps.count(g))
           + (f"; none of {PER_CYLINDER_GAPS} for {len(none)}: " + "; ".join(
               f"L {L * 1e3:.1f} mm, m {m:.1f} kg, pm {p * 1e-6:.3f} MPa" for L, m, p in none[:4]) if none else ""))
-    _air_line(rows, f"air, {len(rows)} of them, 3 cycles from rest: the programs")
+    _air_line(rows, f"air, {len(rows)} of them, 3 cycles from rest: the programs", max_impact)
 
 
 def main() -> None:
@@ -389,6 +389,12 @@ def main() -> None:
         if getattr(args, name) < (1 if name in ("mc_cycles", "max_points") else 0):
             ap.error(f"--{name.replace('_', '-')} must be a whole number >= "
                      f"{1 if name in ('mc_cycles', 'max_points') else 0}, got {getattr(args, name)}")
+    if args.per_cylinder and not args.programs:
+        ap.error("--per-cylinder is of --programs TEMPLATE")
+    if args.per_cylinder and (args.gap is not None or "--mc" in sys.argv or "--mc-cycles" in sys.argv
+                              or "--air" in sys.argv):
+        ap.error("--per-cylinder chooses each cylinder's gap and runs no Monte Carlo: --gap, --mc, --mc-cycles and "
+                 "--air are of the table's run")
     if args.programs and args.per_cylinder:
         per_cylinder(args.programs, args.program_grid, args.per_cylinder,
                      (0.75 if args.braking_end == 0.0 and args.programs == "cutoff-creep" else args.braking_end) * 1e-3,

@@ -355,7 +355,10 @@ def error_norm(y, yn, W, E, h, rtol, scale, u, q, band):
     n = y.shape[0]
     worst = 0.0
     skip1 = skip2 = wide1 = wide2 = False
-    if resting(u[0], u[1], q):
+    # a directional valve's end positions (on the independent ports the settled chambers stay in
+    # the test: left out there, a review measured air pumped in and out of a chamber near its
+    # reservoir, 3e-4 of the supply air and 7x the air returned, against RK4 at h = 10 us)
+    if u[1] == 0.0 and (u[0] == 0.0 or u[0] == 1.0) and q[_VTYPE] != 4.0:
         pr1, pr2 = reservoirs(u[0], q)
         skip1 = _settled(y[P1], yn[P1], pr1)
         skip2 = _settled(y[P2], yn[P2], pr2)
@@ -425,7 +428,7 @@ def physical_event(y, yn, u, q, hs, W, yc, trk, t, stall):
         for j in range(n):
             yc[j] = yn[j]
         ev = 0
-        if resting(u[0], u[1], q):
+        if u[1] == 0.0 and (u[0] == 0.0 or u[0] == 1.0) and q[_VTYPE] != 4.0:     # (as error_norm's)
             pr1, pr2 = reservoirs(u[0], q)
             c1 = _crossed(y[P1], yn[P1], pr1)
             c2 = _crossed(y[P2], yn[P2], pr2)

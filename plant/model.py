@@ -175,8 +175,8 @@ def resting(Y, rate, q):
     """The valve input Y (changing at ``rate``) rests in a state whose chambers each see one
     reservoir through their own line, or none (closed): a directional valve in one of its end
     positions, the independent ports in any state without the cross-over open (whose chambers
-    feed each other).  Where :func:`reservoirs` names each chamber's reservoir for the drivers'
-    flow reversals, settled chambers and holds."""
+    feed each other).  Where the adaptive kernel holds a chamber at its reservoir after the
+    arrival, and ends a hold pinned (plant._adaptive.hold_chambers, pinned)."""
     if rate != 0.0:
         return False
     if q[_VTYPE] == 4.0:

@@ -227,8 +227,8 @@ def test_a_ports_hold_holds_its_open_chambers_and_ends_pinned(params, name, dire
     reservoir is held there once within EQUILIBRIUM of it (plant._adaptive.hold_chambers, as a
     directional valve's), and an impacts_only hold ends once the piston is pinned, a closed
     chamber's pressure bounded by its temperature's way to the wall's (plant._adaptive.pinned).
-    Against the hold that steps every chamber through the stiff balance at its reservoir: the
-    stroke bit for bit, the same impacts, rebound and travel back, the state it leaves within
+    Against the hold that steps every chamber through the stiff balance at its reservoir (the
+    kernel before, whose stroke is unchanged): the stroke bit for bit, the same impacts, rebound and travel back, the state it leaves within
     1e-5 in pressure and the supply air within 1e-4 (each hold took ~30 ms a stroke before, 60x
     a directional valve's); impacts_only gives the full hold's metrics bit for bit."""
     from plant import Solver, _kernels as K

@@ -490,7 +490,7 @@ def _print_program_rows(t, v) -> None:
         hold = [h for h in (r["extend_hold_force_n"], r["retract_hold_force_n"]) if h is not None]
         print(f"{r['stroke_mm']:7.1f} {r['mass_kg']:7.1f} {r['pressure_mpa']:7.3f} {ext:>{9 * ke}} {ret:>{9 * kr}} "
               f"{v(r['extend_v_late_m_s']):>8} {v(r['retract_v_late_m_s']):>8} "
-              f"{'-' if None in air else f'{sum(air):7.2f}':>7} {'-' if not hold else f'{min(hold):7.0f}':>7}")
+              f"{'-' if None in air else f'{sum(air):7.2f}':>7} {'-' if not hold else f'{min(hold):7.1f}':>7}")
 
 
 #: every key of ``table verify --json``, with or without --simulate (null where it was not simulated)

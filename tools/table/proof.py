@@ -437,7 +437,8 @@ def hold_bound(pt: "_ProofPoints", node_hold: np.ndarray, point_hold: np.ndarray
     n1 = len(point_hold)
     for i in range(n1):
         (i0, i1), (j0, j1), (k0, k1) = pt.cells[i]
-        c = (min(i0, shape[0] - 1), min(j0, shape[1] - 1), min(k0, shape[2] - 1))
+        c = (min(i0, shape[0] - 1), min(j0, shape[1] - 1), min(k0, shape[2] - 1))     # a node: one of its cells
+
         def w(a, at):          # the trilinear weight of corner index ``at`` along axis a
             lo, hi = pt.cells[i][a]
             if hi == lo:
@@ -447,7 +448,7 @@ def hold_bound(pt: "_ProofPoints", node_hold: np.ndarray, point_hold: np.ndarray
         for d in range(2):
             corners = [(node_hold[ii, jj, kk, d], w(0, ii) * w(1, jj) * w(2, kk))
                        for ii in {i0, i1} for jj in {j0, j1} for kk in {k0, k1}]
-            interp = sum(v * w for v, w in corners) / sum(w for _, w in corners)
+            interp = sum(v * wt for v, wt in corners) / sum(wt for _, wt in corners)
             out[c + (d,)] = min(out[c + (d,)], point_hold[i, d], min(v for v, _ in corners))
             if np.isfinite(point_hold[i, d]) and np.isfinite(interp):
                 dev[c + (d,)] = max(dev[c + (d,)], abs(point_hold[i, d] - interp))
