@@ -554,3 +554,27 @@ def test_a_gap_too_large_for_the_piston_to_arrive_is_refused_naming_the_gap():
     with pytest.raises(ParameterError, match=r"does not arrive even without braking.*the extend's 0\.4 of the "
                                              r"travel; a smaller --gap"):
         generate_table(spec, CylinderParams(valve=PORTS))
+
+
+@pytest.mark.xfail(strict=True, reason="open (docs/tables.md, the per-cylinder cases): the proof moves a program's "
+                                       "coordinates late together, the sampled controller makes each late on its own, "
+                                       "and a table's cycle is two rounds")
+def test_a_one_node_table_of_programs_holds_over_three_cycles_as_the_bench_runs_it():
+    """A cylinder of the default grid's range with its own one-node table of cutoff-creep programs
+    at gap 0.25 (benchmarks/bench_table.py --per-cylinder found it): over three cycles from rest
+    under the lockstep bench's sampled controller every stroke should arrive without turning
+    back and within the promise.  Today its third extend turns back 0.124 mm: the cutoff alone
+    0.3 mm late, or the braking end alone 0.1 mm late, from that cycle's start state turns it
+    back, and no stroke of the proof moves one coordinate alone."""
+    from tools.programs import plant_program
+    from tools.table import GridSpec, generate_table
+    L, m, p = 0.39358699056874413, 280.30324268193135, 483527.683630232
+    spec = GridSpec((L,), (m,), (p,), program="cutoff-creep", braking_end=0.75e-3, method="dopri5", gap=(0.25, None))
+    t = generate_table(spec, CylinderParams(valve=PORTS)).table
+    pe, pr_ = plant_program(t.program, PORTS, "extend"), plant_program(t.program, PORTS, "retract")
+    e, r = t.lookup_program(L, m, p)
+    c = simulate_program_cycle(CylinderParams(valve=PORTS, L=L, m=m, pm=p), (pe, list(e)), (pr_, list(r)), cycles=3,
+                               dwell=0.3, settle=0.3, controller=LOCKSTEP)
+    for s in c.strokes:
+        assert s.reached and s.rebound < 1e-4 and s.max_impact <= t.metadata["promise"]["max_impact_m_s"], \
+            (s.direction, s.rebound, s.max_impact)
