@@ -247,7 +247,7 @@ def programs(template: str, grid: str, mc: int, air: int, braking_end: float, ma
         st = simulate_program_cycle(cyl, (pe, list(e)), (pr_, list(r)), cycles=cycles, dwell=0.3, settle=0.5,
                                     controller=ctrl).strokes
         imp[i] = max(s.max_impact if s.reached else np.inf for s in st)
-        back += any((not s.reached) or s.rebound > 1e-4 for s in st)
+        back += _turned_back(st)
         hold[i] = min((s.final_state[P1] * cyl.F1 - s.final_state[P2] * cyl.F2 - cyl.P)
                       * (1 if s.direction == "extend" else -1) for s in st)
     dmc = time.perf_counter() - t
@@ -279,7 +279,12 @@ def _air_row(L, m, p, e, r, progs) -> tuple:
     c = compare(CylinderParams(L=L, m=m, pm=p), cycles=3)
     return (L, m, p, sum(s.air_supply for s in st) / 3, c.cushioned["air_supply_kg_per_cycle"],
             c.braking["air_supply_kg_per_cycle"], max(s.max_impact if s.reached else np.inf for s in st),
-            any((not s.reached) or s.rebound > 1e-4 for s in st))
+            _turned_back(st))
+
+
+def _turned_back(strokes) -> bool:
+    """A stroke of the run did not arrive, or travelled back more than 0.1 mm before it did."""
+    return any((not s.reached) or s.rebound > 1e-4 for s in strokes)
 
 
 def _air_line(rows: list, what: str, limit: float = 0.15) -> None:
@@ -391,8 +396,8 @@ def main() -> None:
                      f"{1 if name in ('mc_cycles', 'max_points') else 0}, got {getattr(args, name)}")
     if args.per_cylinder and not args.programs:
         ap.error("--per-cylinder is of --programs TEMPLATE")
-    if args.per_cylinder and (args.gap is not None or "--mc" in sys.argv or "--mc-cycles" in sys.argv
-                              or "--air" in sys.argv):
+    if args.per_cylinder and (args.gap is not None or any(getattr(args, n) != ap.get_default(n)
+                                                          for n in ("mc", "mc_cycles", "air"))):
         ap.error("--per-cylinder chooses each cylinder's gap and runs no Monte Carlo: --gap, --mc, --mc-cycles and "
                  "--air are of the table's run")
     if args.programs and args.per_cylinder:

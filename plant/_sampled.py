@@ -36,9 +36,9 @@ from ._track import new_track, record, region_of
 from ._fixed import advance
 from ._timed import advance_timed
 from .layout import (M_BACK, M_EVENTS, M_IMPMAX, M_NIMPACT, M_NREC, M_REACHED, M_REBOUND, M_STEPS, M_TBRAKE, M_TEND,
-                     M_TMOTION, M_TWINDOW, M_VALVE, M_VFINAL, M_VMAX, M_XBRAKE, NSTATE, OP_HOLD, RECW, TK_IMPMAX,
-                     TK_IMPSTOP, TK_IMPT, TK_IMPV, TK_NIMPACT, TK_REBOUND, TK_TMOTION, TK_UMAX, TK_VMAX, V, X, _L,
-                     _X01)
+                     M_TMOTION, M_TWINDOW, M_VALVE, M_VFINAL, M_VMAX, M_VSWITCH, M_XBRAKE, NSTATE, OP_HOLD, RECW,
+                     TK_IMPMAX, TK_IMPSTOP, TK_IMPT, TK_IMPV, TK_NIMPACT, TK_REBOUND, TK_TMOTION, TK_UMAX, TK_VMAX, V,
+                     X, _L, _X01)
 
 
 # -- the compensating controller (firmware_sim.compensation, operation for operation) -----------
@@ -511,6 +511,7 @@ def _sampled_close(met, yend, y, trk, reached, vfinal, t_arr, t_start, t_brake, 
     met[M_IMPMAX] = max(trk[TK_IMPMAX], vfinal) if reached else trk[TK_IMPMAX]
     met[M_BACK] = trk[TK_REBOUND] if reached else 0.0
     met[M_TWINDOW] = t_window - t_start
+    met[M_VSWITCH] = np.nan          # (the event modes' figure: a sampled controller's own lateness is simulated)
 
 
 @njit(cache=True, parallel=True, error_model="numpy")

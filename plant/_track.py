@@ -10,8 +10,9 @@ import numpy as np
 from numba import njit
 
 from .layout import (M_BACK, M_EVENTS, M_IMPMAX, M_NIMPACT, M_NREC, M_REACHED, M_REBOUND, M_STEPS, M_TBRAKE, M_TEND,
-                     M_TMOTION, M_TWINDOW, M_VALVE, M_VFINAL, M_VMAX, M_XBRAKE, NSTATE, NTRACK, TK_DSIGN, TK_IMPMAX,
-                     TK_IMPSTOP, TK_IMPT, TK_IMPV, TK_NIMPACT, TK_REBOUND, TK_TMOTION, TK_UMAX, TK_VMAX, V, X)
+                     M_TMOTION, M_TWINDOW, M_VALVE, M_VFINAL, M_VMAX, M_VSWITCH, M_XBRAKE, NSTATE, NTRACK, TK_DSIGN,
+                     TK_IMPMAX, TK_IMPSTOP, TK_IMPT, TK_IMPV, TK_NIMPACT, TK_REBOUND, TK_TMOTION, TK_UMAX, TK_VMAX,
+                     TK_VSWITCH, V, X)
 
 
 @njit(cache=True, error_model="numpy")
@@ -102,6 +103,7 @@ def write_metrics(met, reached, vfinal, t_end, t_brake, x_brake, steps, events, 
     met[M_IMPMAX] = impmax
     met[M_BACK] = back
     met[M_TWINDOW] = t_window
+    met[M_VSWITCH] = trk[TK_VSWITCH]
 
 
 @njit(cache=True, error_model="numpy")
@@ -117,8 +119,11 @@ def surface_between(surf, region, rn):
 def entered(region, t, y, trk, surf, brake_region, term_region, dsign, t_brake, x_brake):
     """A switching crossing into ``region`` at t, the piston at y: the braking start where it
     enters a non-empty braking region the first time, the arrival where it enters the terminal
-    region (its impact noted in ``trk``).  Returns (t_brake, x_brake, arrived, final velocity or
-    nan)."""
+    region (its impact noted in ``trk``), and the largest speed at a crossing after the braking
+    start (``trk[TK_VSWITCH]``: the braking end's, which a sampled controller switches late by its
+    own speed times its window).  Returns (t_brake, x_brake, arrived, final velocity or nan)."""
+    if t_brake >= 0.0 and region != term_region and abs(y[V]) > trk[TK_VSWITCH]:
+        trk[TK_VSWITCH] = abs(y[V])
     if region == brake_region and t_brake < 0.0 and surf[region] > surf[region - 1]:
         t_brake = t
         x_brake = y[X]

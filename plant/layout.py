@@ -7,7 +7,8 @@ which numba takes as compile-time constants) and the vector lengths.
 * the **parameter vector** q (:data:`NQ` rows, :meth:`plant.params.CylinderParams.to_vector`):
   the paper's fields, derived constants, the effects of real hardware and their derived ones;
 * a finished stroke's **metrics** row (:data:`NMET`, :class:`plant.simulate.StrokeBatch` reads it);
-* the **tracking** vector of a running stroke (:data:`NTRACK`: top speed, rebound, impacts);
+* the **tracking** vector of a running stroke (:data:`NTRACK`: top speed, rebound, impacts, the
+  speed at the switchings after the braking start);
 * the **resume** vector (:data:`NRESUME`): where a stroke continues from a shared prefix or a
   branch (plant.simulate's shared work);
 * the **loop state** of an adaptive stroke between two steps (:data:`NALOOP`: plant._adaptive's
@@ -43,13 +44,13 @@ NQ = 51
 
 # -- a finished stroke's metrics row -------------------------------------------------------------
 M_REACHED, M_VFINAL, M_REBOUND, M_TEND, M_TMOTION, M_TBRAKE, M_XBRAKE, M_STEPS, M_EVENTS, \
-    M_VMAX, M_VALVE, M_NREC, M_NIMPACT, M_IMPMAX, M_BACK, M_TWINDOW = range(16)
-NMET = 16
+    M_VMAX, M_VALVE, M_NREC, M_NIMPACT, M_IMPMAX, M_BACK, M_TWINDOW, M_VSWITCH = range(17)
+NMET = 17
 
 # -- the tracking vector of a running stroke (the drivers and the plant node's advance) ----------
 TK_DSIGN, TK_UMAX, TK_REBOUND, TK_VMAX, TK_TMOTION, TK_NIMPACT, TK_IMPV, TK_IMPT, TK_IMPSTOP, \
-    TK_IMPMAX = range(10)
-NTRACK = 10
+    TK_IMPMAX, TK_VSWITCH = range(11)
+NTRACK = 11
 
 # -- the resume vector: where a stroke continues from a shared prefix or branch ------------------
 RS_ON, RS_REGION, RS_STEPS, RS_EVENTS, RS_ZERO, RS_TBRAKE, RS_XBRAKE, RS_ZONE, RS_YLAST = range(9)

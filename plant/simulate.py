@@ -279,6 +279,14 @@ class StrokeBatch:
         return self.metrics[:, K.M_XBRAKE]
 
     @property
+    def switch_speed_after_braking(self) -> np.ndarray:
+        """The largest |v| at a switching after the braking start [m/s] (the braking end's: a
+        sampled controller switches it late by this speed times its window; 0 where the stroke
+        switches nothing after its braking start; nan under a sampled controller, which simulates
+        its own lateness)."""
+        return self.metrics[:, K.M_VSWITCH]
+
+    @property
     def air(self) -> np.ndarray:
         """(N, 4): supply, returned, vented, drawn [kg]."""
         return self.y_end[:, AIR] - self.y0[:, AIR]

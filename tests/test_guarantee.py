@@ -230,7 +230,8 @@ def test_the_cylinder_that_crashed_between_the_nodes_arrives_within_the_promise(
         for s in _as_the_bench_runs_it(coarse.table, *q):
             assert s.reached and s.rebound < 1e-4 and s.max_impact <= promise, (q, s.max_impact)
     gu = coarse.table.metadata["guarantee"]
-    assert gu["falsification"]["counter_examples"] == 0 and len(gu["assumptions"]) == 3
+    assert gu["falsification"]["counter_examples"] == 0 and len(gu["assumptions"]) == 4
+    assert "round(s) in the cycle" in gu["assumptions"][-1] and "not reached" not in gu["assumptions"][-1]
     assert gu["cell_impact_m_s"] and max(gu["cell_impact_m_s"]) <= promise
 
 
@@ -254,7 +255,7 @@ def test_show_states_the_guarantee_and_verify_runs_the_falsification(coarse, tmp
     paths = write_outputs(coarse, str(tmp_path / "t"))
     assert main(["table", "show", paths["bin"]]) == 0
     out = capsys.readouterr().out
-    assert "guarantee over every cell" in out and out.count("assumes:") == 3
+    assert "guarantee over every cell" in out and out.count("assumes:") == 4      # the bound's 3, the cycle
     assert main(["table", "verify", paths["bin"], "--simulate", "--budget", "600", "--max-impact", "0.4",
                  "--proof-points", "2", "--no-progress", "--json"]) == 0
     doc = __import__("json").loads(capsys.readouterr().out)

@@ -556,16 +556,14 @@ def test_a_gap_too_large_for_the_piston_to_arrive_is_refused_naming_the_gap():
         generate_table(spec, CylinderParams(valve=PORTS))
 
 
-@pytest.mark.xfail(strict=True, reason="open (docs/tables.md, the per-cylinder cases): the proof moves a program's "
-                                       "coordinates late together, the sampled controller makes each late on its own, "
-                                       "and a table's cycle is two rounds")
 def test_a_one_node_table_of_programs_holds_over_three_cycles_as_the_bench_runs_it():
     """A cylinder of the default grid's range with its own one-node table of cutoff-creep programs
     at gap 0.25 (benchmarks/bench_table.py --per-cylinder found it): over three cycles from rest
-    under the lockstep bench's sampled controller every stroke should arrive without turning
-    back and within the promise.  Today its third extend turns back 0.124 mm: the cutoff alone
-    0.3 mm late, or the braking end alone 0.1 mm late, from that cycle's start state turns it
-    back, and no stroke of the proof moves one coordinate alone."""
+    under the lockstep bench's sampled controller every stroke arrives without turning back and
+    within the promise.  Its third extend used to turn back 0.124 mm: the cutoff alone 0.3 mm
+    late, or the braking end alone 0.1 mm late, turns it back, and the proof moved the program's
+    coordinates late together; it now runs every corner of the coordinates' lateness (each on
+    time or late on its own) and lowers the braking coordinate for the corner that turns back."""
     from tools.programs import plant_program
     from tools.table import GridSpec, generate_table
     L, m, p = 0.39358699056874413, 280.30324268193135, 483527.683630232
@@ -578,3 +576,104 @@ def test_a_one_node_table_of_programs_holds_over_three_cycles_as_the_bench_runs_
     for s in c.strokes:
         assert s.reached and s.rebound < 1e-4 and s.max_impact <= t.metadata["promise"]["max_impact_m_s"], \
             (s.direction, s.rebound, s.max_impact)
+
+
+def test_shifted_moves_each_coordinate_late_on_its_own_clipped_and_in_order():
+    """ProgramRule.shifted: each coordinate moved later in the direction of travel by its own
+    distance; a coordinate moved past the next drags it along (the controller switches through
+    both at once); never past the stroke's end; a negative or non-finite lateness refused."""
+    from tools.table.program import ProgramRule
+    rule = ProgramRule("cutoff-creep", (0.2, None))
+    p = [CylinderParams(valve=PORTS, L=0.4)]
+    c = rule.coords(p, "extend", np.array([0.36]), np.array([0.38925]))
+    assert c.shape == (1, 3)
+    s = rule.shifted(p, "extend", c, np.array([[0.0, 0.3e-3, 0.0]]))
+    assert s[0, 0] == c[0, 0] and s[0, 1] == pytest.approx(c[0, 1] + 0.3e-3) and s[0, 2] == c[0, 2]
+    s = rule.shifted(p, "extend", c, np.array([[0.0, 0.04, 0.0]]))         # xb past xe and the end
+    assert s[0, 1] == s[0, 2] == p[0].x_end
+    r = rule.coords(p, "retract", np.array([0.04]), np.array([0.01075]))
+    s = rule.shifted(p, "retract", r, np.array([[1e-3, 0.0]]))
+    assert s[0, 0] == pytest.approx(r[0, 0] - 1e-3) and s[0, 1] == r[0, 1]
+    for bad in (-1e-4, np.nan, np.inf):
+        with pytest.raises(ParameterError, match="lateness"):
+            rule.shifted(p, "extend", c, np.array([[0.0, bad, 0.0]]))
+
+
+def test_a_runner_of_the_four_two_strokes_refuses_a_coordinates_lateness():
+    from tools.table import StrokeRunner
+    from plant import StrokeOptions as SO
+    with pytest.raises(ParameterError, match="shift"):
+        StrokeRunner().simulate([CylinderParams()], np.array([0.3]), np.array([0.39]), "extend", None, SO(), 1,
+                                shift=np.zeros((1, 2)))
+
+
+#: the per-cylinder case of benchmarks/bench_table.py whose third extend turned back
+TURN_BACK = (0.39358699056874413, 280.30324268193135, 483527.683630232)
+
+
+def test_the_proof_runs_each_program_coordinate_late_on_its_own(monkeypatch):
+    """The one-node table the proof made when its late strokes moved the coordinates together
+    (one corner of the lateness: the cutoff and the braking coordinate late, the braking end on
+    time) fails today's proof, which runs every corner, and names the corner that turns back."""
+    import tools.table.proof as P
+    from tools.table import GridSpec, generate_table, prove_table
+    L, m, p = TURN_BACK
+    spec = GridSpec((L,), (m,), (p,), program="cutoff-creep", braking_end=0.75e-3, method="dopri5", gap=(0.25, None))
+    every = P._ProofPoints.late_masks
+
+    def together(self, direction):     # the old proof's one late stroke
+        masks = every(self, direction)
+        return [mk for mk in masks if list(mk) == [1.0] * (len(mk) - 1) + [0.0]]
+    monkeypatch.setattr(P._ProofPoints, "late_masks", together)
+    old = generate_table(spec, CylinderParams(valve=PORTS)).table
+    monkeypatch.setattr(P._ProofPoints, "late_masks", every)
+    proof = prove_table(old)
+    assert not proof.safe
+    assert any("late" in f["state"] for f in proof.failures), [f["state"] for f in proof.failures]
+    assert "late" in proof.summary()
+    made = generate_table(spec, CylinderParams(valve=PORTS)).table     # today's, lowered for that corner
+    assert prove_table(made).safe
+    e_old = old.lookup_program(L, m, p)[0]
+    e_new = made.lookup_program(L, m, p)[0]
+    assert e_new[1] > e_old[1]      # its braking coordinate later, towards the end
+
+
+def test_the_proof_runs_the_cycle_to_its_periodic_state_and_says_so(monkeypatch):
+    """A table's cycle drifts after its second round (the adiabatic model's air cools from cycle
+    to cycle; a program's trapped air moves): the proof runs rounds until the start states stop
+    changing, says how many in the image, and a cylinder whose third cycle is above the limit
+    is refused, not promised."""
+    import tools.table.proof as P
+    from dbc.errors import PromiseError
+    from tools.table import GridSpec, generate_table
+    four_two = GridSpec((0.4,), (350.0,), (0.6e6,), method="dopri5")
+    t = generate_table(four_two, CylinderParams()).table
+    pr = t.metadata["proof"]
+    assert pr["cycle_rounds"] >= 2 and pr["cycle_drift"]["converged"], pr
+    assert pr["cycle_drift"]["temperature_k"] <= P.CYCLE_DT and pr["cycle_drift"]["pressure_kpa"] * 1e3 <= P.CYCLE_DP
+    assert any("round(s) in the cycle" in a and "not reached" not in a for a in t.metadata["guarantee"]["assumptions"])
+    # a drift that never settles: the proof runs CYCLE_ROUNDS rounds and the image says so
+    monkeypatch.setattr(P, "CYCLE_DT", 1e-12)
+    monkeypatch.setattr(P, "CYCLE_DP", 1e-12)
+    t = generate_table(four_two, CylinderParams()).table
+    pr = t.metadata["proof"]
+    assert pr["cycle_rounds"] == P.CYCLE_ROUNDS and not pr["cycle_drift"]["converged"], pr
+    assert any(f"not reached in {P.CYCLE_ROUNDS} rounds" in a for a in t.metadata["guarantee"]["assumptions"])
+    monkeypatch.undo()
+    # bench_table.py --per-cylinder's cylinder that hit 0.1503 m/s in its third cycle
+    L, m, p = 0.469, 344.5, 0.671e6
+    spec = GridSpec((L,), (m,), (p,), program="cutoff-creep", braking_end=0.75e-3, method="dopri5", gap=(0.25, None))
+    with pytest.raises(PromiseError, match="cell bound does not cover"):
+        generate_table(spec, CylinderParams(valve=PORTS))
+    every = P._ProofPoints.late_masks
+    monkeypatch.setattr(P, "CYCLE_ROUNDS", 2)          # the old proof: two rounds, the coordinates late together
+    monkeypatch.setattr(P._ProofPoints, "late_masks",
+                        lambda self, d: [mk for mk in every(self, d) if list(mk) == [1.0] * (len(mk) - 1) + [0.0]])
+    old = generate_table(spec, CylinderParams(valve=PORTS)).table
+    assert old.metadata["promise"]["max_impact_m_s"] <= 0.15
+    from tools.programs import plant_program
+    pe, pr_ = plant_program(old.program, PORTS, "extend"), plant_program(old.program, PORTS, "retract")
+    e, r = old.lookup_program(L, m, p)
+    c = simulate_program_cycle(CylinderParams(valve=PORTS, L=L, m=m, pm=p), (pe, list(e)), (pr_, list(r)), cycles=3,
+                               dwell=0.3, settle=0.3, controller=LOCKSTEP)
+    assert max(s.max_impact for s in c.strokes) > 0.15        # what the old promise did not cover

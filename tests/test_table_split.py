@@ -144,8 +144,9 @@ def test_no_function_of_the_table_is_over_80_lines_or_10_parameters():
 #: the image of SPEC with SOURCE_DATE_EPOCH=0, as the table code made it before it was split
 #: (tools/table.py, one module, at acbe87a): its SHA-256 (x86-64, numba without fast-math); made
 #: anew when dopri5's largest step went from 10 to 50 ms (the same entries and promise, other
-#: digits in the proof's figures)
-SPEC_IMAGE_SHA256 = "ec4f75fe345ff8fa1838f4d863b8f0f3010330a4b1a4345107ad272c29185d88"
+#: digits in the proof's figures), and when the proof's metadata came to name its cycle's rounds
+#: (1 here: strokes from rest, the strokes and entries as before)
+SPEC_IMAGE_SHA256 = "bc084947b648349ff3b72058058d1228633063fdc628c24968e344253cb0041d"
 
 
 def test_source_date_epoch_makes_the_same_bytes_and_a_bad_one_is_refused_first(monkeypatch):

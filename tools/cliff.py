@@ -37,7 +37,7 @@ from typing import Callable
 import numpy as np
 
 from plant import CylinderParams, ParameterError
-from plant.layout import M_VMAX
+from plant.layout import M_VMAX, M_VSWITCH
 
 __all__ = ["NO_REBOUND", "Braking", "Strokes", "Cliff", "SearchSettings", "search", "bisect", "rounds_k", "below",
            "first_false"]
@@ -106,12 +106,13 @@ class Strokes:
         return self.counter[0]
 
     def run(self, d: Braking, U, y0=None, hold=0.0, x2=None, latch=0.0,
-            arrival_only=False, impacts_only=False) -> dict:
+            arrival_only=False, impacts_only=False, shift=None) -> dict:
         """Strokes of braking distances U (n, k) for the n rows of d (start states y0 (n, NSTATE)
         or None: from rest), braking to d's braking end (or to ``x2`` (n,)); a braking start
         past the braking end brakes over nothing (x1 = x2).  -> dict of (n, k) arrays:
         ok (arrives without turning back), v (final velocity, nan where it does not arrive),
-        impact (largest impact, inf where it does not arrive), vmax, y_end, air.
+        impact (largest impact, inf where it does not arrive), vmax, y_end, air, vswitch (the largest
+        speed at a switching after the braking start: the braking end's).
 
         ``arrival_only``: only ``ok`` is asked of the strokes that are not ok (a stroke that has
         turned back by :data:`NO_REBOUND` may stop there: its v, impact and y_end are then those
@@ -119,7 +120,10 @@ class Strokes:
         ``impacts_only``: of the hold only its impacts are asked (y_end and air may be nan).
         ``hold``, ``latch``, ``arrival_only``, ``impacts_only``: one value, or one for each of the k
         columns (a proof point's strokes on time, late and near the cliff side by side: a kernel
-        that shares their common start runs them as one)."""
+        that shares their common start runs them as one).  ``shift`` (n, k, ncoords) [m]: a table
+        of programs' strokes with each coordinate of the program moved that far later in the
+        direction of travel (the controller's lateness, coordinate by coordinate; None: none, and
+        only then is a simulate that does not run programs given it)."""
         from plant import StrokeOptions         # (plant.options loads numba: not at import)
         U = np.asarray(U, dtype=float)
         n, k = U.shape
@@ -136,7 +140,11 @@ class Strokes:
             opts = StrokeOptions(h, np.minimum(la, h), tb, io)
         else:
             opts = StrokeOptions(hold, min(latch, hold), NO_REBOUND if arrival_only else 0.0, impacts_only)
-        b = self.simulate(P, X1, X2, d.direction, Y0, opts, k)
+        if shift is None:
+            b = self.simulate(P, X1, X2, d.direction, Y0, opts, k)
+        else:
+            sh = np.broadcast_to(np.asarray(shift, dtype=float), (n, k, np.shape(shift)[-1]))
+            b = self.simulate(P, X1, X2, d.direction, Y0, opts, k, shift=sh.reshape(n * k, -1))
         self.counter[0] += len(b)
         if self.progress:
             self.progress(len(b))
@@ -145,7 +153,7 @@ class Strokes:
         imp = np.where(b.reached, b.max_impact, np.inf).reshape(n, k)
         vmax = b.metrics[:, M_VMAX].reshape(n, k)
         return {"ok": ok, "v": v, "impact": imp, "vmax": vmax, "y_end": b.y_end.reshape(n, k, -1),
-                "air": b.air[:, 0].reshape(n, k)}
+                "air": b.air[:, 0].reshape(n, k), "vswitch": b.metrics[:, M_VSWITCH].reshape(n, k)}
 
 
 def _group_reduce(values, groups, ngroups, ufunc, fill):
@@ -246,6 +254,11 @@ class Cliff:
     u_bad: np.ndarray | None = None
 
 
+#: the words of the refusal of a cylinder that does not arrive even unbraked (tools.table's
+#: generator adds what a table of programs can change to it)
+NO_ARRIVAL = "does not arrive even without braking"
+
+
 def _describe(p: CylinderParams) -> str:
     return f"L={p.L * 1e3:g} mm, m={p.m:g} kg, pm={p.pm * 1e-6:g} MPa"
 
@@ -341,7 +354,7 @@ def _scan(d: Braking, rows, run, scan_fraction: float, scan_points: int):
         ok = run(rows, U)["ok"]
     if not np.all(ok[:, 0]):
         i = rows[int(np.argmin(ok[:, 0]))]
-        raise ParameterError(f"cylinder {_describe(d.params[i])} does not arrive even without braking: "
+        raise ParameterError(f"cylinder {_describe(d.params[i])} {NO_ARRIVAL}: "
                              "check pressure, load and mass")
     S = U.shape[1]
     first_bad = np.where(~ok, np.arange(S)[None, :], S).min(axis=1)

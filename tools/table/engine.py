@@ -132,27 +132,33 @@ class StrokeRunner:
         ``counter`` (``progress(n)`` told of every batch)."""
         return RunnerStrokes(self, progress)
 
-    def simulate(self, P, X1, X2, direction: str, Y0, opts: StrokeOptions, k: int) -> StrokeBatch:
+    def simulate(self, P, X1, X2, direction: str, Y0, opts: StrokeOptions, k: int, shift=None) -> StrokeBatch:
         """:class:`tools.cliff.Strokes`' simulate: one round's strokes, k per cylinder, cylinder after
         cylinder, with the options ``opts`` (``turn_back``, ``impacts_only``: the adaptive kernel's
         savings; the fixed-step one runs every stroke in full).  A stroke asked
         again (the same cylinder, start state, coordinates and options: every stroke is its own
-        computation, whatever batch it is in) is answered from the memo."""
+        computation, whatever batch it is in) is answered from the memo.  ``shift`` (n, ncoords)
+        [m]: a table of programs' coordinates each moved that far later (:meth:`ProgramRule.shifted`)."""
+        if shift is not None and self.rule is None:
+            raise ParameterError("shift: the 4/2's strokes have no program coordinates to move (a table of "
+                                 "programs' runner only)")
         if not self.adaptive:
             opts = replace(opts, turn_back=0.0, impacts_only=False)
         if self.memo is None or k > self.memo_k:
-            return self._run(P, X1, X2, direction, Y0, opts, k)
+            return self._run(P, X1, X2, direction, Y0, opts, k, shift)
         n = len(P)
         o = opts.broadcast(n)
         keys = [(P[i], float(X1[i]), float(X2[i]), None if Y0 is None else Y0[i].tobytes(), direction,
-                 float(o.hold[i]), float(o.latch[i]), float(o.turn_back[i]), bool(o.impacts_only[i]))
+                 float(o.hold[i]), float(o.latch[i]), float(o.turn_back[i]), bool(o.impacts_only[i]),
+                 None if shift is None or not np.any(shift[i]) else shift[i].tobytes())
                 for i in range(n)]
         memo = self.memo
         todo = [i for i, key in enumerate(keys) if key not in memo]
         self.hits += n - len(todo)
         if todo:
             t = np.asarray(todo)
-            b = self._run([P[i] for i in todo], X1[t], X2[t], direction, None if Y0 is None else Y0[t], o.take(t), 1)
+            b = self._run([P[i] for i in todo], X1[t], X2[t], direction, None if Y0 is None else Y0[t], o.take(t), 1,
+                          None if shift is None else shift[t])
             for j, i in enumerate(todo):
                 memo[keys[i]] = (b.metrics[j], b.y0[j], b.y_end[j])
         rows = [memo[key] for key in keys]
@@ -160,12 +166,15 @@ class StrokeRunner:
         return StrokeBatch(direction, np.asarray(X1, dtype=float), np.asarray(X2, dtype=float), met, y0, y_end,
                            list(P))
 
-    def _run(self, P, X1, X2, direction, Y0, opts: StrokeOptions, k) -> StrokeBatch:
+    def _run(self, P, X1, X2, direction, Y0, opts: StrokeOptions, k, shift=None) -> StrokeBatch:
         if opts.per_stroke and not self.adaptive:
-            return self._run_each_set(P, X1, X2, direction, Y0, opts)
+            return self._run_each_set(P, X1, X2, direction, Y0, opts, shift)
         if self.rule is not None:
             from plant.program import simulate_program
-            b = simulate_program(P, self.rule.program(direction), self.rule.coords(P, direction, X1, X2),
+            coords = self.rule.coords(P, direction, X1, X2)
+            if shift is not None:
+                coords = self.rule.shifted(P, direction, coords, shift)
+            b = simulate_program(P, self.rule.program(direction), coords,
                                  solver=Solver(self.method, rtol=self.rtol, t_max=5.0), options=opts, y0=Y0)
             return StrokeBatch(direction, np.asarray(X1, dtype=float), np.asarray(X2, dtype=float), b.metrics, b.y0,
                                b.y_end, list(P))
@@ -181,7 +190,7 @@ class StrokeRunner:
         met, y0, y_end = gather_batch(self.engine.map(tasks))
         return StrokeBatch(direction, X1, X2, met, y0, y_end, P)
 
-    def _run_each_set(self, P, X1, X2, direction, Y0, opts: StrokeOptions) -> StrokeBatch:
+    def _run_each_set(self, P, X1, X2, direction, Y0, opts: StrokeOptions, shift=None) -> StrokeBatch:
         """The fixed-step kernel takes one set of options a batch: a batch for each set."""
         n = len(P)
         every = np.stack(opts.broadcast(n).values(), axis=1).astype(float)
@@ -190,7 +199,8 @@ class StrokeRunner:
         for j, (h, la, tb, io) in enumerate(sets):
             rows = np.flatnonzero(which.reshape(-1) == j)
             b = self._run([P[i] for i in rows], X1[rows], X2[rows], direction, None if Y0 is None else Y0[rows],
-                          StrokeOptions(float(h), float(la), float(tb), bool(io)), 1)
+                          StrokeOptions(float(h), float(la), float(tb), bool(io)), 1,
+                          None if shift is None else shift[rows])
             met[rows], y0[rows], y_end[rows] = b.metrics, b.y0, b.y_end
         return StrokeBatch(direction, X1, X2, met, y0, y_end, P)
 

@@ -14,12 +14,15 @@ import numpy as np
 from firmware_sim.table import FIG1_MAP, CoordinateTable, TableError
 from dbc.valves import PORTS
 from plant import CylinderParams, ParameterError
+from tools.cliff import NO_ARRIVAL
 
 from .bound import _bound_grid, _guarantee_meta, _plain_grid, _refined_grid
 from .engine import StrokeRunner
 from .entries import _cycle_entries, _grid_keys
 from .image import _on_the_image_grid
-from .proof import ProofResult, _failure_text, _falsify, _keep_the_limit, _lower_cells, _promise, _proof_rounds
+from . import proof as _proof
+from .proof import (HOLD_SAFETY, ProofResult, _failure_text, _falsify, _keep_the_limit, _lower_cells, _promise,
+                    _proof_rounds, cell_text)
 from .program import ProgramView, program_image
 from .relation import fit_relation
 from .spec import GENERATOR, GridSpec, TableResult
@@ -52,7 +55,7 @@ def generate_table(spec: GridSpec, base: CylinderParams = CylinderParams(), sequ
     try:
         return _generate(spec, base, sequence, (progress, prove), runner)
     except ParameterError as e:
-        if spec.program is None or "does not arrive even without braking" not in str(e):
+        if spec.program is None or NO_ARRIVAL not in str(e):
             raise
         gaps = "; ".join(f"the {d}'s {', '.join(f'{v:g}' for v in g)} of the travel" for d, g in
                          zip(("extend", "retract"), spec.rule.gap) if g)
@@ -86,7 +89,7 @@ def _generate(spec, base, sequence, how, runner: StrokeRunner) -> TableResult:
         proof, fz = _prove_and_falsify(table, out, spec, kw)
         _after_the_proof(out, st, memo, base, (proof, fz))
         out.proof_seconds = time.perf_counter() - t1
-        _keep_the_limit(table, spec, grid)
+        _keep_the_limit(table, spec, grid, proof, fz)
     out.strokes = simulated()
     out.fit = fit_relation(table)
     if spec.program is not None:           # the image: the program's coordinates of every node
@@ -161,6 +164,7 @@ def _after_the_proof(out: TableResult, st, memo: dict, base: CylinderParams, fou
                                                   proof.node_figures["air"].reshape(-1)]
     table.metadata["proof"] = proof.metadata()
     table.metadata["guarantee"] = _guarantee_meta(spec, grid, fz)
+    _proof_assumptions(table.metadata["guarantee"]["assumptions"], spec, proof)
     table.metadata["promise"] = _promise(proof, grid, fz)
     if spec.program is not None:
         _the_hold(table, spec, proof.node_figures["hold"], proof.hold_bound)
@@ -170,6 +174,25 @@ def _after_the_proof(out: TableResult, st, memo: dict, base: CylinderParams, fou
             table.metadata["promise"]["max_air_supply_nl_cycle"] = math.ceil(float(np.sum(a)) * 1e3) / 1e3
 
 
+def _proof_assumptions(assumptions: list, spec: GridSpec, proof: ProofResult) -> None:
+    """What the promise rests on beyond the cell bound: the cycle the proof and the falsification
+    ran, and a program's coordinates late each on its own."""
+    if spec.dwell is not None:
+        d = proof.cycle_drift or {"pressure_pa": 0.0, "temperature_k": 0.0}
+        assumptions.append(
+            f"the cycle's strokes from rest and then {proof.cycle_rounds - 1} round(s) in the cycle, until a round's "
+            f"start states and the next's differ by at most {_proof.CYCLE_DP * 1e-3:g} kPa and {_proof.CYCLE_DT:g} K "
+            f"(last: {d['pressure_pa'] * 1e-3:.3f} kPa, {d['temperature_k']:.3f} K"
+            + ("" if proof.cycle_converged else f"; not reached in {_proof.CYCLE_ROUNDS} rounds, later cycles not "
+                                                "simulated") + ") at the proof's and the falsification's points")
+    if spec.program is not None:
+        assumptions.append("the controller switches each program coordinate late on its own: the proof and the "
+                           "falsification run every corner of that lateness at their points, each coordinate on "
+                           "time or late by the late window times its speed (up to the braking coordinate the "
+                           "stroke's top speed, the braking end its own crossing speed); the cell bound moves the "
+                           "coordinates late together, and a lateness between the corners is not simulated")
+
+
 def _the_hold(table, spec: GridSpec, hold: np.ndarray, bound: np.ndarray | None = None) -> None:
     """A table of programs holds each end against the load: the force the air presses the piston
     onto its stop with at the end of the hold (the cycle's dwell or the settle, on time, the
@@ -177,7 +200,6 @@ def _the_hold(table, spec: GridSpec, hold: np.ndarray, bound: np.ndarray | None 
     (``bound``, tools.table.proof.hold_bound); refused (TableError naming the nodes, or the
     cells) where it is below ``spec.margin``.  The promise's ``min_hold_force_n`` is the least
     of the bound."""
-    from .proof import HOLD_SAFETY
     table.metadata["entries"]["hold_force_n"] = [None if not np.isfinite(v) else round(float(v), 1)
                                                  for v in hold.reshape(-1)]
     need = spec.margin
@@ -200,11 +222,8 @@ def _the_hold(table, spec: GridSpec, hold: np.ndarray, bound: np.ndarray | None 
     if not low.size and bound is not None and np.any(~(bound >= need)):
         cl = np.argwhere(~(bound >= need))
         ax = (table.stroke, table.mass, table.pressure)
-
-        def span(a, i):
-            hi = ax[a][min(i + 1, len(ax[a]) - 1)]
-            return f"{ax[a][i] * (1e3, 1, 1e-6)[a]:g}..{hi * (1e3, 1, 1e-6)[a]:g}"
-        where = "; ".join(f"{('extend', 'retract')[d]} in L {span(0, i)} mm, m {span(1, j)} kg, pm {span(2, k)} MPa: "
+        where = "; ".join(f"{('extend', 'retract')[d]} in "
+                          f"{cell_text(ax, [(n, min(n + 1, len(a) - 1)) for n, a in zip((i, j, k), ax)])}: "
                           f"{bound[i, j, k, d]:.0f} N" for i, j, k, d in cl[:6])
         raise TableError(f"{len(cl)} cell(s) of the table of programs may hold their end with less than the margin "
                          f"of {need:g} N beyond the load between their nodes (the bound over the cell, safety "

@@ -10,9 +10,13 @@ it (``cutoff``'s xc, where chamber 1 is cut off the supply) lies a stated fracti
 before it (:attr:`ProgramRule.gap`, one per direction); a coordinate after it, where the
 template has one (the ``4/2`` template's braking end), is the braking end, to the end of the
 stroke or ``GridSpec.braking_end`` before it.  The whole program therefore moves with its braking
-coordinate: a stroke that switches its braking coordinate a late window late switches the cutoff
-that late too, and the proof's, the bound's and the falsification's strokes (braking earlier,
-later, nearer the cliff) move every coordinate together.
+coordinate: the bound's and the search's strokes (braking earlier, later, nearer the cliff) move
+every coordinate together.  The controller, which sees each coordinate in a scan of its own,
+switches each late on its own: the proof's and the falsification's late strokes are every
+corner of that lateness (each coordinate on time or late by the late window times its speed: the
+stroke's top speed up to the braking coordinate, the braking end's own crossing speed after it;
+:meth:`ProgramRule.shifted`), and a point that turns back at a corner lowers its cell by that
+corner's cliff.
 
 **Between the nodes.**  The controller interpolates each coordinate's distance from the end its
 stroke runs to.  The cutoff's distance is the braking coordinate's plus ``gap`` times the travel,
@@ -185,6 +189,23 @@ class ProgramRule:
         if self.after(direction):
             cols.append(x2)
         return np.stack(cols, axis=1)
+
+    def shifted(self, params, direction: str, coords, shift) -> np.ndarray:
+        """Program coordinates (n, ncoords) [m] each moved ``shift`` (n, ncoords) [m] later in the
+        direction of travel (a sampled controller's lateness, each coordinate's its own: the scan
+        it sees a coordinate in is its own), clipped to the stroke and kept in the order of
+        travel (a coordinate moved past the next one: the controller switches through both at
+        once, the phase between them lasting no travel)."""
+        coords = np.asarray(coords, dtype=float)
+        shift = np.asarray(shift, dtype=float).reshape(coords.shape)
+        if np.any(shift < 0) or not np.all(np.isfinite(shift)):
+            raise ParameterError("shift: each coordinate's lateness must be a finite distance >= 0 [m]")
+        lo, hi = _ends(params)
+        if direction == "extend":
+            c = np.minimum(coords + shift, hi[:, None])
+            return np.maximum.accumulate(c, axis=1)
+        c = np.maximum(coords - shift, lo[:, None])
+        return np.minimum.accumulate(c, axis=1)
 
     def entries(self, view, params) -> np.ndarray:
         """A table's program entries (.., ke + kr) of its 4/2 view's (.., 4): x1 the braking

@@ -4,6 +4,7 @@ lowered where it fails, the falsification's searches (:func:`falsify_table`, :mo
 and the refusal of a table whose promise is above the limit (see the package docstring)."""
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from dataclasses import dataclass, field
@@ -66,6 +67,17 @@ class ProofResult:
     #: a table of programs: the most supply air a stroke on time over each whole cell (cells...,
     #: 2) [NL], the same bound from above
     air_bound: np.ndarray | None = None
+    #: rounds of the cycle the proof ran (the first from rest; 1: strokes from rest only) and the
+    #: last round's drift of the start states ({"pressure_pa", "temperature_k"}; None: one round)
+    cycle_rounds: int = 1
+    cycle_drift: dict | None = None
+
+    @property
+    def cycle_converged(self) -> bool:
+        """The cycle's start states reached their periodic state within CYCLE_DP and CYCLE_DT
+        (True where the proof's strokes start from rest only)."""
+        d = self.cycle_drift
+        return d is None or (d["pressure_pa"] <= CYCLE_DP and d["temperature_k"] <= CYCLE_DT)
 
     @property
     def safe(self) -> bool:
@@ -89,14 +101,38 @@ class ProofResult:
                    f"(it is {f['clearance_m'] * 1e3:.3f} mm from the cliff)"))
 
     def metadata(self) -> dict:
-        return {"points": self.points, "checks": self.checks, "seed": self.seed,
-                "points_per_cell": self.points_per_cell, "safe": self.safe,
-                "worst_clearance_mm": round(self.worst_clearance * 1e3, 4)}
+        out = {"points": self.points, "checks": self.checks, "seed": self.seed,
+               "points_per_cell": self.points_per_cell, "safe": self.safe,
+               "worst_clearance_mm": round(self.worst_clearance * 1e3, 4), "cycle_rounds": self.cycle_rounds}
+        if self.cycle_drift is not None:
+            out["cycle_drift"] = {"pressure_kpa": round(self.cycle_drift["pressure_pa"] * 1e-3, 3),
+                                  "temperature_k": round(self.cycle_drift["temperature_k"], 3),
+                                  "converged": self.cycle_converged}
+        return out
 
     def promise(self) -> dict:
         """The table's promise: the largest figures over its nodes and the proof's points."""
         return {"v_on_time_max_m_s": round(self.v_on_time_max, 4), "v_late_max_m_s": round(self.v_late_max, 4),
                 "max_impact_m_s": round(self.impact_max, 4)}
+
+
+#: the proof's cycle runs rounds (the first from rest) until a round's start states and the next
+#: round's differ by at most these in every chamber's pressure [Pa] and temperature [K] (the
+#: cycle's periodic state: a program's trapped air, and the adiabatic model's cooling, drift from
+#: cycle to cycle), at most CYCLE_ROUNDS rounds
+CYCLE_DP = 500.0
+CYCLE_DT = 0.5
+CYCLE_ROUNDS = 6
+
+
+def _cycle_drift(a: np.ndarray, b: np.ndarray) -> dict:
+    """How far the start states ``b`` are from ``a``: the largest change of a chamber's pressure
+    [Pa] and temperature [K] over the points (rows with a stroke that did not arrive: nan, left
+    out)."""
+    from plant.layout import P1, P2, T1, T2
+    d = np.abs(np.asarray(b, dtype=float) - np.asarray(a, dtype=float))
+    return {"pressure_pa": float(np.nanmax(d[:, [P1, P2]], initial=0.0)),
+            "temperature_k": float(np.nanmax(d[:, [T1, T2]], initial=0.0))}
 
 
 def _proof_points(table: CoordinateTable, per_cell: int, seed: int):
@@ -179,19 +215,30 @@ def _prove(table, st: RunnerStrokes, base, points_per_cell, seed, clearance, scr
     pt = _ProofPoints.of(table, st, base, (points_per_cell, seed, points), clearance, screen)
     tally = _Tally.start(pt)
     # the cycle's start states in order, each from the strokes of the one before it (with the
-    # looked-up coordinates themselves)
+    # looked-up coordinates themselves): from rest, then rounds in the cycle until a round's
+    # start states are its successor's (the cycle's periodic state), at most CYCLE_ROUNDS
+    rounds, drift = 1, None
     if pt.dwell is None:
-        order = [("extend", "rest", False), ("retract", "rest", False)]
+        for direction in ("extend", "retract"):
+            tally.add(pt, direction, "rest", None, pt.strokes(direction, None, False))
     else:
-        order = [("extend", "rest", True), ("retract", "after the first extend", True),
-                 ("extend", "in the cycle", True), ("retract", "in the cycle", False)]
-    y0 = None if pt.dwell is None else np.array([initial_state(p, "extend") for p in pt.params])
-    for direction, name, lead in order:
-        got = pt.strokes(direction, y0, lead)
-        tally.add(pt, direction, name, y0, got)
-        if lead:
+        y0 = np.array([initial_state(p, "extend") for p in pt.params])
+        for direction, name in (("extend", "rest"), ("retract", "after the first extend")):
+            got = pt.strokes(direction, y0, True)
+            tally.add(pt, direction, name, y0, got)
             y0 = got["lead"]["y_end"]
+        while rounds < CYCLE_ROUNDS:
+            rounds += 1
+            start, name = y0, "in the cycle" if rounds == 2 else f"in the cycle, round {rounds}"
+            for direction in ("extend", "retract"):
+                got = pt.strokes(direction, y0, True)
+                tally.add(pt, direction, name, y0, got)
+                y0 = got["lead"]["y_end"]
+            drift = _cycle_drift(start, y0)
+            if drift["pressure_pa"] <= CYCLE_DP and drift["temperature_k"] <= CYCLE_DT:
+                break
     res = tally.result(pt, seed, points_per_cell, points is not None)
+    res.cycle_rounds, res.cycle_drift = rounds, drift
     res.strokes = (st.count - n0) - (st.runner.hits - h0)
     res.asked = st.count - n0          # the memo's answers too: the same whatever the memo holds
     res.seconds = time.perf_counter() - t0
@@ -259,20 +306,37 @@ class _ProofPoints:
                    hold, bool(screen), 100e3 / (base.R * 293.15), table.entries.shape[:3],
                    (table.stroke, table.mass, table.pressure))
 
+    def late_masks(self, direction: str) -> list | None:
+        """A table of programs' lateness corners: which of the direction's program coordinates
+        switch late, every combination but all on time (a sampled controller sees each
+        coordinate in a scan of its own, so each is late on its own: the cutoff late with the
+        braking end on time, and so on); None for the 4/2's tables (their late stroke moves the
+        braking start, the only coordinate a stroke switches at before its arrival)."""
+        rule = self.st.runner.rule
+        if rule is None:
+            return None
+        k = rule.program(direction).ncoords
+        return [np.array(m, dtype=float) for m in itertools.product((0.0, 1.0), repeat=k) if any(m)]
+
     def side_by_side(self, direction, y0, cols):
         """Strokes of one start state side by side (one cylinder from one state: the kernel
         shares their start), a column each: (braking distances, hold, latch, arrival only,
         impacts only: None for the nodes' in full (their air is the table's air bill), the other
-        points' for their impacts) -> {column name: results}."""
+        points' for their impacts[, the program coordinates' lateness (n, ncoords) [m]]) ->
+        {column name: results}."""
         out = {}
+        shifts = [c[6] if len(c) > 6 else None for c in cols]
+        nc = next((s.shape[1] for s in shifts if s is not None), 0)
         for rows, imp in ((np.flatnonzero(self.at_node), False), (np.flatnonzero(~self.at_node), True)):
             if rows.size == 0:
                 continue
+            shift = None if not nc else \
+                np.stack([np.zeros((rows.size, nc)) if s is None else s[rows] for s in shifts], axis=1)
             r = self.st.run(self.dirs[direction].take(rows), np.stack([c[1][rows] for c in cols], axis=1),
                             None if y0 is None else y0[rows], hold=[c[2] for c in cols],
                             x2=self.x2[direction][rows], latch=[c[3] for c in cols],
                             arrival_only=[c[4] for c in cols],
-                            impacts_only=[imp if c[5] is None else c[5] for c in cols])
+                            impacts_only=[imp if c[5] is None else c[5] for c in cols], shift=shift)
             for key, v in r.items():
                 out.setdefault(key, np.empty((len(self.params),) + v.shape[1:], dtype=v.dtype))[rows] = v
         return {c[0]: {key: v[:, j] for key, v in out.items()} for j, c in enumerate(cols)}
@@ -285,25 +349,100 @@ class _ProofPoints:
         the screening rounds a memo's answer), so where there is one the late strokes join the
         others' batch."""
         uu, period, hold, u_end = self.u[direction], self.period, self.hold, self.u_end[direction]
+        masks = self.late_masks(direction)
         cols = [("near", uu + self.clearance, 0.0, 0.0, True, False)]
         if lead:
             cols.append(("lead", uu, self.dwell, period, False, False))
+        # the corners whose coordinates after the braking coordinate (the braking end) are on
+        # time: each coordinate up to the braking coordinate late by the stroke's top speed
+        # times the late window (the speed there is no more)
+        first = [] if masks is None else [j for j, m in enumerate(masks) if not m[self.brake_index(direction) + 1:].any()]
+
+        def late_cols(vmax):
+            if masks is None:
+                return [("late", np.maximum(uu - vmax * period, u_end), hold, period, False, True)]
+            return [(f"late {j}", uu, hold, period, False, True, (vmax * period)[:, None] * masks[j][None, :])
+                    for j in first]
         if not self.screen:
             # a table of programs: every point's hold in full (its holding force is bounded over
             # the cells, hold_bound); else the nodes' only (the air bill), the rest for impacts
-            cols.append(("on", uu, hold, period, False, False if self.st.runner.rule is not None else None))
+            cols.append(("on", uu, hold, period, False, False if masks is not None else None))
             if lead:
-                vmax = self.side_by_side(direction, y0, cols[1:2])["lead"]["vmax"]
-                cols.append(("late", np.maximum(uu - vmax * period, u_end), hold, period, False, True))
+                cols += late_cols(self.side_by_side(direction, y0, cols[1:2])["lead"]["vmax"])
         out = self.side_by_side(direction, y0, cols)
         if not self.screen and not lead:
-            late = np.maximum(uu - out["on"]["vmax"] * period, u_end)
-            out["late"] = self.side_by_side(direction, y0, [("late", late, hold, period, False, True)])["late"]
+            out.update(self.side_by_side(direction, y0, late_cols(out["on"]["vmax"])))
+        if masks is not None and not self.screen:
+            out.update(self._late_after(direction, y0, out, masks, first))
+            window = {j: _corner_window(masks[j], self.brake_index(direction), out, period, first, masks)
+                      for j in range(len(masks))}
+            out["late"] = _worst_corner([out.pop(f"late {j}") for j in range(len(masks))], masks, window)
         return out
+
+    def brake_index(self, direction: str) -> int:
+        """A table of programs: the braking coordinate's index among the direction's coordinates."""
+        return self.st.runner.rule.program(direction).brake - 1
+
+    def _late_after(self, direction, y0, out, masks, first) -> dict:
+        """The corners with the braking end late: by its own speed in the stroke whose earlier
+        coordinates are as in that corner (the sampled controller sees the braking end cross at
+        that speed) times the late window; the coordinates before it as in :meth:`strokes`."""
+        b = self.brake_index(direction)
+        cols = []
+        for j, m in enumerate(masks):
+            if j in first:
+                continue
+            shift = _corner_window(m, b, out, self.period, first, masks)
+            cols.append((f"late {j}", self.u[direction], self.hold, self.period, False, True, shift))
+        return self.side_by_side(direction, y0, cols) if cols else {}
 
     def nodes(self, a):
         """At the nodes, the worst over the plants of the set."""
         return np.fmax.reduce(np.asarray(a).reshape(self.nv, -1)[:, :self.nn], axis=0)
+
+
+def _corner_window(mask, brake: int, out: dict, period: float, first: list, masks: list) -> np.ndarray:
+    """A lateness corner's shift (n, ncoords) [m]: each coordinate up to the braking coordinate
+    ``brake`` its mask times the on-time stroke's top speed times the late window; each after it
+    its mask times its own crossing speed in the corner whose earlier coordinates are this one's
+    (those after on time: the on-time stroke where none is late) times the late window."""
+    vmax = out["on"]["vmax"]
+    pre = np.array(mask, dtype=float)
+    pre[brake + 1:] = 0.0
+    if not pre.any():
+        vsw = out["on"]["vswitch"]
+    else:
+        j = next(i for i in first if np.array_equal(masks[i], pre))
+        vsw = out[f"late {j}"]["vswitch"]
+    vsw = np.nan_to_num(np.asarray(vsw, dtype=float), nan=0.0)
+    w = np.empty((len(vmax), len(mask)))
+    w[:, :brake + 1] = (vmax * period)[:, None]
+    w[:, brake + 1:] = (vsw * period)[:, None]
+    return w * np.asarray(mask, dtype=float)[None, :]
+
+
+def _worst_corner(parts: list, masks: list, window: dict) -> dict:
+    """The lateness corners' strokes as one late stroke: it arrives where every corner arrives
+    without turning back, its velocity and impact the largest; ``fail_shift`` (n, ncoords) [m]
+    the lateness of the first corner that does not (zeros where all do; ``window``: each
+    corner's shift), the one the deficit search then runs; ``fail_mask`` its corner's index
+    (-1: none)."""
+    oks = np.array([p["ok"] for p in parts])
+    bad = ~oks
+    first = np.where(bad.any(axis=0), bad.argmax(axis=0), -1)
+    shifts = np.array([window[j] for j in range(len(masks))])          # (corners, n, ncoords)
+    rows = np.arange(oks.shape[1])
+    return {"ok": oks.all(axis=0),
+            "v": np.fmax.reduce([np.where(p["ok"], p["v"], np.nan) for p in parts]),
+            "impact": np.maximum.reduce([p["impact"] for p in parts]),
+            "vmax": np.maximum.reduce([p["vmax"] for p in parts]),
+            "fail_mask": first,
+            "fail_shift": np.where(first[:, None] >= 0, shifts[np.maximum(first, 0), rows], 0.0)}
+
+
+def _late_text(mask) -> str:
+    late = [str(i + 1) for i, v in enumerate(mask) if v]
+    return f"coordinate{'s' if len(late) > 1 else ''} {', '.join(late)} of {len(mask)} late"
 
 
 @dataclass
@@ -317,7 +456,7 @@ class _Tally:
     pp_near: np.ndarray
     pp_imp: np.ndarray
     pp_hold: np.ndarray       #: each point's holding force beyond the load, the least over its starts [N]
-    pp_air: np.ndarray = None  #: each point's supply air a stroke on time, the most over its starts [NL]
+    pp_air: np.ndarray         #: each point's supply air a stroke on time, the most over its starts [NL]
     failures: list = field(default_factory=list)
     checks: int = 0
     v_on_max: float = 0.0
@@ -342,15 +481,26 @@ class _Tally:
         self.checks += n
         self.pp_near[:, di] = np.minimum(self.pp_near[:, di], np.where(near["ok"], np.nan_to_num(near["v"], nan=-1.0),
                                                                        -1.0))
+        shift = None
         if on is not None:
             self.checks += 2 * n
             safe = safe & on["ok"]
+            if "fail_shift" in late:        # a table of programs: every lateness corner arrives
+                self.checks += n * (len(pt.late_masks(direction)) - 1)
+                # a point near the cliff on time is lowered for that; one that arrives on time and
+                # near it but not with a corner's lateness, for that corner's cliff
+                shift = np.where((near["ok"] & on["ok"])[:, None], late["fail_shift"], 0.0)
+                names = np.where(near["ok"] & on["ok"] & ~late["ok"], late["fail_mask"], -1)
+                safe = safe & late["ok"]
             self._figures(pt, di, on, late, safe)
         bad = np.flatnonzero(~safe)
         # how far each point is from its cliff: a lower bound where safe (the clearance);
         # at the unsafe ones, the cliff itself (the deficit that the cell must be lowered by)
         if bad.size:
-            self._failures(pt, (direction, name, di), bad, start)
+            masks = pt.late_masks(direction)
+            what = [name if shift is None or names[i] < 0 else f"{name}, {_late_text(masks[names[i]])}"
+                    for i in bad]
+            self._failures(pt, (direction, what, di), bad, start, None if shift is None else shift[bad])
         if np.any(safe):
             self.worst = min(self.worst, pt.clearance)
 
@@ -377,13 +527,16 @@ class _Tally:
         self.pp_imp[:, di] = np.maximum(self.pp_imp[:, di],
                                         np.where(safe, np.maximum(on["impact"], late["impact"]), np.inf))
 
-    def _failures(self, pt: _ProofPoints, where: tuple, bad, start) -> None:
-        direction, name, di = where
+    def _failures(self, pt: _ProofPoints, where: tuple, bad, start, shift=None) -> None:
+        """``where``: (direction, each bad point's state and lateness, direction index);
+        ``shift``: each bad point's coordinates' lateness its deficit is searched with (None: on
+        time)."""
+        direction, names, di = where
         q, cells = pt.q, pt.cells
         w_crit, exact = _deficits(pt.st, pt.dirs[direction].take(bad), pt.u[direction][bad],
                                   None if start is None else start[bad], pt.x2[direction][bad], pt.clearance,
-                                  [cells[i] for i in bad], pt.u_end[direction][bad])
-        for i, wc, ex in zip(bad, w_crit, exact):
+                                  [cells[i] for i in bad], pt.u_end[direction][bad], shift)
+        for i, name, wc, ex in zip(bad, names, w_crit, exact):
             self.failures.append({"L": float(q[i, 0]), "m": float(q[i, 1]), "p": float(q[i, 2]),
                                   "direction": direction, "direction_index": di, "state": name,
                                   "plant": int(i // (len(pt.params) // pt.nv)),
@@ -463,20 +616,22 @@ DEFICIT_FIRST = 5e-6
 DEFICIT_RESOLUTION = 1e-6
 
 
-def _deficits(st: RunnerStrokes, d: Braking, u, y0, x2, clearance: float, cells: list, u_floor=None):
+def _deficits(st: RunnerStrokes, d: Braking, u, y0, x2, clearance: float, cells: list, u_floor=None, shift=None):
     """Where the cliff lies at proof points that failed: w (n,), the cliff's braking distance
     less the looked-up one (the point's clearance: the cell must come down by clearance - w),
     and which of them are exact.  Only each cell's largest deficit is wanted (it lowers the
     cell's nodes): a point whose cliff is known to lie above its cell's smallest stops there
     (its w a lower bound: ``exact`` False), the cell's own to DEFICIT_RESOLUTION.  A first round
     at geometric steps below the clearance (deficits are micrometres to millimetres), then
-    k-section."""
+    k-section.  ``shift`` (n, ncoords) [m]: a table of programs' points whose program coordinates
+    are late that much (a lateness corner the point failed at: its cliff is that corner's)."""
     n = len(d)
+    shift = None if shift is None or not np.any(shift) else np.asarray(shift, dtype=float)
 
     def ok_(W, rows):   # does it still arrive braking w further than the lookup?
         floor = 0.0 if u_floor is None else np.asarray(u_floor)[rows, None]
         return st.run(d.take(rows), np.maximum(u[rows, None] + W, floor), None if y0 is None else y0[rows], 0.0,
-                      x2=x2[rows], arrival_only=True)["ok"]
+                      x2=x2[rows], arrival_only=True, shift=None if shift is None else shift[rows, None, :])["ok"]
     W = cliff.below(u + clearance, DEFICIT_FIRST) - u[:, None]     # ascending, from u = 0 to the clearance
     lo, hi = cliff.first_false(ok_(W, np.arange(n)), W, -u, clearance)
     ids = {c: j for j, c in enumerate(dict.fromkeys(map(str, cells)))}
@@ -503,18 +658,28 @@ def _lower_cells(table: CoordinateTable, proof: "ProofResult") -> None:
     table.validate()
 
 
+#: corrections of a table's cells before the generator gives up: the 4/2's, and a table of
+#: programs' (a correction of one direction's coordinates moves the other's start states, and each
+#: corner of the coordinates' lateness has a cliff of its own: they take more rounds to settle)
+CORRECTIONS = 3
+PROGRAM_CORRECTIONS = 8
+
+
 def _proof_rounds(table, out, kw) -> "ProofResult":
     """Rounds that only screen for cells to lower (the strokes near the cliff and those of the
     cycle), then the whole proof, which answers those from the memo; cells it finds unsafe are
     lowered and screened again."""
-    for rounds in range(4):
+    corrections = CORRECTIONS if table.metadata.get("program_rule") is None and \
+        getattr(table, "rule", None) is None else PROGRAM_CORRECTIONS
+    for rounds in range(corrections + 1):
         proof = prove_table(table, screen=True, **kw)
         if proof.safe:
             proof = prove_table(table, **kw)
             if proof.safe:
                 return proof
-        if rounds == 3:
-            raise TableError(f"the table is not safe between its nodes after 3 corrections: {proof.summary()}")
+        if rounds == corrections:
+            raise TableError(f"the table is not safe between its nodes after {corrections} corrections: "
+                             f"{proof.summary()}")
         _lower_cells(table, proof)
         out.corrections += 1
     return proof
@@ -598,9 +763,40 @@ def _promise(proof, grid: BoundedGrid, fz) -> dict:
     return pr
 
 
-def _keep_the_limit(table, spec: GridSpec, grid: BoundedGrid) -> None:
+def cell_text(axes, c) -> str:
+    """A cell of ``axes`` (index pairs per axis, tools.falsify.cells_of) for people:
+    'L 350..400 mm, m 300 kg, pm 0.5..0.6 MPa'."""
+    return ", ".join(f"{n} {axes[k][c[k][0]] * f:g}" + (f"..{axes[k][c[k][1]] * f:g}" if c[k][1] != c[k][0] else "")
+                     + f" {u}" for k, (n, f, u) in enumerate((("L", 1e3, "mm"), ("m", 1, "kg"), ("pm", 1e-6, "MPa"))))
+
+
+def _points_above(limit: float, proof, fz) -> list:
+    """(impact, text) of the proof's points and the falsification's finds above ``limit``, the
+    largest first."""
+    rows = []
+    if proof is not None and isinstance(proof.per_point.get("impact"), np.ndarray):
+        q, imp = proof.per_point["q"], proof.per_point["impact"]
+        for i, d in zip(*np.nonzero(imp > limit)):
+            rows.append((float(imp[i, d]), ("extend", "retract")[d], q[i], "the proof"))
+    if fz is not None:
+        for c, d in zip(*np.nonzero(fz.max_impact > limit)):
+            rows.append((float(fz.max_impact[c, d]), ("extend", "retract")[d], fz.max_impact_q[c, d],
+                         "the falsification"))
+    rows.sort(key=lambda r: -r[0])
+    seen = set()
+    rows = [r for r in rows if (r[1], tuple(np.round(r[2], 9))) not in seen
+            and not seen.add((r[1], tuple(np.round(r[2], 9))))]
+    return [(v, f"{d} at L {q[0] * 1e3:.1f} mm, m {q[1]:.1f} kg, pm {q[2] * 1e-6:.3f} MPa ({who}): "
+                + ("it does not arrive" if not math.isfinite(v) else f"{v:.3f} m/s"))
+            for v, d, q, who in rows]
+
+
+def _keep_the_limit(table, spec: GridSpec, grid: BoundedGrid, proof=None, fz=None) -> None:
     """Refuse a table whose promise is above ``spec.max_impact``, naming its cells and how much
-    finer the grid must be there (or that no grid can: the cell hits hard at the clearance)."""
+    finer the grid must be there (or that no grid can: the cell hits hard at the clearance), and
+    the points of the proof (``proof``) and of the falsification (``fz``) above it where the
+    bound's cells are not (a lateness corner of a program's coordinates, a later round of the
+    cycle: what the cell bound does not simulate)."""
     from dbc.errors import PromiseError
     from tools.falsify import cells_of
     from tools.guarantee import finer_factor
@@ -620,13 +816,17 @@ def _keep_the_limit(table, spec: GridSpec, grid: BoundedGrid) -> None:
             how = ("no finer grid helps: it hits at {:.3f} m/s braking only the clearance from its cliff"
                    .format(cb.impact_floor[idx]) if cb.impact_floor[idx] > spec.max_impact
                    else f"about {finer_factor(e, room):.1f}x finer there")
-            box = ", ".join(f"{n} {axes[k][c[k][0]] * f:g}" + (f"..{axes[k][c[k][1]] * f:g}" if c[k][1] != c[k][0]
-                                                                  else "") + f" {u}"
-                            for k, (n, f, u) in enumerate((("L", 1e3, "mm"), ("m", 1, "kg"), ("pm", 1e-6, "MPa"))))
+            box = cell_text(axes, c)
             bad.append((float(cb.impact[idx]), f"{direction} {box}: up to {cb.impact[idx]:.3f} m/s ({how})"))
     bad.sort(reverse=True)
-    shown = "; ".join(t for _, t in bad[:8]) + (f"; and {len(bad) - 8} more" if len(bad) > 8 else "")
+    found = _points_above(spec.max_impact, proof, fz) if not bad else []
+    shown = "; ".join(t for _, t in (bad or found)[:8]) + (f"; and {len(bad or found) - 8} more"
+                                                         if len(bad or found) > 8 else "")
+    where = (f"in {len(bad)} cell(s)" if bad else
+             f"at {len(found)} point(s) that the cell bound does not cover (its strokes move a program's coordinates "
+             "late together and run the cycle's first two rounds; the proof's run each coordinate late on its own "
+             "and the cycle to its periodic state)" if found else "(the largest figure of the proof)")
     raise PromiseError(f"the table would promise impacts up to {promise:.3f} m/s, above --max-impact "
-                       f"{spec.max_impact:g} m/s, in {len(bad)} cell(s): {shown}"
+                       f"{spec.max_impact:g} m/s, {where}: {shown}"
                        + (f" (the refinement stopped: {grid.stopped})" if grid.stopped else ""))
 
