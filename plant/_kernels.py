@@ -24,5 +24,6 @@ from ._sampled import END_SWITCH_BAND, NCOMP, batch_sampled, cycle_sampled, pred
 from ._timed import advance_timed, batch_timed, stroke_timed  # noqa: F401
 from ._track import new_track  # noqa: F401
 from .layout import (M_BACK, M_EVENTS, M_IMPMAX, M_NIMPACT, M_NREC, M_REACHED, M_REBOUND, M_STEPS,  # noqa: F401
-                     M_TBRAKE, M_TEND, M_TMOTION, M_TWINDOW, M_VALVE, M_VFINAL, M_VMAX, M_XBRAKE, NMET, NRESUME,
+                     M_TBRAKE, M_TEND, M_TMOTION, M_TWINDOW, M_VALVE, M_VFINAL, M_VMAX, M_VSWITCH, M_XBRAKE, NMET,
+                     NRESUME,
                      NTRACK, RECW, RS_ON, RS_TBRAKE, RS_XBRAKE, TK_IMPSTOP, TK_IMPT, TK_IMPV, TK_NIMPACT)

@@ -280,10 +280,11 @@ class StrokeBatch:
 
     @property
     def switch_speed_after_braking(self) -> np.ndarray:
-        """The largest |v| at a switching after the braking start [m/s] (the braking end's: a
-        sampled controller switches it late by this speed times its window; 0 where the stroke
-        switches nothing after its braking start; nan under a sampled controller, which simulates
-        its own lateness)."""
+        """The largest |v| at a switching forward beyond the braking start [m/s]: the braking
+        end's, which a sampled controller switches late by this speed times its window (a
+        braking end at the stop: the arrival's; 0 where the stroke crosses none, as one that
+        turns back before it; nan under a sampled controller, which simulates its own
+        lateness)."""
         return self.metrics[:, K.M_VSWITCH]
 
     @property

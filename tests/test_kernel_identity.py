@@ -29,6 +29,7 @@ import numpy as np
 import pytest
 
 from plant import CylinderParams, SampledController, Solver, StrokeOptions, simulate_cycle, simulate_strokes
+from plant.layout import M_VSWITCH
 from plant.presets import preset
 
 pytestmark = pytest.mark.slow
@@ -75,7 +76,9 @@ def _digest(*arrays) -> str:
 
 
 def _batch(b) -> str:
-    return _digest(b.metrics, b.y0, b.y_end)
+    # the metrics' columns up to M_TWINDOW, the row the digests were taken of (M_VSWITCH, the speed
+    # at a switching after the braking start, came later: tests/test_layout.py checks it)
+    return _digest(b.metrics[:, :M_VSWITCH], b.y0, b.y_end)
 
 
 def _cycle(c) -> str:

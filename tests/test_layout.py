@@ -5,6 +5,7 @@ import ast
 import os
 
 import numpy as np
+import pytest
 
 from plant import CylinderParams, simulate_strokes
 from plant import layout as L
@@ -148,3 +149,31 @@ def test_every_data_file_of_the_packages_is_in_the_package_data():
                                                                  for pat in data.get(pkg, [])):
                 missing.append(f"{pkg}: {name}")
     assert not missing, missing
+
+
+@pytest.mark.parametrize("method", ["rk4", "dopri5"])
+def test_the_speed_at_the_braking_end_is_the_pistons_as_it_crosses_it(method):
+    """M_VSWITCH (StrokeBatch.switch_speed_after_braking): the speed at a switching after the
+    braking start, the braking end's; the recorded fixed-step stroke's speed where it crosses
+    x2 agrees (to the record's 0.1 ms of deceleration); a stroke braking to its end crosses its
+    braking end as it arrives (the final velocity); one that turns back across its braking start
+    crosses nothing beyond it (0); a sampled controller's is nan (it simulates its own
+    lateness)."""
+    from plant import SampledController, Solver, simulate_stroke
+    from plant.layout import V, X
+    p = CylinderParams()
+    x1, x2 = 0.355, 0.385
+    b = simulate_strokes(p, x1, x2, solver=Solver(method))
+    v = b.switch_speed_after_braking[0]
+    r = simulate_stroke(p, x1, x2)
+    x, vv = r.trajectory.y[X], r.trajectory.y[V]
+    i = int(np.argmax(x >= x2))
+    assert 0.01 < v < b.max_speed[0] and abs(v - vv[i]) < 5e-3, (v, vv[i - 1:i + 1])
+    e = simulate_strokes(p, x1, p.x_end, solver=Solver(method))
+    assert e.switch_speed_after_braking[0] == e.final_velocity[0]
+    back = simulate_strokes(p, 0.2, p.x_end, solver=Solver(method))
+    assert not back.reached[0] and back.switch_speed_after_braking[0] == 0.0
+    r = simulate_strokes(p, 0.045, 0.01075, "retract", solver=Solver(method))
+    assert r.final_velocity[0] < r.switch_speed_after_braking[0] < r.max_speed[0]
+    s = simulate_strokes(p, x1, x2, controller=SampledController(1e-3, 0.2e-3))
+    assert np.isnan(s.switch_speed_after_braking[0])

@@ -650,7 +650,7 @@ def test_the_proof_runs_the_cycle_to_its_periodic_state_and_says_so(monkeypatch)
     t = generate_table(four_two, CylinderParams()).table
     pr = t.metadata["proof"]
     assert pr["cycle_rounds"] >= 2 and pr["cycle_drift"]["converged"], pr
-    assert pr["cycle_drift"]["temperature_k"] <= P.CYCLE_DT and pr["cycle_drift"]["pressure_kpa"] * 1e3 <= P.CYCLE_DP
+    assert pr["cycle_drift"]["temperature_k"] <= P.CYCLE_DT and pr["cycle_drift"]["pressure_pa"] <= P.CYCLE_DP
     assert any("round(s) in the cycle" in a and "not reached" not in a for a in t.metadata["guarantee"]["assumptions"])
     # a drift that never settles: the proof runs CYCLE_ROUNDS rounds and the image says so
     monkeypatch.setattr(P, "CYCLE_DT", 1e-12)

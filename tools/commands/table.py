@@ -498,7 +498,9 @@ VERIFY_KEYS = ("file", "sequence", "grid_points", "crc_valid", "simulated", "saf
                "summary", "points", "checks", "seed", "points_per_cell", "worst_clearance_mm", "promise", "strokes",
                "duration_wall_s", "failures", "falsification",
                # a table of programs: the least holding force beyond the load at its nodes, and its margin
-               "min_hold_force_n", "hold_margin_n")
+               "min_hold_force_n", "hold_margin_n",
+               # the rounds of the cycle the proof ran and the last round's drift (tools.table.proof)
+               "cycle_rounds", "cycle_drift")
 
 
 def _failure_json(f: dict) -> dict:

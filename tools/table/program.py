@@ -29,8 +29,10 @@ is the program's.  The proof and the falsification run the program with that rul
 ``cutoff-curve-trap``: a sampled controller decides their braking) and robust tables of programs
 are refused by name; the cutoff's gap is the user's (``--gap``), not optimised per node for the
 air (the per-node air optimisation, ``pneumohil optimize --objective air``, takes 25-50 min a
-cylinder); the hold after the arrival is checked by the impacts the proof counts over the settle
-and by the holding force the image states per node, not by a bound over the cell.
+cylinder).  The hold after the arrival is checked by the impacts the proof counts over the settle
+and by its holding force, bounded over each cell from the nodes and the proof's points with a
+stated safety factor on their departure from the interpolation (:func:`tools.table.proof.hold_bound`:
+an estimate from samples, as the cliff's curvature is, not a proof).
 """
 from __future__ import annotations
 

@@ -105,7 +105,7 @@ class ProofResult:
                "points_per_cell": self.points_per_cell, "safe": self.safe,
                "worst_clearance_mm": round(self.worst_clearance * 1e3, 4), "cycle_rounds": self.cycle_rounds}
         if self.cycle_drift is not None:
-            out["cycle_drift"] = {"pressure_kpa": round(self.cycle_drift["pressure_pa"] * 1e-3, 3),
+            out["cycle_drift"] = {"pressure_pa": round(self.cycle_drift["pressure_pa"], 1),
                                   "temperature_k": round(self.cycle_drift["temperature_k"], 3),
                                   "converged": self.cycle_converged}
         return out
