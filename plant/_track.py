@@ -122,10 +122,10 @@ def entered(region, t, y, trk, surf, brake_region, term_region, dsign, t_brake, 
     region (its impact noted in ``trk``), and the largest speed at a crossing after the braking
     start (``trk[TK_VSWITCH]``: the braking end's, which a sampled controller switches late by its
     own speed times its window).  Returns (t_brake, x_brake, arrived, final velocity or nan)."""
-    # (a crossing forward into a region beyond the braking region: regions number by position,
-    # so a retract's lie below it; a piston turning back across the braking start is none)
-    if t_brake >= 0.0 and region != term_region and (region - brake_region) * dsign > 0 \
-            and abs(y[V]) > trk[TK_VSWITCH]:
+    # (a crossing forward into a region beyond the braking region, an empty one's too: regions
+    # number by position, so a retract's lie below it; a piston turning back across the braking
+    # start crosses none)
+    if region != term_region and (region - brake_region) * dsign > 0 and abs(y[V]) > trk[TK_VSWITCH]:
         trk[TK_VSWITCH] = abs(y[V])
     if region == brake_region and t_brake < 0.0 and surf[region] > surf[region - 1]:
         t_brake = t

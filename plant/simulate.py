@@ -282,9 +282,10 @@ class StrokeBatch:
     def switch_speed_after_braking(self) -> np.ndarray:
         """The largest |v| at a switching forward beyond the braking start [m/s]: the braking
         end's, which a sampled controller switches late by this speed times its window (a
-        braking end at the stop: the arrival's; 0 where the stroke crosses none, as one that
-        turns back before it; nan under a sampled controller, which simulates its own
-        lateness)."""
+        braking end at the stop: the arrival's; a braking start at or past the braking end, an
+        empty braking phase: the speed the piston crosses the braking end with all the same; 0
+        where the stroke crosses none, as one that turns back before it; nan under a sampled
+        controller, which simulates its own lateness)."""
         return self.metrics[:, K.M_VSWITCH]
 
     @property

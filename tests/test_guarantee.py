@@ -231,7 +231,7 @@ def test_the_cylinder_that_crashed_between_the_nodes_arrives_within_the_promise(
             assert s.reached and s.rebound < 1e-4 and s.max_impact <= promise, (q, s.max_impact)
     gu = coarse.table.metadata["guarantee"]
     assert gu["falsification"]["counter_examples"] == 0 and len(gu["assumptions"]) == 4
-    assert "round(s) in the cycle" in gu["assumptions"][-1] and "not reached" not in gu["assumptions"][-1]
+    assert "the cycle: " in gu["assumptions"][-1] and "not reached" not in gu["assumptions"][-1]
     assert gu["cell_impact_m_s"] and max(gu["cell_impact_m_s"]) <= promise
 
 

@@ -175,5 +175,7 @@ def test_the_speed_at_the_braking_end_is_the_pistons_as_it_crosses_it(method):
     assert not back.reached[0] and back.switch_speed_after_braking[0] == 0.0
     r = simulate_strokes(p, 0.045, 0.01075, "retract", solver=Solver(method))
     assert r.final_velocity[0] < r.switch_speed_after_braking[0] < r.max_speed[0]
+    empty = simulate_strokes(p, 0.385, 0.385, solver=Solver(method))     # braking over nothing
+    assert empty.switch_speed_after_braking[0] > 0.3
     s = simulate_strokes(p, x1, x2, controller=SampledController(1e-3, 0.2e-3))
     assert np.isnan(s.switch_speed_after_braking[0])

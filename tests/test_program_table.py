@@ -649,9 +649,10 @@ def test_the_proof_runs_the_cycle_to_its_periodic_state_and_says_so(monkeypatch)
     four_two = GridSpec((0.4,), (350.0,), (0.6e6,), method="dopri5")
     t = generate_table(four_two, CylinderParams()).table
     pr = t.metadata["proof"]
-    assert pr["cycle_rounds"] >= 2 and pr["cycle_drift"]["converged"], pr
-    assert pr["cycle_drift"]["temperature_k"] <= P.CYCLE_DT and pr["cycle_drift"]["pressure_pa"] <= P.CYCLE_DP
-    assert any("round(s) in the cycle" in a and "not reached" not in a for a in t.metadata["guarantee"]["assumptions"])
+    # its second round's start states are 0.47 K from its third's: a third round at least
+    assert pr["cycle_rounds"] >= 3 and pr["cycle_drift"]["converged"], pr
+    assert pr["cycle_drift"]["temperature_left_k"] <= P.CYCLE_DT and pr["cycle_drift"]["pressure_left_pa"] <= P.CYCLE_DP
+    assert any("the cycle: " in a and "not reached" not in a for a in t.metadata["guarantee"]["assumptions"])
     # a drift that never settles: the proof runs CYCLE_ROUNDS rounds and the image says so
     monkeypatch.setattr(P, "CYCLE_DT", 1e-12)
     monkeypatch.setattr(P, "CYCLE_DP", 1e-12)
@@ -659,6 +660,8 @@ def test_the_proof_runs_the_cycle_to_its_periodic_state_and_says_so(monkeypatch)
     pr = t.metadata["proof"]
     assert pr["cycle_rounds"] == P.CYCLE_ROUNDS and not pr["cycle_drift"]["converged"], pr
     assert any(f"not reached in {P.CYCLE_ROUNDS} rounds" in a for a in t.metadata["guarantee"]["assumptions"])
+    from tools.table import prove_table
+    assert "NOT SETTLED" in prove_table(t, points_per_cell=1).summary()      # what generate and verify print
     monkeypatch.undo()
     # bench_table.py --per-cylinder's cylinder that hit 0.1503 m/s in its third cycle
     L, m, p = 0.469, 344.5, 0.671e6

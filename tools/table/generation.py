@@ -180,11 +180,12 @@ def _proof_assumptions(assumptions: list, spec: GridSpec, proof: ProofResult) ->
     if spec.dwell is not None:
         d = proof.cycle_drift or {"pressure_pa": 0.0, "temperature_k": 0.0}
         assumptions.append(
-            f"the cycle's strokes from rest and then {proof.cycle_rounds - 1} round(s) in the cycle, until a round's "
-            f"start states and the next's differ by at most {_proof.CYCLE_DP * 1e-3:g} kPa and {_proof.CYCLE_DT:g} K "
-            f"(last: {d['pressure_pa'] * 1e-3:.3f} kPa, {d['temperature_k']:.3f} K"
+            f"the cycle: {proof.cycle_rounds} rounds (the first from rest), until the start states are estimated "
+            f"within {_proof.CYCLE_DP:g} Pa and {_proof.CYCLE_DT:g} K of the periodic state (the last two rounds' "
+            f"drifts as a geometric tail; the last drift {d['pressure_pa']:.0f} Pa, {d['temperature_k']:.3f} K"
             + ("" if proof.cycle_converged else f"; not reached in {_proof.CYCLE_ROUNDS} rounds, later cycles not "
-                                                "simulated") + ") at the proof's and the falsification's points")
+                                                "simulated") + ") at the proof's points; the falsification's "
+            "candidates run the same rule")
     if spec.program is not None:
         assumptions.append("the controller switches each program coordinate late on its own: the proof and the "
                            "falsification run every corner of that lateness at their points, each coordinate on "

@@ -76,14 +76,27 @@ class ProofResult:
     def cycle_converged(self) -> bool:
         """The cycle's start states reached their periodic state within CYCLE_DP and CYCLE_DT
         (True where the proof's strokes start from rest only)."""
-        d = self.cycle_drift
-        return d is None or (d["pressure_pa"] <= CYCLE_DP and d["temperature_k"] <= CYCLE_DT)
+        return self.cycle_drift is None or _settled(self.cycle_drift)
 
     @property
     def safe(self) -> bool:
         return not self.failures
 
+    def cycle_text(self) -> str:
+        """The cycle the proof ran, for people ('' where its strokes start from rest only)."""
+        d = self.cycle_drift
+        if d is None:
+            return ""
+        if self.cycle_converged:
+            return f"; the cycle over {self.cycle_rounds} rounds (the first from rest), settled"
+        return (f"; the cycle over {self.cycle_rounds} rounds (the first from rest) NOT SETTLED: the last round's "
+                f"start states moved {d['pressure_pa']:.0f} Pa, {d['temperature_k']:.3f} K (later cycles are not "
+                "simulated)")
+
     def summary(self) -> str:
+        return self._summary() + self.cycle_text()
+
+    def _summary(self) -> str:
         if self.safe and self.screen:
             return (f"{self.points} points clear of the cliff by at least {self.worst_clearance * 1e3:.3f} mm "
                     "(screened: no velocities, no impacts)")
@@ -105,8 +118,10 @@ class ProofResult:
                "points_per_cell": self.points_per_cell, "safe": self.safe,
                "worst_clearance_mm": round(self.worst_clearance * 1e3, 4), "cycle_rounds": self.cycle_rounds}
         if self.cycle_drift is not None:
-            out["cycle_drift"] = {"pressure_pa": round(self.cycle_drift["pressure_pa"], 1),
-                                  "temperature_k": round(self.cycle_drift["temperature_k"], 3),
+            d = self.cycle_drift
+            out["cycle_drift"] = {"pressure_pa": round(d["pressure_pa"], 1), "temperature_k": round(d["temperature_k"], 3),
+                                  "pressure_left_pa": _round_or_none(d["pressure_left_pa"], 1),
+                                  "temperature_left_k": _round_or_none(d["temperature_left_k"], 3),
                                   "converged": self.cycle_converged}
         return out
 
@@ -116,23 +131,43 @@ class ProofResult:
                 "max_impact_m_s": round(self.impact_max, 4)}
 
 
-#: the proof's cycle runs rounds (the first from rest) until a round's start states and the next
-#: round's differ by at most these in every chamber's pressure [Pa] and temperature [K] (the
-#: cycle's periodic state: a program's trapped air, and the adiabatic model's cooling, drift from
-#: cycle to cycle), at most CYCLE_ROUNDS rounds
-CYCLE_DP = 500.0
-CYCLE_DT = 0.5
+#: the proof's cycle runs rounds (the first from rest) until its start states are within these of
+#: the cycle's periodic state in every chamber's pressure [Pa] and temperature [K] (a program's
+#: trapped air, and the adiabatic model's cooling, drift from cycle to cycle: 0.47 K from the second
+#: round to the third on a 400 mm, 350 kg, 0.6 MPa 4/2 cylinder, its on-time velocity 0.4 mm/s
+#: higher), at most CYCLE_ROUNDS rounds.  The distance to the periodic state is estimated from the
+#: last two rounds' drifts as a geometric tail (drift x r / (1 - r), r their ratio); after the
+#: first round in the cycle, with one drift known, the drift itself must be within a quarter of
+#: the tolerance
+CYCLE_DP = 100.0
+CYCLE_DT = 0.1
 CYCLE_ROUNDS = 6
 
 
-def _cycle_drift(a: np.ndarray, b: np.ndarray) -> dict:
+def _cycle_drift(a: np.ndarray, b: np.ndarray, before: dict | None = None) -> dict:
     """How far the start states ``b`` are from ``a``: the largest change of a chamber's pressure
     [Pa] and temperature [K] over the points (rows with a stroke that did not arrive: nan, left
-    out)."""
+    out), and the estimated distance left to the periodic state of each (``before``: the previous
+    round's drift; none: 4 times the drift, the quarter-tolerance rule)."""
     from plant.layout import P1, P2, T1, T2
     d = np.abs(np.asarray(b, dtype=float) - np.asarray(a, dtype=float))
-    return {"pressure_pa": float(np.nanmax(d[:, [P1, P2]], initial=0.0)),
-            "temperature_k": float(np.nanmax(d[:, [T1, T2]], initial=0.0))}
+    out = {"pressure_pa": float(np.nanmax(d[:, [P1, P2]], initial=0.0)),
+           "temperature_k": float(np.nanmax(d[:, [T1, T2]], initial=0.0))}
+    for k in ("pressure_pa", "temperature_k"):
+        now = out[k]
+        if before is None:
+            left = 4.0 * now
+        else:
+            r = now / before[k] if before[k] > 0 else (0.0 if now == 0 else math.inf)
+            left = max(now, now * r / (1.0 - r)) if r < 1.0 else math.inf
+        out[k.replace("_", "_left_", 1)] = left
+    return out
+
+
+def _settled(drift: dict) -> bool:
+    """The cycle's start states are within CYCLE_DP and CYCLE_DT of their periodic state (by
+    :func:`_cycle_drift`'s estimate)."""
+    return drift["pressure_left_pa"] <= CYCLE_DP and drift["temperature_left_k"] <= CYCLE_DT
 
 
 def _proof_points(table: CoordinateTable, per_cell: int, seed: int):
@@ -227,6 +262,7 @@ def _prove(table, st: RunnerStrokes, base, points_per_cell, seed, clearance, scr
             got = pt.strokes(direction, y0, True)
             tally.add(pt, direction, name, y0, got)
             y0 = got["lead"]["y_end"]
+        before = None
         while rounds < CYCLE_ROUNDS:
             rounds += 1
             start, name = y0, "in the cycle" if rounds == 2 else f"in the cycle, round {rounds}"
@@ -234,9 +270,10 @@ def _prove(table, st: RunnerStrokes, base, points_per_cell, seed, clearance, scr
                 got = pt.strokes(direction, y0, True)
                 tally.add(pt, direction, name, y0, got)
                 y0 = got["lead"]["y_end"]
-            drift = _cycle_drift(start, y0)
-            if drift["pressure_pa"] <= CYCLE_DP and drift["temperature_k"] <= CYCLE_DT:
+            drift = _cycle_drift(start, y0, before)
+            if _settled(drift):
                 break
+            before = drift
     res = tally.result(pt, seed, points_per_cell, points is not None)
     res.cycle_rounds, res.cycle_drift = rounds, drift
     res.strokes = (st.count - n0) - (st.runner.hits - h0)
@@ -423,21 +460,15 @@ def _corner_window(mask, brake: int, out: dict, period: float, first: list, mask
 
 def _worst_corner(parts: list, masks: list, window: dict) -> dict:
     """The lateness corners' strokes as one late stroke: it arrives where every corner arrives
-    without turning back, its velocity and impact the largest; ``fail_shift`` (n, ncoords) [m]
-    the lateness of the first corner that does not (zeros where all do; ``window``: each
-    corner's shift), the one the deficit search then runs; ``fail_mask`` its corner's index
-    (-1: none)."""
+    without turning back, its velocity and impact the largest; ``fails`` (corners, n) which
+    corners do not arrive, ``shifts`` (corners, n, ncoords) [m] each corner's lateness
+    (``window``), which a failing corner's deficit search runs."""
     oks = np.array([p["ok"] for p in parts])
-    bad = ~oks
-    first = np.where(bad.any(axis=0), bad.argmax(axis=0), -1)
-    shifts = np.array([window[j] for j in range(len(masks))])          # (corners, n, ncoords)
-    rows = np.arange(oks.shape[1])
     return {"ok": oks.all(axis=0),
             "v": np.fmax.reduce([np.where(p["ok"], p["v"], np.nan) for p in parts]),
             "impact": np.maximum.reduce([p["impact"] for p in parts]),
             "vmax": np.maximum.reduce([p["vmax"] for p in parts]),
-            "fail_mask": first,
-            "fail_shift": np.where(first[:, None] >= 0, shifts[np.maximum(first, 0), rows], 0.0)}
+            "fails": ~oks, "shifts": np.array([window[j] for j in range(len(masks))])}
 
 
 def _late_text(mask) -> str:
@@ -481,26 +512,22 @@ class _Tally:
         self.checks += n
         self.pp_near[:, di] = np.minimum(self.pp_near[:, di], np.where(near["ok"], np.nan_to_num(near["v"], nan=-1.0),
                                                                        -1.0))
-        shift = None
+        corners = None
         if on is not None:
             self.checks += 2 * n
             safe = safe & on["ok"]
-            if "fail_shift" in late:        # a table of programs: every lateness corner arrives
+            if "fails" in late:        # a table of programs: every lateness corner arrives
                 self.checks += n * (len(pt.late_masks(direction)) - 1)
                 # a point near the cliff on time is lowered for that; one that arrives on time and
-                # near it but not with a corner's lateness, for that corner's cliff
-                shift = np.where((near["ok"] & on["ok"])[:, None], late["fail_shift"], 0.0)
-                names = np.where(near["ok"] & on["ok"] & ~late["ok"], late["fail_mask"], -1)
+                # near it but not with some corner's lateness, for the deepest of those corners' cliffs
+                corners = (late["fails"] & (near["ok"] & on["ok"])[None, :], late["shifts"])
                 safe = safe & late["ok"]
             self._figures(pt, di, on, late, safe)
         bad = np.flatnonzero(~safe)
         # how far each point is from its cliff: a lower bound where safe (the clearance);
         # at the unsafe ones, the cliff itself (the deficit that the cell must be lowered by)
         if bad.size:
-            masks = pt.late_masks(direction)
-            what = [name if shift is None or names[i] < 0 else f"{name}, {_late_text(masks[names[i]])}"
-                    for i in bad]
-            self._failures(pt, (direction, what, di), bad, start, None if shift is None else shift[bad])
+            self._failures(pt, (direction, name, di), bad, start, corners)
         if np.any(safe):
             self.worst = min(self.worst, pt.clearance)
 
@@ -527,15 +554,31 @@ class _Tally:
         self.pp_imp[:, di] = np.maximum(self.pp_imp[:, di],
                                         np.where(safe, np.maximum(on["impact"], late["impact"]), np.inf))
 
-    def _failures(self, pt: _ProofPoints, where: tuple, bad, start, shift=None) -> None:
-        """``where``: (direction, each bad point's state and lateness, direction index);
-        ``shift``: each bad point's coordinates' lateness its deficit is searched with (None: on
-        time)."""
-        direction, names, di = where
+    def _failures(self, pt: _ProofPoints, where: tuple, bad, start, corners=None) -> None:
+        """``where``: (direction, the start state's name, direction index).  ``corners``: a table
+        of programs' (fails (corners, n), shifts (corners, n, ncoords)): a bad point that arrives
+        on time and near the cliff failed at the corners it fails, and its deficit is the deepest
+        of their cliffs (each searched with its corner's lateness); the others' is on time."""
+        direction, state, di = where
         q, cells = pt.q, pt.cells
-        w_crit, exact = _deficits(pt.st, pt.dirs[direction].take(bad), pt.u[direction][bad],
-                                  None if start is None else start[bad], pt.x2[direction][bad], pt.clearance,
-                                  [cells[i] for i in bad], pt.u_end[direction][bad], shift)
+
+        def deficits(rows, shift):
+            return _deficits(pt.st, pt.dirs[direction].take(rows), pt.u[direction][rows],
+                             None if start is None else start[rows], pt.x2[direction][rows], pt.clearance,
+                             [cells[i] for i in rows], pt.u_end[direction][rows], shift)
+        late_only = np.zeros(len(bad), dtype=bool) if corners is None else corners[0][:, bad].any(axis=0)
+        w_crit, exact = np.full(len(bad), np.inf), np.ones(len(bad), dtype=bool)
+        names = [state] * len(bad)
+        if np.any(~late_only):
+            w_crit[~late_only], exact[~late_only] = deficits(bad[~late_only], None)
+        masks = pt.late_masks(direction)
+        for j in range(0 if corners is None else len(masks)):
+            at = np.flatnonzero(late_only & corners[0][j, bad])
+            if at.size:
+                w, ex = deficits(bad[at], corners[1][j, bad[at]])
+                for a, wj, ej in zip(at, w, ex):
+                    if wj < w_crit[a]:
+                        w_crit[a], exact[a], names[a] = wj, ej, f"{state}, {_late_text(masks[j])}"
         for i, name, wc, ex in zip(bad, names, w_crit, exact):
             self.failures.append({"L": float(q[i, 0]), "m": float(q[i, 1]), "p": float(q[i, 2]),
                                   "direction": direction, "direction_index": di, "state": name,
@@ -770,6 +813,10 @@ def cell_text(axes, c) -> str:
                      + f" {u}" for k, (n, f, u) in enumerate((("L", 1e3, "mm"), ("m", 1, "kg"), ("pm", 1e-6, "MPa"))))
 
 
+def _round_or_none(v: float, digits: int):
+    return round(v, digits) if math.isfinite(v) else None
+
+
 def _points_above(limit: float, proof, fz) -> list:
     """(impact, text) of the proof's points and the falsification's finds above ``limit``, the
     largest first."""
@@ -815,18 +862,26 @@ def _keep_the_limit(table, spec: GridSpec, grid: BoundedGrid, proof=None, fz=Non
                                                                              1e-9))
             how = ("no finer grid helps: it hits at {:.3f} m/s braking only the clearance from its cliff"
                    .format(cb.impact_floor[idx]) if cb.impact_floor[idx] > spec.max_impact
-                   else f"about {finer_factor(e, room):.1f}x finer there")
+                   else f"about {finer_factor(e, room):.2f}x finer there")
             box = cell_text(axes, c)
             bad.append((float(cb.impact[idx]), f"{direction} {box}: up to {cb.impact[idx]:.3f} m/s ({how})"))
     bad.sort(reverse=True)
     found = _points_above(spec.max_impact, proof, fz) if not bad else []
     shown = "; ".join(t for _, t in (bad or found)[:8]) + (f"; and {len(bad or found) - 8} more"
                                                          if len(bad or found) > 8 else "")
-    where = (f"in {len(bad)} cell(s)" if bad else
-             f"at {len(found)} point(s) that the cell bound does not cover (its strokes move a program's coordinates "
-             "late together and run the cycle's first two rounds; the proof's run each coordinate late on its own "
-             "and the cycle to its periodic state)" if found else "(the largest figure of the proof)")
-    raise PromiseError(f"the table would promise impacts up to {promise:.3f} m/s, above --max-impact "
-                       f"{spec.max_impact:g} m/s, {where}: {shown}"
+    program = spec.program is not None
+    if bad:
+        where = f"in {len(bad)} cell(s): {shown}"
+    elif found:
+        where = (f"at {len(found)} point(s) that the cell bound does not cover (its strokes "
+                 + ("move a program's coordinates late together and " if program else "")
+                 + "run the cycle's first two rounds; the proof's "
+                 + ("run each coordinate late on its own and " if program else "")
+                 + f"run the cycle to its periodic state): {shown}")
+    else:       # only the promise's rounding up to 0.1 mm/s puts it above the limit
+        where = ("by its largest figure (of the bound, the proof and the falsification) rounded up to the promise's "
+                 "0.1 mm/s: no cell and no point is above the limit itself (give --max-impact in whole 0.1 mm/s)")
+    raise PromiseError(f"the table would promise impacts up to {promise:.4f} m/s, above --max-impact "
+                       f"{spec.max_impact:g} m/s, {where}"
                        + (f" (the refinement stopped: {grid.stopped})" if grid.stopped else ""))
 
