@@ -3,6 +3,7 @@ the controller's lookup of a program's coordinates, the controller and the bench
 flashed table of programs, and the refusals where a controller cannot run one."""
 from __future__ import annotations
 
+import re
 import struct
 
 import numpy as np
@@ -630,6 +631,9 @@ def test_the_proof_runs_each_program_coordinate_late_on_its_own(monkeypatch):
     proof = prove_table(old)
     assert not proof.safe
     assert any("late" in f["state"] for f in proof.failures), [f["state"] for f in proof.failures]
+    # named by number and by the switching it makes ("coordinate 1 (SE>CE) of 3 late")
+    assert any(re.search(r"\d \([SEC]{2}>[SEC]{2}\)", f["state"]) for f in proof.failures), \
+        [f["state"] for f in proof.failures]
     assert "late" in proof.summary()
     made = generate_table(spec, CylinderParams(valve=PORTS)).table     # today's, lowered for that corner
     assert prove_table(made).safe

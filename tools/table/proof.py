@@ -471,8 +471,17 @@ def _worst_corner(parts: list, masks: list, window: dict) -> dict:
             "fails": ~oks, "shifts": np.array([window[j] for j in range(len(masks))])}
 
 
-def _late_text(mask) -> str:
-    late = [str(i + 1) for i, v in enumerate(mask) if v]
+def _late_text(mask, program=None) -> str:
+    """Which coordinates of a lateness corner are late, for people: each by its number and, for a
+    program of the independent ports, the switching it makes ('coordinates 1 (SE>CE), 3 (CC>CE)
+    of 3 late')."""
+    from dbc.valves import port_name
+
+    def name(i):
+        if program is None or not getattr(program, "ports", False):
+            return str(i + 1)
+        return f"{i + 1} ({port_name(program.states[i])}>{port_name(program.states[i + 1])})"
+    late = [name(i) for i, v in enumerate(mask) if v]
     return f"coordinate{'s' if len(late) > 1 else ''} {', '.join(late)} of {len(mask)} late"
 
 
@@ -578,7 +587,7 @@ class _Tally:
                 w, ex = deficits(bad[at], corners[1][j, bad[at]])
                 for a, wj, ej in zip(at, w, ex):
                     if wj < w_crit[a]:
-                        w_crit[a], exact[a], names[a] = wj, ej, f"{state}, {_late_text(masks[j])}"
+                        w_crit[a], exact[a], names[a] = wj, ej, f"{state}, {_late_text(masks[j], pt.st.runner.rule.program(direction))}"
         for i, name, wc, ex in zip(bad, names, w_crit, exact):
             self.failures.append({"L": float(q[i, 0]), "m": float(q[i, 1]), "p": float(q[i, 2]),
                                   "direction": direction, "direction_index": di, "state": name,
