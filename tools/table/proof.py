@@ -119,7 +119,8 @@ class ProofResult:
                "worst_clearance_mm": round(self.worst_clearance * 1e3, 4), "cycle_rounds": self.cycle_rounds}
         if self.cycle_drift is not None:
             d = self.cycle_drift
-            out["cycle_drift"] = {"pressure_pa": round(d["pressure_pa"], 1), "temperature_k": round(d["temperature_k"], 3),
+            out["cycle_drift"] = {"pressure_pa": round(d["pressure_pa"], 1),
+                                  "temperature_k": round(d["temperature_k"], 3),
                                   "pressure_left_pa": _round_or_none(d["pressure_left_pa"], 1),
                                   "temperature_left_k": _round_or_none(d["temperature_left_k"], 3),
                                   "converged": self.cycle_converged}
@@ -393,7 +394,8 @@ class _ProofPoints:
         # the corners whose coordinates after the braking coordinate (the braking end) are on
         # time: each coordinate up to the braking coordinate late by the stroke's top speed
         # times the late window (the speed there is no more)
-        first = [] if masks is None else [j for j, m in enumerate(masks) if not m[self.brake_index(direction) + 1:].any()]
+        b = None if masks is None else self.brake_index(direction)
+        first = [] if masks is None else [j for j, m in enumerate(masks) if not m[b + 1:].any()]
 
         def late_cols(vmax):
             if masks is None:
@@ -410,28 +412,20 @@ class _ProofPoints:
         if not self.screen and not lead:
             out.update(self.side_by_side(direction, y0, late_cols(out["on"]["vmax"])))
         if masks is not None and not self.screen:
-            out.update(self._late_after(direction, y0, out, masks, first))
-            window = {j: _corner_window(masks[j], self.brake_index(direction), out, period, first, masks)
-                      for j in range(len(masks))}
+            # each corner's shift; those with the braking end late by its own speed in the stroke
+            # whose earlier coordinates are as in that corner (the sampled controller sees the
+            # braking end cross at that speed), which the strokes above ran
+            window = {j: _corner_window(masks[j], b, out, period, first, masks) for j in range(len(masks))}
+            after = [(f"late {j}", uu, hold, period, False, True, window[j]) for j in range(len(masks))
+                     if j not in first]
+            if after:
+                out.update(self.side_by_side(direction, y0, after))
             out["late"] = _worst_corner([out.pop(f"late {j}") for j in range(len(masks))], masks, window)
         return out
 
     def brake_index(self, direction: str) -> int:
         """A table of programs: the braking coordinate's index among the direction's coordinates."""
         return self.st.runner.rule.program(direction).brake - 1
-
-    def _late_after(self, direction, y0, out, masks, first) -> dict:
-        """The corners with the braking end late: by its own speed in the stroke whose earlier
-        coordinates are as in that corner (the sampled controller sees the braking end cross at
-        that speed) times the late window; the coordinates before it as in :meth:`strokes`."""
-        b = self.brake_index(direction)
-        cols = []
-        for j, m in enumerate(masks):
-            if j in first:
-                continue
-            shift = _corner_window(m, b, out, self.period, first, masks)
-            cols.append((f"late {j}", self.u[direction], self.hold, self.period, False, True, shift))
-        return self.side_by_side(direction, y0, cols) if cols else {}
 
     def nodes(self, a):
         """At the nodes, the worst over the plants of the set."""
@@ -580,14 +574,14 @@ class _Tally:
         names = [state] * len(bad)
         if np.any(~late_only):
             w_crit[~late_only], exact[~late_only] = deficits(bad[~late_only], None)
-        masks = pt.late_masks(direction)
+        masks, program = pt.late_masks(direction), pt.st.runner.rule and pt.st.runner.rule.program(direction)
         for j in range(0 if corners is None else len(masks)):
             at = np.flatnonzero(late_only & corners[0][j, bad])
             if at.size:
                 w, ex = deficits(bad[at], corners[1][j, bad[at]])
                 for a, wj, ej in zip(at, w, ex):
                     if wj < w_crit[a]:
-                        w_crit[a], exact[a], names[a] = wj, ej, f"{state}, {_late_text(masks[j], pt.st.runner.rule.program(direction))}"
+                        w_crit[a], exact[a], names[a] = wj, ej, f"{state}, {_late_text(masks[j], program)}"
         for i, name, wc, ex in zip(bad, names, w_crit, exact):
             self.failures.append({"L": float(q[i, 0]), "m": float(q[i, 1]), "p": float(q[i, 2]),
                                   "direction": direction, "direction_index": di, "state": name,
