@@ -222,3 +222,85 @@ def test_cli_generates_on_a_local_cluster_and_counts_tasks(tmp_path):
     assert "INFO distributed" not in r.stderr and "Traceback" not in r.stderr, r.stderr
     t = unpack(open(str(out) + ".bin", "rb").read())
     assert t.metadata["kernel"]["method"] == "dopri5" and "uncertainty" not in t.metadata
+
+
+#: a robust table of cutoff-creep programs (the retract's 4/2) on the independent ports: L
+#: 350-450 mm at 350 kg, 0.6 MPa, mass +-5 % and an energising dead time of 0..4 ms on every valve
+#: (6 plants); every plant of the set braking the clearance from its cliff with a valve 4 ms late
+#: hits at ~0.25 m/s on the retract, so the limit is named
+UNC_P = UncertaintySet(mass=(0.95, 1.05), tau_on=(0.0, 0.004), samples=1)
+SPEC_P = GridSpec((0.35, 0.45), (350.0,), (0.6e6,), proof_points=2, uncertainty=UNC_P, method="dopri5",
+                  max_impact=0.3, program="cutoff-creep", braking_end=0.75e-3)
+
+
+@pytest.fixture(scope="module")
+def robust_programs(run_cache):
+    from dbc.valves import PORTS
+    return run_cache.get("robust-programs", lambda _: generate_table(SPEC_P, CylinderParams(valve=PORTS)))
+
+
+def test_a_robust_table_of_programs_holds_for_every_plant_of_its_set_between_its_nodes(robust_programs):
+    """A robust table of switching programs (its strokes run as program tasks, in process here):
+    the image records the set and the program, the proof, the bound and the falsification ran
+    every plant; then, independently, each plant of the set at random cylinders of the range,
+    run as a lockstep bench runs them (two cycles from rest, 300 ms dwell, 1 ms scan, 0.2 ms
+    latency, the controller's own lookup): every stroke arrives without turning back, every
+    impact within the promise, every end held above the margin."""
+    from dbc.valves import PORTS
+    from plant import SampledController
+    from plant.layout import P1, P2
+    from plant.program import simulate_program_cycle
+    from tools.programs import plant_program
+    res = robust_programs
+    t = unpack(pack(res.table))
+    md = t.metadata
+    assert t.format_version == 2 and t.program.startswith("cutoff-creep+4/2=")
+    assert md["uncertainty"]["plants"] == 6 and md["uncertainty"]["tau_on_ms"] == [0.0, 4.0]
+    assert res.proof.safe and res.proof.points % 6 == 0
+    gu, promise = md["guarantee"], md["promise"]
+    assert gu["falsification"]["counter_examples"] == 0 and gu["falsification"]["strokes"] > 0
+    assert promise["max_impact_m_s"] <= SPEC_P.max_impact
+    assert promise["min_hold_force_n"] >= promise["hold_margin_n"]
+    pe, pr_ = plant_program(t.program, PORTS, "extend"), plant_program(t.program, PORTS, "retract")
+    lockstep = SampledController(1e-3, 0.2e-3, 1e-5)
+    rng = np.random.default_rng(11)
+    worst = 0.0
+    for L in np.concatenate([rng.uniform(0.35, 0.45, 3), [0.45]]):
+        nominal = CylinderParams(valve=PORTS, L=float(L), m=350.0)
+        ext, ret = t.lookup_program(nominal.L, nominal.m, nominal.pm)
+        for pt in UNC_P.points():
+            p = UncertaintySet.apply(nominal, pt)
+            c = simulate_program_cycle(p, (pe, list(ext)), (pr_, list(ret)), cycles=2, dwell=0.3, settle=0.5,
+                                       controller=lockstep)
+            assert len(c.strokes) == 4
+            for s in c.strokes:
+                assert s.reached and s.rebound < 1e-4, (L, pt, s.direction, s.rebound)
+                assert s.max_impact <= promise["max_impact_m_s"] + 1e-9, (L, pt, s.direction, s.max_impact)
+                worst = max(worst, s.max_impact)
+                y = s.final_state
+                press = (y[P1] * p.F1 - y[P2] * p.F2 - p.P) * (1 if s.direction == "extend" else -1)
+                assert press >= promise["hold_margin_n"], (L, pt, s.direction, press)
+    assert worst > 0.1        # the set's dead time makes the retract hit: the check is where it binds
+
+
+def test_a_robust_table_of_programs_is_the_same_bytes_run_as_a_clusters_tasks(robust_programs):
+    """Its strokes as tools.distribute's program tasks, cut small so that a round has many (what a
+    cluster's workers run, each task on its own): the image is the same bytes; and a program task
+    of the other direction's program is refused by name."""
+    import tools.distribute as D
+    from dbc.valves import PORTS
+    from plant.program import template
+    from plant import Solver
+    reference = image(robust_programs)
+    eng = InlineEngine()
+    old = dict(D.TASK_STROKES)
+    try:
+        D.TASK_STROKES.update({"rk4": 64, "dopri5": 64})
+        res = generate_table(SPEC_P, CylinderParams(valve=PORTS), engine=eng)
+    finally:
+        D.TASK_STROKES.update(old)
+    assert eng.tasks > 10 and image(res) == reference
+    p = CylinderParams(valve=PORTS)
+    with pytest.raises(ParameterError, match="holds the extend program"):
+        D.run_task(([p], np.array([[0.25, 0.33]]), template("cutoff", "extend"), "retract", None,
+                    Solver("dopri5"), None, False))

@@ -71,17 +71,25 @@ _THREADS_SET = False
 
 def run_task(args):
     """One task: a :func:`plant.simulate_strokes` call, ``(params, x1, x2, direction, y0, solver,
-    options, single)`` (``single``: the worker runs one thread); returns (metrics, y0, y_end,
-    seconds of work)."""
+    options, single)``, or a :func:`plant.program.simulate_program` call, ``(params, coords,
+    program, direction, y0, solver, options, single)`` (``program`` a :class:`plant.program.Program`
+    of that direction, ``coords`` its coordinates a stroke, (n, k)); ``single``: the worker runs
+    one thread.  Returns (metrics, y0, y_end, seconds of work)."""
     global _THREADS_SET
     from plant import simulate_strokes
+    from plant.program import Program, simulate_program
     params, x1, x2, direction, y0, solver, options, single = args
     if single and not _THREADS_SET:
         import numba
         numba.set_num_threads(1)
         _THREADS_SET = True
     t0 = time.perf_counter()
-    b = simulate_strokes(params, x1, x2, direction, solver=solver, options=options, y0=y0)
+    if isinstance(x2, Program):
+        if x2.direction != direction:
+            raise ParameterError(f"a program task of the {direction} stroke holds the {x2.direction} program")
+        b = simulate_program(params, x2, x1, solver=solver, options=options, y0=y0)
+    else:
+        b = simulate_strokes(params, x1, x2, direction, solver=solver, options=options, y0=y0)
     return b.metrics, b.y0, b.y_end, time.perf_counter() - t0
 
 

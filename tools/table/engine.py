@@ -51,9 +51,6 @@ class StrokeRunner:
             raise ParameterError(f"rtol must be a number within 1e-12..1e-3, got {rtol!r}")
         if isinstance(memo_k, bool) or not isinstance(memo_k, int) or memo_k < 0:
             raise ParameterError(f"memo_k must be a whole number >= 0, got {memo_k!r}")
-        if rule is not None and engine is not None:
-            raise ParameterError("a table of programs runs its strokes here (robust tables of programs, on an "
-                                 "engine, are not built yet)")
         self.method = method
         self.rtol = rtol
         self.engine = engine
@@ -169,26 +166,32 @@ class StrokeRunner:
     def _run(self, P, X1, X2, direction, Y0, opts: StrokeOptions, k, shift=None) -> StrokeBatch:
         if opts.per_stroke and not self.adaptive:
             return self._run_each_set(P, X1, X2, direction, Y0, opts, shift)
+        solver = Solver(self.method, rtol=self.rtol, t_max=5.0)
+        # a table of programs: each stroke's program coordinates (the rule's, each moved ``shift``
+        # later), in the x1 slot of a program task (tools.distribute.run_task)
+        a1, a2 = X1, X2
         if self.rule is not None:
-            from plant.program import simulate_program
-            coords = self.rule.coords(P, direction, X1, X2)
+            a1 = self.rule.coords(P, direction, X1, X2)
             if shift is not None:
-                coords = self.rule.shifted(P, direction, coords, shift)
-            b = simulate_program(P, self.rule.program(direction), coords,
-                                 solver=Solver(self.method, rtol=self.rtol, t_max=5.0), options=opts, y0=Y0)
-            return StrokeBatch(direction, np.asarray(X1, dtype=float), np.asarray(X2, dtype=float), b.metrics, b.y0,
-                               b.y_end, list(P))
+                a1 = self.rule.shifted(P, direction, a1, shift)
+            a2 = self.rule.program(direction)
         if self.engine is None:
-            return simulate_strokes(P, X1, X2, direction, solver=Solver(self.method, rtol=self.rtol, t_max=5.0),
-                                    options=opts, y0=Y0)
-        from tools.distribute import gather_batch, split_tasks
-        tasks = []
-        for a, b in split_tasks(k, len(P) // k, self.method):
-            o = opts.part(a * k, b * k)
-            tasks.append((P[a * k:b * k], X1[a * k:b * k], X2[a * k:b * k], direction,
-                          None if Y0 is None else Y0[a * k:b * k], Solver(self.method, rtol=self.rtol, t_max=5.0), o))
-        met, y0, y_end = gather_batch(self.engine.map(tasks))
-        return StrokeBatch(direction, X1, X2, met, y0, y_end, P)
+            if self.rule is not None:
+                from plant.program import simulate_program
+                b = simulate_program(P, a2, a1, solver=solver, options=opts, y0=Y0)
+            else:
+                b = simulate_strokes(P, X1, X2, direction, solver=solver, options=opts, y0=Y0)
+            met, y0, y_end = b.metrics, b.y0, b.y_end
+        else:
+            from tools.distribute import gather_batch, split_tasks
+            tasks = []
+            for a, b in split_tasks(k, len(P) // k, self.method):
+                sl = slice(a * k, b * k)
+                tasks.append((P[sl], a1[sl], a2 if self.rule is not None else a2[sl], direction,
+                              None if Y0 is None else Y0[sl], solver, opts.part(a * k, b * k)))
+            met, y0, y_end = gather_batch(self.engine.map(tasks))
+        return StrokeBatch(direction, np.asarray(X1, dtype=float), np.asarray(X2, dtype=float), met, y0, y_end,
+                           list(P))
 
     def _run_each_set(self, P, X1, X2, direction, Y0, opts: StrokeOptions, shift=None) -> StrokeBatch:
         """The fixed-step kernel takes one set of options a batch: a batch for each set."""

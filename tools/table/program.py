@@ -25,9 +25,13 @@ braking coordinate (trilinear interpolation is exact for what is linear in each 
 image's micrometre rounding of each node (under 1 um): the guarantee over the braking coordinate
 is the program's.  The proof and the falsification run the program with that rule.
 
+**Robust tables of programs** (an uncertainty set, :mod:`tools.robust`) are the 4/2's robust
+tables with this rule: each node's braking coordinate the latest cliff over the set's plants,
+the bound, the proof and the falsification over every plant; their strokes run as program tasks
+of :mod:`tools.distribute` (here or on a cluster).
+
 **What is not in it (yet).**  Templates with a speed rule (``cutoff-curve``,
-``cutoff-curve-trap``: a sampled controller decides their braking) and robust tables of programs
-are refused by name; the cutoff's gap is the user's (``--gap``), not optimised per node for the
+``cutoff-curve-trap``: a sampled controller decides their braking) are refused by name; the cutoff's gap is the user's (``--gap``), not optimised per node for the
 air (the per-node air optimisation, ``pneumohil optimize --objective air``, takes 25-50 min a
 cylinder).  The hold after the arrival is checked by the impacts the proof counts over the settle
 and by its holding force, bounded over each cell from the nodes and the proof's points with a
@@ -231,9 +235,6 @@ class ProgramRule:
 
     def check_spec(self, spec) -> None:
         """What a table of this program cannot be made with, refused by name."""
-        if spec.uncertainty is not None:
-            raise ParameterError("robust tables of programs are not built yet: the uncertainty set runs the 4/2's "
-                                 "tables only")
         for d, name in (("extend", self.template), ("retract", self.retract)):
             if spec.braking_end and not self.after(d):
                 raise ParameterError(f"braking_end: the {d} program {name!r} brakes to the arrival (it has no "
