@@ -204,8 +204,10 @@ PROGRAM_GRIDS = {"programs": ((0.35, 0.45), (350.0, 450.0), (0.6e6,)), "default"
 
 
 def programs(template: str, grid: str, mc: int, air: int, braking_end: float, max_impact: float,
-             gap: float | None = None, cycles: int = 2) -> None:
-    """The table of programs of ``grid`` with its guarantee, its Monte Carlo, its air bill."""
+             gap: float | None = None, cycles: int = 2, robust_set: bool = False) -> None:
+    """The table of programs of ``grid`` with its guarantee, its Monte Carlo, its air bill;
+    ``robust_set``: a robust table over :data:`ROBUST_SET`, each Monte Carlo cylinder a plant of
+    the set drawn at random (its corners and centre), the air bill the nominal plant's."""
     from _floor import rk4_step_us
     from dbc.errors import PromiseError
     from dbc.valves import PORTS
@@ -214,20 +216,23 @@ def programs(template: str, grid: str, mc: int, air: int, braking_end: float, ma
     from plant.program import simulate_program_cycle
     from tools.programs import plant_program
     f0 = rk4_step_us()
+    from tools.robust import UncertaintySet
+    unc = UncertaintySet(**ROBUST_SET) if robust_set else None
     spec = GridSpec(*PROGRAM_GRIDS[grid], program=template, braking_end=braking_end, method="dopri5",
-                    max_impact=max_impact, gap=None if gap is None else (gap, None)).validate()
+                    max_impact=max_impact, gap=None if gap is None else (gap, None), uncertainty=unc).validate()
+    what = f"robust over {unc.count()} plants ({ROBUST_SET}) " if unc is not None else ""
     t = time.perf_counter()
     try:
         res = generate_table(spec, CylinderParams(valve=PORTS))
     except PromiseError as e:
-        print(f"programs {template} on the {grid} grid {spec.shape}: REFUSED after {time.perf_counter() - t:.1f} s "
+        print(f"programs {template} {what}on the {grid} grid {spec.shape}: REFUSED after {time.perf_counter() - t:.1f} s "
               f"(floor {f0:.3f} / {rk4_step_us():.3f} us per RK4 step): {e}")
         return
     dt = time.perf_counter() - t
     tab = res.table
     md = tab.metadata
     gu, pr = md["guarantee"], md["promise"]
-    print(f"programs {tab.program} on the {grid} grid {spec.shape}, gap {spec.rule.gap[0]} of the travel, braking end "
+    print(f"programs {tab.program} {what}on the {grid} grid {spec.shape}, gap {spec.rule.gap[0]} of the travel, braking end "
           f"{braking_end * 1e3:g} mm: made in "
           f"{dt:.1f} s ({res.strokes} strokes), floor {f0:.3f} / {rk4_step_us():.3f} us per RK4 step before / after")
     print(f"  grid after refinement {tab.entries.shape[:3]}, bound: every impact <= {gu['bound_max_impact_m_s']} m/s; "
@@ -241,9 +246,12 @@ def programs(template: str, grid: str, mc: int, air: int, braking_end: float, ma
     pts = lo + (hi - lo) * rng.random((mc, 3))
     imp, hold, back = np.zeros(mc), np.zeros(mc), 0
     t = time.perf_counter()
+    plants = unc.points()[:-unc.samples or None] if unc is not None else None     # its corners and centre
     for i, (L, m, p) in enumerate(pts):
         cyl = CylinderParams(valve=PORTS, L=L, m=m, pm=p)
         e, r = tab.lookup_program(L, m, p)
+        if plants is not None:
+            cyl = UncertaintySet.apply(cyl, plants[rng.integers(len(plants))])
         st = simulate_program_cycle(cyl, (pe, list(e)), (pr_, list(r)), cycles=cycles, dwell=0.3, settle=0.5,
                                     controller=ctrl).strokes
         imp[i] = max(s.max_impact if s.reached else np.inf for s in st)
@@ -254,7 +262,8 @@ def programs(template: str, grid: str, mc: int, air: int, braking_end: float, ma
     if mc < 1:
         print("  no Monte Carlo (--mc 0), no air bill (it runs on the Monte Carlo's cylinders)")
         return
-    print(f"  Monte Carlo, {mc} random cylinders as the bench runs them, {cycles} cycles from rest ({dmc:.1f} s): largest "
+    print(f"  Monte Carlo, {mc} random cylinders{' (each a random corner or the centre of the set)' if unc else ''} "
+          f"as the bench runs them, {cycles} cycles from rest ({dmc:.1f} s): largest "
           f"impact {imp.max():.4f} m/s (promise {pr['max_impact_m_s']}), {int(np.sum(imp > pr['max_impact_m_s']))} "
           f"above the promise, {int(np.sum(imp > 0.15))} above 0.15 m/s, {back} turned back; least holding force "
           f"{hold.min():.0f} N beyond the load (margin {pr['hold_margin_n']} N), {int(np.sum(hold < pr['hold_margin_n']))} "
@@ -374,7 +383,8 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="a 2 x 2 x 2 grid")
     ap.add_argument("--from-rest", action="store_true", help="strokes from rest instead of the default cycle")
     ap.add_argument("--robust", action="store_true", help="the grid with a 16-corner uncertainty set, in-process "
-                                                          "and on LocalCluster with 1 and 2 workers")
+                                                          "and on LocalCluster with 1 and 2 workers; with --programs: "
+                                                          "its table of programs robust over that set")
     ap.add_argument("--grid", choices=("default", "wide", "small"), default="default",
                     help="of --robust (wide: the 168-point grid that was the default before issue 20)")
     ap.add_argument("--kernel", choices=("dopri5", "rk4"), default=None,
@@ -408,7 +418,7 @@ def main() -> None:
     if args.programs:
         programs(args.programs, args.program_grid, args.mc, args.air,
                  (0.75 if args.braking_end == 0.0 and args.programs == "cutoff-creep" else args.braking_end) * 1e-3,
-                 args.max_impact, args.gap, args.mc_cycles)
+                 args.max_impact, args.gap, args.mc_cycles, args.robust)
         return
     args.kernel_given = args.kernel is not None
     args.kernel = args.kernel or "dopri5"
