@@ -204,7 +204,8 @@ PROGRAM_GRIDS = {"programs": ((0.35, 0.45), (350.0, 450.0), (0.6e6,)), "default"
 
 
 def programs(template: str, grid: str, mc: int, air: int, braking_end: float, max_impact: float,
-             gap: float | None = None, cycles: int = 2, robust_set: bool = False) -> None:
+             gap: float | None = None, cycles: int = 2, robust_set: bool = False,
+             retract_hold: str | None = None) -> None:
     """The table of programs of ``grid`` with its guarantee, its Monte Carlo, its air bill;
     ``robust_set``: a robust table over :data:`ROBUST_SET`, each Monte Carlo cylinder a plant of
     the set drawn at random (its corners and centre), the air bill the nominal plant's."""
@@ -219,7 +220,8 @@ def programs(template: str, grid: str, mc: int, air: int, braking_end: float, ma
     from tools.robust import UncertaintySet
     unc = UncertaintySet(**ROBUST_SET) if robust_set else None
     spec = GridSpec(*PROGRAM_GRIDS[grid], program=template, braking_end=braking_end, method="dopri5",
-                    max_impact=max_impact, gap=None if gap is None else (gap, None), uncertainty=unc).validate()
+                    max_impact=max_impact, gap=None if gap is None else (gap, None), uncertainty=unc,
+                    retract_hold=retract_hold).validate()
     what = f"robust over {unc.count()} plants ({ROBUST_SET}) " if unc is not None else ""
     t = time.perf_counter()
     try:
@@ -394,6 +396,8 @@ def main() -> None:
                          "guarantee, its Monte Carlo and its air bill against the cushioned drive and the 4/2")
     ap.add_argument("--program-grid", choices=tuple(PROGRAM_GRIDS), default="programs", help="of --programs")
     ap.add_argument("--gap", type=float, default=None, help="of --programs (default: the template's)")
+    ap.add_argument("--retract-hold", default=None, metavar="STATE",
+                    help="of --programs: the retract's hold (table generate --retract-hold; default its template's)")
     ap.add_argument("--air", type=int, default=40, help="of --programs: cylinders of the Monte Carlo whose air is "
                                                         "compared (default 40)")
     ap.add_argument("--per-cylinder", type=int, default=0, metavar="N",
@@ -418,7 +422,7 @@ def main() -> None:
     if args.programs:
         programs(args.programs, args.program_grid, args.mc, args.air,
                  (0.75 if args.braking_end == 0.0 and args.programs == "cutoff-creep" else args.braking_end) * 1e-3,
-                 args.max_impact, args.gap, args.mc_cycles, args.robust)
+                 args.max_impact, args.gap, args.mc_cycles, args.robust, args.retract_hold)
         return
     args.kernel_given = args.kernel is not None
     args.kernel = args.kernel or "dopri5"

@@ -361,6 +361,9 @@ def test_table_verify_simulates_a_table_of_programs_and_refuses_one_whose_rule_i
     (["--program", "cutoff", "--retract-program", "cutoff-curve"], "has a speed rule"),
     (["--gap", "0.2"], "are for a table of programs"),
     (["--program", "4/2", "--gap", "0.2"], "has 0 coordinate"),
+    (["--retract-hold", "EC"], "are for a table of programs"),
+    (["--program", "cutoff-creep", "--retract-hold", "ECX"], "cross-over open"),
+    (["--program", "cutoff-creep", "--retract-hold", "QQ"], "retract_hold must be two letters"),
 ])
 def test_table_generate_refuses_a_program_it_cannot_make_by_name_before_any_work(tmp_path, extra, why, capsys):
     import re
@@ -684,3 +687,46 @@ def test_the_proof_runs_the_cycle_to_its_periodic_state_and_says_so(monkeypatch)
     c = simulate_program_cycle(CylinderParams(valve=PORTS, L=L, m=m, pm=p), (pe, list(e)), (pr_, list(r)), cycles=3,
                                dwell=0.3, settle=0.3, controller=LOCKSTEP)
     assert max(s.max_impact for s in c.strokes) > 0.15        # what the old promise did not cover
+
+
+def test_a_retract_hold_closes_chamber_2_on_its_air_and_the_table_says_so():
+    """``--retract-hold EC``: the retract holds with chamber 2 closed on the air it arrived with (the
+    load and that air press the piston on its stop) instead of filling it to the supply through
+    the dwell. The rule, its text and its metadata carry it (the template's own hold, named, is
+    no change: the image is the 4/2's as before); a table made with it runs that hold as the
+    controller runs the image's program, holds the end above the margin, takes less air a cycle
+    than the same node's table with the 4/2's hold, and its next extend's cliff is steeper (why
+    it is not the default: docs/tables.md)."""
+    from tools.programs import plant_program
+    from tools.table import GridSpec, generate_table
+    from tools.table.program import ProgramRule
+    r = ProgramRule("cutoff-creep", None, None, "EC")
+    assert r.text == "cutoff-creep+4/2=SE,CE,*CC,CE/CE|ES,*SE,ES/EC"
+    assert r.metadata()["retract_hold"] == "EC" and ProgramRule.from_metadata({"program_rule": r.metadata()}) == r
+    same = ProgramRule("cutoff-creep", None, None, "ES")
+    assert same == ProgramRule("cutoff-creep") and "retract_hold" not in same.metadata()
+    with pytest.raises(ParameterError, match="are for a table of programs"):
+        GridSpec((0.4,), (400.0,), (0.6e6,), retract_hold="EC").validate()
+    made = {}
+    for hold in ("ES", "EC"):
+        made[hold] = generate_table(GridSpec((0.4,), (400.0,), (0.6e6,), program="cutoff-creep", braking_end=0.75e-3,
+                                             method="dopri5", proof_points=1, max_impact=0.3, retract_hold=hold),
+                                    CylinderParams(valve=PORTS)).table
+    t = unpack(pack(made["EC"]))
+    assert t.program.endswith("|ES,*SE,ES/EC") and t.metadata["program_rule"]["retract_hold"] == "EC"
+    assert made["ES"].program.endswith("|ES,*SE,ES/ES")
+    p = CylinderParams(valve=PORTS, L=0.4, m=400.0)
+    air = {}
+    for hold, tab in made.items():
+        pe, pr_ = plant_program(tab.program, PORTS, "extend"), plant_program(tab.program, PORTS, "retract")
+        ext, ret = tab.lookup_program(p.L, p.m, p.pm)
+        c = simulate_program_cycle(p, (pe, list(ext)), (pr_, list(ret)), cycles=2, dwell=0.3, settle=0.3,
+                                   controller=LOCKSTEP)
+        assert all(s.reached and s.rebound < 1e-4 for s in c.strokes), hold
+        assert all(s.max_impact <= tab.metadata["promise"]["max_impact_m_s"] + 1e-9 for s in c.strokes), hold
+        assert tab.metadata["promise"]["min_hold_force_n"] >= 140.0
+        air[hold] = (c.strokes[2].air_supply, c.strokes[3].air_supply)
+    # the retract (its stroke and its hold) takes a fifth less, the cycle a tenth
+    assert air["EC"][1] < 0.8 * air["ES"][1] and sum(air["EC"]) < 0.9 * sum(air["ES"]), air
+    promise = {h: made[h].metadata["promise"]["v_on_time_max_m_s"] for h in made}
+    assert promise["EC"] > promise["ES"], promise

@@ -119,6 +119,10 @@ def _add_grid_options(g) -> None:
     g.add_argument("--retract-program", metavar="TEMPLATE",
                    help="the retract stroke's template (default 4/2: the cutoff's mirror brakes a retract on a "
                         "steep cliff)")
+    g.add_argument("--retract-hold", metavar="STATE",
+                   help="the retract's hold after its arrival, a port state chamber 1 first (default: its "
+                        "template's, the 4/2's ES: chamber 2 filled to the supply through the dwell; EC closes "
+                        "chamber 2 on the air it arrived with, and the load and that air hold the end)")
     g.add_argument("--gap", type=arg_number(0.0, 0.9, ""), default=None, metavar="F",
                    help="the program's cutoff this fraction of the travel before its braking coordinate "
                         "(default 0.2; larger: less air, a weaker hold)")
@@ -277,7 +281,7 @@ def _generate_spec(args):
                     proof_points=args.proof_points, uncertainty=unc, method=args.kernel, rtol=args.rtol,
                     max_impact=args.max_impact, safety=args.safety, max_points=args.max_points, budget=args.budget,
                     compensate=args.compensate, braking_end=args.braking_end * 1e-3, program=args.program,
-                    retract_program=args.retract_program,
+                    retract_program=args.retract_program, retract_hold=args.retract_hold,
                     gap=None if args.gap is None else (args.gap, None), hold_margin=args.hold_margin)
     n = int(np.prod(spec.shape))
     if n > MAX_GRID_POINTS:

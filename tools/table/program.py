@@ -46,7 +46,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dbc.errors import ParameterError, TableError
-from dbc.valves import PORTS
+from dbc.valves import PORT_BITS, PORTS, port_name, port_state
 from firmware_sim.table import CoordinateTable
 
 __all__ = ["ProgramRule", "TABLE_TEMPLATES", "ProgramView", "program_view", "program_image"]
@@ -115,12 +115,25 @@ class ProgramRule:
     #: the retract stroke's template (None: the template's default, :data:`TABLE_TEMPLATES`); the extend template's
     #: own mirror is named by its own name
     retract: str | None = None
+    #: the retract stroke's hold after its arrival, a port state as the retract runs it (chamber 1
+    #: first: ``EC``, chamber 1 exhausted, chamber 2 closed on the air it arrived with); None: its
+    #: template's (the 4/2's ``ES``, chamber 2 filled to the supply through the dwell)
+    retract_hold: str | None = None
 
     def __post_init__(self):
         _table_template(self.template, "extend")
         retract = _default(self.template, 2) if self.retract is None else self.retract
         _table_template(retract, "retract")
         object.__setattr__(self, "retract", retract)
+        if self.retract_hold is not None:
+            from plant.program import template
+            code = port_state(self.retract_hold, "retract_hold")
+            if code & PORT_BITS["X"]:
+                raise ParameterError(f"retract_hold {self.retract_hold!r}: a hold with the cross-over open leaves "
+                                     "the chambers to each other, not the end to the air (a hold is S, E or C a "
+                                     "chamber)")
+            own = int(template(retract, "retract").hold)
+            object.__setattr__(self, "retract_hold", None if code == own else port_name(code))
         gap = (None, None) if self.gap is None else self.gap
         if not (isinstance(gap, (tuple, list)) and len(gap) == 2):
             raise ParameterError(f"gap must be (extend, retract), got {gap!r}")
@@ -136,7 +149,7 @@ class ProgramRule:
                              "gap): it cannot be proved again")
         try:
             return cls(r["template"], (tuple(r.get("gap_extend", ())), tuple(r.get("gap_retract", ()))),
-                       r.get("retract_template"))
+                       r.get("retract_template"), r.get("retract_hold"))
         except (ParameterError, TypeError) as e:
             raise TableError(f"{where}'s program_rule: {e}") from None
 
@@ -144,10 +157,16 @@ class ProgramRule:
         return {"template": self.template, "retract_template": self.retract, "gap_extend": list(self.gap[0]),
                 "gap_retract": list(self.gap[1]),
                 "rule": "each coordinate before the braking coordinate lies gap x travel before the next; "
-                        "the braking coordinate is found as the 4/2's braking start; one after it is the braking end"}
+                        "the braking coordinate is found as the 4/2's braking start; one after it is the braking end"} | (
+            {} if self.retract_hold is None else {"retract_hold": self.retract_hold})
 
     def program(self, direction: str):
         from plant.program import template
+        if direction == "retract" and self.retract_hold is not None:
+            # template() takes a hold as the template writes it, for the extend stroke: the mirror
+            from plant.program import mirror_state
+            hold = port_name(mirror_state(port_state(self.retract_hold)))
+            return template(self.retract, direction, hold=hold)
         return template(self.template if direction == "extend" else self.retract, direction)
 
     @property
@@ -160,7 +179,7 @@ class ProgramRule:
         extend's phases, and after a ``|`` the retract's own where it is not the mirror."""
         from dbc.valves import phase_text, port_name
         from tools.programs import program_text
-        if self.retract == self.template:
+        if self.retract == self.template and self.retract_hold is None:
             return program_text(self.template, PORTS)
         r = self.program("retract")
         phases = ",".join(("*" if i == r.brake else "") + phase_text(int(c)) for i, c in enumerate(r.states))

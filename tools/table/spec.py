@@ -89,6 +89,9 @@ class GridSpec:
     gap: tuple | None = None
     #: the retract stroke's template (None: the default of tools.table.program for ``program``, the 4/2)
     retract_program: str | None = None
+    #: the retract's hold after its arrival, a port state as the retract runs it (``EC``: chamber 2
+    #: closed on its air, no supply air through the dwell); None: its template's (the 4/2's ``ES``)
+    retract_hold: str | None = None
     #: a table of programs holds each end with at least this force beyond the load [N] (None:
     #: 20 % of the load, at least 100 N, as ``pneumohil optimize --objective air``)
     hold_margin: float | None = None
@@ -102,11 +105,11 @@ class GridSpec:
     def rule(self):
         """The :class:`tools.table.program.ProgramRule` of a table of programs, or None."""
         if self.program is None:
-            if self.gap is not None or self.retract_program is not None:
-                raise ParameterError("gap and retract_program are for a table of programs (program)")
+            if self.gap is not None or self.retract_program is not None or self.retract_hold is not None:
+                raise ParameterError("gap, retract_program and retract_hold are for a table of programs (program)")
             return None
         from .program import ProgramRule
-        return ProgramRule(self.program, self.gap, self.retract_program)
+        return ProgramRule(self.program, self.gap, self.retract_program, self.retract_hold)
 
     def braking(self, params, direction: str):
         """:class:`tools.cliff.Braking` of ``params`` in ``direction``, to this table's braking end."""
