@@ -27,7 +27,18 @@ Error control: a step is accepted where, in every physical state component i (se
 :func:`error_norm` for the ones left out and why), ``|err_i| <= rtol * (max(|y_i|, |y_new_i|)
 + SCALE_i)``; the next step is
 ``0.9 * err^(-1/5)`` times the last, between 0.2x and 5x, at most :data:`H_MAX`, and no larger
-than the last after a rejected trial (the step size does not see-saw across a kink).
+than the last after a rejected trial (the step size does not see-saw across a kink).  The pair
+is first same as last: a step's end is its last stage's state, whose derivative is the next
+step's first stage where nothing moved the state in between (:func:`controlled_step`), and a
+trial again after a rejected one keeps its first stage.  (A PI step control, Hairer's beta 0.04
+and 0.08, took 8 % and 39 % more steps on the near-cliff strokes of
+``benchmarks/bench_simulate.py``: not taken.)
+
+Speed: the functions a step calls once are inlined into the stroke's loop (``inline="always"``):
+numba increments and decrements the reference count of every array argument of a call it
+compiles on its own, and those atomic counts were 16 % of a near-cliff stroke's time (perf,
+2026-12-25).  The stage function stays a call: inlined into every event locator as well it
+doubled the kernel's compile time for another ~10 %.
 """
 from __future__ import annotations
 
@@ -192,19 +203,40 @@ def set_held(y, u0, q, i, p):
 
 
 @njit(cache=True, error_model="numpy")
-def ramp_step_held(y, u, q, h, W, out, held):
+def ramp_step_held(y, u, q, h, W, out, held, first=0):
     """:func:`ramp_step` with the chambers in ``held`` (bit 1: chamber 1, bit 2: chamber 2; 0:
-    none) held at their reservoirs (:func:`hold_chambers`: only with the valve at rest)."""
+    none) held at their reservoirs (:func:`hold_chambers`: only with the valve at rest).
+    ``first`` 1: K's first stage already holds the derivative at y (a trial again from the same
+    y, u and held after a rejected one: the stage does not depend on h)."""
     A, b, K, ytmp = W
     n = y.shape[0]
-    for s in range(b.shape[0]):
+    S = b.shape[0]
+    for s in range(first, S):
         c = stage_state(y, A, K, s, h, ytmp)
         derivs(ytmp, u[0] + u[1] * c * h, q, K, s * n)
         if held & 1:
             _held_chamber(ytmp, u[0], q, K, s * n, 1)
         if held & 2:
             _held_chamber(ytmp, u[0], q, K, s * n, 2)
-    step_end(y, b, K, h, ytmp, out)
+    if _fsal(A, b):
+        # first same as last (Dormand-Prince): the last stage's state is the step's end, and its
+        # derivative the next step's first stage (controlled_step)
+        for i in range(n):
+            out[i] = ytmp[i]
+    else:
+        step_end(y, b, K, h, ytmp, out)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _fsal(A, b):
+    """The tableau's last stage is its solution (its row of A is b, its own weight 0)."""
+    S = b.shape[0]
+    if b[S - 1] != 0.0:
+        return False
+    for j in range(S - 1):
+        if A[S - 1, j] != b[j]:
+            return False
+    return True
 
 
 @njit(cache=True, error_model="numpy")
@@ -248,7 +280,7 @@ def hold_chambers(y, vs, t, q, dsign):
     return held
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def stroke_held(y, vs, t, q, W):
     """Which chambers to hold at their reservoirs for the stroke's next step from y at t (bits
     1, 2; 0: none; the held chamber's pressure is set to its balance, :func:`_balance`): the valve at rest in
@@ -337,7 +369,7 @@ def _balance(yt, u0, q, K, i, a, fa, b, fb):
     return b if abs(fb) < abs(fa) else a
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def error_norm(y, yn, W, E, h, rtol, scale, u, q, band):
     """The largest component of the embedded error estimate over its tolerance (<= 1: accept).
 
@@ -387,7 +419,7 @@ def _crossed(a, b, pr):
     return (a - pr) * (b - pr) < 0.0 and not _settled(a, b, pr)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def physical_event(y, yn, u, q, hs, W, yc, trk, t, stall):
     """Whatever ends the accepted step y -> yn of size hs early, besides a switching surface:
     an impact on a stop (noted in ``trk``, the piston left at rest on it), a cushion's edge,
@@ -446,7 +478,7 @@ def physical_event(y, yn, u, q, hs, W, yc, trk, t, stall):
     return s, ev
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def friction_stop(y, vs, t, q, h, W, yc, u):
     """A moving piston that friction brings to rest within the next trial step h, where
     stiction then holds it: the friction force jumps from opposing the motion to holding the
@@ -473,7 +505,7 @@ def friction_stop(y, vs, t, q, h, W, yc, u):
     return s
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def valve_input(vs, t, u):
     """The valve over the next step from t: u = (position at t, rate [1/s]); returns the time
     up to which that holds (the schedule's next break)."""
@@ -484,16 +516,45 @@ def valve_input(vs, t, u):
     return VALVE.next_break(vs, t)
 
 
+#: the first-same-as-last record of :func:`controlled_step` (a stroke's or a hold's own array):
+#: the accepted step's end state, its last stage's derivative there, then whether they are valid,
+#: the valve position and the held chambers they were taken with
+FS_Y, FS_K, FS_OK, FS_U, FS_HELD = 0, NSTATE, 2 * NSTATE, 2 * NSTATE + 1, 2 * NSTATE + 2
+NFS = 2 * NSTATE + 3
+
+
 @njit(cache=True, error_model="numpy")
-def controlled_step(y, t, h, vs, q, rtol, W, E, yn, u, scale, limit, band, held=0):
+def new_fsal():
+    """An empty first-same-as-last record (nothing to take yet)."""
+    rec = np.empty(NFS)
+    rec[FS_OK] = 0.0
+    return rec
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def controlled_step(y, t, h, vs, q, rtol, W, E, yn, u, scale, limit, band, held=0, fsal=None):
     """Trial steps from y at t until one passes the error test; the step never crosses the
     valve's next break nor ``limit``; ``held``: chambers held at their reservoirs
     (:func:`hold_chambers`).  Returns (the accepted step, the next trial step, rejections); yn
-    holds the step's end, u the valve input it took."""
+    holds the step's end, u the valve input it took.  ``fsal`` (:func:`new_fsal`): the last
+    accepted step's end and its last stage's derivative, taken as this step's first stage where
+    y is that end to the bit, with the valve at rest in the same position and the same chambers
+    held (the derivative is the same bits as computed again); updated by the step it accepts."""
     K = W[2]
+    n = y.shape[0]
     VALVE.update(vs, t, q)
     tb = valve_input(vs, t, u)
     rej = 0
+    first = 0
+    if fsal is not None and fsal[FS_OK] == 1.0 and u[1] == 0.0 and fsal[FS_U] == u[0] and fsal[FS_HELD] == held:
+        first = 1
+        for i in range(n):
+            if y[i] != fsal[FS_Y + i]:
+                first = 0
+                break
+        if first:
+            for i in range(n):
+                K[i] = fsal[FS_K + i]
     while True:
         hs = h
         if tb - t < hs:
@@ -502,14 +563,19 @@ def controlled_step(y, t, h, vs, q, rtol, W, E, yn, u, scale, limit, band, held=
             hs = limit - t
         if hs < 1e-14:
             hs = 1e-14
-        if held:
-            ramp_step_held(y, u, q, hs, W, yn, held)
-        else:
-            ramp_step(y, u, q, hs, W, yn)
+        ramp_step_held(y, u, q, hs, W, yn, held, 1 if rej > 0 else first)
         err = error_norm(y, yn, W, E, hs, rtol, scale, u, q, band)
         if err != err:                 # a nan (a stage outside the model's domain): shrink
             err = 1e10
         if err <= 1.0 or hs <= 1e-12:
+            if fsal is not None:
+                fsal[FS_OK] = 1.0 if u[1] == 0.0 and _fsal(W[0], W[1]) else 0.0
+                last = (W[1].shape[0] - 1) * n
+                for i in range(n):
+                    fsal[FS_Y + i] = yn[i]
+                    fsal[FS_K + i] = K[last + i]
+                fsal[FS_U] = u[0]
+                fsal[FS_HELD] = held
             fac = 5.0 if err < 1.6e-4 else 0.9 * err ** -0.2
             if fac > 5.0:
                 fac = 5.0
@@ -573,6 +639,7 @@ def hold_adaptive(y, vs, q, t0, duration, h, rtol, A, b, E, trk, scale, rec, nre
     yn = np.empty(NSTATE)
     yc = np.empty(NSTATE)
     u = np.zeros(2)
+    fsal = new_fsal()
     t = t0
     t_end = t0 + duration
     budget = 0
@@ -588,7 +655,7 @@ def hold_adaptive(y, vs, q, t0, duration, h, rtol, A, b, E, trk, scale, rec, nre
             track(y, t, trk)
             continue
         held = hold_chambers(y, vs, t, q, trk[TK_DSIGN]) if hold_held else 0
-        hs, h, _ = controlled_step(y, t, h, vs, q, rtol, W, E, yn, u, scale, t_end, band, held)
+        hs, h, _ = controlled_step(y, t, h, vs, q, rtol, W, E, yn, u, scale, t_end, band, held, fsal)
         if held and yn[V] == 0.0:
             s, ev = hs, 0              # at rest on its stop, pressed there: the step as it is
             for j in range(NSTATE):
@@ -646,7 +713,7 @@ def _same(a, b):
     return True
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def _apply(y, yn, u, hs, q, surf, ymap, term_region, brake_region, dsign, W, yc, vs, trk, ls, rec):
     """The accepted step y -> yn (size hs, valve input u) taken by the stroke of loop state ``ls``
     with switching surfaces ``surf``: a crossing of a surface located in the step and the valve
@@ -732,6 +799,7 @@ def _advance(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_max, A,
     ycf = np.empty(NSTATE)
     norec = np.empty((0, RECW))
     scale = SCALE
+    fsal = new_fsal()
     npend = 0
     for j in range(pend.shape[0]):
         if pend[j]:
@@ -755,7 +823,7 @@ def _advance(y, q, surf, ymap, term_region, brake_region, dsign, rtol, t_max, A,
             track(y, t, trk)
             continue
         held = stroke_held(y, vs, t, q, W) if stroke_hold and ls[AL_TBRAKE] < 0.0 else 0
-        hs, h, _ = controlled_step(y, t, ls[AL_H], vs, q, rtol, W, E, yn, u, scale, t_max, EQUILIBRIUM, held)
+        hs, h, _ = controlled_step(y, t, ls[AL_H], vs, q, rtol, W, E, yn, u, scale, t_max, EQUILIBRIUM, held, fsal)
         ls[AL_H] = h
         ls[AL_STEPS] += 1.0
         if npend > 0:

@@ -38,17 +38,20 @@ pytestmark = pytest.mark.slow
 #: adaptive parts: since dopri5's largest step went from 10 to 50 ms and its step stopped growing
 #: right after a rejection, then since a stroke holds a chamber at its reservoir's balance,
 #: plant._adaptive.stroke_held, and since its flow reversals are located to the pressure's
-#: roundoff, plant.integrate.make_level_locator's at_roundoff, and since the stroke holds a
-#: chamber only before its braking starts and books the air a held chamber's setting takes)
+#: roundoff, plant.integrate.make_level_locator's at_roundoff, since the stroke holds a
+#: chamber only before its braking starts and books the air a held chamber's setting takes, and
+#: since dopri5 is first same as last: a step's end is its last stage's state, where the sum of
+#: the stages rounds otherwise than the weights' own sum did; the final velocities of
+#: bench_simulate.py --near-cliff's sample the same to 2 digits against solve_ivp)
 DIGESTS = {
-    'adaptive-plants': '9956aacf3573e9570485fb5b37cee900c2d8a4f2213e91aec34ef270fbaa038d',
-    'adaptive-plants-retract': 'f6273e984c54b6d9e5f988b6c5675c263a55cbb9b7701abb3e432ae86358e47b',
-    'adaptive-shared': '70a2ee95840319cad1fde8666cc41a438369461bdf21ed8d4bf242c47c8a2f5e',
+    'adaptive-plants': 'ff802b5454ffeaea1fff1e2c3f70391e87aa2bbe8538e1bbc4ae2759199efb1f',
+    'adaptive-plants-retract': '6df31d8d845cf8052badb0ec629d8e2270a24102d2d0150ae148181b7602694f',
+    'adaptive-shared': 'bfe5c926b113de277835c7e43a8191059626acaad175853fbdd9ed093f494e0e',
     'cycle-comp-5/3-closed': 'e617ba983a46f9b175b0c6c11865987cebf8f08f33ea5958bd5442d080cd0b75',
     'cycle-comp-cushioned': '55103e8c8b23876fab745e6d3a47f8c5a86a19d95ce2b00510f7030072cbf6a6',
     'cycle-comp-paper': '87216ca91136c8d97cda09dc58e57799c1145b1b706a786a70795a15e698111d',
     'cycle-comp-real': '7e53b86ff8a6747bbb0f2dadde31b9ee093d287e027516f7cff6d67f004e479a',
-    'cycle-dopri5': 'e68b76887c1d4efc1c68d06170d243a6909aa9deaaac3ebec7f3736485eee166',
+    'cycle-dopri5': '4f7fabb356baf90b75028daf13c483118037e8aac0c455e16d94d1b36d05aa08',
     'cycle-event-5/3-closed': '267362ee5f47c79e82b7f1b81f1c6ba89827b768bdfd32a77b8e8213acedd258',
     'cycle-event-cushioned': '45e2b84e3a45998fd9fb8aef913cb2e55aa3f4dc46275c8cc7f9b5885bdb9876',
     'cycle-event-paper': '950a73815f08d9605c64c94fcbc692b2ab4fe791ca786b4290f97d73f63fb427',
