@@ -306,7 +306,7 @@ def test_a_table_of_programs_holds_its_promise_between_its_nodes_as_the_controll
     turns back before it, every impact within the promise, every hold above its margin (the
     extend's three coordinates against the retract's two: the sampled kernel runs the shorter
     program's first phase again over nothing)."""
-    from plant.layout import P1, P2
+    from cycles import check_program_strokes
     from tools.programs import plant_program
     _, t = made
     pe, pr_ = plant_program(t.program, PORTS, "extend"), plant_program(t.program, PORTS, "retract")
@@ -319,14 +319,7 @@ def test_a_table_of_programs_holds_its_promise_between_its_nodes_as_the_controll
         c = simulate_program_cycle(p, (pe, list(ext)), (pr_, list(ret)), cycles=2, dwell=0.3, settle=0.5,
                                    controller=LOCKSTEP)
         assert len(c.strokes) == 4
-        for s in c.strokes:
-            # (turned back: more than 0.1 mm, benchmarks/bench_table.py's criterion for a bench run; the
-            # sampled controller's 0.01 mm wire leaves micrometres where the proof's 1 um is the cliff's)
-            assert s.reached and s.rebound < 1e-4, (L, m, s.direction, s.rebound)
-            assert s.max_impact <= promise["max_impact_m_s"] + 1e-9, (L, m, s.direction, s.max_impact)
-            y = s.final_state
-            press = (y[P1] * p.F1 - y[P2] * p.F2 - p.P) * (1 if s.direction == "extend" else -1)
-            assert press >= promise["hold_margin_n"], (L, m, s.direction, press)
+        check_program_strokes(c.strokes, p, promise, (L, m))
         # the air a cycle within the promise over the cells (the proof's kernel is dopri5, this
         # run the sampled controller's RK4, late by up to a scan: 1 % between the two)
         cycle_air = (c.strokes[2].air_supply + c.strokes[3].air_supply) * 1e3 * p.R * 293.15 / 100e3   # NL

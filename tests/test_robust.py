@@ -247,8 +247,8 @@ def test_a_robust_table_of_programs_holds_for_every_plant_of_its_set_between_its
     latency, the controller's own lookup): every stroke arrives without turning back, every
     impact within the promise, every end held above the margin."""
     from dbc.valves import PORTS
+    from cycles import check_program_strokes
     from plant import SampledController
-    from plant.layout import P1, P2
     from plant.program import simulate_program_cycle
     from tools.programs import plant_program
     res = robust_programs
@@ -273,13 +273,7 @@ def test_a_robust_table_of_programs_holds_for_every_plant_of_its_set_between_its
             c = simulate_program_cycle(p, (pe, list(ext)), (pr_, list(ret)), cycles=2, dwell=0.3, settle=0.5,
                                        controller=lockstep)
             assert len(c.strokes) == 4
-            for s in c.strokes:
-                assert s.reached and s.rebound < 1e-4, (L, pt, s.direction, s.rebound)
-                assert s.max_impact <= promise["max_impact_m_s"] + 1e-9, (L, pt, s.direction, s.max_impact)
-                worst = max(worst, s.max_impact)
-                y = s.final_state
-                press = (y[P1] * p.F1 - y[P2] * p.F2 - p.P) * (1 if s.direction == "extend" else -1)
-                assert press >= promise["hold_margin_n"], (L, pt, s.direction, press)
+            worst = max(worst, check_program_strokes(c.strokes, p, promise, (L, pt)))
     assert worst > 0.1        # the set's dead time makes the retract hit: the check is where it binds
 
 

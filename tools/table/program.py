@@ -46,7 +46,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dbc.errors import ParameterError, TableError
-from dbc.valves import PORT_BITS, PORTS, port_name, port_state
+from dbc.valves import PORTS, port_name, port_state
 from firmware_sim.table import CoordinateTable
 
 __all__ = ["ProgramRule", "TABLE_TEMPLATES", "ProgramView", "program_view", "program_image"]
@@ -126,6 +126,7 @@ class ProgramRule:
         _table_template(retract, "retract")
         object.__setattr__(self, "retract", retract)
         if self.retract_hold is not None:
+            from dbc.valves import PORT_BITS
             from plant.program import template
             code = port_state(self.retract_hold, "retract_hold")
             if code & PORT_BITS["X"]:
