@@ -700,6 +700,8 @@ def test_a_retract_hold_closes_chamber_2_on_its_air_and_the_table_says_so():
     assert same == ProgramRule("cutoff-creep") and "retract_hold" not in same.metadata()
     with pytest.raises(ParameterError, match="are for a table of programs"):
         GridSpec((0.4,), (400.0,), (0.6e6,), retract_hold="EC").validate()
+    with pytest.raises(TableError, match="retract_hold must be a port state's letters"):   # a state's code is no name
+        ProgramRule.from_metadata({"program_rule": dict(r.metadata(), retract_hold=5)})
     made = {}
     for hold in ("ES", "EC"):
         made[hold] = generate_table(GridSpec((0.4,), (400.0,), (0.6e6,), program="cutoff-creep", braking_end=0.75e-3,
@@ -723,3 +725,10 @@ def test_a_retract_hold_closes_chamber_2_on_its_air_and_the_table_says_so():
     assert air["EC"][1] < 0.8 * air["ES"][1] and sum(air["EC"]) < 0.9 * sum(air["ES"]), air
     promise = {h: made[h].metadata["promise"]["v_on_time_max_m_s"] for h in made}
     assert promise["EC"] > promise["ES"], promise
+    # a hold that supplies chamber 1 at the retracted end drives the piston off its stop through
+    # the dwell (a review found it made, verified and benched, the piston 110-280 mm off its stop):
+    # it holds nothing, and the table is refused naming the node
+    with pytest.raises(TableError, match="retract at L 400 mm.*not held.*off its stop"):
+        generate_table(GridSpec((0.4,), (400.0,), (0.6e6,), program="cutoff-creep", braking_end=0.75e-3,
+                                method="dopri5", proof_points=1, max_impact=1.0, retract_hold="SE"),
+                       CylinderParams(valve=PORTS))

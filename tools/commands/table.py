@@ -127,7 +127,7 @@ def _add_grid_options(g) -> None:
                    help="the program's cutoff this fraction of the travel before its braking coordinate "
                         "(default 0.2; larger: less air, a weaker hold)")
     g.add_argument("--hold-margin", type=arg_number(0.0, 1e6, "N"), default=None, metavar="N",
-                   help="a table of programs holds each end with at least this force beyond the load (default "
+                   help="a table of programs holds each end with at least this force net of the load (default "
                         "20 %% of the load, at least 100 N)")
     cyc = g.add_mutually_exclusive_group()
     cyc.add_argument("--dwell", type=arg_number(0.0, 60_000.0, "ms"), default=300.0, metavar="MS",
@@ -391,8 +391,9 @@ def _print_program(t) -> None:
         gu = md.get("guarantee") if isinstance(md.get("guarantee"), dict) else {}
         where = (f"over every cell (a bound: safety {gu['hold'].get('safety')} on the departure from the nodes' "
                  "interpolation)" if isinstance(gu.get("hold"), dict) else "at every node")
-        print(f"  hold: the air presses each end onto its stop with >= {pr['min_hold_force_n']} N beyond the load "
-              f"{where} (asked: {pr.get('hold_margin_n')} N)")
+        print(f"  hold: each end pressed onto its stop with >= {pr['min_hold_force_n']} N net of the load (the air "
+              f"less the load at the extended end, with it at the retracted one) {where} (asked: "
+              f"{pr.get('hold_margin_n')} N)")
 
 
 def _cells(t) -> int:
@@ -563,7 +564,7 @@ def _do_verify(args) -> int:
               f"({proof.strokes} strokes in {proof.seconds:.1f} s){fzs}"
               + ("" if soft else f"; the largest impact {proof.impact_max:.4f} m/s is above the limit of "
                                  f"{args.max_impact:g} m/s")
-              + ("" if held is None else f"; the hold over every cell: >= {held[0]:.0f} N beyond the load "
+              + ("" if held is None else f"; the hold over every cell: >= {held[0]:.0f} N net of the load "
                                          f"(margin {held[1]:g} N)"))
     return 0 if proof.safe and soft and (held is None or held[0] >= held[1]) else 3
 

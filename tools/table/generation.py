@@ -232,10 +232,14 @@ def _the_hold(table, spec: GridSpec, hold: np.ndarray, bound: np.ndarray | None 
                          f"{' ...' if len(cl) > 6 else ''}. A finer grid there, a smaller gap, or a smaller --hold-margin")
     if low.size:
         axes = (table.stroke, table.mass, table.pressure)
+        def force(v):
+            return (f"{v:.0f} N" if math.isfinite(v) else
+                    "not held (the stroke did not arrive, or the piston is more than 0.1 mm off its stop at the "
+                    "hold's end: a hold that drives it away)")
         where = "; ".join(f"{('extend', 'retract')[d]} at L {axes[0][i] * 1e3:g} mm, m {axes[1][j]:g} kg, "
-                          f"pm {axes[2][k] * 1e-6:g} MPa: {hold[i, j, k, d]:.0f} N" for i, j, k, d in low[:6])
+                          f"pm {axes[2][k] * 1e-6:g} MPa: {force(hold[i, j, k, d])}" for i, j, k, d in low[:6])
         raise TableError(f"{len(low)} node(s) of the table of programs hold their end with less than the margin of "
-                         f"{need:g} N beyond the load (the air pressing the piston onto its stop at the end of the "
+                         f"{need:g} N net of the load (the force pressing the piston onto its stop at the end of the "
                          f"hold): {where}{' ...' if len(low) > 6 else ''}. A smaller gap (the cutoff later: "
                          "more air trapped), another hold, or a smaller --hold-margin")
 

@@ -128,6 +128,8 @@ class ProgramRule:
         if self.retract_hold is not None:
             from dbc.valves import PORT_BITS
             from plant.program import template
+            if not isinstance(self.retract_hold, str):
+                raise ParameterError(f"retract_hold must be a port state's letters (e.g. EC), got {self.retract_hold!r}")
             code = port_state(self.retract_hold, "retract_hold")
             if code & PORT_BITS["X"]:
                 raise ParameterError(f"retract_hold {self.retract_hold!r}: a hold with the cross-over open leaves "

@@ -13,6 +13,7 @@ import numpy as np
 
 from firmware_sim.table import CoordinateTable, TableError, late_window
 from plant import CylinderParams
+from plant.layout import X
 from plant.model import initial_state
 from tools import cliff
 from tools.cliff import Braking
@@ -545,12 +546,16 @@ class _Tally:
         fig["impact"][:, di] = np.maximum(fig["impact"][:, di], nodes(np.maximum(on["impact"], late["impact"])))
         # the air bill: supply air of the stroke on time and its window [NL], the larger start
         fig["air"][:, di] = np.maximum(fig["air"][:, di], nodes(on["air"] / pt.rho * 1e3))
-        # the force the air presses the piston onto its stop with at the hold's end [N] (the
-        # smallest over the start states; a stroke that does not arrive holds nothing)
+        # the net force pressing the piston onto its stop at the hold's end [N]: the air's less the
+        # load at the extended end, with it at the retracted one (the smallest over the start
+        # states); a stroke that does not arrive, or whose piston is more than HELD_TRAVEL off its
+        # stop there (a hold that drives it away, say), holds nothing
         y = on["y_end"]
         F1, F2, P = (np.array([getattr(p, a) for p in pt.params]) for a in ("F1", "F2", "P"))
+        stop = np.array([p.x_end if di == 0 else p.x_start for p in pt.params])
         press = (y[:, 0] * F1 - y[:, 2] * F2 - P) * (1.0 if di == 0 else -1.0)
-        press = np.where(on["ok"] & np.isfinite(press), press, -np.inf)
+        on_stop = np.abs(y[:, X] - stop) <= HELD_TRAVEL
+        press = np.where(on["ok"] & on_stop & np.isfinite(press), press, -np.inf)
         fig["hold"][:, di] = np.minimum(fig["hold"][:, di], -pt.nodes(-press))
         self.pp_hold[:, di] = np.minimum(self.pp_hold[:, di], press)
         self.pp_air[:, di] = np.fmax(self.pp_air[:, di], np.where(on["ok"], on["air"] / pt.rho * 1e3, np.inf))
@@ -617,6 +622,9 @@ class _Tally:
 #: the safety factor on the holding force's departure from its interpolation between the
 #: nodes, found at the proof's points (:func:`hold_bound`)
 HOLD_SAFETY = 2.0
+#: a held end: at the hold's end the piston is at most this far off its stop [m] (as the air
+#: optimiser's, tools.air.HELD_TRAVEL)
+HELD_TRAVEL = 0.1e-3
 
 
 def hold_bound(pt: "_ProofPoints", node_hold: np.ndarray, point_hold: np.ndarray) -> np.ndarray:

@@ -106,7 +106,8 @@ class GridSpec:
         """The :class:`tools.table.program.ProgramRule` of a table of programs, or None."""
         if self.program is None:
             if self.gap is not None or self.retract_program is not None or self.retract_hold is not None:
-                raise ParameterError("gap, retract_program and retract_hold are for a table of programs (program)")
+                raise ParameterError("gap, retract_program and retract_hold (--gap, --retract-program, "
+                                     "--retract-hold) are for a table of programs (program, --program)")
             return None
         from .program import ProgramRule
         return ProgramRule(self.program, self.gap, self.retract_program, self.retract_hold)
