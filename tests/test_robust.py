@@ -277,6 +277,17 @@ def test_a_robust_table_of_programs_holds_for_every_plant_of_its_set_between_its
     assert worst > 0.1        # the set's dead time makes the retract hit: the check is where it binds
 
 
+def test_table_verify_says_it_ran_a_robust_table_of_programs_over_its_set(robust_programs, tmp_path, capsys):
+    from tools.cli import main
+    (tmp_path / "r.bin").write_bytes(pack(robust_programs.table))
+    # its own proof's points (2 a cell): at verify's default of 10 a cell a point between them fails
+    # a lateness corner of the retract by 0.023 mm (the corners are checks at points, not a bound)
+    assert main(["table", "verify", str(tmp_path / "r.bin"), "--simulate", "--budget", "100", "--no-progress",
+                 "--max-impact", "0.3", "--proof-points", "2"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("ok:") and "every point over the 6 plants of the image's uncertainty set" in out
+
+
 def test_a_robust_table_of_programs_is_the_same_bytes_run_as_a_clusters_tasks(robust_programs):
     """Its strokes as tools.distribute's program tasks, cut small so that a round has many (what a
     cluster's workers run, each task on its own): the image is the same bytes; and a program task

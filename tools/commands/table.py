@@ -560,8 +560,13 @@ def _do_verify(args) -> int:
         fzs = "" if fz is None else (f"; falsification ({fz.strokes} strokes): {len(fz.failures)} counter-examples, "
                                      + (f"largest impact found {found:.4f} m/s" if math.isfinite(found) else
                                         "no stroke it tried arrived"))
+        plants = ""
+        if isinstance(t.metadata.get("uncertainty"), dict):      # (prove_table has checked the set)
+            from tools.robust import UncertaintySet
+            plants = (f"; every point over the {UncertaintySet.from_dict(t.metadata['uncertainty']).count()} "
+                      "plants of the image's uncertainty set")
         print(f"{verdict}: {args.file}: table sequence {t.sequence}: {proof.summary()} "
-              f"({proof.strokes} strokes in {proof.seconds:.1f} s){fzs}"
+              f"({proof.strokes} strokes in {proof.seconds:.1f} s){plants}{fzs}"
               + ("" if soft else f"; the largest impact {proof.impact_max:.4f} m/s is above the limit of "
                                  f"{args.max_impact:g} m/s")
               + ("" if held is None else f"; the hold over every cell: >= {held[0]:.0f} N net of the load "
