@@ -532,7 +532,7 @@ def new_fsal():
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def controlled_step(y, t, h, vs, q, rtol, W, E, yn, u, scale, limit, band, held=0, fsal=None):
+def controlled_step(y, t, h, vs, q, rtol, W, E, yn, u, scale, limit, band, held, fsal):
     """Trial steps from y at t until one passes the error test; the step never crosses the
     valve's next break nor ``limit``; ``held``: chambers held at their reservoirs
     (:func:`hold_chambers`).  Returns (the accepted step, the next trial step, rejections); yn
@@ -546,7 +546,7 @@ def controlled_step(y, t, h, vs, q, rtol, W, E, yn, u, scale, limit, band, held=
     tb = valve_input(vs, t, u)
     rej = 0
     first = 0
-    if fsal is not None and fsal[FS_OK] == 1.0 and u[1] == 0.0 and fsal[FS_U] == u[0] and fsal[FS_HELD] == held:
+    if fsal[FS_OK] == 1.0 and u[1] == 0.0 and fsal[FS_U] == u[0] and fsal[FS_HELD] == held:
         first = 1
         for i in range(n):
             if y[i] != fsal[FS_Y + i]:
@@ -568,14 +568,13 @@ def controlled_step(y, t, h, vs, q, rtol, W, E, yn, u, scale, limit, band, held=
         if err != err:                 # a nan (a stage outside the model's domain): shrink
             err = 1e10
         if err <= 1.0 or hs <= 1e-12:
-            if fsal is not None:
-                fsal[FS_OK] = 1.0 if u[1] == 0.0 and _fsal(W[0], W[1]) else 0.0
-                last = (W[1].shape[0] - 1) * n
-                for i in range(n):
-                    fsal[FS_Y + i] = yn[i]
-                    fsal[FS_K + i] = K[last + i]
-                fsal[FS_U] = u[0]
-                fsal[FS_HELD] = held
+            fsal[FS_OK] = 1.0 if u[1] == 0.0 and _fsal(W[0], W[1]) else 0.0
+            last = (W[1].shape[0] - 1) * n
+            for i in range(n):
+                fsal[FS_Y + i] = yn[i]
+                fsal[FS_K + i] = K[last + i]
+            fsal[FS_U] = u[0]
+            fsal[FS_HELD] = held
             fac = 5.0 if err < 1.6e-4 else 0.9 * err ** -0.2
             if fac > 5.0:
                 fac = 5.0

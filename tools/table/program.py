@@ -31,9 +31,9 @@ the bound, the proof and the falsification over every plant; their strokes run a
 of :mod:`tools.distribute` (here or on a cluster).
 
 **What is not in it (yet).**  Templates with a speed rule (``cutoff-curve``,
-``cutoff-curve-trap``: a sampled controller decides their braking) are refused by name; the cutoff's gap is the user's (``--gap``), not optimised per node for the
-air (the per-node air optimisation, ``pneumohil optimize --objective air``, takes 25-50 min a
-cylinder).  The hold after the arrival is checked by the impacts the proof counts over the settle
+``cutoff-curve-trap``: a sampled controller decides their braking) are refused by name; the
+cutoff's gap is the user's (``--gap``), not optimised per node for the air (the per-node air
+optimisation, ``pneumohil optimize --objective air``, takes 25-50 min a cylinder).  The hold after the arrival is checked by the impacts the proof counts over the settle
 and by its holding force, bounded over each cell from the nodes and the proof's points with a
 stated safety factor on their departure from the interpolation (:func:`tools.table.proof.hold_bound`:
 an estimate from samples, as the cliff's curvature is, not a proof).

@@ -16,6 +16,7 @@ from plant import CylinderParams
 from plant.layout import X
 from plant.model import initial_state
 from tools import cliff
+from tools.air import HELD_TRAVEL       # a held end: at the hold's end at most this off its stop [m]
 from tools.cliff import Braking
 from tools.robust import UncertaintySet
 
@@ -622,9 +623,6 @@ class _Tally:
 #: the safety factor on the holding force's departure from its interpolation between the
 #: nodes, found at the proof's points (:func:`hold_bound`)
 HOLD_SAFETY = 2.0
-#: a held end: at the hold's end the piston is at most this far off its stop [m] (as the air
-#: optimiser's, tools.air.HELD_TRAVEL)
-HELD_TRAVEL = 0.1e-3
 
 
 def hold_bound(pt: "_ProofPoints", node_hold: np.ndarray, point_hold: np.ndarray) -> np.ndarray:
