@@ -118,3 +118,40 @@ def test_a_braking_end_longer_than_a_tenth_of_the_travel_is_refused_by_name():
                                              r"stroke \(1 mm\)"):
         GridSpec((0.021, 0.3), (250.0,), (0.5e6,), braking_end=5e-3, max_impact=5).validate()
     GridSpec((0.07, 0.3), (250.0,), (0.5e6,), braking_end=5e-3).validate()
+
+
+@pytest.mark.parametrize("program", [None, "cutoff-creep"])
+def test_the_cliffs_of_a_table_braking_to_a_point_are_its_late_braking_ends(program):
+    """The controller switches the braking end late by up to one scan plus the latency, and
+    braking that much longer turns back a stroke that on time just arrives: the cliffs a table
+    with a braking end keeps its clearance from (and its bound interpolates) are that corner's
+    (tools.table.entries.LateEnd), 30-100 um earlier here.  A robust table of programs made
+    with 2 proof points a cell once failed between them by that (tests/test_robust.py)."""
+    from dbc.valves import PORTS
+    from plant import CylinderParams
+    from tools import cliff
+    from tools.table import GridSpec, StrokeRunner
+    from tools.table.entries import LateEnd, _late_end
+    spec = GridSpec((0.35, 0.45), (350.0,), (0.6e6,), method="dopri5", max_impact=0.3, program=program,
+                    braking_end=0.75e-3)
+    base = CylinderParams(valve=PORTS) if program else CylinderParams()
+    P = [base.replace(L=L, m=350.0) for L in (0.35, 0.45)]
+    st = StrokeRunner.for_spec(spec).strokes()
+    assert not isinstance(_late_end(st, GridSpec((0.35,), (350.0,), (0.6e6,), method="dopri5"), "extend"), LateEnd)
+    for direction in ("extend", "retract"):
+        d = spec.braking(P, direction)
+        le = _late_end(st, spec, direction)
+        assert isinstance(le, LateEnd)
+        kw = dict(target_velocity=spec.target_velocity, resolution=spec.resolution, target=False)
+        on, late = cliff.search(d, st, **kw), cliff.search(d, le, **kw)
+        assert np.all(on.u_crit - late.u_crit > 20e-6), (direction, on.u_crit - late.u_crit)
+        # between them: on time it arrives; its braking end late by its crossing speed times the
+        # window (what the proof's lateness corner runs) turns it back
+        u = (on.u_crit + late.u_crit)[:, None] / 2
+        r = st.run(d, u, arrival_only=True)
+        assert r["ok"].all()
+        nc = 2 if program is None else spec.rule.program(direction).ncoords
+        shift = np.zeros((2, 1, nc))
+        shift[:, 0, -1] = r["vswitch"][:, 0] * spec.late_window
+        assert not st.run(d, u, arrival_only=True, shift=shift)["ok"].any()
+        assert not le.run(d, u, arrival_only=True)["ok"].any()

@@ -596,12 +596,23 @@ def test_shifted_moves_each_coordinate_late_on_its_own_clipped_and_in_order():
             rule.shifted(p, "extend", c, np.array([[0.0, bad, 0.0]]))
 
 
-def test_a_runner_of_the_four_two_strokes_refuses_a_coordinates_lateness():
+def test_a_runner_of_the_four_two_strokes_moves_its_braking_start_and_end_late():
+    """The 4/2's lateness is its two coordinates' (a braking end before the end of the stroke is
+    switched late as a program's is): a shift (n, 2) is the same strokes with x1 and x2 moved,
+    clipped to the stroke and in order; another width is refused by name."""
     from tools.table import StrokeRunner
     from plant import StrokeOptions as SO
-    with pytest.raises(ParameterError, match="shift"):
-        StrokeRunner().simulate([CylinderParams()], np.array([0.3]), np.array([0.39]), "extend", None, SO(), 1,
-                                shift=np.zeros((1, 2)))
+    p = CylinderParams()
+    run = StrokeRunner(memo=False).simulate
+    for bad in (np.zeros((1, 3)), np.zeros((1, 1))):
+        with pytest.raises(ParameterError, match="two coordinates to move"):
+            run([p], np.array([0.3]), np.array([0.39]), "extend", None, SO(), 1, shift=bad)
+    got = run([p] * 3, np.array([0.3, 0.3, 0.3]), np.array([0.36, 0.36, 0.39]), "extend", None, SO(), 1,
+              shift=np.array([[0.0, 2e-3], [0.07, 0.0], [0.0, 0.5]]))
+    # (a braking start moved past its braking end: the controller switches through both at once)
+    want = run([p] * 3, np.array([0.3, 0.3 + 0.07, 0.3]), np.array([0.36 + 2e-3, 0.3 + 0.07, p.x_end]), "extend",
+               None, SO(), 1)
+    np.testing.assert_array_equal(got.metrics, want.metrics)        # (nan where a stroke has no braking: alike)
 
 
 #: the per-cylinder case of benchmarks/bench_table.py whose third extend turned back

@@ -280,10 +280,11 @@ def test_a_robust_table_of_programs_holds_for_every_plant_of_its_set_between_its
 def test_table_verify_says_it_ran_a_robust_table_of_programs_over_its_set(robust_programs, tmp_path, capsys):
     from tools.cli import main
     (tmp_path / "r.bin").write_bytes(pack(robust_programs.table))
-    # its own proof's points (2 a cell): at verify's default of 10 a cell a point between them fails
-    # a lateness corner of the retract by 0.023 mm (the corners are checks at points, not a bound)
+    # made with 2 proof points a cell, verified at the default 10 (and the falsification): the
+    # retract's late braking end once turned a point between the proof's back (0.023 mm past that
+    # corner's cliff), which the cliffs now include (tools.table.entries.LateEnd)
     assert main(["table", "verify", str(tmp_path / "r.bin"), "--simulate", "--budget", "100", "--no-progress",
-                 "--max-impact", "0.3", "--proof-points", "2"]) == 0
+                 "--max-impact", "0.3"]) == 0
     out = capsys.readouterr().out
     assert out.startswith("ok:") and "every point over the 6 plants of the image's uncertainty set" in out
 

@@ -135,10 +135,11 @@ class StrokeRunner:
         savings; the fixed-step one runs every stroke in full).  A stroke asked
         again (the same cylinder, start state, coordinates and options: every stroke is its own
         computation, whatever batch it is in) is answered from the memo.  ``shift`` (n, ncoords)
-        [m]: a table of programs' coordinates each moved that far later (:meth:`ProgramRule.shifted`)."""
-        if shift is not None and self.rule is None:
-            raise ParameterError("shift: the 4/2's strokes have no program coordinates to move (a table of "
-                                 "programs' runner only)")
+        [m]: a table of programs' coordinates each moved that far later (:meth:`ProgramRule.shifted`;
+        the 4/2's: its braking start and braking end, (n, 2))."""
+        if shift is not None and self.rule is None and np.shape(shift)[-1] != 2:
+            raise ParameterError(f"shift: the 4/2's strokes have two coordinates to move (the braking start, the "
+                                 f"braking end), got {np.shape(shift)[-1]} a stroke")
         if not self.adaptive:
             opts = replace(opts, turn_back=0.0, impacts_only=False)
         if self.memo is None or k > self.memo_k:
@@ -170,6 +171,10 @@ class StrokeRunner:
         # a table of programs: each stroke's program coordinates (the rule's, each moved ``shift``
         # later), in the x1 slot of a program task (tools.distribute.run_task)
         a1, a2 = X1, X2
+        if self.rule is None and shift is not None:
+            from .program import shifted
+            c = shifted(P, direction, np.stack([X1, X2], axis=1), shift)
+            a1, a2 = c[:, 0].copy(), c[:, 1].copy()
         if self.rule is not None:
             a1 = self.rule.coords(P, direction, X1, X2)
             if shift is not None:
@@ -180,7 +185,7 @@ class StrokeRunner:
                 from plant.program import simulate_program
                 b = simulate_program(P, a2, a1, solver=solver, options=opts, y0=Y0)
             else:
-                b = simulate_strokes(P, X1, X2, direction, solver=solver, options=opts, y0=Y0)
+                b = simulate_strokes(P, a1, a2, direction, solver=solver, options=opts, y0=Y0)
             met, y0, y_end = b.metrics, b.y0, b.y_end
         else:
             from tools.distribute import gather_batch, split_tasks

@@ -11,7 +11,7 @@ import numpy as np
 from plant import CylinderParams
 from plant.model import initial_state
 from tools import cliff
-from tools.cliff import Braking
+from tools.cliff import Braking, Strokes
 
 from .engine import RunnerStrokes
 from .spec import GridSpec
@@ -29,6 +29,57 @@ def _states_after(st: RunnerStrokes, d: Braking, u, y0, dwell, latch):
     return st.run(d, u[:, None], y0, dwell, latch=latch)["y_end"][:, 0]
 
 
+class LateEnd(Strokes):
+    """Strokes that arrive only where they also arrive with their braking end switched late: the
+    controller sees the braking end cross in a scan of its own and switches one scan plus the
+    latency after it (``period``), at most that window times the crossing speed further on, and
+    braking that much longer turns back strokes that on time just arrive.  A table whose braking
+    end lies before the end of the stroke (``GridSpec.braking_end``: the 4/2's x2, a program's
+    coordinate after its braking coordinate) finds its cliffs with these, so that the cliff the
+    entries keep their clearance from, and that the bound interpolates between the nodes and the
+    edges' midpoints (:mod:`tools.guarantee`), is the lateness corner's where it is the earlier:
+    a proof's points check that corner too, but only at points.  Each stroke is run on time and
+    then with its braking end moved its own crossing speed (the on-time stroke's, the speed there
+    is no more) times ``period`` later; everything but ``ok`` is the on-time stroke's, and a
+    stroke whose late corner turns back is reported as one that does not arrive."""
+
+    def __init__(self, st: RunnerStrokes, ncoords: int, brake: int, period: float):
+        super().__init__(st.simulate, st.progress, st.counter)
+        self.st, self.runner, self.nc, self.brake, self.period = st, st.runner, ncoords, brake, period
+
+    def run(self, d: Braking, U, y0=None, hold=0.0, x2=None, latch=0.0, arrival_only=False, impacts_only=False,
+            shift=None) -> dict:
+        r = self.st.run(d, U, y0, hold, x2, latch, arrival_only, impacts_only, shift)
+        vsw = np.nan_to_num(np.asarray(r["vswitch"], dtype=float), nan=0.0)
+        late = np.zeros(np.shape(U) + (self.nc,)) if shift is None else \
+            np.array(np.broadcast_to(shift, np.shape(U) + (self.nc,)), dtype=float)
+        late[..., self.brake + 1:] += (vsw * self.period)[..., None]
+        ask = r["ok"] & (vsw > 0)
+        if not np.any(ask):
+            return r
+        rows = np.flatnonzero(ask.any(axis=1))
+        lr = self.st.run(d.take(rows), np.asarray(U, dtype=float)[rows], None if y0 is None else np.asarray(y0)[rows],
+                         hold, None if x2 is None else np.asarray(x2)[rows], latch, True, True, late[rows])
+        ok = r["ok"].copy()
+        ok[rows] &= lr["ok"] | ~ask[rows]
+        out = dict(r, ok=ok)
+        out["v"] = np.where(ok, r["v"], np.nan)
+        out["impact"] = np.where(ok, r["impact"], np.inf)
+        return out
+
+
+def _late_end(st: RunnerStrokes, spec: GridSpec, direction: str):
+    """The strokes a direction's cliffs are searched with: :class:`LateEnd` where its braking end
+    lies before the end of the stroke, else ``st``."""
+    if not spec.braking_end:
+        return st
+    rule = st.runner.rule
+    if rule is None:
+        return LateEnd(st, 2, 0, spec.late_window)
+    p = rule.program(direction)
+    return LateEnd(st, p.ncoords, p.brake - 1, spec.late_window) if p.ncoords > p.brake else st
+
+
 def _cliffs(st: RunnerStrokes, d: Braking, spec: GridSpec, y0, nv: int, memo: dict, target: bool = True, prior=None):
     """:func:`tools.cliff.search` for every row of d from y0, the nv plants of each cylinder as
     one group (plant-major rows); the same search (direction and start states) is made once.
@@ -36,10 +87,12 @@ def _cliffs(st: RunnerStrokes, d: Braking, spec: GridSpec, y0, nv: int, memo: di
     ``prior`` (lo, hi) bracket (an edge's midpoint: around the chord of its ends' cliffs) starts
     from it where its two strokes confirm it (lo arrives, hi turns back), else it is scanned."""
     key = (d.direction, None if y0 is None else np.asarray(y0, dtype=float).tobytes(), target)
+    runner = st.runner
+    st = _late_end(st, spec, d.direction)
     if key not in memo:
         groups = np.arange(len(d)) % (len(d) // nv) if nv > 1 else None
-        rows = _cliff_keys(d, y0, spec)
-        known = st.runner.cliffs
+        rows = _cliff_keys(d, y0, spec, isinstance(st, LateEnd))
+        known = runner.cliffs
         got = [known.get(r) if known is not None else None for r in rows]
         kb = (np.array([np.nan if g is None else g[0] for g in got]), np.array([np.nan if g is None else g[1]
                                                                                for g in got]))
@@ -52,7 +105,7 @@ def _cliffs(st: RunnerStrokes, d: Braking, spec: GridSpec, y0, nv: int, memo: di
                 good = ask[r["ok"][:, 0] & ~r["ok"][:, 1]]
                 kb[0][good], kb[1][good] = lo[good], hi[good]
         c = cliff.search(d, st, target_velocity=spec.target_velocity, resolution=spec.resolution, y0=y0,
-                         groups=groups, k=st.runner.k_section, target=target, known=kb)
+                         groups=groups, k=runner.k_section, target=target, known=kb)
         if known is not None:      # the exact cliffs, for a later search of the same strokes
             for r, a, b in zip(rows, c.u_crit, c.u_bad):
                 if b - a <= spec.resolution:
@@ -61,11 +114,13 @@ def _cliffs(st: RunnerStrokes, d: Braking, spec: GridSpec, y0, nv: int, memo: di
     return memo[key]
 
 
-def _cliff_keys(d: Braking, y0, spec: GridSpec) -> list:
+def _cliff_keys(d: Braking, y0, spec: GridSpec, late_end: bool = False) -> list:
     """What makes a row's cliff the same in another search: the cylinder, the direction, its
-    start state, the braking end, the cliff's resolution."""
+    start state, the braking end, the cliff's resolution, whether it is the late braking end's
+    (:class:`LateEnd`: its late window)."""
     ys = [None] * len(d) if y0 is None else [row.tobytes() for row in np.asarray(y0, dtype=float)]
-    return [(d.direction, p, y, d.end_offset, spec.resolution) for p, y in zip(d.params, ys)]
+    late = spec.late_window if late_end else None
+    return [(d.direction, p, y, d.end_offset, spec.resolution, late) for p, y in zip(d.params, ys)]
 
 
 def _entries(st: RunnerStrokes, d: Braking, spec: GridSpec, states, nv=1, memo=None, full: bool = True, priors=None):

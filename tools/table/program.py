@@ -224,16 +224,7 @@ class ProgramRule:
         it sees a coordinate in is its own), clipped to the stroke and kept in the order of
         travel (a coordinate moved past the next one: the controller switches through both at
         once, the phase between them lasting no travel)."""
-        coords = np.asarray(coords, dtype=float)
-        shift = np.asarray(shift, dtype=float).reshape(coords.shape)
-        if np.any(shift < 0) or not np.all(np.isfinite(shift)):
-            raise ParameterError("shift: each coordinate's lateness must be a finite distance >= 0 [m]")
-        lo, hi = _ends(params)
-        if direction == "extend":
-            c = np.minimum(coords + shift, hi[:, None])
-            return np.maximum.accumulate(c, axis=1)
-        c = np.maximum(coords - shift, lo[:, None])
-        return np.minimum.accumulate(c, axis=1)
+        return shifted(params, direction, coords, shift)
 
     def entries(self, view, params) -> np.ndarray:
         """A table's program entries (.., ke + kr) of its 4/2 view's (.., 4): x1 the braking
@@ -261,6 +252,22 @@ class ProgramRule:
             if spec.braking_end and not self.after(d):
                 raise ParameterError(f"braking_end: the {d} program {name!r} brakes to the arrival (it has no "
                                      "braking end before it; cutoff-creep's xe and the 4/2's x2 are one)")
+
+
+def shifted(params, direction: str, coords, shift) -> np.ndarray:
+    """Switching coordinates (n, ncoords) [m] in the order of travel (a program's, or the 4/2's
+    braking start and end) each moved ``shift`` (n, ncoords) [m] later in the direction of
+    travel, clipped to the stroke and kept in order (:meth:`ProgramRule.shifted`)."""
+    coords = np.asarray(coords, dtype=float)
+    shift = np.asarray(shift, dtype=float).reshape(coords.shape)
+    if np.any(shift < 0) or not np.all(np.isfinite(shift)):
+        raise ParameterError("shift: each coordinate's lateness must be a finite distance >= 0 [m]")
+    lo, hi = _ends(params)
+    if direction == "extend":
+        c = np.minimum(coords + shift, hi[:, None])
+        return np.maximum.accumulate(c, axis=1)
+    c = np.maximum(coords - shift, lo[:, None])
+    return np.minimum.accumulate(c, axis=1)
 
 
 def program_view(table, rule: "ProgramRule | None" = None):

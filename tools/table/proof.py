@@ -350,12 +350,18 @@ class _ProofPoints:
         """A table of programs' lateness corners: which of the direction's program coordinates
         switch late, every combination but all on time (a sampled controller sees each
         coordinate in a scan of its own, so each is late on its own: the cutoff late with the
-        braking end on time, and so on); None for the 4/2's tables (their late stroke moves the
-        braking start, the only coordinate a stroke switches at before its arrival)."""
+        braking end on time, and so on).  A 4/2 table's whose braking end lies before the end of
+        the stroke: its braking start's and its braking end's (each late on its own and both:
+        a late braking end brakes longer); None for the other 4/2 tables (their late stroke moves
+        the braking start, the only coordinate a stroke switches at before its arrival)."""
         rule = self.st.runner.rule
         if rule is None:
-            return None
-        k = rule.program(direction).ncoords
+            d = self.dirs[direction]
+            if not np.any(np.abs(self.x2[direction] - d.end) > 1e-9):
+                return None
+            k = 2
+        else:
+            k = rule.program(direction).ncoords
         return [np.array(m, dtype=float) for m in itertools.product((0.0, 1.0), repeat=k) if any(m)]
 
     def side_by_side(self, direction, y0, cols):
@@ -407,7 +413,7 @@ class _ProofPoints:
         if not self.screen:
             # a table of programs: every point's hold in full (its holding force is bounded over
             # the cells, hold_bound); else the nodes' only (the air bill), the rest for impacts
-            cols.append(("on", uu, hold, period, False, False if masks is not None else None))
+            cols.append(("on", uu, hold, period, False, False if self.st.runner.rule is not None else None))
             if lead:
                 cols += late_cols(self.side_by_side(direction, y0, cols[1:2])["lead"]["vmax"])
         out = self.side_by_side(direction, y0, cols)
@@ -426,8 +432,10 @@ class _ProofPoints:
         return out
 
     def brake_index(self, direction: str) -> int:
-        """A table of programs: the braking coordinate's index among the direction's coordinates."""
-        return self.st.runner.rule.program(direction).brake - 1
+        """The braking coordinate's index among the direction's coordinates (a table of
+        programs'; the 4/2's braking start is its first)."""
+        rule = self.st.runner.rule
+        return 0 if rule is None else rule.program(direction).brake - 1
 
     def nodes(self, a):
         """At the nodes, the worst over the plants of the set."""
