@@ -278,11 +278,33 @@ def test_a_lockstep_bench_of_the_cutoff_cycle_equals_its_sampled_simulation(bus_
     _strokes_equal(rep["strokes"], sim.strokes)
     for s, r in zip(rep["strokes"], sim.strokes):
         assert s["stroke_time_s"] == pytest.approx(r.stroke_time, abs=1.01e-3)
+        assert s["held"] and s["end_off_stop_mm"] <= 0.1         # each hold kept its piston on its stop
     per_cycle = [sim.strokes[i].air_supply + sim.strokes[i + 1].air_supply for i in (0, 2)]
     assert rep["air"]["cycle_air_supply_kg"] == pytest.approx(per_cycle, abs=2.01e-7)
     assert rep["air"]["air_supply_kg_per_cycle"] == pytest.approx(sum(per_cycle) / 2, abs=2.01e-7)
     # the braking start reported is the program's braking phase (chamber 2 closed at 364.4 mm)
     assert rep["strokes"][0]["braking_start_time_s"] == pytest.approx(sim.strokes[0].braking_start_time, abs=1.01e-3)
+
+
+def test_a_bench_whose_hold_lets_the_piston_leave_its_stop_fails_by_name(bus_cfg):
+    """A retract whose hold supplies chamber 1 and exhausts chamber 2 (SE, as the retract runs
+    it) drives the piston 270 mm back off the retracted stop during the dwell and the settle.
+    Every stroke arrived within the limit, yet the run is no success: the stroke says it did not
+    hold its end, how far off its stop it was, and the outcome is "end not held" (exit status 3,
+    as a stroke over the limit); the extend's own hold is judged held."""
+    from tools.commands.bench import EXIT_STATUS
+    res = run_bench(Scenario(bus=bus_cfg, params={"valve": "2/2"}, program="cutoff=SE,CE,*CC/CE|ES,EC,*CC/SE",
+                             extend=EXT, retract=RET, cycles=1, dwell=0.3, lockstep_latency=0.2e-3, max_impact=10.0,
+                             timeout=120.0))
+    rep = res.report
+    assert rep["outcome"] == "end not held" and EXIT_STATUS[rep["outcome"]] == 3, rep["explanation"]
+    ext, ret = rep["strokes"]
+    assert ext["ok"] and ext["held"] and ext["end_off_stop_mm"] <= 0.1
+    assert ret["reached"] and ret["max_impact_m_s"] < 10.0 and not ret["ok"] and ret["held"] is False
+    assert ret["end_off_stop_mm"] > 100.0
+    assert ret["failure"].startswith("did not hold its end: ") and "mm off its stop when the run ended" in \
+        ret["failure"]
+    assert "stroke 2 (retract) did not hold its end" in rep["explanation"]
 
 
 #: a cycle whose first stroke has coordinates of its own: from rest chamber 2 closes at 364.4 mm,

@@ -289,6 +289,39 @@ def test_table_verify_says_it_ran_a_robust_table_of_programs_over_its_set(robust
     assert out.startswith("ok:") and "every point over the 6 plants of the image's uncertainty set" in out
 
 
+@pytest.mark.parametrize("edit,needle", [
+    (lambda u: u.update(plants=99), "plants 99 is not the set's own count (6: 2 ** 2 corners, the centre and 1 samples)"),
+    (lambda u: u.update(samples=999), "uncertainty samples must be a whole number in 0.."),
+    (lambda u: u.update(mass=[1.05, 0.95]), "uncertainty mass: lower bound 1.05 is above the upper bound 0.95"),
+    (lambda u: u.update(weight=[1, 2]), "unknown key(s) weight"),
+], ids=["plants", "samples", "bounds", "unknown"])
+def test_a_robust_image_whose_set_was_edited_is_refused_by_show_verify_and_install(robust_programs, tmp_path, edit,
+                                                                                  needle):
+    """An image's uncertainty set edited by hand, the CRC resealed: the plant count it records is
+    the set's own, and the set is checked as a set file is; show, verify and install refuse it by
+    name (exit status 2) and the flash keeps the table it had."""
+    import copy
+    import io
+    import re
+    from contextlib import redirect_stderr
+    from firmware_sim.flash import FlashBanks
+    from tools.cli import main
+    good = pack(robust_programs.table)
+    fl = tmp_path / "fl"
+    FlashBanks(str(fl)).install(good)
+    t = copy.deepcopy(unpack(good))
+    edit(t.metadata["uncertainty"])
+    object.__setattr__(t, "validate", lambda: t)
+    (tmp_path / "bad.bin").write_bytes(pack(t))
+    for argv in (["table", "show", str(tmp_path / "bad.bin")], ["table", "verify", str(tmp_path / "bad.bin")],
+                 ["table", "install", str(tmp_path / "bad.bin"), "--flash", str(fl)]):
+        err = io.StringIO()
+        with redirect_stderr(err):
+            assert main(argv) == 2, (argv, err.getvalue())
+        assert re.search(r"bad\.bin: the image's uncertainty set: .*" + re.escape(needle), err.getvalue()), err.getvalue()
+    assert FlashBanks(str(fl)).table.sequence == unpack(good).sequence
+
+
 def test_a_robust_table_of_programs_is_the_same_bytes_run_as_a_clusters_tasks(robust_programs):
     """Its strokes as tools.distribute's program tasks, cut small so that a round has many (what a
     cluster's workers run, each task on its own): the image is the same bytes; and a program task

@@ -51,13 +51,14 @@ from plant import CylinderParams, SampledController, Solver, StrokeOptions, init
 from plant.layout import P1, P2, X
 from dbc.valves import port_name, port_state
 from plant.program import Program, mirror_state, simulate_program, simulate_program_cycle, template
+# a piston further than HELD_TRAVEL from its stop at the end of the dwell is not held [m] (the
+# bench's report judges the plant's frames by the same figure)
+from tools.report import HELD_TRAVEL
 
 __all__ = ["AirSpec", "Drive", "Candidate", "AirResult", "optimize_air", "evaluate", "drive_figures",
            "sampled_binds", "window_binds", "HELD_TRAVEL", "CYCLE_TIME_FACTOR", "SAMPLED_TRIES",
            "WINDOW_ROUNDS", "TURN_BACK_MARGIN", "IMPACT_MARGIN"]
 
-#: a piston further than this from its stop at the end of the dwell is not held [m]
-HELD_TRAVEL = 0.1e-3
 #: the default cycle-time bound over the cushioned drive's cycle
 CYCLE_TIME_FACTOR = 1.15
 #: the default of AirSpec.max_turn_back [m]

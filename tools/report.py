@@ -54,7 +54,11 @@ def bench_report(frames: list, sc: Scenario, run: BenchRun) -> dict:
     unfired = faults_not_fired(sc.faults, fired, run.t_end)
     outcome = run.outcome
     if outcome == "completed" and not all(r["ok"] for r in rep["strokes"]):
-        outcome = "impact limit exceeded"
+        # every stroke arrived within the limit, yet one's hold let its piston leave its stop:
+        # its own outcome (the same exit status)
+        outcome = ("end not held" if all(r["ok"] or r["held"] is False and r["reached"] and
+                                         (r["max_impact_m_s"] or 0.0) <= sc.max_impact for r in rep["strokes"])
+                   else "impact limit exceeded")
     if outcome == "completed" and unfired:
         outcome = "fault not fired"
     rep["outcome"] = outcome
@@ -151,6 +155,15 @@ def unwrap_counter(values, bits: int = 16) -> list[int]:
 #: 1 ms here; a 10 ms scan in lockstep allows 0.2 m/s, a weaker cross-check)
 APPROACH_SLACK = 0.02
 
+#: a stroke holds its end where, when the next stroke begins (or the run ends), its piston rests
+#: within this of its stop [m] (what the air optimiser and the tables of programs call held:
+#: tools.air.HELD_TRAVEL is this) ...
+HELD_TRAVEL = 0.1e-3
+#: ... judged where the hold has lasted this long after the arrival [s] (a piston that has just
+#: arrived may still be coming back off its stop: the 0.07-0.7 mm bounce of a braking end before
+#: the end, which the drive returns within tens of milliseconds)
+HOLD_SEEN = 0.1
+
 #: a new direction opens a stroke only when this many valve frames in a row say it (a stroke
 #: lasts hundreds of scans; a foreign frame that slipped through the sequence check does not)
 DIRECTION_PERSISTS = 3
@@ -207,6 +220,7 @@ def _stroke_report(fr: _Frames, s: _Stroke) -> dict:
            "reached": arrive is not None, "impact_velocity_m_s": first, "max_impact_m_s": vmax,
            "impacts": impacts, "rebound_mm": reb * 1e3,
            "travel_back_mm": back * 1e3 if arrive is not None else None,
+           "end_off_stop_mm": None, "held": None,
            "stroke_time_s": None, "braking_start_time_s": None, "braking_start_position_mm": None,
            "switching_error_mm": None, "reaction_latency_ms": None}
     if arrive is not None:
@@ -216,6 +230,10 @@ def _stroke_report(fr: _Frames, s: _Stroke) -> dict:
         else:
             row["stroke_time_s"] = arrive[0] - wall0
     _braking(row, fr, s, ks, sgn)
+    if arrive is not None and ks and ks[-1][0] - arrive[0] >= HOLD_SEEN:
+        off = sgn * (s.cap - ks[-1][1]["Position"] * 1e-3)
+        off = off if off > 0.0 else 0.0
+        row["end_off_stop_mm"], row["held"] = off * 1e3, off <= HELD_TRAVEL + _position_resolution()
     why = None
     if arrive is None:
         why = "did not arrive at its end cap"
@@ -223,9 +241,18 @@ def _stroke_report(fr: _Frames, s: _Stroke) -> dict:
         why = (f"hit the cap at {vmax:.3f} m/s, above the limit of {fr.max_impact:g} m/s"
                + (f" (it turned back {reb * 1e3:.1f} mm before it arrived)" if reb > 1e-3 else "")
                + (f" ({impacts} impacts)" if impacts > 1 else ""))
+    elif row["held"] is False:
+        why = (f"did not hold its end: {row['end_off_stop_mm']:.2f} mm off its stop "
+               f"{'when the next stroke began' if s.i1 < len(valves) else 'when the run ended'} "
+               f"(more than {HELD_TRAVEL * 1e3:g} mm; it went back up to {back * 1e3:.2f} mm during the hold)")
     row["ok"] = why is None
     row["failure"] = why
     return row
+
+
+def _position_resolution() -> float:
+    """The resolution of PlantKinematics' Position [m] (the DBC's scale of it, in mm)."""
+    return dbc.message("PlantKinematics").get_signal_by_name("Position").scale * 1e-3
 
 
 def _travel(ks: list, s: _Stroke, sgn: float):
@@ -809,7 +836,7 @@ def _explain(rep: dict, sc: Scenario) -> str:
 def _explain_outcome(rep: dict, sc: Scenario) -> str:
     text = _outcome_text(rep, sc)
     plant = (rep.get("processes") or {}).get("plant") or {}
-    if plant.get("stderr_tail") and rep["outcome"] not in ("completed", "impact limit exceeded"):
+    if plant.get("stderr_tail") and rep["outcome"] not in ("completed", "impact limit exceeded", "end not held"):
         # a plant that failed by itself (an FMU's doStep, say): its own last word names the cause
         text += f"; the plant node failed (exit status {plant.get('returncode')}): {plant['stderr_tail'][-1]}"
     return text
@@ -827,7 +854,7 @@ def _outcome_text(rep: dict, sc: Scenario) -> str:
                 + "; ".join(e for e in rep.get("events", []) if "did not fire" in e)
                 + (" (lockstep runs faster than real time: give the fault an earlier instant)"
                    if sc.clock == "lockstep" else ""))
-    if o == "impact limit exceeded":
+    if o in ("impact limit exceeded", "end not held"):
         bad = [f"stroke {i + 1} ({r['direction']}) {r['failure']}" for i, r in enumerate(rep["strokes"])
                if not r["ok"]]
         return "; ".join(bad)

@@ -222,7 +222,13 @@ class UncertaintySet:
         for name in ("samples", "seed"):
             if name in doc:
                 kw[name] = doc[name]
-        return cls(**kw)
+        out = cls(**kw)
+        if "plants" in doc:        # (what an image records: it must be the set's own count)
+            out.validate()
+            if isinstance(doc["plants"], bool) or doc["plants"] != out.count():
+                raise ParameterError(f"{where}: plants {doc['plants']!r} is not the set's own count ({out.count()}: "
+                                     f"2 ** {len(out.varying())} corners, the centre and {out.samples} samples)")
+        return out
 
 
 def load_uncertainty(path: str, base: CylinderParams | None = None, axes=None) -> UncertaintySet:

@@ -213,10 +213,11 @@ def _do_bench(args) -> int:
     return EXIT_STATUS.get(rep["outcome"], 1)
 
 
-#: the bench's exit statuses: 0 every stroke arrived within the impact limit; 3 the run went
-#: through but a stroke hit a cap harder than --max-impact (or never arrived); 1 the run did not
-#: go through (a FAULT, a node that ended, the timeout); 2 bad input, nothing run
-EXIT_STATUS = {"completed": 0, "impact limit exceeded": 3}
+#: the bench's exit statuses: 0 every stroke arrived within the impact limit and held its end; 3
+#: the run went through but a stroke hit a cap harder than --max-impact (or never arrived), or
+#: its hold let the piston leave its stop; 1 the run did not go through (a FAULT, a node that
+#: ended, the timeout); 2 bad input, nothing run
+EXIT_STATUS = {"completed": 0, "impact limit exceeded": 3, "end not held": 3}
 
 
 def _f(v, spec, none="-"):
@@ -242,14 +243,14 @@ def print_report(rep: dict) -> None:
     if rep.get("coordinates"):
         print(f"coordinates: {rep['coordinates']}")
     hdr = (f"{'stroke':<8} {'x1 mm':>7} {'reached':>7} {'arrive m/s':>10} {'max m/s':>8} {'impacts':>7} "
-           f"{'back mm':>7} {'rebound mm':>10} {'time s':>7} {'brake s':>7} {'brake @ mm':>10} {'sw.err mm':>9} "
+           f"{'back mm':>7} {'off mm':>6} {'rebound mm':>10} {'time s':>7} {'brake s':>7} {'brake @ mm':>10} {'sw.err mm':>9} "
            f"{'react ms':>8}  result")
     print(hdr)
     print("-" * len(hdr))
     for s in rep["strokes"]:
         print(f"{s['direction']:<8} {s['x1_mm']:7.2f} {'yes' if s['reached'] else 'NO':>7} "
               f"{_f(s['impact_velocity_m_s'], '10.4f')} {_f(s['max_impact_m_s'], '8.4f')} {s['impacts']:7d} "
-              f"{_f(s['travel_back_mm'], '7.2f')} {s['rebound_mm']:10.2f} {_f(s['stroke_time_s'], '7.3f')} "
+              f"{_f(s['travel_back_mm'], '7.2f')} {_f(s.get('end_off_stop_mm'), '6.2f')} {s['rebound_mm']:10.2f} {_f(s['stroke_time_s'], '7.3f')} "
               f"{_f(s['braking_start_time_s'], '7.3f')} {_f(s['braking_start_position_mm'], '10.2f')} "
               f"{_f(s['switching_error_mm'], '9.3f')} {_f(s['reaction_latency_ms'], '8.2f')}  "
               f"{'ok' if s['ok'] else 'FAILED: ' + s['failure']}")

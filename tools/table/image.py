@@ -150,7 +150,24 @@ def load_image(path: str, option: str = "table") -> tuple[bytes, CoordinateTable
     controller checks it; a refusal names the file."""
     image = read_image(path, option)
     try:
-        return image, unpack(image)
+        table = unpack(image)
+        _check_uncertainty(table)
+        return image, table
     except TableError as e:
         raise type(e)(f"{path}: {e}") from None
+
+
+def _check_uncertainty(table: CoordinateTable) -> None:
+    """A robust image's uncertainty set (its metadata ``uncertainty``) as a set file's is checked
+    (:meth:`tools.robust.UncertaintySet.validate`, the plant count it records its own): show,
+    verify and install refuse an image whose set cannot be, naming it."""
+    unc = table.metadata.get("uncertainty")
+    if unc is None:
+        return
+    from dbc.errors import ParameterError
+    from tools.robust import UncertaintySet
+    try:
+        UncertaintySet.from_dict(unc, where="metadata uncertainty").validate()
+    except ParameterError as e:
+        raise TableError(f"the image's uncertainty set: {e}") from None
 
