@@ -155,3 +155,17 @@ def test_the_cliffs_of_a_table_braking_to_a_point_are_its_late_braking_ends(prog
         shift[:, 0, -1] = r["vswitch"][:, 0] * spec.late_window
         assert not st.run(d, u, arrival_only=True, shift=shift)["ok"].any()
         assert not le.run(d, u, arrival_only=True)["ok"].any()
+
+
+def test_a_braking_start_lowered_onto_a_braking_end_off_the_micrometre_grid_stays_on_it():
+    """The proof lowers a braking start at most onto its braking end (braking over nothing); the
+    image's micrometre rounding towards the end then must not put it a roundoff past a braking
+    end that is itself off the grid (x01 + 0.75 mm in floating point): it did, and the generator
+    died on "retract x1 below x2" (a table of programs braking its retract by cutoff-creep)."""
+    from tools.table.image import _on_the_image_grid
+    x01 = 0.01
+    x2r, x2e = x01 + 0.75e-3 + 3e-13, 0.39 - 0.75e-3 - 3e-13
+    e = np.array([[[[x2e, x2e, x2r, x2r], [0.3712345, x2e, 0.0412345, x2r]]]])
+    out = _on_the_image_grid(e.copy())
+    assert np.all(out[..., 0] <= out[..., 1]) and np.all(out[..., 2] >= out[..., 3])
+    assert out[0, 0, 1, 0] == pytest.approx(0.371235, abs=1e-12) and out[0, 0, 1, 2] == pytest.approx(0.041234, abs=1e-12)

@@ -32,6 +32,9 @@ def _on_the_image_grid(e: np.ndarray) -> np.ndarray:
     # braking distances are measured from)
     e[..., 0] = np.minimum(np.ceil(q[..., 0] - 1e-6), np.floor(q[..., 1] + 1e-6)) * IMAGE_RESOLUTION  # extend: later = larger x
     e[..., 2] = np.maximum(np.floor(q[..., 2] + 1e-6), np.ceil(q[..., 3] - 1e-6)) * IMAGE_RESOLUTION  # retract: later = smaller x
+    # a braking start lowered onto a braking end off the grid stays on it (not a roundoff past it)
+    e[..., 0] = np.minimum(e[..., 0], e[..., 1])
+    e[..., 2] = np.maximum(e[..., 2], e[..., 3])
     return e
 
 
