@@ -286,25 +286,35 @@ def test_a_lockstep_bench_of_the_cutoff_cycle_equals_its_sampled_simulation(bus_
     assert rep["strokes"][0]["braking_start_time_s"] == pytest.approx(sim.strokes[0].braking_start_time, abs=1.01e-3)
 
 
-def test_a_bench_whose_hold_lets_the_piston_leave_its_stop_fails_by_name(bus_cfg):
-    """A retract whose hold supplies chamber 1 and exhausts chamber 2 (SE, as the retract runs
-    it) drives the piston 270 mm back off the retracted stop during the dwell and the settle.
-    Every stroke arrived within the limit, yet the run is no success: the stroke says it did not
-    hold its end, how far off its stop it was, and the outcome is "end not held" (exit status 3,
-    as a stroke over the limit); the extend's own hold is judged held."""
+@pytest.mark.parametrize("program,cycles,dwell,bad", [
+    ("cutoff=SE,CE,*CC/CE|ES,EC,*CC/SE", 1, 0.3, "retract"),
+    ("cutoff=SE,CE,*CC/ES|ES,EC,*CC/ES", 2, 0.15, "extend"),
+], ids=["retract-held-SE", "extend-held-ES-in-cycles"])
+def test_a_bench_whose_hold_lets_the_piston_leave_its_stop_fails_by_name(bus_cfg, program, cycles, dwell, bad):
+    """A hold that drives the piston away: a retract held SE (chamber 1 supplied, chamber 2
+    exhausted, as the retract runs it) goes 270 mm back off the retracted stop during the dwell
+    and the settle; an extend held ES, 70 mm off the extended one in each 150 ms dwell of the
+    cycles.  Every stroke arrived within the limit, yet the run is no success: each such stroke
+    says it did not hold its end and how far off its stop it was, and the outcome is "end not
+    held" (exit status 3, as a stroke over the limit); the other direction's hold is held.  The
+    hold is judged in simulated time: lockstep runs faster than real time, and judged by the
+    wall clock the dwells of the cycles went unjudged and the extends passed."""
     from tools.commands.bench import EXIT_STATUS
-    res = run_bench(Scenario(bus=bus_cfg, params={"valve": "2/2"}, program="cutoff=SE,CE,*CC/CE|ES,EC,*CC/SE",
-                             extend=EXT, retract=RET, cycles=1, dwell=0.3, lockstep_latency=0.2e-3, max_impact=10.0,
-                             timeout=120.0))
+    res = run_bench(Scenario(bus=bus_cfg, params={"valve": "2/2"}, program=program, extend=EXT, retract=RET,
+                             cycles=cycles, dwell=dwell, lockstep_latency=0.2e-3, max_impact=10.0, timeout=120.0))
     rep = res.report
     assert rep["outcome"] == "end not held" and EXIT_STATUS[rep["outcome"]] == 3, rep["explanation"]
-    ext, ret = rep["strokes"]
-    assert ext["ok"] and ext["held"] and ext["end_off_stop_mm"] <= 0.1
-    assert ret["reached"] and ret["max_impact_m_s"] < 10.0 and not ret["ok"] and ret["held"] is False
-    assert ret["end_off_stop_mm"] > 100.0
-    assert ret["failure"].startswith("did not hold its end: ") and "mm off its stop when the run ended" in \
-        ret["failure"]
-    assert "stroke 2 (retract) did not hold its end" in rep["explanation"]
+    assert len(rep["strokes"]) == 2 * cycles
+    for i, r in enumerate(rep["strokes"]):
+        assert r["reached"] and r["max_impact_m_s"] < 10.0 and r["held"] is not None, r
+        if r["direction"] != bad:
+            assert r["ok"] and r["held"] and r["end_off_stop_mm"] <= 0.1, r
+            continue
+        assert not r["ok"] and r["held"] is False and r["end_off_stop_mm"] > 50.0, r
+        last = i == len(rep["strokes"]) - 1
+        assert r["failure"].startswith("did not hold its end: ") and \
+            f"mm off its stop when {'the run ended' if last else 'the next stroke began'}" in r["failure"]
+        assert f"stroke {i + 1} ({bad}) did not hold its end" in rep["explanation"]
 
 
 #: a cycle whose first stroke has coordinates of its own: from rest chamber 2 closes at 364.4 mm,

@@ -162,3 +162,38 @@ def test_the_checker_finds_what_it_is_for():
         check_document({"schema": f"pneumohil.x/{SCHEMA_VERSION}", "d_mm": 45.00000000000004}, "x")
     with pytest.raises(AssertionError):
         check_document({"d_mm": 1.0}, "x")
+
+
+def test_table_verify_says_where_an_image_breaks_its_promise_and_where_it_passes_its_sampled_figures(
+        capsys, tmp_path, tiny_table):
+    """An image's promise has one bound (every impact, over every cell) and two sampled figures
+    (the final velocity on time and late, its proof's maxima).  Verify found more than a
+    compensated image's sampled figures and said ok with no remark; an impact above the bound is
+    a broken promise: the verdict ABOVE ITS PROMISE, exit status 3.  Here the image's own promise,
+    lowered by hand (the CRC resealed), in both ways."""
+    import copy
+    from firmware_sim.table import pack, unpack
+    t0 = unpack(open(tiny_table, "rb").read())
+    rc, doc = _run(capsys, "table", "verify", tiny_table, "--json", "--simulate", "--proof-points", "1",
+                   "--no-progress", "--max-impact", "10", "--budget", "0")
+    assert rc == 0 and doc["promise_kept"] is True and doc["above_sampled_figures"] == []
+    check_document(doc, "table.verify")
+    for key, rc_want, verdict in (("v_on_time_max_m_s", 0, "ok"), ("max_impact_m_s", 3, "ABOVE ITS PROMISE")):
+        t = copy.deepcopy(t0)
+        t.metadata["promise"][key] = 0.001
+        (tmp_path / "t.bin").write_bytes(pack(t))
+        capsys.readouterr()
+        from tools.cli import main
+        assert main(["table", "verify", str(tmp_path / "t.bin"), "--simulate", "--proof-points", "1", "--no-progress",
+                     "--max-impact", "10", "--budget", "0"]) == rc_want
+        out = capsys.readouterr().out
+        assert out.startswith(f"{verdict}: ")
+        if key == "max_impact_m_s":
+            assert "is above the image's promise of 0.001 m/s (a bound over every cell: it does not hold)" in out
+        else:
+            assert "the final velocity on time" in out and "is above the image's sampled figure 0.001 m/s" in out
+        rc, doc = _run(capsys, "table", "verify", str(tmp_path / "t.bin"), "--json", "--simulate", "--proof-points",
+                       "1", "--no-progress", "--max-impact", "10", "--budget", "0")
+        assert rc == rc_want and doc["promise_kept"] is (key != "max_impact_m_s")
+        assert [f["figure"] for f in doc["above_sampled_figures"]] == (["on time"] if key != "max_impact_m_s" else [])
+        check_document(doc, "table.verify")

@@ -294,7 +294,13 @@ def test_table_verify_says_it_ran_a_robust_table_of_programs_over_its_set(robust
     (lambda u: u.update(samples=999), "uncertainty samples must be a whole number in 0.."),
     (lambda u: u.update(mass=[1.05, 0.95]), "uncertainty mass: lower bound 1.05 is above the upper bound 0.95"),
     (lambda u: u.update(weight=[1, 2]), "unknown key(s) weight"),
-], ids=["plants", "samples", "bounds", "unknown"])
+    (lambda u: u.update(plants=6.0), "plants 6.0 is not the set's own count"),
+    (lambda u: u.pop("plants"), "it records no plant count (plants)"),
+    (lambda u: u.update(mass=[10 ** 400, 1]), "mass bounds must be finite numbers, got one of 401 digits"),
+    # checked with the image's own cylinder and grid, as a set file is by table generate
+    (lambda u: u.update(pressure=[0.1, 1.0], plants=10), "makes a plant with a supply pressure of 0.06 MPa, outside"),
+    (lambda u: u.update(b=[0.2, 0.5], plants=10), "uncertainty b is the critical pressure ratio of ISO 6358 lines"),
+], ids=["plants", "samples", "bounds", "unknown", "float-plants", "no-plants", "huge", "grid", "cylinder"])
 def test_a_robust_image_whose_set_was_edited_is_refused_by_show_verify_and_install(robust_programs, tmp_path, edit,
                                                                                   needle):
     """An image's uncertainty set edited by hand, the CRC resealed: the plant count it records is

@@ -230,7 +230,7 @@ def _stroke_report(fr: _Frames, s: _Stroke) -> dict:
         else:
             row["stroke_time_s"] = arrive[0] - wall0
     _braking(row, fr, s, ks, sgn)
-    if arrive is not None and ks and ks[-1][0] - arrive[0] >= HOLD_SEEN:
+    if arrive is not None and ks and _elapsed(fr, s.i0, arrive[0], ks[-1][0]) >= HOLD_SEEN:
         off = sgn * (s.cap - ks[-1][1]["Position"] * 1e-3)
         off = off if off > 0.0 else 0.0
         row["end_off_stop_mm"], row["held"] = off * 1e3, off <= HELD_TRAVEL + _position_resolution()
@@ -248,6 +248,19 @@ def _stroke_report(fr: _Frames, s: _Stroke) -> dict:
     row["ok"] = why is None
     row["failure"] = why
     return row
+
+
+def _elapsed(fr: _Frames, i0: int, wall_a: float, wall_b: float) -> float:
+    """The time from the frame received at ``wall_a`` to the one at ``wall_b`` (the wall clock of
+    the recording, from valve frame ``i0`` on) [s]: in lockstep the simulated time between the
+    scans of the valve frames then (lockstep runs faster than real time: 2.5 times here, and a
+    300 ms dwell was 120 ms of wall time), in realtime the wall time."""
+    if not fr.lock:
+        return wall_b - wall_a
+    valves = fr.valves
+    a = next((k for k in range(i0, len(valves)) if valves[k][0] >= wall_a), len(valves) - 1)
+    b = next((k for k in range(len(valves) - 1, a - 1, -1) if valves[k][0] <= wall_b), a)
+    return fr.tv(b) - fr.tv(a)
 
 
 def _position_resolution() -> float:

@@ -218,14 +218,18 @@ class UncertaintySet:
                 for x in v:
                     if isinstance(x, bool) or not isinstance(x, (int, float)):
                         raise ParameterError(f"{where}: {name} bounds must be numbers, got {v!r}")
-                kw[field_] = (float(v[0]) * scale, float(v[1]) * scale)
+                try:
+                    kw[field_] = (float(v[0]) * scale, float(v[1]) * scale)
+                except OverflowError:
+                    raise ParameterError(f"{where}: {name} bounds must be finite numbers, got one of "
+                                         f"{max(len(str(x)) for x in v)} digits") from None
         for name in ("samples", "seed"):
             if name in doc:
                 kw[name] = doc[name]
         out = cls(**kw)
         if "plants" in doc:        # (what an image records: it must be the set's own count)
             out.validate()
-            if isinstance(doc["plants"], bool) or doc["plants"] != out.count():
+            if type(doc["plants"]) is not int or doc["plants"] != out.count():
                 raise ParameterError(f"{where}: plants {doc['plants']!r} is not the set's own count ({out.count()}: "
                                      f"2 ** {len(out.varying())} corners, the centre and {out.samples} samples)")
         return out

@@ -444,8 +444,9 @@ def _do_show(args) -> int:
               "(x2; there the valve drives again)")
     if isinstance(md.get("promise"), dict):
         pr = md["promise"]
-        print(f"  promise: on time <= {pr.get('v_on_time_max_m_s')} m/s, at the latest switching <= "
-              f"{pr.get('v_late_max_m_s')} m/s, every impact <= {pr.get('max_impact_m_s')} m/s")
+        print(f"  promise: every impact <= {pr.get('max_impact_m_s')} m/s (bounded over every cell); the final "
+              f"velocity at the proof's points (sampled, not bounded): on time <= {pr.get('v_on_time_max_m_s')} m/s, "
+              f"at the latest switching <= {pr.get('v_late_max_m_s')} m/s")
     if isinstance(md.get("uncertainty"), dict):
         u = md["uncertainty"]
         dims = ", ".join(f"{k} {v[0]:g}..{v[1]:g}" for k, v in u.items() if isinstance(v, list) and len(v) == 2)
@@ -504,6 +505,9 @@ VERIFY_KEYS = ("file", "sequence", "grid_points", "crc_valid", "simulated", "saf
                "duration_wall_s", "failures", "falsification",
                # a table of programs: the least holding force beyond the load at its nodes, and its margin
                "min_hold_force_n", "hold_margin_n",
+               # the largest impact found within the image's promise (a bound over every cell); the
+               # final velocities found above its own figures (its proof's points' maxima, a sample)
+               "promise_kept", "above_sampled_figures",
                # the rounds of the cycle the proof ran and the last round's drift (tools.table.proof)
                "cycle_rounds", "cycle_drift")
 
@@ -544,6 +548,7 @@ def _do_verify(args) -> int:
     # it and hits hard everywhere
     soft = proof.impact_max <= args.max_impact
     held = _holds(t, proof)
+    kept, sampled = _against_promise(t, proof)
     if args.json:
         doc.update(simulated=True, safe=proof.safe, soft=soft, max_impact_limit_m_s=args.max_impact,
                    summary=proof.summary(), **{k: v for k, v in proof.metadata().items() if k != "safe"},
@@ -551,11 +556,14 @@ def _do_verify(args) -> int:
                    duration_wall_s=proof.seconds, failures=[_failure_json(f) for f in proof.failures[:50]],
                    falsification=None if fz is None else fz.metadata(),
                    min_hold_force_n=None if held is None else round(held[0], 1),
-                   hold_margin_n=None if held is None else held[1])
+                   hold_margin_n=None if held is None else held[1], promise_kept=kept,
+                   above_sampled_figures=[{"figure": w, "found_m_s": g, "image_m_s": h} for w, g, h in sampled])
         print_json(doc, "table.verify")
     else:
         verdict = ("ok" if held is None or held[0] >= held[1] else "DOES NOT HOLD") if proof.safe and soft else \
             "UNSAFE" if not proof.safe else "TOO HARD"
+        if verdict == "ok" and not kept:
+            verdict = "ABOVE ITS PROMISE"
         found = fz.worst_impact() if fz is not None else math.nan
         fzs = "" if fz is None else (f"; falsification ({fz.strokes} strokes): {len(fz.failures)} counter-examples, "
                                      + (f"largest impact found {found:.4f} m/s" if math.isfinite(found) else
@@ -570,8 +578,29 @@ def _do_verify(args) -> int:
               + ("" if soft else f"; the largest impact {proof.impact_max:.4f} m/s is above the limit of "
                                  f"{args.max_impact:g} m/s")
               + ("" if held is None else f"; the hold over every cell: >= {held[0]:.0f} N net of the load "
-                                         f"(margin {held[1]:g} N)"))
-    return 0 if proof.safe and soft and (held is None or held[0] >= held[1]) else 3
+                                         f"(margin {held[1]:g} N)")
+              + ("" if kept else f"; the largest impact {proof.impact_max:.4f} m/s is above the image's promise of "
+                                 f"{t.metadata['promise']['max_impact_m_s']} m/s (a bound over every cell: it does "
+                                 "not hold)")
+              + "".join(f"; the final velocity {what} {got:.4f} m/s is above the image's sampled figure {had} m/s "
+                        "(its proof's points; the promise bounds the impacts, not these)"
+                        for what, got, had in sampled))
+    return 0 if proof.safe and soft and kept and (held is None or held[0] >= held[1]) else 3
+
+
+def _against_promise(t, proof) -> tuple:
+    """(whether the largest impact verify found is within the image's promise, a bound over every
+    cell; [(what, found, the image's figure)] of the final velocities above the image's own,
+    which are its proof's points' maxima: a sample, said but no failure)."""
+    pr = t.metadata.get("promise") if isinstance(t.metadata.get("promise"), dict) else {}
+    promised = pr.get("max_impact_m_s")
+    kept = not isinstance(promised, (int, float)) or not proof.impact_max > float(promised) + 1e-9
+    sampled = [(what, got, pr[key]) for what, got, key in (("on time", proof.v_on_time_max, "v_on_time_max_m_s"),
+                                                            ("at the latest switching", proof.v_late_max,
+                                                             "v_late_max_m_s"))
+               # (the image holds them to the nearest 0.1 mm/s)
+               if isinstance(pr.get(key), (int, float)) and math.isfinite(got) and got > float(pr[key]) + 0.5e-4 + 1e-9]
+    return kept, sampled
 
 
 def _holds(t, proof):

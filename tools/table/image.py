@@ -160,17 +160,29 @@ def load_image(path: str, option: str = "table") -> tuple[bytes, CoordinateTable
         raise type(e)(f"{path}: {e}") from None
 
 
+def image_params(table: CoordinateTable):
+    """The model's cylinder an image was made for (its metadata ``params`` on the defaults)."""
+    from plant import CylinderParams
+    return CylinderParams().replace(**{k: float(v) for k, v in table.metadata.get("params", {}).items()
+                                       if k in CylinderParams.__dataclass_fields__})
+
+
 def _check_uncertainty(table: CoordinateTable) -> None:
-    """A robust image's uncertainty set (its metadata ``uncertainty``) as a set file's is checked
-    (:meth:`tools.robust.UncertaintySet.validate`, the plant count it records its own): show,
-    verify and install refuse an image whose set cannot be, naming it."""
+    """A robust image's uncertainty set (its metadata ``uncertainty``) is checked as ``table
+    generate`` checks a set file with the image's cylinder and grid
+    (:meth:`tools.robust.UncertaintySet.validate`: every plant it makes at every node a cylinder
+    the model takes; the plant count it records its own, and given): show, verify and install
+    refuse an image whose set cannot be, naming it."""
     unc = table.metadata.get("uncertainty")
     if unc is None:
         return
     from dbc.errors import ParameterError
     from tools.robust import UncertaintySet
     try:
-        UncertaintySet.from_dict(unc, where="metadata uncertainty").validate()
+        if isinstance(unc, dict) and "plants" not in unc:
+            raise ParameterError("it records no plant count (plants), as every image the generator writes does")
+        UncertaintySet.from_dict(unc, where="metadata uncertainty").validate(
+            image_params(table), (table.stroke, table.mass, table.pressure))
     except ParameterError as e:
         raise TableError(f"the image's uncertainty set: {e}") from None
 

@@ -22,7 +22,7 @@ from tools.robust import UncertaintySet
 
 from .bound import BoundedGrid
 from .engine import RunnerStrokes, StrokeRunner
-from .image import _on_the_image_grid
+from .image import _on_the_image_grid, image_params
 from .program import program_view
 from .spec import GridSpec
 
@@ -318,8 +318,7 @@ class _ProofPoints:
         points_per_cell, seed, points = which
         meta = table.metadata
         if base is None:
-            base = CylinderParams().replace(**{k: float(v) for k, v in meta.get("params", {}).items()
-                                               if k in CylinderParams.__dataclass_fields__})
+            base = image_params(table)
         clearance = float(meta.get("cliff_clearance", 0.05e-3)) if clearance is None else clearance
         cyc = meta.get("cycle", {"from_rest": True, "dwell_s": None})
         dwell = None if cyc.get("from_rest", True) else float(cyc.get("dwell_s") or 0.0)
