@@ -50,7 +50,7 @@ from numba import njit, prange
 from . import valve as VALVE
 from ._events import (EQUILIBRIUM, _settled, _stiction_margin, breaks_away, cushion_edge, into_stop, make_events,
                       stops_moving)
-from ._track import entered, hold_track, new_track, record, region_of, surface_between, track, write_metrics
+from ._track import entered, hold_track, record, stroke_track, region_of, surface_between, track, write_metrics
 from .integrate import Tableau, make_crossing_locator, make_level_locator, stage_state, step_end
 from .layout import (_A1, _A2, _ALPHA, _TW, _VTYPE, _FRIC, _K, _KR, _L, _P, _PA, _PM, _R, _TA, _TM, _X01, _X02, AL_BUDGET,
                      AL_EVENTS, AL_H, AL_NREC, AL_REACHED, AL_REGION, AL_STALL, AL_STEPS, AL_T, AL_TBRAKE,
@@ -682,7 +682,7 @@ def hold_adaptive(y, vs, q, t0, duration, h, rtol, A, b, E, trk, scale, rec, nre
 @njit(cache=True, error_model="numpy")
 def _begin(y, q, surf, ymap, term_region, brake_region, dsign, valve0, timed, ls, rec):
     """A stroke from y at t = 0: its loop state in ``ls`` (layout AL_*); returns (valve, tracking)."""
-    trk = new_track(dsign, y)
+    trk = stroke_track(dsign, y)
     region = region_of(y[X], surf)
     vs = VALVE.new_valve(valve0 if timed else ymap[region])
     VALVE.command(vs, 0.0, ymap[region], q)

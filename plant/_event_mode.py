@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from ._track import entered, new_track, record, region_of, surface_between, track, write_metrics
+from ._track import entered, record, stroke_track, region_of, surface_between, track, write_metrics
 from ._events import REFINE_SUB, land, near_reversal, reverses
 from ._fixed import _hold_after, contact_event, erk_step, locate_crossing, reversal_cut
 from .model import reservoirs
@@ -26,7 +26,7 @@ def _resume(y, surf, brake_region, dsign, t0, trk0, rs0):
     zero-time crossings, when and where braking began (-1, nan: not yet), the graded small
     steps still to take."""
     if trk0[TK_DSIGN] == 0.0:
-        trk = new_track(dsign, y)
+        trk = stroke_track(dsign, y)
     else:
         trk = trk0.copy()
     if rs0[RS_ON] != 0.0:
@@ -226,7 +226,7 @@ def prefix_states(y, q, Yacc, pos, dsign, brake_region, h, t_max, A, b, OUT, TOU
     W = (A, b, K, ytmp)        # the work arrays: tableau, stage derivatives, a stage's state
     yn = np.empty(NSTATE)
     yc = np.empty(NSTATE)
-    trk = new_track(dsign, y)
+    trk = stroke_track(dsign, y)
     t = 0.0
     j = 0
     m = pos.shape[0]

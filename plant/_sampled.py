@@ -32,7 +32,7 @@ from dbc import face as _face
 from dbc.valves import PORTS as _PORTS
 
 from . import valve as VALVE
-from ._track import new_track, record, region_of
+from ._track import record, region_of, stroke_track
 from ._fixed import advance
 from ._timed import advance_timed
 from .layout import (M_BACK, M_EVENTS, M_IMPMAX, M_NIMPACT, M_NREC, M_REACHED, M_REBOUND, M_STEPS, M_TBRAKE, M_TEND,
@@ -281,7 +281,7 @@ def _begin_stroke(Y0S, s, d, y, t):
     """Stroke ``s`` (direction ``d``: 0 extend, 1 retract) begins at t from the state y: its start
     state kept in ``Y0S[s]``.  Returns (its direction's sign, its tracking row)."""
     dsign = 1.0 if d == 0 else -1.0
-    trk = new_track(dsign, y)
+    trk = stroke_track(dsign, y)
     if trk[TK_TMOTION] == 0.0:
         trk[TK_TMOTION] = t
     for j in range(NSTATE):

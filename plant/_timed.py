@@ -9,7 +9,7 @@ import numpy as np
 from numba import njit, prange
 
 from . import valve as VALVE
-from ._track import entered, hold_track, new_track, record, region_of, track, write_metrics
+from ._track import entered, hold_track, record, stroke_track, region_of, track, write_metrics
 from ._events import land
 from ._fixed import advance, contact_event, erk_step
 from ._event_mode import _cross_surface
@@ -54,7 +54,7 @@ def stroke_timed(y, q, surf, ymap, term_region, brake_region, dsign, h, t_max, h
     yc = np.empty(NSTATE)
     vs = VALVE.new_valve(valve0)
     t = 0.0
-    trk = new_track(dsign, y)
+    trk = stroke_track(dsign, y)
     region = region_of(y[X], surf)
     VALVE.command(vs, t, ymap[region], q)
     steps = 0

@@ -11,7 +11,7 @@ from numba import njit
 
 from .layout import (M_BACK, M_EVENTS, M_IMPMAX, M_NIMPACT, M_NREC, M_REACHED, M_REBOUND, M_STEPS, M_TBRAKE, M_TEND,
                      M_TMOTION, M_TWINDOW, M_VALVE, M_VFINAL, M_VMAX, M_VSWITCH, M_XBRAKE, NSTATE, NTRACK, TK_DSIGN,
-                     TK_IMPMAX, TK_IMPSTOP, TK_IMPT, TK_IMPV, TK_NIMPACT, TK_REBOUND, TK_TMOTION, TK_UMAX, TK_VMAX,
+                     TK_IMPMAX, TK_IMPSTOP, TK_IMPT, TK_IMPV, TK_NIMPACT, TK_REBOUND, TK_TMOTION, TK_UMAX, TK_VMAX, TK_FWD,
                      TK_VSWITCH, V, X)
 
 
@@ -26,17 +26,36 @@ def region_of(x, surf):
 
 @njit(cache=True, error_model="numpy")
 def new_track(dsign, y):
+    """A tracking row from y: every travel against ``dsign`` counts (a hold's travel back)."""
     trk = np.zeros(NTRACK)
     trk[TK_DSIGN] = dsign
     trk[TK_UMAX] = dsign * y[X]
     trk[TK_TMOTION] = 0.0 if y[V] != 0.0 else -1.0
     trk[TK_IMPSTOP] = 0.0
+    trk[TK_FWD] = 1.0
+    return trk
+
+
+@njit(cache=True, error_model="numpy")
+def stroke_track(dsign, y):
+    """A stroke's tracking row from its start state y.  A piston that starts it still carried
+    the other way (a short dwell after the last stroke's arrival: its bounce off the stop) is
+    followed back until it turns, and the stroke's rebound (its turning back before the
+    arrival) counts from there: the last stroke's way is no turning back of this one (a 30-60 ms
+    dwell found every braking start, and none, 'turning back' by the 0.7 mm of that bounce)."""
+    trk = new_track(dsign, y)
+    if dsign * y[V] < 0.0:
+        trk[TK_FWD] = 0.0
     return trk
 
 
 @njit(cache=True, error_model="numpy")
 def track(y, t, trk):
     u = trk[TK_DSIGN] * y[X]
+    if trk[TK_FWD] == 0.0:
+        trk[TK_UMAX] = u
+        if trk[TK_DSIGN] * y[V] >= 0.0:
+            trk[TK_FWD] = 1.0
     if u > trk[TK_UMAX]:
         trk[TK_UMAX] = u
     rb = trk[TK_UMAX] - u

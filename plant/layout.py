@@ -48,9 +48,12 @@ M_REACHED, M_VFINAL, M_REBOUND, M_TEND, M_TMOTION, M_TBRAKE, M_XBRAKE, M_STEPS, 
 NMET = 17
 
 # -- the tracking vector of a running stroke (the drivers and the plant node's advance) ----------
+# (TK_FWD: 1 once the piston has moved in the stroke's direction; before, a stroke that starts
+# with the piston still carried the other way by the last one's bounce follows it back and its
+# rebound, the turning back, counts from where it turns: plant._track.stroke_track)
 TK_DSIGN, TK_UMAX, TK_REBOUND, TK_VMAX, TK_TMOTION, TK_NIMPACT, TK_IMPV, TK_IMPT, TK_IMPSTOP, \
-    TK_IMPMAX, TK_VSWITCH = range(11)
-NTRACK = 11
+    TK_IMPMAX, TK_VSWITCH, TK_FWD = range(12)
+NTRACK = 12
 
 # -- the resume vector: where a stroke continues from a shared prefix or branch ------------------
 RS_ON, RS_REGION, RS_STEPS, RS_EVENTS, RS_ZERO, RS_TBRAKE, RS_XBRAKE, RS_ZONE, RS_YLAST = range(9)

@@ -314,3 +314,47 @@ def test_t_max_bounds_a_sampled_stroke_up_to_its_arrival_not_its_dwell(program):
         assert a.air_supply == b.air_supply and np.array_equal(a.final_state, b.final_state)
     short = cycle(min(s.stroke_time for s in free.strokes) - 0.05)
     assert not short.strokes[-1].reached and len(short.strokes) < 4
+
+
+@pytest.mark.parametrize("method", ["rk4", "dopri5"])
+def test_a_stroke_that_starts_in_the_last_ones_bounce_is_no_turning_back(method):
+    """50 ms after an extend's arrival the piston is still 0.7 mm off its stop, coming back onto
+    it (the braking air pushed it off).  A retract started then first goes on the extend's way
+    until it turns: that is no turning back of the retract, whose rebound counts from where it
+    turns (plant._track.stroke_track; the report counts the bench's frames alike).  Counted from
+    the start, every braking start of a 30-60 ms dwell 'turned back' and the generator's rule
+    refused the paper's cylinder as one that "does not arrive even without braking"."""
+    from plant import CylinderParams
+    from plant.layout import V, X
+    from tools.table import coordinates_for
+    p = CylinderParams()
+    sol = Solver(method)
+    ext = simulate_strokes([p], np.array([0.3717]), np.array([p.x_end]), "extend", solver=sol,
+                           options=StrokeOptions(hold=0.05))
+    y = ext.y_end
+    assert ext.reached[0] and p.x_end - y[0, X] > 0.3e-3 and y[0, V] > 0.0     # off the stop, carried on
+    (e1, e2), (r1, r2), _ = coordinates_for(p, latency=0.2e-3, dwell=0.05)
+    assert p.x_start <= r2 < r1 < p.x_end and e1 < e2
+    for x1 in (p.x_start, r1):          # no braking, and the rule's braking start
+        r = simulate_strokes([p], np.array([x1]), np.array([p.x_start]), "retract", solver=sol, y0=y)
+        assert r.reached[0] and r.rebound[0] < 1e-6, (x1, r.rebound[0])
+    # a stroke that stalls and comes back still turns back (counted from the furthest it got)
+    r = simulate_strokes([p], np.array([p.x_start + 0.0156]), np.array([p.x_start]), "retract", solver=sol, y0=y)
+    assert r.rebound[0] > 10e-3
+
+
+def test_the_sampled_cycle_counts_no_turning_back_of_a_stroke_that_starts_in_the_last_ones_bounce():
+    """The same in the bench's own simulation (the sampled controller, cycles with a 50 ms dwell)."""
+    from plant import CylinderParams
+    p = CylinderParams()
+    (e1, e2), (r1, r2), _ = coordinates_for_cached(p)
+    c = simulate_cycle(p, (e1, e2), (r1, r2), cycles=2, dwell=0.05, settle=0.5,
+                       controller=SampledController(1e-3, 0.2e-3, 1e-5), record=False)
+    assert len(c.strokes) == 4
+    for s in c.strokes:     # (a second bounce off the start's stop: 1.3 um, below the frames' 0.01 mm)
+        assert s.reached and s.rebound < 1e-5, s
+
+
+def coordinates_for_cached(p):
+    from tools.table import coordinates_for
+    return coordinates_for(p, latency=0.2e-3, dwell=0.05)

@@ -279,6 +279,7 @@ def _travel(ks: list, s: _Stroke, sgn: float):
     approach = []
     prev_v = None
     prev_at = None
+    fwd = False     # the piston has moved the stroke's way (before, it may still carry the last one's bounce)
     for t, v in ks:
         x = v["Position"] * 1e-3
         at = bool(v["EndExtended"] or v["EndRetracted"])
@@ -287,7 +288,10 @@ def _travel(ks: list, s: _Stroke, sgn: float):
         prev_v, prev_at = v, at
         if arrive is None:
             u = sgn * x
-            run = u if run is None else max(run, u)
+            # as the simulator counts it (plant._track.stroke_track): the travel back before the
+            # arrival from where the piston first moves the stroke's way
+            run = u if run is None or not fwd else max(run, u)
+            fwd = fwd or sgn * v["Velocity"] >= 0.0
             reb = max(reb, run - u)
             if own(v):
                 arrive = (t, v)
