@@ -169,3 +169,26 @@ def test_a_braking_start_lowered_onto_a_braking_end_off_the_micrometre_grid_stay
     out = _on_the_image_grid(e.copy())
     assert np.all(out[..., 0] <= out[..., 1]) and np.all(out[..., 2] >= out[..., 3])
     assert out[0, 0, 1, 0] == pytest.approx(0.371235, abs=1e-12) and out[0, 0, 1, 2] == pytest.approx(0.041234, abs=1e-12)
+
+
+def test_the_proof_of_a_4_2_table_with_a_braking_end_checks_it_switched_late():
+    """A 4/2 image whose braking start lies between its late braking end's cliff and its on-time
+    one (the generator would not write it: its cliffs are the late corner's): on time it arrives,
+    and the proof (its clearance taken as 1 um, so that the on-time check passes) fails it at the
+    corner where the braking end is late, naming that corner."""
+    from plant import CylinderParams
+    from tools import cliff
+    from tools.table import GridSpec, StrokeRunner, generate_table, prove_table
+    from tools.table.entries import _late_end
+    spec = GridSpec((0.4,), (350.0,), (0.6e6,), method="dopri5", max_impact=1.0, braking_end=0.75e-3)
+    t = generate_table(spec, CylinderParams(), prove=False).table
+    p = CylinderParams(L=0.4, m=350.0, pm=0.6e6)
+    st = StrokeRunner.for_spec(spec).strokes()
+    d = spec.braking([p], "extend")
+    kw = dict(target_velocity=spec.target_velocity, resolution=1e-6, target=False)
+    on, late = cliff.search(d, st, **kw), cliff.search(d, _late_end(st, spec, "extend"), **kw)
+    assert on.u_crit[0] - late.u_crit[0] > 20e-6
+    t.entries[0, 0, 0, 0] = np.ceil(d.x1((on.u_crit + late.u_crit) / 2)[0] * 1e6) / 1e6
+    res = prove_table(t, points_per_cell=1, clearance=1e-6)
+    ext = [f for f in res.failures if f["direction"] == "extend"]
+    assert ext and all("coordinate 2 of 2 late" in f["state"] for f in ext), res.failures

@@ -569,10 +569,8 @@ def _do_verify(args) -> int:
                                      + (f"largest impact found {found:.4f} m/s" if math.isfinite(found) else
                                         "no stroke it tried arrived"))
         plants = ""
-        if isinstance(t.metadata.get("uncertainty"), dict):      # (prove_table has checked the set)
-            from tools.robust import UncertaintySet
-            plants = (f"; every point over the {UncertaintySet.from_dict(t.metadata['uncertainty']).count()} "
-                      "plants of the image's uncertainty set")
+        if isinstance(t.metadata.get("uncertainty"), dict):      # (load_image has checked its plant count)
+            plants = f"; every point over the {t.metadata['uncertainty']['plants']} plants of the image's uncertainty set"
         print(f"{verdict}: {args.file}: table sequence {t.sequence}: {proof.summary()} "
               f"({proof.strokes} strokes in {proof.seconds:.1f} s){plants}{fzs}"
               + ("" if soft else f"; the largest impact {proof.impact_max:.4f} m/s is above the limit of "

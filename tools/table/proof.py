@@ -16,7 +16,7 @@ from plant import CylinderParams
 from plant.layout import X
 from plant.model import initial_state
 from tools import cliff
-from tools.air import HELD_TRAVEL       # a held end: at the hold's end at most this off its stop [m]
+from tools.report import HELD_TRAVEL    # a held end: at the hold's end at most this off its stop [m]
 from tools.cliff import Braking
 from tools.robust import UncertaintySet
 
